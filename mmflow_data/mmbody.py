@@ -1,0 +1,289 @@
+"""Reader for the raw mmBody dataset exactly as it lies on disk.
+
+Layout (see README): ``root/train/sequence_<i>`` and ``root/test/<scene>/sequence_<j>``,
+each holding ``calib.txt``, ``radar/frame_<K>.npy`` (float64 (N, 6)) and
+``mesh/frame_<K>.npz`` (pose, pose_hand, shape, vertices, joints). The radar frame is
+the world frame: X right, Y depth (boresight), Z up, metres. This module only reads.
+"""
+from __future__ import annotations
+
+import ast
+import re
+import zipfile
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+
+NUM_VERTICES = 10475
+RADAR_COLUMNS = 6
+_FRAME_RE = re.compile(r"^frame_(\d+)\.(npy|npz)$")
+_SEQ_RE = re.compile(r"^sequence_(\d+)$")
+
+
+class MmBodyError(ValueError):
+    """A raw mmBody file or folder is missing or malformed; the message names it."""
+
+    def __init__(self, path: Path | str, what: str):
+        self.path = Path(path)
+        super().__init__(f"{path}: {what}")
+
+
+@dataclass(frozen=True)
+class RadarFrame:
+    """One radar frame. xyz (N, 3) m; velocity (N,) m/s radial; power (N,) dB-like;
+    rgb (N, 3) uint8, the colour packed in column 3 as float32 bits 0x00RRGGBB."""
+
+    xyz: np.ndarray
+    velocity: np.ndarray
+    power: np.ndarray
+    rgb: np.ndarray
+    raw: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+
+@dataclass(frozen=True)
+class MeshFrame:
+    """One SMPL-X fit in the radar frame (float64): transl (3,), root_orient (3,),
+    body_pose (21, 3), hand_pose (2, 15, 3) left/right, betas (16,), vertices (10475, 3),
+    joints (55, 3)."""
+
+    transl: np.ndarray
+    root_orient: np.ndarray
+    body_pose: np.ndarray
+    hand_pose: np.ndarray
+    betas: np.ndarray
+    vertices: np.ndarray
+    joints: np.ndarray
+
+    @property
+    def is_finite(self) -> bool:
+        return bool(np.isfinite(self.vertices).all() and np.isfinite(self.joints).all()
+                    and np.isfinite(self.transl).all() and np.isfinite(self.root_orient).all()
+                    and np.isfinite(self.body_pose).all())
+
+
+def decode_rgb(column3: np.ndarray) -> np.ndarray:
+    """Unpack the radar's colour column (float32 bits 0x00RRGGBB) to (N, 3) uint8."""
+    bits = np.ascontiguousarray(column3, dtype=np.float32).view(np.uint32)
+    return np.stack([(bits >> 16) & 0xFF, (bits >> 8) & 0xFF, bits & 0xFF], axis=-1).astype(np.uint8)
+
+
+def encode_rgb(rgb: np.ndarray) -> np.ndarray:
+    """Pack (N, 3) uint8 colours into float32 bits 0x00RRGGBB, returned as float64."""
+    rgb = np.asarray(rgb, dtype=np.uint32)
+    bits = (rgb[:, 0] << 16) | (rgb[:, 1] << 8) | rgb[:, 2]
+    return bits.astype(np.uint32).view(np.float32).astype(np.float64)
+
+
+def read_radar(path: Path | str) -> RadarFrame:
+    """Read ``radar/frame_K.npy``; raise MmBodyError naming the file on any problem."""
+    path = Path(path)
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except FileNotFoundError:
+        raise MmBodyError(path, "radar file is missing") from None
+    except Exception as exc:  # truncated or not an npy at all
+        raise MmBodyError(path, f"not a valid .npy radar file ({exc})") from None
+    if not isinstance(arr, np.ndarray) or arr.ndim != 2 or arr.shape[1] != RADAR_COLUMNS:
+        raise MmBodyError(path, f"expected a radar array of shape (N, {RADAR_COLUMNS}), got {getattr(arr, 'shape', None)}")
+    if arr.dtype != np.float64:
+        raise MmBodyError(path, f"expected dtype float64, got {arr.dtype}")
+    return RadarFrame(xyz=arr[:, :3], velocity=arr[:, 4], power=arr[:, 5], rgb=decode_rgb(arr[:, 3]), raw=arr)
+
+
+_MESH_KEYS = {"pose": (69,), "pose_hand": (90,), "shape": (16,), "vertices": (NUM_VERTICES, 3), "joints": (55, 3)}
+
+
+def read_mesh(path: Path | str) -> MeshFrame:
+    """Read ``mesh/frame_K.npz``; raise MmBodyError naming the file and key on any problem."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {}
+            for key, shape in _MESH_KEYS.items():
+                if key not in z.files:
+                    raise MmBodyError(path, f"mesh file lacks key '{key}' (has {sorted(z.files)})")
+                a = z[key]
+                if a.shape != shape:
+                    raise MmBodyError(path, f"key '{key}' has shape {a.shape}, expected {shape}")
+                if not np.issubdtype(a.dtype, np.floating):
+                    raise MmBodyError(path, f"key '{key}' has dtype {a.dtype}, expected float")
+                data[key] = a.astype(np.float64, copy=False)
+    except MmBodyError:
+        raise
+    except FileNotFoundError:
+        raise MmBodyError(path, "mesh file is missing") from None
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
+        raise MmBodyError(path, f"not a valid .npz mesh file ({exc})") from None
+    pose = data["pose"]
+    return MeshFrame(transl=pose[0:3], root_orient=pose[3:6], body_pose=pose[6:69].reshape(21, 3),
+                     hand_pose=data["pose_hand"].reshape(2, 15, 3), betas=data["shape"],
+                     vertices=data["vertices"], joints=data["joints"])
+
+
+def read_calib(path: Path | str) -> dict:
+    """Parse the one-line Python dict literal of ``calib.txt`` (never with eval)."""
+    path = Path(path)
+    try:
+        text = path.read_text().strip().splitlines()[0]
+        calib = ast.literal_eval(text)
+    except FileNotFoundError:
+        raise MmBodyError(path, "calib.txt is missing") from None
+    except (ValueError, SyntaxError, IndexError) as exc:
+        raise MmBodyError(path, f"calib.txt is not a Python dict literal ({exc})") from None
+    if not isinstance(calib, dict):
+        raise MmBodyError(path, "calib.txt does not hold a dict")
+    return calib
+
+
+def _frame_indices(folder: Path, ext: str) -> list[int]:
+    if not folder.is_dir():
+        return []
+    out = []
+    for p in folder.iterdir():
+        m = _FRAME_RE.match(p.name)
+        if m and m.group(2) == ext:
+            out.append(int(m.group(1)))
+    return sorted(out)
+
+
+@dataclass
+class Sequence:
+    """One recorded sequence. ``seq_id`` is stable: 'train/sequence_3', 'test/lab1/sequence_0'."""
+
+    seq_id: str
+    path: Path
+    _valid_cache: dict[int, bool] = field(default_factory=dict, repr=False)
+
+    @property
+    def split(self) -> str:
+        return self.seq_id.split("/")[0]
+
+    @cached_property
+    def frames(self) -> list[int]:
+        """Frame indices K present in both radar/ and mesh/, sorted numerically."""
+        radar = set(_frame_indices(self.path / "radar", "npy"))
+        mesh = set(_frame_indices(self.path / "mesh", "npz"))
+        return sorted(radar & mesh)
+
+    @cached_property
+    def unmatched_frames(self) -> list[int]:
+        """Frames with only one of radar/mesh on disk."""
+        radar = set(_frame_indices(self.path / "radar", "npy"))
+        mesh = set(_frame_indices(self.path / "mesh", "npz"))
+        return sorted(radar ^ mesh)
+
+    @property
+    def gaps(self) -> list[tuple[int, int]]:
+        """Missing runs (first, last) of K between the first and the last frame."""
+        out, f = [], self.frames
+        for a, b in zip(f[:-1], f[1:]):
+            if b > a + 1:
+                out.append((a + 1, b - 1))
+        return out
+
+    def radar_path(self, k: int) -> Path:
+        return self.path / "radar" / f"frame_{k}.npy"
+
+    def mesh_path(self, k: int) -> Path:
+        return self.path / "mesh" / f"frame_{k}.npz"
+
+    def truth_path(self, k: int) -> Path:
+        """Synthetic-only truth sidecar; real mmBody has none."""
+        return self.path / "truth" / f"frame_{k}.npz"
+
+    def radar(self, k: int) -> RadarFrame:
+        return read_radar(self.radar_path(k))
+
+    def mesh(self, k: int) -> MeshFrame:
+        return read_mesh(self.mesh_path(k))
+
+    def calib(self) -> dict:
+        return read_calib(self.path / "calib.txt")
+
+    def is_valid(self, k: int) -> bool:
+        """True when the mesh of frame K reads and is finite (cached)."""
+        if k not in self._valid_cache:
+            try:
+                self._valid_cache[k] = self.mesh(k).is_finite
+            except MmBodyError:
+                self._valid_cache[k] = False
+        return self._valid_cache[k]
+
+    def invalid_frames(self) -> list[int]:
+        return [k for k in self.frames if not self.is_valid(k)]
+
+    def pairs(self) -> list[tuple[int, int]]:
+        """Valid pairs (K, K+1): both frames present and both meshes finite."""
+        present = set(self.frames)
+        return [(k, k + 1) for k in self.frames
+                if k + 1 in present and self.is_valid(k) and self.is_valid(k + 1)]
+
+
+class MmBodyRoot:
+    """A raw mmBody root holding ``train/sequence_i`` and ``test/<scene>/sequence_j``."""
+
+    def __init__(self, root: Path | str):
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise MmBodyError(self.root, "mmBody root folder does not exist")
+        train, test = self.root / "train", self.root / "test"
+        if not train.is_dir() and not test.is_dir():
+            raise MmBodyError(self.root, "not an mmBody root: it has neither a 'train/' nor a 'test/' folder")
+        seqs: list[Sequence] = []
+        for p in self._seq_dirs(train):
+            seqs.append(Sequence(f"train/{p.name}", p))
+        if test.is_dir():
+            for scene in sorted(d for d in test.iterdir() if d.is_dir()):
+                for p in self._seq_dirs(scene):
+                    seqs.append(Sequence(f"test/{scene.name}/{p.name}", p))
+        if not seqs:
+            raise MmBodyError(self.root, "not an mmBody root: no 'sequence_<i>' folders under train/ or test/<scene>/")
+        self.sequences = seqs
+
+    @staticmethod
+    def _seq_dirs(folder: Path) -> list[Path]:
+        if not folder.is_dir():
+            return []
+        dirs = [d for d in folder.iterdir() if d.is_dir() and _SEQ_RE.match(d.name)]
+        return sorted(dirs, key=lambda d: int(_SEQ_RE.match(d.name).group(1)))
+
+    def __iter__(self):
+        return iter(self.sequences)
+
+    def __len__(self) -> int:
+        return len(self.sequences)
+
+    def sequence(self, seq_id: str) -> Sequence:
+        for s in self.sequences:
+            if s.seq_id == seq_id:
+                return s
+        raise KeyError(f"{self.root}: no sequence '{seq_id}'")
+
+
+def validate_sequence(seq: Sequence) -> dict:
+    """Counts for one sequence: frames, gaps, invalid frames, pairs, radar points per frame."""
+    counts, errors = [], []
+    for k in seq.frames:
+        try:
+            counts.append(len(seq.radar(k)))
+        except MmBodyError as exc:
+            errors.append(str(exc))
+    invalid = seq.invalid_frames()
+    pts = np.array(counts) if counts else np.zeros(0)
+    return {
+        "sequence": seq.seq_id,
+        "frames": len(seq.frames),
+        "gaps": [list(g) for g in seq.gaps],
+        "unmatched_frames": seq.unmatched_frames,
+        "invalid_frames": invalid,
+        "pairs": len(seq.pairs()),
+        "radar_points": {"min": int(pts.min()) if len(pts) else 0,
+                         "median": float(np.median(pts)) if len(pts) else 0.0,
+                         "max": int(pts.max()) if len(pts) else 0},
+        "errors": errors,
+    }

@@ -1,0 +1,187 @@
+"""The SMPL-X kinematic tree, its bones and body parts, and forward kinematics.
+
+Everything here is data tables plus pure numpy functions. Frames: SMPL-X pose
+parameters are axis-angle rotations, local to each joint's parent; chaining them
+along the tree gives each joint's global rotation in the radar frame (the root
+rotation of mmBody already carries the model's Y-up to the radar's Z-up turn).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+JOINT_NAMES: tuple[str, ...] = (
+    "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2",
+    "left_ankle", "right_ankle", "spine3", "left_foot", "right_foot", "neck",
+    "left_collar", "right_collar", "head", "left_shoulder", "right_shoulder",
+    "left_elbow", "right_elbow", "left_wrist", "right_wrist", "jaw", "left_eye", "right_eye",
+    "left_index1", "left_index2", "left_index3", "left_middle1", "left_middle2", "left_middle3",
+    "left_pinky1", "left_pinky2", "left_pinky3", "left_ring1", "left_ring2", "left_ring3",
+    "left_thumb1", "left_thumb2", "left_thumb3",
+    "right_index1", "right_index2", "right_index3", "right_middle1", "right_middle2",
+    "right_middle3", "right_pinky1", "right_pinky2", "right_pinky3", "right_ring1",
+    "right_ring2", "right_ring3", "right_thumb1", "right_thumb2", "right_thumb3",
+)
+NUM_JOINTS = 55
+
+PARENTS: np.ndarray = np.array(
+    [-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 15, 15, 15,
+     20, 25, 26, 20, 28, 29, 20, 31, 32, 20, 34, 35, 20, 37, 38,
+     21, 40, 41, 21, 43, 44, 21, 46, 47, 21, 49, 50, 21, 52, 53], dtype=np.int64)
+
+#: Bone segments (parent, child), one per non-root joint, ordered by child index.
+BONES: np.ndarray = np.stack([PARENTS[1:], np.arange(1, NUM_JOINTS)], axis=1)
+NUM_BONES = len(BONES)
+#: The 21 body bones (children 1..21), without jaw, eyes and fingers.
+BODY_BONE_MASK: np.ndarray = BONES[:, 1] <= 21
+
+# ---------------------------------------------------------------------------
+# Body parts. A part is a joint that owns bones (its child bones); finger bones
+# merge into the wrist part and jaw/eye bones into the head part. The table is
+# (part name, driving joint, coarse class).
+# ---------------------------------------------------------------------------
+COARSE_NAMES: tuple[str, ...] = ("head", "torso", "left_arm", "right_arm", "left_leg", "right_leg")
+
+PART_TABLE: tuple[tuple[str, str, str], ...] = (
+    ("pelvis", "pelvis", "torso"),
+    ("left_thigh", "left_hip", "left_leg"),
+    ("right_thigh", "right_hip", "right_leg"),
+    ("spine1", "spine1", "torso"),
+    ("left_shin", "left_knee", "left_leg"),
+    ("right_shin", "right_knee", "right_leg"),
+    ("spine2", "spine2", "torso"),
+    ("left_foot", "left_ankle", "left_leg"),
+    ("right_foot", "right_ankle", "right_leg"),
+    ("spine3", "spine3", "torso"),
+    ("neck", "neck", "head"),
+    ("left_collar", "left_collar", "torso"),
+    ("right_collar", "right_collar", "torso"),
+    ("head", "head", "head"),
+    ("left_upper_arm", "left_shoulder", "left_arm"),
+    ("right_upper_arm", "right_shoulder", "right_arm"),
+    ("left_forearm", "left_elbow", "left_arm"),
+    ("right_forearm", "right_elbow", "right_arm"),
+    ("left_hand", "left_wrist", "left_arm"),
+    ("right_hand", "right_wrist", "right_arm"),
+)
+PART_NAMES: tuple[str, ...] = tuple(p[0] for p in PART_TABLE)
+NUM_PARTS = len(PART_TABLE)
+#: Joint index driving each part, (P,).
+PART_JOINT: np.ndarray = np.array([JOINT_NAMES.index(p[1]) for p in PART_TABLE], dtype=np.int64)
+#: Coarse class index of each part, (P,).
+PART_COARSE: np.ndarray = np.array([COARSE_NAMES.index(p[2]) for p in PART_TABLE], dtype=np.uint8)
+
+
+def _bone_part() -> np.ndarray:
+    """Part index of every bone, (NUM_BONES,)."""
+    joint_to_part = {int(j): i for i, j in enumerate(PART_JOINT)}
+    out = np.empty(NUM_BONES, dtype=np.int64)
+    for b, (parent, _child) in enumerate(BONES):
+        j = int(parent)
+        while j not in joint_to_part:  # finger joints -> wrist, jaw/eyes have parent head
+            j = int(PARENTS[j])
+        out[b] = joint_to_part[j]
+    return out
+
+
+#: Part index owning each bone, (NUM_BONES,).
+BONE_PART: np.ndarray = _bone_part()
+
+
+def rodrigues(axis_angle: np.ndarray) -> np.ndarray:
+    """Rotation matrices from axis-angle vectors: (..., 3) -> (..., 3, 3)."""
+    aa = np.asarray(axis_angle, dtype=np.float64)
+    theta = np.linalg.norm(aa, axis=-1, keepdims=True)
+    small = theta < 1e-12
+    k = aa / np.where(small, 1.0, theta)
+    kx, ky, kz = k[..., 0], k[..., 1], k[..., 2]
+    zero = np.zeros_like(kx)
+    K = np.stack([zero, -kz, ky, kz, zero, -kx, -ky, kx, zero], axis=-1).reshape(aa.shape[:-1] + (3, 3))
+    s = np.sin(theta)[..., None]
+    c = np.cos(theta)[..., None]
+    eye = np.broadcast_to(np.eye(3), K.shape)
+    R = eye + s * K + (1.0 - c) * (K @ K)
+    return np.where(small[..., None], eye, R)
+
+
+def rotation_to_axis_angle(R: np.ndarray) -> np.ndarray:
+    """Axis-angle vectors from rotation matrices: (..., 3, 3) -> (..., 3)."""
+    R = np.asarray(R, dtype=np.float64)
+    cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
+    theta = np.arccos(cos)
+    v = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    sin = np.sin(theta)
+    out = np.where((sin > 1e-8)[..., None], v * (theta / np.where(sin > 1e-8, 2 * sin, 1.0))[..., None], 0.5 * v)
+    # near pi the antisymmetric part vanishes: recover the axis from the symmetric part
+    near_pi = theta > np.pi - 1e-4
+    if np.any(near_pi):
+        Rp = R[near_pi]
+        B = (Rp + np.eye(3)) / 2.0
+        idx = np.argmax(np.diagonal(B, axis1=-2, axis2=-1), axis=-1)
+        axis = B[np.arange(len(B)), idx] / np.sqrt(np.maximum(B[np.arange(len(B)), idx, idx], 1e-12))[:, None]
+        out[near_pi] = axis * theta[near_pi][:, None]
+    return out
+
+
+def full_pose(root_orient: np.ndarray, body_pose: np.ndarray, hand_pose: np.ndarray | None = None) -> np.ndarray:
+    """Local axis-angle of all 55 joints, (55, 3).
+
+    root_orient (3,), body_pose (21, 3), hand_pose (2, 15, 3) left then right or None;
+    jaw and eyes are zero, as mmBody stores none.
+    """
+    pose = np.zeros((NUM_JOINTS, 3))
+    pose[0] = root_orient
+    pose[1:22] = np.asarray(body_pose).reshape(21, 3)
+    if hand_pose is not None:
+        hp = np.asarray(hand_pose).reshape(2, 15, 3)
+        pose[25:40] = hp[0]
+        pose[40:55] = hp[1]
+    return pose
+
+
+def global_rotations(local_pose: np.ndarray) -> np.ndarray:
+    """Chain local rotations along the tree: (55, 3) axis-angle -> (55, 3, 3) global."""
+    local = rodrigues(np.asarray(local_pose).reshape(NUM_JOINTS, 3))
+    out = np.empty_like(local)
+    out[0] = local[0]
+    for j in range(1, NUM_JOINTS):  # parents always precede children
+        out[j] = out[PARENTS[j]] @ local[j]
+    return out
+
+
+def forward_kinematics(local_pose: np.ndarray, rest_joints: np.ndarray,
+                       pelvis_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Posed joints and global rotations.
+
+    local_pose (55, 3) axis-angle; rest_joints (55, 3) rest skeleton in the model frame;
+    pelvis_world (3,) where the pelvis lands. Returns joints (55, 3) and rotations (55, 3, 3).
+    """
+    R = global_rotations(local_pose)
+    rest = np.asarray(rest_joints, dtype=np.float64)
+    J = np.empty_like(rest)
+    J[0] = pelvis_world
+    for j in range(1, NUM_JOINTS):
+        p = PARENTS[j]
+        J[j] = J[p] + R[p] @ (rest[j] - rest[p])
+    return J, R
+
+
+def part_rigid_motions(rot_a: np.ndarray, joints_a: np.ndarray,
+                       rot_b: np.ndarray, joints_b: np.ndarray) -> np.ndarray:
+    """Rigid motion of every part from frame a to frame b, (P, 4, 4).
+
+    For the part driven by joint j: R = R_j(b) R_j(a)^T and t = J_j(b) - R J_j(a).
+    rot_* are (55, 3, 3) global rotations, joints_* (55, 3) joint positions in metres.
+    """
+    j = PART_JOINT
+    R = rot_b[j] @ np.swapaxes(rot_a[j], -1, -2)
+    t = joints_b[j] - np.einsum("pij,pj->pi", R, joints_a[j])
+    T = np.zeros((NUM_PARTS, 4, 4))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = t
+    T[:, 3, 3] = 1.0
+    return T
+
+
+def apply_transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a (4, 4) rigid transform to (N, 3) points."""
+    return points @ T[:3, :3].T + T[:3, 3]

@@ -1,0 +1,155 @@
+"""Synthesise a whole mmBody root in the real raw layout, with a truth sidecar.
+
+``root/train/sequence_i`` and ``root/test/<scene>/sequence_j``, each with ``calib.txt``,
+``radar/frame_K.npy``, ``mesh/frame_K.npz`` and ``truth/frame_K.npz`` (ignored by the raw
+reader). The procedural model file lands in ``root/body_model/``. Same seed, same bytes.
+"""
+from __future__ import annotations
+
+import io
+import shutil
+import time
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .body import build_procedural_body, load_smplx, write_smplx_model
+from .motion import make_pose_sequence
+from .radar import RadarConfig, RadarSimulator
+
+TEST_SCENES = ("lab1", "lab2", "furnished", "rain", "smoke", "poor_lighting", "occlusion")
+MODEL_FILE = "body_model/SMPLX_PROCEDURAL.npz"
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """What to synthesise. Distances in metres from the radar along boresight."""
+
+    train_sequences: int = 4
+    test_scenes: tuple[str, ...] = ("lab1",)
+    test_sequences: int = 1
+    frames: int = 60
+    fps: float = 30.0
+    seed: int = 0
+    distance_m: tuple[float, float] = (2.5, 5.0)
+    radar: RadarConfig = field(default_factory=RadarConfig)
+    body_model: Path | None = None
+
+
+def save_npz_deterministic(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """Like ``np.savez`` but byte-identical across runs (fixed zip timestamps), written atomically."""
+    tmp = path.with_name(path.name + ".tmp")
+    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as zf:
+        for name, arr in arrays.items():
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.asanyarray(arr), allow_pickle=False)
+            zf.writestr(zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)), buf.getvalue())
+    tmp.replace(path)
+
+
+def _save_npy(path: Path, arr: np.ndarray) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.lib.format.write_array(f, arr, allow_pickle=False)
+    tmp.replace(path)
+
+
+def sequence_plan(cfg: SynthConfig) -> list[str]:
+    """Sequence ids in generation order; each gets its own subject."""
+    ids = [f"train/sequence_{i}" for i in range(cfg.train_sequences)]
+    for scene in cfg.test_scenes:
+        ids += [f"test/{scene}/sequence_{j}" for j in range(cfg.test_sequences)]
+    return ids
+
+
+def _calib_line(rng: np.random.Generator) -> str:
+    def pose(x):
+        a = rng.uniform(-0.05, 0.05, 3)
+        c, s = np.cos(a[2]), np.sin(a[2])
+        c, s = float(c), float(s)
+        R = [[round(c, 6), round(-s, 6), 0.0], [round(s, 6), round(c, 6), 0.0], [0.0, 0.0, 1.0]]
+        return {"R": R, "t": [round(float(x), 4), round(float(a[0]), 4), round(float(a[1]), 4)]}
+    return repr({"kinect_master": pose(0.1), "kinect_sub": pose(-0.6)}) + "\n"
+
+
+def _pose_body(model, betas: np.ndarray, seq, transl: np.ndarray, chunk: int = 64):
+    """Vertices (T, V, 3) and joints (T, 55, 3) from the real smplx forward pass."""
+    import torch
+
+    T = len(seq.root_orient)
+    verts, joints = [], []
+    with torch.no_grad():
+        for a in range(0, T, chunk):
+            b = min(T, a + chunk)
+            n = b - a
+            f = lambda x: torch.as_tensor(np.asarray(x[a:b]).reshape(n, -1), dtype=torch.float32)  # noqa: E731
+            out = model(betas=torch.as_tensor(np.tile(betas, (n, 1)), dtype=torch.float32),
+                        global_orient=f(seq.root_orient), body_pose=f(seq.body_pose),
+                        left_hand_pose=f(seq.hand_pose[:, 0]), right_hand_pose=f(seq.hand_pose[:, 1]),
+                        transl=f(transl), jaw_pose=torch.zeros(n, 3), leye_pose=torch.zeros(n, 3),
+                        reye_pose=torch.zeros(n, 3), expression=torch.zeros(n, 10), return_verts=True)
+            verts.append(out.vertices.numpy().astype(np.float64))
+            joints.append(out.joints[:, :55].numpy().astype(np.float64))
+    return np.concatenate(verts), np.concatenate(joints)
+
+
+def synthesize_sequence(seq_dir: Path, index: int, cfg: SynthConfig, model, faces: np.ndarray,
+                        on_frame=None) -> int:
+    """Write one sequence; returns frames written. ``index`` seeds the subject and motion."""
+    rng = np.random.default_rng([cfg.seed, index])
+    betas = np.concatenate([rng.normal(0, 0.8, 5), rng.normal(0, 0.3, 11)])
+    x0, y0 = rng.uniform(-0.6, 0.6), rng.uniform(*cfg.distance_m)
+    sim = RadarSimulator(cfg.radar, rng, np.array([x0, y0]))
+    seq = make_pose_sequence(cfg.frames + 1, cfg.fps, rng, facing_yaw=rng.uniform(-0.3, 0.3))
+    v0, j0 = _pose_body(model, betas, seq, np.zeros((cfg.frames + 1, 3)))
+    # transl is not the pelvis: place the pelvis at (x0, y0) and the lowest vertex on the floor
+    base = np.array([x0 - j0[0, 0, 0], y0 - j0[0, 0, 1], sim.floor_z - v0[0, :, 2].min()])
+    transl = base + seq.transl_offset
+    verts = v0 + transl[:, None, :]
+    joints = j0 + transl[:, None, :]
+    for sub in ("radar", "mesh", "truth"):
+        (seq_dir / sub).mkdir(parents=True, exist_ok=True)
+    (seq_dir / "calib.txt").write_text(_calib_line(rng))
+    for k in range(cfg.frames):
+        frame_rng = np.random.default_rng([cfg.seed, index, k])
+        out = sim.simulate(verts[k], faces, verts[k + 1] - verts[k], cfg.fps, frame_rng)
+        _save_npy(seq_dir / "radar" / f"frame_{k}.npy", out.pop("raw"))
+        pose = np.concatenate([transl[k], seq.root_orient[k], seq.body_pose[k].ravel()])
+        save_npz_deterministic(seq_dir / "mesh" / f"frame_{k}.npz", {
+            "pose": pose, "pose_hand": seq.hand_pose[k].ravel().astype(np.float64), "shape": betas,
+            "vertices": verts[k], "joints": joints[k]})
+        save_npz_deterministic(seq_dir / "truth" / f"frame_{k}.npz", out)
+        if on_frame:
+            on_frame()
+    return cfg.frames
+
+
+def synthesize(out_root: Path | str, cfg: SynthConfig, overwrite: bool = False, progress: bool = True) -> dict:
+    """Write a synthetic mmBody root. Refuses a non-empty folder unless ``overwrite``."""
+    from tqdm import tqdm
+
+    out_root = Path(out_root)
+    if out_root.exists() and any(out_root.iterdir()):
+        if not overwrite:
+            raise FileExistsError(f"{out_root}: folder is not empty (pass --overwrite to replace it)")
+        for sub in ("train", "test", "body_model"):
+            shutil.rmtree(out_root / sub, ignore_errors=True)
+    out_root.mkdir(parents=True, exist_ok=True)
+    if cfg.body_model is not None:
+        model_path = Path(cfg.body_model)
+        faces = None
+    else:
+        model_path = write_smplx_model(out_root / MODEL_FILE, build_procedural_body())
+    model = load_smplx(model_path)
+    faces = np.asarray(model.faces, dtype=np.int64)
+    ids = sequence_plan(cfg)
+    start = time.perf_counter()
+    with tqdm(total=len(ids) * cfg.frames, desc="synth", unit="frame", disable=not progress) as bar:
+        for i, sid in enumerate(ids):
+            synthesize_sequence(out_root / sid, i, cfg, model, faces, on_frame=lambda: bar.update(1))
+    seconds = time.perf_counter() - start
+    n = len(ids) * cfg.frames
+    return {"root": str(out_root), "sequences": len(ids), "frames": n, "seconds": seconds,
+            "frames_per_second": n / max(seconds, 1e-9), "body_model": str(model_path)}
