@@ -84,5 +84,157 @@ def synth(out_root, train_sequences, test_scenes, test_sequences, frames, seed, 
                f"({r['frames_per_second']:.1f} frames/s)")
 
 
+def annotate_options(f):
+    """Options shared by every command that annotates raw frames (same names everywhere)."""
+    opts = [
+        click.option("--radius-m", default=0.15, show_default=True, help="Crop radius around the skeleton (m)."),
+        click.option("--crop-to", type=click.Choice(["skeleton", "mesh"]), default="skeleton", show_default=True,
+                     help="Measure the crop distance to the bone segments or to the mesh vertices."),
+        click.option("--solver", type=click.Choice(["kinematic", "kabsch"]), default="kinematic", show_default=True,
+                     help="Per-part SE(3): forward kinematics of the pose, or a rigid fit on the part's vertices."),
+        click.option("--fps", default=30.0, show_default=True, help="C: frames per second of the measured prior."),
+        click.option("--doppler-scale", default=1.0, show_default=True, help="alpha of the measured prior."),
+        click.option("--doppler-sign", type=click.Choice(["1", "-1"]), default="1", show_default=True,
+                     help="sigma of the measured prior (run 'mmflow doppler-check' to find it)."),
+        click.option("--mesh-flow", is_flag=True, help="Also store the non-rigid flow from the nearest mesh vertices."),
+        click.option("--body-model", type=click.Path(exists=True, dir_okay=False), default=None,
+                     help="SMPL-X model file whose skinning weights assign vertices to parts."),
+    ]
+    for o in reversed(opts):
+        f = o(f)
+    return f
+
+
+def _prepare_config(radius_m, crop_to, solver, fps, doppler_scale, doppler_sign, mesh_flow, body_model, split="all"):
+    from .annotate import AnnotateConfig
+    from .prepare import PrepareConfig
+
+    return PrepareConfig(annotate=AnnotateConfig(radius_m=radius_m, crop_to=crop_to, solver=solver, mesh_flow=mesh_flow),
+                         fps=fps, doppler_scale=doppler_scale, doppler_sign=float(doppler_sign), split=split,
+                         body_model=body_model)
+
+
+@main.command()
+@click.argument("raw_root", type=click.Path(path_type=Path))
+@click.argument("out_dir", type=click.Path(path_type=Path))
+@annotate_options
+@click.option("--split", default="all", show_default=True,
+              help="'all' (folder splits), 'paper' (train 0-5,7-16 / test 6,17-19) or a JSON file {sequence: split}.")
+@click.option("--workers", default=1, show_default=True, help="Sequences processed in parallel.")
+def prepare(raw_root, out_dir, split, workers, **opts):
+    """Annotate RAW_ROOT and write HDF5 shards to OUT_DIR (resumable; complete shards are kept)."""
+    from .prepare import prepare as run
+
+    try:
+        cfg = _prepare_config(split=split, **opts)
+        s = run(raw_root, out_dir, cfg, workers=workers)
+    except (MmBodyError, ValueError) as exc:
+        _fail(str(exc))
+    click.echo(f"{'sequence':32s} {'split':6s} {'frames':>6s} {'pairs':>5s} {'skipped':>7s} {'empty':>5s}  points min/median/max")
+    for q in s["sequences"]:
+        p = q["points"]
+        click.echo(f"{q['sequence']:32s} {q['split']:6s} {q['frames']:6d} {q['pairs']:5d} {len(q['skipped']):7d} "
+                   f"{q['empty']:5d}  {p['min']}/{p['median']:.0f}/{p['max']}")
+        for k, why in list(q["skipped"].items())[:5]:
+            click.echo(f"    skipped frame {k}: {why}")
+    if s["resumed"]:
+        click.echo(f"kept {len(s['resumed'])} complete shards from an earlier run")
+    click.echo(f"{s['pairs_written']} pairs in {s['seconds']:.1f} s ({s['pairs_per_second']:.0f} pairs/s); "
+               f"samples per split: {s['splits']}; index: {Path(s['out_dir']) / 'index.json'}")
+
+
+@main.command()
+@click.argument("path", type=click.Path(exists=True, path_type=Path))
+@click.option("--frame", "k", type=int, required=True, help="Frame K of the pair (K, K+1).")
+@click.option("--sequence", default=None, help="Sequence id when PATH is a raw root (default: the first).")
+@annotate_options
+@click.option("--plot", type=click.Path(path_type=Path), default=None, help="Write three views and a flow histogram (PNG).")
+@click.option("--ply", type=click.Path(path_type=Path), default=None, help="Write the coloured cloud and the flow line set.")
+def inspect(path, k, sequence, plot, ply, **opts):
+    """Per-part transforms of one pair from a raw root, a sequence folder or a shard (.h5)."""
+    from .inspect import format_part_table, part_table, plot_frame, resolve_sequence, view_raw_pair, write_ply
+
+    cfg = _prepare_config(**opts)
+    try:
+        seq = resolve_sequence(path, sequence)
+        view = view_raw_pair(seq, k, cfg)
+    except (MmBodyError, FileNotFoundError, KeyError) as exc:
+        _fail(str(exc))
+    click.echo(f"{seq.seq_id} pair ({k}, {k + 1}): {len(view.record['points'])} points, solver {cfg.annotate.solver}")
+    click.echo(format_part_table(part_table(view, cfg.annotate.solver), cfg.annotate.solver))
+    if plot:
+        click.echo(f"plot: {plot_frame(view, plot)}")
+    if ply:
+        a, b = write_ply(view, ply)
+        click.echo(f"ply: {a} and {b}")
+
+
+@main.command()
+@click.argument("out_dir", type=click.Path(exists=True, path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="Print the statistics as JSON.")
+@click.option("--fidelity-pairs", default=100, show_default=True,
+              help="Pairs re-annotated with both solvers for the ground-truth fidelity (synthetic truth only; 0: off).")
+def stats(out_dir, as_json, fidelity_pairs):
+    """Samples per split, points, flow magnitude, points per part, and ground-truth fidelity."""
+    from .inspect import groundtruth_fidelity, shard_stats
+    from .shards import ShardDataset, ShardError
+
+    try:
+        st = shard_stats(out_dir)
+        if fidelity_pairs and "groundtruth_error_mm" in st:
+            a = ShardDataset(out_dir).attrs()
+            src_root = Path(a["source_path"]).parents[1 if a["sequence"].startswith("train/") else 2]
+            st["fidelity"] = groundtruth_fidelity(src_root, max_pairs=fidelity_pairs)
+    except ShardError as exc:
+        _fail(str(exc))
+    if as_json:
+        click.echo(json.dumps(st, indent=1))
+        return
+    click.echo(f"samples per split: {st['samples']}")
+    p, m = st["points_per_sample"], st["flow_magnitude_mm"]
+    click.echo(f"points per sample: min {p.get('min', 0):.0f}, median {p.get('median', 0):.0f}, max {p.get('max', 0):.0f}")
+    click.echo(f"flow magnitude (mm): mean {m.get('mean', 0):.1f}, median {m.get('median', 0):.1f}, p95 {m.get('p95', 0):.1f}")
+    click.echo("points per part: " + ", ".join(f"{k} {v}" for k, v in st["points_per_part"].items()))
+    for solver, d in st.get("fidelity", {}).get("solvers", {}).items():
+        a = d["all"]
+        click.echo(f"ground-truth error vs true motion, {solver}: mean {a['mean']:.2f} mm, median {a['median']:.2f}, p95 {a['p95']:.2f}")
+        worst = sorted(((v["mean"], k) for k, v in d.items() if k != "all"), reverse=True)[:3]
+        click.echo("    worst parts: " + ", ".join(f"{k} {v:.1f} mm" for v, k in worst))
+
+
+@main.command("doppler-check")
+@click.argument("path", type=click.Path(exists=True, path_type=Path))
+@annotate_options
+@click.option("--max-pairs", default=200, show_default=True, help="Pairs sampled for the fit.")
+def doppler_check(path, max_pairs, **opts):
+    """Fit measured Doppler against ground-truth radial motion (RAW_ROOT or SHARD_DIR):
+    sign, effective frame rate, slope, correlation, residual."""
+    from .inspect import doppler_check as run
+
+    cfg = _prepare_config(**opts)
+    try:
+        fit = run(path, cfg, max_pairs)
+    except (MmBodyError, ValueError) as exc:
+        _fail(str(exc))
+    click.echo(f"points {fit.n_points}: sign {fit.sign:+d}, effective C {fit.effective_fps:.2f} frames/s, "
+               f"slope vs configuration {fit.slope_vs_config:.3f}, correlation {fit.correlation:.3f}, "
+               f"residual {fit.residual_mm:.2f} mm")
+    for w in fit.warnings:
+        click.echo(f"warning: {w}")
+
+
+@main.command()
+@click.argument("out_dir", type=click.Path(exists=True, path_type=Path))
+@click.argument("dest", type=click.Path(path_type=Path))
+@click.option("--format", "fmt", type=click.Choice(["diff-json"]), default="diff-json", show_default=True,
+              help="diff-json: the sample format of the DiFF authors' public trainer.")
+def export(out_dir, dest, fmt):
+    """Export shards to another sample format."""
+    from .inspect import export_diff_json
+
+    n = export_diff_json(out_dir, dest)
+    click.echo(f"wrote {n} samples to {dest}")
+
+
 if __name__ == "__main__":
     main()

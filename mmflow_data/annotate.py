@@ -1,0 +1,228 @@
+"""Annotation of one frame pair (K, K+1): crop, part labels, per-part SE(3), flow.
+
+Pure functions on numpy arrays; radar frame (X right, Y depth, Z up), metres.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import skeleton as sk
+from .mmbody import MeshFrame
+
+SOLVERS = ("kinematic", "kabsch")
+CROP_TARGETS = ("skeleton", "mesh")
+#: Distances within this of the minimum count as a tie (m).
+TIE_TOLERANCE_M = 1e-9
+
+
+@dataclass(frozen=True)
+class AnnotateConfig:
+    """radius_m: crop radius; crop_to: 'skeleton' (bone segments, the paper's rule) or
+    'mesh' (mesh vertices); solver: 'kinematic' or 'kabsch'; min_part_vertices: fewer
+    vertices make a Kabsch part invalid; mesh_flow: also derive the non-rigid flow from
+    the ``mesh_flow_k`` nearest vertices."""
+
+    radius_m: float = 0.15
+    crop_to: str = "skeleton"
+    solver: str = "kinematic"
+    min_part_vertices: int = 10
+    mesh_flow: bool = False
+    mesh_flow_k: int = 4
+
+    def __post_init__(self):
+        if self.solver not in SOLVERS:
+            raise ValueError(f"unknown solver '{self.solver}' (choose from {', '.join(SOLVERS)})")
+        if self.crop_to not in CROP_TARGETS:
+            raise ValueError(f"unknown crop target '{self.crop_to}' (choose from {', '.join(CROP_TARGETS)})")
+        if self.radius_m <= 0:
+            raise ValueError(f"radius_m must be positive, got {self.radius_m}")
+
+
+def point_segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact distances (N, B) from points (N, 3) to segments a->b (B, 3), and the
+    segment parameter t in [0, 1] of the nearest point.
+
+    Expanded as |p-a|^2 - 2t (p-a).ab + t^2 |ab|^2 so that the work is two (N, 3)x(3, B)
+    products and no (N, B, 3) temporary.
+    """
+    points = np.asarray(points, np.float64)
+    ab = b - a
+    ab2 = np.maximum(np.einsum("bc,bc->b", ab, ab), 1e-18)
+    pa_ab = points @ ab.T - np.einsum("bc,bc->b", a, ab)          # (p - a) . ab
+    pa2 = (np.einsum("nc,nc->n", points, points)[:, None] - 2.0 * (points @ a.T)
+           + np.einsum("bc,bc->b", a, a))                            # |p - a|^2
+    t = np.clip(pa_ab / ab2, 0.0, 1.0)
+    d2 = pa2 - 2.0 * t * pa_ab + t * t * ab2
+    return np.sqrt(np.maximum(d2, 0.0)), t
+
+
+def nearest_bone(points: np.ndarray, joints: np.ndarray, bones: np.ndarray = sk.BONES) -> tuple[np.ndarray, np.ndarray]:
+    """Index of the nearest bone (N,) and its distance (N,).
+
+    Tie-break: a point whose nearest bone point is a joint shared by several bones is
+    at (numerically) the same distance from each of them; among bones within
+    TIE_TOLERANCE_M of the minimum the one listed first in ``bones`` wins. BONES is
+    ordered by child joint index, so the proximal bone wins (the upper arm over the
+    forearm at the elbow, the spine over the collars at spine3).
+    """
+    if len(points) == 0:
+        return np.zeros(0, np.int64), np.zeros(0)
+    d, _ = point_segment_distance(points, joints[bones[:, 0]], joints[bones[:, 1]])
+    dmin = d.min(axis=1)
+    idx = np.argmax(d <= dmin[:, None] + TIE_TOLERANCE_M, axis=1)  # first bone within tolerance
+    return idx, dmin
+
+
+def crop_to_skeleton(points: np.ndarray, joints: np.ndarray, radius_m: float = 0.15,
+                     bones: np.ndarray = sk.BONES) -> np.ndarray:
+    """Mask (N,) of points within ``radius_m`` of any bone segment (exact distance),
+    after a bounding-box prefilter of the joints grown by the radius."""
+    lo, hi = joints.min(axis=0) - radius_m, joints.max(axis=0) + radius_m
+    cand = np.flatnonzero(np.all((points >= lo) & (points <= hi), axis=1))
+    mask = np.zeros(len(points), bool)
+    if cand.size:
+        d, _ = point_segment_distance(points[cand], joints[bones[:, 0]], joints[bones[:, 1]])
+        mask[cand] = d.min(axis=1) <= radius_m
+    return mask
+
+
+def crop_to_mesh(points: np.ndarray, vertices: np.ndarray, radius_m: float = 0.15) -> np.ndarray:
+    """Mask (N,) of points within ``radius_m`` of any mesh vertex."""
+    from scipy.spatial import cKDTree
+
+    lo, hi = vertices.min(axis=0) - radius_m, vertices.max(axis=0) + radius_m
+    cand = np.flatnonzero(np.all((points >= lo) & (points <= hi), axis=1))
+    mask = np.zeros(len(points), bool)
+    if cand.size:
+        d, _ = cKDTree(vertices).query(points[cand], distance_upper_bound=radius_m)
+        mask[cand] = np.isfinite(d)
+    return mask
+
+
+def crop(points: np.ndarray, mesh: MeshFrame, cfg: AnnotateConfig) -> np.ndarray:
+    """The crop of ``cfg.crop_to`` as a mask (N,)."""
+    if cfg.crop_to == "mesh":
+        return crop_to_mesh(points, mesh.vertices, cfg.radius_m)
+    return crop_to_skeleton(points, mesh.joints, cfg.radius_m)
+
+
+def label_parts(points: np.ndarray, joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Part (N,) uint8 of the nearest bone (tie-break in ``nearest_bone``) and coarse class (N,)."""
+    bone, _ = nearest_bone(points, joints)
+    part = sk.BONE_PART[bone].astype(np.uint8)
+    return part, sk.PART_COARSE[part]
+
+
+def joint_part() -> np.ndarray:
+    """Part of every joint (55,): the part it drives, else that of its nearest driving ancestor."""
+    drive = {int(j): p for p, j in enumerate(sk.PART_JOINT)}
+    out = np.empty(sk.NUM_JOINTS, np.int64)
+    for j in range(sk.NUM_JOINTS):
+        q = j
+        while q not in drive:
+            q = int(sk.PARENTS[q])
+        out[j] = drive[q]
+    return out
+
+
+def vertex_parts(vertices: np.ndarray, joints: np.ndarray, skin_weights: np.ndarray | None = None) -> np.ndarray:
+    """Part of every mesh vertex (V,): by the largest skinning weight when given
+    (V, 55), else by the nearest bone."""
+    if skin_weights is not None:
+        return joint_part()[np.argmax(skin_weights, axis=1)]
+    bone, _ = nearest_bone(vertices, joints)
+    return sk.BONE_PART[bone]
+
+
+@dataclass(frozen=True)
+class PartTransforms:
+    """Per-part rigid motion K -> K+1. transforms (P, 4, 4) (NaN where invalid),
+    valid (P,), residual_mm (P,) RMS of |T v_K - v_K+1| over the part's vertices,
+    n_vertices (P,)."""
+
+    transforms: np.ndarray
+    valid: np.ndarray
+    residual_mm: np.ndarray
+    n_vertices: np.ndarray
+
+
+def mesh_global_rotations(mesh: MeshFrame) -> np.ndarray:
+    """Global joint rotations (55, 3, 3) chained from the mmBody pose parameters."""
+    return sk.global_rotations(sk.full_pose(mesh.root_orient, mesh.body_pose, mesh.hand_pose))
+
+
+def kabsch(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Least-squares rigid fit b ~ R a + t of (M, 3) point sets; (None, None) when degenerate
+    (fewer than three points or all points on a line)."""
+    if len(a) < 3:
+        return None, None
+    ca, cb = a.mean(axis=0), b.mean(axis=0)
+    H = (a - ca).T @ (b - cb)
+    U, S, Vt = np.linalg.svd(H)
+    spread = np.linalg.svd(a - ca, compute_uv=False)
+    if spread[1] < 1e-6 * max(spread[0], 1e-12):
+        return None, None
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, cb - R @ ca
+
+
+def solve_part_transforms(mesh_a: MeshFrame, mesh_b: MeshFrame, solver: str = "kinematic",
+                          vertex_part: np.ndarray | None = None, min_part_vertices: int = 10) -> PartTransforms:
+    """Per-part SE(3) from frame a to frame b with ``solver``; ``vertex_part`` (V,) assigns
+    vertices to parts (default: nearest bone at frame a)."""
+    if vertex_part is None:
+        vertex_part = vertex_parts(mesh_a.vertices, mesh_a.joints)
+    P = sk.NUM_PARTS
+    counts = np.bincount(vertex_part, minlength=P)
+    if solver == "kinematic":
+        T = sk.part_rigid_motions(mesh_global_rotations(mesh_a), mesh_a.joints,
+                                  mesh_global_rotations(mesh_b), mesh_b.joints)
+        valid = np.isfinite(T).all(axis=(1, 2))
+    elif solver == "kabsch":
+        T = np.full((P, 4, 4), np.nan)
+        valid = np.zeros(P, bool)
+        for p in range(P):
+            sel = vertex_part == p
+            if counts[p] < min_part_vertices:
+                continue
+            R, t = kabsch(mesh_a.vertices[sel], mesh_b.vertices[sel])
+            if R is None:
+                continue
+            T[p] = np.eye(4)
+            T[p, :3, :3], T[p, :3, 3] = R, t
+            valid[p] = True
+    else:
+        raise ValueError(f"unknown solver '{solver}' (choose from {', '.join(SOLVERS)})")
+    T[~valid] = np.nan
+    moved = np.einsum("vij,vj->vi", T[vertex_part, :3, :3], mesh_a.vertices) + T[vertex_part, :3, 3]
+    err2 = np.sum((moved - mesh_b.vertices) ** 2, axis=1)
+    sums = np.bincount(vertex_part, np.nan_to_num(err2, nan=0.0), minlength=P)
+    residual = np.where(valid & (counts > 0), np.sqrt(sums / np.maximum(counts, 1)) * 1000.0, np.nan)
+    return PartTransforms(T, valid, residual, counts)
+
+
+def flow_from_parts(points: np.ndarray, part: np.ndarray, transforms: np.ndarray,
+                    valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flow s_i = T_j p_i - p_i (N, 3) and its validity (N,); invalid parts give zero flow
+    and flow_valid False, never an identity stand-in."""
+    T = transforms[part]
+    moved = np.einsum("nij,nj->ni", T[:, :3, :3], points) + T[:, :3, 3]
+    ok = valid[part]
+    return np.where(ok[:, None], moved - points, 0.0), ok
+
+
+def mesh_flow(points: np.ndarray, verts_a: np.ndarray, verts_b: np.ndarray, k: int = 4) -> np.ndarray:
+    """Non-rigid flow (N, 3): the displacement of the nearest surface, interpolated by
+    inverse distance from the k nearest vertices at frame a."""
+    from scipy.spatial import cKDTree
+
+    if len(points) == 0:
+        return np.zeros((0, 3))
+    d, idx = cKDTree(verts_a).query(points, k=k)
+    d, idx = d.reshape(len(points), -1), idx.reshape(len(points), -1)
+    w = 1.0 / np.maximum(d, 1e-6)
+    w /= w.sum(axis=1, keepdims=True)
+    return np.einsum("nk,nkc->nc", w, verts_b[idx] - verts_a[idx])

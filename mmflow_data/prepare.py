@@ -1,0 +1,210 @@
+"""The parallel, resumable raw -> shards run (``mmflow prepare``)."""
+from __future__ import annotations
+
+import json
+import os
+import re
+import time
+from dataclasses import asdict, dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from . import skeleton as sk
+from .annotate import AnnotateConfig, crop, flow_from_parts, label_parts, mesh_flow, solve_part_transforms, vertex_parts
+from .doppler import measured_prior, radial_prior
+from .mmbody import MmBodyError, MmBodyRoot, Sequence
+from .shards import is_complete, shard_path, write_index, write_sequence_shard
+
+PAPER_TRAIN = tuple(range(0, 6)) + tuple(range(7, 17))
+PAPER_TEST = (6, 17, 18, 19)
+
+
+@dataclass(frozen=True)
+class PrepareConfig:
+    """fps (C), doppler_scale (alpha) and doppler_sign (sigma) build the measured prior;
+    split: 'all' (folder splits), 'paper' (train 0-5, 7-16 / test 6, 17-19 of train/) or a
+    JSON file mapping sequence ids to splits; body_model: an SMPL-X file whose skinning
+    weights assign vertices to parts."""
+
+    annotate: AnnotateConfig = field(default_factory=AnnotateConfig)
+    fps: float = 30.0
+    doppler_scale: float = 1.0
+    doppler_sign: float = 1.0
+    split: str = "all"
+    body_model: str | None = None
+
+
+def split_of(seq_id: str, split: str, mapping: dict | None = None) -> str | None:
+    """The shard split of a sequence, or None when the split leaves it out."""
+    if split == "all":
+        return seq_id.split("/")[0]
+    if split == "paper":
+        m = re.fullmatch(r"train/sequence_(\d+)", seq_id)
+        if not m:
+            return None
+        i = int(m.group(1))
+        return "train" if i in PAPER_TRAIN else "test" if i in PAPER_TEST else None
+    if mapping is None:
+        raise ValueError(f"split '{split}' needs a mapping")
+    return mapping.get(seq_id)
+
+
+def load_split_mapping(split: str) -> dict | None:
+    if split in ("all", "paper"):
+        return None
+    p = Path(split)
+    try:
+        mapping = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{p}: split file not found (use 'all', 'paper' or a JSON file)") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{p}: split file is not valid JSON ({exc})") from None
+    if not isinstance(mapping, dict) or not all(isinstance(v, str) for v in mapping.values()):
+        raise ValueError(f"{p}: split file must map sequence ids to split names")
+    return mapping
+
+
+def _skin_weights(body_model: str | None) -> np.ndarray | None:
+    if body_model is None:
+        return None
+    with np.load(body_model, allow_pickle=False) as z:
+        return np.asarray(z["weights"])
+
+
+def annotate_frame(points: np.ndarray, velocity: np.ndarray, power: np.ndarray, mesh, cfg: PrepareConfig) -> dict:
+    """Crop and label one frame; the per-frame datasets of the schema."""
+    keep = np.flatnonzero(crop(points, mesh, cfg.annotate))
+    p = points[keep]
+    part, coarse = label_parts(p, mesh.joints)
+    return {
+        "points": p, "velocity": velocity[keep], "power": power[keep], "raw_index": keep,
+        "part": part, "part_coarse": coarse,
+        "prior_doppler": measured_prior(p, velocity[keep], cfg.fps, cfg.doppler_scale, cfg.doppler_sign),
+        "empty": len(keep) == 0,
+    }
+
+
+def annotate_pair_fields(rec: dict, mesh_a, mesh_b, cfg: PrepareConfig, skin_weights=None,
+                         truth: dict | None = None) -> dict:
+    """Per-part transforms, flow and priors of the pair (K, K+1) for frame K's record."""
+    a = cfg.annotate
+    vpart = vertex_parts(mesh_a.vertices, mesh_a.joints, skin_weights)
+    pt = solve_part_transforms(mesh_a, mesh_b, a.solver, vpart, a.min_part_vertices)
+    flow, ok = flow_from_parts(rec["points"], rec["part"], pt.transforms, pt.valid)
+    out = {"flow": flow, "flow_valid": ok, "prior_radial": radial_prior(flow, rec["points"]),
+           "part_transforms": pt.transforms, "part_valid": pt.valid, "part_residual_mm": pt.residual_mm}
+    if a.mesh_flow:
+        out["flow_mesh"] = mesh_flow(rec["points"], mesh_a.vertices, mesh_b.vertices, a.mesh_flow_k)
+    if truth is not None:
+        out["flow_true"] = truth["displacement"][rec["raw_index"]]
+    return out
+
+
+def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConfig) -> dict:
+    """Annotate every frame and pair of one sequence and write its shard atomically.
+    Bad frames are skipped and counted with their reason."""
+    t0 = time.perf_counter()
+    skin = _skin_weights(cfg.body_model)
+    records: dict[int, dict] = {}
+    meshes: dict[int, object] = {}
+    skipped: dict[str, str] = {}
+    for k in seq.frames:
+        try:
+            mesh = seq.mesh(k)
+            if not mesh.is_finite:
+                skipped[str(k)] = "mesh has NaN or inf"
+                continue
+            radar = seq.radar(k)
+        except MmBodyError as exc:
+            skipped[str(k)] = str(exc)
+            continue
+        records[k] = annotate_frame(radar.xyz, radar.velocity, radar.power, mesh, cfg)
+        meshes[k] = mesh
+        prev = k - 1
+        if prev in records:
+            truth = None
+            tp = seq.truth_path(prev)
+            if tp.is_file():
+                with np.load(tp, allow_pickle=False) as z:
+                    truth = {"displacement": z["displacement"]}
+            records[prev].update(annotate_pair_fields(records[prev], meshes[prev], mesh, cfg, skin, truth))
+            meshes.pop(prev, None)
+        meshes.pop(k - 2, None)
+    a = cfg.annotate
+    attrs = {
+        "source_path": str(seq.path), "sequence": seq.seq_id, "split": split, "radius_m": a.radius_m,
+        "crop_to": a.crop_to, "fps": cfg.fps, "doppler_scale": cfg.doppler_scale,
+        "doppler_sign": cfg.doppler_sign, "solver": a.solver, "part_names": list(sk.PART_NAMES),
+        "coarse_names": list(sk.COARSE_NAMES), "skeleton_parents": sk.PARENTS,
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "package_version": __version__, "skipped_frames": skipped,
+        "prior_radial_source": "ground-truth flow (training prior)",
+        "prior_doppler_source": "measured Doppler velocity", "config": asdict(cfg),
+    }
+    write_sequence_shard(out_path, records, attrs)
+    pairs = [k for k, r in records.items() if "flow" in r]
+    pts = np.array([len(records[k]["points"]) for k in pairs]) if pairs else np.zeros(1, int)
+    return {"sequence": seq.seq_id, "split": split, "frames": len(seq.frames), "pairs": len(pairs),
+            "skipped": skipped, "empty": sum(1 for r in records.values() if r["empty"]),
+            "points": {"min": int(pts.min()), "median": float(np.median(pts)), "max": int(pts.max())},
+            "seconds": time.perf_counter() - t0}
+
+
+def _worker(job):
+    seq, split, out_path, cfg = job
+    return prepare_sequence(seq, split, out_path, cfg)
+
+
+def prepare(raw_root: Path | str, out_dir: Path | str, cfg: PrepareConfig, workers: int = 1,
+            progress: bool = True) -> dict:
+    """Prepare shards for every sequence of ``raw_root`` (resumable: complete shards are
+    kept, partial ones redone), then rebuild the index. Returns a summary."""
+    from tqdm import tqdm
+
+    raw_root, out_dir = Path(raw_root).resolve(), Path(out_dir).resolve()
+    if out_dir == raw_root or raw_root in out_dir.parents:
+        raise ValueError(f"{out_dir}: refusing to write shards inside the raw dataset {raw_root}")
+    root = MmBodyRoot(raw_root)
+    mapping = load_split_mapping(cfg.split)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    jobs, done, all_paths = [], [], []
+    for seq in root:
+        split = split_of(seq.seq_id, cfg.split, mapping)
+        if split is None:
+            continue
+        path = shard_path(out_dir, split, seq.seq_id)
+        all_paths.append(path)
+        tmp = path.with_name(path.name + ".tmp")
+        if tmp.exists():
+            tmp.unlink()  # a half-written shard of an interrupted run
+        if is_complete(path):
+            done.append(seq.seq_id)
+            continue
+        jobs.append((seq, split, path, cfg))
+    t0 = time.perf_counter()
+    summaries = []
+    with tqdm(total=len(jobs), desc="prepare", unit="seq", disable=not progress) as bar:
+        if workers > 1 and len(jobs) > 1:
+            import multiprocessing as mp
+
+            with mp.get_context("spawn" if os.name == "nt" else "fork").Pool(workers, maxtasksperchild=4) as pool:
+                for s in pool.imap_unordered(_worker, jobs):
+                    summaries.append(s)
+                    bar.update(1)
+        else:
+            for job in jobs:
+                summaries.append(_worker(job))
+                bar.update(1)
+    seconds = time.perf_counter() - t0
+    index = write_index(out_dir, [p for p in all_paths if p.exists()])
+    pairs = sum(s["pairs"] for s in summaries)
+    summary = {"raw_root": str(raw_root), "out_dir": str(out_dir), "sequences": sorted(summaries, key=lambda s: s["sequence"]),
+               "resumed": done, "pairs_written": pairs, "seconds": seconds,
+               "pairs_per_second": pairs / seconds if seconds > 0 else 0.0, "splits": index["splits"]}
+    tmp = out_dir / "prepare_summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=1))
+    os.replace(tmp, out_dir / "prepare_summary.json")
+    return summary

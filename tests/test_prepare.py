@@ -1,0 +1,127 @@
+import json
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from mmflow_data.cli import main
+from mmflow_data.inspect import doppler_check
+from mmflow_data.prepare import PrepareConfig, prepare, split_of
+from mmflow_data.shards import SCHEMA_VERSION, ShardDataset, ShardError
+from mmflow_data.synth import RadarConfig, SynthConfig, synthesize
+
+
+@pytest.fixture(scope="module")
+def shards(synth_root, tmp_path_factory):
+    out = tmp_path_factory.mktemp("shards") / "out"
+    prepare(synth_root, out, PrepareConfig(), progress=False)
+    return out
+
+
+def test_shard_schema_and_reader(shards):
+    index = json.loads((shards / "index.json").read_text())
+    assert index["schema_version"] == SCHEMA_VERSION and index["splits"] == {"test": 7, "train": 14}
+    ds = ShardDataset(shards, "train")
+    assert len(ds) == 14
+    s = ds[3]
+    n = len(s["pc1"])
+    assert s["pc1"].dtype == np.float32 and s["flow"].shape == (n, 3) and s["part"].dtype == np.uint8
+    assert s["part_transforms"].shape == (20, 4, 4) and s["part_transforms"].dtype == np.float64
+    assert s["feat1"].shape == (n, 2) and s["pc2"].shape[1] == 3
+    assert "flow_true" in s  # synthetic truth carried along
+    with h5py.File(shards / ds.samples[0]["file"]) as f:
+        assert f.attrs["solver"] == "kinematic" and f.attrs["radius_m"] == 0.15
+        assert "sequence_7" not in f and f["000000"]["points"].compression == "gzip"
+        assert not f["000007"].attrs["has_flow"]  # the last frame has no K+1
+
+
+def test_flow_matches_truth_closely(shards):
+    ds = ShardDataset(shards)
+    e = np.concatenate([np.linalg.norm(ds[i]["flow"] - ds[i]["flow_true"], axis=1) for i in range(len(ds))])
+    assert np.median(e) < 0.005  # the annotation is within a few mm of the true motion
+
+
+def test_resume_after_half_written_shard(synth_root, tmp_path):
+    out = tmp_path / "out"
+    prepare(synth_root, out, PrepareConfig(), progress=False)
+    victim = out / "train" / "train" / "sequence_1.h5"
+    good = out / "train" / "train" / "sequence_0.h5"
+    mtime = good.stat().st_mtime_ns
+    victim.write_bytes(victim.read_bytes()[:2000])  # as if killed mid-write
+    (victim.parent / "sequence_0.h5.tmp").write_bytes(b"junk")
+    s = prepare(synth_root, out, PrepareConfig(), progress=False)
+    assert [q["sequence"] for q in s["sequences"]] == ["train/sequence_1"]
+    assert good.stat().st_mtime_ns == mtime and not (victim.parent / "sequence_0.h5.tmp").exists()
+    assert len(ShardDataset(out)) == 21
+
+
+def test_bad_frames_are_skipped_and_counted(synth_root, tmp_path):
+    raw = tmp_path / "raw"
+    shutil.copytree(synth_root / "train" / "sequence_0", raw / "train" / "sequence_0")
+    (raw / "train" / "sequence_0" / "radar" / "frame_3.npy").write_bytes(b"broken")
+    with np.load(raw / "train" / "sequence_0" / "mesh" / "frame_5.npz") as z:
+        d = dict(z)
+    d["vertices"][0] = np.nan
+    np.savez(raw / "train" / "sequence_0" / "mesh" / "frame_5.npz", **d)
+    d["joints"][:] += 100.0  # skeleton far from every return: an empty crop
+    np.savez(raw / "train" / "sequence_0" / "mesh" / "frame_6.npz", **{**d, "vertices": np.full((10475, 3), 100.0)})
+    s = prepare(raw, tmp_path / "out", PrepareConfig(), progress=False)["sequences"][0]
+    assert set(s["skipped"]) == {"3", "5"} and "frame_3.npy" in s["skipped"]["3"] and "NaN" in s["skipped"]["5"]
+    assert s["empty"] == 1
+    with h5py.File(tmp_path / "out" / "train" / "train" / "sequence_0.h5") as f:
+        assert f["000006"].attrs["empty"] and f["000006"]["points"].shape == (0, 3)
+    assert (synth_root / "train" / "sequence_0" / "radar" / "frame_3.npy").stat().st_size > 100  # raw untouched
+
+
+def test_refuses_to_write_inside_raw(synth_root):
+    with pytest.raises(ValueError, match="inside the raw dataset"):
+        prepare(synth_root, synth_root / "shards", PrepareConfig(), progress=False)
+
+
+def test_paper_split():
+    assert split_of("train/sequence_6", "paper") == "test" and split_of("train/sequence_16", "paper") == "train"
+    assert split_of("train/sequence_19", "paper") == "test" and split_of("test/lab1/sequence_0", "paper") is None
+
+
+def test_unknown_schema_version(shards, tmp_path):
+    bad = tmp_path / "bad"
+    shutil.copytree(shards, bad)
+    idx = json.loads((bad / "index.json").read_text())
+    idx["schema_version"] = 99
+    (bad / "index.json").write_text(json.dumps(idx))
+    with pytest.raises(ShardError, match="schema version 99"):
+        ShardDataset(bad)
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_doppler_check_recovers_sign(tmp_path, sign):
+    raw = tmp_path / "raw"
+    synthesize(raw, SynthConfig(train_sequences=1, test_scenes=(), frames=6, seed=5,
+                                radar=RadarConfig(doppler_sign=sign)), progress=False)
+    fit = doppler_check(raw, PrepareConfig())
+    assert fit.sign == int(sign) and abs(fit.effective_fps - 30.0) < 3.0 and abs(fit.correlation) > 0.8
+    assert bool(fit.warnings) == (sign < 0)
+    r = CliRunner().invoke(main, ["doppler-check", str(raw), "--doppler-sign", str(int(sign))])
+    assert r.exit_code == 0 and f"sign {int(sign):+d}" in r.output and "warning" not in r.output
+
+
+def test_cli_inspect_stats_export(synth_root, shards, tmp_path):
+    shard = shards / "train" / "train" / "sequence_0.h5"
+    r = CliRunner().invoke(main, ["inspect", str(shard), "--frame", "2", "--plot", str(tmp_path / "p.png"),
+                                  "--ply", str(tmp_path / "c.ply")])
+    assert r.exit_code == 0, r.output
+    assert "left_forearm" in r.output and "Δrot°" in r.output
+    assert (tmp_path / "p.png").stat().st_size > 10000 and (tmp_path / "c_flow.ply").exists()
+    r = CliRunner().invoke(main, ["stats", str(shards), "--json", "--fidelity-pairs", "5"])
+    st = json.loads(r.output)
+    assert st["samples"] == {"test": 7, "train": 14}
+    assert set(st["fidelity"]["solvers"]) == {"kinematic", "kabsch"}
+    assert st["fidelity"]["solvers"]["kinematic"]["all"]["median"] < 5.0
+    r = CliRunner().invoke(main, ["export", str(shards), str(tmp_path / "dj")])
+    assert r.exit_code == 0
+    sample = json.loads((tmp_path / "dj" / "train" / "train" / "sequence_0" / "frame_0.json").read_text())
+    assert len(sample["pc1"][0]) == 6 and len(sample["gt_flow"]) == len(sample["pc1"])
+    raw = np.load(synth_root / "train" / "sequence_0" / "radar" / "frame_0.npy")
+    assert any(np.allclose(row, sample["pc1"][0]) for row in raw)  # the raw columns, velocity in 4
