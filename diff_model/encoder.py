@@ -1,0 +1,66 @@
+"""The KAN-attention geometric encoder, shared by PC1 and PC2. Full resolution: the
+output has one feature per input point."""
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+from .config import ModelConfig
+from .kan import KANLayer
+from .neighbors import gather, knn
+
+
+def _kan(cfg: ModelConfig, i: int, o: int) -> KANLayer:
+    return KANLayer(i, o, cfg.activation, cfg.rational_groups, cfg.rational_m, cfg.rational_n)
+
+
+class KANBlock(nn.Module):
+    """Gather k neighbours in xyz, KAN layer on [centre, neighbour, relative xyz] per
+    neighbour, max-pool, residual, LayerNorm, ReLU. (B, N, C) -> (B, N, C)."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.k = cfg.k_encoder
+        self.layer = _kan(cfg, 2 * cfg.width + 3, cfg.width)
+        self.norm = nn.LayerNorm(cfg.width)
+
+    def forward(self, xyz: torch.Tensor, feat: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        nb = gather(feat, idx)
+        rel = gather(xyz, idx) - xyz.unsqueeze(2)
+        h = torch.cat([feat.unsqueeze(2).expand_as(nb), nb, rel], dim=-1)
+        h = self.layer(h).max(dim=2).values
+        return torch.relu(self.norm(feat + h))
+
+
+class GlobalAttention(nn.Module):
+    """Multi-head self-attention over all points of a frame, with residual and LayerNorm."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.attn = nn.MultiheadAttention(cfg.width, cfg.heads, batch_first=True)
+        self.norm = nn.LayerNorm(cfg.width)
+
+    def forward(self, feat: torch.Tensor) -> torch.Tensor:
+        out, _ = self.attn(feat, feat, feat, need_weights=False)
+        return self.norm(feat + out)
+
+
+class Encoder(nn.Module):
+    """xyz (B, N, 3) [+ features (B, N, F)] -> point features (B, N, width)."""
+
+    def __init__(self, cfg: ModelConfig, n_features: int = 2):
+        super().__init__()
+        self.cfg = cfg
+        in_dim = 3 + (n_features if cfg.use_features else 0)
+        self.project = _kan(cfg, in_dim, cfg.width)
+        self.blocks = nn.ModuleList(KANBlock(cfg) for _ in range(cfg.blocks))
+        self.attention = GlobalAttention(cfg)
+
+    def forward(self, xyz: torch.Tensor, features: torch.Tensor | None, centre: torch.Tensor) -> torch.Tensor:
+        x = xyz - centre
+        inp = torch.cat([x, features], dim=-1) if self.cfg.use_features and features is not None else x
+        feat = self.project(inp)
+        idx = knn(xyz, xyz, self.cfg.k_encoder)  # one neighbour search serves all blocks
+        for block in self.blocks:
+            feat = block(x, feat, idx)
+        return self.attention(feat)

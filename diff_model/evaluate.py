@@ -1,0 +1,86 @@
+"""Evaluation of DiFF and the baselines on full, variable-size clouds at batch 1, with
+the paper's metrics. Test-time results never use a ground-truth prior unless asked for
+by name, and then say so in their name."""
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .config import ORACLE_PRIORS, TrainConfig
+from .data import open_split, to_batch
+from .flow_matching import DiFF, sample_flow, start_state
+from .metrics import aggregate, scene_flow_metrics, table_ii
+
+
+def method_label(name: str, prior: str) -> str:
+    """A report name that states an oracle prior when one is used."""
+    return f"{name} [{ORACLE_PRIORS[prior]}]" if prior in ORACLE_PRIORS else name
+
+
+class DiFFPredictor:
+    """DiFF behind the baselines' interface: ``predict(sample) -> (N, 3)`` metres."""
+
+    def __init__(self, model: DiFF, cfg: TrainConfig, prior: str | None = None, steps: int | None = None,
+                 device: str | torch.device = "cpu", seed: int = 0):
+        self.model, self.cfg = model.eval(), cfg
+        self.prior = prior or cfg.eval_prior
+        self.steps = steps or cfg.steps
+        self.device = torch.device(device)
+        self.generator = torch.Generator(device=self.device).manual_seed(seed)
+        self.name = method_label("DiFF", self.prior)
+
+    @torch.no_grad()
+    def predict(self, sample: dict) -> np.ndarray:
+        b = to_batch(sample, self.device)
+        s0 = start_state(self.prior, b["prior_doppler"], b["prior_radial"], self.cfg, self.generator, noise=False)
+        flow = sample_flow(self.model, b["pc1"], b["pc2"], b["feat1"], b["feat2"], s0, self.steps)
+        return flow[0].double().cpu().numpy()
+
+
+def evaluate(predictors: dict, shards, split: str = "test", progress: bool = True,
+             max_samples: int | None = None, warmup: int = 2) -> dict:
+    """Per-sample metrics and timings of each predictor on ``split``; the aggregate of each.
+    The first ``warmup`` samples are predicted once untimed."""
+    from tqdm import tqdm
+
+    ds = open_split(shards, split)
+    n = len(ds) if max_samples is None else min(len(ds), max_samples)
+    samples = [ds[i] for i in range(n)]
+    out = {}
+    for name, pred in predictors.items():
+        dev = str(getattr(pred, "device", "cpu"))
+        for s in samples[:warmup]:
+            pred.predict(s)
+        per, times = [], []
+        for s in tqdm(samples, desc=f"eval {name}", disable=not progress, leave=False):
+            if torch.cuda.is_available():
+                torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            flow = pred.predict(s)
+            if torch.cuda.is_available():
+                torch.cuda.synchronize()
+            times.append((time.perf_counter() - t0) * 1000.0)
+            ok = np.asarray(s["flow_valid"], bool)
+            if ok.any():
+                m = scene_flow_metrics(flow[ok], s["flow"][ok])
+                m.update(sequence=s["sequence"], k=int(s["k"]))
+                per.append(m)
+        out[name] = {"per_sample": per, "aggregate": aggregate(per, times, dev)}
+    return out
+
+
+def write_report(results: dict, out_dir, title: str = "") -> tuple[Path, Path]:
+    """metrics.json (every number) and table.md (Table II layout)."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    mpath, tpath = out_dir / "metrics.json", out_dir / "table.md"
+    tmp = mpath.with_name("metrics.json.tmp")
+    tmp.write_text(json.dumps({"torch": torch.__version__, "methods": results}, indent=1))
+    os.replace(tmp, mpath)
+    tpath.write_text(table_ii({k: v["aggregate"] for k, v in results.items()}, title) + "\n")
+    return mpath, tpath

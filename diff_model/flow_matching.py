@@ -1,0 +1,145 @@
+"""Cost volume, decoder, the DiFF network, the rectified-flow path, the loss and the
+Euler sampler. Flows are metres per frame in the radar frame."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+
+from .config import ModelConfig, TrainConfig
+from .encoder import Encoder, _kan
+from .neighbors import gather, knn
+
+
+class CostVolume(nn.Module):
+    """Warp the source by S, gather k target neighbours, KAN aggregator on [source feature,
+    neighbour feature, neighbour xyz - warped xyz], max-pool (no norm, no ReLU after).
+    -> (B, N, cost_width)."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.k = cfg.k_cost
+        self.aggregate = _kan(cfg, 2 * cfg.width + 3, cfg.cost_width)
+
+    def forward(self, xyz1, f1, xyz2, f2, flow):
+        warped = xyz1 + flow
+        idx = knn(warped, xyz2, self.k)
+        nb = gather(f2, idx)
+        rel = gather(xyz2, idx) - warped.unsqueeze(2)
+        h = torch.cat([f1.unsqueeze(2).expand(-1, -1, nb.shape[2], -1), nb, rel], dim=-1)
+        return self.aggregate(h).max(dim=2).values
+
+
+def sinusoidal_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
+    """t (B,) in [0, 1] -> (B, dim)."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(1000.0) * torch.arange(half, device=t.device, dtype=torch.float32) / half)
+    ang = t.float()[:, None] * 1000.0 * freqs[None]
+    return torch.cat([torch.sin(ang), torch.cos(ang)], dim=-1)
+
+
+class Decoder(nn.Module):
+    """Time embedding and the current flow, each projected by a small MLP to the width of
+    c, summed with c; a two-layer KAN decoder and a linear head regress the velocity."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        c_dim = cfg.cost_width + cfg.width
+        self.time_dim = cfg.time_dim
+        self.time_mlp = nn.Sequential(nn.Linear(cfg.time_dim, c_dim), nn.SiLU(), nn.Linear(c_dim, c_dim))
+        self.flow_mlp = nn.Sequential(nn.Linear(3, c_dim), nn.SiLU(), nn.Linear(c_dim, c_dim))
+        self.layers = nn.Sequential(_kan(cfg, c_dim, cfg.cost_width), _kan(cfg, cfg.cost_width, cfg.width))
+        self.head = nn.Linear(cfg.width, 3)
+
+    def forward(self, c, flow_scaled, t):
+        h = c + self.flow_mlp(flow_scaled) + self.time_mlp(sinusoidal_embedding(t, self.time_dim)).unsqueeze(1)
+        return self.head(self.layers(h))
+
+
+@dataclass
+class Encoded:
+    """Cached per-pair quantities. xyz1 (B, N, 3), xyz2 (B, M, 3), f1 (B, N, C), f2 (B, M, C)."""
+
+    xyz1: torch.Tensor
+    xyz2: torch.Tensor
+    f1: torch.Tensor
+    f2: torch.Tensor
+
+
+class DiFF(nn.Module):
+    """v_pred(S_t, t, c) for a pair of clouds of any sizes (PC1 N points, PC2 M points)."""
+
+    def __init__(self, cfg: ModelConfig, n_features: int = 2):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = Encoder(cfg, n_features)
+        self.cost = CostVolume(cfg)
+        self.decoder = Decoder(cfg)
+
+    def encode(self, xyz1, xyz2, feat1=None, feat2=None) -> Encoded:
+        centre = xyz1.mean(dim=1, keepdim=True)
+        return Encoded(xyz1, xyz2, self.encoder(xyz1, feat1, centre), self.encoder(xyz2, feat2, centre))
+
+    def condition(self, enc: Encoded, flow: torch.Tensor) -> torch.Tensor:
+        """c = [cost volume at the source warped by ``flow``, source features]."""
+        return torch.cat([self.cost(enc.xyz1, enc.f1, enc.xyz2, enc.f2, flow), enc.f1], dim=-1)
+
+    def velocity(self, c, flow, t):
+        s = self.cfg.flow_scale_m
+        return self.decoder(c, flow / s, t) * s
+
+    def forward(self, xyz1, xyz2, feat1, feat2, cond_flow, flow_t, t):
+        """One full pass: v_pred(S_t, t, c(cond_flow)). feat* are normalised features or None."""
+        enc = self.encode(xyz1, xyz2, feat1, feat2)
+        return self.velocity(self.condition(enc, cond_flow), flow_t, t)
+
+
+def normalise_features(feat: torch.Tensor) -> torch.Tensor:
+    """[velocity m/s, power dB] -> roughly unit scale."""
+    return torch.stack([feat[..., 0] / 2.0, (feat[..., 1] - 110.0) / 15.0], dim=-1)
+
+
+def start_state(prior: str, prior_doppler, prior_radial, cfg: TrainConfig, generator=None, noise: bool = True):
+    """S_0 = alpha * prior + eps, eps ~ N(0, sigma^2 I); for 'gaussian', S_0 ~ N(0, std^2 I)."""
+    ref = prior_doppler
+    if prior == "gaussian":
+        return torch.randn(ref.shape, generator=generator, device=ref.device) * cfg.gaussian_std_m
+    base = prior_doppler if prior == "doppler" else prior_radial
+    s0 = cfg.alpha * base
+    if noise and cfg.sigma > 0:
+        s0 = s0 + cfg.sigma * torch.randn(ref.shape, generator=generator, device=ref.device)
+    return s0
+
+
+def flow_matching_loss(net, batch: dict, cfg: TrainConfig, generator=None) -> torch.Tensor:
+    """MSE(v_pred(S_t, t, c_t), S_gt - S_0) on a batch of fixed-size clouds (valid points).
+    Dynamic conditioning recomputes c from S_t; static uses S_0. ``net`` is a DiFF or its
+    DistributedDataParallel wrapper."""
+    xyz1, xyz2, gt = batch["pc1"], batch["pc2"], batch["flow"]
+    B = xyz1.shape[0]
+    s0 = start_state(cfg.prior, batch["prior_doppler"], batch["prior_radial"], cfg, generator)
+    t = torch.rand(B, generator=generator, device=xyz1.device)
+    st = (1 - t)[:, None, None] * s0 + t[:, None, None] * gt
+    feats = (normalise_features(batch["feat1"]), normalise_features(batch["feat2"])) if cfg.model.use_features else (None, None)
+    cond = st if cfg.model.conditioning == "dynamic" else s0
+    v = net(xyz1, xyz2, *feats, cond, st, t)
+    err = ((v - (gt - s0)) ** 2).sum(-1)
+    mask = batch["flow_valid"].float()
+    return (err * mask).sum() / mask.sum().clamp(min=1.0) / 3.0
+
+
+@torch.no_grad()
+def sample_flow(model: DiFF, xyz1, xyz2, feat1, feat2, s0, steps: int = 10) -> torch.Tensor:
+    """Euler integration of the learned field from S_0 over t = i/steps; the encoder
+    features and c_0 are computed once and cached, while S_t and t evolve."""
+    f1, f2 = (normalise_features(feat1), normalise_features(feat2)) if model.cfg.use_features else (None, None)
+    enc = model.encode(xyz1, xyz2, f1, f2)
+    c0 = model.condition(enc, s0)
+    s = s0
+    B = xyz1.shape[0]
+    for i in range(steps):
+        t = torch.full((B,), i / steps, device=xyz1.device)
+        s = s + model.velocity(c0, s, t) / steps
+    return s

@@ -1,0 +1,168 @@
+"""The rational KAN activation and KAN layers.
+
+phi(x) = SiLU(x) + w * P(x) / sqrt(1 + Q(x)^2), P = sum_{i=0..m} a_i x^i,
+Q = sum_{j=1..n} b_j x^j, with coefficients shared by groups of channels. The fast path
+is a ``torch.autograd.Function`` with Horner evaluation and a hand-written backward that
+saves only x; ``rational_reference`` is the plain autograd formula it is tested against.
+Both always compute in float32 or wider (x^5 overflows half precision).
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+def _grouped(x: torch.Tensor, groups: int) -> torch.Tensor:
+    """(..., C) -> (M, G, C/G)."""
+    C = x.shape[-1]
+    return x.reshape(-1, groups, C // groups)
+
+
+def rational_reference(x: torch.Tensor, a: torch.Tensor, b: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """Reference phi by plain autograd. x (..., C); a (G, m+1); b (G, n); w (G,)."""
+    G = a.shape[0]
+    xg = _grouped(x, G)
+    P = sum(a[None, :, i, None] * xg ** i for i in range(a.shape[1]))
+    Q = sum(b[None, :, j - 1, None] * xg ** j for j in range(1, b.shape[1] + 1))
+    out = F.silu(xg) + w[None, :, None] * P / torch.sqrt(1 + Q * Q)
+    return out.reshape(x.shape)
+
+
+def _horner(xg, coef, with_derivative: bool):
+    """P(x) = sum_i c_i x^i and optionally P'(x) by Horner; coef (G, K) broadcast to xg (M, G, c)."""
+    K = coef.shape[1]
+    p = coef[None, :, K - 1, None].expand_as(xg)
+    dp = torch.zeros_like(xg) if with_derivative else None
+    for i in range(K - 2, -1, -1):
+        if with_derivative:
+            dp = dp * xg + p
+        p = p * xg + coef[None, :, i, None]
+    return p, dp
+
+
+def _forward_math(x, a, b, w):
+    """phi(x) by Horner. Pure tensor code, so that torch.compile can fuse it."""
+    G = a.shape[0]
+    xg = _grouped(x, G)
+    P, _ = _horner(xg, a, False)
+    q_in, _ = _horner(xg, b, False)      # Q = x * (b1 + b2 x + ... + bn x^(n-1))
+    Q = xg * q_in
+    out = F.silu(xg) + w[None, :, None] * P * torch.rsqrt(1 + Q * Q)
+    return out.reshape(x.shape)
+
+
+def _backward_math(x, a, b, w, grad):
+    """Gradients of sum(grad * phi(x)) w.r.t. x, a, b, w, recomputed from x alone."""
+    G = a.shape[0]
+    xg = _grouped(x, G)
+    g = _grouped(grad, G)
+    P, dP = _horner(xg, a, True)
+    q_in, dq_in = _horner(xg, b, True)
+    Q = xg * q_in
+    dQ = q_in + xg * dq_in
+    s = torch.rsqrt(1 + Q * Q)
+    s3 = s * s * s
+    sig = torch.sigmoid(xg)
+    wv = w[None, :, None]
+    grad_x = g * (sig * (1 + xg * (1 - sig)) + wv * (dP * s - P * Q * dQ * s3))
+    gP = g * wv * s                  # dL/dP per element
+    gQ = -g * wv * P * Q * s3        # dL/dQ per element
+    ga, gb = [], []
+    xp = torch.ones_like(xg)
+    for i in range(max(a.shape[1], b.shape[1] + 1)):
+        if i < a.shape[1]:
+            ga.append((gP * xp).sum(dim=(0, 2)))
+        if 1 <= i <= b.shape[1]:
+            gb.append((gQ * xp).sum(dim=(0, 2)))
+        xp = xp * xg
+    grad_w = (g * P * s).sum(dim=(0, 2))
+    return grad_x.reshape(x.shape), torch.stack(ga, 1), torch.stack(gb, 1), grad_w
+
+
+_COMPILED: dict[str, object] = {}
+
+
+def _kernel(name: str):
+    """The compiled (fused) kernel when torch.compile works here, else the eager one.
+    Set MMFLOW_RATIONAL=eager to force the eager kernel."""
+    import os
+
+    eager = {"forward": _forward_math, "backward": _backward_math}[name]
+    if os.environ.get("MMFLOW_RATIONAL", "compiled") == "eager":
+        return eager
+    fn = _COMPILED.get(name)
+    if fn is None:
+        try:
+            fn = torch.compile(eager, dynamic=True)
+        except Exception:  # no compiler backend: stay eager
+            fn = eager
+        _COMPILED[name] = fn
+    return fn
+
+
+def _call(name, *args):
+    try:
+        return _kernel(name)(*args)
+    except Exception:  # a compile failure at first call (no C++ toolchain): fall back for good
+        fallback = {"forward": _forward_math, "backward": _backward_math}[name]
+        _COMPILED[name] = fallback
+        return fallback(*args)
+
+
+class _RationalFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, a, b, w):
+        ctx.save_for_backward(x, a, b, w)  # only x (and the tiny coefficients) is kept
+        return _call("forward", x, a, b, w)
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, a, b, w = ctx.saved_tensors
+        return _call("backward", x, a, b, w, grad.contiguous())
+
+
+def rational(x: torch.Tensor, a: torch.Tensor, b: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """phi(x) with the explicit backward; computed in float32 at least, returned in x's dtype."""
+    dt = torch.promote_types(x.dtype, torch.float32)
+    with torch.autocast(device_type=x.device.type, enabled=False):
+        out = _RationalFn.apply(x.to(dt), a.to(dt), b.to(dt), w.to(dt))
+    return out.to(x.dtype)
+
+
+class Rational(nn.Module):
+    """Learnable rational activation on the last axis of (..., channels)."""
+
+    def __init__(self, channels: int, groups: int = 8, m: int = 5, n: int = 4):
+        super().__init__()
+        if channels % groups:
+            raise ValueError(f"channels ({channels}) must be divisible by groups ({groups})")
+        self.groups = groups
+        a = torch.zeros(groups, m + 1)
+        a[:, 1] = 1.0            # P starts as the identity ...
+        b = torch.zeros(groups, n)
+        b[:, 0] = 0.1            # ... and Q away from zero, so that b receives gradient
+        self.a = nn.Parameter(a)
+        self.b = nn.Parameter(b)
+        self.w = nn.Parameter(torch.zeros(groups))  # phi starts as SiLU
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return rational(x, self.a, self.b, self.w)
+
+
+class KANLayer(nn.Module):
+    """Linear -> LayerNorm -> rational activation (``activation='kan'``) or SiLU ('mlp')."""
+
+    def __init__(self, in_dim: int, out_dim: int, activation: str = "kan", groups: int = 8, m: int = 5, n: int = 4):
+        super().__init__()
+        self.linear = nn.Linear(in_dim, out_dim)
+        self.norm = nn.LayerNorm(out_dim)
+        if activation == "kan":
+            self.act = Rational(out_dim, groups, m, n)
+        elif activation == "mlp":
+            self.act = nn.SiLU()
+        else:
+            raise ValueError(f"unknown activation '{activation}' (kan or mlp)")
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.act(self.norm(self.linear(x)))

@@ -1,0 +1,26 @@
+"""k-nearest-neighbour search and gathers shared by the encoder, the cost volume and
+the baselines. Memory: at most one (chunk, M) distance block per cloud at a time."""
+from __future__ import annotations
+
+import torch
+
+#: Query points per distance block; a (N, N) block is never exceeded for N <= this.
+CHUNK = 4096
+
+
+def knn(query: torch.Tensor, ref: torch.Tensor, k: int, chunk: int = CHUNK) -> torch.Tensor:
+    """Indices (B, N, k') of the k' = min(k, M) nearest ``ref`` (B, M, 3) points of each
+    ``query`` (B, N, 3) point, nearest first."""
+    k = min(k, ref.shape[1])
+    out = []
+    for s in range(0, query.shape[1], chunk):
+        d = torch.cdist(query[:, s:s + chunk], ref)  # (B, n, M)
+        out.append(d.topk(k, dim=-1, largest=False, sorted=True).indices)
+    return torch.cat(out, dim=1)
+
+
+def gather(values: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """values (B, M, C) at idx (B, N, k) -> (B, N, k, C)."""
+    B, N, k = idx.shape
+    flat = idx.reshape(B, N * k, 1).expand(-1, -1, values.shape[-1])
+    return torch.gather(values, 1, flat).reshape(B, N, k, values.shape[-1])
