@@ -61,14 +61,14 @@ def evaluate(shards, ckpt, steps, prior, split, baselines, out, device):
     from mmflow_data.shards import ShardError
 
     from .baselines import UNTRAINED
-    from .evaluate import DiFFPredictor, evaluate as run, write_report
+    from .evaluate import evaluate as run, predictor_for, write_report
     from .train import model_from_checkpoint, pick_device
 
     dev = pick_device(device)
     try:
         model, cfg = model_from_checkpoint(ckpt, device=dev)
         preds = {}
-        d = DiFFPredictor(model, cfg, prior, steps, dev)
+        d = predictor_for(model, cfg, prior, steps, dev)
         preds[d.name] = d
         for b in filter(None, baselines.split(",")):
             if b not in UNTRAINED:
@@ -93,7 +93,7 @@ def predict(ckpt, shard, k, steps, prior, out):
     """Predict the flow of pair (K, K+1) of one shard file; writes an (N, 3) .npy in metres."""
     from mmflow_data.shards import ShardDataset, ShardError
 
-    from .evaluate import DiFFPredictor
+    from .evaluate import predictor_for
     from .train import model_from_checkpoint
 
     try:
@@ -105,7 +105,7 @@ def predict(ckpt, shard, k, steps, prior, out):
         if idx is None:
             raise ValueError(f"{shard}: no pair ({k}, {k + 1}) in this shard")
         model, cfg = model_from_checkpoint(ckpt)
-        flow = DiFFPredictor(model, cfg, prior, steps).predict(ds[idx])
+        flow = predictor_for(model, cfg, prior, steps).predict(ds[idx])
     except StopIteration:
         _fail(f"{shard}: not inside a shard folder with index.json")
     except (ValueError, ShardError) as exc:

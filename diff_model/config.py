@@ -40,6 +40,7 @@ class TrainConfig:
     honest test-time default."""
 
     name: str = "cpu"
+    method: str = "diff"             # diff | flot (the baseline, through the same trainer)
     model: ModelConfig = field(default_factory=ModelConfig)
     epochs: int = 8
     batch_size: int = 8
@@ -55,6 +56,7 @@ class TrainConfig:
     seed: int = 0
     num_workers: int = 0
     max_train_samples: int | None = None
+    augment: bool = True             # random turns about the radar's vertical axis and mirrors
     log_every: int = 10
 
     def to_dict(self) -> dict:
@@ -90,6 +92,8 @@ def from_dict(d: dict) -> TrainConfig:
 
 
 def validate(cfg: TrainConfig) -> None:
+    if cfg.method not in ("diff", "flot"):
+        raise ValueError("method must be 'diff' or 'flot'")
     if cfg.prior not in PRIORS or cfg.eval_prior not in PRIORS:
         raise ValueError(f"prior must be one of {PRIORS}")
     if cfg.model.activation not in ("kan", "mlp"):

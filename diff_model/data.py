@@ -9,6 +9,19 @@ from mmflow_data.shards import ShardDataset, ShardError
 
 PER_POINT_1 = ("pc1", "feat1", "flow", "flow_valid", "prior_radial", "prior_doppler")
 PER_POINT_2 = ("pc2", "feat2")
+VECTORS = ("pc1", "pc2", "flow", "prior_radial", "prior_doppler")
+
+
+def random_radar_symmetry(rng: np.random.Generator, max_yaw_rad: float = np.pi / 6) -> np.ndarray:
+    """A (3, 3) map that keeps the radar's geometry: a turn about the vertical axis through
+    the radar and, half of the time, a left-right mirror. Ranges, line-of-sight
+    directions and so radial velocities are unchanged by it."""
+    yaw = rng.uniform(-max_yaw_rad, max_yaw_rad)
+    c, s = np.cos(yaw), np.sin(yaw)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    if rng.random() < 0.5:
+        R = R @ np.diag([-1.0, 1.0, 1.0])
+    return R
 
 
 def sample_or_pad(n: int, size: int, rng: np.random.Generator) -> np.ndarray:
@@ -33,8 +46,10 @@ class FixedSizePairs(torch.utils.data.Dataset):
     """Training view: each cloud sampled or padded to ``n_points``; deterministic in
     (seed, epoch, index), so runs and resumed runs see the same points."""
 
-    def __init__(self, shards: ShardDataset, n_points: int, seed: int = 0, max_samples: int | None = None):
+    def __init__(self, shards: ShardDataset, n_points: int, seed: int = 0, max_samples: int | None = None,
+                 augment: bool = False):
         self.shards = shards
+        self.augment = augment
         self.n_points = n_points
         self.seed = seed
         self.epoch = 0
@@ -51,8 +66,13 @@ class FixedSizePairs(torch.utils.data.Dataset):
         rng = np.random.default_rng([self.seed, self.epoch, i])
         i1 = sample_or_pad(len(s["pc1"]), self.n_points, rng)
         i2 = sample_or_pad(len(s["pc2"]), self.n_points, rng)
-        out = {k: torch.as_tensor(np.asarray(s[k])[i1]) for k in PER_POINT_1}
-        out.update({k: torch.as_tensor(np.asarray(s[k])[i2]) for k in PER_POINT_2})
+        arrays = {k: np.asarray(s[k])[i1] for k in PER_POINT_1}
+        arrays.update({k: np.asarray(s[k])[i2] for k in PER_POINT_2})
+        if self.augment:
+            R = random_radar_symmetry(rng)
+            for k in VECTORS:
+                arrays[k] = arrays[k] @ R.T
+        out = {k: torch.as_tensor(v) for k, v in arrays.items()}
         for k in out:
             if out[k].dtype == torch.float64:
                 out[k] = out[k].float()

@@ -42,6 +42,15 @@ class DiFFPredictor:
         return flow[0].double().cpu().numpy()
 
 
+def predictor_for(model, cfg: TrainConfig, prior: str | None = None, steps: int | None = None, device="cpu"):
+    """The predictor of a trained model: DiFF or FLOT."""
+    if cfg.method == "flot":
+        from .baselines import FLOTPredictor
+
+        return FLOTPredictor(model, device)
+    return DiFFPredictor(model, cfg, prior, steps, device)
+
+
 def evaluate(predictors: dict, shards, split: str = "test", progress: bool = True,
              max_samples: int | None = None, warmup: int = 2) -> dict:
     """Per-sample metrics and timings of each predictor on ``split``; the aggregate of each.

@@ -3,7 +3,9 @@
 phi(x) = SiLU(x) + w * P(x) / sqrt(1 + Q(x)^2), P = sum_{i=0..m} a_i x^i,
 Q = sum_{j=1..n} b_j x^j, with coefficients shared by groups of channels. The fast path
 is a ``torch.autograd.Function`` with Horner evaluation and a hand-written backward that
-saves only x; ``rational_reference`` is the plain autograd formula it is tested against.
+saves only x, run by one of three kernels (``backend_for``): fused C++ on the CPU,
+``torch.compile`` elsewhere, or plain PyTorch ops. ``rational_reference`` is the plain
+autograd formula they are all tested against.
 Both always compute in float32 or wider (x^5 overflows half precision).
 """
 from __future__ import annotations
@@ -81,33 +83,63 @@ def _backward_math(x, a, b, w, grad):
 
 
 _COMPILED: dict[str, object] = {}
+_CPP: dict[str, object] = {}
+_EAGER = {"forward": _forward_math, "backward": _backward_math}
 
 
-def _kernel(name: str):
-    """The compiled (fused) kernel when torch.compile works here, else the eager one.
-    Set MMFLOW_RATIONAL=eager to force the eager kernel."""
+def cpp_extension():
+    """The fused C++ CPU kernels (built once with the system compiler, then cached by
+    torch), or None when they cannot be built here."""
+    if "module" not in _CPP:
+        try:
+            from pathlib import Path
+
+            from torch.utils.cpp_extension import load_inline
+
+            src = (Path(__file__).with_name("rational_cpu.cpp")).read_text()
+            _CPP["module"] = load_inline(name="mmflow_rational_cpu", cpp_sources=[src],
+                                         functions=["rational_forward", "rational_backward"],
+                                         extra_cflags=["-O3"], verbose=False)
+        except Exception:  # no compiler or ninja: other kernels take over
+            _CPP["module"] = None
+    return _CPP["module"]
+
+
+def backend_for(x: torch.Tensor) -> str:
+    """Kernel for x: MMFLOW_RATIONAL = auto (default: 'cpp' on CPU when it builds, else
+    'compiled'), cpp, compiled (torch.compile) or eager (plain PyTorch ops)."""
     import os
 
-    eager = {"forward": _forward_math, "backward": _backward_math}[name]
-    if os.environ.get("MMFLOW_RATIONAL", "compiled") == "eager":
-        return eager
+    choice = os.environ.get("MMFLOW_RATIONAL", "auto")
+    if choice == "auto":
+        return "cpp" if x.device.type == "cpu" and cpp_extension() is not None else "compiled"
+    if choice == "cpp" and (x.device.type != "cpu" or cpp_extension() is None):
+        return "compiled"
+    return choice
+
+
+def _compiled(name: str):
     fn = _COMPILED.get(name)
     if fn is None:
         try:
-            fn = torch.compile(eager, dynamic=True)
+            fn = torch.compile(_EAGER[name], dynamic=True)
         except Exception:  # no compiler backend: stay eager
-            fn = eager
+            fn = _EAGER[name]
         _COMPILED[name] = fn
     return fn
 
 
 def _call(name, *args):
-    try:
-        return _kernel(name)(*args)
-    except Exception:  # a compile failure at first call (no C++ toolchain): fall back for good
-        fallback = {"forward": _forward_math, "backward": _backward_math}[name]
-        _COMPILED[name] = fallback
-        return fallback(*args)
+    backend = backend_for(args[0])
+    if backend == "cpp":
+        mod = cpp_extension()
+        return mod.rational_forward(*args) if name == "forward" else tuple(mod.rational_backward(*args))
+    if backend == "compiled":
+        try:
+            return _compiled(name)(*args)
+        except Exception:  # a compile failure at first call (no toolchain): eager for good
+            _COMPILED[name] = _EAGER[name]
+    return _EAGER[name](*args)
 
 
 class _RationalFn(torch.autograd.Function):

@@ -25,8 +25,22 @@ def pick_device(device: str | None = None) -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
-def build_model(cfg: TrainConfig) -> DiFF:
+def build_model(cfg: TrainConfig) -> torch.nn.Module:
+    """DiFF, or the FLOT baseline when ``cfg.method == 'flot'``."""
+    if cfg.method == "flot":
+        from .baselines import FLOT
+
+        return FLOT()
     return DiFF(cfg.model)
+
+
+def model_loss(net, batch: dict, cfg: TrainConfig, generator=None) -> torch.Tensor:
+    """The training loss of ``cfg.method``."""
+    if cfg.method == "flot":
+        from .baselines import flot_loss
+
+        return flot_loss(net, batch)
+    return flow_matching_loss(net, batch, cfg, generator)
 
 
 def save_checkpoint(path: Path, model, opt, sched, epoch: int, step: int, cfg: TrainConfig) -> None:
@@ -47,7 +61,7 @@ def load_checkpoint(path: Path, map_location="cpu") -> dict:
         raise ValueError(f"{path}: not a readable checkpoint ({exc})") from None
 
 
-def model_from_checkpoint(path: Path, cfg: TrainConfig | None = None, device="cpu") -> tuple[DiFF, TrainConfig]:
+def model_from_checkpoint(path: Path, cfg: TrainConfig | None = None, device="cpu") -> tuple[torch.nn.Module, TrainConfig]:
     """Rebuild the model of a checkpoint; a config that does not fit it is a clear error."""
     state = load_checkpoint(path, device)
     ck_cfg = from_dict(state["config"])
@@ -88,7 +102,7 @@ def train(shards, cfg: TrainConfig, out_dir, resume: bool = False, device: str |
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
-    data = FixedSizePairs(open_split(shards, "train"), cfg.n_points, cfg.seed, cfg.max_train_samples)
+    data = FixedSizePairs(open_split(shards, "train"), cfg.n_points, cfg.seed, cfg.max_train_samples, cfg.augment)
     model = build_model(cfg).to(dev)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     per_rank = int(np.ceil(len(data) / world))
@@ -128,7 +142,7 @@ def train(shards, cfg: TrainConfig, out_dir, resume: bool = False, device: str |
         bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not progress or rank != 0, leave=False)
         for batch in bar:
             batch = {k: v.to(dev) for k, v in batch.items()}
-            loss = flow_matching_loss(net, batch, cfg, noise)
+            loss = model_loss(net, batch, cfg, noise)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

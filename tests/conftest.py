@@ -4,6 +4,8 @@ import numpy as np
 import pytest
 
 os.environ.setdefault("OMP_NUM_THREADS", "2")
+# tiny test tensors: the eager rational kernel; the compiled one is tested explicitly
+os.environ.setdefault("MMFLOW_RATIONAL", "eager")
 
 from mmflow_data.synth import SynthConfig, synthesize  # noqa: E402
 
@@ -31,3 +33,13 @@ def write_frame(seq_dir, k, n_points=50, rng=None, vertices=None, joints=None, p
              joints=rng.normal(size=(55, 3)) if joints is None else joints)
     (seq_dir / "calib.txt").write_text(repr({"kinect_master": {"R": np.eye(3).tolist(), "t": [0, 0, 0]}}) + "\n")
     return radar
+
+
+@pytest.fixture(scope="session")
+def shard_dir(synth_root, tmp_path_factory):
+    """Shards of the small synthetic root (read-only by convention)."""
+    from mmflow_data.prepare import PrepareConfig, prepare
+
+    out = tmp_path_factory.mktemp("shards") / "shards"
+    prepare(synth_root, out, PrepareConfig(), progress=False)
+    return out

@@ -1,0 +1,100 @@
+"""Plots and Markdown shared by the pipelines' reports."""
+from __future__ import annotations
+
+import json
+import platform
+import subprocess
+from pathlib import Path
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def cumulative_epe_plot(results: dict, out_png: Path, title: str = "Cumulative per-sample EPE3D") -> Path:
+    """Share of samples (%) whose EPE3D is below x, per method (the paper's Fig. 4)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    for name, r in results.items():
+        e = np.sort([m["epe3d_mm"] for m in r["per_sample"]])
+        ax.plot(e, np.arange(1, len(e) + 1) / len(e) * 100, label=name, lw=1.8)
+    ax.set_xscale("log")
+    ax.set_xlabel("per-sample EPE3D (mm)")
+    ax.set_ylabel("samples (%)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=100)
+    plt.close(fig)
+    return out_png
+
+
+def prediction_plot(sample: dict, preds: dict, out_png: Path) -> Path:
+    """Front view of one pair: ground-truth flow and each prediction, and their errors."""
+    plt = _plt()
+    p = np.asarray(sample["pc1"])
+    gt = np.asarray(sample["flow"])
+    n = 1 + len(preds)
+    fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 5), squeeze=False)
+    panels = [("ground truth", gt)] + list(preds.items())
+    for ax, (name, f) in zip(axes[0], panels):
+        err = np.linalg.norm(f - gt, axis=1) * 1000
+        sc = ax.scatter(p[:, 0], p[:, 2], c=err if name != "ground truth" else np.linalg.norm(gt, axis=1) * 1000,
+                        s=8, cmap="viridis")
+        ax.quiver(p[:, 0], p[:, 2], f[:, 0], f[:, 2], angles="xy", scale_units="xy", scale=0.2, width=0.002, alpha=0.7)
+        ax.set_aspect("equal")
+        label = "|flow| mm" if name == "ground truth" else f"error mm (mean {err.mean():.1f})"
+        ax.set_title(f"{name}\n{label}", fontsize=9)
+        fig.colorbar(sc, ax=ax, shrink=0.6)
+    fig.suptitle(f"{sample['sequence']} pair ({sample['k']}, {sample['k'] + 1}), front view X-Z, arrows ×5")
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=90)
+    plt.close(fig)
+    return out_png
+
+
+def steps_plot(sweep: dict, out_png: Path) -> Path:
+    """EPE3D and time per sample against ODE steps (the paper's Fig. 5)."""
+    plt = _plt()
+    steps = sorted(int(s) for s in sweep)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(steps, [sweep[str(s)]["epe3d_mm"] for s in steps], "o-", color="tab:blue")
+    ax.set_xlabel("ODE steps")
+    ax.set_ylabel("EPE3D (mm)", color="tab:blue")
+    ax2 = ax.twinx()
+    ax2.plot(steps, [sweep[str(s)]["time_ms"] for s in steps], "s--", color="tab:red")
+    ax2.set_ylabel("time per sample (ms)", color="tab:red")
+    ax.set_xscale("log")
+    ax.set_xticks(steps, [str(s) for s in steps])
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=100)
+    plt.close(fig)
+    return out_png
+
+
+def machine_info() -> dict:
+    import torch
+
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                cwd=Path(__file__).parent, timeout=10).stdout.strip() or None
+    except Exception:
+        commit = None
+    dev = torch.cuda.get_device_name(0) if torch.cuda.is_available() else f"cpu ({torch.get_num_threads()} threads)"
+    return {"machine": platform.platform(), "processor": platform.processor() or platform.machine(),
+            "device": dev, "torch": torch.__version__, "python": platform.python_version(), "git_commit": commit}
+
+
+def write_json(path: Path, obj) -> Path:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=str))
+    tmp.replace(path)
+    return path

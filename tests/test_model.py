@@ -1,0 +1,202 @@
+import json
+import os
+import subprocess
+import sys
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from diff_model import kan
+from diff_model.cli import main as dm
+from diff_model.config import CONFIGS, load_config
+from diff_model.evaluate import DiFFPredictor, evaluate, method_label
+from diff_model.flow_matching import DiFF, sample_flow
+from diff_model.metrics import aggregate, scene_flow_metrics
+from diff_model.train import model_from_checkpoint, train
+
+TINY = CONFIGS["tiny"]
+
+
+def _coeffs(dtype=torch.float64, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return [torch.randn(*s, generator=g, dtype=dtype, requires_grad=True) for s in ((8, 6), (8, 4), (8,))]
+
+
+def test_rational_gradcheck_float64():
+    x = torch.randn(5, 16, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(kan._RationalFn.apply, (x, *_coeffs()))
+
+
+def test_rational_matches_reference_values_and_grads():
+    x = torch.randn(40, 32, requires_grad=True)
+    a, b, w = [c.detach().float().requires_grad_() for c in _coeffs()]
+    y = kan.rational(x, a, b, w)
+    g = torch.randn_like(y)
+    grads = torch.autograd.grad(y, (x, a, b, w), g)
+    y_ref = kan.rational_reference(x, a, b, w)
+    grads_ref = torch.autograd.grad(y_ref, (x, a, b, w), g)
+    assert (y - y_ref).abs().max() < 1e-5
+    for p, r in zip(grads, grads_ref):
+        assert torch.allclose(p, r, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("backend", ["compiled", "cpp"])
+def test_fast_kernels_equal_reference(monkeypatch, backend):
+    monkeypatch.setenv("MMFLOW_RATIONAL", backend)
+    if backend == "cpp":
+        assert kan.cpp_extension() is not None, "the C++ kernel must build on this machine"
+    kan._COMPILED.clear()
+    try:
+        x = (torch.randn(333, 16) * 2).requires_grad_()
+        a, b, w = [c.detach().float().mul(0.3).requires_grad_() for c in _coeffs(seed=3)]
+        assert kan.backend_for(x) == backend
+        y = kan.rational(x, a, b, w)
+        g = torch.randn_like(y)
+        grads = torch.autograd.grad(y, (x, a, b, w), g)
+        xr = x.detach().requires_grad_()
+        ref = kan.rational_reference(xr, a, b, w)
+        grads_ref = torch.autograd.grad(ref, (xr, a, b, w), g)
+        assert (y - ref).abs().max() <= 1e-5 * max(1.0, ref.abs().max().item())
+        for p, r in zip(grads, grads_ref):
+            assert (p - r).abs().max() <= 1e-4 * max(1.0, r.abs().max().item())
+        x64 = torch.randn(6, 16, dtype=torch.float64, requires_grad=True)
+        assert torch.autograd.gradcheck(kan._RationalFn.apply, (x64, *_coeffs()))
+    finally:
+        kan._COMPILED.clear()
+
+
+def test_rational_computes_in_float32_for_half_inputs():
+    x = torch.full((4, 8), 12.0, dtype=torch.float16)  # x^5 = 248832 overflows float16
+    a = torch.zeros(8, 6)
+    a[:, 1], a[:, 5] = 1.0, 1e-4
+    b = torch.zeros(8, 4)
+    b[:, 0] = 0.1
+    w = torch.ones(8)
+    out = kan.rational(x, a, b, w)
+    assert out.dtype == torch.float16 and torch.isfinite(out).all()
+    assert torch.allclose(out.float(), kan.rational(x.float(), a, b, w), rtol=1e-3)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert torch.isfinite(kan.rational(x.bfloat16(), a, b, w)).all()
+
+
+def test_rational_starts_as_silu():
+    r = kan.Rational(16)
+    x = torch.randn(10, 16)
+    assert torch.allclose(r(x), torch.nn.functional.silu(x))
+
+
+@pytest.mark.parametrize("n,m", [(37, 53), (5, 3), (200, 64)])
+def test_variable_sizes_at_inference(n, m):
+    torch.manual_seed(0)
+    model = DiFF(TINY.model).eval()
+    p1, p2 = torch.randn(1, n, 3), torch.randn(1, m, 3)
+    f1, f2 = torch.randn(1, n, 2), torch.randn(1, m, 2)
+    out = sample_flow(model, p1, p2, f1, f2, torch.zeros(1, n, 3), steps=3)
+    assert out.shape == (1, n, 3) and torch.isfinite(out).all()
+
+
+def test_static_and_mlp_variants_build():
+    for m in (replace(TINY.model, activation="mlp"), replace(TINY.model, conditioning="static")):
+        model = DiFF(m)
+        assert sum(p.numel() for p in model.parameters()) > 0
+    assert not any(isinstance(x, kan.Rational) for x in DiFF(replace(TINY.model, activation="mlp")).modules())
+
+
+def test_metrics_hand_computed():
+    gt = np.array([[0.1, 0, 0], [0, 0.1, 0], [0, 0, 1.0], [0.0, 0.0, 0.0]])
+    pred = gt + np.array([[0.02, 0, 0], [0, 0.04, 0], [0.04, 0, 0], [0, 0.06, 0]])
+    m = scene_flow_metrics(pred, gt)
+    assert m["epe3d_mm"] == pytest.approx(40.0)
+    # strict: 0.02 m ok; 0.04 m no (rel 40 %); 0.04 m on |gt| = 1 m is rel 4 % -> no; 0.06 no
+    assert m["acc3d_strict"] == pytest.approx(25.0)
+    # relax: 0.02, 0.04 ok; 0.04 with rel 4 % ok; 0.06 no
+    assert m["acc3d_relax"] == pytest.approx(75.0)
+    agg = aggregate([m, scene_flow_metrics(gt, gt), scene_flow_metrics(gt + 0.005, gt)], [2.0, 4.0, 6.0])
+    assert agg["epe3d_mm"] == pytest.approx((40.0 + 0.0 + 1000 * np.sqrt(3) * 0.005) / 3)
+    assert agg["epe3d_distribution"] == {"0-1 mm": pytest.approx(100 / 3), "1-10 mm": pytest.approx(100 / 3),
+                                         "10-100 mm": pytest.approx(100 / 3), "100-1000 mm": 0.0, ">1000 mm": 0.0}
+    assert agg["time_ms"] == 4.0
+
+
+def test_resume_is_exact(shard_dir, tmp_path):
+    cfg = replace(TINY, epochs=3, max_train_samples=8)
+    train(shard_dir, cfg, tmp_path / "a", progress=False)
+    train(shard_dir, cfg, tmp_path / "b", progress=False, stop_after_epoch=1)
+    train(shard_dir, cfg, tmp_path / "b", resume=True, progress=False)
+    la = [json.loads(x)["loss"] for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    lb = [json.loads(x)["loss"] for x in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()]
+    assert len(la) == 3 and la == lb
+    wa = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)["model"]
+    wb = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)["model"]
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_torchrun_two_processes_hold_identical_weights(shard_dir, tmp_path):
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps({"name": "tiny", "epochs": 2, "max_train_samples": 8}))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29533",
+                        "-m", "diff_model.cli", "train", "--shards", str(shard_dir), "--config", str(cfg),
+                        "--out", str(tmp_path / "ddp"), "--device", "cpu"], env=env, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    w0 = torch.load(tmp_path / "ddp" / "final_rank0.pt")
+    w1 = torch.load(tmp_path / "ddp" / "final_rank1.pt")
+    assert all(torch.equal(w0[k], w1[k]) for k in w0)
+    log = [json.loads(x) for x in (tmp_path / "ddp" / "metrics.jsonl").read_text().splitlines()]
+    assert log[-1]["world_size"] == 2
+    init = DiFF(TINY.model).state_dict()
+    assert any(not torch.equal(init[k], w0[k]) for k in w0)  # it trained
+
+
+def test_eval_cli_and_errors(shard_dir, tmp_path):
+    cfg = replace(TINY, epochs=1, max_train_samples=4)
+    train(shard_dir, cfg, tmp_path / "run", progress=False)
+    ck = tmp_path / "run" / "checkpoint.pt"
+    r = CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(ck), "--steps", "2"])
+    assert r.exit_code == 0, r.output
+    assert "| DiFF |" in r.output and "| zero |" in r.output and "oracle" not in r.output
+    m = json.loads((tmp_path / "run" / "eval" / "metrics.json").read_text())
+    assert m["methods"]["zero"]["aggregate"]["samples"] == 7
+    r = CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(ck), "--steps", "1", "--prior", "radial_gt",
+                                "--baselines", ""])
+    assert "oracle radial prior" in r.output
+    # a checkpoint that does not fit the config
+    with pytest.raises(ValueError, match="does not fit the config"):
+        model_from_checkpoint(ck, replace(TINY, model=replace(TINY.model, width=32)))
+    r = CliRunner().invoke(dm, ["train", "--shards", str(shard_dir), "--config", "tiny", "--out", str(tmp_path / "run"),
+                                "--resume", "--seed", "5"])
+    assert r.exit_code != 0 and "another config" in r.output and "Traceback" not in r.output
+    # an empty split
+    r = CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(ck), "--split", "val"])
+    assert r.exit_code != 0 and "no samples" in r.output
+    # unknown schema version
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(shard_dir, bad)
+    idx = json.loads((bad / "index.json").read_text())
+    idx["schema_version"] = 7
+    (bad / "index.json").write_text(json.dumps(idx))
+    r = CliRunner().invoke(dm, ["eval", "--shards", str(bad), "--ckpt", str(ck)])
+    assert r.exit_code != 0 and "schema version 7" in r.output
+    # predict
+    shard = next((shard_dir / "test").rglob("*.h5"))
+    r = CliRunner().invoke(dm, ["predict", "--ckpt", str(ck), str(shard), "--frame", "2", "--steps", "2",
+                                "--out", str(tmp_path / "p.npy")])
+    assert r.exit_code == 0, r.output
+    assert np.load(tmp_path / "p.npy").shape[1] == 3
+
+
+def test_oracle_label():
+    assert "oracle" in method_label("DiFF", "radial_gt") and method_label("DiFF", "doppler") == "DiFF"
+
+
+def test_load_config_overrides():
+    c = load_config("paper", epochs=3, model_activation="mlp")
+    assert c.epochs == 3 and c.model.activation == "mlp" and c.batch_size == 16 and c.lr == 1e-3
+    with pytest.raises(ValueError, match="no such config"):
+        load_config("nope")
