@@ -1,96 +1,150 @@
 // Fused CPU kernels of the rational KAN activation
 //   phi(x) = SiLU(x) + w_g * P(x) / sqrt(1 + Q(x)^2),  P = sum_i a_gi x^i,  Q = sum_j b_gj x^j (j >= 1)
 // x is (rows, C) contiguous; channel c belongs to group g = c / (C / G).
-// forward: one pass. backward: one pass that writes grad_x and accumulates the
-// coefficient gradients in per-chunk partial sums (double), reduced at the end.
+// The coefficients are expanded to per-channel tables so that the inner loop runs over
+// the C contiguous channels of a row with no branches: the compiler vectorises it.
+// backward: one pass writing grad_x and accumulating the coefficient gradients per
+// channel and per thread (no cross-iteration reduction), reduced to groups at the end.
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 #include <cmath>
+#include <cstdint>
+#include <cstring>
 #include <vector>
 
 namespace {
 
-template <typename T>
-inline void eval_point(T x, const T* a, int m1, const T* b, int n, T& P, T& dP, T& qin, T& dqin) {
-  P = a[m1 - 1];
-  dP = 0;
-  for (int k = m1 - 2; k >= 0; --k) {
-    dP = dP * x + P;
-    P = P * x + a[k];
-  }
-  qin = b[n - 1];
-  dqin = 0;
-  for (int k = n - 2; k >= 0; --k) {
-    dqin = dqin * x + qin;
-    qin = qin * x + b[k];
-  }
+// exp(x) for float: range reduction x = n ln2 + r and a degree-6 polynomial on r
+// (Cephes' coefficients); about 1 ulp, branch-free so that it vectorises.
+inline float exp_poly(float x) {
+  x = std::fmin(std::fmax(x, -87.0f), 88.0f);
+  const float n = std::floor(x * 1.44269504088896341f + 0.5f);
+  const float r = x - n * 0.693359375f + n * 2.12194440e-4f;
+  float p = 1.9875691500e-4f;
+  p = p * r + 1.3981999507e-3f;
+  p = p * r + 8.3334519073e-3f;
+  p = p * r + 4.1665795894e-2f;
+  p = p * r + 1.6666665459e-1f;
+  p = p * r + 5.0000001201e-1f;
+  p = p * r * r + r + 1.0f;
+  const int32_t bits = (static_cast<int32_t>(n) + 127) << 23;
+  float scale;
+  std::memcpy(&scale, &bits, sizeof(scale));
+  return p * scale;
 }
+inline double exp_poly(double x) { return std::exp(x); }
 
 template <typename T>
-void forward_impl(const T* x, const T* a, const T* b, const T* w, T* out, int64_t N, int64_t C, int64_t G,
-                  int m1, int n) {
+std::vector<T> expand(const T* coef, int64_t G, int K, int64_t C) {
+  // table[k * C + c] = coef[g(c), k]
+  std::vector<T> t(K * C);
   const int64_t cpg = C / G;
-  at::parallel_for(0, N, 4096, [&](int64_t s, int64_t e) {
-    for (int64_t i = s; i < e; ++i) {
-      const int64_t g = (i % C) / cpg;
-      const T xv = x[i];
-      const T* ag = a + g * m1;
-      const T* bg = b + g * n;
-      T P = ag[m1 - 1];
-      for (int k = m1 - 2; k >= 0; --k) P = P * xv + ag[k];
-      T q = bg[n - 1];
-      for (int k = n - 2; k >= 0; --k) q = q * xv + bg[k];
-      q *= xv;
-      const T sig = T(1) / (T(1) + std::exp(-xv));
-      out[i] = xv * sig + w[g] * P / std::sqrt(T(1) + q * q);
-    }
-  });
+  for (int k = 0; k < K; ++k)
+    for (int64_t c = 0; c < C; ++c) t[k * C + c] = coef[(c / cpg) * K + k];
+  return t;
 }
 
-template <typename T>
-void backward_impl(const T* x, const T* a, const T* b, const T* w, const T* grad, T* gx, double* ga, double* gb,
-                   double* gw, int64_t N, int64_t C, int64_t G, int m1, int n) {
-  const int64_t cpg = C / G;
-  const int stride = m1 + n + 1;  // per group: m1 a-grads, n b-grads, 1 w-grad
-  const int64_t chunks = std::max<int64_t>(1, std::min<int64_t>(N / 4096 + 1, 4 * at::get_num_threads()));
-  const int64_t per = (N + chunks - 1) / chunks;
-  std::vector<double> partial(chunks * G * stride, 0.0);
-  at::parallel_for(0, chunks, 1, [&](int64_t cs, int64_t ce) {
-    for (int64_t ch = cs; ch < ce; ++ch) {
-      double* acc = partial.data() + ch * G * stride;
-      const int64_t s = ch * per, e = std::min(N, s + per);
-      for (int64_t i = s; i < e; ++i) {
-        const int64_t g = (i % C) / cpg;
-        const T xv = x[i], gr = grad[i], wg = w[g];
-        T P, dP, qin, dqin;
-        eval_point(xv, a + g * m1, m1, b + g * n, n, P, dP, qin, dqin);
-        const T Q = xv * qin;
-        const T dQ = qin + xv * dqin;
-        const T sq = T(1) / std::sqrt(T(1) + Q * Q);
-        const T s3 = sq * sq * sq;
-        const T sig = T(1) / (T(1) + std::exp(-xv));
-        gx[i] = gr * (sig * (T(1) + xv * (T(1) - sig)) + wg * (dP * sq - P * Q * dQ * s3));
-        const double gP = double(gr * wg * sq);
-        const double gQ = double(-gr * wg * P * Q * s3);
-        double* ag = acc + g * stride;
-        double xp = 1.0;
-        const double xd = double(xv);
-        const int top = std::max(m1, n + 1);
-        for (int k = 0; k < top; ++k) {
-          if (k < m1) ag[k] += gP * xp;
-          if (k >= 1 && k <= n) ag[m1 + k - 1] += gQ * xp;
-          xp *= xd;
-        }
-        ag[m1 + n] += double(gr * P * sq);
+// M1, N > 0: compile-time polynomial degrees (the inner loops unroll and the channel
+// loop vectorises); 0: the runtime degrees m1_rt, n_rt.
+template <typename T, int M1, int N>
+void forward_impl(const T* x, const T* a, const T* b, const T* w, T* out, int64_t rows, int64_t C, int64_t G,
+                  int m1_rt, int n_rt) {
+  const int m1 = M1 > 0 ? M1 : m1_rt;
+  const int n = N > 0 ? N : n_rt;
+  const auto A = expand(a, G, m1, C), B = expand(b, G, n, C), W = expand(w, G, 1, C);
+  const T* Ap = A.data();
+  const T* Bp = B.data();
+  const T* Wp = W.data();
+  at::parallel_for(0, rows, 256, [&](int64_t s, int64_t e) {
+    for (int64_t r = s; r < e; ++r) {
+      const T* xr = x + r * C;
+      T* orow = out + r * C;
+      for (int64_t c = 0; c < C; ++c) {
+        const T xv = xr[c];
+        T P = Ap[(m1 - 1) * C + c];
+        for (int k = m1 - 2; k >= 0; --k) P = P * xv + Ap[k * C + c];
+        T q = Bp[(n - 1) * C + c];
+        for (int k = n - 2; k >= 0; --k) q = q * xv + Bp[k * C + c];
+        q *= xv;
+        const T sig = T(1) / (T(1) + exp_poly(-xv));
+        orow[c] = xv * sig + Wp[c] * P / std::sqrt(T(1) + q * q);
       }
     }
   });
+}
+
+template <typename T, int M1, int N>
+void backward_impl(const T* x, const T* a, const T* b, const T* w, const T* grad, T* gx, double* ga, double* gb,
+                   double* gw, int64_t rows, int64_t C, int64_t G, int m1_rt, int n_rt) {
+  const int m1 = M1 > 0 ? M1 : m1_rt;
+  const int n = N > 0 ? N : n_rt;
+  const auto A = expand(a, G, m1, C), B = expand(b, G, n, C), W = expand(w, G, 1, C);
+  const T* Ap = A.data();
+  const T* Bp = B.data();
+  const T* Wp = W.data();
+  const int K = m1 + n + 1;  // per channel: m1 a-grads, n b-grads, 1 w-grad
+  const int64_t chunks = std::max<int64_t>(1, std::min<int64_t>(rows / 256 + 1, 4 * at::get_num_threads()));
+  const int64_t per = (rows + chunks - 1) / chunks;
+  std::vector<double> partial(chunks * K * C, 0.0);
+  at::parallel_for(0, chunks, 1, [&](int64_t cs, int64_t ce) {
+    std::vector<T> block(K * C);
+    T* acc = block.data();
+    for (int64_t ch = cs; ch < ce; ++ch) {
+      double* total = partial.data() + ch * K * C;
+      const int64_t s = ch * per, e = std::min(rows, s + per);
+      std::fill(block.begin(), block.end(), T(0));
+      for (int64_t r = s; r < e; ++r) {
+        if ((r - s) % 128 == 127) {  // flush the short float sums into double
+          for (int64_t i = 0; i < K * C; ++i) total[i] += double(acc[i]);
+          std::fill(block.begin(), block.end(), T(0));
+        }
+        const T* xr = x + r * C;
+        const T* gr = grad + r * C;
+        T* gxr = gx + r * C;
+        for (int64_t c = 0; c < C; ++c) {
+          const T xv = xr[c], g = gr[c], wg = Wp[c];
+          T P = Ap[(m1 - 1) * C + c], dP = 0;
+          for (int k = m1 - 2; k >= 0; --k) {
+            dP = dP * xv + P;
+            P = P * xv + Ap[k * C + c];
+          }
+          T qin = Bp[(n - 1) * C + c], dqin = 0;
+          for (int k = n - 2; k >= 0; --k) {
+            dqin = dqin * xv + qin;
+            qin = qin * xv + Bp[k * C + c];
+          }
+          const T Q = xv * qin;
+          const T dQ = qin + xv * dqin;
+          const T sq = T(1) / std::sqrt(T(1) + Q * Q);
+          const T s3 = sq * sq * sq;
+          const T sig = T(1) / (T(1) + exp_poly(-xv));
+          gxr[c] = g * (sig * (T(1) + xv * (T(1) - sig)) + wg * (dP * sq - P * Q * dQ * s3));
+          const T gP = g * wg * sq;
+          const T gQ = -g * wg * P * Q * s3;
+          T xp = T(1);
+          for (int k = 0; k < m1; ++k) {
+            acc[k * C + c] += gP * xp;
+            xp *= xv;
+          }
+          xp = xv;
+          for (int k = 0; k < n; ++k) {
+            acc[(m1 + k) * C + c] += gQ * xp;
+            xp *= xv;
+          }
+          acc[(m1 + n) * C + c] += g * P * sq;
+        }
+      }
+      for (int64_t i = 0; i < K * C; ++i) total[i] += double(acc[i]);
+    }
+  });
+  const int64_t cpg = C / G;
   for (int64_t ch = 0; ch < chunks; ++ch) {
-    const double* acc = partial.data() + ch * G * stride;
-    for (int64_t g = 0; g < G; ++g) {
-      for (int k = 0; k < m1; ++k) ga[g * m1 + k] += acc[g * stride + k];
-      for (int k = 0; k < n; ++k) gb[g * n + k] += acc[g * stride + m1 + k];
-      gw[g] += acc[g * stride + m1 + n];
+    const double* acc = partial.data() + ch * K * C;
+    for (int64_t c = 0; c < C; ++c) {
+      const int64_t g = c / cpg;
+      for (int k = 0; k < m1; ++k) ga[g * m1 + k] += acc[k * C + c];
+      for (int k = 0; k < n; ++k) gb[g * n + k] += acc[(m1 + k) * C + c];
+      gw[g] += acc[(m1 + n) * C + c];
     }
   }
 }
@@ -106,8 +160,9 @@ torch::Tensor rational_forward(torch::Tensor x, torch::Tensor a, torch::Tensor b
   auto out = torch::empty_like(x);
   const int64_t C = x.size(-1), G = a.size(0);
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "rational_forward", [&] {
-    forward_impl<scalar_t>(x.data_ptr<scalar_t>(), a.data_ptr<scalar_t>(), b.data_ptr<scalar_t>(),
-                           w.data_ptr<scalar_t>(), out.data_ptr<scalar_t>(), x.numel(), C, G, a.size(1), b.size(1));
+    auto fn = (a.size(1) == 6 && b.size(1) == 4) ? forward_impl<scalar_t, 6, 4> : forward_impl<scalar_t, 0, 0>;
+    fn(x.data_ptr<scalar_t>(), a.data_ptr<scalar_t>(), b.data_ptr<scalar_t>(), w.data_ptr<scalar_t>(),
+       out.data_ptr<scalar_t>(), x.numel() / C, C, G, a.size(1), b.size(1));
   });
   return out;
 }
@@ -127,10 +182,10 @@ std::vector<torch::Tensor> rational_backward(torch::Tensor x, torch::Tensor a, t
   auto gw = torch::zeros({w.size(0)}, opts);
   const int64_t C = x.size(-1), G = a.size(0);
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "rational_backward", [&] {
-    backward_impl<scalar_t>(x.data_ptr<scalar_t>(), ac.data_ptr<scalar_t>(), bc.data_ptr<scalar_t>(),
-                            wc.data_ptr<scalar_t>(), grad.data_ptr<scalar_t>(), gx.data_ptr<scalar_t>(),
-                            ga.data_ptr<double>(), gb.data_ptr<double>(), gw.data_ptr<double>(), x.numel(), C, G,
-                            a.size(1), b.size(1));
+    auto fn = (a.size(1) == 6 && b.size(1) == 4) ? backward_impl<scalar_t, 6, 4> : backward_impl<scalar_t, 0, 0>;
+    fn(x.data_ptr<scalar_t>(), ac.data_ptr<scalar_t>(), bc.data_ptr<scalar_t>(), wc.data_ptr<scalar_t>(),
+       grad.data_ptr<scalar_t>(), gx.data_ptr<scalar_t>(), ga.data_ptr<double>(), gb.data_ptr<double>(),
+       gw.data_ptr<double>(), x.numel() / C, C, G, a.size(1), b.size(1));
   });
   return {gx, ga.to(a.dtype()), gb.to(b.dtype()), gw.to(w.dtype())};
 }

@@ -40,22 +40,36 @@ class AnnotateConfig:
             raise ValueError(f"radius_m must be positive, got {self.radius_m}")
 
 
-def point_segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Exact distances (N, B) from points (N, 3) to segments a->b (B, 3), and the
-    segment parameter t in [0, 1] of the nearest point.
+def point_segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray,
+                           squared: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Exact distances (N, B) from points (N, 3) to segments a->b (B, 3) (squared when
+    ``squared``), and the segment parameter t in [0, 1] of the nearest point.
 
-    Expanded as |p-a|^2 - 2t (p-a).ab + t^2 |ab|^2 so that the work is two (N, 3)x(3, B)
-    products and no (N, B, 3) temporary.
+    Expanded as |p-a|^2 - 2t (p-a).ab + t^2 |ab|^2 around the segments' centroid, so that
+    the work is two (N, 3)x(3, B) products and in-place (N, B) passes, with no (N, B, 3)
+    temporary.
     """
-    points = np.asarray(points, np.float64)
-    ab = b - a
+    origin = a.mean(axis=0)
+    p = np.asarray(points, np.float64) - origin
+    a = a - origin
+    ab = b - a - origin
     ab2 = np.maximum(np.einsum("bc,bc->b", ab, ab), 1e-18)
-    pa_ab = points @ ab.T - np.einsum("bc,bc->b", a, ab)          # (p - a) . ab
-    pa2 = (np.einsum("nc,nc->n", points, points)[:, None] - 2.0 * (points @ a.T)
-           + np.einsum("bc,bc->b", a, a))                            # |p - a|^2
-    t = np.clip(pa_ab / ab2, 0.0, 1.0)
-    d2 = pa2 - 2.0 * t * pa_ab + t * t * ab2
-    return np.sqrt(np.maximum(d2, 0.0)), t
+    pa_ab = p @ ab.T
+    pa_ab -= np.einsum("bc,bc->b", a, ab)                      # (p - a) . ab
+    d2 = p @ a.T
+    d2 *= -2.0
+    d2 += np.einsum("nc,nc->n", p, p)[:, None]
+    d2 += np.einsum("bc,bc->b", a, a)                          # |p - a|^2
+    t = np.divide(pa_ab, ab2)
+    np.maximum(t, 0.0, out=t)
+    np.minimum(t, 1.0, out=t)
+    # d2 -= t (2 pa_ab - t ab2)
+    pa_ab *= 2.0
+    pa_ab -= t * ab2
+    pa_ab *= t
+    d2 -= pa_ab
+    np.maximum(d2, 0.0, out=d2)
+    return (d2 if squared else np.sqrt(d2, out=d2)), t
 
 
 def nearest_bone(points: np.ndarray, joints: np.ndarray, bones: np.ndarray = sk.BONES) -> tuple[np.ndarray, np.ndarray]:
@@ -69,9 +83,9 @@ def nearest_bone(points: np.ndarray, joints: np.ndarray, bones: np.ndarray = sk.
     """
     if len(points) == 0:
         return np.zeros(0, np.int64), np.zeros(0)
-    d, _ = point_segment_distance(points, joints[bones[:, 0]], joints[bones[:, 1]])
-    dmin = d.min(axis=1)
-    idx = np.argmax(d <= dmin[:, None] + TIE_TOLERANCE_M, axis=1)  # first bone within tolerance
+    d2, _ = point_segment_distance(points, joints[bones[:, 0]], joints[bones[:, 1]], squared=True)
+    dmin = np.sqrt(d2.min(axis=1))
+    idx = np.argmax(d2 <= ((dmin + TIE_TOLERANCE_M) ** 2)[:, None], axis=1)  # first bone within tolerance
     return idx, dmin
 
 
@@ -83,8 +97,8 @@ def crop_to_skeleton(points: np.ndarray, joints: np.ndarray, radius_m: float = 0
     cand = np.flatnonzero(np.all((points >= lo) & (points <= hi), axis=1))
     mask = np.zeros(len(points), bool)
     if cand.size:
-        d, _ = point_segment_distance(points[cand], joints[bones[:, 0]], joints[bones[:, 1]])
-        mask[cand] = d.min(axis=1) <= radius_m
+        d2, _ = point_segment_distance(points[cand], joints[bones[:, 0]], joints[bones[:, 1]], squared=True)
+        mask[cand] = d2.min(axis=1) <= radius_m * radius_m
     return mask
 
 

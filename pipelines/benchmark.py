@@ -156,14 +156,14 @@ def run_benchmark(out: Path, train_subjects: int = 16, test_subjects: int = 4, f
         f"commit {info['git_commit']}). Times are measured on this CPU, not claims about GPUs.", "",
         f"Data: {train_subjects} train and {test_subjects} unseen test subjects, {frames} frames each "
         f"({prep['splits']} samples). Every trained method uses the `{base.name}` config with {epochs_used} epochs, "
-        "batch size {b}, N = {n}. DiFF variants start from the measured Doppler prior at test time "
-        "(the w/o-prior ablation from Gaussian noise).".format(b=base.batch_size, n=base.n_points), "",
+        f"batch size {base.batch_size}, N = {base.n_points}. DiFF variants start from the measured Doppler prior "
+        "at test time (the w/o-prior ablation from Gaussian noise).", "",
         "## Table II layout", "", table_ii(honest), "", verdict, "",
         "With the ground-truth radial prior at test time (an oracle, for reference only):", "",
         table_ii({oracle.name: aggregates[oracle.name]}), "",
         "## Table III layout (ablations)", "", *abl, "",
         "## Cumulative EPE3D", "", f"![cumulative EPE3D]({cum.name})", "",
-        "## ODE steps (DiFF, first {n} test samples)".format(n=sweep[str(sweep_steps[0])]["samples"]), "",
+        f"## ODE steps (DiFF, first {sweep[str(sweep_steps[0])]['samples']} test samples)", "",
         *sweep_t, "", f"![ODE steps]({sw.name})", "",
         "## Ground-truth fidelity", "",
         f"Error of the annotation itself, |s_i - true displacement| over {fidelity['pairs']} pairs, measured against the "

@@ -1,0 +1,208 @@
+"""Speed benchmark: every hot path timed side by side with what it is compared against.
+
+    python -m pipelines.bench_speed --out pipelines/results
+
+Each row: what was timed, the median of several runs after a warm-up, the comparison and
+the ratio. Timings belong here, never in the test suite.
+"""
+from __future__ import annotations
+
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import click
+
+
+def median_time(fn, repeats: int = 5, warmup: int = 2) -> float:
+    """Median wall time (s) of ``fn()`` over ``repeats`` runs after ``warmup`` runs."""
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return statistics.median(ts)
+
+
+def bench_rational(rows: int, repeats: int) -> list[dict]:
+    import torch
+
+    from diff_model import kan
+
+    x = torch.randn(rows, 64, requires_grad=True)
+    r = kan.Rational(64)
+    with torch.no_grad():
+        r.w.fill_(0.5)
+    g = torch.randn(rows, 64)
+
+    def step(f):
+        def run():
+            y = f(x)
+            torch.autograd.grad(y, [x] + ([p for p in r.parameters()] if f is not torch.nn.functional.gelu else []), g)
+        return run
+
+    t_gelu = median_time(step(torch.nn.functional.gelu), repeats)
+    out = []
+    for backend in ("cpp", "compiled", "eager"):
+        os.environ["MMFLOW_RATIONAL"] = backend
+        if backend == "cpp" and kan.cpp_extension() is None:
+            out.append({"what": "rational fwd+bwd, cpp kernel", "note": "C++ extension could not be built here"})
+            continue
+        t = median_time(step(r), repeats)
+        out.append({"what": f"rational fwd+bwd ({rows}x64 float32), {backend} kernel", "median_ms": t * 1000,
+                    "against": "torch.nn.functional.gelu fwd+bwd", "against_ms": t_gelu * 1000, "ratio": t / t_gelu,
+                    "target": "<= 2.0"})
+    os.environ["MMFLOW_RATIONAL"] = "auto"
+    return out
+
+
+def bench_inference(sizes, repeats: int, steps: int = 10) -> list[dict]:
+    import torch
+
+    from diff_model.baselines import FLOT
+    from diff_model.config import CONFIGS
+    from diff_model.flow_matching import DiFF, sample_flow
+
+    torch.manual_seed(0)
+    diff = DiFF(CONFIGS["paper"].model).eval()
+    flot = FLOT().eval()
+    out = []
+    for n in sizes:
+        p1 = torch.randn(1, n, 3) * 0.3 + torch.tensor([0.0, 3.5, 0.0])
+        p2 = p1 + 0.01 * torch.randn(1, n, 3)
+        f = torch.randn(1, n, 2)
+        s0 = torch.zeros(1, n, 3)
+        with torch.no_grad():
+            td = median_time(lambda: sample_flow(diff, p1, p2, f, f, s0, steps), repeats)
+            tf = median_time(lambda: flot(p1, p2), repeats)
+        out.append({"what": f"DiFF inference, paper model, N={n}, {steps} Euler steps, batch 1",
+                    "median_ms": td * 1000, "against": f"FLOT baseline, N={n}", "against_ms": tf * 1000,
+                    "ratio": td / tf, "target": "<= 0.5 at N=512 (paper: 10.10 / 19.05 = 0.53)" if n == 512 else ""})
+    return out
+
+
+def bench_training(repeats: int, n_points: int = 512, batch: int = 16) -> list[dict]:
+    import torch
+
+    from diff_model.config import CONFIGS
+    from diff_model.flow_matching import DiFF, flow_matching_loss
+
+    cfg = CONFIGS["paper"]
+    torch.manual_seed(0)
+    model = DiFF(cfg.model)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    p1 = torch.randn(batch, n_points, 3) * 0.3 + torch.tensor([0.0, 3.5, 0.0])
+    b = {"pc1": p1, "pc2": p1 + 0.01 * torch.randn_like(p1), "feat1": torch.randn(batch, n_points, 2),
+         "feat2": torch.randn(batch, n_points, 2), "flow": 0.01 * torch.randn_like(p1),
+         "prior_radial": 0.01 * torch.randn_like(p1), "prior_doppler": 0.01 * torch.randn_like(p1),
+         "flow_valid": torch.ones(batch, n_points, dtype=torch.bool)}
+    gen = torch.Generator().manual_seed(0)
+
+    def step():
+        loss = flow_matching_loss(model, b, cfg, gen)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    t = median_time(step, repeats, warmup=1)
+    return [{"what": f"DiFF training step, paper model, N={n_points}, batch {batch}", "median_ms": t * 1000,
+             "samples_per_s": batch / t, "against": "", "ratio": None}]
+
+
+def bench_knn(n: int, repeats: int) -> list[dict]:
+    import torch
+
+    from diff_model.neighbors import CHUNK, knn
+
+    q = torch.randn(1, n, 3)
+    t = median_time(lambda: knn(q, q, 24), repeats)
+    block = min(n, CHUNK) * n * 4
+    return [{"what": f"kNN k=24, N={n} (chunked cdist + topk)", "median_ms": t * 1000,
+             "against": "largest distance block (MiB)", "against_ms": None, "ratio": None,
+             "note": f"{block / 2**20:.0f} MiB = one (min(N, {CHUNK}), N) float32 block"}]
+
+
+def bench_data(repeats: int, frames: int = 60) -> list[dict]:
+    from mmflow_data.prepare import PrepareConfig, prepare
+    from mmflow_data.synth import SynthConfig, synthesize
+
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        cfg = SynthConfig(train_sequences=4, test_scenes=(), frames=frames, seed=0)
+        t = time.perf_counter()
+        syn = synthesize(tmp / "raw", cfg, progress=False)
+        t = time.perf_counter() - t
+        out.append({"what": f"mmflow synth, 4 sequences x {frames} frames, one process", "median_ms": t * 1000,
+                    "frames_per_s": syn["frames"] / t, "against": "target 20 frames/s per core", "ratio": None})
+        rates = {}
+        for workers in (1, 2):
+            ts = []
+            for rep in range(repeats):
+                d = tmp / f"shards_{workers}_{rep}"
+                t = time.perf_counter()
+                s = prepare(tmp / "raw", d, PrepareConfig(), workers=workers, progress=False)
+                ts.append(time.perf_counter() - t)
+            rates[workers] = s["pairs_written"] / statistics.median(ts)
+        out.append({"what": "mmflow prepare, 1 worker, IO included", "pairs_per_s": rates[1],
+                    "against": "target 300 pairs/s", "ratio": rates[1] / 300.0})
+        out.append({"what": "mmflow prepare, 2 workers", "pairs_per_s": rates[2],
+                    "against": "1 worker (scaling)", "ratio": rates[2] / rates[1]})
+    return out
+
+
+def _fmt(v, spec=".2f"):
+    return "–" if v is None else format(v, spec)
+
+
+def write_table(rows: list[dict], info: dict, out_dir: Path, command: str) -> Path:
+    from .report import write_json
+
+    lines = ["# Speed benchmark", "", f"Command: `{command}`", "",
+             f"Machine: {info['machine']}; {info['processor']}; device {info['device']}; torch {info['torch']}; "
+             f"commit {info['git_commit']}. Medians of several runs after a warm-up, measured side by side in one run.", "",
+             "| what | median (ms) | rate | against | against (ms) | ratio | target / note |", "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        rate = r.get("samples_per_s") or r.get("pairs_per_s") or r.get("frames_per_s")
+        unit = " samples/s" if "samples_per_s" in r else " pairs/s" if "pairs_per_s" in r else " frames/s" if "frames_per_s" in r else ""
+        lines.append(f"| {r['what']} | {_fmt(r.get('median_ms'))} | {_fmt(rate, '.1f') + unit if rate else '–'} | "
+                     f"{r.get('against', '')} | {_fmt(r.get('against_ms'))} | {_fmt(r.get('ratio'))} | "
+                     f"{r.get('target', '') or r.get('note', '')} |")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    md = out_dir / "speed.md"
+    md.write_text("\n".join(lines) + "\n")
+    write_json(out_dir / "speed.json", {"machine": info, "command": command, "rows": rows})
+    return md
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("--out", type=click.Path(path_type=Path), default=Path("runs/speed"), show_default=True)
+@click.option("--repeats", default=5, show_default=True)
+@click.option("--rows", "rational_rows", default=16 * 512 * 24, show_default=True, help="Rows of the rational benchmark.")
+@click.option("--sizes", default="128,512,1024,4096", show_default=True, help="Inference point counts.")
+@click.option("--skip-data", is_flag=True, help="Skip the data-side rows.")
+@click.option("--quick", is_flag=True, help="Small sizes (a smoke run, not a measurement).")
+def main(out, repeats, rational_rows, sizes, skip_data, quick):
+    """Time the hot paths and write OUT/speed.md and speed.json."""
+    import sys
+
+    from .report import machine_info
+
+    if quick:
+        repeats, rational_rows, sizes = 2, 4096, "64,128"
+    rows = bench_rational(rational_rows, repeats)
+    rows += bench_inference([int(s) for s in sizes.split(",")], repeats)
+    rows += bench_training(max(2, repeats // 2), *((64, 2) if quick else (512, 16)))
+    rows += bench_knn(512 if quick else 4096, repeats)
+    if not skip_data:
+        rows += bench_data(1, 8) if quick else bench_data(2)
+    md = write_table(rows, machine_info(), Path(out), "python -m pipelines.bench_speed " + " ".join(sys.argv[1:]))
+    click.echo(md.read_text())
+
+
+if __name__ == "__main__":
+    main()

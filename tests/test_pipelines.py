@@ -1,0 +1,59 @@
+import json
+
+from pipelines.benchmark import run_benchmark
+from pipelines.demo import run_demo
+from pipelines.mmbody import run_mmbody
+
+
+def test_demo_tiny(tmp_path):
+    report = run_demo(tmp_path / "demo", train_sequences=2, test_scenes=("lab1",), frames=6, epochs=1,
+                      config="tiny", progress=False)
+    text = report.read_text()
+    assert "| DiFF |" in text and "| doppler |" in text and "| nearest |" in text
+    for png in ("cumulative_epe.png", "part_transforms.png", "prediction.png"):
+        assert (tmp_path / "demo" / png).stat().st_size > 5000
+        assert f"]({png})" in text
+    res = json.loads((tmp_path / "demo" / "results.json").read_text())
+    assert set(res["methods"]) == {"DiFF", "zero", "doppler", "nearest"}
+    # re-running into the same folder works (the demo owns it)
+    run_demo(tmp_path / "demo", train_sequences=2, test_scenes=("lab1",), frames=5, epochs=1, config="tiny",
+             progress=False)
+
+
+def test_mmbody_recipe_resumes(synth_root, tmp_path):
+    out = tmp_path / "mm"
+    run_mmbody(synth_root, out, config="tiny", split="all", epochs=1, steps=2, progress=False)
+    ck = out / "run" / "checkpoint.pt"
+    mtime = ck.stat().st_mtime_ns
+    report = run_mmbody(synth_root, out, config="tiny", split="all", epochs=1, steps=2, progress=False)
+    assert ck.stat().st_mtime_ns == mtime  # finished training is not redone
+    assert "| DiFF |" in report.read_text()
+
+
+def test_benchmark_tiny(tmp_path):
+    pub = tmp_path / "published"
+    report = run_benchmark(tmp_path / "bench", train_subjects=2, test_subjects=1, frames=5, epochs=1, config="tiny",
+                           sweep_samples=3, publish=pub, progress=False, sweep_steps=(1, 2))
+    text = report.read_text()
+    for row in ("DiFF w/o Doppler prior", "DiFF with MLP", "DiFF static conditioning", "flot", "oracle radial prior",
+                "Table III", "Ground-truth fidelity", "kabsch"):
+        assert row in text
+    res = json.loads((pub / "results.json").read_text())
+    assert set(res["ode_steps"]) == {"1", "2"} and res["machine"]["torch"]
+    assert res["groundtruth_fidelity"]["solvers"]["kinematic"]["all"]["median"] < 10.0
+    assert (pub / "cumulative_epe.png").exists() and (pub / "ode_steps.png").exists()
+
+
+def test_bench_speed_quick_runs(tmp_path):
+    from click.testing import CliRunner
+
+    from pipelines.bench_speed import main
+
+    r = CliRunner().invoke(main, ["--quick", "--out", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    rows = json.loads((tmp_path / "speed.json").read_text())["rows"]
+    whats = " ".join(x["what"] for x in rows)
+    for needle in ("cpp kernel", "compiled kernel", "eager kernel", "DiFF inference", "FLOT", "training step",
+                   "kNN", "prepare, 1 worker", "prepare, 2 workers", "synth"):
+        assert needle in whats or needle in " ".join(str(x.get("against")) for x in rows)
+    assert all(r["ratio"] > 0 for r in rows if r.get("ratio") is not None)
