@@ -70,14 +70,25 @@ def evaluate(shards, ckpt, steps, prior, split, baselines, out, device):
         preds = {}
         d = predictor_for(model, cfg, prior, steps, dev)
         preds[d.name] = d
-        for b in filter(None, baselines.split(",")):
+        from mmflow_data.shards import ShardDataset
+
+        names = [b for b in baselines.split(",") if b]
+        if "doppler" in names and not ShardDataset(shards).has_doppler:
+            click.echo("note: these shards carry no Doppler measurement; the 'doppler' baseline is left out")
+            names.remove("doppler")
+        for b in names:
             if b not in UNTRAINED:
                 raise ValueError(f"unknown baseline '{b}' (known: {', '.join(UNTRAINED)})")
             preds[b] = UNTRAINED[b]()
         res = run(preds, shards, split)
     except (ValueError, ShardError) as exc:
         _fail(str(exc))
-    mpath, tpath = write_report(res, out or Path(ckpt).parent / "eval", title=f"{split} split, {steps} steps")
+    from .config import ORACLE_PRIORS
+
+    title = f"{split} split, {steps} steps, prior {prior}"
+    if prior in ORACLE_PRIORS:
+        title += f" — {ORACLE_PRIORS[prior]}"
+    mpath, tpath = write_report(res, out or Path(ckpt).parent / "eval", title=title)
     click.echo(tpath.read_text())
     click.echo(f"wrote {mpath} and {tpath}")
 

@@ -1,5 +1,8 @@
 """Model and training configurations. Named configs: 'cpu' (learns in minutes on 2
-cores), 'paper' (the DiFF paper's settings); a JSON file may override any field."""
+cores), 'paper' (the DiFF paper's mmBody settings), 'milliflow' (the paper's and the
+authors' milliFlow settings: N = 128, k = 6 / 4, batch 32, the radial prior derived from
+the ground truth, an oracle at test time), 'tiny' (tests); a JSON file may override any
+field."""
 from __future__ import annotations
 
 import json
@@ -31,6 +34,8 @@ class ModelConfig:
     rational_n: int = 4
     time_dim: int = 64
     flow_scale_m: float = 0.05
+    power_offset: float = 110.0      # features: (power - offset) / scale; intensity for milliFlow
+    power_scale: float = 15.0
 
 
 @dataclass(frozen=True)
@@ -66,6 +71,9 @@ class TrainConfig:
 CONFIGS = {
     "cpu": TrainConfig(name="cpu", model=ModelConfig(k_encoder=12, k_cost=12), epochs=8, batch_size=8, n_points=256),
     "paper": TrainConfig(name="paper", model=ModelConfig(), epochs=200, batch_size=16, n_points=512),
+    "milliflow": TrainConfig(name="milliflow", model=ModelConfig(k_encoder=6, k_cost=4, power_offset=0.0,
+                                                                 power_scale=1.0),
+                             epochs=200, batch_size=32, n_points=128, prior="radial_gt", eval_prior="radial_gt"),
     "tiny": TrainConfig(name="tiny", model=ModelConfig(width=16, cost_width=32, k_encoder=6, k_cost=6, heads=2,
                                                        blocks=1, rational_groups=4, time_dim=16),
                         epochs=2, batch_size=4, n_points=64, log_every=1),

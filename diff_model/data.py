@@ -24,6 +24,21 @@ def random_radar_symmetry(rng: np.random.Generator, max_yaw_rad: float = np.pi /
     return R
 
 
+def _field(sample: dict, key: str) -> np.ndarray:
+    """A per-point field; a source without Doppler (milliFlow) has a zero prior_doppler,
+    which training and evaluation refuse to use as a prior (see ``require_prior``)."""
+    if key == "prior_doppler" and key not in sample:
+        return np.zeros_like(sample["pc1"])
+    return sample[key]
+
+
+def require_prior(shards: ShardDataset, prior: str) -> None:
+    """A clear error when the 'doppler' prior is asked of shards without Doppler."""
+    if prior == "doppler" and not shards.has_doppler:
+        raise ShardError(f"{shards.out_dir}: these shards carry no Doppler measurement; "
+                         "use prior 'radial_gt' (an oracle at test time) or 'gaussian'")
+
+
 def sample_or_pad(n: int, size: int, rng: np.random.Generator) -> np.ndarray:
     """Indices of ``size`` points out of ``n``: a uniform subset without replacement when
     n >= size, else every point once plus random repeats."""
@@ -66,7 +81,7 @@ class FixedSizePairs(torch.utils.data.Dataset):
         rng = np.random.default_rng([self.seed, self.epoch, i])
         i1 = sample_or_pad(len(s["pc1"]), self.n_points, rng)
         i2 = sample_or_pad(len(s["pc2"]), self.n_points, rng)
-        arrays = {k: np.asarray(s[k])[i1] for k in PER_POINT_1}
+        arrays = {k: np.asarray(_field(s, k))[i1] for k in PER_POINT_1}
         arrays.update({k: np.asarray(s[k])[i2] for k in PER_POINT_2})
         if self.augment:
             R = random_radar_symmetry(rng)
@@ -83,6 +98,6 @@ def to_batch(sample: dict, device="cpu") -> dict:
     """A full, variable-size shard sample as a batch of one (evaluation); float32 tensors."""
     out = {}
     for k in PER_POINT_1 + PER_POINT_2:
-        t = torch.as_tensor(np.asarray(sample[k]))
+        t = torch.as_tensor(np.asarray(_field(sample, k)))
         out[k] = (t.float() if t.is_floating_point() else t).unsqueeze(0).to(device)
     return out

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from .config import ORACLE_PRIORS, TrainConfig
-from .data import open_split, to_batch
+from .data import open_split, require_prior, to_batch
 from .flow_matching import DiFF, sample_flow, start_state
 from .metrics import aggregate, scene_flow_metrics, table_ii
 
@@ -58,6 +58,9 @@ def evaluate(predictors: dict, shards, split: str = "test", progress: bool = Tru
     from tqdm import tqdm
 
     ds = open_split(shards, split)
+    for pred in predictors.values():
+        if isinstance(pred, DiFFPredictor):
+            require_prior(ds, pred.prior)
     n = len(ds) if max_samples is None else min(len(ds), max_samples)
     samples = [ds[i] for i in range(n)]
     out = {}

@@ -96,9 +96,9 @@ class DiFF(nn.Module):
         return self.velocity(self.condition(enc, cond_flow), flow_t, t)
 
 
-def normalise_features(feat: torch.Tensor) -> torch.Tensor:
-    """[velocity m/s, power dB] -> roughly unit scale."""
-    return torch.stack([feat[..., 0] / 2.0, (feat[..., 1] - 110.0) / 15.0], dim=-1)
+def normalise_features(feat: torch.Tensor, cfg: ModelConfig) -> torch.Tensor:
+    """[velocity m/s, power dB (or intensity)] -> roughly unit scale."""
+    return torch.stack([feat[..., 0] / 2.0, (feat[..., 1] - cfg.power_offset) / cfg.power_scale], dim=-1)
 
 
 def start_state(prior: str, prior_doppler, prior_radial, cfg: TrainConfig, generator=None, noise: bool = True):
@@ -122,7 +122,8 @@ def flow_matching_loss(net, batch: dict, cfg: TrainConfig, generator=None) -> to
     s0 = start_state(cfg.prior, batch["prior_doppler"], batch["prior_radial"], cfg, generator)
     t = torch.rand(B, generator=generator, device=xyz1.device)
     st = (1 - t)[:, None, None] * s0 + t[:, None, None] * gt
-    feats = (normalise_features(batch["feat1"]), normalise_features(batch["feat2"])) if cfg.model.use_features else (None, None)
+    feats = ((normalise_features(batch["feat1"], cfg.model), normalise_features(batch["feat2"], cfg.model))
+             if cfg.model.use_features else (None, None))
     cond = st if cfg.model.conditioning == "dynamic" else s0
     v = net(xyz1, xyz2, *feats, cond, st, t)
     err = ((v - (gt - s0)) ** 2).sum(-1)
@@ -134,7 +135,8 @@ def flow_matching_loss(net, batch: dict, cfg: TrainConfig, generator=None) -> to
 def sample_flow(model: DiFF, xyz1, xyz2, feat1, feat2, s0, steps: int = 10) -> torch.Tensor:
     """Euler integration of the learned field from S_0 over t = i/steps; the encoder
     features and c_0 are computed once and cached, while S_t and t evolve."""
-    f1, f2 = (normalise_features(feat1), normalise_features(feat2)) if model.cfg.use_features else (None, None)
+    m = model.cfg
+    f1, f2 = (normalise_features(feat1, m), normalise_features(feat2, m)) if m.use_features else (None, None)
     enc = model.encode(xyz1, xyz2, f1, f2)
     c0 = model.condition(enc, s0)
     s = s0

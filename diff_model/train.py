@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from .config import TrainConfig, from_dict
-from .data import FixedSizePairs, open_split
+from .data import FixedSizePairs, open_split, require_prior
 from .flow_matching import DiFF, flow_matching_loss
 
 CHECKPOINT = "checkpoint.pt"
@@ -102,7 +102,10 @@ def train(shards, cfg: TrainConfig, out_dir, resume: bool = False, device: str |
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
-    data = FixedSizePairs(open_split(shards, "train"), cfg.n_points, cfg.seed, cfg.max_train_samples, cfg.augment)
+    train_split = open_split(shards, "train")
+    if cfg.method == "diff":
+        require_prior(train_split, cfg.prior)
+    data = FixedSizePairs(train_split, cfg.n_points, cfg.seed, cfg.max_train_samples, cfg.augment)
     model = build_model(cfg).to(dev)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     per_rank = int(np.ceil(len(data) / world))

@@ -236,5 +236,26 @@ def export(out_dir, dest, fmt):
     click.echo(f"wrote {n} samples to {dest}")
 
 
+@main.command("import-milliflow")
+@click.argument("root", type=click.Path(path_type=Path))
+@click.argument("out_dir", type=click.Path(path_type=Path))
+def import_milliflow_cmd(root, out_dir):
+    """Import a milliFlow release (ROOT/{train,val,test}/<person>/<clip>/*.json) into shards
+    (resumable; no Doppler: prior_radial is derived from the ground truth)."""
+    from .milliflow import MilliFlowError, import_milliflow
+
+    try:
+        s = import_milliflow(root, out_dir)
+    except (MilliFlowError, ValueError) as exc:
+        _fail(str(exc))
+    for c in s["clips"]:
+        click.echo(f"{c['split']:5s} {c['sequence']:32s} {c['samples']:5d} samples, {len(c['skipped'])} skipped")
+        for name, why in list(c["skipped"].items())[:5]:
+            click.echo(f"    skipped {why}")
+    if s["resumed"]:
+        click.echo(f"kept {len(s['resumed'])} complete shards from an earlier run")
+    click.echo(f"samples per split: {s['splits']}; index: {Path(s['out_dir']) / 'index.json'}")
+
+
 if __name__ == "__main__":
     main()

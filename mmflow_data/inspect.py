@@ -179,7 +179,8 @@ def shard_stats(out_dir: Path) -> dict:
         splits[ds.samples[i]["split"]] = splits.get(ds.samples[i]["split"], 0) + 1
         npts.append(len(s["pc1"]))
         mags.append(np.linalg.norm(s["flow"][s["flow_valid"]], axis=1) * 1000)
-        parts += np.bincount(s["part"], minlength=sk.NUM_PARTS)
+        if "part" in s:
+            parts += np.bincount(s["part"], minlength=sk.NUM_PARTS)[:sk.NUM_PARTS]
         if "flow_true" in s:
             e = np.linalg.norm(s["flow"] - s["flow_true"], axis=1) * 1000
             errs.append(e[s["flow_valid"]])

@@ -142,7 +142,8 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "package_version": __version__, "skipped_frames": skipped,
         "prior_radial_source": "ground-truth flow (training prior)",
-        "prior_doppler_source": "measured Doppler velocity", "config": asdict(cfg),
+        "prior_doppler_source": "measured Doppler velocity", "config": asdict(cfg), "has_doppler": True,
+        "source_format": "mmbody",
     }
     write_sequence_shard(out_path, records, attrs)
     pairs = [k for k, r in records.items() if "flow" in r]

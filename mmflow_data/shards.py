@@ -57,6 +57,19 @@ FILE_ATTRS = ("schema_version", "source_path", "sequence", "split", "radius_m", 
               "created", "package_version", "complete", "skipped_frames")
 
 
+ALL_FIELDS: dict[str, Field] = {**FRAME_FIELDS, **PAIR_FIELDS, **OPTIONAL_PAIR_FIELDS, **PART_FIELDS}
+#: Datasets a source without Doppler or skeleton (milliFlow) may leave out.
+OPTIONAL_FOR_OTHER_SOURCES = ("velocity", "raw_index", "part", "prior_doppler", "part_transforms", "part_valid",
+                              "part_residual_mm")
+
+
+def _features(group) -> np.ndarray:
+    """(N, 2) [velocity m/s (0 where the source has none), power or intensity]."""
+    power = group["power"][()]
+    vel = group["velocity"][()] if "velocity" in group else np.zeros_like(power)
+    return np.stack([vel, power], axis=-1).astype(np.float32)
+
+
 class ShardError(ValueError):
     """A shard or shard folder is missing, incomplete or of an unknown schema version."""
 
@@ -76,7 +89,7 @@ def write_sequence_shard(path: Path, frames: dict[int, dict[str, np.ndarray]], a
 
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    all_fields = {**FRAME_FIELDS, **PAIR_FIELDS, **OPTIONAL_PAIR_FIELDS, **PART_FIELDS}
+    all_fields = ALL_FIELDS
     with h5py.File(tmp, "w") as f:
         for k in sorted(frames):
             rec = frames[k]
@@ -84,6 +97,8 @@ def write_sequence_shard(path: Path, frames: dict[int, dict[str, np.ndarray]], a
             g.attrs["k"] = k
             g.attrs["empty"] = bool(rec.get("empty", False))
             g.attrs["has_flow"] = "flow" in rec
+            if "name" in rec:
+                g.attrs["name"] = str(rec["name"])
             for name, fld in all_fields.items():
                 if name not in rec:
                     continue
@@ -208,20 +223,19 @@ class ShardDataset:
     def attrs(self, i: int = 0) -> dict:
         return read_attrs(self.out_dir / self.samples[i]["file"])
 
+    @property
+    def has_doppler(self) -> bool:
+        """Whether the shards carry measured Doppler (velocity and prior_doppler)."""
+        return bool(self.attrs().get("has_doppler", True)) if self.samples else False
+
     def __getitem__(self, i: int) -> dict:
         s = self.samples[i]
         f = self._file(s["file"])
         g, h = f[group_name(s["k"])], f[group_name(s["k"] + 1)]
-        feat = lambda x: np.stack([x["velocity"][()], x["power"][()]], axis=-1).astype(np.float32)  # noqa: E731
-        out = {
-            "pc1": g["points"][()], "pc2": h["points"][()], "feat1": feat(g), "feat2": feat(h),
-            "sequence": s["sequence"], "k": s["k"],
-        }
-        for name in ("flow", "flow_valid", "prior_radial", "prior_doppler", "part", "part_coarse",
-                     "part_transforms", "part_valid", "part_residual_mm", "raw_index"):
-            out[name] = g[name][()]
-        for name in OPTIONAL_PAIR_FIELDS:
-            if name in g:
+        out = {"pc1": g["points"][()], "pc2": h["points"][()], "feat1": _features(g), "feat2": _features(h),
+               "sequence": s["sequence"], "k": s["k"]}
+        for name in ALL_FIELDS:
+            if name not in ("points", "velocity", "power") and name in g:
                 out[name] = g[name][()]
         return out
 

@@ -1,0 +1,182 @@
+"""Import of the milliFlow release into the project's shard schema.
+
+milliFlow samples are JSON files ``root/{train,val,test}/<person>/<clip>/<name>_<k>.json``,
+sorted by the integer after the last '_' or '-'. Each holds ``pc1`` (N x >= 5: x, y, z,
+intensity, 6-class body-part label, and in training files a mask column whose zero
+marks the points used by the loss), ``pc2`` (M x >= 4: x, y, z, intensity) and ``gt``,
+the target *positions* p + s (N x 3): flow = gt - pc1[:, :3].
+
+A Vayyar radar has no Doppler: the shards hold intensity in place of power, no velocity
+and no measured prior; ``prior_radial`` is derived from the ground truth and the file
+attributes say so. Each JSON sample becomes the pair of groups (2j, 2j + 1): its pc1 with
+flow, then its pc2, so no assumption is made that consecutive samples share frames.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from . import skeleton as sk
+from .doppler import radial_prior
+from .shards import is_complete, shard_path, write_index, write_sequence_shard
+
+SPLITS = ("train", "val", "test")
+_NUM_RE = re.compile(r"[_-](\d+)$")
+
+
+class MilliFlowError(ValueError):
+    """A malformed milliFlow file; the message names the file and the field."""
+
+
+def sample_index(path: Path) -> int:
+    m = _NUM_RE.search(path.stem)
+    if not m:
+        raise MilliFlowError(f"{path}: file name has no integer after its last '_' or '-'")
+    return int(m.group(1))
+
+
+def _array(path: Path, data: dict, key: str, min_cols: int) -> np.ndarray:
+    if key not in data:
+        raise MilliFlowError(f"{path}: field '{key}' is missing")
+    try:
+        a = np.asarray(data[key], dtype=np.float64)
+    except (ValueError, TypeError):
+        raise MilliFlowError(f"{path}: field '{key}' is not a numeric table") from None
+    if a.ndim != 2 or a.shape[1] < min_cols:
+        raise MilliFlowError(f"{path}: field '{key}' has shape {a.shape}, expected (N, >= {min_cols})")
+    if not np.isfinite(a).all():
+        raise MilliFlowError(f"{path}: field '{key}' holds NaN or inf")
+    return a
+
+
+def read_sample(path: Path) -> dict:
+    """One milliFlow JSON sample as arrays; MilliFlowError naming file and field otherwise."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise MilliFlowError(f"{path}: not valid JSON ({exc})") from None
+    except OSError as exc:
+        raise MilliFlowError(f"{path}: cannot read ({exc})") from None
+    if not isinstance(data, dict):
+        raise MilliFlowError(f"{path}: expected a JSON object with pc1, pc2 and gt")
+    pc1 = _array(path, data, "pc1", 5)
+    pc2 = _array(path, data, "pc2", 4)
+    gt = _array(path, data, "gt", 3)
+    if len(gt) != len(pc1):
+        raise MilliFlowError(f"{path}: field 'gt' has {len(gt)} rows but 'pc1' has {len(pc1)}")
+    labels = pc1[:, 4]
+    if np.any((labels < 0) | (labels > 5) | (labels != np.round(labels))):
+        raise MilliFlowError(f"{path}: field 'pc1' column 4 (body-part label) must hold integers 0..5")
+    valid = pc1[:, 5] == 0 if pc1.shape[1] >= 6 else np.ones(len(pc1), bool)
+    return {"pc1": pc1[:, :3], "intensity1": pc1[:, 3], "label": labels.astype(np.uint8), "valid": valid,
+            "pc2": pc2[:, :3], "intensity2": pc2[:, 3], "flow": gt[:, :3] - pc1[:, :3]}
+
+
+def list_clips(root: Path) -> list[tuple[str, str, list[Path]]]:
+    """(split, clip id 'person/clip', sorted sample files) for every clip of the release."""
+    root = Path(root)
+    if not root.is_dir():
+        raise MilliFlowError(f"{root}: milliFlow root folder does not exist")
+    out = []
+    for split in SPLITS:
+        for clip in sorted(p for p in (root / split).glob("*/*") if p.is_dir()):
+            files = sorted(clip.glob("*.json"), key=sample_index)
+            if files:
+                out.append((split, f"{clip.parent.name}/{clip.name}", files))
+    if not out:
+        raise MilliFlowError(f"{root}: no clips found under {'/'.join(SPLITS)}/<person>/<clip>/*.json")
+    return out
+
+
+def import_clip(split: str, clip: str, files: list[Path], out_path: Path) -> dict:
+    """Write one clip's shard atomically; malformed samples are skipped and counted."""
+    records, skipped = {}, {}
+    for j, path in enumerate(files):
+        try:
+            s = read_sample(path)
+        except MilliFlowError as exc:
+            skipped[path.name] = str(exc)
+            continue
+        records[2 * j] = {
+            "points": s["pc1"], "power": s["intensity1"], "part_coarse": s["label"], "flow": s["flow"],
+            "flow_valid": s["valid"], "prior_radial": radial_prior(s["flow"], s["pc1"]), "name": path.stem,
+            "empty": len(s["pc1"]) == 0,
+        }
+        records[2 * j + 1] = {"points": s["pc2"], "power": s["intensity2"],
+                              "part_coarse": np.zeros(len(s["pc2"]), np.uint8), "name": path.stem + ":pc2",
+                              "empty": len(s["pc2"]) == 0}
+    attrs = {"source_path": str(files[0].parent), "sequence": clip, "split": split, "source_format": "milliflow",
+             "has_doppler": False, "power_is": "intensity",
+             "prior_radial_source": "ground-truth flow: an oracle when used at test time",
+             "coarse_names": list(sk.COARSE_NAMES), "part_names": [], "skipped_frames": skipped,
+             "created": datetime.now(timezone.utc).isoformat(timespec="seconds"), "package_version": __version__,
+             "pair_layout": "sample j = groups (2j, 2j+1): pc1 with flow, then pc2"}
+    write_sequence_shard(out_path, records, attrs)
+    return {"sequence": clip, "split": split, "samples": len(files) - len(skipped), "skipped": skipped}
+
+
+def import_milliflow(root: Path | str, out_dir: Path | str, progress: bool = True) -> dict:
+    """Import every clip (resumable: complete shards are kept), then rebuild the index."""
+    from tqdm import tqdm
+
+    root, out_dir = Path(root).resolve(), Path(out_dir).resolve()
+    if out_dir == root or root in out_dir.parents:
+        raise ValueError(f"{out_dir}: refusing to write shards inside the milliFlow release {root}")
+    clips = list_clips(root)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    summaries, kept, paths = [], [], []
+    for split, clip, files in tqdm(clips, desc="import", unit="clip", disable=not progress):
+        path = shard_path(out_dir, split, clip)
+        paths.append(path)
+        tmp = path.with_name(path.name + ".tmp")
+        if tmp.exists():
+            tmp.unlink()
+        if is_complete(path):
+            kept.append(clip)
+            continue
+        summaries.append(import_clip(split, clip, files, path))
+    index = write_index(out_dir, [p for p in paths if p.exists()])
+    summary = {"root": str(root), "out_dir": str(out_dir), "clips": summaries, "resumed": kept,
+               "splits": index["splits"], "seconds": time.perf_counter() - t0}
+    tmp = out_dir / "import_summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=1))
+    os.replace(tmp, out_dir / "import_summary.json")
+    return summary
+
+
+def write_fixture(shards, out_root: Path | str, max_points: int = 100, seed: int = 0) -> Path:
+    """A milliFlow-format folder made from a shard folder (for tests and benchmarks):
+    sparse clouds of at most ``max_points``, intensity from power, labels from the coarse
+    parts, a mask column in training files, target positions in ``gt``."""
+    from .shards import ShardDataset
+
+    ds = ShardDataset(shards)
+    rng = np.random.default_rng(seed)
+    out_root = Path(out_root)
+    for i in range(len(ds)):
+        s, meta = ds[i], ds.samples[i]
+        if len(s["pc1"]) == 0 or len(s["pc2"]) == 0:
+            continue
+        split = meta["split"]
+        person, clip = meta["sequence"].replace("/", "-"), "clip_0"
+        n1 = rng.permutation(len(s["pc1"]))[:max_points]
+        n2 = rng.permutation(len(s["pc2"]))[:max_points]
+        pc1 = np.column_stack([s["pc1"][n1], s["feat1"][n1, 1] / 150.0, s["part_coarse"][n1]])
+        if split == "train":
+            pc1 = np.column_stack([pc1, (~s["flow_valid"][n1]).astype(float)])
+        pc2 = np.column_stack([s["pc2"][n2], s["feat2"][n2, 1] / 150.0])
+        gt = s["pc1"][n1] + s["flow"][n1]
+        d = out_root / split / person / clip
+        d.mkdir(parents=True, exist_ok=True)
+        (d / f"sample_{s['k']}.json").write_text(json.dumps({"pc1": pc1.tolist(), "pc2": pc2.tolist(),
+                                                             "gt": gt.tolist()}))
+    return out_root
