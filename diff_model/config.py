@@ -47,7 +47,7 @@ class TrainConfig:
     name: str = "cpu"
     method: str = "diff"             # diff | flot (the baseline, through the same trainer)
     model: ModelConfig = field(default_factory=ModelConfig)
-    epochs: int = 8
+    epochs: int = 12
     batch_size: int = 8
     lr: float = 1e-3
     weight_decay: float = 1e-4
@@ -69,7 +69,7 @@ class TrainConfig:
 
 
 CONFIGS = {
-    "cpu": TrainConfig(name="cpu", model=ModelConfig(k_encoder=12, k_cost=12), epochs=8, batch_size=8, n_points=256),
+    "cpu": TrainConfig(name="cpu", model=ModelConfig(k_encoder=12, k_cost=12), epochs=12, batch_size=8, n_points=256),
     "paper": TrainConfig(name="paper", model=ModelConfig(), epochs=200, batch_size=16, n_points=512),
     "milliflow": TrainConfig(name="milliflow", model=ModelConfig(k_encoder=6, k_cost=4, power_offset=0.0,
                                                                  power_scale=1.0),

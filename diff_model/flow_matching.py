@@ -52,6 +52,10 @@ class Decoder(nn.Module):
         self.flow_mlp = nn.Sequential(nn.Linear(3, c_dim), nn.SiLU(), nn.Linear(c_dim, c_dim))
         self.layers = nn.Sequential(_kan(cfg, c_dim, cfg.cost_width), _kan(cfg, cfg.cost_width, cfg.width))
         self.head = nn.Linear(cfg.width, 3)
+        # zero-initialised output: an untrained model leaves the start state where it is,
+        # so DiFF begins exactly at its Doppler-informed prior and learns corrections to it
+        nn.init.zeros_(self.head.weight)
+        nn.init.zeros_(self.head.bias)
 
     def forward(self, c, flow_scaled, t):
         h = c + self.flow_mlp(flow_scaled) + self.time_mlp(sinusoidal_embedding(t, self.time_dim)).unsqueeze(1)

@@ -17,7 +17,7 @@ namespace {
 // exp(x) for float: range reduction x = n ln2 + r and a degree-6 polynomial on r
 // (Cephes' coefficients); about 1 ulp, branch-free so that it vectorises.
 inline float exp_poly(float x) {
-  x = std::fmin(std::fmax(x, -87.0f), 88.0f);
+  x = x < -87.0f ? -87.0f : (x > 88.0f ? 88.0f : x);
   const float n = std::floor(x * 1.44269504088896341f + 0.5f);
   const float r = x - n * 0.693359375f + n * 2.12194440e-4f;
   float p = 1.9875691500e-4f;
@@ -52,13 +52,14 @@ void forward_impl(const T* x, const T* a, const T* b, const T* w, T* out, int64_
   const int m1 = M1 > 0 ? M1 : m1_rt;
   const int n = N > 0 ? N : n_rt;
   const auto A = expand(a, G, m1, C), B = expand(b, G, n, C), W = expand(w, G, 1, C);
-  const T* Ap = A.data();
-  const T* Bp = B.data();
-  const T* Wp = W.data();
+  const T* __restrict__ Ap = A.data();
+  const T* __restrict__ Bp = B.data();
+  const T* __restrict__ Wp = W.data();
   at::parallel_for(0, rows, 256, [&](int64_t s, int64_t e) {
     for (int64_t r = s; r < e; ++r) {
-      const T* xr = x + r * C;
-      T* orow = out + r * C;
+      const T* __restrict__ xr = x + r * C;
+      T* __restrict__ orow = out + r * C;
+#pragma GCC ivdep
       for (int64_t c = 0; c < C; ++c) {
         const T xv = xr[c];
         T P = Ap[(m1 - 1) * C + c];
@@ -79,16 +80,16 @@ void backward_impl(const T* x, const T* a, const T* b, const T* w, const T* grad
   const int m1 = M1 > 0 ? M1 : m1_rt;
   const int n = N > 0 ? N : n_rt;
   const auto A = expand(a, G, m1, C), B = expand(b, G, n, C), W = expand(w, G, 1, C);
-  const T* Ap = A.data();
-  const T* Bp = B.data();
-  const T* Wp = W.data();
+  const T* __restrict__ Ap = A.data();
+  const T* __restrict__ Bp = B.data();
+  const T* __restrict__ Wp = W.data();
   const int K = m1 + n + 1;  // per channel: m1 a-grads, n b-grads, 1 w-grad
   const int64_t chunks = std::max<int64_t>(1, std::min<int64_t>(rows / 256 + 1, 4 * at::get_num_threads()));
   const int64_t per = (rows + chunks - 1) / chunks;
   std::vector<double> partial(chunks * K * C, 0.0);
   at::parallel_for(0, chunks, 1, [&](int64_t cs, int64_t ce) {
     std::vector<T> block(K * C);
-    T* acc = block.data();
+    T* __restrict__ acc = block.data();
     for (int64_t ch = cs; ch < ce; ++ch) {
       double* total = partial.data() + ch * K * C;
       const int64_t s = ch * per, e = std::min(rows, s + per);
@@ -98,9 +99,10 @@ void backward_impl(const T* x, const T* a, const T* b, const T* w, const T* grad
           for (int64_t i = 0; i < K * C; ++i) total[i] += double(acc[i]);
           std::fill(block.begin(), block.end(), T(0));
         }
-        const T* xr = x + r * C;
-        const T* gr = grad + r * C;
-        T* gxr = gx + r * C;
+        const T* __restrict__ xr = x + r * C;
+        const T* __restrict__ gr = grad + r * C;
+        T* __restrict__ gxr = gx + r * C;
+#pragma GCC ivdep
         for (int64_t c = 0; c < C; ++c) {
           const T xv = xr[c], g = gr[c], wg = Wp[c];
           T P = Ap[(m1 - 1) * C + c], dP = 0;

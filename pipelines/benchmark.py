@@ -28,6 +28,35 @@ ABLATION_ROWS = {"DiFF": "DiFF (full model)", "DiFF w/o Doppler prior": "w/o Dop
                  "DiFF with MLP": "Using MLP", "DiFF static conditioning": "Static conditioning"}
 
 
+def _milliflow_section(out: Path, shards: Path, epochs: int | None, seed: int, progress: bool) -> dict:
+    """DiFF on the milliFlow format: the oracle radial prior (the paper's Table I) and Gaussian."""
+    from diff_model.baselines import NearestTarget, ZeroFlow
+    from diff_model.config import load_config
+    from diff_model.evaluate import DiFFPredictor, evaluate
+    from diff_model.train import CHECKPOINT, load_checkpoint, model_from_checkpoint, train
+    from mmflow_data.milliflow import import_milliflow, write_fixture
+
+    raw, mf = out / "milliflow_raw", out / "milliflow_shards"
+    if not (mf / "index.json").exists():
+        write_fixture(shards, raw, max_points=100, seed=seed)
+        import_milliflow(raw, mf, progress=progress)
+    preds = {}
+    cfg = None
+    for prior in ("radial_gt", "gaussian"):
+        cfg = load_config("milliflow", epochs=epochs, seed=seed, prior=prior, eval_prior=prior)
+        run = out / "runs" / f"milliflow_{prior}"
+        ck = run / CHECKPOINT
+        if not (ck.exists() and load_checkpoint(ck)["epoch"] >= cfg.epochs):
+            click.echo(f"[benchmark] train DiFF on the milliFlow format, prior {prior}")
+            train(mf, cfg, run, resume=ck.exists(), progress=progress)
+        model, mcfg = model_from_checkpoint(ck)
+        p = DiFFPredictor(model, mcfg, prior)
+        preds[p.name if prior != "gaussian" else "DiFF (no Doppler: Gaussian start)"] = p
+    preds.update({"zero": ZeroFlow(), "nearest": NearestTarget()})
+    res = evaluate(preds, mf, "test", progress=progress)
+    return {"epochs": cfg.epochs, "methods": {k: v["aggregate"] for k, v in res.items()}}
+
+
 def _variant_config(base, overrides: dict):
     model = replace(base.model, **overrides.get("model", {}))
     return replace(base, **{k: v for k, v in overrides.items() if k != "model"}, model=model)
@@ -45,17 +74,21 @@ def _variant_config(base, overrides: dict):
 @click.option("--seed", default=2026, show_default=True)
 @click.option("--publish", type=click.Path(path_type=Path), default=None,
               help="Also copy the small report (Markdown, PNGs, results.json) here, e.g. pipelines/results.")
+@click.option("--no-milliflow", is_flag=True, help="Skip the milliFlow-format section.")
 @click.option("--quiet", is_flag=True)
-def main(out, train_subjects, test_subjects, frames, epochs, config, full, sweep_samples, seed, publish, quiet):
+def main(out, train_subjects, test_subjects, frames, epochs, config, full, sweep_samples, seed, publish, no_milliflow,
+         quiet):
     """Run the benchmark and write OUT/report.md."""
     report = run_benchmark(out, train_subjects, test_subjects, frames, None if full else epochs,
-                           "paper" if full else config, sweep_samples, seed, publish, progress=not quiet)
+                           "paper" if full else config, sweep_samples, seed, publish, progress=not quiet,
+                           with_milliflow=not no_milliflow)
     click.echo(f"report: {report}")
 
 
 def run_benchmark(out: Path, train_subjects: int = 16, test_subjects: int = 4, frames: int = 200,
                   epochs: int | None = 4, config: str = "cpu", sweep_samples: int = 200, seed: int = 2026,
-                  publish: Path | None = None, progress: bool = True, sweep_steps=(1, 2, 5, 10, 20)) -> Path:
+                  publish: Path | None = None, progress: bool = True, sweep_steps=(1, 2, 5, 10, 20),
+                  with_milliflow: bool = True) -> Path:
     import shutil
 
     from diff_model.baselines import UNTRAINED
@@ -119,6 +152,8 @@ def run_benchmark(out: Path, train_subjects: int = 16, test_subjects: int = 4, f
                      max_samples=sweep_samples)
         sweep[str(steps)] = {k: r["DiFF"]["aggregate"][k] for k in ("epe3d_mm", "time_ms", "samples")}
 
+    milliflow = _milliflow_section(out, shards, epochs, seed, progress) if with_milliflow else None
+
     aggregates = {k: v["aggregate"] for k, v in results.items()}
     honest = {k: v for k, v in aggregates.items() if "oracle" not in k}
     cum = cumulative_epe_plot({k: v for k, v in results.items() if "oracle" not in k}, out / "cumulative_epe.png",
@@ -130,7 +165,7 @@ def run_benchmark(out: Path, train_subjects: int = 16, test_subjects: int = 4, f
         "machine": info, "seconds": seconds, "dataset": {"train_subjects": train_subjects, "test_subjects": test_subjects,
                                                          "frames": frames, "seed": seed, "samples": prep["splits"]},
         "configs": configs, "train": train_logs, "methods": aggregates, "ode_steps": sweep,
-        "groundtruth_fidelity": fidelity})
+        "groundtruth_fidelity": fidelity, "milliflow": milliflow})
 
     best_base = min((v["epe3d_mm"], k) for k, v in honest.items() if not k.startswith("DiFF"))
     diff_epe = honest["DiFF"]["epe3d_mm"]
@@ -169,6 +204,13 @@ def run_benchmark(out: Path, train_subjects: int = 16, test_subjects: int = 4, f
         f"Error of the annotation itself, |s_i - true displacement| over {fidelity['pairs']} pairs, measured against the "
         "synthetic truth sidecar (real mmBody has no such truth):", "", *fid, "",
     ]
+    if milliflow:
+        md += ["## Table I layout: milliFlow format", "",
+               "The same synthetic pairs written in the milliFlow release format (at most 100 points per cloud, "
+               "intensity only, no Doppler), imported with `mmflow import-milliflow` and trained with the `milliflow` "
+               f"config ({milliflow['epochs']} epochs). The paper's Table I row uses the radial projection of the "
+               "ground truth at test time: an oracle, labelled so. The honest no-Doppler variant starts from noise.", "",
+               table_ii(milliflow["methods"], "milliFlow format — rows marked oracle use the oracle radial prior"), ""]
     report = out / "report.md"
     report.write_text("\n".join(md) + "\n")
     click.echo("\n".join(md[7:12]))

@@ -15,23 +15,25 @@ import click
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--out", type=click.Path(path_type=Path), default=Path("runs/demo"), show_default=True,
               help="Everything is written under this folder.")
-@click.option("--train-sequences", default=6, show_default=True, help="Synthetic train subjects.")
-@click.option("--test-scenes", default="lab1,lab2", show_default=True, help="Test scenes (one unseen subject each).")
-@click.option("--frames", default=60, show_default=True, help="Frames per sequence.")
+@click.option("--train-sequences", default=20, show_default=True, help="Synthetic train subjects.")
+@click.option("--test-scenes", default="lab1,lab2", show_default=True, help="Test scenes.")
+@click.option("--test-sequences", default=2, show_default=True, help="Unseen subjects per test scene.")
+@click.option("--frames", default=30, show_default=True, help="Frames per sequence.")
 @click.option("--epochs", default=None, type=int, help="Training epochs (default: the cpu config's).")
 @click.option("--config", default="cpu", show_default=True, help="Training config: cpu | tiny | paper | JSON file.")
 @click.option("--seed", default=0, show_default=True)
 @click.option("--quiet", is_flag=True, help="No progress bars.")
-def main(out: Path, train_sequences: int, test_scenes: str, frames: int, epochs: int | None, config: str,
-         seed: int, quiet: bool):
+def main(out: Path, train_sequences: int, test_scenes: str, test_sequences: int, frames: int, epochs: int | None,
+         config: str, seed: int, quiet: bool):
     """Run the synthetic demo end to end and print where the report is."""
     report = run_demo(out, train_sequences, tuple(s for s in test_scenes.split(",") if s), frames, epochs,
-                      config, seed, progress=not quiet)
+                      config, seed, progress=not quiet, test_sequences=test_sequences)
     click.echo(f"report: {report}")
 
 
-def run_demo(out: Path, train_sequences: int = 6, test_scenes=("lab1", "lab2"), frames: int = 60,
-             epochs: int | None = None, config: str = "cpu", seed: int = 0, progress: bool = True) -> Path:
+def run_demo(out: Path, train_sequences: int = 20, test_scenes=("lab1", "lab2"), frames: int = 30,
+             epochs: int | None = None, config: str = "cpu", seed: int = 0, progress: bool = True,
+             test_sequences: int = 1) -> Path:
     import shutil
 
     from diff_model.baselines import UNTRAINED
@@ -57,7 +59,8 @@ def run_demo(out: Path, train_sequences: int = 6, test_scenes=("lab1", "lab2"), 
 
     step("1/6 synthesise a small mmBody root")
     raw, shards, run = out / "raw", out / "shards", out / "run"
-    syn = synthesize(raw, SynthConfig(train_sequences=train_sequences, test_scenes=test_scenes, test_sequences=1,
+    syn = synthesize(raw, SynthConfig(train_sequences=train_sequences, test_scenes=test_scenes,
+                                      test_sequences=test_sequences,
                                       frames=frames, seed=seed), overwrite=True, progress=progress)
     step("2/6 prepare shards")
     shutil.rmtree(shards, ignore_errors=True)  # the raw data were regenerated
@@ -97,7 +100,8 @@ def run_demo(out: Path, train_sequences: int = 6, test_scenes=("lab1", "lab2"), 
     total = time.perf_counter() - t_start
     md = [
         "# mmflow demo report", "",
-        f"Synthetic mmBody: {train_sequences} train subjects, test scenes {', '.join(test_scenes)} (unseen subjects), "
+        f"Synthetic mmBody: {train_sequences} train subjects, {test_sequences} unseen test subject(s) in each of the "
+        f"test scenes {', '.join(test_scenes)}, "
         f"{frames} frames each; {prep['splits']} samples per split. Trained with the `{cfg.name}` config for "
         f"{last.get('epoch')} epochs (final loss {last.get('loss', float('nan')):.3e}). DiFF starts from the measured "
         "Doppler prior at test time (no ground-truth information). Times are CPU milliseconds per sample on "

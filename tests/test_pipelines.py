@@ -36,7 +36,7 @@ def test_benchmark_tiny(tmp_path):
                            sweep_samples=3, publish=pub, progress=False, sweep_steps=(1, 2))
     text = report.read_text()
     for row in ("DiFF w/o Doppler prior", "DiFF with MLP", "DiFF static conditioning", "flot", "oracle radial prior",
-                "Table III", "Ground-truth fidelity", "kabsch"):
+                "Table III", "Ground-truth fidelity", "kabsch", "Table I layout"):
         assert row in text
     res = json.loads((pub / "results.json").read_text())
     assert set(res["ode_steps"]) == {"1", "2"} and res["machine"]["torch"]

@@ -104,20 +104,23 @@ def _motion_offsets(name: str, t_s: np.ndarray, rng: np.random.Generator):
 
 def make_pose_sequence(n_frames: int, fps: float, rng: np.random.Generator,
                        motions: tuple[str, ...] | None = None, facing_yaw: float = 0.0) -> PoseSequence:
-    """Pose parameters for ``n_frames`` frames: two random motions (or ``motions``) summed,
+    """Pose parameters for ``n_frames`` frames: two or three random motions (or ``motions``),
+    each with a slowly varying envelope, summed,
     a slight sway on the spine, and the model-to-radar turn in the root rotation."""
     t_s = np.arange(n_frames) / fps
     if motions is None:
-        motions = tuple(rng.choice(MOTIONS, size=2, replace=False))
+        motions = tuple(rng.choice(MOTIONS, size=int(rng.integers(2, 4)), replace=False))
     base = _base_pose(rng)
     rot = np.zeros((n_frames, 22, 3))
     trans = np.zeros((n_frames, 3))
     yaw = np.full(n_frames, facing_yaw)
     for m in motions:
         r, tr, y = _motion_offsets(m, t_s, rng)
-        rot += r
-        trans += tr
-        yaw += y
+        # a slowly varying envelope: the motion fades in and out over the sequence
+        env = 0.6 + 0.4 * np.sin(2 * np.pi * rng.uniform(0.05, 0.2) * t_s + rng.uniform(0, 2 * np.pi))
+        rot += r * env[:, None, None]
+        trans += tr * env[:, None]
+        yaw += y * env
     sway = rng.uniform(0.01, 0.04)
     ph = rng.uniform(0, 2 * np.pi)
     rot[:, _J["spine2"]] += _axis("z", sway * np.sin(2 * np.pi * 0.3 * t_s + ph))
