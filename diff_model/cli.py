@@ -1,7 +1,6 @@
 """The ``diff-model`` command line (named so that it never shadows the system ``diff``)."""
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 

@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 
 from . import skeleton as sk
-from .annotate import AnnotateConfig, SOLVERS, solve_part_transforms, vertex_parts
+from .annotate import SOLVERS, solve_part_transforms, vertex_parts
 from .doppler import DopplerFit, fit_doppler, radial_directions
 from .mmbody import MmBodyRoot, Sequence
-from .prepare import PrepareConfig, annotate_frame, annotate_pair_fields
+from .prepare import PrepareConfig, annotate_raw_pair
 
 
 @dataclass
@@ -34,13 +34,7 @@ def _angle_axis(T: np.ndarray) -> tuple[float, np.ndarray]:
 
 def view_raw_pair(seq: Sequence, k: int, cfg: PrepareConfig = PrepareConfig()) -> FrameView:
     """Annotate pair (k, k+1) of a raw sequence with the configured solver, and solve both."""
-    ma, mb, ra = seq.mesh(k), seq.mesh(k + 1), seq.radar(k)
-    rec = annotate_frame(ra.xyz, ra.velocity, ra.power, ma, cfg)
-    truth = None
-    if seq.truth_path(k).is_file():
-        with np.load(seq.truth_path(k)) as z:
-            truth = {"displacement": z["displacement"]}
-    rec.update(annotate_pair_fields(rec, ma, mb, cfg, truth=truth))
+    rec, ma, mb = annotate_raw_pair(seq, k, cfg)
     vpart = vertex_parts(ma.vertices, ma.joints)
     both = {s: solve_part_transforms(ma, mb, s, vpart, cfg.annotate.min_part_vertices) for s in SOLVERS}
     return FrameView(seq.seq_id, k, rec, ma.joints, both)
@@ -213,10 +207,7 @@ def groundtruth_fidelity(raw_root: Path, cfg: PrepareConfig = PrepareConfig(), m
         c = replace(cfg, annotate=replace(cfg.annotate, solver=solver))
         e_all, p_all = [], []
         for seq, k in pairs:
-            ma, mb, ra = seq.mesh(k), seq.mesh(k + 1), seq.radar(k)
-            rec = annotate_frame(ra.xyz, ra.velocity, ra.power, ma, c)
-            with np.load(seq.truth_path(k)) as z:
-                rec.update(annotate_pair_fields(rec, ma, mb, c, truth={"displacement": z["displacement"]}))
+            rec, _, _ = annotate_raw_pair(seq, k, c)
             ok = rec["flow_valid"]
             e_all.append(np.linalg.norm(rec["flow"] - rec["flow_true"], axis=1)[ok] * 1000)
             p_all.append(rec["part"][ok])
@@ -246,9 +237,7 @@ def doppler_check(path: Path, cfg: PrepareConfig = PrepareConfig(), max_pairs: i
         pairs = [(s, k) for s in root for k, _ in s.pairs()]
         step = max(1, len(pairs) // max_pairs)
         for seq, k in pairs[::step][:max_pairs]:
-            ma, mb, ra = seq.mesh(k), seq.mesh(k + 1), seq.radar(k)
-            rec = annotate_frame(ra.xyz, ra.velocity, ra.power, ma, cfg)
-            rec.update(annotate_pair_fields(rec, ma, mb, cfg))
+            rec, _, _ = annotate_raw_pair(seq, k, cfg)
             ok = rec["flow_valid"]
             vs.append(rec["velocity"][ok])
             gs.append(np.einsum("nc,nc->n", rec["flow"][ok], radial_directions(rec["points"][ok])))

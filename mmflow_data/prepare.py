@@ -103,6 +103,24 @@ def annotate_pair_fields(rec: dict, mesh_a, mesh_b, cfg: PrepareConfig, skin_wei
     return out
 
 
+def read_truth(seq: Sequence, k: int) -> dict | None:
+    """The synthetic truth sidecar of frame K (true displacement of every return), if any."""
+    tp = seq.truth_path(k)
+    if not tp.is_file():
+        return None
+    with np.load(tp, allow_pickle=False) as z:
+        return {"displacement": z["displacement"]}
+
+
+def annotate_raw_pair(seq: Sequence, k: int, cfg: PrepareConfig, skin_weights=None):
+    """Annotate the raw pair (K, K+1) in memory: the frame-K record with its pair fields
+    (and ``flow_true`` where the synthetic truth exists), and both meshes."""
+    ma, mb, ra = seq.mesh(k), seq.mesh(k + 1), seq.radar(k)
+    rec = annotate_frame(ra.xyz, ra.velocity, ra.power, ma, cfg)
+    rec.update(annotate_pair_fields(rec, ma, mb, cfg, skin_weights, read_truth(seq, k)))
+    return rec, ma, mb
+
+
 def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConfig) -> dict:
     """Annotate every frame and pair of one sequence and write its shard atomically.
     Bad frames are skipped and counted with their reason."""
@@ -125,12 +143,8 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
         meshes[k] = mesh
         prev = k - 1
         if prev in records:
-            truth = None
-            tp = seq.truth_path(prev)
-            if tp.is_file():
-                with np.load(tp, allow_pickle=False) as z:
-                    truth = {"displacement": z["displacement"]}
-            records[prev].update(annotate_pair_fields(records[prev], meshes[prev], mesh, cfg, skin, truth))
+            records[prev].update(annotate_pair_fields(records[prev], meshes[prev], mesh, cfg, skin,
+                                                      read_truth(seq, prev)))
             meshes.pop(prev, None)
         meshes.pop(k - 2, None)
     a = cfg.annotate

@@ -93,7 +93,7 @@ def run_benchmark(out: Path, train_subjects: int = 16, test_subjects: int = 4, f
 
     from diff_model.baselines import UNTRAINED
     from diff_model.config import load_config
-    from diff_model.evaluate import DiFFPredictor, evaluate, method_label, predictor_for
+    from diff_model.evaluate import DiFFPredictor, evaluate, predictor_for
     from diff_model.metrics import table_ii
     from diff_model.train import CHECKPOINT, load_checkpoint, model_from_checkpoint, train
     from mmflow_data.inspect import groundtruth_fidelity

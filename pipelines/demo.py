@@ -6,7 +6,6 @@ training (the 'cpu' config) -> evaluation against baselines -> report.md with pl
 from __future__ import annotations
 
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import click

@@ -12,7 +12,7 @@ from click.testing import CliRunner
 from diff_model import kan
 from diff_model.cli import main as dm
 from diff_model.config import CONFIGS, load_config
-from diff_model.evaluate import DiFFPredictor, evaluate, method_label
+from diff_model.evaluate import method_label
 from diff_model.flow_matching import DiFF, sample_flow
 from diff_model.metrics import aggregate, scene_flow_metrics
 from diff_model.train import model_from_checkpoint, train

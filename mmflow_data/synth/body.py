@@ -53,7 +53,7 @@ class Tube:
 
 def _tubes(J: np.ndarray, head_rings: int) -> list[Tube]:
     j = {n: i for i, n in enumerate(JOINT_NAMES)}
-    X, Y, Z = (1.0, 0, 0), (0, 1.0, 0), (0, 0, 1.0)
+    X, Y = (1.0, 0, 0), (0, 1.0, 0)
     tubes = [
         Tube("torso", np.stack([J[0] - [0, 0.09, 0], J[0], J[3], J[6], J[9], J[12]]),
              np.array([[0.13, 0.09], [0.165, 0.105], [0.145, 0.095], [0.15, 0.1], [0.17, 0.105], [0.07, 0.06]]),
