@@ -151,7 +151,7 @@ def train(shards, cfg: TrainConfig, out_dir, resume: bool = False, device: str |
             opt.step()
             sched.step()
             step += 1
-            losses.append(float(loss))
+            losses.append(float(loss.detach()))
             seen += batch["pc1"].shape[0]
             rate = seen * world / (time.perf_counter() - t0)
             bar.set_postfix(loss=f"{losses[-1]:.3e}", samples_s=f"{rate:.1f}")

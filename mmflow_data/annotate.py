@@ -51,8 +51,7 @@ def point_segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray,
     """
     origin = a.mean(axis=0)
     p = np.asarray(points, np.float64) - origin
-    a = a - origin
-    ab = b - a - origin
+    a, ab = a - origin, b - a
     ab2 = np.maximum(np.einsum("bc,bc->b", ab, ab), 1e-18)
     pa_ab = p @ ab.T
     pa_ab -= np.einsum("bc,bc->b", a, ab)                      # (p - a) . ab
@@ -84,8 +83,12 @@ def nearest_bone(points: np.ndarray, joints: np.ndarray, bones: np.ndarray = sk.
     if len(points) == 0:
         return np.zeros(0, np.int64), np.zeros(0)
     d2, _ = point_segment_distance(points, joints[bones[:, 0]], joints[bones[:, 1]], squared=True)
-    dmin = np.sqrt(d2.min(axis=1))
-    idx = np.argmax(d2 <= ((dmin + TIE_TOLERANCE_M) ** 2)[:, None], axis=1)  # first bone within tolerance
+    d2min = d2.min(axis=1).astype(np.float64)
+    dmin = np.sqrt(d2min)
+    # the first bone within the tolerance; the max() keeps the minimum itself in when the
+    # tolerance is below the working precision
+    threshold = np.maximum(d2min, (dmin + TIE_TOLERANCE_M) ** 2)
+    idx = np.argmax(d2 <= threshold[:, None], axis=1)
     return idx, dmin
 
 
@@ -143,7 +146,7 @@ def joint_part() -> np.ndarray:
 
 def vertex_parts(vertices: np.ndarray, joints: np.ndarray, skin_weights: np.ndarray | None = None) -> np.ndarray:
     """Part of every mesh vertex (V,): by the largest skinning weight when given
-    (V, 55), else by the nearest bone."""
+    (V, 55), else by the nearest bone at this frame."""
     if skin_weights is not None:
         return joint_part()[np.argmax(skin_weights, axis=1)]
     bone, _ = nearest_bone(vertices, joints)
