@@ -14,6 +14,22 @@ def _kan(cfg: ModelConfig, i: int, o: int) -> KANLayer:
     return KANLayer(i, o, cfg.activation, cfg.rational_groups, cfg.rational_m, cfg.rational_n)
 
 
+def neighbour_kan(layer: KANLayer, f_centre, x_centre, f_ref, x_ref, idx) -> torch.Tensor:
+    """``layer`` on [centre feature, neighbour feature, neighbour xyz - centre xyz] for every
+    neighbour, (B, N, k, C_out), without building the (B, N, k, 2C + 3) concatenation.
+
+    The linear map splits into a per-centre and a per-reference term,
+    W [f_i, f_j, x_j - x_i] + b = (W_c f_i - W_x x_i + b) + (W_n f_j + W_x x_j),
+    so both are computed once per point and only the second is gathered.
+    """
+    C = f_centre.shape[-1]
+    W, b = layer.linear.weight, layer.linear.bias
+    w_c, w_n, w_x = W[:, :C], W[:, C:2 * C], W[:, 2 * C:]
+    centre = f_centre @ w_c.T - x_centre @ w_x.T + b
+    ref = f_ref @ w_n.T + x_ref @ w_x.T
+    return layer.activate(centre.unsqueeze(2) + gather(ref, idx))
+
+
 class KANBlock(nn.Module):
     """Gather k neighbours in xyz, KAN layer on [centre, neighbour, relative xyz] per
     neighbour, max-pool, residual, LayerNorm, ReLU. (B, N, C) -> (B, N, C)."""
@@ -25,10 +41,7 @@ class KANBlock(nn.Module):
         self.norm = nn.LayerNorm(cfg.width)
 
     def forward(self, xyz: torch.Tensor, feat: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-        nb = gather(feat, idx)
-        rel = gather(xyz, idx) - xyz.unsqueeze(2)
-        h = torch.cat([feat.unsqueeze(2).expand_as(nb), nb, rel], dim=-1)
-        h = self.layer(h).max(dim=2).values
+        h = neighbour_kan(self.layer, feat, xyz, feat, xyz, idx).max(dim=2).values
         return torch.relu(self.norm(feat + h))
 
 

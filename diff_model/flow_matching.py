@@ -9,8 +9,8 @@ import torch
 import torch.nn as nn
 
 from .config import ModelConfig, TrainConfig
-from .encoder import Encoder, _kan
-from .neighbors import gather, knn
+from .encoder import Encoder, _kan, neighbour_kan
+from .neighbors import knn
 
 
 class CostVolume(nn.Module):
@@ -26,10 +26,7 @@ class CostVolume(nn.Module):
     def forward(self, xyz1, f1, xyz2, f2, flow):
         warped = xyz1 + flow
         idx = knn(warped, xyz2, self.k)
-        nb = gather(f2, idx)
-        rel = gather(xyz2, idx) - warped.unsqueeze(2)
-        h = torch.cat([f1.unsqueeze(2).expand(-1, -1, nb.shape[2], -1), nb, rel], dim=-1)
-        return self.aggregate(h).max(dim=2).values
+        return neighbour_kan(self.aggregate, f1, warped, f2, xyz2, idx).max(dim=2).values
 
 
 def sinusoidal_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:

@@ -197,4 +197,8 @@ class KANLayer(nn.Module):
             raise ValueError(f"unknown activation '{activation}' (kan or mlp)")
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.act(self.norm(self.linear(x)))
+        return self.activate(self.linear(x))
+
+    def activate(self, h: torch.Tensor) -> torch.Tensor:
+        """LayerNorm and activation of an already linear-mapped input."""
+        return self.act(self.norm(h))

@@ -216,3 +216,19 @@ def test_augmentation_keeps_radar_geometry(shard_dir):
         rad = (s["flow"] * r).sum(-1, keepdim=True) * r
         assert torch.allclose(rad, s["prior_radial"], atol=1e-6)
     assert torch.allclose(a["pc1"].norm(dim=-1), b["pc1"].norm(dim=-1), atol=1e-5)  # ranges unchanged
+
+
+def test_neighbour_kan_equals_the_concatenated_layer():
+    from diff_model.encoder import neighbour_kan
+    from diff_model.neighbors import gather, knn
+
+    torch.manual_seed(0)
+    layer = kan.KANLayer(2 * 8 + 3, 16, groups=4)
+    with torch.no_grad():
+        layer.act.w.fill_(0.7)
+    x1, x2 = torch.randn(2, 30, 3), torch.randn(2, 25, 3)
+    f1, f2 = torch.randn(2, 30, 8), torch.randn(2, 25, 8)
+    idx = knn(x1, x2, 5)
+    nb = gather(f2, idx)
+    full = layer(torch.cat([f1.unsqueeze(2).expand_as(nb), nb, gather(x2, idx) - x1.unsqueeze(2)], dim=-1))
+    assert torch.allclose(neighbour_kan(layer, f1, x1, f2, x2, idx), full, atol=1e-5)
