@@ -157,3 +157,18 @@ def test_priors_and_doppler_fit_recover_sign_and_rate():
 def test_annotate_config_rejects_unknown_solver():
     with pytest.raises(ValueError, match="unknown solver"):
         AnnotateConfig(solver="icp")
+
+
+def test_mesh_crop_and_mesh_flow(synth_root):
+    from mmflow_data.annotate import crop_to_mesh, mesh_flow
+
+    seq = MmBodyRoot(synth_root).sequences[0]
+    r, m = seq.radar(1), seq.mesh(1)
+    mask = crop_to_mesh(r.xyz, m.vertices, 0.15)
+    near = r.xyz[np.linalg.norm(r.xyz - m.vertices.mean(0), axis=1) < 2.0]
+    brute = np.array([np.min(np.linalg.norm(m.vertices - p, axis=1)) <= 0.15 for p in near])
+    assert np.array_equal(crop_to_mesh(near, m.vertices, 0.15), brute) and brute.any()
+    assert mask.sum() >= crop_to_skeleton(r.xyz, m.joints, 0.15).sum() * 0.8
+    t = np.array([0.01, -0.02, 0.005])
+    pts = r.xyz[mask]
+    assert np.allclose(mesh_flow(pts, m.vertices, m.vertices + t), t, atol=1e-12)  # a translation is exact
