@@ -99,7 +99,8 @@ def cpp_extension():
             src = (Path(__file__).with_name("rational_cpu.cpp")).read_text()
             _CPP["module"] = load_inline(name="mmflow_rational_cpu", cpp_sources=[src],
                                          functions=["rational_forward", "rational_backward"],
-                                         extra_cflags=["-O3", "-march=native", "-fno-math-errno", "-fno-trapping-math"], verbose=False)
+                                         extra_cflags=["-O3", "-march=native", "-fno-math-errno", "-fno-trapping-math", "-fno-signed-zeros",
+                                                       "-ffinite-math-only"], verbose=False)
         except Exception:  # no compiler or ninja: other kernels take over
             _CPP["module"] = None
     return _CPP["module"]

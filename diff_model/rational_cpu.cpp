@@ -45,98 +45,105 @@ std::vector<T> expand(const T* coef, int64_t G, int K, int64_t C) {
 }
 
 // M1, N > 0: compile-time polynomial degrees (the inner loops unroll and the channel
-// loop vectorises); 0: the runtime degrees m1_rt, n_rt.
+// loop vectorises); 0: the runtime degrees m1_rt, n_rt. The row loops live in plain
+// functions with restrict-qualified arguments (not in the lambdas, whose captured
+// pointers the compiler must otherwise reload after every store).
 template <typename T, int M1, int N>
-void forward_impl(const T* x, const T* a, const T* b, const T* w, T* out, int64_t rows, int64_t C, int64_t G,
-                  int m1_rt, int n_rt) {
+void forward_rows(const T* __restrict__ x, const T* __restrict__ Ap, const T* __restrict__ Bp,
+                  const T* __restrict__ Wp, T* __restrict__ out, int64_t s, int64_t e, int64_t C, int m1_rt, int n_rt) {
   const int m1 = M1 > 0 ? M1 : m1_rt;
   const int n = N > 0 ? N : n_rt;
-  const auto A = expand(a, G, m1, C), B = expand(b, G, n, C), W = expand(w, G, 1, C);
-  const T* __restrict__ Ap = A.data();
-  const T* __restrict__ Bp = B.data();
-  const T* __restrict__ Wp = W.data();
-  at::parallel_for(0, rows, 256, [&](int64_t s, int64_t e) {
-    for (int64_t r = s; r < e; ++r) {
-      const T* __restrict__ xr = x + r * C;
-      T* __restrict__ orow = out + r * C;
+  for (int64_t r = s; r < e; ++r) {
+    const T* __restrict__ xr = x + r * C;
+    T* __restrict__ orow = out + r * C;
 #pragma GCC ivdep
-      for (int64_t c = 0; c < C; ++c) {
-        const T xv = xr[c];
-        T P = Ap[(m1 - 1) * C + c];
-        for (int k = m1 - 2; k >= 0; --k) P = P * xv + Ap[k * C + c];
-        T q = Bp[(n - 1) * C + c];
-        for (int k = n - 2; k >= 0; --k) q = q * xv + Bp[k * C + c];
-        q *= xv;
-        const T sig = T(1) / (T(1) + exp_poly(-xv));
-        orow[c] = xv * sig + Wp[c] * P / std::sqrt(T(1) + q * q);
-      }
+    for (int64_t c = 0; c < C; ++c) {
+      const T xv = xr[c];
+      T P = Ap[(m1 - 1) * C + c];
+      for (int k = m1 - 2; k >= 0; --k) P = P * xv + Ap[k * C + c];
+      T q = Bp[(n - 1) * C + c];
+      for (int k = n - 2; k >= 0; --k) q = q * xv + Bp[k * C + c];
+      q *= xv;
+      const T sig = T(1) / (T(1) + exp_poly(-xv));
+      orow[c] = xv * sig + Wp[c] * P / std::sqrt(T(1) + q * q);
     }
+  }
+}
+
+template <typename T, int M1, int N>
+void forward_impl(const T* x, const T* a, const T* b, const T* w, T* out, int64_t rows, int64_t C, int64_t G,
+                  int m1, int n) {
+  const auto A = expand(a, G, m1, C), B = expand(b, G, n, C), W = expand(w, G, 1, C);
+  at::parallel_for(0, rows, 256, [&](int64_t s, int64_t e) {
+    forward_rows<T, M1, N>(x, A.data(), B.data(), W.data(), out, s, e, C, m1, n);
   });
 }
 
 template <typename T, int M1, int N>
-void backward_impl(const T* x, const T* a, const T* b, const T* w, const T* grad, T* gx, double* ga, double* gb,
-                   double* gw, int64_t rows, int64_t C, int64_t G, int m1_rt, int n_rt) {
+void backward_rows(const T* __restrict__ x, const T* __restrict__ grad, const T* __restrict__ Ap,
+                   const T* __restrict__ Bp, const T* __restrict__ Wp, T* __restrict__ gx, T* __restrict__ acc,
+                   int64_t s, int64_t e, int64_t C, int m1_rt, int n_rt) {
   const int m1 = M1 > 0 ? M1 : m1_rt;
   const int n = N > 0 ? N : n_rt;
+  for (int64_t r = s; r < e; ++r) {
+    const T* __restrict__ xr = x + r * C;
+    const T* __restrict__ gr = grad + r * C;
+    T* __restrict__ gxr = gx + r * C;
+#pragma GCC ivdep
+    for (int64_t c = 0; c < C; ++c) {
+      const T xv = xr[c], g = gr[c], wg = Wp[c];
+      T P = Ap[(m1 - 1) * C + c], dP = 0;
+      for (int k = m1 - 2; k >= 0; --k) {
+        dP = dP * xv + P;
+        P = P * xv + Ap[k * C + c];
+      }
+      T qin = Bp[(n - 1) * C + c], dqin = 0;
+      for (int k = n - 2; k >= 0; --k) {
+        dqin = dqin * xv + qin;
+        qin = qin * xv + Bp[k * C + c];
+      }
+      const T Q = xv * qin;
+      const T dQ = qin + xv * dqin;
+      const T sq = T(1) / std::sqrt(T(1) + Q * Q);
+      const T s3 = sq * sq * sq;
+      const T sig = T(1) / (T(1) + exp_poly(-xv));
+      gxr[c] = g * (sig * (T(1) + xv * (T(1) - sig)) + wg * (dP * sq - P * Q * dQ * s3));
+      const T gP = g * wg * sq;
+      const T gQ = -g * wg * P * Q * s3;
+      T xp = T(1);
+      for (int k = 0; k < m1; ++k) {
+        acc[k * C + c] += gP * xp;
+        xp *= xv;
+      }
+      xp = xv;
+      for (int k = 0; k < n; ++k) {
+        acc[(m1 + k) * C + c] += gQ * xp;
+        xp *= xv;
+      }
+      acc[(m1 + n) * C + c] += g * P * sq;
+    }
+  }
+}
+
+template <typename T, int M1, int N>
+void backward_impl(const T* x, const T* a, const T* b, const T* w, const T* grad, T* gx, double* ga, double* gb,
+                   double* gw, int64_t rows, int64_t C, int64_t G, int m1, int n) {
   const auto A = expand(a, G, m1, C), B = expand(b, G, n, C), W = expand(w, G, 1, C);
-  const T* __restrict__ Ap = A.data();
-  const T* __restrict__ Bp = B.data();
-  const T* __restrict__ Wp = W.data();
   const int K = m1 + n + 1;  // per channel: m1 a-grads, n b-grads, 1 w-grad
   const int64_t chunks = std::max<int64_t>(1, std::min<int64_t>(rows / 256 + 1, 4 * at::get_num_threads()));
   const int64_t per = (rows + chunks - 1) / chunks;
   std::vector<double> partial(chunks * K * C, 0.0);
   at::parallel_for(0, chunks, 1, [&](int64_t cs, int64_t ce) {
     std::vector<T> block(K * C);
-    T* __restrict__ acc = block.data();
     for (int64_t ch = cs; ch < ce; ++ch) {
       double* total = partial.data() + ch * K * C;
       const int64_t s = ch * per, e = std::min(rows, s + per);
-      std::fill(block.begin(), block.end(), T(0));
-      for (int64_t r = s; r < e; ++r) {
-        if ((r - s) % 128 == 127) {  // flush the short float sums into double
-          for (int64_t i = 0; i < K * C; ++i) total[i] += double(acc[i]);
-          std::fill(block.begin(), block.end(), T(0));
-        }
-        const T* __restrict__ xr = x + r * C;
-        const T* __restrict__ gr = grad + r * C;
-        T* __restrict__ gxr = gx + r * C;
-#pragma GCC ivdep
-        for (int64_t c = 0; c < C; ++c) {
-          const T xv = xr[c], g = gr[c], wg = Wp[c];
-          T P = Ap[(m1 - 1) * C + c], dP = 0;
-          for (int k = m1 - 2; k >= 0; --k) {
-            dP = dP * xv + P;
-            P = P * xv + Ap[k * C + c];
-          }
-          T qin = Bp[(n - 1) * C + c], dqin = 0;
-          for (int k = n - 2; k >= 0; --k) {
-            dqin = dqin * xv + qin;
-            qin = qin * xv + Bp[k * C + c];
-          }
-          const T Q = xv * qin;
-          const T dQ = qin + xv * dqin;
-          const T sq = T(1) / std::sqrt(T(1) + Q * Q);
-          const T s3 = sq * sq * sq;
-          const T sig = T(1) / (T(1) + exp_poly(-xv));
-          gxr[c] = g * (sig * (T(1) + xv * (T(1) - sig)) + wg * (dP * sq - P * Q * dQ * s3));
-          const T gP = g * wg * sq;
-          const T gQ = -g * wg * P * Q * s3;
-          T xp = T(1);
-          for (int k = 0; k < m1; ++k) {
-            acc[k * C + c] += gP * xp;
-            xp *= xv;
-          }
-          xp = xv;
-          for (int k = 0; k < n; ++k) {
-            acc[(m1 + k) * C + c] += gQ * xp;
-            xp *= xv;
-          }
-          acc[(m1 + n) * C + c] += g * P * sq;
-        }
+      for (int64_t r0 = s; r0 < e; r0 += 128) {  // short float sums, flushed into double
+        std::fill(block.begin(), block.end(), T(0));
+        backward_rows<T, M1, N>(x, grad, A.data(), B.data(), W.data(), gx, block.data(), r0,
+                                std::min(e, r0 + 128), C, m1, n);
+        for (int64_t i = 0; i < K * C; ++i) total[i] += double(block[i]);
       }
-      for (int64_t i = 0; i < K * C; ++i) total[i] += double(acc[i]);
     }
   });
   const int64_t cpg = C / G;
