@@ -139,7 +139,6 @@ def synthesize(out_root: Path | str, cfg: SynthConfig, overwrite: bool = False, 
     out_root.mkdir(parents=True, exist_ok=True)
     if cfg.body_model is not None:
         model_path = Path(cfg.body_model)
-        faces = None
     else:
         model_path = write_smplx_model(out_root / MODEL_FILE, build_procedural_body())
     model = load_smplx(model_path)
