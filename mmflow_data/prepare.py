@@ -169,8 +169,13 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
 
 
 def _worker(job):
+    """One sequence with single-threaded BLAS: the small matrix products of the annotation
+    gain nothing from threads, and with several workers the threads would fight for cores."""
+    from threadpoolctl import threadpool_limits
+
     seq, split, out_path, cfg = job
-    return prepare_sequence(seq, split, out_path, cfg)
+    with threadpool_limits(limits=1):
+        return prepare_sequence(seq, split, out_path, cfg)
 
 
 def prepare(raw_root: Path | str, out_dir: Path | str, cfg: PrepareConfig, workers: int = 1,
