@@ -267,8 +267,7 @@ def export_diff_json(out_dir: Path, dest: Path) -> int:
         if g1 is None:  # raw gone: rebuild the columns we store (colour column unknown -> 0)
             g1 = np.column_stack([s["pc1"], np.zeros(len(s["pc1"])), s["feat1"]])
         pc2 = np.column_stack([s["pc2"], np.zeros(len(s["pc2"])), s["feat2"]])
-        with_next = ds._file(meta["file"])[f"{s['k'] + 1:06d}"]
-        g2 = raw_rows(s["k"] + 1, with_next["raw_index"][()])
+        g2 = raw_rows(s["k"] + 1, s["raw_index2"])
         pc2 = g2 if g2 is not None else pc2
         target = Path(dest) / meta["split"] / meta["sequence"] / f"frame_{s['k']}.json"
         target.parent.mkdir(parents=True, exist_ok=True)

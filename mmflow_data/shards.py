@@ -52,15 +52,8 @@ PART_FIELDS: dict[str, Field] = {
     "part_valid": Field("bool", (), "part transform valid"),
     "part_residual_mm": Field("float32", (), "RMS of the transform applied to the part's own vertices, mm"),
 }
-FILE_ATTRS = ("schema_version", "source_path", "sequence", "split", "radius_m", "crop_to", "fps",
-              "doppler_scale", "doppler_sign", "solver", "part_names", "skeleton_parents",
-              "created", "package_version", "complete", "skipped_frames")
-
 
 ALL_FIELDS: dict[str, Field] = {**FRAME_FIELDS, **PAIR_FIELDS, **OPTIONAL_PAIR_FIELDS, **PART_FIELDS}
-#: Datasets a source without Doppler or skeleton (milliFlow) may leave out.
-OPTIONAL_FOR_OTHER_SOURCES = ("velocity", "raw_index", "part", "prior_doppler", "part_transforms", "part_valid",
-                              "part_residual_mm")
 
 
 def _features(group) -> np.ndarray:
@@ -188,7 +181,8 @@ class ShardDataset:
     A sample is a dict of numpy arrays: pc1 (N, 3), pc2 (M, 3), feat1 (N, 2) and
     feat2 (M, 2) as [velocity m/s, power], flow (N, 3), flow_valid (N,), prior_radial
     and prior_doppler (N, 3), part and part_coarse (N,), part_transforms (P, 4, 4),
-    part_valid (P,), plus 'sequence' and 'k'. Files open lazily, once per process.
+    part_valid (P,), raw_index / raw_index2 (rows in the raw frames K and K+1) where the
+    source has them, plus 'sequence' and 'k'. Files open lazily, once per process.
     """
 
     def __init__(self, out_dir: Path | str, split: str | None = None):
@@ -237,6 +231,8 @@ class ShardDataset:
         for name in ALL_FIELDS:
             if name not in ("points", "velocity", "power") and name in g:
                 out[name] = g[name][()]
+        if "raw_index" in h:
+            out["raw_index2"] = h["raw_index"][()]
         return out
 
     def close(self) -> None:
