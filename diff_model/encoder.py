@@ -7,16 +7,17 @@ import torch.nn as nn
 
 from .config import ModelConfig
 from .kan import KANLayer
-from .neighbors import gather, knn
+from .neighbors import knn
 
 
 def _kan(cfg: ModelConfig, i: int, o: int) -> KANLayer:
     return KANLayer(i, o, cfg.activation, cfg.rational_groups, cfg.rational_m, cfg.rational_n)
 
 
-def neighbour_kan(layer: KANLayer, f_centre, x_centre, f_ref, x_ref, idx) -> torch.Tensor:
+def neighbour_kan_max(layer: KANLayer, f_centre, x_centre, f_ref, x_ref, idx) -> torch.Tensor:
     """``layer`` on [centre feature, neighbour feature, neighbour xyz - centre xyz] for every
-    neighbour, (B, N, k, C_out), without building the (B, N, k, 2C + 3) concatenation.
+    neighbour, max-pooled over the neighbours: (B, N, C_out), without building the
+    (B, N, k, 2C + 3) concatenation.
 
     The linear map splits into a per-centre and a per-reference term,
     W [f_i, f_j, x_j - x_i] + b = (W_c f_i - W_x x_i + b) + (W_n f_j + W_x x_j),
@@ -27,7 +28,7 @@ def neighbour_kan(layer: KANLayer, f_centre, x_centre, f_ref, x_ref, idx) -> tor
     w_c, w_n, w_x = W[:, :C], W[:, C:2 * C], W[:, 2 * C:]
     centre = f_centre @ w_c.T - x_centre @ w_x.T + b
     ref = f_ref @ w_n.T + x_ref @ w_x.T
-    return layer.activate(centre.unsqueeze(2) + gather(ref, idx))
+    return layer.activate_max(centre, ref, idx)
 
 
 class KANBlock(nn.Module):
@@ -41,7 +42,7 @@ class KANBlock(nn.Module):
         self.norm = nn.LayerNorm(cfg.width)
 
     def forward(self, xyz: torch.Tensor, feat: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-        h = neighbour_kan(self.layer, feat, xyz, feat, xyz, idx).max(dim=2).values
+        h = neighbour_kan_max(self.layer, feat, xyz, feat, xyz, idx)
         return torch.relu(self.norm(feat + h))
 
 

@@ -9,7 +9,7 @@ import torch
 import torch.nn as nn
 
 from .config import ModelConfig, TrainConfig
-from .encoder import Encoder, _kan, neighbour_kan
+from .encoder import Encoder, _kan, neighbour_kan_max
 from .neighbors import knn
 
 
@@ -26,7 +26,7 @@ class CostVolume(nn.Module):
     def forward(self, xyz1, f1, xyz2, f2, flow):
         warped = xyz1 + flow
         idx = knn(warped, xyz2, self.k)
-        return neighbour_kan(self.aggregate, f1, warped, f2, xyz2, idx).max(dim=2).values
+        return neighbour_kan_max(self.aggregate, f1, warped, f2, xyz2, idx)
 
 
 def sinusoidal_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:

@@ -14,6 +14,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .neighbors import gather
+
 
 def _grouped(x: torch.Tensor, groups: int) -> torch.Tensor:
     """(..., C) -> (M, G, C/G)."""
@@ -96,11 +98,14 @@ def cpp_extension():
 
             from torch.utils.cpp_extension import load_inline
 
-            src = (Path(__file__).with_name("rational_cpu.cpp")).read_text()
-            _CPP["module"] = load_inline(name="mmflow_rational_cpu", cpp_sources=[src],
-                                         functions=["rational_forward", "rational_backward"],
-                                         extra_cflags=["-O3", "-march=native", "-fno-math-errno", "-fno-trapping-math", "-fno-signed-zeros",
-                                                       "-ffinite-math-only"], verbose=False)
+            src = (Path(__file__).with_name("kan_cpu.cpp")).read_text()
+            _CPP["module"] = load_inline(name="mmflow_kan_cpu", cpp_sources=[src],
+                                         functions=["rational_forward", "rational_backward", "neighbour_forward",
+                                                    "neighbour_backward"],
+                                         # -fopenmp: at::parallel_for is inline OpenMP code, serial without it
+                                         extra_cflags=["-O3", "-march=native", "-fopenmp", "-fno-math-errno",
+                                                       "-fno-trapping-math", "-fno-signed-zeros", "-ffinite-math-only"],
+                                         extra_ldflags=["-fopenmp"], verbose=False)
         except Exception:  # no compiler or ninja: other kernels take over
             _CPP["module"] = None
     return _CPP["module"]
@@ -155,6 +160,25 @@ class _RationalFn(torch.autograd.Function):
         return _call("backward", x, a, b, w, grad.contiguous())
 
 
+class _NeighbourMaxFn(torch.autograd.Function):
+    """The fused C++ neighbour block (see ``KANLayer.activate_max``); saves the inputs and
+    the argmax, never the (B, N, k, C) neighbour tensor."""
+
+    @staticmethod
+    def forward(ctx, centre, ref, idx, gamma, beta, a, b, w, eps):
+        out, amax = cpp_extension().neighbour_forward(centre, ref, idx, gamma, beta, a, b, w, eps)
+        ctx.save_for_backward(centre, ref, idx, gamma, beta, a, b, w, amax)
+        ctx.eps = eps
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        *inputs, amax = ctx.saved_tensors
+        g = cpp_extension().neighbour_backward(*inputs, ctx.eps, amax, grad.contiguous())
+        g_centre, g_ref, g_gamma, g_beta, g_a, g_b, g_w = g
+        return g_centre, g_ref, None, g_gamma, g_beta, g_a, g_b, g_w, None
+
+
 def rational(x: torch.Tensor, a: torch.Tensor, b: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """phi(x) with the explicit backward; computed in float32 at least, returned in x's dtype."""
     dt = torch.promote_types(x.dtype, torch.float32)
@@ -203,3 +227,16 @@ class KANLayer(nn.Module):
     def activate(self, h: torch.Tensor) -> torch.Tensor:
         """LayerNorm and activation of an already linear-mapped input."""
         return self.act(self.norm(h))
+
+    def activate_max(self, centre: torch.Tensor, ref: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        """max_j activate(centre[b, i] + ref[b, idx[b, i, j]]): centre (B, N, C), ref (B, M, C),
+        idx (B, N, k) -> (B, N, C). On the CPU with the C++ kernel (and the rational
+        activation) one fused pass per row, so the (B, N, k, C) tensor is never built."""
+        if isinstance(self.act, Rational) and idx.shape[-1] > 0 and backend_for(centre) == "cpp":
+            dt = torch.promote_types(centre.dtype, torch.float32)
+            with torch.autocast(device_type=centre.device.type, enabled=False):
+                out = _NeighbourMaxFn.apply(centre.to(dt), ref.to(dt), idx, self.norm.weight.to(dt),
+                                            self.norm.bias.to(dt), self.act.a.to(dt), self.act.b.to(dt),
+                                            self.act.w.to(dt), self.norm.eps)
+            return out.to(centre.dtype)
+        return self.activate(centre.unsqueeze(2) + gather(ref, idx)).max(dim=2).values

@@ -219,7 +219,7 @@ def test_augmentation_keeps_radar_geometry(shard_dir):
 
 
 def test_neighbour_kan_equals_the_concatenated_layer():
-    from diff_model.encoder import neighbour_kan
+    from diff_model.encoder import neighbour_kan_max
     from diff_model.neighbors import gather, knn
 
     torch.manual_seed(0)
@@ -231,4 +231,84 @@ def test_neighbour_kan_equals_the_concatenated_layer():
     idx = knn(x1, x2, 5)
     nb = gather(f2, idx)
     full = layer(torch.cat([f1.unsqueeze(2).expand_as(nb), nb, gather(x2, idx) - x1.unsqueeze(2)], dim=-1))
-    assert torch.allclose(neighbour_kan(layer, f1, x1, f2, x2, idx), full, atol=1e-5)
+    assert torch.allclose(neighbour_kan_max(layer, f1, x1, f2, x2, idx), full.max(dim=2).values, atol=1e-5)
+
+
+def _neighbour_layer(C, G, seed=0):
+    torch.manual_seed(seed)
+    layer = kan.KANLayer(C, C, groups=G)
+    with torch.no_grad():
+        layer.act.w.fill_(0.7)
+        layer.act.a.normal_(0, 0.3)
+        layer.act.b.normal_(0, 0.3)
+        layer.norm.weight.normal_(1, 0.2)
+        layer.norm.bias.normal_(0, 0.2)
+    return layer
+
+
+@pytest.mark.parametrize("C,G,k", [(16, 4, 5), (64, 8, 24), (24, 8, 1)])
+def test_fused_neighbour_block_equals_unfused(monkeypatch, C, G, k):
+    """The C++ LayerNorm-rational-max kernel against gather + LayerNorm + rational + max,
+    values and every gradient, with N != M and a batch of 3."""
+    from diff_model.neighbors import knn
+
+    assert kan.cpp_extension() is not None, "the C++ kernel must build on this machine"
+    layer = _neighbour_layer(C, G)
+    centre = torch.randn(3, 40, C, requires_grad=True)
+    ref = torch.randn(3, 33, C, requires_grad=True)
+    idx = knn(torch.randn(3, 40, 3), torch.randn(3, 33, 3), k)
+    params = [centre, ref, layer.norm.weight, layer.norm.bias, layer.act.a, layer.act.b, layer.act.w]
+    g = torch.randn(3, 40, C)
+    results = {}
+    for backend in ("eager", "cpp"):
+        monkeypatch.setenv("MMFLOW_RATIONAL", backend)
+        y = layer.activate_max(centre, ref, idx)
+        results[backend] = (y, torch.autograd.grad(y, params, g))
+    (y_ref, g_ref), (y, grads) = results["eager"], results["cpp"]
+    assert (y - y_ref).abs().max() <= 1e-5 * max(1.0, y_ref.abs().max().item())
+    for p, r in zip(grads, g_ref):
+        assert (p - r).abs().max() <= 1e-4 * max(1.0, r.abs().max().item())
+
+
+def test_fused_neighbour_block_gradcheck_float64():
+    from diff_model.neighbors import knn
+
+    assert kan.cpp_extension() is not None
+    torch.manual_seed(1)
+    C, G = 8, 4
+    centre = torch.randn(2, 7, C, dtype=torch.float64, requires_grad=True)
+    ref = torch.randn(2, 6, C, dtype=torch.float64, requires_grad=True)
+    idx = knn(torch.randn(2, 7, 3), torch.randn(2, 6, 3), 3)
+    gamma = (1 + 0.2 * torch.randn(C, dtype=torch.float64)).requires_grad_()
+    beta = (0.2 * torch.randn(C, dtype=torch.float64)).requires_grad_()
+    a, b, w = [c.detach().mul(0.3).requires_grad_() for c in _coeffs(torch.float64, seed=2)]
+    a, b, w = a[:G], b[:G], w[:G]
+
+    def fn(*t):
+        return kan._NeighbourMaxFn.apply(t[0], t[1], idx, *t[2:], 1e-5)
+
+    assert torch.autograd.gradcheck(fn, (centre, ref, gamma, beta, a, b, w))
+
+
+def test_diff_forward_and_grads_equal_across_kernels(monkeypatch):
+    """The whole network, fused C++ kernels against the eager reference."""
+    torch.manual_seed(0)
+    net = DiFF(replace(TINY.model, width=32, cost_width=32, rational_groups=8))
+    with torch.no_grad():
+        for m in net.modules():
+            if isinstance(m, kan.Rational):
+                m.w.fill_(0.5)
+        net.decoder.head.weight.normal_(0, 0.1)
+    p1 = torch.randn(2, 48, 3)
+    p2 = p1 + 0.02 * torch.randn(2, 48, 3)
+    f = torch.randn(2, 48, 2)
+    s = 0.01 * torch.randn(2, 48, 3)
+    t = torch.rand(2)
+    out = {}
+    for backend in ("eager", "cpp"):
+        monkeypatch.setenv("MMFLOW_RATIONAL", backend)
+        v = net(p1, p2, f, f, s, s, t)
+        out[backend] = (v, torch.autograd.grad(v.square().sum(), list(net.parameters())))
+    assert torch.allclose(out["cpp"][0], out["eager"][0], rtol=1e-4, atol=1e-6)
+    for p, r in zip(out["cpp"][1], out["eager"][1]):
+        assert (p - r).abs().max() <= 1e-3 * max(1.0, r.abs().max().item())
