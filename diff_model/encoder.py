@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from .config import ModelConfig
 from .kan import KANLayer
@@ -47,16 +48,22 @@ class KANBlock(nn.Module):
 
 
 class GlobalAttention(nn.Module):
-    """Multi-head self-attention over all points of a frame, with residual and LayerNorm."""
+    """Multi-head self-attention over all points of a frame, with residual and LayerNorm.
+    The projections are those of an ``nn.MultiheadAttention``; the attention itself runs
+    through ``scaled_dot_product_attention`` (a fused kernel, same result)."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
+        self.heads = cfg.heads
         self.attn = nn.MultiheadAttention(cfg.width, cfg.heads, batch_first=True)
         self.norm = nn.LayerNorm(cfg.width)
 
     def forward(self, feat: torch.Tensor) -> torch.Tensor:
-        out, _ = self.attn(feat, feat, feat, need_weights=False)
-        return self.norm(feat + out)
+        B, N, C = feat.shape
+        qkv = F.linear(feat, self.attn.in_proj_weight, self.attn.in_proj_bias)
+        q, k, v = qkv.view(B, N, 3, self.heads, C // self.heads).permute(2, 0, 3, 1, 4)
+        out = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(B, N, C)
+        return self.norm(feat + self.attn.out_proj(out))
 
 
 class Encoder(nn.Module):

@@ -58,6 +58,34 @@ class Decoder(nn.Module):
         h = c + self.flow_mlp(flow_scaled) + self.time_mlp(sinusoidal_embedding(t, self.time_dim)).unsqueeze(1)
         return self.head(self.layers(h))
 
+    def prepare(self, c) -> "DecoderCache":
+        """What stays fixed while only S_t and t change (the Euler sampler). The first KAN
+        layer is linear before its LayerNorm, so W1 (c + L2 z + tau) + b1 splits into
+        W1 c + b1 + W1 b2 (kept), (W1 L2) z (one folded matrix) and W1 tau (one row)."""
+        first = self.layers[0].linear
+        last = self.flow_mlp[2]
+        return DecoderCache(base=first(c) + first.weight @ last.bias, flow_weight=first.weight @ last.weight)
+
+    def time_term(self, t):
+        """W1 tau(t) (B, cost_width): the time embedding's share of the first layer."""
+        return self.time_mlp(sinusoidal_embedding(t, self.time_dim)) @ self.layers[0].linear.weight.T
+
+    def step(self, cache: "DecoderCache", flow_scaled, time_term):
+        """forward(c, flow_scaled, t) from ``prepare(c)`` and ``time_term(t)``, equal up to
+        rounding."""
+        first, second = self.layers
+        z = self.flow_mlp[1](self.flow_mlp[0](flow_scaled))
+        h = first.activate(nn.functional.linear(z, cache.flow_weight) + (cache.base + time_term.unsqueeze(1)))
+        return self.head(second(h))
+
+
+@dataclass
+class DecoderCache:
+    """base (B, N, cost_width): W1 c + b1 + W1 b2; flow_weight (cost_width, c_dim): W1 L2."""
+
+    base: torch.Tensor
+    flow_weight: torch.Tensor
+
 
 @dataclass
 class Encoded:
@@ -135,14 +163,17 @@ def flow_matching_loss(net, batch: dict, cfg: TrainConfig, generator=None) -> to
 @torch.no_grad()
 def sample_flow(model: DiFF, xyz1, xyz2, feat1, feat2, s0, steps: int = 10) -> torch.Tensor:
     """Euler integration of the learned field from S_0 over t = i/steps; the encoder
-    features and c_0 are computed once and cached, while S_t and t evolve."""
+    features, c_0 and the decoder's share of c_0 (``Decoder.prepare``) are computed once,
+    while S_t and t evolve."""
     m = model.cfg
     f1, f2 = (normalise_features(feat1, m), normalise_features(feat2, m)) if m.use_features else (None, None)
     enc = model.encode(xyz1, xyz2, f1, f2)
-    c0 = model.condition(enc, s0)
-    s = s0
+    cache = model.decoder.prepare(model.condition(enc, s0))
     B = xyz1.shape[0]
+    t = (torch.arange(steps, device=xyz1.device, dtype=torch.float32) / steps).repeat_interleave(B)
+    time_terms = model.decoder.time_term(t).view(steps, B, -1)  # every step's in one pass
+    scale = m.flow_scale_m
+    s = s0
     for i in range(steps):
-        t = torch.full((B,), i / steps, device=xyz1.device)
-        s = s + model.velocity(c0, s, t) / steps
+        s = s + model.decoder.step(cache, s / scale, time_terms[i]) * (scale / steps)
     return s

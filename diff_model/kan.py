@@ -3,7 +3,7 @@
 phi(x) = SiLU(x) + w * P(x) / sqrt(1 + Q(x)^2), P = sum_{i=0..m} a_i x^i,
 Q = sum_{j=1..n} b_j x^j, with coefficients shared by groups of channels. The fast path
 is a ``torch.autograd.Function`` with Horner evaluation and a hand-written backward that
-saves only x, run by one of three kernels (``backend_for``): fused C++ on the CPU,
+saves only x, run by one of three kernels (``kernels.backend_for``): fused C++ on the CPU,
 ``torch.compile`` elsewhere, or plain PyTorch ops. ``rational_reference`` is the plain
 autograd formula they are all tested against.
 Both always compute in float32 or wider (x^5 overflows half precision).
@@ -14,6 +14,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .kernels import backend_for, cpp_extension
 from .neighbors import gather
 
 
@@ -85,43 +86,7 @@ def _backward_math(x, a, b, w, grad):
 
 
 _COMPILED: dict[str, object] = {}
-_CPP: dict[str, object] = {}
 _EAGER = {"forward": _forward_math, "backward": _backward_math}
-
-
-def cpp_extension():
-    """The fused C++ CPU kernels (built once with the system compiler, then cached by
-    torch), or None when they cannot be built here."""
-    if "module" not in _CPP:
-        try:
-            from pathlib import Path
-
-            from torch.utils.cpp_extension import load_inline
-
-            src = (Path(__file__).with_name("kan_cpu.cpp")).read_text()
-            _CPP["module"] = load_inline(name="mmflow_kan_cpu", cpp_sources=[src],
-                                         functions=["rational_forward", "rational_backward", "neighbour_forward",
-                                                    "neighbour_backward"],
-                                         # -fopenmp: at::parallel_for is inline OpenMP code, serial without it
-                                         extra_cflags=["-O3", "-march=native", "-fopenmp", "-fno-math-errno",
-                                                       "-fno-trapping-math", "-fno-signed-zeros", "-ffinite-math-only"],
-                                         extra_ldflags=["-fopenmp"], verbose=False)
-        except Exception:  # no compiler or ninja: other kernels take over
-            _CPP["module"] = None
-    return _CPP["module"]
-
-
-def backend_for(x: torch.Tensor) -> str:
-    """Kernel for x: MMFLOW_RATIONAL = auto (default: 'cpp' on CPU when it builds, else
-    'compiled'), cpp, compiled (torch.compile) or eager (plain PyTorch ops)."""
-    import os
-
-    choice = os.environ.get("MMFLOW_RATIONAL", "auto")
-    if choice == "auto":
-        return "cpp" if x.device.type == "cpu" and cpp_extension() is not None else "compiled"
-    if choice == "cpp" and (x.device.type != "cpu" or cpp_extension() is None):
-        return "compiled"
-    return choice
 
 
 def _compiled(name: str):

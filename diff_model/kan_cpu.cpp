@@ -10,6 +10,9 @@
 //   out[r, c] = max_j phi(LayerNorm(centre[r] + ref[b, idx[r, j]]))[c]
 // computed row by row so that the (rows, k, C) neighbour tensor is never written; its
 // backward recomputes from the inputs and the saved argmax (see neighbour_backward).
+// 3. k-nearest-neighbour search in 3-D: per query, squared distances to all M reference
+//   points in one vectorised pass, then a sorted insertion buffer of size k; no (N, M)
+//   matrix, only M floats per thread.
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 #include <cmath>
@@ -367,6 +370,40 @@ void neighbour_backward_impl(const T* centre, const T* ref, const int64_t* idx, 
   }
 }
 
+// ---------------------------------------------------------------------------------------
+// k nearest neighbours. ref is given as (B, 3, M) (coordinates in rows) so that the
+// distance loop vectorises. Ties go to the lower reference index.
+template <typename T>
+void knn_rows(const T* __restrict__ query, const T* __restrict__ ref_t, int64_t* __restrict__ out,
+              T* __restrict__ d, T* __restrict__ best_d, int64_t* __restrict__ best_i, int64_t s, int64_t e,
+              int64_t rows_per_batch, int64_t M, int64_t k) {
+  for (int64_t r = s; r < e; ++r) {
+    const T* __restrict__ rx = ref_t + (r / rows_per_batch) * 3 * M;
+    const T* __restrict__ ry = rx + M;
+    const T* __restrict__ rz = ry + M;
+    const T qx = query[3 * r], qy = query[3 * r + 1], qz = query[3 * r + 2];
+#pragma omp simd
+    for (int64_t m = 0; m < M; ++m) {
+      const T dx = rx[m] - qx, dy = ry[m] - qy, dz = rz[m] - qz;
+      d[m] = dx * dx + dy * dy + dz * dz;
+    }
+    int64_t filled = 0;
+    for (int64_t m = 0; m < M; ++m) {
+      const T dm = d[m];
+      if (filled == k && !(dm < best_d[k - 1])) continue;
+      int64_t pos = filled < k ? filled++ : k - 1;
+      while (pos > 0 && best_d[pos - 1] > dm) {  // strictly greater: earlier indices stay first
+        best_d[pos] = best_d[pos - 1];
+        best_i[pos] = best_i[pos - 1];
+        --pos;
+      }
+      best_d[pos] = dm;
+      best_i[pos] = m;
+    }
+    std::memcpy(out + r * k, best_i, k * sizeof(int64_t));
+  }
+}
+
 }  // namespace
 
 torch::Tensor rational_forward(torch::Tensor x, torch::Tensor a, torch::Tensor b, torch::Tensor w) {
@@ -483,4 +520,28 @@ std::vector<torch::Tensor> neighbour_backward(torch::Tensor centre, torch::Tenso
   }
   return {g_centre, g_ref, ggamma.to(gamma.dtype()), gbeta.to(beta.dtype()), ga.to(a.dtype()), gb.to(b.dtype()),
           gw.to(w.dtype())};
+}
+
+// Indices (B, N, k) of the k nearest ref (B, M, 3) points of each query (B, N, 3) point,
+// nearest first; k <= M.
+torch::Tensor knn_forward(torch::Tensor query, torch::Tensor ref, int64_t k) {
+  TORCH_CHECK(query.device().is_cpu() && ref.device().is_cpu(), "knn_forward: CPU tensors only");
+  TORCH_CHECK(query.dim() == 3 && ref.dim() == 3 && query.size(2) == 3 && ref.size(2) == 3 &&
+                  query.size(0) == ref.size(0), "knn_forward: query (B, N, 3) and ref (B, M, 3)");
+  TORCH_CHECK(k >= 1 && k <= ref.size(1), "knn_forward: need 1 <= k <= M");
+  query = query.contiguous();
+  auto ref_t = ref.to(query.dtype()).transpose(1, 2).contiguous();
+  const int64_t B = query.size(0), N = query.size(1), M = ref.size(1);
+  auto out = torch::empty({B, N, k}, query.options().dtype(torch::kInt64));
+  AT_DISPATCH_FLOATING_TYPES(query.scalar_type(), "knn_forward", [&] {
+    const scalar_t* q = query.data_ptr<scalar_t>();
+    const scalar_t* rt = ref_t.data_ptr<scalar_t>();
+    int64_t* o = out.data_ptr<int64_t>();
+    at::parallel_for(0, B * N, 16, [&](int64_t s, int64_t e) {
+      std::vector<scalar_t> d(M), best_d(k);
+      std::vector<int64_t> best_i(k);
+      knn_rows<scalar_t>(q, rt, o, d.data(), best_d.data(), best_i.data(), s, e, N, M, k);
+    });
+  });
+  return out;
 }

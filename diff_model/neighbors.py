@@ -1,8 +1,11 @@
 """k-nearest-neighbour search and gathers shared by the encoder, the cost volume and
-the baselines. Memory: at most one (chunk, M) distance block per cloud at a time."""
+the baselines. Memory: on the CPU with the C++ kernel, M distances per thread; otherwise
+at most one (chunk, M) distance block per cloud at a time."""
 from __future__ import annotations
 
 import torch
+
+from .kernels import backend_for, cpp_extension
 
 #: Query points per distance block; a (N, N) block is never exceeded for N <= this.
 CHUNK = 4096
@@ -12,6 +15,9 @@ def knn(query: torch.Tensor, ref: torch.Tensor, k: int, chunk: int = CHUNK) -> t
     """Indices (B, N, k') of the k' = min(k, M) nearest ``ref`` (B, M, 3) points of each
     ``query`` (B, N, 3) point, nearest first."""
     k = min(k, ref.shape[1])
+    if k > 0 and query.shape[1] > 0 and backend_for(query) == "cpp":
+        dt = torch.promote_types(query.dtype, torch.float32)
+        return cpp_extension().knn_forward(query.detach().to(dt), ref.detach().to(dt), k)
     out = []
     for s in range(0, query.shape[1], chunk):
         d = torch.cdist(query[:, s:s + chunk], ref)  # (B, n, M)

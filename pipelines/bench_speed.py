@@ -48,7 +48,7 @@ def bench_rational(rows: int, repeats: int) -> list[dict]:
     t_gelu = median_time(step(torch.nn.functional.gelu), repeats)
     out = []
     for backend in ("cpp", "compiled", "eager"):
-        os.environ["MMFLOW_RATIONAL"] = backend
+        os.environ["MMFLOW_KERNELS"] = backend
         if backend == "cpp" and kan.cpp_extension() is None:
             out.append({"what": "rational fwd+bwd, cpp kernel", "note": "C++ extension could not be built here"})
             continue
@@ -56,7 +56,7 @@ def bench_rational(rows: int, repeats: int) -> list[dict]:
         out.append({"what": f"rational fwd+bwd ({rows}x64 float32), {backend} kernel", "median_ms": t * 1000,
                     "against": "torch.nn.functional.gelu fwd+bwd", "against_ms": t_gelu * 1000, "ratio": t / t_gelu,
                     "target": "<= 2.0"})
-    os.environ["MMFLOW_RATIONAL"] = "auto"
+    os.environ["MMFLOW_KERNELS"] = "auto"
     return out
 
 

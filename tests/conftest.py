@@ -5,7 +5,7 @@ import pytest
 
 os.environ.setdefault("OMP_NUM_THREADS", "2")
 # tiny test tensors: the eager rational kernel; the compiled one is tested explicitly
-os.environ.setdefault("MMFLOW_RATIONAL", "eager")
+os.environ.setdefault("MMFLOW_KERNELS", "eager")
 
 from mmflow_data.synth import SynthConfig, synthesize  # noqa: E402
 

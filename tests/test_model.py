@@ -45,7 +45,7 @@ def test_rational_matches_reference_values_and_grads():
 
 @pytest.mark.parametrize("backend", ["compiled", "cpp"])
 def test_fast_kernels_equal_reference(monkeypatch, backend):
-    monkeypatch.setenv("MMFLOW_RATIONAL", backend)
+    monkeypatch.setenv("MMFLOW_KERNELS", backend)
     if backend == "cpp":
         assert kan.cpp_extension() is not None, "the C++ kernel must build on this machine"
     kan._COMPILED.clear()
@@ -261,7 +261,7 @@ def test_fused_neighbour_block_equals_unfused(monkeypatch, C, G, k):
     g = torch.randn(3, 40, C)
     results = {}
     for backend in ("eager", "cpp"):
-        monkeypatch.setenv("MMFLOW_RATIONAL", backend)
+        monkeypatch.setenv("MMFLOW_KERNELS", backend)
         y = layer.activate_max(centre, ref, idx)
         results[backend] = (y, torch.autograd.grad(y, params, g))
     (y_ref, g_ref), (y, grads) = results["eager"], results["cpp"]
@@ -306,9 +306,54 @@ def test_diff_forward_and_grads_equal_across_kernels(monkeypatch):
     t = torch.rand(2)
     out = {}
     for backend in ("eager", "cpp"):
-        monkeypatch.setenv("MMFLOW_RATIONAL", backend)
+        monkeypatch.setenv("MMFLOW_KERNELS", backend)
         v = net(p1, p2, f, f, s, s, t)
         out[backend] = (v, torch.autograd.grad(v.square().sum(), list(net.parameters())))
     assert torch.allclose(out["cpp"][0], out["eager"][0], rtol=1e-4, atol=1e-6)
     for p, r in zip(out["cpp"][1], out["eager"][1]):
         assert (p - r).abs().max() <= 1e-3 * max(1.0, r.abs().max().item())
+
+
+def test_sample_flow_equals_the_plain_euler_loop():
+    """The sampler's caches (encoder, c_0, the decoder's folded first layer, the time
+    terms) change nothing: the plain loop v(S_t, t, c_0) gives the same flow."""
+    torch.manual_seed(0)
+    net = DiFF(TINY.model).eval()
+    with torch.no_grad():
+        net.decoder.head.weight.normal_(0, 0.3)
+        net.decoder.head.bias.normal_(0, 0.1)
+    p1 = torch.randn(2, 40, 3)
+    p2 = p1 + 0.02 * torch.randn(2, 40, 3)
+    f = torch.randn(2, 40, 2)
+    s0 = 0.01 * torch.randn(2, 40, 3)
+    steps = 4
+    with torch.no_grad():
+        from diff_model.flow_matching import normalise_features
+
+        fn = normalise_features(f, net.cfg)
+        c0 = net.condition(net.encode(p1, p2, fn, fn), s0)
+        s = s0
+        for i in range(steps):
+            s = s + net.velocity(c0, s, torch.full((2,), i / steps)) / steps
+        fast = sample_flow(net, p1, p2, f, f, s0, steps)
+    assert (s - s0).abs().max() > 1e-3  # the field is not trivially zero
+    assert torch.allclose(fast, s, atol=1e-6)
+
+
+@pytest.mark.parametrize("backend", ["eager", "cpp"])
+def test_knn_matches_brute_force(monkeypatch, backend):
+    """Both searches (chunked cdist + topk, the C++ kernel) against a float64 sort: the
+    same sorted distances, k clipped to M, chunking across the query axis."""
+    from diff_model.neighbors import knn
+
+    monkeypatch.setenv("MMFLOW_KERNELS", backend)
+    g = torch.Generator().manual_seed(0)
+    q, r = torch.randn(2, 70, 3, generator=g), torch.randn(2, 45, 3, generator=g)
+    d = torch.cdist(q.double(), r.double())
+    for k, chunk in ((7, 32), (45, 4096), (60, 16)):
+        idx = knn(q, r, k, chunk=chunk)
+        kk = min(k, 45)
+        assert idx.shape == (2, 70, kk) and idx.dtype == torch.int64
+        assert torch.allclose(d.gather(2, idx), d.sort(dim=-1).values[..., :kk], atol=1e-6)
+    twins = torch.zeros(1, 5, 3)  # all equidistant: every index exactly once
+    assert sorted(knn(twins, twins, 5)[0, 0].tolist()) == [0, 1, 2, 3, 4]

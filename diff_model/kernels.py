@@ -1,0 +1,46 @@
+"""Which kernels run, and the C++ CPU extension (``kan_cpu.cpp``: the rational
+activation, the fused neighbour block and the k-nearest-neighbour search).
+
+MMFLOW_KERNELS = auto (default: 'cpp' on the CPU when the extension builds, else
+'compiled'), cpp, compiled (``torch.compile`` of the rational) or eager (plain PyTorch ops
+everywhere; the reference the fast kernels are tested against).
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+
+_CPP: dict[str, object] = {}
+#: compiler flags; -fopenmp because at::parallel_for is inline OpenMP code, serial without it
+CFLAGS = ["-O3", "-march=native", "-fopenmp", "-fno-math-errno", "-fno-trapping-math", "-fno-signed-zeros",
+          "-ffinite-math-only"]
+FUNCTIONS = ["rational_forward", "rational_backward", "neighbour_forward", "neighbour_backward", "knn_forward"]
+
+
+def cpp_extension():
+    """The C++ CPU kernels (built once with the system compiler and ninja, about 30 s, then
+    cached by torch under ~/.cache/torch_extensions), or None when they cannot be built."""
+    if "module" not in _CPP:
+        try:
+            from torch.utils.cpp_extension import load_inline
+
+            src = Path(__file__).with_name("kan_cpu.cpp").read_text()
+            _CPP["module"] = load_inline(name="mmflow_kan_cpu", cpp_sources=[src], functions=FUNCTIONS,
+                                         extra_cflags=CFLAGS, extra_ldflags=["-fopenmp"], verbose=False)
+        except Exception:  # no compiler or ninja: other kernels take over
+            _CPP["module"] = None
+    return _CPP["module"]
+
+
+def backend_for(x: torch.Tensor) -> str:
+    """'cpp', 'compiled' or 'eager' for a tensor x, from MMFLOW_KERNELS (see the module)."""
+    choice = os.environ.get("MMFLOW_KERNELS", "auto")
+    if choice not in ("auto", "cpp", "compiled", "eager"):
+        raise ValueError(f"MMFLOW_KERNELS={choice!r}: expected auto, cpp, compiled or eager")
+    if choice == "auto":
+        return "cpp" if x.device.type == "cpu" and cpp_extension() is not None else "compiled"
+    if choice == "cpp" and (x.device.type != "cpu" or cpp_extension() is None):
+        return "compiled"
+    return choice
