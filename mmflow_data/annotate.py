@@ -83,6 +83,11 @@ def nearest_bone(points: np.ndarray, joints: np.ndarray, bones: np.ndarray = sk.
     if len(points) == 0:
         return np.zeros(0, np.int64), np.zeros(0)
     d2, _ = point_segment_distance(points, joints[bones[:, 0]], joints[bones[:, 1]], squared=True)
+    return _nearest_of(d2)
+
+
+def _nearest_of(d2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(bone index, distance) per row of squared distances (N, B), with nearest_bone's tie-break."""
     d2min = d2.min(axis=1).astype(np.float64)
     dmin = np.sqrt(d2min)
     # the first bone within the tolerance; the max() keeps the minimum itself in when the
@@ -92,16 +97,26 @@ def nearest_bone(points: np.ndarray, joints: np.ndarray, bones: np.ndarray = sk.
     return idx, dmin
 
 
-def crop_to_skeleton(points: np.ndarray, joints: np.ndarray, radius_m: float = 0.15,
-                     bones: np.ndarray = sk.BONES) -> np.ndarray:
-    """Mask (N,) of points within ``radius_m`` of any bone segment (exact distance),
-    after a bounding-box prefilter of the joints grown by the radius."""
+def skeleton_crop(points: np.ndarray, joints: np.ndarray, radius_m: float = 0.15,
+                  bones: np.ndarray = sk.BONES) -> tuple[np.ndarray, np.ndarray]:
+    """Rows (K,) of the points within ``radius_m`` of any bone segment (exact distance)
+    and their nearest bone (K,) (tie-break as in ``nearest_bone``), from one distance
+    computation, after a bounding-box prefilter of the joints grown by the radius."""
     lo, hi = joints.min(axis=0) - radius_m, joints.max(axis=0) + radius_m
     cand = np.flatnonzero(np.all((points >= lo) & (points <= hi), axis=1))
+    if cand.size == 0:
+        return cand, np.zeros(0, np.int64)
+    d2, _ = point_segment_distance(points[cand], joints[bones[:, 0]], joints[bones[:, 1]], squared=True)
+    inside = d2.min(axis=1) <= radius_m * radius_m
+    bone, _ = _nearest_of(d2[inside])
+    return cand[inside], bone
+
+
+def crop_to_skeleton(points: np.ndarray, joints: np.ndarray, radius_m: float = 0.15,
+                     bones: np.ndarray = sk.BONES) -> np.ndarray:
+    """Mask (N,) of points within ``radius_m`` of any bone segment (exact distance)."""
     mask = np.zeros(len(points), bool)
-    if cand.size:
-        d2, _ = point_segment_distance(points[cand], joints[bones[:, 0]], joints[bones[:, 1]], squared=True)
-        mask[cand] = d2.min(axis=1) <= radius_m * radius_m
+    mask[skeleton_crop(points, joints, radius_m, bones)[0]] = True
     return mask
 
 
@@ -118,18 +133,26 @@ def crop_to_mesh(points: np.ndarray, vertices: np.ndarray, radius_m: float = 0.1
     return mask
 
 
-def crop(points: np.ndarray, mesh: MeshFrame, cfg: AnnotateConfig) -> np.ndarray:
-    """The crop of ``cfg.crop_to`` as a mask (N,)."""
-    if cfg.crop_to == "mesh":
-        return crop_to_mesh(points, mesh.vertices, cfg.radius_m)
-    return crop_to_skeleton(points, mesh.joints, cfg.radius_m)
-
-
 def label_parts(points: np.ndarray, joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Part (N,) uint8 of the nearest bone (tie-break in ``nearest_bone``) and coarse class (N,)."""
     bone, _ = nearest_bone(points, joints)
+    return parts_of_bones(bone)
+
+
+def parts_of_bones(bone: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Part (N,) uint8 and coarse class (N,) of bone indices (N,)."""
     part = sk.BONE_PART[bone].astype(np.uint8)
     return part, sk.PART_COARSE[part]
+
+
+def crop_and_label(points: np.ndarray, mesh: MeshFrame, cfg: AnnotateConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The crop of ``cfg.crop_to`` as rows (K,) of ``points``, with their part (K,) and
+    coarse class (K,) by nearest bone."""
+    if cfg.crop_to == "mesh":
+        keep = np.flatnonzero(crop_to_mesh(points, mesh.vertices, cfg.radius_m))
+        return (keep, *label_parts(points[keep], mesh.joints))
+    keep, bone = skeleton_crop(points, mesh.joints, cfg.radius_m)
+    return (keep, *parts_of_bones(bone))
 
 
 def joint_part() -> np.ndarray:
@@ -214,7 +237,11 @@ def solve_part_transforms(mesh_a: MeshFrame, mesh_b: MeshFrame, solver: str = "k
     else:
         raise ValueError(f"unknown solver '{solver}' (choose from {', '.join(SOLVERS)})")
     T[~valid] = np.nan
-    moved = np.einsum("vij,vj->vi", T[vertex_part, :3, :3], mesh_a.vertices) + T[vertex_part, :3, 3]
+    # every part's motion applied to every vertex in one (V, 4) x (4, 3P) product, then
+    # each vertex's own part picked: cheaper than gathering a (V, 3, 4) stack of matrices
+    va = np.concatenate([mesh_a.vertices, np.ones((len(mesh_a.vertices), 1))], axis=1)
+    moved_all = (va @ T[:, :3, :].reshape(3 * P, 4).T).reshape(-1, P, 3)
+    moved = moved_all[np.arange(len(vertex_part)), vertex_part]
     err2 = np.sum((moved - mesh_b.vertices) ** 2, axis=1)
     sums = np.bincount(vertex_part, np.nan_to_num(err2, nan=0.0), minlength=P)
     residual = np.where(valid & (counts > 0), np.sqrt(sums / np.maximum(counts, 1)) * 1000.0, np.nan)

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from . import skeleton as sk
-from .annotate import SOLVERS, solve_part_transforms, vertex_parts
+from .annotate import SOLVERS, solve_part_transforms
 from .doppler import DopplerFit, fit_doppler, radial_directions
 from .mmbody import MmBodyRoot, Sequence
 from .prepare import PrepareConfig, annotate_raw_pair
@@ -34,8 +34,7 @@ def _angle_axis(T: np.ndarray) -> tuple[float, np.ndarray]:
 
 def view_raw_pair(seq: Sequence, k: int, cfg: PrepareConfig = PrepareConfig()) -> FrameView:
     """Annotate pair (k, k+1) of a raw sequence with the configured solver, and solve both."""
-    rec, ma, mb = annotate_raw_pair(seq, k, cfg)
-    vpart = vertex_parts(ma.vertices, ma.joints)
+    rec, ma, mb, vpart = annotate_raw_pair(seq, k, cfg)
     both = {s: solve_part_transforms(ma, mb, s, vpart, cfg.annotate.min_part_vertices) for s in SOLVERS}
     return FrameView(seq.seq_id, k, rec, ma.joints, both)
 
@@ -207,7 +206,7 @@ def groundtruth_fidelity(raw_root: Path, cfg: PrepareConfig = PrepareConfig(), m
         c = replace(cfg, annotate=replace(cfg.annotate, solver=solver))
         e_all, p_all = [], []
         for seq, k in pairs:
-            rec, _, _ = annotate_raw_pair(seq, k, c)
+            rec, *_ = annotate_raw_pair(seq, k, c)
             ok = rec["flow_valid"]
             e_all.append(np.linalg.norm(rec["flow"] - rec["flow_true"], axis=1)[ok] * 1000)
             p_all.append(rec["part"][ok])
@@ -237,7 +236,7 @@ def doppler_check(path: Path, cfg: PrepareConfig = PrepareConfig(), max_pairs: i
         pairs = [(s, k) for s in root for k, _ in s.pairs()]
         step = max(1, len(pairs) // max_pairs)
         for seq, k in pairs[::step][:max_pairs]:
-            rec, _, _ = annotate_raw_pair(seq, k, cfg)
+            rec, *_ = annotate_raw_pair(seq, k, cfg)
             ok = rec["flow_valid"]
             vs.append(rec["velocity"][ok])
             gs.append(np.einsum("nc,nc->n", rec["flow"][ok], radial_directions(rec["points"][ok])))

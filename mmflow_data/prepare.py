@@ -13,7 +13,8 @@ import numpy as np
 
 from . import __version__
 from . import skeleton as sk
-from .annotate import AnnotateConfig, crop, flow_from_parts, label_parts, mesh_flow, solve_part_transforms, vertex_parts
+from .annotate import (AnnotateConfig, crop_and_label, flow_from_parts, joint_part, mesh_flow, solve_part_transforms,
+                       vertex_parts)
 from .doppler import measured_prior, radial_prior
 from .mmbody import MmBodyError, MmBodyRoot, Sequence
 from .shards import is_complete, shard_path, write_index, write_sequence_shard
@@ -74,11 +75,27 @@ def _skin_weights(body_model: str | None) -> np.ndarray | None:
         return np.asarray(z["weights"])
 
 
+def reference_vertex_parts(seq: Sequence, skin_weights: np.ndarray | None = None) -> np.ndarray | None:
+    """The part of every mesh vertex (V,), fixed for the whole sequence: a vertex of the
+    rigged mesh belongs to the same part in every pose. By the largest skinning weight
+    when given, else by the nearest bone at the sequence's first readable, finite mesh.
+    None when the sequence has no such mesh."""
+    if skin_weights is not None:
+        return joint_part()[np.argmax(skin_weights, axis=1)]
+    for k in seq.frames:
+        try:
+            mesh = seq.mesh(k)
+        except MmBodyError:
+            continue
+        if mesh.is_finite:
+            return vertex_parts(mesh.vertices, mesh.joints)
+    return None
+
+
 def annotate_frame(points: np.ndarray, velocity: np.ndarray, power: np.ndarray, mesh, cfg: PrepareConfig) -> dict:
     """Crop and label one frame; the per-frame datasets of the schema."""
-    keep = np.flatnonzero(crop(points, mesh, cfg.annotate))
+    keep, part, coarse = crop_and_label(points, mesh, cfg.annotate)
     p = points[keep]
-    part, coarse = label_parts(p, mesh.joints)
     return {
         "points": p, "velocity": velocity[keep], "power": power[keep], "raw_index": keep,
         "part": part, "part_coarse": coarse,
@@ -87,12 +104,12 @@ def annotate_frame(points: np.ndarray, velocity: np.ndarray, power: np.ndarray, 
     }
 
 
-def annotate_pair_fields(rec: dict, mesh_a, mesh_b, cfg: PrepareConfig, skin_weights=None,
+def annotate_pair_fields(rec: dict, mesh_a, mesh_b, cfg: PrepareConfig, vertex_part: np.ndarray,
                          truth: dict | None = None) -> dict:
-    """Per-part transforms, flow and priors of the pair (K, K+1) for frame K's record."""
+    """Per-part transforms, flow and priors of the pair (K, K+1) for frame K's record;
+    ``vertex_part`` (V,) from ``reference_vertex_parts``."""
     a = cfg.annotate
-    vpart = vertex_parts(mesh_a.vertices, mesh_a.joints, skin_weights)
-    pt = solve_part_transforms(mesh_a, mesh_b, a.solver, vpart, a.min_part_vertices)
+    pt = solve_part_transforms(mesh_a, mesh_b, a.solver, vertex_part, a.min_part_vertices)
     flow, ok = flow_from_parts(rec["points"], rec["part"], pt.transforms, pt.valid)
     out = {"flow": flow, "flow_valid": ok, "prior_radial": radial_prior(flow, rec["points"]),
            "part_transforms": pt.transforms, "part_valid": pt.valid, "part_residual_mm": pt.residual_mm}
@@ -112,20 +129,22 @@ def read_truth(seq: Sequence, k: int) -> dict | None:
         return {"displacement": z["displacement"]}
 
 
-def annotate_raw_pair(seq: Sequence, k: int, cfg: PrepareConfig, skin_weights=None):
-    """Annotate the raw pair (K, K+1) in memory: the frame-K record with its pair fields
-    (and ``flow_true`` where the synthetic truth exists), and both meshes."""
+def annotate_raw_pair(seq: Sequence, k: int, cfg: PrepareConfig):
+    """Annotate the raw pair (K, K+1) in memory, exactly as ``mmflow prepare`` does: the
+    frame-K record with its pair fields (and ``flow_true`` where the synthetic truth
+    exists), both meshes and the sequence's vertex parts."""
     ma, mb, ra = seq.mesh(k), seq.mesh(k + 1), seq.radar(k)
+    vpart = reference_vertex_parts(seq, _skin_weights(cfg.body_model))
     rec = annotate_frame(ra.xyz, ra.velocity, ra.power, ma, cfg)
-    rec.update(annotate_pair_fields(rec, ma, mb, cfg, skin_weights, read_truth(seq, k)))
-    return rec, ma, mb
+    rec.update(annotate_pair_fields(rec, ma, mb, cfg, vpart, read_truth(seq, k)))
+    return rec, ma, mb, vpart
 
 
 def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConfig) -> dict:
     """Annotate every frame and pair of one sequence and write its shard atomically.
     Bad frames are skipped and counted with their reason."""
     t0 = time.perf_counter()
-    skin = _skin_weights(cfg.body_model)
+    vpart = reference_vertex_parts(seq, _skin_weights(cfg.body_model))
     records: dict[int, dict] = {}
     meshes: dict[int, object] = {}
     skipped: dict[str, str] = {}
@@ -143,7 +162,7 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
         meshes[k] = mesh
         prev = k - 1
         if prev in records:
-            records[prev].update(annotate_pair_fields(records[prev], meshes[prev], mesh, cfg, skin,
+            records[prev].update(annotate_pair_fields(records[prev], meshes[prev], mesh, cfg, vpart,
                                                       read_truth(seq, prev)))
             meshes.pop(prev, None)
         meshes.pop(k - 2, None)

@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from mmflow_data import skeleton as sk
-from mmflow_data.annotate import (AnnotateConfig, crop_to_skeleton, flow_from_parts, label_parts, nearest_bone,
-                                  point_segment_distance, solve_part_transforms, vertex_parts)
+from mmflow_data.annotate import (AnnotateConfig, crop_and_label, crop_to_skeleton, flow_from_parts, label_parts,
+                                  nearest_bone, point_segment_distance, solve_part_transforms, vertex_parts)
 from mmflow_data.doppler import fit_doppler, measured_prior, radial_prior
 from mmflow_data.mmbody import MeshFrame, MmBodyRoot
 from mmflow_data.synth.body import load_smplx
@@ -44,6 +44,38 @@ def test_crop_matches_brute_force(synth_root):
     d, _ = point_segment_distance(r.xyz, m.joints[sk.BONES[:, 0]], m.joints[sk.BONES[:, 1]])
     assert np.array_equal(mask, d.min(axis=1) <= 0.15)
     assert 100 < mask.sum() < len(mask) / 3
+
+
+def test_crop_and_label_equals_crop_then_label(synth_root):
+    """The one-pass crop + labels equal the mask and a separate nearest-bone labelling,
+    for both crop targets."""
+    seq = MmBodyRoot(synth_root).sequences[0]
+    r, m = seq.radar(2), seq.mesh(2)
+    for target in ("skeleton", "mesh"):
+        keep, part, coarse = crop_and_label(r.xyz, m, AnnotateConfig(crop_to=target))
+        if target == "skeleton":
+            assert np.array_equal(keep, np.flatnonzero(crop_to_skeleton(r.xyz, m.joints, 0.15)))
+        p_ref, c_ref = label_parts(r.xyz[keep], m.joints)
+        assert len(keep) > 50 and np.array_equal(part, p_ref) and np.array_equal(coarse, c_ref)
+
+
+def test_part_residual_equals_per_vertex_formula(synth_root):
+    """The residual's single-product form against |T_part v_a - v_b| vertex by vertex,
+    with one part made invalid (NaN transform, NaN residual)."""
+    seq = MmBodyRoot(synth_root).sequences[1]
+    a, b = seq.mesh(2), seq.mesh(3)
+    vp = vertex_parts(a.vertices, a.joints)
+    pt = solve_part_transforms(a, b, "kabsch", vp, min_part_vertices=10)
+    for p in range(sk.NUM_PARTS):
+        sel = vp == p
+        d = sk.apply_transform(pt.transforms[p], a.vertices[sel]) - b.vertices[sel]
+        assert np.isclose(pt.residual_mm[p], np.sqrt(np.mean(np.sum(d ** 2, axis=1))) * 1000, rtol=1e-9)
+    vp2 = vp.copy()
+    vp2[vp2 == sk.PART_NAMES.index("neck")] = sk.PART_NAMES.index("head")
+    vp2[:5] = sk.PART_NAMES.index("neck")
+    pt2 = solve_part_transforms(a, b, "kabsch", vp2, min_part_vertices=10)
+    neck = sk.PART_NAMES.index("neck")
+    assert np.isnan(pt2.residual_mm[neck]) and np.isfinite(np.delete(pt2.residual_mm, neck)).all()
 
 
 def test_tie_break_prefers_the_proximal_bone():

@@ -8,7 +8,9 @@ from click.testing import CliRunner
 
 from mmflow_data.cli import main
 from mmflow_data.inspect import doppler_check
-from mmflow_data.prepare import PrepareConfig, prepare, split_of
+from mmflow_data.annotate import vertex_parts
+from mmflow_data.mmbody import MmBodyRoot, Sequence
+from mmflow_data.prepare import PrepareConfig, annotate_raw_pair, prepare, reference_vertex_parts, split_of
 from mmflow_data.shards import SCHEMA_VERSION, ShardDataset, ShardError
 from mmflow_data.synth import RadarConfig, SynthConfig, synthesize
 
@@ -73,6 +75,38 @@ def test_bad_frames_are_skipped_and_counted(synth_root, tmp_path):
     with h5py.File(tmp_path / "out" / "train" / "train" / "sequence_0.h5") as f:
         assert f["000006"].attrs["empty"] and f["000006"]["points"].shape == (0, 3)
     assert (synth_root / "train" / "sequence_0" / "radar" / "frame_3.npy").stat().st_size > 100  # raw untouched
+
+
+def test_raw_pair_annotation_equals_the_shard(synth_root, shards):
+    """What ``mmflow inspect`` computes in memory is what ``prepare`` wrote."""
+    seq = MmBodyRoot(synth_root).sequences[0]
+    ds = ShardDataset(shards)
+    i = next(i for i, x in enumerate(ds.samples) if x["sequence"] == seq.seq_id and x["k"] == 3)
+    s = ds[i]
+    rec, _, _, vpart = annotate_raw_pair(seq, 3, PrepareConfig())
+    assert np.array_equal(rec["raw_index"], s["raw_index"]) and np.array_equal(rec["part"], s["part"])
+    assert np.allclose(rec["flow"], s["flow"], atol=1e-7)
+    assert np.allclose(rec["part_transforms"], s["part_transforms"], equal_nan=True)
+    assert np.allclose(rec["part_residual_mm"], s["part_residual_mm"], rtol=1e-6, equal_nan=True)
+    assert len(vpart) == 10475
+
+
+def test_vertex_parts_are_fixed_per_sequence(synth_root, tmp_path):
+    """Vertices keep one part for the whole sequence: the nearest bone at the first
+    finite mesh (a NaN first mesh is passed over)."""
+    src = synth_root / "train" / "sequence_0"
+    raw = tmp_path / "raw" / "train" / "sequence_0"
+    shutil.copytree(src, raw)
+    seq = Sequence("train/sequence_0", raw)
+    m1 = seq.mesh(1)
+    ref = reference_vertex_parts(seq)
+    assert np.array_equal(ref, vertex_parts(seq.mesh(0).vertices, seq.mesh(0).joints))
+    assert not np.array_equal(ref, vertex_parts(seq.mesh(7).vertices, seq.mesh(7).joints))  # poses move borders
+    with np.load(raw / "mesh" / "frame_0.npz") as z:
+        d = dict(z)
+    d["vertices"][0] = np.nan
+    np.savez(raw / "mesh" / "frame_0.npz", **d)
+    assert np.array_equal(reference_vertex_parts(Sequence("train/sequence_0", raw)), vertex_parts(m1.vertices, m1.joints))
 
 
 def test_refuses_to_write_inside_raw(synth_root):
