@@ -217,6 +217,10 @@ def solve_part_transforms(mesh_a: MeshFrame, mesh_b: MeshFrame, solver: str = "k
         vertex_part = vertex_parts(mesh_a.vertices, mesh_a.joints)
     P = sk.NUM_PARTS
     counts = np.bincount(vertex_part, minlength=P)
+    # the vertices grouped by part: part p owns rows bounds[p]:bounds[p + 1]
+    order = np.argsort(vertex_part, kind="stable")
+    bounds = np.concatenate([[0], np.cumsum(counts)])
+    va, vb = mesh_a.vertices[order], mesh_b.vertices[order]
     if solver == "kinematic":
         T = sk.part_rigid_motions(mesh_global_rotations(mesh_a), mesh_a.joints,
                                   mesh_global_rotations(mesh_b), mesh_b.joints)
@@ -225,10 +229,9 @@ def solve_part_transforms(mesh_a: MeshFrame, mesh_b: MeshFrame, solver: str = "k
         T = np.full((P, 4, 4), np.nan)
         valid = np.zeros(P, bool)
         for p in range(P):
-            sel = vertex_part == p
             if counts[p] < min_part_vertices:
                 continue
-            R, t = kabsch(mesh_a.vertices[sel], mesh_b.vertices[sel])
+            R, t = kabsch(va[bounds[p]:bounds[p + 1]], vb[bounds[p]:bounds[p + 1]])
             if R is None:
                 continue
             T[p] = np.eye(4)
@@ -237,14 +240,11 @@ def solve_part_transforms(mesh_a: MeshFrame, mesh_b: MeshFrame, solver: str = "k
     else:
         raise ValueError(f"unknown solver '{solver}' (choose from {', '.join(SOLVERS)})")
     T[~valid] = np.nan
-    # every part's motion applied to every vertex in one (V, 4) x (4, 3P) product, then
-    # each vertex's own part picked: cheaper than gathering a (V, 3, 4) stack of matrices
-    va = np.concatenate([mesh_a.vertices, np.ones((len(mesh_a.vertices), 1))], axis=1)
-    moved_all = (va @ T[:, :3, :].reshape(3 * P, 4).T).reshape(-1, P, 3)
-    moved = moved_all[np.arange(len(vertex_part)), vertex_part]
-    err2 = np.sum((moved - mesh_b.vertices) ** 2, axis=1)
-    sums = np.bincount(vertex_part, np.nan_to_num(err2, nan=0.0), minlength=P)
-    residual = np.where(valid & (counts > 0), np.sqrt(sums / np.maximum(counts, 1)) * 1000.0, np.nan)
+    residual = np.full(P, np.nan)
+    for p in np.flatnonzero(valid & (counts > 0)):
+        d = va[bounds[p]:bounds[p + 1]] @ T[p, :3, :3].T
+        d += T[p, :3, 3] - vb[bounds[p]:bounds[p + 1]]
+        residual[p] = np.sqrt(np.einsum("vc,vc->", d, d) / counts[p]) * 1000.0
     return PartTransforms(T, valid, residual, counts)
 
 

@@ -8,7 +8,7 @@ the target *positions* p + s (N x 3): flow = gt - pc1[:, :3].
 
 A Vayyar radar has no Doppler: the shards hold intensity in place of power, no velocity
 and no measured prior; ``prior_radial`` is derived from the ground truth and the file
-attributes say so. Each JSON sample becomes the pair of groups (2j, 2j + 1): its pc1 with
+attributes say so. Each JSON sample becomes the pair of frames (2j, 2j + 1): its pc1 with
 flow, then its pc2, so no assumption is made that consecutive samples share frames.
 """
 from __future__ import annotations
@@ -118,7 +118,7 @@ def import_clip(split: str, clip: str, files: list[Path], out_path: Path) -> dic
              "prior_radial_source": "ground-truth flow: an oracle when used at test time",
              "coarse_names": list(sk.COARSE_NAMES), "part_names": [], "skipped_frames": skipped,
              "created": datetime.now(timezone.utc).isoformat(timespec="seconds"), "package_version": __version__,
-             "pair_layout": "sample j = groups (2j, 2j+1): pc1 with flow, then pc2"}
+             "pair_layout": "sample j = frames (2j, 2j+1): pc1 with flow, then pc2"}
     write_sequence_shard(out_path, records, attrs)
     return {"sequence": clip, "split": split, "samples": len(files) - len(skipped), "skipped": skipped}
 

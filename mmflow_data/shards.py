@@ -1,9 +1,15 @@
 """The one definition of the HDF5 shard schema: names, dtypes, attributes, version;
 the atomic writer, the index, and the sample reader used by the model package.
 
-Layout: ``OUT/<split>/<sequence-id>.h5`` (e.g. ``OUT/train/train/sequence_3.h5``), one
-group per frame K named ``f"{K:06d}"``; the pair (K, K+1) reads group K and group K+1.
-``OUT/index.json`` lists every pair sample so any sample opens in O(1).
+Layout: ``OUT/<split>/<sequence-id>.h5`` (e.g. ``OUT/train/train/sequence_3.h5``), one file
+per sequence. The per-point rows of all its frames are concatenated, one dataset per field
+(``/points`` (R, 3), ``/flow`` (R, 3), ...), and the per-part fields stacked per frame
+(``/part_transforms`` (F, P, 4, 4), ...). The group ``/frames`` holds, per stored frame in
+ascending K: ``k`` (F,), ``offset`` (F + 1,) (frame f owns rows offset[f]:offset[f+1]),
+``empty`` and ``has_flow`` (F,), optionally ``name`` (F,), and ``present/<field>`` (F,):
+whether frame f has that field (rows of frames without it are zero-filled). The pair
+(K, K+1) reads frame K and frame K+1. ``OUT/index.json`` lists every pair sample so any
+sample opens in O(1). Few, large datasets keep writing and reading fast.
 """
 from __future__ import annotations
 
@@ -14,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 INDEX_FILE = "index.json"
 
 
@@ -25,7 +31,7 @@ class Field:
     doc: str
 
 
-#: Per-point datasets of every frame group (N points of frame K's own crop).
+#: Per-point datasets of every frame (N rows: the points of frame K's own crop).
 FRAME_FIELDS: dict[str, Field] = {
     "points": Field("float32", (3,), "cropped xyz, radar frame (X right, Y depth, Z up), m"),
     "velocity": Field("float32", (), "radial velocity as recorded (column 4), m/s"),
@@ -56,10 +62,10 @@ PART_FIELDS: dict[str, Field] = {
 ALL_FIELDS: dict[str, Field] = {**FRAME_FIELDS, **PAIR_FIELDS, **OPTIONAL_PAIR_FIELDS, **PART_FIELDS}
 
 
-def _features(group) -> np.ndarray:
-    """(N, 2) [velocity m/s (0 where the source has none), power or intensity]."""
-    power = group["power"][()]
-    vel = group["velocity"][()] if "velocity" in group else np.zeros_like(power)
+def _features(frame: dict) -> np.ndarray:
+    """(N, 2) [velocity m/s (0 where the source has none), power or intensity] of a frame."""
+    power = frame["power"]
+    vel = frame["velocity"] if "velocity" in frame else np.zeros_like(power)
     return np.stack([vel, power], axis=-1).astype(np.float32)
 
 
@@ -71,38 +77,110 @@ def shard_path(out_dir: Path, split: str, seq_id: str) -> Path:
     return Path(out_dir) / split / f"{seq_id}.h5"
 
 
-def group_name(k: int) -> str:
-    return f"{k:06d}"
+FRAMES_GROUP = "frames"
 
 
 def write_sequence_shard(path: Path, frames: dict[int, dict[str, np.ndarray]], attrs: dict) -> None:
     """Write one sequence atomically (``path.tmp`` then rename). ``frames`` maps K to its
-    arrays (FRAME_FIELDS, plus PAIR/PART fields when K+1 exists) and ``"empty"``."""
+    arrays (FRAME_FIELDS, plus PAIR/PART fields when K+1 exists), ``"empty"`` and
+    optionally ``"name"``; every record has ``points``."""
     import h5py
 
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    all_fields = ALL_FIELDS
+    ks = sorted(frames)
+    recs = [frames[k] for k in ks]
+    counts = np.array([len(r["points"]) for r in recs], np.int64)
+    offset = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     with h5py.File(tmp, "w") as f:
-        for k in sorted(frames):
-            rec = frames[k]
-            g = f.create_group(group_name(k))
-            g.attrs["k"] = k
-            g.attrs["empty"] = bool(rec.get("empty", False))
-            g.attrs["has_flow"] = "flow" in rec
-            if "name" in rec:
-                g.attrs["name"] = str(rec["name"])
-            for name, fld in all_fields.items():
-                if name not in rec:
-                    continue
-                a = np.asarray(rec[name], dtype=fld.dtype)
-                comp = dict(compression="gzip", compression_opts=1, shuffle=True) if a.size > 64 else {}
-                g.create_dataset(name, data=a, **comp)
+        g = f.create_group(FRAMES_GROUP)
+        g["k"] = np.array(ks, np.int64)
+        g["offset"] = offset
+        g["empty"] = np.array([bool(r.get("empty", False)) for r in recs], bool)
+        g["has_flow"] = np.array(["flow" in r for r in recs], bool)
+        if any("name" in r for r in recs):
+            g.create_dataset("name", data=[str(r.get("name", "")) for r in recs], dtype=h5py.string_dtype())
+        present = g.create_group("present")
+        for name, fld in ALL_FIELDS.items():
+            have = np.array([name in r for r in recs], bool)
+            if not have.any():
+                continue
+            present[name] = have
+            per_point = name not in PART_FIELDS
+            first = np.asarray(recs[int(np.argmax(have))][name])
+            trail = fld.shape if per_point else first.shape
+            data = np.zeros((int(offset[-1]) if per_point else len(recs), *trail), dtype=fld.dtype)
+            for i in np.flatnonzero(have):
+                a = np.asarray(recs[i][name], dtype=fld.dtype)
+                if per_point and len(a) != counts[i]:
+                    raise ValueError(f"{path}: frame {ks[i]}: '{name}' has {len(a)} rows, 'points' has {counts[i]}")
+                if per_point:
+                    data[offset[i]:offset[i + 1]] = a
+                else:
+                    data[i] = a
+            comp = (dict(compression="gzip", compression_opts=1, chunks=(min(len(data), 16384), *trail))
+                    if data.size > 64 else {})
+            f.create_dataset(name, data=data, **comp)
         for key, val in attrs.items():
             f.attrs[key] = json.dumps(val) if isinstance(val, (dict, list, tuple)) and key != "skeleton_parents" else val
         f.attrs["schema_version"] = SCHEMA_VERSION
         f.attrs["complete"] = True
     os.replace(tmp, path)
+
+
+class ShardFile:
+    """An open shard: frame lookup by K and the arrays of one frame. ``path`` names the
+    file in errors; ``frame(k)`` -> dict of the fields that frame has, plus ``k``,
+    ``empty``, ``has_flow`` and ``name`` where stored."""
+
+    def __init__(self, path: Path):
+        import h5py
+
+        self.path = Path(path)
+        try:
+            self.h5 = h5py.File(self.path, "r")
+        except OSError as exc:
+            raise ShardError(f"{self.path}: cannot open shard ({exc})") from None
+        version = self.h5.attrs.get("schema_version")
+        if version != SCHEMA_VERSION:
+            self.h5.close()
+            raise ShardError(f"{self.path}: shard schema version {version} is not supported (reads {SCHEMA_VERSION}); "
+                             "re-run 'mmflow prepare'")
+        g = self.h5[FRAMES_GROUP]
+        self.ks = g["k"][()]
+        self.offset = g["offset"][()]
+        self.empty = g["empty"][()]
+        self.has_flow = g["has_flow"][()]
+        self.names = [n.decode() if isinstance(n, bytes) else str(n) for n in g["name"][()]] if "name" in g else None
+        self.present = {name: g["present"][name][()] for name in g["present"]}
+        self.row = {int(k): i for i, k in enumerate(self.ks)}
+
+    def __contains__(self, k: int) -> bool:
+        return int(k) in self.row
+
+    def count(self, k: int) -> int:
+        i = self.row[int(k)]
+        return int(self.offset[i + 1] - self.offset[i])
+
+    def frame(self, k: int, fields=None) -> dict:
+        """The arrays of frame K (all of ALL_FIELDS it has, or those of ``fields``)."""
+        try:
+            i = self.row[int(k)]
+        except KeyError:
+            raise ShardError(f"{self.path}: no frame {k}") from None
+        s, e = int(self.offset[i]), int(self.offset[i + 1])
+        out = {"k": int(k), "empty": bool(self.empty[i]), "has_flow": bool(self.has_flow[i])}
+        if self.names is not None:
+            out["name"] = self.names[i]
+        for name in fields if fields is not None else ALL_FIELDS:
+            have = self.present.get(name)
+            if have is None or not have[i]:
+                continue
+            out[name] = self.h5[name][s:e] if name not in PART_FIELDS else self.h5[name][i]
+        return out
+
+    def close(self) -> None:
+        self.h5.close()
 
 
 def read_attrs(path: Path) -> dict:
@@ -131,23 +209,15 @@ def is_complete(path: Path) -> bool:
 
 
 def shard_samples(path: Path, rel: str) -> list[dict]:
-    """Index entries of one shard: every group with flow whose K+1 group exists."""
-    import h5py
-
-    out = []
-    with h5py.File(path, "r") as f:
-        split, seq = f.attrs["split"], f.attrs["sequence"]
-        for name in sorted(f.keys()):
-            g = f[name]
-            if not g.attrs["has_flow"]:
-                continue
-            k = int(g.attrs["k"])
-            nxt = group_name(k + 1)
-            if nxt not in f:
-                continue
-            out.append({"split": str(split), "sequence": str(seq), "file": rel, "k": k,
-                        "points": int(g["points"].shape[0]), "points_next": int(f[nxt]["points"].shape[0])})
-    return out
+    """Index entries of one shard: every frame with flow whose K+1 frame exists."""
+    sf = ShardFile(path)
+    try:
+        split, seq = sf.h5.attrs["split"], sf.h5.attrs["sequence"]
+        return [{"split": str(split), "sequence": str(seq), "file": rel, "k": int(k),
+                 "points": sf.count(k), "points_next": sf.count(k + 1)}
+                for k, flow in zip(sf.ks, sf.has_flow) if flow and (k + 1) in sf]
+    finally:
+        sf.close()
 
 
 def write_index(out_dir: Path, shard_files: list[Path]) -> dict:
@@ -196,22 +266,12 @@ class ShardDataset:
     def __len__(self) -> int:
         return len(self.samples)
 
-    def _file(self, rel: str):
-        import h5py
-
+    def _file(self, rel: str) -> ShardFile:
         if os.getpid() != self._pid:  # a forked worker must not share HDF5 handles
             self._files, self._pid = {}, os.getpid()
         f = self._files.get(rel)
         if f is None:
-            path = self.out_dir / rel
-            try:
-                f = h5py.File(path, "r")
-            except OSError as exc:
-                raise ShardError(f"{path}: cannot open shard ({exc})") from None
-            version = f.attrs.get("schema_version")
-            if version != SCHEMA_VERSION:
-                raise ShardError(f"{path}: shard schema version {version} is not supported (reads {SCHEMA_VERSION})")
-            self._files[rel] = f
+            f = self._files[rel] = ShardFile(self.out_dir / rel)
         return f
 
     def attrs(self, i: int = 0) -> dict:
@@ -225,14 +285,15 @@ class ShardDataset:
     def __getitem__(self, i: int) -> dict:
         s = self.samples[i]
         f = self._file(s["file"])
-        g, h = f[group_name(s["k"])], f[group_name(s["k"] + 1)]
-        out = {"pc1": g["points"][()], "pc2": h["points"][()], "feat1": _features(g), "feat2": _features(h),
+        g = f.frame(s["k"])
+        h = f.frame(s["k"] + 1, ("points", "velocity", "power", "raw_index"))
+        out = {"pc1": g.pop("points"), "pc2": h["points"], "feat1": _features(g), "feat2": _features(h),
                "sequence": s["sequence"], "k": s["k"]}
         for name in ALL_FIELDS:
-            if name not in ("points", "velocity", "power") and name in g:
-                out[name] = g[name][()]
+            if name not in ("velocity", "power") and name in g:
+                out[name] = g[name]
         if "raw_index" in h:
-            out["raw_index2"] = h["raw_index"][()]
+            out["raw_index2"] = h["raw_index"]
         return out
 
     def close(self) -> None:

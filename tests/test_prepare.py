@@ -11,7 +11,7 @@ from mmflow_data.inspect import doppler_check
 from mmflow_data.annotate import vertex_parts
 from mmflow_data.mmbody import MmBodyRoot, Sequence
 from mmflow_data.prepare import PrepareConfig, annotate_raw_pair, prepare, reference_vertex_parts, split_of
-from mmflow_data.shards import SCHEMA_VERSION, ShardDataset, ShardError
+from mmflow_data.shards import SCHEMA_VERSION, ShardDataset, ShardError, ShardFile, shard_samples, write_sequence_shard
 from mmflow_data.synth import RadarConfig, SynthConfig, synthesize
 
 
@@ -35,8 +35,43 @@ def test_shard_schema_and_reader(shards):
     assert "flow_true" in s  # synthetic truth carried along
     with h5py.File(shards / ds.samples[0]["file"]) as f:
         assert f.attrs["solver"] == "kinematic" and f.attrs["radius_m"] == 0.15
-        assert "sequence_7" not in f and f["000000"]["points"].compression == "gzip"
-        assert not f["000007"].attrs["has_flow"]  # the last frame has no K+1
+        assert f["points"].compression == "gzip" and list(f["frames/k"][()]) == list(range(8))
+        assert not f["frames/has_flow"][7] and f["frames/has_flow"][:7].all()  # the last frame has no K+1
+        assert f["points"].shape[0] == f["frames/offset"][-1] == f["flow"].shape[0]
+        assert f["part_transforms"].shape == (8, 20, 4, 4) and not f["frames/present/flow"][7]
+    sf = ShardFile(shards / ds.samples[3]["file"])
+    frame = sf.frame(ds.samples[3]["k"])
+    assert np.array_equal(frame["points"], s["pc1"]) and np.array_equal(frame["flow"], s["flow"])
+    last = sf.frame(7)
+    assert "flow" not in last and "part_transforms" not in last and len(last["points"]) == sf.count(7)
+    sf.close()
+
+
+def test_shard_writer_round_trips_ragged_frames(tmp_path):
+    """Frames of different sizes, an empty frame, a field only some frames have, names."""
+    rng = np.random.default_rng(0)
+    frames = {}
+    for k, n in ((0, 5), (1, 0), (2, 3), (4, 70)):
+        frames[k] = {"points": rng.normal(size=(n, 3)), "power": rng.normal(size=n), "empty": n == 0,
+                     "name": f"f{k}"}
+        if k in (0, 1):
+            frames[k].update(flow=rng.normal(size=(n, 3)), flow_valid=rng.random(n) > 0.5,
+                             part_transforms=rng.normal(size=(20, 4, 4)))
+    path = tmp_path / "s.h5"
+    write_sequence_shard(path, frames, {"split": "train", "sequence": "s"})
+    sf = ShardFile(path)
+    for k, rec in frames.items():
+        got = sf.frame(k)
+        assert got["name"] == f"f{k}" and got["empty"] == (k == 1) and got["has_flow"] == ("flow" in rec)
+        assert set(got) - {"k", "empty", "has_flow", "name"} == set(rec) - {"empty", "name"}
+        for name in set(rec) - {"empty", "name"}:
+            assert np.allclose(got[name], rec[name], atol=1e-6) and got[name].shape == np.shape(rec[name])
+    assert 3 not in sf and 4 in sf
+    sf.close()
+    assert [(x["k"], x["points"], x["points_next"]) for x in shard_samples(path, "s.h5")] == [(0, 5, 0), (1, 0, 3)]
+    with pytest.raises(ValueError, match="frame 2: 'power' has 2 rows"):
+        write_sequence_shard(tmp_path / "bad.h5", {2: {"points": np.zeros((3, 3)), "power": np.zeros(2)}}, {})
+    assert not (tmp_path / "bad.h5").exists()
 
 
 def test_flow_matches_truth_closely(shards):
@@ -72,8 +107,9 @@ def test_bad_frames_are_skipped_and_counted(synth_root, tmp_path):
     s = prepare(raw, tmp_path / "out", PrepareConfig(), progress=False)["sequences"][0]
     assert set(s["skipped"]) == {"3", "5"} and "frame_3.npy" in s["skipped"]["3"] and "NaN" in s["skipped"]["5"]
     assert s["empty"] == 1
-    with h5py.File(tmp_path / "out" / "train" / "train" / "sequence_0.h5") as f:
-        assert f["000006"].attrs["empty"] and f["000006"]["points"].shape == (0, 3)
+    sf = ShardFile(tmp_path / "out" / "train" / "train" / "sequence_0.h5")
+    assert sf.frame(6)["empty"] and sf.frame(6)["points"].shape == (0, 3) and 3 not in sf and 5 not in sf
+    sf.close()
     assert (synth_root / "train" / "sequence_0" / "radar" / "frame_3.npy").stat().st_size > 100  # raw untouched
 
 
