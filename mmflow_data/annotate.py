@@ -97,19 +97,35 @@ def _nearest_of(d2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return idx, dmin
 
 
+def _in_box(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Rows of points (N, 3) inside the box [lo, hi], compared column by column (the radar
+    xyz is a strided view of the raw rows, where whole-row comparisons are slow)."""
+    m = (points[:, 0] >= lo[0]) & (points[:, 0] <= hi[0])
+    for c in (1, 2):
+        m &= (points[:, c] >= lo[c]) & (points[:, c] <= hi[c])
+    return np.flatnonzero(m)
+
+
+#: Candidate points per distance block of the crop: (256, 54) float64 temporaries stay in
+#: cache and under the allocator's mmap threshold, about 1.5x faster than one block.
+CROP_BLOCK = 256
+
+
 def skeleton_crop(points: np.ndarray, joints: np.ndarray, radius_m: float = 0.15,
                   bones: np.ndarray = sk.BONES) -> tuple[np.ndarray, np.ndarray]:
     """Rows (K,) of the points within ``radius_m`` of any bone segment (exact distance)
     and their nearest bone (K,) (tie-break as in ``nearest_bone``), from one distance
     computation, after a bounding-box prefilter of the joints grown by the radius."""
-    lo, hi = joints.min(axis=0) - radius_m, joints.max(axis=0) + radius_m
-    cand = np.flatnonzero(np.all((points >= lo) & (points <= hi), axis=1))
-    if cand.size == 0:
-        return cand, np.zeros(0, np.int64)
-    d2, _ = point_segment_distance(points[cand], joints[bones[:, 0]], joints[bones[:, 1]], squared=True)
-    inside = d2.min(axis=1) <= radius_m * radius_m
-    bone, _ = _nearest_of(d2[inside])
-    return cand[inside], bone
+    cand = _in_box(points, joints.min(axis=0) - radius_m, joints.max(axis=0) + radius_m)
+    a, b = joints[bones[:, 0]], joints[bones[:, 1]]
+    keep, bone = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
+    for s in range(0, len(cand), CROP_BLOCK):
+        rows = cand[s:s + CROP_BLOCK]
+        d2, _ = point_segment_distance(points[rows], a, b, squared=True)
+        inside = d2.min(axis=1) <= radius_m * radius_m
+        keep.append(rows[inside])
+        bone.append(_nearest_of(d2[inside])[0])
+    return np.concatenate(keep), np.concatenate(bone)
 
 
 def crop_to_skeleton(points: np.ndarray, joints: np.ndarray, radius_m: float = 0.15,
@@ -124,8 +140,7 @@ def crop_to_mesh(points: np.ndarray, vertices: np.ndarray, radius_m: float = 0.1
     """Mask (N,) of points within ``radius_m`` of any mesh vertex."""
     from scipy.spatial import cKDTree
 
-    lo, hi = vertices.min(axis=0) - radius_m, vertices.max(axis=0) + radius_m
-    cand = np.flatnonzero(np.all((points >= lo) & (points <= hi), axis=1))
+    cand = _in_box(points, vertices.min(axis=0) - radius_m, vertices.max(axis=0) + radius_m)
     mask = np.zeros(len(points), bool)
     if cand.size:
         d, _ = cKDTree(vertices).query(points[cand], distance_upper_bound=radius_m)
@@ -190,7 +205,7 @@ class PartTransforms:
 
 def mesh_global_rotations(mesh: MeshFrame) -> np.ndarray:
     """Global joint rotations (55, 3, 3) chained from the mmBody pose parameters."""
-    return sk.global_rotations(sk.full_pose(mesh.root_orient, mesh.body_pose, mesh.hand_pose))
+    return mesh.global_rotations
 
 
 def kabsch(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:

@@ -59,6 +59,14 @@ class MeshFrame:
     vertices: np.ndarray
     joints: np.ndarray
 
+    @cached_property
+    def global_rotations(self) -> np.ndarray:
+        """Global joint rotations (55, 3, 3) chained from the pose parameters; computed once
+        per frame (each frame serves two pairs)."""
+        from . import skeleton as sk
+
+        return sk.global_rotations(sk.full_pose(self.root_orient, self.body_pose, self.hand_pose))
+
     @property
     def is_finite(self) -> bool:
         return bool(np.isfinite(self.vertices).all() and np.isfinite(self.joints).all()

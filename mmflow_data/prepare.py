@@ -206,6 +206,8 @@ def prepare(raw_root: Path | str, out_dir: Path | str, cfg: PrepareConfig, worke
     raw_root, out_dir = Path(raw_root).resolve(), Path(out_dir).resolve()
     if out_dir == raw_root or raw_root in out_dir.parents:
         raise ValueError(f"{out_dir}: refusing to write shards inside the raw dataset {raw_root}")
+    import h5py  # noqa: F401  (imported once here, not in every forked worker)
+
     root = MmBodyRoot(raw_root)
     mapping = load_split_mapping(cfg.split)
     out_dir.mkdir(parents=True, exist_ok=True)
