@@ -108,7 +108,15 @@ class DiFF(nn.Module):
         self.decoder = Decoder(cfg)
 
     def encode(self, xyz1, xyz2, feat1=None, feat2=None) -> Encoded:
+        """Both clouds through the shared encoder, centred on PC1's mean. Clouds of equal
+        size go through as one batch of 2B (the encoder is per cloud, so this is exact)."""
         centre = xyz1.mean(dim=1, keepdim=True)
+        if xyz1.shape == xyz2.shape and (feat1 is None) == (feat2 is None) and (
+                feat1 is None or feat1.shape == feat2.shape):
+            both = self.encoder(torch.cat([xyz1, xyz2]), None if feat1 is None else torch.cat([feat1, feat2]),
+                                torch.cat([centre, centre]))
+            f1, f2 = both.chunk(2)
+            return Encoded(xyz1, xyz2, f1, f2)
         return Encoded(xyz1, xyz2, self.encoder(xyz1, feat1, centre), self.encoder(xyz2, feat2, centre))
 
     def condition(self, enc: Encoded, flow: torch.Tensor) -> torch.Tensor:

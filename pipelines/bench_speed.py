@@ -8,12 +8,63 @@ the ratio. Timings belong here, never in the test suite.
 from __future__ import annotations
 
 import os
+import shutil
 import statistics
 import tempfile
 import time
 from pathlib import Path
 
 import click
+
+
+def median_times(fns, repeats: int = 5, warmup: int = 2) -> list[float]:
+    """Median wall times (s) of several functions run in turn, repeat by repeat."""
+    for _ in range(warmup):
+        for fn in fns:
+            fn()
+    ts = [[] for _ in fns]
+    for _ in range(repeats):
+        for fn, t_list in zip(fns, ts):
+            t = time.perf_counter()
+            fn()
+            t_list.append(time.perf_counter() - t)
+    return [statistics.median(t) for t in ts]
+
+
+class kernels:
+    """``with kernels('eager'):`` runs the block with MMFLOW_KERNELS set, then restores it."""
+
+    def __init__(self, choice: str):
+        self.choice = choice
+
+    def __enter__(self):
+        self.saved = os.environ.get("MMFLOW_KERNELS")
+        os.environ["MMFLOW_KERNELS"] = self.choice
+
+    def __exit__(self, *exc):
+        if self.saved is None:
+            os.environ.pop("MMFLOW_KERNELS", None)
+        else:
+            os.environ["MMFLOW_KERNELS"] = self.saved
+
+
+class unfused_neighbours:
+    """``with unfused_neighbours():`` runs the block as the code stood before the fused
+    kernels: the neighbour block as gather + LayerNorm + rational (C++ kernel) + max, and
+    kNN by chunked cdist + topk. For the "against" column only."""
+
+    def __enter__(self):
+        from diff_model import kan, neighbors
+
+        self.saved = kan.KANLayer.activate_max, neighbors.backend_for
+        kan.KANLayer.activate_max = lambda layer, centre, ref, idx: layer.activate(
+            centre.unsqueeze(2) + neighbors.gather(ref, idx)).max(dim=2).values
+        neighbors.backend_for = lambda x: "eager"
+
+    def __exit__(self, *exc):
+        from diff_model import kan, neighbors
+
+        kan.KANLayer.activate_max, neighbors.backend_for = self.saved
 
 
 def median_time(fn, repeats: int = 5, warmup: int = 2) -> float:
@@ -48,16 +99,45 @@ def bench_rational(rows: int, repeats: int) -> list[dict]:
     t_gelu = median_time(step(torch.nn.functional.gelu), repeats)
     out = []
     for backend in ("cpp", "compiled", "eager"):
-        os.environ["MMFLOW_KERNELS"] = backend
         if backend == "cpp" and kan.cpp_extension() is None:
             out.append({"what": "rational fwd+bwd, cpp kernel", "note": "C++ extension could not be built here"})
             continue
-        t = median_time(step(r), repeats)
+        with kernels(backend):
+            t = median_time(step(r), repeats)
         out.append({"what": f"rational fwd+bwd ({rows}x64 float32), {backend} kernel", "median_ms": t * 1000,
                     "against": "torch.nn.functional.gelu fwd+bwd", "against_ms": t_gelu * 1000, "ratio": t / t_gelu,
                     "target": "<= 2.0"})
-    os.environ["MMFLOW_KERNELS"] = "auto"
     return out
+
+
+def bench_neighbour_block(repeats: int, batch: int = 16, n: int = 512, k: int = 24, width: int = 64) -> list[dict]:
+    """The encoder's neighbour block (LayerNorm, rational, max over k) forward + backward:
+    the fused C++ kernel against gather + LayerNorm + rational + max in plain PyTorch."""
+    import torch
+
+    from diff_model import kan
+    from diff_model.neighbors import knn
+
+    torch.manual_seed(0)
+    layer = kan.KANLayer(width, width)
+    centre = torch.randn(batch, n, width, requires_grad=True)
+    ref = torch.randn(batch, n, width, requires_grad=True)
+    idx = knn(torch.randn(batch, n, 3), torch.randn(batch, n, 3), k)
+    g = torch.randn(batch, n, width)
+
+    def run():
+        y = layer.activate_max(centre, ref, idx)
+        torch.autograd.grad(y, [centre, ref, *layer.norm.parameters(), *layer.act.parameters()], g)
+
+    if kan.cpp_extension() is None:
+        return [{"what": "neighbour block, cpp kernel", "note": "C++ extension could not be built here"}]
+    with kernels("cpp"):
+        with unfused_neighbours():
+            t_ref = median_time(run, repeats)
+        t = median_time(run, repeats)
+    return [{"what": f"neighbour block LayerNorm-rational-max fwd+bwd ({batch}x{n}x{k}x{width}), fused cpp kernel",
+             "median_ms": t * 1000, "against": "gather + LayerNorm + rational (cpp kernel) + max",
+             "against_ms": t_ref * 1000, "ratio": t / t_ref, "target": "(B, N, k, C) never built"}]
 
 
 def bench_inference(sizes, repeats: int, steps: int = 10) -> list[dict]:
@@ -76,9 +156,9 @@ def bench_inference(sizes, repeats: int, steps: int = 10) -> list[dict]:
         p2 = p1 + 0.01 * torch.randn(1, n, 3)
         f = torch.randn(1, n, 2)
         s0 = torch.zeros(1, n, 3)
-        with torch.no_grad():
-            td = median_time(lambda: sample_flow(diff, p1, p2, f, f, s0, steps), repeats)
-            tf = median_time(lambda: flot(p1, p2), repeats)
+        with torch.no_grad():  # interleaved, so that both see the same load on a shared machine
+            td, tf = median_times([lambda: sample_flow(diff, p1, p2, f, f, s0, steps), lambda: flot(p1, p2)],
+                                  repeats * (3 if n <= 1024 else 1))
         out.append({"what": f"DiFF inference, paper model, N={n}, {steps} Euler steps, batch 1",
                     "median_ms": td * 1000, "against": f"FLOT baseline, N={n}", "against_ms": tf * 1000,
                     "ratio": td / tf, "target": "<= 0.5 at N=512 (paper: 10.10 / 19.05 = 0.53)" if n == 512 else ""})
@@ -109,49 +189,68 @@ def bench_training(repeats: int, n_points: int = 512, batch: int = 16) -> list[d
         opt.step()
 
     t = median_time(step, repeats, warmup=1)
+    with unfused_neighbours():
+        t_ref = median_time(step, repeats, warmup=1)
     return [{"what": f"DiFF training step, paper model, N={n_points}, batch {batch}", "median_ms": t * 1000,
-             "samples_per_s": batch / t, "against": "", "ratio": None}]
+             "samples_per_s": batch / t,
+             "against": f"same step, neighbour block unfused and kNN by cdist ({batch / t_ref:.1f} samples/s)",
+             "against_ms": t_ref * 1000, "ratio": t / t_ref, "target": "report, then raise"}]
 
 
 def bench_knn(n: int, repeats: int) -> list[dict]:
     import torch
 
+    from diff_model.kernels import cpp_extension
     from diff_model.neighbors import CHUNK, knn
 
     q = torch.randn(1, n, 3)
-    t = median_time(lambda: knn(q, q, 24), repeats)
+    with kernels("eager"):
+        t_ref = median_time(lambda: knn(q, q, 24), repeats)
     block = min(n, CHUNK) * n * 4
-    return [{"what": f"kNN k=24, N={n} (chunked cdist + topk)", "median_ms": t * 1000,
-             "against": "largest distance block (MiB)", "against_ms": None, "ratio": None,
-             "note": f"{block / 2**20:.0f} MiB = one (min(N, {CHUNK}), N) float32 block"}]
+    rows = [{"what": f"kNN k=24, N={n}, chunked cdist + topk (no C++)", "median_ms": t_ref * 1000,
+             "against": "", "ratio": None,
+             "note": f"largest distance block {block / 2**20:.0f} MiB = one (min(N, {CHUNK}), N) float32 block"}]
+    if cpp_extension() is not None:
+        with kernels("cpp"):
+            t = median_time(lambda: knn(q, q, 24), repeats)
+        rows.append({"what": f"kNN k=24, N={n}, C++ kernel", "median_ms": t * 1000,
+                     "against": "chunked cdist + topk", "against_ms": t_ref * 1000, "ratio": t / t_ref,
+                     "note": f"no distance matrix: {n * 4 // 1024} KiB of distances per thread"})
+    return rows
 
 
-def bench_data(repeats: int, frames: int = 60) -> list[dict]:
+def bench_data(repeats: int, frames: int = 50, sequences: int = 6) -> list[dict]:
     from mmflow_data.prepare import PrepareConfig, prepare
     from mmflow_data.synth import SynthConfig, synthesize
 
     out = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        cfg = SynthConfig(train_sequences=4, test_scenes=(), frames=frames, seed=0)
+        cfg = SynthConfig(train_sequences=sequences, test_scenes=(), frames=frames, seed=0)
         t = time.perf_counter()
         syn = synthesize(tmp / "raw", cfg, progress=False)
         t = time.perf_counter() - t
-        out.append({"what": f"mmflow synth, 4 sequences x {frames} frames, one process", "median_ms": t * 1000,
+        out.append({"what": f"mmflow synth, {sequences} sequences x {frames} frames, one process", "median_ms": t * 1000,
                     "frames_per_s": syn["frames"] / t, "against": "target 20 frames/s per core", "ratio": None})
+        # real mmBody has no truth/ sidecar: also time a copy without it
+        shutil.copytree(tmp / "raw", tmp / "raw_no_truth", ignore=shutil.ignore_patterns("truth"))
         rates = {}
-        for workers in (1, 2):
+        for raw, workers in (("raw", 1), ("raw_no_truth", 1), ("raw", 2)):
             ts = []
             for rep in range(repeats):
-                d = tmp / f"shards_{workers}_{rep}"
+                d = tmp / f"shards_{raw}_{workers}_{rep}"
                 t = time.perf_counter()
-                s = prepare(tmp / "raw", d, PrepareConfig(), workers=workers, progress=False)
+                s = prepare(tmp / raw, d, PrepareConfig(), workers=workers, progress=False)
                 ts.append(time.perf_counter() - t)
-            rates[workers] = s["pairs_written"] / statistics.median(ts)
-        out.append({"what": "mmflow prepare, 1 worker, IO included", "pairs_per_s": rates[1],
-                    "against": "target 300 pairs/s", "ratio": rates[1] / 300.0})
-        out.append({"what": "mmflow prepare, 2 workers", "pairs_per_s": rates[2],
-                    "against": "1 worker (scaling)", "ratio": rates[2] / rates[1]})
+            rates[raw, workers] = s["pairs_written"] / statistics.median(ts)
+        one = rates["raw", 1]
+        out.append({"what": "mmflow prepare, 1 worker, IO included (synthetic, with its truth sidecar)",
+                    "pairs_per_s": one, "against": "target 300 pairs/s", "ratio": one / 300.0})
+        out.append({"what": "mmflow prepare, 1 worker, IO included, no truth sidecar (as real mmBody)",
+                    "pairs_per_s": rates["raw_no_truth", 1], "against": "target 300 pairs/s",
+                    "ratio": rates["raw_no_truth", 1] / 300.0})
+        out.append({"what": "mmflow prepare, 2 workers", "pairs_per_s": rates["raw", 2],
+                    "against": "1 worker (scaling)", "ratio": rates["raw", 2] / one})
     return out
 
 
@@ -195,11 +294,13 @@ def main(out, repeats, rational_rows, sizes, skip_data, quick):
     if quick:
         repeats, rational_rows, sizes = 2, 4096, "64,128"
     rows = bench_rational(rational_rows, repeats)
-    rows += bench_inference([int(s) for s in sizes.split(",")], repeats)
-    rows += bench_training(max(2, repeats // 2), *((64, 2) if quick else (512, 16)))
+    rows += bench_neighbour_block(repeats, *((2, 64, 8, 16) if quick else ()))
+    with kernels("auto"):  # the default kernels, whatever the caller's environment says
+        rows += bench_inference([int(s) for s in sizes.split(",")], repeats)
+        rows += bench_training(max(2, repeats // 2), *((64, 2) if quick else (512, 16)))
     rows += bench_knn(512 if quick else 4096, repeats)
     if not skip_data:
-        rows += bench_data(1, 8) if quick else bench_data(2)
+        rows += bench_data(1, 8, 2) if quick else bench_data(2)
     md = write_table(rows, machine_info(), Path(out), "python -m pipelines.bench_speed " + " ".join(sys.argv[1:]))
     click.echo(md.read_text())
 

@@ -357,3 +357,19 @@ def test_knn_matches_brute_force(monkeypatch, backend):
         assert torch.allclose(d.gather(2, idx), d.sort(dim=-1).values[..., :kk], atol=1e-6)
     twins = torch.zeros(1, 5, 3)  # all equidistant: every index exactly once
     assert sorted(knn(twins, twins, 5)[0, 0].tolist()) == [0, 1, 2, 3, 4]
+
+
+def test_equal_size_clouds_encode_as_one_batch_exactly():
+    """encode() stacks PC1 and PC2 when their shapes match; the features equal those of
+    two separate encoder passes (and of the unequal-size path)."""
+    torch.manual_seed(0)
+    net = DiFF(TINY.model).eval()
+    p1, p2 = torch.randn(2, 30, 3), torch.randn(2, 30, 3)
+    f1, f2 = torch.randn(2, 30, 2), torch.randn(2, 30, 2)
+    with torch.no_grad():
+        enc = net.encode(p1, p2, f1, f2)
+        centre = p1.mean(dim=1, keepdim=True)
+        assert torch.allclose(enc.f1, net.encoder(p1, f1, centre), atol=1e-6)
+        assert torch.allclose(enc.f2, net.encoder(p2, f2, centre), atol=1e-6)
+        short = net.encode(p1, p2[:, :25], f1, f2[:, :25])
+        assert torch.allclose(short.f1, enc.f1, atol=1e-6) and short.f2.shape == (2, 25, TINY.model.width)

@@ -53,7 +53,8 @@ def test_bench_speed_quick_runs(tmp_path):
     assert r.exit_code == 0, r.output
     rows = json.loads((tmp_path / "speed.json").read_text())["rows"]
     whats = " ".join(x["what"] for x in rows)
-    for needle in ("cpp kernel", "compiled kernel", "eager kernel", "DiFF inference", "FLOT", "training step",
-                   "kNN", "prepare, 1 worker", "prepare, 2 workers", "synth"):
+    for needle in ("cpp kernel", "compiled kernel", "eager kernel", "neighbour block", "DiFF inference", "FLOT",
+                   "training step", "kNN", "C++ kernel", "prepare, 1 worker", "no truth sidecar", "prepare, 2 workers",
+                   "synth"):
         assert needle in whats or needle in " ".join(str(x.get("against")) for x in rows)
     assert all(r["ratio"] > 0 for r in rows if r.get("ratio") is not None)
