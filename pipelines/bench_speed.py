@@ -300,7 +300,7 @@ def main(out, repeats, rational_rows, sizes, skip_data, quick):
         rows += bench_training(max(2, repeats // 2), *((64, 2) if quick else (512, 16)))
     rows += bench_knn(512 if quick else 4096, repeats)
     if not skip_data:
-        rows += bench_data(1, 8, 2) if quick else bench_data(2)
+        rows += bench_data(1, 8, 2) if quick else bench_data(3)
     md = write_table(rows, machine_info(), Path(out), "python -m pipelines.bench_speed " + " ".join(sys.argv[1:]))
     click.echo(md.read_text())
 
