@@ -452,6 +452,11 @@ void check_neighbour_args(const torch::Tensor& centre, const torch::Tensor& ref,
   TORCH_CHECK(centre.size(0) == ref.size(0) && centre.size(0) == idx.size(0) && centre.size(1) == idx.size(1) &&
                   centre.size(2) == ref.size(2), "neighbour kernels: mismatched shapes");
   TORCH_CHECK(idx.scalar_type() == torch::kInt64, "neighbour kernels: idx must be int64");
+  if (idx.numel() > 0) {  // the kernels index ref rows directly: an index out of range must not get there
+    const auto range = torch::aminmax(idx);
+    TORCH_CHECK(std::get<0>(range).item<int64_t>() >= 0 && std::get<1>(range).item<int64_t>() < ref.size(1),
+                "neighbour kernels: idx out of range [0, ", ref.size(1), ")");
+  }
 }
 }  // namespace
 

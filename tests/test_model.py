@@ -288,6 +288,10 @@ def test_fused_neighbour_block_gradcheck_float64():
         return kan._NeighbourMaxFn.apply(t[0], t[1], idx, *t[2:], 1e-5)
 
     assert torch.autograd.gradcheck(fn, (centre, ref, gamma, beta, a, b, w))
+    bad = idx.clone()
+    bad[0, 0, 0] = 6  # ref has 6 rows
+    with pytest.raises(RuntimeError, match="out of range"):
+        kan._NeighbourMaxFn.apply(centre, ref, bad, gamma, beta, a, b, w, 1e-5)
 
 
 def test_diff_forward_and_grads_equal_across_kernels(monkeypatch):
