@@ -19,15 +19,35 @@ CFLAGS = ["-O3", "-march=native", "-fopenmp", "-fno-math-errno", "-fno-trapping-
 FUNCTIONS = ["rational_forward", "rational_backward", "neighbour_forward", "neighbour_backward", "knn_forward"]
 
 
+def _cpu_tag() -> str:
+    """A short hash of this CPU's model and instruction-set flags: the build uses
+    -march=native, so a cache shared by different machines must not hand one CPU's
+    binary to another."""
+    import hashlib
+    import platform
+
+    text = platform.machine() + platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("model name", "flags", "Features")):
+                text += line
+                if line.startswith(("flags", "Features")):
+                    break
+    except OSError:
+        pass
+    return hashlib.sha1(text.encode()).hexdigest()[:10]
+
+
 def cpp_extension():
-    """The C++ CPU kernels (built once with the system compiler and ninja, about 30 s, then
-    cached by torch under ~/.cache/torch_extensions), or None when they cannot be built."""
+    """The C++ CPU kernels (built once per CPU type with the system compiler and ninja,
+    about 30 s, then cached by torch under ~/.cache/torch_extensions), or None when they
+    cannot be built."""
     if "module" not in _CPP:
         try:
             from torch.utils.cpp_extension import load_inline
 
             src = Path(__file__).with_name("kan_cpu.cpp").read_text()
-            _CPP["module"] = load_inline(name="mmflow_kan_cpu", cpp_sources=[src], functions=FUNCTIONS,
+            _CPP["module"] = load_inline(name=f"mmflow_kan_cpu_{_cpu_tag()}", cpp_sources=[src], functions=FUNCTIONS,
                                          extra_cflags=CFLAGS, extra_ldflags=["-fopenmp"], verbose=False)
         except Exception:  # no compiler or ninja: other kernels take over
             _CPP["module"] = None
