@@ -8,8 +8,10 @@ the world frame: X right, Y depth (boresight), Z up, metres. This module only re
 from __future__ import annotations
 
 import ast
+import io
 import re
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -32,17 +34,30 @@ class MmBodyError(ValueError):
 
 @dataclass(frozen=True)
 class RadarFrame:
-    """One radar frame. xyz (N, 3) m; velocity (N,) m/s radial; power (N,) dB-like;
-    rgb (N, 3) uint8, the colour packed in column 3 as float32 bits 0x00RRGGBB."""
+    """One radar frame: the raw (N, 6) float64 rows, with xyz (N, 3) m, velocity (N,) m/s
+    radial, power (N,) dB-like and rgb (N, 3) uint8 (the colour packed in column 3 as
+    float32 bits 0x00RRGGBB, decoded on first use)."""
 
-    xyz: np.ndarray
-    velocity: np.ndarray
-    power: np.ndarray
-    rgb: np.ndarray
     raw: np.ndarray
 
+    @property
+    def xyz(self) -> np.ndarray:
+        return self.raw[:, :3]
+
+    @property
+    def velocity(self) -> np.ndarray:
+        return self.raw[:, 4]
+
+    @property
+    def power(self) -> np.ndarray:
+        return self.raw[:, 5]
+
+    @cached_property
+    def rgb(self) -> np.ndarray:
+        return decode_rgb(self.raw[:, 3])
+
     def __len__(self) -> int:
-        return len(self.xyz)
+        return len(self.raw)
 
 
 @dataclass(frozen=True)
@@ -87,11 +102,35 @@ def encode_rgb(rgb: np.ndarray) -> np.ndarray:
     return bits.astype(np.uint32).view(np.float32).astype(np.float64)
 
 
+#: The header numpy's own writers produce for a plain C-order array.
+_NPY_HEADER = re.compile(r"\{'descr': '([<>|=]?[a-zA-Z]\d*)', 'fortran_order': False, 'shape': \(([\d, ]*)\), *\}")
+
+
+def parse_npy(data: bytes) -> np.ndarray:
+    """The array in the bytes of one .npy file. The plain case (a C-order numeric array,
+    as ``np.save`` writes it) is parsed directly, several times faster than ``np.load``,
+    which evaluates every header as a Python literal; anything else goes to ``np.load``
+    (never with pickles). Raises ValueError on a truncated or malformed file."""
+    if data[:6] == b"\x93NUMPY" and len(data) >= 10:
+        start = 10 if data[6] == 1 else 12
+        hlen = int.from_bytes(data[8:start], "little")
+        m = _NPY_HEADER.fullmatch(data[start:start + hlen].decode("latin1").strip())
+        if m is not None:
+            dtype = np.dtype(m[1])
+            shape = tuple(int(x) for x in m[2].split(",") if x.strip())
+            count = int(np.prod(shape))
+            if len(data) < start + hlen + count * dtype.itemsize:
+                raise ValueError(f"truncated: {len(data) - start - hlen} data bytes for shape {shape} {dtype}")
+            if not dtype.hasobject:
+                return np.frombuffer(bytearray(data), dtype, count=count, offset=start + hlen).reshape(shape)
+    return np.load(io.BytesIO(data), allow_pickle=False)
+
+
 def read_radar(path: Path | str) -> RadarFrame:
     """Read ``radar/frame_K.npy``; raise MmBodyError naming the file on any problem."""
     path = Path(path)
     try:
-        arr = np.load(path, allow_pickle=False)
+        arr = parse_npy(path.read_bytes())
     except FileNotFoundError:
         raise MmBodyError(path, "radar file is missing") from None
     except Exception as exc:  # truncated or not an npy at all
@@ -100,7 +139,7 @@ def read_radar(path: Path | str) -> RadarFrame:
         raise MmBodyError(path, f"expected a radar array of shape (N, {RADAR_COLUMNS}), got {getattr(arr, 'shape', None)}")
     if arr.dtype != np.float64:
         raise MmBodyError(path, f"expected dtype float64, got {arr.dtype}")
-    return RadarFrame(xyz=arr[:, :3], velocity=arr[:, 4], power=arr[:, 5], rgb=decode_rgb(arr[:, 3]), raw=arr)
+    return RadarFrame(raw=arr)
 
 
 _MESH_KEYS = {"pose": (69,), "pose_hand": (90,), "shape": (16,), "vertices": (NUM_VERTICES, 3), "joints": (55, 3)}
@@ -110,12 +149,13 @@ def read_mesh(path: Path | str) -> MeshFrame:
     """Read ``mesh/frame_K.npz``; raise MmBodyError naming the file and key on any problem."""
     path = Path(path)
     try:
-        with np.load(path, allow_pickle=False) as z:
+        with zipfile.ZipFile(path) as z:
+            members = {n[:-4] if n.endswith(".npy") else n: n for n in z.namelist()}
             data = {}
             for key, shape in _MESH_KEYS.items():
-                if key not in z.files:
-                    raise MmBodyError(path, f"mesh file lacks key '{key}' (has {sorted(z.files)})")
-                a = z[key]
+                if key not in members:
+                    raise MmBodyError(path, f"mesh file lacks key '{key}' (has {sorted(members)})")
+                a = parse_npy(z.read(members[key]))
                 if a.shape != shape:
                     raise MmBodyError(path, f"key '{key}' has shape {a.shape}, expected {shape}")
                 if not np.issubdtype(a.dtype, np.floating):
@@ -125,7 +165,7 @@ def read_mesh(path: Path | str) -> MeshFrame:
         raise
     except FileNotFoundError:
         raise MmBodyError(path, "mesh file is missing") from None
-    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
+    except (zipfile.BadZipFile, zlib.error, ValueError, OSError, EOFError) as exc:
         raise MmBodyError(path, f"not a valid .npz mesh file ({exc})") from None
     pose = data["pose"]
     return MeshFrame(transl=pose[0:3], root_orient=pose[3:6], body_pose=pose[6:69].reshape(21, 3),

@@ -134,3 +134,26 @@ def test_validate_cli_counts(root):
 def test_validate_cli_fails_on_non_root(tmp_path):
     r = CliRunner().invoke(main, ["validate", str(tmp_path)])
     assert r.exit_code != 0 and "not an mmBody root" in r.output
+
+
+def test_parse_npy_equals_np_load(tmp_path):
+    """The direct .npy parser against np.load: dtypes, shapes (0-d, empty, 3-d), a
+    Fortran-order array (handed to np.load), writable results, truncation refused."""
+    import io
+
+    from mmflow_data.mmbody import parse_npy
+
+    rng = np.random.default_rng(0)
+    arrays = [rng.normal(size=(7, 6)), rng.normal(size=5).astype(np.float32), np.arange(12, dtype=">i4").reshape(2, 3, 2),
+              np.array(3.5), np.zeros((0, 3)), np.asfortranarray(rng.normal(size=(4, 3))), np.array([True, False])]
+    for a in arrays:
+        buf = io.BytesIO()
+        np.save(buf, a)
+        got = parse_npy(buf.getvalue())
+        assert got.dtype == a.dtype and got.shape == a.shape and np.array_equal(got, a)
+        if got.size:
+            got.flat[0] = got.flat[0]  # writable
+    buf = io.BytesIO()
+    np.save(buf, arrays[0])
+    with pytest.raises(ValueError, match="truncated"):
+        parse_npy(buf.getvalue()[:-8])
