@@ -15,6 +15,7 @@
 //   matrix, only M floats per thread.
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
+#include <atomic>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -216,7 +217,8 @@ void neighbour_forward_rows(const T* __restrict__ centre, const T* __restrict__ 
                             const T* __restrict__ gamma, const T* __restrict__ beta, const T* __restrict__ Ap,
                             const T* __restrict__ Bp, const T* __restrict__ Wp, T* __restrict__ out,
                             int32_t* __restrict__ amax, T* __restrict__ work, int64_t s, int64_t e,
-                            int64_t rows_per_batch, int64_t M, int64_t k, int64_t C, T eps, int m1_rt, int n_rt) {
+                            int64_t rows_per_batch, int64_t M, int64_t k, int64_t C, T eps, int m1_rt, int n_rt,
+                            bool& bad_index) {
   const int m1 = M1 > 0 ? M1 : m1_rt;
   const int n = N > 0 ? N : n_rt;
   T* __restrict__ h = work;
@@ -228,8 +230,14 @@ void neighbour_forward_rows(const T* __restrict__ centre, const T* __restrict__ 
     const T* __restrict__ cr = centre + r * C;
     T* __restrict__ o = out + r * C;
     int32_t* __restrict__ am = amax + r * C;
-    for (int64_t j = 0; j < k; ++j)
-      row_stats(cr, ref + (bM + idx[r * k + j]) * C, h + j * C, C, eps, means[j], rstds[j]);
+    for (int64_t j = 0; j < k; ++j) {
+      const int64_t m = idx[r * k + j];
+      if (m < 0 || m >= M) {  // refused by the caller after the loop; never read out of range
+        bad_index = true;
+        return;
+      }
+      row_stats(cr, ref + (bM + m) * C, h + j * C, C, eps, means[j], rstds[j]);
+    }
     for (int64_t j = 0; j < k; ++j) {
       const T* __restrict__ hj = h + j * C;
       const T mean = means[j], rstd = rstds[j];
@@ -269,11 +277,15 @@ void neighbour_forward_impl(const T* centre, const T* ref, const int64_t* idx, c
                             const T* a, const T* b, const T* w, T* out, int32_t* amax, int64_t rows,
                             int64_t rows_per_batch, int64_t M, int64_t k, int64_t C, int64_t G, T eps, int m1, int n) {
   const auto A = expand(a, G, m1, C), B = expand(b, G, n, C), W = expand(w, G, 1, C);
+  std::atomic<bool> bad{false};
   at::parallel_for(0, rows, 8, [&](int64_t s, int64_t e) {
     std::vector<T> work((k + 1) * C + 2 * k);
+    bool bad_here = false;
     neighbour_forward_rows<T, M1, N>(centre, ref, idx, gamma, beta, A.data(), B.data(), W.data(), out, amax,
-                                     work.data(), s, e, rows_per_batch, M, k, C, eps, m1, n);
+                                     work.data(), s, e, rows_per_batch, M, k, C, eps, m1, n, bad_here);
+    if (bad_here) bad = true;
   });
+  TORCH_CHECK(!bad, "neighbour kernels: idx out of range [0, ", M, ")");
 }
 
 template <typename T, int M1, int N>
@@ -452,11 +464,6 @@ void check_neighbour_args(const torch::Tensor& centre, const torch::Tensor& ref,
   TORCH_CHECK(centre.size(0) == ref.size(0) && centre.size(0) == idx.size(0) && centre.size(1) == idx.size(1) &&
                   centre.size(2) == ref.size(2), "neighbour kernels: mismatched shapes");
   TORCH_CHECK(idx.scalar_type() == torch::kInt64, "neighbour kernels: idx must be int64");
-  if (idx.numel() > 0) {  // the kernels index ref rows directly: an index out of range must not get there
-    const auto range = torch::aminmax(idx);
-    TORCH_CHECK(std::get<0>(range).item<int64_t>() >= 0 && std::get<1>(range).item<int64_t>() < ref.size(1),
-                "neighbour kernels: idx out of range [0, ", ref.size(1), ")");
-  }
 }
 }  // namespace
 

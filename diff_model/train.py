@@ -85,6 +85,15 @@ def _distributed() -> tuple[int, int]:
     return rank, ws
 
 
+def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
+    """AdamW, as the fused single-kernel implementation where this torch has it for the
+    parameters' device (one pass per step instead of a handful of ops per parameter)."""
+    try:
+        return torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
+    except (RuntimeError, TypeError, ValueError):
+        return torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+
+
 def train(shards, cfg: TrainConfig, out_dir, resume: bool = False, device: str | None = None,
           progress: bool = True, stop_after_epoch: int | None = None) -> dict:
     """Train DiFF on the 'train' split of ``shards``; checkpoints ``out_dir/checkpoint.pt``
@@ -107,7 +116,7 @@ def train(shards, cfg: TrainConfig, out_dir, resume: bool = False, device: str |
         require_prior(train_split, cfg.prior)
     data = FixedSizePairs(train_split, cfg.n_points, cfg.seed, cfg.max_train_samples, cfg.augment)
     model = build_model(cfg).to(dev)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt = make_optimizer(model, cfg)
     per_rank = int(np.ceil(len(data) / world))
     steps_per_epoch = max(1, int(np.ceil(per_rank / cfg.batch_size)))
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs * steps_per_epoch)

@@ -170,11 +170,12 @@ def bench_training(repeats: int, n_points: int = 512, batch: int = 16) -> list[d
 
     from diff_model.config import CONFIGS
     from diff_model.flow_matching import DiFF, flow_matching_loss
+    from diff_model.train import make_optimizer
 
     cfg = CONFIGS["paper"]
     torch.manual_seed(0)
     model = DiFF(cfg.model)
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    opt = make_optimizer(model, cfg)
     p1 = torch.randn(batch, n_points, 3) * 0.3 + torch.tensor([0.0, 3.5, 0.0])
     b = {"pc1": p1, "pc2": p1 + 0.01 * torch.randn_like(p1), "feat1": torch.randn(batch, n_points, 2),
          "feat2": torch.randn(batch, n_points, 2), "flow": 0.01 * torch.randn_like(p1),
