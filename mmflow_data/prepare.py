@@ -225,6 +225,7 @@ def prepare(raw_root: Path | str, out_dir: Path | str, cfg: PrepareConfig, worke
             done.append(seq.seq_id)
             continue
         jobs.append((seq, split, path, cfg))
+    jobs.sort(key=lambda job: -len(job[0].frames))  # longest first: the workers finish together
     t0 = time.perf_counter()
     summaries = []
     with tqdm(total=len(jobs), desc="prepare", unit="seq", disable=not progress) as bar:
