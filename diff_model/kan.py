@@ -144,12 +144,22 @@ class _NeighbourMaxFn(torch.autograd.Function):
         return g_centre, g_ref, None, g_gamma, g_beta, g_a, g_b, g_w, None
 
 
-def rational(x: torch.Tensor, a: torch.Tensor, b: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """phi(x) with the explicit backward; computed in float32 at least, returned in x's dtype."""
+def _float32_or_wider(fn, *tensors):
+    """fn(*tensors) computed in float32 at least (with autocast off), returned in the
+    first tensor's dtype. Plain float32 tensors outside autocast, the common case, go
+    straight through: the casts and the context cost more than a small kernel."""
+    x = tensors[0]
+    if all(t.dtype == torch.float32 for t in tensors) and not torch.is_autocast_enabled(x.device.type):
+        return fn(*tensors)
     dt = torch.promote_types(x.dtype, torch.float32)
     with torch.autocast(device_type=x.device.type, enabled=False):
-        out = _RationalFn.apply(x.to(dt), a.to(dt), b.to(dt), w.to(dt))
+        out = fn(*(t.to(dt) for t in tensors))
     return out.to(x.dtype)
+
+
+def rational(x: torch.Tensor, a: torch.Tensor, b: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """phi(x) with the explicit backward; computed in float32 at least, returned in x's dtype."""
+    return _float32_or_wider(_RationalFn.apply, x, a, b, w)
 
 
 class Rational(nn.Module):
@@ -189,19 +199,19 @@ class KANLayer(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.activate(self.linear(x))
 
+    def _fused(self, h: torch.Tensor) -> bool:
+        return isinstance(self.act, Rational) and backend_for(h) == "cpp"
+
     def activate(self, h: torch.Tensor) -> torch.Tensor:
-        """LayerNorm and activation of an already linear-mapped input."""
+        """LayerNorm and activation of an already linear-mapped input (..., C)."""
         return self.act(self.norm(h))
 
     def activate_max(self, centre: torch.Tensor, ref: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         """max_j activate(centre[b, i] + ref[b, idx[b, i, j]]): centre (B, N, C), ref (B, M, C),
         idx (B, N, k) -> (B, N, C). On the CPU with the C++ kernel (and the rational
         activation) one fused pass per row, so the (B, N, k, C) tensor is never built."""
-        if isinstance(self.act, Rational) and idx.shape[-1] > 0 and backend_for(centre) == "cpp":
-            dt = torch.promote_types(centre.dtype, torch.float32)
-            with torch.autocast(device_type=centre.device.type, enabled=False):
-                out = _NeighbourMaxFn.apply(centre.to(dt), ref.to(dt), idx, self.norm.weight.to(dt),
-                                            self.norm.bias.to(dt), self.act.a.to(dt), self.act.b.to(dt),
-                                            self.act.w.to(dt), self.norm.eps)
-            return out.to(centre.dtype)
-        return self.activate(centre.unsqueeze(2) + gather(ref, idx)).max(dim=2).values
+        if self._fused(centre) and idx.shape[-1] > 0:
+            norm, act = self.norm, self.act
+            return _float32_or_wider(lambda c, r, g, b_, a, b, w: _NeighbourMaxFn.apply(c, r, idx, g, b_, a, b, w, norm.eps),
+                                     centre, ref, norm.weight, norm.bias, act.a, act.b, act.w)
+        return self.act(self.norm(centre.unsqueeze(2) + gather(ref, idx))).max(dim=2).values
