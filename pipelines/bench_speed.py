@@ -165,6 +165,28 @@ def bench_inference(sizes, repeats: int, steps: int = 10) -> list[dict]:
     return out
 
 
+def bench_inference_fresh_process(n: int, repeats: int) -> list[dict]:
+    """The N=n inference row again in a new Python process. FLOT's (N, N) Sinkhorn
+    temporaries are sensitive to the allocator: in a fresh process glibc hands each one
+    new pages (page faults), later in a long process (here, after the big rational
+    tensors) its raised mmap threshold serves them from the heap. Both states are real."""
+    import json
+    import subprocess
+    import sys
+
+    code = ("import json, sys; from pipelines.bench_speed import bench_inference, kernels\n"
+            f"with kernels('auto'): rows = bench_inference([{n}], {repeats})\n"
+            "json.dump(rows, sys.stdout)")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parents[1])
+    if res.returncode != 0:
+        return [{"what": f"DiFF inference N={n}, fresh process", "note": f"failed: {res.stderr.strip()[-200:]}"}]
+    rows = json.loads(res.stdout)
+    for r in rows:
+        r["what"] += ", in a fresh process"
+    return rows
+
+
 def bench_training(repeats: int, n_points: int = 512, batch: int = 16) -> list[dict]:
     import torch
 
@@ -297,7 +319,9 @@ def main(out, repeats, rational_rows, sizes, skip_data, quick):
     rows = bench_rational(rational_rows, repeats)
     rows += bench_neighbour_block(repeats, *((2, 64, 8, 16) if quick else ()))
     with kernels("auto"):  # the default kernels, whatever the caller's environment says
-        rows += bench_inference([int(s) for s in sizes.split(",")], repeats)
+        ns = [int(s) for s in sizes.split(",")]
+        rows += bench_inference(ns, repeats)
+        rows += bench_inference_fresh_process(512 if 512 in ns else ns[0], repeats)
         rows += bench_training(max(2, repeats // 2), *((64, 2) if quick else (512, 16)))
     rows += bench_knn(512 if quick else 4096, repeats)
     if not skip_data:
