@@ -145,22 +145,29 @@ def read_radar(path: Path | str) -> RadarFrame:
 _MESH_KEYS = {"pose": (69,), "pose_hand": (90,), "shape": (16,), "vertices": (NUM_VERTICES, 3), "joints": (55, 3)}
 
 
+def read_npz(path: Path, keys) -> dict[str, np.ndarray]:
+    """The arrays ``keys`` of an .npz file, through ``parse_npy``. Raises MmBodyError for
+    a missing key; zipfile, zlib, ValueError and OSError errors pass through."""
+    with zipfile.ZipFile(path) as z:
+        members = {n[:-4] if n.endswith(".npy") else n: n for n in z.namelist()}
+        missing = [k for k in keys if k not in members]
+        if missing:
+            raise MmBodyError(path, f"file lacks key '{missing[0]}' (has {sorted(members)})")
+        return {k: parse_npy(z.read(members[k])) for k in keys}
+
+
 def read_mesh(path: Path | str) -> MeshFrame:
     """Read ``mesh/frame_K.npz``; raise MmBodyError naming the file and key on any problem."""
     path = Path(path)
     try:
-        with zipfile.ZipFile(path) as z:
-            members = {n[:-4] if n.endswith(".npy") else n: n for n in z.namelist()}
-            data = {}
-            for key, shape in _MESH_KEYS.items():
-                if key not in members:
-                    raise MmBodyError(path, f"mesh file lacks key '{key}' (has {sorted(members)})")
-                a = parse_npy(z.read(members[key]))
-                if a.shape != shape:
-                    raise MmBodyError(path, f"key '{key}' has shape {a.shape}, expected {shape}")
-                if not np.issubdtype(a.dtype, np.floating):
-                    raise MmBodyError(path, f"key '{key}' has dtype {a.dtype}, expected float")
-                data[key] = a.astype(np.float64, copy=False)
+        data = read_npz(path, _MESH_KEYS)
+        for key, shape in _MESH_KEYS.items():
+            a = data[key]
+            if a.shape != shape:
+                raise MmBodyError(path, f"key '{key}' has shape {a.shape}, expected {shape}")
+            if not np.issubdtype(a.dtype, np.floating):
+                raise MmBodyError(path, f"key '{key}' has dtype {a.dtype}, expected float")
+            data[key] = a.astype(np.float64, copy=False)
     except MmBodyError:
         raise
     except FileNotFoundError:

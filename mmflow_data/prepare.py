@@ -16,7 +16,7 @@ from . import skeleton as sk
 from .annotate import (AnnotateConfig, crop_and_label, flow_from_parts, joint_part, mesh_flow, solve_part_transforms,
                        vertex_parts)
 from .doppler import measured_prior, radial_prior
-from .mmbody import MmBodyError, MmBodyRoot, Sequence
+from .mmbody import MmBodyError, MmBodyRoot, Sequence, read_npz
 from .shards import is_complete, shard_path, write_index, write_sequence_shard
 
 PAPER_TRAIN = tuple(range(0, 6)) + tuple(range(7, 17))
@@ -125,8 +125,7 @@ def read_truth(seq: Sequence, k: int) -> dict | None:
     tp = seq.truth_path(k)
     if not tp.is_file():
         return None
-    with np.load(tp, allow_pickle=False) as z:
-        return {"displacement": z["displacement"]}
+    return read_npz(tp, ["displacement"])
 
 
 def annotate_raw_pair(seq: Sequence, k: int, cfg: PrepareConfig):
