@@ -12,7 +12,7 @@ from . import skeleton as sk
 from .annotate import SOLVERS, solve_part_transforms
 from .doppler import DopplerFit, fit_doppler, radial_directions
 from .mmbody import MmBodyRoot, Sequence
-from .prepare import PrepareConfig, annotate_raw_pair
+from .prepare import PrepareConfig, annotate_raw_pair, read_skin_weights, reference_vertex_parts
 
 
 @dataclass
@@ -189,6 +189,19 @@ def shard_stats(out_dir: Path) -> dict:
     return out
 
 
+class _SequenceParts:
+    """``parts(seq)``: the sequence's vertex parts, computed once per sequence."""
+
+    def __init__(self, cfg: PrepareConfig):
+        self.skin = read_skin_weights(cfg.body_model)
+        self.done: dict[str, np.ndarray | None] = {}
+
+    def __call__(self, seq: Sequence):
+        if seq.seq_id not in self.done:
+            self.done[seq.seq_id] = reference_vertex_parts(seq, self.skin)
+        return self.done[seq.seq_id]
+
+
 def groundtruth_fidelity(raw_root: Path, cfg: PrepareConfig = PrepareConfig(), max_pairs: int = 200,
                          solvers=SOLVERS) -> dict:
     """Error |s_i - true displacement| (mm) of each solver's ground truth on synthetic data
@@ -201,12 +214,13 @@ def groundtruth_fidelity(raw_root: Path, cfg: PrepareConfig = PrepareConfig(), m
         raise ValueError(f"{raw_root}: no truth sidecar (truth/frame_K.npz); fidelity needs synthetic data")
     step = max(1, len(pairs) // max_pairs)
     pairs = pairs[::step][:max_pairs]
+    parts = _SequenceParts(cfg)
     out = {}
     for solver in solvers:
         c = replace(cfg, annotate=replace(cfg.annotate, solver=solver))
         e_all, p_all = [], []
         for seq, k in pairs:
-            rec, *_ = annotate_raw_pair(seq, k, c)
+            rec, *_ = annotate_raw_pair(seq, k, c, parts(seq))
             ok = rec["flow_valid"]
             e_all.append(np.linalg.norm(rec["flow"] - rec["flow_true"], axis=1)[ok] * 1000)
             p_all.append(rec["part"][ok])
@@ -235,8 +249,9 @@ def doppler_check(path: Path, cfg: PrepareConfig = PrepareConfig(), max_pairs: i
         root = MmBodyRoot(path)
         pairs = [(s, k) for s in root for k, _ in s.pairs()]
         step = max(1, len(pairs) // max_pairs)
+        parts = _SequenceParts(cfg)
         for seq, k in pairs[::step][:max_pairs]:
-            rec, *_ = annotate_raw_pair(seq, k, cfg)
+            rec, *_ = annotate_raw_pair(seq, k, cfg, parts(seq))
             ok = rec["flow_valid"]
             vs.append(rec["velocity"][ok])
             gs.append(np.einsum("nc,nc->n", rec["flow"][ok], radial_directions(rec["points"][ok])))

@@ -68,7 +68,8 @@ def load_split_mapping(split: str) -> dict | None:
     return mapping
 
 
-def _skin_weights(body_model: str | None) -> np.ndarray | None:
+def read_skin_weights(body_model: str | None) -> np.ndarray | None:
+    """The skinning weights (V, 55) of an SMPL-X body model file, or None without one."""
     if body_model is None:
         return None
     with np.load(body_model, allow_pickle=False) as z:
@@ -128,12 +129,13 @@ def read_truth(seq: Sequence, k: int) -> dict | None:
     return read_npz(tp, ["displacement"])
 
 
-def annotate_raw_pair(seq: Sequence, k: int, cfg: PrepareConfig):
+def annotate_raw_pair(seq: Sequence, k: int, cfg: PrepareConfig, vertex_part: np.ndarray | None = None):
     """Annotate the raw pair (K, K+1) in memory, exactly as ``mmflow prepare`` does: the
     frame-K record with its pair fields (and ``flow_true`` where the synthetic truth
-    exists), both meshes and the sequence's vertex parts."""
+    exists), both meshes and the sequence's vertex parts (``reference_vertex_parts``,
+    computed here unless given: pass them when annotating many pairs of one sequence)."""
     ma, mb, ra = seq.mesh(k), seq.mesh(k + 1), seq.radar(k)
-    vpart = reference_vertex_parts(seq, _skin_weights(cfg.body_model))
+    vpart = reference_vertex_parts(seq, read_skin_weights(cfg.body_model)) if vertex_part is None else vertex_part
     rec = annotate_frame(ra.xyz, ra.velocity, ra.power, ma, cfg)
     rec.update(annotate_pair_fields(rec, ma, mb, cfg, vpart, read_truth(seq, k)))
     return rec, ma, mb, vpart
@@ -143,7 +145,7 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
     """Annotate every frame and pair of one sequence and write its shard atomically.
     Bad frames are skipped and counted with their reason."""
     t0 = time.perf_counter()
-    vpart = reference_vertex_parts(seq, _skin_weights(cfg.body_model))
+    vpart = reference_vertex_parts(seq, read_skin_weights(cfg.body_model))
     records: dict[int, dict] = {}
     meshes: dict[int, object] = {}
     skipped: dict[str, str] = {}
