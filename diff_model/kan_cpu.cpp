@@ -497,7 +497,8 @@ std::vector<torch::Tensor> neighbour_forward(torch::Tensor centre, torch::Tensor
   return {out, amax};
 }
 
-// Gradients of sum(grad * out) w.r.t. centre, ref, gamma, beta, a, b, w.
+// Gradients of sum(grad * out) w.r.t. centre, ref, gamma, beta, a, b, w. idx and amax are those of a
+// neighbour_forward call on the same tensors (which refused any index out of range).
 std::vector<torch::Tensor> neighbour_backward(torch::Tensor centre, torch::Tensor ref, torch::Tensor idx,
                                               torch::Tensor gamma, torch::Tensor beta, torch::Tensor a,
                                               torch::Tensor b, torch::Tensor w, double eps, torch::Tensor amax,
