@@ -79,7 +79,10 @@ class Encoder(nn.Module):
 
     def forward(self, xyz: torch.Tensor, features: torch.Tensor | None, centre: torch.Tensor) -> torch.Tensor:
         x = xyz - centre
-        inp = torch.cat([x, features], dim=-1) if self.cfg.use_features and features is not None else x
+        if self.cfg.use_features and features is None:
+            raise ValueError("this model takes per-point features (use_features=True): pass [velocity, power] "
+                             "or build it with use_features=False")
+        inp = torch.cat([x, features], dim=-1) if self.cfg.use_features else x
         feat = self.project(inp)
         idx = knn(xyz, xyz, self.cfg.k_encoder)  # one neighbour search serves all blocks
         for block in self.blocks:

@@ -377,3 +377,5 @@ def test_equal_size_clouds_encode_as_one_batch_exactly():
         assert torch.allclose(enc.f2, net.encoder(p2, f2, centre), atol=1e-6)
         short = net.encode(p1, p2[:, :25], f1, f2[:, :25])
         assert torch.allclose(short.f1, enc.f1, atol=1e-6) and short.f2.shape == (2, 25, TINY.model.width)
+        with pytest.raises(ValueError, match="use_features"):
+            net.encode(p1, p2, None, None)
