@@ -242,8 +242,40 @@ def bench_knn(n: int, repeats: int) -> list[dict]:
     return rows
 
 
-def bench_data(repeats: int, frames: int = 50, sequences: int = 6) -> list[dict]:
+def prepare_rates(tmp: Path, repeats: int) -> dict:
+    """Pairs/s of ``prepare`` on TMP/raw (1 and 2 workers) and TMP/raw_no_truth (1 worker),
+    median of ``repeats`` runs each."""
     from mmflow_data.prepare import PrepareConfig, prepare
+
+    rates = {}
+    for raw, workers in (("raw", 1), ("raw_no_truth", 1), ("raw", 2)):
+        ts = []
+        for rep in range(repeats):
+            d = Path(tmp) / f"shards_{raw}_{workers}_{rep}"
+            t = time.perf_counter()
+            s = prepare(Path(tmp) / raw, d, PrepareConfig(), workers=workers, progress=False)
+            ts.append(time.perf_counter() - t)
+        rates[raw, workers] = s["pairs_written"] / statistics.median(ts)
+    return rates
+
+
+def prepare_rates_in_fresh_process(tmp: Path, repeats: int) -> dict:
+    """``prepare_rates`` in a new Python process that imports only mmflow_data, as
+    ``mmflow prepare`` runs: forking workers from this process, which holds torch and
+    the models, costs more than the CLI ever pays."""
+    import json
+    import subprocess
+    import sys
+
+    code = ("import json, sys; from pipelines.bench_speed import prepare_rates\n"
+            f"r = prepare_rates({str(tmp)!r}, {repeats})\n"
+            "json.dump({f'{raw}|{w}': v for (raw, w), v in r.items()}, sys.stdout)")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).resolve().parents[1])
+    return {(key.split("|")[0], int(key.split("|")[1])): v for key, v in json.loads(res.stdout).items()}
+
+
+def bench_data(repeats: int, frames: int = 50, sequences: int = 6) -> list[dict]:
     from mmflow_data.synth import SynthConfig, synthesize
 
     out = []
@@ -257,15 +289,7 @@ def bench_data(repeats: int, frames: int = 50, sequences: int = 6) -> list[dict]
                     "frames_per_s": syn["frames"] / t, "against": "target 20 frames/s per core", "ratio": None})
         # real mmBody has no truth/ sidecar: also time a copy without it
         shutil.copytree(tmp / "raw", tmp / "raw_no_truth", ignore=shutil.ignore_patterns("truth"))
-        rates = {}
-        for raw, workers in (("raw", 1), ("raw_no_truth", 1), ("raw", 2)):
-            ts = []
-            for rep in range(repeats):
-                d = tmp / f"shards_{raw}_{workers}_{rep}"
-                t = time.perf_counter()
-                s = prepare(tmp / raw, d, PrepareConfig(), workers=workers, progress=False)
-                ts.append(time.perf_counter() - t)
-            rates[raw, workers] = s["pairs_written"] / statistics.median(ts)
+        rates = prepare_rates_in_fresh_process(tmp, repeats)
         one = rates["raw", 1]
         out.append({"what": "mmflow prepare, 1 worker, IO included (synthetic, with its truth sidecar)",
                     "pairs_per_s": one, "against": "target 300 pairs/s", "ratio": one / 300.0})
