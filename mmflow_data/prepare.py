@@ -5,6 +5,8 @@ import json
 import os
 import re
 import time
+import zipfile
+import zlib
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -122,11 +124,21 @@ def annotate_pair_fields(rec: dict, mesh_a, mesh_b, cfg: PrepareConfig, vertex_p
 
 
 def read_truth(seq: Sequence, k: int) -> dict | None:
-    """The synthetic truth sidecar of frame K (true displacement of every return), if any."""
+    """The synthetic truth sidecar of frame K (true displacement (N, 3) of every raw
+    return), or None where there is none; MmBodyError naming the file when it is broken."""
     tp = seq.truth_path(k)
     if not tp.is_file():
         return None
-    return read_npz(tp, ["displacement"])
+    try:
+        truth = read_npz(tp, ["displacement"])
+    except MmBodyError:
+        raise
+    except (zipfile.BadZipFile, zlib.error, ValueError, OSError, EOFError) as exc:
+        raise MmBodyError(tp, f"not a valid truth sidecar ({exc})") from None
+    d = truth["displacement"]
+    if d.ndim != 2 or d.shape[1] != 3:
+        raise MmBodyError(tp, f"displacement has shape {d.shape}, expected (N, 3)")
+    return truth
 
 
 def annotate_raw_pair(seq: Sequence, k: int, cfg: PrepareConfig, vertex_part: np.ndarray | None = None):
@@ -149,6 +161,7 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
     records: dict[int, dict] = {}
     meshes: dict[int, object] = {}
     skipped: dict[str, str] = {}
+    truth_unreadable: dict[str, str] = {}
     for k in seq.frames:
         try:
             mesh = seq.mesh(k)
@@ -163,8 +176,11 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
         meshes[k] = mesh
         prev = k - 1
         if prev in records:
-            records[prev].update(annotate_pair_fields(records[prev], meshes[prev], mesh, cfg, vpart,
-                                                      read_truth(seq, prev)))
+            try:
+                truth = read_truth(seq, prev)
+            except MmBodyError as exc:  # the pair stands without its synthetic truth
+                truth, truth_unreadable[str(prev)] = None, str(exc)
+            records[prev].update(annotate_pair_fields(records[prev], meshes[prev], mesh, cfg, vpart, truth))
             meshes.pop(prev, None)
         meshes.pop(k - 2, None)
     a = cfg.annotate
@@ -174,7 +190,7 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
         "doppler_sign": cfg.doppler_sign, "solver": a.solver, "part_names": list(sk.PART_NAMES),
         "coarse_names": list(sk.COARSE_NAMES), "skeleton_parents": sk.PARENTS,
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "package_version": __version__, "skipped_frames": skipped,
+        "package_version": __version__, "skipped_frames": skipped, "truth_unreadable": truth_unreadable,
         "prior_radial_source": "ground-truth flow (training prior)",
         "prior_doppler_source": "measured Doppler velocity", "config": asdict(cfg), "has_doppler": True,
         "source_format": "mmbody",

@@ -113,6 +113,17 @@ def test_bad_frames_are_skipped_and_counted(synth_root, tmp_path):
     assert (synth_root / "train" / "sequence_0" / "radar" / "frame_3.npy").stat().st_size > 100  # raw untouched
 
 
+def test_broken_truth_sidecar_leaves_the_pair_without_flow_true(synth_root, tmp_path):
+    raw = tmp_path / "raw"
+    shutil.copytree(synth_root / "train" / "sequence_0", raw / "train" / "sequence_0")
+    (raw / "train" / "sequence_0" / "truth" / "frame_2.npz").write_bytes(b"not a zip")
+    prepare(raw, tmp_path / "out", PrepareConfig(), progress=False)
+    ds = ShardDataset(tmp_path / "out")
+    by_k = {ds.samples[i]["k"]: ds[i] for i in range(len(ds))}
+    assert "flow_true" not in by_k[2] and "flow_true" in by_k[1] and "flow" in by_k[2]
+    assert "frame_2.npz" in ds.attrs()["truth_unreadable"]["2"]
+
+
 def test_raw_pair_annotation_equals_the_shard(synth_root, shards):
     """What ``mmflow inspect`` computes in memory is what ``prepare`` wrote."""
     seq = MmBodyRoot(synth_root).sequences[0]
