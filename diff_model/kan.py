@@ -199,9 +199,6 @@ class KANLayer(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.activate(self.linear(x))
 
-    def _fused(self, h: torch.Tensor) -> bool:
-        return isinstance(self.act, Rational) and backend_for(h) == "cpp"
-
     def activate(self, h: torch.Tensor) -> torch.Tensor:
         """LayerNorm and activation of an already linear-mapped input (..., C)."""
         return self.act(self.norm(h))
@@ -210,8 +207,13 @@ class KANLayer(nn.Module):
         """max_j activate(centre[b, i] + ref[b, idx[b, i, j]]): centre (B, N, C), ref (B, M, C),
         idx (B, N, k) -> (B, N, C). On the CPU with the C++ kernel (and the rational
         activation) one fused pass per row, so the (B, N, k, C) tensor is never built."""
-        if self._fused(centre) and idx.shape[-1] > 0:
+        if isinstance(self.act, Rational) and idx.shape[-1] > 0 and backend_for(centre) == "cpp":
             norm, act = self.norm, self.act
             return _float32_or_wider(lambda c, r, g, b_, a, b, w: _NeighbourMaxFn.apply(c, r, idx, g, b_, a, b, w, norm.eps),
                                      centre, ref, norm.weight, norm.bias, act.a, act.b, act.w)
-        return self.act(self.norm(centre.unsqueeze(2) + gather(ref, idx))).max(dim=2).values
+        return self.activate_max_unfused(centre, ref, idx)
+
+    def activate_max_unfused(self, centre: torch.Tensor, ref: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        """``activate_max`` by gather, LayerNorm, activation and max (any device, any
+        activation; it builds the (B, N, k, C) tensor)."""
+        return self.activate(centre.unsqueeze(2) + gather(ref, idx)).max(dim=2).values

@@ -43,6 +43,34 @@ inline float exp_poly(float x) {
 }
 inline double exp_poly(double x) { return std::exp(x); }
 
+// phi(x) for channel c from the per-channel coefficient tables (Horner).
+template <typename T>
+inline __attribute__((always_inline)) T rational_value(T xv, const T* __restrict__ Ap, const T* __restrict__ Bp,
+                                                        T wv, int64_t c, int64_t C, int m1, int n) {
+  T P = Ap[(m1 - 1) * C + c];
+#pragma GCC unroll 16
+  for (int q = m1 - 2; q >= 0; --q) P = P * xv + Ap[q * C + c];
+  T qv = Bp[(n - 1) * C + c];
+#pragma GCC unroll 16
+  for (int q = n - 2; q >= 0; --q) qv = qv * xv + Bp[q * C + c];
+  qv *= xv;
+  const T sig = T(1) / (T(1) + exp_poly(-xv));
+  return xv * sig + wv * P / std::sqrt(T(1) + qv * qv);
+}
+
+// Per-channel coefficient gradients acc (K, C), rows a (m1), b (n), w (1), summed into
+// their groups: ga (G, m1), gb (G, n), gw (G,).
+inline void add_to_groups(const double* acc, int64_t C, int64_t G, int m1, int n, double* ga, double* gb,
+                          double* gw) {
+  const int64_t cpg = C / G;
+  for (int64_t c = 0; c < C; ++c) {
+    const int64_t g = c / cpg;
+    for (int q = 0; q < m1; ++q) ga[g * m1 + q] += acc[q * C + c];
+    for (int q = 0; q < n; ++q) gb[g * n + q] += acc[(m1 + q) * C + c];
+    gw[g] += acc[(m1 + n) * C + c];
+  }
+}
+
 // Gradient terms of g * phi(x) for channel c: d/dx, d/dP (times x^i gives the a_i
 // gradient), d/dQ (times x^j gives b_j's) and d/dw.
 template <typename T>
@@ -99,14 +127,7 @@ void forward_rows(const T* __restrict__ x, const T* __restrict__ Ap, const T* __
     T* __restrict__ orow = out + r * C;
 #pragma GCC ivdep
     for (int64_t c = 0; c < C; ++c) {
-      const T xv = xr[c];
-      T P = Ap[(m1 - 1) * C + c];
-      for (int k = m1 - 2; k >= 0; --k) P = P * xv + Ap[k * C + c];
-      T q = Bp[(n - 1) * C + c];
-      for (int k = n - 2; k >= 0; --k) q = q * xv + Bp[k * C + c];
-      q *= xv;
-      const T sig = T(1) / (T(1) + exp_poly(-xv));
-      orow[c] = xv * sig + Wp[c] * P / std::sqrt(T(1) + q * q);
+      orow[c] = rational_value(xr[c], Ap, Bp, Wp[c], c, C, m1, n);
     }
   }
 }
@@ -172,16 +193,7 @@ void backward_impl(const T* x, const T* a, const T* b, const T* w, const T* grad
       }
     }
   });
-  const int64_t cpg = C / G;
-  for (int64_t ch = 0; ch < chunks; ++ch) {
-    const double* acc = partial.data() + ch * K * C;
-    for (int64_t c = 0; c < C; ++c) {
-      const int64_t g = c / cpg;
-      for (int k = 0; k < m1; ++k) ga[g * m1 + k] += acc[k * C + c];
-      for (int k = 0; k < n; ++k) gb[g * n + k] += acc[(m1 + k) * C + c];
-      gw[g] += acc[(m1 + n) * C + c];
-    }
-  }
+  for (int64_t ch = 0; ch < chunks; ++ch) add_to_groups(partial.data() + ch * K * C, C, G, m1, n, ga, gb, gw);
 }
 
 // ---------------------------------------------------------------------------------------
@@ -243,16 +255,7 @@ void neighbour_forward_rows(const T* __restrict__ centre, const T* __restrict__ 
       const T mean = means[j], rstd = rstds[j];
 #pragma omp simd
       for (int64_t c = 0; c < C; ++c) {
-        const T xv = (hj[c] - mean) * rstd * gamma[c] + beta[c];
-        T P = Ap[(m1 - 1) * C + c];
-#pragma GCC unroll 16
-        for (int q = m1 - 2; q >= 0; --q) P = P * xv + Ap[q * C + c];
-        T qv = Bp[(n - 1) * C + c];
-#pragma GCC unroll 16
-        for (int q = n - 2; q >= 0; --q) qv = qv * xv + Bp[q * C + c];
-        qv *= xv;
-        const T sig = T(1) / (T(1) + exp_poly(-xv));
-        phi[c] = xv * sig + Wp[c] * P / std::sqrt(T(1) + qv * qv);
+        phi[c] = rational_value((hj[c] - mean) * rstd * gamma[c] + beta[c], Ap, Bp, Wp[c], c, C, m1, n);
       }
       if (j == 0) {
         for (int64_t c = 0; c < C; ++c) {
@@ -366,16 +369,10 @@ void neighbour_backward_impl(const T* centre, const T* ref, const int64_t* idx, 
                                         g_centre, g_ref, partial.data() + bi * K * C, bi * rows_per_batch,
                                         (bi + 1) * rows_per_batch, bi * M, k, C, eps, m1, n);
   });
-  const int64_t cpg = C / G;
   for (int64_t bi = 0; bi < batch; ++bi) {
     const double* acc = partial.data() + bi * K * C;
+    add_to_groups(acc, C, G, m1, n, ga, gb, gw);
     for (int64_t c = 0; c < C; ++c) {
-      const int64_t g = c / cpg;
-      #pragma GCC unroll 16
-      for (int q = 0; q < m1; ++q) ga[g * m1 + q] += acc[q * C + c];
-      #pragma GCC unroll 16
-      for (int q = 0; q < n; ++q) gb[g * n + q] += acc[(m1 + q) * C + c];
-      gw[g] += acc[(m1 + n) * C + c];
       ggamma[c] += acc[(m1 + n + 1) * C + c];
       gbeta[c] += acc[(m1 + n + 2) * C + c];
     }

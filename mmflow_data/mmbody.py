@@ -146,14 +146,20 @@ _MESH_KEYS = {"pose": (69,), "pose_hand": (90,), "shape": (16,), "vertices": (NU
 
 
 def read_npz(path: Path, keys) -> dict[str, np.ndarray]:
-    """The arrays ``keys`` of an .npz file, through ``parse_npy``. Raises MmBodyError for
-    a missing key; zipfile, zlib, ValueError and OSError errors pass through."""
-    with zipfile.ZipFile(path) as z:
-        members = {n[:-4] if n.endswith(".npy") else n: n for n in z.namelist()}
-        missing = [k for k in keys if k not in members]
-        if missing:
-            raise MmBodyError(path, f"file lacks key '{missing[0]}' (has {sorted(members)})")
-        return {k: parse_npy(z.read(members[k])) for k in keys}
+    """The arrays ``keys`` of an .npz file, through ``parse_npy``. MmBodyError naming the
+    file for a missing key or a file that is not a readable .npz; FileNotFoundError passes
+    through, so that callers can say which file is missing."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            members = {n[:-4] if n.endswith(".npy") else n: n for n in z.namelist()}
+            missing = [k for k in keys if k not in members]
+            if missing:
+                raise MmBodyError(path, f"file lacks key '{missing[0]}' (has {sorted(members)})")
+            return {k: parse_npy(z.read(members[k])) for k in keys}
+    except (MmBodyError, FileNotFoundError):
+        raise
+    except (zipfile.BadZipFile, zlib.error, ValueError, OSError, EOFError) as exc:
+        raise MmBodyError(path, f"not a valid .npz file ({exc})") from None
 
 
 def read_mesh(path: Path | str) -> MeshFrame:
@@ -161,19 +167,15 @@ def read_mesh(path: Path | str) -> MeshFrame:
     path = Path(path)
     try:
         data = read_npz(path, _MESH_KEYS)
-        for key, shape in _MESH_KEYS.items():
-            a = data[key]
-            if a.shape != shape:
-                raise MmBodyError(path, f"key '{key}' has shape {a.shape}, expected {shape}")
-            if not np.issubdtype(a.dtype, np.floating):
-                raise MmBodyError(path, f"key '{key}' has dtype {a.dtype}, expected float")
-            data[key] = a.astype(np.float64, copy=False)
-    except MmBodyError:
-        raise
     except FileNotFoundError:
         raise MmBodyError(path, "mesh file is missing") from None
-    except (zipfile.BadZipFile, zlib.error, ValueError, OSError, EOFError) as exc:
-        raise MmBodyError(path, f"not a valid .npz mesh file ({exc})") from None
+    for key, shape in _MESH_KEYS.items():
+        a = data[key]
+        if a.shape != shape:
+            raise MmBodyError(path, f"key '{key}' has shape {a.shape}, expected {shape}")
+        if not np.issubdtype(a.dtype, np.floating):
+            raise MmBodyError(path, f"key '{key}' has dtype {a.dtype}, expected float")
+        data[key] = a.astype(np.float64, copy=False)
     pose = data["pose"]
     return MeshFrame(transl=pose[0:3], root_orient=pose[3:6], body_pose=pose[6:69].reshape(21, 3),
                      hand_pose=data["pose_hand"].reshape(2, 15, 3), betas=data["shape"],

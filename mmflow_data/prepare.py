@@ -5,8 +5,6 @@ import json
 import os
 import re
 import time
-import zipfile
-import zlib
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -129,12 +127,7 @@ def read_truth(seq: Sequence, k: int) -> dict | None:
     tp = seq.truth_path(k)
     if not tp.is_file():
         return None
-    try:
-        truth = read_npz(tp, ["displacement"])
-    except MmBodyError:
-        raise
-    except (zipfile.BadZipFile, zlib.error, ValueError, OSError, EOFError) as exc:
-        raise MmBodyError(tp, f"not a valid truth sidecar ({exc})") from None
+    truth = read_npz(tp, ["displacement"])
     d = truth["displacement"]
     if d.ndim != 2 or d.shape[1] != 3:
         raise MmBodyError(tp, f"displacement has shape {d.shape}, expected (N, 3)")

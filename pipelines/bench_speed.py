@@ -57,8 +57,7 @@ class unfused_neighbours:
         from diff_model import kan, neighbors
 
         self.saved = kan.KANLayer.activate_max, neighbors.backend_for
-        kan.KANLayer.activate_max = lambda layer, centre, ref, idx: layer.activate(
-            centre.unsqueeze(2) + neighbors.gather(ref, idx)).max(dim=2).values
+        kan.KANLayer.activate_max = kan.KANLayer.activate_max_unfused
         neighbors.backend_for = lambda x: "eager"
 
     def __exit__(self, *exc):
@@ -69,14 +68,21 @@ class unfused_neighbours:
 
 def median_time(fn, repeats: int = 5, warmup: int = 2) -> float:
     """Median wall time (s) of ``fn()`` over ``repeats`` runs after ``warmup`` runs."""
-    for _ in range(warmup):
-        fn()
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
+    return median_times([fn], repeats, warmup)[0]
+
+
+def run_fresh(code: str):
+    """Run ``code`` in a new Python process at the repository root and return the JSON it
+    prints; RuntimeError with the end of its stderr when it fails."""
+    import json
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parents[1])
+    if res.returncode != 0:
+        raise RuntimeError(res.stderr.strip()[-300:])
+    return json.loads(res.stdout)
 
 
 def bench_rational(rows: int, repeats: int) -> list[dict]:
@@ -170,18 +176,13 @@ def bench_inference_fresh_process(n: int, repeats: int) -> list[dict]:
     temporaries are sensitive to the allocator: in a fresh process glibc hands each one
     new pages (page faults), later in a long process (here, after the big rational
     tensors) its raised mmap threshold serves them from the heap. Both states are real."""
-    import json
-    import subprocess
-    import sys
-
     code = ("import json, sys; from pipelines.bench_speed import bench_inference, kernels\n"
             f"with kernels('auto'): rows = bench_inference([{n}], {repeats})\n"
             "json.dump(rows, sys.stdout)")
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         cwd=Path(__file__).resolve().parents[1])
-    if res.returncode != 0:
-        return [{"what": f"DiFF inference N={n}, fresh process", "note": f"failed: {res.stderr.strip()[-200:]}"}]
-    rows = json.loads(res.stdout)
+    try:
+        rows = run_fresh(code)
+    except RuntimeError as exc:
+        return [{"what": f"DiFF inference N={n}, fresh process", "note": f"failed: {exc}"}]
     for r in rows:
         r["what"] += ", in a fresh process"
     return rows
@@ -263,16 +264,10 @@ def prepare_rates_in_fresh_process(tmp: Path, repeats: int) -> dict:
     """``prepare_rates`` in a new Python process that imports only mmflow_data, as
     ``mmflow prepare`` runs: forking workers from this process, which holds torch and
     the models, costs more than the CLI ever pays."""
-    import json
-    import subprocess
-    import sys
-
     code = ("import json, sys; from pipelines.bench_speed import prepare_rates\n"
             f"r = prepare_rates({str(tmp)!r}, {repeats})\n"
             "json.dump({f'{raw}|{w}': v for (raw, w), v in r.items()}, sys.stdout)")
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                         cwd=Path(__file__).resolve().parents[1])
-    return {(key.split("|")[0], int(key.split("|")[1])): v for key, v in json.loads(res.stdout).items()}
+    return {(key.split("|")[0], int(key.split("|")[1])): v for key, v in run_fresh(code).items()}
 
 
 def bench_data(repeats: int, frames: int = 50, sequences: int = 6) -> list[dict]:
