@@ -114,10 +114,7 @@ def write_sequence_shard(path: Path, frames: dict[int, dict[str, np.ndarray]], a
                 a = np.asarray(recs[i][name], dtype=fld.dtype)
                 if per_point and len(a) != counts[i]:
                     raise ValueError(f"{path}: frame {ks[i]}: '{name}' has {len(a)} rows, 'points' has {counts[i]}")
-                if per_point:
-                    data[offset[i]:offset[i + 1]] = a
-                else:
-                    data[i] = a
+                data[slice(offset[i], offset[i + 1]) if per_point else i] = a
             comp = (dict(compression="gzip", compression_opts=1, chunks=(min(len(data), 16384), *trail))
                     if data.size > 64 else {})
             f.create_dataset(name, data=data, **comp)
