@@ -9,7 +9,17 @@ import json
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
+from mmflow_data.errors import UserError
+
+#: Start-state priors: the measured Doppler prior, the radial projection of the ground
+#: truth, or Gaussian noise (the "w/o Doppler prior" ablation).
 PRIORS = ("doppler", "radial_gt", "gaussian")
+#: Trainable methods (``diff_model.methods.METHODS`` holds their model, loss and predictor).
+METHOD_NAMES = ("diff", "flot")
+#: Layer kinds: KAN (linear + grouped rational) or MLP (linear + GELU).
+ACTIVATIONS = ("kan", "mlp")
+#: Conditioning: c_t recomputed from S_t at every step (dynamic) or c_0 from S_0 (static).
+CONDITIONINGS = ("dynamic", "static")
 #: Priors derived from the ground truth: a test-time result with one is an oracle result.
 ORACLE_PRIORS = {"radial_gt": "oracle radial prior (derived from the ground truth)"}
 
@@ -26,8 +36,8 @@ class ModelConfig:
     k_cost: int = 16
     heads: int = 4
     blocks: int = 3
-    activation: str = "kan"          # kan | mlp
-    conditioning: str = "dynamic"    # dynamic | static
+    activation: str = "kan"          # one of ACTIVATIONS
+    conditioning: str = "dynamic"    # one of CONDITIONINGS
     use_features: bool = True        # append velocity and power to xyz
     rational_groups: int = 8
     rational_m: int = 5
@@ -45,7 +55,7 @@ class TrainConfig:
     honest test-time default."""
 
     name: str = "cpu"
-    method: str = "diff"             # diff | flot (the baseline, through the same trainer)
+    method: str = "diff"             # one of METHOD_NAMES (FLOT, the baseline, through the same trainer)
     model: ModelConfig = field(default_factory=ModelConfig)
     epochs: int = 12
     batch_size: int = 8
@@ -80,48 +90,109 @@ CONFIGS = {
 }
 
 
-def from_dict(d: dict) -> TrainConfig:
-    """A TrainConfig from a (possibly partial) dict over the 'cpu' defaults; unknown keys fail."""
-    base = CONFIGS.get(d.get("name", "cpu"), CONFIGS["cpu"])
-    known = {f.name for f in fields(TrainConfig)}
-    unknown = set(d) - known
+class ConfigError(UserError):
+    """A training config (file, field or override) that is not valid; names the field."""
+
+
+def _check_overrides(cls, d, where: str) -> None:
+    if not isinstance(d, dict):
+        raise ConfigError(f"{where}: expected a JSON object of fields, got {type(d).__name__}")
+    unknown = set(d) - {f.name for f in fields(cls)}
     if unknown:
-        raise ValueError(f"unknown training config keys: {sorted(unknown)}")
+        raise ConfigError(f"unknown {where} keys: {sorted(unknown)}")
+
+
+def from_dict(d: dict) -> TrainConfig:
+    """A TrainConfig from a (possibly partial) dict over the named config ``d['name']``
+    (default 'cpu'); unknown keys and invalid values fail with ConfigError."""
+    _check_overrides(TrainConfig, d, "training config")
+    base = CONFIGS.get(d.get("name", "cpu"), CONFIGS["cpu"])
     model = base.model
     if "model" in d:
-        mk = {f.name for f in fields(ModelConfig)}
-        bad = set(d["model"]) - mk
-        if bad:
-            raise ValueError(f"unknown model config keys: {sorted(bad)}")
+        _check_overrides(ModelConfig, d["model"], "model config")
         model = replace(model, **d["model"])
     cfg = replace(base, **{k: v for k, v in d.items() if k != "model"}, model=model)
     validate(cfg)
     return cfg
 
 
+#: Lower bounds of numeric fields: (field, minimum, whether the minimum itself is allowed).
+_BOUNDS = {"epochs": (1, True), "batch_size": (1, True), "n_points": (1, True), "lr": (0.0, False),
+           "weight_decay": (0.0, True), "sigma": (0.0, True), "gaussian_std_m": (0.0, False), "steps": (1, True),
+           "num_workers": (0, True), "log_every": (1, True), "max_train_samples": (1, True),
+           "width": (1, True), "cost_width": (1, True), "k_encoder": (1, True), "k_cost": (1, True),
+           "heads": (1, True), "blocks": (0, True), "rational_groups": (1, True), "rational_m": (0, True),
+           "rational_n": (1, True), "time_dim": (2, True), "flow_scale_m": (0.0, False),
+           "power_scale": (0.0, False)}
+
+
+def _check_field(obj, f, prefix: str) -> None:
+    """Type and range of one dataclass field; ConfigError naming it."""
+    import math
+
+    v = getattr(obj, f.name)
+    name = prefix + f.name
+    kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+    if v is None and "None" in kind:
+        return
+    if "int" in kind and "float" not in kind:
+        ok = isinstance(v, int) and not isinstance(v, bool)
+    elif "float" in kind:
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    elif "bool" in kind:
+        ok = isinstance(v, bool)
+    elif "str" in kind:
+        ok = isinstance(v, str)
+    else:
+        return
+    if not ok:
+        raise ConfigError(f"config field {name} = {v!r}: expected a finite {kind.replace(' | None', '')}")
+    if f.name in _BOUNDS:
+        lo, inclusive = _BOUNDS[f.name]
+        if v < lo or (v == lo and not inclusive):
+            raise ConfigError(f"config field {name} = {v!r}: must be {'>=' if inclusive else '>'} {lo}")
+
+
 def validate(cfg: TrainConfig) -> None:
-    if cfg.method not in ("diff", "flot"):
-        raise ValueError("method must be 'diff' or 'flot'")
-    if cfg.prior not in PRIORS or cfg.eval_prior not in PRIORS:
-        raise ValueError(f"prior must be one of {PRIORS}")
-    if cfg.model.activation not in ("kan", "mlp"):
-        raise ValueError("model.activation must be 'kan' or 'mlp'")
-    if cfg.model.conditioning not in ("dynamic", "static"):
-        raise ValueError("model.conditioning must be 'dynamic' or 'static'")
+    """ConfigError naming the first field of the wrong type, out of range, or not one
+    of its choices."""
+    if not isinstance(cfg.model, ModelConfig):
+        raise ConfigError(f"config field model = {cfg.model!r}: expected an object of model fields")
+    for f in fields(TrainConfig):
+        if f.name != "model":
+            _check_field(cfg, f, "")
+    for f in fields(ModelConfig):
+        _check_field(cfg.model, f, "model.")
+    for name, value, choices in (("method", cfg.method, METHOD_NAMES), ("prior", cfg.prior, PRIORS),
+                                 ("eval_prior", cfg.eval_prior, PRIORS),
+                                 ("model.activation", cfg.model.activation, ACTIVATIONS),
+                                 ("model.conditioning", cfg.model.conditioning, CONDITIONINGS)):
+        if value not in choices:
+            raise ConfigError(f"config field {name} = {value!r}: must be one of {', '.join(choices)}")
+    m = cfg.model
+    if m.width % m.heads:
+        raise ConfigError(f"config field model.heads = {m.heads}: must divide model.width = {m.width}")
+    for name in ("width", "cost_width"):
+        if getattr(m, name) % m.rational_groups:
+            raise ConfigError(f"config field model.rational_groups = {m.rational_groups}: must divide "
+                              f"model.{name} = {getattr(m, name)}")
 
 
 def load_config(name_or_path: str, **overrides) -> TrainConfig:
-    """A named config ('cpu', 'paper', 'tiny') or a JSON file, with field overrides."""
+    """A named config (``CONFIGS``) or a JSON file, with field overrides (``model_<field>``
+    for model fields); ConfigError naming the file or field at fault."""
     if name_or_path in CONFIGS:
         cfg = CONFIGS[name_or_path]
     else:
         p = Path(name_or_path)
         if not p.is_file():
-            raise ValueError(f"{p}: no such config file (named configs: {', '.join(CONFIGS)})")
+            raise ConfigError(f"{p}: no such config file (named configs: {', '.join(CONFIGS)})")
         try:
             cfg = from_dict(json.loads(p.read_text()))
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{p}: not valid JSON ({exc})") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"{p}: not valid JSON ({exc})") from None
+        except ConfigError as exc:
+            raise ConfigError(f"{p}: {exc}") from None
     model_over = {k[6:]: v for k, v in overrides.items() if k.startswith("model_") and v is not None}
     top = {k: v for k, v in overrides.items() if not k.startswith("model_") and v is not None}
     cfg = replace(cfg, **top, model=replace(cfg.model, **model_over))

@@ -59,11 +59,13 @@ def open_split(shards, split: str | None) -> ShardDataset:
 
 class FixedSizePairs(torch.utils.data.Dataset):
     """Training view: each cloud sampled or padded to ``n_points``; deterministic in
-    (seed, epoch, index), so runs and resumed runs see the same points."""
+    (seed, epoch, index), so runs and resumed runs see the same points. ``with_index``
+    adds the sample's index (``index``, a 0-d int64 tensor) to each item."""
 
     def __init__(self, shards: ShardDataset, n_points: int, seed: int = 0, max_samples: int | None = None,
-                 augment: bool = False):
+                 augment: bool = False, with_index: bool = False):
         self.shards = shards
+        self.with_index = with_index
         self.augment = augment
         self.n_points = n_points
         self.seed = seed
@@ -91,6 +93,8 @@ class FixedSizePairs(torch.utils.data.Dataset):
         for k in out:
             if out[k].dtype == torch.float64:
                 out[k] = out[k].float()
+        if self.with_index:  # which sample this is, for error messages
+            out["index"] = torch.tensor(i)
         return out
 
 

@@ -11,7 +11,8 @@ from .kan import KANLayer
 from .neighbors import knn
 
 
-def _kan(cfg: ModelConfig, i: int, o: int) -> KANLayer:
+def kan_layer(cfg: ModelConfig, i: int, o: int) -> KANLayer:
+    """A KAN (or, with activation 'mlp', linear + GELU) layer i -> o of the config."""
     return KANLayer(i, o, cfg.activation, cfg.rational_groups, cfg.rational_m, cfg.rational_n)
 
 
@@ -39,7 +40,7 @@ class KANBlock(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.k = cfg.k_encoder
-        self.layer = _kan(cfg, 2 * cfg.width + 3, cfg.width)
+        self.layer = kan_layer(cfg, 2 * cfg.width + 3, cfg.width)
         self.norm = nn.LayerNorm(cfg.width)
 
     def forward(self, xyz: torch.Tensor, feat: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -73,7 +74,7 @@ class Encoder(nn.Module):
         super().__init__()
         self.cfg = cfg
         in_dim = 3 + (n_features if cfg.use_features else 0)
-        self.project = _kan(cfg, in_dim, cfg.width)
+        self.project = kan_layer(cfg, in_dim, cfg.width)
         self.blocks = nn.ModuleList(KANBlock(cfg) for _ in range(cfg.blocks))
         self.attention = GlobalAttention(cfg)
 

@@ -3,17 +3,18 @@ the paper's metrics. Test-time results never use a ground-truth prior unless ask
 by name, and then say so in their name."""
 from __future__ import annotations
 
-import json
-import os
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from mmflow_data.io import atomic_write
+
 from .config import ORACLE_PRIORS, TrainConfig
 from .data import open_split, require_prior, to_batch
-from .flow_matching import DiFF, sample_flow, start_state
+from .flow_matching import sample_flow, start_state
+from .network import DiFF
 from .metrics import aggregate, scene_flow_metrics, table_ii
 
 
@@ -40,15 +41,6 @@ class DiFFPredictor:
         s0 = start_state(self.prior, b["prior_doppler"], b["prior_radial"], self.cfg, self.generator, noise=False)
         flow = sample_flow(self.model, b["pc1"], b["pc2"], b["feat1"], b["feat2"], s0, self.steps)
         return flow[0].double().cpu().numpy()
-
-
-def predictor_for(model, cfg: TrainConfig, prior: str | None = None, steps: int | None = None, device="cpu"):
-    """The predictor of a trained model: DiFF or FLOT."""
-    if cfg.method == "flot":
-        from .baselines import FLOTPredictor
-
-        return FLOTPredictor(model, device)
-    return DiFFPredictor(model, cfg, prior, steps, device)
 
 
 def evaluate(predictors: dict, shards, split: str = "test", progress: bool = True,
@@ -89,10 +81,6 @@ def evaluate(predictors: dict, shards, split: str = "test", progress: bool = Tru
 def write_report(results: dict, out_dir, title: str = "") -> tuple[Path, Path]:
     """metrics.json (every number) and table.md (Table II layout)."""
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    mpath, tpath = out_dir / "metrics.json", out_dir / "table.md"
-    tmp = mpath.with_name("metrics.json.tmp")
-    tmp.write_text(json.dumps({"torch": torch.__version__, "methods": results}, indent=1))
-    os.replace(tmp, mpath)
-    tpath.write_text(table_ii({k: v["aggregate"] for k, v in results.items()}, title) + "\n")
+    mpath = atomic_write(out_dir / "metrics.json", {"torch": torch.__version__, "methods": results})
+    tpath = atomic_write(out_dir / "table.md", table_ii({k: v["aggregate"] for k, v in results.items()}, title) + "\n")
     return mpath, tpath

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import torch
 
+from mmflow_data.errors import UserError
+
 _CPP: dict[str, object] = {}
 #: compiler flags; -fopenmp because at::parallel_for is inline OpenMP code, serial without it
 CFLAGS = ["-O3", "-march=native", "-fopenmp", "-fno-math-errno", "-fno-trapping-math", "-fno-signed-zeros",
@@ -58,7 +60,7 @@ def backend_for(x: torch.Tensor) -> str:
     """'cpp', 'compiled' or 'eager' for a tensor x, from MMFLOW_KERNELS (see the module)."""
     choice = os.environ.get("MMFLOW_KERNELS", "auto")
     if choice not in ("auto", "cpp", "compiled", "eager"):
-        raise ValueError(f"MMFLOW_KERNELS={choice!r}: expected auto, cpp, compiled or eager")
+        raise UserError(f"MMFLOW_KERNELS={choice!r}: expected auto, cpp, compiled or eager")
     if choice == "auto":
         return "cpp" if x.device.type == "cpu" and cpp_extension() is not None else "compiled"
     if choice == "cpp" and (x.device.type != "cpu" or cpp_extension() is None):

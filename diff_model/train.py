@@ -1,88 +1,183 @@
-"""Training: AdamW with a cosine schedule, exact resume from epoch checkpoints, a JSON-lines
-metrics log, and multi-process data parallel training under torchrun."""
+"""Training: AdamW with a cosine schedule over samples seen, exact resume from epoch
+checkpoints (also extendable to more epochs), a JSON-lines metrics log, mixed precision
+on CUDA, and data parallel training under torchrun (one process per GPU, any number of
+nodes; gloo on the CPU).
+
+Checkpoints hold only tensors and plain Python values (no pickled objects) and are read
+with ``torch.load(weights_only=True)`` onto the CPU, then moved to the device.
+"""
 from __future__ import annotations
 
 import json
+import math
 import os
 import random
+import shutil
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from mmflow_data.errors import UserError
+from mmflow_data.io import OutputFolder, atomic_write
+
 from .config import TrainConfig, from_dict
 from .data import FixedSizePairs, open_split, require_prior
-from .flow_matching import DiFF, flow_matching_loss
+from .methods import METHODS, build_model, model_loss
 
 CHECKPOINT = "checkpoint.pt"
+METRICS_LOG = "metrics.jsonl"
+#: Format of the checkpoint dict; older checkpoints (pickled RNG state) are refused.
+CHECKPOINT_FORMAT = 2
+#: Config fields that only set the run's length or logging: they may change on resume.
+RESUMABLE_FIELDS = ("epochs", "log_every", "num_workers")
+#: Mixed-precision choices: bfloat16 or float16 autocast, or full float32.
+AMP_CHOICES = ("off", "bf16", "fp16")
+#: Per-epoch seeds of the data order and of the start-state noise: the config seed
+#: times a large prime plus the epoch (times another prime) keeps every (seed, epoch,
+#: rank) stream distinct; the primes are arbitrary but fixed, so runs reproduce.
+ORDER_SEED_PRIME, NOISE_SEED_PRIME, EPOCH_SEED_PRIME = 100003, 7919, 104729
 
 
-def pick_device(device: str | None = None) -> torch.device:
-    if device:
-        return torch.device(device)
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+class TrainingError(UserError):
+    """Training cannot start or continue; the message says why and where."""
 
 
-def build_model(cfg: TrainConfig) -> torch.nn.Module:
-    """DiFF, or the FLOT baseline when ``cfg.method == 'flot'``."""
-    if cfg.method == "flot":
-        from .baselines import FLOT
-
-        return FLOT()
-    return DiFF(cfg.model)
-
-
-def model_loss(net, batch: dict, cfg: TrainConfig, generator=None) -> torch.Tensor:
-    """The training loss of ``cfg.method``."""
-    if cfg.method == "flot":
-        from .baselines import flot_loss
-
-        return flot_loss(net, batch)
-    return flow_matching_loss(net, batch, cfg, generator)
-
-
-def save_checkpoint(path: Path, model, opt, sched, epoch: int, step: int, cfg: TrainConfig) -> None:
-    state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-             "epoch": epoch, "step": step, "config": cfg.to_dict(),
-             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}}
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
-
-
-def load_checkpoint(path: Path, map_location="cpu") -> dict:
+def resolve_device(name: str | None = "auto") -> torch.device:
+    """'auto' (CUDA when available, else CPU), 'cpu', 'cuda', 'cuda:N' or 'mps';
+    TrainingError with one line when the device is not there."""
+    name = (name or "auto").strip()
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     try:
-        return torch.load(path, map_location=map_location, weights_only=False)
-    except FileNotFoundError:
-        raise ValueError(f"{path}: checkpoint not found") from None
+        dev = torch.device(name)
+    except RuntimeError:
+        raise TrainingError(f"--device {name!r}: expected auto, cpu, cuda, cuda:N or mps") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise TrainingError(f"--device {name}: CUDA is not available here (torch {torch.__version__}); "
+                                "use --device cpu")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise TrainingError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s) here")
+    elif dev.type == "mps" and not (hasattr(torch.backends, "mps") and torch.backends.mps.is_available()):
+        raise TrainingError(f"--device {name}: Apple MPS is not available here; use --device cpu")
+    elif dev.type not in ("cpu", "cuda", "mps"):
+        raise TrainingError(f"--device {name!r}: expected auto, cpu, cuda, cuda:N or mps")
+    return dev
+
+
+def rank_device(device: str | None, local_rank: int | None) -> torch.device:
+    """The device of this process: under torchrun on CUDA, GPU ``LOCAL_RANK`` (made the
+    current device, as torch's DDP notes require, before any model is built)."""
+    dev = resolve_device(device)
+    if dev.type == "cuda" and local_rank is not None:
+        dev = torch.device("cuda", local_rank)
+        torch.cuda.set_device(dev)
+    return dev
+
+
+# ----------------------------------------------------------------------------- checkpoints
+def rng_state(device: torch.device) -> dict:
+    """Every RNG state as tensors and plain values (loadable with weights_only=True)."""
+    name, keys, pos, has_gauss, gauss = np.random.get_state()
+    version, py_state, py_gauss = random.getstate()
+    out = {"torch": torch.get_rng_state(),
+           "numpy": {"name": name, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                     "has_gauss": int(has_gauss), "gauss": float(gauss)},
+           "python": {"version": version, "state": list(py_state), "gauss": py_gauss}}
+    if device.type == "cuda":
+        out["cuda"] = torch.cuda.get_rng_state(device)
+    return out
+
+
+def set_rng_state(state: dict, device: torch.device) -> None:
+    """Restore ``rng_state``: the CPU generator from a CPU ByteTensor, the CUDA one only
+    where CUDA is in use."""
+    torch.set_rng_state(state["torch"].cpu())
+    n = state["numpy"]
+    np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
+    p = state["python"]
+    random.setstate((p["version"], tuple(p["state"]), p["gauss"]))
+    if device.type == "cuda" and "cuda" in state:
+        torch.cuda.set_rng_state(state["cuda"].cpu(), device)
+
+
+def load_checkpoint(path: Path) -> dict:
+    """A checkpoint read safely onto the CPU (``weights_only=True``: tensors and plain
+    values only, nothing executed); TrainingError naming the file otherwise."""
+    path = Path(path)
+    if not path.is_file():
+        raise TrainingError(f"{path}: checkpoint not found")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
-        raise ValueError(f"{path}: not a readable checkpoint ({exc})") from None
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        if "weights_only" in str(exc) or "Unpickl" in type(exc).__name__ or "GLOBAL" in str(exc):
+            raise TrainingError(f"{path}: refused: the file needs more than tensors and plain values to load "
+                                "(made by an older version of diff-model, or not by diff-model); "
+                                "nothing in it was run") from None
+        raise TrainingError(f"{path}: not a readable checkpoint ({first})") from None
+    if not isinstance(state, dict) or "model" not in state or "config" not in state:
+        raise TrainingError(f"{path}: not a diff-model checkpoint (no model weights or config in it)")
+    if state.get("format") != CHECKPOINT_FORMAT:
+        raise TrainingError(f"{path}: checkpoint format {state.get('format')} was made by an older version of "
+                            f"diff-model (this one reads format {CHECKPOINT_FORMAT}); retrain it")
+    return state
+
+
+def save_checkpoint(path: Path, model, opt, epoch: int, step: int, samples_seen: int, cfg: TrainConfig,
+                    device: torch.device, last: dict) -> None:
+    state = {"format": CHECKPOINT_FORMAT, "model": model.state_dict(), "optimizer": opt.state_dict(),
+             "epoch": epoch, "step": step, "samples_seen": samples_seen, "config": cfg.to_dict(),
+             "rng": rng_state(device), "last": last}
+    atomic_write(path, lambda tmp: torch.save(state, tmp))
 
 
 def model_from_checkpoint(path: Path, cfg: TrainConfig | None = None, device="cpu") -> tuple[torch.nn.Module, TrainConfig]:
     """Rebuild the model of a checkpoint; a config that does not fit it is a clear error."""
-    state = load_checkpoint(path, device)
-    ck_cfg = from_dict(state["config"])
+    state = load_checkpoint(path)
+    try:
+        ck_cfg = from_dict(state["config"])
+    except (ValueError, TypeError) as exc:
+        raise TrainingError(f"{path}: the checkpoint's config is not valid ({exc})") from None
     cfg = cfg or ck_cfg
     model = build_model(cfg)
     try:
         model.load_state_dict(state["model"])
     except RuntimeError as exc:
         first = str(exc).splitlines()[0]
-        raise ValueError(f"{path}: checkpoint does not fit the config ({first}); it was trained with "
-                         f"model={asdict(ck_cfg.model)}") from None
+        raise TrainingError(f"{path}: checkpoint does not fit the config ({first}); it was trained with "
+                            f"model={asdict(ck_cfg.model)}") from None
     return model.to(device).eval(), cfg
 
 
-def _distributed() -> tuple[int, int]:
-    ws = int(os.environ.get("WORLD_SIZE", "1"))
-    if ws > 1 and not torch.distributed.is_initialized():
-        backend = "nccl" if torch.cuda.is_available() else "gloo"
-        torch.distributed.init_process_group(backend)
-    rank = torch.distributed.get_rank() if ws > 1 else 0
-    return rank, ws
+def resume_conflict(saved: TrainConfig, cfg: TrainConfig) -> str | None:
+    """The first config field that differs and may not change on resume, or None."""
+    for f in fields(TrainConfig):
+        if f.name in RESUMABLE_FIELDS:
+            continue
+        a, b = getattr(saved, f.name), getattr(cfg, f.name)
+        if a != b:
+            if f.name == "model":
+                diff = [g.name for g in fields(a) if getattr(a, g.name) != getattr(b, g.name)]
+                return f"model.{diff[0]} ({getattr(a, diff[0])!r} in the checkpoint, {getattr(b, diff[0])!r} now)"
+            return f"{f.name} ({a!r} in the checkpoint, {b!r} now)"
+    return None
+
+
+# ----------------------------------------------------------------------------- schedule
+def cosine_lr(base_lr: float, samples_seen: int, total_samples: int) -> float:
+    """The learning rate after ``samples_seen`` of ``total_samples``:
+    base_lr * (1 + cos(pi * min(seen, total) / total)) / 2.
+
+    It depends on samples, not steps, so a resume with another world size keeps its
+    place. Extending a run (more epochs on resume) recomputes it over the new total from
+    the samples already seen, as if the run had been planned that long from the start:
+    the rate rises at the extension, then decays to zero at the new end."""
+    frac = min(samples_seen, total_samples) / max(total_samples, 1)
+    return base_lr * 0.5 * (1.0 + math.cos(math.pi * frac))
 
 
 def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
@@ -94,88 +189,233 @@ def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Opti
         return torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
 
 
-def train(shards, cfg: TrainConfig, out_dir, resume: bool = False, device: str | None = None,
-          progress: bool = True, stop_after_epoch: int | None = None) -> dict:
-    """Train DiFF on the 'train' split of ``shards``; checkpoints ``out_dir/checkpoint.pt``
-    after every epoch. ``resume`` continues from it exactly (same losses as an
-    uninterrupted run). Returns the final epoch's metrics."""
+# ----------------------------------------------------------------------------- distributed
+@dataclass(frozen=True)
+class Distributed:
+    """This process's place in the job: rank, world size and local rank (None alone)."""
+
+    rank: int = 0
+    world: int = 1
+    local_rank: int | None = None
+
+
+def start_distributed(device: str | None) -> tuple[Distributed, torch.device]:
+    """Join the torchrun job when WORLD_SIZE > 1: the device first (GPU LOCAL_RANK on
+    CUDA), then the process group (nccl on CUDA, gloo on the CPU)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Distributed(), resolve_device(device)
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    dev = rank_device(device, local)
+    if not torch.distributed.is_initialized():
+        torch.distributed.init_process_group("nccl" if dev.type == "cuda" else "gloo")
+    return Distributed(torch.distributed.get_rank(), world, local), dev
+
+
+def barrier(dev: torch.device) -> None:
+    """A barrier that names this process's GPU for nccl."""
+    if dev.type == "cuda":
+        torch.distributed.barrier(device_ids=[dev.index])
+    else:
+        torch.distributed.barrier()
+
+
+def ranks_weight_spread(model: torch.nn.Module) -> float:
+    """Max over parameters of (max over ranks - min over ranks): 0.0 when every rank
+    holds the same weights, as data parallel training must."""
+    vec = torch.cat([p.detach().reshape(-1).double() for p in model.parameters()])
+    hi, lo = vec.clone(), vec.clone()
+    torch.distributed.all_reduce(hi, op=torch.distributed.ReduceOp.MAX)
+    torch.distributed.all_reduce(lo, op=torch.distributed.ReduceOp.MIN)
+    return float((hi - lo).abs().max())
+
+
+# ----------------------------------------------------------------------------- the loop
+@dataclass
+class TrainState:
+    """What an epoch changes and a checkpoint keeps."""
+
+    model: torch.nn.Module
+    opt: torch.optim.Optimizer
+    epoch: int = 0
+    step: int = 0
+    samples_seen: int = 0
+    last: dict | None = None
+
+
+def batch_names(data: FixedSizePairs, index: torch.Tensor) -> str:
+    """'sequence@K' of a batch's samples, for error messages."""
+    out = []
+    for i in index.tolist():
+        s = data.shards.samples[i]
+        out.append(f"{s['sequence']}@{s['k']}")
+    return ", ".join(out)
+
+
+def train_epoch(net, state: TrainState, data: FixedSizePairs, cfg: TrainConfig, dev: torch.device,
+                dist: Distributed, amp: str = "off", progress: bool = True) -> dict:
+    """One epoch; stops with TrainingError at the first non-finite loss."""
     from tqdm import tqdm
 
-    rank, world = _distributed()
-    dev = pick_device(device)
-    if world > 1 and dev.type == "cuda":
-        dev = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+    epoch = state.epoch
+    data.set_epoch(epoch)
+    if dist.world > 1:
+        sampler = torch.utils.data.DistributedSampler(data, num_replicas=dist.world, rank=dist.rank, shuffle=True,
+                                                      seed=cfg.seed)
+        sampler.set_epoch(epoch)
+    else:
+        g = torch.Generator().manual_seed(cfg.seed * ORDER_SEED_PRIME + epoch)
+        sampler = torch.utils.data.RandomSampler(data, generator=g)
+    loader = torch.utils.data.DataLoader(data, batch_size=cfg.batch_size, sampler=sampler,
+                                         num_workers=cfg.num_workers, drop_last=False,
+                                         pin_memory=dev.type == "cuda")
+    noise = torch.Generator(device=dev).manual_seed(cfg.seed * NOISE_SEED_PRIME + epoch * EPOCH_SEED_PRIME + dist.rank)
+    autocast = _autocast(dev, amp)
+    scaler = torch.amp.GradScaler(dev.type, enabled=amp == "fp16" and dev.type == "cuda")
+    total = cfg.epochs * len(data)
+    net.train()
+    losses, seen, t0 = [], 0, time.perf_counter()
+    bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not progress or dist.rank != 0, leave=False)
+    for batch in bar:
+        index = batch.pop("index")
+        batch = {k: v.to(dev, non_blocking=True) for k, v in batch.items()}
+        for group in state.opt.param_groups:
+            group["lr"] = cosine_lr(cfg.lr, state.samples_seen, total)
+        with autocast:
+            loss = model_loss(net, batch, cfg, noise)
+        if not torch.isfinite(loss.detach()):
+            raise TrainingError(f"non-finite loss ({float(loss)}) at epoch {epoch + 1}, step {state.step + 1}, "
+                                f"in the batch of samples {batch_names(data, index)}; check these shards for NaN "
+                                "or inf values")
+        state.opt.zero_grad(set_to_none=True)
+        scaler.scale(loss).backward()
+        scaler.step(state.opt)
+        scaler.update()
+        state.step += 1
+        state.samples_seen += len(index) * dist.world
+        losses.append(float(loss.detach()))
+        seen += len(index)
+        bar.set_postfix(loss=f"{losses[-1]:.3e}", samples_s=f"{seen * dist.world / (time.perf_counter() - t0):.1f}")
+    state.epoch = epoch + 1
+    return {"epoch": state.epoch, "step": state.step, "loss": float(np.mean(losses)),
+            "lr": cosine_lr(cfg.lr, state.samples_seen, total),
+            "samples_per_s": seen * dist.world / (time.perf_counter() - t0), "device": str(dev),
+            "world_size": dist.world, "samples_seen": state.samples_seen}
+
+
+def _autocast(dev: torch.device, amp: str):
+    """The autocast context of ``amp`` ('off', 'bf16', 'fp16') on ``dev``."""
+    if amp not in AMP_CHOICES:
+        raise TrainingError(f"--amp {amp!r}: expected one of {', '.join(AMP_CHOICES)}")
+    if amp == "fp16" and dev.type != "cuda":
+        raise TrainingError("--amp fp16 needs CUDA; use --amp bf16 on the CPU")
+    dtype = torch.bfloat16 if amp == "bf16" else torch.float16
+    return torch.autocast(device_type=dev.type, dtype=dtype, enabled=amp != "off")
+
+
+def prepare_run_folder(out_dir: Path, resume: bool, overwrite: bool) -> Path:
+    """The checkpoint path of a run folder; refuse to replace an existing run unless
+    ``resume`` or ``overwrite`` (which clears its checkpoint and metrics log)."""
+    ck = out_dir / CHECKPOINT
+    if ck.exists() and not resume:
+        if not overwrite:
+            raise TrainingError(f"{out_dir}: already holds a run ({CHECKPOINT}); pass --resume to continue it "
+                                "or --overwrite to start again")
+        ck.unlink()
+        (out_dir / METRICS_LOG).unlink(missing_ok=True)
+        shutil.rmtree(out_dir / "eval", ignore_errors=True)
+    return ck
+
+
+def restore(state: TrainState, ck: Path, cfg: TrainConfig, dev: torch.device) -> None:
+    """Continue ``state`` from checkpoint ``ck`` (read onto the CPU, then moved)."""
+    saved = load_checkpoint(ck)
+    conflict = resume_conflict(from_dict(saved["config"]), cfg)
+    if conflict:
+        raise TrainingError(f"{ck}: cannot resume with another {conflict}; only {', '.join(RESUMABLE_FIELDS)} "
+                            "may change on resume")
+    state.model.load_state_dict(saved["model"])
+    state.opt.load_state_dict(saved["optimizer"])  # moves the moments to the parameters' device
+    state.epoch, state.step, state.samples_seen = saved["epoch"], saved["step"], saved["samples_seen"]
+    state.last = saved.get("last") or None
+    set_rng_state(saved["rng"], dev)
+
+
+def train(shards, cfg: TrainConfig, out_dir, resume: bool = False, device: str | None = None,
+          progress: bool = True, stop_after_epoch: int | None = None, overwrite: bool = False,
+          amp: str = "off", compile_decoder: bool = False) -> dict:
+    """Train ``cfg.method`` on the 'train' split of ``shards``; checkpoints
+    ``out_dir/checkpoint.pt`` after every epoch. ``resume`` continues from it exactly
+    (same losses as an uninterrupted run), also for more epochs. Returns the final
+    epoch's metrics."""
+    dist, dev = start_distributed(device)
     out_dir = Path(out_dir)
-    if rank == 0:
-        out_dir.mkdir(parents=True, exist_ok=True)
+    lock = OutputFolder(out_dir, command="diff-model train") if dist.rank == 0 else None
+    try:
+        if lock is not None:
+            lock.__enter__()
+        ck = prepare_run_folder(out_dir, resume, overwrite) if dist.rank == 0 else out_dir / CHECKPOINT
+        return _train_in(shards, cfg, out_dir, ck, resume, dev, dist, progress, stop_after_epoch, amp,
+                         compile_decoder)
+    finally:
+        if lock is not None:
+            lock.__exit__(None, None, None)
+        if dist.world > 1 and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+
+
+def _train_in(shards, cfg, out_dir, ck, resume, dev, dist, progress, stop_after_epoch, amp, compile_decoder):
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
     train_split = open_split(shards, "train")
-    if cfg.method == "diff":
+    if METHODS[cfg.method].uses_prior:
         require_prior(train_split, cfg.prior)
-    data = FixedSizePairs(train_split, cfg.n_points, cfg.seed, cfg.max_train_samples, cfg.augment)
+    data = FixedSizePairs(train_split, cfg.n_points, cfg.seed, cfg.max_train_samples, cfg.augment, with_index=True)
     model = build_model(cfg).to(dev)
-    opt = make_optimizer(model, cfg)
-    per_rank = int(np.ceil(len(data) / world))
-    steps_per_epoch = max(1, int(np.ceil(per_rank / cfg.batch_size)))
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs * steps_per_epoch)
-    start_epoch, step = 0, 0
-    ck = out_dir / CHECKPOINT
+    state = TrainState(model, make_optimizer(model, cfg))
     if resume and ck.exists():
-        state = load_checkpoint(ck, dev)
-        if from_dict(state["config"]) != cfg:
-            raise ValueError(f"{ck}: the checkpoint was trained with another config; resume with the same one")
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        start_epoch, step = state["epoch"], state["step"]
-        torch.set_rng_state(state["rng"]["torch"])
-        np.random.set_state(state["rng"]["numpy"])
-        random.setstate(state["rng"]["python"])
-    net = model
-    if world > 1:
+        restore(state, ck, cfg, dev)
+    if compile_decoder and hasattr(model, "decoder"):
+        model.decoder.compile()
+    net, first_epoch = model, state.epoch
+    if dist.world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
-    log_path = out_dir / "metrics.jsonl"
-    last = {}
-    for epoch in range(start_epoch, cfg.epochs):
-        data.set_epoch(epoch)
-        if world > 1:
-            sampler = torch.utils.data.DistributedSampler(data, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed)
-            sampler.set_epoch(epoch)
-        else:
-            g = torch.Generator().manual_seed(cfg.seed * 100003 + epoch)
-            sampler = torch.utils.data.RandomSampler(data, generator=g)
-        loader = torch.utils.data.DataLoader(data, batch_size=cfg.batch_size, sampler=sampler,
-                                             num_workers=cfg.num_workers, drop_last=False)
-        noise = torch.Generator(device=dev).manual_seed(cfg.seed * 7919 + epoch * 104729 + rank)
-        net.train()
-        losses, seen, t0 = [], 0, time.perf_counter()
-        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not progress or rank != 0, leave=False)
-        for batch in bar:
-            batch = {k: v.to(dev) for k, v in batch.items()}
-            loss = model_loss(net, batch, cfg, noise)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            sched.step()
-            step += 1
-            losses.append(float(loss.detach()))
-            seen += batch["pc1"].shape[0]
-            rate = seen * world / (time.perf_counter() - t0)
-            bar.set_postfix(loss=f"{losses[-1]:.3e}", samples_s=f"{rate:.1f}")
-        last = {"epoch": epoch + 1, "step": step, "loss": float(np.mean(losses)), "lr": sched.get_last_lr()[0],
-                "samples_per_s": seen * world / (time.perf_counter() - t0), "device": str(dev), "world_size": world}
-        if rank == 0:
-            save_checkpoint(ck, model, opt, sched, epoch + 1, step, cfg)
-            with open(log_path, "a") as f:
+    while state.epoch < cfg.epochs:
+        last = train_epoch(net, state, data, cfg, dev, dist, amp, progress)
+        if dist.world > 1:
+            last["ranks_weight_spread"] = ranks_weight_spread(model)
+        state.last = last
+        if dist.rank == 0:
+            save_checkpoint(ck, model, state.opt, state.epoch, state.step, state.samples_seen, cfg, dev, last)
+            with open(out_dir / METRICS_LOG, "a") as f:
                 f.write(json.dumps(last) + "\n")
             if progress:
-                print(f"epoch {epoch + 1}/{cfg.epochs}: loss {last['loss']:.4e}, {last['samples_per_s']:.1f} samples/s")
-        if stop_after_epoch is not None and epoch + 1 >= stop_after_epoch:
+                print(f"epoch {state.epoch}/{cfg.epochs}: loss {last['loss']:.4e}, "
+                      f"{last['samples_per_s']:.1f} samples/s")
+        if stop_after_epoch is not None and state.epoch >= stop_after_epoch:
             break
-    if world > 1:
-        torch.save(model.state_dict(), out_dir / f"final_rank{rank}.pt")
-        torch.distributed.barrier()
-        torch.distributed.destroy_process_group()
+    if dist.world > 1:
+        barrier(dev)
+    return dict(state.last or {}, epochs_run=state.epoch - first_epoch)
+
+
+def is_finished(run_dir: Path, cfg: TrainConfig) -> bool:
+    """Whether ``run_dir`` holds a checkpoint trained for at least ``cfg.epochs``."""
+    ck = Path(run_dir) / CHECKPOINT
+    return ck.exists() and load_checkpoint(ck)["epoch"] >= cfg.epochs
+
+
+def train_unless_finished(shards, cfg: TrainConfig, run_dir: Path, label: str = "", **kwargs) -> dict | None:
+    """Train into ``run_dir`` unless it already finished ``cfg.epochs`` (then None);
+    an interrupted run resumes from its last checkpoint."""
+    run_dir = Path(run_dir)
+    if is_finished(run_dir, cfg):
+        return None
+    ck = run_dir / CHECKPOINT
+    if label:
+        print(f"[train] {label}" + (" (resuming)" if ck.exists() else ""))
+    t = time.perf_counter()
+    last = train(shards, cfg, run_dir, resume=ck.exists(), **kwargs)
+    last["train_seconds"] = time.perf_counter() - t
     return last

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import skeleton as sk
+from .errors import UserError
 from .mmbody import MeshFrame
 
 SOLVERS = ("kinematic", "kabsch")
@@ -33,11 +34,11 @@ class AnnotateConfig:
 
     def __post_init__(self):
         if self.solver not in SOLVERS:
-            raise ValueError(f"unknown solver '{self.solver}' (choose from {', '.join(SOLVERS)})")
+            raise UserError(f"unknown solver '{self.solver}' (choose from {', '.join(SOLVERS)})")
         if self.crop_to not in CROP_TARGETS:
-            raise ValueError(f"unknown crop target '{self.crop_to}' (choose from {', '.join(CROP_TARGETS)})")
-        if self.radius_m <= 0:
-            raise ValueError(f"radius_m must be positive, got {self.radius_m}")
+            raise UserError(f"unknown crop target '{self.crop_to}' (choose from {', '.join(CROP_TARGETS)})")
+        if not np.isfinite(self.radius_m) or self.radius_m <= 0:
+            raise UserError(f"--radius-m must be a positive finite number of metres, got {self.radius_m}")
 
 
 def point_segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray,
@@ -126,14 +127,6 @@ def skeleton_crop(points: np.ndarray, joints: np.ndarray, radius_m: float = 0.15
         keep.append(rows[inside])
         bone.append(_nearest_of(d2[inside])[0])
     return np.concatenate(keep), np.concatenate(bone)
-
-
-def crop_to_skeleton(points: np.ndarray, joints: np.ndarray, radius_m: float = 0.15,
-                     bones: np.ndarray = sk.BONES) -> np.ndarray:
-    """Mask (N,) of points within ``radius_m`` of any bone segment (exact distance)."""
-    mask = np.zeros(len(points), bool)
-    mask[skeleton_crop(points, joints, radius_m, bones)[0]] = True
-    return mask
 
 
 def crop_to_mesh(points: np.ndarray, vertices: np.ndarray, radius_m: float = 0.15) -> np.ndarray:

@@ -2,25 +2,25 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import click
 
-from .mmbody import MmBodyError, MmBodyRoot, validate_sequence
+from .annotate import CROP_TARGETS, SOLVERS
+from .errors import GuardedGroup, debug_option
+from .mmbody import MmBodyRoot, validate_sequence
+
+DOPPLER_SIGNS = ("1", "-1")
 
 
-def _fail(msg: str) -> None:
-    click.echo(f"error: {msg}", err=True)
-    sys.exit(2)
-
-
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=GuardedGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@debug_option
 def main():
     """mmflow: turn raw mmBody radar recordings into ground-truth human motion flow.
 
     Typical run: ``mmflow synth RAW`` (or a real download), ``mmflow validate RAW``,
-    ``mmflow prepare RAW SHARDS``, then ``mmflow inspect`` / ``mmflow stats``.
+    ``mmflow prepare RAW SHARDS``, then ``mmflow inspect`` / ``mmflow stats``. Errors end
+    with one line naming the file at fault and exit status 2.
     """
 
 
@@ -29,10 +29,7 @@ def main():
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
 def validate(raw_root: Path, as_json: bool):
     """Check an mmBody root and count frames, gaps, invalid frames and pairs per sequence."""
-    try:
-        root = MmBodyRoot(raw_root)
-    except MmBodyError as exc:
-        _fail(str(exc))
+    root = MmBodyRoot(raw_root)
     reports = [validate_sequence(s) for s in root]
     if as_json:
         click.echo(json.dumps({"root": str(raw_root), "sequences": reports}, indent=1))
@@ -56,7 +53,7 @@ def validate(raw_root: Path, as_json: bool):
 @click.option("--frames", default=60, show_default=True, help="Frames per sequence.")
 @click.option("--seed", default=0, show_default=True, help="Random seed; the same seed gives identical files.")
 @click.option("--fps", default=30.0, show_default=True, help="Frame rate (Hz).")
-@click.option("--doppler-sign", type=click.Choice(["1", "-1"]), default="1", show_default=True,
+@click.option("--doppler-sign", type=click.Choice(DOPPLER_SIGNS), default="1", show_default=True,
               help="+1: column 4 is the range rate (receding positive); -1 the opposite.")
 @click.option("--distance-m", nargs=2, type=float, default=(2.5, 5.0), show_default=True,
               help="Subject distance range from the radar (m).")
@@ -76,10 +73,7 @@ def synth(out_root, train_sequences, test_scenes, test_sequences, frames, seed, 
                       distance_m=tuple(distance_m), body_model=body_model,
                       radar=RadarConfig(doppler_sign=float(doppler_sign), power_noise_db=power_noise_db,
                                         dropout=dropout))
-    try:
-        r = synthesize(out_root, cfg, overwrite=overwrite)
-    except FileExistsError as exc:
-        _fail(str(exc))
+    r = synthesize(out_root, cfg, overwrite=overwrite)
     click.echo(f"wrote {r['frames']} frames in {r['sequences']} sequences to {r['root']} "
                f"({r['frames_per_second']:.1f} frames/s)")
 
@@ -88,13 +82,13 @@ def annotate_options(f):
     """Options shared by every command that annotates raw frames (same names everywhere)."""
     opts = [
         click.option("--radius-m", default=0.15, show_default=True, help="Crop radius around the skeleton (m)."),
-        click.option("--crop-to", type=click.Choice(["skeleton", "mesh"]), default="skeleton", show_default=True,
+        click.option("--crop-to", type=click.Choice(CROP_TARGETS), default="skeleton", show_default=True,
                      help="Measure the crop distance to the bone segments or to the mesh vertices."),
-        click.option("--solver", type=click.Choice(["kinematic", "kabsch"]), default="kinematic", show_default=True,
+        click.option("--solver", type=click.Choice(SOLVERS), default="kinematic", show_default=True,
                      help="Per-part SE(3): forward kinematics of the pose, or a rigid fit on the part's vertices."),
         click.option("--fps", default=30.0, show_default=True, help="C: frames per second of the measured prior."),
         click.option("--doppler-scale", default=1.0, show_default=True, help="alpha of the measured prior."),
-        click.option("--doppler-sign", type=click.Choice(["1", "-1"]), default="1", show_default=True,
+        click.option("--doppler-sign", type=click.Choice(DOPPLER_SIGNS), default="1", show_default=True,
                      help="sigma of the measured prior (run 'mmflow doppler-check' to find it)."),
         click.option("--mesh-flow", is_flag=True, help="Also store the non-rigid flow from the nearest mesh vertices."),
         click.option("--body-model", type=click.Path(exists=True, dir_okay=False), default=None,
@@ -125,11 +119,8 @@ def prepare(raw_root, out_dir, split, workers, **opts):
     """Annotate RAW_ROOT and write HDF5 shards to OUT_DIR (resumable; complete shards are kept)."""
     from .prepare import prepare as run
 
-    try:
-        cfg = _prepare_config(split=split, **opts)
-        s = run(raw_root, out_dir, cfg, workers=workers)
-    except (MmBodyError, ValueError) as exc:
-        _fail(str(exc))
+    cfg = _prepare_config(split=split, **opts)
+    s = run(raw_root, out_dir, cfg, workers=workers)
     click.echo(f"{'sequence':32s} {'split':6s} {'frames':>6s} {'pairs':>5s} {'skipped':>7s} {'empty':>5s}  points min/median/max")
     for q in s["sequences"]:
         p = q["points"]
@@ -152,14 +143,11 @@ def prepare(raw_root, out_dir, split, workers, **opts):
 @click.option("--ply", type=click.Path(path_type=Path), default=None, help="Write the coloured cloud and the flow line set.")
 def inspect(path, k, sequence, plot, ply, **opts):
     """Per-part transforms of one pair from a raw root, a sequence folder or a shard (.h5)."""
-    from .inspect import format_part_table, part_table, plot_frame, resolve_sequence, view_raw_pair, write_ply
+    from .views import format_part_table, part_table, plot_frame, resolve_sequence, view_raw_pair, write_ply
 
     cfg = _prepare_config(**opts)
-    try:
-        seq = resolve_sequence(path, sequence)
-        view = view_raw_pair(seq, k, cfg)
-    except (MmBodyError, FileNotFoundError, KeyError) as exc:
-        _fail(str(exc))
+    seq = resolve_sequence(path, sequence)
+    view = view_raw_pair(seq, k, cfg)
     click.echo(f"{seq.seq_id} pair ({k}, {k + 1}): {len(view.record['points'])} points, solver {cfg.annotate.solver}")
     click.echo(format_part_table(part_table(view, cfg.annotate.solver), cfg.annotate.solver))
     if plot:
@@ -176,17 +164,14 @@ def inspect(path, k, sequence, plot, ply, **opts):
               help="Pairs re-annotated with both solvers for the ground-truth fidelity (synthetic truth only; 0: off).")
 def stats(out_dir, as_json, fidelity_pairs):
     """Samples per split, points, flow magnitude, points per part, and ground-truth fidelity."""
-    from .inspect import groundtruth_fidelity, shard_stats
-    from .shards import ShardDataset, ShardError
+    from .stats import groundtruth_fidelity, shard_stats
+    from .shards import ShardDataset
 
-    try:
-        st = shard_stats(out_dir)
-        if fidelity_pairs and "groundtruth_error_mm" in st:
-            a = ShardDataset(out_dir).attrs()
-            src_root = Path(a["source_path"]).parents[1 if a["sequence"].startswith("train/") else 2]
-            st["fidelity"] = groundtruth_fidelity(src_root, max_pairs=fidelity_pairs)
-    except ShardError as exc:
-        _fail(str(exc))
+    st = shard_stats(out_dir)
+    if fidelity_pairs and "groundtruth_error_mm" in st:
+        a = ShardDataset(out_dir).attrs()
+        src_root = Path(a["source_path"]).parents[1 if a["sequence"].startswith("train/") else 2]
+        st["fidelity"] = groundtruth_fidelity(src_root, max_pairs=fidelity_pairs)
     if as_json:
         click.echo(json.dumps(st, indent=1))
         return
@@ -209,13 +194,10 @@ def stats(out_dir, as_json, fidelity_pairs):
 def doppler_check(path, max_pairs, **opts):
     """Fit measured Doppler against ground-truth radial motion (RAW_ROOT or SHARD_DIR):
     sign, effective frame rate, slope, correlation, residual."""
-    from .inspect import doppler_check as run
+    from .stats import doppler_check as run
 
     cfg = _prepare_config(**opts)
-    try:
-        fit = run(path, cfg, max_pairs)
-    except (MmBodyError, ValueError) as exc:
-        _fail(str(exc))
+    fit = run(path, cfg, max_pairs)
     click.echo(f"points {fit.n_points}: sign {fit.sign:+d}, effective C {fit.effective_fps:.2f} frames/s, "
                f"slope vs configuration {fit.slope_vs_config:.3f}, correlation {fit.correlation:.3f}, "
                f"residual {fit.residual_mm:.2f} mm")
@@ -230,7 +212,7 @@ def doppler_check(path, max_pairs, **opts):
               help="diff-json: the sample format of the DiFF authors' public trainer.")
 def export(out_dir, dest, fmt):
     """Export shards to another sample format."""
-    from .inspect import export_diff_json
+    from .export import export_diff_json
 
     n = export_diff_json(out_dir, dest)
     click.echo(f"wrote {n} samples to {dest}")
@@ -242,12 +224,9 @@ def export(out_dir, dest, fmt):
 def import_milliflow_cmd(root, out_dir):
     """Import a milliFlow release (ROOT/{train,val,test}/<person>/<clip>/*.json) into shards
     (resumable; no Doppler: prior_radial is derived from the ground truth)."""
-    from .milliflow import MilliFlowError, import_milliflow
+    from .milliflow import import_milliflow
 
-    try:
-        s = import_milliflow(root, out_dir)
-    except (MilliFlowError, ValueError) as exc:
-        _fail(str(exc))
+    s = import_milliflow(root, out_dir)
     for c in s["clips"]:
         click.echo(f"{c['split']:5s} {c['sequence']:32s} {c['samples']:5d} samples, {len(c['skipped'])} skipped")
         for name, why in list(c["skipped"].items())[:5]:

@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import UserError
+
 
 def radial_directions(points: np.ndarray) -> np.ndarray:
     """Unit line-of-sight vectors r_i = p_i / |p_i|, (N, 3)."""
@@ -50,7 +52,7 @@ def fit_doppler(velocity_mps: np.ndarray, gt_radial_m: np.ndarray, fps: float = 
     keep = np.isfinite(v) & np.isfinite(g)
     v, g = v[keep], g[keep]
     if len(v) < 3 or np.dot(g, g) < 1e-12:
-        raise ValueError("too few moving body points to fit the Doppler relation")
+        raise UserError("too few moving body points to fit the Doppler relation")
     def huber_slope(y, x):
         """Huber IRLS slope of y = k x through the origin."""
         k = np.dot(x, y) / np.dot(x, x)

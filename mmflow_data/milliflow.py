@@ -14,7 +14,6 @@ flow, then its pc2, so no assumption is made that consecutive samples share fram
 from __future__ import annotations
 
 import json
-import os
 import re
 import time
 from datetime import datetime, timezone
@@ -25,13 +24,15 @@ import numpy as np
 from . import __version__
 from . import skeleton as sk
 from .doppler import radial_prior
-from .shards import is_complete, shard_path, write_index, write_sequence_shard
+from .errors import UserError
+from .io import OutputFolder, atomic_write, plan_outputs
+from .shards import is_complete, write_index, write_sequence_shard
 
 SPLITS = ("train", "val", "test")
 _NUM_RE = re.compile(r"[_-](\d+)$")
 
 
-class MilliFlowError(ValueError):
+class MilliFlowError(UserError):
     """A malformed milliFlow file; the message names the file and the field."""
 
 
@@ -127,56 +128,15 @@ def import_milliflow(root: Path | str, out_dir: Path | str, progress: bool = Tru
     """Import every clip (resumable: complete shards are kept), then rebuild the index."""
     from tqdm import tqdm
 
-    root, out_dir = Path(root).resolve(), Path(out_dir).resolve()
-    if out_dir == root or root in out_dir.parents:
-        raise ValueError(f"{out_dir}: refusing to write shards inside the milliFlow release {root}")
-    clips = list_clips(root)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    summaries, kept, paths = [], [], []
-    for split, clip, files in tqdm(clips, desc="import", unit="clip", disable=not progress):
-        path = shard_path(out_dir, split, clip)
-        paths.append(path)
-        tmp = path.with_name(path.name + ".tmp")
-        if tmp.exists():
-            tmp.unlink()
-        if is_complete(path):
-            kept.append(clip)
-            continue
-        summaries.append(import_clip(split, clip, files, path))
-    index = write_index(out_dir, [p for p in paths if p.exists()])
-    summary = {"root": str(root), "out_dir": str(out_dir), "clips": summaries, "resumed": kept,
-               "splits": index["splits"], "seconds": time.perf_counter() - t0}
-    tmp = out_dir / "import_summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=1))
-    os.replace(tmp, out_dir / "import_summary.json")
+    root = Path(root).resolve()
+    with OutputFolder(out_dir, source=root, command="mmflow import-milliflow") as out:
+        clips = list_clips(root)
+        t0 = time.perf_counter()
+        todo, done = plan_outputs(out, clips, lambda c: (c[0], f"{c[1]}.h5"), is_complete)
+        summaries = [import_clip(split, clip, files, path)
+                     for (split, clip, files), path in tqdm(todo, desc="import", unit="clip", disable=not progress)]
+        index = write_index(out.out_dir, [p for _, p in todo + done if p.exists()])
+        summary = {"root": str(root), "out_dir": str(out.out_dir), "clips": summaries,
+                   "resumed": [c[1] for c, _ in done], "splits": index["splits"], "seconds": time.perf_counter() - t0}
+        atomic_write(out.path("import_summary.json"), summary)
     return summary
-
-
-def write_fixture(shards, out_root: Path | str, max_points: int = 100, seed: int = 0) -> Path:
-    """A milliFlow-format folder made from a shard folder (for tests and benchmarks):
-    sparse clouds of at most ``max_points``, intensity from power, labels from the coarse
-    parts, a mask column in training files, target positions in ``gt``."""
-    from .shards import ShardDataset
-
-    ds = ShardDataset(shards)
-    rng = np.random.default_rng(seed)
-    out_root = Path(out_root)
-    for i in range(len(ds)):
-        s, meta = ds[i], ds.samples[i]
-        if len(s["pc1"]) == 0 or len(s["pc2"]) == 0:
-            continue
-        split = meta["split"]
-        person, clip = meta["sequence"].replace("/", "-"), "clip_0"
-        n1 = rng.permutation(len(s["pc1"]))[:max_points]
-        n2 = rng.permutation(len(s["pc2"]))[:max_points]
-        pc1 = np.column_stack([s["pc1"][n1], s["feat1"][n1, 1] / 150.0, s["part_coarse"][n1]])
-        if split == "train":
-            pc1 = np.column_stack([pc1, (~s["flow_valid"][n1]).astype(float)])
-        pc2 = np.column_stack([s["pc2"][n2], s["feat2"][n2, 1] / 150.0])
-        gt = s["pc1"][n1] + s["flow"][n1]
-        d = out_root / split / person / clip
-        d.mkdir(parents=True, exist_ok=True)
-        (d / f"sample_{s['k']}.json").write_text(json.dumps({"pc1": pc1.tolist(), "pc2": pc2.tolist(),
-                                                             "gt": gt.tolist()}))
-    return out_root

@@ -18,13 +18,15 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import UserError
+
 NUM_VERTICES = 10475
 RADAR_COLUMNS = 6
 _FRAME_RE = re.compile(r"^frame_(\d+)\.(npy|npz)$")
 _SEQ_RE = re.compile(r"^sequence_(\d+)$")
 
 
-class MmBodyError(ValueError):
+class MmBodyError(UserError):
     """A raw mmBody file or folder is missing or malformed; the message names it."""
 
     def __init__(self, path: Path | str, what: str):
@@ -319,7 +321,7 @@ class MmBodyRoot:
         for s in self.sequences:
             if s.seq_id == seq_id:
                 return s
-        raise KeyError(f"{self.root}: no sequence '{seq_id}'")
+        raise MmBodyError(self.root, f"no sequence '{seq_id}'")
 
 
 def validate_sequence(seq: Sequence) -> dict:

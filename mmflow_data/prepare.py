@@ -16,8 +16,10 @@ from . import skeleton as sk
 from .annotate import (AnnotateConfig, crop_and_label, flow_from_parts, joint_part, mesh_flow, solve_part_transforms,
                        vertex_parts)
 from .doppler import measured_prior, radial_prior
+from .errors import UserError
+from .io import OutputFolder, atomic_write, plan_outputs
 from .mmbody import MmBodyError, MmBodyRoot, Sequence, read_npz
-from .shards import is_complete, shard_path, write_index, write_sequence_shard
+from .shards import is_complete, write_index, write_sequence_shard
 
 PAPER_TRAIN = tuple(range(0, 6)) + tuple(range(7, 17))
 PAPER_TEST = (6, 17, 18, 19)
@@ -49,7 +51,7 @@ def split_of(seq_id: str, split: str, mapping: dict | None = None) -> str | None
         i = int(m.group(1))
         return "train" if i in PAPER_TRAIN else "test" if i in PAPER_TEST else None
     if mapping is None:
-        raise ValueError(f"split '{split}' needs a mapping")
+        raise UserError(f"split '{split}' needs a mapping")
     return mapping.get(seq_id)
 
 
@@ -60,11 +62,11 @@ def load_split_mapping(split: str) -> dict | None:
     try:
         mapping = json.loads(p.read_text())
     except FileNotFoundError:
-        raise ValueError(f"{p}: split file not found (use 'all', 'paper' or a JSON file)") from None
+        raise UserError(f"{p}: split file not found (use 'all', 'paper' or a JSON file)") from None
     except json.JSONDecodeError as exc:
-        raise ValueError(f"{p}: split file is not valid JSON ({exc})") from None
+        raise UserError(f"{p}: split file is not valid JSON ({exc})") from None
     if not isinstance(mapping, dict) or not all(isinstance(v, str) for v in mapping.values()):
-        raise ValueError(f"{p}: split file must map sequence ids to split names")
+        raise UserError(f"{p}: split file must map sequence ids to split names")
     return mapping
 
 
@@ -211,32 +213,33 @@ def prepare(raw_root: Path | str, out_dir: Path | str, cfg: PrepareConfig, worke
             progress: bool = True) -> dict:
     """Prepare shards for every sequence of ``raw_root`` (resumable: complete shards are
     kept, partial ones redone), then rebuild the index. Returns a summary."""
-    from tqdm import tqdm
-
-    raw_root, out_dir = Path(raw_root).resolve(), Path(out_dir).resolve()
-    if out_dir == raw_root or raw_root in out_dir.parents:
-        raise ValueError(f"{out_dir}: refusing to write shards inside the raw dataset {raw_root}")
     import h5py  # noqa: F401  (imported once here, not in every forked worker)
 
-    root = MmBodyRoot(raw_root)
-    mapping = load_split_mapping(cfg.split)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    jobs, done, all_paths = [], [], []
-    for seq in root:
-        split = split_of(seq.seq_id, cfg.split, mapping)
-        if split is None:
-            continue
-        path = shard_path(out_dir, split, seq.seq_id)
-        all_paths.append(path)
-        tmp = path.with_name(path.name + ".tmp")
-        if tmp.exists():
-            tmp.unlink()  # a half-written shard of an interrupted run
-        if is_complete(path):
-            done.append(seq.seq_id)
-            continue
-        jobs.append((seq, split, path, cfg))
-    jobs.sort(key=lambda job: -len(job[0].frames))  # longest first: the workers finish together
-    t0 = time.perf_counter()
+    raw_root = Path(raw_root).resolve()
+    with OutputFolder(out_dir, source=raw_root, command="mmflow prepare") as out:
+        root = MmBodyRoot(raw_root)
+        mapping = load_split_mapping(cfg.split)
+        selected = [(seq, split) for seq in root if (split := split_of(seq.seq_id, cfg.split, mapping)) is not None]
+        todo, done = plan_outputs(out, selected, lambda item: (item[1], f"{item[0].seq_id}.h5"), is_complete)
+        jobs = [(seq, split, path, cfg) for (seq, split), path in todo]
+        jobs.sort(key=lambda job: -len(job[0].frames))  # longest first: the workers finish together
+        t0 = time.perf_counter()
+        summaries = _run_jobs(jobs, workers, progress)
+        seconds = time.perf_counter() - t0
+        index = write_index(out.out_dir, [p for _, p in todo + done if p.exists()])
+        pairs = sum(s["pairs"] for s in summaries)
+        summary = {"raw_root": str(raw_root), "out_dir": str(out.out_dir),
+                   "sequences": sorted(summaries, key=lambda s: s["sequence"]),
+                   "resumed": [seq.seq_id for (seq, _), _ in done], "pairs_written": pairs, "seconds": seconds,
+                   "pairs_per_second": pairs / seconds if seconds > 0 else 0.0, "splits": index["splits"]}
+        atomic_write(out.path("prepare_summary.json"), summary)
+    return summary
+
+
+def _run_jobs(jobs: list, workers: int, progress: bool) -> list[dict]:
+    """``_worker`` over the jobs, in a process pool when ``workers`` > 1, with one bar."""
+    from tqdm import tqdm
+
     summaries = []
     with tqdm(total=len(jobs), desc="prepare", unit="seq", disable=not progress) as bar:
         if workers > 1 and len(jobs) > 1:
@@ -250,13 +253,4 @@ def prepare(raw_root: Path | str, out_dir: Path | str, cfg: PrepareConfig, worke
             for job in jobs:
                 summaries.append(_worker(job))
                 bar.update(1)
-    seconds = time.perf_counter() - t0
-    index = write_index(out_dir, [p for p in all_paths if p.exists()])
-    pairs = sum(s["pairs"] for s in summaries)
-    summary = {"raw_root": str(raw_root), "out_dir": str(out_dir), "sequences": sorted(summaries, key=lambda s: s["sequence"]),
-               "resumed": done, "pairs_written": pairs, "seconds": seconds,
-               "pairs_per_second": pairs / seconds if seconds > 0 else 0.0, "splits": index["splits"]}
-    tmp = out_dir / "prepare_summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=1))
-    os.replace(tmp, out_dir / "prepare_summary.json")
-    return summary
+    return summaries

@@ -20,6 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import UserError
+from .io import atomic_write
+
 SCHEMA_VERSION = 2
 INDEX_FILE = "index.json"
 
@@ -69,60 +72,71 @@ def _features(frame: dict) -> np.ndarray:
     return np.stack([vel, power], axis=-1).astype(np.float32)
 
 
-class ShardError(ValueError):
+class ShardError(UserError):
     """A shard or shard folder is missing, incomplete or of an unknown schema version."""
-
-
-def shard_path(out_dir: Path, split: str, seq_id: str) -> Path:
-    return Path(out_dir) / split / f"{seq_id}.h5"
 
 
 FRAMES_GROUP = "frames"
 
 
 def write_sequence_shard(path: Path, frames: dict[int, dict[str, np.ndarray]], attrs: dict) -> None:
-    """Write one sequence atomically (``path.tmp`` then rename). ``frames`` maps K to its
-    arrays (FRAME_FIELDS, plus PAIR/PART fields when K+1 exists), ``"empty"`` and
-    optionally ``"name"``; every record has ``points``."""
+    """Write one sequence atomically (``atomic_write``). ``frames`` maps K to its arrays
+    (FRAME_FIELDS, plus PAIR/PART fields when K+1 exists), ``"empty"`` and optionally
+    ``"name"``; every record has ``points``."""
     import h5py
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
     ks = sorted(frames)
     recs = [frames[k] for k in ks]
     counts = np.array([len(r["points"]) for r in recs], np.int64)
     offset = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-    with h5py.File(tmp, "w") as f:
-        g = f.create_group(FRAMES_GROUP)
-        g["k"] = np.array(ks, np.int64)
-        g["offset"] = offset
-        g["empty"] = np.array([bool(r.get("empty", False)) for r in recs], bool)
-        g["has_flow"] = np.array(["flow" in r for r in recs], bool)
-        if any("name" in r for r in recs):
-            g.create_dataset("name", data=[str(r.get("name", "")) for r in recs], dtype=h5py.string_dtype())
-        present = g.create_group("present")
-        for name, fld in ALL_FIELDS.items():
-            have = np.array([name in r for r in recs], bool)
-            if not have.any():
-                continue
-            present[name] = have
-            per_point = name not in PART_FIELDS
-            first = np.asarray(recs[int(np.argmax(have))][name])
-            trail = fld.shape if per_point else first.shape
-            data = np.zeros((int(offset[-1]) if per_point else len(recs), *trail), dtype=fld.dtype)
-            for i in np.flatnonzero(have):
-                a = np.asarray(recs[i][name], dtype=fld.dtype)
-                if per_point and len(a) != counts[i]:
-                    raise ValueError(f"{path}: frame {ks[i]}: '{name}' has {len(a)} rows, 'points' has {counts[i]}")
-                data[slice(offset[i], offset[i + 1]) if per_point else i] = a
-            comp = (dict(compression="gzip", compression_opts=1, chunks=(min(len(data), 16384), *trail))
-                    if data.size > 64 else {})
-            f.create_dataset(name, data=data, **comp)
-        for key, val in attrs.items():
-            f.attrs[key] = json.dumps(val) if isinstance(val, (dict, list, tuple)) and key != "skeleton_parents" else val
-        f.attrs["schema_version"] = SCHEMA_VERSION
-        f.attrs["complete"] = True
-    os.replace(tmp, path)
+
+    def write(tmp: Path) -> None:
+        with h5py.File(tmp, "w") as f:
+            _write_frames_table(f, ks, recs, offset)
+            for name, fld in ALL_FIELDS.items():
+                have = np.array([name in r for r in recs], bool)
+                if have.any():
+                    f[FRAMES_GROUP]["present"][name] = have
+                    _write_field(f, path, name, fld, recs, ks, have, counts, offset)
+            for key, val in attrs.items():
+                f.attrs[key] = (json.dumps(val) if isinstance(val, (dict, list, tuple)) and key != "skeleton_parents"
+                                else val)
+            f.attrs["schema_version"] = SCHEMA_VERSION
+            f.attrs["complete"] = True
+
+    atomic_write(path, write)
+
+
+def _write_frames_table(f, ks: list[int], recs: list[dict], offset: np.ndarray) -> None:
+    """The ``frames/`` group: k, offset, empty, has_flow, optional name, present/."""
+    import h5py
+
+    g = f.create_group(FRAMES_GROUP)
+    g["k"] = np.array(ks, np.int64)
+    g["offset"] = offset
+    g["empty"] = np.array([bool(r.get("empty", False)) for r in recs], bool)
+    g["has_flow"] = np.array(["flow" in r for r in recs], bool)
+    if any("name" in r for r in recs):
+        g.create_dataset("name", data=[str(r.get("name", "")) for r in recs], dtype=h5py.string_dtype())
+    g.create_group("present")
+
+
+def _write_field(f, path: Path, name: str, fld: Field, recs: list[dict], ks: list[int], have: np.ndarray,
+                 counts: np.ndarray, offset: np.ndarray) -> None:
+    """One dataset: per-point rows concatenated over frames, or per-part rows stacked per
+    frame; rows of frames without the field are zero-filled."""
+    per_point = name not in PART_FIELDS
+    first = np.asarray(recs[int(np.argmax(have))][name])
+    trail = fld.shape if per_point else first.shape
+    data = np.zeros((int(offset[-1]) if per_point else len(recs), *trail), dtype=fld.dtype)
+    for i in np.flatnonzero(have):
+        a = np.asarray(recs[i][name], dtype=fld.dtype)
+        if per_point and len(a) != counts[i]:
+            raise ValueError(f"{path}: frame {ks[i]}: '{name}' has {len(a)} rows, 'points' has {counts[i]}")
+        data[slice(offset[i], offset[i + 1]) if per_point else i] = a
+    comp = (dict(compression="gzip", compression_opts=1, chunks=(min(len(data), 16384), *trail))
+            if data.size > 64 else {})
+    f.create_dataset(name, data=data, **comp)
 
 
 class ShardFile:
@@ -225,9 +239,7 @@ def write_index(out_dir: Path, shard_files: list[Path]) -> dict:
         samples += shard_samples(p, str(p.relative_to(out_dir)))
     index = {"schema_version": SCHEMA_VERSION, "samples": samples,
              "splits": {s: sum(1 for x in samples if x["split"] == s) for s in sorted({x["split"] for x in samples})}}
-    tmp = out_dir / (INDEX_FILE + ".tmp")
-    tmp.write_text(json.dumps(index, indent=0))
-    os.replace(tmp, out_dir / INDEX_FILE)
+    atomic_write(out_dir / INDEX_FILE, json.dumps(index, indent=0))
     return index
 
 

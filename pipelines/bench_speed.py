@@ -149,9 +149,10 @@ def bench_neighbour_block(repeats: int, batch: int = 16, n: int = 512, k: int = 
 def bench_inference(sizes, repeats: int, steps: int = 10) -> list[dict]:
     import torch
 
-    from diff_model.baselines import FLOT
+    from diff_model.flot import FLOT
     from diff_model.config import CONFIGS
-    from diff_model.flow_matching import DiFF, sample_flow
+    from diff_model.flow_matching import sample_flow
+    from diff_model.network import DiFF
 
     torch.manual_seed(0)
     diff = DiFF(CONFIGS["paper"].model).eval()
@@ -192,7 +193,8 @@ def bench_training(repeats: int, n_points: int = 512, batch: int = 16) -> list[d
     import torch
 
     from diff_model.config import CONFIGS
-    from diff_model.flow_matching import DiFF, flow_matching_loss
+    from diff_model.flow_matching import flow_matching_loss
+    from diff_model.network import DiFF
     from diff_model.train import make_optimizer
 
     cfg = CONFIGS["paper"]

@@ -33,8 +33,9 @@ def _milliflow_section(out: Path, shards: Path, epochs: int | None, seed: int, p
     from diff_model.baselines import NearestTarget, ZeroFlow
     from diff_model.config import load_config
     from diff_model.evaluate import DiFFPredictor, evaluate
-    from diff_model.train import CHECKPOINT, load_checkpoint, model_from_checkpoint, train
-    from mmflow_data.milliflow import import_milliflow, write_fixture
+    from diff_model.train import CHECKPOINT, model_from_checkpoint, train_unless_finished
+    from mmflow_data.milliflow import import_milliflow
+    from mmflow_data.synth.milliflow_fixture import write_fixture
 
     raw, mf = out / "milliflow_raw", out / "milliflow_shards"
     if not (mf / "index.json").exists():
@@ -45,11 +46,8 @@ def _milliflow_section(out: Path, shards: Path, epochs: int | None, seed: int, p
     for prior in ("radial_gt", "gaussian"):
         cfg = load_config("milliflow", epochs=epochs, seed=seed, prior=prior, eval_prior=prior)
         run = out / "runs" / f"milliflow_{prior}"
-        ck = run / CHECKPOINT
-        if not (ck.exists() and load_checkpoint(ck)["epoch"] >= cfg.epochs):
-            click.echo(f"[benchmark] train DiFF on the milliFlow format, prior {prior}")
-            train(mf, cfg, run, resume=ck.exists(), progress=progress)
-        model, mcfg = model_from_checkpoint(ck)
+        train_unless_finished(mf, cfg, run, f"train DiFF on the milliFlow format, prior {prior}", progress=progress)
+        model, mcfg = model_from_checkpoint(run / CHECKPOINT)
         p = DiFFPredictor(model, mcfg, prior)
         preds[p.name if prior != "gaussian" else "DiFF (no Doppler: Gaussian start)"] = p
     preds.update({"zero": ZeroFlow(), "nearest": NearestTarget()})
@@ -89,136 +87,170 @@ def run_benchmark(out: Path, train_subjects: int = 16, test_subjects: int = 4, f
                   epochs: int | None = 4, config: str = "cpu", sweep_samples: int = 200, seed: int = 2026,
                   publish: Path | None = None, progress: bool = True, sweep_steps=(1, 2, 5, 10, 20),
                   with_milliflow: bool = True) -> Path:
-    import shutil
-
-    from diff_model.baselines import UNTRAINED
+    """Every step of the benchmark into ``out`` (resumable); returns the report's path."""
     from diff_model.config import load_config
-    from diff_model.evaluate import DiFFPredictor, evaluate, predictor_for
-    from diff_model.metrics import table_ii
-    from diff_model.train import CHECKPOINT, load_checkpoint, model_from_checkpoint, train
-    from mmflow_data.inspect import groundtruth_fidelity
     from mmflow_data.prepare import PrepareConfig, prepare
-    from mmflow_data.synth import SynthConfig, synthesize
+    from mmflow_data.stats import groundtruth_fidelity
+    from mmflow_data.synth import SynthConfig
 
-    from .report import cumulative_epe_plot, machine_info, steps_plot, write_json
+    from .report import machine_info
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     raw, shards = out / "raw", out / "shards"
     t0 = time.perf_counter()
-    log = {}
     scfg = SynthConfig(train_sequences=train_subjects, test_scenes=("lab1",), test_sequences=test_subjects,
                        frames=frames, seed=seed)
-    stamp = out / "raw.done"
-    if not stamp.exists():
-        click.echo("[benchmark] synthesise the dataset")
-        log["synth"] = synthesize(raw, scfg, overwrite=True, progress=progress)
-        shutil.rmtree(shards, ignore_errors=True)
-        stamp.write_text("ok\n")
+    log = {"synth": synthesise_once(out, raw, shards, scfg, progress)}
     click.echo("[benchmark] prepare shards")
     prep = prepare(raw, shards, PrepareConfig(), progress=progress)
     click.echo("[benchmark] ground-truth fidelity against the synthetic truth")
     fidelity = groundtruth_fidelity(raw, max_pairs=300)
-
     base = load_config(config, epochs=epochs, seed=seed)
+    trained, configs, train_logs = train_variants(out, shards, base, progress)
+    click.echo("[benchmark] evaluate every method on the test split")
+    results, oracle_name = evaluate_all(trained, shards, progress)
+    click.echo("[benchmark] ODE-steps sweep")
+    model, cfg, _ = trained["DiFF"]
+    sweep = steps_sweep(model, cfg, shards, sweep_steps, sweep_samples)
+    milliflow = _milliflow_section(out, shards, epochs, seed, progress) if with_milliflow else None
+    info = machine_info()
+    results_json = {
+        "machine": info, "seconds": time.perf_counter() - t0,
+        "dataset": {"train_subjects": train_subjects, "test_subjects": test_subjects, "frames": frames, "seed": seed,
+                    "samples": prep["splits"]},
+        "configs": configs, "train": train_logs, "synth": log["synth"], "ode_steps": sweep,
+        "groundtruth_fidelity": fidelity, "milliflow": milliflow}
+    command = (f"python -m pipelines.benchmark --train-subjects {train_subjects} --test-subjects {test_subjects} "
+               f"--frames {frames} --epochs {base.epochs} --config {config} --seed {seed}")
+    return write_benchmark_report(out, command, base, results, oracle_name, results_json, publish)
+
+
+def synthesise_once(out: Path, raw: Path, shards: Path, scfg, progress: bool) -> dict | None:
+    """The synthetic root, made once per benchmark folder (``raw.done`` marks it)."""
+    import shutil
+
+    from mmflow_data.synth import synthesize
+
+    stamp = out / "raw.done"
+    if stamp.exists():
+        return None
+    click.echo("[benchmark] synthesise the dataset")
+    syn = synthesize(raw, scfg, overwrite=True, progress=progress)
+    shutil.rmtree(shards, ignore_errors=True)
+    stamp.write_text("ok\n")
+    return syn
+
+
+def train_variants(out: Path, shards: Path, base, progress: bool):
+    """Every VARIANTS entry trained (unless finished) from ``base``: name -> (model,
+    config, test-time prior), their configs, and the logs of trainings run now."""
+    from diff_model.train import CHECKPOINT, model_from_checkpoint, train_unless_finished
+
     trained, configs, train_logs = {}, {}, {}
     for name, (over, prior) in VARIANTS.items():
         cfg = _variant_config(base, over)
         run = out / "runs" / name.replace(" ", "_").replace("/", "")
-        ck = run / CHECKPOINT
-        if not (ck.exists() and load_checkpoint(ck)["epoch"] >= cfg.epochs):
-            click.echo(f"[benchmark] train {name}")
-            t = time.perf_counter()
-            train_logs[name] = train(shards, cfg, run, resume=ck.exists(), progress=progress)
-            train_logs[name]["train_seconds"] = time.perf_counter() - t
-        model, cfg = model_from_checkpoint(ck)
+        last = train_unless_finished(shards, cfg, run, f"train {name}", progress=progress)
+        if last is not None:
+            train_logs[name] = last
+        model, cfg = model_from_checkpoint(run / CHECKPOINT)
         trained[name] = (model, cfg, prior)
         configs[name] = cfg.to_dict()
+    return trained, configs, train_logs
 
-    click.echo("[benchmark] evaluate every method on the test split")
-    preds = {}
-    for name, (model, cfg, prior) in trained.items():
-        preds[name] = predictor_for(model, cfg, prior)
+
+def evaluate_all(trained: dict, shards: Path, progress: bool):
+    """Every trained method, DiFF from the oracle radial prior (labelled so) and the
+    untrained baselines on the test split; returns the results and the oracle's name."""
+    from diff_model.baselines import UNTRAINED
+    from diff_model.evaluate import DiFFPredictor, evaluate
+    from diff_model.methods import predictor_for
+
+    preds = {name: predictor_for(model, cfg, prior) for name, (model, cfg, prior) in trained.items()}
     model, cfg, _ = trained["DiFF"]
     oracle = DiFFPredictor(model, cfg, prior="radial_gt")  # reported apart, labelled as an oracle
     preds[oracle.name] = oracle
     preds.update({k: c() for k, c in UNTRAINED.items()})
-    results = evaluate(preds, shards, "test", progress=progress)
+    return evaluate(preds, shards, "test", progress=progress), oracle.name
 
-    click.echo("[benchmark] ODE-steps sweep")
+
+def steps_sweep(model, cfg, shards: Path, sweep_steps, sweep_samples: int) -> dict:
+    """EPE3D and time per sample of DiFF against the number of Euler steps."""
+    from diff_model.evaluate import DiFFPredictor, evaluate
+
     sweep = {}
     for steps in sweep_steps:
         r = evaluate({"DiFF": DiFFPredictor(model, cfg, "doppler", steps)}, shards, "test", progress=False,
                      max_samples=sweep_samples)
         sweep[str(steps)] = {k: r["DiFF"]["aggregate"][k] for k in ("epe3d_mm", "time_ms", "samples")}
+    return sweep
 
-    milliflow = _milliflow_section(out, shards, epochs, seed, progress) if with_milliflow else None
+
+def _fidelity_rows(fidelity: dict) -> list[str]:
+    rows = ["| solver | mean (mm) | median (mm) | p95 (mm) | worst part (mean mm) |", "|---|---|---|---|---|"]
+    for solver, d in fidelity["solvers"].items():
+        a = d["all"]
+        worst = max(((v["mean"], k) for k, v in d.items() if k != "all"))
+        rows.append(f"| {solver} | {a['mean']:.2f} | {a['median']:.2f} | {a['p95']:.2f} | {worst[1]} ({worst[0]:.1f}) |")
+    return rows
+
+
+def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_name: str, res: dict,
+                           publish: Path | None) -> Path:
+    """report.md, the plots and results.json (with the aggregates), copied to ``publish``."""
+    import shutil
+
+    from diff_model.metrics import table_ii
+    from mmflow_data.io import atomic_write
+
+    from .report import cumulative_epe_plot, steps_plot, verdict, write_json
 
     aggregates = {k: v["aggregate"] for k, v in results.items()}
     honest = {k: v for k, v in aggregates.items() if "oracle" not in k}
     cum = cumulative_epe_plot({k: v for k, v in results.items() if "oracle" not in k}, out / "cumulative_epe.png",
                               "Cumulative per-sample EPE3D, synthetic test subjects")
+    sweep, info, data, mf = res["ode_steps"], res["machine"], res["dataset"], res["milliflow"]
     sw = steps_plot(sweep, out / "ode_steps.png")
-    info = machine_info()
-    seconds = time.perf_counter() - t0
-    write_json(out / "results.json", {
-        "machine": info, "seconds": seconds, "dataset": {"train_subjects": train_subjects, "test_subjects": test_subjects,
-                                                         "frames": frames, "seed": seed, "samples": prep["splits"]},
-        "configs": configs, "train": train_logs, "methods": aggregates, "ode_steps": sweep,
-        "groundtruth_fidelity": fidelity, "milliflow": milliflow})
-
-    best_base = min((v["epe3d_mm"], k) for k, v in honest.items() if not k.startswith("DiFF"))
-    diff_epe = honest["DiFF"]["epe3d_mm"]
-    verdict = (f"DiFF beats every baseline on EPE3D: {diff_epe:.2f} mm against {best_base[0]:.2f} mm for "
-               f"`{best_base[1]}`, the best of the others." if diff_epe < best_base[0] else
-               f"**DiFF does not beat every baseline here**: {diff_epe:.2f} mm against {best_base[0]:.2f} mm for "
-               f"`{best_base[1]}`. See the notes below.")
+    write_json(out / "results.json", {**res, "methods": aggregates})
     abl = ["| Configuration | EPE3D (mm) ↓ |", "|---|---|"]
     abl += [f"| {label} | {aggregates[k]['epe3d_mm']:.2f} |" for k, label in ABLATION_ROWS.items()]
-    fid = ["| solver | mean (mm) | median (mm) | p95 (mm) | worst part (mean mm) |", "|---|---|---|---|---|"]
-    for solver, d in fidelity["solvers"].items():
-        a = d["all"]
-        worst = max(((v["mean"], k) for k, v in d.items() if k != "all"))
-        fid.append(f"| {solver} | {a['mean']:.2f} | {a['median']:.2f} | {a['p95']:.2f} | {worst[1]} ({worst[0]:.1f}) |")
     sweep_t = ["| ODE steps | EPE3D (mm) | time (ms per sample) |", "|---|---|---|"]
     sweep_t += [f"| {s} | {v['epe3d_mm']:.2f} | {v['time_ms']:.2f} |" for s, v in sweep.items()]
-    epochs_used = base.epochs
     md = [
         "# Benchmark: DiFF and baselines on synthetic mmBody", "",
-        f"Made by `python -m pipelines.benchmark --train-subjects {train_subjects} --test-subjects {test_subjects} "
-        f"--frames {frames} --epochs {epochs_used} --config {config} --seed {seed}` "
-        f"in {seconds / 60:.0f} min on {info['device']} ({info['processor']}, torch {info['torch']}, "
-        f"commit {info['git_commit']}). Times are measured on this CPU, not claims about GPUs.", "",
-        f"Data: {train_subjects} train and {test_subjects} unseen test subjects, {frames} frames each "
-        f"({prep['splits']} samples). Every trained method uses the `{base.name}` config with {epochs_used} epochs, "
-        f"batch size {base.batch_size}, N = {base.n_points}. DiFF variants start from the measured Doppler prior "
-        "at test time (the w/o-prior ablation from Gaussian noise).", "",
-        "## Table II layout", "", table_ii(honest), "", verdict, "",
+        f"Made by `{command}` in {res['seconds'] / 60:.0f} min on {info['device']} ({info['processor']}, "
+        f"torch {info['torch']}, commit {info['git_commit']}). Times are measured on this CPU, not claims about GPUs.",
+        "",
+        f"Data: {data['train_subjects']} train and {data['test_subjects']} unseen test subjects, {data['frames']} "
+        f"frames each ({data['samples']} samples). Every trained method uses the `{base.name}` config with "
+        f"{base.epochs} epochs, batch size {base.batch_size}, N = {base.n_points}. DiFF variants start from the "
+        "measured Doppler prior at test time (the w/o-prior ablation from Gaussian noise).", "",
+        "## Table II layout", "", table_ii(honest), "", verdict(honest), "",
         "With the ground-truth radial prior at test time (an oracle, for reference only):", "",
-        table_ii({oracle.name: aggregates[oracle.name]}), "",
+        table_ii({oracle_name: aggregates[oracle_name]}), "",
         "## Table III layout (ablations)", "", *abl, "",
         "## Cumulative EPE3D", "", f"![cumulative EPE3D]({cum.name})", "",
-        f"## ODE steps (DiFF, first {sweep[str(sweep_steps[0])]['samples']} test samples)", "",
+        f"## ODE steps (DiFF, first {next(iter(sweep.values()))['samples']} test samples)", "",
         *sweep_t, "", f"![ODE steps]({sw.name})", "",
         "## Ground-truth fidelity", "",
-        f"Error of the annotation itself, |s_i - true displacement| over {fidelity['pairs']} pairs, measured against the "
-        "synthetic truth sidecar (real mmBody has no such truth):", "", *fid, "",
+        f"Error of the annotation itself, |s_i - true displacement| over {res['groundtruth_fidelity']['pairs']} pairs, "
+        "measured against the synthetic truth sidecar (real mmBody has no such truth):", "",
+        *_fidelity_rows(res["groundtruth_fidelity"]), "",
     ]
-    if milliflow:
+    if mf:
         md += ["## Table I layout: milliFlow format", "",
                "The same synthetic pairs written in the milliFlow release format (at most 100 points per cloud, "
                "intensity only, no Doppler), imported with `mmflow import-milliflow` and trained with the `milliflow` "
-               f"config ({milliflow['epochs']} epochs). The paper's Table I row uses the radial projection of the "
+               f"config ({mf['epochs']} epochs). The paper's Table I row uses the radial projection of the "
                "ground truth at test time: an oracle, labelled so. The honest no-Doppler variant starts from noise.", "",
-               table_ii(milliflow["methods"], "milliFlow format — rows marked oracle use the oracle radial prior"), ""]
-    report = out / "report.md"
-    report.write_text("\n".join(md) + "\n")
+               table_ii(mf["methods"], "milliFlow format — rows marked oracle use the oracle radial prior"), ""]
+    report = atomic_write(out / "report.md", "\n".join(md) + "\n")
     click.echo("\n".join(md[7:12]))
     if publish:
-        publish = Path(publish)
-        publish.mkdir(parents=True, exist_ok=True)
+        Path(publish).mkdir(parents=True, exist_ok=True)
         for f in (report, cum, sw, out / "results.json"):
-            shutil.copy2(f, publish / f.name)
+            shutil.copy2(f, Path(publish) / f.name)
     return report
 
 

@@ -33,55 +33,82 @@ def main(out: Path, train_sequences: int, test_scenes: str, test_sequences: int,
 def run_demo(out: Path, train_sequences: int = 20, test_scenes=("lab1", "lab2"), frames: int = 30,
              epochs: int | None = None, config: str = "cpu", seed: int = 0, progress: bool = True,
              test_sequences: int = 1) -> Path:
-    import shutil
-
-    from diff_model.baselines import UNTRAINED
+    """Every step of the demo into ``out`` (which the demo owns: reruns replace it);
+    returns the report's path."""
     from diff_model.config import load_config
-    from diff_model.evaluate import DiFFPredictor, evaluate
-    from diff_model.metrics import table_ii
-    from diff_model.train import model_from_checkpoint, train
-    from mmflow_data.inspect import format_part_table, part_table, plot_frame, view_raw_pair
-    from mmflow_data.mmbody import MmBodyRoot
-    from mmflow_data.prepare import PrepareConfig, prepare
-    from mmflow_data.synth import SynthConfig, synthesize
-
-    from .report import cumulative_epe_plot, machine_info, prediction_plot, write_json
+    from mmflow_data.synth import SynthConfig
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
-    timings = {}
-
-    def step(name):
-        timings[name] = time.perf_counter()
-        click.echo(f"[demo] {name}")
-
-    step("1/6 synthesise a small mmBody root")
     raw, shards, run = out / "raw", out / "shards", out / "run"
-    syn = synthesize(raw, SynthConfig(train_sequences=train_sequences, test_scenes=test_scenes,
-                                      test_sequences=test_sequences,
-                                      frames=frames, seed=seed), overwrite=True, progress=progress)
-    step("2/6 prepare shards")
-    shutil.rmtree(shards, ignore_errors=True)  # the raw data were regenerated
-    prep = prepare(raw, shards, PrepareConfig(), progress=progress)
-    step("3/6 inspect one frame")
-    seq = MmBodyRoot(raw).sequences[0]
-    view = view_raw_pair(seq, min(10, frames - 2))
-    parts_png = plot_frame(view, out / "part_transforms.png")
-    table = format_part_table(part_table(view), "kinematic")
-    step("4/6 train DiFF (cpu config)")
+    scfg = SynthConfig(train_sequences=train_sequences, test_scenes=test_scenes, test_sequences=test_sequences,
+                       frames=frames, seed=seed)
+    click.echo("[demo] 1/6 synthesise a small mmBody root")
+    syn, prep = make_data(raw, shards, scfg, progress)
+    click.echo("[demo] 3/6 inspect one frame")
+    view, parts_png, table = inspect_one_frame(raw, min(10, frames - 2), out)
+    click.echo("[demo] 4/6 train DiFF (cpu config)")
     cfg = load_config(config, epochs=epochs, seed=seed)
-    shutil.rmtree(run, ignore_errors=True)
-    last = train(shards, cfg, run, progress=progress)
-    step("5/6 evaluate DiFF and baselines on unseen subjects")
+    last = train_fresh(shards, cfg, run, progress)
+    click.echo("[demo] 5/6 evaluate DiFF and baselines on unseen subjects")
+    preds, results = evaluate_run(shards, run, progress)
+    click.echo("[demo] 6/6 write the report")
+    return write_demo_report(out, shards, scfg, syn, prep, cfg, last, preds, results, view, parts_png, table,
+                             time.perf_counter() - t_start)
+
+
+def make_data(raw: Path, shards: Path, scfg, progress: bool) -> tuple[dict, dict]:
+    """Synthesise the raw root anew and prepare its shards from scratch."""
+    import shutil
+
+    from mmflow_data.prepare import PrepareConfig, prepare
+    from mmflow_data.synth import synthesize
+
+    syn = synthesize(raw, scfg, overwrite=True, progress=progress)
+    click.echo("[demo] 2/6 prepare shards")
+    shutil.rmtree(shards, ignore_errors=True)  # the raw data were regenerated
+    return syn, prepare(raw, shards, PrepareConfig(), progress=progress)
+
+
+def inspect_one_frame(raw: Path, k: int, out: Path):
+    """The per-part view, plot and table of pair (k, k+1) of the first sequence."""
+    from mmflow_data.mmbody import MmBodyRoot
+    from mmflow_data.views import format_part_table, part_table, plot_frame, view_raw_pair
+
+    view = view_raw_pair(MmBodyRoot(raw).sequences[0], k)
+    return view, plot_frame(view, out / "part_transforms.png"), format_part_table(part_table(view), "kinematic")
+
+
+def train_fresh(shards: Path, cfg, run: Path, progress: bool) -> dict:
+    """Train from scratch into ``run`` (the demo's own folder)."""
+    from diff_model.train import train
+
+    return train(shards, cfg, run, progress=progress, overwrite=True)
+
+
+def evaluate_run(shards: Path, run: Path, progress: bool):
+    """DiFF from the measured Doppler prior and the untrained baselines on the test split."""
+    from diff_model.baselines import UNTRAINED
+    from diff_model.evaluate import DiFFPredictor, evaluate
+    from diff_model.train import model_from_checkpoint
+
     model, cfg = model_from_checkpoint(run / "checkpoint.pt")
     preds = {"DiFF": DiFFPredictor(model, cfg, prior="doppler")}
     preds.update({name: cls() for name, cls in UNTRAINED.items()})
-    results = evaluate(preds, shards, "test", progress=progress)
-    step("6/6 write the report")
-    cum_png = cumulative_epe_plot(results, out / "cumulative_epe.png", "Cumulative per-sample EPE3D (test split)")
-    from diff_model.data import open_split
+    return preds, evaluate(preds, shards, "test", progress=progress)
 
+
+def write_demo_report(out, shards, scfg, syn, prep, cfg, last, preds, results, view, parts_png, table,
+                      total_s: float) -> Path:
+    """report.md with its plots, and results.json."""
+    from diff_model.data import open_split
+    from diff_model.metrics import table_ii
+    from mmflow_data.io import atomic_write
+
+    from .report import cumulative_epe_plot, machine_info, prediction_plot, verdict, write_json
+
+    cum_png = cumulative_epe_plot(results, out / "cumulative_epe.png", "Cumulative per-sample EPE3D (test split)")
     test = open_split(shards, "test")
     sample = test[len(test) // 2]
     pred_png = prediction_plot(sample, {n: p.predict(sample) for n, p in preds.items() if n in ("DiFF", "doppler")},
@@ -90,32 +117,26 @@ def run_demo(out: Path, train_sequences: int = 20, test_scenes=("lab1", "lab2"),
     aggregates = {k: v["aggregate"] for k, v in results.items()}
     write_json(out / "results.json", {"machine": info, "config": cfg.to_dict(), "train": last, "methods": aggregates,
                                       "synth": syn, "prepare": {k: prep[k] for k in ("pairs_written", "splits")}})
-    diff_epe = aggregates["DiFF"]["epe3d_mm"]
-    best_base = min((v["epe3d_mm"], k) for k, v in aggregates.items() if k != "DiFF")
-    verdict = (f"DiFF beats every baseline on EPE3D ({diff_epe:.2f} mm vs {best_base[1]} {best_base[0]:.2f} mm)."
-               if diff_epe < best_base[0] else
-               f"DiFF does **not** beat the best baseline here ({diff_epe:.2f} mm vs {best_base[1]} "
-               f"{best_base[0]:.2f} mm): the demo trains briefly on little data; see pipelines/benchmark.py.")
-    total = time.perf_counter() - t_start
+    said = verdict(aggregates)
     md = [
         "# mmflow demo report", "",
-        f"Synthetic mmBody: {train_sequences} train subjects, {test_sequences} unseen test subject(s) in each of the "
-        f"test scenes {', '.join(test_scenes)}, "
-        f"{frames} frames each; {prep['splits']} samples per split. Trained with the `{cfg.name}` config for "
+        f"Synthetic mmBody: {scfg.train_sequences} train subjects, {scfg.test_sequences} unseen test subject(s) in "
+        f"each of the test scenes {', '.join(scfg.test_scenes)}, "
+        f"{scfg.frames} frames each; {prep['splits']} samples per split. Trained with the `{cfg.name}` config for "
         f"{last.get('epoch')} epochs (final loss {last.get('loss', float('nan')):.3e}). DiFF starts from the measured "
         "Doppler prior at test time (no ground-truth information). Times are CPU milliseconds per sample on "
         f"{info['device']}, {info['processor']}.", "",
-        table_ii(aggregates, "Table II layout, test split"), "", verdict, "",
+        table_ii(aggregates, "Table II layout, test split"), "", said, "",
         "## Cumulative EPE3D", "", f"![cumulative EPE3D]({cum_png.name})", "",
         f"## Per-part transforms of {view.sequence}, pair ({view.k}, {view.k + 1})", "",
         f"![per-part transforms]({parts_png.name})", "", "```", table, "```", "",
         "## Prediction against ground truth (one test pair)", "", f"![prediction]({pred_png.name})", "",
-        f"Total time {total:.0f} s. Machine: {info['machine']}, torch {info['torch']}, commit {info['git_commit']}.",
+        f"Total time {total_s:.0f} s. Machine: {info['machine']}, torch {info['torch']}, commit {info['git_commit']}.",
     ]
     report = out / "report.md"
-    report.write_text("\n".join(md) + "\n")
+    atomic_write(report, "\n".join(md) + "\n")
     click.echo(table_ii(aggregates))
-    click.echo(verdict)
+    click.echo(said)
     return report
 
 

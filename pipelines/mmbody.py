@@ -40,7 +40,8 @@ def run_mmbody(raw_root: Path, out: Path, config: str = "paper", split: str = "p
     from diff_model.config import load_config
     from diff_model.evaluate import DiFFPredictor, evaluate, write_report
     from diff_model.metrics import table_ii
-    from diff_model.train import CHECKPOINT, load_checkpoint, model_from_checkpoint, pick_device, train
+    from diff_model.train import CHECKPOINT, model_from_checkpoint, resolve_device, train_unless_finished
+    from mmflow_data.io import atomic_write
     from mmflow_data.prepare import PrepareConfig, prepare
 
     from .report import cumulative_epe_plot, machine_info, write_json
@@ -53,14 +54,11 @@ def run_mmbody(raw_root: Path, out: Path, config: str = "paper", split: str = "p
                    workers=workers, progress=progress)
     cfg = load_config(config, epochs=epochs)
     ck = run / CHECKPOINT
-    done = ck.exists() and load_checkpoint(ck)["epoch"] >= cfg.epochs
-    if done:
+    if train_unless_finished(shards, cfg, run, f"train DiFF, '{cfg.name}' config", device=device,
+                             progress=progress) is None:
         click.echo(f"[mmbody] training already finished ({ck})")
-    else:
-        click.echo(f"[mmbody] train DiFF, '{cfg.name}' config" + (" (resuming)" if ck.exists() else ""))
-        train(shards, cfg, run, resume=ck.exists(), device=device, progress=progress)
     click.echo("[mmbody] evaluate on the test split (measured Doppler prior)")
-    dev = pick_device(device)
+    dev = resolve_device(device)
     model, cfg = model_from_checkpoint(ck, device=dev)
     preds = {"DiFF": DiFFPredictor(model, cfg, "doppler", steps, dev), **{k: c() for k, c in UNTRAINED.items()}}
     results = evaluate(preds, shards, "test", progress=progress)
@@ -70,8 +68,7 @@ def run_mmbody(raw_root: Path, out: Path, config: str = "paper", split: str = "p
     aggregates = {k: v["aggregate"] for k, v in results.items()}
     write_json(out / "results.json", {"machine": info, "config": cfg.to_dict(), "methods": aggregates,
                                       "prepare": {"splits": prep["splits"], "pairs_written": prep["pairs_written"]}})
-    report = out / "report.md"
-    report.write_text("\n".join([
+    report = atomic_write(out / "report.md", "\n".join([
         "# DiFF on mmBody (paper protocol)", "",
         f"Raw root `{raw_root}`, split `{split}` ({json.dumps(prep['splits'])} samples), config `{cfg.name}`; "
         f"test-time prior: measured Doppler (C = {fps:g}, sign {doppler_sign:+g}). Device: {info['device']}.", "",

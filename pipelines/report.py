@@ -94,7 +94,19 @@ def machine_info() -> dict:
 
 
 def write_json(path: Path, obj) -> Path:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1, default=str))
-    tmp.replace(path)
-    return path
+    """``obj`` as indented JSON, written atomically."""
+    from mmflow_data.io import atomic_write
+
+    return atomic_write(path, json.dumps(obj, indent=1, default=str))
+
+
+def verdict(aggregates: dict, model: str = "DiFF") -> str:
+    """One sentence: does ``model`` beat every other honest row on EPE3D (rows whose name
+    starts with the model's, its ablations, and oracle rows are not competitors)."""
+    others = {k: v for k, v in aggregates.items() if not k.startswith(model) and "oracle" not in k}
+    best_epe, best = min((v["epe3d_mm"], k) for k, v in others.items())
+    epe = aggregates[model]["epe3d_mm"]
+    if epe < best_epe:
+        return (f"{model} beats every baseline on EPE3D: {epe:.2f} mm against {best_epe:.2f} mm for `{best}`, "
+                "the best of the others.")
+    return (f"**{model} does not beat every baseline here**: {epe:.2f} mm against {best_epe:.2f} mm for `{best}`.")

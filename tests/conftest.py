@@ -43,3 +43,32 @@ def shard_dir(synth_root, tmp_path_factory):
     out = tmp_path_factory.mktemp("shards") / "shards"
     prepare(synth_root, out, PrepareConfig(), progress=False)
     return out
+
+
+def forward_kinematics(local_pose, rest_joints, pelvis_world):
+    """Posed joints (55, 3) and global rotations (55, 3, 3) of a rest skeleton (55, 3)
+    under local axis-angle poses (55, 3), the pelvis placed at pelvis_world (3,)."""
+    from mmflow_data import skeleton as sk
+
+    R = sk.global_rotations(local_pose)
+    rest = np.asarray(rest_joints, dtype=np.float64)
+    J = np.empty_like(rest)
+    J[0] = pelvis_world
+    for j in range(1, sk.NUM_JOINTS):
+        p = sk.PARENTS[j]
+        J[j] = J[p] + R[p] @ (rest[j] - rest[p])
+    return J, R
+
+
+def apply_transform(T, points):
+    """A (4, 4) rigid transform applied to (N, 3) points."""
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+def crop_mask(points, joints, radius_m=0.15):
+    """Mask (N,) of the skeleton crop (the rows ``skeleton_crop`` keeps)."""
+    from mmflow_data.annotate import skeleton_crop
+
+    mask = np.zeros(len(points), bool)
+    mask[skeleton_crop(points, joints, radius_m)[0]] = True
+    return mask

@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from mmflow_data import skeleton as sk
-from mmflow_data.annotate import (AnnotateConfig, crop_and_label, crop_to_skeleton, flow_from_parts, label_parts,
+from conftest import apply_transform, crop_mask
+from mmflow_data.annotate import (AnnotateConfig, crop_and_label, flow_from_parts, label_parts,
                                   nearest_bone, point_segment_distance, solve_part_transforms, vertex_parts)
 from mmflow_data.doppler import fit_doppler, measured_prior, radial_prior
 from mmflow_data.mmbody import MeshFrame, MmBodyRoot
@@ -40,7 +41,7 @@ def test_point_segment_distance_matches_brute_force():
 def test_crop_matches_brute_force(synth_root):
     seq = MmBodyRoot(synth_root).sequences[0]
     r, m = seq.radar(1), seq.mesh(1)
-    mask = crop_to_skeleton(r.xyz, m.joints, 0.15)
+    mask = crop_mask(r.xyz, m.joints, 0.15)
     d, _ = point_segment_distance(r.xyz, m.joints[sk.BONES[:, 0]], m.joints[sk.BONES[:, 1]])
     assert np.array_equal(mask, d.min(axis=1) <= 0.15)
     assert 100 < mask.sum() < len(mask) / 3
@@ -54,7 +55,7 @@ def test_crop_and_label_equals_crop_then_label(synth_root):
     for target in ("skeleton", "mesh"):
         keep, part, coarse = crop_and_label(r.xyz, m, AnnotateConfig(crop_to=target))
         if target == "skeleton":
-            assert np.array_equal(keep, np.flatnonzero(crop_to_skeleton(r.xyz, m.joints, 0.15)))
+            assert np.array_equal(keep, np.flatnonzero(crop_mask(r.xyz, m.joints, 0.15)))
         p_ref, c_ref = label_parts(r.xyz[keep], m.joints)
         assert len(keep) > 50 and np.array_equal(part, p_ref) and np.array_equal(coarse, c_ref)
 
@@ -68,7 +69,7 @@ def test_part_residual_equals_per_vertex_formula(synth_root):
     pt = solve_part_transforms(a, b, "kabsch", vp, min_part_vertices=10)
     for p in range(sk.NUM_PARTS):
         sel = vp == p
-        d = sk.apply_transform(pt.transforms[p], a.vertices[sel]) - b.vertices[sel]
+        d = apply_transform(pt.transforms[p], a.vertices[sel]) - b.vertices[sel]
         assert np.isclose(pt.residual_mm[p], np.sqrt(np.mean(np.sum(d ** 2, axis=1))) * 1000, rtol=1e-9)
     vp2 = vp.copy()
     vp2[vp2 == sk.PART_NAMES.index("neck")] = sk.PART_NAMES.index("head")
@@ -104,7 +105,7 @@ def test_whole_body_rigid_motion(synth_root, solver):
     assert pt.valid.all()
     assert np.abs(pt.transforms - T).max() < 1e-6
     assert np.nanmax(pt.residual_mm) < 1e-3
-    pts = seq.radar(2).xyz[crop_to_skeleton(seq.radar(2).xyz, a.joints)]
+    pts = seq.radar(2).xyz[crop_mask(seq.radar(2).xyz, a.joints)]
     part, _ = label_parts(pts, a.joints)
     flow, ok = flow_from_parts(pts, part, pt.transforms, pt.valid)
     assert ok.all() and np.abs(flow - (pts @ R.T + t - pts)).max() < 1e-6
@@ -136,7 +137,7 @@ def test_articulated_forearm_moves_only_forearm_and_hand(synth_root):
     # the forearm turns about the elbow, which stays in place
     elbow = a.joints[sk.JOINT_NAMES.index("left_elbow")]
     p = sk.PART_NAMES.index("left_forearm")
-    assert np.abs(sk.apply_transform(pt.transforms[p], elbow[None]) - elbow).max() < 1e-9
+    assert np.abs(apply_transform(pt.transforms[p], elbow[None]) - elbow).max() < 1e-9
 
 
 def test_kinematic_and_kabsch_agree_on_procedural_body(synth_root):
@@ -151,7 +152,7 @@ def test_kinematic_and_kabsch_agree_on_procedural_body(synth_root):
             assert np.degrees(np.linalg.norm(sk.rotation_to_axis_angle(dR))) < 1.5
             # compare the motion of the part's own vertices, which is what the flow uses
             va = a.vertices[vp == p]
-            d = sk.apply_transform(kin.transforms[p], va) - sk.apply_transform(kab.transforms[p], va)
+            d = apply_transform(kin.transforms[p], va) - apply_transform(kab.transforms[p], va)
             assert np.sqrt(np.mean(np.sum(d ** 2, axis=1))) * 1000 < 5.0
 
 
@@ -200,7 +201,7 @@ def test_mesh_crop_and_mesh_flow(synth_root):
     near = r.xyz[np.linalg.norm(r.xyz - m.vertices.mean(0), axis=1) < 2.0]
     brute = np.array([np.min(np.linalg.norm(m.vertices - p, axis=1)) <= 0.15 for p in near])
     assert np.array_equal(crop_to_mesh(near, m.vertices, 0.15), brute) and brute.any()
-    assert mask.sum() >= crop_to_skeleton(r.xyz, m.joints, 0.15).sum() * 0.8
+    assert mask.sum() >= crop_mask(r.xyz, m.joints, 0.15).sum() * 0.8
     t = np.array([0.01, -0.02, 0.005])
     pts = r.xyz[mask]
     assert np.allclose(mesh_flow(pts, m.vertices, m.vertices + t), t, atol=1e-12)  # a translation is exact

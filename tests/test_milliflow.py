@@ -6,7 +6,8 @@ from click.testing import CliRunner
 
 from diff_model.cli import main as dm
 from mmflow_data.cli import main as mm
-from mmflow_data.milliflow import MilliFlowError, import_milliflow, read_sample, sample_index, write_fixture
+from mmflow_data.milliflow import MilliFlowError, import_milliflow, read_sample, sample_index
+from mmflow_data.synth.milliflow_fixture import write_fixture
 from mmflow_data.shards import ShardDataset
 
 

@@ -13,7 +13,8 @@ from diff_model import kan
 from diff_model.cli import main as dm
 from diff_model.config import CONFIGS, load_config
 from diff_model.evaluate import method_label
-from diff_model.flow_matching import DiFF, sample_flow
+from diff_model.flow_matching import sample_flow
+from diff_model.network import DiFF
 from diff_model.metrics import aggregate, scene_flow_metrics
 from diff_model.train import model_from_checkpoint, train
 
@@ -129,8 +130,8 @@ def test_resume_is_exact(shard_dir, tmp_path):
     la = [json.loads(x)["loss"] for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
     lb = [json.loads(x)["loss"] for x in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()]
     assert len(la) == 3 and la == lb
-    wa = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)["model"]
-    wb = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)["model"]
+    wa = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=True)["model"]
+    wb = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)["model"]
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
@@ -143,11 +144,11 @@ def test_torchrun_two_processes_hold_identical_weights(shard_dir, tmp_path):
                         "--out", str(tmp_path / "ddp"), "--device", "cpu"], env=env, capture_output=True, text=True,
                        timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
-    w0 = torch.load(tmp_path / "ddp" / "final_rank0.pt")
-    w1 = torch.load(tmp_path / "ddp" / "final_rank1.pt")
-    assert all(torch.equal(w0[k], w1[k]) for k in w0)
     log = [json.loads(x) for x in (tmp_path / "ddp" / "metrics.jsonl").read_text().splitlines()]
     assert log[-1]["world_size"] == 2
+    # every epoch, the ranks compared their weights element by element: identical
+    assert [e["ranks_weight_spread"] for e in log] == [0.0, 0.0]
+    w0 = torch.load(tmp_path / "ddp" / "checkpoint.pt", weights_only=True)["model"]
     init = DiFF(TINY.model).state_dict()
     assert any(not torch.equal(init[k], w0[k]) for k in w0)  # it trained
 
@@ -169,7 +170,7 @@ def test_eval_cli_and_errors(shard_dir, tmp_path):
         model_from_checkpoint(ck, replace(TINY, model=replace(TINY.model, width=32)))
     r = CliRunner().invoke(dm, ["train", "--shards", str(shard_dir), "--config", "tiny", "--out", str(tmp_path / "run"),
                                 "--resume", "--seed", "5"])
-    assert r.exit_code != 0 and "another config" in r.output and "Traceback" not in r.output
+    assert r.exit_code != 0 and "cannot resume with another seed" in r.output and "Traceback" not in r.output
     # an empty split
     r = CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(ck), "--split", "val"])
     assert r.exit_code != 0 and "no samples" in r.output
@@ -332,7 +333,7 @@ def test_sample_flow_equals_the_plain_euler_loop():
     s0 = 0.01 * torch.randn(2, 40, 3)
     steps = 4
     with torch.no_grad():
-        from diff_model.flow_matching import normalise_features
+        from diff_model.network import normalise_features
 
         fn = normalise_features(f, net.cfg)
         c0 = net.condition(net.encode(p1, p2, fn, fn), s0)

@@ -7,7 +7,7 @@ import pytest
 from click.testing import CliRunner
 
 from mmflow_data.cli import main
-from mmflow_data.inspect import doppler_check
+from mmflow_data.stats import doppler_check
 from mmflow_data.annotate import vertex_parts
 from mmflow_data.mmbody import MmBodyRoot, Sequence
 from mmflow_data.prepare import PrepareConfig, annotate_raw_pair, prepare, reference_vertex_parts, split_of
@@ -157,7 +157,7 @@ def test_vertex_parts_are_fixed_per_sequence(synth_root, tmp_path):
 
 
 def test_refuses_to_write_inside_raw(synth_root):
-    with pytest.raises(ValueError, match="inside the raw dataset"):
+    with pytest.raises(ValueError, match="inside the source data"):
         prepare(synth_root, synth_root / "shards", PrepareConfig(), progress=False)
 
 

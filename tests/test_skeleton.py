@@ -1,6 +1,8 @@
 import numpy as np
+import pytest
 from hypothesis import given, settings, strategies as st
 
+from conftest import apply_transform, forward_kinematics
 from mmflow_data import skeleton as sk
 
 
@@ -37,6 +39,19 @@ def test_rodrigues_round_trip():
     assert np.allclose(sk.rotation_to_axis_angle(R), aa, atol=1e-9)
 
 
+@pytest.mark.parametrize("gap", [1e-3, 1e-5, 1e-7])
+def test_axis_angle_round_trip_near_pi_keeps_the_axis_sign(gap):
+    """Near theta = pi the antisymmetric part of R vanishes; the axis (and its sign, for
+    theta < pi) must still come back, not only up to a flip."""
+    rng = np.random.default_rng(1)
+    axes = rng.normal(size=(50, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    aa = axes * (np.pi - gap)
+    back = sk.rotation_to_axis_angle(sk.rodrigues(aa))
+    assert np.abs(back - aa).max() < 1e-8
+    assert np.allclose(sk.rodrigues(np.zeros((2, 3))), np.eye(3)) and sk.rodrigues(np.zeros((0, 3))).shape == (0, 3, 3)
+
+
 @settings(max_examples=20, deadline=None)
 @given(st.integers(0, 2**31 - 1))
 def test_part_transforms_map_bones_to_their_new_position(seed):
@@ -44,9 +59,9 @@ def test_part_transforms_map_bones_to_their_new_position(seed):
     rest = rng.normal(scale=0.3, size=(55, 3))
     poses = [sk.full_pose(rng.normal(size=3), rng.normal(scale=0.6, size=(21, 3))) for _ in range(2)]
     pelvis = [rng.normal(size=3) for _ in range(2)]
-    (Ja, Ra), (Jb, Rb) = [sk.forward_kinematics(p, rest, q) for p, q in zip(poses, pelvis)]
+    (Ja, Ra), (Jb, Rb) = [forward_kinematics(p, rest, q) for p, q in zip(poses, pelvis)]
     T = sk.part_rigid_motions(Ra, Ja, Rb, Jb)
     for b, (p, c) in enumerate(sk.BONES):
         part = sk.BONE_PART[b]  # with flat hands, finger bones move rigidly with the wrist
-        moved = sk.apply_transform(T[part], np.stack([Ja[p], Ja[c]]))
+        moved = apply_transform(T[part], np.stack([Ja[p], Ja[c]]))
         assert np.abs(moved - np.stack([Jb[p], Jb[c]])).max() < 1e-9

@@ -5,6 +5,7 @@ import pytest
 from click.testing import CliRunner
 
 from mmflow_data.cli import main
+from mmflow_data.io import OutputError
 from mmflow_data.mmbody import MmBodyRoot
 from mmflow_data.synth import SynthConfig, synthesize
 from mmflow_data.synth.body import load_smplx
@@ -94,7 +95,7 @@ def test_deterministic_and_refuses_non_empty(tmp_path):
     synthesize(tmp_path / "a", cfg, progress=False)
     synthesize(tmp_path / "b", cfg, progress=False)
     assert _digest(tmp_path / "a") == _digest(tmp_path / "b")
-    with pytest.raises(FileExistsError, match="not empty"):
+    with pytest.raises(OutputError, match="not empty"):
         synthesize(tmp_path / "a", cfg, progress=False)
     synthesize(tmp_path / "a", SynthConfig(train_sequences=1, test_scenes=(), frames=2, seed=12),
                progress=False, overwrite=True)

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..io import atomic_write
+
 from ..mmbody import NUM_VERTICES
 from ..skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
 
@@ -238,11 +240,11 @@ def write_smplx_model(path: Path | str, body: ProceduralBody | None = None) -> P
         lmk_faces_idx=(np.arange(51) * 37 % n_faces).astype(np.int64),
         lmk_bary_coords=np.full((51, 3), 1.0 / 3.0),
     )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, **arrays)
-    tmp.replace(path)
-    return path
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:  # a file object: np.savez would append '.npz' to a path
+            np.savez(f, **arrays)
+
+    return atomic_write(path, write)
 
 
 def load_smplx(model_path: Path | str, batch_size: int = 1):

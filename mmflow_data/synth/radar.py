@@ -31,6 +31,21 @@ POWER_MIN_DB, POWER_MAX_DB = 88.0, 141.0
 U_LIMITS = (-0.777, 0.819)   # sine of azimuth -51..+55 deg
 W_LIMITS = (-0.276, 0.292)   # sine of elevation -16..+17 deg
 RANGE_LIMITS_M = (2.1, 22.9)
+#: Detected power is clipped to this band (dB) inside the real data's range.
+POWER_CLIP_DB = (POWER_MIN_DB + 0.9, POWER_MAX_DB - 0.5)
+#: Cell key grid (range, velocity, u, w bins) and the offset that makes each index
+#: non-negative: velocity bins -256..255 (+-18 m/s), u -128..127, w -64..63.
+CELL_GRID_SHAPE = (1024, 512, 256, 128)
+CELL_ORIGIN = (0, 256, 128, 64)
+#: Incidence cosines below this are raised to it: grazing hits still return a little.
+MIN_INCIDENCE_COS = 0.05
+#: Multipath ghosts lie this much farther than their body cell (m) and this much weaker (dB).
+GHOST_DELAY_M = (0.5, 1.5)
+GHOST_LOSS_DB = (6.0, 12.0)
+#: Noise detections lie within this range (m), with power above threshold by an
+#: exponential of this mean (dB).
+NOISE_MAX_RANGE_M = 15.0
+NOISE_EXCESS_DB = 2.0
 
 
 @dataclass(frozen=True)
@@ -116,17 +131,25 @@ class RadarSimulator:
         """One frame. vertices (V, 3) posed body, displacement (V, 3) of each vertex to the
         next frame (m). Returns ``raw`` (N, 6) in the mmBody layout plus truth arrays:
         ``is_body``, ``is_ghost`` (N,), ``surface_point`` and ``displacement`` (N, 3)."""
-        import open3d as o3d
+        dirs, area = self._rays(vertices, rng)
+        hits = self._cast(dirs, area, vertices, faces)
+        disp = hits.true_displacement(faces, displacement)
+        v_true = self.cfg.doppler_sign * np.einsum("nc,nc->n", disp, hits.dirs) * fps
+        cells = self._bin(hits, disp, v_true, self._hit_power(hits, rng), rng)
+        extras = self._extras(cells, rng)
+        return _assemble(cells, extras)
 
-        cfg = self.cfg
-        # --- rays: one jittered ray per cell over the field of view, dense ones on the body
+    def _rays(self, vertices: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Ray directions (R, 3) and the solid angle of each in cells (R,): one jittered
+        ray per cell over the field of view, ``body_subrays``² per cell around the body."""
         r_body = np.linalg.norm(vertices, axis=1)
         bu, bw = vertices[:, 0] / r_body / U_STEP, vertices[:, 2] / r_body / W_STEP
         box = (np.floor(bu.min()) - 2, np.ceil(bu.max()) + 2, np.floor(bw.min()) - 2, np.ceil(bw.max()) + 2)
-        outside = ~((self._cells_u >= box[0]) & (self._cells_u <= box[1]) & (self._cells_w >= box[2]) & (self._cells_w <= box[3]))
+        outside = ~((self._cells_u >= box[0]) & (self._cells_u <= box[1]) & (self._cells_w >= box[2])
+                    & (self._cells_w <= box[3]))
         cu = self._cells_u[outside] + rng.uniform(-0.5, 0.5, outside.sum())
         cw = self._cells_w[outside] + rng.uniform(-0.5, 0.5, outside.sum())
-        s = cfg.body_subrays
+        s = self.cfg.body_subrays
         sub = (np.arange(s) + 0.5) / s - 0.5
         fu, fw = np.meshgrid(np.arange(box[0], box[1] + 1), np.arange(box[2], box[3] + 1), indexing="ij")
         fu = (fu.ravel()[:, None, None] + sub[None, :, None] + 0 * sub[None, None, :]).ravel()
@@ -137,7 +160,11 @@ class RadarSimulator:
         ray_u = np.concatenate([cu, fu]) * U_STEP
         ray_w = np.concatenate([cw, fw]) * W_STEP
         area = np.concatenate([np.ones(cu.size), np.full(fu.size, 1.0 / (s * s))])
-        dirs = np.stack([ray_u, np.sqrt(np.clip(1 - ray_u ** 2 - ray_w ** 2, 0, None)), ray_w], -1)
+        return np.stack([ray_u, np.sqrt(np.clip(1 - ray_u ** 2 - ray_w ** 2, 0, None)), ray_w], -1), area
+
+    def _cast(self, dirs: np.ndarray, area: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> "Hits":
+        """First hits of the rays on the room and the body (open3d), within the range limits."""
+        import open3d as o3d
 
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(o3d.core.Tensor(self.room_vertices), o3d.core.Tensor(self.room_faces))
@@ -147,91 +174,137 @@ class RadarSimulator:
         ans = scene.cast_rays(o3d.core.Tensor(rays))
         t_hit = ans["t_hit"].numpy().astype(np.float64)
         hit = np.isfinite(t_hit) & (t_hit >= RANGE_LIMITS_M[0]) & (t_hit <= RANGE_LIMITS_M[1])
-        geom = ans["geometry_ids"].numpy()[hit]
-        prim = ans["primitive_ids"].numpy()[hit].astype(np.int64)
-        uv = ans["primitive_uvs"].numpy()[hit].astype(np.float64)
-        normal = ans["primitive_normals"].numpy()[hit].astype(np.float64)
-        d, r, area = dirs[hit], t_hit[hit], area[hit]
-        pos = d * r[:, None]
-        on_body = geom == body_id
-        # --- true motion of each hit: the same surface point on the next mesh
-        disp = np.zeros_like(pos)
-        if on_body.any():
-            tri = faces[prim[on_body]]
-            bary = np.stack([1 - uv[on_body, 0] - uv[on_body, 1], uv[on_body, 0], uv[on_body, 1]], -1)
-            disp[on_body] = np.einsum("nk,nkc->nc", bary, displacement[tri])
-        v_true = cfg.doppler_sign * np.einsum("nc,nc->n", disp, d) * fps
-        cos_inc = np.abs(np.einsum("nc,nc->n", normal, d))
-        refl = np.where(on_body, cfg.body_reflectivity, cfg.room_reflectivity)
-        speckle = rng.exponential(1.0, r.size)
-        p_lin = area * refl * np.maximum(cos_inc, 0.05) * speckle / r ** 4
+        return Hits(dirs=dirs[hit], range_m=t_hit[hit], area=area[hit], on_body=ans["geometry_ids"].numpy()[hit] == body_id,
+                    primitive=ans["primitive_ids"].numpy()[hit].astype(np.int64),
+                    uv=ans["primitive_uvs"].numpy()[hit].astype(np.float64),
+                    normal=ans["primitive_normals"].numpy()[hit].astype(np.float64))
 
-        # --- spread over neighbouring angle cells and bin
+    def _hit_power(self, hits: "Hits", rng: np.random.Generator) -> np.ndarray:
+        """Linear received power of each hit (H,): area x reflectivity x incidence x speckle / r^4."""
+        cfg = self.cfg
+        cos_inc = np.abs(np.einsum("nc,nc->n", hits.normal, hits.dirs))
+        refl = np.where(hits.on_body, cfg.body_reflectivity, cfg.room_reflectivity)
+        speckle = rng.exponential(1.0, hits.range_m.size)
+        return hits.area * refl * np.maximum(cos_inc, MIN_INCIDENCE_COS) * speckle / hits.range_m ** 4
+
+    def _bin(self, hits: "Hits", disp: np.ndarray, v_true: np.ndarray, p_lin: np.ndarray,
+             rng: np.random.Generator) -> "Cells":
+        """Spread each hit over the neighbouring angle cells with the beam, sum powers per
+        range x velocity x u x w cell, and keep the cells above threshold (minus dropout);
+        each kept cell carries the power-weighted mean velocity, body share, surface
+        point and displacement of its hits."""
+        cfg = self.cfg
+        d, r = hits.dirs, hits.range_m
         hu, hw = d[:, 0] / U_STEP, d[:, 2] / W_STEP
         offs = np.arange(-cfg.spread_cells, cfg.spread_cells + 1)
         du, dw = [a.ravel() for a in np.meshgrid(offs, offs, indexing="ij")]
         cell_u = np.round(hu)[:, None] + du[None]
         cell_w = np.round(hw)[:, None] + dw[None]
         g = np.exp(-((cell_u - hu[:, None]) ** 2 + (cell_w - hw[:, None]) ** 2) / (2 * cfg.beam_sigma_cells ** 2))
-        r_bin = np.round(r / RANGE_STEP_M).astype(np.int64)
-        v_bin = np.round(v_true / VELOCITY_STEP_MPS).astype(np.int64)
         n_off = du.size
-        key = (((np.repeat(r_bin, n_off) * 512 + (np.repeat(v_bin, n_off) + 256)) * 256
-                + (cell_u.ravel().astype(np.int64) + 128)) * 128 + (cell_w.ravel().astype(np.int64) + 64))
+        r_bin = np.repeat(np.round(r / RANGE_STEP_M).astype(np.int64), n_off)
+        v_bin = np.repeat(np.round(v_true / VELOCITY_STEP_MPS).astype(np.int64), n_off)
+        key = np.ravel_multi_index((r_bin, v_bin + CELL_ORIGIN[1], cell_u.ravel().astype(np.int64) + CELL_ORIGIN[2],
+                                    cell_w.ravel().astype(np.int64) + CELL_ORIGIN[3]), CELL_GRID_SHAPE)
         w = (p_lin[:, None] * g).ravel()
         uniq, inv = np.unique(key, return_inverse=True)
         P = np.bincount(inv, w)
 
-        def wsum(x):
-            return np.bincount(inv, w * np.repeat(x, n_off))
+        def mean(x):  # power-weighted mean per cell of a per-hit quantity
+            return np.bincount(inv, w * np.repeat(x, n_off)) / P
 
-        Pv = wsum(v_true)
-        Pbody = wsum(on_body.astype(np.float64))
-        Ppos = np.stack([wsum(pos[:, c]) for c in range(3)], -1)
-        Pdisp = np.stack([wsum(disp[:, c]) for c in range(3)], -1)
+        pos = d * r[:, None]
+        v_mean, body = mean(v_true), mean(hits.on_body.astype(np.float64))
+        surface = np.stack([mean(pos[:, c]) for c in range(3)], -1)
+        truth_disp = np.stack([mean(disp[:, c]) for c in range(3)], -1)
         power = 10 * np.log10(np.maximum(P, 1e-30)) + cfg.power_offset_db + rng.normal(0, cfg.power_noise_db, P.size)
         keep = (power >= cfg.threshold_db) & (rng.random(P.size) >= cfg.dropout)
-        uniq, P, power = uniq[keep], P[keep], power[keep]
-        Pv, Pbody, Ppos, Pdisp = Pv[keep], Pbody[keep], Ppos[keep], Pdisp[keep]
-        k_w = uniq % 128 - 64
-        k_u = (uniq // 128) % 256 - 128
-        k_r = uniq // (128 * 256 * 512)
-        xyz = grid_to_xyz(k_r, k_u, k_w)
-        vel = quantise_velocity(Pv / P)
-        is_body = Pbody / P > 0.5
-        surface = Ppos / P[:, None]
-        truth_disp = Pdisp / P[:, None]
+        k_r, _, k_u, k_w = np.unravel_index(uniq[keep], CELL_GRID_SHAPE)
+        k_u, k_w = k_u - CELL_ORIGIN[2], k_w - CELL_ORIGIN[3]
+        return Cells(r=k_r, u=k_u, w=k_w, xyz=grid_to_xyz(k_r, k_u, k_w), velocity=quantise_velocity(v_mean[keep]),
+                     power=power[keep], is_body=body[keep] > 0.5, surface=surface[keep], displacement=truth_disp[keep])
 
-        # --- multipath ghosts behind the body, and a few noise detections
-        body_idx = np.flatnonzero(is_body)
+    def _extras(self, cells: "Cells", rng: np.random.Generator) -> dict:
+        """Multipath ghosts behind body cells, and a few noise detections in the field of view."""
+        cfg = self.cfg
+        body_idx = np.flatnonzero(cells.is_body)
         n_ghost = min(cfg.ghosts_per_frame, body_idx.size)
         g_idx = rng.choice(body_idx, size=n_ghost, replace=False) if n_ghost else np.zeros(0, np.int64)
-        g_r = k_r[g_idx] + np.round(rng.uniform(0.5, 1.5, n_ghost) / RANGE_STEP_M).astype(np.int64)
-        g_xyz = grid_to_xyz(g_r, k_u[g_idx], k_w[g_idx])
-        g_pow = power[g_idx] - rng.uniform(6, 12, n_ghost)
+        g_r = cells.r[g_idx] + np.round(rng.uniform(*GHOST_DELAY_M, n_ghost) / RANGE_STEP_M).astype(np.int64)
+        g_xyz = grid_to_xyz(g_r, cells.u[g_idx], cells.w[g_idx])
+        g_pow = cells.power[g_idx] - rng.uniform(*GHOST_LOSS_DB, n_ghost)
         n_noise = cfg.noise_detections
-        z_r = rng.integers(int(RANGE_LIMITS_M[0] / RANGE_STEP_M), int(15 / RANGE_STEP_M), n_noise)
+        z_r = rng.integers(int(RANGE_LIMITS_M[0] / RANGE_STEP_M), int(NOISE_MAX_RANGE_M / RANGE_STEP_M), n_noise)
         z_u = rng.integers(int(np.ceil(U_LIMITS[0] / U_STEP)), int(U_LIMITS[1] / U_STEP), n_noise)
         z_w = rng.integers(int(np.ceil(W_LIMITS[0] / W_STEP)), int(W_LIMITS[1] / W_STEP), n_noise)
         z_xyz = grid_to_xyz(z_r, z_u, z_w)
-        z_pow = cfg.threshold_db + rng.exponential(2.0, n_noise)
+        z_pow = cfg.threshold_db + rng.exponential(NOISE_EXCESS_DB, n_noise)
         z_vel = quantise_velocity(rng.choice([-1, 0, 0, 0, 1], n_noise) * VELOCITY_STEP_MPS)
+        return {"n_ghost": n_ghost, "n_noise": n_noise, "xyz": np.concatenate([g_xyz, z_xyz]),
+                "velocity": np.concatenate([cells.velocity[g_idx], z_vel]), "power": np.concatenate([g_pow, z_pow])}
 
-        xyz = np.concatenate([xyz, g_xyz, z_xyz])
-        vel = np.concatenate([vel, vel[g_idx], z_vel])
-        power = np.concatenate([power, g_pow, z_pow])
-        power = np.clip(np.round(power / POWER_STEP_DB) * POWER_STEP_DB, POWER_MIN_DB + 0.9, POWER_MAX_DB - 0.5)
-        n_det, n_extra = len(is_body), n_ghost + n_noise
-        raw = np.empty((len(xyz), 6))
-        raw[:, :3] = xyz.astype(np.float32)
-        raw[:, 3] = encode_rgb(power_colour(power))
-        raw[:, 4] = vel.astype(np.float32)
-        raw[:, 5] = power.astype(np.float32)
-        raw[:, 4] = np.where(raw[:, 4] == 0.0, -0.0, raw[:, 4])
-        truth = {
-            "is_body": np.concatenate([is_body, np.zeros(n_extra, bool)]),
-            "is_ghost": np.concatenate([np.zeros(n_det, bool), np.ones(n_ghost, bool), np.zeros(n_noise, bool)]),
-            "surface_point": np.concatenate([surface, g_xyz, z_xyz]),
-            "displacement": np.concatenate([np.where(is_body[:, None], truth_disp, 0.0), np.zeros((n_extra, 3))]),
-        }
-        return {"raw": raw, **truth}
+
+@dataclass(frozen=True)
+class Hits:
+    """Ray hits (H rows): unit direction (H, 3), range (H,) m, solid angle in cells (H,),
+    on the body (H,), the hit triangle (H,) with its barycentric uv (H, 2) and normal (H, 3)."""
+
+    dirs: np.ndarray
+    range_m: np.ndarray
+    area: np.ndarray
+    on_body: np.ndarray
+    primitive: np.ndarray
+    uv: np.ndarray
+    normal: np.ndarray
+
+    def true_displacement(self, faces: np.ndarray, vertex_displacement: np.ndarray) -> np.ndarray:
+        """(H, 3): the same surface point on the next mesh minus this one (0 off the body)."""
+        disp = np.zeros_like(self.dirs)
+        if self.on_body.any():
+            tri = faces[self.primitive[self.on_body]]
+            uv = self.uv[self.on_body]
+            bary = np.stack([1 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], -1)
+            disp[self.on_body] = np.einsum("nk,nkc->nc", bary, vertex_displacement[tri])
+        return disp
+
+
+@dataclass(frozen=True)
+class Cells:
+    """Detections from occupied cells (D rows): grid indices r, u, w (D,), xyz (D, 3),
+    quantised velocity (D,), power (D,) dB, is_body (D,), and the truth: the mean surface
+    point (D, 3) and its displacement to the next frame (D, 3)."""
+
+    r: np.ndarray
+    u: np.ndarray
+    w: np.ndarray
+    xyz: np.ndarray
+    velocity: np.ndarray
+    power: np.ndarray
+    is_body: np.ndarray
+    surface: np.ndarray
+    displacement: np.ndarray
+
+
+def _assemble(cells: Cells, extras: dict) -> dict[str, np.ndarray]:
+    """The raw (N, 6) rows in the mmBody layout (float32 values in float64, packed colour,
+    -0.0 zero velocities, power on its grid) and the truth arrays."""
+    n_det, n_ghost, n_noise = len(cells.is_body), extras["n_ghost"], extras["n_noise"]
+    n_extra = n_ghost + n_noise
+    xyz = np.concatenate([cells.xyz, extras["xyz"]])
+    vel = np.concatenate([cells.velocity, extras["velocity"]])
+    power = np.concatenate([cells.power, extras["power"]])
+    power = np.clip(np.round(power / POWER_STEP_DB) * POWER_STEP_DB, *POWER_CLIP_DB)
+    raw = np.empty((len(xyz), 6))
+    raw[:, :3] = xyz.astype(np.float32)
+    raw[:, 3] = encode_rgb(power_colour(power))
+    raw[:, 4] = vel.astype(np.float32)
+    raw[:, 5] = power.astype(np.float32)
+    raw[:, 4] = np.where(raw[:, 4] == 0.0, -0.0, raw[:, 4])
+    return {
+        "raw": raw,
+        "is_body": np.concatenate([cells.is_body, np.zeros(n_extra, bool)]),
+        "is_ghost": np.concatenate([np.zeros(n_det, bool), np.ones(n_ghost, bool), np.zeros(n_noise, bool)]),
+        "surface_point": np.concatenate([cells.surface, extras["xyz"]]),
+        "displacement": np.concatenate([np.where(cells.is_body[:, None], cells.displacement, 0.0),
+                                        np.zeros((n_extra, 3))]),
+    }

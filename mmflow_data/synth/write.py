@@ -15,11 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
+from ..io import OutputError, atomic_write
 from .body import build_procedural_body, load_smplx, write_smplx_model
 from .motion import make_pose_sequence
 from .radar import RadarConfig, RadarSimulator
 
-TEST_SCENES = ("lab1", "lab2", "furnished", "rain", "smoke", "poor_lighting", "occlusion")
 MODEL_FILE = "body_model/SMPLX_PROCEDURAL.npz"
 
 
@@ -38,22 +38,31 @@ class SynthConfig:
     body_model: Path | None = None
 
 
-def save_npz_deterministic(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    """Like ``np.savez`` but byte-identical across runs (fixed zip timestamps), written atomically."""
-    tmp = path.with_name(path.name + ".tmp")
-    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as zf:
+#: The zip timestamp of every member: fixed, so that the same seed gives the same bytes.
+ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
+
+
+def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    """An uncompressed ``.npz`` like ``np.savez`` writes, byte-identical across runs."""
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w", compression=zipfile.ZIP_STORED) as zf:
         for name, arr in arrays.items():
             buf = io.BytesIO()
             np.lib.format.write_array(buf, np.asanyarray(arr), allow_pickle=False)
-            zf.writestr(zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)), buf.getvalue())
-    tmp.replace(path)
+            zf.writestr(zipfile.ZipInfo(f"{name}.npy", date_time=ZIP_EPOCH), buf.getvalue())
+    return out.getvalue()
 
 
-def _save_npy(path: Path, arr: np.ndarray) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        np.lib.format.write_array(f, arr, allow_pickle=False)
-    tmp.replace(path)
+def npy_bytes(arr: np.ndarray) -> bytes:
+    """A ``.npy`` file's bytes (no pickles)."""
+    buf = io.BytesIO()
+    np.lib.format.write_array(buf, arr, allow_pickle=False)
+    return buf.getvalue()
+
+
+def save_npz_deterministic(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """Like ``np.savez`` but byte-identical across runs (fixed zip timestamps), written atomically."""
+    atomic_write(path, npz_bytes(arrays))
 
 
 def sequence_plan(cfg: SynthConfig) -> list[str]:
@@ -115,7 +124,7 @@ def synthesize_sequence(seq_dir: Path, index: int, cfg: SynthConfig, model, face
     for k in range(cfg.frames):
         frame_rng = np.random.default_rng([cfg.seed, index, k])
         out = sim.simulate(verts[k], faces, verts[k + 1] - verts[k], cfg.fps, frame_rng)
-        _save_npy(seq_dir / "radar" / f"frame_{k}.npy", out.pop("raw"))
+        atomic_write(seq_dir / "radar" / f"frame_{k}.npy", npy_bytes(out.pop("raw")))
         pose = np.concatenate([transl[k], seq.root_orient[k], seq.body_pose[k].ravel()])
         save_npz_deterministic(seq_dir / "mesh" / f"frame_{k}.npz", {
             "pose": pose, "pose_hand": seq.hand_pose[k].ravel().astype(np.float64), "shape": betas,
@@ -133,7 +142,7 @@ def synthesize(out_root: Path | str, cfg: SynthConfig, overwrite: bool = False, 
     out_root = Path(out_root)
     if out_root.exists() and any(out_root.iterdir()):
         if not overwrite:
-            raise FileExistsError(f"{out_root}: folder is not empty (pass --overwrite to replace it)")
+            raise OutputError(f"{out_root}: folder is not empty (pass --overwrite to replace it)")
         for sub in ("train", "test", "body_model"):
             shutil.rmtree(out_root / sub, ignore_errors=True)
     out_root.mkdir(parents=True, exist_ok=True)

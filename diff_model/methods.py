@@ -1,0 +1,52 @@
+"""The trainable methods behind one registry: for each name of ``config.METHOD_NAMES``,
+how to build its model, its training loss and its predictor. Training and evaluation
+look methods up here instead of branching on the name."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+
+from .config import METHOD_NAMES, TrainConfig
+from .evaluate import DiFFPredictor
+from .flot import FLOT, FLOTPredictor, flot_loss
+from .flow_matching import flow_matching_loss
+from .network import DiFF
+
+
+@dataclass(frozen=True)
+class Method:
+    """build(cfg) -> nn.Module; loss(net, batch, cfg, generator) -> scalar tensor;
+    predictor(model, cfg, prior, steps, device) -> an object with ``predict(sample)``;
+    uses_prior: whether training starts from ``cfg.prior`` (and so needs it in the shards)."""
+
+    build: Callable[[TrainConfig], torch.nn.Module]
+    loss: Callable
+    predictor: Callable
+    uses_prior: bool
+
+
+METHODS: dict[str, Method] = {
+    "diff": Method(build=lambda cfg: DiFF(cfg.model), loss=flow_matching_loss,
+                   predictor=lambda model, cfg, prior, steps, device: DiFFPredictor(model, cfg, prior, steps, device),
+                   uses_prior=True),
+    "flot": Method(build=lambda cfg: FLOT(), loss=lambda net, batch, cfg, generator=None: flot_loss(net, batch),
+                   predictor=lambda model, cfg, prior, steps, device: FLOTPredictor(model, device), uses_prior=False),
+}
+assert tuple(METHODS) == METHOD_NAMES, "config.METHOD_NAMES and methods.METHODS must list the same methods"
+
+
+def build_model(cfg: TrainConfig) -> torch.nn.Module:
+    """The untrained model of ``cfg.method``."""
+    return METHODS[cfg.method].build(cfg)
+
+
+def model_loss(net, batch: dict, cfg: TrainConfig, generator=None) -> torch.Tensor:
+    """The training loss of ``cfg.method`` on a batch."""
+    return METHODS[cfg.method].loss(net, batch, cfg, generator)
+
+
+def predictor_for(model, cfg: TrainConfig, prior: str | None = None, steps: int | None = None, device="cpu"):
+    """The predictor of a trained model (``predict(sample) -> (N, 3)`` metres)."""
+    return METHODS[cfg.method].predictor(model, cfg, prior, steps, device)

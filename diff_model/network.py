@@ -1,0 +1,145 @@
+"""The DiFF network as ``nn.Module``s: the cost volume, the decoder and the DiFF module
+that combines them with the encoder, plus the feature normalisation. Flows are metres
+per frame in the radar frame; the path, loss and sampler live in ``flow_matching``."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+
+from .config import ModelConfig
+from .encoder import Encoder, kan_layer, neighbour_kan_max
+from .neighbors import knn
+
+#: Radial speeds of human limbs stay within a few m/s: velocity / this is of order one.
+VELOCITY_SCALE_MPS = 2.0
+#: Time-embedding frequencies span 1 .. this (t in [0, 1] is stretched by it first).
+TIME_EMBEDDING_MAX_PERIOD = 1000.0
+
+
+class CostVolume(nn.Module):
+    """Warp the source by S, gather k target neighbours, KAN aggregator on [source feature,
+    neighbour feature, neighbour xyz - warped xyz], max-pool (no norm, no ReLU after).
+    -> (B, N, cost_width)."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.k = cfg.k_cost
+        self.aggregate = kan_layer(cfg, 2 * cfg.width + 3, cfg.cost_width)
+
+    def forward(self, xyz1, f1, xyz2, f2, flow):
+        warped = xyz1 + flow
+        idx = knn(warped, xyz2, self.k)
+        return neighbour_kan_max(self.aggregate, f1, warped, f2, xyz2, idx)
+
+
+def sinusoidal_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
+    """t (B,) in [0, 1] -> (B, dim)."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(TIME_EMBEDDING_MAX_PERIOD) * torch.arange(half, device=t.device,
+                                                                          dtype=torch.float32) / half)
+    ang = t.float()[:, None] * TIME_EMBEDDING_MAX_PERIOD * freqs[None]
+    return torch.cat([torch.sin(ang), torch.cos(ang)], dim=-1)
+
+
+class Decoder(nn.Module):
+    """Time embedding and the current flow, each projected by a small MLP to the width of
+    c, summed with c; a two-layer KAN decoder and a linear head regress the velocity."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        c_dim = cfg.cost_width + cfg.width
+        self.time_dim = cfg.time_dim
+        self.time_mlp = nn.Sequential(nn.Linear(cfg.time_dim, c_dim), nn.SiLU(), nn.Linear(c_dim, c_dim))
+        self.flow_mlp = nn.Sequential(nn.Linear(3, c_dim), nn.SiLU(), nn.Linear(c_dim, c_dim))
+        self.layers = nn.Sequential(kan_layer(cfg, c_dim, cfg.cost_width), kan_layer(cfg, cfg.cost_width, cfg.width))
+        self.head = nn.Linear(cfg.width, 3)
+        # zero-initialised output: an untrained model leaves the start state where it is,
+        # so DiFF begins exactly at its Doppler-informed prior and learns corrections to it
+        nn.init.zeros_(self.head.weight)
+        nn.init.zeros_(self.head.bias)
+
+    def forward(self, c, flow_scaled, t):
+        h = c + self.flow_mlp(flow_scaled) + self.time_mlp(sinusoidal_embedding(t, self.time_dim)).unsqueeze(1)
+        return self.head(self.layers(h))
+
+    def prepare(self, c) -> "DecoderCache":
+        """What stays fixed while only S_t and t change (the Euler sampler). The first KAN
+        layer is linear before its LayerNorm, so W1 (c + L2 z + tau) + b1 splits into
+        W1 c + b1 + W1 b2 (kept), (W1 L2) z (one folded matrix) and W1 tau (one row)."""
+        first = self.layers[0].linear
+        last = self.flow_mlp[2]
+        return DecoderCache(base=first(c) + first.weight @ last.bias, flow_weight=first.weight @ last.weight)
+
+    def time_term(self, t):
+        """W1 tau(t) (B, cost_width): the time embedding's share of the first layer."""
+        return self.time_mlp(sinusoidal_embedding(t, self.time_dim)) @ self.layers[0].linear.weight.T
+
+    def step(self, cache: "DecoderCache", flow_scaled, time_term):
+        """forward(c, flow_scaled, t) from ``prepare(c)`` and ``time_term(t)``, equal up to
+        rounding."""
+        first, second = self.layers
+        z = self.flow_mlp[1](self.flow_mlp[0](flow_scaled))
+        h = first.activate(nn.functional.linear(z, cache.flow_weight) + (cache.base + time_term.unsqueeze(1)))
+        return self.head(second(h))
+
+
+@dataclass
+class DecoderCache:
+    """base (B, N, cost_width): W1 c + b1 + W1 b2; flow_weight (cost_width, c_dim): W1 L2."""
+
+    base: torch.Tensor
+    flow_weight: torch.Tensor
+
+
+@dataclass
+class Encoded:
+    """Cached per-pair quantities. xyz1 (B, N, 3), xyz2 (B, M, 3), f1 (B, N, C), f2 (B, M, C)."""
+
+    xyz1: torch.Tensor
+    xyz2: torch.Tensor
+    f1: torch.Tensor
+    f2: torch.Tensor
+
+
+class DiFF(nn.Module):
+    """v_pred(S_t, t, c) for a pair of clouds of any sizes (PC1 N points, PC2 M points)."""
+
+    def __init__(self, cfg: ModelConfig, n_features: int = 2):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = Encoder(cfg, n_features)
+        self.cost = CostVolume(cfg)
+        self.decoder = Decoder(cfg)
+
+    def encode(self, xyz1, xyz2, feat1=None, feat2=None) -> Encoded:
+        """Both clouds through the shared encoder, centred on PC1's mean. Clouds of equal
+        size go through as one batch of 2B (the encoder is per cloud, so this is exact)."""
+        centre = xyz1.mean(dim=1, keepdim=True)
+        if xyz1.shape == xyz2.shape and (feat1 is None) == (feat2 is None) and (
+                feat1 is None or feat1.shape == feat2.shape):
+            both = self.encoder(torch.cat([xyz1, xyz2]), None if feat1 is None else torch.cat([feat1, feat2]),
+                                torch.cat([centre, centre]))
+            f1, f2 = both.chunk(2)
+            return Encoded(xyz1, xyz2, f1, f2)
+        return Encoded(xyz1, xyz2, self.encoder(xyz1, feat1, centre), self.encoder(xyz2, feat2, centre))
+
+    def condition(self, enc: Encoded, flow: torch.Tensor) -> torch.Tensor:
+        """c = [cost volume at the source warped by ``flow``, source features]."""
+        return torch.cat([self.cost(enc.xyz1, enc.f1, enc.xyz2, enc.f2, flow), enc.f1], dim=-1)
+
+    def velocity(self, c, flow, t):
+        s = self.cfg.flow_scale_m
+        return self.decoder(c, flow / s, t) * s
+
+    def forward(self, xyz1, xyz2, feat1, feat2, cond_flow, flow_t, t):
+        """One full pass: v_pred(S_t, t, c(cond_flow)). feat* are normalised features or None."""
+        enc = self.encode(xyz1, xyz2, feat1, feat2)
+        return self.velocity(self.condition(enc, cond_flow), flow_t, t)
+
+
+def normalise_features(feat: torch.Tensor, cfg: ModelConfig) -> torch.Tensor:
+    """[velocity m/s, power dB (or intensity)] -> roughly unit scale."""
+    return torch.stack([feat[..., 0] / VELOCITY_SCALE_MPS, (feat[..., 1] - cfg.power_offset) / cfg.power_scale], dim=-1)

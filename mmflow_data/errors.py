@@ -1,0 +1,75 @@
+"""The error boundary of the command lines. Expected failures (a bad file, a bad shard,
+a bad option, a full disk, a missing permission) become one line naming the path and
+the cause, and exit status 2; anything else is a bug and keeps its traceback. Set
+``--debug`` (or ``MMFLOW_DEBUG=1``) to see the traceback of every error."""
+from __future__ import annotations
+
+import errno
+import os
+import sys
+
+import click
+
+#: Exit status of an expected failure (click uses 2 for usage errors too).
+EXIT_FAILURE = 2
+
+
+class UserError(ValueError):
+    """Base of every expected, user-facing error of this project; its message names the
+    file or option at fault."""
+
+
+def describe_os_error(exc: OSError, path=None) -> str:
+    """One line for an OS error (disk full, permission, missing file), with its path."""
+    if exc.errno is None:  # raised with a message of ours (e.g. FileExistsError("... not empty"))
+        return str(exc)
+    where = path or exc.filename or "?"
+    if exc.errno == errno.ENOSPC:
+        return f"{where}: no space left on the device"
+    if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        return f"{where}: not writable or readable here ({exc.strerror})"
+    if exc.errno == errno.ENOENT:
+        return f"{where}: no such file or folder"
+    return f"{where}: {exc.strerror or exc}"
+
+
+def expected_message(exc: BaseException) -> str | None:
+    """The one-line message of an expected error, or None for a bug."""
+    if isinstance(exc, UserError):
+        return str(exc)
+    if isinstance(exc, OSError):
+        return describe_os_error(exc)
+    if isinstance(exc, MemoryError):
+        return "out of memory; try a smaller batch or fewer points"
+    return None
+
+
+def debug_enabled() -> bool:
+    return os.environ.get("MMFLOW_DEBUG", "") not in ("", "0")
+
+
+class GuardedGroup(click.Group):
+    """A click group whose commands end expected errors with one line and exit 2."""
+
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except (click.exceptions.Exit, click.ClickException, click.Abort):
+            raise
+        except Exception as exc:  # noqa: BLE001 - sorted into expected errors and bugs below
+            msg = expected_message(exc)
+            if msg is None or debug_enabled():
+                raise
+            click.echo(f"error: {msg}", err=True)
+            sys.exit(EXIT_FAILURE)
+
+
+def debug_option(f):
+    """``--debug``: full tracebacks (sets MMFLOW_DEBUG=1 for this process)."""
+    def enable(ctx, param, value):
+        if value:
+            os.environ["MMFLOW_DEBUG"] = "1"
+        return value
+
+    return click.option("--debug", is_flag=True, expose_value=False, is_eager=True, callback=enable,
+                        help="Show the full traceback of any error (or set MMFLOW_DEBUG=1).")(f)

@@ -1,0 +1,147 @@
+"""Output safety in one place: the one atomic writer, and the output folder owned by one
+run (an exclusive lock, paths that cannot leave it, stale temporary files cleared, the
+summary written last).
+
+Every file this project writes goes through ``atomic_write``: the content lands in a
+temporary file beside the target, named after the writing process, and is renamed over
+the target only when complete, so a reader never sees half a file and an interrupted
+run leaves at most a ``*.tmp`` that the next run of that folder clears.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import socket
+from pathlib import Path
+from typing import Callable
+
+from .errors import UserError, describe_os_error
+
+#: The lock file of an output folder (``fcntl.flock``); it records who holds it.
+LOCK_FILE = ".mmflow.lock"
+TMP_SUFFIX = ".tmp"
+
+
+class OutputError(UserError):
+    """An output that cannot or must not be written; the message names the path."""
+
+
+def tmp_path(path: Path) -> Path:
+    """The temporary sibling of ``path`` owned by this process."""
+    path = Path(path)
+    return path.with_name(f"{path.name}.{os.getpid()}{TMP_SUFFIX}")
+
+
+def atomic_write(path: Path | str, content) -> Path:
+    """Write ``content`` to ``path`` atomically and return ``path``.
+
+    content: ``bytes``, ``str`` (UTF-8 text), a ``dict`` or ``list`` (JSON, indent 1), or
+    a callable ``writer(tmp_path)`` that writes the file itself (HDF5, ``torch.save``,
+    ``savefig``). On any failure the temporary file is removed and the error raised; the
+    target is never left half-written.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = tmp_path(path)
+    try:
+        if callable(content):
+            content(tmp)
+        elif isinstance(content, bytes):
+            tmp.write_bytes(content)
+        elif isinstance(content, str):
+            tmp.write_text(content, encoding="utf-8")
+        elif isinstance(content, (dict, list)):
+            tmp.write_text(json.dumps(content, indent=1, default=str), encoding="utf-8")
+        else:
+            raise TypeError(f"atomic_write: cannot write a {type(content).__name__}")
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def safe_relative(name: str, what: str = "name") -> str:
+    """``name`` when it is a relative path that stays where it is put (no '..', not
+    absolute, no empty or '.' parts); ValueError naming it otherwise."""
+    if not isinstance(name, str) or not name:
+        raise OutputError(f"{what} {name!r} is not a non-empty string")
+    parts = name.replace("\\", "/").split("/")
+    if name.startswith(("/", "\\")) or os.path.isabs(name) or any(p in ("", ".", "..") for p in parts) \
+            or "\x00" in name:
+        raise OutputError(f"{what} {name!r} must be a plain relative name (no '..', no absolute path)")
+    return name
+
+
+class OutputFolder:
+    """An output folder owned by one run, as a context manager.
+
+    On entry: refuses a folder inside ``source`` (the user's raw data), creates the
+    folder, and takes an exclusive lock (``LOCK_FILE``); a second run on the same folder
+    fails at once with who holds it. While held, ``path(*parts)`` builds paths that
+    cannot leave the folder, and ``pending(path, complete)`` clears the stale
+    temporaries of ``path`` (only this run can own any) and says whether it needs work.
+    """
+
+    def __init__(self, out_dir: Path | str, source: Path | str | None = None, command: str = "mmflow"):
+        self.out_dir = Path(out_dir).resolve()
+        self.source = Path(source).resolve() if source is not None else None
+        self.command = command
+        self._fd: int | None = None
+
+    def __enter__(self) -> "OutputFolder":
+        import fcntl
+
+        if self.source is not None and (self.out_dir == self.source or self.source in self.out_dir.parents):
+            raise OutputError(f"{self.out_dir}: refusing to write inside the source data {self.source}")
+        try:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            fd = os.open(self.out_dir / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise OutputError(describe_os_error(exc, self.out_dir)) from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = os.pread(fd, 512, 0).decode(errors="replace").strip() or "another process"
+            os.close(fd)
+            raise OutputError(f"{self.out_dir}: in use by {holder}; one run per output folder") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{self.command} (pid {os.getpid()} on {socket.gethostname()})\n".encode(), 0)
+        self._fd = fd
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing releases the flock
+            self._fd = None
+
+    def path(self, *parts: str) -> Path:
+        """OUT_DIR/parts..., each part checked by ``safe_relative``; never outside OUT_DIR."""
+        for p in parts:
+            safe_relative(p, "output path part")
+        out = self.out_dir.joinpath(*parts)
+        if self.out_dir not in out.resolve().parents:
+            raise OutputError(f"{out}: leaves the output folder {self.out_dir}")
+        return out
+
+    def pending(self, path: Path, complete: Callable[[Path], bool]) -> bool:
+        """Clear stale temporaries of ``path``; True when ``path`` is not ``complete``."""
+        if self._fd is None:
+            raise RuntimeError("OutputFolder.pending outside its 'with' block")
+        for stale in path.parent.glob(f"{path.name}*{TMP_SUFFIX}") if path.parent.is_dir() else ():
+            if re.fullmatch(re.escape(path.name) + r"(\.\d+)?" + re.escape(TMP_SUFFIX), stale.name):
+                stale.unlink(missing_ok=True)
+        return not complete(path)
+
+
+def plan_outputs(folder: OutputFolder, items, target: Callable[[object], tuple[str, ...]],
+                 complete: Callable[[Path], bool]) -> tuple[list[tuple[object, Path]], list[tuple[object, Path]]]:
+    """The resumable-run skeleton: for each item its output path ``folder.path(*target(item))``
+    (contained), stale temporaries cleared; returns (to do, already complete) as lists of
+    (item, path)."""
+    todo, done = [], []
+    for item in items:
+        path = folder.path(*target(item))
+        (todo if folder.pending(path, complete) else done).append((item, path))
+    return todo, done

@@ -1,0 +1,121 @@
+"""Statistics of a shard folder, the ground truth's own error against the synthetic
+truth (fidelity), and the Doppler check (sign and effective frame rate fitted on data)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from . import skeleton as sk
+from .annotate import SOLVERS
+from .doppler import DopplerFit, fit_doppler, radial_directions
+from .errors import UserError
+from .mmbody import MmBodyRoot, Sequence
+from .prepare import PrepareConfig, annotate_raw_pair, read_skin_weights, reference_vertex_parts
+
+
+def _summary(x: np.ndarray) -> dict:
+    if len(x) == 0:
+        return {"n": 0}
+    return {"n": int(len(x)), "min": float(np.min(x)), "mean": float(np.mean(x)), "median": float(np.median(x)),
+            "p95": float(np.percentile(x, 95)), "max": float(np.max(x))}
+
+
+def shard_stats(out_dir: Path) -> dict:
+    """Samples per split, points per sample, flow magnitude (mm), counts per part, and,
+    where the synthetic truth is stored, the ground truth's own error per part (mm)."""
+    from .shards import ShardDataset
+
+    ds = ShardDataset(out_dir)
+    splits: dict[str, int] = {}
+    npts, mags, errs, err_part = [], [], [], []
+    parts = np.zeros(sk.NUM_PARTS, np.int64)
+    for i in range(len(ds)):
+        s = ds[i]
+        splits[ds.samples[i]["split"]] = splits.get(ds.samples[i]["split"], 0) + 1
+        npts.append(len(s["pc1"]))
+        mags.append(np.linalg.norm(s["flow"][s["flow_valid"]], axis=1) * 1000)
+        if "part" in s:
+            parts += np.bincount(s["part"], minlength=sk.NUM_PARTS)[:sk.NUM_PARTS]
+        if "flow_true" in s:
+            e = np.linalg.norm(s["flow"] - s["flow_true"], axis=1) * 1000
+            errs.append(e[s["flow_valid"]])
+            err_part.append(s["part"][s["flow_valid"]])
+    out = {"samples": splits, "points_per_sample": _summary(np.array(npts)),
+           "flow_magnitude_mm": _summary(np.concatenate(mags) if mags else np.zeros(0)),
+           "points_per_part": dict(zip(sk.PART_NAMES, parts.tolist()))}
+    if errs:
+        e, ep = np.concatenate(errs), np.concatenate(err_part)
+        solver = ds.attrs().get("solver", "?")
+        out["groundtruth_error_mm"] = {solver: {"all": _summary(e), **{
+            sk.PART_NAMES[p]: _summary(e[ep == p]) for p in range(sk.NUM_PARTS) if np.any(ep == p)}}}
+    return out
+
+
+class _SequenceParts:
+    """``parts(seq)``: the sequence's vertex parts, computed once per sequence."""
+
+    def __init__(self, cfg: PrepareConfig):
+        self.skin = read_skin_weights(cfg.body_model)
+        self.done: dict[str, np.ndarray | None] = {}
+
+    def __call__(self, seq: Sequence):
+        if seq.seq_id not in self.done:
+            self.done[seq.seq_id] = reference_vertex_parts(seq, self.skin)
+        return self.done[seq.seq_id]
+
+
+def groundtruth_fidelity(raw_root: Path, cfg: PrepareConfig = PrepareConfig(), max_pairs: int = 200,
+                         solvers=SOLVERS) -> dict:
+    """Error |s_i - true displacement| (mm) of each solver's ground truth on synthetic data
+    with a truth sidecar, overall and per part, over up to ``max_pairs`` pairs."""
+    from dataclasses import replace
+
+    root = MmBodyRoot(raw_root)
+    pairs = [(s, k) for s in root for k, _ in s.pairs() if s.truth_path(k).is_file()]
+    if not pairs:
+        raise UserError(f"{raw_root}: no truth sidecar (truth/frame_K.npz); fidelity needs synthetic data")
+    step = max(1, len(pairs) // max_pairs)
+    pairs = pairs[::step][:max_pairs]
+    parts = _SequenceParts(cfg)
+    out = {}
+    for solver in solvers:
+        c = replace(cfg, annotate=replace(cfg.annotate, solver=solver))
+        e_all, p_all = [], []
+        for seq, k in pairs:
+            rec, *_ = annotate_raw_pair(seq, k, c, parts(seq))
+            ok = rec["flow_valid"]
+            e_all.append(np.linalg.norm(rec["flow"] - rec["flow_true"], axis=1)[ok] * 1000)
+            p_all.append(rec["part"][ok])
+        e, ep = np.concatenate(e_all), np.concatenate(p_all)
+        out[solver] = {"all": _summary(e), **{sk.PART_NAMES[p]: _summary(e[ep == p])
+                                              for p in range(sk.NUM_PARTS) if np.any(ep == p)}}
+    return {"pairs": len(pairs), "solvers": out}
+
+
+def doppler_check(path: Path, cfg: PrepareConfig = PrepareConfig(), max_pairs: int = 200) -> DopplerFit:
+    """Fit measured velocity against ground-truth radial displacement over body points of
+    a raw root or a shard folder."""
+    path = Path(path)
+    vs, gs = [], []
+    if (path / "index.json").is_file():
+        from .shards import ShardDataset
+
+        ds = ShardDataset(path)
+        step = max(1, len(ds) // max_pairs)
+        for i in range(0, len(ds), step):
+            s = ds[i]
+            ok = s["flow_valid"]
+            vs.append(s["feat1"][ok, 0])
+            gs.append(np.einsum("nc,nc->n", s["flow"][ok], radial_directions(s["pc1"][ok])))
+    else:
+        root = MmBodyRoot(path)
+        pairs = [(s, k) for s in root for k, _ in s.pairs()]
+        step = max(1, len(pairs) // max_pairs)
+        parts = _SequenceParts(cfg)
+        for seq, k in pairs[::step][:max_pairs]:
+            rec, *_ = annotate_raw_pair(seq, k, cfg, parts(seq))
+            ok = rec["flow_valid"]
+            vs.append(rec["velocity"][ok])
+            gs.append(np.einsum("nc,nc->n", rec["flow"][ok], radial_directions(rec["points"][ok])))
+    return fit_doppler(np.concatenate(vs), np.concatenate(gs), cfg.fps, cfg.doppler_sign)
