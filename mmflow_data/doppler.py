@@ -27,6 +27,12 @@ def measured_prior(points: np.ndarray, velocity_mps: np.ndarray, fps: float = 30
     return (scale * sign / fps) * np.asarray(velocity_mps)[:, None] * radial_directions(points)
 
 
+#: Huber's tuning constant: 95 % efficiency against least squares for Gaussian residuals.
+HUBER_K = 1.345
+#: MAD times this estimates the standard deviation of Gaussian residuals (1 / Phi^-1(3/4)).
+MAD_TO_SIGMA = 1.4826
+
+
 @dataclass(frozen=True)
 class DopplerFit:
     """Robust fit of measured velocity v (m/s) against ground-truth radial displacement g
@@ -58,7 +64,7 @@ def fit_doppler(velocity_mps: np.ndarray, gt_radial_m: np.ndarray, fps: float = 
         k = np.dot(x, y) / np.dot(x, x)
         for _ in range(iterations):
             r = y - k * x
-            c = 1.345 * (1.4826 * np.median(np.abs(r)) + 1e-12)
+            c = HUBER_K * (MAD_TO_SIGMA * np.median(np.abs(r)) + 1e-12)
             w = np.where(np.abs(r) <= c, 1.0, c / np.maximum(np.abs(r), 1e-12))
             k_new = np.dot(w * x, y) / np.dot(w * x, x)
             done = abs(k_new - k) < 1e-9 * max(abs(k), 1e-12)

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .io import atomic_write
+
 
 def export_diff_json(out_dir: Path, dest: Path) -> int:
     """Write one JSON per sample, ``DEST/{split}/<sequence>/frame_K.json`` with ``pc1`` (the
@@ -33,10 +35,7 @@ def export_diff_json(out_dir: Path, dest: Path) -> int:
         g2 = raw_rows(s["k"] + 1, s["raw_index2"])
         pc2 = g2 if g2 is not None else pc2
         target = Path(dest) / meta["split"] / meta["sequence"] / f"frame_{s['k']}.json"
-        target.parent.mkdir(parents=True, exist_ok=True)
-        tmp = target.with_name(target.name + ".tmp")
-        tmp.write_text(json.dumps({"pc1": np.asarray(g1).tolist(), "pc2": np.asarray(pc2).tolist(),
-                                   "gt_flow": s["flow"].astype(float).tolist()}))
-        tmp.replace(target)
+        atomic_write(target, json.dumps({"pc1": np.asarray(g1).tolist(), "pc2": np.asarray(pc2).tolist(),
+                                         "gt_flow": s["flow"].astype(float).tolist()}))
         n += 1
     return n

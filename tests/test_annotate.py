@@ -87,7 +87,11 @@ def test_tie_break_prefers_the_proximal_bone():
     others = [j for j in range(55) if j not in (16, 18, 20)]
     J[others] = 50 + np.arange(len(others))[:, None] * np.array([3.0, 7.0, 11.0])  # far away
     p = np.array([[1.0, 0.0, 0.0], [1.0, 0.3, 0.0]])  # at the elbow, and beside it
-    bone, _ = nearest_bone(p, J)
+    bone, dist = nearest_bone(p, J)
+    upper_arm = int(np.flatnonzero((sk.BONES[:, 0] == 16) & (sk.BONES[:, 1] == 18))[0])
+    forearm = int(np.flatnonzero((sk.BONES[:, 0] == 18) & (sk.BONES[:, 1] == 20))[0])
+    assert upper_arm < forearm  # the proximal bone is listed first
+    assert bone.tolist() == [upper_arm, upper_arm] and np.allclose(dist, [0.0, 0.3])
     part, coarse = label_parts(p, J)
     assert [sk.PART_NAMES[i] for i in part] == ["left_upper_arm", "left_upper_arm"]
     assert sk.COARSE_NAMES[coarse[0]] == "left_arm"

@@ -14,7 +14,7 @@ from diff_model.cli import main as dm
 from diff_model.config import CONFIGS, load_config
 from diff_model.evaluate import method_label
 from diff_model.flow_matching import sample_flow
-from diff_model.network import DiFF
+from diff_model.network import DiFF, normalise_features
 from diff_model.metrics import aggregate, scene_flow_metrics
 from diff_model.train import model_from_checkpoint, train
 
@@ -93,17 +93,47 @@ def test_rational_starts_as_silu():
 def test_variable_sizes_at_inference(n, m):
     torch.manual_seed(0)
     model = DiFF(TINY.model).eval()
+    torch.nn.init.normal_(model.decoder.head.weight, std=0.5)  # an untrained head is zero: s0 would come back
     p1, p2 = torch.randn(1, n, 3), torch.randn(1, m, 3)
     f1, f2 = torch.randn(1, n, 2), torch.randn(1, m, 2)
     out = sample_flow(model, p1, p2, f1, f2, torch.zeros(1, n, 3), steps=3)
     assert out.shape == (1, n, 3) and torch.isfinite(out).all()
+    assert out.abs().max() > 1e-4  # the field moved the state
+    # the sampler is the Euler integration of the full forward pass over the same clouds
+    s, scale = torch.zeros(1, n, 3), TINY.model.flow_scale_m
+    fn1, fn2 = normalise_features(f1, TINY.model), normalise_features(f2, TINY.model)
+    with torch.no_grad():
+        for i in range(3):
+            t = torch.full((1,), i / 3)
+            s = s + model(p1, p2, fn1, fn2, torch.zeros(1, n, 3), s, t) / 3
+    # the sampler conditions on c_0 from S_0 (zeros here), as the forward pass above does
+    assert torch.allclose(out, s, atol=1e-5)
 
 
-def test_static_and_mlp_variants_build():
-    for m in (replace(TINY.model, activation="mlp"), replace(TINY.model, conditioning="static")):
-        model = DiFF(m)
-        assert sum(p.numel() for p in model.parameters()) > 0
+def test_static_and_mlp_variants_differ_where_they_should(shard_dir):
+    """MLP layers hold no rational activation; static conditioning computes the cost
+    volume from S_0, so its loss does not depend on where S_t is on the path, while the
+    dynamic one's does."""
+    from diff_model.data import FixedSizePairs, open_split
+    from diff_model.flow_matching import flow_matching_loss
+
     assert not any(isinstance(x, kan.Rational) for x in DiFF(replace(TINY.model, activation="mlp")).modules())
+    assert any(isinstance(x, kan.Rational) for x in DiFF(TINY.model).modules())
+    data = FixedSizePairs(open_split(shard_dir, "train"), 64, 0)
+    batch = {k: torch.stack([data[i][k] for i in range(2)]) for k in data[0]}
+    calls = []
+    for conditioning in ("static", "dynamic"):
+        cfg = replace(TINY, model=replace(TINY.model, conditioning=conditioning))
+        torch.manual_seed(0)
+        net = DiFF(cfg.model)
+        seen = []
+        net.cost.register_forward_hook(lambda mod, args, out: seen.append(args[4].clone()))
+        flow_matching_loss(net, batch, cfg, torch.Generator().manual_seed(1))
+        calls.append(seen[0])
+    s0 = cfg.alpha * batch["prior_radial"]
+    # static: the cost volume saw S_0 (up to the start noise); dynamic: S_t, nearer the ground truth
+    assert (calls[0] - s0).abs().max() < 5 * TINY.sigma
+    assert not torch.allclose(calls[0], calls[1])
 
 
 def test_metrics_hand_computed():

@@ -1,5 +1,7 @@
 import json
 
+import pytest
+
 from pipelines.benchmark import run_benchmark
 from pipelines.demo import run_demo
 from pipelines.mmbody import run_mmbody
@@ -15,6 +17,17 @@ def test_demo_tiny(tmp_path):
         assert f"]({png})" in text
     res = json.loads((tmp_path / "demo" / "results.json").read_text())
     assert set(res["methods"]) == {"DiFF", "zero", "doppler", "nearest"}
+    # the report's table shows the measured numbers, on every test pair of the shards
+    index = json.loads((tmp_path / "demo" / "shards" / "index.json").read_text())
+    for name, m in res["methods"].items():
+        assert f"| {name} | {m['epe3d_mm']:.2f} | {m['acc3d_strict']:.2f} |" in text
+        assert m["samples"] == index["splits"]["test"]
+    # zero flow's EPE is the mean ground-truth flow magnitude, recomputed from the shards
+    from mmflow_data.shards import ShardDataset
+    import numpy as np
+    ds = ShardDataset(tmp_path / "demo" / "shards", "test")
+    mags = [np.linalg.norm(ds[i]["flow"][ds[i]["flow_valid"]], axis=1).mean() * 1000 for i in range(len(ds))]
+    assert res["methods"]["zero"]["epe3d_mm"] == pytest.approx(np.mean(mags), rel=1e-6)
     # re-running into the same folder works (the demo owns it)
     run_demo(tmp_path / "demo", train_sequences=2, test_scenes=("lab1",), frames=5, epochs=1, config="tiny",
              progress=False)
@@ -40,6 +53,10 @@ def test_benchmark_tiny(tmp_path):
         assert row in text
     res = json.loads((pub / "results.json").read_text())
     assert set(res["ode_steps"]) == {"1", "2"} and res["machine"]["torch"]
+    for name, m in res["methods"].items():
+        if "oracle" not in name:
+            assert f"| {name} | {m['epe3d_mm']:.2f} |" in text
+    assert res["ode_steps"]["2"]["samples"] == 3
     assert res["groundtruth_fidelity"]["solvers"]["kinematic"]["all"]["median"] < 10.0
     assert (pub / "cumulative_epe.png").exists() and (pub / "ode_steps.png").exists()
 
