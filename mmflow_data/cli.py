@@ -8,6 +8,8 @@ import click
 
 from .annotate import CROP_TARGETS, SOLVERS
 from .errors import GuardedGroup, debug_option
+from .export import EXPORT_FORMATS
+from .stats import DOPPLER_CHECK_SPLITS
 from .mmbody import MmBodyRoot, validate_sequence
 
 DOPPLER_SIGNS = ("1", "-1")
@@ -41,16 +43,20 @@ def validate(raw_root: Path, as_json: bool):
                    f"{r['pairs']:5d}  {p['min']}/{p['median']:.0f}/{p['max']}")
         for e in r["errors"]:
             click.echo(f"    unreadable: {e}")
+        if r["nonfinite_rows"]:
+            bad = r["nonfinite_rows"]
+            click.echo(f"    {sum(bad.values())} radar rows with NaN or inf in {len(bad)} frames (prepare drops them), "
+                       f"e.g. frame {next(iter(bad))}")
     total = sum(r["pairs"] for r in reports)
     click.echo(f"{len(reports)} sequences, {total} valid pairs")
 
 
 @main.command()
 @click.argument("out_root", type=click.Path(path_type=Path))
-@click.option("--sequences", "train_sequences", default=4, show_default=True, help="Train sequences (one subject each).")
+@click.option("--sequences", "train_sequences", default=4, show_default=True, type=click.IntRange(min=0), help="Train sequences (one subject each).")
 @click.option("--test-scenes", default="lab1", show_default=True, help="Comma-separated test scenes.")
-@click.option("--test-sequences", default=1, show_default=True, help="Sequences per test scene (unseen subjects).")
-@click.option("--frames", default=60, show_default=True, help="Frames per sequence.")
+@click.option("--test-sequences", default=1, show_default=True, type=click.IntRange(min=0), help="Sequences per test scene (unseen subjects).")
+@click.option("--frames", default=60, show_default=True, type=click.IntRange(min=2), help="Frames per sequence.")
 @click.option("--seed", default=0, show_default=True, help="Random seed; the same seed gives identical files.")
 @click.option("--fps", default=30.0, show_default=True, help="Frame rate (Hz).")
 @click.option("--doppler-sign", type=click.Choice(DOPPLER_SIGNS), default="1", show_default=True,
@@ -108,13 +114,31 @@ def _prepare_config(radius_m, crop_to, solver, fps, doppler_scale, doppler_sign,
                          body_model=body_model)
 
 
+def _shard_config(path: Path, ctx: click.Context, opts: dict):
+    """The shard's stored PrepareConfig, with the options given on the command line."""
+    from dataclasses import replace
+
+    from click.core import ParameterSource
+
+    from .prepare import config_from_dict
+    from .shards import read_attrs
+
+    cfg = config_from_dict(read_attrs(path).get("config") or {})
+    given = {k: v for k, v in opts.items() if ctx.get_parameter_source(k) == ParameterSource.COMMANDLINE}
+    ann = {k: given.pop(k) for k in ("radius_m", "crop_to", "solver", "mesh_flow") if k in given}
+    if "doppler_sign" in given:
+        given["doppler_sign"] = float(given["doppler_sign"])
+    return replace(cfg, annotate=replace(cfg.annotate, **ann), **given)
+
+
 @main.command()
 @click.argument("raw_root", type=click.Path(path_type=Path))
 @click.argument("out_dir", type=click.Path(path_type=Path))
 @annotate_options
 @click.option("--split", default="all", show_default=True,
               help="'all' (folder splits), 'paper' (train 0-5,7-16 / test 6,17-19) or a JSON file {sequence: split}.")
-@click.option("--workers", default=1, show_default=True, help="Sequences processed in parallel.")
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(min=1),
+              help="Sequences processed in parallel.")
 def prepare(raw_root, out_dir, split, workers, **opts):
     """Annotate RAW_ROOT and write HDF5 shards to OUT_DIR (resumable; complete shards are kept)."""
     from .prepare import prepare as run
@@ -128,8 +152,14 @@ def prepare(raw_root, out_dir, split, workers, **opts):
                    f"{q['empty']:5d}  {p['min']}/{p['median']:.0f}/{p['max']}")
         for k, why in list(q["skipped"].items())[:5]:
             click.echo(f"    skipped frame {k}: {why}")
+        if q.get("no_shard"):
+            click.echo(f"    no shard written: {q['no_shard']}")
+        if q.get("nonfinite_rows_dropped"):
+            click.echo(f"    dropped {q['nonfinite_rows_dropped']} radar rows with NaN or inf")
     if s["resumed"]:
         click.echo(f"kept {len(s['resumed'])} complete shards from an earlier run")
+    for seq_id, why in s["redone"].items():
+        click.echo(f"redid the shard of {seq_id}: {why}")
     click.echo(f"{s['pairs_written']} pairs in {s['seconds']:.1f} s ({s['pairs_per_second']:.0f} pairs/s); "
                f"samples per split: {s['splits']}; index: {Path(s['out_dir']) / 'index.json'}")
 
@@ -141,11 +171,16 @@ def prepare(raw_root, out_dir, split, workers, **opts):
 @annotate_options
 @click.option("--plot", type=click.Path(path_type=Path), default=None, help="Write three views and a flow histogram (PNG).")
 @click.option("--ply", type=click.Path(path_type=Path), default=None, help="Write the coloured cloud and the flow line set.")
-def inspect(path, k, sequence, plot, ply, **opts):
-    """Per-part transforms of one pair from a raw root, a sequence folder or a shard (.h5)."""
+@click.pass_context
+def inspect(ctx, path, k, sequence, plot, ply, **opts):
+    """Per-part transforms of one pair from a raw root, a sequence folder or a shard (.h5).
+    For a shard, the pair is annotated with the shard's own configuration; options given
+    on the command line override it."""
     from .views import format_part_table, part_table, plot_frame, resolve_sequence, view_raw_pair, write_ply
 
     cfg = _prepare_config(**opts)
+    if Path(path).suffix == ".h5":
+        cfg = _shard_config(path, ctx, opts)
     seq = resolve_sequence(path, sequence)
     view = view_raw_pair(seq, k, cfg)
     click.echo(f"{seq.seq_id} pair ({k}, {k + 1}): {len(view.record['points'])} points, solver {cfg.annotate.solver}")
@@ -190,32 +225,45 @@ def stats(out_dir, as_json, fidelity_pairs):
 @main.command("doppler-check")
 @click.argument("path", type=click.Path(exists=True, path_type=Path))
 @annotate_options
-@click.option("--max-pairs", default=200, show_default=True, help="Pairs sampled for the fit.")
-def doppler_check(path, max_pairs, **opts):
+@click.option("--max-pairs", default=200, show_default=True, type=click.IntRange(min=1),
+              help="Pairs sampled for the fit.")
+@click.option("--split", type=click.Choice(DOPPLER_CHECK_SPLITS), default="train", show_default=True,
+              help="Fit on this split only: the default keeps the test split out of the protocol.")
+def doppler_check(path, max_pairs, split, **opts):
     """Fit measured Doppler against ground-truth radial motion (RAW_ROOT or SHARD_DIR):
-    sign, effective frame rate, slope, correlation, residual."""
+    sign, effective frame rate, slope, correlation, residual. A weak fit recommends nothing."""
     from .stats import doppler_check as run
 
     cfg = _prepare_config(**opts)
-    fit = run(path, cfg, max_pairs)
+    fit = run(path, cfg, max_pairs, split)
     click.echo(f"points {fit.n_points}: sign {fit.sign:+d}, effective C {fit.effective_fps:.2f} frames/s, "
                f"slope vs configuration {fit.slope_vs_config:.3f}, correlation {fit.correlation:.3f}, "
                f"residual {fit.residual_mm:.2f} mm")
+    if not fit.trusted:
+        click.echo(f"the fit is too weak to recommend anything: {fit.weak}")
+        return
     for w in fit.warnings:
         click.echo(f"warning: {w}")
+    if not fit.warnings:
+        click.echo(f"the data agree with the configuration (sign {cfg.doppler_sign:+g}, C = {cfg.fps:g})")
 
 
 @main.command()
-@click.argument("out_dir", type=click.Path(exists=True, path_type=Path))
+@click.argument("out_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.argument("dest", type=click.Path(path_type=Path))
-@click.option("--format", "fmt", type=click.Choice(["diff-json"]), default="diff-json", show_default=True,
-              help="diff-json: the sample format of the DiFF authors' public trainer.")
-def export(out_dir, dest, fmt):
-    """Export shards to another sample format."""
-    from .export import export_diff_json
+@click.option("--format", "fmt", type=click.Choice(EXPORT_FORMATS), default="diff-json", show_default=True,
+              help="diff-json: the DiFF authors' trainer (root DEST, partition train or test); "
+                   "opensceneflow: OpenSceneFlow's HDF5Dataset (directory DEST/<split>).")
+@click.option("--overwrite", is_flag=True, help="Replace the contents of a non-empty DEST.")
+@click.option("--keep-invalid", is_flag=True,
+              help="diff-json: keep points without valid ground truth (with zero flow); left out by default.")
+def export(out_dir, dest, fmt, overwrite, keep_invalid):
+    """Export the shards of OUT_DIR to another project's format, as its own loader reads it."""
+    from .export import export as run
 
-    n = export_diff_json(out_dir, dest)
-    click.echo(f"wrote {n} samples to {dest}")
+    r = run(out_dir, dest, fmt, overwrite=overwrite, keep_invalid=keep_invalid)
+    left = f"; {r['points_left_out']} points without valid ground truth left out" if r["points_left_out"] else ""
+    click.echo(f"wrote {sum(r['samples'].values())} samples ({r['samples']}) to {dest} as {fmt}{left}")
 
 
 @main.command("import-milliflow")

@@ -33,6 +33,15 @@ HUBER_K = 1.345
 MAD_TO_SIGMA = 1.4826
 
 
+#: A fit is trusted only with at least this many moving body points, ...
+MIN_FIT_POINTS = 500
+#: ... a correlation of measured velocity with ground-truth radial motion at least this
+#: strong (quantised Doppler on a moving person gives 0.6-0.9 on synthetic data) ...
+MIN_FIT_CORRELATION = 0.3
+#: ... and an effective frame rate in this band (frames/s); otherwise it recommends nothing.
+PLAUSIBLE_FPS = (1.0, 200.0)
+
+
 @dataclass(frozen=True)
 class DopplerFit:
     """Robust fit of measured velocity v (m/s) against ground-truth radial displacement g
@@ -47,6 +56,12 @@ class DopplerFit:
     correlation: float
     residual_mm: float
     warnings: tuple[str, ...]
+    weak: str | None = None
+
+    @property
+    def trusted(self) -> bool:
+        """Whether the fit is strong enough to recommend a sign and frame rate."""
+        return self.weak is None
 
 
 def fit_doppler(velocity_mps: np.ndarray, gt_radial_m: np.ndarray, fps: float = 30.0,
@@ -80,10 +95,17 @@ def fit_doppler(velocity_mps: np.ndarray, gt_radial_m: np.ndarray, fps: float = 
     corr = float(np.corrcoef(v, g)[0, 1]) if np.std(v) > 0 and np.std(g) > 0 else 0.0
     sgn = 1 if k >= 0 else -1
     c_eff = abs(k)
+    weak = None
+    if len(v) < MIN_FIT_POINTS:
+        weak = f"only {len(v)} moving body points (at least {MIN_FIT_POINTS} needed)"
+    elif abs(corr) < MIN_FIT_CORRELATION:
+        weak = f"|correlation| {abs(corr):.3f} is below {MIN_FIT_CORRELATION}"
+    elif not PLAUSIBLE_FPS[0] <= c_eff <= PLAUSIBLE_FPS[1]:
+        weak = f"effective frame rate {c_eff:.2f} is outside {PLAUSIBLE_FPS[0]:g}-{PLAUSIBLE_FPS[1]:g} frames/s"
     warnings = []
-    if sgn != int(np.sign(sign)):
+    if weak is None and sgn != int(np.sign(sign)):
         warnings.append(f"the data say Doppler sign {sgn:+d} but the configuration uses {int(np.sign(sign)):+d}")
-    if abs(c_eff - fps) > 0.1 * fps:
+    if weak is None and abs(c_eff - fps) > 0.1 * fps:
         warnings.append(f"the data say an effective frame rate of {c_eff:.2f} but the configuration uses C = {fps:g}")
     resid = float(np.sqrt(np.mean((v / k - g) ** 2)) * 1000.0) if k != 0 else float("nan")
-    return DopplerFit(len(v), sgn, float(c_eff), float(k / (sign * fps)), corr, resid, tuple(warnings))
+    return DopplerFit(len(v), sgn, float(c_eff), float(k / (sign * fps)), corr, resid, tuple(warnings), weak)

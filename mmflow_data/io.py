@@ -80,8 +80,8 @@ class OutputFolder:
     On entry: refuses a folder inside ``source`` (the user's raw data), creates the
     folder, and takes an exclusive lock (``LOCK_FILE``); a second run on the same folder
     fails at once with who holds it. While held, ``path(*parts)`` builds paths that
-    cannot leave the folder, and ``pending(path, complete)`` clears the stale
-    temporaries of ``path`` (only this run can own any) and says whether it needs work.
+    cannot leave the folder, and ``clear_stale(path)`` removes the temporaries of
+    ``path`` that interrupted runs left (only this run can own any now).
     """
 
     def __init__(self, out_dir: Path | str, source: Path | str | None = None, command: str = "mmflow"):
@@ -125,23 +125,28 @@ class OutputFolder:
             raise OutputError(f"{out}: leaves the output folder {self.out_dir}")
         return out
 
-    def pending(self, path: Path, complete: Callable[[Path], bool]) -> bool:
-        """Clear stale temporaries of ``path``; True when ``path`` is not ``complete``."""
+    def clear_stale(self, path: Path) -> None:
+        """Remove the temporaries of ``path`` left by interrupted runs (safe: this run
+        holds the folder's lock, so no other run of ours is writing them)."""
         if self._fd is None:
-            raise RuntimeError("OutputFolder.pending outside its 'with' block")
+            raise RuntimeError("OutputFolder.clear_stale outside its 'with' block")
         for stale in path.parent.glob(f"{path.name}*{TMP_SUFFIX}") if path.parent.is_dir() else ():
             if re.fullmatch(re.escape(path.name) + r"(\.\d+)?" + re.escape(TMP_SUFFIX), stale.name):
                 stale.unlink(missing_ok=True)
-        return not complete(path)
 
 
 def plan_outputs(folder: OutputFolder, items, target: Callable[[object], tuple[str, ...]],
-                 complete: Callable[[Path], bool]) -> tuple[list[tuple[object, Path]], list[tuple[object, Path]]]:
+                 redo_reason: Callable[[Path], str | None]):
     """The resumable-run skeleton: for each item its output path ``folder.path(*target(item))``
-    (contained), stale temporaries cleared; returns (to do, already complete) as lists of
-    (item, path)."""
+    (contained), stale temporaries cleared, and ``redo_reason(path)`` (None when the
+    output is complete). Returns (to do as (item, path, reason), done as (item, path))."""
     todo, done = [], []
     for item in items:
         path = folder.path(*target(item))
-        (todo if folder.pending(path, complete) else done).append((item, path))
+        folder.clear_stale(path)
+        reason = redo_reason(path)
+        if reason is None:
+            done.append((item, path))
+        else:
+            todo.append((item, path, reason))
     return todo, done

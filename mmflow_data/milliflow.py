@@ -26,7 +26,7 @@ from . import skeleton as sk
 from .doppler import radial_prior
 from .errors import UserError
 from .io import OutputFolder, atomic_write, plan_outputs
-from .shards import is_complete, write_index, write_sequence_shard
+from .shards import redo_reason, write_index, write_sequence_shard
 
 SPLITS = ("train", "val", "test")
 _NUM_RE = re.compile(r"[_-](\d+)$")
@@ -61,9 +61,13 @@ def read_sample(path: Path) -> dict:
     """One milliFlow JSON sample as arrays; MilliFlowError naming file and field otherwise."""
     path = Path(path)
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise MilliFlowError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
     except json.JSONDecodeError as exc:
         raise MilliFlowError(f"{path}: not valid JSON ({exc})") from None
+    except RecursionError:
+        raise MilliFlowError(f"{path}: JSON nested too deeply to be a milliFlow sample") from None
     except OSError as exc:
         raise MilliFlowError(f"{path}: cannot read ({exc})") from None
     if not isinstance(data, dict):
@@ -132,10 +136,11 @@ def import_milliflow(root: Path | str, out_dir: Path | str, progress: bool = Tru
     with OutputFolder(out_dir, source=root, command="mmflow import-milliflow") as out:
         clips = list_clips(root)
         t0 = time.perf_counter()
-        todo, done = plan_outputs(out, clips, lambda c: (c[0], f"{c[1]}.h5"), is_complete)
+        todo, done = plan_outputs(out, clips, lambda c: (c[0], f"{c[1]}.h5"), redo_reason)
         summaries = [import_clip(split, clip, files, path)
-                     for (split, clip, files), path in tqdm(todo, desc="import", unit="clip", disable=not progress)]
-        index = write_index(out.out_dir, [p for _, p in todo + done if p.exists()])
+                     for (split, clip, files), path, _ in tqdm(todo, desc="import", unit="clip", disable=not progress)]
+        paths = [path for _, path, _ in todo] + [path for _, path in done]
+        index = write_index(out.out_dir, [p for p in paths if p.exists()])
         summary = {"root": str(root), "out_dir": str(out.out_dir), "clips": summaries,
                    "resumed": [c[1] for c, _ in done], "splits": index["splits"], "seconds": time.perf_counter() - t0}
         atomic_write(out.path("import_summary.json"), summary)

@@ -58,6 +58,20 @@ class RadarFrame:
     def rgb(self) -> np.ndarray:
         return decode_rgb(self.raw[:, 3])
 
+    @cached_property
+    def finite_rows(self) -> np.ndarray:
+        """Rows (M,) whose xyz, velocity and power are all finite (the colour column is
+        packed bits and always finite)."""
+        ok = np.isfinite(self.raw[:, 0])
+        for c in (1, 2, 4, 5):
+            ok &= np.isfinite(self.raw[:, c])
+        return np.flatnonzero(ok)
+
+    @property
+    def nonfinite_count(self) -> int:
+        """Rows with a NaN or inf value (never annotated)."""
+        return len(self.raw) - len(self.finite_rows)
+
     def __len__(self) -> int:
         return len(self.raw)
 
@@ -199,15 +213,17 @@ def read_calib(path: Path | str) -> dict:
     return calib
 
 
-def _frame_indices(folder: Path, ext: str) -> list[int]:
+def _frame_files(folder: Path, ext: str) -> dict[int, Path]:
+    """K -> the file listed for frame K (``frame_K.ext``, zero-padded names included;
+    where both ``frame_5`` and ``frame_005`` exist, the unpadded one)."""
     if not folder.is_dir():
-        return []
-    out = []
-    for p in folder.iterdir():
+        return {}
+    out: dict[int, Path] = {}
+    for p in sorted(folder.iterdir(), key=lambda q: (len(q.name), q.name)):
         m = _FRAME_RE.match(p.name)
         if m and m.group(2) == ext:
-            out.append(int(m.group(1)))
-    return sorted(out)
+            out.setdefault(int(m.group(1)), p)
+    return out
 
 
 @dataclass
@@ -223,18 +239,22 @@ class Sequence:
         return self.seq_id.split("/")[0]
 
     @cached_property
+    def _radar_files(self) -> dict[int, Path]:
+        return _frame_files(self.path / "radar", "npy")
+
+    @cached_property
+    def _mesh_files(self) -> dict[int, Path]:
+        return _frame_files(self.path / "mesh", "npz")
+
+    @cached_property
     def frames(self) -> list[int]:
         """Frame indices K present in both radar/ and mesh/, sorted numerically."""
-        radar = set(_frame_indices(self.path / "radar", "npy"))
-        mesh = set(_frame_indices(self.path / "mesh", "npz"))
-        return sorted(radar & mesh)
+        return sorted(set(self._radar_files) & set(self._mesh_files))
 
     @cached_property
     def unmatched_frames(self) -> list[int]:
         """Frames with only one of radar/mesh on disk."""
-        radar = set(_frame_indices(self.path / "radar", "npy"))
-        mesh = set(_frame_indices(self.path / "mesh", "npz"))
-        return sorted(radar ^ mesh)
+        return sorted(set(self._radar_files) ^ set(self._mesh_files))
 
     @property
     def gaps(self) -> list[tuple[int, int]]:
@@ -246,10 +266,11 @@ class Sequence:
         return out
 
     def radar_path(self, k: int) -> Path:
-        return self.path / "radar" / f"frame_{k}.npy"
+        """The radar file listed for frame K (its name as on disk)."""
+        return self._radar_files.get(k, self.path / "radar" / f"frame_{k}.npy")
 
     def mesh_path(self, k: int) -> Path:
-        return self.path / "mesh" / f"frame_{k}.npz"
+        return self._mesh_files.get(k, self.path / "mesh" / f"frame_{k}.npz")
 
     def truth_path(self, k: int) -> Path:
         """Synthetic-only truth sidecar; real mmBody has none."""
@@ -326,12 +347,16 @@ class MmBodyRoot:
 
 def validate_sequence(seq: Sequence) -> dict:
     """Counts for one sequence: frames, gaps, invalid frames, pairs, radar points per frame."""
-    counts, errors = [], []
+    counts, errors, nonfinite = [], [], {}
     for k in seq.frames:
         try:
-            counts.append(len(seq.radar(k)))
+            frame = seq.radar(k)
         except MmBodyError as exc:
             errors.append(str(exc))
+            continue
+        counts.append(len(frame))
+        if frame.nonfinite_count:
+            nonfinite[str(k)] = frame.nonfinite_count
     invalid = seq.invalid_frames()
     pts = np.array(counts) if counts else np.zeros(0)
     return {
@@ -340,6 +365,7 @@ def validate_sequence(seq: Sequence) -> dict:
         "gaps": [list(g) for g in seq.gaps],
         "unmatched_frames": seq.unmatched_frames,
         "invalid_frames": invalid,
+        "nonfinite_rows": nonfinite,
         "pairs": len(seq.pairs()),
         "radar_points": {"min": int(pts.min()) if len(pts) else 0,
                          "median": float(np.median(pts)) if len(pts) else 0.0,

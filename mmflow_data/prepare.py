@@ -19,7 +19,7 @@ from .doppler import measured_prior, radial_prior
 from .errors import UserError
 from .io import OutputFolder, atomic_write, plan_outputs
 from .mmbody import MmBodyError, MmBodyRoot, Sequence, read_npz
-from .shards import is_complete, write_index, write_sequence_shard
+from .shards import redo_reason, write_index, write_sequence_shard
 
 PAPER_TRAIN = tuple(range(0, 6)) + tuple(range(7, 17))
 PAPER_TEST = (6, 17, 18, 19)
@@ -39,6 +39,23 @@ class PrepareConfig:
     split: str = "all"
     body_model: str | None = None
 
+    def __post_init__(self):
+        if not (np.isfinite(self.fps) and self.fps > 0):
+            raise UserError(f"--fps must be a positive frame rate, got {self.fps}")
+        if not np.isfinite(self.doppler_scale):
+            raise UserError(f"--doppler-scale must be finite, got {self.doppler_scale}")
+        if self.doppler_sign not in (1.0, -1.0):
+            raise UserError(f"--doppler-sign must be 1 or -1, got {self.doppler_sign}")
+
+
+def config_from_dict(d: dict) -> PrepareConfig:
+    """The PrepareConfig stored in a shard's ``config`` attribute (``asdict`` of one)."""
+    try:
+        d = dict(d)
+        return PrepareConfig(annotate=AnnotateConfig(**d.pop("annotate", {})), **d)
+    except TypeError as exc:
+        raise UserError(f"the stored prepare config is not one this version reads ({exc})") from None
+
 
 def split_of(seq_id: str, split: str, mapping: dict | None = None) -> str | None:
     """The shard split of a sequence, or None when the split leaves it out."""
@@ -56,6 +73,10 @@ def split_of(seq_id: str, split: str, mapping: dict | None = None) -> str | None
 
 
 def load_split_mapping(split: str) -> dict | None:
+    """The {sequence id: split name} of a JSON split file (None for 'all' and 'paper');
+    every split name must be a plain relative name (it becomes a folder)."""
+    from .io import safe_relative
+
     if split in ("all", "paper"):
         return None
     p = Path(split)
@@ -63,11 +84,30 @@ def load_split_mapping(split: str) -> dict | None:
         mapping = json.loads(p.read_text())
     except FileNotFoundError:
         raise UserError(f"{p}: split file not found (use 'all', 'paper' or a JSON file)") from None
-    except json.JSONDecodeError as exc:
-        raise UserError(f"{p}: split file is not valid JSON ({exc})") from None
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
+        raise UserError(f"{p}: split file is not valid JSON ({str(exc)[:80]})") from None
     if not isinstance(mapping, dict) or not all(isinstance(v, str) for v in mapping.values()):
         raise UserError(f"{p}: split file must map sequence ids to split names")
+    for seq_id, name in mapping.items():
+        try:
+            safe_relative(name, "split name")
+        except ValueError as exc:
+            raise UserError(f"{p}: sequence '{seq_id}': {exc}") from None
     return mapping
+
+
+def select_sequences(root: MmBodyRoot, cfg: PrepareConfig) -> list[tuple[Sequence, str]]:
+    """(sequence, split) of every sequence the split keeps; a split file naming a
+    sequence the root lacks, or keeping none, is an error naming them."""
+    mapping = load_split_mapping(cfg.split)
+    selected = [(seq, split) for seq in root if (split := split_of(seq.seq_id, cfg.split, mapping)) is not None]
+    if mapping is not None:
+        missing = sorted(set(mapping) - {seq.seq_id for seq in root})
+        if missing:
+            raise UserError(f"{cfg.split}: {len(missing)} sequence(s) not in {root.root}: {', '.join(missing[:5])}")
+    if not selected:
+        raise UserError(f"{root.root}: split '{cfg.split}' keeps no sequence")
+    return selected
 
 
 def read_skin_weights(body_model: str | None) -> np.ndarray | None:
@@ -95,9 +135,15 @@ def reference_vertex_parts(seq: Sequence, skin_weights: np.ndarray | None = None
     return None
 
 
-def annotate_frame(points: np.ndarray, velocity: np.ndarray, power: np.ndarray, mesh, cfg: PrepareConfig) -> dict:
-    """Crop and label one frame; the per-frame datasets of the schema."""
-    keep, part, coarse = crop_and_label(points, mesh, cfg.annotate)
+def annotate_frame(points: np.ndarray, velocity: np.ndarray, power: np.ndarray, mesh, cfg: PrepareConfig,
+                   finite_rows: np.ndarray | None = None) -> dict:
+    """Crop and label one frame; the per-frame datasets of the schema. ``finite_rows``:
+    the rows without NaN or inf (``RadarFrame.finite_rows``); no other row is kept."""
+    if finite_rows is not None and len(finite_rows) < len(points):
+        sub, part, coarse = crop_and_label(points[finite_rows], mesh, cfg.annotate)
+        keep = finite_rows[sub]
+    else:
+        keep, part, coarse = crop_and_label(points, mesh, cfg.annotate)
     p = points[keep]
     return {
         "points": p, "velocity": velocity[keep], "power": power[keep], "raw_index": keep,
@@ -143,7 +189,10 @@ def annotate_raw_pair(seq: Sequence, k: int, cfg: PrepareConfig, vertex_part: np
     computed here unless given: pass them when annotating many pairs of one sequence)."""
     ma, mb, ra = seq.mesh(k), seq.mesh(k + 1), seq.radar(k)
     vpart = reference_vertex_parts(seq, read_skin_weights(cfg.body_model)) if vertex_part is None else vertex_part
-    rec = annotate_frame(ra.xyz, ra.velocity, ra.power, ma, cfg)
+    if not (ma.is_finite and mb.is_finite):
+        raise MmBodyError(seq.mesh_path(k if not ma.is_finite else k + 1), "mesh has NaN or inf; this pair has no "
+                          "ground truth (mmflow validate lists such frames)")
+    rec = annotate_frame(ra.xyz, ra.velocity, ra.power, ma, cfg, ra.finite_rows)
     rec.update(annotate_pair_fields(rec, ma, mb, cfg, vpart, read_truth(seq, k)))
     return rec, ma, mb, vpart
 
@@ -156,6 +205,7 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
     records: dict[int, dict] = {}
     meshes: dict[int, object] = {}
     skipped: dict[str, str] = {}
+    filtered: dict[str, int] = {}
     truth_unreadable: dict[str, str] = {}
     for k in seq.frames:
         try:
@@ -167,7 +217,9 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
         except MmBodyError as exc:
             skipped[str(k)] = str(exc)
             continue
-        records[k] = annotate_frame(radar.xyz, radar.velocity, radar.power, mesh, cfg)
+        records[k] = annotate_frame(radar.xyz, radar.velocity, radar.power, mesh, cfg, radar.finite_rows)
+        if radar.nonfinite_count:
+            filtered[str(k)] = radar.nonfinite_count
         meshes[k] = mesh
         prev = k - 1
         if prev in records:
@@ -186,17 +238,23 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
         "coarse_names": list(sk.COARSE_NAMES), "skeleton_parents": sk.PARENTS,
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "package_version": __version__, "skipped_frames": skipped, "truth_unreadable": truth_unreadable,
+        "nonfinite_rows_dropped": filtered,
         "prior_radial_source": "ground-truth flow (training prior)",
         "prior_doppler_source": "measured Doppler velocity", "config": asdict(cfg), "has_doppler": True,
         "source_format": "mmbody",
     }
-    write_sequence_shard(out_path, records, attrs)
     pairs = [k for k, r in records.items() if "flow" in r]
+    summary = {"sequence": seq.seq_id, "split": split, "frames": len(seq.frames), "pairs": len(pairs),
+               "skipped": skipped, "nonfinite_rows_dropped": sum(filtered.values()),
+               "empty": sum(1 for r in records.values() if r["empty"]), "seconds": 0.0}
+    if not records:  # nothing readable: no shard (a rerun tries again), the summary says why
+        summary.update(points={"min": 0, "median": 0.0, "max": 0}, no_shard="no readable frame")
+        return summary
+    write_sequence_shard(out_path, records, attrs)
     pts = np.array([len(records[k]["points"]) for k in pairs]) if pairs else np.zeros(1, int)
-    return {"sequence": seq.seq_id, "split": split, "frames": len(seq.frames), "pairs": len(pairs),
-            "skipped": skipped, "empty": sum(1 for r in records.values() if r["empty"]),
-            "points": {"min": int(pts.min()), "median": float(np.median(pts)), "max": int(pts.max())},
-            "seconds": time.perf_counter() - t0}
+    summary.update(points={"min": int(pts.min()), "median": float(np.median(pts)), "max": int(pts.max())},
+                   seconds=time.perf_counter() - t0)
+    return summary
 
 
 def _worker(job):
@@ -217,20 +275,22 @@ def prepare(raw_root: Path | str, out_dir: Path | str, cfg: PrepareConfig, worke
 
     raw_root = Path(raw_root).resolve()
     with OutputFolder(out_dir, source=raw_root, command="mmflow prepare") as out:
-        root = MmBodyRoot(raw_root)
-        mapping = load_split_mapping(cfg.split)
-        selected = [(seq, split) for seq in root if (split := split_of(seq.seq_id, cfg.split, mapping)) is not None]
-        todo, done = plan_outputs(out, selected, lambda item: (item[1], f"{item[0].seq_id}.h5"), is_complete)
-        jobs = [(seq, split, path, cfg) for (seq, split), path in todo]
+        selected = select_sequences(MmBodyRoot(raw_root), cfg)
+        config = asdict(cfg)
+        todo, done = plan_outputs(out, selected, lambda item: (item[1], f"{item[0].seq_id}.h5"),
+                                  lambda path: redo_reason(path, config))
+        jobs = [(seq, split, path, cfg) for (seq, split), path, _ in todo]
         jobs.sort(key=lambda job: -len(job[0].frames))  # longest first: the workers finish together
         t0 = time.perf_counter()
         summaries = _run_jobs(jobs, workers, progress)
         seconds = time.perf_counter() - t0
-        index = write_index(out.out_dir, [p for _, p in todo + done if p.exists()])
+        paths = [path for _, path, _ in todo] + [path for _, path in done]
+        index = write_index(out.out_dir, [p for p in paths if p.exists()])
         pairs = sum(s["pairs"] for s in summaries)
         summary = {"raw_root": str(raw_root), "out_dir": str(out.out_dir),
                    "sequences": sorted(summaries, key=lambda s: s["sequence"]),
                    "resumed": [seq.seq_id for (seq, _), _ in done], "pairs_written": pairs, "seconds": seconds,
+                   "redone": {seq.seq_id: why for (seq, _), _, why in todo if why != "missing"},
                    "pairs_per_second": pairs / seconds if seconds > 0 else 0.0, "splits": index["splits"]}
         atomic_write(out.path("prepare_summary.json"), summary)
     return summary

@@ -157,13 +157,22 @@ class ShardFile:
             self.h5.close()
             raise ShardError(f"{self.path}: shard schema version {version} is not supported (reads {SCHEMA_VERSION}); "
                              "re-run 'mmflow prepare'")
-        g = self.h5[FRAMES_GROUP]
-        self.ks = g["k"][()]
-        self.offset = g["offset"][()]
-        self.empty = g["empty"][()]
-        self.has_flow = g["has_flow"][()]
-        self.names = [n.decode() if isinstance(n, bytes) else str(n) for n in g["name"][()]] if "name" in g else None
-        self.present = {name: g["present"][name][()] for name in g["present"]}
+        try:
+            g = self.h5[FRAMES_GROUP]
+            self.ks = g["k"][()]
+            self.offset = g["offset"][()]
+            self.empty = g["empty"][()]
+            self.has_flow = g["has_flow"][()]
+            self.names = [n.decode() if isinstance(n, bytes) else str(n) for n in g["name"][()]] if "name" in g else None
+            self.present = {name: g["present"][name][()] for name in g["present"]}
+        except (KeyError, OSError) as exc:
+            self.h5.close()
+            raise ShardError(f"{self.path}: damaged shard: its '{FRAMES_GROUP}' table is missing or unreadable "
+                             f"({exc}); re-run 'mmflow prepare'") from None
+        problem = row_problem(self.h5, self.offset, self.present)
+        if problem:
+            self.h5.close()
+            raise ShardError(f"{self.path}: damaged shard: {problem}; re-run 'mmflow prepare'")
         self.row = {int(k): i for i, k in enumerate(self.ks)}
 
     def __contains__(self, k: int) -> bool:
@@ -187,7 +196,10 @@ class ShardFile:
             have = self.present.get(name)
             if have is None or not have[i]:
                 continue
-            out[name] = self.h5[name][s:e] if name not in PART_FIELDS else self.h5[name][i]
+            try:
+                out[name] = self.h5[name][s:e] if name not in PART_FIELDS else self.h5[name][i]
+            except OSError as exc:
+                raise ShardError(f"{self.path}: dataset '{name}' is unreadable ({exc})") from None
         return out
 
     def close(self) -> None:
@@ -198,7 +210,11 @@ def read_attrs(path: Path) -> dict:
     """File attributes of a shard, JSON-decoded where they were encoded."""
     import h5py
 
-    with h5py.File(path, "r") as f:
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise ShardError(f"{path}: cannot open shard ({exc})") from None
+    with f:
         out = {}
         for k, v in f.attrs.items():
             if isinstance(v, str) and v[:1] in "[{":
@@ -210,13 +226,44 @@ def read_attrs(path: Path) -> dict:
         return out
 
 
-def is_complete(path: Path) -> bool:
-    """True when ``path`` is a readable shard with the current schema that finished writing."""
+def row_problem(h5, offset: np.ndarray, present: dict) -> str | None:
+    """What is wrong with a shard's datasets against its frames table, or None: every
+    field marked present must exist with offset[-1] rows (per point) or one row per
+    frame (per part), and ``points`` must exist."""
+    n_rows, n_frames = int(offset[-1]), len(offset) - 1
+    if "points" not in h5:
+        return "dataset 'points' is missing"
+    for name in present:
+        if name not in h5:
+            return f"dataset '{name}' is missing"
+        want = n_frames if name in PART_FIELDS else n_rows
+        if h5[name].shape[0] != want:
+            return f"dataset '{name}' has {h5[name].shape[0]} rows, the frames table says {want}"
+    return None
+
+
+def redo_reason(path: Path, config: dict | None = None) -> str | None:
+    """Why the shard at ``path`` must be (re)written, or None when it is complete: missing,
+    unreadable, unfinished, another schema version, rows that disagree with its frames
+    table, or made with another ``config`` (compared as JSON) than the one asked for."""
+    if not Path(path).exists():
+        return "missing"
     try:
         a = read_attrs(path)
     except Exception:
-        return False
-    return bool(a.get("complete", False)) and a.get("schema_version") == SCHEMA_VERSION
+        return "unreadable"
+    if not a.get("complete", False):
+        return "not finished"
+    if a.get("schema_version") != SCHEMA_VERSION:
+        return f"schema version {a.get('schema_version')}"
+    if config is not None and json.loads(json.dumps(a.get("config"))) != json.loads(json.dumps(config)):
+        return "made with another configuration"
+    try:
+        ShardFile(path).close()
+    except ShardError as exc:
+        return str(exc).split(": ", 1)[-1]
+    return None
+
 
 
 def shard_samples(path: Path, rel: str) -> list[dict]:
@@ -243,11 +290,33 @@ def write_index(out_dir: Path, shard_files: list[Path]) -> dict:
     return index
 
 
+#: Keys and types every index sample must have.
+_SAMPLE_KEYS = {"split": str, "sequence": str, "file": str, "k": int, "points": int, "points_next": int}
+
+
 def load_index(out_dir: Path) -> dict:
+    """The index of a shard folder, checked: ShardError naming the file when it is
+    missing, not JSON, of another version, or not shaped as this package writes it."""
+    from .io import safe_relative
+
     p = Path(out_dir) / INDEX_FILE
     if not p.is_file():
         raise ShardError(f"{out_dir}: no {INDEX_FILE}; is this a shard folder written by 'mmflow prepare'?")
-    index = json.loads(p.read_text())
+    try:
+        index = json.loads(p.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
+        raise ShardError(f"{p}: not valid JSON ({str(exc)[:80]}); re-run 'mmflow prepare'") from None
+    if not isinstance(index, dict) or not isinstance(index.get("samples"), list):
+        raise ShardError(f"{p}: not a shard index (expected an object with a 'samples' list)")
+    for i, smp in enumerate(index["samples"]):
+        bad = (not isinstance(smp, dict) or
+               any(not isinstance(smp.get(k), t) or isinstance(smp.get(k), bool) for k, t in _SAMPLE_KEYS.items()))
+        if bad:
+            raise ShardError(f"{p}: sample {i} is malformed (expected {', '.join(_SAMPLE_KEYS)})")
+        try:
+            safe_relative(smp["file"], "shard file")
+        except ValueError as exc:
+            raise ShardError(f"{p}: sample {i}: {exc}") from None
     if index.get("schema_version") != SCHEMA_VERSION:
         raise ShardError(f"{p}: shard schema version {index.get('schema_version')} is not supported "
                          f"(this package reads version {SCHEMA_VERSION}); re-run 'mmflow prepare'")

@@ -93,15 +93,26 @@ def groundtruth_fidelity(raw_root: Path, cfg: PrepareConfig = PrepareConfig(), m
     return {"pairs": len(pairs), "solvers": out}
 
 
-def doppler_check(path: Path, cfg: PrepareConfig = PrepareConfig(), max_pairs: int = 200) -> DopplerFit:
+#: The splits doppler-check may fit on; 'train' by default, so that the protocol is
+#: never tuned on the test split.
+DOPPLER_CHECK_SPLITS = ("train", "test", "all")
+
+
+def doppler_check(path: Path, cfg: PrepareConfig = PrepareConfig(), max_pairs: int = 200,
+                  split: str = "train") -> DopplerFit:
     """Fit measured velocity against ground-truth radial displacement over body points of
-    a raw root or a shard folder."""
+    a raw root or a shard folder, on one split (``train`` by default)."""
     path = Path(path)
+    if split not in DOPPLER_CHECK_SPLITS:
+        raise UserError(f"--split {split!r}: expected one of {', '.join(DOPPLER_CHECK_SPLITS)}")
     vs, gs = [], []
     if (path / "index.json").is_file():
         from .shards import ShardDataset
 
-        ds = ShardDataset(path)
+        ds = ShardDataset(path, None if split == "all" else split)
+        if len(ds) and not ds.has_doppler:
+            raise UserError(f"{path}: these shards carry no Doppler measurement (source "
+                            f"{ds.attrs().get('source_format', '?')}); there is nothing to check")
         step = max(1, len(ds) // max_pairs)
         for i in range(0, len(ds), step):
             s = ds[i]
@@ -110,7 +121,7 @@ def doppler_check(path: Path, cfg: PrepareConfig = PrepareConfig(), max_pairs: i
             gs.append(np.einsum("nc,nc->n", s["flow"][ok], radial_directions(s["pc1"][ok])))
     else:
         root = MmBodyRoot(path)
-        pairs = [(s, k) for s in root for k, _ in s.pairs()]
+        pairs = [(s, k) for s in root if split in ("all", s.split) for k, _ in s.pairs()]
         step = max(1, len(pairs) // max_pairs)
         parts = _SequenceParts(cfg)
         for seq, k in pairs[::step][:max_pairs]:
@@ -118,4 +129,6 @@ def doppler_check(path: Path, cfg: PrepareConfig = PrepareConfig(), max_pairs: i
             ok = rec["flow_valid"]
             vs.append(rec["velocity"][ok])
             gs.append(np.einsum("nc,nc->n", rec["flow"][ok], radial_directions(rec["points"][ok])))
+    if not vs:
+        raise UserError(f"{path}: no pairs in split '{split}' to fit the Doppler relation on")
     return fit_doppler(np.concatenate(vs), np.concatenate(gs), cfg.fps, cfg.doppler_sign)

@@ -202,7 +202,7 @@ def test_cli_inspect_stats_export(synth_root, shards, tmp_path):
     assert st["fidelity"]["solvers"]["kinematic"]["all"]["median"] < 5.0
     r = CliRunner().invoke(main, ["export", str(shards), str(tmp_path / "dj")])
     assert r.exit_code == 0
-    sample = json.loads((tmp_path / "dj" / "train" / "train" / "sequence_0" / "frame_0.json").read_text())
+    sample = json.loads((tmp_path / "dj" / "train" / "train-sequence_0" / "frame_0.json").read_text())
     assert len(sample["pc1"][0]) == 6 and len(sample["gt_flow"]) == len(sample["pc1"])
     raw = np.load(synth_root / "train" / "sequence_0" / "radar" / "frame_0.npy")
     assert any(np.allclose(row, sample["pc1"][0]) for row in raw)  # the raw columns, velocity in 4
