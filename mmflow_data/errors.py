@@ -28,6 +28,8 @@ def describe_os_error(exc: OSError, path=None) -> str:
         return f"{where}: no space left on the device"
     if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
         return f"{where}: not writable or readable here ({exc.strerror})"
+    if exc.errno in (errno.EEXIST, errno.ENOTDIR):
+        return f"{where}: a file is in the way where a folder is needed"
     if exc.errno == errno.ENOENT:
         return f"{where}: no such file or folder"
     return f"{where}: {exc.strerror or exc}"

@@ -56,10 +56,34 @@ def atomic_write(path: Path | str, content) -> Path:
         else:
             raise TypeError(f"atomic_write: cannot write a {type(content).__name__}")
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         tmp.unlink(missing_ok=True)
+        if isinstance(exc, Exception) and disk_full(exc, path.parent):
+            raise OutputError(f"{path}: no space left on the device; nothing half-written was kept") from None
         raise
     return path
+
+
+#: Less free space than this (bytes) after a failed write counts as a full disk.
+FULL_DISK_BYTES = 1 << 20
+
+
+def disk_full(exc: Exception, folder: Path) -> bool:
+    """Whether a failed write failed for lack of space: ENOSPC itself, or a library's
+    wrapped error (HDF5 and torch report 'errno = 28' inside a RuntimeError) on a
+    device that now has less than FULL_DISK_BYTES free."""
+    import errno
+    import shutil
+
+    if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
+        return True
+    text = str(exc)
+    if "No space left" in text or "errno = 28" in text:
+        return True
+    try:
+        return shutil.disk_usage(folder).free < FULL_DISK_BYTES and isinstance(exc, (OSError, RuntimeError))
+    except OSError:
+        return False
 
 
 def safe_relative(name: str, what: str = "name") -> str:

@@ -10,6 +10,7 @@ import numpy as np
 from . import skeleton as sk
 from .annotate import SOLVERS, solve_part_transforms
 from .errors import UserError
+from .io import atomic_write
 from .mmbody import MmBodyRoot, Sequence
 from .prepare import PrepareConfig, annotate_raw_pair
 
@@ -129,22 +130,39 @@ def plot_frame(view: FrameView, out_png: Path, flow_key: str = "flow", title: st
     fig.tight_layout()
     out_png = Path(out_png)
     out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png, dpi=90)
+    atomic_write(out_png, lambda tmp: fig.savefig(tmp, format="png", dpi=90))
     plt.close(fig)
     return out_png
 
 
+def ply_bytes(points: np.ndarray, colours: np.ndarray | None = None, edges: np.ndarray | None = None) -> bytes:
+    """A binary little-endian PLY: vertices (N, 3) as float32, optional colours (N, 3) in
+    [0, 1] as uchar red/green/blue, optional edges (E, 2) as int vertex1/vertex2 (a line
+    set, as open3d and MeshLab read it)."""
+    n = len(points)
+    head = ["ply", "format binary_little_endian 1.0", f"element vertex {n}",
+            "property float x", "property float y", "property float z"]
+    fields = [("xyz", "<f4", (3,))]
+    if colours is not None:
+        head += ["property uchar red", "property uchar green", "property uchar blue"]
+        fields.append(("rgb", "u1", (3,)))
+    vert = np.zeros(n, dtype=fields)
+    vert["xyz"] = points
+    if colours is not None:
+        vert["rgb"] = np.clip(np.round(np.asarray(colours) * 255), 0, 255)
+    body = vert.tobytes()
+    if edges is not None:
+        head += [f"element edge {len(edges)}", "property int vertex1", "property int vertex2"]
+        body += np.asarray(edges, "<i4").tobytes()
+    return ("\n".join(head + ["end_header"]) + "\n").encode("ascii") + body
+
+
 def write_ply(view: FrameView, out_ply: Path) -> tuple[Path, Path]:
     """Write the part-coloured cloud (out.ply) and the flow as a line set (out_flow.ply)."""
-    import open3d as o3d
-
     p, f = view.record["points"], view.record["flow"]
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
-    pc.colors = o3d.utility.Vector3dVector(_part_colours(view.record["part"]))
     out_ply = Path(out_ply)
-    o3d.io.write_point_cloud(str(out_ply), pc)
-    ls = o3d.geometry.LineSet(o3d.utility.Vector3dVector(np.concatenate([p, p + f])),
-                              o3d.utility.Vector2iVector(np.stack([np.arange(len(p)), np.arange(len(p)) + len(p)], 1)))
+    atomic_write(out_ply, ply_bytes(p, _part_colours(view.record["part"])))
+    n = len(p)
     flow_path = out_ply.with_name(out_ply.stem + "_flow.ply")
-    o3d.io.write_line_set(str(flow_path), ls)
+    atomic_write(flow_path, ply_bytes(np.concatenate([p, p + f]), edges=np.stack([np.arange(n), np.arange(n) + n], 1)))
     return out_ply, flow_path

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mmflow_data.io import atomic_write
+
 
 def _plt():
     import matplotlib
@@ -32,7 +34,7 @@ def cumulative_epe_plot(results: dict, out_png: Path, title: str = "Cumulative p
     ax.legend(fontsize=8)
     ax.set_title(title)
     fig.tight_layout()
-    fig.savefig(out_png, dpi=100)
+    atomic_write(out_png, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
     plt.close(fig)
     return out_png
 
@@ -56,7 +58,7 @@ def prediction_plot(sample: dict, preds: dict, out_png: Path) -> Path:
         fig.colorbar(sc, ax=ax, shrink=0.6)
     fig.suptitle(f"{sample['sequence']} pair ({sample['k']}, {sample['k'] + 1}), front view X-Z, arrows ×5")
     fig.tight_layout()
-    fig.savefig(out_png, dpi=90)
+    atomic_write(out_png, lambda tmp: fig.savefig(tmp, format="png", dpi=90))
     plt.close(fig)
     return out_png
 
@@ -75,7 +77,7 @@ def steps_plot(sweep: dict, out_png: Path) -> Path:
     ax.set_xscale("log")
     ax.set_xticks(steps, [str(s) for s in steps])
     fig.tight_layout()
-    fig.savefig(out_png, dpi=100)
+    atomic_write(out_png, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
     plt.close(fig)
     return out_png
 
@@ -95,8 +97,6 @@ def machine_info() -> dict:
 
 def write_json(path: Path, obj) -> Path:
     """``obj`` as indented JSON, written atomically."""
-    from mmflow_data.io import atomic_write
-
     return atomic_write(path, json.dumps(obj, indent=1, default=str))
 
 
