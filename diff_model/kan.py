@@ -182,6 +182,12 @@ class Rational(nn.Module):
         return rational(x, self.a, self.b, self.w)
 
 
+#: The unfused neighbour block at inference works through centres in blocks of at most
+#: this many bytes of (B, n, k, C) activations, so that the peak stays bounded however
+#: large N is (the backward of training needs the whole tensor and keeps it).
+UNFUSED_BLOCK_BYTES = 32 << 20
+
+
 class KANLayer(nn.Module):
     """Linear -> LayerNorm -> rational activation (``activation='kan'``) or SiLU ('mlp')."""
 
@@ -215,5 +221,16 @@ class KANLayer(nn.Module):
 
     def activate_max_unfused(self, centre: torch.Tensor, ref: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         """``activate_max`` by gather, LayerNorm, activation and max (any device, any
-        activation; it builds the (B, N, k, C) tensor)."""
-        return self.activate(centre.unsqueeze(2) + gather(ref, idx)).max(dim=2).values
+        activation). With gradients it builds the (B, N, k, C) tensor, which the backward
+        needs; without (inference), it works through blocks of centres so that no block
+        exceeds UNFUSED_BLOCK_BYTES."""
+        if torch.is_grad_enabled() and (centre.requires_grad or ref.requires_grad or
+                                        any(p.requires_grad for p in self.parameters())):
+            return self.activate(centre.unsqueeze(2) + gather(ref, idx)).max(dim=2).values
+        B, N, k = idx.shape
+        per_centre = B * k * centre.shape[-1] * max(centre.element_size(), 4)
+        step = max(1, UNFUSED_BLOCK_BYTES // max(per_centre, 1))
+        if step >= N:
+            return self.activate(centre.unsqueeze(2) + gather(ref, idx)).max(dim=2).values
+        return torch.cat([self.activate(centre[:, s:s + step].unsqueeze(2) + gather(ref, idx[:, s:s + step]))
+                          .max(dim=2).values for s in range(0, N, step)], dim=1)

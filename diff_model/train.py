@@ -70,12 +70,22 @@ def resolve_device(name: str | None = "auto") -> torch.device:
 
 def rank_device(device: str | None, local_rank: int | None) -> torch.device:
     """The device of this process: under torchrun on CUDA, GPU ``LOCAL_RANK`` (made the
-    current device, as torch's DDP notes require, before any model is built)."""
+    current device, as torch's DDP notes require, before any model is built). With more
+    processes on a node than GPUs (a smoke test on one GPU), ranks share GPUs round-robin."""
     dev = resolve_device(device)
     if dev.type == "cuda" and local_rank is not None:
-        dev = torch.device("cuda", local_rank)
+        dev = torch.device("cuda", local_rank % torch.cuda.device_count())
         torch.cuda.set_device(dev)
     return dev
+
+
+def process_group_backend(dev: torch.device) -> str:
+    """nccl on CUDA with one GPU per process; gloo on the CPU, and where processes of a
+    node share a GPU (nccl refuses two ranks on one device)."""
+    if dev.type != "cuda":
+        return "gloo"
+    local_world = int(os.environ.get("LOCAL_WORLD_SIZE", "1"))
+    return "nccl" if local_world <= torch.cuda.device_count() else "gloo"
 
 
 # ----------------------------------------------------------------------------- checkpoints
@@ -208,13 +218,13 @@ def start_distributed(device: str | None) -> tuple[Distributed, torch.device]:
     local = int(os.environ.get("LOCAL_RANK", "0"))
     dev = rank_device(device, local)
     if not torch.distributed.is_initialized():
-        torch.distributed.init_process_group("nccl" if dev.type == "cuda" else "gloo")
+        torch.distributed.init_process_group(process_group_backend(dev))
     return Distributed(torch.distributed.get_rank(), world, local), dev
 
 
 def barrier(dev: torch.device) -> None:
     """A barrier that names this process's GPU for nccl."""
-    if dev.type == "cuda":
+    if dev.type == "cuda" and torch.distributed.get_backend() == "nccl":
         torch.distributed.barrier(device_ids=[dev.index])
     else:
         torch.distributed.barrier()

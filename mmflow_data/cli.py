@@ -180,6 +180,13 @@ def inspect(ctx, path, k, sequence, plot, ply, **opts):
 
     cfg = _prepare_config(**opts)
     if Path(path).suffix == ".h5":
+        from .shards import read_attrs
+        from .views import shard_label_table
+
+        if read_attrs(path).get("source_format") != "mmbody":  # nothing raw to re-annotate: the shard itself
+            click.echo(f"{path} frame {k} (no raw source; labels as the source names them)")
+            click.echo(shard_label_table(path, k))
+            return
         cfg = _shard_config(path, ctx, opts)
     seq = resolve_sequence(path, sequence)
     view = view_raw_pair(seq, k, cfg)
@@ -214,7 +221,8 @@ def stats(out_dir, as_json, fidelity_pairs):
     p, m = st["points_per_sample"], st["flow_magnitude_mm"]
     click.echo(f"points per sample: min {p.get('min', 0):.0f}, median {p.get('median', 0):.0f}, max {p.get('max', 0):.0f}")
     click.echo(f"flow magnitude (mm): mean {m.get('mean', 0):.1f}, median {m.get('median', 0):.1f}, p95 {m.get('p95', 0):.1f}")
-    click.echo("points per part: " + ", ".join(f"{k} {v}" for k, v in st["points_per_part"].items()))
+    kind = "part" if "points_per_part" in st else "label"
+    click.echo(f"points per {kind}: " + ", ".join(f"{k} {v}" for k, v in st[f"points_per_{kind}"].items()))
     for solver, d in st.get("fidelity", {}).get("solvers", {}).items():
         a = d["all"]
         click.echo(f"ground-truth error vs true motion, {solver}: mean {a['mean']:.2f} mm, median {a['median']:.2f}, p95 {a['p95']:.2f}")

@@ -1,10 +1,12 @@
 """Import of the milliFlow release into the project's shard schema.
 
-milliFlow samples are JSON files ``root/{train,val,test}/<person>/<clip>/<name>_<k>.json``,
-sorted by the integer after the last '_' or '-'. Each holds ``pc1`` (N x >= 5: x, y, z,
-intensity, 6-class body-part label, and in training files a mask column whose zero
-marks the points used by the loss), ``pc2`` (M x >= 4: x, y, z, intensity) and ``gt``,
-the target *positions* p + s (N x 3): flow = gt - pc1[:, :3].
+milliFlow samples are JSON files ``root/{train,val,test}/<person>/<clip>/*.json``, in the
+order of the last number in the file name, as milliFlow's own loader sorts them
+(``sample_12.json``, ``a-12.json`` and a bare ``12.json`` are all sample 12; a name with
+no number is skipped and counted). Each holds ``pc1`` (N x >= 5: x, y, z, intensity,
+body-part label 0-4 named by ``LABEL_NAMES``, and in training files a mask column whose
+zero marks the points used by the loss), ``pc2`` (M x >= 4: x, y, z, intensity) and
+``gt``, the target *positions* p + s (N x 3): flow = gt - pc1[:, :3].
 
 A Vayyar radar has no Doppler: the shards hold intensity in place of power, no velocity
 and no measured prior; ``prior_radial`` is derived from the ground truth and the file
@@ -22,25 +24,25 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from . import skeleton as sk
 from .doppler import radial_prior
 from .errors import UserError
 from .io import OutputFolder, atomic_write, plan_outputs
 from .shards import redo_reason, write_index, write_sequence_shard
 
 SPLITS = ("train", "val", "test")
-_NUM_RE = re.compile(r"[_-](\d+)$")
+#: milliFlow's own names of its body-part labels 0..4.
+LABEL_NAMES = ("r_arm", "l_arm", "r_leg", "l_leg", "body")
+_LAST_NUMBER = re.compile(r"(\d+)\D*$")
 
 
 class MilliFlowError(UserError):
     """A malformed milliFlow file; the message names the file and the field."""
 
 
-def sample_index(path: Path) -> int:
-    m = _NUM_RE.search(path.stem)
-    if not m:
-        raise MilliFlowError(f"{path}: file name has no integer after its last '_' or '-'")
-    return int(m.group(1))
+def sample_index(path: Path) -> int | None:
+    """The sample number of a file: the last number in its name (None when it has none)."""
+    m = _LAST_NUMBER.search(Path(path).stem)
+    return int(m.group(1)) if m else None
 
 
 def _array(path: Path, data: dict, key: str, min_cols: int) -> np.ndarray:
@@ -78,32 +80,37 @@ def read_sample(path: Path) -> dict:
     if len(gt) != len(pc1):
         raise MilliFlowError(f"{path}: field 'gt' has {len(gt)} rows but 'pc1' has {len(pc1)}")
     labels = pc1[:, 4]
-    if np.any((labels < 0) | (labels > 5) | (labels != np.round(labels))):
-        raise MilliFlowError(f"{path}: field 'pc1' column 4 (body-part label) must hold integers 0..5")
+    if np.any((labels < 0) | (labels >= len(LABEL_NAMES)) | (labels != np.round(labels))):
+        raise MilliFlowError(f"{path}: field 'pc1' column 4 (body-part label) must hold integers "
+                             f"0..{len(LABEL_NAMES) - 1} ({', '.join(LABEL_NAMES)})")
     valid = pc1[:, 5] == 0 if pc1.shape[1] >= 6 else np.ones(len(pc1), bool)
     return {"pc1": pc1[:, :3], "intensity1": pc1[:, 3], "label": labels.astype(np.uint8), "valid": valid,
             "pc2": pc2[:, :3], "intensity2": pc2[:, 3], "flow": gt[:, :3] - pc1[:, :3]}
 
 
 def list_clips(root: Path) -> list[tuple[str, str, list[Path]]]:
-    """(split, clip id 'person/clip', sorted sample files) for every clip of the release."""
+    """(split, clip id 'person/clip', sample files in sample order, files skipped for
+    having no number) for every clip of the release."""
     root = Path(root)
     if not root.is_dir():
         raise MilliFlowError(f"{root}: milliFlow root folder does not exist")
     out = []
     for split in SPLITS:
         for clip in sorted(p for p in (root / split).glob("*/*") if p.is_dir()):
-            files = sorted(clip.glob("*.json"), key=sample_index)
-            if files:
-                out.append((split, f"{clip.parent.name}/{clip.name}", files))
+            listed = list(clip.glob("*.json"))
+            files = sorted((f for f in listed if sample_index(f) is not None), key=lambda f: (sample_index(f), f.name))
+            unnumbered = sorted(f for f in listed if sample_index(f) is None)
+            if files or unnumbered:
+                out.append((split, f"{clip.parent.name}/{clip.name}", files, unnumbered))
     if not out:
         raise MilliFlowError(f"{root}: no clips found under {'/'.join(SPLITS)}/<person>/<clip>/*.json")
     return out
 
 
-def import_clip(split: str, clip: str, files: list[Path], out_path: Path) -> dict:
+def import_clip(split: str, clip: str, files: list[Path], out_path: Path, unnumbered=()) -> dict:
     """Write one clip's shard atomically; malformed samples are skipped and counted."""
-    records, skipped = {}, {}
+    records = {}
+    skipped = {f.name: f"{f}: file name holds no sample number" for f in unnumbered}
     for j, path in enumerate(files):
         try:
             s = read_sample(path)
@@ -121,11 +128,14 @@ def import_clip(split: str, clip: str, files: list[Path], out_path: Path) -> dic
     attrs = {"source_path": str(files[0].parent), "sequence": clip, "split": split, "source_format": "milliflow",
              "has_doppler": False, "power_is": "intensity",
              "prior_radial_source": "ground-truth flow: an oracle when used at test time",
-             "coarse_names": list(sk.COARSE_NAMES), "part_names": [], "skipped_frames": skipped,
+             "coarse_names": list(LABEL_NAMES), "label_names": list(LABEL_NAMES), "part_names": [],
+             "skipped_frames": skipped,
              "created": datetime.now(timezone.utc).isoformat(timespec="seconds"), "package_version": __version__,
              "pair_layout": "sample j = frames (2j, 2j+1): pc1 with flow, then pc2"}
-    write_sequence_shard(out_path, records, attrs)
-    return {"sequence": clip, "split": split, "samples": len(files) - len(skipped), "skipped": skipped}
+    summary = {"sequence": clip, "split": split, "samples": len(records) // 2, "skipped": skipped}
+    if records:
+        write_sequence_shard(out_path, records, attrs)
+    return summary
 
 
 def import_milliflow(root: Path | str, out_dir: Path | str, progress: bool = True) -> dict:
@@ -137,8 +147,9 @@ def import_milliflow(root: Path | str, out_dir: Path | str, progress: bool = Tru
         clips = list_clips(root)
         t0 = time.perf_counter()
         todo, done = plan_outputs(out, clips, lambda c: (c[0], f"{c[1]}.h5"), redo_reason)
-        summaries = [import_clip(split, clip, files, path)
-                     for (split, clip, files), path, _ in tqdm(todo, desc="import", unit="clip", disable=not progress)]
+        summaries = [import_clip(split, clip, files, path, unnumbered)
+                     for (split, clip, files, unnumbered), path, _ in tqdm(todo, desc="import", unit="clip",
+                                                                           disable=not progress)]
         paths = [path for _, path, _ in todo] + [path for _, path in done]
         index = write_index(out.out_dir, [p for p in paths if p.exists()])
         summary = {"root": str(root), "out_dir": str(out.out_dir), "clips": summaries,

@@ -23,46 +23,81 @@ import numpy as np
 from .errors import UserError
 from .io import atomic_write
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 INDEX_FILE = "index.json"
+#: The radar frame, written on every dataset that holds positions or vectors.
+RADAR_FRAME = "radar frame: X right, Y depth (boresight), Z up; radar at the origin"
+#: How the rows of a shard are laid out, written on the root as its ``layout`` attribute.
+LAYOUT = ("One file per sequence. Per-point datasets concatenate the rows of all stored frames; frame f (in "
+          "ascending K, frames/k[f]) owns rows frames/offset[f]:frames/offset[f+1]. Per-part datasets "
+          "(part_transforms, part_valid, part_residual_mm) have one row per frame. frames/present/<field>[f] "
+          "says whether frame f has <field>; its rows are zero-filled where it does not. Pair fields of frame K "
+          "(flow, flow_valid, prior_radial, ...) describe the pair K -> K+1, present where frames/has_flow[f].")
+#: Attributes whose value is a list of names: written as HDF5 string arrays.
+NAME_LIST_ATTRS = ("part_names", "coarse_names", "label_names")
 
 
 @dataclass(frozen=True)
 class Field:
+    """One dataset of the schema: dtype, trailing shape after the row axis, units, what
+    it holds, and whether it is expressed in the radar frame."""
+
     dtype: str
-    shape: tuple[int, ...]  # trailing shape after the point axis (or the full shape for per-frame)
-    doc: str
+    shape: tuple[int, ...]
+    units: str
+    description: str
+    in_radar_frame: bool = False
+
+    def attrs(self) -> dict:
+        """The HDF5 attributes written on the dataset."""
+        out = {"units": self.units, "description": self.description}
+        if self.in_radar_frame:
+            out["frame"] = RADAR_FRAME
+        return out
 
 
 #: Per-point datasets of every frame (N rows: the points of frame K's own crop).
 FRAME_FIELDS: dict[str, Field] = {
-    "points": Field("float32", (3,), "cropped xyz, radar frame (X right, Y depth, Z up), m"),
-    "velocity": Field("float32", (), "radial velocity as recorded (column 4), m/s"),
-    "power": Field("float32", (), "power (column 5), dB-like"),
-    "raw_index": Field("uint32", (), "row of the point in the raw radar frame"),
-    "part": Field("uint8", (), "body part of the nearest bone (see attrs part_names)"),
-    "part_coarse": Field("uint8", (), "coarse class: head, torso, left/right arm, left/right leg"),
-    "prior_doppler": Field("float32", (3,), "measured prior alpha*sigma*v/C * r_hat, m per frame"),
+    "points": Field("float32", (3,), "m", "cropped return positions x, y, z", True),
+    "velocity": Field("float32", (), "m/s", "radial velocity as recorded (raw column 4)"),
+    "power": Field("float32", (), "dB", "power as recorded (raw column 5); intensity for milliFlow"),
+    "raw_index": Field("uint32", (), "1", "row of the point in the raw radar frame file"),
+    "part": Field("uint8", (), "1", "body part of the nearest bone, an index into the root attribute part_names"),
+    "part_coarse": Field("uint8", (), "1", "coarse class, an index into the root attribute coarse_names"),
+    "prior_doppler": Field("float32", (3,), "m per frame", "measured Doppler prior alpha*sigma*v/C along the line "
+                           "of sight", True),
 }
 #: Datasets present only where frame K+1 exists (the pair K -> K+1).
 PAIR_FIELDS: dict[str, Field] = {
-    "flow": Field("float32", (3,), "ground-truth flow s = T_part p - p, m per frame"),
-    "flow_valid": Field("bool", (), "False where the point's part transform is invalid"),
-    "prior_radial": Field("float32", (3,), "radial projection of the ground-truth flow (training prior)"),
+    "flow": Field("float32", (3,), "m per frame", "ground-truth flow K -> K+1, s = T_part p - p", True),
+    "flow_valid": Field("bool", (), "1", "False where the point's part transform is invalid (flow is zero there)"),
+    "prior_radial": Field("float32", (3,), "m per frame", "radial projection of the ground-truth flow (derived "
+                          "from the ground truth: a training prior, an oracle at test time)", True),
 }
 #: Optional per-point pair datasets.
 OPTIONAL_PAIR_FIELDS: dict[str, Field] = {
-    "flow_mesh": Field("float32", (3,), "non-rigid flow from the nearest mesh vertices, m per frame"),
-    "flow_true": Field("float32", (3,), "synthetic data only: the true surface displacement, m per frame"),
+    "flow_mesh": Field("float32", (3,), "m per frame", "non-rigid flow from the nearest mesh vertices", True),
+    "flow_true": Field("float32", (3,), "m per frame", "synthetic data only: the true displacement of the surface "
+                       "point each return came from", True),
 }
 #: Per-part datasets of a pair.
 PART_FIELDS: dict[str, Field] = {
-    "part_transforms": Field("float64", (4, 4), "per-part SE(3) K -> K+1 (NaN where invalid)"),
-    "part_valid": Field("bool", (), "part transform valid"),
-    "part_residual_mm": Field("float32", (), "RMS of the transform applied to the part's own vertices, mm"),
+    "part_transforms": Field("float64", (4, 4), "m (translation)", "per-part SE(3) K -> K+1 as 4x4 matrices, "
+                             "rows in part_names order; NaN where invalid", True),
+    "part_valid": Field("bool", (), "1", "the part's transform is valid"),
+    "part_residual_mm": Field("float32", (), "mm", "RMS of the part transform applied to the part's own mesh "
+                              "vertices against their positions at K+1"),
 }
 
 ALL_FIELDS: dict[str, Field] = {**FRAME_FIELDS, **PAIR_FIELDS, **OPTIONAL_PAIR_FIELDS, **PART_FIELDS}
+#: The datasets of the frames/ group.
+FRAME_TABLE: dict[str, Field] = {
+    "k": Field("int64", (), "frame", "K of each stored frame, ascending"),
+    "offset": Field("int64", (), "row", "frame f owns per-point rows offset[f]:offset[f+1] (F + 1 entries)"),
+    "empty": Field("bool", (), "1", "the frame's crop holds no point"),
+    "has_flow": Field("bool", (), "1", "the pair K -> K+1 was annotated (pair fields present)"),
+    "name": Field("str", (), "", "the source sample's name (milliFlow)"),
+}
 
 
 def _features(frame: dict) -> np.ndarray:
@@ -96,15 +131,29 @@ def write_sequence_shard(path: Path, frames: dict[int, dict[str, np.ndarray]], a
             for name, fld in ALL_FIELDS.items():
                 have = np.array([name in r for r in recs], bool)
                 if have.any():
-                    f[FRAMES_GROUP]["present"][name] = have
+                    flag = f[FRAMES_GROUP]["present"].create_dataset(name, data=have)
+                    flag.attrs.update(units="1", description=f"frame f has '{name}' (rows zero-filled where not)")
                     _write_field(f, path, name, fld, recs, ks, have, counts, offset)
-            for key, val in attrs.items():
-                f.attrs[key] = (json.dumps(val) if isinstance(val, (dict, list, tuple)) and key != "skeleton_parents"
-                                else val)
-            f.attrs["schema_version"] = SCHEMA_VERSION
-            f.attrs["complete"] = True
+            _write_root_attrs(f, attrs)
 
     atomic_write(path, write)
+
+
+def _write_root_attrs(f, attrs: dict) -> None:
+    """File attributes: name lists as string arrays, other lists and dicts as JSON, the
+    layout, the schema version, and ``complete`` last."""
+    import h5py
+
+    for key, val in attrs.items():
+        if key in NAME_LIST_ATTRS:
+            f.attrs.create(key, [str(v) for v in val], dtype=h5py.string_dtype())
+        elif isinstance(val, (dict, list, tuple)) and key != "skeleton_parents":
+            f.attrs[key] = json.dumps(val)
+        else:
+            f.attrs[key] = val
+    f.attrs["layout"] = LAYOUT
+    f.attrs["schema_version"] = SCHEMA_VERSION
+    f.attrs["complete"] = True
 
 
 def _write_frames_table(f, ks: list[int], recs: list[dict], offset: np.ndarray) -> None:
@@ -118,7 +167,10 @@ def _write_frames_table(f, ks: list[int], recs: list[dict], offset: np.ndarray) 
     g["has_flow"] = np.array(["flow" in r for r in recs], bool)
     if any("name" in r for r in recs):
         g.create_dataset("name", data=[str(r.get("name", "")) for r in recs], dtype=h5py.string_dtype())
-    g.create_group("present")
+    for name in g:
+        g[name].attrs.update(FRAME_TABLE[name].attrs())
+    present = g.create_group("present")
+    present.attrs["description"] = "present/<field>[f]: frame f has <field> (its rows are zero-filled otherwise)"
 
 
 def _write_field(f, path: Path, name: str, fld: Field, recs: list[dict], ks: list[int], have: np.ndarray,
@@ -136,7 +188,7 @@ def _write_field(f, path: Path, name: str, fld: Field, recs: list[dict], ks: lis
         data[slice(offset[i], offset[i + 1]) if per_point else i] = a
     comp = (dict(compression="gzip", compression_opts=1, chunks=(min(len(data), 16384), *trail))
             if data.size > 64 else {})
-    f.create_dataset(name, data=data, **comp)
+    f.create_dataset(name, data=data, **comp).attrs.update(fld.attrs())
 
 
 class ShardFile:
@@ -217,7 +269,9 @@ def read_attrs(path: Path) -> dict:
     with f:
         out = {}
         for k, v in f.attrs.items():
-            if isinstance(v, str) and v[:1] in "[{":
+            if k in NAME_LIST_ATTRS and isinstance(v, np.ndarray):
+                v = [x.decode() if isinstance(x, bytes) else str(x) for x in v]
+            elif isinstance(v, str) and v[:1] in "[{":
                 try:
                     v = json.loads(v)
                 except json.JSONDecodeError:

@@ -21,29 +21,39 @@ def _summary(x: np.ndarray) -> dict:
             "p95": float(np.percentile(x, 95)), "max": float(np.max(x))}
 
 
+def label_names(attrs: dict) -> tuple[str, list[str]]:
+    """Which per-point label field a shard's points are counted by, and its names: the
+    body part (mmBody) or, without parts, the source's own classes (milliFlow's labels)."""
+    if attrs.get("part_names"):
+        return "part", list(attrs["part_names"])
+    return "part_coarse", list(attrs.get("label_names") or attrs.get("coarse_names") or [])
+
+
 def shard_stats(out_dir: Path) -> dict:
-    """Samples per split, points per sample, flow magnitude (mm), counts per part, and,
-    where the synthetic truth is stored, the ground truth's own error per part (mm)."""
+    """Samples per split, points per sample, flow magnitude (mm), counts per part (or per
+    label, with the source's own names), and, where the synthetic truth is stored, the
+    ground truth's own error per part (mm)."""
     from .shards import ShardDataset
 
     ds = ShardDataset(out_dir)
+    field, names = label_names(ds.attrs()) if len(ds) else ("part", list(sk.PART_NAMES))
     splits: dict[str, int] = {}
     npts, mags, errs, err_part = [], [], [], []
-    parts = np.zeros(sk.NUM_PARTS, np.int64)
+    counts = np.zeros(len(names), np.int64)
     for i in range(len(ds)):
         s = ds[i]
         splits[ds.samples[i]["split"]] = splits.get(ds.samples[i]["split"], 0) + 1
         npts.append(len(s["pc1"]))
         mags.append(np.linalg.norm(s["flow"][s["flow_valid"]], axis=1) * 1000)
-        if "part" in s:
-            parts += np.bincount(s["part"], minlength=sk.NUM_PARTS)[:sk.NUM_PARTS]
+        if field in s and len(names):
+            counts += np.bincount(s[field], minlength=len(names))[:len(names)]
         if "flow_true" in s:
             e = np.linalg.norm(s["flow"] - s["flow_true"], axis=1) * 1000
             errs.append(e[s["flow_valid"]])
             err_part.append(s["part"][s["flow_valid"]])
     out = {"samples": splits, "points_per_sample": _summary(np.array(npts)),
            "flow_magnitude_mm": _summary(np.concatenate(mags) if mags else np.zeros(0)),
-           "points_per_part": dict(zip(sk.PART_NAMES, parts.tolist()))}
+           "points_per_" + ("part" if field == "part" else "label"): dict(zip(names, counts.tolist()))}
     if errs:
         e, ep = np.concatenate(errs), np.concatenate(err_part)
         solver = ds.attrs().get("solver", "?")

@@ -166,3 +166,26 @@ def write_ply(view: FrameView, out_ply: Path) -> tuple[Path, Path]:
     flow_path = out_ply.with_name(out_ply.stem + "_flow.ply")
     atomic_write(flow_path, ply_bytes(np.concatenate([p, p + f]), edges=np.stack([np.arange(n), np.arange(n) + n], 1)))
     return out_ply, flow_path
+
+
+def shard_label_table(path: Path, k: int) -> str:
+    """Points and mean flow per label of frame K of a shard that has no raw source to
+    re-annotate (milliFlow), with the source's own label names."""
+    from .shards import ShardFile, read_attrs
+    from .stats import label_names
+
+    field, names = label_names(read_attrs(path))
+    sf = ShardFile(path)
+    try:
+        fr = sf.frame(k)
+    finally:
+        sf.close()
+    if "flow" not in fr:
+        raise UserError(f"{path}: frame {k} has no flow (no pair starts there)")
+    labels = fr.get(field, np.zeros(len(fr["points"]), np.uint8))
+    mag = np.linalg.norm(fr["flow"], axis=1) * 1000
+    lines = [f"{'label':10s} {'points':>6s} {'mean |flow| mm':>15s}", "-" * 33]
+    for i, name in enumerate(names):
+        sel = labels == i
+        lines.append(f"{name:10s} {int(sel.sum()):6d} {mag[sel].mean() if sel.any() else float('nan'):15.2f}")
+    return "\n".join(lines)

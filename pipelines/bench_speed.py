@@ -17,16 +17,20 @@ from pathlib import Path
 import click
 
 
-def median_times(fns, repeats: int = 5, warmup: int = 2) -> list[float]:
-    """Median wall times (s) of several functions run in turn, repeat by repeat."""
+def median_times(fns, repeats: int = 5, warmup: int = 2, sync=None) -> list[float]:
+    """Median wall times (s) of several functions run in turn, repeat by repeat; ``sync``
+    (e.g. torch.cuda.synchronize) runs before each clock reading."""
+    sync = sync or (lambda: None)
     for _ in range(warmup):
         for fn in fns:
             fn()
     ts = [[] for _ in fns]
     for _ in range(repeats):
         for fn, t_list in zip(fns, ts):
+            sync()
             t = time.perf_counter()
             fn()
+            sync()
             t_list.append(time.perf_counter() - t)
     return [statistics.median(t) for t in ts]
 
@@ -189,31 +193,43 @@ def bench_inference_fresh_process(n: int, repeats: int) -> list[dict]:
     return rows
 
 
-def bench_training(repeats: int, n_points: int = 512, batch: int = 16) -> list[dict]:
+def training_step(n_points: int = 512, batch: int = 16, device: str = "cpu", amp: str = "off",
+                  compile_decoder: bool = False):
+    """One AdamW step of the paper model on a random batch, as a closure."""
     import torch
 
     from diff_model.config import CONFIGS
     from diff_model.flow_matching import flow_matching_loss
     from diff_model.network import DiFF
-    from diff_model.train import make_optimizer
+    from diff_model.train import _autocast, make_optimizer
 
     cfg = CONFIGS["paper"]
     torch.manual_seed(0)
-    model = DiFF(cfg.model)
+    dev = torch.device(device)
+    model = DiFF(cfg.model).to(dev)
+    if compile_decoder:
+        model.decoder.compile()
     opt = make_optimizer(model, cfg)
-    p1 = torch.randn(batch, n_points, 3) * 0.3 + torch.tensor([0.0, 3.5, 0.0])
-    b = {"pc1": p1, "pc2": p1 + 0.01 * torch.randn_like(p1), "feat1": torch.randn(batch, n_points, 2),
-         "feat2": torch.randn(batch, n_points, 2), "flow": 0.01 * torch.randn_like(p1),
+    p1 = torch.randn(batch, n_points, 3, device=dev) * 0.3 + torch.tensor([0.0, 3.5, 0.0], device=dev)
+    b = {"pc1": p1, "pc2": p1 + 0.01 * torch.randn_like(p1), "feat1": torch.randn(batch, n_points, 2, device=dev),
+         "feat2": torch.randn(batch, n_points, 2, device=dev), "flow": 0.01 * torch.randn_like(p1),
          "prior_radial": 0.01 * torch.randn_like(p1), "prior_doppler": 0.01 * torch.randn_like(p1),
-         "flow_valid": torch.ones(batch, n_points, dtype=torch.bool)}
-    gen = torch.Generator().manual_seed(0)
+         "flow_valid": torch.ones(batch, n_points, dtype=torch.bool, device=dev)}
+    gen = torch.Generator(device=dev).manual_seed(0)
+    autocast = _autocast(dev, amp)
 
     def step():
-        loss = flow_matching_loss(model, b, cfg, gen)
+        with autocast:
+            loss = flow_matching_loss(model, b, cfg, gen)
         opt.zero_grad()
         loss.backward()
         opt.step()
 
+    return step
+
+
+def bench_training(repeats: int, n_points: int = 512, batch: int = 16) -> list[dict]:
+    step = training_step(n_points, batch)
     t = median_time(step, repeats, warmup=1)
     with unfused_neighbours():
         t_ref = median_time(step, repeats, warmup=1)
@@ -298,11 +314,154 @@ def bench_data(repeats: int, frames: int = 50, sequences: int = 6) -> list[dict]
     return out
 
 
+def bench_compile(repeats: int, n_points: int = 512, batch: int = 16) -> list[dict]:
+    """Training with ``--compile`` (torch.compile of the decoder) against without."""
+    plain = training_step(n_points, batch)
+    try:
+        compiled = training_step(n_points, batch, compile_decoder=True)
+        t_c, t_p = median_times([compiled, plain], repeats, warmup=2)
+    except Exception as exc:  # noqa: BLE001 - a compiler that fails here is a finding to report
+        return [{"what": "training step with --compile", "note": f"torch.compile failed: {str(exc)[:120]}"}]
+    return [{"what": f"DiFF training step with --compile (decoder compiled), N={n_points}, batch {batch}",
+             "median_ms": t_c * 1000, "samples_per_s": batch / t_c, "against": "the same step without --compile",
+             "against_ms": t_p * 1000, "ratio": t_c / t_p, "target": "measured; off by default"}]
+
+
+def peak_memory_unfused(n: int = 4096) -> list[dict]:
+    """Peak resident memory of DiFF inference (paper model, N = n, batch 1) through the
+    code path CUDA runs (unfused neighbour block, cdist kNN, no C++ kernel), in a fresh
+    process on the CPU: RSS after the run minus RSS before it."""
+    code = ("import json, resource, sys, torch\n"
+            "import os; os.environ['MMFLOW_KERNELS'] = 'eager'\n"
+            "from diff_model.config import CONFIGS; from diff_model.network import DiFF\n"
+            "from diff_model.flow_matching import sample_flow\n"
+            "torch.manual_seed(0); m = DiFF(CONFIGS['paper'].model).eval()\n"
+            f"p = torch.randn(1, {n}, 3) * 0.3 + torch.tensor([0.0, 3.5, 0.0]); f = torch.randn(1, {n}, 2)\n"
+            "before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+            f"sample_flow(m, p, p + 0.01, f, f, torch.zeros(1, {n}, 3), 10)\n"
+            "after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+            "json.dump({'peak_mib': (after - before) / 1024}, sys.stdout)")
+    try:
+        peak = run_fresh(code)["peak_mib"]
+    except RuntimeError as exc:
+        return [{"what": f"peak memory, inference N={n}", "note": f"failed: {exc}"}]
+    k, c = 24, 128
+    full = n * k * c * 4 / 2**20
+    return [{"what": f"peak memory of DiFF inference, paper model, N={n}, the CUDA code path run on the CPU",
+             "median_ms": None, "against": "", "ratio": None,
+             "note": f"{peak:.0f} MiB above the model's baseline; one unblocked (N, k, C) float32 tensor would be "
+                     f"{full:.0f} MiB, blocks are at most 32 MiB"}]
+
+
+def bench_gpu_inference(dev, repeats: int, n: int = 512, steps: int = 10) -> list[dict]:
+    """DiFF (paper model) against our FLOT on one GPU, batch 1."""
+    import torch
+
+    from diff_model.config import CONFIGS
+    from diff_model.flot import FLOT
+    from diff_model.flow_matching import sample_flow
+    from diff_model.network import DiFF
+
+    torch.manual_seed(0)
+    diff, flot = DiFF(CONFIGS["paper"].model).to(dev).eval(), FLOT().to(dev).eval()
+    p1 = torch.randn(1, n, 3, device=dev) * 0.3 + torch.tensor([0.0, 3.5, 0.0], device=dev)
+    p2, f, s0 = p1 + 0.01 * torch.randn_like(p1), torch.randn(1, n, 2, device=dev), torch.zeros(1, n, 3, device=dev)
+    with torch.no_grad():
+        td, tf = median_times([lambda: sample_flow(diff, p1, p2, f, f, s0, steps), lambda: flot(p1, p2)],
+                              repeats * 4, warmup=3, sync=torch.cuda.synchronize)
+    return [{"what": f"DiFF inference on {dev}, paper model, N={n}, {steps} Euler steps, batch 1",
+             "median_ms": td * 1000, "against": f"FLOT baseline on the same GPU, N={n}", "against_ms": tf * 1000,
+             "ratio": td / tf, "target": "paper (RTX 4080): 10.10 / 19.05 = 0.53"}]
+
+
+def bench_gpu_training(dev, repeats: int) -> list[dict]:
+    """Training samples/s of the paper model (N = 512, batch 16) on one GPU: float32,
+    bf16 autocast and the compiled decoder."""
+    import torch
+
+    rows = []
+    for amp, comp in (("off", False), ("bf16", False), ("off", True)):
+        try:
+            t = median_time(training_step(512, 16, str(dev), amp, comp), repeats, warmup=2)
+        except Exception as exc:  # noqa: BLE001 - report what failed on this card
+            rows.append({"what": f"training, amp {amp}, compile {comp}", "note": f"failed: {str(exc)[:120]}"})
+            continue
+        torch.cuda.synchronize()
+        rows.append({"what": f"DiFF training step on {dev}, paper model, N=512, batch 16, amp {amp}"
+                             + (", --compile" if comp else ""), "median_ms": t * 1000, "samples_per_s": 16 / t,
+                     "against": "", "ratio": None})
+    return rows
+
+
+def bench_gpu_memory(dev, n: int = 4096) -> list[dict]:
+    """Peak GPU memory of DiFF inference (paper model, N = n, batch 1)."""
+    import torch
+
+    from diff_model.config import CONFIGS
+    from diff_model.flow_matching import sample_flow
+    from diff_model.network import DiFF
+
+    model = DiFF(CONFIGS["paper"].model).to(dev).eval()
+    p = torch.randn(1, n, 3, device=dev) * 0.3 + torch.tensor([0.0, 3.5, 0.0], device=dev)
+    f = torch.randn(1, n, 2, device=dev)
+    torch.cuda.synchronize()
+    torch.cuda.reset_peak_memory_stats(dev)
+    base = torch.cuda.memory_allocated(dev)
+    sample_flow(model, p, p + 0.01, f, f, torch.zeros(1, n, 3, device=dev), 10)
+    torch.cuda.synchronize()
+    peak = (torch.cuda.max_memory_allocated(dev) - base) / 2**20
+    return [{"what": f"peak GPU memory of DiFF inference on {dev}, paper model, N={n}", "median_ms": None,
+             "against": "", "ratio": None, "note": f"{peak:.0f} MiB above the model and inputs"}]
+
+
+def bench_ddp_smoke(device: str, workdir: Path) -> list[dict]:
+    """A 2-process torchrun training of the tiny config on small synthetic shards (both
+    processes share the one GPU when only one is present)."""
+    import json
+    import subprocess
+    import sys
+
+    from mmflow_data.prepare import PrepareConfig, prepare
+    from mmflow_data.synth import SynthConfig, synthesize
+
+    synthesize(workdir / "raw", SynthConfig(train_sequences=2, test_sequences=1, frames=8, seed=3), progress=False)
+    prepare(workdir / "raw", workdir / "shards", PrepareConfig(), progress=False)
+    t = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "-m", "diff_model.cli",
+                        "train", "--shards", str(workdir / "shards"), "--config", "tiny", "--out", str(workdir / "ddp"),
+                        "--device", device], capture_output=True, text=True, timeout=300)
+    seconds = time.perf_counter() - t
+    if r.returncode != 0:
+        return [{"what": "2-process DDP smoke run", "note": f"failed: {r.stderr.strip()[-200:]}"}]
+    last = json.loads((workdir / "ddp" / "metrics.jsonl").read_text().splitlines()[-1])
+    return [{"what": f"2-process DDP smoke run (torchrun, tiny config, {device})", "median_ms": seconds * 1000,
+             "against": "", "ratio": None,
+             "note": f"world size {last['world_size']}, weight spread across ranks {last['ranks_weight_spread']}"}]
+
+
+def run_gpu_suite(device: str, repeats: int) -> list[dict]:
+    """Every GPU row (about 3 minutes on one card)."""
+    import torch
+
+    from diff_model.train import resolve_device
+
+    dev = resolve_device(device)
+    if dev.type != "cuda":
+        raise click.UsageError(f"--device {device}: the GPU suite needs a CUDA device")
+    torch.backends.cudnn.benchmark = True
+    rows = bench_gpu_inference(dev, repeats) + bench_gpu_training(dev, repeats) + bench_gpu_memory(dev)
+    with tempfile.TemporaryDirectory() as tmp:
+        rows += bench_ddp_smoke(device, Path(tmp))
+    return rows
+
+
 def _fmt(v, spec=".2f"):
     return "–" if v is None else format(v, spec)
 
 
-def write_table(rows: list[dict], info: dict, out_dir: Path, command: str) -> Path:
+def write_table(rows: list[dict], info: dict, out_dir: Path, command: str, stem: str = "speed") -> Path:
+    from mmflow_data.io import atomic_write
+
     from .report import write_json
 
     lines = ["# Speed benchmark", "", f"Command: `{command}`", "",
@@ -315,10 +474,8 @@ def write_table(rows: list[dict], info: dict, out_dir: Path, command: str) -> Pa
         lines.append(f"| {r['what']} | {_fmt(r.get('median_ms'))} | {_fmt(rate, '.1f') + unit if rate else '–'} | "
                      f"{r.get('against', '')} | {_fmt(r.get('against_ms'))} | {_fmt(r.get('ratio'))} | "
                      f"{r.get('target', '') or r.get('note', '')} |")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    md = out_dir / "speed.md"
-    md.write_text("\n".join(lines) + "\n")
-    write_json(out_dir / "speed.json", {"machine": info, "command": command, "rows": rows})
+    md = atomic_write(out_dir / f"{stem}.md", "\n".join(lines) + "\n")
+    write_json(out_dir / f"{stem}.json", {"machine": info, "command": command, "rows": rows})
     return md
 
 
@@ -329,12 +486,20 @@ def write_table(rows: list[dict], info: dict, out_dir: Path, command: str) -> Pa
 @click.option("--sizes", default="128,512,1024,4096", show_default=True, help="Inference point counts.")
 @click.option("--skip-data", is_flag=True, help="Skip the data-side rows.")
 @click.option("--quick", is_flag=True, help="Small sizes (a smoke run, not a measurement).")
-def main(out, repeats, rational_rows, sizes, skip_data, quick):
-    """Time the hot paths and write OUT/speed.md and speed.json."""
+@click.option("--device", default="cpu", show_default=True,
+              help="cpu: every CPU row (speed.md); cuda or cuda:N: the GPU suite (speed_gpu.md): inference against "
+                   "FLOT, training samples/s (float32, bf16, --compile), peak memory at N=4096, a 2-process DDP run.")
+def main(out, repeats, rational_rows, sizes, skip_data, quick, device):
+    """Time the hot paths and write OUT/speed.md and speed.json (speed_gpu.* with --device cuda)."""
     import sys
 
     from .report import machine_info
 
+    command = "python -m pipelines.bench_speed " + " ".join(sys.argv[1:])
+    if device != "cpu":
+        md = write_table(run_gpu_suite(device, repeats), machine_info(), Path(out), command, stem="speed_gpu")
+        click.echo(md.read_text())
+        return
     if quick:
         repeats, rational_rows, sizes = 2, 4096, "64,128"
     rows = bench_rational(rational_rows, repeats)
@@ -344,10 +509,13 @@ def main(out, repeats, rational_rows, sizes, skip_data, quick):
         rows += bench_inference(ns, repeats)
         rows += bench_inference_fresh_process(512 if 512 in ns else ns[0], repeats)
         rows += bench_training(max(2, repeats // 2), *((64, 2) if quick else (512, 16)))
+        if not quick:
+            rows += bench_compile(max(2, repeats // 2))
+    rows += peak_memory_unfused(512 if quick else 4096)
     rows += bench_knn(512 if quick else 4096, repeats)
     if not skip_data:
         rows += bench_data(1, 8, 2) if quick else bench_data(3)
-    md = write_table(rows, machine_info(), Path(out), "python -m pipelines.bench_speed " + " ".join(sys.argv[1:]))
+    md = write_table(rows, machine_info(), Path(out), command)
     click.echo(md.read_text())
 
 

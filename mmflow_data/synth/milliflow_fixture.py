@@ -10,6 +10,9 @@ import numpy as np
 #: The synthetic radar's power (dB-like, about 90-150) over this gives an intensity of
 #: order one, the range of milliFlow's Vayyar intensity column.
 POWER_PER_INTENSITY = 150.0
+#: mmBody's coarse classes (head, torso, left_arm, right_arm, left_leg, right_leg) as
+#: milliFlow's labels (r_arm 0, l_arm 1, r_leg 2, l_leg 3, body 4): head and torso are body.
+COARSE_TO_MILLIFLOW = np.array([4, 4, 1, 0, 3, 2])
 
 
 def write_fixture(shards, out_root: Path | str, max_points: int = 100, seed: int = 0) -> Path:
@@ -29,7 +32,8 @@ def write_fixture(shards, out_root: Path | str, max_points: int = 100, seed: int
         person, clip = meta["sequence"].replace("/", "-"), "clip_0"
         n1 = rng.permutation(len(s["pc1"]))[:max_points]
         n2 = rng.permutation(len(s["pc2"]))[:max_points]
-        pc1 = np.column_stack([s["pc1"][n1], s["feat1"][n1, 1] / POWER_PER_INTENSITY, s["part_coarse"][n1]])
+        labels = COARSE_TO_MILLIFLOW[s["part_coarse"][n1]]
+        pc1 = np.column_stack([s["pc1"][n1], s["feat1"][n1, 1] / POWER_PER_INTENSITY, labels])
         if split == "train":
             pc1 = np.column_stack([pc1, (~s["flow_valid"][n1]).astype(float)])
         pc2 = np.column_stack([s["pc2"][n2], s["feat2"][n2, 1] / POWER_PER_INTENSITY])

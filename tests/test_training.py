@@ -1,0 +1,123 @@
+"""Training where users train: the CUDA resume path and the per-rank device (simulated on
+the CPU), run extension, the sample-based schedule, mixed precision, kernels' memory."""
+import json
+from dataclasses import replace
+
+import pytest
+import torch
+
+from diff_model import train as tr
+from diff_model.config import CONFIGS
+
+TINY = replace(CONFIGS["tiny"], max_train_samples=8)
+
+
+@pytest.fixture
+def fake_cuda(monkeypatch):
+    """torch.cuda as on a machine with four GPUs; calls recorded."""
+    calls = {"set_device": [], "cuda_rng": []}
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 4)
+    monkeypatch.setattr(torch.cuda, "set_device", lambda d: calls["set_device"].append(torch.device(d)))
+    monkeypatch.setattr(torch.cuda, "set_rng_state", lambda s, d=None: calls["cuda_rng"].append((s, d)))
+    return calls
+
+
+def test_resume_state_reaches_set_rng_state_on_the_cpu(shard_dir, tmp_path, monkeypatch, fake_cuda):
+    tr.train(shard_dir, replace(TINY, epochs=1), tmp_path / "run", progress=False, device="cpu")
+    seen_load, seen_rng = [], []
+    real_load, real_set = torch.load, torch.set_rng_state
+    monkeypatch.setattr(torch, "load", lambda *a, **k: seen_load.append(k) or real_load(*a, **k))
+    monkeypatch.setattr(torch, "set_rng_state", lambda s: seen_rng.append(s) or real_set(s))
+    saved = tr.load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    saved["rng"]["cuda"] = torch.zeros(16, dtype=torch.uint8)  # as a CUDA run stores it
+    tr.set_rng_state(saved["rng"], torch.device("cuda", 1))
+    assert seen_load[0]["map_location"] == "cpu" and seen_load[0]["weights_only"] is True
+    assert seen_rng[0].device.type == "cpu" and seen_rng[0].dtype == torch.uint8
+    (state, dev), = fake_cuda["cuda_rng"]
+    assert state.device.type == "cpu" and dev == torch.device("cuda", 1)
+    tr.set_rng_state(saved["rng"], torch.device("cpu"))  # the CUDA state only where CUDA is in use
+    assert len(fake_cuda["cuda_rng"]) == 1
+
+
+def test_the_device_of_each_rank_follows_local_rank(fake_cuda, monkeypatch):
+    assert [tr.rank_device("auto", r) for r in range(4)] == [torch.device("cuda", r) for r in range(4)]
+    assert fake_cuda["set_device"] == [torch.device("cuda", r) for r in range(4)]
+    assert tr.rank_device("cpu", 3) == torch.device("cpu")
+    with pytest.raises(tr.TrainingError, match="only 4 CUDA device"):
+        tr.resolve_device("cuda:7")
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "4")
+    assert tr.process_group_backend(torch.device("cuda", 0)) == "nccl"
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "8")  # two processes per GPU: nccl would refuse
+    assert tr.process_group_backend(torch.device("cuda", 0)) == "gloo"
+    assert tr.process_group_backend(torch.device("cpu")) == "gloo"
+
+
+def test_start_distributed_sets_the_device_before_the_group(fake_cuda, monkeypatch):
+    order = []
+    monkeypatch.setenv("WORLD_SIZE", "8")
+    monkeypatch.setenv("LOCAL_RANK", "2")
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "4")
+    monkeypatch.setattr(torch.cuda, "set_device", lambda d: order.append(("device", torch.device(d))))
+    monkeypatch.setattr(torch.distributed, "is_initialized", lambda: False)
+    monkeypatch.setattr(torch.distributed, "init_process_group", lambda backend: order.append(("group", backend)))
+    monkeypatch.setattr(torch.distributed, "get_rank", lambda: 6)
+    dist, dev = tr.start_distributed("cuda")
+    assert order == [("device", torch.device("cuda", 2)), ("group", "nccl")]
+    assert dev == torch.device("cuda", 2) and dist == tr.Distributed(6, 8, 2)
+
+
+def test_cosine_schedule_over_samples():
+    assert tr.cosine_lr(1.0, 0, 100) == 1.0
+    assert tr.cosine_lr(1.0, 50, 100) == pytest.approx(0.5)
+    assert tr.cosine_lr(1.0, 100, 100) == pytest.approx(0.0, abs=1e-12)
+    assert tr.cosine_lr(1.0, 150, 100) == pytest.approx(0.0, abs=1e-12)  # never negative past the end
+
+
+def test_a_run_extends_with_more_epochs(shard_dir, tmp_path):
+    run = tmp_path / "run"
+    tr.train(shard_dir, replace(TINY, epochs=2), run, progress=False)
+    before = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert before[-1]["lr"] == pytest.approx(0.0, abs=1e-12)  # the 2-epoch cosine ended
+    last = tr.train(shard_dir, replace(TINY, epochs=4, log_every=3), run, resume=True, progress=False)
+    log = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [e["epoch"] for e in log] == [1, 2, 3, 4] and last["epochs_run"] == 2
+    n = 8
+    # after the extension the rate follows the 4-epoch cosine from the samples already seen
+    assert log[2]["lr"] == pytest.approx(tr.cosine_lr(TINY.lr, 3 * n, 4 * n))
+    assert log[3]["lr"] == pytest.approx(0.0, abs=1e-12)
+    assert tr.load_checkpoint(run / "checkpoint.pt")["samples_seen"] == 4 * n
+    with pytest.raises(tr.TrainingError, match="model.width"):
+        tr.train(shard_dir, replace(TINY, epochs=5, model=replace(TINY.model, width=32)), run, resume=True,
+                 progress=False)
+    with pytest.raises(tr.TrainingError, match="batch_size"):
+        tr.train(shard_dir, replace(TINY, epochs=5, batch_size=2), run, resume=True, progress=False)
+
+
+@pytest.mark.parametrize("kernels", ["eager", "cpp"])
+def test_the_whole_network_trains_under_bfloat16_autocast(shard_dir, tmp_path, monkeypatch, kernels):
+    monkeypatch.setenv("MMFLOW_KERNELS", kernels)
+    run = tmp_path / "bf16"
+    last = tr.train(shard_dir, replace(TINY, epochs=1), run, progress=False, amp="bf16")
+    assert torch.isfinite(torch.tensor(last["loss"]))
+    model, _ = tr.model_from_checkpoint(run / "checkpoint.pt")
+    init = tr.build_model(TINY).state_dict()
+    trained = model.state_dict()
+    assert all(v.dtype == torch.float32 for v in trained.values() if v.is_floating_point())
+    assert any(not torch.equal(init[k], trained[k]) for k in init)
+    with pytest.raises(tr.TrainingError, match="fp16 needs CUDA"):
+        tr.train(shard_dir, replace(TINY, epochs=1), tmp_path / "fp16", progress=False, amp="fp16")
+
+
+def test_unfused_block_at_inference_is_blocked_and_equal(monkeypatch):
+    from diff_model import kan
+
+    torch.manual_seed(0)
+    layer = kan.KANLayer(8, 8, "kan", 4)
+    centre, ref = torch.randn(2, 50, 8), torch.randn(2, 40, 8)
+    idx = torch.randint(0, 40, (2, 50, 6))
+    with torch.no_grad():
+        whole = layer.activate(centre.unsqueeze(2) + kan.gather(ref, idx)).max(dim=2).values
+        monkeypatch.setattr(kan, "UNFUSED_BLOCK_BYTES", 2 * 6 * 8 * 4 * 7)  # blocks of 7 centres
+        blocked = layer.activate_max_unfused(centre, ref, idx)
+    assert torch.allclose(whole, blocked)
