@@ -34,17 +34,19 @@ def main():
 @click.option("--conditioning", type=click.Choice(CONDITIONINGS), default=None, help="Ablation: c_t or c_0.")
 @click.option("--seed", type=int, default=None, help="Override the config's seed.")
 @click.option("--num-workers", type=click.IntRange(min=0), default=None, help="Data loader worker processes.")
+@click.option("--val-split", default=None, help="Log validation EPE3D/Acc3D on this split after every epoch "
+              "(a held-out split; reported only, never used to select).")
 @click.option("--device", default="auto", show_default=True, help=DEVICE_HELP)
 @click.option("--amp", type=click.Choice(AMP_CHOICES), default="off", show_default=True,
               help="Mixed precision: bf16 (CPU or CUDA) or fp16 (CUDA, with loss scaling).")
 @click.option("--compile", "compile_decoder", is_flag=True, help="torch.compile the decoder (the part run per step).")
-def train(shards, config, out, resume, overwrite, epochs, prior, activation, conditioning, seed, num_workers, device,
-          amp, compile_decoder):
+def train(shards, config, out, resume, overwrite, epochs, prior, activation, conditioning, seed, num_workers,
+          val_split, device, amp, compile_decoder):
     """Train DiFF on the train split of SHARDS. Under torchrun it trains data parallel."""
     from .config import load_config
     from .train import train as run
 
-    cfg = load_config(config, epochs=epochs, prior=prior, seed=seed, num_workers=num_workers,
+    cfg = load_config(config, epochs=epochs, prior=prior, seed=seed, num_workers=num_workers, val_split=val_split,
                       model_activation=activation, model_conditioning=conditioning)
     last = run(shards, cfg, out, resume=resume, device=device, overwrite=overwrite, amp=amp,
                compile_decoder=compile_decoder)

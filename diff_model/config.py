@@ -12,8 +12,10 @@ from pathlib import Path
 from mmflow_data.errors import UserError
 
 #: Start-state priors: the measured Doppler prior, the radial projection of the ground
-#: truth, or Gaussian noise (the "w/o Doppler prior" ablation).
-PRIORS = ("doppler", "radial_gt", "gaussian")
+#: truth, that projection with simulated measurement error (quantised to the radar's
+#: velocity bin, random sign flips and a scale jitter), or Gaussian noise (the "w/o
+#: Doppler prior" ablation).
+PRIORS = ("doppler", "radial_gt", "radial_gt_noisy", "gaussian")
 #: Trainable methods (``diff_model.methods.METHODS`` holds their model, loss and predictor).
 METHOD_NAMES = ("diff", "flot")
 #: Layer kinds: KAN (linear + grouped rational) or MLP (linear + GELU).
@@ -21,7 +23,16 @@ ACTIVATIONS = ("kan", "mlp")
 #: Conditioning: c_t recomputed from S_t at every step (dynamic) or c_0 from S_0 (static).
 CONDITIONINGS = ("dynamic", "static")
 #: Priors derived from the ground truth: a test-time result with one is an oracle result.
-ORACLE_PRIORS = {"radial_gt": "oracle radial prior (derived from the ground truth)"}
+ORACLE_PRIORS = {"radial_gt": "oracle radial prior (derived from the ground truth)",
+                 "radial_gt_noisy": "oracle radial prior with simulated noise (derived from the ground truth)"}
+#: What the encoder sees of position: xyz centred on PC1's mean (translation-free, the
+#: line of sight lost), absolute radar-frame xyz, or centred xyz plus the unit line of
+#: sight r_hat (which part of S_t is radial).
+INPUT_GEOMETRIES = ("centred", "absolute", "centred_rhat")
+#: Cost-volume warping: the source moved forward by S (neighbours in the target), or the
+#: target moved back by S interpolated at each target point from its 3 nearest warped
+#: source points (the paper's PC-Warp), neighbours around the unmoved source.
+WARPS = ("forward", "backward")
 
 
 @dataclass(frozen=True)
@@ -38,7 +49,10 @@ class ModelConfig:
     blocks: int = 3
     activation: str = "kan"          # one of ACTIVATIONS
     conditioning: str = "dynamic"    # one of CONDITIONINGS
-    use_features: bool = True        # append velocity and power to xyz
+    use_features: bool = True        # append velocity and power to xyz (False: xyz only)
+    input_geometry: str = "centred"  # one of INPUT_GEOMETRIES
+    warp: str = "forward"            # one of WARPS
+    decoder_widths: tuple[int, ...] = (128, 64)  # hidden KAN widths of the decoder, c_dim -> ... -> head
     rational_groups: int = 8
     rational_m: int = 5
     rational_n: int = 4
@@ -73,6 +87,11 @@ class TrainConfig:
     max_train_samples: int | None = None
     augment: bool = True             # random turns about the radar's vertical axis and mirrors
     log_every: int = 10
+    val_split: str | None = None     # evaluate after every epoch on this split (logged, never selected on)
+    val_max_samples: int = 200       # at most this many validation pairs (evenly spaced)
+    noisy_prior_bin_m: float = 0.070953369 / 30.0  # radial_gt_noisy: the radar's velocity bin per frame at 30 fps
+    noisy_prior_flip_prob: float = 0.02  # radial_gt_noisy: share of points whose sign is flipped
+    noisy_prior_scale_std: float = 0.05  # radial_gt_noisy: per-sample relative scale jitter
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -85,7 +104,8 @@ CONFIGS = {
                                                                  power_scale=1.0),
                              epochs=200, batch_size=32, n_points=128, prior="radial_gt", eval_prior="radial_gt"),
     "tiny": TrainConfig(name="tiny", model=ModelConfig(width=16, cost_width=32, k_encoder=6, k_cost=6, heads=2,
-                                                       blocks=1, rational_groups=4, time_dim=16),
+                                                       blocks=1, rational_groups=4, time_dim=16,
+                                                       decoder_widths=(32, 16)),
                         epochs=2, batch_size=4, n_points=64, log_every=1),
 }
 
@@ -110,7 +130,10 @@ def from_dict(d: dict) -> TrainConfig:
     model = base.model
     if "model" in d:
         _check_overrides(ModelConfig, d["model"], "model config")
-        model = replace(model, **d["model"])
+        over = dict(d["model"])
+        if isinstance(over.get("decoder_widths"), list):
+            over["decoder_widths"] = tuple(over["decoder_widths"])
+        model = replace(model, **over)
     cfg = replace(base, **{k: v for k, v in d.items() if k != "model"}, model=model)
     validate(cfg)
     return cfg
@@ -123,7 +146,8 @@ _BOUNDS = {"epochs": (1, True), "batch_size": (1, True), "n_points": (1, True), 
            "width": (1, True), "cost_width": (1, True), "k_encoder": (1, True), "k_cost": (1, True),
            "heads": (1, True), "blocks": (0, True), "rational_groups": (1, True), "rational_m": (0, True),
            "rational_n": (1, True), "time_dim": (2, True), "flow_scale_m": (0.0, False),
-           "power_scale": (0.0, False)}
+           "power_scale": (0.0, False), "val_max_samples": (1, True), "noisy_prior_bin_m": (0.0, True),
+           "noisy_prior_flip_prob": (0.0, True), "noisy_prior_scale_std": (0.0, True)}
 
 
 def _check_field(obj, f, prefix: str) -> None:
@@ -133,7 +157,7 @@ def _check_field(obj, f, prefix: str) -> None:
     v = getattr(obj, f.name)
     name = prefix + f.name
     kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
-    if v is None and "None" in kind:
+    if (v is None and "None" in kind) or "tuple" in kind:  # tuples are checked by validate
         return
     if "int" in kind and "float" not in kind:
         ok = isinstance(v, int) and not isinstance(v, bool)
@@ -166,10 +190,17 @@ def validate(cfg: TrainConfig) -> None:
     for name, value, choices in (("method", cfg.method, METHOD_NAMES), ("prior", cfg.prior, PRIORS),
                                  ("eval_prior", cfg.eval_prior, PRIORS),
                                  ("model.activation", cfg.model.activation, ACTIVATIONS),
-                                 ("model.conditioning", cfg.model.conditioning, CONDITIONINGS)):
+                                 ("model.conditioning", cfg.model.conditioning, CONDITIONINGS),
+                                 ("model.input_geometry", cfg.model.input_geometry, INPUT_GEOMETRIES),
+                                 ("model.warp", cfg.model.warp, WARPS)):
         if value not in choices:
             raise ConfigError(f"config field {name} = {value!r}: must be one of {', '.join(choices)}")
     m = cfg.model
+    widths = m.decoder_widths
+    if not isinstance(widths, (tuple, list)) or not widths or not all(
+            isinstance(w, int) and not isinstance(w, bool) and w >= 1 and w % m.rational_groups == 0 for w in widths):
+        raise ConfigError(f"config field model.decoder_widths = {widths!r}: expected a list of positive widths, "
+                          f"each divisible by model.rational_groups = {m.rational_groups}")
     if m.width % m.heads:
         raise ConfigError(f"config field model.heads = {m.heads}: must divide model.width = {m.width}")
     for name in ("width", "cost_width"):

@@ -33,6 +33,16 @@ def neighbour_kan_max(layer: KANLayer, f_centre, x_centre, f_ref, x_ref, idx) ->
     return layer.activate_max(centre, ref, idx)
 
 
+def geometry_input(xyz: torch.Tensor, centred: torch.Tensor, geometry: str) -> torch.Tensor:
+    """The encoder's position input (B, N, 3 or 6): centred xyz, absolute xyz, or centred
+    xyz with the unit line of sight r_hat = xyz / |xyz| (the radar is at the origin)."""
+    if geometry == "centred":
+        return centred
+    if geometry == "absolute":
+        return xyz
+    return torch.cat([centred, xyz / xyz.norm(dim=-1, keepdim=True).clamp(min=1e-6)], dim=-1)
+
+
 class KANBlock(nn.Module):
     """Gather k neighbours in xyz, KAN layer on [centre, neighbour, relative xyz] per
     neighbour, max-pool, residual, LayerNorm, ReLU. (B, N, C) -> (B, N, C)."""
@@ -73,7 +83,7 @@ class Encoder(nn.Module):
     def __init__(self, cfg: ModelConfig, n_features: int = 2):
         super().__init__()
         self.cfg = cfg
-        in_dim = 3 + (n_features if cfg.use_features else 0)
+        in_dim = (6 if cfg.input_geometry == "centred_rhat" else 3) + (n_features if cfg.use_features else 0)
         self.project = kan_layer(cfg, in_dim, cfg.width)
         self.blocks = nn.ModuleList(KANBlock(cfg) for _ in range(cfg.blocks))
         self.attention = GlobalAttention(cfg)
@@ -83,8 +93,10 @@ class Encoder(nn.Module):
         if self.cfg.use_features and features is None:
             raise ValueError("this model takes per-point features (use_features=True): pass [velocity, power] "
                              "or build it with use_features=False")
-        inp = torch.cat([x, features], dim=-1) if self.cfg.use_features else x
-        feat = self.project(inp)
+        parts = [geometry_input(xyz, x, self.cfg.input_geometry)]
+        if self.cfg.use_features:
+            parts.append(features)
+        feat = self.project(torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0])
         idx = knn(xyz, xyz, self.cfg.k_encoder)  # one neighbour search serves all blocks
         for block in self.blocks:
             feat = block(x, feat, idx)

@@ -38,15 +38,18 @@ class DiFFPredictor:
     @torch.no_grad()
     def predict(self, sample: dict) -> np.ndarray:
         b = to_batch(sample, self.device)
-        s0 = start_state(self.prior, b["prior_doppler"], b["prior_radial"], self.cfg, self.generator, noise=False)
+        s0 = start_state(self.prior, b["prior_doppler"], b["prior_radial"], self.cfg, self.generator, noise=False,
+                         xyz=b["pc1"])
         flow = sample_flow(self.model, b["pc1"], b["pc2"], b["feat1"], b["feat2"], s0, self.steps)
         return flow[0].double().cpu().numpy()
 
 
 def evaluate(predictors: dict, shards, split: str = "test", progress: bool = True,
-             max_samples: int | None = None, warmup: int = 2) -> dict:
-    """Per-sample metrics and timings of each predictor on ``split``; the aggregate of each.
-    The first ``warmup`` samples are predicted once untimed."""
+             max_samples: int | None = None, warmup: int = 2, spread: bool = False) -> dict:
+    """Per-sample metrics and timings of each predictor on ``split``; the aggregate of each,
+    with the 95th and 99th percentiles of the per-point error. The first ``warmup``
+    samples are predicted once untimed. ``max_samples`` takes the first samples, or with
+    ``spread`` samples evenly spaced over the split."""
     from tqdm import tqdm
 
     ds = open_split(shards, split)
@@ -54,13 +57,14 @@ def evaluate(predictors: dict, shards, split: str = "test", progress: bool = Tru
         if isinstance(pred, DiFFPredictor):
             require_prior(ds, pred.prior)
     n = len(ds) if max_samples is None else min(len(ds), max_samples)
-    samples = [ds[i] for i in range(n)]
+    picks = np.linspace(0, len(ds) - 1, n).round().astype(int) if spread and n < len(ds) else range(n)
+    samples = [ds[int(i)] for i in picks]
     out = {}
     for name, pred in predictors.items():
         dev = str(getattr(pred, "device", "cpu"))
         for s in samples[:warmup]:
             pred.predict(s)
-        per, times = [], []
+        per, times, point_errors = [], [], []
         for s in tqdm(samples, desc=f"eval {name}", disable=not progress, leave=False):
             if torch.cuda.is_available():
                 torch.cuda.synchronize()
@@ -74,7 +78,11 @@ def evaluate(predictors: dict, shards, split: str = "test", progress: bool = Tru
                 m = scene_flow_metrics(flow[ok], s["flow"][ok])
                 m.update(sequence=s["sequence"], k=int(s["k"]))
                 per.append(m)
-        out[name] = {"per_sample": per, "aggregate": aggregate(per, times, dev)}
+                point_errors.append(np.linalg.norm(flow[ok] - s["flow"][ok], axis=1) * 1000.0)
+        agg = aggregate(per, times, dev)
+        e = np.concatenate(point_errors)
+        agg.update(point_epe_p95_mm=float(np.percentile(e, 95)), point_epe_p99_mm=float(np.percentile(e, 99)))
+        out[name] = {"per_sample": per, "aggregate": agg}
     return out
 
 

@@ -24,12 +24,32 @@ def rectified_path(s0: torch.Tensor, s_gt: torch.Tensor, t: torch.Tensor) -> tup
     return (1 - tt) * s0 + tt * s_gt, s_gt - s0
 
 
-def start_state(prior: str, prior_doppler, prior_radial, cfg: TrainConfig, generator=None, noise: bool = True):
-    """S_0 = alpha * prior + eps, eps ~ N(0, sigma^2 I); for 'gaussian', S_0 ~ N(0, std^2 I)."""
+def noisy_radial_prior(prior_radial: torch.Tensor, xyz: torch.Tensor, cfg: TrainConfig,
+                       generator=None) -> torch.Tensor:
+    """The radial projection of the ground truth as a radar would measure it (B, N, 3):
+    the radial displacement v = prior . r_hat quantised to the velocity bin
+    (``noisy_prior_bin_m`` per frame), its sign flipped for a share
+    ``noisy_prior_flip_prob`` of points, and scaled per sample by 1 + N(0, scale_std^2)."""
+    r = xyz / xyz.norm(dim=-1, keepdim=True).clamp(min=1e-9)
+    v = (prior_radial * r).sum(-1)
+    if cfg.noisy_prior_bin_m > 0:
+        v = torch.round(v / cfg.noisy_prior_bin_m) * cfg.noisy_prior_bin_m
+    flip = torch.rand(v.shape, generator=generator, device=v.device) < cfg.noisy_prior_flip_prob
+    scale = 1.0 + cfg.noisy_prior_scale_std * torch.randn(v.shape[0], 1, generator=generator, device=v.device)
+    return (torch.where(flip, -v, v) * scale).unsqueeze(-1) * r
+
+
+def start_state(prior: str, prior_doppler, prior_radial, cfg: TrainConfig, generator=None, noise: bool = True,
+                xyz=None):
+    """S_0 = alpha * prior + eps, eps ~ N(0, sigma^2 I); for 'gaussian', S_0 ~ N(0, std^2 I);
+    'radial_gt_noisy' needs the points ``xyz`` (B, N, 3) for its line of sight."""
     ref = prior_doppler
     if prior == "gaussian":
         return torch.randn(ref.shape, generator=generator, device=ref.device) * cfg.gaussian_std_m
-    base = prior_doppler if prior == "doppler" else prior_radial
+    if prior == "radial_gt_noisy":
+        base = noisy_radial_prior(prior_radial, xyz, cfg, generator)
+    else:
+        base = prior_doppler if prior == "doppler" else prior_radial
     s0 = cfg.alpha * base
     if noise and cfg.sigma > 0:
         s0 = s0 + cfg.sigma * torch.randn(ref.shape, generator=generator, device=ref.device)
@@ -42,7 +62,7 @@ def flow_matching_loss(net, batch: dict, cfg: TrainConfig, generator=None) -> to
     DistributedDataParallel wrapper."""
     xyz1, xyz2, gt = batch["pc1"], batch["pc2"], batch["flow"]
     B = xyz1.shape[0]
-    s0 = start_state(cfg.prior, batch["prior_doppler"], batch["prior_radial"], cfg, generator)
+    s0 = start_state(cfg.prior, batch["prior_doppler"], batch["prior_radial"], cfg, generator, xyz=xyz1)
     t = torch.rand(B, generator=generator, device=xyz1.device)
     st, target = rectified_path(s0, gt, t)
     feats = ((normalise_features(batch["feat1"], cfg.model), normalise_features(batch["feat2"], cfg.model))

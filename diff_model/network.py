@@ -11,7 +11,7 @@ import torch.nn as nn
 
 from .config import ModelConfig
 from .encoder import Encoder, kan_layer, neighbour_kan_max
-from .neighbors import knn
+from .neighbors import gather, knn
 
 #: Radial speeds of human limbs stay within a few m/s: velocity / this is of order one.
 VELOCITY_SCALE_MPS = 2.0
@@ -19,17 +19,41 @@ VELOCITY_SCALE_MPS = 2.0
 TIME_EMBEDDING_MAX_PERIOD = 1000.0
 
 
+#: Target points interpolate the flow from this many nearest warped source points in the
+#: backward warp (the paper's PC-Warp uses 3).
+WARP_NEIGHBOURS = 3
+
+
+def backward_warp(xyz1: torch.Tensor, flow: torch.Tensor, xyz2: torch.Tensor, k: int = WARP_NEIGHBOURS) -> torch.Tensor:
+    """The target moved back by the flow (B, M, 3): at each target point q, the flow
+    interpolated by inverse distance from its k nearest warped source points p + s,
+    q - sum_i w_i s_i with w_i = (1 / d_i) / sum_j (1 / d_j)."""
+    warped = xyz1 + flow
+    idx = knn(xyz2, warped, k)                                   # (B, M, k) into the source
+    d = (gather(warped, idx) - xyz2.unsqueeze(2)).norm(dim=-1)   # (B, M, k)
+    w = 1.0 / d.clamp(min=1e-8)
+    w = w / w.sum(dim=-1, keepdim=True)
+    return xyz2 - (w.unsqueeze(-1) * gather(flow, idx)).sum(dim=2)
+
+
 class CostVolume(nn.Module):
-    """Warp the source by S, gather k target neighbours, KAN aggregator on [source feature,
-    neighbour feature, neighbour xyz - warped xyz], max-pool (no norm, no ReLU after).
-    -> (B, N, cost_width)."""
+    """For each source point, k neighbours in the target and a KAN aggregator on [source
+    feature, neighbour feature, neighbour xyz - source xyz], max-pooled (no norm, no ReLU
+    after) -> (B, N, cost_width). Warp 'forward': the source moved by S, neighbours in the
+    target; 'backward': the target moved back by S (``backward_warp``), neighbours around
+    the unmoved source."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.k = cfg.k_cost
+        self.warp = cfg.warp
         self.aggregate = kan_layer(cfg, 2 * cfg.width + 3, cfg.cost_width)
 
     def forward(self, xyz1, f1, xyz2, f2, flow):
+        if self.warp == "backward":
+            back = backward_warp(xyz1, flow, xyz2)
+            idx = knn(xyz1, back, self.k)
+            return neighbour_kan_max(self.aggregate, f1, xyz1, f2, back, idx)
         warped = xyz1 + flow
         idx = knn(warped, xyz2, self.k)
         return neighbour_kan_max(self.aggregate, f1, warped, f2, xyz2, idx)
@@ -46,7 +70,8 @@ def sinusoidal_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
 
 class Decoder(nn.Module):
     """Time embedding and the current flow, each projected by a small MLP to the width of
-    c, summed with c; a two-layer KAN decoder and a linear head regress the velocity."""
+    c, summed with c; KAN layers of ``decoder_widths`` and a linear head regress the
+    velocity."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -54,8 +79,9 @@ class Decoder(nn.Module):
         self.time_dim = cfg.time_dim
         self.time_mlp = nn.Sequential(nn.Linear(cfg.time_dim, c_dim), nn.SiLU(), nn.Linear(c_dim, c_dim))
         self.flow_mlp = nn.Sequential(nn.Linear(3, c_dim), nn.SiLU(), nn.Linear(c_dim, c_dim))
-        self.layers = nn.Sequential(kan_layer(cfg, c_dim, cfg.cost_width), kan_layer(cfg, cfg.cost_width, cfg.width))
-        self.head = nn.Linear(cfg.width, 3)
+        dims = (c_dim, *cfg.decoder_widths)
+        self.layers = nn.Sequential(*(kan_layer(cfg, a, b) for a, b in zip(dims[:-1], dims[1:])))
+        self.head = nn.Linear(dims[-1], 3)
         # zero-initialised output: an untrained model leaves the start state where it is,
         # so DiFF begins exactly at its Doppler-informed prior and learns corrections to it
         nn.init.zeros_(self.head.weight)
@@ -74,21 +100,22 @@ class Decoder(nn.Module):
         return DecoderCache(base=first(c) + first.weight @ last.bias, flow_weight=first.weight @ last.weight)
 
     def time_term(self, t):
-        """W1 tau(t) (B, cost_width): the time embedding's share of the first layer."""
+        """W1 tau(t) (B, w1): the time embedding's share of the first layer."""
         return self.time_mlp(sinusoidal_embedding(t, self.time_dim)) @ self.layers[0].linear.weight.T
 
     def step(self, cache: "DecoderCache", flow_scaled, time_term):
         """forward(c, flow_scaled, t) from ``prepare(c)`` and ``time_term(t)``, equal up to
         rounding."""
-        first, second = self.layers
+        first, rest = self.layers[0], self.layers[1:]
         z = self.flow_mlp[1](self.flow_mlp[0](flow_scaled))
         h = first.activate(nn.functional.linear(z, cache.flow_weight) + (cache.base + time_term.unsqueeze(1)))
-        return self.head(second(h))
+        return self.head(rest(h))
 
 
 @dataclass
 class DecoderCache:
-    """base (B, N, cost_width): W1 c + b1 + W1 b2; flow_weight (cost_width, c_dim): W1 L2."""
+    """base (B, N, w1): W1 c + b1 + W1 b2; flow_weight (w1, c_dim): W1 L2; w1 the first
+    decoder width."""
 
     base: torch.Tensor
     flow_weight: torch.Tensor

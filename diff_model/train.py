@@ -32,7 +32,7 @@ METRICS_LOG = "metrics.jsonl"
 #: Format of the checkpoint dict; older checkpoints (pickled RNG state) are refused.
 CHECKPOINT_FORMAT = 2
 #: Config fields that only set the run's length or logging: they may change on resume.
-RESUMABLE_FIELDS = ("epochs", "log_every", "num_workers")
+RESUMABLE_FIELDS = ("epochs", "log_every", "num_workers", "val_split", "val_max_samples")
 #: Mixed-precision choices: bfloat16 or float16 autocast, or full float32.
 AMP_CHOICES = ("off", "bf16", "fp16")
 #: Per-epoch seeds of the data order and of the start-state noise: the config seed
@@ -323,6 +323,33 @@ def _autocast(dev: torch.device, amp: str):
     return torch.autocast(device_type=dev.type, dtype=dtype, enabled=amp != "off")
 
 
+def validate_epoch(model, cfg: TrainConfig, shards, dev: torch.device) -> dict:
+    """Validation metrics of the current weights on ``cfg.val_split`` (at most
+    ``cfg.val_max_samples`` pairs, evenly spaced), from the test-time prior
+    ``cfg.eval_prior`` as evaluation does, beside the measured Doppler prior alone on the
+    same pairs. Logged only: nothing is selected on them."""
+    from .baselines import DopplerPrior
+    from .data import open_split
+    from .evaluate import evaluate
+    from .methods import predictor_for
+
+    preds = {"model": predictor_for(model, cfg, cfg.eval_prior, cfg.steps, dev)}
+    if open_split(shards, cfg.val_split).has_doppler:
+        preds["doppler"] = DopplerPrior()
+    res = evaluate(preds, shards, cfg.val_split, progress=False, max_samples=cfg.val_max_samples, warmup=0,
+                   spread=True)
+    model.train()
+    out = {}
+    for name, prefix in (("model", "val"), ("doppler", "val_doppler")):
+        if name in res:
+            a = res[name]["aggregate"]
+            out.update({f"{prefix}_epe3d_mm": a["epe3d_mm"], f"{prefix}_acc3d_strict": a["acc3d_strict"],
+                        f"{prefix}_acc3d_relax": a["acc3d_relax"], f"{prefix}_point_p95_mm": a["point_epe_p95_mm"],
+                        f"{prefix}_point_p99_mm": a["point_epe_p99_mm"]})
+    out["val_samples"] = res["model"]["aggregate"]["samples"]
+    return out
+
+
 def prepare_run_folder(out_dir: Path, resume: bool, overwrite: bool) -> Path:
     """The checkpoint path of a run folder; refuse to replace an existing run unless
     ``resume`` or ``overwrite`` (which clears its checkpoint and metrics log)."""
@@ -395,14 +422,18 @@ def _train_in(shards, cfg, out_dir, ck, resume, dev, dist, progress, stop_after_
         last = train_epoch(net, state, data, cfg, dev, dist, amp, progress)
         if dist.world > 1:
             last["ranks_weight_spread"] = ranks_weight_spread(model)
+        if cfg.val_split and dist.rank == 0:
+            last.update(validate_epoch(model, cfg, shards, dev))
         state.last = last
         if dist.rank == 0:
             save_checkpoint(ck, model, state.opt, state.epoch, state.step, state.samples_seen, cfg, dev, last)
             with open(out_dir / METRICS_LOG, "a") as f:
                 f.write(json.dumps(last) + "\n")
             if progress:
+                val = (f", val EPE3D {last['val_epe3d_mm']:.2f} mm (Doppler prior "
+                       f"{last.get('val_doppler_epe3d_mm', float('nan')):.2f})" if "val_epe3d_mm" in last else "")
                 print(f"epoch {state.epoch}/{cfg.epochs}: loss {last['loss']:.4e}, "
-                      f"{last['samples_per_s']:.1f} samples/s")
+                      f"{last['samples_per_s']:.1f} samples/s{val}")
         if stop_after_epoch is not None and state.epoch >= stop_after_epoch:
             break
     if dist.world > 1:

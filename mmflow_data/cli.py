@@ -13,6 +13,8 @@ from .stats import DOPPLER_CHECK_SPLITS
 from .mmbody import MmBodyRoot, validate_sequence
 
 DOPPLER_SIGNS = ("1", "-1")
+#: Synthetic radars: the Arbe-like binned one, or the ideal one (exact hits).
+RADAR_KINDS = ("arbe", "ideal")
 
 
 @click.group(cls=GuardedGroup, context_settings={"help_option_names": ["-h", "--help"]})
@@ -67,9 +69,12 @@ def validate(raw_root: Path, as_json: bool):
 @click.option("--dropout", default=0.15, show_default=True, help="Probability that a passing cell is dropped.")
 @click.option("--body-model", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
               help="An SMPL-X model file (SMPLX_*.npz) to use instead of the procedural body.")
+@click.option("--radar", "radar_kind", type=click.Choice(RADAR_KINDS), default="arbe", show_default=True,
+              help="arbe: returns binned into the real radar's cells; ideal: every ray hit at its exact position "
+                   "and velocity (measures how much the resolution costs).")
 @click.option("--overwrite", is_flag=True, help="Replace train/ and test/ of a non-empty OUT_ROOT.")
 def synth(out_root, train_sequences, test_scenes, test_sequences, frames, seed, fps, doppler_sign,
-          distance_m, power_noise_db, dropout, body_model, overwrite):
+          distance_m, power_noise_db, dropout, body_model, radar_kind, overwrite):
     """Write a synthetic mmBody root (real raw layout plus a truth/ sidecar) to OUT_ROOT."""
     from .synth import RadarConfig, SynthConfig, synthesize
 
@@ -78,7 +83,7 @@ def synth(out_root, train_sequences, test_scenes, test_sequences, frames, seed, 
                       test_sequences=test_sequences, frames=frames, fps=fps, seed=seed,
                       distance_m=tuple(distance_m), body_model=body_model,
                       radar=RadarConfig(doppler_sign=float(doppler_sign), power_noise_db=power_noise_db,
-                                        dropout=dropout))
+                                        dropout=dropout, ideal=radar_kind == "ideal"))
     r = synthesize(out_root, cfg, overwrite=overwrite)
     click.echo(f"wrote {r['frames']} frames in {r['sequences']} sequences to {r['root']} "
                f"({r['frames_per_second']:.1f} frames/s)")

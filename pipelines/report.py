@@ -11,7 +11,8 @@ import numpy as np
 from mmflow_data.io import atomic_write
 
 
-def _plt():
+def pyplot():
+    """matplotlib.pyplot on the Agg backend (no display needed)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -22,7 +23,7 @@ def _plt():
 
 def cumulative_epe_plot(results: dict, out_png: Path, title: str = "Cumulative per-sample EPE3D") -> Path:
     """Share of samples (%) whose EPE3D is below x, per method (the paper's Fig. 4)."""
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
     for name, r in results.items():
         e = np.sort([m["epe3d_mm"] for m in r["per_sample"]])
@@ -41,7 +42,7 @@ def cumulative_epe_plot(results: dict, out_png: Path, title: str = "Cumulative p
 
 def prediction_plot(sample: dict, preds: dict, out_png: Path) -> Path:
     """Front view of one pair: ground-truth flow and each prediction, and their errors."""
-    plt = _plt()
+    plt = pyplot()
     p = np.asarray(sample["pc1"])
     gt = np.asarray(sample["flow"])
     n = 1 + len(preds)
@@ -65,7 +66,7 @@ def prediction_plot(sample: dict, preds: dict, out_png: Path) -> Path:
 
 def steps_plot(sweep: dict, out_png: Path) -> Path:
     """EPE3D and time per sample against ODE steps (the paper's Fig. 5)."""
-    plt = _plt()
+    plt = pyplot()
     steps = sorted(int(s) for s in sweep)
     fig, ax = plt.subplots(figsize=(6, 4))
     ax.plot(steps, [sweep[str(s)]["epe3d_mm"] for s in steps], "o-", color="tab:blue")

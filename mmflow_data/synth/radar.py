@@ -65,6 +65,7 @@ class RadarConfig:
     room_reflectivity: float = 0.06
     ghosts_per_frame: int = 4
     noise_detections: int = 60
+    ideal: bool = False              # every ray hit at its exact position and velocity: no cells, ghosts or noise
 
 
 def grid_to_xyz(r_bin: np.ndarray, u_bin: np.ndarray, w_bin: np.ndarray) -> np.ndarray:
@@ -135,6 +136,10 @@ class RadarSimulator:
         hits = self._cast(dirs, area, vertices, faces)
         disp = hits.true_displacement(faces, displacement)
         v_true = self.cfg.doppler_sign * np.einsum("nc,nc->n", disp, hits.dirs) * fps
+        if self.cfg.ideal:
+            return _assemble(_ideal_cells(hits, disp, v_true, self._hit_power(hits, rng), self.cfg),
+                             {"n_ghost": 0, "n_noise": 0, "xyz": np.zeros((0, 3)), "velocity": np.zeros(0),
+                              "power": np.zeros(0)}, quantise=False)
         cells = self._bin(hits, disp, v_true, self._hit_power(hits, rng), rng)
         extras = self._extras(cells, rng)
         return _assemble(cells, extras)
@@ -285,15 +290,27 @@ class Cells:
     displacement: np.ndarray
 
 
-def _assemble(cells: Cells, extras: dict) -> dict[str, np.ndarray]:
+def _ideal_cells(hits: Hits, disp: np.ndarray, v_true: np.ndarray, p_lin: np.ndarray, cfg: RadarConfig) -> Cells:
+    """Every ray hit as a detection at its exact position and radial velocity (the
+    information-headroom radar): no resolution cells, no quantisation, no dropout."""
+    pos = hits.dirs * hits.range_m[:, None]
+    power = 10 * np.log10(np.maximum(p_lin, 1e-30)) + cfg.power_offset_db
+    empty = np.zeros(len(pos), np.int64)
+    return Cells(r=empty, u=empty, w=empty, xyz=pos, velocity=v_true, power=power, is_body=hits.on_body,
+                 surface=pos, displacement=disp)
+
+
+def _assemble(cells: Cells, extras: dict, quantise: bool = True) -> dict[str, np.ndarray]:
     """The raw (N, 6) rows in the mmBody layout (float32 values in float64, packed colour,
-    -0.0 zero velocities, power on its grid) and the truth arrays."""
+    -0.0 zero velocities, power on its grid unless ``quantise`` is False) and the truth arrays."""
     n_det, n_ghost, n_noise = len(cells.is_body), extras["n_ghost"], extras["n_noise"]
     n_extra = n_ghost + n_noise
     xyz = np.concatenate([cells.xyz, extras["xyz"]])
     vel = np.concatenate([cells.velocity, extras["velocity"]])
     power = np.concatenate([cells.power, extras["power"]])
-    power = np.clip(np.round(power / POWER_STEP_DB) * POWER_STEP_DB, *POWER_CLIP_DB)
+    if quantise:
+        power = np.round(power / POWER_STEP_DB) * POWER_STEP_DB
+    power = np.clip(power, *POWER_CLIP_DB)
     raw = np.empty((len(xyz), 6))
     raw[:, :3] = xyz.astype(np.float32)
     raw[:, 3] = encode_rgb(power_colour(power))

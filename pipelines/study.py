@@ -1,0 +1,189 @@
+"""The model study: what holds DiFF back against its own Doppler prior. Each factor is
+changed one at a time against the default ('cpu' config), with several seeds, on
+synthetic mmBody with a validation split of unseen subjects; every run logs validation
+EPE3D after each epoch beside the Doppler prior's on the same pairs.
+
+    python -m pipelines.study --out runs/study --publish pipelines/results
+
+Selection happens on the validation split only (test/lab1 subjects); the test split
+(test/lab2) is left to the benchmark. Resumable: finished runs are kept, and results
+land in OUT/study.json after every run.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import click
+import numpy as np
+
+#: factor -> settings: (label, config overrides, dataset name). The first factor's first
+#: setting is the default every other one is compared against.
+FACTORS: dict[str, list[tuple[str, dict, str]]] = {
+    "default": [("cpu config", {}, "base")],
+    "training prior": [("doppler", {"prior": "doppler"}, "base"),
+                       ("radial_gt_noisy", {"prior": "radial_gt_noisy"}, "base")],
+    "input geometry": [("absolute xyz", {"model": {"input_geometry": "absolute"}}, "base"),
+                       ("centred xyz + r_hat", {"model": {"input_geometry": "centred_rhat"}}, "base")],
+    "warping": [("backward (PC-Warp)", {"model": {"warp": "backward"}}, "base")],
+    "data: subjects": [(f"{n} subjects x 20 frames", {}, f"s{n}_f20") for n in (8, 16, 32, 64)],
+    "data: frames": [(f"16 subjects x {f} frames", {}, f"s16_f{f}") for f in (10, 40)],
+    "radar": [("ideal radar (exact hits)", {}, "ideal")],
+    "decoder widths": [("512 -> 256", {"model": {"decoder_widths": [512, 256]}}, "base")],
+    "features": [("xyz only (no velocity, power)", {"model": {"use_features": False}}, "base")],
+    "sigma": [(f"sigma {s:g}", {"sigma": s}, "base") for s in (0.1, 0.001)],
+    "FLOT": [("FLOT, same protocol", {"method": "flot"}, "base")],
+}
+
+
+@dataclass(frozen=True)
+class StudyData:
+    """The synthetic datasets: base (train_subjects x frames, plus validation and test
+    subjects), the scaling sets s<S>_f<F> and the ideal-radar copy of base."""
+
+    train_subjects: int = 24
+    frames: int = 30
+    val_subjects: int = 4
+    seed: int = 2027
+    sample_budget: int = 6000  # samples shown per run: epochs = ceil(budget / train pairs), at least 4
+    config: str = "cpu"        # the base training config
+
+
+def dataset_shape(name: str, data: StudyData) -> tuple[int, int, bool]:
+    """(train subjects, frames, ideal radar) of a dataset name."""
+    if name == "base":
+        return data.train_subjects, data.frames, False
+    if name == "ideal":
+        return data.train_subjects, data.frames, True
+    s, f = name[1:].split("_f")
+    return int(s), int(f), False
+
+
+def make_dataset(out: Path, name: str, data: StudyData, progress: bool) -> Path:
+    """Synthesise and prepare one dataset once: train/ -> train, test/lab1 -> val,
+    test/lab2 -> test (unseen subjects in both)."""
+    from mmflow_data.prepare import PrepareConfig, prepare
+    from mmflow_data.synth import RadarConfig, SynthConfig, synthesize
+
+    shards = out / "data" / name / "shards"
+    if (shards / "index.json").exists():
+        return shards
+    subjects, frames, ideal = dataset_shape(name, data)
+    raw = out / "data" / name / "raw"
+    synthesize(raw, SynthConfig(train_sequences=subjects, test_scenes=("lab1", "lab2"),
+                                test_sequences=data.val_subjects, frames=frames, seed=data.seed,
+                                radar=RadarConfig(ideal=ideal)), overwrite=True, progress=progress)
+    split = out / "data" / name / "split.json"
+    mapping = {f"train/sequence_{i}": "train" for i in range(subjects)}
+    mapping.update({f"test/lab1/sequence_{j}": "val" for j in range(data.val_subjects)})
+    mapping.update({f"test/lab2/sequence_{j}": "test" for j in range(data.val_subjects)})
+    split.write_text(json.dumps(mapping))
+    prepare(raw, shards, PrepareConfig(split=str(split)), progress=progress)
+    return shards
+
+
+def run_config(overrides: dict, seed: int, pairs: int, data: StudyData, base_name: str = "cpu"):
+    """The training config of one run: the base config, the overrides, the seed, the
+    epochs of the sample budget, validation on the val split."""
+    from diff_model.config import from_dict
+
+    epochs = max(4, int(np.ceil(data.sample_budget / max(pairs, 1))))
+    d = {"name": base_name, **{k: v for k, v in overrides.items() if k != "model"}, "seed": seed, "epochs": epochs,
+         "val_split": "val", "val_max_samples": 120}
+    if "model" in overrides:
+        d["model"] = overrides["model"]
+    return from_dict(d)
+
+
+def output_scale(run_dir: Path, shards: Path) -> float:
+    """Mean |predicted flow| / mean |ground truth| on up to 60 validation pairs."""
+    from diff_model.data import open_split
+    from diff_model.methods import predictor_for
+    from diff_model.train import model_from_checkpoint
+
+    model, cfg = model_from_checkpoint(run_dir / "checkpoint.pt")
+    pred = predictor_for(model, cfg, cfg.eval_prior)
+    ds = open_split(shards, "val")
+    p, g = [], []
+    for i in np.linspace(0, len(ds) - 1, min(60, len(ds))).round().astype(int):
+        s = ds[int(i)]
+        ok = s["flow_valid"]
+        p.append(np.linalg.norm(pred.predict(s)[ok], axis=1).mean())
+        g.append(np.linalg.norm(s["flow"][ok], axis=1).mean())
+    return float(np.mean(p) / np.mean(g))
+
+
+def one_run(out: Path, factor: str, label: str, overrides: dict, dataset: str, seed: int, data: StudyData,
+            progress: bool) -> dict:
+    """Train (unless finished) and summarise one run from its metrics log."""
+    from diff_model.data import open_split
+    from diff_model.train import train_unless_finished
+
+    shards = make_dataset(out, dataset, data, progress)
+    pairs = len(open_split(shards, "train"))
+    cfg = run_config(overrides, seed, pairs, data, data.config)
+    run = out / "runs" / f"{factor}__{label}__seed{seed}".replace(" ", "_").replace("/", "-")
+    t = time.perf_counter()
+    train_unless_finished(shards, cfg, run, f"{factor}: {label}, seed {seed}", progress=progress)
+    log = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    last = log[-1]
+    entry = {"factor": factor, "setting": label, "seed": seed, "dataset": dataset, "train_pairs": pairs,
+             "epochs": cfg.epochs, "seconds": time.perf_counter() - t, "curve": [e["val_epe3d_mm"] for e in log],
+             "samples_seen": [e["samples_seen"] for e in log]}
+    for k in ("epe3d_mm", "acc3d_strict", "acc3d_relax", "point_p95_mm", "point_p99_mm"):
+        entry[f"val_{k}"] = last[f"val_{k}"]
+        entry[f"doppler_{k}"] = last.get(f"val_doppler_{k}")
+    entry["ratio_to_doppler"] = entry["val_epe3d_mm"] / entry["doppler_epe3d_mm"]
+    entry["output_scale"] = output_scale(run, shards)
+    return entry
+
+
+def run_study(out: Path, factors: list[str], seeds: int, data: StudyData, publish: Path | None,
+              progress: bool) -> Path:
+    """Every run of ``factors`` (resumable), study.json after each, then study.md."""
+    from .report import write_json
+    from .study_report import write_study_report
+
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "study.json"
+    done = json.loads(path.read_text())["runs"] if path.exists() else []
+    have = {(r["factor"], r["setting"], r["seed"]) for r in done}
+    for factor in factors:
+        for label, overrides, dataset in FACTORS[factor]:
+            for seed in range(seeds):
+                if (factor, label, seed) in have:
+                    continue
+                done.append(one_run(out, factor, label, overrides, dataset, seed, data, progress))
+                write_json(path, {"data": data.__dict__, "runs": done})
+                write_study_report(out, done, data, publish)  # results land as they come
+    return write_study_report(out, done, data, publish)
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("--out", type=click.Path(path_type=Path), default=Path("runs/study"), show_default=True)
+@click.option("--factors", default=",".join(FACTORS), show_default=True, help="Comma-separated factors to run.")
+@click.option("--seeds", default=2, show_default=True, type=click.IntRange(min=1))
+@click.option("--train-subjects", default=24, show_default=True, type=click.IntRange(min=1))
+@click.option("--frames", default=30, show_default=True, type=click.IntRange(min=2))
+@click.option("--budget", default=6000, show_default=True, type=click.IntRange(min=1),
+              help="Training samples shown per run (epochs = budget / train pairs, at least 4).")
+@click.option("--config", default="cpu", show_default=True, help="Base training config (tiny for a smoke run).")
+@click.option("--publish", type=click.Path(path_type=Path), default=None,
+              help="Copy study.json, study.md and the plots here after every run (e.g. pipelines/results).")
+@click.option("--quiet", is_flag=True)
+def main(out, factors, seeds, train_subjects, frames, budget, config, publish, quiet):
+    """Run the study (resumable) and write OUT/study.json and study.md."""
+    names = [f for f in factors.split(",") if f]
+    unknown = [f for f in names if f not in FACTORS]
+    if unknown:
+        raise click.UsageError(f"--factors: unknown {unknown} (known: {', '.join(FACTORS)})")
+    data = StudyData(train_subjects=train_subjects, frames=frames, sample_budget=budget, config=config)
+    report = run_study(out, ["default"] + [f for f in names if f != "default"], seeds, data, publish,
+                       progress=not quiet)
+    click.echo(f"report: {report}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,128 @@
+"""study.md and its plots from the runs of ``pipelines.study``: a table per factor (mean
+over seeds with the seed-to-seed spread, against the Doppler prior on the same pairs),
+the validation learning curves, EPE3D against the number of training pairs, and a
+one-line conclusion per factor."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def summarise(runs: list[dict]) -> dict:
+    """(factor, setting) -> means over seeds and the spread (max - min) of EPE3D."""
+    out: dict = {}
+    for r in runs:
+        out.setdefault((r["factor"], r["setting"]), []).append(r)
+    table = {}
+    for key, rs in out.items():
+        epe = np.array([r["val_epe3d_mm"] for r in rs])
+        table[key] = {"seeds": len(rs), "epe": float(epe.mean()), "spread": float(epe.max() - epe.min()),
+                      "doppler": float(np.mean([r["doppler_epe3d_mm"] for r in rs])),
+                      "ratio": float(np.mean([r["ratio_to_doppler"] for r in rs])),
+                      "strict": float(np.mean([r["val_acc3d_strict"] for r in rs])),
+                      "doppler_strict": float(np.mean([r["doppler_acc3d_strict"] for r in rs])),
+                      "p95": float(np.mean([r["val_point_p95_mm"] for r in rs])),
+                      "p99": float(np.mean([r["val_point_p99_mm"] for r in rs])),
+                      "pairs": rs[0]["train_pairs"], "epochs": rs[0]["epochs"],
+                      "scale": float(np.mean([r["output_scale"] for r in rs]))}
+    return table
+
+
+def conclusion(row: dict, default: dict) -> str:
+    """Better, worse or within the seed spread of the default, with the numbers."""
+    diff = row["epe"] - default["epe"]
+    noise = max(row["spread"], default["spread"])
+    if min(row["seeds"], default["seeds"]) < 2:
+        return f"{diff:+.2f} mm against the default (one seed: no spread to judge it by)"
+    if abs(diff) <= noise:
+        return f"within the seed spread of the default ({diff:+.2f} mm, spread {noise:.2f})"
+    return f"{'better' if diff < 0 else 'worse'} than the default by {abs(diff):.2f} mm (spread {noise:.2f})"
+
+
+def curves_plot(runs: list[dict], out_png: Path) -> Path:
+    """Validation EPE3D against samples seen, one line per run, one panel per factor."""
+    from .report import atomic_write, pyplot
+
+    plt = pyplot()
+    factors = list(dict.fromkeys(r["factor"] for r in runs))
+    cols = 3
+    rows = int(np.ceil(len(factors) / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 3.4 * rows), squeeze=False)
+    for ax, factor in zip(axes.ravel(), factors):
+        for r in (r for r in runs if r["factor"] in (factor, "default")):
+            style = "--" if r["factor"] == "default" else "-"
+            ax.plot(np.array(r["samples_seen"]) / 1000, r["curve"], style, lw=1.2,
+                    label=f"{r['setting']} s{r['seed']}")
+        ax.set_title(factor, fontsize=9)
+        ax.set_xlabel("samples seen (thousands)", fontsize=8)
+        ax.set_ylabel("val EPE3D (mm)", fontsize=8)
+        ax.legend(fontsize=6)
+    for ax in axes.ravel()[len(factors):]:
+        ax.axis("off")
+    fig.tight_layout()
+    atomic_write(out_png, lambda tmp: fig.savefig(tmp, format="png", dpi=80))
+    plt.close(fig)
+    return out_png
+
+
+def scaling_plot(table: dict, out_png: Path) -> Path:
+    """Validation EPE3D of DiFF and of the Doppler prior against training pairs."""
+    from .report import atomic_write, pyplot
+
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for factor, marker in (("data: subjects", "o-"), ("data: frames", "s-")):
+        rows = sorted((v["pairs"], v["epe"], v["doppler"]) for (f, _), v in table.items() if f == factor)
+        if rows:
+            x, y, d = map(np.array, zip(*rows))
+            ax.plot(x, y, marker, label=f"DiFF, {factor[6:]} varied")
+            ax.plot(x, d, marker.replace("-", ":"), alpha=0.5, label=f"Doppler prior ({factor[6:]})")
+    ax.set_xscale("log")
+    ax.set_xlabel("training pairs")
+    ax.set_ylabel("val EPE3D (mm)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    atomic_write(out_png, lambda tmp: fig.savefig(tmp, format="png", dpi=90))
+    plt.close(fig)
+    return out_png
+
+
+def write_study_report(out: Path, runs: list[dict], data, publish: Path | None) -> Path:
+    """study.md with one table and conclusion per factor, and the plots."""
+    import shutil
+
+    from mmflow_data.io import atomic_write
+
+    table = summarise(runs)
+    default = table[("default", "cpu config")]
+    curves = curves_plot(runs, out / "study_curves.png")
+    scaling = scaling_plot(table, out / "study_scaling.png")
+    md = ["# Model study: what holds DiFF back against its Doppler prior", "",
+          f"Made by `python -m pipelines.study --config {data.config} --train-subjects {data.train_subjects} --frames {data.frames} "
+          f"--budget {data.sample_budget}` (seed {data.seed}); every run trains the `{data.config}` config with one factor "
+          f"changed, for {data.sample_budget} training samples, and is scored on the validation split "
+          f"({data.val_subjects} unseen subjects; the test split is left to the benchmark). EPE3D is the mean over "
+          "seeds, spread is max - min over seeds, ratio is DiFF / the measured Doppler prior on the same pairs; "
+          "p95/p99 are per-point errors; scale is mean |prediction| / mean |ground truth|.", ""]
+    head = ("| setting | seeds | pairs | epochs | EPE3D (mm) | spread | Doppler prior | ratio | Strict % (prior) | "
+            "p95 / p99 (mm) | scale | conclusion |")
+    for factor in dict.fromkeys(f for f, _ in table):
+        md += [f"## {factor}", "", head, "|" + "---|" * 12]
+        for (f, setting), v in table.items():
+            if f != factor:
+                continue
+            said = "the default" if f == "default" else conclusion(v, default)
+            md.append(f"| {setting} | {v['seeds']} | {v['pairs']} | {v['epochs']} | {v['epe']:.2f} | "
+                      f"{v['spread']:.2f} | {v['doppler']:.2f} | {v['ratio']:.2f} | {v['strict']:.2f} "
+                      f"({v['doppler_strict']:.2f}) | {v['p95']:.1f} / {v['p99']:.1f} | {v['scale']:.2f} | {said} |")
+        md.append("")
+    md += ["## Learning curves (validation)", "", f"![curves]({curves.name})", "",
+           "## EPE3D against training pairs", "", f"![scaling]({scaling.name})", ""]
+    report = atomic_write(out / "study.md", "\n".join(md) + "\n")
+    if publish:
+        Path(publish).mkdir(parents=True, exist_ok=True)
+        for f in (report, curves, scaling, out / "study.json"):
+            shutil.copy2(f, Path(publish) / f.name)
+    return report

@@ -1,0 +1,149 @@
+"""The model study's switches at tiny size: backward warp, input geometry under the
+radar-symmetry augmentation, the noisy radial prior, decoder widths, per-epoch
+validation, the ideal radar and the study itself."""
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from diff_model.config import CONFIGS, from_dict
+from diff_model.encoder import geometry_input
+from diff_model.flow_matching import noisy_radial_prior, sample_flow
+from diff_model.network import DiFF, backward_warp
+
+TINY = CONFIGS["tiny"]
+
+
+def test_backward_warp_against_brute_force():
+    g = torch.Generator().manual_seed(0)
+    xyz1, xyz2 = torch.rand(2, 30, 3, generator=g), torch.rand(2, 25, 3, generator=g)
+    flow = 0.05 * torch.randn(2, 30, 3, generator=g)
+    got = backward_warp(xyz1, flow, xyz2)
+    warped = (xyz1 + flow).numpy()
+    for b in range(2):
+        for j, q in enumerate(xyz2[b].numpy()):
+            d = np.linalg.norm(warped[b] - q, axis=1)
+            near = np.argsort(d)[:3]
+            w = 1 / d[near]
+            want = q - (w[:, None] * flow[b].numpy()[near]).sum(0) / w.sum()
+            assert np.allclose(got[b, j].numpy(), want, atol=1e-5)
+
+
+def test_backward_warp_model_runs_and_differs_from_forward():
+    torch.manual_seed(0)
+    fwd = DiFF(TINY.model)
+    bwd = DiFF(replace(TINY.model, warp="backward"))
+    bwd.load_state_dict(fwd.state_dict())
+    p1 = torch.rand(1, 40, 3) + torch.tensor([0.0, 3.0, 0.0])
+    p2, f, flow = p1 + 0.01, torch.randn(1, 40, 2), 0.02 * torch.randn(1, 40, 3)
+    enc = fwd.encode(p1, p2, f, f)
+    assert not torch.allclose(fwd.condition(enc, flow), bwd.condition(enc, flow))
+
+
+@pytest.mark.parametrize("geometry", ["absolute", "centred_rhat"])
+def test_geometry_inputs_commute_with_the_radar_symmetry(geometry):
+    from diff_model.data import random_radar_symmetry
+
+    rng = np.random.default_rng(0)
+    xyz = torch.tensor(rng.normal(size=(1, 20, 3)) * 0.3 + [0, 3.5, 0])
+    for _ in range(5):
+        R = torch.tensor(random_radar_symmetry(rng))
+        moved = xyz @ R.T
+        a = geometry_input(moved, moved - moved.mean(1, keepdim=True), geometry)
+        b = geometry_input(xyz, xyz - xyz.mean(1, keepdim=True), geometry)
+        # every 3-column block of the input turns with the points (r_hat included)
+        assert torch.allclose(a, torch.cat([blk @ R.T for blk in b.split(3, dim=-1)], dim=-1), atol=1e-9)
+
+
+def test_augmented_samples_keep_the_prior_on_the_line_of_sight(shard_dir):
+    from diff_model.data import FixedSizePairs, open_split
+
+    data = FixedSizePairs(open_split(shard_dir, "train"), 64, 0, augment=True)
+    for i in range(4):
+        s = data[i]
+        r = s["pc1"] / s["pc1"].norm(dim=-1, keepdim=True)
+        for key in ("prior_doppler", "prior_radial"):
+            cross = torch.linalg.cross(s[key], r)
+            assert cross.norm(dim=-1).max() < 1e-5  # still radial after the turn and mirror
+
+
+def test_noisy_radial_prior_is_quantised_to_the_bin():
+    g = torch.Generator().manual_seed(0)
+    xyz = torch.randn(3, 50, 3, generator=g) + torch.tensor([0.0, 3.0, 0.0])
+    r = xyz / xyz.norm(dim=-1, keepdim=True)
+    radial = (0.02 * torch.randn(3, 50, 1, generator=g)) * r
+    cfg = replace(TINY, noisy_prior_flip_prob=0.0, noisy_prior_scale_std=0.0)
+    out = noisy_radial_prior(radial, xyz, cfg, g)
+    v = (out * r).sum(-1) / cfg.noisy_prior_bin_m
+    assert torch.allclose(v, v.round(), atol=1e-4)
+    assert torch.linalg.cross(out, r).norm(dim=-1).max() < 1e-6
+    flipped = noisy_radial_prior(radial, xyz, replace(cfg, noisy_prior_flip_prob=1.0), g)
+    assert torch.allclose(flipped, -out, atol=1e-7)
+    jitter = noisy_radial_prior(radial, xyz, replace(cfg, noisy_prior_scale_std=0.1), g)
+    ratio = (jitter * r).sum(-1) / (out * r).sum(-1).where(out.norm(dim=-1) > 0, torch.tensor(1.0))
+    per_sample = [torch.unique(ratio[b][out[b].norm(dim=-1) > 0].round(decimals=5)).numel() for b in range(3)]
+    assert per_sample == [1, 1, 1]  # one scale per sample
+
+
+def test_deeper_decoder_sampler_equals_the_forward_pass():
+    cfg = replace(TINY.model, decoder_widths=(24, 16, 8))
+    torch.manual_seed(0)
+    model = DiFF(cfg).eval()
+    torch.nn.init.normal_(model.decoder.head.weight, std=0.3)
+    assert [layer.linear.out_features for layer in model.decoder.layers] == [24, 16, 8]
+    p1 = torch.rand(1, 30, 3) + torch.tensor([0.0, 3.0, 0.0])
+    f = torch.randn(1, 30, 2)
+    from diff_model.network import normalise_features
+
+    with torch.no_grad():
+        out = sample_flow(model, p1, p1 + 0.01, f, f, torch.zeros(1, 30, 3), steps=2)
+        s = torch.zeros(1, 30, 3)
+        fn = normalise_features(f, cfg)
+        for i in range(2):
+            s = s + model(p1, p1 + 0.01, fn, fn, torch.zeros(1, 30, 3), s, torch.full((1,), i / 2)) / 2
+    assert torch.allclose(out, s, atol=1e-5)
+    assert from_dict({"name": "tiny", "model": {"decoder_widths": [24, 16, 8]}}).model.decoder_widths == (24, 16, 8)
+
+
+def test_validation_metrics_land_in_the_log(shard_dir, tmp_path):
+    from diff_model.train import train
+
+    cfg = replace(TINY, epochs=2, max_train_samples=4, val_split="test", val_max_samples=3)
+    train(shard_dir, cfg, tmp_path / "run", progress=False)
+    log = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert len(log) == 2
+    for e in log:
+        assert e["val_samples"] == 3 and e["val_epe3d_mm"] > 0 and e["val_doppler_epe3d_mm"] > 0
+        assert e["val_point_p99_mm"] >= e["val_point_p95_mm"]
+
+
+def test_ideal_radar_emits_exact_hits(tmp_path):
+    from mmflow_data.mmbody import MmBodyRoot
+    from mmflow_data.synth import RadarConfig, SynthConfig, synthesize
+    from mmflow_data.synth.radar import VELOCITY_STEP_MPS
+
+    root = tmp_path / "ideal"
+    synthesize(root, SynthConfig(train_sequences=1, test_scenes=(), frames=2, seed=1, radar=RadarConfig(ideal=True)),
+               progress=False)
+    seq = MmBodyRoot(root).sequences[0]
+    v = seq.radar(0).velocity
+    truth = np.load(seq.truth_path(0))
+    assert not truth["is_ghost"].any() and truth["is_body"].sum() > 500
+    moving = np.abs(v) > 1e-3
+    off_grid = np.abs(v[moving] / VELOCITY_STEP_MPS - np.round(v[moving] / VELOCITY_STEP_MPS)) > 0.01
+    assert off_grid.mean() > 0.5  # exact velocities, not bins
+
+
+def test_the_study_runs_and_reports(tmp_path):
+    from pipelines.study import StudyData, run_study
+
+    data = StudyData(train_subjects=2, frames=4, val_subjects=1, sample_budget=8, config="tiny")
+    report = run_study(tmp_path / "st", ["default", "warping"], 1, data, tmp_path / "pub", progress=False)
+    runs = json.loads((tmp_path / "pub" / "study.json").read_text())["runs"]
+    assert [(r["factor"], r["setting"]) for r in runs] == [("default", "cpu config"), ("warping", "backward (PC-Warp)")]
+    for r in runs:
+        assert r["epochs"] == 4 and len(r["curve"]) == 4 and r["doppler_epe3d_mm"] > 0 and r["output_scale"] >= 0
+    text = report.read_text()
+    assert f"| {runs[1]['val_epe3d_mm']:.2f} |" in text and (tmp_path / "pub" / "study_curves.png").exists()
