@@ -21,6 +21,14 @@ def pyplot():
     return plt
 
 
+def save_figure(fig, out_png: Path, dpi: int = 100) -> Path:
+    """Lay out, write atomically as PNG and close a figure; returns the path."""
+    fig.tight_layout()
+    atomic_write(out_png, lambda tmp: fig.savefig(tmp, format="png", dpi=dpi))
+    pyplot().close(fig)
+    return out_png
+
+
 def cumulative_epe_plot(results: dict, out_png: Path, title: str = "Cumulative per-sample EPE3D") -> Path:
     """Share of samples (%) whose EPE3D is below x, per method (the paper's Fig. 4)."""
     plt = pyplot()
@@ -34,10 +42,7 @@ def cumulative_epe_plot(results: dict, out_png: Path, title: str = "Cumulative p
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(title)
-    fig.tight_layout()
-    atomic_write(out_png, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
-    plt.close(fig)
-    return out_png
+    return save_figure(fig, out_png, 100)
 
 
 def prediction_plot(sample: dict, preds: dict, out_png: Path) -> Path:
@@ -58,10 +63,7 @@ def prediction_plot(sample: dict, preds: dict, out_png: Path) -> Path:
         ax.set_title(f"{name}\n{label}", fontsize=9)
         fig.colorbar(sc, ax=ax, shrink=0.6)
     fig.suptitle(f"{sample['sequence']} pair ({sample['k']}, {sample['k'] + 1}), front view X-Z, arrows ×5")
-    fig.tight_layout()
-    atomic_write(out_png, lambda tmp: fig.savefig(tmp, format="png", dpi=90))
-    plt.close(fig)
-    return out_png
+    return save_figure(fig, out_png, 90)
 
 
 def steps_plot(sweep: dict, out_png: Path) -> Path:
@@ -77,10 +79,7 @@ def steps_plot(sweep: dict, out_png: Path) -> Path:
     ax2.set_ylabel("time per sample (ms)", color="tab:red")
     ax.set_xscale("log")
     ax.set_xticks(steps, [str(s) for s in steps])
-    fig.tight_layout()
-    atomic_write(out_png, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
-    plt.close(fig)
-    return out_png
+    return save_figure(fig, out_png, 100)
 
 
 def machine_info() -> dict:

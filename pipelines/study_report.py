@@ -42,7 +42,7 @@ def conclusion(row: dict, default: dict) -> str:
 
 def curves_plot(runs: list[dict], out_png: Path) -> Path:
     """Validation EPE3D against samples seen, one line per run, one panel per factor."""
-    from .report import atomic_write, pyplot
+    from .report import pyplot, save_figure
 
     plt = pyplot()
     factors = list(dict.fromkeys(r["factor"] for r in runs))
@@ -60,15 +60,12 @@ def curves_plot(runs: list[dict], out_png: Path) -> Path:
         ax.legend(fontsize=6)
     for ax in axes.ravel()[len(factors):]:
         ax.axis("off")
-    fig.tight_layout()
-    atomic_write(out_png, lambda tmp: fig.savefig(tmp, format="png", dpi=80))
-    plt.close(fig)
-    return out_png
+    return save_figure(fig, out_png, 80)
 
 
 def scaling_plot(table: dict, out_png: Path) -> Path:
     """Validation EPE3D of DiFF and of the Doppler prior against training pairs."""
-    from .report import atomic_write, pyplot
+    from .report import pyplot, save_figure
 
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -83,10 +80,7 @@ def scaling_plot(table: dict, out_png: Path) -> Path:
     ax.set_ylabel("val EPE3D (mm)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    atomic_write(out_png, lambda tmp: fig.savefig(tmp, format="png", dpi=90))
-    plt.close(fig)
-    return out_png
+    return save_figure(fig, out_png, 90)
 
 
 def write_study_report(out: Path, runs: list[dict], data, publish: Path | None) -> Path:
