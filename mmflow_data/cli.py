@@ -10,6 +10,7 @@ from .annotate import CROP_TARGETS, SOLVERS
 from .errors import GuardedGroup, debug_option
 from .export import EXPORT_FORMATS
 from .stats import DOPPLER_CHECK_SPLITS
+from .synth.radar import LOWER_BODY_CAUSES, RadarConfig
 from .mmbody import MmBodyRoot, validate_sequence
 
 DOPPLER_SIGNS = ("1", "-1")
@@ -65,8 +66,13 @@ def validate(raw_root: Path, as_json: bool):
               help="+1: column 4 is the range rate (receding positive); -1 the opposite.")
 @click.option("--distance-m", nargs=2, type=float, default=(2.5, 5.0), show_default=True,
               help="Subject distance range from the radar (m).")
-@click.option("--power-noise-db", default=2.0, show_default=True, help="Power noise (dB, std).")
-@click.option("--dropout", default=0.15, show_default=True, help="Probability that a passing cell is dropped.")
+@click.option("--power-noise-db", default=RadarConfig().power_noise_db, show_default=True, help="Power noise (dB, std).")
+@click.option("--dropout", default=RadarConfig().dropout, show_default=True, type=click.FloatRange(0, 1),
+              help="Probability that a passing cell is dropped.")
+@click.option("--lower-body", type=click.Choice(LOWER_BODY_CAUSES), default=RadarConfig().lower_body,
+              show_default=True, help="Why the lower legs return nothing, as in the real frame: an obstacle closer "
+                                      "than the minimum range (occluded), the beam's lower edge (lobe), or not at all "
+                                      "(visible).")
 @click.option("--body-model", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
               help="An SMPL-X model file (SMPLX_*.npz) to use instead of the procedural body.")
 @click.option("--radar", "radar_kind", type=click.Choice(RADAR_KINDS), default="arbe", show_default=True,
@@ -74,16 +80,16 @@ def validate(raw_root: Path, as_json: bool):
                    "and velocity (measures how much the resolution costs).")
 @click.option("--overwrite", is_flag=True, help="Replace train/ and test/ of a non-empty OUT_ROOT.")
 def synth(out_root, train_sequences, test_scenes, test_sequences, frames, seed, fps, doppler_sign,
-          distance_m, power_noise_db, dropout, body_model, radar_kind, overwrite):
+          distance_m, power_noise_db, dropout, lower_body, body_model, radar_kind, overwrite):
     """Write a synthetic mmBody root (real raw layout plus a truth/ sidecar) to OUT_ROOT."""
-    from .synth import RadarConfig, SynthConfig, synthesize
+    from .synth import SynthConfig, synthesize
 
     cfg = SynthConfig(train_sequences=train_sequences,
                       test_scenes=tuple(s for s in test_scenes.split(",") if s),
                       test_sequences=test_sequences, frames=frames, fps=fps, seed=seed,
                       distance_m=tuple(distance_m), body_model=body_model,
                       radar=RadarConfig(doppler_sign=float(doppler_sign), power_noise_db=power_noise_db,
-                                        dropout=dropout, ideal=radar_kind == "ideal"))
+                                        dropout=dropout, ideal=radar_kind == "ideal", lower_body=lower_body))
     r = synthesize(out_root, cfg, overwrite=overwrite)
     click.echo(f"wrote {r['frames']} frames in {r['sequences']} sequences to {r['root']} "
                f"({r['frames_per_second']:.1f} frames/s)")

@@ -133,22 +133,21 @@ def _osf_frame(group, fr: dict) -> bool:
 
 def _osf_scene(out: OutputFolder, split: str, scene: str, sf, run: list[int], fps: float) -> tuple[list, list]:
     """Write one scene file; its index rows (all frames, frames with flow)."""
-    import h5py
+    from .shards import hdf5_bytes
 
     total, flow = [], []
 
-    def write(tmp: Path) -> None:
-        with h5py.File(tmp, "w") as f:
-            for j, k in enumerate(run):
-                key = timestamp_key(k, fps)
-                fr = sf.frame(k)
-                if j == len(run) - 1:
-                    fr.pop("flow", None)  # the run's last frame: its K+1 is not in this scene
-                if _osf_frame(f.create_group(key), fr):
-                    flow.append([scene, key])
-                total.append([scene, key])
+    def fill(f) -> None:
+        for j, k in enumerate(run):
+            key = timestamp_key(k, fps)
+            fr = sf.frame(k)
+            if j == len(run) - 1:
+                fr.pop("flow", None)  # the run's last frame: its K+1 is not in this scene
+            if _osf_frame(f.create_group(key), fr):
+                flow.append([scene, key])
+            total.append([scene, key])
 
-    atomic_write(out.path(split, f"{scene}.h5"), write)
+    atomic_write(out.path(split, f"{scene}.h5"), hdf5_bytes(fill))
     return total, flow
 
 

@@ -118,25 +118,36 @@ def write_sequence_shard(path: Path, frames: dict[int, dict[str, np.ndarray]], a
     """Write one sequence atomically (``atomic_write``). ``frames`` maps K to its arrays
     (FRAME_FIELDS, plus PAIR/PART fields when K+1 exists), ``"empty"`` and optionally
     ``"name"``; every record has ``points``."""
-    import h5py
-
     ks = sorted(frames)
     recs = [frames[k] for k in ks]
     counts = np.array([len(r["points"]) for r in recs], np.int64)
     offset = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
 
-    def write(tmp: Path) -> None:
-        with h5py.File(tmp, "w") as f:
-            _write_frames_table(f, ks, recs, offset)
-            for name, fld in ALL_FIELDS.items():
-                have = np.array([name in r for r in recs], bool)
-                if have.any():
-                    flag = f[FRAMES_GROUP]["present"].create_dataset(name, data=have)
-                    flag.attrs.update(units="1", description=f"frame f has '{name}' (rows zero-filled where not)")
-                    _write_field(f, path, name, fld, recs, ks, have, counts, offset)
-            _write_root_attrs(f, attrs)
+    def fill(f) -> None:
+        _write_frames_table(f, ks, recs, offset)
+        for name, fld in ALL_FIELDS.items():
+            have = np.array([name in r for r in recs], bool)
+            if have.any():
+                flag = f[FRAMES_GROUP]["present"].create_dataset(name, data=have)
+                flag.attrs.update(units="1", description=f"frame f has '{name}' (rows zero-filled where not)")
+                _write_field(f, path, name, fld, recs, ks, have, counts, offset)
+        _write_root_attrs(f, attrs)
 
-    atomic_write(path, write)
+    atomic_write(path, hdf5_bytes(fill))
+
+
+def hdf5_bytes(fill) -> bytes:
+    """An HDF5 file built in memory by ``fill(h5py.File)``, as bytes. The disk sees only a
+    plain write of the finished bytes: a full disk is then an ordinary OSError, never an
+    HDF5 write failing half-way (which can crash the HDF5 library)."""
+    import io
+
+    import h5py
+
+    buf = io.BytesIO()
+    with h5py.File(buf, "w") as f:
+        fill(f)
+    return buf.getvalue()
 
 
 def _write_root_attrs(f, attrs: dict) -> None:

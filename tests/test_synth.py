@@ -111,3 +111,57 @@ def test_cli_synth_then_validate(tmp_path):
     assert v.exit_code == 0 and "test/lab2/sequence_0" in v.output and "4 valid pairs" in v.output
     again = CliRunner().invoke(main, ["synth", str(out), "--frames", "3"])
     assert again.exit_code != 0 and "--overwrite" in again.output
+
+
+def _calibration_stats(root):
+    from mmflow_data import skeleton as sk
+    from mmflow_data.annotate import parts_of_bones, skeleton_crop
+
+    counts, per_cell, parts, powers = [], [], np.zeros(sk.NUM_PARTS), []
+    for seq in MmBodyRoot(root):
+        for k in seq.frames:
+            r, m = seq.radar(k), seq.mesh(k)
+            keep, bone = skeleton_crop(r.xyz, m.joints, 0.15)
+            p = r.xyz[keep]
+            rr = np.linalg.norm(p, axis=1)
+            cells = set(zip(np.round(p[:, 0] / rr / U_STEP).astype(int), np.round(p[:, 2] / rr / W_STEP).astype(int)))
+            counts.append(len(keep))
+            per_cell.append(len(keep) / max(len(cells), 1))
+            parts += np.bincount(parts_of_bones(bone)[0], minlength=sk.NUM_PARTS)
+            powers.append(r.power)
+    lower = sum(parts[sk.PART_NAMES.index(n)] for n in ("left_shin", "right_shin", "left_foot", "right_foot"))
+    return np.median(counts), np.median(per_cell), lower / parts.sum(), np.concatenate(powers)
+
+
+def test_synthetic_radar_matches_the_real_frame(tmp_path):
+    """The defaults against REAL_FRAME, the real mmBody frame's numbers, at its distance."""
+    from mmflow_data.synth.radar import REAL_FRAME
+
+    root = tmp_path / "calib"
+    d = REAL_FRAME["subject_distance_m"]
+    synthesize(root, SynthConfig(train_sequences=3, test_scenes=(), frames=8, seed=11, distance_m=(d, d + 0.1)),
+               progress=False)
+    returns, per_cell, lower_share, power = _calibration_stats(root)
+    real = REAL_FRAME["body_returns_within_0.15m"]
+    assert 0.85 * real <= returns <= 1.15 * real, returns
+    assert 0.8 * REAL_FRAME["returns_per_angle_cell"] <= per_cell <= 1.2 * REAL_FRAME["returns_per_angle_cell"], per_cell
+    assert lower_share < 0.01  # the real frame: no shin or foot return at all
+    on_grid = np.abs(power / POWER_STEP_DB - np.round(power / POWER_STEP_DB)) < 1e-3
+    assert on_grid.all() and power.min() >= REAL_FRAME["power_min_db"] and power.max() <= REAL_FRAME["power_max_db"]
+
+
+def test_real_frame_numbers_follow_the_reference_file():
+    import re
+    from pathlib import Path
+
+    from mmflow_data.synth.radar import REAL_FRAME
+
+    ref = Path(__file__).resolve().parents[2] / "shared" / "reference" / "mmbody_format.md"
+    if not ref.is_file():
+        pytest.skip("shared/reference/mmbody_format.md is not beside this checkout")
+    text = ref.read_text()
+    assert re.search(r"within 0\.15 m of all 54 bone segments \| (\d+)", text).group(1) == str(
+        REAL_FRAME["body_returns_within_0.15m"])
+    assert f"occupy only {REAL_FRAME['occupied_angle_cells']} distinct (u, w) cells" in text
+    assert f"{REAL_FRAME['power_min_db']} .. {REAL_FRAME['power_max_db']}" in text
+    assert "left / right shin | **0 / 0**" in text and "left / right foot | **0 / 0**" in text

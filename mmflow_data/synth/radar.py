@@ -3,9 +3,26 @@ then one detection per occupied resolution cell.
 
 Step 1 samples the visible surface with dense rays from the origin (open3d
 ``RaycastingScene``; first hits only, so occlusion is real). Step 2 spreads every
-hit over neighbouring (u, w) cells with a Gaussian beam of ``beam_sigma_cells`` and
-bins it into range x radial-velocity x u x w cells; each occupied cell whose power
-passes the threshold becomes one detection placed at the cell's grid values.
+hit over neighbouring cells with the radar's point-spread function (Gaussian in range
+and Doppler bins, optionally in angle) and bins it into range x radial-velocity x u x w
+cells; each occupied cell whose power passes the threshold becomes one detection
+placed at the cell's grid values.
+
+Calibrated to the real mmBody frame of ``shared/reference/mmbody_format.md`` (subject at
+3.5 m; ``REAL_FRAME`` holds its numbers, ``tests/test_synth.py`` checks the defaults
+against them on a fixed seed):
+
+- body returns within 0.15 m of the skeleton: real 452; the defaults give about 465
+  (the old angle-spread radar gave 640, too dense);
+- returns per occupied (u, w) angle cell: real 452 / 104 = 4.3 (1 to 9, median about 4),
+  because the radar reports several range and Doppler bins per angle cell; the defaults
+  spread each hit over +-1 range and Doppler bins and not in angle, giving about 3.7
+  (the old radar spread over 3 x 3 angle cells and gave 2.0-2.4);
+- power on the 0.0625 dB grid between 88.9375 and 140.5 dB, as every real row;
+- no shin or foot returns (real: 0 of 452; nothing below Z = -0.38 m at the subject's
+  depth): the cause is undocumented, the default assumes an obstacle closer than the
+  minimum range (``lower_body='occluded'``); 'lobe' assumes the beam's lower edge and
+  'visible' sees the whole body, as the radar before this calibration did.
 
 Grid (measured on real mmBody): range 0.1066 m, radial velocity 0.070953369 m/s,
 u = x/r 0.01578, w = z/r 0.02104, power 0.0625 dB steps. Radar frame: X right,
@@ -32,13 +49,27 @@ U_LIMITS = (-0.777, 0.819)   # sine of azimuth -51..+55 deg
 W_LIMITS = (-0.276, 0.292)   # sine of elevation -16..+17 deg
 RANGE_LIMITS_M = (2.1, 22.9)
 #: Detected power is clipped to this band (dB) inside the real data's range.
-POWER_CLIP_DB = (POWER_MIN_DB + 0.9, POWER_MAX_DB - 0.5)
+POWER_CLIP_DB = (88.9375, 140.5)  # the real data's extremes, both on the 0.0625 dB grid
+#: The real frame's statistics the defaults are calibrated against (mmbody_format.md).
+REAL_FRAME = {"subject_distance_m": 3.5, "body_returns_within_0.15m": 452, "occupied_angle_cells": 104,
+              "returns_per_angle_cell": 452 / 104, "lower_leg_returns": 0, "power_min_db": 88.9375,
+              "power_max_db": 140.5}
 #: Cell key grid (range, velocity, u, w bins) and the offset that makes each index
 #: non-negative: velocity bins -256..255 (+-18 m/s), u -128..127, w -64..63.
 CELL_GRID_SHAPE = (1024, 512, 256, 128)
 CELL_ORIGIN = (0, 256, 128, 64)
 #: Incidence cosines below this are raised to it: grazing hits still return a little.
 MIN_INCIDENCE_COS = 0.05
+#: Why the lower legs return nothing (the real frame: no return below Z = -0.38 m at the
+#: subject's depth): 'occluded' puts a static obstacle closer than the radar's minimum
+#: range (so it is never reported) between the radar and the legs; 'lobe' attenuates
+#: returns below an elevation by the beam's lower edge; 'visible' sees the whole body.
+LOWER_BODY_CAUSES = ("occluded", "lobe", "visible")
+#: The occluder stands at this share of the subject's initial distance, its top on the
+#: line of sight to Z = OCCLUDED_BELOW_Z_M at the subject, its width the subject's +- 1 m.
+OCCLUDER_DISTANCE_SHARE, OCCLUDED_BELOW_Z_M, OCCLUDER_HALF_WIDTH_M = 0.45, -0.38, 1.0
+#: 'lobe': returns below elevation w = LOBE_EDGE_W lose LOBE_DB_PER_W dB per unit of w.
+LOBE_EDGE_W, LOBE_DB_PER_W = -0.10, 600.0
 #: Multipath ghosts lie this much farther than their body cell (m) and this much weaker (dB).
 GHOST_DELAY_M = (0.5, 1.5)
 GHOST_LOSS_DB = (6.0, 12.0)
@@ -50,22 +81,27 @@ NOISE_EXCESS_DB = 2.0
 
 @dataclass(frozen=True)
 class RadarConfig:
-    """Simulation parameters. Powers in dB; the defaults give about 400-800 body returns
-    for a subject at 3.5 m and about 5000 clutter returns per frame."""
+    """Simulation parameters, calibrated to the real frame (module docstring). Powers in
+    dB; a subject at 3.5 m gives about 465 body returns within 0.15 m of the skeleton."""
 
     doppler_sign: float = 1.0
-    beam_sigma_cells: float = 0.7
-    spread_cells: int = 1
+    beam_sigma_cells: float = 0.7    # angle spread (used when spread_cells > 0)
+    spread_cells: int = 0
+    range_spread_bins: int = 1       # point-spread function in range: +- bins, Gaussian sigma
+    range_sigma_bins: float = 0.6
+    doppler_spread_bins: int = 1     # and in Doppler (micro-motion within a frame)
+    doppler_sigma_bins: float = 0.6
     body_subrays: int = 3
     power_offset_db: float = 146.0
-    threshold_db: float = 96.0
+    threshold_db: float = 98.0
     power_noise_db: float = 2.0
-    dropout: float = 0.15
+    dropout: float = 0.5
     body_reflectivity: float = 1.0
     room_reflectivity: float = 0.06
     ghosts_per_frame: int = 4
     noise_detections: int = 60
     ideal: bool = False              # every ray hit at its exact position and velocity: no cells, ghosts or noise
+    lower_body: str = "occluded"     # one of LOWER_BODY_CAUSES: why the real frame has no shin or foot returns
 
 
 def grid_to_xyz(r_bin: np.ndarray, u_bin: np.ndarray, w_bin: np.ndarray) -> np.ndarray:
@@ -90,7 +126,19 @@ def quantise_velocity(v: np.ndarray) -> np.ndarray:
     return np.where(q == 0.0, -0.0, q)
 
 
-def _room_mesh(rng: np.random.Generator, subject_xy: np.ndarray):
+def _occluder(subject_xy: np.ndarray, floor_z: float):
+    """The static obstacle of lower_body='occluded' (a trimesh box), closer than the
+    minimum range so that it blocks rays but is never itself reported."""
+    import trimesh
+
+    y = min(OCCLUDER_DISTANCE_SHARE * subject_xy[1], RANGE_LIMITS_M[0] - 0.3)
+    top = OCCLUDED_BELOW_Z_M * y / subject_xy[1]
+    size = [2 * OCCLUDER_HALF_WIDTH_M * y / subject_xy[1] + 0.2, 0.05, top - floor_z]
+    centre = [subject_xy[0] * y / subject_xy[1], y, (top + floor_z) / 2]
+    return trimesh.creation.box(size, trimesh.transformations.translation_matrix(centre))
+
+
+def _room_mesh(rng: np.random.Generator, subject_xy: np.ndarray, lower_body: str = "visible"):
     import trimesh
 
     floor_z = -rng.uniform(0.9, 1.2)
@@ -113,6 +161,8 @@ def _room_mesh(rng: np.random.Generator, subject_xy: np.ndarray):
         size = rng.uniform([0.4, 0.4, 0.4], [1.2, 1.0, 1.2])
         boxes.append(trimesh.creation.box(size, trimesh.transformations.translation_matrix([x, y, floor_z + size[2] / 2])))
         placed += 1
+    if lower_body == "occluded":
+        boxes.append(_occluder(subject_xy, floor_z))
     room = trimesh.util.concatenate(boxes)
     return np.asarray(room.vertices, np.float32), np.asarray(room.faces, np.uint32), floor_z
 
@@ -121,8 +171,10 @@ class RadarSimulator:
     """Simulates frames of one sequence: a fixed room and a moving body."""
 
     def __init__(self, cfg: RadarConfig, rng: np.random.Generator, subject_xy: np.ndarray):
+        if cfg.lower_body not in LOWER_BODY_CAUSES:
+            raise ValueError(f"lower_body {cfg.lower_body!r}: expected one of {', '.join(LOWER_BODY_CAUSES)}")
         self.cfg = cfg
-        self.room_vertices, self.room_faces, self.floor_z = _room_mesh(rng, subject_xy)
+        self.room_vertices, self.room_faces, self.floor_z = _room_mesh(rng, subject_xy, cfg.lower_body)
         uu = np.arange(np.ceil(U_LIMITS[0] / U_STEP), np.floor(U_LIMITS[1] / U_STEP) + 1)
         ww = np.arange(np.ceil(W_LIMITS[0] / W_STEP), np.floor(W_LIMITS[1] / W_STEP) + 1)
         self._cells_u, self._cells_w = [a.ravel() for a in np.meshgrid(uu, ww, indexing="ij")]
@@ -190,27 +242,31 @@ class RadarSimulator:
         cos_inc = np.abs(np.einsum("nc,nc->n", hits.normal, hits.dirs))
         refl = np.where(hits.on_body, cfg.body_reflectivity, cfg.room_reflectivity)
         speckle = rng.exponential(1.0, hits.range_m.size)
-        return hits.area * refl * np.maximum(cos_inc, MIN_INCIDENCE_COS) * speckle / hits.range_m ** 4
+        p = hits.area * refl * np.maximum(cos_inc, MIN_INCIDENCE_COS) * speckle / hits.range_m ** 4
+        if cfg.lower_body == "lobe":
+            p = p * 10 ** (-LOBE_DB_PER_W * np.maximum(0.0, LOBE_EDGE_W - hits.dirs[:, 2]) / 10)
+        return p
 
     def _bin(self, hits: "Hits", disp: np.ndarray, v_true: np.ndarray, p_lin: np.ndarray,
              rng: np.random.Generator) -> "Cells":
-        """Spread each hit over the neighbouring angle cells with the beam, sum powers per
-        range x velocity x u x w cell, and keep the cells above threshold (minus dropout);
-        each kept cell carries the power-weighted mean velocity, body share, surface
-        point and displacement of its hits."""
+        """Spread each hit over neighbouring cells with the radar's point-spread function
+        (Gaussian in angle, range and Doppler bins), sum powers per range x velocity x u x
+        w cell, and keep the cells above threshold (minus dropout); each kept cell
+        carries the power-weighted mean velocity, body share, surface point and
+        displacement of its hits."""
         cfg = self.cfg
         d, r = hits.dirs, hits.range_m
-        hu, hw = d[:, 0] / U_STEP, d[:, 2] / W_STEP
-        offs = np.arange(-cfg.spread_cells, cfg.spread_cells + 1)
-        du, dw = [a.ravel() for a in np.meshgrid(offs, offs, indexing="ij")]
-        cell_u = np.round(hu)[:, None] + du[None]
-        cell_w = np.round(hw)[:, None] + dw[None]
-        g = np.exp(-((cell_u - hu[:, None]) ** 2 + (cell_w - hw[:, None]) ** 2) / (2 * cfg.beam_sigma_cells ** 2))
-        n_off = du.size
-        r_bin = np.repeat(np.round(r / RANGE_STEP_M).astype(np.int64), n_off)
-        v_bin = np.repeat(np.round(v_true / VELOCITY_STEP_MPS).astype(np.int64), n_off)
-        key = np.ravel_multi_index((r_bin, v_bin + CELL_ORIGIN[1], cell_u.ravel().astype(np.int64) + CELL_ORIGIN[2],
-                                    cell_w.ravel().astype(np.int64) + CELL_ORIGIN[3]), CELL_GRID_SHAPE)
+        centre = np.stack([r / RANGE_STEP_M, v_true / VELOCITY_STEP_MPS, d[:, 0] / U_STEP, d[:, 2] / W_STEP], 1)
+        spreads = (cfg.range_spread_bins, cfg.doppler_spread_bins, cfg.spread_cells, cfg.spread_cells)
+        sigmas = (cfg.range_sigma_bins, cfg.doppler_sigma_bins, cfg.beam_sigma_cells, cfg.beam_sigma_cells)
+        offsets = np.stack([a.ravel() for a in np.meshgrid(*(np.arange(-n, n + 1) for n in spreads), indexing="ij")], 1)
+        n_off = len(offsets)
+        cells = np.round(centre)[:, None, :] + offsets[None]               # (H, n_off, 4)
+        spread_dims = [i for i, n in enumerate(spreads) if n > 0]  # a dimension without spread is plain binning
+        z = (cells[..., spread_dims] - centre[:, None, spread_dims]) / np.array(sigmas)[spread_dims]
+        g = np.exp(-(z ** 2).sum(-1) / 2)
+        idx = cells.reshape(-1, 4).astype(np.int64) + np.array(CELL_ORIGIN)
+        key = np.ravel_multi_index(tuple(idx.T), CELL_GRID_SHAPE)
         w = (p_lin[:, None] * g).ravel()
         uniq, inv = np.unique(key, return_inverse=True)
         P = np.bincount(inv, w)
