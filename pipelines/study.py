@@ -141,8 +141,9 @@ def one_run(out: Path, factor: str, label: str, overrides: dict, dataset: str, s
 
 
 def run_study(out: Path, factors: list[str], seeds: int, data: StudyData, publish: Path | None,
-              progress: bool) -> Path:
-    """Every run of ``factors`` (resumable), study.json after each, then study.md."""
+              progress: bool, only: tuple[str, ...] = ()) -> Path:
+    """Every run of ``factors`` (resumable; with ``only``, the settings whose label holds
+    one of those strings, the default always), study.json after each, then study.md."""
     from .report import write_json
     from .study_report import write_study_report
 
@@ -152,6 +153,8 @@ def run_study(out: Path, factors: list[str], seeds: int, data: StudyData, publis
     have = {(r["factor"], r["setting"], r["seed"]) for r in done}
     for factor in factors:
         for label, overrides, dataset in FACTORS[factor]:
+            if only and factor != "default" and not any(o in label for o in only):
+                continue
             for seed in range(seeds):
                 if (factor, label, seed) in have:
                     continue
@@ -172,8 +175,10 @@ def run_study(out: Path, factors: list[str], seeds: int, data: StudyData, publis
 @click.option("--config", default="cpu", show_default=True, help="Base training config (tiny for a smoke run).")
 @click.option("--publish", type=click.Path(path_type=Path), default=None,
               help="Copy study.json, study.md and the plots here after every run (e.g. pipelines/results).")
+@click.option("--only", default="", help="Comma-separated label fragments: run only the settings that hold one "
+              "(e.g. 'doppler,r_hat,64 subjects,ideal').")
 @click.option("--quiet", is_flag=True)
-def main(out, factors, seeds, train_subjects, frames, budget, config, publish, quiet):
+def main(out, factors, seeds, train_subjects, frames, budget, config, publish, only, quiet):
     """Run the study (resumable) and write OUT/study.json and study.md."""
     names = [f for f in factors.split(",") if f]
     unknown = [f for f in names if f not in FACTORS]
@@ -181,7 +186,7 @@ def main(out, factors, seeds, train_subjects, frames, budget, config, publish, q
         raise click.UsageError(f"--factors: unknown {unknown} (known: {', '.join(FACTORS)})")
     data = StudyData(train_subjects=train_subjects, frames=frames, sample_budget=budget, config=config)
     report = run_study(out, ["default"] + [f for f in names if f != "default"], seeds, data, publish,
-                       progress=not quiet)
+                       progress=not quiet, only=tuple(o for o in only.split(",") if o))
     click.echo(f"report: {report}")
 
 
