@@ -14,6 +14,15 @@ from .mmbody import MeshFrame
 
 SOLVERS = ("kinematic", "kabsch")
 CROP_TARGETS = ("skeleton", "mesh")
+#: How a return's flow is derived: its part's rigid transform (the paper's rule), the
+#: motion of the nearest mesh surface, or the mesh motion near joints blending into the
+#: rigid one away from them (``blend_flow``).
+FLOW_RULES = ("rigid", "mesh", "blend")
+#: The blend uses the mesh motion within BLEND_NEAR_M of the nearest body joint, where
+#: skinning is least rigid, the rigid motion beyond BLEND_FAR_M, and a linear mix between.
+BLEND_NEAR_M, BLEND_FAR_M = 0.05, 0.15
+#: The body joints (pelvis to wrists, SMPL-X 0..21) whose distance drives the blend.
+BODY_JOINTS = slice(0, 22)
 #: Distances within this of the minimum count as a tie (m).
 TIE_TOLERANCE_M = 1e-9
 
@@ -23,7 +32,7 @@ class AnnotateConfig:
     """radius_m: crop radius; crop_to: 'skeleton' (bone segments, the paper's rule) or
     'mesh' (mesh vertices); solver: 'kinematic' or 'kabsch'; min_part_vertices: fewer
     vertices make a Kabsch part invalid; mesh_flow: also derive the non-rigid flow from
-    the ``mesh_flow_k`` nearest vertices."""
+    the ``mesh_flow_k`` nearest vertices; flow: the rule of the stored ``flow`` (FLOW_RULES)."""
 
     radius_m: float = 0.15
     crop_to: str = "skeleton"
@@ -31,8 +40,11 @@ class AnnotateConfig:
     min_part_vertices: int = 10
     mesh_flow: bool = False
     mesh_flow_k: int = 4
+    flow: str = "rigid"
 
     def __post_init__(self):
+        if self.flow not in FLOW_RULES:
+            raise UserError(f"unknown flow rule '{self.flow}' (choose from {', '.join(FLOW_RULES)})")
         if self.solver not in SOLVERS:
             raise UserError(f"unknown solver '{self.solver}' (choose from {', '.join(SOLVERS)})")
         if self.crop_to not in CROP_TARGETS:
@@ -278,3 +290,40 @@ def mesh_flow(points: np.ndarray, verts_a: np.ndarray, verts_b: np.ndarray, k: i
     w = 1.0 / np.maximum(d, 1e-6)
     w /= w.sum(axis=1, keepdims=True)
     return np.einsum("nk,nkc->nc", w, verts_b[idx] - verts_a[idx])
+
+
+def joint_distance(points: np.ndarray, joints: np.ndarray) -> np.ndarray:
+    """Distance (N,) of each point to its nearest body joint (SMPL-X joints 0..21), m."""
+    if len(points) == 0:
+        return np.zeros(0)
+    J = joints[BODY_JOINTS]
+    return np.sqrt(((points[:, None, :] - J[None]) ** 2).sum(-1).min(axis=1))
+
+
+def blend_flow(rigid: np.ndarray, mesh: np.ndarray, dist_m: np.ndarray, near_m: float = BLEND_NEAR_M,
+               far_m: float = BLEND_FAR_M) -> np.ndarray:
+    """w * rigid + (1 - w) * mesh with w = clip((d - near) / (far - near), 0, 1): the mesh
+    motion at the joints, the rigid one away from them. (N, 3)."""
+    w = np.clip((dist_m - near_m) / (far_m - near_m), 0.0, 1.0)[:, None]
+    return w * rigid + (1.0 - w) * mesh
+
+
+def error_terms(points: np.ndarray, label: np.ndarray, true_part: np.ndarray, surface: np.ndarray,
+                true_motion: np.ndarray, transforms: np.ndarray) -> dict[str, np.ndarray]:
+    """The annotation error of the rigid rule split into its causes, each (N, 3), with
+    p the labelled part, q the true part of the surface point x the return came from,
+    y the (quantised) return and d the true motion of x:
+
+        T_p y - y - d = (T_p - T_q) y          label: the wrong part's motion
+                      + (T_q x - x - d)        skin: a rigid part against non-rigid skin
+                      + (R_q - I) (y - x)      offset: moving the return's offset rigidly
+
+    The three add up to the total exactly; 'offset' is what no per-point rule on quantised
+    returns can avoid."""
+    Tp, Tq = transforms[label], transforms[true_part]
+    moved_p = np.einsum("nij,nj->ni", Tp[:, :3, :3], points) + Tp[:, :3, 3]
+    moved_q = np.einsum("nij,nj->ni", Tq[:, :3, :3], points) + Tq[:, :3, 3]
+    surf_q = np.einsum("nij,nj->ni", Tq[:, :3, :3], surface) + Tq[:, :3, 3]
+    offset = np.einsum("nij,nj->ni", Tq[:, :3, :3], points - surface) - (points - surface)
+    return {"label": moved_p - moved_q, "skin": surf_q - surface - true_motion, "offset": offset,
+            "total": moved_p - points - true_motion}

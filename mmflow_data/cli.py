@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .annotate import CROP_TARGETS, SOLVERS
+from .annotate import CROP_TARGETS, FLOW_RULES, SOLVERS
 from .errors import GuardedGroup, debug_option
 from .export import EXPORT_FORMATS
 from .stats import DOPPLER_CHECK_SPLITS
@@ -108,6 +108,9 @@ def annotate_options(f):
         click.option("--doppler-sign", type=click.Choice(DOPPLER_SIGNS), default="1", show_default=True,
                      help="sigma of the measured prior (run 'mmflow doppler-check' to find it)."),
         click.option("--mesh-flow", is_flag=True, help="Also store the non-rigid flow from the nearest mesh vertices."),
+        click.option("--flow", "flow_rule", type=click.Choice(FLOW_RULES), default="rigid", show_default=True,
+                     help="The flow's rule: the part's rigid transform (the paper's), the nearest mesh surface's "
+                          "motion, or the mesh motion near joints blending into the rigid one away from them."),
         click.option("--body-model", type=click.Path(exists=True, dir_okay=False), default=None,
                      help="SMPL-X model file whose skinning weights assign vertices to parts."),
     ]
@@ -116,11 +119,13 @@ def annotate_options(f):
     return f
 
 
-def _prepare_config(radius_m, crop_to, solver, fps, doppler_scale, doppler_sign, mesh_flow, body_model, split="all"):
+def _prepare_config(radius_m, crop_to, solver, fps, doppler_scale, doppler_sign, mesh_flow, flow_rule, body_model,
+                    split="all"):
     from .annotate import AnnotateConfig
     from .prepare import PrepareConfig
 
-    return PrepareConfig(annotate=AnnotateConfig(radius_m=radius_m, crop_to=crop_to, solver=solver, mesh_flow=mesh_flow),
+    return PrepareConfig(annotate=AnnotateConfig(radius_m=radius_m, crop_to=crop_to, solver=solver, mesh_flow=mesh_flow,
+                                                 flow=flow_rule),
                          fps=fps, doppler_scale=doppler_scale, doppler_sign=float(doppler_sign), split=split,
                          body_model=body_model)
 
@@ -137,6 +142,8 @@ def _shard_config(path: Path, ctx: click.Context, opts: dict):
     cfg = config_from_dict(read_attrs(path).get("config") or {})
     given = {k: v for k, v in opts.items() if ctx.get_parameter_source(k) == ParameterSource.COMMANDLINE}
     ann = {k: given.pop(k) for k in ("radius_m", "crop_to", "solver", "mesh_flow") if k in given}
+    if "flow_rule" in given:
+        ann["flow"] = given.pop("flow_rule")
     if "doppler_sign" in given:
         given["doppler_sign"] = float(given["doppler_sign"])
     return replace(cfg, annotate=replace(cfg.annotate, **ann), **given)
@@ -217,7 +224,7 @@ def inspect(ctx, path, k, sequence, plot, ply, **opts):
               help="Pairs re-annotated with both solvers for the ground-truth fidelity (synthetic truth only; 0: off).")
 def stats(out_dir, as_json, fidelity_pairs):
     """Samples per split, points, flow magnitude, points per part, and ground-truth fidelity."""
-    from .stats import groundtruth_fidelity, shard_stats
+    from .stats import fidelity_decomposition, groundtruth_fidelity, shard_stats
     from .shards import ShardDataset
 
     st = shard_stats(out_dir)
@@ -225,6 +232,7 @@ def stats(out_dir, as_json, fidelity_pairs):
         a = ShardDataset(out_dir).attrs()
         src_root = Path(a["source_path"]).parents[1 if a["sequence"].startswith("train/") else 2]
         st["fidelity"] = groundtruth_fidelity(src_root, max_pairs=fidelity_pairs)
+        st["decomposition"] = fidelity_decomposition(src_root, max_pairs=fidelity_pairs)
     if as_json:
         click.echo(json.dumps(st, indent=1))
         return
@@ -239,6 +247,13 @@ def stats(out_dir, as_json, fidelity_pairs):
         click.echo(f"ground-truth error vs true motion, {solver}: mean {a['mean']:.2f} mm, median {a['median']:.2f}, p95 {a['p95']:.2f}")
         worst = sorted(((v["mean"], k) for k, v in d.items() if k != "all"), reverse=True)[:3]
         click.echo("    worst parts: " + ", ".join(f"{k} {v:.1f} mm" for v, k in worst))
+        dec = st["decomposition"]["solvers"][solver]
+        a = dec["all"]
+        click.echo("    causes (mean mm): " + ", ".join(f"{t} {a['term_' + t]['mean']:.2f}"
+                                                      for t in ("label", "skin", "offset")) +
+                   f"; wrong labels {dec['label_wrong_share'] * 100:.1f} %")
+        click.echo("    flow rules (median / p95 mm): " + ", ".join(
+            f"{r} {a['flow_' + r]['median']:.2f} / {a['flow_' + r]['p95']:.2f}" for r in ("rigid", "mesh", "blend")))
 
 
 @main.command("doppler-check")

@@ -13,8 +13,8 @@ import numpy as np
 
 from . import __version__
 from . import skeleton as sk
-from .annotate import (AnnotateConfig, crop_and_label, flow_from_parts, joint_part, mesh_flow, solve_part_transforms,
-                       vertex_parts)
+from .annotate import (AnnotateConfig, blend_flow, crop_and_label, flow_from_parts, joint_distance, joint_part,
+                       mesh_flow, solve_part_transforms, vertex_parts)
 from .doppler import measured_prior, radial_prior
 from .errors import UserError
 from .io import OutputFolder, atomic_write, plan_outputs
@@ -160,10 +160,18 @@ def annotate_pair_fields(rec: dict, mesh_a, mesh_b, cfg: PrepareConfig, vertex_p
     a = cfg.annotate
     pt = solve_part_transforms(mesh_a, mesh_b, a.solver, vertex_part, a.min_part_vertices)
     flow, ok = flow_from_parts(rec["points"], rec["part"], pt.transforms, pt.valid)
+    non_rigid = (mesh_flow(rec["points"], mesh_a.vertices, mesh_b.vertices, a.mesh_flow_k)
+                 if a.mesh_flow or a.flow != "rigid" else None)
+    if a.flow == "mesh":
+        flow, ok = non_rigid, np.ones(len(non_rigid), bool)
+    elif a.flow == "blend":
+        mixed = blend_flow(flow, non_rigid, joint_distance(rec["points"], mesh_a.joints))
+        flow = np.where(ok[:, None], mixed, non_rigid)  # where the part is invalid, the mesh motion alone
+        ok = np.ones(len(flow), bool)
     out = {"flow": flow, "flow_valid": ok, "prior_radial": radial_prior(flow, rec["points"]),
            "part_transforms": pt.transforms, "part_valid": pt.valid, "part_residual_mm": pt.residual_mm}
     if a.mesh_flow:
-        out["flow_mesh"] = mesh_flow(rec["points"], mesh_a.vertices, mesh_b.vertices, a.mesh_flow_k)
+        out["flow_mesh"] = non_rigid
     if truth is not None:
         out["flow_true"] = truth["displacement"][rec["raw_index"]]
     return out
@@ -234,7 +242,7 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
     attrs = {
         "source_path": str(seq.path), "sequence": seq.seq_id, "split": split, "radius_m": a.radius_m,
         "crop_to": a.crop_to, "fps": cfg.fps, "doppler_scale": cfg.doppler_scale,
-        "doppler_sign": cfg.doppler_sign, "solver": a.solver, "part_names": list(sk.PART_NAMES),
+        "doppler_sign": cfg.doppler_sign, "solver": a.solver, "flow_rule": a.flow, "part_names": list(sk.PART_NAMES),
         "coarse_names": list(sk.COARSE_NAMES), "skeleton_parents": sk.PARENTS,
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "package_version": __version__, "skipped_frames": skipped, "truth_unreadable": truth_unreadable,

@@ -11,6 +11,7 @@ from .annotate import SOLVERS
 from .doppler import DopplerFit, fit_doppler, radial_directions
 from .errors import UserError
 from .mmbody import MmBodyRoot, Sequence
+from .annotate import solve_part_transforms
 from .prepare import PrepareConfig, annotate_raw_pair, read_skin_weights, reference_vertex_parts
 
 
@@ -81,12 +82,7 @@ def groundtruth_fidelity(raw_root: Path, cfg: PrepareConfig = PrepareConfig(), m
     with a truth sidecar, overall and per part, over up to ``max_pairs`` pairs."""
     from dataclasses import replace
 
-    root = MmBodyRoot(raw_root)
-    pairs = [(s, k) for s in root for k, _ in s.pairs() if s.truth_path(k).is_file()]
-    if not pairs:
-        raise UserError(f"{raw_root}: no truth sidecar (truth/frame_K.npz); fidelity needs synthetic data")
-    step = max(1, len(pairs) // max_pairs)
-    pairs = pairs[::step][:max_pairs]
+    pairs = _truth_pairs(raw_root, max_pairs)
     parts = _SequenceParts(cfg)
     out = {}
     for solver in solvers:
@@ -101,6 +97,91 @@ def groundtruth_fidelity(raw_root: Path, cfg: PrepareConfig = PrepareConfig(), m
         out[solver] = {"all": _summary(e), **{sk.PART_NAMES[p]: _summary(e[ep == p])
                                               for p in range(sk.NUM_PARTS) if np.any(ep == p)}}
     return {"pairs": len(pairs), "solvers": out}
+
+
+#: Distance-to-joint bins (m) of the decomposition.
+JOINT_DISTANCE_BINS_M = (0.0, 0.05, 0.10, 0.15, np.inf)
+#: The goals of the better flow: its median at most this many times the offset term's,
+#: and its p95 this much below the rigid rule's before this work (7.75 mm).
+MEDIAN_GOAL_TIMES_OFFSET, P95_BEFORE_MM, P95_GOAL_CUT = 1.5, 7.75, 0.30
+
+
+def pair_error_terms(seq: Sequence, k: int, cfg: PrepareConfig, vertex_part: np.ndarray) -> dict | None:
+    """One synthetic pair: the error terms of ``annotate.error_terms`` (mm, per valid body
+    return) for the configured solver, the errors of the rigid, mesh and blend flows,
+    the label, true part and joint distance of each return. None without a truth sidecar."""
+    from scipy.spatial import cKDTree
+
+    from .annotate import blend_flow, error_terms, joint_distance, mesh_flow
+    from .mmbody import read_npz
+
+    rec, ma, mb, _ = annotate_raw_pair(seq, k, cfg, vertex_part)
+    if "flow_true" not in rec:
+        return None
+    surface = read_npz(seq.truth_path(k), ["surface_point"])["surface_point"][rec["raw_index"]]
+    pt = solve_part_transforms(ma, mb, cfg.annotate.solver, vertex_part, cfg.annotate.min_part_vertices)
+    true_part = vertex_part[cKDTree(ma.vertices).query(surface)[1]]
+    ok = rec["flow_valid"] & pt.valid[true_part]
+    y, d = rec["points"][ok], rec["flow_true"][ok]
+    terms = error_terms(y, rec["part"][ok], true_part[ok], surface[ok], d, pt.transforms)
+    rigid = rec["flow"][ok]
+    mesh = mesh_flow(y, ma.vertices, mb.vertices, cfg.annotate.mesh_flow_k)
+    dist = joint_distance(y, ma.joints)
+    flows = {"rigid": rigid, "mesh": mesh, "blend": blend_flow(rigid, mesh, dist)}
+    out = {f"term_{name}": np.linalg.norm(v, axis=1) * 1000 for name, v in terms.items()}
+    out.update({f"flow_{name}": np.linalg.norm(v - d, axis=1) * 1000 for name, v in flows.items()})
+    out.update(part=rec["part"][ok], true_part=true_part[ok], joint_distance_m=dist)
+    return out
+
+
+def fidelity_decomposition(raw_root: Path, cfg: PrepareConfig = PrepareConfig(), max_pairs: int = 200,
+                           solvers=SOLVERS) -> dict:
+    """Per solver: the ground truth's error against the synthetic truth split into its
+    causes (wrong label, non-rigid skin, the return's offset; ``annotate.error_terms``),
+    overall, per part and per distance to the nearest joint; and the errors of the rigid,
+    mesh and blend flows, with the goals marked."""
+    from dataclasses import replace
+
+    pairs = _truth_pairs(raw_root, max_pairs)
+    parts = _SequenceParts(cfg)
+    out = {}
+    for solver in solvers:
+        c = replace(cfg, annotate=replace(cfg.annotate, solver=solver))
+        rows = [r for seq, k in pairs if (r := pair_error_terms(seq, k, c, parts(seq))) is not None]
+        cat = {key: np.concatenate([r[key] for r in rows]) for key in rows[0]}
+        out[solver] = _decomposition_tables(cat)
+    return {"pairs": len(pairs), "solvers": out}
+
+
+def _decomposition_tables(cat: dict) -> dict:
+    """Summaries of the terms and flows overall, per part and per joint-distance bin."""
+    terms = [k for k in cat if k.startswith(("term_", "flow_"))]
+    res = {"all": {k: _summary(cat[k]) for k in terms}, "label_wrong_share": float(np.mean(cat["part"] !=
+                                                                                         cat["true_part"]))}
+    res["per_part"] = {sk.PART_NAMES[p]: {k: _summary(cat[k][cat["part"] == p]) for k in terms}
+                       for p in range(sk.NUM_PARTS) if np.any(cat["part"] == p)}
+    b = JOINT_DISTANCE_BINS_M
+    res["per_joint_distance"] = {
+        f"{b[i] * 100:.0f}-{b[i + 1] * 100:.0f} cm" if np.isfinite(b[i + 1]) else f">{b[i] * 100:.0f} cm":
+            {k: _summary(cat[k][(cat["joint_distance_m"] >= b[i]) & (cat["joint_distance_m"] < b[i + 1])])
+             for k in terms} for i in range(len(b) - 1)}
+    flows = {k[5:]: res["all"][k] for k in terms if k.startswith("flow_")}
+    best = min(flows, key=lambda f: flows[f]["median"])
+    offset_median = res["all"]["term_offset"]["median"]
+    res["best_flow"] = best
+    res["goals"] = {"median_at_most_1.5x_offset": flows[best]["median"] <= MEDIAN_GOAL_TIMES_OFFSET * offset_median,
+                    "p95_30pct_below_7.75mm": flows[best]["p95"] <= (1 - P95_GOAL_CUT) * P95_BEFORE_MM}
+    return res
+
+
+def _truth_pairs(raw_root: Path, max_pairs: int) -> list:
+    """Up to ``max_pairs`` evenly spaced pairs that have a truth sidecar."""
+    root = MmBodyRoot(raw_root)
+    pairs = [(s, k) for s in root for k, _ in s.pairs() if s.truth_path(k).is_file()]
+    if not pairs:
+        raise UserError(f"{raw_root}: no truth sidecar (truth/frame_K.npz); fidelity needs synthetic data")
+    step = max(1, len(pairs) // max_pairs)
+    return pairs[::step][:max_pairs]
 
 
 #: The splits doppler-check may fit on; 'train' by default, so that the protocol is

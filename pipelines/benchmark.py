@@ -90,7 +90,7 @@ def run_benchmark(out: Path, train_subjects: int = 16, test_subjects: int = 4, f
     """Every step of the benchmark into ``out`` (resumable); returns the report's path."""
     from diff_model.config import load_config
     from mmflow_data.prepare import PrepareConfig, prepare
-    from mmflow_data.stats import groundtruth_fidelity
+    from mmflow_data.stats import fidelity_decomposition, groundtruth_fidelity
     from mmflow_data.synth import SynthConfig
 
     from .report import machine_info
@@ -106,6 +106,7 @@ def run_benchmark(out: Path, train_subjects: int = 16, test_subjects: int = 4, f
     prep = prepare(raw, shards, PrepareConfig(), progress=progress)
     click.echo("[benchmark] ground-truth fidelity against the synthetic truth")
     fidelity = groundtruth_fidelity(raw, max_pairs=300)
+    decomposition = fidelity_decomposition(raw, max_pairs=300)
     base = load_config(config, epochs=epochs, seed=seed)
     trained, configs, train_logs = train_variants(out, shards, base, progress)
     click.echo("[benchmark] evaluate every method on the test split")
@@ -120,7 +121,7 @@ def run_benchmark(out: Path, train_subjects: int = 16, test_subjects: int = 4, f
         "dataset": {"train_subjects": train_subjects, "test_subjects": test_subjects, "frames": frames, "seed": seed,
                     "samples": prep["splits"]},
         "configs": configs, "train": train_logs, "synth": log["synth"], "ode_steps": sweep,
-        "groundtruth_fidelity": fidelity, "milliflow": milliflow}
+        "groundtruth_fidelity": fidelity, "fidelity_decomposition": decomposition, "milliflow": milliflow}
     command = (f"python -m pipelines.benchmark --train-subjects {train_subjects} --test-subjects {test_subjects} "
                f"--frames {frames} --epochs {base.epochs} --config {config} --seed {seed}")
     return write_benchmark_report(out, command, base, results, oracle_name, results_json, publish)
@@ -196,6 +197,50 @@ def _fidelity_rows(fidelity: dict) -> list[str]:
     return rows
 
 
+def _stat(v: dict) -> str:
+    return f"{v['mean']:.2f} / {v['median']:.2f} / {v['p95']:.2f}" if v.get("n") else "–"
+
+
+def decomposition_rows(dec: dict) -> list[str]:
+    """The fidelity decomposition as Markdown: causes per solver, the three flow rules
+    with the goals, the error against distance to the nearest joint, the worst parts."""
+    from mmflow_data.stats import MEDIAN_GOAL_TIMES_OFFSET, P95_BEFORE_MM, P95_GOAL_CUT
+
+    md = ["Each return's error splits exactly into (a) *label*: the wrong part's motion, (b) *skin*: the rigid "
+          "part transform applied to the true surface point against that point's true motion, (c) *offset*: "
+          "(R - I) e, moving the quantised return's offset e from the surface rigidly. Mean / median / p95, mm:", "",
+          "| solver | wrong labels | (a) label | (b) skin | (c) offset | total (rigid flow) |", "|---|---|---|---|---|---|"]
+    for solver, d in dec["solvers"].items():
+        a = d["all"]
+        md.append(f"| {solver} | {d['label_wrong_share'] * 100:.1f} % | {_stat(a['term_label'])} | "
+                  f"{_stat(a['term_skin'])} | {_stat(a['term_offset'])} | {_stat(a['term_total'])} |")
+    d = dec["solvers"]["kinematic"]
+    a = d["all"]
+    goal_med = MEDIAN_GOAL_TIMES_OFFSET * a["term_offset"]["median"]
+    goal_p95 = (1 - P95_GOAL_CUT) * P95_BEFORE_MM
+    md += ["", "Flow rules against the truth (kinematic transforms; `prepare --flow rigid|mesh|blend`), mean / median / "
+           "p95, mm:", "", "| flow | error |", "|---|---|"]
+    md += [f"| {rule}{' (default, the paper)' if rule == 'rigid' else ''} | {_stat(a['flow_' + rule])} |"
+           for rule in ("rigid", "mesh", "blend")]
+    g = d["goals"]
+    md += ["", f"Best: **{d['best_flow']}**. Goal: median at most {MEDIAN_GOAL_TIMES_OFFSET}x the offset term's "
+           f"({goal_med:.2f} mm): **{'met' if g['median_at_most_1.5x_offset'] else 'not met'}** "
+           f"({a['flow_' + d['best_flow']]['median']:.2f}). Goal: p95 at most {goal_p95:.2f} mm (30 % below "
+           f"{P95_BEFORE_MM} mm): **{'met' if g['p95_30pct_below_7.75mm'] else 'not met'}** "
+           f"({a['flow_' + d['best_flow']]['p95']:.2f}).", "",
+           "| distance to nearest joint | returns | rigid median | mesh median | blend median | (c) offset median |",
+           "|---|---|---|---|---|---|"]
+    for b, v in d["per_joint_distance"].items():
+        md.append(f"| {b} | {v['term_total'].get('n', 0)} | {v['flow_rigid'].get('median', 0):.2f} | "
+                  f"{v['flow_mesh'].get('median', 0):.2f} | {v['flow_blend'].get('median', 0):.2f} | "
+                  f"{v['term_offset'].get('median', 0):.2f} |")
+    worst = sorted(d["per_part"].items(), key=lambda kv: -kv[1]["term_total"]["mean"])[:6]
+    md += ["", "| part (worst by mean) | (a) label | (b) skin | (c) offset | rigid | mesh |", "|---|---|---|---|---|---|"]
+    md += [f"| {p} | {_stat(v['term_label'])} | {_stat(v['term_skin'])} | {_stat(v['term_offset'])} | "
+           f"{_stat(v['flow_rigid'])} | {_stat(v['flow_mesh'])} |" for p, v in worst]
+    return md
+
+
 def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_name: str, res: dict,
                            publish: Path | None) -> Path:
     """report.md, the plots and results.json (with the aggregates), copied to ``publish``."""
@@ -237,6 +282,7 @@ def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_
         f"Error of the annotation itself, |s_i - true displacement| over {res['groundtruth_fidelity']['pairs']} pairs, "
         "measured against the synthetic truth sidecar (real mmBody has no such truth):", "",
         *_fidelity_rows(res["groundtruth_fidelity"]), "",
+        "### Where the error comes from", "", *decomposition_rows(res["fidelity_decomposition"]), "",
     ]
     if mf:
         md += ["## Table I layout: milliFlow format", "",

@@ -209,3 +209,47 @@ def test_mesh_crop_and_mesh_flow(synth_root):
     t = np.array([0.01, -0.02, 0.005])
     pts = r.xyz[mask]
     assert np.allclose(mesh_flow(pts, m.vertices, m.vertices + t), t, atol=1e-12)  # a translation is exact
+
+
+def test_error_terms_add_up_to_the_total_and_vanish_where_they_should():
+    from mmflow_data.annotate import error_terms
+
+    rng = np.random.default_rng(0)
+    T = np.tile(np.eye(4), (sk.NUM_PARTS, 1, 1))
+    for p in range(sk.NUM_PARTS):
+        T[p, :3, :3] = _rot(rng.normal(size=3), rng.uniform(0, 0.2))
+        T[p, :3, 3] = rng.normal(scale=0.02, size=3)
+    y = rng.normal(size=(200, 3)) + [0, 3, 0]
+    x = y + rng.normal(scale=0.03, size=(200, 3))
+    label, true = rng.integers(0, sk.NUM_PARTS, 200), rng.integers(0, sk.NUM_PARTS, 200)
+    d = rng.normal(scale=0.01, size=(200, 3))
+    t = error_terms(y, label, true, x, d, T)
+    assert np.allclose(t["label"] + t["skin"] + t["offset"], t["total"], atol=1e-12)
+    same = error_terms(y, true, true, x, d, T)
+    assert np.abs(same["label"]).max() == 0.0
+    rigid_truth = np.einsum("nij,nj->ni", T[true, :3, :3], x) + T[true, :3, 3] - x
+    exact = error_terms(y, true, true, x, rigid_truth, T)
+    assert np.abs(exact["skin"]).max() < 1e-12  # a rigid body: no skin term
+    on_surface = error_terms(x, true, true, x, rigid_truth, T)
+    assert np.abs(on_surface["total"]).max() < 1e-12  # returns on the surface, rigid motion: exact
+
+
+def test_flow_rules_in_prepare(synth_root, tmp_path):
+    from mmflow_data.annotate import blend_flow
+    from mmflow_data.prepare import PrepareConfig, prepare
+    from mmflow_data.shards import ShardDataset
+
+    out = {}
+    for rule in ("rigid", "mesh", "blend"):
+        cfg = PrepareConfig(annotate=dataclasses.replace(PrepareConfig().annotate, flow=rule, mesh_flow=True))
+        prepare(synth_root, tmp_path / rule, cfg, progress=False)
+        out[rule] = ShardDataset(tmp_path / rule)
+        assert out[rule].attrs()["flow_rule"] == rule
+    r, m, b = (out[k][0] for k in ("rigid", "mesh", "blend"))
+    assert np.allclose(m["flow"], r["flow_mesh"]) and m["flow_valid"].all()
+    assert not np.allclose(r["flow"], m["flow"])
+    w_one = blend_flow(r["flow"], m["flow"], np.full(len(r["flow"]), 1.0))
+    assert np.allclose(w_one, r["flow"]) and np.allclose(blend_flow(r["flow"], m["flow"], np.zeros(len(r["flow"]))),
+                                                         m["flow"])
+    with pytest.raises(ValueError, match="unknown flow rule"):
+        AnnotateConfig(flow="magic")
