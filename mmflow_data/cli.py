@@ -11,6 +11,7 @@ from .errors import GuardedGroup, debug_option
 from .export import EXPORT_FORMATS
 from .stats import DOPPLER_CHECK_SPLITS
 from .synth.radar import LOWER_BODY_CAUSES, RadarConfig
+from .views import VIEWS
 from .mmbody import MmBodyRoot, validate_sequence
 
 DOPPLER_SIGNS = ("1", "-1")
@@ -184,18 +185,37 @@ def prepare(raw_root, out_dir, split, workers, **opts):
 
 @main.command()
 @click.argument("path", type=click.Path(exists=True, path_type=Path))
-@click.option("--frame", "k", type=int, required=True, help="Frame K of the pair (K, K+1).")
+@click.option("--frame", "k", type=int, default=None, help="Frame K of the pair (K, K+1).")
 @click.option("--sequence", default=None, help="Sequence id when PATH is a raw root (default: the first).")
 @annotate_options
 @click.option("--plot", type=click.Path(path_type=Path), default=None, help="Write three views and a flow histogram (PNG).")
 @click.option("--ply", type=click.Path(path_type=Path), default=None, help="Write the coloured cloud and the flow line set.")
+@click.option("--animate", type=click.Path(path_type=Path), default=None,
+              help="SHARD.h5 only: render the sequence, one frame per pair, as a GIF (or MP4 with ffmpeg).")
+@click.option("--frames", "frame_range", default=None, help="With --animate/--ply-sequence: frames A:B (B excluded).")
+@click.option("--view", type=click.Choice(tuple(VIEWS)), default="front", show_default=True,
+              help="With --animate: the orthographic view.")
+@click.option("--ply-sequence", type=click.Path(path_type=Path), default=None,
+              help="SHARD.h5 only: one PLY cloud and one flow line set per pair into this folder.")
 @click.pass_context
-def inspect(ctx, path, k, sequence, plot, ply, **opts):
+def inspect(ctx, path, k, sequence, plot, ply, animate, frame_range, view, ply_sequence, **opts):
     """Per-part transforms of one pair from a raw root, a sequence folder or a shard (.h5).
     For a shard, the pair is annotated with the shard's own configuration; options given
-    on the command line override it."""
-    from .views import format_part_table, part_table, plot_frame, resolve_sequence, view_raw_pair, write_ply
+    on the command line override it. With --animate or --ply-sequence, the whole sequence
+    of a shard is rendered (and --frame is not needed)."""
+    from .views import (animate_shard, format_part_table, part_table, plot_frame, resolve_sequence, view_raw_pair,
+                        write_ply, write_ply_sequence)
 
+    if animate or ply_sequence:
+        if Path(path).suffix != ".h5":
+            raise click.UsageError("--animate and --ply-sequence render a shard: pass SHARD.h5")
+        if animate:
+            click.echo(f"animation: {animate_shard(path, animate, frame_range, view)}")
+        if ply_sequence:
+            click.echo(f"{len(write_ply_sequence(path, ply_sequence, frame_range))} PLY frames in {ply_sequence}")
+        return
+    if k is None:
+        raise click.UsageError("--frame is required (except with --animate or --ply-sequence)")
     cfg = _prepare_config(**opts)
     if Path(path).suffix == ".h5":
         from .shards import read_attrs

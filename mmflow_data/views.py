@@ -22,8 +22,9 @@ class FrameView:
     sequence: str
     k: int
     record: dict
-    joints: np.ndarray
-    transforms: dict  # solver -> PartTransforms
+    joints: np.ndarray                     # (55, 3) at frame K
+    transforms: dict                       # solver -> PartTransforms
+    part_centroids: np.ndarray | None = None  # (P, 3) centroid of each part's mesh vertices at frame K
 
 
 def _angle_axis(T: np.ndarray) -> tuple[float, np.ndarray]:
@@ -36,7 +37,20 @@ def view_raw_pair(seq: Sequence, k: int, cfg: PrepareConfig = PrepareConfig()) -
     """Annotate pair (k, k+1) of a raw sequence with the configured solver, and solve both."""
     rec, ma, mb, vpart = annotate_raw_pair(seq, k, cfg)
     both = {s: solve_part_transforms(ma, mb, s, vpart, cfg.annotate.min_part_vertices) for s in SOLVERS}
-    return FrameView(seq.seq_id, k, rec, ma.joints, both)
+    return FrameView(seq.seq_id, k, rec, ma.joints, both, part_centroids(ma.vertices, vpart))
+
+
+def part_centroids(vertices: np.ndarray, vertex_part: np.ndarray) -> np.ndarray:
+    """Centroid (P, 3) of each part's mesh vertices (NaN for a part without vertices)."""
+    counts = np.bincount(vertex_part, minlength=sk.NUM_PARTS).astype(float)
+    sums = np.stack([np.bincount(vertex_part, vertices[:, c], minlength=sk.NUM_PARTS) for c in range(3)], 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return sums / counts[:, None]
+
+
+def moved_mm(T: np.ndarray, point: np.ndarray) -> float:
+    """How far a (4, 4) transform moves a point, mm."""
+    return float(np.linalg.norm(T[:3, :3] @ point + T[:3, 3] - point) * 1000)
 
 
 def resolve_sequence(path: Path, sequence: str | None) -> Sequence:
@@ -57,8 +71,11 @@ def resolve_sequence(path: Path, sequence: str | None) -> Sequence:
 
 
 def part_table(view: FrameView, solver: str = "kinematic") -> list[dict]:
-    """Rows per part: points, rotation angle/axis, translation (mm), residual (mm), and the
-    difference to the other solver (rotation deg, translation mm)."""
+    """Rows per part: points; the part's own motion: how far its centroid and its joint
+    moved (mm) and its rotation angle (deg; about its own joint, the angle of R) and axis;
+    the residual (mm); the translation of the transform as written about the radar's
+    origin (mm, large for small motions far from the radar); and the difference to the
+    other solver (rotation deg, translation mm)."""
     other = [s for s in SOLVERS if s != solver][0]
     A, B = view.transforms[solver], view.transforms[other]
     counts = np.bincount(view.record["part"], minlength=sk.NUM_PARTS)
@@ -66,9 +83,13 @@ def part_table(view: FrameView, solver: str = "kinematic") -> list[dict]:
     for p, name in enumerate(sk.PART_NAMES):
         row = {"part": name, "points": int(counts[p]), "valid": bool(A.valid[p])}
         if A.valid[p]:
-            ang, axis = _angle_axis(A.transforms[p])
+            T = A.transforms[p]
+            ang, axis = _angle_axis(T)
+            centroid = view.part_centroids[p] if view.part_centroids is not None else view.joints[sk.PART_JOINT[p]]
             row.update(angle_deg=ang, axis=axis.round(3).tolist(),
-                       translation_mm=float(np.linalg.norm(A.transforms[p][:3, 3]) * 1000),
+                       centroid_moved_mm=moved_mm(T, centroid) if np.isfinite(centroid).all() else float("nan"),
+                       joint_moved_mm=moved_mm(T, view.joints[sk.PART_JOINT[p]]),
+                       origin_translation_mm=float(np.linalg.norm(T[:3, 3]) * 1000),
                        residual_mm=float(A.residual_mm[p]))
         if A.valid[p] and B.valid[p]:
             dR = A.transforms[p][:3, :3] @ B.transforms[p][:3, :3].T
@@ -80,16 +101,19 @@ def part_table(view: FrameView, solver: str = "kinematic") -> list[dict]:
 
 def format_part_table(rows: list[dict], solver: str) -> str:
     other = [s for s in SOLVERS if s != solver][0]
-    head = (f"{'part':16s} {'pts':>4s} {'angle°':>7s} {'axis':>22s} {'trans mm':>9s} {'resid mm':>9s} "
-            f"{'Δrot° vs ' + other:>15s} {'Δtrans mm':>9s}")
+    head = (f"{'part':16s} {'pts':>4s} {'centroid mm':>11s} {'joint mm':>8s} {'angle°':>7s} {'axis':>22s} "
+            f"{'resid mm':>9s} {'t@origin mm':>11s} {'Δrot° vs ' + other:>15s} {'Δtrans mm':>9s}")
     lines = [head, "-" * len(head)]
     for r in rows:
         if not r["valid"]:
             lines.append(f"{r['part']:16s} {r['points']:4d}  invalid (too few vertices or degenerate fit)")
             continue
-        lines.append(f"{r['part']:16s} {r['points']:4d} {r['angle_deg']:7.2f} {str(r['axis']):>22s} "
-                     f"{r['translation_mm']:9.1f} {r['residual_mm']:9.2f} {r.get('diff_rot_deg', float('nan')):15.3f} "
+        lines.append(f"{r['part']:16s} {r['points']:4d} {r['centroid_moved_mm']:11.1f} {r['joint_moved_mm']:8.1f} "
+                     f"{r['angle_deg']:7.2f} {str(r['axis']):>22s} {r['residual_mm']:9.2f} "
+                     f"{r['origin_translation_mm']:11.1f} {r.get('diff_rot_deg', float('nan')):15.3f} "
                      f"{r.get('diff_trans_mm', float('nan')):9.2f}")
+    lines.append("centroid / joint mm: how far the part's mesh centroid and its joint moved (its own motion); "
+                 "t@origin: the transform's translation about the radar origin, not a distance moved")
     return "\n".join(lines)
 
 
@@ -100,39 +124,73 @@ def _part_colours(part: np.ndarray) -> np.ndarray:
     return np.asarray([cmap(int(p) % 20)[:3] for p in part])
 
 
-def plot_frame(view: FrameView, out_png: Path, flow_key: str = "flow", title: str | None = None) -> Path:
-    """Three orthographic views (PC1 by part, flow arrows, skeleton) and a histogram of
-    flow magnitude, as one PNG."""
+#: Orthographic views: name -> (horizontal axis, vertical axis, title).
+VIEWS = {"front": (0, 2, "front (X-Z)"), "top": (0, 1, "top (X-Y)"), "side": (1, 2, "side (Y-Z)")}
+#: Flow arrows are drawn this many times their length, so that millimetres show.
+ARROW_GAIN = 5.0
+
+
+def pyplot():
+    """matplotlib.pyplot on the Agg backend (no display needed)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    p, f = view.record["points"], view.record[flow_key]
-    col = _part_colours(view.record["part"])
-    J = view.joints
-    fig, axes = plt.subplots(1, 4, figsize=(18, 4.8))
-    for ax, (i, j, name) in zip(axes[:3], ((0, 2, "front (X-Z)"), (0, 1, "top (X-Y)"), (1, 2, "side (Y-Z)"))):
-        ax.scatter(p[:, i], p[:, j], c=col, s=6)
-        ax.quiver(p[:, i], p[:, j], f[:, i], f[:, j], angles="xy", scale_units="xy", scale=0.2,
-                  width=0.002, color="k", alpha=0.6)
+    return plt
+
+
+def draw_view(ax, points: np.ndarray, part: np.ndarray, flow: np.ndarray, joints: np.ndarray | None,
+              view: str, limits=None) -> None:
+    """One orthographic view: points coloured by part, flow arrows (x ARROW_GAIN) kept
+    inside the axes, the body skeleton when ``joints`` (55, 3) are given. ``limits``
+    ((x0, x1), (y0, y1)) fixes the axes (an animation), else they fit points and arrows."""
+    i, j, name = VIEWS[view]
+    ax.scatter(points[:, i], points[:, j], c=_part_colours(part), s=6)
+    ax.quiver(points[:, i], points[:, j], flow[:, i], flow[:, j], angles="xy", scale_units="xy",
+              scale=1.0 / ARROW_GAIN, width=0.002, color="k", alpha=0.6, clip_on=True)
+    if joints is not None:
         for a, b in sk.BONES[sk.BODY_BONE_MASK]:
-            ax.plot(J[[a, b], i], J[[a, b], j], "-", color="0.3", lw=1)
-        ax.set_aspect("equal")
-        ax.set_title(f"{name}  (arrows ×5)")
-        ax.set_xlabel("XYZ"[i] + " (m)")
-        ax.set_ylabel("XYZ"[j] + " (m)")
+            ax.plot(joints[[a, b], i], joints[[a, b], j], "-", color="0.3", lw=1)
+    if limits is None:
+        tips = np.concatenate([points, points + ARROW_GAIN * flow] + ([joints[:22]] if joints is not None else []))
+        lo, hi = tips.min(axis=0) - 0.05, tips.max(axis=0) + 0.05
+        limits = ((lo[i], hi[i]), (lo[j], hi[j]))
+    ax.set_xlim(*limits[0])
+    ax.set_ylim(*limits[1])
+    ax.set_aspect("equal")
+    ax.set_title(f"{name}  (arrows x{ARROW_GAIN:g})")
+    ax.set_xlabel("XYZ"[i] + " (m)")
+    ax.set_ylabel("XYZ"[j] + " (m)")
+
+
+def part_legend(fig, parts_present) -> None:
+    """A legend of the part colours for the parts present."""
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], marker="o", ls="", color=_part_colours(np.array([p]))[0], label=sk.PART_NAMES[p])
+               for p in sorted(set(int(x) for x in parts_present))]
+    fig.legend(handles=handles, loc="lower center", ncol=min(10, max(1, len(handles))), fontsize=7, frameon=False)
+
+
+def plot_frame(view: FrameView, out_png: Path, flow_key: str = "flow", title: str | None = None) -> Path:
+    """Three orthographic views (PC1 by part with a legend, flow arrows, skeleton) and a
+    histogram of flow magnitude, as one PNG."""
+    plt = pyplot()
+    p, f, part = view.record["points"], view.record[flow_key], view.record["part"]
+    fig, axes = plt.subplots(1, 4, figsize=(18, 5.4))
+    for ax, name in zip(axes[:3], VIEWS):
+        draw_view(ax, p, part, f, view.joints, name)
     mag = np.linalg.norm(f, axis=1) * 1000
     axes[3].hist(mag, bins=30, color="tab:blue")
     axes[3].set_xlabel("flow magnitude (mm per frame)")
     axes[3].set_ylabel("points")
     fig.suptitle(title or f"{view.sequence} frame {view.k}: {len(p)} points")
-    fig.tight_layout()
-    out_png = Path(out_png)
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(out_png, lambda tmp: fig.savefig(tmp, format="png", dpi=90))
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
+    part_legend(fig, part)
+    atomic_write(Path(out_png), lambda tmp: fig.savefig(tmp, format="png", dpi=90))
     plt.close(fig)
-    return out_png
+    return Path(out_png)
 
 
 def ply_bytes(points: np.ndarray, colours: np.ndarray | None = None, edges: np.ndarray | None = None) -> bytes:
@@ -189,3 +247,105 @@ def shard_label_table(path: Path, k: int) -> str:
         sel = labels == i
         lines.append(f"{name:10s} {int(sel.sum()):6d} {mag[sel].mean() if sel.any() else float('nan'):15.2f}")
     return "\n".join(lines)
+
+
+def parse_frame_range(text: str | None) -> tuple[int | None, int | None]:
+    """'A:B' -> (A, B) (either may be empty); None -> every frame."""
+    if not text:
+        return None, None
+    try:
+        a, b = text.split(":")
+        return (int(a) if a.strip() else None), (int(b) if b.strip() else None)
+    except ValueError:
+        raise UserError(f"--frames {text!r}: expected A:B (first frame, frame after the last)") from None
+
+
+def shard_pairs(path: Path, frame_range: str | None = None):
+    """(k, points, part, flow, joints or None) for every pair K -> K+1 of a shard within
+    the range, from the shard's own data; joints from its raw meshes where they exist."""
+    from .mmbody import MmBodyError
+    from .shards import ShardFile, read_attrs
+
+    lo, hi = parse_frame_range(frame_range)
+    src = Path(read_attrs(path).get("source_path", ""))
+    seq = Sequence("shard", src) if (src / "mesh").is_dir() else None
+    sf = ShardFile(path)
+    try:
+        ks = [int(k) for k, f in zip(sf.ks, sf.has_flow) if f and (lo is None or k >= lo) and (hi is None or k < hi)]
+        if not ks:
+            raise UserError(f"{path}: no pair with flow in frames {frame_range or 'all'}")
+        for k in ks:
+            fr = sf.frame(k, ("points", "part", "part_coarse", "flow"))
+            part = fr.get("part", fr.get("part_coarse", np.zeros(len(fr["points"]), np.uint8)))
+            try:
+                joints = seq.mesh(k).joints if seq is not None else None
+            except MmBodyError:
+                joints = None
+            yield k, fr["points"], part, fr["flow"], joints
+    finally:
+        sf.close()
+
+
+def animate_shard(path: Path, out: Path, frame_range: str | None = None, view: str = "front",
+                  size_in: tuple[float, float] = (6.0, 5.0), dpi: int = 80, fps: float = 10.0) -> Path:
+    """The sequence of a shard as an animation, one frame per pair: the cropped cloud
+    coloured by part, the skeleton and the flow arrows, in one fixed view. GIF (written
+    with Pillow), or MP4 when ``out`` ends in .mp4 and ffmpeg is installed."""
+    import shutil
+
+    frames = list(shard_pairs(path, frame_range))
+    allp = np.concatenate([p for _, p, *_ in frames])
+    i, j, _ = VIEWS[view]
+    lo, hi = allp.min(axis=0) - 0.15, allp.max(axis=0) + 0.15
+    limits = ((lo[i], hi[i]), (lo[j], hi[j]))
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=size_in, dpi=dpi)
+    images = []
+    for k, p, part, f, joints in frames:
+        ax.clear()
+        draw_view(ax, p, part, f, joints, view, limits)
+        ax.set_title(f"{Path(path).stem} pair ({k}, {k + 1}), {view}, arrows x{ARROW_GAIN:g}", fontsize=9)
+        fig.canvas.draw()
+        images.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
+    plt.close(fig)
+    out = Path(out)
+    if out.suffix.lower() == ".mp4":
+        if not shutil.which("ffmpeg"):
+            raise UserError(f"{out}: MP4 needs ffmpeg, which is not installed here; write a .gif instead")
+        return atomic_write(out, lambda tmp: _write_mp4(images, tmp, fps))
+    return atomic_write(out, gif_bytes(images, fps))
+
+
+def gif_bytes(images: list[np.ndarray], fps: float) -> bytes:
+    """An animated, looping GIF of RGB frames (H, W, 3), through Pillow."""
+    import io
+
+    from PIL import Image
+
+    frames = [Image.fromarray(im) for im in images]
+    buf = io.BytesIO()
+    frames[0].save(buf, format="GIF", save_all=True, append_images=frames[1:], duration=int(1000 / fps), loop=0)
+    return buf.getvalue()
+
+
+def _write_mp4(images: list[np.ndarray], tmp: Path, fps: float) -> None:
+    """RGB frames to an H.264 MP4 through ffmpeg (stdin raw video)."""
+    import subprocess
+
+    h, w, _ = images[0].shape
+    cmd = ["ffmpeg", "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{w}x{h}",
+           "-r", str(fps), "-i", "-", "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2", "-pix_fmt", "yuv420p", "-f", "mp4",
+           str(tmp)]
+    subprocess.run(cmd, input=b"".join(im.tobytes() for im in images), check=True)
+
+
+def write_ply_sequence(path: Path, out_dir: Path, frame_range: str | None = None) -> list[Path]:
+    """One part-coloured PLY cloud (frame_K.ply) and one flow line set (frame_K_flow.ply)
+    per pair of a shard, for open3d or MeshLab."""
+    written = []
+    for k, p, part, f, _ in shard_pairs(path, frame_range):
+        n = len(p)
+        written.append(atomic_write(Path(out_dir) / f"frame_{k}.ply", ply_bytes(p, _part_colours(part))))
+        atomic_write(Path(out_dir) / f"frame_{k}_flow.ply",
+                     ply_bytes(np.concatenate([p, p + f]), edges=np.stack([np.arange(n), np.arange(n) + n], 1)))
+    return written
