@@ -41,12 +41,12 @@ class ModelConfig:
     c = [cost (128), source features (64)]. flow_scale_m: flows are divided by it inside
     the network (inputs) and multiplied back (outputs)."""
 
-    width: int = 64
-    cost_width: int = 128
-    k_encoder: int = 24
-    k_cost: int = 16
-    heads: int = 4
-    blocks: int = 3
+    width: int = 64                  # encoder feature width
+    cost_width: int = 128            # cost-volume width
+    k_encoder: int = 24              # neighbours of each point in the encoder's KAN blocks
+    k_cost: int = 16                 # target neighbours of each source point in the cost volume
+    heads: int = 4                   # global-attention heads
+    blocks: int = 3                  # KAN blocks of the encoder
     activation: str = "kan"          # one of ACTIVATIONS
     conditioning: str = "dynamic"    # one of CONDITIONINGS
     use_features: bool = True        # append velocity and power to xyz (False: xyz only)
@@ -75,15 +75,15 @@ class TrainConfig:
     batch_size: int = 8
     lr: float = 1e-3
     weight_decay: float = 1e-4
-    n_points: int = 256
-    prior: str = "radial_gt"
-    eval_prior: str = "doppler"
-    alpha: float = 1.0
-    sigma: float = 0.01
-    gaussian_std_m: float = 1.0
-    steps: int = 10
+    n_points: int = 256              # points per cloud in training (sampled or padded)
+    prior: str = "radial_gt"         # the training prior (PRIORS)
+    eval_prior: str = "doppler"      # the test-time prior: the honest one
+    alpha: float = 1.0               # S_0 = alpha * prior + N(0, sigma^2)
+    sigma: float = 0.01              # m per frame
+    gaussian_std_m: float = 1.0      # the 'gaussian' prior's spread
+    steps: int = 10                  # Euler steps of the sampler
     seed: int = 0
-    num_workers: int = 0
+    num_workers: int = 0             # data loader processes
     max_train_samples: int | None = None
     augment: bool = True             # random turns about the radar's vertical axis and mirrors
     log_every: int = 10
