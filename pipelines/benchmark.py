@@ -10,6 +10,7 @@ git commit. Resumable: finished trainings are kept.
 """
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -19,11 +20,15 @@ import click
 #: name -> (config overrides, test-time prior). DiFF variants share the base config.
 VARIANTS = {
     "DiFF": ({}, "doppler"),
-    "DiFF w/o Doppler prior": ({"prior": "gaussian", "eval_prior": "gaussian"}, "gaussian"),
+    # the paper's ablation: the network sees no Doppler at all (Gaussian start, xyz-only input)
+    "DiFF w/o Doppler prior": ({"prior": "gaussian", "eval_prior": "gaussian", "model": {"use_features": False}},
+                               "gaussian"),
     "DiFF with MLP": ({"model": {"activation": "mlp"}}, "doppler"),
     "DiFF static conditioning": ({"model": {"conditioning": "static"}}, "doppler"),
     "flot": ({"method": "flot"}, None),
 }
+#: Test pairs scored after every epoch for the learning curves (never used to select).
+LOG_VAL_SAMPLES = 100
 ABLATION_ROWS = {"DiFF": "DiFF (full model)", "DiFF w/o Doppler prior": "w/o Doppler prior",
                  "DiFF with MLP": "Using MLP", "DiFF static conditioning": "Static conditioning"}
 
@@ -93,7 +98,7 @@ def run_benchmark(out: Path, train_subjects: int = 16, test_subjects: int = 4, f
     from mmflow_data.stats import fidelity_decomposition, groundtruth_fidelity
     from mmflow_data.synth import SynthConfig
 
-    from .report import machine_info
+    from .report import machine_info, output_scale
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -107,8 +112,11 @@ def run_benchmark(out: Path, train_subjects: int = 16, test_subjects: int = 4, f
     click.echo("[benchmark] ground-truth fidelity against the synthetic truth")
     fidelity = groundtruth_fidelity(raw, max_pairs=300)
     decomposition = fidelity_decomposition(raw, max_pairs=300)
-    base = load_config(config, epochs=epochs, seed=seed)
+    # validation on the test split is logged for the learning curves only; the last checkpoint is evaluated
+    base = load_config(config, epochs=epochs, seed=seed, val_split="test", val_max_samples=LOG_VAL_SAMPLES)
     trained, configs, train_logs = train_variants(out, shards, base, progress)
+    curves = {name: [json.loads(x) for x in (out / "runs" / name.replace(" ", "_").replace("/", "") / "metrics.jsonl")
+                     .read_text().splitlines()] for name in VARIANTS}
     click.echo("[benchmark] evaluate every method on the test split")
     results, oracle_name = evaluate_all(trained, shards, progress)
     click.echo("[benchmark] ODE-steps sweep")
@@ -121,6 +129,9 @@ def run_benchmark(out: Path, train_subjects: int = 16, test_subjects: int = 4, f
         "dataset": {"train_subjects": train_subjects, "test_subjects": test_subjects, "frames": frames, "seed": seed,
                     "samples": prep["splits"]},
         "configs": configs, "train": train_logs, "synth": log["synth"], "ode_steps": sweep,
+        "learning_curves": {n: [{k: e.get(k) for k in ("epoch", "samples_seen", "loss", "val_epe3d_mm",
+                                                       "val_doppler_epe3d_mm")} for e in c] for n, c in curves.items()},
+        "flot_output_scale": output_scale(out / "runs" / "flot", shards, "test"),
         "groundtruth_fidelity": fidelity, "fidelity_decomposition": decomposition, "milliflow": milliflow}
     command = (f"python -m pipelines.benchmark --train-subjects {train_subjects} --test-subjects {test_subjects} "
                f"--frames {frames} --epochs {base.epochs} --config {config} --seed {seed}")
@@ -197,6 +208,34 @@ def _fidelity_rows(fidelity: dict) -> list[str]:
     return rows
 
 
+def tail_rows(rows: dict) -> list[str]:
+    """The per-point error tail of each method: p95 and p99 (mm) beside EPE3D and Strict."""
+    md = ["Per-point error tail (all test points pooled):", "",
+          "| Model | EPE3D (mm) | Acc3D Strict (%) | p95 (mm) | p99 (mm) |", "|---|---|---|---|---|"]
+    md += [f"| {k} | {v['epe3d_mm']:.2f} | {v['acc3d_strict']:.2f} | {v.get('point_epe_p95_mm', float('nan')):.2f} | "
+           f"{v.get('point_epe_p99_mm', float('nan')):.2f} |" for k, v in rows.items()]
+    return md
+
+
+def learning_curves_plot(curves: dict, out_png: Path) -> Path:
+    """Test EPE3D after every epoch of each trained method, and the Doppler prior's."""
+    from .report import pyplot, save_figure
+
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    for name, log in curves.items():
+        ax.plot([e["epoch"] for e in log], [e["val_epe3d_mm"] for e in log], "o-", label=name, lw=1.5)
+    prior = next((log for log in curves.values() if log and log[-1].get("val_doppler_epe3d_mm")), None)
+    if prior:
+        ax.axhline(prior[-1]["val_doppler_epe3d_mm"], color="k", ls=":", label="Doppler prior alone")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("test EPE3D (mm), first pairs")
+    ax.set_yscale("log")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    return save_figure(fig, out_png, 100)
+
+
 def _stat(v: dict) -> str:
     return f"{v['mean']:.2f} / {v['median']:.2f} / {v['p95']:.2f}" if v.get("n") else "–"
 
@@ -257,6 +296,7 @@ def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_
                               "Cumulative per-sample EPE3D, synthetic test subjects")
     sweep, info, data, mf = res["ode_steps"], res["machine"], res["dataset"], res["milliflow"]
     sw = steps_plot(sweep, out / "ode_steps.png")
+    lc = learning_curves_plot(res["learning_curves"], out / "learning_curves.png")
     write_json(out / "results.json", {**res, "methods": aggregates})
     abl = ["| Configuration | EPE3D (mm) ↓ |", "|---|---|"]
     abl += [f"| {label} | {aggregates[k]['epe3d_mm']:.2f} |" for k, label in ABLATION_ROWS.items()]
@@ -272,10 +312,16 @@ def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_
         f"{base.epochs} epochs, batch size {base.batch_size}, N = {base.n_points}. DiFF variants start from the "
         "measured Doppler prior at test time (the w/o-prior ablation from Gaussian noise).", "",
         "## Table II layout", "", table_ii(honest), "", verdict(honest), "",
+        *tail_rows(honest), "",
         "With the ground-truth radial prior at test time (an oracle, for reference only):", "",
         table_ii({oracle_name: aggregates[oracle_name]}), "",
         "## Table III layout (ablations)", "", *abl, "",
         "## Cumulative EPE3D", "", f"![cumulative EPE3D]({cum.name})", "",
+        "## Learning curves", "",
+        f"Test EPE3D of the first {LOG_VAL_SAMPLES} test pairs after every epoch (logged only; the last checkpoint "
+        "is what the tables evaluate), against the measured Doppler prior on the same pairs. FLOT's mean predicted "
+        f"|flow| is {res['flot_output_scale']:.2f} times the ground truth's on the test split.", "",
+        f"![learning curves]({lc.name})", "",
         f"## ODE steps (DiFF, first {next(iter(sweep.values()))['samples']} test samples)", "",
         *sweep_t, "", f"![ODE steps]({sw.name})", "",
         "## Ground-truth fidelity", "",
@@ -295,7 +341,7 @@ def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_
     click.echo("\n".join(md[7:12]))
     if publish:
         Path(publish).mkdir(parents=True, exist_ok=True)
-        for f in (report, cum, sw, out / "results.json"):
+        for f in (report, cum, sw, lc, out / "results.json"):
             shutil.copy2(f, Path(publish) / f.name)
     return report
 

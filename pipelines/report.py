@@ -110,3 +110,22 @@ def verdict(aggregates: dict, model: str = "DiFF") -> str:
         return (f"{model} beats every baseline on EPE3D: {epe:.2f} mm against {best_epe:.2f} mm for `{best}`, "
                 "the best of the others.")
     return (f"**{model} does not beat every baseline here**: {epe:.2f} mm against {best_epe:.2f} mm for `{best}`.")
+
+
+def output_scale(run_dir: Path, shards: Path, split: str, pairs: int = 60) -> float:
+    """Mean |predicted flow| / mean |ground truth| of the run's last checkpoint on up to
+    ``pairs`` evenly spaced pairs of ``split`` (1.0 when the output has the right scale)."""
+    from diff_model.data import open_split
+    from diff_model.methods import predictor_for
+    from diff_model.train import model_from_checkpoint
+
+    model, cfg = model_from_checkpoint(run_dir / "checkpoint.pt")
+    pred = predictor_for(model, cfg, cfg.eval_prior)
+    ds = open_split(shards, split)
+    p, g = [], []
+    for i in np.linspace(0, len(ds) - 1, min(pairs, len(ds))).round().astype(int):
+        s = ds[int(i)]
+        ok = s["flow_valid"]
+        p.append(np.linalg.norm(pred.predict(s)[ok], axis=1).mean())
+        g.append(np.linalg.norm(s["flow"][ok], axis=1).mean())
+    return float(np.mean(p) / np.mean(g))

@@ -97,29 +97,13 @@ def run_config(overrides: dict, seed: int, pairs: int, data: StudyData, base_nam
     return from_dict(d)
 
 
-def output_scale(run_dir: Path, shards: Path) -> float:
-    """Mean |predicted flow| / mean |ground truth| on up to 60 validation pairs."""
-    from diff_model.data import open_split
-    from diff_model.methods import predictor_for
-    from diff_model.train import model_from_checkpoint
-
-    model, cfg = model_from_checkpoint(run_dir / "checkpoint.pt")
-    pred = predictor_for(model, cfg, cfg.eval_prior)
-    ds = open_split(shards, "val")
-    p, g = [], []
-    for i in np.linspace(0, len(ds) - 1, min(60, len(ds))).round().astype(int):
-        s = ds[int(i)]
-        ok = s["flow_valid"]
-        p.append(np.linalg.norm(pred.predict(s)[ok], axis=1).mean())
-        g.append(np.linalg.norm(s["flow"][ok], axis=1).mean())
-    return float(np.mean(p) / np.mean(g))
-
-
 def one_run(out: Path, factor: str, label: str, overrides: dict, dataset: str, seed: int, data: StudyData,
             progress: bool) -> dict:
     """Train (unless finished) and summarise one run from its metrics log."""
     from diff_model.data import open_split
     from diff_model.train import train_unless_finished
+
+    from .report import output_scale
 
     shards = make_dataset(out, dataset, data, progress)
     pairs = len(open_split(shards, "train"))
@@ -136,7 +120,7 @@ def one_run(out: Path, factor: str, label: str, overrides: dict, dataset: str, s
         entry[f"val_{k}"] = last[f"val_{k}"]
         entry[f"doppler_{k}"] = last.get(f"val_doppler_{k}")
     entry["ratio_to_doppler"] = entry["val_epe3d_mm"] / entry["doppler_epe3d_mm"]
-    entry["output_scale"] = output_scale(run, shards)
+    entry["output_scale"] = output_scale(run, shards, "val")
     return entry
 
 
