@@ -219,7 +219,7 @@ def tail_rows(rows: dict) -> list[str]:
 
 def learning_curves_plot(curves: dict, out_png: Path) -> Path:
     """Test EPE3D after every epoch of each trained method, and the Doppler prior's."""
-    from .report import pyplot, save_figure
+    from .report import log_axes, pyplot, save_figure
 
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
@@ -228,11 +228,7 @@ def learning_curves_plot(curves: dict, out_png: Path) -> Path:
     prior = next((log for log in curves.values() if log and log[-1].get("val_doppler_epe3d_mm")), None)
     if prior:
         ax.axhline(prior[-1]["val_doppler_epe3d_mm"], color="k", ls=":", label="Doppler prior alone")
-    ax.set_xlabel("epoch")
-    ax.set_ylabel("test EPE3D (mm), first pairs")
-    ax.set_yscale("log")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    log_axes(ax, "epoch", "test EPE3D (mm), first pairs", log="y")
     return save_figure(fig, out_png, 100)
 
 

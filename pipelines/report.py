@@ -29,6 +29,15 @@ def save_figure(fig, out_png: Path, dpi: int = 100) -> Path:
     return out_png
 
 
+def log_axes(ax, xlabel: str, ylabel: str, log: str = "x") -> None:
+    """Labels, a log scale on ``log`` ('x' or 'y'), a light grid and a small legend."""
+    (ax.set_xscale if log == "x" else ax.set_yscale)("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+
+
 def cumulative_epe_plot(results: dict, out_png: Path, title: str = "Cumulative per-sample EPE3D") -> Path:
     """Share of samples (%) whose EPE3D is below x, per method (the paper's Fig. 4)."""
     plt = pyplot()
@@ -36,11 +45,7 @@ def cumulative_epe_plot(results: dict, out_png: Path, title: str = "Cumulative p
     for name, r in results.items():
         e = np.sort([m["epe3d_mm"] for m in r["per_sample"]])
         ax.plot(e, np.arange(1, len(e) + 1) / len(e) * 100, label=name, lw=1.8)
-    ax.set_xscale("log")
-    ax.set_xlabel("per-sample EPE3D (mm)")
-    ax.set_ylabel("samples (%)")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    log_axes(ax, "per-sample EPE3D (mm)", "samples (%)")
     ax.set_title(title)
     return save_figure(fig, out_png, 100)
 

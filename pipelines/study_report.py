@@ -65,7 +65,7 @@ def curves_plot(runs: list[dict], out_png: Path) -> Path:
 
 def scaling_plot(table: dict, out_png: Path) -> Path:
     """Validation EPE3D of DiFF and of the Doppler prior against training pairs."""
-    from .report import pyplot, save_figure
+    from .report import log_axes, pyplot, save_figure
 
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -75,11 +75,7 @@ def scaling_plot(table: dict, out_png: Path) -> Path:
             x, y, d = map(np.array, zip(*rows))
             ax.plot(x, y, marker, label=f"DiFF, {factor[6:]} varied")
             ax.plot(x, d, marker.replace("-", ":"), alpha=0.5, label=f"Doppler prior ({factor[6:]})")
-    ax.set_xscale("log")
-    ax.set_xlabel("training pairs")
-    ax.set_ylabel("val EPE3D (mm)")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    log_axes(ax, "training pairs", "val EPE3D (mm)")
     return save_figure(fig, out_png, 90)
 
 
