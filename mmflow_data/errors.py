@@ -50,8 +50,8 @@ def debug_enabled() -> bool:
     return os.environ.get("MMFLOW_DEBUG", "") not in ("", "0")
 
 
-class GuardedGroup(click.Group):
-    """A click group whose commands end expected errors with one line and exit 2."""
+class _Guarded:
+    """Ends expected errors with one line and exit 2 (mixed into click commands)."""
 
     def invoke(self, ctx: click.Context):
         try:
@@ -67,6 +67,14 @@ class GuardedGroup(click.Group):
                 raise
             click.echo(f"error: {msg}", err=True)
             sys.exit(EXIT_FAILURE)
+
+
+class GuardedGroup(_Guarded, click.Group):
+    """A click group whose commands end expected errors with one line and exit 2."""
+
+
+class GuardedCommand(_Guarded, click.Command):
+    """A click command (the pipelines) that ends expected errors with one line and exit 2."""
 
 
 def debug_option(f):

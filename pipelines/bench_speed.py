@@ -16,6 +16,8 @@ from pathlib import Path
 
 import click
 
+from mmflow_data.errors import GuardedCommand
+
 
 def median_times(fns, repeats: int = 5, warmup: int = 2, sync=None) -> list[float]:
     """Median wall times (s) of several functions run in turn, repeat by repeat; ``sync``
@@ -479,7 +481,7 @@ def write_table(rows: list[dict], info: dict, out_dir: Path, command: str, stem:
     return md
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(cls=GuardedCommand, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--out", type=click.Path(path_type=Path), default=Path("runs/speed"), show_default=True)
 @click.option("--repeats", default=5, show_default=True)
 @click.option("--rows", "rational_rows", default=16 * 512 * 24, show_default=True, help="Rows of the rational benchmark.")

@@ -17,6 +17,8 @@ from pathlib import Path
 
 import click
 
+from mmflow_data.errors import GuardedCommand
+
 #: name -> (config overrides, test-time prior). DiFF variants share the base config.
 VARIANTS = {
     "DiFF": ({}, "doppler"),
@@ -65,7 +67,7 @@ def _variant_config(base, overrides: dict):
     return replace(base, **{k: v for k, v in overrides.items() if k != "model"}, model=model)
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(cls=GuardedCommand, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--out", type=click.Path(path_type=Path), default=Path("runs/benchmark"), show_default=True)
 @click.option("--train-subjects", default=16, show_default=True)
 @click.option("--test-subjects", default=4, show_default=True, help="Unseen subjects, under test/lab1/.")

@@ -10,8 +10,10 @@ from pathlib import Path
 
 import click
 
+from mmflow_data.errors import GuardedCommand
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+
+@click.command(cls=GuardedCommand, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--out", type=click.Path(path_type=Path), default=Path("runs/demo"), show_default=True,
               help="Everything is written under this folder.")
 @click.option("--train-sequences", default=20, show_default=True, help="Synthetic train subjects.")

@@ -12,8 +12,10 @@ from pathlib import Path
 
 import click
 
+from mmflow_data.errors import GuardedCommand
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+
+@click.command(cls=GuardedCommand, context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("raw_root", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option("--out", type=click.Path(path_type=Path), default=Path("runs/mmbody"), show_default=True)
 @click.option("--config", default="paper", show_default=True, help="Training config: paper | cpu | tiny | JSON file.")

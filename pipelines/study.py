@@ -17,6 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import click
+
+from mmflow_data.errors import GuardedCommand
 import numpy as np
 
 #: factor -> settings: (label, config overrides, dataset name). The first factor's first
@@ -148,7 +150,7 @@ def run_study(out: Path, factors: list[str], seeds: int, data: StudyData, publis
     return write_study_report(out, done, data, publish)
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(cls=GuardedCommand, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--out", type=click.Path(path_type=Path), default=Path("runs/study"), show_default=True)
 @click.option("--factors", default=",".join(FACTORS), show_default=True, help="Comma-separated factors to run.")
 @click.option("--seeds", default=2, show_default=True, type=click.IntRange(min=1))

@@ -398,3 +398,10 @@ def test_a_full_disk_gives_one_line_and_keeps_nothing_half_written(synth_root, t
         assert not list((mnt / "out").rglob("*.tmp"))
     finally:
         subprocess.run(["umount", str(mnt)])
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_the_gpu_speed_suite_without_a_gpu(tmp_path):
+    from pipelines.bench_speed import main as bench
+
+    one_line_error(CliRunner().invoke(bench, ["--device", "cuda", "--out", str(tmp_path)]), "CUDA is not available")
