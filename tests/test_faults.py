@@ -266,12 +266,13 @@ def test_short_datasets_are_refused_and_redone(synth_root, own_shards, tmp_path)
     assert "redid the shard of train/sequence_0" in r.output and redo_reason(shard) is None
 
 
-def test_a_missing_dataset_is_named_everywhere(synth_root, own_shards, tmp_path):
+def test_a_missing_dataset_is_named_everywhere(synth_root, own_shards, run_dir, tmp_path):
     shard = own_shards / "train" / "train" / "sequence_0.h5"
     with h5py.File(shard, "r+") as f:
         del f["flow"]
     for runner, args in ((mm, ["stats", str(own_shards)]), (mm, ["export", str(own_shards), str(tmp_path / "x")]),
-                         (dm, ["train", "--shards", str(own_shards), "--config", "tiny", "--out", str(tmp_path / "r")])):
+                         (dm, ["train", "--shards", str(own_shards), "--config", "tiny", "--out", str(tmp_path / "r")]),
+                         (dm, ["eval", "--shards", str(own_shards), "--ckpt", str(run_dir / "checkpoint.pt")])):
         one_line_error(CliRunner().invoke(runner, args), "dataset 'flow' is missing")
     r = CliRunner().invoke(mm, ["prepare", str(synth_root), str(own_shards)])
     assert r.exit_code == 0 and redo_reason(shard) is None
@@ -293,6 +294,11 @@ def test_train_epochs_zero_and_a_finished_resume(shard_dir, run_dir, tmp_path):
 # ----------------------------------------------------------------------------- messages, not tracebacks
 def test_export_errors(own_shards, tmp_path):
     one_line_error(CliRunner().invoke(mm, ["export", str(tmp_path), str(tmp_path / "d")]), "index.json")
+    shard = own_shards / "train" / "train" / "sequence_1.h5"
+    moved = shard.with_name("away.bin")
+    shard.rename(moved)
+    one_line_error(CliRunner().invoke(mm, ["export", str(own_shards), str(tmp_path / "d0")]), "sequence_1.h5")
+    moved.rename(shard)
     dest_file = tmp_path / "dest.txt"
     dest_file.write_text("x")
     r = CliRunner().invoke(mm, ["export", str(own_shards), str(dest_file)])
@@ -396,6 +402,14 @@ def test_a_full_disk_gives_one_line_and_keeps_nothing_half_written(synth_root, t
         assert "no space left on the device" in r.stderr and "Traceback" not in r.stderr
         assert not [p for p in (mnt / "out").rglob("*.h5") if redo_reason(p) is not None]
         assert not list((mnt / "out").rglob("*.tmp"))
+        shutil.rmtree(mnt / "out")
+        shards = tmp_path / "shards"
+        prepare(synth_root, shards, PrepareConfig(), progress=False)
+        (mnt / "filler").write_bytes(b"\0" * (190 << 10))  # leave about 10 KiB: a checkpoint does not fit
+        r = subprocess.run([sys.executable, "-m", "diff_model.cli", "train", "--shards", str(shards), "--config",
+                            "tiny", "--out", str(mnt / "run")], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 2 and "no space left on the device" in r.stderr and "Traceback" not in r.stderr
+        assert not (mnt / "run" / "checkpoint.pt").exists() and not list((mnt / "run").glob("*.tmp"))
     finally:
         subprocess.run(["umount", str(mnt)])
 
