@@ -272,7 +272,8 @@ def test_a_missing_dataset_is_named_everywhere(synth_root, own_shards, run_dir, 
         del f["flow"]
     for runner, args in ((mm, ["stats", str(own_shards)]), (mm, ["export", str(own_shards), str(tmp_path / "x")]),
                          (dm, ["train", "--shards", str(own_shards), "--config", "tiny", "--out", str(tmp_path / "r")]),
-                         (dm, ["eval", "--shards", str(own_shards), "--ckpt", str(run_dir / "checkpoint.pt")])):
+                         (dm, ["eval", "--shards", str(own_shards), "--ckpt", str(run_dir / "checkpoint.pt"),
+                               "--split", "train"])):
         one_line_error(CliRunner().invoke(runner, args), "dataset 'flow' is missing")
     r = CliRunner().invoke(mm, ["prepare", str(synth_root), str(own_shards)])
     assert r.exit_code == 0 and redo_reason(shard) is None
