@@ -29,6 +29,14 @@ VARIANTS = {
     "DiFF static conditioning": ({"model": {"conditioning": "static"}}, "doppler"),
     "flot": ({"method": "flot"}, None),
 }
+#: What changed since the previously published report (commit bf9d74e), said in the report.
+CHANGES_NOTE = (
+    "Since the previous report (commit bf9d74e: DiFF 4.60 mm, Doppler prior 5.22, zero 6.80, FLOT 14.97; fidelity "
+    "kinematic 2.16 / 1.10 / 7.75 mm mean / median / p95): the synthetic radar is calibrated to the real mmBody frame "
+    "(about 465 body returns at 3.5 m instead of 640, 3.7 per angle cell instead of 2.0-2.4, no shin or foot returns: "
+    "an obstacle nearer than the minimum range), so every number below is on different data; the w/o-Doppler "
+    "ablation now sees no Doppler at all (xyz only, as the paper); the learning rate follows a cosine over samples "
+    "seen; test EPE is logged after every epoch for the learning curves (the last checkpoint is evaluated).")
 #: Test pairs scored after every epoch for the learning curves (never used to select).
 LOG_VAL_SAMPLES = 100
 ABLATION_ROWS = {"DiFF": "DiFF (full model)", "DiFF w/o Doppler prior": "w/o Doppler prior",
@@ -305,6 +313,7 @@ def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_
         f"Made by `{command}` in {res['seconds'] / 60:.0f} min on {info['device']} ({info['processor']}, "
         f"torch {info['torch']}, commit {info['git_commit']}). Times are measured on this CPU, not claims about GPUs.",
         "",
+        CHANGES_NOTE, "",
         f"Data: {data['train_subjects']} train and {data['test_subjects']} unseen test subjects, {data['frames']} "
         f"frames each ({data['samples']} samples). Every trained method uses the `{base.name}` config with "
         f"{base.epochs} epochs, batch size {base.batch_size}, N = {base.n_points}. DiFF variants start from the "
