@@ -40,6 +40,12 @@ FACTORS: dict[str, list[tuple[str, dict, str]]] = {
 }
 
 
+#: The synthetic radar before its calibration to the real frame (angle spread, no range or
+#: Doppler spread, whole body visible): the first study ran on it, so its datasets use it.
+PRE_CALIBRATION_RADAR = {"spread_cells": 1, "range_spread_bins": 0, "doppler_spread_bins": 0, "threshold_db": 96.0,
+                         "dropout": 0.15, "lower_body": "visible"}
+
+
 @dataclass(frozen=True)
 class StudyData:
     """The synthetic datasets: base (train_subjects x frames, plus validation and test
@@ -51,6 +57,7 @@ class StudyData:
     seed: int = 2027
     sample_budget: int = 6000  # samples shown per run: epochs = ceil(budget / train pairs), at least 4
     config: str = "cpu"        # the base training config
+    radar: str = "calibrated"  # 'calibrated' (the defaults) or 'pre-calibration' (PRE_CALIBRATION_RADAR)
 
 
 def dataset_shape(name: str, data: StudyData) -> tuple[int, int, bool]:
@@ -74,9 +81,10 @@ def make_dataset(out: Path, name: str, data: StudyData, progress: bool) -> Path:
         return shards
     subjects, frames, ideal = dataset_shape(name, data)
     raw = out / "data" / name / "raw"
+    radar = PRE_CALIBRATION_RADAR if data.radar == "pre-calibration" else {}
     synthesize(raw, SynthConfig(train_sequences=subjects, test_scenes=("lab1", "lab2"),
                                 test_sequences=data.val_subjects, frames=frames, seed=data.seed,
-                                radar=RadarConfig(ideal=ideal)), overwrite=True, progress=progress)
+                                radar=RadarConfig(ideal=ideal, **radar)), overwrite=True, progress=progress)
     split = out / "data" / name / "split.json"
     mapping = {f"train/sequence_{i}": "train" for i in range(subjects)}
     mapping.update({f"test/lab1/sequence_{j}": "val" for j in range(data.val_subjects)})
@@ -161,16 +169,18 @@ def run_study(out: Path, factors: list[str], seeds: int, data: StudyData, publis
 @click.option("--config", default="cpu", show_default=True, help="Base training config (tiny for a smoke run).")
 @click.option("--publish", type=click.Path(path_type=Path), default=None,
               help="Copy study.json, study.md and the plots here after every run (e.g. pipelines/results).")
+@click.option("--radar", type=click.Choice(("calibrated", "pre-calibration")), default="calibrated",
+              show_default=True, help="The synthetic radar of the study's datasets.")
 @click.option("--only", default="", help="Comma-separated label fragments: run only the settings that hold one "
               "(e.g. 'doppler,r_hat,64 subjects,ideal').")
 @click.option("--quiet", is_flag=True)
-def main(out, factors, seeds, train_subjects, frames, budget, config, publish, only, quiet):
+def main(out, factors, seeds, train_subjects, frames, budget, config, radar, publish, only, quiet):
     """Run the study (resumable) and write OUT/study.json and study.md."""
     names = [f for f in factors.split(",") if f]
     unknown = [f for f in names if f not in FACTORS]
     if unknown:
         raise click.UsageError(f"--factors: unknown {unknown} (known: {', '.join(FACTORS)})")
-    data = StudyData(train_subjects=train_subjects, frames=frames, sample_budget=budget, config=config)
+    data = StudyData(train_subjects=train_subjects, frames=frames, sample_budget=budget, config=config, radar=radar)
     report = run_study(out, ["default"] + [f for f in names if f != "default"], seeds, data, publish,
                        progress=not quiet, only=tuple(o for o in only.split(",") if o))
     click.echo(f"report: {report}")

@@ -90,7 +90,8 @@ def write_study_report(out: Path, runs: list[dict], data, publish: Path | None) 
     curves = curves_plot(runs, out / "study_curves.png")
     scaling = scaling_plot(table, out / "study_scaling.png")
     md = ["# Model study: what holds DiFF back against its Doppler prior", "",
-          f"Made by `python -m pipelines.study --config {data.config} --train-subjects {data.train_subjects} --frames {data.frames} "
+          f"Made by `python -m pipelines.study --config {data.config} --radar {data.radar} "
+          f"--train-subjects {data.train_subjects} --frames {data.frames} "
           f"--budget {data.sample_budget}` (seed {data.seed}); every run trains the `{data.config}` config with one factor "
           f"changed, for {data.sample_budget} training samples, and is scored on the validation split "
           f"({data.val_subjects} unseen subjects; the test split is left to the benchmark). EPE3D is the mean over "
