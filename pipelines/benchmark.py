@@ -286,6 +286,18 @@ def decomposition_rows(dec: dict) -> list[str]:
     return md
 
 
+def milliflow_rows(mf: dict) -> list[str]:
+    """The Table I section: DiFF on the milliFlow format."""
+    from diff_model.metrics import table_ii
+
+    return ["## Table I layout: milliFlow format", "",
+            "The same synthetic pairs written in the milliFlow release format (at most 100 points per cloud, "
+            "intensity only, no Doppler), imported with `mmflow import-milliflow` and trained with the `milliflow` "
+            f"config ({mf['epochs']} epochs). The paper's Table I row uses the radial projection of the "
+            "ground truth at test time: an oracle, labelled so. The honest no-Doppler variant starts from noise.", "",
+            table_ii(mf["methods"], "milliFlow format — rows marked oracle use the oracle radial prior"), ""]
+
+
 def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_name: str, res: dict,
                            publish: Path | None) -> Path:
     """report.md, the plots and results.json (with the aggregates), copied to ``publish``."""
@@ -338,12 +350,7 @@ def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_
         "### Where the error comes from", "", *decomposition_rows(res["fidelity_decomposition"]), "",
     ]
     if mf:
-        md += ["## Table I layout: milliFlow format", "",
-               "The same synthetic pairs written in the milliFlow release format (at most 100 points per cloud, "
-               "intensity only, no Doppler), imported with `mmflow import-milliflow` and trained with the `milliflow` "
-               f"config ({mf['epochs']} epochs). The paper's Table I row uses the radial projection of the "
-               "ground truth at test time: an oracle, labelled so. The honest no-Doppler variant starts from noise.", "",
-               table_ii(mf["methods"], "milliFlow format — rows marked oracle use the oracle radial prior"), ""]
+        md += milliflow_rows(mf)
     report = atomic_write(out / "report.md", "\n".join(md) + "\n")
     click.echo("\n".join(md[7:12]))
     if publish:
