@@ -109,6 +109,13 @@ def write_study_report(out: Path, runs: list[dict], data, publish: Path | None) 
                       f"{v['spread']:.2f} | {v['doppler']:.2f} | {v['ratio']:.2f} | {v['strict']:.2f} "
                       f"({v['doppler_strict']:.2f}) | {v['p95']:.1f} / {v['p99']:.1f} | {v['scale']:.2f} | {said} |")
         md.append("")
+    from .study import FACTORS
+
+    missing = [f"{f}: {label}" for f, settings in FACTORS.items() for label, *_ in settings
+               if (f, label) not in table]
+    if missing:
+        md += ["## Not run yet", "", "The study is resumable; these settings have no run in this report: "
+               + "; ".join(missing) + ".", ""]
     md += ["## Learning curves (validation)", "", f"![curves]({curves.name})", "",
            "## EPE3D against training pairs", "", f"![scaling]({scaling.name})", ""]
     report = atomic_write(out / "study.md", "\n".join(md) + "\n")
