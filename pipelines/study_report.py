@@ -96,7 +96,10 @@ def write_study_report(out: Path, runs: list[dict], data, publish: Path | None) 
           f"changed, for {data.sample_budget} training samples, and is scored on the validation split "
           f"({data.val_subjects} unseen subjects; the test split is left to the benchmark). EPE3D is the mean over "
           "seeds, spread is max - min over seeds, ratio is DiFF / the measured Doppler prior on the same pairs; "
-          "p95/p99 are per-point errors; scale is mean |prediction| / mean |ground truth|.", ""]
+          "p95/p99 are per-point errors; scale is mean |prediction| / mean |ground truth|. Settings of the factors "
+          "'data: ...' and 'radar' are scored on their own dataset's validation subjects: compare their ratio to "
+          "the prior, not their EPE3D, with the default (their conclusion column compares EPE3D and says little).",
+          ""]
     head = ("| setting | seeds | pairs | epochs | EPE3D (mm) | spread | Doppler prior | ratio | Strict % (prior) | "
             "p95 / p99 (mm) | scale | conclusion |")
     for factor in dict.fromkeys(f for f, _ in table):
