@@ -8,6 +8,7 @@ with ``torch.load(weights_only=True)`` onto the CPU, then moved to the device.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -387,16 +388,13 @@ def train(shards, cfg: TrainConfig, out_dir, resume: bool = False, device: str |
     epoch's metrics."""
     dist, dev = start_distributed(device)
     out_dir = Path(out_dir)
-    lock = OutputFolder(out_dir, command="diff-model train") if dist.rank == 0 else None
+    lock = OutputFolder(out_dir, command="diff-model train") if dist.rank == 0 else contextlib.nullcontext()
     try:
-        if lock is not None:
-            lock.__enter__()
-        ck = prepare_run_folder(out_dir, resume, overwrite) if dist.rank == 0 else out_dir / CHECKPOINT
-        return _train_in(shards, cfg, out_dir, ck, resume, dev, dist, progress, stop_after_epoch, amp,
-                         compile_decoder)
+        with lock:
+            ck = prepare_run_folder(out_dir, resume, overwrite) if dist.rank == 0 else out_dir / CHECKPOINT
+            return _train_in(shards, cfg, out_dir, ck, resume, dev, dist, progress, stop_after_epoch, amp,
+                             compile_decoder)
     finally:
-        if lock is not None:
-            lock.__exit__(None, None, None)
         if dist.world > 1 and torch.distributed.is_initialized():
             torch.distributed.destroy_process_group()
 

@@ -42,13 +42,14 @@ def prepare_destination(out: OutputFolder, overwrite: bool) -> None:
             p.unlink()
 
 
-def _raw_columns(src: Path, k: int, rows: np.ndarray, xyz: np.ndarray, feat: np.ndarray) -> np.ndarray:
-    """The six raw columns of ``rows`` of raw frame K when the raw file is still there,
-    else rebuilt from the shard (colour column 0: the shard does not keep it)."""
-    from .mmbody import MmBodyError, Sequence
+def _raw_columns(seq, k: int, rows: np.ndarray, xyz: np.ndarray, feat: np.ndarray) -> np.ndarray:
+    """The six raw columns of ``rows`` of raw frame K of ``seq`` (a raw ``Sequence``) when
+    the raw file is still there, else rebuilt from the shard (colour column 0: the shard
+    does not keep it)."""
+    from .mmbody import MmBodyError
 
     try:
-        return Sequence("export", src).radar(k).raw[rows]
+        return seq.radar(k).raw[rows]
     except (MmBodyError, IndexError):
         return np.column_stack([xyz, np.zeros(len(xyz)), feat])
 
@@ -59,16 +60,20 @@ def export_diff_json(out_dir: Path, dest: Path, overwrite: bool = False, keep_in
     returns the number of samples and points written and left out, per partition."""
     from tqdm import tqdm
 
+    from .mmbody import Sequence
     from .shards import ShardDataset
 
     ds = ShardDataset(out_dir)
     counts: dict[str, int] = {}
     dropped = 0
+    sources: dict[str, Sequence] = {}  # shard file -> its raw sequence, listed once
     with OutputFolder(dest, source=out_dir, command="mmflow export") as out:
         prepare_destination(out, overwrite)
         for i in tqdm(range(len(ds)), desc="export", unit="sample", disable=not progress):
             s, meta = ds[i], ds.samples[i]
-            src = Path(ds.attrs(i)["source_path"])
+            if meta["file"] not in sources:
+                sources[meta["file"]] = Sequence("export", Path(ds.attrs(i)["source_path"]))
+            src = sources[meta["file"]]
             keep = np.ones(len(s["pc1"]), bool) if keep_invalid else np.asarray(s["flow_valid"], bool)
             dropped += int((~keep).sum())
             pc1 = _raw_columns(src, s["k"], s.get("raw_index", np.zeros(0, int)), s["pc1"], s["feat1"])[keep]

@@ -11,7 +11,6 @@ from .annotate import SOLVERS
 from .doppler import DopplerFit, fit_doppler, radial_directions
 from .errors import UserError
 from .mmbody import MmBodyRoot, Sequence
-from .annotate import solve_part_transforms
 from .prepare import PrepareConfig, annotate_raw_pair, read_skin_weights, reference_vertex_parts
 
 
@@ -119,11 +118,11 @@ def pair_error_terms(seq: Sequence, k: int, cfg: PrepareConfig, vertex_part: np.
     if "flow_true" not in rec:
         return None
     surface = read_npz(seq.truth_path(k), ["surface_point"])["surface_point"][rec["raw_index"]]
-    pt = solve_part_transforms(ma, mb, cfg.annotate.solver, vertex_part, cfg.annotate.min_part_vertices)
+    transforms, part_valid = rec["part_transforms"], rec["part_valid"]  # the solver's, as annotate_raw_pair solved
     true_part = vertex_part[cKDTree(ma.vertices).query(surface)[1]]
-    ok = rec["flow_valid"] & pt.valid[true_part]
+    ok = rec["flow_valid"] & part_valid[true_part]
     y, d = rec["points"][ok], rec["flow_true"][ok]
-    terms = error_terms(y, rec["part"][ok], true_part[ok], surface[ok], d, pt.transforms)
+    terms = error_terms(y, rec["part"][ok], true_part[ok], surface[ok], d, transforms)
     rigid = rec["flow"][ok]
     mesh = mesh_flow(y, ma.vertices, mb.vertices, cfg.annotate.mesh_flow_k)
     dist = joint_distance(y, ma.joints)

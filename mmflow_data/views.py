@@ -121,7 +121,7 @@ def _part_colours(part: np.ndarray) -> np.ndarray:
     import matplotlib
 
     cmap = matplotlib.colormaps["tab20"]
-    return np.asarray([cmap(int(p) % 20)[:3] for p in part])
+    return np.asarray(cmap(np.asarray(part, np.int64) % 20))[..., :3]
 
 
 #: Orthographic views: name -> (horizontal axis, vertical axis, title).
@@ -215,15 +215,20 @@ def ply_bytes(points: np.ndarray, colours: np.ndarray | None = None, edges: np.n
     return ("\n".join(head + ["end_header"]) + "\n").encode("ascii") + body
 
 
+def write_cloud_and_flow(out_ply: Path, points: np.ndarray, part: np.ndarray, flow: np.ndarray) -> tuple[Path, Path]:
+    """The part-coloured cloud (out.ply) and the flow as a line set (out_flow.ply)."""
+    out_ply = Path(out_ply)
+    atomic_write(out_ply, ply_bytes(points, _part_colours(part)))
+    n = len(points)
+    flow_path = out_ply.with_name(out_ply.stem + "_flow.ply")
+    atomic_write(flow_path, ply_bytes(np.concatenate([points, points + flow]),
+                                      edges=np.stack([np.arange(n), np.arange(n) + n], 1)))
+    return out_ply, flow_path
+
+
 def write_ply(view: FrameView, out_ply: Path) -> tuple[Path, Path]:
     """Write the part-coloured cloud (out.ply) and the flow as a line set (out_flow.ply)."""
-    p, f = view.record["points"], view.record["flow"]
-    out_ply = Path(out_ply)
-    atomic_write(out_ply, ply_bytes(p, _part_colours(view.record["part"])))
-    n = len(p)
-    flow_path = out_ply.with_name(out_ply.stem + "_flow.ply")
-    atomic_write(flow_path, ply_bytes(np.concatenate([p, p + f]), edges=np.stack([np.arange(n), np.arange(n) + n], 1)))
-    return out_ply, flow_path
+    return write_cloud_and_flow(out_ply, view.record["points"], view.record["part"], view.record["flow"])
 
 
 def shard_label_table(path: Path, k: int) -> str:
@@ -342,10 +347,5 @@ def _write_mp4(images: list[np.ndarray], tmp: Path, fps: float) -> None:
 def write_ply_sequence(path: Path, out_dir: Path, frame_range: str | None = None) -> list[Path]:
     """One part-coloured PLY cloud (frame_K.ply) and one flow line set (frame_K_flow.ply)
     per pair of a shard, for open3d or MeshLab."""
-    written = []
-    for k, p, part, f, _ in shard_pairs(path, frame_range):
-        n = len(p)
-        written.append(atomic_write(Path(out_dir) / f"frame_{k}.ply", ply_bytes(p, _part_colours(part))))
-        atomic_write(Path(out_dir) / f"frame_{k}_flow.ply",
-                     ply_bytes(np.concatenate([p, p + f]), edges=np.stack([np.arange(n), np.arange(n) + n], 1)))
-    return written
+    return [write_cloud_and_flow(Path(out_dir) / f"frame_{k}.ply", p, part, f)[0]
+            for k, p, part, f, _ in shard_pairs(path, frame_range)]

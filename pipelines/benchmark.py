@@ -125,8 +125,8 @@ def run_benchmark(out: Path, train_subjects: int = 16, test_subjects: int = 4, f
     # validation on the test split is logged for the learning curves only; the last checkpoint is evaluated
     base = load_config(config, epochs=epochs, seed=seed, val_split="test", val_max_samples=LOG_VAL_SAMPLES)
     trained, configs, train_logs = train_variants(out, shards, base, progress)
-    curves = {name: [json.loads(x) for x in (out / "runs" / name.replace(" ", "_").replace("/", "") / "metrics.jsonl")
-                     .read_text().splitlines()] for name in VARIANTS}
+    curves = {name: [json.loads(x) for x in (variant_run(out, name) / "metrics.jsonl").read_text().splitlines()]
+              for name in VARIANTS}
     click.echo("[benchmark] evaluate every method on the test split")
     results, oracle_name = evaluate_all(trained, shards, progress)
     click.echo("[benchmark] ODE-steps sweep")
@@ -164,6 +164,11 @@ def synthesise_once(out: Path, raw: Path, shards: Path, scfg, progress: bool) ->
     return syn
 
 
+def variant_run(out: Path, name: str) -> Path:
+    """The run folder of a VARIANTS entry."""
+    return out / "runs" / name.replace(" ", "_").replace("/", "")
+
+
 def train_variants(out: Path, shards: Path, base, progress: bool):
     """Every VARIANTS entry trained (unless finished) from ``base``: name -> (model,
     config, test-time prior), their configs, and the logs of trainings run now."""
@@ -172,7 +177,7 @@ def train_variants(out: Path, shards: Path, base, progress: bool):
     trained, configs, train_logs = {}, {}, {}
     for name, (over, prior) in VARIANTS.items():
         cfg = _variant_config(base, over)
-        run = out / "runs" / name.replace(" ", "_").replace("/", "")
+        run = variant_run(out, name)
         last = train_unless_finished(shards, cfg, run, f"train {name}", progress=progress)
         if last is not None:
             train_logs[name] = last
