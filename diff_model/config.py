@@ -39,7 +39,15 @@ WARPS = ("forward", "backward")
 class ModelConfig:
     """Widths follow the paper: 64-d encoder features, 128-d cost volume, condition
     c = [cost (128), source features (64)]. flow_scale_m: flows are divided by it inside
-    the network (inputs) and multiplied back (outputs)."""
+    the network (inputs) and multiplied back (outputs).
+
+    Departs from the paper and the authors' code by default: ``input_geometry`` is
+    'centred_rhat' (the paper centres xyz and gives no line of sight), adopted because it
+    beat 'centred' by more than the seed spread in the model study
+    (``pipelines/results/study_precalibration.md``); 'centred' restores the paper's input.
+    The decoder is 128 -> 64 where the authors' is 512 -> 256 (``decoder_widths``), and the
+    cost volume warps forward (``warp``; 'backward' is the paper's PC-Warp); neither
+    alternative was better in the study."""
 
     width: int = 64                  # encoder feature width
     cost_width: int = 128            # cost-volume width
@@ -50,7 +58,7 @@ class ModelConfig:
     activation: str = "kan"          # one of ACTIVATIONS
     conditioning: str = "dynamic"    # one of CONDITIONINGS
     use_features: bool = True        # append velocity and power to xyz (False: xyz only)
-    input_geometry: str = "centred"  # one of INPUT_GEOMETRIES
+    input_geometry: str = "centred_rhat"  # one of INPUT_GEOMETRIES (the paper: 'centred')
     warp: str = "forward"            # one of WARPS
     decoder_widths: tuple[int, ...] = (128, 64)  # hidden KAN widths of the decoder, c_dim -> ... -> head
     rational_groups: int = 8
@@ -64,9 +72,13 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """prior: 'radial_gt' trains from the radial projection of the ground truth (the paper's
-    mmBody choice); alpha, sigma: S_0 = alpha * prior + N(0, sigma^2); eval_prior is the
-    honest test-time default."""
+    """prior: the training start state. The default, 'radial_gt_noisy', is the radial
+    projection of the ground truth with simulated measurement error (quantised to the
+    velocity bin, sign flips, scale jitter); it departs from the paper's text ('radial_gt')
+    and from the authors' code (the measured Doppler, 'doppler'), and was adopted because
+    it beat 'radial_gt' by more than the seed spread in the model study, where 'doppler'
+    did not. alpha, sigma: S_0 = alpha * prior + N(0, sigma^2); eval_prior is the honest
+    test-time default (the measured Doppler prior)."""
 
     name: str = "cpu"
     method: str = "diff"             # one of METHOD_NAMES (FLOT, the baseline, through the same trainer)
@@ -76,7 +88,7 @@ class TrainConfig:
     lr: float = 1e-3
     weight_decay: float = 1e-4
     n_points: int = 256              # points per cloud in training (sampled or padded)
-    prior: str = "radial_gt"         # the training prior (PRIORS)
+    prior: str = "radial_gt_noisy"   # the training prior (PRIORS; the paper: 'radial_gt')
     eval_prior: str = "doppler"      # the test-time prior: the honest one
     alpha: float = 1.0               # S_0 = alpha * prior + N(0, sigma^2)
     sigma: float = 0.01              # m per frame

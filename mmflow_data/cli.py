@@ -61,6 +61,9 @@ def validate(raw_root: Path, as_json: bool):
 @click.option("--test-scenes", default="lab1", show_default=True, help="Comma-separated test scenes.")
 @click.option("--test-sequences", default=1, show_default=True, type=click.IntRange(min=0), help="Sequences per test scene (unseen subjects).")
 @click.option("--frames", default=60, show_default=True, type=click.IntRange(min=2), help="Frames per sequence.")
+@click.option("--test-frames", default=None, type=click.IntRange(min=2),
+              help="Frames per test-scene sequence (default: --frames). Test subjects do not depend on the number "
+                   "of train sequences, so roots that differ only in their training data share their test subjects.")
 @click.option("--seed", default=0, show_default=True, help="Random seed; the same seed gives identical files.")
 @click.option("--fps", default=30.0, show_default=True, help="Frame rate (Hz).")
 @click.option("--doppler-sign", type=click.Choice(DOPPLER_SIGNS), default="1", show_default=True,
@@ -80,15 +83,15 @@ def validate(raw_root: Path, as_json: bool):
               help="arbe: returns binned into the real radar's cells; ideal: every ray hit at its exact position "
                    "and velocity (measures how much the resolution costs).")
 @click.option("--overwrite", is_flag=True, help="Replace train/ and test/ of a non-empty OUT_ROOT.")
-def synth(out_root, train_sequences, test_scenes, test_sequences, frames, seed, fps, doppler_sign,
+def synth(out_root, train_sequences, test_scenes, test_sequences, frames, test_frames, seed, fps, doppler_sign,
           distance_m, power_noise_db, dropout, lower_body, body_model, radar_kind, overwrite):
     """Write a synthetic mmBody root (real raw layout plus a truth/ sidecar) to OUT_ROOT."""
     from .synth import SynthConfig, synthesize
 
     cfg = SynthConfig(train_sequences=train_sequences,
                       test_scenes=tuple(s for s in test_scenes.split(",") if s),
-                      test_sequences=test_sequences, frames=frames, fps=fps, seed=seed,
-                      distance_m=tuple(distance_m), body_model=body_model,
+                      test_sequences=test_sequences, frames=frames, test_frames=test_frames, fps=fps,
+                      seed=seed, distance_m=tuple(distance_m), body_model=body_model,
                       radar=RadarConfig(doppler_sign=float(doppler_sign), power_noise_db=power_noise_db,
                                         dropout=dropout, ideal=radar_kind == "ideal", lower_body=lower_body))
     r = synthesize(out_root, cfg, overwrite=overwrite)

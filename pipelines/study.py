@@ -30,8 +30,9 @@ FACTORS: dict[str, list[tuple[str, dict, str]]] = {
     "input geometry": [("absolute xyz", {"model": {"input_geometry": "absolute"}}, "base"),
                        ("centred xyz + r_hat", {"model": {"input_geometry": "centred_rhat"}}, "base")],
     "warping": [("backward (PC-Warp)", {"model": {"warp": "backward"}}, "base")],
-    "data: subjects": [(f"{n} subjects x 20 frames", {}, f"s{n}_f20") for n in (8, 16, 32, 64)],
-    "data: frames": [(f"16 subjects x {f} frames", {}, f"s16_f{f}") for f in (10, 40)],
+    # growing pairs at 15 frames each, and the default's pair count from 3x fewer subjects
+    "data: subjects": [(f"{n} subjects x 15 frames", {}, f"s{n}_f15") for n in (16, 128)],
+    "data: frames": [("16 subjects x 45 frames", {}, "s16_f45")],
     "radar": [("ideal radar (exact hits)", {}, "ideal")],
     "decoder widths": [("512 -> 256", {"model": {"decoder_widths": [512, 256]}}, "base")],
     "features": [("xyz only (no velocity, power)", {"model": {"use_features": False}}, "base")],
@@ -51,11 +52,12 @@ class StudyData:
     """The synthetic datasets: base (train_subjects x frames, plus validation and test
     subjects), the scaling sets s<S>_f<F> and the ideal-radar copy of base."""
 
-    train_subjects: int = 24
-    frames: int = 30
-    val_subjects: int = 4
+    train_subjects: int = 48
+    frames: int = 15
+    val_subjects: int = 6
+    val_frames: int = 30       # frames of every validation and test subject, whatever the training data
     seed: int = 2027
-    sample_budget: int = 6000  # samples shown per run: epochs = ceil(budget / train pairs), at least 4
+    sample_budget: int = 8000  # samples shown per run: epochs = ceil(budget / train pairs), at least 4
     config: str = "cpu"        # the base training config
     radar: str = "calibrated"  # 'calibrated' (the defaults) or 'pre-calibration' (PRE_CALIBRATION_RADAR)
 
@@ -72,7 +74,9 @@ def dataset_shape(name: str, data: StudyData) -> tuple[int, int, bool]:
 
 def make_dataset(out: Path, name: str, data: StudyData, progress: bool) -> Path:
     """Synthesise and prepare one dataset once: train/ -> train, test/lab1 -> val,
-    test/lab2 -> test (unseen subjects in both)."""
+    test/lab2 -> test (unseen subjects in both). Every dataset of one study has the same
+    validation and test subjects (``SynthConfig.test_frames``, seed keys apart from the
+    train subjects'), so their scores compare directly."""
     from mmflow_data.prepare import PrepareConfig, prepare
     from mmflow_data.synth import RadarConfig, SynthConfig, synthesize
 
@@ -83,7 +87,8 @@ def make_dataset(out: Path, name: str, data: StudyData, progress: bool) -> Path:
     raw = out / "data" / name / "raw"
     radar = PRE_CALIBRATION_RADAR if data.radar == "pre-calibration" else {}
     synthesize(raw, SynthConfig(train_sequences=subjects, test_scenes=("lab1", "lab2"),
-                                test_sequences=data.val_subjects, frames=frames, seed=data.seed,
+                                test_sequences=data.val_subjects, frames=frames, test_frames=data.val_frames,
+                                seed=data.seed,
                                 radar=RadarConfig(ideal=ideal, **radar)), overwrite=True, progress=progress)
     split = out / "data" / name / "split.json"
     mapping = {f"train/sequence_{i}": "train" for i in range(subjects)}
@@ -94,6 +99,10 @@ def make_dataset(out: Path, name: str, data: StudyData, progress: bool) -> Path:
     return shards
 
 
+#: Validation pairs scored after every epoch (evenly spaced over the val split).
+VAL_PAIRS = 180
+
+
 def run_config(overrides: dict, seed: int, pairs: int, data: StudyData, base_name: str = "cpu"):
     """The training config of one run: the base config, the overrides, the seed, the
     epochs of the sample budget, validation on the val split."""
@@ -101,7 +110,7 @@ def run_config(overrides: dict, seed: int, pairs: int, data: StudyData, base_nam
 
     epochs = max(4, int(np.ceil(data.sample_budget / max(pairs, 1))))
     d = {"name": base_name, **{k: v for k, v in overrides.items() if k != "model"}, "seed": seed, "epochs": epochs,
-         "val_split": "val", "val_max_samples": 120}
+         "val_split": "val", "val_max_samples": VAL_PAIRS}
     if "model" in overrides:
         d["model"] = overrides["model"]
     return from_dict(d)
@@ -162,9 +171,11 @@ def run_study(out: Path, factors: list[str], seeds: int, data: StudyData, publis
 @click.option("--out", type=click.Path(path_type=Path), default=Path("runs/study"), show_default=True)
 @click.option("--factors", default=",".join(FACTORS), show_default=True, help="Comma-separated factors to run.")
 @click.option("--seeds", default=2, show_default=True, type=click.IntRange(min=1))
-@click.option("--train-subjects", default=24, show_default=True, type=click.IntRange(min=1))
-@click.option("--frames", default=30, show_default=True, type=click.IntRange(min=2))
-@click.option("--budget", default=6000, show_default=True, type=click.IntRange(min=1),
+@click.option("--train-subjects", default=StudyData.train_subjects, show_default=True, type=click.IntRange(min=1),
+              help="Train subjects of the base dataset.")
+@click.option("--frames", default=StudyData.frames, show_default=True, type=click.IntRange(min=2),
+              help="Frames per train subject of the base dataset.")
+@click.option("--budget", default=StudyData.sample_budget, show_default=True, type=click.IntRange(min=1),
               help="Training samples shown per run (epochs = budget / train pairs, at least 4).")
 @click.option("--config", default="cpu", show_default=True, help="Base training config (tiny for a smoke run).")
 @click.option("--publish", type=click.Path(path_type=Path), default=None,

@@ -79,16 +79,24 @@ def scaling_plot(table: dict, out_png: Path) -> Path:
     return save_figure(fig, out_png, 90)
 
 
+def report_stem(radar: str) -> str:
+    """The file stem of a study's report: 'study' on the calibrated radar, and apart from
+    it 'study_precalibration' for the first study, on the radar before calibration."""
+    return "study" if radar == "calibrated" else "study_precalibration"
+
+
 def write_study_report(out: Path, runs: list[dict], data, publish: Path | None) -> Path:
-    """study.md with one table and conclusion per factor, and the plots."""
+    """<stem>.md with one table and conclusion per factor, and the plots; with ``publish``,
+    copies of them and of study.json (as <stem>.json) there."""
     import shutil
 
     from mmflow_data.io import atomic_write
 
+    stem = report_stem(data.radar)
     table = summarise(runs)
     default = table[("default", "cpu config")]
-    curves = curves_plot(runs, out / "study_curves.png")
-    scaling = scaling_plot(table, out / "study_scaling.png")
+    curves = curves_plot(runs, out / f"{stem}_curves.png")
+    scaling = scaling_plot(table, out / f"{stem}_scaling.png")
     md = ["# Model study: what holds DiFF back against its Doppler prior", "",
           f"Made by `python -m pipelines.study --config {data.config} --radar {data.radar} "
           f"--train-subjects {data.train_subjects} --frames {data.frames} "
@@ -96,10 +104,8 @@ def write_study_report(out: Path, runs: list[dict], data, publish: Path | None) 
           f"changed, for {data.sample_budget} training samples, and is scored on the validation split "
           f"({data.val_subjects} unseen subjects; the test split is left to the benchmark). EPE3D is the mean over "
           "seeds, spread is max - min over seeds, ratio is DiFF / the measured Doppler prior on the same pairs; "
-          "p95/p99 are per-point errors; scale is mean |prediction| / mean |ground truth|. Settings of the factors "
-          "'data: ...' and 'radar' are scored on their own dataset's validation subjects: compare their ratio to "
-          "the prior, not their EPE3D, with the default (their conclusion column compares EPE3D and says little).",
-          ""]
+          "p95/p99 are per-point errors; scale is mean |prediction| / mean |ground truth|. "
+          + _validation_note(data), ""]
     head = ("| setting | seeds | pairs | epochs | EPE3D (mm) | spread | Doppler prior | ratio | Strict % (prior) | "
             "p95 / p99 (mm) | scale | conclusion |")
     for factor in dict.fromkeys(f for f, _ in table):
@@ -121,9 +127,21 @@ def write_study_report(out: Path, runs: list[dict], data, publish: Path | None) 
                + "; ".join(missing) + ".", ""]
     md += ["## Learning curves (validation)", "", f"![curves]({curves.name})", "",
            "## EPE3D against training pairs", "", f"![scaling]({scaling.name})", ""]
-    report = atomic_write(out / "study.md", "\n".join(md) + "\n")
+    report = atomic_write(out / f"{stem}.md", "\n".join(md) + "\n")
     if publish:
         Path(publish).mkdir(parents=True, exist_ok=True)
-        for f in (report, curves, scaling, out / "study.json"):
+        for f in (report, curves, scaling):
             shutil.copy2(f, Path(publish) / f.name)
+        shutil.copy2(out / "study.json", Path(publish) / f"{stem}.json")
     return report
+
+
+def _validation_note(data) -> str:
+    """How far the rows of different datasets compare."""
+    if getattr(data, "val_frames", None):
+        return (f"Every dataset shares the same {data.val_subjects} validation subjects ({data.val_frames} frames "
+                "each), so the 'data: ...' rows compare directly with the default; the 'radar' row is scored on the "
+                "ideal-radar copy of those subjects: compare its ratio to its own prior.")
+    return ("Settings of the factors 'data: ...' and 'radar' are scored on their own dataset's validation subjects: "
+            "compare their ratio to the prior, not their EPE3D, with the default (their conclusion column compares "
+            "EPE3D and says little).")

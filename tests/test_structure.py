@@ -47,7 +47,8 @@ def test_loss_is_zero_for_the_true_velocity_and_the_mse_otherwise():
     zero = lambda x1, x2, f1, f2, cond, st, t: torch.zeros_like(st)  # noqa: E731
     g = torch.Generator().manual_seed(3)
     loss = float(flow_matching_loss(zero, b, TINY, g))
-    s0 = start_state(TINY.prior, b["prior_doppler"], b["prior_radial"], TINY, torch.Generator().manual_seed(3))
+    s0 = start_state(TINY.prior, b["prior_doppler"], b["prior_radial"], TINY, torch.Generator().manual_seed(3),
+                     xyz=b["pc1"])
     ok = b["flow_valid"]
     expect = float(((b["flow"] - s0) ** 2).sum(-1)[ok].mean() / 3)  # invalid points do not count
     assert loss == pytest.approx(expect, rel=1e-5)

@@ -139,7 +139,7 @@ def test_ideal_radar_emits_exact_hits(tmp_path):
 def test_the_study_runs_and_reports(tmp_path):
     from pipelines.study import StudyData, run_study
 
-    data = StudyData(train_subjects=2, frames=4, val_subjects=1, sample_budget=8, config="tiny")
+    data = StudyData(train_subjects=2, frames=4, val_subjects=1, val_frames=4, sample_budget=8, config="tiny")
     report = run_study(tmp_path / "st", ["default", "warping"], 1, data, tmp_path / "pub", progress=False)
     runs = json.loads((tmp_path / "pub" / "study.json").read_text())["runs"]
     assert [(r["factor"], r["setting"]) for r in runs] == [("default", "cpu config"), ("warping", "backward (PC-Warp)")]

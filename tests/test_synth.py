@@ -102,6 +102,20 @@ def test_deterministic_and_refuses_non_empty(tmp_path):
     assert _digest(tmp_path / "a") != _digest(tmp_path / "b")
 
 
+def test_test_subjects_do_not_depend_on_the_training_data(tmp_path):
+    """Roots that differ in train subjects and train frames share their test subjects byte for byte."""
+    a = SynthConfig(train_sequences=1, test_scenes=("lab1", "lab2"), frames=2, test_frames=3, seed=5)
+    b = SynthConfig(train_sequences=3, test_scenes=("lab1", "lab2"), frames=4, test_frames=3, seed=5)
+    synthesize(tmp_path / "a", a, progress=False)
+    synthesize(tmp_path / "b", b, progress=False)
+    for scene in ("lab1", "lab2"):
+        seq = f"test/{scene}/sequence_0"
+        assert len(list((tmp_path / "a" / seq / "radar").iterdir())) == 3
+        assert _digest(tmp_path / "a" / seq) == _digest(tmp_path / "b" / seq)
+    assert _digest(tmp_path / "a/test/lab1") != _digest(tmp_path / "a/test/lab2")  # each scene its own people
+    assert len(list((tmp_path / "b/train/sequence_2/radar").iterdir())) == 4
+
+
 def test_cli_synth_then_validate(tmp_path):
     out = tmp_path / "raw"
     r = CliRunner().invoke(main, ["synth", str(out), "--sequences", "1", "--test-scenes", "lab2", "--frames", "3"])

@@ -10,7 +10,7 @@ import io
 import shutil
 import time
 import zipfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +32,7 @@ class SynthConfig:
     test_sequences: int = 1
     frames: int = 60
     fps: float = 30.0
+    test_frames: int | None = None  # frames of each test-scene sequence (None: ``frames``)
     seed: int = 0
     distance_m: tuple[float, float] = (2.5, 5.0)
     radar: RadarConfig = field(default_factory=RadarConfig)
@@ -65,12 +66,24 @@ def save_npz_deterministic(path: Path, arrays: dict[str, np.ndarray]) -> None:
     atomic_write(path, npz_bytes(arrays))
 
 
-def sequence_plan(cfg: SynthConfig) -> list[str]:
-    """Sequence ids in generation order; each gets its own subject."""
-    ids = [f"train/sequence_{i}" for i in range(cfg.train_sequences)]
-    for scene in cfg.test_scenes:
-        ids += [f"test/{scene}/sequence_{j}" for j in range(cfg.test_sequences)]
-    return ids
+#: Seed key of the first test-scene subject. Test subjects are keyed apart from the train
+#: subjects, so the held-out people stay the same whatever ``train_sequences`` is, and runs
+#: with different amounts of training data are scored on the same subjects.
+TEST_SEED_KEY = 1_000_000
+#: Seed keys between consecutive test scenes (more test subjects per scene than any use).
+TEST_SCENE_STRIDE = 1_000
+
+
+def sequence_plan(cfg: SynthConfig) -> list[tuple[str, int, int]]:
+    """(sequence id, seed key, frames) in generation order; each gets its own subject.
+    Train subject i has key i; subject j of the p-th test scene has key
+    TEST_SEED_KEY + p * TEST_SCENE_STRIDE + j."""
+    plan = [(f"train/sequence_{i}", i, cfg.frames) for i in range(cfg.train_sequences)]
+    test_frames = cfg.frames if cfg.test_frames is None else cfg.test_frames
+    for p, scene in enumerate(cfg.test_scenes):
+        plan += [(f"test/{scene}/sequence_{j}", TEST_SEED_KEY + p * TEST_SCENE_STRIDE + j, test_frames)
+                 for j in range(cfg.test_sequences)]
+    return plan
 
 
 def _calib_line(rng: np.random.Generator) -> str:
@@ -106,7 +119,8 @@ def _pose_body(model, betas: np.ndarray, seq, transl: np.ndarray, chunk: int = 6
 
 def synthesize_sequence(seq_dir: Path, index: int, cfg: SynthConfig, model, faces: np.ndarray,
                         on_frame=None) -> int:
-    """Write one sequence; returns frames written. ``index`` seeds the subject and motion."""
+    """Write ``cfg.frames`` frames of one sequence; returns frames written. ``index`` (the
+    seed key of ``sequence_plan``) seeds the subject and motion."""
     rng = np.random.default_rng([cfg.seed, index])
     betas = np.concatenate([rng.normal(0, 0.8, 5), rng.normal(0, 0.3, 11)])
     x0, y0 = rng.uniform(-0.6, 0.6), rng.uniform(*cfg.distance_m)
@@ -152,12 +166,13 @@ def synthesize(out_root: Path | str, cfg: SynthConfig, overwrite: bool = False, 
         model_path = write_smplx_model(out_root / MODEL_FILE, build_procedural_body())
     model = load_smplx(model_path)
     faces = np.asarray(model.faces, dtype=np.int64)
-    ids = sequence_plan(cfg)
+    plan = sequence_plan(cfg)
+    n = sum(frames for _, _, frames in plan)
     start = time.perf_counter()
-    with tqdm(total=len(ids) * cfg.frames, desc="synth", unit="frame", disable=not progress) as bar:
-        for i, sid in enumerate(ids):
-            synthesize_sequence(out_root / sid, i, cfg, model, faces, on_frame=lambda: bar.update(1))
+    with tqdm(total=n, desc="synth", unit="frame", disable=not progress) as bar:
+        for sid, key, frames in plan:
+            synthesize_sequence(out_root / sid, key, replace(cfg, frames=frames), model, faces,
+                                on_frame=lambda: bar.update(1))
     seconds = time.perf_counter() - start
-    n = len(ids) * cfg.frames
-    return {"root": str(out_root), "sequences": len(ids), "frames": n, "seconds": seconds,
+    return {"root": str(out_root), "sequences": len(plan), "frames": n, "seconds": seconds,
             "frames_per_second": n / max(seconds, 1e-9), "body_model": str(model_path)}
