@@ -49,8 +49,23 @@ def sample_or_pad(n: int, size: int, rng: np.random.Generator) -> np.ndarray:
     return np.concatenate([np.arange(n), rng.integers(0, n, size - n)])
 
 
-def open_split(shards, split: str | None) -> ShardDataset:
+#: Training keeps the decoded shards of its split in memory when their files add up to at
+#: most this many bytes on disk (gzip level 1 inflates them about 2-3x): on the 2-core
+#: machine an HDF5 read of a pair costs about 8 ms, a third of a cpu-config training step.
+IN_MEMORY_LIMIT_BYTES = 1 << 30
+
+
+def split_bytes(shards, split: str | None) -> int:
+    """Bytes on disk of the shard files that hold ``split``'s samples."""
+    from pathlib import Path
+
     ds = ShardDataset(shards, split)
+    return sum((Path(shards) / f).stat().st_size for f in {s["file"] for s in ds.samples})
+
+
+def open_split(shards, split: str | None, in_memory: bool = False) -> ShardDataset:
+    """The samples of ``split`` with points in both frames; ShardError when there are none."""
+    ds = ShardDataset(shards, split, in_memory=in_memory)
     ds.samples = [s for s in ds.samples if s["points"] > 0 and s["points_next"] > 0]
     if len(ds) == 0:
         raise ShardError(f"{shards}: split '{split}' has no samples with points in both frames")

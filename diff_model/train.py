@@ -25,7 +25,7 @@ from mmflow_data.errors import UserError
 from mmflow_data.io import OutputFolder, atomic_write
 
 from .config import TrainConfig, from_dict
-from .data import FixedSizePairs, open_split, require_prior
+from .data import IN_MEMORY_LIMIT_BYTES, FixedSizePairs, open_split, require_prior, split_bytes
 from .methods import METHODS, build_model, model_loss
 
 CHECKPOINT = "checkpoint.pt"
@@ -403,7 +403,7 @@ def _train_in(shards, cfg, out_dir, ck, resume, dev, dist, progress, stop_after_
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
-    train_split = open_split(shards, "train")
+    train_split = open_split(shards, "train", in_memory=split_bytes(shards, "train") <= IN_MEMORY_LIMIT_BYTES)
     if METHODS[cfg.method].uses_prior:
         require_prior(train_split, cfg.prior)
     data = FixedSizePairs(train_split, cfg.n_points, cfg.seed, cfg.max_train_samples, cfg.augment, with_index=True)

@@ -207,10 +207,13 @@ class ShardFile:
     file in errors; ``frame(k)`` -> dict of the fields that frame has, plus ``k``,
     ``empty``, ``has_flow`` and ``name`` where stored."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, in_memory: bool = False):
+        """``in_memory``: read every per-point and per-part dataset whole once, so that frames
+        are numpy slices (no HDF5 read or decompression per frame)."""
         import h5py
 
         self.path = Path(path)
+        self.memory: dict[str, np.ndarray] | None = None
         try:
             self.h5 = h5py.File(self.path, "r")
         except OSError as exc:
@@ -237,6 +240,14 @@ class ShardFile:
             self.h5.close()
             raise ShardError(f"{self.path}: damaged shard: {problem}; re-run 'mmflow prepare'")
         self.row = {int(k): i for i, k in enumerate(self.ks)}
+        if in_memory:
+            self.memory = self._read_all()
+
+    def _read_all(self) -> dict:
+        try:
+            return {name: self.h5[name][()] for name in ALL_FIELDS if name in self.present and name in self.h5}
+        except OSError as exc:
+            raise ShardError(f"{self.path}: a dataset is unreadable ({exc})") from None
 
     def __contains__(self, k: int) -> bool:
         return int(k) in self.row
@@ -255,12 +266,13 @@ class ShardFile:
         out = {"k": int(k), "empty": bool(self.empty[i]), "has_flow": bool(self.has_flow[i])}
         if self.names is not None:
             out["name"] = self.names[i]
+        source = self.memory if self.memory is not None else self.h5
         for name in fields if fields is not None else ALL_FIELDS:
             have = self.present.get(name)
             if have is None or not have[i]:
                 continue
             try:
-                out[name] = self.h5[name][s:e] if name not in PART_FIELDS else self.h5[name][i]
+                out[name] = source[name][s:e] if name not in PART_FIELDS else source[name][i]
             except OSError as exc:
                 raise ShardError(f"{self.path}: dataset '{name}' is unreadable ({exc})") from None
         return out
@@ -395,11 +407,14 @@ class ShardDataset:
     feat2 (M, 2) as [velocity m/s, power], flow (N, 3), flow_valid (N,), prior_radial
     and prior_doppler (N, 3), part and part_coarse (N,), part_transforms (P, 4, 4),
     part_valid (P,), raw_index / raw_index2 (rows in the raw frames K and K+1) where the
-    source has them, plus 'sequence' and 'k'. Files open lazily, once per process.
+    source has them, plus 'sequence' and 'k'. Files open lazily, once per process;
+    ``in_memory`` holds each file's datasets decoded in memory from its first use on
+    (training reads every frame many times; see ``diff_model.data.IN_MEMORY_LIMIT_BYTES``).
     """
 
-    def __init__(self, out_dir: Path | str, split: str | None = None):
+    def __init__(self, out_dir: Path | str, split: str | None = None, in_memory: bool = False):
         self.out_dir = Path(out_dir)
+        self.in_memory = in_memory
         index = load_index(self.out_dir)
         self.samples = [s for s in index["samples"] if split is None or s["split"] == split]
         self.split = split
@@ -414,7 +429,7 @@ class ShardDataset:
             self._files, self._pid = {}, os.getpid()
         f = self._files.get(rel)
         if f is None:
-            f = self._files[rel] = ShardFile(self.out_dir / rel)
+            f = self._files[rel] = ShardFile(self.out_dir / rel, self.in_memory)
         return f
 
     def attrs(self, i: int = 0) -> dict:

@@ -206,3 +206,17 @@ def test_cli_inspect_stats_export(synth_root, shards, tmp_path):
     assert len(sample["pc1"][0]) == 6 and len(sample["gt_flow"]) == len(sample["pc1"])
     raw = np.load(synth_root / "train" / "sequence_0" / "radar" / "frame_0.npy")
     assert any(np.allclose(row, sample["pc1"][0]) for row in raw)  # the raw columns, velocity in 4
+
+
+def test_in_memory_shards_read_the_same_samples(shard_dir):
+    """Training reads its split decoded in memory; every field of every sample equals the HDF5 read."""
+    from mmflow_data.shards import ShardDataset
+
+    disk, memory = ShardDataset(shard_dir), ShardDataset(shard_dir, in_memory=True)
+    assert len(disk) == len(memory) > 0
+    for i in range(len(disk)):
+        a, b = disk[i], memory[i]
+        assert a.keys() == b.keys()
+        for k in a:
+            assert np.array_equal(np.asarray(a[k]), np.asarray(b[k])), (i, k)
+    assert all(f.memory is not None for f in memory._files.values())
