@@ -29,14 +29,16 @@ VARIANTS = {
     "DiFF static conditioning": ({"model": {"conditioning": "static"}}, "doppler"),
     "flot": ({"method": "flot"}, None),
 }
-#: What changed since the previously published report (commit bf9d74e), said in the report.
+#: What changed since the previously published report (commit 0b49d75), said in the report.
 CHANGES_NOTE = (
-    "Since the previous report (commit bf9d74e: DiFF 4.60 mm, Doppler prior 5.22, zero 6.80, FLOT 14.97; fidelity "
-    "kinematic 2.16 / 1.10 / 7.75 mm mean / median / p95): the synthetic radar is calibrated to the real mmBody frame "
-    "(about 465 body returns at 3.5 m instead of 640, 3.7 per angle cell instead of 2.0-2.4, no shin or foot returns: "
-    "an obstacle nearer than the minimum range), so every number below is on different data; the w/o-Doppler "
-    "ablation now sees no Doppler at all (xyz only, as the paper); the learning rate follows a cosine over samples "
-    "seen; test EPE is logged after every epoch for the learning curves (the last checkpoint is evaluated).")
+    "Since the previous report (commit 0b49d75: 16 subjects x 120 frames; DiFF 4.41 mm, Doppler prior 4.76, zero "
+    "5.87, FLOT 14.25): DiFF's defaults are centred xyz + the line of sight r_hat and training from the noisy radial "
+    "prior (both adopted from the model study, `study_precalibration.md`); the training data are many subjects with "
+    "few frames each, as the study's scaling runs favour (`study.md`); test subjects are seeded apart from the train "
+    "subjects; the full model is trained with more than one seed, so that the ablations are judged against the "
+    "seed-to-seed spread.")
+#: Name prefix of the full model's extra-seed runs (reported for the spread, not in Table II).
+SEED_RUN = "DiFF seed "
 #: Test pairs scored after every epoch for the learning curves (never used to select).
 LOG_VAL_SAMPLES = 100
 ABLATION_ROWS = {"DiFF": "DiFF (full model)", "DiFF w/o Doppler prior": "w/o Doppler prior",
@@ -79,7 +81,12 @@ def _variant_config(base, overrides: dict):
 @click.option("--out", type=click.Path(path_type=Path), default=Path("runs/benchmark"), show_default=True)
 @click.option("--train-subjects", default=16, show_default=True)
 @click.option("--test-subjects", default=4, show_default=True, help="Unseen subjects, under test/lab1/.")
-@click.option("--frames", default=200, show_default=True, help="Frames per subject.")
+@click.option("--frames", default=200, show_default=True, help="Frames per train subject.")
+@click.option("--test-frames", type=int, default=None, help="Frames per test subject (default: --frames).")
+@click.option("--variants", default=",".join(VARIANTS), show_default=True,
+              help="Comma-separated trained methods (DiFF is always trained).")
+@click.option("--diff-seeds", default=2, show_default=True, type=click.IntRange(min=1),
+              help="Seeds of the full DiFF model: the ablations are judged against their spread.")
 @click.option("--epochs", type=int, default=4, show_default=True, help="Epochs of every trained method.")
 @click.option("--config", default="cpu", show_default=True, help="Base training config (cpu; paper with --full).")
 @click.option("--full", is_flag=True, help="The paper config and its 200 epochs (GPU hours, not CPU).")
@@ -89,20 +96,27 @@ def _variant_config(base, overrides: dict):
               help="Also copy the small report (Markdown, PNGs, results.json) here, e.g. pipelines/results.")
 @click.option("--no-milliflow", is_flag=True, help="Skip the milliFlow-format section.")
 @click.option("--quiet", is_flag=True)
-def main(out, train_subjects, test_subjects, frames, epochs, config, full, sweep_samples, seed, publish, no_milliflow,
-         quiet):
+def main(out, train_subjects, test_subjects, frames, test_frames, variants, diff_seeds, epochs, config, full,
+         sweep_samples, seed, publish, no_milliflow, quiet):
     """Run the benchmark and write OUT/report.md."""
+    names = tuple(v for v in variants.split(",") if v)
+    unknown = [v for v in names if v not in VARIANTS]
+    if unknown:
+        raise click.UsageError(f"--variants: unknown {unknown} (known: {', '.join(VARIANTS)})")
     report = run_benchmark(out, train_subjects, test_subjects, frames, None if full else epochs,
                            "paper" if full else config, sweep_samples, seed, publish, progress=not quiet,
-                           with_milliflow=not no_milliflow)
+                           with_milliflow=not no_milliflow, test_frames=test_frames, variants=names,
+                           diff_seeds=diff_seeds)
     click.echo(f"report: {report}")
 
 
 def run_benchmark(out: Path, train_subjects: int = 16, test_subjects: int = 4, frames: int = 200,
                   epochs: int | None = 4, config: str = "cpu", sweep_samples: int = 200, seed: int = 2026,
                   publish: Path | None = None, progress: bool = True, sweep_steps=(1, 2, 5, 10, 20),
-                  with_milliflow: bool = True) -> Path:
-    """Every step of the benchmark into ``out`` (resumable); returns the report's path."""
+                  with_milliflow: bool = True, test_frames: int | None = None, variants=tuple(VARIANTS),
+                  diff_seeds: int = 1) -> Path:
+    """Every step of the benchmark into ``out`` (resumable); returns the report's path.
+    ``variants``: the VARIANTS trained (DiFF always); ``diff_seeds``: seeds of the full model."""
     from diff_model.config import load_config
     from mmflow_data.prepare import PrepareConfig, prepare
     from mmflow_data.stats import fidelity_decomposition, groundtruth_fidelity
@@ -115,7 +129,7 @@ def run_benchmark(out: Path, train_subjects: int = 16, test_subjects: int = 4, f
     raw, shards = out / "raw", out / "shards"
     t0 = time.perf_counter()
     scfg = SynthConfig(train_sequences=train_subjects, test_scenes=("lab1",), test_sequences=test_subjects,
-                       frames=frames, seed=seed)
+                       frames=frames, test_frames=test_frames, seed=seed)
     log = {"synth": synthesise_once(out, raw, shards, scfg, progress)}
     click.echo("[benchmark] prepare shards")
     prep = prepare(raw, shards, PrepareConfig(), progress=progress)
@@ -124,9 +138,10 @@ def run_benchmark(out: Path, train_subjects: int = 16, test_subjects: int = 4, f
     decomposition = fidelity_decomposition(raw, max_pairs=300)
     # validation on the test split is logged for the learning curves only; the last checkpoint is evaluated
     base = load_config(config, epochs=epochs, seed=seed, val_split="test", val_max_samples=LOG_VAL_SAMPLES)
-    trained, configs, train_logs = train_variants(out, shards, base, progress)
+    plan = training_plan(variants, diff_seeds, seed)
+    trained, configs, train_logs = train_variants(out, shards, base, plan, progress)
     curves = {name: [json.loads(x) for x in (variant_run(out, name) / "metrics.jsonl").read_text().splitlines()]
-              for name in VARIANTS}
+              for name in plan if not name.startswith(SEED_RUN)}
     click.echo("[benchmark] evaluate every method on the test split")
     results, oracle_name = evaluate_all(trained, shards, progress)
     click.echo("[benchmark] ODE-steps sweep")
@@ -136,15 +151,17 @@ def run_benchmark(out: Path, train_subjects: int = 16, test_subjects: int = 4, f
     info = machine_info()
     results_json = {
         "machine": info, "seconds": time.perf_counter() - t0,
-        "dataset": {"train_subjects": train_subjects, "test_subjects": test_subjects, "frames": frames, "seed": seed,
-                    "samples": prep["splits"]},
+        "dataset": {"train_subjects": train_subjects, "test_subjects": test_subjects, "frames": frames,
+                    "test_frames": test_frames or frames, "seed": seed, "samples": prep["splits"]},
         "configs": configs, "train": train_logs, "synth": log["synth"], "ode_steps": sweep,
         "learning_curves": {n: [{k: e.get(k) for k in ("epoch", "samples_seen", "loss", "val_epe3d_mm",
                                                        "val_doppler_epe3d_mm")} for e in c] for n, c in curves.items()},
-        "flot_output_scale": output_scale(out / "runs" / "flot", shards, "test"),
+        "flot_output_scale": output_scale(out / "runs" / "flot", shards, "test") if "flot" in plan else None,
         "groundtruth_fidelity": fidelity, "fidelity_decomposition": decomposition, "milliflow": milliflow}
     command = (f"python -m pipelines.benchmark --train-subjects {train_subjects} --test-subjects {test_subjects} "
-               f"--frames {frames} --epochs {base.epochs} --config {config} --seed {seed}")
+               f"--frames {frames} --test-frames {test_frames or frames} --epochs {base.epochs} --config {config} "
+               f"--diff-seeds {diff_seeds} --variants {','.join(n for n in plan if not n.startswith(SEED_RUN))} "
+               f"--seed {seed}{'' if with_milliflow else ' --no-milliflow'}")
     return write_benchmark_report(out, command, base, results, oracle_name, results_json, publish)
 
 
@@ -165,17 +182,26 @@ def synthesise_once(out: Path, raw: Path, shards: Path, scfg, progress: bool) ->
 
 
 def variant_run(out: Path, name: str) -> Path:
-    """The run folder of a VARIANTS entry."""
+    """The run folder of a training-plan entry."""
     return out / "runs" / name.replace(" ", "_").replace("/", "")
 
 
-def train_variants(out: Path, shards: Path, base, progress: bool):
-    """Every VARIANTS entry trained (unless finished) from ``base``: name -> (model,
+def training_plan(variants, diff_seeds: int, seed: int) -> dict:
+    """name -> (config overrides, test-time prior): DiFF, the full model's extra seeds
+    ('DiFF seed S'), then the chosen VARIANTS in their order."""
+    plan = {"DiFF": VARIANTS["DiFF"]}
+    plan.update({f"{SEED_RUN}{seed + j}": ({"seed": seed + j}, "doppler") for j in range(1, diff_seeds)})
+    plan.update({name: VARIANTS[name] for name in VARIANTS if name in variants and name != "DiFF"})
+    return plan
+
+
+def train_variants(out: Path, shards: Path, base, plan: dict, progress: bool):
+    """Every ``plan`` entry trained (unless finished) from ``base``: name -> (model,
     config, test-time prior), their configs, and the logs of trainings run now."""
     from diff_model.train import CHECKPOINT, model_from_checkpoint, train_unless_finished
 
     trained, configs, train_logs = {}, {}, {}
-    for name, (over, prior) in VARIANTS.items():
+    for name, (over, prior) in plan.items():
         cfg = _variant_config(base, over)
         run = variant_run(out, name)
         last = train_unless_finished(shards, cfg, run, f"train {name}", progress=progress)
@@ -291,6 +317,28 @@ def decomposition_rows(dec: dict) -> list[str]:
     return md
 
 
+def ablation_rows(aggregates: dict) -> list[str]:
+    """Table III with the full model's seed-to-seed spread (max - min of EPE3D over its
+    seeds) and, per ablation, whether it is worse than the full model's mean by more."""
+    full = [aggregates["DiFF"]["epe3d_mm"]] + [v["epe3d_mm"] for k, v in aggregates.items() if k.startswith(SEED_RUN)]
+    mean, spread = float(sum(full) / len(full)), float(max(full) - min(full))
+    md = ["| Configuration | EPE3D (mm) ↓ | against the full model |", "|---|---|---|",
+          f"| DiFF (full model) | {aggregates['DiFF']['epe3d_mm']:.2f} | {len(full)} seed(s): "
+          + ", ".join(f"{e:.2f}" for e in full) + f"; mean {mean:.2f}, spread {spread:.2f} |"]
+    for key, label in ABLATION_ROWS.items():
+        if key == "DiFF" or key not in aggregates:
+            continue
+        d = aggregates[key]["epe3d_mm"] - mean
+        if len(full) < 2:
+            said = f"{d:+.2f} mm (one seed of the full model: no spread to judge by)"
+        elif abs(d) <= spread:
+            said = f"**not** worse beyond the seed spread ({d:+.2f} mm, spread {spread:.2f})"
+        else:
+            said = f"{'worse' if d > 0 else '**better**'} by {abs(d):.2f} mm, beyond the seed spread ({spread:.2f})"
+        md.append(f"| {label} | {aggregates[key]['epe3d_mm']:.2f} | {said} |")
+    return md
+
+
 def milliflow_rows(mf: dict) -> list[str]:
     """The Table I section: DiFF on the milliFlow format."""
     from diff_model.metrics import table_ii
@@ -314,15 +362,15 @@ def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_
     from .report import cumulative_epe_plot, steps_plot, verdict, write_json
 
     aggregates = {k: v["aggregate"] for k, v in results.items()}
-    honest = {k: v for k, v in aggregates.items() if "oracle" not in k}
-    cum = cumulative_epe_plot({k: v for k, v in results.items() if "oracle" not in k}, out / "cumulative_epe.png",
+    honest = {k: v for k, v in aggregates.items() if "oracle" not in k and not k.startswith(SEED_RUN)}
+    cum = cumulative_epe_plot({k: v for k, v in results.items() if k in honest}, out / "cumulative_epe.png",
                               "Cumulative per-sample EPE3D, synthetic test subjects")
     sweep, info, data, mf = res["ode_steps"], res["machine"], res["dataset"], res["milliflow"]
     sw = steps_plot(sweep, out / "ode_steps.png")
     lc = learning_curves_plot(res["learning_curves"], out / "learning_curves.png")
     write_json(out / "results.json", {**res, "methods": aggregates})
-    abl = ["| Configuration | EPE3D (mm) ↓ |", "|---|---|"]
-    abl += [f"| {label} | {aggregates[k]['epe3d_mm']:.2f} |" for k, label in ABLATION_ROWS.items()]
+    abl = ablation_rows(aggregates)
+    flot_scale = res.get("flot_output_scale")
     sweep_t = ["| ODE steps | EPE3D (mm) | time (ms per sample) |", "|---|---|---|"]
     sweep_t += [f"| {s} | {v['epe3d_mm']:.2f} | {v['time_ms']:.2f} |" for s, v in sweep.items()]
     md = [
@@ -331,8 +379,9 @@ def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_
         f"torch {info['torch']}, commit {info['git_commit']}). Times are measured on this CPU, not claims about GPUs.",
         "",
         CHANGES_NOTE, "",
-        f"Data: {data['train_subjects']} train and {data['test_subjects']} unseen test subjects, {data['frames']} "
-        f"frames each ({data['samples']} samples). Every trained method uses the `{base.name}` config with "
+        f"Data: {data['train_subjects']} train subjects with {data['frames']} frames each and "
+        f"{data['test_subjects']} unseen test subjects with {data.get('test_frames', data['frames'])} frames each "
+        f"({data['samples']} samples). Every trained method uses the `{base.name}` config with "
         f"{base.epochs} epochs, batch size {base.batch_size}, N = {base.n_points}. DiFF variants start from the "
         "measured Doppler prior at test time (the w/o-prior ablation from Gaussian noise).", "",
         "## Table II layout", "", table_ii(honest), "", verdict(honest), "",
@@ -343,8 +392,9 @@ def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_
         "## Cumulative EPE3D", "", f"![cumulative EPE3D]({cum.name})", "",
         "## Learning curves", "",
         f"Test EPE3D of the first {LOG_VAL_SAMPLES} test pairs after every epoch (logged only; the last checkpoint "
-        "is what the tables evaluate), against the measured Doppler prior on the same pairs. FLOT's mean predicted "
-        f"|flow| is {res['flot_output_scale']:.2f} times the ground truth's on the test split.", "",
+        "is what the tables evaluate), against the measured Doppler prior on the same pairs."
+        + (f" FLOT's mean predicted |flow| is {flot_scale:.2f} times the ground truth's on the test split."
+           if flot_scale is not None else ""), "",
         f"![learning curves]({lc.name})", "",
         f"## ODE steps (DiFF, first {next(iter(sweep.values()))['samples']} test samples)", "",
         *sweep_t, "", f"![ODE steps]({sw.name})", "",

@@ -46,19 +46,34 @@ def test_mmbody_recipe_resumes(synth_root, tmp_path):
 def test_benchmark_tiny(tmp_path):
     pub = tmp_path / "published"
     report = run_benchmark(tmp_path / "bench", train_subjects=2, test_subjects=1, frames=5, epochs=1, config="tiny",
-                           sweep_samples=3, publish=pub, progress=False, sweep_steps=(1, 2))
+                           sweep_samples=3, publish=pub, progress=False, sweep_steps=(1, 2), test_frames=4,
+                           diff_seeds=2)
     text = report.read_text()
+    # the full model's second seed gives the spread the ablations are judged by, outside Table II
+    res = json.loads((pub / "results.json").read_text())
+    full = [res["methods"][k]["epe3d_mm"] for k in ("DiFF", "DiFF seed 2027")]
+    assert f"2 seed(s): {full[0]:.2f}, {full[1]:.2f}; mean {sum(full) / 2:.2f}, spread {abs(full[0] - full[1]):.2f}" in text
+    assert "| DiFF seed 2027 |" not in text and "beyond the seed spread" in text
+    assert res["dataset"]["samples"]["test"] == 3  # 4 test frames: 3 pairs
     for row in ("DiFF w/o Doppler prior", "DiFF with MLP", "DiFF static conditioning", "flot", "oracle radial prior",
                 "Table III", "Ground-truth fidelity", "kabsch", "Table I layout"):
         assert row in text
-    res = json.loads((pub / "results.json").read_text())
     assert set(res["ode_steps"]) == {"1", "2"} and res["machine"]["torch"]
     for name, m in res["methods"].items():
-        if "oracle" not in name:
+        if "oracle" not in name and "seed" not in name:
             assert f"| {name} | {m['epe3d_mm']:.2f} |" in text
     assert res["ode_steps"]["2"]["samples"] == 3
     assert res["groundtruth_fidelity"]["solvers"]["kinematic"]["all"]["median"] < 10.0
     assert (pub / "cumulative_epe.png").exists() and (pub / "ode_steps.png").exists()
+
+
+def test_benchmark_refuses_an_unknown_variant(tmp_path):
+    from click.testing import CliRunner
+
+    from pipelines.benchmark import main
+
+    r = CliRunner().invoke(main, ["--out", str(tmp_path / "b"), "--variants", "DiFF,nope"])
+    assert r.exit_code != 0 and "nope" in r.output and not (tmp_path / "b").exists()
 
 
 def test_bench_speed_quick_runs(tmp_path):
