@@ -127,7 +127,7 @@ def one_run(out: Path, factor: str, label: str, overrides: dict, dataset: str, s
     shards = make_dataset(out, dataset, data, progress)
     pairs = len(open_split(shards, "train"))
     cfg = run_config(overrides, seed, pairs, data, data.config)
-    run = out / "runs" / f"{factor}__{label}__seed{seed}".replace(" ", "_").replace("/", "-")
+    run = out / "runs" / run_folder(factor, label, seed)
     t = time.perf_counter()
     train_unless_finished(shards, cfg, run, f"{factor}: {label}, seed {seed}", progress=progress)
     log = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
@@ -140,7 +140,38 @@ def one_run(out: Path, factor: str, label: str, overrides: dict, dataset: str, s
         entry[f"doppler_{k}"] = last.get(f"val_doppler_{k}")
     entry["ratio_to_doppler"] = entry["val_epe3d_mm"] / entry["doppler_epe3d_mm"]
     entry["output_scale"] = output_scale(run, shards, "val")
+    entry.update(train_fit(run, shards))
     return entry
+
+
+def train_fit(run: Path, shards: Path) -> dict:
+    """EPE3D of the run's last checkpoint and of the Doppler prior on VAL_PAIRS evenly
+    spaced *training* pairs (no augmentation): with the validation ratio, it tells a
+    model that cannot fit (train ratio near 1) from one that fits but does not carry
+    over to unseen subjects (train ratio well below the validation ratio)."""
+    from diff_model.baselines import DopplerPrior
+    from diff_model.evaluate import evaluate
+    from diff_model.methods import predictor_for
+    from diff_model.train import CHECKPOINT, model_from_checkpoint
+
+    model, cfg = model_from_checkpoint(run / CHECKPOINT)
+    res = evaluate({"model": predictor_for(model, cfg, cfg.eval_prior), "doppler": DopplerPrior()}, shards, "train",
+                   progress=False, max_samples=VAL_PAIRS, warmup=0, spread=True)
+    model_epe, prior_epe = (res[k]["aggregate"]["epe3d_mm"] for k in ("model", "doppler"))
+    return {"train_epe3d_mm": model_epe, "train_doppler_epe3d_mm": prior_epe, "train_ratio_to_doppler": model_epe / prior_epe}
+
+
+def backfill_train_fit(out: Path, runs: list[dict]) -> None:
+    """Add the train-fit numbers to runs recorded before they existed (their checkpoints are kept)."""
+    for r in runs:
+        run = out / "runs" / run_folder(r["factor"], r["setting"], r["seed"])
+        if "train_ratio_to_doppler" not in r and (run / "checkpoint.pt").exists():
+            r.update(train_fit(run, out / "data" / r["dataset"] / "shards"))
+
+
+def run_folder(factor: str, label: str, seed: int) -> str:
+    """The run folder name of one study run."""
+    return f"{factor}__{label}__seed{seed}".replace(" ", "_").replace("/", "-")
 
 
 def run_study(out: Path, factors: list[str], seeds: int, data: StudyData, publish: Path | None,
@@ -153,6 +184,7 @@ def run_study(out: Path, factors: list[str], seeds: int, data: StudyData, publis
     out.mkdir(parents=True, exist_ok=True)
     path = out / "study.json"
     done = json.loads(path.read_text())["runs"] if path.exists() else []
+    backfill_train_fit(out, done)
     have = {(r["factor"], r["setting"], r["seed"]) for r in done}
     for factor in factors:
         for label, overrides, dataset in FACTORS[factor]:

@@ -24,6 +24,7 @@ def summarise(runs: list[dict]) -> dict:
                       "doppler_strict": float(np.mean([r["doppler_acc3d_strict"] for r in rs])),
                       "p95": float(np.mean([r["val_point_p95_mm"] for r in rs])),
                       "p99": float(np.mean([r["val_point_p99_mm"] for r in rs])),
+                      "train_ratio": float(np.mean([r.get("train_ratio_to_doppler", np.nan) for r in rs])),
                       "pairs": rs[0]["train_pairs"], "epochs": rs[0]["epochs"],
                       "scale": float(np.mean([r["output_scale"] for r in rs]))}
     return table
@@ -104,18 +105,19 @@ def write_study_report(out: Path, runs: list[dict], data, publish: Path | None) 
           f"changed, for {data.sample_budget} training samples, and is scored on the validation split "
           f"({data.val_subjects} unseen subjects; the test split is left to the benchmark). EPE3D is the mean over "
           "seeds, spread is max - min over seeds, ratio is DiFF / the measured Doppler prior on the same pairs; "
+          "train ratio is the same on training pairs (how far the model fits what it was trained on); "
           "p95/p99 are per-point errors; scale is mean |prediction| / mean |ground truth|. "
           + _validation_note(data), ""]
-    head = ("| setting | seeds | pairs | epochs | EPE3D (mm) | spread | Doppler prior | ratio | Strict % (prior) | "
-            "p95 / p99 (mm) | scale | conclusion |")
+    head = ("| setting | seeds | pairs | epochs | EPE3D (mm) | spread | Doppler prior | ratio | train ratio | "
+            "Strict % (prior) | p95 / p99 (mm) | scale | conclusion |")
     for factor in dict.fromkeys(f for f, _ in table):
-        md += [f"## {factor}", "", head, "|" + "---|" * 12]
+        md += [f"## {factor}", "", head, "|" + "---|" * 13]
         for (f, setting), v in table.items():
             if f != factor:
                 continue
             said = "the default" if f == "default" else conclusion(v, default)
             md.append(f"| {setting} | {v['seeds']} | {v['pairs']} | {v['epochs']} | {v['epe']:.2f} | "
-                      f"{v['spread']:.2f} | {v['doppler']:.2f} | {v['ratio']:.2f} | {v['strict']:.2f} "
+                      f"{v['spread']:.2f} | {v['doppler']:.2f} | {v['ratio']:.2f} | {v['train_ratio']:.2f} | {v['strict']:.2f} "
                       f"({v['doppler_strict']:.2f}) | {v['p95']:.1f} / {v['p99']:.1f} | {v['scale']:.2f} | {said} |")
         md.append("")
     from .study import FACTORS

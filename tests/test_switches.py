@@ -147,3 +147,4 @@ def test_the_study_runs_and_reports(tmp_path):
         assert r["epochs"] == 4 and len(r["curve"]) == 4 and r["doppler_epe3d_mm"] > 0 and r["output_scale"] >= 0
     text = report.read_text()
     assert f"| {runs[1]['val_epe3d_mm']:.2f} |" in text and (tmp_path / "pub" / "study_curves.png").exists()
+    assert all(r["train_doppler_epe3d_mm"] > 0 for r in runs) and f"| {runs[0]['train_ratio_to_doppler']:.2f} |" in text
