@@ -30,9 +30,10 @@ FACTORS: dict[str, list[tuple[str, dict, str]]] = {
     "input geometry": [("absolute xyz", {"model": {"input_geometry": "absolute"}}, "base"),
                        ("centred xyz + r_hat", {"model": {"input_geometry": "centred_rhat"}}, "base")],
     "warping": [("backward (PC-Warp)", {"model": {"warp": "backward"}}, "base")],
-    # growing pairs at 15 frames each, and the default's pair count from 3x fewer subjects
+    # growing pairs at 15 frames each (the default is 48 x 15) ...
     "data: subjects": [(f"{n} subjects x 15 frames", {}, f"s{n}_f15") for n in (16, 128)],
-    "data: frames": [("16 subjects x 45 frames", {}, "s16_f45")],
+    # ... and equal pairs from fewer or more subjects: 16 x 45 against the default, 448 x 5 against 128 x 15
+    "data: frames": [("16 subjects x 45 frames", {}, "s16_f45"), ("448 subjects x 5 frames", {}, "s448_f5")],
     "radar": [("ideal radar (exact hits)", {}, "ideal")],
     "decoder widths": [("512 -> 256", {"model": {"decoder_widths": [512, 256]}}, "base")],
     "features": [("xyz only (no velocity, power)", {"model": {"use_features": False}}, "base")],

@@ -65,17 +65,23 @@ def curves_plot(runs: list[dict], out_png: Path) -> Path:
 
 
 def scaling_plot(table: dict, out_png: Path) -> Path:
-    """Validation EPE3D of DiFF and of the Doppler prior against training pairs."""
+    """Validation EPE3D of DiFF against training pairs, each dataset labelled subjects x
+    frames, with the Doppler prior's on the same validation pairs."""
     from .report import log_axes, pyplot, save_figure
 
     plt = pyplot()
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for factor, marker in (("data: subjects", "o-"), ("data: frames", "s-")):
-        rows = sorted((v["pairs"], v["epe"], v["doppler"]) for (f, _), v in table.items() if f == factor)
-        if rows:
-            x, y, d = map(np.array, zip(*rows))
-            ax.plot(x, y, marker, label=f"DiFF, {factor[6:]} varied")
-            ax.plot(x, d, marker.replace("-", ":"), alpha=0.5, label=f"Doppler prior ({factor[6:]})")
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    rows = sorted((v["pairs"], v["epe"], v["doppler"], s.split(" subjects")[0] + "x" + s.split(" x ")[-1].split()[0])
+                  for (f, s), v in table.items() if f.startswith("data: "))
+    default = table.get(("default", "cpu config"))
+    if default:
+        rows.append((default["pairs"], default["epe"], default["doppler"], "default"))
+    if rows:
+        x, y, d, names = zip(*sorted(rows))
+        ax.plot(x, y, "o", color="C0", label="DiFF (validation)")
+        for xi, yi, name in zip(x, y, names):
+            ax.annotate(name, (xi, yi), textcoords="offset points", xytext=(4, 4), fontsize=7)
+        ax.plot(x, d, "_", color="k", markersize=14, label="Doppler prior, same pairs")
     log_axes(ax, "training pairs", "val EPE3D (mm)")
     return save_figure(fig, out_png, 90)
 
