@@ -12,29 +12,39 @@ import click
 
 from mmflow_data.errors import GuardedCommand
 
+#: The demo's data and training: many short train subjects, since the model study found
+#: DiFF's gain over its prior to grow with the number of training pairs, and frames of one
+#: subject cost the same as frames of a new one (pipelines/results/study.md); test subjects
+#: long enough to score on; epochs that fit about 5 minutes on 2 cores in all.
+DEMO_TRAIN_SUBJECTS = 400
+DEMO_TRAIN_FRAMES = 5
+DEMO_TEST_FRAMES = 30
+DEMO_EPOCHS = 6
+
 
 @click.command(cls=GuardedCommand, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--out", type=click.Path(path_type=Path), default=Path("runs/demo"), show_default=True,
               help="Everything is written under this folder.")
-@click.option("--train-sequences", default=20, show_default=True, help="Synthetic train subjects.")
+@click.option("--train-sequences", default=DEMO_TRAIN_SUBJECTS, show_default=True, help="Synthetic train subjects.")
 @click.option("--test-scenes", default="lab1,lab2", show_default=True, help="Test scenes.")
 @click.option("--test-sequences", default=2, show_default=True, help="Unseen subjects per test scene.")
-@click.option("--frames", default=30, show_default=True, help="Frames per sequence.")
-@click.option("--epochs", default=None, type=int, help="Training epochs (default: the cpu config's).")
+@click.option("--frames", default=DEMO_TRAIN_FRAMES, show_default=True, help="Frames per train subject.")
+@click.option("--test-frames", default=DEMO_TEST_FRAMES, show_default=True, help="Frames per test subject.")
+@click.option("--epochs", default=DEMO_EPOCHS, show_default=True, type=click.IntRange(min=1), help="Training epochs.")
 @click.option("--config", default="cpu", show_default=True, help="Training config: cpu | tiny | paper | JSON file.")
 @click.option("--seed", default=0, show_default=True)
 @click.option("--quiet", is_flag=True, help="No progress bars.")
-def main(out: Path, train_sequences: int, test_scenes: str, test_sequences: int, frames: int, epochs: int | None,
-         config: str, seed: int, quiet: bool):
+def main(out: Path, train_sequences: int, test_scenes: str, test_sequences: int, frames: int, test_frames: int,
+         epochs: int | None, config: str, seed: int, quiet: bool):
     """Run the synthetic demo end to end and print where the report is."""
     report = run_demo(out, train_sequences, tuple(s for s in test_scenes.split(",") if s), frames, epochs,
-                      config, seed, progress=not quiet, test_sequences=test_sequences)
+                      config, seed, progress=not quiet, test_sequences=test_sequences, test_frames=test_frames)
     click.echo(f"report: {report}")
 
 
-def run_demo(out: Path, train_sequences: int = 20, test_scenes=("lab1", "lab2"), frames: int = 30,
-             epochs: int | None = None, config: str = "cpu", seed: int = 0, progress: bool = True,
-             test_sequences: int = 1) -> Path:
+def run_demo(out: Path, train_sequences: int = DEMO_TRAIN_SUBJECTS, test_scenes=("lab1", "lab2"),
+             frames: int = DEMO_TRAIN_FRAMES, epochs: int | None = DEMO_EPOCHS, config: str = "cpu", seed: int = 0,
+             progress: bool = True, test_sequences: int = 1, test_frames: int | None = DEMO_TEST_FRAMES) -> Path:
     """Every step of the demo into ``out`` (which the demo owns: reruns replace it);
     returns the report's path."""
     from diff_model.config import load_config
@@ -45,7 +55,7 @@ def run_demo(out: Path, train_sequences: int = 20, test_scenes=("lab1", "lab2"),
     t_start = time.perf_counter()
     raw, shards, run = out / "raw", out / "shards", out / "run"
     scfg = SynthConfig(train_sequences=train_sequences, test_scenes=test_scenes, test_sequences=test_sequences,
-                       frames=frames, seed=seed)
+                       frames=frames, test_frames=test_frames, seed=seed)
     click.echo("[demo] 1/6 synthesise a small mmBody root")
     syn, prep = make_data(raw, shards, scfg, progress)
     click.echo("[demo] 3/6 inspect one frame")
@@ -122,9 +132,9 @@ def write_demo_report(out, shards, scfg, syn, prep, cfg, last, preds, results, v
     said = verdict(aggregates)
     md = [
         "# mmflow demo report", "",
-        f"Synthetic mmBody: {scfg.train_sequences} train subjects, {scfg.test_sequences} unseen test subject(s) in "
-        f"each of the test scenes {', '.join(scfg.test_scenes)}, "
-        f"{scfg.frames} frames each; {prep['splits']} samples per split. Trained with the `{cfg.name}` config for "
+        f"Synthetic mmBody: {scfg.train_sequences} train subjects with {scfg.frames} frames each, "
+        f"{scfg.test_sequences} unseen test subject(s) with {scfg.test_frames or scfg.frames} frames each in each of "
+        f"the test scenes {', '.join(scfg.test_scenes)}; {prep['splits']} samples per split. Trained with the `{cfg.name}` config for "
         f"{last.get('epoch')} epochs (final loss {last.get('loss', float('nan')):.3e}). DiFF starts from the measured "
         "Doppler prior at test time (no ground-truth information). Times are CPU milliseconds per sample on "
         f"{info['device']}, {info['processor']}.", "",

@@ -8,7 +8,7 @@ from pipelines.mmbody import run_mmbody
 
 
 def test_demo_tiny(tmp_path):
-    report = run_demo(tmp_path / "demo", train_sequences=2, test_scenes=("lab1",), frames=6, epochs=1,
+    report = run_demo(tmp_path / "demo", train_sequences=2, test_scenes=("lab1",), frames=6, test_frames=6, epochs=1,
                       config="tiny", progress=False)
     text = report.read_text()
     assert "| DiFF |" in text and "| doppler |" in text and "| nearest |" in text
