@@ -29,7 +29,7 @@ def test_demo_tiny(tmp_path):
     mags = [np.linalg.norm(ds[i]["flow"][ds[i]["flow_valid"]], axis=1).mean() * 1000 for i in range(len(ds))]
     assert res["methods"]["zero"]["epe3d_mm"] == pytest.approx(np.mean(mags), rel=1e-6)
     # re-running into the same folder works (the demo owns it)
-    run_demo(tmp_path / "demo", train_sequences=2, test_scenes=("lab1",), frames=5, epochs=1, config="tiny",
+    run_demo(tmp_path / "demo", train_sequences=2, test_scenes=("lab1",), frames=5, test_frames=5, epochs=1, config="tiny",
              progress=False)
 
 
