@@ -25,10 +25,11 @@ import numpy as np
 #: setting is the default every other one is compared against.
 FACTORS: dict[str, list[tuple[str, dict, str]]] = {
     "default": [("cpu config", {}, "base")],
-    "training prior": [("doppler", {"prior": "doppler"}, "base"),
-                       ("radial_gt_noisy", {"prior": "radial_gt_noisy"}, "base")],
-    "input geometry": [("absolute xyz", {"model": {"input_geometry": "absolute"}}, "base"),
-                       ("centred xyz + r_hat", {"model": {"input_geometry": "centred_rhat"}}, "base")],
+    # the default trains from radial_gt_noisy and sees centred xyz + r_hat (adopted from the first study)
+    "training prior": [("radial_gt (the paper)", {"prior": "radial_gt"}, "base"),
+                       ("doppler (the authors' code)", {"prior": "doppler"}, "base")],
+    "input geometry": [("centred xyz (the paper)", {"model": {"input_geometry": "centred"}}, "base"),
+                       ("absolute xyz", {"model": {"input_geometry": "absolute"}}, "base")],
     "warping": [("backward (PC-Warp)", {"model": {"warp": "backward"}}, "base")],
     # growing pairs at 15 frames each (the default is 48 x 15) ...
     "data: subjects": [(f"{n} subjects x 15 frames", {}, f"s{n}_f15") for n in (16, 128)],

@@ -31,14 +31,36 @@ def summarise(runs: list[dict]) -> dict:
 
 
 def conclusion(row: dict, default: dict) -> str:
-    """Better, worse or within the seed spread of the default, with the numbers."""
+    """Better, worse or within the seed spread of the default, with the numbers. A
+    one-seed row is judged by the default's spread when the default has two seeds."""
     diff = row["epe"] - default["epe"]
     noise = max(row["spread"], default["spread"])
-    if min(row["seeds"], default["seeds"]) < 2:
+    if default["seeds"] < 2:
         return f"{diff:+.2f} mm against the default (one seed: no spread to judge it by)"
+    whose = " (one seed; the default's spread)" if row["seeds"] < 2 else ""
     if abs(diff) <= noise:
-        return f"within the seed spread of the default ({diff:+.2f} mm, spread {noise:.2f})"
-    return f"{'better' if diff < 0 else 'worse'} than the default by {abs(diff):.2f} mm (spread {noise:.2f})"
+        return f"within the seed spread of the default ({diff:+.2f} mm, spread {noise:.2f}){whose}"
+    return f"{'better' if diff < 0 else 'worse'} than the default by {abs(diff):.2f} mm (spread {noise:.2f}){whose}"
+
+
+def data_summary(table: dict) -> list[str]:
+    """What the data rows say, from their numbers: the ratio to the prior against the
+    number of training pairs, the fit on training pairs beside it, and the ideal radar."""
+    default = table[("default", "cpu config")]
+    rows = sorted([(v["pairs"], v["ratio"], v["train_ratio"], setting) for (f, setting), v in table.items()
+                   if f.startswith("data: ")] + [(default["pairs"], default["ratio"], default["train_ratio"],
+                                                  "default")])
+    if len(rows) < 2:
+        return []
+    md = ["## What the data rows say", "",
+          "DiFF / Doppler prior on the shared validation subjects (on its own training pairs in brackets), by "
+          "training pairs: " + "; ".join(f"{pairs} pairs ({setting}): {r:.2f} ({t:.2f})"
+                                         for pairs, r, t, setting in rows) + "."]
+    ideal = table.get(("radar", "ideal radar (exact hits)"))
+    if ideal:
+        md.append(f"With every ray hit at its exact position and velocity, DiFF is {ideal['ratio']:.2f}x its (exact) "
+                  f"prior, against {default['ratio']:.2f}x on the binned radar with the same subjects.")
+    return md + [""]
 
 
 def curves_plot(runs: list[dict], out_png: Path) -> Path:
@@ -81,7 +103,7 @@ def scaling_plot(table: dict, out_png: Path) -> Path:
         ax.plot(x, y, "o", color="C0", label="DiFF (validation)")
         for xi, yi, name in zip(x, y, names):
             ax.annotate(name, (xi, yi), textcoords="offset points", xytext=(4, 4), fontsize=7)
-        ax.plot(x, d, "_", color="k", markersize=14, label="Doppler prior, same pairs")
+        ax.plot(x, d, ":", color="k", label="Doppler prior, same pairs")
     log_axes(ax, "training pairs", "val EPE3D (mm)")
     return save_figure(fig, out_png, 90)
 
@@ -133,6 +155,7 @@ def write_study_report(out: Path, runs: list[dict], data, publish: Path | None) 
     if missing:
         md += ["## Not run yet", "", "The study is resumable; these settings have no run in this report: "
                + "; ".join(missing) + ".", ""]
+    md += data_summary(table)
     md += ["## Learning curves (validation)", "", f"![curves]({curves.name})", "",
            "## EPE3D against training pairs", "", f"![scaling]({scaling.name})", ""]
     report = atomic_write(out / f"{stem}.md", "\n".join(md) + "\n")
