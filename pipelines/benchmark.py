@@ -317,6 +317,17 @@ def decomposition_rows(dec: dict) -> list[str]:
     return md
 
 
+def flot_sentence(aggregates: dict, scale: float | None) -> list[str]:
+    """Whether FLOT, trained under DiFF's protocol, beats zero flow, with its output scale."""
+    if "flot" not in aggregates:
+        return []
+    f, z = aggregates["flot"]["epe3d_mm"], aggregates["zero"]["epe3d_mm"]
+    said = "beats" if f < z else "**loses to**"
+    return [f"FLOT, trained with the same data, epochs and schedule as DiFF, {said} zero flow ({f:.2f} against "
+            f"{z:.2f} mm); its mean |prediction| is {scale:.2f}x the ground truth's, and its learning curve is "
+            "below."]
+
+
 def ablation_rows(aggregates: dict) -> list[str]:
     """Table III with the full model's seed-to-seed spread (max - min of EPE3D over its
     seeds) and, per ablation, whether it is worse than the full model's mean by more."""
@@ -359,7 +370,7 @@ def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_
     from diff_model.metrics import table_ii
     from mmflow_data.io import atomic_write
 
-    from .report import cumulative_epe_plot, steps_plot, verdict, write_json
+    from .report import against_prior, cumulative_epe_plot, steps_plot, verdict, write_json
 
     aggregates = {k: v["aggregate"] for k, v in results.items()}
     honest = {k: v for k, v in aggregates.items() if "oracle" not in k and not k.startswith(SEED_RUN)}
@@ -384,7 +395,8 @@ def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_
         f"({data['samples']} samples). Every trained method uses the `{base.name}` config with "
         f"{base.epochs} epochs, batch size {base.batch_size}, N = {base.n_points}. DiFF variants start from the "
         "measured Doppler prior at test time (the w/o-prior ablation from Gaussian noise).", "",
-        "## Table II layout", "", table_ii(honest), "", verdict(honest), "",
+        "## Table II layout", "", table_ii(honest), "", verdict(honest), against_prior(honest),
+        *flot_sentence(honest, flot_scale), "",
         *tail_rows(honest), "",
         "With the ground-truth radial prior at test time (an oracle, for reference only):", "",
         table_ii({oracle_name: aggregates[oracle_name]}), "",

@@ -118,7 +118,7 @@ def write_demo_report(out, shards, scfg, syn, prep, cfg, last, preds, results, v
     from diff_model.metrics import table_ii
     from mmflow_data.io import atomic_write
 
-    from .report import cumulative_epe_plot, machine_info, prediction_plot, verdict, write_json
+    from .report import against_prior, cumulative_epe_plot, machine_info, prediction_plot, verdict, write_json
 
     cum_png = cumulative_epe_plot(results, out / "cumulative_epe.png", "Cumulative per-sample EPE3D (test split)")
     test = open_split(shards, "test")
@@ -129,7 +129,7 @@ def write_demo_report(out, shards, scfg, syn, prep, cfg, last, preds, results, v
     aggregates = {k: v["aggregate"] for k, v in results.items()}
     write_json(out / "results.json", {"machine": info, "config": cfg.to_dict(), "train": last, "methods": aggregates,
                                       "synth": syn, "prepare": {k: prep[k] for k in ("pairs_written", "splits")}})
-    said = verdict(aggregates)
+    said = verdict(aggregates) + " " + against_prior(aggregates)
     md = [
         "# mmflow demo report", "",
         f"Synthetic mmBody: {scfg.train_sequences} train subjects with {scfg.frames} frames each, "

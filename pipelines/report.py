@@ -117,6 +117,17 @@ def verdict(aggregates: dict, model: str = "DiFF") -> str:
     return (f"**{model} does not beat every baseline here**: {epe:.2f} mm against {best_epe:.2f} mm for `{best}`.")
 
 
+def against_prior(aggregates: dict, model: str = "DiFF", prior: str = "doppler") -> str:
+    """One sentence: the model's EPE3D as a ratio of the measured Doppler prior's, and its
+    Acc3D Strict beside the prior's."""
+    m, p = aggregates[model], aggregates[prior]
+    strict = ("above" if m["acc3d_strict"] > p["acc3d_strict"] else
+              "equal to" if m["acc3d_strict"] == p["acc3d_strict"] else "**below**")
+    return (f"{model} / Doppler prior on EPE3D: **{m['epe3d_mm'] / p['epe3d_mm']:.2f}** ({m['epe3d_mm']:.2f} against "
+            f"{p['epe3d_mm']:.2f} mm). {model}'s Acc3D Strict, {m['acc3d_strict']:.2f} %, is {strict} the prior's "
+            f"({p['acc3d_strict']:.2f} %).")
+
+
 def output_scale(run_dir: Path, shards: Path, split: str, pairs: int = 60) -> float:
     """Mean |predicted flow| / mean |ground truth| of the run's last checkpoint on up to
     ``pairs`` evenly spaced pairs of ``split`` (1.0 when the output has the right scale)."""

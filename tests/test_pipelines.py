@@ -55,6 +55,10 @@ def test_benchmark_tiny(tmp_path):
     assert f"2 seed(s): {full[0]:.2f}, {full[1]:.2f}; mean {sum(full) / 2:.2f}, spread {abs(full[0] - full[1]):.2f}" in text
     assert "| DiFF seed 2027 |" not in text and "beyond the seed spread" in text
     assert res["dataset"]["samples"]["test"] == 3  # 4 test frames: 3 pairs
+    m = res["methods"]
+    assert f"DiFF / Doppler prior on EPE3D: **{m['DiFF']['epe3d_mm'] / m['doppler']['epe3d_mm']:.2f}**" in text
+    said = "beats" if m["flot"]["epe3d_mm"] < m["zero"]["epe3d_mm"] else "**loses to**"
+    assert f"as DiFF, {said} zero flow ({m['flot']['epe3d_mm']:.2f} against {m['zero']['epe3d_mm']:.2f} mm)" in text
     for row in ("DiFF w/o Doppler prior", "DiFF with MLP", "DiFF static conditioning", "flot", "oracle radial prior",
                 "Table III", "Ground-truth fidelity", "kabsch", "Table I layout"):
         assert row in text
