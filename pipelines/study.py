@@ -176,16 +176,36 @@ def run_folder(factor: str, label: str, seed: int) -> str:
     return f"{factor}__{label}__seed{seed}".replace(" ", "_").replace("/", "-")
 
 
+def load_study(path: Path, data: StudyData) -> dict:
+    """The study.json of an earlier invocation (or a new one); UserError when it was made
+    with other data settings, since its runs would not compare with new ones."""
+    from mmflow_data.errors import UserError
+
+    if not path.exists():
+        return {"data": data.__dict__, "runs": [], "commands": []}
+    state = json.loads(path.read_text())
+    for key, value in data.__dict__.items():
+        if key in state["data"] and state["data"][key] != value:
+            raise UserError(f"{path}: this study was made with {key} = {state['data'][key]!r}, not {value!r}; "
+                            "pass the same settings to resume it, or another --out")
+    state.setdefault("commands", [])
+    return state
+
+
 def run_study(out: Path, factors: list[str], seeds: int, data: StudyData, publish: Path | None,
-              progress: bool, only: tuple[str, ...] = ()) -> Path:
+              progress: bool, only: tuple[str, ...] = (), command: str | None = None) -> Path:
     """Every run of ``factors`` (resumable; with ``only``, the settings whose label holds
-    one of those strings, the default always), study.json after each, then study.md."""
+    one of those strings, the default always), study.json after each, then study.md.
+    ``command``, the invocation, is recorded in study.json and listed in the report."""
     from .report import write_json
     from .study_report import write_study_report
 
     out.mkdir(parents=True, exist_ok=True)
     path = out / "study.json"
-    done = json.loads(path.read_text())["runs"] if path.exists() else []
+    state = load_study(path, data)
+    done, commands = state["runs"], state["commands"]
+    if command and command not in commands:
+        commands.append(command)
     backfill_train_fit(out, done)
     have = {(r["factor"], r["setting"], r["seed"]) for r in done}
     for factor in factors:
@@ -196,9 +216,18 @@ def run_study(out: Path, factors: list[str], seeds: int, data: StudyData, publis
                 if (factor, label, seed) in have:
                     continue
                 done.append(one_run(out, factor, label, overrides, dataset, seed, data, progress))
-                write_json(path, {"data": data.__dict__, "runs": done})
-                write_study_report(out, done, data, publish)  # results land as they come
-    return write_study_report(out, done, data, publish)
+                write_json(path, {"data": data.__dict__, "runs": done, "commands": commands})
+                write_study_report(out, done, data, publish, commands)  # results land as they come
+    write_json(path, {"data": data.__dict__, "runs": done, "commands": commands})
+    return write_study_report(out, done, data, publish, commands)
+
+
+def invocation() -> str:
+    """This process's command line as a user would type it (for the record in study.json)."""
+    import shlex
+    import sys
+
+    return "python -m pipelines.study " + " ".join(shlex.quote(a) for a in sys.argv[1:])
 
 
 @click.command(cls=GuardedCommand, context_settings={"help_option_names": ["-h", "--help"]})
@@ -227,7 +256,8 @@ def main(out, factors, seeds, train_subjects, frames, budget, config, radar, pub
         raise click.UsageError(f"--factors: unknown {unknown} (known: {', '.join(FACTORS)})")
     data = StudyData(train_subjects=train_subjects, frames=frames, sample_budget=budget, config=config, radar=radar)
     report = run_study(out, ["default"] + [f for f in names if f != "default"], seeds, data, publish,
-                       progress=not quiet, only=tuple(o for o in only.split(",") if o))
+                       progress=not quiet, only=tuple(o for o in only.split(",") if o),
+                       command=invocation())
     click.echo(f"report: {report}")
 
 

@@ -114,7 +114,7 @@ def report_stem(radar: str) -> str:
     return "study" if radar == "calibrated" else "study_precalibration"
 
 
-def write_study_report(out: Path, runs: list[dict], data, publish: Path | None) -> Path:
+def write_study_report(out: Path, runs: list[dict], data, publish: Path | None, commands=()) -> Path:
     """<stem>.md with one table and conclusion per factor, and the plots; with ``publish``,
     copies of them and of study.json (as <stem>.json) there."""
     import shutil
@@ -155,6 +155,9 @@ def write_study_report(out: Path, runs: list[dict], data, publish: Path | None) 
     if missing:
         md += ["## Not run yet", "", "The study is resumable; these settings have no run in this report: "
                + "; ".join(missing) + ".", ""]
+    if commands:
+        md += ["## Commands", "", "The invocations that made these runs, in order (each resumes the one before):", "",
+               "```", *commands, "```", ""]
     md += data_summary(table)
     md += ["## Learning curves (validation)", "", f"![curves]({curves.name})", "",
            "## EPE3D against training pairs", "", f"![scaling]({scaling.name})", ""]

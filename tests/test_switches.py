@@ -140,7 +140,8 @@ def test_the_study_runs_and_reports(tmp_path):
     from pipelines.study import StudyData, run_study
 
     data = StudyData(train_subjects=2, frames=4, val_subjects=1, val_frames=4, sample_budget=8, config="tiny")
-    report = run_study(tmp_path / "st", ["default", "warping"], 1, data, tmp_path / "pub", progress=False)
+    report = run_study(tmp_path / "st", ["default", "warping"], 1, data, tmp_path / "pub", progress=False,
+                       command="python -m pipelines.study --config tiny")
     runs = json.loads((tmp_path / "pub" / "study.json").read_text())["runs"]
     assert [(r["factor"], r["setting"]) for r in runs] == [("default", "cpu config"), ("warping", "backward (PC-Warp)")]
     for r in runs:
@@ -148,3 +149,11 @@ def test_the_study_runs_and_reports(tmp_path):
     text = report.read_text()
     assert f"| {runs[1]['val_epe3d_mm']:.2f} |" in text and (tmp_path / "pub" / "study_curves.png").exists()
     assert all(r["train_doppler_epe3d_mm"] > 0 for r in runs) and f"| {runs[0]['train_ratio_to_doppler']:.2f} |" in text
+    assert "python -m pipelines.study --config tiny" in text
+    # resuming with other data settings would mix runs that do not compare: refused, naming the field
+    from dataclasses import replace
+
+    from mmflow_data.errors import UserError
+
+    with pytest.raises(UserError, match="sample_budget = 8, not 9"):
+        run_study(tmp_path / "st", ["default"], 1, replace(data, sample_budget=9), None, progress=False)
