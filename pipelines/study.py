@@ -36,6 +36,8 @@ FACTORS: dict[str, list[tuple[str, dict, str]]] = {
     # ... and equal pairs from fewer or more subjects: 16 x 45 against the default, 448 x 5 against 128 x 15
     "data: frames": [("16 subjects x 45 frames", {}, "s16_f45"), ("448 subjects x 5 frames", {}, "s448_f5")],
     "radar": [("ideal radar (exact hits)", {}, "ideal")],
+    # does the largest dataset gain from longer training (its curve still falls at the budget)?
+    "training length": [("128 subjects x 15 frames, 3x the samples", {"budget_x": 3}, "s128_f15")],
     "decoder widths": [("512 -> 256", {"model": {"decoder_widths": [512, 256]}}, "base")],
     "features": [("xyz only (no velocity, power)", {"model": {"use_features": False}}, "base")],
     "sigma": [(f"sigma {s:g}", {"sigma": s}, "base") for s in (0.1, 0.001)],
@@ -101,17 +103,22 @@ def make_dataset(out: Path, name: str, data: StudyData, progress: bool) -> Path:
     return shards
 
 
+#: The override key that multiplies a run's sample budget (a study setting, not a config field).
+BUDGET_TIMES = "budget_x"
 #: Validation pairs scored after every epoch (evenly spaced over the val split).
 VAL_PAIRS = 180
 
 
 def run_config(overrides: dict, seed: int, pairs: int, data: StudyData, base_name: str = "cpu"):
     """The training config of one run: the base config, the overrides, the seed, the
-    epochs of the sample budget, validation on the val split."""
+    epochs of the sample budget (times the override ``budget_x``, default 1),
+    validation on the val split."""
     from diff_model.config import from_dict
 
-    epochs = max(4, int(np.ceil(data.sample_budget / max(pairs, 1))))
-    d = {"name": base_name, **{k: v for k, v in overrides.items() if k != "model"}, "seed": seed, "epochs": epochs,
+    budget = data.sample_budget * overrides.get(BUDGET_TIMES, 1)
+    epochs = max(4, int(np.ceil(budget / max(pairs, 1))))
+    d = {"name": base_name, **{k: v for k, v in overrides.items() if k not in ("model", BUDGET_TIMES)}, "seed": seed,
+         "epochs": epochs,
          "val_split": "val", "val_max_samples": VAL_PAIRS}
     if "model" in overrides:
         d["model"] = overrides["model"]

@@ -157,3 +157,14 @@ def test_the_study_runs_and_reports(tmp_path):
 
     with pytest.raises(UserError, match="sample_budget = 8, not 9"):
         run_study(tmp_path / "st", ["default"], 1, replace(data, sample_budget=9), None, progress=False)
+
+
+def test_study_budget_multiplier_sets_the_epochs():
+    from pipelines.study import FACTORS, StudyData, run_config
+
+    data = StudyData(sample_budget=8000)
+    assert run_config({}, 0, 1792, data).epochs == 5          # ceil(8000 / 1792)
+    longer = run_config({"budget_x": 3}, 1, 1792, data)
+    assert longer.epochs == 14 and longer.seed == 1            # ceil(24000 / 1792); not a config field
+    assert run_config({}, 0, 10_000, data).epochs == 4         # at least 4 epochs
+    assert any(o.get("budget_x") == 3 for settings in FACTORS.values() for _, o, _ in settings)
