@@ -11,6 +11,7 @@ git commit. Resumable: finished trainings are kept.
 from __future__ import annotations
 
 import json
+import shlex
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -33,8 +34,10 @@ VARIANTS = {
 CHANGES_NOTE = (
     "Since the previous report (commit 0b49d75: 16 subjects x 120 frames; DiFF 4.41 mm, Doppler prior 4.76, zero "
     "5.87, FLOT 14.25): DiFF's defaults are centred xyz + the line of sight r_hat and training from the noisy radial "
-    "prior (both adopted from the model study, `study_precalibration.md`); the training data are many subjects with "
-    "few frames each, as the study's scaling runs favour (`study.md`); test subjects are seeded apart from the train "
+    "prior (both adopted from the model study, `study_precalibration.md`); the training data are many more pairs from "
+    "many short subjects, since in the study's scaling runs DiFF's gain over its prior grows with the number of "
+    "training pairs, whether they come from more subjects or more frames (`study.md`); test subjects are seeded "
+    "apart from the train "
     "subjects; the full model is trained with more than one seed, so that the ablations are judged against the "
     "seed-to-seed spread.")
 #: Name prefix of the full model's extra-seed runs (reported for the spread, not in Table II).
@@ -160,7 +163,7 @@ def run_benchmark(out: Path, train_subjects: int = 16, test_subjects: int = 4, f
         "groundtruth_fidelity": fidelity, "fidelity_decomposition": decomposition, "milliflow": milliflow}
     command = (f"python -m pipelines.benchmark --train-subjects {train_subjects} --test-subjects {test_subjects} "
                f"--frames {frames} --test-frames {test_frames or frames} --epochs {base.epochs} --config {config} "
-               f"--diff-seeds {diff_seeds} --variants {','.join(n for n in plan if not n.startswith(SEED_RUN))} "
+               f"--diff-seeds {diff_seeds} --variants {shlex.quote(','.join(n for n in plan if not n.startswith(SEED_RUN)))} "
                f"--seed {seed}{'' if with_milliflow else ' --no-milliflow'}")
     return write_benchmark_report(out, command, base, results, oracle_name, results_json, publish)
 
