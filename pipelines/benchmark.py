@@ -42,6 +42,12 @@ CHANGES_NOTE = (
     "seed-to-seed spread.")
 #: Name prefix of the full model's extra-seed runs (reported for the spread, not in Table II).
 SEED_RUN = "DiFF seed "
+#: The default data and length, about 45 minutes on 2 cores: 4096 training pairs, since the
+#: study's scaling runs (pipelines/results/study.md) found DiFF's gain over its prior to grow
+#: with the number of pairs, whether from subjects or frames; 464 test pairs of 16 subjects.
+BENCH_TRAIN_SUBJECTS, BENCH_TRAIN_FRAMES = 512, 9
+BENCH_TEST_SUBJECTS, BENCH_TEST_FRAMES = 16, 30
+BENCH_EPOCHS = 6
 #: Test pairs scored after every epoch for the learning curves (never used to select).
 LOG_VAL_SAMPLES = 100
 ABLATION_ROWS = {"DiFF": "DiFF (full model)", "DiFF w/o Doppler prior": "w/o Doppler prior",
@@ -82,15 +88,15 @@ def _variant_config(base, overrides: dict):
 
 @click.command(cls=GuardedCommand, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--out", type=click.Path(path_type=Path), default=Path("runs/benchmark"), show_default=True)
-@click.option("--train-subjects", default=16, show_default=True)
-@click.option("--test-subjects", default=4, show_default=True, help="Unseen subjects, under test/lab1/.")
-@click.option("--frames", default=200, show_default=True, help="Frames per train subject.")
-@click.option("--test-frames", type=int, default=None, help="Frames per test subject (default: --frames).")
+@click.option("--train-subjects", default=BENCH_TRAIN_SUBJECTS, show_default=True)
+@click.option("--test-subjects", default=BENCH_TEST_SUBJECTS, show_default=True, help="Unseen subjects, under test/lab1/.")
+@click.option("--frames", default=BENCH_TRAIN_FRAMES, show_default=True, help="Frames per train subject.")
+@click.option("--test-frames", type=int, default=BENCH_TEST_FRAMES, show_default=True, help="Frames per test subject.")
 @click.option("--variants", default=",".join(VARIANTS), show_default=True,
               help="Comma-separated trained methods (DiFF is always trained).")
 @click.option("--diff-seeds", default=2, show_default=True, type=click.IntRange(min=1),
               help="Seeds of the full DiFF model: the ablations are judged against their spread.")
-@click.option("--epochs", type=int, default=4, show_default=True, help="Epochs of every trained method.")
+@click.option("--epochs", type=int, default=BENCH_EPOCHS, show_default=True, help="Epochs of every trained method.")
 @click.option("--config", default="cpu", show_default=True, help="Base training config (cpu; paper with --full).")
 @click.option("--full", is_flag=True, help="The paper config and its 200 epochs (GPU hours, not CPU).")
 @click.option("--sweep-samples", default=200, show_default=True, help="Test samples in the ODE-steps sweep.")
@@ -113,11 +119,11 @@ def main(out, train_subjects, test_subjects, frames, test_frames, variants, diff
     click.echo(f"report: {report}")
 
 
-def run_benchmark(out: Path, train_subjects: int = 16, test_subjects: int = 4, frames: int = 200,
-                  epochs: int | None = 4, config: str = "cpu", sweep_samples: int = 200, seed: int = 2026,
+def run_benchmark(out: Path, train_subjects: int = BENCH_TRAIN_SUBJECTS, test_subjects: int = BENCH_TEST_SUBJECTS,
+                  frames: int = BENCH_TRAIN_FRAMES, epochs: int | None = BENCH_EPOCHS, config: str = "cpu", sweep_samples: int = 200, seed: int = 2026,
                   publish: Path | None = None, progress: bool = True, sweep_steps=(1, 2, 5, 10, 20),
-                  with_milliflow: bool = True, test_frames: int | None = None, variants=tuple(VARIANTS),
-                  diff_seeds: int = 1) -> Path:
+                  with_milliflow: bool = True, test_frames: int | None = BENCH_TEST_FRAMES, variants=tuple(VARIANTS),
+                  diff_seeds: int = 2) -> Path:
     """Every step of the benchmark into ``out`` (resumable); returns the report's path.
     ``variants``: the VARIANTS trained (DiFF always); ``diff_seeds``: seeds of the full model."""
     from diff_model.config import load_config
