@@ -159,7 +159,7 @@ def run_benchmark(out: Path, train_subjects: int = BENCH_TRAIN_SUBJECTS, test_su
     milliflow = _milliflow_section(out, shards, epochs, seed, progress) if with_milliflow else None
     info = machine_info()
     results_json = {
-        "machine": info, "seconds": time.perf_counter() - t0,
+        "machine": info, **run_time(out, time.perf_counter() - t0),
         "dataset": {"train_subjects": train_subjects, "test_subjects": test_subjects, "frames": frames,
                     "test_frames": test_frames or frames, "seed": seed, "samples": prep["splits"]},
         "configs": configs, "train": train_logs, "synth": log["synth"], "ode_steps": sweep,
@@ -172,6 +172,15 @@ def run_benchmark(out: Path, train_subjects: int = BENCH_TRAIN_SUBJECTS, test_su
                f"--diff-seeds {diff_seeds} --variants {shlex.quote(','.join(n for n in plan if not n.startswith(SEED_RUN)))} "
                f"--seed {seed}{'' if with_milliflow else ' --no-milliflow'}")
     return write_benchmark_report(out, command, base, results, oracle_name, results_json, publish)
+
+
+def run_time(out: Path, seconds: float) -> dict:
+    """This invocation's seconds and the total over every invocation of the run in ``out``
+    (a resumed run keeps the time its earlier invocations spent training)."""
+    before = out / "results.json"
+    prev = json.loads(before.read_text()) if before.exists() else {}
+    total = prev.get("seconds_total", prev.get("seconds", 0.0)) + seconds
+    return {"seconds": seconds, "seconds_total": total, "invocations": prev.get("invocations", 1 if prev else 0) + 1}
 
 
 def synthesise_once(out: Path, raw: Path, shards: Path, scfg, progress: bool) -> dict | None:
@@ -395,7 +404,8 @@ def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_
     sweep_t += [f"| {s} | {v['epe3d_mm']:.2f} | {v['time_ms']:.2f} |" for s, v in sweep.items()]
     md = [
         "# Benchmark: DiFF and baselines on synthetic mmBody", "",
-        f"Made by `{command}` in {res['seconds'] / 60:.0f} min on {info['device']} ({info['processor']}, "
+        f"Made by `{command}` in {res['seconds_total'] / 60:.0f} min over {res['invocations']} invocation(s) of this "
+        f"resumable run on {info['device']} ({info['processor']}, "
         f"torch {info['torch']}, commit {info['git_commit']}). Times are measured on this CPU, not claims about GPUs.",
         "",
         CHANGES_NOTE, "",

@@ -69,6 +69,14 @@ def test_benchmark_tiny(tmp_path):
     assert res["ode_steps"]["2"]["samples"] == 3
     assert res["groundtruth_fidelity"]["solvers"]["kinematic"]["all"]["median"] < 10.0
     assert (pub / "cumulative_epe.png").exists() and (pub / "ode_steps.png").exists()
+    # resumed, it keeps its trainings and counts the time of both invocations
+    run_benchmark(tmp_path / "bench", train_subjects=2, test_subjects=1, frames=5, epochs=1, config="tiny",
+                  sweep_samples=3, publish=pub, progress=False, sweep_steps=(1,), test_frames=4, diff_seeds=2,
+                  with_milliflow=False)
+    again = json.loads((pub / "results.json").read_text())
+    assert again["invocations"] == 2 and again["train"] == {}
+    assert again["seconds_total"] == pytest.approx(res["seconds_total"] + again["seconds"])
+    assert f"in {again['seconds_total'] / 60:.0f} min over 2 invocation(s)" in (pub / "report.md").read_text()
 
 
 def test_benchmark_refuses_an_unknown_variant(tmp_path):
