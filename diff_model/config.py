@@ -41,13 +41,13 @@ class ModelConfig:
     c = [cost (128), source features (64)]. flow_scale_m: flows are divided by it inside
     the network (inputs) and multiplied back (outputs).
 
-    Departs from the paper and the authors' code by default: ``input_geometry`` is
-    'centred_rhat' (the paper centres xyz and gives no line of sight), adopted because it
-    beat 'centred' by more than the seed spread in the model study
-    (``pipelines/results/study_precalibration.md``); 'centred' restores the paper's input.
-    The decoder is 128 -> 64 where the authors' is 512 -> 256 (``decoder_widths``), and the
-    cost volume warps forward (``warp``; 'backward' is the paper's PC-Warp); neither
-    alternative was better in the study."""
+    ``input_geometry`` is 'centred', the paper's: on the calibrated radar it beat
+    'centred_rhat' (one study seed at 672 pairs, and 5.97 against 6.09 mm over 2 seeds at
+    the benchmark's 4096 pairs, spreads 0.05 and 0.10), although 'centred_rhat' had won
+    the first study, on the radar before calibration. Departs from the authors' code: the
+    decoder is 128 -> 64 where theirs is 512 -> 256 (``decoder_widths``), and the cost
+    volume warps forward (``warp``; 'backward' is the paper's PC-Warp); neither
+    alternative was better in the first study."""
 
     width: int = 64                  # encoder feature width
     cost_width: int = 128            # cost-volume width
@@ -58,7 +58,7 @@ class ModelConfig:
     activation: str = "kan"          # one of ACTIVATIONS
     conditioning: str = "dynamic"    # one of CONDITIONINGS
     use_features: bool = True        # append velocity and power to xyz (False: xyz only)
-    input_geometry: str = "centred_rhat"  # one of INPUT_GEOMETRIES (the paper: 'centred')
+    input_geometry: str = "centred"  # one of INPUT_GEOMETRIES (the paper's)
     warp: str = "forward"            # one of WARPS
     decoder_widths: tuple[int, ...] = (128, 64)  # hidden KAN widths of the decoder, c_dim -> ... -> head
     rational_groups: int = 8

@@ -33,8 +33,7 @@ VARIANTS = {
 #: What changed since the previously published report (commit 0b49d75), said in the report.
 CHANGES_NOTE = (
     "Since the previous report (commit 0b49d75: 16 subjects x 120 frames; DiFF 4.41 mm, Doppler prior 4.76, zero "
-    "5.87, FLOT 14.25): DiFF's defaults are centred xyz + the line of sight r_hat and training from the noisy radial "
-    "prior (both adopted from the model study, `study_precalibration.md`); the training data are many more pairs from "
+    "5.87, FLOT 14.25): DiFF trains from the noisy radial prior (adopted from the model study); the training data are many more pairs from "
     "many short subjects, since in the study's scaling runs DiFF's gain over its prior grows with the number of "
     "training pairs, whether they come from more subjects or more frames (`study.md`); test subjects are seeded "
     "apart from the train "
