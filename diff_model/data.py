@@ -2,6 +2,8 @@
 dataset: ``sample_or_pad``."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import torch
 
@@ -57,8 +59,6 @@ IN_MEMORY_LIMIT_BYTES = 1 << 30
 
 def split_bytes(shards, split: str | None) -> int:
     """Bytes on disk of the shard files that hold ``split``'s samples."""
-    from pathlib import Path
-
     ds = ShardDataset(shards, split)
     return sum((Path(shards) / f).stat().st_size for f in {s["file"] for s in ds.samples})
 

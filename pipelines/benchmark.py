@@ -33,12 +33,11 @@ VARIANTS = {
 #: What changed since the previously published report (commit 0b49d75), said in the report.
 CHANGES_NOTE = (
     "Since the previous report (commit 0b49d75: 16 subjects x 120 frames; DiFF 4.41 mm, Doppler prior 4.76, zero "
-    "5.87, FLOT 14.25): DiFF trains from the noisy radial prior (adopted from the model study); the training data are many more pairs from "
-    "many short subjects, since in the study's scaling runs DiFF's gain over its prior grows with the number of "
-    "training pairs, whether they come from more subjects or more frames (`study.md`); test subjects are seeded "
-    "apart from the train "
-    "subjects; the full model is trained with more than one seed, so that the ablations are judged against the "
-    "seed-to-seed spread.")
+    "5.87, FLOT 14.25): DiFF trains from the noisy radial prior (adopted from the model study); the training data "
+    "are many more pairs from many short subjects, since in the study's scaling runs DiFF's gain over its prior "
+    "grows with the number of training pairs, whether they come from more subjects or more frames (`study.md`); "
+    "test subjects are seeded apart from the train subjects; the full model is trained with more than one seed, so "
+    "that the ablations are judged against the seed-to-seed spread.")
 #: Name prefix of the full model's extra-seed runs (reported for the spread, not in Table II).
 SEED_RUN = "DiFF seed "
 #: The default data and length, about 45 minutes on 2 cores: 4096 training pairs, since the
@@ -348,6 +347,8 @@ def flot_sentence(aggregates: dict, scale: float | None) -> list[str]:
 def ablation_rows(aggregates: dict) -> list[str]:
     """Table III with the full model's seed-to-seed spread (max - min of EPE3D over its
     seeds) and, per ablation, whether it is worse than the full model's mean by more."""
+    from .report import against_spread
+
     full = [aggregates["DiFF"]["epe3d_mm"]] + [v["epe3d_mm"] for k, v in aggregates.items() if k.startswith(SEED_RUN)]
     mean, spread = float(sum(full) / len(full)), float(max(full) - min(full))
     md = ["| Configuration | EPE3D (mm) ↓ | against the full model |", "|---|---|---|",
@@ -357,12 +358,13 @@ def ablation_rows(aggregates: dict) -> list[str]:
         if key == "DiFF" or key not in aggregates:
             continue
         d = aggregates[key]["epe3d_mm"] - mean
+        judged = against_spread(d, spread)
         if len(full) < 2:
             said = f"{d:+.2f} mm (one seed of the full model: no spread to judge by)"
-        elif abs(d) <= spread:
+        elif judged == "within":
             said = f"**not** worse beyond the seed spread ({d:+.2f} mm, spread {spread:.2f})"
         else:
-            said = f"{'worse' if d > 0 else '**better**'} by {abs(d):.2f} mm, beyond the seed spread ({spread:.2f})"
+            said = f"{'worse' if judged == 'worse' else '**better**'} by {abs(d):.2f} mm, beyond the seed spread ({spread:.2f})"
         md.append(f"| {label} | {aggregates[key]['epe3d_mm']:.2f} | {said} |")
     return md
 

@@ -117,6 +117,14 @@ def verdict(aggregates: dict, model: str = "DiFF") -> str:
     return (f"**{model} does not beat every baseline here**: {epe:.2f} mm against {best_epe:.2f} mm for `{best}`.")
 
 
+def against_spread(diff_mm: float, spread_mm: float) -> str:
+    """'better', 'worse' or 'within': a difference in EPE3D (negative: lower error) judged
+    against a seed-to-seed spread (max - min over seeds)."""
+    if abs(diff_mm) <= spread_mm:
+        return "within"
+    return "better" if diff_mm < 0 else "worse"
+
+
 def against_prior(aggregates: dict, model: str = "DiFF", prior: str = "doppler") -> str:
     """One sentence: the model's EPE3D as a ratio of the measured Doppler prior's, and its
     Acc3D Strict beside the prior's."""

@@ -17,15 +17,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import click
+import numpy as np
 
 from mmflow_data.errors import GuardedCommand
-import numpy as np
 
 #: factor -> settings: (label, config overrides, dataset name). The first factor's first
 #: setting is the default every other one is compared against.
 FACTORS: dict[str, list[tuple[str, dict, str]]] = {
     "default": [("cpu config", {}, "base")],
-    # the default trains from radial_gt_noisy and sees centred xyz + r_hat (adopted from the first study)
+    # the committed runs' default trained from radial_gt_noisy and saw centred xyz + r_hat; the default has
+    # since gone back to centred xyz, so 'centred xyz (the paper)' now repeats the default in a new study
     "training prior": [("radial_gt (the paper)", {"prior": "radial_gt"}, "base"),
                        ("doppler (the authors' code)", {"prior": "doppler"}, "base")],
     "input geometry": [("centred xyz (the paper)", {"model": {"input_geometry": "centred"}}, "base"),
@@ -214,6 +215,11 @@ def run_study(out: Path, factors: list[str], seeds: int, data: StudyData, publis
     if command and command not in commands:
         commands.append(command)
     backfill_train_fit(out, done)
+
+    def save() -> Path:
+        write_json(path, {"data": data.__dict__, "runs": done, "commands": commands})
+        return write_study_report(out, done, data, publish, commands)
+
     have = {(r["factor"], r["setting"], r["seed"]) for r in done}
     for factor in factors:
         for label, overrides, dataset in FACTORS[factor]:
@@ -223,10 +229,8 @@ def run_study(out: Path, factors: list[str], seeds: int, data: StudyData, publis
                 if (factor, label, seed) in have:
                     continue
                 done.append(one_run(out, factor, label, overrides, dataset, seed, data, progress))
-                write_json(path, {"data": data.__dict__, "runs": done, "commands": commands})
-                write_study_report(out, done, data, publish, commands)  # results land as they come
-    write_json(path, {"data": data.__dict__, "runs": done, "commands": commands})
-    return write_study_report(out, done, data, publish, commands)
+                save()  # results land as they come
+    return save()
 
 
 def invocation() -> str:

@@ -37,10 +37,13 @@ def conclusion(row: dict, default: dict) -> str:
     noise = max(row["spread"], default["spread"])
     if default["seeds"] < 2:
         return f"{diff:+.2f} mm against the default (one seed: no spread to judge it by)"
+    from .report import against_spread
+
     whose = " (one seed; the default's spread)" if row["seeds"] < 2 else ""
-    if abs(diff) <= noise:
+    said = against_spread(diff, noise)
+    if said == "within":
         return f"within the seed spread of the default ({diff:+.2f} mm, spread {noise:.2f}){whose}"
-    return f"{'better' if diff < 0 else 'worse'} than the default by {abs(diff):.2f} mm (spread {noise:.2f}){whose}"
+    return f"{said} than the default by {abs(diff):.2f} mm (spread {noise:.2f}){whose}"
 
 
 def data_summary(table: dict) -> list[str]:
