@@ -33,6 +33,8 @@ METRICS_LOG = "metrics.jsonl"
 #: Format of the checkpoint dict; older checkpoints (pickled RNG state) are refused.
 CHECKPOINT_FORMAT = 2
 #: Config fields that only set the run's length or logging: they may change on resume.
+#: The metrics log's key of each epoch's validation metrics per pair (model and prior).
+VAL_PER_PAIR = "val_per_pair"
 RESUMABLE_FIELDS = ("epochs", "log_every", "num_workers", "val_split", "val_max_samples")
 #: Mixed-precision choices: bfloat16 or float16 autocast, or full float32.
 AMP_CHOICES = ("off", "bf16", "fp16")
@@ -348,6 +350,9 @@ def validate_epoch(model, cfg: TrainConfig, shards, dev: torch.device) -> dict:
                         f"{prefix}_acc3d_relax": a["acc3d_relax"], f"{prefix}_point_p95_mm": a["point_epe_p95_mm"],
                         f"{prefix}_point_p99_mm": a["point_epe_p99_mm"]})
     out["val_samples"] = res["model"]["aggregate"]["samples"]
+    # per pair, for intervals over the validation subjects (written to the metrics log only)
+    out[VAL_PER_PAIR] = {name: [{k: (round(v, 6) if isinstance(v, float) else v) for k, v in row.items()}
+                                for row in r["per_sample"]] for name, r in res.items()}
     return out
 
 
@@ -422,11 +427,12 @@ def _train_in(shards, cfg, out_dir, ck, resume, dev, dist, progress, stop_after_
             last["ranks_weight_spread"] = ranks_weight_spread(model)
         if cfg.val_split and dist.rank == 0:
             last.update(validate_epoch(model, cfg, shards, dev))
+        per_pair = last.pop(VAL_PER_PAIR, None)
         state.last = last
         if dist.rank == 0:
             save_checkpoint(ck, model, state.opt, state.epoch, state.step, state.samples_seen, cfg, dev, last)
             with open(out_dir / METRICS_LOG, "a") as f:
-                f.write(json.dumps(last) + "\n")
+                f.write(json.dumps(dict(last, **({VAL_PER_PAIR: per_pair} if per_pair else {}))) + "\n")
             if progress:
                 val = (f", val EPE3D {last['val_epe3d_mm']:.2f} mm (Doppler prior "
                        f"{last.get('val_doppler_epe3d_mm', float('nan')):.2f})" if "val_epe3d_mm" in last else "")

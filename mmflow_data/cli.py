@@ -8,7 +8,7 @@ import click
 
 from .annotate import CROP_TARGETS, FLOW_RULES, SOLVERS
 from .errors import GuardedGroup, debug_option
-from .export import EXPORT_FORMATS
+from .export import EXPORT_FORMATS, config_default as export_default, config_help as export_help
 from .stats import DOPPLER_CHECK_SPLITS
 from .synth.radar import LOWER_BODY_CAUSES, RadarConfig
 from .views import VIEWS
@@ -308,19 +308,36 @@ def doppler_check(path, max_pairs, split, **opts):
 @main.command()
 @click.argument("out_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.argument("dest", type=click.Path(path_type=Path))
-@click.option("--format", "fmt", type=click.Choice(EXPORT_FORMATS), default="diff-json", show_default=True,
-              help="diff-json: the DiFF authors' trainer (root DEST, partition train or test); "
-                   "opensceneflow: OpenSceneFlow's HDF5Dataset (directory DEST/<split>).")
-@click.option("--overwrite", is_flag=True, help="Replace the contents of a non-empty DEST.")
-@click.option("--keep-invalid", is_flag=True,
-              help="diff-json: keep points without valid ground truth (with zero flow); left out by default.")
-def export(out_dir, dest, fmt, overwrite, keep_invalid):
-    """Export the shards of OUT_DIR to another project's format, as its own loader reads it."""
-    from .export import export as run
+@click.option("--format", "fmt", type=click.Choice(EXPORT_FORMATS), default=export_default("fmt"), show_default=True,
+              help="diff-json: the DiFF authors' trainer (root DEST); opensceneflow: OpenSceneFlow's HDF5Dataset "
+                   "(directory DEST/<partition>); milliflow: milliFlow's release layout (root DEST).")
+@click.option("--overwrite", is_flag=True, default=export_default("overwrite"), help=export_help("overwrite") + ".")
+@click.option("--keep-invalid", is_flag=True, default=export_default("keep_invalid"),
+              help=export_help("keep_invalid") + ".")
+@click.option("--partition", "partitions", multiple=True, metavar="SPLIT=NAME",
+              help="Write partition SPLIT (train, val, test) to folder NAME, e.g. test=val for OpenSceneFlow's "
+                   "eval.py; repeatable.")
+@click.option("--val-fraction", type=float, default=export_default("val_fraction"), show_default=True,
+              help=export_help("val_fraction") + ".")
+@click.option("--val-seed", type=int, default=export_default("val_seed"), show_default=True,
+              help=export_help("val_seed") + ".")
+def export(out_dir, dest, fmt, overwrite, keep_invalid, partitions, val_fraction, val_seed):
+    """Export the shards of OUT_DIR to another project's format, as its own loader and scripts
+    read it: partitions train, val (held out from train unless the shards have one) and
+    test, with manifest.json and README.md in DEST."""
+    from .export import ExportConfig, export as run, parse_partition
 
-    r = run(out_dir, dest, fmt, overwrite=overwrite, keep_invalid=keep_invalid)
-    left = f"; {r['points_left_out']} points without valid ground truth left out" if r["points_left_out"] else ""
-    click.echo(f"wrote {sum(r['samples'].values())} samples ({r['samples']}) to {dest} as {fmt}{left}")
+    cfg = ExportConfig(fmt=fmt, overwrite=overwrite, keep_invalid=keep_invalid,
+                       partitions=tuple(parse_partition(p) for p in partitions), val_fraction=val_fraction,
+                       val_seed=val_seed)
+    m = run(out_dir, dest, cfg)
+    if m["notice"]:
+        click.echo(f"note: {m['notice']}")
+    parts = ", ".join(f"{p} {e['samples']}" for p, e in m["partitions"].items())
+    left = m["left_out"]["points_without_valid_ground_truth"]
+    left = f"; {left} points without valid ground truth left out" if left else ""
+    click.echo(f"wrote {sum(e['samples'] for e in m['partitions'].values())} samples ({parts}) to {dest} as "
+               f"{fmt}{left}; manifest: {Path(dest) / 'manifest.json'}")
 
 
 @main.command("import-milliflow")

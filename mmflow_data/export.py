@@ -1,32 +1,136 @@
 """Exports of shard folders to other projects' sample formats, laid out as those
-projects' own loaders read them.
+projects' own loaders (and their train and eval scripts) read them.
 
-``diff-json``: the DiFF authors' trainer builds its dataset from a root and a partition
-(``train`` or ``test``), lists the folders directly under ``root/<partition>`` and reads
-every ``*.json`` one level down. So a sample goes to
-``DEST/<split>/<flat sequence id>/frame_K.json``, the sequence id's ``/`` replaced by
-``-`` (``test/lab1/sequence_0`` -> ``test-lab1-sequence_0``). Each file holds ``pc1``
-(the six raw radar columns x, y, z, colour, velocity, power of frame K's crop), ``pc2``
-(frame K+1's) and ``gt_flow`` (N x 3, metres per frame). Points whose part transform is
-invalid have no ground truth and are left out unless ``keep_invalid``.
+Every export writes three partitions where the source allows: ``train``, ``val`` and
+``test``. ``val`` is the source's own val split when it has one (milliFlow's release),
+else a seeded choice of whole train sequences (``carve_val``; never a test sequence).
+``--partition SPLIT=NAME`` renames a partition's folder, e.g. ``test=val`` for
+OpenSceneFlow's ``eval.py``, which scores the ``val`` data mode.
+
+``diff-json``: the DiFF authors' trainer builds its dataset from a root and a partition,
+lists the folders directly under ``root/<partition>`` and reads every ``*.json`` one
+level down, sorted by the number after the first ``_``. So a sample goes to
+``DEST/<partition>/<flat sequence id>/frame_K.json``, the id's ``/`` replaced by ``-``.
+Each file holds ``pc1`` (the six raw radar columns x, y, z, colour, velocity, power of
+frame K's crop), ``pc2`` (frame K+1's) and ``gt_flow`` (N x 3, metres per frame). Points
+whose part transform is invalid have no ground truth and are left out unless
+``keep_invalid``.
+
+``opensceneflow``: ``DEST/<partition>/<scene>.h5`` (see ``export_opensceneflow``).
+
+``milliflow``: milliFlow's release layout, ``DEST/<partition>/<person>/<clip>/<name>.json``
+with ``pc1`` (x, y, z, intensity, label 0-4, loss mask), ``pc2`` (x, y, z, intensity)
+and ``gt`` (the target positions p + s). Read by milliFlow's ``ClipDataset``, by the DiFF
+authors' milliFlow loader, and by our ``import-milliflow``.
+
+Beside the partitions, ``manifest.json`` and ``README.md`` say what was exported from
+where, with which axes and units, what was left out, and the target's loader call.
 """
 from __future__ import annotations
 
 import json
+import math
+import pickle
+import re
 import shutil
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from .errors import UserError
-from .io import LOCK_FILE, OutputFolder, atomic_write
+from .io import LOCK_FILE, OutputFolder, atomic_write, safe_relative
+from .manifest import PartitionCount, build_manifest, missing_doppler_notice, render_readme
+from .milliflow import LABEL_NAMES, sample_index
+from .mmbody import MmBodyError, Sequence
+from .shards import ShardDataset, ShardFile, hdf5_bytes, read_attrs
 
-EXPORT_FORMATS = ("diff-json", "opensceneflow")
+EXPORT_FORMATS = ("diff-json", "opensceneflow", "milliflow")
+#: The partitions a target project's shipped configs expect.
+PARTITIONS = ("train", "val", "test")
+MANIFEST_FILE = "manifest.json"
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    """How an export is laid out. ``partitions``: (our split, folder name) renames."""
+
+    fmt: str = field(default="diff-json", metadata={"help": "Target format"})
+    overwrite: bool = field(default=False, metadata={"help": "Replace the contents of a non-empty DEST"})
+    keep_invalid: bool = field(default=False, metadata={
+        "help": "diff-json: keep points without valid ground truth (with zero flow); left out by default"})
+    partitions: tuple[tuple[str, str], ...] = ()
+    val_fraction: float = field(default=0.1, metadata={
+        "help": "Share of the train sequences held out as the val partition when the shards have no val split "
+                "(seeded; at least 1, never a test sequence; 0: no val partition)"})
+    val_seed: int = field(default=0, metadata={"help": "Seed of the choice of val sequences"})
+
+
+def config_default(name: str):
+    """The dataclass default of an ExportConfig field (the CLI reads its defaults here)."""
+    return ExportConfig.__dataclass_fields__[name].default
+
+
+def config_help(name: str) -> str:
+    return ExportConfig.__dataclass_fields__[name].metadata["help"]
 
 
 def flat_id(sequence: str) -> str:
     """A sequence id as one folder or file name: ``/`` becomes ``-``."""
     return sequence.replace("/", "-")
+
+
+# ----------------------------------------------------------------------------- partitions
+def carve_val(train_sequences: list[str], fraction: float, seed: int) -> list[str]:
+    """The train sequences held out as ``val``: the ids sorted, permuted by
+    ``numpy.random.default_rng(seed)``, the first ceil(fraction x n) of them (at least 1,
+    at most n - 1). Empty when ``fraction`` is 0."""
+    if not 0 <= fraction < 1 or not math.isfinite(fraction):
+        raise UserError(f"--val-fraction {fraction}: expected a share in [0, 1)")
+    seqs = sorted(train_sequences)
+    if fraction == 0:
+        return []
+    if len(seqs) < 2:
+        raise UserError(f"--val-fraction {fraction}: the train split has {len(seqs)} sequence(s), so none can be "
+                        "held out for val; pass --val-fraction 0 or name one with --partition")
+    n_val = min(len(seqs) - 1, max(1, math.ceil(fraction * len(seqs))))
+    order = np.random.default_rng(seed).permutation(len(seqs))
+    return sorted(seqs[i] for i in order[:n_val])
+
+
+def parse_partition(text: str) -> tuple[str, str]:
+    """``SPLIT=NAME`` -> (split, folder name); UserError naming the option otherwise."""
+    split, sep, name = text.partition("=")
+    if not sep or not split or not name or "/" in name:
+        raise UserError(f"--partition {text!r}: expected SPLIT=NAME, e.g. test=val (NAME one folder name)")
+    safe_relative(name, "--partition folder name")
+    return split, name
+
+
+def plan_partitions(samples: list[dict], cfg: ExportConfig) -> tuple[dict[str, str], dict]:
+    """The folder of every sequence, and a description of the rule for the manifest."""
+    split_of = {s["sequence"]: s["split"] for s in samples}
+    has_val = "val" in split_of.values()
+    carved = [] if has_val else carve_val([q for q, sp in split_of.items() if sp == "train"], cfg.val_fraction,
+                                          cfg.val_seed)
+    part_of = {q: ("val" if q in carved else sp) for q, sp in split_of.items()}
+    rename = dict(cfg.partitions)
+    present = set(part_of.values())
+    for split in rename:
+        if split not in present:
+            raise UserError(f"--partition {split}={rename[split]}: the export has no partition {split!r} "
+                            f"(it has {', '.join(sorted(present))})")
+    folder_of = {p: rename.get(p, p) for p in present}
+    clash = [f for f in set(folder_of.values()) if list(folder_of.values()).count(f) > 1]
+    if clash:
+        both = sorted(p for p, f in folder_of.items() if f == clash[0])
+        raise UserError(f"--partition: partitions {' and '.join(both)} would both be written to folder "
+                        f"{clash[0]!r}; rename one (or pass --val-fraction 0)")
+    rule = {"val": "the source's own val split" if has_val else (
+        f"train sequences held out by carve_val(fraction={cfg.val_fraction}, seed={cfg.val_seed})" if carved
+        else "none"), "val_sequences": carved, "folders": folder_of}
+    return {q: folder_of[p] for q, p in part_of.items()}, rule
 
 
 def prepare_destination(out: OutputFolder, overwrite: bool) -> None:
@@ -42,48 +146,50 @@ def prepare_destination(out: OutputFolder, overwrite: bool) -> None:
             p.unlink()
 
 
+def sample_json(target: Path, content: dict, where: str) -> None:
+    """One JSON sample, written atomically; values that are not finite are refused (JSON
+    has no such numbers, and every reader would choke on ``NaN`` or ``Infinity``)."""
+    try:
+        text = json.dumps({k: np.asarray(v).tolist() for k, v in content.items()}, allow_nan=False)
+    except ValueError:
+        raise UserError(f"{where}: holds NaN or inf; re-run 'mmflow prepare' on its raw data") from None
+    atomic_write(target, text)
+
+
+# ----------------------------------------------------------------------------- diff-json
 def _raw_columns(seq, k: int, rows: np.ndarray, xyz: np.ndarray, feat: np.ndarray) -> np.ndarray:
     """The six raw columns of ``rows`` of raw frame K of ``seq`` (a raw ``Sequence``) when
     the raw file is still there, else rebuilt from the shard (colour column 0: the shard
     does not keep it)."""
-    from .mmbody import MmBodyError
+    if seq is not None and len(rows) == len(xyz):
+        try:
+            return seq.radar(k).raw[rows]
+        except (MmBodyError, IndexError):
+            pass
+    return np.column_stack([xyz, np.zeros(len(xyz)), feat])
 
-    try:
-        return seq.radar(k).raw[rows]
-    except (MmBodyError, IndexError):
-        return np.column_stack([xyz, np.zeros(len(xyz)), feat])
 
-
-def export_diff_json(out_dir: Path, dest: Path, overwrite: bool = False, keep_invalid: bool = False,
-                     progress: bool = True) -> dict:
-    """Write every sample of ``out_dir`` as DiFF JSON under ``dest`` (see the module);
-    returns the number of samples and points written and left out, per partition."""
-    from tqdm import tqdm
-
-    from .mmbody import Sequence
-    from .shards import ShardDataset
-
-    ds = ShardDataset(out_dir)
-    counts: dict[str, int] = {}
-    dropped = 0
-    sources: dict[str, Sequence] = {}  # shard file -> its raw sequence, listed once
-    with OutputFolder(dest, source=out_dir, command="mmflow export") as out:
-        prepare_destination(out, overwrite)
-        for i in tqdm(range(len(ds)), desc="export", unit="sample", disable=not progress):
-            s, meta = ds[i], ds.samples[i]
-            if meta["file"] not in sources:
-                sources[meta["file"]] = Sequence("export", Path(ds.attrs(i)["source_path"]))
-            src = sources[meta["file"]]
-            keep = np.ones(len(s["pc1"]), bool) if keep_invalid else np.asarray(s["flow_valid"], bool)
-            dropped += int((~keep).sum())
-            pc1 = _raw_columns(src, s["k"], s.get("raw_index", np.zeros(0, int)), s["pc1"], s["feat1"])[keep]
-            pc2 = _raw_columns(src, s["k"] + 1, s.get("raw_index2", np.zeros(0, int)), s["pc2"], s["feat2"])
-            flow = np.where(np.asarray(s["flow_valid"], bool)[:, None], s["flow"], 0.0)[keep]
-            target = out.path(meta["split"], flat_id(meta["sequence"]), f"frame_{s['k']}.json")
-            atomic_write(target, json.dumps({"pc1": pc1.tolist(), "pc2": np.asarray(pc2).tolist(),
-                                             "gt_flow": flow.astype(float).tolist()}))
-            counts[meta["split"]] = counts.get(meta["split"], 0) + 1
-    return {"samples": counts, "points_left_out": dropped, "dest": str(Path(dest))}
+def write_diff_json(ds: ShardDataset, folder_of: dict, out: OutputFolder, cfg: ExportConfig, progress: bool):
+    counts: dict[str, PartitionCount] = {}
+    sources: dict[str, Sequence | None] = {}  # shard file -> its raw sequence, listed once
+    for i in tqdm(range(len(ds)), desc="export", unit="sample", disable=not progress):
+        s, meta = ds[i], ds.samples[i]
+        if meta["file"] not in sources:
+            attrs = ds.attrs(i)
+            sources[meta["file"]] = (Sequence("export", Path(attrs["source_path"]))
+                                     if attrs.get("source_format", "mmbody") == "mmbody" else None)
+        src = sources[meta["file"]]
+        valid = np.asarray(s["flow_valid"], bool)
+        keep = np.ones(len(valid), bool) if cfg.keep_invalid else valid
+        pc1 = _raw_columns(src, s["k"], s.get("raw_index", np.zeros(0, int)), s["pc1"], s["feat1"])[keep]
+        pc2 = _raw_columns(src, s["k"] + 1, s.get("raw_index2", np.zeros(0, int)), s["pc2"], s["feat2"])
+        flow = np.where(valid[:, None], s["flow"], 0.0)[keep]
+        part = folder_of[meta["sequence"]]
+        sample_json(out.path(part, flat_id(meta["sequence"]), f"frame_{s['k']}.json"),
+                    {"pc1": pc1, "pc2": pc2, "gt_flow": flow.astype(float)}, f"{meta['file']} frame {s['k']}")
+        counts.setdefault(part, PartitionCount()).add(meta["sequence"], int(keep.sum()), int((~keep).sum()),
+                                                      flow, valid[keep])
+    return counts
 
 
 # ----------------------------------------------------------------------------- OpenSceneFlow
@@ -97,8 +203,6 @@ TIMESTAMP_DIGITS = 19
 #: Our radar frame (X right, Y depth, Z up) to theirs (x forward, y left, z up): a proper
 #: rotation, x' = Y, y' = -X, z' = Z.
 TO_OSF_AXES = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
-
-
 def timestamp_key(k: int, fps: float) -> str:
     """Frame K's key: K / fps seconds in ns, zero-padded to TIMESTAMP_DIGITS."""
     return f"{int(round(k * 1e9 / fps)):0{TIMESTAMP_DIGITS}d}"
@@ -118,17 +222,18 @@ def scene_runs(ks: list[int], has_flow: list[bool]) -> list[list[int]]:
 
 
 def _osf_frame(group, fr: dict) -> bool:
-    """One frame group in OpenSceneFlow's layout; True when it carries flow."""
+    """One frame group in OpenSceneFlow's layout, every float float32 as their extractors
+    write it; True when it carries flow."""
     n = len(fr["points"])
     vel = fr["velocity"] if "velocity" in fr else np.zeros(n)
     lidar = np.column_stack([fr["points"] @ TO_OSF_AXES.T, vel, fr["power"]]).astype(np.float32)
     group.create_dataset("lidar", data=lidar)
     group.create_dataset("ground_mask", data=np.zeros(n, bool))
-    group.create_dataset("pose", data=np.eye(4))
+    group.create_dataset("pose", data=np.eye(4, dtype=np.float32))
     if "flow" not in fr:
         return False
     valid = np.asarray(fr["flow_valid"], bool)
-    group.create_dataset("ego_motion", data=np.eye(4))
+    group.create_dataset("ego_motion", data=np.eye(4, dtype=np.float32))
     group.create_dataset("flow", data=(np.where(valid[:, None], fr["flow"], 0.0) @ TO_OSF_AXES.T).astype(np.float32))
     group.create_dataset("flow_is_valid", data=valid)
     group.create_dataset("flow_category_indices", data=np.full(n, OSF_PEDESTRIAN, np.uint8))
@@ -136,10 +241,9 @@ def _osf_frame(group, fr: dict) -> bool:
     return True
 
 
-def _osf_scene(out: OutputFolder, split: str, scene: str, sf, run: list[int], fps: float) -> tuple[list, list]:
-    """Write one scene file; its index rows (all frames, frames with flow)."""
-    from .shards import hdf5_bytes
-
+def _osf_scene(out: OutputFolder, part: str, scene: str, sf: ShardFile, run: list[int], fps: float, counted):
+    """Write one scene file; its index rows (all frames, frames with flow). ``counted(n,
+    flow, valid)`` is told of every pair written."""
     total, flow = [], []
 
     def fill(f) -> None:
@@ -148,53 +252,134 @@ def _osf_scene(out: OutputFolder, split: str, scene: str, sf, run: list[int], fp
             fr = sf.frame(k)
             if j == len(run) - 1:
                 fr.pop("flow", None)  # the run's last frame: its K+1 is not in this scene
+            elif not np.isfinite(fr["flow"]).all() or not np.isfinite(fr["points"]).all():
+                raise UserError(f"{sf.path} frame {k}: holds NaN or inf; re-run 'mmflow prepare' on its raw data")
             if _osf_frame(f.create_group(key), fr):
                 flow.append([scene, key])
+                counted(len(fr["points"]), fr["flow"], fr["flow_valid"])
             total.append([scene, key])
 
-    atomic_write(out.path(split, f"{scene}.h5"), hdf5_bytes(fill))
+    atomic_write(out.path(part, f"{scene}.h5"), hdf5_bytes(fill))
     return total, flow
 
 
-def export_opensceneflow(out_dir: Path, dest: Path, overwrite: bool = False, progress: bool = True) -> dict:
-    """Write ``out_dir`` in OpenSceneFlow's layout: ``DEST/<split>/<scene>.h5`` with one
-    group per frame keyed by a fixed-width timestamp, and ``index_total.pkl`` /
-    ``index_flow.pkl`` per split (lists of [scene, timestamp string]). Axes are rotated
-    into theirs (x forward, y left, z up); velocity and power are lidar columns 3 and 4."""
-    import pickle
-
-    from tqdm import tqdm
-
-    from .shards import ShardDataset, ShardFile
-
-    ds = ShardDataset(out_dir)
-    files = sorted({(s["split"], s["file"], s["sequence"]) for s in ds.samples})
+def write_opensceneflow(ds: ShardDataset, folder_of: dict, out: OutputFolder, cfg: ExportConfig, progress: bool):
+    """``DEST/<partition>/<scene>.h5`` with one group per frame keyed by a fixed-width
+    timestamp; ``index_total.pkl``, ``index_flow.pkl`` and ``index_eval.pkl`` (every
+    frame with flow, so that their evaluation scores every pair) per partition. Axes are
+    rotated into theirs (x forward, y left, z up); velocity and power are lidar columns 3
+    and 4."""
+    files = sorted({(s["file"], s["sequence"]) for s in ds.samples})
     index: dict[str, tuple[list, list]] = {}
-    with OutputFolder(dest, source=out_dir, command="mmflow export") as out:
-        prepare_destination(out, overwrite)
-        for split, rel, sequence in tqdm(files, desc="export", unit="shard", disable=not progress):
-            sf = ShardFile(Path(out_dir) / rel)
-            try:
-                fps = float(sf.h5.attrs.get("fps", 10.0))
-                total, flow = index.setdefault(split, ([], []))
-                for run in scene_runs([int(k) for k in sf.ks], [bool(h) for h in sf.has_flow]):
-                    scene = f"{flat_id(sequence).replace('.', '_')}-k{run[0]}"
-                    t, fl = _osf_scene(out, split, scene, sf, run, fps)
-                    total += t
-                    flow += fl
-            finally:
-                sf.close()
-        for split, (total, flow) in index.items():
-            atomic_write(out.path(split, "index_total.pkl"), pickle.dumps(total))
-            atomic_write(out.path(split, "index_flow.pkl"), pickle.dumps(flow))
-    return {"samples": {s: len(fl) for s, (_, fl) in index.items()}, "points_left_out": 0, "dest": str(Path(dest))}
+    counts: dict[str, PartitionCount] = {}
+    for rel, sequence in tqdm(files, desc="export", unit="shard", disable=not progress):
+        part = folder_of[sequence]
+        sf = ShardFile(ds.out_dir / rel)
+        try:
+            fps = float(sf.h5.attrs.get("fps", 10.0))
+            total, flow = index.setdefault(part, ([], []))
+            for run in scene_runs([int(k) for k in sf.ks], [bool(h) for h in sf.has_flow]):
+                scene = f"{flat_id(sequence).replace('.', '_')}-k{run[0]}"
+                count = counts.setdefault(part, PartitionCount())
+                t, fl = _osf_scene(out, part, scene, sf, run, fps,
+                                   lambda n, fl, v, c=count: c.add(sequence, n, 0, fl, v))
+                total += t
+                flow += fl
+        finally:
+            sf.close()
+    for part, (total, flow) in index.items():
+        atomic_write(out.path(part, "index_total.pkl"), pickle.dumps(total))
+        atomic_write(out.path(part, "index_flow.pkl"), pickle.dumps(flow))
+        atomic_write(out.path(part, "index_eval.pkl"), pickle.dumps(flow))
+    return counts
 
 
-def export(out_dir: Path, dest: Path, fmt: str, overwrite: bool = False, keep_invalid: bool = False,
-           progress: bool = True) -> dict:
-    """Export ``out_dir`` to ``dest`` in ``fmt`` (one of EXPORT_FORMATS)."""
-    if fmt == "diff-json":
-        return export_diff_json(out_dir, dest, overwrite, keep_invalid, progress)
-    if fmt == "opensceneflow":
-        return export_opensceneflow(out_dir, dest, overwrite, progress)
-    raise UserError(f"--format {fmt!r}: expected one of {', '.join(EXPORT_FORMATS)}")
+# ----------------------------------------------------------------------------- milliFlow
+#: Our coarse classes to milliFlow's five labels (the subject's own left and right).
+MILLIFLOW_LABEL_OF = {"head": "body", "torso": "body", "left_arm": "l_arm", "right_arm": "r_arm",
+                      "left_leg": "l_leg", "right_leg": "r_leg", **{n: n for n in LABEL_NAMES}}
+#: A sample name that milliFlow's loader orders by the number it ends with (its sort key
+#: is the text after the last '_' and then the last '-', up to the first '.', evaluated as
+#: a Python literal: a number with a leading zero would not parse).
+_MILLIFLOW_NAME = re.compile(r"(?:[A-Za-z0-9]*[_-])?(0|[1-9][0-9]*)")
+
+
+def milliflow_labels(attrs: dict, coarse: np.ndarray, path) -> np.ndarray:
+    """milliFlow label indices (0-4 in LABEL_NAMES) of a shard's ``part_coarse``."""
+    names = attrs.get("label_names") or attrs.get("coarse_names") or []
+    try:
+        table = np.array([LABEL_NAMES.index(MILLIFLOW_LABEL_OF[n]) for n in names], np.uint8)
+    except KeyError as exc:
+        raise UserError(f"{path}: coarse class {exc.args[0]!r} has no milliFlow label "
+                        f"({', '.join(LABEL_NAMES)})") from None
+    if len(coarse) and coarse.max() >= len(table):
+        raise UserError(f"{path}: part_coarse {int(coarse.max())} is beyond its {len(table)} coarse_names")
+    return table[np.asarray(coarse, np.int64)]
+
+
+def milliflow_clips(sequence: str, attrs: dict, sf: ShardFile) -> list[tuple[str, str, list[tuple[int, str]]]]:
+    """(person, clip, [(K, sample name)]) of a shard: a milliFlow-imported shard keeps its
+    person, clip and sample names; others become one person per sequence and one clip per
+    run of consecutive frames, samples named ``frame_K``."""
+    ks = [int(k) for k in sf.ks]
+    if attrs.get("source_format") == "milliflow":
+        person, _, clip = sequence.partition("/")
+        pairs = [k for k, h in zip(ks, sf.has_flow) if h]
+        names = [sf.names[sf.row[k]] if sf.names else "" for k in pairs]
+        keep = all(_MILLIFLOW_NAME.fullmatch(n) for n in names) and len(set(names)) == len(names)
+        return [(person if clip else flat_id(sequence), clip or "clip",
+                 [(k, names[j] if keep else f"sample_{j}") for j, k in enumerate(pairs)])]
+    return [(flat_id(sequence), f"k{run[0]}", [(k, f"frame_{k}") for k in run[:-1]])
+            for run in scene_runs(ks, [bool(h) for h in sf.has_flow])]
+
+
+def write_milliflow(ds: ShardDataset, folder_of: dict, out: OutputFolder, cfg: ExportConfig, progress: bool):
+    files = sorted({(s["file"], s["sequence"]) for s in ds.samples})
+    counts: dict[str, PartitionCount] = {}
+    for rel, sequence in tqdm(files, desc="export", unit="shard", disable=not progress):
+        part = folder_of[sequence]
+        attrs = read_attrs(ds.out_dir / rel)
+        sf = ShardFile(ds.out_dir / rel)
+        try:
+            for person, clip, samples in milliflow_clips(sequence, attrs, sf):
+                for k, name in samples:
+                    a, b = sf.frame(k), sf.frame(k + 1, ("points", "power"))
+                    valid = np.asarray(a["flow_valid"], bool)
+                    label = milliflow_labels(attrs, a.get("part_coarse", np.zeros(len(valid), np.uint8)), sf.path)
+                    p1 = np.asarray(a["points"], np.float64)
+                    pc1 = np.column_stack([p1, a["power"], label, (~valid).astype(np.float64)])
+                    pc2 = np.column_stack([b["points"], b["power"]])
+                    sample_json(out.path(part, person, clip, f"{name}.json"),
+                                {"pc1": pc1, "pc2": pc2, "gt": p1 + np.asarray(a["flow"], np.float64)},
+                                f"{sf.path} frame {k}")
+                    counts.setdefault(part, PartitionCount()).add(sequence, len(valid), 0, a["flow"], valid)
+        finally:
+            sf.close()
+    return counts
+
+
+# ----------------------------------------------------------------------------- the run
+WRITERS = {"diff-json": write_diff_json, "opensceneflow": write_opensceneflow, "milliflow": write_milliflow}
+
+
+def export(out_dir: Path, dest: Path, cfg: ExportConfig, progress: bool = True) -> dict:
+    """Export the shards of ``out_dir`` to ``dest`` as ``cfg.fmt`` (see the module), with
+    its manifest; returns the manifest."""
+    if cfg.fmt not in WRITERS:
+        raise UserError(f"--format {cfg.fmt!r}: expected one of {', '.join(EXPORT_FORMATS)}")
+    ds = ShardDataset(out_dir)
+    if not ds.samples:
+        raise UserError(f"{Path(out_dir) / 'index.json'}: lists no samples to export")
+    shard_attrs = {s["file"]: read_attrs(ds.out_dir / s["file"]) for s in ds.samples}
+    folder_of, rule = plan_partitions(ds.samples, cfg)
+    raw_roots = {Path(a["source_path"]) for a in shard_attrs.values() if a.get("source_path")}
+    with OutputFolder(dest, source=[Path(out_dir), *raw_roots], command="mmflow export") as out:
+        prepare_destination(out, cfg.overwrite)
+        counts = WRITERS[cfg.fmt](ds, folder_of, out, cfg, progress)
+        options = {"keep_invalid": cfg.keep_invalid, "partitions": dict(cfg.partitions),
+                   "val_fraction": cfg.val_fraction, "val_seed": cfg.val_seed}
+        manifest = build_manifest(out_dir, out.out_dir, cfg.fmt, options, shard_attrs, counts, rule)
+        atomic_write(out.path(MANIFEST_FILE), manifest)
+        atomic_write(out.path("README.md"), render_readme(manifest))
+    manifest["notice"] = missing_doppler_notice(cfg.fmt, shard_attrs)
+    return manifest

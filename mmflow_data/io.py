@@ -98,27 +98,39 @@ def safe_relative(name: str, what: str = "name") -> str:
     return name
 
 
+def refuse_overlap(output: Path, inputs: list[Path]) -> None:
+    """OutputError, naming both paths, when ``output`` is, contains or lies inside one of
+    ``inputs`` (resolved paths): writing or clearing it could then destroy an input."""
+    for src in inputs:
+        if output == src or src in output.parents:
+            raise OutputError(f"{output}: refusing to write inside the input {src}")
+        if output in src.parents:
+            raise OutputError(f"{output}: refusing to write into a folder that holds the input {src}")
+
+
 class OutputFolder:
     """An output folder owned by one run, as a context manager.
 
-    On entry: refuses a folder inside ``source`` (the user's raw data), creates the
+    On entry: refuses a folder that is, holds or lies inside a ``source`` (the command's
+    inputs: the user's raw data, the shards being read), creates the
     folder, and takes an exclusive lock (``LOCK_FILE``); a second run on the same folder
     fails at once with who holds it. While held, ``path(*parts)`` builds paths that
     cannot leave the folder, and ``clear_stale(path)`` removes the temporaries of
     ``path`` that interrupted runs left (only this run can own any now).
     """
 
-    def __init__(self, out_dir: Path | str, source: Path | str | None = None, command: str = "mmflow"):
+    def __init__(self, out_dir: Path | str, source=None, command: str = "mmflow"):
+        """``source``: one input path or several (the command's inputs)."""
         self.out_dir = Path(out_dir).resolve()
-        self.source = Path(source).resolve() if source is not None else None
+        sources = [] if source is None else [source] if isinstance(source, (str, Path)) else list(source)
+        self.sources = [Path(s).resolve() for s in sources]
         self.command = command
         self._fd: int | None = None
 
     def __enter__(self) -> "OutputFolder":
         import fcntl
 
-        if self.source is not None and (self.out_dir == self.source or self.source in self.out_dir.parents):
-            raise OutputError(f"{self.out_dir}: refusing to write inside the source data {self.source}")
+        refuse_overlap(self.out_dir, self.sources)
         try:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             fd = os.open(self.out_dir / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)

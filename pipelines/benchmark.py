@@ -18,7 +18,10 @@ from pathlib import Path
 
 import click
 
+from diff_model.intervals import METRICS, method_intervals, paired_against, per_subject_table
+from diff_model.train import VAL_PER_PAIR
 from mmflow_data.errors import GuardedCommand
+from mmflow_data.io import atomic_write
 
 #: name -> (config overrides, test-time prior). DiFF variants share the base config.
 VARIANTS = {
@@ -45,9 +48,12 @@ SEED_RUN = "DiFF seed "
 #: with the number of pairs, whether from subjects or frames; 464 test pairs of 16 subjects.
 BENCH_TRAIN_SUBJECTS, BENCH_TRAIN_FRAMES = 512, 9
 BENCH_TEST_SUBJECTS, BENCH_TEST_FRAMES = 16, 30
-BENCH_EPOCHS = 6
-#: Test pairs scored after every epoch for the learning curves (never used to select).
-LOG_VAL_SAMPLES = 100
+BENCH_EPOCHS = 12
+#: Validation subjects (unseen, under test/lab2/, as many as test subjects): the learning
+#: curves and the training length are measured on them, never on the test subjects.
+VAL_SCENE = "lab2"
+#: Validation pairs scored after every epoch (evenly spaced over the validation subjects).
+LOG_VAL_SAMPLES = 160
 ABLATION_ROWS = {"DiFF": "DiFF (full model)", "DiFF w/o Doppler prior": "w/o Doppler prior",
                  "DiFF with MLP": "Using MLP", "DiFF static conditioning": "Static conditioning"}
 
@@ -87,7 +93,8 @@ def _variant_config(base, overrides: dict):
 @click.command(cls=GuardedCommand, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--out", type=click.Path(path_type=Path), default=Path("runs/benchmark"), show_default=True)
 @click.option("--train-subjects", default=BENCH_TRAIN_SUBJECTS, show_default=True)
-@click.option("--test-subjects", default=BENCH_TEST_SUBJECTS, show_default=True, help="Unseen subjects, under test/lab1/.")
+@click.option("--test-subjects", default=BENCH_TEST_SUBJECTS, show_default=True,
+              help="Unseen test subjects, under test/lab1/ (as many validation subjects under test/lab2/).")
 @click.option("--frames", default=BENCH_TRAIN_FRAMES, show_default=True, help="Frames per train subject.")
 @click.option("--test-frames", type=int, default=BENCH_TEST_FRAMES, show_default=True, help="Frames per test subject.")
 @click.option("--variants", default=",".join(VARIANTS), show_default=True,
@@ -135,16 +142,16 @@ def run_benchmark(out: Path, train_subjects: int = BENCH_TRAIN_SUBJECTS, test_su
     out.mkdir(parents=True, exist_ok=True)
     raw, shards = out / "raw", out / "shards"
     t0 = time.perf_counter()
-    scfg = SynthConfig(train_sequences=train_subjects, test_scenes=("lab1",), test_sequences=test_subjects,
+    scfg = SynthConfig(train_sequences=train_subjects, test_scenes=("lab1", VAL_SCENE), test_sequences=test_subjects,
                        frames=frames, test_frames=test_frames, seed=seed)
     log = {"synth": synthesise_once(out, raw, shards, scfg, progress)}
     click.echo("[benchmark] prepare shards")
-    prep = prepare(raw, shards, PrepareConfig(), progress=progress)
+    prep = prepare(raw, shards, PrepareConfig(split=str(write_split(out, scfg))), progress=progress)
     click.echo("[benchmark] ground-truth fidelity against the synthetic truth")
     fidelity = groundtruth_fidelity(raw, max_pairs=300)
     decomposition = fidelity_decomposition(raw, max_pairs=300)
-    # validation on the test split is logged for the learning curves only; the last checkpoint is evaluated
-    base = load_config(config, epochs=epochs, seed=seed, val_split="test", val_max_samples=LOG_VAL_SAMPLES)
+    # validation subjects (never the test subjects) give the learning curves; the last checkpoint is evaluated
+    base = load_config(config, epochs=epochs, seed=seed, val_split="val", val_max_samples=LOG_VAL_SAMPLES)
     plan = training_plan(variants, diff_seeds, seed)
     trained, configs, train_logs = train_variants(out, shards, base, plan, progress)
     curves = {name: [json.loads(x) for x in (variant_run(out, name) / "metrics.jsonl").read_text().splitlines()]
@@ -156,6 +163,7 @@ def run_benchmark(out: Path, train_subjects: int = BENCH_TRAIN_SUBJECTS, test_su
     sweep = steps_sweep(model, cfg, shards, sweep_steps, sweep_samples)
     milliflow = _milliflow_section(out, shards, epochs, seed, progress) if with_milliflow else None
     info = machine_info()
+    per_sample = {name: r["per_sample"] for name, r in results.items()}
     results_json = {
         "machine": info, **run_time(out, time.perf_counter() - t0),
         "dataset": {"train_subjects": train_subjects, "test_subjects": test_subjects, "frames": frames,
@@ -164,12 +172,53 @@ def run_benchmark(out: Path, train_subjects: int = BENCH_TRAIN_SUBJECTS, test_su
         "learning_curves": {n: [{k: e.get(k) for k in ("epoch", "samples_seen", "loss", "val_epe3d_mm",
                                                        "val_doppler_epe3d_mm")} for e in c] for n, c in curves.items()},
         "flot_output_scale": output_scale(out / "runs" / "flot", shards, "test") if "flot" in plan else None,
-        "groundtruth_fidelity": fidelity, "fidelity_decomposition": decomposition, "milliflow": milliflow}
+        "groundtruth_fidelity": fidelity, "fidelity_decomposition": decomposition, "milliflow": milliflow,
+        "intervals": method_intervals(per_sample), "per_subject": per_subject_table(per_sample),
+        "ablation_pairs": {n: paired_against(per_sample, n, "DiFF") for n in per_sample
+                           if n in ABLATION_ROWS and n != "DiFF" or n.startswith(SEED_RUN)},
+        "curve_intervals": {n: curve_intervals(c) for n, c in curves.items()},
+        "per_pair": compact_per_pair(per_sample)}
     command = (f"python -m pipelines.benchmark --train-subjects {train_subjects} --test-subjects {test_subjects} "
                f"--frames {frames} --test-frames {test_frames or frames} --epochs {base.epochs} --config {config} "
                f"--diff-seeds {diff_seeds} --variants {shlex.quote(','.join(n for n in plan if not n.startswith(SEED_RUN)))} "
                f"--seed {seed}{'' if with_milliflow else ' --no-milliflow'}")
     return write_benchmark_report(out, command, base, results, oracle_name, results_json, publish)
+
+
+def write_split(out: Path, scfg) -> Path:
+    """The split file of the benchmark's root: train subjects train, test/lab1 test, the
+    VAL_SCENE subjects val."""
+    from mmflow_data.synth.write import sequence_plan
+
+    mapping = {seq: ("train" if seq.startswith("train/") else "val" if seq.startswith(f"test/{VAL_SCENE}/") else "test")
+               for seq, _, _ in sequence_plan(scfg)}
+    return atomic_write(out / "split.json", mapping)
+
+
+def curve_intervals(log: list[dict]) -> list[dict]:
+    """Per epoch of a training log: the validation EPE3D ratio to the Doppler prior on the
+    same pairs with its interval over validation subjects, and how much lower the last
+    epoch's EPE3D is (mm, paired interval): when that interval holds 0, the epochs after
+    this one did not pay beyond the subjects' spread."""
+    rows = [e for e in log if e.get(VAL_PER_PAIR) and "doppler" in e[VAL_PER_PAIR]]
+    if not rows:
+        return []
+    final = rows[-1][VAL_PER_PAIR]["model"]
+    out = []
+    for e in rows:
+        pp = e[VAL_PER_PAIR]
+        iv = method_intervals({"model": pp["model"], "doppler": pp["doppler"]})["methods"]["model"]
+        gain = paired_against({"this": pp["model"], "final": final}, "this", "final")
+        out.append({"epoch": e["epoch"], "ratio_to_prior": iv["ratio_to_prior"], "final_gain_mm": gain})
+    return out
+
+
+def compact_per_pair(per_sample: dict) -> dict:
+    """The test pairs and each method's per-pair metrics, as columns (results.json keeps
+    them, so that every interval and table can be recomputed from it)."""
+    first = next(iter(per_sample.values()))
+    return {"pairs": [[r["sequence"], r["k"]] for r in first],
+            "methods": {n: {m: [round(r[m], 5) for r in rows] for m in METRICS} for n, rows in per_sample.items()}}
 
 
 def run_time(out: Path, seconds: float) -> dict:

@@ -50,21 +50,31 @@ def cumulative_epe_plot(results: dict, out_png: Path, title: str = "Cumulative p
     return save_figure(fig, out_png, 100)
 
 
+def error_colour_limit_mm(gt: np.ndarray, preds: dict) -> float:
+    """The one upper limit (mm) of every error panel's colour scale: the largest error of
+    any prediction, so that equal colours mean equal errors across panels."""
+    errs = [np.linalg.norm(np.asarray(f) - gt, axis=1) * 1000 for f in preds.values()]
+    return max([float(e.max()) for e in errs if len(e)] + [1e-3])
+
+
 def prediction_plot(sample: dict, preds: dict, out_png: Path) -> Path:
-    """Front view of one pair: ground-truth flow and each prediction, and their errors."""
+    """Front view of one pair: ground-truth flow and each prediction, the predictions'
+    errors on one shared colour scale."""
     plt = pyplot()
     p = np.asarray(sample["pc1"])
     gt = np.asarray(sample["flow"])
     n = 1 + len(preds)
     fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 5), squeeze=False)
     panels = [("ground truth", gt)] + list(preds.items())
+    vmax = error_colour_limit_mm(gt, preds)
     for ax, (name, f) in zip(axes[0], panels):
         err = np.linalg.norm(f - gt, axis=1) * 1000
-        sc = ax.scatter(p[:, 0], p[:, 2], c=err if name != "ground truth" else np.linalg.norm(gt, axis=1) * 1000,
-                        s=8, cmap="viridis")
+        truth = name == "ground truth"
+        sc = ax.scatter(p[:, 0], p[:, 2], c=np.linalg.norm(gt, axis=1) * 1000 if truth else err, s=8, cmap="viridis",
+                        vmin=None if truth else 0.0, vmax=None if truth else vmax)
         ax.quiver(p[:, 0], p[:, 2], f[:, 0], f[:, 2], angles="xy", scale_units="xy", scale=0.2, width=0.002, alpha=0.7)
         ax.set_aspect("equal")
-        label = "|flow| mm" if name == "ground truth" else f"error mm (mean {err.mean():.1f})"
+        label = "|flow| mm" if truth else f"error mm (mean {err.mean():.1f}; scale shared)"
         ax.set_title(f"{name}\n{label}", fontsize=9)
         fig.colorbar(sc, ax=ax, shrink=0.6)
     fig.suptitle(f"{sample['sequence']} pair ({sample['k']}, {sample['k'] + 1}), front view X-Z, arrows ×5")

@@ -156,9 +156,11 @@ def test_vertex_parts_are_fixed_per_sequence(synth_root, tmp_path):
     assert np.array_equal(reference_vertex_parts(Sequence("train/sequence_0", raw)), vertex_parts(m1.vertices, m1.joints))
 
 
-def test_refuses_to_write_inside_raw(synth_root):
-    with pytest.raises(ValueError, match="inside the source data"):
+def test_refuses_to_write_inside_or_around_raw(synth_root):
+    with pytest.raises(ValueError, match="inside the input"):
         prepare(synth_root, synth_root / "shards", PrepareConfig(), progress=False)
+    with pytest.raises(ValueError, match="holds the input"):  # OUT/train would be the raw train folder
+        prepare(synth_root, synth_root.parent, PrepareConfig(), progress=False)
 
 
 def test_paper_split():
@@ -202,7 +204,8 @@ def test_cli_inspect_stats_export(synth_root, shards, tmp_path):
     assert st["fidelity"]["solvers"]["kinematic"]["all"]["median"] < 5.0
     r = CliRunner().invoke(main, ["export", str(shards), str(tmp_path / "dj")])
     assert r.exit_code == 0
-    sample = json.loads((tmp_path / "dj" / "train" / "train-sequence_0" / "frame_0.json").read_text())
+    (sample_file,) = (tmp_path / "dj").glob("*/train-sequence_0/frame_0.json")  # in train or held out for val
+    sample = json.loads(sample_file.read_text())
     assert len(sample["pc1"][0]) == 6 and len(sample["gt_flow"]) == len(sample["pc1"])
     raw = np.load(synth_root / "train" / "sequence_0" / "radar" / "frame_0.npy")
     assert any(np.allclose(row, sample["pc1"][0]) for row in raw)  # the raw columns, velocity in 4
