@@ -26,6 +26,9 @@ BOOTSTRAP_RESAMPLES = 2000
 BOOTSTRAP_SEED = 0
 #: The interval's coverage.
 LEVEL = 0.95
+#: The training log's key of each epoch's validation metrics per pair ({"model": rows,
+#: "doppler": rows}, rows as ``evaluate`` gives them).
+VAL_PER_PAIR = "val_per_pair"
 
 
 def subject_draws(n_subjects: int, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED) -> np.ndarray:
@@ -153,3 +156,30 @@ def per_subject_table(per_sample: dict[str, list[dict]], prior: str = "doppler",
                                                                                                            zero)}
         rows.append(row)
     return rows
+
+
+def curve_intervals(log: list[dict]) -> list[dict]:
+    """Per epoch of a training log: the validation EPE3D ratio to the Doppler prior on the
+    same pairs with its interval over validation subjects, and how much lower the last
+    epoch's EPE3D is (mm, paired interval): when that interval holds 0, the epochs after
+    this one did not pay beyond the subjects' spread."""
+    rows = [e for e in log if e.get(VAL_PER_PAIR) and "doppler" in e[VAL_PER_PAIR]]
+    if not rows:
+        return []
+    final = rows[-1][VAL_PER_PAIR]["model"]
+    out = []
+    for e in rows:
+        pp = e[VAL_PER_PAIR]
+        ratio = method_intervals({"model": pp["model"], "doppler": pp["doppler"]})["methods"]["model"]
+        gain = paired_against({"this": pp["model"], "final": final}, "this", "final")
+        out.append({"epoch": e["epoch"], "ratio_to_prior": ratio["ratio_to_prior"], "final_gain_mm": gain})
+    return out
+
+
+def per_pair_columns(per_sample: dict[str, list[dict]], digits: int = 5) -> dict:
+    """The pairs and each method's per-pair METRICS as columns, rounded: what a
+    results.json keeps so that its intervals and tables can be recomputed from it."""
+    pairs = check_same_pairs(per_sample)
+    return {"pairs": [[s, k] for s, k in pairs],
+            "methods": {n: {m: [round(float(r[m]), digits) for r in rows] for m in METRICS}
+                        for n, rows in per_sample.items()}}

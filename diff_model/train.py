@@ -26,6 +26,7 @@ from mmflow_data.io import OutputFolder, atomic_write
 
 from .config import TrainConfig, from_dict
 from .data import IN_MEMORY_LIMIT_BYTES, FixedSizePairs, open_split, require_prior, split_bytes
+from .intervals import VAL_PER_PAIR
 from .methods import METHODS, build_model, model_loss
 
 CHECKPOINT = "checkpoint.pt"
@@ -33,8 +34,6 @@ METRICS_LOG = "metrics.jsonl"
 #: Format of the checkpoint dict; older checkpoints (pickled RNG state) are refused.
 CHECKPOINT_FORMAT = 2
 #: Config fields that only set the run's length or logging: they may change on resume.
-#: The metrics log's key of each epoch's validation metrics per pair (model and prior).
-VAL_PER_PAIR = "val_per_pair"
 RESUMABLE_FIELDS = ("epochs", "log_every", "num_workers", "val_split", "val_max_samples")
 #: Mixed-precision choices: bfloat16 or float16 autocast, or full float32.
 AMP_CHOICES = ("off", "bf16", "fp16")

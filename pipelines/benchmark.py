@@ -18,8 +18,7 @@ from pathlib import Path
 
 import click
 
-from diff_model.intervals import METRICS, method_intervals, paired_against, per_subject_table
-from diff_model.train import VAL_PER_PAIR
+from diff_model.intervals import curve_intervals, method_intervals, paired_against, per_pair_columns, per_subject_table
 from mmflow_data.errors import GuardedCommand
 from mmflow_data.io import atomic_write
 
@@ -33,14 +32,14 @@ VARIANTS = {
     "DiFF static conditioning": ({"model": {"conditioning": "static"}}, "doppler"),
     "flot": ({"method": "flot"}, None),
 }
-#: What changed since the previously published report (commit 0b49d75), said in the report.
+#: What changed since the previously published report (commit 395b64c), said in the report.
 CHANGES_NOTE = (
-    "Since the previous report (commit 0b49d75: 16 subjects x 120 frames; DiFF 4.41 mm, Doppler prior 4.76, zero "
-    "5.87, FLOT 14.25): DiFF trains from the noisy radial prior (adopted from the model study); the training data "
-    "are many more pairs from many short subjects, since in the study's scaling runs DiFF's gain over its prior "
-    "grows with the number of training pairs, whether they come from more subjects or more frames (`study.md`); "
-    "test subjects are seeded apart from the train subjects; the full model is trained with more than one seed, so "
-    "that the ablations are judged against the seed-to-seed spread.")
+    "Since the previous report (commit 395b64c: 6 epochs; DiFF 6.14 mm, 0.83x the Doppler prior 7.38, zero 8.71, FLOT "
+    "12.63, with centred + r_hat): the input geometry is the paper's centred xyz again (the model study's choice on "
+    "the calibrated radar); training runs 12 epochs instead of 6; the learning curves are measured on 16 validation "
+    "subjects (test/lab2) instead of the first test pairs; every mean has a 95 % interval over test subjects, the "
+    "comparisons with the prior and the ablations' differences have paired intervals, and a per-subject table shows "
+    "which people drive the means. The train and test subjects are the same as before.")
 #: Name prefix of the full model's extra-seed runs (reported for the spread, not in Table II).
 SEED_RUN = "DiFF seed "
 #: The default data and length, about 45 minutes on 2 cores: 4096 training pairs, since the
@@ -177,7 +176,7 @@ def run_benchmark(out: Path, train_subjects: int = BENCH_TRAIN_SUBJECTS, test_su
         "ablation_pairs": {n: paired_against(per_sample, n, "DiFF") for n in per_sample
                            if n in ABLATION_ROWS and n != "DiFF" or n.startswith(SEED_RUN)},
         "curve_intervals": {n: curve_intervals(c) for n, c in curves.items()},
-        "per_pair": compact_per_pair(per_sample)}
+        "per_pair": per_pair_columns(per_sample)}
     command = (f"python -m pipelines.benchmark --train-subjects {train_subjects} --test-subjects {test_subjects} "
                f"--frames {frames} --test-frames {test_frames or frames} --epochs {base.epochs} --config {config} "
                f"--diff-seeds {diff_seeds} --variants {shlex.quote(','.join(n for n in plan if not n.startswith(SEED_RUN)))} "
@@ -193,32 +192,6 @@ def write_split(out: Path, scfg) -> Path:
     mapping = {seq: ("train" if seq.startswith("train/") else "val" if seq.startswith(f"test/{VAL_SCENE}/") else "test")
                for seq, _, _ in sequence_plan(scfg)}
     return atomic_write(out / "split.json", mapping)
-
-
-def curve_intervals(log: list[dict]) -> list[dict]:
-    """Per epoch of a training log: the validation EPE3D ratio to the Doppler prior on the
-    same pairs with its interval over validation subjects, and how much lower the last
-    epoch's EPE3D is (mm, paired interval): when that interval holds 0, the epochs after
-    this one did not pay beyond the subjects' spread."""
-    rows = [e for e in log if e.get(VAL_PER_PAIR) and "doppler" in e[VAL_PER_PAIR]]
-    if not rows:
-        return []
-    final = rows[-1][VAL_PER_PAIR]["model"]
-    out = []
-    for e in rows:
-        pp = e[VAL_PER_PAIR]
-        iv = method_intervals({"model": pp["model"], "doppler": pp["doppler"]})["methods"]["model"]
-        gain = paired_against({"this": pp["model"], "final": final}, "this", "final")
-        out.append({"epoch": e["epoch"], "ratio_to_prior": iv["ratio_to_prior"], "final_gain_mm": gain})
-    return out
-
-
-def compact_per_pair(per_sample: dict) -> dict:
-    """The test pairs and each method's per-pair metrics, as columns (results.json keeps
-    them, so that every interval and table can be recomputed from it)."""
-    first = next(iter(per_sample.values()))
-    return {"pairs": [[r["sequence"], r["k"]] for r in first],
-            "methods": {n: {m: [round(r[m], 5) for r in rows] for m in METRICS} for n, rows in per_sample.items()}}
 
 
 def run_time(out: Path, seconds: float) -> dict:
@@ -324,7 +297,7 @@ def tail_rows(rows: dict) -> list[str]:
 
 
 def learning_curves_plot(curves: dict, out_png: Path) -> Path:
-    """Test EPE3D after every epoch of each trained method, and the Doppler prior's."""
+    """Validation EPE3D after every epoch of each trained method, and the Doppler prior's."""
     from .report import log_axes, pyplot, save_figure
 
     plt = pyplot()
@@ -334,7 +307,7 @@ def learning_curves_plot(curves: dict, out_png: Path) -> Path:
     prior = next((log for log in curves.values() if log and log[-1].get("val_doppler_epe3d_mm")), None)
     if prior:
         ax.axhline(prior[-1]["val_doppler_epe3d_mm"], color="k", ls=":", label="Doppler prior alone")
-    log_axes(ax, "epoch", "test EPE3D (mm), first pairs", log="y")
+    log_axes(ax, "epoch", "validation EPE3D (mm)", log="y")
     return save_figure(fig, out_png, 100)
 
 
@@ -393,11 +366,32 @@ def flot_sentence(aggregates: dict, scale: float | None) -> list[str]:
             "below."]
 
 
-def ablation_rows(aggregates: dict) -> list[str]:
-    """Table III with the full model's seed-to-seed spread (max - min of EPE3D over its
-    seeds) and, per ablation, whether it is worse than the full model's mean by more."""
+def ablation_judgement(d: float, spread: float, seeds: int, paired: dict | None) -> str:
+    """An ablation against the full model: beyond the seed spread, and (with ``paired``,
+    its difference to DiFF on the same test pairs) beyond the paired interval over test
+    subjects; 'worse' or 'better' only when both say so."""
     from .report import against_spread
 
+    if seeds < 2:
+        return f"{d:+.2f} mm (one seed of the full model: no spread to judge by)"
+    judged = against_spread(d, spread)
+    if paired is not None:
+        lo, hi = paired["ci95"]
+        sign = "worse" if lo > 0 else "better" if hi < 0 else "within"
+        interval = f", paired interval [{lo:+.2f}, {hi:+.2f}] mm over test subjects"
+        judged = judged if judged == sign else "within"
+    else:
+        interval = ""
+    if judged == "within":
+        return f"**not** worse beyond the seed spread and the subjects' interval ({d:+.2f} mm, spread {spread:.2f}{interval})"
+    return (f"{'worse' if judged == 'worse' else '**better**'} by {abs(d):.2f} mm, beyond the seed spread "
+            f"({spread:.2f}){interval}")
+
+
+def ablation_rows(aggregates: dict, pairs: dict | None = None) -> list[str]:
+    """Table III with the full model's seed-to-seed spread (max - min of EPE3D over its
+    seeds) and, per ablation, whether it is worse than the full model's mean by more, and
+    by more than the paired interval of its difference over test subjects (``pairs``)."""
     full = [aggregates["DiFF"]["epe3d_mm"]] + [v["epe3d_mm"] for k, v in aggregates.items() if k.startswith(SEED_RUN)]
     mean, spread = float(sum(full) / len(full)), float(max(full) - min(full))
     md = ["| Configuration | EPE3D (mm) ↓ | against the full model |", "|---|---|---|",
@@ -406,14 +400,7 @@ def ablation_rows(aggregates: dict) -> list[str]:
     for key, label in ABLATION_ROWS.items():
         if key == "DiFF" or key not in aggregates:
             continue
-        d = aggregates[key]["epe3d_mm"] - mean
-        judged = against_spread(d, spread)
-        if len(full) < 2:
-            said = f"{d:+.2f} mm (one seed of the full model: no spread to judge by)"
-        elif judged == "within":
-            said = f"**not** worse beyond the seed spread ({d:+.2f} mm, spread {spread:.2f})"
-        else:
-            said = f"{'worse' if judged == 'worse' else '**better**'} by {abs(d):.2f} mm, beyond the seed spread ({spread:.2f})"
+        said = ablation_judgement(aggregates[key]["epe3d_mm"] - mean, spread, len(full), (pairs or {}).get(key))
         md.append(f"| {label} | {aggregates[key]['epe3d_mm']:.2f} | {said} |")
     return md
 
@@ -438,7 +425,8 @@ def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_
     from diff_model.metrics import table_ii
     from mmflow_data.io import atomic_write
 
-    from .report import against_prior, cumulative_epe_plot, steps_plot, verdict, write_json
+    from .report import (against_prior, cumulative_epe_plot, curve_rows, interval_rows, per_subject_rows, steps_plot,
+                         verdict, write_json)
 
     aggregates = {k: v["aggregate"] for k, v in results.items()}
     honest = {k: v for k, v in aggregates.items() if "oracle" not in k and not k.startswith(SEED_RUN)}
@@ -448,7 +436,8 @@ def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_
     sw = steps_plot(sweep, out / "ode_steps.png")
     lc = learning_curves_plot(res["learning_curves"], out / "learning_curves.png")
     write_json(out / "results.json", {**res, "methods": aggregates})
-    abl = ablation_rows(aggregates)
+    abl = ablation_rows(aggregates, res.get("ablation_pairs"))
+    intervals = res.get("intervals")
     flot_scale = res.get("flot_output_scale")
     sweep_t = ["| ODE steps | EPE3D (mm) | time (ms per sample) |", "|---|---|---|"]
     sweep_t += [f"| {s} | {v['epe3d_mm']:.2f} | {v['time_ms']:.2f} |" for s, v in sweep.items()]
@@ -464,19 +453,26 @@ def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_
         f"({data['samples']} samples). Every trained method uses the `{base.name}` config with "
         f"{base.epochs} epochs, batch size {base.batch_size}, N = {base.n_points}. DiFF variants start from the "
         "measured Doppler prior at test time (the w/o-prior ablation from Gaussian noise).", "",
-        "## Table II layout", "", table_ii(honest), "", verdict(honest), against_prior(honest),
+        "## Table II layout", "", table_ii(honest), "", verdict(honest), against_prior(honest, intervals=intervals),
         *flot_sentence(honest, flot_scale), "",
+        *(interval_rows(intervals, honest) + [""] if intervals else []),
         *tail_rows(honest), "",
+        *(["## Per test subject", "", "Which people drive the means: each subject's prior error, its prior ÷ zero flow "
+           "(low: the subject moves along the line of sight, which Doppler sees), and each method's ratio to the "
+           "prior on that subject's pairs.", "", *per_subject_rows(res["per_subject"], honest), ""]
+          if res.get("per_subject") else []),
         "With the ground-truth radial prior at test time (an oracle, for reference only):", "",
         table_ii({oracle_name: aggregates[oracle_name]}), "",
         "## Table III layout (ablations)", "", *abl, "",
         "## Cumulative EPE3D", "", f"![cumulative EPE3D]({cum.name})", "",
         "## Learning curves", "",
-        f"Test EPE3D of the first {LOG_VAL_SAMPLES} test pairs after every epoch (logged only; the last checkpoint "
-        "is what the tables evaluate), against the measured Doppler prior on the same pairs."
+        f"Validation EPE3D ({LOG_VAL_SAMPLES} pairs evenly spaced over {data['test_subjects']} validation subjects, "
+        f"unseen and apart from the test subjects) after every epoch; the last checkpoint is what the tables "
+        "evaluate, and nothing is selected on the test subjects."
         + (f" FLOT's mean predicted |flow| is {flot_scale:.2f} times the ground truth's on the test split."
            if flot_scale is not None else ""), "",
         f"![learning curves]({lc.name})", "",
+        *curve_rows("DiFF", (res.get("curve_intervals") or {}).get("DiFF", [])), "",
         f"## ODE steps (DiFF, first {next(iter(sweep.values()))['samples']} test samples)", "",
         *sweep_t, "", f"![ODE steps]({sw.name})", "",
         "## Ground-truth fidelity", "",

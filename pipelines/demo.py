@@ -5,10 +5,13 @@ training (the 'cpu' config) -> evaluation against baselines -> report.md with pl
 """
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
 import click
+
+from diff_model.intervals import curve_intervals, method_intervals, per_pair_columns, per_subject_table
 
 from mmflow_data.errors import GuardedCommand
 
@@ -20,6 +23,11 @@ DEMO_TRAIN_SUBJECTS = 400
 DEMO_TRAIN_FRAMES = 5
 DEMO_TEST_FRAMES = 30
 DEMO_EPOCHS = 6
+#: The scene of the demo's validation subjects (as many as per test scene): the learning
+#: curve, and so how far the demo's training is from its plateau, is measured on them.
+DEMO_VAL_SCENE = "val"
+#: Validation pairs scored after every epoch (evenly spaced).
+DEMO_VAL_PAIRS = 60
 
 
 @click.command(cls=GuardedCommand, context_settings={"help_option_names": ["-h", "--help"]})
@@ -54,14 +62,14 @@ def run_demo(out: Path, train_sequences: int = DEMO_TRAIN_SUBJECTS, test_scenes=
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     raw, shards, run = out / "raw", out / "shards", out / "run"
-    scfg = SynthConfig(train_sequences=train_sequences, test_scenes=test_scenes, test_sequences=test_sequences,
-                       frames=frames, test_frames=test_frames, seed=seed)
+    scfg = SynthConfig(train_sequences=train_sequences, test_scenes=(*test_scenes, DEMO_VAL_SCENE),
+                       test_sequences=test_sequences, frames=frames, test_frames=test_frames, seed=seed)
     click.echo("[demo] 1/6 synthesise a small mmBody root")
     syn, prep = make_data(raw, shards, scfg, progress)
     click.echo("[demo] 3/6 inspect one frame")
     view, parts_png, table = inspect_one_frame(raw, min(10, frames - 2), out)
     click.echo("[demo] 4/6 train DiFF (cpu config)")
-    cfg = load_config(config, epochs=epochs, seed=seed)
+    cfg = load_config(config, epochs=epochs, seed=seed, val_split="val", val_max_samples=DEMO_VAL_PAIRS)
     last = train_fresh(shards, cfg, run, progress)
     click.echo("[demo] 5/6 evaluate DiFF and baselines on unseen subjects")
     preds, results = evaluate_run(shards, run, progress)
@@ -74,13 +82,18 @@ def make_data(raw: Path, shards: Path, scfg, progress: bool) -> tuple[dict, dict
     """Synthesise the raw root anew and prepare its shards from scratch."""
     import shutil
 
+    from mmflow_data.io import atomic_write
     from mmflow_data.prepare import PrepareConfig, prepare
     from mmflow_data.synth import synthesize
+    from mmflow_data.synth.write import sequence_plan
 
     syn = synthesize(raw, scfg, overwrite=True, progress=progress)
     click.echo("[demo] 2/6 prepare shards")
     shutil.rmtree(shards, ignore_errors=True)  # the raw data were regenerated
-    return syn, prepare(raw, shards, PrepareConfig(), progress=progress)
+    split = atomic_write(raw.parent / "split.json", {
+        seq: "train" if seq.startswith("train/") else "val" if seq.startswith(f"test/{DEMO_VAL_SCENE}/") else "test"
+        for seq, _, _ in sequence_plan(scfg)})
+    return syn, prepare(raw, shards, PrepareConfig(split=str(split)), progress=progress)
 
 
 def inspect_one_frame(raw: Path, k: int, out: Path):
@@ -118,7 +131,8 @@ def write_demo_report(out, shards, scfg, syn, prep, cfg, last, preds, results, v
     from diff_model.metrics import table_ii
     from mmflow_data.io import atomic_write
 
-    from .report import against_prior, cumulative_epe_plot, machine_info, prediction_plot, verdict, write_json
+    from .report import (against_prior, cumulative_epe_plot, curve_rows, interval_rows, machine_info, per_subject_rows,
+                         prediction_plot, verdict, write_json)
 
     cum_png = cumulative_epe_plot(results, out / "cumulative_epe.png", "Cumulative per-sample EPE3D (test split)")
     test = open_split(shards, "test")
@@ -127,9 +141,15 @@ def write_demo_report(out, shards, scfg, syn, prep, cfg, last, preds, results, v
                                out / "prediction.png")
     info = machine_info()
     aggregates = {k: v["aggregate"] for k, v in results.items()}
+    per_sample = {k: v["per_sample"] for k, v in results.items()}
+    intervals = method_intervals(per_sample)
+    log = [json.loads(x) for x in (out / "run" / "metrics.jsonl").read_text().splitlines()]
+    curve = curve_intervals(log)
     write_json(out / "results.json", {"machine": info, "config": cfg.to_dict(), "train": last, "methods": aggregates,
-                                      "synth": syn, "prepare": {k: prep[k] for k in ("pairs_written", "splits")}})
-    said = verdict(aggregates) + " " + against_prior(aggregates)
+                                      "synth": syn, "prepare": {k: prep[k] for k in ("pairs_written", "splits")},
+                                      "intervals": intervals, "per_subject": per_subject_table(per_sample),
+                                      "curve_intervals": {"DiFF": curve}, "per_pair": per_pair_columns(per_sample)})
+    said = verdict(aggregates) + " " + against_prior(aggregates, intervals=intervals)
     md = [
         "# mmflow demo report", "",
         f"Synthetic mmBody: {scfg.train_sequences} train subjects with {scfg.frames} frames each, "
@@ -139,6 +159,10 @@ def write_demo_report(out, shards, scfg, syn, prep, cfg, last, preds, results, v
         "Doppler prior at test time (no ground-truth information). Times are CPU milliseconds per sample on "
         f"{info['device']}, {info['processor']}.", "",
         table_ii(aggregates, "Table II layout, test split"), "", said, "",
+        f"With {intervals['subjects']} test subjects these intervals are wide: the benchmark's 16 subjects "
+        "(`pipelines/results/report.md`) pin the ratio down far better.", "",
+        *interval_rows(intervals), "", *per_subject_rows(per_subject_table(per_sample)), "",
+        "## How far from the plateau", "", *curve_rows("DiFF", curve), "",
         "## Cumulative EPE3D", "", f"![cumulative EPE3D]({cum_png.name})", "",
         f"## Per-part transforms of {view.sequence}, pair ({view.k}, {view.k + 1})", "",
         f"![per-part transforms]({parts_png.name})", "", "```", table, "```", "",

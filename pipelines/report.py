@@ -135,15 +135,20 @@ def against_spread(diff_mm: float, spread_mm: float) -> str:
     return "better" if diff_mm < 0 else "worse"
 
 
-def against_prior(aggregates: dict, model: str = "DiFF", prior: str = "doppler") -> str:
+def against_prior(aggregates: dict, model: str = "DiFF", prior: str = "doppler", intervals: dict | None = None) -> str:
     """One sentence: the model's EPE3D as a ratio of the measured Doppler prior's, and its
-    Acc3D Strict beside the prior's."""
+    Acc3D Strict beside the prior's; with ``intervals``, the paired 95 % interval of the
+    ratio over the test subjects and their number."""
     m, p = aggregates[model], aggregates[prior]
     strict = ("above" if m["acc3d_strict"] > p["acc3d_strict"] else
               "equal to" if m["acc3d_strict"] == p["acc3d_strict"] else "**below**")
-    return (f"{model} / Doppler prior on EPE3D: **{m['epe3d_mm'] / p['epe3d_mm']:.2f}** ({m['epe3d_mm']:.2f} against "
-            f"{p['epe3d_mm']:.2f} mm). {model}'s Acc3D Strict, {m['acc3d_strict']:.2f} %, is {strict} the prior's "
-            f"({p['acc3d_strict']:.2f} %).")
+    within = ""
+    if intervals and "ratio_to_prior" in intervals["methods"].get(model, {}):
+        lo, hi = intervals["methods"][model]["ratio_to_prior"]["ci95"]
+        within = f", 95 % interval [{lo:.2f}, {hi:.2f}] over {intervals['subjects']} test subjects"
+    return (f"{model} / Doppler prior on EPE3D: **{m['epe3d_mm'] / p['epe3d_mm']:.2f}**{within} ({m['epe3d_mm']:.2f} "
+            f"against {p['epe3d_mm']:.2f} mm). {model}'s Acc3D Strict, {m['acc3d_strict']:.2f} %, is {strict} the "
+            f"prior's ({p['acc3d_strict']:.2f} %).")
 
 
 def output_scale(run_dir: Path, shards: Path, split: str, pairs: int = 60) -> float:
@@ -163,3 +168,73 @@ def output_scale(run_dir: Path, shards: Path, split: str, pairs: int = 60) -> fl
         p.append(np.linalg.norm(pred.predict(s)[ok], axis=1).mean())
         g.append(np.linalg.norm(s["flow"][ok], axis=1).mean())
     return float(np.mean(p) / np.mean(g))
+
+
+def ci(entry: dict, digits: int = 2, key: str = "mean") -> str:
+    """'value [lo, hi]' of an interval entry ({mean or value, ci95})."""
+    v = entry.get(key, entry.get("value"))
+    lo, hi = entry["ci95"]
+    return f"{v:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def interval_rows(intervals: dict, names=None) -> list[str]:
+    """Each method's EPE3D, Acc3D Strict and paired comparisons with the prior, with 95 %
+    intervals over test subjects (whole subjects resampled)."""
+    md = [f"95 % intervals over the {intervals['subjects']} test subjects ({intervals['pairs']} pairs; whole subjects "
+          f"resampled, {intervals['resamples']} resamples, seed {intervals['seed']}). The comparisons with the "
+          "measured Doppler prior are paired: the same resampled subjects for both, so they are tighter than the two "
+          "separate intervals.", "",
+          "| Model | EPE3D (mm) | Acc3D Strict (%) | EPE3D ÷ prior | EPE3D − prior (mm) | Strict − prior (points) |",
+          "|---|---|---|---|---|---|"]
+    for name, e in intervals["methods"].items():
+        if names is not None and name not in names:
+            continue
+        paired = ([ci(e["ratio_to_prior"]), ci(e["epe_minus_prior_mm"]), ci(e["strict_minus_prior"])]
+                  if "ratio_to_prior" in e else ["–", "–", "–"])
+        md.append(f"| {name} | {ci(e['epe3d_mm'])} | {ci(e['acc3d_strict'])} | " + " | ".join(paired) + " |")
+    return md
+
+
+def per_subject_rows(table: list[dict], methods=None) -> list[str]:
+    """Each test subject: pairs, the prior's EPE3D, prior ÷ zero flow (how much of the
+    subject's motion the line of sight sees: low is radial), and each method's ratio."""
+    if not table or "ratio_to_prior" not in table[0]:
+        return []
+    names = [n for n in table[0]["ratio_to_prior"] if methods is None or n in methods]
+    md = ["| subject | pairs | prior EPE3D (mm) | prior ÷ zero | " + " | ".join(f"{n} ÷ prior" for n in names) + " |",
+          "|---|---|---|---|" + "---|" * len(names)]
+    for r in table:
+        md.append(f"| {r['subject']} | {r['pairs']} | {r['prior_epe3d_mm']:.2f} | {r.get('prior_over_zero', float('nan')):.2f} | "
+                  + " | ".join(f"{r['ratio_to_prior'][n]:.2f}" for n in names) + " |")
+    return md
+
+
+def plateau_epoch(curve: list[dict]) -> int | None:
+    """The first epoch after which the rest of training lowered validation EPE3D by no more
+    than its paired interval over validation subjects (the interval of the gain holds 0);
+    None when only the last epoch qualifies (the curve was still falling)."""
+    for row in curve[:-1]:
+        if row["final_gain_mm"]["ci95"][0] <= 0.0:
+            return row["epoch"]
+    return None
+
+
+def curve_rows(name: str, curve: list[dict]) -> list[str]:
+    """The validation ratio per epoch and what the remaining epochs still gained."""
+    if not curve:
+        return []
+    md = [f"{name} on the validation subjects after every epoch (ratio to the measured Doppler prior on the same "
+          "pairs, and how much lower the last epoch's EPE3D is, each with its 95 % interval over validation "
+          "subjects):", "", "| epoch | EPE3D ÷ prior | this − last epoch (mm) |", "|---|---|---|"]
+    md += [f"| {r['epoch']} | {ci(r['ratio_to_prior'])} | {ci(r['final_gain_mm'])} |" for r in curve]
+    e = plateau_epoch(curve)
+    last = curve[-1]["epoch"]
+    if e is None:
+        md += ["", f"Until epoch {last - 1}, the remaining epochs still lowered the validation error beyond its "
+               "interval: the curve had not flattened, so longer training may still pay."]
+    else:
+        g = next(r for r in curve if r["epoch"] == e)["final_gain_mm"]
+        md += ["", f"From epoch {e} on, the remaining {last - e} epoch(s) lowered the validation EPE3D by "
+               f"{ci(g)} mm, an interval that holds 0: training past epoch {e} of this {last}-epoch schedule did not "
+               "pay beyond the validation subjects' spread."]
+    return md

@@ -28,6 +28,12 @@ def test_demo_tiny(tmp_path):
     ds = ShardDataset(tmp_path / "demo" / "shards", "test")
     mags = [np.linalg.norm(ds[i]["flow"][ds[i]["flow_valid"]], axis=1).mean() * 1000 for i in range(len(ds))]
     assert res["methods"]["zero"]["epe3d_mm"] == pytest.approx(np.mean(mags), rel=1e-6)
+    # intervals over the test subjects, the per-subject table, and the curve on validation subjects (not test)
+    assert index["splits"]["val"] == 5 and res["intervals"]["subjects"] == 1
+    assert [r["subject"] for r in res["per_subject"]] == ["test/lab1/sequence_0"]
+    assert res["per_subject"][0]["ratio_to_prior"]["DiFF"] == pytest.approx(
+        res["methods"]["DiFF"]["epe3d_mm"] / res["methods"]["doppler"]["epe3d_mm"])
+    assert [r["epoch"] for r in res["curve_intervals"]["DiFF"]] == [1] and "## How far from the plateau" in text
     # re-running into the same folder works (the demo owns it)
     run_demo(tmp_path / "demo", train_sequences=2, test_scenes=("lab1",), frames=5, test_frames=5, epochs=1, config="tiny",
              progress=False)
@@ -54,7 +60,13 @@ def test_benchmark_tiny(tmp_path):
     full = [res["methods"][k]["epe3d_mm"] for k in ("DiFF", "DiFF seed 2027")]
     assert f"2 seed(s): {full[0]:.2f}, {full[1]:.2f}; mean {sum(full) / 2:.2f}, spread {abs(full[0] - full[1]):.2f}" in text
     assert "| DiFF seed 2027 |" not in text and "beyond the seed spread" in text
-    assert res["dataset"]["samples"]["test"] == 3  # 4 test frames: 3 pairs
+    assert res["dataset"]["samples"]["test"] == 3 and res["dataset"]["samples"]["val"] == 3  # 4 frames: 3 pairs
+    iv = res["intervals"]["methods"]["DiFF"]
+    assert iv["ratio_to_prior"]["value"] == pytest.approx(res["methods"]["DiFF"]["epe3d_mm"]
+                                                          / res["methods"]["doppler"]["epe3d_mm"])
+    assert "95 % intervals over the 1 test subjects" in text and "| test/lab1/sequence_0 | 3 |" in text
+    assert [r["epoch"] for r in res["curve_intervals"]["DiFF"]] == [1]  # measured on the validation subjects
+    assert len(res["per_pair"]["pairs"]) == 3 and set(res["per_pair"]["methods"]) == set(res["methods"])
     m = res["methods"]
     assert f"DiFF / Doppler prior on EPE3D: **{m['DiFF']['epe3d_mm'] / m['doppler']['epe3d_mm']:.2f}**" in text
     said = "beats" if m["flot"]["epe3d_mm"] < m["zero"]["epe3d_mm"] else "**loses to**"
