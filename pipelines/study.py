@@ -149,9 +149,26 @@ def one_run(out: Path, factor: str, label: str, overrides: dict, dataset: str, s
         entry[f"val_{k}"] = last[f"val_{k}"]
         entry[f"doppler_{k}"] = last.get(f"val_doppler_{k}")
     entry["ratio_to_doppler"] = entry["val_epe3d_mm"] / entry["doppler_epe3d_mm"]
+    entry.update(val_per_pair(last))
     entry["output_scale"] = output_scale(run, shards, "val")
     entry.update(train_fit(run, shards))
     return entry
+
+
+def val_per_pair(last: dict) -> dict:
+    """The last epoch's validation EPE3D per pair, the model's and the prior's, with the
+    pairs (study.json keeps them, so that rows are compared pair by pair over the
+    validation subjects); empty for a run logged before they were kept."""
+    from diff_model.intervals import VAL_PER_PAIR, paired_ratio_interval
+
+    pp = last.get(VAL_PER_PAIR)
+    if not pp or "doppler" not in pp:
+        return {}
+    model = [round(r["epe3d_mm"], 5) for r in pp["model"]]
+    prior = [round(r["epe3d_mm"], 5) for r in pp["doppler"]]
+    pairs = [[r["sequence"], r["k"]] for r in pp["model"]]
+    return {"val_pairs": pairs, "val_epe_per_pair": model, "doppler_epe_per_pair": prior,
+            "ratio_ci95": paired_ratio_interval(model, prior, [s for s, _ in pairs])}
 
 
 def train_fit(run: Path, shards: Path) -> dict:

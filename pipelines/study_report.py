@@ -27,23 +27,61 @@ def summarise(runs: list[dict]) -> dict:
                       "train_ratio": float(np.mean([r.get("train_ratio_to_doppler", np.nan) for r in rs])),
                       "pairs": rs[0]["train_pairs"], "epochs": rs[0]["epochs"],
                       "scale": float(np.mean([r["output_scale"] for r in rs]))}
+        table[key].update(seed_mean_per_pair(rs))
     return table
+
+
+def seed_mean_per_pair(rs: list[dict]) -> dict:
+    """The seeds' mean validation EPE3D per pair, when every seed kept it on the same pairs."""
+    if not rs or any("val_epe_per_pair" not in r or r["val_pairs"] != rs[0]["val_pairs"] for r in rs):
+        return {}
+    from diff_model.intervals import paired_ratio_interval
+
+    per_pair = np.mean([r["val_epe_per_pair"] for r in rs], axis=0)
+    subjects = [q for q, _ in rs[0]["val_pairs"]]
+    return {"per_pair": per_pair, "pairs_list": rs[0]["val_pairs"],
+            "ratio_ci95": paired_ratio_interval(per_pair, rs[0]["doppler_epe_per_pair"], subjects)}
+
+
+def paired_to_default(row: dict, default: dict) -> list[float] | None:
+    """The 95 % interval over validation subjects of row - default (mm), pair by pair,
+    when both kept their per-pair errors on the same pairs."""
+    if "per_pair" not in row or "per_pair" not in default or row["pairs_list"] != default["pairs_list"]:
+        return None
+    from diff_model.intervals import paired_difference_interval
+
+    return paired_difference_interval(row["per_pair"], default["per_pair"], [q for q, _ in row["pairs_list"]])
 
 
 def conclusion(row: dict, default: dict) -> str:
     """Better, worse or within the seed spread of the default, with the numbers. A
-    one-seed row is judged by the default's spread when the default has two seeds."""
-    diff = row["epe"] - default["epe"]
-    noise = max(row["spread"], default["spread"])
-    if default["seeds"] < 2:
-        return f"{diff:+.2f} mm against the default (one seed: no spread to judge it by)"
+    one-seed row is judged by the default's spread when the default has two seeds. Where
+    both kept their per-pair errors, the paired interval of the difference over the
+    validation subjects is quoted, and better or worse is said only when it agrees."""
     from .report import against_spread
 
+    diff = row["epe"] - default["epe"]
+    noise = max(row["spread"], default["spread"])
+    paired = paired_to_default(row, default)
+    interval = "" if paired is None else f", paired interval [{paired[0]:+.2f}, {paired[1]:+.2f}] mm over validation subjects"
+    if default["seeds"] < 2:
+        return f"{diff:+.2f} mm against the default (one seed: no spread to judge it by{interval})"
     whose = " (one seed; the default's spread)" if row["seeds"] < 2 else ""
     said = against_spread(diff, noise)
+    if paired is not None and said != ("worse" if paired[0] > 0 else "better" if paired[1] < 0 else "within"):
+        said = "within"  # better or worse only when the seeds and the subjects both say so
     if said == "within":
-        return f"within the seed spread of the default ({diff:+.2f} mm, spread {noise:.2f}){whose}"
-    return f"{said} than the default by {abs(diff):.2f} mm (spread {noise:.2f}){whose}"
+        where = "the seed spread" if paired is None else "the seed spread or the paired interval"
+        return f"within {where} of the default ({diff:+.2f} mm, spread {noise:.2f}{interval}){whose}"
+    return f"{said} than the default by {abs(diff):.2f} mm (spread {noise:.2f}{interval}){whose}"
+
+
+def ratio_text(v: dict) -> str:
+    """The ratio to the prior, with its paired interval over validation subjects where kept."""
+    if "ratio_ci95" not in v:
+        return f"{v['ratio']:.2f}"
+    lo, hi = v["ratio_ci95"]
+    return f"{v['ratio']:.2f} [{lo:.2f}, {hi:.2f}]"
 
 
 def data_summary(table: dict) -> list[str]:
@@ -135,7 +173,8 @@ def write_study_report(out: Path, runs: list[dict], data, publish: Path | None, 
           f"--budget {data.sample_budget}` (seed {data.seed}); every run trains the `{data.config}` config with one factor "
           f"changed, for {data.sample_budget} training samples, and is scored on the validation split "
           f"({data.val_subjects} unseen subjects; the test split is left to the benchmark). EPE3D is the mean over "
-          "seeds, spread is max - min over seeds, ratio is DiFF / the measured Doppler prior on the same pairs; "
+          "seeds, spread is max - min over seeds, ratio is DiFF / the measured Doppler prior on the same pairs (with its "
+          "paired 95 % interval over the validation subjects for runs that kept their per-pair errors); "
           "train ratio is the same on training pairs (how far the model fits what it was trained on); "
           "p95/p99 are per-point errors; scale is mean |prediction| / mean |ground truth|. "
           + _validation_note(data), ""]
@@ -148,7 +187,7 @@ def write_study_report(out: Path, runs: list[dict], data, publish: Path | None, 
                 continue
             said = "the default" if f == "default" else conclusion(v, default)
             md.append(f"| {setting} | {v['seeds']} | {v['pairs']} | {v['epochs']} | {v['epe']:.2f} | "
-                      f"{v['spread']:.2f} | {v['doppler']:.2f} | {v['ratio']:.2f} | {v['train_ratio']:.2f} | {v['strict']:.2f} "
+                      f"{v['spread']:.2f} | {v['doppler']:.2f} | {ratio_text(v)} | {v['train_ratio']:.2f} | {v['strict']:.2f} "
                       f"({v['doppler_strict']:.2f}) | {v['p95']:.1f} / {v['p99']:.1f} | {v['scale']:.2f} | {said} |")
         md.append("")
     from .study import FACTORS

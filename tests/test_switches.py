@@ -150,6 +150,10 @@ def test_the_study_runs_and_reports(tmp_path):
     assert f"| {runs[1]['val_epe3d_mm']:.2f} |" in text and (tmp_path / "pub" / "study_curves.png").exists()
     assert all(r["train_doppler_epe3d_mm"] > 0 for r in runs) and f"| {runs[0]['train_ratio_to_doppler']:.2f} |" in text
     assert "python -m pipelines.study --config tiny" in text
+    # each run keeps its validation errors per pair: the ratio's interval and the paired judgement come from them
+    assert all(len(r["val_epe_per_pair"]) == len(r["val_pairs"]) == len(r["doppler_epe_per_pair"]) > 0 for r in runs)
+    lo, hi = runs[1]["ratio_ci95"]
+    assert f"| {runs[1]['ratio_to_doppler']:.2f} [{lo:.2f}, {hi:.2f}] |" in text and "paired interval" in text
     # resuming with other data settings would mix runs that do not compare: refused, naming the field
     from dataclasses import replace
 
