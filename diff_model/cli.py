@@ -8,6 +8,7 @@ import click
 import numpy as np
 
 from mmflow_data.errors import GuardedGroup, UserError, debug_option
+from mmflow_data.io import refuse_overlap
 
 from .config import ACTIVATIONS, CONDITIONINGS, CONFIGS, ORACLE_PRIORS, PRIORS
 from .train import AMP_CHOICES
@@ -46,6 +47,8 @@ def train(shards, config, out, resume, overwrite, epochs, prior, activation, con
     from .config import load_config
     from .train import train as run
 
+    refuse_overlap(Path(out).resolve(), [Path(shards).resolve()] + ([Path(config).resolve()] if Path(config).is_file()
+                                                                    else []))
     cfg = load_config(config, epochs=epochs, prior=prior, seed=seed, num_workers=num_workers, val_split=val_split,
                       model_activation=activation, model_conditioning=conditioning)
     last = run(shards, cfg, out, resume=resume, device=device, overwrite=overwrite, amp=amp,
@@ -76,6 +79,8 @@ def evaluate(shards, ckpt, steps, prior, split, baselines, out, device):
     from .methods import predictor_for
     from .train import model_from_checkpoint, resolve_device
 
+    out = Path(out or Path(ckpt).parent / "eval")
+    refuse_overlap(out.resolve(), [Path(ckpt).resolve(), Path(shards).resolve()])
     dev = resolve_device(device)
     model, cfg = model_from_checkpoint(ckpt, device=dev)
     d = predictor_for(model, cfg, prior, steps, dev)
@@ -92,7 +97,7 @@ def evaluate(shards, ckpt, steps, prior, split, baselines, out, device):
     title = f"{split} split, {steps} steps, prior {prior}"
     if prior in ORACLE_PRIORS:
         title += f" — {ORACLE_PRIORS[prior]}"
-    mpath, tpath = write_report(res, out or Path(ckpt).parent / "eval", title=title)
+    mpath, tpath = write_report(res, out, title=title)
     click.echo(tpath.read_text())
     click.echo(f"wrote {mpath} and {tpath}")
 
@@ -106,14 +111,15 @@ def evaluate(shards, ckpt, steps, prior, split, baselines, out, device):
 @click.option("--out", type=click.Path(path_type=Path), default=None, help="Output .npy (default: pred_<K>.npy).")
 def predict(ckpt, shard, k, steps, prior, out):
     """Predict the flow of pair (K, K+1) of one shard file; writes an (N, 3) .npy in metres."""
-    from mmflow_data.io import atomic_write
-    from mmflow_data.shards import ShardDataset
+    from mmflow_data.io import atomic_write, check_output_file
+    from mmflow_data.shards import ShardDataset, shard_root
 
     from .methods import predictor_for
     from .train import model_from_checkpoint
 
     shard = Path(shard)
-    root = next((p for p in [shard.parent, *shard.parents] if (p / "index.json").is_file()), None)
+    root = shard_root(shard)
+    out = check_output_file(out or Path(f"pred_{k}.npy"), [ckpt, shard, root], (".npy",), "--out")
     if root is None:
         raise UserError(f"{shard}: not inside a shard folder with index.json")
     ds = ShardDataset(root)
@@ -123,7 +129,6 @@ def predict(ckpt, shard, k, steps, prior, out):
         raise UserError(f"{shard}: no pair ({k}, {k + 1}) in this shard")
     model, cfg = model_from_checkpoint(ckpt)
     flow = predictor_for(model, cfg, prior, steps).predict(ds[idx])
-    out = out or Path(f"pred_{k}.npy")
     def write(tmp):
         with open(tmp, "wb") as f:
             np.save(f, flow.astype(np.float32))

@@ -8,11 +8,13 @@ import click
 
 from .annotate import CROP_TARGETS, FLOW_RULES, SOLVERS
 from .errors import GuardedGroup, debug_option
+from .io import check_output_file, refuse_overlap
 from .export import EXPORT_FORMATS, config_default as export_default, config_help as export_help
 from .stats import DOPPLER_CHECK_SPLITS
 from .synth.radar import LOWER_BODY_CAUSES, RadarConfig
 from .views import VIEWS
 from .mmbody import MmBodyRoot, validate_sequence
+from .prepare import DUPLICATE_FRAME_RULES
 
 DOPPLER_SIGNS = ("1", "-1")
 #: Synthetic radars: the Arbe-like binned one, or the ideal one (exact hits).
@@ -47,6 +49,9 @@ def validate(raw_root: Path, as_json: bool):
                    f"{r['pairs']:5d}  {p['min']}/{p['median']:.0f}/{p['max']}")
         for e in r["errors"]:
             click.echo(f"    unreadable: {e}")
+        for k, names in r["duplicate_frames"].items():
+            click.echo(f"    frame {k} is named more than once ({', '.join(names)}): prepare refuses it until one "
+                       "is removed or renamed")
         if r["nonfinite_rows"]:
             bad = r["nonfinite_rows"]
             click.echo(f"    {sum(bad.values())} radar rows with NaN or inf in {len(bad)} frames (prepare drops them), "
@@ -161,12 +166,14 @@ def _shard_config(path: Path, ctx: click.Context, opts: dict):
               help="'all' (folder splits), 'paper' (train 0-5,7-16 / test 6,17-19) or a JSON file {sequence: split}.")
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(min=1),
               help="Sequences processed in parallel.")
-def prepare(raw_root, out_dir, split, workers, **opts):
+@click.option("--duplicate-frames", type=click.Choice(DUPLICATE_FRAME_RULES), default="refuse", show_default=True,
+              help="A frame named twice (frame_1 and frame_01): refuse the run, or read the unpadded name.")
+def prepare(raw_root, out_dir, split, workers, duplicate_frames, **opts):
     """Annotate RAW_ROOT and write HDF5 shards to OUT_DIR (resumable; complete shards are kept)."""
     from .prepare import prepare as run
 
     cfg = _prepare_config(split=split, **opts)
-    s = run(raw_root, out_dir, cfg, workers=workers)
+    s = run(raw_root, out_dir, cfg, workers=workers, duplicate_frames=duplicate_frames)
     click.echo(f"{'sequence':32s} {'split':6s} {'frames':>6s} {'pairs':>5s} {'skipped':>7s} {'empty':>5s}  points min/median/max")
     for q in s["sequences"]:
         p = q["points"]
@@ -174,12 +181,16 @@ def prepare(raw_root, out_dir, split, workers, **opts):
                    f"{q['empty']:5d}  {p['min']}/{p['median']:.0f}/{p['max']}")
         for k, why in list(q["skipped"].items())[:5]:
             click.echo(f"    skipped frame {k}: {why}")
+        for k, why in list(q.get("skipped_pairs", {}).items())[:5]:
+            click.echo(f"    skipped pair of frame {k}: {why}")
         if q.get("no_shard"):
             click.echo(f"    no shard written: {q['no_shard']}")
         if q.get("nonfinite_rows_dropped"):
             click.echo(f"    dropped {q['nonfinite_rows_dropped']} radar rows with NaN or inf")
     if s["resumed"]:
         click.echo(f"kept {len(s['resumed'])} complete shards from an earlier run")
+    for seq_id in s["dropped_from_index"]:
+        click.echo(f"removed the earlier shard of {seq_id} from the folder and the index: it yields none now")
     for seq_id, why in s["redone"].items():
         click.echo(f"redid the shard of {seq_id}: {why}")
     click.echo(f"{s['pairs_written']} pairs in {s['seconds']:.1f} s ({s['pairs_per_second']:.0f} pairs/s); "
@@ -209,6 +220,13 @@ def inspect(ctx, path, k, sequence, plot, ply, animate, frame_range, view, ply_s
     from .views import (animate_shard, format_part_table, part_table, plot_frame, resolve_sequence, view_raw_pair,
                         write_ply, write_ply_sequence)
 
+    inputs = inspect_inputs(path)
+    for option, out, suffixes in (("--plot", plot, (".png",)), ("--ply", ply, (".ply",)),
+                                  ("--animate", animate, (".gif", ".mp4"))):
+        if out is not None:
+            check_output_file(out, inputs, suffixes, option)
+    if ply_sequence is not None:
+        refuse_overlap(Path(ply_sequence).resolve(), [p.resolve() for p in inputs])
     if animate or ply_sequence:
         if Path(path).suffix != ".h5":
             raise click.UsageError("--animate and --ply-sequence render a shard: pass SHARD.h5")
@@ -238,6 +256,19 @@ def inspect(ctx, path, k, sequence, plot, ply, animate, frame_range, view, ply_s
     if ply:
         a, b = write_ply(view, ply)
         click.echo(f"ply: {a} and {b}")
+
+
+def inspect_inputs(path: Path) -> list[Path]:
+    """What ``inspect PATH`` reads: PATH, and for a shard its shard folder and raw source."""
+    from .shards import read_attrs, shard_root
+
+    inputs = [Path(path)]
+    if Path(path).suffix == ".h5":
+        inputs += [p for p in (shard_root(path),) if p is not None]
+        source = read_attrs(path).get("source_path")
+        if source and Path(source).is_absolute() and Path(source) != Path("/"):
+            inputs.append(Path(source))
+    return inputs
 
 
 @main.command()
@@ -355,6 +386,8 @@ def import_milliflow_cmd(root, out_dir):
             click.echo(f"    skipped {why}")
     if s["resumed"]:
         click.echo(f"kept {len(s['resumed'])} complete shards from an earlier run")
+    for seq_id in s["dropped_from_index"]:
+        click.echo(f"removed the earlier shard of {seq_id} from the folder and the index: it yields none now")
     click.echo(f"samples per split: {s['splits']}; index: {Path(s['out_dir']) / 'index.json'}")
 
 

@@ -102,10 +102,26 @@ def refuse_overlap(output: Path, inputs: list[Path]) -> None:
     """OutputError, naming both paths, when ``output`` is, contains or lies inside one of
     ``inputs`` (resolved paths): writing or clearing it could then destroy an input."""
     for src in inputs:
-        if output == src or src in output.parents:
+        if output == src:
+            raise OutputError(f"{output}: is an input of this command; refusing to replace it")
+        if src in output.parents:
             raise OutputError(f"{output}: refusing to write inside the input {src}")
         if output in src.parents:
             raise OutputError(f"{output}: refusing to write into a folder that holds the input {src}")
+
+
+def check_output_file(output: Path | str, inputs=(), suffixes: tuple[str, ...] = (), option: str = "output") -> Path:
+    """``output`` (a file one command writes), checked before anything is written: not a
+    folder, ending in one of ``suffixes`` (the formats its writer can produce; any when
+    empty), and not being, holding or lying inside one of ``inputs``. Returns it."""
+    out = Path(output)
+    if out.is_dir():
+        raise OutputError(f"{out}: {option} names a folder; give a file name")
+    refuse_overlap(out.resolve(), [Path(p).resolve() for p in inputs if p is not None])
+    if suffixes and out.suffix.lower() not in suffixes:
+        raise OutputError(f"{out}: {option} writes {' or '.join(s.lstrip('.').upper() for s in suffixes)}; "
+                          f"name it with {' or '.join(suffixes)}")
+    return out
 
 
 class OutputFolder:

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import ast
 import io
+import os
 import re
+import stat
 import zipfile
 import zlib
 from dataclasses import dataclass, field
@@ -60,12 +62,12 @@ class RadarFrame:
 
     @cached_property
     def finite_rows(self) -> np.ndarray:
-        """Rows (M,) whose xyz, velocity and power are all finite (the colour column is
-        packed bits and always finite)."""
-        ok = np.isfinite(self.raw[:, 0])
-        for c in (1, 2, 4, 5):
-            ok &= np.isfinite(self.raw[:, c])
-        return np.flatnonzero(ok)
+        """Rows (M,) whose xyz, velocity and power are all finite *in float32*, the type
+        the shards store them in (a value beyond float32's range, 1e39 say, would be
+        stored as inf); the colour column is packed bits and always finite."""
+        with np.errstate(over="ignore"):
+            stored = self.raw[:, [0, 1, 2, 4, 5]].astype(np.float32)
+        return np.flatnonzero(np.isfinite(stored).all(axis=1))
 
     @property
     def nonfinite_count(self) -> int:
@@ -142,10 +144,36 @@ def parse_npy(data: bytes) -> np.ndarray:
     return np.load(io.BytesIO(data), allow_pickle=False)
 
 
+#: The largest radar frame read (bytes): a million returns of 6 float64 columns and the
+#: header; the Arbe frames of mmBody hold a few thousand.
+MAX_RADAR_FRAME_BYTES = 6 * 8 * 1_000_000 + 4096
+#: The largest mesh or truth .npz read (bytes): a mesh frame is about 0.3 MB uncompressed.
+MAX_NPZ_BYTES = 64 << 20
+#: The largest calib.txt read (bytes): one line of a dict literal.
+MAX_CALIB_BYTES = 1 << 20
+
+
+def check_readable(path: Path, max_bytes: int, what: str) -> None:
+    """MmBodyError unless ``path`` is a regular file (not a FIFO, device or socket, which
+    could block or never end) of at most ``max_bytes``; FileNotFoundError passes."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise
+    except OSError as exc:
+        raise MmBodyError(path, f"cannot read ({exc.strerror})") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise MmBodyError(path, f"{what} is not a regular file (a FIFO, device or socket); skipped")
+    if st.st_size > max_bytes:
+        raise MmBodyError(path, f"{what} is {st.st_size} bytes, more than the {max_bytes} such a file can hold; "
+                                "skipped")
+
+
 def read_radar(path: Path | str) -> RadarFrame:
     """Read ``radar/frame_K.npy``; raise MmBodyError naming the file on any problem."""
     path = Path(path)
     try:
+        check_readable(path, MAX_RADAR_FRAME_BYTES, "radar file")
         arr = parse_npy(path.read_bytes())
     except FileNotFoundError:
         raise MmBodyError(path, "radar file is missing") from None
@@ -165,6 +193,7 @@ def read_npz(path: Path, keys) -> dict[str, np.ndarray]:
     """The arrays ``keys`` of an .npz file, through ``parse_npy``. MmBodyError naming the
     file for a missing key or a file that is not a readable .npz; FileNotFoundError passes
     through, so that callers can say which file is missing."""
+    check_readable(path, MAX_NPZ_BYTES, ".npz file")
     try:
         with zipfile.ZipFile(path) as z:
             members = {n[:-4] if n.endswith(".npy") else n: n for n in z.namelist()}
@@ -202,6 +231,7 @@ def read_calib(path: Path | str) -> dict:
     """Parse the one-line Python dict literal of ``calib.txt`` (never with eval)."""
     path = Path(path)
     try:
+        check_readable(path, MAX_CALIB_BYTES, "calib.txt")
         text = path.read_text().strip().splitlines()[0]
         calib = ast.literal_eval(text)
     except FileNotFoundError:
@@ -213,17 +243,32 @@ def read_calib(path: Path | str) -> dict:
     return calib
 
 
-def _frame_files(folder: Path, ext: str) -> dict[int, Path]:
+def _frame_listing(folder: Path, ext: str) -> tuple[dict[int, Path], dict[int, list[str]], list[Path]]:
     """K -> the file listed for frame K (``frame_K.ext``, zero-padded names included;
-    where both ``frame_5`` and ``frame_005`` exist, the unpadded one)."""
+    where both ``frame_5`` and ``frame_005`` exist, the unpadded one), the frames named
+    more than once (K -> their names), and symbolic links that lead out of the
+    sequence folder (never read)."""
     if not folder.is_dir():
-        return {}
+        return {}, {}, []
     out: dict[int, Path] = {}
+    names: dict[int, list[str]] = {}
+    outside = []
+    home = folder.parent.resolve()
     for p in sorted(folder.iterdir(), key=lambda q: (len(q.name), q.name)):
         m = _FRAME_RE.match(p.name)
-        if m and m.group(2) == ext:
-            out.setdefault(int(m.group(1)), p)
-    return out
+        if not (m and m.group(2) == ext):
+            continue
+        if p.is_symlink() and home not in p.resolve().parents:
+            outside.append(p)
+            continue
+        out.setdefault(int(m.group(1)), p)
+        names.setdefault(int(m.group(1)), []).append(p.name)
+    return out, {k: v for k, v in names.items() if len(v) > 1}, outside
+
+
+def _frame_files(folder: Path, ext: str) -> dict[int, Path]:
+    """K -> the file listed for frame K (see ``_frame_listing``)."""
+    return _frame_listing(folder, ext)[0]
 
 
 @dataclass
@@ -245,6 +290,20 @@ class Sequence:
     @cached_property
     def _mesh_files(self) -> dict[int, Path]:
         return _frame_files(self.path / "mesh", "npz")
+
+    @cached_property
+    def duplicate_frames(self) -> dict[int, list[str]]:
+        """Frames named more than once (``frame_1`` and ``frame_01``): K -> the files."""
+        dup = {}
+        for sub, ext in (("radar", "npy"), ("mesh", "npz")):
+            for k, names in _frame_listing(self.path / sub, ext)[1].items():
+                dup.setdefault(k, []).extend(f"{sub}/{n}" for n in names)
+        return dict(sorted(dup.items()))
+
+    @cached_property
+    def outside_links(self) -> list[Path]:
+        """Frame files that are symbolic links out of the sequence folder (skipped)."""
+        return [p for sub, ext in (("radar", "npy"), ("mesh", "npz")) for p in _frame_listing(self.path / sub, ext)[2]]
 
     @cached_property
     def frames(self) -> list[int]:
@@ -346,13 +405,17 @@ class MmBodyRoot:
 
 
 def validate_sequence(seq: Sequence) -> dict:
-    """Counts for one sequence: frames, gaps, invalid frames, pairs, radar points per frame."""
-    counts, errors, nonfinite = [], [], {}
+    """Counts for one sequence: frames, gaps, invalid frames, pairs (exactly those
+    ``prepare`` annotates: both frames' meshes finite and radar files readable), radar
+    points per frame, duplicate frame names and links out of the sequence folder."""
+    counts, errors, nonfinite, unreadable = [], [], {}, set()
+    errors += [f"{p}: a symbolic link out of the sequence folder; skipped" for p in seq.outside_links]
     for k in seq.frames:
         try:
             frame = seq.radar(k)
         except MmBodyError as exc:
             errors.append(str(exc))
+            unreadable.add(k)
             continue
         counts.append(len(frame))
         if frame.nonfinite_count:
@@ -366,7 +429,8 @@ def validate_sequence(seq: Sequence) -> dict:
         "unmatched_frames": seq.unmatched_frames,
         "invalid_frames": invalid,
         "nonfinite_rows": nonfinite,
-        "pairs": len(seq.pairs()),
+        "pairs": sum(1 for a, b in seq.pairs() if a not in unreadable and b not in unreadable),
+        "duplicate_frames": {str(k): v for k, v in seq.duplicate_frames.items()},
         "radar_points": {"min": int(pts.min()) if len(pts) else 0,
                          "median": float(np.median(pts)) if len(pts) else 0.0,
                          "max": int(pts.max()) if len(pts) else 0},

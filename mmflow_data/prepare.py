@@ -177,9 +177,10 @@ def annotate_pair_fields(rec: dict, mesh_a, mesh_b, cfg: PrepareConfig, vertex_p
     return out
 
 
-def read_truth(seq: Sequence, k: int) -> dict | None:
+def read_truth(seq: Sequence, k: int, rows=None) -> dict | None:
     """The synthetic truth sidecar of frame K (true displacement (N, 3) of every raw
-    return), or None where there is none; MmBodyError naming the file when it is broken."""
+    return), or None where there is none; MmBodyError naming the file when it is broken
+    or shorter than the raw ``rows`` it must cover."""
     tp = seq.truth_path(k)
     if not tp.is_file():
         return None
@@ -187,7 +188,25 @@ def read_truth(seq: Sequence, k: int) -> dict | None:
     d = truth["displacement"]
     if d.ndim != 2 or d.shape[1] != 3:
         raise MmBodyError(tp, f"displacement has shape {d.shape}, expected (N, 3)")
+    if rows is not None and len(rows) and int(np.max(rows)) >= len(d):
+        raise MmBodyError(tp, f"displacement has {len(d)} rows, but the radar frame has at least {int(np.max(rows)) + 1}")
     return truth
+
+
+#: Fields stored as float32 that must be finite there (part_transforms is float64 and NaN
+#: where a part is invalid, by design).
+FLOAT32_FIELDS = ("points", "prior_doppler", "flow", "prior_radial", "flow_mesh", "flow_true")
+
+
+def nonfinite_field(rec: dict) -> str | None:
+    """The first FLOAT32_FIELDS field of ``rec`` that holds a value that is not finite
+    once cast to float32 (the stored type), or None."""
+    for name in FLOAT32_FIELDS:
+        if name in rec:
+            with np.errstate(over="ignore", invalid="ignore"):
+                if not np.isfinite(np.asarray(rec[name]).astype(np.float32)).all():
+                    return name
+    return None
 
 
 def annotate_raw_pair(seq: Sequence, k: int, cfg: PrepareConfig, vertex_part: np.ndarray | None = None):
@@ -201,7 +220,7 @@ def annotate_raw_pair(seq: Sequence, k: int, cfg: PrepareConfig, vertex_part: np
         raise MmBodyError(seq.mesh_path(k if not ma.is_finite else k + 1), "mesh has NaN or inf; this pair has no "
                           "ground truth (mmflow validate lists such frames)")
     rec = annotate_frame(ra.xyz, ra.velocity, ra.power, ma, cfg, ra.finite_rows)
-    rec.update(annotate_pair_fields(rec, ma, mb, cfg, vpart, read_truth(seq, k)))
+    rec.update(annotate_pair_fields(rec, ma, mb, cfg, vpart, read_truth(seq, k, rec["raw_index"])))
     return rec, ma, mb, vpart
 
 
@@ -215,6 +234,7 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
     skipped: dict[str, str] = {}
     filtered: dict[str, int] = {}
     truth_unreadable: dict[str, str] = {}
+    skipped_pairs: dict[str, str] = {}
     for k in seq.frames:
         try:
             mesh = seq.mesh(k)
@@ -226,16 +246,26 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
             skipped[str(k)] = str(exc)
             continue
         records[k] = annotate_frame(radar.xyz, radar.velocity, radar.power, mesh, cfg, radar.finite_rows)
+        bad = nonfinite_field(records[k])
+        if bad:
+            skipped[str(k)] = f"'{bad}' is not finite in float32 (the mesh is far out of range)"
+            records.pop(k)
+            continue
         if radar.nonfinite_count:
             filtered[str(k)] = radar.nonfinite_count
         meshes[k] = mesh
         prev = k - 1
         if prev in records:
             try:
-                truth = read_truth(seq, prev)
+                truth = read_truth(seq, prev, records[prev]["raw_index"])
             except MmBodyError as exc:  # the pair stands without its synthetic truth
                 truth, truth_unreadable[str(prev)] = None, str(exc)
-            records[prev].update(annotate_pair_fields(records[prev], meshes[prev], mesh, cfg, vpart, truth))
+            pair = annotate_pair_fields(records[prev], meshes[prev], mesh, cfg, vpart, truth)
+            bad = nonfinite_field(pair)
+            if bad:
+                skipped_pairs[str(prev)] = f"'{bad}' of pair ({prev}, {k}) is not finite in float32"
+            else:
+                records[prev].update(pair)
             meshes.pop(prev, None)
         meshes.pop(k - 2, None)
     a = cfg.annotate
@@ -246,6 +276,7 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
         "coarse_names": list(sk.COARSE_NAMES), "skeleton_parents": sk.PARENTS,
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "package_version": __version__, "skipped_frames": skipped, "truth_unreadable": truth_unreadable,
+        "skipped_pairs": skipped_pairs,
         "nonfinite_rows_dropped": filtered,
         "prior_radial_source": "ground-truth flow (training prior)",
         "prior_doppler_source": "measured Doppler velocity", "config": asdict(cfg), "has_doppler": True,
@@ -253,7 +284,7 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
     }
     pairs = [k for k, r in records.items() if "flow" in r]
     summary = {"sequence": seq.seq_id, "split": split, "frames": len(seq.frames), "pairs": len(pairs),
-               "skipped": skipped, "nonfinite_rows_dropped": sum(filtered.values()),
+               "skipped": skipped, "skipped_pairs": skipped_pairs, "nonfinite_rows_dropped": sum(filtered.values()),
                "empty": sum(1 for r in records.values() if r["empty"]), "seconds": 0.0}
     if not records:  # nothing readable: no shard (a rerun tries again), the summary says why
         summary.update(points={"min": 0, "median": 0.0, "max": 0}, no_shard="no readable frame")
@@ -275,15 +306,34 @@ def _worker(job):
         return prepare_sequence(seq, split, out_path, cfg)
 
 
+#: What prepare does with a frame named twice (``frame_1`` and ``frame_01``): refuse the
+#: run naming both files, or read the unpadded name (the user's pick).
+DUPLICATE_FRAME_RULES = ("refuse", "unpadded")
+
+
+def refuse_duplicate_frames(selected, rule: str) -> None:
+    """UserError naming the first frame that is named twice, unless ``rule`` picks one."""
+    if rule not in DUPLICATE_FRAME_RULES:
+        raise UserError(f"--duplicate-frames {rule!r}: expected one of {', '.join(DUPLICATE_FRAME_RULES)}")
+    if rule == "unpadded":
+        return
+    for seq, _ in selected:
+        for k, names in seq.duplicate_frames.items():
+            raise UserError(f"{seq.path}: frame {k} is named more than once ({', '.join(names)}); remove or rename "
+                            "one, or pass --duplicate-frames unpadded to read the unpadded name")
+
+
 def prepare(raw_root: Path | str, out_dir: Path | str, cfg: PrepareConfig, workers: int = 1,
-            progress: bool = True) -> dict:
+            progress: bool = True, duplicate_frames: str = "refuse") -> dict:
     """Prepare shards for every sequence of ``raw_root`` (resumable: complete shards are
-    kept, partial ones redone), then rebuild the index. Returns a summary."""
+    kept, partial ones redone), then rebuild the index. A sequence that now yields no
+    shard has its old shard removed from the folder and the index. Returns a summary."""
     import h5py  # noqa: F401  (imported once here, not in every forked worker)
 
     raw_root = Path(raw_root).resolve()
     with OutputFolder(out_dir, source=raw_root, command="mmflow prepare") as out:
         selected = select_sequences(MmBodyRoot(raw_root), cfg)
+        refuse_duplicate_frames(selected, duplicate_frames)
         config = asdict(cfg)
         todo, done = plan_outputs(out, selected, lambda item: (item[1], f"{item[0].seq_id}.h5"),
                                   lambda path: redo_reason(path, config))
@@ -292,6 +342,7 @@ def prepare(raw_root: Path | str, out_dir: Path | str, cfg: PrepareConfig, worke
         t0 = time.perf_counter()
         summaries = _run_jobs(jobs, workers, progress)
         seconds = time.perf_counter() - t0
+        dropped = drop_stale_shards(summaries, {seq.seq_id: path for (seq, _), path, _ in todo})
         paths = [path for _, path, _ in todo] + [path for _, path in done]
         index = write_index(out.out_dir, [p for p in paths if p.exists()])
         pairs = sum(s["pairs"] for s in summaries)
@@ -299,9 +350,23 @@ def prepare(raw_root: Path | str, out_dir: Path | str, cfg: PrepareConfig, worke
                    "sequences": sorted(summaries, key=lambda s: s["sequence"]),
                    "resumed": [seq.seq_id for (seq, _), _ in done], "pairs_written": pairs, "seconds": seconds,
                    "redone": {seq.seq_id: why for (seq, _), _, why in todo if why != "missing"},
-                   "pairs_per_second": pairs / seconds if seconds > 0 else 0.0, "splits": index["splits"]}
+                   "pairs_per_second": pairs / seconds if seconds > 0 else 0.0, "splits": index["splits"],
+                   "dropped_from_index": dropped}
         atomic_write(out.path("prepare_summary.json"), summary)
     return summary
+
+
+def drop_stale_shards(summaries: list[dict], path_of: dict[str, Path]) -> list[str]:
+    """Remove the earlier shard of every sequence that this run found to yield none (its
+    options now leave it no readable frame), so that the index no longer lists it; the
+    sequence ids removed."""
+    dropped = []
+    for s in summaries:
+        path = path_of.get(s["sequence"])
+        if s.get("no_shard") and path is not None and path.exists():
+            path.unlink()
+            dropped.append(s["sequence"])
+    return dropped
 
 
 def _run_jobs(jobs: list, workers: int, progress: bool) -> list[dict]:

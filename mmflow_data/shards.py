@@ -281,6 +281,12 @@ class ShardFile:
         self.h5.close()
 
 
+def shard_root(shard: Path) -> Path | None:
+    """The shard folder (the nearest folder with INDEX_FILE) that holds ``shard``, or None."""
+    shard = Path(shard)
+    return next((p for p in [shard.parent, *shard.parents] if (p / INDEX_FILE).is_file()), None)
+
+
 def read_attrs(path: Path) -> dict:
     """File attributes of a shard, JSON-decoded where they were encoded."""
     import h5py

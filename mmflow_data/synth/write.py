@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io import OutputError, atomic_write
+from ..io import OutputError, atomic_write, refuse_overlap
 from .body import build_procedural_body, load_smplx, write_smplx_model
 from .motion import make_pose_sequence
 from .radar import RadarConfig, RadarSimulator
@@ -150,9 +150,12 @@ def synthesize_sequence(seq_dir: Path, index: int, cfg: SynthConfig, model, face
 
 
 def synthesize(out_root: Path | str, cfg: SynthConfig, overwrite: bool = False, progress: bool = True) -> dict:
-    """Write a synthetic mmBody root. Refuses a non-empty folder unless ``overwrite``."""
+    """Write a synthetic mmBody root. Refuses a non-empty folder unless ``overwrite``, and
+    a body model that lies inside the root (replacing the root would delete it)."""
     from tqdm import tqdm
 
+    if cfg.body_model is not None:
+        refuse_overlap(Path(out_root).resolve(), [Path(cfg.body_model).resolve()])
     out_root = Path(out_root)
     if out_root.exists() and any(out_root.iterdir()):
         if not overwrite:

@@ -1,0 +1,132 @@
+"""Reading only what can be read, storing only what float32 holds: FIFOs, devices and
+links out of a sequence are skipped and counted in seconds; values beyond float32 are
+dropped like NaN; ambiguous frame names are named; validate counts what prepare makes."""
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from mmflow_data.cli import main as mm
+from mmflow_data.shards import ShardDataset
+from tests.test_faults import one_line_error
+
+
+@pytest.fixture
+def raw(synth_root, tmp_path):
+    """One train sequence of the synthetic root, copied: this test's own to break."""
+    shutil.copytree(synth_root / "train" / "sequence_0", tmp_path / "raw" / "train" / "sequence_0")
+    return tmp_path / "raw"
+
+
+def _validate(raw) -> dict:
+    r = CliRunner().invoke(mm, ["validate", str(raw), "--json"])
+    assert r.exit_code == 0, r.output
+    return json.loads(r.output)["sequences"][0]
+
+
+def test_a_fifo_and_a_link_to_dev_zero_are_skipped_in_seconds(raw, tmp_path):
+    radar = raw / "train" / "sequence_0" / "radar"
+    (radar / "frame_3.npy").unlink()
+    os.mkfifo(radar / "frame_3.npy")  # would block a reader forever
+    (radar / "frame_5.npy").unlink()
+    os.symlink("/dev/zero", radar / "frame_5.npy")  # would be read until memory runs out
+    rep = _validate(raw)
+    assert any("frame_3.npy" in e and "not a regular file" in e for e in rep["errors"])
+    assert any("frame_5.npy" in e and "link out of the sequence folder" in e for e in rep["errors"])
+    r = CliRunner().invoke(mm, ["prepare", str(raw), str(tmp_path / "out")])
+    assert r.exit_code == 0, r.output
+    assert "skipped frame 3" in r.output and "not a regular file" in r.output
+    s = json.loads((tmp_path / "out" / "prepare_summary.json").read_text())
+    assert s["pairs_written"] == rep["pairs"] == 3  # frames 0-2 and 6-7 remain: pairs 0,1 and 6
+
+
+def test_an_oversized_frame_is_skipped(raw, tmp_path):
+    big = raw / "train" / "sequence_0" / "radar" / "frame_2.npy"
+    with open(big, "r+b") as f:
+        f.truncate(60_000_000)  # sparse: beyond any radar frame
+    rep = _validate(raw)
+    assert any("frame_2.npy" in e and "more than the" in e for e in rep["errors"])
+
+
+def test_values_beyond_float32_are_dropped_like_nan(raw, tmp_path):
+    f = raw / "train" / "sequence_0" / "radar" / "frame_2.npy"
+    a = np.load(f)
+    a[:3, 4] = 1e39  # finite in float64, inf in float32
+    a[3:5, 5] = -1e39
+    np.save(f, a)
+    assert _validate(raw)["nonfinite_rows"] == {"2": 5}
+    r = CliRunner().invoke(mm, ["prepare", str(raw), str(tmp_path / "out")])
+    assert r.exit_code == 0 and "dropped 5 radar rows" in r.output
+    ds = ShardDataset(tmp_path / "out")
+    for i in range(len(ds)):
+        s = ds[i]
+        assert all(np.isfinite(s[k]).all() for k in ("pc1", "pc2", "feat1", "feat2", "prior_doppler", "flow"))
+
+
+def test_a_mesh_far_out_of_float32_range_is_skipped_and_counted(raw, tmp_path):
+    m = raw / "train" / "sequence_0" / "mesh" / "frame_4.npz"
+    with np.load(m) as z:
+        d = dict(z)
+    d["vertices"] = d["vertices"] + 1e300
+    d["joints"] = d["joints"] + 1e300
+    np.savez(m, **d)
+    r = CliRunner().invoke(mm, ["prepare", str(raw), str(tmp_path / "out")])
+    assert r.exit_code == 0, r.output
+    ds = ShardDataset(tmp_path / "out")
+    assert 3 not in [ds.samples[i]["k"] for i in range(len(ds))]  # pair (3, 4): its flow would be inf
+    for i in range(len(ds)):
+        assert np.isfinite(ds[i]["flow"]).all() and np.isfinite(ds[i]["prior_radial"]).all()
+    assert "not finite in float32" in ds.attrs()["skipped_pairs"]["3"]
+    assert "skipped pair of frame 3" in r.output
+
+
+def test_a_frame_named_twice_is_named_by_validate_and_refused_by_prepare(raw, tmp_path):
+    radar = raw / "train" / "sequence_0" / "radar"
+    shutil.copy(radar / "frame_1.npy", radar / "frame_01.npy")
+    rep = _validate(raw)
+    assert rep["duplicate_frames"] == {"1": ["radar/frame_1.npy", "radar/frame_01.npy"]}
+    r = CliRunner().invoke(mm, ["validate", str(raw)])
+    assert "frame 1 is named more than once" in r.output
+    one_line_error(CliRunner().invoke(mm, ["prepare", str(raw), str(tmp_path / "out")]), "frame 1 is named more than once",
+                   "frame_01.npy", "--duplicate-frames unpadded")
+    r = CliRunner().invoke(mm, ["prepare", str(raw), str(tmp_path / "out"), "--duplicate-frames", "unpadded"])
+    assert r.exit_code == 0, r.output
+
+
+def test_validate_counts_the_pairs_that_prepare_makes(raw, tmp_path):
+    (raw / "train" / "sequence_0" / "radar" / "frame_3.npy").write_bytes(b"not an npy")
+    rep = _validate(raw)
+    s = CliRunner().invoke(mm, ["prepare", str(raw), str(tmp_path / "out")])
+    assert s.exit_code == 0
+    written = json.loads((tmp_path / "out" / "prepare_summary.json").read_text())["pairs_written"]
+    assert rep["pairs"] == written == 5
+
+
+def test_a_short_truth_sidecar_costs_its_pair_the_truth_not_the_run(raw, tmp_path):
+    t = raw / "train" / "sequence_0" / "truth" / "frame_2.npz"
+    with np.load(t) as z:
+        d = dict(z)
+    d["displacement"] = d["displacement"][:3]
+    np.savez(t, **d)
+    r = CliRunner().invoke(mm, ["prepare", str(raw), str(tmp_path / "out")])
+    assert r.exit_code == 0, r.output
+    attrs = ShardDataset(tmp_path / "out").attrs()
+    assert "2" in attrs["truth_unreadable"] and "displacement has 3 rows" in attrs["truth_unreadable"]["2"]
+
+
+def test_a_rerun_that_leaves_a_sequence_no_shard_removes_it_from_the_index(synth_root, tmp_path):
+    raw = tmp_path / "raw"
+    for q in ("sequence_0", "sequence_1"):
+        shutil.copytree(synth_root / "train" / q, raw / "train" / q)
+    out = tmp_path / "out"
+    assert CliRunner().invoke(mm, ["prepare", str(raw), str(out)]).exit_code == 0
+    for p in (raw / "train" / "sequence_1" / "radar").glob("*.npy"):
+        p.write_bytes(b"broken")
+    r = CliRunner().invoke(mm, ["prepare", str(raw), str(out), "--radius-m", "0.2"])
+    assert r.exit_code == 0 and "removed the earlier shard of train/sequence_1" in r.output
+    index = json.loads((out / "index.json").read_text())
+    assert {s["sequence"] for s in index["samples"]} == {"train/sequence_0"}
+    assert not (out / "train" / "train" / "sequence_1.h5").exists()
