@@ -75,7 +75,7 @@ def evaluate(shards, ckpt, steps, prior, split, baselines, out, device):
     from mmflow_data.shards import ShardDataset
 
     from .baselines import UNTRAINED
-    from .evaluate import evaluate as run, write_report
+    from .evaluate import MAX_EVAL_POINTS, evaluate as run, write_report
     from .methods import predictor_for
     from .train import model_from_checkpoint, resolve_device
 
@@ -94,6 +94,10 @@ def evaluate(shards, ckpt, steps, prior, split, baselines, out, device):
             raise UserError(f"--baselines: unknown baseline '{b}' (known: {', '.join(UNTRAINED)})")
         preds[b] = UNTRAINED[b]()
     res = run(preds, shards, split)
+    cut = next(iter(res.values()))["aggregate"]["pairs_subsampled"]
+    if cut:
+        click.echo(f"note: {cut} pair(s) had a cloud of more than {MAX_EVAL_POINTS} points; each was cut to that many "
+                   "rows drawn by numpy.random.default_rng([K, cloud]), the same rows for every method")
     title = f"{split} split, {steps} steps, prior {prior}"
     if prior in ORACLE_PRIORS:
         title += f" — {ORACLE_PRIORS[prior]}"
@@ -127,8 +131,12 @@ def predict(ckpt, shard, k, steps, prior, out):
     idx = next((i for i, s in enumerate(ds.samples) if s["file"] == rel and s["k"] == k), None)
     if idx is None:
         raise UserError(f"{shard}: no pair ({k}, {k + 1}) in this shard")
+    sample = ds[idx]
+    if len(sample["pc1"]) == 0 or len(sample["pc2"]) == 0:
+        raise UserError(f"{shard}: pair ({k}, {k + 1}) has an empty crop ({len(sample['pc1'])} and "
+                        f"{len(sample['pc2'])} points): nothing to predict")
     model, cfg = model_from_checkpoint(ckpt)
-    flow = predictor_for(model, cfg, prior, steps).predict(ds[idx])
+    flow = predictor_for(model, cfg, prior, steps).predict(sample)
     def write(tmp):
         with open(tmp, "wb") as f:
             np.save(f, flow.astype(np.float32))

@@ -138,7 +138,10 @@ def from_dict(d: dict) -> TrainConfig:
     """A TrainConfig from a (possibly partial) dict over the named config ``d['name']``
     (default 'cpu'); unknown keys and invalid values fail with ConfigError."""
     _check_overrides(TrainConfig, d, "training config")
-    base = CONFIGS.get(d.get("name", "cpu"), CONFIGS["cpu"])
+    if d.get("name", "cpu") not in CONFIGS:
+        raise ConfigError(f"config field name = {d['name']!r}: not a named config to start from "
+                          f"({', '.join(CONFIGS)})")
+    base = CONFIGS[d.get("name", "cpu")]
     model = base.model
     if "model" in d:
         _check_overrides(ModelConfig, d["model"], "model config")
@@ -159,7 +162,15 @@ _BOUNDS = {"epochs": (1, True), "batch_size": (1, True), "n_points": (1, True), 
            "heads": (1, True), "blocks": (0, True), "rational_groups": (1, True), "rational_m": (0, True),
            "rational_n": (1, True), "time_dim": (2, True), "flow_scale_m": (0.0, False),
            "power_scale": (0.0, False), "val_max_samples": (1, True), "noisy_prior_bin_m": (0.0, True),
-           "noisy_prior_flip_prob": (0.0, True), "noisy_prior_scale_std": (0.0, True)}
+           "noisy_prior_flip_prob": (0.0, True), "noisy_prior_scale_std": (0.0, True), "seed": (0, True)}
+
+
+#: The largest N a config may sample per cloud: the neighbour blocks and the attention
+#: grow with it, and beyond this one step no longer fits a CPU's patience or a GPU's memory
+#: (the paper trains at 512; the largest real mmBody crops hold a few thousand returns).
+MAX_N_POINTS = 16384
+#: Upper bounds of numeric fields (inclusive); the seed must fit numpy's and torch's seeds.
+_UPPER = {"n_points": MAX_N_POINTS, "seed": 2**32 - 1, "batch_size": 65536, "k_encoder": 256, "k_cost": 256}
 
 
 def _check_field(obj, f, prefix: str) -> None:
@@ -187,6 +198,8 @@ def _check_field(obj, f, prefix: str) -> None:
         lo, inclusive = _BOUNDS[f.name]
         if v < lo or (v == lo and not inclusive):
             raise ConfigError(f"config field {name} = {v!r}: must be {'>=' if inclusive else '>'} {lo}")
+    if f.name in _UPPER and v > _UPPER[f.name]:
+        raise ConfigError(f"config field {name} = {v!r}: must be at most {_UPPER[f.name]}")
 
 
 def validate(cfg: TrainConfig) -> None:

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from mmflow_data.errors import UserError
 from mmflow_data.io import atomic_write
 
 from .config import ORACLE_PRIORS, TrainConfig
@@ -44,6 +45,41 @@ class DiFFPredictor:
         return flow[0].double().cpu().numpy()
 
 
+#: The most points of one cloud that evaluation predicts on: beyond it a cloud is
+#: subsampled (``subsample_cloud``), since kNN and attention grow quadratically (a 98,704-
+#: point frame took 48 s per prediction); mmBody's body crops hold a few hundred.
+MAX_EVAL_POINTS = 8192
+#: The per-point fields of a sample that follow pc1's rows, and those that follow pc2's.
+PC1_FIELDS = ("pc1", "feat1", "flow", "flow_valid", "prior_radial", "prior_doppler", "part", "part_coarse",
+              "raw_index", "flow_mesh", "flow_true")
+PC2_FIELDS = ("pc2", "feat2", "raw_index2")
+
+
+def subsample_cloud(sample: dict, max_points: int = MAX_EVAL_POINTS) -> tuple[dict, bool]:
+    """The sample with each cloud cut to ``max_points`` rows when it has more: rows drawn
+    without replacement by ``numpy.random.default_rng([K, cloud])``, kept in their order
+    (the same rows for every method); and whether anything was cut."""
+    out, cut = dict(sample), False
+    for cloud, names in ((0, PC1_FIELDS), (1, PC2_FIELDS)):
+        n = len(sample[names[0]])
+        if n <= max_points:
+            continue
+        rows = np.sort(np.random.default_rng([int(sample["k"]), cloud]).choice(n, max_points, replace=False))
+        out.update({f: np.asarray(sample[f])[rows] for f in names if f in sample})
+        cut = True
+    return out, cut
+
+
+def check_sample(s: dict) -> None:
+    """UserError naming the pair when a cloud, feature or valid flow row is not finite."""
+    ok = np.asarray(s["flow_valid"], bool)
+    for name, values in (("pc1", s["pc1"]), ("pc2", s["pc2"]), ("feat1", s["feat1"]), ("feat2", s["feat2"]),
+                         ("flow", np.asarray(s["flow"])[ok])):
+        if not np.isfinite(values).all():
+            raise UserError(f"{s['sequence']} pair ({s['k']}, {s['k'] + 1}): {name} holds NaN or inf; re-run "
+                            "'mmflow prepare' on its raw data")
+
+
 def evaluate(predictors: dict, shards, split: str = "test", progress: bool = True,
              max_samples: int | None = None, warmup: int = 2, spread: bool = False) -> dict:
     """Per-sample metrics and timings of each predictor on ``split``; the aggregate of each,
@@ -58,7 +94,14 @@ def evaluate(predictors: dict, shards, split: str = "test", progress: bool = Tru
             require_prior(ds, pred.prior)
     n = len(ds) if max_samples is None else min(len(ds), max_samples)
     picks = np.linspace(0, len(ds) - 1, n).round().astype(int) if spread and n < len(ds) else range(n)
-    samples = [ds[int(i)] for i in picks]
+    samples, subsampled = [], 0
+    for i in picks:
+        s, cut = subsample_cloud(ds[int(i)])
+        check_sample(s)
+        samples.append(s)
+        subsampled += cut
+    if not any(np.asarray(s["flow_valid"], bool).any() for s in samples):
+        raise UserError(f"{shards}: no pair of the {split} split has valid ground-truth flow to score")
     out = {}
     for name, pred in predictors.items():
         dev = str(getattr(pred, "device", "cpu"))
@@ -81,7 +124,8 @@ def evaluate(predictors: dict, shards, split: str = "test", progress: bool = Tru
                 point_errors.append(np.linalg.norm(flow[ok] - s["flow"][ok], axis=1) * 1000.0)
         agg = aggregate(per, times, dev)
         e = np.concatenate(point_errors)
-        agg.update(point_epe_p95_mm=float(np.percentile(e, 95)), point_epe_p99_mm=float(np.percentile(e, 99)))
+        agg.update(point_epe_p95_mm=float(np.percentile(e, 95)), point_epe_p99_mm=float(np.percentile(e, 99)),
+                   pairs_subsampled=subsampled, max_points=MAX_EVAL_POINTS)
         out[name] = {"per_sample": per, "aggregate": agg}
     return out
 

@@ -34,6 +34,11 @@ METRICS_LOG = "metrics.jsonl"
 #: Format of the checkpoint dict; older checkpoints (pickled RNG state) are refused.
 CHECKPOINT_FORMAT = 2
 #: Config fields that only set the run's length or logging: they may change on resume.
+#: The first bytes of a checkpoint: torch.save writes a zip archive (or, in its legacy
+#: format, a pickle stream starting with protocol opcode 0x80).
+CHECKPOINT_MAGIC = (b"PK\x03\x04", b"\x80")
+#: A learning rate above this (Adam) makes a diverging loss more likely than bad data.
+SUSPECT_LR = 0.1
 RESUMABLE_FIELDS = ("epochs", "log_every", "num_workers", "val_split", "val_max_samples")
 #: Mixed-precision choices: bfloat16 or float16 autocast, or full float32.
 AMP_CHOICES = ("off", "bf16", "fp16")
@@ -122,6 +127,11 @@ def load_checkpoint(path: Path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise TrainingError(f"{path}: checkpoint not found")
+    with open(path, "rb") as f:
+        head = f.read(4)
+    if not head.startswith(CHECKPOINT_MAGIC):
+        raise TrainingError(f"{path}: not a checkpoint (a diff-model checkpoint is a torch zip archive; this file "
+                            f"starts with {head!r})")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
@@ -139,12 +149,20 @@ def load_checkpoint(path: Path) -> dict:
     return state
 
 
-def save_checkpoint(path: Path, model, opt, epoch: int, step: int, samples_seen: int, cfg: TrainConfig,
-                    device: torch.device, last: dict) -> None:
-    state = {"format": CHECKPOINT_FORMAT, "model": model.state_dict(), "optimizer": opt.state_dict(),
-             "epoch": epoch, "step": step, "samples_seen": samples_seen, "config": cfg.to_dict(),
-             "rng": rng_state(device), "last": last}
+def save_checkpoint(path: Path, st: "TrainState", cfg: TrainConfig, device: torch.device) -> None:
+    state = {"format": CHECKPOINT_FORMAT, "model": st.model.state_dict(), "optimizer": st.opt.state_dict(),
+             "epoch": st.epoch, "step": st.step, "samples_seen": st.samples_seen, "config": cfg.to_dict(),
+             "rng": rng_state(device), "last": st.last, "train_data": st.data_id}
     atomic_write(path, lambda tmp: torch.save(state, tmp))
+
+
+def train_data_id(split) -> str:
+    """A digest of a training split's pairs (sequence, K, points), so that a resume on
+    other shards is refused while a moved shard folder still resumes."""
+    import hashlib
+
+    rows = [[s["sequence"], int(s["k"]), int(s["points"])] for s in split.samples]
+    return hashlib.sha256(json.dumps(rows).encode()).hexdigest()[:16]
 
 
 def model_from_checkpoint(path: Path, cfg: TrainConfig | None = None, device="cpu") -> tuple[torch.nn.Module, TrainConfig]:
@@ -253,6 +271,7 @@ class TrainState:
     step: int = 0
     samples_seen: int = 0
     last: dict | None = None
+    data_id: str = ""  # the training pairs' identity (``train_data_id``): a resume must use the same
 
 
 def batch_names(data: FixedSizePairs, index: torch.Tensor) -> str:
@@ -296,9 +315,10 @@ def train_epoch(net, state: TrainState, data: FixedSizePairs, cfg: TrainConfig, 
         with autocast:
             loss = model_loss(net, batch, cfg, noise)
         if not torch.isfinite(loss.detach()):
+            cause = (f"the learning rate lr = {cfg.lr:g} is the likely cause (above {SUSPECT_LR:g})"
+                     if cfg.lr > SUSPECT_LR else "check these shards for NaN or inf values")
             raise TrainingError(f"non-finite loss ({float(loss)}) at epoch {epoch + 1}, step {state.step + 1}, "
-                                f"in the batch of samples {batch_names(data, index)}; check these shards for NaN "
-                                "or inf values")
+                                f"in the batch of samples {batch_names(data, index)}; {cause}")
         state.opt.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
         scaler.step(state.opt)
@@ -376,7 +396,14 @@ def restore(state: TrainState, ck: Path, cfg: TrainConfig, dev: torch.device) ->
     if conflict:
         raise TrainingError(f"{ck}: cannot resume with another {conflict}; only {', '.join(RESUMABLE_FIELDS)} "
                             "may change on resume")
-    state.model.load_state_dict(saved["model"])
+    if saved.get("train_data") and state.data_id and saved["train_data"] != state.data_id:
+        raise TrainingError(f"{ck}: cannot resume on other training data: --shards holds other train pairs than "
+                            "the run was trained on; pass the same shards, or train a new run")
+    try:
+        state.model.load_state_dict(saved["model"])
+    except RuntimeError as exc:
+        raise TrainingError(f"{ck}: the checkpoint's weights do not fit its config "
+                            f"({str(exc).splitlines()[0]})") from None
     state.opt.load_state_dict(saved["optimizer"])  # moves the moments to the parameters' device
     state.epoch, state.step, state.samples_seen = saved["epoch"], saved["step"], saved["samples_seen"]
     state.last = saved.get("last") or None
@@ -412,7 +439,7 @@ def _train_in(shards, cfg, out_dir, ck, resume, dev, dist, progress, stop_after_
         require_prior(train_split, cfg.prior)
     data = FixedSizePairs(train_split, cfg.n_points, cfg.seed, cfg.max_train_samples, cfg.augment, with_index=True)
     model = build_model(cfg).to(dev)
-    state = TrainState(model, make_optimizer(model, cfg))
+    state = TrainState(model, make_optimizer(model, cfg), data_id=train_data_id(train_split))
     if resume and ck.exists():
         restore(state, ck, cfg, dev)
     if compile_decoder and hasattr(model, "decoder"):
@@ -429,7 +456,7 @@ def _train_in(shards, cfg, out_dir, ck, resume, dev, dist, progress, stop_after_
         per_pair = last.pop(VAL_PER_PAIR, None)
         state.last = last
         if dist.rank == 0:
-            save_checkpoint(ck, model, state.opt, state.epoch, state.step, state.samples_seen, cfg, dev, last)
+            save_checkpoint(ck, state, cfg, dev)
             with open(out_dir / METRICS_LOG, "a") as f:
                 f.write(json.dumps(dict(last, **({VAL_PER_PAIR: per_pair} if per_pair else {}))) + "\n")
             if progress:

@@ -274,7 +274,7 @@ def inspect_inputs(path: Path) -> list[Path]:
 @main.command()
 @click.argument("out_dir", type=click.Path(exists=True, path_type=Path))
 @click.option("--json", "as_json", is_flag=True, help="Print the statistics as JSON.")
-@click.option("--fidelity-pairs", default=100, show_default=True,
+@click.option("--fidelity-pairs", default=100, show_default=True, type=click.IntRange(min=0),
               help="Pairs re-annotated with both solvers for the ground-truth fidelity (synthetic truth only; 0: off).")
 def stats(out_dir, as_json, fidelity_pairs):
     """Samples per split, points, flow magnitude, points per part, and ground-truth fidelity."""

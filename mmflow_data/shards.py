@@ -313,6 +313,10 @@ def row_problem(h5, offset: np.ndarray, present: dict) -> str | None:
     """What is wrong with a shard's datasets against its frames table, or None: every
     field marked present must exist with offset[-1] rows (per point) or one row per
     frame (per part), and ``points`` must exist."""
+    offset = np.asarray(offset)
+    if offset.ndim != 1 or offset.dtype.kind not in "iu" or len(offset) < 1 or offset[0] != 0 \
+            or np.any(np.diff(offset) < 0):
+        return "frames/offset is not a non-decreasing row offset starting at 0"
     n_rows, n_frames = int(offset[-1]), len(offset) - 1
     if "points" not in h5:
         return "dataset 'points' is missing"
@@ -322,6 +326,22 @@ def row_problem(h5, offset: np.ndarray, present: dict) -> str | None:
         want = n_frames if name in PART_FIELDS else n_rows
         if h5[name].shape[0] != want:
             return f"dataset '{name}' has {h5[name].shape[0]} rows, the frames table says {want}"
+    return schema_problem(h5)
+
+
+def schema_problem(h5) -> str | None:
+    """The first dataset of ALL_FIELDS whose dtype or trailing shape is not the schema's
+    (``points`` as int64 would train on truncated coordinates, ``flow`` of shape (R, 2)
+    would be read as garbage), or None."""
+    for name, fld in ALL_FIELDS.items():
+        if name not in h5:
+            continue
+        d = h5[name]
+        if d.dtype != np.dtype(fld.dtype):
+            return f"dataset '{name}' has dtype {d.dtype}, the schema's is {fld.dtype}"
+        trailing = tuple(d.shape[2:]) if name in PART_FIELDS else tuple(d.shape[1:])  # per part: (frames, P, ...)
+        if trailing != fld.shape:
+            return f"dataset '{name}' has shape {d.shape}, the schema's is (rows, {', '.join(map(str, fld.shape))})"
     return None
 
 
@@ -400,6 +420,13 @@ def load_index(out_dir: Path) -> dict:
             safe_relative(smp["file"], "shard file")
         except ValueError as exc:
             raise ShardError(f"{p}: sample {i}: {exc}") from None
+    seen = set()
+    for smp in index["samples"]:
+        key = (smp["file"], smp["k"])
+        if key in seen:
+            raise ShardError(f"{p}: lists pair {smp['k']} of {smp['file']} twice (an edited index would count it "
+                             "twice); re-run 'mmflow prepare' to rebuild it")
+        seen.add(key)
     if index.get("schema_version") != SCHEMA_VERSION:
         raise ShardError(f"{p}: shard schema version {index.get('schema_version')} is not supported "
                          f"(this package reads version {SCHEMA_VERSION}); re-run 'mmflow prepare'")
@@ -435,7 +462,16 @@ class ShardDataset:
             self._files, self._pid = {}, os.getpid()
         f = self._files.get(rel)
         if f is None:
-            f = self._files[rel] = ShardFile(self.out_dir / rel, self.in_memory)
+            f = ShardFile(self.out_dir / rel, self.in_memory)
+            entry = next(s for s in self.samples if s["file"] == rel)
+            for key in ("sequence", "split"):
+                held = str(f.h5.attrs.get(key))
+                if held != entry[key]:
+                    f.close()
+                    raise ShardError(f"{self.out_dir / rel}: holds {key} {held!r}, but "
+                                     f"{INDEX_FILE} lists it as {entry[key]!r}; re-run 'mmflow prepare' to rebuild "
+                                     "the index")
+            self._files[rel] = f
         return f
 
     def attrs(self, i: int = 0) -> dict:

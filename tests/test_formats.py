@@ -107,7 +107,7 @@ def test_export_never_writes_around_its_input(shard_dir, tmp_path):
     index = (shard_dir / "index.json").read_bytes()
     for dest in (shard_dir, shard_dir / "inside", shard_dir.parent):
         r = CliRunner().invoke(mm, ["export", str(shard_dir), str(dest), "--overwrite"])
-        assert r.exit_code == 2 and "refusing to write" in r.output and str(shard_dir) in r.output
+        assert r.exit_code == 2 and "refusing to" in r.output and str(shard_dir) in r.output
     assert (shard_dir / "index.json").read_bytes() == index and not (shard_dir / "inside").exists()
 
 

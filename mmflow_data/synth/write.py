@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import UserError
 from ..io import OutputError, atomic_write, refuse_overlap
 from .body import build_procedural_body, load_smplx, write_smplx_model
 from .motion import make_pose_sequence
@@ -37,6 +38,25 @@ class SynthConfig:
     distance_m: tuple[float, float] = (2.5, 5.0)
     radar: RadarConfig = field(default_factory=RadarConfig)
     body_model: Path | None = None
+
+
+#: The nearest a synthetic subject may stand (m): the radar's minimum range, where the
+#: body still fits its field of view.
+MIN_DISTANCE_M = 0.5
+
+
+def check_synth_config(cfg: SynthConfig) -> None:
+    """UserError naming the option of a degenerate configuration (a root that would hold no
+    body returns, or values a radar cannot have)."""
+    lo, hi = cfg.distance_m
+    if not (np.isfinite(lo) and np.isfinite(hi) and MIN_DISTANCE_M <= lo <= hi):
+        raise UserError(f"--distance-m {lo:g} {hi:g}: expected {MIN_DISTANCE_M:g} m <= near <= far (finite)")
+    if not (np.isfinite(cfg.fps) and cfg.fps > 0):
+        raise UserError(f"--fps {cfg.fps:g}: expected a positive frame rate")
+    if not (np.isfinite(cfg.radar.power_noise_db) and cfg.radar.power_noise_db >= 0):
+        raise UserError(f"--power-noise-db {cfg.radar.power_noise_db:g}: expected a standard deviation >= 0")
+    if not 0 <= cfg.seed < 2**32:
+        raise UserError(f"--seed {cfg.seed}: expected 0 <= seed < 2^32")
 
 
 #: The zip timestamp of every member: fixed, so that the same seed gives the same bytes.
@@ -154,6 +174,7 @@ def synthesize(out_root: Path | str, cfg: SynthConfig, overwrite: bool = False, 
     a body model that lies inside the root (replacing the root would delete it)."""
     from tqdm import tqdm
 
+    check_synth_config(cfg)
     if cfg.body_model is not None:
         refuse_overlap(Path(out_root).resolve(), [Path(cfg.body_model).resolve()])
     out_root = Path(out_root)
