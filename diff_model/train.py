@@ -283,6 +283,17 @@ def batch_names(data: FixedSizePairs, index: torch.Tensor) -> str:
     return ", ".join(out)
 
 
+def ranks_failed(finite: bool, dist: "Distributed", dev: torch.device) -> list[int]:
+    """The ranks whose loss was not finite at this step (every rank learns it at once, so
+    that none waits for a peer that stopped: one small all-gather per step)."""
+    if dist.world == 1:
+        return [] if finite else [0]
+    flag = torch.tensor([1.0 if finite else 0.0], device=dev)
+    flags = [torch.zeros_like(flag) for _ in range(dist.world)]
+    torch.distributed.all_gather(flags, flag)
+    return [r for r, f in enumerate(flags) if f.item() == 0.0]
+
+
 def train_epoch(net, state: TrainState, data: FixedSizePairs, cfg: TrainConfig, dev: torch.device,
                 dist: Distributed, amp: str = "off", progress: bool = True) -> dict:
     """One epoch; stops with TrainingError at the first non-finite loss."""
@@ -314,11 +325,17 @@ def train_epoch(net, state: TrainState, data: FixedSizePairs, cfg: TrainConfig, 
             group["lr"] = cosine_lr(cfg.lr, state.samples_seen, total)
         with autocast:
             loss = model_loss(net, batch, cfg, noise)
-        if not torch.isfinite(loss.detach()):
+        finite = bool(torch.isfinite(loss.detach()))
+        failed = ranks_failed(finite, dist, dev)
+        if not finite:
             cause = (f"the learning rate lr = {cfg.lr:g} is the likely cause (above {SUSPECT_LR:g})"
                      if cfg.lr > SUSPECT_LR else "check these shards for NaN or inf values")
-            raise TrainingError(f"non-finite loss ({float(loss)}) at epoch {epoch + 1}, step {state.step + 1}, "
-                                f"in the batch of samples {batch_names(data, index)}; {cause}")
+            raise TrainingError(f"non-finite loss ({float(loss)}) at epoch {epoch + 1}, step {state.step + 1}"
+                                f"{f' on rank {dist.rank}' if dist.world > 1 else ''}, in the batch of samples "
+                                f"{batch_names(data, index)}; {cause}")
+        if failed:
+            raise TrainingError(f"rank {failed[0]} hit a non-finite loss at epoch {epoch + 1}, step {state.step + 1}; "
+                                f"rank {dist.rank} stops with it (rank {failed[0]}'s message names the samples)")
         state.opt.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
         scaler.step(state.opt)

@@ -189,7 +189,7 @@ def prepare(raw_root, out_dir, split, workers, duplicate_frames, **opts):
             click.echo(f"    dropped {q['nonfinite_rows_dropped']} radar rows with NaN or inf")
     if s["resumed"]:
         click.echo(f"kept {len(s['resumed'])} complete shards from an earlier run")
-    for seq_id in s["dropped_from_index"]:
+    for seq_id in s.get("dropped_from_index", ()):
         click.echo(f"removed the earlier shard of {seq_id} from the folder and the index: it yields none now")
     for seq_id, why in s["redone"].items():
         click.echo(f"redid the shard of {seq_id}: {why}")
@@ -352,7 +352,9 @@ def doppler_check(path, max_pairs, split, **opts):
               help=export_help("val_fraction") + ".")
 @click.option("--val-seed", type=int, default=export_default("val_seed"), show_default=True,
               help=export_help("val_seed") + ".")
-def export(out_dir, dest, fmt, overwrite, keep_invalid, partitions, val_fraction, val_seed):
+@click.option("--from-shards", is_flag=True, default=export_default("from_shards"),
+              help=export_help("from_shards") + ".")
+def export(out_dir, dest, fmt, overwrite, keep_invalid, partitions, val_fraction, val_seed, from_shards):
     """Export the shards of OUT_DIR to another project's format, as its own loader and scripts
     read it: partitions train, val (held out from train unless the shards have one) and
     test, with manifest.json and README.md in DEST."""
@@ -360,7 +362,7 @@ def export(out_dir, dest, fmt, overwrite, keep_invalid, partitions, val_fraction
 
     cfg = ExportConfig(fmt=fmt, overwrite=overwrite, keep_invalid=keep_invalid,
                        partitions=tuple(parse_partition(p) for p in partitions), val_fraction=val_fraction,
-                       val_seed=val_seed)
+                       val_seed=val_seed, from_shards=from_shards)
     m = run(out_dir, dest, cfg)
     if m["notice"]:
         click.echo(f"note: {m['notice']}")
@@ -386,7 +388,7 @@ def import_milliflow_cmd(root, out_dir):
             click.echo(f"    skipped {why}")
     if s["resumed"]:
         click.echo(f"kept {len(s['resumed'])} complete shards from an earlier run")
-    for seq_id in s["dropped_from_index"]:
+    for seq_id in s.get("dropped_from_index", ()):
         click.echo(f"removed the earlier shard of {seq_id} from the folder and the index: it yields none now")
     click.echo(f"samples per split: {s['splits']}; index: {Path(s['out_dir']) / 'index.json'}")
 

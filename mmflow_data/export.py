@@ -65,6 +65,8 @@ class ExportConfig:
         "help": "Share of the train sequences held out as the val partition when the shards have no val split "
                 "(seeded; at least 1, never a test sequence; 0: no val partition)"})
     val_seed: int = field(default=0, metadata={"help": "Seed of the choice of val sequences"})
+    from_shards: bool = field(default=False, metadata={
+        "help": "diff-json: write the shards' own columns (colour 0) instead of rereading the raw rows"})
 
 
 def config_default(name: str):
@@ -133,6 +135,11 @@ def plan_partitions(samples: list[dict], cfg: ExportConfig) -> tuple[dict[str, s
     return {q: folder_of[p] for q, p in part_of.items()}, rule
 
 
+def is_raw_sequence(path: Path) -> bool:
+    """Whether ``path`` (a shard's recorded source) is a raw sequence folder on this machine."""
+    return path.is_absolute() and path != Path(path.anchor) and (path / "radar").is_dir()
+
+
 def prepare_destination(out: OutputFolder, overwrite: bool) -> None:
     """Refuse a DEST that holds anything but our lock, unless ``overwrite`` (then clear it)."""
     existing = [p for p in out.out_dir.iterdir() if p.name != LOCK_FILE]
@@ -157,15 +164,27 @@ def sample_json(target: Path, content: dict, where: str) -> None:
 
 
 # ----------------------------------------------------------------------------- diff-json
+#: How far (m) a raw row's position may be from the shard's float32 copy of it: float32's
+#: rounding at the radar's 10 m range is about 1e-6 m.
+RAW_MATCH_TOLERANCE_M = 1e-5
+
+
 def _raw_columns(seq, k: int, rows: np.ndarray, xyz: np.ndarray, feat: np.ndarray) -> np.ndarray:
     """The six raw columns of ``rows`` of raw frame K of ``seq`` (a raw ``Sequence``) when
     the raw file is still there, else rebuilt from the shard (colour column 0: the shard
-    does not keep it)."""
+    does not keep it). UserError when the raw rows no longer hold the shard's points (the
+    raw data changed after prepare)."""
     if seq is not None and len(rows) == len(xyz):
         try:
-            return seq.radar(k).raw[rows]
+            raw = seq.radar(k).raw[rows]
         except (MmBodyError, IndexError):
-            pass
+            raw = None
+        if raw is not None:
+            if len(raw) and np.abs(raw[:, :3] - xyz).max() > RAW_MATCH_TOLERANCE_M:
+                raise UserError(f"{seq.radar_path(k)}: its rows no longer hold the shard's points (the raw data "
+                                "changed after prepare); re-run 'mmflow prepare', or pass --from-shards to export "
+                                "the shards' own columns")
+            return raw
     return np.column_stack([xyz, np.zeros(len(xyz)), feat])
 
 
@@ -176,8 +195,9 @@ def write_diff_json(ds: ShardDataset, folder_of: dict, out: OutputFolder, cfg: E
         s, meta = ds[i], ds.samples[i]
         if meta["file"] not in sources:
             attrs = ds.attrs(i)
-            sources[meta["file"]] = (Sequence("export", Path(attrs["source_path"]))
-                                     if attrs.get("source_format", "mmbody") == "mmbody" else None)
+            source = Path(str(attrs.get("source_path", "")))
+            sources[meta["file"]] = (Sequence("export", source) if not cfg.from_shards and is_raw_sequence(source)
+                                     and attrs.get("source_format", "mmbody") == "mmbody" else None)
         src = sources[meta["file"]]
         valid = np.asarray(s["flow_valid"], bool)
         keep = np.ones(len(valid), bool) if cfg.keep_invalid else valid
@@ -277,6 +297,9 @@ def write_opensceneflow(ds: ShardDataset, folder_of: dict, out: OutputFolder, cf
         sf = ShardFile(ds.out_dir / rel)
         try:
             fps = float(sf.h5.attrs.get("fps", 10.0))
+            if not (np.isfinite(fps) and fps > 0):
+                raise UserError(f"{sf.path}: attribute fps = {fps:g} is not a frame rate; OpenSceneFlow's timestamps "
+                                "need one (re-run 'mmflow prepare' with --fps)")
             total, flow = index.setdefault(part, ([], []))
             for run in scene_runs([int(k) for k in sf.ks], [bool(h) for h in sf.has_flow]):
                 scene = f"{flat_id(sequence).replace('.', '_')}-k{run[0]}"
@@ -372,12 +395,13 @@ def export(out_dir: Path, dest: Path, cfg: ExportConfig, progress: bool = True) 
         raise UserError(f"{Path(out_dir) / 'index.json'}: lists no samples to export")
     shard_attrs = {s["file"]: read_attrs(ds.out_dir / s["file"]) for s in ds.samples}
     folder_of, rule = plan_partitions(ds.samples, cfg)
-    raw_roots = {Path(a["source_path"]) for a in shard_attrs.values() if a.get("source_path")}
+    sources = {Path(str(a.get("source_path", ""))) for a in shard_attrs.values()}
+    raw_roots = {p for p in sources if is_raw_sequence(p)}
     with OutputFolder(dest, source=[Path(out_dir), *raw_roots], command="mmflow export") as out:
         prepare_destination(out, cfg.overwrite)
         counts = WRITERS[cfg.fmt](ds, folder_of, out, cfg, progress)
         options = {"keep_invalid": cfg.keep_invalid, "partitions": dict(cfg.partitions),
-                   "val_fraction": cfg.val_fraction, "val_seed": cfg.val_seed}
+                   "val_fraction": cfg.val_fraction, "val_seed": cfg.val_seed, "from_shards": cfg.from_shards}
         manifest = build_manifest(out_dir, out.out_dir, cfg.fmt, options, shard_attrs, counts, rule)
         atomic_write(out.path(MANIFEST_FILE), manifest)
         atomic_write(out.path("README.md"), render_readme(manifest))

@@ -42,6 +42,8 @@ def atomic_write(path: Path | str, content) -> Path:
     target is never left half-written.
     """
     path = Path(path)
+    if path.is_dir():
+        raise OutputError(f"{path}: is a folder; an output file cannot replace it")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = tmp_path(path)
     try:

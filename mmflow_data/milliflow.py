@@ -54,8 +54,10 @@ def _array(path: Path, data: dict, key: str, min_cols: int) -> np.ndarray:
         raise MilliFlowError(f"{path}: field '{key}' is not a numeric table") from None
     if a.ndim != 2 or a.shape[1] < min_cols:
         raise MilliFlowError(f"{path}: field '{key}' has shape {a.shape}, expected (N, >= {min_cols})")
-    if not np.isfinite(a).all():
-        raise MilliFlowError(f"{path}: field '{key}' holds NaN or inf")
+    with np.errstate(over="ignore"):
+        stored = a.astype(np.float32)  # the shards' type: 1e39 is finite here but inf there
+    if not np.isfinite(stored).all():
+        raise MilliFlowError(f"{path}: field '{key}' holds NaN or inf, or values beyond float32's range")
     return a
 
 
@@ -111,6 +113,8 @@ def import_clip(split: str, clip: str, files: list[Path], out_path: Path, unnumb
     """Write one clip's shard atomically; malformed samples are skipped and counted."""
     records = {}
     skipped = {f.name: f"{f}: file name holds no sample number" for f in unnumbered}
+    if not files:  # nothing to import: the summary says why, no shard
+        return {"sequence": clip, "split": split, "samples": 0, "skipped": skipped}
     for j, path in enumerate(files):
         try:
             s = read_sample(path)

@@ -296,6 +296,27 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
     return summary
 
 
+#: Linux's prctl option that signals a process when its parent dies.
+PR_SET_PDEATHSIG = 1
+
+
+def _worker_init(parent_pid: int) -> None:
+    """A pool worker that leaves quietly: it ends when its parent dies (SIGTERM from the
+    kernel, on Linux) instead of writing tracebacks into a closed pipe, ends on SIGTERM
+    without a traceback, and leaves Ctrl-C to the parent (which stops the pool)."""
+    import ctypes
+    import signal
+
+    signal.signal(signal.SIGTERM, lambda *_: os._exit(1))
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):  # not Linux: the parent check below still covers a dead parent
+        pass
+    if os.getppid() != parent_pid:
+        os._exit(1)
+
+
 def _worker(job):
     """One sequence with single-threaded BLAS: the small matrix products of the annotation
     gain nothing from threads, and with several workers the threads would fight for cores."""
@@ -378,7 +399,8 @@ def _run_jobs(jobs: list, workers: int, progress: bool) -> list[dict]:
         if workers > 1 and len(jobs) > 1:
             import multiprocessing as mp
 
-            with mp.get_context("spawn" if os.name == "nt" else "fork").Pool(workers, maxtasksperchild=4) as pool:
+            with mp.get_context("spawn" if os.name == "nt" else "fork").Pool(
+                    workers, initializer=_worker_init, initargs=(os.getpid(),), maxtasksperchild=4) as pool:
                 for s in pool.imap_unordered(_worker, jobs):
                     summaries.append(s)
                     bar.update(1)

@@ -298,7 +298,10 @@ def animate_shard(path: Path, out: Path, frame_range: str | None = None, view: s
     with Pillow), or MP4 when ``out`` ends in .mp4 and ffmpeg is installed."""
     import shutil
 
-    frames = list(shard_pairs(path, frame_range))
+    frames = [fr for fr in shard_pairs(path, frame_range) if len(fr[1])]
+    if not frames:
+        raise UserError(f"{path}: every pair{' in ' + frame_range if frame_range else ''} has an empty crop; "
+                        "nothing to animate")
     allp = np.concatenate([p for _, p, *_ in frames])
     i, j, _ = VIEWS[view]
     lo, hi = allp.min(axis=0) - 0.15, allp.max(axis=0) + 0.15

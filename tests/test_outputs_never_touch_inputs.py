@@ -111,3 +111,13 @@ def test_predict_and_eval_never_replace_the_checkpoint_or_the_shards(shard_dir, 
     one_line_error(CliRunner().invoke(dm, ["train", "--shards", str(shard_dir), "--config", "tiny", "--out",
                                            str(shard_dir)]), "refusing to replace")
     assert (digest(ckpt), digest(shard_dir)) == before
+
+
+def test_a_destination_that_is_a_folder_is_named_as_itself(shard_dir, tmp_path):
+    run = tmp_path / "run"
+    train(shard_dir, TINY, run, progress=False)
+    shard = next((shard_dir / "test").rglob("*.h5"))
+    (tmp_path / "p.npy").mkdir()
+    err = one_line_error(CliRunner().invoke(dm, ["predict", "--ckpt", str(run / "checkpoint.pt"), str(shard), "--frame",
+                                                 "0", "--out", str(tmp_path / "p.npy")]), "p.npy", "folder")
+    assert ".tmp" not in err

@@ -130,3 +130,36 @@ def test_a_rerun_that_leaves_a_sequence_no_shard_removes_it_from_the_index(synth
     index = json.loads((out / "index.json").read_text())
     assert {s["sequence"] for s in index["samples"]} == {"train/sequence_0"}
     assert not (out / "train" / "train" / "sequence_1.h5").exists()
+
+
+def test_killing_prepare_leaves_its_workers_quiet(synth_root, tmp_path):
+    """kill -9 of a `prepare --workers 2`: the workers end with their parent, printing no
+    traceback into the closed pipe, and every shard left under its real name is whole."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    raw = tmp_path / "raw"
+    for q in ("sequence_0", "sequence_1"):  # long sequences (frames repeated), so that the kill finds them busy
+        shutil.copytree(synth_root / "train" / q, raw / "train" / q)
+        for sub, ext in (("radar", "npy"), ("mesh", "npz")):
+            for k in range(8, 200):
+                shutil.copy(raw / "train" / q / sub / f"frame_{k % 8}.{ext}", raw / "train" / q / sub / f"frame_{k}.{ext}")
+        shutil.rmtree(raw / "train" / q / "truth", ignore_errors=True)
+    out = tmp_path / "out"
+    p = subprocess.Popen([sys.executable, "-m", "mmflow_data.cli", "prepare", str(raw), str(out), "--workers", "2"],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    seen = b""
+    deadline = time.monotonic() + 60
+    while b"prepare:" not in seen and time.monotonic() < deadline:  # the pool has started
+        seen += p.stderr.read1(256)
+    time.sleep(1.0)
+    assert p.poll() is None  # still working
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    rest = p.stderr.read()  # EOF only once every worker holding the pipe has ended
+    assert b"Traceback" not in rest and b"BrokenPipeError" not in rest, rest[-2000:]
+    from mmflow_data.shards import redo_reason
+    for shard in out.rglob("*.h5"):
+        assert redo_reason(shard) is None

@@ -159,3 +159,103 @@ def test_degenerate_synth_options(tmp_path, args, needle):
 def test_stats_fidelity_pairs_below_zero(shard_dir):
     r = CliRunner().invoke(mm, ["stats", str(shard_dir), "--fidelity-pairs", "-1"])
     assert r.exit_code == 2 and "--fidelity-pairs" in r.output and "Traceback" not in r.output
+
+
+def test_export_refuses_raw_rows_that_changed_since_prepare(synth_root, tmp_path):
+    raw = tmp_path / "raw"
+    shutil.copytree(synth_root, raw)
+    out = tmp_path / "shards"
+    prepare(raw, out, PrepareConfig(), progress=False)
+    f = raw / "train" / "sequence_0" / "radar" / "frame_0.npy"
+    a = np.load(f)
+    np.save(f, a[::-1].copy())  # the same file name, its rows in another order
+    one_line_error(CliRunner().invoke(mm, ["export", str(out), str(tmp_path / "dj")]), "frame_0.npy",
+                   "no longer hold the shard's points", "--from-shards")
+    r = CliRunner().invoke(mm, ["export", str(out), str(tmp_path / "dj2"), "--from-shards"])
+    assert r.exit_code == 0, r.output
+
+
+def test_attributes_that_cannot_be_exported(own_shards, tmp_path):
+    shard = own_shards / "train" / "train" / "sequence_0.h5"
+    with h5py.File(shard, "r+") as f:
+        f.attrs["source_path"] = "/"
+    r = CliRunner().invoke(mm, ["export", str(own_shards), str(tmp_path / "dj")])
+    assert r.exit_code == 0, r.output  # no raw source to reread: the shard's own columns
+    with h5py.File(shard, "r+") as f:
+        f.attrs["fps"] = 0.0
+    one_line_error(CliRunner().invoke(mm, ["export", str(own_shards), str(tmp_path / "osf"), "--format",
+                                           "opensceneflow"]), "fps = 0", "sequence_0.h5")
+
+
+def test_milliflow_values_beyond_float32_and_clips_of_unnumbered_files(tmp_path):
+    clip = tmp_path / "mf" / "train" / "p1" / "walk"
+    clip.mkdir(parents=True)
+    pc1 = [[0.0, 2.0, 0.0, 1.0, 0.0], [1e39, 2.0, 0.0, 1.0, 1.0]]
+    (clip / "0.json").write_text(json.dumps({"pc1": pc1, "pc2": [[0, 2, 0, 1]], "gt": [r[:3] for r in pc1]}))
+    (clip / "1.json").write_text(json.dumps({"pc1": pc1[:1], "pc2": [[0, 2, 0, 1]], "gt": [pc1[0][:3]]}))
+    only = tmp_path / "mf" / "train" / "p2" / "arm"
+    only.mkdir(parents=True)
+    (only / "notes.json").write_text("{}")
+    r = CliRunner().invoke(mm, ["import-milliflow", str(tmp_path / "mf"), str(tmp_path / "out")])
+    assert r.exit_code == 0, r.output
+    assert "beyond float32" in r.output and "p2/arm" in r.output and "0 samples" in r.output
+    from mmflow_data.shards import ShardDataset
+    ds = ShardDataset(tmp_path / "out")
+    assert len(ds) == 1 and np.isfinite(ds[0]["pc1"]).all()
+
+
+def test_animation_of_empty_crops(own_shards, tmp_path):
+    shard = own_shards / "train" / "train" / "sequence_0.h5"
+    with h5py.File(shard, "r+") as f:
+        f["frames/offset"][...] = 0  # every frame holds no row
+        n = len(f["frames/offset"]) - 1
+    for name in ("points", "velocity", "power", "raw_index", "part", "part_coarse", "prior_doppler", "flow",
+                 "flow_valid", "prior_radial", "flow_true"):
+        with h5py.File(shard, "r") as f:
+            if name not in f:
+                continue
+            empty = f[name][:0]
+        _replace(shard, name, empty)
+    assert n > 0
+    one_line_error(CliRunner().invoke(mm, ["inspect", str(shard), "--animate", str(tmp_path / "a.gif")]),
+                   "empty crop", "nothing to animate")
+
+
+def test_a_nan_on_one_rank_stops_every_rank_with_one_line(shard_dir, tmp_path):
+    """Under torchrun, the rank that meets a non-finite loss names its samples; the other
+    stops with one line naming that rank, not with a gloo traceback."""
+    import os
+    import subprocess
+    import sys
+
+    import torch
+
+    from mmflow_data.shards import ShardDataset
+
+    shards = tmp_path / "shards"
+    shutil.copytree(shard_dir, shards)
+    train_pairs = ShardDataset(shards, "train").samples
+    seed = CONFIGS["tiny"].seed
+    perm = torch.randperm(len(train_pairs), generator=torch.Generator().manual_seed(seed)).tolist()
+    first = {0: perm[0:4:2], 1: perm[1:4:2]}  # each rank's first batch of 2 (DistributedSampler, epoch 0)
+    target = train_pairs[first[1][0]]
+    frames_of_rank0 = {(train_pairs[i]["file"], train_pairs[i]["k"] + d) for i in first[0] for d in (0, 1)}
+    assert (target["file"], target["k"]) not in frames_of_rank0
+    with h5py.File(shards / target["file"], "r") as f:
+        points, offset, ks = f["points"][()], f["frames/offset"][()], list(f["frames/k"][()])
+    f_row = ks.index(target["k"])
+    points[offset[f_row]:offset[f_row + 1]] = np.nan  # only rank 1's first batch meets it
+    _replace(shards / target["file"], "points", points)
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps({"name": "tiny", "epochs": 1, "batch_size": 2}))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29541",
+                        "-m", "diff_model.cli", "train", "--shards", str(shards), "--config", str(cfg),
+                        "--out", str(tmp_path / "ddp"), "--device", "cpu"], env=env, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode != 0
+    errors = [line for line in (r.stdout + r.stderr).splitlines() if line.startswith("error:")]
+    assert len(errors) == 2, r.stderr[-3000:]
+    assert any("non-finite loss" in e and "on rank 1" in e for e in errors)
+    assert any("rank 1 hit a non-finite loss" in e and "rank 0 stops" in e for e in errors)
+    assert "gloo" not in r.stderr.lower() and "connection closed by peer" not in r.stderr.lower()
