@@ -42,7 +42,7 @@ from tqdm import tqdm
 from .errors import UserError
 from .io import LOCK_FILE, OutputFolder, atomic_write, safe_relative
 from .manifest import PartitionCount, build_manifest, missing_doppler_notice, render_readme
-from .milliflow import LABEL_NAMES, sample_index
+from .milliflow import LABEL_NAMES
 from .mmbody import MmBodyError, Sequence
 from .shards import ShardDataset, ShardFile, hdf5_bytes, read_attrs
 

@@ -72,3 +72,19 @@ def crop_mask(points, joints, radius_m=0.15):
     mask = np.zeros(len(points), bool)
     mask[skeleton_crop(points, joints, radius_m)[0]] = True
     return mask
+
+
+def torchrun_train(shards, config: dict, out, port: int, tmp_path):
+    """``diff-model train`` under torchrun with 2 CPU processes (one thread each) and the
+    config ``config`` (a dict written as JSON); the finished process."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    cfg = tmp_path / "torchrun_cfg.json"
+    cfg.write_text(json.dumps(config))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",
+                           str(port), "-m", "diff_model.cli", "train", "--shards", str(shards), "--config", str(cfg),
+                           "--out", str(out), "--device", "cpu"], env=env, capture_output=True, text=True, timeout=300)

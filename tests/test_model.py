@@ -1,7 +1,4 @@
 import json
-import os
-import subprocess
-import sys
 from dataclasses import replace
 
 import numpy as np
@@ -17,6 +14,7 @@ from diff_model.flow_matching import sample_flow
 from diff_model.network import DiFF, normalise_features
 from diff_model.metrics import aggregate, scene_flow_metrics
 from diff_model.train import model_from_checkpoint, train
+from tests.conftest import torchrun_train
 
 TINY = CONFIGS["tiny"]
 
@@ -166,13 +164,8 @@ def test_resume_is_exact(shard_dir, tmp_path):
 
 
 def test_torchrun_two_processes_hold_identical_weights(shard_dir, tmp_path):
-    cfg = tmp_path / "cfg.json"
-    cfg.write_text(json.dumps({"name": "tiny", "epochs": 2, "max_train_samples": 8}))
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29533",
-                        "-m", "diff_model.cli", "train", "--shards", str(shard_dir), "--config", str(cfg),
-                        "--out", str(tmp_path / "ddp"), "--device", "cpu"], env=env, capture_output=True, text=True,
-                       timeout=300)
+    r = torchrun_train(shard_dir, {"name": "tiny", "epochs": 2, "max_train_samples": 8}, tmp_path / "ddp", 29533,
+                       tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     log = [json.loads(x) for x in (tmp_path / "ddp" / "metrics.jsonl").read_text().splitlines()]
     assert log[-1]["world_size"] == 2

@@ -16,6 +16,7 @@ from diff_model.evaluate import MAX_EVAL_POINTS, subsample_cloud
 from diff_model.train import train
 from mmflow_data.cli import main as mm
 from mmflow_data.prepare import PrepareConfig, prepare
+from tests.conftest import torchrun_train
 from tests.test_faults import one_line_error
 
 TINY = replace(CONFIGS["tiny"], epochs=1, max_train_samples=4)
@@ -224,10 +225,6 @@ def test_animation_of_empty_crops(own_shards, tmp_path):
 def test_a_nan_on_one_rank_stops_every_rank_with_one_line(shard_dir, tmp_path):
     """Under torchrun, the rank that meets a non-finite loss names its samples; the other
     stops with one line naming that rank, not with a gloo traceback."""
-    import os
-    import subprocess
-    import sys
-
     import torch
 
     from mmflow_data.shards import ShardDataset
@@ -246,13 +243,7 @@ def test_a_nan_on_one_rank_stops_every_rank_with_one_line(shard_dir, tmp_path):
     f_row = ks.index(target["k"])
     points[offset[f_row]:offset[f_row + 1]] = np.nan  # only rank 1's first batch meets it
     _replace(shards / target["file"], "points", points)
-    cfg = tmp_path / "cfg.json"
-    cfg.write_text(json.dumps({"name": "tiny", "epochs": 1, "batch_size": 2}))
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29541",
-                        "-m", "diff_model.cli", "train", "--shards", str(shards), "--config", str(cfg),
-                        "--out", str(tmp_path / "ddp"), "--device", "cpu"], env=env, capture_output=True, text=True,
-                       timeout=300)
+    r = torchrun_train(shards, {"name": "tiny", "epochs": 1, "batch_size": 2}, tmp_path / "ddp", 29541, tmp_path)
     assert r.returncode != 0
     errors = [line for line in (r.stdout + r.stderr).splitlines() if line.startswith("error:")]
     assert len(errors) == 2, r.stderr[-3000:]
