@@ -39,6 +39,7 @@ def test_a_fifo_and_a_link_to_dev_zero_are_skipped_in_seconds(raw, tmp_path):
     r = CliRunner().invoke(mm, ["prepare", str(raw), str(tmp_path / "out")])
     assert r.exit_code == 0, r.output
     assert "skipped frame 3" in r.output and "not a regular file" in r.output
+    assert "skipped frame 5" in r.output and "link out of the sequence folder" in r.output
     s = json.loads((tmp_path / "out" / "prepare_summary.json").read_text())
     assert s["pairs_written"] == rep["pairs"] == 3  # frames 0-2 and 6-7 remain: pairs 0,1 and 6
 
