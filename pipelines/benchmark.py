@@ -108,10 +108,14 @@ def _variant_config(base, overrides: dict):
 @click.option("--publish", type=click.Path(path_type=Path), default=None,
               help="Also copy the small report (Markdown, PNGs, results.json) here, e.g. pipelines/results.")
 @click.option("--no-milliflow", is_flag=True, help="Skip the milliFlow-format section.")
+@click.option("--render-only", is_flag=True, help="Only write OUT/report.md and its plots again from OUT/results.json.")
 @click.option("--quiet", is_flag=True)
 def main(out, train_subjects, test_subjects, frames, test_frames, variants, diff_seeds, epochs, config, full,
-         sweep_samples, seed, publish, no_milliflow, quiet):
+         sweep_samples, seed, publish, no_milliflow, render_only, quiet):
     """Run the benchmark and write OUT/report.md."""
+    if render_only:
+        click.echo(f"report: {render_from_results(out, publish)}")
+        return
     names = tuple(v for v in variants.split(",") if v)
     unknown = [v for v in names if v not in VARIANTS]
     if unknown:
@@ -181,7 +185,23 @@ def run_benchmark(out: Path, train_subjects: int = BENCH_TRAIN_SUBJECTS, test_su
                f"--frames {frames} --test-frames {test_frames or frames} --epochs {base.epochs} --config {config} "
                f"--diff-seeds {diff_seeds} --variants {shlex.quote(','.join(n for n in plan if not n.startswith(SEED_RUN)))} "
                f"--seed {seed}{'' if with_milliflow else ' --no-milliflow'}")
+    results_json["command"] = command
     return write_benchmark_report(out, command, base, results, oracle_name, results_json, publish)
+
+
+def render_from_results(out: Path, publish: Path | None = None, command: str | None = None) -> Path:
+    """report.md and its plots again from ``out/results.json`` alone (its per-pair columns
+    give back every method's per-sample rows): nothing is trained, predicted or scored."""
+    from diff_model.config import from_dict
+
+    res = json.loads((Path(out) / "results.json").read_text())
+    pairs, columns = res["per_pair"]["pairs"], res["per_pair"]["methods"]
+    results = {name: {"aggregate": agg, "per_sample": [
+        {"sequence": q, "k": k, **{m: columns[name][m][i] for m in columns[name]}} for i, (q, k) in enumerate(pairs)]}
+        for name, agg in res["methods"].items()}
+    oracle_name = next(n for n in results if "oracle" in n)
+    base = from_dict(res["configs"]["DiFF"])
+    return write_benchmark_report(Path(out), command or res["command"], base, results, oracle_name, res, publish)
 
 
 def write_split(out: Path, scfg) -> Path:

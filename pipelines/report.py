@@ -201,10 +201,12 @@ def per_subject_rows(table: list[dict], methods=None) -> list[str]:
     if not table or "ratio_to_prior" not in table[0]:
         return []
     names = [n for n in table[0]["ratio_to_prior"] if methods is None or n in methods]
-    md = ["| subject | pairs | prior EPE3D (mm) | prior ÷ zero | " + " | ".join(f"{n} ÷ prior" for n in names) + " |",
-          "|---|---|---|---|" + "---|" * len(names)]
+    zero = "prior_over_zero" in table[0]
+    md = ["| subject | pairs | prior EPE3D (mm) | " + ("prior ÷ zero | " if zero else "")
+          + " | ".join(f"{n} ÷ prior" for n in names) + " |", "|---|---|---|" + "---|" * (len(names) + zero)]
     for r in table:
-        md.append(f"| {r['subject']} | {r['pairs']} | {r['prior_epe3d_mm']:.2f} | {r.get('prior_over_zero', float('nan')):.2f} | "
+        md.append(f"| {r['subject']} | {r['pairs']} | {r['prior_epe3d_mm']:.2f} | "
+                  + (f"{r['prior_over_zero']:.2f} | " if zero else "")
                   + " | ".join(f"{r['ratio_to_prior'][n]:.2f}" for n in names) + " |")
     return md
 

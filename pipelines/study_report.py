@@ -76,6 +76,23 @@ def conclusion(row: dict, default: dict) -> str:
     return f"{said} than the default by {abs(diff):.2f} mm (spread {noise:.2f}{interval}){whose}"
 
 
+def default_per_subject(runs: list[dict]) -> list[str]:
+    """The default's first seed per validation subject: its pairs, the prior's EPE3D and
+    the model's ratio to it (the study keeps no zero-flow row, so no prior ÷ zero)."""
+    from diff_model.intervals import per_subject_table
+
+    from .report import per_subject_rows
+
+    run = next((r for r in runs if r["factor"] == "default" and "val_epe_per_pair" in r), None)
+    if run is None:
+        return []
+    rows = {name: [{"sequence": q, "k": k, "epe3d_mm": e} for (q, k), e in zip(run["val_pairs"], errs)]
+            for name, errs in (("DiFF", run["val_epe_per_pair"]), ("doppler", run["doppler_epe_per_pair"]))}
+    return ["## The default per validation subject", "",
+            f"Seed {run['seed']}: which people drive the default's mean (EPE3D ratio to the measured Doppler prior on "
+            "each subject's pairs).", "", *per_subject_rows(per_subject_table(rows)), ""]
+
+
 def ratio_text(v: dict) -> str:
     """The ratio to the prior, with its paired interval over validation subjects where kept."""
     if "ratio_ci95" not in v:
@@ -201,6 +218,7 @@ def write_study_report(out: Path, runs: list[dict], data, publish: Path | None, 
         md += ["## Commands", "", "The invocations that made these runs, in order (each resumes the one before):", "",
                "```", *commands, "```", ""]
     md += data_summary(table)
+    md += default_per_subject(runs)
     md += ["## Learning curves (validation)", "", f"![curves]({curves.name})", "",
            "## EPE3D against training pairs", "", f"![scaling]({scaling.name})", ""]
     report = atomic_write(out / f"{stem}.md", "\n".join(md) + "\n")

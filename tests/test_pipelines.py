@@ -67,6 +67,9 @@ def test_benchmark_tiny(tmp_path):
     assert "95 % intervals over the 1 test subjects" in text and "| test/lab1/sequence_0 | 3 |" in text
     assert [r["epoch"] for r in res["curve_intervals"]["DiFF"]] == [1]  # measured on the validation subjects
     assert len(res["per_pair"]["pairs"]) == 3 and set(res["per_pair"]["methods"]) == set(res["methods"])
+    # the report is rendered from results.json alone: rendering it again gives the same text
+    from pipelines.benchmark import render_from_results
+    assert render_from_results(tmp_path / "bench").read_text() == text
     m = res["methods"]
     assert f"DiFF / Doppler prior on EPE3D: **{m['DiFF']['epe3d_mm'] / m['doppler']['epe3d_mm']:.2f}**" in text
     said = "beats" if m["flot"]["epe3d_mm"] < m["zero"]["epe3d_mm"] else "**loses to**"
