@@ -216,11 +216,27 @@ def write_split(out: Path, scfg) -> Path:
 
 def run_time(out: Path, seconds: float) -> dict:
     """This invocation's seconds and the total over every invocation of the run in ``out``
-    (a resumed run keeps the time its earlier invocations spent training)."""
+    (a resumed run keeps the time its earlier invocations spent training). An invocation
+    stopped before it wrote results.json still counts its training: the total is at least
+    this invocation plus the training epochs' time in the runs' metrics logs."""
     before = out / "results.json"
     prev = json.loads(before.read_text()) if before.exists() else {}
     total = prev.get("seconds_total", prev.get("seconds", 0.0)) + seconds
-    return {"seconds": seconds, "seconds_total": total, "invocations": prev.get("invocations", 1 if prev else 0) + 1}
+    return {"seconds": seconds, "seconds_total": max(total, seconds + logged_training_seconds(out)),
+            "invocations": prev.get("invocations", 1 if prev else 0) + 1}
+
+
+def logged_training_seconds(out: Path) -> float:
+    """Seconds of every training epoch logged under ``out/runs`` (samples / samples per s)."""
+    total = 0.0
+    for log in Path(out).glob("runs/*/metrics.jsonl"):
+        prev_seen = 0
+        for line in log.read_text().splitlines():
+            e = json.loads(line)
+            if e.get("samples_per_s"):
+                total += (e["samples_seen"] - prev_seen) / e["samples_per_s"]
+            prev_seen = e["samples_seen"]
+    return total
 
 
 def synthesise_once(out: Path, raw: Path, shards: Path, scfg, progress: bool) -> dict | None:

@@ -212,13 +212,17 @@ def per_subject_rows(table: list[dict], methods=None) -> list[str]:
 
 
 def plateau_epoch(curve: list[dict]) -> int | None:
-    """The first epoch after which the rest of training lowered validation EPE3D by no more
-    than its paired interval over validation subjects (the interval of the gain holds 0);
-    None when only the last epoch qualifies (the curve was still falling)."""
+    """The first epoch from which on, at every later epoch too, the rest of training
+    lowered validation EPE3D by no more than its paired interval over validation subjects
+    (the interval of the gain holds 0), so that a lucky dip early on does not count; None
+    when only the last epoch qualifies (the curve was still falling)."""
+    plateau = None
     for row in curve[:-1]:
         if row["final_gain_mm"]["ci95"][0] <= 0.0:
-            return row["epoch"]
-    return None
+            plateau = plateau or row["epoch"]
+        else:
+            plateau = None
+    return plateau
 
 
 def curve_rows(name: str, curve: list[dict]) -> list[str]:
