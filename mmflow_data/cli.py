@@ -8,12 +8,12 @@ import click
 
 from .annotate import CROP_TARGETS, FLOW_RULES, SOLVERS
 from .errors import GuardedGroup, debug_option
-from .io import check_output_file, refuse_overlap
 from .export import EXPORT_FORMATS, config_default as export_default, config_help as export_help
+from .io import check_output_file, refuse_overlap
 from .stats import DOPPLER_CHECK_SPLITS
 from .synth.radar import LOWER_BODY_CAUSES, RadarConfig
 from .views import VIEWS
-from .mmbody import MmBodyRoot, validate_sequence
+from .mmbody import MmBodyRoot, is_sequence_folder, validate_sequence
 from .prepare import DUPLICATE_FRAME_RULES
 
 DOPPLER_SIGNS = ("1", "-1")
@@ -265,9 +265,9 @@ def inspect_inputs(path: Path) -> list[Path]:
     inputs = [Path(path)]
     if Path(path).suffix == ".h5":
         inputs += [p for p in (shard_root(path),) if p is not None]
-        source = read_attrs(path).get("source_path")
-        if source and Path(source).is_absolute() and Path(source) != Path("/"):
-            inputs.append(Path(source))
+        source = Path(str(read_attrs(path).get("source_path", "")))
+        if is_sequence_folder(source):
+            inputs.append(source)
     return inputs
 
 
@@ -364,8 +364,8 @@ def export(out_dir, dest, fmt, overwrite, keep_invalid, partitions, val_fraction
                        partitions=tuple(parse_partition(p) for p in partitions), val_fraction=val_fraction,
                        val_seed=val_seed, from_shards=from_shards)
     m = run(out_dir, dest, cfg)
-    if m["notice"]:
-        click.echo(f"note: {m['notice']}")
+    for note in m["notes"]:
+        click.echo(f"note: {note}")
     parts = ", ".join(f"{p} {e['samples']}" for p, e in m["partitions"].items())
     left = m["left_out"]["points_without_valid_ground_truth"]
     left = f"; {left} points without valid ground truth left out" if left else ""
@@ -388,8 +388,6 @@ def import_milliflow_cmd(root, out_dir):
             click.echo(f"    skipped {why}")
     if s["resumed"]:
         click.echo(f"kept {len(s['resumed'])} complete shards from an earlier run")
-    for seq_id in s.get("dropped_from_index", ()):
-        click.echo(f"removed the earlier shard of {seq_id} from the folder and the index: it yields none now")
     click.echo(f"samples per split: {s['splits']}; index: {Path(s['out_dir']) / 'index.json'}")
 
 

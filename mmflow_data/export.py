@@ -28,12 +28,13 @@ where, with which axes and units, what was left out, and the target's loader cal
 """
 from __future__ import annotations
 
+import functools
 import json
 import math
 import pickle
 import re
 import shutil
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -41,9 +42,9 @@ from tqdm import tqdm
 
 from .errors import UserError
 from .io import LOCK_FILE, OutputFolder, atomic_write, safe_relative
-from .manifest import PartitionCount, build_manifest, missing_doppler_notice, render_readme
+from .manifest import PartitionCount, build_manifest, render_readme
 from .milliflow import LABEL_NAMES
-from .mmbody import MmBodyError, Sequence
+from .mmbody import MmBodyError, Sequence, is_sequence_folder
 from .shards import ShardDataset, ShardFile, hdf5_bytes, read_attrs
 
 EXPORT_FORMATS = ("diff-json", "opensceneflow", "milliflow")
@@ -135,11 +136,6 @@ def plan_partitions(samples: list[dict], cfg: ExportConfig) -> tuple[dict[str, s
     return {q: folder_of[p] for q, p in part_of.items()}, rule
 
 
-def is_raw_sequence(path: Path) -> bool:
-    """Whether ``path`` (a shard's recorded source) is a raw sequence folder on this machine."""
-    return path.is_absolute() and path != Path(path.anchor) and (path / "radar").is_dir()
-
-
 def prepare_destination(out: OutputFolder, overwrite: bool) -> None:
     """Refuse a DEST that holds anything but our lock, unless ``overwrite`` (then clear it)."""
     existing = [p for p in out.out_dir.iterdir() if p.name != LOCK_FILE]
@@ -151,6 +147,23 @@ def prepare_destination(out: OutputFolder, overwrite: bool) -> None:
             shutil.rmtree(p)
         else:
             p.unlink()
+
+
+@dataclass(frozen=True)
+class ExportJob:
+    """What every format's writer works from: the shards, each sequence's partition
+    folder, each shard file's attributes (read once), the destination and the options."""
+
+    ds: ShardDataset
+    folder_of: dict
+    attrs_of: dict
+    out: OutputFolder
+    cfg: ExportConfig
+    progress: bool
+
+    def shard_files(self) -> list[tuple[str, str]]:
+        """(shard file, sequence) of every shard with samples, in file order."""
+        return sorted({(s["file"], s["sequence"]) for s in self.ds.samples})
 
 
 def sample_json(target: Path, content: dict, where: str) -> None:
@@ -188,15 +201,16 @@ def _raw_columns(seq, k: int, rows: np.ndarray, xyz: np.ndarray, feat: np.ndarra
     return np.column_stack([xyz, np.zeros(len(xyz)), feat])
 
 
-def write_diff_json(ds: ShardDataset, folder_of: dict, out: OutputFolder, cfg: ExportConfig, progress: bool):
+def write_diff_json(job: ExportJob) -> dict:
+    ds, cfg = job.ds, job.cfg
     counts: dict[str, PartitionCount] = {}
     sources: dict[str, Sequence | None] = {}  # shard file -> its raw sequence, listed once
-    for i in tqdm(range(len(ds)), desc="export", unit="sample", disable=not progress):
+    for i in tqdm(range(len(ds)), desc="export", unit="sample", disable=not job.progress):
         s, meta = ds[i], ds.samples[i]
         if meta["file"] not in sources:
-            attrs = ds.attrs(i)
+            attrs = job.attrs_of[meta["file"]]
             source = Path(str(attrs.get("source_path", "")))
-            sources[meta["file"]] = (Sequence("export", source) if not cfg.from_shards and is_raw_sequence(source)
+            sources[meta["file"]] = (Sequence("export", source) if not cfg.from_shards and is_sequence_folder(source)
                                      and attrs.get("source_format", "mmbody") == "mmbody" else None)
         src = sources[meta["file"]]
         valid = np.asarray(s["flow_valid"], bool)
@@ -204,8 +218,8 @@ def write_diff_json(ds: ShardDataset, folder_of: dict, out: OutputFolder, cfg: E
         pc1 = _raw_columns(src, s["k"], s.get("raw_index", np.zeros(0, int)), s["pc1"], s["feat1"])[keep]
         pc2 = _raw_columns(src, s["k"] + 1, s.get("raw_index2", np.zeros(0, int)), s["pc2"], s["feat2"])
         flow = np.where(valid[:, None], s["flow"], 0.0)[keep]
-        part = folder_of[meta["sequence"]]
-        sample_json(out.path(part, flat_id(meta["sequence"]), f"frame_{s['k']}.json"),
+        part = job.folder_of[meta["sequence"]]
+        sample_json(job.out.path(part, flat_id(meta["sequence"]), f"frame_{s['k']}.json"),
                     {"pc1": pc1, "pc2": pc2, "gt_flow": flow.astype(float)}, f"{meta['file']} frame {s['k']}")
         counts.setdefault(part, PartitionCount()).add(meta["sequence"], int(keep.sum()), int((~keep).sum()),
                                                       flow, valid[keep])
@@ -223,6 +237,8 @@ TIMESTAMP_DIGITS = 19
 #: Our radar frame (X right, Y depth, Z up) to theirs (x forward, y left, z up): a proper
 #: rotation, x' = Y, y' = -X, z' = Z.
 TO_OSF_AXES = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+
+
 def timestamp_key(k: int, fps: float) -> str:
     """Frame K's key: K / fps seconds in ns, zero-padded to TIMESTAMP_DIGITS."""
     return f"{int(round(k * 1e9 / fps)):0{TIMESTAMP_DIGITS}d}"
@@ -263,7 +279,7 @@ def _osf_frame(group, fr: dict) -> bool:
 
 def _osf_scene(out: OutputFolder, part: str, scene: str, sf: ShardFile, run: list[int], fps: float, counted):
     """Write one scene file; its index rows (all frames, frames with flow). ``counted(n,
-    flow, valid)`` is told of every pair written."""
+    left_out, flow, valid)`` is told of every pair written."""
     total, flow = [], []
 
     def fill(f) -> None:
@@ -276,44 +292,42 @@ def _osf_scene(out: OutputFolder, part: str, scene: str, sf: ShardFile, run: lis
                 raise UserError(f"{sf.path} frame {k}: holds NaN or inf; re-run 'mmflow prepare' on its raw data")
             if _osf_frame(f.create_group(key), fr):
                 flow.append([scene, key])
-                counted(len(fr["points"]), fr["flow"], fr["flow_valid"])
+                counted(len(fr["points"]), 0, fr["flow"], fr["flow_valid"])
             total.append([scene, key])
 
     atomic_write(out.path(part, f"{scene}.h5"), hdf5_bytes(fill))
     return total, flow
 
 
-def write_opensceneflow(ds: ShardDataset, folder_of: dict, out: OutputFolder, cfg: ExportConfig, progress: bool):
+def write_opensceneflow(job: ExportJob) -> dict:
     """``DEST/<partition>/<scene>.h5`` with one group per frame keyed by a fixed-width
     timestamp; ``index_total.pkl``, ``index_flow.pkl`` and ``index_eval.pkl`` (every
     frame with flow, so that their evaluation scores every pair) per partition. Axes are
     rotated into theirs (x forward, y left, z up); velocity and power are lidar columns 3
     and 4."""
-    files = sorted({(s["file"], s["sequence"]) for s in ds.samples})
     index: dict[str, tuple[list, list]] = {}
     counts: dict[str, PartitionCount] = {}
-    for rel, sequence in tqdm(files, desc="export", unit="shard", disable=not progress):
-        part = folder_of[sequence]
-        sf = ShardFile(ds.out_dir / rel)
+    for rel, sequence in tqdm(job.shard_files(), desc="export", unit="shard", disable=not job.progress):
+        part = job.folder_of[sequence]
+        fps = float(job.attrs_of[rel].get("fps", 10.0))
+        if not (np.isfinite(fps) and fps > 0):
+            raise UserError(f"{job.ds.out_dir / rel}: attribute fps = {fps:g} is not a frame rate; OpenSceneFlow's "
+                            "timestamps need one (re-run 'mmflow prepare' with --fps)")
+        counted = functools.partial(counts.setdefault(part, PartitionCount()).add, sequence)
+        total, flow = index.setdefault(part, ([], []))
+        sf = ShardFile(job.ds.out_dir / rel)
         try:
-            fps = float(sf.h5.attrs.get("fps", 10.0))
-            if not (np.isfinite(fps) and fps > 0):
-                raise UserError(f"{sf.path}: attribute fps = {fps:g} is not a frame rate; OpenSceneFlow's timestamps "
-                                "need one (re-run 'mmflow prepare' with --fps)")
-            total, flow = index.setdefault(part, ([], []))
             for run in scene_runs([int(k) for k in sf.ks], [bool(h) for h in sf.has_flow]):
                 scene = f"{flat_id(sequence).replace('.', '_')}-k{run[0]}"
-                count = counts.setdefault(part, PartitionCount())
-                t, fl = _osf_scene(out, part, scene, sf, run, fps,
-                                   lambda n, fl, v, c=count: c.add(sequence, n, 0, fl, v))
+                t, fl = _osf_scene(job.out, part, scene, sf, run, fps, counted)
                 total += t
                 flow += fl
         finally:
             sf.close()
     for part, (total, flow) in index.items():
-        atomic_write(out.path(part, "index_total.pkl"), pickle.dumps(total))
-        atomic_write(out.path(part, "index_flow.pkl"), pickle.dumps(flow))
-        atomic_write(out.path(part, "index_eval.pkl"), pickle.dumps(flow))
+        atomic_write(job.out.path(part, "index_total.pkl"), pickle.dumps(total))
+        atomic_write(job.out.path(part, "index_flow.pkl"), pickle.dumps(flow))
+        atomic_write(job.out.path(part, "index_eval.pkl"), pickle.dumps(flow))
     return counts
 
 
@@ -327,14 +341,19 @@ MILLIFLOW_LABEL_OF = {"head": "body", "torso": "body", "left_arm": "l_arm", "rig
 _MILLIFLOW_NAME = re.compile(r"(?:[A-Za-z0-9]*[_-])?(0|[1-9][0-9]*)")
 
 
-def milliflow_labels(attrs: dict, coarse: np.ndarray, path) -> np.ndarray:
-    """milliFlow label indices (0-4 in LABEL_NAMES) of a shard's ``part_coarse``."""
+def milliflow_label_table(attrs: dict, path) -> np.ndarray:
+    """(coarse classes,) the milliFlow label index (0-4 in LABEL_NAMES) of each of a
+    shard's coarse classes (its ``label_names`` or ``coarse_names``)."""
     names = attrs.get("label_names") or attrs.get("coarse_names") or []
     try:
-        table = np.array([LABEL_NAMES.index(MILLIFLOW_LABEL_OF[n]) for n in names], np.uint8)
+        return np.array([LABEL_NAMES.index(MILLIFLOW_LABEL_OF[n]) for n in names], np.uint8)
     except KeyError as exc:
         raise UserError(f"{path}: coarse class {exc.args[0]!r} has no milliFlow label "
                         f"({', '.join(LABEL_NAMES)})") from None
+
+
+def milliflow_labels(table: np.ndarray, coarse: np.ndarray, path) -> np.ndarray:
+    """milliFlow labels of a frame's ``part_coarse`` through a shard's label table."""
     if len(coarse) and coarse.max() >= len(table):
         raise UserError(f"{path}: part_coarse {int(coarse.max())} is beyond its {len(table)} coarse_names")
     return table[np.asarray(coarse, np.int64)]
@@ -356,23 +375,22 @@ def milliflow_clips(sequence: str, attrs: dict, sf: ShardFile) -> list[tuple[str
             for run in scene_runs(ks, [bool(h) for h in sf.has_flow])]
 
 
-def write_milliflow(ds: ShardDataset, folder_of: dict, out: OutputFolder, cfg: ExportConfig, progress: bool):
-    files = sorted({(s["file"], s["sequence"]) for s in ds.samples})
+def write_milliflow(job: ExportJob) -> dict:
     counts: dict[str, PartitionCount] = {}
-    for rel, sequence in tqdm(files, desc="export", unit="shard", disable=not progress):
-        part = folder_of[sequence]
-        attrs = read_attrs(ds.out_dir / rel)
-        sf = ShardFile(ds.out_dir / rel)
+    for rel, sequence in tqdm(job.shard_files(), desc="export", unit="shard", disable=not job.progress):
+        part, attrs = job.folder_of[sequence], job.attrs_of[rel]
+        sf = ShardFile(job.ds.out_dir / rel)
+        table = milliflow_label_table(attrs, sf.path)
         try:
             for person, clip, samples in milliflow_clips(sequence, attrs, sf):
                 for k, name in samples:
                     a, b = sf.frame(k), sf.frame(k + 1, ("points", "power"))
                     valid = np.asarray(a["flow_valid"], bool)
-                    label = milliflow_labels(attrs, a.get("part_coarse", np.zeros(len(valid), np.uint8)), sf.path)
+                    label = milliflow_labels(table, a.get("part_coarse", np.zeros(len(valid), np.uint8)), sf.path)
                     p1 = np.asarray(a["points"], np.float64)
                     pc1 = np.column_stack([p1, a["power"], label, (~valid).astype(np.float64)])
                     pc2 = np.column_stack([b["points"], b["power"]])
-                    sample_json(out.path(part, person, clip, f"{name}.json"),
+                    sample_json(job.out.path(part, person, clip, f"{name}.json"),
                                 {"pc1": pc1, "pc2": pc2, "gt": p1 + np.asarray(a["flow"], np.float64)},
                                 f"{sf.path} frame {k}")
                     counts.setdefault(part, PartitionCount()).add(sequence, len(valid), 0, a["flow"], valid)
@@ -387,23 +405,21 @@ WRITERS = {"diff-json": write_diff_json, "opensceneflow": write_opensceneflow, "
 
 def export(out_dir: Path, dest: Path, cfg: ExportConfig, progress: bool = True) -> dict:
     """Export the shards of ``out_dir`` to ``dest`` as ``cfg.fmt`` (see the module), with
-    its manifest; returns the manifest."""
+    its manifest; returns the manifest (its ``notes`` say what the target cannot hold)."""
     if cfg.fmt not in WRITERS:
         raise UserError(f"--format {cfg.fmt!r}: expected one of {', '.join(EXPORT_FORMATS)}")
     ds = ShardDataset(out_dir)
     if not ds.samples:
         raise UserError(f"{Path(out_dir) / 'index.json'}: lists no samples to export")
-    shard_attrs = {s["file"]: read_attrs(ds.out_dir / s["file"]) for s in ds.samples}
+    attrs_of = {rel: read_attrs(ds.out_dir / rel) for rel in sorted({s["file"] for s in ds.samples})}
     folder_of, rule = plan_partitions(ds.samples, cfg)
-    sources = {Path(str(a.get("source_path", ""))) for a in shard_attrs.values()}
-    raw_roots = {p for p in sources if is_raw_sequence(p)}
-    with OutputFolder(dest, source=[Path(out_dir), *raw_roots], command="mmflow export") as out:
+    sources = {Path(str(a.get("source_path", ""))) for a in attrs_of.values()}
+    raw_sequences = [p for p in sources if is_sequence_folder(p)]
+    with OutputFolder(dest, source=[Path(out_dir), *raw_sequences], command="mmflow export") as out:
         prepare_destination(out, cfg.overwrite)
-        counts = WRITERS[cfg.fmt](ds, folder_of, out, cfg, progress)
-        options = {"keep_invalid": cfg.keep_invalid, "partitions": dict(cfg.partitions),
-                   "val_fraction": cfg.val_fraction, "val_seed": cfg.val_seed, "from_shards": cfg.from_shards}
-        manifest = build_manifest(out_dir, out.out_dir, cfg.fmt, options, shard_attrs, counts, rule)
+        counts = WRITERS[cfg.fmt](ExportJob(ds, folder_of, attrs_of, out, cfg, progress))
+        options = {**asdict(cfg), "partitions": dict(cfg.partitions)}
+        manifest = build_manifest(out_dir, out.out_dir, cfg.fmt, options, attrs_of, counts, rule)
         atomic_write(out.path(MANIFEST_FILE), manifest)
         atomic_write(out.path("README.md"), render_readme(manifest))
-    manifest["notice"] = missing_doppler_notice(cfg.fmt, shard_attrs)
     return manifest

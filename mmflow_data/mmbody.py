@@ -243,32 +243,44 @@ def read_calib(path: Path | str) -> dict:
     return calib
 
 
-def _frame_listing(folder: Path, ext: str) -> tuple[dict[int, Path], dict[int, list[str]], list[Path]]:
-    """K -> the file listed for frame K (``frame_K.ext``, zero-padded names included;
-    where both ``frame_5`` and ``frame_005`` exist, the unpadded one), the frames named
-    more than once (K -> their names), and symbolic links that lead out of the
-    sequence folder (never read)."""
-    if not folder.is_dir():
-        return {}, {}, []
-    out: dict[int, Path] = {}
+@dataclass(frozen=True)
+class FrameListing:
+    """The frame files of one folder (``radar/`` or ``mesh/``): K -> the file read for
+    frame K (``frame_K.ext``, zero-padded names included; where both ``frame_5`` and
+    ``frame_005`` exist, the unpadded one), the frames named more than once (K -> their
+    names), and K -> the files that are symbolic links out of the sequence folder (never
+    read)."""
+
+    files: dict[int, Path]
+    duplicates: dict[int, list[str]]
+    outside: dict[int, Path]
+
+
+def list_frames(folder: Path, ext: str) -> FrameListing:
+    """The FrameListing of ``folder`` (empty when it does not exist)."""
+    files: dict[int, Path] = {}
     names: dict[int, list[str]] = {}
-    outside = []
-    home = folder.parent.resolve()
-    for p in sorted(folder.iterdir(), key=lambda q: (len(q.name), q.name)):
-        m = _FRAME_RE.match(p.name)
-        if not (m and m.group(2) == ext):
-            continue
-        if p.is_symlink() and home not in p.resolve().parents:
-            outside.append(p)
-            continue
-        out.setdefault(int(m.group(1)), p)
-        names.setdefault(int(m.group(1)), []).append(p.name)
-    return out, {k: v for k, v in names.items() if len(v) > 1}, outside
+    outside: dict[int, Path] = {}
+    if folder.is_dir():
+        home = folder.parent.resolve()
+        for p in sorted(folder.iterdir(), key=lambda q: (len(q.name), q.name)):
+            m = _FRAME_RE.match(p.name)
+            if not (m and m.group(2) == ext):
+                continue
+            k = int(m.group(1))
+            if p.is_symlink() and home not in p.resolve().parents:
+                outside[k] = p
+                continue
+            files.setdefault(k, p)
+            names.setdefault(k, []).append(p.name)
+    return FrameListing(files, {k: v for k, v in names.items() if len(v) > 1}, outside)
 
 
-def _frame_files(folder: Path, ext: str) -> dict[int, Path]:
-    """K -> the file listed for frame K (see ``_frame_listing``)."""
-    return _frame_listing(folder, ext)[0]
+def is_sequence_folder(path: Path) -> bool:
+    """Whether ``path`` (e.g. a shard's recorded source) is a raw sequence folder on this
+    machine: an absolute path, not a filesystem root, holding ``radar/``."""
+    path = Path(path)
+    return path.is_absolute() and path != Path(path.anchor) and (path / "radar").is_dir()
 
 
 @dataclass
@@ -284,26 +296,31 @@ class Sequence:
         return self.seq_id.split("/")[0]
 
     @cached_property
-    def _radar_files(self) -> dict[int, Path]:
-        return _frame_files(self.path / "radar", "npy")
+    def _listings(self) -> dict[str, FrameListing]:
+        """The frame files of ``radar/`` and ``mesh/``, each folder listed once."""
+        return {"radar": list_frames(self.path / "radar", "npy"), "mesh": list_frames(self.path / "mesh", "npz")}
 
-    @cached_property
+    @property
+    def _radar_files(self) -> dict[int, Path]:
+        return self._listings["radar"].files
+
+    @property
     def _mesh_files(self) -> dict[int, Path]:
-        return _frame_files(self.path / "mesh", "npz")
+        return self._listings["mesh"].files
 
     @cached_property
     def duplicate_frames(self) -> dict[int, list[str]]:
         """Frames named more than once (``frame_1`` and ``frame_01``): K -> the files."""
-        dup = {}
-        for sub, ext in (("radar", "npy"), ("mesh", "npz")):
-            for k, names in _frame_listing(self.path / sub, ext)[1].items():
+        dup: dict[int, list[str]] = {}
+        for sub, listing in self._listings.items():
+            for k, names in listing.duplicates.items():
                 dup.setdefault(k, []).extend(f"{sub}/{n}" for n in names)
         return dict(sorted(dup.items()))
 
-    @cached_property
-    def outside_links(self) -> list[Path]:
-        """Frame files that are symbolic links out of the sequence folder (skipped)."""
-        return [p for sub, ext in (("radar", "npy"), ("mesh", "npz")) for p in _frame_listing(self.path / sub, ext)[2]]
+    @property
+    def outside_links(self) -> dict[int, Path]:
+        """K -> frame files that are symbolic links out of the sequence folder (skipped)."""
+        return {k: p for listing in self._listings.values() for k, p in listing.outside.items()}
 
     @cached_property
     def frames(self) -> list[int]:
@@ -409,7 +426,7 @@ def validate_sequence(seq: Sequence) -> dict:
     ``prepare`` annotates: both frames' meshes finite and radar files readable), radar
     points per frame, duplicate frame names and links out of the sequence folder."""
     counts, errors, nonfinite, unreadable = [], [], {}, set()
-    errors += [f"{p}: a symbolic link out of the sequence folder; skipped" for p in seq.outside_links]
+    errors += [f"{p}: a symbolic link out of the sequence folder; skipped" for p in seq.outside_links.values()]
     for k in seq.frames:
         try:
             frame = seq.radar(k)

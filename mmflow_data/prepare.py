@@ -235,8 +235,8 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
     filtered: dict[str, int] = {}
     truth_unreadable: dict[str, str] = {}
     skipped_pairs: dict[str, str] = {}
-    for link in seq.outside_links:  # never read: counted with the frames skipped
-        skipped[str(int(link.stem.split("_")[1]))] = f"{link}: a symbolic link out of the sequence folder"
+    for k, link in seq.outside_links.items():  # never read: counted with the frames skipped
+        skipped[str(k)] = f"{link}: a symbolic link out of the sequence folder"
     for k in seq.frames:
         try:
             mesh = seq.mesh(k)

@@ -207,11 +207,9 @@ def render_from_results(out: Path, publish: Path | None = None, command: str | N
 def write_split(out: Path, scfg) -> Path:
     """The split file of the benchmark's root: train subjects train, test/lab1 test, the
     VAL_SCENE subjects val."""
-    from mmflow_data.synth.write import sequence_plan
+    from mmflow_data.synth.write import scene_splits
 
-    mapping = {seq: ("train" if seq.startswith("train/") else "val" if seq.startswith(f"test/{VAL_SCENE}/") else "test")
-               for seq, _, _ in sequence_plan(scfg)}
-    return atomic_write(out / "split.json", mapping)
+    return atomic_write(out / "split.json", scene_splits(scfg, {VAL_SCENE: "val"}))
 
 
 def run_time(out: Path, seconds: float) -> dict:

@@ -85,14 +85,12 @@ def make_data(raw: Path, shards: Path, scfg, progress: bool) -> tuple[dict, dict
     from mmflow_data.io import atomic_write
     from mmflow_data.prepare import PrepareConfig, prepare
     from mmflow_data.synth import synthesize
-    from mmflow_data.synth.write import sequence_plan
+    from mmflow_data.synth.write import scene_splits
 
     syn = synthesize(raw, scfg, overwrite=True, progress=progress)
     click.echo("[demo] 2/6 prepare shards")
     shutil.rmtree(shards, ignore_errors=True)  # the raw data were regenerated
-    split = atomic_write(raw.parent / "split.json", {
-        seq: "train" if seq.startswith("train/") else "val" if seq.startswith(f"test/{DEMO_VAL_SCENE}/") else "test"
-        for seq, _, _ in sequence_plan(scfg)})
+    split = atomic_write(raw.parent / "split.json", scene_splits(scfg, {DEMO_VAL_SCENE: "val"}))
     return syn, prepare(raw, shards, PrepareConfig(split=str(split)), progress=progress)
 
 

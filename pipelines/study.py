@@ -84,6 +84,7 @@ def make_dataset(out: Path, name: str, data: StudyData, progress: bool) -> Path:
     train subjects'), so their scores compare directly."""
     from mmflow_data.prepare import PrepareConfig, prepare
     from mmflow_data.synth import RadarConfig, SynthConfig, synthesize
+    from mmflow_data.synth.write import scene_splits
 
     shards = out / "data" / name / "shards"
     if (shards / "index.json").exists():
@@ -91,15 +92,12 @@ def make_dataset(out: Path, name: str, data: StudyData, progress: bool) -> Path:
     subjects, frames, ideal = dataset_shape(name, data)
     raw = out / "data" / name / "raw"
     radar = PRE_CALIBRATION_RADAR if data.radar == "pre-calibration" else {}
-    synthesize(raw, SynthConfig(train_sequences=subjects, test_scenes=("lab1", "lab2"),
-                                test_sequences=data.val_subjects, frames=frames, test_frames=data.val_frames,
-                                seed=data.seed,
-                                radar=RadarConfig(ideal=ideal, **radar)), overwrite=True, progress=progress)
+    scfg = SynthConfig(train_sequences=subjects, test_scenes=("lab1", "lab2"), test_sequences=data.val_subjects,
+                       frames=frames, test_frames=data.val_frames, seed=data.seed,
+                       radar=RadarConfig(ideal=ideal, **radar))
+    synthesize(raw, scfg, overwrite=True, progress=progress)
     split = out / "data" / name / "split.json"
-    mapping = {f"train/sequence_{i}": "train" for i in range(subjects)}
-    mapping.update({f"test/lab1/sequence_{j}": "val" for j in range(data.val_subjects)})
-    mapping.update({f"test/lab2/sequence_{j}": "test" for j in range(data.val_subjects)})
-    split.write_text(json.dumps(mapping))
+    split.write_text(json.dumps(scene_splits(scfg, {"lab1": "val"})))
     prepare(raw, shards, PrepareConfig(split=str(split)), progress=progress)
     return shards
 

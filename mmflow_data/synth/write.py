@@ -106,6 +106,14 @@ def sequence_plan(cfg: SynthConfig) -> list[tuple[str, int, int]]:
     return plan
 
 
+def scene_splits(cfg: SynthConfig, scene_split: dict[str, str]) -> dict[str, str]:
+    """A ``prepare --split`` mapping for the root ``cfg`` makes: train sequences to
+    'train', those of test scene S to ``scene_split.get(S, 'test')`` (e.g. a scene of
+    validation subjects to 'val')."""
+    return {seq: "train" if seq.startswith("train/") else scene_split.get(seq.split("/")[1], "test")
+            for seq, _, _ in sequence_plan(cfg)}
+
+
 def _calib_line(rng: np.random.Generator) -> str:
     def pose(x):
         a = rng.uniform(-0.05, 0.05, 3)
