@@ -35,3 +35,37 @@ class NearestTarget:
 
 
 UNTRAINED = {"zero": ZeroFlow, "doppler": DopplerPrior, "nearest": NearestTarget}
+
+
+class PartTrack:
+    """The hand-built part track, no learning: per point the measured Doppler prior plus
+    the tangential share of its part's velocity, the slope of the part centroid fitted
+    over the window (``diff_model.track``), with the shards' own part labels in every
+    frame (an oracle at test time, named so). Frames missing from the window drop out
+    of the fit; a part seen in fewer than two frames adds nothing."""
+
+    def __init__(self, offsets: tuple[int, ...], parts: int, gain: float = 1.0):
+        from .config import ModelConfig, protocol
+
+        self.window_offsets = tuple(sorted(offsets))
+        self.parts, self.gain = parts, gain
+        kind = protocol(ModelConfig(window_offsets=self.window_offsets))
+        self.name = (f"part track, {kind} {len(self.window_offsets) + 1} frames "
+                     "[oracle: ground-truth part labels]")
+
+    def predict(self, sample: dict) -> np.ndarray:
+        import torch
+
+        from .track import ragged_part_velocities, track_start
+
+        window = sample["window"]
+        frames = [(0, sample["pc1"], sample["part"])] + [(o, window[o]["points"], window[o]["part"])
+                                                         for o in self.window_offsets if o in window]
+        eye = np.eye(self.parts)
+        xyz = [torch.as_tensor(np.asarray(x, np.float64))[None] for _, x, _ in frames]
+        weights = [torch.as_tensor(eye[np.asarray(p, np.int64)])[None] for _, _, p in frames]
+        offsets = torch.tensor([o for o, _, _ in frames], dtype=torch.float64)
+        v = ragged_part_velocities(offsets, xyz, weights, torch.ones(1, len(frames), dtype=torch.bool))
+        s0 = track_start(torch.as_tensor(np.asarray(sample["prior_doppler"], np.float64))[None], xyz[0], weights[0],
+                         v, self.gain)
+        return s0[0].numpy()

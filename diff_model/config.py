@@ -17,7 +17,14 @@ from mmflow_data.errors import UserError
 #: Doppler prior" ablation).
 PRIORS = ("doppler", "radial_gt", "radial_gt_noisy", "gaussian")
 #: Trainable methods (``diff_model.methods.METHODS`` holds their model, loss and predictor).
-METHOD_NAMES = ("diff", "flot")
+METHOD_NAMES = ("diff", "flot", "diff-t")
+#: The temporal model's protocols: 'two-frame' (the pair only), 'causal' (frames up to
+#: K + 1: online use) and 'centred' (frames after K + 1 too: offline annotation, latency
+#: max(offsets) - 1 frames). A result's name says which (``protocol``).
+PROTOCOLS = ("two-frame", "causal", "centred")
+#: The farthest frame a window may reach from K: the track is fitted over at most 2 s of
+#: a 30 frames/s recording, beyond which a body part's velocity no longer persists.
+MAX_WINDOW_OFFSET = 60
 #: Layer kinds: KAN (linear + grouped rational) or MLP (linear + GELU).
 ACTIVATIONS = ("kan", "mlp")
 #: Conditioning: c_t recomputed from S_t at every step (dynamic) or c_0 from S_0 (static).
@@ -68,6 +75,11 @@ class ModelConfig:
     flow_scale_m: float = 0.05
     power_offset: float = 110.0      # features: (power - offset) / scale; intensity for milliFlow
     power_scale: float = 15.0
+    # Temporal DiFF (method 'diff-t', ``diff_model.temporal``); these defaults are the paper's two-frame DiFF.
+    window_offsets: tuple[int, ...] = (1,)  # frames K + o seen besides K; holds 1 (the pair's target), never 0
+    parts: int = 0                   # classes of the part-segmentation head on the encoder (0: no head)
+    track_gain: float = 0.0          # lambda: S_0 += lambda * tangential velocity of the point's part track
+    multi_frame_cost: bool = False   # a cost volume against every frame of the window, not only K + 1
 
 
 @dataclass(frozen=True)
@@ -104,9 +116,48 @@ class TrainConfig:
     noisy_prior_bin_m: float = 0.070953369 / 30.0  # radial_gt_noisy: the radar's velocity bin per frame at 30 fps
     noisy_prior_flip_prob: float = 0.02  # radial_gt_noisy: share of points whose sign is flipped
     noisy_prior_scale_std: float = 0.05  # radial_gt_noisy: per-sample relative scale jitter
+    seg_weight: float = 0.0          # weight of the part-segmentation cross-entropy beside the flow loss (diff-t)
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+#: The temporal configs' windows besides K: causal 8 frames (K-6 .. K+1) and centred 10
+#: frames (K-4 .. K+5, 4 frames of latency). Chosen on the benchmark's validation subjects
+#: with the part track on ground-truth labels (ratio to the Doppler prior): causal 4, 6,
+#: 8, 10, 12 frames 1.10, 0.82, 0.77, 0.78, 0.81; centred 6, 8, 10, 12, 16 frames 0.69,
+#: 0.55, 0.49, 0.46, 0.44 (10 where the longer windows' gain stops paying for their frames).
+CAUSAL_WINDOW = (-6, -5, -4, -3, -2, -1, 1)
+CENTRED_WINDOW = (-4, -3, -2, -1, 1, 2, 3, 4, 5)
+#: Parts of this project's annotation (``mmflow_data.skeleton.PART_NAMES``): the classes
+#: of the temporal model's segmentation head.
+ANNOTATION_PARTS = 20
+#: The segmentation cross-entropy's weight: the flow loss is a per-coordinate MSE in m^2
+#: per frame^2, about 5e-5 after an epoch, and the cross-entropy about 1 nat, so 1e-5
+#: lets neither swamp the shared encoder's gradient.
+SEG_WEIGHT = 1e-5
+
+
+#: The multi-frame cost volume is off in the temporal configs: it made the cpu config's
+#: training step 2.2x as slow (6.7 against 15.4 samples/s, centred 10 frames, measured side
+#: by side in one process on 2 cores), where the track start alone costs about as much as
+#: the two-frame step. ``model.multi_frame_cost`` turns it on.
+TEMPORAL_MULTI_FRAME_COST = False
+
+
+def temporal_fields(window: tuple[int, ...]) -> dict:
+    """The fields that make a two-frame config temporal DiFF over ``window``: the
+    segmentation head, the part-track start (lambda = 1) and the segmentation loss."""
+    return {"method": "diff-t", "seg_weight": SEG_WEIGHT,
+            "model": {"window_offsets": tuple(window), "parts": ANNOTATION_PARTS, "track_gain": 1.0,
+                      "multi_frame_cost": TEMPORAL_MULTI_FRAME_COST}}
+
+
+def temporal_config(base: TrainConfig, name: str, window: tuple[int, ...]) -> TrainConfig:
+    """``base`` made temporal (``temporal_fields``) and named ``name``."""
+    over = temporal_fields(window)
+    return replace(base, name=name, **{k: v for k, v in over.items() if k != "model"},
+                   model=replace(base.model, **over["model"]))
 
 
 CONFIGS = {
@@ -120,6 +171,9 @@ CONFIGS = {
                                                        decoder_widths=(32, 16)),
                         epochs=2, batch_size=4, n_points=64, log_every=1),
 }
+CONFIGS.update({f"{base}-t-{kind}": temporal_config(CONFIGS[base], f"{base}-t-{kind}", window)
+                for base in ("cpu", "paper", "tiny")
+                for kind, window in (("causal", CAUSAL_WINDOW), ("centred", CENTRED_WINDOW))})
 
 
 class ConfigError(UserError):
@@ -146,8 +200,9 @@ def from_dict(d: dict) -> TrainConfig:
     if "model" in d:
         _check_overrides(ModelConfig, d["model"], "model config")
         over = dict(d["model"])
-        if isinstance(over.get("decoder_widths"), list):
-            over["decoder_widths"] = tuple(over["decoder_widths"])
+        for key in ("decoder_widths", "window_offsets"):
+            if isinstance(over.get(key), list):
+                over[key] = tuple(over[key])
         model = replace(model, **over)
     cfg = replace(base, **{k: v for k, v in d.items() if k != "model"}, model=model)
     validate(cfg)
@@ -162,7 +217,8 @@ _BOUNDS = {"epochs": (1, True), "batch_size": (1, True), "n_points": (1, True), 
            "heads": (1, True), "blocks": (0, True), "rational_groups": (1, True), "rational_m": (0, True),
            "rational_n": (1, True), "time_dim": (2, True), "flow_scale_m": (0.0, False),
            "power_scale": (0.0, False), "val_max_samples": (1, True), "noisy_prior_bin_m": (0.0, True),
-           "noisy_prior_flip_prob": (0.0, True), "noisy_prior_scale_std": (0.0, True), "seed": (0, True)}
+           "noisy_prior_flip_prob": (0.0, True), "noisy_prior_scale_std": (0.0, True), "seed": (0, True),
+           "parts": (0, True), "track_gain": (0.0, True), "seg_weight": (0.0, True)}
 
 
 #: The largest N a config may sample per cloud: the neighbour blocks and the attention
@@ -226,12 +282,61 @@ def validate(cfg: TrainConfig) -> None:
             isinstance(w, int) and not isinstance(w, bool) and w >= 1 and w % m.rational_groups == 0 for w in widths):
         raise ConfigError(f"config field model.decoder_widths = {widths!r}: expected a list of positive widths, "
                           f"each divisible by model.rational_groups = {m.rational_groups}")
+    window_problem = _window_problem(m.window_offsets)
+    if window_problem:
+        raise ConfigError(f"config field model.window_offsets = {m.window_offsets!r}: {window_problem}")
+    _check_temporal(cfg)
     if m.width % m.heads:
         raise ConfigError(f"config field model.heads = {m.heads}: must divide model.width = {m.width}")
     for name in ("width", "cost_width"):
         if getattr(m, name) % m.rational_groups:
             raise ConfigError(f"config field model.rational_groups = {m.rational_groups}: must divide "
                               f"model.{name} = {getattr(m, name)}")
+
+
+def _window_problem(offsets) -> str | None:
+    """What is wrong with a window's offsets, or None."""
+    if not isinstance(offsets, (tuple, list)) or not all(isinstance(o, int) and not isinstance(o, bool)
+                                                         for o in offsets):
+        return "expected a list of frame offsets (integers)"
+    if 1 not in offsets:
+        return "must hold 1, the pair's target frame K + 1"
+    if 0 in offsets:
+        return "must not hold 0: frame K is the pair's source, always seen"
+    if len(set(offsets)) != len(offsets):
+        return "holds an offset twice"
+    if max(abs(o) for o in offsets) > MAX_WINDOW_OFFSET:
+        return f"reaches beyond {MAX_WINDOW_OFFSET} frames from K"
+    return None
+
+
+def _check_temporal(cfg: TrainConfig) -> None:
+    """The temporal fields fit the method: the two-frame methods keep the defaults, and a
+    track or a segmentation loss needs the segmentation head."""
+    m = cfg.model
+    if cfg.method != "diff-t":
+        for name, value, default in (("model.window_offsets", m.window_offsets, (1,)), ("model.parts", m.parts, 0),
+                                     ("model.track_gain", m.track_gain, 0.0), ("seg_weight", cfg.seg_weight, 0.0),
+                                     ("model.multi_frame_cost", m.multi_frame_cost, False)):
+            if tuple(value) != default if isinstance(default, tuple) else value != default:
+                raise ConfigError(f"config field {name} = {value!r}: only method 'diff-t' (the temporal model) "
+                                  f"uses it; method {cfg.method!r} needs {default!r}")
+        return
+    for name, value in (("model.track_gain", m.track_gain), ("seg_weight", cfg.seg_weight)):
+        if value > 0 and m.parts == 0:
+            raise ConfigError(f"config field {name} = {value!r}: needs the segmentation head (model.parts > 0)")
+
+
+def protocol(m: ModelConfig) -> str:
+    """'two-frame', 'causal' or 'centred' (``PROTOCOLS``) of a model's window."""
+    if tuple(m.window_offsets) == (1,):
+        return "two-frame"
+    return "causal" if max(m.window_offsets) == 1 else "centred"
+
+
+def latency_frames(m: ModelConfig) -> int:
+    """Frames after K + 1 a prediction waits for (0 for two-frame and causal windows)."""
+    return max(m.window_offsets) - 1
 
 
 def load_config(name_or_path: str, **overrides) -> TrainConfig:

@@ -63,9 +63,10 @@ def split_bytes(shards, split: str | None) -> int:
     return sum((Path(shards) / f).stat().st_size for f in {s["file"] for s in ds.samples})
 
 
-def open_split(shards, split: str | None, in_memory: bool = False) -> ShardDataset:
-    """The samples of ``split`` with points in both frames; ShardError when there are none."""
-    ds = ShardDataset(shards, split, in_memory=in_memory)
+def open_split(shards, split: str | None, in_memory: bool = False, window_offsets: tuple[int, ...] = ()) -> ShardDataset:
+    """The samples of ``split`` with points in both frames; ShardError when there are none.
+    ``window_offsets``: the frames K + o each sample also carries (``ShardDataset``)."""
+    ds = ShardDataset(shards, split, in_memory=in_memory, window_offsets=window_offsets)
     ds.samples = [s for s in ds.samples if s["points"] > 0 and s["points_next"] > 0]
     if len(ds) == 0:
         raise ShardError(f"{shards}: split '{split}' has no samples with points in both frames")
@@ -78,8 +79,15 @@ class FixedSizePairs(torch.utils.data.Dataset):
     adds the sample's index (``index``, a 0-d int64 tensor) to each item."""
 
     def __init__(self, shards: ShardDataset, n_points: int, seed: int = 0, max_samples: int | None = None,
-                 augment: bool = False, with_index: bool = False):
+                 augment: bool = False, with_index: bool = False, window_offsets: tuple[int, ...] = (1,),
+                 labels: bool = False):
+        """``window_offsets`` other than (1,) add the window's other frames and
+        ``labels`` the part labels of frames K and K + 1 (see ``window_arrays``)."""
         self.shards = shards
+        self.context = context_offsets(window_offsets)
+        self.labels = labels
+        if self.context or labels:
+            shards.window_offsets = tuple(sorted(set(window_offsets) | {1}))
         self.with_index = with_index
         self.augment = augment
         self.n_points = n_points
@@ -100,9 +108,11 @@ class FixedSizePairs(torch.utils.data.Dataset):
         i2 = sample_or_pad(len(s["pc2"]), self.n_points, rng)
         arrays = {k: np.asarray(_field(s, k))[i1] for k in PER_POINT_1}
         arrays.update({k: np.asarray(s[k])[i2] for k in PER_POINT_2})
+        if self.context or self.labels:
+            arrays.update(window_arrays(s, self.context, self.labels, i1, i2, self.n_points, rng))
         if self.augment:
             R = random_radar_symmetry(rng)
-            for k in VECTORS:
+            for k in VECTORS + (("win_pc",) if self.context else ()):
                 arrays[k] = arrays[k] @ R.T
         out = {k: torch.as_tensor(v) for k, v in arrays.items()}
         for k in out:
@@ -111,6 +121,48 @@ class FixedSizePairs(torch.utils.data.Dataset):
         if self.with_index:  # which sample this is, for error messages
             out["index"] = torch.tensor(i)
         return out
+
+
+def context_offsets(window_offsets) -> tuple[int, ...]:
+    """The window's frames besides the pair's two, ascending: every offset but 1."""
+    return tuple(sorted(o for o in window_offsets if o != 1))
+
+
+def window_arrays(sample: dict, context: tuple[int, ...], labels: bool, i1: np.ndarray, i2: np.ndarray,
+                  n_points: int, rng: np.random.Generator) -> dict:
+    """The training arrays of a window, each frame sampled or padded to ``n_points``
+    (drawn after the pair's own two, so that a pair's points do not depend on its
+    window): win_pc (W, n, 3) m, win_feat (W, n, 2), win_valid (W,) for the ``context``
+    offsets (a frame the sequence lacks is frame K's points, marked invalid); with
+    ``labels``, part1 (n,) and part2 (n,), and win_part (W, n) (-1 where invalid)."""
+    window = sample["window"]
+    if labels and ("part" not in sample or "part" not in window.get(1, {})):
+        raise ShardError(f"{sample['sequence']} pair {sample['k']}: the shards carry no part labels for frames "
+                         "K and K + 1; the segmentation head needs them (model.parts > 0)")
+    out = {}
+    if labels:
+        out["part1"] = np.asarray(sample["part"], np.int64)[i1]
+        out["part2"] = np.asarray(window[1]["part"], np.int64)[i2]
+    if not context:
+        return out
+    pcs, feats, parts, valid = [], [], [], []
+    for o in context:
+        fr = window.get(o)
+        if fr is None:
+            pcs.append(np.asarray(sample["pc1"])[i1])
+            feats.append(np.asarray(sample["feat1"])[i1])
+            parts.append(np.full(n_points, -1, np.int64))
+            valid.append(False)
+            continue
+        idx = sample_or_pad(len(fr["points"]), n_points, rng)
+        pcs.append(fr["points"][idx])
+        feats.append(fr["feat"][idx])
+        parts.append(np.asarray(fr["part"], np.int64)[idx] if "part" in fr else np.full(n_points, -1, np.int64))
+        valid.append(True)
+    out.update(win_pc=np.stack(pcs), win_feat=np.stack(feats), win_valid=np.array(valid))
+    if labels:
+        out["win_part"] = np.stack(parts)
+    return out
 
 
 def to_batch(sample: dict, device="cpu") -> dict:

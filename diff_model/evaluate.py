@@ -12,7 +12,7 @@ import torch
 from mmflow_data.errors import UserError
 from mmflow_data.io import atomic_write
 
-from .config import ORACLE_PRIORS, TrainConfig
+from .config import MAX_WINDOW_OFFSET, ORACLE_PRIORS, TrainConfig
 from .data import open_split, require_prior, to_batch
 from .flow_matching import sample_flow, start_state
 from .network import DiFF
@@ -67,6 +67,15 @@ def subsample_cloud(sample: dict, max_points: int = MAX_EVAL_POINTS) -> tuple[di
         rows = np.sort(np.random.default_rng([int(sample["k"]), cloud]).choice(n, max_points, replace=False))
         out.update({f: np.asarray(sample[f])[rows] for f in names if f in sample})
         cut = True
+    if "window" in sample:
+        out["window"] = {}
+        for o, fr in sample["window"].items():
+            n = len(fr["points"])
+            if n > max_points:  # each window frame cut by its own draw
+                rows = np.sort(np.random.default_rng([int(sample["k"]), 2, o + MAX_WINDOW_OFFSET]).choice(
+                    n, max_points, replace=False))
+                fr, cut = {f: np.asarray(v)[rows] for f, v in fr.items()}, True
+            out["window"][o] = fr
     return out, cut
 
 
@@ -88,9 +97,10 @@ def evaluate(predictors: dict, shards, split: str = "test", progress: bool = Tru
     ``spread`` samples evenly spaced over the split."""
     from tqdm import tqdm
 
-    ds = open_split(shards, split)
+    offsets = sorted(set().union(*(getattr(p, "window_offsets", ()) for p in predictors.values())))
+    ds = open_split(shards, split, window_offsets=tuple(offsets))
     for pred in predictors.values():
-        if isinstance(pred, DiFFPredictor):
+        if getattr(pred, "prior", None):
             require_prior(ds, pred.prior)
     n = len(ds) if max_samples is None else min(len(ds), max_samples)
     picks = np.linspace(0, len(ds) - 1, n).round().astype(int) if spread and n < len(ds) else range(n)

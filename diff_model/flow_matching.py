@@ -69,9 +69,14 @@ def flow_matching_loss(net, batch: dict, cfg: TrainConfig, generator=None) -> to
              if cfg.model.use_features else (None, None))
     cond = st if cfg.model.conditioning == "dynamic" else s0
     v = net(xyz1, xyz2, *feats, cond, st, t)
+    return masked_velocity_mse(v, target, batch["flow_valid"])
+
+
+def masked_velocity_mse(v: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """The per-coordinate MSE of v (B, N, 3) against the target over the valid points
+    (B, N): sum over valid points of |v - target|^2 / (3 * their number)."""
     err = ((v - target) ** 2).sum(-1)
-    mask = batch["flow_valid"].float()
-    # the mean over valid points and over the 3 coordinates: a per-coordinate MSE
+    mask = valid.float()
     return (err * mask).sum() / mask.sum().clamp(min=1.0) / 3.0
 
 
@@ -83,12 +88,17 @@ def sample_flow(model: DiFF, xyz1, xyz2, feat1, feat2, s0, steps: int = 10) -> t
     m = model.cfg
     f1, f2 = (normalise_features(feat1, m), normalise_features(feat2, m)) if m.use_features else (None, None)
     enc = model.encode(xyz1, xyz2, f1, f2)
-    cache = model.decoder.prepare(model.condition(enc, s0))
-    B = xyz1.shape[0]
-    t = (torch.arange(steps, device=xyz1.device, dtype=torch.float32) / steps).repeat_interleave(B)
-    time_terms = model.decoder.time_term(t).view(steps, B, -1)  # every step's in one pass
-    scale = m.flow_scale_m
+    return euler_from_condition(model.decoder, model.condition(enc, s0), s0, steps, m.flow_scale_m)
+
+
+def euler_from_condition(decoder, c: torch.Tensor, s0: torch.Tensor, steps: int, flow_scale_m: float) -> torch.Tensor:
+    """S_1 from S_0 (B, N, 3) by ``steps`` Euler steps of the decoder's velocity under the
+    fixed condition c (B, N, c_dim): S <- S + v(S, i / steps, c) / steps."""
+    cache = decoder.prepare(c)
+    B = s0.shape[0]
+    t = (torch.arange(steps, device=s0.device, dtype=torch.float32) / steps).repeat_interleave(B)
+    time_terms = decoder.time_term(t).view(steps, B, -1)  # every step's in one pass
     s = s0
     for i in range(steps):
-        s = s + model.decoder.step(cache, s / scale, time_terms[i]) * (scale / steps)
+        s = s + decoder.step(cache, s / flow_scale_m, time_terms[i]) * (flow_scale_m / steps)
     return s

@@ -13,6 +13,7 @@ from .evaluate import DiFFPredictor
 from .flot import FLOT, FLOTPredictor, flot_loss
 from .flow_matching import flow_matching_loss
 from .network import DiFF
+from .temporal import TemporalDiFF, TemporalPredictor, temporal_loss
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,10 @@ METHODS: dict[str, Method] = {
                    uses_prior=True),
     "flot": Method(build=lambda cfg: FLOT(), loss=lambda net, batch, cfg, generator=None: flot_loss(net, batch),
                    predictor=lambda model, cfg, prior, steps, device: FLOTPredictor(model, device), uses_prior=False),
+    "diff-t": Method(build=lambda cfg: TemporalDiFF(cfg.model), loss=temporal_loss,
+                     predictor=lambda model, cfg, prior, steps, device: TemporalPredictor(model, cfg, prior, steps,
+                                                                                          device),
+                     uses_prior=True),
 }
 assert tuple(METHODS) == METHOD_NAMES, "config.METHOD_NAMES and methods.METHODS must list the same methods"
 

@@ -73,9 +73,10 @@ class Decoder(nn.Module):
     c, summed with c; KAN layers of ``decoder_widths`` and a linear head regress the
     velocity."""
 
-    def __init__(self, cfg: ModelConfig):
+    def __init__(self, cfg: ModelConfig, c_dim: int | None = None):
+        """``c_dim``: the condition's width, cost_width + width unless a model widens it."""
         super().__init__()
-        c_dim = cfg.cost_width + cfg.width
+        c_dim = c_dim or cfg.cost_width + cfg.width
         self.time_dim = cfg.time_dim
         self.time_mlp = nn.Sequential(nn.Linear(cfg.time_dim, c_dim), nn.SiLU(), nn.Linear(c_dim, c_dim))
         self.flow_mlp = nn.Sequential(nn.Linear(3, c_dim), nn.SiLU(), nn.Linear(c_dim, c_dim))

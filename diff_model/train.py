@@ -447,6 +447,17 @@ def train(shards, cfg: TrainConfig, out_dir, resume: bool = False, device: str |
             torch.distributed.destroy_process_group()
 
 
+def check_part_labels(split, cfg: TrainConfig) -> None:
+    """A segmentation head must have as many classes as the shards have part names."""
+    if cfg.model.parts == 0:
+        return
+    names = split.attrs().get("part_names")
+    if names is None or len(names) != cfg.model.parts:
+        raise TrainingError(f"{split.out_dir}: the shards name {0 if names is None else len(names)} parts, but "
+                            f"config field model.parts = {cfg.model.parts}; set model.parts to "
+                            f"{0 if names is None else len(names)}")
+
+
 def _train_in(shards, cfg, out_dir, ck, resume, dev, dist, progress, stop_after_epoch, amp, compile_decoder):
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
@@ -454,7 +465,9 @@ def _train_in(shards, cfg, out_dir, ck, resume, dev, dist, progress, stop_after_
     train_split = open_split(shards, "train", in_memory=split_bytes(shards, "train") <= IN_MEMORY_LIMIT_BYTES)
     if METHODS[cfg.method].uses_prior:
         require_prior(train_split, cfg.prior)
-    data = FixedSizePairs(train_split, cfg.n_points, cfg.seed, cfg.max_train_samples, cfg.augment, with_index=True)
+    check_part_labels(train_split, cfg)
+    data = FixedSizePairs(train_split, cfg.n_points, cfg.seed, cfg.max_train_samples, cfg.augment, with_index=True,
+                          window_offsets=cfg.model.window_offsets, labels=cfg.seg_weight > 0)
     model = build_model(cfg).to(dev)
     state = TrainState(model, make_optimizer(model, cfg), data_id=train_data_id(train_split))
     if resume and ck.exists():

@@ -277,8 +277,30 @@ class ShardFile:
                 raise ShardError(f"{self.path}: dataset '{name}' is unreadable ({exc})") from None
         return out
 
+    def window(self, k: int, offsets) -> dict[int, dict]:
+        """Frames K + o of this sequence for each o of ``offsets`` (never 0: frame K is the
+        pair's own) that the shard reaches from K without a gap in K and that are not
+        empty: o -> {"points" (N_o, 3) m, "feat" (N_o, 2) [velocity m/s, power], "part"
+        (N_o,) where stored}. A frame beyond a missing K is left out, never paired across
+        the gap; so is an empty one."""
+        out = {}
+        for o in offsets:
+            step = 1 if o > 0 else -1
+            if not all((k + j) in self for j in range(step, o + step, step)):
+                continue
+            fr = self.frame(k + o, WINDOW_FIELDS)
+            if fr["empty"] or "points" not in fr or not len(fr["points"]):
+                continue
+            out[int(o)] = {"points": fr["points"], "feat": _features(fr),
+                           **({"part": fr["part"]} if "part" in fr else {})}
+        return out
+
     def close(self) -> None:
         self.h5.close()
+
+
+#: The per-point fields of a window's frames (``ShardFile.window``).
+WINDOW_FIELDS = ("points", "velocity", "power", "part")
 
 
 def shard_root(shard: Path) -> Path | None:
@@ -443,11 +465,15 @@ class ShardDataset:
     source has them, plus 'sequence' and 'k'. Files open lazily, once per process;
     ``in_memory`` holds each file's datasets decoded in memory from its first use on
     (training reads every frame many times; see ``diff_model.data.IN_MEMORY_LIMIT_BYTES``).
+    With ``window_offsets`` a sample also holds ``window``: the frames K + o of its
+    sequence (``ShardFile.window``), for models that look at more than the pair.
     """
 
-    def __init__(self, out_dir: Path | str, split: str | None = None, in_memory: bool = False):
+    def __init__(self, out_dir: Path | str, split: str | None = None, in_memory: bool = False,
+                 window_offsets: tuple[int, ...] = ()):
         self.out_dir = Path(out_dir)
         self.in_memory = in_memory
+        self.window_offsets = tuple(window_offsets)
         index = load_index(self.out_dir)
         self.samples = [s for s in index["samples"] if split is None or s["split"] == split]
         self.split = split
@@ -494,6 +520,8 @@ class ShardDataset:
                 out[name] = g[name]
         if "raw_index" in h:
             out["raw_index2"] = h["raw_index"]
+        if self.window_offsets:
+            out["window"] = f.window(s["k"], self.window_offsets)
         return out
 
     def close(self) -> None:

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import click
 
+from diff_model.config import CAUSAL_WINDOW, CENTRED_WINDOW, temporal_fields
 from diff_model.intervals import curve_intervals, method_intervals, paired_against, per_pair_columns, per_subject_table
 from mmflow_data.errors import GuardedCommand
 from mmflow_data.io import atomic_write
@@ -31,6 +32,9 @@ VARIANTS = {
     "DiFF with MLP": ({"model": {"activation": "mlp"}}, "doppler"),
     "DiFF static conditioning": ({"model": {"conditioning": "static"}}, "doppler"),
     "flot": ({"method": "flot"}, None),
+    # temporal DiFF (diff_model.temporal) over the causal and the centred window
+    "DiFF-T causal": (temporal_fields(CAUSAL_WINDOW), "doppler"),
+    "DiFF-T centred": (temporal_fields(CENTRED_WINDOW), "doppler"),
 }
 #: What changed since the previously published report (commit 395b64c), said in the report.
 CHANGES_NOTE = (
@@ -42,10 +46,12 @@ CHANGES_NOTE = (
     "which people drive the means. The train and test subjects are the same as before.")
 #: Name prefix of the full model's extra-seed runs (reported for the spread, not in Table II).
 SEED_RUN = "DiFF seed "
-#: The default data and length, about 45 minutes on 2 cores: 4096 training pairs, since the
-#: study's scaling runs (pipelines/results/study.md) found DiFF's gain over its prior to grow
-#: with the number of pairs, whether from subjects or frames; 464 test pairs of 16 subjects.
-BENCH_TRAIN_SUBJECTS, BENCH_TRAIN_FRAMES = 512, 9
+#: The default data: 4096 training pairs, as 128 subjects x 33 frames, since the temporal
+#: models' windows (up to 10 frames) need sequences several windows long (the previous
+#: 512 x 9 held no centred window whole); the study's scaling runs found DiFF's gain over
+#: its prior to grow with the pairs, whether from subjects or frames. 464 test pairs of
+#: 16 subjects, the same subjects as before.
+BENCH_TRAIN_SUBJECTS, BENCH_TRAIN_FRAMES = 128, 33
 BENCH_TEST_SUBJECTS, BENCH_TEST_FRAMES = 16, 30
 BENCH_EPOCHS = 12
 #: Validation subjects (unseen, under test/lab2/, as many as test subjects): the learning

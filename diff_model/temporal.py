@@ -1,0 +1,204 @@
+"""Temporal DiFF (method 'diff-t'): DiFF that looks at a window of frames around the
+pair. Three additions, each off in the defaults, so that the paper's two-frame DiFF is
+its special case (``window_offsets`` (1,), ``parts`` 0, ``track_gain`` 0):
+
+- a part-segmentation head on the shared encoder (``parts`` classes), trained with
+  cross-entropy on the shards' part labels of frames K and K + 1 (``seg_weight``); at
+  test time the labels are predicted, nothing of the annotation is used;
+- a part-track start state: S_0 = the radial prior + lambda x the tangential share of the
+  velocity of the point's soft part centroid, fitted over the window
+  (``diff_model.track``); the flow-matching path runs from there;
+- a multi-frame cost volume (``multi_frame_cost``): besides the pair's, one cost volume
+  per other frame K + o of the window, of the source warped by o S_t against that frame.
+
+Frames of the window other than K and K + 1 (the context) are encoded without
+gradients: the encoder learns from the pair's two frames, and a context frame costs one
+forward pass instead of a forward and a backward pass.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .config import ModelConfig, TrainConfig, latency_frames, protocol
+from .data import context_offsets, to_batch
+from .evaluate import method_label
+from .flow_matching import euler_from_condition, masked_velocity_mse, rectified_path, start_state
+from .network import CostVolume, Decoder, DiFF, Encoded, normalise_features
+from .track import part_velocities, ragged_part_velocities, track_start
+
+#: The radar's frame rate (frames/s) used to state a centred window's latency in ms.
+FRAME_RATE_HZ = 30.0
+
+
+@dataclass
+class Context:
+    """The window's frames besides K and K + 1, at ``TemporalDiFF.context`` offsets:
+    xyz[w] (B, N_w, 3) m and features[w] (B, N_w, width) per frame (any sizes), valid
+    (B, W) whether the sequence holds the frame (an invalid one adds nothing)."""
+
+    xyz: list[torch.Tensor]
+    features: list[torch.Tensor]
+    valid: torch.Tensor
+
+
+class TemporalDiFF(DiFF):
+    """v_pred(S_t, t, c) from a window of frames; see the module's docstring."""
+
+    def __init__(self, cfg: ModelConfig, n_features: int = 2):
+        super().__init__(cfg, n_features)
+        self.context = context_offsets(cfg.window_offsets)
+        self.cost_offsets = self.context if cfg.multi_frame_cost else ()
+        self.context_costs = nn.ModuleList(CostVolume(cfg) for _ in self.cost_offsets)
+        if self.cost_offsets:
+            self.decoder = Decoder(cfg, cfg.cost_width * (1 + len(self.cost_offsets)) + cfg.width)
+        self.segment = nn.Linear(cfg.width, cfg.parts) if cfg.parts else None
+
+    def encode_context(self, xyz: list[torch.Tensor], features: list[torch.Tensor | None],
+                       centre: torch.Tensor) -> list[torch.Tensor]:
+        """Context frames through the shared encoder, centred on PC1's mean, without
+        gradients; frames of one size go through as one batch."""
+        with torch.no_grad():
+            if len({x.shape for x in xyz}) == 1:
+                W, (B, N, _) = len(xyz), xyz[0].shape
+                both = self.encoder(torch.cat(xyz), None if features[0] is None else torch.cat(features),
+                                    centre.repeat(W, 1, 1))
+                return list(both.view(W, B, N, -1).unbind(0))
+            return [self.encoder(x, f, centre) for x, f in zip(xyz, features)]
+
+    def condition_window(self, enc: Encoded, flow: torch.Tensor, ctx: Context | None) -> torch.Tensor:
+        """c = [pair's cost volume, one per ``cost_offsets`` frame (zero where invalid),
+        source features] (B, N, c_dim); the cost volume of frame K + o warps the source
+        by o x flow."""
+        parts = [self.cost(enc.xyz1, enc.f1, enc.xyz2, enc.f2, flow)]
+        for o, cost in zip(self.cost_offsets, self.context_costs):
+            w = self.context.index(o)
+            valid = ctx.valid[:, w].to(flow.dtype)[:, None, None]
+            parts.append(cost(enc.xyz1, enc.f1, ctx.xyz[w], ctx.features[w], o * flow) * valid)
+        parts.append(enc.f1)
+        return torch.cat(parts, dim=-1)
+
+    def part_weights(self, features: torch.Tensor) -> torch.Tensor:
+        """Soft part assignments (B, N, parts), detached: the track does not train the head."""
+        return F.softmax(self.segment(features), dim=-1).detach()
+
+    def track(self, enc: Encoded, ctx: Context | None, radial: torch.Tensor) -> torch.Tensor:
+        """The part-track start (B, N, 3) from ``radial``, the radial prior of frame K."""
+        if self.cfg.track_gain == 0 or self.segment is None:
+            return radial
+        ctx_xyz = ctx.xyz if ctx is not None else []
+        ctx_w = [self.part_weights(f) for f in ctx.features] if ctx is not None else []
+        w1, w2 = self.part_weights(enc.f1), self.part_weights(enc.f2)
+        offsets = torch.tensor((0, 1) + self.context, device=radial.device, dtype=radial.dtype)
+        ones = torch.ones(radial.shape[0], 2, dtype=torch.bool, device=radial.device)
+        valid = torch.cat([ones, ctx.valid], dim=1) if ctx is not None else ones
+        xyz, weights = [enc.xyz1, enc.xyz2, *ctx_xyz], [w1, w2, *ctx_w]
+        if len({x.shape[1] for x in xyz}) == 1:
+            v = part_velocities(offsets, torch.stack(xyz, 1), torch.stack(weights, 1), valid)
+        else:
+            v = ragged_part_velocities(offsets, xyz, weights, valid)
+        return track_start(radial, enc.xyz1, w1, v, self.cfg.track_gain)
+
+    def forward(self, batch: dict, cfg: TrainConfig, generator=None) -> dict:
+        """One training pass on a batch of fixed-size windows: the velocity and its
+        target on the rectified path from the track start, and the segmentation logits
+        of frames K and K + 1 (B, N, parts) with their labels, where there is a head."""
+        m = cfg.model
+        xyz1, xyz2 = batch["pc1"], batch["pc2"]
+        norm = (lambda f: normalise_features(f, m)) if m.use_features else (lambda f: None)
+        enc = self.encode(xyz1, xyz2, norm(batch["feat1"]), norm(batch["feat2"]))
+        ctx = None
+        if self.context:
+            xs = list(batch["win_pc"].unbind(1))
+            fs = [norm(f) for f in batch["win_feat"].unbind(1)]
+            ctx = Context(xs, self.encode_context(xs, fs, xyz1.mean(dim=1, keepdim=True)), batch["win_valid"])
+        radial = start_state(cfg.prior, batch["prior_doppler"], batch["prior_radial"], cfg, generator, xyz=xyz1)
+        s0 = self.track(enc, ctx, radial)
+        t = torch.rand(xyz1.shape[0], generator=generator, device=xyz1.device)
+        st, target = rectified_path(s0, batch["flow"], t)
+        c = self.condition_window(enc, st if m.conditioning == "dynamic" else s0, ctx)
+        out = {"velocity": self.velocity(c, st, t), "target": target}
+        if self.segment is not None and "part1" in batch:
+            out["seg_logits"] = torch.cat([self.segment(enc.f1), self.segment(enc.f2)], dim=1)
+            out["seg_labels"] = torch.cat([batch["part1"], batch["part2"]], dim=1)
+        return out
+
+
+def temporal_loss(net, batch: dict, cfg: TrainConfig, generator=None) -> torch.Tensor:
+    """The flow-matching MSE on the valid points plus ``seg_weight`` times the part
+    cross-entropy of frames K and K + 1. ``net`` is a TemporalDiFF or its DDP wrapper."""
+    out = net(batch, cfg, generator)
+    loss = masked_velocity_mse(out["velocity"], out["target"], batch["flow_valid"])
+    if cfg.seg_weight > 0:
+        logits = out["seg_logits"]
+        loss = loss + cfg.seg_weight * F.cross_entropy(logits.reshape(-1, logits.shape[-1]),
+                                                       out["seg_labels"].reshape(-1), ignore_index=-1)
+    return loss
+
+
+def temporal_name(m: ModelConfig, base: str = "DiFF-T") -> str:
+    """A method's name with its protocol and window, and a centred window's latency."""
+    kind = protocol(m)
+    frames = len(m.window_offsets) + 1
+    if kind == "centred":
+        lag = latency_frames(m)
+        return f"{base} centred {frames} frames (uses {lag} future frames, {lag * 1000 / FRAME_RATE_HZ:.0f} ms)"
+    return f"{base} {kind} {frames} frames"
+
+
+class TemporalPredictor:
+    """Temporal DiFF behind the baselines' interface, ``predict(sample) -> (N, 3)``
+    metres, on full clouds of any size; the sample carries its window (``evaluate``
+    loads ``window_offsets``). ``steps`` 0 returns the track start itself: the part track
+    with predicted labels and no flow network."""
+
+    def __init__(self, model: TemporalDiFF, cfg: TrainConfig, prior: str | None = None, steps: int | None = None,
+                 device: str | torch.device = "cpu"):
+        self.model, self.cfg = model.eval(), cfg
+        self.prior = prior or cfg.eval_prior
+        self.steps = cfg.steps if steps is None else steps
+        self.device = torch.device(device)
+        self.window_offsets = tuple(cfg.model.window_offsets)
+        base = "part track [predicted labels, no flow network]" if self.steps == 0 else "DiFF-T"
+        self.name = method_label(temporal_name(cfg.model, base), self.prior)
+
+    def _inputs(self, sample: dict) -> tuple[dict, Encoded, Context | None]:
+        m, model = self.cfg.model, self.model
+        b = to_batch(sample, self.device)
+        norm = (lambda f: normalise_features(f, m)) if m.use_features else (lambda f: None)
+        enc = model.encode(b["pc1"], b["pc2"], norm(b["feat1"]), norm(b["feat2"]))
+        if not model.context:
+            return b, enc, None
+        window = sample.get("window", {})
+        xs, fs, valid = [], [], []
+        for o in model.context:
+            fr = window.get(o)
+            valid.append(fr is not None)
+            xs.append(torch.as_tensor(np.asarray(fr["points"]), dtype=torch.float32, device=self.device)[None]
+                      if fr is not None else b["pc1"])
+            fs.append(norm(torch.as_tensor(fr["feat"], dtype=torch.float32, device=self.device)[None])
+                      if fr is not None else None)
+        centre = b["pc1"].mean(dim=1, keepdim=True)
+        feats = [model.encode_context([x], [f], centre)[0] if ok else enc.f1 for x, f, ok in zip(xs, fs, valid)]
+        return b, enc, Context(xs, feats, torch.tensor([valid], device=self.device))
+
+    @torch.no_grad()
+    def predict(self, sample: dict) -> np.ndarray:
+        b, enc, ctx = self._inputs(sample)
+        radial = start_state(self.prior, b["prior_doppler"], b["prior_radial"], self.cfg, noise=False, xyz=b["pc1"])
+        s0 = self.model.track(enc, ctx, radial)
+        if self.steps == 0:
+            return s0[0].double().cpu().numpy()
+        c = self.model.condition_window(enc, s0, ctx)
+        flow = euler_from_condition(self.model.decoder, c, s0, self.steps, self.cfg.model.flow_scale_m)
+        return flow[0].double().cpu().numpy()
+
+    @torch.no_grad()
+    def segment(self, sample: dict) -> np.ndarray:
+        """Predicted part labels (N,) of frame K."""
+        _, enc, _ = self._inputs(sample)
+        return self.model.segment(enc.f1)[0].argmax(-1).cpu().numpy()
