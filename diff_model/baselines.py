@@ -45,13 +45,13 @@ class PartTrack:
     of the fit; a part seen in fewer than two frames adds nothing."""
 
     def __init__(self, offsets: tuple[int, ...], parts: int, gain: float = 1.0):
-        from .config import ModelConfig, protocol
+        from .config import ModelConfig
+        from .temporal import temporal_name
 
         self.window_offsets = tuple(sorted(offsets))
         self.parts, self.gain = parts, gain
-        kind = protocol(ModelConfig(window_offsets=self.window_offsets))
-        self.name = (f"part track, {kind} {len(self.window_offsets) + 1} frames "
-                     "[oracle: ground-truth part labels]")
+        window = temporal_name(ModelConfig(window_offsets=self.window_offsets), "part track")
+        self.name = f"{window} [oracle: ground-truth part labels]"
 
     def predict(self, sample: dict) -> np.ndarray:
         import torch

@@ -108,10 +108,10 @@ class FixedSizePairs(torch.utils.data.Dataset):
         i2 = sample_or_pad(len(s["pc2"]), self.n_points, rng)
         arrays = {k: np.asarray(_field(s, k))[i1] for k in PER_POINT_1}
         arrays.update({k: np.asarray(s[k])[i2] for k in PER_POINT_2})
+        R = random_radar_symmetry(rng) if self.augment else None  # drawn before the window: the pair keeps its turn
         if self.context or self.labels:
             arrays.update(window_arrays(s, self.context, self.labels, i1, i2, self.n_points, rng))
-        if self.augment:
-            R = random_radar_symmetry(rng)
+        if R is not None:
             for k in VECTORS + (("win_pc",) if self.context else ()):
                 arrays[k] = arrays[k] @ R.T
         out = {k: torch.as_tensor(v) for k, v in arrays.items()}

@@ -48,3 +48,16 @@ def table_ii(rows: dict[str, dict], title: str = "") -> str:
         lines.append(f"| {name} | {m['epe3d_mm']:.2f} | {m['acc3d_strict']:.2f} | {m['acc3d_relax']:.2f} | "
                      + " | ".join(f"{d[b]:.2f}" for b in EPE_BIN_NAMES) + f" | {t} |")
     return "\n".join(lines)
+
+
+def segmentation_accuracy(predicted: list[np.ndarray], truth: list[np.ndarray], names: list[str]) -> dict:
+    """Part labels against the annotation's, pooled over every point of every sample:
+    the overall share correct and, per part of ``names`` present in the truth, its
+    recall (share of its points labelled so), in percent, with its number of points."""
+    pred = np.concatenate([np.asarray(p, np.int64) for p in predicted])
+    true = np.concatenate([np.asarray(t, np.int64) for t in truth])
+    if pred.shape != true.shape:
+        raise ValueError(f"{len(pred)} predicted labels for {len(true)} points")
+    per_part = {names[c]: {"recall": float(np.mean(pred[true == c] == c) * 100.0), "points": int(np.sum(true == c))}
+                for c in np.unique(true) if c < len(names)}
+    return {"accuracy": float(np.mean(pred == true) * 100.0), "points": int(len(true)), "per_part": per_part}

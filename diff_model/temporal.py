@@ -141,13 +141,14 @@ def temporal_loss(net, batch: dict, cfg: TrainConfig, generator=None) -> torch.T
 
 
 def temporal_name(m: ModelConfig, base: str = "DiFF-T") -> str:
-    """A method's name with its protocol and window, and a centred window's latency."""
+    """A method's name with its protocol and window; a centred one says how many future
+    frames it waits for, and for how long."""
     kind = protocol(m)
     frames = len(m.window_offsets) + 1
     if kind == "centred":
         lag = latency_frames(m)
-        return f"{base} centred {frames} frames (uses {lag} future frames, {lag * 1000 / FRAME_RATE_HZ:.0f} ms)"
-    return f"{base} {kind} {frames} frames"
+        return f"{base}, centred {frames} frames (uses {lag} future frames, {lag * 1000 / FRAME_RATE_HZ:.0f} ms)"
+    return f"{base}, {kind} {frames} frames"
 
 
 class TemporalPredictor:
@@ -163,7 +164,7 @@ class TemporalPredictor:
         self.steps = cfg.steps if steps is None else steps
         self.device = torch.device(device)
         self.window_offsets = tuple(cfg.model.window_offsets)
-        base = "part track [predicted labels, no flow network]" if self.steps == 0 else "DiFF-T"
+        base = "part track with predicted labels (no flow network)" if self.steps == 0 else "DiFF-T"
         self.name = method_label(temporal_name(cfg.model, base), self.prior)
 
     def _inputs(self, sample: dict) -> tuple[dict, Encoded, Context | None]:

@@ -186,7 +186,8 @@ def run_benchmark(out: Path, train_subjects: int = BENCH_TRAIN_SUBJECTS, test_su
         "ablation_pairs": {n: paired_against(per_sample, n, "DiFF") for n in per_sample
                            if n in ABLATION_ROWS and n != "DiFF" or n.startswith(SEED_RUN)},
         "curve_intervals": {n: curve_intervals(c) for n, c in curves.items()},
-        "per_pair": per_pair_columns(per_sample)}
+        "per_pair": per_pair_columns(per_sample), "oracle_name": oracle_name,
+        "segmentation": segmentation_scores(trained, shards)}
     command = (f"python -m pipelines.benchmark --train-subjects {train_subjects} --test-subjects {test_subjects} "
                f"--frames {frames} --test-frames {test_frames or frames} --epochs {base.epochs} --config {config} "
                f"--diff-seeds {diff_seeds} --variants {shlex.quote(','.join(n for n in plan if not n.startswith(SEED_RUN)))} "
@@ -205,7 +206,7 @@ def render_from_results(out: Path, publish: Path | None = None, command: str | N
     results = {name: {"aggregate": agg, "per_sample": [
         {"sequence": q, "k": k, **{m: columns[name][m][i] for m in columns[name]}} for i, (q, k) in enumerate(pairs)]}
         for name, agg in res["methods"].items()}
-    oracle_name = next(n for n in results if "oracle" in n)
+    oracle_name = res.get("oracle_name") or next(n for n in results if "oracle" in n)
     base = from_dict(res["configs"]["DiFF"])
     return write_benchmark_report(Path(out), command or res["command"], base, results, oracle_name, res, publish)
 
@@ -298,12 +299,48 @@ def evaluate_all(trained: dict, shards: Path, progress: bool):
     from diff_model.evaluate import DiFFPredictor, evaluate
     from diff_model.methods import predictor_for
 
-    preds = {name: predictor_for(model, cfg, prior) for name, (model, cfg, prior) in trained.items()}
+    preds = {name: predictor_for(model, cfg, prior) for name, (model, cfg, prior) in trained.items()
+             if cfg.method != "diff-t"}
+    preds.update(temporal_predictors(trained))
     model, cfg, _ = trained["DiFF"]
     oracle = DiFFPredictor(model, cfg, prior="radial_gt")  # reported apart, labelled as an oracle
     preds[oracle.name] = oracle
     preds.update({k: c() for k, c in UNTRAINED.items()})
     return evaluate(preds, shards, "test", progress=progress), oracle.name
+
+
+def temporal_predictors(trained: dict) -> dict:
+    """For every trained temporal DiFF, named with its protocol and window: the model,
+    its track start alone (predicted labels, no flow network), and the hand-built track
+    on the shards' own labels (an oracle, named so), over the same window."""
+    from diff_model.baselines import PartTrack
+    from diff_model.methods import predictor_for
+
+    preds = {}
+    for model, cfg, prior in (v for v in trained.values() if v[1].method == "diff-t"):
+        for p in (predictor_for(model, cfg, prior), predictor_for(model, cfg, prior, steps=0),
+                  PartTrack(cfg.model.window_offsets, cfg.model.parts)):
+            preds[p.name] = p
+    return preds
+
+
+def segmentation_scores(trained: dict, shards: Path) -> dict:
+    """Each temporal DiFF's part-label accuracy on frame K of every test pair, overall
+    and per part (``diff_model.metrics.segmentation_accuracy``), keyed by the model's name."""
+    from diff_model.data import open_split
+    from diff_model.metrics import segmentation_accuracy
+    from diff_model.methods import predictor_for
+
+    ds = open_split(shards, "test")
+    names = list(ds.attrs().get("part_names", []))
+    samples = [ds[i] for i in range(len(ds))]
+    out = {}
+    for model, cfg, prior in (v for v in trained.values() if v[1].method == "diff-t" and v[1].model.parts):
+        p = predictor_for(model, cfg, prior)
+        window_ds = open_split(shards, "test", window_offsets=p.window_offsets)
+        predicted = [p.segment(window_ds[i]) for i in range(len(window_ds))]
+        out[p.name] = segmentation_accuracy(predicted, [s["part"] for s in samples], names)
+    return out
 
 
 def steps_sweep(model, cfg, shards: Path, sweep_steps, sweep_samples: int) -> dict:
@@ -457,6 +494,44 @@ def milliflow_rows(mf: dict) -> list[str]:
             table_ii(mf["methods"], "milliFlow format — rows marked oracle use the oracle radial prior"), ""]
 
 
+#: The temporal model's targets (issue #21): EPE3D as a ratio to the measured Doppler
+#: prior's, per protocol.
+TEMPORAL_TARGETS = {"causal": 0.65, "centred": 0.5}
+
+
+def temporal_rows(honest: dict, intervals: dict | None, segmentation: dict) -> list[str]:
+    """The temporal section: each protocol's temporal DiFF beside its track start with
+    predicted labels, the ratios to the prior with their intervals and targets, and the
+    segmentation head's accuracy."""
+    names = [n for n in honest if n.startswith(("DiFF-T", "part track"))]
+    if not names:
+        return []
+    prior = honest["doppler"]
+    md = ["## Temporal DiFF", "",
+          "The same test pairs as every row above. *Causal* sees frames up to K + 1 (online use); *centred* also "
+          "frames after K + 1 (offline annotation: its latency is in its name). The track rows are DiFF-T's start "
+          "state alone: the measured Doppler prior plus the tangential velocity of each point's part, fitted over "
+          "the window with the labels DiFF-T's segmentation head predicts.", "",
+          "| Method | EPE3D (mm) | ÷ Doppler prior [95 % interval] | Acc3D Strict (%) | target ÷ prior |",
+          "|---|---|---|---|---|"]
+    for n in names:
+        m = honest[n]
+        ratio = m["epe3d_mm"] / prior["epe3d_mm"]
+        ci = ((intervals or {}).get("methods", {}).get(n, {}).get("ratio_to_prior") or {}).get("ci95")
+        kind = "centred" if "centred" in n else "causal"
+        target = TEMPORAL_TARGETS[kind] if n.startswith("DiFF-T") else None
+        md.append(f"| {n} | {m['epe3d_mm']:.2f} | {ratio:.2f}" + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else "")
+                  + f" | {m['acc3d_strict']:.2f} (prior {prior['acc3d_strict']:.2f}) | "
+                  + (f"≤ {target:.2f}: {'met' if ratio <= target else '**not met**'}" if target else "–") + " |")
+    md.append("")
+    for n, seg in segmentation.items():
+        worst = sorted(seg["per_part"].items(), key=lambda kv: kv[1]["recall"])[:3]
+        md.append(f"Segmentation head of {n}: {seg['accuracy']:.1f} % of {seg['points']} test points labelled with "
+                  f"their annotated part; weakest parts " + ", ".join(f"{k} {v['recall']:.0f} %" for k, v in worst)
+                  + ".")
+    return md + [""]
+
+
 def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_name: str, res: dict,
                            publish: Path | None) -> Path:
     """report.md, the plots and results.json (with the aggregates), copied to ``publish``."""
@@ -501,8 +576,10 @@ def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_
            "(low: the subject moves along the line of sight, which Doppler sees), and each method's ratio to the "
            "prior on that subject's pairs.", "", *per_subject_rows(res["per_subject"], honest), ""]
           if res.get("per_subject") else []),
-        "With the ground-truth radial prior at test time (an oracle, for reference only):", "",
-        table_ii({oracle_name: aggregates[oracle_name]}), "",
+        *temporal_rows(honest, intervals, res.get("segmentation") or {}),
+        "With the ground truth at test time (oracles, for reference only): DiFF from the ground-truth radial prior, "
+        "and the part track on the annotation's own part labels:", "",
+        table_ii({k: v for k, v in aggregates.items() if "oracle" in k}), "",
         "## Table III layout (ablations)", "", *abl, "",
         "## Cumulative EPE3D", "", f"![cumulative EPE3D]({cum.name})", "",
         "## Learning curves", "",

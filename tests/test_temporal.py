@@ -1,0 +1,182 @@
+"""Temporal DiFF: the shards' windows, the part track's arithmetic, the temporal model as
+a superset of the paper's DiFF, and its configs' refusals."""
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from diff_model.baselines import PartTrack
+from diff_model.config import CONFIGS, ConfigError, from_dict, protocol
+from diff_model.data import FixedSizePairs, open_split, random_radar_symmetry
+from diff_model.evaluate import DiFFPredictor, evaluate
+from diff_model.flow_matching import flow_matching_loss
+from diff_model.metrics import segmentation_accuracy
+from diff_model.network import DiFF
+from diff_model.temporal import TemporalDiFF, TemporalPredictor, temporal_loss
+from diff_model.track import part_velocities, ragged_part_velocities, track_start, weighted_slope
+from mmflow_data.shards import ShardFile, write_sequence_shard
+
+
+def _frames(ks, n=6, seed=0, empty=()):
+    rng = np.random.default_rng(seed)
+    return {k: {"points": rng.normal(size=(0 if k in empty else n, 3)), "power": rng.normal(size=0 if k in empty else n),
+                "velocity": rng.normal(size=0 if k in empty else n),
+                "part": rng.integers(0, 3, 0 if k in empty else n).astype(np.uint8), "empty": k in empty}
+            for k in ks}
+
+
+def test_windows_stop_at_gaps_and_ends_and_skip_empty_frames(tmp_path):
+    """Frames 0..3, 5..7 (4 missing), 6 empty: from K = 2 the window reaches back to 0 and
+    forward to 3, never across the gap to 5; from K = 5, frame 6 is empty and 7 lies
+    beyond it in K but not across a gap, so 7 is kept."""
+    path = tmp_path / "s.h5"
+    write_sequence_shard(path, _frames([0, 1, 2, 3, 5, 6, 7], empty=(6,)), {"split": "train", "sequence": "s"})
+    sf = ShardFile(path)
+    offsets = (-3, -2, -1, 1, 2, 3)
+    assert sorted(sf.window(2, offsets)) == [-2, -1, 1]
+    assert sorted(sf.window(5, offsets)) == [2]
+    got = sf.window(2, offsets)[-2]
+    assert np.allclose(got["points"], sf.frame(0)["points"]) and got["feat"].shape == (6, 2)
+    assert np.array_equal(got["part"], sf.frame(0)["part"])
+    sf.close()
+
+
+def test_weighted_slope_equals_numpy_polyfit():
+    rng = np.random.default_rng(1)
+    offsets = np.array([-3.0, -1.0, 0.0, 1.0, 4.0])
+    values = rng.normal(size=(2, 5, 3, 3))
+    weights = rng.uniform(0.5, 3.0, size=(2, 5, 3))
+    weights[1, :, 2] = [0, 0, 2.0, 0, 0]  # one frame only: undetermined, zero
+    got = weighted_slope(torch.tensor(offsets), torch.tensor(values), torch.tensor(weights)).numpy()
+    for b in range(2):
+        for p in range(3):
+            if b == 1 and p == 2:
+                assert np.all(got[b, p] == 0)
+                continue
+            for c in range(3):  # polyfit's weights multiply the residuals: sqrt of ours
+                slope = np.polyfit(offsets, values[b, :, p, c], 1, w=np.sqrt(weights[b, :, p]))[0]
+                assert got[b, p, c] == pytest.approx(slope, rel=1e-9, abs=1e-12)
+
+
+def test_track_recovers_rigid_part_translations_and_drops_invalid_frames():
+    """Every part moving at its own constant velocity: with its labels the track's slope
+    is that velocity, and the start is the radial prior plus its tangential share, which
+    with the true radial share is the velocity itself. An invalid frame (moved far away)
+    is ignored."""
+    rng = np.random.default_rng(2)
+    offsets = torch.tensor([-2.0, -1.0, 0.0, 1.0, 2.0])
+    labels = rng.integers(0, 3, 40)
+    v = rng.normal(scale=0.01, size=(3, 3))
+    base = rng.normal(size=(40, 3)) + [0, 3.5, 0]
+    xyz = np.stack([base + o * v[labels] for o in offsets.numpy()])
+    xyz[4] += 10.0
+    weights = np.eye(3)[labels][None].repeat(5, 0)
+    valid = torch.tensor([[True, True, True, True, False]])
+    got = part_velocities(offsets, torch.tensor(xyz)[None], torch.tensor(weights)[None], valid)
+    assert np.allclose(got[0].numpy(), v, atol=1e-12)
+    ragged = ragged_part_velocities(offsets, [torch.tensor(x)[None] for x in xyz],
+                                    [torch.tensor(w)[None] for w in weights], valid)
+    assert torch.allclose(ragged, got)
+    r = base / np.linalg.norm(base, axis=1, keepdims=True)
+    radial = (v[labels] * r).sum(1, keepdims=True) * r
+    s0 = track_start(torch.tensor(radial)[None], torch.tensor(base)[None], torch.tensor(weights[2])[None], got, 1.0)
+    assert np.allclose(s0[0].numpy(), v[labels], atol=1e-12)
+
+
+def test_track_start_follows_the_radar_symmetry():
+    """Turning the scene about the radar's vertical axis (and mirroring it) turns the
+    track start with it: the augmentation keeps the track's meaning."""
+    g = torch.Generator().manual_seed(0)
+    xyz = torch.randn(1, 5, 30, 3, generator=g, dtype=torch.float64) + torch.tensor([0.0, 3.5, 0.0])
+    w = torch.softmax(torch.randn(1, 5, 30, 4, generator=g, dtype=torch.float64), -1)
+    radial = torch.randn(1, 30, 3, generator=g, dtype=torch.float64) * 0.01
+    offsets = torch.tensor([-2.0, -1.0, 0.0, 1.0, 2.0])
+    valid = torch.ones(1, 5, dtype=torch.bool)
+    for seed in range(4):
+        R = torch.tensor(random_radar_symmetry(np.random.default_rng(seed)))
+        def start(x, rad):
+            return track_start(rad, x[:, 2], w[:, 2], part_velocities(offsets, x, w, valid), 1.0)
+        assert torch.allclose(start(xyz @ R.T, radial @ R.T), start(xyz, radial) @ R.T, atol=1e-12)
+
+
+def test_training_windows_turn_with_the_pair_and_offsets_one_change_nothing(shard_dir, monkeypatch):
+    split = open_split(shard_dir, "train")
+    plain = FixedSizePairs(split, 32, seed=4, augment=True)[3]
+    same = FixedSizePairs(open_split(shard_dir, "train"), 32, seed=4, augment=True, window_offsets=(1,))[3]
+    assert set(plain) == set(same) and all(torch.equal(plain[k], same[k]) for k in plain)
+    win = FixedSizePairs(open_split(shard_dir, "train"), 32, seed=4, augment=True, window_offsets=(-2, -1, 1, 2),
+                         labels=True)[3]
+    assert all(torch.equal(plain[k], win[k]) for k in plain)  # the pair's own points do not depend on the window
+    assert win["win_pc"].shape == (3, 32, 3) and win["win_valid"].dtype == torch.bool
+    assert win["part1"].shape == (32,) and win["win_part"].shape == (3, 32)
+    # one turn for every frame of the window
+    R = random_radar_symmetry(np.random.default_rng(9))
+    items = {}
+    for name, turn in (("turned", R), ("still", np.eye(3))):
+        monkeypatch.setattr("diff_model.data.random_radar_symmetry", lambda rng, turn=turn: turn)
+        items[name] = FixedSizePairs(open_split(shard_dir, "train"), 32, seed=4, augment=True,
+                                     window_offsets=(-2, -1, 1, 2))[3]
+    Rt = torch.tensor(R.T, dtype=torch.float32)
+    for key in ("pc1", "pc2", "win_pc", "flow"):
+        assert torch.allclose(items["turned"][key], items["still"][key] @ Rt, atol=1e-6)
+
+
+def test_default_temporal_model_is_the_paper_diff(shard_dir):
+    """method diff-t with the defaults (window (1,), no head, no track): the same
+    parameters, loss and predictions as the two-frame DiFF."""
+    cfg = CONFIGS["tiny"]
+    t_cfg = replace(cfg, method="diff-t")
+    torch.manual_seed(0)
+    two = DiFF(cfg.model)
+    temporal = TemporalDiFF(t_cfg.model)
+    assert two.state_dict().keys() == temporal.state_dict().keys()
+    temporal.load_state_dict(two.state_dict())
+    batch = next(iter(torch.utils.data.DataLoader(FixedSizePairs(open_split(shard_dir, "train"), 32, seed=1), 4)))
+    a = flow_matching_loss(two, batch, cfg, torch.Generator().manual_seed(5))
+    b = temporal_loss(temporal, batch, t_cfg, torch.Generator().manual_seed(5))
+    assert torch.equal(a, b)
+    res = evaluate({"two": DiFFPredictor(two, cfg), "t": TemporalPredictor(temporal, t_cfg)}, shard_dir, "test",
+                   progress=False, max_samples=3, warmup=0)
+    for x, y in zip(res["two"]["per_sample"], res["t"]["per_sample"]):
+        assert x["epe3d_mm"] == y["epe3d_mm"]
+
+
+def test_temporal_model_predicts_every_pair_of_a_short_sequence(shard_dir, tmp_path):
+    """A centred window longer than the 8-frame test sequence: every pair still gets a
+    prediction (the missing frames masked), and the track baselines score the same pairs."""
+    from diff_model.train import model_from_checkpoint, train
+
+    cfg = replace(CONFIGS["tiny-t-centred"], epochs=1)
+    train(shard_dir, cfg, tmp_path / "run", progress=False)
+    model, cfg = model_from_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert isinstance(model, TemporalDiFF) and protocol(cfg.model) == "centred"
+    preds = {"t": TemporalPredictor(model, cfg), "track": TemporalPredictor(model, cfg, steps=0),
+             "gt": PartTrack(cfg.model.window_offsets, cfg.model.parts)}
+    res = evaluate(preds, shard_dir, "test", progress=False, warmup=0)
+    n = len(open_split(shard_dir, "test"))
+    for r in res.values():
+        assert len(r["per_sample"]) == n and np.isfinite(r["aggregate"]["epe3d_mm"])
+    assert "oracle" in preds["gt"].name and "future frames" in preds["t"].name
+
+
+@pytest.mark.parametrize("offsets, words", [([-1, 2], "must hold 1"), ([1, 1, -1], "twice"), ([0, 1], "not hold 0"),
+                                            ([1, 99], "beyond"), ([1, "2"], "integers")])
+def test_bad_window_offsets_are_refused_naming_the_field(offsets, words):
+    with pytest.raises(ConfigError, match=rf"model.window_offsets.*{words}"):
+        from_dict({"name": "tiny-t-causal", "model": {"window_offsets": offsets}})
+
+
+def test_temporal_fields_on_a_two_frame_method_are_refused():
+    with pytest.raises(ConfigError, match="model.window_offsets.*only method 'diff-t'"):
+        from_dict({"name": "tiny", "model": {"window_offsets": [-1, 1]}})
+    with pytest.raises(ConfigError, match="track_gain.*segmentation head"):
+        from_dict({"name": "tiny-t-causal", "model": {"parts": 0}, "seg_weight": 0.0})
+
+
+def test_segmentation_accuracy_counts_points_per_part():
+    got = segmentation_accuracy([np.array([0, 1, 1]), np.array([2, 2])], [np.array([0, 1, 2]), np.array([2, 0])],
+                                ["a", "b", "c"])
+    assert got["accuracy"] == pytest.approx(60.0) and got["points"] == 5
+    assert got["per_part"]["a"] == {"recall": 50.0, "points": 2}
+    assert got["per_part"]["c"]["recall"] == 50.0 and got["per_part"]["b"]["recall"] == 100.0
