@@ -71,8 +71,8 @@ def subsample_cloud(sample: dict, max_points: int = MAX_EVAL_POINTS) -> tuple[di
         out["window"] = {}
         for o, fr in sample["window"].items():
             n = len(fr["points"])
-            if n > max_points:  # each window frame cut by its own draw
-                rows = np.sort(np.random.default_rng([int(sample["k"]), 2, o + MAX_WINDOW_OFFSET]).choice(
+            if n > max_points:  # a frame's window rows are the same for every pair that sees it
+                rows = np.sort(np.random.default_rng([int(sample["k"]) + o + MAX_WINDOW_OFFSET, 2]).choice(
                     n, max_points, replace=False))
                 fr, cut = {f: np.asarray(v)[rows] for f, v in fr.items()}, True
             out["window"][o] = fr

@@ -12,8 +12,10 @@ its special case (``window_offsets`` (1,), ``parts`` 0, ``track_gain`` 0):
   per other frame K + o of the window, of the source warped by o S_t against that frame.
 
 Frames of the window other than K and K + 1 (the context) are encoded without
-gradients: the encoder learns from the pair's two frames, and a context frame costs one
-forward pass instead of a forward and a backward pass.
+gradients, each centred on its own mean: the encoder learns from the pair's two frames, a
+context frame costs one forward pass instead of a forward and a backward pass, and its
+encoding does not depend on the pair that asks for it, so that evaluation encodes each
+frame once for every pair whose window holds it (``TemporalPredictor``).
 """
 from __future__ import annotations
 
@@ -58,17 +60,18 @@ class TemporalDiFF(DiFF):
             self.decoder = Decoder(cfg, cfg.cost_width * (1 + len(self.cost_offsets)) + cfg.width)
         self.segment = nn.Linear(cfg.width, cfg.parts) if cfg.parts else None
 
-    def encode_context(self, xyz: list[torch.Tensor], features: list[torch.Tensor | None],
-                       centre: torch.Tensor) -> list[torch.Tensor]:
-        """Context frames through the shared encoder, centred on PC1's mean, without
-        gradients; frames of one size go through as one batch."""
+    def encode_context(self, xyz: list[torch.Tensor], features: list[torch.Tensor | None]) -> list[torch.Tensor]:
+        """Context frames xyz[w] (B, N_w, 3) through the shared encoder, each centred on its
+        own mean, without gradients -> (B, N_w, width) each; frames of one size go
+        through as one batch."""
         with torch.no_grad():
             if len({x.shape for x in xyz}) == 1:
                 W, (B, N, _) = len(xyz), xyz[0].shape
-                both = self.encoder(torch.cat(xyz), None if features[0] is None else torch.cat(features),
-                                    centre.repeat(W, 1, 1))
+                stacked = torch.cat(xyz)
+                both = self.encoder(stacked, None if features[0] is None else torch.cat(features),
+                                    stacked.mean(dim=1, keepdim=True))
                 return list(both.view(W, B, N, -1).unbind(0))
-            return [self.encoder(x, f, centre) for x, f in zip(xyz, features)]
+            return [self.encoder(x, f, x.mean(dim=1, keepdim=True)) for x, f in zip(xyz, features)]
 
     def condition_window(self, enc: Encoded, flow: torch.Tensor, ctx: Context | None) -> torch.Tensor:
         """c = [pair's cost volume, one per ``cost_offsets`` frame (zero where invalid),
@@ -115,7 +118,7 @@ class TemporalDiFF(DiFF):
         if self.context:
             xs = list(batch["win_pc"].unbind(1))
             fs = [norm(f) for f in batch["win_feat"].unbind(1)]
-            ctx = Context(xs, self.encode_context(xs, fs, xyz1.mean(dim=1, keepdim=True)), batch["win_valid"])
+            ctx = Context(xs, self.encode_context(xs, fs), batch["win_valid"])
         radial = start_state(cfg.prior, batch["prior_doppler"], batch["prior_radial"], cfg, generator, xyz=xyz1)
         s0 = self.track(enc, ctx, radial)
         t = torch.rand(xyz1.shape[0], generator=generator, device=xyz1.device)
@@ -166,6 +169,17 @@ class TemporalPredictor:
         self.window_offsets = tuple(cfg.model.window_offsets)
         base = "part track with predicted labels (no flow network)" if self.steps == 0 else "DiFF-T"
         self.name = method_label(temporal_name(cfg.model, base), self.prior)
+        self._encoded: dict[tuple, torch.Tensor] = {}  # (sequence, frame K + o, points) -> features
+
+    def _context_features(self, sample: dict, o: int, xyz: torch.Tensor, feat) -> torch.Tensor:
+        """A context frame's encoding, computed once while the pairs of its window pass
+        by (pairs come in sequence order; the cache keeps one window's worth)."""
+        key = (sample.get("sequence"), int(sample["k"]) + o, xyz.shape[1])
+        if key not in self._encoded:
+            if len(self._encoded) > 2 * len(self.window_offsets) + 2:
+                self._encoded.pop(next(iter(self._encoded)))
+            self._encoded[key] = self.model.encode_context([xyz], [feat])[0]
+        return self._encoded[key]
 
     def _inputs(self, sample: dict) -> tuple[dict, Encoded, Context | None]:
         m, model = self.cfg.model, self.model
@@ -175,16 +189,18 @@ class TemporalPredictor:
         if not model.context:
             return b, enc, None
         window = sample.get("window", {})
-        xs, fs, valid = [], [], []
+        xs, feats, valid = [], [], []
         for o in model.context:
             fr = window.get(o)
             valid.append(fr is not None)
-            xs.append(torch.as_tensor(np.asarray(fr["points"]), dtype=torch.float32, device=self.device)[None]
-                      if fr is not None else b["pc1"])
-            fs.append(norm(torch.as_tensor(fr["feat"], dtype=torch.float32, device=self.device)[None])
-                      if fr is not None else None)
-        centre = b["pc1"].mean(dim=1, keepdim=True)
-        feats = [model.encode_context([x], [f], centre)[0] if ok else enc.f1 for x, f, ok in zip(xs, fs, valid)]
+            if fr is None:  # masked: frame K's own points and features stand in
+                xs.append(b["pc1"])
+                feats.append(enc.f1)
+                continue
+            x = torch.as_tensor(np.asarray(fr["points"]), dtype=torch.float32, device=self.device)[None]
+            f = norm(torch.as_tensor(np.asarray(fr["feat"]), dtype=torch.float32, device=self.device)[None])
+            xs.append(x)
+            feats.append(self._context_features(sample, o, x, f))
         return b, enc, Context(xs, feats, torch.tensor([valid], device=self.device))
 
     @torch.no_grad()

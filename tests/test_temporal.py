@@ -158,6 +158,13 @@ def test_temporal_model_predicts_every_pair_of_a_short_sequence(shard_dir, tmp_p
     for r in res.values():
         assert len(r["per_sample"]) == n and np.isfinite(r["aggregate"]["epe3d_mm"])
     assert "oracle" in preds["gt"].name and "future frames" in preds["t"].name
+    # each context frame encoded once for all the pairs that see it: the same flows as
+    # encoding every window afresh
+    ds = open_split(shard_dir, "test", window_offsets=cfg.model.window_offsets)
+    shared = TemporalPredictor(model, cfg)
+    for i in range(len(ds)):
+        assert np.array_equal(shared.predict(ds[i]), TemporalPredictor(model, cfg).predict(ds[i]))
+    assert len(shared._encoded) > 0
 
 
 @pytest.mark.parametrize("offsets, words", [([-1, 2], "must hold 1"), ([1, 1, -1], "twice"), ([0, 1], "not hold 0"),
