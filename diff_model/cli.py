@@ -14,6 +14,8 @@ from .config import ACTIVATIONS, CONDITIONINGS, CONFIGS, ORACLE_PRIORS, PRIORS
 from .train import AMP_CHOICES
 
 DEVICE_HELP = "auto (CUDA when available), cpu, cuda, cuda:N or mps."
+#: The most starts --samples takes: each is a full ODE run of the pair (the encoder once).
+MAX_SAMPLES = 256
 
 
 @click.group(cls=GuardedGroup, context_settings={"help_option_names": ["-h", "--help"]})
@@ -70,7 +72,13 @@ def train(shards, config, out, resume, overwrite, epochs, prior, activation, con
 @click.option("--baselines", default="zero,doppler,nearest", show_default=True, help="Comma-separated, or ''.")
 @click.option("--out", type=click.Path(path_type=Path), default=None, help="Report folder (default: beside the checkpoint).")
 @click.option("--device", default="auto", show_default=True, help=DEVICE_HELP)
-def evaluate(shards, ckpt, steps, prior, split, baselines, out, device):
+@click.option("--samples", type=click.IntRange(min=1, max=MAX_SAMPLES), default=1, show_default=True,
+              help="DiFF only: the mean of this many flows from noisy starts, with their spread's calibration "
+                   "(coverage against the nominal, AUROC for Acc3D Strict failures) in metrics.json.")
+@click.option("--spread-scale", type=click.FloatRange(min=0.0, min_open=True), default=1.0, show_default=True,
+              help="Multiply the spread by this before scoring its calibration: fit it on validation subjects "
+                   "(the median_calibration_factor of an eval on --split val), never on the test subjects.")
+def evaluate(shards, ckpt, steps, prior, split, baselines, out, device, samples, spread_scale):
     """Evaluate a checkpoint (and baselines): metrics.json and a Table II-style table.md."""
     from mmflow_data.shards import ShardDataset
 
@@ -83,7 +91,7 @@ def evaluate(shards, ckpt, steps, prior, split, baselines, out, device):
     refuse_overlap(out.resolve(), [Path(ckpt).resolve(), Path(shards).resolve()])
     dev = resolve_device(device)
     model, cfg = model_from_checkpoint(ckpt, device=dev)
-    d = predictor_for(model, cfg, prior, steps, dev)
+    d = predictor_for(model, cfg, prior, steps, dev, samples=samples, spread_scale=spread_scale)
     preds = {d.name: d}
     names = [b for b in baselines.split(",") if b]
     if "doppler" in names and not ShardDataset(shards).has_doppler:
@@ -103,6 +111,9 @@ def evaluate(shards, ckpt, steps, prior, split, baselines, out, device):
         title += f" — {ORACLE_PRIORS[prior]}"
     mpath, tpath = write_report(res, out, title=title)
     click.echo(tpath.read_text())
+    spread_info = res[d.name]["aggregate"].get("uncertainty")
+    if spread_info:
+        click.echo(spread_sentence(spread_info))
     click.echo(f"wrote {mpath} and {tpath}")
 
 
@@ -113,8 +124,13 @@ def evaluate(shards, ckpt, steps, prior, split, baselines, out, device):
 @click.option("--steps", type=click.IntRange(min=1), default=10, show_default=True)
 @click.option("--prior", type=click.Choice(PRIORS), default="doppler", show_default=True)
 @click.option("--out", type=click.Path(path_type=Path), default=None, help="Output .npy (default: pred_<K>.npy).")
-def predict(ckpt, shard, k, steps, prior, out):
-    """Predict the flow of pair (K, K+1) of one shard file; writes an (N, 3) .npy in metres."""
+@click.option("--samples", type=click.IntRange(min=1, max=MAX_SAMPLES), default=1, show_default=True,
+              help="DiFF only: the mean of this many flows from noisy starts; their spread goes to OUT_spread.npy "
+                   "(N, 4): the standard deviation along x, y, z and its radius, in metres.")
+def predict(ckpt, shard, k, steps, prior, out, samples):
+    """Predict the flow of pair (K, K+1) of one shard file; writes an (N, 3) .npy in metres.
+    A temporal checkpoint (method diff-t) reads the frames of its window from the same
+    shard: its protocol (causal or centred) comes with its config."""
     from mmflow_data.io import atomic_write, check_output_file
     from mmflow_data.shards import ShardDataset, shard_root
 
@@ -126,7 +142,8 @@ def predict(ckpt, shard, k, steps, prior, out):
     out = check_output_file(out or Path(f"pred_{k}.npy"), [ckpt, shard, root], (".npy",), "--out")
     if root is None:
         raise UserError(f"{shard}: not inside a shard folder with index.json")
-    ds = ShardDataset(root)
+    model, cfg = model_from_checkpoint(ckpt)
+    ds = ShardDataset(root, window_offsets=cfg.model.window_offsets)  # a temporal model's window comes with the pair
     rel = str(shard.resolve().relative_to(root.resolve()))
     idx = next((i for i, s in enumerate(ds.samples) if s["file"] == rel and s["k"] == k), None)
     if idx is None:
@@ -135,14 +152,33 @@ def predict(ckpt, shard, k, steps, prior, out):
     if len(sample["pc1"]) == 0 or len(sample["pc2"]) == 0:
         raise UserError(f"{shard}: pair ({k}, {k + 1}) has an empty crop ({len(sample['pc1'])} and "
                         f"{len(sample['pc2'])} points): nothing to predict")
-    model, cfg = model_from_checkpoint(ckpt)
-    flow = predictor_for(model, cfg, prior, steps).predict(sample)
-    def write(tmp):
-        with open(tmp, "wb") as f:
-            np.save(f, flow.astype(np.float32))
+    pred = predictor_for(model, cfg, prior, steps, samples=samples)
+    flow, std = pred.predict_spread(sample) if samples > 1 else (pred.predict(sample), None)
+    spread_out = out.with_name(out.stem + "_spread.npy")
+    if std is not None:
+        check_output_file(spread_out, [ckpt, shard, root], (".npy",), "--out")
+    for path, values in ((out, flow), (spread_out, None if std is None else
+                                       np.concatenate([std, np.sqrt((std ** 2).mean(1, keepdims=True))], axis=1))):
+        if values is not None:
+            atomic_write(path, lambda tmp, v=values: _save_npy(tmp, v))
+    click.echo(f"wrote {out} ({len(flow)} points); mean |flow| {np.linalg.norm(flow, axis=1).mean() * 1000:.1f} mm"
+               + (f"; spread in {spread_out}" if std is not None else ""))
 
-    atomic_write(out, write)
-    click.echo(f"wrote {out} ({len(flow)} points); mean |flow| {np.linalg.norm(flow, axis=1).mean() * 1000:.1f} mm")
+
+def _save_npy(tmp: Path, values: np.ndarray) -> None:
+    with open(tmp, "wb") as f:
+        np.save(f, values.astype(np.float32))
+
+
+def spread_sentence(u: dict) -> str:
+    """One line on a spread's calibration (``uncertainty.uncertainty_summary``)."""
+    c1, c2 = u["coverage"]["1sigma"], u["coverage"]["2sigma"]
+    auroc = "n/a" if u["auroc_strict_failure"] is None else f"{u['auroc_strict_failure']:.2f}"
+    return (f"spread: median radius {u['radius_median_mm']:.2f} mm (x{u['scale']:g}); truth within 1 sigma "
+            f"{c1['observed'] * 100:.1f} % (nominal {c1['nominal'] * 100:.1f} %), within 2 sigma "
+            f"{c2['observed'] * 100:.1f} % (nominal {c2['nominal'] * 100:.1f} %); AUROC for the "
+            f"{u['strict_failures']} Acc3D Strict failures {auroc}; median calibration factor "
+            f"{u['median_calibration_factor']:.2f}" if u["median_calibration_factor"] else "spread: all zero")
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ from .data import open_split, require_prior, to_batch
 from .flow_matching import sample_flow, start_state
 from .network import DiFF
 from .metrics import aggregate, scene_flow_metrics, table_ii
+from .uncertainty import spread, uncertainty_summary
 
 
 def method_label(name: str, prior: str) -> str:
@@ -25,24 +26,43 @@ def method_label(name: str, prior: str) -> str:
 
 
 class DiFFPredictor:
-    """DiFF behind the baselines' interface: ``predict(sample) -> (N, 3)`` metres."""
+    """DiFF behind the baselines' interface: ``predict(sample) -> (N, 3)`` metres. With
+    ``samples`` K > 1, K flows from K noisy starts S_0 = prior + N(0, sigma^2 I): the
+    prediction is their mean, and ``predict_spread`` also gives their per-axis spread."""
 
     def __init__(self, model: DiFF, cfg: TrainConfig, prior: str | None = None, steps: int | None = None,
-                 device: str | torch.device = "cpu", seed: int = 0):
+                 device: str | torch.device = "cpu", seed: int = 0, samples: int = 1, spread_scale: float = 1.0):
         self.model, self.cfg = model.eval(), cfg
+        self.spread_scale = spread_scale  # the spread reported is the samples' standard deviation times this
         self.prior = prior or cfg.eval_prior
         self.steps = steps or cfg.steps
+        self.samples = samples
         self.device = torch.device(device)
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
-        self.name = method_label("DiFF", self.prior)
+        self.name = method_label("DiFF" if samples == 1 else f"DiFF, mean of {samples} samples", self.prior)
 
     @torch.no_grad()
     def predict(self, sample: dict) -> np.ndarray:
+        if self.samples > 1:
+            return self.predict_spread(sample)[0]
         b = to_batch(sample, self.device)
         s0 = start_state(self.prior, b["prior_doppler"], b["prior_radial"], self.cfg, self.generator, noise=False,
                          xyz=b["pc1"])
         flow = sample_flow(self.model, b["pc1"], b["pc2"], b["feat1"], b["feat2"], s0, self.steps)
         return flow[0].double().cpu().numpy()
+
+    @torch.no_grad()
+    def predict_spread(self, sample: dict) -> tuple[np.ndarray, np.ndarray]:
+        """The mean (N, 3) and per-axis standard deviation (N, 3) in metres of ``samples``
+        flows, each from its own noisy start (the encoder runs once for all of them)."""
+        b = to_batch(sample, self.device)
+        K = self.samples
+        xyz = b["pc1"].expand(K, -1, -1)
+        s0 = start_state(self.prior, b["prior_doppler"].expand(K, -1, -1), b["prior_radial"].expand(K, -1, -1),
+                         self.cfg, self.generator, noise=True, xyz=xyz)
+        flows = sample_flow(self.model, b["pc1"], b["pc2"], b["feat1"], b["feat2"], s0, self.steps)
+        mean, std, _ = spread(flows.double().cpu().numpy())
+        return mean, std
 
 
 #: The most points of one cloud that evaluation predicts on: beyond it a cloud is
@@ -117,12 +137,13 @@ def evaluate(predictors: dict, shards, split: str = "test", progress: bool = Tru
         dev = str(getattr(pred, "device", "cpu"))
         for s in samples[:warmup]:
             pred.predict(s)
-        per, times, point_errors = [], [], []
+        with_spread = getattr(pred, "samples", 1) > 1
+        per, times, point_errors, radii, truths = [], [], [], [], []
         for s in tqdm(samples, desc=f"eval {name}", disable=not progress, leave=False):
             if torch.cuda.is_available():
                 torch.cuda.synchronize()
             t0 = time.perf_counter()
-            flow = pred.predict(s)
+            flow, std = pred.predict_spread(s) if with_spread else (pred.predict(s), None)
             if torch.cuda.is_available():
                 torch.cuda.synchronize()
             times.append((time.perf_counter() - t0) * 1000.0)
@@ -132,10 +153,16 @@ def evaluate(predictors: dict, shards, split: str = "test", progress: bool = Tru
                 m.update(sequence=s["sequence"], k=int(s["k"]))
                 per.append(m)
                 point_errors.append(np.linalg.norm(flow[ok] - s["flow"][ok], axis=1) * 1000.0)
+                if with_spread:
+                    radii.append(np.sqrt((std[ok] ** 2).mean(axis=1)))
+                    truths.append(np.asarray(s["flow"], np.float64)[ok])
         agg = aggregate(per, times, dev)
         e = np.concatenate(point_errors)
         agg.update(point_epe_p95_mm=float(np.percentile(e, 95)), point_epe_p99_mm=float(np.percentile(e, 99)),
                    pairs_subsampled=subsampled, max_points=MAX_EVAL_POINTS)
+        if with_spread:
+            agg["uncertainty"] = uncertainty_summary(e / 1000.0, np.concatenate(radii), np.concatenate(truths),
+                                                     getattr(pred, "spread_scale", 1.0))
         out[name] = {"per_sample": per, "aggregate": agg}
     return out
 

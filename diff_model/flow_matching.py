@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 
 from .config import TrainConfig
-from .network import DiFF, normalise_features
+from .network import DiFF, Encoded, normalise_features
 
 
 def rectified_path(s0: torch.Tensor, s_gt: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -84,10 +84,12 @@ def masked_velocity_mse(v: torch.Tensor, target: torch.Tensor, valid: torch.Tens
 def sample_flow(model: DiFF, xyz1, xyz2, feat1, feat2, s0, steps: int = 10) -> torch.Tensor:
     """Euler integration of the learned field from S_0 over t = i/steps; the encoder
     features, c_0 and the decoder's share of c_0 (``Decoder.prepare``) are computed once,
-    while S_t and t evolve."""
+    while S_t and t evolve. s0 (B, N, 3), or (K, N, 3) for K starts of one pair (B = 1)."""
     m = model.cfg
     f1, f2 = (normalise_features(feat1, m), normalise_features(feat2, m)) if m.use_features else (None, None)
     enc = model.encode(xyz1, xyz2, f1, f2)
+    if s0.shape[0] != xyz1.shape[0]:  # several starts of one pair: one encoding serves them all
+        enc = Encoded(*(t.expand(s0.shape[0], *t.shape[1:]).contiguous() for t in (enc.xyz1, enc.xyz2, enc.f1, enc.f2)))
     return euler_from_condition(model.decoder, model.condition(enc, s0), s0, steps, m.flow_scale_m)
 
 

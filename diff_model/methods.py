@@ -8,6 +8,8 @@ from typing import Callable
 
 import torch
 
+from mmflow_data.errors import UserError
+
 from .config import METHOD_NAMES, TrainConfig
 from .evaluate import DiFFPredictor
 from .flot import FLOT, FLOTPredictor, flot_loss
@@ -52,6 +54,14 @@ def model_loss(net, batch: dict, cfg: TrainConfig, generator=None) -> torch.Tens
     return METHODS[cfg.method].loss(net, batch, cfg, generator)
 
 
-def predictor_for(model, cfg: TrainConfig, prior: str | None = None, steps: int | None = None, device="cpu"):
-    """The predictor of a trained model (``predict(sample) -> (N, 3)`` metres)."""
+def predictor_for(model, cfg: TrainConfig, prior: str | None = None, steps: int | None = None, device="cpu",
+                  samples: int = 1, spread_scale: float = 1.0):
+    """The predictor of a trained model (``predict(sample) -> (N, 3)`` metres). ``samples``
+    K > 1: DiFF's mean of K flows from K noisy starts, with their spread (times
+    ``spread_scale``, a calibration fitted on validation subjects) in the evaluation."""
+    if samples > 1:
+        if cfg.method != "diff":
+            raise UserError(f"--samples {samples}: only DiFF (method diff) samples several starts; this checkpoint "
+                            f"is method {cfg.method!r}")
+        return DiFFPredictor(model, cfg, prior, steps, device, samples=samples, spread_scale=spread_scale)
     return METHODS[cfg.method].predictor(model, cfg, prior, steps, device)

@@ -187,3 +187,26 @@ def test_segmentation_accuracy_counts_points_per_part():
     assert got["accuracy"] == pytest.approx(60.0) and got["points"] == 5
     assert got["per_part"]["a"] == {"recall": 50.0, "points": 2}
     assert got["per_part"]["c"]["recall"] == 50.0 and got["per_part"]["b"]["recall"] == 100.0
+
+
+def test_the_command_line_trains_predicts_and_evaluates_a_causal_model(shard_dir, tmp_path):
+    """The protocol travels with the checkpoint: predict reads the window from the shard,
+    eval names the protocol in its table; a two-frame checkpoint keeps its DiFF row."""
+    from click.testing import CliRunner
+
+    from diff_model.cli import main as dm
+
+    run = tmp_path / "run"
+    r = CliRunner().invoke(dm, ["train", "--shards", str(shard_dir), "--config", "tiny-t-causal", "--out", str(run),
+                                "--epochs", "1"])
+    assert r.exit_code == 0, r.output
+    shard = next((shard_dir / "test").rglob("*.h5"))
+    out = tmp_path / "p.npy"
+    r = CliRunner().invoke(dm, ["predict", "--ckpt", str(run / "checkpoint.pt"), str(shard), "--frame", "3", "--out",
+                                str(out)])
+    assert r.exit_code == 0, r.output
+    assert np.isfinite(np.load(out)).all()
+    r = CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(run / "checkpoint.pt"), "--out",
+                                str(tmp_path / "eval"), "--baselines", "doppler"])
+    assert r.exit_code == 0, r.output
+    assert "DiFF-T, causal 8 frames" in (tmp_path / "eval" / "table.md").read_text()

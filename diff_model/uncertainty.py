@@ -1,0 +1,89 @@
+"""DiFF's predictive uncertainty, as pure functions on arrays: the spread of K flows
+sampled from K start states S_0 = prior + N(0, sigma^2 I), and how well that spread is
+calibrated against the ground truth.
+
+Nominal coverage: for an isotropic 3D Gaussian error with per-axis standard deviation s,
+|e| / s follows the chi distribution with 3 degrees of freedom, so a ball of radius k s
+holds the truth with probability chi3.cdf(k): 19.9 % at k = 1 and 73.9 % at k = 2. The
+spread's radius here is that s, the root mean of the three per-axis variances.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.stats import chi, rankdata
+
+#: The radii (multiples of the spread) at which coverage is reported; 1 and 2 sigma first.
+COVERAGE_SIGMAS = (1.0, 2.0, 0.5, 1.5, 3.0, 4.0)
+#: The reliability plot's multiples of the spread.
+RELIABILITY_SIGMAS = tuple(np.round(np.linspace(0.25, 5.0, 20), 2))
+
+
+def spread(flows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """flows (K, N, 3) m -> mean (N, 3), per-axis standard deviation (N, 3) over the K
+    samples (ddof 1; zero for K = 1), and the spread radius s (N,) = sqrt(mean of the
+    three variances)."""
+    flows = np.asarray(flows, np.float64)
+    mean = flows.mean(axis=0)
+    std = flows.std(axis=0, ddof=1) if len(flows) > 1 else np.zeros_like(mean)
+    return mean, std, np.sqrt((std ** 2).mean(axis=1))
+
+
+def nominal_coverage(k_sigma) -> np.ndarray:
+    """The share of an isotropic 3D Gaussian inside k standard deviations: chi3.cdf(k)."""
+    return chi(3).cdf(np.asarray(k_sigma, np.float64))
+
+
+def coverage(errors_m: np.ndarray, radius_m: np.ndarray, k_sigma, scale: float = 1.0) -> np.ndarray:
+    """The share of points whose error |prediction - truth| is within k x scale x radius,
+    for each k of ``k_sigma``."""
+    e, r = np.asarray(errors_m, np.float64), np.asarray(radius_m, np.float64) * scale
+    return np.array([float(np.mean(e <= k * r)) for k in np.atleast_1d(k_sigma)])
+
+
+def calibration_scale(errors_m: np.ndarray, radius_m: np.ndarray) -> float:
+    """The factor c that makes c x radius calibrated at the median: the median of
+    |e| / radius over the chi3 median (1.538), so that half of the points lie within
+    1.538 c radius. Fit it on validation subjects, never on the test subjects."""
+    r = np.asarray(radius_m, np.float64)
+    ok = r > 0
+    if not ok.any():
+        raise ValueError("every spread is zero: nothing to scale (K = 1, or sigma = 0)")
+    return float(np.median(np.asarray(errors_m, np.float64)[ok] / r[ok]) / chi(3).median())
+
+
+def auroc(scores: np.ndarray, positives: np.ndarray) -> float | None:
+    """The area under the ROC curve of ``scores`` ranking the ``positives`` (bool) above the
+    rest: the Mann-Whitney U over n_pos n_neg, ties counted half. None when either
+    class is empty."""
+    s, y = np.asarray(scores, np.float64), np.asarray(positives, bool)
+    n_pos, n_neg = int(y.sum()), int((~y).sum())
+    if n_pos == 0 or n_neg == 0:
+        return None
+    ranks = rankdata(s)
+    return float((ranks[y].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+def fails_strict(errors_m: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """Points that fail Acc3D Strict: error above 0.025 m and above 2.5 % of |truth|."""
+    norm = np.linalg.norm(np.asarray(truth, np.float64), axis=-1)
+    return (errors_m > 0.025) & (errors_m > 0.025 * norm)
+
+
+def uncertainty_summary(errors_m: np.ndarray, radius_m: np.ndarray, truth: np.ndarray,
+                        scale: float = 1.0) -> dict:
+    """Everything a report says about a spread on N points: mean and median radius (mm),
+    coverage at ``COVERAGE_SIGMAS`` against the nominal, the reliability curve, the
+    median-calibration factor, and the AUROC of the radius for points failing Acc3D
+    Strict (with their number)."""
+    fails = fails_strict(errors_m, truth)
+    ks = np.array(COVERAGE_SIGMAS)
+    return {"points": int(len(errors_m)), "scale": scale,
+            "radius_mean_mm": float(np.mean(radius_m) * 1000.0), "radius_median_mm": float(np.median(radius_m) * 1000.0),
+            "coverage": {f"{k:g}sigma": {"observed": float(o), "nominal": float(n)}
+                         for k, o, n in zip(ks, coverage(errors_m, radius_m, ks, scale), nominal_coverage(ks))},
+            "reliability": {"sigmas": list(map(float, RELIABILITY_SIGMAS)),
+                            "observed": coverage(errors_m, radius_m, RELIABILITY_SIGMAS, scale).tolist(),
+                            "nominal": nominal_coverage(RELIABILITY_SIGMAS).tolist()},
+            "median_calibration_factor": (calibration_scale(errors_m, radius_m * scale)
+                                          if np.any(radius_m > 0) else None),
+            "strict_failures": int(fails.sum()), "auroc_strict_failure": auroc(radius_m, fails)}
