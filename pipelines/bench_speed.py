@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import click
+import numpy as np
 
 from mmflow_data.errors import GuardedCommand
 
@@ -239,6 +240,85 @@ def bench_training(repeats: int, n_points: int = 512, batch: int = 16) -> list[d
              "samples_per_s": batch / t,
              "against": f"same step, neighbour block unfused and kNN by cdist ({batch / t_ref:.1f} samples/s)",
              "against_ms": t_ref * 1000, "ratio": t / t_ref, "target": "report, then raise"}]
+
+
+def temporal_training_step(config: str, n_points: int, batch: int):
+    """One AdamW step of a named config (two-frame or temporal) on a random batch of
+    windows, as a closure: the temporal one also encodes its context frames."""
+    import torch
+
+    from diff_model.config import CONFIGS
+    from diff_model.data import context_offsets
+    from diff_model.methods import build_model, model_loss
+    from diff_model.train import make_optimizer
+
+    cfg = CONFIGS[config]
+    torch.manual_seed(0)
+    model, W = build_model(cfg), len(context_offsets(cfg.model.window_offsets))
+    opt = make_optimizer(model, cfg)
+    p1 = torch.randn(batch, n_points, 3) * 0.3 + torch.tensor([0.0, 3.5, 0.0])
+    b = {"pc1": p1, "pc2": p1 + 0.01 * torch.randn_like(p1), "feat1": torch.randn(batch, n_points, 2),
+         "feat2": torch.randn(batch, n_points, 2), "flow": 0.01 * torch.randn_like(p1),
+         "prior_radial": 0.01 * torch.randn_like(p1), "prior_doppler": 0.01 * torch.randn_like(p1),
+         "flow_valid": torch.ones(batch, n_points, dtype=torch.bool)}
+    if cfg.model.parts:
+        b.update(part1=torch.randint(0, cfg.model.parts, (batch, n_points)),
+                 part2=torch.randint(0, cfg.model.parts, (batch, n_points)))
+    if W:
+        b.update(win_pc=p1[:, None] + 0.01 * torch.randn(batch, W, n_points, 3),
+                 win_feat=torch.randn(batch, W, n_points, 2), win_valid=torch.ones(batch, W, dtype=torch.bool))
+    gen = torch.Generator().manual_seed(0)
+
+    def step():
+        loss = model_loss(model, b, cfg, gen)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    return step
+
+
+def synthetic_window_samples(frames: int, n: int, offsets) -> list[dict]:
+    """Consecutive pair samples of one random sequence, each with its window, in order."""
+    rng = np.random.default_rng(0)
+    base = rng.normal(scale=0.3, size=(n, 3)) + [0.0, 3.5, 0.0]
+    clouds = [(base + 0.005 * k + rng.normal(scale=0.002, size=(n, 3))).astype(np.float32) for k in range(frames)]
+    feats = [rng.normal(size=(n, 2)).astype(np.float32) for _ in range(frames)]
+    zeros = np.zeros((n, 3), np.float32)
+    samples = []
+    for k in range(max(0, -min(offsets)), frames - max(offsets)):
+        window = {o: {"points": clouds[k + o], "feat": feats[k + o]} for o in offsets}
+        samples.append({"pc1": clouds[k], "pc2": clouds[k + 1], "feat1": feats[k], "feat2": feats[k + 1],
+                        "flow": zeros, "flow_valid": np.ones(n, bool), "prior_radial": zeros, "prior_doppler": zeros,
+                        "sequence": "s", "k": k, "window": window})
+    return samples
+
+
+def bench_temporal(repeats: int, n_points: int = 512, batch: int = 16, base: str = "paper") -> list[dict]:
+    """The temporal models' training step and their inference per pair (a sequence's
+    pairs in order, each context frame encoded once), each against the two-frame model,
+    interleaved repeat by repeat."""
+    from diff_model.config import CONFIGS
+    from diff_model.methods import build_model, predictor_for
+
+    rows = []
+    names = [base, f"{base}-t-causal", f"{base}-t-centred"]
+    steps = median_times([temporal_training_step(c, n_points, batch) for c in names], repeats, warmup=1)
+    for name, t in zip(names[1:], steps[1:]):
+        rows.append({"what": f"training step, {name}, N={n_points}, batch {batch}", "median_ms": t * 1000,
+                     "samples_per_s": batch / t, "against": f"{base} two-frame step", "ratio": t / steps[0]})
+    for name in names[1:]:
+        preds = []
+        for c in (base, name):
+            cfg = CONFIGS[c]
+            preds.append(predictor_for(build_model(cfg).eval(), cfg, "doppler"))
+        samples = synthetic_window_samples(24, n_points, CONFIGS[name].model.window_offsets)
+        t_two, t_t = median_times([lambda p=p: [p.predict(s) for s in samples] for p in preds], max(2, repeats // 2),
+                                  warmup=1)
+        rows.append({"what": f"inference per pair, {name}, N={n_points}, {len(samples)} consecutive pairs",
+                     "median_ms": t_t / len(samples) * 1000, "against": f"{base} two-frame model",
+                     "ratio": t_t / t_two})
+    return rows
 
 
 def bench_knn(n: int, repeats: int) -> list[dict]:
@@ -511,6 +591,7 @@ def main(out, repeats, rational_rows, sizes, skip_data, quick, device):
         rows += bench_inference(ns, repeats)
         rows += bench_inference_fresh_process(512 if 512 in ns else ns[0], repeats)
         rows += bench_training(max(2, repeats // 2), *((64, 2) if quick else (512, 16)))
+        rows += bench_temporal(max(2, repeats // 2), *((64, 2, "tiny") if quick else (512, 16, "paper")))
         if not quick:
             rows += bench_compile(max(2, repeats // 2))
     rows += peak_memory_unfused(512 if quick else 4096)

@@ -23,6 +23,8 @@ from diff_model.intervals import curve_intervals, method_intervals, paired_again
 from mmflow_data.errors import GuardedCommand
 from mmflow_data.io import atomic_write
 
+from .uncertainty import reliability_plot, spread_rows, spread_study
+
 #: name -> (config overrides, test-time prior). DiFF variants share the base config.
 VARIANTS = {
     "DiFF": ({}, "doppler"),
@@ -36,14 +38,16 @@ VARIANTS = {
     "DiFF-T causal": (temporal_fields(CAUSAL_WINDOW), "doppler"),
     "DiFF-T centred": (temporal_fields(CENTRED_WINDOW), "doppler"),
 }
-#: What changed since the previously published report (commit 395b64c), said in the report.
+#: What changed since the previously published report, said in the report.
 CHANGES_NOTE = (
-    "Since the previous report (commit 395b64c: 6 epochs; DiFF 6.14 mm, 0.83x the Doppler prior 7.38, zero 8.71, FLOT "
-    "12.63, with centred + r_hat): the input geometry is the paper's centred xyz again (the model study's choice on "
-    "the calibrated radar); training runs 12 epochs instead of 6; the learning curves are measured on 16 validation "
-    "subjects (test/lab2) instead of the first test pairs; every mean has a 95 % interval over test subjects, the "
-    "comparisons with the prior and the ablations' differences have paired intervals, and a per-subject table shows "
-    "which people drive the means. The train and test subjects are the same as before.")
+    "Since the previous report (`pipelines/results/diff12`: the two-frame DiFF alone, 12 epochs, 5.91 mm, 0.80x the "
+    "Doppler prior): temporal DiFF (DiFF-T, `diff_model/temporal.py`) over a causal 8-frame and a centred 10-frame "
+    "window, each beside its own track start (predicted part labels, no flow network) and the hand-built part track "
+    "on the annotation's labels (an oracle); the segmentation head's accuracy; DiFF's spread over several starts. "
+    "The temporal models train on 128 subjects x 33 frames (4096 pairs, as many as before), since their windows need "
+    "long sequences. When the two-frame DiFF's run folder already holds a finished checkpoint it is kept: in the "
+    "committed report that is the diff12 checkpoint itself (512 subjects x 9 frames, 12 epochs; its config is in "
+    "results.json), scored here on the same test pairs. The test and validation subjects are the same as before.")
 #: Name prefix of the full model's extra-seed runs (reported for the spread, not in Table II).
 SEED_RUN = "DiFF seed "
 #: The default data: 4096 training pairs, as 128 subjects x 33 frames, since the temporal
@@ -170,6 +174,8 @@ def run_benchmark(out: Path, train_subjects: int = BENCH_TRAIN_SUBJECTS, test_su
     click.echo("[benchmark] ODE-steps sweep")
     model, cfg, _ = trained["DiFF"]
     sweep = steps_sweep(model, cfg, shards, sweep_steps, sweep_samples)
+    click.echo("[benchmark] DiFF's spread over several starts")
+    spread = spread_study(model, cfg, shards)
     milliflow = _milliflow_section(out, shards, epochs, seed, progress) if with_milliflow else None
     info = machine_info()
     per_sample = {name: r["per_sample"] for name, r in results.items()}
@@ -187,7 +193,7 @@ def run_benchmark(out: Path, train_subjects: int = BENCH_TRAIN_SUBJECTS, test_su
                            if n in ABLATION_ROWS and n != "DiFF" or n.startswith(SEED_RUN)},
         "curve_intervals": {n: curve_intervals(c) for n, c in curves.items()},
         "per_pair": per_pair_columns(per_sample), "oracle_name": oracle_name,
-        "segmentation": segmentation_scores(trained, shards)}
+        "segmentation": segmentation_scores(trained, shards), "spread": spread}
     command = (f"python -m pipelines.benchmark --train-subjects {train_subjects} --test-subjects {test_subjects} "
                f"--frames {frames} --test-frames {test_frames or frames} --epochs {base.epochs} --config {config} "
                f"--diff-seeds {diff_seeds} --variants {shlex.quote(','.join(n for n in plan if not n.startswith(SEED_RUN)))} "
@@ -550,6 +556,7 @@ def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_
     sweep, info, data, mf = res["ode_steps"], res["machine"], res["dataset"], res["milliflow"]
     sw = steps_plot(sweep, out / "ode_steps.png")
     lc = learning_curves_plot(res["learning_curves"], out / "learning_curves.png")
+    rel = reliability_plot(res["spread"], out / "reliability.png") if res.get("spread") else None
     write_json(out / "results.json", {**res, "methods": aggregates})
     abl = ablation_rows(aggregates, res.get("ablation_pairs"))
     intervals = res.get("intervals")
@@ -590,6 +597,7 @@ def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_
            if flot_scale is not None else ""), "",
         f"![learning curves]({lc.name})", "",
         *curve_rows("DiFF", (res.get("curve_intervals") or {}).get("DiFF", [])), "",
+        *(spread_rows(res["spread"], rel.name) if rel else []),
         f"## ODE steps (DiFF, first {next(iter(sweep.values()))['samples']} test samples)", "",
         *sweep_t, "", f"![ODE steps]({sw.name})", "",
         "## Ground-truth fidelity", "",
@@ -604,7 +612,7 @@ def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_
     click.echo("\n".join(md[7:12]))
     if publish:
         Path(publish).mkdir(parents=True, exist_ok=True)
-        for f in (report, cum, sw, lc, out / "results.json"):
+        for f in (report, cum, sw, lc, *([rel] if rel else []), out / "results.json"):
             shutil.copy2(f, Path(publish) / f.name)
     return report
 

@@ -84,6 +84,15 @@ def test_benchmark_tiny(tmp_path):
     assert res["ode_steps"]["2"]["samples"] == 3
     assert res["groundtruth_fidelity"]["solvers"]["kinematic"]["all"]["median"] < 10.0
     assert (pub / "cumulative_epe.png").exists() and (pub / "ode_steps.png").exists()
+    # the temporal rows: each DiFF-T beside its track start and the oracle track, on the same pairs
+    temporal = [n for n in res["methods"] if n.startswith(("DiFF-T", "part track"))]
+    assert len(temporal) == 6 and all(res["methods"][n]["samples"] == 3 for n in temporal)
+    assert "## Temporal DiFF" in text and "[oracle: ground-truth part labels]" in text
+    assert sum("future frames" in n for n in temporal) == 3 and set(res["segmentation"]) <= set(temporal)
+    assert "Segmentation head of DiFF-T, causal 8 frames:" in text
+    # the spread: the K-sample means, and a calibration scale fitted on the validation subjects
+    assert [r for r in res["spread"]["rows"]] == ["K=1", "K=4", "K=16", "calibrated"]
+    assert "## DiFF's spread over several starts" in text and (pub / "reliability.png").exists()
     # resumed, it keeps its trainings and counts the time of both invocations
     run_benchmark(tmp_path / "bench", train_subjects=2, test_subjects=1, frames=5, epochs=1, config="tiny",
                   sweep_samples=3, publish=pub, progress=False, sweep_steps=(1,), test_frames=4, diff_seeds=2,
