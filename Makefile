@@ -3,7 +3,7 @@ PYTHON ?= python3
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 STAMP := .setup.stamp
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test test-fast lint bench clean
 
 $(STAMP): pyproject.toml
 	$(SUDO) apt-get update -qq
@@ -17,8 +17,15 @@ setup: $(STAMP)
 demo: $(STAMP)
 	$(PYTHON) -m pipelines.demo --out runs/demo
 
-test: $(STAMP)
+test: lint
 	$(PYTHON) -m pytest -q -x tests
+
+# the edit-test loop: everything but the tests that train a model or run a pipeline
+test-fast: lint
+	$(PYTHON) -m pytest -q -x -m "not slow" tests
+
+lint: $(STAMP)
+	$(PYTHON) -m ruff check .
 
 clean:
 	rm -rf runs $(STAMP)

@@ -28,7 +28,8 @@ def main():
 @click.option("--shards", type=click.Path(exists=True, file_okay=False, path_type=Path), required=True,
               help="Shard folder from 'mmflow prepare'.")
 @click.option("--config", "config", default="cpu", show_default=True, help=f"{' | '.join(CONFIGS)} | a JSON file.")
-@click.option("--out", "out", type=click.Path(path_type=Path), required=True, help="Run folder (checkpoint, metrics log).")
+@click.option("--out", "out", type=click.Path(path_type=Path), required=True,
+              help="Run folder (checkpoint, metrics log).")
 @click.option("--resume", is_flag=True, help="Continue RUN/checkpoint.pt exactly; with --epochs, extend it.")
 @click.option("--overwrite", is_flag=True, help="Start again in a run folder that already holds a checkpoint.")
 @click.option("--epochs", type=click.IntRange(min=1), default=None, help="Override the config's epochs.")
@@ -70,7 +71,8 @@ def train(shards, config, out, resume, overwrite, epochs, prior, activation, con
               help="Test-time prior; radial_gt is an oracle (derived from the ground truth) and is labelled so.")
 @click.option("--split", default="test", show_default=True)
 @click.option("--baselines", default="zero,doppler,nearest", show_default=True, help="Comma-separated, or ''.")
-@click.option("--out", type=click.Path(path_type=Path), default=None, help="Report folder (default: beside the checkpoint).")
+@click.option("--out", type=click.Path(path_type=Path), default=None,
+              help="Report folder (default: beside the checkpoint).")
 @click.option("--device", default="auto", show_default=True, help=DEVICE_HELP)
 @click.option("--samples", type=click.IntRange(min=1, max=MAX_SAMPLES), default=1, show_default=True,
               help="DiFF only: the mean of this many flows from noisy starts, with their spread's calibration "
@@ -83,7 +85,8 @@ def evaluate(shards, ckpt, steps, prior, split, baselines, out, device, samples,
     from mmflow_data.shards import ShardDataset
 
     from .baselines import UNTRAINED
-    from .evaluate import MAX_EVAL_POINTS, evaluate as run, write_report
+    from .evaluate import MAX_EVAL_POINTS, write_report
+    from .evaluate import evaluate as run
     from .methods import predictor_for
     from .train import model_from_checkpoint, resolve_device
 

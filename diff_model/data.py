@@ -63,7 +63,8 @@ def split_bytes(shards, split: str | None) -> int:
     return sum((Path(shards) / f).stat().st_size for f in {s["file"] for s in ds.samples})
 
 
-def open_split(shards, split: str | None, in_memory: bool = False, window_offsets: tuple[int, ...] = ()) -> ShardDataset:
+def open_split(shards, split: str | None, in_memory: bool = False,
+               window_offsets: tuple[int, ...] = ()) -> ShardDataset:
     """The samples of ``split`` with points in both frames; ShardError when there are none.
     ``window_offsets``: the frames K + o each sample also carries (``ShardDataset``)."""
     ds = ShardDataset(shards, split, in_memory=in_memory, window_offsets=window_offsets)

@@ -15,8 +15,8 @@ from mmflow_data.io import atomic_write
 from .config import MAX_WINDOW_OFFSET, ORACLE_PRIORS, TrainConfig
 from .data import open_split, require_prior, to_batch
 from .flow_matching import sample_flow, start_state
-from .network import DiFF
 from .metrics import aggregate, scene_flow_metrics, table_ii
+from .network import DiFF
 from .uncertainty import spread, uncertainty_summary
 
 

@@ -215,8 +215,11 @@ class KANLayer(nn.Module):
         activation) one fused pass per row, so the (B, N, k, C) tensor is never built."""
         if isinstance(self.act, Rational) and idx.shape[-1] > 0 and backend_for(centre) == "cpp":
             norm, act = self.norm, self.act
-            return _float32_or_wider(lambda c, r, g, b_, a, b, w: _NeighbourMaxFn.apply(c, r, idx, g, b_, a, b, w, norm.eps),
-                                     centre, ref, norm.weight, norm.bias, act.a, act.b, act.w)
+
+            def fused(c, r, g, b_, a, b, w):
+                return _NeighbourMaxFn.apply(c, r, idx, g, b_, a, b, w, norm.eps)
+
+            return _float32_or_wider(fused, centre, ref, norm.weight, norm.bias, act.a, act.b, act.w)
         return self.activate_max_unfused(centre, ref, idx)
 
     def activate_max_unfused(self, centre: torch.Tensor, ref: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:

@@ -165,7 +165,8 @@ def train_data_id(split) -> str:
     return hashlib.sha256(json.dumps(rows).encode()).hexdigest()[:16]
 
 
-def model_from_checkpoint(path: Path, cfg: TrainConfig | None = None, device="cpu") -> tuple[torch.nn.Module, TrainConfig]:
+def model_from_checkpoint(path: Path, cfg: TrainConfig | None = None,
+                          device="cpu") -> tuple[torch.nn.Module, TrainConfig]:
     """Rebuild the model of a checkpoint; a config that does not fit it is a clear error."""
     state = load_checkpoint(path)
     try:

@@ -78,7 +78,8 @@ def uncertainty_summary(errors_m: np.ndarray, radius_m: np.ndarray, truth: np.nd
     fails = fails_strict(errors_m, truth)
     ks = np.array(COVERAGE_SIGMAS)
     return {"points": int(len(errors_m)), "scale": scale,
-            "radius_mean_mm": float(np.mean(radius_m) * 1000.0), "radius_median_mm": float(np.median(radius_m) * 1000.0),
+            "radius_mean_mm": float(np.mean(radius_m) * 1000.0),
+            "radius_median_mm": float(np.median(radius_m) * 1000.0),
             "coverage": {f"{k:g}sigma": {"observed": float(o), "nominal": float(n)}
                          for k, o, n in zip(ks, coverage(errors_m, radius_m, ks, scale), nominal_coverage(ks))},
             "reliability": {"sigmas": list(map(float, RELIABILITY_SIGMAS)),

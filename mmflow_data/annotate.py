@@ -165,7 +165,8 @@ def parts_of_bones(bone: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return part, sk.PART_COARSE[part]
 
 
-def crop_and_label(points: np.ndarray, mesh: MeshFrame, cfg: AnnotateConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def crop_and_label(points: np.ndarray, mesh: MeshFrame,
+                   cfg: AnnotateConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The crop of ``cfg.crop_to`` as rows (K,) of ``points``, with their part (K,) and
     coarse class (K,) by nearest bone."""
     if cfg.crop_to == "mesh":

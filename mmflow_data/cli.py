@@ -8,13 +8,15 @@ import click
 
 from .annotate import CROP_TARGETS, FLOW_RULES, SOLVERS
 from .errors import GuardedGroup, debug_option
-from .export import EXPORT_FORMATS, config_default as export_default, config_help as export_help
+from .export import EXPORT_FORMATS
+from .export import config_default as export_default
+from .export import config_help as export_help
 from .io import check_output_file, refuse_overlap
+from .mmbody import MmBodyRoot, is_sequence_folder, validate_sequence
+from .prepare import DUPLICATE_FRAME_RULES
 from .stats import DOPPLER_CHECK_SPLITS
 from .synth.radar import LOWER_BODY_CAUSES, RadarConfig
 from .views import VIEWS
-from .mmbody import MmBodyRoot, is_sequence_folder, validate_sequence
-from .prepare import DUPLICATE_FRAME_RULES
 
 DOPPLER_SIGNS = ("1", "-1")
 #: Synthetic radars: the Arbe-like binned one, or the ideal one (exact hits).
@@ -42,7 +44,8 @@ def validate(raw_root: Path, as_json: bool):
     if as_json:
         click.echo(json.dumps({"root": str(raw_root), "sequences": reports}, indent=1))
         return
-    click.echo(f"{'sequence':32s} {'frames':>6s} {'gaps':>4s} {'invalid':>7s} {'pairs':>5s}  radar points min/median/max")
+    click.echo(f"{'sequence':32s} {'frames':>6s} {'gaps':>4s} {'invalid':>7s} {'pairs':>5s}  radar points "
+               "min/median/max")
     for r in reports:
         p = r["radar_points"]
         click.echo(f"{r['sequence']:32s} {r['frames']:6d} {len(r['gaps']):4d} {len(r['invalid_frames']):7d} "
@@ -62,9 +65,11 @@ def validate(raw_root: Path, as_json: bool):
 
 @main.command()
 @click.argument("out_root", type=click.Path(path_type=Path))
-@click.option("--sequences", "train_sequences", default=4, show_default=True, type=click.IntRange(min=0), help="Train sequences (one subject each).")
+@click.option("--sequences", "train_sequences", default=4, show_default=True, type=click.IntRange(min=0),
+              help="Train sequences (one subject each).")
 @click.option("--test-scenes", default="lab1", show_default=True, help="Comma-separated test scenes.")
-@click.option("--test-sequences", default=1, show_default=True, type=click.IntRange(min=0), help="Sequences per test scene (unseen subjects).")
+@click.option("--test-sequences", default=1, show_default=True, type=click.IntRange(min=0),
+              help="Sequences per test scene (unseen subjects).")
 @click.option("--frames", default=60, show_default=True, type=click.IntRange(min=2), help="Frames per sequence.")
 @click.option("--test-frames", default=None, type=click.IntRange(min=2),
               help="Frames per test-scene sequence (default: --frames). Test subjects do not depend on the number "
@@ -75,7 +80,8 @@ def validate(raw_root: Path, as_json: bool):
               help="+1: column 4 is the range rate (receding positive); -1 the opposite.")
 @click.option("--distance-m", nargs=2, type=float, default=(2.5, 5.0), show_default=True,
               help="Subject distance range from the radar (m).")
-@click.option("--power-noise-db", default=RadarConfig().power_noise_db, show_default=True, help="Power noise (dB, std).")
+@click.option("--power-noise-db", default=RadarConfig().power_noise_db, show_default=True,
+              help="Power noise (dB, std).")
 @click.option("--dropout", default=RadarConfig().dropout, show_default=True, type=click.FloatRange(0, 1),
               help="Probability that a passing cell is dropped.")
 @click.option("--lower-body", type=click.Choice(LOWER_BODY_CAUSES), default=RadarConfig().lower_body,
@@ -174,7 +180,8 @@ def prepare(raw_root, out_dir, split, workers, duplicate_frames, **opts):
 
     cfg = _prepare_config(split=split, **opts)
     s = run(raw_root, out_dir, cfg, workers=workers, duplicate_frames=duplicate_frames)
-    click.echo(f"{'sequence':32s} {'split':6s} {'frames':>6s} {'pairs':>5s} {'skipped':>7s} {'empty':>5s}  points min/median/max")
+    click.echo(f"{'sequence':32s} {'split':6s} {'frames':>6s} {'pairs':>5s} {'skipped':>7s} {'empty':>5s}  points "
+               "min/median/max")
     for q in s["sequences"]:
         p = q["points"]
         click.echo(f"{q['sequence']:32s} {q['split']:6s} {q['frames']:6d} {q['pairs']:5d} {len(q['skipped']):7d} "
@@ -202,8 +209,10 @@ def prepare(raw_root, out_dir, split, workers, duplicate_frames, **opts):
 @click.option("--frame", "k", type=int, default=None, help="Frame K of the pair (K, K+1).")
 @click.option("--sequence", default=None, help="Sequence id when PATH is a raw root (default: the first).")
 @annotate_options
-@click.option("--plot", type=click.Path(path_type=Path), default=None, help="Write three views and a flow histogram (PNG).")
-@click.option("--ply", type=click.Path(path_type=Path), default=None, help="Write the coloured cloud and the flow line set.")
+@click.option("--plot", type=click.Path(path_type=Path), default=None,
+              help="Write three views and a flow histogram (PNG).")
+@click.option("--ply", type=click.Path(path_type=Path), default=None,
+              help="Write the coloured cloud and the flow line set.")
 @click.option("--animate", type=click.Path(path_type=Path), default=None,
               help="SHARD.h5 only: render the sequence, one frame per pair, as a GIF (or MP4 with ffmpeg).")
 @click.option("--frames", "frame_range", default=None, help="With --animate/--ply-sequence: frames A:B (B excluded).")
@@ -217,8 +226,16 @@ def inspect(ctx, path, k, sequence, plot, ply, animate, frame_range, view, ply_s
     For a shard, the pair is annotated with the shard's own configuration; options given
     on the command line override it. With --animate or --ply-sequence, the whole sequence
     of a shard is rendered (and --frame is not needed)."""
-    from .views import (animate_shard, format_part_table, part_table, plot_frame, resolve_sequence, view_raw_pair,
-                        write_ply, write_ply_sequence)
+    from .views import (
+        animate_shard,
+        format_part_table,
+        part_table,
+        plot_frame,
+        resolve_sequence,
+        view_raw_pair,
+        write_ply,
+        write_ply_sequence,
+    )
 
     inputs = inspect_inputs(path)
     for option, out, suffixes in (("--plot", plot, (".png",)), ("--ply", ply, (".ply",)),
@@ -278,8 +295,8 @@ def inspect_inputs(path: Path) -> list[Path]:
               help="Pairs re-annotated with both solvers for the ground-truth fidelity (synthetic truth only; 0: off).")
 def stats(out_dir, as_json, fidelity_pairs):
     """Samples per split, points, flow magnitude, points per part, and ground-truth fidelity."""
-    from .stats import fidelity_decomposition, groundtruth_fidelity, shard_stats
     from .shards import ShardDataset
+    from .stats import fidelity_decomposition, groundtruth_fidelity, shard_stats
 
     st = shard_stats(out_dir)
     if fidelity_pairs and "groundtruth_error_mm" in st:
@@ -292,13 +309,16 @@ def stats(out_dir, as_json, fidelity_pairs):
         return
     click.echo(f"samples per split: {st['samples']}")
     p, m = st["points_per_sample"], st["flow_magnitude_mm"]
-    click.echo(f"points per sample: min {p.get('min', 0):.0f}, median {p.get('median', 0):.0f}, max {p.get('max', 0):.0f}")
-    click.echo(f"flow magnitude (mm): mean {m.get('mean', 0):.1f}, median {m.get('median', 0):.1f}, p95 {m.get('p95', 0):.1f}")
+    click.echo(f"points per sample: min {p.get('min', 0):.0f}, median {p.get('median', 0):.0f}, max "
+               f"{p.get('max', 0):.0f}")
+    click.echo(f"flow magnitude (mm): mean {m.get('mean', 0):.1f}, median {m.get('median', 0):.1f}, p95 "
+               f"{m.get('p95', 0):.1f}")
     kind = "part" if "points_per_part" in st else "label"
     click.echo(f"points per {kind}: " + ", ".join(f"{k} {v}" for k, v in st[f"points_per_{kind}"].items()))
     for solver, d in st.get("fidelity", {}).get("solvers", {}).items():
         a = d["all"]
-        click.echo(f"ground-truth error vs true motion, {solver}: mean {a['mean']:.2f} mm, median {a['median']:.2f}, p95 {a['p95']:.2f}")
+        click.echo(f"ground-truth error vs true motion, {solver}: mean {a['mean']:.2f} mm, median "
+                   f"{a['median']:.2f}, p95 {a['p95']:.2f}")
         worst = sorted(((v["mean"], k) for k, v in d.items() if k != "all"), reverse=True)[:3]
         click.echo("    worst parts: " + ", ".join(f"{k} {v:.1f} mm" for v, k in worst))
         dec = st["decomposition"]["solvers"][solver]
@@ -358,7 +378,8 @@ def export(out_dir, dest, fmt, overwrite, keep_invalid, partitions, val_fraction
     """Export the shards of OUT_DIR to another project's format, as its own loader and scripts
     read it: partitions train, val (held out from train unless the shards have one) and
     test, with manifest.json and README.md in DEST."""
-    from .export import ExportConfig, export as run, parse_partition
+    from .export import ExportConfig, parse_partition
+    from .export import export as run
 
     cfg = ExportConfig(fmt=fmt, overwrite=overwrite, keep_invalid=keep_invalid,
                        partitions=tuple(parse_partition(p) for p in partitions), val_fraction=val_fraction,

@@ -125,7 +125,8 @@ def import_clip(split: str, clip: str, files: list[Path], out_path: Path, unnumb
         points, flow = s["pc1"].astype(np.float32), s["flow"].astype(np.float32)
         records[2 * j] = {
             "points": s["pc1"], "power": s["intensity1"], "part_coarse": s["label"], "flow": s["flow"],
-            "flow_valid": s["valid"], "prior_radial": radial_prior(flow.astype(np.float64), points.astype(np.float64)), "name": path.stem,
+            "flow_valid": s["valid"], "name": path.stem,
+            "prior_radial": radial_prior(flow.astype(np.float64), points.astype(np.float64)),
             "empty": len(s["pc1"]) == 0,
         }
         records[2 * j + 1] = {"points": s["pc2"], "power": s["intensity2"],

@@ -180,7 +180,8 @@ def read_radar(path: Path | str) -> RadarFrame:
     except Exception as exc:  # truncated or not an npy at all
         raise MmBodyError(path, f"not a valid .npy radar file ({exc})") from None
     if not isinstance(arr, np.ndarray) or arr.ndim != 2 or arr.shape[1] != RADAR_COLUMNS:
-        raise MmBodyError(path, f"expected a radar array of shape (N, {RADAR_COLUMNS}), got {getattr(arr, 'shape', None)}")
+        raise MmBodyError(path,
+                          f"expected a radar array of shape (N, {RADAR_COLUMNS}), got {getattr(arr, 'shape', None)}")
     if arr.dtype != np.float64:
         raise MmBodyError(path, f"expected dtype float64, got {arr.dtype}")
     return RadarFrame(raw=arr)

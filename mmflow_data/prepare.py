@@ -13,8 +13,17 @@ import numpy as np
 
 from . import __version__
 from . import skeleton as sk
-from .annotate import (AnnotateConfig, blend_flow, crop_and_label, flow_from_parts, joint_distance, joint_part,
-                       mesh_flow, solve_part_transforms, vertex_parts)
+from .annotate import (
+    AnnotateConfig,
+    blend_flow,
+    crop_and_label,
+    flow_from_parts,
+    joint_distance,
+    joint_part,
+    mesh_flow,
+    solve_part_transforms,
+    vertex_parts,
+)
 from .doppler import measured_prior, radial_prior
 from .errors import UserError
 from .io import OutputFolder, atomic_write, plan_outputs
@@ -189,7 +198,8 @@ def read_truth(seq: Sequence, k: int, rows=None) -> dict | None:
     if d.ndim != 2 or d.shape[1] != 3:
         raise MmBodyError(tp, f"displacement has shape {d.shape}, expected (N, 3)")
     if rows is not None and len(rows) and int(np.max(rows)) >= len(d):
-        raise MmBodyError(tp, f"displacement has {len(d)} rows, but the radar frame has at least {int(np.max(rows)) + 1}")
+        raise MmBodyError(tp,
+                          f"displacement has {len(d)} rows, but the radar frame has at least {int(np.max(rows)) + 1}")
     return truth
 
 

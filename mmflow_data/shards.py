@@ -229,7 +229,8 @@ class ShardFile:
             self.offset = g["offset"][()]
             self.empty = g["empty"][()]
             self.has_flow = g["has_flow"][()]
-            self.names = [n.decode() if isinstance(n, bytes) else str(n) for n in g["name"][()]] if "name" in g else None
+            names = g["name"][()] if "name" in g else None
+            self.names = None if names is None else [n.decode() if isinstance(n, bytes) else str(n) for n in names]
             self.present = {name: g["present"][name][()] for name in g["present"]}
         except (KeyError, OSError) as exc:
             self.h5.close()

@@ -156,8 +156,8 @@ def bench_neighbour_block(repeats: int, batch: int = 16, n: int = 512, k: int = 
 def bench_inference(sizes, repeats: int, steps: int = 10) -> list[dict]:
     import torch
 
-    from diff_model.flot import FLOT
     from diff_model.config import CONFIGS
+    from diff_model.flot import FLOT
     from diff_model.flow_matching import sample_flow
     from diff_model.network import DiFF
 
@@ -380,7 +380,8 @@ def bench_data(repeats: int, frames: int = 50, sequences: int = 6) -> list[dict]
         t = time.perf_counter()
         syn = synthesize(tmp / "raw", cfg, progress=False)
         t = time.perf_counter() - t
-        out.append({"what": f"mmflow synth, {sequences} sequences x {frames} frames, one process", "median_ms": t * 1000,
+        out.append({"what": f"mmflow synth, {sequences} sequences x {frames} frames, one process",
+                    "median_ms": t * 1000,
                     "frames_per_s": syn["frames"] / t, "against": "target 20 frames/s per core", "ratio": None})
         # real mmBody has no truth/ sidecar: also time a copy without it
         shutil.copytree(tmp / "raw", tmp / "raw_no_truth", ignore=shutil.ignore_patterns("truth"))
@@ -548,11 +549,13 @@ def write_table(rows: list[dict], info: dict, out_dir: Path, command: str, stem:
 
     lines = ["# Speed benchmark", "", f"Command: `{command}`", "",
              f"Machine: {info['machine']}; {info['processor']}; device {info['device']}; torch {info['torch']}; "
-             f"commit {info['git_commit']}. Medians of several runs after a warm-up, measured side by side in one run.", "",
-             "| what | median (ms) | rate | against | against (ms) | ratio | target / note |", "|---|---|---|---|---|---|---|"]
+             f"commit {info['git_commit']}. Medians of several runs after a warm-up, measured side by side in one "
+             "run.", "",
+             "| what | median (ms) | rate | against | against (ms) | ratio | target / note |",
+             "|---|---|---|---|---|---|---|"]
     for r in rows:
         rate = r.get("samples_per_s") or r.get("pairs_per_s") or r.get("frames_per_s")
-        unit = " samples/s" if "samples_per_s" in r else " pairs/s" if "pairs_per_s" in r else " frames/s" if "frames_per_s" in r else ""
+        unit = next((f" {u}/s" for u in ("samples", "pairs", "frames") if f"{u}_per_s" in r), "")
         lines.append(f"| {r['what']} | {_fmt(r.get('median_ms'))} | {_fmt(rate, '.1f') + unit if rate else '–'} | "
                      f"{r.get('against', '')} | {_fmt(r.get('against_ms'))} | {_fmt(r.get('ratio'))} | "
                      f"{r.get('target', '') or r.get('note', '')} |")
@@ -564,7 +567,8 @@ def write_table(rows: list[dict], info: dict, out_dir: Path, command: str, stem:
 @click.command(cls=GuardedCommand, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--out", type=click.Path(path_type=Path), default=Path("runs/speed"), show_default=True)
 @click.option("--repeats", default=5, show_default=True)
-@click.option("--rows", "rational_rows", default=16 * 512 * 24, show_default=True, help="Rows of the rational benchmark.")
+@click.option("--rows", "rational_rows", default=16 * 512 * 24, show_default=True,
+              help="Rows of the rational benchmark.")
 @click.option("--sizes", default="128,512,1024,4096", show_default=True, help="Inference point counts.")
 @click.option("--skip-data", is_flag=True, help="Skip the data-side rows.")
 @click.option("--quick", is_flag=True, help="Small sizes (a smoke run, not a measurement).")

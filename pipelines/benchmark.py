@@ -138,7 +138,8 @@ def main(out, train_subjects, test_subjects, frames, test_frames, variants, diff
 
 
 def run_benchmark(out: Path, train_subjects: int = BENCH_TRAIN_SUBJECTS, test_subjects: int = BENCH_TEST_SUBJECTS,
-                  frames: int = BENCH_TRAIN_FRAMES, epochs: int | None = BENCH_EPOCHS, config: str = "cpu", sweep_samples: int = 200, seed: int = 2026,
+                  frames: int = BENCH_TRAIN_FRAMES, epochs: int | None = BENCH_EPOCHS, config: str = "cpu",
+                  sweep_samples: int = 200, seed: int = 2026,
                   publish: Path | None = None, progress: bool = True, sweep_steps=(1, 2, 5, 10, 20),
                   with_milliflow: bool = True, test_frames: int | None = BENCH_TEST_FRAMES, variants=tuple(VARIANTS),
                   diff_seeds: int = 2) -> Path:
@@ -196,7 +197,8 @@ def run_benchmark(out: Path, train_subjects: int = BENCH_TRAIN_SUBJECTS, test_su
         "segmentation": segmentation_scores(trained, shards), "spread": spread}
     command = (f"python -m pipelines.benchmark --train-subjects {train_subjects} --test-subjects {test_subjects} "
                f"--frames {frames} --test-frames {test_frames or frames} --epochs {base.epochs} --config {config} "
-               f"--diff-seeds {diff_seeds} --variants {shlex.quote(','.join(n for n in plan if not n.startswith(SEED_RUN)))} "
+               f"--diff-seeds {diff_seeds} --variants "
+               f"{shlex.quote(','.join(n for n in plan if not n.startswith(SEED_RUN)))} "
                f"--seed {seed}{'' if with_milliflow else ' --no-milliflow'}")
     results_json["command"] = command
     return write_benchmark_report(out, command, base, results, oracle_name, results_json, publish)
@@ -334,8 +336,8 @@ def segmentation_scores(trained: dict, shards: Path) -> dict:
     """Each temporal DiFF's part-label accuracy on frame K of every test pair, overall
     and per part (``diff_model.metrics.segmentation_accuracy``), keyed by the model's name."""
     from diff_model.data import open_split
-    from diff_model.metrics import segmentation_accuracy
     from diff_model.methods import predictor_for
+    from diff_model.metrics import segmentation_accuracy
 
     ds = open_split(shards, "test")
     names = list(ds.attrs().get("part_names", []))
@@ -366,7 +368,8 @@ def _fidelity_rows(fidelity: dict) -> list[str]:
     for solver, d in fidelity["solvers"].items():
         a = d["all"]
         worst = max(((v["mean"], k) for k, v in d.items() if k != "all"))
-        rows.append(f"| {solver} | {a['mean']:.2f} | {a['median']:.2f} | {a['p95']:.2f} | {worst[1]} ({worst[0]:.1f}) |")
+        rows.append(f"| {solver} | {a['mean']:.2f} | {a['median']:.2f} | {a['p95']:.2f} | {worst[1]} "
+                    f"({worst[0]:.1f}) |")
     return rows
 
 
@@ -406,7 +409,8 @@ def decomposition_rows(dec: dict) -> list[str]:
     md = ["Each return's error splits exactly into (a) *label*: the wrong part's motion, (b) *skin*: the rigid "
           "part transform applied to the true surface point against that point's true motion, (c) *offset*: "
           "(R - I) e, moving the quantised return's offset e from the surface rigidly. Mean / median / p95, mm:", "",
-          "| solver | wrong labels | (a) label | (b) skin | (c) offset | total (rigid flow) |", "|---|---|---|---|---|---|"]
+          "| solver | wrong labels | (a) label | (b) skin | (c) offset | total (rigid flow) |",
+          "|---|---|---|---|---|---|"]
     for solver, d in dec["solvers"].items():
         a = d["all"]
         md.append(f"| {solver} | {d['label_wrong_share'] * 100:.1f} % | {_stat(a['term_label'])} | "
@@ -415,7 +419,8 @@ def decomposition_rows(dec: dict) -> list[str]:
     a = d["all"]
     goal_med = MEDIAN_GOAL_TIMES_OFFSET * a["term_offset"]["median"]
     goal_p95 = (1 - P95_GOAL_CUT) * P95_BEFORE_MM
-    md += ["", "Flow rules against the truth (kinematic transforms; `prepare --flow rigid|mesh|blend`), mean / median / "
+    md += ["",
+           "Flow rules against the truth (kinematic transforms; `prepare --flow rigid|mesh|blend`), mean / median / "
            "p95, mm:", "", "| flow | error |", "|---|---|"]
     md += [f"| {rule}{' (default, the paper)' if rule == 'rigid' else ''} | {_stat(a['flow_' + rule])} |"
            for rule in ("rigid", "mesh", "blend")]
@@ -432,7 +437,8 @@ def decomposition_rows(dec: dict) -> list[str]:
                   f"{v['flow_mesh'].get('median', 0):.2f} | {v['flow_blend'].get('median', 0):.2f} | "
                   f"{v['term_offset'].get('median', 0):.2f} |")
     worst = sorted(d["per_part"].items(), key=lambda kv: -kv[1]["term_total"]["mean"])[:6]
-    md += ["", "| part (worst by mean) | (a) label | (b) skin | (c) offset | rigid | mesh |", "|---|---|---|---|---|---|"]
+    md += ["", "| part (worst by mean) | (a) label | (b) skin | (c) offset | rigid | mesh |",
+           "|---|---|---|---|---|---|"]
     md += [f"| {p} | {_stat(v['term_label'])} | {_stat(v['term_skin'])} | {_stat(v['term_offset'])} | "
            f"{_stat(v['flow_rigid'])} | {_stat(v['flow_mesh'])} |" for p, v in worst]
     return md
@@ -466,7 +472,8 @@ def ablation_judgement(d: float, spread: float, seeds: int, paired: dict | None)
     else:
         interval = ""
     if judged == "within":
-        return f"**not** worse beyond the seed spread and the subjects' interval ({d:+.2f} mm, spread {spread:.2f}{interval})"
+        return (f"**not** worse beyond the seed spread and the subjects' interval ({d:+.2f} mm, spread "
+                f"{spread:.2f}{interval})")
     return (f"{'worse' if judged == 'worse' else '**better**'} by {abs(d):.2f} mm, beyond the seed spread "
             f"({spread:.2f}){interval}")
 
@@ -546,8 +553,16 @@ def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_
     from diff_model.metrics import table_ii
     from mmflow_data.io import atomic_write
 
-    from .report import (against_prior, cumulative_epe_plot, curve_rows, interval_rows, per_subject_rows, steps_plot,
-                         verdict, write_json)
+    from .report import (
+        against_prior,
+        cumulative_epe_plot,
+        curve_rows,
+        interval_rows,
+        per_subject_rows,
+        steps_plot,
+        verdict,
+        write_json,
+    )
 
     aggregates = {k: v["aggregate"] for k, v in results.items()}
     honest = {k: v for k, v in aggregates.items() if "oracle" not in k and not k.startswith(SEED_RUN)}

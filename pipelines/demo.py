@@ -12,7 +12,6 @@ from pathlib import Path
 import click
 
 from diff_model.intervals import curve_intervals, method_intervals, per_pair_columns, per_subject_table
-
 from mmflow_data.errors import GuardedCommand
 
 #: The demo's data and training: many short train subjects, since the model study found
@@ -129,8 +128,17 @@ def write_demo_report(out, shards, scfg, syn, prep, cfg, last, preds, results, v
     from diff_model.metrics import table_ii
     from mmflow_data.io import atomic_write
 
-    from .report import (against_prior, cumulative_epe_plot, curve_rows, interval_rows, machine_info, per_subject_rows,
-                         prediction_plot, verdict, write_json)
+    from .report import (
+        against_prior,
+        cumulative_epe_plot,
+        curve_rows,
+        interval_rows,
+        machine_info,
+        per_subject_rows,
+        prediction_plot,
+        verdict,
+        write_json,
+    )
 
     cum_png = cumulative_epe_plot(results, out / "cumulative_epe.png", "Cumulative per-sample EPE3D (test split)")
     test = open_split(shards, "test")
@@ -152,7 +160,8 @@ def write_demo_report(out, shards, scfg, syn, prep, cfg, last, preds, results, v
         "# mmflow demo report", "",
         f"Synthetic mmBody: {scfg.train_sequences} train subjects with {scfg.frames} frames each, "
         f"{scfg.test_sequences} unseen test subject(s) with {scfg.test_frames or scfg.frames} frames each in each of "
-        f"the test scenes {', '.join(scfg.test_scenes)}; {prep['splits']} samples per split. Trained with the `{cfg.name}` config for "
+        f"the test scenes {', '.join(scfg.test_scenes)}; {prep['splits']} samples per split. Trained with the "
+        f"`{cfg.name}` config for "
         f"{last.get('epoch')} epochs (final loss {last.get('loss', float('nan')):.3e}). DiFF starts from the measured "
         "Doppler prior at test time (no ground-truth information). Times are CPU milliseconds per sample on "
         f"{info['device']}, {info['processor']}.", "",

@@ -183,7 +183,8 @@ def train_fit(run: Path, shards: Path) -> dict:
     res = evaluate({"model": predictor_for(model, cfg, cfg.eval_prior), "doppler": DopplerPrior()}, shards, "train",
                    progress=False, max_samples=VAL_PAIRS, warmup=0, spread=True)
     model_epe, prior_epe = (res[k]["aggregate"]["epe3d_mm"] for k in ("model", "doppler"))
-    return {"train_epe3d_mm": model_epe, "train_doppler_epe3d_mm": prior_epe, "train_ratio_to_doppler": model_epe / prior_epe}
+    return {"train_epe3d_mm": model_epe, "train_doppler_epe3d_mm": prior_epe,
+            "train_ratio_to_doppler": model_epe / prior_epe}
 
 
 def backfill_train_fit(out: Path, runs: list[dict]) -> None:

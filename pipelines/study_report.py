@@ -63,7 +63,8 @@ def conclusion(row: dict, default: dict) -> str:
     diff = row["epe"] - default["epe"]
     noise = max(row["spread"], default["spread"])
     paired = paired_to_default(row, default)
-    interval = "" if paired is None else f", paired interval [{paired[0]:+.2f}, {paired[1]:+.2f}] mm over validation subjects"
+    interval = ("" if paired is None else
+                f", paired interval [{paired[0]:+.2f}, {paired[1]:+.2f}] mm over validation subjects")
     if default["seeds"] < 2:
         return f"{diff:+.2f} mm against the default (one seed: no spread to judge it by{interval})"
     whose = " (one seed; the default's spread)" if row["seeds"] < 2 else ""
@@ -187,10 +188,12 @@ def write_study_report(out: Path, runs: list[dict], data, publish: Path | None, 
     md = ["# Model study: what holds DiFF back against its Doppler prior", "",
           f"Made by `python -m pipelines.study --config {data.config} --radar {data.radar} "
           f"--train-subjects {data.train_subjects} --frames {data.frames} "
-          f"--budget {data.sample_budget}` (seed {data.seed}); every run trains the `{data.config}` config with one factor "
+          f"--budget {data.sample_budget}` (seed {data.seed}); every run trains the `{data.config}` config with one "
+          "factor "
           f"changed, for {data.sample_budget} training samples, and is scored on the validation split "
           f"({data.val_subjects} unseen subjects; the test split is left to the benchmark). EPE3D is the mean over "
-          "seeds, spread is max - min over seeds, ratio is DiFF / the measured Doppler prior on the same pairs (with its "
+          "seeds, spread is max - min over seeds, ratio is DiFF / the measured Doppler prior on the same pairs "
+          "(with its "
           "paired 95 % interval over the validation subjects for runs that kept their per-pair errors); "
           "train ratio is the same on training pairs (how far the model fits what it was trained on); "
           "p95/p99 are per-point errors; scale is mean |prediction| / mean |ground truth|. "
@@ -204,7 +207,8 @@ def write_study_report(out: Path, runs: list[dict], data, publish: Path | None, 
                 continue
             said = "the default" if f == "default" else conclusion(v, default)
             md.append(f"| {setting} | {v['seeds']} | {v['pairs']} | {v['epochs']} | {v['epe']:.2f} | "
-                      f"{v['spread']:.2f} | {v['doppler']:.2f} | {ratio_text(v)} | {v['train_ratio']:.2f} | {v['strict']:.2f} "
+                      f"{v['spread']:.2f} | {v['doppler']:.2f} | {ratio_text(v)} | {v['train_ratio']:.2f} | "
+                      f"{v['strict']:.2f} "
                       f"({v['doppler_strict']:.2f}) | {v['p95']:.1f} / {v['p99']:.1f} | {v['scale']:.2f} | {said} |")
         md.append("")
     from .study import FACTORS

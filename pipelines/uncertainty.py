@@ -73,7 +73,8 @@ def spread_rows(study: dict, plot_name: str) -> list[str]:
                   f"{auroc} ({u['strict_failures']} points) |")
     raw = rows[k_max]["uncertainty"]["coverage"]["2sigma"]
     if raw["observed"] < raw["nominal"] - 0.1:
-        md += ["", f"The raw spread is too small to be calibrated: only {raw['observed'] * 100:.1f} % of true flows lie "
+        md += ["",
+               f"The raw spread is too small to be calibrated: only {raw['observed'] * 100:.1f} % of true flows lie "
                f"within its 2σ ball against {raw['nominal'] * 100:.1f} % nominal. The learned field pulls the starts "
                "together. Multiply it by the factor fitted on the validation subjects (`diff-model eval --samples K "
                "--split val` prints it; `--spread-scale` applies it)."]

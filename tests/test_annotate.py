@@ -3,11 +3,19 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from conftest import apply_transform, crop_mask
 
 from mmflow_data import skeleton as sk
-from conftest import apply_transform, crop_mask
-from mmflow_data.annotate import (AnnotateConfig, crop_and_label, flow_from_parts, label_parts,
-                                  nearest_bone, point_segment_distance, solve_part_transforms, vertex_parts)
+from mmflow_data.annotate import (
+    AnnotateConfig,
+    crop_and_label,
+    flow_from_parts,
+    label_parts,
+    nearest_bone,
+    point_segment_distance,
+    solve_part_transforms,
+    vertex_parts,
+)
 from mmflow_data.doppler import fit_doppler, measured_prior, radial_prior
 from mmflow_data.mmbody import MeshFrame, MmBodyRoot
 from mmflow_data.synth.body import load_smplx

@@ -62,6 +62,7 @@ class Payload:
         return (Path.touch, (Path(self.marker),))
 
 
+@pytest.mark.slow
 def test_hostile_checkpoint_runs_nothing(shard_dir, run_dir, tmp_path):
     marker = tmp_path / "pwned"
     evil = tmp_path / "evil" / "checkpoint.pt"
@@ -155,6 +156,7 @@ def test_nonfinite_radar_rows_are_dropped_and_counted(synth_root, tmp_path):
         assert not set(s["raw_index"]) & set(range(8)) or s["k"] != 2
 
 
+@pytest.mark.slow
 def test_a_nonfinite_loss_stops_training_naming_the_samples(own_shards, tmp_path):
     shard = own_shards / "train" / "train" / "sequence_0.h5"
     with h5py.File(shard, "r+") as f:
@@ -163,6 +165,7 @@ def test_a_nonfinite_loss_stops_training_naming_the_samples(own_shards, tmp_path
         train(own_shards, replace(TINY, max_train_samples=None, batch_size=16), tmp_path / "run", progress=False)
 
 
+@pytest.mark.slow
 def test_train_refuses_to_replace_a_run(shard_dir, run_dir, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(run_dir, run)
@@ -279,6 +282,7 @@ def test_a_missing_dataset_is_named_everywhere(synth_root, own_shards, run_dir, 
     assert r.exit_code == 0 and redo_reason(shard) is None
 
 
+@pytest.mark.slow
 def test_train_epochs_zero_and_a_finished_resume(shard_dir, run_dir, tmp_path):
     r = CliRunner().invoke(dm, ["train", "--shards", str(shard_dir), "--config", "tiny", "--out", str(tmp_path / "r"),
                                 "--epochs", "0"])
@@ -330,7 +334,8 @@ def test_garbage_shards_under_eval_and_inspect(own_shards, run_dir, content):
 def test_bad_indexes(own_shards, tmp_path, index):
     (own_shards / "index.json").write_text(index, encoding="latin-1")
     for runner, args in ((mm, ["stats", str(own_shards)]), (mm, ["export", str(own_shards), str(tmp_path / "x")]),
-                         (dm, ["train", "--shards", str(own_shards), "--config", "tiny", "--out", str(tmp_path / "r")])):
+                         (dm, ["train", "--shards", str(own_shards), "--config", "tiny", "--out",
+                               str(tmp_path / "r")])):
         one_line_error(CliRunner().invoke(runner, args), "index.json")
 
 
@@ -375,6 +380,7 @@ def test_deep_and_non_utf8_milliflow_files_are_skipped_by_name(shard_dir, tmp_pa
     assert sum(s["splits"].values()) > 0
 
 
+@pytest.mark.slow
 def test_unwritable_outputs(synth_root, own_shards, tmp_path):
     ro = tmp_path / "ro"
     ro.mkdir()

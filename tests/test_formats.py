@@ -17,8 +17,8 @@ from mmflow_data.errors import UserError
 from mmflow_data.export import MILLIFLOW_LABEL_OF, PARTITIONS, TO_OSF_AXES, ExportConfig, carve_val, export
 from mmflow_data.milliflow import LABEL_NAMES, import_milliflow, sample_index
 from mmflow_data.prepare import PrepareConfig, prepare
-from mmflow_data.skeleton import COARSE_NAMES
 from mmflow_data.shards import ALL_FIELDS, FRAME_TABLE, SCHEMA_VERSION, ShardDataset, read_attrs
+from mmflow_data.skeleton import COARSE_NAMES
 
 
 @pytest.fixture
@@ -187,6 +187,7 @@ def osf_loader(directory: Path):
             yield scene, ts, g["lidar"][:][:, :3], f[nxt]["lidar"][:][:, :3], g["flow"][:], g["flow_is_valid"][:]
 
 
+@pytest.mark.slow
 def test_opensceneflow_export_as_its_loader_reads_it(shards_with_invalid, tmp_path):
     dest = tmp_path / "osf"
     r = CliRunner().invoke(mm, ["export", str(shards_with_invalid), str(dest), "--format", "opensceneflow",

@@ -7,8 +7,8 @@ from click.testing import CliRunner
 from diff_model.cli import main as dm
 from mmflow_data.cli import main as mm
 from mmflow_data.milliflow import MilliFlowError, import_milliflow, read_sample, sample_index
-from mmflow_data.synth.milliflow_fixture import write_fixture
 from mmflow_data.shards import ShardDataset
+from mmflow_data.synth.milliflow_fixture import write_fixture
 
 
 @pytest.fixture(scope="module")
@@ -67,6 +67,7 @@ def test_import_is_resumable_and_skips_bad_files(release, tmp_path):
     assert r.exit_code == 0 and "kept" in r.output
 
 
+@pytest.mark.slow
 def test_train_and_evaluate_on_milliflow(release, tmp_path):
     out = tmp_path / "shards"
     import_milliflow(release, out, progress=False)

@@ -3,10 +3,10 @@ import json
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from conftest import write_frame
 
 from mmflow_data.cli import main
 from mmflow_data.mmbody import MmBodyError, MmBodyRoot, decode_rgb, encode_rgb, read_mesh, read_radar
-from conftest import write_frame
 
 
 @pytest.fixture
@@ -144,7 +144,8 @@ def test_parse_npy_equals_np_load(tmp_path):
     from mmflow_data.mmbody import parse_npy
 
     rng = np.random.default_rng(0)
-    arrays = [rng.normal(size=(7, 6)), rng.normal(size=5).astype(np.float32), np.arange(12, dtype=">i4").reshape(2, 3, 2),
+    arrays = [rng.normal(size=(7, 6)), rng.normal(size=5).astype(np.float32),
+              np.arange(12, dtype=">i4").reshape(2, 3, 2),
               np.array(3.5), np.zeros((0, 3)), np.asfortranarray(rng.normal(size=(4, 3))), np.array([True, False])]
     for a in arrays:
         buf = io.BytesIO()

@@ -11,8 +11,8 @@ from diff_model.cli import main as dm
 from diff_model.config import CONFIGS, load_config
 from diff_model.evaluate import method_label
 from diff_model.flow_matching import sample_flow
-from diff_model.network import DiFF, normalise_features
 from diff_model.metrics import aggregate, scene_flow_metrics
+from diff_model.network import DiFF, normalise_features
 from diff_model.train import model_from_checkpoint, train
 from tests.conftest import torchrun_train
 
@@ -98,7 +98,7 @@ def test_variable_sizes_at_inference(n, m):
     assert out.shape == (1, n, 3) and torch.isfinite(out).all()
     assert out.abs().max() > 1e-4  # the field moved the state
     # the sampler is the Euler integration of the full forward pass over the same clouds
-    s, scale = torch.zeros(1, n, 3), TINY.model.flow_scale_m
+    s = torch.zeros(1, n, 3)
     fn1, fn2 = normalise_features(f1, TINY.model), normalise_features(f2, TINY.model)
     with torch.no_grad():
         for i in range(3):
@@ -150,6 +150,7 @@ def test_metrics_hand_computed():
     assert agg["time_ms"] == 4.0
 
 
+@pytest.mark.slow
 def test_resume_is_exact(shard_dir, tmp_path):
     cfg = replace(TINY, epochs=3, max_train_samples=8)
     train(shard_dir, cfg, tmp_path / "a", progress=False)
@@ -163,6 +164,7 @@ def test_resume_is_exact(shard_dir, tmp_path):
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
+@pytest.mark.slow
 def test_torchrun_two_processes_hold_identical_weights(shard_dir, tmp_path):
     r = torchrun_train(shard_dir, {"name": "tiny", "epochs": 2, "max_train_samples": 8}, tmp_path / "ddp", 29533,
                        tmp_path)
@@ -176,6 +178,7 @@ def test_torchrun_two_processes_hold_identical_weights(shard_dir, tmp_path):
     assert any(not torch.equal(init[k], w0[k]) for k in w0)  # it trained
 
 
+@pytest.mark.slow
 def test_eval_cli_and_errors(shard_dir, tmp_path):
     cfg = replace(TINY, epochs=1, max_train_samples=4)
     train(shard_dir, cfg, tmp_path / "run", progress=False)
@@ -185,7 +188,8 @@ def test_eval_cli_and_errors(shard_dir, tmp_path):
     assert "| DiFF |" in r.output and "| zero |" in r.output and "oracle" not in r.output
     m = json.loads((tmp_path / "run" / "eval" / "metrics.json").read_text())
     assert m["methods"]["zero"]["aggregate"]["samples"] == 7
-    r = CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(ck), "--steps", "1", "--prior", "radial_gt",
+    r = CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(ck), "--steps", "1", "--prior",
+                                "radial_gt",
                                 "--baselines", ""])
     assert "oracle radial prior" in r.output
     # a checkpoint that does not fit the config

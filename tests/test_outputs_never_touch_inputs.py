@@ -94,6 +94,7 @@ def test_an_output_format_must_be_one_its_writer_makes(shard_dir, tmp_path):
     assert not (tmp_path / "a.avi").exists() and not (tmp_path / "p.jpg").exists()
 
 
+@pytest.mark.slow
 def test_predict_and_eval_never_replace_the_checkpoint_or_the_shards(shard_dir, tmp_path):
     run = tmp_path / "run"
     train(shard_dir, TINY, run, progress=False)
@@ -113,6 +114,7 @@ def test_predict_and_eval_never_replace_the_checkpoint_or_the_shards(shard_dir, 
     assert (digest(ckpt), digest(shard_dir)) == before
 
 
+@pytest.mark.slow
 def test_a_destination_that_is_a_folder_is_named_as_itself(shard_dir, tmp_path):
     run = tmp_path / "run"
     train(shard_dir, TINY, run, progress=False)

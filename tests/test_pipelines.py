@@ -7,6 +7,7 @@ from pipelines.demo import run_demo
 from pipelines.mmbody import run_mmbody
 
 
+@pytest.mark.slow
 def test_demo_tiny(tmp_path):
     report = run_demo(tmp_path / "demo", train_sequences=2, test_scenes=("lab1",), frames=6, test_frames=6, epochs=1,
                       config="tiny", progress=False)
@@ -23,8 +24,9 @@ def test_demo_tiny(tmp_path):
         assert f"| {name} | {m['epe3d_mm']:.2f} | {m['acc3d_strict']:.2f} |" in text
         assert m["samples"] == index["splits"]["test"]
     # zero flow's EPE is the mean ground-truth flow magnitude, recomputed from the shards
-    from mmflow_data.shards import ShardDataset
     import numpy as np
+
+    from mmflow_data.shards import ShardDataset
     ds = ShardDataset(tmp_path / "demo" / "shards", "test")
     mags = [np.linalg.norm(ds[i]["flow"][ds[i]["flow_valid"]], axis=1).mean() * 1000 for i in range(len(ds))]
     assert res["methods"]["zero"]["epe3d_mm"] == pytest.approx(np.mean(mags), rel=1e-6)
@@ -35,10 +37,12 @@ def test_demo_tiny(tmp_path):
         res["methods"]["DiFF"]["epe3d_mm"] / res["methods"]["doppler"]["epe3d_mm"])
     assert [r["epoch"] for r in res["curve_intervals"]["DiFF"]] == [1] and "## How far from the plateau" in text
     # re-running into the same folder works (the demo owns it)
-    run_demo(tmp_path / "demo", train_sequences=2, test_scenes=("lab1",), frames=5, test_frames=5, epochs=1, config="tiny",
+    run_demo(tmp_path / "demo", train_sequences=2, test_scenes=("lab1",), frames=5, test_frames=5, epochs=1,
+             config="tiny",
              progress=False)
 
 
+@pytest.mark.slow
 def test_mmbody_recipe_resumes(synth_root, tmp_path):
     out = tmp_path / "mm"
     run_mmbody(synth_root, out, config="tiny", split="all", epochs=1, steps=2, progress=False)
@@ -49,6 +53,7 @@ def test_mmbody_recipe_resumes(synth_root, tmp_path):
     assert "| DiFF |" in report.read_text()
 
 
+@pytest.mark.slow
 def test_benchmark_tiny(tmp_path):
     pub = tmp_path / "published"
     report = run_benchmark(tmp_path / "bench", train_subjects=2, test_subjects=1, frames=5, epochs=1, config="tiny",
@@ -58,7 +63,8 @@ def test_benchmark_tiny(tmp_path):
     # the full model's second seed gives the spread the ablations are judged by, outside Table II
     res = json.loads((pub / "results.json").read_text())
     full = [res["methods"][k]["epe3d_mm"] for k in ("DiFF", "DiFF seed 2027")]
-    assert f"2 seed(s): {full[0]:.2f}, {full[1]:.2f}; mean {sum(full) / 2:.2f}, spread {abs(full[0] - full[1]):.2f}" in text
+    said = f"2 seed(s): {full[0]:.2f}, {full[1]:.2f}; mean {sum(full) / 2:.2f}, spread {abs(full[0] - full[1]):.2f}"
+    assert said in text
     assert "| DiFF seed 2027 |" not in text and "beyond the seed spread" in text
     assert res["dataset"]["samples"]["test"] == 3 and res["dataset"]["samples"]["val"] == 3  # 4 frames: 3 pairs
     iv = res["intervals"]["methods"]["DiFF"]
@@ -112,6 +118,7 @@ def test_benchmark_refuses_an_unknown_variant(tmp_path):
     assert r.exit_code != 0 and "nope" in r.output and not (tmp_path / "b").exists()
 
 
+@pytest.mark.slow
 def test_bench_speed_quick_runs(tmp_path):
     from click.testing import CliRunner
 

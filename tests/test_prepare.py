@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from mmflow_data.cli import main
-from mmflow_data.stats import doppler_check
 from mmflow_data.annotate import vertex_parts
+from mmflow_data.cli import main
 from mmflow_data.mmbody import MmBodyRoot, Sequence
 from mmflow_data.prepare import PrepareConfig, annotate_raw_pair, prepare, reference_vertex_parts, split_of
 from mmflow_data.shards import SCHEMA_VERSION, ShardDataset, ShardError, ShardFile, shard_samples, write_sequence_shard
+from mmflow_data.stats import doppler_check
 from mmflow_data.synth import RadarConfig, SynthConfig, synthesize
 
 
@@ -153,7 +153,8 @@ def test_vertex_parts_are_fixed_per_sequence(synth_root, tmp_path):
         d = dict(z)
     d["vertices"][0] = np.nan
     np.savez(raw / "mesh" / "frame_0.npz", **d)
-    assert np.array_equal(reference_vertex_parts(Sequence("train/sequence_0", raw)), vertex_parts(m1.vertices, m1.joints))
+    assert np.array_equal(reference_vertex_parts(Sequence("train/sequence_0", raw)), vertex_parts(m1.vertices,
+                                                                                                  m1.joints))
 
 
 def test_refuses_to_write_inside_or_around_raw(synth_root):

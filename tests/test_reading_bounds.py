@@ -91,7 +91,8 @@ def test_a_frame_named_twice_is_named_by_validate_and_refused_by_prepare(raw, tm
     assert rep["duplicate_frames"] == {"1": ["radar/frame_1.npy", "radar/frame_01.npy"]}
     r = CliRunner().invoke(mm, ["validate", str(raw)])
     assert "frame 1 is named more than once" in r.output
-    one_line_error(CliRunner().invoke(mm, ["prepare", str(raw), str(tmp_path / "out")]), "frame 1 is named more than once",
+    one_line_error(CliRunner().invoke(mm, ["prepare", str(raw), str(tmp_path / "out")]),
+                   "frame 1 is named more than once",
                    "frame_01.npy", "--duplicate-frames unpadded")
     r = CliRunner().invoke(mm, ["prepare", str(raw), str(tmp_path / "out"), "--duplicate-frames", "unpadded"])
     assert r.exit_code == 0, r.output
@@ -146,7 +147,8 @@ def test_killing_prepare_leaves_its_workers_quiet(synth_root, tmp_path):
         shutil.copytree(synth_root / "train" / q, raw / "train" / q)
         for sub, ext in (("radar", "npy"), ("mesh", "npz")):
             for k in range(8, 200):
-                shutil.copy(raw / "train" / q / sub / f"frame_{k % 8}.{ext}", raw / "train" / q / sub / f"frame_{k}.{ext}")
+                shutil.copy(raw / "train" / q / sub / f"frame_{k % 8}.{ext}",
+                            raw / "train" / q / sub / f"frame_{k}.{ext}")
         shutil.rmtree(raw / "train" / q / "truth", ignore_errors=True)
     out = tmp_path / "out"
     p = subprocess.Popen([sys.executable, "-m", "mmflow_data.cli", "prepare", str(raw), str(out), "--workers", "2"],

@@ -12,10 +12,10 @@ import torch
 from diff_model.config import CONFIGS
 from diff_model.flot import FLOT
 from diff_model.flow_matching import flow_matching_loss, rectified_path, start_state
+from mmflow_data.annotate import joint_part, vertex_parts
+from mmflow_data.mmbody import MmBodyRoot
 from mmflow_data.prepare import PrepareConfig, prepare, read_skin_weights, reference_vertex_parts
 from mmflow_data.shards import ShardDataset
-from mmflow_data.mmbody import MmBodyRoot
-from mmflow_data.annotate import joint_part, vertex_parts
 from mmflow_data.synth.write import MODEL_FILE
 
 TINY = CONFIGS["tiny"]

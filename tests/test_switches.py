@@ -107,6 +107,7 @@ def test_deeper_decoder_sampler_equals_the_forward_pass():
     assert from_dict({"name": "tiny", "model": {"decoder_widths": [24, 16, 8]}}).model.decoder_widths == (24, 16, 8)
 
 
+@pytest.mark.slow
 def test_validation_metrics_land_in_the_log(shard_dir, tmp_path):
     from diff_model.train import train
 
@@ -136,6 +137,7 @@ def test_ideal_radar_emits_exact_hits(tmp_path):
     assert off_grid.mean() > 0.5  # exact velocities, not bins
 
 
+@pytest.mark.slow
 def test_the_study_runs_and_reports(tmp_path):
     from pipelines.study import StudyData, run_study
 

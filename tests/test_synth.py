@@ -158,7 +158,8 @@ def test_synthetic_radar_matches_the_real_frame(tmp_path):
     returns, per_cell, lower_share, power = _calibration_stats(root)
     real = REAL_FRAME["body_returns_within_0.15m"]
     assert 0.85 * real <= returns <= 1.15 * real, returns
-    assert 0.8 * REAL_FRAME["returns_per_angle_cell"] <= per_cell <= 1.2 * REAL_FRAME["returns_per_angle_cell"], per_cell
+    per_cell_real = REAL_FRAME["returns_per_angle_cell"]
+    assert 0.8 * per_cell_real <= per_cell <= 1.2 * per_cell_real, per_cell
     assert lower_share < 0.01  # the real frame: no shin or foot return at all
     on_grid = np.abs(power / POWER_STEP_DB - np.round(power / POWER_STEP_DB)) < 1e-3
     assert on_grid.all() and power.min() >= REAL_FRAME["power_min_db"] and power.max() <= REAL_FRAME["power_max_db"]

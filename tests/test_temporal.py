@@ -20,7 +20,8 @@ from mmflow_data.shards import ShardFile, write_sequence_shard
 
 def _frames(ks, n=6, seed=0, empty=()):
     rng = np.random.default_rng(seed)
-    return {k: {"points": rng.normal(size=(0 if k in empty else n, 3)), "power": rng.normal(size=0 if k in empty else n),
+    return {k: {"points": rng.normal(size=(0 if k in empty else n, 3)),
+                "power": rng.normal(size=0 if k in empty else n),
                 "velocity": rng.normal(size=0 if k in empty else n),
                 "part": rng.integers(0, 3, 0 if k in empty else n).astype(np.uint8), "empty": k in empty}
             for k in ks}
@@ -142,6 +143,7 @@ def test_default_temporal_model_is_the_paper_diff(shard_dir):
         assert x["epe3d_mm"] == y["epe3d_mm"]
 
 
+@pytest.mark.slow
 def test_temporal_model_predicts_every_pair_of_a_short_sequence(shard_dir, tmp_path):
     """A centred window longer than the 8-frame test sequence: every pair still gets a
     prediction (the missing frames masked), and the track baselines score the same pairs."""
@@ -189,6 +191,7 @@ def test_segmentation_accuracy_counts_points_per_part():
     assert got["per_part"]["c"]["recall"] == 50.0 and got["per_part"]["b"]["recall"] == 100.0
 
 
+@pytest.mark.slow
 def test_the_command_line_trains_predicts_and_evaluates_a_causal_model(shard_dir, tmp_path):
     """The protocol travels with the checkpoint: predict reads the window from the shard,
     eval names the protocol in its table; a two-frame checkpoint keeps its DiFF row."""

@@ -23,6 +23,7 @@ def fake_cuda(monkeypatch):
     return calls
 
 
+@pytest.mark.slow
 def test_resume_state_reaches_set_rng_state_on_the_cpu(shard_dir, tmp_path, monkeypatch, fake_cuda):
     tr.train(shard_dir, replace(TINY, epochs=1), tmp_path / "run", progress=False, device="cpu")
     seen_load, seen_rng = [], []
@@ -74,6 +75,7 @@ def test_cosine_schedule_over_samples():
     assert tr.cosine_lr(1.0, 150, 100) == pytest.approx(0.0, abs=1e-12)  # never negative past the end
 
 
+@pytest.mark.slow
 def test_a_run_extends_with_more_epochs(shard_dir, tmp_path):
     run = tmp_path / "run"
     tr.train(shard_dir, replace(TINY, epochs=2), run, progress=False)
@@ -94,6 +96,7 @@ def test_a_run_extends_with_more_epochs(shard_dir, tmp_path):
         tr.train(shard_dir, replace(TINY, epochs=5, batch_size=2), run, resume=True, progress=False)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kernels", ["eager", "cpp"])
 def test_the_whole_network_trains_under_bfloat16_autocast(shard_dir, tmp_path, monkeypatch, kernels):
     monkeypatch.setenv("MMFLOW_KERNELS", kernels)

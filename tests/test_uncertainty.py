@@ -37,6 +37,7 @@ def test_auroc_equals_the_share_of_correctly_ordered_pairs():
     assert auroc(scores, np.zeros(60, bool)) is None
 
 
+@pytest.mark.slow
 def test_eval_with_samples_reports_the_spread(shard_dir, tmp_path):
     from diff_model.evaluate import evaluate
     from diff_model.methods import predictor_for
@@ -58,6 +59,7 @@ def test_eval_with_samples_reports_the_spread(shard_dir, tmp_path):
         predictor_for(model, replace(cfg, method="flot"), samples=2)
 
 
+@pytest.mark.slow
 def test_predict_writes_the_spread_beside_the_flow(shard_dir, tmp_path):
     from click.testing import CliRunner
 

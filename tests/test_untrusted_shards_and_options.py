@@ -66,6 +66,7 @@ def test_the_index_and_the_files_must_agree(own_shards, tmp_path):
                    "split 'test'", "'train'")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cfg,needle", [({"name": "papr"}, "not a named config"), ({"n_points": 200000}, "at most"),
                                         ({"seed": -1}, "seed"), ({"seed": 10**23}, "seed")])
 def test_configs_that_would_mislead_or_never_finish(shard_dir, tmp_path, cfg, needle):
@@ -75,6 +76,7 @@ def test_configs_that_would_mislead_or_never_finish(shard_dir, tmp_path, cfg, ne
                                            str(tmp_path / "r")]), needle)
 
 
+@pytest.mark.slow
 def test_a_huge_learning_rate_is_named_as_the_likely_cause(shard_dir, tmp_path):
     f = tmp_path / "c.json"
     f.write_text(json.dumps({"name": "tiny", "lr": 1e300, "max_train_samples": 8}))
@@ -89,6 +91,7 @@ def test_a_file_that_is_not_a_checkpoint_is_called_that(shard_dir, tmp_path):
                                            str(tmp_path / "e")]), "not a checkpoint")
 
 
+@pytest.mark.slow
 def test_resume_only_continues_its_own_data_and_weights(synth_root, shard_dir, tmp_path):
     run = tmp_path / "run"
     train(shard_dir, replace(CONFIGS["tiny"], epochs=1), run, progress=False)
@@ -106,6 +109,7 @@ def test_resume_only_continues_its_own_data_and_weights(synth_root, shard_dir, t
                                            "--resume", "--epochs", "3"]), "do not fit")
 
 
+@pytest.mark.slow
 def test_evaluation_names_bad_pairs_and_bounds_huge_clouds(own_shards, tmp_path):
     run = tmp_path / "run"
     train(own_shards, TINY, run, progress=False)
@@ -135,6 +139,7 @@ def test_evaluation_names_bad_pairs_and_bounds_huge_clouds(own_shards, tmp_path)
     assert rows == sorted(rows) and np.array_equal(cut["flow"][:20], big["flow"][rows])
 
 
+@pytest.mark.slow
 def test_predict_on_an_empty_crop(own_shards, tmp_path):
     run = tmp_path / "run"
     train(own_shards, TINY, run, progress=False)
@@ -150,7 +155,8 @@ def test_predict_on_an_empty_crop(own_shards, tmp_path):
 
 
 @pytest.mark.parametrize("args,needle", [(["--distance-m", "0", "0"], "--distance-m"), (["--fps", "0"], "--fps"),
-                                         (["--power-noise-db", "-1"], "--power-noise-db"), (["--seed", "-1"], "--seed")])
+                                         (["--power-noise-db", "-1"], "--power-noise-db"), (["--seed", "-1"],
+                                                                                            "--seed")])
 def test_degenerate_synth_options(tmp_path, args, needle):
     one_line_error(CliRunner().invoke(mm, ["synth", str(tmp_path / "r"), "--sequences", "1", "--frames", "2", *args]),
                    needle)
@@ -222,6 +228,7 @@ def test_animation_of_empty_crops(own_shards, tmp_path):
                    "empty crop", "nothing to animate")
 
 
+@pytest.mark.slow
 def test_a_nan_on_one_rank_stops_every_rank_with_one_line(shard_dir, tmp_path):
     """Under torchrun, the rank that meets a non-finite loss names its samples; the other
     stops with one line naming that rank, not with a gloo traceback."""

@@ -17,7 +17,6 @@ from pathlib import Path
 import numpy as np
 
 from ..io import atomic_write
-
 from ..mmbody import NUM_VERTICES
 from ..skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
 
@@ -80,7 +79,8 @@ def _tubes(J: np.ndarray, head_rings: int) -> list[Tube]:
                  (wr, mid1, mid1), el, mid1, Y, 14, 16, "arm"),
             Tube(f"{side}_leg", np.stack([J[hip] + [0, 0.05, 0], J[kn], J[an]]),
                  np.array([[0.085, 0.085], [0.055, 0.055], [0.04, 0.04]]), (hip, kn), 0, an, X, 56, 24, "leg"),
-            Tube(f"{side}_foot", np.stack([J[an] + [0, 0.02, -0.05], J[ft] + [0, 0.0, -0.02], J[ft] + [0, -0.01, 0.06]]),
+            Tube(f"{side}_foot",
+                 np.stack([J[an] + [0, 0.02, -0.05], J[ft] + [0, 0.0, -0.02], J[ft] + [0, -0.01, 0.06]]),
                  np.array([[0.045, 0.04], [0.048, 0.03], [0.04, 0.02]]), (an, an), kn, an, X, 14, 16, "leg"),
         ]
     return tubes
@@ -189,7 +189,10 @@ def build_procedural_body() -> ProceduralBody:
     region_ids = {"torso": 0, "arm": 1, "leg": 2, "head": 3}
     offset = 0
     for (v, f, c, w), reg in parts:
-        verts.append(v); faces.append(f + offset); centres.append(c); W.append(w)
+        verts.append(v)
+        faces.append(f + offset)
+        centres.append(c)
+        W.append(w)
         region.append(np.full(len(v), region_ids[reg]))
         offset += len(v)
     V, F, C, W, region = map(np.concatenate, (verts, faces, centres, W, region))

@@ -146,11 +146,16 @@ def _room_mesh(rng: np.random.Generator, subject_xy: np.ndarray, lower_body: str
     side = rng.uniform(3.5, 6.0)
     ceil = rng.uniform(1.6, 2.2)
     boxes = [
-        trimesh.creation.box([2 * side, back, 0.05], trimesh.transformations.translation_matrix([0, back / 2, floor_z - 0.025])),
-        trimesh.creation.box([2 * side, 0.1, ceil - floor_z], trimesh.transformations.translation_matrix([0, back, (ceil + floor_z) / 2])),
-        trimesh.creation.box([0.1, back, ceil - floor_z], trimesh.transformations.translation_matrix([-side, back / 2, (ceil + floor_z) / 2])),
-        trimesh.creation.box([0.1, back, ceil - floor_z], trimesh.transformations.translation_matrix([side, back / 2, (ceil + floor_z) / 2])),
-        trimesh.creation.box([2 * side, back, 0.05], trimesh.transformations.translation_matrix([0, back / 2, ceil])),
+        trimesh.creation.box([2 * side, back, 0.05],
+                             trimesh.transformations.translation_matrix([0, back / 2, floor_z - 0.025])),
+        trimesh.creation.box([2 * side, 0.1, ceil - floor_z],
+                             trimesh.transformations.translation_matrix([0, back, (ceil + floor_z) / 2])),
+        trimesh.creation.box([0.1, back, ceil - floor_z],
+                             trimesh.transformations.translation_matrix([-side, back / 2, (ceil + floor_z) / 2])),
+        trimesh.creation.box([0.1, back, ceil - floor_z],
+                             trimesh.transformations.translation_matrix([side, back / 2, (ceil + floor_z) / 2])),
+        trimesh.creation.box([2 * side, back, 0.05],
+                             trimesh.transformations.translation_matrix([0, back / 2, ceil])),
     ]
     n_furniture = int(rng.integers(3, 6))
     placed = 0
@@ -159,7 +164,8 @@ def _room_mesh(rng: np.random.Generator, subject_xy: np.ndarray, lower_body: str
         if np.hypot(x - subject_xy[0], y - subject_xy[1]) < 1.5:
             continue
         size = rng.uniform([0.4, 0.4, 0.4], [1.2, 1.0, 1.2])
-        boxes.append(trimesh.creation.box(size, trimesh.transformations.translation_matrix([x, y, floor_z + size[2] / 2])))
+        centre = [x, y, floor_z + size[2] / 2]
+        boxes.append(trimesh.creation.box(size, trimesh.transformations.translation_matrix(centre)))
         placed += 1
     if lower_body == "occluded":
         boxes.append(_occluder(subject_xy, floor_z))
@@ -231,7 +237,8 @@ class RadarSimulator:
         ans = scene.cast_rays(o3d.core.Tensor(rays))
         t_hit = ans["t_hit"].numpy().astype(np.float64)
         hit = np.isfinite(t_hit) & (t_hit >= RANGE_LIMITS_M[0]) & (t_hit <= RANGE_LIMITS_M[1])
-        return Hits(dirs=dirs[hit], range_m=t_hit[hit], area=area[hit], on_body=ans["geometry_ids"].numpy()[hit] == body_id,
+        return Hits(dirs=dirs[hit], range_m=t_hit[hit], area=area[hit],
+                    on_body=ans["geometry_ids"].numpy()[hit] == body_id,
                     primitive=ans["primitive_ids"].numpy()[hit].astype(np.int64),
                     uv=ans["primitive_uvs"].numpy()[hit].astype(np.float64),
                     normal=ans["primitive_normals"].numpy()[hit].astype(np.float64))
