@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import click
+import numpy as np
 
 from diff_model.intervals import curve_intervals, method_intervals, per_pair_columns, per_subject_table
 from mmflow_data.errors import GuardedCommand
@@ -27,6 +28,8 @@ DEMO_EPOCHS = 6
 DEMO_VAL_SCENE = "val"
 #: Validation pairs scored after every epoch (evenly spaced).
 DEMO_VAL_PAIRS = 60
+#: Noisy starts behind the prediction plot's spread panel (one pair: a fraction of a second).
+PLOT_STARTS = 8
 
 
 @click.command(cls=GuardedCommand, context_settings={"help_option_names": ["-h", "--help"]})
@@ -125,6 +128,7 @@ def write_demo_report(out, shards, scfg, syn, prep, cfg, last, preds, results, v
                       total_s: float) -> Path:
     """report.md with its plots, and results.json."""
     from diff_model.data import open_split
+    from diff_model.evaluate import DiFFPredictor
     from diff_model.metrics import table_ii
     from mmflow_data.io import atomic_write
 
@@ -143,8 +147,10 @@ def write_demo_report(out, shards, scfg, syn, prep, cfg, last, preds, results, v
     cum_png = cumulative_epe_plot(results, out / "cumulative_epe.png", "Cumulative per-sample EPE3D (test split)")
     test = open_split(shards, "test")
     sample = test[len(test) // 2]
+    sampled = DiFFPredictor(preds["DiFF"].model, cfg, "doppler", samples=PLOT_STARTS)
+    radius = np.sqrt((sampled.predict_spread(sample)[1] ** 2).mean(axis=1))
     pred_png = prediction_plot(sample, {n: p.predict(sample) for n, p in preds.items() if n in ("DiFF", "doppler")},
-                               out / "prediction.png")
+                               out / "prediction.png", spread=(f"DiFF over {PLOT_STARTS} noisy starts", radius))
     info = machine_info()
     aggregates = {k: v["aggregate"] for k, v in results.items()}
     per_sample = {k: v["per_sample"] for k, v in results.items()}

@@ -57,13 +57,14 @@ def error_colour_limit_mm(gt: np.ndarray, preds: dict) -> float:
     return max([float(e.max()) for e in errs if len(e)] + [1e-3])
 
 
-def prediction_plot(sample: dict, preds: dict, out_png: Path) -> Path:
+def prediction_plot(sample: dict, preds: dict, out_png: Path, spread: tuple[str, np.ndarray] | None = None) -> Path:
     """Front view of one pair: ground-truth flow and each prediction, the predictions'
-    errors on one shared colour scale."""
+    errors on one shared colour scale; ``spread`` (name, radius (N,) m) adds a panel of
+    a sampled model's per-point spread on the same scale."""
     plt = pyplot()
     p = np.asarray(sample["pc1"])
     gt = np.asarray(sample["flow"])
-    n = 1 + len(preds)
+    n = 1 + len(preds) + (spread is not None)
     fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 5), squeeze=False)
     panels = [("ground truth", gt)] + list(preds.items())
     vmax = error_colour_limit_mm(gt, preds)
@@ -76,6 +77,12 @@ def prediction_plot(sample: dict, preds: dict, out_png: Path) -> Path:
         ax.set_aspect("equal")
         label = "|flow| mm" if truth else f"error mm (mean {err.mean():.1f}; scale shared)"
         ax.set_title(f"{name}\n{label}", fontsize=9)
+        fig.colorbar(sc, ax=ax, shrink=0.6)
+    if spread is not None:
+        ax, radius_mm = axes[0][-1], np.asarray(spread[1]) * 1000
+        sc = ax.scatter(p[:, 0], p[:, 2], c=radius_mm, s=8, cmap="viridis", vmin=0.0, vmax=vmax)
+        ax.set_aspect("equal")
+        ax.set_title(f"{spread[0]}\nspread radius mm (median {np.median(radius_mm):.2f}; scale shared)", fontsize=9)
         fig.colorbar(sc, ax=ax, shrink=0.6)
     fig.suptitle(f"{sample['sequence']} pair ({sample['k']}, {sample['k'] + 1}), front view X-Z, arrows ×5")
     return save_figure(fig, out_png, 90)
