@@ -9,6 +9,7 @@ import json
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
+from mmflow_data.arbe import FRAME_RATE_HZ, VELOCITY_STEP_MPS
 from mmflow_data.errors import UserError
 
 #: Start-state priors: the measured Doppler prior, the radial projection of the ground
@@ -113,7 +114,7 @@ class TrainConfig:
     log_every: int = 10
     val_split: str | None = None     # evaluate after every epoch on this split (logged, never selected on)
     val_max_samples: int = 200       # at most this many validation pairs (evenly spaced)
-    noisy_prior_bin_m: float = 0.070953369 / 30.0  # radial_gt_noisy: the radar's velocity bin per frame at 30 fps
+    noisy_prior_bin_m: float = VELOCITY_STEP_MPS / FRAME_RATE_HZ  # radial_gt_noisy: the radar's velocity bin per frame
     noisy_prior_flip_prob: float = 0.02  # radial_gt_noisy: share of points whose sign is flipped
     noisy_prior_scale_std: float = 0.05  # radial_gt_noisy: per-sample relative scale jitter
     seg_weight: float = 0.0          # weight of the part-segmentation cross-entropy beside the flow loss (diff-t)

@@ -26,15 +26,14 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from mmflow_data.arbe import FRAME_RATE_HZ  # states a centred window's latency in ms
+
 from .config import ModelConfig, TrainConfig, latency_frames, protocol
 from .data import context_offsets, to_batch
 from .evaluate import method_label
 from .flow_matching import euler_from_condition, masked_velocity_mse, rectified_path, start_state
 from .network import CostVolume, Decoder, DiFF, Encoded, normalise_features
 from .track import part_velocities, ragged_part_velocities, track_start
-
-#: The radar's frame rate (frames/s) used to state a centred window's latency in ms.
-FRAME_RATE_HZ = 30.0
 
 
 @dataclass

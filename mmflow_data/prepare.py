@@ -24,6 +24,7 @@ from .annotate import (
     solve_part_transforms,
     vertex_parts,
 )
+from .arbe import FRAME_RATE_HZ
 from .doppler import measured_prior, radial_prior
 from .errors import UserError
 from .io import OutputFolder, atomic_write, plan_outputs
@@ -42,7 +43,7 @@ class PrepareConfig:
     weights assign vertices to parts."""
 
     annotate: AnnotateConfig = field(default_factory=AnnotateConfig)
-    fps: float = 30.0
+    fps: float = FRAME_RATE_HZ
     doppler_scale: float = 1.0
     doppler_sign: float = 1.0
     split: str = "all"

@@ -37,13 +37,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..arbe import POWER_STEP_DB, RANGE_STEP_M, U_STEP, VELOCITY_STEP_MPS, W_STEP
 from ..mmbody import encode_rgb
 
-RANGE_STEP_M = 0.1066
-VELOCITY_STEP_MPS = 0.070953369
-U_STEP = 0.01578
-W_STEP = 0.02104
-POWER_STEP_DB = 0.0625
 POWER_MIN_DB, POWER_MAX_DB = 88.0, 141.0
 U_LIMITS = (-0.777, 0.819)   # sine of azimuth -51..+55 deg
 W_LIMITS = (-0.276, 0.292)   # sine of elevation -16..+17 deg

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..arbe import FRAME_RATE_HZ
 from ..errors import UserError
 from ..io import OutputError, atomic_write, refuse_overlap
 from .body import build_procedural_body, load_smplx, write_smplx_model
@@ -32,7 +33,7 @@ class SynthConfig:
     test_scenes: tuple[str, ...] = ("lab1",)
     test_sequences: int = 1
     frames: int = 60
-    fps: float = 30.0
+    fps: float = FRAME_RATE_HZ
     test_frames: int | None = None  # frames of each test-scene sequence (None: ``frames``)
     seed: int = 0
     distance_m: tuple[float, float] = (2.5, 5.0)
