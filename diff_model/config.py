@@ -26,7 +26,7 @@ PROTOCOLS = ("two-frame", "causal", "centred")
 #: The farthest frame a window may reach from K: the track is fitted over at most 2 s of
 #: a 30 frames/s recording, beyond which a body part's velocity no longer persists.
 MAX_WINDOW_OFFSET = 60
-#: Layer kinds: KAN (linear + grouped rational) or MLP (linear + GELU).
+#: Layer kinds: KAN (linear, LayerNorm, grouped rational activation) or MLP (linear, LayerNorm, SiLU).
 ACTIVATIONS = ("kan", "mlp")
 #: Conditioning: c_t recomputed from S_t at every step (dynamic) or c_0 from S_0 (static).
 CONDITIONINGS = ("dynamic", "static")

@@ -12,7 +12,7 @@ from .neighbors import knn
 
 
 def kan_layer(cfg: ModelConfig, i: int, o: int) -> KANLayer:
-    """A KAN (or, with activation 'mlp', linear + GELU) layer i -> o of the config."""
+    """A KAN (or, with activation 'mlp', linear + LayerNorm + SiLU) layer i -> o of the config."""
     return KANLayer(i, o, cfg.activation, cfg.rational_groups, cfg.rational_m, cfg.rational_n)
 
 

@@ -9,16 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from mmflow_data.io import atomic_write
-
-
-def pyplot():
-    """matplotlib.pyplot on the Agg backend (no display needed)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+from mmflow_data.views import pyplot  # the one Agg-backend helper
 
 
 def save_figure(fig, out_png: Path, dpi: int = 100) -> Path:
