@@ -177,15 +177,9 @@ def crop_and_label(points: np.ndarray, mesh: MeshFrame,
 
 
 def joint_part() -> np.ndarray:
-    """Part of every joint (55,): the part it drives, else that of its nearest driving ancestor."""
-    drive = {int(j): p for p, j in enumerate(sk.PART_JOINT)}
-    out = np.empty(sk.NUM_JOINTS, np.int64)
-    for j in range(sk.NUM_JOINTS):
-        q = j
-        while q not in drive:
-            q = int(sk.PARENTS[q])
-        out[j] = drive[q]
-    return out
+    """Part of every joint (55,): the part it drives, else that of its nearest driving
+    ancestor (``skeleton.JOINT_PART``)."""
+    return sk.JOINT_PART.copy()
 
 
 def vertex_parts(vertices: np.ndarray, joints: np.ndarray, skin_weights: np.ndarray | None = None) -> np.ndarray:

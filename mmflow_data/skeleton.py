@@ -72,20 +72,23 @@ PART_JOINT: np.ndarray = np.array([JOINT_NAMES.index(p[1]) for p in PART_TABLE],
 PART_COARSE: np.ndarray = np.array([COARSE_NAMES.index(p[2]) for p in PART_TABLE], dtype=np.uint8)
 
 
-def _bone_part() -> np.ndarray:
-    """Part index of every bone, (NUM_BONES,)."""
+def _joint_part() -> np.ndarray:
+    """Part index of every joint, (NUM_JOINTS,): the part it drives, else that of its
+    nearest driving ancestor (finger joints -> wrist; jaw and eyes -> head)."""
     joint_to_part = {int(j): i for i, j in enumerate(PART_JOINT)}
-    out = np.empty(NUM_BONES, dtype=np.int64)
-    for b, (parent, _child) in enumerate(BONES):
-        j = int(parent)
-        while j not in joint_to_part:  # finger joints -> wrist, jaw/eyes have parent head
-            j = int(PARENTS[j])
-        out[b] = joint_to_part[j]
+    out = np.empty(NUM_JOINTS, dtype=np.int64)
+    for j in range(NUM_JOINTS):
+        q = j
+        while q not in joint_to_part:
+            q = int(PARENTS[q])
+        out[j] = joint_to_part[q]
     return out
 
 
-#: Part index owning each bone, (NUM_BONES,).
-BONE_PART: np.ndarray = _bone_part()
+#: Part index of every joint, (NUM_JOINTS,).
+JOINT_PART: np.ndarray = _joint_part()
+#: Part index owning each bone, (NUM_BONES,): that of its parent joint.
+BONE_PART: np.ndarray = JOINT_PART[BONES[:, 0]]
 
 
 def rodrigues(axis_angle: np.ndarray) -> np.ndarray:
