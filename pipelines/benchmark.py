@@ -23,6 +23,7 @@ from diff_model.intervals import curve_intervals, method_intervals, paired_again
 from mmflow_data.errors import GuardedCommand
 from mmflow_data.io import atomic_write
 
+from .track_windows import window_curve, window_rows
 from .uncertainty import reliability_plot, spread_rows, spread_study
 
 #: name -> (config overrides, test-time prior). DiFF variants share the base config.
@@ -175,6 +176,8 @@ def run_benchmark(out: Path, train_subjects: int = BENCH_TRAIN_SUBJECTS, test_su
     click.echo("[benchmark] ODE-steps sweep")
     model, cfg, _ = trained["DiFF"]
     sweep = steps_sweep(model, cfg, shards, sweep_steps, sweep_samples)
+    click.echo("[benchmark] the part track's window on the validation subjects")
+    windows = window_curve(shards, "val") if any(c.get("method") == "diff-t" for c in configs.values()) else None
     click.echo("[benchmark] DiFF's spread over several starts")
     spread = spread_study(model, cfg, shards)
     milliflow = _milliflow_section(out, shards, epochs, seed, progress) if with_milliflow else None
@@ -194,7 +197,8 @@ def run_benchmark(out: Path, train_subjects: int = BENCH_TRAIN_SUBJECTS, test_su
                            if n in ABLATION_ROWS and n != "DiFF" or n.startswith(SEED_RUN)},
         "curve_intervals": {n: curve_intervals(c) for n, c in curves.items()},
         "per_pair": per_pair_columns(per_sample), "oracle_name": oracle_name,
-        "segmentation": segmentation_scores(trained, shards), "spread": spread}
+        "segmentation": segmentation_scores(trained, shards), "spread": spread,
+        "track_windows": windows}
     command = (f"python -m pipelines.benchmark --train-subjects {train_subjects} --test-subjects {test_subjects} "
                f"--frames {frames} --test-frames {test_frames or frames} --epochs {base.epochs} --config {config} "
                f"--diff-seeds {diff_seeds} --variants "
@@ -599,6 +603,7 @@ def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_
            "prior on that subject's pairs.", "", *per_subject_rows(res["per_subject"], honest), ""]
           if res.get("per_subject") else []),
         *temporal_rows(honest, intervals, res.get("segmentation") or {}),
+        *(window_rows(res["track_windows"]) if res.get("track_windows") else []),
         "With the ground truth at test time (oracles, for reference only): DiFF from the ground-truth radial prior, "
         "and the part track on the annotation's own part labels:", "",
         table_ii({k: v for k, v in aggregates.items() if "oracle" in k}), "",

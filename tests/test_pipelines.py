@@ -99,6 +99,9 @@ def test_benchmark_tiny(tmp_path):
     # the spread: the K-sample means, and a calibration scale fitted on the validation subjects
     assert [r for r in res["spread"]["rows"]] == ["K=1", "K=4", "K=16", "calibrated"]
     assert "## DiFF's spread over several starts" in text and (pub / "reliability.png").exists()
+    # the oracle track's window curve per protocol, on the validation subjects
+    assert [r["frames"] for r in res["track_windows"]["causal"]] == [4, 6, 8, 10, 12]
+    assert res["track_windows"]["split"] == "val" and "The part track's window (oracle labels)" in text
     # resumed, it keeps its trainings and counts the time of both invocations
     run_benchmark(tmp_path / "bench", train_subjects=2, test_subjects=1, frames=5, epochs=1, config="tiny",
                   sweep_samples=3, publish=pub, progress=False, sweep_steps=(1,), test_frames=4, diff_seeds=2,
