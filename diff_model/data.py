@@ -89,6 +89,8 @@ class FixedSizePairs(torch.utils.data.Dataset):
         self.labels = labels
         if self.context or labels:
             shards.window_offsets = tuple(sorted(set(window_offsets) | {1}))
+        # a mirrored body's left parts are its right ones: the labels swap with the mirror
+        self.mirror_parts = mirror_permutation(shards.attrs().get("part_names", [])) if labels and len(shards) else None
         self.with_index = with_index
         self.augment = augment
         self.n_points = n_points
@@ -115,6 +117,10 @@ class FixedSizePairs(torch.utils.data.Dataset):
         if R is not None:
             for k in VECTORS + (("win_pc",) if self.context else ()):
                 arrays[k] = arrays[k] @ R.T
+            if self.mirror_parts is not None and np.linalg.det(R) < 0:
+                for k in ("part1", "part2", "win_part"):
+                    if k in arrays:
+                        arrays[k] = np.where(arrays[k] >= 0, self.mirror_parts[np.maximum(arrays[k], 0)], arrays[k])
         out = {k: torch.as_tensor(v) for k, v in arrays.items()}
         for k in out:
             if out[k].dtype == torch.float64:
@@ -122,6 +128,19 @@ class FixedSizePairs(torch.utils.data.Dataset):
         if self.with_index:  # which sample this is, for error messages
             out["index"] = torch.tensor(i)
         return out
+
+
+def mirror_permutation(part_names) -> np.ndarray:
+    """Part index -> the index of its mirror image (left_* <-> right_*; a part without a
+    side maps to itself), for labels under a left-right mirror."""
+    names = [str(n) for n in part_names]
+    swap = {"left_": "right_", "right_": "left_"}
+    out = np.arange(len(names))
+    for i, n in enumerate(names):
+        side = next((a for a in swap if n.startswith(a)), None)
+        if side and swap[side] + n[len(side):] in names:
+            out[i] = names.index(swap[side] + n[len(side):])
+    return out
 
 
 def context_offsets(window_offsets) -> tuple[int, ...]:

@@ -542,11 +542,22 @@ def temporal_rows(honest: dict, intervals: dict | None, segmentation: dict) -> l
                   + (f"≤ {target:.2f}: {'met' if ratio <= target else '**not met**'}" if target else "–") + " |")
     md.append("")
     for n, seg in segmentation.items():
-        worst = sorted(seg["per_part"].items(), key=lambda kv: kv[1]["recall"])[:3]
+        parts = sorted(seg["per_part"].items(), key=lambda kv: -kv[1]["points"])
         md.append(f"Segmentation head of {n}: {seg['accuracy']:.1f} % of {seg['points']} test points labelled with "
-                  f"their annotated part; weakest parts " + ", ".join(f"{k} {v['recall']:.0f} %" for k, v in worst)
-                  + ".")
+                  "their annotated part; recall per part (its test points): "
+                  + ", ".join(f"{k} {v['recall']:.0f} % ({v['points']})" for k, v in parts) + ".")
     return md + [""]
+
+
+def two_frame_verdict(honest: dict) -> str:
+    """The two-frame DiFF against the baselines that see the same two frames; the
+    temporal rows, which see more, are compared in their own section."""
+    from .report import verdict
+
+    two_frame = {k: v for k, v in honest.items() if not k.startswith("part track")}
+    temporal = len(two_frame) < len(honest) or any(k.startswith("DiFF-T") for k in honest)
+    return verdict(two_frame) + (" (Among the methods that see two frames; the temporal rows, which see more, "
+                                 "are compared in the temporal section.)" if temporal else "")
 
 
 def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_name: str, res: dict,
@@ -564,7 +575,6 @@ def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_
         interval_rows,
         per_subject_rows,
         steps_plot,
-        verdict,
         write_json,
     )
 
@@ -594,7 +604,8 @@ def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_
         f"({data['samples']} samples). Every trained method uses the `{base.name}` config with "
         f"{base.epochs} epochs, batch size {base.batch_size}, N = {base.n_points}. DiFF variants start from the "
         "measured Doppler prior at test time (the w/o-prior ablation from Gaussian noise).", "",
-        "## Table II layout", "", table_ii(honest), "", verdict(honest), against_prior(honest, intervals=intervals),
+        "## Table II layout", "", table_ii(honest), "", two_frame_verdict(honest),
+        against_prior(honest, intervals=intervals),
         *flot_sentence(honest, flot_scale), "",
         *(interval_rows(intervals, honest) + [""] if intervals else []),
         *tail_rows(honest), "",
@@ -616,7 +627,8 @@ def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_
         + (f" FLOT's mean predicted |flow| is {flot_scale:.2f} times the ground truth's on the test split."
            if flot_scale is not None else ""), "",
         f"![learning curves]({lc.name})", "",
-        *curve_rows("DiFF", (res.get("curve_intervals") or {}).get("DiFF", [])), "",
+        *[line for name, curve in (res.get("curve_intervals") or {}).items() if not name.startswith(SEED_RUN)
+          for line in curve_rows(name, curve) + [""]],
         *(spread_rows(res["spread"], rel.name) if rel else []),
         f"## ODE steps (DiFF, first {next(iter(sweep.values()))['samples']} test samples)", "",
         *sweep_t, "", f"![ODE steps]({sw.name})", "",

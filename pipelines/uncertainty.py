@@ -56,12 +56,14 @@ def spread_rows(study: dict, plot_name: str) -> list[str]:
     one = rows["K=1"]["epe3d_mm"]
     k_max = f"K={max(study['samples'])}"
     md = ["## DiFF's spread over several starts", "",
-          f"Each pair run from K noisy starts S_0 = prior + N(0, σ²), σ = {study['sigma_m'] * 1000:.0f} mm, on "
+          f"Each pair run from K noisy starts S_0 = prior + N(0, σ²), σ = {study['sigma_m'] * 1000:.0f} mm (the "
+          "training noise), the prediction their mean, on "
           f"{study['pairs']} test pairs evenly spaced (and as many validation pairs for the scale):", "",
           "| starts | EPE3D of the mean (mm) | ÷ one sample | time (ms per pair) |", "|---|---|---|---|"]
     for k in study["samples"]:
         r = rows[f"K={k}"]
-        md.append(f"| {k} | {r['epe3d_mm']:.2f} | {r['epe3d_mm'] / one:.3f} | {r['time_ms']:.0f} |")
+        label = "1 (the prior itself, no noise: the default)" if k == 1 else str(k)
+        md.append(f"| {label} | {r['epe3d_mm']:.2f} | {r['epe3d_mm'] / one:.3f} | {r['time_ms']:.0f} |")
     md += ["", "| spread at " + k_max.replace("K=", "K = ") + " | median radius (mm) | within 1σ (nominal) | "
            "within 2σ (nominal) | AUROC, Acc3D Strict failures |", "|---|---|---|---|---|"]
     for name, label in ((k_max, "raw"), ("calibrated", f"× {study['val_scale']:.2f}, fitted on validation")):

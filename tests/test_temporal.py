@@ -8,7 +8,7 @@ import torch
 
 from diff_model.baselines import PartTrack
 from diff_model.config import CONFIGS, ConfigError, from_dict, protocol
-from diff_model.data import FixedSizePairs, open_split, random_radar_symmetry
+from diff_model.data import FixedSizePairs, mirror_permutation, open_split, random_radar_symmetry
 from diff_model.evaluate import DiFFPredictor, evaluate
 from diff_model.flow_matching import flow_matching_loss
 from diff_model.metrics import segmentation_accuracy
@@ -121,6 +121,20 @@ def test_training_windows_turn_with_the_pair_and_offsets_one_change_nothing(shar
     Rt = torch.tensor(R.T, dtype=torch.float32)
     for key in ("pc1", "pc2", "win_pc", "flow"):
         assert torch.allclose(items["turned"][key], items["still"][key] @ Rt, atol=1e-6)
+    # a mirror swaps the body's sides, and with them the left and right part labels
+    names = list(open_split(shard_dir, "train").attrs()["part_names"])
+    perm = mirror_permutation(names)
+    assert names[perm[names.index("left_hand")]] == "right_hand" and perm[names.index("head")] == names.index("head")
+    mirror = np.diag([-1.0, 1.0, 1.0])
+    labelled = {}
+    for name, turn in (("mirrored", mirror), ("still", np.eye(3))):
+        monkeypatch.setattr("diff_model.data.random_radar_symmetry", lambda rng, turn=turn: turn)
+        labelled[name] = FixedSizePairs(open_split(shard_dir, "train"), 32, seed=4, augment=True,
+                                        window_offsets=(-2, -1, 1, 2), labels=True)[3]
+    for key in ("part1", "part2"):
+        assert torch.equal(labelled["mirrored"][key], torch.as_tensor(perm)[labelled["still"][key]])
+    still, mirrored = labelled["still"]["win_part"], labelled["mirrored"]["win_part"]
+    assert torch.equal(mirrored[still >= 0], torch.as_tensor(perm)[still[still >= 0]])
 
 
 def test_default_temporal_model_is_the_paper_diff(shard_dir):
