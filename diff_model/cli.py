@@ -139,6 +139,7 @@ def predict(ckpt, shard, k, steps, prior, out, samples):
 
     from .methods import predictor_for
     from .train import model_from_checkpoint
+    from .uncertainty import spread_radius
 
     shard = Path(shard)
     root = shard_root(shard)
@@ -161,7 +162,7 @@ def predict(ckpt, shard, k, steps, prior, out, samples):
     if std is not None:
         check_output_file(spread_out, [ckpt, shard, root], (".npy",), "--out")
     for path, values in ((out, flow), (spread_out, None if std is None else
-                                       np.concatenate([std, np.sqrt((std ** 2).mean(1, keepdims=True))], axis=1))):
+                                       np.concatenate([std, spread_radius(std)[:, None]], axis=1))):
         if values is not None:
             atomic_write(path, lambda tmp, v=values: _save_npy(tmp, v))
     click.echo(f"wrote {out} ({len(flow)} points); mean |flow| {np.linalg.norm(flow, axis=1).mean() * 1000:.1f} mm"

@@ -319,7 +319,7 @@ def _check_temporal(cfg: TrainConfig) -> None:
         for name, value, default in (("model.window_offsets", m.window_offsets, (1,)), ("model.parts", m.parts, 0),
                                      ("model.track_gain", m.track_gain, 0.0), ("seg_weight", cfg.seg_weight, 0.0),
                                      ("model.multi_frame_cost", m.multi_frame_cost, False)):
-            if tuple(value) != default if isinstance(default, tuple) else value != default:
+            if (tuple(value) if isinstance(default, tuple) else value) != default:
                 raise ConfigError(f"config field {name} = {value!r}: only method 'diff-t' (the temporal model) "
                                   f"uses it; method {cfg.method!r} needs {default!r}")
         return

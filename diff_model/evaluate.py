@@ -17,7 +17,7 @@ from .data import open_split, require_prior, to_batch
 from .flow_matching import sample_flow, start_state
 from .metrics import aggregate, scene_flow_metrics, table_ii
 from .network import DiFF
-from .uncertainty import spread, uncertainty_summary
+from .uncertainty import spread, spread_radius, uncertainty_summary
 
 
 def method_label(name: str, prior: str) -> str:
@@ -154,7 +154,7 @@ def evaluate(predictors: dict, shards, split: str = "test", progress: bool = Tru
                 per.append(m)
                 point_errors.append(np.linalg.norm(flow[ok] - s["flow"][ok], axis=1) * 1000.0)
                 if with_spread:
-                    radii.append(np.sqrt((std[ok] ** 2).mean(axis=1)))
+                    radii.append(spread_radius(std[ok]))
                     truths.append(np.asarray(s["flow"], np.float64)[ok])
         agg = aggregate(per, times, dev)
         e = np.concatenate(point_errors)

@@ -168,6 +168,11 @@ class DiFF(nn.Module):
         return self.velocity(self.condition(enc, cond_flow), flow_t, t)
 
 
+def model_features(feat: torch.Tensor, cfg: ModelConfig) -> torch.Tensor | None:
+    """What the encoder takes of the features: normalised, or None without them."""
+    return normalise_features(feat, cfg) if cfg.use_features else None
+
+
 def normalise_features(feat: torch.Tensor, cfg: ModelConfig) -> torch.Tensor:
     """[velocity m/s, power dB (or intensity)] -> roughly unit scale."""
     return torch.stack([feat[..., 0] / VELOCITY_SCALE_MPS, (feat[..., 1] - cfg.power_offset) / cfg.power_scale], dim=-1)

@@ -32,7 +32,7 @@ from .config import ModelConfig, TrainConfig, latency_frames, protocol
 from .data import context_offsets, to_batch
 from .evaluate import method_label
 from .flow_matching import euler_from_condition, masked_velocity_mse, rectified_path, start_state
-from .network import CostVolume, Decoder, DiFF, Encoded, normalise_features
+from .network import CostVolume, Decoder, DiFF, Encoded, model_features
 from .track import part_velocities, ragged_part_velocities, track_start
 
 
@@ -111,12 +111,11 @@ class TemporalDiFF(DiFF):
         of frames K and K + 1 (B, N, parts) with their labels, where there is a head."""
         m = cfg.model
         xyz1, xyz2 = batch["pc1"], batch["pc2"]
-        norm = (lambda f: normalise_features(f, m)) if m.use_features else (lambda f: None)
-        enc = self.encode(xyz1, xyz2, norm(batch["feat1"]), norm(batch["feat2"]))
+        enc = self.encode(xyz1, xyz2, model_features(batch["feat1"], m), model_features(batch["feat2"], m))
         ctx = None
         if self.context:
             xs = list(batch["win_pc"].unbind(1))
-            fs = [norm(f) for f in batch["win_feat"].unbind(1)]
+            fs = [model_features(f, m) for f in batch["win_feat"].unbind(1)]
             ctx = Context(xs, self.encode_context(xs, fs), batch["win_valid"])
         radial = start_state(cfg.prior, batch["prior_doppler"], batch["prior_radial"], cfg, generator, xyz=xyz1)
         s0 = self.track(enc, ctx, radial)
@@ -183,8 +182,7 @@ class TemporalPredictor:
     def _inputs(self, sample: dict) -> tuple[dict, Encoded, Context | None]:
         m, model = self.cfg.model, self.model
         b = to_batch(sample, self.device)
-        norm = (lambda f: normalise_features(f, m)) if m.use_features else (lambda f: None)
-        enc = model.encode(b["pc1"], b["pc2"], norm(b["feat1"]), norm(b["feat2"]))
+        enc = model.encode(b["pc1"], b["pc2"], model_features(b["feat1"], m), model_features(b["feat2"], m))
         if not model.context:
             return b, enc, None
         window = sample.get("window", {})
@@ -197,7 +195,8 @@ class TemporalPredictor:
                 feats.append(enc.f1)
                 continue
             x = torch.as_tensor(np.asarray(fr["points"]), dtype=torch.float32, device=self.device)[None]
-            f = norm(torch.as_tensor(np.asarray(fr["feat"]), dtype=torch.float32, device=self.device)[None])
+            feat = torch.as_tensor(np.asarray(fr["feat"]), dtype=torch.float32, device=self.device)[None]
+            f = model_features(feat, m)
             xs.append(x)
             feats.append(self._context_features(sample, o, x, f))
         return b, enc, Context(xs, feats, torch.tensor([valid], device=self.device))
@@ -215,6 +214,9 @@ class TemporalPredictor:
 
     @torch.no_grad()
     def segment(self, sample: dict) -> np.ndarray:
-        """Predicted part labels (N,) of frame K."""
-        _, enc, _ = self._inputs(sample)
+        """Predicted part labels (N,) of frame K, from the pair's own encoding (no window
+        needed)."""
+        b = to_batch(sample, self.device)
+        m = self.cfg.model
+        enc = self.model.encode(b["pc1"], b["pc2"], model_features(b["feat1"], m), model_features(b["feat2"], m))
         return self.model.segment(enc.f1)[0].argmax(-1).cpu().numpy()

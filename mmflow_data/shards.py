@@ -292,8 +292,7 @@ class ShardFile:
             fr = self.frame(k + o, WINDOW_FIELDS)
             if fr["empty"] or "points" not in fr or not len(fr["points"]):
                 continue
-            out[int(o)] = {"points": fr["points"], "feat": _features(fr),
-                           **({"part": fr["part"]} if "part" in fr else {})}
+            out[int(o)] = window_frame(fr, _features(fr))
         return out
 
     def close(self) -> None:
@@ -302,6 +301,12 @@ class ShardFile:
 
 #: The per-point fields of a window's frames (``ShardFile.window``).
 WINDOW_FIELDS = ("points", "velocity", "power", "part")
+
+
+def window_frame(frame: dict, feat: np.ndarray) -> dict:
+    """A window's entry for a frame read by ``ShardFile.frame``: its points, features
+    ``feat`` (N, 2) and part labels where stored."""
+    return {"points": frame["points"], "feat": feat, **({"part": frame["part"]} if "part" in frame else {})}
 
 
 def shard_root(shard: Path) -> Path | None:
@@ -513,7 +518,8 @@ class ShardDataset:
         s = self.samples[i]
         f = self._file(s["file"])
         g = f.frame(s["k"])
-        h = f.frame(s["k"] + 1, ("points", "velocity", "power", "raw_index"))
+        with_next = 1 in self.window_offsets  # frame K + 1 is also in the window: read its labels with it
+        h = f.frame(s["k"] + 1, ("points", "velocity", "power", "raw_index") + (("part",) if with_next else ()))
         out = {"pc1": g.pop("points"), "pc2": h["points"], "feat1": _features(g), "feat2": _features(h),
                "sequence": s["sequence"], "k": s["k"]}
         for name in ALL_FIELDS:
@@ -522,7 +528,9 @@ class ShardDataset:
         if "raw_index" in h:
             out["raw_index2"] = h["raw_index"]
         if self.window_offsets:
-            out["window"] = f.window(s["k"], self.window_offsets)
+            out["window"] = f.window(s["k"], [o for o in self.window_offsets if o != 1])
+            if with_next and len(h["points"]):  # frame K + 1 as read for pc2, not read again
+                out["window"][1] = window_frame(h, out["feat2"])
         return out
 
     def close(self) -> None:

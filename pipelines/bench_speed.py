@@ -196,6 +196,18 @@ def bench_inference_fresh_process(n: int, repeats: int) -> list[dict]:
     return rows
 
 
+def random_pair_batch(batch: int, n_points: int, device="cpu") -> dict:
+    """A random batch of pairs (a body-sized blob 3.5 m from the radar, flows of about 1 cm)
+    for timing training steps."""
+    import torch
+
+    p1 = torch.randn(batch, n_points, 3, device=device) * 0.3 + torch.tensor([0.0, 3.5, 0.0], device=device)
+    return {"pc1": p1, "pc2": p1 + 0.01 * torch.randn_like(p1), "feat1": torch.randn(batch, n_points, 2, device=device),
+            "feat2": torch.randn(batch, n_points, 2, device=device), "flow": 0.01 * torch.randn_like(p1),
+            "prior_radial": 0.01 * torch.randn_like(p1), "prior_doppler": 0.01 * torch.randn_like(p1),
+            "flow_valid": torch.ones(batch, n_points, dtype=torch.bool, device=device)}
+
+
 def training_step(n_points: int = 512, batch: int = 16, device: str = "cpu", amp: str = "off",
                   compile_decoder: bool = False):
     """One AdamW step of the paper model on a random batch, as a closure."""
@@ -213,11 +225,7 @@ def training_step(n_points: int = 512, batch: int = 16, device: str = "cpu", amp
     if compile_decoder:
         model.decoder.compile()
     opt = make_optimizer(model, cfg)
-    p1 = torch.randn(batch, n_points, 3, device=dev) * 0.3 + torch.tensor([0.0, 3.5, 0.0], device=dev)
-    b = {"pc1": p1, "pc2": p1 + 0.01 * torch.randn_like(p1), "feat1": torch.randn(batch, n_points, 2, device=dev),
-         "feat2": torch.randn(batch, n_points, 2, device=dev), "flow": 0.01 * torch.randn_like(p1),
-         "prior_radial": 0.01 * torch.randn_like(p1), "prior_doppler": 0.01 * torch.randn_like(p1),
-         "flow_valid": torch.ones(batch, n_points, dtype=torch.bool, device=dev)}
+    b = random_pair_batch(batch, n_points, dev)
     gen = torch.Generator(device=dev).manual_seed(0)
     autocast = _autocast(dev, amp)
 
@@ -256,16 +264,12 @@ def temporal_training_step(config: str, n_points: int, batch: int):
     torch.manual_seed(0)
     model, W = build_model(cfg), len(context_offsets(cfg.model.window_offsets))
     opt = make_optimizer(model, cfg)
-    p1 = torch.randn(batch, n_points, 3) * 0.3 + torch.tensor([0.0, 3.5, 0.0])
-    b = {"pc1": p1, "pc2": p1 + 0.01 * torch.randn_like(p1), "feat1": torch.randn(batch, n_points, 2),
-         "feat2": torch.randn(batch, n_points, 2), "flow": 0.01 * torch.randn_like(p1),
-         "prior_radial": 0.01 * torch.randn_like(p1), "prior_doppler": 0.01 * torch.randn_like(p1),
-         "flow_valid": torch.ones(batch, n_points, dtype=torch.bool)}
+    b = random_pair_batch(batch, n_points)
     if cfg.model.parts:
         b.update(part1=torch.randint(0, cfg.model.parts, (batch, n_points)),
                  part2=torch.randint(0, cfg.model.parts, (batch, n_points)))
     if W:
-        b.update(win_pc=p1[:, None] + 0.01 * torch.randn(batch, W, n_points, 3),
+        b.update(win_pc=b["pc1"][:, None] + 0.01 * torch.randn(batch, W, n_points, 3),
                  win_feat=torch.randn(batch, W, n_points, 2), win_valid=torch.ones(batch, W, dtype=torch.bool))
     gen = torch.Generator().manual_seed(0)
 

@@ -345,13 +345,11 @@ def segmentation_scores(trained: dict, shards: Path) -> dict:
 
     ds = open_split(shards, "test")
     names = list(ds.attrs().get("part_names", []))
-    samples = [ds[i] for i in range(len(ds))]
+    samples = [ds[i] for i in range(len(ds))]  # frame K's labels are all the head is scored on
     out = {}
     for model, cfg, prior in (v for v in trained.values() if v[1].method == "diff-t" and v[1].model.parts):
         p = predictor_for(model, cfg, prior)
-        window_ds = open_split(shards, "test", window_offsets=p.window_offsets)
-        predicted = [p.segment(window_ds[i]) for i in range(len(window_ds))]
-        out[p.name] = segmentation_accuracy(predicted, [s["part"] for s in samples], names)
+        out[p.name] = segmentation_accuracy([p.segment(s) for s in samples], [s["part"] for s in samples], names)
     return out
 
 

@@ -10,7 +10,6 @@ import time
 from pathlib import Path
 
 import click
-import numpy as np
 
 from diff_model.intervals import curve_intervals, method_intervals, per_pair_columns, per_subject_table
 from mmflow_data.errors import GuardedCommand
@@ -130,6 +129,7 @@ def write_demo_report(out, shards, scfg, syn, prep, cfg, last, preds, results, v
     from diff_model.data import open_split
     from diff_model.evaluate import DiFFPredictor
     from diff_model.metrics import table_ii
+    from diff_model.uncertainty import spread_radius
     from mmflow_data.io import atomic_write
 
     from .report import (
@@ -148,7 +148,7 @@ def write_demo_report(out, shards, scfg, syn, prep, cfg, last, preds, results, v
     test = open_split(shards, "test")
     sample = test[len(test) // 2]
     sampled = DiFFPredictor(preds["DiFF"].model, cfg, "doppler", samples=PLOT_STARTS)
-    radius = np.sqrt((sampled.predict_spread(sample)[1] ** 2).mean(axis=1))
+    radius = spread_radius(sampled.predict_spread(sample)[1])
     pred_png = prediction_plot(sample, {n: p.predict(sample) for n, p in preds.items() if n in ("DiFF", "doppler")},
                                out / "prediction.png", spread=(f"DiFF over {PLOT_STARTS} noisy starts", radius))
     info = machine_info()
