@@ -158,7 +158,7 @@ def output_scale(run_dir: Path, shards: Path, split: str, pairs: int = 60) -> fl
 
     model, cfg = model_from_checkpoint(run_dir / "checkpoint.pt")
     pred = predictor_for(model, cfg, cfg.eval_prior)
-    ds = open_split(shards, split)
+    ds = open_split(shards, split, window_offsets=getattr(pred, "window_offsets", ()))
     p, g = [], []
     for i in np.linspace(0, len(ds) - 1, min(pairs, len(ds))).round().astype(int):
         s = ds[int(i)]

@@ -45,6 +45,44 @@ FACTORS: dict[str, list[tuple[str, dict, str]]] = {
     "FLOT": [("FLOT, same protocol", {"method": "flot"}, "base")],
 }
 
+#: The paper's two-frame DiFF as overrides of a temporal config (the temporal fields back at their defaults).
+TWO_FRAME_OVERRIDES = {"method": "diff", "seg_weight": 0.0,
+                       "model": {"window_offsets": [1], "parts": 0, "track_gain": 0.0, "multi_frame_cost": False}}
+
+#: The temporal study (a temporal base config, e.g. ``--config cpu-t-centred``): each
+#: component of temporal DiFF changed against the temporal default, and the two-frame
+#: model on the same data. The default's label is filled in by ``factors_for``.
+TEMPORAL_FACTORS: dict[str, list[tuple[str, dict, str]]] = {
+    "default": [("", {}, "base")],
+    "track start": [("no track start (lambda 0)", {"model": {"track_gain": 0.0}}, "base")],
+    "segmentation loss": [("no segmentation loss (weight 0)", {"seg_weight": 0.0}, "base"),
+                          ("weight 1e-4 (10x the default)", {"seg_weight": 1e-4}, "base")],
+    "two frames": [("the paper's two-frame DiFF, same data", TWO_FRAME_OVERRIDES, "base")],
+    "multi-frame cost volume": [("multi-frame cost volume on", {"model": {"multi_frame_cost": True}}, "base")],
+}
+
+
+def is_temporal(config: str) -> bool:
+    """Whether a named base config is temporal DiFF (method diff-t)."""
+    from diff_model.config import CONFIGS
+
+    return config in CONFIGS and CONFIGS[config].method == "diff-t"
+
+
+def factors_for(config: str) -> dict[str, list[tuple[str, dict, str]]]:
+    """The factors of a study over ``config``: ``FACTORS`` for a two-frame base config
+    (default label 'cpu config'), ``TEMPORAL_FACTORS`` for a temporal one (default label
+    '<config> config')."""
+    if not is_temporal(config):
+        return FACTORS
+    return {**TEMPORAL_FACTORS, "default": [(default_label(config), {}, "base")]}
+
+
+def default_label(config: str) -> str:
+    """The default's setting label in a study over ``config`` ('cpu config' for the two-frame
+    studies, whatever their base config, so that their study.json files stay resumable)."""
+    return f"{config} config" if is_temporal(config) else "cpu config"
+
 
 #: The synthetic radar before its calibration to the real frame (angle spread, no range or
 #: Doppler spread, whole body visible): the first study ran on it, so its datasets use it.
@@ -150,7 +188,26 @@ def one_run(out: Path, factor: str, label: str, overrides: dict, dataset: str, s
     entry.update(val_per_pair(last))
     entry["output_scale"] = output_scale(run, shards, "val")
     entry.update(train_fit(run, shards))
+    entry.update(segmentation_fit(run, shards))
     return entry
+
+
+def segmentation_fit(run: Path, shards: Path) -> dict:
+    """A temporal run's part-label accuracy (%) on frame K of VAL_PAIRS evenly spaced
+    validation pairs; empty for a model without a segmentation head."""
+    from diff_model.data import open_split
+    from diff_model.methods import predictor_for
+    from diff_model.metrics import segmentation_accuracy
+    from diff_model.train import CHECKPOINT, model_from_checkpoint
+
+    model, cfg = model_from_checkpoint(run / CHECKPOINT)
+    if cfg.method != "diff-t" or not cfg.model.parts:
+        return {}
+    pred, ds = predictor_for(model, cfg, cfg.eval_prior), open_split(shards, "val")
+    samples = [ds[int(i)] for i in np.linspace(0, len(ds) - 1, min(VAL_PAIRS, len(ds))).round().astype(int)]
+    seg = segmentation_accuracy([pred.segment(s) for s in samples], [s["part"] for s in samples],
+                                list(ds.attrs().get("part_names", [])))
+    return {"val_seg_accuracy": seg["accuracy"]}
 
 
 def val_per_pair(last: dict) -> dict:
@@ -237,8 +294,9 @@ def run_study(out: Path, factors: list[str], seeds: int, data: StudyData, publis
         return write_study_report(out, done, data, publish, commands)
 
     have = {(r["factor"], r["setting"], r["seed"]) for r in done}
+    known = factors_for(data.config)
     for factor in factors:
-        for label, overrides, dataset in FACTORS[factor]:
+        for label, overrides, dataset in known[factor]:
             if only and factor != "default" and not any(o in label for o in only):
                 continue
             for seed in range(seeds):
@@ -259,7 +317,8 @@ def invocation() -> str:
 
 @click.command(cls=GuardedCommand, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--out", type=click.Path(path_type=Path), default=Path("runs/study"), show_default=True)
-@click.option("--factors", default=",".join(FACTORS), show_default=True, help="Comma-separated factors to run.")
+@click.option("--factors", default="", help="Comma-separated factors to run [default: every factor "
+              f"of the base config's study: two-frame {', '.join(FACTORS)}; temporal {', '.join(TEMPORAL_FACTORS)}].")
 @click.option("--seeds", default=2, show_default=True, type=click.IntRange(min=1))
 @click.option("--train-subjects", default=StudyData.train_subjects, show_default=True, type=click.IntRange(min=1),
               help="Train subjects of the base dataset.")
@@ -277,10 +336,11 @@ def invocation() -> str:
 @click.option("--quiet", is_flag=True)
 def main(out, factors, seeds, train_subjects, frames, budget, config, radar, publish, only, quiet):
     """Run the study (resumable) and write OUT/study.json and study.md."""
-    names = [f for f in factors.split(",") if f]
-    unknown = [f for f in names if f not in FACTORS]
+    known = factors_for(config)
+    names = [f for f in factors.split(",") if f] or list(known)
+    unknown = [f for f in names if f not in known]
     if unknown:
-        raise click.UsageError(f"--factors: unknown {unknown} (known: {', '.join(FACTORS)})")
+        raise click.UsageError(f"--factors: unknown {unknown} for config {config!r} (known: {', '.join(known)})")
     data = StudyData(train_subjects=train_subjects, frames=frames, sample_budget=budget, config=config, radar=radar)
     report = run_study(out, ["default"] + [f for f in names if f != "default"], seeds, data, publish,
                        progress=not quiet, only=tuple(o for o in only.split(",") if o),

@@ -27,6 +27,8 @@ def summarise(runs: list[dict]) -> dict:
                       "train_ratio": float(np.mean([r.get("train_ratio_to_doppler", np.nan) for r in rs])),
                       "pairs": rs[0]["train_pairs"], "epochs": rs[0]["epochs"],
                       "scale": float(np.mean([r["output_scale"] for r in rs]))}
+        if all("val_seg_accuracy" in r for r in rs):
+            table[key]["seg"] = float(np.mean([r["val_seg_accuracy"] for r in rs]))
         table[key].update(seed_mean_per_pair(rs))
     return table
 
@@ -94,6 +96,15 @@ def default_per_subject(runs: list[dict]) -> list[str]:
             "each subject's pairs).", "", *per_subject_rows(per_subject_table(rows)), ""]
 
 
+def segmentation_summary(table: dict) -> list[str]:
+    """The part labels' accuracy of every setting with a segmentation head."""
+    rows = [f"{setting}: {v['seg']:.1f} %" for (_, setting), v in table.items() if "seg" in v]
+    if not rows:
+        return []
+    return ["## Part labels", "", "Share of frame K's points whose predicted part is the annotation's, on the "
+            f"validation pairs (mean over seeds): {'; '.join(rows)}.", ""]
+
+
 def ratio_text(v: dict) -> str:
     """The ratio to the prior, with its paired interval over validation subjects where kept."""
     if "ratio_ci95" not in v:
@@ -105,7 +116,7 @@ def ratio_text(v: dict) -> str:
 def data_summary(table: dict) -> list[str]:
     """What the data rows say, from their numbers: the ratio to the prior against the
     number of training pairs, the fit on training pairs beside it, and the ideal radar."""
-    default = table[("default", "cpu config")]
+    default = default_row(table)
     rows = sorted([(v["pairs"], v["ratio"], v["train_ratio"], setting) for (f, setting), v in table.items()
                    if f.startswith("data: ")] + [(default["pairs"], default["ratio"], default["train_ratio"],
                                                   "default")])
@@ -167,10 +178,20 @@ def scaling_plot(table: dict, out_png: Path) -> Path:
     return save_figure(fig, out_png, 90)
 
 
-def report_stem(radar: str) -> str:
-    """The file stem of a study's report: 'study' on the calibrated radar, and apart from
-    it 'study_precalibration' for the first study, on the radar before calibration."""
-    return "study" if radar == "calibrated" else "study_precalibration"
+def default_row(table: dict) -> dict:
+    """The summary of the study's default (factor 'default')."""
+    return next(v for (f, _), v in table.items() if f == "default")
+
+
+def report_stem(data) -> str:
+    """The file stem of a study's report: 'study' for the two-frame study on the calibrated
+    radar, 'study_precalibration' for the first study, on the radar before calibration, and
+    'study_<config>' for a study over a temporal base config."""
+    from .study import is_temporal
+
+    if is_temporal(data.config):
+        return f"study_{data.config}"
+    return "study" if data.radar == "calibrated" else "study_precalibration"
 
 
 def write_study_report(out: Path, runs: list[dict], data, publish: Path | None, commands=()) -> Path:
@@ -180,12 +201,16 @@ def write_study_report(out: Path, runs: list[dict], data, publish: Path | None, 
 
     from mmflow_data.io import atomic_write
 
-    stem = report_stem(data.radar)
+    from .study import factors_for, is_temporal
+
+    stem = report_stem(data)
     table = summarise(runs)
-    default = table[("default", "cpu config")]
+    default = default_row(table)
     curves = curves_plot(runs, out / f"{stem}_curves.png")
     scaling = scaling_plot(table, out / f"{stem}_scaling.png")
-    md = ["# Model study: what holds DiFF back against its Doppler prior", "",
+    title = ("Temporal model study: what each part of temporal DiFF adds" if is_temporal(data.config) else
+             "Model study: what holds DiFF back against its Doppler prior")
+    md = [f"# {title}", "",
           f"Made by `python -m pipelines.study --config {data.config} --radar {data.radar} "
           f"--train-subjects {data.train_subjects} --frames {data.frames} "
           f"--budget {data.sample_budget}` (seed {data.seed}); every run trains the `{data.config}` config with one "
@@ -211,9 +236,7 @@ def write_study_report(out: Path, runs: list[dict], data, publish: Path | None, 
                       f"{v['strict']:.2f} "
                       f"({v['doppler_strict']:.2f}) | {v['p95']:.1f} / {v['p99']:.1f} | {v['scale']:.2f} | {said} |")
         md.append("")
-    from .study import FACTORS
-
-    missing = [f"{f}: {label}" for f, settings in FACTORS.items() for label, *_ in settings
+    missing = [f"{f}: {label}" for f, settings in factors_for(data.config).items() for label, *_ in settings
                if (f, label) not in table]
     if missing:
         md += ["## Not run yet", "", "The study is resumable; these settings have no run in this report: "
@@ -222,6 +245,7 @@ def write_study_report(out: Path, runs: list[dict], data, publish: Path | None, 
         md += ["## Commands", "", "The invocations that made these runs, in order (each resumes the one before):", "",
                "```", *commands, "```", ""]
     md += data_summary(table)
+    md += segmentation_summary(table)
     md += default_per_subject(runs)
     md += ["## Learning curves (validation)", "", f"![curves]({curves.name})", "",
            "## EPE3D against training pairs", "", f"![scaling]({scaling.name})", ""]
@@ -236,6 +260,11 @@ def write_study_report(out: Path, runs: list[dict], data, publish: Path | None, 
 
 def _validation_note(data) -> str:
     """How far the rows of different datasets compare."""
+    from .study import is_temporal
+
+    if is_temporal(data.config):
+        return (f"Every run trains on the same data and is scored on the same {data.val_subjects} validation "
+                f"subjects ({data.val_frames} frames each), with the window the run's own config reads.")
     if getattr(data, "val_frames", None):
         return (f"Every dataset shares the same {data.val_subjects} validation subjects ({data.val_frames} frames "
                 "each), so the 'data: ...' rows compare directly with the default; the 'radar' row is scored on the "
