@@ -80,7 +80,11 @@ def train(shards, config, out, resume, overwrite, epochs, prior, activation, con
 @click.option("--spread-scale", type=click.FloatRange(min=0.0, min_open=True), default=1.0, show_default=True,
               help="Multiply the spread by this before scoring its calibration: fit it on validation subjects "
                    "(the median_calibration_factor of an eval on --split val), never on the test subjects.")
-def evaluate(shards, ckpt, steps, prior, split, baselines, out, device, samples, spread_scale):
+@click.option("--gt-confidence", is_flag=True,
+              help="Also score, pooled over returns, those with trusted ground truth (gt_error_bound_m at most 2 mm) "
+                   "and those whose label may be another part's (label_margin_m below 2 cm) apart from the rest; the "
+                   "plain metrics stay the headline.")
+def evaluate(shards, ckpt, steps, prior, split, baselines, out, device, samples, spread_scale, gt_confidence):
     """Evaluate a checkpoint (and baselines): metrics.json and a Table II-style table.md."""
     from mmflow_data.shards import ShardDataset
 
@@ -88,6 +92,7 @@ def evaluate(shards, ckpt, steps, prior, split, baselines, out, device, samples,
     from .evaluate import MAX_EVAL_POINTS, write_report
     from .evaluate import evaluate as run
     from .methods import predictor_for
+    from .metrics import confidence_table
     from .train import model_from_checkpoint, resolve_device
 
     out = Path(out or Path(ckpt).parent / "eval")
@@ -104,7 +109,7 @@ def evaluate(shards, ckpt, steps, prior, split, baselines, out, device, samples,
         if b not in UNTRAINED:
             raise UserError(f"--baselines: unknown baseline '{b}' (known: {', '.join(UNTRAINED)})")
         preds[b] = UNTRAINED[b]()
-    res = run(preds, shards, split)
+    res = run(preds, shards, split, gt_confidence=gt_confidence)
     cut = next(iter(res.values()))["aggregate"]["pairs_subsampled"]
     if cut:
         click.echo(f"note: {cut} pair(s) had a cloud of more than {MAX_EVAL_POINTS} points; each was cut to that many "
@@ -114,6 +119,9 @@ def evaluate(shards, ckpt, steps, prior, split, baselines, out, device, samples,
         title += f" — {ORACLE_PRIORS[prior]}"
     mpath, tpath = write_report(res, out, title=title)
     click.echo(tpath.read_text())
+    if gt_confidence:
+        click.echo("By the ground truth's confidence (pooled over returns):\n")
+        click.echo(confidence_table({n: r["aggregate"] for n, r in res.items()}) + "\n")
     spread_info = res[d.name]["aggregate"].get("uncertainty")
     if spread_info:
         click.echo(spread_sentence(spread_info))

@@ -15,7 +15,13 @@ from mmflow_data.io import atomic_write
 from .config import MAX_WINDOW_OFFSET, ORACLE_PRIORS, TrainConfig
 from .data import open_split, require_prior, to_batch
 from .flow_matching import sample_flow, start_state
-from .metrics import aggregate, scene_flow_metrics, table_ii
+from .metrics import (
+    aggregate,
+    confidence_masks,
+    pooled_subset_metrics,
+    scene_flow_metrics,
+    table_ii,
+)
 from .network import DiFF
 from .uncertainty import spread, spread_radius, uncertainty_summary
 
@@ -71,7 +77,7 @@ class DiFFPredictor:
 MAX_EVAL_POINTS = 8192
 #: The per-point fields of a sample that follow pc1's rows, and those that follow pc2's.
 PC1_FIELDS = ("pc1", "feat1", "flow", "flow_valid", "prior_radial", "prior_doppler", "part", "part_coarse",
-              "raw_index", "flow_mesh", "flow_true")
+              "raw_index", "flow_mesh", "flow_true", "label_margin_m", "gt_error_bound_m")
 PC2_FIELDS = ("pc2", "feat2", "raw_index2")
 
 
@@ -110,11 +116,13 @@ def check_sample(s: dict) -> None:
 
 
 def evaluate(predictors: dict, shards, split: str = "test", progress: bool = True,
-             max_samples: int | None = None, warmup: int = 2, spread: bool = False) -> dict:
+             max_samples: int | None = None, warmup: int = 2, spread: bool = False,
+             gt_confidence: bool = False) -> dict:
     """Per-sample metrics and timings of each predictor on ``split``; the aggregate of each,
     with the 95th and 99th percentiles of the per-point error. The first ``warmup``
     samples are predicted once untimed. ``max_samples`` takes the first samples, or with
-    ``spread`` samples evenly spaced over the split."""
+    ``spread`` samples evenly spaced over the split. ``gt_confidence``: the aggregate also
+    holds the metrics on the subsets of ``metrics.confidence_masks``, pooled over returns."""
     from tqdm import tqdm
 
     offsets = sorted(set().union(*(getattr(p, "window_offsets", ()) for p in predictors.values())))
@@ -132,6 +140,9 @@ def evaluate(predictors: dict, shards, split: str = "test", progress: bool = Tru
         subsampled += cut
     if not any(np.asarray(s["flow_valid"], bool).any() for s in samples):
         raise UserError(f"{shards}: no pair of the {split} split has valid ground-truth flow to score")
+    if gt_confidence and any(confidence_masks(s) is None for s in samples):
+        raise UserError(f"{shards}: --gt-confidence needs gt_error_bound_m and label_margin_m in the shards (schema "
+                        "4, rigid flow rule); re-run 'mmflow prepare'")
     out = {}
     for name, pred in predictors.items():
         dev = str(getattr(pred, "device", "cpu"))
@@ -139,6 +150,7 @@ def evaluate(predictors: dict, shards, split: str = "test", progress: bool = Tru
             pred.predict(s)
         with_spread = getattr(pred, "samples", 1) > 1
         per, times, point_errors, radii, truths = [], [], [], [], []
+        subsets: dict[str, list] = {}
         for s in tqdm(samples, desc=f"eval {name}", disable=not progress, leave=False):
             if torch.cuda.is_available():
                 torch.cuda.synchronize()
@@ -156,10 +168,15 @@ def evaluate(predictors: dict, shards, split: str = "test", progress: bool = Tru
                 if with_spread:
                     radii.append(spread_radius(std[ok]))
                     truths.append(np.asarray(s["flow"], np.float64)[ok])
+                if gt_confidence:
+                    for sub, mask in confidence_masks(s).items():
+                        subsets.setdefault(sub, []).append((flow[ok & mask], s["flow"][ok & mask]))
         agg = aggregate(per, times, dev)
         e = np.concatenate(point_errors)
         agg.update(point_epe_p95_mm=float(np.percentile(e, 95)), point_epe_p99_mm=float(np.percentile(e, 99)),
                    pairs_subsampled=subsampled, max_points=MAX_EVAL_POINTS)
+        if gt_confidence:
+            agg["gt_confidence"] = pooled_subset_metrics(subsets, sum(len(x) for x in point_errors))
         if with_spread:
             agg["uncertainty"] = uncertainty_summary(e / 1000.0, np.concatenate(radii), np.concatenate(truths),
                                                      getattr(pred, "spread_scale", 1.0))

@@ -61,3 +61,54 @@ def segmentation_accuracy(predicted: list[np.ndarray], truth: list[np.ndarray], 
     per_part = {names[c]: {"recall": float(np.mean(pred[true == c] == c) * 100.0), "points": int(np.sum(true == c))}
                 for c in np.unique(true) if c < len(names)}
     return {"accuracy": float(np.mean(pred == true) * 100.0), "points": int(len(true)), "per_part": per_part}
+
+
+#: ``eval --gt-confidence``: a return whose gt_error_bound_m is at most this (m) has
+#: trusted ground truth. 2 mm is about a third of the measured Doppler prior's EPE3D on
+#: the synthetic benchmark (7.4 mm), so a method's error there is its own, not the label's.
+TRUSTED_BOUND_M = 0.002
+
+
+def confidence_masks(sample: dict) -> dict[str, np.ndarray] | None:
+    """The subsets of a sample's returns (N,) that ``eval --gt-confidence`` scores apart:
+    trusted and untrusted ground truth (gt_error_bound_m against TRUSTED_BOUND_M), and
+    mislabel-prone and clear labels (label_margin_m against
+    ``mmflow_data.confidence.LABEL_RISK_MARGIN_M``); None without both fields."""
+    from mmflow_data.confidence import LABEL_RISK_MARGIN_M
+
+    if "gt_error_bound_m" not in sample or "label_margin_m" not in sample:
+        return None
+    bound, margin = np.asarray(sample["gt_error_bound_m"]), np.asarray(sample["label_margin_m"])
+    b, m = f"{TRUSTED_BOUND_M * 1000:g} mm", f"{LABEL_RISK_MARGIN_M * 100:g} cm"
+    return {f"bound <= {b} (trusted)": bound <= TRUSTED_BOUND_M, f"bound > {b}": bound > TRUSTED_BOUND_M,
+            f"label margin < {m} (mislabel-prone)": margin < LABEL_RISK_MARGIN_M,
+            f"label margin >= {m}": margin >= LABEL_RISK_MARGIN_M}
+
+
+def pooled_subset_metrics(errors: dict[str, list[tuple[np.ndarray, np.ndarray]]], total: int) -> dict:
+    """Metrics pooled over the returns of each subset (its (prediction, truth) rows of
+    every pair, (n, 3) m), with its number of returns and share (%) of ``total``."""
+    out = {}
+    for name, rows in errors.items():
+        pred = np.concatenate([p for p, _ in rows]) if rows else np.zeros((0, 3))
+        gt = np.concatenate([g for _, g in rows]) if rows else np.zeros((0, 3))
+        out[name] = {"returns": int(len(gt)), "share_pct": float(len(gt) / max(total, 1) * 100.0),
+                     **(scene_flow_metrics(pred, gt) if len(gt) else {})}
+    return out
+
+
+def confidence_table(methods: dict[str, dict]) -> str:
+    """Markdown: EPE3D (mm) and Acc3D Strict (%) of each method (its aggregate's
+    ``gt_confidence``) on each subset, pooled over returns."""
+    names = [n for n, agg in methods.items() if "gt_confidence" in agg]
+    if not names:
+        return ""
+    subsets = methods[names[0]]["gt_confidence"]
+    lines = ["| returns | share (%) | " + " | ".join(f"{n} EPE3D / Strict" for n in names) + " |",
+             "|" + "---|" * (2 + len(names))]
+    for sub, first in subsets.items():
+        cells = [f"{methods[n]['gt_confidence'][sub]['epe3d_mm']:.2f} / "
+                 f"{methods[n]['gt_confidence'][sub]['acc3d_strict']:.2f}"
+                 if "epe3d_mm" in methods[n]["gt_confidence"][sub] else "–" for n in names]
+        lines.append(f"| {sub} | {first['share_pct']:.1f} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)

@@ -5,6 +5,7 @@ Pure functions on numpy arrays; radar frame (X right, Y depth, Z up), metres.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -110,6 +111,34 @@ def _nearest_of(d2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return idx, dmin
 
 
+def label_margin_of(d2: np.ndarray, part: np.ndarray,
+                    bone_part: np.ndarray = sk.BONE_PART) -> tuple[np.ndarray, np.ndarray]:
+    """Margin (N,) m of part labels ``part`` (N,) from squared point-to-bone distances
+    d2 (N, B): the distance to the nearest bone of another part minus the distance to
+    the nearest bone of the label's own part, and that rival part (N,). Bones of one part
+    are one, so a margin says how near a point is to another part's label."""
+    if len(d2) == 0:
+        return np.zeros(0), np.zeros(0, np.int64)
+    own = bone_part[None, :] == np.asarray(part)[:, None]
+    nearest_own = np.sqrt(np.where(own, d2, np.inf).min(axis=1))
+    other = np.where(own, np.inf, d2)
+    rival_bone = other.argmin(axis=1)
+    margin = np.maximum(np.sqrt(other[np.arange(len(d2)), rival_bone]) - nearest_own, 0.0)  # 0 at a tie
+    return margin, bone_part[rival_bone].astype(np.int64)
+
+
+class Crop(NamedTuple):
+    """The rows (K,) of a frame's points kept by a crop, their part (K,) uint8 and coarse
+    class (K,) by nearest bone, and their label margin (K,) m with its rival part (K,)
+    (``label_margin_of``)."""
+
+    rows: np.ndarray
+    part: np.ndarray
+    coarse: np.ndarray
+    margin_m: np.ndarray
+    rival_part: np.ndarray
+
+
 def _in_box(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Rows of points (N, 3) inside the box [lo, hi], compared column by column (the radar
     xyz is a strided view of the raw rows, where whole-row comparisons are slow)."""
@@ -125,20 +154,25 @@ CROP_BLOCK = 256
 
 
 def skeleton_crop(points: np.ndarray, joints: np.ndarray, radius_m: float = 0.15,
-                  bones: np.ndarray = sk.BONES) -> tuple[np.ndarray, np.ndarray]:
-    """Rows (K,) of the points within ``radius_m`` of any bone segment (exact distance)
-    and their nearest bone (K,) (tie-break as in ``nearest_bone``), from one distance
-    computation, after a bounding-box prefilter of the joints grown by the radius."""
+                  bones: np.ndarray = sk.BONES) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Rows (K,) of the points within ``radius_m`` of any bone segment (exact distance),
+    their nearest bone (K,) (tie-break as in ``nearest_bone``), and the label margin (K,)
+    m with its rival part (K,) (``label_margin_of``), from one distance computation, after
+    a bounding-box prefilter of the joints grown by the radius."""
     cand = _in_box(points, joints.min(axis=0) - radius_m, joints.max(axis=0) + radius_m)
     a, b = joints[bones[:, 0]], joints[bones[:, 1]]
-    keep, bone = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
+    keep, bone, margin, rival = ([np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0)],
+                                 [np.zeros(0, np.int64)])
     for s in range(0, len(cand), CROP_BLOCK):
         rows = cand[s:s + CROP_BLOCK]
         d2, _ = point_segment_distance(points[rows], a, b, squared=True)
         inside = d2.min(axis=1) <= radius_m * radius_m
         keep.append(rows[inside])
         bone.append(_nearest_of(d2[inside])[0])
-    return np.concatenate(keep), np.concatenate(bone)
+        m, r = label_margin_of(d2[inside], sk.BONE_PART[bone[-1]])
+        margin.append(m)
+        rival.append(r)
+    return tuple(np.concatenate(x) for x in (keep, bone, margin, rival))
 
 
 def crop_to_mesh(points: np.ndarray, vertices: np.ndarray, radius_m: float = 0.15) -> np.ndarray:
@@ -165,15 +199,16 @@ def parts_of_bones(bone: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return part, sk.PART_COARSE[part]
 
 
-def crop_and_label(points: np.ndarray, mesh: MeshFrame,
-                   cfg: AnnotateConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The crop of ``cfg.crop_to`` as rows (K,) of ``points``, with their part (K,) and
-    coarse class (K,) by nearest bone."""
+def crop_and_label(points: np.ndarray, mesh: MeshFrame, cfg: AnnotateConfig) -> Crop:
+    """The crop of ``cfg.crop_to`` of ``points``, labelled by nearest bone, with margins."""
     if cfg.crop_to == "mesh":
         keep = np.flatnonzero(crop_to_mesh(points, mesh.vertices, cfg.radius_m))
-        return (keep, *label_parts(points[keep], mesh.joints))
-    keep, bone = skeleton_crop(points, mesh.joints, cfg.radius_m)
-    return (keep, *parts_of_bones(bone))
+        j = mesh.joints
+        d2, _ = point_segment_distance(points[keep], j[sk.BONES[:, 0]], j[sk.BONES[:, 1]], squared=True)
+        part, coarse = parts_of_bones(_nearest_of(d2)[0])
+        return Crop(keep, part, coarse, *label_margin_of(d2, part))
+    keep, bone, margin, rival = skeleton_crop(points, mesh.joints, cfg.radius_m)
+    return Crop(keep, *parts_of_bones(bone), margin, rival)
 
 
 def joint_part() -> np.ndarray:
@@ -194,13 +229,14 @@ def vertex_parts(vertices: np.ndarray, joints: np.ndarray, skin_weights: np.ndar
 @dataclass(frozen=True)
 class PartTransforms:
     """Per-part rigid motion K -> K+1. transforms (P, 4, 4) (NaN where invalid),
-    valid (P,), residual_mm (P,) RMS of |T v_K - v_K+1| over the part's vertices,
-    n_vertices (P,)."""
+    valid (P,), residual_mm (P,) RMS of |T v_K - v_K+1| over the part's vertices and
+    max_residual_mm (P,) its largest (both NaN where invalid), n_vertices (P,)."""
 
     transforms: np.ndarray
     valid: np.ndarray
     residual_mm: np.ndarray
     n_vertices: np.ndarray
+    max_residual_mm: np.ndarray
 
 
 def mesh_global_rotations(mesh: MeshFrame) -> np.ndarray:
@@ -255,12 +291,14 @@ def solve_part_transforms(mesh_a: MeshFrame, mesh_b: MeshFrame, solver: str = "k
     else:
         raise ValueError(f"unknown solver '{solver}' (choose from {', '.join(SOLVERS)})")
     T[~valid] = np.nan
-    residual = np.full(P, np.nan)
+    residual, largest = np.full(P, np.nan), np.full(P, np.nan)
     for p in np.flatnonzero(valid & (counts > 0)):
         d = va[bounds[p]:bounds[p + 1]] @ T[p, :3, :3].T
         d += T[p, :3, 3] - vb[bounds[p]:bounds[p + 1]]
-        residual[p] = np.sqrt(np.einsum("vc,vc->", d, d) / counts[p]) * 1000.0
-    return PartTransforms(T, valid, residual, counts)
+        d2 = np.einsum("vc,vc->v", d, d)
+        residual[p] = np.sqrt(d2.sum() / counts[p]) * 1000.0
+        largest[p] = np.sqrt(d2.max()) * 1000.0
+    return PartTransforms(T, valid, residual, counts, largest)
 
 
 def flow_from_parts(points: np.ndarray, part: np.ndarray, transforms: np.ndarray,

@@ -16,7 +16,7 @@ from .mmbody import MmBodyRoot, is_sequence_folder, validate_sequence
 from .prepare import DUPLICATE_FRAME_RULES
 from .stats import DOPPLER_CHECK_SPLITS
 from .synth.radar import LOWER_BODY_CAUSES, RadarConfig
-from .views import VIEWS
+from .views import COLOUR_BY, VIEWS
 
 DOPPLER_SIGNS = ("1", "-1")
 #: Synthetic radars: the Arbe-like binned one, or the ideal one (exact hits).
@@ -220,8 +220,11 @@ def prepare(raw_root, out_dir, split, workers, duplicate_frames, **opts):
               help="With --animate: the orthographic view.")
 @click.option("--ply-sequence", type=click.Path(path_type=Path), default=None,
               help="SHARD.h5 only: one PLY cloud and one flow line set per pair into this folder.")
+@click.option("--colour-by", type=click.Choice(COLOUR_BY), default="part", show_default=True,
+              help="With --plot: colour the returns by part, or by how far their ground truth can be trusted "
+                   "(gt_error_bound_m: the bound on its error; label_margin_m: how near another part's label is).")
 @click.pass_context
-def inspect(ctx, path, k, sequence, plot, ply, animate, frame_range, view, ply_sequence, **opts):
+def inspect(ctx, path, k, sequence, plot, ply, animate, frame_range, view, ply_sequence, colour_by, **opts):
     """Per-part transforms of one pair from a raw root, a sequence folder or a shard (.h5).
     For a shard, the pair is annotated with the shard's own configuration; options given
     on the command line override it. With --animate or --ply-sequence, the whole sequence
@@ -269,7 +272,7 @@ def inspect(ctx, path, k, sequence, plot, ply, animate, frame_range, view, ply_s
     click.echo(f"{seq.seq_id} pair ({k}, {k + 1}): {len(view.record['points'])} points, solver {cfg.annotate.solver}")
     click.echo(format_part_table(part_table(view, cfg.annotate.solver), cfg.annotate.solver))
     if plot:
-        click.echo(f"plot: {plot_frame(view, plot)}")
+        click.echo(f"plot: {plot_frame(view, plot, colour_by=colour_by)}")
     if ply:
         a, b = write_ply(view, ply)
         click.echo(f"ply: {a} and {b}")
@@ -315,6 +318,8 @@ def stats(out_dir, as_json, fidelity_pairs):
                f"{m.get('p95', 0):.1f}")
     kind = "part" if "points_per_part" in st else "label"
     click.echo(f"points per {kind}: " + ", ".join(f"{k} {v}" for k, v in st[f"points_per_{kind}"].items()))
+    if "gt_confidence" in st:
+        click.echo(confidence_lines(st))
     for solver, d in st.get("fidelity", {}).get("solvers", {}).items():
         a = d["all"]
         click.echo(f"ground-truth error vs true motion, {solver}: mean {a['mean']:.2f} mm, median "
@@ -328,6 +333,23 @@ def stats(out_dir, as_json, fidelity_pairs):
                    f"; wrong labels {dec['label_wrong_share'] * 100:.1f} %")
         click.echo("    flow rules (median / p95 mm): " + ", ".join(
             f"{r} {a['flow_' + r]['median']:.2f} / {a['flow_' + r]['p95']:.2f}" for r in ("rigid", "mesh", "blend")))
+
+
+def confidence_lines(st: dict) -> str:
+    """The ground truth's confidence in ``mmflow stats``: the bound and margin overall, the
+    parts with the largest median bound, and the bound's coverage where truth is stored."""
+    a = st["gt_confidence"]["all"]
+    b, m = a["gt_error_bound_mm"], a["label_margin_mm"]
+    worst = sorted(((v["gt_error_bound_mm"]["median"], k) for k, v in st["gt_confidence"]["per_part"].items()),
+                   reverse=True)[:3]
+    lines = [f"gt_error_bound (mm): median {b['median']:.2f}, p95 {b['p95']:.2f}; label margin (mm): median "
+             f"{m['median']:.1f}, p95 {m['p95']:.1f}",
+             "    largest median bound: " + ", ".join(f"{k} {v:.2f} mm" for v, k in worst)]
+    cov = st.get("gt_error_bound_coverage")
+    if cov:
+        lines.append(f"    bound covers the true error (synthetic truth) at {cov['all']['coverage_pct']:.1f} % of "
+                     f"{cov['all']['returns']} returns")
+    return "\n".join(lines)
 
 
 @main.command("doppler-check")

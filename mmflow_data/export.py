@@ -201,6 +201,11 @@ def _raw_columns(seq, k: int, rows: np.ndarray, xyz: np.ndarray, feat: np.ndarra
     return np.column_stack([xyz, np.zeros(len(xyz)), feat])
 
 
+#: The ground truth's confidence per return (``mmflow_data.confidence``), exported with
+#: the flow where the shards hold it.
+CONFIDENCE_FIELDS = ("gt_error_bound_m", "label_margin_m")
+
+
 def write_diff_json(job: ExportJob) -> dict:
     ds, cfg = job.ds, job.cfg
     counts: dict[str, PartitionCount] = {}
@@ -219,8 +224,12 @@ def write_diff_json(job: ExportJob) -> dict:
         pc2 = _raw_columns(src, s["k"] + 1, s.get("raw_index2", np.zeros(0, int)), s["pc2"], s["feat2"])
         flow = np.where(valid[:, None], s["flow"], 0.0)[keep]
         part = job.folder_of[meta["sequence"]]
-        sample_json(job.out.path(part, flat_id(meta["sequence"]), f"frame_{s['k']}.json"),
-                    {"pc1": pc1, "pc2": pc2, "gt_flow": flow.astype(float)}, f"{meta['file']} frame {s['k']}")
+        content = {"pc1": pc1, "pc2": pc2, "gt_flow": flow.astype(float)}
+        for name in CONFIDENCE_FIELDS:  # beside DiFF's own keys, which its loader reads by name
+            if name in s:
+                content[name] = np.asarray(s[name], float)[keep]
+        sample_json(job.out.path(part, flat_id(meta["sequence"]), f"frame_{s['k']}.json"), content,
+                    f"{meta['file']} frame {s['k']}")
         counts.setdefault(part, PartitionCount()).add(meta["sequence"], int(keep.sum()), int((~keep).sum()),
                                                       flow, valid[keep])
     return counts
@@ -266,8 +275,12 @@ def _osf_frame(group, fr: dict) -> bool:
     group.create_dataset("lidar", data=lidar)
     group.create_dataset("ground_mask", data=np.zeros(n, bool))
     group.create_dataset("pose", data=np.eye(4, dtype=np.float32))
+    if "label_margin_m" in fr:  # this project's confidence fields, beside OpenSceneFlow's own (its reader skips them)
+        group.create_dataset("label_margin_m", data=np.asarray(fr["label_margin_m"], np.float32))
     if "flow" not in fr:
         return False
+    if "gt_error_bound_m" in fr:
+        group.create_dataset("gt_error_bound_m", data=np.asarray(fr["gt_error_bound_m"], np.float32))
     valid = np.asarray(fr["flow_valid"], bool)
     group.create_dataset("ego_motion", data=np.eye(4, dtype=np.float32))
     group.create_dataset("flow", data=(np.where(valid[:, None], fr["flow"], 0.0) @ TO_OSF_AXES.T).astype(np.float32))

@@ -25,6 +25,7 @@ from .annotate import (
     vertex_parts,
 )
 from .arbe import FRAME_RATE_HZ
+from .confidence import gt_error_bound
 from .doppler import measured_prior, radial_prior
 from .errors import UserError
 from .io import OutputFolder, atomic_write, plan_outputs
@@ -145,20 +146,27 @@ def reference_vertex_parts(seq: Sequence, skin_weights: np.ndarray | None = None
     return None
 
 
+#: The record key of each point's rival part (``confidence.label_margin``): the pair's
+#: error bound reads it; it is not a shard field, so it is never written.
+RIVAL_PART = "rival_part"
+
+
 def annotate_frame(points: np.ndarray, velocity: np.ndarray, power: np.ndarray, mesh, cfg: PrepareConfig,
                    finite_rows: np.ndarray | None = None) -> dict:
     """Crop and label one frame; the per-frame datasets of the schema. ``finite_rows``:
     the rows without NaN or inf (``RadarFrame.finite_rows``); no other row is kept."""
     if finite_rows is not None and len(finite_rows) < len(points):
-        sub, part, coarse = crop_and_label(points[finite_rows], mesh, cfg.annotate)
-        keep = finite_rows[sub]
+        crop = crop_and_label(points[finite_rows], mesh, cfg.annotate)
+        keep = finite_rows[crop.rows]
     else:
-        keep, part, coarse = crop_and_label(points, mesh, cfg.annotate)
+        crop = crop_and_label(points, mesh, cfg.annotate)
+        keep = crop.rows
     p = points[keep]
     return {
         "points": p, "velocity": velocity[keep], "power": power[keep], "raw_index": keep,
-        "part": part, "part_coarse": coarse,
+        "part": crop.part, "part_coarse": crop.coarse,
         "prior_doppler": measured_prior(p, velocity[keep], cfg.fps, cfg.doppler_scale, cfg.doppler_sign),
+        "label_margin_m": crop.margin_m, RIVAL_PART: crop.rival_part,
         "empty": len(keep) == 0,
     }
 
@@ -180,6 +188,9 @@ def annotate_pair_fields(rec: dict, mesh_a, mesh_b, cfg: PrepareConfig, vertex_p
         ok = np.ones(len(flow), bool)
     out = {"flow": flow, "flow_valid": ok, "prior_radial": radial_prior(flow, rec["points"]),
            "part_transforms": pt.transforms, "part_valid": pt.valid, "part_residual_mm": pt.residual_mm}
+    if a.flow == "rigid":  # the bound is the rigid rule's (mmflow_data.confidence)
+        out["gt_error_bound_m"] = gt_error_bound(rec["points"], rec["part"], pt.transforms, pt.valid,
+                                                 pt.max_residual_mm / 1000.0, rec["label_margin_m"], rec[RIVAL_PART])
     if a.mesh_flow:
         out["flow_mesh"] = non_rigid
     if truth is not None:
@@ -206,7 +217,8 @@ def read_truth(seq: Sequence, k: int, rows=None) -> dict | None:
 
 #: Fields stored as float32 that must be finite there (part_transforms is float64 and NaN
 #: where a part is invalid, by design).
-FLOAT32_FIELDS = ("points", "prior_doppler", "flow", "prior_radial", "flow_mesh", "flow_true")
+FLOAT32_FIELDS = ("points", "prior_doppler", "flow", "prior_radial", "flow_mesh", "flow_true", "label_margin_m",
+                  "gt_error_bound_m")
 
 
 def nonfinite_field(rec: dict) -> str | None:

@@ -23,7 +23,10 @@ import numpy as np
 from .errors import UserError
 from .io import atomic_write
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
+#: Versions the reader reads: 3 is 4 without label_margin_m and gt_error_bound_m (absent
+#: from its samples, as any field a frame does not have).
+READABLE_SCHEMA_VERSIONS = (3, 4)
 INDEX_FILE = "index.json"
 #: The radar frame, written on every dataset that holds positions or vectors.
 RADAR_FRAME = "radar frame: X right, Y depth (boresight), Z up; radar at the origin"
@@ -66,6 +69,9 @@ FRAME_FIELDS: dict[str, Field] = {
     "part_coarse": Field("uint8", (), "1", "coarse class, an index into the root attribute coarse_names"),
     "prior_doppler": Field("float32", (3,), "m per frame", "measured Doppler prior alpha*sigma*v/C along the line "
                            "of sight", True),
+    "label_margin_m": Field("float32", (), "m", "distance to the nearest bone of another part minus the distance to "
+                            "the nearest bone of the label's part: small where the label may be the other part's "
+                            "(mmflow_data.confidence.label_margin)"),
 }
 #: Datasets present only where frame K+1 exists (the pair K -> K+1).
 PAIR_FIELDS: dict[str, Field] = {
@@ -79,6 +85,9 @@ OPTIONAL_PAIR_FIELDS: dict[str, Field] = {
     "flow_mesh": Field("float32", (3,), "m per frame", "non-rigid flow from the nearest mesh vertices", True),
     "flow_true": Field("float32", (3,), "m per frame", "synthetic data only: the true displacement of the surface "
                        "point each return came from", True),
+    "gt_error_bound_m": Field("float32", (), "m per frame", "bound on the rigid rule's annotation error of the flow "
+                              "at this return: offset + skin + label terms (mmflow_data.confidence); 0 where "
+                              "flow_valid is False; written for the rigid flow rule only"),
 }
 #: Per-part datasets of a pair.
 PART_FIELDS: dict[str, Field] = {
@@ -219,10 +228,10 @@ class ShardFile:
         except OSError as exc:
             raise ShardError(f"{self.path}: cannot open shard ({exc})") from None
         version = self.h5.attrs.get("schema_version")
-        if version != SCHEMA_VERSION:
+        if version not in READABLE_SCHEMA_VERSIONS:
             self.h5.close()
-            raise ShardError(f"{self.path}: shard schema version {version} is not supported (reads {SCHEMA_VERSION}); "
-                             "re-run 'mmflow prepare'")
+            raise ShardError(f"{self.path}: shard schema version {version} is not supported (reads "
+                             f"{', '.join(map(str, READABLE_SCHEMA_VERSIONS))}); re-run 'mmflow prepare'")
         try:
             g = self.h5[FRAMES_GROUP]
             self.ks = g["k"][()]
@@ -455,9 +464,10 @@ def load_index(out_dir: Path) -> dict:
             raise ShardError(f"{p}: lists pair {smp['k']} of {smp['file']} twice (an edited index would count it "
                              "twice); re-run 'mmflow prepare' to rebuild it")
         seen.add(key)
-    if index.get("schema_version") != SCHEMA_VERSION:
+    if index.get("schema_version") not in READABLE_SCHEMA_VERSIONS:
         raise ShardError(f"{p}: shard schema version {index.get('schema_version')} is not supported "
-                         f"(this package reads version {SCHEMA_VERSION}); re-run 'mmflow prepare'")
+                         f"(this package reads versions {', '.join(map(str, READABLE_SCHEMA_VERSIONS))}); "
+                         "re-run 'mmflow prepare'")
     return index
 
 

@@ -38,7 +38,8 @@ def shard_stats(out_dir: Path) -> dict:
     ds = ShardDataset(out_dir)
     field, names = label_names(ds.attrs()) if len(ds) else ("part", list(sk.PART_NAMES))
     splits: dict[str, int] = {}
-    npts, mags, errs, err_part = [], [], [], []
+    npts, mags, errs, err_part, bounds = [], [], [], [], []
+    conf: dict[str, list] = {"gt_error_bound_m": [], "label_margin_m": [], "part": []}
     counts = np.zeros(len(names), np.int64)
     for i in range(len(ds)):
         s = ds[i]
@@ -47,10 +48,15 @@ def shard_stats(out_dir: Path) -> dict:
         mags.append(np.linalg.norm(s["flow"][s["flow_valid"]], axis=1) * 1000)
         if field in s and len(names):
             counts += np.bincount(s[field], minlength=len(names))[:len(names)]
+        if "gt_error_bound_m" in s and "label_margin_m" in s:
+            for key in conf:
+                conf[key].append(s[key][s["flow_valid"]])
         if "flow_true" in s:
             e = np.linalg.norm(s["flow"] - s["flow_true"], axis=1) * 1000
             errs.append(e[s["flow_valid"]])
             err_part.append(s["part"][s["flow_valid"]])
+            if "gt_error_bound_m" in s:
+                bounds.append(s["gt_error_bound_m"][s["flow_valid"]] * 1000)
     out = {"samples": splits, "points_per_sample": _summary(np.array(npts)),
            "flow_magnitude_mm": _summary(np.concatenate(mags) if mags else np.zeros(0)),
            "points_per_" + ("part" if field == "part" else "label"): dict(zip(names, counts.tolist()))}
@@ -59,7 +65,32 @@ def shard_stats(out_dir: Path) -> dict:
         solver = ds.attrs().get("solver", "?")
         out["groundtruth_error_mm"] = {solver: {"all": _summary(e), **{
             sk.PART_NAMES[p]: _summary(e[ep == p]) for p in range(sk.NUM_PARTS) if np.any(ep == p)}}}
+        if bounds:
+            out["gt_error_bound_coverage"] = bound_coverage(e, np.concatenate(bounds), ep)
+    if conf["part"]:
+        out["gt_confidence"] = confidence_summary({k: np.concatenate(v) for k, v in conf.items()})
     return out
+
+
+def confidence_summary(cat: dict) -> dict:
+    """Distributions of gt_error_bound_m and label_margin_m (both in mm here) over the
+    valid returns, overall and per part."""
+    bound, margin, part = cat["gt_error_bound_m"] * 1000, cat["label_margin_m"] * 1000, cat["part"]
+    per_part = {sk.PART_NAMES[p]: {"gt_error_bound_mm": _summary(bound[part == p]),
+                                   "label_margin_mm": _summary(margin[part == p])}
+                for p in range(sk.NUM_PARTS) if np.any(part == p)}
+    return {"all": {"gt_error_bound_mm": _summary(bound), "label_margin_mm": _summary(margin)}, "per_part": per_part}
+
+
+def bound_coverage(error_mm: np.ndarray, bound_mm: np.ndarray, part: np.ndarray) -> dict:
+    """Share (%) of returns whose true annotation error is at most their gt_error_bound_m,
+    overall and per part, with the bound's median (mm) beside the error's."""
+    def one(m):
+        return {"coverage_pct": float(np.mean(error_mm[m] <= bound_mm[m]) * 100), "returns": int(m.sum()),
+                "median_bound_mm": float(np.median(bound_mm[m])), "median_error_mm": float(np.median(error_mm[m]))}
+    every = np.ones(len(error_mm), bool)
+    return {"all": one(every), "per_part": {sk.PART_NAMES[p]: one(part == p) for p in range(sk.NUM_PARTS)
+                                            if np.any(part == p)}}
 
 
 class _SequenceParts:
@@ -98,11 +129,13 @@ def groundtruth_fidelity(raw_root: Path, cfg: PrepareConfig = PrepareConfig(), m
     return {"pairs": len(pairs), "solvers": out}
 
 
-#: Distance-to-joint bins (m) of the decomposition.
-JOINT_DISTANCE_BINS_M = (0.0, 0.05, 0.10, 0.15, np.inf)
 #: The goals of the better flow: its median at most this many times the offset term's,
 #: and its p95 this much below the rigid rule's before this work (7.75 mm).
 MEDIAN_GOAL_TIMES_OFFSET, P95_BEFORE_MM, P95_GOAL_CUT = 1.5, 7.75, 0.30
+
+
+#: Distance-to-joint bins (m) of the decomposition.
+JOINT_DISTANCE_BINS_M = (0.0, 0.05, 0.10, 0.15, np.inf)
 
 
 def pair_error_terms(seq: Sequence, k: int, cfg: PrepareConfig, vertex_part: np.ndarray) -> dict | None:
@@ -129,7 +162,10 @@ def pair_error_terms(seq: Sequence, k: int, cfg: PrepareConfig, vertex_part: np.
     flows = {"rigid": rigid, "mesh": mesh, "blend": blend_flow(rigid, mesh, dist)}
     out = {f"term_{name}": np.linalg.norm(v, axis=1) * 1000 for name, v in terms.items()}
     out.update({f"flow_{name}": np.linalg.norm(v - d, axis=1) * 1000 for name, v in flows.items()})
-    out.update(part=rec["part"][ok], true_part=true_part[ok], joint_distance_m=dist)
+    out.update(part=rec["part"][ok], true_part=true_part[ok], joint_distance_m=dist,
+               label_margin_m=rec["label_margin_m"][ok])
+    if "gt_error_bound_m" in rec:
+        out["bound_mm"] = rec["gt_error_bound_m"][ok] * 1000
     return out
 
 
@@ -168,9 +204,32 @@ def _decomposition_tables(cat: dict) -> dict:
     best = min(flows, key=lambda f: flows[f]["median"])
     offset_median = res["all"]["term_offset"]["median"]
     res["best_flow"] = best
+    if "bound_mm" in cat:
+        res["confidence"] = bound_check(cat)
     res["goals"] = {"median_at_most_1.5x_offset": flows[best]["median"] <= MEDIAN_GOAL_TIMES_OFFSET * offset_median,
                     "p95_30pct_below_7.75mm": flows[best]["p95"] <= (1 - P95_GOAL_CUT) * P95_BEFORE_MM}
     return res
+
+
+#: Label margins (m) at which the wrong labels are counted.
+MARGIN_CHECKS_M = (0.01, 0.02, 0.05)
+
+
+def bound_check(cat: dict) -> dict:
+    """gt_error_bound_m against the synthetic truth: its coverage of the rigid rule's
+    true error (term_total) overall and per part, and how the wrong labels (label !=
+    true part) fall below the label margins of MARGIN_CHECKS_M, beside all returns."""
+    wrong = cat["part"] != cat["true_part"]
+    margin = cat["label_margin_m"]
+    out = bound_coverage(cat["term_total"], cat["bound_mm"], cat["part"])
+    out["wrong_labels"] = {"share_pct": float(np.mean(wrong) * 100),
+                           "coverage_pct": float(np.mean((cat["term_total"] <= cat["bound_mm"])[wrong]) * 100)
+                           if wrong.any() else None,
+                           "below_margin_pct": {f"{m * 100:g} cm": float(np.mean(margin[wrong] < m) * 100)
+                                                for m in MARGIN_CHECKS_M} if wrong.any() else {},
+                           "all_below_margin_pct": {f"{m * 100:g} cm": float(np.mean(margin < m) * 100)
+                                                    for m in MARGIN_CHECKS_M}}
+    return out
 
 
 def _truth_pairs(raw_root: Path, max_pairs: int) -> list:

@@ -140,13 +140,22 @@ def pyplot():
     return plt
 
 
+#: What ``mmflow inspect --plot`` colours the returns by: their part, or one of the ground
+#: truth's confidence fields (``mmflow_data.confidence``), drawn in mm.
+COLOUR_BY = ("part", "gt_error_bound_m", "label_margin_m")
+
+
 def draw_view(ax, points: np.ndarray, part: np.ndarray, flow: np.ndarray, joints: np.ndarray | None,
-              view: str, limits=None) -> None:
-    """One orthographic view: points coloured by part, flow arrows (x ARROW_GAIN) kept
-    inside the axes, the body skeleton when ``joints`` (55, 3) are given. ``limits``
-    ((x0, x1), (y0, y1)) fixes the axes (an animation), else they fit points and arrows."""
+              view: str, limits=None, values_mm: np.ndarray | None = None, vmax_mm: float | None = None):
+    """One orthographic view: points coloured by part (or by ``values_mm`` (N,) on a
+    colour scale up to ``vmax_mm``), flow arrows (x ARROW_GAIN) kept inside the axes, the
+    body skeleton when ``joints`` (55, 3) are given. ``limits`` ((x0, x1), (y0, y1))
+    fixes the axes (an animation), else they fit points and arrows. Returns the scatter."""
     i, j, name = VIEWS[view]
-    ax.scatter(points[:, i], points[:, j], c=_part_colours(part), s=6)
+    if values_mm is None:
+        dots = ax.scatter(points[:, i], points[:, j], c=_part_colours(part), s=6)
+    else:
+        dots = ax.scatter(points[:, i], points[:, j], c=values_mm, cmap="viridis", vmin=0.0, vmax=vmax_mm, s=6)
     ax.quiver(points[:, i], points[:, j], flow[:, i], flow[:, j], angles="xy", scale_units="xy",
               scale=1.0 / ARROW_GAIN, width=0.002, color="k", alpha=0.6, clip_on=True)
     if joints is not None:
@@ -162,6 +171,7 @@ def draw_view(ax, points: np.ndarray, part: np.ndarray, flow: np.ndarray, joints
     ax.set_title(f"{name}  (arrows x{ARROW_GAIN:g})")
     ax.set_xlabel("XYZ"[i] + " (m)")
     ax.set_ylabel("XYZ"[j] + " (m)")
+    return dots
 
 
 def part_legend(fig, parts_present) -> None:
@@ -173,21 +183,32 @@ def part_legend(fig, parts_present) -> None:
     fig.legend(handles=handles, loc="lower center", ncol=min(10, max(1, len(handles))), fontsize=7, frameon=False)
 
 
-def plot_frame(view: FrameView, out_png: Path, flow_key: str = "flow", title: str | None = None) -> Path:
-    """Three orthographic views (PC1 by part with a legend, flow arrows, skeleton) and a
-    histogram of flow magnitude, as one PNG."""
+def plot_frame(view: FrameView, out_png: Path, flow_key: str = "flow", title: str | None = None,
+               colour_by: str = "part") -> Path:
+    """Three orthographic views (PC1 by part with a legend, or by one of COLOUR_BY's
+    confidence fields with a colour bar; flow arrows, skeleton) and a histogram of flow
+    magnitude (or of that field), as one PNG."""
     plt = pyplot()
     p, f, part = view.record["points"], view.record[flow_key], view.record["part"]
+    if colour_by != "part" and colour_by not in view.record:
+        raise UserError(f"{view.sequence} pair {view.k}: no {colour_by} to colour by (gt_error_bound_m is derived "
+                        "for the rigid flow rule only)")
+    values = None if colour_by == "part" else np.asarray(view.record[colour_by], np.float64) * 1000
+    vmax = None if values is None or not len(values) else max(float(np.percentile(values, 95)), 1e-3)
     fig, axes = plt.subplots(1, 4, figsize=(18, 5.4))
     for ax, name in zip(axes[:3], VIEWS):
-        draw_view(ax, p, part, f, view.joints, name)
-    mag = np.linalg.norm(f, axis=1) * 1000
-    axes[3].hist(mag, bins=30, color="tab:blue")
-    axes[3].set_xlabel("flow magnitude (mm per frame)")
+        dots = draw_view(ax, p, part, f, view.joints, name, values_mm=values, vmax_mm=vmax)
+    shown = np.linalg.norm(f, axis=1) * 1000 if values is None else values
+    axes[3].hist(shown, bins=30, color="tab:blue")
+    axes[3].set_xlabel("flow magnitude (mm per frame)" if values is None else f"{colour_by} (mm)")
     axes[3].set_ylabel("points")
     fig.suptitle(title or f"{view.sequence} frame {view.k}: {len(p)} points")
     fig.tight_layout(rect=(0, 0.08, 1, 1))
-    part_legend(fig, part)
+    if values is None:
+        part_legend(fig, part)
+    else:
+        fig.colorbar(dots, ax=axes[:3].tolist(), location="bottom", shrink=0.5, pad=0.15,
+                     label=f"{colour_by} (mm; the colour scale ends at its 95th percentile)")
     atomic_write(Path(out_png), lambda tmp: fig.savefig(tmp, format="png", dpi=90))
     plt.close(fig)
     return Path(out_png)

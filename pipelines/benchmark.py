@@ -318,7 +318,7 @@ def evaluate_all(trained: dict, shards: Path, progress: bool):
     oracle = DiFFPredictor(model, cfg, prior="radial_gt")  # reported apart, labelled as an oracle
     preds[oracle.name] = oracle
     preds.update({k: c() for k, c in UNTRAINED.items()})
-    return evaluate(preds, shards, "test", progress=progress), oracle.name
+    return evaluate(preds, shards, "test", progress=progress, gt_confidence=True), oracle.name
 
 
 def temporal_predictors(trained: dict) -> dict:
@@ -444,6 +444,38 @@ def decomposition_rows(dec: dict) -> list[str]:
     md += [f"| {p} | {_stat(v['term_label'])} | {_stat(v['term_skin'])} | {_stat(v['term_offset'])} | "
            f"{_stat(v['flow_rigid'])} | {_stat(v['flow_mesh'])} |" for p, v in worst]
     return md
+
+
+def confidence_rows(dec: dict, aggregates: dict) -> list[str]:
+    """How far each return's ground truth can be trusted: the coverage of gt_error_bound_m
+    against the synthetic truth (kinematic solver, rigid rule), where the wrong labels lie
+    by label margin, and every method on the trusted and the mislabel-prone returns."""
+    from diff_model.metrics import confidence_table
+
+    c = dec["solvers"].get("kinematic", {}).get("confidence")
+    if not c:
+        return []
+    a, w = c["all"], c["wrong_labels"]
+    worst = sorted(c["per_part"].items(), key=lambda kv: kv[1]["coverage_pct"])[:4]
+    md = ["### How far to trust each return's ground truth", "",
+          "Each return carries `gt_error_bound_m`, a bound on its annotation error (offset (R - I)e bounded by the "
+          "radar cell at its range, plus the part's largest mesh residual, plus the rival part's motion where the "
+          "label margin is under 2 cm; `mmflow_data/confidence.py`), and `label_margin_m`. Against the synthetic "
+          f"truth over {dec['pairs']} pairs, the bound covers the true error at **{a['coverage_pct']:.1f} %** of "
+          f"{a['returns']} returns (goal: 95 %); its median is {a['median_bound_mm']:.2f} mm against a median error "
+          f"of {a['median_error_mm']:.2f} mm. Least covered parts: "
+          + ", ".join(f"{p} {v['coverage_pct']:.1f} %" for p, v in worst) + ".", "",
+          f"{w['share_pct']:.1f} % of the returns carry a wrong part label; the bound covers "
+          f"{w['coverage_pct']:.1f} % of them. By label margin:", "",
+          "| margin below | wrong labels | all returns |", "|---|---|---|"]
+    md += [f"| {m} | {w['below_margin_pct'][m]:.1f} % | {w['all_below_margin_pct'][m]:.1f} % |"
+           for m in w["below_margin_pct"]]
+    table = confidence_table(aggregates)
+    if table:
+        md += ["", "Every method on the test pairs' returns by the ground truth's confidence (`diff-model eval "
+               "--gt-confidence`), EPE3D (mm) / Acc3D Strict (%) pooled over returns; the plain metrics above stay "
+               "the headline:", "", table]
+    return md + [""]
 
 
 def flot_sentence(aggregates: dict, scale: float | None) -> list[str]:
@@ -635,6 +667,7 @@ def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_
         "measured against the synthetic truth sidecar (real mmBody has no such truth):", "",
         *_fidelity_rows(res["groundtruth_fidelity"]), "",
         "### Where the error comes from", "", *decomposition_rows(res["fidelity_decomposition"]), "",
+        *confidence_rows(res["fidelity_decomposition"], aggregates),
     ]
     if mf:
         md += milliflow_rows(mf)

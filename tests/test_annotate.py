@@ -61,7 +61,7 @@ def test_crop_and_label_equals_crop_then_label(synth_root):
     seq = MmBodyRoot(synth_root).sequences[0]
     r, m = seq.radar(2), seq.mesh(2)
     for target in ("skeleton", "mesh"):
-        keep, part, coarse = crop_and_label(r.xyz, m, AnnotateConfig(crop_to=target))
+        keep, part, coarse, *_ = crop_and_label(r.xyz, m, AnnotateConfig(crop_to=target))
         if target == "skeleton":
             assert np.array_equal(keep, np.flatnonzero(crop_mask(r.xyz, m.joints, 0.15)))
         p_ref, c_ref = label_parts(r.xyz[keep], m.joints)

@@ -183,11 +183,15 @@ def test_eval_cli_and_errors(shard_dir, tmp_path):
     cfg = replace(TINY, epochs=1, max_train_samples=4)
     train(shard_dir, cfg, tmp_path / "run", progress=False)
     ck = tmp_path / "run" / "checkpoint.pt"
-    r = CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(ck), "--steps", "2"])
+    r = CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(ck), "--steps", "2",
+                                "--gt-confidence"])
     assert r.exit_code == 0, r.output
     assert "| DiFF |" in r.output and "| zero |" in r.output and "oracle" not in r.output
+    assert "| bound <= 2 mm (trusted) |" in r.output and "| label margin < 2 cm (mislabel-prone) |" in r.output
     m = json.loads((tmp_path / "run" / "eval" / "metrics.json").read_text())
     assert m["methods"]["zero"]["aggregate"]["samples"] == 7
+    assert set(m["methods"]["DiFF"]["aggregate"]["gt_confidence"]) == set(m["methods"]["zero"]["aggregate"][
+        "gt_confidence"])
     r = CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(ck), "--steps", "1", "--prior",
                                 "radial_gt",
                                 "--baselines", ""])

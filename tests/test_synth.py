@@ -135,7 +135,7 @@ def _calibration_stats(root):
     for seq in MmBodyRoot(root):
         for k in seq.frames:
             r, m = seq.radar(k), seq.mesh(k)
-            keep, bone = skeleton_crop(r.xyz, m.joints, 0.15)
+            keep, bone, *_ = skeleton_crop(r.xyz, m.joints, 0.15)
             p = r.xyz[keep]
             rr = np.linalg.norm(p, axis=1)
             cells = set(zip(np.round(p[:, 0] / rr / U_STEP).astype(int), np.round(p[:, 2] / rr / W_STEP).astype(int)))

@@ -216,8 +216,9 @@ def test_animation_of_empty_crops(own_shards, tmp_path):
     with h5py.File(shard, "r+") as f:
         f["frames/offset"][...] = 0  # every frame holds no row
         n = len(f["frames/offset"]) - 1
-    for name in ("points", "velocity", "power", "raw_index", "part", "part_coarse", "prior_doppler", "flow",
-                 "flow_valid", "prior_radial", "flow_true"):
+    from mmflow_data.shards import ALL_FIELDS, PART_FIELDS
+
+    for name in (n for n in ALL_FIELDS if n not in PART_FIELDS):  # every per-point dataset
         with h5py.File(shard, "r") as f:
             if name not in f:
                 continue
