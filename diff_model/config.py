@@ -118,6 +118,7 @@ class TrainConfig:
     noisy_prior_flip_prob: float = 0.02  # radial_gt_noisy: share of points whose sign is flipped
     noisy_prior_scale_std: float = 0.05  # radial_gt_noisy: per-sample relative scale jitter
     seg_weight: float = 0.0          # weight of the part-segmentation cross-entropy beside the flow loss (diff-t)
+    run_batches: bool = False        # diff-t: each batch one run of consecutive pairs (``data.pair_runs``)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -318,7 +319,8 @@ def _check_temporal(cfg: TrainConfig) -> None:
     if cfg.method != "diff-t":
         for name, value, default in (("model.window_offsets", m.window_offsets, (1,)), ("model.parts", m.parts, 0),
                                      ("model.track_gain", m.track_gain, 0.0), ("seg_weight", cfg.seg_weight, 0.0),
-                                     ("model.multi_frame_cost", m.multi_frame_cost, False)):
+                                     ("model.multi_frame_cost", m.multi_frame_cost, False),
+                                     ("run_batches", cfg.run_batches, False)):
             if (tuple(value) if isinstance(default, tuple) else value) != default:
                 raise ConfigError(f"config field {name} = {value!r}: only method 'diff-t' (the temporal model) "
                                   f"uses it; method {cfg.method!r} needs {default!r}")

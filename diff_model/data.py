@@ -74,17 +74,64 @@ def open_split(shards, split: str | None, in_memory: bool = False,
     return ds
 
 
+def pair_runs(samples: list[dict], length: int) -> np.ndarray:
+    """The run (N,) of every index sample: runs are ``length`` pairs of one shard file
+    with consecutive K at most (a gap in K, a new file or a full run starts the next),
+    numbered in the order of (file, K). A batch of one run shares its window's frames."""
+    order = sorted(range(len(samples)), key=lambda i: (samples[i]["file"], samples[i]["k"]))
+    run = np.zeros(len(samples), np.int64)
+    current, size, prev = -1, 0, None
+    for i in order:
+        s = samples[i]
+        if prev is None or s["file"] != prev["file"] or s["k"] != prev["k"] + 1 or size == length:
+            current, size = current + 1, 0
+        run[i], size, prev = current, size + 1, s
+    return run
+
+
+class RunBatches(torch.utils.data.Sampler):
+    """Batches that are whole runs (``pair_runs``), in a seeded order per epoch; with
+    ``world`` > 1, rank ``rank`` takes every world-th run of that order, the order cut to
+    a multiple of ``world`` so that every rank takes as many steps (DDP waits for all)."""
+
+    def __init__(self, runs: np.ndarray, seed: int, epoch: int, rank: int = 0, world: int = 1):
+        self.runs, self.seed, self.epoch, self.rank, self.world = runs, seed, epoch, rank, world
+
+    def _batches(self) -> list[list[int]]:
+        ids = np.unique(self.runs)
+        order = np.random.default_rng([self.seed, self.epoch, RUN_ORDER_SALT]).permutation(ids)
+        order = order[:len(order) - len(order) % self.world][self.rank::self.world]
+        members = {r: np.flatnonzero(self.runs == r).tolist() for r in order}
+        return [members[r] for r in order]
+
+    def __iter__(self):
+        return iter(self._batches())
+
+    def __len__(self) -> int:
+        return len(np.unique(self.runs)) // self.world
+
+
+#: Seed salts that keep the random streams of runs apart from the per-pair ones.
+RUN_ORDER_SALT, RUN_SAMPLE_SALT = 7919, 104729
+#: Window keys (``win_key``): run id x this + frame K + o; K + o stays far below it.
+RUN_KEY_STRIDE = 1 << 32
+
+
 class FixedSizePairs(torch.utils.data.Dataset):
     """Training view: each cloud sampled or padded to ``n_points``; deterministic in
     (seed, epoch, index), so runs and resumed runs see the same points. ``with_index``
-    adds the sample's index (``index``, a 0-d int64 tensor) to each item."""
+    adds the sample's index (``index``, a 0-d int64 tensor) to each item. With ``runs``
+    (``pair_runs``) the pairs of one run share their augmentation and each window frame's
+    points, and carry ``win_key`` (W,): the same key for the same frame of one run, so that
+    the model encodes it once (-1 where the frame is missing)."""
 
     def __init__(self, shards: ShardDataset, n_points: int, seed: int = 0, max_samples: int | None = None,
                  augment: bool = False, with_index: bool = False, window_offsets: tuple[int, ...] = (1,),
-                 labels: bool = False):
+                 labels: bool = False, runs: np.ndarray | None = None):
         """``window_offsets`` other than (1,) add the window's other frames and
         ``labels`` the part labels of frames K and K + 1 (see ``window_arrays``)."""
         self.shards = shards
+        self.runs = runs
         self.context = context_offsets(window_offsets)
         self.labels = labels
         if self.context or labels:
@@ -111,9 +158,12 @@ class FixedSizePairs(torch.utils.data.Dataset):
         i2 = sample_or_pad(len(s["pc2"]), self.n_points, rng)
         arrays = {k: np.asarray(_field(s, k))[i1] for k in PER_POINT_1}
         arrays.update({k: np.asarray(s[k])[i2] for k in PER_POINT_2})
-        R = random_radar_symmetry(rng) if self.augment else None  # drawn before the window: the pair keeps its turn
+        run = None if self.runs is None else int(self.runs[i])
+        turn = rng if run is None else np.random.default_rng([self.seed, self.epoch, RUN_SAMPLE_SALT, run])
+        R = random_radar_symmetry(turn) if self.augment else None  # drawn before the window: the pair keeps its turn
         if self.context or self.labels:
-            arrays.update(window_arrays(s, self.context, self.labels, i1, i2, self.n_points, rng))
+            arrays.update(window_arrays(s, self.context, self.labels, i1, i2, self.n_points, rng,
+                                        None if run is None else (self.seed, self.epoch, run)))
         if R is not None:
             for k in VECTORS + (("win_pc",) if self.context else ()):
                 arrays[k] = arrays[k] @ R.T
@@ -149,12 +199,14 @@ def context_offsets(window_offsets) -> tuple[int, ...]:
 
 
 def window_arrays(sample: dict, context: tuple[int, ...], labels: bool, i1: np.ndarray, i2: np.ndarray,
-                  n_points: int, rng: np.random.Generator) -> dict:
+                  n_points: int, rng: np.random.Generator, run: tuple[int, int, int] | None = None) -> dict:
     """The training arrays of a window, each frame sampled or padded to ``n_points``
     (drawn after the pair's own two, so that a pair's points do not depend on its
     window): win_pc (W, n, 3) m, win_feat (W, n, 2), win_valid (W,) for the ``context``
     offsets (a frame the sequence lacks is frame K's points, marked invalid); with
-    ``labels``, part1 (n,) and part2 (n,), and win_part (W, n) (-1 where invalid)."""
+    ``labels``, part1 (n,) and part2 (n,), and win_part (W, n) (-1 where invalid). With
+    ``run`` (seed, epoch, run id), a frame's points are drawn from its run and its K alone,
+    the same for every pair of the run, and ``win_key`` (W,) names it."""
     window = sample["window"]
     if labels and ("part" not in sample or "part" not in window.get(1, {})):
         raise ShardError(f"{sample['sequence']} pair {sample['k']}: the shards carry no part labels for frames "
@@ -165,7 +217,7 @@ def window_arrays(sample: dict, context: tuple[int, ...], labels: bool, i1: np.n
         out["part2"] = np.asarray(window[1]["part"], np.int64)[i2]
     if not context:
         return out
-    pcs, feats, parts, valid = [], [], [], []
+    pcs, feats, parts, valid, keys = [], [], [], [], []
     for o in context:
         fr = window.get(o)
         if fr is None:
@@ -173,13 +225,19 @@ def window_arrays(sample: dict, context: tuple[int, ...], labels: bool, i1: np.n
             feats.append(np.asarray(sample["feat1"])[i1])
             parts.append(np.full(n_points, -1, np.int64))
             valid.append(False)
+            keys.append(-1)
             continue
-        idx = sample_or_pad(len(fr["points"]), n_points, rng)
+        k = int(sample["k"]) + o
+        keys.append(-1 if run is None else run[2] * RUN_KEY_STRIDE + k)
+        frame_rng = rng if run is None else np.random.default_rng([run[0], run[1], RUN_SAMPLE_SALT, run[2], k])
+        idx = sample_or_pad(len(fr["points"]), n_points, frame_rng)
         pcs.append(fr["points"][idx])
         feats.append(fr["feat"][idx])
         parts.append(np.asarray(fr["part"], np.int64)[idx] if "part" in fr else np.full(n_points, -1, np.int64))
         valid.append(True)
     out.update(win_pc=np.stack(pcs), win_feat=np.stack(feats), win_valid=np.array(valid))
+    if run is not None:
+        out["win_key"] = np.array(keys, np.int64)
     if labels:
         out["win_part"] = np.stack(parts)
     return out

@@ -72,6 +72,23 @@ class TemporalDiFF(DiFF):
                 return list(both.view(W, B, N, -1).unbind(0))
             return [self.encoder(x, f, x.mean(dim=1, keepdim=True)) for x, f in zip(xyz, features)]
 
+    def encode_shared(self, xyz: torch.Tensor, features: torch.Tensor, keys: torch.Tensor) -> list[torch.Tensor]:
+        """``encode_context`` of the window frames xyz (B, W, N, 3), features (B, W, N, F),
+        encoding once each frame that several pairs share: pairs whose ``keys`` (B, W) are
+        equal and not -1 hold the same frame (the same points), so one encoding serves all
+        of them. Returns (B, N, width) per window frame, as ``encode_context`` would."""
+        B, W, N, _ = xyz.shape
+        flat = keys.reshape(-1).clone()
+        lone = flat < 0  # a missing frame: its own entry (it is masked wherever it is used)
+        flat[lone] = -1 - torch.arange(int(lone.sum()), device=flat.device)
+        uniq, inverse = torch.unique(flat, return_inverse=True)
+        first = torch.full((len(uniq),), B * W, dtype=torch.long, device=flat.device)
+        first = first.scatter_reduce(0, inverse, torch.arange(B * W, device=flat.device), reduce="amin")
+        frames = xyz.reshape(B * W, N, 3)[first]
+        feats = None if features is None else features.reshape(B * W, N, -1)[first]
+        enc = self.encode_context([frames], [feats])[0]
+        return list(enc[inverse].view(B, W, N, -1).unbind(1))
+
     def condition_window(self, enc: Encoded, flow: torch.Tensor, ctx: Context | None) -> torch.Tensor:
         """c = [pair's cost volume, one per ``cost_offsets`` frame (zero where invalid),
         source features] (B, N, c_dim); the cost volume of frame K + o warps the source
@@ -116,7 +133,11 @@ class TemporalDiFF(DiFF):
         if self.context:
             xs = list(batch["win_pc"].unbind(1))
             fs = [model_features(f, m) for f in batch["win_feat"].unbind(1)]
-            ctx = Context(xs, self.encode_context(xs, fs), batch["win_valid"])
+            if "win_key" in batch:  # a run of pairs: each shared frame encoded once
+                stacked = None if fs[0] is None else torch.stack(fs, 1)
+                ctx = Context(xs, self.encode_shared(batch["win_pc"], stacked, batch["win_key"]), batch["win_valid"])
+            else:
+                ctx = Context(xs, self.encode_context(xs, fs), batch["win_valid"])
         radial = start_state(cfg.prior, batch["prior_doppler"], batch["prior_radial"], cfg, generator, xyz=xyz1)
         s0 = self.track(enc, ctx, radial)
         t = torch.rand(xyz1.shape[0], generator=generator, device=xyz1.device)

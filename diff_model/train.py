@@ -25,7 +25,15 @@ from mmflow_data.errors import UserError
 from mmflow_data.io import OutputFolder, atomic_write
 
 from .config import TrainConfig, from_dict
-from .data import IN_MEMORY_LIMIT_BYTES, FixedSizePairs, open_split, require_prior, split_bytes
+from .data import (
+    IN_MEMORY_LIMIT_BYTES,
+    FixedSizePairs,
+    RunBatches,
+    open_split,
+    pair_runs,
+    require_prior,
+    split_bytes,
+)
 from .intervals import VAL_PER_PAIR
 from .methods import METHODS, build_model, model_loss
 
@@ -295,13 +303,12 @@ def ranks_failed(finite: bool, dist: "Distributed", dev: torch.device) -> list[i
     return [r for r, f in enumerate(flags) if f.item() == 0.0]
 
 
-def train_epoch(net, state: TrainState, data: FixedSizePairs, cfg: TrainConfig, dev: torch.device,
-                dist: Distributed, amp: str = "off", progress: bool = True) -> dict:
-    """One epoch; stops with TrainingError at the first non-finite loss."""
-    from tqdm import tqdm
-
-    epoch = state.epoch
-    data.set_epoch(epoch)
+def epoch_batches(data: FixedSizePairs, cfg: TrainConfig, epoch: int, dist: Distributed) -> dict:
+    """The DataLoader's batching of one epoch: whole runs of consecutive pairs when the
+    data has runs (``cfg.run_batches``), else shuffled pairs in batches of
+    ``cfg.batch_size`` (split over the ranks under DDP)."""
+    if data.runs is not None:
+        return {"batch_sampler": RunBatches(data.runs, cfg.seed, epoch, dist.rank, dist.world)}
     if dist.world > 1:
         sampler = torch.utils.data.DistributedSampler(data, num_replicas=dist.world, rank=dist.rank, shuffle=True,
                                                       seed=cfg.seed)
@@ -309,9 +316,18 @@ def train_epoch(net, state: TrainState, data: FixedSizePairs, cfg: TrainConfig, 
     else:
         g = torch.Generator().manual_seed(cfg.seed * ORDER_SEED_PRIME + epoch)
         sampler = torch.utils.data.RandomSampler(data, generator=g)
-    loader = torch.utils.data.DataLoader(data, batch_size=cfg.batch_size, sampler=sampler,
-                                         num_workers=cfg.num_workers, drop_last=False,
-                                         pin_memory=dev.type == "cuda")
+    return {"batch_size": cfg.batch_size, "sampler": sampler, "drop_last": False}
+
+
+def train_epoch(net, state: TrainState, data: FixedSizePairs, cfg: TrainConfig, dev: torch.device,
+                dist: Distributed, amp: str = "off", progress: bool = True) -> dict:
+    """One epoch; stops with TrainingError at the first non-finite loss."""
+    from tqdm import tqdm
+
+    epoch = state.epoch
+    data.set_epoch(epoch)
+    loader = torch.utils.data.DataLoader(data, **epoch_batches(data, cfg, epoch, dist),
+                                         num_workers=cfg.num_workers, pin_memory=dev.type == "cuda")
     noise = torch.Generator(device=dev).manual_seed(cfg.seed * NOISE_SEED_PRIME + epoch * EPOCH_SEED_PRIME + dist.rank)
     autocast = _autocast(dev, amp)
     scaler = torch.amp.GradScaler(dev.type, enabled=amp == "fp16" and dev.type == "cuda")
@@ -467,8 +483,9 @@ def _train_in(shards, cfg, out_dir, ck, resume, dev, dist, progress, stop_after_
     if METHODS[cfg.method].uses_prior:
         require_prior(train_split, cfg.prior)
     check_part_labels(train_split, cfg)
+    runs = pair_runs(train_split.samples[:cfg.max_train_samples], cfg.batch_size) if cfg.run_batches else None
     data = FixedSizePairs(train_split, cfg.n_points, cfg.seed, cfg.max_train_samples, cfg.augment, with_index=True,
-                          window_offsets=cfg.model.window_offsets, labels=cfg.seg_weight > 0)
+                          window_offsets=cfg.model.window_offsets, labels=cfg.seg_weight > 0, runs=runs)
     model = build_model(cfg).to(dev)
     state = TrainState(model, make_optimizer(model, cfg), data_id=train_data_id(train_split))
     if resume and ck.exists():

@@ -250,9 +250,11 @@ def bench_training(repeats: int, n_points: int = 512, batch: int = 16) -> list[d
              "against_ms": t_ref * 1000, "ratio": t / t_ref, "target": "report, then raise"}]
 
 
-def temporal_training_step(config: str, n_points: int, batch: int):
+def temporal_training_step(config: str, n_points: int, batch: int, runs: bool = False):
     """One AdamW step of a named config (two-frame or temporal) on a random batch of
-    windows, as a closure: the temporal one also encodes its context frames."""
+    windows, as a closure: the temporal one also encodes its context frames. ``runs``: the
+    batch is one run of consecutive pairs (``TrainConfig.run_batches``), whose shared
+    frames carry one key, so that each is encoded once."""
     import torch
 
     from diff_model.config import CONFIGS
@@ -271,6 +273,14 @@ def temporal_training_step(config: str, n_points: int, batch: int):
     if W:
         b.update(win_pc=b["pc1"][:, None] + 0.01 * torch.randn(batch, W, n_points, 3),
                  win_feat=torch.randn(batch, W, n_points, 2), win_valid=torch.ones(batch, W, dtype=torch.bool))
+    if W and runs:  # pair b is K = b: its frame K + o is frame b + o of one table
+        offsets = torch.tensor(context_offsets(cfg.model.window_offsets))
+        key = torch.arange(batch)[:, None] + offsets[None]
+        table = key.unique()
+        pcs = b["pc1"][:1] + 0.01 * torch.randn(len(table), n_points, 3)
+        feats = torch.randn(len(table), n_points, 2)
+        row = torch.searchsorted(table, key)
+        b.update(win_pc=pcs[row], win_feat=feats[row], win_key=key)
     gen = torch.Generator().manual_seed(0)
 
     def step():
@@ -307,9 +317,12 @@ def bench_temporal(repeats: int, n_points: int = 512, batch: int = 16, base: str
 
     rows = []
     names = [base, f"{base}-t-causal", f"{base}-t-centred"]
-    steps = median_times([temporal_training_step(c, n_points, batch) for c in names], repeats, warmup=1)
-    for name, t in zip(names[1:], steps[1:]):
-        rows.append({"what": f"training step, {name}, N={n_points}, batch {batch}", "median_ms": t * 1000,
+    closures = [temporal_training_step(c, n_points, batch) for c in names]
+    closures += [temporal_training_step(c, n_points, batch, runs=True) for c in names[1:]]
+    steps = median_times(closures, repeats, warmup=1)
+    labels = [f"{name}, random pairs" for name in names[1:]] + [f"{name}, run batches" for name in names[1:]]
+    for label, t in zip(labels, steps[1:]):
+        rows.append({"what": f"training step, {label}, N={n_points}, batch {batch}", "median_ms": t * 1000,
                      "samples_per_s": batch / t, "against": f"{base} two-frame step", "ratio": t / steps[0]})
     for name in names[1:]:
         preds = []

@@ -227,3 +227,61 @@ def test_the_command_line_trains_predicts_and_evaluates_a_causal_model(shard_dir
                                 str(tmp_path / "eval"), "--baselines", "doppler"])
     assert r.exit_code == 0, r.output
     assert "DiFF-T, causal 8 frames" in (tmp_path / "eval" / "table.md").read_text()
+
+
+def test_pair_runs_cut_at_gaps_files_and_length():
+    from diff_model.data import RunBatches, pair_runs
+
+    samples = [{"file": f, "k": k} for f, ks in (("a.h5", [0, 1, 2, 3, 4, 6, 7]), ("b.h5", [0, 1])) for k in ks]
+    runs = pair_runs(samples[::-1], 3)[::-1]  # the index order does not matter
+    assert runs.tolist() == [0, 0, 0, 1, 1, 2, 2, 3, 3]
+    batches = list(RunBatches(runs, seed=0, epoch=0))
+    assert sorted(sorted(b) for b in batches) == [[0, 1, 2], [3, 4], [5, 6], [7, 8]]
+    assert list(RunBatches(runs, 0, 1)) != batches or list(RunBatches(runs, 0, 2)) != batches  # reshuffled per epoch
+    ranks = [list(RunBatches(runs, 0, 0, rank=r, world=3)) for r in range(3)]
+    assert len({len(r) for r in ranks}) == 1 and len(ranks[0]) == len(RunBatches(runs, 0, 0, 0, 3)) == 1
+
+
+def test_a_run_batch_shares_each_frame_and_encodes_it_once_with_the_naive_result(shard_dir, monkeypatch):
+    """Pairs of one run see the same points of a shared frame and the same turn, so that
+    the model may encode it once: the loss and its gradients equal those of encoding
+    every pair's window on its own."""
+    from diff_model.data import pair_runs
+
+    split = open_split(shard_dir, "train")
+    window = (-2, -1, 1, 2)
+    runs = pair_runs(split.samples, 4)
+    data = FixedSizePairs(split, 32, seed=2, augment=True, window_offsets=window, labels=True, runs=runs)
+    members = np.flatnonzero(runs == runs[0])
+    batch = torch.utils.data.default_collate([data[int(i)] for i in members])
+    keys = batch["win_key"]
+    assert len(members) == 4 and (keys >= 0).sum() > 0
+    flat_pc, flat_key = batch["win_pc"].reshape(-1, 32, 3), keys.reshape(-1)
+    shared_keys = 0
+    for key in flat_key[flat_key >= 0].unique():
+        same = flat_pc[flat_key == key]
+        shared_keys += len(same) > 1
+        assert all(torch.equal(same[0], x) for x in same)  # one frame, one draw, one turn
+    assert shared_keys > 0
+    cfg = replace(CONFIGS["tiny-t-centred"], model=replace(CONFIGS["tiny-t-centred"].model, window_offsets=window))
+    torch.manual_seed(0)
+    model = TemporalDiFF(cfg.model)
+    calls = []
+    encoder = model.encoder.forward
+    monkeypatch.setattr(model.encoder, "forward", lambda *a: calls.append(a[0].shape[0]) or encoder(*a))
+    losses, grads = [], []
+    for b in (batch, {k: v for k, v in batch.items() if k != "win_key"}):
+        model.zero_grad()
+        loss = temporal_loss(model, b, cfg, torch.Generator().manual_seed(3))
+        loss.backward()
+        losses.append(loss.detach())
+        grads.append([p.grad.clone() for p in model.parameters() if p.grad is not None])
+    assert torch.allclose(losses[0], losses[1], rtol=1e-6, atol=0)
+    assert all(torch.allclose(a, b, rtol=1e-5, atol=1e-10) for a, b in zip(*grads))
+    shared, naive = calls[1], calls[3]  # the context's encoder pass of each (after the pair's own)
+    assert naive == 4 * 3 and shared == len(keys[keys >= 0].unique()) + int((keys < 0).sum()) < naive
+
+
+def test_run_batches_are_refused_on_a_two_frame_method():
+    with pytest.raises(ConfigError, match="run_batches"):
+        from_dict({"name": "tiny", "run_batches": True})
