@@ -10,7 +10,7 @@ import numpy as np
 from mmflow_data.errors import GuardedGroup, UserError, debug_option
 from mmflow_data.io import refuse_overlap
 
-from .config import ACTIVATIONS, CONDITIONINGS, CONFIGS, ORACLE_PRIORS, PRIORS
+from .config import ACTIVATIONS, CONDITIONINGS, CONFIGS, ORACLE_PRIORS, PRIORS, TrainConfig
 from .train import AMP_CHOICES
 
 DEVICE_HELP = "auto (CUDA when available), cpu, cuda, cuda:N or mps."
@@ -66,8 +66,9 @@ def train(shards, config, out, resume, overwrite, epochs, prior, activation, con
 @main.command("eval")
 @click.option("--shards", type=click.Path(exists=True, file_okay=False, path_type=Path), required=True)
 @click.option("--ckpt", type=click.Path(path_type=Path), required=True, help="A checkpoint.pt from 'diff-model train'.")
-@click.option("--steps", type=click.IntRange(min=1), default=10, show_default=True, help="Euler steps of the ODE.")
-@click.option("--prior", type=click.Choice(PRIORS), default="doppler", show_default=True,
+@click.option("--steps", type=click.IntRange(min=1), default=TrainConfig.steps, show_default=True,
+              help="Euler steps of the ODE.")
+@click.option("--prior", type=click.Choice(PRIORS), default=TrainConfig.eval_prior, show_default=True,
               help="Test-time prior; radial_gt is an oracle (derived from the ground truth) and is labelled so.")
 @click.option("--split", default="test", show_default=True)
 @click.option("--baselines", default="zero,doppler,nearest", show_default=True, help="Comma-separated, or ''.")
@@ -132,8 +133,8 @@ def evaluate(shards, ckpt, steps, prior, split, baselines, out, device, samples,
 @click.option("--ckpt", type=click.Path(path_type=Path), required=True)
 @click.argument("shard", type=click.Path(exists=True, dir_okay=False, path_type=Path))
 @click.option("--frame", "k", type=int, required=True, help="Frame K of the pair (K, K+1).")
-@click.option("--steps", type=click.IntRange(min=1), default=10, show_default=True)
-@click.option("--prior", type=click.Choice(PRIORS), default="doppler", show_default=True)
+@click.option("--steps", type=click.IntRange(min=1), default=TrainConfig.steps, show_default=True)
+@click.option("--prior", type=click.Choice(PRIORS), default=TrainConfig.eval_prior, show_default=True)
 @click.option("--out", type=click.Path(path_type=Path), default=None, help="Output .npy (default: pred_<K>.npy).")
 @click.option("--samples", type=click.IntRange(min=1, max=MAX_SAMPLES), default=1, show_default=True,
               help="DiFF only: the mean of this many flows from noisy starts; their spread goes to OUT_spread.npy "

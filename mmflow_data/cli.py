@@ -6,19 +6,22 @@ from pathlib import Path
 
 import click
 
-from .annotate import CROP_TARGETS, FLOW_RULES, SOLVERS
+from .annotate import CROP_TARGETS, FLOW_RULES, SOLVERS, AnnotateConfig
 from .errors import GuardedGroup, debug_option
 from .export import EXPORT_FORMATS
 from .export import config_default as export_default
 from .export import config_help as export_help
 from .io import check_output_file, refuse_overlap
 from .mmbody import MmBodyRoot, is_sequence_folder, validate_sequence
-from .prepare import DUPLICATE_FRAME_RULES
+from .prepare import DUPLICATE_FRAME_RULES, PrepareConfig
 from .stats import DOPPLER_CHECK_SPLITS
 from .synth.radar import LOWER_BODY_CAUSES, RadarConfig
+from .synth.write import SynthConfig
 from .views import COLOUR_BY, VIEWS
 
 DOPPLER_SIGNS = ("1", "-1")
+#: The synthetic data's defaults, which ``mmflow synth``'s options show and start from.
+SYNTH = SynthConfig()
 #: Synthetic radars: the Arbe-like binned one, or the ideal one (exact hits).
 RADAR_KINDS = ("arbe", "ideal")
 
@@ -65,26 +68,29 @@ def validate(raw_root: Path, as_json: bool):
 
 @main.command()
 @click.argument("out_root", type=click.Path(path_type=Path))
-@click.option("--sequences", "train_sequences", default=4, show_default=True, type=click.IntRange(min=0),
+@click.option("--sequences", "train_sequences", default=SYNTH.train_sequences, show_default=True,
+              type=click.IntRange(min=0),
               help="Train sequences (one subject each).")
-@click.option("--test-scenes", default="lab1", show_default=True, help="Comma-separated test scenes.")
-@click.option("--test-sequences", default=1, show_default=True, type=click.IntRange(min=0),
+@click.option("--test-scenes", default=",".join(SYNTH.test_scenes), show_default=True,
+              help="Comma-separated test scenes.")
+@click.option("--test-sequences", default=SYNTH.test_sequences, show_default=True, type=click.IntRange(min=0),
               help="Sequences per test scene (unseen subjects).")
-@click.option("--frames", default=60, show_default=True, type=click.IntRange(min=2), help="Frames per sequence.")
+@click.option("--frames", default=SYNTH.frames, show_default=True, type=click.IntRange(min=2),
+              help="Frames per sequence.")
 @click.option("--test-frames", default=None, type=click.IntRange(min=2),
               help="Frames per test-scene sequence (default: --frames). Test subjects do not depend on the number "
                    "of train sequences, so roots that differ only in their training data share their test subjects.")
-@click.option("--seed", default=0, show_default=True, help="Random seed; the same seed gives identical files.")
-@click.option("--fps", default=30.0, show_default=True, help="Frame rate (Hz).")
+@click.option("--seed", default=SYNTH.seed, show_default=True, help="Random seed; the same seed gives identical files.")
+@click.option("--fps", default=SYNTH.fps, show_default=True, help="Frame rate (Hz).")
 @click.option("--doppler-sign", type=click.Choice(DOPPLER_SIGNS), default="1", show_default=True,
               help="+1: column 4 is the range rate (receding positive); -1 the opposite.")
-@click.option("--distance-m", nargs=2, type=float, default=(2.5, 5.0), show_default=True,
+@click.option("--distance-m", nargs=2, type=float, default=SYNTH.distance_m, show_default=True,
               help="Subject distance range from the radar (m).")
-@click.option("--power-noise-db", default=RadarConfig().power_noise_db, show_default=True,
+@click.option("--power-noise-db", default=RadarConfig.power_noise_db, show_default=True,
               help="Power noise (dB, std).")
-@click.option("--dropout", default=RadarConfig().dropout, show_default=True, type=click.FloatRange(0, 1),
+@click.option("--dropout", default=RadarConfig.dropout, show_default=True, type=click.FloatRange(0, 1),
               help="Probability that a passing cell is dropped.")
-@click.option("--lower-body", type=click.Choice(LOWER_BODY_CAUSES), default=RadarConfig().lower_body,
+@click.option("--lower-body", type=click.Choice(LOWER_BODY_CAUSES), default=RadarConfig.lower_body,
               show_default=True, help="Why the lower legs return nothing, as in the real frame: an obstacle closer "
                                       "than the minimum range (occluded), the beam's lower edge (lobe), or not at all "
                                       "(visible).")
@@ -113,17 +119,21 @@ def synth(out_root, train_sequences, test_scenes, test_sequences, frames, test_f
 def annotate_options(f):
     """Options shared by every command that annotates raw frames (same names everywhere)."""
     opts = [
-        click.option("--radius-m", default=0.15, show_default=True, help="Crop radius around the skeleton (m)."),
-        click.option("--crop-to", type=click.Choice(CROP_TARGETS), default="skeleton", show_default=True,
+        click.option("--radius-m", default=AnnotateConfig.radius_m, show_default=True,
+                     help="Crop radius around the skeleton (m)."),
+        click.option("--crop-to", type=click.Choice(CROP_TARGETS), default=AnnotateConfig.crop_to, show_default=True,
                      help="Measure the crop distance to the bone segments or to the mesh vertices."),
-        click.option("--solver", type=click.Choice(SOLVERS), default="kinematic", show_default=True,
+        click.option("--solver", type=click.Choice(SOLVERS), default=AnnotateConfig.solver, show_default=True,
                      help="Per-part SE(3): forward kinematics of the pose, or a rigid fit on the part's vertices."),
-        click.option("--fps", default=30.0, show_default=True, help="C: frames per second of the measured prior."),
-        click.option("--doppler-scale", default=1.0, show_default=True, help="alpha of the measured prior."),
+        click.option("--fps", default=PrepareConfig.fps, show_default=True,
+                     help="C: frames per second of the measured prior."),
+        click.option("--doppler-scale", default=PrepareConfig.doppler_scale, show_default=True,
+                     help="alpha of the measured prior."),
         click.option("--doppler-sign", type=click.Choice(DOPPLER_SIGNS), default="1", show_default=True,
                      help="sigma of the measured prior (run 'mmflow doppler-check' to find it)."),
         click.option("--mesh-flow", is_flag=True, help="Also store the non-rigid flow from the nearest mesh vertices."),
-        click.option("--flow", "flow_rule", type=click.Choice(FLOW_RULES), default="rigid", show_default=True,
+        click.option("--flow", "flow_rule", type=click.Choice(FLOW_RULES), default=AnnotateConfig.flow,
+                     show_default=True,
                      help="The flow's rule: the part's rigid transform (the paper's), the nearest mesh surface's "
                           "motion, or the mesh motion near joints blending into the rigid one away from them."),
         click.option("--body-model", type=click.Path(exists=True, dir_okay=False), default=None,
