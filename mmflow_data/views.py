@@ -146,16 +146,17 @@ COLOUR_BY = ("part", "gt_error_bound_m", "label_margin_m")
 
 
 def draw_view(ax, points: np.ndarray, part: np.ndarray, flow: np.ndarray, joints: np.ndarray | None,
-              view: str, limits=None, values_mm: np.ndarray | None = None, vmax_mm: float | None = None):
-    """One orthographic view: points coloured by part (or by ``values_mm`` (N,) on a
-    colour scale up to ``vmax_mm``), flow arrows (x ARROW_GAIN) kept inside the axes, the
-    body skeleton when ``joints`` (55, 3) are given. ``limits`` ((x0, x1), (y0, y1))
-    fixes the axes (an animation), else they fit points and arrows. Returns the scatter."""
+              view: str, limits=None, scale: tuple[np.ndarray, float] | None = None):
+    """One orthographic view: points coloured by part (or with ``scale`` = (values (N,)
+    mm, top of the colour scale mm) by those values), flow arrows (x ARROW_GAIN) kept
+    inside the axes, the body skeleton when ``joints`` (55, 3) are given. ``limits``
+    ((x0, x1), (y0, y1)) fixes the axes (an animation), else they fit points and arrows.
+    Returns the scatter."""
     i, j, name = VIEWS[view]
-    if values_mm is None:
+    if scale is None:
         dots = ax.scatter(points[:, i], points[:, j], c=_part_colours(part), s=6)
     else:
-        dots = ax.scatter(points[:, i], points[:, j], c=values_mm, cmap="viridis", vmin=0.0, vmax=vmax_mm, s=6)
+        dots = ax.scatter(points[:, i], points[:, j], c=scale[0], cmap="viridis", vmin=0.0, vmax=scale[1], s=6)
     ax.quiver(points[:, i], points[:, j], flow[:, i], flow[:, j], angles="xy", scale_units="xy",
               scale=1.0 / ARROW_GAIN, width=0.002, color="k", alpha=0.6, clip_on=True)
     if joints is not None:
@@ -197,7 +198,7 @@ def plot_frame(view: FrameView, out_png: Path, flow_key: str = "flow", title: st
     vmax = None if values is None or not len(values) else max(float(np.percentile(values, 95)), 1e-3)
     fig, axes = plt.subplots(1, 4, figsize=(18, 5.4))
     for ax, name in zip(axes[:3], VIEWS):
-        dots = draw_view(ax, p, part, f, view.joints, name, values_mm=values, vmax_mm=vmax)
+        dots = draw_view(ax, p, part, f, view.joints, name, scale=None if values is None else (values, vmax))
     shown = np.linalg.norm(f, axis=1) * 1000 if values is None else values
     axes[3].hist(shown, bins=30, color="tab:blue")
     axes[3].set_xlabel("flow magnitude (mm per frame)" if values is None else f"{colour_by} (mm)")
