@@ -212,3 +212,13 @@ def test_inspect_colours_returns_by_the_bound(synth_root, tmp_path):
     r = CliRunner().invoke(main, ["inspect", str(seq), "--frame", "2", "--plot", str(tmp_path / "m.png"),
                                   "--colour-by", "gt_error_bound_m", "--flow", "mesh"])
     assert r.exit_code != 0 and "rigid flow rule only" in r.output and "Traceback" not in r.output
+
+
+def test_stats_command_prints_the_bound_and_its_coverage(shard_dir):
+    from click.testing import CliRunner
+
+    from mmflow_data.cli import main
+
+    r = CliRunner().invoke(main, ["stats", str(shard_dir), "--fidelity-pairs", "0"])
+    assert r.exit_code == 0, r.output
+    assert "gt_error_bound (mm): median" in r.output and "bound covers the true error" in r.output
