@@ -8,7 +8,7 @@ import click
 import numpy as np
 
 from mmflow_data.errors import GuardedGroup, UserError, debug_option
-from mmflow_data.io import refuse_overlap
+from mmflow_data.files import refuse_overlap
 
 from .config import ACTIVATIONS, CONDITIONINGS, CONFIGS, ORACLE_PRIORS, PRIORS, TrainConfig
 from .train import AMP_CHOICES
@@ -143,7 +143,7 @@ def predict(ckpt, shard, k, steps, prior, out, samples):
     """Predict the flow of pair (K, K+1) of one shard file; writes an (N, 3) .npy in metres.
     A temporal checkpoint (method diff-t) reads the frames of its window from the same
     shard: its protocol (causal or centred) comes with its config."""
-    from mmflow_data.io import atomic_write, check_output_file
+    from mmflow_data.files import atomic_write, check_output_file
     from mmflow_data.shards import ShardDataset, shard_root
 
     from .methods import predictor_for

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from mmflow_data.errors import UserError
-from mmflow_data.io import atomic_write
+from mmflow_data.files import atomic_write
 
 from .config import MAX_WINDOW_OFFSET, ORACLE_PRIORS, TrainConfig
 from .data import open_split, require_prior, to_batch

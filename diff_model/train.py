@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from mmflow_data.errors import UserError
-from mmflow_data.io import OutputFolder, atomic_write
+from mmflow_data.files import OutputFolder, atomic_write
 
 from .config import TrainConfig, from_dict
 from .data import (

@@ -11,13 +11,13 @@ from .errors import GuardedGroup, debug_option
 from .export import EXPORT_FORMATS
 from .export import config_default as export_default
 from .export import config_help as export_help
-from .io import check_output_file, refuse_overlap
+from .files import check_output_file, refuse_overlap
+from .inspection import COLOUR_BY, VIEWS
 from .mmbody import MmBodyRoot, is_sequence_folder, validate_sequence
 from .prepare import DUPLICATE_FRAME_RULES, PrepareConfig
 from .stats import DOPPLER_CHECK_SPLITS
 from .synth.radar import LOWER_BODY_CAUSES, RadarConfig
 from .synth.write import SynthConfig
-from .views import COLOUR_BY, VIEWS
 
 DOPPLER_SIGNS = ("1", "-1")
 #: The synthetic data's defaults, which ``mmflow synth``'s options show and start from.
@@ -239,7 +239,7 @@ def inspect(ctx, path, k, sequence, plot, ply, animate, frame_range, view, ply_s
     For a shard, the pair is annotated with the shard's own configuration; options given
     on the command line override it. With --animate or --ply-sequence, the whole sequence
     of a shard is rendered (and --frame is not needed)."""
-    from .views import (
+    from .inspection import (
         animate_shard,
         format_part_table,
         part_table,
@@ -269,8 +269,8 @@ def inspect(ctx, path, k, sequence, plot, ply, animate, frame_range, view, ply_s
         raise click.UsageError("--frame is required (except with --animate or --ply-sequence)")
     cfg = _prepare_config(**opts)
     if Path(path).suffix == ".h5":
+        from .inspection import shard_label_table
         from .shards import read_attrs
-        from .views import shard_label_table
 
         if read_attrs(path).get("source_format") != "mmbody":  # nothing raw to re-annotate: the shard itself
             click.echo(f"{path} frame {k} (no raw source; labels as the source names them)")

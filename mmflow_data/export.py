@@ -41,7 +41,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .errors import UserError
-from .io import LOCK_FILE, OutputFolder, atomic_write, safe_relative
+from .files import LOCK_FILE, OutputFolder, atomic_write, safe_relative
 from .manifest import PartitionCount, build_manifest, render_readme
 from .milliflow import LABEL_NAMES
 from .mmbody import MmBodyError, Sequence, is_sequence_folder

@@ -26,7 +26,7 @@ import numpy as np
 from . import __version__
 from .doppler import radial_prior
 from .errors import UserError
-from .io import OutputFolder, atomic_write, plan_outputs
+from .files import OutputFolder, atomic_write, plan_outputs
 from .shards import redo_reason, write_index, write_sequence_shard
 
 SPLITS = ("train", "val", "test")

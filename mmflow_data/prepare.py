@@ -28,7 +28,7 @@ from .arbe import FRAME_RATE_HZ
 from .confidence import gt_error_bound
 from .doppler import measured_prior, radial_prior
 from .errors import UserError
-from .io import OutputFolder, atomic_write, plan_outputs
+from .files import OutputFolder, atomic_write, plan_outputs
 from .mmbody import MmBodyError, MmBodyRoot, Sequence, read_npz
 from .shards import redo_reason, write_index, write_sequence_shard
 
@@ -86,7 +86,7 @@ def split_of(seq_id: str, split: str, mapping: dict | None = None) -> str | None
 def load_split_mapping(split: str) -> dict | None:
     """The {sequence id: split name} of a JSON split file (None for 'all' and 'paper');
     every split name must be a plain relative name (it becomes a folder)."""
-    from .io import safe_relative
+    from .files import safe_relative
 
     if split in ("all", "paper"):
         return None

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import UserError
-from .io import atomic_write
+from .files import atomic_write
 
 SCHEMA_VERSION = 4
 #: Versions the reader reads: 3 is 4 without label_margin_m and gt_error_bound_m (absent
@@ -437,7 +437,7 @@ _SAMPLE_KEYS = {"split": str, "sequence": str, "file": str, "k": int, "points": 
 def load_index(out_dir: Path) -> dict:
     """The index of a shard folder, checked: ShardError naming the file when it is
     missing, not JSON, of another version, or not shaped as this package writes it."""
-    from .io import safe_relative
+    from .files import safe_relative
 
     p = Path(out_dir) / INDEX_FILE
     if not p.is_file():

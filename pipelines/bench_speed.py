@@ -560,7 +560,7 @@ def _fmt(v, spec=".2f"):
 
 
 def write_table(rows: list[dict], info: dict, out_dir: Path, command: str, stem: str = "speed") -> Path:
-    from mmflow_data.io import atomic_write
+    from mmflow_data.files import atomic_write
 
     from .report import write_json
 

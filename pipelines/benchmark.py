@@ -21,7 +21,7 @@ import click
 from diff_model.config import CAUSAL_WINDOW, CENTRED_WINDOW, temporal_fields
 from diff_model.intervals import curve_intervals, method_intervals, paired_against, per_pair_columns, per_subject_table
 from mmflow_data.errors import GuardedCommand
-from mmflow_data.io import atomic_write
+from mmflow_data.files import atomic_write
 
 from .track_windows import window_curve, window_rows
 from .uncertainty import reliability_plot, spread_rows, spread_study
@@ -596,7 +596,7 @@ def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_
     import shutil
 
     from diff_model.metrics import table_ii
-    from mmflow_data.io import atomic_write
+    from mmflow_data.files import atomic_write
 
     from .report import (
         against_prior,

@@ -83,7 +83,7 @@ def make_data(raw: Path, shards: Path, scfg, progress: bool) -> tuple[dict, dict
     """Synthesise the raw root anew and prepare its shards from scratch."""
     import shutil
 
-    from mmflow_data.io import atomic_write
+    from mmflow_data.files import atomic_write
     from mmflow_data.prepare import PrepareConfig, prepare
     from mmflow_data.synth import synthesize
     from mmflow_data.synth.write import scene_splits
@@ -97,8 +97,8 @@ def make_data(raw: Path, shards: Path, scfg, progress: bool) -> tuple[dict, dict
 
 def inspect_one_frame(raw: Path, k: int, out: Path):
     """The per-part view, plot and table of pair (k, k+1) of the first sequence."""
+    from mmflow_data.inspection import format_part_table, part_table, plot_frame, view_raw_pair
     from mmflow_data.mmbody import MmBodyRoot
-    from mmflow_data.views import format_part_table, part_table, plot_frame, view_raw_pair
 
     view = view_raw_pair(MmBodyRoot(raw).sequences[0], k)
     return view, plot_frame(view, out / "part_transforms.png"), format_part_table(part_table(view), "kinematic")
@@ -130,7 +130,7 @@ def write_demo_report(out, shards, scfg, syn, prep, cfg, last, preds, results, v
     from diff_model.evaluate import DiFFPredictor
     from diff_model.metrics import table_ii
     from diff_model.uncertainty import spread_radius
-    from mmflow_data.io import atomic_write
+    from mmflow_data.files import atomic_write
 
     from .report import (
         against_prior,

@@ -43,7 +43,7 @@ def run_mmbody(raw_root: Path, out: Path, config: str = "paper", split: str = "p
     from diff_model.evaluate import DiFFPredictor, evaluate, write_report
     from diff_model.metrics import table_ii
     from diff_model.train import CHECKPOINT, model_from_checkpoint, resolve_device, train_unless_finished
-    from mmflow_data.io import atomic_write
+    from mmflow_data.files import atomic_write
     from mmflow_data.prepare import PrepareConfig, prepare
 
     from .report import cumulative_epe_plot, machine_info, write_json

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mmflow_data.io import atomic_write
-from mmflow_data.views import pyplot  # the one Agg-backend helper
+from mmflow_data.files import atomic_write
+from mmflow_data.inspection import pyplot  # the one Agg-backend helper
 
 
 def save_figure(fig, out_png: Path, dpi: int = 100) -> Path:

@@ -199,7 +199,7 @@ def write_study_report(out: Path, runs: list[dict], data, publish: Path | None, 
     copies of them and of study.json (as <stem>.json) there."""
     import shutil
 
-    from mmflow_data.io import atomic_write
+    from mmflow_data.files import atomic_write
 
     from .study import factors_for, is_temporal
 

@@ -19,7 +19,7 @@ from diff_model.cli import main as dm
 from diff_model.config import CONFIGS
 from diff_model.train import train
 from mmflow_data.cli import main as mm
-from mmflow_data.io import OutputFolder
+from mmflow_data.files import OutputFolder
 from mmflow_data.prepare import PrepareConfig, prepare
 from mmflow_data.shards import ShardDataset, ShardFile, redo_reason
 
@@ -102,7 +102,7 @@ def test_split_names_cannot_leave_the_output_folder(synth_root, tmp_path, name):
 
 
 def test_milliflow_names_are_contained(tmp_path):
-    from mmflow_data.io import OutputError
+    from mmflow_data.files import OutputError
 
     with OutputFolder(tmp_path / "o") as out:
         with pytest.raises(OutputError, match="plain relative name"):

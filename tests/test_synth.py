@@ -5,7 +5,7 @@ import pytest
 from click.testing import CliRunner
 
 from mmflow_data.cli import main
-from mmflow_data.io import OutputError
+from mmflow_data.files import OutputError
 from mmflow_data.mmbody import MmBodyRoot
 from mmflow_data.synth import SynthConfig, synthesize
 from mmflow_data.synth.body import load_smplx

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io import atomic_write
+from ..files import atomic_write
 from ..mmbody import NUM_VERTICES
 from ..skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
 

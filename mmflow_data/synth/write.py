@@ -17,7 +17,7 @@ import numpy as np
 
 from ..arbe import FRAME_RATE_HZ
 from ..errors import UserError
-from ..io import OutputError, atomic_write, refuse_overlap
+from ..files import OutputError, atomic_write, refuse_overlap
 from .body import build_procedural_body, load_smplx, write_smplx_model
 from .motion import make_pose_sequence
 from .radar import RadarConfig, RadarSimulator

@@ -6,8 +6,8 @@ from click.testing import CliRunner
 
 from mmflow_data import skeleton as sk
 from mmflow_data.cli import main as mm
+from mmflow_data.inspection import animate_shard, moved_mm, part_table, view_raw_pair
 from mmflow_data.mmbody import MmBodyRoot
-from mmflow_data.views import animate_shard, moved_mm, part_table, view_raw_pair
 
 
 def test_part_table_shows_the_parts_own_motion(synth_root):

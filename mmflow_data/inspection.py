@@ -10,7 +10,7 @@ import numpy as np
 from . import skeleton as sk
 from .annotate import SOLVERS, solve_part_transforms
 from .errors import UserError
-from .io import atomic_write
+from .files import atomic_write
 from .mmbody import MmBodyRoot, Sequence
 from .prepare import PrepareConfig, annotate_raw_pair
 
