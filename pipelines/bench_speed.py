@@ -562,7 +562,7 @@ def _fmt(v, spec=".2f"):
 def write_table(rows: list[dict], info: dict, out_dir: Path, command: str, stem: str = "speed") -> Path:
     from mmflow_data.files import atomic_write
 
-    from .report import write_json
+    from .report_blocks import write_json
 
     lines = ["# Speed benchmark", "", f"Command: `{command}`", "",
              f"Machine: {info['machine']}; {info['processor']}; device {info['device']}; torch {info['torch']}; "
@@ -596,7 +596,7 @@ def main(out, repeats, rational_rows, sizes, skip_data, quick, device):
     """Time the hot paths and write OUT/speed.md and speed.json (speed_gpu.* with --device cuda)."""
     import sys
 
-    from .report import machine_info
+    from .report_blocks import machine_info
 
     command = "python -m pipelines.bench_speed " + " ".join(sys.argv[1:])
     if device != "cpu":

@@ -151,7 +151,7 @@ def run_benchmark(out: Path, train_subjects: int = BENCH_TRAIN_SUBJECTS, test_su
     from mmflow_data.stats import fidelity_decomposition, groundtruth_fidelity
     from mmflow_data.synth import SynthConfig
 
-    from .report import machine_info, output_scale
+    from .report_blocks import machine_info, output_scale
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -208,12 +208,14 @@ def run_benchmark(out: Path, train_subjects: int = BENCH_TRAIN_SUBJECTS, test_su
     return write_benchmark_report(out, command, base, results, oracle_name, results_json, publish)
 
 
-def render_from_results(out: Path, publish: Path | None = None, command: str | None = None) -> Path:
-    """report.md and its plots again from ``out/results.json`` alone (its per-pair columns
-    give back every method's per-sample rows): nothing is trained, predicted or scored."""
+def render_from_results(out: Path, publish: Path | None = None, command: str | None = None,
+                        results: dict | None = None) -> Path:
+    """report.md and its plots again from ``out/results.json`` (or its content
+    ``results``) alone (its per-pair columns give back every method's per-sample rows):
+    nothing is trained, predicted or scored."""
     from diff_model.config import from_dict
 
-    res = json.loads((Path(out) / "results.json").read_text())
+    res = results if results is not None else json.loads((Path(out) / "results.json").read_text())
     pairs, columns = res["per_pair"]["pairs"], res["per_pair"]["methods"]
     results = {name: {"aggregate": agg, "per_sample": [
         {"sequence": q, "k": k, **{m: columns[name][m][i] for m in columns[name]}} for i, (q, k) in enumerate(pairs)]}
@@ -386,7 +388,7 @@ def tail_rows(rows: dict) -> list[str]:
 
 def learning_curves_plot(curves: dict, out_png: Path) -> Path:
     """Validation EPE3D after every epoch of each trained method, and the Doppler prior's."""
-    from .report import log_axes, pyplot, save_figure
+    from .report_blocks import log_axes, pyplot, save_figure
 
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
@@ -493,7 +495,7 @@ def ablation_judgement(d: float, spread: float, seeds: int, paired: dict | None)
     """An ablation against the full model: beyond the seed spread, and (with ``paired``,
     its difference to DiFF on the same test pairs) beyond the paired interval over test
     subjects; 'worse' or 'better' only when both say so."""
-    from .report import against_spread
+    from .report_blocks import against_spread
 
     if seeds < 2:
         return f"{d:+.2f} mm (one seed of the full model: no spread to judge by)"
@@ -582,7 +584,7 @@ def temporal_rows(honest: dict, intervals: dict | None, segmentation: dict) -> l
 def two_frame_verdict(honest: dict) -> str:
     """The two-frame DiFF against the baselines that see the same two frames; the
     temporal rows, which see more, are compared in their own section."""
-    from .report import verdict
+    from .report_blocks import verdict
 
     two_frame = {k: v for k, v in honest.items() if not k.startswith("part track")}
     temporal = len(two_frame) < len(honest) or any(k.startswith("DiFF-T") for k in honest)
@@ -598,7 +600,7 @@ def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_
     from diff_model.metrics import table_ii
     from mmflow_data.files import atomic_write
 
-    from .report import (
+    from .report_blocks import (
         against_prior,
         cumulative_epe_plot,
         curve_rows,

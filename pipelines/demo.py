@@ -132,7 +132,7 @@ def write_demo_report(out, shards, scfg, syn, prep, cfg, last, preds, results, v
     from diff_model.uncertainty import spread_radius
     from mmflow_data.files import atomic_write
 
-    from .report import (
+    from .report_blocks import (
         against_prior,
         cumulative_epe_plot,
         curve_rows,

@@ -46,7 +46,7 @@ def run_mmbody(raw_root: Path, out: Path, config: str = "paper", split: str = "p
     from mmflow_data.files import atomic_write
     from mmflow_data.prepare import PrepareConfig, prepare
 
-    from .report import cumulative_epe_plot, machine_info, write_json
+    from .report_blocks import cumulative_epe_plot, machine_info, write_json
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

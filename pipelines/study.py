@@ -168,7 +168,7 @@ def one_run(out: Path, factor: str, label: str, overrides: dict, dataset: str, s
     from diff_model.data import open_split
     from diff_model.train import train_unless_finished
 
-    from .report import output_scale
+    from .report_blocks import output_scale
 
     shards = make_dataset(out, dataset, data, progress)
     pairs = len(open_split(shards, "train"))
@@ -278,7 +278,7 @@ def run_study(out: Path, factors: list[str], seeds: int, data: StudyData, publis
     """Every run of ``factors`` (resumable; with ``only``, the settings whose label holds
     one of those strings, the default always), study.json after each, then study.md.
     ``command``, the invocation, is recorded in study.json and listed in the report."""
-    from .report import write_json
+    from .report_blocks import write_json
     from .study_report import write_study_report
 
     out.mkdir(parents=True, exist_ok=True)

@@ -60,7 +60,7 @@ def conclusion(row: dict, default: dict) -> str:
     one-seed row is judged by the default's spread when the default has two seeds. Where
     both kept their per-pair errors, the paired interval of the difference over the
     validation subjects is quoted, and better or worse is said only when it agrees."""
-    from .report import against_spread
+    from .report_blocks import against_spread
 
     diff = row["epe"] - default["epe"]
     noise = max(row["spread"], default["spread"])
@@ -84,7 +84,7 @@ def default_per_subject(runs: list[dict]) -> list[str]:
     the model's ratio to it (the study keeps no zero-flow row, so no prior ÷ zero)."""
     from diff_model.intervals import per_subject_table
 
-    from .report import per_subject_rows
+    from .report_blocks import per_subject_rows
 
     run = next((r for r in runs if r["factor"] == "default" and "val_epe_per_pair" in r), None)
     if run is None:
@@ -135,7 +135,7 @@ def data_summary(table: dict) -> list[str]:
 
 def curves_plot(runs: list[dict], out_png: Path) -> Path:
     """Validation EPE3D against samples seen, one line per run, one panel per factor."""
-    from .report import pyplot, save_figure
+    from .report_blocks import pyplot, save_figure
 
     plt = pyplot()
     factors = list(dict.fromkeys(r["factor"] for r in runs))
@@ -159,7 +159,7 @@ def curves_plot(runs: list[dict], out_png: Path) -> Path:
 def scaling_plot(table: dict, out_png: Path) -> Path:
     """Validation EPE3D of DiFF against training pairs, each dataset labelled subjects x
     frames, with the Doppler prior's on the same validation pairs."""
-    from .report import log_axes, pyplot, save_figure
+    from .report_blocks import log_axes, pyplot, save_figure
 
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.5, 4.2))

@@ -36,7 +36,7 @@ def spread_study(model, cfg, shards: Path, samples=SPREAD_SAMPLES, pairs: int = 
 
 def reliability_plot(study: dict, out_png: Path) -> Path:
     """Observed against nominal coverage of the spread's balls, raw and calibrated."""
-    from .report import pyplot, save_figure
+    from .report_blocks import pyplot, save_figure
 
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(4.5, 4))

@@ -76,6 +76,13 @@ def test_benchmark_tiny(tmp_path):
     # the report is rendered from results.json alone: rendering it again gives the same text
     from pipelines.benchmark import render_from_results
     assert render_from_results(tmp_path / "bench").read_text() == text
+    # and so does the command line, from the published copy alone
+    from click.testing import CliRunner
+
+    from pipelines.report import main as render_main
+    r = CliRunner().invoke(render_main, [str(pub / "results.json")])
+    assert r.exit_code == 0, r.output
+    assert (pub / "report.md").read_text() == text
     m = res["methods"]
     assert f"DiFF / Doppler prior on EPE3D: **{m['DiFF']['epe3d_mm'] / m['doppler']['epe3d_mm']:.2f}**" in text
     said = "beats" if m["flot"]["epe3d_mm"] < m["zero"]["epe3d_mm"] else "**loses to**"

@@ -157,6 +157,9 @@ def test_the_study_runs_and_reports(tmp_path):
     lo, hi = runs[1]["ratio_ci95"]
     assert f"| {runs[1]['ratio_to_doppler']:.2f} [{lo:.2f}, {hi:.2f}] |" in text and "paired interval" in text
     assert "## The default per validation subject" in text and f"| {runs[0]['val_pairs'][0][0]} |" in text
+    # the published study.json alone rebuilds the same report
+    from pipelines.report import render
+    assert render(tmp_path / "pub" / "study.json").read_text() == text
     # resuming with other data settings would mix runs that do not compare: refused, naming the field
     from dataclasses import replace
 
