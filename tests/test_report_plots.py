@@ -1,7 +1,7 @@
 """The report's plots: what a reader compares at a glance is drawn on one scale."""
 import numpy as np
 
-from pipelines import report
+from pipelines import report_blocks as report
 
 
 def test_prediction_error_panels_share_one_colour_scale(tmp_path, monkeypatch):
