@@ -126,6 +126,11 @@ def evaluate(shards, ckpt, steps, prior, split, baselines, out, device, samples,
     spread_info = res[d.name]["aggregate"].get("uncertainty")
     if spread_info:
         click.echo(spread_sentence(spread_info))
+        from .uncertainty import reliability_plot
+
+        png = reliability_plot({f"{d.name}, spread x {spread_scale:g}": spread_info["reliability"]},
+                               out / "reliability.png", f"observed coverage, {split} split")
+        click.echo(f"reliability plot: {png}")
     click.echo(f"wrote {mpath} and {tpath}")
 
 

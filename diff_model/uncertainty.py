@@ -94,3 +94,23 @@ def uncertainty_summary(errors_m: np.ndarray, radius_m: np.ndarray, truth: np.nd
             "median_calibration_factor": (calibration_scale(errors_m, radius_m * scale)
                                           if np.any(radius_m > 0) else None),
             "strict_failures": int(fails.sum()), "auroc_strict_failure": auroc(radius_m, fails)}
+
+
+def reliability_plot(curves: dict[str, dict], out_png, title: str = "observed coverage") -> object:
+    """Observed against nominal coverage of the spread's balls, one line per entry of
+    ``curves`` (label -> the ``reliability`` dict of ``uncertainty_summary``), with the
+    diagonal of a calibrated spread; written atomically as PNG, its path returned."""
+    from mmflow_data.files import atomic_write
+    from mmflow_data.inspection import pyplot  # matplotlib only where a plot is asked for
+
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(4.5, 4))
+    for label, rel in curves.items():
+        ax.plot(rel["nominal"], rel["observed"], marker="o", ms=3, label=label)
+    ax.plot([0, 1], [0, 1], color="grey", lw=0.8, ls="--", label="calibrated")
+    ax.set(xlabel="nominal coverage (3D Gaussian)", ylabel=title, xlim=(0, 1), ylim=(0, 1))
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    atomic_write(out_png, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
+    plt.close(fig)
+    return out_png

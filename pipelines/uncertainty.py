@@ -36,18 +36,13 @@ def spread_study(model, cfg, shards: Path, samples=SPREAD_SAMPLES, pairs: int = 
 
 def reliability_plot(study: dict, out_png: Path) -> Path:
     """Observed against nominal coverage of the spread's balls, raw and calibrated."""
-    from .report_blocks import pyplot, save_figure
+    from diff_model.uncertainty import reliability_plot as plot
 
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(4.5, 4))
     k_max = f"K={max(study['samples'])}"
-    for name, label in ((k_max, "raw spread"), ("calibrated", f"x {study['val_scale']:.2f} (fitted on validation)")):
-        rel = study["rows"][name]["uncertainty"]["reliability"]
-        ax.plot(rel["nominal"], rel["observed"], marker="o", ms=3, label=label)
-    ax.plot([0, 1], [0, 1], color="grey", lw=0.8, ls="--", label="calibrated")
-    ax.set(xlabel="nominal coverage (3D Gaussian)", ylabel="observed coverage, test subjects", xlim=(0, 1), ylim=(0, 1))
-    ax.legend(fontsize=8)
-    return save_figure(fig, out_png)
+    curves = {label: study["rows"][name]["uncertainty"]["reliability"]
+              for name, label in ((k_max, "raw spread"), ("calibrated", f"x {study['val_scale']:.2f} (fitted on "
+                                                                        "validation)"))}
+    return plot(curves, out_png, "observed coverage, test subjects")
 
 
 def spread_rows(study: dict, plot_name: str) -> list[str]:

@@ -74,6 +74,10 @@ def test_predict_writes_the_spread_beside_the_flow(shard_dir, tmp_path):
     assert r.exit_code == 0, r.output
     flow, sp = np.load(out), np.load(tmp_path / "p_spread.npy")
     assert sp.shape == (len(flow), 4) and np.allclose(sp[:, 3], np.sqrt((sp[:, :3] ** 2).mean(1)), atol=1e-6)
+    r = CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(tmp_path / "run" / "checkpoint.pt"),
+                                "--steps", "2", "--samples", "3", "--baselines", "", "--out", str(tmp_path / "ev")])
+    assert r.exit_code == 0, r.output
+    assert "AUROC" in r.output and (tmp_path / "ev" / "reliability.png").stat().st_size > 5000
 
 
 def test_the_eval_line_reads_the_summary():
