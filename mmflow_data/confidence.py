@@ -16,7 +16,8 @@ and each term is bounded from quantities the annotation already holds:
   largest |T_p v_K - v_K+1| over them (``annotate.PartTransforms.max_residual_mm``). On
   the synthetic truth, taking it per distance to the nearest joint instead (4 bins, with
   the neighbouring bins) lowered the median bound by 0.09 mm (2.79 against 2.88 mm) and
-  the coverage from 99.7 to 99.5 %, at about 3 ms per pair: the part's maximum is kept;
+  the coverage from 99.7 to 99.5 %, and cost 15 ms per pair (measured on the busy 2-core
+  machine, the vertex-to-joint distances most of it): the part's maximum is kept;
 - label: where the nearest bone of another part is less than ``LABEL_RISK_MARGIN_M``
   farther than the label's (``label_margin``), the difference of the two parts' motions
   at y; elsewhere the label is taken as right.
