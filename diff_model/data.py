@@ -95,20 +95,18 @@ class RunBatches(torch.utils.data.Sampler):
     a multiple of ``world`` so that every rank takes as many steps (DDP waits for all)."""
 
     def __init__(self, runs: np.ndarray, seed: int, epoch: int, rank: int = 0, world: int = 1):
-        self.runs, self.seed, self.epoch, self.rank, self.world = runs, seed, epoch, rank, world
-
-    def _batches(self) -> list[list[int]]:
-        ids = np.unique(self.runs)
-        order = np.random.default_rng([self.seed, self.epoch, RUN_ORDER_SALT]).permutation(ids)
-        order = order[:len(order) - len(order) % self.world][self.rank::self.world]
-        members = {r: np.flatnonzero(self.runs == r).tolist() for r in order}
-        return [members[r] for r in order]
+        self.seed, self.epoch, self.rank, self.world = seed, epoch, rank, world
+        _, inverse = np.unique(runs, return_inverse=True)
+        order = np.argsort(inverse, kind="stable")  # the sample indices grouped by run, in index order
+        self.members = np.split(order, np.cumsum(np.bincount(inverse))[:-1])  # run j (the j-th id) -> its samples
 
     def __iter__(self):
-        return iter(self._batches())
+        order = np.random.default_rng([self.seed, self.epoch, RUN_ORDER_SALT]).permutation(len(self.members))
+        order = order[:len(order) - len(order) % self.world][self.rank::self.world]
+        return iter([self.members[j].tolist() for j in order])
 
     def __len__(self) -> int:
-        return len(np.unique(self.runs)) // self.world
+        return len(self.members) // self.world
 
 
 #: Seed salts that keep the random streams of runs apart from the per-pair ones.

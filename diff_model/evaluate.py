@@ -140,7 +140,8 @@ def evaluate(predictors: dict, shards, split: str = "test", progress: bool = Tru
         subsampled += cut
     if not any(np.asarray(s["flow_valid"], bool).any() for s in samples):
         raise UserError(f"{shards}: no pair of the {split} split has valid ground-truth flow to score")
-    if gt_confidence and any(confidence_masks(s) is None for s in samples):
+    masks = [confidence_masks(s) for s in samples] if gt_confidence else []
+    if any(m is None for m in masks):
         raise UserError(f"{shards}: --gt-confidence needs gt_error_bound_m and label_margin_m in the shards (schema "
                         "4, rigid flow rule); re-run 'mmflow prepare'")
     out = {}
@@ -151,7 +152,7 @@ def evaluate(predictors: dict, shards, split: str = "test", progress: bool = Tru
         with_spread = getattr(pred, "samples", 1) > 1
         per, times, point_errors, radii, truths = [], [], [], [], []
         subsets: dict[str, list] = {}
-        for s in tqdm(samples, desc=f"eval {name}", disable=not progress, leave=False):
+        for i, s in enumerate(tqdm(samples, desc=f"eval {name}", disable=not progress, leave=False)):
             if torch.cuda.is_available():
                 torch.cuda.synchronize()
             t0 = time.perf_counter()
@@ -169,7 +170,7 @@ def evaluate(predictors: dict, shards, split: str = "test", progress: bool = Tru
                     radii.append(spread_radius(std[ok]))
                     truths.append(np.asarray(s["flow"], np.float64)[ok])
                 if gt_confidence:
-                    for sub, mask in confidence_masks(s).items():
+                    for sub, mask in masks[i].items():
                         subsets.setdefault(sub, []).append((flow[ok & mask], s["flow"][ok & mask]))
         agg = aggregate(per, times, dev)
         e = np.concatenate(point_errors)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 
 from .config import TrainConfig
-from .network import DiFF, Encoded, normalise_features
+from .network import DiFF, Encoded, model_features
 
 
 def rectified_path(s0: torch.Tensor, s_gt: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -65,8 +65,7 @@ def flow_matching_loss(net, batch: dict, cfg: TrainConfig, generator=None) -> to
     s0 = start_state(cfg.prior, batch["prior_doppler"], batch["prior_radial"], cfg, generator, xyz=xyz1)
     t = torch.rand(B, generator=generator, device=xyz1.device)
     st, target = rectified_path(s0, gt, t)
-    feats = ((normalise_features(batch["feat1"], cfg.model), normalise_features(batch["feat2"], cfg.model))
-             if cfg.model.use_features else (None, None))
+    feats = model_features(batch["feat1"], cfg.model), model_features(batch["feat2"], cfg.model)
     cond = st if cfg.model.conditioning == "dynamic" else s0
     v = net(xyz1, xyz2, *feats, cond, st, t)
     return masked_velocity_mse(v, target, batch["flow_valid"])
@@ -86,8 +85,7 @@ def sample_flow(model: DiFF, xyz1, xyz2, feat1, feat2, s0, steps: int = 10) -> t
     features, c_0 and the decoder's share of c_0 (``Decoder.prepare``) are computed once,
     while S_t and t evolve. s0 (B, N, 3), or (K, N, 3) for K starts of one pair (B = 1)."""
     m = model.cfg
-    f1, f2 = (normalise_features(feat1, m), normalise_features(feat2, m)) if m.use_features else (None, None)
-    enc = model.encode(xyz1, xyz2, f1, f2)
+    enc = model.encode(xyz1, xyz2, model_features(feat1, m), model_features(feat2, m))
     if s0.shape[0] != xyz1.shape[0]:  # several starts of one pair: one encoding serves them all
         enc = Encoded(*(t.expand(s0.shape[0], *t.shape[1:]).contiguous() for t in (enc.xyz1, enc.xyz2, enc.f1, enc.f2)))
     return euler_from_condition(model.decoder, model.condition(enc, s0), s0, steps, m.flow_scale_m)

@@ -59,6 +59,13 @@ class TemporalDiFF(DiFF):
             self.decoder = Decoder(cfg, cfg.cost_width * (1 + len(self.cost_offsets)) + cfg.width)
         self.segment = nn.Linear(cfg.width, cfg.parts) if cfg.parts else None
 
+    def encode_pair(self, batch: dict) -> Encoded:
+        """The shared encoder on the pair's frames K and K + 1 (``pc1``, ``pc2`` and their
+        features, as ``model_features`` takes them)."""
+        m = self.cfg
+        return self.encode(batch["pc1"], batch["pc2"], model_features(batch["feat1"], m),
+                           model_features(batch["feat2"], m))
+
     def encode_context(self, xyz: list[torch.Tensor], features: list[torch.Tensor | None]) -> list[torch.Tensor]:
         """Context frames xyz[w] (B, N_w, 3) through the shared encoder, each centred on its
         own mean, without gradients -> (B, N_w, width) each; frames of one size go
@@ -127,8 +134,8 @@ class TemporalDiFF(DiFF):
         target on the rectified path from the track start, and the segmentation logits
         of frames K and K + 1 (B, N, parts) with their labels, where there is a head."""
         m = cfg.model
-        xyz1, xyz2 = batch["pc1"], batch["pc2"]
-        enc = self.encode(xyz1, xyz2, model_features(batch["feat1"], m), model_features(batch["feat2"], m))
+        xyz1 = batch["pc1"]
+        enc = self.encode_pair(batch)
         ctx = None
         if self.context:
             xs = list(batch["win_pc"].unbind(1))
@@ -203,7 +210,7 @@ class TemporalPredictor:
     def _inputs(self, sample: dict) -> tuple[dict, Encoded, Context | None]:
         m, model = self.cfg.model, self.model
         b = to_batch(sample, self.device)
-        enc = model.encode(b["pc1"], b["pc2"], model_features(b["feat1"], m), model_features(b["feat2"], m))
+        enc = model.encode_pair(b)
         if not model.context:
             return b, enc, None
         window = sample.get("window", {})
@@ -237,7 +244,5 @@ class TemporalPredictor:
     def segment(self, sample: dict) -> np.ndarray:
         """Predicted part labels (N,) of frame K, from the pair's own encoding (no window
         needed)."""
-        b = to_batch(sample, self.device)
-        m = self.cfg.model
-        enc = self.model.encode(b["pc1"], b["pc2"], model_features(b["feat1"], m), model_features(b["feat2"], m))
+        enc = self.model.encode_pair(to_batch(sample, self.device))
         return self.model.segment(enc.f1)[0].argmax(-1).cpu().numpy()

@@ -85,6 +85,11 @@ def point_segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray,
     return (d2 if squared else np.sqrt(d2, out=d2)), t
 
 
+def bone_distances2(points: np.ndarray, joints: np.ndarray, bones: np.ndarray = sk.BONES) -> np.ndarray:
+    """Squared distances (N, B) m^2 from points (N, 3) to the skeleton's bone segments."""
+    return point_segment_distance(points, joints[bones[:, 0]], joints[bones[:, 1]], squared=True)[0]
+
+
 def nearest_bone(points: np.ndarray, joints: np.ndarray, bones: np.ndarray = sk.BONES) -> tuple[np.ndarray, np.ndarray]:
     """Index of the nearest bone (N,) and its distance (N,).
 
@@ -96,8 +101,7 @@ def nearest_bone(points: np.ndarray, joints: np.ndarray, bones: np.ndarray = sk.
     """
     if len(points) == 0:
         return np.zeros(0, np.int64), np.zeros(0)
-    d2, _ = point_segment_distance(points, joints[bones[:, 0]], joints[bones[:, 1]], squared=True)
-    return _nearest_of(d2)
+    return _nearest_of(bone_distances2(points, joints, bones))
 
 
 def _nearest_of(d2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -203,8 +207,7 @@ def crop_and_label(points: np.ndarray, mesh: MeshFrame, cfg: AnnotateConfig) -> 
     """The crop of ``cfg.crop_to`` of ``points``, labelled by nearest bone, with margins."""
     if cfg.crop_to == "mesh":
         keep = np.flatnonzero(crop_to_mesh(points, mesh.vertices, cfg.radius_m))
-        j = mesh.joints
-        d2, _ = point_segment_distance(points[keep], j[sk.BONES[:, 0]], j[sk.BONES[:, 1]], squared=True)
+        d2 = bone_distances2(points[keep], mesh.joints)
         part, coarse = parts_of_bones(_nearest_of(d2)[0])
         return Crop(keep, part, coarse, *label_margin_of(d2, part))
     keep, bone, margin, rival = skeleton_crop(points, mesh.joints, cfg.radius_m)
@@ -301,12 +304,16 @@ def solve_part_transforms(mesh_a: MeshFrame, mesh_b: MeshFrame, solver: str = "k
     return PartTransforms(T, valid, residual, counts, largest)
 
 
+def apply_transforms(transforms: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """T_i y_i (N, 3): per-point rigid transforms (N, 4, 4) applied to points (N, 3)."""
+    return np.einsum("nij,nj->ni", transforms[:, :3, :3], points) + transforms[:, :3, 3]
+
+
 def flow_from_parts(points: np.ndarray, part: np.ndarray, transforms: np.ndarray,
                     valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Flow s_i = T_j p_i - p_i (N, 3) and its validity (N,); invalid parts give zero flow
     and flow_valid False, never an identity stand-in."""
-    T = transforms[part]
-    moved = np.einsum("nij,nj->ni", T[:, :3, :3], points) + T[:, :3, 3]
+    moved = apply_transforms(transforms[part], points)
     ok = valid[part]
     return np.where(ok[:, None], moved - points, 0.0), ok
 
@@ -354,9 +361,7 @@ def error_terms(points: np.ndarray, label: np.ndarray, true_part: np.ndarray, su
     The three add up to the total exactly; 'offset' is what no per-point rule on quantised
     returns can avoid."""
     Tp, Tq = transforms[label], transforms[true_part]
-    moved_p = np.einsum("nij,nj->ni", Tp[:, :3, :3], points) + Tp[:, :3, 3]
-    moved_q = np.einsum("nij,nj->ni", Tq[:, :3, :3], points) + Tq[:, :3, 3]
-    surf_q = np.einsum("nij,nj->ni", Tq[:, :3, :3], surface) + Tq[:, :3, 3]
+    moved_p, moved_q, surf_q = apply_transforms(Tp, points), apply_transforms(Tq, points), apply_transforms(Tq, surface)
     offset = np.einsum("nij,nj->ni", Tq[:, :3, :3], points - surface) - (points - surface)
     return {"label": moved_p - moved_q, "skin": surf_q - surface - true_motion, "offset": offset,
             "total": moved_p - points - true_motion}

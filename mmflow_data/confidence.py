@@ -28,7 +28,7 @@ import numpy as np
 
 from . import arbe
 from . import skeleton as sk
-from .annotate import label_margin_of, point_segment_distance
+from .annotate import apply_transforms, bone_distances2, label_margin_of
 
 #: Cells (direction-cosine bins) and range bins by which a return may sit away from the
 #: surface point it came from, per axis: half a cell of quantisation plus the radar's
@@ -64,13 +64,7 @@ def label_margin(points: np.ndarray, joints: np.ndarray, part: np.ndarray,
     """Margin (N,) m of the part labels ``part`` (N,) of points (N, 3) against the
     skeleton's ``joints`` (J, 3), with the rival part (N,) (``annotate.label_margin_of``;
     the crop computes the same from its own distances)."""
-    d2, _ = point_segment_distance(points, joints[bones[:, 0]], joints[bones[:, 1]], squared=True)
-    return label_margin_of(d2, part)
-
-
-def moved(transforms: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """T_i y_i (N, 3) for per-point transforms (N, 4, 4) and points (N, 3)."""
-    return np.einsum("nij,nj->ni", transforms[:, :3, :3], points) + transforms[:, :3, 3]
+    return label_margin_of(bone_distances2(points, joints, bones), part)
 
 
 def gt_error_bound(points: np.ndarray, part: np.ndarray, transforms: np.ndarray, valid: np.ndarray,
@@ -87,7 +81,8 @@ def gt_error_bound(points: np.ndarray, part: np.ndarray, transforms: np.ndarray,
     risky = (margin_m < LABEL_RISK_MARGIN_M) & valid[rival] & own_ok
     label = np.zeros(len(points))
     if risky.any():
-        label[risky] = np.linalg.norm(moved(T[risky], points[risky]) - moved(transforms[rival[risky]],
-                                                                              points[risky]), axis=1)
-    skin = np.where(own_ok, np.nan_to_num(np.asarray(part_skin_m)[part]), 0.0)
+        y = points[risky]
+        label[risky] = np.linalg.norm(apply_transforms(T[risky], y) - apply_transforms(transforms[rival[risky]], y),
+                                      axis=1)
+    skin = np.nan_to_num(np.asarray(part_skin_m)[part])  # NaN for an invalid part, whose bound is 0 below
     return np.where(own_ok, offset + skin + label, 0.0)

@@ -48,15 +48,16 @@ def shard_stats(out_dir: Path) -> dict:
         mags.append(np.linalg.norm(s["flow"][s["flow_valid"]], axis=1) * 1000)
         if field in s and len(names):
             counts += np.bincount(s[field], minlength=len(names))[:len(names)]
-        if "gt_error_bound_m" in s and "label_margin_m" in s:
+        has_bound = "gt_error_bound_m" in s and "label_margin_m" in s
+        if has_bound:
             for key in conf:
                 conf[key].append(s[key][s["flow_valid"]])
         if "flow_true" in s:
             e = np.linalg.norm(s["flow"] - s["flow_true"], axis=1) * 1000
             errs.append(e[s["flow_valid"]])
             err_part.append(s["part"][s["flow_valid"]])
-            if "gt_error_bound_m" in s:
-                bounds.append(s["gt_error_bound_m"][s["flow_valid"]] * 1000)
+            if has_bound:
+                bounds.append(conf["gt_error_bound_m"][-1] * 1000)
     out = {"samples": splits, "points_per_sample": _summary(np.array(npts)),
            "flow_magnitude_mm": _summary(np.concatenate(mags) if mags else np.zeros(0)),
            "points_per_" + ("part" if field == "part" else "label"): dict(zip(names, counts.tolist()))}
@@ -129,13 +130,11 @@ def groundtruth_fidelity(raw_root: Path, cfg: PrepareConfig = PrepareConfig(), m
     return {"pairs": len(pairs), "solvers": out}
 
 
+#: Distance-to-joint bins (m) of the decomposition.
+JOINT_DISTANCE_BINS_M = (0.0, 0.05, 0.10, 0.15, np.inf)
 #: The goals of the better flow: its median at most this many times the offset term's,
 #: and its p95 this much below the rigid rule's before this work (7.75 mm).
 MEDIAN_GOAL_TIMES_OFFSET, P95_BEFORE_MM, P95_GOAL_CUT = 1.5, 7.75, 0.30
-
-
-#: Distance-to-joint bins (m) of the decomposition.
-JOINT_DISTANCE_BINS_M = (0.0, 0.05, 0.10, 0.15, np.inf)
 
 
 def pair_error_terms(seq: Sequence, k: int, cfg: PrepareConfig, vertex_part: np.ndarray) -> dict | None:
