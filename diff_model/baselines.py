@@ -3,6 +3,12 @@ where ``sample`` is a shard sample dict. Evaluated by the same metrics code as D
 from __future__ import annotations
 
 import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from .config import ModelConfig
+from .temporal import temporal_name
+from .track import ragged_part_velocities, track_start
 
 
 class ZeroFlow:
@@ -27,7 +33,6 @@ class NearestTarget:
     name = "nearest"
 
     def predict(self, sample: dict) -> np.ndarray:
-        from scipy.spatial import cKDTree
 
         p, q = np.asarray(sample["pc1"], np.float64), np.asarray(sample["pc2"], np.float64)
         _, idx = cKDTree(q).query(p)
@@ -45,8 +50,6 @@ class PartTrack:
     of the fit; a part seen in fewer than two frames adds nothing."""
 
     def __init__(self, offsets: tuple[int, ...], parts: int, gain: float = 1.0):
-        from .config import ModelConfig
-        from .temporal import temporal_name
 
         self.window_offsets = tuple(sorted(offsets))
         self.parts, self.gain = parts, gain
@@ -54,9 +57,7 @@ class PartTrack:
         self.name = f"{window} [oracle: ground-truth part labels]"
 
     def predict(self, sample: dict) -> np.ndarray:
-        import torch
 
-        from .track import ragged_part_velocities, track_start
 
         window = sample["window"]
         frames = [(0, sample["pc1"], sample["part"])] + [(o, window[o]["points"], window[o]["part"])

@@ -8,10 +8,28 @@ import click
 import numpy as np
 
 from mmflow_data.errors import GuardedGroup, UserError, debug_option
-from mmflow_data.files import refuse_overlap
+from mmflow_data.files import atomic_write, check_output_file, refuse_overlap
+from mmflow_data.shards import ShardDataset, shard_root
 
-from .config import ACTIVATIONS, CONDITIONINGS, CONFIGS, ORACLE_PRIORS, PRIORS, TrainConfig
-from .train import AMP_CHOICES
+from .baselines import UNTRAINED
+from .config import (
+    ACTIVATIONS,
+    AMP_CHOICES,
+    CONDITIONINGS,
+    CONFIGS,
+    ORACLE_PRIORS,
+    PRIORS,
+    RunOptions,
+    TrainConfig,
+    load_config,
+)
+from .evaluate import MAX_EVAL_POINTS, write_report
+from .evaluate import evaluate as evaluate_predictions
+from .methods import predictor_for
+from .metrics import confidence_table
+from .train import model_from_checkpoint, resolve_device
+from .train import train as train_run
+from .uncertainty import reliability_plot, spread_radius
 
 DEVICE_HELP = "auto (CUDA when available), cpu, cuda, cuda:N or mps."
 #: The most starts --samples takes: each is a full ODE run of the pair (the encoder once).
@@ -34,8 +52,10 @@ def main():
 @click.option("--overwrite", is_flag=True, help="Start again in a run folder that already holds a checkpoint.")
 @click.option("--epochs", type=click.IntRange(min=1), default=None, help="Override the config's epochs.")
 @click.option("--prior", type=click.Choice(PRIORS), default=None, help="Training prior.")
-@click.option("--activation", type=click.Choice(ACTIVATIONS), default=None, help="Ablation: KAN or MLP layers.")
-@click.option("--conditioning", type=click.Choice(CONDITIONINGS), default=None, help="Ablation: c_t or c_0.")
+@click.option("--activation", "model_activation", type=click.Choice(ACTIVATIONS), default=None,
+              help="Ablation: KAN or MLP layers.")
+@click.option("--conditioning", "model_conditioning", type=click.Choice(CONDITIONINGS), default=None,
+              help="Ablation: c_t or c_0.")
 @click.option("--seed", type=int, default=None, help="Override the config's seed.")
 @click.option("--num-workers", type=click.IntRange(min=0), default=None, help="Data loader worker processes.")
 @click.option("--val-split", default=None, help="Log validation EPE3D/Acc3D on this split after every epoch "
@@ -44,18 +64,14 @@ def main():
 @click.option("--amp", type=click.Choice(AMP_CHOICES), default="off", show_default=True,
               help="Mixed precision: bf16 (CPU or CUDA) or fp16 (CUDA, with loss scaling).")
 @click.option("--compile", "compile_decoder", is_flag=True, help="torch.compile the decoder (the part run per step).")
-def train(shards, config, out, resume, overwrite, epochs, prior, activation, conditioning, seed, num_workers,
-          val_split, device, amp, compile_decoder):
+def train(shards, config, out, resume, overwrite, device, amp, compile_decoder, **overrides):
     """Train DiFF on the train split of SHARDS. Under torchrun it trains data parallel."""
-    from .config import load_config
-    from .train import train as run
 
     refuse_overlap(Path(out).resolve(), [Path(shards).resolve()] + ([Path(config).resolve()] if Path(config).is_file()
                                                                     else []))
-    cfg = load_config(config, epochs=epochs, prior=prior, seed=seed, num_workers=num_workers, val_split=val_split,
-                      model_activation=activation, model_conditioning=conditioning)
-    last = run(shards, cfg, out, resume=resume, device=device, overwrite=overwrite, amp=amp,
-               compile_decoder=compile_decoder)
+    cfg = load_config(config, **overrides)  # the config fields the options name; None keeps the config's
+    options = RunOptions(device=device, amp=amp, compile_decoder=compile_decoder)
+    last = train_run(shards, cfg, out, options, resume=resume, overwrite=overwrite)
     if not last.get("epochs_run"):
         click.echo(f"already trained to epoch {last.get('epoch')} of {cfg.epochs}; nothing to do "
                    "(pass a larger --epochs with --resume to extend it)")
@@ -85,22 +101,16 @@ def train(shards, config, out, resume, overwrite, epochs, prior, activation, con
               help="Also score, pooled over returns, those with trusted ground truth (gt_error_bound_m at most 2 mm) "
                    "and those whose label may be another part's (label_margin_m below 2 cm) apart from the rest; the "
                    "plain metrics stay the headline.")
-def evaluate(shards, ckpt, steps, prior, split, baselines, out, device, samples, spread_scale, gt_confidence):
-    """Evaluate a checkpoint (and baselines): metrics.json and a Table II-style table.md."""
-    from mmflow_data.shards import ShardDataset
+def evaluate(shards, ckpt, split, baselines, out, device, gt_confidence, **scoring):
+    """Evaluate a checkpoint (and baselines): metrics.json and a Table II-style table.md.
+    ``scoring``: steps, prior, samples and spread_scale, as ``predictor_for`` takes them."""
 
-    from .baselines import UNTRAINED
-    from .evaluate import MAX_EVAL_POINTS, write_report
-    from .evaluate import evaluate as run
-    from .methods import predictor_for
-    from .metrics import confidence_table
-    from .train import model_from_checkpoint, resolve_device
 
     out = Path(out or Path(ckpt).parent / "eval")
     refuse_overlap(out.resolve(), [Path(ckpt).resolve(), Path(shards).resolve()])
     dev = resolve_device(device)
     model, cfg = model_from_checkpoint(ckpt, device=dev)
-    d = predictor_for(model, cfg, prior, steps, dev, samples=samples, spread_scale=spread_scale)
+    d = predictor_for(model, cfg, device=dev, **scoring)
     preds = {d.name: d}
     names = [b for b in baselines.split(",") if b]
     if "doppler" in names and not ShardDataset(shards).has_doppler:
@@ -110,12 +120,13 @@ def evaluate(shards, ckpt, steps, prior, split, baselines, out, device, samples,
         if b not in UNTRAINED:
             raise UserError(f"--baselines: unknown baseline '{b}' (known: {', '.join(UNTRAINED)})")
         preds[b] = UNTRAINED[b]()
-    res = run(preds, shards, split, gt_confidence=gt_confidence)
+    res = evaluate_predictions(preds, shards, split, gt_confidence=gt_confidence)
     cut = next(iter(res.values()))["aggregate"]["pairs_subsampled"]
     if cut:
         click.echo(f"note: {cut} pair(s) had a cloud of more than {MAX_EVAL_POINTS} points; each was cut to that many "
                    "rows drawn by numpy.random.default_rng([K, cloud]), the same rows for every method")
-    title = f"{split} split, {steps} steps, prior {prior}"
+    prior = scoring["prior"]
+    title = f"{split} split, {scoring['steps']} steps, prior {prior}"
     if prior in ORACLE_PRIORS:
         title += f" — {ORACLE_PRIORS[prior]}"
     mpath, tpath = write_report(res, out, title=title)
@@ -126,9 +137,8 @@ def evaluate(shards, ckpt, steps, prior, split, baselines, out, device, samples,
     spread_info = res[d.name]["aggregate"].get("uncertainty")
     if spread_info:
         click.echo(spread_sentence(spread_info))
-        from .uncertainty import reliability_plot
 
-        png = reliability_plot({f"{d.name}, spread x {spread_scale:g}": spread_info["reliability"]},
+        png = reliability_plot({f"{d.name}, spread x {scoring['spread_scale']:g}": spread_info["reliability"]},
                                out / "reliability.png", f"observed coverage, {split} split")
         click.echo(f"reliability plot: {png}")
     click.echo(f"wrote {mpath} and {tpath}")
@@ -148,12 +158,7 @@ def predict(ckpt, shard, k, steps, prior, out, samples):
     """Predict the flow of pair (K, K+1) of one shard file; writes an (N, 3) .npy in metres.
     A temporal checkpoint (method diff-t) reads the frames of its window from the same
     shard: its protocol (causal or centred) comes with its config."""
-    from mmflow_data.files import atomic_write, check_output_file
-    from mmflow_data.shards import ShardDataset, shard_root
 
-    from .methods import predictor_for
-    from .train import model_from_checkpoint
-    from .uncertainty import spread_radius
 
     shard = Path(shard)
     root = shard_root(shard)

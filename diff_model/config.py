@@ -6,6 +6,7 @@ field."""
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
@@ -124,6 +125,26 @@ class TrainConfig:
         return asdict(self)
 
 
+#: Mixed-precision choices: bfloat16 or float16 autocast, or full float32.
+AMP_CHOICES = ("off", "bf16", "fp16")
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How a training run executes, apart from what it computes (``TrainConfig``). None of
+    these is saved in the checkpoint, and each may change when a run resumes.
+
+    device: 'auto' (CUDA when available, else the CPU), 'cpu', 'cuda', 'cuda:N' or 'mps'.
+    amp: mixed precision, one of ``AMP_CHOICES`` (fp16 needs CUDA).
+    compile_decoder: ``torch.compile`` the decoder, the part that runs at every ODE step.
+    progress: progress bars and one line per epoch on the terminal."""
+
+    device: str = "auto"
+    amp: str = "off"
+    compile_decoder: bool = False
+    progress: bool = True
+
+
 #: The temporal configs' windows besides K: causal 8 frames (K-6 .. K+1) and centred 10
 #: frames (K-4 .. K+5, 4 frames of latency). Chosen on the benchmark's validation subjects
 #: with the part track on ground-truth labels (ratio to the Doppler prior): causal 4, 6,
@@ -233,7 +254,6 @@ _UPPER = {"n_points": MAX_N_POINTS, "seed": 2**32 - 1, "batch_size": 65536, "k_e
 
 def _check_field(obj, f, prefix: str) -> None:
     """Type and range of one dataclass field; ConfigError naming it."""
-    import math
 
     v = getattr(obj, f.name)
     name = prefix + f.name

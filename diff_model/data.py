@@ -117,14 +117,14 @@ RUN_KEY_STRIDE = 1 << 32
 
 class FixedSizePairs(torch.utils.data.Dataset):
     """Training view: each cloud sampled or padded to ``n_points``; deterministic in
-    (seed, epoch, index), so runs and resumed runs see the same points. ``with_index``
-    adds the sample's index (``index``, a 0-d int64 tensor) to each item. With ``runs``
+    (seed, epoch, index), so runs and resumed runs see the same points. Each item carries
+    its sample's index (``index``, a 0-d int64 tensor), which errors name. With ``runs``
     (``pair_runs``) the pairs of one run share their augmentation and each window frame's
     points, and carry ``win_key`` (W,): the same key for the same frame of one run, so that
     the model encodes it once (-1 where the frame is missing)."""
 
     def __init__(self, shards: ShardDataset, n_points: int, seed: int = 0, max_samples: int | None = None,
-                 augment: bool = False, with_index: bool = False, window_offsets: tuple[int, ...] = (1,),
+                 augment: bool = False, window_offsets: tuple[int, ...] = (1,),
                  labels: bool = False, runs: np.ndarray | None = None):
         """``window_offsets`` other than (1,) add the window's other frames and
         ``labels`` the part labels of frames K and K + 1 (see ``window_arrays``)."""
@@ -136,7 +136,6 @@ class FixedSizePairs(torch.utils.data.Dataset):
             shards.window_offsets = tuple(sorted(set(window_offsets) | {1}))
         # a mirrored body's left parts are its right ones: the labels swap with the mirror
         self.mirror_parts = mirror_permutation(shards.attrs().get("part_names", [])) if labels and len(shards) else None
-        self.with_index = with_index
         self.augment = augment
         self.n_points = n_points
         self.seed = seed
@@ -173,8 +172,7 @@ class FixedSizePairs(torch.utils.data.Dataset):
         for k in out:
             if out[k].dtype == torch.float64:
                 out[k] = out[k].float()
-        if self.with_index:  # which sample this is, for error messages
-            out["index"] = torch.tensor(i)
+        out["index"] = torch.tensor(i)  # which sample this is, for error messages
         return out
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from mmflow_data.errors import UserError
 from mmflow_data.files import atomic_write
@@ -123,7 +124,6 @@ def evaluate(predictors: dict, shards, split: str = "test", progress: bool = Tru
     samples are predicted once untimed. ``max_samples`` takes the first samples, or with
     ``spread`` samples evenly spaced over the split. ``gt_confidence``: the aggregate also
     holds the metrics on the subsets of ``metrics.confidence_masks``, pooled over returns."""
-    from tqdm import tqdm
 
     offsets = sorted(set().union(*(getattr(p, "window_offsets", ()) for p in predictors.values())))
     ds = open_split(shards, split, window_offsets=tuple(offsets))

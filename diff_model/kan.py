@@ -127,10 +127,12 @@ class _RationalFn(torch.autograd.Function):
 
 class _NeighbourMaxFn(torch.autograd.Function):
     """The fused C++ neighbour block (see ``KANLayer.activate_max``); saves the inputs and
-    the argmax, never the (B, N, k, C) neighbour tensor."""
+    the argmax, never the (B, N, k, C) neighbour tensor. ``affine`` (2, C) stacks the
+    layer norm's weight and bias."""
 
     @staticmethod
-    def forward(ctx, centre, ref, idx, gamma, beta, a, b, w, eps):
+    def forward(ctx, centre, ref, idx, affine, a, b, w, eps):
+        gamma, beta = affine.unbind(0)
         out, amax = cpp_extension().neighbour_forward(centre, ref, idx, gamma, beta, a, b, w, eps)
         ctx.save_for_backward(centre, ref, idx, gamma, beta, a, b, w, amax)
         ctx.eps = eps
@@ -141,7 +143,7 @@ class _NeighbourMaxFn(torch.autograd.Function):
         *inputs, amax = ctx.saved_tensors
         g = cpp_extension().neighbour_backward(*inputs, ctx.eps, amax, grad.contiguous())
         g_centre, g_ref, g_gamma, g_beta, g_a, g_b, g_w = g
-        return g_centre, g_ref, None, g_gamma, g_beta, g_a, g_b, g_w, None
+        return g_centre, g_ref, None, torch.stack((g_gamma, g_beta)), g_a, g_b, g_w, None
 
 
 def _float32_or_wider(fn, *tensors):
@@ -216,10 +218,11 @@ class KANLayer(nn.Module):
         if isinstance(self.act, Rational) and idx.shape[-1] > 0 and backend_for(centre) == "cpp":
             norm, act = self.norm, self.act
 
-            def fused(c, r, g, b_, a, b, w):
-                return _NeighbourMaxFn.apply(c, r, idx, g, b_, a, b, w, norm.eps)
+            def fused(c, r, affine, a, b, w):
+                return _NeighbourMaxFn.apply(c, r, idx, affine, a, b, w, norm.eps)
 
-            return _float32_or_wider(fused, centre, ref, norm.weight, norm.bias, act.a, act.b, act.w)
+            affine = torch.stack((norm.weight, norm.bias))
+            return _float32_or_wider(fused, centre, ref, affine, act.a, act.b, act.w)
         return self.activate_max_unfused(centre, ref, idx)
 
     def activate_max_unfused(self, centre: torch.Tensor, ref: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:

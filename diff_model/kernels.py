@@ -7,7 +7,9 @@ everywhere; the reference the fast kernels are tested against).
 """
 from __future__ import annotations
 
+import hashlib
 import os
+import platform
 from pathlib import Path
 
 import torch
@@ -25,8 +27,6 @@ def _cpu_tag() -> str:
     """A short hash of this CPU's model and instruction-set flags: the build uses
     -march=native, so a cache shared by different machines must not hand one CPU's
     binary to another."""
-    import hashlib
-    import platform
 
     text = platform.machine() + platform.processor()
     try:
@@ -46,6 +46,7 @@ def cpp_extension():
     cannot be built."""
     if "module" not in _CPP:
         try:
+            # deferred: torch.utils.cpp_extension imports setuptools, needed only when the kernels are built
             from torch.utils.cpp_extension import load_inline
 
             src = Path(__file__).with_name("kan_cpu.cpp").read_text()

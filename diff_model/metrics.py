@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from mmflow_data.confidence import LABEL_RISK_MARGIN_M
+
 EPE_BINS_MM = (0.0, 1.0, 10.0, 100.0, 1000.0, np.inf)
 EPE_BIN_NAMES = ("0-1 mm", "1-10 mm", "10-100 mm", "100-1000 mm", ">1000 mm")
 
@@ -74,7 +76,6 @@ def confidence_masks(sample: dict) -> dict[str, np.ndarray] | None:
     trusted and untrusted ground truth (gt_error_bound_m against TRUSTED_BOUND_M), and
     mislabel-prone and clear labels (label_margin_m against
     ``mmflow_data.confidence.LABEL_RISK_MARGIN_M``); None without both fields."""
-    from mmflow_data.confidence import LABEL_RISK_MARGIN_M
 
     if "gt_error_bound_m" not in sample or "label_margin_m" not in sample:
         return None

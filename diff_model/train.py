@@ -9,6 +9,7 @@ with ``torch.load(weights_only=True)`` onto the CPU, then moved to the device.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import math
 import os
@@ -20,11 +21,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from mmflow_data.errors import UserError
 from mmflow_data.files import OutputFolder, atomic_write
 
-from .config import TrainConfig, from_dict
+from .baselines import DopplerPrior
+from .config import AMP_CHOICES, RunOptions, TrainConfig, from_dict
 from .data import (
     IN_MEMORY_LIMIT_BYTES,
     FixedSizePairs,
@@ -34,8 +37,9 @@ from .data import (
     require_prior,
     split_bytes,
 )
+from .evaluate import evaluate
 from .intervals import VAL_PER_PAIR
-from .methods import METHODS, build_model, model_loss
+from .methods import METHODS, build_model, model_loss, predictor_for
 
 CHECKPOINT = "checkpoint.pt"
 METRICS_LOG = "metrics.jsonl"
@@ -48,8 +52,6 @@ CHECKPOINT_MAGIC = (b"PK\x03\x04", b"\x80")
 #: A learning rate above this (Adam) makes a diverging loss more likely than bad data.
 SUSPECT_LR = 0.1
 RESUMABLE_FIELDS = ("epochs", "log_every", "num_workers", "val_split", "val_max_samples")
-#: Mixed-precision choices: bfloat16 or float16 autocast, or full float32.
-AMP_CHOICES = ("off", "bf16", "fp16")
 #: Per-epoch seeds of the data order and of the start-state noise: the config seed
 #: times a large prime plus the epoch (times another prime) keeps every (seed, epoch,
 #: rank) stream distinct; the primes are arbitrary but fixed, so runs reproduce.
@@ -167,7 +169,6 @@ def save_checkpoint(path: Path, st: "TrainState", cfg: TrainConfig, device: torc
 def train_data_id(split) -> str:
     """A digest of a training split's pairs (sequence, K, points), so that a resume on
     other shards is refused while a moved shard folder still resumes."""
-    import hashlib
 
     rows = [[s["sequence"], int(s["k"]), int(s["points"])] for s in split.samples]
     return hashlib.sha256(json.dumps(rows).encode()).hexdigest()[:16]
@@ -322,7 +323,6 @@ def epoch_batches(data: FixedSizePairs, cfg: TrainConfig, epoch: int, dist: Dist
 def train_epoch(net, state: TrainState, data: FixedSizePairs, cfg: TrainConfig, dev: torch.device,
                 dist: Distributed, amp: str = "off", progress: bool = True) -> dict:
     """One epoch; stops with TrainingError at the first non-finite loss."""
-    from tqdm import tqdm
 
     epoch = state.epoch
     data.set_epoch(epoch)
@@ -384,10 +384,6 @@ def validate_epoch(model, cfg: TrainConfig, shards, dev: torch.device) -> dict:
     ``cfg.val_max_samples`` pairs, evenly spaced), from the test-time prior
     ``cfg.eval_prior`` as evaluation does, beside the measured Doppler prior alone on the
     same pairs. Logged only: nothing is selected on them."""
-    from .baselines import DopplerPrior
-    from .data import open_split
-    from .evaluate import evaluate
-    from .methods import predictor_for
 
     preds = {"model": predictor_for(model, cfg, cfg.eval_prior, cfg.steps, dev)}
     if open_split(shards, cfg.val_split).has_doppler:
@@ -444,21 +440,30 @@ def restore(state: TrainState, ck: Path, cfg: TrainConfig, dev: torch.device) ->
     set_rng_state(saved["rng"], dev)
 
 
-def train(shards, cfg: TrainConfig, out_dir, resume: bool = False, device: str | None = None,
-          progress: bool = True, stop_after_epoch: int | None = None, overwrite: bool = False,
-          amp: str = "off", compile_decoder: bool = False) -> dict:
+@dataclass(frozen=True)
+class RunFolder:
+    """Where a run writes and how it starts: ``checkpoint`` inside ``out_dir``, resumed from
+    when ``resume``; training stops after epoch ``stop_after_epoch`` when it is set."""
+
+    out_dir: Path
+    checkpoint: Path
+    resume: bool = False
+    stop_after_epoch: int | None = None
+
+
+def train(shards, cfg: TrainConfig, out_dir, options: RunOptions = RunOptions(), *, resume: bool = False,
+          overwrite: bool = False, stop_after_epoch: int | None = None) -> dict:
     """Train ``cfg.method`` on the 'train' split of ``shards``; checkpoints
     ``out_dir/checkpoint.pt`` after every epoch. ``resume`` continues from it exactly
-    (same losses as an uninterrupted run), also for more epochs. Returns the final
-    epoch's metrics."""
-    dist, dev = start_distributed(device)
+    (same losses as an uninterrupted run), also for more epochs; ``options`` says how the
+    run executes (device, mixed precision, progress). Returns the final epoch's metrics."""
+    dist, dev = start_distributed(options.device)
     out_dir = Path(out_dir)
     lock = OutputFolder(out_dir, command="diff-model train") if dist.rank == 0 else contextlib.nullcontext()
     try:
         with lock:
             ck = prepare_run_folder(out_dir, resume, overwrite) if dist.rank == 0 else out_dir / CHECKPOINT
-            return _train_in(shards, cfg, out_dir, ck, resume, dev, dist, progress, stop_after_epoch, amp,
-                             compile_decoder)
+            return _train_in(shards, cfg, RunFolder(out_dir, ck, resume, stop_after_epoch), options, dev, dist)
     finally:
         if dist.world > 1 and torch.distributed.is_initialized():
             torch.distributed.destroy_process_group()
@@ -475,7 +480,8 @@ def check_part_labels(split, cfg: TrainConfig) -> None:
                             f"{0 if names is None else len(names)}")
 
 
-def _train_in(shards, cfg, out_dir, ck, resume, dev, dist, progress, stop_after_epoch, amp, compile_decoder):
+def _train_in(shards, cfg: TrainConfig, run: RunFolder, options: RunOptions, dev: torch.device,
+              dist: Distributed) -> dict:
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
@@ -484,19 +490,19 @@ def _train_in(shards, cfg, out_dir, ck, resume, dev, dist, progress, stop_after_
         require_prior(train_split, cfg.prior)
     check_part_labels(train_split, cfg)
     runs = pair_runs(train_split.samples[:cfg.max_train_samples], cfg.batch_size) if cfg.run_batches else None
-    data = FixedSizePairs(train_split, cfg.n_points, cfg.seed, cfg.max_train_samples, cfg.augment, with_index=True,
+    data = FixedSizePairs(train_split, cfg.n_points, cfg.seed, cfg.max_train_samples, cfg.augment,
                           window_offsets=cfg.model.window_offsets, labels=cfg.seg_weight > 0, runs=runs)
     model = build_model(cfg).to(dev)
     state = TrainState(model, make_optimizer(model, cfg), data_id=train_data_id(train_split))
-    if resume and ck.exists():
-        restore(state, ck, cfg, dev)
-    if compile_decoder and hasattr(model, "decoder"):
+    if run.resume and run.checkpoint.exists():
+        restore(state, run.checkpoint, cfg, dev)
+    if options.compile_decoder and hasattr(model, "decoder"):
         model.decoder.compile()
     net, first_epoch = model, state.epoch
     if dist.world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
     while state.epoch < cfg.epochs:
-        last = train_epoch(net, state, data, cfg, dev, dist, amp, progress)
+        last = train_epoch(net, state, data, cfg, dev, dist, options.amp, options.progress)
         if dist.world > 1:
             last["ranks_weight_spread"] = ranks_weight_spread(model)
         if cfg.val_split and dist.rank == 0:
@@ -504,15 +510,15 @@ def _train_in(shards, cfg, out_dir, ck, resume, dev, dist, progress, stop_after_
         per_pair = last.pop(VAL_PER_PAIR, None)
         state.last = last
         if dist.rank == 0:
-            save_checkpoint(ck, state, cfg, dev)
-            with open(out_dir / METRICS_LOG, "a") as f:
+            save_checkpoint(run.checkpoint, state, cfg, dev)
+            with open(run.out_dir / METRICS_LOG, "a") as f:
                 f.write(json.dumps(dict(last, **({VAL_PER_PAIR: per_pair} if per_pair else {}))) + "\n")
-            if progress:
+            if options.progress:
                 val = (f", val EPE3D {last['val_epe3d_mm']:.2f} mm (Doppler prior "
                        f"{last.get('val_doppler_epe3d_mm', float('nan')):.2f})" if "val_epe3d_mm" in last else "")
                 print(f"epoch {state.epoch}/{cfg.epochs}: loss {last['loss']:.4e}, "
                       f"{last['samples_per_s']:.1f} samples/s{val}")
-        if stop_after_epoch is not None and state.epoch >= stop_after_epoch:
+        if run.stop_after_epoch is not None and state.epoch >= run.stop_after_epoch:
             break
     if dist.world > 1:
         barrier(dev)
@@ -525,7 +531,8 @@ def is_finished(run_dir: Path, cfg: TrainConfig) -> bool:
     return ck.exists() and load_checkpoint(ck)["epoch"] >= cfg.epochs
 
 
-def train_unless_finished(shards, cfg: TrainConfig, run_dir: Path, label: str = "", **kwargs) -> dict | None:
+def train_unless_finished(shards, cfg: TrainConfig, run_dir: Path, label: str = "",
+                          options: RunOptions = RunOptions()) -> dict | None:
     """Train into ``run_dir`` unless it already finished ``cfg.epochs`` (then None);
     an interrupted run resumes from its last checkpoint."""
     run_dir = Path(run_dir)
@@ -535,6 +542,6 @@ def train_unless_finished(shards, cfg: TrainConfig, run_dir: Path, label: str = 
     if label:
         print(f"[train] {label}" + (" (resuming)" if ck.exists() else ""))
     t = time.perf_counter()
-    last = train(shards, cfg, run_dir, resume=ck.exists(), **kwargs)
+    last = train(shards, cfg, run_dir, options, resume=ck.exists())
     last["train_seconds"] = time.perf_counter() - t
     return last

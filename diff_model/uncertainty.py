@@ -12,6 +12,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.stats import chi, rankdata
 
+from mmflow_data.files import atomic_write
+from mmflow_data.inspection import pyplot  # matplotlib only where a plot is asked for
+
 #: The radii (multiples of the spread) at which coverage is reported; 1 and 2 sigma first.
 COVERAGE_SIGMAS = (1.0, 2.0, 0.5, 1.5, 3.0, 4.0)
 #: The reliability plot's multiples of the spread.
@@ -100,8 +103,6 @@ def reliability_plot(curves: dict[str, dict], out_png, title: str = "observed co
     """Observed against nominal coverage of the spread's balls, one line per entry of
     ``curves`` (label -> the ``reliability`` dict of ``uncertainty_summary``), with the
     diagonal of a calibrated spread; written atomically as PNG, its path returned."""
-    from mmflow_data.files import atomic_write
-    from mmflow_data.inspection import pyplot  # matplotlib only where a plot is asked for
 
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(4.5, 4))

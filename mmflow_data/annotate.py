@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from . import skeleton as sk
 from .errors import UserError
@@ -181,7 +182,6 @@ def skeleton_crop(points: np.ndarray, joints: np.ndarray, radius_m: float = 0.15
 
 def crop_to_mesh(points: np.ndarray, vertices: np.ndarray, radius_m: float = 0.15) -> np.ndarray:
     """Mask (N,) of points within ``radius_m`` of any mesh vertex."""
-    from scipy.spatial import cKDTree
 
     cand = _in_box(points, vertices.min(axis=0) - radius_m, vertices.max(axis=0) + radius_m)
     mask = np.zeros(len(points), bool)
@@ -321,7 +321,6 @@ def flow_from_parts(points: np.ndarray, part: np.ndarray, transforms: np.ndarray
 def mesh_flow(points: np.ndarray, verts_a: np.ndarray, verts_b: np.ndarray, k: int = 4) -> np.ndarray:
     """Non-rigid flow (N, 3): the displacement of the nearest surface, interpolated by
     inverse distance from the k nearest vertices at frame a."""
-    from scipy.spatial import cKDTree
 
     if len(points) == 0:
         return np.zeros((0, 3))

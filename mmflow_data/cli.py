@@ -2,22 +2,41 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import click
+from click.core import ParameterSource
 
 from .annotate import CROP_TARGETS, FLOW_RULES, SOLVERS, AnnotateConfig
 from .errors import GuardedGroup, debug_option
-from .export import EXPORT_FORMATS
+from .export import EXPORT_FORMATS, ExportConfig, parse_partition
 from .export import config_default as export_default
 from .export import config_help as export_help
+from .export import export as export_shards
 from .files import check_output_file, refuse_overlap
-from .inspection import COLOUR_BY, VIEWS
+from .inspection import (
+    COLOUR_BY,
+    VIEWS,
+    animate_shard,
+    format_part_table,
+    part_table,
+    plot_frame,
+    resolve_sequence,
+    shard_label_table,
+    view_raw_pair,
+    write_ply,
+    write_ply_sequence,
+)
+from .milliflow import import_milliflow
 from .mmbody import MmBodyRoot, is_sequence_folder, validate_sequence
-from .prepare import DUPLICATE_FRAME_RULES, PrepareConfig
-from .stats import DOPPLER_CHECK_SPLITS
+from .prepare import DUPLICATE_FRAME_RULES, PrepareConfig, config_from_dict
+from .prepare import prepare as prepare_root
+from .shards import ShardDataset, read_attrs, shard_root
+from .stats import DOPPLER_CHECK_SPLITS, fidelity_decomposition, groundtruth_fidelity, shard_stats
+from .stats import doppler_check as fit_doppler
+from .synth import SynthConfig, synthesize
 from .synth.radar import LOWER_BODY_CAUSES, RadarConfig
-from .synth.write import SynthConfig
 
 DOPPLER_SIGNS = ("1", "-1")
 #: The synthetic data's defaults, which ``mmflow synth``'s options show and start from.
@@ -100,17 +119,13 @@ def validate(raw_root: Path, as_json: bool):
               help="arbe: returns binned into the real radar's cells; ideal: every ray hit at its exact position "
                    "and velocity (measures how much the resolution costs).")
 @click.option("--overwrite", is_flag=True, help="Replace train/ and test/ of a non-empty OUT_ROOT.")
-def synth(out_root, train_sequences, test_scenes, test_sequences, frames, test_frames, seed, fps, doppler_sign,
-          distance_m, power_noise_db, dropout, lower_body, body_model, radar_kind, overwrite):
+def synth(out_root, test_scenes, distance_m, doppler_sign, radar_kind, overwrite, **fields):
     """Write a synthetic mmBody root (real raw layout plus a truth/ sidecar) to OUT_ROOT."""
-    from .synth import SynthConfig, synthesize
 
-    cfg = SynthConfig(train_sequences=train_sequences,
-                      test_scenes=tuple(s for s in test_scenes.split(",") if s),
-                      test_sequences=test_sequences, frames=frames, test_frames=test_frames, fps=fps,
-                      seed=seed, distance_m=tuple(distance_m), body_model=body_model,
-                      radar=RadarConfig(doppler_sign=float(doppler_sign), power_noise_db=power_noise_db,
-                                        dropout=dropout, ideal=radar_kind == "ideal", lower_body=lower_body))
+    radar = RadarConfig(doppler_sign=float(doppler_sign), ideal=radar_kind == "ideal",
+                        **{f: fields.pop(f) for f in ("power_noise_db", "dropout", "lower_body")})
+    cfg = SynthConfig(test_scenes=tuple(s for s in test_scenes.split(",") if s), distance_m=tuple(distance_m),
+                      radar=radar, **fields)  # the remaining options are SynthConfig fields by name
     r = synthesize(out_root, cfg, overwrite=overwrite)
     click.echo(f"wrote {r['frames']} frames in {r['sequences']} sequences to {r['root']} "
                f"({r['frames_per_second']:.1f} frames/s)")
@@ -144,25 +159,18 @@ def annotate_options(f):
     return f
 
 
-def _prepare_config(radius_m, crop_to, solver, fps, doppler_scale, doppler_sign, mesh_flow, flow_rule, body_model,
-                    split="all"):
-    from .annotate import AnnotateConfig
-    from .prepare import PrepareConfig
-
-    return PrepareConfig(annotate=AnnotateConfig(radius_m=radius_m, crop_to=crop_to, solver=solver, mesh_flow=mesh_flow,
-                                                 flow=flow_rule),
-                         fps=fps, doppler_scale=doppler_scale, doppler_sign=float(doppler_sign), split=split,
-                         body_model=body_model)
+def _prepare_config(opts: dict, split: str = "all") -> PrepareConfig:
+    """The PrepareConfig of ``annotate_options``' values."""
+    ann = AnnotateConfig(radius_m=opts["radius_m"], crop_to=opts["crop_to"], solver=opts["solver"],
+                         mesh_flow=opts["mesh_flow"], flow=opts["flow_rule"])
+    return PrepareConfig(annotate=ann, fps=opts["fps"], doppler_scale=opts["doppler_scale"],
+                         doppler_sign=float(opts["doppler_sign"]), split=split, body_model=opts["body_model"])
 
 
 def _shard_config(path: Path, ctx: click.Context, opts: dict):
     """The shard's stored PrepareConfig, with the options given on the command line."""
-    from dataclasses import replace
 
-    from click.core import ParameterSource
 
-    from .prepare import config_from_dict
-    from .shards import read_attrs
 
     cfg = config_from_dict(read_attrs(path).get("config") or {})
     given = {k: v for k, v in opts.items() if ctx.get_parameter_source(k) == ParameterSource.COMMANDLINE}
@@ -186,10 +194,9 @@ def _shard_config(path: Path, ctx: click.Context, opts: dict):
               help="A frame named twice (frame_1 and frame_01): refuse the run, or read the unpadded name.")
 def prepare(raw_root, out_dir, split, workers, duplicate_frames, **opts):
     """Annotate RAW_ROOT and write HDF5 shards to OUT_DIR (resumable; complete shards are kept)."""
-    from .prepare import prepare as run
 
-    cfg = _prepare_config(split=split, **opts)
-    s = run(raw_root, out_dir, cfg, workers=workers, duplicate_frames=duplicate_frames)
+    cfg = _prepare_config(opts, split)
+    s = prepare_root(raw_root, out_dir, cfg, workers=workers, duplicate_frames=duplicate_frames)
     click.echo(f"{'sequence':32s} {'split':6s} {'frames':>6s} {'pairs':>5s} {'skipped':>7s} {'empty':>5s}  points "
                "min/median/max")
     for q in s["sequences"]:
@@ -234,22 +241,12 @@ def prepare(raw_root, out_dir, split, workers, duplicate_frames, **opts):
               help="With --plot: colour the returns by part, or by how far their ground truth can be trusted "
                    "(gt_error_bound_m: the bound on its error; label_margin_m: how near another part's label is).")
 @click.pass_context
-def inspect(ctx, path, k, sequence, plot, ply, animate, frame_range, view, ply_sequence, colour_by, **opts):
+def inspect(ctx, path, k, sequence, frame_range, view, colour_by, **opts):
     """Per-part transforms of one pair from a raw root, a sequence folder or a shard (.h5).
     For a shard, the pair is annotated with the shard's own configuration; options given
     on the command line override it. With --animate or --ply-sequence, the whole sequence
     of a shard is rendered (and --frame is not needed)."""
-    from .inspection import (
-        animate_shard,
-        format_part_table,
-        part_table,
-        plot_frame,
-        resolve_sequence,
-        view_raw_pair,
-        write_ply,
-        write_ply_sequence,
-    )
-
+    plot, ply, animate, ply_sequence = (opts.pop(o) for o in ("plot", "ply", "animate", "ply_sequence"))
     inputs = inspect_inputs(path)
     for option, out, suffixes in (("--plot", plot, (".png",)), ("--ply", ply, (".ply",)),
                                   ("--animate", animate, (".gif", ".mp4"))):
@@ -267,10 +264,8 @@ def inspect(ctx, path, k, sequence, plot, ply, animate, frame_range, view, ply_s
         return
     if k is None:
         raise click.UsageError("--frame is required (except with --animate or --ply-sequence)")
-    cfg = _prepare_config(**opts)
+    cfg = _prepare_config(opts)
     if Path(path).suffix == ".h5":
-        from .inspection import shard_label_table
-        from .shards import read_attrs
 
         if read_attrs(path).get("source_format") != "mmbody":  # nothing raw to re-annotate: the shard itself
             click.echo(f"{path} frame {k} (no raw source; labels as the source names them)")
@@ -290,7 +285,6 @@ def inspect(ctx, path, k, sequence, plot, ply, animate, frame_range, view, ply_s
 
 def inspect_inputs(path: Path) -> list[Path]:
     """What ``inspect PATH`` reads: PATH, and for a shard its shard folder and raw source."""
-    from .shards import read_attrs, shard_root
 
     inputs = [Path(path)]
     if Path(path).suffix == ".h5":
@@ -308,8 +302,6 @@ def inspect_inputs(path: Path) -> list[Path]:
               help="Pairs re-annotated with both solvers for the ground-truth fidelity (synthetic truth only; 0: off).")
 def stats(out_dir, as_json, fidelity_pairs):
     """Samples per split, points, flow magnitude, points per part, and ground-truth fidelity."""
-    from .shards import ShardDataset
-    from .stats import fidelity_decomposition, groundtruth_fidelity, shard_stats
 
     st = shard_stats(out_dir)
     if fidelity_pairs and "groundtruth_error_mm" in st:
@@ -372,10 +364,9 @@ def confidence_lines(st: dict) -> str:
 def doppler_check(path, max_pairs, split, **opts):
     """Fit measured Doppler against ground-truth radial motion (RAW_ROOT or SHARD_DIR):
     sign, effective frame rate, slope, correlation, residual. A weak fit recommends nothing."""
-    from .stats import doppler_check as run
 
-    cfg = _prepare_config(**opts)
-    fit = run(path, cfg, max_pairs, split)
+    cfg = _prepare_config(opts)
+    fit = fit_doppler(path, cfg, max_pairs, split)
     click.echo(f"points {fit.n_points}: sign {fit.sign:+d}, effective C {fit.effective_fps:.2f} frames/s, "
                f"slope vs configuration {fit.slope_vs_config:.3f}, correlation {fit.correlation:.3f}, "
                f"residual {fit.residual_mm:.2f} mm")
@@ -406,24 +397,20 @@ def doppler_check(path, max_pairs, split, **opts):
               help=export_help("val_seed") + ".")
 @click.option("--from-shards", is_flag=True, default=export_default("from_shards"),
               help=export_help("from_shards") + ".")
-def export(out_dir, dest, fmt, overwrite, keep_invalid, partitions, val_fraction, val_seed, from_shards):
+def export(out_dir, dest, partitions, **fields):
     """Export the shards of OUT_DIR to another project's format, as its own loader and scripts
     read it: partitions train, val (held out from train unless the shards have one) and
     test, with manifest.json and README.md in DEST."""
-    from .export import ExportConfig, parse_partition
-    from .export import export as run
 
-    cfg = ExportConfig(fmt=fmt, overwrite=overwrite, keep_invalid=keep_invalid,
-                       partitions=tuple(parse_partition(p) for p in partitions), val_fraction=val_fraction,
-                       val_seed=val_seed, from_shards=from_shards)
-    m = run(out_dir, dest, cfg)
+    cfg = ExportConfig(partitions=tuple(parse_partition(p) for p in partitions), **fields)  # fields by name
+    m = export_shards(out_dir, dest, cfg)
     for note in m["notes"]:
         click.echo(f"note: {note}")
     parts = ", ".join(f"{p} {e['samples']}" for p, e in m["partitions"].items())
     left = m["left_out"]["points_without_valid_ground_truth"]
     left = f"; {left} points without valid ground truth left out" if left else ""
     click.echo(f"wrote {sum(e['samples'] for e in m['partitions'].values())} samples ({parts}) to {dest} as "
-               f"{fmt}{left}; manifest: {Path(dest) / 'manifest.json'}")
+               f"{cfg.fmt}{left}; manifest: {Path(dest) / 'manifest.json'}")
 
 
 @main.command("import-milliflow")
@@ -432,7 +419,6 @@ def export(out_dir, dest, fmt, overwrite, keep_invalid, partitions, val_fraction
 def import_milliflow_cmd(root, out_dir):
     """Import a milliFlow release (ROOT/{train,val,test}/<person>/<clip>/*.json) into shards
     (resumable; no Doppler: prior_radial is derived from the ground truth)."""
-    from .milliflow import import_milliflow
 
     s = import_milliflow(root, out_dir)
     for c in s["clips"]:

@@ -9,9 +9,12 @@ run leaves at most a ``*.tmp`` that the next run of that folder clears.
 """
 from __future__ import annotations
 
+import errno
+import fcntl
 import json
 import os
 import re
+import shutil
 import socket
 from pathlib import Path
 from typing import Callable
@@ -74,8 +77,6 @@ def disk_full(exc: Exception, folder: Path) -> bool:
     """Whether a failed write failed for lack of space: ENOSPC itself, or a library's
     wrapped error (HDF5 and torch report 'errno = 28' inside a RuntimeError) on a
     device that now has less than FULL_DISK_BYTES free."""
-    import errno
-    import shutil
 
     if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
         return True
@@ -146,7 +147,6 @@ class OutputFolder:
         self._fd: int | None = None
 
     def __enter__(self) -> "OutputFolder":
-        import fcntl
 
         refuse_overlap(self.out_dir, self.sources)
         try:

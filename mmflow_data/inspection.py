@@ -2,6 +2,9 @@
 arrows, and the PLY cloud with its flow line set."""
 from __future__ import annotations
 
+import io
+import shutil
+import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -11,8 +14,10 @@ from . import skeleton as sk
 from .annotate import SOLVERS, solve_part_transforms
 from .errors import UserError
 from .files import atomic_write
-from .mmbody import MmBodyRoot, Sequence
+from .mmbody import MmBodyError, MmBodyRoot, Sequence
 from .prepare import PrepareConfig, annotate_raw_pair
+from .shards import ShardFile, read_attrs
+from .stats import label_names
 
 
 @dataclass
@@ -57,7 +62,6 @@ def resolve_sequence(path: Path, sequence: str | None) -> Sequence:
     """A raw sequence from a root (+ --sequence), a sequence folder, or a shard's source."""
     path = Path(path)
     if path.suffix == ".h5":
-        from .shards import read_attrs
 
         a = read_attrs(path)
         src = Path(a["source_path"])
@@ -118,6 +122,7 @@ def format_part_table(rows: list[dict], solver: str) -> str:
 
 
 def _part_colours(part: np.ndarray) -> np.ndarray:
+    # deferred: loads matplotlib (1.6 s to import), which mmflow's other commands do not need
     import matplotlib
 
     cmap = matplotlib.colormaps["tab20"]
@@ -132,10 +137,12 @@ ARROW_GAIN = 5.0
 
 def pyplot():
     """matplotlib.pyplot on the Agg backend (no display needed)."""
+    # deferred: loads matplotlib (1.6 s to import), which mmflow's other commands do not need
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # deferred: after the backend is chosen
+
 
     return plt
 
@@ -177,6 +184,7 @@ def draw_view(ax, points: np.ndarray, part: np.ndarray, flow: np.ndarray, joints
 
 def part_legend(fig, parts_present) -> None:
     """A legend of the part colours for the parts present."""
+    # deferred: loads matplotlib (1.6 s to import), which mmflow's other commands do not need
     from matplotlib.lines import Line2D
 
     handles = [Line2D([], [], marker="o", ls="", color=_part_colours(np.array([p]))[0], label=sk.PART_NAMES[p])
@@ -256,8 +264,6 @@ def write_ply(view: FrameView, out_ply: Path) -> tuple[Path, Path]:
 def shard_label_table(path: Path, k: int) -> str:
     """Points and mean flow per label of frame K of a shard that has no raw source to
     re-annotate (milliFlow), with the source's own label names."""
-    from .shards import ShardFile, read_attrs
-    from .stats import label_names
 
     field, names = label_names(read_attrs(path))
     sf = ShardFile(path)
@@ -290,8 +296,6 @@ def parse_frame_range(text: str | None) -> tuple[int | None, int | None]:
 def shard_pairs(path: Path, frame_range: str | None = None):
     """(k, points, part, flow, joints or None) for every pair K -> K+1 of a shard within
     the range, from the shard's own data; joints from its raw meshes where they exist."""
-    from .mmbody import MmBodyError
-    from .shards import ShardFile, read_attrs
 
     lo, hi = parse_frame_range(frame_range)
     src = Path(read_attrs(path).get("source_path", ""))
@@ -318,7 +322,6 @@ def animate_shard(path: Path, out: Path, frame_range: str | None = None, view: s
     """The sequence of a shard as an animation, one frame per pair: the cropped cloud
     coloured by part, the skeleton and the flow arrows, in one fixed view. GIF (written
     with Pillow), or MP4 when ``out`` ends in .mp4 and ffmpeg is installed."""
-    import shutil
 
     frames = [fr for fr in shard_pairs(path, frame_range) if len(fr[1])]
     if not frames:
@@ -348,8 +351,8 @@ def animate_shard(path: Path, out: Path, frame_range: str | None = None, view: s
 
 def gif_bytes(images: list[np.ndarray], fps: float) -> bytes:
     """An animated, looping GIF of RGB frames (H, W, 3), through Pillow."""
-    import io
 
+    # deferred: loads PIL (0.3 s to import), which mmflow's other commands do not need
     from PIL import Image
 
     frames = [Image.fromarray(im) for im in images]
@@ -360,7 +363,6 @@ def gif_bytes(images: list[np.ndarray], fps: float) -> bytes:
 
 def _write_mp4(images: list[np.ndarray], tmp: Path, fps: float) -> None:
     """RGB frames to an H.264 MP4 through ffmpeg (stdin raw video)."""
-    import subprocess
 
     h, w, _ = images[0].shape
     cmd = ["ffmpeg", "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{w}x{h}",

@@ -22,6 +22,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from . import __version__
 from .doppler import radial_prior
@@ -147,7 +148,6 @@ def import_clip(split: str, clip: str, files: list[Path], out_path: Path, unnumb
 
 def import_milliflow(root: Path | str, out_dir: Path | str, progress: bool = True) -> dict:
     """Import every clip (resumable: complete shards are kept), then rebuild the index."""
-    from tqdm import tqdm
 
     root = Path(root).resolve()
     with OutputFolder(out_dir, source=root, command="mmflow import-milliflow") as out:

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import skeleton as sk
 from .errors import UserError
 
 NUM_VERTICES = 10475
@@ -96,7 +97,6 @@ class MeshFrame:
     def global_rotations(self) -> np.ndarray:
         """Global joint rotations (55, 3, 3) chained from the pose parameters; computed once
         per frame (each frame serves two pairs)."""
-        from . import skeleton as sk
 
         return sk.global_rotations(sk.full_pose(self.root_orient, self.body_pose, self.hand_pose))
 

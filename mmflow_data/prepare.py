@@ -1,15 +1,21 @@
 """The parallel, resumable raw -> shards run (``mmflow prepare``)."""
 from __future__ import annotations
 
+import ctypes
 import json
+import multiprocessing as mp
 import os
 import re
+import signal
 import time
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 
+import h5py  # noqa: F401  (imported once here, not in every forked worker)
 import numpy as np
+from threadpoolctl import threadpool_limits
+from tqdm import tqdm
 
 from . import __version__
 from . import skeleton as sk
@@ -28,7 +34,7 @@ from .arbe import FRAME_RATE_HZ
 from .confidence import gt_error_bound
 from .doppler import measured_prior, radial_prior
 from .errors import UserError
-from .files import OutputFolder, atomic_write, plan_outputs
+from .files import OutputFolder, atomic_write, plan_outputs, safe_relative
 from .mmbody import MmBodyError, MmBodyRoot, Sequence, read_npz
 from .shards import redo_reason, write_index, write_sequence_shard
 
@@ -86,7 +92,6 @@ def split_of(seq_id: str, split: str, mapping: dict | None = None) -> str | None
 def load_split_mapping(split: str) -> dict | None:
     """The {sequence id: split name} of a JSON split file (None for 'all' and 'paper');
     every split name must be a plain relative name (it becomes a folder)."""
-    from .files import safe_relative
 
     if split in ("all", "paper"):
         return None
@@ -329,8 +334,6 @@ def _worker_init(parent_pid: int) -> None:
     """A pool worker that leaves quietly: it ends when its parent dies (SIGTERM from the
     kernel, on Linux) instead of writing tracebacks into a closed pipe, ends on SIGTERM
     without a traceback, and leaves Ctrl-C to the parent (which stops the pool)."""
-    import ctypes
-    import signal
 
     signal.signal(signal.SIGTERM, lambda *_: os._exit(1))
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -345,7 +348,6 @@ def _worker_init(parent_pid: int) -> None:
 def _worker(job):
     """One sequence with single-threaded BLAS: the small matrix products of the annotation
     gain nothing from threads, and with several workers the threads would fight for cores."""
-    from threadpoolctl import threadpool_limits
 
     seq, split, out_path, cfg = job
     with threadpool_limits(limits=1):
@@ -374,7 +376,6 @@ def prepare(raw_root: Path | str, out_dir: Path | str, cfg: PrepareConfig, worke
     """Prepare shards for every sequence of ``raw_root`` (resumable: complete shards are
     kept, partial ones redone), then rebuild the index. A sequence that now yields no
     shard has its old shard removed from the folder and the index. Returns a summary."""
-    import h5py  # noqa: F401  (imported once here, not in every forked worker)
 
     raw_root = Path(raw_root).resolve()
     with OutputFolder(out_dir, source=raw_root, command="mmflow prepare") as out:
@@ -417,12 +418,10 @@ def drop_stale_shards(summaries: list[dict], path_of: dict[str, Path]) -> list[s
 
 def _run_jobs(jobs: list, workers: int, progress: bool) -> list[dict]:
     """``_worker`` over the jobs, in a process pool when ``workers`` > 1, with one bar."""
-    from tqdm import tqdm
 
     summaries = []
     with tqdm(total=len(jobs), desc="prepare", unit="seq", disable=not progress) as bar:
         if workers > 1 and len(jobs) > 1:
-            import multiprocessing as mp
 
             with mp.get_context("spawn" if os.name == "nt" else "fork").Pool(
                     workers, initializer=_worker_init, initargs=(os.getpid(),), maxtasksperchild=4) as pool:

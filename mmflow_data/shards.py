@@ -13,15 +13,18 @@ sample opens in O(1). Few, large datasets keep writing and reading fast.
 """
 from __future__ import annotations
 
+import io
 import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
+import h5py
 import numpy as np
 
 from .errors import UserError
-from .files import atomic_write
+from .files import atomic_write, safe_relative
 
 SCHEMA_VERSION = 4
 #: Versions the reader reads: 3 is 4 without label_margin_m and gt_error_bound_m (absent
@@ -123,6 +126,17 @@ class ShardError(UserError):
 FRAMES_GROUP = "frames"
 
 
+class SequenceRows(NamedTuple):
+    """The frames of one sequence as ``write_sequence_shard`` lays them out: frame
+    numbers ``ks`` (F,), their records ``recs``, points per frame ``counts`` (F,) and the
+    first row of each frame ``offset`` (F + 1,), in the concatenated per-point datasets."""
+
+    ks: list[int]
+    recs: list[dict]
+    counts: np.ndarray
+    offset: np.ndarray
+
+
 def write_sequence_shard(path: Path, frames: dict[int, dict[str, np.ndarray]], attrs: dict) -> None:
     """Write one sequence atomically (``atomic_write``). ``frames`` maps K to its arrays
     (FRAME_FIELDS, plus PAIR/PART fields when K+1 exists), ``"empty"`` and optionally
@@ -130,16 +144,16 @@ def write_sequence_shard(path: Path, frames: dict[int, dict[str, np.ndarray]], a
     ks = sorted(frames)
     recs = [frames[k] for k in ks]
     counts = np.array([len(r["points"]) for r in recs], np.int64)
-    offset = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    rows = SequenceRows(ks, recs, counts, np.concatenate([[0], np.cumsum(counts)]).astype(np.int64))
 
     def fill(f) -> None:
-        _write_frames_table(f, ks, recs, offset)
+        _write_frames_table(f, ks, recs, rows.offset)
         for name, fld in ALL_FIELDS.items():
             have = np.array([name in r for r in recs], bool)
             if have.any():
                 flag = f[FRAMES_GROUP]["present"].create_dataset(name, data=have)
                 flag.attrs.update(units="1", description=f"frame f has '{name}' (rows zero-filled where not)")
-                _write_field(f, path, name, fld, recs, ks, have, counts, offset)
+                _write_field(f, path, name, fld, rows, have)
         _write_root_attrs(f, attrs)
 
     atomic_write(path, hdf5_bytes(fill))
@@ -149,9 +163,7 @@ def hdf5_bytes(fill) -> bytes:
     """An HDF5 file built in memory by ``fill(h5py.File)``, as bytes. The disk sees only a
     plain write of the finished bytes: a full disk is then an ordinary OSError, never an
     HDF5 write failing half-way (which can crash the HDF5 library)."""
-    import io
 
-    import h5py
 
     buf = io.BytesIO()
     with h5py.File(buf, "w") as f:
@@ -162,7 +174,6 @@ def hdf5_bytes(fill) -> bytes:
 def _write_root_attrs(f, attrs: dict) -> None:
     """File attributes: name lists as string arrays, other lists and dicts as JSON, the
     layout, the schema version, and ``complete`` last."""
-    import h5py
 
     for key, val in attrs.items():
         if key in NAME_LIST_ATTRS:
@@ -178,7 +189,6 @@ def _write_root_attrs(f, attrs: dict) -> None:
 
 def _write_frames_table(f, ks: list[int], recs: list[dict], offset: np.ndarray) -> None:
     """The ``frames/`` group: k, offset, empty, has_flow, optional name, present/."""
-    import h5py
 
     g = f.create_group(FRAMES_GROUP)
     g["k"] = np.array(ks, np.int64)
@@ -193,10 +203,10 @@ def _write_frames_table(f, ks: list[int], recs: list[dict], offset: np.ndarray) 
     present.attrs["description"] = "present/<field>[f]: frame f has <field> (its rows are zero-filled otherwise)"
 
 
-def _write_field(f, path: Path, name: str, fld: Field, recs: list[dict], ks: list[int], have: np.ndarray,
-                 counts: np.ndarray, offset: np.ndarray) -> None:
+def _write_field(f, path: Path, name: str, fld: Field, rows: SequenceRows, have: np.ndarray) -> None:
     """One dataset: per-point rows concatenated over frames, or per-part rows stacked per
-    frame; rows of frames without the field are zero-filled."""
+    frame; rows of frames without the field (``have`` (F,) false) are zero-filled."""
+    ks, recs, counts, offset = rows
     per_point = name not in PART_FIELDS
     first = np.asarray(recs[int(np.argmax(have))][name])
     trail = fld.shape if per_point else first.shape
@@ -219,7 +229,6 @@ class ShardFile:
     def __init__(self, path: Path, in_memory: bool = False):
         """``in_memory``: read every per-point and per-part dataset whole once, so that frames
         are numpy slices (no HDF5 read or decompression per frame)."""
-        import h5py
 
         self.path = Path(path)
         self.memory: dict[str, np.ndarray] | None = None
@@ -326,7 +335,6 @@ def shard_root(shard: Path) -> Path | None:
 
 def read_attrs(path: Path) -> dict:
     """File attributes of a shard, JSON-decoded where they were encoded."""
-    import h5py
 
     try:
         f = h5py.File(path, "r")
@@ -437,7 +445,6 @@ _SAMPLE_KEYS = {"split": str, "sequence": str, "file": str, "k": int, "points": 
 def load_index(out_dir: Path) -> dict:
     """The index of a shard folder, checked: ShardError naming the file when it is
     missing, not JSON, of another version, or not shaped as this package writes it."""
-    from .files import safe_relative
 
     p = Path(out_dir) / INDEX_FILE
     if not p.is_file():

@@ -2,16 +2,19 @@
 truth (fidelity), and the Doppler check (sign and effective frame rate fitted on data)."""
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from . import skeleton as sk
-from .annotate import SOLVERS
+from .annotate import SOLVERS, blend_flow, error_terms, joint_distance, mesh_flow
 from .doppler import DopplerFit, fit_doppler, radial_directions
 from .errors import UserError
-from .mmbody import MmBodyRoot, Sequence
+from .mmbody import MmBodyRoot, Sequence, read_npz
 from .prepare import PrepareConfig, annotate_raw_pair, read_skin_weights, reference_vertex_parts
+from .shards import ShardDataset
 
 
 def _summary(x: np.ndarray) -> dict:
@@ -33,7 +36,6 @@ def shard_stats(out_dir: Path) -> dict:
     """Samples per split, points per sample, flow magnitude (mm), counts per part (or per
     label, with the source's own names), and, where the synthetic truth is stored, the
     ground truth's own error per part (mm)."""
-    from .shards import ShardDataset
 
     ds = ShardDataset(out_dir)
     field, names = label_names(ds.attrs()) if len(ds) else ("part", list(sk.PART_NAMES))
@@ -111,7 +113,6 @@ def groundtruth_fidelity(raw_root: Path, cfg: PrepareConfig = PrepareConfig(), m
                          solvers=SOLVERS) -> dict:
     """Error |s_i - true displacement| (mm) of each solver's ground truth on synthetic data
     with a truth sidecar, overall and per part, over up to ``max_pairs`` pairs."""
-    from dataclasses import replace
 
     pairs = _truth_pairs(raw_root, max_pairs)
     parts = _SequenceParts(cfg)
@@ -141,10 +142,7 @@ def pair_error_terms(seq: Sequence, k: int, cfg: PrepareConfig, vertex_part: np.
     """One synthetic pair: the error terms of ``annotate.error_terms`` (mm, per valid body
     return) for the configured solver, the errors of the rigid, mesh and blend flows,
     the label, true part and joint distance of each return. None without a truth sidecar."""
-    from scipy.spatial import cKDTree
 
-    from .annotate import blend_flow, error_terms, joint_distance, mesh_flow
-    from .mmbody import read_npz
 
     rec, ma, mb, _ = annotate_raw_pair(seq, k, cfg, vertex_part)
     if "flow_true" not in rec:
@@ -174,7 +172,6 @@ def fidelity_decomposition(raw_root: Path, cfg: PrepareConfig = PrepareConfig(),
     causes (wrong label, non-rigid skin, the return's offset; ``annotate.error_terms``),
     overall, per part and per distance to the nearest joint; and the errors of the rigid,
     mesh and blend flows, with the goals marked."""
-    from dataclasses import replace
 
     pairs = _truth_pairs(raw_root, max_pairs)
     parts = _SequenceParts(cfg)
@@ -255,7 +252,6 @@ def doppler_check(path: Path, cfg: PrepareConfig = PrepareConfig(), max_pairs: i
         raise UserError(f"--split {split!r}: expected one of {', '.join(DOPPLER_CHECK_SPLITS)}")
     vs, gs = [], []
     if (path / "index.json").is_file():
-        from .shards import ShardDataset
 
         ds = ShardDataset(path, None if split == "all" else split)
         if len(ds) and not ds.has_doppler:

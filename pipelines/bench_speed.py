@@ -7,17 +7,36 @@ the ratio. Timings belong here, never in the test suite.
 """
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import click
 import numpy as np
+import torch
 
+from diff_model import kan, neighbors
+from diff_model.config import CONFIGS
+from diff_model.data import context_offsets
+from diff_model.flot import FLOT
+from diff_model.flow_matching import flow_matching_loss, sample_flow
+from diff_model.kernels import cpp_extension
+from diff_model.methods import build_model, model_loss, predictor_for
+from diff_model.neighbors import CHUNK, knn
+from diff_model.network import DiFF
+from diff_model.train import _autocast, make_optimizer, resolve_device
 from mmflow_data.errors import GuardedCommand
+from mmflow_data.files import atomic_write
+from mmflow_data.prepare import PrepareConfig, prepare
+from mmflow_data.synth import SynthConfig, synthesize
+
+from .report_blocks import machine_info, write_json
 
 
 def median_times(fns, repeats: int = 5, warmup: int = 2, sync=None) -> list[float]:
@@ -61,14 +80,12 @@ class unfused_neighbours:
     kNN by chunked cdist + topk. For the "against" column only."""
 
     def __enter__(self):
-        from diff_model import kan, neighbors
 
         self.saved = kan.KANLayer.activate_max, neighbors.backend_for
         kan.KANLayer.activate_max = kan.KANLayer.activate_max_unfused
         neighbors.backend_for = lambda x: "eager"
 
     def __exit__(self, *exc):
-        from diff_model import kan, neighbors
 
         kan.KANLayer.activate_max, neighbors.backend_for = self.saved
 
@@ -81,9 +98,6 @@ def median_time(fn, repeats: int = 5, warmup: int = 2) -> float:
 def run_fresh(code: str):
     """Run ``code`` in a new Python process at the repository root and return the JSON it
     prints; RuntimeError with the end of its stderr when it fails."""
-    import json
-    import subprocess
-    import sys
 
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          cwd=Path(__file__).resolve().parents[1])
@@ -93,9 +107,7 @@ def run_fresh(code: str):
 
 
 def bench_rational(rows: int, repeats: int) -> list[dict]:
-    import torch
 
-    from diff_model import kan
 
     x = torch.randn(rows, 64, requires_grad=True)
     r = kan.Rational(64)
@@ -126,10 +138,7 @@ def bench_rational(rows: int, repeats: int) -> list[dict]:
 def bench_neighbour_block(repeats: int, batch: int = 16, n: int = 512, k: int = 24, width: int = 64) -> list[dict]:
     """The encoder's neighbour block (LayerNorm, rational, max over k) forward + backward:
     the fused C++ kernel against gather + LayerNorm + rational + max in plain PyTorch."""
-    import torch
 
-    from diff_model import kan
-    from diff_model.neighbors import knn
 
     torch.manual_seed(0)
     layer = kan.KANLayer(width, width)
@@ -154,12 +163,7 @@ def bench_neighbour_block(repeats: int, batch: int = 16, n: int = 512, k: int = 
 
 
 def bench_inference(sizes, repeats: int, steps: int = 10) -> list[dict]:
-    import torch
 
-    from diff_model.config import CONFIGS
-    from diff_model.flot import FLOT
-    from diff_model.flow_matching import sample_flow
-    from diff_model.network import DiFF
 
     torch.manual_seed(0)
     diff = DiFF(CONFIGS["paper"].model).eval()
@@ -199,7 +203,6 @@ def bench_inference_fresh_process(n: int, repeats: int) -> list[dict]:
 def random_pair_batch(batch: int, n_points: int, device="cpu") -> dict:
     """A random batch of pairs (a body-sized blob 3.5 m from the radar, flows of about 1 cm)
     for timing training steps."""
-    import torch
 
     p1 = torch.randn(batch, n_points, 3, device=device) * 0.3 + torch.tensor([0.0, 3.5, 0.0], device=device)
     return {"pc1": p1, "pc2": p1 + 0.01 * torch.randn_like(p1), "feat1": torch.randn(batch, n_points, 2, device=device),
@@ -211,12 +214,7 @@ def random_pair_batch(batch: int, n_points: int, device="cpu") -> dict:
 def training_step(n_points: int = 512, batch: int = 16, device: str = "cpu", amp: str = "off",
                   compile_decoder: bool = False):
     """One AdamW step of the paper model on a random batch, as a closure."""
-    import torch
 
-    from diff_model.config import CONFIGS
-    from diff_model.flow_matching import flow_matching_loss
-    from diff_model.network import DiFF
-    from diff_model.train import _autocast, make_optimizer
 
     cfg = CONFIGS["paper"]
     torch.manual_seed(0)
@@ -255,12 +253,7 @@ def temporal_training_step(config: str, n_points: int, batch: int, runs: bool = 
     windows, as a closure: the temporal one also encodes its context frames. ``runs``: the
     batch is one run of consecutive pairs (``TrainConfig.run_batches``), whose shared
     frames carry one key, so that each is encoded once."""
-    import torch
 
-    from diff_model.config import CONFIGS
-    from diff_model.data import context_offsets
-    from diff_model.methods import build_model, model_loss
-    from diff_model.train import make_optimizer
 
     cfg = CONFIGS[config]
     torch.manual_seed(0)
@@ -312,8 +305,6 @@ def bench_temporal(repeats: int, n_points: int = 512, batch: int = 16, base: str
     """The temporal models' training step and their inference per pair (a sequence's
     pairs in order, each context frame encoded once), each against the two-frame model,
     interleaved repeat by repeat."""
-    from diff_model.config import CONFIGS
-    from diff_model.methods import build_model, predictor_for
 
     rows = []
     names = [base, f"{base}-t-causal", f"{base}-t-centred"]
@@ -339,10 +330,7 @@ def bench_temporal(repeats: int, n_points: int = 512, batch: int = 16, base: str
 
 
 def bench_knn(n: int, repeats: int) -> list[dict]:
-    import torch
 
-    from diff_model.kernels import cpp_extension
-    from diff_model.neighbors import CHUNK, knn
 
     q = torch.randn(1, n, 3)
     with kernels("eager"):
@@ -363,7 +351,6 @@ def bench_knn(n: int, repeats: int) -> list[dict]:
 def prepare_rates(tmp: Path, repeats: int) -> dict:
     """Pairs/s of ``prepare`` on TMP/raw (1 and 2 workers) and TMP/raw_no_truth (1 worker),
     median of ``repeats`` runs each."""
-    from mmflow_data.prepare import PrepareConfig, prepare
 
     rates = {}
     for raw, workers in (("raw", 1), ("raw_no_truth", 1), ("raw", 2)):
@@ -388,7 +375,6 @@ def prepare_rates_in_fresh_process(tmp: Path, repeats: int) -> dict:
 
 
 def bench_data(repeats: int, frames: int = 50, sequences: int = 6) -> list[dict]:
-    from mmflow_data.synth import SynthConfig, synthesize
 
     out = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -455,12 +441,7 @@ def peak_memory_unfused(n: int = 4096) -> list[dict]:
 
 def bench_gpu_inference(dev, repeats: int, n: int = 512, steps: int = 10) -> list[dict]:
     """DiFF (paper model) against our FLOT on one GPU, batch 1."""
-    import torch
 
-    from diff_model.config import CONFIGS
-    from diff_model.flot import FLOT
-    from diff_model.flow_matching import sample_flow
-    from diff_model.network import DiFF
 
     torch.manual_seed(0)
     diff, flot = DiFF(CONFIGS["paper"].model).to(dev).eval(), FLOT().to(dev).eval()
@@ -477,7 +458,6 @@ def bench_gpu_inference(dev, repeats: int, n: int = 512, steps: int = 10) -> lis
 def bench_gpu_training(dev, repeats: int) -> list[dict]:
     """Training samples/s of the paper model (N = 512, batch 16) on one GPU: float32,
     bf16 autocast and the compiled decoder."""
-    import torch
 
     rows = []
     for amp, comp in (("off", False), ("bf16", False), ("off", True)):
@@ -495,11 +475,7 @@ def bench_gpu_training(dev, repeats: int) -> list[dict]:
 
 def bench_gpu_memory(dev, n: int = 4096) -> list[dict]:
     """Peak GPU memory of DiFF inference (paper model, N = n, batch 1)."""
-    import torch
 
-    from diff_model.config import CONFIGS
-    from diff_model.flow_matching import sample_flow
-    from diff_model.network import DiFF
 
     model = DiFF(CONFIGS["paper"].model).to(dev).eval()
     p = torch.randn(1, n, 3, device=dev) * 0.3 + torch.tensor([0.0, 3.5, 0.0], device=dev)
@@ -517,12 +493,7 @@ def bench_gpu_memory(dev, n: int = 4096) -> list[dict]:
 def bench_ddp_smoke(device: str, workdir: Path) -> list[dict]:
     """A 2-process torchrun training of the tiny config on small synthetic shards (both
     processes share the one GPU when only one is present)."""
-    import json
-    import subprocess
-    import sys
 
-    from mmflow_data.prepare import PrepareConfig, prepare
-    from mmflow_data.synth import SynthConfig, synthesize
 
     synthesize(workdir / "raw", SynthConfig(train_sequences=2, test_sequences=1, frames=8, seed=3), progress=False)
     prepare(workdir / "raw", workdir / "shards", PrepareConfig(), progress=False)
@@ -541,9 +512,7 @@ def bench_ddp_smoke(device: str, workdir: Path) -> list[dict]:
 
 def run_gpu_suite(device: str, repeats: int) -> list[dict]:
     """Every GPU row (about 3 minutes on one card)."""
-    import torch
 
-    from diff_model.train import resolve_device
 
     dev = resolve_device(device)
     if dev.type != "cuda":
@@ -560,9 +529,7 @@ def _fmt(v, spec=".2f"):
 
 
 def write_table(rows: list[dict], info: dict, out_dir: Path, command: str, stem: str = "speed") -> Path:
-    from mmflow_data.files import atomic_write
 
-    from .report_blocks import write_json
 
     lines = ["# Speed benchmark", "", f"Command: `{command}`", "",
              f"Machine: {info['machine']}; {info['processor']}; device {info['device']}; torch {info['torch']}; "
@@ -594,9 +561,7 @@ def write_table(rows: list[dict], info: dict, out_dir: Path, command: str, stem:
                    "FLOT, training samples/s (float32, bf16, --compile), peak memory at N=4096, a 2-process DDP run.")
 def main(out, repeats, rational_rows, sizes, skip_data, quick, device):
     """Time the hot paths and write OUT/speed.md and speed.json (speed_gpu.* with --device cuda)."""
-    import sys
 
-    from .report_blocks import machine_info
 
     command = "python -m pipelines.bench_speed " + " ".join(sys.argv[1:])
     if device != "cpu":

@@ -12,17 +12,47 @@ from __future__ import annotations
 
 import json
 import shlex
+import shutil
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import click
 
-from diff_model.config import CAUSAL_WINDOW, CENTRED_WINDOW, temporal_fields
+from diff_model.config import CAUSAL_WINDOW, CENTRED_WINDOW, RunOptions, from_dict, load_config, temporal_fields
 from diff_model.intervals import curve_intervals, method_intervals, paired_against, per_pair_columns, per_subject_table
+from diff_model.metrics import confidence_table, segmentation_accuracy, table_ii
 from mmflow_data.errors import GuardedCommand
 from mmflow_data.files import atomic_write
+from mmflow_data.milliflow import import_milliflow
+from mmflow_data.prepare import PrepareConfig, prepare
+from mmflow_data.stats import (
+    MEDIAN_GOAL_TIMES_OFFSET,
+    P95_BEFORE_MM,
+    P95_GOAL_CUT,
+    fidelity_decomposition,
+    groundtruth_fidelity,
+)
+from mmflow_data.synth import SynthConfig, synthesize
+from mmflow_data.synth.milliflow_fixture import write_fixture
+from mmflow_data.synth.write import scene_splits
 
+from .report_blocks import (
+    against_prior,
+    against_spread,
+    cumulative_epe_plot,
+    curve_rows,
+    interval_rows,
+    log_axes,
+    machine_info,
+    output_scale,
+    per_subject_rows,
+    pyplot,
+    save_figure,
+    steps_plot,
+    verdict,
+    write_json,
+)
 from .track_windows import window_curve, window_rows
 from .uncertainty import reliability_plot, spread_rows, spread_study
 
@@ -70,12 +100,10 @@ ABLATION_ROWS = {"DiFF": "DiFF (full model)", "DiFF w/o Doppler prior": "w/o Dop
 
 def _milliflow_section(out: Path, shards: Path, epochs: int | None, seed: int, progress: bool) -> dict:
     """DiFF on the milliFlow format: the oracle radial prior (the paper's Table I) and Gaussian."""
+    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     from diff_model.baselines import NearestTarget, ZeroFlow
-    from diff_model.config import load_config
     from diff_model.evaluate import DiFFPredictor, evaluate
     from diff_model.train import CHECKPOINT, model_from_checkpoint, train_unless_finished
-    from mmflow_data.milliflow import import_milliflow
-    from mmflow_data.synth.milliflow_fixture import write_fixture
 
     raw, mf = out / "milliflow_raw", out / "milliflow_shards"
     if not (mf / "index.json").exists():
@@ -86,7 +114,8 @@ def _milliflow_section(out: Path, shards: Path, epochs: int | None, seed: int, p
     for prior in ("radial_gt", "gaussian"):
         cfg = load_config("milliflow", epochs=epochs, seed=seed, prior=prior, eval_prior=prior)
         run = out / "runs" / f"milliflow_{prior}"
-        train_unless_finished(mf, cfg, run, f"train DiFF on the milliFlow format, prior {prior}", progress=progress)
+        train_unless_finished(mf, cfg, run, f"train DiFF on the milliFlow format, prior {prior}",
+                              RunOptions(progress=progress))
         model, mcfg = model_from_checkpoint(run / CHECKPOINT)
         p = DiFFPredictor(model, mcfg, prior)
         preds[p.name if prior != "gaussian" else "DiFF (no Doppler: Gaussian start)"] = p
@@ -146,12 +175,7 @@ def run_benchmark(out: Path, train_subjects: int = BENCH_TRAIN_SUBJECTS, test_su
                   diff_seeds: int = 2) -> Path:
     """Every step of the benchmark into ``out`` (resumable); returns the report's path.
     ``variants``: the VARIANTS trained (DiFF always); ``diff_seeds``: seeds of the full model."""
-    from diff_model.config import load_config
-    from mmflow_data.prepare import PrepareConfig, prepare
-    from mmflow_data.stats import fidelity_decomposition, groundtruth_fidelity
-    from mmflow_data.synth import SynthConfig
 
-    from .report_blocks import machine_info, output_scale
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -213,7 +237,6 @@ def render_from_results(out: Path, publish: Path | None = None, command: str | N
     """report.md and its plots again from ``out/results.json`` (or its content
     ``results``) alone (its per-pair columns give back every method's per-sample rows):
     nothing is trained, predicted or scored."""
-    from diff_model.config import from_dict
 
     res = results if results is not None else json.loads((Path(out) / "results.json").read_text())
     pairs, columns = res["per_pair"]["pairs"], res["per_pair"]["methods"]
@@ -228,7 +251,6 @@ def render_from_results(out: Path, publish: Path | None = None, command: str | N
 def write_split(out: Path, scfg) -> Path:
     """The split file of the benchmark's root: train subjects train, test/lab1 test, the
     VAL_SCENE subjects val."""
-    from mmflow_data.synth.write import scene_splits
 
     return atomic_write(out / "split.json", scene_splits(scfg, {VAL_SCENE: "val"}))
 
@@ -260,9 +282,7 @@ def logged_training_seconds(out: Path) -> float:
 
 def synthesise_once(out: Path, raw: Path, shards: Path, scfg, progress: bool) -> dict | None:
     """The synthetic root, made once per benchmark folder (``raw.done`` marks it)."""
-    import shutil
 
-    from mmflow_data.synth import synthesize
 
     stamp = out / "raw.done"
     if stamp.exists():
@@ -291,13 +311,14 @@ def training_plan(variants, diff_seeds: int, seed: int) -> dict:
 def train_variants(out: Path, shards: Path, base, plan: dict, progress: bool):
     """Every ``plan`` entry trained (unless finished) from ``base``: name -> (model,
     config, test-time prior), their configs, and the logs of trainings run now."""
+    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     from diff_model.train import CHECKPOINT, model_from_checkpoint, train_unless_finished
 
     trained, configs, train_logs = {}, {}, {}
     for name, (over, prior) in plan.items():
         cfg = _variant_config(base, over)
         run = variant_run(out, name)
-        last = train_unless_finished(shards, cfg, run, f"train {name}", progress=progress)
+        last = train_unless_finished(shards, cfg, run, f"train {name}", RunOptions(progress=progress))
         if last is not None:
             train_logs[name] = last
         model, cfg = model_from_checkpoint(run / CHECKPOINT)
@@ -309,6 +330,7 @@ def train_variants(out: Path, shards: Path, base, plan: dict, progress: bool):
 def evaluate_all(trained: dict, shards: Path, progress: bool):
     """Every trained method, DiFF from the oracle radial prior (labelled so) and the
     untrained baselines on the test split; returns the results and the oracle's name."""
+    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     from diff_model.baselines import UNTRAINED
     from diff_model.evaluate import DiFFPredictor, evaluate
     from diff_model.methods import predictor_for
@@ -327,6 +349,7 @@ def temporal_predictors(trained: dict) -> dict:
     """For every trained temporal DiFF, named with its protocol and window: the model,
     its track start alone (predicted labels, no flow network), and the hand-built track
     on the shards' own labels (an oracle, named so), over the same window."""
+    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     from diff_model.baselines import PartTrack
     from diff_model.methods import predictor_for
 
@@ -341,9 +364,9 @@ def temporal_predictors(trained: dict) -> dict:
 def segmentation_scores(trained: dict, shards: Path) -> dict:
     """Each temporal DiFF's part-label accuracy on frame K of every test pair, overall
     and per part (``diff_model.metrics.segmentation_accuracy``), keyed by the model's name."""
+    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     from diff_model.data import open_split
     from diff_model.methods import predictor_for
-    from diff_model.metrics import segmentation_accuracy
 
     ds = open_split(shards, "test")
     names = list(ds.attrs().get("part_names", []))
@@ -357,6 +380,7 @@ def segmentation_scores(trained: dict, shards: Path) -> dict:
 
 def steps_sweep(model, cfg, shards: Path, sweep_steps, sweep_samples: int) -> dict:
     """EPE3D and time per sample of DiFF against the number of Euler steps."""
+    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     from diff_model.evaluate import DiFFPredictor, evaluate
 
     sweep = {}
@@ -388,7 +412,6 @@ def tail_rows(rows: dict) -> list[str]:
 
 def learning_curves_plot(curves: dict, out_png: Path) -> Path:
     """Validation EPE3D after every epoch of each trained method, and the Doppler prior's."""
-    from .report_blocks import log_axes, pyplot, save_figure
 
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
@@ -408,7 +431,6 @@ def _stat(v: dict) -> str:
 def decomposition_rows(dec: dict) -> list[str]:
     """The fidelity decomposition as Markdown: causes per solver, the three flow rules
     with the goals, the error against distance to the nearest joint, the worst parts."""
-    from mmflow_data.stats import MEDIAN_GOAL_TIMES_OFFSET, P95_BEFORE_MM, P95_GOAL_CUT
 
     md = ["Each return's error splits exactly into (a) *label*: the wrong part's motion, (b) *skin*: the rigid "
           "part transform applied to the true surface point against that point's true motion, (c) *offset*: "
@@ -452,7 +474,6 @@ def confidence_rows(dec: dict, aggregates: dict) -> list[str]:
     """How far each return's ground truth can be trusted: the coverage of gt_error_bound_m
     against the synthetic truth (kinematic solver, rigid rule), where the wrong labels lie
     by label margin, and every method on the trusted and the mislabel-prone returns."""
-    from diff_model.metrics import confidence_table
 
     c = dec["solvers"].get("kinematic", {}).get("confidence")
     if not c:
@@ -495,7 +516,6 @@ def ablation_judgement(d: float, spread: float, seeds: int, paired: dict | None)
     """An ablation against the full model: beyond the seed spread, and (with ``paired``,
     its difference to DiFF on the same test pairs) beyond the paired interval over test
     subjects; 'worse' or 'better' only when both say so."""
-    from .report_blocks import against_spread
 
     if seeds < 2:
         return f"{d:+.2f} mm (one seed of the full model: no spread to judge by)"
@@ -533,7 +553,6 @@ def ablation_rows(aggregates: dict, pairs: dict | None = None) -> list[str]:
 
 def milliflow_rows(mf: dict) -> list[str]:
     """The Table I section: DiFF on the milliFlow format."""
-    from diff_model.metrics import table_ii
 
     return ["## Table I layout: milliFlow format", "",
             "The same synthetic pairs written in the milliFlow release format (at most 100 points per cloud, "
@@ -584,7 +603,6 @@ def temporal_rows(honest: dict, intervals: dict | None, segmentation: dict) -> l
 def two_frame_verdict(honest: dict) -> str:
     """The two-frame DiFF against the baselines that see the same two frames; the
     temporal rows, which see more, are compared in their own section."""
-    from .report_blocks import verdict
 
     two_frame = {k: v for k, v in honest.items() if not k.startswith("part track")}
     temporal = len(two_frame) < len(honest) or any(k.startswith("DiFF-T") for k in honest)
@@ -595,20 +613,8 @@ def two_frame_verdict(honest: dict) -> str:
 def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_name: str, res: dict,
                            publish: Path | None) -> Path:
     """report.md, the plots and results.json (with the aggregates), copied to ``publish``."""
-    import shutil
 
-    from diff_model.metrics import table_ii
-    from mmflow_data.files import atomic_write
 
-    from .report_blocks import (
-        against_prior,
-        cumulative_epe_plot,
-        curve_rows,
-        interval_rows,
-        per_subject_rows,
-        steps_plot,
-        write_json,
-    )
 
     aggregates = {k: v["aggregate"] for k, v in results.items()}
     honest = {k: v for k, v in aggregates.items() if "oracle" not in k and not k.startswith(SEED_RUN)}

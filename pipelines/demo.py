@@ -6,13 +6,35 @@ training (the 'cpu' config) -> evaluation against baselines -> report.md with pl
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from pathlib import Path
 
 import click
 
+from diff_model.config import RunOptions, load_config
 from diff_model.intervals import curve_intervals, method_intervals, per_pair_columns, per_subject_table
+from diff_model.metrics import table_ii
+from diff_model.uncertainty import spread_radius
 from mmflow_data.errors import GuardedCommand
+from mmflow_data.files import atomic_write
+from mmflow_data.inspection import format_part_table, part_table, plot_frame, view_raw_pair
+from mmflow_data.mmbody import MmBodyRoot
+from mmflow_data.prepare import PrepareConfig, prepare
+from mmflow_data.synth import SynthConfig, synthesize
+from mmflow_data.synth.write import scene_splits
+
+from .report_blocks import (
+    against_prior,
+    cumulative_epe_plot,
+    curve_rows,
+    interval_rows,
+    machine_info,
+    per_subject_rows,
+    prediction_plot,
+    verdict,
+    write_json,
+)
 
 #: The demo's data and training: many short train subjects, since the model study found
 #: DiFF's gain over its prior to grow with the number of training pairs, and frames of one
@@ -56,8 +78,6 @@ def run_demo(out: Path, train_sequences: int = DEMO_TRAIN_SUBJECTS, test_scenes=
              progress: bool = True, test_sequences: int = 1, test_frames: int | None = DEMO_TEST_FRAMES) -> Path:
     """Every step of the demo into ``out`` (which the demo owns: reruns replace it);
     returns the report's path."""
-    from diff_model.config import load_config
-    from mmflow_data.synth import SynthConfig
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -81,12 +101,7 @@ def run_demo(out: Path, train_sequences: int = DEMO_TRAIN_SUBJECTS, test_scenes=
 
 def make_data(raw: Path, shards: Path, scfg, progress: bool) -> tuple[dict, dict]:
     """Synthesise the raw root anew and prepare its shards from scratch."""
-    import shutil
 
-    from mmflow_data.files import atomic_write
-    from mmflow_data.prepare import PrepareConfig, prepare
-    from mmflow_data.synth import synthesize
-    from mmflow_data.synth.write import scene_splits
 
     syn = synthesize(raw, scfg, overwrite=True, progress=progress)
     click.echo("[demo] 2/6 prepare shards")
@@ -97,8 +112,6 @@ def make_data(raw: Path, shards: Path, scfg, progress: bool) -> tuple[dict, dict
 
 def inspect_one_frame(raw: Path, k: int, out: Path):
     """The per-part view, plot and table of pair (k, k+1) of the first sequence."""
-    from mmflow_data.inspection import format_part_table, part_table, plot_frame, view_raw_pair
-    from mmflow_data.mmbody import MmBodyRoot
 
     view = view_raw_pair(MmBodyRoot(raw).sequences[0], k)
     return view, plot_frame(view, out / "part_transforms.png"), format_part_table(part_table(view), "kinematic")
@@ -106,13 +119,15 @@ def inspect_one_frame(raw: Path, k: int, out: Path):
 
 def train_fresh(shards: Path, cfg, run: Path, progress: bool) -> dict:
     """Train from scratch into ``run`` (the demo's own folder)."""
+    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     from diff_model.train import train
 
-    return train(shards, cfg, run, progress=progress, overwrite=True)
+    return train(shards, cfg, run, RunOptions(progress=progress), overwrite=True)
 
 
 def evaluate_run(shards: Path, run: Path, progress: bool):
     """DiFF from the measured Doppler prior and the untrained baselines on the test split."""
+    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     from diff_model.baselines import UNTRAINED
     from diff_model.evaluate import DiFFPredictor, evaluate
     from diff_model.train import model_from_checkpoint
@@ -126,23 +141,10 @@ def evaluate_run(shards: Path, run: Path, progress: bool):
 def write_demo_report(out, shards, scfg, syn, prep, cfg, last, preds, results, view, parts_png, table,
                       total_s: float) -> Path:
     """report.md with its plots, and results.json."""
+    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     from diff_model.data import open_split
     from diff_model.evaluate import DiFFPredictor
-    from diff_model.metrics import table_ii
-    from diff_model.uncertainty import spread_radius
-    from mmflow_data.files import atomic_write
 
-    from .report_blocks import (
-        against_prior,
-        cumulative_epe_plot,
-        curve_rows,
-        interval_rows,
-        machine_info,
-        per_subject_rows,
-        prediction_plot,
-        verdict,
-        write_json,
-    )
 
     cum_png = cumulative_epe_plot(results, out / "cumulative_epe.png", "Cumulative per-sample EPE3D (test split)")
     test = open_split(shards, "test")

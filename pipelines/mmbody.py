@@ -12,7 +12,13 @@ from pathlib import Path
 
 import click
 
+from diff_model.config import RunOptions, load_config
+from diff_model.metrics import table_ii
 from mmflow_data.errors import GuardedCommand
+from mmflow_data.files import atomic_write
+from mmflow_data.prepare import PrepareConfig, prepare
+
+from .report_blocks import cumulative_epe_plot, machine_info, write_json
 
 
 @click.command(cls=GuardedCommand, context_settings={"help_option_names": ["-h", "--help"]})
@@ -38,15 +44,11 @@ def main(raw_root, out, config, split, epochs, workers, fps, doppler_sign, steps
 def run_mmbody(raw_root: Path, out: Path, config: str = "paper", split: str = "paper", epochs: int | None = None,
                workers: int = 1, fps: float = 30.0, doppler_sign: float = 1.0, steps: int = 10,
                device: str | None = None, progress: bool = True) -> Path:
+    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     from diff_model.baselines import UNTRAINED
-    from diff_model.config import load_config
     from diff_model.evaluate import DiFFPredictor, evaluate, write_report
-    from diff_model.metrics import table_ii
     from diff_model.train import CHECKPOINT, model_from_checkpoint, resolve_device, train_unless_finished
-    from mmflow_data.files import atomic_write
-    from mmflow_data.prepare import PrepareConfig, prepare
 
-    from .report_blocks import cumulative_epe_plot, machine_info, write_json
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -56,8 +58,8 @@ def run_mmbody(raw_root: Path, out: Path, config: str = "paper", split: str = "p
                    workers=workers, progress=progress)
     cfg = load_config(config, epochs=epochs)
     ck = run / CHECKPOINT
-    if train_unless_finished(shards, cfg, run, f"train DiFF, '{cfg.name}' config", device=device,
-                             progress=progress) is None:
+    if train_unless_finished(shards, cfg, run, f"train DiFF, '{cfg.name}' config",
+                             RunOptions(device=device, progress=progress)) is None:
         click.echo(f"[mmbody] training already finished ({ck})")
     click.echo("[mmbody] evaluate on the test split (measured Doppler prior)")
     dev = resolve_device(device)

@@ -96,6 +96,7 @@ def steps_plot(sweep: dict, out_png: Path) -> Path:
 
 
 def machine_info() -> dict:
+    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     import torch
 
     try:
@@ -152,6 +153,7 @@ def against_prior(aggregates: dict, model: str = "DiFF", prior: str = "doppler",
 def output_scale(run_dir: Path, shards: Path, split: str, pairs: int = 60) -> float:
     """Mean |predicted flow| / mean |ground truth| of the run's last checkpoint on up to
     ``pairs`` evenly spaced pairs of ``split`` (1.0 when the output has the right scale)."""
+    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     from diff_model.data import open_split
     from diff_model.methods import predictor_for
     from diff_model.train import model_from_checkpoint

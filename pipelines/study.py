@@ -12,6 +12,8 @@ land in OUT/study.json after every run.
 from __future__ import annotations
 
 import json
+import shlex
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,70 +21,17 @@ from pathlib import Path
 import click
 import numpy as np
 
-from mmflow_data.errors import GuardedCommand
+from diff_model.config import RunOptions, from_dict
+from diff_model.intervals import VAL_PER_PAIR, paired_ratio_interval
+from diff_model.metrics import segmentation_accuracy
+from mmflow_data.errors import GuardedCommand, UserError
+from mmflow_data.prepare import PrepareConfig, prepare
+from mmflow_data.synth import RadarConfig, SynthConfig, synthesize
+from mmflow_data.synth.write import scene_splits
 
-#: factor -> settings: (label, config overrides, dataset name). The first factor's first
-#: setting is the default every other one is compared against.
-FACTORS: dict[str, list[tuple[str, dict, str]]] = {
-    "default": [("cpu config", {}, "base")],
-    # the committed runs' default trained from radial_gt_noisy and saw centred xyz + r_hat; the default has
-    # since gone back to centred xyz, so 'centred xyz (the paper)' now repeats the default in a new study
-    "training prior": [("radial_gt (the paper)", {"prior": "radial_gt"}, "base"),
-                       ("doppler (the authors' code)", {"prior": "doppler"}, "base")],
-    "input geometry": [("centred xyz (the paper)", {"model": {"input_geometry": "centred"}}, "base"),
-                       ("absolute xyz", {"model": {"input_geometry": "absolute"}}, "base")],
-    "warping": [("backward (PC-Warp)", {"model": {"warp": "backward"}}, "base")],
-    # growing pairs at 15 frames each (the default is 48 x 15) ...
-    "data: subjects": [(f"{n} subjects x 15 frames", {}, f"s{n}_f15") for n in (16, 128)],
-    # ... and equal pairs from fewer or more subjects: 16 x 45 against the default, 448 x 5 against 128 x 15
-    "data: frames": [("16 subjects x 45 frames", {}, "s16_f45"), ("448 subjects x 5 frames", {}, "s448_f5")],
-    "radar": [("ideal radar (exact hits)", {}, "ideal")],
-    # does the largest dataset gain from longer training (its curve still falls at the budget)?
-    "training length": [("128 subjects x 15 frames, 3x the samples", {"budget_x": 3}, "s128_f15")],
-    "decoder widths": [("512 -> 256", {"model": {"decoder_widths": [512, 256]}}, "base")],
-    "features": [("xyz only (no velocity, power)", {"model": {"use_features": False}}, "base")],
-    "sigma": [(f"sigma {s:g}", {"sigma": s}, "base") for s in (0.1, 0.001)],
-    "FLOT": [("FLOT, same protocol", {"method": "flot"}, "base")],
-}
-
-#: The paper's two-frame DiFF as overrides of a temporal config (the temporal fields back at their defaults).
-TWO_FRAME_OVERRIDES = {"method": "diff", "seg_weight": 0.0,
-                       "model": {"window_offsets": [1], "parts": 0, "track_gain": 0.0, "multi_frame_cost": False}}
-
-#: The temporal study (a temporal base config, e.g. ``--config cpu-t-centred``): each
-#: component of temporal DiFF changed against the temporal default, and the two-frame
-#: model on the same data. The default's label is filled in by ``factors_for``.
-TEMPORAL_FACTORS: dict[str, list[tuple[str, dict, str]]] = {
-    "default": [("", {}, "base")],
-    "track start": [("no track start (lambda 0)", {"model": {"track_gain": 0.0}}, "base")],
-    "segmentation loss": [("no segmentation loss (weight 0)", {"seg_weight": 0.0}, "base"),
-                          ("weight 1e-4 (10x the default)", {"seg_weight": 1e-4}, "base")],
-    "two frames": [("the paper's two-frame DiFF, same data", TWO_FRAME_OVERRIDES, "base")],
-    "multi-frame cost volume": [("multi-frame cost volume on", {"model": {"multi_frame_cost": True}}, "base")],
-}
-
-
-def is_temporal(config: str) -> bool:
-    """Whether a named base config is temporal DiFF (method diff-t)."""
-    from diff_model.config import CONFIGS
-
-    return config in CONFIGS and CONFIGS[config].method == "diff-t"
-
-
-def factors_for(config: str) -> dict[str, list[tuple[str, dict, str]]]:
-    """The factors of a study over ``config``: ``FACTORS`` for a two-frame base config
-    (default label 'cpu config'), ``TEMPORAL_FACTORS`` for a temporal one (default label
-    '<config> config')."""
-    if not is_temporal(config):
-        return FACTORS
-    return {**TEMPORAL_FACTORS, "default": [(default_label(config), {}, "base")]}
-
-
-def default_label(config: str) -> str:
-    """The default's setting label in a study over ``config`` ('cpu config' for the two-frame
-    studies, whatever their base config, so that their study.json files stay resumable)."""
-    return f"{config} config" if is_temporal(config) else "cpu config"
-
+from .report_blocks import output_scale, write_json
+from .study_factors import FACTORS, TEMPORAL_FACTORS, factors_for
+from .study_report import write_study_report
 
 #: The synthetic radar before its calibration to the real frame (angle spread, no range or
 #: Doppler spread, whole body visible): the first study ran on it, so its datasets use it.
@@ -120,9 +69,6 @@ def make_dataset(out: Path, name: str, data: StudyData, progress: bool) -> Path:
     test/lab2 -> test (unseen subjects in both). Every dataset of one study has the same
     validation and test subjects (``SynthConfig.test_frames``, seed keys apart from the
     train subjects'), so their scores compare directly."""
-    from mmflow_data.prepare import PrepareConfig, prepare
-    from mmflow_data.synth import RadarConfig, SynthConfig, synthesize
-    from mmflow_data.synth.write import scene_splits
 
     shards = out / "data" / name / "shards"
     if (shards / "index.json").exists():
@@ -150,7 +96,6 @@ def run_config(overrides: dict, seed: int, pairs: int, data: StudyData, base_nam
     """The training config of one run: the base config, the overrides, the seed, the
     epochs of the sample budget (times the override ``budget_x``, default 1),
     validation on the val split."""
-    from diff_model.config import from_dict
 
     budget = data.sample_budget * overrides.get(BUDGET_TIMES, 1)
     epochs = max(4, int(np.ceil(budget / max(pairs, 1))))
@@ -165,17 +110,17 @@ def run_config(overrides: dict, seed: int, pairs: int, data: StudyData, base_nam
 def one_run(out: Path, factor: str, label: str, overrides: dict, dataset: str, seed: int, data: StudyData,
             progress: bool) -> dict:
     """Train (unless finished) and summarise one run from its metrics log."""
+    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     from diff_model.data import open_split
     from diff_model.train import train_unless_finished
 
-    from .report_blocks import output_scale
 
     shards = make_dataset(out, dataset, data, progress)
     pairs = len(open_split(shards, "train"))
     cfg = run_config(overrides, seed, pairs, data, data.config)
     run = out / "runs" / run_folder(factor, label, seed)
     t = time.perf_counter()
-    train_unless_finished(shards, cfg, run, f"{factor}: {label}, seed {seed}", progress=progress)
+    train_unless_finished(shards, cfg, run, f"{factor}: {label}, seed {seed}", RunOptions(progress=progress))
     log = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     last = log[-1]
     entry = {"factor": factor, "setting": label, "seed": seed, "dataset": dataset, "train_pairs": pairs,
@@ -195,9 +140,9 @@ def one_run(out: Path, factor: str, label: str, overrides: dict, dataset: str, s
 def segmentation_fit(run: Path, shards: Path) -> dict:
     """A temporal run's part-label accuracy (%) on frame K of VAL_PAIRS evenly spaced
     validation pairs; empty for a model without a segmentation head."""
+    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     from diff_model.data import open_split
     from diff_model.methods import predictor_for
-    from diff_model.metrics import segmentation_accuracy
     from diff_model.train import CHECKPOINT, model_from_checkpoint
 
     model, cfg = model_from_checkpoint(run / CHECKPOINT)
@@ -214,7 +159,6 @@ def val_per_pair(last: dict) -> dict:
     """The last epoch's validation EPE3D per pair, the model's and the prior's, with the
     pairs (study.json keeps them, so that rows are compared pair by pair over the
     validation subjects); empty for a run logged before they were kept."""
-    from diff_model.intervals import VAL_PER_PAIR, paired_ratio_interval
 
     pp = last.get(VAL_PER_PAIR)
     if not pp or "doppler" not in pp:
@@ -231,6 +175,7 @@ def train_fit(run: Path, shards: Path) -> dict:
     spaced *training* pairs (no augmentation): with the validation ratio, it tells a
     model that cannot fit (train ratio near 1) from one that fits but does not carry
     over to unseen subjects (train ratio well below the validation ratio)."""
+    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     from diff_model.baselines import DopplerPrior
     from diff_model.evaluate import evaluate
     from diff_model.methods import predictor_for
@@ -260,7 +205,6 @@ def run_folder(factor: str, label: str, seed: int) -> str:
 def load_study(path: Path, data: StudyData) -> dict:
     """The study.json of an earlier invocation (or a new one); UserError when it was made
     with other data settings, since its runs would not compare with new ones."""
-    from mmflow_data.errors import UserError
 
     if not path.exists():
         return {"data": data.__dict__, "runs": [], "commands": []}
@@ -278,8 +222,6 @@ def run_study(out: Path, factors: list[str], seeds: int, data: StudyData, publis
     """Every run of ``factors`` (resumable; with ``only``, the settings whose label holds
     one of those strings, the default always), study.json after each, then study.md.
     ``command``, the invocation, is recorded in study.json and listed in the report."""
-    from .report_blocks import write_json
-    from .study_report import write_study_report
 
     out.mkdir(parents=True, exist_ok=True)
     path = out / "study.json"
@@ -309,8 +251,6 @@ def run_study(out: Path, factors: list[str], seeds: int, data: StudyData, publis
 
 def invocation() -> str:
     """This process's command line as a user would type it (for the record in study.json)."""
-    import shlex
-    import sys
 
     return "python -m pipelines.study " + " ".join(shlex.quote(a) for a in sys.argv[1:])
 

@@ -4,9 +4,16 @@ the validation learning curves, EPE3D against the number of training pairs, and 
 one-line conclusion per factor."""
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
+
+from diff_model.intervals import paired_difference_interval, paired_ratio_interval, per_subject_table
+from mmflow_data.files import atomic_write
+
+from .report_blocks import against_spread, log_axes, per_subject_rows, pyplot, save_figure
+from .study_factors import factors_for, is_temporal
 
 
 def summarise(runs: list[dict]) -> dict:
@@ -37,7 +44,6 @@ def seed_mean_per_pair(rs: list[dict]) -> dict:
     """The seeds' mean validation EPE3D per pair, when every seed kept it on the same pairs."""
     if not rs or any("val_epe_per_pair" not in r or r["val_pairs"] != rs[0]["val_pairs"] for r in rs):
         return {}
-    from diff_model.intervals import paired_ratio_interval
 
     per_pair = np.mean([r["val_epe_per_pair"] for r in rs], axis=0)
     subjects = [q for q, _ in rs[0]["val_pairs"]]
@@ -50,7 +56,6 @@ def paired_to_default(row: dict, default: dict) -> list[float] | None:
     when both kept their per-pair errors on the same pairs."""
     if "per_pair" not in row or "per_pair" not in default or row["pairs_list"] != default["pairs_list"]:
         return None
-    from diff_model.intervals import paired_difference_interval
 
     return paired_difference_interval(row["per_pair"], default["per_pair"], [q for q, _ in row["pairs_list"]])
 
@@ -60,7 +65,6 @@ def conclusion(row: dict, default: dict) -> str:
     one-seed row is judged by the default's spread when the default has two seeds. Where
     both kept their per-pair errors, the paired interval of the difference over the
     validation subjects is quoted, and better or worse is said only when it agrees."""
-    from .report_blocks import against_spread
 
     diff = row["epe"] - default["epe"]
     noise = max(row["spread"], default["spread"])
@@ -82,9 +86,7 @@ def conclusion(row: dict, default: dict) -> str:
 def default_per_subject(runs: list[dict]) -> list[str]:
     """The default's first seed per validation subject: its pairs, the prior's EPE3D and
     the model's ratio to it (the study keeps no zero-flow row, so no prior ÷ zero)."""
-    from diff_model.intervals import per_subject_table
 
-    from .report_blocks import per_subject_rows
 
     run = next((r for r in runs if r["factor"] == "default" and "val_epe_per_pair" in r), None)
     if run is None:
@@ -135,7 +137,6 @@ def data_summary(table: dict) -> list[str]:
 
 def curves_plot(runs: list[dict], out_png: Path) -> Path:
     """Validation EPE3D against samples seen, one line per run, one panel per factor."""
-    from .report_blocks import pyplot, save_figure
 
     plt = pyplot()
     factors = list(dict.fromkeys(r["factor"] for r in runs))
@@ -159,7 +160,6 @@ def curves_plot(runs: list[dict], out_png: Path) -> Path:
 def scaling_plot(table: dict, out_png: Path) -> Path:
     """Validation EPE3D of DiFF against training pairs, each dataset labelled subjects x
     frames, with the Doppler prior's on the same validation pairs."""
-    from .report_blocks import log_axes, pyplot, save_figure
 
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
@@ -187,7 +187,6 @@ def report_stem(data) -> str:
     """The file stem of a study's report: 'study' for the two-frame study on the calibrated
     radar, 'study_precalibration' for the first study, on the radar before calibration, and
     'study_<config>' for a study over a temporal base config."""
-    from .study import is_temporal
 
     if is_temporal(data.config):
         return f"study_{data.config}"
@@ -197,11 +196,8 @@ def report_stem(data) -> str:
 def write_study_report(out: Path, runs: list[dict], data, publish: Path | None, commands=()) -> Path:
     """<stem>.md with one table and conclusion per factor, and the plots; with ``publish``,
     copies of them and of study.json (as <stem>.json) there."""
-    import shutil
 
-    from mmflow_data.files import atomic_write
 
-    from .study import factors_for, is_temporal
 
     stem = report_stem(data)
     table = summarise(runs)
@@ -260,7 +256,6 @@ def write_study_report(out: Path, runs: list[dict], data, publish: Path | None, 
 
 def _validation_note(data) -> str:
     """How far the rows of different datasets compare."""
-    from .study import is_temporal
 
     if is_temporal(data.config):
         return (f"Every run trains on the same data and is scored on the same {data.val_subjects} validation "

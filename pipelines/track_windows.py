@@ -28,6 +28,7 @@ def window_offsets(protocol: str, frames: int) -> tuple[int, ...]:
 def window_curve(shards: Path, split: str = "val", parts: int = 20, max_samples: int | None = None) -> dict:
     """protocol -> [{frames, offsets, epe3d_mm, ratio_to_prior}] of the oracle part track
     on ``split``, every window scored on the same pairs as the prior."""
+    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     from diff_model.baselines import DopplerPrior, PartTrack
     from diff_model.evaluate import evaluate
 

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from diff_model.uncertainty import reliability_plot as plot
+
 #: Starts per pair compared; the calibration is scored at the largest.
 SPREAD_SAMPLES = (1, 4, 16)
 #: Pairs scored per split (evenly spaced): each start costs a full ODE run.
@@ -19,6 +21,7 @@ def spread_study(model, cfg, shards: Path, samples=SPREAD_SAMPLES, pairs: int = 
     """EPE3D and time of the K-sample mean for each K of ``samples`` on ``pairs`` test
     pairs; the spread's calibration at the largest K, raw and with the median
     calibration factor fitted on as many validation pairs."""
+    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     from diff_model.evaluate import evaluate
     from diff_model.methods import predictor_for
 
@@ -36,7 +39,6 @@ def spread_study(model, cfg, shards: Path, samples=SPREAD_SAMPLES, pairs: int = 
 
 def reliability_plot(study: dict, out_png: Path) -> Path:
     """Observed against nominal coverage of the spread's balls, raw and calibrated."""
-    from diff_model.uncertainty import reliability_plot as plot
 
     k_max = f"K={max(study['samples'])}"
     curves = {label: study["rows"][name]["uncertainty"]["reliability"]

@@ -1,7 +1,14 @@
+import json
 import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
+
+from mmflow_data import skeleton as sk
+from mmflow_data.annotate import skeleton_crop
+from mmflow_data.prepare import PrepareConfig, prepare
 
 os.environ.setdefault("OMP_NUM_THREADS", "2")
 # tiny test tensors: the eager rational kernel; the compiled one is tested explicitly
@@ -38,7 +45,6 @@ def write_frame(seq_dir, k, n_points=50, rng=None, vertices=None, joints=None, p
 @pytest.fixture(scope="session")
 def shard_dir(synth_root, tmp_path_factory):
     """Shards of the small synthetic root (read-only by convention)."""
-    from mmflow_data.prepare import PrepareConfig, prepare
 
     out = tmp_path_factory.mktemp("shards") / "shards"
     prepare(synth_root, out, PrepareConfig(), progress=False)
@@ -48,7 +54,6 @@ def shard_dir(synth_root, tmp_path_factory):
 def forward_kinematics(local_pose, rest_joints, pelvis_world):
     """Posed joints (55, 3) and global rotations (55, 3, 3) of a rest skeleton (55, 3)
     under local axis-angle poses (55, 3), the pelvis placed at pelvis_world (3,)."""
-    from mmflow_data import skeleton as sk
 
     R = sk.global_rotations(local_pose)
     rest = np.asarray(rest_joints, dtype=np.float64)
@@ -67,7 +72,6 @@ def apply_transform(T, points):
 
 def crop_mask(points, joints, radius_m=0.15):
     """Mask (N,) of the skeleton crop (the rows ``skeleton_crop`` keeps)."""
-    from mmflow_data.annotate import skeleton_crop
 
     mask = np.zeros(len(points), bool)
     mask[skeleton_crop(points, joints, radius_m)[0]] = True
@@ -77,10 +81,6 @@ def crop_mask(points, joints, radius_m=0.15):
 def torchrun_train(shards, config: dict, out, port: int, tmp_path):
     """``diff-model train`` under torchrun with 2 CPU processes (one thread each) and the
     config ``config`` (a dict written as JSON); the finished process."""
-    import json
-    import os
-    import subprocess
-    import sys
 
     cfg = tmp_path / "torchrun_cfg.json"
     cfg.write_text(json.dumps(config))

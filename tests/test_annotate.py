@@ -8,9 +8,13 @@ from conftest import apply_transform, crop_mask
 from mmflow_data import skeleton as sk
 from mmflow_data.annotate import (
     AnnotateConfig,
+    blend_flow,
     crop_and_label,
+    crop_to_mesh,
+    error_terms,
     flow_from_parts,
     label_parts,
+    mesh_flow,
     nearest_bone,
     point_segment_distance,
     solve_part_transforms,
@@ -18,6 +22,8 @@ from mmflow_data.annotate import (
 )
 from mmflow_data.doppler import fit_doppler, measured_prior, radial_prior
 from mmflow_data.mmbody import MeshFrame, MmBodyRoot
+from mmflow_data.prepare import PrepareConfig, prepare
+from mmflow_data.shards import ShardDataset
 from mmflow_data.synth.body import load_smplx
 from mmflow_data.synth.write import MODEL_FILE
 
@@ -205,7 +211,6 @@ def test_annotate_config_rejects_unknown_solver():
 
 
 def test_mesh_crop_and_mesh_flow(synth_root):
-    from mmflow_data.annotate import crop_to_mesh, mesh_flow
 
     seq = MmBodyRoot(synth_root).sequences[0]
     r, m = seq.radar(1), seq.mesh(1)
@@ -220,7 +225,6 @@ def test_mesh_crop_and_mesh_flow(synth_root):
 
 
 def test_error_terms_add_up_to_the_total_and_vanish_where_they_should():
-    from mmflow_data.annotate import error_terms
 
     rng = np.random.default_rng(0)
     T = np.tile(np.eye(4), (sk.NUM_PARTS, 1, 1))
@@ -243,9 +247,6 @@ def test_error_terms_add_up_to_the_total_and_vanish_where_they_should():
 
 
 def test_flow_rules_in_prepare(synth_root, tmp_path):
-    from mmflow_data.annotate import blend_flow
-    from mmflow_data.prepare import PrepareConfig, prepare
-    from mmflow_data.shards import ShardDataset
 
     out = {}
     for rule in ("rigid", "mesh", "blend"):

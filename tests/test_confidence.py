@@ -2,13 +2,20 @@
 label margin against brute-force distances, the shards' new fields and their readers."""
 import json
 import shutil
+from dataclasses import replace
 
 import h5py
 import numpy as np
 import pytest
+from click.testing import CliRunner
 from scipy.spatial.transform import Rotation
 
+from diff_model.baselines import UNTRAINED
+from diff_model.evaluate import evaluate
+from diff_model.metrics import TRUSTED_BOUND_M
 from mmflow_data import skeleton as sk
+from mmflow_data.annotate import label_margin_of, point_segment_distance
+from mmflow_data.cli import main
 from mmflow_data.confidence import (
     LABEL_RISK_MARGIN_M,
     gt_error_bound,
@@ -16,7 +23,12 @@ from mmflow_data.confidence import (
     offset_radius_m,
     rotation_angle,
 )
+from mmflow_data.errors import UserError
+from mmflow_data.export import ExportConfig, export
+from mmflow_data.mmbody import MmBodyRoot
+from mmflow_data.prepare import PrepareConfig, annotate_raw_pair
 from mmflow_data.shards import ALL_FIELDS, ShardDataset
+from mmflow_data.stats import shard_stats
 
 
 def _transforms(rotvecs, translations):
@@ -72,7 +84,6 @@ def test_label_margin_equals_brute_force_distances_on_a_tiny_skeleton():
     pts = rng.uniform(-0.3, 0.5, size=(40, 3))
     d = np.array([[_brute_distance(p, joints[i], joints[j]) for i, j in bones] for p in pts])
     part = bone_part[d.argmin(axis=1)]
-    from mmflow_data.annotate import label_margin_of, point_segment_distance
 
     d2, _ = point_segment_distance(pts, joints[bones[:, 0]], joints[bones[:, 1]], squared=True)
     margin, rival = label_margin_of(d2, part, bone_part)
@@ -82,8 +93,6 @@ def test_label_margin_equals_brute_force_distances_on_a_tiny_skeleton():
 
 
 def test_prepare_writes_both_fields_with_units_and_the_crop_margin_is_the_skeletons(shard_dir, synth_root):
-    from mmflow_data.mmbody import MmBodyRoot
-    from mmflow_data.prepare import PrepareConfig, annotate_raw_pair
 
     ds = ShardDataset(shard_dir, "train")
     s = ds[2]
@@ -100,10 +109,7 @@ def test_prepare_writes_both_fields_with_units_and_the_crop_margin_is_the_skelet
 
 
 def test_mesh_and_blend_rules_write_no_bound(synth_root, tmp_path):
-    from dataclasses import replace
 
-    from mmflow_data.mmbody import MmBodyRoot
-    from mmflow_data.prepare import PrepareConfig, annotate_raw_pair
 
     cfg = PrepareConfig()
     seq = MmBodyRoot(synth_root).sequences[0]
@@ -129,7 +135,6 @@ def test_version_3_shards_still_read_without_the_new_fields(shard_dir, tmp_path)
 
 
 def test_stats_report_the_fields_and_the_bounds_coverage(shard_dir):
-    from mmflow_data.stats import shard_stats
 
     st = shard_stats(shard_dir)
     ds = ShardDataset(shard_dir)
@@ -151,9 +156,6 @@ def test_schema_lists_both_fields():
 
 
 def test_eval_scores_the_confidence_subsets_pooled_over_returns(shard_dir):
-    from diff_model.baselines import UNTRAINED
-    from diff_model.evaluate import evaluate
-    from diff_model.metrics import TRUSTED_BOUND_M
 
     res = evaluate({"zero": UNTRAINED["zero"]()}, shard_dir, "test", progress=False, gt_confidence=True)
     sub = res["zero"]["aggregate"]["gt_confidence"]
@@ -174,9 +176,6 @@ def test_eval_scores_the_confidence_subsets_pooled_over_returns(shard_dir):
 
 
 def test_eval_refuses_gt_confidence_on_shards_without_the_fields(shard_dir, tmp_path):
-    from diff_model.baselines import UNTRAINED
-    from diff_model.evaluate import evaluate
-    from mmflow_data.errors import UserError
 
     old = tmp_path / "nobound"
     shutil.copytree(shard_dir, old)
@@ -188,7 +187,6 @@ def test_eval_refuses_gt_confidence_on_shards_without_the_fields(shard_dir, tmp_
 
 
 def test_both_exports_carry_the_confidence_fields(shard_dir, tmp_path):
-    from mmflow_data.export import ExportConfig, export
 
     export(shard_dir, tmp_path / "dj", ExportConfig(), progress=False)
     sample = json.loads(next((tmp_path / "dj").glob("*/*/frame_1.json")).read_text())
@@ -200,9 +198,7 @@ def test_both_exports_carry_the_confidence_fields(shard_dir, tmp_path):
 
 
 def test_inspect_colours_returns_by_the_bound(synth_root, tmp_path):
-    from click.testing import CliRunner
 
-    from mmflow_data.cli import main
 
     seq = synth_root / "train" / "sequence_0"
     r = CliRunner().invoke(main, ["inspect", str(seq), "--frame", "2", "--plot", str(tmp_path / "b.png"),
@@ -215,9 +211,7 @@ def test_inspect_colours_returns_by_the_bound(synth_root, tmp_path):
 
 
 def test_stats_command_prints_the_bound_and_its_coverage(shard_dir):
-    from click.testing import CliRunner
 
-    from mmflow_data.cli import main
 
     r = CliRunner().invoke(main, ["stats", str(shard_dir), "--fidelity-pairs", "0"])
     assert r.exit_code == 0, r.output

@@ -16,12 +16,15 @@ import torch
 from click.testing import CliRunner
 
 from diff_model.cli import main as dm
-from diff_model.config import CONFIGS
+from diff_model.config import CONFIGS, RunOptions
 from diff_model.train import train
 from mmflow_data.cli import main as mm
-from mmflow_data.files import OutputFolder
+from mmflow_data.files import OutputError, OutputFolder
+from mmflow_data.milliflow import import_milliflow
 from mmflow_data.prepare import PrepareConfig, prepare
 from mmflow_data.shards import ShardDataset, ShardFile, redo_reason
+from mmflow_data.synth.milliflow_fixture import write_fixture
+from pipelines.bench_speed import main as bench
 
 TINY = replace(CONFIGS["tiny"], epochs=1, max_train_samples=4)
 
@@ -40,7 +43,7 @@ def one_line_error(result, *needles):
 @pytest.fixture(scope="module")
 def run_dir(shard_dir, tmp_path_factory):
     out = tmp_path_factory.mktemp("run") / "run"
-    train(shard_dir, TINY, out, progress=False)
+    train(shard_dir, TINY, out, RunOptions(progress=False))
     return out
 
 
@@ -102,7 +105,6 @@ def test_split_names_cannot_leave_the_output_folder(synth_root, tmp_path, name):
 
 
 def test_milliflow_names_are_contained(tmp_path):
-    from mmflow_data.files import OutputError
 
     with OutputFolder(tmp_path / "o") as out:
         with pytest.raises(OutputError, match="plain relative name"):
@@ -162,7 +164,8 @@ def test_a_nonfinite_loss_stops_training_naming_the_samples(own_shards, tmp_path
     with h5py.File(shard, "r+") as f:
         f["prior_radial"][:] = np.nan
     with pytest.raises(Exception, match=r"non-finite loss .* train/sequence_0@\d"):
-        train(own_shards, replace(TINY, max_train_samples=None, batch_size=16), tmp_path / "run", progress=False)
+        train(own_shards, replace(TINY, max_train_samples=None, batch_size=16), tmp_path / "run",
+              RunOptions(progress=False))
 
 
 @pytest.mark.slow
@@ -221,8 +224,6 @@ def test_eval_steps_must_be_positive(shard_dir, run_dir):
 
 
 def test_doppler_check_without_doppler(shard_dir, tmp_path):
-    from mmflow_data.milliflow import import_milliflow
-    from mmflow_data.synth.milliflow_fixture import write_fixture
 
     mf = tmp_path / "mf"
     import_milliflow(write_fixture(shard_dir, tmp_path / "mfraw", max_points=30), mf, progress=False)
@@ -367,8 +368,6 @@ def test_a_nan_mesh_under_inspect(synth_root, tmp_path):
 
 
 def test_deep_and_non_utf8_milliflow_files_are_skipped_by_name(shard_dir, tmp_path):
-    from mmflow_data.milliflow import import_milliflow
-    from mmflow_data.synth.milliflow_fixture import write_fixture
 
     root = write_fixture(shard_dir, tmp_path / "mf", max_points=20)
     clip = next(p for p in (root / "train").glob("*/*") if p.is_dir())
@@ -423,6 +422,5 @@ def test_a_full_disk_gives_one_line_and_keeps_nothing_half_written(synth_root, t
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
 def test_the_gpu_speed_suite_without_a_gpu(tmp_path):
-    from pipelines.bench_speed import main as bench
 
     one_line_error(CliRunner().invoke(bench, ["--device", "cuda", "--out", str(tmp_path)]), "CUDA is not available")

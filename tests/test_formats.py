@@ -9,6 +9,7 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+import open3d as o3d
 import pytest
 from click.testing import CliRunner
 
@@ -232,7 +233,6 @@ def test_opensceneflow_export_as_its_loader_reads_it(shards_with_invalid, tmp_pa
 
 
 def test_ply_files_read_back_in_open3d(shard_dir, tmp_path):
-    import open3d as o3d
 
     shard = shard_dir / "train" / "train" / "sequence_0.h5"
     r = CliRunner().invoke(mm, ["inspect", str(shard), "--frame", "2", "--ply", str(tmp_path / "c.ply")])

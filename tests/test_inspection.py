@@ -1,8 +1,10 @@
 """Inspection that reads right: the part table's own-motion columns, the animation and
 the PLY sequence."""
 import numpy as np
+import open3d as o3d
 import pytest
 from click.testing import CliRunner
+from PIL import Image
 
 from mmflow_data import skeleton as sk
 from mmflow_data.cli import main as mm
@@ -26,7 +28,6 @@ def test_part_table_shows_the_parts_own_motion(synth_root):
 
 
 def test_animation_holds_one_frame_per_pair(shard_dir, tmp_path):
-    from PIL import Image
 
     shard = shard_dir / "train" / "train" / "sequence_0.h5"
     out = animate_shard(shard, tmp_path / "a.gif", "1:4", "top", size_in=(2.0, 2.0), dpi=40)
@@ -39,7 +40,6 @@ def test_animation_holds_one_frame_per_pair(shard_dir, tmp_path):
 
 
 def test_ply_sequence(shard_dir, tmp_path):
-    import open3d as o3d
 
     shard = shard_dir / "train" / "train" / "sequence_0.h5"
     r = CliRunner().invoke(mm, ["inspect", str(shard), "--ply-sequence", str(tmp_path / "seq"), "--frames", "2:5"])

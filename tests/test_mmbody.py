@@ -1,3 +1,4 @@
+import io
 import json
 
 import numpy as np
@@ -6,7 +7,7 @@ from click.testing import CliRunner
 from conftest import write_frame
 
 from mmflow_data.cli import main
-from mmflow_data.mmbody import MmBodyError, MmBodyRoot, decode_rgb, encode_rgb, read_mesh, read_radar
+from mmflow_data.mmbody import MmBodyError, MmBodyRoot, decode_rgb, encode_rgb, parse_npy, read_mesh, read_radar
 
 
 @pytest.fixture
@@ -139,9 +140,7 @@ def test_validate_cli_fails_on_non_root(tmp_path):
 def test_parse_npy_equals_np_load(tmp_path):
     """The direct .npy parser against np.load: dtypes, shapes (0-d, empty, 3-d), a
     Fortran-order array (handed to np.load), writable results, truncation refused."""
-    import io
 
-    from mmflow_data.mmbody import parse_npy
 
     rng = np.random.default_rng(0)
     arrays = [rng.normal(size=(7, 6)), rng.normal(size=5).astype(np.float32),

@@ -1,4 +1,5 @@
 import json
+import shutil
 from dataclasses import replace
 
 import numpy as np
@@ -8,10 +9,13 @@ from click.testing import CliRunner
 
 from diff_model import kan
 from diff_model.cli import main as dm
-from diff_model.config import CONFIGS, load_config
+from diff_model.config import CONFIGS, RunOptions, load_config
+from diff_model.data import FixedSizePairs, open_split
+from diff_model.encoder import neighbour_kan_max
 from diff_model.evaluate import method_label
-from diff_model.flow_matching import sample_flow
+from diff_model.flow_matching import flow_matching_loss, sample_flow
 from diff_model.metrics import aggregate, scene_flow_metrics
+from diff_model.neighbors import gather, knn
 from diff_model.network import DiFF, normalise_features
 from diff_model.train import model_from_checkpoint, train
 from tests.conftest import torchrun_train
@@ -112,8 +116,6 @@ def test_static_and_mlp_variants_differ_where_they_should(shard_dir):
     """MLP layers hold no rational activation; static conditioning computes the cost
     volume from S_0, so its loss does not depend on where S_t is on the path, while the
     dynamic one's does."""
-    from diff_model.data import FixedSizePairs, open_split
-    from diff_model.flow_matching import flow_matching_loss
 
     assert not any(isinstance(x, kan.Rational) for x in DiFF(replace(TINY.model, activation="mlp")).modules())
     assert any(isinstance(x, kan.Rational) for x in DiFF(TINY.model).modules())
@@ -153,9 +155,9 @@ def test_metrics_hand_computed():
 @pytest.mark.slow
 def test_resume_is_exact(shard_dir, tmp_path):
     cfg = replace(TINY, epochs=3, max_train_samples=8)
-    train(shard_dir, cfg, tmp_path / "a", progress=False)
-    train(shard_dir, cfg, tmp_path / "b", progress=False, stop_after_epoch=1)
-    train(shard_dir, cfg, tmp_path / "b", resume=True, progress=False)
+    train(shard_dir, cfg, tmp_path / "a", RunOptions(progress=False))
+    train(shard_dir, cfg, tmp_path / "b", RunOptions(progress=False), stop_after_epoch=1)
+    train(shard_dir, cfg, tmp_path / "b", RunOptions(progress=False), resume=True)
     la = [json.loads(x)["loss"] for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
     lb = [json.loads(x)["loss"] for x in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()]
     assert len(la) == 3 and la == lb
@@ -181,7 +183,7 @@ def test_torchrun_two_processes_hold_identical_weights(shard_dir, tmp_path):
 @pytest.mark.slow
 def test_eval_cli_and_errors(shard_dir, tmp_path):
     cfg = replace(TINY, epochs=1, max_train_samples=4)
-    train(shard_dir, cfg, tmp_path / "run", progress=False)
+    train(shard_dir, cfg, tmp_path / "run", RunOptions(progress=False))
     ck = tmp_path / "run" / "checkpoint.pt"
     r = CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(ck), "--steps", "2",
                                 "--gt-confidence"])
@@ -206,7 +208,6 @@ def test_eval_cli_and_errors(shard_dir, tmp_path):
     r = CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(ck), "--split", "val"])
     assert r.exit_code != 0 and "no samples" in r.output
     # unknown schema version
-    import shutil
 
     bad = tmp_path / "bad"
     shutil.copytree(shard_dir, bad)
@@ -235,7 +236,6 @@ def test_load_config_overrides():
 
 
 def test_augmentation_keeps_radar_geometry(shard_dir):
-    from diff_model.data import FixedSizePairs, open_split
 
     plain = FixedSizePairs(open_split(shard_dir, "train"), 64, seed=1)
     aug = FixedSizePairs(open_split(shard_dir, "train"), 64, seed=1, augment=True)
@@ -251,8 +251,6 @@ def test_augmentation_keeps_radar_geometry(shard_dir):
 
 
 def test_neighbour_kan_equals_the_concatenated_layer():
-    from diff_model.encoder import neighbour_kan_max
-    from diff_model.neighbors import gather, knn
 
     torch.manual_seed(0)
     layer = kan.KANLayer(2 * 8 + 3, 16, groups=4)
@@ -282,7 +280,6 @@ def _neighbour_layer(C, G, seed=0):
 def test_fused_neighbour_block_equals_unfused(monkeypatch, C, G, k):
     """The C++ LayerNorm-rational-max kernel against gather + LayerNorm + rational + max,
     values and every gradient, with N != M and a batch of 3."""
-    from diff_model.neighbors import knn
 
     assert kan.cpp_extension() is not None, "the C++ kernel must build on this machine"
     layer = _neighbour_layer(C, G)
@@ -303,7 +300,6 @@ def test_fused_neighbour_block_equals_unfused(monkeypatch, C, G, k):
 
 
 def test_fused_neighbour_block_gradcheck_float64():
-    from diff_model.neighbors import knn
 
     assert kan.cpp_extension() is not None
     torch.manual_seed(1)
@@ -311,19 +307,19 @@ def test_fused_neighbour_block_gradcheck_float64():
     centre = torch.randn(2, 7, C, dtype=torch.float64, requires_grad=True)
     ref = torch.randn(2, 6, C, dtype=torch.float64, requires_grad=True)
     idx = knn(torch.randn(2, 7, 3), torch.randn(2, 6, 3), 3)
-    gamma = (1 + 0.2 * torch.randn(C, dtype=torch.float64)).requires_grad_()
-    beta = (0.2 * torch.randn(C, dtype=torch.float64)).requires_grad_()
+    affine = torch.stack((1 + 0.2 * torch.randn(C, dtype=torch.float64), 0.2 * torch.randn(C, dtype=torch.float64)))
+    affine.requires_grad_()  # the layer norm's weight and bias
     a, b, w = [c.detach().mul(0.3).requires_grad_() for c in _coeffs(torch.float64, seed=2)]
     a, b, w = a[:G], b[:G], w[:G]
 
     def fn(*t):
         return kan._NeighbourMaxFn.apply(t[0], t[1], idx, *t[2:], 1e-5)
 
-    assert torch.autograd.gradcheck(fn, (centre, ref, gamma, beta, a, b, w))
+    assert torch.autograd.gradcheck(fn, (centre, ref, affine, a, b, w))
     bad = idx.clone()
     bad[0, 0, 0] = 6  # ref has 6 rows
     with pytest.raises(RuntimeError, match="out of range"):
-        kan._NeighbourMaxFn.apply(centre, ref, bad, gamma, beta, a, b, w, 1e-5)
+        kan._NeighbourMaxFn.apply(centre, ref, bad, affine, a, b, w, 1e-5)
 
 
 def test_diff_forward_and_grads_equal_across_kernels(monkeypatch):
@@ -364,7 +360,6 @@ def test_sample_flow_equals_the_plain_euler_loop():
     s0 = 0.01 * torch.randn(2, 40, 3)
     steps = 4
     with torch.no_grad():
-        from diff_model.network import normalise_features
 
         fn = normalise_features(f, net.cfg)
         c0 = net.condition(net.encode(p1, p2, fn, fn), s0)
@@ -380,7 +375,6 @@ def test_sample_flow_equals_the_plain_euler_loop():
 def test_knn_matches_brute_force(monkeypatch, backend):
     """Both searches (chunked cdist + topk, the C++ kernel) against a float64 sort: the
     same sorted distances, k clipped to M, chunking across the query axis."""
-    from diff_model.neighbors import knn
 
     monkeypatch.setenv("MMFLOW_KERNELS", backend)
     g = torch.Generator().manual_seed(0)

@@ -10,7 +10,7 @@ import pytest
 from click.testing import CliRunner
 
 from diff_model.cli import main as dm
-from diff_model.config import CONFIGS
+from diff_model.config import CONFIGS, RunOptions
 from diff_model.train import train
 from mmflow_data.cli import main as mm
 from tests.test_faults import one_line_error
@@ -97,7 +97,7 @@ def test_an_output_format_must_be_one_its_writer_makes(shard_dir, tmp_path):
 @pytest.mark.slow
 def test_predict_and_eval_never_replace_the_checkpoint_or_the_shards(shard_dir, tmp_path):
     run = tmp_path / "run"
-    train(shard_dir, TINY, run, progress=False)
+    train(shard_dir, TINY, run, RunOptions(progress=False))
     ckpt = run / "checkpoint.pt"
     shard = shard_dir / "test" / "test" / "lab1" / "sequence_0.h5"
     if not shard.exists():
@@ -117,7 +117,7 @@ def test_predict_and_eval_never_replace_the_checkpoint_or_the_shards(shard_dir, 
 @pytest.mark.slow
 def test_a_destination_that_is_a_folder_is_named_as_itself(shard_dir, tmp_path):
     run = tmp_path / "run"
-    train(shard_dir, TINY, run, progress=False)
+    train(shard_dir, TINY, run, RunOptions(progress=False))
     shard = next((shard_dir / "test").rglob("*.h5"))
     (tmp_path / "p.npy").mkdir()
     err = one_line_error(CliRunner().invoke(dm, ["predict", "--ckpt", str(run / "checkpoint.pt"), str(shard), "--frame",

@@ -1,10 +1,15 @@
 import json
 
+import numpy as np
 import pytest
+from click.testing import CliRunner
 
-from pipelines.benchmark import run_benchmark
+from mmflow_data.shards import ShardDataset
+from pipelines.bench_speed import main as bench_speed
+from pipelines.benchmark import main, render_from_results, run_benchmark
 from pipelines.demo import run_demo
 from pipelines.mmbody import run_mmbody
+from pipelines.report import main as render_main
 
 
 @pytest.mark.slow
@@ -24,9 +29,7 @@ def test_demo_tiny(tmp_path):
         assert f"| {name} | {m['epe3d_mm']:.2f} | {m['acc3d_strict']:.2f} |" in text
         assert m["samples"] == index["splits"]["test"]
     # zero flow's EPE is the mean ground-truth flow magnitude, recomputed from the shards
-    import numpy as np
 
-    from mmflow_data.shards import ShardDataset
     ds = ShardDataset(tmp_path / "demo" / "shards", "test")
     mags = [np.linalg.norm(ds[i]["flow"][ds[i]["flow_valid"]], axis=1).mean() * 1000 for i in range(len(ds))]
     assert res["methods"]["zero"]["epe3d_mm"] == pytest.approx(np.mean(mags), rel=1e-6)
@@ -74,12 +77,9 @@ def test_benchmark_tiny(tmp_path):
     assert [r["epoch"] for r in res["curve_intervals"]["DiFF"]] == [1]  # measured on the validation subjects
     assert len(res["per_pair"]["pairs"]) == 3 and set(res["per_pair"]["methods"]) == set(res["methods"])
     # the report is rendered from results.json alone: rendering it again gives the same text
-    from pipelines.benchmark import render_from_results
     assert render_from_results(tmp_path / "bench").read_text() == text
     # and so does the command line, from the published copy alone
-    from click.testing import CliRunner
 
-    from pipelines.report import main as render_main
     r = CliRunner().invoke(render_main, [str(pub / "results.json")])
     assert r.exit_code == 0, r.output
     assert (pub / "report.md").read_text() == text
@@ -120,9 +120,7 @@ def test_benchmark_tiny(tmp_path):
 
 
 def test_benchmark_refuses_an_unknown_variant(tmp_path):
-    from click.testing import CliRunner
 
-    from pipelines.benchmark import main
 
     r = CliRunner().invoke(main, ["--out", str(tmp_path / "b"), "--variants", "DiFF,nope"])
     assert r.exit_code != 0 and "nope" in r.output and not (tmp_path / "b").exists()
@@ -130,11 +128,9 @@ def test_benchmark_refuses_an_unknown_variant(tmp_path):
 
 @pytest.mark.slow
 def test_bench_speed_quick_runs(tmp_path):
-    from click.testing import CliRunner
 
-    from pipelines.bench_speed import main
 
-    r = CliRunner().invoke(main, ["--quick", "--out", str(tmp_path)])
+    r = CliRunner().invoke(bench_speed, ["--quick", "--out", str(tmp_path)])
     assert r.exit_code == 0, r.output
     rows = json.loads((tmp_path / "speed.json").read_text())["rows"]
     whats = " ".join(x["what"] for x in rows)

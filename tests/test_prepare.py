@@ -214,7 +214,6 @@ def test_cli_inspect_stats_export(synth_root, shards, tmp_path):
 
 def test_in_memory_shards_read_the_same_samples(shard_dir):
     """Training reads its split decoded in memory; every field of every sample equals the HDF5 read."""
-    from mmflow_data.shards import ShardDataset
 
     disk, memory = ShardDataset(shard_dir), ShardDataset(shard_dir, in_memory=True)
     assert len(disk) == len(memory) > 0

@@ -4,13 +4,17 @@ dropped like NaN; ambiguous frame names are named; validate counts what prepare 
 import json
 import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
 from click.testing import CliRunner
 
 from mmflow_data.cli import main as mm
-from mmflow_data.shards import ShardDataset
+from mmflow_data.shards import ShardDataset, redo_reason
 from tests.test_faults import one_line_error
 
 
@@ -137,10 +141,6 @@ def test_a_rerun_that_leaves_a_sequence_no_shard_removes_it_from_the_index(synth
 def test_killing_prepare_leaves_its_workers_quiet(synth_root, tmp_path):
     """kill -9 of a `prepare --workers 2`: the workers end with their parent, printing no
     traceback into the closed pipe, and every shard left under its real name is whole."""
-    import signal
-    import subprocess
-    import sys
-    import time
 
     raw = tmp_path / "raw"
     for q in ("sequence_0", "sequence_1"):  # long sequences (frames repeated), so that the kill finds them busy
@@ -163,6 +163,5 @@ def test_killing_prepare_leaves_its_workers_quiet(synth_root, tmp_path):
     p.wait()
     rest = p.stderr.read()  # EOF only once every worker holding the pipe has ended
     assert b"Traceback" not in rest and b"BrokenPipeError" not in rest, rest[-2000:]
-    from mmflow_data.shards import redo_reason
     for shard in out.rglob("*.h5"):
         assert redo_reason(shard) is None

@@ -8,10 +8,19 @@ import numpy as np
 import pytest
 import torch
 
-from diff_model.config import CONFIGS, from_dict
+from diff_model.config import CONFIGS, RunOptions, from_dict
+from diff_model.data import FixedSizePairs, open_split, random_radar_symmetry
 from diff_model.encoder import geometry_input
 from diff_model.flow_matching import noisy_radial_prior, sample_flow
-from diff_model.network import DiFF, backward_warp
+from diff_model.network import DiFF, backward_warp, normalise_features
+from diff_model.train import train
+from mmflow_data.errors import UserError
+from mmflow_data.mmbody import MmBodyRoot
+from mmflow_data.synth import RadarConfig, SynthConfig, synthesize
+from mmflow_data.synth.radar import VELOCITY_STEP_MPS
+from pipelines.report import render
+from pipelines.study import StudyData, run_config, run_study
+from pipelines.study_factors import FACTORS
 
 TINY = CONFIGS["tiny"]
 
@@ -44,7 +53,6 @@ def test_backward_warp_model_runs_and_differs_from_forward():
 
 @pytest.mark.parametrize("geometry", ["absolute", "centred_rhat"])
 def test_geometry_inputs_commute_with_the_radar_symmetry(geometry):
-    from diff_model.data import random_radar_symmetry
 
     rng = np.random.default_rng(0)
     xyz = torch.tensor(rng.normal(size=(1, 20, 3)) * 0.3 + [0, 3.5, 0])
@@ -58,7 +66,6 @@ def test_geometry_inputs_commute_with_the_radar_symmetry(geometry):
 
 
 def test_augmented_samples_keep_the_prior_on_the_line_of_sight(shard_dir):
-    from diff_model.data import FixedSizePairs, open_split
 
     data = FixedSizePairs(open_split(shard_dir, "train"), 64, 0, augment=True)
     for i in range(4):
@@ -95,7 +102,6 @@ def test_deeper_decoder_sampler_equals_the_forward_pass():
     assert [layer.linear.out_features for layer in model.decoder.layers] == [24, 16, 8]
     p1 = torch.rand(1, 30, 3) + torch.tensor([0.0, 3.0, 0.0])
     f = torch.randn(1, 30, 2)
-    from diff_model.network import normalise_features
 
     with torch.no_grad():
         out = sample_flow(model, p1, p1 + 0.01, f, f, torch.zeros(1, 30, 3), steps=2)
@@ -109,10 +115,9 @@ def test_deeper_decoder_sampler_equals_the_forward_pass():
 
 @pytest.mark.slow
 def test_validation_metrics_land_in_the_log(shard_dir, tmp_path):
-    from diff_model.train import train
 
     cfg = replace(TINY, epochs=2, max_train_samples=4, val_split="test", val_max_samples=3)
-    train(shard_dir, cfg, tmp_path / "run", progress=False)
+    train(shard_dir, cfg, tmp_path / "run", RunOptions(progress=False))
     log = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert len(log) == 2
     for e in log:
@@ -121,9 +126,6 @@ def test_validation_metrics_land_in_the_log(shard_dir, tmp_path):
 
 
 def test_ideal_radar_emits_exact_hits(tmp_path):
-    from mmflow_data.mmbody import MmBodyRoot
-    from mmflow_data.synth import RadarConfig, SynthConfig, synthesize
-    from mmflow_data.synth.radar import VELOCITY_STEP_MPS
 
     root = tmp_path / "ideal"
     synthesize(root, SynthConfig(train_sequences=1, test_scenes=(), frames=2, seed=1, radar=RadarConfig(ideal=True)),
@@ -139,7 +141,6 @@ def test_ideal_radar_emits_exact_hits(tmp_path):
 
 @pytest.mark.slow
 def test_the_study_runs_and_reports(tmp_path):
-    from pipelines.study import StudyData, run_study
 
     data = StudyData(train_subjects=2, frames=4, val_subjects=1, val_frames=4, sample_budget=8, config="tiny")
     report = run_study(tmp_path / "st", ["default", "warping"], 1, data, tmp_path / "pub", progress=False,
@@ -158,19 +159,15 @@ def test_the_study_runs_and_reports(tmp_path):
     assert f"| {runs[1]['ratio_to_doppler']:.2f} [{lo:.2f}, {hi:.2f}] |" in text and "paired interval" in text
     assert "## The default per validation subject" in text and f"| {runs[0]['val_pairs'][0][0]} |" in text
     # the published study.json alone rebuilds the same report
-    from pipelines.report import render
     assert render(tmp_path / "pub" / "study.json").read_text() == text
     # resuming with other data settings would mix runs that do not compare: refused, naming the field
-    from dataclasses import replace
 
-    from mmflow_data.errors import UserError
 
     with pytest.raises(UserError, match="sample_budget = 8, not 9"):
         run_study(tmp_path / "st", ["default"], 1, replace(data, sample_budget=9), None, progress=False)
 
 
 def test_study_budget_multiplier_sets_the_epochs():
-    from pipelines.study import FACTORS, StudyData, run_config
 
     data = StudyData(sample_budget=8000)
     assert run_config({}, 0, 1792, data).epochs == 5          # ceil(8000 / 1792)

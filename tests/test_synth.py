@@ -1,15 +1,20 @@
 import hashlib
+import re
+from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from click.testing import CliRunner
 
+from mmflow_data import skeleton as sk
+from mmflow_data.annotate import parts_of_bones, skeleton_crop
 from mmflow_data.cli import main
 from mmflow_data.files import OutputError
 from mmflow_data.mmbody import MmBodyRoot
 from mmflow_data.synth import SynthConfig, synthesize
 from mmflow_data.synth.body import load_smplx
-from mmflow_data.synth.radar import POWER_STEP_DB, RANGE_STEP_M, U_STEP, VELOCITY_STEP_MPS, W_STEP
+from mmflow_data.synth.radar import POWER_STEP_DB, RANGE_STEP_M, REAL_FRAME, U_STEP, VELOCITY_STEP_MPS, W_STEP
 from mmflow_data.synth.write import MODEL_FILE
 
 
@@ -80,7 +85,6 @@ def test_doppler_matches_truth_radial_motion(synth_root, seq):
 
 
 def test_real_smplx_loads_the_model(synth_root):
-    import torch
 
     m = load_smplx(synth_root / MODEL_FILE)
     out = m(betas=torch.zeros(1, 16), return_verts=True)
@@ -128,8 +132,6 @@ def test_cli_synth_then_validate(tmp_path):
 
 
 def _calibration_stats(root):
-    from mmflow_data import skeleton as sk
-    from mmflow_data.annotate import parts_of_bones, skeleton_crop
 
     counts, per_cell, parts, powers = [], [], np.zeros(sk.NUM_PARTS), []
     for seq in MmBodyRoot(root):
@@ -149,7 +151,6 @@ def _calibration_stats(root):
 
 def test_synthetic_radar_matches_the_real_frame(tmp_path):
     """The defaults against REAL_FRAME, the real mmBody frame's numbers, at its distance."""
-    from mmflow_data.synth.radar import REAL_FRAME
 
     root = tmp_path / "calib"
     d = REAL_FRAME["subject_distance_m"]
@@ -166,10 +167,7 @@ def test_synthetic_radar_matches_the_real_frame(tmp_path):
 
 
 def test_real_frame_numbers_follow_the_reference_file():
-    import re
-    from pathlib import Path
 
-    from mmflow_data.synth.radar import REAL_FRAME
 
     ref = Path(__file__).resolve().parents[2] / "shared" / "reference" / "mmbody_format.md"
     if not ref.is_file():

@@ -5,16 +5,19 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
+from click.testing import CliRunner
 
 from diff_model.baselines import PartTrack
-from diff_model.config import CONFIGS, ConfigError, from_dict, protocol
-from diff_model.data import FixedSizePairs, mirror_permutation, open_split, random_radar_symmetry
+from diff_model.cli import main as dm
+from diff_model.config import CONFIGS, ConfigError, RunOptions, from_dict, protocol
+from diff_model.data import FixedSizePairs, RunBatches, mirror_permutation, open_split, pair_runs, random_radar_symmetry
 from diff_model.evaluate import DiFFPredictor, evaluate
 from diff_model.flow_matching import flow_matching_loss
 from diff_model.metrics import segmentation_accuracy
 from diff_model.network import DiFF
 from diff_model.temporal import TemporalDiFF, TemporalPredictor, temporal_loss
 from diff_model.track import part_velocities, ragged_part_velocities, track_start, weighted_slope
+from diff_model.train import model_from_checkpoint, train
 from mmflow_data.shards import ShardFile, write_sequence_shard
 
 
@@ -161,10 +164,9 @@ def test_default_temporal_model_is_the_paper_diff(shard_dir):
 def test_temporal_model_predicts_every_pair_of_a_short_sequence(shard_dir, tmp_path):
     """A centred window longer than the 8-frame test sequence: every pair still gets a
     prediction (the missing frames masked), and the track baselines score the same pairs."""
-    from diff_model.train import model_from_checkpoint, train
 
     cfg = replace(CONFIGS["tiny-t-centred"], epochs=1)
-    train(shard_dir, cfg, tmp_path / "run", progress=False)
+    train(shard_dir, cfg, tmp_path / "run", RunOptions(progress=False))
     model, cfg = model_from_checkpoint(tmp_path / "run" / "checkpoint.pt")
     assert isinstance(model, TemporalDiFF) and protocol(cfg.model) == "centred"
     preds = {"t": TemporalPredictor(model, cfg), "track": TemporalPredictor(model, cfg, steps=0),
@@ -209,9 +211,7 @@ def test_segmentation_accuracy_counts_points_per_part():
 def test_the_command_line_trains_predicts_and_evaluates_a_causal_model(shard_dir, tmp_path):
     """The protocol travels with the checkpoint: predict reads the window from the shard,
     eval names the protocol in its table; a two-frame checkpoint keeps its DiFF row."""
-    from click.testing import CliRunner
 
-    from diff_model.cli import main as dm
 
     run = tmp_path / "run"
     r = CliRunner().invoke(dm, ["train", "--shards", str(shard_dir), "--config", "tiny-t-causal", "--out", str(run),
@@ -230,7 +230,6 @@ def test_the_command_line_trains_predicts_and_evaluates_a_causal_model(shard_dir
 
 
 def test_pair_runs_cut_at_gaps_files_and_length():
-    from diff_model.data import RunBatches, pair_runs
 
     samples = [{"file": f, "k": k} for f, ks in (("a.h5", [0, 1, 2, 3, 4, 6, 7]), ("b.h5", [0, 1])) for k in ks]
     runs = pair_runs(samples[::-1], 3)[::-1]  # the index order does not matter
@@ -246,7 +245,6 @@ def test_a_run_batch_shares_each_frame_and_encodes_it_once_with_the_naive_result
     """Pairs of one run see the same points of a shared frame and the same turn, so that
     the model may encode it once: the loss and its gradients equal those of encoding
     every pair's window on its own."""
-    from diff_model.data import pair_runs
 
     split = open_split(shard_dir, "train")
     window = (-2, -1, 1, 2)

@@ -6,8 +6,9 @@ from dataclasses import replace
 import pytest
 import torch
 
+from diff_model import kan
 from diff_model import train as tr
-from diff_model.config import CONFIGS
+from diff_model.config import CONFIGS, RunOptions
 
 TINY = replace(CONFIGS["tiny"], max_train_samples=8)
 
@@ -25,7 +26,7 @@ def fake_cuda(monkeypatch):
 
 @pytest.mark.slow
 def test_resume_state_reaches_set_rng_state_on_the_cpu(shard_dir, tmp_path, monkeypatch, fake_cuda):
-    tr.train(shard_dir, replace(TINY, epochs=1), tmp_path / "run", progress=False, device="cpu")
+    tr.train(shard_dir, replace(TINY, epochs=1), tmp_path / "run", RunOptions(device="cpu", progress=False))
     seen_load, seen_rng = [], []
     real_load, real_set = torch.load, torch.set_rng_state
     monkeypatch.setattr(torch, "load", lambda *a, **k: seen_load.append(k) or real_load(*a, **k))
@@ -78,10 +79,10 @@ def test_cosine_schedule_over_samples():
 @pytest.mark.slow
 def test_a_run_extends_with_more_epochs(shard_dir, tmp_path):
     run = tmp_path / "run"
-    tr.train(shard_dir, replace(TINY, epochs=2), run, progress=False)
+    tr.train(shard_dir, replace(TINY, epochs=2), run, RunOptions(progress=False))
     before = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert before[-1]["lr"] == pytest.approx(0.0, abs=1e-12)  # the 2-epoch cosine ended
-    last = tr.train(shard_dir, replace(TINY, epochs=4, log_every=3), run, resume=True, progress=False)
+    last = tr.train(shard_dir, replace(TINY, epochs=4, log_every=3), run, RunOptions(progress=False), resume=True)
     log = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert [e["epoch"] for e in log] == [1, 2, 3, 4] and last["epochs_run"] == 2
     n = 8
@@ -90,10 +91,10 @@ def test_a_run_extends_with_more_epochs(shard_dir, tmp_path):
     assert log[3]["lr"] == pytest.approx(0.0, abs=1e-12)
     assert tr.load_checkpoint(run / "checkpoint.pt")["samples_seen"] == 4 * n
     with pytest.raises(tr.TrainingError, match="model.width"):
-        tr.train(shard_dir, replace(TINY, epochs=5, model=replace(TINY.model, width=32)), run, resume=True,
-                 progress=False)
+        tr.train(shard_dir, replace(TINY, epochs=5, model=replace(TINY.model, width=32)), run,
+                 RunOptions(progress=False), resume=True)
     with pytest.raises(tr.TrainingError, match="batch_size"):
-        tr.train(shard_dir, replace(TINY, epochs=5, batch_size=2), run, resume=True, progress=False)
+        tr.train(shard_dir, replace(TINY, epochs=5, batch_size=2), run, RunOptions(progress=False), resume=True)
 
 
 @pytest.mark.slow
@@ -101,7 +102,7 @@ def test_a_run_extends_with_more_epochs(shard_dir, tmp_path):
 def test_the_whole_network_trains_under_bfloat16_autocast(shard_dir, tmp_path, monkeypatch, kernels):
     monkeypatch.setenv("MMFLOW_KERNELS", kernels)
     run = tmp_path / "bf16"
-    last = tr.train(shard_dir, replace(TINY, epochs=1), run, progress=False, amp="bf16")
+    last = tr.train(shard_dir, replace(TINY, epochs=1), run, RunOptions(amp="bf16", progress=False))
     assert torch.isfinite(torch.tensor(last["loss"]))
     model, _ = tr.model_from_checkpoint(run / "checkpoint.pt")
     init = tr.build_model(TINY).state_dict()
@@ -109,11 +110,10 @@ def test_the_whole_network_trains_under_bfloat16_autocast(shard_dir, tmp_path, m
     assert all(v.dtype == torch.float32 for v in trained.values() if v.is_floating_point())
     assert any(not torch.equal(init[k], trained[k]) for k in init)
     with pytest.raises(tr.TrainingError, match="fp16 needs CUDA"):
-        tr.train(shard_dir, replace(TINY, epochs=1), tmp_path / "fp16", progress=False, amp="fp16")
+        tr.train(shard_dir, replace(TINY, epochs=1), tmp_path / "fp16", RunOptions(amp="fp16", progress=False))
 
 
 def test_unfused_block_at_inference_is_blocked_and_equal(monkeypatch):
-    from diff_model import kan
 
     torch.manual_seed(0)
     layer = kan.KANLayer(8, 8, "kan", 4)

@@ -3,9 +3,15 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from click.testing import CliRunner
 
-from diff_model.config import CONFIGS
-from diff_model.uncertainty import auroc, calibration_scale, coverage, nominal_coverage, spread
+from diff_model.cli import main as dm
+from diff_model.cli import spread_sentence
+from diff_model.config import CONFIGS, RunOptions
+from diff_model.evaluate import evaluate
+from diff_model.methods import predictor_for
+from diff_model.train import model_from_checkpoint, train
+from diff_model.uncertainty import auroc, calibration_scale, coverage, nominal_coverage, spread, uncertainty_summary
 
 
 def test_a_true_gaussian_spread_is_calibrated():
@@ -39,11 +45,8 @@ def test_auroc_equals_the_share_of_correctly_ordered_pairs():
 
 @pytest.mark.slow
 def test_eval_with_samples_reports_the_spread(shard_dir, tmp_path):
-    from diff_model.evaluate import evaluate
-    from diff_model.methods import predictor_for
-    from diff_model.train import model_from_checkpoint, train
 
-    train(shard_dir, replace(CONFIGS["tiny"], epochs=1), tmp_path / "run", progress=False)
+    train(shard_dir, replace(CONFIGS["tiny"], epochs=1), tmp_path / "run", RunOptions(progress=False))
     model, cfg = model_from_checkpoint(tmp_path / "run" / "checkpoint.pt")
     one = predictor_for(model, cfg)
     many = predictor_for(model, cfg, samples=4, spread_scale=2.0)
@@ -61,12 +64,9 @@ def test_eval_with_samples_reports_the_spread(shard_dir, tmp_path):
 
 @pytest.mark.slow
 def test_predict_writes_the_spread_beside_the_flow(shard_dir, tmp_path):
-    from click.testing import CliRunner
 
-    from diff_model.cli import main as dm
-    from diff_model.train import train
 
-    train(shard_dir, replace(CONFIGS["tiny"], epochs=1), tmp_path / "run", progress=False)
+    train(shard_dir, replace(CONFIGS["tiny"], epochs=1), tmp_path / "run", RunOptions(progress=False))
     shard = next((shard_dir / "test").rglob("*.h5"))
     out = tmp_path / "p.npy"
     r = CliRunner().invoke(dm, ["predict", "--ckpt", str(tmp_path / "run" / "checkpoint.pt"), str(shard), "--frame",
@@ -81,8 +81,6 @@ def test_predict_writes_the_spread_beside_the_flow(shard_dir, tmp_path):
 
 
 def test_the_eval_line_reads_the_summary():
-    from diff_model.cli import spread_sentence
-    from diff_model.uncertainty import uncertainty_summary
 
     rng = np.random.default_rng(2)
     truth = rng.normal(scale=0.01, size=(500, 3))

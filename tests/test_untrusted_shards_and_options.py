@@ -8,14 +8,16 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+import torch
 from click.testing import CliRunner
 
 from diff_model.cli import main as dm
-from diff_model.config import CONFIGS
+from diff_model.config import CONFIGS, RunOptions
 from diff_model.evaluate import MAX_EVAL_POINTS, subsample_cloud
 from diff_model.train import train
 from mmflow_data.cli import main as mm
 from mmflow_data.prepare import PrepareConfig, prepare
+from mmflow_data.shards import ALL_FIELDS, PART_FIELDS, ShardDataset
 from tests.conftest import torchrun_train
 from tests.test_faults import one_line_error
 
@@ -94,14 +96,13 @@ def test_a_file_that_is_not_a_checkpoint_is_called_that(shard_dir, tmp_path):
 @pytest.mark.slow
 def test_resume_only_continues_its_own_data_and_weights(synth_root, shard_dir, tmp_path):
     run = tmp_path / "run"
-    train(shard_dir, replace(CONFIGS["tiny"], epochs=1), run, progress=False)
+    train(shard_dir, replace(CONFIGS["tiny"], epochs=1), run, RunOptions(progress=False))
     other = tmp_path / "other"
     split = tmp_path / "split.json"
     split.write_text(json.dumps({"train/sequence_0": "train", "test/lab1/sequence_0": "test"}))
     prepare(synth_root, other, PrepareConfig(split=str(split)), progress=False)
     one_line_error(CliRunner().invoke(dm, ["train", "--shards", str(other), "--config", "tiny", "--out", str(run),
                                            "--resume", "--epochs", "3"]), "other training data")
-    import torch
     state = torch.load(run / "checkpoint.pt", weights_only=True)
     state["model"] = {k: v[..., :1] if v.ndim else v for k, v in state["model"].items()}
     torch.save(state, run / "checkpoint.pt")
@@ -112,7 +113,7 @@ def test_resume_only_continues_its_own_data_and_weights(synth_root, shard_dir, t
 @pytest.mark.slow
 def test_evaluation_names_bad_pairs_and_bounds_huge_clouds(own_shards, tmp_path):
     run = tmp_path / "run"
-    train(own_shards, TINY, run, progress=False)
+    train(own_shards, TINY, run, RunOptions(progress=False))
     ckpt = run / "checkpoint.pt"
     no_flow = tmp_path / "no_flow"
     shutil.copytree(own_shards, no_flow)
@@ -142,7 +143,7 @@ def test_evaluation_names_bad_pairs_and_bounds_huge_clouds(own_shards, tmp_path)
 @pytest.mark.slow
 def test_predict_on_an_empty_crop(own_shards, tmp_path):
     run = tmp_path / "run"
-    train(own_shards, TINY, run, progress=False)
+    train(own_shards, TINY, run, RunOptions(progress=False))
     shard = own_shards / "train" / "train" / "sequence_0.h5"
     with h5py.File(shard, "r+") as f:  # frame 0 holds no row: its rows become frame 1's
         off = f["frames/offset"][()]
@@ -206,7 +207,6 @@ def test_milliflow_values_beyond_float32_and_clips_of_unnumbered_files(tmp_path)
     r = CliRunner().invoke(mm, ["import-milliflow", str(tmp_path / "mf"), str(tmp_path / "out")])
     assert r.exit_code == 0, r.output
     assert "beyond float32" in r.output and "p2/arm" in r.output and "0 samples" in r.output
-    from mmflow_data.shards import ShardDataset
     ds = ShardDataset(tmp_path / "out")
     assert len(ds) == 1 and np.isfinite(ds[0]["pc1"]).all()
 
@@ -216,7 +216,6 @@ def test_animation_of_empty_crops(own_shards, tmp_path):
     with h5py.File(shard, "r+") as f:
         f["frames/offset"][...] = 0  # every frame holds no row
         n = len(f["frames/offset"]) - 1
-    from mmflow_data.shards import ALL_FIELDS, PART_FIELDS
 
     for name in (n for n in ALL_FIELDS if n not in PART_FIELDS):  # every per-point dataset
         with h5py.File(shard, "r") as f:
@@ -233,9 +232,7 @@ def test_animation_of_empty_crops(own_shards, tmp_path):
 def test_a_nan_on_one_rank_stops_every_rank_with_one_line(shard_dir, tmp_path):
     """Under torchrun, the rank that meets a non-finite loss names its samples; the other
     stops with one line naming that rank, not with a gloo traceback."""
-    import torch
 
-    from mmflow_data.shards import ShardDataset
 
     shards = tmp_path / "shards"
     shutil.copytree(shard_dir, shards)

@@ -252,6 +252,7 @@ def write_smplx_model(path: Path | str, body: ProceduralBody | None = None) -> P
 
 def load_smplx(model_path: Path | str, batch_size: int = 1):
     """Load an SMPL-X model file through the real ``smplx`` package (16 betas, full hand pose)."""
+    # deferred: loads smplx (4.5 s to import) and torch (4.3 s to import), which mmflow's other commands do not need
     import smplx
 
     return smplx.create(str(model_path), model_type="smplx", num_betas=16, use_pca=False,

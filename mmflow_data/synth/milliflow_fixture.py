@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..shards import ShardDataset
+
 #: The synthetic radar's power (dB-like, about 90-150) over this gives an intensity of
 #: order one, the range of milliFlow's Vayyar intensity column.
 POWER_PER_INTENSITY = 150.0
@@ -19,7 +21,6 @@ def write_fixture(shards, out_root: Path | str, max_points: int = 100, seed: int
     """A milliFlow-format folder made from a shard folder (for tests and benchmarks):
     sparse clouds of at most ``max_points``, intensity from power, labels from the coarse
     parts, a mask column in training files, target positions in ``gt``."""
-    from ..shards import ShardDataset
 
     ds = ShardDataset(shards)
     rng = np.random.default_rng(seed)

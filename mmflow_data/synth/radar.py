@@ -125,6 +125,7 @@ def quantise_velocity(v: np.ndarray) -> np.ndarray:
 def _occluder(subject_xy: np.ndarray, floor_z: float):
     """The static obstacle of lower_body='occluded' (a trimesh box), closer than the
     minimum range so that it blocks rays but is never itself reported."""
+    # deferred: loads trimesh (2.7 s to import), which mmflow's other commands do not need
     import trimesh
 
     y = min(OCCLUDER_DISTANCE_SHARE * subject_xy[1], RANGE_LIMITS_M[0] - 0.3)
@@ -135,6 +136,7 @@ def _occluder(subject_xy: np.ndarray, floor_z: float):
 
 
 def _room_mesh(rng: np.random.Generator, subject_xy: np.ndarray, lower_body: str = "visible"):
+    # deferred: loads trimesh (2.7 s to import), which mmflow's other commands do not need
     import trimesh
 
     floor_z = -rng.uniform(0.9, 1.2)
@@ -223,6 +225,7 @@ class RadarSimulator:
 
     def _cast(self, dirs: np.ndarray, area: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> "Hits":
         """First hits of the rays on the room and the body (open3d), within the range limits."""
+        # deferred: loads open3d (3.1 s to import), which mmflow's other commands do not need
         import open3d as o3d
 
         scene = o3d.t.geometry.RaycastingScene()

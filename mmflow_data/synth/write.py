@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from ..arbe import FRAME_RATE_HZ
 from ..errors import UserError
@@ -127,6 +128,7 @@ def _calib_line(rng: np.random.Generator) -> str:
 
 def _pose_body(model, betas: np.ndarray, seq, transl: np.ndarray, chunk: int = 64):
     """Vertices (T, V, 3) and joints (T, 55, 3) from the real smplx forward pass."""
+    # deferred: loads torch (4.3 s to import), which mmflow's other commands do not need
     import torch
 
     T = len(seq.root_orient)
@@ -181,7 +183,6 @@ def synthesize_sequence(seq_dir: Path, index: int, cfg: SynthConfig, model, face
 def synthesize(out_root: Path | str, cfg: SynthConfig, overwrite: bool = False, progress: bool = True) -> dict:
     """Write a synthetic mmBody root. Refuses a non-empty folder unless ``overwrite``, and
     a body model that lies inside the root (replacing the root would delete it)."""
-    from tqdm import tqdm
 
     check_synth_config(cfg)
     if cfg.body_model is not None:

@@ -1,0 +1,123 @@
+"""The packages' import structure: no cycles between modules, every import inside a
+function says why it is deferred, and the light entry points stay light."""
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+PACKAGES = ("mmflow_data", "diff_model", "pipelines")
+#: Modules that take seconds to import; the data CLI and the report renderer leave them out.
+HEAVY = ("torch", "matplotlib", "open3d", "trimesh", "smplx")
+
+
+def module_name(path: Path) -> str:
+    parts = path.relative_to(REPO).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def project_modules() -> dict[str, Path]:
+    return {module_name(p): p for pkg in PACKAGES for p in sorted((REPO / pkg).rglob("*.py"))}
+
+
+def imported_names(node: ast.Import | ast.ImportFrom, module: str, is_package: bool) -> list[str]:
+    """The absolute module names an import statement reads (``from . import x`` reads
+    the package and, if it is one, the submodule x)."""
+    if isinstance(node, ast.Import):
+        return [a.name for a in node.names]
+    base = node.module or ""
+    if node.level:
+        package = module.split(".") if is_package else module.split(".")[:-1]
+        package = package[:len(package) - (node.level - 1)]
+        base = ".".join(package + ([base] if base else []))
+    return [base] + [f"{base}.{a.name}" for a in node.names]
+
+
+def module_level_graph() -> dict[str, set[str]]:
+    """module -> the project modules it imports at import time (module level, including
+    inside module-level if/try blocks, not inside functions)."""
+    modules = project_modules()
+    graph = {}
+    for name, path in modules.items():
+        tree = ast.parse(path.read_text())
+        edges = set()
+        stack = list(tree.body)
+        while stack:
+            node = stack.pop()
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                continue
+            if isinstance(node, (ast.Import, ast.ImportFrom)):
+                edges |= {m for m in imported_names(node, name, path.name == "__init__.py") if m in modules}
+            stack.extend(ast.iter_child_nodes(node))
+        graph[name] = edges - {name}
+    return graph
+
+
+def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One import cycle as a list of modules, or None (depth-first search)."""
+    state: dict[str, int] = {}
+    path: list[str] = []
+
+    def visit(m: str) -> list[str] | None:
+        state[m] = 1
+        path.append(m)
+        for n in sorted(graph.get(m, ())):
+            if state.get(n) == 1:
+                return path[path.index(n):] + [n]
+            if n not in state and (found := visit(n)):
+                return found
+        path.pop()
+        state[m] = 2
+        return None
+
+    for m in sorted(graph):
+        if m not in state and (found := visit(m)):
+            return found
+    return None
+
+
+def test_cycle_finder_sees_a_planted_cycle():
+    assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": set()}) == ["a", "b", "c", "a"]
+    assert find_cycle({"a": {"b"}, "b": set(), "c": {"a", "b"}}) is None
+
+
+def test_no_import_cycles():
+    graph = module_level_graph()
+    assert "pipelines.study_factors" in graph["pipelines.study_report"]  # the graph sees relative imports
+    assert find_cycle(graph) is None
+
+
+def deferred_imports_without_reason(path: Path) -> list[int]:
+    """Lines of function-level imports with no ``# deferred:`` comment on the line before
+    them or on an import just before them (one reason covers a block of imports)."""
+    lines = path.read_text().splitlines()
+    tree = ast.parse("\n".join(lines))
+    bad = []
+    for fn in ast.walk(tree):
+        if not isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            continue
+        for node in ast.walk(fn):
+            if not isinstance(node, (ast.Import, ast.ImportFrom)):
+                continue
+            i = node.lineno - 2
+            while i >= 0 and (lines[i].strip().startswith(("import ", "from ")) or not lines[i].strip()):
+                i -= 1
+            above = lines[i].strip() if i >= 0 else ""
+            if not (above.startswith("# deferred:") or "# deferred:" in lines[node.lineno - 1]):
+                bad.append(node.lineno)
+    return bad
+
+
+def test_every_function_level_import_says_why():
+    bad = {str(p.relative_to(REPO)): lines for p in project_modules().values()
+           if (lines := deferred_imports_without_reason(p))}
+    assert not bad, f"function-level imports without a '# deferred:' reason: {bad}"
+
+
+@pytest.mark.parametrize("module", ["mmflow_data.cli", "pipelines.report"])
+def test_light_entry_points_import_no_heavy_module(module):
+    code = (f"import sys, {module}; print(' '.join(m for m in {HEAVY!r} if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True)
+    assert out.stdout.strip() == "", f"importing {module} loads {out.stdout.strip()}"
