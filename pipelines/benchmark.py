@@ -14,7 +14,7 @@ import json
 import shlex
 import shutil
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import click
@@ -48,6 +48,7 @@ from .report_blocks import (
     output_scale,
     per_subject_rows,
     pyplot,
+    results_from_columns,
     save_figure,
     steps_plot,
     verdict,
@@ -129,29 +130,68 @@ def _variant_config(base, overrides: dict):
     return replace(base, **{k: v for k, v in overrides.items() if k != "model"}, model=model)
 
 
+@dataclass(frozen=True)
+class BenchmarkPlan:
+    """What the benchmark synthesises, trains and sweeps: ``train_subjects`` x ``frames``
+    train pairs, ``test_subjects`` unseen subjects of ``test_frames`` frames (and as many
+    validation subjects), the ``variants`` trained (DiFF always, ``diff_seeds`` seeds of
+    it) for ``epochs`` (None: the config's) from the named base ``config``, the ODE-steps
+    sweep over ``sweep_steps`` on ``sweep_samples`` test pairs, and the milliFlow-format
+    section when ``with_milliflow``. ``seed`` seeds the data and every training."""
+
+    train_subjects: int = BENCH_TRAIN_SUBJECTS
+    test_subjects: int = BENCH_TEST_SUBJECTS
+    frames: int = BENCH_TRAIN_FRAMES
+    test_frames: int | None = BENCH_TEST_FRAMES
+    variants: tuple[str, ...] = tuple(VARIANTS)
+    diff_seeds: int = 2
+    epochs: int | None = BENCH_EPOCHS
+    config: str = "cpu"
+    sweep_samples: int = 200
+    sweep_steps: tuple[int, ...] = (1, 2, 5, 10, 20)
+    seed: int = 2026
+    with_milliflow: bool = True
+
+    def synth_config(self) -> SynthConfig:
+        return SynthConfig(train_sequences=self.train_subjects, test_scenes=("lab1", VAL_SCENE),
+                           test_sequences=self.test_subjects, frames=self.frames, test_frames=self.test_frames,
+                           seed=self.seed)
+
+    def command(self, epochs: int, trained: list[str]) -> str:
+        """The command line that makes this benchmark (``trained``: the variants' names)."""
+        return (f"python -m pipelines.benchmark --train-subjects {self.train_subjects} --test-subjects "
+                f"{self.test_subjects} --frames {self.frames} --test-frames {self.test_frames or self.frames} "
+                f"--epochs {epochs} --config {self.config} --diff-seeds {self.diff_seeds} --variants "
+                f"{shlex.quote(','.join(trained))} --seed {self.seed}"
+                + ("" if self.with_milliflow else " --no-milliflow"))
+
+
+PLAN = BenchmarkPlan()
+
+
 @click.command(cls=GuardedCommand, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--out", type=click.Path(path_type=Path), default=Path("runs/benchmark"), show_default=True)
-@click.option("--train-subjects", default=BENCH_TRAIN_SUBJECTS, show_default=True)
-@click.option("--test-subjects", default=BENCH_TEST_SUBJECTS, show_default=True,
+@click.option("--train-subjects", default=PLAN.train_subjects, show_default=True)
+@click.option("--test-subjects", default=PLAN.test_subjects, show_default=True,
               help="Unseen test subjects, under test/lab1/ (as many validation subjects under test/lab2/).")
-@click.option("--frames", default=BENCH_TRAIN_FRAMES, show_default=True, help="Frames per train subject.")
-@click.option("--test-frames", type=int, default=BENCH_TEST_FRAMES, show_default=True, help="Frames per test subject.")
-@click.option("--variants", default=",".join(VARIANTS), show_default=True,
+@click.option("--frames", default=PLAN.frames, show_default=True, help="Frames per train subject.")
+@click.option("--test-frames", type=int, default=PLAN.test_frames, show_default=True, help="Frames per test subject.")
+@click.option("--variants", default=",".join(PLAN.variants), show_default=True,
               help="Comma-separated trained methods (DiFF is always trained).")
-@click.option("--diff-seeds", default=2, show_default=True, type=click.IntRange(min=1),
+@click.option("--diff-seeds", default=PLAN.diff_seeds, show_default=True, type=click.IntRange(min=1),
               help="Seeds of the full DiFF model: the ablations are judged against their spread.")
-@click.option("--epochs", type=int, default=BENCH_EPOCHS, show_default=True, help="Epochs of every trained method.")
-@click.option("--config", default="cpu", show_default=True, help="Base training config (cpu; paper with --full).")
+@click.option("--epochs", type=int, default=PLAN.epochs, show_default=True, help="Epochs of every trained method.")
+@click.option("--config", default=PLAN.config, show_default=True, help="Base training config (cpu; paper with --full).")
 @click.option("--full", is_flag=True, help="The paper config and its 200 epochs (GPU hours, not CPU).")
-@click.option("--sweep-samples", default=200, show_default=True, help="Test samples in the ODE-steps sweep.")
-@click.option("--seed", default=2026, show_default=True)
+@click.option("--sweep-samples", default=PLAN.sweep_samples, show_default=True,
+              help="Test samples in the ODE-steps sweep.")
+@click.option("--seed", default=PLAN.seed, show_default=True)
 @click.option("--publish", type=click.Path(path_type=Path), default=None,
               help="Also copy the small report (Markdown, PNGs, results.json) here, e.g. pipelines/results.")
 @click.option("--no-milliflow", is_flag=True, help="Skip the milliFlow-format section.")
 @click.option("--render-only", is_flag=True, help="Only write OUT/report.md and its plots again from OUT/results.json.")
 @click.option("--quiet", is_flag=True)
-def main(out, train_subjects, test_subjects, frames, test_frames, variants, diff_seeds, epochs, config, full,
-         sweep_samples, seed, publish, no_milliflow, render_only, quiet):
+def main(out, variants, full, publish, no_milliflow, render_only, quiet, **plan):
     """Run the benchmark and write OUT/report.md."""
     if render_only:
         click.echo(f"report: {render_from_results(out, publish)}")
@@ -160,29 +200,19 @@ def main(out, train_subjects, test_subjects, frames, test_frames, variants, diff
     unknown = [v for v in names if v not in VARIANTS]
     if unknown:
         raise click.UsageError(f"--variants: unknown {unknown} (known: {', '.join(VARIANTS)})")
-    report = run_benchmark(out, train_subjects, test_subjects, frames, None if full else epochs,
-                           "paper" if full else config, sweep_samples, seed, publish, progress=not quiet,
-                           with_milliflow=not no_milliflow, test_frames=test_frames, variants=names,
-                           diff_seeds=diff_seeds)
-    click.echo(f"report: {report}")
+    if full:
+        plan.update(epochs=None, config="paper")
+    plan = BenchmarkPlan(variants=names, with_milliflow=not no_milliflow, **plan)  # the other options by name
+    click.echo(f"report: {run_benchmark(out, plan, publish, progress=not quiet)}")
 
 
-def run_benchmark(out: Path, train_subjects: int = BENCH_TRAIN_SUBJECTS, test_subjects: int = BENCH_TEST_SUBJECTS,
-                  frames: int = BENCH_TRAIN_FRAMES, epochs: int | None = BENCH_EPOCHS, config: str = "cpu",
-                  sweep_samples: int = 200, seed: int = 2026,
-                  publish: Path | None = None, progress: bool = True, sweep_steps=(1, 2, 5, 10, 20),
-                  with_milliflow: bool = True, test_frames: int | None = BENCH_TEST_FRAMES, variants=tuple(VARIANTS),
-                  diff_seeds: int = 2) -> Path:
-    """Every step of the benchmark into ``out`` (resumable); returns the report's path.
-    ``variants``: the VARIANTS trained (DiFF always); ``diff_seeds``: seeds of the full model."""
-
-
+def run_benchmark(out: Path, plan: BenchmarkPlan = PLAN, publish: Path | None = None, progress: bool = True) -> Path:
+    """Every step of the benchmark into ``out`` (resumable); returns the report's path."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     raw, shards = out / "raw", out / "shards"
     t0 = time.perf_counter()
-    scfg = SynthConfig(train_sequences=train_subjects, test_scenes=("lab1", VAL_SCENE), test_sequences=test_subjects,
-                       frames=frames, test_frames=test_frames, seed=seed)
+    scfg = plan.synth_config()
     log = {"synth": synthesise_once(out, raw, shards, scfg, progress)}
     click.echo("[benchmark] prepare shards")
     prep = prepare(raw, shards, PrepareConfig(split=str(write_split(out, scfg))), progress=progress)
@@ -190,31 +220,32 @@ def run_benchmark(out: Path, train_subjects: int = BENCH_TRAIN_SUBJECTS, test_su
     fidelity = groundtruth_fidelity(raw, max_pairs=300)
     decomposition = fidelity_decomposition(raw, max_pairs=300)
     # validation subjects (never the test subjects) give the learning curves; the last checkpoint is evaluated
-    base = load_config(config, epochs=epochs, seed=seed, val_split="val", val_max_samples=LOG_VAL_SAMPLES)
-    plan = training_plan(variants, diff_seeds, seed)
-    trained, configs, train_logs = train_variants(out, shards, base, plan, progress)
+    base = load_config(plan.config, epochs=plan.epochs, seed=plan.seed, val_split="val",
+                       val_max_samples=LOG_VAL_SAMPLES)
+    runs = training_plan(plan.variants, plan.diff_seeds, plan.seed)
+    trained, configs, train_logs = train_variants(out, shards, base, runs, progress)
     curves = {name: [json.loads(x) for x in (variant_run(out, name) / "metrics.jsonl").read_text().splitlines()]
-              for name in plan if not name.startswith(SEED_RUN)}
+              for name in runs if not name.startswith(SEED_RUN)}
     click.echo("[benchmark] evaluate every method on the test split")
     results, oracle_name = evaluate_all(trained, shards, progress)
     click.echo("[benchmark] ODE-steps sweep")
     model, cfg, _ = trained["DiFF"]
-    sweep = steps_sweep(model, cfg, shards, sweep_steps, sweep_samples)
+    sweep = steps_sweep(model, cfg, shards, plan.sweep_steps, plan.sweep_samples)
     click.echo("[benchmark] the part track's window on the validation subjects")
     windows = window_curve(shards, "val") if any(c.get("method") == "diff-t" for c in configs.values()) else None
     click.echo("[benchmark] DiFF's spread over several starts")
     spread = spread_study(model, cfg, shards)
-    milliflow = _milliflow_section(out, shards, epochs, seed, progress) if with_milliflow else None
-    info = machine_info()
+    milliflow = _milliflow_section(out, shards, plan.epochs, plan.seed, progress) if plan.with_milliflow else None
     per_sample = {name: r["per_sample"] for name, r in results.items()}
+    command = plan.command(base.epochs, [n for n in runs if not n.startswith(SEED_RUN)])
     results_json = {
-        "machine": info, **run_time(out, time.perf_counter() - t0),
-        "dataset": {"train_subjects": train_subjects, "test_subjects": test_subjects, "frames": frames,
-                    "test_frames": test_frames or frames, "seed": seed, "samples": prep["splits"]},
+        "machine": machine_info(), **run_time(out, time.perf_counter() - t0),
+        "dataset": {"train_subjects": plan.train_subjects, "test_subjects": plan.test_subjects, "frames": plan.frames,
+                    "test_frames": plan.test_frames or plan.frames, "seed": plan.seed, "samples": prep["splits"]},
         "configs": configs, "train": train_logs, "synth": log["synth"], "ode_steps": sweep,
         "learning_curves": {n: [{k: e.get(k) for k in ("epoch", "samples_seen", "loss", "val_epe3d_mm",
                                                        "val_doppler_epe3d_mm")} for e in c] for n, c in curves.items()},
-        "flot_output_scale": output_scale(out / "runs" / "flot", shards, "test") if "flot" in plan else None,
+        "flot_output_scale": output_scale(out / "runs" / "flot", shards, "test") if "flot" in runs else None,
         "groundtruth_fidelity": fidelity, "fidelity_decomposition": decomposition, "milliflow": milliflow,
         "intervals": method_intervals(per_sample), "per_subject": per_subject_table(per_sample),
         "ablation_pairs": {n: paired_against(per_sample, n, "DiFF") for n in per_sample
@@ -222,13 +253,7 @@ def run_benchmark(out: Path, train_subjects: int = BENCH_TRAIN_SUBJECTS, test_su
         "curve_intervals": {n: curve_intervals(c) for n, c in curves.items()},
         "per_pair": per_pair_columns(per_sample), "oracle_name": oracle_name,
         "segmentation": segmentation_scores(trained, shards), "spread": spread,
-        "track_windows": windows}
-    command = (f"python -m pipelines.benchmark --train-subjects {train_subjects} --test-subjects {test_subjects} "
-               f"--frames {frames} --test-frames {test_frames or frames} --epochs {base.epochs} --config {config} "
-               f"--diff-seeds {diff_seeds} --variants "
-               f"{shlex.quote(','.join(n for n in plan if not n.startswith(SEED_RUN)))} "
-               f"--seed {seed}{'' if with_milliflow else ' --no-milliflow'}")
-    results_json["command"] = command
+        "track_windows": windows, "command": command, "base_config": base.to_dict()}
     return write_benchmark_report(out, command, base, results, oracle_name, results_json, publish)
 
 
@@ -239,12 +264,10 @@ def render_from_results(out: Path, publish: Path | None = None, command: str | N
     nothing is trained, predicted or scored."""
 
     res = results if results is not None else json.loads((Path(out) / "results.json").read_text())
-    pairs, columns = res["per_pair"]["pairs"], res["per_pair"]["methods"]
-    results = {name: {"aggregate": agg, "per_sample": [
-        {"sequence": q, "k": k, **{m: columns[name][m][i] for m in columns[name]}} for i, (q, k) in enumerate(pairs)]}
-        for name, agg in res["methods"].items()}
+    results = results_from_columns(res)
     oracle_name = res.get("oracle_name") or next(n for n in results if "oracle" in n)
-    base = from_dict(res["configs"]["DiFF"])
+    # the base config every variant overrides (a run from before it was stored: the full model's own)
+    base = from_dict(res.get("base_config") or res["configs"]["DiFF"])
     return write_benchmark_report(Path(out), command or res["command"], base, results, oracle_name, res, publish)
 
 

@@ -8,11 +8,12 @@ from __future__ import annotations
 import json
 import shutil
 import time
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import click
 
-from diff_model.config import RunOptions, load_config
+from diff_model.config import RunOptions, from_dict, load_config
 from diff_model.intervals import curve_intervals, method_intervals, per_pair_columns, per_subject_table
 from diff_model.metrics import table_ii
 from diff_model.uncertainty import spread_radius
@@ -32,6 +33,7 @@ from .report_blocks import (
     machine_info,
     per_subject_rows,
     prediction_plot,
+    results_from_columns,
     verdict,
     write_json,
 )
@@ -53,56 +55,93 @@ DEMO_VAL_PAIRS = 60
 PLOT_STARTS = 8
 
 
+@dataclass(frozen=True)
+class DemoPlan:
+    """What the demo synthesises and trains: ``train_sequences`` subjects of ``frames``
+    frames, ``test_sequences`` unseen subjects of ``test_frames`` frames in each test scene
+    (and as many validation subjects in DEMO_VAL_SCENE), trained for ``epochs`` with the
+    named ``config``; ``seed`` seeds the data and the training."""
+
+    train_sequences: int = DEMO_TRAIN_SUBJECTS
+    test_scenes: tuple[str, ...] = ("lab1", "lab2")
+    test_sequences: int = 2
+    frames: int = DEMO_TRAIN_FRAMES
+    test_frames: int | None = DEMO_TEST_FRAMES
+    epochs: int = DEMO_EPOCHS
+    config: str = "cpu"
+    seed: int = 0
+
+    def synth_config(self) -> SynthConfig:
+        return SynthConfig(train_sequences=self.train_sequences, test_scenes=(*self.test_scenes, DEMO_VAL_SCENE),
+                           test_sequences=self.test_sequences, frames=self.frames, test_frames=self.test_frames,
+                           seed=self.seed)
+
+
+PLAN = DemoPlan()
+
+
 @click.command(cls=GuardedCommand, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--out", type=click.Path(path_type=Path), default=Path("runs/demo"), show_default=True,
               help="Everything is written under this folder.")
-@click.option("--train-sequences", default=DEMO_TRAIN_SUBJECTS, show_default=True, help="Synthetic train subjects.")
-@click.option("--test-scenes", default="lab1,lab2", show_default=True, help="Test scenes.")
-@click.option("--test-sequences", default=2, show_default=True, help="Unseen subjects per test scene.")
-@click.option("--frames", default=DEMO_TRAIN_FRAMES, show_default=True, help="Frames per train subject.")
-@click.option("--test-frames", default=DEMO_TEST_FRAMES, show_default=True, help="Frames per test subject.")
-@click.option("--epochs", default=DEMO_EPOCHS, show_default=True, type=click.IntRange(min=1), help="Training epochs.")
-@click.option("--config", default="cpu", show_default=True, help="Training config: cpu | tiny | paper | JSON file.")
-@click.option("--seed", default=0, show_default=True)
+@click.option("--train-sequences", default=PLAN.train_sequences, show_default=True, help="Synthetic train subjects.")
+@click.option("--test-scenes", default=",".join(PLAN.test_scenes), show_default=True, help="Test scenes.")
+@click.option("--test-sequences", default=PLAN.test_sequences, show_default=True,
+              help="Unseen subjects per test scene.")
+@click.option("--frames", default=PLAN.frames, show_default=True, help="Frames per train subject.")
+@click.option("--test-frames", default=PLAN.test_frames, show_default=True, help="Frames per test subject.")
+@click.option("--epochs", default=PLAN.epochs, show_default=True, type=click.IntRange(min=1), help="Training epochs.")
+@click.option("--config", default=PLAN.config, show_default=True,
+              help="Training config: cpu | tiny | paper | JSON file.")
+@click.option("--seed", default=PLAN.seed, show_default=True)
 @click.option("--quiet", is_flag=True, help="No progress bars.")
-def main(out: Path, train_sequences: int, test_scenes: str, test_sequences: int, frames: int, test_frames: int,
-         epochs: int | None, config: str, seed: int, quiet: bool):
+def main(out: Path, test_scenes: str, quiet: bool, **plan):
     """Run the synthetic demo end to end and print where the report is."""
-    report = run_demo(out, train_sequences, tuple(s for s in test_scenes.split(",") if s), frames, epochs,
-                      config, seed, progress=not quiet, test_sequences=test_sequences, test_frames=test_frames)
+    plan = DemoPlan(test_scenes=tuple(s for s in test_scenes.split(",") if s), **plan)  # the other options by name
+    report = run_demo(out, plan, progress=not quiet)
     click.echo(f"report: {report}")
 
 
-def run_demo(out: Path, train_sequences: int = DEMO_TRAIN_SUBJECTS, test_scenes=("lab1", "lab2"),
-             frames: int = DEMO_TRAIN_FRAMES, epochs: int | None = DEMO_EPOCHS, config: str = "cpu", seed: int = 0,
-             progress: bool = True, test_sequences: int = 1, test_frames: int | None = DEMO_TEST_FRAMES) -> Path:
-    """Every step of the demo into ``out`` (which the demo owns: reruns replace it);
+def run_demo(out: Path, plan: DemoPlan = PLAN, progress: bool = True) -> Path:
+    """Every step of the demo into ``out`` (which the demo owns: reruns replace it):
+    compute everything into ``out/results.json``, then render the report from it alone;
     returns the report's path."""
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     raw, shards, run = out / "raw", out / "shards", out / "run"
-    scfg = SynthConfig(train_sequences=train_sequences, test_scenes=(*test_scenes, DEMO_VAL_SCENE),
-                       test_sequences=test_sequences, frames=frames, test_frames=test_frames, seed=seed)
+    scfg = plan.synth_config()
     click.echo("[demo] 1/6 synthesise a small mmBody root")
     syn, prep = make_data(raw, shards, scfg, progress)
     click.echo("[demo] 3/6 inspect one frame")
-    view, parts_png, table = inspect_one_frame(raw, min(10, frames - 2), out)
+    frame = inspect_one_frame(raw, min(10, plan.frames - 2), out)
     click.echo("[demo] 4/6 train DiFF (cpu config)")
-    cfg = load_config(config, epochs=epochs, seed=seed, val_split="val", val_max_samples=DEMO_VAL_PAIRS)
+    cfg = load_config(plan.config, epochs=plan.epochs, seed=plan.seed, val_split="val",
+                      val_max_samples=DEMO_VAL_PAIRS)
     last = train_fresh(shards, cfg, run, progress)
     click.echo("[demo] 5/6 evaluate DiFF and baselines on unseen subjects")
     preds, results = evaluate_run(shards, run, progress)
+    pred_png = plot_one_prediction(shards, preds, out / "prediction.png")
     click.echo("[demo] 6/6 write the report")
-    return write_demo_report(out, shards, scfg, syn, prep, cfg, last, preds, results, view, parts_png, table,
-                             time.perf_counter() - t_start)
+    per_sample = {k: v["per_sample"] for k, v in results.items()}
+    intervals = method_intervals(per_sample)
+    log = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    write_json(out / "results.json", {
+        "machine": machine_info(), "demo": {"plan": asdict(plan), "seconds": time.perf_counter() - t_start,
+                                            "figures": {"parts": frame["png"], "prediction": pred_png.name},
+                                            "inspected": frame["pair"], "part_table": frame["table"]},
+        "config": cfg.to_dict(), "train": last, "methods": {k: v["aggregate"] for k, v in results.items()},
+        "synth": syn, "prepare": {k: prep[k] for k in ("pairs_written", "splits")},
+        "intervals": intervals, "per_subject": per_subject_table(per_sample),
+        "curve_intervals": {"DiFF": curve_intervals(log)}, "per_pair": per_pair_columns(per_sample)})
+    report = render_demo_report(out)
+    aggregates = {k: v["aggregate"] for k, v in results.items()}
+    click.echo(table_ii(aggregates))
+    click.echo(verdict(aggregates) + " " + against_prior(aggregates, intervals=intervals))
+    return report
 
 
 def make_data(raw: Path, shards: Path, scfg, progress: bool) -> tuple[dict, dict]:
     """Synthesise the raw root anew and prepare its shards from scratch."""
-
-
     syn = synthesize(raw, scfg, overwrite=True, progress=progress)
     click.echo("[demo] 2/6 prepare shards")
     shutil.rmtree(shards, ignore_errors=True)  # the raw data were regenerated
@@ -110,11 +149,12 @@ def make_data(raw: Path, shards: Path, scfg, progress: bool) -> tuple[dict, dict
     return syn, prepare(raw, shards, PrepareConfig(split=str(split)), progress=progress)
 
 
-def inspect_one_frame(raw: Path, k: int, out: Path):
-    """The per-part view, plot and table of pair (k, k+1) of the first sequence."""
-
+def inspect_one_frame(raw: Path, k: int, out: Path) -> dict:
+    """The per-part plot (its file name) and table of pair (k, k+1) of the first sequence."""
     view = view_raw_pair(MmBodyRoot(raw).sequences[0], k)
-    return view, plot_frame(view, out / "part_transforms.png"), format_part_table(part_table(view), "kinematic")
+    png = plot_frame(view, out / "part_transforms.png")
+    return {"png": png.name, "table": format_part_table(part_table(view), "kinematic"),
+            "pair": {"sequence": view.sequence, "k": view.k}}
 
 
 def train_fresh(shards: Path, cfg, run: Path, progress: bool) -> dict:
@@ -138,57 +178,56 @@ def evaluate_run(shards: Path, run: Path, progress: bool):
     return preds, evaluate(preds, shards, "test", progress=progress)
 
 
-def write_demo_report(out, shards, scfg, syn, prep, cfg, last, preds, results, view, parts_png, table,
-                      total_s: float) -> Path:
-    """report.md with its plots, and results.json."""
+def plot_one_prediction(shards: Path, preds: dict, out_png: Path) -> Path:
+    """DiFF and the Doppler prior against the ground truth on the middle test pair, with
+    DiFF's spread over PLOT_STARTS noisy starts."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     from diff_model.data import open_split
     from diff_model.evaluate import DiFFPredictor
 
-
-    cum_png = cumulative_epe_plot(results, out / "cumulative_epe.png", "Cumulative per-sample EPE3D (test split)")
     test = open_split(shards, "test")
     sample = test[len(test) // 2]
-    sampled = DiFFPredictor(preds["DiFF"].model, cfg, "doppler", samples=PLOT_STARTS)
+    diff = preds["DiFF"]
+    sampled = DiFFPredictor(diff.model, diff.cfg, "doppler", samples=PLOT_STARTS)
     radius = spread_radius(sampled.predict_spread(sample)[1])
-    pred_png = prediction_plot(sample, {n: p.predict(sample) for n, p in preds.items() if n in ("DiFF", "doppler")},
-                               out / "prediction.png", spread=(f"DiFF over {PLOT_STARTS} noisy starts", radius))
-    info = machine_info()
-    aggregates = {k: v["aggregate"] for k, v in results.items()}
-    per_sample = {k: v["per_sample"] for k, v in results.items()}
-    intervals = method_intervals(per_sample)
-    log = [json.loads(x) for x in (out / "run" / "metrics.jsonl").read_text().splitlines()]
-    curve = curve_intervals(log)
-    write_json(out / "results.json", {"machine": info, "config": cfg.to_dict(), "train": last, "methods": aggregates,
-                                      "synth": syn, "prepare": {k: prep[k] for k in ("pairs_written", "splits")},
-                                      "intervals": intervals, "per_subject": per_subject_table(per_sample),
-                                      "curve_intervals": {"DiFF": curve}, "per_pair": per_pair_columns(per_sample)})
-    said = verdict(aggregates) + " " + against_prior(aggregates, intervals=intervals)
+    return prediction_plot(sample, {n: p.predict(sample) for n, p in preds.items() if n in ("DiFF", "doppler")},
+                           out_png, spread=(f"DiFF over {PLOT_STARTS} noisy starts", radius))
+
+
+def render_demo_report(out: Path, results: dict | None = None) -> Path:
+    """report.md and its cumulative plot from ``out/results.json`` (or its content
+    ``results``) and the figures it names: nothing is trained, predicted or scored."""
+    res = results if results is not None else json.loads((Path(out) / "results.json").read_text())
+    demo, plan, info = res["demo"], DemoPlan(**res["demo"]["plan"]), res["machine"]
+    scfg, cfg, last, aggregates = plan.synth_config(), from_dict(res["config"]), res["train"], res["methods"]
+    intervals, curve = res["intervals"], res["curve_intervals"]["DiFF"]
+    cum_png = cumulative_epe_plot(results_from_columns(res), Path(out) / "cumulative_epe.png",
+                                  "Cumulative per-sample EPE3D (test split)")
+    seq, k = demo["inspected"]["sequence"], demo["inspected"]["k"]
     md = [
         "# mmflow demo report", "",
         f"Synthetic mmBody: {scfg.train_sequences} train subjects with {scfg.frames} frames each, "
         f"{scfg.test_sequences} unseen test subject(s) with {scfg.test_frames or scfg.frames} frames each in each of "
-        f"the test scenes {', '.join(scfg.test_scenes)}; {prep['splits']} samples per split. Trained with the "
-        f"`{cfg.name}` config for "
+        f"the test scenes {', '.join(scfg.test_scenes)}; {res['prepare']['splits']} samples per split. Trained with "
+        f"the `{cfg.name}` config for "
         f"{last.get('epoch')} epochs (final loss {last.get('loss', float('nan')):.3e}). DiFF starts from the measured "
         "Doppler prior at test time (no ground-truth information). Times are CPU milliseconds per sample on "
         f"{info['device']}, {info['processor']}.", "",
-        table_ii(aggregates, "Table II layout, test split"), "", said, "",
+        table_ii(aggregates, "Table II layout, test split"), "",
+        verdict(aggregates) + " " + against_prior(aggregates, intervals=intervals), "",
         f"With {intervals['subjects']} test subjects these intervals are wide: the benchmark's 16 subjects "
         "(`pipelines/results/report.md`) pin the ratio down far better.", "",
-        *interval_rows(intervals), "", *per_subject_rows(per_subject_table(per_sample)), "",
+        *interval_rows(intervals), "", *per_subject_rows(res["per_subject"]), "",
         "## How far from the plateau", "", *curve_rows("DiFF", curve), "",
         "## Cumulative EPE3D", "", f"![cumulative EPE3D]({cum_png.name})", "",
-        f"## Per-part transforms of {view.sequence}, pair ({view.k}, {view.k + 1})", "",
-        f"![per-part transforms]({parts_png.name})", "", "```", table, "```", "",
-        "## Prediction against ground truth (one test pair)", "", f"![prediction]({pred_png.name})", "",
-        f"Total time {total_s:.0f} s. Machine: {info['machine']}, torch {info['torch']}, commit {info['git_commit']}.",
+        f"## Per-part transforms of {seq}, pair ({k}, {k + 1})", "",
+        f"![per-part transforms]({demo['figures']['parts']})", "", "```", demo["part_table"], "```", "",
+        "## Prediction against ground truth (one test pair)", "",
+        f"![prediction]({demo['figures']['prediction']})", "",
+        f"Total time {demo['seconds']:.0f} s. Machine: {info['machine']}, torch {info['torch']}, "
+        f"commit {info['git_commit']}.",
     ]
-    report = out / "report.md"
-    atomic_write(report, "\n".join(md) + "\n")
-    click.echo(table_ii(aggregates))
-    click.echo(said)
-    return report
+    return atomic_write(Path(out) / "report.md", "\n".join(md) + "\n")
 
 
 if __name__ == "__main__":

@@ -8,76 +8,109 @@ last epoch checkpoint, a finished training is not redone).
 from __future__ import annotations
 
 import json
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import click
 
-from diff_model.config import RunOptions, load_config
+from diff_model.config import RunOptions, TrainConfig, load_config
+from diff_model.intervals import method_intervals, per_pair_columns, per_subject_table
 from diff_model.metrics import table_ii
 from mmflow_data.errors import GuardedCommand
 from mmflow_data.files import atomic_write
 from mmflow_data.prepare import PrepareConfig, prepare
 
-from .report_blocks import cumulative_epe_plot, machine_info, write_json
+from .report_blocks import cumulative_epe_plot, interval_rows, machine_info, results_from_columns, write_json
+
+
+@dataclass(frozen=True)
+class MmBodyPlan:
+    """The paper recipe's settings: the training ``config`` (and ``epochs``, None: the
+    config's), the shard ``split``, parallel prepare ``workers``, the measured prior's
+    frame rate ``fps`` (C) and ``doppler_sign`` (sigma), the ODE ``steps`` at evaluation
+    and the ``device``."""
+
+    config: str = "paper"
+    split: str = "paper"
+    epochs: int | None = None
+    workers: int = 1
+    fps: float = PrepareConfig.fps
+    doppler_sign: float = PrepareConfig.doppler_sign
+    steps: int = TrainConfig.steps
+    device: str = RunOptions.device
+
+
+PLAN = MmBodyPlan()
 
 
 @click.command(cls=GuardedCommand, context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("raw_root", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option("--out", type=click.Path(path_type=Path), default=Path("runs/mmbody"), show_default=True)
-@click.option("--config", default="paper", show_default=True, help="Training config: paper | cpu | tiny | JSON file.")
-@click.option("--split", default="paper", show_default=True, help="Shard split: paper | all | JSON file.")
-@click.option("--epochs", type=int, default=None, help="Override the config's epochs.")
-@click.option("--workers", default=1, show_default=True, help="Parallel prepare workers.")
-@click.option("--fps", default=30.0, show_default=True, help="C of the measured Doppler prior.")
-@click.option("--doppler-sign", type=click.Choice(["1", "-1"]), default="1", show_default=True,
+@click.option("--config", default=PLAN.config, show_default=True,
+              help="Training config: paper | cpu | tiny | JSON file.")
+@click.option("--split", default=PLAN.split, show_default=True, help="Shard split: paper | all | JSON file.")
+@click.option("--epochs", type=int, default=PLAN.epochs, help="Override the config's epochs.")
+@click.option("--workers", default=PLAN.workers, show_default=True, help="Parallel prepare workers.")
+@click.option("--fps", default=PLAN.fps, show_default=True, help="C of the measured Doppler prior.")
+@click.option("--doppler-sign", type=click.Choice(["1", "-1"]), default=f"{PLAN.doppler_sign:g}", show_default=True,
               help="sigma of the measured prior; check it first with 'mmflow doppler-check RAW_ROOT'.")
-@click.option("--steps", default=10, show_default=True, help="ODE steps at evaluation.")
-@click.option("--device", default=None)
+@click.option("--steps", default=PLAN.steps, show_default=True, help="ODE steps at evaluation.")
+@click.option("--device", default=PLAN.device, show_default=True, help="auto (CUDA when available), cpu, cuda:N.")
 @click.option("--quiet", is_flag=True)
-def main(raw_root, out, config, split, epochs, workers, fps, doppler_sign, steps, device, quiet):
+def main(raw_root, out, doppler_sign, quiet, **plan):
     """Run the paper's mmBody protocol on RAW_ROOT (resumable)."""
-    report = run_mmbody(raw_root, out, config, split, epochs, workers, fps, float(doppler_sign), steps, device,
-                        progress=not quiet)
-    click.echo(f"report: {report}")
+    plan = MmBodyPlan(doppler_sign=float(doppler_sign), **plan)  # the other options by name
+    click.echo(f"report: {run_mmbody(raw_root, out, plan, progress=not quiet)}")
 
 
-def run_mmbody(raw_root: Path, out: Path, config: str = "paper", split: str = "paper", epochs: int | None = None,
-               workers: int = 1, fps: float = 30.0, doppler_sign: float = 1.0, steps: int = 10,
-               device: str | None = None, progress: bool = True) -> Path:
+def run_mmbody(raw_root: Path, out: Path, plan: MmBodyPlan = PLAN, progress: bool = True) -> Path:
+    """Prepare, train (unless finished) and evaluate into ``out``/results.json, then render
+    the report from it alone; returns the report's path."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     from diff_model.baselines import UNTRAINED
     from diff_model.evaluate import DiFFPredictor, evaluate, write_report
     from diff_model.train import CHECKPOINT, model_from_checkpoint, resolve_device, train_unless_finished
 
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     shards, run = out / "shards", out / "run"
     click.echo("[mmbody] prepare shards (complete shards from an earlier run are kept)")
-    prep = prepare(raw_root, shards, PrepareConfig(fps=fps, doppler_sign=doppler_sign, split=split),
-                   workers=workers, progress=progress)
-    cfg = load_config(config, epochs=epochs)
+    prep = prepare(raw_root, shards, PrepareConfig(fps=plan.fps, doppler_sign=plan.doppler_sign, split=plan.split),
+                   workers=plan.workers, progress=progress)
+    cfg = load_config(plan.config, epochs=plan.epochs)
     ck = run / CHECKPOINT
     if train_unless_finished(shards, cfg, run, f"train DiFF, '{cfg.name}' config",
-                             RunOptions(device=device, progress=progress)) is None:
+                             RunOptions(device=plan.device, progress=progress)) is None:
         click.echo(f"[mmbody] training already finished ({ck})")
     click.echo("[mmbody] evaluate on the test split (measured Doppler prior)")
-    dev = resolve_device(device)
+    dev = resolve_device(plan.device)
     model, cfg = model_from_checkpoint(ck, device=dev)
-    preds = {"DiFF": DiFFPredictor(model, cfg, "doppler", steps, dev), **{k: c() for k, c in UNTRAINED.items()}}
+    preds = {"DiFF": DiFFPredictor(model, cfg, "doppler", plan.steps, dev), **{k: c() for k, c in UNTRAINED.items()}}
     results = evaluate(preds, shards, "test", progress=progress)
-    write_report(results, out / "eval", title=f"mmBody test split, {steps} steps")
-    cum = cumulative_epe_plot(results, out / "cumulative_epe.png", "mmBody test split")
-    info = machine_info()
-    aggregates = {k: v["aggregate"] for k, v in results.items()}
-    write_json(out / "results.json", {"machine": info, "config": cfg.to_dict(), "methods": aggregates,
-                                      "prepare": {"splits": prep["splits"], "pairs_written": prep["pairs_written"]}})
-    report = atomic_write(out / "report.md", "\n".join([
+    write_report(results, out / "eval", title=f"mmBody test split, {plan.steps} steps")
+    per_sample = {k: v["per_sample"] for k, v in results.items()}
+    write_json(out / "results.json", {
+        "machine": machine_info(), "mmbody": {"plan": asdict(plan), "raw_root": str(raw_root)},
+        "config": cfg.to_dict(), "methods": {k: v["aggregate"] for k, v in results.items()},
+        "prepare": {"splits": prep["splits"], "pairs_written": prep["pairs_written"]},
+        "intervals": method_intervals(per_sample), "per_subject": per_subject_table(per_sample),
+        "per_pair": per_pair_columns(per_sample)})
+    return render_mmbody_report(out)
+
+
+def render_mmbody_report(out: Path, results: dict | None = None) -> Path:
+    """report.md and its cumulative plot from ``out/results.json`` (or its content
+    ``results``) alone: nothing is trained, predicted or scored."""
+    res = results if results is not None else json.loads((Path(out) / "results.json").read_text())
+    plan, info = MmBodyPlan(**res["mmbody"]["plan"]), res["machine"]
+    cum = cumulative_epe_plot(results_from_columns(res), Path(out) / "cumulative_epe.png", "mmBody test split")
+    return atomic_write(Path(out) / "report.md", "\n".join([
         "# DiFF on mmBody (paper protocol)", "",
-        f"Raw root `{raw_root}`, split `{split}` ({json.dumps(prep['splits'])} samples), config `{cfg.name}`; "
-        f"test-time prior: measured Doppler (C = {fps:g}, sign {doppler_sign:+g}). Device: {info['device']}.", "",
-        table_ii(aggregates, "Table II layout"), "", f"![cumulative EPE3D]({cum.name})", ""]) + "\n")
-    return report
+        f"Raw root `{res['mmbody']['raw_root']}`, split `{plan.split}` ({json.dumps(res['prepare']['splits'])} "
+        f"samples), config `{res['config']['name']}`; test-time prior: measured Doppler (C = {plan.fps:g}, sign "
+        f"{plan.doppler_sign:+g}). Device: {info['device']}.", "",
+        table_ii(res["methods"], "Table II layout"), "", *interval_rows(res["intervals"]), "",
+        f"![cumulative EPE3D]({cum.name})", ""]) + "\n")
 
 
 if __name__ == "__main__":

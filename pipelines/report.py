@@ -3,8 +3,8 @@
     python -m pipelines.report pipelines/results/temporal/results.json
     python -m pipelines.report pipelines/results/study.json
 
-A benchmark's ``results.json`` (its per-pair columns give back every method's rows)
-rebuilds ``report.md`` and its plots beside it; a study's JSON (``study.json`` or a
+A benchmark's, the demo's or the mmBody recipe's ``results.json`` (its per-pair columns give back every
+method's rows) rebuilds ``report.md`` and its plots beside it; a study's JSON (``study.json`` or a
 published ``study_<config>.json``) rebuilds its ``<stem>.md`` and plots beside it.
 """
 from __future__ import annotations
@@ -17,11 +17,14 @@ import click
 from mmflow_data.errors import GuardedCommand, UserError
 
 from .benchmark import render_from_results
+from .demo import render_demo_report
+from .mmbody import render_mmbody_report
 from .study import StudyData
 from .study_report import write_study_report
 
 #: What a results file is, from the keys only its kind writes.
-KINDS = {"benchmark": ("per_pair", "ode_steps", "methods"), "study": ("runs", "data")}
+KINDS = {"benchmark": ("per_pair", "ode_steps", "methods"), "demo": ("per_pair", "demo", "methods"),
+         "mmbody": ("per_pair", "mmbody", "methods"), "study": ("runs", "data")}
 
 
 def results_kind(res: dict, path: Path) -> str:
@@ -29,8 +32,8 @@ def results_kind(res: dict, path: Path) -> str:
     for kind, keys in KINDS.items():
         if isinstance(res, dict) and all(k in res for k in keys):
             return kind
-    raise UserError(f"{path}: not a benchmark results.json or a study JSON (a benchmark written before its per-pair "
-                    "columns were kept cannot be rebuilt; rerun it)")
+    raise UserError(f"{path}: not a benchmark's, the demo's or the mmBody recipe's results.json, nor a study JSON "
+                    "(a benchmark written before its per-pair columns were kept cannot be rebuilt; rerun it)")
 
 
 def render(path: Path) -> Path:
@@ -40,15 +43,21 @@ def render(path: Path) -> Path:
         res = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise UserError(f"{path}: cannot read it as JSON ({str(exc)[:80]})") from None
-    if results_kind(res, path) == "benchmark":
+    kind = results_kind(res, path)
+    if kind == "benchmark":
         return render_from_results(path.parent, results=res)
+    if kind == "demo":
+        return render_demo_report(path.parent, results=res)
+    if kind == "mmbody":
+        return render_mmbody_report(path.parent, results=res)
     return write_study_report(path.parent, res["runs"], StudyData(**res["data"]), None, res.get("commands", []))
 
 
 @click.command(cls=GuardedCommand, context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("results", type=click.Path(exists=True, dir_okay=False, path_type=Path))
 def main(results):
-    """Rebuild the report beside RESULTS (a benchmark's results.json or a study's JSON)."""
+    """Rebuild the report beside RESULTS: a results.json of a benchmark, the demo or the
+    mmBody recipe, or a study's JSON."""
     click.echo(f"report: {render(results)}")
 
 

@@ -95,6 +95,15 @@ def steps_plot(sweep: dict, out_png: Path) -> Path:
     return save_figure(fig, out_png, 100)
 
 
+def results_from_columns(res: dict) -> dict:
+    """``evaluate``'s results (name -> aggregate and per-sample rows) back from a
+    results.json's aggregates and per-pair columns (``per_pair_columns``)."""
+    pairs, columns = res["per_pair"]["pairs"], res["per_pair"]["methods"]
+    return {name: {"aggregate": agg, "per_sample": [
+        {"sequence": q, "k": k, **{m: columns[name][m][i] for m in columns[name]}} for i, (q, k) in enumerate(pairs)]}
+        for name, agg in res["methods"].items()}
+
+
 def machine_info() -> dict:
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     import torch

@@ -6,16 +6,16 @@ from click.testing import CliRunner
 
 from mmflow_data.shards import ShardDataset
 from pipelines.bench_speed import main as bench_speed
-from pipelines.benchmark import main, render_from_results, run_benchmark
-from pipelines.demo import run_demo
-from pipelines.mmbody import run_mmbody
+from pipelines.benchmark import BenchmarkPlan, main, render_from_results, run_benchmark
+from pipelines.demo import DemoPlan, run_demo
+from pipelines.mmbody import MmBodyPlan, run_mmbody
 from pipelines.report import main as render_main
 
 
 @pytest.mark.slow
 def test_demo_tiny(tmp_path):
-    report = run_demo(tmp_path / "demo", train_sequences=2, test_scenes=("lab1",), frames=6, test_frames=6, epochs=1,
-                      config="tiny", progress=False)
+    report = run_demo(tmp_path / "demo", DemoPlan(train_sequences=2, test_scenes=("lab1",), test_sequences=1,
+                                                  frames=6, test_frames=6, epochs=1, config="tiny"), progress=False)
     text = report.read_text()
     assert "| DiFF |" in text and "| doppler |" in text and "| nearest |" in text
     for png in ("cumulative_epe.png", "part_transforms.png", "prediction.png"):
@@ -39,29 +39,40 @@ def test_demo_tiny(tmp_path):
     assert res["per_subject"][0]["ratio_to_prior"]["DiFF"] == pytest.approx(
         res["methods"]["DiFF"]["epe3d_mm"] / res["methods"]["doppler"]["epe3d_mm"])
     assert [r["epoch"] for r in res["curve_intervals"]["DiFF"]] == [1] and "## How far from the plateau" in text
+    # the report is rendered from results.json alone: the renderer rebuilds it byte for byte
+    report.unlink()
+    (tmp_path / "demo" / "cumulative_epe.png").unlink()
+    r = CliRunner().invoke(render_main, [str(tmp_path / "demo" / "results.json")])
+    assert r.exit_code == 0, r.output
+    assert report.read_text() == text and (tmp_path / "demo" / "cumulative_epe.png").exists()
     # re-running into the same folder works (the demo owns it)
-    run_demo(tmp_path / "demo", train_sequences=2, test_scenes=("lab1",), frames=5, test_frames=5, epochs=1,
-             config="tiny",
-             progress=False)
+    run_demo(tmp_path / "demo", DemoPlan(train_sequences=2, test_scenes=("lab1",), test_sequences=1, frames=5,
+                                         test_frames=5, epochs=1, config="tiny"), progress=False)
 
 
 @pytest.mark.slow
 def test_mmbody_recipe_resumes(synth_root, tmp_path):
     out = tmp_path / "mm"
-    run_mmbody(synth_root, out, config="tiny", split="all", epochs=1, steps=2, progress=False)
+    plan = MmBodyPlan(config="tiny", split="all", epochs=1, steps=2)
+    run_mmbody(synth_root, out, plan, progress=False)
     ck = out / "run" / "checkpoint.pt"
     mtime = ck.stat().st_mtime_ns
-    report = run_mmbody(synth_root, out, config="tiny", split="all", epochs=1, steps=2, progress=False)
+    report = run_mmbody(synth_root, out, plan, progress=False)
     assert ck.stat().st_mtime_ns == mtime  # finished training is not redone
-    assert "| DiFF |" in report.read_text()
+    text = report.read_text()
+    assert "| DiFF |" in text
+    report.unlink()  # rendered from results.json alone, byte for byte
+    r = CliRunner().invoke(render_main, [str(out / "results.json")])
+    assert r.exit_code == 0, r.output
+    assert report.read_text() == text
 
 
 @pytest.mark.slow
 def test_benchmark_tiny(tmp_path):
     pub = tmp_path / "published"
-    report = run_benchmark(tmp_path / "bench", train_subjects=2, test_subjects=1, frames=5, epochs=1, config="tiny",
-                           sweep_samples=3, publish=pub, progress=False, sweep_steps=(1, 2), test_frames=4,
-                           diff_seeds=2)
+    plan = BenchmarkPlan(train_subjects=2, test_subjects=1, frames=5, test_frames=4, epochs=1, config="tiny",
+                         sweep_samples=3, sweep_steps=(1, 2), diff_seeds=2)
+    report = run_benchmark(tmp_path / "bench", plan, pub, progress=False)
     text = report.read_text()
     # the full model's second seed gives the spread the ablations are judged by, outside Table II
     res = json.loads((pub / "results.json").read_text())
@@ -110,9 +121,9 @@ def test_benchmark_tiny(tmp_path):
     assert [r["frames"] for r in res["track_windows"]["causal"]] == [4, 6, 8, 10, 12]
     assert res["track_windows"]["split"] == "val" and "The part track's window (oracle labels)" in text
     # resumed, it keeps its trainings and counts the time of both invocations
-    run_benchmark(tmp_path / "bench", train_subjects=2, test_subjects=1, frames=5, epochs=1, config="tiny",
-                  sweep_samples=3, publish=pub, progress=False, sweep_steps=(1,), test_frames=4, diff_seeds=2,
-                  with_milliflow=False)
+    plan = BenchmarkPlan(train_subjects=2, test_subjects=1, frames=5, test_frames=4, epochs=1, config="tiny",
+                         sweep_samples=3, sweep_steps=(1,), diff_seeds=2, with_milliflow=False)
+    run_benchmark(tmp_path / "bench", plan, pub, progress=False)
     again = json.loads((pub / "results.json").read_text())
     assert again["invocations"] == 2 and again["train"] == {}
     assert again["seconds_total"] == pytest.approx(res["seconds_total"] + again["seconds"])

@@ -1,0 +1,26 @@
+"""The committed reports are rendered from their committed results files alone: the
+renderer (``python -m pipelines.report``) rebuilds each one byte for byte."""
+import shutil
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from pipelines.report import main as render_main
+
+RESULTS = Path(__file__).resolve().parents[1] / "pipelines" / "results"
+#: results file -> the report it renders, both committed
+COMMITTED = {"temporal/results.json": "temporal/report.md",
+             "temporal/study_cpu-t-centred.json": "temporal/study_cpu-t-centred.md",
+             "study.json": "study.md"}
+
+
+@pytest.mark.parametrize("results, report", COMMITTED.items(), ids=list(COMMITTED))
+def test_committed_report_rebuilds_byte_for_byte(tmp_path, results, report):
+    source = RESULTS / results
+    copy = tmp_path / source.name
+    shutil.copy(source, copy)
+    r = CliRunner().invoke(render_main, [str(copy)])
+    assert r.exit_code == 0, r.output
+    rebuilt = tmp_path / Path(report).name
+    assert rebuilt.read_text() == (RESULTS / report).read_text()
