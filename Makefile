@@ -26,6 +26,7 @@ test-fast: lint
 
 lint: $(STAMP)
 	$(PYTHON) -m ruff check .
+	$(PYTHON) -m ruff format --check .
 
 clean:
 	rm -rf runs $(STAMP)

@@ -1,5 +1,6 @@
 """Baselines behind one predict interface: ``predict(sample) -> flow (N, 3)`` in metres,
 where ``sample`` is a shard sample dict. Evaluated by the same metrics code as DiFF."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -58,15 +59,16 @@ class PartTrack:
 
     def predict(self, sample: dict) -> np.ndarray:
 
-
         window = sample["window"]
-        frames = [(0, sample["pc1"], sample["part"])] + [(o, window[o]["points"], window[o]["part"])
-                                                         for o in self.window_offsets if o in window]
+        frames = [(0, sample["pc1"], sample["part"])] + [
+            (o, window[o]["points"], window[o]["part"]) for o in self.window_offsets if o in window
+        ]
         eye = np.eye(self.parts)
         xyz = [torch.as_tensor(np.asarray(x, np.float64))[None] for _, x, _ in frames]
         weights = [torch.as_tensor(eye[np.asarray(p, np.int64)])[None] for _, _, p in frames]
         offsets = torch.tensor([o for o, _, _ in frames], dtype=torch.float64)
         v = ragged_part_velocities(offsets, xyz, weights, torch.ones(1, len(frames), dtype=torch.bool))
-        s0 = track_start(torch.as_tensor(np.asarray(sample["prior_doppler"], np.float64))[None], xyz[0], weights[0],
-                         v, self.gain)
+        s0 = track_start(
+            torch.as_tensor(np.asarray(sample["prior_doppler"], np.float64))[None], xyz[0], weights[0], v, self.gain
+        )
         return s0[0].numpy()

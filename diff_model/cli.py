@@ -1,5 +1,6 @@
 """The ``diff-model`` command line (named so that it never shadows the system ``diff``).
 Expected errors end with one line and exit status 2 (``mmflow_data.errors``)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -43,38 +44,61 @@ def main():
 
 
 @main.command()
-@click.option("--shards", type=click.Path(exists=True, file_okay=False, path_type=Path), required=True,
-              help="Shard folder from 'mmflow prepare'.")
+@click.option(
+    "--shards",
+    type=click.Path(exists=True, file_okay=False, path_type=Path),
+    required=True,
+    help="Shard folder from 'mmflow prepare'.",
+)
 @click.option("--config", "config", default="cpu", show_default=True, help=f"{' | '.join(CONFIGS)} | a JSON file.")
-@click.option("--out", "out", type=click.Path(path_type=Path), required=True,
-              help="Run folder (checkpoint, metrics log).")
+@click.option(
+    "--out", "out", type=click.Path(path_type=Path), required=True, help="Run folder (checkpoint, metrics log)."
+)
 @click.option("--resume", is_flag=True, help="Continue RUN/checkpoint.pt exactly; with --epochs, extend it.")
 @click.option("--overwrite", is_flag=True, help="Start again in a run folder that already holds a checkpoint.")
 @click.option("--epochs", type=click.IntRange(min=1), default=None, help="Override the config's epochs.")
 @click.option("--prior", type=click.Choice(PRIORS), default=None, help="Training prior.")
-@click.option("--activation", "model_activation", type=click.Choice(ACTIVATIONS), default=None,
-              help="Ablation: KAN or MLP layers.")
-@click.option("--conditioning", "model_conditioning", type=click.Choice(CONDITIONINGS), default=None,
-              help="Ablation: c_t or c_0.")
+@click.option(
+    "--activation",
+    "model_activation",
+    type=click.Choice(ACTIVATIONS),
+    default=None,
+    help="Ablation: KAN or MLP layers.",
+)
+@click.option(
+    "--conditioning", "model_conditioning", type=click.Choice(CONDITIONINGS), default=None, help="Ablation: c_t or c_0."
+)
 @click.option("--seed", type=int, default=None, help="Override the config's seed.")
 @click.option("--num-workers", type=click.IntRange(min=0), default=None, help="Data loader worker processes.")
-@click.option("--val-split", default=None, help="Log validation EPE3D/Acc3D on this split after every epoch "
-              "(a held-out split; reported only, never used to select).")
+@click.option(
+    "--val-split",
+    default=None,
+    help="Log validation EPE3D/Acc3D on this split after every epoch "
+    "(a held-out split; reported only, never used to select).",
+)
 @click.option("--device", default="auto", show_default=True, help=DEVICE_HELP)
-@click.option("--amp", type=click.Choice(AMP_CHOICES), default="off", show_default=True,
-              help="Mixed precision: bf16 (CPU or CUDA) or fp16 (CUDA, with loss scaling).")
+@click.option(
+    "--amp",
+    type=click.Choice(AMP_CHOICES),
+    default="off",
+    show_default=True,
+    help="Mixed precision: bf16 (CPU or CUDA) or fp16 (CUDA, with loss scaling).",
+)
 @click.option("--compile", "compile_decoder", is_flag=True, help="torch.compile the decoder (the part run per step).")
 def train(shards, config, out, resume, overwrite, device, amp, compile_decoder, **overrides):
     """Train DiFF on the train split of SHARDS. Under torchrun it trains data parallel."""
 
-    refuse_overlap(Path(out).resolve(), [Path(shards).resolve()] + ([Path(config).resolve()] if Path(config).is_file()
-                                                                    else []))
+    refuse_overlap(
+        Path(out).resolve(), [Path(shards).resolve()] + ([Path(config).resolve()] if Path(config).is_file() else [])
+    )
     cfg = load_config(config, **overrides)  # the config fields the options name; None keeps the config's
     options = RunOptions(device=device, amp=amp, compile_decoder=compile_decoder)
     last = train_run(shards, cfg, out, options, resume=resume, overwrite=overwrite)
     if not last.get("epochs_run"):
-        click.echo(f"already trained to epoch {last.get('epoch')} of {cfg.epochs}; nothing to do "
-                   "(pass a larger --epochs with --resume to extend it)")
+        click.echo(
+            f"already trained to epoch {last.get('epoch')} of {cfg.epochs}; nothing to do "
+            "(pass a larger --epochs with --resume to extend it)"
+        )
         return
     click.echo(f"trained to epoch {last['epoch']}: loss {last['loss']:.4e}; checkpoint {out / 'checkpoint.pt'}")
 
@@ -82,29 +106,48 @@ def train(shards, config, out, resume, overwrite, device, amp, compile_decoder, 
 @main.command("eval")
 @click.option("--shards", type=click.Path(exists=True, file_okay=False, path_type=Path), required=True)
 @click.option("--ckpt", type=click.Path(path_type=Path), required=True, help="A checkpoint.pt from 'diff-model train'.")
-@click.option("--steps", type=click.IntRange(min=1), default=TrainConfig.steps, show_default=True,
-              help="Euler steps of the ODE.")
-@click.option("--prior", type=click.Choice(PRIORS), default=TrainConfig.eval_prior, show_default=True,
-              help="Test-time prior; radial_gt is an oracle (derived from the ground truth) and is labelled so.")
+@click.option(
+    "--steps", type=click.IntRange(min=1), default=TrainConfig.steps, show_default=True, help="Euler steps of the ODE."
+)
+@click.option(
+    "--prior",
+    type=click.Choice(PRIORS),
+    default=TrainConfig.eval_prior,
+    show_default=True,
+    help="Test-time prior; radial_gt is an oracle (derived from the ground truth) and is labelled so.",
+)
 @click.option("--split", default="test", show_default=True)
 @click.option("--baselines", default="zero,doppler,nearest", show_default=True, help="Comma-separated, or ''.")
-@click.option("--out", type=click.Path(path_type=Path), default=None,
-              help="Report folder (default: beside the checkpoint).")
+@click.option(
+    "--out", type=click.Path(path_type=Path), default=None, help="Report folder (default: beside the checkpoint)."
+)
 @click.option("--device", default="auto", show_default=True, help=DEVICE_HELP)
-@click.option("--samples", type=click.IntRange(min=1, max=MAX_SAMPLES), default=1, show_default=True,
-              help="DiFF only: the mean of this many flows from noisy starts, with their spread's calibration "
-                   "(coverage against the nominal, AUROC for Acc3D Strict failures) in metrics.json.")
-@click.option("--spread-scale", type=click.FloatRange(min=0.0, min_open=True), default=1.0, show_default=True,
-              help="Multiply the spread by this before scoring its calibration: fit it on validation subjects "
-                   "(the median_calibration_factor of an eval on --split val), never on the test subjects.")
-@click.option("--gt-confidence", is_flag=True,
-              help="Also score, pooled over returns, those with trusted ground truth (gt_error_bound_m at most 2 mm) "
-                   "and those whose label may be another part's (label_margin_m below 2 cm) apart from the rest; the "
-                   "plain metrics stay the headline.")
+@click.option(
+    "--samples",
+    type=click.IntRange(min=1, max=MAX_SAMPLES),
+    default=1,
+    show_default=True,
+    help="DiFF only: the mean of this many flows from noisy starts, with their spread's calibration "
+    "(coverage against the nominal, AUROC for Acc3D Strict failures) in metrics.json.",
+)
+@click.option(
+    "--spread-scale",
+    type=click.FloatRange(min=0.0, min_open=True),
+    default=1.0,
+    show_default=True,
+    help="Multiply the spread by this before scoring its calibration: fit it on validation subjects "
+    "(the median_calibration_factor of an eval on --split val), never on the test subjects.",
+)
+@click.option(
+    "--gt-confidence",
+    is_flag=True,
+    help="Also score, pooled over returns, those with trusted ground truth (gt_error_bound_m at most 2 mm) "
+    "and those whose label may be another part's (label_margin_m below 2 cm) apart from the rest; the "
+    "plain metrics stay the headline.",
+)
 def evaluate(shards, ckpt, split, baselines, out, device, gt_confidence, **scoring):
     """Evaluate a checkpoint (and baselines): metrics.json and a Table II-style table.md.
     ``scoring``: steps, prior, samples and spread_scale, as ``predictor_for`` takes them."""
-
 
     out = Path(out or Path(ckpt).parent / "eval")
     refuse_overlap(out.resolve(), [Path(ckpt).resolve(), Path(shards).resolve()])
@@ -123,8 +166,10 @@ def evaluate(shards, ckpt, split, baselines, out, device, gt_confidence, **scori
     res = evaluate_predictions(preds, shards, split, gt_confidence=gt_confidence)
     cut = next(iter(res.values()))["aggregate"]["pairs_subsampled"]
     if cut:
-        click.echo(f"note: {cut} pair(s) had a cloud of more than {MAX_EVAL_POINTS} points; each was cut to that many "
-                   "rows drawn by numpy.random.default_rng([K, cloud]), the same rows for every method")
+        click.echo(
+            f"note: {cut} pair(s) had a cloud of more than {MAX_EVAL_POINTS} points; each was cut to that many "
+            "rows drawn by numpy.random.default_rng([K, cloud]), the same rows for every method"
+        )
     prior = scoring["prior"]
     title = f"{split} split, {scoring['steps']} steps, prior {prior}"
     if prior in ORACLE_PRIORS:
@@ -138,8 +183,11 @@ def evaluate(shards, ckpt, split, baselines, out, device, gt_confidence, **scori
     if spread_info:
         click.echo(spread_sentence(spread_info))
 
-        png = reliability_plot({f"{d.name}, spread x {scoring['spread_scale']:g}": spread_info["reliability"]},
-                               out / "reliability.png", f"observed coverage, {split} split")
+        png = reliability_plot(
+            {f"{d.name}, spread x {scoring['spread_scale']:g}": spread_info["reliability"]},
+            out / "reliability.png",
+            f"observed coverage, {split} split",
+        )
         click.echo(f"reliability plot: {png}")
     click.echo(f"wrote {mpath} and {tpath}")
 
@@ -151,14 +199,18 @@ def evaluate(shards, ckpt, split, baselines, out, device, gt_confidence, **scori
 @click.option("--steps", type=click.IntRange(min=1), default=TrainConfig.steps, show_default=True)
 @click.option("--prior", type=click.Choice(PRIORS), default=TrainConfig.eval_prior, show_default=True)
 @click.option("--out", type=click.Path(path_type=Path), default=None, help="Output .npy (default: pred_<K>.npy).")
-@click.option("--samples", type=click.IntRange(min=1, max=MAX_SAMPLES), default=1, show_default=True,
-              help="DiFF only: the mean of this many flows from noisy starts; their spread goes to OUT_spread.npy "
-                   "(N, 4): the standard deviation along x, y, z and its radius, in metres.")
+@click.option(
+    "--samples",
+    type=click.IntRange(min=1, max=MAX_SAMPLES),
+    default=1,
+    show_default=True,
+    help="DiFF only: the mean of this many flows from noisy starts; their spread goes to OUT_spread.npy "
+    "(N, 4): the standard deviation along x, y, z and its radius, in metres.",
+)
 def predict(ckpt, shard, k, steps, prior, out, samples):
     """Predict the flow of pair (K, K+1) of one shard file; writes an (N, 3) .npy in metres.
     A temporal checkpoint (method diff-t) reads the frames of its window from the same
     shard: its protocol (causal or centred) comes with its config."""
-
 
     shard = Path(shard)
     root = shard_root(shard)
@@ -173,19 +225,25 @@ def predict(ckpt, shard, k, steps, prior, out, samples):
         raise UserError(f"{shard}: no pair ({k}, {k + 1}) in this shard")
     sample = ds[idx]
     if len(sample["pc1"]) == 0 or len(sample["pc2"]) == 0:
-        raise UserError(f"{shard}: pair ({k}, {k + 1}) has an empty crop ({len(sample['pc1'])} and "
-                        f"{len(sample['pc2'])} points): nothing to predict")
+        raise UserError(
+            f"{shard}: pair ({k}, {k + 1}) has an empty crop ({len(sample['pc1'])} and "
+            f"{len(sample['pc2'])} points): nothing to predict"
+        )
     pred = predictor_for(model, cfg, prior, steps, samples=samples)
     flow, std = pred.predict_spread(sample) if samples > 1 else (pred.predict(sample), None)
     spread_out = out.with_name(out.stem + "_spread.npy")
     if std is not None:
         check_output_file(spread_out, [ckpt, shard, root], (".npy",), "--out")
-    for path, values in ((out, flow), (spread_out, None if std is None else
-                                       np.concatenate([std, spread_radius(std)[:, None]], axis=1))):
+    for path, values in (
+        (out, flow),
+        (spread_out, None if std is None else np.concatenate([std, spread_radius(std)[:, None]], axis=1)),
+    ):
         if values is not None:
             atomic_write(path, lambda tmp, v=values: _save_npy(tmp, v))
-    click.echo(f"wrote {out} ({len(flow)} points); mean |flow| {np.linalg.norm(flow, axis=1).mean() * 1000:.1f} mm"
-               + (f"; spread in {spread_out}" if std is not None else ""))
+    click.echo(
+        f"wrote {out} ({len(flow)} points); mean |flow| {np.linalg.norm(flow, axis=1).mean() * 1000:.1f} mm"
+        + (f"; spread in {spread_out}" if std is not None else "")
+    )
 
 
 def _save_npy(tmp: Path, values: np.ndarray) -> None:
@@ -197,11 +255,15 @@ def spread_sentence(u: dict) -> str:
     """One line on a spread's calibration (``uncertainty.uncertainty_summary``)."""
     c1, c2 = u["coverage"]["1sigma"], u["coverage"]["2sigma"]
     auroc = "n/a" if u["auroc_strict_failure"] is None else f"{u['auroc_strict_failure']:.2f}"
-    return (f"spread: median radius {u['radius_median_mm']:.2f} mm (x{u['scale']:g}); truth within 1 sigma "
-            f"{c1['observed'] * 100:.1f} % (nominal {c1['nominal'] * 100:.1f} %), within 2 sigma "
-            f"{c2['observed'] * 100:.1f} % (nominal {c2['nominal'] * 100:.1f} %); AUROC for the "
-            f"{u['strict_failures']} Acc3D Strict failures {auroc}; median calibration factor "
-            f"{u['median_calibration_factor']:.2f}" if u["median_calibration_factor"] else "spread: all zero")
+    return (
+        f"spread: median radius {u['radius_median_mm']:.2f} mm (x{u['scale']:g}); truth within 1 sigma "
+        f"{c1['observed'] * 100:.1f} % (nominal {c1['nominal'] * 100:.1f} %), within 2 sigma "
+        f"{c2['observed'] * 100:.1f} % (nominal {c2['nominal'] * 100:.1f} %); AUROC for the "
+        f"{u['strict_failures']} Acc3D Strict failures {auroc}; median calibration factor "
+        f"{u['median_calibration_factor']:.2f}"
+        if u["median_calibration_factor"]
+        else "spread: all zero"
+    )
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@ cores), 'paper' (the DiFF paper's mmBody settings), 'milliflow' (the paper's and
 authors' milliFlow settings: N = 128, k = 6 / 4, batch 32, the radial prior derived from
 the ground truth, an oracle at test time), 'tiny' (tests); a JSON file may override any
 field."""
+
 from __future__ import annotations
 
 import json
@@ -32,8 +33,10 @@ ACTIVATIONS = ("kan", "mlp")
 #: Conditioning: c_t recomputed from S_t at every step (dynamic) or c_0 from S_0 (static).
 CONDITIONINGS = ("dynamic", "static")
 #: Priors derived from the ground truth: a test-time result with one is an oracle result.
-ORACLE_PRIORS = {"radial_gt": "oracle radial prior (derived from the ground truth)",
-                 "radial_gt_noisy": "oracle radial prior with simulated noise (derived from the ground truth)"}
+ORACLE_PRIORS = {
+    "radial_gt": "oracle radial prior (derived from the ground truth)",
+    "radial_gt_noisy": "oracle radial prior with simulated noise (derived from the ground truth)",
+}
 #: What the encoder sees of position: xyz centred on PC1's mean (translation-free, the
 #: line of sight lost), absolute radar-frame xyz, or centred xyz plus the unit line of
 #: sight r_hat (which part of S_t is radial).
@@ -58,30 +61,30 @@ class ModelConfig:
     volume warps forward (``warp``; 'backward' is the paper's PC-Warp); neither
     alternative was better in the first study."""
 
-    width: int = 64                  # encoder feature width
-    cost_width: int = 128            # cost-volume width
-    k_encoder: int = 24              # neighbours of each point in the encoder's KAN blocks
-    k_cost: int = 16                 # target neighbours of each source point in the cost volume
-    heads: int = 4                   # global-attention heads
-    blocks: int = 3                  # KAN blocks of the encoder
-    activation: str = "kan"          # one of ACTIVATIONS
-    conditioning: str = "dynamic"    # one of CONDITIONINGS
-    use_features: bool = True        # append velocity and power to xyz (False: xyz only)
+    width: int = 64  # encoder feature width
+    cost_width: int = 128  # cost-volume width
+    k_encoder: int = 24  # neighbours of each point in the encoder's KAN blocks
+    k_cost: int = 16  # target neighbours of each source point in the cost volume
+    heads: int = 4  # global-attention heads
+    blocks: int = 3  # KAN blocks of the encoder
+    activation: str = "kan"  # one of ACTIVATIONS
+    conditioning: str = "dynamic"  # one of CONDITIONINGS
+    use_features: bool = True  # append velocity and power to xyz (False: xyz only)
     input_geometry: str = "centred"  # one of INPUT_GEOMETRIES (the paper's)
-    warp: str = "forward"            # one of WARPS
+    warp: str = "forward"  # one of WARPS
     decoder_widths: tuple[int, ...] = (128, 64)  # hidden KAN widths of the decoder, c_dim -> ... -> head
     rational_groups: int = 8
     rational_m: int = 5
     rational_n: int = 4
     time_dim: int = 64
     flow_scale_m: float = 0.05
-    power_offset: float = 110.0      # features: (power - offset) / scale; intensity for milliFlow
+    power_offset: float = 110.0  # features: (power - offset) / scale; intensity for milliFlow
     power_scale: float = 15.0
     # Temporal DiFF (method 'diff-t', ``diff_model.temporal``); these defaults are the paper's two-frame DiFF.
     window_offsets: tuple[int, ...] = (1,)  # frames K + o seen besides K; holds 1 (the pair's target), never 0
-    parts: int = 0                   # classes of the part-segmentation head on the encoder (0: no head)
-    track_gain: float = 0.0          # lambda: S_0 += lambda * tangential velocity of the point's part track
-    multi_frame_cost: bool = False   # a cost volume against every frame of the window, not only K + 1
+    parts: int = 0  # classes of the part-segmentation head on the encoder (0: no head)
+    track_gain: float = 0.0  # lambda: S_0 += lambda * tangential velocity of the point's part track
+    multi_frame_cost: bool = False  # a cost volume against every frame of the window, not only K + 1
 
 
 @dataclass(frozen=True)
@@ -95,31 +98,31 @@ class TrainConfig:
     test-time default (the measured Doppler prior)."""
 
     name: str = "cpu"
-    method: str = "diff"             # one of METHOD_NAMES (FLOT, the baseline, through the same trainer)
+    method: str = "diff"  # one of METHOD_NAMES (FLOT, the baseline, through the same trainer)
     model: ModelConfig = field(default_factory=ModelConfig)
     epochs: int = 12
     batch_size: int = 8
     lr: float = 1e-3
     weight_decay: float = 1e-4
-    n_points: int = 256              # points per cloud in training (sampled or padded)
-    prior: str = "radial_gt_noisy"   # the training prior (PRIORS; the paper: 'radial_gt')
-    eval_prior: str = "doppler"      # the test-time prior: the honest one
-    alpha: float = 1.0               # S_0 = alpha * prior + N(0, sigma^2)
-    sigma: float = 0.01              # m per frame
-    gaussian_std_m: float = 1.0      # the 'gaussian' prior's spread
-    steps: int = 10                  # Euler steps of the sampler
+    n_points: int = 256  # points per cloud in training (sampled or padded)
+    prior: str = "radial_gt_noisy"  # the training prior (PRIORS; the paper: 'radial_gt')
+    eval_prior: str = "doppler"  # the test-time prior: the honest one
+    alpha: float = 1.0  # S_0 = alpha * prior + N(0, sigma^2)
+    sigma: float = 0.01  # m per frame
+    gaussian_std_m: float = 1.0  # the 'gaussian' prior's spread
+    steps: int = 10  # Euler steps of the sampler
     seed: int = 0
-    num_workers: int = 0             # data loader processes
+    num_workers: int = 0  # data loader processes
     max_train_samples: int | None = None
-    augment: bool = True             # random turns about the radar's vertical axis and mirrors
+    augment: bool = True  # random turns about the radar's vertical axis and mirrors
     log_every: int = 10
-    val_split: str | None = None     # evaluate after every epoch on this split (logged, never selected on)
-    val_max_samples: int = 200       # at most this many validation pairs (evenly spaced)
+    val_split: str | None = None  # evaluate after every epoch on this split (logged, never selected on)
+    val_max_samples: int = 200  # at most this many validation pairs (evenly spaced)
     noisy_prior_bin_m: float = VELOCITY_STEP_MPS / FRAME_RATE_HZ  # radial_gt_noisy: the radar's velocity bin per frame
     noisy_prior_flip_prob: float = 0.02  # radial_gt_noisy: share of points whose sign is flipped
     noisy_prior_scale_std: float = 0.05  # radial_gt_noisy: per-sample relative scale jitter
-    seg_weight: float = 0.0          # weight of the part-segmentation cross-entropy beside the flow loss (diff-t)
-    run_batches: bool = False        # diff-t: each batch one run of consecutive pairs (``data.pair_runs``)
+    seg_weight: float = 0.0  # weight of the part-segmentation cross-entropy beside the flow loss (diff-t)
+    run_batches: bool = False  # diff-t: each batch one run of consecutive pairs (``data.pair_runs``)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -171,32 +174,64 @@ TEMPORAL_MULTI_FRAME_COST = False
 def temporal_fields(window: tuple[int, ...]) -> dict:
     """The fields that make a two-frame config temporal DiFF over ``window``: the
     segmentation head, the part-track start (lambda = 1) and the segmentation loss."""
-    return {"method": "diff-t", "seg_weight": SEG_WEIGHT,
-            "model": {"window_offsets": tuple(window), "parts": ANNOTATION_PARTS, "track_gain": 1.0,
-                      "multi_frame_cost": TEMPORAL_MULTI_FRAME_COST}}
+    return {
+        "method": "diff-t",
+        "seg_weight": SEG_WEIGHT,
+        "model": {
+            "window_offsets": tuple(window),
+            "parts": ANNOTATION_PARTS,
+            "track_gain": 1.0,
+            "multi_frame_cost": TEMPORAL_MULTI_FRAME_COST,
+        },
+    }
 
 
 def temporal_config(base: TrainConfig, name: str, window: tuple[int, ...]) -> TrainConfig:
     """``base`` made temporal (``temporal_fields``) and named ``name``."""
     over = temporal_fields(window)
-    return replace(base, name=name, **{k: v for k, v in over.items() if k != "model"},
-                   model=replace(base.model, **over["model"]))
+    return replace(
+        base, name=name, **{k: v for k, v in over.items() if k != "model"}, model=replace(base.model, **over["model"])
+    )
 
 
 CONFIGS = {
     "cpu": TrainConfig(name="cpu", model=ModelConfig(k_encoder=12, k_cost=12), epochs=12, batch_size=8, n_points=256),
     "paper": TrainConfig(name="paper", model=ModelConfig(), epochs=200, batch_size=16, n_points=512),
-    "milliflow": TrainConfig(name="milliflow", model=ModelConfig(k_encoder=6, k_cost=4, power_offset=0.0,
-                                                                 power_scale=1.0),
-                             epochs=200, batch_size=32, n_points=128, prior="radial_gt", eval_prior="radial_gt"),
-    "tiny": TrainConfig(name="tiny", model=ModelConfig(width=16, cost_width=32, k_encoder=6, k_cost=6, heads=2,
-                                                       blocks=1, rational_groups=4, time_dim=16,
-                                                       decoder_widths=(32, 16)),
-                        epochs=2, batch_size=4, n_points=64, log_every=1),
+    "milliflow": TrainConfig(
+        name="milliflow",
+        model=ModelConfig(k_encoder=6, k_cost=4, power_offset=0.0, power_scale=1.0),
+        epochs=200,
+        batch_size=32,
+        n_points=128,
+        prior="radial_gt",
+        eval_prior="radial_gt",
+    ),
+    "tiny": TrainConfig(
+        name="tiny",
+        model=ModelConfig(
+            width=16,
+            cost_width=32,
+            k_encoder=6,
+            k_cost=6,
+            heads=2,
+            blocks=1,
+            rational_groups=4,
+            time_dim=16,
+            decoder_widths=(32, 16),
+        ),
+        epochs=2,
+        batch_size=4,
+        n_points=64,
+        log_every=1,
+    ),
 }
-CONFIGS.update({f"{base}-t-{kind}": temporal_config(CONFIGS[base], f"{base}-t-{kind}", window)
-                for base in ("cpu", "paper", "tiny")
-                for kind, window in (("causal", CAUSAL_WINDOW), ("centred", CENTRED_WINDOW))})
+CONFIGS.update(
+    {
+        f"{base}-t-{kind}": temporal_config(CONFIGS[base], f"{base}-t-{kind}", window)
+        for base in ("cpu", "paper", "tiny")
+        for kind, window in (("causal", CAUSAL_WINDOW), ("centred", CENTRED_WINDOW))
+    }
+)
 
 
 class ConfigError(UserError):
@@ -216,8 +251,7 @@ def from_dict(d: dict) -> TrainConfig:
     (default 'cpu'); unknown keys and invalid values fail with ConfigError."""
     _check_overrides(TrainConfig, d, "training config")
     if d.get("name", "cpu") not in CONFIGS:
-        raise ConfigError(f"config field name = {d['name']!r}: not a named config to start from "
-                          f"({', '.join(CONFIGS)})")
+        raise ConfigError(f"config field name = {d['name']!r}: not a named config to start from ({', '.join(CONFIGS)})")
     base = CONFIGS[d.get("name", "cpu")]
     model = base.model
     if "model" in d:
@@ -233,15 +267,39 @@ def from_dict(d: dict) -> TrainConfig:
 
 
 #: Lower bounds of numeric fields: (field, minimum, whether the minimum itself is allowed).
-_BOUNDS = {"epochs": (1, True), "batch_size": (1, True), "n_points": (1, True), "lr": (0.0, False),
-           "weight_decay": (0.0, True), "sigma": (0.0, True), "gaussian_std_m": (0.0, False), "steps": (1, True),
-           "num_workers": (0, True), "log_every": (1, True), "max_train_samples": (1, True),
-           "width": (1, True), "cost_width": (1, True), "k_encoder": (1, True), "k_cost": (1, True),
-           "heads": (1, True), "blocks": (0, True), "rational_groups": (1, True), "rational_m": (0, True),
-           "rational_n": (1, True), "time_dim": (2, True), "flow_scale_m": (0.0, False),
-           "power_scale": (0.0, False), "val_max_samples": (1, True), "noisy_prior_bin_m": (0.0, True),
-           "noisy_prior_flip_prob": (0.0, True), "noisy_prior_scale_std": (0.0, True), "seed": (0, True),
-           "parts": (0, True), "track_gain": (0.0, True), "seg_weight": (0.0, True)}
+_BOUNDS = {
+    "epochs": (1, True),
+    "batch_size": (1, True),
+    "n_points": (1, True),
+    "lr": (0.0, False),
+    "weight_decay": (0.0, True),
+    "sigma": (0.0, True),
+    "gaussian_std_m": (0.0, False),
+    "steps": (1, True),
+    "num_workers": (0, True),
+    "log_every": (1, True),
+    "max_train_samples": (1, True),
+    "width": (1, True),
+    "cost_width": (1, True),
+    "k_encoder": (1, True),
+    "k_cost": (1, True),
+    "heads": (1, True),
+    "blocks": (0, True),
+    "rational_groups": (1, True),
+    "rational_m": (0, True),
+    "rational_n": (1, True),
+    "time_dim": (2, True),
+    "flow_scale_m": (0.0, False),
+    "power_scale": (0.0, False),
+    "val_max_samples": (1, True),
+    "noisy_prior_bin_m": (0.0, True),
+    "noisy_prior_flip_prob": (0.0, True),
+    "noisy_prior_scale_std": (0.0, True),
+    "seed": (0, True),
+    "parts": (0, True),
+    "track_gain": (0.0, True),
+    "seg_weight": (0.0, True),
+}
 
 
 #: The largest N a config may sample per cloud: the neighbour blocks and the attention
@@ -290,20 +348,30 @@ def validate(cfg: TrainConfig) -> None:
             _check_field(cfg, f, "")
     for f in fields(ModelConfig):
         _check_field(cfg.model, f, "model.")
-    for name, value, choices in (("method", cfg.method, METHOD_NAMES), ("prior", cfg.prior, PRIORS),
-                                 ("eval_prior", cfg.eval_prior, PRIORS),
-                                 ("model.activation", cfg.model.activation, ACTIVATIONS),
-                                 ("model.conditioning", cfg.model.conditioning, CONDITIONINGS),
-                                 ("model.input_geometry", cfg.model.input_geometry, INPUT_GEOMETRIES),
-                                 ("model.warp", cfg.model.warp, WARPS)):
+    for name, value, choices in (
+        ("method", cfg.method, METHOD_NAMES),
+        ("prior", cfg.prior, PRIORS),
+        ("eval_prior", cfg.eval_prior, PRIORS),
+        ("model.activation", cfg.model.activation, ACTIVATIONS),
+        ("model.conditioning", cfg.model.conditioning, CONDITIONINGS),
+        ("model.input_geometry", cfg.model.input_geometry, INPUT_GEOMETRIES),
+        ("model.warp", cfg.model.warp, WARPS),
+    ):
         if value not in choices:
             raise ConfigError(f"config field {name} = {value!r}: must be one of {', '.join(choices)}")
     m = cfg.model
     widths = m.decoder_widths
-    if not isinstance(widths, (tuple, list)) or not widths or not all(
-            isinstance(w, int) and not isinstance(w, bool) and w >= 1 and w % m.rational_groups == 0 for w in widths):
-        raise ConfigError(f"config field model.decoder_widths = {widths!r}: expected a list of positive widths, "
-                          f"each divisible by model.rational_groups = {m.rational_groups}")
+    if (
+        not isinstance(widths, (tuple, list))
+        or not widths
+        or not all(
+            isinstance(w, int) and not isinstance(w, bool) and w >= 1 and w % m.rational_groups == 0 for w in widths
+        )
+    ):
+        raise ConfigError(
+            f"config field model.decoder_widths = {widths!r}: expected a list of positive widths, "
+            f"each divisible by model.rational_groups = {m.rational_groups}"
+        )
     window_problem = _window_problem(m.window_offsets)
     if window_problem:
         raise ConfigError(f"config field model.window_offsets = {m.window_offsets!r}: {window_problem}")
@@ -312,14 +380,17 @@ def validate(cfg: TrainConfig) -> None:
         raise ConfigError(f"config field model.heads = {m.heads}: must divide model.width = {m.width}")
     for name in ("width", "cost_width"):
         if getattr(m, name) % m.rational_groups:
-            raise ConfigError(f"config field model.rational_groups = {m.rational_groups}: must divide "
-                              f"model.{name} = {getattr(m, name)}")
+            raise ConfigError(
+                f"config field model.rational_groups = {m.rational_groups}: must divide "
+                f"model.{name} = {getattr(m, name)}"
+            )
 
 
 def _window_problem(offsets) -> str | None:
     """What is wrong with a window's offsets, or None."""
-    if not isinstance(offsets, (tuple, list)) or not all(isinstance(o, int) and not isinstance(o, bool)
-                                                         for o in offsets):
+    if not isinstance(offsets, (tuple, list)) or not all(
+        isinstance(o, int) and not isinstance(o, bool) for o in offsets
+    ):
         return "expected a list of frame offsets (integers)"
     if 1 not in offsets:
         return "must hold 1, the pair's target frame K + 1"
@@ -337,13 +408,19 @@ def _check_temporal(cfg: TrainConfig) -> None:
     track or a segmentation loss needs the segmentation head."""
     m = cfg.model
     if cfg.method != "diff-t":
-        for name, value, default in (("model.window_offsets", m.window_offsets, (1,)), ("model.parts", m.parts, 0),
-                                     ("model.track_gain", m.track_gain, 0.0), ("seg_weight", cfg.seg_weight, 0.0),
-                                     ("model.multi_frame_cost", m.multi_frame_cost, False),
-                                     ("run_batches", cfg.run_batches, False)):
+        for name, value, default in (
+            ("model.window_offsets", m.window_offsets, (1,)),
+            ("model.parts", m.parts, 0),
+            ("model.track_gain", m.track_gain, 0.0),
+            ("seg_weight", cfg.seg_weight, 0.0),
+            ("model.multi_frame_cost", m.multi_frame_cost, False),
+            ("run_batches", cfg.run_batches, False),
+        ):
             if (tuple(value) if isinstance(default, tuple) else value) != default:
-                raise ConfigError(f"config field {name} = {value!r}: only method 'diff-t' (the temporal model) "
-                                  f"uses it; method {cfg.method!r} needs {default!r}")
+                raise ConfigError(
+                    f"config field {name} = {value!r}: only method 'diff-t' (the temporal model) "
+                    f"uses it; method {cfg.method!r} needs {default!r}"
+                )
         return
     for name, value in (("model.track_gain", m.track_gain), ("seg_weight", cfg.seg_weight)):
         if value > 0 and m.parts == 0:

@@ -1,5 +1,6 @@
 """Sampling, padding and batching of shard samples. One sampling function serves every
 dataset: ``sample_or_pad``."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -37,8 +38,10 @@ def _field(sample: dict, key: str) -> np.ndarray:
 def require_prior(shards: ShardDataset, prior: str) -> None:
     """A clear error when the 'doppler' prior is asked of shards without Doppler."""
     if prior == "doppler" and not shards.has_doppler:
-        raise ShardError(f"{shards.out_dir}: these shards carry no Doppler measurement; "
-                         "use prior 'radial_gt' (an oracle at test time) or 'gaussian'")
+        raise ShardError(
+            f"{shards.out_dir}: these shards carry no Doppler measurement; "
+            "use prior 'radial_gt' (an oracle at test time) or 'gaussian'"
+        )
 
 
 def sample_or_pad(n: int, size: int, rng: np.random.Generator) -> np.ndarray:
@@ -63,8 +66,9 @@ def split_bytes(shards, split: str | None) -> int:
     return sum((Path(shards) / f).stat().st_size for f in {s["file"] for s in ds.samples})
 
 
-def open_split(shards, split: str | None, in_memory: bool = False,
-               window_offsets: tuple[int, ...] = ()) -> ShardDataset:
+def open_split(
+    shards, split: str | None, in_memory: bool = False, window_offsets: tuple[int, ...] = ()
+) -> ShardDataset:
     """The samples of ``split`` with points in both frames; ShardError when there are none.
     ``window_offsets``: the frames K + o each sample also carries (``ShardDataset``)."""
     ds = ShardDataset(shards, split, in_memory=in_memory, window_offsets=window_offsets)
@@ -102,7 +106,7 @@ class RunBatches(torch.utils.data.Sampler):
 
     def __iter__(self):
         order = np.random.default_rng([self.seed, self.epoch, RUN_ORDER_SALT]).permutation(len(self.members))
-        order = order[:len(order) - len(order) % self.world][self.rank::self.world]
+        order = order[: len(order) - len(order) % self.world][self.rank :: self.world]
         return iter([self.members[j].tolist() for j in order])
 
     def __len__(self) -> int:
@@ -123,9 +127,17 @@ class FixedSizePairs(torch.utils.data.Dataset):
     points, and carry ``win_key`` (W,): the same key for the same frame of one run, so that
     the model encodes it once (-1 where the frame is missing)."""
 
-    def __init__(self, shards: ShardDataset, n_points: int, seed: int = 0, max_samples: int | None = None,
-                 augment: bool = False, window_offsets: tuple[int, ...] = (1,),
-                 labels: bool = False, runs: np.ndarray | None = None):
+    def __init__(
+        self,
+        shards: ShardDataset,
+        n_points: int,
+        seed: int = 0,
+        max_samples: int | None = None,
+        augment: bool = False,
+        window_offsets: tuple[int, ...] = (1,),
+        labels: bool = False,
+        runs: np.ndarray | None = None,
+    ):
         """``window_offsets`` other than (1,) add the window's other frames and
         ``labels`` the part labels of frames K and K + 1 (see ``window_arrays``)."""
         self.shards = shards
@@ -159,8 +171,18 @@ class FixedSizePairs(torch.utils.data.Dataset):
         turn = rng if run is None else np.random.default_rng([self.seed, self.epoch, RUN_SAMPLE_SALT, run])
         R = random_radar_symmetry(turn) if self.augment else None  # drawn before the window: the pair keeps its turn
         if self.context or self.labels:
-            arrays.update(window_arrays(s, self.context, self.labels, i1, i2, self.n_points, rng,
-                                        None if run is None else (self.seed, self.epoch, run)))
+            arrays.update(
+                window_arrays(
+                    s,
+                    self.context,
+                    self.labels,
+                    i1,
+                    i2,
+                    self.n_points,
+                    rng,
+                    None if run is None else (self.seed, self.epoch, run),
+                )
+            )
         if R is not None:
             for k in VECTORS + (("win_pc",) if self.context else ()):
                 arrays[k] = arrays[k] @ R.T
@@ -184,8 +206,8 @@ def mirror_permutation(part_names) -> np.ndarray:
     out = np.arange(len(names))
     for i, n in enumerate(names):
         side = next((a for a in swap if n.startswith(a)), None)
-        if side and swap[side] + n[len(side):] in names:
-            out[i] = names.index(swap[side] + n[len(side):])
+        if side and swap[side] + n[len(side) :] in names:
+            out[i] = names.index(swap[side] + n[len(side) :])
     return out
 
 
@@ -194,8 +216,16 @@ def context_offsets(window_offsets) -> tuple[int, ...]:
     return tuple(sorted(o for o in window_offsets if o != 1))
 
 
-def window_arrays(sample: dict, context: tuple[int, ...], labels: bool, i1: np.ndarray, i2: np.ndarray,
-                  n_points: int, rng: np.random.Generator, run: tuple[int, int, int] | None = None) -> dict:
+def window_arrays(
+    sample: dict,
+    context: tuple[int, ...],
+    labels: bool,
+    i1: np.ndarray,
+    i2: np.ndarray,
+    n_points: int,
+    rng: np.random.Generator,
+    run: tuple[int, int, int] | None = None,
+) -> dict:
     """The training arrays of a window, each frame sampled or padded to ``n_points``
     (drawn after the pair's own two, so that a pair's points do not depend on its
     window): win_pc (W, n, 3) m, win_feat (W, n, 2), win_valid (W,) for the ``context``
@@ -205,8 +235,10 @@ def window_arrays(sample: dict, context: tuple[int, ...], labels: bool, i1: np.n
     the same for every pair of the run, and ``win_key`` (W,) names it."""
     window = sample["window"]
     if labels and ("part" not in sample or "part" not in window.get(1, {})):
-        raise ShardError(f"{sample['sequence']} pair {sample['k']}: the shards carry no part labels for frames "
-                         "K and K + 1; the segmentation head needs them (model.parts > 0)")
+        raise ShardError(
+            f"{sample['sequence']} pair {sample['k']}: the shards carry no part labels for frames "
+            "K and K + 1; the segmentation head needs them (model.parts > 0)"
+        )
     out = {}
     if labels:
         out["part1"] = np.asarray(sample["part"], np.int64)[i1]

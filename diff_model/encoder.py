@@ -1,5 +1,6 @@
 """The KAN-attention geometric encoder, shared by PC1 and PC2. Full resolution: the
 output has one feature per input point."""
+
 from __future__ import annotations
 
 import torch
@@ -27,7 +28,7 @@ def neighbour_kan_max(layer: KANLayer, f_centre, x_centre, f_ref, x_ref, idx) ->
     """
     C = f_centre.shape[-1]
     W, b = layer.linear.weight, layer.linear.bias
-    w_c, w_n, w_x = W[:, :C], W[:, C:2 * C], W[:, 2 * C:]
+    w_c, w_n, w_x = W[:, :C], W[:, C : 2 * C], W[:, 2 * C :]
     centre = f_centre @ w_c.T - x_centre @ w_x.T + b
     ref = f_ref @ w_n.T + x_ref @ w_x.T
     return layer.activate_max(centre, ref, idx)
@@ -91,8 +92,10 @@ class Encoder(nn.Module):
     def forward(self, xyz: torch.Tensor, features: torch.Tensor | None, centre: torch.Tensor) -> torch.Tensor:
         x = xyz - centre
         if self.cfg.use_features and features is None:
-            raise ValueError("this model takes per-point features (use_features=True): pass [velocity, power] "
-                             "or build it with use_features=False")
+            raise ValueError(
+                "this model takes per-point features (use_features=True): pass [velocity, power] "
+                "or build it with use_features=False"
+            )
         parts = [geometry_input(xyz, x, self.cfg.input_geometry)]
         if self.cfg.use_features:
             parts.append(features)

@@ -3,6 +3,7 @@ features on a kNN graph, an unbalanced entropic optimal transport between the cl
 solved by a few Sinkhorn iterations (learned entropy and mass parameters), a flow read
 off the transport plan, then a residual refinement. Trained by the same trainer as DiFF
 (``method = 'flot'``)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -27,8 +28,9 @@ class SetConv(nn.Module):
     def __init__(self, in_dim: int, out_dim: int, k: int = 16):
         super().__init__()
         self.k = k
-        self.mlp = nn.Sequential(nn.Linear(in_dim + 3, out_dim), nn.LayerNorm(out_dim), nn.LeakyReLU(0.1),
-                                 nn.Linear(out_dim, out_dim))
+        self.mlp = nn.Sequential(
+            nn.Linear(in_dim + 3, out_dim), nn.LayerNorm(out_dim), nn.LeakyReLU(0.1), nn.Linear(out_dim, out_dim)
+        )
         self.norm = nn.LayerNorm(out_dim)
 
     def forward(self, xyz, feat, idx):
@@ -46,8 +48,8 @@ class FLOT(nn.Module):
         self.features = nn.ModuleList(SetConv(dims[i], dims[i + 1], k) for i in range(len(widths)))
         self.refine = nn.ModuleList(SetConv(a, b, k) for a, b in ((3, 32), (32, 64), (64, 64)))
         self.head = nn.Linear(64, 3)
-        self.log_epsilon = nn.Parameter(torch.tensor(-3.0))   # entropy: exp(.) + MIN_ENTROPY
-        self.log_gamma = nn.Parameter(torch.tensor(-3.0))     # mass regularisation
+        self.log_epsilon = nn.Parameter(torch.tensor(-3.0))  # entropy: exp(.) + MIN_ENTROPY
+        self.log_gamma = nn.Parameter(torch.tensor(-3.0))  # mass regularisation
         self.iters = sinkhorn_iters
         self.flow_scale_m = 0.05
 

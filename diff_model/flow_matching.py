@@ -5,6 +5,7 @@ Notation (the paper's): S_gt the ground-truth flow (B, N, 3), S_0 the start stat
 t ~ U[0, 1] per sample, S_t on the straight path between them, and v_pred the network's
 velocity. Flows are metres per frame in the radar frame.
 """
+
 from __future__ import annotations
 
 import torch
@@ -24,8 +25,7 @@ def rectified_path(s0: torch.Tensor, s_gt: torch.Tensor, t: torch.Tensor) -> tup
     return (1 - tt) * s0 + tt * s_gt, s_gt - s0
 
 
-def noisy_radial_prior(prior_radial: torch.Tensor, xyz: torch.Tensor, cfg: TrainConfig,
-                       generator=None) -> torch.Tensor:
+def noisy_radial_prior(prior_radial: torch.Tensor, xyz: torch.Tensor, cfg: TrainConfig, generator=None) -> torch.Tensor:
     """The radial projection of the ground truth as a radar would measure it (B, N, 3):
     the radial displacement v = prior . r_hat quantised to the velocity bin
     (``noisy_prior_bin_m`` per frame), its sign flipped for a share
@@ -39,8 +39,9 @@ def noisy_radial_prior(prior_radial: torch.Tensor, xyz: torch.Tensor, cfg: Train
     return (torch.where(flip, -v, v) * scale).unsqueeze(-1) * r
 
 
-def start_state(prior: str, prior_doppler, prior_radial, cfg: TrainConfig, generator=None, noise: bool = True,
-                xyz=None):
+def start_state(
+    prior: str, prior_doppler, prior_radial, cfg: TrainConfig, generator=None, noise: bool = True, xyz=None
+):
     """S_0 = alpha * prior + eps, eps ~ N(0, sigma^2 I); for 'gaussian', S_0 ~ N(0, std^2 I);
     'radial_gt_noisy' needs the points ``xyz`` (B, N, 3) for its line of sight."""
     ref = prior_doppler

@@ -15,6 +15,7 @@ separate intervals, since a subject who is hard for one method is hard for the o
 The interval is the percentile one: the 2.5th and 97.5th percentiles of the resampled
 statistic for a 95 % level.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -112,19 +113,30 @@ def method_intervals(per_sample: dict[str, list[dict]], prior: str = "doppler") 
     draws = subject_draws(len(set(subjects)))
     col = {name: {m: np.array([r[m] for r in rows], np.float64) for m in METRICS} for name, rows in per_sample.items()}
     boot = {name: {m: resampled_means(v, subjects, draws) for m, v in c.items()} for name, c in col.items()}
-    out = {"subjects": len(set(subjects)), "pairs": len(pairs), "resamples": len(draws), "seed": BOOTSTRAP_SEED,
-           "level": LEVEL, "methods": {}}
+    out = {
+        "subjects": len(set(subjects)),
+        "pairs": len(pairs),
+        "resamples": len(draws),
+        "seed": BOOTSTRAP_SEED,
+        "level": LEVEL,
+        "methods": {},
+    }
     for name, c in col.items():
         entry = {m: {"mean": float(v.mean()), "ci95": percentile_interval(boot[name][m])} for m, v in c.items()}
         if prior in col and name != prior:
             p, pb = col[prior], boot[prior]
-            entry["ratio_to_prior"] = {"value": float(c["epe3d_mm"].mean() / p["epe3d_mm"].mean()),
-                                       "ci95": percentile_interval(boot[name]["epe3d_mm"] / pb["epe3d_mm"])}
-            entry["epe_minus_prior_mm"] = {"value": float((c["epe3d_mm"] - p["epe3d_mm"]).mean()),
-                                           "ci95": percentile_interval(boot[name]["epe3d_mm"] - pb["epe3d_mm"])}
-            entry["strict_minus_prior"] = {"value": float((c["acc3d_strict"] - p["acc3d_strict"]).mean()),
-                                           "ci95": percentile_interval(boot[name]["acc3d_strict"]
-                                                                       - pb["acc3d_strict"])}
+            entry["ratio_to_prior"] = {
+                "value": float(c["epe3d_mm"].mean() / p["epe3d_mm"].mean()),
+                "ci95": percentile_interval(boot[name]["epe3d_mm"] / pb["epe3d_mm"]),
+            }
+            entry["epe_minus_prior_mm"] = {
+                "value": float((c["epe3d_mm"] - p["epe3d_mm"]).mean()),
+                "ci95": percentile_interval(boot[name]["epe3d_mm"] - pb["epe3d_mm"]),
+            }
+            entry["strict_minus_prior"] = {
+                "value": float((c["acc3d_strict"] - p["acc3d_strict"]).mean()),
+                "ci95": percentile_interval(boot[name]["acc3d_strict"] - pb["acc3d_strict"]),
+            }
         out["methods"][name] = entry
     return out
 
@@ -143,8 +155,11 @@ def per_subject_table(per_sample: dict[str, list[dict]], prior: str = "doppler",
     Doppler sees), and every other method's EPE3D ratio to the prior on that subject."""
     pairs = check_same_pairs(per_sample)
     idx, names = subject_index([s for s, _ in pairs])
-    mean = {n: np.bincount(idx, weights=[r["epe3d_mm"] for r in rows], minlength=len(names))
-            / np.bincount(idx, minlength=len(names)) for n, rows in per_sample.items()}
+    mean = {
+        n: np.bincount(idx, weights=[r["epe3d_mm"] for r in rows], minlength=len(names))
+        / np.bincount(idx, minlength=len(names))
+        for n, rows in per_sample.items()
+    }
     rows = []
     for j, subject in enumerate(names):
         row = {"subject": subject, "pairs": int((idx == j).sum())}
@@ -152,8 +167,7 @@ def per_subject_table(per_sample: dict[str, list[dict]], prior: str = "doppler",
             row["prior_epe3d_mm"] = float(mean[prior][j])
             if zero in mean:
                 row["prior_over_zero"] = float(mean[prior][j] / mean[zero][j])
-            row["ratio_to_prior"] = {n: float(m[j] / mean[prior][j]) for n, m in mean.items() if n not in (prior,
-                                                                                                           zero)}
+            row["ratio_to_prior"] = {n: float(m[j] / mean[prior][j]) for n, m in mean.items() if n not in (prior, zero)}
         rows.append(row)
     return rows
 
@@ -180,6 +194,9 @@ def per_pair_columns(per_sample: dict[str, list[dict]], digits: int = 5) -> dict
     """The pairs and each method's per-pair METRICS as columns, rounded: what a
     results.json keeps so that its intervals and tables can be recomputed from it."""
     pairs = check_same_pairs(per_sample)
-    return {"pairs": [[s, k] for s, k in pairs],
-            "methods": {n: {m: [round(float(r[m]), digits) for r in rows] for m in METRICS}
-                        for n, rows in per_sample.items()}}
+    return {
+        "pairs": [[s, k] for s, k in pairs],
+        "methods": {
+            n: {m: [round(float(r[m]), digits) for r in rows] for m in METRICS} for n, rows in per_sample.items()
+        },
+    }

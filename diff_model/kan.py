@@ -8,6 +8,7 @@ saves only x, run by one of three kernels (``kernels.backend_for``): fused C++ o
 autograd formula they are all tested against.
 Both always compute in float32 or wider (x^5 overflows half precision).
 """
+
 from __future__ import annotations
 
 import torch
@@ -28,8 +29,8 @@ def rational_reference(x: torch.Tensor, a: torch.Tensor, b: torch.Tensor, w: tor
     """Reference phi by plain autograd. x (..., C); a (G, m+1); b (G, n); w (G,)."""
     G = a.shape[0]
     xg = _grouped(x, G)
-    P = sum(a[None, :, i, None] * xg ** i for i in range(a.shape[1]))
-    Q = sum(b[None, :, j - 1, None] * xg ** j for j in range(1, b.shape[1] + 1))
+    P = sum(a[None, :, i, None] * xg**i for i in range(a.shape[1]))
+    Q = sum(b[None, :, j - 1, None] * xg**j for j in range(1, b.shape[1] + 1))
     out = F.silu(xg) + w[None, :, None] * P / torch.sqrt(1 + Q * Q)
     return out.reshape(x.shape)
 
@@ -51,7 +52,7 @@ def _forward_math(x, a, b, w):
     G = a.shape[0]
     xg = _grouped(x, G)
     P, _ = _horner(xg, a, False)
-    q_in, _ = _horner(xg, b, False)      # Q = x * (b1 + b2 x + ... + bn x^(n-1))
+    q_in, _ = _horner(xg, b, False)  # Q = x * (b1 + b2 x + ... + bn x^(n-1))
     Q = xg * q_in
     out = F.silu(xg) + w[None, :, None] * P * torch.rsqrt(1 + Q * Q)
     return out.reshape(x.shape)
@@ -71,8 +72,8 @@ def _backward_math(x, a, b, w, grad):
     sig = torch.sigmoid(xg)
     wv = w[None, :, None]
     grad_x = g * (sig * (1 + xg * (1 - sig)) + wv * (dP * s - P * Q * dQ * s3))
-    gP = g * wv * s                  # dL/dP per element
-    gQ = -g * wv * P * Q * s3        # dL/dQ per element
+    gP = g * wv * s  # dL/dP per element
+    gQ = -g * wv * P * Q * s3  # dL/dQ per element
     ga, gb = [], []
     xp = torch.ones_like(xg)
     for i in range(max(a.shape[1], b.shape[1] + 1)):
@@ -173,9 +174,9 @@ class Rational(nn.Module):
             raise ValueError(f"channels ({channels}) must be divisible by groups ({groups})")
         self.groups = groups
         a = torch.zeros(groups, m + 1)
-        a[:, 1] = 1.0            # P starts as the identity ...
+        a[:, 1] = 1.0  # P starts as the identity ...
         b = torch.zeros(groups, n)
-        b[:, 0] = 0.1            # ... and Q away from zero, so that b receives gradient
+        b[:, 0] = 0.1  # ... and Q away from zero, so that b receives gradient
         self.a = nn.Parameter(a)
         self.b = nn.Parameter(b)
         self.w = nn.Parameter(torch.zeros(groups))  # phi starts as SiLU
@@ -230,13 +231,21 @@ class KANLayer(nn.Module):
         activation). With gradients it builds the (B, N, k, C) tensor, which the backward
         needs; without (inference), it works through blocks of centres so that no block
         exceeds UNFUSED_BLOCK_BYTES."""
-        if torch.is_grad_enabled() and (centre.requires_grad or ref.requires_grad or
-                                        any(p.requires_grad for p in self.parameters())):
+        if torch.is_grad_enabled() and (
+            centre.requires_grad or ref.requires_grad or any(p.requires_grad for p in self.parameters())
+        ):
             return self.activate(centre.unsqueeze(2) + gather(ref, idx)).max(dim=2).values
         B, N, k = idx.shape
         per_centre = B * k * centre.shape[-1] * max(centre.element_size(), 4)
         step = max(1, UNFUSED_BLOCK_BYTES // max(per_centre, 1))
         if step >= N:
             return self.activate(centre.unsqueeze(2) + gather(ref, idx)).max(dim=2).values
-        return torch.cat([self.activate(centre[:, s:s + step].unsqueeze(2) + gather(ref, idx[:, s:s + step]))
-                          .max(dim=2).values for s in range(0, N, step)], dim=1)
+        return torch.cat(
+            [
+                self.activate(centre[:, s : s + step].unsqueeze(2) + gather(ref, idx[:, s : s + step]))
+                .max(dim=2)
+                .values
+                for s in range(0, N, step)
+            ],
+            dim=1,
+        )

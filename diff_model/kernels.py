@@ -5,6 +5,7 @@ MMFLOW_KERNELS = auto (default: 'cpp' on the CPU when the extension builds, else
 'compiled'), cpp, compiled (``torch.compile`` of the rational) or eager (plain PyTorch ops
 everywhere; the reference the fast kernels are tested against).
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -18,8 +19,15 @@ from mmflow_data.errors import UserError
 
 _CPP: dict[str, object] = {}
 #: compiler flags; -fopenmp because at::parallel_for is inline OpenMP code, serial without it
-CFLAGS = ["-O3", "-march=native", "-fopenmp", "-fno-math-errno", "-fno-trapping-math", "-fno-signed-zeros",
-          "-ffinite-math-only"]
+CFLAGS = [
+    "-O3",
+    "-march=native",
+    "-fopenmp",
+    "-fno-math-errno",
+    "-fno-trapping-math",
+    "-fno-signed-zeros",
+    "-ffinite-math-only",
+]
 FUNCTIONS = ["rational_forward", "rational_backward", "neighbour_forward", "neighbour_backward", "knn_forward"]
 
 
@@ -50,8 +58,14 @@ def cpp_extension():
             from torch.utils.cpp_extension import load_inline
 
             src = Path(__file__).with_name("kan_cpu.cpp").read_text()
-            _CPP["module"] = load_inline(name=f"mmflow_kan_cpu_{_cpu_tag()}", cpp_sources=[src], functions=FUNCTIONS,
-                                         extra_cflags=CFLAGS, extra_ldflags=["-fopenmp"], verbose=False)
+            _CPP["module"] = load_inline(
+                name=f"mmflow_kan_cpu_{_cpu_tag()}",
+                cpp_sources=[src],
+                functions=FUNCTIONS,
+                extra_cflags=CFLAGS,
+                extra_ldflags=["-fopenmp"],
+                verbose=False,
+            )
         except Exception:  # no compiler or ninja: other kernels take over
             _CPP["module"] = None
     return _CPP["module"]

@@ -1,6 +1,7 @@
 """The trainable methods behind one registry: for each name of ``config.METHOD_NAMES``,
 how to build its model, its training loss and its predictor. Training and evaluation
 look methods up here instead of branching on the name."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -31,15 +32,24 @@ class Method:
 
 
 METHODS: dict[str, Method] = {
-    "diff": Method(build=lambda cfg: DiFF(cfg.model), loss=flow_matching_loss,
-                   predictor=lambda model, cfg, prior, steps, device: DiFFPredictor(model, cfg, prior, steps, device),
-                   uses_prior=True),
-    "flot": Method(build=lambda cfg: FLOT(), loss=lambda net, batch, cfg, generator=None: flot_loss(net, batch),
-                   predictor=lambda model, cfg, prior, steps, device: FLOTPredictor(model, device), uses_prior=False),
-    "diff-t": Method(build=lambda cfg: TemporalDiFF(cfg.model), loss=temporal_loss,
-                     predictor=lambda model, cfg, prior, steps, device: TemporalPredictor(model, cfg, prior, steps,
-                                                                                          device),
-                     uses_prior=True),
+    "diff": Method(
+        build=lambda cfg: DiFF(cfg.model),
+        loss=flow_matching_loss,
+        predictor=lambda model, cfg, prior, steps, device: DiFFPredictor(model, cfg, prior, steps, device),
+        uses_prior=True,
+    ),
+    "flot": Method(
+        build=lambda cfg: FLOT(),
+        loss=lambda net, batch, cfg, generator=None: flot_loss(net, batch),
+        predictor=lambda model, cfg, prior, steps, device: FLOTPredictor(model, device),
+        uses_prior=False,
+    ),
+    "diff-t": Method(
+        build=lambda cfg: TemporalDiFF(cfg.model),
+        loss=temporal_loss,
+        predictor=lambda model, cfg, prior, steps, device: TemporalPredictor(model, cfg, prior, steps, device),
+        uses_prior=True,
+    ),
 }
 assert tuple(METHODS) == METHOD_NAMES, "config.METHOD_NAMES and methods.METHODS must list the same methods"
 
@@ -54,14 +64,23 @@ def model_loss(net, batch: dict, cfg: TrainConfig, generator=None) -> torch.Tens
     return METHODS[cfg.method].loss(net, batch, cfg, generator)
 
 
-def predictor_for(model, cfg: TrainConfig, prior: str | None = None, steps: int | None = None, device="cpu",
-                  samples: int = 1, spread_scale: float = 1.0):
+def predictor_for(
+    model,
+    cfg: TrainConfig,
+    prior: str | None = None,
+    steps: int | None = None,
+    device="cpu",
+    samples: int = 1,
+    spread_scale: float = 1.0,
+):
     """The predictor of a trained model (``predict(sample) -> (N, 3)`` metres). ``samples``
     K > 1: DiFF's mean of K flows from K noisy starts, with their spread (times
     ``spread_scale``, a calibration fitted on validation subjects) in the evaluation."""
     if samples > 1:
         if cfg.method != "diff":
-            raise UserError(f"--samples {samples}: only DiFF (method diff) samples several starts; this checkpoint "
-                            f"is method {cfg.method!r}")
+            raise UserError(
+                f"--samples {samples}: only DiFF (method diff) samples several starts; this checkpoint "
+                f"is method {cfg.method!r}"
+            )
         return DiFFPredictor(model, cfg, prior, steps, device, samples=samples, spread_scale=spread_scale)
     return METHODS[cfg.method].predictor(model, cfg, prior, steps, device)

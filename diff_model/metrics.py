@@ -1,4 +1,5 @@
 """Scene-flow metrics as the DiFF paper defines them: per sample, then averaged over samples."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -19,9 +20,11 @@ def scene_flow_metrics(pred_flow: np.ndarray, gt_flow: np.ndarray) -> dict:
         raise ValueError("cannot score an empty sample")
     err = np.linalg.norm(pred - gt, axis=1)
     rel = err / np.maximum(np.linalg.norm(gt, axis=1), 1e-12)
-    return {"epe3d_mm": float(err.mean() * 1000.0),
-            "acc3d_strict": float(np.mean((err <= 0.025) | (rel <= 0.025)) * 100.0),
-            "acc3d_relax": float(np.mean((err <= 0.05) | (rel <= 0.05)) * 100.0)}
+    return {
+        "epe3d_mm": float(err.mean() * 1000.0),
+        "acc3d_strict": float(np.mean((err <= 0.025) | (rel <= 0.025)) * 100.0),
+        "acc3d_relax": float(np.mean((err <= 0.05) | (rel <= 0.05)) * 100.0),
+    }
 
 
 def aggregate(per_sample: list[dict], times_ms: list[float] | None = None, device: str = "cpu") -> dict:
@@ -31,10 +34,14 @@ def aggregate(per_sample: list[dict], times_ms: list[float] | None = None, devic
         raise ValueError("no samples to aggregate")
     epe = np.array([m["epe3d_mm"] for m in per_sample])
     hist = np.histogram(epe, bins=EPE_BINS_MM)[0] / len(epe) * 100.0
-    out = {"samples": len(per_sample), "epe3d_mm": float(epe.mean()),
-           "acc3d_strict": float(np.mean([m["acc3d_strict"] for m in per_sample])),
-           "acc3d_relax": float(np.mean([m["acc3d_relax"] for m in per_sample])),
-           "epe3d_distribution": dict(zip(EPE_BIN_NAMES, hist.tolist())), "device": device}
+    out = {
+        "samples": len(per_sample),
+        "epe3d_mm": float(epe.mean()),
+        "acc3d_strict": float(np.mean([m["acc3d_strict"] for m in per_sample])),
+        "acc3d_relax": float(np.mean([m["acc3d_relax"] for m in per_sample])),
+        "epe3d_distribution": dict(zip(EPE_BIN_NAMES, hist.tolist())),
+        "device": device,
+    }
     if times_ms:
         out["time_ms"] = float(np.mean(times_ms))
     return out
@@ -47,8 +54,11 @@ def table_ii(rows: dict[str, dict], title: str = "") -> str:
     for name, m in rows.items():
         d = m["epe3d_distribution"]
         t = f"{m['time_ms']:.2f}" if "time_ms" in m else "–"
-        lines.append(f"| {name} | {m['epe3d_mm']:.2f} | {m['acc3d_strict']:.2f} | {m['acc3d_relax']:.2f} | "
-                     + " | ".join(f"{d[b]:.2f}" for b in EPE_BIN_NAMES) + f" | {t} |")
+        lines.append(
+            f"| {name} | {m['epe3d_mm']:.2f} | {m['acc3d_strict']:.2f} | {m['acc3d_relax']:.2f} | "
+            + " | ".join(f"{d[b]:.2f}" for b in EPE_BIN_NAMES)
+            + f" | {t} |"
+        )
     return "\n".join(lines)
 
 
@@ -60,8 +70,11 @@ def segmentation_accuracy(predicted: list[np.ndarray], truth: list[np.ndarray], 
     true = np.concatenate([np.asarray(t, np.int64) for t in truth])
     if pred.shape != true.shape:
         raise ValueError(f"{len(pred)} predicted labels for {len(true)} points")
-    per_part = {names[c]: {"recall": float(np.mean(pred[true == c] == c) * 100.0), "points": int(np.sum(true == c))}
-                for c in np.unique(true) if c < len(names)}
+    per_part = {
+        names[c]: {"recall": float(np.mean(pred[true == c] == c) * 100.0), "points": int(np.sum(true == c))}
+        for c in np.unique(true)
+        if c < len(names)
+    }
     return {"accuracy": float(np.mean(pred == true) * 100.0), "points": int(len(true)), "per_part": per_part}
 
 
@@ -81,9 +94,12 @@ def confidence_masks(sample: dict) -> dict[str, np.ndarray] | None:
         return None
     bound, margin = np.asarray(sample["gt_error_bound_m"]), np.asarray(sample["label_margin_m"])
     b, m = f"{TRUSTED_BOUND_M * 1000:g} mm", f"{LABEL_RISK_MARGIN_M * 100:g} cm"
-    return {f"bound <= {b} (trusted)": bound <= TRUSTED_BOUND_M, f"bound > {b}": bound > TRUSTED_BOUND_M,
-            f"label margin < {m} (mislabel-prone)": margin < LABEL_RISK_MARGIN_M,
-            f"label margin >= {m}": margin >= LABEL_RISK_MARGIN_M}
+    return {
+        f"bound <= {b} (trusted)": bound <= TRUSTED_BOUND_M,
+        f"bound > {b}": bound > TRUSTED_BOUND_M,
+        f"label margin < {m} (mislabel-prone)": margin < LABEL_RISK_MARGIN_M,
+        f"label margin >= {m}": margin >= LABEL_RISK_MARGIN_M,
+    }
 
 
 def pooled_subset_metrics(errors: dict[str, list[tuple[np.ndarray, np.ndarray]]], total: int) -> dict:
@@ -93,8 +109,11 @@ def pooled_subset_metrics(errors: dict[str, list[tuple[np.ndarray, np.ndarray]]]
     for name, rows in errors.items():
         pred = np.concatenate([p for p, _ in rows]) if rows else np.zeros((0, 3))
         gt = np.concatenate([g for _, g in rows]) if rows else np.zeros((0, 3))
-        out[name] = {"returns": int(len(gt)), "share_pct": float(len(gt) / max(total, 1) * 100.0),
-                     **(scene_flow_metrics(pred, gt) if len(gt) else {})}
+        out[name] = {
+            "returns": int(len(gt)),
+            "share_pct": float(len(gt) / max(total, 1) * 100.0),
+            **(scene_flow_metrics(pred, gt) if len(gt) else {}),
+        }
     return out
 
 
@@ -105,11 +124,17 @@ def confidence_table(methods: dict[str, dict]) -> str:
     if not names:
         return ""
     subsets = methods[names[0]]["gt_confidence"]
-    lines = ["| returns | share (%) | " + " | ".join(f"{n} EPE3D / Strict" for n in names) + " |",
-             "|" + "---|" * (2 + len(names))]
+    lines = [
+        "| returns | share (%) | " + " | ".join(f"{n} EPE3D / Strict" for n in names) + " |",
+        "|" + "---|" * (2 + len(names)),
+    ]
     for sub, first in subsets.items():
-        cells = [f"{methods[n]['gt_confidence'][sub]['epe3d_mm']:.2f} / "
-                 f"{methods[n]['gt_confidence'][sub]['acc3d_strict']:.2f}"
-                 if "epe3d_mm" in methods[n]["gt_confidence"][sub] else "–" for n in names]
+        cells = [
+            f"{methods[n]['gt_confidence'][sub]['epe3d_mm']:.2f} / "
+            f"{methods[n]['gt_confidence'][sub]['acc3d_strict']:.2f}"
+            if "epe3d_mm" in methods[n]["gt_confidence"][sub]
+            else "–"
+            for n in names
+        ]
         lines.append(f"| {sub} | {first['share_pct']:.1f} | " + " | ".join(cells) + " |")
     return "\n".join(lines)

@@ -1,6 +1,7 @@
 """k-nearest-neighbour search and gathers shared by the encoder, the cost volume and
 the baselines. Memory: on the CPU with the C++ kernel, M distances per thread; otherwise
 at most one (chunk, M) distance block per cloud at a time."""
+
 from __future__ import annotations
 
 import torch
@@ -20,7 +21,7 @@ def knn(query: torch.Tensor, ref: torch.Tensor, k: int, chunk: int = CHUNK) -> t
         return cpp_extension().knn_forward(query.detach().to(dt), ref.detach().to(dt), k)
     out = []
     for s in range(0, query.shape[1], chunk):
-        d = torch.cdist(query[:, s:s + chunk], ref)  # (B, n, M)
+        d = torch.cdist(query[:, s : s + chunk], ref)  # (B, n, M)
         out.append(d.topk(k, dim=-1, largest=False, sorted=True).indices)
     return torch.cat(out, dim=1)
 

@@ -1,6 +1,7 @@
 """The DiFF network as ``nn.Module``s: the cost volume, the decoder and the DiFF module
 that combines them with the encoder, plus the feature normalisation. Flows are metres
 per frame in the radar frame; the path, loss and sampler live in ``flow_matching``."""
+
 from __future__ import annotations
 
 import math
@@ -29,8 +30,8 @@ def backward_warp(xyz1: torch.Tensor, flow: torch.Tensor, xyz2: torch.Tensor, k:
     interpolated by inverse distance from its k nearest warped source points p + s,
     q - sum_i w_i s_i with w_i = (1 / d_i) / sum_j (1 / d_j)."""
     warped = xyz1 + flow
-    idx = knn(xyz2, warped, k)                                   # (B, M, k) into the source
-    d = (gather(warped, idx) - xyz2.unsqueeze(2)).norm(dim=-1)   # (B, M, k)
+    idx = knn(xyz2, warped, k)  # (B, M, k) into the source
+    d = (gather(warped, idx) - xyz2.unsqueeze(2)).norm(dim=-1)  # (B, M, k)
     w = 1.0 / d.clamp(min=1e-8)
     w = w / w.sum(dim=-1, keepdim=True)
     return xyz2 - (w.unsqueeze(-1) * gather(flow, idx)).sum(dim=2)
@@ -62,8 +63,9 @@ class CostVolume(nn.Module):
 def sinusoidal_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
     """t (B,) in [0, 1] -> (B, dim)."""
     half = dim // 2
-    freqs = torch.exp(-math.log(TIME_EMBEDDING_MAX_PERIOD) * torch.arange(half, device=t.device,
-                                                                          dtype=torch.float32) / half)
+    freqs = torch.exp(
+        -math.log(TIME_EMBEDDING_MAX_PERIOD) * torch.arange(half, device=t.device, dtype=torch.float32) / half
+    )
     ang = t.float()[:, None] * TIME_EMBEDDING_MAX_PERIOD * freqs[None]
     return torch.cat([torch.sin(ang), torch.cos(ang)], dim=-1)
 
@@ -146,10 +148,16 @@ class DiFF(nn.Module):
         """Both clouds through the shared encoder, centred on PC1's mean. Clouds of equal
         size go through as one batch of 2B (the encoder is per cloud, so this is exact)."""
         centre = xyz1.mean(dim=1, keepdim=True)
-        if xyz1.shape == xyz2.shape and (feat1 is None) == (feat2 is None) and (
-                feat1 is None or feat1.shape == feat2.shape):
-            both = self.encoder(torch.cat([xyz1, xyz2]), None if feat1 is None else torch.cat([feat1, feat2]),
-                                torch.cat([centre, centre]))
+        if (
+            xyz1.shape == xyz2.shape
+            and (feat1 is None) == (feat2 is None)
+            and (feat1 is None or feat1.shape == feat2.shape)
+        ):
+            both = self.encoder(
+                torch.cat([xyz1, xyz2]),
+                None if feat1 is None else torch.cat([feat1, feat2]),
+                torch.cat([centre, centre]),
+            )
             f1, f2 = both.chunk(2)
             return Encoded(xyz1, xyz2, f1, f2)
         return Encoded(xyz1, xyz2, self.encoder(xyz1, feat1, centre), self.encoder(xyz2, feat2, centre))

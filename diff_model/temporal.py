@@ -17,6 +17,7 @@ context frame costs one forward pass instead of a forward and a backward pass, a
 encoding does not depend on the pair that asks for it, so that evaluation encodes each
 frame once for every pair whose window holds it (``TemporalPredictor``).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -63,8 +64,9 @@ class TemporalDiFF(DiFF):
         """The shared encoder on the pair's frames K and K + 1 (``pc1``, ``pc2`` and their
         features, as ``model_features`` takes them)."""
         m = self.cfg
-        return self.encode(batch["pc1"], batch["pc2"], model_features(batch["feat1"], m),
-                           model_features(batch["feat2"], m))
+        return self.encode(
+            batch["pc1"], batch["pc2"], model_features(batch["feat1"], m), model_features(batch["feat2"], m)
+        )
 
     def encode_context(self, xyz: list[torch.Tensor], features: list[torch.Tensor | None]) -> list[torch.Tensor]:
         """Context frames xyz[w] (B, N_w, 3) through the shared encoder, each centred on its
@@ -74,8 +76,9 @@ class TemporalDiFF(DiFF):
             if len({x.shape for x in xyz}) == 1:
                 W, (B, N, _) = len(xyz), xyz[0].shape
                 stacked = torch.cat(xyz)
-                both = self.encoder(stacked, None if features[0] is None else torch.cat(features),
-                                    stacked.mean(dim=1, keepdim=True))
+                both = self.encoder(
+                    stacked, None if features[0] is None else torch.cat(features), stacked.mean(dim=1, keepdim=True)
+                )
                 return list(both.view(W, B, N, -1).unbind(0))
             return [self.encoder(x, f, x.mean(dim=1, keepdim=True)) for x, f in zip(xyz, features)]
 
@@ -164,8 +167,9 @@ def temporal_loss(net, batch: dict, cfg: TrainConfig, generator=None) -> torch.T
     loss = masked_velocity_mse(out["velocity"], out["target"], batch["flow_valid"])
     if cfg.seg_weight > 0:
         logits = out["seg_logits"]
-        loss = loss + cfg.seg_weight * F.cross_entropy(logits.reshape(-1, logits.shape[-1]),
-                                                       out["seg_labels"].reshape(-1), ignore_index=-1)
+        loss = loss + cfg.seg_weight * F.cross_entropy(
+            logits.reshape(-1, logits.shape[-1]), out["seg_labels"].reshape(-1), ignore_index=-1
+        )
     return loss
 
 
@@ -186,8 +190,14 @@ class TemporalPredictor:
     loads ``window_offsets``). ``steps`` 0 returns the track start itself: the part track
     with predicted labels and no flow network."""
 
-    def __init__(self, model: TemporalDiFF, cfg: TrainConfig, prior: str | None = None, steps: int | None = None,
-                 device: str | torch.device = "cpu"):
+    def __init__(
+        self,
+        model: TemporalDiFF,
+        cfg: TrainConfig,
+        prior: str | None = None,
+        steps: int | None = None,
+        device: str | torch.device = "cpu",
+    ):
         self.model, self.cfg = model.eval(), cfg
         self.prior = prior or cfg.eval_prior
         self.steps = cfg.steps if steps is None else steps

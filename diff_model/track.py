@@ -11,6 +11,7 @@ Shapes: B batch, W frames of the window (offsets o_w, frame K itself at o = 0), 
 per frame, P parts. Positions in metres in the radar frame (radar at the origin),
 velocities in metres per frame.
 """
+
 from __future__ import annotations
 
 import torch
@@ -23,8 +24,9 @@ MIN_PART_MASS = 0.5
 MIN_SPREAD = 1e-6
 
 
-def part_centroids(xyz: torch.Tensor, weights: torch.Tensor, frame_valid: torch.Tensor) -> tuple[torch.Tensor,
-                                                                                                  torch.Tensor]:
+def part_centroids(
+    xyz: torch.Tensor, weights: torch.Tensor, frame_valid: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Soft centroids of every part in every frame.
 
     xyz (B, W, N, 3); weights (B, W, N, P) soft assignments (rows sum to 1; padded or
@@ -47,18 +49,19 @@ def weighted_slope(offsets: torch.Tensor, values: torch.Tensor, weights: torch.T
     weight.
     """
     o = offsets.to(values.dtype).view(1, -1, 1)
-    total = weights.sum(dim=1, keepdim=True).clamp(min=1e-9)                     # (B, 1, P)
-    o_bar = (weights * o).sum(dim=1, keepdim=True) / total                       # (B, 1, P)
+    total = weights.sum(dim=1, keepdim=True).clamp(min=1e-9)  # (B, 1, P)
+    o_bar = (weights * o).sum(dim=1, keepdim=True) / total  # (B, 1, P)
     y_bar = (weights.unsqueeze(-1) * values).sum(dim=1, keepdim=True) / total.unsqueeze(-1)
-    d = o - o_bar                                                                # (B, W, P)
-    sxx = (weights * d * d).sum(dim=1)                                           # (B, P)
+    d = o - o_bar  # (B, W, P)
+    sxx = (weights * d * d).sum(dim=1)  # (B, P)
     sxy = (weights.unsqueeze(-1) * d.unsqueeze(-1) * (values - y_bar)).sum(dim=1)
     slope = sxy / sxx.clamp(min=MIN_SPREAD).unsqueeze(-1)
     return torch.where((sxx > MIN_SPREAD).unsqueeze(-1), slope, torch.zeros_like(slope))
 
 
-def part_velocities(offsets: torch.Tensor, xyz: torch.Tensor, weights: torch.Tensor,
-                    frame_valid: torch.Tensor) -> torch.Tensor:
+def part_velocities(
+    offsets: torch.Tensor, xyz: torch.Tensor, weights: torch.Tensor, frame_valid: torch.Tensor
+) -> torch.Tensor:
     """Each part's velocity (B, P, 3) in m per frame: the slope of its centroid over the
     window, weighted by its mass in each frame. Inputs as ``part_centroids``."""
     centroids, mass = part_centroids(xyz, weights, frame_valid)
@@ -72,8 +75,9 @@ def tangential(vectors: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
     return vectors - (vectors * r).sum(dim=-1, keepdim=True) * r
 
 
-def track_start(radial_prior: torch.Tensor, xyz: torch.Tensor, weights: torch.Tensor, part_velocity: torch.Tensor,
-                gain: float) -> torch.Tensor:
+def track_start(
+    radial_prior: torch.Tensor, xyz: torch.Tensor, weights: torch.Tensor, part_velocity: torch.Tensor, gain: float
+) -> torch.Tensor:
     """The part-track start state (B, N, 3): the radial prior plus ``gain`` times the
     tangential share of the point's soft part velocity sum_p w_ip v_p.
 
@@ -83,12 +87,15 @@ def track_start(radial_prior: torch.Tensor, xyz: torch.Tensor, weights: torch.Te
     return radial_prior + gain * tangential(weights @ part_velocity, xyz)
 
 
-def ragged_part_velocities(offsets: torch.Tensor, xyz: list[torch.Tensor], weights: list[torch.Tensor],
-                           frame_valid: torch.Tensor) -> torch.Tensor:
+def ragged_part_velocities(
+    offsets: torch.Tensor, xyz: list[torch.Tensor], weights: list[torch.Tensor], frame_valid: torch.Tensor
+) -> torch.Tensor:
     """``part_velocities`` for frames of different sizes (full clouds at evaluation):
     xyz[w] (B, N_w, 3) and weights[w] (B, N_w, P) per frame, frame_valid (B, W)."""
-    per_frame = [part_centroids(x.unsqueeze(1), p.unsqueeze(1), frame_valid[:, w:w + 1])
-                 for w, (x, p) in enumerate(zip(xyz, weights))]
+    per_frame = [
+        part_centroids(x.unsqueeze(1), p.unsqueeze(1), frame_valid[:, w : w + 1])
+        for w, (x, p) in enumerate(zip(xyz, weights))
+    ]
     centroids = torch.cat([c for c, _ in per_frame], dim=1)
     mass = torch.cat([m for _, m in per_frame], dim=1)
     return weighted_slope(offsets, centroids, mass)

@@ -6,6 +6,7 @@ nodes; gloo on the CPU).
 Checkpoints hold only tensors and plain Python values (no pickled objects) and are read
 with ``torch.load(weights_only=True)`` onto the CPU, then moved to the device.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -28,15 +29,7 @@ from mmflow_data.files import OutputFolder, atomic_write
 
 from .baselines import DopplerPrior
 from .config import AMP_CHOICES, RunOptions, TrainConfig, from_dict
-from .data import (
-    IN_MEMORY_LIMIT_BYTES,
-    FixedSizePairs,
-    RunBatches,
-    open_split,
-    pair_runs,
-    require_prior,
-    split_bytes,
-)
+from .data import IN_MEMORY_LIMIT_BYTES, FixedSizePairs, RunBatches, open_split, pair_runs, require_prior, split_bytes
 from .evaluate import evaluate
 from .intervals import VAL_PER_PAIR
 from .methods import METHODS, build_model, model_loss, predictor_for
@@ -74,8 +67,9 @@ def resolve_device(name: str | None = "auto") -> torch.device:
         raise TrainingError(f"--device {name!r}: expected auto, cpu, cuda, cuda:N or mps") from None
     if dev.type == "cuda":
         if not torch.cuda.is_available():
-            raise TrainingError(f"--device {name}: CUDA is not available here (torch {torch.__version__}); "
-                                "use --device cpu")
+            raise TrainingError(
+                f"--device {name}: CUDA is not available here (torch {torch.__version__}); use --device cpu"
+            )
         if dev.index is not None and dev.index >= torch.cuda.device_count():
             raise TrainingError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s) here")
     elif dev.type == "mps" and not (hasattr(torch.backends, "mps") and torch.backends.mps.is_available()):
@@ -110,10 +104,17 @@ def rng_state(device: torch.device) -> dict:
     """Every RNG state as tensors and plain values (loadable with weights_only=True)."""
     name, keys, pos, has_gauss, gauss = np.random.get_state()
     version, py_state, py_gauss = random.getstate()
-    out = {"torch": torch.get_rng_state(),
-           "numpy": {"name": name, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
-                     "has_gauss": int(has_gauss), "gauss": float(gauss)},
-           "python": {"version": version, "state": list(py_state), "gauss": py_gauss}}
+    out = {
+        "torch": torch.get_rng_state(),
+        "numpy": {
+            "name": name,
+            "keys": torch.from_numpy(keys.astype(np.int64)),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "gauss": float(gauss),
+        },
+        "python": {"version": version, "state": list(py_state), "gauss": py_gauss},
+    }
     if device.type == "cuda":
         out["cuda"] = torch.cuda.get_rng_state(device)
     return out
@@ -140,29 +141,43 @@ def load_checkpoint(path: Path) -> dict:
     with open(path, "rb") as f:
         head = f.read(4)
     if not head.startswith(CHECKPOINT_MAGIC):
-        raise TrainingError(f"{path}: not a checkpoint (a diff-model checkpoint is a torch zip archive; this file "
-                            f"starts with {head!r})")
+        raise TrainingError(
+            f"{path}: not a checkpoint (a diff-model checkpoint is a torch zip archive; this file starts with {head!r})"
+        )
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         if "weights_only" in str(exc) or "Unpickl" in type(exc).__name__ or "GLOBAL" in str(exc):
-            raise TrainingError(f"{path}: refused: the file needs more than tensors and plain values to load "
-                                "(made by an older version of diff-model, or not by diff-model); "
-                                "nothing in it was run") from None
+            raise TrainingError(
+                f"{path}: refused: the file needs more than tensors and plain values to load "
+                "(made by an older version of diff-model, or not by diff-model); "
+                "nothing in it was run"
+            ) from None
         raise TrainingError(f"{path}: not a readable checkpoint ({first})") from None
     if not isinstance(state, dict) or "model" not in state or "config" not in state:
         raise TrainingError(f"{path}: not a diff-model checkpoint (no model weights or config in it)")
     if state.get("format") != CHECKPOINT_FORMAT:
-        raise TrainingError(f"{path}: checkpoint format {state.get('format')} was made by an older version of "
-                            f"diff-model (this one reads format {CHECKPOINT_FORMAT}); retrain it")
+        raise TrainingError(
+            f"{path}: checkpoint format {state.get('format')} was made by an older version of "
+            f"diff-model (this one reads format {CHECKPOINT_FORMAT}); retrain it"
+        )
     return state
 
 
 def save_checkpoint(path: Path, st: "TrainState", cfg: TrainConfig, device: torch.device) -> None:
-    state = {"format": CHECKPOINT_FORMAT, "model": st.model.state_dict(), "optimizer": st.opt.state_dict(),
-             "epoch": st.epoch, "step": st.step, "samples_seen": st.samples_seen, "config": cfg.to_dict(),
-             "rng": rng_state(device), "last": st.last, "train_data": st.data_id}
+    state = {
+        "format": CHECKPOINT_FORMAT,
+        "model": st.model.state_dict(),
+        "optimizer": st.opt.state_dict(),
+        "epoch": st.epoch,
+        "step": st.step,
+        "samples_seen": st.samples_seen,
+        "config": cfg.to_dict(),
+        "rng": rng_state(device),
+        "last": st.last,
+        "train_data": st.data_id,
+    }
     atomic_write(path, lambda tmp: torch.save(state, tmp))
 
 
@@ -174,8 +189,9 @@ def train_data_id(split) -> str:
     return hashlib.sha256(json.dumps(rows).encode()).hexdigest()[:16]
 
 
-def model_from_checkpoint(path: Path, cfg: TrainConfig | None = None,
-                          device="cpu") -> tuple[torch.nn.Module, TrainConfig]:
+def model_from_checkpoint(
+    path: Path, cfg: TrainConfig | None = None, device="cpu"
+) -> tuple[torch.nn.Module, TrainConfig]:
     """Rebuild the model of a checkpoint; a config that does not fit it is a clear error."""
     state = load_checkpoint(path)
     try:
@@ -188,8 +204,9 @@ def model_from_checkpoint(path: Path, cfg: TrainConfig | None = None,
         model.load_state_dict(state["model"])
     except RuntimeError as exc:
         first = str(exc).splitlines()[0]
-        raise TrainingError(f"{path}: checkpoint does not fit the config ({first}); it was trained with "
-                            f"model={asdict(ck_cfg.model)}") from None
+        raise TrainingError(
+            f"{path}: checkpoint does not fit the config ({first}); it was trained with model={asdict(ck_cfg.model)}"
+        ) from None
     return model.to(device).eval(), cfg
 
 
@@ -311,8 +328,9 @@ def epoch_batches(data: FixedSizePairs, cfg: TrainConfig, epoch: int, dist: Dist
     if data.runs is not None:
         return {"batch_sampler": RunBatches(data.runs, cfg.seed, epoch, dist.rank, dist.world)}
     if dist.world > 1:
-        sampler = torch.utils.data.DistributedSampler(data, num_replicas=dist.world, rank=dist.rank, shuffle=True,
-                                                      seed=cfg.seed)
+        sampler = torch.utils.data.DistributedSampler(
+            data, num_replicas=dist.world, rank=dist.rank, shuffle=True, seed=cfg.seed
+        )
         sampler.set_epoch(epoch)
     else:
         g = torch.Generator().manual_seed(cfg.seed * ORDER_SEED_PRIME + epoch)
@@ -320,14 +338,23 @@ def epoch_batches(data: FixedSizePairs, cfg: TrainConfig, epoch: int, dist: Dist
     return {"batch_size": cfg.batch_size, "sampler": sampler, "drop_last": False}
 
 
-def train_epoch(net, state: TrainState, data: FixedSizePairs, cfg: TrainConfig, dev: torch.device,
-                dist: Distributed, amp: str = "off", progress: bool = True) -> dict:
+def train_epoch(
+    net,
+    state: TrainState,
+    data: FixedSizePairs,
+    cfg: TrainConfig,
+    dev: torch.device,
+    dist: Distributed,
+    amp: str = "off",
+    progress: bool = True,
+) -> dict:
     """One epoch; stops with TrainingError at the first non-finite loss."""
 
     epoch = state.epoch
     data.set_epoch(epoch)
-    loader = torch.utils.data.DataLoader(data, **epoch_batches(data, cfg, epoch, dist),
-                                         num_workers=cfg.num_workers, pin_memory=dev.type == "cuda")
+    loader = torch.utils.data.DataLoader(
+        data, **epoch_batches(data, cfg, epoch, dist), num_workers=cfg.num_workers, pin_memory=dev.type == "cuda"
+    )
     noise = torch.Generator(device=dev).manual_seed(cfg.seed * NOISE_SEED_PRIME + epoch * EPOCH_SEED_PRIME + dist.rank)
     autocast = _autocast(dev, amp)
     scaler = torch.amp.GradScaler(dev.type, enabled=amp == "fp16" and dev.type == "cuda")
@@ -345,14 +372,21 @@ def train_epoch(net, state: TrainState, data: FixedSizePairs, cfg: TrainConfig, 
         finite = bool(torch.isfinite(loss.detach()))
         failed = ranks_failed(finite, dist, dev)
         if not finite:
-            cause = (f"the learning rate lr = {cfg.lr:g} is the likely cause (above {SUSPECT_LR:g})"
-                     if cfg.lr > SUSPECT_LR else "check these shards for NaN or inf values")
-            raise TrainingError(f"non-finite loss ({float(loss)}) at epoch {epoch + 1}, step {state.step + 1}"
-                                f"{f' on rank {dist.rank}' if dist.world > 1 else ''}, in the batch of samples "
-                                f"{batch_names(data, index)}; {cause}")
+            cause = (
+                f"the learning rate lr = {cfg.lr:g} is the likely cause (above {SUSPECT_LR:g})"
+                if cfg.lr > SUSPECT_LR
+                else "check these shards for NaN or inf values"
+            )
+            raise TrainingError(
+                f"non-finite loss ({float(loss)}) at epoch {epoch + 1}, step {state.step + 1}"
+                f"{f' on rank {dist.rank}' if dist.world > 1 else ''}, in the batch of samples "
+                f"{batch_names(data, index)}; {cause}"
+            )
         if failed:
-            raise TrainingError(f"rank {failed[0]} hit a non-finite loss at epoch {epoch + 1}, step {state.step + 1}; "
-                                f"rank {dist.rank} stops with it (rank {failed[0]}'s message names the samples)")
+            raise TrainingError(
+                f"rank {failed[0]} hit a non-finite loss at epoch {epoch + 1}, step {state.step + 1}; "
+                f"rank {dist.rank} stops with it (rank {failed[0]}'s message names the samples)"
+            )
         state.opt.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
         scaler.step(state.opt)
@@ -363,10 +397,16 @@ def train_epoch(net, state: TrainState, data: FixedSizePairs, cfg: TrainConfig, 
         seen += len(index)
         bar.set_postfix(loss=f"{losses[-1]:.3e}", samples_s=f"{seen * dist.world / (time.perf_counter() - t0):.1f}")
     state.epoch = epoch + 1
-    return {"epoch": state.epoch, "step": state.step, "loss": float(np.mean(losses)),
-            "lr": cosine_lr(cfg.lr, state.samples_seen, total),
-            "samples_per_s": seen * dist.world / (time.perf_counter() - t0), "device": str(dev),
-            "world_size": dist.world, "samples_seen": state.samples_seen}
+    return {
+        "epoch": state.epoch,
+        "step": state.step,
+        "loss": float(np.mean(losses)),
+        "lr": cosine_lr(cfg.lr, state.samples_seen, total),
+        "samples_per_s": seen * dist.world / (time.perf_counter() - t0),
+        "device": str(dev),
+        "world_size": dist.world,
+        "samples_seen": state.samples_seen,
+    }
 
 
 def _autocast(dev: torch.device, amp: str):
@@ -388,20 +428,27 @@ def validate_epoch(model, cfg: TrainConfig, shards, dev: torch.device) -> dict:
     preds = {"model": predictor_for(model, cfg, cfg.eval_prior, cfg.steps, dev)}
     if open_split(shards, cfg.val_split).has_doppler:
         preds["doppler"] = DopplerPrior()
-    res = evaluate(preds, shards, cfg.val_split, progress=False, max_samples=cfg.val_max_samples, warmup=0,
-                   spread=True)
+    res = evaluate(preds, shards, cfg.val_split, progress=False, max_samples=cfg.val_max_samples, warmup=0, spread=True)
     model.train()
     out = {}
     for name, prefix in (("model", "val"), ("doppler", "val_doppler")):
         if name in res:
             a = res[name]["aggregate"]
-            out.update({f"{prefix}_epe3d_mm": a["epe3d_mm"], f"{prefix}_acc3d_strict": a["acc3d_strict"],
-                        f"{prefix}_acc3d_relax": a["acc3d_relax"], f"{prefix}_point_p95_mm": a["point_epe_p95_mm"],
-                        f"{prefix}_point_p99_mm": a["point_epe_p99_mm"]})
+            out.update(
+                {
+                    f"{prefix}_epe3d_mm": a["epe3d_mm"],
+                    f"{prefix}_acc3d_strict": a["acc3d_strict"],
+                    f"{prefix}_acc3d_relax": a["acc3d_relax"],
+                    f"{prefix}_point_p95_mm": a["point_epe_p95_mm"],
+                    f"{prefix}_point_p99_mm": a["point_epe_p99_mm"],
+                }
+            )
     out["val_samples"] = res["model"]["aggregate"]["samples"]
     # per pair, for intervals over the validation subjects (written to the metrics log only)
-    out[VAL_PER_PAIR] = {name: [{k: (round(v, 6) if isinstance(v, float) else v) for k, v in row.items()}
-                                for row in r["per_sample"]] for name, r in res.items()}
+    out[VAL_PER_PAIR] = {
+        name: [{k: (round(v, 6) if isinstance(v, float) else v) for k, v in row.items()} for row in r["per_sample"]]
+        for name, r in res.items()
+    }
     return out
 
 
@@ -411,8 +458,10 @@ def prepare_run_folder(out_dir: Path, resume: bool, overwrite: bool) -> Path:
     ck = out_dir / CHECKPOINT
     if ck.exists() and not resume:
         if not overwrite:
-            raise TrainingError(f"{out_dir}: already holds a run ({CHECKPOINT}); pass --resume to continue it "
-                                "or --overwrite to start again")
+            raise TrainingError(
+                f"{out_dir}: already holds a run ({CHECKPOINT}); pass --resume to continue it "
+                "or --overwrite to start again"
+            )
         ck.unlink()
         (out_dir / METRICS_LOG).unlink(missing_ok=True)
         shutil.rmtree(out_dir / "eval", ignore_errors=True)
@@ -424,16 +473,20 @@ def restore(state: TrainState, ck: Path, cfg: TrainConfig, dev: torch.device) ->
     saved = load_checkpoint(ck)
     conflict = resume_conflict(from_dict(saved["config"]), cfg)
     if conflict:
-        raise TrainingError(f"{ck}: cannot resume with another {conflict}; only {', '.join(RESUMABLE_FIELDS)} "
-                            "may change on resume")
+        raise TrainingError(
+            f"{ck}: cannot resume with another {conflict}; only {', '.join(RESUMABLE_FIELDS)} may change on resume"
+        )
     if saved.get("train_data") and state.data_id and saved["train_data"] != state.data_id:
-        raise TrainingError(f"{ck}: cannot resume on other training data: --shards holds other train pairs than "
-                            "the run was trained on; pass the same shards, or train a new run")
+        raise TrainingError(
+            f"{ck}: cannot resume on other training data: --shards holds other train pairs than "
+            "the run was trained on; pass the same shards, or train a new run"
+        )
     try:
         state.model.load_state_dict(saved["model"])
     except RuntimeError as exc:
-        raise TrainingError(f"{ck}: the checkpoint's weights do not fit its config "
-                            f"({str(exc).splitlines()[0]})") from None
+        raise TrainingError(
+            f"{ck}: the checkpoint's weights do not fit its config ({str(exc).splitlines()[0]})"
+        ) from None
     state.opt.load_state_dict(saved["optimizer"])  # moves the moments to the parameters' device
     state.epoch, state.step, state.samples_seen = saved["epoch"], saved["step"], saved["samples_seen"]
     state.last = saved.get("last") or None
@@ -451,8 +504,16 @@ class RunFolder:
     stop_after_epoch: int | None = None
 
 
-def train(shards, cfg: TrainConfig, out_dir, options: RunOptions = RunOptions(), *, resume: bool = False,
-          overwrite: bool = False, stop_after_epoch: int | None = None) -> dict:
+def train(
+    shards,
+    cfg: TrainConfig,
+    out_dir,
+    options: RunOptions = RunOptions(),
+    *,
+    resume: bool = False,
+    overwrite: bool = False,
+    stop_after_epoch: int | None = None,
+) -> dict:
     """Train ``cfg.method`` on the 'train' split of ``shards``; checkpoints
     ``out_dir/checkpoint.pt`` after every epoch. ``resume`` continues from it exactly
     (same losses as an uninterrupted run), also for more epochs; ``options`` says how the
@@ -475,13 +536,16 @@ def check_part_labels(split, cfg: TrainConfig) -> None:
         return
     names = split.attrs().get("part_names")
     if names is None or len(names) != cfg.model.parts:
-        raise TrainingError(f"{split.out_dir}: the shards name {0 if names is None else len(names)} parts, but "
-                            f"config field model.parts = {cfg.model.parts}; set model.parts to "
-                            f"{0 if names is None else len(names)}")
+        raise TrainingError(
+            f"{split.out_dir}: the shards name {0 if names is None else len(names)} parts, but "
+            f"config field model.parts = {cfg.model.parts}; set model.parts to "
+            f"{0 if names is None else len(names)}"
+        )
 
 
-def _train_in(shards, cfg: TrainConfig, run: RunFolder, options: RunOptions, dev: torch.device,
-              dist: Distributed) -> dict:
+def _train_in(
+    shards, cfg: TrainConfig, run: RunFolder, options: RunOptions, dev: torch.device, dist: Distributed
+) -> dict:
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
@@ -489,9 +553,17 @@ def _train_in(shards, cfg: TrainConfig, run: RunFolder, options: RunOptions, dev
     if METHODS[cfg.method].uses_prior:
         require_prior(train_split, cfg.prior)
     check_part_labels(train_split, cfg)
-    runs = pair_runs(train_split.samples[:cfg.max_train_samples], cfg.batch_size) if cfg.run_batches else None
-    data = FixedSizePairs(train_split, cfg.n_points, cfg.seed, cfg.max_train_samples, cfg.augment,
-                          window_offsets=cfg.model.window_offsets, labels=cfg.seg_weight > 0, runs=runs)
+    runs = pair_runs(train_split.samples[: cfg.max_train_samples], cfg.batch_size) if cfg.run_batches else None
+    data = FixedSizePairs(
+        train_split,
+        cfg.n_points,
+        cfg.seed,
+        cfg.max_train_samples,
+        cfg.augment,
+        window_offsets=cfg.model.window_offsets,
+        labels=cfg.seg_weight > 0,
+        runs=runs,
+    )
     model = build_model(cfg).to(dev)
     state = TrainState(model, make_optimizer(model, cfg), data_id=train_data_id(train_split))
     if run.resume and run.checkpoint.exists():
@@ -514,10 +586,16 @@ def _train_in(shards, cfg: TrainConfig, run: RunFolder, options: RunOptions, dev
             with open(run.out_dir / METRICS_LOG, "a") as f:
                 f.write(json.dumps(dict(last, **({VAL_PER_PAIR: per_pair} if per_pair else {}))) + "\n")
             if options.progress:
-                val = (f", val EPE3D {last['val_epe3d_mm']:.2f} mm (Doppler prior "
-                       f"{last.get('val_doppler_epe3d_mm', float('nan')):.2f})" if "val_epe3d_mm" in last else "")
-                print(f"epoch {state.epoch}/{cfg.epochs}: loss {last['loss']:.4e}, "
-                      f"{last['samples_per_s']:.1f} samples/s{val}")
+                val = (
+                    f", val EPE3D {last['val_epe3d_mm']:.2f} mm (Doppler prior "
+                    f"{last.get('val_doppler_epe3d_mm', float('nan')):.2f})"
+                    if "val_epe3d_mm" in last
+                    else ""
+                )
+                print(
+                    f"epoch {state.epoch}/{cfg.epochs}: loss {last['loss']:.4e}, "
+                    f"{last['samples_per_s']:.1f} samples/s{val}"
+                )
         if run.stop_after_epoch is not None and state.epoch >= run.stop_after_epoch:
             break
     if dist.world > 1:
@@ -531,8 +609,9 @@ def is_finished(run_dir: Path, cfg: TrainConfig) -> bool:
     return ck.exists() and load_checkpoint(ck)["epoch"] >= cfg.epochs
 
 
-def train_unless_finished(shards, cfg: TrainConfig, run_dir: Path, label: str = "",
-                          options: RunOptions = RunOptions()) -> dict | None:
+def train_unless_finished(
+    shards, cfg: TrainConfig, run_dir: Path, label: str = "", options: RunOptions = RunOptions()
+) -> dict | None:
     """Train into ``run_dir`` unless it already finished ``cfg.epochs`` (then None);
     an interrupted run resumes from its last checkpoint."""
     run_dir = Path(run_dir)

@@ -7,6 +7,7 @@ Nominal coverage: for an isotropic 3D Gaussian error with per-axis standard devi
 holds the truth with probability chi3.cdf(k): 19.9 % at k = 1 and 73.9 % at k = 2. The
 spread's radius here is that s, the root mean of the three per-axis variances.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -78,25 +79,31 @@ def fails_strict(errors_m: np.ndarray, truth: np.ndarray) -> np.ndarray:
     return (errors_m > 0.025) & (errors_m > 0.025 * norm)
 
 
-def uncertainty_summary(errors_m: np.ndarray, radius_m: np.ndarray, truth: np.ndarray,
-                        scale: float = 1.0) -> dict:
+def uncertainty_summary(errors_m: np.ndarray, radius_m: np.ndarray, truth: np.ndarray, scale: float = 1.0) -> dict:
     """Everything a report says about a spread on N points: mean and median radius (mm),
     coverage at ``COVERAGE_SIGMAS`` against the nominal, the reliability curve, the
     median-calibration factor, and the AUROC of the radius for points failing Acc3D
     Strict (with their number)."""
     fails = fails_strict(errors_m, truth)
     ks = np.array(COVERAGE_SIGMAS)
-    return {"points": int(len(errors_m)), "scale": scale,
-            "radius_mean_mm": float(np.mean(radius_m) * 1000.0),
-            "radius_median_mm": float(np.median(radius_m) * 1000.0),
-            "coverage": {f"{k:g}sigma": {"observed": float(o), "nominal": float(n)}
-                         for k, o, n in zip(ks, coverage(errors_m, radius_m, ks, scale), nominal_coverage(ks))},
-            "reliability": {"sigmas": list(map(float, RELIABILITY_SIGMAS)),
-                            "observed": coverage(errors_m, radius_m, RELIABILITY_SIGMAS, scale).tolist(),
-                            "nominal": nominal_coverage(RELIABILITY_SIGMAS).tolist()},
-            "median_calibration_factor": (calibration_scale(errors_m, radius_m * scale)
-                                          if np.any(radius_m > 0) else None),
-            "strict_failures": int(fails.sum()), "auroc_strict_failure": auroc(radius_m, fails)}
+    return {
+        "points": int(len(errors_m)),
+        "scale": scale,
+        "radius_mean_mm": float(np.mean(radius_m) * 1000.0),
+        "radius_median_mm": float(np.median(radius_m) * 1000.0),
+        "coverage": {
+            f"{k:g}sigma": {"observed": float(o), "nominal": float(n)}
+            for k, o, n in zip(ks, coverage(errors_m, radius_m, ks, scale), nominal_coverage(ks))
+        },
+        "reliability": {
+            "sigmas": list(map(float, RELIABILITY_SIGMAS)),
+            "observed": coverage(errors_m, radius_m, RELIABILITY_SIGMAS, scale).tolist(),
+            "nominal": nominal_coverage(RELIABILITY_SIGMAS).tolist(),
+        },
+        "median_calibration_factor": (calibration_scale(errors_m, radius_m * scale) if np.any(radius_m > 0) else None),
+        "strict_failures": int(fails.sum()),
+        "auroc_strict_failure": auroc(radius_m, fails),
+    }
 
 
 def reliability_plot(curves: dict[str, dict], out_png, title: str = "observed coverage") -> object:

@@ -2,6 +2,7 @@
 
 Pure functions on numpy arrays; radar frame (X right, Y depth, Z up), metres.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -55,8 +56,9 @@ class AnnotateConfig:
             raise UserError(f"--radius-m must be a positive finite number of metres, got {self.radius_m}")
 
 
-def point_segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray,
-                           squared: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def point_segment_distance(
+    points: np.ndarray, a: np.ndarray, b: np.ndarray, squared: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
     """Exact distances (N, B) from points (N, 3) to segments a->b (B, 3) (squared when
     ``squared``), and the segment parameter t in [0, 1] of the nearest point.
 
@@ -69,11 +71,11 @@ def point_segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray,
     a, ab = a - origin, b - a
     ab2 = np.maximum(np.einsum("bc,bc->b", ab, ab), 1e-18)
     pa_ab = p @ ab.T
-    pa_ab -= np.einsum("bc,bc->b", a, ab)                      # (p - a) . ab
+    pa_ab -= np.einsum("bc,bc->b", a, ab)  # (p - a) . ab
     d2 = p @ a.T
     d2 *= -2.0
     d2 += np.einsum("nc,nc->n", p, p)[:, None]
-    d2 += np.einsum("bc,bc->b", a, a)                          # |p - a|^2
+    d2 += np.einsum("bc,bc->b", a, a)  # |p - a|^2
     t = np.divide(pa_ab, ab2)
     np.maximum(t, 0.0, out=t)
     np.minimum(t, 1.0, out=t)
@@ -116,8 +118,9 @@ def _nearest_of(d2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return idx, dmin
 
 
-def label_margin_of(d2: np.ndarray, part: np.ndarray,
-                    bone_part: np.ndarray = sk.BONE_PART) -> tuple[np.ndarray, np.ndarray]:
+def label_margin_of(
+    d2: np.ndarray, part: np.ndarray, bone_part: np.ndarray = sk.BONE_PART
+) -> tuple[np.ndarray, np.ndarray]:
     """Margin (N,) m of part labels ``part`` (N,) from squared point-to-bone distances
     d2 (N, B): the distance to the nearest bone of another part minus the distance to
     the nearest bone of the label's own part, and that rival part (N,). Bones of one part
@@ -158,18 +161,23 @@ def _in_box(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 CROP_BLOCK = 256
 
 
-def skeleton_crop(points: np.ndarray, joints: np.ndarray, radius_m: float = 0.15,
-                  bones: np.ndarray = sk.BONES) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def skeleton_crop(
+    points: np.ndarray, joints: np.ndarray, radius_m: float = 0.15, bones: np.ndarray = sk.BONES
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Rows (K,) of the points within ``radius_m`` of any bone segment (exact distance),
     their nearest bone (K,) (tie-break as in ``nearest_bone``), and the label margin (K,)
     m with its rival part (K,) (``label_margin_of``), from one distance computation, after
     a bounding-box prefilter of the joints grown by the radius."""
     cand = _in_box(points, joints.min(axis=0) - radius_m, joints.max(axis=0) + radius_m)
     a, b = joints[bones[:, 0]], joints[bones[:, 1]]
-    keep, bone, margin, rival = ([np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0)],
-                                 [np.zeros(0, np.int64)])
+    keep, bone, margin, rival = (
+        [np.zeros(0, np.int64)],
+        [np.zeros(0, np.int64)],
+        [np.zeros(0)],
+        [np.zeros(0, np.int64)],
+    )
     for s in range(0, len(cand), CROP_BLOCK):
-        rows = cand[s:s + CROP_BLOCK]
+        rows = cand[s : s + CROP_BLOCK]
         d2, _ = point_segment_distance(points[rows], a, b, squared=True)
         inside = d2.min(axis=1) <= radius_m * radius_m
         keep.append(rows[inside])
@@ -263,8 +271,13 @@ def kabsch(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray | None, np.ndarray 
     return R, cb - R @ ca
 
 
-def solve_part_transforms(mesh_a: MeshFrame, mesh_b: MeshFrame, solver: str = "kinematic",
-                          vertex_part: np.ndarray | None = None, min_part_vertices: int = 10) -> PartTransforms:
+def solve_part_transforms(
+    mesh_a: MeshFrame,
+    mesh_b: MeshFrame,
+    solver: str = "kinematic",
+    vertex_part: np.ndarray | None = None,
+    min_part_vertices: int = 10,
+) -> PartTransforms:
     """Per-part SE(3) from frame a to frame b with ``solver``; ``vertex_part`` (V,) assigns
     vertices to parts (default: nearest bone at frame a)."""
     if vertex_part is None:
@@ -276,8 +289,9 @@ def solve_part_transforms(mesh_a: MeshFrame, mesh_b: MeshFrame, solver: str = "k
     bounds = np.concatenate([[0], np.cumsum(counts)])
     va, vb = mesh_a.vertices[order], mesh_b.vertices[order]
     if solver == "kinematic":
-        T = sk.part_rigid_motions(mesh_global_rotations(mesh_a), mesh_a.joints,
-                                  mesh_global_rotations(mesh_b), mesh_b.joints)
+        T = sk.part_rigid_motions(
+            mesh_global_rotations(mesh_a), mesh_a.joints, mesh_global_rotations(mesh_b), mesh_b.joints
+        )
         valid = np.isfinite(T).all(axis=(1, 2))
     elif solver == "kabsch":
         T = np.full((P, 4, 4), np.nan)
@@ -285,7 +299,7 @@ def solve_part_transforms(mesh_a: MeshFrame, mesh_b: MeshFrame, solver: str = "k
         for p in range(P):
             if counts[p] < min_part_vertices:
                 continue
-            R, t = kabsch(va[bounds[p]:bounds[p + 1]], vb[bounds[p]:bounds[p + 1]])
+            R, t = kabsch(va[bounds[p] : bounds[p + 1]], vb[bounds[p] : bounds[p + 1]])
             if R is None:
                 continue
             T[p] = np.eye(4)
@@ -296,8 +310,8 @@ def solve_part_transforms(mesh_a: MeshFrame, mesh_b: MeshFrame, solver: str = "k
     T[~valid] = np.nan
     residual, largest = np.full(P, np.nan), np.full(P, np.nan)
     for p in np.flatnonzero(valid & (counts > 0)):
-        d = va[bounds[p]:bounds[p + 1]] @ T[p, :3, :3].T
-        d += T[p, :3, 3] - vb[bounds[p]:bounds[p + 1]]
+        d = va[bounds[p] : bounds[p + 1]] @ T[p, :3, :3].T
+        d += T[p, :3, 3] - vb[bounds[p] : bounds[p + 1]]
         d2 = np.einsum("vc,vc->v", d, d)
         residual[p] = np.sqrt(d2.sum() / counts[p]) * 1000.0
         largest[p] = np.sqrt(d2.max()) * 1000.0
@@ -309,8 +323,9 @@ def apply_transforms(transforms: np.ndarray, points: np.ndarray) -> np.ndarray:
     return np.einsum("nij,nj->ni", transforms[:, :3, :3], points) + transforms[:, :3, 3]
 
 
-def flow_from_parts(points: np.ndarray, part: np.ndarray, transforms: np.ndarray,
-                    valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def flow_from_parts(
+    points: np.ndarray, part: np.ndarray, transforms: np.ndarray, valid: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Flow s_i = T_j p_i - p_i (N, 3) and its validity (N,); invalid parts give zero flow
     and flow_valid False, never an identity stand-in."""
     moved = apply_transforms(transforms[part], points)
@@ -339,16 +354,23 @@ def joint_distance(points: np.ndarray, joints: np.ndarray) -> np.ndarray:
     return np.sqrt(((points[:, None, :] - J[None]) ** 2).sum(-1).min(axis=1))
 
 
-def blend_flow(rigid: np.ndarray, mesh: np.ndarray, dist_m: np.ndarray, near_m: float = BLEND_NEAR_M,
-               far_m: float = BLEND_FAR_M) -> np.ndarray:
+def blend_flow(
+    rigid: np.ndarray, mesh: np.ndarray, dist_m: np.ndarray, near_m: float = BLEND_NEAR_M, far_m: float = BLEND_FAR_M
+) -> np.ndarray:
     """w * rigid + (1 - w) * mesh with w = clip((d - near) / (far - near), 0, 1): the mesh
     motion at the joints, the rigid one away from them. (N, 3)."""
     w = np.clip((dist_m - near_m) / (far_m - near_m), 0.0, 1.0)[:, None]
     return w * rigid + (1.0 - w) * mesh
 
 
-def error_terms(points: np.ndarray, label: np.ndarray, true_part: np.ndarray, surface: np.ndarray,
-                true_motion: np.ndarray, transforms: np.ndarray) -> dict[str, np.ndarray]:
+def error_terms(
+    points: np.ndarray,
+    label: np.ndarray,
+    true_part: np.ndarray,
+    surface: np.ndarray,
+    true_motion: np.ndarray,
+    transforms: np.ndarray,
+) -> dict[str, np.ndarray]:
     """The annotation error of the rigid rule split into its causes, each (N, 3), with
     p the labelled part, q the true part of the surface point x the return came from,
     y the (quantised) return and d the true motion of x:
@@ -362,5 +384,9 @@ def error_terms(points: np.ndarray, label: np.ndarray, true_part: np.ndarray, su
     Tp, Tq = transforms[label], transforms[true_part]
     moved_p, moved_q, surf_q = apply_transforms(Tp, points), apply_transforms(Tq, points), apply_transforms(Tq, surface)
     offset = np.einsum("nij,nj->ni", Tq[:, :3, :3], points - surface) - (points - surface)
-    return {"label": moved_p - moved_q, "skin": surf_q - surface - true_motion, "offset": offset,
-            "total": moved_p - points - true_motion}
+    return {
+        "label": moved_p - moved_q,
+        "skin": surf_q - surface - true_motion,
+        "offset": offset,
+        "total": moved_p - points - true_motion,
+    }

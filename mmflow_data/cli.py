@@ -1,4 +1,5 @@
 """The ``mmflow`` command line: a thin click layer over the library."""
+
 from __future__ import annotations
 
 import json
@@ -66,93 +67,185 @@ def validate(raw_root: Path, as_json: bool):
     if as_json:
         click.echo(json.dumps({"root": str(raw_root), "sequences": reports}, indent=1))
         return
-    click.echo(f"{'sequence':32s} {'frames':>6s} {'gaps':>4s} {'invalid':>7s} {'pairs':>5s}  radar points "
-               "min/median/max")
+    click.echo(
+        f"{'sequence':32s} {'frames':>6s} {'gaps':>4s} {'invalid':>7s} {'pairs':>5s}  radar points min/median/max"
+    )
     for r in reports:
         p = r["radar_points"]
-        click.echo(f"{r['sequence']:32s} {r['frames']:6d} {len(r['gaps']):4d} {len(r['invalid_frames']):7d} "
-                   f"{r['pairs']:5d}  {p['min']}/{p['median']:.0f}/{p['max']}")
+        click.echo(
+            f"{r['sequence']:32s} {r['frames']:6d} {len(r['gaps']):4d} {len(r['invalid_frames']):7d} "
+            f"{r['pairs']:5d}  {p['min']}/{p['median']:.0f}/{p['max']}"
+        )
         for e in r["errors"]:
             click.echo(f"    unreadable: {e}")
         for k, names in r["duplicate_frames"].items():
-            click.echo(f"    frame {k} is named more than once ({', '.join(names)}): prepare refuses it until one "
-                       "is removed or renamed")
+            click.echo(
+                f"    frame {k} is named more than once ({', '.join(names)}): prepare refuses it until one "
+                "is removed or renamed"
+            )
         if r["nonfinite_rows"]:
             bad = r["nonfinite_rows"]
-            click.echo(f"    {sum(bad.values())} radar rows with NaN or inf in {len(bad)} frames (prepare drops them), "
-                       f"e.g. frame {next(iter(bad))}")
+            click.echo(
+                f"    {sum(bad.values())} radar rows with NaN or inf in {len(bad)} frames (prepare drops them), "
+                f"e.g. frame {next(iter(bad))}"
+            )
     total = sum(r["pairs"] for r in reports)
     click.echo(f"{len(reports)} sequences, {total} valid pairs")
 
 
 @main.command()
 @click.argument("out_root", type=click.Path(path_type=Path))
-@click.option("--sequences", "train_sequences", default=SYNTH.train_sequences, show_default=True,
-              type=click.IntRange(min=0),
-              help="Train sequences (one subject each).")
-@click.option("--test-scenes", default=",".join(SYNTH.test_scenes), show_default=True,
-              help="Comma-separated test scenes.")
-@click.option("--test-sequences", default=SYNTH.test_sequences, show_default=True, type=click.IntRange(min=0),
-              help="Sequences per test scene (unseen subjects).")
-@click.option("--frames", default=SYNTH.frames, show_default=True, type=click.IntRange(min=2),
-              help="Frames per sequence.")
-@click.option("--test-frames", default=None, type=click.IntRange(min=2),
-              help="Frames per test-scene sequence (default: --frames). Test subjects do not depend on the number "
-                   "of train sequences, so roots that differ only in their training data share their test subjects.")
+@click.option(
+    "--sequences",
+    "train_sequences",
+    default=SYNTH.train_sequences,
+    show_default=True,
+    type=click.IntRange(min=0),
+    help="Train sequences (one subject each).",
+)
+@click.option(
+    "--test-scenes", default=",".join(SYNTH.test_scenes), show_default=True, help="Comma-separated test scenes."
+)
+@click.option(
+    "--test-sequences",
+    default=SYNTH.test_sequences,
+    show_default=True,
+    type=click.IntRange(min=0),
+    help="Sequences per test scene (unseen subjects).",
+)
+@click.option(
+    "--frames", default=SYNTH.frames, show_default=True, type=click.IntRange(min=2), help="Frames per sequence."
+)
+@click.option(
+    "--test-frames",
+    default=None,
+    type=click.IntRange(min=2),
+    help="Frames per test-scene sequence (default: --frames). Test subjects do not depend on the number "
+    "of train sequences, so roots that differ only in their training data share their test subjects.",
+)
 @click.option("--seed", default=SYNTH.seed, show_default=True, help="Random seed; the same seed gives identical files.")
 @click.option("--fps", default=SYNTH.fps, show_default=True, help="Frame rate (Hz).")
-@click.option("--doppler-sign", type=click.Choice(DOPPLER_SIGNS), default="1", show_default=True,
-              help="+1: column 4 is the range rate (receding positive); -1 the opposite.")
-@click.option("--distance-m", nargs=2, type=float, default=SYNTH.distance_m, show_default=True,
-              help="Subject distance range from the radar (m).")
-@click.option("--power-noise-db", default=RadarConfig.power_noise_db, show_default=True,
-              help="Power noise (dB, std).")
-@click.option("--dropout", default=RadarConfig.dropout, show_default=True, type=click.FloatRange(0, 1),
-              help="Probability that a passing cell is dropped.")
-@click.option("--lower-body", type=click.Choice(LOWER_BODY_CAUSES), default=RadarConfig.lower_body,
-              show_default=True, help="Why the lower legs return nothing, as in the real frame: an obstacle closer "
-                                      "than the minimum range (occluded), the beam's lower edge (lobe), or not at all "
-                                      "(visible).")
-@click.option("--body-model", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
-              help="An SMPL-X model file (SMPLX_*.npz) to use instead of the procedural body.")
-@click.option("--radar", "radar_kind", type=click.Choice(RADAR_KINDS), default="arbe", show_default=True,
-              help="arbe: returns binned into the real radar's cells; ideal: every ray hit at its exact position "
-                   "and velocity (measures how much the resolution costs).")
+@click.option(
+    "--doppler-sign",
+    type=click.Choice(DOPPLER_SIGNS),
+    default="1",
+    show_default=True,
+    help="+1: column 4 is the range rate (receding positive); -1 the opposite.",
+)
+@click.option(
+    "--distance-m",
+    nargs=2,
+    type=float,
+    default=SYNTH.distance_m,
+    show_default=True,
+    help="Subject distance range from the radar (m).",
+)
+@click.option("--power-noise-db", default=RadarConfig.power_noise_db, show_default=True, help="Power noise (dB, std).")
+@click.option(
+    "--dropout",
+    default=RadarConfig.dropout,
+    show_default=True,
+    type=click.FloatRange(0, 1),
+    help="Probability that a passing cell is dropped.",
+)
+@click.option(
+    "--lower-body",
+    type=click.Choice(LOWER_BODY_CAUSES),
+    default=RadarConfig.lower_body,
+    show_default=True,
+    help="Why the lower legs return nothing, as in the real frame: an obstacle closer "
+    "than the minimum range (occluded), the beam's lower edge (lobe), or not at all "
+    "(visible).",
+)
+@click.option(
+    "--body-model",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    default=None,
+    help="An SMPL-X model file (SMPLX_*.npz) to use instead of the procedural body.",
+)
+@click.option(
+    "--radar",
+    "radar_kind",
+    type=click.Choice(RADAR_KINDS),
+    default="arbe",
+    show_default=True,
+    help="arbe: returns binned into the real radar's cells; ideal: every ray hit at its exact position "
+    "and velocity (measures how much the resolution costs).",
+)
 @click.option("--overwrite", is_flag=True, help="Replace train/ and test/ of a non-empty OUT_ROOT.")
 def synth(out_root, test_scenes, distance_m, doppler_sign, radar_kind, overwrite, **fields):
     """Write a synthetic mmBody root (real raw layout plus a truth/ sidecar) to OUT_ROOT."""
 
-    radar = RadarConfig(doppler_sign=float(doppler_sign), ideal=radar_kind == "ideal",
-                        **{f: fields.pop(f) for f in ("power_noise_db", "dropout", "lower_body")})
-    cfg = SynthConfig(test_scenes=tuple(s for s in test_scenes.split(",") if s), distance_m=tuple(distance_m),
-                      radar=radar, **fields)  # the remaining options are SynthConfig fields by name
+    radar = RadarConfig(
+        doppler_sign=float(doppler_sign),
+        ideal=radar_kind == "ideal",
+        **{f: fields.pop(f) for f in ("power_noise_db", "dropout", "lower_body")},
+    )
+    cfg = SynthConfig(
+        test_scenes=tuple(s for s in test_scenes.split(",") if s), distance_m=tuple(distance_m), radar=radar, **fields
+    )  # the remaining options are SynthConfig fields by name
     r = synthesize(out_root, cfg, overwrite=overwrite)
-    click.echo(f"wrote {r['frames']} frames in {r['sequences']} sequences to {r['root']} "
-               f"({r['frames_per_second']:.1f} frames/s)")
+    click.echo(
+        f"wrote {r['frames']} frames in {r['sequences']} sequences to {r['root']} "
+        f"({r['frames_per_second']:.1f} frames/s)"
+    )
 
 
 def annotate_options(f):
     """Options shared by every command that annotates raw frames (same names everywhere)."""
     opts = [
-        click.option("--radius-m", default=AnnotateConfig.radius_m, show_default=True,
-                     help="Crop radius around the skeleton (m)."),
-        click.option("--crop-to", type=click.Choice(CROP_TARGETS), default=AnnotateConfig.crop_to, show_default=True,
-                     help="Measure the crop distance to the bone segments or to the mesh vertices."),
-        click.option("--solver", type=click.Choice(SOLVERS), default=AnnotateConfig.solver, show_default=True,
-                     help="Per-part SE(3): forward kinematics of the pose, or a rigid fit on the part's vertices."),
-        click.option("--fps", default=PrepareConfig.fps, show_default=True,
-                     help="C: frames per second of the measured prior."),
-        click.option("--doppler-scale", default=PrepareConfig.doppler_scale, show_default=True,
-                     help="alpha of the measured prior."),
-        click.option("--doppler-sign", type=click.Choice(DOPPLER_SIGNS), default="1", show_default=True,
-                     help="sigma of the measured prior (run 'mmflow doppler-check' to find it)."),
+        click.option(
+            "--radius-m",
+            default=AnnotateConfig.radius_m,
+            show_default=True,
+            help="Crop radius around the skeleton (m).",
+        ),
+        click.option(
+            "--crop-to",
+            type=click.Choice(CROP_TARGETS),
+            default=AnnotateConfig.crop_to,
+            show_default=True,
+            help="Measure the crop distance to the bone segments or to the mesh vertices.",
+        ),
+        click.option(
+            "--solver",
+            type=click.Choice(SOLVERS),
+            default=AnnotateConfig.solver,
+            show_default=True,
+            help="Per-part SE(3): forward kinematics of the pose, or a rigid fit on the part's vertices.",
+        ),
+        click.option(
+            "--fps", default=PrepareConfig.fps, show_default=True, help="C: frames per second of the measured prior."
+        ),
+        click.option(
+            "--doppler-scale",
+            default=PrepareConfig.doppler_scale,
+            show_default=True,
+            help="alpha of the measured prior.",
+        ),
+        click.option(
+            "--doppler-sign",
+            type=click.Choice(DOPPLER_SIGNS),
+            default="1",
+            show_default=True,
+            help="sigma of the measured prior (run 'mmflow doppler-check' to find it).",
+        ),
         click.option("--mesh-flow", is_flag=True, help="Also store the non-rigid flow from the nearest mesh vertices."),
-        click.option("--flow", "flow_rule", type=click.Choice(FLOW_RULES), default=AnnotateConfig.flow,
-                     show_default=True,
-                     help="The flow's rule: the part's rigid transform (the paper's), the nearest mesh surface's "
-                          "motion, or the mesh motion near joints blending into the rigid one away from them."),
-        click.option("--body-model", type=click.Path(exists=True, dir_okay=False), default=None,
-                     help="SMPL-X model file whose skinning weights assign vertices to parts."),
+        click.option(
+            "--flow",
+            "flow_rule",
+            type=click.Choice(FLOW_RULES),
+            default=AnnotateConfig.flow,
+            show_default=True,
+            help="The flow's rule: the part's rigid transform (the paper's), the nearest mesh surface's "
+            "motion, or the mesh motion near joints blending into the rigid one away from them.",
+        ),
+        click.option(
+            "--body-model",
+            type=click.Path(exists=True, dir_okay=False),
+            default=None,
+            help="SMPL-X model file whose skinning weights assign vertices to parts.",
+        ),
     ]
     for o in reversed(opts):
         f = o(f)
@@ -161,16 +254,25 @@ def annotate_options(f):
 
 def _prepare_config(opts: dict, split: str = "all") -> PrepareConfig:
     """The PrepareConfig of ``annotate_options``' values."""
-    ann = AnnotateConfig(radius_m=opts["radius_m"], crop_to=opts["crop_to"], solver=opts["solver"],
-                         mesh_flow=opts["mesh_flow"], flow=opts["flow_rule"])
-    return PrepareConfig(annotate=ann, fps=opts["fps"], doppler_scale=opts["doppler_scale"],
-                         doppler_sign=float(opts["doppler_sign"]), split=split, body_model=opts["body_model"])
+    ann = AnnotateConfig(
+        radius_m=opts["radius_m"],
+        crop_to=opts["crop_to"],
+        solver=opts["solver"],
+        mesh_flow=opts["mesh_flow"],
+        flow=opts["flow_rule"],
+    )
+    return PrepareConfig(
+        annotate=ann,
+        fps=opts["fps"],
+        doppler_scale=opts["doppler_scale"],
+        doppler_sign=float(opts["doppler_sign"]),
+        split=split,
+        body_model=opts["body_model"],
+    )
 
 
 def _shard_config(path: Path, ctx: click.Context, opts: dict):
     """The shard's stored PrepareConfig, with the options given on the command line."""
-
-
 
     cfg = config_from_dict(read_attrs(path).get("config") or {})
     given = {k: v for k, v in opts.items() if ctx.get_parameter_source(k) == ParameterSource.COMMANDLINE}
@@ -186,23 +288,37 @@ def _shard_config(path: Path, ctx: click.Context, opts: dict):
 @click.argument("raw_root", type=click.Path(path_type=Path))
 @click.argument("out_dir", type=click.Path(path_type=Path))
 @annotate_options
-@click.option("--split", default="all", show_default=True,
-              help="'all' (folder splits), 'paper' (train 0-5,7-16 / test 6,17-19) or a JSON file {sequence: split}.")
-@click.option("--workers", default=1, show_default=True, type=click.IntRange(min=1),
-              help="Sequences processed in parallel.")
-@click.option("--duplicate-frames", type=click.Choice(DUPLICATE_FRAME_RULES), default="refuse", show_default=True,
-              help="A frame named twice (frame_1 and frame_01): refuse the run, or read the unpadded name.")
+@click.option(
+    "--split",
+    default="all",
+    show_default=True,
+    help="'all' (folder splits), 'paper' (train 0-5,7-16 / test 6,17-19) or a JSON file {sequence: split}.",
+)
+@click.option(
+    "--workers", default=1, show_default=True, type=click.IntRange(min=1), help="Sequences processed in parallel."
+)
+@click.option(
+    "--duplicate-frames",
+    type=click.Choice(DUPLICATE_FRAME_RULES),
+    default="refuse",
+    show_default=True,
+    help="A frame named twice (frame_1 and frame_01): refuse the run, or read the unpadded name.",
+)
 def prepare(raw_root, out_dir, split, workers, duplicate_frames, **opts):
     """Annotate RAW_ROOT and write HDF5 shards to OUT_DIR (resumable; complete shards are kept)."""
 
     cfg = _prepare_config(opts, split)
     s = prepare_root(raw_root, out_dir, cfg, workers=workers, duplicate_frames=duplicate_frames)
-    click.echo(f"{'sequence':32s} {'split':6s} {'frames':>6s} {'pairs':>5s} {'skipped':>7s} {'empty':>5s}  points "
-               "min/median/max")
+    click.echo(
+        f"{'sequence':32s} {'split':6s} {'frames':>6s} {'pairs':>5s} {'skipped':>7s} {'empty':>5s}  points "
+        "min/median/max"
+    )
     for q in s["sequences"]:
         p = q["points"]
-        click.echo(f"{q['sequence']:32s} {q['split']:6s} {q['frames']:6d} {q['pairs']:5d} {len(q['skipped']):7d} "
-                   f"{q['empty']:5d}  {p['min']}/{p['median']:.0f}/{p['max']}")
+        click.echo(
+            f"{q['sequence']:32s} {q['split']:6s} {q['frames']:6d} {q['pairs']:5d} {len(q['skipped']):7d} "
+            f"{q['empty']:5d}  {p['min']}/{p['median']:.0f}/{p['max']}"
+        )
         for k, why in list(q["skipped"].items())[:5]:
             click.echo(f"    skipped frame {k}: {why}")
         for k, why in list(q.get("skipped_pairs", {}).items())[:5]:
@@ -217,8 +333,10 @@ def prepare(raw_root, out_dir, split, workers, duplicate_frames, **opts):
         click.echo(f"removed the earlier shard of {seq_id} from the folder and the index: it yields none now")
     for seq_id, why in s["redone"].items():
         click.echo(f"redid the shard of {seq_id}: {why}")
-    click.echo(f"{s['pairs_written']} pairs in {s['seconds']:.1f} s ({s['pairs_per_second']:.0f} pairs/s); "
-               f"samples per split: {s['splits']}; index: {Path(s['out_dir']) / 'index.json'}")
+    click.echo(
+        f"{s['pairs_written']} pairs in {s['seconds']:.1f} s ({s['pairs_per_second']:.0f} pairs/s); "
+        f"samples per split: {s['splits']}; index: {Path(s['out_dir']) / 'index.json'}"
+    )
 
 
 @main.command()
@@ -226,20 +344,40 @@ def prepare(raw_root, out_dir, split, workers, duplicate_frames, **opts):
 @click.option("--frame", "k", type=int, default=None, help="Frame K of the pair (K, K+1).")
 @click.option("--sequence", default=None, help="Sequence id when PATH is a raw root (default: the first).")
 @annotate_options
-@click.option("--plot", type=click.Path(path_type=Path), default=None,
-              help="Write three views and a flow histogram (PNG).")
-@click.option("--ply", type=click.Path(path_type=Path), default=None,
-              help="Write the coloured cloud and the flow line set.")
-@click.option("--animate", type=click.Path(path_type=Path), default=None,
-              help="SHARD.h5 only: render the sequence, one frame per pair, as a GIF (or MP4 with ffmpeg).")
+@click.option(
+    "--plot", type=click.Path(path_type=Path), default=None, help="Write three views and a flow histogram (PNG)."
+)
+@click.option(
+    "--ply", type=click.Path(path_type=Path), default=None, help="Write the coloured cloud and the flow line set."
+)
+@click.option(
+    "--animate",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="SHARD.h5 only: render the sequence, one frame per pair, as a GIF (or MP4 with ffmpeg).",
+)
 @click.option("--frames", "frame_range", default=None, help="With --animate/--ply-sequence: frames A:B (B excluded).")
-@click.option("--view", type=click.Choice(tuple(VIEWS)), default="front", show_default=True,
-              help="With --animate: the orthographic view.")
-@click.option("--ply-sequence", type=click.Path(path_type=Path), default=None,
-              help="SHARD.h5 only: one PLY cloud and one flow line set per pair into this folder.")
-@click.option("--colour-by", type=click.Choice(COLOUR_BY), default="part", show_default=True,
-              help="With --plot: colour the returns by part, or by how far their ground truth can be trusted "
-                   "(gt_error_bound_m: the bound on its error; label_margin_m: how near another part's label is).")
+@click.option(
+    "--view",
+    type=click.Choice(tuple(VIEWS)),
+    default="front",
+    show_default=True,
+    help="With --animate: the orthographic view.",
+)
+@click.option(
+    "--ply-sequence",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="SHARD.h5 only: one PLY cloud and one flow line set per pair into this folder.",
+)
+@click.option(
+    "--colour-by",
+    type=click.Choice(COLOUR_BY),
+    default="part",
+    show_default=True,
+    help="With --plot: colour the returns by part, or by how far their ground truth can be trusted "
+    "(gt_error_bound_m: the bound on its error; label_margin_m: how near another part's label is).",
+)
 @click.pass_context
 def inspect(ctx, path, k, sequence, frame_range, view, colour_by, **opts):
     """Per-part transforms of one pair from a raw root, a sequence folder or a shard (.h5).
@@ -248,8 +386,11 @@ def inspect(ctx, path, k, sequence, frame_range, view, colour_by, **opts):
     of a shard is rendered (and --frame is not needed)."""
     plot, ply, animate, ply_sequence = (opts.pop(o) for o in ("plot", "ply", "animate", "ply_sequence"))
     inputs = inspect_inputs(path)
-    for option, out, suffixes in (("--plot", plot, (".png",)), ("--ply", ply, (".ply",)),
-                                  ("--animate", animate, (".gif", ".mp4"))):
+    for option, out, suffixes in (
+        ("--plot", plot, (".png",)),
+        ("--ply", ply, (".ply",)),
+        ("--animate", animate, (".gif", ".mp4")),
+    ):
         if out is not None:
             check_output_file(out, inputs, suffixes, option)
     if ply_sequence is not None:
@@ -266,7 +407,6 @@ def inspect(ctx, path, k, sequence, frame_range, view, colour_by, **opts):
         raise click.UsageError("--frame is required (except with --animate or --ply-sequence)")
     cfg = _prepare_config(opts)
     if Path(path).suffix == ".h5":
-
         if read_attrs(path).get("source_format") != "mmbody":  # nothing raw to re-annotate: the shard itself
             click.echo(f"{path} frame {k} (no raw source; labels as the source names them)")
             click.echo(shard_label_table(path, k))
@@ -298,8 +438,13 @@ def inspect_inputs(path: Path) -> list[Path]:
 @main.command()
 @click.argument("out_dir", type=click.Path(exists=True, path_type=Path))
 @click.option("--json", "as_json", is_flag=True, help="Print the statistics as JSON.")
-@click.option("--fidelity-pairs", default=100, show_default=True, type=click.IntRange(min=0),
-              help="Pairs re-annotated with both solvers for the ground-truth fidelity (synthetic truth only; 0: off).")
+@click.option(
+    "--fidelity-pairs",
+    default=100,
+    show_default=True,
+    type=click.IntRange(min=0),
+    help="Pairs re-annotated with both solvers for the ground-truth fidelity (synthetic truth only; 0: off).",
+)
 def stats(out_dir, as_json, fidelity_pairs):
     """Samples per split, points, flow magnitude, points per part, and ground-truth fidelity."""
 
@@ -314,27 +459,37 @@ def stats(out_dir, as_json, fidelity_pairs):
         return
     click.echo(f"samples per split: {st['samples']}")
     p, m = st["points_per_sample"], st["flow_magnitude_mm"]
-    click.echo(f"points per sample: min {p.get('min', 0):.0f}, median {p.get('median', 0):.0f}, max "
-               f"{p.get('max', 0):.0f}")
-    click.echo(f"flow magnitude (mm): mean {m.get('mean', 0):.1f}, median {m.get('median', 0):.1f}, p95 "
-               f"{m.get('p95', 0):.1f}")
+    click.echo(
+        f"points per sample: min {p.get('min', 0):.0f}, median {p.get('median', 0):.0f}, max {p.get('max', 0):.0f}"
+    )
+    click.echo(
+        f"flow magnitude (mm): mean {m.get('mean', 0):.1f}, median {m.get('median', 0):.1f}, p95 {m.get('p95', 0):.1f}"
+    )
     kind = "part" if "points_per_part" in st else "label"
     click.echo(f"points per {kind}: " + ", ".join(f"{k} {v}" for k, v in st[f"points_per_{kind}"].items()))
     if "gt_confidence" in st:
         click.echo(confidence_lines(st))
     for solver, d in st.get("fidelity", {}).get("solvers", {}).items():
         a = d["all"]
-        click.echo(f"ground-truth error vs true motion, {solver}: mean {a['mean']:.2f} mm, median "
-                   f"{a['median']:.2f}, p95 {a['p95']:.2f}")
+        click.echo(
+            f"ground-truth error vs true motion, {solver}: mean {a['mean']:.2f} mm, median "
+            f"{a['median']:.2f}, p95 {a['p95']:.2f}"
+        )
         worst = sorted(((v["mean"], k) for k, v in d.items() if k != "all"), reverse=True)[:3]
         click.echo("    worst parts: " + ", ".join(f"{k} {v:.1f} mm" for v, k in worst))
         dec = st["decomposition"]["solvers"][solver]
         a = dec["all"]
-        click.echo("    causes (mean mm): " + ", ".join(f"{t} {a['term_' + t]['mean']:.2f}"
-                                                      for t in ("label", "skin", "offset")) +
-                   f"; wrong labels {dec['label_wrong_share'] * 100:.1f} %")
-        click.echo("    flow rules (median / p95 mm): " + ", ".join(
-            f"{r} {a['flow_' + r]['median']:.2f} / {a['flow_' + r]['p95']:.2f}" for r in ("rigid", "mesh", "blend")))
+        click.echo(
+            "    causes (mean mm): "
+            + ", ".join(f"{t} {a['term_' + t]['mean']:.2f}" for t in ("label", "skin", "offset"))
+            + f"; wrong labels {dec['label_wrong_share'] * 100:.1f} %"
+        )
+        click.echo(
+            "    flow rules (median / p95 mm): "
+            + ", ".join(
+                f"{r} {a['flow_' + r]['median']:.2f} / {a['flow_' + r]['p95']:.2f}" for r in ("rigid", "mesh", "blend")
+            )
+        )
 
 
 def confidence_lines(st: dict) -> str:
@@ -342,34 +497,47 @@ def confidence_lines(st: dict) -> str:
     parts with the largest median bound, and the bound's coverage where truth is stored."""
     a = st["gt_confidence"]["all"]
     b, m = a["gt_error_bound_mm"], a["label_margin_mm"]
-    worst = sorted(((v["gt_error_bound_mm"]["median"], k) for k, v in st["gt_confidence"]["per_part"].items()),
-                   reverse=True)[:3]
-    lines = [f"gt_error_bound (mm): median {b['median']:.2f}, p95 {b['p95']:.2f}; label margin (mm): median "
-             f"{m['median']:.1f}, p95 {m['p95']:.1f}",
-             "    largest median bound: " + ", ".join(f"{k} {v:.2f} mm" for v, k in worst)]
+    worst = sorted(
+        ((v["gt_error_bound_mm"]["median"], k) for k, v in st["gt_confidence"]["per_part"].items()), reverse=True
+    )[:3]
+    lines = [
+        f"gt_error_bound (mm): median {b['median']:.2f}, p95 {b['p95']:.2f}; label margin (mm): median "
+        f"{m['median']:.1f}, p95 {m['p95']:.1f}",
+        "    largest median bound: " + ", ".join(f"{k} {v:.2f} mm" for v, k in worst),
+    ]
     cov = st.get("gt_error_bound_coverage")
     if cov:
-        lines.append(f"    bound covers the true error (synthetic truth) at {cov['all']['coverage_pct']:.1f} % of "
-                     f"{cov['all']['returns']} returns")
+        lines.append(
+            f"    bound covers the true error (synthetic truth) at {cov['all']['coverage_pct']:.1f} % of "
+            f"{cov['all']['returns']} returns"
+        )
     return "\n".join(lines)
 
 
 @main.command("doppler-check")
 @click.argument("path", type=click.Path(exists=True, path_type=Path))
 @annotate_options
-@click.option("--max-pairs", default=200, show_default=True, type=click.IntRange(min=1),
-              help="Pairs sampled for the fit.")
-@click.option("--split", type=click.Choice(DOPPLER_CHECK_SPLITS), default="train", show_default=True,
-              help="Fit on this split only: the default keeps the test split out of the protocol.")
+@click.option(
+    "--max-pairs", default=200, show_default=True, type=click.IntRange(min=1), help="Pairs sampled for the fit."
+)
+@click.option(
+    "--split",
+    type=click.Choice(DOPPLER_CHECK_SPLITS),
+    default="train",
+    show_default=True,
+    help="Fit on this split only: the default keeps the test split out of the protocol.",
+)
 def doppler_check(path, max_pairs, split, **opts):
     """Fit measured Doppler against ground-truth radial motion (RAW_ROOT or SHARD_DIR):
     sign, effective frame rate, slope, correlation, residual. A weak fit recommends nothing."""
 
     cfg = _prepare_config(opts)
     fit = fit_doppler(path, cfg, max_pairs, split)
-    click.echo(f"points {fit.n_points}: sign {fit.sign:+d}, effective C {fit.effective_fps:.2f} frames/s, "
-               f"slope vs configuration {fit.slope_vs_config:.3f}, correlation {fit.correlation:.3f}, "
-               f"residual {fit.residual_mm:.2f} mm")
+    click.echo(
+        f"points {fit.n_points}: sign {fit.sign:+d}, effective C {fit.effective_fps:.2f} frames/s, "
+        f"slope vs configuration {fit.slope_vs_config:.3f}, correlation {fit.correlation:.3f}, "
+        f"residual {fit.residual_mm:.2f} mm"
+    )
     if not fit.trusted:
         click.echo(f"the fit is too weak to recommend anything: {fit.weak}")
         return
@@ -382,21 +550,40 @@ def doppler_check(path, max_pairs, split, **opts):
 @main.command()
 @click.argument("out_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.argument("dest", type=click.Path(path_type=Path))
-@click.option("--format", "fmt", type=click.Choice(EXPORT_FORMATS), default=export_default("fmt"), show_default=True,
-              help="diff-json: the DiFF authors' trainer (root DEST); opensceneflow: OpenSceneFlow's HDF5Dataset "
-                   "(directory DEST/<partition>); milliflow: milliFlow's release layout (root DEST).")
+@click.option(
+    "--format",
+    "fmt",
+    type=click.Choice(EXPORT_FORMATS),
+    default=export_default("fmt"),
+    show_default=True,
+    help="diff-json: the DiFF authors' trainer (root DEST); opensceneflow: OpenSceneFlow's HDF5Dataset "
+    "(directory DEST/<partition>); milliflow: milliFlow's release layout (root DEST).",
+)
 @click.option("--overwrite", is_flag=True, default=export_default("overwrite"), help=export_help("overwrite") + ".")
-@click.option("--keep-invalid", is_flag=True, default=export_default("keep_invalid"),
-              help=export_help("keep_invalid") + ".")
-@click.option("--partition", "partitions", multiple=True, metavar="SPLIT=NAME",
-              help="Write partition SPLIT (train, val, test) to folder NAME, e.g. test=val for OpenSceneFlow's "
-                   "eval.py; repeatable.")
-@click.option("--val-fraction", type=float, default=export_default("val_fraction"), show_default=True,
-              help=export_help("val_fraction") + ".")
-@click.option("--val-seed", type=int, default=export_default("val_seed"), show_default=True,
-              help=export_help("val_seed") + ".")
-@click.option("--from-shards", is_flag=True, default=export_default("from_shards"),
-              help=export_help("from_shards") + ".")
+@click.option(
+    "--keep-invalid", is_flag=True, default=export_default("keep_invalid"), help=export_help("keep_invalid") + "."
+)
+@click.option(
+    "--partition",
+    "partitions",
+    multiple=True,
+    metavar="SPLIT=NAME",
+    help="Write partition SPLIT (train, val, test) to folder NAME, e.g. test=val for OpenSceneFlow's "
+    "eval.py; repeatable.",
+)
+@click.option(
+    "--val-fraction",
+    type=float,
+    default=export_default("val_fraction"),
+    show_default=True,
+    help=export_help("val_fraction") + ".",
+)
+@click.option(
+    "--val-seed", type=int, default=export_default("val_seed"), show_default=True, help=export_help("val_seed") + "."
+)
+@click.option(
+    "--from-shards", is_flag=True, default=export_default("from_shards"), help=export_help("from_shards") + "."
+)
 def export(out_dir, dest, partitions, **fields):
     """Export the shards of OUT_DIR to another project's format, as its own loader and scripts
     read it: partitions train, val (held out from train unless the shards have one) and
@@ -409,8 +596,10 @@ def export(out_dir, dest, partitions, **fields):
     parts = ", ".join(f"{p} {e['samples']}" for p, e in m["partitions"].items())
     left = m["left_out"]["points_without_valid_ground_truth"]
     left = f"; {left} points without valid ground truth left out" if left else ""
-    click.echo(f"wrote {sum(e['samples'] for e in m['partitions'].values())} samples ({parts}) to {dest} as "
-               f"{cfg.fmt}{left}; manifest: {Path(dest) / 'manifest.json'}")
+    click.echo(
+        f"wrote {sum(e['samples'] for e in m['partitions'].values())} samples ({parts}) to {dest} as "
+        f"{cfg.fmt}{left}; manifest: {Path(dest) / 'manifest.json'}"
+    )
 
 
 @main.command("import-milliflow")

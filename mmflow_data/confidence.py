@@ -22,6 +22,7 @@ and each term is bounded from quantities the annotation already holds:
   farther than the label's (``label_margin``), the difference of the two parts' motions
   at y; elsewhere the label is taken as right.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -49,8 +50,9 @@ def offset_radius_m(points: np.ndarray) -> np.ndarray:
     ``OFFSET_RANGE_BINS`` x the range bin along the line of sight, as a radius."""
     r = np.linalg.norm(np.asarray(points, np.float64), axis=1)
     across = OFFSET_ANGLE_CELLS * r
-    return np.sqrt((across * arbe.U_STEP) ** 2 + (across * arbe.W_STEP) ** 2
-                   + (OFFSET_RANGE_BINS * arbe.RANGE_STEP_M) ** 2)
+    return np.sqrt(
+        (across * arbe.U_STEP) ** 2 + (across * arbe.W_STEP) ** 2 + (OFFSET_RANGE_BINS * arbe.RANGE_STEP_M) ** 2
+    )
 
 
 def rotation_angle(rotations: np.ndarray) -> np.ndarray:
@@ -59,16 +61,24 @@ def rotation_angle(rotations: np.ndarray) -> np.ndarray:
     return np.arccos(np.clip(cos, -1.0, 1.0))
 
 
-def label_margin(points: np.ndarray, joints: np.ndarray, part: np.ndarray,
-                 bones: np.ndarray = sk.BONES) -> tuple[np.ndarray, np.ndarray]:
+def label_margin(
+    points: np.ndarray, joints: np.ndarray, part: np.ndarray, bones: np.ndarray = sk.BONES
+) -> tuple[np.ndarray, np.ndarray]:
     """Margin (N,) m of the part labels ``part`` (N,) of points (N, 3) against the
     skeleton's ``joints`` (J, 3), with the rival part (N,) (``annotate.label_margin_of``;
     the crop computes the same from its own distances)."""
     return label_margin_of(bone_distances2(points, joints, bones), part)
 
 
-def gt_error_bound(points: np.ndarray, part: np.ndarray, transforms: np.ndarray, valid: np.ndarray,
-                   part_skin_m: np.ndarray, margin_m: np.ndarray, rival: np.ndarray) -> np.ndarray:
+def gt_error_bound(
+    points: np.ndarray,
+    part: np.ndarray,
+    transforms: np.ndarray,
+    valid: np.ndarray,
+    part_skin_m: np.ndarray,
+    margin_m: np.ndarray,
+    rival: np.ndarray,
+) -> np.ndarray:
     """The bound (N,) m on each return's rigid-rule annotation error: offset + skin +
     label terms (module docstring). ``transforms`` (P, 4, 4) with ``valid`` (P,) and the
     skin term's scale per part ``part_skin_m`` (P,); 0 where the return's own part is
@@ -82,7 +92,8 @@ def gt_error_bound(points: np.ndarray, part: np.ndarray, transforms: np.ndarray,
     label = np.zeros(len(points))
     if risky.any():
         y = points[risky]
-        label[risky] = np.linalg.norm(apply_transforms(T[risky], y) - apply_transforms(transforms[rival[risky]], y),
-                                      axis=1)
+        label[risky] = np.linalg.norm(
+            apply_transforms(T[risky], y) - apply_transforms(transforms[rival[risky]], y), axis=1
+        )
     skin = np.nan_to_num(np.asarray(part_skin_m)[part])  # NaN for an invalid part, whose bound is 0 below
     return np.where(own_ok, offset + skin + label, 0.0)

@@ -1,5 +1,6 @@
 """Doppler geometry: radial directions, the radial and measured priors, and the fit that
 recovers the Doppler sign and effective frame rate from data. The radar sits at the origin."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -21,8 +22,9 @@ def radial_prior(flow: np.ndarray, points: np.ndarray) -> np.ndarray:
     return np.einsum("nc,nc->n", flow, r)[:, None] * r
 
 
-def measured_prior(points: np.ndarray, velocity_mps: np.ndarray, fps: float = 30.0,
-                   scale: float = 1.0, sign: float = 1.0) -> np.ndarray:
+def measured_prior(
+    points: np.ndarray, velocity_mps: np.ndarray, fps: float = 30.0, scale: float = 1.0, sign: float = 1.0
+) -> np.ndarray:
     """The measured Doppler prior alpha * sigma * v_i / C * r_i, (N, 3) m per frame."""
     return (scale * sign / fps) * np.asarray(velocity_mps)[:, None] * radial_directions(points)
 
@@ -64,8 +66,9 @@ class DopplerFit:
         return self.weak is None
 
 
-def fit_doppler(velocity_mps: np.ndarray, gt_radial_m: np.ndarray, fps: float = 30.0,
-                sign: float = 1.0, iterations: int = 20) -> DopplerFit:
+def fit_doppler(
+    velocity_mps: np.ndarray, gt_radial_m: np.ndarray, fps: float = 30.0, sign: float = 1.0, iterations: int = 20
+) -> DopplerFit:
     """Robust (Huber IRLS) reduced-major-axis slope through the origin, then checks against the
     configured sign and frame rate (warn when the sign differs or C is off by > 10 %)."""
     v = np.asarray(velocity_mps, np.float64)
@@ -74,6 +77,7 @@ def fit_doppler(velocity_mps: np.ndarray, gt_radial_m: np.ndarray, fps: float = 
     v, g = v[keep], g[keep]
     if len(v) < 3 or np.dot(g, g) < 1e-12:
         raise UserError("too few moving body points to fit the Doppler relation")
+
     def huber_slope(y, x):
         """Huber IRLS slope of y = k x through the origin."""
         k = np.dot(x, y) / np.dot(x, x)

@@ -2,6 +2,7 @@
 a bad option, a full disk, a missing permission) become one line naming the path and
 the cause, and exit status 2; anything else is a bug and keeps its traceback. Set
 ``--debug`` (or ``MMFLOW_DEBUG=1``) to see the traceback of every error."""
+
 from __future__ import annotations
 
 import errno
@@ -79,10 +80,17 @@ class GuardedCommand(_Guarded, click.Command):
 
 def debug_option(f):
     """``--debug``: full tracebacks (sets MMFLOW_DEBUG=1 for this process)."""
+
     def enable(ctx, param, value):
         if value:
             os.environ["MMFLOW_DEBUG"] = "1"
         return value
 
-    return click.option("--debug", is_flag=True, expose_value=False, is_eager=True, callback=enable,
-                        help="Show the full traceback of any error (or set MMFLOW_DEBUG=1).")(f)
+    return click.option(
+        "--debug",
+        is_flag=True,
+        expose_value=False,
+        is_eager=True,
+        callback=enable,
+        help="Show the full traceback of any error (or set MMFLOW_DEBUG=1).",
+    )(f)

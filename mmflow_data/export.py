@@ -26,6 +26,7 @@ authors' milliFlow loader, and by our ``import-milliflow``.
 Beside the partitions, ``manifest.json`` and ``README.md`` say what was exported from
 where, with which axes and units, what was left out, and the target's loader call.
 """
+
 from __future__ import annotations
 
 import functools
@@ -59,15 +60,23 @@ class ExportConfig:
 
     fmt: str = field(default="diff-json", metadata={"help": "Target format"})
     overwrite: bool = field(default=False, metadata={"help": "Replace the contents of a non-empty DEST"})
-    keep_invalid: bool = field(default=False, metadata={
-        "help": "diff-json: keep points without valid ground truth (with zero flow); left out by default"})
+    keep_invalid: bool = field(
+        default=False,
+        metadata={"help": "diff-json: keep points without valid ground truth (with zero flow); left out by default"},
+    )
     partitions: tuple[tuple[str, str], ...] = ()
-    val_fraction: float = field(default=0.1, metadata={
-        "help": "Share of the train sequences held out as the val partition when the shards have no val split "
-                "(seeded; at least 1, never a test sequence; 0: no val partition)"})
+    val_fraction: float = field(
+        default=0.1,
+        metadata={
+            "help": "Share of the train sequences held out as the val partition when the shards have no val split "
+            "(seeded; at least 1, never a test sequence; 0: no val partition)"
+        },
+    )
     val_seed: int = field(default=0, metadata={"help": "Seed of the choice of val sequences"})
-    from_shards: bool = field(default=False, metadata={
-        "help": "diff-json: write the shards' own columns (colour 0) instead of rereading the raw rows"})
+    from_shards: bool = field(
+        default=False,
+        metadata={"help": "diff-json: write the shards' own columns (colour 0) instead of rereading the raw rows"},
+    )
 
 
 def config_default(name: str):
@@ -95,8 +104,10 @@ def carve_val(train_sequences: list[str], fraction: float, seed: int) -> list[st
     if fraction == 0:
         return []
     if len(seqs) < 2:
-        raise UserError(f"--val-fraction {fraction}: the train split has {len(seqs)} sequence(s), so none can be "
-                        "held out for val; pass --val-fraction 0 or name one with --partition")
+        raise UserError(
+            f"--val-fraction {fraction}: the train split has {len(seqs)} sequence(s), so none can be "
+            "held out for val; pass --val-fraction 0 or name one with --partition"
+        )
     n_val = min(len(seqs) - 1, max(1, math.ceil(fraction * len(seqs))))
     order = np.random.default_rng(seed).permutation(len(seqs))
     return sorted(seqs[i] for i in order[:n_val])
@@ -115,24 +126,37 @@ def plan_partitions(samples: list[dict], cfg: ExportConfig) -> tuple[dict[str, s
     """The folder of every sequence, and a description of the rule for the manifest."""
     split_of = {s["sequence"]: s["split"] for s in samples}
     has_val = "val" in split_of.values()
-    carved = [] if has_val else carve_val([q for q, sp in split_of.items() if sp == "train"], cfg.val_fraction,
-                                          cfg.val_seed)
+    carved = (
+        [] if has_val else carve_val([q for q, sp in split_of.items() if sp == "train"], cfg.val_fraction, cfg.val_seed)
+    )
     part_of = {q: ("val" if q in carved else sp) for q, sp in split_of.items()}
     rename = dict(cfg.partitions)
     present = set(part_of.values())
     for split in rename:
         if split not in present:
-            raise UserError(f"--partition {split}={rename[split]}: the export has no partition {split!r} "
-                            f"(it has {', '.join(sorted(present))})")
+            raise UserError(
+                f"--partition {split}={rename[split]}: the export has no partition {split!r} "
+                f"(it has {', '.join(sorted(present))})"
+            )
     folder_of = {p: rename.get(p, p) for p in present}
     clash = [f for f in set(folder_of.values()) if list(folder_of.values()).count(f) > 1]
     if clash:
         both = sorted(p for p, f in folder_of.items() if f == clash[0])
-        raise UserError(f"--partition: partitions {' and '.join(both)} would both be written to folder "
-                        f"{clash[0]!r}; rename one (or pass --val-fraction 0)")
-    rule = {"val": "the source's own val split" if has_val else (
-        f"train sequences held out by carve_val(fraction={cfg.val_fraction}, seed={cfg.val_seed})" if carved
-        else "none"), "val_sequences": carved, "folders": folder_of}
+        raise UserError(
+            f"--partition: partitions {' and '.join(both)} would both be written to folder "
+            f"{clash[0]!r}; rename one (or pass --val-fraction 0)"
+        )
+    rule = {
+        "val": "the source's own val split"
+        if has_val
+        else (
+            f"train sequences held out by carve_val(fraction={cfg.val_fraction}, seed={cfg.val_seed})"
+            if carved
+            else "none"
+        ),
+        "val_sequences": carved,
+        "folders": folder_of,
+    }
     return {q: folder_of[p] for q, p in part_of.items()}, rule
 
 
@@ -140,8 +164,10 @@ def prepare_destination(out: OutputFolder, overwrite: bool) -> None:
     """Refuse a DEST that holds anything but our lock, unless ``overwrite`` (then clear it)."""
     existing = [p for p in out.out_dir.iterdir() if p.name != LOCK_FILE]
     if existing and not overwrite:
-        raise UserError(f"{out.out_dir}: not empty ({len(existing)} entries, e.g. {existing[0].name}); "
-                        "pass --overwrite to replace its contents")
+        raise UserError(
+            f"{out.out_dir}: not empty ({len(existing)} entries, e.g. {existing[0].name}); "
+            "pass --overwrite to replace its contents"
+        )
     for p in existing:
         if p.is_dir() and not p.is_symlink():
             shutil.rmtree(p)
@@ -194,9 +220,11 @@ def _raw_columns(seq, k: int, rows: np.ndarray, xyz: np.ndarray, feat: np.ndarra
             raw = None
         if raw is not None:
             if len(raw) and np.abs(raw[:, :3] - xyz).max() > RAW_MATCH_TOLERANCE_M:
-                raise UserError(f"{seq.radar_path(k)}: its rows no longer hold the shard's points (the raw data "
-                                "changed after prepare); re-run 'mmflow prepare', or pass --from-shards to export "
-                                "the shards' own columns")
+                raise UserError(
+                    f"{seq.radar_path(k)}: its rows no longer hold the shard's points (the raw data "
+                    "changed after prepare); re-run 'mmflow prepare', or pass --from-shards to export "
+                    "the shards' own columns"
+                )
             return raw
     return np.column_stack([xyz, np.zeros(len(xyz)), feat])
 
@@ -215,8 +243,13 @@ def write_diff_json(job: ExportJob) -> dict:
         if meta["file"] not in sources:
             attrs = job.attrs_of[meta["file"]]
             source = Path(str(attrs.get("source_path", "")))
-            sources[meta["file"]] = (Sequence("export", source) if not cfg.from_shards and is_sequence_folder(source)
-                                     and attrs.get("source_format", "mmbody") == "mmbody" else None)
+            sources[meta["file"]] = (
+                Sequence("export", source)
+                if not cfg.from_shards
+                and is_sequence_folder(source)
+                and attrs.get("source_format", "mmbody") == "mmbody"
+                else None
+            )
         src = sources[meta["file"]]
         valid = np.asarray(s["flow_valid"], bool)
         keep = np.ones(len(valid), bool) if cfg.keep_invalid else valid
@@ -228,10 +261,14 @@ def write_diff_json(job: ExportJob) -> dict:
         for name in CONFIDENCE_FIELDS:  # beside DiFF's own keys, which its loader reads by name
             if name in s:
                 content[name] = np.asarray(s[name], float)[keep]
-        sample_json(job.out.path(part, flat_id(meta["sequence"]), f"frame_{s['k']}.json"), content,
-                    f"{meta['file']} frame {s['k']}")
-        counts.setdefault(part, PartitionCount()).add(meta["sequence"], int(keep.sum()), int((~keep).sum()),
-                                                      flow, valid[keep])
+        sample_json(
+            job.out.path(part, flat_id(meta["sequence"]), f"frame_{s['k']}.json"),
+            content,
+            f"{meta['file']} frame {s['k']}",
+        )
+        counts.setdefault(part, PartitionCount()).add(
+            meta["sequence"], int(keep.sum()), int((~keep).sum()), flow, valid[keep]
+        )
     return counts
 
 
@@ -324,8 +361,10 @@ def write_opensceneflow(job: ExportJob) -> dict:
         part = job.folder_of[sequence]
         fps = float(job.attrs_of[rel].get("fps", 10.0))
         if not (np.isfinite(fps) and fps > 0):
-            raise UserError(f"{job.ds.out_dir / rel}: attribute fps = {fps:g} is not a frame rate; OpenSceneFlow's "
-                            "timestamps need one (re-run 'mmflow prepare' with --fps)")
+            raise UserError(
+                f"{job.ds.out_dir / rel}: attribute fps = {fps:g} is not a frame rate; OpenSceneFlow's "
+                "timestamps need one (re-run 'mmflow prepare' with --fps)"
+            )
         counted = functools.partial(counts.setdefault(part, PartitionCount()).add, sequence)
         total, flow = index.setdefault(part, ([], []))
         sf = ShardFile(job.ds.out_dir / rel)
@@ -346,8 +385,15 @@ def write_opensceneflow(job: ExportJob) -> dict:
 
 # ----------------------------------------------------------------------------- milliFlow
 #: Our coarse classes to milliFlow's five labels (the subject's own left and right).
-MILLIFLOW_LABEL_OF = {"head": "body", "torso": "body", "left_arm": "l_arm", "right_arm": "r_arm",
-                      "left_leg": "l_leg", "right_leg": "r_leg", **{n: n for n in LABEL_NAMES}}
+MILLIFLOW_LABEL_OF = {
+    "head": "body",
+    "torso": "body",
+    "left_arm": "l_arm",
+    "right_arm": "r_arm",
+    "left_leg": "l_leg",
+    "right_leg": "r_leg",
+    **{n: n for n in LABEL_NAMES},
+}
 #: A sample name that milliFlow's loader orders by the number it ends with (its sort key
 #: is the text after the last '_' and then the last '-', up to the first '.', evaluated as
 #: a Python literal: a number with a leading zero would not parse).
@@ -361,8 +407,9 @@ def milliflow_label_table(attrs: dict, path) -> np.ndarray:
     try:
         return np.array([LABEL_NAMES.index(MILLIFLOW_LABEL_OF[n]) for n in names], np.uint8)
     except KeyError as exc:
-        raise UserError(f"{path}: coarse class {exc.args[0]!r} has no milliFlow label "
-                        f"({', '.join(LABEL_NAMES)})") from None
+        raise UserError(
+            f"{path}: coarse class {exc.args[0]!r} has no milliFlow label ({', '.join(LABEL_NAMES)})"
+        ) from None
 
 
 def milliflow_labels(table: np.ndarray, coarse: np.ndarray, path) -> np.ndarray:
@@ -382,10 +429,17 @@ def milliflow_clips(sequence: str, attrs: dict, sf: ShardFile) -> list[tuple[str
         pairs = [k for k, h in zip(ks, sf.has_flow) if h]
         names = [sf.names[sf.row[k]] if sf.names else "" for k in pairs]
         keep = all(_MILLIFLOW_NAME.fullmatch(n) for n in names) and len(set(names)) == len(names)
-        return [(person if clip else flat_id(sequence), clip or "clip",
-                 [(k, names[j] if keep else f"sample_{j}") for j, k in enumerate(pairs)])]
-    return [(flat_id(sequence), f"k{run[0]}", [(k, f"frame_{k}") for k in run[:-1]])
-            for run in scene_runs(ks, [bool(h) for h in sf.has_flow])]
+        return [
+            (
+                person if clip else flat_id(sequence),
+                clip or "clip",
+                [(k, names[j] if keep else f"sample_{j}") for j, k in enumerate(pairs)],
+            )
+        ]
+    return [
+        (flat_id(sequence), f"k{run[0]}", [(k, f"frame_{k}") for k in run[:-1]])
+        for run in scene_runs(ks, [bool(h) for h in sf.has_flow])
+    ]
 
 
 def write_milliflow(job: ExportJob) -> dict:
@@ -403,9 +457,11 @@ def write_milliflow(job: ExportJob) -> dict:
                     p1 = np.asarray(a["points"], np.float64)
                     pc1 = np.column_stack([p1, a["power"], label, (~valid).astype(np.float64)])
                     pc2 = np.column_stack([b["points"], b["power"]])
-                    sample_json(job.out.path(part, person, clip, f"{name}.json"),
-                                {"pc1": pc1, "pc2": pc2, "gt": p1 + np.asarray(a["flow"], np.float64)},
-                                f"{sf.path} frame {k}")
+                    sample_json(
+                        job.out.path(part, person, clip, f"{name}.json"),
+                        {"pc1": pc1, "pc2": pc2, "gt": p1 + np.asarray(a["flow"], np.float64)},
+                        f"{sf.path} frame {k}",
+                    )
                     counts.setdefault(part, PartitionCount()).add(sequence, len(valid), 0, a["flow"], valid)
         finally:
             sf.close()

@@ -7,6 +7,7 @@ temporary file beside the target, named after the writing process, and is rename
 the target only when complete, so a reader never sees half a file and an interrupted
 run leaves at most a ``*.tmp`` that the next run of that folder clears.
 """
+
 from __future__ import annotations
 
 import errno
@@ -95,8 +96,12 @@ def safe_relative(name: str, what: str = "name") -> str:
     if not isinstance(name, str) or not name:
         raise OutputError(f"{what} {name!r} is not a non-empty string")
     parts = name.replace("\\", "/").split("/")
-    if name.startswith(("/", "\\")) or os.path.isabs(name) or any(p in ("", ".", "..") for p in parts) \
-            or "\x00" in name:
+    if (
+        name.startswith(("/", "\\"))
+        or os.path.isabs(name)
+        or any(p in ("", ".", "..") for p in parts)
+        or "\x00" in name
+    ):
         raise OutputError(f"{what} {name!r} must be a plain relative name (no '..', no absolute path)")
     return name
 
@@ -122,8 +127,10 @@ def check_output_file(output: Path | str, inputs=(), suffixes: tuple[str, ...] =
         raise OutputError(f"{out}: {option} names a folder; give a file name")
     refuse_overlap(out.resolve(), [Path(p).resolve() for p in inputs if p is not None])
     if suffixes and out.suffix.lower() not in suffixes:
-        raise OutputError(f"{out}: {option} writes {' or '.join(s.lstrip('.').upper() for s in suffixes)}; "
-                          f"name it with {' or '.join(suffixes)}")
+        raise OutputError(
+            f"{out}: {option} writes {' or '.join(s.lstrip('.').upper() for s in suffixes)}; "
+            f"name it with {' or '.join(suffixes)}"
+        )
     return out
 
 
@@ -189,8 +196,9 @@ class OutputFolder:
                 stale.unlink(missing_ok=True)
 
 
-def plan_outputs(folder: OutputFolder, items, target: Callable[[object], tuple[str, ...]],
-                 redo_reason: Callable[[Path], str | None]):
+def plan_outputs(
+    folder: OutputFolder, items, target: Callable[[object], tuple[str, ...]], redo_reason: Callable[[Path], str | None]
+):
     """The resumable-run skeleton: for each item its output path ``folder.path(*target(item))``
     (contained), stale temporaries cleared, and ``redo_reason(path)`` (None when the
     output is complete). Returns (to do as (item, path, reason), done as (item, path))."""

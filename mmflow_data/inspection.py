@@ -1,5 +1,6 @@
 """Looking at one annotated pair: the per-part table, the three-view plot with flow
 arrows, and the PLY cloud with its flow line set."""
+
 from __future__ import annotations
 
 import io
@@ -27,8 +28,8 @@ class FrameView:
     sequence: str
     k: int
     record: dict
-    joints: np.ndarray                     # (55, 3) at frame K
-    transforms: dict                       # solver -> PartTransforms
+    joints: np.ndarray  # (55, 3) at frame K
+    transforms: dict  # solver -> PartTransforms
     part_centroids: np.ndarray | None = None  # (P, 3) centroid of each part's mesh vertices at frame K
 
 
@@ -62,7 +63,6 @@ def resolve_sequence(path: Path, sequence: str | None) -> Sequence:
     """A raw sequence from a root (+ --sequence), a sequence folder, or a shard's source."""
     path = Path(path)
     if path.suffix == ".h5":
-
         a = read_attrs(path)
         src = Path(a["source_path"])
         if not src.is_dir():
@@ -90,11 +90,14 @@ def part_table(view: FrameView, solver: str = "kinematic") -> list[dict]:
             T = A.transforms[p]
             ang, axis = _angle_axis(T)
             centroid = view.part_centroids[p] if view.part_centroids is not None else view.joints[sk.PART_JOINT[p]]
-            row.update(angle_deg=ang, axis=axis.round(3).tolist(),
-                       centroid_moved_mm=moved_mm(T, centroid) if np.isfinite(centroid).all() else float("nan"),
-                       joint_moved_mm=moved_mm(T, view.joints[sk.PART_JOINT[p]]),
-                       origin_translation_mm=float(np.linalg.norm(T[:3, 3]) * 1000),
-                       residual_mm=float(A.residual_mm[p]))
+            row.update(
+                angle_deg=ang,
+                axis=axis.round(3).tolist(),
+                centroid_moved_mm=moved_mm(T, centroid) if np.isfinite(centroid).all() else float("nan"),
+                joint_moved_mm=moved_mm(T, view.joints[sk.PART_JOINT[p]]),
+                origin_translation_mm=float(np.linalg.norm(T[:3, 3]) * 1000),
+                residual_mm=float(A.residual_mm[p]),
+            )
         if A.valid[p] and B.valid[p]:
             dR = A.transforms[p][:3, :3] @ B.transforms[p][:3, :3].T
             row["diff_rot_deg"] = float(np.degrees(np.linalg.norm(sk.rotation_to_axis_angle(dR))))
@@ -105,19 +108,25 @@ def part_table(view: FrameView, solver: str = "kinematic") -> list[dict]:
 
 def format_part_table(rows: list[dict], solver: str) -> str:
     other = [s for s in SOLVERS if s != solver][0]
-    head = (f"{'part':16s} {'pts':>4s} {'centroid mm':>11s} {'joint mm':>8s} {'angle°':>7s} {'axis':>22s} "
-            f"{'resid mm':>9s} {'t@origin mm':>11s} {'Δrot° vs ' + other:>15s} {'Δtrans mm':>9s}")
+    head = (
+        f"{'part':16s} {'pts':>4s} {'centroid mm':>11s} {'joint mm':>8s} {'angle°':>7s} {'axis':>22s} "
+        f"{'resid mm':>9s} {'t@origin mm':>11s} {'Δrot° vs ' + other:>15s} {'Δtrans mm':>9s}"
+    )
     lines = [head, "-" * len(head)]
     for r in rows:
         if not r["valid"]:
             lines.append(f"{r['part']:16s} {r['points']:4d}  invalid (too few vertices or degenerate fit)")
             continue
-        lines.append(f"{r['part']:16s} {r['points']:4d} {r['centroid_moved_mm']:11.1f} {r['joint_moved_mm']:8.1f} "
-                     f"{r['angle_deg']:7.2f} {str(r['axis']):>22s} {r['residual_mm']:9.2f} "
-                     f"{r['origin_translation_mm']:11.1f} {r.get('diff_rot_deg', float('nan')):15.3f} "
-                     f"{r.get('diff_trans_mm', float('nan')):9.2f}")
-    lines.append("centroid / joint mm: how far the part's mesh centroid and its joint moved (its own motion); "
-                 "t@origin: the transform's translation about the radar origin, not a distance moved")
+        lines.append(
+            f"{r['part']:16s} {r['points']:4d} {r['centroid_moved_mm']:11.1f} {r['joint_moved_mm']:8.1f} "
+            f"{r['angle_deg']:7.2f} {str(r['axis']):>22s} {r['residual_mm']:9.2f} "
+            f"{r['origin_translation_mm']:11.1f} {r.get('diff_rot_deg', float('nan')):15.3f} "
+            f"{r.get('diff_trans_mm', float('nan')):9.2f}"
+        )
+    lines.append(
+        "centroid / joint mm: how far the part's mesh centroid and its joint moved (its own motion); "
+        "t@origin: the transform's translation about the radar origin, not a distance moved"
+    )
     return "\n".join(lines)
 
 
@@ -143,7 +152,6 @@ def pyplot():
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt  # deferred: after the backend is chosen
 
-
     return plt
 
 
@@ -152,8 +160,16 @@ def pyplot():
 COLOUR_BY = ("part", "gt_error_bound_m", "label_margin_m")
 
 
-def draw_view(ax, points: np.ndarray, part: np.ndarray, flow: np.ndarray, joints: np.ndarray | None,
-              view: str, limits=None, scale: tuple[np.ndarray, float] | None = None):
+def draw_view(
+    ax,
+    points: np.ndarray,
+    part: np.ndarray,
+    flow: np.ndarray,
+    joints: np.ndarray | None,
+    view: str,
+    limits=None,
+    scale: tuple[np.ndarray, float] | None = None,
+):
     """One orthographic view: points coloured by part (or with ``scale`` = (values (N,)
     mm, top of the colour scale mm) by those values), flow arrows (x ARROW_GAIN) kept
     inside the axes, the body skeleton when ``joints`` (55, 3) are given. ``limits``
@@ -164,8 +180,19 @@ def draw_view(ax, points: np.ndarray, part: np.ndarray, flow: np.ndarray, joints
         dots = ax.scatter(points[:, i], points[:, j], c=_part_colours(part), s=6)
     else:
         dots = ax.scatter(points[:, i], points[:, j], c=scale[0], cmap="viridis", vmin=0.0, vmax=scale[1], s=6)
-    ax.quiver(points[:, i], points[:, j], flow[:, i], flow[:, j], angles="xy", scale_units="xy",
-              scale=1.0 / ARROW_GAIN, width=0.002, color="k", alpha=0.6, clip_on=True)
+    ax.quiver(
+        points[:, i],
+        points[:, j],
+        flow[:, i],
+        flow[:, j],
+        angles="xy",
+        scale_units="xy",
+        scale=1.0 / ARROW_GAIN,
+        width=0.002,
+        color="k",
+        alpha=0.6,
+        clip_on=True,
+    )
     if joints is not None:
         for a, b in sk.BONES[sk.BODY_BONE_MASK]:
             ax.plot(joints[[a, b], i], joints[[a, b], j], "-", color="0.3", lw=1)
@@ -187,21 +214,26 @@ def part_legend(fig, parts_present) -> None:
     # deferred: loads matplotlib (1.6 s to import), which mmflow's other commands do not need
     from matplotlib.lines import Line2D
 
-    handles = [Line2D([], [], marker="o", ls="", color=_part_colours(np.array([p]))[0], label=sk.PART_NAMES[p])
-               for p in sorted(set(int(x) for x in parts_present))]
+    handles = [
+        Line2D([], [], marker="o", ls="", color=_part_colours(np.array([p]))[0], label=sk.PART_NAMES[p])
+        for p in sorted(set(int(x) for x in parts_present))
+    ]
     fig.legend(handles=handles, loc="lower center", ncol=min(10, max(1, len(handles))), fontsize=7, frameon=False)
 
 
-def plot_frame(view: FrameView, out_png: Path, flow_key: str = "flow", title: str | None = None,
-               colour_by: str = "part") -> Path:
+def plot_frame(
+    view: FrameView, out_png: Path, flow_key: str = "flow", title: str | None = None, colour_by: str = "part"
+) -> Path:
     """Three orthographic views (PC1 by part with a legend, or by one of COLOUR_BY's
     confidence fields with a colour bar; flow arrows, skeleton) and a histogram of flow
     magnitude (or of that field), as one PNG."""
     plt = pyplot()
     p, f, part = view.record["points"], view.record[flow_key], view.record["part"]
     if colour_by != "part" and colour_by not in view.record:
-        raise UserError(f"{view.sequence} pair {view.k}: no {colour_by} to colour by (gt_error_bound_m is derived "
-                        "for the rigid flow rule only)")
+        raise UserError(
+            f"{view.sequence} pair {view.k}: no {colour_by} to colour by (gt_error_bound_m is derived "
+            "for the rigid flow rule only)"
+        )
     values = None if colour_by == "part" else np.asarray(view.record[colour_by], np.float64) * 1000
     vmax = None if values is None or not len(values) else max(float(np.percentile(values, 95)), 1e-3)
     fig, axes = plt.subplots(1, 4, figsize=(18, 5.4))
@@ -216,8 +248,14 @@ def plot_frame(view: FrameView, out_png: Path, flow_key: str = "flow", title: st
     if values is None:
         part_legend(fig, part)
     else:
-        fig.colorbar(dots, ax=axes[:3].tolist(), location="bottom", shrink=0.5, pad=0.15,
-                     label=f"{colour_by} (mm; the colour scale ends at its 95th percentile)")
+        fig.colorbar(
+            dots,
+            ax=axes[:3].tolist(),
+            location="bottom",
+            shrink=0.5,
+            pad=0.15,
+            label=f"{colour_by} (mm; the colour scale ends at its 95th percentile)",
+        )
     atomic_write(Path(out_png), lambda tmp: fig.savefig(tmp, format="png", dpi=90))
     plt.close(fig)
     return Path(out_png)
@@ -228,8 +266,14 @@ def ply_bytes(points: np.ndarray, colours: np.ndarray | None = None, edges: np.n
     [0, 1] as uchar red/green/blue, optional edges (E, 2) as int vertex1/vertex2 (a line
     set, as open3d and MeshLab read it)."""
     n = len(points)
-    head = ["ply", "format binary_little_endian 1.0", f"element vertex {n}",
-            "property float x", "property float y", "property float z"]
+    head = [
+        "ply",
+        "format binary_little_endian 1.0",
+        f"element vertex {n}",
+        "property float x",
+        "property float y",
+        "property float z",
+    ]
     fields = [("xyz", "<f4", (3,))]
     if colours is not None:
         head += ["property uchar red", "property uchar green", "property uchar blue"]
@@ -251,8 +295,10 @@ def write_cloud_and_flow(out_ply: Path, points: np.ndarray, part: np.ndarray, fl
     atomic_write(out_ply, ply_bytes(points, _part_colours(part)))
     n = len(points)
     flow_path = out_ply.with_name(out_ply.stem + "_flow.ply")
-    atomic_write(flow_path, ply_bytes(np.concatenate([points, points + flow]),
-                                      edges=np.stack([np.arange(n), np.arange(n) + n], 1)))
+    atomic_write(
+        flow_path,
+        ply_bytes(np.concatenate([points, points + flow]), edges=np.stack([np.arange(n), np.arange(n) + n], 1)),
+    )
     return out_ply, flow_path
 
 
@@ -317,16 +363,24 @@ def shard_pairs(path: Path, frame_range: str | None = None):
         sf.close()
 
 
-def animate_shard(path: Path, out: Path, frame_range: str | None = None, view: str = "front",
-                  size_in: tuple[float, float] = (6.0, 5.0), dpi: int = 80, fps: float = 10.0) -> Path:
+def animate_shard(
+    path: Path,
+    out: Path,
+    frame_range: str | None = None,
+    view: str = "front",
+    size_in: tuple[float, float] = (6.0, 5.0),
+    dpi: int = 80,
+    fps: float = 10.0,
+) -> Path:
     """The sequence of a shard as an animation, one frame per pair: the cropped cloud
     coloured by part, the skeleton and the flow arrows, in one fixed view. GIF (written
     with Pillow), or MP4 when ``out`` ends in .mp4 and ffmpeg is installed."""
 
     frames = [fr for fr in shard_pairs(path, frame_range) if len(fr[1])]
     if not frames:
-        raise UserError(f"{path}: every pair{' in ' + frame_range if frame_range else ''} has an empty crop; "
-                        "nothing to animate")
+        raise UserError(
+            f"{path}: every pair{' in ' + frame_range if frame_range else ''} has an empty crop; nothing to animate"
+        )
     allp = np.concatenate([p for _, p, *_ in frames])
     i, j, _ = VIEWS[view]
     lo, hi = allp.min(axis=0) - 0.15, allp.max(axis=0) + 0.15
@@ -365,14 +419,36 @@ def _write_mp4(images: list[np.ndarray], tmp: Path, fps: float) -> None:
     """RGB frames to an H.264 MP4 through ffmpeg (stdin raw video)."""
 
     h, w, _ = images[0].shape
-    cmd = ["ffmpeg", "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{w}x{h}",
-           "-r", str(fps), "-i", "-", "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2", "-pix_fmt", "yuv420p", "-f", "mp4",
-           str(tmp)]
+    cmd = [
+        "ffmpeg",
+        "-y",
+        "-loglevel",
+        "error",
+        "-f",
+        "rawvideo",
+        "-pix_fmt",
+        "rgb24",
+        "-s",
+        f"{w}x{h}",
+        "-r",
+        str(fps),
+        "-i",
+        "-",
+        "-vf",
+        "pad=ceil(iw/2)*2:ceil(ih/2)*2",
+        "-pix_fmt",
+        "yuv420p",
+        "-f",
+        "mp4",
+        str(tmp),
+    ]
     subprocess.run(cmd, input=b"".join(im.tobytes() for im in images), check=True)
 
 
 def write_ply_sequence(path: Path, out_dir: Path, frame_range: str | None = None) -> list[Path]:
     """One part-coloured PLY cloud (frame_K.ply) and one flow line set (frame_K_flow.ply)
     per pair of a shard, for open3d or MeshLab."""
-    return [write_cloud_and_flow(Path(out_dir) / f"frame_{k}.ply", p, part, f)[0]
-            for k, p, part, f, _ in shard_pairs(path, frame_range)]
+    return [
+        write_cloud_and_flow(Path(out_dir) / f"frame_{k}.ply", p, part, f)[0]
+        for k, p, part, f, _ in shard_pairs(path, frame_range)
+    ]

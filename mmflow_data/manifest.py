@@ -6,6 +6,7 @@ counts the files). For OpenSceneFlow the manifest also measures the exported flo
 speed distribution, since its evaluation's fixed dynamic threshold (0.05 m per frame,
 0.5 m/s at 10 Hz) was set for cars, not for people filmed at 30 frames/s.
 """
+
 from __future__ import annotations
 
 import subprocess
@@ -33,20 +34,27 @@ AXES = {
     "opensceneflow": "theirs: x forward, y left, z up (x' = Y, y' = -X, z' = Z of the radar frame)",
 }
 UNITS = {
-    "diff-json": {"pc1/pc2 columns": "x, y, z (m), colour, velocity (m/s, as recorded), power (dB)",
-                  "gt_flow": "m per frame, K -> K+1"},
-    "milliflow": {"pc1 columns": "x, y, z (m), intensity (power in dB for radar shards), body-part label 0-4 "
-                                 "(r_arm, l_arm, r_leg, l_leg, body), loss mask (0: valid ground truth)",
-                  "pc2 columns": "x, y, z (m), intensity", "gt": "target positions p + s (m)"},
-    "opensceneflow": {"lidar columns": "x, y, z (m), velocity (m/s, as recorded), power (dB)",
-                      "flow": "m per frame, K -> K+1", "pose, ego_motion": "identity (the radar is fixed)"},
+    "diff-json": {
+        "pc1/pc2 columns": "x, y, z (m), colour, velocity (m/s, as recorded), power (dB)",
+        "gt_flow": "m per frame, K -> K+1",
+    },
+    "milliflow": {
+        "pc1 columns": "x, y, z (m), intensity (power in dB for radar shards), body-part label 0-4 "
+        "(r_arm, l_arm, r_leg, l_leg, body), loss mask (0: valid ground truth)",
+        "pc2 columns": "x, y, z (m), intensity",
+        "gt": "target positions p + s (m)",
+    },
+    "opensceneflow": {
+        "lidar columns": "x, y, z (m), velocity (m/s, as recorded), power (dB)",
+        "flow": "m per frame, K -> K+1",
+        "pose, ego_motion": "identity (the radar is fixed)",
+    },
 }
 LOADER = {
     "diff-json": "RadarHumanSceneFlowDataset(root_path='{dest}', partition='{train}', frame_rate={fps})",
     "milliflow": "ClipDataset(args, root='{dest}/', partition='{train}')  # milliFlow; "
-                 "MilliFlowSceneFlowDataset(root_path='{dest}', partition='{train}')  # the DiFF authors'",
-    "opensceneflow": "HDF5Dataset('{dest}/{test}', eval=True)  # their eval.py: dataset_path={dest} "
-                     "data_mode={test}",
+    "MilliFlowSceneFlowDataset(root_path='{dest}', partition='{train}')  # the DiFF authors'",
+    "opensceneflow": "HDF5Dataset('{dest}/{test}', eval=True)  # their eval.py: dataset_path={dest} data_mode={test}",
 }
 
 
@@ -72,8 +80,13 @@ class PartitionCount:
 def source_commit() -> str | None:
     """The git commit of this package's checkout, or None when it is not one."""
     try:
-        r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True, text=True,
-                           timeout=GIT_TIMEOUT_S)
+        r = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=Path(__file__).parent,
+            capture_output=True,
+            text=True,
+            timeout=GIT_TIMEOUT_S,
+        )
     except (OSError, subprocess.TimeoutExpired):
         return None
     return r.stdout.strip() or None if r.returncode == 0 else None
@@ -84,13 +97,21 @@ def missing_doppler_notice(fmt: str, shard_attrs: dict) -> str | None:
     without = sorted(f for f, a in shard_attrs.items() if not a.get("has_doppler", True))
     with_doppler = len(shard_attrs) - len(without)
     if fmt == "milliflow":
-        return ("milliFlow's layout has no Doppler column: the measured radial velocity of "
-                f"{with_doppler} shard(s) is not exported") if with_doppler else None
+        return (
+            (
+                "milliFlow's layout has no Doppler column: the measured radial velocity of "
+                f"{with_doppler} shard(s) is not exported"
+            )
+            if with_doppler
+            else None
+        )
     if not without:
         return None
     column = "pc1/pc2 column 4" if fmt == "diff-json" else "lidar column 3"
-    return (f"{column} (velocity) is zero in {len(without)} of {len(shard_attrs)} shard(s): they hold no measured "
-            f"Doppler (e.g. {without[0]}), so a Doppler prior built from it is zero")
+    return (
+        f"{column} (velocity) is zero in {len(without)} of {len(shard_attrs)} shard(s): they hold no measured "
+        f"Doppler (e.g. {without[0]}), so a Doppler prior built from it is zero"
+    )
 
 
 def speed_summary(speeds_mm: list, fps: float | None) -> dict | None:
@@ -108,69 +129,106 @@ def speed_summary(speeds_mm: list, fps: float | None) -> dict | None:
 
 
 def _partition_entry(count: PartitionCount, fmt: str, fps: float | None) -> dict:
-    entry = {"samples": count.samples, "points": count.points, "points_left_out": count.points_left_out,
-             "sequences": sorted(count.sequences)}
+    entry = {
+        "samples": count.samples,
+        "points": count.points,
+        "points_left_out": count.points_left_out,
+        "sequences": sorted(count.sequences),
+    }
     if fmt == "opensceneflow":
         entry["flow_speed"] = speed_summary(count.speeds_mm, fps)
     return entry
 
 
-def build_manifest(out_dir: Path, dest: Path, fmt: str, options: dict, shard_attrs: dict, counts: dict,
-                   rule: dict) -> dict:
+def build_manifest(
+    out_dir: Path, dest: Path, fmt: str, options: dict, shard_attrs: dict, counts: dict, rule: dict
+) -> dict:
     """The manifest of one export (see the module); ``options``: the export's settings."""
     fpss = sorted({float(a["fps"]) for a in shard_attrs.values() if a.get("fps")})
     fps = fpss[0] if len(fpss) == 1 else None
     folders = rule["folders"]
-    nonfinite = sum(sum(len(r) if isinstance(r, list) else int(r) for r in (a.get("nonfinite_rows_dropped") or {})
-                        .values()) for a in shard_attrs.values())
+    nonfinite = sum(
+        sum(len(r) if isinstance(r, list) else int(r) for r in (a.get("nonfinite_rows_dropped") or {}).values())
+        for a in shard_attrs.values()
+    )
     notice = missing_doppler_notice(fmt, shard_attrs)
     return {
-        "format": fmt, "dest": str(dest), "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "package_version": __version__, "commit": source_commit(),
-        "source": {"shards": str(Path(out_dir).resolve()), "shard_files": len(shard_attrs),
-                   "source_format": sorted({a.get("source_format", "mmbody") for a in shard_attrs.values()}),
-                   "has_doppler": all(a.get("has_doppler", True) for a in shard_attrs.values()),
-                   "fps": fpss, "configs": sorted({str(a.get("config", "")) for a in shard_attrs.values()})},
+        "format": fmt,
+        "dest": str(dest),
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "package_version": __version__,
+        "commit": source_commit(),
+        "source": {
+            "shards": str(Path(out_dir).resolve()),
+            "shard_files": len(shard_attrs),
+            "source_format": sorted({a.get("source_format", "mmbody") for a in shard_attrs.values()}),
+            "has_doppler": all(a.get("has_doppler", True) for a in shard_attrs.values()),
+            "fps": fpss,
+            "configs": sorted({str(a.get("config", "")) for a in shard_attrs.values()}),
+        },
         "options": options,
-        "axes": AXES[fmt], "units": UNITS[fmt],
+        "axes": AXES[fmt],
+        "units": UNITS[fmt],
         "partition_rule": rule,
         "partitions": {part: _partition_entry(c, fmt, fps) for part, c in sorted(counts.items())},
-        "left_out": {"points_without_valid_ground_truth": sum(c.points_left_out for c in counts.values()),
-                     "nonfinite_radar_rows_dropped_at_prepare": nonfinite},
+        "left_out": {
+            "points_without_valid_ground_truth": sum(c.points_left_out for c in counts.values()),
+            "nonfinite_radar_rows_dropped_at_prepare": nonfinite,
+        },
         "notes": [notice] if notice else [],
-        "loader": LOADER[fmt].format(dest=dest, fps=fps if fps else "FPS", train=folders.get("train", "train"),
-                                         test=folders.get("test", "test")),
+        "loader": LOADER[fmt].format(
+            dest=dest, fps=fps if fps else "FPS", train=folders.get("train", "train"), test=folders.get("test", "test")
+        ),
     }
 
 
 def _speed_lines(part: str, s: dict | None) -> list[str]:
     if not s:
         return []
-    line = (f"- `{part}`: |flow| p50 {s['p50_mm_per_frame']:.1f} mm per frame, p90 {s['p90_mm_per_frame']:.1f}; "
-            f"{100 * s['dynamic_share_at_their_0.05_m']:.1f} % of points reach their fixed 0.05 m dynamic threshold.")
+    line = (
+        f"- `{part}`: |flow| p50 {s['p50_mm_per_frame']:.1f} mm per frame, p90 {s['p90_mm_per_frame']:.1f}; "
+        f"{100 * s['dynamic_share_at_their_0.05_m']:.1f} % of points reach their fixed 0.05 m dynamic threshold."
+    )
     if "p50_m_per_s" in s:
-        line += (f" That is {s['p50_m_per_s']:.2f} / {s['p90_m_per_s']:.2f} m/s; their threshold's speed (0.5 m/s) "
-                 f"is {s['their_threshold_at_this_rate_mm']:.1f} mm per frame at this frame rate. For human motion "
-                 f"a dynamic split near the p50 ({s['p50_mm_per_frame']:.1f} mm) separates moving from still parts.")
+        line += (
+            f" That is {s['p50_m_per_s']:.2f} / {s['p90_m_per_s']:.2f} m/s; their threshold's speed (0.5 m/s) "
+            f"is {s['their_threshold_at_this_rate_mm']:.1f} mm per frame at this frame rate. For human motion "
+            f"a dynamic split near the p50 ({s['p50_mm_per_frame']:.1f} mm) separates moving from still parts."
+        )
     return [line]
 
 
 def render_readme(m: dict) -> str:
     """README.md of an export root, from its manifest alone."""
-    lines = [f"# mmflow export ({m['format']})", "",
-             f"From the shards `{m['source']['shards']}` ({m['source']['shard_files']} shard files, "
-             f"{', '.join(m['source']['source_format'])}; frame rate {m['source']['fps']} frames/s) by mmflow "
-             f"{m['package_version']} (commit {m['commit'] or 'unknown'}) on {m['created']}.", "",
-             f"Axes: {m['axes']}.", ""]
-    lines += [f"- {k}: {v}" for k, v in m["units"].items()] + ["", "| partition | samples | points | left out | "
-                                                                 "sequences |", "|---|---:|---:|---:|---:|"]
-    lines += [f"| `{p}` | {e['samples']} | {e['points']} | {e['points_left_out']} | {len(e['sequences'])} |"
-              for p, e in m["partitions"].items()]
+    lines = [
+        f"# mmflow export ({m['format']})",
+        "",
+        f"From the shards `{m['source']['shards']}` ({m['source']['shard_files']} shard files, "
+        f"{', '.join(m['source']['source_format'])}; frame rate {m['source']['fps']} frames/s) by mmflow "
+        f"{m['package_version']} (commit {m['commit'] or 'unknown'}) on {m['created']}.",
+        "",
+        f"Axes: {m['axes']}.",
+        "",
+    ]
+    lines += [f"- {k}: {v}" for k, v in m["units"].items()] + [
+        "",
+        "| partition | samples | points | left out | sequences |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    lines += [
+        f"| `{p}` | {e['samples']} | {e['points']} | {e['points_left_out']} | {len(e['sequences'])} |"
+        for p, e in m["partitions"].items()
+    ]
     rule = m["partition_rule"]
-    lines += ["", f"val: {rule['val']}" + (f" ({', '.join(rule['val_sequences'])})." if rule["val_sequences"] else "."),
-              f"Folders: {', '.join(f'{k} -> {v}' for k, v in rule['folders'].items())}.", "",
-              f"Left out: {m['left_out']['points_without_valid_ground_truth']} points without valid ground truth, "
-              f"{m['left_out']['nonfinite_radar_rows_dropped_at_prepare']} non-finite radar rows (at prepare).", ""]
+    lines += [
+        "",
+        f"val: {rule['val']}" + (f" ({', '.join(rule['val_sequences'])})." if rule["val_sequences"] else "."),
+        f"Folders: {', '.join(f'{k} -> {v}' for k, v in rule['folders'].items())}.",
+        "",
+        f"Left out: {m['left_out']['points_without_valid_ground_truth']} points without valid ground truth, "
+        f"{m['left_out']['nonfinite_radar_rows_dropped_at_prepare']} non-finite radar rows (at prepare).",
+        "",
+    ]
     lines += [f"Note: {n}." for n in m["notes"]] + ([""] if m["notes"] else [])
     speeds = [line for p, e in m["partitions"].items() for line in _speed_lines(p, e.get("flow_speed"))]
     if speeds:

@@ -13,6 +13,7 @@ and no measured prior; ``prior_radial`` is derived from the ground truth and the
 attributes say so. Each JSON sample becomes the pair of frames (2j, 2j + 1): its pc1 with
 flow, then its pc2, so no assumption is made that consecutive samples share frames.
 """
+
 from __future__ import annotations
 
 import json
@@ -84,11 +85,20 @@ def read_sample(path: Path) -> dict:
         raise MilliFlowError(f"{path}: field 'gt' has {len(gt)} rows but 'pc1' has {len(pc1)}")
     labels = pc1[:, 4]
     if np.any((labels < 0) | (labels >= len(LABEL_NAMES)) | (labels != np.round(labels))):
-        raise MilliFlowError(f"{path}: field 'pc1' column 4 (body-part label) must hold integers "
-                             f"0..{len(LABEL_NAMES) - 1} ({', '.join(LABEL_NAMES)})")
+        raise MilliFlowError(
+            f"{path}: field 'pc1' column 4 (body-part label) must hold integers "
+            f"0..{len(LABEL_NAMES) - 1} ({', '.join(LABEL_NAMES)})"
+        )
     valid = pc1[:, 5] == 0 if pc1.shape[1] >= 6 else np.ones(len(pc1), bool)
-    return {"pc1": pc1[:, :3], "intensity1": pc1[:, 3], "label": labels.astype(np.uint8), "valid": valid,
-            "pc2": pc2[:, :3], "intensity2": pc2[:, 3], "flow": gt[:, :3] - pc1[:, :3]}
+    return {
+        "pc1": pc1[:, :3],
+        "intensity1": pc1[:, 3],
+        "label": labels.astype(np.uint8),
+        "valid": valid,
+        "pc2": pc2[:, :3],
+        "intensity2": pc2[:, 3],
+        "flow": gt[:, :3] - pc1[:, :3],
+    }
 
 
 def list_clips(root: Path) -> list[tuple[str, str, list[Path]]]:
@@ -125,21 +135,38 @@ def import_clip(split: str, clip: str, files: list[Path], out_path: Path, unnumb
         # the prior from the stored float32 values, so that re-importing an export reproduces it
         points, flow = s["pc1"].astype(np.float32), s["flow"].astype(np.float32)
         records[2 * j] = {
-            "points": s["pc1"], "power": s["intensity1"], "part_coarse": s["label"], "flow": s["flow"],
-            "flow_valid": s["valid"], "name": path.stem,
+            "points": s["pc1"],
+            "power": s["intensity1"],
+            "part_coarse": s["label"],
+            "flow": s["flow"],
+            "flow_valid": s["valid"],
+            "name": path.stem,
             "prior_radial": radial_prior(flow.astype(np.float64), points.astype(np.float64)),
             "empty": len(s["pc1"]) == 0,
         }
-        records[2 * j + 1] = {"points": s["pc2"], "power": s["intensity2"],
-                              "part_coarse": np.zeros(len(s["pc2"]), np.uint8), "name": path.stem + ":pc2",
-                              "empty": len(s["pc2"]) == 0}
-    attrs = {"source_path": str(files[0].parent), "sequence": clip, "split": split, "source_format": "milliflow",
-             "has_doppler": False, "power_is": "intensity",
-             "prior_radial_source": "ground-truth flow: an oracle when used at test time",
-             "coarse_names": list(LABEL_NAMES), "label_names": list(LABEL_NAMES), "part_names": [],
-             "skipped_frames": skipped,
-             "created": datetime.now(timezone.utc).isoformat(timespec="seconds"), "package_version": __version__,
-             "pair_layout": "sample j = frames (2j, 2j+1): pc1 with flow, then pc2"}
+        records[2 * j + 1] = {
+            "points": s["pc2"],
+            "power": s["intensity2"],
+            "part_coarse": np.zeros(len(s["pc2"]), np.uint8),
+            "name": path.stem + ":pc2",
+            "empty": len(s["pc2"]) == 0,
+        }
+    attrs = {
+        "source_path": str(files[0].parent),
+        "sequence": clip,
+        "split": split,
+        "source_format": "milliflow",
+        "has_doppler": False,
+        "power_is": "intensity",
+        "prior_radial_source": "ground-truth flow: an oracle when used at test time",
+        "coarse_names": list(LABEL_NAMES),
+        "label_names": list(LABEL_NAMES),
+        "part_names": [],
+        "skipped_frames": skipped,
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "package_version": __version__,
+        "pair_layout": "sample j = frames (2j, 2j+1): pc1 with flow, then pc2",
+    }
     summary = {"sequence": clip, "split": split, "samples": len(records) // 2, "skipped": skipped}
     if records:
         write_sequence_shard(out_path, records, attrs)
@@ -154,12 +181,21 @@ def import_milliflow(root: Path | str, out_dir: Path | str, progress: bool = Tru
         clips = list_clips(root)
         t0 = time.perf_counter()
         todo, done = plan_outputs(out, clips, lambda c: (c[0], f"{c[1]}.h5"), redo_reason)
-        summaries = [import_clip(split, clip, files, path, unnumbered)
-                     for (split, clip, files, unnumbered), path, _ in tqdm(todo, desc="import", unit="clip",
-                                                                           disable=not progress)]
+        summaries = [
+            import_clip(split, clip, files, path, unnumbered)
+            for (split, clip, files, unnumbered), path, _ in tqdm(
+                todo, desc="import", unit="clip", disable=not progress
+            )
+        ]
         paths = [path for _, path, _ in todo] + [path for _, path in done]
         index = write_index(out.out_dir, [p for p in paths if p.exists()])
-        summary = {"root": str(root), "out_dir": str(out.out_dir), "clips": summaries,
-                   "resumed": [c[1] for c, _ in done], "splits": index["splits"], "seconds": time.perf_counter() - t0}
+        summary = {
+            "root": str(root),
+            "out_dir": str(out.out_dir),
+            "clips": summaries,
+            "resumed": [c[1] for c, _ in done],
+            "splits": index["splits"],
+            "seconds": time.perf_counter() - t0,
+        }
         atomic_write(out.path("import_summary.json"), summary)
     return summary

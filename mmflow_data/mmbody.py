@@ -5,6 +5,7 @@ each holding ``calib.txt``, ``radar/frame_<K>.npy`` (float64 (N, 6)) and
 ``mesh/frame_<K>.npz`` (pose, pose_hand, shape, vertices, joints). The radar frame is
 the world frame: X right, Y depth (boresight), Z up, metres. This module only reads.
 """
+
 from __future__ import annotations
 
 import ast
@@ -102,9 +103,13 @@ class MeshFrame:
 
     @property
     def is_finite(self) -> bool:
-        return bool(np.isfinite(self.vertices).all() and np.isfinite(self.joints).all()
-                    and np.isfinite(self.transl).all() and np.isfinite(self.root_orient).all()
-                    and np.isfinite(self.body_pose).all())
+        return bool(
+            np.isfinite(self.vertices).all()
+            and np.isfinite(self.joints).all()
+            and np.isfinite(self.transl).all()
+            and np.isfinite(self.root_orient).all()
+            and np.isfinite(self.body_pose).all()
+        )
 
 
 def decode_rgb(column3: np.ndarray) -> np.ndarray:
@@ -132,7 +137,7 @@ def parse_npy(data: bytes) -> np.ndarray:
     if data[:6] == b"\x93NUMPY" and len(data) >= 10:
         start = 10 if data[6] == 1 else 12
         hlen = int.from_bytes(data[8:start], "little")
-        m = _NPY_HEADER.fullmatch(data[start:start + hlen].decode("latin1").strip())
+        m = _NPY_HEADER.fullmatch(data[start : start + hlen].decode("latin1").strip())
         if m is not None:
             dtype = np.dtype(m[1])
             shape = tuple(int(x) for x in m[2].split(",") if x.strip())
@@ -165,8 +170,9 @@ def check_readable(path: Path, max_bytes: int, what: str) -> None:
     if not stat.S_ISREG(st.st_mode):
         raise MmBodyError(path, f"{what} is not a regular file (a FIFO, device or socket); skipped")
     if st.st_size > max_bytes:
-        raise MmBodyError(path, f"{what} is {st.st_size} bytes, more than the {max_bytes} such a file can hold; "
-                                "skipped")
+        raise MmBodyError(
+            path, f"{what} is {st.st_size} bytes, more than the {max_bytes} such a file can hold; skipped"
+        )
 
 
 def read_radar(path: Path | str) -> RadarFrame:
@@ -180,8 +186,9 @@ def read_radar(path: Path | str) -> RadarFrame:
     except Exception as exc:  # truncated or not an npy at all
         raise MmBodyError(path, f"not a valid .npy radar file ({exc})") from None
     if not isinstance(arr, np.ndarray) or arr.ndim != 2 or arr.shape[1] != RADAR_COLUMNS:
-        raise MmBodyError(path,
-                          f"expected a radar array of shape (N, {RADAR_COLUMNS}), got {getattr(arr, 'shape', None)}")
+        raise MmBodyError(
+            path, f"expected a radar array of shape (N, {RADAR_COLUMNS}), got {getattr(arr, 'shape', None)}"
+        )
     if arr.dtype != np.float64:
         raise MmBodyError(path, f"expected dtype float64, got {arr.dtype}")
     return RadarFrame(raw=arr)
@@ -223,9 +230,15 @@ def read_mesh(path: Path | str) -> MeshFrame:
             raise MmBodyError(path, f"key '{key}' has dtype {a.dtype}, expected float")
         data[key] = a.astype(np.float64, copy=False)
     pose = data["pose"]
-    return MeshFrame(transl=pose[0:3], root_orient=pose[3:6], body_pose=pose[6:69].reshape(21, 3),
-                     hand_pose=data["pose_hand"].reshape(2, 15, 3), betas=data["shape"],
-                     vertices=data["vertices"], joints=data["joints"])
+    return MeshFrame(
+        transl=pose[0:3],
+        root_orient=pose[3:6],
+        body_pose=pose[6:69].reshape(21, 3),
+        hand_pose=data["pose_hand"].reshape(2, 15, 3),
+        betas=data["shape"],
+        vertices=data["vertices"],
+        joints=data["joints"],
+    )
 
 
 def read_calib(path: Path | str) -> dict:
@@ -377,8 +390,7 @@ class Sequence:
     def pairs(self) -> list[tuple[int, int]]:
         """Valid pairs (K, K+1): both frames present and both meshes finite."""
         present = set(self.frames)
-        return [(k, k + 1) for k in self.frames
-                if k + 1 in present and self.is_valid(k) and self.is_valid(k + 1)]
+        return [(k, k + 1) for k in self.frames if k + 1 in present and self.is_valid(k) and self.is_valid(k + 1)]
 
 
 class MmBodyRoot:
@@ -449,8 +461,10 @@ def validate_sequence(seq: Sequence) -> dict:
         "nonfinite_rows": nonfinite,
         "pairs": sum(1 for a, b in seq.pairs() if a not in unreadable and b not in unreadable),
         "duplicate_frames": {str(k): v for k, v in seq.duplicate_frames.items()},
-        "radar_points": {"min": int(pts.min()) if len(pts) else 0,
-                         "median": float(np.median(pts)) if len(pts) else 0.0,
-                         "max": int(pts.max()) if len(pts) else 0},
+        "radar_points": {
+            "min": int(pts.min()) if len(pts) else 0,
+            "median": float(np.median(pts)) if len(pts) else 0.0,
+            "max": int(pts.max()) if len(pts) else 0,
+        },
         "errors": errors,
     }

@@ -1,4 +1,5 @@
 """The parallel, resumable raw -> shards run (``mmflow prepare``)."""
+
 from __future__ import annotations
 
 import ctypes
@@ -156,8 +157,14 @@ def reference_vertex_parts(seq: Sequence, skin_weights: np.ndarray | None = None
 RIVAL_PART = "rival_part"
 
 
-def annotate_frame(points: np.ndarray, velocity: np.ndarray, power: np.ndarray, mesh, cfg: PrepareConfig,
-                   finite_rows: np.ndarray | None = None) -> dict:
+def annotate_frame(
+    points: np.ndarray,
+    velocity: np.ndarray,
+    power: np.ndarray,
+    mesh,
+    cfg: PrepareConfig,
+    finite_rows: np.ndarray | None = None,
+) -> dict:
     """Crop and label one frame; the per-frame datasets of the schema. ``finite_rows``:
     the rows without NaN or inf (``RadarFrame.finite_rows``); no other row is kept."""
     if finite_rows is not None and len(finite_rows) < len(points):
@@ -168,34 +175,56 @@ def annotate_frame(points: np.ndarray, velocity: np.ndarray, power: np.ndarray, 
         keep = crop.rows
     p = points[keep]
     return {
-        "points": p, "velocity": velocity[keep], "power": power[keep], "raw_index": keep,
-        "part": crop.part, "part_coarse": crop.coarse,
+        "points": p,
+        "velocity": velocity[keep],
+        "power": power[keep],
+        "raw_index": keep,
+        "part": crop.part,
+        "part_coarse": crop.coarse,
         "prior_doppler": measured_prior(p, velocity[keep], cfg.fps, cfg.doppler_scale, cfg.doppler_sign),
-        "label_margin_m": crop.margin_m, RIVAL_PART: crop.rival_part,
+        "label_margin_m": crop.margin_m,
+        RIVAL_PART: crop.rival_part,
         "empty": len(keep) == 0,
     }
 
 
-def annotate_pair_fields(rec: dict, mesh_a, mesh_b, cfg: PrepareConfig, vertex_part: np.ndarray,
-                         truth: dict | None = None) -> dict:
+def annotate_pair_fields(
+    rec: dict, mesh_a, mesh_b, cfg: PrepareConfig, vertex_part: np.ndarray, truth: dict | None = None
+) -> dict:
     """Per-part transforms, flow and priors of the pair (K, K+1) for frame K's record;
     ``vertex_part`` (V,) from ``reference_vertex_parts``."""
     a = cfg.annotate
     pt = solve_part_transforms(mesh_a, mesh_b, a.solver, vertex_part, a.min_part_vertices)
     flow, ok = flow_from_parts(rec["points"], rec["part"], pt.transforms, pt.valid)
-    non_rigid = (mesh_flow(rec["points"], mesh_a.vertices, mesh_b.vertices, a.mesh_flow_k)
-                 if a.mesh_flow or a.flow != "rigid" else None)
+    non_rigid = (
+        mesh_flow(rec["points"], mesh_a.vertices, mesh_b.vertices, a.mesh_flow_k)
+        if a.mesh_flow or a.flow != "rigid"
+        else None
+    )
     if a.flow == "mesh":
         flow, ok = non_rigid, np.ones(len(non_rigid), bool)
     elif a.flow == "blend":
         mixed = blend_flow(flow, non_rigid, joint_distance(rec["points"], mesh_a.joints))
         flow = np.where(ok[:, None], mixed, non_rigid)  # where the part is invalid, the mesh motion alone
         ok = np.ones(len(flow), bool)
-    out = {"flow": flow, "flow_valid": ok, "prior_radial": radial_prior(flow, rec["points"]),
-           "part_transforms": pt.transforms, "part_valid": pt.valid, "part_residual_mm": pt.residual_mm}
+    out = {
+        "flow": flow,
+        "flow_valid": ok,
+        "prior_radial": radial_prior(flow, rec["points"]),
+        "part_transforms": pt.transforms,
+        "part_valid": pt.valid,
+        "part_residual_mm": pt.residual_mm,
+    }
     if a.flow == "rigid":  # the bound is the rigid rule's (mmflow_data.confidence)
-        out["gt_error_bound_m"] = gt_error_bound(rec["points"], rec["part"], pt.transforms, pt.valid,
-                                                 pt.max_residual_mm / 1000.0, rec["label_margin_m"], rec[RIVAL_PART])
+        out["gt_error_bound_m"] = gt_error_bound(
+            rec["points"],
+            rec["part"],
+            pt.transforms,
+            pt.valid,
+            pt.max_residual_mm / 1000.0,
+            rec["label_margin_m"],
+            rec[RIVAL_PART],
+        )
     if a.mesh_flow:
         out["flow_mesh"] = non_rigid
     if truth is not None:
@@ -215,15 +244,24 @@ def read_truth(seq: Sequence, k: int, rows=None) -> dict | None:
     if d.ndim != 2 or d.shape[1] != 3:
         raise MmBodyError(tp, f"displacement has shape {d.shape}, expected (N, 3)")
     if rows is not None and len(rows) and int(np.max(rows)) >= len(d):
-        raise MmBodyError(tp,
-                          f"displacement has {len(d)} rows, but the radar frame has at least {int(np.max(rows)) + 1}")
+        raise MmBodyError(
+            tp, f"displacement has {len(d)} rows, but the radar frame has at least {int(np.max(rows)) + 1}"
+        )
     return truth
 
 
 #: Fields stored as float32 that must be finite there (part_transforms is float64 and NaN
 #: where a part is invalid, by design).
-FLOAT32_FIELDS = ("points", "prior_doppler", "flow", "prior_radial", "flow_mesh", "flow_true", "label_margin_m",
-                  "gt_error_bound_m")
+FLOAT32_FIELDS = (
+    "points",
+    "prior_doppler",
+    "flow",
+    "prior_radial",
+    "flow_mesh",
+    "flow_true",
+    "label_margin_m",
+    "gt_error_bound_m",
+)
 
 
 def nonfinite_field(rec: dict) -> str | None:
@@ -245,11 +283,68 @@ def annotate_raw_pair(seq: Sequence, k: int, cfg: PrepareConfig, vertex_part: np
     ma, mb, ra = seq.mesh(k), seq.mesh(k + 1), seq.radar(k)
     vpart = reference_vertex_parts(seq, read_skin_weights(cfg.body_model)) if vertex_part is None else vertex_part
     if not (ma.is_finite and mb.is_finite):
-        raise MmBodyError(seq.mesh_path(k if not ma.is_finite else k + 1), "mesh has NaN or inf; this pair has no "
-                          "ground truth (mmflow validate lists such frames)")
+        raise MmBodyError(
+            seq.mesh_path(k if not ma.is_finite else k + 1),
+            "mesh has NaN or inf; this pair has no ground truth (mmflow validate lists such frames)",
+        )
     rec = annotate_frame(ra.xyz, ra.velocity, ra.power, ma, cfg, ra.finite_rows)
     rec.update(annotate_pair_fields(rec, ma, mb, cfg, vpart, read_truth(seq, k, rec["raw_index"])))
     return rec, ma, mb, vpart
+
+
+def shard_attrs(seq: Sequence, split: str, cfg: PrepareConfig) -> dict:
+    """The file attributes of a prepared sequence's shard, apart from its skip counts."""
+    a = cfg.annotate
+    return {
+        "source_path": str(seq.path),
+        "sequence": seq.seq_id,
+        "split": split,
+        "radius_m": a.radius_m,
+        "crop_to": a.crop_to,
+        "fps": cfg.fps,
+        "doppler_scale": cfg.doppler_scale,
+        "doppler_sign": cfg.doppler_sign,
+        "solver": a.solver,
+        "flow_rule": a.flow,
+        "part_names": list(sk.PART_NAMES),
+        "coarse_names": list(sk.COARSE_NAMES),
+        "skeleton_parents": sk.PARENTS,
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "package_version": __version__,
+        "prior_radial_source": "ground-truth flow (training prior)",
+        "prior_doppler_source": "measured Doppler velocity",
+        "config": asdict(cfg),
+        "has_doppler": True,
+        "source_format": "mmbody",
+    }
+
+
+@dataclass
+class SkipLog:
+    """What ``prepare_sequence`` left out, keyed by frame K (as text, as the shard stores
+    it): frames skipped and why, radar rows dropped as non-finite, pairs skipped and why,
+    and pairs whose synthetic truth could not be read."""
+
+    skipped: dict[str, str] = field(default_factory=dict)
+    filtered: dict[str, int] = field(default_factory=dict)
+    skipped_pairs: dict[str, str] = field(default_factory=dict)
+    truth_unreadable: dict[str, str] = field(default_factory=dict)
+
+
+def _annotate_pair(seq: Sequence, records: dict, meshes: tuple, prev: int, how: tuple, log: SkipLog) -> None:
+    """Add pair (prev, prev + 1)'s fields to ``records[prev]`` from the frames' ``meshes``
+    (``how``: the PrepareConfig and the vertices' parts), or log why the pair is skipped."""
+    cfg, vpart = how
+    try:
+        truth = read_truth(seq, prev, records[prev]["raw_index"])
+    except MmBodyError as exc:  # the pair stands without its synthetic truth
+        truth, log.truth_unreadable[str(prev)] = None, str(exc)
+    pair = annotate_pair_fields(records[prev], meshes[0], meshes[1], cfg, vpart, truth)
+    bad = nonfinite_field(pair)
+    if bad:
+        log.skipped_pairs[str(prev)] = f"'{bad}' of pair ({prev}, {prev + 1}) is not finite in float32"
+    else:
+        records[prev].update(pair)
 
 
 def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConfig) -> dict:
@@ -259,70 +354,61 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
     vpart = reference_vertex_parts(seq, read_skin_weights(cfg.body_model))
     records: dict[int, dict] = {}
     meshes: dict[int, object] = {}
-    skipped: dict[str, str] = {}
-    filtered: dict[str, int] = {}
-    truth_unreadable: dict[str, str] = {}
-    skipped_pairs: dict[str, str] = {}
+    log = SkipLog()
     for k, link in seq.outside_links.items():  # never read: counted with the frames skipped
-        skipped[str(k)] = f"{link}: a symbolic link out of the sequence folder"
+        log.skipped[str(k)] = f"{link}: a symbolic link out of the sequence folder"
     for k in seq.frames:
         try:
             mesh = seq.mesh(k)
             if not mesh.is_finite:
-                skipped[str(k)] = "mesh has NaN or inf"
+                log.skipped[str(k)] = "mesh has NaN or inf"
                 continue
             radar = seq.radar(k)
         except MmBodyError as exc:
-            skipped[str(k)] = str(exc)
+            log.skipped[str(k)] = str(exc)
             continue
         records[k] = annotate_frame(radar.xyz, radar.velocity, radar.power, mesh, cfg, radar.finite_rows)
         bad = nonfinite_field(records[k])
         if bad:
-            skipped[str(k)] = f"'{bad}' is not finite in float32 (the mesh is far out of range)"
+            log.skipped[str(k)] = f"'{bad}' is not finite in float32 (the mesh is far out of range)"
             records.pop(k)
             continue
         if radar.nonfinite_count:
-            filtered[str(k)] = radar.nonfinite_count
+            log.filtered[str(k)] = radar.nonfinite_count
         meshes[k] = mesh
-        prev = k - 1
-        if prev in records:
-            try:
-                truth = read_truth(seq, prev, records[prev]["raw_index"])
-            except MmBodyError as exc:  # the pair stands without its synthetic truth
-                truth, truth_unreadable[str(prev)] = None, str(exc)
-            pair = annotate_pair_fields(records[prev], meshes[prev], mesh, cfg, vpart, truth)
-            bad = nonfinite_field(pair)
-            if bad:
-                skipped_pairs[str(prev)] = f"'{bad}' of pair ({prev}, {k}) is not finite in float32"
-            else:
-                records[prev].update(pair)
-            meshes.pop(prev, None)
+        if k - 1 in records:
+            _annotate_pair(seq, records, (meshes[k - 1], mesh), k - 1, (cfg, vpart), log)
+            meshes.pop(k - 1, None)
         meshes.pop(k - 2, None)
-    a = cfg.annotate
-    attrs = {
-        "source_path": str(seq.path), "sequence": seq.seq_id, "split": split, "radius_m": a.radius_m,
-        "crop_to": a.crop_to, "fps": cfg.fps, "doppler_scale": cfg.doppler_scale,
-        "doppler_sign": cfg.doppler_sign, "solver": a.solver, "flow_rule": a.flow, "part_names": list(sk.PART_NAMES),
-        "coarse_names": list(sk.COARSE_NAMES), "skeleton_parents": sk.PARENTS,
-        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "package_version": __version__, "skipped_frames": skipped, "truth_unreadable": truth_unreadable,
-        "skipped_pairs": skipped_pairs,
-        "nonfinite_rows_dropped": filtered,
-        "prior_radial_source": "ground-truth flow (training prior)",
-        "prior_doppler_source": "measured Doppler velocity", "config": asdict(cfg), "has_doppler": True,
-        "source_format": "mmbody",
-    }
+    attrs = dict(
+        shard_attrs(seq, split, cfg),
+        skipped_frames=log.skipped,
+        truth_unreadable=log.truth_unreadable,
+        skipped_pairs=log.skipped_pairs,
+        nonfinite_rows_dropped=log.filtered,
+    )
+    skipped, skipped_pairs, filtered = log.skipped, log.skipped_pairs, log.filtered
     pairs = [k for k, r in records.items() if "flow" in r]
-    summary = {"sequence": seq.seq_id, "split": split, "frames": len(seq.frames), "pairs": len(pairs),
-               "skipped": skipped, "skipped_pairs": skipped_pairs, "nonfinite_rows_dropped": sum(filtered.values()),
-               "empty": sum(1 for r in records.values() if r["empty"]), "seconds": 0.0}
+    summary = {
+        "sequence": seq.seq_id,
+        "split": split,
+        "frames": len(seq.frames),
+        "pairs": len(pairs),
+        "skipped": skipped,
+        "skipped_pairs": skipped_pairs,
+        "nonfinite_rows_dropped": sum(filtered.values()),
+        "empty": sum(1 for r in records.values() if r["empty"]),
+        "seconds": 0.0,
+    }
     if not records:  # nothing readable: no shard (a rerun tries again), the summary says why
         summary.update(points={"min": 0, "median": 0.0, "max": 0}, no_shard="no readable frame")
         return summary
     write_sequence_shard(out_path, records, attrs)
     pts = np.array([len(records[k]["points"]) for k in pairs]) if pairs else np.zeros(1, int)
-    summary.update(points={"min": int(pts.min()), "median": float(np.median(pts)), "max": int(pts.max())},
-                   seconds=time.perf_counter() - t0)
+    summary.update(
+        points={"min": int(pts.min()), "median": float(np.median(pts)), "max": int(pts.max())},
+        seconds=time.perf_counter() - t0,
+    )
     return summary
 
 
@@ -367,12 +453,20 @@ def refuse_duplicate_frames(selected, rule: str) -> None:
         return
     for seq, _ in selected:
         for k, names in seq.duplicate_frames.items():
-            raise UserError(f"{seq.path}: frame {k} is named more than once ({', '.join(names)}); remove or rename "
-                            "one, or pass --duplicate-frames unpadded to read the unpadded name")
+            raise UserError(
+                f"{seq.path}: frame {k} is named more than once ({', '.join(names)}); remove or rename "
+                "one, or pass --duplicate-frames unpadded to read the unpadded name"
+            )
 
 
-def prepare(raw_root: Path | str, out_dir: Path | str, cfg: PrepareConfig, workers: int = 1,
-            progress: bool = True, duplicate_frames: str = "refuse") -> dict:
+def prepare(
+    raw_root: Path | str,
+    out_dir: Path | str,
+    cfg: PrepareConfig,
+    workers: int = 1,
+    progress: bool = True,
+    duplicate_frames: str = "refuse",
+) -> dict:
     """Prepare shards for every sequence of ``raw_root`` (resumable: complete shards are
     kept, partial ones redone), then rebuild the index. A sequence that now yields no
     shard has its old shard removed from the folder and the index. Returns a summary."""
@@ -382,8 +476,9 @@ def prepare(raw_root: Path | str, out_dir: Path | str, cfg: PrepareConfig, worke
         selected = select_sequences(MmBodyRoot(raw_root), cfg)
         refuse_duplicate_frames(selected, duplicate_frames)
         config = asdict(cfg)
-        todo, done = plan_outputs(out, selected, lambda item: (item[1], f"{item[0].seq_id}.h5"),
-                                  lambda path: redo_reason(path, config))
+        todo, done = plan_outputs(
+            out, selected, lambda item: (item[1], f"{item[0].seq_id}.h5"), lambda path: redo_reason(path, config)
+        )
         jobs = [(seq, split, path, cfg) for (seq, split), path, _ in todo]
         jobs.sort(key=lambda job: -len(job[0].frames))  # longest first: the workers finish together
         t0 = time.perf_counter()
@@ -393,12 +488,18 @@ def prepare(raw_root: Path | str, out_dir: Path | str, cfg: PrepareConfig, worke
         paths = [path for _, path, _ in todo] + [path for _, path in done]
         index = write_index(out.out_dir, [p for p in paths if p.exists()])
         pairs = sum(s["pairs"] for s in summaries)
-        summary = {"raw_root": str(raw_root), "out_dir": str(out.out_dir),
-                   "sequences": sorted(summaries, key=lambda s: s["sequence"]),
-                   "resumed": [seq.seq_id for (seq, _), _ in done], "pairs_written": pairs, "seconds": seconds,
-                   "redone": {seq.seq_id: why for (seq, _), _, why in todo if why != "missing"},
-                   "pairs_per_second": pairs / seconds if seconds > 0 else 0.0, "splits": index["splits"],
-                   "dropped_from_index": dropped}
+        summary = {
+            "raw_root": str(raw_root),
+            "out_dir": str(out.out_dir),
+            "sequences": sorted(summaries, key=lambda s: s["sequence"]),
+            "resumed": [seq.seq_id for (seq, _), _ in done],
+            "pairs_written": pairs,
+            "seconds": seconds,
+            "redone": {seq.seq_id: why for (seq, _), _, why in todo if why != "missing"},
+            "pairs_per_second": pairs / seconds if seconds > 0 else 0.0,
+            "splits": index["splits"],
+            "dropped_from_index": dropped,
+        }
         atomic_write(out.path("prepare_summary.json"), summary)
     return summary
 
@@ -422,9 +523,9 @@ def _run_jobs(jobs: list, workers: int, progress: bool) -> list[dict]:
     summaries = []
     with tqdm(total=len(jobs), desc="prepare", unit="seq", disable=not progress) as bar:
         if workers > 1 and len(jobs) > 1:
-
             with mp.get_context("spawn" if os.name == "nt" else "fork").Pool(
-                    workers, initializer=_worker_init, initargs=(os.getpid(),), maxtasksperchild=4) as pool:
+                workers, initializer=_worker_init, initargs=(os.getpid(),), maxtasksperchild=4
+            ) as pool:
                 for s in pool.imap_unordered(_worker, jobs):
                     summaries.append(s)
                     bar.update(1)

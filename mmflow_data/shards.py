@@ -11,6 +11,7 @@ whether frame f has that field (rows of frames without it are zero-filled). The 
 (K, K+1) reads frame K and frame K+1. ``OUT/index.json`` lists every pair sample so any
 sample opens in O(1). Few, large datasets keep writing and reading fast.
 """
+
 from __future__ import annotations
 
 import io
@@ -34,11 +35,13 @@ INDEX_FILE = "index.json"
 #: The radar frame, written on every dataset that holds positions or vectors.
 RADAR_FRAME = "radar frame: X right, Y depth (boresight), Z up; radar at the origin"
 #: How the rows of a shard are laid out, written on the root as its ``layout`` attribute.
-LAYOUT = ("One file per sequence. Per-point datasets concatenate the rows of all stored frames; frame f (in "
-          "ascending K, frames/k[f]) owns rows frames/offset[f]:frames/offset[f+1]. Per-part datasets "
-          "(part_transforms, part_valid, part_residual_mm) have one row per frame. frames/present/<field>[f] "
-          "says whether frame f has <field>; its rows are zero-filled where it does not. Pair fields of frame K "
-          "(flow, flow_valid, prior_radial, ...) describe the pair K -> K+1, present where frames/has_flow[f].")
+LAYOUT = (
+    "One file per sequence. Per-point datasets concatenate the rows of all stored frames; frame f (in "
+    "ascending K, frames/k[f]) owns rows frames/offset[f]:frames/offset[f+1]. Per-part datasets "
+    "(part_transforms, part_valid, part_residual_mm) have one row per frame. frames/present/<field>[f] "
+    "says whether frame f has <field>; its rows are zero-filled where it does not. Pair fields of frame K "
+    "(flow, flow_valid, prior_radial, ...) describe the pair K -> K+1, present where frames/has_flow[f]."
+)
 #: Attributes whose value is a list of names: written as HDF5 string arrays.
 NAME_LIST_ATTRS = ("part_names", "coarse_names", "label_names")
 
@@ -70,35 +73,66 @@ FRAME_FIELDS: dict[str, Field] = {
     "raw_index": Field("uint32", (), "1", "row of the point in the raw radar frame file"),
     "part": Field("uint8", (), "1", "body part of the nearest bone, an index into the root attribute part_names"),
     "part_coarse": Field("uint8", (), "1", "coarse class, an index into the root attribute coarse_names"),
-    "prior_doppler": Field("float32", (3,), "m per frame", "measured Doppler prior alpha*sigma*v/C along the line "
-                           "of sight", True),
-    "label_margin_m": Field("float32", (), "m", "distance to the nearest bone of another part minus the distance to "
-                            "the nearest bone of the label's part: small where the label may be the other part's "
-                            "(mmflow_data.confidence.label_margin)"),
+    "prior_doppler": Field(
+        "float32", (3,), "m per frame", "measured Doppler prior alpha*sigma*v/C along the line of sight", True
+    ),
+    "label_margin_m": Field(
+        "float32",
+        (),
+        "m",
+        "distance to the nearest bone of another part minus the distance to "
+        "the nearest bone of the label's part: small where the label may be the other part's "
+        "(mmflow_data.confidence.label_margin)",
+    ),
 }
 #: Datasets present only where frame K+1 exists (the pair K -> K+1).
 PAIR_FIELDS: dict[str, Field] = {
     "flow": Field("float32", (3,), "m per frame", "ground-truth flow K -> K+1, s = T_part p - p", True),
     "flow_valid": Field("bool", (), "1", "False where the point's part transform is invalid (flow is zero there)"),
-    "prior_radial": Field("float32", (3,), "m per frame", "radial projection of the ground-truth flow (derived "
-                          "from the ground truth: a training prior, an oracle at test time)", True),
+    "prior_radial": Field(
+        "float32",
+        (3,),
+        "m per frame",
+        "radial projection of the ground-truth flow (derived "
+        "from the ground truth: a training prior, an oracle at test time)",
+        True,
+    ),
 }
 #: Optional per-point pair datasets.
 OPTIONAL_PAIR_FIELDS: dict[str, Field] = {
     "flow_mesh": Field("float32", (3,), "m per frame", "non-rigid flow from the nearest mesh vertices", True),
-    "flow_true": Field("float32", (3,), "m per frame", "synthetic data only: the true displacement of the surface "
-                       "point each return came from", True),
-    "gt_error_bound_m": Field("float32", (), "m per frame", "bound on the rigid rule's annotation error of the flow "
-                              "at this return: offset + skin + label terms (mmflow_data.confidence); 0 where "
-                              "flow_valid is False; written for the rigid flow rule only"),
+    "flow_true": Field(
+        "float32",
+        (3,),
+        "m per frame",
+        "synthetic data only: the true displacement of the surface point each return came from",
+        True,
+    ),
+    "gt_error_bound_m": Field(
+        "float32",
+        (),
+        "m per frame",
+        "bound on the rigid rule's annotation error of the flow "
+        "at this return: offset + skin + label terms (mmflow_data.confidence); 0 where "
+        "flow_valid is False; written for the rigid flow rule only",
+    ),
 }
 #: Per-part datasets of a pair.
 PART_FIELDS: dict[str, Field] = {
-    "part_transforms": Field("float64", (4, 4), "m (translation)", "per-part SE(3) K -> K+1 as 4x4 matrices, "
-                             "rows in part_names order; NaN where invalid", True),
+    "part_transforms": Field(
+        "float64",
+        (4, 4),
+        "m (translation)",
+        "per-part SE(3) K -> K+1 as 4x4 matrices, rows in part_names order; NaN where invalid",
+        True,
+    ),
     "part_valid": Field("bool", (), "1", "the part's transform is valid"),
-    "part_residual_mm": Field("float32", (), "mm", "RMS of the part transform applied to the part's own mesh "
-                              "vertices against their positions at K+1"),
+    "part_residual_mm": Field(
+        "float32",
+        (),
+        "mm",
+        "RMS of the part transform applied to the part's own mesh vertices against their positions at K+1",
+    ),
 }
 
 ALL_FIELDS: dict[str, Field] = {**FRAME_FIELDS, **PAIR_FIELDS, **OPTIONAL_PAIR_FIELDS, **PART_FIELDS}
@@ -164,7 +198,6 @@ def hdf5_bytes(fill) -> bytes:
     plain write of the finished bytes: a full disk is then an ordinary OSError, never an
     HDF5 write failing half-way (which can crash the HDF5 library)."""
 
-
     buf = io.BytesIO()
     with h5py.File(buf, "w") as f:
         fill(f)
@@ -216,8 +249,9 @@ def _write_field(f, path: Path, name: str, fld: Field, rows: SequenceRows, have:
         if per_point and len(a) != counts[i]:
             raise ValueError(f"{path}: frame {ks[i]}: '{name}' has {len(a)} rows, 'points' has {counts[i]}")
         data[slice(offset[i], offset[i + 1]) if per_point else i] = a
-    comp = (dict(compression="gzip", compression_opts=1, chunks=(min(len(data), 16384), *trail))
-            if data.size > 64 else {})
+    comp = (
+        dict(compression="gzip", compression_opts=1, chunks=(min(len(data), 16384), *trail)) if data.size > 64 else {}
+    )
     f.create_dataset(name, data=data, **comp).attrs.update(fld.attrs())
 
 
@@ -239,8 +273,10 @@ class ShardFile:
         version = self.h5.attrs.get("schema_version")
         if version not in READABLE_SCHEMA_VERSIONS:
             self.h5.close()
-            raise ShardError(f"{self.path}: shard schema version {version} is not supported (reads "
-                             f"{', '.join(map(str, READABLE_SCHEMA_VERSIONS))}); re-run 'mmflow prepare'")
+            raise ShardError(
+                f"{self.path}: shard schema version {version} is not supported (reads "
+                f"{', '.join(map(str, READABLE_SCHEMA_VERSIONS))}); re-run 'mmflow prepare'"
+            )
         try:
             g = self.h5[FRAMES_GROUP]
             self.ks = g["k"][()]
@@ -252,8 +288,10 @@ class ShardFile:
             self.present = {name: g["present"][name][()] for name in g["present"]}
         except (KeyError, OSError) as exc:
             self.h5.close()
-            raise ShardError(f"{self.path}: damaged shard: its '{FRAMES_GROUP}' table is missing or unreadable "
-                             f"({exc}); re-run 'mmflow prepare'") from None
+            raise ShardError(
+                f"{self.path}: damaged shard: its '{FRAMES_GROUP}' table is missing or unreadable "
+                f"({exc}); re-run 'mmflow prepare'"
+            ) from None
         problem = row_problem(self.h5, self.offset, self.present)
         if problem:
             self.h5.close()
@@ -359,8 +397,13 @@ def row_problem(h5, offset: np.ndarray, present: dict) -> str | None:
     field marked present must exist with offset[-1] rows (per point) or one row per
     frame (per part), and ``points`` must exist."""
     offset = np.asarray(offset)
-    if offset.ndim != 1 or offset.dtype.kind not in "iu" or len(offset) < 1 or offset[0] != 0 \
-            or np.any(np.diff(offset) < 0):
+    if (
+        offset.ndim != 1
+        or offset.dtype.kind not in "iu"
+        or len(offset) < 1
+        or offset[0] != 0
+        or np.any(np.diff(offset) < 0)
+    ):
         return "frames/offset is not a non-decreasing row offset starting at 0"
     n_rows, n_frames = int(offset[-1]), len(offset) - 1
     if "points" not in h5:
@@ -413,15 +456,23 @@ def redo_reason(path: Path, config: dict | None = None) -> str | None:
     return None
 
 
-
 def shard_samples(path: Path, rel: str) -> list[dict]:
     """Index entries of one shard: every frame with flow whose K+1 frame exists."""
     sf = ShardFile(path)
     try:
         split, seq = sf.h5.attrs["split"], sf.h5.attrs["sequence"]
-        return [{"split": str(split), "sequence": str(seq), "file": rel, "k": int(k),
-                 "points": sf.count(k), "points_next": sf.count(k + 1)}
-                for k, flow in zip(sf.ks, sf.has_flow) if flow and (k + 1) in sf]
+        return [
+            {
+                "split": str(split),
+                "sequence": str(seq),
+                "file": rel,
+                "k": int(k),
+                "points": sf.count(k),
+                "points_next": sf.count(k + 1),
+            }
+            for k, flow in zip(sf.ks, sf.has_flow)
+            if flow and (k + 1) in sf
+        ]
     finally:
         sf.close()
 
@@ -432,8 +483,11 @@ def write_index(out_dir: Path, shard_files: list[Path]) -> dict:
     samples = []
     for p in sorted(shard_files):
         samples += shard_samples(p, str(p.relative_to(out_dir)))
-    index = {"schema_version": SCHEMA_VERSION, "samples": samples,
-             "splits": {s: sum(1 for x in samples if x["split"] == s) for s in sorted({x["split"] for x in samples})}}
+    index = {
+        "schema_version": SCHEMA_VERSION,
+        "samples": samples,
+        "splits": {s: sum(1 for x in samples if x["split"] == s) for s in sorted({x["split"] for x in samples})},
+    }
     atomic_write(out_dir / INDEX_FILE, json.dumps(index, indent=0))
     return index
 
@@ -456,8 +510,9 @@ def load_index(out_dir: Path) -> dict:
     if not isinstance(index, dict) or not isinstance(index.get("samples"), list):
         raise ShardError(f"{p}: not a shard index (expected an object with a 'samples' list)")
     for i, smp in enumerate(index["samples"]):
-        bad = (not isinstance(smp, dict) or
-               any(not isinstance(smp.get(k), t) or isinstance(smp.get(k), bool) for k, t in _SAMPLE_KEYS.items()))
+        bad = not isinstance(smp, dict) or any(
+            not isinstance(smp.get(k), t) or isinstance(smp.get(k), bool) for k, t in _SAMPLE_KEYS.items()
+        )
         if bad:
             raise ShardError(f"{p}: sample {i} is malformed (expected {', '.join(_SAMPLE_KEYS)})")
         try:
@@ -468,13 +523,17 @@ def load_index(out_dir: Path) -> dict:
     for smp in index["samples"]:
         key = (smp["file"], smp["k"])
         if key in seen:
-            raise ShardError(f"{p}: lists pair {smp['k']} of {smp['file']} twice (an edited index would count it "
-                             "twice); re-run 'mmflow prepare' to rebuild it")
+            raise ShardError(
+                f"{p}: lists pair {smp['k']} of {smp['file']} twice (an edited index would count it "
+                "twice); re-run 'mmflow prepare' to rebuild it"
+            )
         seen.add(key)
     if index.get("schema_version") not in READABLE_SCHEMA_VERSIONS:
-        raise ShardError(f"{p}: shard schema version {index.get('schema_version')} is not supported "
-                         f"(this package reads versions {', '.join(map(str, READABLE_SCHEMA_VERSIONS))}); "
-                         "re-run 'mmflow prepare'")
+        raise ShardError(
+            f"{p}: shard schema version {index.get('schema_version')} is not supported "
+            f"(this package reads versions {', '.join(map(str, READABLE_SCHEMA_VERSIONS))}); "
+            "re-run 'mmflow prepare'"
+        )
     return index
 
 
@@ -492,8 +551,13 @@ class ShardDataset:
     sequence (``ShardFile.window``), for models that look at more than the pair.
     """
 
-    def __init__(self, out_dir: Path | str, split: str | None = None, in_memory: bool = False,
-                 window_offsets: tuple[int, ...] = ()):
+    def __init__(
+        self,
+        out_dir: Path | str,
+        split: str | None = None,
+        in_memory: bool = False,
+        window_offsets: tuple[int, ...] = (),
+    ):
         self.out_dir = Path(out_dir)
         self.in_memory = in_memory
         self.window_offsets = tuple(window_offsets)
@@ -517,9 +581,11 @@ class ShardDataset:
                 held = str(f.h5.attrs.get(key))
                 if held != entry[key]:
                     f.close()
-                    raise ShardError(f"{self.out_dir / rel}: holds {key} {held!r}, but "
-                                     f"{INDEX_FILE} lists it as {entry[key]!r}; re-run 'mmflow prepare' to rebuild "
-                                     "the index")
+                    raise ShardError(
+                        f"{self.out_dir / rel}: holds {key} {held!r}, but "
+                        f"{INDEX_FILE} lists it as {entry[key]!r}; re-run 'mmflow prepare' to rebuild "
+                        "the index"
+                    )
             self._files[rel] = f
         return f
 
@@ -537,8 +603,14 @@ class ShardDataset:
         g = f.frame(s["k"])
         with_next = 1 in self.window_offsets  # frame K + 1 is also in the window: read its labels with it
         h = f.frame(s["k"] + 1, ("points", "velocity", "power", "raw_index") + (("part",) if with_next else ()))
-        out = {"pc1": g.pop("points"), "pc2": h["points"], "feat1": _features(g), "feat2": _features(h),
-               "sequence": s["sequence"], "k": s["k"]}
+        out = {
+            "pc1": g.pop("points"),
+            "pc2": h["points"],
+            "feat1": _features(g),
+            "feat2": _features(h),
+            "sequence": s["sequence"],
+            "k": s["k"],
+        }
         for name in ALL_FIELDS:
             if name not in ("velocity", "power") and name in g:
                 out[name] = g[name]

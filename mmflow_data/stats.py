@@ -1,5 +1,6 @@
 """Statistics of a shard folder, the ground truth's own error against the synthetic
 truth (fidelity), and the Doppler check (sign and effective frame rate fitted on data)."""
+
 from __future__ import annotations
 
 from dataclasses import replace
@@ -20,8 +21,14 @@ from .shards import ShardDataset
 def _summary(x: np.ndarray) -> dict:
     if len(x) == 0:
         return {"n": 0}
-    return {"n": int(len(x)), "min": float(np.min(x)), "mean": float(np.mean(x)), "median": float(np.median(x)),
-            "p95": float(np.percentile(x, 95)), "max": float(np.max(x))}
+    return {
+        "n": int(len(x)),
+        "min": float(np.min(x)),
+        "mean": float(np.mean(x)),
+        "median": float(np.median(x)),
+        "p95": float(np.percentile(x, 95)),
+        "max": float(np.max(x)),
+    }
 
 
 def label_names(attrs: dict) -> tuple[str, list[str]]:
@@ -49,7 +56,7 @@ def shard_stats(out_dir: Path) -> dict:
         npts.append(len(s["pc1"]))
         mags.append(np.linalg.norm(s["flow"][s["flow_valid"]], axis=1) * 1000)
         if field in s and len(names):
-            counts += np.bincount(s[field], minlength=len(names))[:len(names)]
+            counts += np.bincount(s[field], minlength=len(names))[: len(names)]
         has_bound = "gt_error_bound_m" in s and "label_margin_m" in s
         if has_bound:
             for key in conf:
@@ -60,14 +67,21 @@ def shard_stats(out_dir: Path) -> dict:
             err_part.append(s["part"][s["flow_valid"]])
             if has_bound:
                 bounds.append(conf["gt_error_bound_m"][-1] * 1000)
-    out = {"samples": splits, "points_per_sample": _summary(np.array(npts)),
-           "flow_magnitude_mm": _summary(np.concatenate(mags) if mags else np.zeros(0)),
-           "points_per_" + ("part" if field == "part" else "label"): dict(zip(names, counts.tolist()))}
+    out = {
+        "samples": splits,
+        "points_per_sample": _summary(np.array(npts)),
+        "flow_magnitude_mm": _summary(np.concatenate(mags) if mags else np.zeros(0)),
+        "points_per_" + ("part" if field == "part" else "label"): dict(zip(names, counts.tolist())),
+    }
     if errs:
         e, ep = np.concatenate(errs), np.concatenate(err_part)
         solver = ds.attrs().get("solver", "?")
-        out["groundtruth_error_mm"] = {solver: {"all": _summary(e), **{
-            sk.PART_NAMES[p]: _summary(e[ep == p]) for p in range(sk.NUM_PARTS) if np.any(ep == p)}}}
+        out["groundtruth_error_mm"] = {
+            solver: {
+                "all": _summary(e),
+                **{sk.PART_NAMES[p]: _summary(e[ep == p]) for p in range(sk.NUM_PARTS) if np.any(ep == p)},
+            }
+        }
         if bounds:
             out["gt_error_bound_coverage"] = bound_coverage(e, np.concatenate(bounds), ep)
     if conf["part"]:
@@ -79,21 +93,34 @@ def confidence_summary(cat: dict) -> dict:
     """Distributions of gt_error_bound_m and label_margin_m (both in mm here) over the
     valid returns, overall and per part."""
     bound, margin, part = cat["gt_error_bound_m"] * 1000, cat["label_margin_m"] * 1000, cat["part"]
-    per_part = {sk.PART_NAMES[p]: {"gt_error_bound_mm": _summary(bound[part == p]),
-                                   "label_margin_mm": _summary(margin[part == p])}
-                for p in range(sk.NUM_PARTS) if np.any(part == p)}
+    per_part = {
+        sk.PART_NAMES[p]: {
+            "gt_error_bound_mm": _summary(bound[part == p]),
+            "label_margin_mm": _summary(margin[part == p]),
+        }
+        for p in range(sk.NUM_PARTS)
+        if np.any(part == p)
+    }
     return {"all": {"gt_error_bound_mm": _summary(bound), "label_margin_mm": _summary(margin)}, "per_part": per_part}
 
 
 def bound_coverage(error_mm: np.ndarray, bound_mm: np.ndarray, part: np.ndarray) -> dict:
     """Share (%) of returns whose true annotation error is at most their gt_error_bound_m,
     overall and per part, with the bound's median (mm) beside the error's."""
+
     def one(m):
-        return {"coverage_pct": float(np.mean(error_mm[m] <= bound_mm[m]) * 100), "returns": int(m.sum()),
-                "median_bound_mm": float(np.median(bound_mm[m])), "median_error_mm": float(np.median(error_mm[m]))}
+        return {
+            "coverage_pct": float(np.mean(error_mm[m] <= bound_mm[m]) * 100),
+            "returns": int(m.sum()),
+            "median_bound_mm": float(np.median(bound_mm[m])),
+            "median_error_mm": float(np.median(error_mm[m])),
+        }
+
     every = np.ones(len(error_mm), bool)
-    return {"all": one(every), "per_part": {sk.PART_NAMES[p]: one(part == p) for p in range(sk.NUM_PARTS)
-                                            if np.any(part == p)}}
+    return {
+        "all": one(every),
+        "per_part": {sk.PART_NAMES[p]: one(part == p) for p in range(sk.NUM_PARTS) if np.any(part == p)},
+    }
 
 
 class _SequenceParts:
@@ -109,8 +136,9 @@ class _SequenceParts:
         return self.done[seq.seq_id]
 
 
-def groundtruth_fidelity(raw_root: Path, cfg: PrepareConfig = PrepareConfig(), max_pairs: int = 200,
-                         solvers=SOLVERS) -> dict:
+def groundtruth_fidelity(
+    raw_root: Path, cfg: PrepareConfig = PrepareConfig(), max_pairs: int = 200, solvers=SOLVERS
+) -> dict:
     """Error |s_i - true displacement| (mm) of each solver's ground truth on synthetic data
     with a truth sidecar, overall and per part, over up to ``max_pairs`` pairs."""
 
@@ -126,8 +154,10 @@ def groundtruth_fidelity(raw_root: Path, cfg: PrepareConfig = PrepareConfig(), m
             e_all.append(np.linalg.norm(rec["flow"] - rec["flow_true"], axis=1)[ok] * 1000)
             p_all.append(rec["part"][ok])
         e, ep = np.concatenate(e_all), np.concatenate(p_all)
-        out[solver] = {"all": _summary(e), **{sk.PART_NAMES[p]: _summary(e[ep == p])
-                                              for p in range(sk.NUM_PARTS) if np.any(ep == p)}}
+        out[solver] = {
+            "all": _summary(e),
+            **{sk.PART_NAMES[p]: _summary(e[ep == p]) for p in range(sk.NUM_PARTS) if np.any(ep == p)},
+        }
     return {"pairs": len(pairs), "solvers": out}
 
 
@@ -142,7 +172,6 @@ def pair_error_terms(seq: Sequence, k: int, cfg: PrepareConfig, vertex_part: np.
     """One synthetic pair: the error terms of ``annotate.error_terms`` (mm, per valid body
     return) for the configured solver, the errors of the rigid, mesh and blend flows,
     the label, true part and joint distance of each return. None without a truth sidecar."""
-
 
     rec, ma, mb, _ = annotate_raw_pair(seq, k, cfg, vertex_part)
     if "flow_true" not in rec:
@@ -159,15 +188,17 @@ def pair_error_terms(seq: Sequence, k: int, cfg: PrepareConfig, vertex_part: np.
     flows = {"rigid": rigid, "mesh": mesh, "blend": blend_flow(rigid, mesh, dist)}
     out = {f"term_{name}": np.linalg.norm(v, axis=1) * 1000 for name, v in terms.items()}
     out.update({f"flow_{name}": np.linalg.norm(v - d, axis=1) * 1000 for name, v in flows.items()})
-    out.update(part=rec["part"][ok], true_part=true_part[ok], joint_distance_m=dist,
-               label_margin_m=rec["label_margin_m"][ok])
+    out.update(
+        part=rec["part"][ok], true_part=true_part[ok], joint_distance_m=dist, label_margin_m=rec["label_margin_m"][ok]
+    )
     if "gt_error_bound_m" in rec:
         out["bound_mm"] = rec["gt_error_bound_m"][ok] * 1000
     return out
 
 
-def fidelity_decomposition(raw_root: Path, cfg: PrepareConfig = PrepareConfig(), max_pairs: int = 200,
-                           solvers=SOLVERS) -> dict:
+def fidelity_decomposition(
+    raw_root: Path, cfg: PrepareConfig = PrepareConfig(), max_pairs: int = 200, solvers=SOLVERS
+) -> dict:
     """Per solver: the ground truth's error against the synthetic truth split into its
     causes (wrong label, non-rigid skin, the return's offset; ``annotate.error_terms``),
     overall, per part and per distance to the nearest joint; and the errors of the rigid,
@@ -187,23 +218,32 @@ def fidelity_decomposition(raw_root: Path, cfg: PrepareConfig = PrepareConfig(),
 def _decomposition_tables(cat: dict) -> dict:
     """Summaries of the terms and flows overall, per part and per joint-distance bin."""
     terms = [k for k in cat if k.startswith(("term_", "flow_"))]
-    res = {"all": {k: _summary(cat[k]) for k in terms}, "label_wrong_share": float(np.mean(cat["part"] !=
-                                                                                         cat["true_part"]))}
-    res["per_part"] = {sk.PART_NAMES[p]: {k: _summary(cat[k][cat["part"] == p]) for k in terms}
-                       for p in range(sk.NUM_PARTS) if np.any(cat["part"] == p)}
+    res = {
+        "all": {k: _summary(cat[k]) for k in terms},
+        "label_wrong_share": float(np.mean(cat["part"] != cat["true_part"])),
+    }
+    res["per_part"] = {
+        sk.PART_NAMES[p]: {k: _summary(cat[k][cat["part"] == p]) for k in terms}
+        for p in range(sk.NUM_PARTS)
+        if np.any(cat["part"] == p)
+    }
     b = JOINT_DISTANCE_BINS_M
     res["per_joint_distance"] = {
-        f"{b[i] * 100:.0f}-{b[i + 1] * 100:.0f} cm" if np.isfinite(b[i + 1]) else f">{b[i] * 100:.0f} cm":
-            {k: _summary(cat[k][(cat["joint_distance_m"] >= b[i]) & (cat["joint_distance_m"] < b[i + 1])])
-             for k in terms} for i in range(len(b) - 1)}
+        f"{b[i] * 100:.0f}-{b[i + 1] * 100:.0f} cm" if np.isfinite(b[i + 1]) else f">{b[i] * 100:.0f} cm": {
+            k: _summary(cat[k][(cat["joint_distance_m"] >= b[i]) & (cat["joint_distance_m"] < b[i + 1])]) for k in terms
+        }
+        for i in range(len(b) - 1)
+    }
     flows = {k[5:]: res["all"][k] for k in terms if k.startswith("flow_")}
     best = min(flows, key=lambda f: flows[f]["median"])
     offset_median = res["all"]["term_offset"]["median"]
     res["best_flow"] = best
     if "bound_mm" in cat:
         res["confidence"] = bound_check(cat)
-    res["goals"] = {"median_at_most_1.5x_offset": flows[best]["median"] <= MEDIAN_GOAL_TIMES_OFFSET * offset_median,
-                    "p95_30pct_below_7.75mm": flows[best]["p95"] <= (1 - P95_GOAL_CUT) * P95_BEFORE_MM}
+    res["goals"] = {
+        "median_at_most_1.5x_offset": flows[best]["median"] <= MEDIAN_GOAL_TIMES_OFFSET * offset_median,
+        "p95_30pct_below_7.75mm": flows[best]["p95"] <= (1 - P95_GOAL_CUT) * P95_BEFORE_MM,
+    }
     return res
 
 
@@ -218,13 +258,14 @@ def bound_check(cat: dict) -> dict:
     wrong = cat["part"] != cat["true_part"]
     margin = cat["label_margin_m"]
     out = bound_coverage(cat["term_total"], cat["bound_mm"], cat["part"])
-    out["wrong_labels"] = {"share_pct": float(np.mean(wrong) * 100),
-                           "coverage_pct": float(np.mean((cat["term_total"] <= cat["bound_mm"])[wrong]) * 100)
-                           if wrong.any() else None,
-                           "below_margin_pct": {f"{m * 100:g} cm": float(np.mean(margin[wrong] < m) * 100)
-                                                for m in MARGIN_CHECKS_M} if wrong.any() else {},
-                           "all_below_margin_pct": {f"{m * 100:g} cm": float(np.mean(margin < m) * 100)
-                                                    for m in MARGIN_CHECKS_M}}
+    out["wrong_labels"] = {
+        "share_pct": float(np.mean(wrong) * 100),
+        "coverage_pct": float(np.mean((cat["term_total"] <= cat["bound_mm"])[wrong]) * 100) if wrong.any() else None,
+        "below_margin_pct": {f"{m * 100:g} cm": float(np.mean(margin[wrong] < m) * 100) for m in MARGIN_CHECKS_M}
+        if wrong.any()
+        else {},
+        "all_below_margin_pct": {f"{m * 100:g} cm": float(np.mean(margin < m) * 100) for m in MARGIN_CHECKS_M},
+    }
     return out
 
 
@@ -243,8 +284,9 @@ def _truth_pairs(raw_root: Path, max_pairs: int) -> list:
 DOPPLER_CHECK_SPLITS = ("train", "test", "all")
 
 
-def doppler_check(path: Path, cfg: PrepareConfig = PrepareConfig(), max_pairs: int = 200,
-                  split: str = "train") -> DopplerFit:
+def doppler_check(
+    path: Path, cfg: PrepareConfig = PrepareConfig(), max_pairs: int = 200, split: str = "train"
+) -> DopplerFit:
     """Fit measured velocity against ground-truth radial displacement over body points of
     a raw root or a shard folder, on one split (``train`` by default)."""
     path = Path(path)
@@ -252,11 +294,12 @@ def doppler_check(path: Path, cfg: PrepareConfig = PrepareConfig(), max_pairs: i
         raise UserError(f"--split {split!r}: expected one of {', '.join(DOPPLER_CHECK_SPLITS)}")
     vs, gs = [], []
     if (path / "index.json").is_file():
-
         ds = ShardDataset(path, None if split == "all" else split)
         if len(ds) and not ds.has_doppler:
-            raise UserError(f"{path}: these shards carry no Doppler measurement (source "
-                            f"{ds.attrs().get('source_format', '?')}); there is nothing to check")
+            raise UserError(
+                f"{path}: these shards carry no Doppler measurement (source "
+                f"{ds.attrs().get('source_format', '?')}); there is nothing to check"
+            )
         step = max(1, len(ds) // max_pairs)
         for i in range(0, len(ds), step):
             s = ds[i]

@@ -5,6 +5,7 @@
 Each row: what was timed, the median of several runs after a warm-up, the comparison and
 the ratio. Timings belong here, never in the test suite.
 """
+
 from __future__ import annotations
 
 import json
@@ -99,15 +100,15 @@ def run_fresh(code: str):
     """Run ``code`` in a new Python process at the repository root and return the JSON it
     prints; RuntimeError with the end of its stderr when it fails."""
 
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         cwd=Path(__file__).resolve().parents[1])
+    res = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1]
+    )
     if res.returncode != 0:
         raise RuntimeError(res.stderr.strip()[-300:])
     return json.loads(res.stdout)
 
 
 def bench_rational(rows: int, repeats: int) -> list[dict]:
-
 
     x = torch.randn(rows, 64, requires_grad=True)
     r = kan.Rational(64)
@@ -119,6 +120,7 @@ def bench_rational(rows: int, repeats: int) -> list[dict]:
         def run():
             y = f(x)
             torch.autograd.grad(y, [x] + ([p for p in r.parameters()] if f is not torch.nn.functional.gelu else []), g)
+
         return run
 
     t_gelu = median_time(step(torch.nn.functional.gelu), repeats)
@@ -129,16 +131,22 @@ def bench_rational(rows: int, repeats: int) -> list[dict]:
             continue
         with kernels(backend):
             t = median_time(step(r), repeats)
-        out.append({"what": f"rational fwd+bwd ({rows}x64 float32), {backend} kernel", "median_ms": t * 1000,
-                    "against": "torch.nn.functional.gelu fwd+bwd", "against_ms": t_gelu * 1000, "ratio": t / t_gelu,
-                    "target": "<= 2.0"})
+        out.append(
+            {
+                "what": f"rational fwd+bwd ({rows}x64 float32), {backend} kernel",
+                "median_ms": t * 1000,
+                "against": "torch.nn.functional.gelu fwd+bwd",
+                "against_ms": t_gelu * 1000,
+                "ratio": t / t_gelu,
+                "target": "<= 2.0",
+            }
+        )
     return out
 
 
 def bench_neighbour_block(repeats: int, batch: int = 16, n: int = 512, k: int = 24, width: int = 64) -> list[dict]:
     """The encoder's neighbour block (LayerNorm, rational, max over k) forward + backward:
     the fused C++ kernel against gather + LayerNorm + rational + max in plain PyTorch."""
-
 
     torch.manual_seed(0)
     layer = kan.KANLayer(width, width)
@@ -157,13 +165,19 @@ def bench_neighbour_block(repeats: int, batch: int = 16, n: int = 512, k: int = 
         with unfused_neighbours():
             t_ref = median_time(run, repeats)
         t = median_time(run, repeats)
-    return [{"what": f"neighbour block LayerNorm-rational-max fwd+bwd ({batch}x{n}x{k}x{width}), fused cpp kernel",
-             "median_ms": t * 1000, "against": "gather + LayerNorm + rational (cpp kernel) + max",
-             "against_ms": t_ref * 1000, "ratio": t / t_ref, "target": "(B, N, k, C) never built"}]
+    return [
+        {
+            "what": f"neighbour block LayerNorm-rational-max fwd+bwd ({batch}x{n}x{k}x{width}), fused cpp kernel",
+            "median_ms": t * 1000,
+            "against": "gather + LayerNorm + rational (cpp kernel) + max",
+            "against_ms": t_ref * 1000,
+            "ratio": t / t_ref,
+            "target": "(B, N, k, C) never built",
+        }
+    ]
 
 
 def bench_inference(sizes, repeats: int, steps: int = 10) -> list[dict]:
-
 
     torch.manual_seed(0)
     diff = DiFF(CONFIGS["paper"].model).eval()
@@ -175,11 +189,20 @@ def bench_inference(sizes, repeats: int, steps: int = 10) -> list[dict]:
         f = torch.randn(1, n, 2)
         s0 = torch.zeros(1, n, 3)
         with torch.no_grad():  # interleaved, so that both see the same load on a shared machine
-            td, tf = median_times([lambda: sample_flow(diff, p1, p2, f, f, s0, steps), lambda: flot(p1, p2)],
-                                  repeats * (3 if n <= 1024 else 1))
-        out.append({"what": f"DiFF inference, paper model, N={n}, {steps} Euler steps, batch 1",
-                    "median_ms": td * 1000, "against": f"FLOT baseline, N={n}", "against_ms": tf * 1000,
-                    "ratio": td / tf, "target": "<= 0.5 at N=512 (paper: 10.10 / 19.05 = 0.53)" if n == 512 else ""})
+            td, tf = median_times(
+                [lambda: sample_flow(diff, p1, p2, f, f, s0, steps), lambda: flot(p1, p2)],
+                repeats * (3 if n <= 1024 else 1),
+            )
+        out.append(
+            {
+                "what": f"DiFF inference, paper model, N={n}, {steps} Euler steps, batch 1",
+                "median_ms": td * 1000,
+                "against": f"FLOT baseline, N={n}",
+                "against_ms": tf * 1000,
+                "ratio": td / tf,
+                "target": "<= 0.5 at N=512 (paper: 10.10 / 19.05 = 0.53)" if n == 512 else "",
+            }
+        )
     return out
 
 
@@ -188,9 +211,11 @@ def bench_inference_fresh_process(n: int, repeats: int) -> list[dict]:
     temporaries are sensitive to the allocator: in a fresh process glibc hands each one
     new pages (page faults), later in a long process (here, after the big rational
     tensors) its raised mmap threshold serves them from the heap. Both states are real."""
-    code = ("import json, sys; from pipelines.bench_speed import bench_inference, kernels\n"
-            f"with kernels('auto'): rows = bench_inference([{n}], {repeats})\n"
-            "json.dump(rows, sys.stdout)")
+    code = (
+        "import json, sys; from pipelines.bench_speed import bench_inference, kernels\n"
+        f"with kernels('auto'): rows = bench_inference([{n}], {repeats})\n"
+        "json.dump(rows, sys.stdout)"
+    )
     try:
         rows = run_fresh(code)
     except RuntimeError as exc:
@@ -205,16 +230,22 @@ def random_pair_batch(batch: int, n_points: int, device="cpu") -> dict:
     for timing training steps."""
 
     p1 = torch.randn(batch, n_points, 3, device=device) * 0.3 + torch.tensor([0.0, 3.5, 0.0], device=device)
-    return {"pc1": p1, "pc2": p1 + 0.01 * torch.randn_like(p1), "feat1": torch.randn(batch, n_points, 2, device=device),
-            "feat2": torch.randn(batch, n_points, 2, device=device), "flow": 0.01 * torch.randn_like(p1),
-            "prior_radial": 0.01 * torch.randn_like(p1), "prior_doppler": 0.01 * torch.randn_like(p1),
-            "flow_valid": torch.ones(batch, n_points, dtype=torch.bool, device=device)}
+    return {
+        "pc1": p1,
+        "pc2": p1 + 0.01 * torch.randn_like(p1),
+        "feat1": torch.randn(batch, n_points, 2, device=device),
+        "feat2": torch.randn(batch, n_points, 2, device=device),
+        "flow": 0.01 * torch.randn_like(p1),
+        "prior_radial": 0.01 * torch.randn_like(p1),
+        "prior_doppler": 0.01 * torch.randn_like(p1),
+        "flow_valid": torch.ones(batch, n_points, dtype=torch.bool, device=device),
+    }
 
 
-def training_step(n_points: int = 512, batch: int = 16, device: str = "cpu", amp: str = "off",
-                  compile_decoder: bool = False):
+def training_step(
+    n_points: int = 512, batch: int = 16, device: str = "cpu", amp: str = "off", compile_decoder: bool = False
+):
     """One AdamW step of the paper model on a random batch, as a closure."""
-
 
     cfg = CONFIGS["paper"]
     torch.manual_seed(0)
@@ -242,10 +273,17 @@ def bench_training(repeats: int, n_points: int = 512, batch: int = 16) -> list[d
     t = median_time(step, repeats, warmup=1)
     with unfused_neighbours():
         t_ref = median_time(step, repeats, warmup=1)
-    return [{"what": f"DiFF training step, paper model, N={n_points}, batch {batch}", "median_ms": t * 1000,
-             "samples_per_s": batch / t,
-             "against": f"same step, neighbour block unfused and kNN by cdist ({batch / t_ref:.1f} samples/s)",
-             "against_ms": t_ref * 1000, "ratio": t / t_ref, "target": "report, then raise"}]
+    return [
+        {
+            "what": f"DiFF training step, paper model, N={n_points}, batch {batch}",
+            "median_ms": t * 1000,
+            "samples_per_s": batch / t,
+            "against": f"same step, neighbour block unfused and kNN by cdist ({batch / t_ref:.1f} samples/s)",
+            "against_ms": t_ref * 1000,
+            "ratio": t / t_ref,
+            "target": "report, then raise",
+        }
+    ]
 
 
 def temporal_training_step(config: str, n_points: int, batch: int, runs: bool = False):
@@ -254,18 +292,22 @@ def temporal_training_step(config: str, n_points: int, batch: int, runs: bool = 
     batch is one run of consecutive pairs (``TrainConfig.run_batches``), whose shared
     frames carry one key, so that each is encoded once."""
 
-
     cfg = CONFIGS[config]
     torch.manual_seed(0)
     model, W = build_model(cfg), len(context_offsets(cfg.model.window_offsets))
     opt = make_optimizer(model, cfg)
     b = random_pair_batch(batch, n_points)
     if cfg.model.parts:
-        b.update(part1=torch.randint(0, cfg.model.parts, (batch, n_points)),
-                 part2=torch.randint(0, cfg.model.parts, (batch, n_points)))
+        b.update(
+            part1=torch.randint(0, cfg.model.parts, (batch, n_points)),
+            part2=torch.randint(0, cfg.model.parts, (batch, n_points)),
+        )
     if W:
-        b.update(win_pc=b["pc1"][:, None] + 0.01 * torch.randn(batch, W, n_points, 3),
-                 win_feat=torch.randn(batch, W, n_points, 2), win_valid=torch.ones(batch, W, dtype=torch.bool))
+        b.update(
+            win_pc=b["pc1"][:, None] + 0.01 * torch.randn(batch, W, n_points, 3),
+            win_feat=torch.randn(batch, W, n_points, 2),
+            win_valid=torch.ones(batch, W, dtype=torch.bool),
+        )
     if W and runs:  # pair b is K = b: its frame K + o is frame b + o of one table
         offsets = torch.tensor(context_offsets(cfg.model.window_offsets))
         key = torch.arange(batch)[:, None] + offsets[None]
@@ -295,9 +337,21 @@ def synthetic_window_samples(frames: int, n: int, offsets) -> list[dict]:
     samples = []
     for k in range(max(0, -min(offsets)), frames - max(offsets)):
         window = {o: {"points": clouds[k + o], "feat": feats[k + o]} for o in offsets}
-        samples.append({"pc1": clouds[k], "pc2": clouds[k + 1], "feat1": feats[k], "feat2": feats[k + 1],
-                        "flow": zeros, "flow_valid": np.ones(n, bool), "prior_radial": zeros, "prior_doppler": zeros,
-                        "sequence": "s", "k": k, "window": window})
+        samples.append(
+            {
+                "pc1": clouds[k],
+                "pc2": clouds[k + 1],
+                "feat1": feats[k],
+                "feat2": feats[k + 1],
+                "flow": zeros,
+                "flow_valid": np.ones(n, bool),
+                "prior_radial": zeros,
+                "prior_doppler": zeros,
+                "sequence": "s",
+                "k": k,
+                "window": window,
+            }
+        )
     return samples
 
 
@@ -313,38 +367,63 @@ def bench_temporal(repeats: int, n_points: int = 512, batch: int = 16, base: str
     steps = median_times(closures, repeats, warmup=1)
     labels = [f"{name}, random pairs" for name in names[1:]] + [f"{name}, run batches" for name in names[1:]]
     for label, t in zip(labels, steps[1:]):
-        rows.append({"what": f"training step, {label}, N={n_points}, batch {batch}", "median_ms": t * 1000,
-                     "samples_per_s": batch / t, "against": f"{base} two-frame step", "ratio": t / steps[0]})
+        rows.append(
+            {
+                "what": f"training step, {label}, N={n_points}, batch {batch}",
+                "median_ms": t * 1000,
+                "samples_per_s": batch / t,
+                "against": f"{base} two-frame step",
+                "ratio": t / steps[0],
+            }
+        )
     for name in names[1:]:
         preds = []
         for c in (base, name):
             cfg = CONFIGS[c]
             preds.append(predictor_for(build_model(cfg).eval(), cfg, "doppler"))
         samples = synthetic_window_samples(24, n_points, CONFIGS[name].model.window_offsets)
-        t_two, t_t = median_times([lambda p=p: [p.predict(s) for s in samples] for p in preds], max(2, repeats // 2),
-                                  warmup=1)
-        rows.append({"what": f"inference per pair, {name}, N={n_points}, {len(samples)} consecutive pairs",
-                     "median_ms": t_t / len(samples) * 1000, "against": f"{base} two-frame model",
-                     "ratio": t_t / t_two})
+        t_two, t_t = median_times(
+            [lambda p=p: [p.predict(s) for s in samples] for p in preds], max(2, repeats // 2), warmup=1
+        )
+        rows.append(
+            {
+                "what": f"inference per pair, {name}, N={n_points}, {len(samples)} consecutive pairs",
+                "median_ms": t_t / len(samples) * 1000,
+                "against": f"{base} two-frame model",
+                "ratio": t_t / t_two,
+            }
+        )
     return rows
 
 
 def bench_knn(n: int, repeats: int) -> list[dict]:
 
-
     q = torch.randn(1, n, 3)
     with kernels("eager"):
         t_ref = median_time(lambda: knn(q, q, 24), repeats)
     block = min(n, CHUNK) * n * 4
-    rows = [{"what": f"kNN k=24, N={n}, chunked cdist + topk (no C++)", "median_ms": t_ref * 1000,
-             "against": "", "ratio": None,
-             "note": f"largest distance block {block / 2**20:.0f} MiB = one (min(N, {CHUNK}), N) float32 block"}]
+    rows = [
+        {
+            "what": f"kNN k=24, N={n}, chunked cdist + topk (no C++)",
+            "median_ms": t_ref * 1000,
+            "against": "",
+            "ratio": None,
+            "note": f"largest distance block {block / 2**20:.0f} MiB = one (min(N, {CHUNK}), N) float32 block",
+        }
+    ]
     if cpp_extension() is not None:
         with kernels("cpp"):
             t = median_time(lambda: knn(q, q, 24), repeats)
-        rows.append({"what": f"kNN k=24, N={n}, C++ kernel", "median_ms": t * 1000,
-                     "against": "chunked cdist + topk", "against_ms": t_ref * 1000, "ratio": t / t_ref,
-                     "note": f"no distance matrix: {n * 4 // 1024} KiB of distances per thread"})
+        rows.append(
+            {
+                "what": f"kNN k=24, N={n}, C++ kernel",
+                "median_ms": t * 1000,
+                "against": "chunked cdist + topk",
+                "against_ms": t_ref * 1000,
+                "ratio": t / t_ref,
+                "note": f"no distance matrix: {n * 4 // 1024} KiB of distances per thread",
+            }
+        )
     return rows
 
 
@@ -368,9 +447,11 @@ def prepare_rates_in_fresh_process(tmp: Path, repeats: int) -> dict:
     """``prepare_rates`` in a new Python process that imports only mmflow_data, as
     ``mmflow prepare`` runs: forking workers from this process, which holds torch and
     the models, costs more than the CLI ever pays."""
-    code = ("import json, sys; from pipelines.bench_speed import prepare_rates\n"
-            f"r = prepare_rates({str(tmp)!r}, {repeats})\n"
-            "json.dump({f'{raw}|{w}': v for (raw, w), v in r.items()}, sys.stdout)")
+    code = (
+        "import json, sys; from pipelines.bench_speed import prepare_rates\n"
+        f"r = prepare_rates({str(tmp)!r}, {repeats})\n"
+        "json.dump({f'{raw}|{w}': v for (raw, w), v in r.items()}, sys.stdout)"
+    )
     return {(key.split("|")[0], int(key.split("|")[1])): v for key, v in run_fresh(code).items()}
 
 
@@ -383,20 +464,43 @@ def bench_data(repeats: int, frames: int = 50, sequences: int = 6) -> list[dict]
         t = time.perf_counter()
         syn = synthesize(tmp / "raw", cfg, progress=False)
         t = time.perf_counter() - t
-        out.append({"what": f"mmflow synth, {sequences} sequences x {frames} frames, one process",
-                    "median_ms": t * 1000,
-                    "frames_per_s": syn["frames"] / t, "against": "target 20 frames/s per core", "ratio": None})
+        out.append(
+            {
+                "what": f"mmflow synth, {sequences} sequences x {frames} frames, one process",
+                "median_ms": t * 1000,
+                "frames_per_s": syn["frames"] / t,
+                "against": "target 20 frames/s per core",
+                "ratio": None,
+            }
+        )
         # real mmBody has no truth/ sidecar: also time a copy without it
         shutil.copytree(tmp / "raw", tmp / "raw_no_truth", ignore=shutil.ignore_patterns("truth"))
         rates = prepare_rates_in_fresh_process(tmp, repeats)
         one = rates["raw", 1]
-        out.append({"what": "mmflow prepare, 1 worker, IO included (synthetic, with its truth sidecar)",
-                    "pairs_per_s": one, "against": "target 300 pairs/s", "ratio": one / 300.0})
-        out.append({"what": "mmflow prepare, 1 worker, IO included, no truth sidecar (as real mmBody)",
-                    "pairs_per_s": rates["raw_no_truth", 1], "against": "target 300 pairs/s",
-                    "ratio": rates["raw_no_truth", 1] / 300.0})
-        out.append({"what": "mmflow prepare, 2 workers", "pairs_per_s": rates["raw", 2],
-                    "against": "1 worker (scaling)", "ratio": rates["raw", 2] / one})
+        out.append(
+            {
+                "what": "mmflow prepare, 1 worker, IO included (synthetic, with its truth sidecar)",
+                "pairs_per_s": one,
+                "against": "target 300 pairs/s",
+                "ratio": one / 300.0,
+            }
+        )
+        out.append(
+            {
+                "what": "mmflow prepare, 1 worker, IO included, no truth sidecar (as real mmBody)",
+                "pairs_per_s": rates["raw_no_truth", 1],
+                "against": "target 300 pairs/s",
+                "ratio": rates["raw_no_truth", 1] / 300.0,
+            }
+        )
+        out.append(
+            {
+                "what": "mmflow prepare, 2 workers",
+                "pairs_per_s": rates["raw", 2],
+                "against": "1 worker (scaling)",
+                "ratio": rates["raw", 2] / one,
+            }
+        )
     return out
 
 
@@ -408,51 +512,77 @@ def bench_compile(repeats: int, n_points: int = 512, batch: int = 16) -> list[di
         t_c, t_p = median_times([compiled, plain], repeats, warmup=2)
     except Exception as exc:  # noqa: BLE001 - a compiler that fails here is a finding to report
         return [{"what": "training step with --compile", "note": f"torch.compile failed: {str(exc)[:120]}"}]
-    return [{"what": f"DiFF training step with --compile (decoder compiled), N={n_points}, batch {batch}",
-             "median_ms": t_c * 1000, "samples_per_s": batch / t_c, "against": "the same step without --compile",
-             "against_ms": t_p * 1000, "ratio": t_c / t_p, "target": "measured; off by default"}]
+    return [
+        {
+            "what": f"DiFF training step with --compile (decoder compiled), N={n_points}, batch {batch}",
+            "median_ms": t_c * 1000,
+            "samples_per_s": batch / t_c,
+            "against": "the same step without --compile",
+            "against_ms": t_p * 1000,
+            "ratio": t_c / t_p,
+            "target": "measured; off by default",
+        }
+    ]
 
 
 def peak_memory_unfused(n: int = 4096) -> list[dict]:
     """Peak resident memory of DiFF inference (paper model, N = n, batch 1) through the
     code path CUDA runs (unfused neighbour block, cdist kNN, no C++ kernel), in a fresh
     process on the CPU: RSS after the run minus RSS before it."""
-    code = ("import json, resource, sys, torch\n"
-            "import os; os.environ['MMFLOW_KERNELS'] = 'eager'\n"
-            "from diff_model.config import CONFIGS; from diff_model.network import DiFF\n"
-            "from diff_model.flow_matching import sample_flow\n"
-            "torch.manual_seed(0); m = DiFF(CONFIGS['paper'].model).eval()\n"
-            f"p = torch.randn(1, {n}, 3) * 0.3 + torch.tensor([0.0, 3.5, 0.0]); f = torch.randn(1, {n}, 2)\n"
-            "before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
-            f"sample_flow(m, p, p + 0.01, f, f, torch.zeros(1, {n}, 3), 10)\n"
-            "after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
-            "json.dump({'peak_mib': (after - before) / 1024}, sys.stdout)")
+    code = (
+        "import json, resource, sys, torch\n"
+        "import os; os.environ['MMFLOW_KERNELS'] = 'eager'\n"
+        "from diff_model.config import CONFIGS; from diff_model.network import DiFF\n"
+        "from diff_model.flow_matching import sample_flow\n"
+        "torch.manual_seed(0); m = DiFF(CONFIGS['paper'].model).eval()\n"
+        f"p = torch.randn(1, {n}, 3) * 0.3 + torch.tensor([0.0, 3.5, 0.0]); f = torch.randn(1, {n}, 2)\n"
+        "before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+        f"sample_flow(m, p, p + 0.01, f, f, torch.zeros(1, {n}, 3), 10)\n"
+        "after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+        "json.dump({'peak_mib': (after - before) / 1024}, sys.stdout)"
+    )
     try:
         peak = run_fresh(code)["peak_mib"]
     except RuntimeError as exc:
         return [{"what": f"peak memory, inference N={n}", "note": f"failed: {exc}"}]
     k, c = 24, 128
     full = n * k * c * 4 / 2**20
-    return [{"what": f"peak memory of DiFF inference, paper model, N={n}, the CUDA code path run on the CPU",
-             "median_ms": None, "against": "", "ratio": None,
-             "note": f"{peak:.0f} MiB above the model's baseline; one unblocked (N, k, C) float32 tensor would be "
-                     f"{full:.0f} MiB, blocks are at most 32 MiB"}]
+    return [
+        {
+            "what": f"peak memory of DiFF inference, paper model, N={n}, the CUDA code path run on the CPU",
+            "median_ms": None,
+            "against": "",
+            "ratio": None,
+            "note": f"{peak:.0f} MiB above the model's baseline; one unblocked (N, k, C) float32 tensor would be "
+            f"{full:.0f} MiB, blocks are at most 32 MiB",
+        }
+    ]
 
 
 def bench_gpu_inference(dev, repeats: int, n: int = 512, steps: int = 10) -> list[dict]:
     """DiFF (paper model) against our FLOT on one GPU, batch 1."""
-
 
     torch.manual_seed(0)
     diff, flot = DiFF(CONFIGS["paper"].model).to(dev).eval(), FLOT().to(dev).eval()
     p1 = torch.randn(1, n, 3, device=dev) * 0.3 + torch.tensor([0.0, 3.5, 0.0], device=dev)
     p2, f, s0 = p1 + 0.01 * torch.randn_like(p1), torch.randn(1, n, 2, device=dev), torch.zeros(1, n, 3, device=dev)
     with torch.no_grad():
-        td, tf = median_times([lambda: sample_flow(diff, p1, p2, f, f, s0, steps), lambda: flot(p1, p2)],
-                              repeats * 4, warmup=3, sync=torch.cuda.synchronize)
-    return [{"what": f"DiFF inference on {dev}, paper model, N={n}, {steps} Euler steps, batch 1",
-             "median_ms": td * 1000, "against": f"FLOT baseline on the same GPU, N={n}", "against_ms": tf * 1000,
-             "ratio": td / tf, "target": "paper (RTX 4080): 10.10 / 19.05 = 0.53"}]
+        td, tf = median_times(
+            [lambda: sample_flow(diff, p1, p2, f, f, s0, steps), lambda: flot(p1, p2)],
+            repeats * 4,
+            warmup=3,
+            sync=torch.cuda.synchronize,
+        )
+    return [
+        {
+            "what": f"DiFF inference on {dev}, paper model, N={n}, {steps} Euler steps, batch 1",
+            "median_ms": td * 1000,
+            "against": f"FLOT baseline on the same GPU, N={n}",
+            "against_ms": tf * 1000,
+            "ratio": td / tf,
+            "target": "paper (RTX 4080): 10.10 / 19.05 = 0.53",
+        }
+    ]
 
 
 def bench_gpu_training(dev, repeats: int) -> list[dict]:
@@ -467,15 +597,21 @@ def bench_gpu_training(dev, repeats: int) -> list[dict]:
             rows.append({"what": f"training, amp {amp}, compile {comp}", "note": f"failed: {str(exc)[:120]}"})
             continue
         torch.cuda.synchronize()
-        rows.append({"what": f"DiFF training step on {dev}, paper model, N=512, batch 16, amp {amp}"
-                             + (", --compile" if comp else ""), "median_ms": t * 1000, "samples_per_s": 16 / t,
-                     "against": "", "ratio": None})
+        rows.append(
+            {
+                "what": f"DiFF training step on {dev}, paper model, N=512, batch 16, amp {amp}"
+                + (", --compile" if comp else ""),
+                "median_ms": t * 1000,
+                "samples_per_s": 16 / t,
+                "against": "",
+                "ratio": None,
+            }
+        )
     return rows
 
 
 def bench_gpu_memory(dev, n: int = 4096) -> list[dict]:
     """Peak GPU memory of DiFF inference (paper model, N = n, batch 1)."""
-
 
     model = DiFF(CONFIGS["paper"].model).to(dev).eval()
     p = torch.randn(1, n, 3, device=dev) * 0.3 + torch.tensor([0.0, 3.5, 0.0], device=dev)
@@ -486,33 +622,64 @@ def bench_gpu_memory(dev, n: int = 4096) -> list[dict]:
     sample_flow(model, p, p + 0.01, f, f, torch.zeros(1, n, 3, device=dev), 10)
     torch.cuda.synchronize()
     peak = (torch.cuda.max_memory_allocated(dev) - base) / 2**20
-    return [{"what": f"peak GPU memory of DiFF inference on {dev}, paper model, N={n}", "median_ms": None,
-             "against": "", "ratio": None, "note": f"{peak:.0f} MiB above the model and inputs"}]
+    return [
+        {
+            "what": f"peak GPU memory of DiFF inference on {dev}, paper model, N={n}",
+            "median_ms": None,
+            "against": "",
+            "ratio": None,
+            "note": f"{peak:.0f} MiB above the model and inputs",
+        }
+    ]
 
 
 def bench_ddp_smoke(device: str, workdir: Path) -> list[dict]:
     """A 2-process torchrun training of the tiny config on small synthetic shards (both
     processes share the one GPU when only one is present)."""
 
-
     synthesize(workdir / "raw", SynthConfig(train_sequences=2, test_sequences=1, frames=8, seed=3), progress=False)
     prepare(workdir / "raw", workdir / "shards", PrepareConfig(), progress=False)
     t = time.perf_counter()
-    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "-m", "diff_model.cli",
-                        "train", "--shards", str(workdir / "shards"), "--config", "tiny", "--out", str(workdir / "ddp"),
-                        "--device", device], capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--nproc_per_node",
+            "2",
+            "-m",
+            "diff_model.cli",
+            "train",
+            "--shards",
+            str(workdir / "shards"),
+            "--config",
+            "tiny",
+            "--out",
+            str(workdir / "ddp"),
+            "--device",
+            device,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     seconds = time.perf_counter() - t
     if r.returncode != 0:
         return [{"what": "2-process DDP smoke run", "note": f"failed: {r.stderr.strip()[-200:]}"}]
     last = json.loads((workdir / "ddp" / "metrics.jsonl").read_text().splitlines()[-1])
-    return [{"what": f"2-process DDP smoke run (torchrun, tiny config, {device})", "median_ms": seconds * 1000,
-             "against": "", "ratio": None,
-             "note": f"world size {last['world_size']}, weight spread across ranks {last['ranks_weight_spread']}"}]
+    return [
+        {
+            "what": f"2-process DDP smoke run (torchrun, tiny config, {device})",
+            "median_ms": seconds * 1000,
+            "against": "",
+            "ratio": None,
+            "note": f"world size {last['world_size']}, weight spread across ranks {last['ranks_weight_spread']}",
+        }
+    ]
 
 
 def run_gpu_suite(device: str, repeats: int) -> list[dict]:
     """Every GPU row (about 3 minutes on one card)."""
-
 
     dev = resolve_device(device)
     if dev.type != "cuda":
@@ -530,19 +697,26 @@ def _fmt(v, spec=".2f"):
 
 def write_table(rows: list[dict], info: dict, out_dir: Path, command: str, stem: str = "speed") -> Path:
 
-
-    lines = ["# Speed benchmark", "", f"Command: `{command}`", "",
-             f"Machine: {info['machine']}; {info['processor']}; device {info['device']}; torch {info['torch']}; "
-             f"commit {info['git_commit']}. Medians of several runs after a warm-up, measured side by side in one "
-             "run.", "",
-             "| what | median (ms) | rate | against | against (ms) | ratio | target / note |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        "# Speed benchmark",
+        "",
+        f"Command: `{command}`",
+        "",
+        f"Machine: {info['machine']}; {info['processor']}; device {info['device']}; torch {info['torch']}; "
+        f"commit {info['git_commit']}. Medians of several runs after a warm-up, measured side by side in one "
+        "run.",
+        "",
+        "| what | median (ms) | rate | against | against (ms) | ratio | target / note |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         rate = r.get("samples_per_s") or r.get("pairs_per_s") or r.get("frames_per_s")
         unit = next((f" {u}/s" for u in ("samples", "pairs", "frames") if f"{u}_per_s" in r), "")
-        lines.append(f"| {r['what']} | {_fmt(r.get('median_ms'))} | {_fmt(rate, '.1f') + unit if rate else '–'} | "
-                     f"{r.get('against', '')} | {_fmt(r.get('against_ms'))} | {_fmt(r.get('ratio'))} | "
-                     f"{r.get('target', '') or r.get('note', '')} |")
+        lines.append(
+            f"| {r['what']} | {_fmt(r.get('median_ms'))} | {_fmt(rate, '.1f') + unit if rate else '–'} | "
+            f"{r.get('against', '')} | {_fmt(r.get('against_ms'))} | {_fmt(r.get('ratio'))} | "
+            f"{r.get('target', '') or r.get('note', '')} |"
+        )
     md = atomic_write(out_dir / f"{stem}.md", "\n".join(lines) + "\n")
     write_json(out_dir / f"{stem}.json", {"machine": info, "command": command, "rows": rows})
     return md
@@ -551,17 +725,21 @@ def write_table(rows: list[dict], info: dict, out_dir: Path, command: str, stem:
 @click.command(cls=GuardedCommand, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--out", type=click.Path(path_type=Path), default=Path("runs/speed"), show_default=True)
 @click.option("--repeats", default=5, show_default=True)
-@click.option("--rows", "rational_rows", default=16 * 512 * 24, show_default=True,
-              help="Rows of the rational benchmark.")
+@click.option(
+    "--rows", "rational_rows", default=16 * 512 * 24, show_default=True, help="Rows of the rational benchmark."
+)
 @click.option("--sizes", default="128,512,1024,4096", show_default=True, help="Inference point counts.")
 @click.option("--skip-data", is_flag=True, help="Skip the data-side rows.")
 @click.option("--quick", is_flag=True, help="Small sizes (a smoke run, not a measurement).")
-@click.option("--device", default="cpu", show_default=True,
-              help="cpu: every CPU row (speed.md); cuda or cuda:N: the GPU suite (speed_gpu.md): inference against "
-                   "FLOT, training samples/s (float32, bf16, --compile), peak memory at N=4096, a 2-process DDP run.")
+@click.option(
+    "--device",
+    default="cpu",
+    show_default=True,
+    help="cpu: every CPU row (speed.md); cuda or cuda:N: the GPU suite (speed_gpu.md): inference against "
+    "FLOT, training samples/s (float32, bf16, --compile), peak memory at N=4096, a 2-process DDP run.",
+)
 def main(out, repeats, rational_rows, sizes, skip_data, quick, device):
     """Time the hot paths and write OUT/speed.md and speed.json (speed_gpu.* with --device cuda)."""
-
 
     command = "python -m pipelines.bench_speed " + " ".join(sys.argv[1:])
     if device != "cpu":

@@ -8,6 +8,7 @@ ground-truth fidelity measured against the synthetic truth.
 Every number lands in results.json with the machine, device, torch version, configs and
 git commit. Resumable: finished trainings are kept.
 """
+
 from __future__ import annotations
 
 import json
@@ -61,8 +62,10 @@ from .uncertainty import reliability_plot, spread_rows, spread_study
 VARIANTS = {
     "DiFF": ({}, "doppler"),
     # the paper's ablation: the network sees no Doppler at all (Gaussian start, xyz-only input)
-    "DiFF w/o Doppler prior": ({"prior": "gaussian", "eval_prior": "gaussian", "model": {"use_features": False}},
-                               "gaussian"),
+    "DiFF w/o Doppler prior": (
+        {"prior": "gaussian", "eval_prior": "gaussian", "model": {"use_features": False}},
+        "gaussian",
+    ),
     "DiFF with MLP": ({"model": {"activation": "mlp"}}, "doppler"),
     "DiFF static conditioning": ({"model": {"conditioning": "static"}}, "doppler"),
     "flot": ({"method": "flot"}, None),
@@ -79,7 +82,8 @@ CHANGES_NOTE = (
     "The temporal models train on 128 subjects x 33 frames (4096 pairs, as many as before), since their windows need "
     "long sequences. When the two-frame DiFF's run folder already holds a finished checkpoint it is kept: in the "
     "committed report that is the diff12 checkpoint itself (512 subjects x 9 frames, 12 epochs; its config is in "
-    "results.json), scored here on the same test pairs. The test and validation subjects are the same as before.")
+    "results.json), scored here on the same test pairs. The test and validation subjects are the same as before."
+)
 #: Name prefix of the full model's extra-seed runs (reported for the spread, not in Table II).
 SEED_RUN = "DiFF seed "
 #: The default data: 4096 training pairs, as 128 subjects x 33 frames, since the temporal
@@ -95,8 +99,12 @@ BENCH_EPOCHS = 12
 VAL_SCENE = "lab2"
 #: Validation pairs scored after every epoch (evenly spaced over the validation subjects).
 LOG_VAL_SAMPLES = 160
-ABLATION_ROWS = {"DiFF": "DiFF (full model)", "DiFF w/o Doppler prior": "w/o Doppler prior",
-                 "DiFF with MLP": "Using MLP", "DiFF static conditioning": "Static conditioning"}
+ABLATION_ROWS = {
+    "DiFF": "DiFF (full model)",
+    "DiFF w/o Doppler prior": "w/o Doppler prior",
+    "DiFF with MLP": "Using MLP",
+    "DiFF static conditioning": "Static conditioning",
+}
 
 
 def _milliflow_section(out: Path, shards: Path, epochs: int | None, seed: int, progress: bool) -> dict:
@@ -115,8 +123,9 @@ def _milliflow_section(out: Path, shards: Path, epochs: int | None, seed: int, p
     for prior in ("radial_gt", "gaussian"):
         cfg = load_config("milliflow", epochs=epochs, seed=seed, prior=prior, eval_prior=prior)
         run = out / "runs" / f"milliflow_{prior}"
-        train_unless_finished(mf, cfg, run, f"train DiFF on the milliFlow format, prior {prior}",
-                              RunOptions(progress=progress))
+        train_unless_finished(
+            mf, cfg, run, f"train DiFF on the milliFlow format, prior {prior}", RunOptions(progress=progress)
+        )
         model, mcfg = model_from_checkpoint(run / CHECKPOINT)
         p = DiFFPredictor(model, mcfg, prior)
         preds[p.name if prior != "gaussian" else "DiFF (no Doppler: Gaussian start)"] = p
@@ -153,17 +162,23 @@ class BenchmarkPlan:
     with_milliflow: bool = True
 
     def synth_config(self) -> SynthConfig:
-        return SynthConfig(train_sequences=self.train_subjects, test_scenes=("lab1", VAL_SCENE),
-                           test_sequences=self.test_subjects, frames=self.frames, test_frames=self.test_frames,
-                           seed=self.seed)
+        return SynthConfig(
+            train_sequences=self.train_subjects,
+            test_scenes=("lab1", VAL_SCENE),
+            test_sequences=self.test_subjects,
+            frames=self.frames,
+            test_frames=self.test_frames,
+            seed=self.seed,
+        )
 
     def command(self, epochs: int, trained: list[str]) -> str:
         """The command line that makes this benchmark (``trained``: the variants' names)."""
-        return (f"python -m pipelines.benchmark --train-subjects {self.train_subjects} --test-subjects "
-                f"{self.test_subjects} --frames {self.frames} --test-frames {self.test_frames or self.frames} "
-                f"--epochs {epochs} --config {self.config} --diff-seeds {self.diff_seeds} --variants "
-                f"{shlex.quote(','.join(trained))} --seed {self.seed}"
-                + ("" if self.with_milliflow else " --no-milliflow"))
+        return (
+            f"python -m pipelines.benchmark --train-subjects {self.train_subjects} --test-subjects "
+            f"{self.test_subjects} --frames {self.frames} --test-frames {self.test_frames or self.frames} "
+            f"--epochs {epochs} --config {self.config} --diff-seeds {self.diff_seeds} --variants "
+            f"{shlex.quote(','.join(trained))} --seed {self.seed}" + ("" if self.with_milliflow else " --no-milliflow")
+        )
 
 
 PLAN = BenchmarkPlan()
@@ -172,22 +187,40 @@ PLAN = BenchmarkPlan()
 @click.command(cls=GuardedCommand, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--out", type=click.Path(path_type=Path), default=Path("runs/benchmark"), show_default=True)
 @click.option("--train-subjects", default=PLAN.train_subjects, show_default=True)
-@click.option("--test-subjects", default=PLAN.test_subjects, show_default=True,
-              help="Unseen test subjects, under test/lab1/ (as many validation subjects under test/lab2/).")
+@click.option(
+    "--test-subjects",
+    default=PLAN.test_subjects,
+    show_default=True,
+    help="Unseen test subjects, under test/lab1/ (as many validation subjects under test/lab2/).",
+)
 @click.option("--frames", default=PLAN.frames, show_default=True, help="Frames per train subject.")
 @click.option("--test-frames", type=int, default=PLAN.test_frames, show_default=True, help="Frames per test subject.")
-@click.option("--variants", default=",".join(PLAN.variants), show_default=True,
-              help="Comma-separated trained methods (DiFF is always trained).")
-@click.option("--diff-seeds", default=PLAN.diff_seeds, show_default=True, type=click.IntRange(min=1),
-              help="Seeds of the full DiFF model: the ablations are judged against their spread.")
+@click.option(
+    "--variants",
+    default=",".join(PLAN.variants),
+    show_default=True,
+    help="Comma-separated trained methods (DiFF is always trained).",
+)
+@click.option(
+    "--diff-seeds",
+    default=PLAN.diff_seeds,
+    show_default=True,
+    type=click.IntRange(min=1),
+    help="Seeds of the full DiFF model: the ablations are judged against their spread.",
+)
 @click.option("--epochs", type=int, default=PLAN.epochs, show_default=True, help="Epochs of every trained method.")
 @click.option("--config", default=PLAN.config, show_default=True, help="Base training config (cpu; paper with --full).")
 @click.option("--full", is_flag=True, help="The paper config and its 200 epochs (GPU hours, not CPU).")
-@click.option("--sweep-samples", default=PLAN.sweep_samples, show_default=True,
-              help="Test samples in the ODE-steps sweep.")
+@click.option(
+    "--sweep-samples", default=PLAN.sweep_samples, show_default=True, help="Test samples in the ODE-steps sweep."
+)
 @click.option("--seed", default=PLAN.seed, show_default=True)
-@click.option("--publish", type=click.Path(path_type=Path), default=None,
-              help="Also copy the small report (Markdown, PNGs, results.json) here, e.g. pipelines/results.")
+@click.option(
+    "--publish",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Also copy the small report (Markdown, PNGs, results.json) here, e.g. pipelines/results.",
+)
 @click.option("--no-milliflow", is_flag=True, help="Skip the milliFlow-format section.")
 @click.option("--render-only", is_flag=True, help="Only write OUT/report.md and its plots again from OUT/results.json.")
 @click.option("--quiet", is_flag=True)
@@ -210,22 +243,19 @@ def run_benchmark(out: Path, plan: BenchmarkPlan = PLAN, publish: Path | None = 
     """Every step of the benchmark into ``out`` (resumable); returns the report's path."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    raw, shards = out / "raw", out / "shards"
-    t0 = time.perf_counter()
-    scfg = plan.synth_config()
-    log = {"synth": synthesise_once(out, raw, shards, scfg, progress)}
-    click.echo("[benchmark] prepare shards")
-    prep = prepare(raw, shards, PrepareConfig(split=str(write_split(out, scfg))), progress=progress)
-    click.echo("[benchmark] ground-truth fidelity against the synthetic truth")
-    fidelity = groundtruth_fidelity(raw, max_pairs=300)
-    decomposition = fidelity_decomposition(raw, max_pairs=300)
+    shards, t0 = out / "shards", time.perf_counter()
+    data = make_benchmark_data(out, plan, progress)
     # validation subjects (never the test subjects) give the learning curves; the last checkpoint is evaluated
-    base = load_config(plan.config, epochs=plan.epochs, seed=plan.seed, val_split="val",
-                       val_max_samples=LOG_VAL_SAMPLES)
+    base = load_config(
+        plan.config, epochs=plan.epochs, seed=plan.seed, val_split="val", val_max_samples=LOG_VAL_SAMPLES
+    )
     runs = training_plan(plan.variants, plan.diff_seeds, plan.seed)
     trained, configs, train_logs = train_variants(out, shards, base, runs, progress)
-    curves = {name: [json.loads(x) for x in (variant_run(out, name) / "metrics.jsonl").read_text().splitlines()]
-              for name in runs if not name.startswith(SEED_RUN)}
+    curves = {
+        name: [json.loads(x) for x in (variant_run(out, name) / "metrics.jsonl").read_text().splitlines()]
+        for name in runs
+        if not name.startswith(SEED_RUN)
+    }
     click.echo("[benchmark] evaluate every method on the test split")
     results, oracle_name = evaluate_all(trained, shards, progress)
     click.echo("[benchmark] ODE-steps sweep")
@@ -236,29 +266,79 @@ def run_benchmark(out: Path, plan: BenchmarkPlan = PLAN, publish: Path | None = 
     click.echo("[benchmark] DiFF's spread over several starts")
     spread = spread_study(model, cfg, shards)
     milliflow = _milliflow_section(out, shards, plan.epochs, plan.seed, progress) if plan.with_milliflow else None
-    per_sample = {name: r["per_sample"] for name, r in results.items()}
     command = plan.command(base.epochs, [n for n in runs if not n.startswith(SEED_RUN)])
     results_json = {
-        "machine": machine_info(), **run_time(out, time.perf_counter() - t0),
-        "dataset": {"train_subjects": plan.train_subjects, "test_subjects": plan.test_subjects, "frames": plan.frames,
-                    "test_frames": plan.test_frames or plan.frames, "seed": plan.seed, "samples": prep["splits"]},
-        "configs": configs, "train": train_logs, "synth": log["synth"], "ode_steps": sweep,
-        "learning_curves": {n: [{k: e.get(k) for k in ("epoch", "samples_seen", "loss", "val_epe3d_mm",
-                                                       "val_doppler_epe3d_mm")} for e in c] for n, c in curves.items()},
+        "machine": machine_info(),
+        **run_time(out, time.perf_counter() - t0),
+        **data,
+        "configs": configs,
+        "train": train_logs,
+        "ode_steps": sweep,
+        **curve_summaries(curves),
         "flot_output_scale": output_scale(out / "runs" / "flot", shards, "test") if "flot" in runs else None,
-        "groundtruth_fidelity": fidelity, "fidelity_decomposition": decomposition, "milliflow": milliflow,
-        "intervals": method_intervals(per_sample), "per_subject": per_subject_table(per_sample),
-        "ablation_pairs": {n: paired_against(per_sample, n, "DiFF") for n in per_sample
-                           if n in ABLATION_ROWS and n != "DiFF" or n.startswith(SEED_RUN)},
-        "curve_intervals": {n: curve_intervals(c) for n, c in curves.items()},
-        "per_pair": per_pair_columns(per_sample), "oracle_name": oracle_name,
-        "segmentation": segmentation_scores(trained, shards), "spread": spread,
-        "track_windows": windows, "command": command, "base_config": base.to_dict()}
+        "milliflow": milliflow,
+        **paired_scores({name: r["per_sample"] for name, r in results.items()}),
+        "oracle_name": oracle_name,
+        "segmentation": segmentation_scores(trained, shards),
+        "spread": spread,
+        "track_windows": windows,
+        "command": command,
+        "base_config": base.to_dict(),
+    }
     return write_benchmark_report(out, command, base, results, oracle_name, results_json, publish)
 
 
-def render_from_results(out: Path, publish: Path | None = None, command: str | None = None,
-                        results: dict | None = None) -> Path:
+def make_benchmark_data(out: Path, plan: BenchmarkPlan, progress: bool) -> dict:
+    """The synthetic root (made once), its shards and the annotation's own error against
+    the synthetic truth; what results.json says of them."""
+    raw, shards, scfg = out / "raw", out / "shards", plan.synth_config()
+    synth = synthesise_once(out, raw, shards, scfg, progress)
+    click.echo("[benchmark] prepare shards")
+    prep = prepare(raw, shards, PrepareConfig(split=str(write_split(out, scfg))), progress=progress)
+    click.echo("[benchmark] ground-truth fidelity against the synthetic truth")
+    dataset = {
+        "train_subjects": plan.train_subjects,
+        "test_subjects": plan.test_subjects,
+        "frames": plan.frames,
+        "test_frames": plan.test_frames or plan.frames,
+        "seed": plan.seed,
+        "samples": prep["splits"],
+    }
+    return {
+        "dataset": dataset,
+        "synth": synth,
+        "groundtruth_fidelity": groundtruth_fidelity(raw, max_pairs=300),
+        "fidelity_decomposition": fidelity_decomposition(raw, max_pairs=300),
+    }
+
+
+def curve_summaries(curves: dict[str, list[dict]]) -> dict:
+    """Each run's validation curve as results.json keeps it, and its intervals."""
+    kept = ("epoch", "samples_seen", "loss", "val_epe3d_mm", "val_doppler_epe3d_mm")
+    return {
+        "learning_curves": {n: [{k: e.get(k) for k in kept} for e in c] for n, c in curves.items()},
+        "curve_intervals": {n: curve_intervals(c) for n, c in curves.items()},
+    }
+
+
+def paired_scores(per_sample: dict[str, list[dict]]) -> dict:
+    """What results.json keeps of the per-pair errors: the intervals over test subjects,
+    the per-subject table, the ablations' paired differences, and the columns themselves."""
+    return {
+        "intervals": method_intervals(per_sample),
+        "per_subject": per_subject_table(per_sample),
+        "ablation_pairs": {
+            n: paired_against(per_sample, n, "DiFF")
+            for n in per_sample
+            if n in ABLATION_ROWS and n != "DiFF" or n.startswith(SEED_RUN)
+        },
+        "per_pair": per_pair_columns(per_sample),
+    }
+
+
+def render_from_results(
+    out: Path, publish: Path | None = None, command: str | None = None, results: dict | None = None
+) -> Path:
     """report.md and its plots again from ``out/results.json`` (or its content
     ``results``) alone (its per-pair columns give back every method's per-sample rows):
     nothing is trained, predicted or scored."""
@@ -286,8 +366,11 @@ def run_time(out: Path, seconds: float) -> dict:
     before = out / "results.json"
     prev = json.loads(before.read_text()) if before.exists() else {}
     total = prev.get("seconds_total", prev.get("seconds", 0.0)) + seconds
-    return {"seconds": seconds, "seconds_total": max(total, seconds + logged_training_seconds(out)),
-            "invocations": prev.get("invocations", 1 if prev else 0) + 1}
+    return {
+        "seconds": seconds,
+        "seconds_total": max(total, seconds + logged_training_seconds(out)),
+        "invocations": prev.get("invocations", 1 if prev else 0) + 1,
+    }
 
 
 def logged_training_seconds(out: Path) -> float:
@@ -305,7 +388,6 @@ def logged_training_seconds(out: Path) -> float:
 
 def synthesise_once(out: Path, raw: Path, shards: Path, scfg, progress: bool) -> dict | None:
     """The synthetic root, made once per benchmark folder (``raw.done`` marks it)."""
-
 
     stamp = out / "raw.done"
     if stamp.exists():
@@ -358,8 +440,11 @@ def evaluate_all(trained: dict, shards: Path, progress: bool):
     from diff_model.evaluate import DiFFPredictor, evaluate
     from diff_model.methods import predictor_for
 
-    preds = {name: predictor_for(model, cfg, prior) for name, (model, cfg, prior) in trained.items()
-             if cfg.method != "diff-t"}
+    preds = {
+        name: predictor_for(model, cfg, prior)
+        for name, (model, cfg, prior) in trained.items()
+        if cfg.method != "diff-t"
+    }
     preds.update(temporal_predictors(trained))
     model, cfg, _ = trained["DiFF"]
     oracle = DiFFPredictor(model, cfg, prior="radial_gt")  # reported apart, labelled as an oracle
@@ -378,8 +463,11 @@ def temporal_predictors(trained: dict) -> dict:
 
     preds = {}
     for model, cfg, prior in (v for v in trained.values() if v[1].method == "diff-t"):
-        for p in (predictor_for(model, cfg, prior), predictor_for(model, cfg, prior, steps=0),
-                  PartTrack(cfg.model.window_offsets, cfg.model.parts)):
+        for p in (
+            predictor_for(model, cfg, prior),
+            predictor_for(model, cfg, prior, steps=0),
+            PartTrack(cfg.model.window_offsets, cfg.model.parts),
+        ):
             preds[p.name] = p
     return preds
 
@@ -408,8 +496,13 @@ def steps_sweep(model, cfg, shards: Path, sweep_steps, sweep_samples: int) -> di
 
     sweep = {}
     for steps in sweep_steps:
-        r = evaluate({"DiFF": DiFFPredictor(model, cfg, "doppler", steps)}, shards, "test", progress=False,
-                     max_samples=sweep_samples)
+        r = evaluate(
+            {"DiFF": DiFFPredictor(model, cfg, "doppler", steps)},
+            shards,
+            "test",
+            progress=False,
+            max_samples=sweep_samples,
+        )
         sweep[str(steps)] = {k: r["DiFF"]["aggregate"][k] for k in ("epe3d_mm", "time_ms", "samples")}
     return sweep
 
@@ -419,17 +512,25 @@ def _fidelity_rows(fidelity: dict) -> list[str]:
     for solver, d in fidelity["solvers"].items():
         a = d["all"]
         worst = max(((v["mean"], k) for k, v in d.items() if k != "all"))
-        rows.append(f"| {solver} | {a['mean']:.2f} | {a['median']:.2f} | {a['p95']:.2f} | {worst[1]} "
-                    f"({worst[0]:.1f}) |")
+        rows.append(
+            f"| {solver} | {a['mean']:.2f} | {a['median']:.2f} | {a['p95']:.2f} | {worst[1]} ({worst[0]:.1f}) |"
+        )
     return rows
 
 
 def tail_rows(rows: dict) -> list[str]:
     """The per-point error tail of each method: p95 and p99 (mm) beside EPE3D and Strict."""
-    md = ["Per-point error tail (all test points pooled):", "",
-          "| Model | EPE3D (mm) | Acc3D Strict (%) | p95 (mm) | p99 (mm) |", "|---|---|---|---|---|"]
-    md += [f"| {k} | {v['epe3d_mm']:.2f} | {v['acc3d_strict']:.2f} | {v.get('point_epe_p95_mm', float('nan')):.2f} | "
-           f"{v.get('point_epe_p99_mm', float('nan')):.2f} |" for k, v in rows.items()]
+    md = [
+        "Per-point error tail (all test points pooled):",
+        "",
+        "| Model | EPE3D (mm) | Acc3D Strict (%) | p95 (mm) | p99 (mm) |",
+        "|---|---|---|---|---|",
+    ]
+    md += [
+        f"| {k} | {v['epe3d_mm']:.2f} | {v['acc3d_strict']:.2f} | {v.get('point_epe_p95_mm', float('nan')):.2f} | "
+        f"{v.get('point_epe_p99_mm', float('nan')):.2f} |"
+        for k, v in rows.items()
+    ]
     return md
 
 
@@ -455,41 +556,65 @@ def decomposition_rows(dec: dict) -> list[str]:
     """The fidelity decomposition as Markdown: causes per solver, the three flow rules
     with the goals, the error against distance to the nearest joint, the worst parts."""
 
-    md = ["Each return's error splits exactly into (a) *label*: the wrong part's motion, (b) *skin*: the rigid "
-          "part transform applied to the true surface point against that point's true motion, (c) *offset*: "
-          "(R - I) e, moving the quantised return's offset e from the surface rigidly. Mean / median / p95, mm:", "",
-          "| solver | wrong labels | (a) label | (b) skin | (c) offset | total (rigid flow) |",
-          "|---|---|---|---|---|---|"]
+    md = [
+        "Each return's error splits exactly into (a) *label*: the wrong part's motion, (b) *skin*: the rigid "
+        "part transform applied to the true surface point against that point's true motion, (c) *offset*: "
+        "(R - I) e, moving the quantised return's offset e from the surface rigidly. Mean / median / p95, mm:",
+        "",
+        "| solver | wrong labels | (a) label | (b) skin | (c) offset | total (rigid flow) |",
+        "|---|---|---|---|---|---|",
+    ]
     for solver, d in dec["solvers"].items():
         a = d["all"]
-        md.append(f"| {solver} | {d['label_wrong_share'] * 100:.1f} % | {_stat(a['term_label'])} | "
-                  f"{_stat(a['term_skin'])} | {_stat(a['term_offset'])} | {_stat(a['term_total'])} |")
+        md.append(
+            f"| {solver} | {d['label_wrong_share'] * 100:.1f} % | {_stat(a['term_label'])} | "
+            f"{_stat(a['term_skin'])} | {_stat(a['term_offset'])} | {_stat(a['term_total'])} |"
+        )
     d = dec["solvers"]["kinematic"]
     a = d["all"]
     goal_med = MEDIAN_GOAL_TIMES_OFFSET * a["term_offset"]["median"]
     goal_p95 = (1 - P95_GOAL_CUT) * P95_BEFORE_MM
-    md += ["",
-           "Flow rules against the truth (kinematic transforms; `prepare --flow rigid|mesh|blend`), mean / median / "
-           "p95, mm:", "", "| flow | error |", "|---|---|"]
-    md += [f"| {rule}{' (default, the paper)' if rule == 'rigid' else ''} | {_stat(a['flow_' + rule])} |"
-           for rule in ("rigid", "mesh", "blend")]
+    md += [
+        "",
+        "Flow rules against the truth (kinematic transforms; `prepare --flow rigid|mesh|blend`), mean / median / "
+        "p95, mm:",
+        "",
+        "| flow | error |",
+        "|---|---|",
+    ]
+    md += [
+        f"| {rule}{' (default, the paper)' if rule == 'rigid' else ''} | {_stat(a['flow_' + rule])} |"
+        for rule in ("rigid", "mesh", "blend")
+    ]
     g = d["goals"]
-    md += ["", f"Best: **{d['best_flow']}**. Goal: median at most {MEDIAN_GOAL_TIMES_OFFSET}x the offset term's "
-           f"({goal_med:.2f} mm): **{'met' if g['median_at_most_1.5x_offset'] else 'not met'}** "
-           f"({a['flow_' + d['best_flow']]['median']:.2f}). Goal: p95 at most {goal_p95:.2f} mm (30 % below "
-           f"{P95_BEFORE_MM} mm): **{'met' if g['p95_30pct_below_7.75mm'] else 'not met'}** "
-           f"({a['flow_' + d['best_flow']]['p95']:.2f}).", "",
-           "| distance to nearest joint | returns | rigid median | mesh median | blend median | (c) offset median |",
-           "|---|---|---|---|---|---|"]
+    md += [
+        "",
+        f"Best: **{d['best_flow']}**. Goal: median at most {MEDIAN_GOAL_TIMES_OFFSET}x the offset term's "
+        f"({goal_med:.2f} mm): **{'met' if g['median_at_most_1.5x_offset'] else 'not met'}** "
+        f"({a['flow_' + d['best_flow']]['median']:.2f}). Goal: p95 at most {goal_p95:.2f} mm (30 % below "
+        f"{P95_BEFORE_MM} mm): **{'met' if g['p95_30pct_below_7.75mm'] else 'not met'}** "
+        f"({a['flow_' + d['best_flow']]['p95']:.2f}).",
+        "",
+        "| distance to nearest joint | returns | rigid median | mesh median | blend median | (c) offset median |",
+        "|---|---|---|---|---|---|",
+    ]
     for b, v in d["per_joint_distance"].items():
-        md.append(f"| {b} | {v['term_total'].get('n', 0)} | {v['flow_rigid'].get('median', 0):.2f} | "
-                  f"{v['flow_mesh'].get('median', 0):.2f} | {v['flow_blend'].get('median', 0):.2f} | "
-                  f"{v['term_offset'].get('median', 0):.2f} |")
+        md.append(
+            f"| {b} | {v['term_total'].get('n', 0)} | {v['flow_rigid'].get('median', 0):.2f} | "
+            f"{v['flow_mesh'].get('median', 0):.2f} | {v['flow_blend'].get('median', 0):.2f} | "
+            f"{v['term_offset'].get('median', 0):.2f} |"
+        )
     worst = sorted(d["per_part"].items(), key=lambda kv: -kv[1]["term_total"]["mean"])[:6]
-    md += ["", "| part (worst by mean) | (a) label | (b) skin | (c) offset | rigid | mesh |",
-           "|---|---|---|---|---|---|"]
-    md += [f"| {p} | {_stat(v['term_label'])} | {_stat(v['term_skin'])} | {_stat(v['term_offset'])} | "
-           f"{_stat(v['flow_rigid'])} | {_stat(v['flow_mesh'])} |" for p, v in worst]
+    md += [
+        "",
+        "| part (worst by mean) | (a) label | (b) skin | (c) offset | rigid | mesh |",
+        "|---|---|---|---|---|---|",
+    ]
+    md += [
+        f"| {p} | {_stat(v['term_label'])} | {_stat(v['term_skin'])} | {_stat(v['term_offset'])} | "
+        f"{_stat(v['flow_rigid'])} | {_stat(v['flow_mesh'])} |"
+        for p, v in worst
+    ]
     return md
 
 
@@ -503,24 +628,38 @@ def confidence_rows(dec: dict, aggregates: dict) -> list[str]:
         return []
     a, w = c["all"], c["wrong_labels"]
     worst = sorted(c["per_part"].items(), key=lambda kv: kv[1]["coverage_pct"])[:4]
-    md = ["### How far to trust each return's ground truth", "",
-          "Each return carries `gt_error_bound_m`, a bound on its annotation error (offset (R - I)e bounded by the "
-          "radar cell at its range, plus the part's largest mesh residual, plus the rival part's motion where the "
-          "label margin is under 2 cm; `mmflow_data/confidence.py`), and `label_margin_m`. Against the synthetic "
-          f"truth over {dec['pairs']} pairs, the bound covers the true error at **{a['coverage_pct']:.1f} %** of "
-          f"{a['returns']} returns (goal: 95 %); its median is {a['median_bound_mm']:.2f} mm against a median error "
-          f"of {a['median_error_mm']:.2f} mm. Least covered parts: "
-          + ", ".join(f"{p} {v['coverage_pct']:.1f} %" for p, v in worst) + ".", "",
-          f"{w['share_pct']:.1f} % of the returns carry a wrong part label; the bound covers "
-          f"{w['coverage_pct']:.1f} % of them. By label margin:", "",
-          "| margin below | wrong labels | all returns |", "|---|---|---|"]
-    md += [f"| {m} | {w['below_margin_pct'][m]:.1f} % | {w['all_below_margin_pct'][m]:.1f} % |"
-           for m in w["below_margin_pct"]]
+    md = [
+        "### How far to trust each return's ground truth",
+        "",
+        "Each return carries `gt_error_bound_m`, a bound on its annotation error (offset (R - I)e bounded by the "
+        "radar cell at its range, plus the part's largest mesh residual, plus the rival part's motion where the "
+        "label margin is under 2 cm; `mmflow_data/confidence.py`), and `label_margin_m`. Against the synthetic "
+        f"truth over {dec['pairs']} pairs, the bound covers the true error at **{a['coverage_pct']:.1f} %** of "
+        f"{a['returns']} returns (goal: 95 %); its median is {a['median_bound_mm']:.2f} mm against a median error "
+        f"of {a['median_error_mm']:.2f} mm. Least covered parts: "
+        + ", ".join(f"{p} {v['coverage_pct']:.1f} %" for p, v in worst)
+        + ".",
+        "",
+        f"{w['share_pct']:.1f} % of the returns carry a wrong part label; the bound covers "
+        f"{w['coverage_pct']:.1f} % of them. By label margin:",
+        "",
+        "| margin below | wrong labels | all returns |",
+        "|---|---|---|",
+    ]
+    md += [
+        f"| {m} | {w['below_margin_pct'][m]:.1f} % | {w['all_below_margin_pct'][m]:.1f} % |"
+        for m in w["below_margin_pct"]
+    ]
     table = confidence_table(aggregates)
     if table:
-        md += ["", "Every method on the test pairs' returns by the ground truth's confidence (`diff-model eval "
-               "--gt-confidence`), EPE3D (mm) / Acc3D Strict (%) pooled over returns; the plain metrics above stay "
-               "the headline:", "", table]
+        md += [
+            "",
+            "Every method on the test pairs' returns by the ground truth's confidence (`diff-model eval "
+            "--gt-confidence`), EPE3D (mm) / Acc3D Strict (%) pooled over returns; the plain metrics above stay "
+            "the headline:",
+            "",
+            table,
+        ]
     return md + [""]
 
 
@@ -530,9 +669,11 @@ def flot_sentence(aggregates: dict, scale: float | None) -> list[str]:
         return []
     f, z = aggregates["flot"]["epe3d_mm"], aggregates["zero"]["epe3d_mm"]
     said = "beats" if f < z else "**loses to**"
-    return [f"FLOT, trained with the same data, epochs and schedule as DiFF, {said} zero flow ({f:.2f} against "
-            f"{z:.2f} mm); its mean |prediction| is {scale:.2f}x the ground truth's, and its learning curve is "
-            "below."]
+    return [
+        f"FLOT, trained with the same data, epochs and schedule as DiFF, {said} zero flow ({f:.2f} against "
+        f"{z:.2f} mm); its mean |prediction| is {scale:.2f}x the ground truth's, and its learning curve is "
+        "below."
+    ]
 
 
 def ablation_judgement(d: float, spread: float, seeds: int, paired: dict | None) -> str:
@@ -551,10 +692,14 @@ def ablation_judgement(d: float, spread: float, seeds: int, paired: dict | None)
     else:
         interval = ""
     if judged == "within":
-        return (f"**not** worse beyond the seed spread and the subjects' interval ({d:+.2f} mm, spread "
-                f"{spread:.2f}{interval})")
-    return (f"{'worse' if judged == 'worse' else '**better**'} by {abs(d):.2f} mm, beyond the seed spread "
-            f"({spread:.2f}){interval}")
+        return (
+            f"**not** worse beyond the seed spread and the subjects' interval ({d:+.2f} mm, spread "
+            f"{spread:.2f}{interval})"
+        )
+    return (
+        f"{'worse' if judged == 'worse' else '**better**'} by {abs(d):.2f} mm, beyond the seed spread "
+        f"({spread:.2f}){interval}"
+    )
 
 
 def ablation_rows(aggregates: dict, pairs: dict | None = None) -> list[str]:
@@ -563,9 +708,13 @@ def ablation_rows(aggregates: dict, pairs: dict | None = None) -> list[str]:
     by more than the paired interval of its difference over test subjects (``pairs``)."""
     full = [aggregates["DiFF"]["epe3d_mm"]] + [v["epe3d_mm"] for k, v in aggregates.items() if k.startswith(SEED_RUN)]
     mean, spread = float(sum(full) / len(full)), float(max(full) - min(full))
-    md = ["| Configuration | EPE3D (mm) ↓ | against the full model |", "|---|---|---|",
-          f"| DiFF (full model) | {aggregates['DiFF']['epe3d_mm']:.2f} | {len(full)} seed(s): "
-          + ", ".join(f"{e:.2f}" for e in full) + f"; mean {mean:.2f}, spread {spread:.2f} |"]
+    md = [
+        "| Configuration | EPE3D (mm) ↓ | against the full model |",
+        "|---|---|---|",
+        f"| DiFF (full model) | {aggregates['DiFF']['epe3d_mm']:.2f} | {len(full)} seed(s): "
+        + ", ".join(f"{e:.2f}" for e in full)
+        + f"; mean {mean:.2f}, spread {spread:.2f} |",
+    ]
     for key, label in ABLATION_ROWS.items():
         if key == "DiFF" or key not in aggregates:
             continue
@@ -577,12 +726,17 @@ def ablation_rows(aggregates: dict, pairs: dict | None = None) -> list[str]:
 def milliflow_rows(mf: dict) -> list[str]:
     """The Table I section: DiFF on the milliFlow format."""
 
-    return ["## Table I layout: milliFlow format", "",
-            "The same synthetic pairs written in the milliFlow release format (at most 100 points per cloud, "
-            "intensity only, no Doppler), imported with `mmflow import-milliflow` and trained with the `milliflow` "
-            f"config ({mf['epochs']} epochs). The paper's Table I row uses the radial projection of the "
-            "ground truth at test time: an oracle, labelled so. The honest no-Doppler variant starts from noise.", "",
-            table_ii(mf["methods"], "milliFlow format — rows marked oracle use the oracle radial prior"), ""]
+    return [
+        "## Table I layout: milliFlow format",
+        "",
+        "The same synthetic pairs written in the milliFlow release format (at most 100 points per cloud, "
+        "intensity only, no Doppler), imported with `mmflow import-milliflow` and trained with the `milliflow` "
+        f"config ({mf['epochs']} epochs). The paper's Table I row uses the radial projection of the "
+        "ground truth at test time: an oracle, labelled so. The honest no-Doppler variant starts from noise.",
+        "",
+        table_ii(mf["methods"], "milliFlow format — rows marked oracle use the oracle radial prior"),
+        "",
+    ]
 
 
 #: The temporal model's targets (issue #21): EPE3D as a ratio to the measured Doppler
@@ -598,28 +752,39 @@ def temporal_rows(honest: dict, intervals: dict | None, segmentation: dict) -> l
     if not names:
         return []
     prior = honest["doppler"]
-    md = ["## Temporal DiFF", "",
-          "The same test pairs as every row above. *Causal* sees frames up to K + 1 (online use); *centred* also "
-          "frames after K + 1 (offline annotation: its latency is in its name). The track rows are DiFF-T's start "
-          "state alone: the measured Doppler prior plus the tangential velocity of each point's part, fitted over "
-          "the window with the labels DiFF-T's segmentation head predicts.", "",
-          "| Method | EPE3D (mm) | ÷ Doppler prior [95 % interval] | Acc3D Strict (%) | target ÷ prior |",
-          "|---|---|---|---|---|"]
+    md = [
+        "## Temporal DiFF",
+        "",
+        "The same test pairs as every row above. *Causal* sees frames up to K + 1 (online use); *centred* also "
+        "frames after K + 1 (offline annotation: its latency is in its name). The track rows are DiFF-T's start "
+        "state alone: the measured Doppler prior plus the tangential velocity of each point's part, fitted over "
+        "the window with the labels DiFF-T's segmentation head predicts.",
+        "",
+        "| Method | EPE3D (mm) | ÷ Doppler prior [95 % interval] | Acc3D Strict (%) | target ÷ prior |",
+        "|---|---|---|---|---|",
+    ]
     for n in names:
         m = honest[n]
         ratio = m["epe3d_mm"] / prior["epe3d_mm"]
         ci = ((intervals or {}).get("methods", {}).get(n, {}).get("ratio_to_prior") or {}).get("ci95")
         kind = "centred" if "centred" in n else "causal"
         target = TEMPORAL_TARGETS[kind] if n.startswith("DiFF-T") else None
-        md.append(f"| {n} | {m['epe3d_mm']:.2f} | {ratio:.2f}" + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else "")
-                  + f" | {m['acc3d_strict']:.2f} (prior {prior['acc3d_strict']:.2f}) | "
-                  + (f"≤ {target:.2f}: {'met' if ratio <= target else '**not met**'}" if target else "–") + " |")
+        md.append(
+            f"| {n} | {m['epe3d_mm']:.2f} | {ratio:.2f}"
+            + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else "")
+            + f" | {m['acc3d_strict']:.2f} (prior {prior['acc3d_strict']:.2f}) | "
+            + (f"≤ {target:.2f}: {'met' if ratio <= target else '**not met**'}" if target else "–")
+            + " |"
+        )
     md.append("")
     for n, seg in segmentation.items():
         parts = sorted(seg["per_part"].items(), key=lambda kv: -kv[1]["points"])
-        md.append(f"Segmentation head of {n}: {seg['accuracy']:.1f} % of {seg['points']} test points labelled with "
-                  "their annotated part; recall per part (its test points): "
-                  + ", ".join(f"{k} {v['recall']:.0f} % ({v['points']})" for k, v in parts) + ".")
+        md.append(
+            f"Segmentation head of {n}: {seg['accuracy']:.1f} % of {seg['points']} test points labelled with "
+            "their annotated part; recall per part (its test points): "
+            + ", ".join(f"{k} {v['recall']:.0f} % ({v['points']})" for k, v in parts)
+            + "."
+        )
     return md + [""]
 
 
@@ -629,86 +794,162 @@ def two_frame_verdict(honest: dict) -> str:
 
     two_frame = {k: v for k, v in honest.items() if not k.startswith("part track")}
     temporal = len(two_frame) < len(honest) or any(k.startswith("DiFF-T") for k in honest)
-    return verdict(two_frame) + (" (Among the methods that see two frames; the temporal rows, which see more, "
-                                 "are compared in the temporal section.)" if temporal else "")
+    return verdict(two_frame) + (
+        " (Among the methods that see two frames; the temporal rows, which see more, "
+        "are compared in the temporal section.)"
+        if temporal
+        else ""
+    )
 
 
-def write_benchmark_report(out: Path, command: str, base, results: dict, oracle_name: str, res: dict,
-                           publish: Path | None) -> Path:
+def write_benchmark_report(
+    out: Path, command: str, base, results: dict, oracle_name: str, res: dict, publish: Path | None
+) -> Path:
     """report.md, the plots and results.json (with the aggregates), copied to ``publish``."""
-
-
-
     aggregates = {k: v["aggregate"] for k, v in results.items()}
     honest = {k: v for k, v in aggregates.items() if "oracle" not in k and not k.startswith(SEED_RUN)}
-    cum = cumulative_epe_plot({k: v for k, v in results.items() if k in honest}, out / "cumulative_epe.png",
-                              "Cumulative per-sample EPE3D, synthetic test subjects")
-    sweep, info, data, mf = res["ode_steps"], res["machine"], res["dataset"], res["milliflow"]
-    sw = steps_plot(sweep, out / "ode_steps.png")
-    lc = learning_curves_plot(res["learning_curves"], out / "learning_curves.png")
-    rel = reliability_plot(res["spread"], out / "reliability.png") if res.get("spread") else None
+    figures = {
+        "cum": cumulative_epe_plot(
+            {k: v for k, v in results.items() if k in honest},
+            out / "cumulative_epe.png",
+            "Cumulative per-sample EPE3D, synthetic test subjects",
+        ),
+        "sw": steps_plot(res["ode_steps"], out / "ode_steps.png"),
+        "lc": learning_curves_plot(res["learning_curves"], out / "learning_curves.png"),
+        "rel": reliability_plot(res["spread"], out / "reliability.png") if res.get("spread") else None,
+    }
     write_json(out / "results.json", {**res, "methods": aggregates})
-    abl = ablation_rows(aggregates, res.get("ablation_pairs"))
     intervals = res.get("intervals")
-    flot_scale = res.get("flot_output_scale")
-    sweep_t = ["| ODE steps | EPE3D (mm) | time (ms per sample) |", "|---|---|---|"]
-    sweep_t += [f"| {s} | {v['epe3d_mm']:.2f} | {v['time_ms']:.2f} |" for s, v in sweep.items()]
     md = [
-        "# Benchmark: DiFF and baselines on synthetic mmBody", "",
-        f"Made by `{command}` in {res['seconds_total'] / 60:.0f} min over {res['invocations']} invocation(s) of this "
-        f"resumable run on {info['device']} ({info['processor']}, "
-        f"torch {info['torch']}, commit {info['git_commit']}). Times are measured on this CPU, not claims about GPUs.",
+        *_header_rows(command, base, res),
+        "## Table II layout",
         "",
-        CHANGES_NOTE, "",
-        f"Data: {data['train_subjects']} train subjects with {data['frames']} frames each and "
-        f"{data['test_subjects']} unseen test subjects with {data.get('test_frames', data['frames'])} frames each "
-        f"({data['samples']} samples). Every trained method uses the `{base.name}` config with "
-        f"{base.epochs} epochs, batch size {base.batch_size}, N = {base.n_points}. DiFF variants start from the "
-        "measured Doppler prior at test time (the w/o-prior ablation from Gaussian noise).", "",
-        "## Table II layout", "", table_ii(honest), "", two_frame_verdict(honest),
+        table_ii(honest),
+        "",
+        two_frame_verdict(honest),
         against_prior(honest, intervals=intervals),
-        *flot_sentence(honest, flot_scale), "",
+        *flot_sentence(honest, res.get("flot_output_scale")),
+        "",
         *(interval_rows(intervals, honest) + [""] if intervals else []),
-        *tail_rows(honest), "",
-        *(["## Per test subject", "", "Which people drive the means: each subject's prior error, its prior ÷ zero flow "
-           "(low: the subject moves along the line of sight, which Doppler sees), and each method's ratio to the "
-           "prior on that subject's pairs.", "", *per_subject_rows(res["per_subject"], honest), ""]
-          if res.get("per_subject") else []),
+        *tail_rows(honest),
+        "",
+        *_per_subject_section(res, honest),
         *temporal_rows(honest, intervals, res.get("segmentation") or {}),
         *(window_rows(res["track_windows"]) if res.get("track_windows") else []),
         "With the ground truth at test time (oracles, for reference only): DiFF from the ground-truth radial prior, "
-        "and the part track on the annotation's own part labels:", "",
-        table_ii({k: v for k, v in aggregates.items() if "oracle" in k}), "",
-        "## Table III layout (ablations)", "", *abl, "",
-        "## Cumulative EPE3D", "", f"![cumulative EPE3D]({cum.name})", "",
-        "## Learning curves", "",
-        f"Validation EPE3D ({LOG_VAL_SAMPLES} pairs evenly spaced over {data['test_subjects']} validation subjects, "
-        f"unseen and apart from the test subjects) after every epoch; the last checkpoint is what the tables "
-        "evaluate, and nothing is selected on the test subjects."
-        + (f" FLOT's mean predicted |flow| is {flot_scale:.2f} times the ground truth's on the test split."
-           if flot_scale is not None else ""), "",
-        f"![learning curves]({lc.name})", "",
-        *[line for name, curve in (res.get("curve_intervals") or {}).items() if not name.startswith(SEED_RUN)
-          for line in curve_rows(name, curve) + [""]],
-        *(spread_rows(res["spread"], rel.name) if rel else []),
-        f"## ODE steps (DiFF, first {next(iter(sweep.values()))['samples']} test samples)", "",
-        *sweep_t, "", f"![ODE steps]({sw.name})", "",
-        "## Ground-truth fidelity", "",
-        f"Error of the annotation itself, |s_i - true displacement| over {res['groundtruth_fidelity']['pairs']} pairs, "
-        "measured against the synthetic truth sidecar (real mmBody has no such truth):", "",
-        *_fidelity_rows(res["groundtruth_fidelity"]), "",
-        "### Where the error comes from", "", *decomposition_rows(res["fidelity_decomposition"]), "",
-        *confidence_rows(res["fidelity_decomposition"], aggregates),
+        "and the part track on the annotation's own part labels:",
+        "",
+        table_ii({k: v for k, v in aggregates.items() if "oracle" in k}),
+        "",
+        "## Table III layout (ablations)",
+        "",
+        *ablation_rows(aggregates, res.get("ablation_pairs")),
+        "",
+        "## Cumulative EPE3D",
+        "",
+        f"![cumulative EPE3D]({figures['cum'].name})",
+        "",
+        *_training_rows(res, figures),
+        *_groundtruth_rows(res, aggregates),
+        *(milliflow_rows(res["milliflow"]) if res["milliflow"] else []),
     ]
-    if mf:
-        md += milliflow_rows(mf)
     report = atomic_write(out / "report.md", "\n".join(md) + "\n")
     click.echo("\n".join(md[7:12]))
     if publish:
         Path(publish).mkdir(parents=True, exist_ok=True)
-        for f in (report, cum, sw, lc, *([rel] if rel else []), out / "results.json"):
+        for f in (report, *[f for f in figures.values() if f], out / "results.json"):
             shutil.copy2(f, Path(publish) / f.name)
     return report
+
+
+def _per_subject_section(res: dict, honest: dict) -> list[str]:
+    """Each test subject's prior error and every method's ratio to it (if kept)."""
+    if not res.get("per_subject"):
+        return []
+    return [
+        "## Per test subject",
+        "",
+        "Which people drive the means: each subject's prior error, its prior ÷ zero flow (low: the subject moves "
+        "along the line of sight, which Doppler sees), and each method's ratio to the prior on that subject's "
+        "pairs.",
+        "",
+        *per_subject_rows(res["per_subject"], honest),
+        "",
+    ]
+
+
+def _header_rows(command: str, base, res: dict) -> list[str]:
+    """How the benchmark was made, what changed since the last one, and its data."""
+    info, data = res["machine"], res["dataset"]
+    return [
+        "# Benchmark: DiFF and baselines on synthetic mmBody",
+        "",
+        f"Made by `{command}` in {res['seconds_total'] / 60:.0f} min over {res['invocations']} invocation(s) of this "
+        f"resumable run on {info['device']} ({info['processor']}, "
+        f"torch {info['torch']}, commit {info['git_commit']}). Times are measured on this CPU, not claims about GPUs.",
+        "",
+        CHANGES_NOTE,
+        "",
+        f"Data: {data['train_subjects']} train subjects with {data['frames']} frames each and "
+        f"{data['test_subjects']} unseen test subjects with {data.get('test_frames', data['frames'])} frames each "
+        f"({data['samples']} samples). Every trained method uses the `{base.name}` config with "
+        f"{base.epochs} epochs, batch size {base.batch_size}, N = {base.n_points}. DiFF variants start from the "
+        "measured Doppler prior at test time (the w/o-prior ablation from Gaussian noise).",
+        "",
+    ]
+
+
+def _training_rows(res: dict, figures: dict) -> list[str]:
+    """The learning curves, DiFF's spread and the ODE-steps sweep."""
+    sweep, flot_scale = res["ode_steps"], res.get("flot_output_scale")
+    sweep_t = ["| ODE steps | EPE3D (mm) | time (ms per sample) |", "|---|---|---|"]
+    sweep_t += [f"| {s} | {v['epe3d_mm']:.2f} | {v['time_ms']:.2f} |" for s, v in sweep.items()]
+    return [
+        "## Learning curves",
+        "",
+        f"Validation EPE3D ({LOG_VAL_SAMPLES} pairs evenly spaced over {res['dataset']['test_subjects']} validation "
+        "subjects, unseen and apart from the test subjects) after every epoch; the last checkpoint is what the tables "
+        "evaluate, and nothing is selected on the test subjects."
+        + (
+            f" FLOT's mean predicted |flow| is {flot_scale:.2f} times the ground truth's on the test split."
+            if flot_scale is not None
+            else ""
+        ),
+        "",
+        f"![learning curves]({figures['lc'].name})",
+        "",
+        *[
+            line
+            for name, curve in (res.get("curve_intervals") or {}).items()
+            if not name.startswith(SEED_RUN)
+            for line in curve_rows(name, curve) + [""]
+        ],
+        *(spread_rows(res["spread"], figures["rel"].name) if figures["rel"] else []),
+        f"## ODE steps (DiFF, first {next(iter(sweep.values()))['samples']} test samples)",
+        "",
+        *sweep_t,
+        "",
+        f"![ODE steps]({figures['sw'].name})",
+        "",
+    ]
+
+
+def _groundtruth_rows(res: dict, aggregates: dict) -> list[str]:
+    """The annotation's own error against the synthetic truth, its sources and its confidence."""
+    return [
+        "## Ground-truth fidelity",
+        "",
+        f"Error of the annotation itself, |s_i - true displacement| over {res['groundtruth_fidelity']['pairs']} pairs, "
+        "measured against the synthetic truth sidecar (real mmBody has no such truth):",
+        "",
+        *_fidelity_rows(res["groundtruth_fidelity"]),
+        "",
+        "### Where the error comes from",
+        "",
+        *decomposition_rows(res["fidelity_decomposition"]),
+        "",
+        *confidence_rows(res["fidelity_decomposition"], aggregates),
+    ]
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@ training (the 'cpu' config) -> evaluation against baselines -> report.md with pl
 
     python -m pipelines.demo --out runs/demo
 """
+
 from __future__ import annotations
 
 import json
@@ -72,26 +73,38 @@ class DemoPlan:
     seed: int = 0
 
     def synth_config(self) -> SynthConfig:
-        return SynthConfig(train_sequences=self.train_sequences, test_scenes=(*self.test_scenes, DEMO_VAL_SCENE),
-                           test_sequences=self.test_sequences, frames=self.frames, test_frames=self.test_frames,
-                           seed=self.seed)
+        return SynthConfig(
+            train_sequences=self.train_sequences,
+            test_scenes=(*self.test_scenes, DEMO_VAL_SCENE),
+            test_sequences=self.test_sequences,
+            frames=self.frames,
+            test_frames=self.test_frames,
+            seed=self.seed,
+        )
 
 
 PLAN = DemoPlan()
 
 
 @click.command(cls=GuardedCommand, context_settings={"help_option_names": ["-h", "--help"]})
-@click.option("--out", type=click.Path(path_type=Path), default=Path("runs/demo"), show_default=True,
-              help="Everything is written under this folder.")
+@click.option(
+    "--out",
+    type=click.Path(path_type=Path),
+    default=Path("runs/demo"),
+    show_default=True,
+    help="Everything is written under this folder.",
+)
 @click.option("--train-sequences", default=PLAN.train_sequences, show_default=True, help="Synthetic train subjects.")
 @click.option("--test-scenes", default=",".join(PLAN.test_scenes), show_default=True, help="Test scenes.")
-@click.option("--test-sequences", default=PLAN.test_sequences, show_default=True,
-              help="Unseen subjects per test scene.")
+@click.option(
+    "--test-sequences", default=PLAN.test_sequences, show_default=True, help="Unseen subjects per test scene."
+)
 @click.option("--frames", default=PLAN.frames, show_default=True, help="Frames per train subject.")
 @click.option("--test-frames", default=PLAN.test_frames, show_default=True, help="Frames per test subject.")
 @click.option("--epochs", default=PLAN.epochs, show_default=True, type=click.IntRange(min=1), help="Training epochs.")
-@click.option("--config", default=PLAN.config, show_default=True,
-              help="Training config: cpu | tiny | paper | JSON file.")
+@click.option(
+    "--config", default=PLAN.config, show_default=True, help="Training config: cpu | tiny | paper | JSON file."
+)
 @click.option("--seed", default=PLAN.seed, show_default=True)
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 def main(out: Path, test_scenes: str, quiet: bool, **plan):
@@ -115,8 +128,7 @@ def run_demo(out: Path, plan: DemoPlan = PLAN, progress: bool = True) -> Path:
     click.echo("[demo] 3/6 inspect one frame")
     frame = inspect_one_frame(raw, min(10, plan.frames - 2), out)
     click.echo("[demo] 4/6 train DiFF (cpu config)")
-    cfg = load_config(plan.config, epochs=plan.epochs, seed=plan.seed, val_split="val",
-                      val_max_samples=DEMO_VAL_PAIRS)
+    cfg = load_config(plan.config, epochs=plan.epochs, seed=plan.seed, val_split="val", val_max_samples=DEMO_VAL_PAIRS)
     last = train_fresh(shards, cfg, run, progress)
     click.echo("[demo] 5/6 evaluate DiFF and baselines on unseen subjects")
     preds, results = evaluate_run(shards, run, progress)
@@ -125,14 +137,28 @@ def run_demo(out: Path, plan: DemoPlan = PLAN, progress: bool = True) -> Path:
     per_sample = {k: v["per_sample"] for k, v in results.items()}
     intervals = method_intervals(per_sample)
     log = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
-    write_json(out / "results.json", {
-        "machine": machine_info(), "demo": {"plan": asdict(plan), "seconds": time.perf_counter() - t_start,
-                                            "figures": {"parts": frame["png"], "prediction": pred_png.name},
-                                            "inspected": frame["pair"], "part_table": frame["table"]},
-        "config": cfg.to_dict(), "train": last, "methods": {k: v["aggregate"] for k, v in results.items()},
-        "synth": syn, "prepare": {k: prep[k] for k in ("pairs_written", "splits")},
-        "intervals": intervals, "per_subject": per_subject_table(per_sample),
-        "curve_intervals": {"DiFF": curve_intervals(log)}, "per_pair": per_pair_columns(per_sample)})
+    write_json(
+        out / "results.json",
+        {
+            "machine": machine_info(),
+            "demo": {
+                "plan": asdict(plan),
+                "seconds": time.perf_counter() - t_start,
+                "figures": {"parts": frame["png"], "prediction": pred_png.name},
+                "inspected": frame["pair"],
+                "part_table": frame["table"],
+            },
+            "config": cfg.to_dict(),
+            "train": last,
+            "methods": {k: v["aggregate"] for k, v in results.items()},
+            "synth": syn,
+            "prepare": {k: prep[k] for k in ("pairs_written", "splits")},
+            "intervals": intervals,
+            "per_subject": per_subject_table(per_sample),
+            "curve_intervals": {"DiFF": curve_intervals(log)},
+            "per_pair": per_pair_columns(per_sample),
+        },
+    )
     report = render_demo_report(out)
     aggregates = {k: v["aggregate"] for k, v in results.items()}
     click.echo(table_ii(aggregates))
@@ -153,8 +179,11 @@ def inspect_one_frame(raw: Path, k: int, out: Path) -> dict:
     """The per-part plot (its file name) and table of pair (k, k+1) of the first sequence."""
     view = view_raw_pair(MmBodyRoot(raw).sequences[0], k)
     png = plot_frame(view, out / "part_transforms.png")
-    return {"png": png.name, "table": format_part_table(part_table(view), "kinematic"),
-            "pair": {"sequence": view.sequence, "k": view.k}}
+    return {
+        "png": png.name,
+        "table": format_part_table(part_table(view), "kinematic"),
+        "pair": {"sequence": view.sequence, "k": view.k},
+    }
 
 
 def train_fresh(shards: Path, cfg, run: Path, progress: bool) -> dict:
@@ -190,8 +219,12 @@ def plot_one_prediction(shards: Path, preds: dict, out_png: Path) -> Path:
     diff = preds["DiFF"]
     sampled = DiFFPredictor(diff.model, diff.cfg, "doppler", samples=PLOT_STARTS)
     radius = spread_radius(sampled.predict_spread(sample)[1])
-    return prediction_plot(sample, {n: p.predict(sample) for n, p in preds.items() if n in ("DiFF", "doppler")},
-                           out_png, spread=(f"DiFF over {PLOT_STARTS} noisy starts", radius))
+    return prediction_plot(
+        sample,
+        {n: p.predict(sample) for n, p in preds.items() if n in ("DiFF", "doppler")},
+        out_png,
+        spread=(f"DiFF over {PLOT_STARTS} noisy starts", radius),
+    )
 
 
 def render_demo_report(out: Path, results: dict | None = None) -> Path:
@@ -201,29 +234,52 @@ def render_demo_report(out: Path, results: dict | None = None) -> Path:
     demo, plan, info = res["demo"], DemoPlan(**res["demo"]["plan"]), res["machine"]
     scfg, cfg, last, aggregates = plan.synth_config(), from_dict(res["config"]), res["train"], res["methods"]
     intervals, curve = res["intervals"], res["curve_intervals"]["DiFF"]
-    cum_png = cumulative_epe_plot(results_from_columns(res), Path(out) / "cumulative_epe.png",
-                                  "Cumulative per-sample EPE3D (test split)")
+    cum_png = cumulative_epe_plot(
+        results_from_columns(res), Path(out) / "cumulative_epe.png", "Cumulative per-sample EPE3D (test split)"
+    )
     seq, k = demo["inspected"]["sequence"], demo["inspected"]["k"]
     md = [
-        "# mmflow demo report", "",
+        "# mmflow demo report",
+        "",
         f"Synthetic mmBody: {scfg.train_sequences} train subjects with {scfg.frames} frames each, "
         f"{scfg.test_sequences} unseen test subject(s) with {scfg.test_frames or scfg.frames} frames each in each of "
         f"the test scenes {', '.join(scfg.test_scenes)}; {res['prepare']['splits']} samples per split. Trained with "
         f"the `{cfg.name}` config for "
         f"{last.get('epoch')} epochs (final loss {last.get('loss', float('nan')):.3e}). DiFF starts from the measured "
         "Doppler prior at test time (no ground-truth information). Times are CPU milliseconds per sample on "
-        f"{info['device']}, {info['processor']}.", "",
-        table_ii(aggregates, "Table II layout, test split"), "",
-        verdict(aggregates) + " " + against_prior(aggregates, intervals=intervals), "",
+        f"{info['device']}, {info['processor']}.",
+        "",
+        table_ii(aggregates, "Table II layout, test split"),
+        "",
+        verdict(aggregates) + " " + against_prior(aggregates, intervals=intervals),
+        "",
         f"With {intervals['subjects']} test subjects these intervals are wide: the benchmark's 16 subjects "
-        "(`pipelines/results/report.md`) pin the ratio down far better.", "",
-        *interval_rows(intervals), "", *per_subject_rows(res["per_subject"]), "",
-        "## How far from the plateau", "", *curve_rows("DiFF", curve), "",
-        "## Cumulative EPE3D", "", f"![cumulative EPE3D]({cum_png.name})", "",
-        f"## Per-part transforms of {seq}, pair ({k}, {k + 1})", "",
-        f"![per-part transforms]({demo['figures']['parts']})", "", "```", demo["part_table"], "```", "",
-        "## Prediction against ground truth (one test pair)", "",
-        f"![prediction]({demo['figures']['prediction']})", "",
+        "(`pipelines/results/report.md`) pin the ratio down far better.",
+        "",
+        *interval_rows(intervals),
+        "",
+        *per_subject_rows(res["per_subject"]),
+        "",
+        "## How far from the plateau",
+        "",
+        *curve_rows("DiFF", curve),
+        "",
+        "## Cumulative EPE3D",
+        "",
+        f"![cumulative EPE3D]({cum_png.name})",
+        "",
+        f"## Per-part transforms of {seq}, pair ({k}, {k + 1})",
+        "",
+        f"![per-part transforms]({demo['figures']['parts']})",
+        "",
+        "```",
+        demo["part_table"],
+        "```",
+        "",
+        "## Prediction against ground truth (one test pair)",
+        "",
+        f"![prediction]({demo['figures']['prediction']})",
+        "",
         f"Total time {demo['seconds']:.0f} s. Machine: {info['machine']}, torch {info['torch']}, "
         f"commit {info['git_commit']}.",
     ]

@@ -5,6 +5,7 @@ last epoch checkpoint, a finished training is not redone).
 
     python -m pipelines.mmbody /data/mmBody --out runs/mmbody
 """
+
 from __future__ import annotations
 
 import json
@@ -46,14 +47,20 @@ PLAN = MmBodyPlan()
 @click.command(cls=GuardedCommand, context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("raw_root", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option("--out", type=click.Path(path_type=Path), default=Path("runs/mmbody"), show_default=True)
-@click.option("--config", default=PLAN.config, show_default=True,
-              help="Training config: paper | cpu | tiny | JSON file.")
+@click.option(
+    "--config", default=PLAN.config, show_default=True, help="Training config: paper | cpu | tiny | JSON file."
+)
 @click.option("--split", default=PLAN.split, show_default=True, help="Shard split: paper | all | JSON file.")
 @click.option("--epochs", type=int, default=PLAN.epochs, help="Override the config's epochs.")
 @click.option("--workers", default=PLAN.workers, show_default=True, help="Parallel prepare workers.")
 @click.option("--fps", default=PLAN.fps, show_default=True, help="C of the measured Doppler prior.")
-@click.option("--doppler-sign", type=click.Choice(["1", "-1"]), default=f"{PLAN.doppler_sign:g}", show_default=True,
-              help="sigma of the measured prior; check it first with 'mmflow doppler-check RAW_ROOT'.")
+@click.option(
+    "--doppler-sign",
+    type=click.Choice(["1", "-1"]),
+    default=f"{PLAN.doppler_sign:g}",
+    show_default=True,
+    help="sigma of the measured prior; check it first with 'mmflow doppler-check RAW_ROOT'.",
+)
 @click.option("--steps", default=PLAN.steps, show_default=True, help="ODE steps at evaluation.")
 @click.option("--device", default=PLAN.device, show_default=True, help="auto (CUDA when available), cpu, cuda:N.")
 @click.option("--quiet", is_flag=True)
@@ -75,12 +82,21 @@ def run_mmbody(raw_root: Path, out: Path, plan: MmBodyPlan = PLAN, progress: boo
     out.mkdir(parents=True, exist_ok=True)
     shards, run = out / "shards", out / "run"
     click.echo("[mmbody] prepare shards (complete shards from an earlier run are kept)")
-    prep = prepare(raw_root, shards, PrepareConfig(fps=plan.fps, doppler_sign=plan.doppler_sign, split=plan.split),
-                   workers=plan.workers, progress=progress)
+    prep = prepare(
+        raw_root,
+        shards,
+        PrepareConfig(fps=plan.fps, doppler_sign=plan.doppler_sign, split=plan.split),
+        workers=plan.workers,
+        progress=progress,
+    )
     cfg = load_config(plan.config, epochs=plan.epochs)
     ck = run / CHECKPOINT
-    if train_unless_finished(shards, cfg, run, f"train DiFF, '{cfg.name}' config",
-                             RunOptions(device=plan.device, progress=progress)) is None:
+    if (
+        train_unless_finished(
+            shards, cfg, run, f"train DiFF, '{cfg.name}' config", RunOptions(device=plan.device, progress=progress)
+        )
+        is None
+    ):
         click.echo(f"[mmbody] training already finished ({ck})")
     click.echo("[mmbody] evaluate on the test split (measured Doppler prior)")
     dev = resolve_device(plan.device)
@@ -89,12 +105,19 @@ def run_mmbody(raw_root: Path, out: Path, plan: MmBodyPlan = PLAN, progress: boo
     results = evaluate(preds, shards, "test", progress=progress)
     write_report(results, out / "eval", title=f"mmBody test split, {plan.steps} steps")
     per_sample = {k: v["per_sample"] for k, v in results.items()}
-    write_json(out / "results.json", {
-        "machine": machine_info(), "mmbody": {"plan": asdict(plan), "raw_root": str(raw_root)},
-        "config": cfg.to_dict(), "methods": {k: v["aggregate"] for k, v in results.items()},
-        "prepare": {"splits": prep["splits"], "pairs_written": prep["pairs_written"]},
-        "intervals": method_intervals(per_sample), "per_subject": per_subject_table(per_sample),
-        "per_pair": per_pair_columns(per_sample)})
+    write_json(
+        out / "results.json",
+        {
+            "machine": machine_info(),
+            "mmbody": {"plan": asdict(plan), "raw_root": str(raw_root)},
+            "config": cfg.to_dict(),
+            "methods": {k: v["aggregate"] for k, v in results.items()},
+            "prepare": {"splits": prep["splits"], "pairs_written": prep["pairs_written"]},
+            "intervals": method_intervals(per_sample),
+            "per_subject": per_subject_table(per_sample),
+            "per_pair": per_pair_columns(per_sample),
+        },
+    )
     return render_mmbody_report(out)
 
 
@@ -104,13 +127,26 @@ def render_mmbody_report(out: Path, results: dict | None = None) -> Path:
     res = results if results is not None else json.loads((Path(out) / "results.json").read_text())
     plan, info = MmBodyPlan(**res["mmbody"]["plan"]), res["machine"]
     cum = cumulative_epe_plot(results_from_columns(res), Path(out) / "cumulative_epe.png", "mmBody test split")
-    return atomic_write(Path(out) / "report.md", "\n".join([
-        "# DiFF on mmBody (paper protocol)", "",
-        f"Raw root `{res['mmbody']['raw_root']}`, split `{plan.split}` ({json.dumps(res['prepare']['splits'])} "
-        f"samples), config `{res['config']['name']}`; test-time prior: measured Doppler (C = {plan.fps:g}, sign "
-        f"{plan.doppler_sign:+g}). Device: {info['device']}.", "",
-        table_ii(res["methods"], "Table II layout"), "", *interval_rows(res["intervals"]), "",
-        f"![cumulative EPE3D]({cum.name})", ""]) + "\n")
+    return atomic_write(
+        Path(out) / "report.md",
+        "\n".join(
+            [
+                "# DiFF on mmBody (paper protocol)",
+                "",
+                f"Raw root `{res['mmbody']['raw_root']}`, split `{plan.split}` "
+                f"({json.dumps(res['prepare']['splits'])} samples), config `{res['config']['name']}`; test-time "
+                f"prior: measured Doppler (C = {plan.fps:g}, sign {plan.doppler_sign:+g}). Device: {info['device']}.",
+                "",
+                table_ii(res["methods"], "Table II layout"),
+                "",
+                *interval_rows(res["intervals"]),
+                "",
+                f"![cumulative EPE3D]({cum.name})",
+                "",
+            ]
+        )
+        + "\n",
+    )
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ A benchmark's, the demo's or the mmBody recipe's ``results.json`` (its per-pair 
 method's rows) rebuilds ``report.md`` and its plots beside it; a study's JSON (``study.json`` or a
 published ``study_<config>.json``) rebuilds its ``<stem>.md`` and plots beside it.
 """
+
 from __future__ import annotations
 
 import json
@@ -23,8 +24,12 @@ from .study import StudyData
 from .study_report import write_study_report
 
 #: What a results file is, from the keys only its kind writes.
-KINDS = {"benchmark": ("per_pair", "ode_steps", "methods"), "demo": ("per_pair", "demo", "methods"),
-         "mmbody": ("per_pair", "mmbody", "methods"), "study": ("runs", "data")}
+KINDS = {
+    "benchmark": ("per_pair", "ode_steps", "methods"),
+    "demo": ("per_pair", "demo", "methods"),
+    "mmbody": ("per_pair", "mmbody", "methods"),
+    "study": ("runs", "data"),
+}
 
 
 def results_kind(res: dict, path: Path) -> str:
@@ -32,8 +37,10 @@ def results_kind(res: dict, path: Path) -> str:
     for kind, keys in KINDS.items():
         if isinstance(res, dict) and all(k in res for k in keys):
             return kind
-    raise UserError(f"{path}: not a benchmark's, the demo's or the mmBody recipe's results.json, nor a study JSON "
-                    "(a benchmark written before its per-pair columns were kept cannot be rebuilt; rerun it)")
+    raise UserError(
+        f"{path}: not a benchmark's, the demo's or the mmBody recipe's results.json, nor a study JSON "
+        "(a benchmark written before its per-pair columns were kept cannot be rebuilt; rerun it)"
+    )
 
 
 def render(path: Path) -> Path:

@@ -1,4 +1,5 @@
 """Plots and Markdown blocks shared by the pipelines' reports (rendered by ``pipelines.report``)."""
+
 from __future__ import annotations
 
 import json
@@ -62,8 +63,15 @@ def prediction_plot(sample: dict, preds: dict, out_png: Path, spread: tuple[str,
     for ax, (name, f) in zip(axes[0], panels):
         err = np.linalg.norm(f - gt, axis=1) * 1000
         truth = name == "ground truth"
-        sc = ax.scatter(p[:, 0], p[:, 2], c=np.linalg.norm(gt, axis=1) * 1000 if truth else err, s=8, cmap="viridis",
-                        vmin=None if truth else 0.0, vmax=None if truth else vmax)
+        sc = ax.scatter(
+            p[:, 0],
+            p[:, 2],
+            c=np.linalg.norm(gt, axis=1) * 1000 if truth else err,
+            s=8,
+            cmap="viridis",
+            vmin=None if truth else 0.0,
+            vmax=None if truth else vmax,
+        )
         ax.quiver(p[:, 0], p[:, 2], f[:, 0], f[:, 2], angles="xy", scale_units="xy", scale=0.2, width=0.002, alpha=0.7)
         ax.set_aspect("equal")
         label = "|flow| mm" if truth else f"error mm (mean {err.mean():.1f}; scale shared)"
@@ -99,9 +107,16 @@ def results_from_columns(res: dict) -> dict:
     """``evaluate``'s results (name -> aggregate and per-sample rows) back from a
     results.json's aggregates and per-pair columns (``per_pair_columns``)."""
     pairs, columns = res["per_pair"]["pairs"], res["per_pair"]["methods"]
-    return {name: {"aggregate": agg, "per_sample": [
-        {"sequence": q, "k": k, **{m: columns[name][m][i] for m in columns[name]}} for i, (q, k) in enumerate(pairs)]}
-        for name, agg in res["methods"].items()}
+    return {
+        name: {
+            "aggregate": agg,
+            "per_sample": [
+                {"sequence": q, "k": k, **{m: columns[name][m][i] for m in columns[name]}}
+                for i, (q, k) in enumerate(pairs)
+            ],
+        }
+        for name, agg in res["methods"].items()
+    }
 
 
 def machine_info() -> dict:
@@ -109,13 +124,27 @@ def machine_info() -> dict:
     import torch
 
     try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                                cwd=Path(__file__).parent, timeout=10).stdout.strip() or None
+        commit = (
+            subprocess.run(
+                ["git", "rev-parse", "--short", "HEAD"],
+                capture_output=True,
+                text=True,
+                cwd=Path(__file__).parent,
+                timeout=10,
+            ).stdout.strip()
+            or None
+        )
     except Exception:
         commit = None
     dev = torch.cuda.get_device_name(0) if torch.cuda.is_available() else f"cpu ({torch.get_num_threads()} threads)"
-    return {"machine": platform.platform(), "processor": platform.processor() or platform.machine(),
-            "device": dev, "torch": torch.__version__, "python": platform.python_version(), "git_commit": commit}
+    return {
+        "machine": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "device": dev,
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+        "git_commit": commit,
+    }
 
 
 def write_json(path: Path, obj) -> Path:
@@ -130,9 +159,11 @@ def verdict(aggregates: dict, model: str = "DiFF") -> str:
     best_epe, best = min((v["epe3d_mm"], k) for k, v in others.items())
     epe = aggregates[model]["epe3d_mm"]
     if epe < best_epe:
-        return (f"{model} beats every baseline on EPE3D: {epe:.2f} mm against {best_epe:.2f} mm for `{best}`, "
-                "the best of the others.")
-    return (f"**{model} does not beat every baseline here**: {epe:.2f} mm against {best_epe:.2f} mm for `{best}`.")
+        return (
+            f"{model} beats every baseline on EPE3D: {epe:.2f} mm against {best_epe:.2f} mm for `{best}`, "
+            "the best of the others."
+        )
+    return f"**{model} does not beat every baseline here**: {epe:.2f} mm against {best_epe:.2f} mm for `{best}`."
 
 
 def against_spread(diff_mm: float, spread_mm: float) -> str:
@@ -148,15 +179,22 @@ def against_prior(aggregates: dict, model: str = "DiFF", prior: str = "doppler",
     Acc3D Strict beside the prior's; with ``intervals``, the paired 95 % interval of the
     ratio over the test subjects and their number."""
     m, p = aggregates[model], aggregates[prior]
-    strict = ("above" if m["acc3d_strict"] > p["acc3d_strict"] else
-              "equal to" if m["acc3d_strict"] == p["acc3d_strict"] else "**below**")
+    strict = (
+        "above"
+        if m["acc3d_strict"] > p["acc3d_strict"]
+        else "equal to"
+        if m["acc3d_strict"] == p["acc3d_strict"]
+        else "**below**"
+    )
     within = ""
     if intervals and "ratio_to_prior" in intervals["methods"].get(model, {}):
         lo, hi = intervals["methods"][model]["ratio_to_prior"]["ci95"]
         within = f", 95 % interval [{lo:.2f}, {hi:.2f}] over {intervals['subjects']} test subjects"
-    return (f"{model} / Doppler prior on EPE3D: **{m['epe3d_mm'] / p['epe3d_mm']:.2f}**{within} ({m['epe3d_mm']:.2f} "
-            f"against {p['epe3d_mm']:.2f} mm). {model}'s Acc3D Strict, {m['acc3d_strict']:.2f} %, is {strict} the "
-            f"prior's ({p['acc3d_strict']:.2f} %).")
+    return (
+        f"{model} / Doppler prior on EPE3D: **{m['epe3d_mm'] / p['epe3d_mm']:.2f}**{within} ({m['epe3d_mm']:.2f} "
+        f"against {p['epe3d_mm']:.2f} mm). {model}'s Acc3D Strict, {m['acc3d_strict']:.2f} %, is {strict} the "
+        f"prior's ({p['acc3d_strict']:.2f} %)."
+    )
 
 
 def output_scale(run_dir: Path, shards: Path, split: str, pairs: int = 60) -> float:
@@ -189,17 +227,23 @@ def ci(entry: dict, digits: int = 2, key: str = "mean") -> str:
 def interval_rows(intervals: dict, names=None) -> list[str]:
     """Each method's EPE3D, Acc3D Strict and paired comparisons with the prior, with 95 %
     intervals over test subjects (whole subjects resampled)."""
-    md = [f"95 % intervals over the {intervals['subjects']} test subjects ({intervals['pairs']} pairs; whole subjects "
-          f"resampled, {intervals['resamples']} resamples, seed {intervals['seed']}). The comparisons with the "
-          "measured Doppler prior are paired: the same resampled subjects for both, so they are tighter than the two "
-          "separate intervals.", "",
-          "| Model | EPE3D (mm) | Acc3D Strict (%) | EPE3D ÷ prior | EPE3D − prior (mm) | Strict − prior (points) |",
-          "|---|---|---|---|---|---|"]
+    md = [
+        f"95 % intervals over the {intervals['subjects']} test subjects ({intervals['pairs']} pairs; whole subjects "
+        f"resampled, {intervals['resamples']} resamples, seed {intervals['seed']}). The comparisons with the "
+        "measured Doppler prior are paired: the same resampled subjects for both, so they are tighter than the two "
+        "separate intervals.",
+        "",
+        "| Model | EPE3D (mm) | Acc3D Strict (%) | EPE3D ÷ prior | EPE3D − prior (mm) | Strict − prior (points) |",
+        "|---|---|---|---|---|---|",
+    ]
     for name, e in intervals["methods"].items():
         if names is not None and name not in names:
             continue
-        paired = ([ci(e["ratio_to_prior"]), ci(e["epe_minus_prior_mm"]), ci(e["strict_minus_prior"])]
-                  if "ratio_to_prior" in e else ["–", "–", "–"])
+        paired = (
+            [ci(e["ratio_to_prior"]), ci(e["epe_minus_prior_mm"]), ci(e["strict_minus_prior"])]
+            if "ratio_to_prior" in e
+            else ["–", "–", "–"]
+        )
         md.append(f"| {name} | {ci(e['epe3d_mm'])} | {ci(e['acc3d_strict'])} | " + " | ".join(paired) + " |")
     return md
 
@@ -211,12 +255,20 @@ def per_subject_rows(table: list[dict], methods=None) -> list[str]:
         return []
     names = [n for n in table[0]["ratio_to_prior"] if methods is None or n in methods]
     zero = "prior_over_zero" in table[0]
-    md = ["| subject | pairs | prior EPE3D (mm) | " + ("prior ÷ zero | " if zero else "")
-          + " | ".join(f"{n} ÷ prior" for n in names) + " |", "|---|---|---|" + "---|" * (len(names) + zero)]
+    md = [
+        "| subject | pairs | prior EPE3D (mm) | "
+        + ("prior ÷ zero | " if zero else "")
+        + " | ".join(f"{n} ÷ prior" for n in names)
+        + " |",
+        "|---|---|---|" + "---|" * (len(names) + zero),
+    ]
     for r in table:
-        md.append(f"| {r['subject']} | {r['pairs']} | {r['prior_epe3d_mm']:.2f} | "
-                  + (f"{r['prior_over_zero']:.2f} | " if zero else "")
-                  + " | ".join(f"{r['ratio_to_prior'][n]:.2f}" for n in names) + " |")
+        md.append(
+            f"| {r['subject']} | {r['pairs']} | {r['prior_epe3d_mm']:.2f} | "
+            + (f"{r['prior_over_zero']:.2f} | " if zero else "")
+            + " | ".join(f"{r['ratio_to_prior'][n]:.2f}" for n in names)
+            + " |"
+        )
     return md
 
 
@@ -238,18 +290,29 @@ def curve_rows(name: str, curve: list[dict]) -> list[str]:
     """The validation ratio per epoch and what the remaining epochs still gained."""
     if not curve:
         return []
-    md = [f"{name} on the validation subjects after every epoch (ratio to the measured Doppler prior on the same "
-          "pairs, and how much lower the last epoch's EPE3D is, each with its 95 % interval over validation "
-          "subjects):", "", "| epoch | EPE3D ÷ prior | this − last epoch (mm) |", "|---|---|---|"]
+    md = [
+        f"{name} on the validation subjects after every epoch (ratio to the measured Doppler prior on the same "
+        "pairs, and how much lower the last epoch's EPE3D is, each with its 95 % interval over validation "
+        "subjects):",
+        "",
+        "| epoch | EPE3D ÷ prior | this − last epoch (mm) |",
+        "|---|---|---|",
+    ]
     md += [f"| {r['epoch']} | {ci(r['ratio_to_prior'])} | {ci(r['final_gain_mm'])} |" for r in curve]
     e = plateau_epoch(curve)
     last = curve[-1]["epoch"]
     if e is None:
-        md += ["", f"Until epoch {last - 1}, the remaining epochs still lowered the validation error beyond its "
-               "interval: the curve had not flattened, so longer training may still pay."]
+        md += [
+            "",
+            f"Until epoch {last - 1}, the remaining epochs still lowered the validation error beyond its "
+            "interval: the curve had not flattened, so longer training may still pay.",
+        ]
     else:
         g = next(r for r in curve if r["epoch"] == e)["final_gain_mm"]
-        md += ["", f"From epoch {e} on, the remaining {last - e} epoch(s) lowered the validation EPE3D by "
-               f"{ci(g)} mm, an interval that holds 0: training past epoch {e} of this {last}-epoch schedule did not "
-               "pay beyond the validation subjects' spread."]
+        md += [
+            "",
+            f"From epoch {e} on, the remaining {last - e} epoch(s) lowered the validation EPE3D by "
+            f"{ci(g)} mm, an interval that holds 0: training past epoch {e} of this {last}-epoch schedule did not "
+            "pay beyond the validation subjects' spread.",
+        ]
     return md

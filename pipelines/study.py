@@ -9,6 +9,7 @@ Selection happens on the validation split only (test/lab1 subjects); the test sp
 (test/lab2) is left to the benchmark. Resumable: finished runs are kept, and results
 land in OUT/study.json after every run.
 """
+
 from __future__ import annotations
 
 import json
@@ -35,8 +36,18 @@ from .study_report import write_study_report
 
 #: The synthetic radar before its calibration to the real frame (angle spread, no range or
 #: Doppler spread, whole body visible): the first study ran on it, so its datasets use it.
-PRE_CALIBRATION_RADAR = {"spread_cells": 1, "range_spread_bins": 0, "doppler_spread_bins": 0, "threshold_db": 96.0,
-                         "dropout": 0.15, "lower_body": "visible"}
+PRE_CALIBRATION_RADAR = {
+    "spread_cells": 1,
+    "range_spread_bins": 0,
+    "doppler_spread_bins": 0,
+    "threshold_db": 96.0,
+    "dropout": 0.15,
+    "lower_body": "visible",
+}
+
+
+#: The synthetic radars a study's datasets can use: the calibrated defaults, or the one before calibration.
+STUDY_RADARS = ("calibrated", "pre-calibration")
 
 
 @dataclass(frozen=True)
@@ -47,11 +58,11 @@ class StudyData:
     train_subjects: int = 48
     frames: int = 15
     val_subjects: int = 6
-    val_frames: int = 30       # frames of every validation and test subject, whatever the training data
+    val_frames: int = 30  # frames of every validation and test subject, whatever the training data
     seed: int = 2027
     sample_budget: int = 8000  # samples shown per run: epochs = ceil(budget / train pairs), at least 4
-    config: str = "cpu"        # the base training config
-    radar: str = "calibrated"  # 'calibrated' (the defaults) or 'pre-calibration' (PRE_CALIBRATION_RADAR)
+    config: str = "cpu"  # the base training config
+    radar: str = "calibrated"  # one of STUDY_RADARS: the defaults, or PRE_CALIBRATION_RADAR
 
 
 def dataset_shape(name: str, data: StudyData) -> tuple[int, int, bool]:
@@ -76,9 +87,15 @@ def make_dataset(out: Path, name: str, data: StudyData, progress: bool) -> Path:
     subjects, frames, ideal = dataset_shape(name, data)
     raw = out / "data" / name / "raw"
     radar = PRE_CALIBRATION_RADAR if data.radar == "pre-calibration" else {}
-    scfg = SynthConfig(train_sequences=subjects, test_scenes=("lab1", "lab2"), test_sequences=data.val_subjects,
-                       frames=frames, test_frames=data.val_frames, seed=data.seed,
-                       radar=RadarConfig(ideal=ideal, **radar))
+    scfg = SynthConfig(
+        train_sequences=subjects,
+        test_scenes=("lab1", "lab2"),
+        test_sequences=data.val_subjects,
+        frames=frames,
+        test_frames=data.val_frames,
+        seed=data.seed,
+        radar=RadarConfig(ideal=ideal, **radar),
+    )
     synthesize(raw, scfg, overwrite=True, progress=progress)
     split = out / "data" / name / "split.json"
     split.write_text(json.dumps(scene_splits(scfg, {"lab1": "val"})))
@@ -99,21 +116,26 @@ def run_config(overrides: dict, seed: int, pairs: int, data: StudyData, base_nam
 
     budget = data.sample_budget * overrides.get(BUDGET_TIMES, 1)
     epochs = max(4, int(np.ceil(budget / max(pairs, 1))))
-    d = {"name": base_name, **{k: v for k, v in overrides.items() if k not in ("model", BUDGET_TIMES)}, "seed": seed,
-         "epochs": epochs,
-         "val_split": "val", "val_max_samples": VAL_PAIRS}
+    d = {
+        "name": base_name,
+        **{k: v for k, v in overrides.items() if k not in ("model", BUDGET_TIMES)},
+        "seed": seed,
+        "epochs": epochs,
+        "val_split": "val",
+        "val_max_samples": VAL_PAIRS,
+    }
     if "model" in overrides:
         d["model"] = overrides["model"]
     return from_dict(d)
 
 
-def one_run(out: Path, factor: str, label: str, overrides: dict, dataset: str, seed: int, data: StudyData,
-            progress: bool) -> dict:
+def one_run(
+    out: Path, factor: str, label: str, overrides: dict, dataset: str, seed: int, data: StudyData, progress: bool
+) -> dict:
     """Train (unless finished) and summarise one run from its metrics log."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     from diff_model.data import open_split
     from diff_model.train import train_unless_finished
-
 
     shards = make_dataset(out, dataset, data, progress)
     pairs = len(open_split(shards, "train"))
@@ -123,9 +145,17 @@ def one_run(out: Path, factor: str, label: str, overrides: dict, dataset: str, s
     train_unless_finished(shards, cfg, run, f"{factor}: {label}, seed {seed}", RunOptions(progress=progress))
     log = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     last = log[-1]
-    entry = {"factor": factor, "setting": label, "seed": seed, "dataset": dataset, "train_pairs": pairs,
-             "epochs": cfg.epochs, "seconds": time.perf_counter() - t, "curve": [e["val_epe3d_mm"] for e in log],
-             "samples_seen": [e["samples_seen"] for e in log]}
+    entry = {
+        "factor": factor,
+        "setting": label,
+        "seed": seed,
+        "dataset": dataset,
+        "train_pairs": pairs,
+        "epochs": cfg.epochs,
+        "seconds": time.perf_counter() - t,
+        "curve": [e["val_epe3d_mm"] for e in log],
+        "samples_seen": [e["samples_seen"] for e in log],
+    }
     for k in ("epe3d_mm", "acc3d_strict", "acc3d_relax", "point_p95_mm", "point_p99_mm"):
         entry[f"val_{k}"] = last[f"val_{k}"]
         entry[f"doppler_{k}"] = last.get(f"val_doppler_{k}")
@@ -150,8 +180,9 @@ def segmentation_fit(run: Path, shards: Path) -> dict:
         return {}
     pred, ds = predictor_for(model, cfg, cfg.eval_prior), open_split(shards, "val")
     samples = [ds[int(i)] for i in np.linspace(0, len(ds) - 1, min(VAL_PAIRS, len(ds))).round().astype(int)]
-    seg = segmentation_accuracy([pred.segment(s) for s in samples], [s["part"] for s in samples],
-                                list(ds.attrs().get("part_names", [])))
+    seg = segmentation_accuracy(
+        [pred.segment(s) for s in samples], [s["part"] for s in samples], list(ds.attrs().get("part_names", []))
+    )
     return {"val_seg_accuracy": seg["accuracy"]}
 
 
@@ -166,8 +197,12 @@ def val_per_pair(last: dict) -> dict:
     model = [round(r["epe3d_mm"], 5) for r in pp["model"]]
     prior = [round(r["epe3d_mm"], 5) for r in pp["doppler"]]
     pairs = [[r["sequence"], r["k"]] for r in pp["model"]]
-    return {"val_pairs": pairs, "val_epe_per_pair": model, "doppler_epe_per_pair": prior,
-            "ratio_ci95": paired_ratio_interval(model, prior, [s for s, _ in pairs])}
+    return {
+        "val_pairs": pairs,
+        "val_epe_per_pair": model,
+        "doppler_epe_per_pair": prior,
+        "ratio_ci95": paired_ratio_interval(model, prior, [s for s, _ in pairs]),
+    }
 
 
 def train_fit(run: Path, shards: Path) -> dict:
@@ -182,11 +217,21 @@ def train_fit(run: Path, shards: Path) -> dict:
     from diff_model.train import CHECKPOINT, model_from_checkpoint
 
     model, cfg = model_from_checkpoint(run / CHECKPOINT)
-    res = evaluate({"model": predictor_for(model, cfg, cfg.eval_prior), "doppler": DopplerPrior()}, shards, "train",
-                   progress=False, max_samples=VAL_PAIRS, warmup=0, spread=True)
+    res = evaluate(
+        {"model": predictor_for(model, cfg, cfg.eval_prior), "doppler": DopplerPrior()},
+        shards,
+        "train",
+        progress=False,
+        max_samples=VAL_PAIRS,
+        warmup=0,
+        spread=True,
+    )
     model_epe, prior_epe = (res[k]["aggregate"]["epe3d_mm"] for k in ("model", "doppler"))
-    return {"train_epe3d_mm": model_epe, "train_doppler_epe3d_mm": prior_epe,
-            "train_ratio_to_doppler": model_epe / prior_epe}
+    return {
+        "train_epe3d_mm": model_epe,
+        "train_doppler_epe3d_mm": prior_epe,
+        "train_ratio_to_doppler": model_epe / prior_epe,
+    }
 
 
 def backfill_train_fit(out: Path, runs: list[dict]) -> None:
@@ -211,14 +256,24 @@ def load_study(path: Path, data: StudyData) -> dict:
     state = json.loads(path.read_text())
     for key, value in data.__dict__.items():
         if key in state["data"] and state["data"][key] != value:
-            raise UserError(f"{path}: this study was made with {key} = {state['data'][key]!r}, not {value!r}; "
-                            "pass the same settings to resume it, or another --out")
+            raise UserError(
+                f"{path}: this study was made with {key} = {state['data'][key]!r}, not {value!r}; "
+                "pass the same settings to resume it, or another --out"
+            )
     state.setdefault("commands", [])
     return state
 
 
-def run_study(out: Path, factors: list[str], seeds: int, data: StudyData, publish: Path | None,
-              progress: bool, only: tuple[str, ...] = (), command: str | None = None) -> Path:
+def run_study(
+    out: Path,
+    factors: list[str],
+    seeds: int,
+    data: StudyData,
+    publish: Path | None,
+    progress: bool,
+    only: tuple[str, ...] = (),
+    command: str | None = None,
+) -> Path:
     """Every run of ``factors`` (resumable; with ``only``, the settings whose label holds
     one of those strings, the default always), study.json after each, then study.md.
     ``command``, the invocation, is recorded in study.json and listed in the report."""
@@ -257,34 +312,77 @@ def invocation() -> str:
 
 @click.command(cls=GuardedCommand, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--out", type=click.Path(path_type=Path), default=Path("runs/study"), show_default=True)
-@click.option("--factors", default="", help="Comma-separated factors to run [default: every factor "
-              f"of the base config's study: two-frame {', '.join(FACTORS)}; temporal {', '.join(TEMPORAL_FACTORS)}].")
+@click.option(
+    "--factors",
+    default="",
+    help="Comma-separated factors to run [default: every factor "
+    f"of the base config's study: two-frame {', '.join(FACTORS)}; temporal {', '.join(TEMPORAL_FACTORS)}].",
+)
 @click.option("--seeds", default=2, show_default=True, type=click.IntRange(min=1))
-@click.option("--train-subjects", default=StudyData.train_subjects, show_default=True, type=click.IntRange(min=1),
-              help="Train subjects of the base dataset.")
-@click.option("--frames", default=StudyData.frames, show_default=True, type=click.IntRange(min=2),
-              help="Frames per train subject of the base dataset.")
-@click.option("--budget", default=StudyData.sample_budget, show_default=True, type=click.IntRange(min=1),
-              help="Training samples shown per run (epochs = budget / train pairs, at least 4).")
-@click.option("--config", default="cpu", show_default=True, help="Base training config (tiny for a smoke run).")
-@click.option("--publish", type=click.Path(path_type=Path), default=None,
-              help="Copy study.json, study.md and the plots here after every run (e.g. pipelines/results).")
-@click.option("--radar", type=click.Choice(("calibrated", "pre-calibration")), default="calibrated",
-              show_default=True, help="The synthetic radar of the study's datasets.")
-@click.option("--only", default="", help="Comma-separated label fragments: run only the settings that hold one "
-              "(e.g. 'doppler,r_hat,64 subjects,ideal').")
+@click.option(
+    "--train-subjects",
+    default=StudyData.train_subjects,
+    show_default=True,
+    type=click.IntRange(min=1),
+    help="Train subjects of the base dataset.",
+)
+@click.option(
+    "--frames",
+    default=StudyData.frames,
+    show_default=True,
+    type=click.IntRange(min=2),
+    help="Frames per train subject of the base dataset.",
+)
+@click.option(
+    "--budget",
+    "sample_budget",
+    default=StudyData.sample_budget,
+    show_default=True,
+    type=click.IntRange(min=1),
+    help="Training samples shown per run (epochs = budget / train pairs, at least 4).",
+)
+@click.option(
+    "--config", default=StudyData.config, show_default=True, help="Base training config (tiny for a smoke run)."
+)
+@click.option(
+    "--publish",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Copy study.json, study.md and the plots here after every run (e.g. pipelines/results).",
+)
+@click.option(
+    "--radar",
+    type=click.Choice(STUDY_RADARS),
+    default=StudyData.radar,
+    show_default=True,
+    help="The synthetic radar of the study's datasets.",
+)
+@click.option(
+    "--only",
+    default="",
+    help="Comma-separated label fragments: run only the settings that hold one "
+    "(e.g. 'doppler,r_hat,64 subjects,ideal').",
+)
 @click.option("--quiet", is_flag=True)
-def main(out, factors, seeds, train_subjects, frames, budget, config, radar, publish, only, quiet):
+def main(out, factors, seeds, publish, only, quiet, **data):
     """Run the study (resumable) and write OUT/study.json and study.md."""
+    data = StudyData(**data)  # the base dataset's and config's options, by field name
+    config = data.config
     known = factors_for(config)
     names = [f for f in factors.split(",") if f] or list(known)
     unknown = [f for f in names if f not in known]
     if unknown:
         raise click.UsageError(f"--factors: unknown {unknown} for config {config!r} (known: {', '.join(known)})")
-    data = StudyData(train_subjects=train_subjects, frames=frames, sample_budget=budget, config=config, radar=radar)
-    report = run_study(out, ["default"] + [f for f in names if f != "default"], seeds, data, publish,
-                       progress=not quiet, only=tuple(o for o in only.split(",") if o),
-                       command=invocation())
+    report = run_study(
+        out,
+        ["default"] + [f for f in names if f != "default"],
+        seeds,
+        data,
+        publish,
+        progress=not quiet,
+        only=tuple(o for o in only.split(",") if o),
+        command=invocation(),
+    )
     click.echo(f"report: {report}")
 
 

@@ -1,6 +1,7 @@
 """The model study's factors: each setting it trains, as overrides of a base config, and
 the default they are compared against. ``study`` runs them and ``study_report`` renders
 them; both read them from here."""
+
 from __future__ import annotations
 
 from diff_model.config import CONFIGS
@@ -11,10 +12,14 @@ FACTORS: dict[str, list[tuple[str, dict, str]]] = {
     "default": [("cpu config", {}, "base")],
     # the committed runs' default trained from radial_gt_noisy and saw centred xyz + r_hat; the default has
     # since gone back to centred xyz, so 'centred xyz (the paper)' now repeats the default in a new study
-    "training prior": [("radial_gt (the paper)", {"prior": "radial_gt"}, "base"),
-                       ("doppler (the authors' code)", {"prior": "doppler"}, "base")],
-    "input geometry": [("centred xyz (the paper)", {"model": {"input_geometry": "centred"}}, "base"),
-                       ("absolute xyz", {"model": {"input_geometry": "absolute"}}, "base")],
+    "training prior": [
+        ("radial_gt (the paper)", {"prior": "radial_gt"}, "base"),
+        ("doppler (the authors' code)", {"prior": "doppler"}, "base"),
+    ],
+    "input geometry": [
+        ("centred xyz (the paper)", {"model": {"input_geometry": "centred"}}, "base"),
+        ("absolute xyz", {"model": {"input_geometry": "absolute"}}, "base"),
+    ],
     "warping": [("backward (PC-Warp)", {"model": {"warp": "backward"}}, "base")],
     # growing pairs at 15 frames each (the default is 48 x 15) ...
     "data: subjects": [(f"{n} subjects x 15 frames", {}, f"s{n}_f15") for n in (16, 128)],
@@ -30,8 +35,11 @@ FACTORS: dict[str, list[tuple[str, dict, str]]] = {
 }
 
 #: The paper's two-frame DiFF as overrides of a temporal config (the temporal fields back at their defaults).
-TWO_FRAME_OVERRIDES = {"method": "diff", "seg_weight": 0.0,
-                       "model": {"window_offsets": [1], "parts": 0, "track_gain": 0.0, "multi_frame_cost": False}}
+TWO_FRAME_OVERRIDES = {
+    "method": "diff",
+    "seg_weight": 0.0,
+    "model": {"window_offsets": [1], "parts": 0, "track_gain": 0.0, "multi_frame_cost": False},
+}
 
 #: The temporal study (a temporal base config, e.g. ``--config cpu-t-centred``): each
 #: component of temporal DiFF changed against the temporal default, and the two-frame
@@ -39,8 +47,10 @@ TWO_FRAME_OVERRIDES = {"method": "diff", "seg_weight": 0.0,
 TEMPORAL_FACTORS: dict[str, list[tuple[str, dict, str]]] = {
     "default": [("", {}, "base")],
     "track start": [("no track start (lambda 0)", {"model": {"track_gain": 0.0}}, "base")],
-    "segmentation loss": [("no segmentation loss (weight 0)", {"seg_weight": 0.0}, "base"),
-                          ("weight 1e-4 (10x the default)", {"seg_weight": 1e-4}, "base")],
+    "segmentation loss": [
+        ("no segmentation loss (weight 0)", {"seg_weight": 0.0}, "base"),
+        ("weight 1e-4 (10x the default)", {"seg_weight": 1e-4}, "base"),
+    ],
     "two frames": [("the paper's two-frame DiFF, same data", TWO_FRAME_OVERRIDES, "base")],
     "multi-frame cost volume": [("multi-frame cost volume on", {"model": {"multi_frame_cost": True}}, "base")],
 }

@@ -2,6 +2,7 @@
 over seeds with the seed-to-seed spread, against the Doppler prior on the same pairs),
 the validation learning curves, EPE3D against the number of training pairs, and a
 one-line conclusion per factor."""
+
 from __future__ import annotations
 
 import shutil
@@ -24,16 +25,21 @@ def summarise(runs: list[dict]) -> dict:
     table = {}
     for key, rs in out.items():
         epe = np.array([r["val_epe3d_mm"] for r in rs])
-        table[key] = {"seeds": len(rs), "epe": float(epe.mean()), "spread": float(epe.max() - epe.min()),
-                      "doppler": float(np.mean([r["doppler_epe3d_mm"] for r in rs])),
-                      "ratio": float(np.mean([r["ratio_to_doppler"] for r in rs])),
-                      "strict": float(np.mean([r["val_acc3d_strict"] for r in rs])),
-                      "doppler_strict": float(np.mean([r["doppler_acc3d_strict"] for r in rs])),
-                      "p95": float(np.mean([r["val_point_p95_mm"] for r in rs])),
-                      "p99": float(np.mean([r["val_point_p99_mm"] for r in rs])),
-                      "train_ratio": float(np.mean([r.get("train_ratio_to_doppler", np.nan) for r in rs])),
-                      "pairs": rs[0]["train_pairs"], "epochs": rs[0]["epochs"],
-                      "scale": float(np.mean([r["output_scale"] for r in rs]))}
+        table[key] = {
+            "seeds": len(rs),
+            "epe": float(epe.mean()),
+            "spread": float(epe.max() - epe.min()),
+            "doppler": float(np.mean([r["doppler_epe3d_mm"] for r in rs])),
+            "ratio": float(np.mean([r["ratio_to_doppler"] for r in rs])),
+            "strict": float(np.mean([r["val_acc3d_strict"] for r in rs])),
+            "doppler_strict": float(np.mean([r["doppler_acc3d_strict"] for r in rs])),
+            "p95": float(np.mean([r["val_point_p95_mm"] for r in rs])),
+            "p99": float(np.mean([r["val_point_p99_mm"] for r in rs])),
+            "train_ratio": float(np.mean([r.get("train_ratio_to_doppler", np.nan) for r in rs])),
+            "pairs": rs[0]["train_pairs"],
+            "epochs": rs[0]["epochs"],
+            "scale": float(np.mean([r["output_scale"] for r in rs])),
+        }
         if all("val_seg_accuracy" in r for r in rs):
             table[key]["seg"] = float(np.mean([r["val_seg_accuracy"] for r in rs]))
         table[key].update(seed_mean_per_pair(rs))
@@ -47,8 +53,11 @@ def seed_mean_per_pair(rs: list[dict]) -> dict:
 
     per_pair = np.mean([r["val_epe_per_pair"] for r in rs], axis=0)
     subjects = [q for q, _ in rs[0]["val_pairs"]]
-    return {"per_pair": per_pair, "pairs_list": rs[0]["val_pairs"],
-            "ratio_ci95": paired_ratio_interval(per_pair, rs[0]["doppler_epe_per_pair"], subjects)}
+    return {
+        "per_pair": per_pair,
+        "pairs_list": rs[0]["val_pairs"],
+        "ratio_ci95": paired_ratio_interval(per_pair, rs[0]["doppler_epe_per_pair"], subjects),
+    }
 
 
 def paired_to_default(row: dict, default: dict) -> list[float] | None:
@@ -69,8 +78,9 @@ def conclusion(row: dict, default: dict) -> str:
     diff = row["epe"] - default["epe"]
     noise = max(row["spread"], default["spread"])
     paired = paired_to_default(row, default)
-    interval = ("" if paired is None else
-                f", paired interval [{paired[0]:+.2f}, {paired[1]:+.2f}] mm over validation subjects")
+    interval = (
+        "" if paired is None else f", paired interval [{paired[0]:+.2f}, {paired[1]:+.2f}] mm over validation subjects"
+    )
     if default["seeds"] < 2:
         return f"{diff:+.2f} mm against the default (one seed: no spread to judge it by{interval})"
     whose = " (one seed; the default's spread)" if row["seeds"] < 2 else ""
@@ -87,15 +97,22 @@ def default_per_subject(runs: list[dict]) -> list[str]:
     """The default's first seed per validation subject: its pairs, the prior's EPE3D and
     the model's ratio to it (the study keeps no zero-flow row, so no prior ÷ zero)."""
 
-
     run = next((r for r in runs if r["factor"] == "default" and "val_epe_per_pair" in r), None)
     if run is None:
         return []
-    rows = {name: [{"sequence": q, "k": k, "epe3d_mm": e} for (q, k), e in zip(run["val_pairs"], errs)]
-            for name, errs in (("DiFF", run["val_epe_per_pair"]), ("doppler", run["doppler_epe_per_pair"]))}
-    return ["## The default per validation subject", "",
-            f"Seed {run['seed']}: which people drive the default's mean (EPE3D ratio to the measured Doppler prior on "
-            "each subject's pairs).", "", *per_subject_rows(per_subject_table(rows)), ""]
+    rows = {
+        name: [{"sequence": q, "k": k, "epe3d_mm": e} for (q, k), e in zip(run["val_pairs"], errs)]
+        for name, errs in (("DiFF", run["val_epe_per_pair"]), ("doppler", run["doppler_epe_per_pair"]))
+    }
+    return [
+        "## The default per validation subject",
+        "",
+        f"Seed {run['seed']}: which people drive the default's mean (EPE3D ratio to the measured Doppler prior on "
+        "each subject's pairs).",
+        "",
+        *per_subject_rows(per_subject_table(rows)),
+        "",
+    ]
 
 
 def segmentation_summary(table: dict) -> list[str]:
@@ -103,8 +120,13 @@ def segmentation_summary(table: dict) -> list[str]:
     rows = [f"{setting}: {v['seg']:.1f} %" for (_, setting), v in table.items() if "seg" in v]
     if not rows:
         return []
-    return ["## Part labels", "", "Share of frame K's points whose predicted part is the annotation's, on the "
-            f"validation pairs (mean over seeds): {'; '.join(rows)}.", ""]
+    return [
+        "## Part labels",
+        "",
+        "Share of frame K's points whose predicted part is the annotation's, on the "
+        f"validation pairs (mean over seeds): {'; '.join(rows)}.",
+        "",
+    ]
 
 
 def ratio_text(v: dict) -> str:
@@ -119,19 +141,30 @@ def data_summary(table: dict) -> list[str]:
     """What the data rows say, from their numbers: the ratio to the prior against the
     number of training pairs, the fit on training pairs beside it, and the ideal radar."""
     default = default_row(table)
-    rows = sorted([(v["pairs"], v["ratio"], v["train_ratio"], setting) for (f, setting), v in table.items()
-                   if f.startswith("data: ")] + [(default["pairs"], default["ratio"], default["train_ratio"],
-                                                  "default")])
+    rows = sorted(
+        [
+            (v["pairs"], v["ratio"], v["train_ratio"], setting)
+            for (f, setting), v in table.items()
+            if f.startswith("data: ")
+        ]
+        + [(default["pairs"], default["ratio"], default["train_ratio"], "default")]
+    )
     if len(rows) < 2:
         return []
-    md = ["## What the data rows say", "",
-          "DiFF / Doppler prior on the shared validation subjects (on its own training pairs in brackets), by "
-          "training pairs: " + "; ".join(f"{pairs} pairs ({setting}): {r:.2f} ({t:.2f})"
-                                         for pairs, r, t, setting in rows) + "."]
+    md = [
+        "## What the data rows say",
+        "",
+        "DiFF / Doppler prior on the shared validation subjects (on its own training pairs in brackets), by "
+        "training pairs: "
+        + "; ".join(f"{pairs} pairs ({setting}): {r:.2f} ({t:.2f})" for pairs, r, t, setting in rows)
+        + ".",
+    ]
     ideal = table.get(("radar", "ideal radar (exact hits)"))
     if ideal:
-        md.append(f"With every ray hit at its exact position and velocity, DiFF is {ideal['ratio']:.2f}x its (exact) "
-                  f"prior, against {default['ratio']:.2f}x on the binned radar with the same subjects.")
+        md.append(
+            f"With every ray hit at its exact position and velocity, DiFF is {ideal['ratio']:.2f}x its (exact) "
+            f"prior, against {default['ratio']:.2f}x on the binned radar with the same subjects."
+        )
     return md + [""]
 
 
@@ -146,13 +179,12 @@ def curves_plot(runs: list[dict], out_png: Path) -> Path:
     for ax, factor in zip(axes.ravel(), factors):
         for r in (r for r in runs if r["factor"] in (factor, "default")):
             style = "--" if r["factor"] == "default" else "-"
-            ax.plot(np.array(r["samples_seen"]) / 1000, r["curve"], style, lw=1.2,
-                    label=f"{r['setting']} s{r['seed']}")
+            ax.plot(np.array(r["samples_seen"]) / 1000, r["curve"], style, lw=1.2, label=f"{r['setting']} s{r['seed']}")
         ax.set_title(factor, fontsize=9)
         ax.set_xlabel("samples seen (thousands)", fontsize=8)
         ax.set_ylabel("val EPE3D (mm)", fontsize=8)
         ax.legend(fontsize=6)
-    for ax in axes.ravel()[len(factors):]:
+    for ax in axes.ravel()[len(factors) :]:
         ax.axis("off")
     return save_figure(fig, out_png, 80)
 
@@ -163,8 +195,11 @@ def scaling_plot(table: dict, out_png: Path) -> Path:
 
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
-    rows = sorted((v["pairs"], v["epe"], v["doppler"], s.split(" subjects")[0] + "x" + s.split(" x ")[-1].split()[0])
-                  for (f, s), v in table.items() if f.startswith("data: "))
+    rows = sorted(
+        (v["pairs"], v["epe"], v["doppler"], s.split(" subjects")[0] + "x" + s.split(" x ")[-1].split()[0])
+        for (f, s), v in table.items()
+        if f.startswith("data: ")
+    )
     default = table.get(("default", "cpu config"))
     if default:
         rows.append((default["pairs"], default["epe"], default["doppler"], "default"))
@@ -196,55 +231,35 @@ def report_stem(data) -> str:
 def write_study_report(out: Path, runs: list[dict], data, publish: Path | None, commands=()) -> Path:
     """<stem>.md with one table and conclusion per factor, and the plots; with ``publish``,
     copies of them and of study.json (as <stem>.json) there."""
-
-
-
     stem = report_stem(data)
     table = summarise(runs)
-    default = default_row(table)
     curves = curves_plot(runs, out / f"{stem}_curves.png")
     scaling = scaling_plot(table, out / f"{stem}_scaling.png")
-    title = ("Temporal model study: what each part of temporal DiFF adds" if is_temporal(data.config) else
-             "Model study: what holds DiFF back against its Doppler prior")
-    md = [f"# {title}", "",
-          f"Made by `python -m pipelines.study --config {data.config} --radar {data.radar} "
-          f"--train-subjects {data.train_subjects} --frames {data.frames} "
-          f"--budget {data.sample_budget}` (seed {data.seed}); every run trains the `{data.config}` config with one "
-          "factor "
-          f"changed, for {data.sample_budget} training samples, and is scored on the validation split "
-          f"({data.val_subjects} unseen subjects; the test split is left to the benchmark). EPE3D is the mean over "
-          "seeds, spread is max - min over seeds, ratio is DiFF / the measured Doppler prior on the same pairs "
-          "(with its "
-          "paired 95 % interval over the validation subjects for runs that kept their per-pair errors); "
-          "train ratio is the same on training pairs (how far the model fits what it was trained on); "
-          "p95/p99 are per-point errors; scale is mean |prediction| / mean |ground truth|. "
-          + _validation_note(data), ""]
-    head = ("| setting | seeds | pairs | epochs | EPE3D (mm) | spread | Doppler prior | ratio | train ratio | "
-            "Strict % (prior) | p95 / p99 (mm) | scale | conclusion |")
-    for factor in dict.fromkeys(f for f, _ in table):
-        md += [f"## {factor}", "", head, "|" + "---|" * 13]
-        for (f, setting), v in table.items():
-            if f != factor:
-                continue
-            said = "the default" if f == "default" else conclusion(v, default)
-            md.append(f"| {setting} | {v['seeds']} | {v['pairs']} | {v['epochs']} | {v['epe']:.2f} | "
-                      f"{v['spread']:.2f} | {v['doppler']:.2f} | {ratio_text(v)} | {v['train_ratio']:.2f} | "
-                      f"{v['strict']:.2f} "
-                      f"({v['doppler_strict']:.2f}) | {v['p95']:.1f} / {v['p99']:.1f} | {v['scale']:.2f} | {said} |")
-        md.append("")
-    missing = [f"{f}: {label}" for f, settings in factors_for(data.config).items() for label, *_ in settings
-               if (f, label) not in table]
-    if missing:
-        md += ["## Not run yet", "", "The study is resumable; these settings have no run in this report: "
-               + "; ".join(missing) + ".", ""]
+    md = [*_study_intro(data), *_factor_tables(table), *_missing_rows(table, data)]
     if commands:
-        md += ["## Commands", "", "The invocations that made these runs, in order (each resumes the one before):", "",
-               "```", *commands, "```", ""]
+        md += [
+            "## Commands",
+            "",
+            "The invocations that made these runs, in order (each resumes the one before):",
+            "",
+            "```",
+            *commands,
+            "```",
+            "",
+        ]
     md += data_summary(table)
     md += segmentation_summary(table)
     md += default_per_subject(runs)
-    md += ["## Learning curves (validation)", "", f"![curves]({curves.name})", "",
-           "## EPE3D against training pairs", "", f"![scaling]({scaling.name})", ""]
+    md += [
+        "## Learning curves (validation)",
+        "",
+        f"![curves]({curves.name})",
+        "",
+        "## EPE3D against training pairs",
+        "",
+        f"![scaling]({scaling.name})",
+        "",
+    ]
     report = atomic_write(out / f"{stem}.md", "\n".join(md) + "\n")
     if publish:
         Path(publish).mkdir(parents=True, exist_ok=True)
@@ -254,16 +269,89 @@ def write_study_report(out: Path, runs: list[dict], data, publish: Path | None, 
     return report
 
 
+def _study_intro(data) -> list[str]:
+    """The study's title, the command that makes it and how to read its tables."""
+    title = (
+        "Temporal model study: what each part of temporal DiFF adds"
+        if is_temporal(data.config)
+        else "Model study: what holds DiFF back against its Doppler prior"
+    )
+    return [
+        f"# {title}",
+        "",
+        f"Made by `python -m pipelines.study --config {data.config} --radar {data.radar} "
+        f"--train-subjects {data.train_subjects} --frames {data.frames} "
+        f"--budget {data.sample_budget}` (seed {data.seed}); every run trains the `{data.config}` config with one "
+        "factor "
+        f"changed, for {data.sample_budget} training samples, and is scored on the validation split "
+        f"({data.val_subjects} unseen subjects; the test split is left to the benchmark). EPE3D is the mean over "
+        "seeds, spread is max - min over seeds, ratio is DiFF / the measured Doppler prior on the same pairs "
+        "(with its "
+        "paired 95 % interval over the validation subjects for runs that kept their per-pair errors); "
+        "train ratio is the same on training pairs (how far the model fits what it was trained on); "
+        "p95/p99 are per-point errors; scale is mean |prediction| / mean |ground truth|. " + _validation_note(data),
+        "",
+    ]
+
+
+def _factor_tables(table: dict) -> list[str]:
+    """One table per factor: its settings' numbers and the conclusion against the default."""
+    default = default_row(table)
+    head = (
+        "| setting | seeds | pairs | epochs | EPE3D (mm) | spread | Doppler prior | ratio | train ratio | "
+        "Strict % (prior) | p95 / p99 (mm) | scale | conclusion |"
+    )
+    md = []
+    for factor in dict.fromkeys(f for f, _ in table):
+        md += [f"## {factor}", "", head, "|" + "---|" * 13]
+        for (f, setting), v in table.items():
+            if f != factor:
+                continue
+            said = "the default" if f == "default" else conclusion(v, default)
+            md.append(
+                f"| {setting} | {v['seeds']} | {v['pairs']} | {v['epochs']} | {v['epe']:.2f} | "
+                f"{v['spread']:.2f} | {v['doppler']:.2f} | {ratio_text(v)} | {v['train_ratio']:.2f} | "
+                f"{v['strict']:.2f} "
+                f"({v['doppler_strict']:.2f}) | {v['p95']:.1f} / {v['p99']:.1f} | {v['scale']:.2f} | {said} |"
+            )
+        md.append("")
+    return md
+
+
+def _missing_rows(table: dict, data) -> list[str]:
+    """The settings of the study's factors that have no run yet."""
+    missing = [
+        f"{f}: {label}"
+        for f, settings in factors_for(data.config).items()
+        for label, *_ in settings
+        if (f, label) not in table
+    ]
+    if not missing:
+        return []
+    return [
+        "## Not run yet",
+        "",
+        "The study is resumable; these settings have no run in this report: " + "; ".join(missing) + ".",
+        "",
+    ]
+
+
 def _validation_note(data) -> str:
     """How far the rows of different datasets compare."""
 
     if is_temporal(data.config):
-        return (f"Every run trains on the same data and is scored on the same {data.val_subjects} validation "
-                f"subjects ({data.val_frames} frames each), with the window the run's own config reads.")
+        return (
+            f"Every run trains on the same data and is scored on the same {data.val_subjects} validation "
+            f"subjects ({data.val_frames} frames each), with the window the run's own config reads."
+        )
     if getattr(data, "val_frames", None):
-        return (f"Every dataset shares the same {data.val_subjects} validation subjects ({data.val_frames} frames "
-                "each), so the 'data: ...' rows compare directly with the default; the 'radar' row is scored on the "
-                "ideal-radar copy of those subjects: compare its ratio to its own prior.")
-    return ("Settings of the factors 'data: ...' and 'radar' are scored on their own dataset's validation subjects: "
-            "compare their ratio to the prior, not their EPE3D, with the default (their conclusion column compares "
-            "EPE3D and says little).")
+        return (
+            f"Every dataset shares the same {data.val_subjects} validation subjects ({data.val_frames} frames "
+            "each), so the 'data: ...' rows compare directly with the default; the 'radar' row is scored on the "
+            "ideal-radar copy of those subjects: compare its ratio to its own prior."
+        )
+    return (
+        "Settings of the factors 'data: ...' and 'radar' are scored on their own dataset's validation subjects: "
+        "compare their ratio to the prior, not their EPE3D, with the default (their conclusion column compares "
+        "EPE3D and says little)."
+    )

@@ -6,6 +6,7 @@ configs' windows (``diff_model.config.CAUSAL_WINDOW``, ``CENTRED_WINDOW``).
 
 Compute (``window_curve``) and render (``window_rows``) are apart.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -35,23 +36,41 @@ def window_curve(shards: Path, split: str = "val", parts: int = 20, max_samples:
     out = {"split": split}
     for protocol, lengths in (("causal", CAUSAL_LENGTHS), ("centred", CENTRED_LENGTHS)):
         preds = {n: PartTrack(window_offsets(protocol, n), parts) for n in lengths}
-        res = evaluate({**{str(n): p for n, p in preds.items()}, "doppler": DopplerPrior()}, shards, split,
-                       progress=False, max_samples=max_samples, spread=True, warmup=0)
+        res = evaluate(
+            {**{str(n): p for n, p in preds.items()}, "doppler": DopplerPrior()},
+            shards,
+            split,
+            progress=False,
+            max_samples=max_samples,
+            spread=True,
+            warmup=0,
+        )
         prior = res["doppler"]["aggregate"]["epe3d_mm"]
-        out[protocol] = [{"frames": n, "offsets": list(preds[n].window_offsets),
-                          "epe3d_mm": res[str(n)]["aggregate"]["epe3d_mm"],
-                          "ratio_to_prior": res[str(n)]["aggregate"]["epe3d_mm"] / prior} for n in lengths]
+        out[protocol] = [
+            {
+                "frames": n,
+                "offsets": list(preds[n].window_offsets),
+                "epe3d_mm": res[str(n)]["aggregate"]["epe3d_mm"],
+                "ratio_to_prior": res[str(n)]["aggregate"]["epe3d_mm"] / prior,
+            }
+            for n in lengths
+        ]
         out["pairs"] = res["doppler"]["aggregate"]["samples"]
     return out
 
 
 def window_rows(curve: dict) -> list[str]:
     """The report's table of ``window_curve``."""
-    md = ["### The part track's window (oracle labels)", "",
-          f"The hand-built part track on the annotation's own labels, on the {curve['pairs']} pairs of the "
-          f"`{curve['split']}` split (validation subjects), as a ratio to the measured Doppler prior: what the track "
-          "start could give with perfect labels. The temporal configs' windows were chosen from it.", "",
-          "| frames | causal ÷ prior | centred ÷ prior |", "|---|---|---|"]
+    md = [
+        "### The part track's window (oracle labels)",
+        "",
+        f"The hand-built part track on the annotation's own labels, on the {curve['pairs']} pairs of the "
+        f"`{curve['split']}` split (validation subjects), as a ratio to the measured Doppler prior: what the track "
+        "start could give with perfect labels. The temporal configs' windows were chosen from it.",
+        "",
+        "| frames | causal ÷ prior | centred ÷ prior |",
+        "|---|---|---|",
+    ]
     causal = {r["frames"]: r["ratio_to_prior"] for r in curve["causal"]}
     centred = {r["frames"]: r["ratio_to_prior"] for r in curve["centred"]}
     for n in sorted(set(causal) | set(centred)):

@@ -5,6 +5,7 @@ with a scale fitted on the validation subjects (never on the test subjects).
 Compute (``spread_study`` -> a dict for results.json) and render (``spread_rows``,
 ``reliability_plot``) are apart: the report is rebuilt from results.json alone.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -26,14 +27,23 @@ def spread_study(model, cfg, shards: Path, samples=SPREAD_SAMPLES, pairs: int = 
     from diff_model.methods import predictor_for
 
     k_max = max(samples)
-    val = evaluate({"val": predictor_for(model, cfg, "doppler", samples=k_max)}, shards, "val", progress=False,
-                   max_samples=pairs, spread=True, warmup=0)
+    val = evaluate(
+        {"val": predictor_for(model, cfg, "doppler", samples=k_max)},
+        shards,
+        "val",
+        progress=False,
+        max_samples=pairs,
+        spread=True,
+        warmup=0,
+    )
     scale = val["val"]["aggregate"]["uncertainty"]["median_calibration_factor"]
     preds = {f"K={k}": predictor_for(model, cfg, "doppler", samples=k) for k in samples}
     preds["calibrated"] = predictor_for(model, cfg, "doppler", samples=k_max, spread_scale=scale or 1.0)
     res = evaluate(preds, shards, "test", progress=False, max_samples=pairs, spread=True, warmup=1)
-    rows = {name: {key: r["aggregate"].get(key) for key in ("epe3d_mm", "acc3d_strict", "time_ms", "uncertainty")}
-            for name, r in res.items()}
+    rows = {
+        name: {key: r["aggregate"].get(key) for key in ("epe3d_mm", "acc3d_strict", "time_ms", "uncertainty")}
+        for name, r in res.items()
+    }
     return {"pairs": pairs, "sigma_m": cfg.sigma, "samples": list(samples), "val_scale": scale, "rows": rows}
 
 
@@ -41,9 +51,10 @@ def reliability_plot(study: dict, out_png: Path) -> Path:
     """Observed against nominal coverage of the spread's balls, raw and calibrated."""
 
     k_max = f"K={max(study['samples'])}"
-    curves = {label: study["rows"][name]["uncertainty"]["reliability"]
-              for name, label in ((k_max, "raw spread"), ("calibrated", f"x {study['val_scale']:.2f} (fitted on "
-                                                                        "validation)"))}
+    curves = {
+        label: study["rows"][name]["uncertainty"]["reliability"]
+        for name, label in ((k_max, "raw spread"), ("calibrated", f"x {study['val_scale']:.2f} (fitted on validation)"))
+    }
     return plot(curves, out_png, "observed coverage, test subjects")
 
 
@@ -52,29 +63,42 @@ def spread_rows(study: dict, plot_name: str) -> list[str]:
     rows = study["rows"]
     one = rows["K=1"]["epe3d_mm"]
     k_max = f"K={max(study['samples'])}"
-    md = ["## DiFF's spread over several starts", "",
-          f"Each pair run from K noisy starts S_0 = prior + N(0, σ²), σ = {study['sigma_m'] * 1000:.0f} mm (the "
-          "training noise), the prediction their mean, on "
-          f"{study['pairs']} test pairs evenly spaced (and as many validation pairs for the scale):", "",
-          "| starts | EPE3D of the mean (mm) | ÷ one sample | time (ms per pair) |", "|---|---|---|---|"]
+    md = [
+        "## DiFF's spread over several starts",
+        "",
+        f"Each pair run from K noisy starts S_0 = prior + N(0, σ²), σ = {study['sigma_m'] * 1000:.0f} mm (the "
+        "training noise), the prediction their mean, on "
+        f"{study['pairs']} test pairs evenly spaced (and as many validation pairs for the scale):",
+        "",
+        "| starts | EPE3D of the mean (mm) | ÷ one sample | time (ms per pair) |",
+        "|---|---|---|---|",
+    ]
     for k in study["samples"]:
         r = rows[f"K={k}"]
         label = "1 (the prior itself, no noise: the default)" if k == 1 else str(k)
         md.append(f"| {label} | {r['epe3d_mm']:.2f} | {r['epe3d_mm'] / one:.3f} | {r['time_ms']:.0f} |")
-    md += ["", "| spread at " + k_max.replace("K=", "K = ") + " | median radius (mm) | within 1σ (nominal) | "
-           "within 2σ (nominal) | AUROC, Acc3D Strict failures |", "|---|---|---|---|---|"]
+    md += [
+        "",
+        "| spread at " + k_max.replace("K=", "K = ") + " | median radius (mm) | within 1σ (nominal) | "
+        "within 2σ (nominal) | AUROC, Acc3D Strict failures |",
+        "|---|---|---|---|---|",
+    ]
     for name, label in ((k_max, "raw"), ("calibrated", f"× {study['val_scale']:.2f}, fitted on validation")):
         u = rows[name]["uncertainty"]
         c1, c2 = u["coverage"]["1sigma"], u["coverage"]["2sigma"]
         auroc = "–" if u["auroc_strict_failure"] is None else f"{u['auroc_strict_failure']:.2f}"
-        md.append(f"| {label} | {u['radius_median_mm'] * u['scale']:.3f} | {c1['observed'] * 100:.1f} % "
-                  f"({c1['nominal'] * 100:.1f} %) | {c2['observed'] * 100:.1f} % ({c2['nominal'] * 100:.1f} %) | "
-                  f"{auroc} ({u['strict_failures']} points) |")
+        md.append(
+            f"| {label} | {u['radius_median_mm'] * u['scale']:.3f} | {c1['observed'] * 100:.1f} % "
+            f"({c1['nominal'] * 100:.1f} %) | {c2['observed'] * 100:.1f} % ({c2['nominal'] * 100:.1f} %) | "
+            f"{auroc} ({u['strict_failures']} points) |"
+        )
     raw = rows[k_max]["uncertainty"]["coverage"]["2sigma"]
     if raw["observed"] < raw["nominal"] - 0.1:
-        md += ["",
-               f"The raw spread is too small to be calibrated: only {raw['observed'] * 100:.1f} % of true flows lie "
-               f"within its 2σ ball against {raw['nominal'] * 100:.1f} % nominal. The learned field pulls the starts "
-               "together. Multiply it by the factor fitted on the validation subjects (`diff-model eval --samples K "
-               "--split val` prints it; `--spread-scale` applies it)."]
+        md += [
+            "",
+            f"The raw spread is too small to be calibrated: only {raw['observed'] * 100:.1f} % of true flows lie "
+            f"within its 2σ ball against {raw['nominal'] * 100:.1f} % nominal. The learned field pulls the starts "
+            "together. Multiply it by the factor fitted on the validation subjects (`diff-model eval --samples K "
+            "--split val` prints it; `--spread-scale` applies it).",
+        ]
     return md + ["", f"![reliability]({plot_name})", ""]

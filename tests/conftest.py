@@ -34,10 +34,14 @@ def write_frame(seq_dir, k, n_points=50, rng=None, vertices=None, joints=None, p
     (seq_dir / "mesh").mkdir(parents=True, exist_ok=True)
     radar = rng.normal(size=(n_points, 6)).astype(np.float32).astype(np.float64)
     np.save(seq_dir / "radar" / f"frame_{k}.npy", radar)
-    np.savez(seq_dir / "mesh" / f"frame_{k}.npz",
-             pose=np.zeros(69) if pose is None else pose, pose_hand=np.zeros(90), shape=np.zeros(16),
-             vertices=rng.normal(size=(10475, 3)) if vertices is None else vertices,
-             joints=rng.normal(size=(55, 3)) if joints is None else joints)
+    np.savez(
+        seq_dir / "mesh" / f"frame_{k}.npz",
+        pose=np.zeros(69) if pose is None else pose,
+        pose_hand=np.zeros(90),
+        shape=np.zeros(16),
+        vertices=rng.normal(size=(10475, 3)) if vertices is None else vertices,
+        joints=rng.normal(size=(55, 3)) if joints is None else joints,
+    )
     (seq_dir / "calib.txt").write_text(repr({"kinect_master": {"R": np.eye(3).tolist(), "t": [0, 0, 0]}}) + "\n")
     return radar
 
@@ -85,6 +89,29 @@ def torchrun_train(shards, config: dict, out, port: int, tmp_path):
     cfg = tmp_path / "torchrun_cfg.json"
     cfg.write_text(json.dumps(config))
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    return subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",
-                           str(port), "-m", "diff_model.cli", "train", "--shards", str(shards), "--config", str(cfg),
-                           "--out", str(out), "--device", "cpu"], env=env, capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--nproc_per_node",
+            "2",
+            "--master_port",
+            str(port),
+            "-m",
+            "diff_model.cli",
+            "train",
+            "--shards",
+            str(shards),
+            "--config",
+            str(cfg),
+            "--out",
+            str(out),
+            "--device",
+            "cpu",
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )

@@ -37,10 +37,12 @@ def _moved(mesh: MeshFrame, R, t):
     pelvis_rest = mesh.joints[0] - mesh.transl  # transl is not the pelvis
     root = sk.rotation_to_axis_angle(R @ sk.rodrigues(mesh.root_orient))
     transl = R @ mesh.joints[0] + t - pelvis_rest
-    return dataclasses.replace(mesh, transl=transl, root_orient=root, vertices=mesh.vertices @ R.T + t,
-                               joints=mesh.joints @ R.T + t)
+    return dataclasses.replace(
+        mesh, transl=transl, root_orient=root, vertices=mesh.vertices @ R.T + t, joints=mesh.joints @ R.T + t
+    )
 
 
+@pytest.mark.slow
 def test_point_segment_distance_matches_brute_force():
     rng = np.random.default_rng(1)
     P, A, B = rng.normal(size=(300, 3)), rng.normal(size=(20, 3)), rng.normal(size=(20, 3))
@@ -84,7 +86,7 @@ def test_part_residual_equals_per_vertex_formula(synth_root):
     for p in range(sk.NUM_PARTS):
         sel = vp == p
         d = apply_transform(pt.transforms[p], a.vertices[sel]) - b.vertices[sel]
-        assert np.isclose(pt.residual_mm[p], np.sqrt(np.mean(np.sum(d ** 2, axis=1))) * 1000, rtol=1e-9)
+        assert np.isclose(pt.residual_mm[p], np.sqrt(np.mean(np.sum(d**2, axis=1))) * 1000, rtol=1e-9)
     vp2 = vp.copy()
     vp2[vp2 == sk.PART_NAMES.index("neck")] = sk.PART_NAMES.index("head")
     vp2[:5] = sk.PART_NAMES.index("neck")
@@ -138,15 +140,21 @@ def test_articulated_forearm_moves_only_forearm_and_hand(synth_root):
         body = base.body_pose.copy()
         body[sk.JOINT_NAMES.index("left_elbow") - 1] = elbow
         f = lambda x: torch.as_tensor(np.asarray(x).reshape(1, -1), dtype=torch.float64)  # noqa: E731
-        out = model.to(torch.float64)(betas=f(base.betas), global_orient=f(base.root_orient), body_pose=f(body),
-                                      transl=f(base.transl), left_hand_pose=torch.zeros(1, 45, dtype=torch.float64),
-                                      right_hand_pose=torch.zeros(1, 45, dtype=torch.float64),
-                                      jaw_pose=torch.zeros(1, 3, dtype=torch.float64),
-                                      leye_pose=torch.zeros(1, 3, dtype=torch.float64),
-                                      reye_pose=torch.zeros(1, 3, dtype=torch.float64),
-                                      expression=torch.zeros(1, 10, dtype=torch.float64))
-        return dataclasses.replace(base, body_pose=body, vertices=out.vertices[0].detach().numpy(),
-                                   joints=out.joints[0, :55].detach().numpy())
+        out = model.to(torch.float64)(
+            betas=f(base.betas),
+            global_orient=f(base.root_orient),
+            body_pose=f(body),
+            transl=f(base.transl),
+            left_hand_pose=torch.zeros(1, 45, dtype=torch.float64),
+            right_hand_pose=torch.zeros(1, 45, dtype=torch.float64),
+            jaw_pose=torch.zeros(1, 3, dtype=torch.float64),
+            leye_pose=torch.zeros(1, 3, dtype=torch.float64),
+            reye_pose=torch.zeros(1, 3, dtype=torch.float64),
+            expression=torch.zeros(1, 10, dtype=torch.float64),
+        )
+        return dataclasses.replace(
+            base, body_pose=body, vertices=out.vertices[0].detach().numpy(), joints=out.joints[0, :55].detach().numpy()
+        )
 
     a, b = pose([0.0, -0.2, 0.0]), pose([0.0, -0.9, 0.3])
     pt = solve_part_transforms(a, b, "kinematic")
@@ -171,7 +179,7 @@ def test_kinematic_and_kabsch_agree_on_procedural_body(synth_root):
             # compare the motion of the part's own vertices, which is what the flow uses
             va = a.vertices[vp == p]
             d = apply_transform(kin.transforms[p], va) - apply_transform(kab.transforms[p], va)
-            assert np.sqrt(np.mean(np.sum(d ** 2, axis=1))) * 1000 < 5.0
+            assert np.sqrt(np.mean(np.sum(d**2, axis=1))) * 1000 < 5.0
 
 
 def test_kabsch_marks_small_parts_invalid(synth_root):
@@ -258,7 +266,8 @@ def test_flow_rules_in_prepare(synth_root, tmp_path):
     assert np.allclose(m["flow"], r["flow_mesh"]) and m["flow_valid"].all()
     assert not np.allclose(r["flow"], m["flow"])
     w_one = blend_flow(r["flow"], m["flow"], np.full(len(r["flow"]), 1.0))
-    assert np.allclose(w_one, r["flow"]) and np.allclose(blend_flow(r["flow"], m["flow"], np.zeros(len(r["flow"]))),
-                                                         m["flow"])
+    assert np.allclose(w_one, r["flow"]) and np.allclose(
+        blend_flow(r["flow"], m["flow"], np.zeros(len(r["flow"]))), m["flow"]
+    )
     with pytest.raises(ValueError, match="unknown flow rule"):
         AnnotateConfig(flow="magic")

@@ -1,5 +1,6 @@
 """Every command-line default that restates a config dataclass field equals that field's
 default, so that the two cannot drift apart."""
+
 from dataclasses import MISSING, fields
 
 import click
@@ -30,8 +31,9 @@ def _same(option_default, field_default) -> bool:
     """Equal once the option's text or list form is read as the field's type."""
     if isinstance(field_default, tuple):
         parts = option_default.split(",") if isinstance(option_default, str) else option_default
-        return tuple(type(f)(o) for o, f in zip(parts, field_default)) == field_default and \
-            len(parts) == len(field_default)
+        return tuple(type(f)(o) for o, f in zip(parts, field_default)) == field_default and len(parts) == len(
+            field_default
+        )
     if isinstance(field_default, float) and isinstance(option_default, str):
         return float(option_default) == field_default
     return option_default == field_default

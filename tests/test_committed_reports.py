@@ -1,5 +1,6 @@
 """The committed reports are rendered from their committed results files alone: the
 renderer (``python -m pipelines.report``) rebuilds each one byte for byte."""
+
 import shutil
 from pathlib import Path
 
@@ -10,9 +11,11 @@ from pipelines.report import main as render_main
 
 RESULTS = Path(__file__).resolve().parents[1] / "pipelines" / "results"
 #: results file -> the report it renders, both committed
-COMMITTED = {"temporal/results.json": "temporal/report.md",
-             "temporal/study_cpu-t-centred.json": "temporal/study_cpu-t-centred.md",
-             "study.json": "study.md"}
+COMMITTED = {
+    "temporal/results.json": "temporal/report.md",
+    "temporal/study_cpu-t-centred.json": "temporal/study_cpu-t-centred.md",
+    "study.json": "study.md",
+}
 
 
 @pytest.mark.parametrize("results, report", COMMITTED.items(), ids=list(COMMITTED))

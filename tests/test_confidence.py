@@ -1,5 +1,6 @@
 """Ground-truth confidence: the error bound against hand-built rotations and offsets, the
 label margin against brute-force distances, the shards' new fields and their readers."""
+
 import json
 import shutil
 from dataclasses import replace
@@ -16,13 +17,7 @@ from diff_model.metrics import TRUSTED_BOUND_M
 from mmflow_data import skeleton as sk
 from mmflow_data.annotate import label_margin_of, point_segment_distance
 from mmflow_data.cli import main
-from mmflow_data.confidence import (
-    LABEL_RISK_MARGIN_M,
-    gt_error_bound,
-    label_margin,
-    offset_radius_m,
-    rotation_angle,
-)
+from mmflow_data.confidence import LABEL_RISK_MARGIN_M, gt_error_bound, label_margin, offset_radius_m, rotation_angle
 from mmflow_data.errors import UserError
 from mmflow_data.export import ExportConfig, export
 from mmflow_data.mmbody import MmBodyRoot
@@ -66,8 +61,9 @@ def test_bound_adds_skin_and_the_rival_parts_motion_only_near_another_part():
     valid = np.array([True, True])
     b = gt_error_bound(y, np.zeros(3, np.int64), T, valid, np.array([0.002, 0.0]), margin, np.array([1, 1, 0]))
     assert np.allclose(b, [0.002 + 0.01, 0.002, 0.002])  # no rotation: skin, plus the rival's 1 cm where near
-    b = gt_error_bound(y, np.zeros(3, np.int64), T, np.array([False, True]), np.array([0.002, 0.0]), margin,
-                       np.array([1, 1, 0]))
+    b = gt_error_bound(
+        y, np.zeros(3, np.int64), T, np.array([False, True]), np.array([0.002, 0.0]), margin, np.array([1, 1, 0])
+    )
     assert np.all(b == 0.0)  # an invalid part has no flow to bound
 
 
@@ -109,7 +105,6 @@ def test_prepare_writes_both_fields_with_units_and_the_crop_margin_is_the_skelet
 
 
 def test_mesh_and_blend_rules_write_no_bound(synth_root, tmp_path):
-
 
     cfg = PrepareConfig()
     seq = MmBodyRoot(synth_root).sequences[0]
@@ -199,19 +194,32 @@ def test_both_exports_carry_the_confidence_fields(shard_dir, tmp_path):
 
 def test_inspect_colours_returns_by_the_bound(synth_root, tmp_path):
 
-
     seq = synth_root / "train" / "sequence_0"
-    r = CliRunner().invoke(main, ["inspect", str(seq), "--frame", "2", "--plot", str(tmp_path / "b.png"),
-                                  "--colour-by", "gt_error_bound_m"])
+    r = CliRunner().invoke(
+        main,
+        ["inspect", str(seq), "--frame", "2", "--plot", str(tmp_path / "b.png"), "--colour-by", "gt_error_bound_m"],
+    )
     assert r.exit_code == 0, r.output
     assert (tmp_path / "b.png").stat().st_size > 10000
-    r = CliRunner().invoke(main, ["inspect", str(seq), "--frame", "2", "--plot", str(tmp_path / "m.png"),
-                                  "--colour-by", "gt_error_bound_m", "--flow", "mesh"])
+    r = CliRunner().invoke(
+        main,
+        [
+            "inspect",
+            str(seq),
+            "--frame",
+            "2",
+            "--plot",
+            str(tmp_path / "m.png"),
+            "--colour-by",
+            "gt_error_bound_m",
+            "--flow",
+            "mesh",
+        ],
+    )
     assert r.exit_code != 0 and "rigid flow rule only" in r.output and "Traceback" not in r.output
 
 
 def test_stats_command_prints_the_bound_and_its_coverage(shard_dir):
-
 
     r = CliRunner().invoke(main, ["stats", str(shard_dir), "--fidelity-pairs", "0"])
     assert r.exit_code == 0, r.output

@@ -1,6 +1,7 @@
 """Hostile and careless input: each case gives correct output or one clear line and a
 non-zero exit, runs nothing it loads, writes nothing outside its output folder, and
 loses nothing."""
+
 import json
 import os
 import shutil
@@ -73,9 +74,11 @@ def test_hostile_checkpoint_runs_nothing(shard_dir, run_dir, tmp_path):
     state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
     state["extra"] = Payload(marker)
     torch.save(state, evil)
-    for args in (["eval", "--shards", str(shard_dir), "--ckpt", str(evil)],
-                 ["predict", "--ckpt", str(evil), str(next(shard_dir.rglob("*.h5"))), "--frame", "0"],
-                 ["train", "--shards", str(shard_dir), "--config", "tiny", "--out", str(evil.parent), "--resume"]):
+    for args in (
+        ["eval", "--shards", str(shard_dir), "--ckpt", str(evil)],
+        ["predict", "--ckpt", str(evil), str(next(shard_dir.rglob("*.h5"))), "--frame", "0"],
+        ["train", "--shards", str(shard_dir), "--config", "tiny", "--out", str(evil.parent), "--resume"],
+    ):
         one_line_error(CliRunner().invoke(dm, args), evil, "refused")
     assert not marker.exists()
 
@@ -85,12 +88,16 @@ def test_old_checkpoints_and_ones_without_config_are_refused(shard_dir, run_dir,
     old = dict(state)
     old.pop("format")
     torch.save(old, tmp_path / "old.pt")
-    one_line_error(CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(tmp_path / "old.pt")]),
-                   "older version")
+    one_line_error(
+        CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(tmp_path / "old.pt")]),
+        "older version",
+    )
     bare = {k: v for k, v in state.items() if k != "config"}
     torch.save(bare, tmp_path / "bare.pt")
-    one_line_error(CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(tmp_path / "bare.pt")]),
-                   "no model weights or config")
+    one_line_error(
+        CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(tmp_path / "bare.pt")]),
+        "no model weights or config",
+    )
 
 
 @pytest.mark.parametrize("name", ["../elsewhere", "/tmp/absolute_split", "a/../../b"])
@@ -122,6 +129,7 @@ def test_a_second_writer_is_refused_and_the_first_keeps_whole_shards(synth_root,
     assert all(redo_reason(p) is None for p in out.rglob("*.h5"))
 
 
+@pytest.mark.slow
 def test_two_prepare_processes_never_corrupt_a_shard(synth_root, tmp_path):
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "mmflow_data.cli", "prepare", str(synth_root), str(out)]
@@ -164,8 +172,12 @@ def test_a_nonfinite_loss_stops_training_naming_the_samples(own_shards, tmp_path
     with h5py.File(shard, "r+") as f:
         f["prior_radial"][:] = np.nan
     with pytest.raises(Exception, match=r"non-finite loss .* train/sequence_0@\d"):
-        train(own_shards, replace(TINY, max_train_samples=None, batch_size=16), tmp_path / "run",
-              RunOptions(progress=False))
+        train(
+            own_shards,
+            replace(TINY, max_train_samples=None, batch_size=16),
+            tmp_path / "run",
+            RunOptions(progress=False),
+        )
 
 
 @pytest.mark.slow
@@ -191,8 +203,12 @@ def test_prepare_redoes_shards_of_another_config_and_says_so(synth_root, own_sha
 
 def test_inspect_of_a_shard_uses_its_own_config(synth_root, tmp_path):
     out = tmp_path / "out"
-    prepare(synth_root, out, PrepareConfig(annotate=replace(PrepareConfig().annotate, solver="kabsch", radius_m=0.3)),
-            progress=False)
+    prepare(
+        synth_root,
+        out,
+        PrepareConfig(annotate=replace(PrepareConfig().annotate, solver="kabsch", radius_m=0.3)),
+        progress=False,
+    )
     shard = out / "train" / "train" / "sequence_0.h5"
     sf = ShardFile(shard)
     n = sf.count(2)
@@ -206,20 +222,25 @@ def test_inspect_of_a_shard_uses_its_own_config(synth_root, tmp_path):
 def test_a_split_file_naming_missing_sequences_is_an_error(synth_root, tmp_path):
     split = tmp_path / "s.json"
     split.write_text(json.dumps({"train/sequence_9": "train"}))
-    one_line_error(CliRunner().invoke(mm, ["prepare", str(synth_root), str(tmp_path / "o"), "--split", str(split)]),
-                   "train/sequence_9")
+    one_line_error(
+        CliRunner().invoke(mm, ["prepare", str(synth_root), str(tmp_path / "o"), "--split", str(split)]),
+        "train/sequence_9",
+    )
 
 
-@pytest.mark.parametrize("opt,value,needle", [("--radius-m", "nan", "--radius-m"), ("--fps", "0", "--fps"),
-                                               ("--radius-m", "-1", "--radius-m")])
+@pytest.mark.parametrize(
+    "opt,value,needle",
+    [("--radius-m", "nan", "--radius-m"), ("--fps", "0", "--fps"), ("--radius-m", "-1", "--radius-m")],
+)
 def test_bad_annotation_options(synth_root, tmp_path, opt, value, needle):
     one_line_error(CliRunner().invoke(mm, ["prepare", str(synth_root), str(tmp_path / "o"), opt, value]), needle)
 
 
 def test_eval_steps_must_be_positive(shard_dir, run_dir):
     for steps in ("0", "-2"):
-        r = CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(run_dir / "checkpoint.pt"),
-                                    "--steps", steps])
+        r = CliRunner().invoke(
+            dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(run_dir / "checkpoint.pt"), "--steps", steps]
+        )
         assert r.exit_code == 2 and "--steps" in r.output and "Traceback" not in r.output
 
 
@@ -274,10 +295,12 @@ def test_a_missing_dataset_is_named_everywhere(synth_root, own_shards, run_dir, 
     shard = own_shards / "train" / "train" / "sequence_0.h5"
     with h5py.File(shard, "r+") as f:
         del f["flow"]
-    for runner, args in ((mm, ["stats", str(own_shards)]), (mm, ["export", str(own_shards), str(tmp_path / "x")]),
-                         (dm, ["train", "--shards", str(own_shards), "--config", "tiny", "--out", str(tmp_path / "r")]),
-                         (dm, ["eval", "--shards", str(own_shards), "--ckpt", str(run_dir / "checkpoint.pt"),
-                               "--split", "train"])):
+    for runner, args in (
+        (mm, ["stats", str(own_shards)]),
+        (mm, ["export", str(own_shards), str(tmp_path / "x")]),
+        (dm, ["train", "--shards", str(own_shards), "--config", "tiny", "--out", str(tmp_path / "r")]),
+        (dm, ["eval", "--shards", str(own_shards), "--ckpt", str(run_dir / "checkpoint.pt"), "--split", "train"]),
+    ):
         one_line_error(CliRunner().invoke(runner, args), "dataset 'flow' is missing")
     r = CliRunner().invoke(mm, ["prepare", str(synth_root), str(own_shards)])
     assert r.exit_code == 0 and redo_reason(shard) is None
@@ -285,15 +308,17 @@ def test_a_missing_dataset_is_named_everywhere(synth_root, own_shards, run_dir, 
 
 @pytest.mark.slow
 def test_train_epochs_zero_and_a_finished_resume(shard_dir, run_dir, tmp_path):
-    r = CliRunner().invoke(dm, ["train", "--shards", str(shard_dir), "--config", "tiny", "--out", str(tmp_path / "r"),
-                                "--epochs", "0"])
+    r = CliRunner().invoke(
+        dm, ["train", "--shards", str(shard_dir), "--config", "tiny", "--out", str(tmp_path / "r"), "--epochs", "0"]
+    )
     assert r.exit_code == 2 and "--epochs" in r.output
     run = tmp_path / "done"
     shutil.copytree(run_dir, run)
     cfg = tmp_path / "c.json"
     cfg.write_text(json.dumps({"name": "tiny", "epochs": 1, "max_train_samples": 4}))
-    r = CliRunner().invoke(dm, ["train", "--shards", str(shard_dir), "--config", str(cfg), "--out", str(run),
-                                "--resume"])
+    r = CliRunner().invoke(
+        dm, ["train", "--shards", str(shard_dir), "--config", str(cfg), "--out", str(run), "--resume"]
+    )
     assert r.exit_code == 0 and "already trained to epoch 1 of 1" in r.output and "nan" not in r.output
 
 
@@ -327,35 +352,57 @@ def test_garbage_shards_under_eval_and_inspect(own_shards, run_dir, content):
     shard = own_shards / "test" / "test" / "lab1" / "sequence_0.h5"
     shard.write_bytes(content)
     one_line_error(CliRunner().invoke(mm, ["inspect", str(shard), "--frame", "1"]), shard)
-    one_line_error(CliRunner().invoke(dm, ["eval", "--shards", str(own_shards), "--ckpt",
-                                           str(run_dir / "checkpoint.pt")]), shard)
+    one_line_error(
+        CliRunner().invoke(dm, ["eval", "--shards", str(own_shards), "--ckpt", str(run_dir / "checkpoint.pt")]), shard
+    )
 
 
 @pytest.mark.parametrize("index", ["[1, 2]", '{"samples": [{"split": 3}]}', '{"samples": "x"}', "\xff\xfe"])
 def test_bad_indexes(own_shards, tmp_path, index):
     (own_shards / "index.json").write_text(index, encoding="latin-1")
-    for runner, args in ((mm, ["stats", str(own_shards)]), (mm, ["export", str(own_shards), str(tmp_path / "x")]),
-                         (dm, ["train", "--shards", str(own_shards), "--config", "tiny", "--out",
-                               str(tmp_path / "r")])):
+    for runner, args in (
+        (mm, ["stats", str(own_shards)]),
+        (mm, ["export", str(own_shards), str(tmp_path / "x")]),
+        (dm, ["train", "--shards", str(own_shards), "--config", "tiny", "--out", str(tmp_path / "r")]),
+    ):
         one_line_error(CliRunner().invoke(runner, args), "index.json")
 
 
-@pytest.mark.parametrize("cfg,needle", [({"epochs": "two"}, "epochs"), ({"model": 5}, "model"),
-                                        ({"batch_size": 0}, "batch_size"), ({"lr": -1}, "lr"),
-                                        ({"model": {"heads": 3}}, "heads")])
+@pytest.mark.parametrize(
+    "cfg,needle",
+    [
+        ({"epochs": "two"}, "epochs"),
+        ({"model": 5}, "model"),
+        ({"batch_size": 0}, "batch_size"),
+        ({"lr": -1}, "lr"),
+        ({"model": {"heads": 3}}, "heads"),
+    ],
+)
 def test_bad_config_values(shard_dir, tmp_path, cfg, needle):
     f = tmp_path / "c.json"
     f.write_text(json.dumps(cfg))
-    one_line_error(CliRunner().invoke(dm, ["train", "--shards", str(shard_dir), "--config", str(f), "--out",
-                                           str(tmp_path / "r")]), needle)
+    one_line_error(
+        CliRunner().invoke(dm, ["train", "--shards", str(shard_dir), "--config", str(f), "--out", str(tmp_path / "r")]),
+        needle,
+    )
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
 def test_cuda_on_a_machine_without_it(shard_dir, tmp_path):
-    one_line_error(CliRunner().invoke(dm, ["train", "--shards", str(shard_dir), "--config", "tiny", "--out",
-                                           str(tmp_path / "r"), "--device", "cuda"]), "CUDA is not available")
-    one_line_error(CliRunner().invoke(dm, ["train", "--shards", str(shard_dir), "--config", "tiny", "--out",
-                                           str(tmp_path / "r"), "--device", "tpu"]), "--device")
+    one_line_error(
+        CliRunner().invoke(
+            dm,
+            ["train", "--shards", str(shard_dir), "--config", "tiny", "--out", str(tmp_path / "r"), "--device", "cuda"],
+        ),
+        "CUDA is not available",
+    )
+    one_line_error(
+        CliRunner().invoke(
+            dm,
+            ["train", "--shards", str(shard_dir), "--config", "tiny", "--out", str(tmp_path / "r"), "--device", "tpu"],
+        ),
+        "--device",
+    )
 
 
 def test_a_nan_mesh_under_inspect(synth_root, tmp_path):
@@ -385,16 +432,27 @@ def test_unwritable_outputs(synth_root, own_shards, tmp_path):
     ro.mkdir()
     (ro / "file").write_text("x")
     shard = own_shards / "train" / "train" / "sequence_0.h5"
-    one_line_error(CliRunner().invoke(mm, ["inspect", str(shard), "--frame", "2", "--plot",
-                                           str(ro / "file" / "p.png")]), ro / "file", "a file is in the way")
-    one_line_error(CliRunner().invoke(mm, ["inspect", str(shard), "--frame", "2", "--ply",
-                                           str(ro / "file" / "c.ply")]), ro / "file", "a file is in the way")
-    one_line_error(CliRunner().invoke(dm, ["train", "--shards", str(own_shards), "--config", "tiny", "--out",
-                                           str(ro / "file" / "run")]), "file")
+    one_line_error(
+        CliRunner().invoke(mm, ["inspect", str(shard), "--frame", "2", "--plot", str(ro / "file" / "p.png")]),
+        ro / "file",
+        "a file is in the way",
+    )
+    one_line_error(
+        CliRunner().invoke(mm, ["inspect", str(shard), "--frame", "2", "--ply", str(ro / "file" / "c.ply")]),
+        ro / "file",
+        "a file is in the way",
+    )
+    one_line_error(
+        CliRunner().invoke(
+            dm, ["train", "--shards", str(own_shards), "--config", "tiny", "--out", str(ro / "file" / "run")]
+        ),
+        "file",
+    )
     r = CliRunner().invoke(mm, ["synth", str(tmp_path / "s"), "--frames", "-5"])
     assert r.exit_code == 2 and "--frames" in r.output
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("mount"), reason="mounting a small tmpfs needs root")
 def test_a_full_disk_gives_one_line_and_keeps_nothing_half_written(synth_root, tmp_path):
     mnt = tmp_path / "small"
@@ -402,8 +460,12 @@ def test_a_full_disk_gives_one_line_and_keeps_nothing_half_written(synth_root, t
     if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=200k", "tmpfs", str(mnt)]).returncode != 0:
         pytest.skip("cannot mount a tmpfs here")
     try:
-        r = subprocess.run([sys.executable, "-m", "mmflow_data.cli", "prepare", str(synth_root), str(mnt / "out")],
-                           capture_output=True, text=True, timeout=120)
+        r = subprocess.run(
+            [sys.executable, "-m", "mmflow_data.cli", "prepare", str(synth_root), str(mnt / "out")],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert r.returncode == 2, r.stderr[-2000:]
         assert "no space left on the device" in r.stderr and "Traceback" not in r.stderr
         assert not [p for p in (mnt / "out").rglob("*.h5") if redo_reason(p) is not None]
@@ -412,8 +474,23 @@ def test_a_full_disk_gives_one_line_and_keeps_nothing_half_written(synth_root, t
         shards = tmp_path / "shards"
         prepare(synth_root, shards, PrepareConfig(), progress=False)
         (mnt / "filler").write_bytes(b"\0" * (190 << 10))  # leave about 10 KiB: a checkpoint does not fit
-        r = subprocess.run([sys.executable, "-m", "diff_model.cli", "train", "--shards", str(shards), "--config",
-                            "tiny", "--out", str(mnt / "run")], capture_output=True, text=True, timeout=300)
+        r = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "diff_model.cli",
+                "train",
+                "--shards",
+                str(shards),
+                "--config",
+                "tiny",
+                "--out",
+                str(mnt / "run"),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert r.returncode == 2 and "no space left on the device" in r.stderr and "Traceback" not in r.stderr
         assert not (mnt / "run" / "checkpoint.pt").exists() and not list((mnt / "run").glob("*.tmp"))
     finally:

@@ -1,4 +1,5 @@
 """Formats in and out, checked the way the other projects' own loaders read them."""
+
 import ast
 import json
 import pickle
@@ -38,8 +39,11 @@ def diff_loader(root: Path, partition: str) -> list[Path]:
     """What the DiFF authors' dataset sees: folders directly under root/partition, then
     the *.json files one level down, each sorted by the number after the first '_'."""
     base = root / partition
-    return [j for d in sorted(p for p in base.iterdir() if p.is_dir())
-            for j in sorted(d.glob("*.json"), key=lambda x: int(x.name.split("_")[1].split(".")[0]))]
+    return [
+        j
+        for d in sorted(p for p in base.iterdir() if p.is_dir())
+        for j in sorted(d.glob("*.json"), key=lambda x: int(x.name.split("_")[1].split(".")[0]))
+    ]
 
 
 def run_export(shards, dest, **options) -> dict:
@@ -62,8 +66,11 @@ def test_diff_json_has_train_val_test_as_its_config_expects(shards_with_invalid,
             sample = json.loads(f.read_text())
             assert np.array(sample["pc1"]).shape[1] == 6 and len(sample["pc1"]) == len(sample["gt_flow"]) > 0
     assert seen["val"] == {q.replace("/", "-") for q in val} and not seen["val"] & seen["train"]
-    assert m["left_out"]["points_without_valid_ground_truth"] == sum(e["points_left_out"]
-                                                                     for e in m["partitions"].values()) > 0
+    assert (
+        m["left_out"]["points_without_valid_ground_truth"]
+        == sum(e["points_left_out"] for e in m["partitions"].values())
+        > 0
+    )
     by_name = {(s["sequence"].replace("/", "-"), s["k"]): i for i, s in enumerate(ds.samples)}
     for f in diff_loader(dest, "train") + diff_loader(dest, "val") + diff_loader(dest, "test"):
         sample = json.loads(f.read_text())
@@ -119,8 +126,9 @@ def _milliflow_tree(root: Path, names: list[str]) -> None:
     for name in names:
         pc1 = np.column_stack([rng.normal(size=(10, 3)) + [0, 2, 0], rng.random(10), np.arange(10) % 5])
         pc2 = np.column_stack([rng.normal(size=(12, 3)) + [0, 2, 0], rng.random(12)])
-        (clip / name).write_text(json.dumps({"pc1": pc1.tolist(), "pc2": pc2.tolist(),
-                                             "gt": (pc1[:, :3] + 0.01).tolist()}))
+        (clip / name).write_text(
+            json.dumps({"pc1": pc1.tolist(), "pc2": pc2.tolist(), "gt": (pc1[:, :3] + 0.01).tolist()})
+        )
 
 
 def test_milliflow_bare_numbers_and_its_own_label_names(tmp_path):
@@ -148,7 +156,8 @@ def test_shards_describe_themselves(shard_dir):
     with h5py.File(shard, "r") as f:
         assert f.attrs["schema_version"] == SCHEMA_VERSION and "offset[f]:frames/offset[f+1]" in f.attrs["layout"]
         assert f.attrs["part_names"].dtype.kind == "O" and "left_forearm" in [
-            x.decode() if isinstance(x, bytes) else x for x in f.attrs["part_names"]]
+            x.decode() if isinstance(x, bytes) else x for x in f.attrs["part_names"]
+        ]
         for name, fld in ALL_FIELDS.items():
             if name in f:
                 assert f[name].attrs["units"] == fld.units and f[name].attrs["description"] == fld.description
@@ -157,8 +166,13 @@ def test_shards_describe_themselves(shard_dir):
             if name != "present":
                 assert f["frames"][name].attrs["description"] == FRAME_TABLE[name].description
         missing = []
-        f.visititems(lambda n, o: missing.append(n) if isinstance(o, h5py.Dataset) and not {
-            "units", "description"} <= set(o.attrs) else None)
+        f.visititems(
+            lambda n, o: (
+                missing.append(n)
+                if isinstance(o, h5py.Dataset) and not {"units", "description"} <= set(o.attrs)
+                else None
+            )
+        )
         assert not missing
         assert all(name in f for name in ("points", "flow", "part_transforms"))
     assert read_attrs(shard)["coarse_names"][0] == "head"
@@ -191,8 +205,20 @@ def osf_loader(directory: Path):
 @pytest.mark.slow
 def test_opensceneflow_export_as_its_loader_reads_it(shards_with_invalid, tmp_path):
     dest = tmp_path / "osf"
-    r = CliRunner().invoke(mm, ["export", str(shards_with_invalid), str(dest), "--format", "opensceneflow",
-                                "--partition", "test=val", "--val-fraction", "0"])  # their eval.py scores 'val'
+    r = CliRunner().invoke(
+        mm,
+        [
+            "export",
+            str(shards_with_invalid),
+            str(dest),
+            "--format",
+            "opensceneflow",
+            "--partition",
+            "test=val",
+            "--val-fraction",
+            "0",
+        ],
+    )  # their eval.py scores 'val'
     assert r.exit_code == 0, r.output
     ds = ShardDataset(shards_with_invalid)
     manifest = json.loads((dest / "manifest.json").read_text())
@@ -202,8 +228,11 @@ def test_opensceneflow_export_as_its_loader_reads_it(shards_with_invalid, tmp_pa
         floats = []
         for h5 in d.glob("*.h5"):
             with h5py.File(h5, "r") as f:
-                f.visititems(lambda n, o: floats.append((n, o.dtype)) if isinstance(o, h5py.Dataset)
-                             and o.dtype.kind == "f" else None)
+                f.visititems(
+                    lambda n, o: (
+                        floats.append((n, o.dtype)) if isinstance(o, h5py.Dataset) and o.dtype.kind == "f" else None
+                    )
+                )
         assert floats and all(dt == np.float32 for _, dt in floats), {dt for _, dt in floats}  # as their extractors
         assert pickle.loads((d / "index_eval.pkl").read_bytes()) == pickle.loads((d / "index_flow.pkl").read_bytes())
         assert manifest["partitions"][folder]["samples"] == len(pickle.loads((d / "index_flow.pkl").read_bytes()))
@@ -246,8 +275,11 @@ def test_ply_files_read_back_in_open3d(shard_dir, tmp_path):
 def _milliflow_release(root: Path) -> None:
     """A tiny release: train (with the loss-mask column), val and test clips."""
     rng = np.random.default_rng(1)
-    for split, person, clip, names in (("train", "p1", "walk", ["sample_0.json", "sample_1.json", "sample_10.json"]),
-                                       ("val", "p2", "arm", ["0.json", "1.json"]), ("test", "p3", "leg", ["a-3.json"])):
+    for split, person, clip, names in (
+        ("train", "p1", "walk", ["sample_0.json", "sample_1.json", "sample_10.json"]),
+        ("val", "p2", "arm", ["0.json", "1.json"]),
+        ("test", "p3", "leg", ["a-3.json"]),
+    ):
         (root / split / person / clip).mkdir(parents=True)
         for name in names:
             n = int(rng.integers(5, 12))
@@ -256,8 +288,9 @@ def _milliflow_release(root: Path) -> None:
                 pc1 = np.column_stack([pc1, rng.random(n) < 0.3])
             pc2 = np.column_stack([rng.normal(size=(n + 2, 3)) + [0, 2, 0], rng.random(n + 2)])
             gt = pc1[:, :3] + rng.normal(scale=0.01, size=(n, 3))
-            (root / split / person / clip / name).write_text(json.dumps({"pc1": pc1.tolist(), "pc2": pc2.tolist(),
-                                                                         "gt": gt.tolist()}))
+            (root / split / person / clip / name).write_text(
+                json.dumps({"pc1": pc1.tolist(), "pc2": pc2.tolist(), "gt": gt.tolist()})
+            )
 
 
 def milliflow_loader(root: Path, partition: str) -> list[Path]:
@@ -295,8 +328,11 @@ def test_milliflow_layout_round_trips_through_import(tmp_path):
         for f in files:
             d = json.loads(f.read_text())
             assert set(d) == {"pc1", "pc2", "gt"} and np.array(d["pc1"]).shape[1] == 6
-    assert [f.name for f in milliflow_loader(tmp_path / "exp", "train")] == ["sample_0.json", "sample_1.json",
-                                                                             "sample_10.json"]
+    assert [f.name for f in milliflow_loader(tmp_path / "exp", "train")] == [
+        "sample_0.json",
+        "sample_1.json",
+        "sample_10.json",
+    ]
     import_milliflow(tmp_path / "exp", tmp_path / "b", progress=False)
     a, b = shard_fields(tmp_path / "a"), shard_fields(tmp_path / "b")
     assert sorted(a) == sorted(b)
@@ -323,8 +359,9 @@ def test_radar_shards_in_milliflow_layout(shard_dir, tmp_path):
             s = ds[by_key[(f.parent.parent.name, int(f.stem.split("_")[1]))]]
             pc1 = np.array(d["pc1"])
             assert np.array_equal(pc1[:, 5] == 0, s["flow_valid"])
-            assert np.allclose(np.array(d["gt"]) - pc1[:, :3], np.where(s["flow_valid"][:, None], s["flow"], 0),
-                               atol=1e-7)
+            assert np.allclose(
+                np.array(d["gt"]) - pc1[:, :3], np.where(s["flow_valid"][:, None], s["flow"], 0), atol=1e-7
+            )
             coarse = [COARSE_NAMES[c] for c in s["part_coarse"]]
             assert [LABEL_NAMES[int(x)] for x in pc1[:, 4]] == [MILLIFLOW_LABEL_OF[c] for c in coarse]
     assert total == len(ds)

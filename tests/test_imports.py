@@ -1,5 +1,6 @@
 """The packages' import structure: no cycles between modules, every import inside a
 function says why it is deferred, and the light entry points stay light."""
+
 import ast
 import subprocess
 import sys
@@ -30,7 +31,7 @@ def imported_names(node: ast.Import | ast.ImportFrom, module: str, is_package: b
     base = node.module or ""
     if node.level:
         package = module.split(".") if is_package else module.split(".")[:-1]
-        package = package[:len(package) - (node.level - 1)]
+        package = package[: len(package) - (node.level - 1)]
         base = ".".join(package + ([base] if base else []))
     return [base] + [f"{base}.{a.name}" for a in node.names]
 
@@ -65,7 +66,7 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
         path.append(m)
         for n in sorted(graph.get(m, ())):
             if state.get(n) == 1:
-                return path[path.index(n):] + [n]
+                return path[path.index(n) :] + [n]
             if n not in state and (found := visit(n)):
                 return found
         path.pop()
@@ -111,13 +112,16 @@ def deferred_imports_without_reason(path: Path) -> list[int]:
 
 
 def test_every_function_level_import_says_why():
-    bad = {str(p.relative_to(REPO)): lines for p in project_modules().values()
-           if (lines := deferred_imports_without_reason(p))}
+    bad = {
+        str(p.relative_to(REPO)): lines
+        for p in project_modules().values()
+        if (lines := deferred_imports_without_reason(p))
+    }
     assert not bad, f"function-level imports without a '# deferred:' reason: {bad}"
 
 
 @pytest.mark.parametrize("module", ["mmflow_data.cli", "pipelines.report"])
 def test_light_entry_points_import_no_heavy_module(module):
-    code = (f"import sys, {module}; print(' '.join(m for m in {HEAVY!r} if m in sys.modules))")
+    code = f"import sys, {module}; print(' '.join(m for m in {HEAVY!r} if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True)
     assert out.stdout.strip() == "", f"importing {module} loads {out.stdout.strip()}"

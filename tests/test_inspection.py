@@ -1,5 +1,6 @@
 """Inspection that reads right: the part table's own-motion columns, the animation and
 the PLY sequence."""
+
 import numpy as np
 import open3d as o3d
 import pytest
@@ -24,7 +25,8 @@ def test_part_table_shows_the_parts_own_motion(synth_root):
         if r["valid"]:
             assert r["centroid_moved_mm"] < 100.0
     assert max(r["origin_translation_mm"] for r in rows.values() if r["valid"]) > 2 * max(
-        r["centroid_moved_mm"] for r in rows.values() if r["valid"])
+        r["centroid_moved_mm"] for r in rows.values() if r["valid"]
+    )
 
 
 def test_animation_holds_one_frame_per_pair(shard_dir, tmp_path):

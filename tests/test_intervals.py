@@ -1,4 +1,5 @@
 """Intervals over test subjects: the bootstrap resamples whole subjects, pairs stay paired."""
+
 import numpy as np
 import pytest
 
@@ -12,8 +13,15 @@ def _per_sample(rng, subjects=5, pairs=7, shift=0.0):
         for k in range(pairs - j % 3):
             base = hard + rng.normal(scale=0.3)
             for name, scale in (("doppler", 1.0), ("DiFF", 0.7 + shift), ("zero", 1.4)):
-                rows[name].append({"sequence": f"test/lab1/sequence_{j}", "k": k, "epe3d_mm": base * scale,
-                                   "acc3d_strict": 100 - base * scale, "acc3d_relax": 100.0})
+                rows[name].append(
+                    {
+                        "sequence": f"test/lab1/sequence_{j}",
+                        "k": k,
+                        "epe3d_mm": base * scale,
+                        "acc3d_strict": 100 - base * scale,
+                        "acc3d_relax": 100.0,
+                    }
+                )
     return rows
 
 
@@ -56,8 +64,9 @@ def test_method_intervals_and_the_per_subject_table():
     first = [r for r in rows["DiFF"] if r["sequence"] == table[0]["subject"]]
     prior = [r for r in rows["doppler"] if r["sequence"] == table[0]["subject"]]
     assert table[0]["pairs"] == len(first)
-    assert table[0]["ratio_to_prior"]["DiFF"] == pytest.approx(np.mean([r["epe3d_mm"] for r in first])
-                                                               / np.mean([r["epe3d_mm"] for r in prior]))
+    assert table[0]["ratio_to_prior"]["DiFF"] == pytest.approx(
+        np.mean([r["epe3d_mm"] for r in first]) / np.mean([r["epe3d_mm"] for r in prior])
+    )
     assert 1.3 < table[0]["prior_over_zero"] ** -1 < 1.5
 
 

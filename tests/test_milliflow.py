@@ -25,21 +25,30 @@ def _write(path, obj):
 
 def test_sample_order_and_fields(tmp_path):
     assert sample_index(tmp_path / "a_b_12.json") == 12 and sample_index(tmp_path / "frame-7.json") == 7
-    p = _write(tmp_path / "s_0.json", {"pc1": [[0, 3, 0, 0.5, 2, 0], [0.1, 3, 0, 0.4, 1, 1]],
-                                       "pc2": [[0, 3.01, 0, 0.5]], "gt": [[0.01, 3, 0], [0.1, 3.02, 0]]})
+    p = _write(
+        tmp_path / "s_0.json",
+        {
+            "pc1": [[0, 3, 0, 0.5, 2, 0], [0.1, 3, 0, 0.4, 1, 1]],
+            "pc2": [[0, 3.01, 0, 0.5]],
+            "gt": [[0.01, 3, 0], [0.1, 3.02, 0]],
+        },
+    )
     s = read_sample(p)
     assert np.allclose(s["flow"], [[0.01, 0, 0], [0, 0.02, 0]])  # gt holds positions, not flow
     assert s["valid"].tolist() == [True, False] and s["label"].tolist() == [2, 1]
 
 
-@pytest.mark.parametrize("content,needle", [
-    ("{not json", "not valid JSON"),
-    ({"pc2": [[0, 0, 0, 0]], "gt": [[0, 0, 0]]}, "field 'pc1' is missing"),
-    ({"pc1": [[0, 0, 0, 0]], "pc2": [[0, 0, 0, 0]], "gt": [[0, 0, 0]]}, "field 'pc1' has shape"),
-    ({"pc1": [[0, 0, 0, 0, 1]], "pc2": [[0, 0, 0, 0]], "gt": [[0, 0, 0], [1, 1, 1]]}, "field 'gt' has 2 rows"),
-    ({"pc1": [[0, 0, 0, 0, 9]], "pc2": [[0, 0, 0, 0]], "gt": [[0, 0, 0]]}, "column 4"),
-    ({"pc1": [["a", 0, 0, 0, 1]], "pc2": [[0, 0, 0, 0]], "gt": [[0, 0, 0]]}, "not a numeric table"),
-])
+@pytest.mark.parametrize(
+    "content,needle",
+    [
+        ("{not json", "not valid JSON"),
+        ({"pc2": [[0, 0, 0, 0]], "gt": [[0, 0, 0]]}, "field 'pc1' is missing"),
+        ({"pc1": [[0, 0, 0, 0]], "pc2": [[0, 0, 0, 0]], "gt": [[0, 0, 0]]}, "field 'pc1' has shape"),
+        ({"pc1": [[0, 0, 0, 0, 1]], "pc2": [[0, 0, 0, 0]], "gt": [[0, 0, 0], [1, 1, 1]]}, "field 'gt' has 2 rows"),
+        ({"pc1": [[0, 0, 0, 0, 9]], "pc2": [[0, 0, 0, 0]], "gt": [[0, 0, 0]]}, "column 4"),
+        ({"pc1": [["a", 0, 0, 0, 1]], "pc2": [[0, 0, 0, 0]], "gt": [[0, 0, 0]]}, "not a numeric table"),
+    ],
+)
 def test_malformed_files_name_file_and_field(tmp_path, content, needle):
     p = _write(tmp_path / "clip" / "x_3.json", content)
     with pytest.raises(MilliFlowError) as e:
@@ -50,8 +59,10 @@ def test_malformed_files_name_file_and_field(tmp_path, content, needle):
 def test_import_is_resumable_and_skips_bad_files(release, tmp_path):
     bad = release / "train" / "extra" / "clip_0"
     _write(bad / "sample_0.json", "{broken")
-    _write(bad / "sample_1.json", {"pc1": [[0, 3, 0, 0.5, 1, 0]] * 3, "pc2": [[0, 3, 0, 0.5]] * 2,
-                                   "gt": [[0, 3.01, 0]] * 3})
+    _write(
+        bad / "sample_1.json",
+        {"pc1": [[0, 3, 0, 0.5, 1, 0]] * 3, "pc2": [[0, 3, 0, 0.5]] * 2, "gt": [[0, 3.01, 0]] * 3},
+    )
     out = tmp_path / "shards"
     s = import_milliflow(release, out, progress=False)
     extra = next(c for c in s["clips"] if c["sequence"] == "extra/clip_0")
@@ -72,17 +83,25 @@ def test_train_and_evaluate_on_milliflow(release, tmp_path):
     out = tmp_path / "shards"
     import_milliflow(release, out, progress=False)
     cfg = tmp_path / "mf.json"
-    cfg.write_text(json.dumps({"name": "milliflow", "epochs": 1, "batch_size": 4,
-                               "model": {"width": 16, "cost_width": 32, "blocks": 1, "heads": 2, "rational_groups": 4,
-                                         "time_dim": 16}}))
+    cfg.write_text(
+        json.dumps(
+            {
+                "name": "milliflow",
+                "epochs": 1,
+                "batch_size": 4,
+                "model": {"width": 16, "cost_width": 32, "blocks": 1, "heads": 2, "rational_groups": 4, "time_dim": 16},
+            }
+        )
+    )
     r = CliRunner().invoke(dm, ["train", "--shards", str(out), "--config", str(cfg), "--out", str(tmp_path / "run")])
     assert r.exit_code == 0, r.output
     ck = str(tmp_path / "run" / "checkpoint.pt")
     r = CliRunner().invoke(dm, ["eval", "--shards", str(out), "--ckpt", ck, "--prior", "radial_gt", "--steps", "2"])
     assert r.exit_code == 0, r.output
     assert "oracle radial prior" in r.output and "left out" in r.output  # no Doppler baseline here
-    r = CliRunner().invoke(dm, ["eval", "--shards", str(out), "--ckpt", ck, "--prior", "gaussian", "--steps", "2",
-                                "--baselines", "zero"])
+    r = CliRunner().invoke(
+        dm, ["eval", "--shards", str(out), "--ckpt", ck, "--prior", "gaussian", "--steps", "2", "--baselines", "zero"]
+    )
     assert r.exit_code == 0 and "oracle" not in r.output
     r = CliRunner().invoke(dm, ["eval", "--shards", str(out), "--ckpt", ck, "--prior", "doppler"])
     assert r.exit_code != 0 and "no Doppler measurement" in r.output

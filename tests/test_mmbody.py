@@ -63,9 +63,16 @@ def test_radar_fields_denormals_and_negative_zero(tmp_path):
     assert f.xyz.shape == (3, 3) and f.power[1] == 100.0625
 
 
-@pytest.mark.parametrize("case,needle", [
-    ("missing", "missing"), ("garbage", "not a valid .npy"), ("shape", "shape (N, 6)"),
-    ("dtype", "float64"), ("truncated", "not a valid .npy")])
+@pytest.mark.parametrize(
+    "case,needle",
+    [
+        ("missing", "missing"),
+        ("garbage", "not a valid .npy"),
+        ("shape", "shape (N, 6)"),
+        ("dtype", "float64"),
+        ("truncated", "not a valid .npy"),
+    ],
+)
 def test_bad_radar_names_file(tmp_path, case, needle):
     p = tmp_path / "radar" / "frame_0.npy"
     p.parent.mkdir()
@@ -83,13 +90,24 @@ def test_bad_radar_names_file(tmp_path, case, needle):
     assert str(p) in str(e.value) and needle in str(e.value)
 
 
-@pytest.mark.parametrize("case,needle", [
-    ("key", "lacks key 'joints'"), ("shape", "'vertices' has shape"), ("truncated", "not a valid .npz"),
-    ("dtype", "dtype")])
+@pytest.mark.parametrize(
+    "case,needle",
+    [
+        ("key", "lacks key 'joints'"),
+        ("shape", "'vertices' has shape"),
+        ("truncated", "not a valid .npz"),
+        ("dtype", "dtype"),
+    ],
+)
 def test_bad_mesh_names_file(tmp_path, case, needle):
     p = tmp_path / "frame_0.npz"
-    good = dict(pose=np.zeros(69), pose_hand=np.zeros(90), shape=np.zeros(16),
-                vertices=np.zeros((10475, 3)), joints=np.zeros((55, 3)))
+    good = dict(
+        pose=np.zeros(69),
+        pose_hand=np.zeros(90),
+        shape=np.zeros(16),
+        vertices=np.zeros((10475, 3)),
+        joints=np.zeros((55, 3)),
+    )
     if case == "key":
         good.pop("joints")
     elif case == "shape":
@@ -141,11 +159,16 @@ def test_parse_npy_equals_np_load(tmp_path):
     """The direct .npy parser against np.load: dtypes, shapes (0-d, empty, 3-d), a
     Fortran-order array (handed to np.load), writable results, truncation refused."""
 
-
     rng = np.random.default_rng(0)
-    arrays = [rng.normal(size=(7, 6)), rng.normal(size=5).astype(np.float32),
-              np.arange(12, dtype=">i4").reshape(2, 3, 2),
-              np.array(3.5), np.zeros((0, 3)), np.asfortranarray(rng.normal(size=(4, 3))), np.array([True, False])]
+    arrays = [
+        rng.normal(size=(7, 6)),
+        rng.normal(size=5).astype(np.float32),
+        np.arange(12, dtype=">i4").reshape(2, 3, 2),
+        np.array(3.5),
+        np.zeros((0, 3)),
+        np.asfortranarray(rng.normal(size=(4, 3))),
+        np.array([True, False]),
+    ]
     for a in arrays:
         buf = io.BytesIO()
         np.save(buf, a)

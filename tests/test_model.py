@@ -46,6 +46,7 @@ def test_rational_matches_reference_values_and_grads():
         assert torch.allclose(p, r, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", ["compiled", "cpp"])
 def test_fast_kernels_equal_reference(monkeypatch, backend):
     monkeypatch.setenv("MMFLOW_KERNELS", backend)
@@ -147,8 +148,13 @@ def test_metrics_hand_computed():
     assert m["acc3d_relax"] == pytest.approx(75.0)
     agg = aggregate([m, scene_flow_metrics(gt, gt), scene_flow_metrics(gt + 0.005, gt)], [2.0, 4.0, 6.0])
     assert agg["epe3d_mm"] == pytest.approx((40.0 + 0.0 + 1000 * np.sqrt(3) * 0.005) / 3)
-    assert agg["epe3d_distribution"] == {"0-1 mm": pytest.approx(100 / 3), "1-10 mm": pytest.approx(100 / 3),
-                                         "10-100 mm": pytest.approx(100 / 3), "100-1000 mm": 0.0, ">1000 mm": 0.0}
+    assert agg["epe3d_distribution"] == {
+        "0-1 mm": pytest.approx(100 / 3),
+        "1-10 mm": pytest.approx(100 / 3),
+        "10-100 mm": pytest.approx(100 / 3),
+        "100-1000 mm": 0.0,
+        ">1000 mm": 0.0,
+    }
     assert agg["time_ms"] == 4.0
 
 
@@ -168,8 +174,9 @@ def test_resume_is_exact(shard_dir, tmp_path):
 
 @pytest.mark.slow
 def test_torchrun_two_processes_hold_identical_weights(shard_dir, tmp_path):
-    r = torchrun_train(shard_dir, {"name": "tiny", "epochs": 2, "max_train_samples": 8}, tmp_path / "ddp", 29533,
-                       tmp_path)
+    r = torchrun_train(
+        shard_dir, {"name": "tiny", "epochs": 2, "max_train_samples": 8}, tmp_path / "ddp", 29533, tmp_path
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     log = [json.loads(x) for x in (tmp_path / "ddp" / "metrics.jsonl").read_text().splitlines()]
     assert log[-1]["world_size"] == 2
@@ -185,24 +192,25 @@ def test_eval_cli_and_errors(shard_dir, tmp_path):
     cfg = replace(TINY, epochs=1, max_train_samples=4)
     train(shard_dir, cfg, tmp_path / "run", RunOptions(progress=False))
     ck = tmp_path / "run" / "checkpoint.pt"
-    r = CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(ck), "--steps", "2",
-                                "--gt-confidence"])
+    r = CliRunner().invoke(
+        dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(ck), "--steps", "2", "--gt-confidence"]
+    )
     assert r.exit_code == 0, r.output
     assert "| DiFF |" in r.output and "| zero |" in r.output and "oracle" not in r.output
     assert "| bound <= 2 mm (trusted) |" in r.output and "| label margin < 2 cm (mislabel-prone) |" in r.output
     m = json.loads((tmp_path / "run" / "eval" / "metrics.json").read_text())
     assert m["methods"]["zero"]["aggregate"]["samples"] == 7
-    assert set(m["methods"]["DiFF"]["aggregate"]["gt_confidence"]) == set(m["methods"]["zero"]["aggregate"][
-        "gt_confidence"])
-    r = CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(ck), "--steps", "1", "--prior",
-                                "radial_gt",
-                                "--baselines", ""])
+    assert set(m["methods"]["DiFF"]["aggregate"]["gt_confidence"]) == set(
+        m["methods"]["zero"]["aggregate"]["gt_confidence"]
+    )
+    oracle = ["--steps", "1", "--prior", "radial_gt", "--baselines", ""]
+    r = CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(ck), *oracle])
     assert "oracle radial prior" in r.output
     # a checkpoint that does not fit the config
     with pytest.raises(ValueError, match="does not fit the config"):
         model_from_checkpoint(ck, replace(TINY, model=replace(TINY.model, width=32)))
-    r = CliRunner().invoke(dm, ["train", "--shards", str(shard_dir), "--config", "tiny", "--out", str(tmp_path / "run"),
-                                "--resume", "--seed", "5"])
+    resume = ["--config", "tiny", "--out", str(tmp_path / "run"), "--resume", "--seed", "5"]
+    r = CliRunner().invoke(dm, ["train", "--shards", str(shard_dir), *resume])
     assert r.exit_code != 0 and "cannot resume with another seed" in r.output and "Traceback" not in r.output
     # an empty split
     r = CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(ck), "--split", "val"])
@@ -218,8 +226,9 @@ def test_eval_cli_and_errors(shard_dir, tmp_path):
     assert r.exit_code != 0 and "schema version 7" in r.output
     # predict
     shard = next((shard_dir / "test").rglob("*.h5"))
-    r = CliRunner().invoke(dm, ["predict", "--ckpt", str(ck), str(shard), "--frame", "2", "--steps", "2",
-                                "--out", str(tmp_path / "p.npy")])
+    r = CliRunner().invoke(
+        dm, ["predict", "--ckpt", str(ck), str(shard), "--frame", "2", "--steps", "2", "--out", str(tmp_path / "p.npy")]
+    )
     assert r.exit_code == 0, r.output
     assert np.load(tmp_path / "p.npy").shape[1] == 3
 
@@ -299,6 +308,7 @@ def test_fused_neighbour_block_equals_unfused(monkeypatch, C, G, k):
         assert (p - r).abs().max() <= 1e-4 * max(1.0, r.abs().max().item())
 
 
+@pytest.mark.slow
 def test_fused_neighbour_block_gradcheck_float64():
 
     assert kan.cpp_extension() is not None
@@ -360,7 +370,6 @@ def test_sample_flow_equals_the_plain_euler_loop():
     s0 = 0.01 * torch.randn(2, 40, 3)
     steps = 4
     with torch.no_grad():
-
         fn = normalise_features(f, net.cfg)
         c0 = net.condition(net.encode(p1, p2, fn, fn), s0)
         s = s0

@@ -1,6 +1,7 @@
 """The output-path rule: no output is, holds or lies inside one of the command's inputs,
 whatever the flags; each refusal is one line naming both paths, and the input's bytes are
 unchanged afterwards."""
+
 import hashlib
 import shutil
 from dataclasses import replace
@@ -48,13 +49,18 @@ def test_prepare_never_writes_into_a_raw_root_named_like_a_split(synth_root, tmp
     nest = tmp_path / "nest"
     shutil.copytree(synth_root / "train", nest / "train" / "train")  # a raw root called 'train'
     before = digest(nest)
-    one_line_error(CliRunner().invoke(mm, ["prepare", str(nest / "train"), str(nest)]), "holds the input",
-                   str((nest / "train").resolve()))
+    one_line_error(
+        CliRunner().invoke(mm, ["prepare", str(nest / "train"), str(nest)]),
+        "holds the input",
+        str((nest / "train").resolve()),
+    )
     split = tmp_path / "split.json"
     split.write_text('{"train/sequence_0": "raw", "train/sequence_1": "raw"}')
     shutil.copytree(synth_root, tmp_path / "Q" / "raw")
-    one_line_error(CliRunner().invoke(mm, ["prepare", str(tmp_path / "Q" / "raw"), str(tmp_path / "Q"), "--split",
-                                           str(split)]), "holds the input")
+    one_line_error(
+        CliRunner().invoke(mm, ["prepare", str(tmp_path / "Q" / "raw"), str(tmp_path / "Q"), "--split", str(split)]),
+        "holds the input",
+    )
     assert digest(nest) == before and sorted(p.name for p in (tmp_path / "Q").iterdir()) == ["raw"]
 
 
@@ -63,8 +69,9 @@ def test_synth_never_deletes_the_body_model_it_was_given(synth_root, tmp_path):
     shutil.copytree(synth_root, root)
     model = next((root / "body_model").glob("*.npz"))
     before = digest(model)
-    r = CliRunner().invoke(mm, ["synth", str(root), "--overwrite", "--body-model", str(model), "--sequences", "1",
-                                "--frames", "2"])
+    r = CliRunner().invoke(
+        mm, ["synth", str(root), "--overwrite", "--body-model", str(model), "--sequences", "1", "--frames", "2"]
+    )
     one_line_error(r, "refusing to write", str(model.resolve()))
     assert digest(model) == before
 
@@ -72,25 +79,38 @@ def test_synth_never_deletes_the_body_model_it_was_given(synth_root, tmp_path):
 def test_inspect_never_replaces_the_shard_or_its_index(copied):
     shard = copied / "shards" / "train" / "train" / "sequence_0.h5"
     before = digest(copied / "shards")
-    one_line_error(CliRunner().invoke(mm, ["inspect", str(shard), "--animate", str(shard)]), "refusing to replace",
-                   str(shard))
-    one_line_error(CliRunner().invoke(mm, ["inspect", str(shard), "--frame", "1", "--plot",
-                                           str(copied / "shards" / "index.json")]), "refusing to write inside")
-    one_line_error(CliRunner().invoke(mm, ["inspect", str(shard), "--frame", "1", "--plot",
-                                           str(copied / "shards" / "view.png")]), "refusing to write inside",
-                   str((copied / "shards").resolve()))
+    one_line_error(
+        CliRunner().invoke(mm, ["inspect", str(shard), "--animate", str(shard)]), "refusing to replace", str(shard)
+    )
+    one_line_error(
+        CliRunner().invoke(
+            mm, ["inspect", str(shard), "--frame", "1", "--plot", str(copied / "shards" / "index.json")]
+        ),
+        "refusing to write inside",
+    )
+    one_line_error(
+        CliRunner().invoke(mm, ["inspect", str(shard), "--frame", "1", "--plot", str(copied / "shards" / "view.png")]),
+        "refusing to write inside",
+        str((copied / "shards").resolve()),
+    )
     assert digest(copied / "shards") == before
 
 
 def test_an_output_format_must_be_one_its_writer_makes(shard_dir, tmp_path):
     shard = shard_dir / "train" / "train" / "sequence_0.h5"
-    one_line_error(CliRunner().invoke(mm, ["inspect", str(shard), "--animate", str(tmp_path / "a.avi")]),
-                   "a.avi", "GIF or MP4")
-    one_line_error(CliRunner().invoke(mm, ["inspect", str(shard), "--frame", "1", "--plot", str(tmp_path / "p.jpg")]),
-                   "p.jpg", ".png")
+    one_line_error(
+        CliRunner().invoke(mm, ["inspect", str(shard), "--animate", str(tmp_path / "a.avi")]), "a.avi", "GIF or MP4"
+    )
+    one_line_error(
+        CliRunner().invoke(mm, ["inspect", str(shard), "--frame", "1", "--plot", str(tmp_path / "p.jpg")]),
+        "p.jpg",
+        ".png",
+    )
     (tmp_path / "dir.png").mkdir()
-    one_line_error(CliRunner().invoke(mm, ["inspect", str(shard), "--frame", "1", "--plot", str(tmp_path / "dir.png")]),
-                   "names a folder")
+    one_line_error(
+        CliRunner().invoke(mm, ["inspect", str(shard), "--frame", "1", "--plot", str(tmp_path / "dir.png")]),
+        "names a folder",
+    )
     assert not (tmp_path / "a.avi").exists() and not (tmp_path / "p.jpg").exists()
 
 
@@ -103,14 +123,27 @@ def test_predict_and_eval_never_replace_the_checkpoint_or_the_shards(shard_dir, 
     if not shard.exists():
         shard = next((shard_dir / "test").rglob("*.h5"))
     before = digest(ckpt), digest(shard_dir)
-    one_line_error(CliRunner().invoke(dm, ["predict", "--ckpt", str(ckpt), str(shard), "--frame", "0", "--out",
-                                           str(ckpt)]), "refusing to replace", str(ckpt.resolve()))
-    one_line_error(CliRunner().invoke(dm, ["predict", "--ckpt", str(ckpt), str(shard), "--frame", "0", "--out",
-                                           str(shard_dir / "p.npy")]), "refusing to write inside")
-    one_line_error(CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(ckpt), "--out",
-                                           str(shard_dir / "eval")]), "refusing to write inside")
-    one_line_error(CliRunner().invoke(dm, ["train", "--shards", str(shard_dir), "--config", "tiny", "--out",
-                                           str(shard_dir)]), "refusing to replace")
+    one_line_error(
+        CliRunner().invoke(dm, ["predict", "--ckpt", str(ckpt), str(shard), "--frame", "0", "--out", str(ckpt)]),
+        "refusing to replace",
+        str(ckpt.resolve()),
+    )
+    one_line_error(
+        CliRunner().invoke(
+            dm, ["predict", "--ckpt", str(ckpt), str(shard), "--frame", "0", "--out", str(shard_dir / "p.npy")]
+        ),
+        "refusing to write inside",
+    )
+    one_line_error(
+        CliRunner().invoke(
+            dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(ckpt), "--out", str(shard_dir / "eval")]
+        ),
+        "refusing to write inside",
+    )
+    one_line_error(
+        CliRunner().invoke(dm, ["train", "--shards", str(shard_dir), "--config", "tiny", "--out", str(shard_dir)]),
+        "refusing to replace",
+    )
     assert (digest(ckpt), digest(shard_dir)) == before
 
 
@@ -120,6 +153,21 @@ def test_a_destination_that_is_a_folder_is_named_as_itself(shard_dir, tmp_path):
     train(shard_dir, TINY, run, RunOptions(progress=False))
     shard = next((shard_dir / "test").rglob("*.h5"))
     (tmp_path / "p.npy").mkdir()
-    err = one_line_error(CliRunner().invoke(dm, ["predict", "--ckpt", str(run / "checkpoint.pt"), str(shard), "--frame",
-                                                 "0", "--out", str(tmp_path / "p.npy")]), "p.npy", "folder")
+    err = one_line_error(
+        CliRunner().invoke(
+            dm,
+            [
+                "predict",
+                "--ckpt",
+                str(run / "checkpoint.pt"),
+                str(shard),
+                "--frame",
+                "0",
+                "--out",
+                str(tmp_path / "p.npy"),
+            ],
+        ),
+        "p.npy",
+        "folder",
+    )
     assert ".tmp" not in err

@@ -1,4 +1,5 @@
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -14,8 +15,13 @@ from pipelines.report import main as render_main
 
 @pytest.mark.slow
 def test_demo_tiny(tmp_path):
-    report = run_demo(tmp_path / "demo", DemoPlan(train_sequences=2, test_scenes=("lab1",), test_sequences=1,
-                                                  frames=6, test_frames=6, epochs=1, config="tiny"), progress=False)
+    report = run_demo(
+        tmp_path / "demo",
+        DemoPlan(
+            train_sequences=2, test_scenes=("lab1",), test_sequences=1, frames=6, test_frames=6, epochs=1, config="tiny"
+        ),
+        progress=False,
+    )
     text = report.read_text()
     assert "| DiFF |" in text and "| doppler |" in text and "| nearest |" in text
     for png in ("cumulative_epe.png", "part_transforms.png", "prediction.png"):
@@ -37,7 +43,8 @@ def test_demo_tiny(tmp_path):
     assert index["splits"]["val"] == 5 and res["intervals"]["subjects"] == 1
     assert [r["subject"] for r in res["per_subject"]] == ["test/lab1/sequence_0"]
     assert res["per_subject"][0]["ratio_to_prior"]["DiFF"] == pytest.approx(
-        res["methods"]["DiFF"]["epe3d_mm"] / res["methods"]["doppler"]["epe3d_mm"])
+        res["methods"]["DiFF"]["epe3d_mm"] / res["methods"]["doppler"]["epe3d_mm"]
+    )
     assert [r["epoch"] for r in res["curve_intervals"]["DiFF"]] == [1] and "## How far from the plateau" in text
     # the report is rendered from results.json alone: the renderer rebuilds it byte for byte
     report.unlink()
@@ -46,8 +53,13 @@ def test_demo_tiny(tmp_path):
     assert r.exit_code == 0, r.output
     assert report.read_text() == text and (tmp_path / "demo" / "cumulative_epe.png").exists()
     # re-running into the same folder works (the demo owns it)
-    run_demo(tmp_path / "demo", DemoPlan(train_sequences=2, test_scenes=("lab1",), test_sequences=1, frames=5,
-                                         test_frames=5, epochs=1, config="tiny"), progress=False)
+    run_demo(
+        tmp_path / "demo",
+        DemoPlan(
+            train_sequences=2, test_scenes=("lab1",), test_sequences=1, frames=5, test_frames=5, epochs=1, config="tiny"
+        ),
+        progress=False,
+    )
 
 
 @pytest.mark.slow
@@ -67,12 +79,24 @@ def test_mmbody_recipe_resumes(synth_root, tmp_path):
     assert report.read_text() == text
 
 
+#: The smallest benchmark that runs every section: 2 train subjects, 1 test subject of 4 frames.
+TINY_BENCHMARK = BenchmarkPlan(
+    train_subjects=2,
+    test_subjects=1,
+    frames=5,
+    test_frames=4,
+    epochs=1,
+    config="tiny",
+    sweep_samples=3,
+    sweep_steps=(1, 2),
+    diff_seeds=2,
+)
+
+
 @pytest.mark.slow
 def test_benchmark_tiny(tmp_path):
     pub = tmp_path / "published"
-    plan = BenchmarkPlan(train_subjects=2, test_subjects=1, frames=5, test_frames=4, epochs=1, config="tiny",
-                         sweep_samples=3, sweep_steps=(1, 2), diff_seeds=2)
-    report = run_benchmark(tmp_path / "bench", plan, pub, progress=False)
+    report = run_benchmark(tmp_path / "bench", TINY_BENCHMARK, pub, progress=False)
     text = report.read_text()
     # the full model's second seed gives the spread the ablations are judged by, outside Table II
     res = json.loads((pub / "results.json").read_text())
@@ -82,8 +106,9 @@ def test_benchmark_tiny(tmp_path):
     assert "| DiFF seed 2027 |" not in text and "beyond the seed spread" in text
     assert res["dataset"]["samples"]["test"] == 3 and res["dataset"]["samples"]["val"] == 3  # 4 frames: 3 pairs
     iv = res["intervals"]["methods"]["DiFF"]
-    assert iv["ratio_to_prior"]["value"] == pytest.approx(res["methods"]["DiFF"]["epe3d_mm"]
-                                                          / res["methods"]["doppler"]["epe3d_mm"])
+    assert iv["ratio_to_prior"]["value"] == pytest.approx(
+        res["methods"]["DiFF"]["epe3d_mm"] / res["methods"]["doppler"]["epe3d_mm"]
+    )
     assert "95 % intervals over the 1 test subjects" in text and "| test/lab1/sequence_0 | 3 |" in text
     assert [r["epoch"] for r in res["curve_intervals"]["DiFF"]] == [1]  # measured on the validation subjects
     assert len(res["per_pair"]["pairs"]) == 3 and set(res["per_pair"]["methods"]) == set(res["methods"])
@@ -98,8 +123,17 @@ def test_benchmark_tiny(tmp_path):
     assert f"DiFF / Doppler prior on EPE3D: **{m['DiFF']['epe3d_mm'] / m['doppler']['epe3d_mm']:.2f}**" in text
     said = "beats" if m["flot"]["epe3d_mm"] < m["zero"]["epe3d_mm"] else "**loses to**"
     assert f"as DiFF, {said} zero flow ({m['flot']['epe3d_mm']:.2f} against {m['zero']['epe3d_mm']:.2f} mm)" in text
-    for row in ("DiFF w/o Doppler prior", "DiFF with MLP", "DiFF static conditioning", "flot", "oracle radial prior",
-                "Table III", "Ground-truth fidelity", "kabsch", "Table I layout"):
+    for row in (
+        "DiFF w/o Doppler prior",
+        "DiFF with MLP",
+        "DiFF static conditioning",
+        "flot",
+        "oracle radial prior",
+        "Table III",
+        "Ground-truth fidelity",
+        "kabsch",
+        "Table I layout",
+    ):
         assert row in text
     assert set(res["ode_steps"]) == {"1", "2"} and res["machine"]["torch"]
     for name, m in res["methods"].items():
@@ -108,6 +142,19 @@ def test_benchmark_tiny(tmp_path):
     assert res["ode_steps"]["2"]["samples"] == 3
     assert res["groundtruth_fidelity"]["solvers"]["kinematic"]["all"]["median"] < 10.0
     assert (pub / "cumulative_epe.png").exists() and (pub / "ode_steps.png").exists()
+    check_temporal_sections(res, text, pub)
+    # resumed, it keeps its trainings and counts the time of both invocations
+    run_benchmark(
+        tmp_path / "bench", replace(TINY_BENCHMARK, sweep_steps=(1,), with_milliflow=False), pub, progress=False
+    )
+    again = json.loads((pub / "results.json").read_text())
+    assert again["invocations"] == 2 and again["train"] == {}
+    assert again["seconds_total"] == pytest.approx(res["seconds_total"] + again["seconds"])
+    assert f"in {again['seconds_total'] / 60:.0f} min over 2 invocation(s)" in (pub / "report.md").read_text()
+
+
+def check_temporal_sections(res: dict, text: str, pub) -> None:
+    """The tiny benchmark's temporal rows, spread and window curve."""
     # the temporal rows: each DiFF-T beside its track start and the oracle track, on the same pairs
     temporal = [n for n in res["methods"] if n.startswith(("DiFF-T", "part track"))]
     assert len(temporal) == 6 and all(res["methods"][n]["samples"] == 3 for n in temporal)
@@ -120,18 +167,9 @@ def test_benchmark_tiny(tmp_path):
     # the oracle track's window curve per protocol, on the validation subjects
     assert [r["frames"] for r in res["track_windows"]["causal"]] == [4, 6, 8, 10, 12]
     assert res["track_windows"]["split"] == "val" and "The part track's window (oracle labels)" in text
-    # resumed, it keeps its trainings and counts the time of both invocations
-    plan = BenchmarkPlan(train_subjects=2, test_subjects=1, frames=5, test_frames=4, epochs=1, config="tiny",
-                         sweep_samples=3, sweep_steps=(1,), diff_seeds=2, with_milliflow=False)
-    run_benchmark(tmp_path / "bench", plan, pub, progress=False)
-    again = json.loads((pub / "results.json").read_text())
-    assert again["invocations"] == 2 and again["train"] == {}
-    assert again["seconds_total"] == pytest.approx(res["seconds_total"] + again["seconds"])
-    assert f"in {again['seconds_total'] / 60:.0f} min over 2 invocation(s)" in (pub / "report.md").read_text()
 
 
 def test_benchmark_refuses_an_unknown_variant(tmp_path):
-
 
     r = CliRunner().invoke(main, ["--out", str(tmp_path / "b"), "--variants", "DiFF,nope"])
     assert r.exit_code != 0 and "nope" in r.output and not (tmp_path / "b").exists()
@@ -140,13 +178,24 @@ def test_benchmark_refuses_an_unknown_variant(tmp_path):
 @pytest.mark.slow
 def test_bench_speed_quick_runs(tmp_path):
 
-
     r = CliRunner().invoke(bench_speed, ["--quick", "--out", str(tmp_path)])
     assert r.exit_code == 0, r.output
     rows = json.loads((tmp_path / "speed.json").read_text())["rows"]
     whats = " ".join(x["what"] for x in rows)
-    for needle in ("cpp kernel", "compiled kernel", "eager kernel", "neighbour block", "DiFF inference", "FLOT",
-                   "training step", "kNN", "C++ kernel", "prepare, 1 worker", "no truth sidecar", "prepare, 2 workers",
-                   "synth"):
+    for needle in (
+        "cpp kernel",
+        "compiled kernel",
+        "eager kernel",
+        "neighbour block",
+        "DiFF inference",
+        "FLOT",
+        "training step",
+        "kNN",
+        "C++ kernel",
+        "prepare, 1 worker",
+        "no truth sidecar",
+        "prepare, 2 workers",
+        "synth",
+    ):
         assert needle in whats or needle in " ".join(str(x.get("against")) for x in rows)
     assert all(r["ratio"] > 0 for r in rows if r.get("ratio") is not None)

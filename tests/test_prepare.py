@@ -1,18 +1,27 @@
 import json
 import shutil
+from dataclasses import replace
 
 import h5py
 import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from mmflow_data.annotate import vertex_parts
+from mmflow_data.annotate import joint_part, vertex_parts
 from mmflow_data.cli import main
 from mmflow_data.mmbody import MmBodyRoot, Sequence
-from mmflow_data.prepare import PrepareConfig, annotate_raw_pair, prepare, reference_vertex_parts, split_of
+from mmflow_data.prepare import (
+    PrepareConfig,
+    annotate_raw_pair,
+    prepare,
+    read_skin_weights,
+    reference_vertex_parts,
+    split_of,
+)
 from mmflow_data.shards import SCHEMA_VERSION, ShardDataset, ShardError, ShardFile, shard_samples, write_sequence_shard
 from mmflow_data.stats import doppler_check
 from mmflow_data.synth import RadarConfig, SynthConfig, synthesize
+from mmflow_data.synth.write import MODEL_FILE
 
 
 @pytest.fixture(scope="module")
@@ -52,11 +61,13 @@ def test_shard_writer_round_trips_ragged_frames(tmp_path):
     rng = np.random.default_rng(0)
     frames = {}
     for k, n in ((0, 5), (1, 0), (2, 3), (4, 70)):
-        frames[k] = {"points": rng.normal(size=(n, 3)), "power": rng.normal(size=n), "empty": n == 0,
-                     "name": f"f{k}"}
+        frames[k] = {"points": rng.normal(size=(n, 3)), "power": rng.normal(size=n), "empty": n == 0, "name": f"f{k}"}
         if k in (0, 1):
-            frames[k].update(flow=rng.normal(size=(n, 3)), flow_valid=rng.random(n) > 0.5,
-                             part_transforms=rng.normal(size=(20, 4, 4)))
+            frames[k].update(
+                flow=rng.normal(size=(n, 3)),
+                flow_valid=rng.random(n) > 0.5,
+                part_transforms=rng.normal(size=(20, 4, 4)),
+            )
     path = tmp_path / "s.h5"
     write_sequence_shard(path, frames, {"split": "train", "sequence": "s"})
     sf = ShardFile(path)
@@ -153,8 +164,9 @@ def test_vertex_parts_are_fixed_per_sequence(synth_root, tmp_path):
         d = dict(z)
     d["vertices"][0] = np.nan
     np.savez(raw / "mesh" / "frame_0.npz", **d)
-    assert np.array_equal(reference_vertex_parts(Sequence("train/sequence_0", raw)), vertex_parts(m1.vertices,
-                                                                                                  m1.joints))
+    assert np.array_equal(
+        reference_vertex_parts(Sequence("train/sequence_0", raw)), vertex_parts(m1.vertices, m1.joints)
+    )
 
 
 def test_refuses_to_write_inside_or_around_raw(synth_root):
@@ -182,8 +194,11 @@ def test_unknown_schema_version(shards, tmp_path):
 @pytest.mark.parametrize("sign", [1.0, -1.0])
 def test_doppler_check_recovers_sign(tmp_path, sign):
     raw = tmp_path / "raw"
-    synthesize(raw, SynthConfig(train_sequences=1, test_scenes=(), frames=6, seed=5,
-                                radar=RadarConfig(doppler_sign=sign)), progress=False)
+    synthesize(
+        raw,
+        SynthConfig(train_sequences=1, test_scenes=(), frames=6, seed=5, radar=RadarConfig(doppler_sign=sign)),
+        progress=False,
+    )
     fit = doppler_check(raw, PrepareConfig())
     assert fit.sign == int(sign) and abs(fit.effective_fps - 30.0) < 3.0 and abs(fit.correlation) > 0.8
     assert bool(fit.warnings) == (sign < 0)
@@ -193,8 +208,10 @@ def test_doppler_check_recovers_sign(tmp_path, sign):
 
 def test_cli_inspect_stats_export(synth_root, shards, tmp_path):
     shard = shards / "train" / "train" / "sequence_0.h5"
-    r = CliRunner().invoke(main, ["inspect", str(shard), "--frame", "2", "--plot", str(tmp_path / "p.png"),
-                                  "--ply", str(tmp_path / "c.ply")])
+    r = CliRunner().invoke(
+        main,
+        ["inspect", str(shard), "--frame", "2", "--plot", str(tmp_path / "p.png"), "--ply", str(tmp_path / "c.ply")],
+    )
     assert r.exit_code == 0, r.output
     assert "left_forearm" in r.output and "Δrot°" in r.output
     assert (tmp_path / "p.png").stat().st_size > 10000 and (tmp_path / "c_flow.ply").exists()
@@ -223,3 +240,56 @@ def test_in_memory_shards_read_the_same_samples(shard_dir):
         for k in a:
             assert np.array_equal(np.asarray(a[k]), np.asarray(b[k])), (i, k)
     assert all(f.memory is not None for f in memory._files.values())
+
+
+def test_skinning_weight_parts(synth_root, tmp_path):
+    weights = read_skin_weights(str(synth_root / MODEL_FILE))
+    seq = MmBodyRoot(synth_root).sequences[0]
+    by_weights = reference_vertex_parts(seq, weights)
+    assert by_weights.shape == (weights.shape[0],)
+    assert np.array_equal(by_weights, joint_part()[np.argmax(weights, axis=1)])
+    mesh = seq.mesh(seq.frames[0])
+    by_bone = vertex_parts(mesh.vertices, mesh.joints)
+    assert 0.6 < np.mean(by_weights == by_bone) < 1.0  # two honest rules, mostly agreeing, not the same
+    out = tmp_path / "skin"
+    prepare(synth_root, out, PrepareConfig(body_model=str(synth_root / MODEL_FILE)), progress=False)
+    plain = tmp_path / "plain"
+    prepare(
+        synth_root, plain, PrepareConfig(annotate=replace(PrepareConfig().annotate, solver="kabsch")), progress=False
+    )
+    ds = ShardDataset(out)
+    assert ds.attrs()["config"]["body_model"].endswith("SMPLX_PROCEDURAL.npz")
+    assert len(ds) == len(ShardDataset(plain))
+
+
+def test_json_split_file_picks_and_names_splits(synth_root, tmp_path):
+    split = tmp_path / "split.json"
+    split.write_text(json.dumps({"train/sequence_1": "val", "test/lab1/sequence_0": "heldout"}))
+    out = tmp_path / "out"
+    s = prepare(synth_root, out, PrepareConfig(split=str(split)), progress=False)
+    assert sorted(q["sequence"] for q in s["sequences"]) == ["test/lab1/sequence_0", "train/sequence_1"]
+    assert set(ShardDataset(out).samples[i]["split"] for i in range(len(ShardDataset(out)))) == {"val", "heldout"}
+    assert (out / "val" / "train" / "sequence_1.h5").is_file()
+    assert (out / "heldout" / "test" / "lab1" / "sequence_0.h5").is_file()
+
+
+def _datasets(path):
+    out = {}
+    with h5py.File(path, "r") as f:
+        f.visititems(lambda name, obj: out.__setitem__(name, obj[()]) if isinstance(obj, h5py.Dataset) else None)
+        attrs = {k: v for k, v in f.attrs.items() if k != "created"}
+    return out, attrs
+
+
+def test_two_workers_write_what_one_writes(synth_root, tmp_path):
+    prepare(synth_root, tmp_path / "one", PrepareConfig(), workers=1, progress=False)
+    prepare(synth_root, tmp_path / "two", PrepareConfig(), workers=2, progress=False)
+    files = sorted(p.relative_to(tmp_path / "one") for p in (tmp_path / "one").rglob("*.h5"))
+    assert files == sorted(p.relative_to(tmp_path / "two") for p in (tmp_path / "two").rglob("*.h5")) and files
+    for rel in files:
+        (a, aa), (b, ab) = _datasets(tmp_path / "one" / rel), _datasets(tmp_path / "two" / rel)
+        assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+        assert {k: str(v) for k, v in aa.items()} == {k: str(v) for k, v in ab.items()}
+    assert json.loads((tmp_path / "one" / "index.json").read_text()) == json.loads(
+        (tmp_path / "two" / "index.json").read_text()
+    )

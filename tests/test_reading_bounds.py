@@ -1,6 +1,7 @@
 """Reading only what can be read, storing only what float32 holds: FIFOs, devices and
 links out of a sequence are skipped and counted in seconds; values beyond float32 are
 dropped like NaN; ambiguous frame names are named; validate counts what prepare makes."""
+
 import json
 import os
 import shutil
@@ -95,9 +96,12 @@ def test_a_frame_named_twice_is_named_by_validate_and_refused_by_prepare(raw, tm
     assert rep["duplicate_frames"] == {"1": ["radar/frame_1.npy", "radar/frame_01.npy"]}
     r = CliRunner().invoke(mm, ["validate", str(raw)])
     assert "frame 1 is named more than once" in r.output
-    one_line_error(CliRunner().invoke(mm, ["prepare", str(raw), str(tmp_path / "out")]),
-                   "frame 1 is named more than once",
-                   "frame_01.npy", "--duplicate-frames unpadded")
+    one_line_error(
+        CliRunner().invoke(mm, ["prepare", str(raw), str(tmp_path / "out")]),
+        "frame 1 is named more than once",
+        "frame_01.npy",
+        "--duplicate-frames unpadded",
+    )
     r = CliRunner().invoke(mm, ["prepare", str(raw), str(tmp_path / "out"), "--duplicate-frames", "unpadded"])
     assert r.exit_code == 0, r.output
 
@@ -138,6 +142,7 @@ def test_a_rerun_that_leaves_a_sequence_no_shard_removes_it_from_the_index(synth
     assert not (out / "train" / "train" / "sequence_1.h5").exists()
 
 
+@pytest.mark.slow
 def test_killing_prepare_leaves_its_workers_quiet(synth_root, tmp_path):
     """kill -9 of a `prepare --workers 2`: the workers end with their parent, printing no
     traceback into the closed pipe, and every shard left under its real name is whole."""
@@ -147,12 +152,17 @@ def test_killing_prepare_leaves_its_workers_quiet(synth_root, tmp_path):
         shutil.copytree(synth_root / "train" / q, raw / "train" / q)
         for sub, ext in (("radar", "npy"), ("mesh", "npz")):
             for k in range(8, 200):
-                shutil.copy(raw / "train" / q / sub / f"frame_{k % 8}.{ext}",
-                            raw / "train" / q / sub / f"frame_{k}.{ext}")
+                shutil.copy(
+                    raw / "train" / q / sub / f"frame_{k % 8}.{ext}", raw / "train" / q / sub / f"frame_{k}.{ext}"
+                )
         shutil.rmtree(raw / "train" / q / "truth", ignore_errors=True)
     out = tmp_path / "out"
-    p = subprocess.Popen([sys.executable, "-m", "mmflow_data.cli", "prepare", str(raw), str(out), "--workers", "2"],
-                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "mmflow_data.cli", "prepare", str(raw), str(out), "--workers", "2"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+    )
     seen = b""
     deadline = time.monotonic() + 60
     while b"prepare:" not in seen and time.monotonic() < deadline:  # the pool has started

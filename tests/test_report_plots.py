@@ -1,4 +1,5 @@
 """The report's plots: what a reader compares at a glance is drawn on one scale."""
+
 import numpy as np
 
 from pipelines import report_blocks as report
@@ -24,6 +25,7 @@ def test_the_plateau_is_where_every_later_epoch_stops_paying():
     dip = [row(1, 0.5), row(2, -0.3), row(3, 0.05), row(4, -0.01), row(5, -0.02), row(6, 0.0)]
     assert report.plateau_epoch(dip) == 4  # epoch 2's dip is followed by a gain beyond the interval
     assert report.plateau_epoch([row(1, 0.5), row(2, 0.2), row(3, 0.0)]) is None
-    text = "\n".join(report.curve_rows("DiFF", [dict(r, ratio_to_prior={"value": 0.8, "ci95": [0.7,
-                                                                                               0.9]}) for r in dip]))
+    text = "\n".join(
+        report.curve_rows("DiFF", [dict(r, ratio_to_prior={"value": 0.8, "ci95": [0.7, 0.9]}) for r in dip])
+    )
     assert "From epoch 4 on, the remaining 2 epoch(s)" in text

@@ -24,8 +24,10 @@ def test_every_bone_belongs_to_exactly_one_part():
     names = lambda b: (sk.JOINT_NAMES[sk.BONES[b, 0]], sk.PART_NAMES[sk.BONE_PART[b]])  # noqa: E731
     for b in range(sk.NUM_BONES):
         parent, part = names(b)
-        if parent.startswith(("left_index", "left_thumb", "left_middle", "left_ring",
-                              "left_pinky")) or parent == "left_wrist":
+        if (
+            parent.startswith(("left_index", "left_thumb", "left_middle", "left_ring", "left_pinky"))
+            or parent == "left_wrist"
+        ):
             assert part == "left_hand"
         if sk.BONES[b, 1] in (22, 23, 24):
             assert part == "head"

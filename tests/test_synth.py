@@ -35,8 +35,13 @@ def test_layout_shapes_dtypes(synth_root):
     assert raw.dtype == np.float64 and raw.ndim == 2 and raw.shape[1] == 6
     assert np.array_equal(raw.astype(np.float32).astype(np.float64), raw)  # float32-exact
     with np.load(s.mesh_path(0)) as z:
-        assert {k: z[k].shape for k in z.files} == {"pose": (69,), "pose_hand": (90,), "shape": (16,),
-                                                  "vertices": (10475, 3), "joints": (55, 3)}
+        assert {k: z[k].shape for k in z.files} == {
+            "pose": (69,),
+            "pose_hand": (90,),
+            "shape": (16,),
+            "vertices": (10475, 3),
+            "joints": (55, 3),
+        }
         assert all(z[k].dtype == np.float64 for k in z.files)
     assert isinstance(s.calib()["kinect_master"]["R"], list)
     assert len(s.pairs()) == 7
@@ -94,6 +99,7 @@ def test_real_smplx_loads_the_model(synth_root):
     assert height(tall) > 1.05 * height(out.vertices)  # beta 0 carries height
 
 
+@pytest.mark.slow
 def test_deterministic_and_refuses_non_empty(tmp_path):
     cfg = SynthConfig(train_sequences=1, test_scenes=(), frames=2, seed=11)
     synthesize(tmp_path / "a", cfg, progress=False)
@@ -101,11 +107,16 @@ def test_deterministic_and_refuses_non_empty(tmp_path):
     assert _digest(tmp_path / "a") == _digest(tmp_path / "b")
     with pytest.raises(OutputError, match="not empty"):
         synthesize(tmp_path / "a", cfg, progress=False)
-    synthesize(tmp_path / "a", SynthConfig(train_sequences=1, test_scenes=(), frames=2, seed=12),
-               progress=False, overwrite=True)
+    synthesize(
+        tmp_path / "a",
+        SynthConfig(train_sequences=1, test_scenes=(), frames=2, seed=12),
+        progress=False,
+        overwrite=True,
+    )
     assert _digest(tmp_path / "a") != _digest(tmp_path / "b")
 
 
+@pytest.mark.slow
 def test_test_subjects_do_not_depend_on_the_training_data(tmp_path):
     """Roots that differ in train subjects and train frames share their test subjects byte for byte."""
     a = SynthConfig(train_sequences=1, test_scenes=("lab1", "lab2"), frames=2, test_frames=3, seed=5)
@@ -149,13 +160,15 @@ def _calibration_stats(root):
     return np.median(counts), np.median(per_cell), lower / parts.sum(), np.concatenate(powers)
 
 
+@pytest.mark.slow
 def test_synthetic_radar_matches_the_real_frame(tmp_path):
     """The defaults against REAL_FRAME, the real mmBody frame's numbers, at its distance."""
 
     root = tmp_path / "calib"
     d = REAL_FRAME["subject_distance_m"]
-    synthesize(root, SynthConfig(train_sequences=3, test_scenes=(), frames=8, seed=11, distance_m=(d, d + 0.1)),
-               progress=False)
+    synthesize(
+        root, SynthConfig(train_sequences=3, test_scenes=(), frames=8, seed=11, distance_m=(d, d + 0.1)), progress=False
+    )
     returns, per_cell, lower_share, power = _calibration_stats(root)
     real = REAL_FRAME["body_returns_within_0.15m"]
     assert 0.85 * real <= returns <= 1.15 * real, returns
@@ -168,13 +181,13 @@ def test_synthetic_radar_matches_the_real_frame(tmp_path):
 
 def test_real_frame_numbers_follow_the_reference_file():
 
-
     ref = Path(__file__).resolve().parents[2] / "shared" / "reference" / "mmbody_format.md"
     if not ref.is_file():
         pytest.skip("shared/reference/mmbody_format.md is not beside this checkout")
     text = ref.read_text()
     assert re.search(r"within 0\.15 m of all 54 bone segments \| (\d+)", text).group(1) == str(
-        REAL_FRAME["body_returns_within_0.15m"])
+        REAL_FRAME["body_returns_within_0.15m"]
+    )
     assert f"occupy only {REAL_FRAME['occupied_angle_cells']} distinct (u, w) cells" in text
     assert f"{REAL_FRAME['power_min_db']} .. {REAL_FRAME['power_max_db']}" in text
     assert "left / right shin | **0 / 0**" in text and "left / right foot | **0 / 0**" in text

@@ -1,5 +1,6 @@
 """Temporal DiFF: the shards' windows, the part track's arithmetic, the temporal model as
 a superset of the paper's DiFF, and its configs' refusals."""
+
 from dataclasses import replace
 
 import numpy as np
@@ -23,11 +24,16 @@ from mmflow_data.shards import ShardFile, write_sequence_shard
 
 def _frames(ks, n=6, seed=0, empty=()):
     rng = np.random.default_rng(seed)
-    return {k: {"points": rng.normal(size=(0 if k in empty else n, 3)),
-                "power": rng.normal(size=0 if k in empty else n),
-                "velocity": rng.normal(size=0 if k in empty else n),
-                "part": rng.integers(0, 3, 0 if k in empty else n).astype(np.uint8), "empty": k in empty}
-            for k in ks}
+    return {
+        k: {
+            "points": rng.normal(size=(0 if k in empty else n, 3)),
+            "power": rng.normal(size=0 if k in empty else n),
+            "velocity": rng.normal(size=0 if k in empty else n),
+            "part": rng.integers(0, 3, 0 if k in empty else n).astype(np.uint8),
+            "empty": k in empty,
+        }
+        for k in ks
+    }
 
 
 def test_windows_stop_at_gaps_and_ends_and_skip_empty_frames(tmp_path):
@@ -79,8 +85,9 @@ def test_track_recovers_rigid_part_translations_and_drops_invalid_frames():
     valid = torch.tensor([[True, True, True, True, False]])
     got = part_velocities(offsets, torch.tensor(xyz)[None], torch.tensor(weights)[None], valid)
     assert np.allclose(got[0].numpy(), v, atol=1e-12)
-    ragged = ragged_part_velocities(offsets, [torch.tensor(x)[None] for x in xyz],
-                                    [torch.tensor(w)[None] for w in weights], valid)
+    ragged = ragged_part_velocities(
+        offsets, [torch.tensor(x)[None] for x in xyz], [torch.tensor(w)[None] for w in weights], valid
+    )
     assert torch.allclose(ragged, got)
     r = base / np.linalg.norm(base, axis=1, keepdims=True)
     radial = (v[labels] * r).sum(1, keepdims=True) * r
@@ -99,8 +106,10 @@ def test_track_start_follows_the_radar_symmetry():
     valid = torch.ones(1, 5, dtype=torch.bool)
     for seed in range(4):
         R = torch.tensor(random_radar_symmetry(np.random.default_rng(seed)))
+
         def start(x, rad):
             return track_start(rad, x[:, 2], w[:, 2], part_velocities(offsets, x, w, valid), 1.0)
+
         assert torch.allclose(start(xyz @ R.T, radial @ R.T), start(xyz, radial) @ R.T, atol=1e-12)
 
 
@@ -109,8 +118,9 @@ def test_training_windows_turn_with_the_pair_and_offsets_one_change_nothing(shar
     plain = FixedSizePairs(split, 32, seed=4, augment=True)[3]
     same = FixedSizePairs(open_split(shard_dir, "train"), 32, seed=4, augment=True, window_offsets=(1,))[3]
     assert set(plain) == set(same) and all(torch.equal(plain[k], same[k]) for k in plain)
-    win = FixedSizePairs(open_split(shard_dir, "train"), 32, seed=4, augment=True, window_offsets=(-2, -1, 1, 2),
-                         labels=True)[3]
+    win = FixedSizePairs(
+        open_split(shard_dir, "train"), 32, seed=4, augment=True, window_offsets=(-2, -1, 1, 2), labels=True
+    )[3]
     assert all(torch.equal(plain[k], win[k]) for k in plain)  # the pair's own points do not depend on the window
     assert win["win_pc"].shape == (3, 32, 3) and win["win_valid"].dtype == torch.bool
     assert win["part1"].shape == (32,) and win["win_part"].shape == (3, 32)
@@ -119,8 +129,9 @@ def test_training_windows_turn_with_the_pair_and_offsets_one_change_nothing(shar
     items = {}
     for name, turn in (("turned", R), ("still", np.eye(3))):
         monkeypatch.setattr("diff_model.data.random_radar_symmetry", lambda rng, turn=turn: turn)
-        items[name] = FixedSizePairs(open_split(shard_dir, "train"), 32, seed=4, augment=True,
-                                     window_offsets=(-2, -1, 1, 2))[3]
+        items[name] = FixedSizePairs(
+            open_split(shard_dir, "train"), 32, seed=4, augment=True, window_offsets=(-2, -1, 1, 2)
+        )[3]
     Rt = torch.tensor(R.T, dtype=torch.float32)
     for key in ("pc1", "pc2", "win_pc", "flow"):
         assert torch.allclose(items["turned"][key], items["still"][key] @ Rt, atol=1e-6)
@@ -132,14 +143,16 @@ def test_training_windows_turn_with_the_pair_and_offsets_one_change_nothing(shar
     labelled = {}
     for name, turn in (("mirrored", mirror), ("still", np.eye(3))):
         monkeypatch.setattr("diff_model.data.random_radar_symmetry", lambda rng, turn=turn: turn)
-        labelled[name] = FixedSizePairs(open_split(shard_dir, "train"), 32, seed=4, augment=True,
-                                        window_offsets=(-2, -1, 1, 2), labels=True)[3]
+        labelled[name] = FixedSizePairs(
+            open_split(shard_dir, "train"), 32, seed=4, augment=True, window_offsets=(-2, -1, 1, 2), labels=True
+        )[3]
     for key in ("part1", "part2"):
         assert torch.equal(labelled["mirrored"][key], torch.as_tensor(perm)[labelled["still"][key]])
     still, mirrored = labelled["still"]["win_part"], labelled["mirrored"]["win_part"]
     assert torch.equal(mirrored[still >= 0], torch.as_tensor(perm)[still[still >= 0]])
 
 
+@pytest.mark.slow
 def test_default_temporal_model_is_the_paper_diff(shard_dir):
     """method diff-t with the defaults (window (1,), no head, no track): the same
     parameters, loss and predictions as the two-frame DiFF."""
@@ -154,8 +167,14 @@ def test_default_temporal_model_is_the_paper_diff(shard_dir):
     a = flow_matching_loss(two, batch, cfg, torch.Generator().manual_seed(5))
     b = temporal_loss(temporal, batch, t_cfg, torch.Generator().manual_seed(5))
     assert torch.equal(a, b)
-    res = evaluate({"two": DiFFPredictor(two, cfg), "t": TemporalPredictor(temporal, t_cfg)}, shard_dir, "test",
-                   progress=False, max_samples=3, warmup=0)
+    res = evaluate(
+        {"two": DiFFPredictor(two, cfg), "t": TemporalPredictor(temporal, t_cfg)},
+        shard_dir,
+        "test",
+        progress=False,
+        max_samples=3,
+        warmup=0,
+    )
     for x, y in zip(res["two"]["per_sample"], res["t"]["per_sample"]):
         assert x["epe3d_mm"] == y["epe3d_mm"]
 
@@ -169,8 +188,11 @@ def test_temporal_model_predicts_every_pair_of_a_short_sequence(shard_dir, tmp_p
     train(shard_dir, cfg, tmp_path / "run", RunOptions(progress=False))
     model, cfg = model_from_checkpoint(tmp_path / "run" / "checkpoint.pt")
     assert isinstance(model, TemporalDiFF) and protocol(cfg.model) == "centred"
-    preds = {"t": TemporalPredictor(model, cfg), "track": TemporalPredictor(model, cfg, steps=0),
-             "gt": PartTrack(cfg.model.window_offsets, cfg.model.parts)}
+    preds = {
+        "t": TemporalPredictor(model, cfg),
+        "track": TemporalPredictor(model, cfg, steps=0),
+        "gt": PartTrack(cfg.model.window_offsets, cfg.model.parts),
+    }
     res = evaluate(preds, shard_dir, "test", progress=False, warmup=0)
     n = len(open_split(shard_dir, "test"))
     for r in res.values():
@@ -185,8 +207,16 @@ def test_temporal_model_predicts_every_pair_of_a_short_sequence(shard_dir, tmp_p
     assert len(shared._encoded) > 0
 
 
-@pytest.mark.parametrize("offsets, words", [([-1, 2], "must hold 1"), ([1, 1, -1], "twice"), ([0, 1], "not hold 0"),
-                                            ([1, 99], "beyond"), ([1, "2"], "integers")])
+@pytest.mark.parametrize(
+    "offsets, words",
+    [
+        ([-1, 2], "must hold 1"),
+        ([1, 1, -1], "twice"),
+        ([0, 1], "not hold 0"),
+        ([1, 99], "beyond"),
+        ([1, "2"], "integers"),
+    ],
+)
 def test_bad_window_offsets_are_refused_naming_the_field(offsets, words):
     with pytest.raises(ConfigError, match=rf"model.window_offsets.*{words}"):
         from_dict({"name": "tiny-t-causal", "model": {"window_offsets": offsets}})
@@ -200,8 +230,9 @@ def test_temporal_fields_on_a_two_frame_method_are_refused():
 
 
 def test_segmentation_accuracy_counts_points_per_part():
-    got = segmentation_accuracy([np.array([0, 1, 1]), np.array([2, 2])], [np.array([0, 1, 2]), np.array([2, 0])],
-                                ["a", "b", "c"])
+    got = segmentation_accuracy(
+        [np.array([0, 1, 1]), np.array([2, 2])], [np.array([0, 1, 2]), np.array([2, 0])], ["a", "b", "c"]
+    )
     assert got["accuracy"] == pytest.approx(60.0) and got["points"] == 5
     assert got["per_part"]["a"] == {"recall": 50.0, "points": 2}
     assert got["per_part"]["c"]["recall"] == 50.0 and got["per_part"]["b"]["recall"] == 100.0
@@ -212,19 +243,32 @@ def test_the_command_line_trains_predicts_and_evaluates_a_causal_model(shard_dir
     """The protocol travels with the checkpoint: predict reads the window from the shard,
     eval names the protocol in its table; a two-frame checkpoint keeps its DiFF row."""
 
-
     run = tmp_path / "run"
-    r = CliRunner().invoke(dm, ["train", "--shards", str(shard_dir), "--config", "tiny-t-causal", "--out", str(run),
-                                "--epochs", "1"])
+    r = CliRunner().invoke(
+        dm, ["train", "--shards", str(shard_dir), "--config", "tiny-t-causal", "--out", str(run), "--epochs", "1"]
+    )
     assert r.exit_code == 0, r.output
     shard = next((shard_dir / "test").rglob("*.h5"))
     out = tmp_path / "p.npy"
-    r = CliRunner().invoke(dm, ["predict", "--ckpt", str(run / "checkpoint.pt"), str(shard), "--frame", "3", "--out",
-                                str(out)])
+    r = CliRunner().invoke(
+        dm, ["predict", "--ckpt", str(run / "checkpoint.pt"), str(shard), "--frame", "3", "--out", str(out)]
+    )
     assert r.exit_code == 0, r.output
     assert np.isfinite(np.load(out)).all()
-    r = CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(run / "checkpoint.pt"), "--out",
-                                str(tmp_path / "eval"), "--baselines", "doppler"])
+    r = CliRunner().invoke(
+        dm,
+        [
+            "eval",
+            "--shards",
+            str(shard_dir),
+            "--ckpt",
+            str(run / "checkpoint.pt"),
+            "--out",
+            str(tmp_path / "eval"),
+            "--baselines",
+            "doppler",
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert "DiFF-T, causal 8 frames" in (tmp_path / "eval" / "table.md").read_text()
 

@@ -1,5 +1,6 @@
 """Training where users train: the CUDA resume path and the per-rank device (simulated on
 the CPU), run extension, the sample-based schedule, mixed precision, kernels' memory."""
+
 import json
 from dataclasses import replace
 
@@ -36,7 +37,7 @@ def test_resume_state_reaches_set_rng_state_on_the_cpu(shard_dir, tmp_path, monk
     tr.set_rng_state(saved["rng"], torch.device("cuda", 1))
     assert seen_load[0]["map_location"] == "cpu" and seen_load[0]["weights_only"] is True
     assert seen_rng[0].device.type == "cpu" and seen_rng[0].dtype == torch.uint8
-    (state, dev), = fake_cuda["cuda_rng"]
+    ((state, dev),) = fake_cuda["cuda_rng"]
     assert state.device.type == "cpu" and dev == torch.device("cuda", 1)
     tr.set_rng_state(saved["rng"], torch.device("cpu"))  # the CUDA state only where CUDA is in use
     assert len(fake_cuda["cuda_rng"]) == 1
@@ -91,8 +92,13 @@ def test_a_run_extends_with_more_epochs(shard_dir, tmp_path):
     assert log[3]["lr"] == pytest.approx(0.0, abs=1e-12)
     assert tr.load_checkpoint(run / "checkpoint.pt")["samples_seen"] == 4 * n
     with pytest.raises(tr.TrainingError, match="model.width"):
-        tr.train(shard_dir, replace(TINY, epochs=5, model=replace(TINY.model, width=32)), run,
-                 RunOptions(progress=False), resume=True)
+        tr.train(
+            shard_dir,
+            replace(TINY, epochs=5, model=replace(TINY.model, width=32)),
+            run,
+            RunOptions(progress=False),
+            resume=True,
+        )
     with pytest.raises(tr.TrainingError, match="batch_size"):
         tr.train(shard_dir, replace(TINY, epochs=5, batch_size=2), run, RunOptions(progress=False), resume=True)
 

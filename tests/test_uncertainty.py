@@ -1,4 +1,5 @@
 """DiFF's spread over several starts, and the calibration arithmetic behind its report."""
+
 from dataclasses import replace
 
 import numpy as np
@@ -65,17 +66,45 @@ def test_eval_with_samples_reports_the_spread(shard_dir, tmp_path):
 @pytest.mark.slow
 def test_predict_writes_the_spread_beside_the_flow(shard_dir, tmp_path):
 
-
     train(shard_dir, replace(CONFIGS["tiny"], epochs=1), tmp_path / "run", RunOptions(progress=False))
     shard = next((shard_dir / "test").rglob("*.h5"))
     out = tmp_path / "p.npy"
-    r = CliRunner().invoke(dm, ["predict", "--ckpt", str(tmp_path / "run" / "checkpoint.pt"), str(shard), "--frame",
-                                "2", "--out", str(out), "--samples", "3"])
+    r = CliRunner().invoke(
+        dm,
+        [
+            "predict",
+            "--ckpt",
+            str(tmp_path / "run" / "checkpoint.pt"),
+            str(shard),
+            "--frame",
+            "2",
+            "--out",
+            str(out),
+            "--samples",
+            "3",
+        ],
+    )
     assert r.exit_code == 0, r.output
     flow, sp = np.load(out), np.load(tmp_path / "p_spread.npy")
     assert sp.shape == (len(flow), 4) and np.allclose(sp[:, 3], np.sqrt((sp[:, :3] ** 2).mean(1)), atol=1e-6)
-    r = CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(tmp_path / "run" / "checkpoint.pt"),
-                                "--steps", "2", "--samples", "3", "--baselines", "", "--out", str(tmp_path / "ev")])
+    r = CliRunner().invoke(
+        dm,
+        [
+            "eval",
+            "--shards",
+            str(shard_dir),
+            "--ckpt",
+            str(tmp_path / "run" / "checkpoint.pt"),
+            "--steps",
+            "2",
+            "--samples",
+            "3",
+            "--baselines",
+            "",
+            "--out",
+            str(tmp_path / "ev"),
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert "AUROC" in r.output and (tmp_path / "ev" / "reliability.png").stat().st_size > 5000
 

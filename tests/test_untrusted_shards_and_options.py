@@ -1,5 +1,6 @@
 """Shards are checked against the schema and the index; options and configs that would
 mislead or crash are one line each; a resume continues only the run it belongs to."""
+
 import json
 import shutil
 from dataclasses import replace
@@ -39,13 +40,16 @@ def _replace(shard: Path, name: str, data) -> None:
         f[name].attrs.update(attrs)
 
 
-@pytest.mark.parametrize("name,make,needle", [
-    ("points", lambda a: a.astype(np.int64), "dtype int64"),
-    ("points", lambda a: a.astype(str).astype("S"), "dtype |S"),
-    ("flow", lambda a: a[:, :2], "shape"),
-    ("part", lambda a: a.astype(np.float32), "dtype float32"),
-    ("frames/offset", lambda a: a[::-1].copy(), "non-decreasing"),
-])
+@pytest.mark.parametrize(
+    "name,make,needle",
+    [
+        ("points", lambda a: a.astype(np.int64), "dtype int64"),
+        ("points", lambda a: a.astype(str).astype("S"), "dtype |S"),
+        ("flow", lambda a: a[:, :2], "shape"),
+        ("part", lambda a: a.astype(np.float32), "dtype float32"),
+        ("frames/offset", lambda a: a[::-1].copy(), "non-decreasing"),
+    ],
+)
 def test_shards_are_checked_against_the_schema(own_shards, tmp_path, name, make, needle):
     shard = own_shards / "train" / "train" / "sequence_0.h5"
     with h5py.File(shard, "r") as f:
@@ -64,33 +68,51 @@ def test_the_index_and_the_files_must_agree(own_shards, tmp_path):
     shard = own_shards / "train" / "train" / "sequence_0.h5"
     with h5py.File(shard, "r+") as f:
         f.attrs["split"] = "test"  # an edited attribute would move a train sequence into test
-    one_line_error(CliRunner().invoke(mm, ["export", str(own_shards), str(tmp_path / "x")]), "sequence_0.h5",
-                   "split 'test'", "'train'")
+    one_line_error(
+        CliRunner().invoke(mm, ["export", str(own_shards), str(tmp_path / "x")]),
+        "sequence_0.h5",
+        "split 'test'",
+        "'train'",
+    )
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("cfg,needle", [({"name": "papr"}, "not a named config"), ({"n_points": 200000}, "at most"),
-                                        ({"seed": -1}, "seed"), ({"seed": 10**23}, "seed")])
+@pytest.mark.parametrize(
+    "cfg,needle",
+    [
+        ({"name": "papr"}, "not a named config"),
+        ({"n_points": 200000}, "at most"),
+        ({"seed": -1}, "seed"),
+        ({"seed": 10**23}, "seed"),
+    ],
+)
 def test_configs_that_would_mislead_or_never_finish(shard_dir, tmp_path, cfg, needle):
     f = tmp_path / "c.json"
     f.write_text(json.dumps(cfg))
-    one_line_error(CliRunner().invoke(dm, ["train", "--shards", str(shard_dir), "--config", str(f), "--out",
-                                           str(tmp_path / "r")]), needle)
+    one_line_error(
+        CliRunner().invoke(dm, ["train", "--shards", str(shard_dir), "--config", str(f), "--out", str(tmp_path / "r")]),
+        needle,
+    )
 
 
 @pytest.mark.slow
 def test_a_huge_learning_rate_is_named_as_the_likely_cause(shard_dir, tmp_path):
     f = tmp_path / "c.json"
     f.write_text(json.dumps({"name": "tiny", "lr": 1e300, "max_train_samples": 8}))
-    one_line_error(CliRunner().invoke(dm, ["train", "--shards", str(shard_dir), "--config", str(f), "--out",
-                                           str(tmp_path / "r")]), "lr = 1e+300", "likely cause")
+    one_line_error(
+        CliRunner().invoke(dm, ["train", "--shards", str(shard_dir), "--config", str(f), "--out", str(tmp_path / "r")]),
+        "lr = 1e+300",
+        "likely cause",
+    )
 
 
 def test_a_file_that_is_not_a_checkpoint_is_called_that(shard_dir, tmp_path):
     fake = tmp_path / "c.json"
     fake.write_text("{}")
-    one_line_error(CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(fake), "--out",
-                                           str(tmp_path / "e")]), "not a checkpoint")
+    one_line_error(
+        CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(fake), "--out", str(tmp_path / "e")]),
+        "not a checkpoint",
+    )
 
 
 @pytest.mark.slow
@@ -101,13 +123,22 @@ def test_resume_only_continues_its_own_data_and_weights(synth_root, shard_dir, t
     split = tmp_path / "split.json"
     split.write_text(json.dumps({"train/sequence_0": "train", "test/lab1/sequence_0": "test"}))
     prepare(synth_root, other, PrepareConfig(split=str(split)), progress=False)
-    one_line_error(CliRunner().invoke(dm, ["train", "--shards", str(other), "--config", "tiny", "--out", str(run),
-                                           "--resume", "--epochs", "3"]), "other training data")
+    one_line_error(
+        CliRunner().invoke(
+            dm, ["train", "--shards", str(other), "--config", "tiny", "--out", str(run), "--resume", "--epochs", "3"]
+        ),
+        "other training data",
+    )
     state = torch.load(run / "checkpoint.pt", weights_only=True)
     state["model"] = {k: v[..., :1] if v.ndim else v for k, v in state["model"].items()}
     torch.save(state, run / "checkpoint.pt")
-    one_line_error(CliRunner().invoke(dm, ["train", "--shards", str(shard_dir), "--config", "tiny", "--out", str(run),
-                                           "--resume", "--epochs", "3"]), "do not fit")
+    one_line_error(
+        CliRunner().invoke(
+            dm,
+            ["train", "--shards", str(shard_dir), "--config", "tiny", "--out", str(run), "--resume", "--epochs", "3"],
+        ),
+        "do not fit",
+    )
 
 
 @pytest.mark.slow
@@ -122,16 +153,30 @@ def test_evaluation_names_bad_pairs_and_bounds_huge_clouds(own_shards, tmp_path)
         points = f["points"][()]
     points[0, 0] = np.inf
     _replace(shard, "points", points)
-    one_line_error(CliRunner().invoke(dm, ["eval", "--shards", str(own_shards), "--ckpt", str(ckpt), "--out",
-                                           str(tmp_path / "e")]), "pc1 holds NaN or inf", "pair (0, 1)")
+    one_line_error(
+        CliRunner().invoke(
+            dm, ["eval", "--shards", str(own_shards), "--ckpt", str(ckpt), "--out", str(tmp_path / "e")]
+        ),
+        "pc1 holds NaN or inf",
+        "pair (0, 1)",
+    )
     with h5py.File(next((no_flow / "test").rglob("*.h5")), "r+") as f:
         f["flow_valid"][...] = False
-    one_line_error(CliRunner().invoke(dm, ["eval", "--shards", str(no_flow), "--ckpt", str(ckpt), "--out",
-                                           str(tmp_path / "e")]), "no pair of the test split has valid")
+    one_line_error(
+        CliRunner().invoke(dm, ["eval", "--shards", str(no_flow), "--ckpt", str(ckpt), "--out", str(tmp_path / "e")]),
+        "no pair of the test split has valid",
+    )
     rng = np.random.default_rng(0)
     n = MAX_EVAL_POINTS + 50
-    big = {"k": 4, "pc1": rng.normal(size=(n, 3)), "flow": rng.normal(size=(n, 3)), "flow_valid": np.ones(n, bool),
-           "feat1": rng.normal(size=(n, 2)), "pc2": rng.normal(size=(10, 3)), "feat2": rng.normal(size=(10, 2))}
+    big = {
+        "k": 4,
+        "pc1": rng.normal(size=(n, 3)),
+        "flow": rng.normal(size=(n, 3)),
+        "flow_valid": np.ones(n, bool),
+        "feat1": rng.normal(size=(n, 2)),
+        "pc2": rng.normal(size=(10, 3)),
+        "feat2": rng.normal(size=(10, 2)),
+    }
     cut, was_cut = subsample_cloud(big)
     again, _ = subsample_cloud(big)
     assert was_cut and len(cut["pc1"]) == len(cut["flow"]) == MAX_EVAL_POINTS and len(cut["pc2"]) == 10
@@ -150,17 +195,38 @@ def test_predict_on_an_empty_crop(own_shards, tmp_path):
         assert off[1] > 0
         off[1] = 0
         f["frames/offset"][...] = off
-    one_line_error(CliRunner().invoke(dm, ["predict", "--ckpt", str(run / "checkpoint.pt"), str(shard), "--frame", "0",
-                                           "--out", str(tmp_path / "p.npy")]), "empty crop")
+    one_line_error(
+        CliRunner().invoke(
+            dm,
+            [
+                "predict",
+                "--ckpt",
+                str(run / "checkpoint.pt"),
+                str(shard),
+                "--frame",
+                "0",
+                "--out",
+                str(tmp_path / "p.npy"),
+            ],
+        ),
+        "empty crop",
+    )
     assert not (tmp_path / "p.npy").exists()
 
 
-@pytest.mark.parametrize("args,needle", [(["--distance-m", "0", "0"], "--distance-m"), (["--fps", "0"], "--fps"),
-                                         (["--power-noise-db", "-1"], "--power-noise-db"), (["--seed", "-1"],
-                                                                                            "--seed")])
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["--distance-m", "0", "0"], "--distance-m"),
+        (["--fps", "0"], "--fps"),
+        (["--power-noise-db", "-1"], "--power-noise-db"),
+        (["--seed", "-1"], "--seed"),
+    ],
+)
 def test_degenerate_synth_options(tmp_path, args, needle):
-    one_line_error(CliRunner().invoke(mm, ["synth", str(tmp_path / "r"), "--sequences", "1", "--frames", "2", *args]),
-                   needle)
+    one_line_error(
+        CliRunner().invoke(mm, ["synth", str(tmp_path / "r"), "--sequences", "1", "--frames", "2", *args]), needle
+    )
     assert not (tmp_path / "r").exists() or not any((tmp_path / "r").rglob("*.npy"))
 
 
@@ -177,8 +243,12 @@ def test_export_refuses_raw_rows_that_changed_since_prepare(synth_root, tmp_path
     f = raw / "train" / "sequence_0" / "radar" / "frame_0.npy"
     a = np.load(f)
     np.save(f, a[::-1].copy())  # the same file name, its rows in another order
-    one_line_error(CliRunner().invoke(mm, ["export", str(out), str(tmp_path / "dj")]), "frame_0.npy",
-                   "no longer hold the shard's points", "--from-shards")
+    one_line_error(
+        CliRunner().invoke(mm, ["export", str(out), str(tmp_path / "dj")]),
+        "frame_0.npy",
+        "no longer hold the shard's points",
+        "--from-shards",
+    )
     r = CliRunner().invoke(mm, ["export", str(out), str(tmp_path / "dj2"), "--from-shards"])
     assert r.exit_code == 0, r.output
 
@@ -191,8 +261,11 @@ def test_attributes_that_cannot_be_exported(own_shards, tmp_path):
     assert r.exit_code == 0, r.output  # no raw source to reread: the shard's own columns
     with h5py.File(shard, "r+") as f:
         f.attrs["fps"] = 0.0
-    one_line_error(CliRunner().invoke(mm, ["export", str(own_shards), str(tmp_path / "osf"), "--format",
-                                           "opensceneflow"]), "fps = 0", "sequence_0.h5")
+    one_line_error(
+        CliRunner().invoke(mm, ["export", str(own_shards), str(tmp_path / "osf"), "--format", "opensceneflow"]),
+        "fps = 0",
+        "sequence_0.h5",
+    )
 
 
 def test_milliflow_values_beyond_float32_and_clips_of_unnumbered_files(tmp_path):
@@ -224,15 +297,17 @@ def test_animation_of_empty_crops(own_shards, tmp_path):
             empty = f[name][:0]
         _replace(shard, name, empty)
     assert n > 0
-    one_line_error(CliRunner().invoke(mm, ["inspect", str(shard), "--animate", str(tmp_path / "a.gif")]),
-                   "empty crop", "nothing to animate")
+    one_line_error(
+        CliRunner().invoke(mm, ["inspect", str(shard), "--animate", str(tmp_path / "a.gif")]),
+        "empty crop",
+        "nothing to animate",
+    )
 
 
 @pytest.mark.slow
 def test_a_nan_on_one_rank_stops_every_rank_with_one_line(shard_dir, tmp_path):
     """Under torchrun, the rank that meets a non-finite loss names its samples; the other
     stops with one line naming that rank, not with a gloo traceback."""
-
 
     shards = tmp_path / "shards"
     shutil.copytree(shard_dir, shards)
@@ -246,7 +321,7 @@ def test_a_nan_on_one_rank_stops_every_rank_with_one_line(shard_dir, tmp_path):
     with h5py.File(shards / target["file"], "r") as f:
         points, offset, ks = f["points"][()], f["frames/offset"][()], list(f["frames/k"][()])
     f_row = ks.index(target["k"])
-    points[offset[f_row]:offset[f_row + 1]] = np.nan  # only rank 1's first batch meets it
+    points[offset[f_row] : offset[f_row + 1]] = np.nan  # only rank 1's first batch meets it
     _replace(shards / target["file"], "points", points)
     r = torchrun_train(shards, {"name": "tiny", "epochs": 1, "batch_size": 2}, tmp_path / "ddp", 29541, tmp_path)
     assert r.returncode != 0

@@ -1,4 +1,5 @@
 """Synthetic mmBody: a procedural SMPL-X body posed by smplx, seen by an Arbe-like radar."""
+
 from .radar import RadarConfig
 from .write import SynthConfig, synthesize
 

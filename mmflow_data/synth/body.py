@@ -7,6 +7,7 @@ Y up, X the subject's left, Z the subject's front, metres; the rest pelvis sits 
 the model origin, as in SMPL-X. Shape components 0..4 carry meaning (height, girth,
 limb length, shoulder width, belly depth); the rest are zero, as are pose correctives.
 """
+
 from __future__ import annotations
 
 import json
@@ -52,6 +53,8 @@ class Tube:
     region: str  # torso | arm | leg | head
 
 
+# a table of tubes, one per row, reads better than one argument per line
+# fmt: off
 def _tubes(J: np.ndarray, head_rings: int) -> list[Tube]:
     j = {n: i for i, n in enumerate(JOINT_NAMES)}
     X, Y = (1.0, 0, 0), (0, 1.0, 0)
@@ -84,6 +87,7 @@ def _tubes(J: np.ndarray, head_rings: int) -> list[Tube]:
                  np.array([[0.045, 0.04], [0.048, 0.03], [0.04, 0.02]]), (an, an), kn, an, X, 14, 16, "leg"),
         ]
     return tubes
+# fmt: on
 
 
 def _tube_mesh(t: Tube):
@@ -106,8 +110,11 @@ def _tube_mesh(t: Tube):
     e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
     e2 = np.cross(axis, e1)
     ang = np.linspace(0.0, 2 * np.pi, t.around, endpoint=False)
-    ring = (centres[:, None, :] + r[:, 0, None, None] * np.cos(ang)[None, :, None] * e1[:, None, :]
-            + r[:, 1, None, None] * np.sin(ang)[None, :, None] * e2[:, None, :])
+    ring = (
+        centres[:, None, :]
+        + r[:, 0, None, None] * np.cos(ang)[None, :, None] * e1[:, None, :]
+        + r[:, 1, None, None] * np.sin(ang)[None, :, None] * e2[:, None, :]
+    )
     cap_a = centres[0] - axis[0] * 0.6 * r[0].mean()
     cap_b = centres[-1] + axis[-1] * 0.6 * r[-1].mean()
     verts = np.concatenate([ring.reshape(-1, 3), cap_a[None], cap_b[None]])
@@ -200,8 +207,12 @@ def build_procedural_body() -> ProceduralBody:
     n_pad = NUM_VERTICES - len(V)
     assert 0 <= n_pad < head_around + 2
     src = np.arange(n_pad) * 7 + 100
-    V, C, W, region = (np.concatenate([V, V[src]]), np.concatenate([C, C[src]]),
-                       np.concatenate([W, W[src]]), np.concatenate([region, region[src]]))
+    V, C, W, region = (
+        np.concatenate([V, V[src]]),
+        np.concatenate([C, C[src]]),
+        np.concatenate([W, W[src]]),
+        np.concatenate([region, region[src]]),
+    )
     W /= W.sum(axis=1, keepdims=True)
 
     shapedirs = np.zeros((NUM_VERTICES, 3, NUM_SHAPE + NUM_EXPRESSION))
@@ -235,14 +246,21 @@ def write_smplx_model(path: Path | str, body: ProceduralBody | None = None) -> P
     kintree[0, 0] = 4294967295  # the official files store the root's parent as uint32 max
     n_faces = len(body.faces)
     arrays = dict(
-        v_template=body.v_template, f=body.faces, shapedirs=body.shapedirs,
-        posedirs=np.zeros((NUM_VERTICES, 3, NUM_POSE_BASIS)), J_regressor=body.J_regressor,
-        weights=body.weights, kintree_table=kintree,
-        hands_componentsl=np.eye(45), hands_componentsr=np.eye(45),
-        hands_meanl=np.zeros(45), hands_meanr=np.zeros(45),
+        v_template=body.v_template,
+        f=body.faces,
+        shapedirs=body.shapedirs,
+        posedirs=np.zeros((NUM_VERTICES, 3, NUM_POSE_BASIS)),
+        J_regressor=body.J_regressor,
+        weights=body.weights,
+        kintree_table=kintree,
+        hands_componentsl=np.eye(45),
+        hands_componentsr=np.eye(45),
+        hands_meanl=np.zeros(45),
+        hands_meanr=np.zeros(45),
         lmk_faces_idx=(np.arange(51) * 37 % n_faces).astype(np.int64),
         lmk_bary_coords=np.full((51, 3), 1.0 / 3.0),
     )
+
     def write(tmp: Path) -> None:
         with open(tmp, "wb") as f:  # a file object: np.savez would append '.npz' to a path
             np.savez(f, **arrays)
@@ -255,5 +273,12 @@ def load_smplx(model_path: Path | str, batch_size: int = 1):
     # deferred: loads smplx (4.5 s to import) and torch (4.3 s to import), which mmflow's other commands do not need
     import smplx
 
-    return smplx.create(str(model_path), model_type="smplx", num_betas=16, use_pca=False,
-                        flat_hand_mean=True, batch_size=batch_size, num_expression_coeffs=10)
+    return smplx.create(
+        str(model_path),
+        model_type="smplx",
+        num_betas=16,
+        use_pca=False,
+        flat_hand_mean=True,
+        batch_size=batch_size,
+        num_expression_coeffs=10,
+    )

@@ -1,5 +1,6 @@
 """A milliFlow-format release made from a shard folder, for tests and benchmarks: the
 real importer (``mmflow import-milliflow``) then reads it as it would read the release."""
+
 from __future__ import annotations
 
 import json
@@ -41,6 +42,7 @@ def write_fixture(shards, out_root: Path | str, max_points: int = 100, seed: int
         gt = s["pc1"][n1] + s["flow"][n1]
         d = out_root / split / person / clip
         d.mkdir(parents=True, exist_ok=True)
-        (d / f"sample_{s['k']}.json").write_text(json.dumps({"pc1": pc1.tolist(), "pc2": pc2.tolist(),
-                                                             "gt": gt.tolist()}))
+        (d / f"sample_{s['k']}.json").write_text(
+            json.dumps({"pc1": pc1.tolist(), "pc2": pc2.tolist(), "gt": gt.tolist()})
+        )
     return out_root

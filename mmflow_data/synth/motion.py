@@ -5,6 +5,7 @@ Local joint rotations are axis-angle in the parent frame; at rest every joint fr
 is aligned with the model frame (Y up, X subject left, Z subject front). A motion
 rotation is applied after the base posture: ``R = R_motion @ R_base``.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -102,8 +103,9 @@ def _motion_offsets(name: str, t_s: np.ndarray, rng: np.random.Generator):
     return rot, trans, yaw
 
 
-def make_pose_sequence(n_frames: int, fps: float, rng: np.random.Generator,
-                       motions: tuple[str, ...] | None = None, facing_yaw: float = 0.0) -> PoseSequence:
+def make_pose_sequence(
+    n_frames: int, fps: float, rng: np.random.Generator, motions: tuple[str, ...] | None = None, facing_yaw: float = 0.0
+) -> PoseSequence:
     """Pose parameters for ``n_frames`` frames: two or three random motions (or ``motions``),
     each with a slowly varying envelope, summed,
     a slight sway on the spine, and the model-to-radar turn in the root rotation."""

@@ -31,6 +31,7 @@ Y depth, Z up, radar at the origin.
 Doppler sign convention: with ``doppler_sign=+1`` (the default) column 4 is the range
 rate, positive for a receding surface.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -41,15 +42,21 @@ from ..arbe import POWER_STEP_DB, RANGE_STEP_M, U_STEP, VELOCITY_STEP_MPS, W_STE
 from ..mmbody import encode_rgb
 
 POWER_MIN_DB, POWER_MAX_DB = 88.0, 141.0
-U_LIMITS = (-0.777, 0.819)   # sine of azimuth -51..+55 deg
-W_LIMITS = (-0.276, 0.292)   # sine of elevation -16..+17 deg
+U_LIMITS = (-0.777, 0.819)  # sine of azimuth -51..+55 deg
+W_LIMITS = (-0.276, 0.292)  # sine of elevation -16..+17 deg
 RANGE_LIMITS_M = (2.1, 22.9)
 #: Detected power is clipped to this band (dB) inside the real data's range.
 POWER_CLIP_DB = (88.9375, 140.5)  # the real data's extremes, both on the 0.0625 dB grid
 #: The real frame's statistics the defaults are calibrated against (mmbody_format.md).
-REAL_FRAME = {"subject_distance_m": 3.5, "body_returns_within_0.15m": 452, "occupied_angle_cells": 104,
-              "returns_per_angle_cell": 452 / 104, "lower_leg_returns": 0, "power_min_db": 88.9375,
-              "power_max_db": 140.5}
+REAL_FRAME = {
+    "subject_distance_m": 3.5,
+    "body_returns_within_0.15m": 452,
+    "occupied_angle_cells": 104,
+    "returns_per_angle_cell": 452 / 104,
+    "lower_leg_returns": 0,
+    "power_min_db": 88.9375,
+    "power_max_db": 140.5,
+}
 #: Cell key grid (range, velocity, u, w bins) and the offset that makes each index
 #: non-negative: velocity bins -256..255 (+-18 m/s), u -128..127, w -64..63.
 CELL_GRID_SHAPE = (1024, 512, 256, 128)
@@ -81,11 +88,11 @@ class RadarConfig:
     dB; a subject at 3.5 m gives about 465 body returns within 0.15 m of the skeleton."""
 
     doppler_sign: float = 1.0
-    beam_sigma_cells: float = 0.7    # angle spread (used when spread_cells > 0)
+    beam_sigma_cells: float = 0.7  # angle spread (used when spread_cells > 0)
     spread_cells: int = 0
-    range_spread_bins: int = 1       # point-spread function in range: +- bins, Gaussian sigma
+    range_spread_bins: int = 1  # point-spread function in range: +- bins, Gaussian sigma
     range_sigma_bins: float = 0.6
-    doppler_spread_bins: int = 1     # and in Doppler (micro-motion within a frame)
+    doppler_spread_bins: int = 1  # and in Doppler (micro-motion within a frame)
     doppler_sigma_bins: float = 0.6
     body_subrays: int = 3
     power_offset_db: float = 146.0
@@ -96,8 +103,8 @@ class RadarConfig:
     room_reflectivity: float = 0.06
     ghosts_per_frame: int = 4
     noise_detections: int = 60
-    ideal: bool = False              # every ray hit at its exact position and velocity: no cells, ghosts or noise
-    lower_body: str = "occluded"     # one of LOWER_BODY_CAUSES: why the real frame has no shin or foot returns
+    ideal: bool = False  # every ray hit at its exact position and velocity: no cells, ghosts or noise
+    lower_body: str = "occluded"  # one of LOWER_BODY_CAUSES: why the real frame has no shin or foot returns
 
 
 def grid_to_xyz(r_bin: np.ndarray, u_bin: np.ndarray, w_bin: np.ndarray) -> np.ndarray:
@@ -144,16 +151,21 @@ def _room_mesh(rng: np.random.Generator, subject_xy: np.ndarray, lower_body: str
     side = rng.uniform(3.5, 6.0)
     ceil = rng.uniform(1.6, 2.2)
     boxes = [
-        trimesh.creation.box([2 * side, back, 0.05],
-                             trimesh.transformations.translation_matrix([0, back / 2, floor_z - 0.025])),
-        trimesh.creation.box([2 * side, 0.1, ceil - floor_z],
-                             trimesh.transformations.translation_matrix([0, back, (ceil + floor_z) / 2])),
-        trimesh.creation.box([0.1, back, ceil - floor_z],
-                             trimesh.transformations.translation_matrix([-side, back / 2, (ceil + floor_z) / 2])),
-        trimesh.creation.box([0.1, back, ceil - floor_z],
-                             trimesh.transformations.translation_matrix([side, back / 2, (ceil + floor_z) / 2])),
-        trimesh.creation.box([2 * side, back, 0.05],
-                             trimesh.transformations.translation_matrix([0, back / 2, ceil])),
+        trimesh.creation.box(
+            [2 * side, back, 0.05], trimesh.transformations.translation_matrix([0, back / 2, floor_z - 0.025])
+        ),
+        trimesh.creation.box(
+            [2 * side, 0.1, ceil - floor_z], trimesh.transformations.translation_matrix([0, back, (ceil + floor_z) / 2])
+        ),
+        trimesh.creation.box(
+            [0.1, back, ceil - floor_z],
+            trimesh.transformations.translation_matrix([-side, back / 2, (ceil + floor_z) / 2]),
+        ),
+        trimesh.creation.box(
+            [0.1, back, ceil - floor_z],
+            trimesh.transformations.translation_matrix([side, back / 2, (ceil + floor_z) / 2]),
+        ),
+        trimesh.creation.box([2 * side, back, 0.05], trimesh.transformations.translation_matrix([0, back / 2, ceil])),
     ]
     n_furniture = int(rng.integers(3, 6))
     placed = 0
@@ -183,8 +195,9 @@ class RadarSimulator:
         ww = np.arange(np.ceil(W_LIMITS[0] / W_STEP), np.floor(W_LIMITS[1] / W_STEP) + 1)
         self._cells_u, self._cells_w = [a.ravel() for a in np.meshgrid(uu, ww, indexing="ij")]
 
-    def simulate(self, vertices: np.ndarray, faces: np.ndarray, displacement: np.ndarray,
-                 fps: float, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    def simulate(
+        self, vertices: np.ndarray, faces: np.ndarray, displacement: np.ndarray, fps: float, rng: np.random.Generator
+    ) -> dict[str, np.ndarray]:
         """One frame. vertices (V, 3) posed body, displacement (V, 3) of each vertex to the
         next frame (m). Returns ``raw`` (N, 6) in the mmBody layout plus truth arrays:
         ``is_body``, ``is_ghost`` (N,), ``surface_point`` and ``displacement`` (N, 3)."""
@@ -193,9 +206,11 @@ class RadarSimulator:
         disp = hits.true_displacement(faces, displacement)
         v_true = self.cfg.doppler_sign * np.einsum("nc,nc->n", disp, hits.dirs) * fps
         if self.cfg.ideal:
-            return _assemble(_ideal_cells(hits, disp, v_true, self._hit_power(hits, rng), self.cfg),
-                             {"n_ghost": 0, "n_noise": 0, "xyz": np.zeros((0, 3)), "velocity": np.zeros(0),
-                              "power": np.zeros(0)}, quantise=False)
+            return _assemble(
+                _ideal_cells(hits, disp, v_true, self._hit_power(hits, rng), self.cfg),
+                {"n_ghost": 0, "n_noise": 0, "xyz": np.zeros((0, 3)), "velocity": np.zeros(0), "power": np.zeros(0)},
+                quantise=False,
+            )
         cells = self._bin(hits, disp, v_true, self._hit_power(hits, rng), rng)
         extras = self._extras(cells, rng)
         return _assemble(cells, extras)
@@ -206,8 +221,12 @@ class RadarSimulator:
         r_body = np.linalg.norm(vertices, axis=1)
         bu, bw = vertices[:, 0] / r_body / U_STEP, vertices[:, 2] / r_body / W_STEP
         box = (np.floor(bu.min()) - 2, np.ceil(bu.max()) + 2, np.floor(bw.min()) - 2, np.ceil(bw.max()) + 2)
-        outside = ~((self._cells_u >= box[0]) & (self._cells_u <= box[1]) & (self._cells_w >= box[2])
-                    & (self._cells_w <= box[3]))
+        outside = ~(
+            (self._cells_u >= box[0])
+            & (self._cells_u <= box[1])
+            & (self._cells_w >= box[2])
+            & (self._cells_w <= box[3])
+        )
         cu = self._cells_u[outside] + rng.uniform(-0.5, 0.5, outside.sum())
         cw = self._cells_w[outside] + rng.uniform(-0.5, 0.5, outside.sum())
         s = self.cfg.body_subrays
@@ -221,7 +240,7 @@ class RadarSimulator:
         ray_u = np.concatenate([cu, fu]) * U_STEP
         ray_w = np.concatenate([cw, fw]) * W_STEP
         area = np.concatenate([np.ones(cu.size), np.full(fu.size, 1.0 / (s * s))])
-        return np.stack([ray_u, np.sqrt(np.clip(1 - ray_u ** 2 - ray_w ** 2, 0, None)), ray_w], -1), area
+        return np.stack([ray_u, np.sqrt(np.clip(1 - ray_u**2 - ray_w**2, 0, None)), ray_w], -1), area
 
     def _cast(self, dirs: np.ndarray, area: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> "Hits":
         """First hits of the rays on the room and the body (open3d), within the range limits."""
@@ -230,17 +249,22 @@ class RadarSimulator:
 
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(o3d.core.Tensor(self.room_vertices), o3d.core.Tensor(self.room_faces))
-        body_id = scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)),
-                                      o3d.core.Tensor(faces.astype(np.uint32)))
+        body_id = scene.add_triangles(
+            o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32))
+        )
         rays = np.concatenate([np.zeros_like(dirs), dirs], axis=1).astype(np.float32)
         ans = scene.cast_rays(o3d.core.Tensor(rays))
         t_hit = ans["t_hit"].numpy().astype(np.float64)
         hit = np.isfinite(t_hit) & (t_hit >= RANGE_LIMITS_M[0]) & (t_hit <= RANGE_LIMITS_M[1])
-        return Hits(dirs=dirs[hit], range_m=t_hit[hit], area=area[hit],
-                    on_body=ans["geometry_ids"].numpy()[hit] == body_id,
-                    primitive=ans["primitive_ids"].numpy()[hit].astype(np.int64),
-                    uv=ans["primitive_uvs"].numpy()[hit].astype(np.float64),
-                    normal=ans["primitive_normals"].numpy()[hit].astype(np.float64))
+        return Hits(
+            dirs=dirs[hit],
+            range_m=t_hit[hit],
+            area=area[hit],
+            on_body=ans["geometry_ids"].numpy()[hit] == body_id,
+            primitive=ans["primitive_ids"].numpy()[hit].astype(np.int64),
+            uv=ans["primitive_uvs"].numpy()[hit].astype(np.float64),
+            normal=ans["primitive_normals"].numpy()[hit].astype(np.float64),
+        )
 
     def _hit_power(self, hits: "Hits", rng: np.random.Generator) -> np.ndarray:
         """Linear received power of each hit (H,): area x reflectivity x incidence x speckle / r^4."""
@@ -248,13 +272,14 @@ class RadarSimulator:
         cos_inc = np.abs(np.einsum("nc,nc->n", hits.normal, hits.dirs))
         refl = np.where(hits.on_body, cfg.body_reflectivity, cfg.room_reflectivity)
         speckle = rng.exponential(1.0, hits.range_m.size)
-        p = hits.area * refl * np.maximum(cos_inc, MIN_INCIDENCE_COS) * speckle / hits.range_m ** 4
+        p = hits.area * refl * np.maximum(cos_inc, MIN_INCIDENCE_COS) * speckle / hits.range_m**4
         if cfg.lower_body == "lobe":
             p = p * 10 ** (-LOBE_DB_PER_W * np.maximum(0.0, LOBE_EDGE_W - hits.dirs[:, 2]) / 10)
         return p
 
-    def _bin(self, hits: "Hits", disp: np.ndarray, v_true: np.ndarray, p_lin: np.ndarray,
-             rng: np.random.Generator) -> "Cells":
+    def _bin(
+        self, hits: "Hits", disp: np.ndarray, v_true: np.ndarray, p_lin: np.ndarray, rng: np.random.Generator
+    ) -> "Cells":
         """Spread each hit over neighbouring cells with the radar's point-spread function
         (Gaussian in angle, range and Doppler bins), sum powers per range x velocity x u x
         w cell, and keep the cells above threshold (minus dropout); each kept cell
@@ -267,10 +292,10 @@ class RadarSimulator:
         sigmas = (cfg.range_sigma_bins, cfg.doppler_sigma_bins, cfg.beam_sigma_cells, cfg.beam_sigma_cells)
         offsets = np.stack([a.ravel() for a in np.meshgrid(*(np.arange(-n, n + 1) for n in spreads), indexing="ij")], 1)
         n_off = len(offsets)
-        cells = np.round(centre)[:, None, :] + offsets[None]               # (H, n_off, 4)
+        cells = np.round(centre)[:, None, :] + offsets[None]  # (H, n_off, 4)
         spread_dims = [i for i, n in enumerate(spreads) if n > 0]  # a dimension without spread is plain binning
         z = (cells[..., spread_dims] - centre[:, None, spread_dims]) / np.array(sigmas)[spread_dims]
-        g = np.exp(-(z ** 2).sum(-1) / 2)
+        g = np.exp(-(z**2).sum(-1) / 2)
         idx = cells.reshape(-1, 4).astype(np.int64) + np.array(CELL_ORIGIN)
         key = np.ravel_multi_index(tuple(idx.T), CELL_GRID_SHAPE)
         w = (p_lin[:, None] * g).ravel()
@@ -288,8 +313,17 @@ class RadarSimulator:
         keep = (power >= cfg.threshold_db) & (rng.random(P.size) >= cfg.dropout)
         k_r, _, k_u, k_w = np.unravel_index(uniq[keep], CELL_GRID_SHAPE)
         k_u, k_w = k_u - CELL_ORIGIN[2], k_w - CELL_ORIGIN[3]
-        return Cells(r=k_r, u=k_u, w=k_w, xyz=grid_to_xyz(k_r, k_u, k_w), velocity=quantise_velocity(v_mean[keep]),
-                     power=power[keep], is_body=body[keep] > 0.5, surface=surface[keep], displacement=truth_disp[keep])
+        return Cells(
+            r=k_r,
+            u=k_u,
+            w=k_w,
+            xyz=grid_to_xyz(k_r, k_u, k_w),
+            velocity=quantise_velocity(v_mean[keep]),
+            power=power[keep],
+            is_body=body[keep] > 0.5,
+            surface=surface[keep],
+            displacement=truth_disp[keep],
+        )
 
     def _extras(self, cells: "Cells", rng: np.random.Generator) -> dict:
         """Multipath ghosts behind body cells, and a few noise detections in the field of view."""
@@ -307,8 +341,13 @@ class RadarSimulator:
         z_xyz = grid_to_xyz(z_r, z_u, z_w)
         z_pow = cfg.threshold_db + rng.exponential(NOISE_EXCESS_DB, n_noise)
         z_vel = quantise_velocity(rng.choice([-1, 0, 0, 0, 1], n_noise) * VELOCITY_STEP_MPS)
-        return {"n_ghost": n_ghost, "n_noise": n_noise, "xyz": np.concatenate([g_xyz, z_xyz]),
-                "velocity": np.concatenate([cells.velocity[g_idx], z_vel]), "power": np.concatenate([g_pow, z_pow])}
+        return {
+            "n_ghost": n_ghost,
+            "n_noise": n_noise,
+            "xyz": np.concatenate([g_xyz, z_xyz]),
+            "velocity": np.concatenate([cells.velocity[g_idx], z_vel]),
+            "power": np.concatenate([g_pow, z_pow]),
+        }
 
 
 @dataclass(frozen=True)
@@ -358,8 +397,17 @@ def _ideal_cells(hits: Hits, disp: np.ndarray, v_true: np.ndarray, p_lin: np.nda
     pos = hits.dirs * hits.range_m[:, None]
     power = 10 * np.log10(np.maximum(p_lin, 1e-30)) + cfg.power_offset_db
     empty = np.zeros(len(pos), np.int64)
-    return Cells(r=empty, u=empty, w=empty, xyz=pos, velocity=v_true, power=power, is_body=hits.on_body,
-                 surface=pos, displacement=disp)
+    return Cells(
+        r=empty,
+        u=empty,
+        w=empty,
+        xyz=pos,
+        velocity=v_true,
+        power=power,
+        is_body=hits.on_body,
+        surface=pos,
+        displacement=disp,
+    )
 
 
 def _assemble(cells: Cells, extras: dict, quantise: bool = True) -> dict[str, np.ndarray]:
@@ -384,6 +432,7 @@ def _assemble(cells: Cells, extras: dict, quantise: bool = True) -> dict[str, np
         "is_body": np.concatenate([cells.is_body, np.zeros(n_extra, bool)]),
         "is_ghost": np.concatenate([np.zeros(n_det, bool), np.ones(n_ghost, bool), np.zeros(n_noise, bool)]),
         "surface_point": np.concatenate([cells.surface, extras["xyz"]]),
-        "displacement": np.concatenate([np.where(cells.is_body[:, None], cells.displacement, 0.0),
-                                        np.zeros((n_extra, 3))]),
+        "displacement": np.concatenate(
+            [np.where(cells.is_body[:, None], cells.displacement, 0.0), np.zeros((n_extra, 3))]
+        ),
     }

@@ -4,6 +4,7 @@
 ``radar/frame_K.npy``, ``mesh/frame_K.npz`` and ``truth/frame_K.npz`` (ignored by the raw
 reader). The procedural model file lands in ``root/body_model/``. Same seed, same bytes.
 """
+
 from __future__ import annotations
 
 import io
@@ -103,8 +104,10 @@ def sequence_plan(cfg: SynthConfig) -> list[tuple[str, int, int]]:
     plan = [(f"train/sequence_{i}", i, cfg.frames) for i in range(cfg.train_sequences)]
     test_frames = cfg.frames if cfg.test_frames is None else cfg.test_frames
     for p, scene in enumerate(cfg.test_scenes):
-        plan += [(f"test/{scene}/sequence_{j}", TEST_SEED_KEY + p * TEST_SCENE_STRIDE + j, test_frames)
-                 for j in range(cfg.test_sequences)]
+        plan += [
+            (f"test/{scene}/sequence_{j}", TEST_SEED_KEY + p * TEST_SCENE_STRIDE + j, test_frames)
+            for j in range(cfg.test_sequences)
+        ]
     return plan
 
 
@@ -112,8 +115,10 @@ def scene_splits(cfg: SynthConfig, scene_split: dict[str, str]) -> dict[str, str
     """A ``prepare --split`` mapping for the root ``cfg`` makes: train sequences to
     'train', those of test scene S to ``scene_split.get(S, 'test')`` (e.g. a scene of
     validation subjects to 'val')."""
-    return {seq: "train" if seq.startswith("train/") else scene_split.get(seq.split("/")[1], "test")
-            for seq, _, _ in sequence_plan(cfg)}
+    return {
+        seq: "train" if seq.startswith("train/") else scene_split.get(seq.split("/")[1], "test")
+        for seq, _, _ in sequence_plan(cfg)
+    }
 
 
 def _calib_line(rng: np.random.Generator) -> str:
@@ -123,6 +128,7 @@ def _calib_line(rng: np.random.Generator) -> str:
         c, s = float(c), float(s)
         R = [[round(c, 6), round(-s, 6), 0.0], [round(s, 6), round(c, 6), 0.0], [0.0, 0.0, 1.0]]
         return {"R": R, "t": [round(float(x), 4), round(float(a[0]), 4), round(float(a[1]), 4)]}
+
     return repr({"kinect_master": pose(0.1), "kinect_sub": pose(-0.6)}) + "\n"
 
 
@@ -138,18 +144,25 @@ def _pose_body(model, betas: np.ndarray, seq, transl: np.ndarray, chunk: int = 6
             b = min(T, a + chunk)
             n = b - a
             f = lambda x: torch.as_tensor(np.asarray(x[a:b]).reshape(n, -1), dtype=torch.float32)  # noqa: E731
-            out = model(betas=torch.as_tensor(np.tile(betas, (n, 1)), dtype=torch.float32),
-                        global_orient=f(seq.root_orient), body_pose=f(seq.body_pose),
-                        left_hand_pose=f(seq.hand_pose[:, 0]), right_hand_pose=f(seq.hand_pose[:, 1]),
-                        transl=f(transl), jaw_pose=torch.zeros(n, 3), leye_pose=torch.zeros(n, 3),
-                        reye_pose=torch.zeros(n, 3), expression=torch.zeros(n, 10), return_verts=True)
+            out = model(
+                betas=torch.as_tensor(np.tile(betas, (n, 1)), dtype=torch.float32),
+                global_orient=f(seq.root_orient),
+                body_pose=f(seq.body_pose),
+                left_hand_pose=f(seq.hand_pose[:, 0]),
+                right_hand_pose=f(seq.hand_pose[:, 1]),
+                transl=f(transl),
+                jaw_pose=torch.zeros(n, 3),
+                leye_pose=torch.zeros(n, 3),
+                reye_pose=torch.zeros(n, 3),
+                expression=torch.zeros(n, 10),
+                return_verts=True,
+            )
             verts.append(out.vertices.numpy().astype(np.float64))
             joints.append(out.joints[:, :55].numpy().astype(np.float64))
     return np.concatenate(verts), np.concatenate(joints)
 
 
-def synthesize_sequence(seq_dir: Path, index: int, cfg: SynthConfig, model, faces: np.ndarray,
-                        on_frame=None) -> int:
+def synthesize_sequence(seq_dir: Path, index: int, cfg: SynthConfig, model, faces: np.ndarray, on_frame=None) -> int:
     """Write ``cfg.frames`` frames of one sequence; returns frames written. ``index`` (the
     seed key of ``sequence_plan``) seeds the subject and motion."""
     rng = np.random.default_rng([cfg.seed, index])
@@ -171,9 +184,16 @@ def synthesize_sequence(seq_dir: Path, index: int, cfg: SynthConfig, model, face
         out = sim.simulate(verts[k], faces, verts[k + 1] - verts[k], cfg.fps, frame_rng)
         atomic_write(seq_dir / "radar" / f"frame_{k}.npy", npy_bytes(out.pop("raw")))
         pose = np.concatenate([transl[k], seq.root_orient[k], seq.body_pose[k].ravel()])
-        save_npz_deterministic(seq_dir / "mesh" / f"frame_{k}.npz", {
-            "pose": pose, "pose_hand": seq.hand_pose[k].ravel().astype(np.float64), "shape": betas,
-            "vertices": verts[k], "joints": joints[k]})
+        save_npz_deterministic(
+            seq_dir / "mesh" / f"frame_{k}.npz",
+            {
+                "pose": pose,
+                "pose_hand": seq.hand_pose[k].ravel().astype(np.float64),
+                "shape": betas,
+                "vertices": verts[k],
+                "joints": joints[k],
+            },
+        )
         save_npz_deterministic(seq_dir / "truth" / f"frame_{k}.npz", out)
         if on_frame:
             on_frame()
@@ -205,8 +225,15 @@ def synthesize(out_root: Path | str, cfg: SynthConfig, overwrite: bool = False, 
     start = time.perf_counter()
     with tqdm(total=n, desc="synth", unit="frame", disable=not progress) as bar:
         for sid, key, frames in plan:
-            synthesize_sequence(out_root / sid, key, replace(cfg, frames=frames), model, faces,
-                                on_frame=lambda: bar.update(1))
+            synthesize_sequence(
+                out_root / sid, key, replace(cfg, frames=frames), model, faces, on_frame=lambda: bar.update(1)
+            )
     seconds = time.perf_counter() - start
-    return {"root": str(out_root), "sequences": len(plan), "frames": n, "seconds": seconds,
-            "frames_per_second": n / max(seconds, 1e-9), "body_model": str(model_path)}
+    return {
+        "root": str(out_root),
+        "sequences": len(plan),
+        "frames": n,
+        "seconds": seconds,
+        "frames_per_second": n / max(seconds, 1e-9),
+        "body_model": str(model_path),
+    }
