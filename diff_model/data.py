@@ -147,7 +147,7 @@ class FixedSizePairs(torch.utils.data.Dataset):
         if self.context or labels:
             shards.window_offsets = tuple(sorted(set(window_offsets) | {1}))
         # a mirrored body's left parts are its right ones: the labels swap with the mirror
-        self.mirror_parts = mirror_permutation(shards.attrs().get("part_names", [])) if labels and len(shards) else None
+        self.mirror_parts = mirror_permutation(shards.attrs().part_names) if labels and len(shards) else None
         self.augment = augment
         self.n_points = n_points
         self.seed = seed

@@ -534,12 +534,11 @@ def check_part_labels(split, cfg: TrainConfig) -> None:
     """A segmentation head must have as many classes as the shards have part names."""
     if cfg.model.parts == 0:
         return
-    names = split.attrs().get("part_names")
-    if names is None or len(names) != cfg.model.parts:
+    names = split.attrs().part_names
+    if len(names) != cfg.model.parts:
         raise TrainingError(
-            f"{split.out_dir}: the shards name {0 if names is None else len(names)} parts, but "
-            f"config field model.parts = {cfg.model.parts}; set model.parts to "
-            f"{0 if names is None else len(names)}"
+            f"{split.out_dir}: the shards name {len(names)} parts, but "
+            f"config field model.parts = {cfg.model.parts}; set model.parts to {len(names)}"
         )
 
 

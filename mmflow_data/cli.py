@@ -274,7 +274,7 @@ def _prepare_config(opts: dict, split: str = "all") -> PrepareConfig:
 def _shard_config(path: Path, ctx: click.Context, opts: dict):
     """The shard's stored PrepareConfig, with the options given on the command line."""
 
-    cfg = config_from_dict(read_attrs(path).get("config") or {})
+    cfg = config_from_dict(read_attrs(path).config or {})
     given = {k: v for k, v in opts.items() if ctx.get_parameter_source(k) == ParameterSource.COMMANDLINE}
     ann = {k: given.pop(k) for k in ("radius_m", "crop_to", "solver", "mesh_flow") if k in given}
     if "flow_rule" in given:
@@ -407,7 +407,7 @@ def inspect(ctx, path, k, sequence, frame_range, view, colour_by, **opts):
         raise click.UsageError("--frame is required (except with --animate or --ply-sequence)")
     cfg = _prepare_config(opts)
     if Path(path).suffix == ".h5":
-        if read_attrs(path).get("source_format") != "mmbody":  # nothing raw to re-annotate: the shard itself
+        if read_attrs(path).source_format != "mmbody":  # nothing raw to re-annotate: the shard itself
             click.echo(f"{path} frame {k} (no raw source; labels as the source names them)")
             click.echo(shard_label_table(path, k))
             return
@@ -429,7 +429,7 @@ def inspect_inputs(path: Path) -> list[Path]:
     inputs = [Path(path)]
     if Path(path).suffix == ".h5":
         inputs += [p for p in (shard_root(path),) if p is not None]
-        source = Path(str(read_attrs(path).get("source_path", "")))
+        source = Path(read_attrs(path).source_path)
         if is_sequence_folder(source):
             inputs.append(source)
     return inputs
@@ -451,7 +451,7 @@ def stats(out_dir, as_json, fidelity_pairs):
     st = shard_stats(out_dir)
     if fidelity_pairs and "groundtruth_error_mm" in st:
         a = ShardDataset(out_dir).attrs()
-        src_root = Path(a["source_path"]).parents[1 if a["sequence"].startswith("train/") else 2]
+        src_root = Path(a.source_path).parents[1 if a.sequence.startswith("train/") else 2]
         st["fidelity"] = groundtruth_fidelity(src_root, max_pairs=fidelity_pairs)
         st["decomposition"] = fidelity_decomposition(src_root, max_pairs=fidelity_pairs)
     if as_json:

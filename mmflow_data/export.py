@@ -44,9 +44,9 @@ from tqdm import tqdm
 from .errors import UserError
 from .files import LOCK_FILE, OutputFolder, atomic_write, safe_relative
 from .manifest import PartitionCount, build_manifest, render_readme
-from .milliflow import LABEL_NAMES
+from .milliflow import LABEL_NAMES, MILLIFLOW_FPS_HZ
 from .mmbody import MmBodyError, Sequence, is_sequence_folder
-from .shards import ShardDataset, ShardFile, hdf5_bytes, read_attrs
+from .shards import ShardAttrs, ShardDataset, ShardFile, hdf5_bytes, read_attrs
 
 EXPORT_FORMATS = ("diff-json", "opensceneflow", "milliflow")
 #: The partitions a target project's shipped configs expect.
@@ -242,12 +242,10 @@ def write_diff_json(job: ExportJob) -> dict:
         s, meta = ds[i], ds.samples[i]
         if meta["file"] not in sources:
             attrs = job.attrs_of[meta["file"]]
-            source = Path(str(attrs.get("source_path", "")))
+            source = Path(attrs.source_path)
             sources[meta["file"]] = (
                 Sequence("export", source)
-                if not cfg.from_shards
-                and is_sequence_folder(source)
-                and attrs.get("source_format", "mmbody") == "mmbody"
+                if not cfg.from_shards and is_sequence_folder(source) and attrs.source_format == "mmbody"
                 else None
             )
         src = sources[meta["file"]]
@@ -359,7 +357,8 @@ def write_opensceneflow(job: ExportJob) -> dict:
     counts: dict[str, PartitionCount] = {}
     for rel, sequence in tqdm(job.shard_files(), desc="export", unit="shard", disable=not job.progress):
         part = job.folder_of[sequence]
-        fps = float(job.attrs_of[rel].get("fps", 10.0))
+        fps = job.attrs_of[rel].fps
+        fps = float(MILLIFLOW_FPS_HZ if fps is None and job.attrs_of[rel].source_format == "milliflow" else fps or 0)
         if not (np.isfinite(fps) and fps > 0):
             raise UserError(
                 f"{job.ds.out_dir / rel}: attribute fps = {fps:g} is not a frame rate; OpenSceneFlow's "
@@ -400,10 +399,10 @@ MILLIFLOW_LABEL_OF = {
 _MILLIFLOW_NAME = re.compile(r"(?:[A-Za-z0-9]*[_-])?(0|[1-9][0-9]*)")
 
 
-def milliflow_label_table(attrs: dict, path) -> np.ndarray:
+def milliflow_label_table(attrs: ShardAttrs, path) -> np.ndarray:
     """(coarse classes,) the milliFlow label index (0-4 in LABEL_NAMES) of each of a
     shard's coarse classes (its ``label_names`` or ``coarse_names``)."""
-    names = attrs.get("label_names") or attrs.get("coarse_names") or []
+    names = attrs.label_names or attrs.coarse_names
     try:
         return np.array([LABEL_NAMES.index(MILLIFLOW_LABEL_OF[n]) for n in names], np.uint8)
     except KeyError as exc:
@@ -419,12 +418,12 @@ def milliflow_labels(table: np.ndarray, coarse: np.ndarray, path) -> np.ndarray:
     return table[np.asarray(coarse, np.int64)]
 
 
-def milliflow_clips(sequence: str, attrs: dict, sf: ShardFile) -> list[tuple[str, str, list[tuple[int, str]]]]:
+def milliflow_clips(sequence: str, attrs: ShardAttrs, sf: ShardFile) -> list[tuple[str, str, list[tuple[int, str]]]]:
     """(person, clip, [(K, sample name)]) of a shard: a milliFlow-imported shard keeps its
     person, clip and sample names; others become one person per sequence and one clip per
     run of consecutive frames, samples named ``frame_K``."""
     ks = [int(k) for k in sf.ks]
-    if attrs.get("source_format") == "milliflow":
+    if attrs.source_format == "milliflow":
         person, _, clip = sequence.partition("/")
         pairs = [k for k, h in zip(ks, sf.has_flow) if h]
         names = [sf.names[sf.row[k]] if sf.names else "" for k in pairs]
@@ -482,7 +481,7 @@ def export(out_dir: Path, dest: Path, cfg: ExportConfig, progress: bool = True) 
         raise UserError(f"{Path(out_dir) / 'index.json'}: lists no samples to export")
     attrs_of = {rel: read_attrs(ds.out_dir / rel) for rel in sorted({s["file"] for s in ds.samples})}
     folder_of, rule = plan_partitions(ds.samples, cfg)
-    sources = {Path(str(a.get("source_path", ""))) for a in attrs_of.values()}
+    sources = {Path(a.source_path) for a in attrs_of.values()}
     raw_sequences = [p for p in sources if is_sequence_folder(p)]
     with OutputFolder(dest, source=[Path(out_dir), *raw_sequences], command="mmflow export") as out:
         prepare_destination(out, cfg.overwrite)

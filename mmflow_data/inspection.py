@@ -64,10 +64,10 @@ def resolve_sequence(path: Path, sequence: str | None) -> Sequence:
     path = Path(path)
     if path.suffix == ".h5":
         a = read_attrs(path)
-        src = Path(a["source_path"])
+        src = Path(a.source_path)
         if not src.is_dir():
             raise UserError(f"{path}: its raw source {src} is not on this machine")
-        return Sequence(a["sequence"], src)
+        return Sequence(a.sequence, src)
     if (path / "radar").is_dir():
         return Sequence(path.name, path)
     root = MmBodyRoot(path)
@@ -344,7 +344,7 @@ def shard_pairs(path: Path, frame_range: str | None = None):
     the range, from the shard's own data; joints from its raw meshes where they exist."""
 
     lo, hi = parse_frame_range(frame_range)
-    src = Path(read_attrs(path).get("source_path", ""))
+    src = Path(read_attrs(path).source_path)
     seq = Sequence("shard", src) if (src / "mesh").is_dir() else None
     sf = ShardFile(path)
     try:

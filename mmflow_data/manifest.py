@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
+from .shards import ShardAttrs
 
 #: OpenSceneFlow's evaluation calls a point dynamic when its flow is at least this long
 #: (m per frame pair; 0.5 m/s at the 10 Hz of the driving data it was written for).
@@ -92,9 +93,9 @@ def source_commit() -> str | None:
     return r.stdout.strip() or None if r.returncode == 0 else None
 
 
-def missing_doppler_notice(fmt: str, shard_attrs: dict) -> str | None:
+def missing_doppler_notice(fmt: str, shard_attrs: dict[str, ShardAttrs]) -> str | None:
     """One line when the target's velocity column cannot hold measured Doppler."""
-    without = sorted(f for f, a in shard_attrs.items() if not a.get("has_doppler", True))
+    without = sorted(f for f, a in shard_attrs.items() if not a.has_doppler)
     with_doppler = len(shard_attrs) - len(without)
     if fmt == "milliflow":
         return (
@@ -144,11 +145,11 @@ def build_manifest(
     out_dir: Path, dest: Path, fmt: str, options: dict, shard_attrs: dict, counts: dict, rule: dict
 ) -> dict:
     """The manifest of one export (see the module); ``options``: the export's settings."""
-    fpss = sorted({float(a["fps"]) for a in shard_attrs.values() if a.get("fps")})
+    fpss = sorted({float(a.fps) for a in shard_attrs.values() if a.fps})
     fps = fpss[0] if len(fpss) == 1 else None
     folders = rule["folders"]
     nonfinite = sum(
-        sum(len(r) if isinstance(r, list) else int(r) for r in (a.get("nonfinite_rows_dropped") or {}).values())
+        sum(len(r) if isinstance(r, list) else int(r) for r in a.nonfinite_rows_dropped.values())
         for a in shard_attrs.values()
     )
     notice = missing_doppler_notice(fmt, shard_attrs)
@@ -161,10 +162,10 @@ def build_manifest(
         "source": {
             "shards": str(Path(out_dir).resolve()),
             "shard_files": len(shard_attrs),
-            "source_format": sorted({a.get("source_format", "mmbody") for a in shard_attrs.values()}),
-            "has_doppler": all(a.get("has_doppler", True) for a in shard_attrs.values()),
+            "source_format": sorted({a.source_format for a in shard_attrs.values()}),
+            "has_doppler": all(a.has_doppler for a in shard_attrs.values()),
             "fps": fpss,
-            "configs": sorted({str(a.get("config", "")) for a in shard_attrs.values()}),
+            "configs": sorted({"" if a.config is None else str(a.config) for a in shard_attrs.values()}),
         },
         "options": options,
         "axes": AXES[fmt],

@@ -29,11 +29,14 @@ from . import __version__
 from .doppler import radial_prior
 from .errors import UserError
 from .files import OutputFolder, atomic_write, plan_outputs
-from .shards import redo_reason, write_index, write_sequence_shard
+from .shards import ShardAttrs, redo_reason, write_index, write_sequence_shard
 
 SPLITS = ("train", "val", "test")
 #: milliFlow's own names of its body-part labels 0..4.
 LABEL_NAMES = ("r_arm", "l_arm", "r_leg", "l_leg", "body")
+#: The frame rate (Hz) given to an imported milliFlow clip, whose release files do not
+#: store one: the rate OpenSceneFlow's timestamps for such clips have always been made at.
+MILLIFLOW_FPS_HZ = 10.0
 _LAST_NUMBER = re.compile(r"(\d+)\D*$")
 
 
@@ -151,22 +154,25 @@ def import_clip(split: str, clip: str, files: list[Path], out_path: Path, unnumb
             "name": path.stem + ":pc2",
             "empty": len(s["pc2"]) == 0,
         }
-    attrs = {
-        "source_path": str(files[0].parent),
-        "sequence": clip,
-        "split": split,
-        "source_format": "milliflow",
-        "has_doppler": False,
-        "power_is": "intensity",
-        "prior_radial_source": "ground-truth flow: an oracle when used at test time",
-        "coarse_names": list(LABEL_NAMES),
-        "label_names": list(LABEL_NAMES),
-        "part_names": [],
-        "skipped_frames": skipped,
-        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "package_version": __version__,
-        "pair_layout": "sample j = frames (2j, 2j+1): pc1 with flow, then pc2",
-    }
+    attrs = ShardAttrs(
+        **{
+            "source_path": str(files[0].parent),
+            "sequence": clip,
+            "split": split,
+            "source_format": "milliflow",
+            "has_doppler": False,
+            "power_is": "intensity",
+            "prior_radial_source": "ground-truth flow: an oracle when used at test time",
+            "coarse_names": list(LABEL_NAMES),
+            "label_names": list(LABEL_NAMES),
+            "part_names": [],
+            "skipped_frames": skipped,
+            "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "package_version": __version__,
+            "pair_layout": "sample j = frames (2j, 2j+1): pc1 with flow, then pc2",
+            "fps": MILLIFLOW_FPS_HZ,
+        }
+    )
     summary = {"sequence": clip, "split": split, "samples": len(records) // 2, "skipped": skipped}
     if records:
         write_sequence_shard(out_path, records, attrs)

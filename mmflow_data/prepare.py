@@ -9,7 +9,7 @@ import os
 import re
 import signal
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -37,7 +37,7 @@ from .doppler import measured_prior, radial_prior
 from .errors import UserError
 from .files import OutputFolder, atomic_write, plan_outputs, safe_relative
 from .mmbody import MmBodyError, MmBodyRoot, Sequence, read_npz
-from .shards import redo_reason, write_index, write_sequence_shard
+from .shards import ShardAttrs, redo_reason, write_index, write_sequence_shard
 
 PAPER_TRAIN = tuple(range(0, 6)) + tuple(range(7, 17))
 PAPER_TEST = (6, 17, 18, 19)
@@ -292,31 +292,33 @@ def annotate_raw_pair(seq: Sequence, k: int, cfg: PrepareConfig, vertex_part: np
     return rec, ma, mb, vpart
 
 
-def shard_attrs(seq: Sequence, split: str, cfg: PrepareConfig) -> dict:
+def shard_attrs(seq: Sequence, split: str, cfg: PrepareConfig) -> ShardAttrs:
     """The file attributes of a prepared sequence's shard, apart from its skip counts."""
     a = cfg.annotate
-    return {
-        "source_path": str(seq.path),
-        "sequence": seq.seq_id,
-        "split": split,
-        "radius_m": a.radius_m,
-        "crop_to": a.crop_to,
-        "fps": cfg.fps,
-        "doppler_scale": cfg.doppler_scale,
-        "doppler_sign": cfg.doppler_sign,
-        "solver": a.solver,
-        "flow_rule": a.flow,
-        "part_names": list(sk.PART_NAMES),
-        "coarse_names": list(sk.COARSE_NAMES),
-        "skeleton_parents": sk.PARENTS,
-        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "package_version": __version__,
-        "prior_radial_source": "ground-truth flow (training prior)",
-        "prior_doppler_source": "measured Doppler velocity",
-        "config": asdict(cfg),
-        "has_doppler": True,
-        "source_format": "mmbody",
-    }
+    return ShardAttrs(
+        **{
+            "source_path": str(seq.path),
+            "sequence": seq.seq_id,
+            "split": split,
+            "radius_m": a.radius_m,
+            "crop_to": a.crop_to,
+            "fps": cfg.fps,
+            "doppler_scale": cfg.doppler_scale,
+            "doppler_sign": cfg.doppler_sign,
+            "solver": a.solver,
+            "flow_rule": a.flow,
+            "part_names": list(sk.PART_NAMES),
+            "coarse_names": list(sk.COARSE_NAMES),
+            "skeleton_parents": sk.PARENTS,
+            "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "package_version": __version__,
+            "prior_radial_source": "ground-truth flow (training prior)",
+            "prior_doppler_source": "measured Doppler velocity",
+            "config": asdict(cfg),
+            "has_doppler": True,
+            "source_format": "mmbody",
+        }
+    )
 
 
 @dataclass
@@ -380,7 +382,7 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
             _annotate_pair(seq, records, (meshes[k - 1], mesh), k - 1, (cfg, vpart), log)
             meshes.pop(k - 1, None)
         meshes.pop(k - 2, None)
-    attrs = dict(
+    attrs = replace(
         shard_attrs(seq, split, cfg),
         skipped_frames=log.skipped,
         truth_unreadable=log.truth_unreadable,

@@ -17,7 +17,7 @@ from __future__ import annotations
 import io
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 from typing import NamedTuple
 
@@ -157,6 +157,80 @@ class ShardError(UserError):
     """A shard or shard folder is missing, incomplete or of an unknown schema version."""
 
 
+@dataclass(frozen=True)
+class ShardAttrs:
+    """A shard's file attributes: their one definition. ``write_sequence_shard`` writes
+    them and ``read_attrs`` reads them back; a key an older shard lacks takes the
+    default named here, and a key this version does not know is passed over.
+
+    sequence, split: the sequence's id ('train/sequence_0') and split.
+    source_path: the raw sequence folder (mmBody) or clip folder (milliFlow) read.
+    source_format: 'mmbody' (annotated from raw frames here) or 'milliflow' (imported).
+    fps: frames per second (Hz) of the sequence: prepare's C, or the source's own rate.
+    created, package_version: when and by which version of this package.
+    has_doppler: whether the points carry a measured Doppler velocity.
+    power_is: what the ``power`` field holds ('power' in dB, or milliFlow's 'intensity').
+    part_names, coarse_names, label_names: the names of ``part``, ``part_coarse`` and,
+        for imported sources, the source's own classes; skeleton_parents (55,): each
+        SMPL-X joint's parent (-1 at the root), mmBody only.
+    prior_radial_source, prior_doppler_source: where the two radial priors come from.
+    config: the PrepareConfig the shard was made with (mmBody; ``None`` when imported),
+        and its main settings repeated as fields for readers that do not parse it:
+        radius_m (m), crop_to, fps (Hz), doppler_scale, doppler_sign, solver, flow_rule.
+    skipped_frames, skipped_pairs, truth_unreadable: frame K (as text) -> why it was
+        left out; nonfinite_rows_dropped: frame K -> radar rows dropped as NaN or inf.
+    pair_layout: how samples map to frames when that is not (K, K + 1) (milliFlow).
+    layout, schema_version, complete: written by the writer itself (``LAYOUT``,
+        ``SCHEMA_VERSION``, and True once every dataset is in place)."""
+
+    sequence: str
+    split: str
+    source_path: str = ""
+    source_format: str = "mmbody"  # the only source before milliFlow's import existed
+    created: str = ""
+    package_version: str = ""
+    has_doppler: bool = True
+    power_is: str = "power"
+    part_names: tuple[str, ...] = ()
+    coarse_names: tuple[str, ...] = ()
+    label_names: tuple[str, ...] = ()
+    skeleton_parents: tuple[int, ...] = ()
+    prior_radial_source: str = ""
+    prior_doppler_source: str = ""
+    config: dict | None = None
+    radius_m: float | None = None
+    crop_to: str | None = None
+    fps: float | None = None
+    doppler_scale: float | None = None
+    doppler_sign: float | None = None
+    solver: str | None = None
+    flow_rule: str | None = None
+    skipped_frames: dict = field(default_factory=dict)
+    skipped_pairs: dict = field(default_factory=dict)
+    truth_unreadable: dict = field(default_factory=dict)
+    nonfinite_rows_dropped: dict = field(default_factory=dict)
+    pair_layout: str = ""
+    layout: str = LAYOUT
+    schema_version: int = SCHEMA_VERSION
+    complete: bool = False
+
+    @classmethod
+    def from_file(cls, values: dict, path) -> "ShardAttrs":
+        """The attributes as read from ``path`` (decoded): ShardError naming the file when
+        a required one is missing."""
+        known = {f.name for f in fields(cls)}
+        kept = {k: v for k, v in values.items() if k in known}
+        missing = [
+            f.name for f in fields(cls) if f.default is MISSING and f.default_factory is MISSING and f.name not in kept
+        ]
+        if missing:
+            raise ShardError(f"{path}: not a shard of this project (no file attribute {', '.join(missing)})")
+        for k in NAME_LIST_ATTRS + ("skeleton_parents",):
+            if k in kept:
+                kept[k] = tuple(kept[k])
+        return cls(**kept)
+
+
 FRAMES_GROUP = "frames"
 
 
@@ -171,7 +245,7 @@ class SequenceRows(NamedTuple):
     offset: np.ndarray
 
 
-def write_sequence_shard(path: Path, frames: dict[int, dict[str, np.ndarray]], attrs: dict) -> None:
+def write_sequence_shard(path: Path, frames: dict[int, dict[str, np.ndarray]], attrs: ShardAttrs) -> None:
     """Write one sequence atomically (``atomic_write``). ``frames`` maps K to its arrays
     (FRAME_FIELDS, plus PAIR/PART fields when K+1 exists), ``"empty"`` and optionally
     ``"name"``; every record has ``points``."""
@@ -204,11 +278,15 @@ def hdf5_bytes(fill) -> bytes:
     return buf.getvalue()
 
 
-def _write_root_attrs(f, attrs: dict) -> None:
-    """File attributes: name lists as string arrays, other lists and dicts as JSON, the
-    layout, the schema version, and ``complete`` last."""
-
-    for key, val in attrs.items():
+def _write_root_attrs(f, attrs: ShardAttrs) -> None:
+    """File attributes: name lists as string arrays, other lists and dicts as JSON (unset
+    ones left out), the layout, the schema version, and ``complete`` last."""
+    values = asdict(attrs)
+    for key in ("layout", "schema_version", "complete"):
+        values.pop(key)
+    for key, val in values.items():
+        if val is None or (isinstance(val, tuple) and not val):  # unset: the reader gives back the default
+            continue
         if key in NAME_LIST_ATTRS:
             f.attrs.create(key, [str(v) for v in val], dtype=h5py.string_dtype())
         elif isinstance(val, (dict, list, tuple)) and key != "skeleton_parents":
@@ -371,7 +449,7 @@ def shard_root(shard: Path) -> Path | None:
     return next((p for p in [shard.parent, *shard.parents] if (p / INDEX_FILE).is_file()), None)
 
 
-def read_attrs(path: Path) -> dict:
+def read_attrs(path: Path) -> ShardAttrs:
     """File attributes of a shard, JSON-decoded where they were encoded."""
 
     try:
@@ -389,7 +467,7 @@ def read_attrs(path: Path) -> dict:
                 except json.JSONDecodeError:
                     pass
             out[k] = v.item() if isinstance(v, np.generic) else v
-        return out
+        return ShardAttrs.from_file(out, path)
 
 
 def row_problem(h5, offset: np.ndarray, present: dict) -> str | None:
@@ -443,11 +521,11 @@ def redo_reason(path: Path, config: dict | None = None) -> str | None:
         a = read_attrs(path)
     except Exception:
         return "unreadable"
-    if not a.get("complete", False):
+    if not a.complete:
         return "not finished"
-    if a.get("schema_version") != SCHEMA_VERSION:
-        return f"schema version {a.get('schema_version')}"
-    if config is not None and json.loads(json.dumps(a.get("config"))) != json.loads(json.dumps(config)):
+    if a.schema_version != SCHEMA_VERSION:
+        return f"schema version {a.schema_version}"
+    if config is not None and json.loads(json.dumps(a.config)) != json.loads(json.dumps(config)):
         return "made with another configuration"
     try:
         ShardFile(path).close()
@@ -589,13 +667,14 @@ class ShardDataset:
             self._files[rel] = f
         return f
 
-    def attrs(self, i: int = 0) -> dict:
+    def attrs(self, i: int = 0) -> ShardAttrs:
+        """The file attributes of sample ``i``'s shard."""
         return read_attrs(self.out_dir / self.samples[i]["file"])
 
     @property
     def has_doppler(self) -> bool:
         """Whether the shards carry measured Doppler (velocity and prior_doppler)."""
-        return bool(self.attrs().get("has_doppler", True)) if self.samples else False
+        return self.attrs().has_doppler if self.samples else False
 
     def __getitem__(self, i: int) -> dict:
         s = self.samples[i]

@@ -15,7 +15,7 @@ from .doppler import DopplerFit, fit_doppler, radial_directions
 from .errors import UserError
 from .mmbody import MmBodyRoot, Sequence, read_npz
 from .prepare import PrepareConfig, annotate_raw_pair, read_skin_weights, reference_vertex_parts
-from .shards import ShardDataset
+from .shards import ShardAttrs, ShardDataset
 
 
 def _summary(x: np.ndarray) -> dict:
@@ -31,12 +31,12 @@ def _summary(x: np.ndarray) -> dict:
     }
 
 
-def label_names(attrs: dict) -> tuple[str, list[str]]:
+def label_names(attrs: ShardAttrs) -> tuple[str, list[str]]:
     """Which per-point label field a shard's points are counted by, and its names: the
     body part (mmBody) or, without parts, the source's own classes (milliFlow's labels)."""
-    if attrs.get("part_names"):
-        return "part", list(attrs["part_names"])
-    return "part_coarse", list(attrs.get("label_names") or attrs.get("coarse_names") or [])
+    if attrs.part_names:
+        return "part", list(attrs.part_names)
+    return "part_coarse", list(attrs.label_names or attrs.coarse_names)
 
 
 def shard_stats(out_dir: Path) -> dict:
@@ -75,7 +75,7 @@ def shard_stats(out_dir: Path) -> dict:
     }
     if errs:
         e, ep = np.concatenate(errs), np.concatenate(err_part)
-        solver = ds.attrs().get("solver", "?")
+        solver = ds.attrs().solver or "?"
         out["groundtruth_error_mm"] = {
             solver: {
                 "all": _summary(e),
@@ -298,7 +298,7 @@ def doppler_check(
         if len(ds) and not ds.has_doppler:
             raise UserError(
                 f"{path}: these shards carry no Doppler measurement (source "
-                f"{ds.attrs().get('source_format', '?')}); there is nothing to check"
+                f"{ds.attrs().source_format}); there is nothing to check"
             )
         step = max(1, len(ds) // max_pairs)
         for i in range(0, len(ds), step):

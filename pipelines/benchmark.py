@@ -480,7 +480,7 @@ def segmentation_scores(trained: dict, shards: Path) -> dict:
     from diff_model.methods import predictor_for
 
     ds = open_split(shards, "test")
-    names = list(ds.attrs().get("part_names", []))
+    names = list(ds.attrs().part_names)
     samples = [ds[i] for i in range(len(ds))]  # frame K's labels are all the head is scored on
     out = {}
     for model, cfg, prior in (v for v in trained.values() if v[1].method == "diff-t" and v[1].model.parts):

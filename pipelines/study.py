@@ -181,7 +181,7 @@ def segmentation_fit(run: Path, shards: Path) -> dict:
     pred, ds = predictor_for(model, cfg, cfg.eval_prior), open_split(shards, "val")
     samples = [ds[int(i)] for i in np.linspace(0, len(ds) - 1, min(VAL_PAIRS, len(ds))).round().astype(int)]
     seg = segmentation_accuracy(
-        [pred.segment(s) for s in samples], [s["part"] for s in samples], list(ds.attrs().get("part_names", []))
+        [pred.segment(s) for s in samples], [s["part"] for s in samples], list(ds.attrs().part_names)
     )
     return {"val_seg_accuracy": seg["accuracy"]}
 

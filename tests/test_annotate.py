@@ -261,7 +261,7 @@ def test_flow_rules_in_prepare(synth_root, tmp_path):
         cfg = PrepareConfig(annotate=dataclasses.replace(PrepareConfig().annotate, flow=rule, mesh_flow=True))
         prepare(synth_root, tmp_path / rule, cfg, progress=False)
         out[rule] = ShardDataset(tmp_path / rule)
-        assert out[rule].attrs()["flow_rule"] == rule
+        assert out[rule].attrs().flow_rule == rule
     r, m, b = (out[k][0] for k in ("rigid", "mesh", "blend"))
     assert np.allclose(m["flow"], r["flow_mesh"]) and m["flow_valid"].all()
     assert not np.allclose(r["flow"], m["flow"])

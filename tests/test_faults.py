@@ -159,7 +159,7 @@ def test_nonfinite_radar_rows_are_dropped_and_counted(synth_root, tmp_path):
     r = CliRunner().invoke(mm, ["prepare", str(raw), str(out)])
     assert r.exit_code == 0 and "dropped 8 radar rows" in r.output
     ds = ShardDataset(out)
-    assert ds.attrs()["nonfinite_rows_dropped"] == {"2": 8}
+    assert ds.attrs().nonfinite_rows_dropped == {"2": 8}
     for i in range(len(ds)):
         s = ds[i]
         assert all(np.isfinite(s[k]).all() for k in ("pc1", "pc2", "feat1", "feat2", "prior_doppler", "flow"))
@@ -196,7 +196,7 @@ def test_train_refuses_to_replace_a_run(shard_dir, run_dir, tmp_path):
 def test_prepare_redoes_shards_of_another_config_and_says_so(synth_root, own_shards):
     r = CliRunner().invoke(mm, ["prepare", str(synth_root), str(own_shards), "--solver", "kabsch"])
     assert r.exit_code == 0 and r.output.count("made with another configuration") == 3
-    assert ShardDataset(own_shards).attrs()["solver"] == "kabsch"
+    assert ShardDataset(own_shards).attrs().solver == "kabsch"
     r = CliRunner().invoke(mm, ["prepare", str(synth_root), str(own_shards), "--solver", "kabsch"])
     assert "kept 3 complete shards" in r.output
 

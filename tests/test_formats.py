@@ -175,7 +175,7 @@ def test_shards_describe_themselves(shard_dir):
         )
         assert not missing
         assert all(name in f for name in ("points", "flow", "part_transforms"))
-    assert read_attrs(shard)["coarse_names"][0] == "head"
+    assert read_attrs(shard).coarse_names[0] == "head"
     if shutil.which("h5dump"):
         text = subprocess.run(["h5dump", "-H", str(shard)], capture_output=True, text=True).stdout
         assert text.count('ATTRIBUTE "units"') >= len([n for n in ALL_FIELDS if n in text])
@@ -253,7 +253,7 @@ def test_opensceneflow_export_as_its_loader_reads_it(shards_with_invalid, tmp_pa
         seq_of = {s["sequence"].replace("/", "-"): s["sequence"] for s in ds.samples}
         for scene, ts, pc0, pc1, flow, valid in pairs:
             sequence = seq_of[scene.rsplit("-k", 1)[0]]
-            i = want[(sequence, round(int(ts) * ds.attrs(want[(sequence, 0)])["fps"] / 1e9))]
+            i = want[(sequence, round(int(ts) * ds.attrs(want[(sequence, 0)]).fps / 1e9))]
             s = ds[i]
             assert np.allclose(pc0, s["pc1"] @ TO_OSF_AXES.T, atol=1e-6)
             assert np.allclose(pc1, s["pc2"] @ TO_OSF_AXES.T, atol=1e-6)

@@ -71,7 +71,7 @@ def test_import_is_resumable_and_skips_bad_files(release, tmp_path):
     assert not ds.has_doppler and {x["split"] for x in ds.samples} == {"train", "test"}
     sample = ds[0]
     assert "prior_doppler" not in sample and np.all(sample["feat1"][:, 0] == 0)
-    assert ds.attrs(0)["prior_radial_source"].startswith("ground-truth")
+    assert ds.attrs(0).prior_radial_source.startswith("ground-truth")
     again = import_milliflow(release, out, progress=False)
     assert not again["clips"] and len(again["resumed"]) == len(s["clips"])
     r = CliRunner().invoke(mm, ["import-milliflow", str(release), str(out)])

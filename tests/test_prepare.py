@@ -18,7 +18,16 @@ from mmflow_data.prepare import (
     reference_vertex_parts,
     split_of,
 )
-from mmflow_data.shards import SCHEMA_VERSION, ShardDataset, ShardError, ShardFile, shard_samples, write_sequence_shard
+from mmflow_data.shards import (
+    SCHEMA_VERSION,
+    ShardAttrs,
+    ShardDataset,
+    ShardError,
+    ShardFile,
+    read_attrs,
+    shard_samples,
+    write_sequence_shard,
+)
 from mmflow_data.stats import doppler_check
 from mmflow_data.synth import RadarConfig, SynthConfig, synthesize
 from mmflow_data.synth.write import MODEL_FILE
@@ -69,7 +78,7 @@ def test_shard_writer_round_trips_ragged_frames(tmp_path):
                 part_transforms=rng.normal(size=(20, 4, 4)),
             )
     path = tmp_path / "s.h5"
-    write_sequence_shard(path, frames, {"split": "train", "sequence": "s"})
+    write_sequence_shard(path, frames, ShardAttrs(split="train", sequence="s"))
     sf = ShardFile(path)
     for k, rec in frames.items():
         got = sf.frame(k)
@@ -81,7 +90,11 @@ def test_shard_writer_round_trips_ragged_frames(tmp_path):
     sf.close()
     assert [(x["k"], x["points"], x["points_next"]) for x in shard_samples(path, "s.h5")] == [(0, 5, 0), (1, 0, 3)]
     with pytest.raises(ValueError, match="frame 2: 'power' has 2 rows"):
-        write_sequence_shard(tmp_path / "bad.h5", {2: {"points": np.zeros((3, 3)), "power": np.zeros(2)}}, {})
+        write_sequence_shard(
+            tmp_path / "bad.h5",
+            {2: {"points": np.zeros((3, 3)), "power": np.zeros(2)}},
+            ShardAttrs(split="train", sequence="s"),
+        )
     assert not (tmp_path / "bad.h5").exists()
 
 
@@ -132,7 +145,7 @@ def test_broken_truth_sidecar_leaves_the_pair_without_flow_true(synth_root, tmp_
     ds = ShardDataset(tmp_path / "out")
     by_k = {ds.samples[i]["k"]: ds[i] for i in range(len(ds))}
     assert "flow_true" not in by_k[2] and "flow_true" in by_k[1] and "flow" in by_k[2]
-    assert "frame_2.npz" in ds.attrs()["truth_unreadable"]["2"]
+    assert "frame_2.npz" in ds.attrs().truth_unreadable["2"]
 
 
 def test_raw_pair_annotation_equals_the_shard(synth_root, shards):
@@ -258,7 +271,7 @@ def test_skinning_weight_parts(synth_root, tmp_path):
         synth_root, plain, PrepareConfig(annotate=replace(PrepareConfig().annotate, solver="kabsch")), progress=False
     )
     ds = ShardDataset(out)
-    assert ds.attrs()["config"]["body_model"].endswith("SMPLX_PROCEDURAL.npz")
+    assert ds.attrs().config["body_model"].endswith("SMPLX_PROCEDURAL.npz")
     assert len(ds) == len(ShardDataset(plain))
 
 
@@ -293,3 +306,20 @@ def test_two_workers_write_what_one_writes(synth_root, tmp_path):
     assert json.loads((tmp_path / "one" / "index.json").read_text()) == json.loads(
         (tmp_path / "two" / "index.json").read_text()
     )
+
+
+def test_shard_attrs_read_back_with_their_one_set_of_defaults(tmp_path):
+    path = tmp_path / "s.h5"
+    frames = {0: {"points": np.zeros((2, 3)), "empty": False}}
+    write_sequence_shard(path, frames, ShardAttrs(split="train", sequence="s", fps=30.0, part_names=("a", "b")))
+    a = read_attrs(path)
+    assert (a.split, a.sequence, a.fps, a.part_names, a.complete) == ("train", "s", 30.0, ("a", "b"), True)
+    assert a.config is None and a.solver is None and a.skipped_frames == {}  # unset: the field's default
+    with h5py.File(path, "a") as f:  # an older shard without fps, with a key this version does not know
+        del f.attrs["fps"]
+        f.attrs["from_the_future"] = 1
+    assert read_attrs(path).fps is None
+    with h5py.File(path, "a") as f:
+        del f.attrs["sequence"]
+    with pytest.raises(ShardError, match="s.h5: not a shard of this project .no file attribute sequence"):
+        read_attrs(path)

@@ -85,7 +85,7 @@ def test_a_mesh_far_out_of_float32_range_is_skipped_and_counted(raw, tmp_path):
     assert 3 not in [ds.samples[i]["k"] for i in range(len(ds))]  # pair (3, 4): its flow would be inf
     for i in range(len(ds)):
         assert np.isfinite(ds[i]["flow"]).all() and np.isfinite(ds[i]["prior_radial"]).all()
-    assert "not finite in float32" in ds.attrs()["skipped_pairs"]["3"]
+    assert "not finite in float32" in ds.attrs().skipped_pairs["3"]
     assert "skipped pair of frame 3" in r.output
 
 
@@ -124,7 +124,7 @@ def test_a_short_truth_sidecar_costs_its_pair_the_truth_not_the_run(raw, tmp_pat
     r = CliRunner().invoke(mm, ["prepare", str(raw), str(tmp_path / "out")])
     assert r.exit_code == 0, r.output
     attrs = ShardDataset(tmp_path / "out").attrs()
-    assert "2" in attrs["truth_unreadable"] and "displacement has 3 rows" in attrs["truth_unreadable"]["2"]
+    assert "2" in attrs.truth_unreadable and "displacement has 3 rows" in attrs.truth_unreadable["2"]
 
 
 def test_a_rerun_that_leaves_a_sequence_no_shard_removes_it_from_the_index(synth_root, tmp_path):

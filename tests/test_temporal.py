@@ -19,7 +19,7 @@ from diff_model.network import DiFF
 from diff_model.temporal import TemporalDiFF, TemporalPredictor, temporal_loss
 from diff_model.track import part_velocities, ragged_part_velocities, track_start, weighted_slope
 from diff_model.train import model_from_checkpoint, train
-from mmflow_data.shards import ShardFile, write_sequence_shard
+from mmflow_data.shards import ShardAttrs, ShardFile, write_sequence_shard
 
 
 def _frames(ks, n=6, seed=0, empty=()):
@@ -41,7 +41,7 @@ def test_windows_stop_at_gaps_and_ends_and_skip_empty_frames(tmp_path):
     forward to 3, never across the gap to 5; from K = 5, frame 6 is empty and 7 lies
     beyond it in K but not across a gap, so 7 is kept."""
     path = tmp_path / "s.h5"
-    write_sequence_shard(path, _frames([0, 1, 2, 3, 5, 6, 7], empty=(6,)), {"split": "train", "sequence": "s"})
+    write_sequence_shard(path, _frames([0, 1, 2, 3, 5, 6, 7], empty=(6,)), ShardAttrs(split="train", sequence="s"))
     sf = ShardFile(path)
     offsets = (-3, -2, -1, 1, 2, 3)
     assert sorted(sf.window(2, offsets)) == [-2, -1, 1]
@@ -136,7 +136,7 @@ def test_training_windows_turn_with_the_pair_and_offsets_one_change_nothing(shar
     for key in ("pc1", "pc2", "win_pc", "flow"):
         assert torch.allclose(items["turned"][key], items["still"][key] @ Rt, atol=1e-6)
     # a mirror swaps the body's sides, and with them the left and right part labels
-    names = list(open_split(shard_dir, "train").attrs()["part_names"])
+    names = list(open_split(shard_dir, "train").attrs().part_names)
     perm = mirror_permutation(names)
     assert names[perm[names.index("left_hand")]] == "right_hand" and perm[names.index("head")] == names.index("head")
     mirror = np.diag([-1.0, 1.0, 1.0])
