@@ -16,7 +16,7 @@ from mmflow_data.files import atomic_write
 
 from .config import MAX_WINDOW_OFFSET, ORACLE_PRIORS, TrainConfig
 from .data import open_split, require_prior, to_batch
-from .flow_matching import sample_flow, start_state
+from .flow_matching import StartSpec, sample_flow, start_state
 from .metrics import aggregate, confidence_masks, pooled_subset_metrics, scene_flow_metrics, table_ii
 from .network import DiFF
 from .uncertainty import spread, spread_radius, uncertainty_summary
@@ -57,9 +57,8 @@ class DiFFPredictor:
         if self.samples > 1:
             return self.predict_spread(sample)[0]
         b = to_batch(sample, self.device)
-        s0 = start_state(
-            self.prior, b["prior_doppler"], b["prior_radial"], self.cfg, self.generator, noise=False, xyz=b["pc1"]
-        )
+        spec = StartSpec.of(self.cfg, self.prior)
+        s0 = start_state(spec, b["prior_doppler"], b["prior_radial"], self.generator, noise=False, xyz=b["pc1"])
         flow = sample_flow(self.model, b["pc1"], b["pc2"], b["feat1"], b["feat2"], s0, self.steps)
         return flow[0].double().cpu().numpy()
 
@@ -71,10 +70,9 @@ class DiFFPredictor:
         K = self.samples
         xyz = b["pc1"].expand(K, -1, -1)
         s0 = start_state(
-            self.prior,
+            StartSpec.of(self.cfg, self.prior),
             b["prior_doppler"].expand(K, -1, -1),
             b["prior_radial"].expand(K, -1, -1),
-            self.cfg,
             self.generator,
             noise=True,
             xyz=xyz,

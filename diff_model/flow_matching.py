@@ -8,52 +8,95 @@ velocity. Flows are metres per frame in the radar frame.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import NamedTuple
+
 import torch
 
 from .config import TrainConfig
 from .network import DiFF, Encoded, model_features
 
+#: A velocity field v(S, t): the flow S (B, N, 3) at time t (a float in [0, 1)) -> dS/dt (B, N, 3).
+Velocity = Callable[[torch.Tensor, float], torch.Tensor]
 
-def rectified_path(s0: torch.Tensor, s_gt: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+
+class PathSample(NamedTuple):
+    """A point on the probability path: S_t (B, N, 3) and the velocity target dS_t/dt
+    (B, N, 3) there."""
+
+    s_t: torch.Tensor
+    target: torch.Tensor
+
+
+def rectified_path(s0: torch.Tensor, s_gt: torch.Tensor, t: torch.Tensor) -> PathSample:
     """The rectified (straight-line) probability path and its velocity target.
 
     S_t = (1 - t) S_0 + t S_gt and dS_t/dt = S_gt - S_0, constant along the path, so the
     Euler sampler is exact for a perfect v_pred.
-    s0, s_gt (B, N, 3); t (B,) -> (S_t (B, N, 3), target (B, N, 3)).
+    s0, s_gt (B, N, 3); t (B,) -> PathSample(S_t (B, N, 3), target (B, N, 3)).
     """
     tt = t[:, None, None]
-    return (1 - tt) * s0 + tt * s_gt, s_gt - s0
+    return PathSample((1 - tt) * s0 + tt * s_gt, s_gt - s0)
 
 
-def noisy_radial_prior(prior_radial: torch.Tensor, xyz: torch.Tensor, cfg: TrainConfig, generator=None) -> torch.Tensor:
+@dataclass(frozen=True)
+class StartSpec:
+    """The numbers of the start state S_0 (``TrainConfig``'s fields of the same meaning):
+    the prior ('doppler', 'radial_gt', 'radial_gt_noisy' or 'gaussian'), its scale alpha,
+    the noise sigma (m), the Gaussian start's std (m), and the noisy radial prior's
+    velocity bin (m per frame), sign-flip probability and per-sample scale std."""
+
+    prior: str
+    alpha: float = 1.0
+    sigma: float = 0.0
+    gaussian_std_m: float = 0.01
+    noisy_bin_m: float = 0.0
+    noisy_flip_prob: float = 0.0
+    noisy_scale_std: float = 0.0
+
+    @classmethod
+    def of(cls, cfg: TrainConfig, prior: str | None = None) -> StartSpec:
+        """``cfg``'s start state, from ``prior`` (default: the training prior)."""
+        return cls(
+            prior or cfg.prior,
+            cfg.alpha,
+            cfg.sigma,
+            cfg.gaussian_std_m,
+            cfg.noisy_prior_bin_m,
+            cfg.noisy_prior_flip_prob,
+            cfg.noisy_prior_scale_std,
+        )
+
+
+def noisy_radial_prior(prior_radial: torch.Tensor, xyz: torch.Tensor, spec: StartSpec, generator=None) -> torch.Tensor:
     """The radial projection of the ground truth as a radar would measure it (B, N, 3):
     the radial displacement v = prior . r_hat quantised to the velocity bin
-    (``noisy_prior_bin_m`` per frame), its sign flipped for a share
-    ``noisy_prior_flip_prob`` of points, and scaled per sample by 1 + N(0, scale_std^2)."""
+    (``spec.noisy_bin_m`` per frame), its sign flipped for a share ``spec.noisy_flip_prob``
+    of points, and scaled per sample by 1 + N(0, noisy_scale_std^2)."""
     r = xyz / xyz.norm(dim=-1, keepdim=True).clamp(min=1e-9)
     v = (prior_radial * r).sum(-1)
-    if cfg.noisy_prior_bin_m > 0:
-        v = torch.round(v / cfg.noisy_prior_bin_m) * cfg.noisy_prior_bin_m
-    flip = torch.rand(v.shape, generator=generator, device=v.device) < cfg.noisy_prior_flip_prob
-    scale = 1.0 + cfg.noisy_prior_scale_std * torch.randn(v.shape[0], 1, generator=generator, device=v.device)
+    if spec.noisy_bin_m > 0:
+        v = torch.round(v / spec.noisy_bin_m) * spec.noisy_bin_m
+    flip = torch.rand(v.shape, generator=generator, device=v.device) < spec.noisy_flip_prob
+    scale = 1.0 + spec.noisy_scale_std * torch.randn(v.shape[0], 1, generator=generator, device=v.device)
     return (torch.where(flip, -v, v) * scale).unsqueeze(-1) * r
 
 
-def start_state(
-    prior: str, prior_doppler, prior_radial, cfg: TrainConfig, generator=None, noise: bool = True, xyz=None
-):
+def start_state(spec: StartSpec, prior_doppler, prior_radial, generator=None, noise: bool = True, xyz=None):
     """S_0 = alpha * prior + eps, eps ~ N(0, sigma^2 I); for 'gaussian', S_0 ~ N(0, std^2 I);
-    'radial_gt_noisy' needs the points ``xyz`` (B, N, 3) for its line of sight."""
+    'radial_gt_noisy' needs the points ``xyz`` (B, N, 3) for its line of sight. Priors
+    (B, N, 3) in metres per frame."""
     ref = prior_doppler
-    if prior == "gaussian":
-        return torch.randn(ref.shape, generator=generator, device=ref.device) * cfg.gaussian_std_m
-    if prior == "radial_gt_noisy":
-        base = noisy_radial_prior(prior_radial, xyz, cfg, generator)
+    if spec.prior == "gaussian":
+        return torch.randn(ref.shape, generator=generator, device=ref.device) * spec.gaussian_std_m
+    if spec.prior == "radial_gt_noisy":
+        base = noisy_radial_prior(prior_radial, xyz, spec, generator)
     else:
-        base = prior_doppler if prior == "doppler" else prior_radial
-    s0 = cfg.alpha * base
-    if noise and cfg.sigma > 0:
-        s0 = s0 + cfg.sigma * torch.randn(ref.shape, generator=generator, device=ref.device)
+        base = prior_doppler if spec.prior == "doppler" else prior_radial
+    s0 = spec.alpha * base
+    if noise and spec.sigma > 0:
+        s0 = s0 + spec.sigma * torch.randn(ref.shape, generator=generator, device=ref.device)
     return s0
 
 
@@ -63,7 +106,7 @@ def flow_matching_loss(net, batch: dict, cfg: TrainConfig, generator=None) -> to
     DistributedDataParallel wrapper."""
     xyz1, xyz2, gt = batch["pc1"], batch["pc2"], batch["flow"]
     B = xyz1.shape[0]
-    s0 = start_state(cfg.prior, batch["prior_doppler"], batch["prior_radial"], cfg, generator, xyz=xyz1)
+    s0 = start_state(StartSpec.of(cfg), batch["prior_doppler"], batch["prior_radial"], generator, xyz=xyz1)
     t = torch.rand(B, generator=generator, device=xyz1.device)
     st, target = rectified_path(s0, gt, t)
     feats = model_features(batch["feat1"], cfg.model), model_features(batch["feat2"], cfg.model)
@@ -92,14 +135,25 @@ def sample_flow(model: DiFF, xyz1, xyz2, feat1, feat2, s0, steps: int = 10) -> t
     return euler_from_condition(model.decoder, model.condition(enc, s0), s0, steps, m.flow_scale_m)
 
 
+def euler(velocity: Velocity, s0: torch.Tensor, steps: int, unit: float = 1.0) -> torch.Tensor:
+    """S_1 from S_0 (B, N, 3) by ``steps`` Euler steps of any velocity field given in
+    units of ``unit``: S <- S + unit * v(S, i / steps) / steps for i = 0 .. steps - 1."""
+    s = s0
+    for i in range(steps):
+        s = s + velocity(s, i / steps) * (unit / steps)
+    return s
+
+
 def euler_from_condition(decoder, c: torch.Tensor, s0: torch.Tensor, steps: int, flow_scale_m: float) -> torch.Tensor:
-    """S_1 from S_0 (B, N, 3) by ``steps`` Euler steps of the decoder's velocity under the
-    fixed condition c (B, N, c_dim): S <- S + v(S, i / steps, c) / steps."""
+    """``euler`` of the decoder's velocity under the fixed condition c (B, N, c_dim): the
+    decoder's share of c (``Decoder.prepare``) and every step's time term are computed
+    once, before the steps."""
     cache = decoder.prepare(c)
     B = s0.shape[0]
     t = (torch.arange(steps, device=s0.device, dtype=torch.float32) / steps).repeat_interleave(B)
     time_terms = decoder.time_term(t).view(steps, B, -1)  # every step's in one pass
-    s = s0
-    for i in range(steps):
-        s = s + decoder.step(cache, s / flow_scale_m, time_terms[i]) * (flow_scale_m / steps)
-    return s
+
+    def velocity(s: torch.Tensor, t_step: float) -> torch.Tensor:  # in units of the flow scale, as it learned
+        return decoder.step(cache, s / flow_scale_m, time_terms[round(t_step * steps)])
+
+    return euler(velocity, s0, steps, flow_scale_m)

@@ -32,7 +32,7 @@ from mmflow_data.arbe import FRAME_RATE_HZ  # states a centred window's latency 
 from .config import ModelConfig, TrainConfig, latency_frames, protocol
 from .data import context_offsets, to_batch
 from .evaluate import method_label
-from .flow_matching import euler_from_condition, masked_velocity_mse, rectified_path, start_state
+from .flow_matching import StartSpec, euler_from_condition, masked_velocity_mse, rectified_path, start_state
 from .network import CostVolume, Decoder, DiFF, Encoded, model_features
 from .track import part_velocities, ragged_part_velocities, track_start
 
@@ -148,7 +148,7 @@ class TemporalDiFF(DiFF):
                 ctx = Context(xs, self.encode_shared(batch["win_pc"], stacked, batch["win_key"]), batch["win_valid"])
             else:
                 ctx = Context(xs, self.encode_context(xs, fs), batch["win_valid"])
-        radial = start_state(cfg.prior, batch["prior_doppler"], batch["prior_radial"], cfg, generator, xyz=xyz1)
+        radial = start_state(StartSpec.of(cfg), batch["prior_doppler"], batch["prior_radial"], generator, xyz=xyz1)
         s0 = self.track(enc, ctx, radial)
         t = torch.rand(xyz1.shape[0], generator=generator, device=xyz1.device)
         st, target = rectified_path(s0, batch["flow"], t)
@@ -242,7 +242,8 @@ class TemporalPredictor:
     @torch.no_grad()
     def predict(self, sample: dict) -> np.ndarray:
         b, enc, ctx = self._inputs(sample)
-        radial = start_state(self.prior, b["prior_doppler"], b["prior_radial"], self.cfg, noise=False, xyz=b["pc1"])
+        spec = StartSpec.of(self.cfg, self.prior)
+        radial = start_state(spec, b["prior_doppler"], b["prior_radial"], noise=False, xyz=b["pc1"])
         s0 = self.model.track(enc, ctx, radial)
         if self.steps == 0:
             return s0[0].double().cpu().numpy()

@@ -7,7 +7,7 @@ import torch
 
 from diff_model.config import CONFIGS
 from diff_model.flot import FLOT
-from diff_model.flow_matching import flow_matching_loss, rectified_path, start_state
+from diff_model.flow_matching import PathSample, StartSpec, euler, flow_matching_loss, rectified_path, start_state
 
 TINY = CONFIGS["tiny"]
 
@@ -18,6 +18,16 @@ def test_rectified_path_ends_and_velocity():
     for tv in (0.0, 1.0, 0.3):
         st, target = rectified_path(s0, gt, torch.full((2,), tv))
         assert torch.allclose(st, s0 + tv * (gt - s0)) and torch.allclose(target, gt - s0)
+
+
+def test_euler_takes_any_velocity_field():
+    """The solver integrates a callable v(S, t): exact for a constant field, first order
+    for dS/dt = t (S_1 = sum of i / steps^2 = (steps - 1) / (2 steps))."""
+    s0 = torch.zeros(1, 4, 3)
+    assert torch.allclose(euler(lambda s, t: torch.ones_like(s), s0, 5), torch.ones(1, 4, 3))
+    assert torch.allclose(euler(lambda s, t: torch.full_like(s, t), s0, 4), torch.full((1, 4, 3), 3 / 8))
+    assert torch.allclose(euler(lambda s, t: torch.ones_like(s), s0, 3, unit=0.01), torch.full((1, 4, 3), 0.01))
+    assert isinstance(rectified_path(s0, s0 + 1, torch.zeros(1)), PathSample)
 
 
 def _batch(n=16, seed=0):
@@ -39,7 +49,7 @@ def test_loss_is_zero_for_the_true_velocity_and_the_mse_otherwise():
     g = torch.Generator().manual_seed(3)
     loss = float(flow_matching_loss(zero, b, TINY, g))
     s0 = start_state(
-        TINY.prior, b["prior_doppler"], b["prior_radial"], TINY, torch.Generator().manual_seed(3), xyz=b["pc1"]
+        StartSpec.of(TINY), b["prior_doppler"], b["prior_radial"], torch.Generator().manual_seed(3), xyz=b["pc1"]
     )
     ok = b["flow_valid"]
     expect = float(((b["flow"] - s0) ** 2).sum(-1)[ok].mean() / 3)  # invalid points do not count
@@ -49,15 +59,14 @@ def test_loss_is_zero_for_the_true_velocity_and_the_mse_otherwise():
 def test_start_state_priors():
     b = _batch()
     cfg = replace(TINY, alpha=0.5, sigma=0.01, gaussian_std_m=2.0)
-    exact = start_state("doppler", b["prior_doppler"], b["prior_radial"], cfg, noise=False)
+    exact = start_state(StartSpec.of(cfg, "doppler"), b["prior_doppler"], b["prior_radial"], noise=False)
     assert torch.equal(exact, 0.5 * b["prior_doppler"])
-    assert torch.equal(
-        start_state("radial_gt", b["prior_doppler"], b["prior_radial"], cfg, noise=False), 0.5 * b["prior_radial"]
-    )
+    radial = start_state(StartSpec.of(cfg, "radial_gt"), b["prior_doppler"], b["prior_radial"], noise=False)
+    assert torch.equal(radial, 0.5 * b["prior_radial"])
     big = {k: torch.zeros(4, 4096, 3) for k in ("d", "r")}
-    noisy = start_state("doppler", big["d"], big["r"], cfg, torch.Generator().manual_seed(0))
+    noisy = start_state(StartSpec.of(cfg, "doppler"), big["d"], big["r"], torch.Generator().manual_seed(0))
     assert float(noisy.std()) == pytest.approx(0.01, rel=0.05)
-    gauss = start_state("gaussian", big["d"], big["r"], cfg, torch.Generator().manual_seed(0))
+    gauss = start_state(StartSpec.of(cfg, "gaussian"), big["d"], big["r"], torch.Generator().manual_seed(0))
     assert float(gauss.std()) == pytest.approx(2.0, rel=0.05)
 
 

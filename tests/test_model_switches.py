@@ -12,7 +12,7 @@ import torch
 from diff_model.config import CONFIGS, RunOptions, from_dict
 from diff_model.data import FixedSizePairs, open_split, random_radar_symmetry
 from diff_model.encoder import geometry_input
-from diff_model.flow_matching import noisy_radial_prior, sample_flow
+from diff_model.flow_matching import StartSpec, noisy_radial_prior, sample_flow
 from diff_model.network import DiFF, backward_warp, normalise_features
 from diff_model.train import train
 from mmflow_data.mmbody import MmBodyRoot
@@ -79,13 +79,13 @@ def test_noisy_radial_prior_is_quantised_to_the_bin():
     r = xyz / xyz.norm(dim=-1, keepdim=True)
     radial = (0.02 * torch.randn(3, 50, 1, generator=g)) * r
     cfg = replace(TINY, noisy_prior_flip_prob=0.0, noisy_prior_scale_std=0.0)
-    out = noisy_radial_prior(radial, xyz, cfg, g)
+    out = noisy_radial_prior(radial, xyz, StartSpec.of(cfg), g)
     v = (out * r).sum(-1) / cfg.noisy_prior_bin_m
     assert torch.allclose(v, v.round(), atol=1e-4)
     assert torch.linalg.cross(out, r).norm(dim=-1).max() < 1e-6
-    flipped = noisy_radial_prior(radial, xyz, replace(cfg, noisy_prior_flip_prob=1.0), g)
+    flipped = noisy_radial_prior(radial, xyz, StartSpec.of(replace(cfg, noisy_prior_flip_prob=1.0)), g)
     assert torch.allclose(flipped, -out, atol=1e-7)
-    jitter = noisy_radial_prior(radial, xyz, replace(cfg, noisy_prior_scale_std=0.1), g)
+    jitter = noisy_radial_prior(radial, xyz, StartSpec.of(replace(cfg, noisy_prior_scale_std=0.1)), g)
     ratio = (jitter * r).sum(-1) / (out * r).sum(-1).where(out.norm(dim=-1) > 0, torch.tensor(1.0))
     per_sample = [torch.unique(ratio[b][out[b].norm(dim=-1) > 0].round(decimals=5)).numel() for b in range(3)]
     assert per_sample == [1, 1, 1]  # one scale per sample
