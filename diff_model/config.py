@@ -118,6 +118,9 @@ class TrainConfig:
     log_every: int = 10
     val_split: str | None = None  # evaluate after every epoch on this split (logged, never selected on)
     val_max_samples: int = 200  # at most this many validation pairs (evenly spaced)
+    # stop once the last this-many epochs did not lower the validation EPE3D beyond its paired 95 % interval over
+    # validation subjects (intervals.flattened; needs val_split); 0: train every one of ``epochs``
+    stop_when_flat: int = 0
     noisy_prior_bin_m: float = VELOCITY_STEP_MPS / FRAME_RATE_HZ  # radial_gt_noisy: the radar's velocity bin per frame
     noisy_prior_flip_prob: float = 0.02  # radial_gt_noisy: share of points whose sign is flipped
     noisy_prior_scale_std: float = 0.05  # radial_gt_noisy: per-sample relative scale jitter
@@ -292,6 +295,7 @@ _BOUNDS = {
     "flow_scale_m": (0.0, False),
     "power_scale": (0.0, False),
     "val_max_samples": (1, True),
+    "stop_when_flat": (0, True),
     "noisy_prior_bin_m": (0.0, True),
     "noisy_prior_flip_prob": (0.0, True),
     "noisy_prior_scale_std": (0.0, True),
@@ -376,6 +380,11 @@ def validate(cfg: TrainConfig) -> None:
     if window_problem:
         raise ConfigError(f"config field model.window_offsets = {m.window_offsets!r}: {window_problem}")
     _check_temporal(cfg)
+    if cfg.stop_when_flat and not cfg.val_split:
+        raise ConfigError(
+            f"config field stop_when_flat = {cfg.stop_when_flat}: needs val_split, the validation "
+            "subjects whose curve it stops on"
+        )
     if m.width % m.heads:
         raise ConfigError(f"config field model.heads = {m.heads}: must divide model.width = {m.width}")
     for name in ("width", "cost_width"):

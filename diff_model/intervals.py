@@ -190,6 +190,18 @@ def curve_intervals(log: list[dict]) -> list[dict]:
     return out
 
 
+def flattened(log: list[dict], patience: int) -> bool:
+    """Whether a training log's validation curve has flattened at its last epoch: the last
+    ``patience`` epochs lowered the validation EPE3D by an amount whose paired 95 %
+    interval over validation subjects reaches 0 or below (or raised it). False before
+    ``patience`` + 1 validated epochs, and always for ``patience`` 0."""
+    rows = [e for e in log if e.get(VAL_PER_PAIR)]
+    if patience < 1 or len(rows) <= patience:
+        return False
+    before, now = rows[-1 - patience][VAL_PER_PAIR]["model"], rows[-1][VAL_PER_PAIR]["model"]
+    return paired_against({"before": before, "now": now}, "before", "now")["ci95"][0] <= 0.0
+
+
 def per_pair_columns(per_sample: dict[str, list[dict]], digits: int = 5) -> dict:
     """The pairs and each method's per-pair METRICS as columns, rounded: what a
     results.json keeps so that its intervals and tables can be recomputed from it."""

@@ -31,7 +31,7 @@ from .baselines import DopplerPrior
 from .config import AMP_CHOICES, RunOptions, TrainConfig, from_dict
 from .data import IN_MEMORY_LIMIT_BYTES, FixedSizePairs, RunBatches, open_split, pair_runs, require_prior, split_bytes
 from .evaluate import evaluate
-from .intervals import VAL_PER_PAIR
+from .intervals import VAL_PER_PAIR, flattened
 from .methods import METHODS, build_model, model_loss, predictor_for
 
 CHECKPOINT = "checkpoint.pt"
@@ -44,7 +44,7 @@ CHECKPOINT_FORMAT = 2
 CHECKPOINT_MAGIC = (b"PK\x03\x04", b"\x80")
 #: A learning rate above this (Adam) makes a diverging loss more likely than bad data.
 SUSPECT_LR = 0.1
-RESUMABLE_FIELDS = ("epochs", "log_every", "num_workers", "val_split", "val_max_samples")
+RESUMABLE_FIELDS = ("epochs", "log_every", "num_workers", "val_split", "val_max_samples", "stop_when_flat")
 #: Per-epoch seeds of the data order and of the start-state noise: the config seed
 #: times a large prime plus the epoch (times another prime) keeps every (seed, epoch,
 #: rank) stream distinct; the primes are arbitrary but fixed, so runs reproduce.
@@ -572,7 +572,7 @@ def _train_in(
     net, first_epoch = model, state.epoch
     if dist.world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
-    while state.epoch < cfg.epochs:
+    while state.epoch < cfg.epochs and not _flat_now(run, cfg, state.epoch, dist):
         last = train_epoch(net, state, data, cfg, dev, dist, options.amp, options.progress)
         if dist.world > 1:
             last["ranks_weight_spread"] = ranks_weight_spread(model)
@@ -602,10 +602,40 @@ def _train_in(
     return dict(state.last or {}, epochs_run=state.epoch - first_epoch)
 
 
+def curve_flattened(run_dir: Path, cfg: TrainConfig, epoch: int) -> bool:
+    """Whether ``cfg.stop_when_flat`` ends the run in ``run_dir`` after ``epoch``: the
+    validation curve of its metrics log, up to that epoch, has flattened
+    (``intervals.flattened``)."""
+    log_path = Path(run_dir) / METRICS_LOG
+    if not cfg.stop_when_flat or not log_path.exists():
+        return False
+    log = [json.loads(x) for x in log_path.read_text().splitlines() if x.strip()]
+    return flattened([e for e in log if e.get("epoch", 0) <= epoch], cfg.stop_when_flat)
+
+
+def _flat_now(run: RunFolder, cfg: TrainConfig, epoch: int, dist: Distributed) -> bool:
+    """``curve_flattened`` as rank 0 reads it, the same on every rank; says so when it stops."""
+    flat = dist.rank == 0 and curve_flattened(run.out_dir, cfg, epoch)
+    if dist.world > 1:
+        box = [flat]
+        torch.distributed.broadcast_object_list(box, src=0)
+        flat = box[0]
+    if flat and dist.rank == 0:
+        print(
+            f"validation curve flat: the last {cfg.stop_when_flat} epochs did not lower the validation EPE3D "
+            f"beyond its interval; stopping after epoch {epoch} of {cfg.epochs}"
+        )
+    return flat
+
+
 def is_finished(run_dir: Path, cfg: TrainConfig) -> bool:
-    """Whether ``run_dir`` holds a checkpoint trained for at least ``cfg.epochs``."""
+    """Whether ``run_dir`` holds a checkpoint trained for at least ``cfg.epochs``, or
+    stopped where its validation curve flattened (``cfg.stop_when_flat``)."""
     ck = Path(run_dir) / CHECKPOINT
-    return ck.exists() and load_checkpoint(ck)["epoch"] >= cfg.epochs
+    if not ck.exists():
+        return False
+    epoch = load_checkpoint(ck)["epoch"]
+    return epoch >= cfg.epochs or curve_flattened(run_dir, cfg, epoch)
 
 
 def train_unless_finished(

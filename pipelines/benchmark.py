@@ -94,6 +94,11 @@ SEED_RUN = "DiFF seed "
 BENCH_TRAIN_SUBJECTS, BENCH_TRAIN_FRAMES = 128, 33
 BENCH_TEST_SUBJECTS, BENCH_TEST_FRAMES = 16, 30
 BENCH_EPOCHS = 12
+#: Epochs in a row that must lower a run's validation EPE3D beyond its interval for it to
+#: go on (``TrainConfig.stop_when_flat``): the temporal models flattened after 6-7 of 8
+#: epochs and the two-frame DiFF had not by 12 (pipelines/results/temporal, diff12), so
+#: each run trains as long as its own curve still pays, up to BENCH_EPOCHS.
+BENCH_STOP_WHEN_FLAT = 2
 #: Validation subjects (unseen, under test/lab2/, as many as test subjects): the learning
 #: curves and the training length are measured on them, never on the test subjects.
 VAL_SCENE = "lab2"
@@ -144,7 +149,9 @@ class BenchmarkPlan:
     """What the benchmark synthesises, trains and sweeps: ``train_subjects`` x ``frames``
     train pairs, ``test_subjects`` unseen subjects of ``test_frames`` frames (and as many
     validation subjects), the ``variants`` trained (DiFF always, ``diff_seeds`` seeds of
-    it) for ``epochs`` (None: the config's) from the named base ``config``, the ODE-steps
+    it) for up to ``epochs`` (None: the config's) from the named base ``config``, each
+    stopping once ``stop_when_flat`` epochs in a row did not lower its validation EPE3D
+    beyond the validation subjects' interval (0: every epoch), the ODE-steps
     sweep over ``sweep_steps`` on ``sweep_samples`` test pairs, and the milliFlow-format
     section when ``with_milliflow``. ``seed`` seeds the data and every training."""
 
@@ -155,6 +162,7 @@ class BenchmarkPlan:
     variants: tuple[str, ...] = tuple(VARIANTS)
     diff_seeds: int = 2
     epochs: int | None = BENCH_EPOCHS
+    stop_when_flat: int = BENCH_STOP_WHEN_FLAT
     config: str = "cpu"
     sweep_samples: int = 200
     sweep_steps: tuple[int, ...] = (1, 2, 5, 10, 20)
@@ -176,7 +184,8 @@ class BenchmarkPlan:
         return (
             f"python -m pipelines.benchmark --train-subjects {self.train_subjects} --test-subjects "
             f"{self.test_subjects} --frames {self.frames} --test-frames {self.test_frames or self.frames} "
-            f"--epochs {epochs} --config {self.config} --diff-seeds {self.diff_seeds} --variants "
+            f"--epochs {epochs} --stop-when-flat {self.stop_when_flat} --config {self.config} "
+            f"--diff-seeds {self.diff_seeds} --variants "
             f"{shlex.quote(','.join(trained))} --seed {self.seed}" + ("" if self.with_milliflow else " --no-milliflow")
         )
 
@@ -209,6 +218,14 @@ PLAN = BenchmarkPlan()
     help="Seeds of the full DiFF model: the ablations are judged against their spread.",
 )
 @click.option("--epochs", type=int, default=PLAN.epochs, show_default=True, help="Epochs of every trained method.")
+@click.option(
+    "--stop-when-flat",
+    type=click.IntRange(min=0),
+    default=PLAN.stop_when_flat,
+    show_default=True,
+    help="Stop each run once this many epochs in a row did not lower its validation EPE3D beyond the interval "
+    "(0: train every epoch).",
+)
 @click.option("--config", default=PLAN.config, show_default=True, help="Base training config (cpu; paper with --full).")
 @click.option("--full", is_flag=True, help="The paper config and its 200 epochs (GPU hours, not CPU).")
 @click.option(
@@ -247,7 +264,12 @@ def run_benchmark(out: Path, plan: BenchmarkPlan = PLAN, publish: Path | None = 
     data = make_benchmark_data(out, plan, progress)
     # validation subjects (never the test subjects) give the learning curves; the last checkpoint is evaluated
     base = load_config(
-        plan.config, epochs=plan.epochs, seed=plan.seed, val_split="val", val_max_samples=LOG_VAL_SAMPLES
+        plan.config,
+        epochs=plan.epochs,
+        seed=plan.seed,
+        val_split="val",
+        val_max_samples=LOG_VAL_SAMPLES,
+        stop_when_flat=plan.stop_when_flat,
     )
     runs = training_plan(plan.variants, plan.diff_seeds, plan.seed)
     trained, configs, train_logs = train_variants(out, shards, base, runs, progress)
@@ -893,7 +915,14 @@ def _header_rows(command: str, base, res: dict) -> list[str]:
         f"Data: {data['train_subjects']} train subjects with {data['frames']} frames each and "
         f"{data['test_subjects']} unseen test subjects with {data.get('test_frames', data['frames'])} frames each "
         f"({data['samples']} samples). Every trained method uses the `{base.name}` config with "
-        f"{base.epochs} epochs, batch size {base.batch_size}, N = {base.n_points}. DiFF variants start from the "
+        + (
+            f"{base.epochs} epochs"
+            if not base.stop_when_flat
+            else f"up to {base.epochs} epochs, each stopping once {base.stop_when_flat} epochs in a row did not "
+            "lower its validation EPE3D beyond its paired 95 % interval over the validation subjects (the epochs "
+            "each ran are its learning curve's)"
+        )
+        + f", batch size {base.batch_size}, N = {base.n_points}. DiFF variants start from the "
         "measured Doppler prior at test time (the w/o-prior ablation from Gaussian noise).",
         "",
     ]

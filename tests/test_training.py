@@ -9,7 +9,8 @@ import torch
 
 from diff_model import kan
 from diff_model import train as tr
-from diff_model.config import CONFIGS, RunOptions
+from diff_model.config import CONFIGS, ConfigError, RunOptions, validate
+from diff_model.intervals import VAL_PER_PAIR, flattened
 
 TINY = replace(CONFIGS["tiny"], max_train_samples=8)
 
@@ -130,3 +131,38 @@ def test_unfused_block_at_inference_is_blocked_and_equal(monkeypatch):
         monkeypatch.setattr(kan, "UNFUSED_BLOCK_BYTES", 2 * 6 * 8 * 4 * 7)  # blocks of 7 centres
         blocked = layer.activate_max_unfused(centre, ref, idx)
     assert torch.allclose(whole, blocked)
+
+
+def _log(epe_per_epoch: list[list[float]]) -> list[dict]:
+    """A metrics log whose validation pairs (two per subject, three subjects) score these EPEs."""
+    subjects = ["a", "a", "b", "b", "c", "c"]
+    return [
+        {
+            "epoch": e + 1,
+            VAL_PER_PAIR: {
+                "model": [{"sequence": s, "k": i, "epe3d_mm": v} for i, (s, v) in enumerate(zip(subjects, epes))]
+            },
+        }
+        for e, epes in enumerate(epe_per_epoch)
+    ]
+
+
+def test_a_curve_is_flat_when_the_last_epochs_gain_holds_zero():
+    falling = [[9.0] * 6, [6.0, 6.1, 5.9, 6.0, 6.2, 5.8], [3.0, 3.1, 2.9, 3.0, 3.2, 2.8]]
+    assert not flattened(_log(falling), 1) and not flattened(_log(falling), 2)
+    mixed = falling[:2] + [[5.0, 5.2, 6.5, 6.4, 5.9, 6.2]]  # one subject better, one worse: within the spread
+    assert flattened(_log(mixed), 1) and not flattened(_log(mixed), 2)
+    assert not flattened(_log(falling[:1]), 1) and not flattened(_log(mixed), 0)  # too few epochs; off
+
+
+def test_training_stops_where_its_validation_curve_flattens(shard_dir, tmp_path):
+    # a learning rate of 1e-12 leaves the weights where they are: every epoch scores the same
+    cfg = replace(TINY, epochs=6, lr=1e-12, val_split="test", val_max_samples=4, stop_when_flat=2)
+    run = tmp_path / "run"
+    last = tr.train(shard_dir, cfg, run, RunOptions(progress=False))
+    assert last["epoch"] == 3 and last["epochs_run"] == 3  # epochs 1 -> 3 gained nothing
+    assert tr.is_finished(run, cfg) and not tr.is_finished(run, replace(cfg, stop_when_flat=0))
+    again = tr.train(shard_dir, cfg, run, RunOptions(progress=False), resume=True)
+    assert again["epochs_run"] == 0  # a resumed run that had flattened trains no further
+    with pytest.raises(ConfigError, match="stop_when_flat = 2: needs val_split"):
+        validate(replace(cfg, val_split=None))
