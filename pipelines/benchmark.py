@@ -73,16 +73,17 @@ VARIANTS = {
     "DiFF-T causal": (temporal_fields(CAUSAL_WINDOW), "doppler"),
     "DiFF-T centred": (temporal_fields(CENTRED_WINDOW), "doppler"),
 }
-#: What changed since the previously published report, said in the report.
+#: What changed since the previously published report, said in the report (and kept in
+#: its results.json, from which the report is rendered).
 CHANGES_NOTE = (
-    "Since the previous report (`pipelines/results/diff12`: the two-frame DiFF alone, 12 epochs, 5.91 mm, 0.80x the "
-    "Doppler prior): temporal DiFF (DiFF-T, `diff_model/temporal.py`) over a causal 8-frame and a centred 10-frame "
-    "window, each beside its own track start (predicted part labels, no flow network) and the hand-built part track "
-    "on the annotation's labels (an oracle); the segmentation head's accuracy; DiFF's spread over several starts. "
-    "The temporal models train on 128 subjects x 33 frames (4096 pairs, as many as before), since their windows need "
-    "long sequences. When the two-frame DiFF's run folder already holds a finished checkpoint it is kept: in the "
-    "committed report that is the diff12 checkpoint itself (512 subjects x 9 frames, 12 epochs; its config is in "
-    "results.json), scored here on the same test pairs. The test and validation subjects are the same as before."
+    "Since the previous reports (`pipelines/results/report.md` of commit 395b64c: the ablations and FLOT at 6 "
+    "epochs on 512 subjects x 9 frames, under the centred + r_hat input then the default; "
+    "`pipelines/results/temporal/report.md`: temporal DiFF causal 0.54x and centred 0.47x the Doppler prior beside "
+    "the 12-epoch two-frame DiFF of `diff12`): every variant, the ablations, FLOT and both temporal models, is "
+    "trained anew on one dataset (128 subjects x 33 frames, 4096 pairs) with today's defaults (centred xyz), each "
+    "run for up to 12 epochs and stopped once its validation curve is flat over 2 epochs; the temporal models "
+    "after the mirror augmentation began swapping left and right part labels. Every ratio carries its interval "
+    "over the 16 test subjects. The test and validation subjects are the same as before."
 )
 #: Name prefix of the full model's extra-seed runs (reported for the spread, not in Table II).
 SEED_RUN = "DiFF seed "
@@ -306,6 +307,7 @@ def run_benchmark(out: Path, plan: BenchmarkPlan = PLAN, publish: Path | None = 
         "track_windows": windows,
         "command": command,
         "base_config": base.to_dict(),
+        "changes_note": CHANGES_NOTE,
     }
     return write_benchmark_report(out, command, base, results, oracle_name, results_json, publish)
 
@@ -910,7 +912,7 @@ def _header_rows(command: str, base, res: dict) -> list[str]:
         f"resumable run on {info['device']} ({info['processor']}, "
         f"torch {info['torch']}, commit {info['git_commit']}). Times are measured on this CPU, not claims about GPUs.",
         "",
-        CHANGES_NOTE,
+        res.get("changes_note", CHANGES_NOTE),
         "",
         f"Data: {data['train_subjects']} train subjects with {data['frames']} frames each and "
         f"{data['test_subjects']} unseen test subjects with {data.get('test_frames', data['frames'])} frames each "
