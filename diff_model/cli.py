@@ -76,6 +76,13 @@ def main():
     help="Log validation EPE3D/Acc3D on this split after every epoch "
     "(a held-out split; reported only, never used to select).",
 )
+@click.option(
+    "--stop-when-flat",
+    type=click.IntRange(min=0),
+    default=None,
+    help="With --val-split: stop once this many epochs in a row did not lower the validation EPE3D beyond its "
+    "paired 95 % interval over the validation subjects (0: train every epoch; default: the config's).",
+)
 @click.option("--device", default="auto", show_default=True, help=DEVICE_HELP)
 @click.option(
     "--amp",
