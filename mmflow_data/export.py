@@ -44,7 +44,7 @@ from tqdm import tqdm
 from .errors import UserError
 from .files import LOCK_FILE, OutputFolder, atomic_write, safe_relative
 from .manifest import PartitionCount, build_manifest, render_readme
-from .milliflow import LABEL_NAMES, MILLIFLOW_FPS_HZ
+from .milliflow import LABEL_NAMES
 from .mmbody import MmBodyError, Sequence, is_sequence_folder
 from .shards import ShardAttrs, ShardDataset, ShardFile, hdf5_bytes, read_attrs
 
@@ -357,8 +357,7 @@ def write_opensceneflow(job: ExportJob) -> dict:
     counts: dict[str, PartitionCount] = {}
     for rel, sequence in tqdm(job.shard_files(), desc="export", unit="shard", disable=not job.progress):
         part = job.folder_of[sequence]
-        fps = job.attrs_of[rel].fps
-        fps = float(MILLIFLOW_FPS_HZ if fps is None and job.attrs_of[rel].source_format == "milliflow" else fps or 0)
+        fps = float(job.attrs_of[rel].fps or 0)
         if not (np.isfinite(fps) and fps > 0):
             raise UserError(
                 f"{job.ds.out_dir / rel}: attribute fps = {fps:g} is not a frame rate; OpenSceneFlow's "

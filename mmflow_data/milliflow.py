@@ -29,14 +29,11 @@ from . import __version__
 from .doppler import radial_prior
 from .errors import UserError
 from .files import OutputFolder, atomic_write, plan_outputs
-from .shards import ShardAttrs, redo_reason, write_index, write_sequence_shard
+from .shards import MILLIFLOW_FPS_HZ, ShardAttrs, redo_reason, write_index, write_sequence_shard
 
 SPLITS = ("train", "val", "test")
 #: milliFlow's own names of its body-part labels 0..4.
 LABEL_NAMES = ("r_arm", "l_arm", "r_leg", "l_leg", "body")
-#: The frame rate (Hz) given to an imported milliFlow clip, whose release files do not
-#: store one: the rate OpenSceneFlow's timestamps for such clips have always been made at.
-MILLIFLOW_FPS_HZ = 10.0
 _LAST_NUMBER = re.compile(r"(\d+)\D*$")
 
 

@@ -389,16 +389,15 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
         skipped_pairs=log.skipped_pairs,
         nonfinite_rows_dropped=log.filtered,
     )
-    skipped, skipped_pairs, filtered = log.skipped, log.skipped_pairs, log.filtered
     pairs = [k for k, r in records.items() if "flow" in r]
     summary = {
         "sequence": seq.seq_id,
         "split": split,
         "frames": len(seq.frames),
         "pairs": len(pairs),
-        "skipped": skipped,
-        "skipped_pairs": skipped_pairs,
-        "nonfinite_rows_dropped": sum(filtered.values()),
+        "skipped": log.skipped,
+        "skipped_pairs": log.skipped_pairs,
+        "nonfinite_rows_dropped": sum(log.filtered.values()),
         "empty": sum(1 for r in records.values() if r["empty"]),
         "seconds": 0.0,
     }

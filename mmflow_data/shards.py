@@ -42,6 +42,10 @@ LAYOUT = (
     "says whether frame f has <field>; its rows are zero-filled where it does not. Pair fields of frame K "
     "(flow, flow_valid, prior_radial, ...) describe the pair K -> K+1, present where frames/has_flow[f]."
 )
+#: The frame rate (Hz) of an imported milliFlow clip, whose release files do not store one:
+#: the rate OpenSceneFlow's timestamps for such clips have always been made at. Written on
+#: every imported clip; a clip imported before it was written reads it back from here.
+MILLIFLOW_FPS_HZ = 10.0
 #: Attributes whose value is a list of names: written as HDF5 string arrays.
 NAME_LIST_ATTRS = ("part_names", "coarse_names", "label_names")
 
@@ -166,7 +170,8 @@ class ShardAttrs:
     sequence, split: the sequence's id ('train/sequence_0') and split.
     source_path: the raw sequence folder (mmBody) or clip folder (milliFlow) read.
     source_format: 'mmbody' (annotated from raw frames here) or 'milliflow' (imported).
-    fps: frames per second (Hz) of the sequence: prepare's C, or the source's own rate.
+    fps: frames per second (Hz) of the sequence: prepare's C, or the source's own rate
+        (MILLIFLOW_FPS_HZ for an imported milliFlow clip that does not store one).
     created, package_version: when and by which version of this package.
     has_doppler: whether the points carry a measured Doppler velocity.
     power_is: what the ``power`` field holds ('power' in dB, or milliFlow's 'intensity').
@@ -228,6 +233,8 @@ class ShardAttrs:
         for k in NAME_LIST_ATTRS + ("skeleton_parents",):
             if k in kept:
                 kept[k] = tuple(kept[k])
+        if kept.get("source_format") == "milliflow":
+            kept.setdefault("fps", MILLIFLOW_FPS_HZ)
         return cls(**kept)
 
 

@@ -134,6 +134,7 @@ def run_demo(out: Path, plan: DemoPlan = PLAN, progress: bool = True) -> Path:
     preds, results = evaluate_run(shards, run, progress)
     pred_png = plot_one_prediction(shards, preds, out / "prediction.png")
     click.echo("[demo] 6/6 write the report")
+    aggregates = {k: v["aggregate"] for k, v in results.items()}
     per_sample = {k: v["per_sample"] for k, v in results.items()}
     intervals = method_intervals(per_sample)
     log = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
@@ -150,7 +151,7 @@ def run_demo(out: Path, plan: DemoPlan = PLAN, progress: bool = True) -> Path:
             },
             "config": cfg.to_dict(),
             "train": last,
-            "methods": {k: v["aggregate"] for k, v in results.items()},
+            "methods": aggregates,
             "synth": syn,
             "prepare": {k: prep[k] for k in ("pairs_written", "splits")},
             "intervals": intervals,
@@ -160,7 +161,6 @@ def run_demo(out: Path, plan: DemoPlan = PLAN, progress: bool = True) -> Path:
         },
     )
     report = render_demo_report(out)
-    aggregates = {k: v["aggregate"] for k, v in results.items()}
     click.echo(table_ii(aggregates))
     click.echo(verdict(aggregates) + " " + against_prior(aggregates, intervals=intervals))
     return report
