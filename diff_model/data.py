@@ -10,6 +10,8 @@ import torch
 
 from mmflow_data.shards import ShardDataset, ShardError
 
+from .batch import PairBatch
+
 PER_POINT_1 = ("pc1", "feat1", "flow", "flow_valid", "prior_radial", "prior_doppler")
 PER_POINT_2 = ("pc2", "feat2")
 VECTORS = ("pc1", "pc2", "flow", "prior_radial", "prior_doppler")
@@ -271,10 +273,10 @@ def window_arrays(
     return out
 
 
-def to_batch(sample: dict, device="cpu") -> dict:
+def to_batch(sample: dict, device="cpu") -> PairBatch:
     """A full, variable-size shard sample as a batch of one (evaluation); float32 tensors."""
     out = {}
     for k in PER_POINT_1 + PER_POINT_2:
         t = torch.as_tensor(np.asarray(_field(sample, k)))
         out[k] = (t.float() if t.is_floating_point() else t).unsqueeze(0).to(device)
-    return out
+    return PairBatch(**out)

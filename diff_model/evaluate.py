@@ -58,8 +58,8 @@ class DiFFPredictor:
             return self.predict_spread(sample)[0]
         b = to_batch(sample, self.device)
         spec = StartSpec.of(self.cfg, self.prior)
-        s0 = start_state(spec, b["prior_doppler"], b["prior_radial"], self.generator, noise=False, xyz=b["pc1"])
-        flow = sample_flow(self.model, b["pc1"], b["pc2"], b["feat1"], b["feat2"], s0, self.steps)
+        s0 = start_state(spec, b.prior_doppler, b.prior_radial, self.generator, noise=False, xyz=b.pc1)
+        flow = sample_flow(self.model, b, s0, self.steps)
         return flow[0].double().cpu().numpy()
 
     @torch.no_grad()
@@ -68,16 +68,16 @@ class DiFFPredictor:
         flows, each from its own noisy start (the encoder runs once for all of them)."""
         b = to_batch(sample, self.device)
         K = self.samples
-        xyz = b["pc1"].expand(K, -1, -1)
+        xyz = b.pc1.expand(K, -1, -1)
         s0 = start_state(
             StartSpec.of(self.cfg, self.prior),
-            b["prior_doppler"].expand(K, -1, -1),
-            b["prior_radial"].expand(K, -1, -1),
+            b.prior_doppler.expand(K, -1, -1),
+            b.prior_radial.expand(K, -1, -1),
             self.generator,
             noise=True,
             xyz=xyz,
         )
-        flows = sample_flow(self.model, b["pc1"], b["pc2"], b["feat1"], b["feat2"], s0, self.steps)
+        flows = sample_flow(self.model, b, s0, self.steps)
         mean, std, _ = spread(flows.double().cpu().numpy())
         return mean, std
 

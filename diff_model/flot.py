@@ -10,6 +10,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+from .batch import PairBatch
 from .neighbors import gather, knn
 
 #: The entropy of the transport is exp(log_epsilon) + this: a floor that keeps the
@@ -92,11 +93,11 @@ class FLOT(nn.Module):
         return coarse + self.head(h) * self.flow_scale_m
 
 
-def flot_loss(net, batch: dict) -> torch.Tensor:
+def flot_loss(net, batch: PairBatch) -> torch.Tensor:
     """Mean end-point error over valid points (the FLOT training loss)."""
-    pred = net(batch["pc1"], batch["pc2"])
-    err = torch.linalg.norm(pred - batch["flow"], dim=-1)
-    mask = batch["flow_valid"].float()
+    pred = net(batch.pc1, batch.pc2)
+    err = torch.linalg.norm(pred - batch.flow, dim=-1)
+    mask = batch.flow_valid.float()
     return (err * mask).sum() / mask.sum().clamp(min=1.0)
 
 

@@ -14,8 +14,9 @@ from typing import NamedTuple
 
 import torch
 
+from .batch import PairBatch
 from .config import TrainConfig
-from .network import DiFF, Encoded, model_features
+from .network import DiFF, Encoded
 
 #: A velocity field v(S, t): the flow S (B, N, 3) at time t (a float in [0, 1)) -> dS/dt (B, N, 3).
 Velocity = Callable[[torch.Tensor, float], torch.Tensor]
@@ -100,19 +101,15 @@ def start_state(spec: StartSpec, prior_doppler, prior_radial, generator=None, no
     return s0
 
 
-def flow_matching_loss(net, batch: dict, cfg: TrainConfig, generator=None) -> torch.Tensor:
-    """MSE(v_pred(S_t, t, c_t), S_gt - S_0) on a batch of fixed-size clouds (valid points).
-    Dynamic conditioning recomputes c from S_t; static uses S_0. ``net`` is a DiFF or its
-    DistributedDataParallel wrapper."""
-    xyz1, xyz2, gt = batch["pc1"], batch["pc2"], batch["flow"]
-    B = xyz1.shape[0]
-    s0 = start_state(StartSpec.of(cfg), batch["prior_doppler"], batch["prior_radial"], generator, xyz=xyz1)
-    t = torch.rand(B, generator=generator, device=xyz1.device)
-    st, target = rectified_path(s0, gt, t)
-    feats = model_features(batch["feat1"], cfg.model), model_features(batch["feat2"], cfg.model)
-    cond = st if cfg.model.conditioning == "dynamic" else s0
-    v = net(xyz1, xyz2, *feats, cond, st, t)
-    return masked_velocity_mse(v, target, batch["flow_valid"])
+def flow_matching_loss(net, batch: PairBatch, spec: StartSpec, dynamic: bool = True, generator=None) -> torch.Tensor:
+    """MSE(v_pred(S_t, t, c), S_gt - S_0) on a batch of fixed-size clouds (valid points),
+    with S_0 from ``spec`` and t ~ U[0, 1] per pair. ``dynamic`` conditioning computes c
+    from S_t, static from S_0. ``net`` is a DiFF or its DistributedDataParallel wrapper."""
+    s0 = start_state(spec, batch.prior_doppler, batch.prior_radial, generator, xyz=batch.pc1)
+    t = torch.rand(batch.size, generator=generator, device=batch.pc1.device)
+    path = rectified_path(s0, batch.flow, t)
+    v = net(batch, path.s_t, t, path.s_t if dynamic else s0)
+    return masked_velocity_mse(v, path.target, batch.flow_valid)
 
 
 def masked_velocity_mse(v: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -124,15 +121,16 @@ def masked_velocity_mse(v: torch.Tensor, target: torch.Tensor, valid: torch.Tens
 
 
 @torch.no_grad()
-def sample_flow(model: DiFF, xyz1, xyz2, feat1, feat2, s0, steps: int = 10) -> torch.Tensor:
+def sample_flow(model: DiFF, batch: PairBatch, s0: torch.Tensor, steps: int = 10) -> torch.Tensor:
     """Euler integration of the learned field from S_0 over t = i/steps; the encoder
-    features, c_0 and the decoder's share of c_0 (``Decoder.prepare``) are computed once,
-    while S_t and t evolve. s0 (B, N, 3), or (K, N, 3) for K starts of one pair (B = 1)."""
-    m = model.cfg
-    enc = model.encode(xyz1, xyz2, model_features(feat1, m), model_features(feat2, m))
-    if s0.shape[0] != xyz1.shape[0]:  # several starts of one pair: one encoding serves them all
+    features and c_0 are computed once (and the decoder's share of c_0, see
+    ``DiFF.fixed_condition_velocity``), while S_t and t evolve. s0 (B, N, 3), or
+    (K, N, 3) for K starts of one pair (B = 1)."""
+    enc = model.encode_pair(batch)
+    if s0.shape[0] != batch.size:  # several starts of one pair: one encoding serves them all
         enc = Encoded(*(t.expand(s0.shape[0], *t.shape[1:]).contiguous() for t in (enc.xyz1, enc.xyz2, enc.f1, enc.f2)))
-    return euler_from_condition(model.decoder, model.condition(enc, s0), s0, steps, m.flow_scale_m)
+    velocity = model.fixed_condition_velocity(model.condition(enc, s0), steps)
+    return euler(velocity, s0, steps, model.cfg.flow_scale_m)
 
 
 def euler(velocity: Velocity, s0: torch.Tensor, steps: int, unit: float = 1.0) -> torch.Tensor:
@@ -142,18 +140,3 @@ def euler(velocity: Velocity, s0: torch.Tensor, steps: int, unit: float = 1.0) -
     for i in range(steps):
         s = s + velocity(s, i / steps) * (unit / steps)
     return s
-
-
-def euler_from_condition(decoder, c: torch.Tensor, s0: torch.Tensor, steps: int, flow_scale_m: float) -> torch.Tensor:
-    """``euler`` of the decoder's velocity under the fixed condition c (B, N, c_dim): the
-    decoder's share of c (``Decoder.prepare``) and every step's time term are computed
-    once, before the steps."""
-    cache = decoder.prepare(c)
-    B = s0.shape[0]
-    t = (torch.arange(steps, device=s0.device, dtype=torch.float32) / steps).repeat_interleave(B)
-    time_terms = decoder.time_term(t).view(steps, B, -1)  # every step's in one pass
-
-    def velocity(s: torch.Tensor, t_step: float) -> torch.Tensor:  # in units of the flow scale, as it learned
-        return decoder.step(cache, s / flow_scale_m, time_terms[round(t_step * steps)])
-
-    return euler(velocity, s0, steps, flow_scale_m)

@@ -11,10 +11,11 @@ import torch
 
 from mmflow_data.errors import UserError
 
+from .batch import PairBatch
 from .config import METHOD_NAMES, TrainConfig
 from .evaluate import DiFFPredictor
 from .flot import FLOT, FLOTPredictor, flot_loss
-from .flow_matching import flow_matching_loss
+from .flow_matching import StartSpec, flow_matching_loss
 from .network import DiFF
 from .temporal import TemporalDiFF, TemporalPredictor, temporal_loss
 
@@ -34,7 +35,9 @@ class Method:
 METHODS: dict[str, Method] = {
     "diff": Method(
         build=lambda cfg: DiFF(cfg.model),
-        loss=flow_matching_loss,
+        loss=lambda net, batch, cfg, generator=None: flow_matching_loss(
+            net, batch, StartSpec.of(cfg), cfg.model.conditioning == "dynamic", generator
+        ),
         predictor=lambda model, cfg, prior, steps, device: DiFFPredictor(model, cfg, prior, steps, device),
         uses_prior=True,
     ),
@@ -59,7 +62,7 @@ def build_model(cfg: TrainConfig) -> torch.nn.Module:
     return METHODS[cfg.method].build(cfg)
 
 
-def model_loss(net, batch: dict, cfg: TrainConfig, generator=None) -> torch.Tensor:
+def model_loss(net, batch: PairBatch, cfg: TrainConfig, generator=None) -> torch.Tensor:
     """The training loss of ``cfg.method`` on a batch."""
     return METHODS[cfg.method].loss(net, batch, cfg, generator)
 

@@ -5,11 +5,13 @@ per frame in the radar frame; the path, loss and sampler live in ``flow_matching
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
 
+from .batch import PairBatch
 from .config import ModelConfig
 from .encoder import Encoder, kan_layer, neighbour_kan_max
 from .neighbors import gather, knn
@@ -162,18 +164,44 @@ class DiFF(nn.Module):
             return Encoded(xyz1, xyz2, f1, f2)
         return Encoded(xyz1, xyz2, self.encoder(xyz1, feat1, centre), self.encoder(xyz2, feat2, centre))
 
+    def encode_pair(self, batch: PairBatch) -> Encoded:
+        """``encode`` of the batch's frames K and K + 1, with their features as
+        ``model_features`` takes them."""
+        m = self.cfg
+        return self.encode(batch.pc1, batch.pc2, model_features(batch.feat1, m), model_features(batch.feat2, m))
+
     def condition(self, enc: Encoded, flow: torch.Tensor) -> torch.Tensor:
         """c = [cost volume at the source warped by ``flow``, source features]."""
         return torch.cat([self.cost(enc.xyz1, enc.f1, enc.xyz2, enc.f2, flow), enc.f1], dim=-1)
 
     def velocity(self, c, flow, t):
+        """v_pred (B, N, 3) m per frame under the condition c (B, N, c_dim) at the flow
+        state ``flow`` (B, N, 3) and times t (B,)."""
         s = self.cfg.flow_scale_m
         return self.decoder(c, flow / s, t) * s
 
-    def forward(self, xyz1, xyz2, feat1, feat2, cond_flow, flow_t, t):
-        """One full pass: v_pred(S_t, t, c(cond_flow)). feat* are normalised features or None."""
-        enc = self.encode(xyz1, xyz2, feat1, feat2)
-        return self.velocity(self.condition(enc, cond_flow), flow_t, t)
+    def fixed_condition_velocity(self, c: torch.Tensor, steps: int) -> Callable[[torch.Tensor, float], torch.Tensor]:
+        """The Euler sampler's velocity field v(S, t) under the fixed condition c
+        (B, N, c_dim), for t on the grid i / steps: the decoder's share of c
+        (``Decoder.prepare``) and every step's time term are computed once, here. It
+        returns v in units of ``flow_scale_m``, as the decoder learned it
+        (``flow_matching.euler`` takes that unit)."""
+        cache = self.decoder.prepare(c)
+        B, scale = c.shape[0], self.cfg.flow_scale_m
+        t = (torch.arange(steps, device=c.device, dtype=torch.float32) / steps).repeat_interleave(B)
+        time_terms = self.decoder.time_term(t).view(steps, B, -1)  # every step's in one pass
+
+        def velocity(s: torch.Tensor, t_step: float) -> torch.Tensor:
+            return self.decoder.step(cache, s / scale, time_terms[round(t_step * steps)])
+
+        return velocity
+
+    def forward(self, batch: PairBatch, state: torch.Tensor, t: torch.Tensor, cond_flow=None) -> torch.Tensor:
+        """One full pass: v_pred(S_t, t, c) (B, N, 3) m per frame for the flow state S_t =
+        ``state`` (B, N, 3) at times t (B,), with c computed at ``cond_flow`` (B, N, 3)
+        (default: S_t itself, the dynamic conditioning)."""
+        enc = self.encode_pair(batch)
+        return self.velocity(self.condition(enc, state if cond_flow is None else cond_flow), state, t)
 
 
 def model_features(feat: torch.Tensor, cfg: ModelConfig) -> torch.Tensor | None:

@@ -21,6 +21,7 @@ frame once for every pair whose window holds it (``TemporalPredictor``).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -29,10 +30,11 @@ import torch.nn.functional as F
 
 from mmflow_data.arbe import FRAME_RATE_HZ  # states a centred window's latency in ms
 
+from .batch import PairBatch
 from .config import ModelConfig, TrainConfig, latency_frames, protocol
 from .data import context_offsets, to_batch
 from .evaluate import method_label
-from .flow_matching import StartSpec, euler_from_condition, masked_velocity_mse, rectified_path, start_state
+from .flow_matching import StartSpec, euler, masked_velocity_mse, rectified_path, start_state
 from .network import CostVolume, Decoder, DiFF, Encoded, model_features
 from .track import part_velocities, ragged_part_velocities, track_start
 
@@ -59,14 +61,6 @@ class TemporalDiFF(DiFF):
         if self.cost_offsets:
             self.decoder = Decoder(cfg, cfg.cost_width * (1 + len(self.cost_offsets)) + cfg.width)
         self.segment = nn.Linear(cfg.width, cfg.parts) if cfg.parts else None
-
-    def encode_pair(self, batch: dict) -> Encoded:
-        """The shared encoder on the pair's frames K and K + 1 (``pc1``, ``pc2`` and their
-        features, as ``model_features`` takes them)."""
-        m = self.cfg
-        return self.encode(
-            batch["pc1"], batch["pc2"], model_features(batch["feat1"], m), model_features(batch["feat2"], m)
-        )
 
     def encode_context(self, xyz: list[torch.Tensor], features: list[torch.Tensor | None]) -> list[torch.Tensor]:
         """Context frames xyz[w] (B, N_w, 3) through the shared encoder, each centred on its
@@ -132,43 +126,55 @@ class TemporalDiFF(DiFF):
             v = ragged_part_velocities(offsets, xyz, weights, valid)
         return track_start(radial, enc.xyz1, w1, v, self.cfg.track_gain)
 
-    def forward(self, batch: dict, cfg: TrainConfig, generator=None) -> dict:
+    def forward(self, batch: PairBatch, cfg: TrainConfig, generator=None) -> TemporalPass:
         """One training pass on a batch of fixed-size windows: the velocity and its
         target on the rectified path from the track start, and the segmentation logits
-        of frames K and K + 1 (B, N, parts) with their labels, where there is a head."""
+        of frames K and K + 1 with their labels, where there is a head."""
         m = cfg.model
-        xyz1 = batch["pc1"]
         enc = self.encode_pair(batch)
-        ctx = None
-        if self.context:
-            xs = list(batch["win_pc"].unbind(1))
-            fs = [model_features(f, m) for f in batch["win_feat"].unbind(1)]
-            if "win_key" in batch:  # a run of pairs: each shared frame encoded once
-                stacked = None if fs[0] is None else torch.stack(fs, 1)
-                ctx = Context(xs, self.encode_shared(batch["win_pc"], stacked, batch["win_key"]), batch["win_valid"])
-            else:
-                ctx = Context(xs, self.encode_context(xs, fs), batch["win_valid"])
-        radial = start_state(StartSpec.of(cfg), batch["prior_doppler"], batch["prior_radial"], generator, xyz=xyz1)
+        ctx = self.training_context(batch) if self.context else None
+        radial = start_state(StartSpec.of(cfg), batch.prior_doppler, batch.prior_radial, generator, xyz=batch.pc1)
         s0 = self.track(enc, ctx, radial)
-        t = torch.rand(xyz1.shape[0], generator=generator, device=xyz1.device)
-        st, target = rectified_path(s0, batch["flow"], t)
-        c = self.condition_window(enc, st if m.conditioning == "dynamic" else s0, ctx)
-        out = {"velocity": self.velocity(c, st, t), "target": target}
-        if self.segment is not None and "part1" in batch:
-            out["seg_logits"] = torch.cat([self.segment(enc.f1), self.segment(enc.f2)], dim=1)
-            out["seg_labels"] = torch.cat([batch["part1"], batch["part2"]], dim=1)
+        t = torch.rand(batch.size, generator=generator, device=batch.pc1.device)
+        path = rectified_path(s0, batch.flow, t)
+        c = self.condition_window(enc, path.s_t if m.conditioning == "dynamic" else s0, ctx)
+        out = TemporalPass(self.velocity(c, path.s_t, t), path.target)
+        if self.segment is not None and batch.has_labels:
+            logits = torch.cat([self.segment(enc.f1), self.segment(enc.f2)], dim=1)
+            out = out._replace(seg_logits=logits, seg_labels=torch.cat([batch.part1, batch.part2], dim=1))
         return out
 
+    def training_context(self, batch: PairBatch) -> Context:
+        """The window's context frames of a training batch, encoded without gradients; a
+        batch of one run of pairs (``win_key``) encodes each shared frame once."""
+        xs = list(batch.win_pc.unbind(1))
+        fs = [model_features(f, self.cfg) for f in batch.win_feat.unbind(1)]
+        if batch.win_key is not None:
+            stacked = None if fs[0] is None else torch.stack(fs, 1)
+            return Context(xs, self.encode_shared(batch.win_pc, stacked, batch.win_key), batch.win_valid)
+        return Context(xs, self.encode_context(xs, fs), batch.win_valid)
 
-def temporal_loss(net, batch: dict, cfg: TrainConfig, generator=None) -> torch.Tensor:
+
+class TemporalPass(NamedTuple):
+    """A training pass's outputs: velocity and target (B, N, 3), in metres per frame; with
+    a segmentation head and labels, seg_logits (B, N + M, parts) of frames K and K + 1
+    and their seg_labels (B, N + M) (-1 none)."""
+
+    velocity: torch.Tensor
+    target: torch.Tensor
+    seg_logits: torch.Tensor | None = None
+    seg_labels: torch.Tensor | None = None
+
+
+def temporal_loss(net, batch: PairBatch, cfg: TrainConfig, generator=None) -> torch.Tensor:
     """The flow-matching MSE on the valid points plus ``seg_weight`` times the part
     cross-entropy of frames K and K + 1. ``net`` is a TemporalDiFF or its DDP wrapper."""
     out = net(batch, cfg, generator)
-    loss = masked_velocity_mse(out["velocity"], out["target"], batch["flow_valid"])
+    loss = masked_velocity_mse(out.velocity, out.target, batch.flow_valid)
     if cfg.seg_weight > 0:
-        logits = out["seg_logits"]
+        logits = out.seg_logits
         loss = loss + cfg.seg_weight * F.cross_entropy(
-            logits.reshape(-1, logits.shape[-1]), out["seg_labels"].reshape(-1), ignore_index=-1
+            logits.reshape(-1, logits.shape[-1]), out.seg_labels.reshape(-1), ignore_index=-1
         )
     return loss
 
@@ -217,7 +223,7 @@ class TemporalPredictor:
             self._encoded[key] = self.model.encode_context([xyz], [feat])[0]
         return self._encoded[key]
 
-    def _inputs(self, sample: dict) -> tuple[dict, Encoded, Context | None]:
+    def _inputs(self, sample: dict) -> tuple[PairBatch, Encoded, Context | None]:
         m, model = self.cfg.model, self.model
         b = to_batch(sample, self.device)
         enc = model.encode_pair(b)
@@ -229,7 +235,7 @@ class TemporalPredictor:
             fr = window.get(o)
             valid.append(fr is not None)
             if fr is None:  # masked: frame K's own points and features stand in
-                xs.append(b["pc1"])
+                xs.append(b.pc1)
                 feats.append(enc.f1)
                 continue
             x = torch.as_tensor(np.asarray(fr["points"]), dtype=torch.float32, device=self.device)[None]
@@ -243,12 +249,13 @@ class TemporalPredictor:
     def predict(self, sample: dict) -> np.ndarray:
         b, enc, ctx = self._inputs(sample)
         spec = StartSpec.of(self.cfg, self.prior)
-        radial = start_state(spec, b["prior_doppler"], b["prior_radial"], noise=False, xyz=b["pc1"])
+        radial = start_state(spec, b.prior_doppler, b.prior_radial, noise=False, xyz=b.pc1)
         s0 = self.model.track(enc, ctx, radial)
         if self.steps == 0:
             return s0[0].double().cpu().numpy()
         c = self.model.condition_window(enc, s0, ctx)
-        flow = euler_from_condition(self.model.decoder, c, s0, self.steps, self.cfg.model.flow_scale_m)
+        velocity = self.model.fixed_condition_velocity(c, self.steps)
+        flow = euler(velocity, s0, self.steps, self.cfg.model.flow_scale_m)
         return flow[0].double().cpu().numpy()
 
     @torch.no_grad()

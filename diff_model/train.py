@@ -28,6 +28,7 @@ from mmflow_data.errors import UserError
 from mmflow_data.files import OutputFolder, atomic_write
 
 from .baselines import DopplerPrior
+from .batch import collate_pairs
 from .config import AMP_CHOICES, RunOptions, TrainConfig, from_dict
 from .data import IN_MEMORY_LIMIT_BYTES, FixedSizePairs, RunBatches, open_split, pair_runs, require_prior, split_bytes
 from .evaluate import evaluate
@@ -353,7 +354,11 @@ def train_epoch(
     epoch = state.epoch
     data.set_epoch(epoch)
     loader = torch.utils.data.DataLoader(
-        data, **epoch_batches(data, cfg, epoch, dist), num_workers=cfg.num_workers, pin_memory=dev.type == "cuda"
+        data,
+        **epoch_batches(data, cfg, epoch, dist),
+        num_workers=cfg.num_workers,
+        pin_memory=dev.type == "cuda",
+        collate_fn=collate_pairs,
     )
     noise = torch.Generator(device=dev).manual_seed(cfg.seed * NOISE_SEED_PRIME + epoch * EPOCH_SEED_PRIME + dist.rank)
     autocast = _autocast(dev, amp)
@@ -363,8 +368,8 @@ def train_epoch(
     losses, seen, t0 = [], 0, time.perf_counter()
     bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not progress or dist.rank != 0, leave=False)
     for batch in bar:
-        index = batch.pop("index")
-        batch = {k: v.to(dev, non_blocking=True) for k, v in batch.items()}
+        index = batch.index
+        batch = batch.to(dev, non_blocking=True)
         for group in state.opt.param_groups:
             group["lr"] = cosine_lr(cfg.lr, state.samples_seen, total)
         with autocast:

@@ -23,10 +23,11 @@ import numpy as np
 import torch
 
 from diff_model import kan, neighbors
+from diff_model.batch import PairBatch
 from diff_model.config import CONFIGS
 from diff_model.data import context_offsets
 from diff_model.flot import FLOT
-from diff_model.flow_matching import flow_matching_loss, sample_flow
+from diff_model.flow_matching import StartSpec, flow_matching_loss, sample_flow
 from diff_model.kernels import cpp_extension
 from diff_model.methods import build_model, model_loss, predictor_for
 from diff_model.neighbors import CHUNK, knn
@@ -190,7 +191,7 @@ def bench_inference(sizes, repeats: int, steps: int = 10) -> list[dict]:
         s0 = torch.zeros(1, n, 3)
         with torch.no_grad():  # interleaved, so that both see the same load on a shared machine
             td, tf = median_times(
-                [lambda: sample_flow(diff, p1, p2, f, f, s0, steps), lambda: flot(p1, p2)],
+                [lambda: sample_flow(diff, PairBatch(p1, p2, f, f), s0, steps), lambda: flot(p1, p2)],
                 repeats * (3 if n <= 1024 else 1),
             )
         out.append(
@@ -226,8 +227,8 @@ def bench_inference_fresh_process(n: int, repeats: int) -> list[dict]:
 
 
 def random_pair_batch(batch: int, n_points: int, device="cpu") -> dict:
-    """A random batch of pairs (a body-sized blob 3.5 m from the radar, flows of about 1 cm)
-    for timing training steps."""
+    """The fields of a random ``PairBatch`` (a body-sized blob 3.5 m from the radar, flows
+    of about 1 cm) for timing training steps."""
 
     p1 = torch.randn(batch, n_points, 3, device=device) * 0.3 + torch.tensor([0.0, 3.5, 0.0], device=device)
     return {
@@ -254,13 +255,13 @@ def training_step(
     if compile_decoder:
         model.decoder.compile()
     opt = make_optimizer(model, cfg)
-    b = random_pair_batch(batch, n_points, dev)
+    b = PairBatch(**random_pair_batch(batch, n_points, dev))
     gen = torch.Generator(device=dev).manual_seed(0)
     autocast = _autocast(dev, amp)
 
     def step():
         with autocast:
-            loss = flow_matching_loss(model, b, cfg, gen)
+            loss = flow_matching_loss(model, b, StartSpec.of(cfg), cfg.model.conditioning == "dynamic", gen)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -316,6 +317,7 @@ def temporal_training_step(config: str, n_points: int, batch: int, runs: bool = 
         feats = torch.randn(len(table), n_points, 2)
         row = torch.searchsorted(table, key)
         b.update(win_pc=pcs[row], win_feat=feats[row], win_key=key)
+    b = PairBatch(**b)
     gen = torch.Generator().manual_seed(0)
 
     def step():
@@ -533,11 +535,11 @@ def peak_memory_unfused(n: int = 4096) -> list[dict]:
         "import json, resource, sys, torch\n"
         "import os; os.environ['MMFLOW_KERNELS'] = 'eager'\n"
         "from diff_model.config import CONFIGS; from diff_model.network import DiFF\n"
-        "from diff_model.flow_matching import sample_flow\n"
+        "from diff_model.flow_matching import sample_flow; from diff_model.batch import PairBatch\n"
         "torch.manual_seed(0); m = DiFF(CONFIGS['paper'].model).eval()\n"
         f"p = torch.randn(1, {n}, 3) * 0.3 + torch.tensor([0.0, 3.5, 0.0]); f = torch.randn(1, {n}, 2)\n"
         "before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
-        f"sample_flow(m, p, p + 0.01, f, f, torch.zeros(1, {n}, 3), 10)\n"
+        f"sample_flow(m, PairBatch(p, p + 0.01, f, f), torch.zeros(1, {n}, 3), 10)\n"
         "after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
         "json.dump({'peak_mib': (after - before) / 1024}, sys.stdout)"
     )
@@ -568,7 +570,7 @@ def bench_gpu_inference(dev, repeats: int, n: int = 512, steps: int = 10) -> lis
     p2, f, s0 = p1 + 0.01 * torch.randn_like(p1), torch.randn(1, n, 2, device=dev), torch.zeros(1, n, 3, device=dev)
     with torch.no_grad():
         td, tf = median_times(
-            [lambda: sample_flow(diff, p1, p2, f, f, s0, steps), lambda: flot(p1, p2)],
+            [lambda: sample_flow(diff, PairBatch(p1, p2, f, f), s0, steps), lambda: flot(p1, p2)],
             repeats * 4,
             warmup=3,
             sync=torch.cuda.synchronize,
@@ -619,7 +621,7 @@ def bench_gpu_memory(dev, n: int = 4096) -> list[dict]:
     torch.cuda.synchronize()
     torch.cuda.reset_peak_memory_stats(dev)
     base = torch.cuda.memory_allocated(dev)
-    sample_flow(model, p, p + 0.01, f, f, torch.zeros(1, n, 3, device=dev), 10)
+    sample_flow(model, PairBatch(p, p + 0.01, f, f), torch.zeros(1, n, 3, device=dev), 10)
     torch.cuda.synchronize()
     peak = (torch.cuda.max_memory_allocated(dev) - base) / 2**20
     return [

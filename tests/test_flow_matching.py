@@ -5,6 +5,7 @@ from dataclasses import replace
 import pytest
 import torch
 
+from diff_model.batch import PairBatch
 from diff_model.config import CONFIGS
 from diff_model.flot import FLOT
 from diff_model.flow_matching import PathSample, StartSpec, euler, flow_matching_loss, rectified_path, start_state
@@ -38,31 +39,29 @@ def _batch(n=16, seed=0):
     b["feat1"], b["feat2"] = torch.randn(2, n, 2, generator=g), torch.randn(2, n, 2, generator=g)
     b["flow_valid"] = torch.ones(2, n, dtype=torch.bool)
     b["flow_valid"][:, -4:] = False
-    return b
+    return PairBatch(**b)
 
 
 def test_loss_is_zero_for_the_true_velocity_and_the_mse_otherwise():
     b = _batch()
-    oracle = lambda x1, x2, f1, f2, cond, st, t: (b["flow"] - st) / (1 - t)[:, None, None]  # noqa: E731
-    assert float(flow_matching_loss(oracle, b, TINY, torch.Generator().manual_seed(3))) < 1e-10
-    zero = lambda x1, x2, f1, f2, cond, st, t: torch.zeros_like(st)  # noqa: E731
-    g = torch.Generator().manual_seed(3)
-    loss = float(flow_matching_loss(zero, b, TINY, g))
-    s0 = start_state(
-        StartSpec.of(TINY), b["prior_doppler"], b["prior_radial"], torch.Generator().manual_seed(3), xyz=b["pc1"]
-    )
-    ok = b["flow_valid"]
-    expect = float(((b["flow"] - s0) ** 2).sum(-1)[ok].mean() / 3)  # invalid points do not count
+    spec = StartSpec.of(TINY)
+    oracle = lambda batch, st, t, cond: (batch.flow - st) / (1 - t)[:, None, None]  # noqa: E731
+    assert float(flow_matching_loss(oracle, b, spec, True, torch.Generator().manual_seed(3))) < 1e-10
+    zero = lambda batch, st, t, cond: torch.zeros_like(st)  # noqa: E731
+    loss = float(flow_matching_loss(zero, b, spec, True, torch.Generator().manual_seed(3)))
+    s0 = start_state(spec, b.prior_doppler, b.prior_radial, torch.Generator().manual_seed(3), xyz=b.pc1)
+    ok = b.flow_valid
+    expect = float(((b.flow - s0) ** 2).sum(-1)[ok].mean() / 3)  # invalid points do not count
     assert loss == pytest.approx(expect, rel=1e-5)
 
 
 def test_start_state_priors():
     b = _batch()
     cfg = replace(TINY, alpha=0.5, sigma=0.01, gaussian_std_m=2.0)
-    exact = start_state(StartSpec.of(cfg, "doppler"), b["prior_doppler"], b["prior_radial"], noise=False)
-    assert torch.equal(exact, 0.5 * b["prior_doppler"])
-    radial = start_state(StartSpec.of(cfg, "radial_gt"), b["prior_doppler"], b["prior_radial"], noise=False)
-    assert torch.equal(radial, 0.5 * b["prior_radial"])
+    exact = start_state(StartSpec.of(cfg, "doppler"), b.prior_doppler, b.prior_radial, noise=False)
+    assert torch.equal(exact, 0.5 * b.prior_doppler)
+    radial = start_state(StartSpec.of(cfg, "radial_gt"), b.prior_doppler, b.prior_radial, noise=False)
+    assert torch.equal(radial, 0.5 * b.prior_radial)
     big = {k: torch.zeros(4, 4096, 3) for k in ("d", "r")}
     noisy = start_state(StartSpec.of(cfg, "doppler"), big["d"], big["r"], torch.Generator().manual_seed(0))
     assert float(noisy.std()) == pytest.approx(0.01, rel=0.05)

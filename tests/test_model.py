@@ -8,12 +8,13 @@ import torch
 from click.testing import CliRunner
 
 from diff_model import kan
+from diff_model.batch import PairBatch, collate_pairs
 from diff_model.cli import main as dm
 from diff_model.config import CONFIGS, RunOptions, load_config
 from diff_model.data import FixedSizePairs, open_split
 from diff_model.encoder import neighbour_kan_max
 from diff_model.evaluate import method_label
-from diff_model.flow_matching import flow_matching_loss, sample_flow
+from diff_model.flow_matching import StartSpec, flow_matching_loss, sample_flow
 from diff_model.metrics import aggregate, scene_flow_metrics
 from diff_model.neighbors import gather, knn
 from diff_model.network import DiFF, normalise_features
@@ -99,16 +100,15 @@ def test_variable_sizes_at_inference(n, m):
     torch.nn.init.normal_(model.decoder.head.weight, std=0.5)  # an untrained head is zero: s0 would come back
     p1, p2 = torch.randn(1, n, 3), torch.randn(1, m, 3)
     f1, f2 = torch.randn(1, n, 2), torch.randn(1, m, 2)
-    out = sample_flow(model, p1, p2, f1, f2, torch.zeros(1, n, 3), steps=3)
+    out = sample_flow(model, PairBatch(p1, p2, f1, f2), torch.zeros(1, n, 3), steps=3)
     assert out.shape == (1, n, 3) and torch.isfinite(out).all()
     assert out.abs().max() > 1e-4  # the field moved the state
     # the sampler is the Euler integration of the full forward pass over the same clouds
     s = torch.zeros(1, n, 3)
-    fn1, fn2 = normalise_features(f1, TINY.model), normalise_features(f2, TINY.model)
     with torch.no_grad():
         for i in range(3):
             t = torch.full((1,), i / 3)
-            s = s + model(p1, p2, fn1, fn2, torch.zeros(1, n, 3), s, t) / 3
+            s = s + model(PairBatch(p1, p2, f1, f2), s, t, torch.zeros(1, n, 3)) / 3
     # the sampler conditions on c_0 from S_0 (zeros here), as the forward pass above does
     assert torch.allclose(out, s, atol=1e-5)
 
@@ -121,7 +121,7 @@ def test_static_and_mlp_variants_differ_where_they_should(shard_dir):
     assert not any(isinstance(x, kan.Rational) for x in DiFF(replace(TINY.model, activation="mlp")).modules())
     assert any(isinstance(x, kan.Rational) for x in DiFF(TINY.model).modules())
     data = FixedSizePairs(open_split(shard_dir, "train"), 64, 0)
-    batch = {k: torch.stack([data[i][k] for i in range(2)]) for k in data[0]}
+    batch = collate_pairs([data[i] for i in range(2)])
     calls = []
     for conditioning in ("static", "dynamic"):
         cfg = replace(TINY, model=replace(TINY.model, conditioning=conditioning))
@@ -129,9 +129,9 @@ def test_static_and_mlp_variants_differ_where_they_should(shard_dir):
         net = DiFF(cfg.model)
         seen = []
         net.cost.register_forward_hook(lambda mod, args, out: seen.append(args[4].clone()))
-        flow_matching_loss(net, batch, cfg, torch.Generator().manual_seed(1))
+        flow_matching_loss(net, batch, StartSpec.of(cfg), conditioning == "dynamic", torch.Generator().manual_seed(1))
         calls.append(seen[0])
-    s0 = cfg.alpha * batch["prior_radial"]
+    s0 = cfg.alpha * batch.prior_radial
     # static: the cost volume saw S_0 (up to the start noise); dynamic: S_t, nearer the ground truth
     assert (calls[0] - s0).abs().max() < 5 * TINY.sigma
     assert not torch.allclose(calls[0], calls[1])
@@ -349,7 +349,7 @@ def test_diff_forward_and_grads_equal_across_kernels(monkeypatch):
     out = {}
     for backend in ("eager", "cpp"):
         monkeypatch.setenv("MMFLOW_KERNELS", backend)
-        v = net(p1, p2, f, f, s, s, t)
+        v = net(PairBatch(p1, p2, f, f), s, t)
         out[backend] = (v, torch.autograd.grad(v.square().sum(), list(net.parameters())))
     assert torch.allclose(out["cpp"][0], out["eager"][0], rtol=1e-4, atol=1e-6)
     for p, r in zip(out["cpp"][1], out["eager"][1]):
@@ -375,7 +375,7 @@ def test_sample_flow_equals_the_plain_euler_loop():
         s = s0
         for i in range(steps):
             s = s + net.velocity(c0, s, torch.full((2,), i / steps)) / steps
-        fast = sample_flow(net, p1, p2, f, f, s0, steps)
+        fast = sample_flow(net, PairBatch(p1, p2, f, f), s0, steps)
     assert (s - s0).abs().max() > 1e-3  # the field is not trivially zero
     assert torch.allclose(fast, s, atol=1e-6)
 

@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 import torch
 
+from diff_model.batch import PairBatch
 from diff_model.config import CONFIGS, RunOptions, from_dict
 from diff_model.data import FixedSizePairs, open_split, random_radar_symmetry
 from diff_model.encoder import geometry_input
 from diff_model.flow_matching import StartSpec, noisy_radial_prior, sample_flow
-from diff_model.network import DiFF, backward_warp, normalise_features
+from diff_model.network import DiFF, backward_warp
 from diff_model.train import train
 from mmflow_data.mmbody import MmBodyRoot
 from mmflow_data.synth import RadarConfig, SynthConfig, synthesize
@@ -101,11 +102,11 @@ def test_deeper_decoder_sampler_equals_the_forward_pass():
     f = torch.randn(1, 30, 2)
 
     with torch.no_grad():
-        out = sample_flow(model, p1, p1 + 0.01, f, f, torch.zeros(1, 30, 3), steps=2)
+        pair = PairBatch(p1, p1 + 0.01, f, f)
+        out = sample_flow(model, pair, torch.zeros(1, 30, 3), steps=2)
         s = torch.zeros(1, 30, 3)
-        fn = normalise_features(f, cfg)
         for i in range(2):
-            s = s + model(p1, p1 + 0.01, fn, fn, torch.zeros(1, 30, 3), s, torch.full((1,), i / 2)) / 2
+            s = s + model(pair, s, torch.full((1,), i / 2), torch.zeros(1, 30, 3)) / 2
     assert torch.allclose(out, s, atol=1e-5)
     assert from_dict({"name": "tiny", "model": {"decoder_widths": [24, 16, 8]}}).model.decoder_widths == (24, 16, 8)
 

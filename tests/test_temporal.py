@@ -1,6 +1,7 @@
 """Temporal DiFF: the shards' windows, the part track's arithmetic, the temporal model as
 a superset of the paper's DiFF, and its configs' refusals."""
 
+import dataclasses
 from dataclasses import replace
 
 import numpy as np
@@ -9,11 +10,12 @@ import torch
 from click.testing import CliRunner
 
 from diff_model.baselines import PartTrack
+from diff_model.batch import collate_pairs
 from diff_model.cli import main as dm
 from diff_model.config import CONFIGS, ConfigError, RunOptions, from_dict, protocol
 from diff_model.data import FixedSizePairs, RunBatches, mirror_permutation, open_split, pair_runs, random_radar_symmetry
 from diff_model.evaluate import DiFFPredictor, evaluate
-from diff_model.flow_matching import flow_matching_loss
+from diff_model.flow_matching import StartSpec, flow_matching_loss
 from diff_model.metrics import segmentation_accuracy
 from diff_model.network import DiFF
 from diff_model.temporal import TemporalDiFF, TemporalPredictor, temporal_loss
@@ -163,8 +165,9 @@ def test_default_temporal_model_is_the_paper_diff(shard_dir):
     temporal = TemporalDiFF(t_cfg.model)
     assert two.state_dict().keys() == temporal.state_dict().keys()
     temporal.load_state_dict(two.state_dict())
-    batch = next(iter(torch.utils.data.DataLoader(FixedSizePairs(open_split(shard_dir, "train"), 32, seed=1), 4)))
-    a = flow_matching_loss(two, batch, cfg, torch.Generator().manual_seed(5))
+    pairs = FixedSizePairs(open_split(shard_dir, "train"), 32, seed=1)
+    batch = next(iter(torch.utils.data.DataLoader(pairs, 4, collate_fn=collate_pairs)))
+    a = flow_matching_loss(two, batch, StartSpec.of(cfg), True, torch.Generator().manual_seed(5))
     b = temporal_loss(temporal, batch, t_cfg, torch.Generator().manual_seed(5))
     assert torch.equal(a, b)
     res = evaluate(
@@ -295,10 +298,10 @@ def test_a_run_batch_shares_each_frame_and_encodes_it_once_with_the_naive_result
     runs = pair_runs(split.samples, 4)
     data = FixedSizePairs(split, 32, seed=2, augment=True, window_offsets=window, labels=True, runs=runs)
     members = np.flatnonzero(runs == runs[0])
-    batch = torch.utils.data.default_collate([data[int(i)] for i in members])
-    keys = batch["win_key"]
+    batch = collate_pairs([data[int(i)] for i in members])
+    keys = batch.win_key
     assert len(members) == 4 and (keys >= 0).sum() > 0
-    flat_pc, flat_key = batch["win_pc"].reshape(-1, 32, 3), keys.reshape(-1)
+    flat_pc, flat_key = batch.win_pc.reshape(-1, 32, 3), keys.reshape(-1)
     shared_keys = 0
     for key in flat_key[flat_key >= 0].unique():
         same = flat_pc[flat_key == key]
@@ -312,7 +315,7 @@ def test_a_run_batch_shares_each_frame_and_encodes_it_once_with_the_naive_result
     encoder = model.encoder.forward
     monkeypatch.setattr(model.encoder, "forward", lambda *a: calls.append(a[0].shape[0]) or encoder(*a))
     losses, grads = [], []
-    for b in (batch, {k: v for k, v in batch.items() if k != "win_key"}):
+    for b in (batch, dataclasses.replace(batch, win_key=None)):
         model.zero_grad()
         loss = temporal_loss(model, b, cfg, torch.Generator().manual_seed(3))
         loss.backward()
