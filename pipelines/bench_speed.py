@@ -8,6 +8,8 @@ the ratio. Timings belong here, never in the test suite.
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import json
 import os
 import shutil
@@ -15,6 +17,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -23,15 +26,22 @@ import numpy as np
 import torch
 
 from diff_model import kan, neighbors
-from diff_model.batch import PairBatch
+from diff_model.batch import PairBatch, collate_pairs
 from diff_model.config import CONFIGS
-from diff_model.data import context_offsets
+from diff_model.data import FixedSizePairs, context_offsets
 from diff_model.flot import FLOT
-from diff_model.flow_matching import StartSpec, flow_matching_loss, sample_flow
+from diff_model.flow_matching import (
+    StartSpec,
+    flow_matching_loss,
+    masked_velocity_mse,
+    rectified_path,
+    sample_flow,
+    start_state,
+)
 from diff_model.kernels import cpp_extension
 from diff_model.methods import build_model, model_loss, predictor_for
 from diff_model.neighbors import CHUNK, knn
-from diff_model.network import DiFF
+from diff_model.network import DiFF, Encoded
 from diff_model.train import _autocast, make_optimizer, resolve_device
 from mmflow_data.errors import GuardedCommand
 from mmflow_data.files import atomic_write
@@ -40,10 +50,36 @@ from mmflow_data.synth import SynthConfig, synthesize
 
 from .report_blocks import machine_info, write_json
 
+#: glibc's mmap threshold for the whole benchmark (bytes), set once at its start. Fixed, it
+#: stops glibc from raising the threshold as big blocks are freed, so that a long process
+#: and a fresh one allocate alike: FLOT's (N, N) Sinkhorn temporaries ran up to 1.5x slower
+#: on fresh pages than from the heap. 32 MiB: above every temporary of the rows at N <= 1024.
+MMAP_THRESHOLD_BYTES = 32 << 20
+#: glibc's mallopt parameter number of M_MMAP_THRESHOLD (malloc.h).
+M_MMAP_THRESHOLD = -3
 
-def median_times(fns, repeats: int = 5, warmup: int = 2, sync=None) -> list[float]:
-    """Median wall times (s) of several functions run in turn, repeat by repeat; ``sync``
-    (e.g. torch.cuda.synchronize) runs before each clock reading."""
+
+def pin_process() -> dict:
+    """Fix what a timing depends on besides the code, for this process and the fresh ones
+    it starts: torch's and OpenMP's thread counts (the machine's cores) and glibc's mmap
+    threshold (``MMAP_THRESHOLD_BYTES``, where the C library is glibc). Returns the
+    settings, for the report."""
+    threads = os.cpu_count() or 1
+    torch.set_num_threads(threads)
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    os.environ["MALLOC_MMAP_THRESHOLD_"] = str(MMAP_THRESHOLD_BYTES)  # read by the fresh processes' glibc
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        pinned = libc.mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES)
+    except (OSError, AttributeError):  # not glibc: the allocator keeps its own policy
+        pinned = 0
+    return {"threads": threads, "mmap_threshold_bytes": MMAP_THRESHOLD_BYTES if pinned else None}
+
+
+def interleaved_times(fns, repeats: int = 5, warmup: int = 2, sync=None) -> list[list[float]]:
+    """Wall times (s) of several functions run in turn, repeat by repeat, so that each
+    repeat's functions see the same machine load; ``sync`` (e.g. torch.cuda.synchronize)
+    runs before each clock reading. Returns one list of ``repeats`` times per function."""
     sync = sync or (lambda: None)
     for _ in range(warmup):
         for fn in fns:
@@ -56,7 +92,33 @@ def median_times(fns, repeats: int = 5, warmup: int = 2, sync=None) -> list[floa
             fn()
             sync()
             t_list.append(time.perf_counter() - t)
-    return [statistics.median(t) for t in ts]
+    return ts
+
+
+def median_times(fns, repeats: int = 5, warmup: int = 2, sync=None) -> list[float]:
+    """The median of each function's ``interleaved_times``."""
+    return [statistics.median(t) for t in interleaved_times(fns, repeats, warmup, sync)]
+
+
+def timed_ratio(fn, against, repeats: int = 5, warmup: int = 2, sync=None) -> dict:
+    """``fn`` against ``against``, interleaved: their median times (ms), the median of the
+    per-repeat ratios and the ratios' interquartile range (``ratio_spread``), which says
+    how far one run of the harness can be trusted."""
+    t, ref = interleaved_times([fn, against], repeats, warmup, sync)
+    return ratio_fields(t, ref)
+
+
+def ratio_fields(t: list[float], ref: list[float]) -> dict:
+    """The row fields of two interleaved lists of times (s): medians in ms, the median
+    per-repeat ratio and its interquartile range."""
+    ratios = [a / b for a, b in zip(t, ref)]
+    q25, q75 = np.percentile(ratios, [25, 75])
+    return {
+        "median_ms": statistics.median(t) * 1000,
+        "against_ms": statistics.median(ref) * 1000,
+        "ratio": statistics.median(ratios),
+        "ratio_spread": [float(q25), float(q75)],
+    }
 
 
 class kernels:
@@ -97,6 +159,17 @@ def median_time(fn, repeats: int = 5, warmup: int = 2) -> float:
     return median_times([fn], repeats, warmup)[0]
 
 
+def under(context, fn):
+    """``fn`` run inside a fresh ``context()`` at every call (a kernel choice, the unfused
+    neighbour block), so that two set-ups can be interleaved repeat by repeat."""
+
+    def run():
+        with context():
+            return fn()
+
+    return run
+
+
 def run_fresh(code: str):
     """Run ``code`` in a new Python process at the repository root and return the JSON it
     prints; RuntimeError with the end of its stderr when it fails."""
@@ -124,22 +197,18 @@ def bench_rational(rows: int, repeats: int) -> list[dict]:
 
         return run
 
-    t_gelu = median_time(step(torch.nn.functional.gelu), repeats)
     out = []
     for backend in ("cpp", "compiled", "eager"):
         if backend == "cpp" and kan.cpp_extension() is None:
             out.append({"what": "rational fwd+bwd, cpp kernel", "note": "C++ extension could not be built here"})
             continue
-        with kernels(backend):
-            t = median_time(step(r), repeats)
+        timed = timed_ratio(under(lambda b=backend: kernels(b), step(r)), step(torch.nn.functional.gelu), repeats)
         out.append(
             {
                 "what": f"rational fwd+bwd ({rows}x64 float32), {backend} kernel",
-                "median_ms": t * 1000,
+                **timed,
                 "against": "torch.nn.functional.gelu fwd+bwd",
-                "against_ms": t_gelu * 1000,
-                "ratio": t / t_gelu,
-                "target": "<= 2.0",
+                "target": "<= 1.2" if backend == "cpp" else "",
             }
         )
     return out
@@ -163,16 +232,12 @@ def bench_neighbour_block(repeats: int, batch: int = 16, n: int = 512, k: int = 
     if kan.cpp_extension() is None:
         return [{"what": "neighbour block, cpp kernel", "note": "C++ extension could not be built here"}]
     with kernels("cpp"):
-        with unfused_neighbours():
-            t_ref = median_time(run, repeats)
-        t = median_time(run, repeats)
+        timed = timed_ratio(run, under(unfused_neighbours, run), repeats)
     return [
         {
             "what": f"neighbour block LayerNorm-rational-max fwd+bwd ({batch}x{n}x{k}x{width}), fused cpp kernel",
-            "median_ms": t * 1000,
+            **timed,
             "against": "gather + LayerNorm + rational (cpp kernel) + max",
-            "against_ms": t_ref * 1000,
-            "ratio": t / t_ref,
             "target": "(B, N, k, C) never built",
         }
     ]
@@ -189,19 +254,17 @@ def bench_inference(sizes, repeats: int, steps: int = 10) -> list[dict]:
         p2 = p1 + 0.01 * torch.randn(1, n, 3)
         f = torch.randn(1, n, 2)
         s0 = torch.zeros(1, n, 3)
+        pair = PairBatch(p1, p2, f, f)
         with torch.no_grad():  # interleaved, so that both see the same load on a shared machine
-            td, tf = median_times(
-                [lambda: sample_flow(diff, PairBatch(p1, p2, f, f), s0, steps), lambda: flot(p1, p2)],
-                repeats * (3 if n <= 1024 else 1),
+            timed = timed_ratio(
+                lambda: sample_flow(diff, pair, s0, steps), lambda: flot(p1, p2), repeats * (3 if n <= 1024 else 1)
             )
         out.append(
             {
                 "what": f"DiFF inference, paper model, N={n}, {steps} Euler steps, batch 1",
-                "median_ms": td * 1000,
+                **timed,
                 "against": f"FLOT baseline, N={n}",
-                "against_ms": tf * 1000,
-                "ratio": td / tf,
-                "target": "<= 0.5 at N=512 (paper: 10.10 / 19.05 = 0.53)" if n == 512 else "",
+                "target": "<= 0.4 at N=512 (paper: 10.10 / 19.05 = 0.53)" if n == 512 else "",
             }
         )
     return out
@@ -271,17 +334,14 @@ def training_step(
 
 def bench_training(repeats: int, n_points: int = 512, batch: int = 16) -> list[dict]:
     step = training_step(n_points, batch)
-    t = median_time(step, repeats, warmup=1)
-    with unfused_neighbours():
-        t_ref = median_time(step, repeats, warmup=1)
+    timed = timed_ratio(step, under(unfused_neighbours, step), repeats, warmup=1)
     return [
         {
             "what": f"DiFF training step, paper model, N={n_points}, batch {batch}",
-            "median_ms": t * 1000,
-            "samples_per_s": batch / t,
-            "against": f"same step, neighbour block unfused and kNN by cdist ({batch / t_ref:.1f} samples/s)",
-            "against_ms": t_ref * 1000,
-            "ratio": t / t_ref,
+            **timed,
+            "samples_per_s": batch / timed["median_ms"] * 1000,
+            "against": f"same step, neighbour block unfused and kNN by cdist "
+            f"({batch / timed['against_ms'] * 1000:.1f} samples/s)",
             "target": "report, then raise",
         }
     ]
@@ -329,6 +389,71 @@ def temporal_training_step(config: str, n_points: int, batch: int, runs: bool = 
     return step
 
 
+def training_step_parts(config: str, n_points: int, batch: int) -> dict:
+    """Closures of one DiFF training step of a named config on a random batch and of each of
+    its parts, forward and backward: the shared encoder on both clouds, the cost volume
+    (from detached encodings), the decoder and loss (from a detached condition), the
+    AdamW step, and the assembly of a batch (``FixedSizePairs`` items of 300-point shard
+    samples, collated)."""
+    cfg = CONFIGS[config]
+    torch.manual_seed(0)
+    model = DiFF(cfg.model)
+    opt = make_optimizer(model, cfg)
+    b = PairBatch(**random_pair_batch(batch, n_points))
+    spec, gen = StartSpec.of(cfg), torch.Generator().manual_seed(0)
+    enc = model.encode_pair(b)
+    f1, f2 = enc.f1.detach().requires_grad_(), enc.f2.detach().requires_grad_()
+    detached = Encoded(b.pc1, b.pc2, f1, f2)
+    s0 = start_state(spec, b.prior_doppler, b.prior_radial, gen, xyz=b.pc1)
+    t = torch.rand(batch, generator=gen)
+    path = rectified_path(s0, b.flow, t)
+    c = model.condition(detached, path.s_t).detach().requires_grad_()
+    samples = synthetic_window_samples(batch + 1, 300, (1,))
+    pairs = FixedSizePairs(samples, n_points, seed=0)
+
+    def full():
+        loss = flow_matching_loss(model, b, spec, cfg.model.conditioning == "dynamic", gen)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    def encoder():
+        e = model.encode_pair(b)
+        (e.f1.sum() + e.f2.sum()).backward()
+
+    return {
+        "whole step": full,
+        "encoder, both clouds": encoder,
+        "cost volume": lambda: model.condition(detached, path.s_t).sum().backward(),
+        "decoder and loss": lambda: masked_velocity_mse(
+            model.velocity(c, path.s_t, t), path.target, b.flow_valid
+        ).backward(),
+        "AdamW step": opt.step,
+        "batch assembly (data)": lambda: collate_pairs([pairs[i] for i in range(batch)]),
+    }
+
+
+def profile_training(repeats: int, configs=(("cpu", 256, 8), ("paper", 512, 16))) -> list[dict]:
+    """Where a training step's time goes: each part of ``training_step_parts`` (forward and
+    backward) interleaved with the whole step, as a share of it. The parts are timed
+    apart, so their sum differs from the whole by what joins them (the start state, the
+    path, autograd's bookkeeping), given as 'rest'."""
+    rows = []
+    for config, n_points, batch in configs:
+        parts = training_step_parts(config, n_points, batch)
+        times = dict(zip(parts, median_times(list(parts.values()), repeats, warmup=2)))
+        whole = times.pop("whole step")
+        data = times.pop("batch assembly (data)")
+        times["rest"] = max(0.0, whole - sum(times.values()))
+        for part, t in times.items():
+            rows.append({"config": config, "part": part, "median_ms": t * 1000, "share_of_step": t / whole})
+        rows.append({"config": config, "part": "whole step", "median_ms": whole * 1000, "share_of_step": 1.0})
+        rows.append(
+            {"config": config, "part": "batch assembly (data)", "median_ms": data * 1000, "share_of_step": data / whole}
+        )
+    return rows
+
+
 def synthetic_window_samples(frames: int, n: int, offsets) -> list[dict]:
     """Consecutive pair samples of one random sequence, each with its window, in order."""
     rng = np.random.default_rng(0)
@@ -366,16 +491,17 @@ def bench_temporal(repeats: int, n_points: int = 512, batch: int = 16, base: str
     names = [base, f"{base}-t-causal", f"{base}-t-centred"]
     closures = [temporal_training_step(c, n_points, batch) for c in names]
     closures += [temporal_training_step(c, n_points, batch, runs=True) for c in names[1:]]
-    steps = median_times(closures, repeats, warmup=1)
+    times = interleaved_times(closures, repeats, warmup=1)
     labels = [f"{name}, random pairs" for name in names[1:]] + [f"{name}, run batches" for name in names[1:]]
-    for label, t in zip(labels, steps[1:]):
+    for label, t in zip(labels, times[1:]):
+        timed = ratio_fields(t, times[0])
         rows.append(
             {
                 "what": f"training step, {label}, N={n_points}, batch {batch}",
-                "median_ms": t * 1000,
-                "samples_per_s": batch / t,
+                **timed,
+                "samples_per_s": batch / timed["median_ms"] * 1000,
                 "against": f"{base} two-frame step",
-                "ratio": t / steps[0],
+                "target": "<= 1.5",
             }
         )
     for name in names[1:]:
@@ -384,15 +510,18 @@ def bench_temporal(repeats: int, n_points: int = 512, batch: int = 16, base: str
             cfg = CONFIGS[c]
             preds.append(predictor_for(build_model(cfg).eval(), cfg, "doppler"))
         samples = synthetic_window_samples(24, n_points, CONFIGS[name].model.window_offsets)
-        t_two, t_t = median_times(
+        t_two, t_t = interleaved_times(
             [lambda p=p: [p.predict(s) for s in samples] for p in preds], max(2, repeats // 2), warmup=1
         )
+        timed = ratio_fields(t_t, t_two)
         rows.append(
             {
                 "what": f"inference per pair, {name}, N={n_points}, {len(samples)} consecutive pairs",
-                "median_ms": t_t / len(samples) * 1000,
+                **timed,
+                "median_ms": timed["median_ms"] / len(samples),
+                "against_ms": timed["against_ms"] / len(samples),
                 "against": f"{base} two-frame model",
-                "ratio": t_t / t_two,
+                "target": "<= 1.5",
             }
         )
     return rows
@@ -401,8 +530,9 @@ def bench_temporal(repeats: int, n_points: int = 512, batch: int = 16, base: str
 def bench_knn(n: int, repeats: int) -> list[dict]:
 
     q = torch.randn(1, n, 3)
+    search = lambda: knn(q, q, 24)  # noqa: E731
     with kernels("eager"):
-        t_ref = median_time(lambda: knn(q, q, 24), repeats)
+        t_ref = median_time(search, repeats)
     block = min(n, CHUNK) * n * 4
     rows = [
         {
@@ -414,15 +544,12 @@ def bench_knn(n: int, repeats: int) -> list[dict]:
         }
     ]
     if cpp_extension() is not None:
-        with kernels("cpp"):
-            t = median_time(lambda: knn(q, q, 24), repeats)
+        timed = timed_ratio(under(lambda: kernels("cpp"), search), under(lambda: kernels("eager"), search), repeats)
         rows.append(
             {
                 "what": f"kNN k=24, N={n}, C++ kernel",
-                "median_ms": t * 1000,
+                **timed,
                 "against": "chunked cdist + topk",
-                "against_ms": t_ref * 1000,
-                "ratio": t / t_ref,
                 "note": f"no distance matrix: {n * 4 // 1024} KiB of distances per thread",
             }
         )
@@ -506,42 +633,88 @@ def bench_data(repeats: int, frames: int = 50, sequences: int = 6) -> list[dict]
     return out
 
 
-def bench_compile(repeats: int, n_points: int = 512, batch: int = 16) -> list[dict]:
-    """Training with ``--compile`` (torch.compile of the decoder) against without."""
+#: Interleaved repeats of the --compile row: its ratio is near 1, so its spread must be
+#: narrow enough to say on which side of 1 it lies.
+COMPILE_REPEATS = 12
+
+
+def bench_compile(repeats: int = COMPILE_REPEATS, n_points: int = 512, batch: int = 16) -> list[dict]:
+    """Training with ``--compile`` (torch.compile of the decoder) against without; the
+    compilation happens in the warm-up."""
     plain = training_step(n_points, batch)
     try:
         compiled = training_step(n_points, batch, compile_decoder=True)
-        t_c, t_p = median_times([compiled, plain], repeats, warmup=2)
+        timed = timed_ratio(compiled, plain, repeats, warmup=3)
     except Exception as exc:  # noqa: BLE001 - a compiler that fails here is a finding to report
         return [{"what": "training step with --compile", "note": f"torch.compile failed: {str(exc)[:120]}"}]
+    spread = timed["ratio_spread"]
+    verdict = "pays" if spread[1] < 1 else ("costs" if spread[0] > 1 else "no different")
     return [
         {
             "what": f"DiFF training step with --compile (decoder compiled), N={n_points}, batch {batch}",
-            "median_ms": t_c * 1000,
-            "samples_per_s": batch / t_c,
+            **timed,
+            "samples_per_s": batch / timed["median_ms"] * 1000,
             "against": "the same step without --compile",
-            "against_ms": t_p * 1000,
-            "ratio": t_c / t_p,
-            "target": "measured; off by default",
+            "target": f"off by default; {verdict} over {repeats} interleaved steps",
         }
     ]
+
+
+def current_rss_bytes() -> int:
+    """This process's resident set size now (Linux's /proc/self/statm)."""
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+#: How often ``peak_rss_mib`` samples the resident set (s): a temporary that lives for
+#: less than this can be missed; the (N, k, C) blocks of inference at N = 4096 live for
+#: milliseconds.
+RSS_SAMPLE_INTERVAL_S = 0.0005
+
+
+def peak_rss_mib(fn) -> float:
+    """The highest resident set while ``fn()`` runs minus the one just before it, in MiB,
+    sampled by a thread. A high-water mark such as ``ru_maxrss`` would hide a peak below
+    an earlier one (importing torch sets a high one)."""
+    start, peak, done = current_rss_bytes(), [0], threading.Event()
+
+    def sample():
+        while not done.is_set():
+            peak[0] = max(peak[0], current_rss_bytes())
+            time.sleep(RSS_SAMPLE_INTERVAL_S)
+
+    thread = threading.Thread(target=sample)
+    thread.start()
+    try:
+        fn()
+    finally:
+        done.set()
+        thread.join()
+    return max(0, max(peak[0], current_rss_bytes()) - start) / 2**20
+
+
+#: Points of the small warm-up inference before a memory measurement: its temporaries are
+#: far smaller than the measured run's, so they cannot hide its peak.
+WARM_UP_POINTS = 64
 
 
 def peak_memory_unfused(n: int = 4096) -> list[dict]:
     """Peak resident memory of DiFF inference (paper model, N = n, batch 1) through the
     code path CUDA runs (unfused neighbour block, cdist kNN, no C++ kernel), in a fresh
-    process on the CPU: RSS after the run minus RSS before it."""
+    process on the CPU (``peak_rss_mib``), after a warm-up run on ``WARM_UP_POINTS``
+    points that sets up the libraries' one-time buffers and thread pools."""
     code = (
-        "import json, resource, sys, torch\n"
-        "import os; os.environ['MMFLOW_KERNELS'] = 'eager'\n"
+        "import json, os, sys, torch\n"
+        "os.environ['MMFLOW_KERNELS'] = 'eager'\n"
         "from diff_model.config import CONFIGS; from diff_model.network import DiFF\n"
         "from diff_model.flow_matching import sample_flow; from diff_model.batch import PairBatch\n"
+        "from pipelines.bench_speed import peak_rss_mib\n"
         "torch.manual_seed(0); m = DiFF(CONFIGS['paper'].model).eval()\n"
-        f"p = torch.randn(1, {n}, 3) * 0.3 + torch.tensor([0.0, 3.5, 0.0]); f = torch.randn(1, {n}, 2)\n"
-        "before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
-        f"sample_flow(m, PairBatch(p, p + 0.01, f, f), torch.zeros(1, {n}, 3), 10)\n"
-        "after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
-        "json.dump({'peak_mib': (after - before) / 1024}, sys.stdout)"
+        "def run(n):\n"
+        "    p = torch.randn(1, n, 3) * 0.3 + torch.tensor([0.0, 3.5, 0.0]); f = torch.randn(1, n, 2)\n"
+        "    sample_flow(m, PairBatch(p, p + 0.01, f, f), torch.zeros(1, n, 3), 10)\n"
+        f"run({WARM_UP_POINTS})\n"
+        f"json.dump({{'peak_mib': peak_rss_mib(lambda: run({n}))}}, sys.stdout)"
     )
     try:
         peak = run_fresh(code)["peak_mib"]
@@ -568,9 +741,11 @@ def bench_gpu_inference(dev, repeats: int, n: int = 512, steps: int = 10) -> lis
     diff, flot = DiFF(CONFIGS["paper"].model).to(dev).eval(), FLOT().to(dev).eval()
     p1 = torch.randn(1, n, 3, device=dev) * 0.3 + torch.tensor([0.0, 3.5, 0.0], device=dev)
     p2, f, s0 = p1 + 0.01 * torch.randn_like(p1), torch.randn(1, n, 2, device=dev), torch.zeros(1, n, 3, device=dev)
+    pair = PairBatch(p1, p2, f, f)
     with torch.no_grad():
-        td, tf = median_times(
-            [lambda: sample_flow(diff, PairBatch(p1, p2, f, f), s0, steps), lambda: flot(p1, p2)],
+        timed = timed_ratio(
+            lambda: sample_flow(diff, pair, s0, steps),
+            lambda: flot(p1, p2),
             repeats * 4,
             warmup=3,
             sync=torch.cuda.synchronize,
@@ -578,10 +753,8 @@ def bench_gpu_inference(dev, repeats: int, n: int = 512, steps: int = 10) -> lis
     return [
         {
             "what": f"DiFF inference on {dev}, paper model, N={n}, {steps} Euler steps, batch 1",
-            "median_ms": td * 1000,
+            **timed,
             "against": f"FLOT baseline on the same GPU, N={n}",
-            "against_ms": tf * 1000,
-            "ratio": td / tf,
             "target": "paper (RTX 4080): 10.10 / 19.05 = 0.53",
         }
     ]
@@ -697,18 +870,29 @@ def _fmt(v, spec=".2f"):
     return "–" if v is None else format(v, spec)
 
 
-def write_table(rows: list[dict], info: dict, out_dir: Path, command: str, stem: str = "speed") -> Path:
+def ratio_text(r: dict) -> str:
+    """A row's ratio with its interquartile range over interleaved repeats, where it has one."""
+    if r.get("ratio") is None:
+        return "–"
+    spread = r.get("ratio_spread")
+    return f"{r['ratio']:.2f}" + (f" [{spread[0]:.2f}, {spread[1]:.2f}]" if spread else "")
 
+
+def write_table(
+    rows: list[dict], info: dict, out_dir: Path, command: str, stem: str = "speed", profile: list[dict] = ()
+) -> Path:
+    """OUT/STEM.md and STEM.json of the timed rows, and of the training-step profile."""
     lines = [
         "# Speed benchmark",
         "",
         f"Command: `{command}`",
         "",
         f"Machine: {info['machine']}; {info['processor']}; device {info['device']}; torch {info['torch']}; "
-        f"commit {info['git_commit']}. Medians of several runs after a warm-up, measured side by side in one "
-        "run.",
+        f"commit {info['git_commit']}; {info.get('pinned', 'settings not pinned')}. Medians of several runs after "
+        "a warm-up; the two sides of every ratio run in turn, repeat by repeat, and the ratio is the median of "
+        "the per-repeat ratios with their interquartile range in brackets.",
         "",
-        "| what | median (ms) | rate | against | against (ms) | ratio | target / note |",
+        "| what | median (ms) | rate | against | against (ms) | ratio [IQR] | target / note |",
         "|---|---|---|---|---|---|---|",
     ]
     for r in rows:
@@ -716,11 +900,26 @@ def write_table(rows: list[dict], info: dict, out_dir: Path, command: str, stem:
         unit = next((f" {u}/s" for u in ("samples", "pairs", "frames") if f"{u}_per_s" in r), "")
         lines.append(
             f"| {r['what']} | {_fmt(r.get('median_ms'))} | {_fmt(rate, '.1f') + unit if rate else '–'} | "
-            f"{r.get('against', '')} | {_fmt(r.get('against_ms'))} | {_fmt(r.get('ratio'))} | "
+            f"{r.get('against', '')} | {_fmt(r.get('against_ms'))} | {ratio_text(r)} | "
             f"{r.get('target', '') or r.get('note', '')} |"
         )
+    if profile:
+        lines += [
+            "",
+            "## Where a training step's time goes",
+            "",
+            "Each part forward and backward, timed apart and interleaved with the whole step (random batches; "
+            "'rest' is the whole step less its timed parts; the batch assembly runs before a step, outside it).",
+            "",
+            "| config | part | median (ms) | share of the step |",
+            "|---|---|---|---|",
+        ]
+        lines += [
+            f"| {p['config']} | {p['part']} | {p['median_ms']:.1f} | {100 * p['share_of_step']:.0f} % |"
+            for p in profile
+        ]
     md = atomic_write(out_dir / f"{stem}.md", "\n".join(lines) + "\n")
-    write_json(out_dir / f"{stem}.json", {"machine": info, "command": command, "rows": rows})
+    write_json(out_dir / f"{stem}.json", {"machine": info, "command": command, "rows": rows, "profile": list(profile)})
     return md
 
 
@@ -744,8 +943,13 @@ def main(out, repeats, rational_rows, sizes, skip_data, quick, device):
     """Time the hot paths and write OUT/speed.md and speed.json (speed_gpu.* with --device cuda)."""
 
     command = "python -m pipelines.bench_speed " + " ".join(sys.argv[1:])
+    pinned = pin_process()
+    info = machine_info() | {
+        "pinned": f"{pinned['threads']} threads, glibc mmap threshold "
+        f"{pinned['mmap_threshold_bytes'] or 'not set (not glibc)'} bytes"
+    }
     if device != "cpu":
-        md = write_table(run_gpu_suite(device, repeats), machine_info(), Path(out), command, stem="speed_gpu")
+        md = write_table(run_gpu_suite(device, repeats), info, Path(out), command, stem="speed_gpu")
         click.echo(md.read_text())
         return
     if quick:
@@ -759,12 +963,14 @@ def main(out, repeats, rational_rows, sizes, skip_data, quick, device):
         rows += bench_training(max(2, repeats // 2), *((64, 2) if quick else (512, 16)))
         rows += bench_temporal(max(2, repeats // 2), *((64, 2, "tiny") if quick else (512, 16, "paper")))
         if not quick:
-            rows += bench_compile(max(2, repeats // 2))
+            rows += bench_compile()
     rows += peak_memory_unfused(512 if quick else 4096)
     rows += bench_knn(512 if quick else 4096, repeats)
     if not skip_data:
         rows += bench_data(1, 8, 2) if quick else bench_data(3)
-    md = write_table(rows, machine_info(), Path(out), command)
+    with kernels("auto"):
+        profile = profile_training(repeats, (("tiny", 64, 2),) if quick else (("cpu", 256, 8), ("paper", 512, 16)))
+    md = write_table(rows, info, Path(out), command, profile=profile)
     click.echo(md.read_text())
 
 

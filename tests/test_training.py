@@ -155,6 +155,7 @@ def test_a_curve_is_flat_when_the_last_epochs_gain_holds_zero():
     assert not flattened(_log(falling[:1]), 1) and not flattened(_log(mixed), 0)  # too few epochs; off
 
 
+@pytest.mark.slow
 def test_training_stops_where_its_validation_curve_flattens(shard_dir, tmp_path):
     # a learning rate of 1e-12 leaves the weights where they are: every epoch scores the same
     cfg = replace(TINY, epochs=6, lr=1e-12, val_split="test", val_max_samples=4, stop_when_flat=2)
