@@ -90,28 +90,28 @@ def torchrun_train(shards, config: dict, out, port: int, tmp_path):
     cfg.write_text(json.dumps(config))
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     return subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "torch.distributed.run",
-            "--nproc_per_node",
-            "2",
-            "--master_port",
-            str(port),
-            "-m",
-            "diff_model.cli",
-            "train",
-            "--shards",
-            str(shards),
-            "--config",
-            str(cfg),
-            "--out",
-            str(out),
-            "--device",
-            "cpu",
-        ],
+        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", str(port)]
+        + train_module_args(shards, cfg, out)
+        + ["--device", "cpu"],
         env=env,
         capture_output=True,
         text=True,
         timeout=300,
     )
+
+
+def train_module_args(shards, config, out) -> list[str]:
+    """``-m diff_model.cli train`` on ``shards`` with ``config`` (a name or a file) into ``out``."""
+    return ["-m", "diff_model.cli", "train", "--shards", str(shards), "--config", str(config), "--out", str(out)]
+
+
+def predict_args(ckpt, shard, frame: int, out=None) -> list[str]:
+    """The arguments of ``diff-model predict`` for one frame of one shard file."""
+    return ["predict", "--ckpt", str(ckpt), str(shard), "--frame", str(frame)] + (
+        [] if out is None else ["--out", str(out)]
+    )
+
+
+def eval_args(shards, ckpt, out, *options: str) -> list[str]:
+    """The arguments of ``diff-model eval`` of ``ckpt`` on ``shards`` into ``out``, then ``options``."""
+    return ["eval", "--shards", str(shards), "--ckpt", str(ckpt), "--out", str(out), *options]

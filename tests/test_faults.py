@@ -26,6 +26,7 @@ from mmflow_data.prepare import PrepareConfig, prepare
 from mmflow_data.shards import ShardDataset, ShardFile, redo_reason
 from mmflow_data.synth.milliflow_fixture import write_fixture
 from pipelines.bench_speed import main as bench
+from tests.conftest import train_module_args
 
 TINY = replace(CONFIGS["tiny"], epochs=1, max_train_samples=4)
 
@@ -475,18 +476,7 @@ def test_a_full_disk_gives_one_line_and_keeps_nothing_half_written(synth_root, t
         prepare(synth_root, shards, PrepareConfig(), progress=False)
         (mnt / "filler").write_bytes(b"\0" * (190 << 10))  # leave about 10 KiB: a checkpoint does not fit
         r = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "diff_model.cli",
-                "train",
-                "--shards",
-                str(shards),
-                "--config",
-                "tiny",
-                "--out",
-                str(mnt / "run"),
-            ],
+            [sys.executable, *train_module_args(shards, "tiny", mnt / "run")],
             capture_output=True,
             text=True,
             timeout=300,

@@ -14,6 +14,7 @@ from diff_model.cli import main as dm
 from diff_model.config import CONFIGS, RunOptions
 from diff_model.train import train
 from mmflow_data.cli import main as mm
+from tests.conftest import predict_args
 from tests.test_faults import one_line_error
 
 TINY = replace(CONFIGS["tiny"], epochs=1, max_train_samples=4)
@@ -124,15 +125,10 @@ def test_predict_and_eval_never_replace_the_checkpoint_or_the_shards(shard_dir, 
         shard = next((shard_dir / "test").rglob("*.h5"))
     before = digest(ckpt), digest(shard_dir)
     one_line_error(
-        CliRunner().invoke(dm, ["predict", "--ckpt", str(ckpt), str(shard), "--frame", "0", "--out", str(ckpt)]),
-        "refusing to replace",
-        str(ckpt.resolve()),
+        CliRunner().invoke(dm, predict_args(ckpt, shard, 0, ckpt)), "refusing to replace", str(ckpt.resolve())
     )
     one_line_error(
-        CliRunner().invoke(
-            dm, ["predict", "--ckpt", str(ckpt), str(shard), "--frame", "0", "--out", str(shard_dir / "p.npy")]
-        ),
-        "refusing to write inside",
+        CliRunner().invoke(dm, predict_args(ckpt, shard, 0, shard_dir / "p.npy")), "refusing to write inside"
     )
     one_line_error(
         CliRunner().invoke(
@@ -154,20 +150,6 @@ def test_a_destination_that_is_a_folder_is_named_as_itself(shard_dir, tmp_path):
     shard = next((shard_dir / "test").rglob("*.h5"))
     (tmp_path / "p.npy").mkdir()
     err = one_line_error(
-        CliRunner().invoke(
-            dm,
-            [
-                "predict",
-                "--ckpt",
-                str(run / "checkpoint.pt"),
-                str(shard),
-                "--frame",
-                "0",
-                "--out",
-                str(tmp_path / "p.npy"),
-            ],
-        ),
-        "p.npy",
-        "folder",
+        CliRunner().invoke(dm, predict_args(run / "checkpoint.pt", shard, 0, tmp_path / "p.npy")), "p.npy", "folder"
     )
     assert ".tmp" not in err

@@ -22,6 +22,7 @@ from diff_model.temporal import TemporalDiFF, TemporalPredictor, temporal_loss
 from diff_model.track import part_velocities, ragged_part_velocities, track_start, weighted_slope
 from diff_model.train import model_from_checkpoint, train
 from mmflow_data.shards import ShardAttrs, ShardFile, write_sequence_shard
+from tests.conftest import eval_args, predict_args
 
 
 def _frames(ks, n=6, seed=0, empty=()):
@@ -253,25 +254,10 @@ def test_the_command_line_trains_predicts_and_evaluates_a_causal_model(shard_dir
     assert r.exit_code == 0, r.output
     shard = next((shard_dir / "test").rglob("*.h5"))
     out = tmp_path / "p.npy"
-    r = CliRunner().invoke(
-        dm, ["predict", "--ckpt", str(run / "checkpoint.pt"), str(shard), "--frame", "3", "--out", str(out)]
-    )
+    r = CliRunner().invoke(dm, predict_args(run / "checkpoint.pt", shard, 3, out))
     assert r.exit_code == 0, r.output
     assert np.isfinite(np.load(out)).all()
-    r = CliRunner().invoke(
-        dm,
-        [
-            "eval",
-            "--shards",
-            str(shard_dir),
-            "--ckpt",
-            str(run / "checkpoint.pt"),
-            "--out",
-            str(tmp_path / "eval"),
-            "--baselines",
-            "doppler",
-        ],
-    )
+    r = CliRunner().invoke(dm, eval_args(shard_dir, run / "checkpoint.pt", tmp_path / "eval", "--baselines", "doppler"))
     assert r.exit_code == 0, r.output
     assert "DiFF-T, causal 8 frames" in (tmp_path / "eval" / "table.md").read_text()
 

@@ -13,6 +13,7 @@ from diff_model.evaluate import evaluate
 from diff_model.methods import predictor_for
 from diff_model.train import model_from_checkpoint, train
 from diff_model.uncertainty import auroc, calibration_scale, coverage, nominal_coverage, spread, uncertainty_summary
+from tests.conftest import eval_args
 
 
 def test_a_true_gaussian_spread_is_calibrated():
@@ -89,21 +90,17 @@ def test_predict_writes_the_spread_beside_the_flow(shard_dir, tmp_path):
     assert sp.shape == (len(flow), 4) and np.allclose(sp[:, 3], np.sqrt((sp[:, :3] ** 2).mean(1)), atol=1e-6)
     r = CliRunner().invoke(
         dm,
-        [
-            "eval",
-            "--shards",
-            str(shard_dir),
-            "--ckpt",
-            str(tmp_path / "run" / "checkpoint.pt"),
+        eval_args(
+            shard_dir,
+            tmp_path / "run" / "checkpoint.pt",
+            tmp_path / "ev",
             "--steps",
             "2",
             "--samples",
             "3",
             "--baselines",
             "",
-            "--out",
-            str(tmp_path / "ev"),
-        ],
+        ),
     )
     assert r.exit_code == 0, r.output
     assert "AUROC" in r.output and (tmp_path / "ev" / "reliability.png").stat().st_size > 5000

@@ -19,7 +19,7 @@ from diff_model.train import train
 from mmflow_data.cli import main as mm
 from mmflow_data.prepare import PrepareConfig, prepare
 from mmflow_data.shards import ALL_FIELDS, PART_FIELDS, ShardDataset
-from tests.conftest import torchrun_train
+from tests.conftest import predict_args, torchrun_train
 from tests.test_faults import one_line_error
 
 TINY = replace(CONFIGS["tiny"], epochs=1, max_train_samples=4)
@@ -196,20 +196,7 @@ def test_predict_on_an_empty_crop(own_shards, tmp_path):
         off[1] = 0
         f["frames/offset"][...] = off
     one_line_error(
-        CliRunner().invoke(
-            dm,
-            [
-                "predict",
-                "--ckpt",
-                str(run / "checkpoint.pt"),
-                str(shard),
-                "--frame",
-                "0",
-                "--out",
-                str(tmp_path / "p.npy"),
-            ],
-        ),
-        "empty crop",
+        CliRunner().invoke(dm, predict_args(run / "checkpoint.pt", shard, 0, tmp_path / "p.npy")), "empty crop"
     )
     assert not (tmp_path / "p.npy").exists()
 
