@@ -325,9 +325,12 @@ def ranks_failed(finite: bool, dist: "Distributed", dev: torch.device) -> list[i
 def epoch_batches(data: FixedSizePairs, cfg: TrainConfig, epoch: int, dist: Distributed) -> dict:
     """The DataLoader's batching of one epoch: whole runs of consecutive pairs when the
     data has runs (``cfg.run_batches``), else shuffled pairs in batches of
-    ``cfg.batch_size`` (split over the ranks under DDP)."""
+    ``cfg.batch_size`` (split over the ranks under DDP), collated into ``PairBatch``es."""
     if data.runs is not None:
-        return {"batch_sampler": RunBatches(data.runs, cfg.seed, epoch, dist.rank, dist.world)}
+        return {
+            "batch_sampler": RunBatches(data.runs, cfg.seed, epoch, dist.rank, dist.world),
+            "collate_fn": collate_pairs,
+        }
     if dist.world > 1:
         sampler = torch.utils.data.DistributedSampler(
             data, num_replicas=dist.world, rank=dist.rank, shuffle=True, seed=cfg.seed
@@ -336,7 +339,7 @@ def epoch_batches(data: FixedSizePairs, cfg: TrainConfig, epoch: int, dist: Dist
     else:
         g = torch.Generator().manual_seed(cfg.seed * ORDER_SEED_PRIME + epoch)
         sampler = torch.utils.data.RandomSampler(data, generator=g)
-    return {"batch_size": cfg.batch_size, "sampler": sampler, "drop_last": False}
+    return {"batch_size": cfg.batch_size, "sampler": sampler, "drop_last": False, "collate_fn": collate_pairs}
 
 
 def train_epoch(
@@ -354,11 +357,7 @@ def train_epoch(
     epoch = state.epoch
     data.set_epoch(epoch)
     loader = torch.utils.data.DataLoader(
-        data,
-        **epoch_batches(data, cfg, epoch, dist),
-        num_workers=cfg.num_workers,
-        pin_memory=dev.type == "cuda",
-        collate_fn=collate_pairs,
+        data, **epoch_batches(data, cfg, epoch, dist), num_workers=cfg.num_workers, pin_memory=dev.type == "cuda"
     )
     noise = torch.Generator(device=dev).manual_seed(cfg.seed * NOISE_SEED_PRIME + epoch * EPOCH_SEED_PRIME + dist.rank)
     autocast = _autocast(dev, amp)
