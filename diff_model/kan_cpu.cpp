@@ -300,7 +300,7 @@ void neighbour_backward_item(const T* __restrict__ centre, const T* __restrict__
                              int m1_rt, int n_rt) {
   const int m1 = M1 > 0 ? M1 : m1_rt;
   const int n = N > 0 ? N : n_rt;
-  std::vector<T> h(C), u(C), means(k), rstds(k), su(k), sux(k);
+  std::vector<T> h(C), u(C), wxh(C), means(k), rstds(k), su(k), sux(k);
   for (int64_t r = r0; r < r1; ++r) {
     const T* __restrict__ cr = centre + r * C;
     const int32_t* __restrict__ am = amax + r * C;
@@ -311,31 +311,40 @@ void neighbour_backward_item(const T* __restrict__ centre, const T* __restrict__
       su[j] = 0;
       sux[j] = 0;
     }
-    for (int64_t c = 0; c < C; ++c) {  // the winner of each channel
+    // The winner of each channel in three loops, so that the middle one (the rational's
+    // gradient, most of the work) vectorises: gather the winners' normalised inputs,
+    // then the per-channel gradients, then the per-neighbour sums the LayerNorm needs.
+    for (int64_t c = 0; c < C; ++c) {
       const int32_t j = am[c];
-      const T xh = (cr[c] + ref[(bM + ir[j]) * C + c] - means[j]) * rstds[j];
+      wxh[c] = (cr[c] + ref[(bM + ir[j]) * C + c] - means[j]) * rstds[j];
+    }
+#pragma omp simd
+    for (int64_t c = 0; c < C; ++c) {
+      const T xh = wxh[c];
       const T xv = xh * gamma[c] + beta[c];
       const RationalGrad<T> rg = rational_grad(xv, g[c], Ap, Bp, Wp[c], c, C, m1, n);
       const T gy = rg.x;
-      const double gP = double(rg.P), gQ = double(rg.Q);
+      const double gP = double(rg.P), gQ = double(rg.Q), xd = double(xv);
       double xp = 1.0;
-      #pragma GCC unroll 16
+#pragma GCC unroll 16
       for (int q = 0; q < m1; ++q) {
         acc[q * C + c] += gP * xp;
-        xp *= double(xv);
+        xp *= xd;
       }
-      xp = double(xv);
-      #pragma GCC unroll 16
+      xp = xd;
+#pragma GCC unroll 16
       for (int q = 0; q < n; ++q) {
         acc[(m1 + q) * C + c] += gQ * xp;
-        xp *= double(xv);
+        xp *= xd;
       }
       acc[(m1 + n) * C + c] += double(rg.w);
       acc[(m1 + n + 1) * C + c] += double(gy * xh);
       acc[(m1 + n + 2) * C + c] += double(gy);
       u[c] = gy * gamma[c];
-      su[j] += u[c];
-      sux[j] += u[c] * xh;
+    }
+    for (int64_t c = 0; c < C; ++c) {
+      su[am[c]] += u[c];
+      sux[am[c]] += u[c] * wxh[c];
     }
     T* __restrict__ gc = g_centre + r * C;
     for (int64_t j = 0; j < k; ++j) {

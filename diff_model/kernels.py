@@ -27,7 +27,20 @@ CFLAGS = [
     "-fno-trapping-math",
     "-fno-signed-zeros",
     "-ffinite-math-only",
+    # reciprocals and square roots by the hardware's estimate and a Newton step instead of
+    # a division (about 1e-7 relative): the rational's 1 / (1 + e^-x) and P / sqrt(1 + Q^2)
+    "-freciprocal-math",
+    "-fassociative-math",
 ]
+#: x86 only: the estimate instructions above, and full-width AVX-512 vectors where the CPU
+#: has them (GCC keeps to 256 bits by default). Together 1.4x the neighbour block's forward
+#: and the rational's on the 2-core Xeon (speed_notes.md).
+X86_CFLAGS = ["-mrecip=all", "-mprefer-vector-width=512"]
+
+
+def compiler_flags() -> list[str]:
+    """The kernels' compiler flags on this machine."""
+    return CFLAGS + (X86_CFLAGS if platform.machine().lower() in ("x86_64", "amd64") else [])
 FUNCTIONS = ["rational_forward", "rational_backward", "neighbour_forward", "neighbour_backward", "knn_forward"]
 
 
@@ -62,7 +75,7 @@ def cpp_extension():
                 name=f"mmflow_kan_cpu_{_cpu_tag()}",
                 cpp_sources=[src],
                 functions=FUNCTIONS,
-                extra_cflags=CFLAGS,
+                extra_cflags=compiler_flags(),
                 extra_ldflags=["-fopenmp"],
                 verbose=False,
             )
