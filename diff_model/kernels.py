@@ -41,6 +41,8 @@ X86_CFLAGS = ["-mrecip=all", "-mprefer-vector-width=512"]
 def compiler_flags() -> list[str]:
     """The kernels' compiler flags on this machine."""
     return CFLAGS + (X86_CFLAGS if platform.machine().lower() in ("x86_64", "amd64") else [])
+
+
 FUNCTIONS = ["rational_forward", "rational_backward", "neighbour_forward", "neighbour_backward", "knn_forward"]
 
 
