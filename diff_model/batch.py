@@ -36,7 +36,8 @@ class PairBatch:
     win_pc (B, W, n, 3) m, win_feat (B, W, n, 2): the window's other frames;
     win_valid (B, W) bool: whether the sequence holds the frame; win_key (B, W) int64:
         the same key for the same frame of one run of pairs (-1 missing), so that it is
-        encoded once; win_part (B, W, n) int64: their part labels (-1 none).
+        encoded once; win_part (B, W, n) int64: their part labels (-1 none); pair_key (B,)
+        int64: in a run, the key of each pair's own frame K, in the keys of ``win_key``.
     """
 
     pc1: torch.Tensor
@@ -55,6 +56,7 @@ class PairBatch:
     win_valid: torch.Tensor | None = None
     win_key: torch.Tensor | None = None
     win_part: torch.Tensor | None = None
+    pair_key: torch.Tensor | None = None
 
     @property
     def size(self) -> int:

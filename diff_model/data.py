@@ -127,7 +127,9 @@ class FixedSizePairs(torch.utils.data.Dataset):
     its sample's index (``index``, a 0-d int64 tensor), which errors name. With ``runs``
     (``pair_runs``) the pairs of one run share their augmentation and each window frame's
     points, and carry ``win_key`` (W,): the same key for the same frame of one run, so that
-    the model encodes it once (-1 where the frame is missing)."""
+    the model encodes it once (-1 where the frame is missing), and ``pair_key`` (0-d): the
+    key of the pair's own frame K, whose points are then drawn as a window frame's are
+    (so that a window frame that is another pair's source need not be encoded again)."""
 
     def __init__(
         self,
@@ -165,11 +167,16 @@ class FixedSizePairs(torch.utils.data.Dataset):
     def __getitem__(self, i: int) -> dict:
         s = self.shards[i]
         rng = np.random.default_rng([self.seed, self.epoch, i])
-        i1 = sample_or_pad(len(s["pc1"]), self.n_points, rng)
+        run = None if self.runs is None else int(self.runs[i])
+        # in a run, frame K's points are drawn as its window frames are (``window_arrays``):
+        # the same for the pair whose source it is and for every pair whose window holds it
+        source_rng = rng if run is None else run_frame_rng(self.seed, self.epoch, run, int(s["k"]))
+        i1 = sample_or_pad(len(s["pc1"]), self.n_points, source_rng)
         i2 = sample_or_pad(len(s["pc2"]), self.n_points, rng)
         arrays = {k: np.asarray(_field(s, k))[i1] for k in PER_POINT_1}
         arrays.update({k: np.asarray(s[k])[i2] for k in PER_POINT_2})
-        run = None if self.runs is None else int(self.runs[i])
+        if run is not None:
+            arrays["pair_key"] = np.int64(run * RUN_KEY_STRIDE + int(s["k"]))
         turn = rng if run is None else np.random.default_rng([self.seed, self.epoch, RUN_SAMPLE_SALT, run])
         R = random_radar_symmetry(turn) if self.augment else None  # drawn before the window: the pair keeps its turn
         if self.context or self.labels:
@@ -198,6 +205,12 @@ class FixedSizePairs(torch.utils.data.Dataset):
                 out[k] = out[k].float()
         out["index"] = torch.tensor(i)  # which sample this is, for error messages
         return out
+
+
+def run_frame_rng(seed: int, epoch: int, run: int, k: int) -> np.random.Generator:
+    """The generator that draws frame K's points in run ``run`` of an epoch: one per frame
+    of a run, whichever pair asks for the frame."""
+    return np.random.default_rng([seed, epoch, RUN_SAMPLE_SALT, run, k])
 
 
 def mirror_permutation(part_names) -> np.ndarray:
@@ -259,7 +272,7 @@ def window_arrays(
             continue
         k = int(sample["k"]) + o
         keys.append(-1 if run is None else run[2] * RUN_KEY_STRIDE + k)
-        frame_rng = rng if run is None else np.random.default_rng([run[0], run[1], RUN_SAMPLE_SALT, run[2], k])
+        frame_rng = rng if run is None else run_frame_rng(*run, k)
         idx = sample_or_pad(len(fr["points"]), n_points, frame_rng)
         pcs.append(fr["points"][idx])
         feats.append(fr["feat"][idx])

@@ -76,11 +76,15 @@ class TemporalDiFF(DiFF):
                 return list(both.view(W, B, N, -1).unbind(0))
             return [self.encoder(x, f, x.mean(dim=1, keepdim=True)) for x, f in zip(xyz, features)]
 
-    def encode_shared(self, xyz: torch.Tensor, features: torch.Tensor, keys: torch.Tensor) -> list[torch.Tensor]:
+    def encode_shared(
+        self, xyz: torch.Tensor, features: torch.Tensor, keys: torch.Tensor, known: tuple | None = None
+    ) -> list[torch.Tensor]:
         """``encode_context`` of the window frames xyz (B, W, N, 3), features (B, W, N, F),
         encoding once each frame that several pairs share: pairs whose ``keys`` (B, W) are
         equal and not -1 hold the same frame (the same points), so one encoding serves all
-        of them. Returns (B, N, width) per window frame, as ``encode_context`` would."""
+        of them. ``known`` (keys (B,), encodings (B, N, width)): frames encoded already,
+        the pairs' own frames K (centred on their own mean, as a context frame is), reused
+        detached. Returns (B, N, width) per window frame, as ``encode_context`` would."""
         B, W, N, _ = xyz.shape
         flat = keys.reshape(-1).clone()
         lone = flat < 0  # a missing frame: its own entry (it is masked wherever it is used)
@@ -88,9 +92,18 @@ class TemporalDiFF(DiFF):
         uniq, inverse = torch.unique(flat, return_inverse=True)
         first = torch.full((len(uniq),), B * W, dtype=torch.long, device=flat.device)
         first = first.scatter_reduce(0, inverse, torch.arange(B * W, device=flat.device), reduce="amin")
-        frames = xyz.reshape(B * W, N, 3)[first]
-        feats = None if features is None else features.reshape(B * W, N, -1)[first]
-        enc = self.encode_context([frames], [feats])[0]
+        match = torch.zeros(len(uniq), 1, dtype=torch.bool, device=flat.device)
+        if known is not None:
+            match = uniq[:, None] == known[0][None, :]  # (U, B): unique frame u is pair b's frame K
+        todo = ~match.any(1)
+        rows = first[todo]
+        frames = xyz.reshape(B * W, N, 3)[rows]
+        feats = None if features is None else features.reshape(B * W, N, -1)[rows]
+        fresh = self.encode_context([frames], [feats])[0]
+        enc = fresh.new_empty(len(uniq), N, fresh.shape[-1])
+        enc[todo] = fresh
+        if known is not None and not todo.all():
+            enc[~todo] = known[1].detach()[match[~todo].float().argmax(1)]
         return list(enc[inverse].view(B, W, N, -1).unbind(1))
 
     def condition_window(self, enc: Encoded, flow: torch.Tensor, ctx: Context | None) -> torch.Tensor:
@@ -132,7 +145,7 @@ class TemporalDiFF(DiFF):
         of frames K and K + 1 with their labels, where there is a head."""
         m = cfg.model
         enc = self.encode_pair(batch)
-        ctx = self.training_context(batch) if self.context else None
+        ctx = self.training_context(batch, enc.f1) if self.context else None
         radial = start_state(StartSpec.of(cfg), batch.prior_doppler, batch.prior_radial, generator, xyz=batch.pc1)
         s0 = self.track(enc, ctx, radial)
         t = torch.rand(batch.size, generator=generator, device=batch.pc1.device)
@@ -144,14 +157,17 @@ class TemporalDiFF(DiFF):
             out = out._replace(seg_logits=logits, seg_labels=torch.cat([batch.part1, batch.part2], dim=1))
         return out
 
-    def training_context(self, batch: PairBatch) -> Context:
+    def training_context(self, batch: PairBatch, own: torch.Tensor | None = None) -> Context:
         """The window's context frames of a training batch, encoded without gradients; a
-        batch of one run of pairs (``win_key``) encodes each shared frame once."""
+        batch of one run of pairs (``win_key``) encodes each shared frame once, and takes
+        a frame that is one of the pairs' own frame K from ``own`` (B, N, width), their
+        encodings."""
         xs = list(batch.win_pc.unbind(1))
         fs = [model_features(f, self.cfg) for f in batch.win_feat.unbind(1)]
         if batch.win_key is not None:
             stacked = None if fs[0] is None else torch.stack(fs, 1)
-            return Context(xs, self.encode_shared(batch.win_pc, stacked, batch.win_key), batch.win_valid)
+            known = None if batch.pair_key is None or own is None else (batch.pair_key, own)
+            return Context(xs, self.encode_shared(batch.win_pc, stacked, batch.win_key, known), batch.win_valid)
         return Context(xs, self.encode_context(xs, fs), batch.win_valid)
 
 

@@ -372,11 +372,12 @@ def temporal_training_step(config: str, n_points: int, batch: int, runs: bool = 
     if W and runs:  # pair b is K = b: its frame K + o is frame b + o of one table
         offsets = torch.tensor(context_offsets(cfg.model.window_offsets))
         key = torch.arange(batch)[:, None] + offsets[None]
-        table = key.unique()
+        table = torch.cat([key.reshape(-1), torch.arange(batch)]).unique()
         pcs = b["pc1"][:1] + 0.01 * torch.randn(len(table), n_points, 3)
         feats = torch.randn(len(table), n_points, 2)
-        row = torch.searchsorted(table, key)
+        row, own = torch.searchsorted(table, key), torch.searchsorted(table, torch.arange(batch))
         b.update(win_pc=pcs[row], win_feat=feats[row], win_key=key)
+        b.update(pc1=pcs[own], feat1=feats[own], pair_key=torch.arange(batch))  # pair b's frame K is frame b
     b = PairBatch(**b)
     gen = torch.Generator().manual_seed(0)
 

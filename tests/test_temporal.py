@@ -294,6 +294,12 @@ def test_a_run_batch_shares_each_frame_and_encodes_it_once_with_the_naive_result
         shared_keys += len(same) > 1
         assert all(torch.equal(same[0], x) for x in same)  # one frame, one draw, one turn
     assert shared_keys > 0
+    reused = 0
+    for b_i, own in enumerate(batch.pair_key):  # a pair's frame K in another pair's window: the same points
+        for x in flat_pc[flat_key == own]:
+            reused += 1
+            assert torch.equal(x, batch.pc1[b_i])
+    assert reused > 0
     cfg = replace(CONFIGS["tiny-t-centred"], model=replace(CONFIGS["tiny-t-centred"].model, window_offsets=window))
     torch.manual_seed(0)
     model = TemporalDiFF(cfg.model)
@@ -310,7 +316,9 @@ def test_a_run_batch_shares_each_frame_and_encodes_it_once_with_the_naive_result
     assert torch.allclose(losses[0], losses[1], rtol=1e-6, atol=0)
     assert all(torch.allclose(a, b, rtol=1e-5, atol=1e-10) for a, b in zip(*grads))
     shared, naive = calls[1], calls[3]  # the context's encoder pass of each (after the pair's own)
-    assert naive == 4 * 3 and shared == len(keys[keys >= 0].unique()) + int((keys < 0).sum()) < naive
+    valid = keys[keys >= 0].unique()
+    to_encode = len(valid) - int(torch.isin(valid, batch.pair_key).sum()) + int((keys < 0).sum())
+    assert naive == 4 * 3 and shared == to_encode < len(valid) + int((keys < 0).sum()) < naive
 
 
 def test_run_batches_are_refused_on_a_two_frame_method():
