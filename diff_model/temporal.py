@@ -229,20 +229,39 @@ class TemporalPredictor:
         self.name = method_label(temporal_name(cfg.model, base), self.prior)
         self._encoded: dict[tuple, torch.Tensor] = {}  # (sequence, frame K + o, points) -> features
 
+    def _remember(self, key: tuple, features: torch.Tensor) -> torch.Tensor:
+        """Keep a frame's own-centred encoding under (sequence, frame, points); pairs come
+        in sequence order, so the cache keeps about two windows' worth."""
+        if key not in self._encoded and len(self._encoded) > 3 * len(self.window_offsets) + 4:
+            self._encoded.pop(next(iter(self._encoded)))
+        self._encoded[key] = features
+        return features
+
     def _context_features(self, sample: dict, o: int, xyz: torch.Tensor, feat) -> torch.Tensor:
-        """A context frame's encoding, computed once while the pairs of its window pass
-        by (pairs come in sequence order; the cache keeps one window's worth)."""
+        """A context frame's encoding, computed once while the pairs of its window pass by."""
         key = (sample.get("sequence"), int(sample["k"]) + o, xyz.shape[1])
+        if key in self._encoded:
+            return self._encoded[key]
+        return self._remember(key, self.model.encode_context([xyz], [feat])[0])
+
+    def _encode_pair(self, b: PairBatch, sample: dict) -> Encoded:
+        """The pair's encoding; frame K, centred on its own mean as a context frame is, is
+        taken from an earlier pair's window when it was one, and kept for later ones."""
+        model = self.model
+        if not model.context:
+            return model.encode_pair(b)
+        key = (sample.get("sequence"), int(sample["k"]), b.pc1.shape[1])
         if key not in self._encoded:
-            if len(self._encoded) > 2 * len(self.window_offsets) + 2:
-                self._encoded.pop(next(iter(self._encoded)))
-            self._encoded[key] = self.model.encode_context([xyz], [feat])[0]
-        return self._encoded[key]
+            enc = model.encode_pair(b)
+            self._remember(key, enc.f1)
+            return enc
+        f2 = model.encoder(b.pc2, model_features(b.feat2, self.cfg.model), b.pc1.mean(dim=1, keepdim=True))
+        return Encoded(b.pc1, b.pc2, self._encoded[key], f2)
 
     def _inputs(self, sample: dict) -> tuple[PairBatch, Encoded, Context | None]:
         m, model = self.cfg.model, self.model
         b = to_batch(sample, self.device)
-        enc = model.encode_pair(b)
+        enc = self._encode_pair(b, sample)
         if not model.context:
             return b, enc, None
         window = sample.get("window", {})

@@ -506,13 +506,15 @@ def bench_temporal(repeats: int, n_points: int = 512, batch: int = 16, base: str
             }
         )
     for name in names[1:]:
-        preds = []
-        for c in (base, name):
-            cfg = CONFIGS[c]
-            preds.append(predictor_for(build_model(cfg).eval(), cfg, "doppler"))
+        models = [(build_model(CONFIGS[c]).eval(), CONFIGS[c]) for c in (base, name)]
         samples = synthetic_window_samples(24, n_points, CONFIGS[name].model.window_offsets)
+
+        def sequence(model, cfg):  # a new predictor each pass: no frame stays encoded from the last one
+            predictor = predictor_for(model, cfg, "doppler")
+            return [predictor.predict(s) for s in samples]
+
         t_two, t_t = interleaved_times(
-            [lambda p=p: [p.predict(s) for s in samples] for p in preds], max(2, repeats // 2), warmup=1
+            [lambda m=m, c=c: sequence(m, c) for m, c in models], max(2, repeats // 2), warmup=1
         )
         timed = ratio_fields(t_t, t_two)
         rows.append(

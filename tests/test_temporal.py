@@ -206,9 +206,15 @@ def test_temporal_model_predicts_every_pair_of_a_short_sequence(shard_dir, tmp_p
     # encoding every window afresh
     ds = open_split(shard_dir, "test", window_offsets=cfg.model.window_offsets)
     shared = TemporalPredictor(model, cfg)
+    pair_passes, encode_pair = [], model.encode_pair
     for i in range(len(ds)):
-        assert np.array_equal(shared.predict(ds[i]), TemporalPredictor(model, cfg).predict(ds[i]))
+        fresh = TemporalPredictor(model, cfg).predict(ds[i])
+        model.encode_pair = lambda b: pair_passes.append(1) or encode_pair(b)
+        assert np.array_equal(shared.predict(ds[i]), fresh)
+        del model.encode_pair
     assert len(shared._encoded) > 0
+    # frame K, met before in an earlier pair's window, is not encoded again for its own pair
+    assert len(pair_passes) < len(ds)
 
 
 @pytest.mark.parametrize(
