@@ -587,6 +587,11 @@ def prepare_rates_in_fresh_process(tmp: Path, repeats: int) -> dict:
     return {(key.split("|")[0], int(key.split("|")[1])): v for key, v in run_fresh(code).items()}
 
 
+#: ``mmflow prepare``'s target on one worker with IO (pairs/s): a frame loads in about
+#: 0.6 ms and crops in about 0.5 ms on the 2026-12-14 host, so about 1000/s is its limit.
+PREPARE_TARGET_PAIRS_PER_S = 600
+
+
 def bench_data(repeats: int, frames: int = 50, sequences: int = 6) -> list[dict]:
 
     out = []
@@ -613,16 +618,16 @@ def bench_data(repeats: int, frames: int = 50, sequences: int = 6) -> list[dict]
             {
                 "what": "mmflow prepare, 1 worker, IO included (synthetic, with its truth sidecar)",
                 "pairs_per_s": one,
-                "against": "target 300 pairs/s",
-                "ratio": one / 300.0,
+                "against": f"target {PREPARE_TARGET_PAIRS_PER_S} pairs/s",
+                "ratio": one / PREPARE_TARGET_PAIRS_PER_S,
             }
         )
         out.append(
             {
                 "what": "mmflow prepare, 1 worker, IO included, no truth sidecar (as real mmBody)",
                 "pairs_per_s": rates["raw_no_truth", 1],
-                "against": "target 300 pairs/s",
-                "ratio": rates["raw_no_truth", 1] / 300.0,
+                "against": f"target {PREPARE_TARGET_PAIRS_PER_S} pairs/s",
+                "ratio": rates["raw_no_truth", 1] / PREPARE_TARGET_PAIRS_PER_S,
             }
         )
         out.append(
@@ -630,6 +635,7 @@ def bench_data(repeats: int, frames: int = 50, sequences: int = 6) -> list[dict]
                 "what": "mmflow prepare, 2 workers",
                 "pairs_per_s": rates["raw", 2],
                 "against": "1 worker (scaling)",
+                "target": ">= 1.8",
                 "ratio": rates["raw", 2] / one,
             }
         )
