@@ -96,12 +96,15 @@ class TemporalDiFF(DiFF):
         if known is not None:
             match = uniq[:, None] == known[0][None, :]  # (U, B): unique frame u is pair b's frame K
         todo = ~match.any(1)
-        rows = first[todo]
-        frames = xyz.reshape(B * W, N, 3)[rows]
-        feats = None if features is None else features.reshape(B * W, N, -1)[rows]
-        fresh = self.encode_context([frames], [feats])[0]
-        enc = fresh.new_empty(len(uniq), N, fresh.shape[-1])
-        enc[todo] = fresh
+        if todo.any():
+            rows = first[todo]
+            frames = xyz.reshape(B * W, N, 3)[rows]
+            feats = None if features is None else features.reshape(B * W, N, -1)[rows]
+            fresh = self.encode_context([frames], [feats])[0]
+            enc = fresh.new_empty(len(uniq), N, fresh.shape[-1])
+            enc[todo] = fresh
+        else:  # every window frame is one of the pairs' own
+            enc = known[1].new_empty(len(uniq), N, known[1].shape[-1])
         if known is not None and not todo.all():
             enc[~todo] = known[1].detach()[match[~todo].float().argmax(1)]
         return list(enc[inverse].view(B, W, N, -1).unbind(1))

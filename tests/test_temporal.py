@@ -330,3 +330,20 @@ def test_a_run_batch_shares_each_frame_and_encodes_it_once_with_the_naive_result
 def test_run_batches_are_refused_on_a_two_frame_method():
     with pytest.raises(ConfigError, match="run_batches"):
         from_dict({"name": "tiny", "run_batches": True})
+
+
+def test_window_frames_that_are_the_pairs_own_take_their_encodings(monkeypatch):
+    """encode_shared with every window frame one of the pairs' own frames K: no encoder
+    pass, and each frame gets the encoding of the pair whose frame it is."""
+    torch.manual_seed(0)
+    model = TemporalDiFF(CONFIGS["tiny-t-causal"].model)
+    B, N, W = 3, 16, len(model.context)
+    own_keys = torch.arange(B) + 10
+    keys = own_keys[torch.randint(0, B, (B, W))]
+    own = torch.randn(B, N, model.cfg.width)
+    passes = []
+    encoder = model.encoder.forward
+    monkeypatch.setattr(model.encoder, "forward", lambda *a: passes.append(1) or encoder(*a))
+    out = model.encode_shared(torch.randn(B, W, N, 3), torch.randn(B, W, N, 2), keys, (own_keys, own))
+    assert not passes
+    assert all(torch.equal(out[w][b], own[keys[b, w] - 10]) for w in range(W) for b in range(B))
