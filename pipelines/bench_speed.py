@@ -531,23 +531,23 @@ def bench_temporal(repeats: int, n_points: int = 512, batch: int = 16, base: str
 
 
 def bench_knn(n: int, repeats: int) -> list[dict]:
-
+    """kNN (k = 24) by chunked cdist + topk, and the C++ kernel against it, interleaved."""
     q = torch.randn(1, n, 3)
     search = lambda: knn(q, q, 24)  # noqa: E731
-    with kernels("eager"):
-        t_ref = median_time(search, repeats)
+    eager = under(lambda: kernels("eager"), search)
+    timed = None if cpp_extension() is None else timed_ratio(under(lambda: kernels("cpp"), search), eager, repeats)
+    ref_ms = median_time(eager, repeats) * 1000 if timed is None else timed["against_ms"]
     block = min(n, CHUNK) * n * 4
     rows = [
         {
             "what": f"kNN k=24, N={n}, chunked cdist + topk (no C++)",
-            "median_ms": t_ref * 1000,
+            "median_ms": ref_ms,
             "against": "",
             "ratio": None,
             "note": f"largest distance block {block / 2**20:.0f} MiB = one (min(N, {CHUNK}), N) float32 block",
         }
     ]
-    if cpp_extension() is not None:
-        timed = timed_ratio(under(lambda: kernels("cpp"), search), under(lambda: kernels("eager"), search), repeats)
+    if timed is not None:
         rows.append(
             {
                 "what": f"kNN k=24, N={n}, C++ kernel",
