@@ -63,9 +63,22 @@ def _cpu_tag() -> str:
     return hashlib.sha1(text.encode()).hexdigest()[:10]
 
 
+def build_name(source: str, flags: list[str]) -> str:
+    """The extension's cache name: this CPU's tag and a hash of the source and flags.
+
+    torch keeps one build per name and rebuilds when the source changes, so two checkouts
+    with different kernels (a worktree running a long study beside the edited one) that
+    shared a name would rebuild on every alternation (about a minute each); with the
+    source in the name each keeps its own cached build."""
+
+    digest = hashlib.sha1((source + "\0" + " ".join(flags)).encode()).hexdigest()[:10]
+    return f"mmflow_kan_cpu_{_cpu_tag()}_{digest}"
+
+
 def cpp_extension():
     """The C++ CPU kernels (built once per CPU type with the system compiler and ninja,
-    about 30 s, then cached by torch under ~/.cache/torch_extensions), or None when they
+    about 30 s, then cached by torch under ~/.cache/torch_extensions, one build per
+    source and flags), or None when they
     cannot be built."""
     if "module" not in _CPP:
         try:
@@ -73,11 +86,12 @@ def cpp_extension():
             from torch.utils.cpp_extension import load_inline
 
             src = Path(__file__).with_name("kan_cpu.cpp").read_text()
+            flags = compiler_flags()
             _CPP["module"] = load_inline(
-                name=f"mmflow_kan_cpu_{_cpu_tag()}",
+                name=build_name(src, flags),
                 cpp_sources=[src],
                 functions=FUNCTIONS,
-                extra_cflags=compiler_flags(),
+                extra_cflags=flags,
                 extra_ldflags=["-fopenmp"],
                 verbose=False,
             )

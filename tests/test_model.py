@@ -15,6 +15,7 @@ from diff_model.data import FixedSizePairs, open_split
 from diff_model.encoder import neighbour_kan_max
 from diff_model.evaluate import method_label
 from diff_model.flow_matching import StartSpec, flow_matching_loss, sample_flow
+from diff_model.kernels import build_name
 from diff_model.metrics import aggregate, scene_flow_metrics
 from diff_model.neighbors import gather, knn
 from diff_model.network import DiFF, normalise_features
@@ -45,6 +46,16 @@ def test_rational_matches_reference_values_and_grads():
     assert (y - y_ref).abs().max() < 1e-5
     for p, r in zip(grads, grads_ref):
         assert torch.allclose(p, r, rtol=1e-4, atol=1e-4)
+
+
+def test_kernel_build_name_follows_source_and_flags():
+    """Two checkouts with different kernels keep separate cached builds: the name changes
+    with the source and with the flags, and only with them."""
+    base = build_name("int f();", ["-O3"])
+    assert base == build_name("int f();", ["-O3"])
+    assert base.startswith("mmflow_kan_cpu_")
+    assert base != build_name("int g();", ["-O3"])
+    assert base != build_name("int f();", ["-O2"])
 
 
 @pytest.mark.slow
