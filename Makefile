@@ -17,12 +17,17 @@ setup: $(STAMP)
 demo: $(STAMP)
 	$(PYTHON) -m pipelines.demo --out runs/demo
 
-test: lint
-	$(PYTHON) -m pytest -q -x tests
+# Only the pytest plugins the suite uses. Auto-loaded plugins (dash's, which open3d brings)
+# have every module of their package assertion-rewritten on import, about 5 s a run.
+PYTEST := PYTEST_DISABLE_PLUGIN_AUTOLOAD=1 $(PYTHON) -m pytest -p _hypothesis_pytestplugin
 
-# the edit-test loop: everything but the tests that train a model or run a pipeline
+test: lint
+	$(PYTEST) -q -x tests
+
+# the edit-test loop: everything but the tests that train a model or run a pipeline, on two
+# pytest-xdist workers of one thread each (1.4x one worker of two threads on 2 cores)
 test-fast: lint
-	$(PYTHON) -m pytest -q -x -m "not slow" tests
+	OMP_NUM_THREADS=1 $(PYTEST) -p xdist.plugin -n 2 -q -x -m "not slow" tests
 
 lint: $(STAMP)
 	$(PYTHON) -m ruff check .

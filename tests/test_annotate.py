@@ -254,6 +254,7 @@ def test_error_terms_add_up_to_the_total_and_vanish_where_they_should():
     assert np.abs(on_surface["total"]).max() < 1e-12  # returns on the surface, rigid motion: exact
 
 
+@pytest.mark.slow
 def test_flow_rules_in_prepare(synth_root, tmp_path):
 
     out = {}

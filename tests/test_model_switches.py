@@ -123,6 +123,7 @@ def test_validation_metrics_land_in_the_log(shard_dir, tmp_path):
         assert e["val_point_p99_mm"] >= e["val_point_p95_mm"]
 
 
+@pytest.mark.slow
 def test_ideal_radar_emits_exact_hits(tmp_path):
 
     root = tmp_path / "ideal"

@@ -65,6 +65,7 @@ def test_prepare_never_writes_into_a_raw_root_named_like_a_split(synth_root, tmp
     assert digest(nest) == before and sorted(p.name for p in (tmp_path / "Q").iterdir()) == ["raw"]
 
 
+@pytest.mark.slow
 def test_synth_never_deletes_the_body_model_it_was_given(synth_root, tmp_path):
     root = tmp_path / "R"
     shutil.copytree(synth_root, root)

@@ -204,6 +204,7 @@ def test_unknown_schema_version(shards, tmp_path):
         ShardDataset(bad)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sign", [1.0, -1.0])
 def test_doppler_check_recovers_sign(tmp_path, sign):
     raw = tmp_path / "raw"
@@ -219,6 +220,7 @@ def test_doppler_check_recovers_sign(tmp_path, sign):
     assert r.exit_code == 0 and f"sign {int(sign):+d}" in r.output and "warning" not in r.output
 
 
+@pytest.mark.slow
 def test_cli_inspect_stats_export(synth_root, shards, tmp_path):
     shard = shards / "train" / "train" / "sequence_0.h5"
     r = CliRunner().invoke(

@@ -131,6 +131,7 @@ def test_test_subjects_do_not_depend_on_the_training_data(tmp_path):
     assert len(list((tmp_path / "b/train/sequence_2/radar").iterdir())) == 4
 
 
+@pytest.mark.slow
 def test_cli_synth_then_validate(tmp_path):
     out = tmp_path / "raw"
     r = CliRunner().invoke(main, ["synth", str(out), "--sequences", "1", "--test-scenes", "lab2", "--frames", "3"])
