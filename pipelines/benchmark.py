@@ -76,14 +76,14 @@ VARIANTS = {
 #: What changed since the previously published report, said in the report (and kept in
 #: its results.json, from which the report is rendered).
 CHANGES_NOTE = (
-    "Since the previous reports (`pipelines/results/report.md` of commit 395b64c: the ablations and FLOT at 6 "
-    "epochs on 512 subjects x 9 frames, under the centred + r_hat input then the default; "
-    "`pipelines/results/temporal/report.md`: temporal DiFF causal 0.54x and centred 0.47x the Doppler prior beside "
-    "the 12-epoch two-frame DiFF of `diff12`): every variant, the ablations, FLOT and both temporal models, is "
-    "trained anew on one dataset (128 subjects x 33 frames, 4096 pairs) with today's defaults (centred xyz), each "
-    "run for up to 12 epochs and stopped once its validation curve is flat over 2 epochs; the temporal models "
-    "after the mirror augmentation began swapping left and right part labels. Every ratio carries its interval "
-    "over the 16 test subjects. The test and validation subjects are the same as before."
+    "Since the previous report (`pipelines/results/report.md` of commit 395b64c: the ablations and FLOT at 6 "
+    "epochs on 512 subjects x 9 frames, under the centred + r_hat input then the default): every two-frame "
+    "variant, DiFF with its second seed, the ablations and FLOT, is trained anew on one dataset (128 subjects x 33 "
+    "frames, 4096 pairs) with today's defaults (centred xyz), each run for up to 12 epochs and stopped once its "
+    "validation curve is flat over 2 epochs. Temporal DiFF is not in this run: its report on the same data and "
+    "the same 464 test pairs, 8 epochs, is `pipelines/results/temporal/report.md` (causal 0.54x, centred 0.47x the "
+    "Doppler prior). Every ratio carries its interval over the 16 test subjects. The test and validation subjects "
+    "are the same as before."
 )
 #: Name prefix of the full model's extra-seed runs (reported for the spread, not in Table II).
 SEED_RUN = "DiFF seed "
