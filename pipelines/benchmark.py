@@ -953,7 +953,7 @@ def _training_rows(res: dict, figures: dict) -> list[str]:
             line
             for name, curve in (res.get("curve_intervals") or {}).items()
             if not name.startswith(SEED_RUN)
-            for line in curve_rows(name, curve) + [""]
+            for line in curve_rows(name, curve, res["configs"].get(name)) + [""]
         ],
         *(spread_rows(res["spread"], figures["rel"].name) if figures["rel"] else []),
         f"## ODE steps (DiFF, first {next(iter(sweep.values()))['samples']} test samples)",

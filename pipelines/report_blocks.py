@@ -286,8 +286,10 @@ def plateau_epoch(curve: list[dict]) -> int | None:
     return plateau
 
 
-def curve_rows(name: str, curve: list[dict]) -> list[str]:
-    """The validation ratio per epoch and what the remaining epochs still gained."""
+def curve_rows(name: str, curve: list[dict], config: dict | None = None) -> list[str]:
+    """The validation ratio per epoch, what the remaining epochs still gained, and what
+    that says of the training length (``config``: the run's training config, whose
+    ``epochs`` and ``stop_when_flat`` say why it stopped where it did)."""
     if not curve:
         return []
     md = [
@@ -299,20 +301,38 @@ def curve_rows(name: str, curve: list[dict]) -> list[str]:
         "|---|---|---|",
     ]
     md += [f"| {r['epoch']} | {ci(r['ratio_to_prior'])} | {ci(r['final_gain_mm'])} |" for r in curve]
+    return md + ["", curve_verdict(curve, config or {})]
+
+
+def curve_verdict(curve: list[dict], config: dict) -> str:
+    """One sentence on a learning curve: still falling at its end, flat from an epoch on,
+    or worse from an epoch on (the gain's interval wholly below 0)."""
     e = plateau_epoch(curve)
     last = curve[-1]["epoch"]
     if e is None:
-        md += [
-            "",
-            f"Until epoch {last - 1}, the remaining epochs still lowered the validation error beyond its "
-            "interval: the curve had not flattened, so longer training may still pay.",
-        ]
-    else:
-        g = next(r for r in curve if r["epoch"] == e)["final_gain_mm"]
-        md += [
-            "",
-            f"From epoch {e} on, the remaining {last - e} epoch(s) lowered the validation EPE3D by "
-            f"{ci(g)} mm, an interval that holds 0: training past epoch {e} of this {last}-epoch schedule did not "
-            "pay beyond the validation subjects' spread.",
-        ]
-    return md
+        still = (
+            f"The last epoch was still lower than epoch {last - 1} beyond its interval: the curve had not "
+            "flattened, so longer training may still pay."
+        )
+        schedule, patience = config.get("epochs"), config.get("stop_when_flat")
+        if not schedule or not patience or last >= schedule:
+            return still
+        return (
+            f"The run stopped after epoch {last} of up to {schedule}: its last {patience} epochs together did not "
+            f"lower the validation EPE3D beyond the interval (epoch {last} against epoch {last - patience}). {still} "
+            "A gain of one epoch or two is smaller than the validation subjects' spread resolves here, so the rule "
+            "stopped a curve that was still falling."
+        )
+    g = next(r for r in curve if r["epoch"] == e)["final_gain_mm"]
+    lo, hi = g["ci95"]
+    if hi < 0.0:
+        return (
+            f"From epoch {e} on, the remaining {last - e} epoch(s) raised the validation EPE3D by "
+            f"{-g['value']:.2f} [{-hi:.2f}, {-lo:.2f}] mm, an interval above 0: training past epoch {e} made it worse "
+            "beyond the validation subjects' spread."
+        )
+    return (
+        f"From epoch {e} on, the remaining {last - e} epoch(s) lowered the validation EPE3D by "
+        f"{ci(g)} mm, an interval that holds 0: training past epoch {e} of the {last} it ran did not "
+        "pay beyond the validation subjects' spread."
+    )

@@ -12,6 +12,7 @@ from pipelines.report import main as render_main
 RESULTS = Path(__file__).resolve().parents[1] / "pipelines" / "results"
 #: results file -> the report it renders, both committed
 COMMITTED = {
+    "results.json": "report.md",
     "temporal/results.json": "temporal/report.md",
     "temporal/study_cpu-t-centred.json": "temporal/study_cpu-t-centred.md",
     "study.json": "study.md",

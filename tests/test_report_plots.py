@@ -29,3 +29,19 @@ def test_the_plateau_is_where_every_later_epoch_stops_paying():
         report.curve_rows("DiFF", [dict(r, ratio_to_prior={"value": 0.8, "ci95": [0.7, 0.9]}) for r in dip])
     )
     assert "From epoch 4 on, the remaining 2 epoch(s)" in text
+
+
+def test_the_curve_verdict_tells_flat_worse_and_stopped_while_falling_apart():
+    def row(epoch, gain, lo, hi):
+        return {"epoch": epoch, "final_gain_mm": {"value": gain, "ci95": [lo, hi]}}
+
+    flat = [row(1, 0.5, 0.3, 0.7), row(2, 0.07, -0.12, 0.27), row(3, 0.0, 0.0, 0.0)]
+    assert "holds 0" in report.curve_verdict(flat, {})
+    worse = [row(1, 0.5, 0.3, 0.7), row(2, -1.97, -2.90, -1.24), row(3, 0.0, 0.0, 0.0)]
+    verdict = report.curve_verdict(worse, {})
+    assert "raised the validation EPE3D by 1.97 [1.24, 2.90] mm" in verdict and "holds 0" not in verdict
+    falling = [row(1, 0.19, -0.12, 0.50), row(2, 0.29, 0.09, 0.52), row(3, 0.0, 0.0, 0.0)]
+    assert "stopped after" not in report.curve_verdict(falling, {"epochs": 3, "stop_when_flat": 2})
+    stopped = report.curve_verdict(falling, {"epochs": 12, "stop_when_flat": 2})
+    assert "stopped after epoch 3 of up to 12" in stopped and "epoch 3 against epoch 1" in stopped
+    assert "may still pay" in stopped
