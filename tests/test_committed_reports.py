@@ -19,6 +19,8 @@ COMMITTED = {
 }
 
 
+# slow: each renders a whole committed report and its plots (3-6 s)
+@pytest.mark.slow
 @pytest.mark.parametrize("results, report", COMMITTED.items(), ids=list(COMMITTED))
 def test_committed_report_rebuilds_byte_for_byte(tmp_path, results, report):
     source = RESULTS / results
