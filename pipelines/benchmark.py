@@ -711,18 +711,18 @@ def ablation_judgement(d: float, spread: float, seeds: int, paired: dict | None)
     if paired is not None:
         lo, hi = paired["ci95"]
         sign = "worse" if lo > 0 else "better" if hi < 0 else "within"
-        interval = f", paired interval [{lo:+.2f}, {hi:+.2f}] mm over test subjects"
+        interval = f", paired interval against the first seed's run [{lo:+.2f}, {hi:+.2f}] mm over test subjects"
         judged = judged if judged == sign else "within"
     else:
         interval = ""
     if judged == "within":
         return (
-            f"**not** worse beyond the seed spread and the subjects' interval ({d:+.2f} mm, spread "
-            f"{spread:.2f}{interval})"
+            f"**not** worse beyond the seed spread and the subjects' interval ({d:+.2f} mm against the seeds' "
+            f"mean, spread {spread:.2f}{interval})"
         )
     return (
-        f"{'worse' if judged == 'worse' else '**better**'} by {abs(d):.2f} mm, beyond the seed spread "
-        f"({spread:.2f}){interval}"
+        f"{'worse' if judged == 'worse' else '**better**'} by {abs(d):.2f} mm than the seeds' mean, beyond the "
+        f"seed spread ({spread:.2f}){interval}"
     )
 
 
