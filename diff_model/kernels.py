@@ -76,10 +76,9 @@ def build_name(source: str, flags: list[str]) -> str:
 
 
 def cpp_extension():
-    """The C++ CPU kernels (built once per CPU type with the system compiler and ninja,
-    about 30 s, then cached by torch under ~/.cache/torch_extensions, one build per
-    source and flags), or None when they
-    cannot be built."""
+    """The C++ CPU kernels, or None when they cannot be built. Built with the system
+    compiler and ninja on first use (30-90 s), then cached by torch under
+    ~/.cache/torch_extensions under ``build_name``: one build per CPU type, source and flags."""
     if "module" not in _CPP:
         try:
             # deferred: torch.utils.cpp_extension imports setuptools, needed only when the kernels are built
