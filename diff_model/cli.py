@@ -28,6 +28,7 @@ from .evaluate import MAX_EVAL_POINTS, write_report
 from .evaluate import evaluate as evaluate_predictions
 from .methods import predictor_for
 from .metrics import confidence_table
+from .stop_options import stop_rule_options
 from .train import model_from_checkpoint, resolve_device
 from .train import train as train_run
 from .uncertainty import reliability_plot, spread_radius
@@ -76,13 +77,7 @@ def main():
     help="Log validation EPE3D/Acc3D on this split after every epoch "
     "(a held-out split; reported only, never used to select).",
 )
-@click.option(
-    "--stop-when-flat",
-    type=click.IntRange(min=0),
-    default=None,
-    help="With --val-split: stop once this many epochs in a row did not lower the validation EPE3D beyond its "
-    "paired 95 % interval over the validation subjects (0: train every epoch; default: the config's).",
-)
+@stop_rule_options()
 @click.option("--device", default="auto", show_default=True, help=DEVICE_HELP)
 @click.option(
     "--amp",

@@ -121,6 +121,9 @@ class TrainConfig:
     # stop once the last this-many epochs did not lower the validation EPE3D beyond its paired 95 % interval over
     # validation subjects (intervals.flattened; needs val_split); 0: train every one of ``epochs``
     stop_when_flat: int = 0
+    # the flat test compares the mean of the last this-many epochs with the same window stop_when_flat epochs earlier
+    # (1: one epoch against one; wider: averages out a short validation set's epoch-to-epoch noise)
+    flat_window: int = 1
     noisy_prior_bin_m: float = VELOCITY_STEP_MPS / FRAME_RATE_HZ  # radial_gt_noisy: the radar's velocity bin per frame
     noisy_prior_flip_prob: float = 0.02  # radial_gt_noisy: share of points whose sign is flipped
     noisy_prior_scale_std: float = 0.05  # radial_gt_noisy: per-sample relative scale jitter
@@ -296,6 +299,7 @@ _BOUNDS = {
     "power_scale": (0.0, False),
     "val_max_samples": (1, True),
     "stop_when_flat": (0, True),
+    "flat_window": (1, True),
     "noisy_prior_bin_m": (0.0, True),
     "noisy_prior_flip_prob": (0.0, True),
     "noisy_prior_scale_std": (0.0, True),

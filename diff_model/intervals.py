@@ -190,16 +190,29 @@ def curve_intervals(log: list[dict]) -> list[dict]:
     return out
 
 
-def flattened(log: list[dict], patience: int) -> bool:
-    """Whether a training log's validation curve has flattened at its last epoch: the last
-    ``patience`` epochs lowered the validation EPE3D by an amount whose paired 95 %
-    interval over validation subjects reaches 0 or below (or raised it). False before
-    ``patience`` + 1 validated epochs, and always for ``patience`` 0."""
-    rows = [e for e in log if e.get(VAL_PER_PAIR)]
-    if patience < 1 or len(rows) <= patience:
+def flattened(log: list[dict], patience: int, window: int = 1) -> bool:
+    """Whether a training log's validation curve has flattened at its last epoch: the mean
+    per-pair validation EPE3D of the last ``window`` epochs is lower than that of the
+    ``window`` epochs ending ``patience`` epochs earlier by an amount whose paired 95 %
+    interval over validation subjects reaches 0 or below (or it is higher). ``window`` 1
+    compares the last epoch with epoch last - ``patience``; a wider window averages out
+    the epoch-to-epoch noise of a short validation set. False before ``patience`` +
+    ``window`` validated epochs, and always for ``patience`` 0."""
+    rows = [e[VAL_PER_PAIR]["model"] for e in log if e.get(VAL_PER_PAIR)]
+    if patience < 1 or len(rows) < patience + window:
         return False
-    before, now = rows[-1 - patience][VAL_PER_PAIR]["model"], rows[-1][VAL_PER_PAIR]["model"]
+    now = epoch_mean(rows[len(rows) - window :])
+    before = epoch_mean(rows[len(rows) - window - patience : len(rows) - patience])
     return paired_against({"before": before, "now": now}, "before", "now")["ci95"][0] <= 0.0
+
+
+def epoch_mean(epochs: list[list[dict]]) -> list[dict]:
+    """Per pair, the mean ``epe3d_mm`` over several epochs' per-pair rows (the same pairs)."""
+    check_same_pairs({str(j): rows for j, rows in enumerate(epochs)})
+    return [
+        {"sequence": r["sequence"], "k": r["k"], "epe3d_mm": float(np.mean([e[i]["epe3d_mm"] for e in epochs]))}
+        for i, r in enumerate(epochs[0])
+    ]
 
 
 def per_pair_columns(per_sample: dict[str, list[dict]], digits: int = 5) -> dict:

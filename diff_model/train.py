@@ -45,7 +45,15 @@ CHECKPOINT_FORMAT = 2
 CHECKPOINT_MAGIC = (b"PK\x03\x04", b"\x80")
 #: A learning rate above this (Adam) makes a diverging loss more likely than bad data.
 SUSPECT_LR = 0.1
-RESUMABLE_FIELDS = ("epochs", "log_every", "num_workers", "val_split", "val_max_samples", "stop_when_flat")
+RESUMABLE_FIELDS = (
+    "epochs",
+    "log_every",
+    "num_workers",
+    "val_split",
+    "val_max_samples",
+    "stop_when_flat",
+    "flat_window",
+)
 #: Per-epoch seeds of the data order and of the start-state noise: the config seed
 #: times a large prime plus the epoch (times another prime) keeps every (seed, epoch,
 #: rank) stream distinct; the primes are arbitrary but fixed, so runs reproduce.
@@ -614,7 +622,7 @@ def curve_flattened(run_dir: Path, cfg: TrainConfig, epoch: int) -> bool:
     if not cfg.stop_when_flat or not log_path.exists():
         return False
     log = [json.loads(x) for x in log_path.read_text().splitlines() if x.strip()]
-    return flattened([e for e in log if e.get("epoch", 0) <= epoch], cfg.stop_when_flat)
+    return flattened([e for e in log if e.get("epoch", 0) <= epoch], cfg.stop_when_flat, cfg.flat_window)
 
 
 def _flat_now(run: RunFolder, cfg: TrainConfig, epoch: int, dist: Distributed) -> bool:
@@ -627,7 +635,7 @@ def _flat_now(run: RunFolder, cfg: TrainConfig, epoch: int, dist: Distributed) -
     if flat and dist.rank == 0:
         print(
             f"validation curve flat: the last {cfg.stop_when_flat} epochs did not lower the validation EPE3D "
-            f"beyond its interval; stopping after epoch {epoch} of {cfg.epochs}"
+            f"(mean of {cfg.flat_window} epoch(s)) beyond its interval; stopping after epoch {epoch} of {cfg.epochs}"
         )
     return flat
 

@@ -23,6 +23,7 @@ import click
 from diff_model.config import CAUSAL_WINDOW, CENTRED_WINDOW, RunOptions, from_dict, load_config, temporal_fields
 from diff_model.intervals import curve_intervals, method_intervals, paired_against, per_pair_columns, per_subject_table
 from diff_model.metrics import confidence_table, segmentation_accuracy, table_ii
+from diff_model.stop_options import stop_rule_options
 from mmflow_data.errors import GuardedCommand
 from mmflow_data.files import atomic_write
 from mmflow_data.milliflow import import_milliflow
@@ -43,6 +44,7 @@ from .report_blocks import (
     against_spread,
     cumulative_epe_plot,
     curve_rows,
+    flat_window_words,
     interval_rows,
     log_axes,
     machine_info,
@@ -76,14 +78,14 @@ VARIANTS = {
 #: What changed since the previously published report, said in the report (and kept in
 #: its results.json, from which the report is rendered).
 CHANGES_NOTE = (
-    "Since the previous report (`pipelines/results/report.md` of commit 395b64c: the ablations and FLOT at 6 "
-    "epochs on 512 subjects x 9 frames, under the centred + r_hat input then the default): every two-frame "
-    "variant, DiFF with its second seed, the ablations and FLOT, is trained anew on one dataset (128 subjects x 33 "
-    "frames, 4096 pairs) with today's defaults (centred xyz), each run for up to 12 epochs and stopped once its "
-    "validation curve is flat over 2 epochs. Temporal DiFF is not in this run: its report on the same data and "
-    "the same 464 test pairs, 8 epochs, is `pipelines/results/temporal/report.md` (causal 0.54x, centred 0.47x the "
-    "Doppler prior). Every ratio carries its interval over the 16 test subjects. The test and validation subjects "
-    "are the same as before."
+    "Since the previous report (`pipelines/results/report.md` of commit 775a19f): the same runs on the same data "
+    "(128 subjects x 33 frames, 4096 pairs; centred xyz), resumed from their checkpoints under a steadier stopping "
+    "rule. Before, a run stopped once its last epoch was not lower than the epoch 2 before it beyond the interval; "
+    "that stopped DiFF after 3 epochs on a curve that went on falling (0.89x). Now it compares the mean of its last "
+    "2 epochs with the mean of the 2 before them, up to 12 epochs. Temporal DiFF is not in this run: its report "
+    "on the same data and the same 464 test pairs, 8 epochs, is `pipelines/results/temporal/report.md` (causal "
+    "0.54x, centred 0.47x the Doppler prior). Every ratio carries its interval over the 16 test subjects; the "
+    "test and validation subjects are the same as before."
 )
 #: Name prefix of the full model's extra-seed runs (reported for the spread, not in Table II).
 SEED_RUN = "DiFF seed "
@@ -100,6 +102,12 @@ BENCH_EPOCHS = 12
 #: epochs and the two-frame DiFF had not by 12 (pipelines/results/temporal, diff12), so
 #: each run trains as long as its own curve still pays, up to BENCH_EPOCHS.
 BENCH_STOP_WHEN_FLAT = 2
+#: Epochs averaged on each side of that comparison (``TrainConfig.flat_window``): epoch
+#: against epoch, 16 validation subjects' interval is wider than one or two epochs' gain
+#: and the epoch-to-epoch noise (DiFF's 5.65, 5.76, 5.46 mm over its first three epochs)
+#: stopped a curve that went on falling for 5 more (diff12: 0.84x at epoch 3, 0.76-0.78x
+#: from epoch 6); the means of two epochs against two flatten where that curve did.
+BENCH_FLAT_WINDOW = 2
 #: Validation subjects (unseen, under test/lab2/, as many as test subjects): the learning
 #: curves and the training length are measured on them, never on the test subjects.
 VAL_SCENE = "lab2"
@@ -152,7 +160,8 @@ class BenchmarkPlan:
     validation subjects), the ``variants`` trained (DiFF always, ``diff_seeds`` seeds of
     it) for up to ``epochs`` (None: the config's) from the named base ``config``, each
     stopping once ``stop_when_flat`` epochs in a row did not lower its validation EPE3D
-    beyond the validation subjects' interval (0: every epoch), the ODE-steps
+    (the mean of ``flat_window`` epochs) beyond the validation subjects' interval (0:
+    every epoch), the ODE-steps
     sweep over ``sweep_steps`` on ``sweep_samples`` test pairs, and the milliFlow-format
     section when ``with_milliflow``. ``seed`` seeds the data and every training."""
 
@@ -164,6 +173,7 @@ class BenchmarkPlan:
     diff_seeds: int = 2
     epochs: int | None = BENCH_EPOCHS
     stop_when_flat: int = BENCH_STOP_WHEN_FLAT
+    flat_window: int = BENCH_FLAT_WINDOW
     config: str = "cpu"
     sweep_samples: int = 200
     sweep_steps: tuple[int, ...] = (1, 2, 5, 10, 20)
@@ -185,7 +195,8 @@ class BenchmarkPlan:
         return (
             f"python -m pipelines.benchmark --train-subjects {self.train_subjects} --test-subjects "
             f"{self.test_subjects} --frames {self.frames} --test-frames {self.test_frames or self.frames} "
-            f"--epochs {epochs} --stop-when-flat {self.stop_when_flat} --config {self.config} "
+            f"--epochs {epochs} --stop-when-flat {self.stop_when_flat} --flat-window {self.flat_window} "
+            f"--config {self.config} "
             f"--diff-seeds {self.diff_seeds} --variants "
             f"{shlex.quote(','.join(trained))} --seed {self.seed}" + ("" if self.with_milliflow else " --no-milliflow")
         )
@@ -219,14 +230,7 @@ PLAN = BenchmarkPlan()
     help="Seeds of the full DiFF model: the ablations are judged against their spread.",
 )
 @click.option("--epochs", type=int, default=PLAN.epochs, show_default=True, help="Epochs of every trained method.")
-@click.option(
-    "--stop-when-flat",
-    type=click.IntRange(min=0),
-    default=PLAN.stop_when_flat,
-    show_default=True,
-    help="Stop each run once this many epochs in a row did not lower its validation EPE3D beyond the interval "
-    "(0: train every epoch).",
-)
+@stop_rule_options(PLAN.stop_when_flat, PLAN.flat_window)
 @click.option("--config", default=PLAN.config, show_default=True, help="Base training config (cpu; paper with --full).")
 @click.option("--full", is_flag=True, help="The paper config and its 200 epochs (GPU hours, not CPU).")
 @click.option(
@@ -271,6 +275,7 @@ def run_benchmark(out: Path, plan: BenchmarkPlan = PLAN, publish: Path | None = 
         val_split="val",
         val_max_samples=LOG_VAL_SAMPLES,
         stop_when_flat=plan.stop_when_flat,
+        flat_window=plan.flat_window,
     )
     runs = training_plan(plan.variants, plan.diff_seeds, plan.seed)
     trained, configs, train_logs = train_variants(out, shards, base, runs, progress)
@@ -921,8 +926,8 @@ def _header_rows(command: str, base, res: dict) -> list[str]:
             f"{base.epochs} epochs"
             if not base.stop_when_flat
             else f"up to {base.epochs} epochs, each stopping once {base.stop_when_flat} epochs in a row did not "
-            "lower its validation EPE3D beyond its paired 95 % interval over the validation subjects (the epochs "
-            "each ran are its learning curve's)"
+            f"lower its validation EPE3D{flat_window_words(base.stop_when_flat, base.flat_window)} beyond its paired "
+            "95 % interval over the validation subjects (the epochs each ran are its learning curve's)"
         )
         + f", batch size {base.batch_size}, N = {base.n_points}. DiFF variants start from the "
         "measured Doppler prior at test time (the w/o-prior ablation from Gaussian noise).",

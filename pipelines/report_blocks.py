@@ -304,6 +304,14 @@ def curve_rows(name: str, curve: list[dict], config: dict | None = None) -> list
     return md + ["", curve_verdict(curve, config or {})]
 
 
+def flat_window_words(patience: int, window: int) -> str:
+    """How the flat test (``intervals.flattened``) averages epochs, in words ('' for one
+    epoch against one)."""
+    if window == 1:
+        return ""
+    return f" (the mean of its last {window} epochs against that of the {window} ending {patience} epochs earlier)"
+
+
 def curve_verdict(curve: list[dict], config: dict) -> str:
     """One sentence on a learning curve: still falling at its end, flat from an epoch on,
     or worse from an epoch on (the gain's interval wholly below 0)."""
@@ -317,9 +325,16 @@ def curve_verdict(curve: list[dict], config: dict) -> str:
         schedule, patience = config.get("epochs"), config.get("stop_when_flat")
         if not schedule or not patience or last >= schedule:
             return still
+        w = config.get("flat_window", 1)
+        compared = (
+            f"epoch {last} against epoch {last - patience}"
+            if w == 1
+            else f"the mean of epochs {last - w + 1}-{last} against that of epochs {last - patience - w + 1}-"
+            f"{last - patience}"
+        )
         return (
             f"The run stopped after epoch {last} of up to {schedule}: its last {patience} epochs together did not "
-            f"lower the validation EPE3D beyond the interval (epoch {last} against epoch {last - patience}). {still} "
+            f"lower the validation EPE3D beyond the interval ({compared}). {still} "
             "A gain of one epoch or two is smaller than the validation subjects' spread resolves here, so the rule "
             "stopped a curve that was still falling."
         )

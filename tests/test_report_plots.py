@@ -45,3 +45,6 @@ def test_the_curve_verdict_tells_flat_worse_and_stopped_while_falling_apart():
     stopped = report.curve_verdict(falling, {"epochs": 12, "stop_when_flat": 2})
     assert "stopped after epoch 3 of up to 12" in stopped and "epoch 3 against epoch 1" in stopped
     assert "may still pay" in stopped
+    falling4 = falling[:2] + [row(3, 0.2, 0.1, 0.3), row(4, 0.0, 0.0, 0.0)]
+    windowed = report.curve_verdict(falling4, {"epochs": 12, "stop_when_flat": 2, "flat_window": 2})
+    assert "the mean of epochs 3-4 against that of epochs 1-2" in windowed

@@ -4,13 +4,14 @@ the CPU), run extension, the sample-based schedule, mixed precision, kernels' me
 import json
 from dataclasses import replace
 
+import numpy as np
 import pytest
 import torch
 
 from diff_model import kan
 from diff_model import train as tr
 from diff_model.config import CONFIGS, ConfigError, RunOptions, validate
-from diff_model.intervals import VAL_PER_PAIR, flattened
+from diff_model.intervals import VAL_PER_PAIR, epoch_mean, flattened
 
 TINY = replace(CONFIGS["tiny"], max_train_samples=8)
 
@@ -153,6 +154,23 @@ def test_a_curve_is_flat_when_the_last_epochs_gain_holds_zero():
     mixed = falling[:2] + [[5.0, 5.2, 6.5, 6.4, 5.9, 6.2]]  # one subject better, one worse: within the spread
     assert flattened(_log(mixed), 1) and not flattened(_log(mixed), 2)
     assert not flattened(_log(falling[:1]), 1) and not flattened(_log(mixed), 0)  # too few epochs; off
+
+
+def test_a_wider_window_averages_out_one_noisy_epoch():
+    # falling by 1 mm an epoch on every pair, except a lucky epoch 2 that dipped 2 mm further
+    base = np.array([9.0, 9.1, 8.9, 9.0, 9.2, 8.8])
+    noisy = [list(base - e - (2.0 if e == 1 else 0.0)) for e in range(4)]
+    assert flattened(_log(noisy), 2)  # epoch 4 against the lucky epoch 2: reads as flat
+    assert not flattened(_log(noisy), 2, window=2)  # epochs 3-4 against 1-2: still falling
+    # and the other way: a flat curve whose epoch 3 was bad for subject c reads as flat only on the means
+    bad_c = [list(base)] * 2 + [list(base + [0, 0, 0, 0, 2.0, 2.0]), list(base - 0.5)]
+    assert not flattened(_log(bad_c), 2) and flattened(_log(bad_c), 2, window=2)
+    assert not flattened(_log(noisy[:3]), 2, window=2)  # too few epochs: needs patience + window
+    # the window mean against its own brute force: epochs 3-4 against 1-2, pair by pair
+    flat = [list(base)] * 2 + [list(base + [0.4, -0.4, 0.3, -0.3, 0.2, -0.2])] * 2
+    assert flattened(_log(flat), 2, window=2)
+    pairs = [r["epe3d_mm"] for r in epoch_mean([_log(noisy)[e][VAL_PER_PAIR]["model"] for e in (2, 3)])]
+    assert np.allclose(pairs, (np.array(noisy[2]) + np.array(noisy[3])) / 2)
 
 
 @pytest.mark.slow
