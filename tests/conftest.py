@@ -1,5 +1,6 @@
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -52,6 +53,16 @@ def shard_dir(synth_root, tmp_path_factory):
 
     out = tmp_path_factory.mktemp("shards") / "shards"
     prepare(synth_root, out, PrepareConfig(), progress=False)
+    return out
+
+
+@pytest.fixture
+def own_shards(shard_dir, tmp_path):
+    """A test's own copy of ``shard_dir``, to damage or prepare again: the files that
+    ``prepare`` writes from ``synth_root`` (deterministic), copied in milliseconds where
+    preparing them again takes about 2 s."""
+    out = tmp_path / "shards"
+    shutil.copytree(shard_dir, out)
     return out
 
 

@@ -49,13 +49,6 @@ def run_dir(shard_dir, tmp_path_factory):
     return out
 
 
-@pytest.fixture
-def own_shards(synth_root, tmp_path):
-    out = tmp_path / "shards"
-    prepare(synth_root, out, PrepareConfig(), progress=False)
-    return out
-
-
 # ----------------------------------------------------------------------------- unsafe
 class Payload:
     """Pickles to a call that creates a marker file when unpickled."""

@@ -18,16 +18,14 @@ from mmflow_data.cli import main as mm
 from mmflow_data.errors import UserError
 from mmflow_data.export import MILLIFLOW_LABEL_OF, PARTITIONS, TO_OSF_AXES, ExportConfig, carve_val, export
 from mmflow_data.milliflow import LABEL_NAMES, import_milliflow, sample_index
-from mmflow_data.prepare import PrepareConfig, prepare
 from mmflow_data.shards import ALL_FIELDS, FRAME_TABLE, SCHEMA_VERSION, ShardDataset, read_attrs
 from mmflow_data.skeleton import COARSE_NAMES
 
 
 @pytest.fixture
-def shards_with_invalid(synth_root, tmp_path):
+def shards_with_invalid(own_shards):
     """Shards in which some points of train/sequence_0 have no valid ground truth."""
-    out = tmp_path / "shards"
-    prepare(synth_root, out, PrepareConfig(), progress=False)
+    out = own_shards
     with h5py.File(out / "train" / "train" / "sequence_0.h5", "r+") as f:
         valid = f["flow_valid"][:]
         valid[::5] = False

@@ -6,8 +6,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 REPO = Path(__file__).resolve().parents[1]
 PACKAGES = ("mmflow_data", "diff_model", "pipelines")
 #: Modules that take seconds to import; the data CLI and the report renderer leave them out.
@@ -120,8 +118,21 @@ def test_every_function_level_import_says_why():
     assert not bad, f"function-level imports without a '# deferred:' reason: {bad}"
 
 
-@pytest.mark.parametrize("module", ["mmflow_data.cli", "pipelines.report"])
-def test_light_entry_points_import_no_heavy_module(module):
-    code = f"import sys, {module}; print(' '.join(m for m in {HEAVY!r} if m in sys.modules))"
+#: The entry points that must stay light: the data CLI and the report renderer.
+LIGHT_ENTRY_POINTS = ("mmflow_data.cli", "pipelines.report")
+
+
+def test_light_entry_points_import_no_heavy_module():
+    # one fresh interpreter imports them in turn and names, after each, the heavy modules loaded so far: the first
+    # entry point that loads one is the one named (a second interpreter per entry point costs 3-6 s for the same)
+    code = (
+        "import importlib, sys\n"
+        f"for m in {LIGHT_ENTRY_POINTS!r}:\n"
+        "    importlib.import_module(m)\n"
+        f"    print(m + ':' + ' '.join(h for h in {HEAVY!r} if h in sys.modules))\n"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True)
-    assert out.stdout.strip() == "", f"importing {module} loads {out.stdout.strip()}"
+    loaded = dict(line.split(":", 1) for line in out.stdout.splitlines())
+    assert list(loaded) == list(LIGHT_ENTRY_POINTS)
+    for module in LIGHT_ENTRY_POINTS:
+        assert loaded[module] == "", f"importing {module} loads {loaded[module]}"

@@ -34,9 +34,10 @@ from mmflow_data.synth.write import MODEL_FILE
 
 
 @pytest.fixture(scope="module")
-def shards(synth_root, tmp_path_factory):
+def shards(shard_dir, tmp_path_factory):
+    """This module's copy of the session's shards (``conftest.own_shards``, once per module)."""
     out = tmp_path_factory.mktemp("shards") / "out"
-    prepare(synth_root, out, PrepareConfig(), progress=False)
+    shutil.copytree(shard_dir, out)
     return out
 
 

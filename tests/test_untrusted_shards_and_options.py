@@ -25,13 +25,6 @@ from tests.test_faults import one_line_error
 TINY = replace(CONFIGS["tiny"], epochs=1, max_train_samples=4)
 
 
-@pytest.fixture
-def own_shards(synth_root, tmp_path):
-    out = tmp_path / "shards"
-    prepare(synth_root, out, PrepareConfig(), progress=False)
-    return out
-
-
 def _replace(shard: Path, name: str, data) -> None:
     with h5py.File(shard, "r+") as f:
         attrs = dict(f[name].attrs)
