@@ -4,14 +4,18 @@ calibrated against the ground truth.
 
 Nominal coverage: for an isotropic 3D Gaussian error with per-axis standard deviation s,
 |e| / s follows the chi distribution with 3 degrees of freedom, so a ball of radius k s
-holds the truth with probability chi3.cdf(k): 19.9 % at k = 1 and 73.9 % at k = 2. The
-spread's radius here is that s, the root mean of the three per-axis variances.
+holds the truth with probability chi3.cdf(k) = P(3/2, k^2 / 2), the regularised lower
+incomplete gamma function: 19.9 % at k = 1 and 73.9 % at k = 2. The spread's radius here
+is that s, the root mean of the three per-axis variances.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import chi, rankdata
+
+# scipy.special, not scipy.stats: every evaluation imports this module, and scipy.stats
+# takes 1-2.5 s to import where scipy.special is already loaded (by scipy.spatial)
+from scipy.special import gammainc, gammaincinv
 
 from mmflow_data.files import atomic_write
 from mmflow_data.inspection import pyplot  # matplotlib only where a plot is asked for
@@ -40,7 +44,13 @@ def spread(flows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def nominal_coverage(k_sigma) -> np.ndarray:
     """The share of an isotropic 3D Gaussian inside k standard deviations: chi3.cdf(k)."""
-    return chi(3).cdf(np.asarray(k_sigma, np.float64))
+    return gammainc(1.5, np.asarray(k_sigma, np.float64) ** 2 / 2.0)
+
+
+def chi3_median() -> float:
+    """The median of the chi distribution with 3 degrees of freedom (1.538): the k at
+    which P(3/2, k^2 / 2) = 1/2."""
+    return float(np.sqrt(2.0 * gammaincinv(1.5, 0.5)))
 
 
 def coverage(errors_m: np.ndarray, radius_m: np.ndarray, k_sigma, scale: float = 1.0) -> np.ndarray:
@@ -58,7 +68,7 @@ def calibration_scale(errors_m: np.ndarray, radius_m: np.ndarray) -> float:
     ok = r > 0
     if not ok.any():
         raise ValueError("every spread is zero: nothing to scale (K = 1, or sigma = 0)")
-    return float(np.median(np.asarray(errors_m, np.float64)[ok] / r[ok]) / chi(3).median())
+    return float(np.median(np.asarray(errors_m, np.float64)[ok] / r[ok]) / chi3_median())
 
 
 def auroc(scores: np.ndarray, positives: np.ndarray) -> float | None:
@@ -69,8 +79,10 @@ def auroc(scores: np.ndarray, positives: np.ndarray) -> float | None:
     n_pos, n_neg = int(y.sum()), int((~y).sum())
     if n_pos == 0 or n_neg == 0:
         return None
-    ranks = rankdata(s)
-    return float((ranks[y].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+    neg = np.sort(s[~y])
+    below = np.searchsorted(neg, s[y], side="left")  # negatives each positive outranks
+    ties = np.searchsorted(neg, s[y], side="right") - below  # and those it ties, counted half
+    return float((below.sum() + 0.5 * ties.sum()) / (n_pos * n_neg))
 
 
 def fails_strict(errors_m: np.ndarray, truth: np.ndarray) -> np.ndarray:

@@ -12,7 +12,15 @@ from diff_model.config import CONFIGS, RunOptions
 from diff_model.evaluate import evaluate
 from diff_model.methods import predictor_for
 from diff_model.train import model_from_checkpoint, train
-from diff_model.uncertainty import auroc, calibration_scale, coverage, nominal_coverage, spread, uncertainty_summary
+from diff_model.uncertainty import (
+    auroc,
+    calibration_scale,
+    chi3_median,
+    coverage,
+    nominal_coverage,
+    spread,
+    uncertainty_summary,
+)
 from tests.conftest import eval_args
 
 
@@ -23,6 +31,7 @@ def test_a_true_gaussian_spread_is_calibrated():
     got = coverage(errors, s, [1.0, 2.0])
     assert np.allclose(got, nominal_coverage([1.0, 2.0]), atol=0.01)
     assert nominal_coverage(1.0) == pytest.approx(0.1987, abs=1e-3)
+    assert nominal_coverage(2.0) == pytest.approx(0.7385, abs=1e-3) and chi3_median() == pytest.approx(1.5382, abs=1e-4)
     # too small a spread by 3x: the fitted factor finds the 3 back
     assert calibration_scale(errors, s / 3) == pytest.approx(3.0, rel=0.03)
 
