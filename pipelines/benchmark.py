@@ -79,13 +79,12 @@ VARIANTS = {
 #: its results.json, from which the report is rendered).
 CHANGES_NOTE = (
     "Since the previous report (`pipelines/results/report.md` of commit 775a19f): the same runs on the same data "
-    "(128 subjects x 33 frames, 4096 pairs; centred xyz), resumed from their checkpoints under a steadier stopping "
-    "rule. Before, a run stopped once its last epoch was not lower than the epoch 2 before it beyond the interval; "
-    "that stopped DiFF after 3 epochs on a curve that went on falling (0.89x). Now it compares the mean of its last "
-    "2 epochs with the mean of the 2 before them, up to 12 epochs. Temporal DiFF is not in this run: its report "
-    "on the same data and the same 464 test pairs, 8 epochs, is `pipelines/results/temporal/report.md` (causal "
-    "0.54x, centred 0.47x the Doppler prior). Every ratio carries its interval over the 16 test subjects; the "
-    "test and validation subjects are the same as before."
+    "(128 subjects x 33 frames, 4096 pairs; centred xyz), resumed from their checkpoints and trained to the end of "
+    "their 12-epoch cosine schedule. Before, each run stopped once its last epoch was not lower than the epoch 2 "
+    "before it beyond the interval; that stopped DiFF after 3 epochs on a curve that went on falling (0.89x). "
+    "Temporal DiFF is not in this run: its report on the same data and the same 464 test pairs, 8 epochs, is "
+    "`pipelines/results/temporal/report.md` (causal 0.54x, centred 0.47x the Doppler prior). Every ratio carries "
+    "its interval over the 16 test subjects; the test and validation subjects are the same as before."
 )
 #: Name prefix of the full model's extra-seed runs (reported for the spread, not in Table II).
 SEED_RUN = "DiFF seed "
@@ -98,15 +97,17 @@ BENCH_TRAIN_SUBJECTS, BENCH_TRAIN_FRAMES = 128, 33
 BENCH_TEST_SUBJECTS, BENCH_TEST_FRAMES = 16, 30
 BENCH_EPOCHS = 12
 #: Epochs in a row that must lower a run's validation EPE3D beyond its interval for it to
-#: go on (``TrainConfig.stop_when_flat``): the temporal models flattened after 6-7 of 8
-#: epochs and the two-frame DiFF had not by 12 (pipelines/results/temporal, diff12), so
-#: each run trains as long as its own curve still pays, up to BENCH_EPOCHS.
-BENCH_STOP_WHEN_FLAT = 2
-#: Epochs averaged on each side of that comparison (``TrainConfig.flat_window``): epoch
-#: against epoch, 16 validation subjects' interval is wider than one or two epochs' gain
-#: and the epoch-to-epoch noise (DiFF's 5.65, 5.76, 5.46 mm over its first three epochs)
-#: stopped a curve that went on falling for 5 more (diff12: 0.84x at epoch 3, 0.76-0.78x
-#: from epoch 6); the means of two epochs against two flatten where that curve did.
+#: go on (``TrainConfig.stop_when_flat``); 0: every run trains the BENCH_EPOCHS of its
+#: cosine schedule and its learning curve says from which epoch on the rest did not pay.
+#: A stop before the schedule ends cuts it while the learning rate is still high: on this
+#: data, with 16 validation subjects, DiFF's validation EPE3D moved by up to 0.46 mm from
+#: one epoch to the next, and both rules tried stopped a curve whose last epoch was still
+#: lower than every earlier one beyond the interval (epoch 3 against 1: stopped after 3;
+#: the mean of 5-6 against 3-4: stopped after 6). The 12-epoch curves of diff12 and of
+#: the temporal benchmark's DiFF flattened from epoch 6-7 on.
+BENCH_STOP_WHEN_FLAT = 0
+#: Epochs averaged on each side of that comparison when it is on (``TrainConfig.flat_window``):
+#: one epoch against one reads the noise above as a flat curve.
 BENCH_FLAT_WINDOW = 2
 #: Validation subjects (unseen, under test/lab2/, as many as test subjects): the learning
 #: curves and the training length are measured on them, never on the test subjects.

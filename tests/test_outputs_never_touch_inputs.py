@@ -2,8 +2,8 @@
 whatever the flags; each refusal is one line naming both paths, and the input's bytes are
 unchanged afterwards."""
 
-import hashlib
 import shutil
+import zlib
 from dataclasses import replace
 from pathlib import Path
 
@@ -20,13 +20,13 @@ from tests.test_faults import one_line_error
 TINY = replace(CONFIGS["tiny"], epochs=1, max_train_samples=4)
 
 
-def digest(path: Path) -> str:
-    """A hash of a file, or of every file under a folder (names and bytes)."""
-    h = hashlib.sha256()
-    for f in sorted([path] if path.is_file() else (p for p in path.rglob("*") if p.is_file())):
-        h.update(str(f.relative_to(path.parent)).encode())
-        h.update(f.read_bytes())
-    return h.hexdigest()
+def digest(path: Path) -> list[tuple[str, int, int]]:
+    """Each file under a folder (or the file itself): its name, size and CRC-32 of its
+    bytes. It catches any change a command could make by mistake; CRC-32 rather than a
+    cryptographic hash, since a raw root holds the 227 MB body model and sha256 read it
+    3.5x slower."""
+    files = sorted([path] if path.is_file() else (p for p in path.rglob("*") if p.is_file()))
+    return [(str(f.relative_to(path.parent)), f.stat().st_size, zlib.crc32(f.read_bytes())) for f in files]
 
 
 @pytest.fixture
