@@ -14,7 +14,16 @@ from mmflow_data.files import OutputError
 from mmflow_data.mmbody import MmBodyRoot
 from mmflow_data.synth import SynthConfig, synthesize
 from mmflow_data.synth.body import load_smplx
-from mmflow_data.synth.radar import POWER_STEP_DB, RANGE_STEP_M, REAL_FRAME, U_STEP, VELOCITY_STEP_MPS, W_STEP
+from mmflow_data.synth.radar import (
+    POWER_STEP_DB,
+    RANGE_STEP_M,
+    REAL_FRAME,
+    U_STEP,
+    VELOCITY_STEP_MPS,
+    W_STEP,
+    box_mesh,
+    concatenate_meshes,
+)
 from mmflow_data.synth.write import MODEL_FILE
 
 
@@ -192,3 +201,18 @@ def test_real_frame_numbers_follow_the_reference_file():
     assert f"occupy only {REAL_FRAME['occupied_angle_cells']} distinct (u, w) cells" in text
     assert f"{REAL_FRAME['power_min_db']} .. {REAL_FRAME['power_max_db']}" in text
     assert "left / right shin | **0 / 0**" in text and "left / right foot | **0 / 0**" in text
+
+
+def test_a_box_mesh_is_closed_its_corners_exact_and_its_normals_out():
+    size, centre = np.array([2.0, 0.1, 3.5]), np.array([-1.0, 4.0, 0.25])
+    v, f = box_mesh(size, centre)
+    corners = {tuple(centre + (np.array(s) * 2 - 1) * size / 2) for s in np.ndindex(2, 2, 2)}
+    assert {tuple(x) for x in v} == corners and len(v) == 8 and f.shape == (12, 3)
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    assert all(n == 2 for n in np.unique(edges, axis=0, return_counts=True)[1])  # every edge has two triangles
+    normal = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    assert np.all(np.einsum("fc,fc->f", normal, v[f].mean(axis=1) - centre) > 0)  # wound outwards
+    both_v, both_f = concatenate_meshes([(v, f), box_mesh(size, centre + 10.0)])
+    assert (
+        both_v.shape == (16, 3) and np.array_equal(both_f[12:], f + 8) and np.allclose(both_v[both_f[12:]], v[f] + 10)
+    )

@@ -129,43 +129,56 @@ def quantise_velocity(v: np.ndarray) -> np.ndarray:
     return np.where(q == 0.0, -0.0, q)
 
 
-def _occluder(subject_xy: np.ndarray, floor_z: float):
-    """The static obstacle of lower_body='occluded' (a trimesh box), closer than the
-    minimum range so that it blocks rays but is never itself reported."""
-    # deferred: loads trimesh (2.7 s to import), which mmflow's other commands do not need
-    import trimesh
+#: A unit cube's corners (x slowest, z fastest) and its 12 triangles, wound so that their
+#: normals point out: trimesh's box, whose meshes this module built before (the same
+#: vertex and face order keeps every synthetic frame bit for bit as it was).
+UNIT_BOX_CORNERS = np.array(
+    [[0, 0, 0], [0, 0, 1], [0, 1, 0], [0, 1, 1], [1, 0, 0], [1, 0, 1], [1, 1, 0], [1, 1, 1]], np.float64
+)
+UNIT_BOX_FACES = np.array(
+    [[1, 3, 0], [4, 1, 0], [0, 3, 2], [2, 4, 0], [1, 7, 3], [5, 1, 4], [5, 7, 1], [3, 7, 2], [6, 4, 2], [2, 7, 6],
+     [6, 5, 4], [7, 5, 6]],
+    np.int64,
+)  # fmt: skip
 
+
+def box_mesh(size_m, centre_m) -> tuple[np.ndarray, np.ndarray]:
+    """An axis-aligned box of edge lengths ``size_m`` (3,) about ``centre_m`` (3,): its
+    vertices (8, 3) and triangles (12, 3)."""
+    return (UNIT_BOX_CORNERS - 0.5) * np.asarray(size_m, np.float64) + np.asarray(centre_m, np.float64), UNIT_BOX_FACES
+
+
+def concatenate_meshes(meshes: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """One mesh of several (vertices, faces): vertices stacked in order, each mesh's face
+    indices offset by the vertices before it."""
+    offsets = np.cumsum([0] + [len(v) for v, _ in meshes[:-1]])
+    return np.concatenate([v for v, _ in meshes]), np.concatenate([f + o for (_, f), o in zip(meshes, offsets)])
+
+
+def _occluder(subject_xy: np.ndarray, floor_z: float) -> tuple[np.ndarray, np.ndarray]:
+    """The static obstacle of lower_body='occluded' (a box), closer than the minimum range
+    so that it blocks rays but is never itself reported."""
     y = min(OCCLUDER_DISTANCE_SHARE * subject_xy[1], RANGE_LIMITS_M[0] - 0.3)
     top = OCCLUDED_BELOW_Z_M * y / subject_xy[1]
     size = [2 * OCCLUDER_HALF_WIDTH_M * y / subject_xy[1] + 0.2, 0.05, top - floor_z]
     centre = [subject_xy[0] * y / subject_xy[1], y, (top + floor_z) / 2]
-    return trimesh.creation.box(size, trimesh.transformations.translation_matrix(centre))
+    return box_mesh(size, centre)
 
 
 def _room_mesh(rng: np.random.Generator, subject_xy: np.ndarray, lower_body: str = "visible"):
-    # deferred: loads trimesh (2.7 s to import), which mmflow's other commands do not need
-    import trimesh
-
+    """The room's vertices (V, 3) float32, triangles (F, 3) uint32 and floor height (m):
+    floor, back wall, side walls, ceiling, 3-5 pieces of furniture away from the subject
+    and, for lower_body='occluded', the occluder."""
     floor_z = -rng.uniform(0.9, 1.2)
     back = rng.uniform(8.0, 12.0)
     side = rng.uniform(3.5, 6.0)
     ceil = rng.uniform(1.6, 2.2)
     boxes = [
-        trimesh.creation.box(
-            [2 * side, back, 0.05], trimesh.transformations.translation_matrix([0, back / 2, floor_z - 0.025])
-        ),
-        trimesh.creation.box(
-            [2 * side, 0.1, ceil - floor_z], trimesh.transformations.translation_matrix([0, back, (ceil + floor_z) / 2])
-        ),
-        trimesh.creation.box(
-            [0.1, back, ceil - floor_z],
-            trimesh.transformations.translation_matrix([-side, back / 2, (ceil + floor_z) / 2]),
-        ),
-        trimesh.creation.box(
-            [0.1, back, ceil - floor_z],
-            trimesh.transformations.translation_matrix([side, back / 2, (ceil + floor_z) / 2]),
-        ),
-        trimesh.creation.box([2 * side, back, 0.05], trimesh.transformations.translation_matrix([0, back / 2, ceil])),
+        box_mesh([2 * side, back, 0.05], [0, back / 2, floor_z - 0.025]),
+        box_mesh([2 * side, 0.1, ceil - floor_z], [0, back, (ceil + floor_z) / 2]),
+        box_mesh([0.1, back, ceil - floor_z], [-side, back / 2, (ceil + floor_z) / 2]),
+        box_mesh([0.1, back, ceil - floor_z], [side, back / 2, (ceil + floor_z) / 2]),
+        box_mesh([2 * side, back, 0.05], [0, back / 2, ceil]),
     ]
     n_furniture = int(rng.integers(3, 6))
     placed = 0
@@ -174,13 +187,12 @@ def _room_mesh(rng: np.random.Generator, subject_xy: np.ndarray, lower_body: str
         if np.hypot(x - subject_xy[0], y - subject_xy[1]) < 1.5:
             continue
         size = rng.uniform([0.4, 0.4, 0.4], [1.2, 1.0, 1.2])
-        centre = [x, y, floor_z + size[2] / 2]
-        boxes.append(trimesh.creation.box(size, trimesh.transformations.translation_matrix(centre)))
+        boxes.append(box_mesh(size, [x, y, floor_z + size[2] / 2]))
         placed += 1
     if lower_body == "occluded":
         boxes.append(_occluder(subject_xy, floor_z))
-    room = trimesh.util.concatenate(boxes)
-    return np.asarray(room.vertices, np.float32), np.asarray(room.faces, np.uint32), floor_z
+    vertices, faces = concatenate_meshes(boxes)
+    return vertices.astype(np.float32), faces.astype(np.uint32), floor_z
 
 
 class RadarSimulator:
