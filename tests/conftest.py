@@ -3,6 +3,7 @@ import os
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,6 +17,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "2")
 os.environ.setdefault("MMFLOW_KERNELS", "eager")
 
 from mmflow_data.synth import SynthConfig, synthesize  # noqa: E402
+from mmflow_data.synth.write import MODEL_FILE  # noqa: E402
 
 SMALL = SynthConfig(train_sequences=2, test_scenes=("lab1",), test_sequences=1, frames=8, seed=3)
 
@@ -54,6 +56,19 @@ def shard_dir(synth_root, tmp_path_factory):
     out = tmp_path_factory.mktemp("shards") / "shards"
     prepare(synth_root, out, PrepareConfig(), progress=False)
     return out
+
+
+def copy_raw_root(src: Path, dst: Path) -> Path:
+    """A copy of a synthetic raw root whose 227 MB body model is a hard link to the
+    original, the rest copied: a test that digests the copy still sees any change a
+    command makes to the model's bytes, and a run writes 0.9 GB less (and deletes it)."""
+    model = (Path(src) / MODEL_FILE).resolve()
+
+    def link_the_model(a, b):
+        return os.link(a, b) if Path(a).resolve() == model else shutil.copy2(a, b)
+
+    shutil.copytree(src, dst, copy_function=link_the_model)
+    return dst
 
 
 @pytest.fixture

@@ -14,7 +14,7 @@ from diff_model.cli import main as dm
 from diff_model.config import CONFIGS, RunOptions
 from diff_model.train import train
 from mmflow_data.cli import main as mm
-from tests.conftest import predict_args
+from tests.conftest import copy_raw_root, predict_args
 from tests.test_faults import one_line_error
 
 TINY = replace(CONFIGS["tiny"], epochs=1, max_train_samples=4)
@@ -32,7 +32,7 @@ def digest(path: Path) -> list[tuple[str, int, int]]:
 @pytest.fixture
 def copied(shard_dir, synth_root, tmp_path):
     """A raw root and its shards side by side in a folder P of this test's own."""
-    shutil.copytree(synth_root, tmp_path / "P" / "raw")
+    copy_raw_root(synth_root, tmp_path / "P" / "raw")
     mm_run = CliRunner().invoke(mm, ["prepare", str(tmp_path / "P" / "raw"), str(tmp_path / "P" / "shards")])
     assert mm_run.exit_code == 0, mm_run.output
     return tmp_path / "P"
@@ -57,7 +57,7 @@ def test_prepare_never_writes_into_a_raw_root_named_like_a_split(synth_root, tmp
     )
     split = tmp_path / "split.json"
     split.write_text('{"train/sequence_0": "raw", "train/sequence_1": "raw"}')
-    shutil.copytree(synth_root, tmp_path / "Q" / "raw")
+    copy_raw_root(synth_root, tmp_path / "Q" / "raw")
     one_line_error(
         CliRunner().invoke(mm, ["prepare", str(tmp_path / "Q" / "raw"), str(tmp_path / "Q"), "--split", str(split)]),
         "holds the input",

@@ -19,7 +19,7 @@ from diff_model.train import train
 from mmflow_data.cli import main as mm
 from mmflow_data.prepare import PrepareConfig, prepare
 from mmflow_data.shards import ALL_FIELDS, PART_FIELDS, ShardDataset
-from tests.conftest import predict_args, torchrun_train
+from tests.conftest import copy_raw_root, predict_args, torchrun_train
 from tests.test_faults import one_line_error
 
 TINY = replace(CONFIGS["tiny"], epochs=1, max_train_samples=4)
@@ -216,8 +216,7 @@ def test_stats_fidelity_pairs_below_zero(shard_dir):
 
 
 def test_export_refuses_raw_rows_that_changed_since_prepare(synth_root, tmp_path):
-    raw = tmp_path / "raw"
-    shutil.copytree(synth_root, raw)
+    raw = copy_raw_root(synth_root, tmp_path / "raw")
     out = tmp_path / "shards"
     prepare(raw, out, PrepareConfig(), progress=False)
     f = raw / "train" / "sequence_0" / "radar" / "frame_0.npy"
