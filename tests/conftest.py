@@ -8,25 +8,26 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mmflow_data import skeleton as sk
-from mmflow_data.annotate import skeleton_crop
-from mmflow_data.prepare import PrepareConfig, prepare
-
 os.environ.setdefault("OMP_NUM_THREADS", "2")
 # tiny test tensors: the eager rational kernel; the compiled one is tested explicitly
 os.environ.setdefault("MMFLOW_KERNELS", "eager")
 
-from mmflow_data.synth import SynthConfig, synthesize  # noqa: E402
-from mmflow_data.synth.write import MODEL_FILE  # noqa: E402
-
-SMALL = SynthConfig(train_sequences=2, test_scenes=("lab1",), test_sequences=1, frames=8, seed=3)
+#: The small synthetic root's config (``mmflow_data.synth.SynthConfig`` fields): 2 train and
+#: 1 test sequence of 8 frames.
+SMALL = dict(train_sequences=2, test_scenes=("lab1",), test_sequences=1, frames=8, seed=3)
+#: Why the data side is imported inside the fixtures and helpers below: pytest-xdist's
+#: controller imports this file too and runs no test; at module level, mmflow_data's
+#: imports (scipy.spatial among them) cost it 1-2 s before it starts the workers.
 
 
 @pytest.fixture(scope="session")
 def synth_root(tmp_path_factory):
     """A small synthetic mmBody root shared by the tests (read-only by convention)."""
+    # deferred: the data side, not imported by the xdist controller (SMALL's note)
+    from mmflow_data.synth import SynthConfig, synthesize
+
     root = tmp_path_factory.mktemp("synth") / "raw"
-    synthesize(root, SMALL, progress=False)
+    synthesize(root, SynthConfig(**SMALL), progress=False)
     return root
 
 
@@ -53,6 +54,9 @@ def write_frame(seq_dir, k, n_points=50, rng=None, vertices=None, joints=None, p
 def shard_dir(synth_root, tmp_path_factory):
     """Shards of the small synthetic root (read-only by convention)."""
 
+    # deferred: the data side, not imported by the xdist controller (SMALL's note)
+    from mmflow_data.prepare import PrepareConfig, prepare
+
     out = tmp_path_factory.mktemp("shards") / "shards"
     prepare(synth_root, out, PrepareConfig(), progress=False)
     return out
@@ -62,6 +66,9 @@ def copy_raw_root(src: Path, dst: Path) -> Path:
     """A copy of a synthetic raw root whose 227 MB body model is a hard link to the
     original, the rest copied: a test that digests the copy still sees any change a
     command makes to the model's bytes, and a run writes 0.9 GB less (and deletes it)."""
+    # deferred: the data side, not imported by the xdist controller (SMALL's note)
+    from mmflow_data.synth.write import MODEL_FILE
+
     model = (Path(src) / MODEL_FILE).resolve()
 
     def link_the_model(a, b):
@@ -85,6 +92,9 @@ def forward_kinematics(local_pose, rest_joints, pelvis_world):
     """Posed joints (55, 3) and global rotations (55, 3, 3) of a rest skeleton (55, 3)
     under local axis-angle poses (55, 3), the pelvis placed at pelvis_world (3,)."""
 
+    # deferred: the data side, not imported by the xdist controller (SMALL's note)
+    from mmflow_data import skeleton as sk
+
     R = sk.global_rotations(local_pose)
     rest = np.asarray(rest_joints, dtype=np.float64)
     J = np.empty_like(rest)
@@ -102,6 +112,8 @@ def apply_transform(T, points):
 
 def crop_mask(points, joints, radius_m=0.15):
     """Mask (N,) of the skeleton crop (the rows ``skeleton_crop`` keeps)."""
+    # deferred: the data side, not imported by the xdist controller (SMALL's note)
+    from mmflow_data.annotate import skeleton_crop
 
     mask = np.zeros(len(points), bool)
     mask[skeleton_crop(points, joints, radius_m)[0]] = True
