@@ -24,8 +24,8 @@ from diff_model.config import CAUSAL_WINDOW, CENTRED_WINDOW, RunOptions, from_di
 from diff_model.intervals import curve_intervals, method_intervals, paired_against, per_pair_columns, per_subject_table
 from diff_model.metrics import confidence_table, segmentation_accuracy, table_ii
 from diff_model.stop_options import stop_rule_options
-from mmflow_data.errors import GuardedCommand
-from mmflow_data.files import atomic_write
+from mmflow_data.errors import GuardedCommand, UserError
+from mmflow_data.files import atomic_write, refuse_overlap
 from mmflow_data.milliflow import import_milliflow
 from mmflow_data.prepare import PrepareConfig, prepare
 from mmflow_data.stats import (
@@ -75,17 +75,6 @@ VARIANTS = {
     "DiFF-T causal": (temporal_fields(CAUSAL_WINDOW), "doppler"),
     "DiFF-T centred": (temporal_fields(CENTRED_WINDOW), "doppler"),
 }
-#: What changed since the previously published report, said in the report (and kept in
-#: its results.json, from which the report is rendered).
-CHANGES_NOTE = (
-    "Since the previous report (`pipelines/results/report.md` of commit 775a19f): the same runs on the same data "
-    "(128 subjects x 33 frames, 4096 pairs; centred xyz), resumed from their checkpoints and trained to the end of "
-    "their 12-epoch cosine schedule. Before, each run stopped once its last epoch was not lower than the epoch 2 "
-    "before it beyond the interval; that stopped DiFF after 3 epochs on a curve that went on falling (0.89x). "
-    "Temporal DiFF is not in this run: its report on the same data and the same 464 test pairs, 8 epochs, is "
-    "`pipelines/results/temporal/report.md` (causal 0.54x, centred 0.47x the Doppler prior). Every ratio carries "
-    "its interval over the 16 test subjects; the test and validation subjects are the same as before."
-)
 #: Name prefix of the full model's extra-seed runs (reported for the spread, not in Table II).
 SEED_RUN = "DiFF seed "
 #: The default data: 4096 training pairs, as 128 subjects x 33 frames, since the temporal
@@ -244,10 +233,17 @@ PLAN = BenchmarkPlan()
     default=None,
     help="Also copy the small report (Markdown, PNGs, results.json) here, e.g. pipelines/results.",
 )
+@click.option(
+    "--changes-note",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    default=None,
+    help="A Markdown paragraph on what changed since the previously published report (as "
+    "pipelines/notes/benchmark_changes.md), kept in results.json and printed in the report.",
+)
 @click.option("--no-milliflow", is_flag=True, help="Skip the milliFlow-format section.")
 @click.option("--render-only", is_flag=True, help="Only write OUT/report.md and its plots again from OUT/results.json.")
 @click.option("--quiet", is_flag=True)
-def main(out, variants, full, publish, no_milliflow, render_only, quiet, **plan):
+def main(out, variants, full, publish, changes_note, no_milliflow, render_only, quiet, **plan):
     """Run the benchmark and write OUT/report.md."""
     if render_only:
         click.echo(f"report: {render_from_results(out, publish)}")
@@ -259,11 +255,28 @@ def main(out, variants, full, publish, no_milliflow, render_only, quiet, **plan)
     if full:
         plan.update(epochs=None, config="paper")
     plan = BenchmarkPlan(variants=names, with_milliflow=not no_milliflow, **plan)  # the other options by name
-    click.echo(f"report: {run_benchmark(out, plan, publish, progress=not quiet)}")
+    note = ""
+    if changes_note is not None:
+        for output in [Path(out)] + ([Path(publish)] if publish else []):
+            refuse_overlap(output.resolve(), [changes_note.resolve()])
+        note = read_note(changes_note)
+    click.echo(f"report: {run_benchmark(out, plan, publish, progress=not quiet, changes_note=note)}")
 
 
-def run_benchmark(out: Path, plan: BenchmarkPlan = PLAN, publish: Path | None = None, progress: bool = True) -> Path:
-    """Every step of the benchmark into ``out`` (resumable); returns the report's path."""
+def read_note(path: Path) -> str:
+    """A note file's text, stripped; a UserError naming the file when it is not UTF-8 text."""
+    try:
+        return path.read_text(encoding="utf-8").strip()
+    except (UnicodeDecodeError, OSError) as e:
+        raise UserError(f"{path}: cannot read the note as UTF-8 text ({e})") from e
+
+
+def run_benchmark(
+    out: Path, plan: BenchmarkPlan = PLAN, publish: Path | None = None, progress: bool = True, changes_note: str = ""
+) -> Path:
+    """Every step of the benchmark into ``out`` (resumable); returns the report's path.
+    ``changes_note``: what changed since the previously published report, a Markdown
+    paragraph kept in results.json and printed in the report ('': none)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     shards, t0 = out / "shards", time.perf_counter()
@@ -313,7 +326,7 @@ def run_benchmark(out: Path, plan: BenchmarkPlan = PLAN, publish: Path | None = 
         "track_windows": windows,
         "command": command,
         "base_config": base.to_dict(),
-        "changes_note": CHANGES_NOTE,
+        **({"changes_note": changes_note} if changes_note else {}),
     }
     return write_benchmark_report(out, command, base, results, oracle_name, results_json, publish)
 
@@ -918,8 +931,7 @@ def _header_rows(command: str, base, res: dict) -> list[str]:
         f"resumable run on {info['device']} ({info['processor']}, "
         f"torch {info['torch']}, commit {info['git_commit']}). Times are measured on this CPU, not claims about GPUs.",
         "",
-        res.get("changes_note", CHANGES_NOTE),
-        "",
+        *([res["changes_note"], ""] if res.get("changes_note") else []),
         f"Data: {data['train_subjects']} train subjects with {data['frames']} frames each and "
         f"{data['test_subjects']} unseen test subjects with {data.get('test_frames', data['frames'])} frames each "
         f"({data['samples']} samples). Every trained method uses the `{base.name}` config with "

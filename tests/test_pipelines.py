@@ -96,8 +96,10 @@ TINY_BENCHMARK = BenchmarkPlan(
 @pytest.mark.slow
 def test_benchmark_tiny(tmp_path):
     pub = tmp_path / "published"
-    report = run_benchmark(tmp_path / "bench", TINY_BENCHMARK, pub, progress=False)
+    note = "Since the previous report: *nothing* changed."
+    report = run_benchmark(tmp_path / "bench", TINY_BENCHMARK, pub, progress=False, changes_note=note)
     text = report.read_text()
+    assert f"\n\n{note}\n\n" in text  # the note as its own paragraph, kept in results.json
     # the full model's second seed gives the spread the ablations are judged by, outside Table II
     res = json.loads((pub / "results.json").read_text())
     full = [res["methods"][k]["epe3d_mm"] for k in ("DiFF", "DiFF seed 2027")]
@@ -149,6 +151,7 @@ def test_benchmark_tiny(tmp_path):
     )
     again = json.loads((pub / "results.json").read_text())
     assert again["invocations"] == 2 and again["train"] == {}
+    assert "changes_note" not in again and note not in (pub / "report.md").read_text()  # none given this time
     assert again["seconds_total"] == pytest.approx(res["seconds_total"] + again["seconds"])
     assert f"in {again['seconds_total'] / 60:.0f} min over 2 invocation(s)" in (pub / "report.md").read_text()
 
@@ -173,6 +176,20 @@ def test_benchmark_refuses_an_unknown_variant(tmp_path):
 
     r = CliRunner().invoke(main, ["--out", str(tmp_path / "b"), "--variants", "DiFF,nope"])
     assert r.exit_code != 0 and "nope" in r.output and not (tmp_path / "b").exists()
+
+
+def test_benchmark_refuses_a_changes_note_inside_its_outputs(tmp_path):
+    out, pub = tmp_path / "b", tmp_path / "pub"
+    for note, extra in ((out / "note.md", []), (pub / "n.md", ["--publish", str(pub)])):
+        note.parent.mkdir(exist_ok=True)
+        note.write_text("what changed")
+        r = CliRunner().invoke(main, ["--out", str(out), "--changes-note", str(note), *extra])
+        assert r.exit_code != 0 and "refusing to write into a folder that holds the input" in r.output
+        assert str(note.resolve()) in r.output and "Traceback" not in r.output
+    assert sorted(p.name for p in out.iterdir()) == ["note.md"]  # nothing written
+    (tmp_path / "bad.md").write_bytes(b"\xff\xfe not text")
+    r = CliRunner().invoke(main, ["--out", str(tmp_path / "c"), "--changes-note", str(tmp_path / "bad.md")])
+    assert r.exit_code != 0 and "bad.md: cannot read the note as UTF-8 text" in r.output
 
 
 @pytest.mark.slow
