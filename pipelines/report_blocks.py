@@ -346,8 +346,14 @@ def curve_verdict(curve: list[dict], config: dict) -> str:
             f"{-g['value']:.2f} [{-hi:.2f}, {-lo:.2f}] mm, an interval above 0: training past epoch {e} made it worse "
             "beyond the validation subjects' spread."
         )
-    return (
+    flat = (
         f"From epoch {e} on, the remaining {last - e} epoch(s) lowered the validation EPE3D by "
         f"{ci(g)} mm, an interval that holds 0: training past epoch {e} of the {last} it ran did not "
         "pay beyond the validation subjects' spread."
     )
+    if config.get("epochs") and last >= config["epochs"]:
+        flat += (
+            f" The learning rate falls along a cosine to 0 at epoch {config['epochs']}, so a flat end is partly the "
+            "schedule's own: whether a longer schedule would end lower is another run, not this curve."
+        )
+    return flat

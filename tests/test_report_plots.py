@@ -36,7 +36,8 @@ def test_the_curve_verdict_tells_flat_worse_and_stopped_while_falling_apart():
         return {"epoch": epoch, "final_gain_mm": {"value": gain, "ci95": [lo, hi]}}
 
     flat = [row(1, 0.5, 0.3, 0.7), row(2, 0.07, -0.12, 0.27), row(3, 0.0, 0.0, 0.0)]
-    assert "holds 0" in report.curve_verdict(flat, {})
+    assert "holds 0" in report.curve_verdict(flat, {}) and "cosine" not in report.curve_verdict(flat, {})
+    assert "falls along a cosine to 0 at epoch 3" in report.curve_verdict(flat, {"epochs": 3})  # its whole schedule
     worse = [row(1, 0.5, 0.3, 0.7), row(2, -1.97, -2.90, -1.24), row(3, 0.0, 0.0, 0.0)]
     verdict = report.curve_verdict(worse, {})
     assert "raised the validation EPE3D by 1.97 [1.24, 2.90] mm" in verdict and "holds 0" not in verdict
