@@ -1,5 +1,5 @@
 """The command-line options of the flat-curve stopping rule (``TrainConfig.stop_when_flat``
-and ``flat_window``, ``intervals.flattened``), shared by ``mmflow-train`` and the
+and ``flat_window``, ``intervals.flattened``), shared by ``diff-model train`` and the
 benchmark. Only click: the benchmark's report-only path must not import torch."""
 
 from __future__ import annotations
