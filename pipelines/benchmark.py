@@ -151,9 +151,9 @@ class BenchmarkPlan:
     it) for up to ``epochs`` (None: the config's) from the named base ``config``, each
     stopping once ``stop_when_flat`` epochs in a row did not lower its validation EPE3D
     (the mean of ``flat_window`` epochs) beyond the validation subjects' interval (0:
-    every epoch), the ODE-steps
-    sweep over ``sweep_steps`` on ``sweep_samples`` test pairs, and the milliFlow-format
-    section when ``with_milliflow``. ``seed`` seeds the data and every training."""
+    every epoch), the ODE-steps sweep over ``sweep_steps`` on ``sweep_samples`` test
+    pairs, and the milliFlow-format section when ``with_milliflow``. ``seed`` seeds the
+    data and every training."""
 
     train_subjects: int = BENCH_TRAIN_SUBJECTS
     test_subjects: int = BENCH_TEST_SUBJECTS
