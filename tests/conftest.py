@@ -8,6 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+# The data side (mmflow_data) is imported inside the fixtures and helpers below, not here:
+# pytest-xdist's controller imports this file too and runs no test, and at module level
+# mmflow_data's imports (scipy.spatial among them) cost it 1-2 s before it starts the workers.
+
 os.environ.setdefault("OMP_NUM_THREADS", "2")
 # tiny test tensors: the eager rational kernel; the compiled one is tested explicitly
 os.environ.setdefault("MMFLOW_KERNELS", "eager")
@@ -15,15 +19,12 @@ os.environ.setdefault("MMFLOW_KERNELS", "eager")
 #: The small synthetic root's config (``mmflow_data.synth.SynthConfig`` fields): 2 train and
 #: 1 test sequence of 8 frames.
 SMALL = dict(train_sequences=2, test_scenes=("lab1",), test_sequences=1, frames=8, seed=3)
-#: Why the data side is imported inside the fixtures and helpers below: pytest-xdist's
-#: controller imports this file too and runs no test; at module level, mmflow_data's
-#: imports (scipy.spatial among them) cost it 1-2 s before it starts the workers.
 
 
 @pytest.fixture(scope="session")
 def synth_root(tmp_path_factory):
     """A small synthetic mmBody root shared by the tests (read-only by convention)."""
-    # deferred: the data side, not imported by the xdist controller (SMALL's note)
+    # deferred: the data side (the note at the top of this file)
     from mmflow_data.synth import SynthConfig, synthesize
 
     root = tmp_path_factory.mktemp("synth") / "raw"
@@ -54,7 +55,7 @@ def write_frame(seq_dir, k, n_points=50, rng=None, vertices=None, joints=None, p
 def shard_dir(synth_root, tmp_path_factory):
     """Shards of the small synthetic root (read-only by convention)."""
 
-    # deferred: the data side, not imported by the xdist controller (SMALL's note)
+    # deferred: the data side (the note at the top of this file)
     from mmflow_data.prepare import PrepareConfig, prepare
 
     out = tmp_path_factory.mktemp("shards") / "shards"
@@ -66,7 +67,7 @@ def copy_raw_root(src: Path, dst: Path) -> Path:
     """A copy of a synthetic raw root whose 227 MB body model is a hard link to the
     original, the rest copied: a test that digests the copy still sees any change a
     command makes to the model's bytes, and a run writes 0.9 GB less (and deletes it)."""
-    # deferred: the data side, not imported by the xdist controller (SMALL's note)
+    # deferred: the data side (the note at the top of this file)
     from mmflow_data.synth.write import MODEL_FILE
 
     model = (Path(src) / MODEL_FILE).resolve()
@@ -92,7 +93,7 @@ def forward_kinematics(local_pose, rest_joints, pelvis_world):
     """Posed joints (55, 3) and global rotations (55, 3, 3) of a rest skeleton (55, 3)
     under local axis-angle poses (55, 3), the pelvis placed at pelvis_world (3,)."""
 
-    # deferred: the data side, not imported by the xdist controller (SMALL's note)
+    # deferred: the data side (the note at the top of this file)
     from mmflow_data import skeleton as sk
 
     R = sk.global_rotations(local_pose)
@@ -112,7 +113,7 @@ def apply_transform(T, points):
 
 def crop_mask(points, joints, radius_m=0.15):
     """Mask (N,) of the skeleton crop (the rows ``skeleton_crop`` keeps)."""
-    # deferred: the data side, not imported by the xdist controller (SMALL's note)
+    # deferred: the data side (the note at the top of this file)
     from mmflow_data.annotate import skeleton_crop
 
     mask = np.zeros(len(points), bool)
