@@ -141,12 +141,18 @@ def method_intervals(per_sample: dict[str, list[dict]], prior: str = "doppler") 
     return out
 
 
-def paired_against(per_sample: dict[str, list[dict]], a: str, b: str, metric: str = "epe3d_mm") -> dict:
-    """mean(a) - mean(b) of ``metric`` on the same pairs, with its paired interval."""
+def paired_against(
+    per_sample: dict[str, list[dict]], a: str, b: str, metric: str = "epe3d_mm", ratio: bool = False
+) -> dict:
+    """mean(a) - mean(b) of ``metric`` on the same pairs (``ratio``: mean(a) / mean(b)),
+    with its paired interval."""
     pairs = check_same_pairs({a: per_sample[a], b: per_sample[b]})
     va = np.array([r[metric] for r in per_sample[a]], np.float64)
     vb = np.array([r[metric] for r in per_sample[b]], np.float64)
-    return {"value": float((va - vb).mean()), "ci95": paired_difference_interval(va, vb, [s for s, _ in pairs])}
+    subjects = [s for s, _ in pairs]
+    if ratio:
+        return {"value": float(va.mean() / vb.mean()), "ci95": paired_ratio_interval(va, vb, subjects)}
+    return {"value": float((va - vb).mean()), "ci95": paired_difference_interval(va, vb, subjects)}
 
 
 def per_subject_table(per_sample: dict[str, list[dict]], prior: str = "doppler", zero: str = "zero") -> list[dict]:

@@ -53,6 +53,7 @@ from .report_blocks import (
     pyplot,
     results_from_columns,
     save_figure,
+    scale_words,
     steps_plot,
     verdict,
     write_json,
@@ -706,7 +707,7 @@ def confidence_rows(dec: dict, aggregates: dict) -> list[str]:
     return md + [""]
 
 
-def flot_sentence(aggregates: dict, scale: float | None) -> list[str]:
+def flot_sentence(aggregates: dict, scale: float | dict | None) -> list[str]:
     """Whether FLOT, trained under DiFF's protocol, beats zero flow, with its output scale."""
     if "flot" not in aggregates:
         return []
@@ -714,7 +715,7 @@ def flot_sentence(aggregates: dict, scale: float | None) -> list[str]:
     said = "beats" if f < z else "**loses to**"
     return [
         f"FLOT, trained with the same data, epochs and schedule as DiFF, {said} zero flow ({f:.2f} against "
-        f"{z:.2f} mm); its mean |prediction| is {scale:.2f}x the ground truth's, and its learning curve is "
+        f"{z:.2f} mm); its mean |prediction| is {scale_words(scale)}x the ground truth's, and its learning curve is "
         "below."
     ]
 
@@ -960,7 +961,12 @@ def _training_rows(res: dict, figures: dict) -> list[str]:
         "subjects, unseen and apart from the test subjects) after every epoch; the last checkpoint is what the tables "
         "evaluate, and nothing is selected on the test subjects."
         + (
-            f" FLOT's mean predicted |flow| is {flot_scale:.2f} times the ground truth's on the test split."
+            f" FLOT's mean predicted |flow| is {scale_words(flot_scale)} times the ground truth's on the test split"
+            + (
+                f" ({flot_scale['pairs']} pairs evenly spaced; paired interval over subjects)."
+                if isinstance(flot_scale, dict)
+                else "."
+            )
             if flot_scale is not None
             else ""
         ),

@@ -197,24 +197,33 @@ def against_prior(aggregates: dict, model: str = "DiFF", prior: str = "doppler",
     )
 
 
-def output_scale(run_dir: Path, shards: Path, split: str, pairs: int = 60) -> float:
+def output_scale(run_dir: Path, shards: Path, split: str, pairs: int = 60) -> dict:
     """Mean |predicted flow| / mean |ground truth| of the run's last checkpoint on up to
-    ``pairs`` evenly spaced pairs of ``split`` (1.0 when the output has the right scale)."""
+    ``pairs`` evenly spaced pairs of ``split`` (1.0 when the output has the right scale):
+    {value, ci95 (paired over the split's subjects), pairs}."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     from diff_model.data import open_split
+    from diff_model.intervals import paired_ratio_interval
     from diff_model.methods import predictor_for
     from diff_model.train import model_from_checkpoint
 
     model, cfg = model_from_checkpoint(run_dir / "checkpoint.pt")
     pred = predictor_for(model, cfg, cfg.eval_prior)
     ds = open_split(shards, split, window_offsets=getattr(pred, "window_offsets", ()))
-    p, g = [], []
+    p, g, subjects = [], [], []
     for i in np.linspace(0, len(ds) - 1, min(pairs, len(ds))).round().astype(int):
         s = ds[int(i)]
         ok = s["flow_valid"]
-        p.append(np.linalg.norm(pred.predict(s)[ok], axis=1).mean())
-        g.append(np.linalg.norm(s["flow"][ok], axis=1).mean())
-    return float(np.mean(p) / np.mean(g))
+        p.append(float(np.linalg.norm(pred.predict(s)[ok], axis=1).mean()))
+        g.append(float(np.linalg.norm(s["flow"][ok], axis=1).mean()))
+        subjects.append(s["sequence"])
+    return {"value": float(np.mean(p) / np.mean(g)), "ci95": paired_ratio_interval(p, g, subjects), "pairs": len(p)}
+
+
+def scale_words(scale: float | dict) -> str:
+    """An output scale as the report prints it: 'value [lo, hi]', or the bare value of a
+    results.json written before the scale carried its interval."""
+    return ci(scale) if isinstance(scale, dict) else f"{scale:.2f}"
 
 
 def ci(entry: dict, digits: int = 2, key: str = "mean") -> str:

@@ -10,7 +10,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from diff_model.intervals import paired_against
 from diff_model.uncertainty import reliability_plot as plot
+
+from .report_blocks import ci
 
 #: Starts per pair compared; the calibration is scored at the largest.
 SPREAD_SAMPLES = (1, 4, 16)
@@ -44,6 +47,10 @@ def spread_study(model, cfg, shards: Path, samples=SPREAD_SAMPLES, pairs: int = 
         name: {key: r["aggregate"].get(key) for key in ("epe3d_mm", "acc3d_strict", "time_ms", "uncertainty")}
         for name, r in res.items()
     }
+    per_sample = {name: r["per_sample"] for name, r in res.items()}
+    for k in samples:
+        if k != 1 and 1 in samples:  # the K-sample mean against one sample, paired over test subjects
+            rows[f"K={k}"]["ratio_to_one"] = paired_against(per_sample, f"K={k}", "K=1", ratio=True)
     return {"pairs": pairs, "sigma_m": cfg.sigma, "samples": list(samples), "val_scale": scale, "rows": rows}
 
 
@@ -68,7 +75,12 @@ def spread_rows(study: dict, plot_name: str) -> list[str]:
         "",
         f"Each pair run from K noisy starts S_0 = prior + N(0, σ²), σ = {study['sigma_m'] * 1000:.0f} mm (the "
         "training noise), the prediction their mean, on "
-        f"{study['pairs']} test pairs evenly spaced (and as many validation pairs for the scale):",
+        f"{study['pairs']} test pairs evenly spaced (and as many validation pairs for the scale)"
+        + (
+            "; each ratio to one sample with its paired 95 % interval over the test subjects:"
+            if any("ratio_to_one" in r for r in rows.values())
+            else ":"
+        ),
         "",
         "| starts | EPE3D of the mean (mm) | ÷ one sample | time (ms per pair) |",
         "|---|---|---|---|",
@@ -76,7 +88,9 @@ def spread_rows(study: dict, plot_name: str) -> list[str]:
     for k in study["samples"]:
         r = rows[f"K={k}"]
         label = "1 (the prior itself, no noise: the default)" if k == 1 else str(k)
-        md.append(f"| {label} | {r['epe3d_mm']:.2f} | {r['epe3d_mm'] / one:.3f} | {r['time_ms']:.0f} |")
+        # reports before the paired interval was kept show the bare ratio
+        ratio = ci(r["ratio_to_one"], 3) if "ratio_to_one" in r else f"{r['epe3d_mm'] / one:.3f}"
+        md.append(f"| {label} | {r['epe3d_mm']:.2f} | {ratio} | {r['time_ms']:.0f} |")
     md += [
         "",
         "| spread at " + k_max.replace("K=", "K = ") + " | median radius (mm) | within 1σ (nominal) | "

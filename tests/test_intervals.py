@@ -51,6 +51,23 @@ def test_paired_interval_comes_from_paired_differences():
     assert paired[1] < 0  # DiFF is better than the prior on every subject here
 
 
+def test_paired_ratio_against_is_the_ratio_of_means_from_the_same_draws():
+    rows = _per_sample(np.random.default_rng(7))
+    got = iv.paired_against(rows, "DiFF", "doppler", ratio=True)
+    a = np.array([r["epe3d_mm"] for r in rows["DiFF"]])
+    b = np.array([r["epe3d_mm"] for r in rows["doppler"]])
+    subjects = [r["sequence"] for r in rows["DiFF"]]
+    assert got["value"] == pytest.approx(a.mean() / b.mean())
+    assert got["ci95"] == pytest.approx(iv.paired_ratio_interval(a, b, subjects), rel=1e-12)
+    # brute force: whole subjects drawn with the module's seed, both means over the same draw
+    names = sorted(set(subjects))
+    draws = np.random.default_rng(iv.BOOTSTRAP_SEED).integers(0, len(names), size=(iv.BOOTSTRAP_RESAMPLES, len(names)))
+    pick = [np.concatenate([np.flatnonzero([s == names[j] for s in subjects]) for j in d]) for d in draws]
+    brute = [a[i].mean() / b[i].mean() for i in pick]
+    assert got["ci95"] == pytest.approx(list(np.percentile(brute, [2.5, 97.5])), rel=1e-12)
+    assert got["ci95"][1] < 0.75  # DiFF is 0.7x the prior on every pair here: the ratio's interval is tight
+
+
 def test_method_intervals_and_the_per_subject_table():
     rng = np.random.default_rng(5)
     rows = _per_sample(rng)

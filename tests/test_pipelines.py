@@ -11,6 +11,7 @@ from pipelines.benchmark import BenchmarkPlan, main, render_from_results, run_be
 from pipelines.demo import DemoPlan, run_demo
 from pipelines.mmbody import MmBodyPlan, run_mmbody
 from pipelines.report import main as render_main
+from pipelines.report_blocks import ci
 
 
 @pytest.mark.slow
@@ -167,6 +168,17 @@ def check_temporal_sections(res: dict, text: str, pub) -> None:
     # the spread: the K-sample means, and a calibration scale fitted on the validation subjects
     assert [r for r in res["spread"]["rows"]] == ["K=1", "K=4", "K=16", "calibrated"]
     assert "## DiFF's spread over several starts" in text and (pub / "reliability.png").exists()
+    for k in (4, 16):  # each K-sample mean against one sample, with its paired interval over test subjects
+        r = res["spread"]["rows"][f"K={k}"]["ratio_to_one"]
+        assert r["value"] == pytest.approx(
+            res["spread"]["rows"][f"K={k}"]["epe3d_mm"] / res["spread"]["rows"]["K=1"]["epe3d_mm"]
+        )
+        assert f"| {k} | {res['spread']['rows'][f'K={k}']['epe3d_mm']:.2f} | {ci(r, 3)} |" in text
+    assert "ratio_to_one" not in res["spread"]["rows"]["K=1"]
+    scale = res["flot_output_scale"]  # FLOT's output scale, with its paired interval
+    lo, hi = scale["ci95"]
+    assert lo * (1 - 1e-9) <= scale["value"] <= hi * (1 + 1e-9)
+    assert f"is {ci(scale)}x the ground truth's" in text
     # the oracle track's window curve per protocol, on the validation subjects
     assert [r["frames"] for r in res["track_windows"]["causal"]] == [4, 6, 8, 10, 12]
     assert res["track_windows"]["split"] == "val" and "The part track's window (oracle labels)" in text
