@@ -161,7 +161,7 @@ def one_run(
         entry[f"doppler_{k}"] = last.get(f"val_doppler_{k}")
     entry["ratio_to_doppler"] = entry["val_epe3d_mm"] / entry["doppler_epe3d_mm"]
     entry.update(val_per_pair(last))
-    entry["output_scale"] = output_scale(run, shards, "val")
+    entry["output_scale"] = output_scale(run, shards, "val")["value"]  # averaged over seeds by the report
     entry.update(train_fit(run, shards))
     entry.update(segmentation_fit(run, shards))
     return entry
