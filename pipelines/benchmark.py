@@ -949,6 +949,15 @@ def _header_rows(command: str, base, res: dict) -> list[str]:
     ]
 
 
+def flot_scale_words(scale: float | dict | None) -> str:
+    """The learning-curve section's sentence on FLOT's output scale ('' without FLOT); the
+    pairs it was measured on where results.json keeps them with the interval."""
+    if scale is None:
+        return ""
+    basis = f" ({scale['pairs']} pairs evenly spaced; paired interval over subjects)" if isinstance(scale, dict) else ""
+    return f" FLOT's mean predicted |flow| is {scale_words(scale)} times the ground truth's on the test split{basis}."
+
+
 def _training_rows(res: dict, figures: dict) -> list[str]:
     """The learning curves, DiFF's spread and the ODE-steps sweep."""
     sweep, flot_scale = res["ode_steps"], res.get("flot_output_scale")
@@ -959,17 +968,7 @@ def _training_rows(res: dict, figures: dict) -> list[str]:
         "",
         f"Validation EPE3D ({LOG_VAL_SAMPLES} pairs evenly spaced over {res['dataset']['test_subjects']} validation "
         "subjects, unseen and apart from the test subjects) after every epoch; the last checkpoint is what the tables "
-        "evaluate, and nothing is selected on the test subjects."
-        + (
-            f" FLOT's mean predicted |flow| is {scale_words(flot_scale)} times the ground truth's on the test split"
-            + (
-                f" ({flot_scale['pairs']} pairs evenly spaced; paired interval over subjects)."
-                if isinstance(flot_scale, dict)
-                else "."
-            )
-            if flot_scale is not None
-            else ""
-        ),
+        "evaluate, and nothing is selected on the test subjects." + flot_scale_words(flot_scale),
         "",
         f"![learning curves]({figures['lc'].name})",
         "",
