@@ -37,7 +37,8 @@ class PairBatch:
     win_valid (B, W) bool: whether the sequence holds the frame; win_key (B, W) int64:
         the same key for the same frame of one run of pairs (-1 missing), so that it is
         encoded once; win_part (B, W, n) int64: their part labels (-1 none); pair_key (B,)
-        int64: in a run, the key of each pair's own frame K, in the keys of ``win_key``.
+        int64: in a run, the key of each pair's own frame K, in the keys of ``win_key``
+        (frame K + 1's is pair_key + 1).
     """
 
     pc1: torch.Tensor

@@ -45,6 +45,12 @@ INPUT_GEOMETRIES = ("centred", "absolute", "centred_rhat")
 #: target moved back by S interpolated at each target point from its 3 nearest warped
 #: source points (the paper's PC-Warp), neighbours around the unmoved source.
 WARPS = ("forward", "backward")
+#: Where the encoder centres each cloud: both on PC1's mean (the paper's pair-centred
+#: input), or each frame on its own mean, so that a frame's encoding does not depend on the
+#: pair that asks for it and a frame two pairs share (K + 1 of one, K of the next) is encoded
+#: once (``run_batches``, ``DiFF.encode_pair``). The neighbour blocks see only relative xyz,
+#: so the choice moves the input projection of PC2 alone, by PC2's mean minus PC1's.
+CENTRINGS = ("source", "frame")
 
 
 @dataclass(frozen=True)
@@ -72,6 +78,7 @@ class ModelConfig:
     use_features: bool = True  # append velocity and power to xyz (False: xyz only)
     input_geometry: str = "centred"  # one of INPUT_GEOMETRIES (the paper's)
     warp: str = "forward"  # one of WARPS
+    centring: str = "source"  # one of CENTRINGS (the paper's: both clouds on PC1's mean)
     decoder_widths: tuple[int, ...] = (128, 64)  # hidden KAN widths of the decoder, c_dim -> ... -> head
     rational_groups: int = 8
     rational_m: int = 5
@@ -128,7 +135,9 @@ class TrainConfig:
     noisy_prior_flip_prob: float = 0.02  # radial_gt_noisy: share of points whose sign is flipped
     noisy_prior_scale_std: float = 0.05  # radial_gt_noisy: per-sample relative scale jitter
     seg_weight: float = 0.0  # weight of the part-segmentation cross-entropy beside the flow loss (diff-t)
-    run_batches: bool = False  # diff-t: each batch one run of consecutive pairs (``data.pair_runs``)
+    # each batch one run of consecutive pairs of a sequence (``data.pair_runs``): shared frames are encoded once
+    # (diff-t: the window's; diff with model.centring 'frame': frame K + 1 of a pair is frame K of the next)
+    run_batches: bool = False
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -364,6 +373,7 @@ def validate(cfg: TrainConfig) -> None:
         ("model.conditioning", cfg.model.conditioning, CONDITIONINGS),
         ("model.input_geometry", cfg.model.input_geometry, INPUT_GEOMETRIES),
         ("model.warp", cfg.model.warp, WARPS),
+        ("model.centring", cfg.model.centring, CENTRINGS),
     ):
         if value not in choices:
             raise ConfigError(f"config field {name} = {value!r}: must be one of {', '.join(choices)}")
@@ -420,6 +430,16 @@ def _check_temporal(cfg: TrainConfig) -> None:
     """The temporal fields fit the method: the two-frame methods keep the defaults, and a
     track or a segmentation loss needs the segmentation head."""
     m = cfg.model
+    if cfg.method == "flot" and cfg.run_batches:
+        raise ConfigError(
+            "config field run_batches = True: method 'flot' has no frame encoding to share; run batches are "
+            "for 'diff' (with model.centring = 'frame') and 'diff-t'"
+        )
+    if cfg.method == "diff" and cfg.run_batches and m.centring != "frame":
+        raise ConfigError(
+            "config field run_batches = True: method 'diff' shares a run's frames only when each frame is "
+            f"centred on its own mean; set model.centring = 'frame' (it is {m.centring!r})"
+        )
     if cfg.method != "diff-t":
         for name, value, default in (
             ("model.window_offsets", m.window_offsets, (1,)),
@@ -427,7 +447,6 @@ def _check_temporal(cfg: TrainConfig) -> None:
             ("model.track_gain", m.track_gain, 0.0),
             ("seg_weight", cfg.seg_weight, 0.0),
             ("model.multi_frame_cost", m.multi_frame_cost, False),
-            ("run_batches", cfg.run_batches, False),
         ):
             if (tuple(value) if isinstance(default, tuple) else value) != default:
                 raise ConfigError(

@@ -128,8 +128,9 @@ class FixedSizePairs(torch.utils.data.Dataset):
     (``pair_runs``) the pairs of one run share their augmentation and each window frame's
     points, and carry ``win_key`` (W,): the same key for the same frame of one run, so that
     the model encodes it once (-1 where the frame is missing), and ``pair_key`` (0-d): the
-    key of the pair's own frame K, whose points are then drawn as a window frame's are
-    (so that a window frame that is another pair's source need not be encoded again)."""
+    key of the pair's own frame K (frame K + 1's is ``pair_key`` + 1), whose points, like
+    frame K + 1's, are then drawn as a window frame's are (so that a frame that is another
+    pair's source or target need not be encoded again)."""
 
     def __init__(
         self,
@@ -168,15 +169,17 @@ class FixedSizePairs(torch.utils.data.Dataset):
         s = self.shards[i]
         rng = np.random.default_rng([self.seed, self.epoch, i])
         run = None if self.runs is None else int(self.runs[i])
-        # in a run, frame K's points are drawn as its window frames are (``window_arrays``):
-        # the same for the pair whose source it is and for every pair whose window holds it
-        source_rng = rng if run is None else run_frame_rng(self.seed, self.epoch, run, int(s["k"]))
+        # in a run, frames K and K + 1 are drawn as its window frames are (``window_arrays``):
+        # the same points for every pair of the run that holds the frame, in any role
+        k = int(s["k"])
+        source_rng = rng if run is None else run_frame_rng(self.seed, self.epoch, run, k)
+        target_rng = rng if run is None else run_frame_rng(self.seed, self.epoch, run, k + 1)
         i1 = sample_or_pad(len(s["pc1"]), self.n_points, source_rng)
-        i2 = sample_or_pad(len(s["pc2"]), self.n_points, rng)
+        i2 = sample_or_pad(len(s["pc2"]), self.n_points, target_rng)
         arrays = {k: np.asarray(_field(s, k))[i1] for k in PER_POINT_1}
         arrays.update({k: np.asarray(s[k])[i2] for k in PER_POINT_2})
         if run is not None:
-            arrays["pair_key"] = np.int64(run * RUN_KEY_STRIDE + int(s["k"]))
+            arrays["pair_key"] = np.int64(run * RUN_KEY_STRIDE + k)  # frame K + 1's key is this + 1
         turn = rng if run is None else np.random.default_rng([self.seed, self.epoch, RUN_SAMPLE_SALT, run])
         R = random_radar_symmetry(turn) if self.augment else None  # drawn before the window: the pair keeps its turn
         if self.context or self.labels:

@@ -146,29 +146,53 @@ class DiFF(nn.Module):
         self.cost = CostVolume(cfg)
         self.decoder = Decoder(cfg)
 
+    def centres(self, xyz1: torch.Tensor, xyz2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The encoder's centres (B, 1, 3) of PC1 (B, N, 3) and PC2 (B, M, 3) by
+        ``ModelConfig.centring``: PC1's mean for both ('source'), or each cloud's own ('frame')."""
+        c1 = xyz1.mean(dim=1, keepdim=True)
+        return c1, c1 if self.cfg.centring == "source" else xyz2.mean(dim=1, keepdim=True)
+
     def encode(self, xyz1, xyz2, feat1=None, feat2=None) -> Encoded:
-        """Both clouds through the shared encoder, centred on PC1's mean. Clouds of equal
-        size go through as one batch of 2B (the encoder is per cloud, so this is exact)."""
-        centre = xyz1.mean(dim=1, keepdim=True)
+        """Both clouds through the shared encoder, centred as ``centres`` says. Clouds of
+        equal size go through as one batch of 2B (the encoder is per cloud, so this is exact)."""
+        c1, c2 = self.centres(xyz1, xyz2)
         if (
             xyz1.shape == xyz2.shape
             and (feat1 is None) == (feat2 is None)
             and (feat1 is None or feat1.shape == feat2.shape)
         ):
             both = self.encoder(
-                torch.cat([xyz1, xyz2]),
-                None if feat1 is None else torch.cat([feat1, feat2]),
-                torch.cat([centre, centre]),
+                torch.cat([xyz1, xyz2]), None if feat1 is None else torch.cat([feat1, feat2]), torch.cat([c1, c2])
             )
             f1, f2 = both.chunk(2)
             return Encoded(xyz1, xyz2, f1, f2)
-        return Encoded(xyz1, xyz2, self.encoder(xyz1, feat1, centre), self.encoder(xyz2, feat2, centre))
+        return Encoded(xyz1, xyz2, self.encoder(xyz1, feat1, c1), self.encoder(xyz2, feat2, c2))
+
+    def encode_run(self, xyz1, xyz2, feat1, feat2, keys: torch.Tensor) -> Encoded:
+        """``encode`` of a run of pairs with each frame centred on its own mean, encoding
+        each frame once: pair b's frame K has key keys[b] (B,) and its frame K + 1 keys[b] + 1,
+        and frames of equal key are the same points (``data.FixedSizePairs`` with runs), so
+        one encoding serves every pair that holds the frame, in either role; the gradients
+        of its uses add up. xyz1, xyz2 (B, N, 3); feat1, feat2 (B, N, F) or None."""
+        B = xyz1.shape[0]
+        uniq, inverse = torch.unique(torch.cat([keys, keys + 1]), return_inverse=True)
+        rows = torch.arange(2 * B, device=keys.device)
+        first = torch.full((len(uniq),), 2 * B, dtype=torch.long, device=keys.device)
+        first = first.scatter_reduce(0, inverse, rows, reduce="amin")  # a row holding each frame
+        frames = torch.cat([xyz1, xyz2])[first]
+        feats = None if feat1 is None else torch.cat([feat1, feat2])[first]
+        enc = self.encoder(frames, feats, frames.mean(dim=1, keepdim=True))[inverse]
+        return Encoded(xyz1, xyz2, enc[:B], enc[B:])
 
     def encode_pair(self, batch: PairBatch) -> Encoded:
         """``encode`` of the batch's frames K and K + 1, with their features as
-        ``model_features`` takes them."""
+        ``model_features`` takes them; a batch of one run of pairs (``pair_key``) under
+        'frame' centring encodes each of its frames once (``encode_run``)."""
         m = self.cfg
-        return self.encode(batch.pc1, batch.pc2, model_features(batch.feat1, m), model_features(batch.feat2, m))
+        f1, f2 = model_features(batch.feat1, m), model_features(batch.feat2, m)
+        if batch.pair_key is not None and m.centring == "frame" and batch.pc1.shape == batch.pc2.shape:
+            return self.encode_run(batch.pc1, batch.pc2, f1, f2, batch.pair_key)
+        return self.encode(batch.pc1, batch.pc2, f1, f2)
 
     def condition(self, enc: Encoded, flow: torch.Tensor) -> torch.Tensor:
         """c = [cost volume at the source warped by ``flow``, source features]."""

@@ -82,8 +82,8 @@ class TemporalDiFF(DiFF):
         """``encode_context`` of the window frames xyz (B, W, N, 3), features (B, W, N, F),
         encoding once each frame that several pairs share: pairs whose ``keys`` (B, W) are
         equal and not -1 hold the same frame (the same points), so one encoding serves all
-        of them. ``known`` (keys (B,), encodings (B, N, width)): frames encoded already,
-        the pairs' own frames K (centred on their own mean, as a context frame is), reused
+        of them. ``known`` (keys (P,), encodings (P, N, width)): frames encoded already,
+        the pairs' own (centred on their own mean, as a context frame is), reused
         detached. Returns (B, N, width) per window frame, as ``encode_context`` would."""
         B, W, N, _ = xyz.shape
         flat = keys.reshape(-1).clone()
@@ -148,7 +148,7 @@ class TemporalDiFF(DiFF):
         of frames K and K + 1 with their labels, where there is a head."""
         m = cfg.model
         enc = self.encode_pair(batch)
-        ctx = self.training_context(batch, enc.f1) if self.context else None
+        ctx = self.training_context(batch, enc) if self.context else None
         radial = start_state(StartSpec.of(cfg), batch.prior_doppler, batch.prior_radial, generator, xyz=batch.pc1)
         s0 = self.track(enc, ctx, radial)
         t = torch.rand(batch.size, generator=generator, device=batch.pc1.device)
@@ -160,16 +160,20 @@ class TemporalDiFF(DiFF):
             out = out._replace(seg_logits=logits, seg_labels=torch.cat([batch.part1, batch.part2], dim=1))
         return out
 
-    def training_context(self, batch: PairBatch, own: torch.Tensor | None = None) -> Context:
+    def training_context(self, batch: PairBatch, own: Encoded | None = None) -> Context:
         """The window's context frames of a training batch, encoded without gradients; a
         batch of one run of pairs (``win_key``) encodes each shared frame once, and takes
-        a frame that is one of the pairs' own frame K from ``own`` (B, N, width), their
-        encodings."""
+        a frame that is one of the pairs' own from ``own``, their encodings: frame K, and
+        under 'frame' centring frame K + 1 too (it is then centred on its own mean)."""
         xs = list(batch.win_pc.unbind(1))
         fs = [model_features(f, self.cfg) for f in batch.win_feat.unbind(1)]
         if batch.win_key is not None:
             stacked = None if fs[0] is None else torch.stack(fs, 1)
-            known = None if batch.pair_key is None or own is None else (batch.pair_key, own)
+            known = None
+            if batch.pair_key is not None and own is not None:
+                known = (batch.pair_key, own.f1)
+                if self.cfg.centring == "frame":
+                    known = (torch.cat([batch.pair_key, batch.pair_key + 1]), torch.cat([own.f1, own.f2]))
             return Context(xs, self.encode_shared(batch.win_pc, stacked, batch.win_key, known), batch.win_valid)
         return Context(xs, self.encode_context(xs, fs), batch.win_valid)
 
@@ -249,17 +253,29 @@ class TemporalPredictor:
 
     def _encode_pair(self, b: PairBatch, sample: dict) -> Encoded:
         """The pair's encoding; frame K, centred on its own mean as a context frame is, is
-        taken from an earlier pair's window when it was one, and kept for later ones."""
+        taken from an earlier pair's window when it was one, and kept for later ones. Under
+        'frame' centring frame K + 1 is too: it is the next pair's frame K."""
         model = self.model
         if not model.context:
             return model.encode_pair(b)
-        key = (sample.get("sequence"), int(sample["k"]), b.pc1.shape[1])
-        if key not in self._encoded:
+        seq, k, own = sample.get("sequence"), int(sample["k"]), model.cfg.centring == "frame"
+        key1, key2 = (seq, k, b.pc1.shape[1]), (seq, k + 1, b.pc2.shape[1])
+        if key1 not in self._encoded and not (own and key2 in self._encoded):
             enc = model.encode_pair(b)
-            self._remember(key, enc.f1)
+            self._remember(key1, enc.f1)
+            if own:
+                self._remember(key2, enc.f2)
             return enc
-        f2 = model.encoder(b.pc2, model_features(b.feat2, self.cfg.model), b.pc1.mean(dim=1, keepdim=True))
-        return Encoded(b.pc1, b.pc2, self._encoded[key], f2)
+        m = self.cfg.model
+        f1 = self._encoded.get(key1)
+        if f1 is None:
+            f1 = self._remember(key1, model.encoder(b.pc1, model_features(b.feat1, m), b.pc1.mean(dim=1, keepdim=True)))
+        f2 = self._encoded.get(key2) if own else None
+        if f2 is None:
+            f2 = model.encoder(b.pc2, model_features(b.feat2, m), model.centres(b.pc1, b.pc2)[1])
+            if own:
+                self._remember(key2, f2)
+        return Encoded(b.pc1, b.pc2, f1, f2)
 
     def _inputs(self, sample: dict) -> tuple[PairBatch, Encoded, Context | None]:
         m, model = self.cfg.model, self.model

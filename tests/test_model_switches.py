@@ -1,7 +1,8 @@
 """The model's switches at tiny size: backward warp, input geometry under the
-radar-symmetry augmentation, the noisy radial prior, decoder widths, per-epoch validation
-and the ideal radar."""
+radar-symmetry augmentation, the noisy radial prior, decoder widths, per-epoch validation,
+the ideal radar, and frame centring with the run batches it allows."""
 
+import dataclasses
 import json
 from dataclasses import replace
 
@@ -9,11 +10,11 @@ import numpy as np
 import pytest
 import torch
 
-from diff_model.batch import PairBatch
-from diff_model.config import CONFIGS, RunOptions, from_dict
-from diff_model.data import FixedSizePairs, open_split, random_radar_symmetry
+from diff_model.batch import PairBatch, collate_pairs
+from diff_model.config import CONFIGS, ConfigError, RunOptions, from_dict
+from diff_model.data import FixedSizePairs, open_split, pair_runs, random_radar_symmetry
 from diff_model.encoder import geometry_input
-from diff_model.flow_matching import StartSpec, noisy_radial_prior, sample_flow
+from diff_model.flow_matching import StartSpec, flow_matching_loss, noisy_radial_prior, sample_flow
 from diff_model.network import DiFF, backward_warp
 from diff_model.train import train
 from mmflow_data.mmbody import MmBodyRoot
@@ -139,3 +140,58 @@ def test_ideal_radar_emits_exact_hits(tmp_path):
     moving = np.abs(v) > 1e-3
     off_grid = np.abs(v[moving] / VELOCITY_STEP_MPS - np.round(v[moving] / VELOCITY_STEP_MPS)) > 0.01
     assert off_grid.mean() > 0.5  # exact velocities, not bins
+
+
+def test_frame_centring_centres_each_cloud_on_its_own_mean():
+    """'frame' centring moves PC2's encoding to its own mean; 'source' (the paper's) keeps
+    PC1's for both, and PC1's encoding is the same under either."""
+    torch.manual_seed(0)
+    source = DiFF(TINY.model)
+    frame = DiFF(replace(TINY.model, centring="frame"))
+    frame.load_state_dict(source.state_dict())
+    g = torch.Generator().manual_seed(1)
+    xyz1 = torch.randn(2, 20, 3, generator=g)
+    xyz2 = xyz1 + torch.tensor([0.3, 0.0, 0.0])  # the whole frame moved: its own-centred input is frame K's
+    feat = torch.randn(2, 20, 2, generator=g)
+    a, b = source.encode(xyz1, xyz2, feat, feat), frame.encode(xyz1, xyz2, feat, feat)
+    assert torch.allclose(a.f1, b.f1, atol=1e-6)
+    assert torch.allclose(b.f2, b.f1, atol=1e-5) and not torch.allclose(a.f2, a.f1, atol=1e-3)
+
+
+def test_a_two_frame_run_batch_encodes_each_frame_once_with_the_naive_result(shard_dir, monkeypatch):
+    """In a run, frame K + 1 of one pair is frame K of the next, drawn as the same points
+    and turned the same way; under 'frame' centring DiFF encodes the run's B + 1 frames
+    once, and the loss and its gradients equal those of encoding every pair's two frames."""
+    split = open_split(shard_dir, "train")
+    runs = pair_runs(split.samples, 4)
+    data = FixedSizePairs(split, 32, seed=2, augment=True, runs=runs)
+    members = np.flatnonzero(runs == runs[0])
+    batch = collate_pairs([data[int(i)] for i in members])
+    assert len(members) == 4 and torch.equal(batch.pair_key[1:], batch.pair_key[:-1] + 1)
+    assert all(torch.equal(batch.pc2[i], batch.pc1[i + 1]) for i in range(3))
+    assert all(torch.equal(batch.feat2[i], batch.feat1[i + 1]) for i in range(3))
+    cfg = from_dict({"name": "tiny", "run_batches": True, "model": {"centring": "frame"}})
+    torch.manual_seed(0)
+    model = DiFF(cfg.model)
+    frames = []
+    encoder = model.encoder.forward
+    monkeypatch.setattr(model.encoder, "forward", lambda *a: frames.append(a[0].shape[0]) or encoder(*a))
+    losses, grads = [], []
+    for b in (batch, dataclasses.replace(batch, pair_key=None)):
+        model.zero_grad()
+        loss = flow_matching_loss(model, b, StartSpec.of(cfg), True, torch.Generator().manual_seed(3))
+        loss.backward()
+        losses.append(loss.detach())
+        grads.append([p.grad.clone() for p in model.parameters()])
+    assert frames == [5, 8]  # the run's 5 frames once, against the pairs' 2 x 4
+    assert torch.allclose(losses[0], losses[1], rtol=1e-6, atol=0)
+    assert all(torch.allclose(a, b, rtol=1e-5, atol=1e-10) for a, b in zip(*grads))
+
+
+def test_run_batches_of_two_frame_diff_need_frame_centring():
+    with pytest.raises(ConfigError, match="model.centring = 'frame'"):
+        from_dict({"name": "tiny", "run_batches": True})
+    with pytest.raises(ConfigError, match="method 'flot' has no frame encoding"):
+        from_dict({"name": "tiny", "method": "flot", "run_batches": True, "model": {"centring": "frame"}})
+    with pytest.raises(ConfigError, match="model.centring"):
+        from_dict({"name": "tiny", "model": {"centring": "pair"}})

@@ -215,6 +215,20 @@ def test_temporal_model_predicts_every_pair_of_a_short_sequence(shard_dir, tmp_p
     assert len(shared._encoded) > 0
     # frame K, met before in an earlier pair's window, is not encoded again for its own pair
     assert len(pair_passes) < len(ds)
+    # under 'frame' centring, frame K + 1 is kept too: one new frame per pair along a sequence
+    framed_cfg = replace(cfg, model=replace(cfg.model, centring="frame"))
+    framed = TemporalDiFF(framed_cfg.model)
+    framed.load_state_dict(model.state_dict())
+    shared, encoded = TemporalPredictor(framed, framed_cfg), []
+    for i in range(len(ds)):
+        fresh = TemporalPredictor(framed, framed_cfg).predict(ds[i])
+        framed.encoder.forward = lambda x, *a, f=type(framed.encoder).forward: (
+            encoded.append(x.shape[0]) or f(framed.encoder, x, *a)
+        )
+        assert np.allclose(shared.predict(ds[i]), fresh, rtol=0, atol=1e-7)
+        del framed.encoder.forward
+    frames = {(s["sequence"], s["k"] + o) for s in ds.samples for o in (0, 1)}
+    assert sum(encoded) == len(frames)  # each frame of the split encoded once
 
 
 @pytest.mark.parametrize(
@@ -280,10 +294,12 @@ def test_pair_runs_cut_at_gaps_files_and_length():
     assert len({len(r) for r in ranks}) == 1 and len(ranks[0]) == len(RunBatches(runs, 0, 0, 0, 3)) == 1
 
 
-def test_a_run_batch_shares_each_frame_and_encodes_it_once_with_the_naive_result(shard_dir, monkeypatch):
+@pytest.mark.parametrize("centring", ["source", "frame"])
+def test_a_run_batch_shares_each_frame_and_encodes_it_once_with_the_naive_result(shard_dir, monkeypatch, centring):
     """Pairs of one run see the same points of a shared frame and the same turn, so that
     the model may encode it once: the loss and its gradients equal those of encoding
-    every pair's window on its own."""
+    every pair's window on its own. Under 'frame' centring the pairs' own frames K + 1
+    are shared too."""
 
     split = open_split(shard_dir, "train")
     window = (-2, -1, 1, 2)
@@ -306,14 +322,15 @@ def test_a_run_batch_shares_each_frame_and_encodes_it_once_with_the_naive_result
             reused += 1
             assert torch.equal(x, batch.pc1[b_i])
     assert reused > 0
-    cfg = replace(CONFIGS["tiny-t-centred"], model=replace(CONFIGS["tiny-t-centred"].model, window_offsets=window))
+    base = CONFIGS["tiny-t-centred"]
+    cfg = replace(base, model=replace(base.model, window_offsets=window, centring=centring))
     torch.manual_seed(0)
     model = TemporalDiFF(cfg.model)
     calls = []
     encoder = model.encoder.forward
     monkeypatch.setattr(model.encoder, "forward", lambda *a: calls.append(a[0].shape[0]) or encoder(*a))
     losses, grads = [], []
-    for b in (batch, dataclasses.replace(batch, win_key=None)):
+    for b in (batch, dataclasses.replace(batch, win_key=None, pair_key=None)):
         model.zero_grad()
         loss = temporal_loss(model, b, cfg, torch.Generator().manual_seed(3))
         loss.backward()
@@ -321,10 +338,12 @@ def test_a_run_batch_shares_each_frame_and_encodes_it_once_with_the_naive_result
         grads.append([p.grad.clone() for p in model.parameters() if p.grad is not None])
     assert torch.allclose(losses[0], losses[1], rtol=1e-6, atol=0)
     assert all(torch.allclose(a, b, rtol=1e-5, atol=1e-10) for a, b in zip(*grads))
-    shared, naive = calls[1], calls[3]  # the context's encoder pass of each (after the pair's own)
     valid = keys[keys >= 0].unique()
-    to_encode = len(valid) - int(torch.isin(valid, batch.pair_key).sum()) + int((keys < 0).sum())
-    assert naive == 4 * 3 and shared == to_encode < len(valid) + int((keys < 0).sum()) < naive
+    own = batch.pair_key if centring == "source" else torch.cat([batch.pair_key, batch.pair_key + 1]).unique()
+    to_encode = len(valid) - int(torch.isin(valid, own).sum()) + int((keys < 0).sum())
+    pair_frames = 2 * 4 if centring == "source" else len(own)  # 'frame': each of the run's 5 frames once
+    assert calls == [pair_frames] + [to_encode] * (to_encode > 0) + [2 * 4, 4 * 3]
+    assert to_encode < len(valid) + int((keys < 0).sum())
 
 
 def test_run_batches_are_refused_on_a_two_frame_method():
