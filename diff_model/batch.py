@@ -15,6 +15,10 @@ from dataclasses import dataclass, fields, replace
 import torch
 from torch.utils.data import default_collate
 
+#: Frame keys of a run of pairs (``win_key``, ``pair_key``): run id x this + frame K + o;
+#: K + o stays far below it, so that a key's run is key // RUN_KEY_STRIDE.
+RUN_KEY_STRIDE = 1 << 32
+
 
 @dataclass(frozen=True)
 class PairBatch:

@@ -16,6 +16,7 @@ from .baselines import UNTRAINED
 from .config import (
     ACTIVATIONS,
     AMP_CHOICES,
+    CENTRINGS,
     CONDITIONINGS,
     CONFIGS,
     ORACLE_PRIORS,
@@ -68,6 +69,20 @@ def main():
 )
 @click.option(
     "--conditioning", "model_conditioning", type=click.Choice(CONDITIONINGS), default=None, help="Ablation: c_t or c_0."
+)
+@click.option(
+    "--centring",
+    "model_centring",
+    type=click.Choice(CENTRINGS),
+    default=None,
+    help="Encoder centring: source (the paper's: both clouds on PC1's mean) or frame (each on its own mean).",
+)
+@click.option(
+    "--run-batches/--shuffled-pairs",
+    "run_batches",
+    default=None,
+    help="Batches of consecutive pairs of a sequence, each shared frame encoded once "
+    "(diff and diff-t; see TrainConfig.run_batches). Default: the config's.",
 )
 @click.option("--seed", type=int, default=None, help="Override the config's seed.")
 @click.option("--num-workers", type=click.IntRange(min=0), default=None, help="Data loader worker processes.")

@@ -48,8 +48,9 @@ WARPS = ("forward", "backward")
 #: Where the encoder centres each cloud: both on PC1's mean (the paper's pair-centred
 #: input), or each frame on its own mean, so that a frame's encoding does not depend on the
 #: pair that asks for it and a frame two pairs share (K + 1 of one, K of the next) is encoded
-#: once (``run_batches``, ``DiFF.encode_pair``). The neighbour blocks see only relative xyz,
-#: so the choice moves the input projection of PC2 alone, by PC2's mean minus PC1's.
+#: once exactly (``run_batches``, ``DiFF.encode_run``). The neighbour blocks see only
+#: relative xyz, so the choice moves the input projection of PC2 alone, by PC2's mean minus
+#: PC1's. Under 'source', run batches train two-frame DiFF on each run's one centre instead.
 CENTRINGS = ("source", "frame")
 
 
@@ -136,7 +137,8 @@ class TrainConfig:
     noisy_prior_scale_std: float = 0.05  # radial_gt_noisy: per-sample relative scale jitter
     seg_weight: float = 0.0  # weight of the part-segmentation cross-entropy beside the flow loss (diff-t)
     # each batch one run of consecutive pairs of a sequence (``data.pair_runs``): shared frames are encoded once
-    # (diff-t: the window's; diff with model.centring 'frame': frame K + 1 of a pair is frame K of the next)
+    # (diff-t: the window's, and the pairs' own under 'frame' centring; diff: frame K + 1 of a pair is frame K of
+    # the next, centred on the run's centre under 'source' centring, an approximation, see ``DiFF.encode_run``)
     run_batches: bool = False
 
     def to_dict(self) -> dict:
@@ -433,12 +435,7 @@ def _check_temporal(cfg: TrainConfig) -> None:
     if cfg.method == "flot" and cfg.run_batches:
         raise ConfigError(
             "config field run_batches = True: method 'flot' has no frame encoding to share; run batches are "
-            "for 'diff' (with model.centring = 'frame') and 'diff-t'"
-        )
-    if cfg.method == "diff" and cfg.run_batches and m.centring != "frame":
-        raise ConfigError(
-            "config field run_batches = True: method 'diff' shares a run's frames only when each frame is "
-            f"centred on its own mean; set model.centring = 'frame' (it is {m.centring!r})"
+            "for 'diff' and 'diff-t'"
         )
     if cfg.method != "diff-t":
         for name, value, default in (

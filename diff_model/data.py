@@ -10,7 +10,7 @@ import torch
 
 from mmflow_data.shards import ShardDataset, ShardError
 
-from .batch import PairBatch
+from .batch import RUN_KEY_STRIDE, PairBatch
 
 PER_POINT_1 = ("pc1", "feat1", "flow", "flow_valid", "prior_radial", "prior_doppler")
 PER_POINT_2 = ("pc2", "feat2")
@@ -117,8 +117,6 @@ class RunBatches(torch.utils.data.Sampler):
 
 #: Seed salts that keep the random streams of runs apart from the per-pair ones.
 RUN_ORDER_SALT, RUN_SAMPLE_SALT = 7919, 104729
-#: Window keys (``win_key``): run id x this + frame K + o; K + o stays far below it.
-RUN_KEY_STRIDE = 1 << 32
 
 
 class FixedSizePairs(torch.utils.data.Dataset):

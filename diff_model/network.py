@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn as nn
 
-from .batch import PairBatch
+from .batch import RUN_KEY_STRIDE, PairBatch
 from .config import ModelConfig
 from .encoder import Encoder, kan_layer, neighbour_kan_max
 from .neighbors import gather, knn
@@ -169,11 +169,15 @@ class DiFF(nn.Module):
         return Encoded(xyz1, xyz2, self.encoder(xyz1, feat1, c1), self.encoder(xyz2, feat2, c2))
 
     def encode_run(self, xyz1, xyz2, feat1, feat2, keys: torch.Tensor) -> Encoded:
-        """``encode`` of a run of pairs with each frame centred on its own mean, encoding
-        each frame once: pair b's frame K has key keys[b] (B,) and its frame K + 1 keys[b] + 1,
-        and frames of equal key are the same points (``data.FixedSizePairs`` with runs), so
-        one encoding serves every pair that holds the frame, in either role; the gradients
-        of its uses add up. xyz1, xyz2 (B, N, 3); feat1, feat2 (B, N, F) or None."""
+        """``encode`` of a batch of runs of pairs, encoding each frame once: pair b's frame
+        K has key keys[b] (B,) and its frame K + 1 keys[b] + 1, frames of equal key are the
+        same points (``data.FixedSizePairs`` with runs), and a key's run is key //
+        ``RUN_KEY_STRIDE``. One encoding serves every pair that holds the frame, in either
+        role; the gradients of its uses add up. Under 'frame' centring each frame is centred
+        on its own mean, as ``encode`` centres it, so this is exact. Under 'source' centring
+        every frame of a run is centred on the run's one centre (``run_centres``) instead of
+        each pair's PC1 mean: an approximation of ``encode`` for training, whose cost the
+        model study measures. xyz1, xyz2 (B, N, 3); feat1, feat2 (B, N, F) or None."""
         B = xyz1.shape[0]
         uniq, inverse = torch.unique(torch.cat([keys, keys + 1]), return_inverse=True)
         rows = torch.arange(2 * B, device=keys.device)
@@ -181,16 +185,19 @@ class DiFF(nn.Module):
         first = first.scatter_reduce(0, inverse, rows, reduce="amin")  # a row holding each frame
         frames = torch.cat([xyz1, xyz2])[first]
         feats = None if feat1 is None else torch.cat([feat1, feat2])[first]
-        enc = self.encoder(frames, feats, frames.mean(dim=1, keepdim=True))[inverse]
+        centre = frames.mean(dim=1, keepdim=True)
+        if self.cfg.centring == "source":
+            centre = run_centres(centre, uniq // RUN_KEY_STRIDE)
+        enc = self.encoder(frames, feats, centre)[inverse]
         return Encoded(xyz1, xyz2, enc[:B], enc[B:])
 
     def encode_pair(self, batch: PairBatch) -> Encoded:
         """``encode`` of the batch's frames K and K + 1, with their features as
-        ``model_features`` takes them; a batch of one run of pairs (``pair_key``) under
-        'frame' centring encodes each of its frames once (``encode_run``)."""
+        ``model_features`` takes them; a batch of runs of pairs (``pair_key``) encodes each
+        of its frames once (``encode_run``)."""
         m = self.cfg
         f1, f2 = model_features(batch.feat1, m), model_features(batch.feat2, m)
-        if batch.pair_key is not None and m.centring == "frame" and batch.pc1.shape == batch.pc2.shape:
+        if batch.pair_key is not None and batch.pc1.shape == batch.pc2.shape:
             return self.encode_run(batch.pc1, batch.pc2, f1, f2, batch.pair_key)
         return self.encode(batch.pc1, batch.pc2, f1, f2)
 
@@ -226,6 +233,15 @@ class DiFF(nn.Module):
         (default: S_t itself, the dynamic conditioning)."""
         enc = self.encode_pair(batch)
         return self.velocity(self.condition(enc, state if cond_flow is None else cond_flow), state, t)
+
+
+def run_centres(frame_means: torch.Tensor, run: torch.Tensor) -> torch.Tensor:
+    """Each frame's run centre (F, 1, 3): the mean of the frame means (F, 1, 3) of the
+    frames of its run (run (F,) the run of each frame)."""
+    ids, which = torch.unique(run, return_inverse=True)
+    sums = frame_means.new_zeros(len(ids), 3).index_add_(0, which, frame_means[:, 0])
+    counts = torch.bincount(which, minlength=len(ids)).to(frame_means.dtype)
+    return (sums / counts[:, None])[which][:, None]
 
 
 def model_features(feat: torch.Tensor, cfg: ModelConfig) -> torch.Tensor | None:

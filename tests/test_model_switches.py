@@ -15,7 +15,7 @@ from diff_model.config import CONFIGS, ConfigError, RunOptions, from_dict
 from diff_model.data import FixedSizePairs, open_split, pair_runs, random_radar_symmetry
 from diff_model.encoder import geometry_input
 from diff_model.flow_matching import StartSpec, flow_matching_loss, noisy_radial_prior, sample_flow
-from diff_model.network import DiFF, backward_warp
+from diff_model.network import DiFF, backward_warp, model_features
 from diff_model.train import train
 from mmflow_data.mmbody import MmBodyRoot
 from mmflow_data.synth import RadarConfig, SynthConfig, synthesize
@@ -188,10 +188,37 @@ def test_a_two_frame_run_batch_encodes_each_frame_once_with_the_naive_result(sha
     assert all(torch.allclose(a, b, rtol=1e-5, atol=1e-10) for a, b in zip(*grads))
 
 
-def test_run_batches_of_two_frame_diff_need_frame_centring():
-    with pytest.raises(ConfigError, match="model.centring = 'frame'"):
-        from_dict({"name": "tiny", "run_batches": True})
+def test_source_centred_run_batches_centre_each_run_on_its_mean(shard_dir, monkeypatch):
+    """Under 'source' centring a run batch encodes each frame once too, all frames of a
+    run on the run's one centre (the mean of its frames' means): the same loss as encoding
+    every pair's two frames on that centre instead of its PC1 mean."""
+    split = open_split(shard_dir, "train")
+    runs = pair_runs(split.samples, 3)
+    data = FixedSizePairs(split, 32, seed=1, augment=True, runs=runs)
+    members = [int(i) for r in np.unique(runs)[:2] for i in np.flatnonzero(runs == r)]
+    batch = collate_pairs([data[i] for i in members])  # two runs in one batch
+    cfg = from_dict({"name": "tiny", "run_batches": True})
+    torch.manual_seed(0)
+    model = DiFF(cfg.model)
+    centres = {}
+    for run in np.unique(runs[members]):
+        b_run = [j for j, i in enumerate(members) if runs[i] == run]
+        frames = torch.cat([batch.pc1[b_run], batch.pc2[b_run[-1:]]])
+        centres[run] = frames.mean(dim=1).mean(dim=0)
+    centre = torch.stack([centres[runs[i]] for i in members])[:, None]
+    encoder = model.encoder.forward
+    shared = model.encode_pair(batch)
+    f1, f2 = (model_features(f, cfg.model) for f in (batch.feat1, batch.feat2))
+    assert torch.allclose(shared.f1, encoder(batch.pc1, f1, centre), atol=1e-5)
+    assert torch.allclose(shared.f2, encoder(batch.pc2, f2, centre), atol=1e-5)
+    frames = []
+    monkeypatch.setattr(model.encoder, "forward", lambda *a: frames.append(a[0].shape[0]) or encoder(*a))
+    model.encode_pair(batch)
+    assert frames == [len(members) + 2]  # each run's pairs plus its last frame K + 1
+
+
+def test_run_batches_are_refused_on_flot_and_centring_is_a_choice():
     with pytest.raises(ConfigError, match="method 'flot' has no frame encoding"):
-        from_dict({"name": "tiny", "method": "flot", "run_batches": True, "model": {"centring": "frame"}})
+        from_dict({"name": "tiny", "method": "flot", "run_batches": True})
     with pytest.raises(ConfigError, match="model.centring"):
         from_dict({"name": "tiny", "model": {"centring": "pair"}})

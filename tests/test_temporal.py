@@ -346,9 +346,9 @@ def test_a_run_batch_shares_each_frame_and_encodes_it_once_with_the_naive_result
     assert to_encode < len(valid) + int((keys < 0).sum())
 
 
-def test_run_batches_are_refused_on_a_two_frame_method():
+def test_run_batches_are_refused_on_flot():
     with pytest.raises(ConfigError, match="run_batches"):
-        from_dict({"name": "tiny", "run_batches": True})
+        from_dict({"name": "tiny", "method": "flot", "run_batches": True})
 
 
 def test_window_frames_that_are_the_pairs_own_take_their_encodings(monkeypatch):
