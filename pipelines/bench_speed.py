@@ -19,6 +19,7 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import click
@@ -351,13 +352,20 @@ def temporal_training_step(config: str, n_points: int, batch: int, runs: bool = 
     """One AdamW step of a named config (two-frame or temporal) on a random batch of
     windows, as a closure: the temporal one also encodes its context frames. ``runs``: the
     batch is one run of consecutive pairs (``TrainConfig.run_batches``), whose shared
-    frames carry one key, so that each is encoded once."""
+    frames carry one key, so that each is encoded once; for a two-frame config, frame K + 1
+    of each pair is frame K of the next."""
 
     cfg = CONFIGS[config]
+    if runs:
+        cfg = replace(cfg, run_batches=True)
     torch.manual_seed(0)
     model, W = build_model(cfg), len(context_offsets(cfg.model.window_offsets))
     opt = make_optimizer(model, cfg)
     b = random_pair_batch(batch, n_points)
+    if not W and runs:  # pair b is frames b and b + 1 of one table
+        table = b["pc1"][:1] + 0.01 * torch.randn(batch + 1, n_points, 3).cumsum(0)
+        feats = torch.randn(batch + 1, n_points, 2)
+        b.update(pc1=table[:-1], pc2=table[1:], feat1=feats[:-1], feat2=feats[1:], pair_key=torch.arange(batch))
     if cfg.model.parts:
         b.update(
             part1=torch.randint(0, cfg.model.parts, (batch, n_points)),
@@ -388,6 +396,27 @@ def temporal_training_step(config: str, n_points: int, batch: int, runs: bool = 
         opt.step()
 
     return step
+
+
+def bench_run_batches(repeats: int, configs=(("cpu", 256, 8), ("paper", 512, 16))) -> list[dict]:
+    """Two-frame DiFF's training step with run batches (each frame of a run encoded once,
+    on the run's centre) against its step on shuffled pairs, per config, interleaved."""
+    rows = []
+    for config, n_points, batch in configs:
+        shuffled, run = interleaved_times(
+            [temporal_training_step(config, n_points, batch, runs=r) for r in (False, True)], repeats, warmup=1
+        )
+        timed = ratio_fields(run, shuffled)
+        rows.append(
+            {
+                "what": f"training step, {config}, run batches, N={n_points}, batch {batch}",
+                **timed,
+                "samples_per_s": batch / timed["median_ms"] * 1000,
+                "against": f"{config} step on shuffled pairs ({batch / timed['against_ms'] * 1000:.1f} samples/s)",
+                "target": "report (2x the issue's starting code: speed_notes.md)",
+            }
+        )
+    return rows
 
 
 def training_step_parts(config: str, n_points: int, batch: int) -> dict:
@@ -970,6 +999,9 @@ def main(out, repeats, rational_rows, sizes, skip_data, quick, device):
         rows += bench_inference(ns, repeats)
         rows += bench_inference_fresh_process(512 if 512 in ns else ns[0], repeats)
         rows += bench_training(max(2, repeats // 2), *((64, 2) if quick else (512, 16)))
+        rows += bench_run_batches(
+            max(2, repeats // 2), (("tiny", 64, 2),) if quick else (("cpu", 256, 8), ("paper", 512, 16))
+        )
         rows += bench_temporal(max(2, repeats // 2), *((64, 2, "tiny") if quick else (512, 16, "paper")))
         if not quick:
             rows += bench_compile()

@@ -219,6 +219,7 @@ def test_bench_speed_quick_runs(tmp_path):
         "DiFF inference",
         "FLOT",
         "training step",
+        "run batches",
         "kNN",
         "C++ kernel",
         "prepare, 1 worker",
