@@ -138,7 +138,9 @@ class TrainConfig:
     seg_weight: float = 0.0  # weight of the part-segmentation cross-entropy beside the flow loss (diff-t)
     # each batch one run of consecutive pairs of a sequence (``data.pair_runs``): shared frames are encoded once
     # (diff-t: the window's, and the pairs' own under 'frame' centring; diff: frame K + 1 of a pair is frame K of
-    # the next, centred on the run's centre under 'source' centring, an approximation, see ``DiFF.encode_run``)
+    # the next, centred on the run's centre under 'source' centring, an approximation, see ``DiFF.encode_run``).
+    # Off: for two-frame DiFF it made the cpu step 1.4x as fast but cost 0.14 mm [0.05, 0.24] of validation EPE3D
+    # over 2 seeds at the benchmark's scale, beyond the seed spread (speed_notes.md, session 13)
     run_batches: bool = False
 
     def to_dict(self) -> dict:
