@@ -176,8 +176,9 @@ class DiFF(nn.Module):
         role; the gradients of its uses add up. Under 'frame' centring each frame is centred
         on its own mean, as ``encode`` centres it, so this is exact. Under 'source' centring
         every frame of a run is centred on the run's one centre (``run_centres``) instead of
-        each pair's PC1 mean: an approximation of ``encode`` for training, whose cost the
-        model study measures. xyz1, xyz2 (B, N, 3); feat1, feat2 (B, N, F) or None."""
+        each pair's PC1 mean: an approximation of ``encode`` for training, whose cost in
+        accuracy ``pipelines/results/speed_notes.md`` measures (session 13). xyz1, xyz2
+        (B, N, 3); feat1, feat2 (B, N, F) or None."""
         B = xyz1.shape[0]
         uniq, inverse = torch.unique(torch.cat([keys, keys + 1]), return_inverse=True)
         rows = torch.arange(2 * B, device=keys.device)
@@ -191,13 +192,17 @@ class DiFF(nn.Module):
         enc = self.encoder(frames, feats, centre)[inverse]
         return Encoded(xyz1, xyz2, enc[:B], enc[B:])
 
+    def shares_run_frames(self) -> bool:
+        """Whether a batch of runs of pairs encodes each frame once (``encode_run``)."""
+        return True
+
     def encode_pair(self, batch: PairBatch) -> Encoded:
         """``encode`` of the batch's frames K and K + 1, with their features as
         ``model_features`` takes them; a batch of runs of pairs (``pair_key``) encodes each
-        of its frames once (``encode_run``)."""
+        of its frames once where the model shares them (``encode_run``)."""
         m = self.cfg
         f1, f2 = model_features(batch.feat1, m), model_features(batch.feat2, m)
-        if batch.pair_key is not None and batch.pc1.shape == batch.pc2.shape:
+        if batch.pair_key is not None and batch.pc1.shape == batch.pc2.shape and self.shares_run_frames():
             return self.encode_run(batch.pc1, batch.pc2, f1, f2, batch.pair_key)
         return self.encode(batch.pc1, batch.pc2, f1, f2)
 

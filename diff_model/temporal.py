@@ -62,14 +62,11 @@ class TemporalDiFF(DiFF):
             self.decoder = Decoder(cfg, cfg.cost_width * (1 + len(self.cost_offsets)) + cfg.width)
         self.segment = nn.Linear(cfg.width, cfg.parts) if cfg.parts else None
 
-    def encode_pair(self, batch: PairBatch) -> Encoded:
-        """``DiFF.encode_pair``, but exact: under 'source' centring every pair's two frames
-        are encoded on its own PC1 mean, since frame K's encoding, centred so, serves as
-        its own-centred context frame; under 'frame' centring a run's frames are shared."""
-        if self.cfg.centring == "source":
-            m = self.cfg
-            return self.encode(batch.pc1, batch.pc2, model_features(batch.feat1, m), model_features(batch.feat2, m))
-        return super().encode_pair(batch)
+    def shares_run_frames(self) -> bool:
+        """Only under 'frame' centring, where it is exact: under 'source' every pair's two
+        frames are encoded on its own PC1 mean, since frame K's encoding, centred so, serves
+        as its own-centred context frame."""
+        return self.cfg.centring == "frame"
 
     def encode_context(self, xyz: list[torch.Tensor], features: list[torch.Tensor | None]) -> list[torch.Tensor]:
         """Context frames xyz[w] (B, N_w, 3) through the shared encoder, each centred on its
