@@ -1,6 +1,6 @@
 """The model's switches at tiny size: backward warp, input geometry under the
 radar-symmetry augmentation, the noisy radial prior, decoder widths, per-epoch validation,
-the ideal radar, and frame centring with the run batches it allows."""
+the ideal radar, the encoder's centring and two-frame run batches."""
 
 import dataclasses
 import json
@@ -9,8 +9,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
+from click.testing import CliRunner
 
 from diff_model.batch import PairBatch, collate_pairs
+from diff_model.cli import main as dm
 from diff_model.config import CONFIGS, ConfigError, RunOptions, from_dict
 from diff_model.data import FixedSizePairs, open_split, pair_runs, random_radar_symmetry
 from diff_model.encoder import geometry_input
@@ -222,3 +224,18 @@ def test_run_batches_are_refused_on_flot_and_centring_is_a_choice():
         from_dict({"name": "tiny", "method": "flot", "run_batches": True})
     with pytest.raises(ConfigError, match="model.centring"):
         from_dict({"name": "tiny", "model": {"centring": "pair"}})
+
+
+@pytest.mark.slow
+def test_the_command_line_trains_two_frame_diff_on_run_batches(shard_dir, tmp_path, monkeypatch):
+    """--run-batches reaches the trainer: every batch is one run, its frames encoded once."""
+    frames = []
+    encode_run = DiFF.encode_run
+    monkeypatch.setattr(DiFF, "encode_run", lambda self, *a: frames.append(a[0].shape[0]) or encode_run(self, *a))
+    out = tmp_path / "run"
+    args = ["train", "--shards", str(shard_dir), "--config", "tiny", "--out", str(out), "--epochs", "1"]
+    r = CliRunner().invoke(dm, args + ["--run-batches"])
+    assert r.exit_code == 0, r.output
+    assert frames and all(0 < n <= TINY.batch_size for n in frames)
+    saved = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert saved["config"]["run_batches"] is True
