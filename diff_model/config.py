@@ -142,6 +142,9 @@ class TrainConfig:
     # Off: for two-frame DiFF it made the cpu step 1.4x as fast but cost 0.14 mm [0.05, 0.24] of validation EPE3D
     # over 2 seeds at the benchmark's scale, beyond the seed spread (speed_notes.md, session 13)
     run_batches: bool = False
+    # with run_batches: this many runs of batch_size / runs_per_batch pairs in each batch, together in the seeded
+    # run order: fewer frames shared (B + runs_per_batch encoded for B pairs), more subjects and turns per batch
+    runs_per_batch: int = 1
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -320,6 +323,7 @@ _BOUNDS = {
     "parts": (0, True),
     "track_gain": (0.0, True),
     "seg_weight": (0.0, True),
+    "runs_per_batch": (1, True),
 }
 
 
@@ -398,6 +402,11 @@ def validate(cfg: TrainConfig) -> None:
     if window_problem:
         raise ConfigError(f"config field model.window_offsets = {m.window_offsets!r}: {window_problem}")
     _check_temporal(cfg)
+    if cfg.batch_size % cfg.runs_per_batch:
+        raise ConfigError(
+            f"config field runs_per_batch = {cfg.runs_per_batch}: must divide batch_size = {cfg.batch_size} "
+            "(each batch holds that many runs of equal length)"
+        )
     if cfg.stop_when_flat and not cfg.val_split:
         raise ConfigError(
             f"config field stop_when_flat = {cfg.stop_when_flat}: needs val_split, the validation "

@@ -96,12 +96,13 @@ def pair_runs(samples: list[dict], length: int) -> np.ndarray:
 
 
 class RunBatches(torch.utils.data.Sampler):
-    """Batches that are whole runs (``pair_runs``), in a seeded order per epoch; with
-    ``world`` > 1, rank ``rank`` takes every world-th run of that order, the order cut to
-    a multiple of ``world`` so that every rank takes as many steps (DDP waits for all)."""
+    """Batches of ``per_batch`` whole runs (``pair_runs``) each, in a seeded order per
+    epoch; with ``world`` > 1, rank ``rank`` takes every world-th run of that order, the
+    order cut to a multiple of ``world`` so that every rank takes as many steps (DDP waits
+    for all)."""
 
-    def __init__(self, runs: np.ndarray, seed: int, epoch: int, rank: int = 0, world: int = 1):
-        self.seed, self.epoch, self.rank, self.world = seed, epoch, rank, world
+    def __init__(self, runs: np.ndarray, seed: int, epoch: int, rank: int = 0, world: int = 1, per_batch: int = 1):
+        self.seed, self.epoch, self.rank, self.world, self.per_batch = seed, epoch, rank, world, per_batch
         _, inverse = np.unique(runs, return_inverse=True)
         order = np.argsort(inverse, kind="stable")  # the sample indices grouped by run, in index order
         self.members = np.split(order, np.cumsum(np.bincount(inverse))[:-1])  # run j (the j-th id) -> its samples
@@ -109,10 +110,11 @@ class RunBatches(torch.utils.data.Sampler):
     def __iter__(self):
         order = np.random.default_rng([self.seed, self.epoch, RUN_ORDER_SALT]).permutation(len(self.members))
         order = order[: len(order) - len(order) % self.world][self.rank :: self.world]
-        return iter([self.members[j].tolist() for j in order])
+        groups = [order[i : i + self.per_batch] for i in range(0, len(order), self.per_batch)]
+        return iter([np.concatenate([self.members[j] for j in g]).tolist() for g in groups])
 
     def __len__(self) -> int:
-        return len(self.members) // self.world
+        return -(-(len(self.members) // self.world) // self.per_batch)
 
 
 #: Seed salts that keep the random streams of runs apart from the per-pair ones.

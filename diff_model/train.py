@@ -336,7 +336,7 @@ def epoch_batches(data: FixedSizePairs, cfg: TrainConfig, epoch: int, dist: Dist
     ``cfg.batch_size`` (split over the ranks under DDP), collated into ``PairBatch``es."""
     if data.runs is not None:
         return {
-            "batch_sampler": RunBatches(data.runs, cfg.seed, epoch, dist.rank, dist.world),
+            "batch_sampler": RunBatches(data.runs, cfg.seed, epoch, dist.rank, dist.world, cfg.runs_per_batch),
             "collate_fn": collate_pairs,
         }
     if dist.world > 1:
@@ -564,7 +564,8 @@ def _train_in(
     if METHODS[cfg.method].uses_prior:
         require_prior(train_split, cfg.prior)
     check_part_labels(train_split, cfg)
-    runs = pair_runs(train_split.samples[: cfg.max_train_samples], cfg.batch_size) if cfg.run_batches else None
+    run_length = cfg.batch_size // cfg.runs_per_batch
+    runs = pair_runs(train_split.samples[: cfg.max_train_samples], run_length) if cfg.run_batches else None
     data = FixedSizePairs(
         train_split,
         cfg.n_points,

@@ -292,6 +292,10 @@ def test_pair_runs_cut_at_gaps_files_and_length():
     assert list(RunBatches(runs, 0, 1)) != batches or list(RunBatches(runs, 0, 2)) != batches  # reshuffled per epoch
     ranks = [list(RunBatches(runs, 0, 0, rank=r, world=3)) for r in range(3)]
     assert len({len(r) for r in ranks}) == 1 and len(ranks[0]) == len(RunBatches(runs, 0, 0, 0, 3)) == 1
+    pairs = list(RunBatches(runs, 0, 0, per_batch=2))  # two whole runs a batch, in the same seeded order
+    assert len(pairs) == len(RunBatches(runs, 0, 0, per_batch=2)) == 2
+    assert pairs == [batches[0] + batches[1], batches[2] + batches[3]]
+    assert len(list(RunBatches(runs, 0, 0, per_batch=3))) == len(RunBatches(runs, 0, 0, per_batch=3)) == 2
 
 
 @pytest.mark.parametrize("centring", ["source", "frame"])
