@@ -143,7 +143,8 @@ class TrainConfig:
     # over 2 seeds at the benchmark's scale, beyond the seed spread (speed_notes.md, session 13)
     run_batches: bool = False
     # with run_batches: this many runs of batch_size / runs_per_batch pairs in each batch, together in the seeded
-    # run order: fewer frames shared (B + runs_per_batch encoded for B pairs), more subjects and turns per batch
+    # run order: fewer frames shared (B + runs_per_batch encoded for B pairs), more subjects and turns per batch;
+    # 2 cost as much validation EPE as 1 (0.14 mm, one seed, speed_notes.md)
     runs_per_batch: int = 1
 
     def to_dict(self) -> dict:
