@@ -140,7 +140,8 @@ class TrainConfig:
     # (diff-t: the window's, and the pairs' own under 'frame' centring; diff: frame K + 1 of a pair is frame K of
     # the next, centred on the run's centre under 'source' centring, an approximation, see ``DiFF.encode_run``).
     # Off: for two-frame DiFF it made the cpu step 1.4x as fast but cost 0.14 mm [0.05, 0.24] of validation EPE3D
-    # over 2 seeds at the benchmark's scale, beyond the seed spread (speed_notes.md, session 13)
+    # over 2 seeds at the benchmark's scale, beyond the seed spread, from the batches' composition itself (the same
+    # batches with nothing shared cost as much; speed_notes.md, session 13)
     run_batches: bool = False
     # with run_batches: this many runs of batch_size / runs_per_batch pairs in each batch, together in the seeded
     # run order: fewer frames shared (B + runs_per_batch encoded for B pairs), more subjects and turns per batch;
