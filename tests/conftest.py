@@ -154,3 +154,23 @@ def predict_args(ckpt, shard, frame: int, out=None) -> list[str]:
 def eval_args(shards, ckpt, out, *options: str) -> list[str]:
     """The arguments of ``diff-model eval`` of ``ckpt`` on ``shards`` into ``out``, then ``options``."""
     return ["eval", "--shards", str(shards), "--ckpt", str(ckpt), "--out", str(out), *options]
+
+
+def count_encoder_rows(monkeypatch, model) -> list[int]:
+    """The number of clouds of each call of ``model.encoder`` from now on (a list that grows)."""
+    rows = []
+    encoder = model.encoder.forward
+    monkeypatch.setattr(model.encoder, "forward", lambda *a: rows.append(a[0].shape[0]) or encoder(*a))
+    return rows
+
+
+def losses_and_gradients(model, loss_of, batches) -> tuple[list, list]:
+    """``loss_of(batch)`` and the model's parameter gradients (those it has) for each batch."""
+    losses, grads = [], []
+    for b in batches:
+        model.zero_grad()
+        loss = loss_of(b)
+        loss.backward()
+        losses.append(loss.detach())
+        grads.append([p.grad.clone() for p in model.parameters() if p.grad is not None])
+    return losses, grads

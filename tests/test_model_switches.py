@@ -22,6 +22,7 @@ from diff_model.train import train
 from mmflow_data.mmbody import MmBodyRoot
 from mmflow_data.synth import RadarConfig, SynthConfig, synthesize
 from mmflow_data.synth.radar import VELOCITY_STEP_MPS
+from tests.conftest import count_encoder_rows, losses_and_gradients
 
 TINY = CONFIGS["tiny"]
 
@@ -175,16 +176,12 @@ def test_a_two_frame_run_batch_encodes_each_frame_once_with_the_naive_result(sha
     cfg = from_dict({"name": "tiny", "run_batches": True, "model": {"centring": "frame"}})
     torch.manual_seed(0)
     model = DiFF(cfg.model)
-    frames = []
-    encoder = model.encoder.forward
-    monkeypatch.setattr(model.encoder, "forward", lambda *a: frames.append(a[0].shape[0]) or encoder(*a))
-    losses, grads = [], []
-    for b in (batch, dataclasses.replace(batch, pair_key=None)):
-        model.zero_grad()
-        loss = flow_matching_loss(model, b, StartSpec.of(cfg), True, torch.Generator().manual_seed(3))
-        loss.backward()
-        losses.append(loss.detach())
-        grads.append([p.grad.clone() for p in model.parameters()])
+    frames = count_encoder_rows(monkeypatch, model)
+    losses, grads = losses_and_gradients(
+        model,
+        lambda b: flow_matching_loss(model, b, StartSpec.of(cfg), True, torch.Generator().manual_seed(3)),
+        (batch, dataclasses.replace(batch, pair_key=None)),
+    )
     assert frames == [5, 8]  # the run's 5 frames once, against the pairs' 2 x 4
     assert torch.allclose(losses[0], losses[1], rtol=1e-6, atol=0)
     assert all(torch.allclose(a, b, rtol=1e-5, atol=1e-10) for a, b in zip(*grads))
@@ -213,8 +210,7 @@ def test_source_centred_run_batches_centre_each_run_on_its_mean(shard_dir, monke
     f1, f2 = (model_features(f, cfg.model) for f in (batch.feat1, batch.feat2))
     assert torch.allclose(shared.f1, encoder(batch.pc1, f1, centre), atol=1e-5)
     assert torch.allclose(shared.f2, encoder(batch.pc2, f2, centre), atol=1e-5)
-    frames = []
-    monkeypatch.setattr(model.encoder, "forward", lambda *a: frames.append(a[0].shape[0]) or encoder(*a))
+    frames = count_encoder_rows(monkeypatch, model)
     model.encode_pair(batch)
     assert frames == [len(members) + 2]  # each run's pairs plus its last frame K + 1
 

@@ -22,7 +22,7 @@ from diff_model.temporal import TemporalDiFF, TemporalPredictor, temporal_loss
 from diff_model.track import part_velocities, ragged_part_velocities, track_start, weighted_slope
 from diff_model.train import model_from_checkpoint, train
 from mmflow_data.shards import ShardAttrs, ShardFile, write_sequence_shard
-from tests.conftest import eval_args, predict_args
+from tests.conftest import count_encoder_rows, eval_args, losses_and_gradients, predict_args
 
 
 def _frames(ks, n=6, seed=0, empty=()):
@@ -330,16 +330,12 @@ def test_a_run_batch_shares_each_frame_and_encodes_it_once_with_the_naive_result
     cfg = replace(base, model=replace(base.model, window_offsets=window, centring=centring))
     torch.manual_seed(0)
     model = TemporalDiFF(cfg.model)
-    calls = []
-    encoder = model.encoder.forward
-    monkeypatch.setattr(model.encoder, "forward", lambda *a: calls.append(a[0].shape[0]) or encoder(*a))
-    losses, grads = [], []
-    for b in (batch, dataclasses.replace(batch, win_key=None, pair_key=None)):
-        model.zero_grad()
-        loss = temporal_loss(model, b, cfg, torch.Generator().manual_seed(3))
-        loss.backward()
-        losses.append(loss.detach())
-        grads.append([p.grad.clone() for p in model.parameters() if p.grad is not None])
+    calls = count_encoder_rows(monkeypatch, model)
+    losses, grads = losses_and_gradients(
+        model,
+        lambda b: temporal_loss(model, b, cfg, torch.Generator().manual_seed(3)),
+        (batch, dataclasses.replace(batch, win_key=None, pair_key=None)),
+    )
     assert torch.allclose(losses[0], losses[1], rtol=1e-6, atol=0)
     assert all(torch.allclose(a, b, rtol=1e-5, atol=1e-10) for a, b in zip(*grads))
     valid = keys[keys >= 0].unique()
