@@ -271,23 +271,48 @@ def kabsch(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray | None, np.ndarray 
     return R, cb - R @ ca
 
 
+@dataclass(frozen=True)
+class PartLayout:
+    """The mesh vertices grouped by part, fixed for a sequence (a vertex of the rigged mesh
+    belongs to one part in every pose): ``order`` (V,) lists the vertices part by part
+    (stable), part p owns ``order[bounds[p]:bounds[p + 1]]``, ``counts`` (P,)."""
+
+    order: np.ndarray
+    bounds: np.ndarray
+    counts: np.ndarray
+
+    @classmethod
+    def of(cls, vertex_part: np.ndarray) -> "PartLayout":
+        """The layout of vertex parts (V,) in [0, P)."""
+        counts = np.bincount(vertex_part, minlength=sk.NUM_PARTS)
+        order = np.argsort(vertex_part, kind="stable")
+        return cls(order, np.concatenate([[0], np.cumsum(counts)]), counts)
+
+    def grouped(self, vertices: np.ndarray) -> np.ndarray:
+        """Vertices (V, 3) in part order. ``np.take`` along axis 0: about 4x faster than
+        fancy indexing of (V, 3) rows (0.09 against 0.43 ms at V = 10475)."""
+        return np.take(vertices, self.order, axis=0)
+
+    def rows(self, p: int) -> slice:
+        """Part p's rows of ``grouped``."""
+        return slice(self.bounds[p], self.bounds[p + 1])
+
+
 def solve_part_transforms(
     mesh_a: MeshFrame,
     mesh_b: MeshFrame,
     solver: str = "kinematic",
-    vertex_part: np.ndarray | None = None,
+    vertex_part: np.ndarray | PartLayout | None = None,
     min_part_vertices: int = 10,
 ) -> PartTransforms:
     """Per-part SE(3) from frame a to frame b with ``solver``; ``vertex_part`` (V,) assigns
-    vertices to parts (default: nearest bone at frame a)."""
+    vertices to parts (default: nearest bone at frame a), or is their ``PartLayout``
+    (computed once for the many pairs of a sequence)."""
     if vertex_part is None:
         vertex_part = vertex_parts(mesh_a.vertices, mesh_a.joints)
-    P = sk.NUM_PARTS
-    counts = np.bincount(vertex_part, minlength=P)
-    # the vertices grouped by part: part p owns rows bounds[p]:bounds[p + 1]
-    order = np.argsort(vertex_part, kind="stable")
-    bounds = np.concatenate([[0], np.cumsum(counts)])
-    va, vb = mesh_a.vertices[order], mesh_b.vertices[order]
+    layout = vertex_part if isinstance(vertex_part, PartLayout) else PartLayout.of(vertex_part)
+    P, counts = sk.NUM_PARTS, layout.counts
+    va, vb = layout.grouped(mesh_a.vertices), layout.grouped(mesh_b.vertices)
     if solver == "kinematic":
         T = sk.part_rigid_motions(
             mesh_global_rotations(mesh_a), mesh_a.joints, mesh_global_rotations(mesh_b), mesh_b.joints
@@ -299,7 +324,7 @@ def solve_part_transforms(
         for p in range(P):
             if counts[p] < min_part_vertices:
                 continue
-            R, t = kabsch(va[bounds[p] : bounds[p + 1]], vb[bounds[p] : bounds[p + 1]])
+            R, t = kabsch(va[layout.rows(p)], vb[layout.rows(p)])
             if R is None:
                 continue
             T[p] = np.eye(4)
@@ -308,14 +333,31 @@ def solve_part_transforms(
     else:
         raise ValueError(f"unknown solver '{solver}' (choose from {', '.join(SOLVERS)})")
     T[~valid] = np.nan
-    residual, largest = np.full(P, np.nan), np.full(P, np.nan)
-    for p in np.flatnonzero(valid & (counts > 0)):
-        d = va[bounds[p] : bounds[p + 1]] @ T[p, :3, :3].T
-        d += T[p, :3, 3] - vb[bounds[p] : bounds[p + 1]]
-        d2 = np.einsum("vc,vc->v", d, d)
-        residual[p] = np.sqrt(d2.sum() / counts[p]) * 1000.0
-        largest[p] = np.sqrt(d2.max()) * 1000.0
+    residual, largest = part_residuals_mm(va, vb, T, layout)
+    residual[~valid], largest[~valid] = np.nan, np.nan
     return PartTransforms(T, valid, residual, counts, largest)
+
+
+def part_residuals_mm(
+    va: np.ndarray, vb: np.ndarray, T: np.ndarray, layout: PartLayout
+) -> tuple[np.ndarray, np.ndarray]:
+    """RMS and largest |T_p v_a - v_b| (P,) mm over each part's vertices, from vertices
+    (V, 3) in the layout's part order and transforms (P, 4, 4); NaN for a part without
+    vertices or with a NaN transform. One small product per part, then whole-array passes
+    and segment reductions (about 3x faster than every step per part)."""
+    d = np.empty_like(va)
+    for p in np.flatnonzero(layout.counts):
+        np.matmul(va[layout.rows(p)], T[p, :3, :3].T, out=d[layout.rows(p)])
+    d += np.repeat(T[:, :3, 3], layout.counts, axis=0)
+    d -= vb
+    d2 = np.einsum("vc,vc->v", d, d)
+    rms, largest = np.full(len(T), np.nan), np.full(len(T), np.nan)
+    filled = layout.counts > 0
+    if filled.any():
+        starts = layout.bounds[:-1][filled]  # empty parts own no rows, so the segments abut
+        rms[filled] = np.sqrt(np.add.reduceat(d2, starts) / layout.counts[filled]) * 1000.0
+        largest[filled] = np.sqrt(np.maximum.reduceat(d2, starts)) * 1000.0
+    return rms, largest
 
 
 def apply_transforms(transforms: np.ndarray, points: np.ndarray) -> np.ndarray:

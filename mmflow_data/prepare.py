@@ -22,6 +22,7 @@ from . import __version__
 from . import skeleton as sk
 from .annotate import (
     AnnotateConfig,
+    PartLayout,
     blend_flow,
     crop_and_label,
     flow_from_parts,
@@ -189,10 +190,10 @@ def annotate_frame(
 
 
 def annotate_pair_fields(
-    rec: dict, mesh_a, mesh_b, cfg: PrepareConfig, vertex_part: np.ndarray, truth: dict | None = None
+    rec: dict, mesh_a, mesh_b, cfg: PrepareConfig, vertex_part: np.ndarray | PartLayout, truth: dict | None = None
 ) -> dict:
     """Per-part transforms, flow and priors of the pair (K, K+1) for frame K's record;
-    ``vertex_part`` (V,) from ``reference_vertex_parts``."""
+    ``vertex_part`` (V,) from ``reference_vertex_parts``, or their ``PartLayout``."""
     a = cfg.annotate
     pt = solve_part_transforms(mesh_a, mesh_b, a.solver, vertex_part, a.min_part_vertices)
     flow, ok = flow_from_parts(rec["points"], rec["part"], pt.transforms, pt.valid)
@@ -335,7 +336,7 @@ class SkipLog:
 
 def _annotate_pair(seq: Sequence, records: dict, meshes: tuple, prev: int, how: tuple, log: SkipLog) -> None:
     """Add pair (prev, prev + 1)'s fields to ``records[prev]`` from the frames' ``meshes``
-    (``how``: the PrepareConfig and the vertices' parts), or log why the pair is skipped."""
+    (``how``: the PrepareConfig and the vertices' ``PartLayout``), or log why the pair is skipped."""
     cfg, vpart = how
     try:
         truth = read_truth(seq, prev, records[prev]["raw_index"])
@@ -354,6 +355,7 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
     Bad frames are skipped and counted with their reason."""
     t0 = time.perf_counter()
     vpart = reference_vertex_parts(seq, read_skin_weights(cfg.body_model))
+    layout = None if vpart is None else PartLayout.of(vpart)  # grouped once for all pairs
     records: dict[int, dict] = {}
     meshes: dict[int, object] = {}
     log = SkipLog()
@@ -379,7 +381,7 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
             log.filtered[str(k)] = radar.nonfinite_count
         meshes[k] = mesh
         if k - 1 in records:
-            _annotate_pair(seq, records, (meshes[k - 1], mesh), k - 1, (cfg, vpart), log)
+            _annotate_pair(seq, records, (meshes[k - 1], mesh), k - 1, (cfg, layout), log)
             meshes.pop(k - 1, None)
         meshes.pop(k - 2, None)
     attrs = replace(

@@ -8,6 +8,7 @@ from conftest import apply_transform, crop_mask
 from mmflow_data import skeleton as sk
 from mmflow_data.annotate import (
     AnnotateConfig,
+    PartLayout,
     blend_flow,
     crop_and_label,
     crop_to_mesh,
@@ -16,6 +17,7 @@ from mmflow_data.annotate import (
     label_parts,
     mesh_flow,
     nearest_bone,
+    part_residuals_mm,
     point_segment_distance,
     solve_part_transforms,
     vertex_parts,
@@ -93,6 +95,34 @@ def test_part_residual_equals_per_vertex_formula(synth_root):
     pt2 = solve_part_transforms(a, b, "kabsch", vp2, min_part_vertices=10)
     neck = sk.PART_NAMES.index("neck")
     assert np.isnan(pt2.residual_mm[neck]) and np.isfinite(np.delete(pt2.residual_mm, neck)).all()
+
+
+def test_part_residuals_at_their_edges():
+    """The segment-reduced residuals against |T_p v_a - v_b| part by part, with empty
+    first, middle and last parts (their segments vanish), a one-vertex part and a part
+    with a NaN transform."""
+    rng = np.random.default_rng(3)
+    P = sk.NUM_PARTS
+    vertex_part = rng.choice([p for p in range(1, P - 1) if p != 7], size=400)
+    vertex_part[vertex_part == 4] = 5
+    vertex_part[17] = 4  # part 4 has one vertex
+    layout = PartLayout.of(vertex_part)
+    assert layout.counts[[0, 7, P - 1]].tolist() == [0, 0, 0] and layout.counts[4] == 1
+    va, vb = rng.normal(size=(400, 3)), rng.normal(size=(400, 3))
+    assert np.array_equal(layout.grouped(va), va[np.argsort(vertex_part, kind="stable")])
+    T = np.tile(np.eye(4), (P, 1, 1))
+    for p in range(P):
+        T[p, :3, :3], T[p, :3, 3] = _rot(rng.normal(size=3), rng.uniform(0, 3)), rng.normal(size=3)
+    T[9] = np.nan
+    rms, largest = part_residuals_mm(layout.grouped(va), layout.grouped(vb), T, layout)
+    for p in range(P):
+        sel = vertex_part == p
+        if not sel.any() or p == 9:
+            assert np.isnan(rms[p]) and np.isnan(largest[p]), p
+            continue
+        d = np.linalg.norm(apply_transform(T[p], va[sel]) - vb[sel], axis=1) * 1000
+        assert np.isclose(rms[p], np.sqrt(np.mean(d**2)), rtol=1e-12), p
+        assert np.isclose(largest[p], d.max(), rtol=1e-12), p
 
 
 def test_tie_break_prefers_the_proximal_bone():
