@@ -185,6 +185,22 @@ class Rational(nn.Module):
         return rational(x, self.a, self.b, self.w)
 
 
+def inference_fast_path(x: torch.Tensor) -> bool:
+    """Whether an inference-only C++ row kernel may run on x: no autograd graph is being
+    recorded, and x is on the CPU with the C++ kernels chosen (``kernels.backend_for``)."""
+    return not torch.is_grad_enabled() and backend_for(x) == "cpp"
+
+
+def linear_silu(linear: nn.Linear, x: torch.Tensor) -> torch.Tensor:
+    """SiLU(linear(x)) (..., out) for x (..., in). At inference on the CPU with the C++
+    kernels one pass per row (``linear_silu_forward``): the decoder's 3 -> c_dim flow
+    projection writes 64x more than it reads, so its two ops cost two passes over the wide
+    output."""
+    if inference_fast_path(x):
+        return _float32_or_wider(cpp_extension().linear_silu_forward, x, linear.weight, linear.bias)
+    return F.silu(linear(x))
+
+
 #: The unfused neighbour block at inference works through centres in blocks of at most
 #: this many bytes of (B, n, k, C) activations, so that the peak stays bounded however
 #: large N is (the backward of training needs the whole tensor and keeps it).
@@ -209,7 +225,15 @@ class KANLayer(nn.Module):
         return self.activate(self.linear(x))
 
     def activate(self, h: torch.Tensor) -> torch.Tensor:
-        """LayerNorm and activation of an already linear-mapped input (..., C)."""
+        """LayerNorm and activation of an already linear-mapped input (..., C). At inference
+        on the CPU with the C++ kernels, one fused pass per row (``norm_rational_forward``)."""
+        if isinstance(self.act, Rational) and inference_fast_path(h):
+            norm, act = self.norm, self.act
+
+            def fused(x, gamma, beta, a, b, w):
+                return cpp_extension().norm_rational_forward(x, gamma, beta, a, b, w, norm.eps)
+
+            return _float32_or_wider(fused, h, norm.weight, norm.bias, act.a, act.b, act.w)
         return self.act(self.norm(h))
 
     def activate_max(self, centre: torch.Tensor, ref: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:

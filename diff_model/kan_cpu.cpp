@@ -13,6 +13,8 @@
 // 3. k-nearest-neighbour search in 3-D: per query, squared distances to all M reference
 //   points in one vectorised pass, then a sorted insertion buffer of size k; no (N, M)
 //   matrix, only M floats per thread.
+// 4, 5. Inference-only row kernels of the decoder (LayerNorm + rational, linear + SiLU):
+//   see the end of the file.
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 #include <atomic>
@@ -560,6 +562,111 @@ torch::Tensor knn_forward(torch::Tensor query, torch::Tensor ref, int64_t k) {
       std::vector<scalar_t> d(M), best_d(k);
       std::vector<int64_t> best_i(k);
       knn_rows<scalar_t>(q, rt, o, d.data(), best_d.data(), best_i.data(), s, e, N, M, k);
+    });
+  });
+  return out;
+}
+
+// ---------------------------------------------------------------------------------------
+// Inference only (no backward): the decoder's per-step layers fused row by row, so that
+// each (rows, C) activation is read and written once instead of once per op.
+// 4. LayerNorm then the rational: out[r] = phi(gamma * (x[r] - mean) * rstd + beta).
+// 5. SiLU of a narrow linear map: out[r, o] = silu(bias[o] + sum_k x[r, k] W[o, k]) for
+//    K input channels (the decoder's flow projection, K = 3).
+namespace {
+
+template <typename T, int M1, int N>
+void norm_rational_rows(const T* __restrict__ x, const T* __restrict__ gamma, const T* __restrict__ beta,
+                        const T* __restrict__ Ap, const T* __restrict__ Bp, const T* __restrict__ Wp,
+                        T* __restrict__ out, int64_t s, int64_t e, int64_t C, T eps, int m1_rt, int n_rt) {
+  const int m1 = M1 > 0 ? M1 : m1_rt;
+  const int n = N > 0 ? N : n_rt;
+  for (int64_t r = s; r < e; ++r) {
+    const T* __restrict__ xr = x + r * C;
+    T* __restrict__ o = out + r * C;
+    T sum = 0;
+#pragma omp simd reduction(+ : sum)
+    for (int64_t c = 0; c < C; ++c) sum += xr[c];
+    const T mean = sum / T(C);
+    T var = 0;
+#pragma omp simd reduction(+ : var)
+    for (int64_t c = 0; c < C; ++c) {
+      const T d = xr[c] - mean;
+      var += d * d;
+    }
+    const T rstd = T(1) / std::sqrt(var / T(C) + eps);
+#pragma omp simd
+    for (int64_t c = 0; c < C; ++c) {
+      o[c] = rational_value((xr[c] - mean) * rstd * gamma[c] + beta[c], Ap, Bp, Wp[c], c, C, m1, n);
+    }
+  }
+}
+
+template <typename T>
+void linear_silu_rows(const T* __restrict__ x, const T* __restrict__ wt, const T* __restrict__ bias,
+                      T* __restrict__ out, int64_t s, int64_t e, int64_t K, int64_t O) {
+  for (int64_t r = s; r < e; ++r) {
+    const T* __restrict__ xr = x + r * K;
+    T* __restrict__ o = out + r * O;
+#pragma omp simd
+    for (int64_t j = 0; j < O; ++j) o[j] = bias[j];
+    for (int64_t k = 0; k < K; ++k) {
+      const T xv = xr[k];
+      const T* __restrict__ wk = wt + k * O;
+#pragma omp simd
+      for (int64_t j = 0; j < O; ++j) o[j] += xv * wk[j];
+    }
+#pragma omp simd
+    for (int64_t j = 0; j < O; ++j) o[j] = o[j] / (T(1) + exp_poly(-o[j]));
+  }
+}
+
+}  // namespace
+
+// x (..., C) -> phi(LayerNorm(x)) (..., C): gamma, beta (C,), a (G, m+1), b (G, n), w (G,).
+torch::Tensor norm_rational_forward(torch::Tensor x, torch::Tensor gamma, torch::Tensor beta, torch::Tensor a,
+                                    torch::Tensor b, torch::Tensor w, double eps) {
+  TORCH_CHECK(x.device().is_cpu(), "norm_rational_forward: CPU tensors only");
+  x = x.contiguous();
+  const int64_t C = x.size(-1), G = a.size(0);
+  TORCH_CHECK(gamma.numel() == C && beta.numel() == C && G > 0 && C % G == 0,
+              "norm_rational_forward: gamma and beta need C values and C must split into G groups");
+  auto out = torch::empty_like(x);
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "norm_rational_forward", [&] {
+    auto g = gamma.contiguous().to(x.dtype()), bt = beta.contiguous().to(x.dtype());
+    auto ac = a.contiguous().to(x.dtype()), bc = b.contiguous().to(x.dtype()), wc = w.contiguous().to(x.dtype());
+    const int m1 = ac.size(1), n = bc.size(1);
+    const auto A = expand(ac.data_ptr<scalar_t>(), G, m1, C), B = expand(bc.data_ptr<scalar_t>(), G, n, C),
+               W = expand(wc.data_ptr<scalar_t>(), G, 1, C);
+    auto fn = (m1 == 6 && n == 4) ? norm_rational_rows<scalar_t, 6, 4> : norm_rational_rows<scalar_t, 0, 0>;
+    const scalar_t* xp = x.data_ptr<scalar_t>();
+    scalar_t* op = out.data_ptr<scalar_t>();
+    at::parallel_for(0, x.numel() / C, 64, [&](int64_t s, int64_t e) {
+      fn(xp, g.data_ptr<scalar_t>(), bt.data_ptr<scalar_t>(), A.data(), B.data(), W.data(), op, s, e, C,
+         static_cast<scalar_t>(eps), m1, n);
+    });
+  });
+  return out;
+}
+
+// x (..., K) -> silu(x W^T + bias) (..., O): weight (O, K), bias (O,).
+torch::Tensor linear_silu_forward(torch::Tensor x, torch::Tensor weight, torch::Tensor bias) {
+  TORCH_CHECK(x.device().is_cpu(), "linear_silu_forward: CPU tensors only");
+  TORCH_CHECK(weight.dim() == 2 && weight.size(1) == x.size(-1) && bias.numel() == weight.size(0),
+              "linear_silu_forward: x (..., K), weight (O, K), bias (O,)");
+  TORCH_CHECK(weight.size(1) > 0, "linear_silu_forward: K must be at least 1");
+  x = x.contiguous();
+  const int64_t K = weight.size(1), O = weight.size(0);
+  auto sizes = x.sizes().vec();
+  sizes.back() = O;
+  auto out = torch::empty(sizes, x.options());
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "linear_silu_forward", [&] {
+    auto wt = weight.to(x.dtype()).t().contiguous();  // (K, O): the output loop runs over contiguous columns
+    auto bc = bias.contiguous().to(x.dtype());
+    const scalar_t* xp = x.data_ptr<scalar_t>();
+    scalar_t* op = out.data_ptr<scalar_t>();
+    at::parallel_for(0, x.numel() / K, 64, [&](int64_t s, int64_t e) {
+      linear_silu_rows<scalar_t>(xp, wt.data_ptr<scalar_t>(), bc.data_ptr<scalar_t>(), op, s, e, K, O);
     });
   });
   return out;

@@ -1,5 +1,6 @@
 """Which kernels run, and the C++ CPU extension (``kan_cpu.cpp``: the rational
-activation, the fused neighbour block and the k-nearest-neighbour search).
+activation, the fused neighbour block, the k-nearest-neighbour search, and the decoder's
+inference-only row kernels).
 
 MMFLOW_KERNELS = auto (default: 'cpp' on the CPU when the extension builds, else
 'compiled'), cpp, compiled (``torch.compile`` of the rational) or eager (plain PyTorch ops
@@ -43,7 +44,15 @@ def compiler_flags() -> list[str]:
     return CFLAGS + (X86_CFLAGS if platform.machine().lower() in ("x86_64", "amd64") else [])
 
 
-FUNCTIONS = ["rational_forward", "rational_backward", "neighbour_forward", "neighbour_backward", "knn_forward"]
+FUNCTIONS = [
+    "rational_forward",
+    "rational_backward",
+    "neighbour_forward",
+    "neighbour_backward",
+    "knn_forward",
+    "norm_rational_forward",
+    "linear_silu_forward",
+]
 
 
 def _cpu_tag() -> str:

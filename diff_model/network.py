@@ -14,6 +14,7 @@ import torch.nn as nn
 from .batch import RUN_KEY_STRIDE, PairBatch
 from .config import ModelConfig
 from .encoder import Encoder, kan_layer, neighbour_kan_max
+from .kan import linear_silu
 from .neighbors import gather, knn
 
 #: Radial speeds of human limbs stay within a few m/s: velocity / this is of order one.
@@ -112,7 +113,7 @@ class Decoder(nn.Module):
         """forward(c, flow_scaled, t) from ``prepare(c)`` and ``time_term(t)``, equal up to
         rounding."""
         first, rest = self.layers[0], self.layers[1:]
-        z = self.flow_mlp[1](self.flow_mlp[0](flow_scaled))
+        z = linear_silu(self.flow_mlp[0], flow_scaled)  # flow_mlp[1] is the SiLU
         h = first.activate(nn.functional.linear(z, cache.flow_weight) + (cache.base + time_term.unsqueeze(1)))
         return self.head(rest(h))
 

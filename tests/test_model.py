@@ -343,15 +343,21 @@ def test_fused_neighbour_block_gradcheck_float64():
         kan._NeighbourMaxFn.apply(centre, ref, bad, affine, a, b, w, 1e-5)
 
 
-def test_diff_forward_and_grads_equal_across_kernels(monkeypatch):
-    """The whole network, fused C++ kernels against the eager reference."""
-    torch.manual_seed(0)
-    net = DiFF(replace(TINY.model, width=32, cost_width=32, rational_groups=8))
+def _lively(net: DiFF, head_std: float) -> DiFF:
+    """``net`` with its rationals away from SiLU (w = 0.5) and a non-zero head, so that
+    every kernel's part of the output shows."""
     with torch.no_grad():
         for m in net.modules():
             if isinstance(m, kan.Rational):
                 m.w.fill_(0.5)
-        net.decoder.head.weight.normal_(0, 0.1)
+        net.decoder.head.weight.normal_(0, head_std)
+    return net
+
+
+def test_diff_forward_and_grads_equal_across_kernels(monkeypatch):
+    """The whole network, fused C++ kernels against the eager reference."""
+    torch.manual_seed(0)
+    net = _lively(DiFF(replace(TINY.model, width=32, cost_width=32, rational_groups=8)), 0.1)
     p1 = torch.randn(2, 48, 3)
     p2 = p1 + 0.02 * torch.randn(2, 48, 3)
     f = torch.randn(2, 48, 2)
@@ -389,6 +395,50 @@ def test_sample_flow_equals_the_plain_euler_loop():
         fast = sample_flow(net, PairBatch(p1, p2, f, f), s0, steps)
     assert (s - s0).abs().max() > 1e-3  # the field is not trivially zero
     assert torch.allclose(fast, s, atol=1e-6)
+
+
+@pytest.mark.parametrize("dtype,m,n", [(torch.float32, 5, 4), (torch.float32, 3, 2), (torch.float64, 5, 4)])
+def test_inference_row_kernels_equal_the_ops(monkeypatch, dtype, m, n):
+    """The inference-only C++ row kernels (LayerNorm + rational, linear + SiLU) against
+    the plain ops, at the compiled degrees (5, 4), at runtime degrees and in float64; with
+    gradients recorded, the ops run (and the gradients flow)."""
+    assert kan.cpp_extension() is not None
+    torch.manual_seed(0)
+    layer = kan.KANLayer(24, 32, "kan", 8, m, n).to(dtype)
+    lin = torch.nn.Linear(3, 40).to(dtype)
+    with torch.no_grad():
+        for t in (layer.norm.weight, layer.norm.bias, layer.act.a, layer.act.b, layer.act.w):
+            t.normal_(0, 0.5)
+    h, x = 3 * torch.randn(2, 37, 32, dtype=dtype), torch.randn(2, 37, 3, dtype=dtype)
+    with torch.no_grad():
+        monkeypatch.setenv("MMFLOW_KERNELS", "eager")
+        ref_act, ref_silu = layer.activate(h), torch.nn.functional.silu(lin(x))
+        monkeypatch.setenv("MMFLOW_KERNELS", "cpp")
+        assert kan.inference_fast_path(h)
+        act, silu = layer.activate(h), kan.linear_silu(lin, x)
+    assert act.dtype == dtype and silu.shape == (2, 37, 40)
+    tol = 1e-5 if dtype == torch.float32 else 1e-10
+    assert (act - ref_act).abs().max() <= tol * max(1.0, ref_act.abs().max().item())
+    assert (silu - ref_silu).abs().max() <= tol * max(1.0, ref_silu.abs().max().item())
+    assert not kan.inference_fast_path(h)  # gradients recorded: the ops, whose backward exists
+    torch.autograd.grad(layer.activate(h).sum() + kan.linear_silu(lin, x).sum(), [layer.act.a, lin.weight])
+
+
+def test_sample_flow_equal_across_kernels(monkeypatch):
+    """The Euler sampler with the C++ kernels (fused neighbour blocks and decoder rows)
+    gives the eager reference's flow."""
+    torch.manual_seed(0)
+    net = _lively(DiFF(TINY.model).eval(), 0.3)
+    p1 = torch.randn(2, 40, 3)
+    p2 = p1 + 0.02 * torch.randn(2, 40, 3)
+    f, s0 = torch.randn(2, 40, 2), 0.01 * torch.randn(2, 40, 3)
+    flows = {}
+    for backend in ("eager", "cpp"):
+        monkeypatch.setenv("MMFLOW_KERNELS", backend)
+        with torch.no_grad():
+            flows[backend] = sample_flow(net, PairBatch(p1, p2, f, f), s0, 4)
+    assert (flows["eager"] - s0).abs().max() > 1e-3  # the field is not trivially zero
+    assert torch.allclose(flows["cpp"], flows["eager"], atol=1e-5)
 
 
 @pytest.mark.parametrize("backend", ["eager", "cpp"])
