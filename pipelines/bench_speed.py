@@ -54,27 +54,41 @@ from .report_blocks import machine_info, write_json
 #: glibc's mmap threshold for the whole benchmark (bytes), set once at its start. Fixed, it
 #: stops glibc from raising the threshold as big blocks are freed, so that a long process
 #: and a fresh one allocate alike: FLOT's (N, N) Sinkhorn temporaries ran up to 1.5x slower
-#: on fresh pages than from the heap. 32 MiB: above every temporary of the rows at N <= 1024.
+#: on fresh pages than from the heap. 32 MiB: above every temporary of the rows at N <= 1024,
+#: and glibc's own ceiling for the threshold it raises (DEFAULT_MMAP_THRESHOLD_MAX, 64-bit).
 MMAP_THRESHOLD_BYTES = 32 << 20
-#: glibc's mallopt parameter number of M_MMAP_THRESHOLD (malloc.h).
-M_MMAP_THRESHOLD = -3
+#: Pinning the mmap threshold also stops glibc from raising the trim threshold, which would
+#: stay at 128 KiB: the top of the heap would go back to the kernel at every large free and
+#: fault back in page by page at the next allocation, a state no process is in unpinned.
+#: glibc's dynamic rule keeps it at twice the mmap threshold, and so does the pin.
+TRIM_THRESHOLD_BYTES = 2 * MMAP_THRESHOLD_BYTES
+#: glibc's mallopt parameter numbers of M_MMAP_THRESHOLD and M_TRIM_THRESHOLD (malloc.h).
+M_MMAP_THRESHOLD, M_TRIM_THRESHOLD = -3, -1
+#: The environment variables through which fresh processes' glibc reads the two pins.
+MALLOC_PINS = {"MALLOC_MMAP_THRESHOLD_": MMAP_THRESHOLD_BYTES, "MALLOC_TRIM_THRESHOLD_": TRIM_THRESHOLD_BYTES}
 
 
 def pin_process() -> dict:
     """Fix what a timing depends on besides the code, for this process and the fresh ones
     it starts: torch's and OpenMP's thread counts (the machine's cores) and glibc's mmap
-    threshold (``MMAP_THRESHOLD_BYTES``, where the C library is glibc). Returns the
-    settings, for the report."""
+    and trim thresholds (``MMAP_THRESHOLD_BYTES``, ``TRIM_THRESHOLD_BYTES``, where the C
+    library is glibc). Returns the settings, for the report."""
     threads = os.cpu_count() or 1
     torch.set_num_threads(threads)
     os.environ["OMP_NUM_THREADS"] = str(threads)
-    os.environ["MALLOC_MMAP_THRESHOLD_"] = str(MMAP_THRESHOLD_BYTES)  # read by the fresh processes' glibc
+    os.environ.update({name: str(value) for name, value in MALLOC_PINS.items()})  # the fresh processes' glibc
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        pinned = libc.mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES)
+        pinned = libc.mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES) and libc.mallopt(
+            M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES
+        )
     except (OSError, AttributeError):  # not glibc: the allocator keeps its own policy
         pinned = 0
-    return {"threads": threads, "mmap_threshold_bytes": MMAP_THRESHOLD_BYTES if pinned else None}
+    return {
+        "threads": threads,
+        "mmap_threshold_bytes": MMAP_THRESHOLD_BYTES if pinned else None,
+        "trim_threshold_bytes": TRIM_THRESHOLD_BYTES if pinned else None,
+    }
 
 
 def interleaved_times(fns, repeats: int = 5, warmup: int = 2, sync=None) -> list[list[float]]:
@@ -171,12 +185,17 @@ def under(context, fn):
     return run
 
 
-def run_fresh(code: str):
+def run_fresh(code: str, allocator_pinned: bool = True):
     """Run ``code`` in a new Python process at the repository root and return the JSON it
-    prints; RuntimeError with the end of its stderr when it fails."""
+    prints; RuntimeError with the end of its stderr when it fails. ``allocator_pinned``
+    False: without ``pin_process``'s glibc pins, as a command the user starts runs."""
 
+    env = dict(os.environ)
+    if not allocator_pinned:
+        for name in MALLOC_PINS:
+            env.pop(name, None)
     res = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1]
+        [sys.executable, "-c", code], capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1], env=env
     )
     if res.returncode != 0:
         raise RuntimeError(res.stderr.strip()[-300:])
@@ -605,15 +624,16 @@ def prepare_rates(tmp: Path, repeats: int) -> dict:
 
 
 def prepare_rates_in_fresh_process(tmp: Path, repeats: int) -> dict:
-    """``prepare_rates`` in a new Python process that imports only mmflow_data, as
-    ``mmflow prepare`` runs: forking workers from this process, which holds torch and
-    the models, costs more than the CLI ever pays."""
+    """``prepare_rates`` in a new Python process that imports only mmflow_data and keeps
+    glibc's own allocator policy, as ``mmflow prepare`` runs: forking workers from this
+    process, which holds torch and the models, costs more than the CLI ever pays."""
     code = (
         "import json, sys; from pipelines.bench_speed import prepare_rates\n"
         f"r = prepare_rates({str(tmp)!r}, {repeats})\n"
         "json.dump({f'{raw}|{w}': v for (raw, w), v in r.items()}, sys.stdout)"
     )
-    return {(key.split("|")[0], int(key.split("|")[1])): v for key, v in run_fresh(code).items()}
+    rates = run_fresh(code, allocator_pinned=False)
+    return {(key.split("|")[0], int(key.split("|")[1])): v for key, v in rates.items()}
 
 
 #: ``mmflow prepare``'s target on one worker with IO (pairs/s): a frame loads in about
@@ -983,8 +1003,13 @@ def main(out, repeats, rational_rows, sizes, skip_data, quick, device):
     command = "python -m pipelines.bench_speed " + " ".join(sys.argv[1:])
     pinned = pin_process()
     info = machine_info() | {
-        "pinned": f"{pinned['threads']} threads, glibc mmap threshold "
-        f"{pinned['mmap_threshold_bytes'] or 'not set (not glibc)'} bytes"
+        "pinned": f"{pinned['threads']} threads, "
+        + (
+            f"glibc mmap threshold {pinned['mmap_threshold_bytes']} bytes and trim threshold "
+            f"{pinned['trim_threshold_bytes']} bytes (the prepare rows keep glibc's own policy, as the CLI does)"
+            if pinned["mmap_threshold_bytes"]
+            else "allocator not pinned (not glibc)"
+        )
     }
     if device != "cpu":
         md = write_table(run_gpu_suite(device, repeats), info, Path(out), command, stem="speed_gpu")

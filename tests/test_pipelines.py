@@ -1,8 +1,10 @@
 import json
+import os
 from dataclasses import replace
 
 import numpy as np
 import pytest
+import torch
 from click.testing import CliRunner
 
 from mmflow_data.shards import ShardDataset
@@ -202,6 +204,28 @@ def test_benchmark_refuses_a_changes_note_inside_its_outputs(tmp_path):
     (tmp_path / "bad.md").write_bytes(b"\xff\xfe not text")
     r = CliRunner().invoke(main, ["--out", str(tmp_path / "c"), "--changes-note", str(tmp_path / "bad.md")])
     assert r.exit_code != 0 and "bad.md: cannot read the note as UTF-8 text" in r.output
+
+
+def test_bench_pins_both_allocator_thresholds_and_prepare_runs_unpinned(monkeypatch):
+    """The harness pins glibc's mmap threshold and, with it, the trim threshold (pinning
+    the first alone leaves the second at 128 KiB, a state no unpinned process is in); the
+    prepare rows' fresh process runs with glibc's own policy, as ``mmflow prepare`` does."""
+    from pipelines import bench_speed as bs
+
+    for name in bs.MALLOC_PINS:  # set, then removed: the teardown restores what was there
+        monkeypatch.setenv(name, "0")
+        monkeypatch.delenv(name)
+    monkeypatch.setenv("OMP_NUM_THREADS", os.environ.get("OMP_NUM_THREADS", "1"))
+    threads = torch.get_num_threads()
+    try:
+        pinned = bs.pin_process()
+    finally:
+        torch.set_num_threads(threads)
+    assert pinned["trim_threshold_bytes"] == 2 * pinned["mmap_threshold_bytes"] == 2 * bs.MMAP_THRESHOLD_BYTES
+    names = ["MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_"]
+    code = f"import json, os; print(json.dumps([os.environ.get(n) for n in {names!r}]))"
+    assert bs.run_fresh(code) == [str(32 << 20), str(64 << 20)]
+    assert bs.run_fresh(code, allocator_pinned=False) == [None, None]
 
 
 @pytest.mark.slow
