@@ -344,7 +344,8 @@ def part_residuals_mm(
     """RMS and largest |T_p v_a - v_b| (P,) mm over each part's vertices, from vertices
     (V, 3) in the layout's part order and transforms (P, 4, 4); NaN for a part without
     vertices or with a NaN transform. One small product per part, then whole-array passes
-    and segment reductions (about 3x faster than every step per part)."""
+    and segment reductions: 1.8-2.0x faster than every step per part (1.0 against 1.9 ms a
+    pair at V = 10475, 20 parts)."""
     d = np.empty_like(va)
     for p in np.flatnonzero(layout.counts):
         np.matmul(va[layout.rows(p)], T[p, :3, :3].T, out=d[layout.rows(p)])
