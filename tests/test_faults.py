@@ -23,7 +23,7 @@ from mmflow_data.cli import main as mm
 from mmflow_data.files import OutputError, OutputFolder
 from mmflow_data.milliflow import import_milliflow
 from mmflow_data.prepare import PrepareConfig, prepare
-from mmflow_data.shards import ShardDataset, ShardFile, redo_reason
+from mmflow_data.shards import ShardDataset, ShardError, ShardFile, redo_reason
 from mmflow_data.synth.milliflow_fixture import write_fixture
 from pipelines.bench_speed import main as bench
 from tests.conftest import train_module_args
@@ -298,6 +298,18 @@ def test_a_missing_dataset_is_named_everywhere(synth_root, own_shards, run_dir, 
         one_line_error(CliRunner().invoke(runner, args), "dataset 'flow' is missing")
     r = CliRunner().invoke(mm, ["prepare", str(synth_root), str(own_shards)])
     assert r.exit_code == 0 and redo_reason(shard) is None
+
+
+def test_a_group_in_a_datasets_place_counts_as_missing(own_shards):
+    """A member of a field's name that is a group, not a dataset, is refused as the
+    missing dataset (one line), not read as one."""
+    shard = own_shards / "train" / "train" / "sequence_0.h5"
+    with h5py.File(shard, "r+") as f:
+        del f["points"]
+        f.create_group("points")
+    with pytest.raises(ShardError, match="dataset 'points' is missing"):
+        ShardFile(shard)
+    assert redo_reason(shard) == "damaged shard: dataset 'points' is missing; re-run 'mmflow prepare'"
 
 
 @pytest.mark.slow
