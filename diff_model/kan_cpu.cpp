@@ -629,8 +629,8 @@ torch::Tensor norm_rational_forward(torch::Tensor x, torch::Tensor gamma, torch:
   TORCH_CHECK(x.device().is_cpu(), "norm_rational_forward: CPU tensors only");
   x = x.contiguous();
   const int64_t C = x.size(-1), G = a.size(0);
-  TORCH_CHECK(gamma.numel() == C && beta.numel() == C && G > 0 && C % G == 0,
-              "norm_rational_forward: gamma and beta need C values and C must split into G groups");
+  TORCH_CHECK(C > 0 && gamma.numel() == C && beta.numel() == C && G > 0 && C % G == 0,
+              "norm_rational_forward: C >= 1 channels, gamma and beta need C values and C must split into G groups");
   auto out = torch::empty_like(x);
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "norm_rational_forward", [&] {
     auto g = gamma.contiguous().to(x.dtype()), bt = beta.contiguous().to(x.dtype());

@@ -420,6 +420,13 @@ def test_inference_row_kernels_equal_the_ops(monkeypatch, dtype, m, n):
     tol = 1e-5 if dtype == torch.float32 else 1e-10
     assert (act - ref_act).abs().max() <= tol * max(1.0, ref_act.abs().max().item())
     assert (silu - ref_silu).abs().max() <= tol * max(1.0, ref_silu.abs().max().item())
+    mod = kan.cpp_extension()
+    with pytest.raises(RuntimeError, match="C >= 1"):  # refused, not a division by zero
+        mod.norm_rational_forward(
+            torch.zeros(3, 0), torch.ones(0), torch.zeros(0), *_coeffs(torch.float32)[:2], torch.zeros(8), 1e-5
+        )
+    with pytest.raises(RuntimeError, match="K must be at least 1"):
+        mod.linear_silu_forward(torch.zeros(3, 0), torch.zeros(4, 0), torch.zeros(4))
     assert not kan.inference_fast_path(h)  # gradients recorded: the ops, whose backward exists
     torch.autograd.grad(layer.activate(h).sum() + kan.linear_silu(lin, x).sum(), [layer.act.a, lin.weight])
 
