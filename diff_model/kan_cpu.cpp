@@ -201,16 +201,13 @@ void backward_impl(const T* x, const T* a, const T* b, const T* w, const T* grad
 // ---------------------------------------------------------------------------------------
 // The neighbour block: LayerNorm -> rational -> max over the k neighbours of each row.
 
-// h = cr + rr (C values) and LayerNorm statistics of h (biased variance, two passes).
+// LayerNorm statistics of h (C values): the mean and 1 / sqrt(biased variance + eps), in
+// two passes.
 template <typename T>
-inline void row_stats(const T* __restrict__ cr, const T* __restrict__ rr, T* __restrict__ h, int64_t C, T eps,
-                      T& mean, T& rstd) {
+inline void layer_norm_stats(const T* __restrict__ h, int64_t C, T eps, T& mean, T& rstd) {
   T sum = 0;
 #pragma omp simd reduction(+ : sum)
-  for (int64_t c = 0; c < C; ++c) {
-    h[c] = cr[c] + rr[c];
-    sum += h[c];
-  }
+  for (int64_t c = 0; c < C; ++c) sum += h[c];
   mean = sum / T(C);
   T var = 0;
 #pragma omp simd reduction(+ : var)
@@ -219,6 +216,15 @@ inline void row_stats(const T* __restrict__ cr, const T* __restrict__ rr, T* __r
     var += d * d;
   }
   rstd = T(1) / std::sqrt(var / T(C) + eps);
+}
+
+// h = cr + rr (C values) and its LayerNorm statistics.
+template <typename T>
+inline void row_stats(const T* __restrict__ cr, const T* __restrict__ rr, T* __restrict__ h, int64_t C, T eps,
+                      T& mean, T& rstd) {
+#pragma omp simd
+  for (int64_t c = 0; c < C; ++c) h[c] = cr[c] + rr[c];
+  layer_norm_stats(h, C, eps, mean, rstd);
 }
 
 // Workspace per thread: k * C neighbour rows, C activations, k means and k rstds.
@@ -584,17 +590,8 @@ void norm_rational_rows(const T* __restrict__ x, const T* __restrict__ gamma, co
   for (int64_t r = s; r < e; ++r) {
     const T* __restrict__ xr = x + r * C;
     T* __restrict__ o = out + r * C;
-    T sum = 0;
-#pragma omp simd reduction(+ : sum)
-    for (int64_t c = 0; c < C; ++c) sum += xr[c];
-    const T mean = sum / T(C);
-    T var = 0;
-#pragma omp simd reduction(+ : var)
-    for (int64_t c = 0; c < C; ++c) {
-      const T d = xr[c] - mean;
-      var += d * d;
-    }
-    const T rstd = T(1) / std::sqrt(var / T(C) + eps);
+    T mean, rstd;
+    layer_norm_stats(xr, C, eps, mean, rstd);
 #pragma omp simd
     for (int64_t c = 0; c < C; ++c) {
       o[c] = rational_value((xr[c] - mean) * rstd * gamma[c] + beta[c], Ap, Bp, Wp[c], c, C, m1, n);
