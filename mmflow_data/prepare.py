@@ -9,6 +9,7 @@ import os
 import re
 import signal
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
@@ -485,10 +486,19 @@ def prepare(
         jobs = [(seq, split, path, cfg) for (seq, split), path, _ in todo]
         jobs.sort(key=lambda job: -len(job[0].frames))  # longest first: the workers finish together
         t0 = time.perf_counter()
-        summaries = _run_jobs(jobs, workers, progress)
+        paths = [path for _, path, _ in todo] + [path for _, path in done]
+        try:
+            summaries = _run_jobs(jobs, workers, progress)
+        except WorkerFailed as failed:  # index what is complete, so that the shards written so far are usable
+            write_index(out.out_dir, [p for p in paths if p.exists() and redo_reason(p) is None])
+            if isinstance(failed.cause, UserError):
+                raise failed.cause from None
+            raise UserError(
+                f"mmflow prepare: a worker failed ({failed}); {len(failed.summaries)} of {len(jobs)} sequences "
+                f"were prepared and indexed in {out.out_dir}; a rerun resumes"
+            ) from None
         seconds = time.perf_counter() - t0
         dropped = drop_stale_shards(summaries, {seq.seq_id: path for (seq, _), path, _ in todo})
-        paths = [path for _, path, _ in todo] + [path for _, path in done]
         index = write_index(out.out_dir, [p for p in paths if p.exists()])
         pairs = sum(s["pairs"] for s in summaries)
         summary = {
@@ -521,19 +531,56 @@ def drop_stale_shards(summaries: list[dict], path_of: dict[str, Path]) -> list[s
 
 
 def _run_jobs(jobs: list, workers: int, progress: bool) -> list[dict]:
-    """``_worker`` over the jobs, in a process pool when ``workers`` > 1, with one bar."""
+    """``_worker`` over the jobs, in a process pool when ``workers`` > 1, with one bar.
 
-    summaries = []
+    A worker that fails (an exception, or a process that dies) stops the run with
+    ``WorkerFailed``, which carries the summaries of the sequences done so far, so that the
+    caller can still index the complete shards."""
+
+    summaries: list[dict] = []
     with tqdm(total=len(jobs), desc="prepare", unit="seq", disable=not progress) as bar:
         if workers > 1 and len(jobs) > 1:
-            with mp.get_context("spawn" if os.name == "nt" else "fork").Pool(
-                workers, initializer=_worker_init, initargs=(os.getpid(),), maxtasksperchild=4
-            ) as pool:
-                for s in pool.imap_unordered(_worker, jobs):
-                    summaries.append(s)
-                    bar.update(1)
+            _pooled(jobs, workers, summaries, bar)
         else:
             for job in jobs:
                 summaries.append(_worker(job))
                 bar.update(1)
     return summaries
+
+
+class WorkerFailed(Exception):
+    """A prepare worker raised or died; ``summaries`` holds the sequences that finished."""
+
+    def __init__(self, cause: BaseException, summaries: list[dict]):
+        super().__init__(f"{type(cause).__name__}: {cause}")
+        self.cause, self.summaries = cause, summaries
+
+
+def _pooled(jobs: list, workers: int, summaries: list[dict], bar) -> None:
+    """Run the jobs on ``workers`` processes, appending each summary as it finishes.
+
+    Every worker is forked once, by this (the main) thread, and lives for the whole run:
+    no per-worker task limit, so no worker is ever replaced. A replacement would be forked
+    by the pool's own thread, and Linux's parent-death signal (``_worker_init``) fires when
+    that *thread* ends: ``multiprocessing.Pool(maxtasksperchild=4)`` lost replacement
+    workers that way while they held its task queue's lock, and hung in ``terminate``
+    after the last sequence in most runs of 40 or more sequences. The limit bought no
+    memory: a worker's peak resident size is 91 MiB for the whole run against 88-92 MiB
+    for workers retired after 4 sequences (56 synthetic sequences of 33 frames).
+    ``concurrent.futures`` also reports a worker that dies (``BrokenProcessPool``) instead
+    of waiting for its task forever."""
+
+    context = mp.get_context("spawn" if os.name == "nt" else "fork")
+    pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init, initargs=(os.getpid(),))
+    try:
+        for future in as_completed([pool.submit(_worker, job) for job in jobs]):
+            summaries.append(future.result())
+            bar.update(1)
+    except BaseException as err:  # Ctrl-C included: no queued sequence starts, the running ones end now
+        pool.shutdown(wait=False, cancel_futures=True)
+        for child in mp.active_children():
+            child.terminate()
+        if isinstance(err, Exception):
+            raise WorkerFailed(err, summaries) from err
+        raise
+    pool.shutdown(wait=True)

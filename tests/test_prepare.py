@@ -1,5 +1,7 @@
 import json
 import shutil
+import subprocess
+import sys
 from dataclasses import replace
 
 import h5py
@@ -326,3 +328,67 @@ def test_shard_attrs_read_back_with_their_one_set_of_defaults(tmp_path):
         del f.attrs["sequence"]
     with pytest.raises(ShardError, match="s.h5: not a shard of this project .no file attribute sequence"):
         read_attrs(path)
+
+
+def _many_tiny_sequences(synth_root, raw, count: int, frames: int = 3):
+    """A raw root of ``count`` train sequences of ``frames`` frames each, cut from the session's root."""
+    src = synth_root / "train" / "sequence_0"
+    shutil.copytree(synth_root / "body_model", raw / "body_model")
+    for q in range(count):
+        seq = raw / "train" / f"sequence_{q}"
+        (seq / "radar").mkdir(parents=True)
+        (seq / "mesh").mkdir()
+        shutil.copy(src / "calib.txt", seq / "calib.txt")
+        for k in range(frames):
+            shutil.copy(src / "radar" / f"frame_{k}.npy", seq / "radar" / f"frame_{k}.npy")
+            shutil.copy(src / "mesh" / f"frame_{k}.npz", seq / "mesh" / f"frame_{k}.npz")
+
+
+@pytest.mark.slow
+def test_two_workers_always_return_after_many_sequences(synth_root, tmp_path):
+    """Many more sequences than workers (so that a worker pool with a per-worker task limit
+    replaces its workers): every run of ``--workers 2`` returns and writes its index. With
+    the old pool (``maxtasksperchild`` and workers that die with their forking thread) most
+    of these runs hung in ``Pool.terminate`` after the last sequence."""
+
+    raw = tmp_path / "raw"
+    _many_tiny_sequences(synth_root, raw, 24)
+    for run in range(4):
+        out = tmp_path / f"out{run}"
+        cmd = [sys.executable, "-m", "mmflow_data.cli", "prepare", str(raw), str(out), "--workers", "2"]
+        try:
+            r = subprocess.run(cmd, capture_output=True, text=True, timeout=30)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"run {run} of prepare --workers 2 did not return within 30 s")
+        assert r.returncode == 0, r.stderr[-2000:]
+        assert len(json.loads((out / "index.json").read_text())["samples"]) == 24 * 2
+
+
+@pytest.mark.slow
+def test_a_worker_that_dies_still_leaves_the_finished_shards_indexed(synth_root, tmp_path, monkeypatch):
+    """A worker process that dies mid-run (here: ``os._exit`` in the last sequence) ends the
+    run with one line, and the index lists every shard that was finished before it."""
+
+    import os
+
+    import mmflow_data.prepare as prep
+    from mmflow_data.errors import UserError
+
+    raw = tmp_path / "raw"
+    _many_tiny_sequences(synth_root, raw, 12)
+    for ext, sub in (("npy", "radar"), ("npz", "mesh")):  # the shortest sequence goes last
+        (raw / "train" / "sequence_11" / sub / f"frame_2.{ext}").unlink()
+    real = prep.prepare_sequence
+
+    def dies_on_the_last(seq, *args):
+        if seq.seq_id.endswith("sequence_11"):
+            os._exit(3)
+        return real(seq, *args)
+
+    monkeypatch.setattr(prep, "prepare_sequence", dies_on_the_last)  # the workers are forked: they see it
+    with pytest.raises(UserError, match=r"a worker failed .*BrokenProcessPool.*; \d+ of 12 sequences were prepared"):
+        prepare(raw, tmp_path / "out", PrepareConfig(), workers=2, progress=False)
+    indexed = {s["sequence"] for s in json.loads((tmp_path / "out" / "index.json").read_text())["samples"]}
+    assert "train/sequence_11" not in indexed and len(indexed) >= 9
+    on_disk = {f"train/{p.stem}" for p in (tmp_path / "out").rglob("*.h5")}
+    assert indexed == on_disk
