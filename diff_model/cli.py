@@ -10,6 +10,7 @@ import numpy as np
 
 from mmflow_data.errors import GuardedGroup, UserError, debug_option
 from mmflow_data.files import atomic_write, check_output_file, refuse_overlap
+from mmflow_data.predictions import Predictions, write_predictions
 from mmflow_data.shards import ShardDataset, shard_root
 
 from .baselines import UNTRAINED
@@ -25,11 +26,13 @@ from .config import (
     TrainConfig,
     load_config,
 )
+from .data import open_split
 from .evaluate import MAX_EVAL_POINTS, write_report
 from .evaluate import evaluate as evaluate_predictions
 from .methods import predictor_for
 from .metrics import confidence_table
 from .stop_options import stop_rule_options
+from .stream import FilePredictor, pairs_to_predict, predict_pairs, prediction_info
 from .train import model_from_checkpoint, resolve_device
 from .train import train as train_run
 from .uncertainty import reliability_plot, spread_radius
@@ -37,6 +40,8 @@ from .uncertainty import reliability_plot, spread_radius
 DEVICE_HELP = "auto (CUDA when available), cpu, cuda, cuda:N or mps."
 #: The most starts --samples takes: each is a full ODE run of the pair (the encoder once).
 MAX_SAMPLES = 256
+#: The most Euler steps --steps takes: the paper uses 10 and 1 scores as well; beyond this a run is a mistake.
+MAX_STEPS = 1000
 
 
 @click.group(cls=GuardedGroup, context_settings={"help_option_names": ["-h", "--help"]})
@@ -122,9 +127,19 @@ def train(shards, config, out, resume, overwrite, device, amp, compile_decoder, 
 
 @main.command("eval")
 @click.option("--shards", type=click.Path(exists=True, file_okay=False, path_type=Path), required=True)
-@click.option("--ckpt", type=click.Path(path_type=Path), required=True, help="A checkpoint.pt from 'diff-model train'.")
+@click.option("--ckpt", type=click.Path(path_type=Path), default=None, help="A checkpoint.pt from 'diff-model train'.")
 @click.option(
-    "--steps", type=click.IntRange(min=1), default=TrainConfig.steps, show_default=True, help="Euler steps of the ODE."
+    "--predictions",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    default=None,
+    help="Score a predictions file from 'diff-model predict' on these shards instead of a checkpoint.",
+)
+@click.option(
+    "--steps",
+    type=click.IntRange(min=1, max=MAX_STEPS),
+    default=TrainConfig.steps,
+    show_default=True,
+    help="Euler steps of the ODE.",
 )
 @click.option(
     "--prior",
@@ -162,15 +177,23 @@ def train(shards, config, out, resume, overwrite, device, amp, compile_decoder, 
     "and those whose label may be another part's (label_margin_m below 2 cm) apart from the rest; the "
     "plain metrics stay the headline.",
 )
-def evaluate(shards, ckpt, split, baselines, out, device, gt_confidence, **scoring):
-    """Evaluate a checkpoint (and baselines): metrics.json and a Table II-style table.md.
-    ``scoring``: steps, prior, samples and spread_scale, as ``predictor_for`` takes them."""
+def evaluate(shards, ckpt, predictions, split, baselines, out, device, gt_confidence, **scoring):
+    """Evaluate a checkpoint, or a predictions file (and baselines): metrics.json and a
+    Table II-style table.md. ``scoring``: steps, prior, samples and spread_scale, as
+    ``predictor_for`` takes them (a predictions file keeps the steps and prior it was made with)."""
 
-    out = Path(out or Path(ckpt).parent / "eval")
-    refuse_overlap(out.resolve(), [Path(ckpt).resolve(), Path(shards).resolve()])
-    dev = resolve_device(device)
-    model, cfg = model_from_checkpoint(ckpt, device=dev)
-    d = predictor_for(model, cfg, device=dev, **scoring)
+    if (ckpt is None) == (predictions is None):
+        raise UserError("diff-model eval: give exactly one of --ckpt and --predictions")
+    source = Path(ckpt or predictions)
+    out = Path(out or source.parent / "eval")
+    refuse_overlap(out.resolve(), [source.resolve(), Path(shards).resolve()])
+    if predictions is not None:
+        d = FilePredictor(Predictions(predictions), scoring["spread_scale"])
+        d.predictions.check_against(Path(shards), open_split(shards, split).samples)
+    else:
+        dev = resolve_device(device)
+        model, cfg = model_from_checkpoint(ckpt, device=dev)
+        d = predictor_for(model, cfg, device=dev, **scoring)
     preds = {d.name: d}
     names = [b for b in baselines.split(",") if b]
     if "doppler" in names and not ShardDataset(shards).has_doppler:
@@ -211,29 +234,63 @@ def evaluate(shards, ckpt, split, baselines, out, device, gt_confidence, **scori
 
 @main.command()
 @click.option("--ckpt", type=click.Path(path_type=Path), required=True)
-@click.argument("shard", type=click.Path(exists=True, dir_okay=False, path_type=Path))
-@click.option("--frame", "k", type=int, required=True, help="Frame K of the pair (K, K+1).")
-@click.option("--steps", type=click.IntRange(min=1), default=TrainConfig.steps, show_default=True)
+@click.argument("shards", type=click.Path(exists=True, path_type=Path))
+@click.option(
+    "--frame",
+    "k",
+    type=int,
+    default=None,
+    help="Only the pair (K, K+1) of the shard file SHARDS, written as an (N, 3) .npy. Without it, every pair.",
+)
+@click.option("--split", default=None, help="With a shard folder: only this split (default: every split).")
+@click.option("--steps", type=click.IntRange(min=1, max=MAX_STEPS), default=None, help="Default: the checkpoint's.")
 @click.option("--prior", type=click.Choice(PRIORS), default=TrainConfig.eval_prior, show_default=True)
-@click.option("--out", type=click.Path(path_type=Path), default=None, help="Output .npy (default: pred_<K>.npy).")
+@click.option(
+    "--out",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Output: a predictions .h5 (default: predictions.h5), or with --frame a .npy (default: pred_<K>.npy).",
+)
 @click.option(
     "--samples",
     type=click.IntRange(min=1, max=MAX_SAMPLES),
     default=1,
     show_default=True,
-    help="DiFF only: the mean of this many flows from noisy starts; their spread goes to OUT_spread.npy "
-    "(N, 4): the standard deviation along x, y, z and its radius, in metres.",
+    help="DiFF only: the mean of this many flows from noisy starts, and their per-axis standard deviation "
+    "(in the predictions file, or with --frame in OUT_spread.npy, (N, 4) with its radius), in metres.",
 )
-def predict(ckpt, shard, k, steps, prior, out, samples):
-    """Predict the flow of pair (K, K+1) of one shard file; writes an (N, 3) .npy in metres.
-    A temporal checkpoint (method diff-t) reads the frames of its window from the same
-    shard: its protocol (causal or centred) comes with its config."""
+@click.option("--device", default="auto", show_default=True, help=DEVICE_HELP)
+@click.option("--overwrite", is_flag=True, help="Replace an existing predictions file.")
+def predict(ckpt, shards, k, split, steps, prior, out, samples, device, overwrite):
+    """Predict the flow of every pair of SHARDS (a shard folder, or one shard file of it)
+    into one predictions file, sequence by sequence in frame order; a causal DiFF-T
+    predicts online, each frame encoded once. ``diff-model eval --predictions`` scores it,
+    ``mmflow view --predictions`` shows it."""
 
-    shard = Path(shard)
-    root = shard_root(shard)
-    out = check_output_file(out or Path(f"pred_{k}.npy"), [ckpt, shard, root], (".npy",), "--out")
+    root = shards if shards.is_dir() else shard_root(shards)
     if root is None:
-        raise UserError(f"{shard}: not inside a shard folder with index.json")
+        raise UserError(f"{shards}: not inside a shard folder with index.json")
+    if k is not None:
+        if shards.is_dir():
+            raise UserError(f"--frame {k}: give one shard file, not the folder {shards}")
+        return _predict_one_pair(ckpt, shards, root, k, steps, prior, out, samples)
+    out = check_output_file(out or Path("predictions.h5"), [ckpt, shards, root], (".h5",), "--out")
+    if out.exists() and not overwrite:
+        raise UserError(f"{out}: already exists; pass --overwrite to replace it")
+    only = None if shards.is_dir() else str(shards.resolve().relative_to(root.resolve()))
+    dev = resolve_device(device)
+    model, cfg = model_from_checkpoint(ckpt, device=dev)
+    pred = predictor_for(model, cfg, prior, steps, device=dev, samples=samples)
+    ds = pairs_to_predict(root, split, only, getattr(pred, "window_offsets", ()))
+    files, pairs = predict_pairs(pred, ds)
+    write_predictions(out, prediction_info(pred, cfg, ckpt, split, root), files, pairs)
+    points = sum(len(p.row) for p in pairs)
+    click.echo(f"wrote {out}: {len(pairs)} pairs of {len(files)} sequences ({points} points), method {pred.name}")
+
+
+def _predict_one_pair(ckpt, shard, root, k, steps, prior, out, samples):
+    """``predict --frame K``: one pair of one shard file, as an (N, 3) .npy in metres."""
+    out = check_output_file(out or Path(f"pred_{k}.npy"), [ckpt, shard, root], (".npy",), "--out")
     model, cfg = model_from_checkpoint(ckpt)
     ds = ShardDataset(root, window_offsets=cfg.model.window_offsets)  # a temporal model's window comes with the pair
     rel = str(shard.resolve().relative_to(root.resolve()))

@@ -105,6 +105,15 @@ PC1_FIELDS = (
 PC2_FIELDS = ("pc2", "feat2", "raw_index2")
 
 
+def cloud_rows(n: int, k: int, cloud: int, max_points: int = MAX_EVAL_POINTS) -> np.ndarray:
+    """The rows (n,) or (max_points,) of a cloud of ``n`` points that evaluation predicts
+    on: all of them, or ``max_points`` drawn without replacement by
+    ``numpy.random.default_rng([K, cloud])`` (cloud 0: frame K, 1: frame K + 1), in order."""
+    if n <= max_points:
+        return np.arange(n)
+    return np.sort(np.random.default_rng([k, cloud]).choice(n, max_points, replace=False))
+
+
 def subsample_cloud(sample: dict, max_points: int = MAX_EVAL_POINTS) -> tuple[dict, bool]:
     """The sample with each cloud cut to ``max_points`` rows when it has more: rows drawn
     without replacement by ``numpy.random.default_rng([K, cloud])``, kept in their order
@@ -114,7 +123,7 @@ def subsample_cloud(sample: dict, max_points: int = MAX_EVAL_POINTS) -> tuple[di
         n = len(sample[names[0]])
         if n <= max_points:
             continue
-        rows = np.sort(np.random.default_rng([int(sample["k"]), cloud]).choice(n, max_points, replace=False))
+        rows = cloud_rows(n, int(sample["k"]), cloud, max_points)
         out.update({f: np.asarray(sample[f])[rows] for f in names if f in sample})
         cut = True
     if "window" in sample:

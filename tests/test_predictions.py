@@ -1,0 +1,160 @@
+"""Whole-recording predictions: ``diff-model predict`` into one predictions file, scored by
+``eval --predictions`` to the numbers of ``eval --ckpt``, streamed causal predictions equal
+to pair-by-pair ones, and the file's bad inputs refused in one line."""
+
+import json
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from conftest import eval_args
+
+from diff_model.cli import main as dm
+from diff_model.data import open_split
+from diff_model.evaluate import subsample_cloud
+from diff_model.methods import predictor_for
+from diff_model.stream import pairs_to_predict, predict_pairs
+from diff_model.train import model_from_checkpoint
+from mmflow_data.predictions import Predictions, PredictionsError, frame_flow
+
+
+def _train(shards, config, out):
+    r = CliRunner().invoke(
+        dm, ["train", "--shards", str(shards), "--config", config, "--out", str(out), "--epochs", "1"]
+    )
+    assert r.exit_code == 0, r.output
+    return out / "checkpoint.pt"
+
+
+@pytest.fixture(scope="module")
+def causal_ckpt(shard_dir, tmp_path_factory):
+    return _train(shard_dir, "tiny-t-causal", tmp_path_factory.mktemp("causal") / "run")
+
+
+@pytest.fixture(scope="module")
+def pair_ckpt(shard_dir, tmp_path_factory):
+    return _train(shard_dir, "tiny", tmp_path_factory.mktemp("pair") / "run")
+
+
+def _predict(ckpt, target, out, *options):
+    r = CliRunner().invoke(dm, ["predict", "--ckpt", str(ckpt), str(target), "--out", str(out), *options])
+    assert r.exit_code == 0, r.output
+    return Predictions(out)
+
+
+def _metrics(path):
+    return {name: m["aggregate"] for name, m in json.loads(path.read_text())["methods"].items()}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("which", ["pair", "causal"])
+def test_eval_of_a_predictions_file_gives_the_numbers_of_eval_of_its_checkpoint(
+    which, pair_ckpt, causal_ckpt, shard_dir, tmp_path
+):
+    ckpt = {"pair": pair_ckpt, "causal": causal_ckpt}[which]
+    pred = _predict(ckpt, shard_dir, tmp_path / "p.h5", "--split", "test")
+    assert len(pred) == len(open_split(shard_dir, "test"))
+    r = CliRunner().invoke(dm, eval_args(shard_dir, ckpt, tmp_path / "a", "--baselines", ""))
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(
+        dm,
+        [
+            "eval",
+            "--shards",
+            str(shard_dir),
+            "--predictions",
+            str(tmp_path / "p.h5"),
+            "--out",
+            str(tmp_path / "b"),
+            "--baselines",
+            "",
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    a, b = _metrics(tmp_path / "a" / "metrics.json"), _metrics(tmp_path / "b" / "metrics.json")
+    assert a.keys() == b.keys() and len(a) == 1
+    (name,) = a
+    for key in ("epe3d_mm", "acc3d_strict", "acc3d_relax", "point_epe_p95_mm", "point_epe_p99_mm"):
+        assert a[name][key] == pytest.approx(b[name][key], rel=1e-12, abs=1e-12), key
+
+
+@pytest.mark.slow
+def test_a_streamed_causal_prediction_equals_one_made_pair_by_pair(causal_ckpt, shard_dir):
+    """The stream keeps each frame's encoding across the pairs of a sequence; a fresh
+    predictor for every pair encodes everything anew. Both give the same flow."""
+    model, cfg = model_from_checkpoint(causal_ckpt)
+    ds = pairs_to_predict(shard_dir, "test", None, cfg.model.window_offsets)
+    _, streamed = predict_pairs(predictor_for(model, cfg), ds, progress=False)
+    assert len(streamed) == len(ds) > 3
+    for i, got in enumerate(streamed):
+        fresh = predictor_for(model, cfg).predict(subsample_cloud(ds[i])[0])
+        np.testing.assert_allclose(got.flow, fresh, rtol=0, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_a_window_longer_than_its_sequence_still_predicts_every_pair(causal_ckpt, shard_dir, tmp_path):
+    """An 8-frame window over a sequence of a few frames: every pair is predicted, the
+    frames before the first masked, and every row has a finite flow."""
+    shard = next((shard_dir / "test").rglob("*.h5"))
+    with h5py.File(shard, "r") as f:
+        ks, has_flow, sequence = f["frames/k"][()], f["frames/has_flow"][()], str(f.attrs["sequence"])
+    pred = _predict(causal_ckpt, shard, tmp_path / "p.h5")
+    pairs = [int(k) for k, flow in zip(ks, has_flow) if flow and k + 1 in ks]
+    assert len(pred) == len(pairs) and len(pairs) < 8
+    for k in pairs:
+        assert np.isfinite(frame_flow(pred.pair(sequence, k))).all()
+
+
+@pytest.mark.slow
+def test_bad_predictions_files_are_refused_in_one_line(pair_ckpt, shard_dir, own_shards, tmp_path):
+    def eval_of(path, shards=shard_dir):
+        args = ["eval", "--shards", str(shards), "--predictions", str(path), "--out", str(tmp_path / "e")]
+        args += ["--split", "train", "--baselines", ""]
+        return CliRunner().invoke(dm, args)
+
+    one = next((shard_dir / "train").rglob("*.h5"))
+    part = _predict(pair_ckpt, one, tmp_path / "one.h5")
+    assert part.info.protocol == "two-frame" and part.info.checkpoint == str(pair_ckpt.resolve())
+    whole = tmp_path / "whole.h5"
+    _predict(pair_ckpt, shard_dir, whole, "--split", "train")
+    # made for one sequence, scored on a split of two
+    cases = {"has no prediction for shard": (tmp_path / "one.h5", shard_dir)}
+    rewritten = own_shards.parent / "rewritten"
+    shutil.copytree(own_shards, rewritten)
+    for shard in rewritten.rglob("*.h5"):
+        with h5py.File(shard, "a") as f:
+            f.attrs["created"] = "another day"
+    cases["another version of shard"] = (whole, rewritten)  # the same names, re-prepared shards
+    not_ours = tmp_path / "not_ours.h5"
+    with h5py.File(not_ours, "w") as f:
+        f["x"] = 1
+    cases["not a predictions file"] = (not_ours, shard_dir)
+    for expected, (path, shards) in cases.items():
+        r = eval_of(path, shards)
+        assert r.exit_code == 2 and expected in r.output and "Traceback" not in r.output, (expected, r.output)
+        assert len(r.output.strip().splitlines()) == 1, r.output
+    r = CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--out", str(tmp_path / "e")])
+    assert r.exit_code == 2 and "exactly one of --ckpt and --predictions" in r.output
+    r = CliRunner().invoke(dm, ["predict", "--ckpt", str(pair_ckpt), str(shard_dir), "--out", str(whole)])
+    assert r.exit_code == 2 and "--overwrite" in r.output
+
+
+def test_a_predictions_file_with_nan_is_refused(tmp_path):
+    from mmflow_data.predictions import PairPrediction, PredictionsInfo, write_predictions
+
+    good = PairPrediction("s", 0, 2, np.arange(2), np.zeros((2, 3)))
+    write_predictions(tmp_path / "p.h5", PredictionsInfo(method="m"), {"a.h5": "f"}, [good])
+    assert Predictions(tmp_path / "p.h5").pair("s", 0).frame_points == 2
+    with pytest.raises(PredictionsError, match="NaN or inf"):
+        write_predictions(
+            tmp_path / "q.h5",
+            PredictionsInfo(method="m"),
+            {},
+            [PairPrediction("s", 0, 2, np.arange(2), np.full((2, 3), np.nan))],
+        )
+    with h5py.File(tmp_path / "p.h5", "a") as f:
+        f["rows/flow"][0, 0] = np.inf
+    with pytest.raises(PredictionsError, match="p.h5: its flow holds NaN or inf"):
+        Predictions(tmp_path / "p.h5")
