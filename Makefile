@@ -7,7 +7,7 @@ STAMP := .setup.stamp
 
 $(STAMP): pyproject.toml
 	$(SUDO) apt-get update -qq
-	$(SUDO) apt-get install -y -qq libusb-1.0-0 g++ >/dev/null
+	$(SUDO) apt-get install -y -qq libusb-1.0-0 g++ chromium >/dev/null
 	$(PYTHON) -m pip install -q torch==2.13.0
 	$(PYTHON) -m pip install -q -e '.[test]'
 	touch $(STAMP)

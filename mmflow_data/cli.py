@@ -10,7 +10,7 @@ import click
 from click.core import ParameterSource
 
 from .annotate import CROP_TARGETS, FLOW_RULES, SOLVERS, AnnotateConfig
-from .errors import GuardedGroup, debug_option
+from .errors import GuardedGroup, UserError, debug_option
 from .export import EXPORT_FORMATS, ExportConfig, parse_partition
 from .export import config_default as export_default
 from .export import config_help as export_help
@@ -38,6 +38,7 @@ from .stats import DOPPLER_CHECK_SPLITS, fidelity_decomposition, groundtruth_fid
 from .stats import doppler_check as fit_doppler
 from .synth import SynthConfig, synthesize
 from .synth.radar import LOWER_BODY_CAUSES, RadarConfig
+from .view import FRAME_RANGE_HELP, write_view
 
 DOPPLER_SIGNS = ("1", "-1")
 #: The synthetic data's defaults, which ``mmflow synth``'s options show and start from.
@@ -421,6 +422,30 @@ def inspect(ctx, path, k, sequence, frame_range, view, colour_by, **opts):
     if ply:
         a, b = write_ply(view, ply)
         click.echo(f"ply: {a} and {b}")
+
+
+@main.command()
+@click.argument("shard", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--out", type=click.Path(path_type=Path), required=True, help="The page to write (.html).")
+@click.option("--frames", "frame_range", default=None, help=f"Only these frames: {FRAME_RANGE_HELP}")
+@click.option(
+    "--predictions",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    default=None,
+    help="A predictions file from 'diff-model predict' made on this shard: its flow as a layer and an error colour.",
+)
+@click.option("--overwrite", is_flag=True, help="Replace an existing page.")
+def view(shard, out, frame_range, predictions, overwrite):
+    """Write an interactive page of one shard's sequence: returns coloured by part, flow, bound,
+    margin or prediction error; flow arrows; skeleton; per-part transforms. It opens from disk in
+    any browser, offline (plotly.js is embedded)."""
+    inputs = inspect_inputs(shard) + ([predictions] if predictions is not None else [])
+    out = check_output_file(out, inputs, (".html",), "--out")
+    if out.exists() and not overwrite:
+        raise UserError(f"{out}: already exists; pass --overwrite to replace it")
+    data = write_view(shard, out, frame_range, predictions)
+    size_mb = out.stat().st_size / 1e6
+    click.echo(f"wrote {out}: {len(data['frames'])} frames of {data['sequence']}, {size_mb:.1f} MB")
 
 
 def inspect_inputs(path: Path) -> list[Path]:
