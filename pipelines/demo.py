@@ -22,9 +22,11 @@ from mmflow_data.errors import GuardedCommand
 from mmflow_data.files import atomic_write
 from mmflow_data.inspection import format_part_table, part_table, plot_frame, view_raw_pair
 from mmflow_data.mmbody import MmBodyRoot
+from mmflow_data.predictions import write_predictions
 from mmflow_data.prepare import PrepareConfig, prepare
 from mmflow_data.synth import SynthConfig, synthesize
 from mmflow_data.synth.write import scene_splits
+from mmflow_data.view import write_view
 
 from .report_blocks import (
     against_prior,
@@ -133,6 +135,7 @@ def run_demo(out: Path, plan: DemoPlan = PLAN, progress: bool = True) -> Path:
     click.echo("[demo] 5/6 evaluate DiFF and baselines on unseen subjects")
     preds, results = evaluate_run(shards, run, progress)
     pred_png = plot_one_prediction(shards, preds, out / "prediction.png")
+    viewed = predict_and_view(shards, preds["DiFF"], run / "checkpoint.pt", out)
     click.echo("[demo] 6/6 write the report")
     aggregates = {k: v["aggregate"] for k, v in results.items()}
     per_sample = {k: v["per_sample"] for k, v in results.items()}
@@ -145,7 +148,7 @@ def run_demo(out: Path, plan: DemoPlan = PLAN, progress: bool = True) -> Path:
             "demo": {
                 "plan": asdict(plan),
                 "seconds": time.perf_counter() - t_start,
-                "figures": {"parts": frame["png"], "prediction": pred_png.name},
+                "figures": {"parts": frame["png"], "prediction": pred_png.name, **viewed},
                 "inspected": frame["pair"],
                 "part_table": frame["table"],
             },
@@ -227,6 +230,20 @@ def plot_one_prediction(shards: Path, preds: dict, out_png: Path) -> Path:
     )
 
 
+def predict_and_view(shards: Path, diff, ckpt: Path, out: Path) -> dict:
+    """DiFF's flow for every test pair into ``out/predictions.h5`` (as ``diff-model
+    predict`` writes it), and ``out/view.html`` of the first test sequence with it."""
+    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
+    from diff_model.stream import pairs_to_predict, predict_pairs, prediction_info
+
+    files, pairs = predict_pairs(diff, pairs_to_predict(shards, "test", None), progress=False)
+    info = prediction_info(diff, diff.cfg, ckpt, "test", shards)
+    path = write_predictions(out / "predictions.h5", info, files, pairs)
+    first = sorted(files)[0]
+    data = write_view(shards / first, out / "view.html", predictions=path)
+    return {"predictions": path.name, "view": "view.html", "view_sequence": data["sequence"]}
+
+
 def render_demo_report(out: Path, results: dict | None = None) -> Path:
     """report.md and its cumulative plot from ``out/results.json`` (or its content
     ``results``) and the figures it names: nothing is trained, predicted or scored."""
@@ -280,10 +297,27 @@ def render_demo_report(out: Path, results: dict | None = None) -> Path:
         "",
         f"![prediction]({demo['figures']['prediction']})",
         "",
+        *view_rows(demo["figures"]),
         f"Total time {demo['seconds']:.0f} s. Machine: {info['machine']}, torch {info['torch']}, "
         f"commit {info['git_commit']}.",
     ]
     return atomic_write(Path(out) / "report.md", "\n".join(md) + "\n")
+
+
+def view_rows(figures: dict) -> list[str]:
+    """The report's lines on the interactive page, where the run wrote one."""
+    if "view" not in figures:
+        return []
+    return [
+        "## The whole test sequence, interactive",
+        "",
+        f"[{figures['view']}]({figures['view']}) is `mmflow view` of {figures['view_sequence']}: open it in any "
+        "browser, offline. Step or play the frames, turn the cloud, switch parts and the arrows of the ground truth, "
+        f"the Doppler prior and DiFF's prediction on and off, colour by error. DiFF's flow for every test pair is in "
+        f"[{figures['predictions']}]({figures['predictions']}), as `diff-model predict` writes it; "
+        f"`diff-model eval --predictions {figures['predictions']}` scores it.",
+        "",
+    ]
 
 
 if __name__ == "__main__":

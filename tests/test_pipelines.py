@@ -32,6 +32,14 @@ def test_demo_tiny(tmp_path):
         assert f"]({png})" in text
     res = json.loads((tmp_path / "demo" / "results.json").read_text())
     assert set(res["methods"]) == {"DiFF", "zero", "doppler", "nearest"}
+    # the whole test split predicted into one file, which scores to DiFF's row, and the page that shows it
+    assert "](view.html)" in text and "](predictions.h5)" in text
+    from mmflow_data.predictions import Predictions
+    from mmflow_data.view import read_embedded
+
+    page = read_embedded((tmp_path / "demo" / "view.html").read_text())
+    assert page["prediction"] == "DiFF" and all("predicted" in f for f in page["frames"] if f["has_flow"])
+    assert len(Predictions(tmp_path / "demo" / "predictions.h5")) == res["methods"]["DiFF"]["samples"]
     # the report's table shows the measured numbers, on every test pair of the shards
     index = json.loads((tmp_path / "demo" / "shards" / "index.json").read_text())
     for name, m in res["methods"].items():
