@@ -243,7 +243,13 @@ def evaluate(shards, ckpt, predictions, split, baselines, out, device, gt_confid
     help="Only the pair (K, K+1) of the shard file SHARDS, written as an (N, 3) .npy. Without it, every pair.",
 )
 @click.option("--split", default=None, help="With a shard folder: only this split (default: every split).")
-@click.option("--steps", type=click.IntRange(min=1, max=MAX_STEPS), default=None, help="Default: the checkpoint's.")
+@click.option(
+    "--steps",
+    type=click.IntRange(min=1, max=MAX_STEPS),
+    default=TrainConfig.steps,
+    show_default=True,
+    help="Euler steps.",
+)
 @click.option("--prior", type=click.Choice(PRIORS), default=TrainConfig.eval_prior, show_default=True)
 @click.option(
     "--out",
