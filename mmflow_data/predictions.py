@@ -169,10 +169,10 @@ class Predictions:
             None if spread is None else spread[s:e],
         )
 
-    def check_against(self, shard_root: Path, samples: list[dict]) -> None:
-        """PredictionsError unless every pair of ``samples`` (index entries of the shards in
-        ``shard_root``) is in this file and was predicted on these very shard files."""
-        for rel in sorted({s["file"] for s in samples}):
+    def check_files(self, shard_root: Path, files) -> None:
+        """PredictionsError unless this file was predicted on each of the shard ``files``
+        (paths relative to ``shard_root``) as they are now."""
+        for rel in sorted(files):
             held = self.files.get(rel)
             if held is None:
                 raise PredictionsError(f"{self.path}: has no prediction for shard {rel} (made for other shards?)")
@@ -181,6 +181,11 @@ class Predictions:
                     f"{self.path}: was made from another version of shard {rel} (its fingerprint differs); "
                     "predict again on these shards"
                 )
+
+    def check_against(self, shard_root: Path, samples: list[dict]) -> None:
+        """PredictionsError unless every pair of ``samples`` (index entries of the shards in
+        ``shard_root``) is in this file and was predicted on these very shard files."""
+        self.check_files(shard_root, {s["file"] for s in samples})
         for s in samples:
             got = self.pair(s["sequence"], s["k"])
             if got is None:

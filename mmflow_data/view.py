@@ -23,7 +23,7 @@ from . import skeleton as sk
 from .errors import UserError
 from .files import atomic_write
 from .mmbody import MmBodyError, Sequence
-from .predictions import Predictions, frame_flow, shard_fingerprint
+from .predictions import Predictions, frame_flow
 from .shards import ShardFile, read_attrs, shard_root
 
 #: Decimals kept of every length in the page (mm): 0.01 mm, far below the radar's
@@ -147,11 +147,9 @@ def _predictions_for(path: Path, shard: Path) -> Predictions:
     """The predictions file, refused in one line unless it was made from this very shard."""
     pred = Predictions(path)
     root = shard_root(shard)
-    rel = None if root is None else str(shard.resolve().relative_to(root.resolve()))
-    if rel not in pred.files:
-        raise UserError(f"{path}: holds no prediction for {shard} (made for other shards)")
-    if pred.files[rel] != shard_fingerprint(shard):
-        raise UserError(f"{path}: was made from another version of {shard}; predict again on it")
+    if root is None:
+        raise UserError(f"{shard}: not inside a shard folder with index.json, so no predictions file can match it")
+    pred.check_files(root, [str(shard.resolve().relative_to(root.resolve()))])
     return pred
 
 

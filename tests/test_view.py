@@ -12,6 +12,7 @@ import pytest
 from click.testing import CliRunner
 
 from mmflow_data.cli import main as mm
+from mmflow_data.predictions import PredictionsInfo, write_predictions
 from mmflow_data.shards import ShardFile
 from mmflow_data.view import part_motion, read_embedded, render_view, view_data
 
@@ -154,6 +155,12 @@ def test_bad_inputs_end_in_one_line(shard, shard_dir, tmp_path):
     with h5py.File(not_ours, "w") as f:
         f["x"] = 1
     assert "not a predictions file" in run("--out", str(tmp_path / "c.html"), "--predictions", str(not_ours))
+    other = tmp_path / "other.h5"  # a predictions file of another shard set
+    write_predictions(other, PredictionsInfo(method="m"), {"train/elsewhere.h5": "0"}, [])
+    assert "has no prediction for shard" in run("--out", str(tmp_path / "c.html"), "--predictions", str(other))
+    rel = str(shard.relative_to(shard_dir))
+    write_predictions(other, PredictionsInfo(method="m"), {rel: "another fingerprint"}, [])
+    assert "another version of shard" in run("--out", str(tmp_path / "c.html"), "--predictions", str(other))
 
 
 def test_a_frame_without_flow_still_views_with_its_flow_layers_off(shard, tmp_path):
