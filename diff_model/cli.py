@@ -11,7 +11,7 @@ import numpy as np
 from mmflow_data.errors import GuardedGroup, UserError, debug_option
 from mmflow_data.files import atomic_write, check_output_file, refuse_overlap
 from mmflow_data.predictions import Predictions, write_predictions
-from mmflow_data.shards import ShardDataset, shard_root
+from mmflow_data.shards import ShardDataset, shard_inputs, shard_root
 
 from .baselines import UNTRAINED
 from .config import (
@@ -280,10 +280,11 @@ def predict(ckpt, shards, k, split, steps, prior, out, samples, device, overwrit
         if shards.is_dir():
             raise UserError(f"--frame {k}: give one shard file, not the folder {shards}")
         return _predict_one_pair(ckpt, shards, root, k, steps, prior, out, samples)
-    out = check_output_file(out or Path("predictions.h5"), [ckpt, shards, root], (".h5",), "--out")
+    only = None if shards.is_dir() else str(shards.resolve().relative_to(root.resolve()))
+    inputs = [ckpt, shards, *shard_inputs(root, None if only is None else [only])]
+    out = check_output_file(out or Path("predictions.h5"), inputs, (".h5",), "--out")
     if out.exists() and not overwrite:
         raise UserError(f"{out}: already exists; pass --overwrite to replace it")
-    only = None if shards.is_dir() else str(shards.resolve().relative_to(root.resolve()))
     dev = resolve_device(device)
     model, cfg = model_from_checkpoint(ckpt, device=dev)
     pred = predictor_for(model, cfg, prior, steps, device=dev, samples=samples)
@@ -296,10 +297,11 @@ def predict(ckpt, shards, k, split, steps, prior, out, samples, device, overwrit
 
 def _predict_one_pair(ckpt, shard, root, k, steps, prior, out, samples):
     """``predict --frame K``: one pair of one shard file, as an (N, 3) .npy in metres."""
-    out = check_output_file(out or Path(f"pred_{k}.npy"), [ckpt, shard, root], (".npy",), "--out")
+    rel = str(shard.resolve().relative_to(root.resolve()))
+    inputs = [ckpt, shard, *shard_inputs(root, [rel])]
+    out = check_output_file(out or Path(f"pred_{k}.npy"), inputs, (".npy",), "--out")
     model, cfg = model_from_checkpoint(ckpt)
     ds = ShardDataset(root, window_offsets=cfg.model.window_offsets)  # a temporal model's window comes with the pair
-    rel = str(shard.resolve().relative_to(root.resolve()))
     idx = next((i for i, s in enumerate(ds.samples) if s["file"] == rel and s["k"] == k), None)
     if idx is None:
         raise UserError(f"{shard}: no pair ({k}, {k + 1}) in this shard")
@@ -313,7 +315,7 @@ def _predict_one_pair(ckpt, shard, root, k, steps, prior, out, samples):
     flow, std = pred.predict_spread(sample) if samples > 1 else (pred.predict(sample), None)
     spread_out = out.with_name(out.stem + "_spread.npy")
     if std is not None:
-        check_output_file(spread_out, [ckpt, shard, root], (".npy",), "--out")
+        check_output_file(spread_out, inputs, (".npy",), "--out")
     for path, values in (
         (out, flow),
         (spread_out, None if std is None else np.concatenate([std, spread_radius(std)[:, None]], axis=1)),

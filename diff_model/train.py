@@ -15,7 +15,6 @@ import json
 import math
 import os
 import random
-import shutil
 import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -25,7 +24,7 @@ import torch
 from tqdm import tqdm
 
 from mmflow_data.errors import UserError
-from mmflow_data.files import OutputFolder, atomic_write
+from mmflow_data.files import OutputFolder, append_line, atomic_write, check_log_file, remove_output
 
 from .baselines import DopplerPrior
 from .batch import collate_pairs
@@ -468,6 +467,7 @@ def prepare_run_folder(out_dir: Path, resume: bool, overwrite: bool) -> Path:
     """The checkpoint path of a run folder; refuse to replace an existing run unless
     ``resume`` or ``overwrite`` (which clears its checkpoint and metrics log)."""
     ck = out_dir / CHECKPOINT
+    check_log_file(out_dir / METRICS_LOG)
     if ck.exists() and not resume:
         if not overwrite:
             raise TrainingError(
@@ -476,7 +476,7 @@ def prepare_run_folder(out_dir: Path, resume: bool, overwrite: bool) -> Path:
             )
         ck.unlink()
         (out_dir / METRICS_LOG).unlink(missing_ok=True)
-        shutil.rmtree(out_dir / "eval", ignore_errors=True)
+        remove_output(out_dir / "eval")
     return ck
 
 
@@ -595,8 +595,8 @@ def _train_in(
         state.last = last
         if dist.rank == 0:
             save_checkpoint(run.checkpoint, state, cfg, dev)
-            with open(run.out_dir / METRICS_LOG, "a") as f:
-                f.write(json.dumps(dict(last, **({VAL_PER_PAIR: per_pair} if per_pair else {}))) + "\n")
+            logged = dict(last, **({VAL_PER_PAIR: per_pair} if per_pair else {}))
+            append_line(run.out_dir / METRICS_LOG, json.dumps(logged))
             if options.progress:
                 val = (
                     f", val EPE3D {last['val_epe3d_mm']:.2f} mm (Doppler prior "

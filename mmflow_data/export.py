@@ -34,7 +34,6 @@ import json
 import math
 import pickle
 import re
-import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -42,11 +41,11 @@ import numpy as np
 from tqdm import tqdm
 
 from .errors import UserError
-from .files import LOCK_FILE, OutputFolder, atomic_write, safe_relative
+from .files import LOCK_FILE, OutputFolder, atomic_write, remove_output, safe_relative
 from .manifest import PartitionCount, build_manifest, render_readme
 from .milliflow import LABEL_NAMES
 from .mmbody import MmBodyError, Sequence, is_sequence_folder
-from .shards import ShardAttrs, ShardDataset, ShardFile, hdf5_bytes, read_attrs
+from .shards import INDEX_FILE, ShardAttrs, ShardDataset, ShardFile, hdf5_bytes, read_attrs
 
 EXPORT_FORMATS = ("diff-json", "opensceneflow", "milliflow")
 #: The partitions a target project's shipped configs expect.
@@ -169,10 +168,7 @@ def prepare_destination(out: OutputFolder, overwrite: bool) -> None:
             "pass --overwrite to replace its contents"
         )
     for p in existing:
-        if p.is_dir() and not p.is_symlink():
-            shutil.rmtree(p)
-        else:
-            p.unlink()
+        remove_output(p)
 
 
 @dataclass(frozen=True)
@@ -482,7 +478,9 @@ def export(out_dir: Path, dest: Path, cfg: ExportConfig, progress: bool = True) 
     folder_of, rule = plan_partitions(ds.samples, cfg)
     sources = {Path(a.source_path) for a in attrs_of.values()}
     raw_sequences = [p for p in sources if is_sequence_folder(p)]
-    with OutputFolder(dest, source=[Path(out_dir), *raw_sequences], command="mmflow export") as out:
+    shard_files = [ds.out_dir / rel for rel in attrs_of]  # each as it resolves: a shard linked from elsewhere counts
+    inputs = [Path(out_dir), ds.out_dir / INDEX_FILE, *shard_files, *raw_sequences]
+    with OutputFolder(dest, source=inputs, command="mmflow export") as out:
         prepare_destination(out, cfg.overwrite)
         counts = WRITERS[cfg.fmt](ExportJob(ds, folder_of, attrs_of, out, cfg, progress))
         options = {**asdict(cfg), "partitions": dict(cfg.partitions)}

@@ -17,6 +17,7 @@ import os
 import re
 import shutil
 import socket
+import stat
 from pathlib import Path
 from typing import Callable
 
@@ -50,6 +51,8 @@ def atomic_write(path: Path | str, content) -> Path:
         raise OutputError(f"{path}: is a folder; an output file cannot replace it")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = tmp_path(path)
+    if os.path.lexists(tmp):  # this process's own temporary name: whatever sits there (a planted link) goes
+        os.unlink(tmp)
     try:
         if callable(content):
             content(tmp)
@@ -68,6 +71,42 @@ def atomic_write(path: Path | str, content) -> Path:
             raise OutputError(f"{path}: no space left on the device; nothing half-written was kept") from None
         raise
     return path
+
+
+def refuse_irregular(path: Path, st: os.stat_result) -> None:
+    """OutputError unless ``st`` (of ``path``, not followed) is a regular file of its own:
+    a symlink, FIFO, device or hard link there would send a write somewhere else."""
+    if stat.S_ISLNK(st.st_mode):
+        raise OutputError(f"{path}: is a symbolic link; refusing to write through it (remove it)")
+    if not stat.S_ISREG(st.st_mode):
+        raise OutputError(f"{path}: is not a regular file (a FIFO, device or folder); refusing to write to it")
+    if st.st_nlink > 1:
+        raise OutputError(f"{path}: is a hard link of another file; refusing to write to it")
+
+
+def check_log_file(path: Path | str) -> None:
+    """Before a run that appends to the log ``path``: refuse it now, not at the first line,
+    when something other than a regular file of its own sits there."""
+    if os.path.lexists(path):
+        refuse_irregular(Path(path), os.lstat(path))
+
+
+def append_line(path: Path | str, line: str) -> None:
+    """Append ``line`` and a newline to the log file ``path`` (created if absent), never
+    through a symlink, into a FIFO or device, or into a hard link of another file: an
+    appended log is the one output that is not replaced whole."""
+    path = Path(path)
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC, 0o644)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise OutputError(f"{path}: is a symbolic link; refusing to write through it (remove it)") from None
+        raise OutputError(describe_os_error(exc, path)) from None
+    try:
+        refuse_irregular(path, os.fstat(fd))
+        os.write(fd, (line + "\n").encode("utf-8"))
+    finally:
+        os.close(fd)
 
 
 #: Less free space than this (bytes) after a failed write counts as a full disk.
@@ -106,16 +145,52 @@ def safe_relative(name: str, what: str = "name") -> str:
     return name
 
 
+def identity(path: Path | str) -> tuple[int, int] | None:
+    """(device, inode) of what ``path`` points to (symlinks followed), or None when nothing
+    is there: two paths with one identity are one file or folder, however they are spelled
+    (a symlink, a hard link, a bind mount, '..')."""
+    try:
+        st = os.stat(path)
+    except (OSError, ValueError):
+        return None
+    return st.st_dev, st.st_ino
+
+
+def _identities_above(path: Path | str) -> set[tuple[int, int]]:
+    """The identities of ``path``'s existing ancestors (not ``path`` itself), along both its
+    spelled and its resolved chain of folders."""
+    spelled = Path(os.path.abspath(path))
+    real = Path(os.path.realpath(path))
+    return {i for q in {*spelled.parents, *real.parents} if (i := identity(q)) is not None}
+
+
 def refuse_overlap(output: Path, inputs: list[Path]) -> None:
     """OutputError, naming both paths, when ``output`` is, contains or lies inside one of
-    ``inputs`` (resolved paths): writing or clearing it could then destroy an input."""
-    for src in inputs:
-        if output == src:
-            raise OutputError(f"{output}: is an input of this command; refusing to replace it")
-        if src in output.parents:
-            raise OutputError(f"{output}: refusing to write inside the input {src}")
-        if output in src.parents:
-            raise OutputError(f"{output}: refusing to write into a folder that holds the input {src}")
+    ``inputs``: writing or clearing it could then destroy an input. Judged by what the paths
+    resolve to (``os.path.realpath``) and by identity (device and inode, ``identity``), so a
+    symlink anywhere on the way, a hard link, a bind mount or '..' in a name all count."""
+    out_real = Path(os.path.realpath(output))
+    out_id, out_above = identity(output), _identities_above(output)
+    for given in inputs:
+        src = Path(os.path.realpath(given))
+        src_id = identity(given)
+        if out_real == src or (out_id is not None and out_id == src_id):
+            raise OutputError(f"{output}: is an input of this command ({given}); refusing to replace it")
+        if src in out_real.parents or (src_id is not None and src_id in out_above):
+            raise OutputError(f"{output}: refusing to write inside the input {given}")
+        if out_real in src.parents or (out_id is not None and out_id in _identities_above(given)):
+            raise OutputError(f"{output}: refusing to write into a folder that holds the input {given}")
+
+
+def remove_output(path: Path) -> None:
+    """Remove one entry of an output folder: a symlink is removed itself, never what it
+    points to; a folder is removed with everything in it (``shutil.rmtree`` follows no
+    link inside it); nothing there is fine."""
+    path = Path(path)
+    if path.is_symlink() or (path.exists() and not path.is_dir()):
+        path.unlink()
+    elif path.is_dir():
+        shutil.rmtree(path)
 
 
 def check_output_file(output: Path | str, inputs=(), suffixes: tuple[str, ...] = (), option: str = "output") -> Path:
@@ -132,6 +207,41 @@ def check_output_file(output: Path | str, inputs=(), suffixes: tuple[str, ...] =
             f"name it with {' or '.join(suffixes)}"
         )
     return out
+
+
+def _fd_identity(fd: int) -> tuple[int, int]:
+    st = os.fstat(fd)
+    return st.st_dev, st.st_ino
+
+
+def _entry_identity(path: Path) -> tuple[int, int] | None:
+    """(device, inode) of the directory entry itself (a symlink is not followed)."""
+    try:
+        st = os.lstat(path)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino
+
+
+def open_lock_file(lock: Path) -> int:
+    """The lock file opened for reading and writing, created if absent; OutputError naming
+    it when it is a symlink, a FIFO, a device, a folder or a hard link of another file,
+    since writing the holder's name into it would then write somewhere else."""
+    flags = os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC
+    try:
+        fd = os.open(lock, flags, 0o644)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise OutputError(f"{lock}: the lock file is a symbolic link; refusing to write through it") from None
+        if exc.errno == errno.EISDIR:
+            raise OutputError(f"{lock}: the lock file is a folder; remove it") from None
+        raise OutputError(describe_os_error(exc, lock)) from None
+    try:
+        refuse_irregular(lock, os.fstat(fd))
+    except OutputError:
+        os.close(fd)
+        raise
+    return fd
 
 
 class OutputFolder:
@@ -154,19 +264,22 @@ class OutputFolder:
         self._fd: int | None = None
 
     def __enter__(self) -> "OutputFolder":
-
         refuse_overlap(self.out_dir, self.sources)
         try:
             self.out_dir.mkdir(parents=True, exist_ok=True)
-            fd = os.open(self.out_dir / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
         except OSError as exc:
             raise OutputError(describe_os_error(exc, self.out_dir)) from None
+        lock = self.out_dir / LOCK_FILE
+        fd = open_lock_file(lock)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
             holder = os.pread(fd, 512, 0).decode(errors="replace").strip() or "another process"
             os.close(fd)
             raise OutputError(f"{self.out_dir}: in use by {holder}; one run per output folder") from None
+        if _entry_identity(lock) != _fd_identity(fd):
+            os.close(fd)  # the run that held it ended and removed it meanwhile: this lock guards nothing
+            raise OutputError(f"{self.out_dir}: another run just finished here; run the command again")
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{self.command} (pid {os.getpid()} on {socket.gethostname()})\n".encode(), 0)
         self._fd = fd
@@ -174,6 +287,9 @@ class OutputFolder:
 
     def __exit__(self, *exc) -> None:
         if self._fd is not None:
+            lock = self.out_dir / LOCK_FILE
+            if _entry_identity(lock) == _fd_identity(self._fd):
+                lock.unlink(missing_ok=True)  # removed while held, so no other run locks a file that is gone
             os.close(self._fd)  # closing releases the flock
             self._fd = None
 

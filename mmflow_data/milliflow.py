@@ -180,8 +180,9 @@ def import_milliflow(root: Path | str, out_dir: Path | str, progress: bool = Tru
     """Import every clip (resumable: complete shards are kept), then rebuild the index."""
 
     root = Path(root).resolve()
-    with OutputFolder(out_dir, source=root, command="mmflow import-milliflow") as out:
-        clips = list_clips(root)
+    clips = list_clips(root)
+    clip_folders = {f.parent for _, _, files, unnumbered in clips for f in [*files, *unnumbered]}  # linked ones too
+    with OutputFolder(out_dir, source=[root, *sorted(clip_folders)], command="mmflow import-milliflow") as out:
         t0 = time.perf_counter()
         todo, done = plan_outputs(out, clips, lambda c: (c[0], f"{c[1]}.h5"), redo_reason)
         summaries = [

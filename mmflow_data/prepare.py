@@ -476,8 +476,10 @@ def prepare(
     shard has its old shard removed from the folder and the index. Returns a summary."""
 
     raw_root = Path(raw_root).resolve()
-    with OutputFolder(out_dir, source=raw_root, command="mmflow prepare") as out:
-        selected = select_sequences(MmBodyRoot(raw_root), cfg)
+    root = MmBodyRoot(raw_root)
+    inputs = [raw_root, *(seq.path for seq in root)]  # a sequence linked from elsewhere is an input too
+    with OutputFolder(out_dir, source=inputs, command="mmflow prepare") as out:
+        selected = select_sequences(root, cfg)
         refuse_duplicate_frames(selected, duplicate_frames)
         config = asdict(cfg)
         todo, done = plan_outputs(

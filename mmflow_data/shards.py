@@ -457,6 +457,21 @@ def shard_root(shard: Path) -> Path | None:
     return next((p for p in [shard.parent, *shard.parents] if (p / INDEX_FILE).is_file()), None)
 
 
+def shard_inputs(root: Path, files=None) -> list[Path]:
+    """Everything a command that reads the shards of ``root`` reads, for the output rule:
+    the folder, its index, every shard file (or those of ``files``, relative) and each
+    one's raw source folder."""
+    root = Path(root)
+    rels = sorted({s["file"] for s in load_index(root)["samples"]}) if files is None else list(files)
+    out = [root, root / INDEX_FILE]
+    for rel in rels:
+        out.append(root / rel)
+        source = read_attrs(root / rel).source_path
+        if source:
+            out.append(Path(source))
+    return out
+
+
 def read_attrs(path: Path) -> ShardAttrs:
     """File attributes of a shard, JSON-decoded where they were encoded."""
 

@@ -8,7 +8,6 @@ reader). The procedural model file lands in ``root/body_model/``. Same seed, sam
 from __future__ import annotations
 
 import io
-import shutil
 import time
 import zipfile
 from dataclasses import dataclass, field, replace
@@ -19,7 +18,7 @@ from tqdm import tqdm
 
 from ..arbe import FRAME_RATE_HZ
 from ..errors import UserError
-from ..files import OutputError, atomic_write, refuse_overlap
+from ..files import OutputError, atomic_write, refuse_overlap, remove_output
 from .body import build_procedural_body, load_smplx, write_smplx_model
 from .motion import make_pose_sequence
 from .radar import RadarConfig, RadarSimulator
@@ -60,6 +59,9 @@ def check_synth_config(cfg: SynthConfig) -> None:
         raise UserError(f"--power-noise-db {cfg.radar.power_noise_db:g}: expected a standard deviation >= 0")
     if not 0 <= cfg.seed < 2**32:
         raise UserError(f"--seed {cfg.seed}: expected 0 <= seed < 2^32")
+    for scene in cfg.test_scenes:
+        if not isinstance(scene, str) or not scene or "/" in scene or "\\" in scene or scene in (".", ".."):
+            raise UserError(f"--test-scenes {scene!r}: a scene is one plain folder name (no '/', '..' or '.')")
 
 
 #: The zip timestamp of every member: fixed, so that the same seed gives the same bytes.
@@ -211,8 +213,8 @@ def synthesize(out_root: Path | str, cfg: SynthConfig, overwrite: bool = False, 
     if out_root.exists() and any(out_root.iterdir()):
         if not overwrite:
             raise OutputError(f"{out_root}: folder is not empty (pass --overwrite to replace it)")
-        for sub in ("train", "test", "body_model"):
-            shutil.rmtree(out_root / sub, ignore_errors=True)
+        for sub in ("train", "test", "body_model"):  # a link there is removed, never followed
+            remove_output(out_root / sub)
     out_root.mkdir(parents=True, exist_ok=True)
     if cfg.body_model is not None:
         model_path = Path(cfg.body_model)
