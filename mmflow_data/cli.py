@@ -438,7 +438,7 @@ def inspect(ctx, path, k, sequence, frame_range, view, colour_by, **opts):
 def view(shard, out, frame_range, predictions, overwrite):
     """Write an interactive page of one shard's sequence: returns coloured by part, flow, bound,
     margin or prediction error; flow arrows; skeleton; per-part transforms. It opens from disk in
-    any browser, offline (plotly.js is embedded)."""
+    any browser, offline (nothing is fetched: script and data are embedded)."""
     inputs = inspect_inputs(shard) + ([predictions] if predictions is not None else [])
     out = check_output_file(out, inputs, (".html",), "--out")
     if out.exists() and not overwrite:

@@ -1,7 +1,10 @@
 """``mmflow view``: one sequence of a shard as a self-contained interactive HTML page.
 
-The page embeds plotly.js and the sequence's data (JSON, millimetres), so it opens from
-disk in any current browser with no server and no network. It has a frame slider with
+The page embeds its script and the sequence's data (JSON, millimetres), so it opens from
+disk in any current browser with no server and no network. It draws on a 2D canvas (an
+orthographic view that the mouse turns and zooms): plotly.js, the first choice, took
+4.3-5.3 s to open a bare 430-point 3D scatter in headless Chromium on 2 cores (its 4.9 MB
+parsed, then WebGL in software), above the 3 s the page must open in. It has a frame slider with
 play/pause, a 3D scatter of the returns coloured by part (the legend toggles parts),
 |flow|, ``gt_error_bound_m``, ``label_margin_m`` or a prediction's error; flow arrows for
 the ground truth, the Doppler prior and a prediction at a stated scale; the SMPL-X
@@ -160,14 +163,11 @@ def embedded_json(data: dict) -> str:
 
 def render_view(data: dict) -> str:
     """The self-contained HTML page of ``view_data``'s dict."""
-    from plotly.offline import get_plotlyjs  # deferred: only the viewer needs plotly
-
     title = f"{data['sequence']} ({data['split']})"
     return (
         VIEW_TEMPLATE.replace("__TITLE__", _escape(title))
-        .replace("__PLOTLY__", get_plotlyjs())
         .replace("__DATA__", embedded_json(data))
-        .replace("__SCRIPT__", (Path(__file__).with_name("view.js")).read_text())
+        .replace("__SCRIPT__", Path(__file__).with_name("view.js").read_text())
     )
 
 
@@ -187,14 +187,20 @@ VIEW_TEMPLATE = (
 <html lang="en"><head><meta charset="utf-8"><title>mmflow view: __TITLE__</title>
 <style>
 body{font-family:system-ui,sans-serif;margin:0;display:flex;height:100vh}
-#side{width:360px;padding:10px;overflow:auto;border-right:1px solid #ddd;font-size:13px}
-#plot{flex:1;min-width:0}
+#side{width:380px;padding:10px;overflow:auto;border-right:1px solid #ddd;font-size:13px}
+#main{flex:1;min-width:0;display:flex;flex-direction:column}
+#title{font-size:13px;text-align:center;padding:4px}
+#canvas{flex:1;width:100%;min-height:0;cursor:grab}
+#tip{position:fixed;display:none;background:#fff;border:1px solid #999;padding:4px 6px;font-size:12px;
+pointer-events:none;box-shadow:0 1px 4px #0003}
 table{border-collapse:collapse;width:100%}td,th{padding:1px 4px;text-align:right}
-td:first-child,th:first-child{text-align:left}tr.invalid{color:#aaa}
+td:first-child,th:first-child{text-align:left;white-space:nowrap}tr.invalid{color:#aaa}
+.swatch{display:inline-block;width:10px;height:10px;border-radius:5px;margin:0 4px}
 label.off{color:#aaa}fieldset{border:1px solid #ddd;margin:6px 0}
+#colour-bar{display:none;margin-top:4px}#bar-gradient{height:10px}
+#bar-lo{float:left}#bar-hi{float:right}
 </style>
 <script>window.mmflowErrors=[];addEventListener("error",e=>window.mmflowErrors.push(String(e.message)));</script>
-<script>__PLOTLY__</script>
 """
     + DATA_OPEN
     + """__DATA__</script>
@@ -206,19 +212,24 @@ label.off{color:#aaa}fieldset{border:1px solid #ddd;margin:6px 0}
 <fieldset><legend>colour</legend><select id="colour">
 <option value="part">part</option><option value="flow">|flow| (mm)</option>
 <option value="bound">gt_error_bound_m (mm)</option><option value="margin">label_margin_m (mm)</option>
-<option value="error">prediction error (mm)</option></select></fieldset>
+<option value="error">prediction error (mm)</option></select>
+<div id="colour-bar"><div id="bar-gradient"></div><span id="bar-lo"></span><span id="bar-hi"></span></div>
+</fieldset>
 <fieldset><legend>layers</legend>
-<label id="l-gt"><input id="show-gt" type="checkbox" checked> ground-truth flow</label><br>
-<label id="l-prior"><input id="show-prior" type="checkbox"> Doppler prior</label><br>
-<label id="l-pred"><input id="show-pred" type="checkbox"> prediction</label><br>
+<label id="l-gt"><input id="show-gt" type="checkbox" checked> ground-truth flow (black)</label><br>
+<label id="l-prior"><input id="show-prior" type="checkbox"> Doppler prior (red)</label><br>
+<label id="l-pred"><input id="show-pred" type="checkbox"> prediction (blue)</label><br>
 <label id="l-skeleton"><input id="show-skeleton" type="checkbox" checked> skeleton</label><br>
 arrows &times; <input id="arrow-scale" type="number" min="0.1" step="1" style="width:60px"> their length
+<div id="arrow-note"></div>
 </fieldset>
 <div id="status"></div>
+<p>Drag to turn, wheel to zoom, point at a return for its values. Untick a part to hide it.</p>
 <table id="parts"><thead><tr><th>part</th><th>returns</th><th>angle °</th><th>|t| mm</th><th>residual mm</th></tr>
 </thead><tbody></tbody></table>
 </div>
-<div id="plot"></div>
+<div id="main"><div id="title"></div><canvas id="canvas"></canvas></div>
+<div id="tip"></div>
 <script>__SCRIPT__</script>
 </body></html>
 """

@@ -49,6 +49,7 @@ from mmflow_data.files import atomic_write
 from mmflow_data.prepare import PrepareConfig, prepare
 from mmflow_data.synth import SynthConfig, synthesize
 
+from .bench_viewer import bench_viewer
 from .report_blocks import machine_info, write_json
 
 #: glibc's mmap threshold for the whole benchmark (bytes), set once at its start. Fixed, it
@@ -1034,6 +1035,7 @@ def main(out, repeats, rational_rows, sizes, skip_data, quick, device):
     rows += bench_knn(512 if quick else 4096, repeats)
     if not skip_data:
         rows += bench_data(1, 8, 2) if quick else bench_data(3)
+        rows += bench_viewer(2 if quick else 5, 8 if quick else 60)
     with kernels("auto"):
         profile = profile_training(repeats, (("tiny", 64, 2),) if quick else (("cpu", 256, 8), ("paper", 512, 16)))
     md = write_table(rows, info, Path(out), command, profile=profile)

@@ -258,6 +258,9 @@ def test_bench_speed_quick_runs(tmp_path):
         "no truth sidecar",
         "prepare, 2 workers",
         "synth",
+        "mmflow view page",
     ):
         assert needle in whats or needle in " ".join(str(x.get("against")) for x in rows)
     assert all(r["ratio"] > 0 for r in rows if r.get("ratio") is not None)
+    size = next(r for r in rows if "view page" in r["what"] and "file size" in r["what"])
+    assert 0 < size["size_mb"] < 25

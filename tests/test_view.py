@@ -17,13 +17,10 @@ from mmflow_data.shards import ShardFile
 from mmflow_data.view import part_motion, read_embedded, render_view, view_data
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-#: Headless Chromium with software WebGL (plotly's 3D scatter needs WebGL) and every host name
-#: unresolvable, so that the page cannot reach the network.
+#: Headless Chromium with every host name unresolvable, so that the page cannot reach the network.
 CHROMIUM_FLAGS = [
     "--headless",
     "--no-sandbox",
-    "--enable-unsafe-swiftshader",
-    "--use-angle=swiftshader",
     "--host-resolver-rules=MAP * ~NOTFOUND",
     "--window-size=1200,800",
     "--virtual-time-budget=20000",
@@ -98,7 +95,7 @@ addEventListener("load", () => {
     out.id = "probe";
     const errors = window.probeErrors.concat(window.mmflowErrors);
     out.textContent = JSON.stringify({before, after: label.dataset.k, errors,
-      traces: document.getElementById("plot").data.length});
+      drawn: window.mmflowView.drawn()});
     document.body.appendChild(out);
   }, 50);
 });
@@ -125,7 +122,7 @@ def test_the_page_loads_in_headless_chromium_and_its_slider_moves_the_frame(shar
     ).stdout
     assert '<pre id="probe">' in dom, dom[-2000:]
     seen = json.loads(dom.split('<pre id="probe">', 1)[1].split("</pre>", 1)[0].replace("&quot;", '"'))
-    assert seen["errors"] == [] and seen["traces"] > 3
+    assert seen["errors"] == [] and seen["drawn"]["points"] > 50 and seen["drawn"]["arrows"] > 50
     assert (seen["before"], seen["after"]) == ("0", "1")
     png = tmp_path / "shot.png"
     subprocess.run(
@@ -133,7 +130,7 @@ def test_the_page_loads_in_headless_chromium_and_its_slider_moves_the_frame(shar
     )
     image = imread(png)[..., :3]
     assert image.std() > 0.05  # not one colour
-    plot_area = image[:, 400:]
+    plot_area = image[:, 420:]
     assert (plot_area.min(axis=2) < 0.6).mean() > 0.005  # dark pixels (returns, arrows) in the plot
 
 
