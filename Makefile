@@ -3,13 +3,13 @@ PYTHON ?= python3
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 STAMP := .setup.stamp
 
-.PHONY: setup demo test test-fast lint bench clean
+.PHONY: setup demo test test-fast lint docs bench clean
 
 $(STAMP): pyproject.toml
 	$(SUDO) apt-get update -qq
 	$(SUDO) apt-get install -y -qq libusb-1.0-0 g++ chromium >/dev/null
 	$(PYTHON) -m pip install -q torch==2.13.0
-	$(PYTHON) -m pip install -q -e '.[test]'
+	$(PYTHON) -m pip install -q -e '.[test,docs]'
 	touch $(STAMP)
 
 setup: $(STAMP)
@@ -21,7 +21,7 @@ demo: $(STAMP)
 # have every module of their package assertion-rewritten on import, about 5 s a run.
 PYTEST := PYTEST_DISABLE_PLUGIN_AUTOLOAD=1 $(PYTHON) -m pytest -p _hypothesis_pytestplugin
 
-test: lint
+test: lint docs
 	$(PYTEST) -q -x tests
 
 # the edit-test loop: everything but the tests that train a model or run a pipeline, on two
@@ -35,5 +35,10 @@ lint: $(STAMP)
 	$(PYTHON) -m ruff check .
 	$(PYTHON) -m ruff format --check .
 
+# the documentation site (site/index.html); --strict: a broken link, a missing page or a failing
+# docstring reference fails the build, and so `make test`
+docs: $(STAMP)
+	NO_MKDOCS_2_WARNING=1 $(PYTHON) -m mkdocs build --strict -q
+
 clean:
-	rm -rf runs $(STAMP)
+	rm -rf runs site $(STAMP)

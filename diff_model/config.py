@@ -60,13 +60,11 @@ class ModelConfig:
     c = [cost (128), source features (64)]. flow_scale_m: flows are divided by it inside
     the network (inputs) and multiplied back (outputs).
 
-    ``input_geometry`` is 'centred', the paper's: on the calibrated radar it beat
-    'centred_rhat' (one study seed at 672 pairs, and 5.97 against 6.09 mm over 2 seeds at
-    the benchmark's 4096 pairs, spreads 0.05 and 0.10), although 'centred_rhat' had won
-    the first study, on the radar before calibration. Departs from the authors' code: the
-    decoder is 128 -> 64 where theirs is 512 -> 256 (``decoder_widths``), and the cost
-    volume warps forward (``warp``; 'backward' is the paper's PC-Warp); neither
-    alternative was better in the first study."""
+    ``input_geometry`` is 'centred', the paper's: it scored 5.97 against 6.09 mm for
+    'centred_rhat' over 2 seeds at the benchmark's 4096 pairs (seed spreads 0.05 and 0.10).
+    Departs from the authors' code: the decoder is 128 -> 64 where theirs is 512 -> 256
+    (``decoder_widths``), and the cost volume warps forward (``warp``; 'backward' is the
+    paper's PC-Warp); the model study found neither alternative better."""
 
     width: int = 64  # encoder feature width
     cost_width: int = 128  # cost-volume width
@@ -100,10 +98,10 @@ class TrainConfig:
     """prior: the training start state. The default, 'radial_gt_noisy', is the radial
     projection of the ground truth with simulated measurement error (quantised to the
     velocity bin, sign flips, scale jitter); it departs from the paper's text ('radial_gt')
-    and from the authors' code (the measured Doppler, 'doppler'), and was adopted because
-    it beat 'radial_gt' by more than the seed spread in the model study, where 'doppler'
-    did not. alpha, sigma: S_0 = alpha * prior + N(0, sigma^2); eval_prior is the honest
-    test-time default (the measured Doppler prior)."""
+    and from the authors' code (the measured Doppler, 'doppler'): in the model study it beat
+    'radial_gt' by more than the seed spread, and 'doppler' did not. alpha, sigma:
+    S_0 = alpha * prior + N(0, sigma^2); eval_prior is the honest test-time default (the
+    measured Doppler prior)."""
 
     name: str = "cpu"
     method: str = "diff"  # one of METHOD_NAMES (FLOT, the baseline, through the same trainer)
@@ -141,11 +139,11 @@ class TrainConfig:
     # the next, centred on the run's centre under 'source' centring, an approximation, see ``DiFF.encode_run``).
     # Off: for two-frame DiFF it made the cpu step 1.4x as fast but cost 0.14 mm [0.05, 0.24] of validation EPE3D
     # over 2 seeds at the benchmark's scale, beyond the seed spread, from the batches' composition itself (the same
-    # batches with nothing shared cost as much; speed_notes.md, session 13)
+    # batches with nothing shared cost as much; pipelines/results/run_batches_check.json)
     run_batches: bool = False
     # with run_batches: this many runs of batch_size / runs_per_batch pairs in each batch, together in the seeded
     # run order: fewer frames shared (B + runs_per_batch encoded for B pairs), more subjects and turns per batch;
-    # 2 cost as much validation EPE as 1 (0.14 mm, one seed, speed_notes.md)
+    # 2 cost as much validation EPE as 1 (0.14 mm, one seed, pipelines/results/run_batches_check.json)
     runs_per_batch: int = 1
 
     def to_dict(self) -> dict:

@@ -178,7 +178,7 @@ class DiFF(nn.Module):
         on its own mean, as ``encode`` centres it, so this is exact. Under 'source' centring
         every frame of a run is centred on the run's one centre (``run_centres``) instead of
         each pair's PC1 mean: an approximation of ``encode`` for training, whose cost in
-        accuracy ``pipelines/results/speed_notes.md`` measures (session 13). xyz1, xyz2
+        accuracy ``pipelines/results/run_batches_check.json`` holds. xyz1, xyz2
         (B, N, 3); feat1, feat2 (B, N, F) or None."""
         B = xyz1.shape[0]
         uniq, inverse = torch.unique(torch.cat([keys, keys + 1]), return_inverse=True)

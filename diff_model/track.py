@@ -5,7 +5,7 @@ measured radial Doppler plus the tangential part of the point's part velocity.
 
 Why: the Doppler prior measures only the radial share of the motion. Over one pair a
 part's tangential motion is below the radar's cell, but a part centroid fitted over K
-frames measures it with an error that falls roughly as K^-1.5 (issue #21's numbers).
+frames measures it with an error that falls roughly as K^-1.5.
 
 Shapes: B batch, W frames of the window (offsets o_w, frame K itself at o = 0), N points
 per frame, P parts. Positions in metres in the radar frame (radar at the origin),

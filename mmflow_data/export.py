@@ -130,6 +130,10 @@ def plan_partitions(samples: list[dict], cfg: ExportConfig) -> tuple[dict[str, s
     )
     part_of = {q: ("val" if q in carved else sp) for q, sp in split_of.items()}
     rename = dict(cfg.partitions)
+    twice = sorted({split for split, _ in cfg.partitions if [s for s, _ in cfg.partitions].count(split) > 1})
+    if twice:
+        given = ", ".join(f"{s}={n}" for s, n in cfg.partitions if s == twice[0])
+        raise UserError(f"--partition: partition {twice[0]!r} is given more than once ({given}); give it once")
     present = set(part_of.values())
     for split in rename:
         if split not in present:

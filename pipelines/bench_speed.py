@@ -638,7 +638,7 @@ def prepare_rates_in_fresh_process(tmp: Path, repeats: int) -> dict:
 
 
 #: ``mmflow prepare``'s target on one worker with IO (pairs/s): a frame loads in about
-#: 0.6 ms and crops in about 0.5 ms on the 2026-12-14 host, so about 1000/s is its limit.
+#: 0.6 ms and crops in about 0.5 ms on a 2-core host, so about 1000/s is its limit.
 PREPARE_TARGET_PAIRS_PER_S = 600
 
 

@@ -783,8 +783,8 @@ def milliflow_rows(mf: dict) -> list[str]:
     ]
 
 
-#: The temporal model's targets (issue #21): EPE3D as a ratio to the measured Doppler
-#: prior's, per protocol.
+#: The temporal model's targets: EPE3D as a ratio to the measured Doppler prior's, per
+#: protocol.
 TEMPORAL_TARGETS = {"causal": 0.65, "centred": 0.5}
 
 

@@ -396,3 +396,10 @@ def test_manifest_counts_what_was_written(shard_dir, tmp_path, fmt):
     assert sum(e["samples"] for e in m["partitions"].values()) == len(ShardDataset(shard_dir))
     assert json.loads((dest / "manifest.json").read_text())["partitions"] == m["partitions"]
     assert m["loader"] and m["axes"] and m["units"] and str(shard_dir) in (dest / "README.md").read_text()
+
+
+def test_a_partition_given_twice_is_refused(own_shards, tmp_path):
+    args = ["export", str(own_shards), str(tmp_path / "e"), "--format", "diff-json"]
+    r = CliRunner().invoke(mm, [*args, "--partition", "test=a", "--partition", "test=b"])
+    assert r.exit_code == 2 and "'test' is given more than once (test=a, test=b)" in r.output, r.output
+    assert not (tmp_path / "e").exists() or not any((tmp_path / "e").iterdir())
