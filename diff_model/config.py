@@ -13,6 +13,7 @@ from pathlib import Path
 
 from mmflow_data.arbe import FRAME_RATE_HZ, VELOCITY_STEP_MPS
 from mmflow_data.errors import UserError
+from mmflow_data.files import InputError, read_bounded
 
 #: Start-state priors: the measured Doppler prior, the radial projection of the ground
 #: truth, that projection with simulated measurement error (quantised to the radar's
@@ -479,6 +480,10 @@ def latency_frames(m: ModelConfig) -> int:
     return max(m.window_offsets) - 1
 
 
+#: The largest config file read (bytes): a config is about 2 kB of JSON.
+MAX_CONFIG_BYTES = 1 << 20
+
+
 def load_config(name_or_path: str, **overrides) -> TrainConfig:
     """A named config (``CONFIGS``) or a JSON file, with field overrides (``model_<field>``
     for model fields); ConfigError naming the file or field at fault."""
@@ -489,9 +494,13 @@ def load_config(name_or_path: str, **overrides) -> TrainConfig:
         if not p.is_file():
             raise ConfigError(f"{p}: no such config file (named configs: {', '.join(CONFIGS)})")
         try:
-            cfg = from_dict(json.loads(p.read_text()))
+            cfg = from_dict(json.loads(read_bounded(p, MAX_CONFIG_BYTES, "config file").decode("utf-8")))
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise ConfigError(f"{p}: not valid JSON ({exc})") from None
+        except RecursionError:
+            raise ConfigError(f"{p}: JSON nested too deeply to be a config") from None
+        except InputError as exc:
+            raise ConfigError(str(exc)) from None
         except ConfigError as exc:
             raise ConfigError(f"{p}: {exc}") from None
     model_over = {k[6:]: v for k, v in overrides.items() if k.startswith("model_") and v is not None}

@@ -1,6 +1,6 @@
-"""Output safety in one place: the one atomic writer, and the output folder owned by one
-run (an exclusive lock, paths that cannot leave it, stale temporary files cleared, the
-summary written last).
+"""File safety in one place: the one atomic writer, the output folder owned by one run (an
+exclusive lock, paths that cannot leave it, stale temporary files cleared, the summary
+written last), the output rule by identity, and bounded reads of the files a command is given.
 
 Every file this project writes goes through ``atomic_write``: the content lands in a
 temporary file beside the target, named after the writing process, and is renamed over
@@ -30,6 +30,44 @@ TMP_SUFFIX = ".tmp"
 
 class OutputError(UserError):
     """An output that cannot or must not be written; the message names the path."""
+
+
+class InputError(UserError):
+    """An input that cannot or must not be read (not a regular file, too large); the
+    message names the path."""
+
+
+def read_bounded(path: Path | str, max_bytes: int, what: str = "file") -> bytes:
+    """The bytes of ``path``, opened as a regular file of at most ``max_bytes``: a FIFO, a
+    device (``/dev/zero``), a socket or an oversized file is refused with ``InputError``
+    naming it, instead of blocking or filling memory. The size is
+    checked on the opened file (``fstat``) and again while reading, so a file that grows
+    meanwhile cannot pass. FileNotFoundError passes through."""
+    path = Path(path)
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+    except FileNotFoundError:
+        raise
+    except OSError as exc:
+        raise InputError(describe_os_error(exc, path)) from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise InputError(f"{path}: {what} is not a regular file (a FIFO, device or socket)")
+        if st.st_size > max_bytes:
+            raise InputError(f"{path}: {what} is {st.st_size} bytes, more than the {max_bytes} it may hold")
+        chunks, total = [], 0
+        while True:
+            chunk = os.read(fd, min(1 << 20, max_bytes + 1 - total))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            total += len(chunk)
+            if total > max_bytes:
+                raise InputError(f"{path}: {what} holds more than the {max_bytes} bytes it may hold")
+        return b"".join(chunks)
+    finally:
+        os.close(fd)
 
 
 def tmp_path(path: Path) -> Path:

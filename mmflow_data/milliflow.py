@@ -28,7 +28,7 @@ from tqdm import tqdm
 from . import __version__
 from .doppler import radial_prior
 from .errors import UserError
-from .files import OutputFolder, atomic_write, plan_outputs
+from .files import InputError, OutputFolder, atomic_write, plan_outputs, read_bounded
 from .shards import MILLIFLOW_FPS_HZ, ShardAttrs, redo_reason, write_index, write_sequence_shard
 
 SPLITS = ("train", "val", "test")
@@ -63,11 +63,19 @@ def _array(path: Path, data: dict, key: str, min_cols: int) -> np.ndarray:
     return a
 
 
+#: The largest milliFlow sample read (bytes): a sample is two clouds of a few hundred
+#: points as JSON text (tens of kB); a JSON float array takes about 25x its float32 size
+#: once parsed, so 32 MiB bounds the parse near 1 GB.
+MAX_SAMPLE_BYTES = 32 << 20
+
+
 def read_sample(path: Path) -> dict:
     """One milliFlow JSON sample as arrays; MilliFlowError naming file and field otherwise."""
     path = Path(path)
     try:
-        data = json.loads(path.read_bytes().decode("utf-8"))
+        data = json.loads(read_bounded(path, MAX_SAMPLE_BYTES, "milliFlow sample").decode("utf-8"))
+    except InputError as exc:
+        raise MilliFlowError(str(exc)) from None
     except UnicodeDecodeError as exc:
         raise MilliFlowError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
     except json.JSONDecodeError as exc:

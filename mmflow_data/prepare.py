@@ -37,7 +37,7 @@ from .arbe import FRAME_RATE_HZ
 from .confidence import gt_error_bound
 from .doppler import measured_prior, radial_prior
 from .errors import UserError
-from .files import OutputFolder, atomic_write, plan_outputs, safe_relative
+from .files import OutputFolder, atomic_write, plan_outputs, read_bounded, safe_relative
 from .mmbody import MmBodyError, MmBodyRoot, Sequence, read_npz
 from .shards import ShardAttrs, redo_reason, write_index, write_sequence_shard
 
@@ -92,6 +92,11 @@ def split_of(seq_id: str, split: str, mapping: dict | None = None) -> str | None
     return mapping.get(seq_id)
 
 
+#: The largest split file read (bytes): a JSON map of sequence ids to split names, about
+#: 50 bytes a sequence, so 16 MiB is far beyond any dataset's.
+MAX_SPLIT_FILE_BYTES = 16 << 20
+
+
 def load_split_mapping(split: str) -> dict | None:
     """The {sequence id: split name} of a JSON split file (None for 'all' and 'paper');
     every split name must be a plain relative name (it becomes a folder)."""
@@ -100,7 +105,7 @@ def load_split_mapping(split: str) -> dict | None:
         return None
     p = Path(split)
     try:
-        mapping = json.loads(p.read_text())
+        mapping = json.loads(read_bounded(p, MAX_SPLIT_FILE_BYTES, "split file").decode("utf-8"))
     except FileNotFoundError:
         raise UserError(f"{p}: split file not found (use 'all', 'paper' or a JSON file)") from None
     except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:

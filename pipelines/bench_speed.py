@@ -433,7 +433,7 @@ def bench_run_batches(repeats: int, configs=(("cpu", 256, 8), ("paper", 512, 16)
                 **timed,
                 "samples_per_s": batch / timed["median_ms"] * 1000,
                 "against": f"{config} step on shuffled pairs ({batch / timed['against_ms'] * 1000:.1f} samples/s)",
-                "target": "report (2x the issue's starting code: speed_notes.md)",
+                "target": "report (off for two-frame DiFF: its EPE cost, speed_notes.md)",
             }
         )
     return rows

@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -175,3 +176,48 @@ def test_killing_prepare_leaves_its_workers_quiet(synth_root, tmp_path):
     assert b"Traceback" not in rest and b"BrokenPipeError" not in rest, rest[-2000:]
     for shard in out.rglob("*.h5"):
         assert redo_reason(shard) is None
+
+
+def _run_cli(module: str, *args: str):
+    """``python -m MODULE ARGS`` in a subprocess under a timeout, so that a read that blocks
+    fails the test instead of hanging the suite."""
+    cmd = [sys.executable, "-m", module, *args]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
+
+
+def test_a_split_file_that_is_a_fifo_or_a_device_is_one_line(synth_root, tmp_path):
+    fifo = tmp_path / "split.json"
+    os.mkfifo(fifo)
+    for split, words in ((fifo, "not a regular file"), (Path("/dev/zero"), "not a regular file")):
+        r = _run_cli("mmflow_data.cli", "prepare", str(synth_root), str(tmp_path / "out"), "--split", str(split))
+        assert r.returncode == 2 and words in r.stderr and str(split) in r.stderr, r.stderr
+        assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_a_milliflow_sample_that_is_a_fifo_or_a_device_is_skipped_and_counted(shard_dir, tmp_path):
+    from mmflow_data.milliflow import import_milliflow
+    from mmflow_data.synth.milliflow_fixture import write_fixture
+
+    release = write_fixture(shard_dir, tmp_path / "milliflow", max_points=30)
+    clip = next(p for p in (release / "train").glob("*/*") if p.is_dir())
+    os.mkfifo(clip / "sample_900.json")
+    (clip / "sample_901.json").symlink_to("/dev/zero")
+    r = _run_cli("mmflow_data.cli", "import-milliflow", str(release), str(tmp_path / "out"))
+    assert r.returncode == 0, r.stderr
+    summary = import_milliflow(release, tmp_path / "out2", progress=False)
+    seq = f"{clip.parent.name}/{clip.name}"
+    skipped = next(c for c in summary["clips"] if c["sequence"] == seq)["skipped"]
+    assert {"sample_900.json", "sample_901.json"} <= set(skipped)
+    assert all("not a regular file" in skipped[n] for n in ("sample_900.json", "sample_901.json"))
+
+
+def test_config_files_that_are_huge_deep_or_not_regular_are_one_line(tmp_path):
+    from diff_model.config import ConfigError, load_config
+
+    huge = tmp_path / "huge.json"
+    huge.write_text(" " * (2 << 20) + "{}")
+    deep = tmp_path / "deep.json"
+    deep.write_text("[" * 100_000 + "]" * 100_000)
+    for path, words in ((huge, "more than the"), (deep, "nested too deeply")):
+        with pytest.raises(ConfigError, match=words):
+            load_config(str(path))
