@@ -487,8 +487,12 @@ def prepare(
         selected = select_sequences(root, cfg)
         refuse_duplicate_frames(selected, duplicate_frames)
         config = asdict(cfg)
+        expect = {out.path(split, f"{seq.seq_id}.h5"): (split, seq.seq_id) for seq, split in selected}
         todo, done = plan_outputs(
-            out, selected, lambda item: (item[1], f"{item[0].seq_id}.h5"), lambda path: redo_reason(path, config)
+            out,
+            selected,
+            lambda item: (item[1], f"{item[0].seq_id}.h5"),
+            lambda path: redo_reason(path, config, expect[path]),
         )
         jobs = [(seq, split, path, cfg) for (seq, split), path, _ in todo]
         jobs.sort(key=lambda job: -len(job[0].frames))  # longest first: the workers finish together

@@ -378,11 +378,18 @@ class ShardFile:
                 f"{self.path}: damaged shard: its '{FRAMES_GROUP}' table is missing or unreadable "
                 f"({exc}); re-run 'mmflow prepare'"
             ) from None
-        problem = row_problem(self.h5, self.offset, self.present)
+        problem = frames_table_problem(self) or row_problem(self.h5, self.offset, self.present)
         if problem:
             self.h5.close()
             raise ShardError(f"{self.path}: damaged shard: {problem}; re-run 'mmflow prepare'")
         self.row = {int(k): i for i, k in enumerate(self.ks)}
+        # how many classes each label field indexes (its names attribute), where the shard says
+        names = {attr: self.h5.attrs.get(attr) for attr in ("part_names", "coarse_names")}
+        self.label_counts = {
+            field: len(names[attr])
+            for field, attr in (("part", "part_names"), ("part_coarse", "coarse_names"))
+            if names[attr] is not None and np.ndim(names[attr]) == 1 and len(names[attr]) > 0
+        }
         if in_memory:
             self.memory = self._read_all()
 
@@ -418,6 +425,9 @@ class ShardFile:
                 out[name] = source[name][s:e] if name not in PART_FIELDS else source[name][i]
             except OSError as exc:
                 raise ShardError(f"{self.path}: dataset '{name}' is unreadable ({exc})") from None
+        problem = value_problem(out, self.label_counts)
+        if problem:
+            raise ShardError(f"{self.path}: frame {k}: {problem}; re-run 'mmflow prepare'")
         return out
 
     def window(self, k: int, offsets) -> dict[int, dict]:
@@ -493,6 +503,44 @@ def read_attrs(path: Path) -> ShardAttrs:
         return ShardAttrs.from_file(out, path)
 
 
+#: The per-point fields that are distances: finite and never negative.
+NON_NEGATIVE_FIELDS = ("gt_error_bound_m", "label_margin_m")
+
+
+def value_problem(frame: dict, label_counts: dict[str, int]) -> str | None:
+    """What is wrong with the values of one frame as read, or None: the distance fields
+    (``NON_NEGATIVE_FIELDS``) finite and at least 0, and every label below its class count."""
+    for name in NON_NEGATIVE_FIELDS:
+        values = frame.get(name)
+        if values is not None and len(values) and not (np.isfinite(values).all() and (values >= 0).all()):
+            return f"{name} holds NaN, inf or a negative distance"
+    for name, count in label_counts.items():
+        labels = frame.get(name)
+        if labels is not None and len(labels) and int(labels.max()) >= count:
+            return f"{name} holds label {int(labels.max())}, beyond its {count} classes"
+    return None
+
+
+def frames_table_problem(sf: "ShardFile") -> str | None:
+    """What is wrong with an open shard's frames table, or None: the file is marked
+    complete, K is strictly increasing, every per-frame flag is one per frame, and a frame
+    marked ``has_flow`` has its flow present."""
+    if not bool(sf.h5.attrs.get("complete", False)):
+        return "it is marked incomplete (an interrupted write)"
+    n = len(sf.ks)
+    if sf.ks.ndim != 1 or np.any(np.diff(sf.ks) <= 0):
+        return "frames/k is not strictly increasing"
+    lengths = {"offset": len(sf.offset) - 1, "empty": len(sf.empty), "has_flow": len(sf.has_flow)}
+    lengths.update({f"present/{name}": len(flags) for name, flags in sf.present.items()})
+    wrong = next((name for name, length in lengths.items() if length != n), None)
+    if wrong is not None:
+        return f"frames/{wrong} has {lengths[wrong]} entries for {n} frames"
+    flow = sf.present.get("flow")
+    if np.any(sf.has_flow) and (flow is None or np.any(np.asarray(sf.has_flow, bool) & ~np.asarray(flow, bool))):
+        return "a frame marked has_flow has no flow"
+    return None
+
+
 def row_problem(h5, offset: np.ndarray, present: dict) -> str | None:
     """What is wrong with a shard's datasets against its frames table, or None: every
     field marked present must exist with offset[-1] rows (per point) or one row per
@@ -542,10 +590,11 @@ def schema_problem(datasets: dict) -> str | None:
     return None
 
 
-def redo_reason(path: Path, config: dict | None = None) -> str | None:
+def redo_reason(path: Path, config: dict | None = None, expect: tuple[str, str] | None = None) -> str | None:
     """Why the shard at ``path`` must be (re)written, or None when it is complete: missing,
     unreadable, unfinished, another schema version, rows that disagree with its frames
-    table, or made with another ``config`` (compared as JSON) than the one asked for."""
+    table, made with another ``config`` (compared as JSON) than the one asked for, or
+    holding another (split, sequence) than ``expect``, the ones this run writes there."""
     if not Path(path).exists():
         return "missing"
     try:
@@ -558,6 +607,8 @@ def redo_reason(path: Path, config: dict | None = None) -> str | None:
         return f"schema version {a.schema_version}"
     if config is not None and json.loads(json.dumps(a.config)) != json.loads(json.dumps(config)):
         return "made with another configuration"
+    if expect is not None and (a.split, a.sequence) != tuple(expect):
+        return f"holds {a.split}/{a.sequence}, where this run writes {expect[0]}/{expect[1]}"
     try:
         ShardFile(path).close()
     except ShardError as exc:

@@ -392,3 +392,20 @@ def test_a_worker_that_dies_still_leaves_the_finished_shards_indexed(synth_root,
     assert "train/sequence_11" not in indexed and len(indexed) >= 9
     on_disk = {f"train/{p.stem}" for p in (tmp_path / "out").rglob("*.h5")}
     assert indexed == on_disk
+
+
+def test_a_rerun_redoes_a_kept_shard_whose_split_was_edited(synth_root, tmp_path):
+    """An edited split attribute would move a train sequence into test through the index;
+    the rerun finds the shard holds another split than it writes there, and redoes it."""
+    out = tmp_path / "out"
+    prepare(synth_root, out, PrepareConfig(), progress=False)
+    shard = out / "train" / "train" / "sequence_0.h5"
+    with h5py.File(shard, "r+") as f:
+        f.attrs["split"] = "test"
+    summary = prepare(synth_root, out, PrepareConfig(), progress=False)
+    assert (
+        "holds test/train/sequence_0, where this run writes train/train/sequence_0"
+        in summary["redone"]["train/sequence_0"]
+    )
+    index = json.loads((out / "index.json").read_text())
+    assert {s["split"] for s in index["samples"] if s["sequence"] == "train/sequence_0"} == {"train"}

@@ -41,6 +41,12 @@ def _replace(shard: Path, name: str, data) -> None:
         ("flow", lambda a: a[:, :2], "shape"),
         ("part", lambda a: a.astype(np.float32), "dtype float32"),
         ("frames/offset", lambda a: a[::-1].copy(), "non-decreasing"),
+        ("frames/k", lambda a: a[::-1].copy(), "frames/k is not strictly increasing"),
+        ("part", lambda a: np.full_like(a, 250), "part holds label 250, beyond its 20 classes"),
+        ("label_margin_m", lambda a: np.full_like(a, np.nan), "label_margin_m holds NaN, inf or a negative"),
+        ("gt_error_bound_m", lambda a: -np.abs(a) - 1, "gt_error_bound_m holds NaN, inf or a negative"),
+        ("frames/present/flow", lambda a: a[:-1].copy(), "frames/present/flow has"),
+        ("frames/present/flow", np.zeros_like, "a frame marked has_flow has no flow"),
     ],
 )
 def test_shards_are_checked_against_the_schema(own_shards, tmp_path, name, make, needle):
@@ -49,6 +55,15 @@ def test_shards_are_checked_against_the_schema(own_shards, tmp_path, name, make,
         data = make(f[name][()])
     _replace(shard, name, data)
     one_line_error(CliRunner().invoke(mm, ["export", str(own_shards), str(tmp_path / "x")]), "sequence_0.h5", needle)
+
+
+def test_a_shard_marked_incomplete_is_refused_by_readers(own_shards, tmp_path):
+    shard = own_shards / "train" / "train" / "sequence_0.h5"
+    with h5py.File(shard, "r+") as f:
+        f.attrs["complete"] = False
+    one_line_error(
+        CliRunner().invoke(mm, ["export", str(own_shards), str(tmp_path / "x")]), "sequence_0.h5", "incomplete"
+    )
 
 
 def test_the_index_and_the_files_must_agree(own_shards, tmp_path):
