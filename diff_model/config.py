@@ -413,6 +413,7 @@ def validate(cfg: TrainConfig) -> None:
             f"config field stop_when_flat = {cfg.stop_when_flat}: needs val_split, the validation "
             "subjects whose curve it stops on"
         )
+    _check_cross_fields(cfg)
     if m.width % m.heads:
         raise ConfigError(f"config field model.heads = {m.heads}: must divide model.width = {m.width}")
     for name in ("width", "cost_width"):
@@ -421,6 +422,36 @@ def validate(cfg: TrainConfig) -> None:
                 f"config field model.rational_groups = {m.rational_groups}: must divide "
                 f"model.{name} = {getattr(m, name)}"
             )
+
+
+#: The split that is never looked at while training: selecting on it would leak the test set.
+TEST_SPLIT = "test"
+#: Config fields that are probabilities.
+PROBABILITY_FIELDS = ("noisy_prior_flip_prob",)
+
+
+def _check_cross_fields(cfg: TrainConfig) -> None:
+    """ConfigError for values that are each in range but wrong together, or wrong in kind:
+    more neighbours than points, a probability outside [0, 1], an odd time embedding, a
+    validation split that is the test split."""
+    m = cfg.model
+    for name in ("k_encoder", "k_cost"):
+        if getattr(m, name) > cfg.n_points:
+            raise ConfigError(
+                f"config field model.{name} = {getattr(m, name)}: more neighbours than the n_points = "
+                f"{cfg.n_points} points of a training cloud"
+            )
+    for name in PROBABILITY_FIELDS:
+        value = getattr(cfg, name)
+        if not 0.0 <= value <= 1.0:
+            raise ConfigError(f"config field {name} = {value!r}: a probability, expected 0 <= p <= 1")
+    if m.time_dim % 2:
+        raise ConfigError(f"config field model.time_dim = {m.time_dim}: must be even (sine and cosine halves)")
+    if cfg.val_split == TEST_SPLIT:
+        raise ConfigError(
+            f"config field val_split = {cfg.val_split!r}: the test split is never evaluated while training "
+            "(curves and stopping would select on it); use held-out validation subjects"
+        )
 
 
 def _window_problem(offsets) -> str | None:

@@ -79,6 +79,27 @@ def copy_raw_root(src: Path, dst: Path) -> Path:
     return dst
 
 
+@pytest.fixture(scope="session")
+def val_shards(shard_dir, tmp_path_factory):
+    """A copy of ``shard_dir`` whose test subjects are the 'val' split: training may watch
+    a validation split, never the test split (read-only by convention)."""
+    import h5py  # deferred: the data side (the note at the top of this file)
+
+    out = tmp_path_factory.mktemp("val_shards") / "shards"
+    shutil.copytree(shard_dir, out)
+    index = json.loads((out / "index.json").read_text())
+    for sample in index["samples"]:
+        sample["split"] = "val" if sample["split"] == "test" else sample["split"]
+    index["splits"] = {
+        s: sum(x["split"] == s for x in index["samples"]) for s in {x["split"] for x in index["samples"]}
+    }
+    (out / "index.json").write_text(json.dumps(index))
+    for shard in (out / "test").rglob("*.h5"):
+        with h5py.File(shard, "r+") as f:
+            f.attrs["split"] = "val"
+    return out
+
+
 @pytest.fixture
 def own_shards(shard_dir, tmp_path):
     """A test's own copy of ``shard_dir``, to damage or prepare again: the files that

@@ -116,10 +116,10 @@ def test_deeper_decoder_sampler_equals_the_forward_pass():
 
 
 @pytest.mark.slow
-def test_validation_metrics_land_in_the_log(shard_dir, tmp_path):
+def test_validation_metrics_land_in_the_log(val_shards, tmp_path):
 
-    cfg = replace(TINY, epochs=2, max_train_samples=4, val_split="test", val_max_samples=3)
-    train(shard_dir, cfg, tmp_path / "run", RunOptions(progress=False))
+    cfg = replace(TINY, epochs=2, max_train_samples=4, val_split="val", val_max_samples=3)
+    train(val_shards, cfg, tmp_path / "run", RunOptions(progress=False))
     log = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert len(log) == 2
     for e in log:

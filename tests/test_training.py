@@ -174,14 +174,14 @@ def test_a_wider_window_averages_out_one_noisy_epoch():
 
 
 @pytest.mark.slow
-def test_training_stops_where_its_validation_curve_flattens(shard_dir, tmp_path):
+def test_training_stops_where_its_validation_curve_flattens(val_shards, tmp_path):
     # a learning rate of 1e-12 leaves the weights where they are: every epoch scores the same
-    cfg = replace(TINY, epochs=6, lr=1e-12, val_split="test", val_max_samples=4, stop_when_flat=2)
+    cfg = replace(TINY, epochs=6, lr=1e-12, val_split="val", val_max_samples=4, stop_when_flat=2)
     run = tmp_path / "run"
-    last = tr.train(shard_dir, cfg, run, RunOptions(progress=False))
+    last = tr.train(val_shards, cfg, run, RunOptions(progress=False))
     assert last["epoch"] == 3 and last["epochs_run"] == 3  # epochs 1 -> 3 gained nothing
     assert tr.is_finished(run, cfg) and not tr.is_finished(run, replace(cfg, stop_when_flat=0))
-    again = tr.train(shard_dir, cfg, run, RunOptions(progress=False), resume=True)
+    again = tr.train(val_shards, cfg, run, RunOptions(progress=False), resume=True)
     assert again["epochs_run"] == 0  # a resumed run that had flattened trains no further
     with pytest.raises(ConfigError, match="stop_when_flat = 2: needs val_split"):
         validate(replace(cfg, val_split=None))

@@ -92,6 +92,10 @@ def test_the_index_and_the_files_must_agree(own_shards, tmp_path):
         ({"n_points": 200000}, "at most"),
         ({"seed": -1}, "seed"),
         ({"seed": 10**23}, "seed"),
+        ({"name": "tiny", "n_points": 2, "model": {"k_encoder": 6}}, "model.k_encoder = 6: more neighbours than"),
+        ({"name": "tiny", "noisy_prior_flip_prob": 5}, "noisy_prior_flip_prob = 5: a probability"),
+        ({"name": "tiny", "model": {"time_dim": 3}}, "model.time_dim = 3: must be even"),
+        ({"name": "tiny", "val_split": "test", "stop_when_flat": 2}, "val_split = 'test': the test split"),
     ],
 )
 def test_configs_that_would_mislead_or_never_finish(shard_dir, tmp_path, cfg, needle):
