@@ -192,6 +192,27 @@ class ExportJob:
         return sorted({(s["file"], s["sequence"]) for s in self.ds.samples})
 
 
+def refuse_shared_names(job: "ExportJob", name_of, fmt: str) -> None:
+    """UserError naming both sequences when two of them would be written under one name in
+    one partition (``name_of``: the format's folder or scene name of a sequence), so that an
+    export never merges two sources into one."""
+    seen: dict[tuple[str, str], str] = {}
+    for _, sequence in job.shard_files():
+        key = (job.folder_of[sequence], name_of(sequence))
+        first = seen.setdefault(key, sequence)
+        if first != sequence:
+            raise UserError(
+                f"--format {fmt}: sequences {first!r} and {sequence!r} would both be written as "
+                f"{key[1]!r} in partition {key[0]}; rename one of them, or export them apart"
+            )
+
+
+def osf_scene_stem(sequence: str) -> str:
+    """The OpenSceneFlow scene name of a sequence, before its run's ``-k<K>``: its flat id
+    with '.' as '_' (their loader splits scene names at dots)."""
+    return flat_id(sequence).replace(".", "_")
+
+
 def sample_json(target: Path, content: dict, where: str) -> None:
     """One JSON sample, written atomically; values that are not finite are refused (JSON
     has no such numbers, and every reader would choke on ``NaN`` or ``Infinity``)."""
@@ -235,6 +256,7 @@ CONFIDENCE_FIELDS = ("gt_error_bound_m", "label_margin_m")
 
 
 def write_diff_json(job: ExportJob) -> dict:
+    refuse_shared_names(job, flat_id, "diff-json")
     ds, cfg = job.ds, job.cfg
     counts: dict[str, PartitionCount] = {}
     sources: dict[str, Sequence | None] = {}  # shard file -> its raw sequence, listed once
@@ -353,6 +375,7 @@ def write_opensceneflow(job: ExportJob) -> dict:
     frame with flow, so that their evaluation scores every pair) per partition. Axes are
     rotated into theirs (x forward, y left, z up); velocity and power are lidar columns 3
     and 4."""
+    refuse_shared_names(job, osf_scene_stem, "opensceneflow")
     index: dict[str, tuple[list, list]] = {}
     counts: dict[str, PartitionCount] = {}
     for rel, sequence in tqdm(job.shard_files(), desc="export", unit="shard", disable=not job.progress):
@@ -368,7 +391,7 @@ def write_opensceneflow(job: ExportJob) -> dict:
         sf = ShardFile(job.ds.out_dir / rel)
         try:
             for run in scene_runs([int(k) for k in sf.ks], [bool(h) for h in sf.has_flow]):
-                scene = f"{flat_id(sequence).replace('.', '_')}-k{run[0]}"
+                scene = f"{osf_scene_stem(sequence)}-k{run[0]}"
                 t, fl = _osf_scene(job.out, part, scene, sf, run, fps, counted)
                 total += t
                 flow += fl

@@ -403,3 +403,27 @@ def test_a_partition_given_twice_is_refused(own_shards, tmp_path):
     r = CliRunner().invoke(mm, [*args, "--partition", "test=a", "--partition", "test=b"])
     assert r.exit_code == 2 and "'test' is given more than once (test=a, test=b)" in r.output, r.output
     assert not (tmp_path / "e").exists() or not any((tmp_path / "e").iterdir())
+
+
+def _rename_sequences(shards, names: dict[str, str]) -> None:
+    """Give the train shards' sequences other ids, in their files and in the index alike."""
+    import h5py
+
+    index = json.loads((shards / "index.json").read_text())
+    for sample in index["samples"]:
+        sample["sequence"] = names.get(sample["sequence"], sample["sequence"])
+    (shards / "index.json").write_text(json.dumps(index))
+    for shard in shards.rglob("*.h5"):
+        with h5py.File(shard, "r+") as f:
+            f.attrs["sequence"] = names.get(str(f.attrs["sequence"]), str(f.attrs["sequence"]))
+
+
+@pytest.mark.parametrize(
+    "fmt,first,second,name", [("diff-json", "a-b/c", "a/b-c", "a-b-c"), ("opensceneflow", "a.b/c", "a_b/c", "a_b-c")]
+)
+def test_an_export_never_merges_two_sequences_into_one_name(own_shards, tmp_path, fmt, first, second, name):
+    _rename_sequences(own_shards, {"train/sequence_0": first, "train/sequence_1": second})
+    r = CliRunner().invoke(mm, ["export", str(own_shards), str(tmp_path / "e"), "--format", fmt, "--val-fraction", "0"])
+    assert r.exit_code == 2 and f"sequences '{first}' and '{second}' would both be written as '{name}'" in r.output, (
+        r.output
+    )
