@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from mmflow_data.errors import GuardedGroup, UserError, debug_option
+from mmflow_data.errors import FiniteFloatRange, GuardedGroup, UserError, debug_option
 from mmflow_data.files import atomic_write, check_output_file, refuse_overlap
 from mmflow_data.predictions import Predictions, write_predictions
 from mmflow_data.shards import ShardDataset, shard_inputs, shard_root
@@ -164,7 +164,7 @@ def train(shards, config, out, resume, overwrite, device, amp, compile_decoder, 
 )
 @click.option(
     "--spread-scale",
-    type=click.FloatRange(min=0.0, min_open=True),
+    type=FiniteFloatRange(min=0.0, min_open=True),
     default=1.0,
     show_default=True,
     help="Multiply the spread by this before scoring its calibration: fit it on validation subjects "

@@ -10,7 +10,7 @@ import click
 from click.core import ParameterSource
 
 from .annotate import CROP_TARGETS, FLOW_RULES, SOLVERS, AnnotateConfig
-from .errors import GuardedGroup, UserError, debug_option
+from .errors import FiniteFloatRange, GuardedGroup, UserError, debug_option
 from .export import EXPORT_FORMATS, ExportConfig, parse_partition
 from .export import config_default as export_default
 from .export import config_help as export_help
@@ -146,7 +146,7 @@ def validate(raw_root: Path, as_json: bool):
     "--dropout",
     default=RadarConfig.dropout,
     show_default=True,
-    type=click.FloatRange(0, 1),
+    type=FiniteFloatRange(0, 1),
     help="Probability that a passing cell is dropped.",
 )
 @click.option(
@@ -598,7 +598,7 @@ def doppler_check(path, max_pairs, split, **opts):
 )
 @click.option(
     "--val-fraction",
-    type=float,
+    type=FiniteFloatRange(0, 1),
     default=export_default("val_fraction"),
     show_default=True,
     help=export_help("val_fraction") + ".",

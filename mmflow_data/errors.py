@@ -94,3 +94,17 @@ def debug_option(f):
         callback=enable,
         help="Show the full traceback of any error (or set MMFLOW_DEBUG=1).",
     )(f)
+
+
+class FiniteFloatRange(click.FloatRange):
+    """A float option that must be a finite number within the range: click's own
+    ``FloatRange`` lets NaN through (every comparison with NaN is false) and takes ``inf``
+    when the range is open above."""
+
+    name = "finite float range"
+
+    def convert(self, value, param, ctx):
+        number = super().convert(value, param, ctx)
+        if number != number or number in (float("inf"), float("-inf")):
+            self.fail(f"{value!r} is not a finite number", param, ctx)
+        return number

@@ -328,3 +328,13 @@ def test_a_nan_on_one_rank_stops_every_rank_with_one_line(shard_dir, tmp_path):
     assert any("non-finite loss" in e and "on rank 1" in e for e in errors)
     assert any("rank 1 hit a non-finite loss" in e and "rank 0 stops" in e for e in errors)
     assert "gloo" not in r.stderr.lower() and "connection closed by peer" not in r.stderr.lower()
+
+
+@pytest.mark.parametrize("value", ["nan", "inf"])
+def test_float_options_refuse_values_that_are_not_finite(own_shards, tmp_path, value):
+    r = CliRunner().invoke(mm, ["synth", str(tmp_path / "s"), "--dropout", value])
+    assert r.exit_code == 2 and "Invalid value for '--dropout'" in r.output, r.output  # NaN passed click's range
+    args = ["eval", "--shards", str(own_shards), "--ckpt", str(tmp_path / "c.pt"), "--spread-scale", value]
+    r = CliRunner().invoke(dm, args)
+    assert r.exit_code == 2 and "is not a finite number" in r.output, r.output
+    assert not (tmp_path / "s").exists()
