@@ -332,8 +332,32 @@ _BOUNDS = {
 #: grow with it, and beyond this one step no longer fits a CPU's patience or a GPU's memory
 #: (the paper trains at 512; the largest real mmBody crops hold a few thousand returns).
 MAX_N_POINTS = 16384
-#: Upper bounds of numeric fields (inclusive); the seed must fit numpy's and torch's seeds.
-_UPPER = {"n_points": MAX_N_POINTS, "seed": 2**32 - 1, "batch_size": 65536, "k_encoder": 256, "k_cost": 256}
+#: The widest layer a config may ask for: the paper's widths are 64-192, and a 4096-wide
+#: layer already needs gigabytes of activations at N = 512; beyond it a run fails in the
+#: allocator instead of training.
+MAX_WIDTH = 4096
+#: Upper bounds of numeric fields (inclusive), so that a mistyped value is named here and
+#: not met later as an overflow or an allocator error. The seed must fit numpy's and
+#: torch's seeds. lr and weight_decay above 1 zero or blow up AdamW's weights in one step;
+#: flows are at most centimetres per frame, so 10 m per frame for flow_scale_m, sigma and
+#: gaussian_std_m is far beyond any sensible scale.
+_UPPER = {
+    "n_points": MAX_N_POINTS,
+    "seed": 2**32 - 1,
+    "batch_size": 65536,
+    "k_encoder": 256,
+    "k_cost": 256,
+    "width": MAX_WIDTH,
+    "cost_width": MAX_WIDTH,
+    "time_dim": MAX_WIDTH,
+    "heads": 256,
+    "lr": 1.0,
+    "weight_decay": 1.0,
+    "sigma": 10.0,
+    "gaussian_std_m": 10.0,
+    "flow_scale_m": 10.0,
+    "steps": 1000,
+}
 
 
 def _check_field(obj, f, prefix: str) -> None:
@@ -392,11 +416,12 @@ def validate(cfg: TrainConfig) -> None:
         not isinstance(widths, (tuple, list))
         or not widths
         or not all(
-            isinstance(w, int) and not isinstance(w, bool) and w >= 1 and w % m.rational_groups == 0 for w in widths
+            isinstance(w, int) and not isinstance(w, bool) and 1 <= w <= MAX_WIDTH and w % m.rational_groups == 0
+            for w in widths
         )
     ):
         raise ConfigError(
-            f"config field model.decoder_widths = {widths!r}: expected a list of positive widths, "
+            f"config field model.decoder_widths = {widths!r}: expected a list of widths from 1 to {MAX_WIDTH}, "
             f"each divisible by model.rational_groups = {m.rational_groups}"
         )
     window_problem = _window_problem(m.window_offsets)

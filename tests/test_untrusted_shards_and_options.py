@@ -96,6 +96,10 @@ def test_the_index_and_the_files_must_agree(own_shards, tmp_path):
         ({"name": "tiny", "noisy_prior_flip_prob": 5}, "noisy_prior_flip_prob = 5: a probability"),
         ({"name": "tiny", "model": {"time_dim": 3}}, "model.time_dim = 3: must be even"),
         ({"name": "tiny", "val_split": "test", "stop_when_flat": 2}, "val_split = 'test': the test split"),
+        ({"name": "tiny", "sigma": 1e308}, "config field sigma = 1e+308: must be at most 10.0"),
+        ({"name": "tiny", "weight_decay": 1e308}, "config field weight_decay = 1e+308: must be at most 1.0"),
+        ({"name": "tiny", "model": {"flow_scale_m": 1e308}}, "model.flow_scale_m = 1e+308: must be at most"),
+        ({"name": "tiny", "model": {"width": 1048576}}, "model.width = 1048576: must be at most 4096"),
     ],
 )
 def test_configs_that_would_mislead_or_never_finish(shard_dir, tmp_path, cfg, needle):
