@@ -112,14 +112,14 @@ def test_configs_that_would_mislead_or_never_finish(shard_dir, tmp_path, cfg, ne
 
 
 @pytest.mark.slow
-def test_a_huge_learning_rate_is_named_as_the_likely_cause(shard_dir, tmp_path):
+def test_a_huge_learning_rate_is_named_before_training(shard_dir, tmp_path):
     f = tmp_path / "c.json"
     f.write_text(json.dumps({"name": "tiny", "lr": 1e300, "max_train_samples": 8}))
     one_line_error(
         CliRunner().invoke(dm, ["train", "--shards", str(shard_dir), "--config", str(f), "--out", str(tmp_path / "r")]),
-        "lr = 1e+300",
-        "likely cause",
+        "config field lr = 1e+300: must be at most 1.0",
     )
+    assert not (tmp_path / "r" / "checkpoint.pt").exists()
 
 
 def test_a_file_that_is_not_a_checkpoint_is_called_that(shard_dir, tmp_path):
