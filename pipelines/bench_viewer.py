@@ -21,7 +21,7 @@ from mmflow_data.view import write_view
 #: What the page must meet on this machine: open within 3 s, weigh at most 25 MB.
 LOAD_TARGET_MS = 3000.0
 SIZE_TARGET_MB = 25.0
-#: A subject 3.2-3.6 m from the radar returns about 430 points a frame, as the issue's sequence.
+#: A subject 3.2-3.6 m from the radar returns about 430 points a frame, the sequence size the target is set for.
 DISTANCE_M = (3.2, 3.6)
 #: Put first in <head>: at the load event (the page draws its first frame before it) the
 #: time since navigation start and whether the page said it was ready.

@@ -37,7 +37,7 @@ from mmflow_data.synth.write import MODEL_FILE
 
 @pytest.fixture(scope="module")
 def shards(shard_dir, tmp_path_factory):
-    """This module's copy of the session's shards (``conftest.own_shards``, once per module)."""
+    """This module's copy of the shared test shards (``conftest.own_shards``, once per module)."""
     out = tmp_path_factory.mktemp("shards") / "out"
     shutil.copytree(shard_dir, out)
     return out
@@ -331,7 +331,7 @@ def test_shard_attrs_read_back_with_their_one_set_of_defaults(tmp_path):
 
 
 def _many_tiny_sequences(synth_root, raw, count: int, frames: int = 3):
-    """A raw root of ``count`` train sequences of ``frames`` frames each, cut from the session's root."""
+    """A raw root of ``count`` train sequences of ``frames`` frames each, cut from the shared synthetic root."""
     src = synth_root / "train" / "sequence_0"
     shutil.copytree(synth_root / "body_model", raw / "body_model")
     for q in range(count):
