@@ -18,6 +18,7 @@ import re
 import shutil
 import socket
 import stat
+import time
 from pathlib import Path
 from typing import Callable
 
@@ -247,6 +248,24 @@ def check_output_file(output: Path | str, inputs=(), suffixes: tuple[str, ...] =
     return out
 
 
+#: How often a run tries to lock a lock file that the previous run removed as it ended.
+LOCK_ATTEMPTS = 5
+#: How long (s) a refused run waits for the holder to write its name: the holder writes it
+#: just after it takes the lock.
+HOLDER_WAIT_S = 1.0
+
+
+def lock_holder(fd: int) -> str:
+    """Who holds the lock file ``fd`` (the name its holder wrote), waiting up to
+    HOLDER_WAIT_S for a holder that has taken the lock but not written yet."""
+    deadline = time.monotonic() + HOLDER_WAIT_S
+    while True:
+        holder = os.pread(fd, 512, 0).decode(errors="replace").strip()
+        if holder or time.monotonic() > deadline:
+            return holder or "another process"
+        time.sleep(0.02)
+
+
 def _fd_identity(fd: int) -> tuple[int, int]:
     st = os.fstat(fd)
     return st.st_dev, st.st_ino
@@ -308,16 +327,19 @@ class OutputFolder:
         except OSError as exc:
             raise OutputError(describe_os_error(exc, self.out_dir)) from None
         lock = self.out_dir / LOCK_FILE
-        fd = open_lock_file(lock)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            holder = os.pread(fd, 512, 0).decode(errors="replace").strip() or "another process"
-            os.close(fd)
-            raise OutputError(f"{self.out_dir}: in use by {holder}; one run per output folder") from None
-        if _entry_identity(lock) != _fd_identity(fd):
-            os.close(fd)  # the run that held it ended and removed it meanwhile: this lock guards nothing
-            raise OutputError(f"{self.out_dir}: another run just finished here; run the command again")
+        for _ in range(LOCK_ATTEMPTS):
+            fd = open_lock_file(lock)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                holder = lock_holder(fd)
+                os.close(fd)
+                raise OutputError(f"{self.out_dir}: in use by {holder}; one run per output folder") from None
+            if _entry_identity(lock) == _fd_identity(fd):
+                break
+            os.close(fd)  # the run that held it ended and removed it meanwhile: lock the new file
+        else:
+            raise OutputError(f"{lock}: the lock file keeps being replaced; is another program using this folder?")
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{self.command} (pid {os.getpid()} on {socket.gethostname()})\n".encode(), 0)
         self._fd = fd
