@@ -20,6 +20,7 @@ from .config import (
     CENTRINGS,
     CONDITIONINGS,
     CONFIGS,
+    MAX_STEPS,
     ORACLE_PRIORS,
     PRIORS,
     RunOptions,
@@ -40,8 +41,14 @@ from .uncertainty import reliability_plot, spread_radius
 DEVICE_HELP = "auto (CUDA when available), cpu, cuda, cuda:N or mps."
 #: The most starts --samples takes: each is a full ODE run of the pair (the encoder once).
 MAX_SAMPLES = 256
-#: The most Euler steps --steps takes: the paper uses 10 and 1 scores as well; beyond this a run is a mistake.
-MAX_STEPS = 1000
+#: ``--steps`` of eval and predict: Euler steps of the ODE.
+steps_option = click.option(
+    "--steps",
+    type=click.IntRange(min=1, max=MAX_STEPS),
+    default=TrainConfig.steps,
+    show_default=True,
+    help="Euler steps of the ODE.",
+)
 
 
 @click.group(cls=GuardedGroup, context_settings={"help_option_names": ["-h", "--help"]})
@@ -134,13 +141,7 @@ def train(shards, config, out, resume, overwrite, device, amp, compile_decoder, 
     default=None,
     help="Score a predictions file from 'diff-model predict' on these shards instead of a checkpoint.",
 )
-@click.option(
-    "--steps",
-    type=click.IntRange(min=1, max=MAX_STEPS),
-    default=TrainConfig.steps,
-    show_default=True,
-    help="Euler steps of the ODE.",
-)
+@steps_option
 @click.option(
     "--prior",
     type=click.Choice(PRIORS),
@@ -243,13 +244,7 @@ def evaluate(shards, ckpt, predictions, split, baselines, out, device, gt_confid
     help="Only the pair (K, K+1) of the shard file SHARDS, written as an (N, 3) .npy. Without it, every pair.",
 )
 @click.option("--split", default=None, help="With a shard folder: only this split (default: every split).")
-@click.option(
-    "--steps",
-    type=click.IntRange(min=1, max=MAX_STEPS),
-    default=TrainConfig.steps,
-    show_default=True,
-    help="Euler steps.",
-)
+@steps_option
 @click.option("--prior", type=click.Choice(PRIORS), default=TrainConfig.eval_prior, show_default=True)
 @click.option(
     "--out",

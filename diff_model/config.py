@@ -332,6 +332,9 @@ _BOUNDS = {
 #: grow with it, and beyond this one step no longer fits a CPU's patience or a GPU's memory
 #: (the paper trains at 512; the largest real mmBody crops hold a few thousand returns).
 MAX_N_POINTS = 16384
+#: The most Euler steps a config or a command may ask for: the paper uses 10, and 1 scores
+#: as well; beyond this a run is a mistake.
+MAX_STEPS = 1000
 #: The widest layer a config may ask for: the paper's widths are 64-192, and a 4096-wide
 #: layer already needs gigabytes of activations at N = 512; beyond it a run fails in the
 #: allocator instead of training.
@@ -356,7 +359,7 @@ _UPPER = {
     "sigma": 10.0,
     "gaussian_std_m": 10.0,
     "flow_scale_m": 10.0,
-    "steps": 1000,
+    "steps": MAX_STEPS,
 }
 
 

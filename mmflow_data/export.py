@@ -34,6 +34,7 @@ import json
 import math
 import pickle
 import re
+from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -130,7 +131,7 @@ def plan_partitions(samples: list[dict], cfg: ExportConfig) -> tuple[dict[str, s
     )
     part_of = {q: ("val" if q in carved else sp) for q, sp in split_of.items()}
     rename = dict(cfg.partitions)
-    twice = sorted({split for split, _ in cfg.partitions if [s for s, _ in cfg.partitions].count(split) > 1})
+    twice = sorted(split for split, n in Counter(split for split, _ in cfg.partitions).items() if n > 1)
     if twice:
         given = ", ".join(f"{s}={n}" for s, n in cfg.partitions if s == twice[0])
         raise UserError(f"--partition: partition {twice[0]!r} is given more than once ({given}); give it once")

@@ -134,18 +134,31 @@ def append_line(path: Path | str, line: str) -> None:
     """Append ``line`` and a newline to the log file ``path`` (created if absent), never
     through a symlink, into a FIFO or device, or into a hard link of another file: an
     appended log is the one output that is not replaced whole."""
-    path = Path(path)
+    fd = open_in_place(Path(path), os.O_WRONLY | os.O_APPEND)
     try:
-        fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC, 0o644)
-    except OSError as exc:
-        if exc.errno == errno.ELOOP:
-            raise OutputError(f"{path}: is a symbolic link; refusing to write through it (remove it)") from None
-        raise OutputError(describe_os_error(exc, path)) from None
-    try:
-        refuse_irregular(path, os.fstat(fd))
         os.write(fd, (line + "\n").encode("utf-8"))
     finally:
         os.close(fd)
+
+
+def open_in_place(path: Path, flags: int) -> int:
+    """``path`` opened (created if absent) for a write in place, not through a replacement:
+    never through a symlink (``O_NOFOLLOW``), never blocking on a FIFO, and OutputError
+    naming it unless it is a regular file of its own (``refuse_irregular``)."""
+    try:
+        fd = os.open(path, flags | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC, 0o644)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise OutputError(f"{path}: is a symbolic link; refusing to write through it (remove it)") from None
+        if exc.errno == errno.EISDIR:
+            raise OutputError(f"{path}: is a folder; remove it") from None
+        raise OutputError(describe_os_error(exc, path)) from None
+    try:
+        refuse_irregular(path, os.fstat(fd))
+    except OutputError:
+        os.close(fd)
+        raise
+    return fd
 
 
 #: Less free space than this (bytes) after a failed write counts as a full disk.
@@ -184,12 +197,13 @@ def safe_relative(name: str, what: str = "name") -> str:
     return name
 
 
-def identity(path: Path | str) -> tuple[int, int] | None:
-    """(device, inode) of what ``path`` points to (symlinks followed), or None when nothing
-    is there: two paths with one identity are one file or folder, however they are spelled
-    (a symlink, a hard link, a bind mount, '..')."""
+def identity(path: Path | str, follow: bool = True) -> tuple[int, int] | None:
+    """(device, inode) of what ``path`` points to (symlinks followed; with ``follow``
+    False, of the directory entry itself), or None when nothing is there: two paths with
+    one identity are one file or folder, however they are spelled (a symlink, a hard link,
+    a bind mount, '..')."""
     try:
-        st = os.stat(path)
+        st = os.stat(path, follow_symlinks=follow)
     except (OSError, ValueError):
         return None
     return st.st_dev, st.st_ino
@@ -271,36 +285,6 @@ def _fd_identity(fd: int) -> tuple[int, int]:
     return st.st_dev, st.st_ino
 
 
-def _entry_identity(path: Path) -> tuple[int, int] | None:
-    """(device, inode) of the directory entry itself (a symlink is not followed)."""
-    try:
-        st = os.lstat(path)
-    except OSError:
-        return None
-    return st.st_dev, st.st_ino
-
-
-def open_lock_file(lock: Path) -> int:
-    """The lock file opened for reading and writing, created if absent; OutputError naming
-    it when it is a symlink, a FIFO, a device, a folder or a hard link of another file,
-    since writing the holder's name into it would then write somewhere else."""
-    flags = os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC
-    try:
-        fd = os.open(lock, flags, 0o644)
-    except OSError as exc:
-        if exc.errno == errno.ELOOP:
-            raise OutputError(f"{lock}: the lock file is a symbolic link; refusing to write through it") from None
-        if exc.errno == errno.EISDIR:
-            raise OutputError(f"{lock}: the lock file is a folder; remove it") from None
-        raise OutputError(describe_os_error(exc, lock)) from None
-    try:
-        refuse_irregular(lock, os.fstat(fd))
-    except OutputError:
-        os.close(fd)
-        raise
-    return fd
-
-
 class OutputFolder:
     """An output folder owned by one run, as a context manager.
 
@@ -328,14 +312,14 @@ class OutputFolder:
             raise OutputError(describe_os_error(exc, self.out_dir)) from None
         lock = self.out_dir / LOCK_FILE
         for _ in range(LOCK_ATTEMPTS):
-            fd = open_lock_file(lock)
+            fd = open_in_place(lock, os.O_RDWR)
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError:
                 holder = lock_holder(fd)
                 os.close(fd)
                 raise OutputError(f"{self.out_dir}: in use by {holder}; one run per output folder") from None
-            if _entry_identity(lock) == _fd_identity(fd):
+            if identity(lock, follow=False) == _fd_identity(fd):
                 break
             os.close(fd)  # the run that held it ended and removed it meanwhile: lock the new file
         else:
@@ -348,7 +332,7 @@ class OutputFolder:
     def __exit__(self, *exc) -> None:
         if self._fd is not None:
             lock = self.out_dir / LOCK_FILE
-            if _entry_identity(lock) == _fd_identity(self._fd):
+            if identity(lock, follow=False) == _fd_identity(self._fd):
                 lock.unlink(missing_ok=True)  # removed while held, so no other run locks a file that is gone
             os.close(self._fd)  # closing releases the flock
             self._fd = None
