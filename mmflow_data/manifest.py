@@ -3,8 +3,11 @@ and what was left out) and a README rendered from it alone.
 
 The counts are those the writers returned, so they equal what was written (a test
 counts the files). For OpenSceneFlow the manifest also measures the exported flow's
-speed distribution, since its evaluation's fixed dynamic threshold (0.05 m per frame,
-0.5 m/s at 10 Hz) was set for cars, not for people filmed at 30 frames/s.
+speed distribution against the two dynamic thresholds written as literals in their
+evaluation (``src/utils/eval_metric.py``, ``src/utils/av2_eval.py``), which were set for
+cars at 10 Hz, not for people filmed at 30 frames/s. What their code then reports was
+found by running it on an export (their ``HDF5Dataset`` and metric functions, called as
+their ``eval_only_step_`` calls them): see ``OSF_SCORING_NOTE``.
 """
 
 from __future__ import annotations
@@ -19,9 +22,23 @@ import numpy as np
 from . import __version__
 from .shards import ShardAttrs
 
-#: OpenSceneFlow's evaluation calls a point dynamic when its flow is at least this long
-#: (m per frame pair; 0.5 m/s at the 10 Hz of the driving data it was written for).
+#: OpenSceneFlow's Version 1 metric (``evaluate_leaderboard``) calls a point dynamic when
+#: its flow is at least this long (m per frame pair; 0.5 m/s at the 10 Hz of the driving
+#: data it was written for). A literal in their code, not a setting.
 OSF_DYNAMIC_THRESHOLD_M = 0.05
+#: Their Version 2 metric (``compute_bucketed_epe``) puts |flow| below this in its static
+#: bucket (m per frame pair; the width of its 0-2 m speed buckets, also a literal).
+OSF_V2_STATIC_BELOW_M = 0.04
+#: What their scoring does with human motion, as their code behaved on an export of the
+#: synthetic data (the zero-flow and ground-truth-plus-noise runs of docs/exports.md).
+OSF_SCORING_NOTE = (
+    "OpenSceneFlow's Version 1 (evaluate_leaderboard) calls a point dynamic at |flow| >= 0.05 m per frame, a "
+    "literal in their code; every exported point is foreground (category PEDESTRIAN), so their EPE_BS is 0, and a "
+    "frame without a dynamic point adds EPE_FD 0 to their mean over frames (their compute_epe of an empty set), so "
+    "Three-way = (EPE_FD + EPE_FS) / 3, exactly EPE_FS / 3 when no point reaches 0.05 m. Their Version 2 "
+    "(compute_bucketed_epe) counts |flow| below 0.04 m per frame as static, and its PEDESTRIAN Dynamic is NaN when "
+    "no point reaches that. The share of points past each threshold is in flow_speed, per partition"
+)
 #: The frame rate that threshold was set for (frames/s).
 OSF_FRAME_RATE_HZ = 10.0
 #: Seconds a ``git rev-parse`` may take before the commit is recorded as unknown.
@@ -116,8 +133,9 @@ def missing_doppler_notice(fmt: str, shard_attrs: dict[str, ShardAttrs]) -> str 
 
 
 def speed_summary(speeds_mm: list, fps: float | None) -> dict | None:
-    """Percentiles of |flow| (mm per frame and m/s) and the share OpenSceneFlow's fixed
-    threshold would call dynamic; the threshold at the same speed for this frame rate."""
+    """Percentiles of |flow| (mm per frame and m/s), the shares of points that OpenSceneFlow's
+    Version 1 and Version 2 metrics call dynamic, and the Version 1 threshold's speed
+    (0.5 m/s) in mm per frame at this frame rate."""
     if not speeds_mm or not sum(len(s) for s in speeds_mm):
         return None
     v = np.concatenate(speeds_mm)
@@ -125,7 +143,10 @@ def speed_summary(speeds_mm: list, fps: float | None) -> dict | None:
     if fps:
         out.update({f"p{p}_m_per_s": out[f"p{p}_mm_per_frame"] * fps / 1000.0 for p in SPEED_PERCENTILES})
         out["their_threshold_at_this_rate_mm"] = OSF_DYNAMIC_THRESHOLD_M * OSF_FRAME_RATE_HZ / fps * 1000.0
-    out["dynamic_share_at_their_0.05_m"] = float(np.mean(v >= OSF_DYNAMIC_THRESHOLD_M * 1000.0))
+    out["v1_dynamic_threshold_m"] = OSF_DYNAMIC_THRESHOLD_M
+    out["v1_dynamic_share"] = float(np.mean(v >= OSF_DYNAMIC_THRESHOLD_M * 1000.0))
+    out["v2_static_below_m"] = OSF_V2_STATIC_BELOW_M
+    out["v2_dynamic_share"] = float(np.mean(v >= OSF_V2_STATIC_BELOW_M * 1000.0))
     return out
 
 
@@ -177,6 +198,7 @@ def build_manifest(
             "nonfinite_radar_rows_dropped_at_prepare": nonfinite,
         },
         "notes": [notice] if notice else [],
+        "their_scoring": OSF_SCORING_NOTE if fmt == "opensceneflow" else None,
         "loader": LOADER[fmt].format(
             dest=dest, fps=fps if fps else "FPS", train=folders.get("train", "train"), test=folders.get("test", "test")
         ),
@@ -188,13 +210,13 @@ def _speed_lines(part: str, s: dict | None) -> list[str]:
         return []
     line = (
         f"- `{part}`: |flow| p50 {s['p50_mm_per_frame']:.1f} mm per frame, p90 {s['p90_mm_per_frame']:.1f}; "
-        f"{100 * s['dynamic_share_at_their_0.05_m']:.1f} % of points reach their fixed 0.05 m dynamic threshold."
+        f"{100 * s['v1_dynamic_share']:.2f} % of points reach Version 1's 0.05 m, "
+        f"{100 * s['v2_dynamic_share']:.2f} % Version 2's 0.04 m."
     )
     if "p50_m_per_s" in s:
         line += (
             f" That is {s['p50_m_per_s']:.2f} / {s['p90_m_per_s']:.2f} m/s; their threshold's speed (0.5 m/s) "
-            f"is {s['their_threshold_at_this_rate_mm']:.1f} mm per frame at this frame rate. For human motion "
-            f"a dynamic split near the p50 ({s['p50_mm_per_frame']:.1f} mm) separates moving from still parts."
+            f"is {s['their_threshold_at_this_rate_mm']:.1f} mm per frame at this frame rate."
         )
     return [line]
 
@@ -233,6 +255,8 @@ def render_readme(m: dict) -> str:
     lines += [f"Note: {n}." for n in m["notes"]] + ([""] if m["notes"] else [])
     speeds = [line for p, e in m["partitions"].items() for line in _speed_lines(p, e.get("flow_speed"))]
     if speeds:
-        lines += ["Flow speeds against OpenSceneFlow's dynamic threshold:", ""] + speeds + [""]
+        lines += ["Flow speeds against OpenSceneFlow's dynamic thresholds:", ""] + speeds + [""]
+    if m.get("their_scoring"):
+        lines += [m["their_scoring"] + ".", ""]
     lines += ["Loader:", "", "```python", m["loader"], "```", ""]
     return "\n".join(lines)

@@ -221,6 +221,7 @@ def test_opensceneflow_export_as_its_loader_reads_it(shards_with_invalid, tmp_pa
     ds = ShardDataset(shards_with_invalid)
     manifest = json.loads((dest / "manifest.json").read_text())
     assert sorted(p.name for p in dest.iterdir() if p.is_dir()) == ["train", "val"]
+    assert "EPE_FS / 3" in manifest["their_scoring"] and "EPE_FS / 3" in (dest / "README.md").read_text()
     for split, folder in (("train", "train"), ("test", "val")):
         d = dest / folder
         floats = []
@@ -236,6 +237,14 @@ def test_opensceneflow_export_as_its_loader_reads_it(shards_with_invalid, tmp_pa
         assert manifest["partitions"][folder]["samples"] == len(pickle.loads((d / "index_flow.pkl").read_bytes()))
         speed = manifest["partitions"][folder]["flow_speed"]
         assert 0 < speed["p50_mm_per_frame"] <= speed["p90_mm_per_frame"] and speed["their_threshold_at_this_rate_mm"]
+        flows = []
+        for h5 in d.glob("*.h5"):
+            with h5py.File(h5, "r") as f:
+                flows += [f[k]["flow"][:][f[k]["flow_is_valid"][:]] for k in f if "flow" in f[k]]
+        length_m = np.linalg.norm(np.concatenate(flows), axis=1)
+        # the shares past their two literal thresholds, as their V1 and V2 metrics split the points
+        assert speed["v1_dynamic_share"] == pytest.approx(np.mean(length_m >= 0.05), abs=1e-6)
+        assert speed["v2_dynamic_share"] == pytest.approx(np.mean(length_m >= 0.04), abs=1e-6)
         keys_per_scene = {}
         for scene, ts in pickle.loads((d / "index_total.pkl").read_bytes()):
             assert "/" not in scene and "." not in scene and isinstance(ts, str)
