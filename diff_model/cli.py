@@ -9,7 +9,7 @@ import click
 import numpy as np
 
 from mmflow_data.errors import FiniteFloatRange, GuardedGroup, UserError, debug_option
-from mmflow_data.files import atomic_write, check_output_file, refuse_overlap
+from mmflow_data.files import atomic_write, check_output_file, real, refuse_overlap
 from mmflow_data.predictions import Predictions, write_predictions
 from mmflow_data.shards import ShardDataset, shard_inputs, shard_root
 
@@ -117,9 +117,7 @@ def main():
 def train(shards, config, out, resume, overwrite, device, amp, compile_decoder, **overrides):
     """Train DiFF on the train split of SHARDS. Under torchrun it trains data parallel."""
 
-    refuse_overlap(
-        Path(out).resolve(), [Path(shards).resolve()] + ([Path(config).resolve()] if Path(config).is_file() else [])
-    )
+    refuse_overlap(real(out), [real(shards)] + ([real(config)] if Path(config).is_file() else []))
     cfg = load_config(config, **overrides)  # the config fields the options name; None keeps the config's
     options = RunOptions(device=device, amp=amp, compile_decoder=compile_decoder)
     last = train_run(shards, cfg, out, options, resume=resume, overwrite=overwrite)
@@ -187,7 +185,7 @@ def evaluate(shards, ckpt, predictions, split, baselines, out, device, gt_confid
         raise UserError("diff-model eval: give exactly one of --ckpt and --predictions")
     source = Path(ckpt or predictions)
     out = Path(out or source.parent / "eval")
-    refuse_overlap(out.resolve(), [source.resolve(), Path(shards).resolve()])
+    refuse_overlap(real(out), [real(source), real(shards)])
     if predictions is not None:
         d = FilePredictor(Predictions(predictions), scoring["spread_scale"])
         d.predictions.check_against(Path(shards), open_split(shards, split).samples)
@@ -275,7 +273,7 @@ def predict(ckpt, shards, k, split, steps, prior, out, samples, device, overwrit
         if shards.is_dir():
             raise UserError(f"--frame {k}: give one shard file, not the folder {shards}")
         return _predict_one_pair(ckpt, shards, root, k, steps, prior, out, samples)
-    only = None if shards.is_dir() else str(shards.resolve().relative_to(root.resolve()))
+    only = None if shards.is_dir() else str(real(shards).relative_to(real(root)))
     inputs = [ckpt, shards, *shard_inputs(root, None if only is None else [only])]
     out = check_output_file(out or Path("predictions.h5"), inputs, (".h5",), "--out")
     if out.exists() and not overwrite:
@@ -292,7 +290,7 @@ def predict(ckpt, shards, k, split, steps, prior, out, samples, device, overwrit
 
 def _predict_one_pair(ckpt, shard, root, k, steps, prior, out, samples):
     """``predict --frame K``: one pair of one shard file, as an (N, 3) .npy in metres."""
-    rel = str(shard.resolve().relative_to(root.resolve()))
+    rel = str(real(shard).relative_to(real(root)))
     inputs = [ckpt, shard, *shard_inputs(root, [rel])]
     out = check_output_file(out or Path(f"pred_{k}.npy"), inputs, (".npy",), "--out")
     model, cfg = model_from_checkpoint(ckpt)

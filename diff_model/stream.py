@@ -14,6 +14,7 @@ import numpy as np
 from tqdm import tqdm
 
 from mmflow_data.errors import UserError
+from mmflow_data.files import real
 from mmflow_data.predictions import PairPrediction, Predictions, PredictionsInfo, shard_fingerprint
 
 from .config import latency_frames, protocol
@@ -25,14 +26,14 @@ def prediction_info(pred, cfg, checkpoint: Path, split: str | None, shards: Path
     """What a predictions file records of its model and run."""
     return PredictionsInfo(
         method=pred.name,
-        checkpoint=str(Path(checkpoint).resolve()),
+        checkpoint=str(real(checkpoint)),
         protocol=protocol(cfg.model),
         latency_frames=latency_frames(cfg.model),
         prior=str(getattr(pred, "prior", "") or ""),
         steps=int(getattr(pred, "steps", 0) or 0),
         samples=int(getattr(pred, "samples", 1)),
         split=split or "",
-        shard_root=str(Path(shards).resolve()),
+        shard_root=str(real(shards)),
     )
 
 

@@ -15,7 +15,7 @@ from .export import EXPORT_FORMATS, ExportConfig, parse_partition
 from .export import config_default as export_default
 from .export import config_help as export_help
 from .export import export as export_shards
-from .files import check_output_file, refuse_overlap
+from .files import check_output_file, real, refuse_overlap
 from .inspection import (
     COLOUR_BY,
     VIEWS,
@@ -30,7 +30,7 @@ from .inspection import (
     write_ply_sequence,
 )
 from .milliflow import import_milliflow
-from .mmbody import MmBodyRoot, is_sequence_folder, validate_sequence
+from .mmbody import MmBodyRoot, is_sequence_folder, root_of, validate_sequence
 from .prepare import DUPLICATE_FRAME_RULES, PrepareConfig, config_from_dict
 from .prepare import prepare as prepare_root
 from .shards import ShardDataset, read_attrs, shard_root
@@ -395,7 +395,7 @@ def inspect(ctx, path, k, sequence, frame_range, view, colour_by, **opts):
         if out is not None:
             check_output_file(out, inputs, suffixes, option)
     if ply_sequence is not None:
-        refuse_overlap(Path(ply_sequence).resolve(), [p.resolve() for p in inputs])
+        refuse_overlap(real(ply_sequence), [real(p) for p in inputs])
     if animate or ply_sequence:
         if Path(path).suffix != ".h5":
             raise click.UsageError("--animate and --ply-sequence render a shard: pass SHARD.h5")
@@ -476,7 +476,7 @@ def stats(out_dir, as_json, fidelity_pairs):
     st = shard_stats(out_dir)
     if fidelity_pairs and "groundtruth_error_mm" in st:
         a = ShardDataset(out_dir).attrs()
-        src_root = Path(a.source_path).parents[1 if a.sequence.startswith("train/") else 2]
+        src_root = root_of(a.source_path, a.sequence)
         st["fidelity"] = groundtruth_fidelity(src_root, max_pairs=fidelity_pairs)
         st["decomposition"] = fidelity_decomposition(src_root, max_pairs=fidelity_pairs)
     if as_json:

@@ -197,6 +197,13 @@ def safe_relative(name: str, what: str = "name") -> str:
     return name
 
 
+def real(path: Path | str) -> Path:
+    """The absolute path with every symlink resolved (``os.path.realpath``). Unlike
+    ``Path.resolve`` it never raises: a link loop (a frame linked to itself) stays as
+    spelled, and opening it then fails with an error that names it."""
+    return Path(os.path.realpath(path))
+
+
 def identity(path: Path | str, follow: bool = True) -> tuple[int, int] | None:
     """(device, inode) of what ``path`` points to (symlinks followed; with ``follow``
     False, of the directory entry itself), or None when nothing is there: two paths with
@@ -253,7 +260,7 @@ def check_output_file(output: Path | str, inputs=(), suffixes: tuple[str, ...] =
     out = Path(output)
     if out.is_dir():
         raise OutputError(f"{out}: {option} names a folder; give a file name")
-    refuse_overlap(out.resolve(), [Path(p).resolve() for p in inputs if p is not None])
+    refuse_overlap(real(out), [real(p) for p in inputs if p is not None])
     if suffixes and out.suffix.lower() not in suffixes:
         raise OutputError(
             f"{out}: {option} writes {' or '.join(s.lstrip('.').upper() for s in suffixes)}; "
@@ -298,9 +305,9 @@ class OutputFolder:
 
     def __init__(self, out_dir: Path | str, source=None, command: str = "mmflow"):
         """``source``: one input path or several (the command's inputs)."""
-        self.out_dir = Path(out_dir).resolve()
+        self.out_dir = real(out_dir)
         sources = [] if source is None else [source] if isinstance(source, (str, Path)) else list(source)
-        self.sources = [Path(s).resolve() for s in sources]
+        self.sources = [real(s) for s in sources]
         self.command = command
         self._fd: int | None = None
 
@@ -342,7 +349,7 @@ class OutputFolder:
         for p in parts:
             safe_relative(p, "output path part")
         out = self.out_dir.joinpath(*parts)
-        if self.out_dir not in out.resolve().parents:
+        if self.out_dir not in real(out).parents:
             raise OutputError(f"{out}: leaves the output folder {self.out_dir}")
         return out
 

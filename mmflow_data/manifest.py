@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
+from .files import real
 from .shards import ShardAttrs
 
 #: OpenSceneFlow's Version 1 metric (``evaluate_leaderboard``) calls a point dynamic when
@@ -181,7 +182,7 @@ def build_manifest(
         "package_version": __version__,
         "commit": source_commit(),
         "source": {
-            "shards": str(Path(out_dir).resolve()),
+            "shards": str(real(out_dir)),
             "shard_files": len(shard_attrs),
             "source_format": sorted({a.source_format for a in shard_attrs.values()}),
             "has_doppler": all(a.has_doppler for a in shard_attrs.values()),

@@ -28,7 +28,7 @@ from tqdm import tqdm
 from . import __version__
 from .doppler import radial_prior
 from .errors import UserError
-from .files import InputError, OutputFolder, atomic_write, plan_outputs, read_bounded
+from .files import InputError, OutputFolder, atomic_write, plan_outputs, read_bounded, real
 from .shards import MILLIFLOW_FPS_HZ, ShardAttrs, redo_reason, write_index, write_sequence_shard
 
 SPLITS = ("train", "val", "test")
@@ -187,7 +187,7 @@ def import_clip(split: str, clip: str, files: list[Path], out_path: Path, unnumb
 def import_milliflow(root: Path | str, out_dir: Path | str, progress: bool = True) -> dict:
     """Import every clip (resumable: complete shards are kept), then rebuild the index."""
 
-    root = Path(root).resolve()
+    root = real(root)
     clips = list_clips(root)
     clip_folders = {f.parent for _, _, files, unnumbered in clips for f in [*files, *unnumbered]}  # linked ones too
     with OutputFolder(out_dir, source=[root, *sorted(clip_folders)], command="mmflow import-milliflow") as out:

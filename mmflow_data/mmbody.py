@@ -23,6 +23,7 @@ import numpy as np
 
 from . import skeleton as sk
 from .errors import UserError
+from .files import real
 
 NUM_VERTICES = 10475
 RADAR_COLUMNS = 6
@@ -276,13 +277,13 @@ def list_frames(folder: Path, ext: str) -> FrameListing:
     names: dict[int, list[str]] = {}
     outside: dict[int, Path] = {}
     if folder.is_dir():
-        home = folder.parent.resolve()
+        home = real(folder.parent)
         for p in sorted(folder.iterdir(), key=lambda q: (len(q.name), q.name)):
             m = _FRAME_RE.match(p.name)
             if not (m and m.group(2) == ext):
                 continue
             k = int(m.group(1))
-            if p.is_symlink() and home not in p.resolve().parents:
+            if p.is_symlink() and home not in real(p).parents:
                 outside[k] = p
                 continue
             files.setdefault(k, p)
@@ -295,6 +296,16 @@ def is_sequence_folder(path: Path) -> bool:
     machine: an absolute path, not a filesystem root, holding ``radar/``."""
     path = Path(path)
     return path.is_absolute() and path != Path(path.anchor) and (path / "radar").is_dir()
+
+
+def root_of(source_path: str | Path, seq_id: str) -> Path:
+    """The mmBody root that holds the sequence ``seq_id`` at ``source_path`` (a shard's
+    ``source_path`` and ``sequence`` attributes): the path with the id's components taken
+    off its end. A path that does not end in the id is an :class:`MmBodyError`."""
+    source, parts = Path(source_path), Path(seq_id).parts
+    if not source.is_absolute() or len(source.parts) <= len(parts) or source.parts[-len(parts) :] != parts:
+        raise MmBodyError(source_path, f"a shard's raw source does not end in its sequence '{seq_id}'")
+    return Path(*source.parts[: -len(parts)])
 
 
 @dataclass

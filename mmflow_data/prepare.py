@@ -34,10 +34,11 @@ from .annotate import (
     vertex_parts,
 )
 from .arbe import FRAME_RATE_HZ
+from .body_model import read_skin_weights
 from .confidence import gt_error_bound
 from .doppler import measured_prior, radial_prior
 from .errors import UserError
-from .files import OutputFolder, atomic_write, plan_outputs, read_bounded, safe_relative
+from .files import OutputFolder, atomic_write, plan_outputs, read_bounded, real, safe_relative
 from .mmbody import MmBodyError, MmBodyRoot, Sequence, read_npz
 from .shards import ShardAttrs, redo_reason, write_index, write_sequence_shard
 
@@ -134,22 +135,14 @@ def select_sequences(root: MmBodyRoot, cfg: PrepareConfig) -> list[tuple[Sequenc
     return selected
 
 
-def read_skin_weights(body_model: str | None) -> np.ndarray | None:
-    """The skinning weights (V, 55) of an SMPL-X body model file, or None without one."""
-    if body_model is None:
-        return None
-    with np.load(body_model, allow_pickle=False) as z:
-        return np.asarray(z["weights"])
-
-
 def reference_vertex_parts(seq: Sequence, skin_weights: np.ndarray | None = None) -> np.ndarray | None:
     """The part of every mesh vertex (V,), fixed for the whole sequence: a vertex of the
     rigged mesh belongs to the same part in every pose. By the largest skinning weight
     when given, else by the nearest bone at the sequence's first readable, finite mesh.
     None when the sequence has no such mesh."""
-    if skin_weights is not None:
-        return joint_part()[np.argmax(skin_weights, axis=1)]
     for k in seq.frames:
+        if skin_weights is not None:
+            return _parts_by_skin(seq, k, skin_weights)
         try:
             mesh = seq.mesh(k)
         except MmBodyError:
@@ -157,6 +150,21 @@ def reference_vertex_parts(seq: Sequence, skin_weights: np.ndarray | None = None
         if mesh.is_finite:
             return vertex_parts(mesh.vertices, mesh.joints)
     return None
+
+
+def _parts_by_skin(seq: Sequence, k: int, skin_weights: np.ndarray) -> np.ndarray:
+    """Each vertex's part by its largest skinning weight, once the sequence's meshes are
+    known to have as many vertices as the body model (read from frame ``k``'s mesh)."""
+    try:
+        n_vertices = len(seq.mesh(k).vertices)
+    except MmBodyError:
+        n_vertices = len(skin_weights)  # an unreadable mesh is counted when its pair is annotated
+    if n_vertices != len(skin_weights):
+        raise UserError(
+            f"{seq.path}: meshes have {n_vertices} vertices, the body model's skinning weights "
+            f"{len(skin_weights)}: pass the SMPL-X model these meshes were fitted with"
+        )
+    return joint_part()[np.argmax(skin_weights, axis=1)]
 
 
 #: The record key of each point's rival part (``confidence.label_margin``): the pair's
@@ -480,9 +488,11 @@ def prepare(
     kept, partial ones redone), then rebuild the index. A sequence that now yields no
     shard has its old shard removed from the folder and the index. Returns a summary."""
 
-    raw_root = Path(raw_root).resolve()
+    raw_root = real(raw_root)
     root = MmBodyRoot(raw_root)
+    read_skin_weights(cfg.body_model)  # a file that is not an SMPL-X model fails here, before any work
     inputs = [raw_root, *(seq.path for seq in root)]  # a sequence linked from elsewhere is an input too
+    inputs += [Path(cfg.body_model)] if cfg.body_model else []
     with OutputFolder(out_dir, source=inputs, command="mmflow prepare") as out:
         selected = select_sequences(root, cfg)
         refuse_duplicate_frames(selected, duplicate_frames)

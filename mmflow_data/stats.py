@@ -11,10 +11,11 @@ from scipy.spatial import cKDTree
 
 from . import skeleton as sk
 from .annotate import SOLVERS, blend_flow, error_terms, joint_distance, mesh_flow
+from .body_model import read_skin_weights
 from .doppler import DopplerFit, fit_doppler, radial_directions
 from .errors import UserError
 from .mmbody import MmBodyRoot, Sequence, read_npz
-from .prepare import PrepareConfig, annotate_raw_pair, read_skin_weights, reference_vertex_parts
+from .prepare import PrepareConfig, annotate_raw_pair, reference_vertex_parts
 from .shards import ShardAttrs, ShardDataset
 
 

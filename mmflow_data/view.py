@@ -24,7 +24,7 @@ import numpy as np
 
 from . import skeleton as sk
 from .errors import UserError
-from .files import atomic_write
+from .files import atomic_write, real
 from .mmbody import MmBodyError, Sequence
 from .predictions import Predictions, frame_flow
 from .shards import ShardFile, read_attrs, shard_root
@@ -152,7 +152,7 @@ def _predictions_for(path: Path, shard: Path) -> Predictions:
     root = shard_root(shard)
     if root is None:
         raise UserError(f"{shard}: not inside a shard folder with index.json, so no predictions file can match it")
-    pred.check_files(root, [str(shard.resolve().relative_to(root.resolve()))])
+    pred.check_files(root, [str(real(shard).relative_to(real(root)))])
     return pred
 
 

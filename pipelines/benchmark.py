@@ -25,7 +25,7 @@ from diff_model.intervals import curve_intervals, method_intervals, paired_again
 from diff_model.metrics import confidence_table, segmentation_accuracy, table_ii
 from diff_model.stop_options import stop_rule_options
 from mmflow_data.errors import GuardedCommand, UserError
-from mmflow_data.files import atomic_write, refuse_overlap
+from mmflow_data.files import atomic_write, real, refuse_overlap
 from mmflow_data.milliflow import import_milliflow
 from mmflow_data.prepare import PrepareConfig, prepare
 from mmflow_data.stats import (
@@ -259,7 +259,7 @@ def main(out, variants, full, publish, changes_note, no_milliflow, render_only, 
     note = ""
     if changes_note is not None:
         for output in [Path(out)] + ([Path(publish)] if publish else []):
-            refuse_overlap(output.resolve(), [changes_note.resolve()])
+            refuse_overlap(real(output), [real(changes_note)])
         note = read_note(changes_note)
     click.echo(f"report: {run_benchmark(out, plan, publish, progress=not quiet, changes_note=note)}")
 

@@ -17,8 +17,9 @@ import numpy as np
 from tqdm import tqdm
 
 from ..arbe import FRAME_RATE_HZ
+from ..body_model import load_checked_smplx
 from ..errors import UserError
-from ..files import OutputError, atomic_write, refuse_overlap, remove_output
+from ..files import OutputError, atomic_write, real, refuse_overlap, remove_output
 from .body import build_procedural_body, load_smplx, write_smplx_model
 from .motion import make_pose_sequence
 from .radar import RadarConfig, RadarSimulator
@@ -207,8 +208,10 @@ def synthesize(out_root: Path | str, cfg: SynthConfig, overwrite: bool = False, 
     a body model that lies inside the root (replacing the root would delete it)."""
 
     check_synth_config(cfg)
+    model = None
     if cfg.body_model is not None:
-        refuse_overlap(Path(out_root).resolve(), [Path(cfg.body_model).resolve()])
+        refuse_overlap(real(out_root), [real(cfg.body_model)])
+        model = load_checked_smplx(cfg.body_model, load_smplx)  # not an SMPL-X model: refused before any write
     out_root = Path(out_root)
     if out_root.exists() and any(out_root.iterdir()):
         if not overwrite:
@@ -216,11 +219,11 @@ def synthesize(out_root: Path | str, cfg: SynthConfig, overwrite: bool = False, 
         for sub in ("train", "test", "body_model"):  # a link there is removed, never followed
             remove_output(out_root / sub)
     out_root.mkdir(parents=True, exist_ok=True)
-    if cfg.body_model is not None:
+    if model is not None:
         model_path = Path(cfg.body_model)
     else:
         model_path = write_smplx_model(out_root / MODEL_FILE, build_procedural_body())
-    model = load_smplx(model_path)
+        model = load_smplx(model_path)
     faces = np.asarray(model.faces, dtype=np.int64)
     plan = sequence_plan(cfg)
     n = sum(frames for _, _, frames in plan)
