@@ -170,7 +170,21 @@ def load_checkpoint(path: Path) -> dict:
             f"{path}: checkpoint format {state.get('format')} was made by an older version of "
             f"diff-model (this one reads format {CHECKPOINT_FORMAT}); retrain it"
         )
+    _check_weights(path, state["model"])
     return state
+
+
+def _check_weights(path: Path, weights) -> None:
+    """Weights that are a name-to-tensor mapping, every floating one finite: a model of
+    NaN weights would score "nan" and exit 0."""
+    if not isinstance(weights, dict) or not all(isinstance(v, torch.Tensor) for v in weights.values()):
+        raise TrainingError(f"{path}: the checkpoint's 'model' is not a mapping of names to weight tensors")
+    bad = [k for k, v in weights.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise TrainingError(
+            f"{path}: {len(bad)} weight tensors hold NaN or inf (first: '{bad[0]}'); the run diverged or the file "
+            "was altered: retrain, or resume from an earlier checkpoint"
+        )
 
 
 def save_checkpoint(path: Path, st: "TrainState", cfg: TrainConfig, device: torch.device) -> None:
@@ -499,10 +513,59 @@ def restore(state: TrainState, ck: Path, cfg: TrainConfig, dev: torch.device) ->
         raise TrainingError(
             f"{ck}: the checkpoint's weights do not fit its config ({str(exc).splitlines()[0]})"
         ) from None
-    state.opt.load_state_dict(saved["optimizer"])  # moves the moments to the parameters' device
-    state.epoch, state.step, state.samples_seen = saved["epoch"], saved["step"], saved["samples_seen"]
-    state.last = saved.get("last") or None
-    set_rng_state(saved["rng"], dev)
+    state.epoch, state.step, state.samples_seen = (_counter(ck, saved, key) for key in RESUME_COUNTERS)
+    try:
+        state.opt.load_state_dict(saved["optimizer"])  # moves the moments to the parameters' device
+    except (KeyError, TypeError, ValueError, RuntimeError, IndexError, AttributeError) as exc:
+        raise TrainingError(
+            f"{ck}: the checkpoint's optimizer state does not fit the model ({_first_line(exc)})"
+        ) from None
+    _check_moments(ck, state.opt)
+    last = saved.get("last") or None
+    if last is not None and not isinstance(last, dict):
+        raise TrainingError(f"{ck}: the checkpoint's 'last' metrics are not a mapping")
+    state.last = last
+    try:
+        set_rng_state(saved["rng"], dev)
+    except (KeyError, TypeError, ValueError, RuntimeError, IndexError, AttributeError, OverflowError) as exc:
+        raise TrainingError(f"{ck}: the checkpoint's random-generator state is not one ({_first_line(exc)})") from None
+
+
+def _check_moments(ck: Path, opt: torch.optim.Optimizer) -> None:
+    """Every loaded optimizer moment shaped as its parameter and finite (``load_state_dict``
+    checks only the groups' sizes, and a wrong shape would fail at the first step)."""
+    for group in opt.param_groups:
+        for param in group["params"]:
+            for name, moment in opt.state.get(param, {}).items():
+                if not isinstance(moment, torch.Tensor) or moment.ndim == 0:
+                    continue
+                fault = (
+                    f"is shaped {tuple(moment.shape)}, not {tuple(param.shape)} as its parameter"
+                    if moment.shape != param.shape
+                    else "holds NaN or inf"
+                    if not bool(torch.isfinite(moment).all())
+                    else None
+                )
+                if fault:
+                    raise TrainingError(f"{ck}: the checkpoint's optimizer moment '{name}' {fault}")
+
+
+#: The progress counters a resume continues from: each a non-negative integer.
+RESUME_COUNTERS = ("epoch", "step", "samples_seen")
+
+
+def _counter(ck: Path, saved: dict, key: str) -> int:
+    """The checkpoint's counter ``key``, or TrainingError naming it when it is not a
+    non-negative integer (a resume from samples_seen -1e12 would run the schedule backwards)."""
+    value = saved.get(key)
+    if type(value) is not int or value < 0:
+        raise TrainingError(f"{ck}: the checkpoint's '{key}' is {value!r}, not a non-negative integer")
+    return value
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
 
 
 @dataclass(frozen=True)
