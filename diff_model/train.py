@@ -15,6 +15,7 @@ import json
 import math
 import os
 import random
+import resource
 import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -617,9 +618,37 @@ def check_part_labels(split, cfg: TrainConfig) -> None:
         )
 
 
+#: Open files a training process holds before its data loader starts (measured: 7 through
+#: the Python API; the command line, CUDA and the shards' files add to it).
+OPEN_FILES_BASE = 64
+#: Open files each data-loader worker costs: torch passes every batch tensor between processes
+#: as a file descriptor, up to 2 batches (``prefetch_factor``) of up to 17 tensors (``PairBatch``)
+#: per worker in flight, plus its pipes. Measured: 44 open with 2 workers of 9-tensor batches.
+OPEN_FILES_PER_WORKER = 48
+
+
+def ensure_open_files(num_workers: int) -> None:
+    """Raise this process's open-file limit to what ``num_workers`` loader workers need,
+    within the hard limit; TrainingError when the hard limit is too low. Without it, a low
+    limit (``ulimit -n 20``) ends in a worker's traceback, or a hang when a worker cannot
+    send its batch (seen at 32)."""
+    need = OPEN_FILES_BASE + OPEN_FILES_PER_WORKER * num_workers
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if num_workers == 0 or soft == resource.RLIM_INFINITY or soft >= need:
+        return
+    if hard != resource.RLIM_INFINITY and hard < need:
+        raise TrainingError(
+            f"--num-workers {num_workers}: the open-file limit is {hard} (ulimit -n), and {num_workers} data-loader "
+            f"workers need about {need} (torch passes each batch tensor as a file descriptor): raise the limit "
+            f"or pass --num-workers {max(0, (hard - OPEN_FILES_BASE) // OPEN_FILES_PER_WORKER)}"
+        )
+    resource.setrlimit(resource.RLIMIT_NOFILE, (need, hard))
+
+
 def _train_in(
     shards, cfg: TrainConfig, run: RunFolder, options: RunOptions, dev: torch.device, dist: Distributed
 ) -> dict:
+    ensure_open_files(cfg.num_workers)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)

@@ -628,3 +628,55 @@ def test_a_radar_frame_linked_to_itself(synth_root, tmp_path):
     one_line_error(CliRunner().invoke(mm, ["inspect", str(frame.parents[1]), "--frame", "3"]), "frame_3.npy")
     report = CliRunner().invoke(mm, ["validate", str(raw)])  # a report: the bad frame is one of its rows
     assert report.exit_code == 0 and "frame_3.npy: cannot read (Too many levels of symbolic links)" in report.output
+
+
+def _with_open_file_limit(soft: int, hard: int):
+    import resource
+
+    return lambda: resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
+
+
+def test_data_loader_workers_under_a_low_open_file_limit(shard_dir, tmp_path):
+    """A hard limit of 20 is one line naming it (it used to be a worker's traceback, and a
+    hang at 32); a soft limit of 20 under a high hard one is raised, and the run trains."""
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps({"name": "tiny", "epochs": 1, "max_train_samples": 4, "num_workers": 2}))
+    outcomes = []
+    for soft, hard, out in ((20, 20, tmp_path / "hard"), (20, 4096, tmp_path / "soft")):
+        r = subprocess.run(
+            [sys.executable, *train_module_args(shard_dir, cfg, out)],
+            preexec_fn=_with_open_file_limit(soft, hard),
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        outcomes.append((r.returncode, r.stderr))
+    (code, err), (soft_code, soft_err) = outcomes
+    assert code == 2 and "Traceback" not in err, err[-2000:]
+    assert err.strip().splitlines()[-1].startswith("error: --num-workers 2: the open-file limit is 20"), err
+    assert soft_code == 0 and (tmp_path / "soft" / "checkpoint.pt").is_file(), soft_err[-2000:]
+
+
+def test_a_failed_distributed_run_ends_in_one_line_under_the_launcher(tmp_path):
+    """Plain torchrun ends a failed rank in its own ChildFailedError traceback; the launcher
+    in that one line, with the rank's status."""
+    empty = tmp_path / "shards"
+    empty.mkdir()
+    launch = [sys.executable, "-m", "diff_model.launch", "--nproc_per_node", "2", "--master_port", "29543"]
+    args = ["train", "--shards", str(empty), "--config", "tiny", "--out", str(tmp_path / "run"), "--device", "cpu"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    r = subprocess.run(launch + args, capture_output=True, text=True, timeout=300, env=env)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-3000:]
+    last = r.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: diff-model train: rank ") and "exited with status 2" in last, last
+    assert sum(line.startswith("error:") and "index.json" in line for line in r.stderr.splitlines()) >= 1
+
+
+def test_the_launcher_needs_a_distributed_command():
+    from diff_model.launch import torchrun_argv
+
+    assert torchrun_argv(["--nproc_per_node", "2", "train", "--out", "r"]) == [
+        "--nproc_per_node", "2", "-m", "diff_model.cli", "train", "--out", "r"
+    ]  # fmt: skip
+    with pytest.raises(SystemExit, match="give torchrun's options, then one of train"):
+        torchrun_argv(["--nproc_per_node", "2", "eval"])
