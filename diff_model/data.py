@@ -74,6 +74,7 @@ def open_split(
     """The samples of ``split`` with points in both frames; ShardError when there are none.
     ``window_offsets``: the frames K + o each sample also carries (``ShardDataset``)."""
     ds = ShardDataset(shards, split, in_memory=in_memory, window_offsets=window_offsets)
+    ds.check_index()  # the counts below are the files' own
     ds.samples = [s for s in ds.samples if s["points"] > 0 and s["points_next"] > 0]
     if len(ds) == 0:
         raise ShardError(f"{shards}: split '{split}' has no samples with points in both frames")

@@ -697,6 +697,26 @@ def load_index(out_dir: Path) -> dict:
     return index
 
 
+def index_problem(f: "ShardFile", entries: list[dict]) -> str | None:
+    """What the index entries of one shard file say that the file does not hold (its
+    sequence, split, a pair or a point count), or None."""
+    for key in ("sequence", "split"):
+        held = str(f.h5.attrs.get(key))
+        if held != entries[0][key]:
+            return f"holds {key} {held!r}, but {INDEX_FILE} lists it as {entries[0][key]!r}"
+    for s in entries:
+        k = s["k"]
+        if k not in f or k + 1 not in f:
+            return f"{INDEX_FILE} lists pair {k}, but the file has no frame {k if k not in f else k + 1}"
+        held = (f.count(k), f.count(k + 1))
+        if held != (s["points"], s["points_next"]):
+            return (
+                f"{INDEX_FILE} gives pair {k} {s['points']} and {s['points_next']} points, "
+                f"the file holds {held[0]} and {held[1]}"
+            )
+    return None
+
+
 class ShardDataset:
     """Pair samples of a shard folder, optionally one split. ``len()`` and ``ds[i]``.
 
@@ -726,6 +746,16 @@ class ShardDataset:
         self.split = split
         self._files: dict[str, object] = {}
         self._pid = os.getpid()
+        self._by_file: dict[str, list[dict]] = {}
+        for smp in index["samples"]:
+            self._by_file.setdefault(smp["file"], []).append(smp)
+
+    def check_index(self) -> None:
+        """Open every shard file of the samples, so that an index that does not describe
+        its files (another sequence or split, a pair or point count the file does not hold)
+        is a ShardError now, before anything trusts its counts."""
+        for rel in dict.fromkeys(s["file"] for s in self.samples):
+            self._file(rel)
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -736,16 +766,10 @@ class ShardDataset:
         f = self._files.get(rel)
         if f is None:
             f = ShardFile(self.out_dir / rel, self.in_memory)
-            entry = next(s for s in self.samples if s["file"] == rel)
-            for key in ("sequence", "split"):
-                held = str(f.h5.attrs.get(key))
-                if held != entry[key]:
-                    f.close()
-                    raise ShardError(
-                        f"{self.out_dir / rel}: holds {key} {held!r}, but "
-                        f"{INDEX_FILE} lists it as {entry[key]!r}; re-run 'mmflow prepare' to rebuild "
-                        "the index"
-                    )
+            problem = index_problem(f, self._by_file[rel])
+            if problem:
+                f.close()
+                raise ShardError(f"{self.out_dir / rel}: {problem}; re-run 'mmflow prepare' to rebuild the index")
             self._files[rel] = f
         return f
 

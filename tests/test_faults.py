@@ -421,6 +421,33 @@ def test_bad_indexes(own_shards, tmp_path, index):
         one_line_error(CliRunner().invoke(runner, args), "index.json")
 
 
+INDEX_LIES = {
+    "a point count": (lambda smp: smp.update(points=smp["points"] * 1000), "index.json gives pair"),
+    "a negative count": (lambda smp: smp.update(points_next=-3), "index.json gives pair"),
+    "a pair the file lacks": (lambda smp: smp.update(k=999), "index.json lists pair 999"),
+}
+
+
+@pytest.mark.parametrize("lie", sorted(INDEX_LIES))
+def test_an_index_that_does_not_describe_its_files(own_shards, run_dir, tmp_path, lie):
+    """Counts that lie used to read as "no samples with points in both frames"."""
+    edit, needle = INDEX_LIES[lie]
+    index = json.loads((own_shards / "index.json").read_text())
+    for smp in index["samples"]:
+        edit(smp)
+        break
+    (own_shards / "index.json").write_text(json.dumps(index))
+    bad = own_shards / index["samples"][0]["file"]
+    ckpt = str(run_dir / "checkpoint.pt")
+    for runner, args in (
+        (mm, ["stats", str(own_shards)]),
+        (mm, ["export", str(own_shards), str(tmp_path / "x")]),
+        (dm, ["eval", "--shards", str(own_shards), "--ckpt", ckpt, "--out", str(tmp_path / "e")]),
+        (dm, ["predict", "--ckpt", ckpt, str(own_shards), "--out", str(tmp_path / "p.h5")]),
+    ):
+        one_line_error(CliRunner().invoke(runner, args), bad, needle, "re-run 'mmflow prepare'")
+
+
 @pytest.mark.parametrize(
     "cfg,needle",
     [

@@ -18,7 +18,7 @@ from diff_model.evaluate import MAX_EVAL_POINTS, subsample_cloud
 from diff_model.train import train
 from mmflow_data.cli import main as mm
 from mmflow_data.prepare import PrepareConfig, prepare
-from mmflow_data.shards import ALL_FIELDS, PART_FIELDS, ShardDataset
+from mmflow_data.shards import ALL_FIELDS, PART_FIELDS, ShardDataset, write_index
 from tests.conftest import copy_raw_root, predict_args, torchrun_train
 from tests.test_faults import one_line_error
 
@@ -211,6 +211,7 @@ def test_predict_on_an_empty_crop(own_shards, tmp_path):
         assert off[1] > 0
         off[1] = 0
         f["frames/offset"][...] = off
+    write_index(own_shards, sorted(own_shards.rglob("*.h5")))  # the index as prepare would write it
     one_line_error(
         CliRunner().invoke(dm, predict_args(run / "checkpoint.pt", shard, 0, tmp_path / "p.npy")), "empty crop"
     )
