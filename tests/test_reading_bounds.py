@@ -211,6 +211,28 @@ def test_a_milliflow_sample_that_is_a_fifo_or_a_device_is_skipped_and_counted(sh
     assert all("not a regular file" in skipped[n] for n in ("sample_900.json", "sample_901.json"))
 
 
+def test_a_milliflow_sample_over_the_bound_is_skipped_unparsed(shard_dir, tmp_path, monkeypatch):
+    """The bound, lowered to 2 kB here, stands for 32 MiB: a sample past it is skipped and
+    counted, and the clip's other samples are imported."""
+    from mmflow_data import milliflow
+    from mmflow_data.synth.milliflow_fixture import write_fixture
+
+    release = write_fixture(shard_dir, tmp_path / "milliflow", max_points=30)
+    clip = next(p for p in (release / "train").glob("*/*") if p.is_dir())
+    big = sorted(clip.glob("*.json"))[0]
+    data = json.loads(big.read_text())
+    big.write_text(json.dumps(data) + " " * 4000)  # valid JSON, only larger
+    parsed = []
+    monkeypatch.setattr(milliflow, "MAX_SAMPLE_BYTES", 2000 + len(json.dumps(data)))
+    monkeypatch.setattr(
+        milliflow.json, "loads", lambda text: parsed.append(len(text)) or json.JSONDecoder().decode(text)
+    )
+    summary = milliflow.import_milliflow(release, tmp_path / "out", progress=False)
+    counts = next(c for c in summary["clips"] if c["sequence"] == f"{clip.parent.name}/{clip.name}")
+    assert list(counts["skipped"]) == [big.name] and "more than the" in counts["skipped"][big.name]
+    assert counts["samples"] == len(list(clip.glob("*.json"))) - 1 and max(parsed) < 2000 + len(json.dumps(data))
+
+
 def test_config_files_that_are_huge_deep_or_not_regular_are_one_line(tmp_path):
     from diff_model.config import ConfigError, load_config
 
