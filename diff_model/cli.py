@@ -117,7 +117,8 @@ def main():
 def train(shards, config, out, resume, overwrite, device, amp, compile_decoder, **overrides):
     """Train DiFF on the train split of SHARDS. Under torchrun it trains data parallel."""
 
-    refuse_overlap(real(out), [real(shards)] + ([real(config)] if Path(config).is_file() else []))
+    inputs = shard_inputs(shards) + ([Path(config)] if Path(config).is_file() else [])
+    refuse_overlap(real(out), [real(p) for p in inputs])
     cfg = load_config(config, **overrides)  # the config fields the options name; None keeps the config's
     options = RunOptions(device=device, amp=amp, compile_decoder=compile_decoder)
     last = train_run(shards, cfg, out, options, resume=resume, overwrite=overwrite)
@@ -185,7 +186,7 @@ def evaluate(shards, ckpt, predictions, split, baselines, out, device, gt_confid
         raise UserError("diff-model eval: give exactly one of --ckpt and --predictions")
     source = Path(ckpt or predictions)
     out = Path(out or source.parent / "eval")
-    refuse_overlap(real(out), [real(source), real(shards)])
+    refuse_overlap(real(out), [real(p) for p in [source, *shard_inputs(shards)]])
     if predictions is not None:
         d = FilePredictor(Predictions(predictions), scoring["spread_scale"])
         d.predictions.check_against(Path(shards), open_split(shards, split).samples)

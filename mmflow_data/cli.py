@@ -30,10 +30,10 @@ from .inspection import (
     write_ply_sequence,
 )
 from .milliflow import import_milliflow
-from .mmbody import MmBodyRoot, is_sequence_folder, root_of, validate_sequence
+from .mmbody import MmBodyRoot, root_of, validate_sequence
 from .prepare import DUPLICATE_FRAME_RULES, PrepareConfig, config_from_dict
 from .prepare import prepare as prepare_root
-from .shards import ShardDataset, read_attrs, shard_root
+from .shards import ShardDataset, raw_sources, read_attrs, shard_root
 from .stats import DOPPLER_CHECK_SPLITS, fidelity_decomposition, groundtruth_fidelity, shard_stats
 from .stats import doppler_check as fit_doppler
 from .synth import SynthConfig, synthesize
@@ -454,9 +454,7 @@ def inspect_inputs(path: Path) -> list[Path]:
     inputs = [Path(path)]
     if Path(path).suffix == ".h5":
         inputs += [p for p in (shard_root(path),) if p is not None]
-        source = Path(read_attrs(path).source_path)
-        if is_sequence_folder(source):
-            inputs.append(source)
+        inputs += raw_sources(read_attrs(path))
     return inputs
 
 

@@ -46,7 +46,7 @@ from .files import LOCK_FILE, OutputFolder, atomic_write, remove_output, safe_re
 from .manifest import PartitionCount, build_manifest, render_readme
 from .milliflow import LABEL_NAMES
 from .mmbody import MmBodyError, Sequence, is_sequence_folder
-from .shards import INDEX_FILE, ShardAttrs, ShardDataset, ShardFile, hdf5_bytes, read_attrs
+from .shards import INDEX_FILE, ShardAttrs, ShardDataset, ShardFile, hdf5_bytes, raw_sources, read_attrs
 
 EXPORT_FORMATS = ("diff-json", "opensceneflow", "milliflow")
 #: The partitions a target project's shipped configs expect.
@@ -504,10 +504,9 @@ def export(out_dir: Path, dest: Path, cfg: ExportConfig, progress: bool = True) 
         raise UserError(f"{Path(out_dir) / 'index.json'}: lists no samples to export")
     attrs_of = {rel: read_attrs(ds.out_dir / rel) for rel in sorted({s["file"] for s in ds.samples})}
     folder_of, rule = plan_partitions(ds.samples, cfg)
-    sources = {Path(a.source_path) for a in attrs_of.values()}
-    raw_sequences = [p for p in sources if is_sequence_folder(p)]
+    raw = {p for a in attrs_of.values() for p in raw_sources(a)}  # each sequence and its dataset
     shard_files = [ds.out_dir / rel for rel in attrs_of]  # each as it resolves: a shard linked from elsewhere counts
-    inputs = [Path(out_dir), ds.out_dir / INDEX_FILE, *shard_files, *raw_sequences]
+    inputs = [Path(out_dir), ds.out_dir / INDEX_FILE, *shard_files, *sorted(raw)]
     with OutputFolder(dest, source=inputs, command="mmflow export") as out:
         prepare_destination(out, cfg.overwrite)
         counts = WRITERS[cfg.fmt](ExportJob(ds, folder_of, attrs_of, out, cfg, progress))

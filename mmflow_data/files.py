@@ -204,6 +204,16 @@ def real(path: Path | str) -> Path:
     return Path(os.path.realpath(path))
 
 
+def without_tail(path: Path | str, tail: str) -> Path | None:
+    """``path`` less the trailing components of the relative path ``tail`` (a raw root from
+    a sequence's source folder and its id), or None when ``path`` is not absolute or does
+    not end in ``tail`` with something before it."""
+    path, parts = Path(path), Path(tail).parts
+    if not parts or not path.is_absolute() or len(path.parts) <= len(parts) or path.parts[-len(parts) :] != parts:
+        return None
+    return Path(*path.parts[: -len(parts)])
+
+
 def identity(path: Path | str, follow: bool = True) -> tuple[int, int] | None:
     """(device, inode) of what ``path`` points to (symlinks followed; with ``follow``
     False, of the directory entry itself), or None when nothing is there: two paths with

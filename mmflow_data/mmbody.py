@@ -23,7 +23,7 @@ import numpy as np
 
 from . import skeleton as sk
 from .errors import UserError
-from .files import real
+from .files import real, without_tail
 
 NUM_VERTICES = 10475
 RADAR_COLUMNS = 6
@@ -302,10 +302,10 @@ def root_of(source_path: str | Path, seq_id: str) -> Path:
     """The mmBody root that holds the sequence ``seq_id`` at ``source_path`` (a shard's
     ``source_path`` and ``sequence`` attributes): the path with the id's components taken
     off its end. A path that does not end in the id is an :class:`MmBodyError`."""
-    source, parts = Path(source_path), Path(seq_id).parts
-    if not source.is_absolute() or len(source.parts) <= len(parts) or source.parts[-len(parts) :] != parts:
+    root = without_tail(source_path, seq_id)
+    if root is None:
         raise MmBodyError(source_path, f"a shard's raw source does not end in its sequence '{seq_id}'")
-    return Path(*source.parts[: -len(parts)])
+    return root
 
 
 @dataclass

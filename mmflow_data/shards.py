@@ -25,7 +25,7 @@ import h5py
 import numpy as np
 
 from .errors import UserError
-from .files import atomic_write, safe_relative
+from .files import atomic_write, safe_relative, without_tail
 
 SCHEMA_VERSION = 4
 #: Versions the reader reads: 3 is 4 without label_margin_m and gt_error_bound_m (absent
@@ -475,11 +475,22 @@ def shard_inputs(root: Path, files=None) -> list[Path]:
     rels = sorted({s["file"] for s in load_index(root)["samples"]}) if files is None else list(files)
     out = [root, root / INDEX_FILE]
     for rel in rels:
-        out.append(root / rel)
-        source = read_attrs(root / rel).source_path
-        if source:
-            out.append(Path(source))
+        out += [root / rel, *raw_sources(read_attrs(root / rel))]
     return out
+
+
+def raw_sources(attrs: "ShardAttrs") -> list[Path]:
+    """The raw data a shard was made from, for the output rule: its source folder and the
+    dataset around it (the source less the sequence's folders, and for milliFlow the split's
+    folder too), where the source path ends in the sequence. A hand-edited source of ``/``
+    or a relative one is left out: it names no dataset."""
+    if not attrs.source_path:
+        return []
+    source = Path(attrs.source_path)
+    dataset = without_tail(source, attrs.sequence)
+    if dataset is not None and attrs.source_format == "milliflow":
+        dataset = dataset.parent
+    return [p for p in (source, dataset) if p is not None and p.is_absolute() and p != Path(p.anchor)]
 
 
 def read_attrs(path: Path) -> ShardAttrs:

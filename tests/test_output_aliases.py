@@ -114,6 +114,30 @@ def test_predict_never_replaces_a_raw_frame_of_its_shards_source(own_shards, syn
     assert snapshot(source) == before
 
 
+def test_no_command_that_reads_shards_writes_into_the_raw_dataset_around_their_sequences(raw, tmp_path):
+    """Not inside a sequence folder, but beside them in the raw root the shards were made
+    from ('shards/../raw/x'): view, inspect and predict used to write there, and export,
+    eval and train still did after the sequence folders became inputs."""
+    from mmflow_data.prepare import PrepareConfig, prepare
+
+    shards = tmp_path / "shards"
+    prepare(raw, shards, PrepareConfig(), progress=False)
+    shard = next((shards / "train").rglob("*.h5"))
+    ckpt = str(tmp_path / "none.pt")
+    there = shards / ".." / raw.name
+    before = snapshot(raw)
+    for runner, args in (
+        (mm, ["view", str(shard), "--out", str(there / "v.html")]),
+        (mm, ["inspect", str(shard), "--frame", "1", "--plot", str(there / "x.png")]),
+        (mm, ["export", str(shards), str(there / "exp"), "--format", "diff-json"]),
+        (dm, ["predict", "--ckpt", ckpt, str(shards), "--out", str(there / "p.h5")]),
+        (dm, ["eval", "--shards", str(shards), "--ckpt", ckpt, "--out", str(there / "ev")]),
+        (dm, ["train", "--shards", str(shards), "--config", "tiny", "--out", str(there / "run")]),
+    ):
+        refused(CliRunner().invoke(runner, args), "inside the input", str(raw))
+    assert snapshot(raw) == before and sorted(p.name for p in raw.iterdir()) == ["body_model", "test", "train"]
+
+
 def test_outputs_that_alias_inputs_by_hard_link_or_dotdot_are_refused(own_shards, tmp_path):
     index = own_shards / "index.json"
     before = snapshot(own_shards)
