@@ -17,6 +17,7 @@ import os
 import random
 import resource
 import time
+from collections import Counter
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
@@ -26,6 +27,7 @@ from tqdm import tqdm
 
 from mmflow_data.errors import UserError
 from mmflow_data.files import OutputFolder, append_line, atomic_write, check_log_file, remove_output
+from mmflow_data.shards import load_index
 
 from .baselines import DopplerPrior
 from .batch import collate_pairs
@@ -606,6 +608,20 @@ def train(
             torch.distributed.destroy_process_group()
 
 
+def check_val_split(shards, cfg: TrainConfig) -> None:
+    """A ``val_split`` the shards hold pairs of, checked before the first epoch (it is first
+    read after one, hours into a paper run)."""
+    if not cfg.val_split:
+        return
+    splits = Counter(smp["split"] for smp in load_index(Path(shards))["samples"])
+    if not splits[cfg.val_split]:
+        held = ", ".join(f"{name} ({n})" for name, n in sorted(splits.items()))
+        raise TrainingError(
+            f"config field val_split = {cfg.val_split!r}: {shards} holds no pairs of that split (it holds {held})"
+        )
+    open_split(shards, cfg.val_split)  # and some of them with points in both frames
+
+
 def check_part_labels(split, cfg: TrainConfig) -> None:
     """A segmentation head must have as many classes as the shards have part names."""
     if cfg.model.parts == 0:
@@ -656,6 +672,7 @@ def _train_in(
     if METHODS[cfg.method].uses_prior:
         require_prior(train_split, cfg.prior)
     check_part_labels(train_split, cfg)
+    check_val_split(shards, cfg)
     run_length = cfg.batch_size // cfg.runs_per_batch
     runs = pair_runs(train_split.samples[: cfg.max_train_samples], run_length) if cfg.run_batches else None
     data = FixedSizePairs(
