@@ -238,7 +238,7 @@ def evaluate(shards, ckpt, predictions, split, baselines, out, device, gt_confid
 @click.option(
     "--frame",
     "k",
-    type=int,
+    type=click.IntRange(min=0),
     default=None,
     help="Only the pair (K, K+1) of the shard file SHARDS, written as an (N, 3) .npy. Without it, every pair.",
 )

@@ -342,7 +342,7 @@ def prepare(raw_root, out_dir, split, workers, duplicate_frames, **opts):
 
 @main.command()
 @click.argument("path", type=click.Path(exists=True, path_type=Path))
-@click.option("--frame", "k", type=int, default=None, help="Frame K of the pair (K, K+1).")
+@click.option("--frame", "k", type=click.IntRange(min=0), default=None, help="Frame K of the pair (K, K+1).")
 @click.option("--sequence", default=None, help="Sequence id when PATH is a raw root (default: the first).")
 @annotate_options
 @click.option(

@@ -43,7 +43,8 @@ def expected_message(exc: BaseException) -> str | None:
     if isinstance(exc, OSError):
         return describe_os_error(exc)
     if isinstance(exc, MemoryError):
-        return "out of memory; try a smaller batch or fewer points"
+        detail = f" ({str(exc).strip()[:120]})" if str(exc).strip() else ""  # numpy says how much it asked for
+        return f"out of memory{detail}; ask for less: fewer frames, sequences or points, or a smaller batch"
     return None
 
 

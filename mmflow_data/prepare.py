@@ -63,8 +63,11 @@ class PrepareConfig:
     def __post_init__(self):
         if not (np.isfinite(self.fps) and self.fps > 0):
             raise UserError(f"--fps must be a positive frame rate, got {self.fps}")
-        if not np.isfinite(self.doppler_scale):
-            raise UserError(f"--doppler-scale must be finite, got {self.doppler_scale}")
+        if not (np.isfinite(self.doppler_scale) and self.doppler_scale > 0):
+            raise UserError(
+                f"--doppler-scale must be a positive finite factor, got {self.doppler_scale} (0 would write an "
+                "all-zero Doppler prior; the sign is --doppler-sign's)"
+            )
         if self.doppler_sign not in (1.0, -1.0):
             raise UserError(f"--doppler-sign must be 1 or -1, got {self.doppler_sign}")
 

@@ -224,7 +224,13 @@ def test_a_split_file_naming_missing_sequences_is_an_error(synth_root, tmp_path)
 
 @pytest.mark.parametrize(
     "opt,value,needle",
-    [("--radius-m", "nan", "--radius-m"), ("--fps", "0", "--fps"), ("--radius-m", "-1", "--radius-m")],
+    [
+        ("--radius-m", "nan", "--radius-m"),
+        ("--fps", "0", "--fps"),
+        ("--radius-m", "-1", "--radius-m"),
+        ("--doppler-scale", "0", "all-zero Doppler prior"),
+        ("--doppler-scale", "-2", "--doppler-scale"),
+    ],
 )
 def test_bad_annotation_options(synth_root, tmp_path, opt, value, needle):
     one_line_error(CliRunner().invoke(mm, ["prepare", str(synth_root), str(tmp_path / "o"), opt, value]), needle)
@@ -710,3 +716,22 @@ def test_the_launcher_needs_a_distributed_command():
     ]  # fmt: skip
     with pytest.raises(SystemExit, match="give torchrun's options, then one of train"):
         torchrun_argv(["--nproc_per_node", "2", "eval"])
+
+
+def test_negative_frames_are_refused_by_the_option():
+    for runner, args in (
+        (mm, ["inspect", ".", "--frame", "-1"]),
+        (dm, ["predict", "--ckpt", "c", ".", "--frame", "-1"]),
+    ):
+        r = CliRunner().invoke(runner, args)
+        assert r.exit_code == 2 and "Invalid value for '--frame': -1 is not in the range x>=0" in r.output, r.output
+
+
+def test_out_of_memory_says_how_much_was_asked_for():
+    from mmflow_data.errors import expected_message
+
+    try:
+        np.empty((1 << 50,), np.float64)
+    except MemoryError as exc:
+        line = expected_message(exc)
+    assert line.startswith("out of memory (Unable to allocate 8.00 PiB") and "fewer frames" in line, line
