@@ -518,9 +518,19 @@ def read_attrs(path: Path) -> ShardAttrs:
 NON_NEGATIVE_FIELDS = ("gt_error_bound_m", "label_margin_m")
 
 
+#: The per-point fields that hold a measured or derived quantity: finite wherever stored
+#: (prepare drops non-finite radar rows and pairs; a hand-edited inf would reach a model).
+FINITE_FIELDS = ("points", "velocity", "power", "prior_doppler", "flow", "prior_radial", "flow_mesh", "flow_true")
+
+
 def value_problem(frame: dict, label_counts: dict[str, int]) -> str | None:
-    """What is wrong with the values of one frame as read, or None: the distance fields
-    (``NON_NEGATIVE_FIELDS``) finite and at least 0, and every label below its class count."""
+    """What is wrong with the values of one frame as read, or None: the quantities
+    (``FINITE_FIELDS``) finite, the distance fields (``NON_NEGATIVE_FIELDS``) finite and at
+    least 0, and every label below its class count."""
+    for name in FINITE_FIELDS:
+        values = frame.get(name)
+        if values is not None and not np.isfinite(values).all():
+            return f"{name} holds NaN or inf"
     for name in NON_NEGATIVE_FIELDS:
         values = frame.get(name)
         if values is not None and len(values) and not (np.isfinite(values).all() and (values >= 0).all()):
@@ -538,6 +548,9 @@ def frames_table_problem(sf: "ShardFile") -> str | None:
     marked ``has_flow`` has its flow present."""
     if not bool(sf.h5.attrs.get("complete", False)):
         return "it is marked incomplete (an interrupted write)"
+    fps = sf.h5.attrs.get("fps")
+    if fps is not None and not (np.ndim(fps) == 0 and np.isreal(fps) and np.isfinite(fps) and fps > 0):
+        return f"its frame rate attribute fps = {fps} is not a positive number of frames per second"
     n = len(sf.ks)
     if sf.ks.ndim != 1 or np.any(np.diff(sf.ks) <= 0):
         return "frames/k is not strictly increasing"

@@ -163,8 +163,8 @@ def test_nonfinite_radar_rows_are_dropped_and_counted(synth_root, tmp_path):
 @pytest.mark.slow
 def test_a_nonfinite_loss_stops_training_naming_the_samples(own_shards, tmp_path):
     shard = own_shards / "train" / "train" / "sequence_0.h5"
-    with h5py.File(shard, "r+") as f:
-        f["prior_radial"][:] = np.nan
+    with h5py.File(shard, "r+") as f:  # finite, as readers require, but its square overflows
+        f["prior_radial"][:] = 3e38
     with pytest.raises(Exception, match=r"non-finite loss .* train/sequence_0@\d"):
         train(
             own_shards,

@@ -47,6 +47,9 @@ def _replace(shard: Path, name: str, data) -> None:
         ("gt_error_bound_m", lambda a: -np.abs(a) - 1, "gt_error_bound_m holds NaN, inf or a negative"),
         ("frames/present/flow", lambda a: a[:-1].copy(), "frames/present/flow has"),
         ("frames/present/flow", np.zeros_like, "a frame marked has_flow has no flow"),
+        ("velocity", lambda a: np.full_like(a, np.inf), "velocity holds NaN or inf"),
+        ("prior_doppler", lambda a: np.full_like(a, -np.inf), "prior_doppler holds NaN or inf"),
+        ("flow_true", lambda a: np.full_like(a, np.nan), "flow_true holds NaN or inf"),
     ],
 )
 def test_shards_are_checked_against_the_schema(own_shards, tmp_path, name, make, needle):
@@ -55,6 +58,19 @@ def test_shards_are_checked_against_the_schema(own_shards, tmp_path, name, make,
         data = make(f[name][()])
     _replace(shard, name, data)
     one_line_error(CliRunner().invoke(mm, ["export", str(own_shards), str(tmp_path / "x")]), "sequence_0.h5", needle)
+
+
+@pytest.mark.parametrize("fps", [float("nan"), 0.0, -30.0])
+def test_a_shard_without_a_positive_frame_rate_is_refused_by_readers(own_shards, tmp_path, fps):
+    """A NaN or 0 fps used to be read, exported and shown without a word."""
+    shard = own_shards / "train" / "train" / "sequence_0.h5"
+    with h5py.File(shard, "r+") as f:
+        f.attrs["fps"] = fps
+    for runner, args in (
+        (mm, ["export", str(own_shards), str(tmp_path / "x")]),
+        (mm, ["view", str(shard), "--out", str(tmp_path / "v.html")]),
+    ):
+        one_line_error(CliRunner().invoke(runner, args), "sequence_0.h5", f"fps = {fps} is not a positive")
 
 
 def test_a_shard_marked_incomplete_is_refused_by_readers(own_shards, tmp_path):
@@ -173,8 +189,8 @@ def test_evaluation_names_bad_pairs_and_bounds_huge_clouds(own_shards, tmp_path)
         CliRunner().invoke(
             dm, ["eval", "--shards", str(own_shards), "--ckpt", str(ckpt), "--out", str(tmp_path / "e")]
         ),
-        "pc1 holds NaN or inf",
-        "pair (0, 1)",
+        shard,
+        "frame 0: points holds NaN or inf",
     )
     with h5py.File(next((no_flow / "test").rglob("*.h5")), "r+") as f:
         f["flow_valid"][...] = False
@@ -324,7 +340,7 @@ def test_a_nan_on_one_rank_stops_every_rank_with_one_line(shard_dir, tmp_path):
     with h5py.File(shards / target["file"], "r") as f:
         points, offset, ks = f["points"][()], f["frames/offset"][()], list(f["frames/k"][()])
     f_row = ks.index(target["k"])
-    points[offset[f_row] : offset[f_row + 1]] = np.nan  # only rank 1's first batch meets it
+    points[offset[f_row] : offset[f_row + 1]] = 3e38  # finite, but overflows: only rank 1's first batch meets it
     _replace(shards / target["file"], "points", points)
     r = torchrun_train(shards, {"name": "tiny", "epochs": 1, "batch_size": 2}, tmp_path / "ddp", 29541, tmp_path)
     assert r.returncode != 0
