@@ -26,6 +26,11 @@ from .errors import UserError
 from .files import real, without_tail
 
 NUM_VERTICES = 10475
+#: The farthest a mesh position may lie from the radar's origin (m): the Arbe radar sees
+#: under 300 m, and mmBody's people stand within 10 m; a coordinate beyond is corrupt.
+MAX_MESH_COORD_M = 1000.0
+#: Why a frame's mesh is not used (the skip reason prepare logs and validate counts).
+UNUSABLE_MESH = f"mesh has NaN, inf or a position beyond {MAX_MESH_COORD_M:g} m"
 RADAR_COLUMNS = 6
 _FRAME_RE = re.compile(r"^frame_(\d+)\.(npy|npz)$")
 _SEQ_RE = re.compile(r"^sequence_(\d+)$")
@@ -103,11 +108,13 @@ class MeshFrame:
         return sk.global_rotations(sk.full_pose(self.root_orient, self.body_pose, self.hand_pose))
 
     @property
-    def is_finite(self) -> bool:
+    def is_usable(self) -> bool:
+        """Every value finite, and every position (vertices, joints, translation) within
+        ``MAX_MESH_COORD_M`` of the origin: a corrupt 1e300 is finite, but its flow is not
+        in float32."""
+        positions = (self.vertices, self.joints, self.transl)
         return bool(
-            np.isfinite(self.vertices).all()
-            and np.isfinite(self.joints).all()
-            and np.isfinite(self.transl).all()
+            all(np.isfinite(a).all() and (np.abs(a) <= MAX_MESH_COORD_M).all() for a in positions)
             and np.isfinite(self.root_orient).all()
             and np.isfinite(self.body_pose).all()
         )
@@ -387,10 +394,10 @@ class Sequence:
         return read_calib(self.path / "calib.txt")
 
     def is_valid(self, k: int) -> bool:
-        """True when the mesh of frame K reads and is finite (cached)."""
+        """True when the mesh of frame K reads and is usable (``Mesh.is_usable``; cached)."""
         if k not in self._valid_cache:
             try:
-                self._valid_cache[k] = self.mesh(k).is_finite
+                self._valid_cache[k] = self.mesh(k).is_usable
             except MmBodyError:
                 self._valid_cache[k] = False
         return self._valid_cache[k]
@@ -399,7 +406,7 @@ class Sequence:
         return [k for k in self.frames if not self.is_valid(k)]
 
     def pairs(self) -> list[tuple[int, int]]:
-        """Valid pairs (K, K+1): both frames present and both meshes finite."""
+        """Valid pairs (K, K+1): both frames present and both meshes usable."""
         present = set(self.frames)
         return [(k, k + 1) for k in self.frames if k + 1 in present and self.is_valid(k) and self.is_valid(k + 1)]
 

@@ -39,7 +39,7 @@ from .confidence import gt_error_bound
 from .doppler import measured_prior, radial_prior
 from .errors import UserError
 from .files import OutputFolder, atomic_write, plan_outputs, read_bounded, real, safe_relative
-from .mmbody import MmBodyError, MmBodyRoot, Sequence, read_npz
+from .mmbody import UNUSABLE_MESH, MmBodyError, MmBodyRoot, Sequence, read_npz
 from .shards import ShardAttrs, redo_reason, write_index, write_sequence_shard
 
 PAPER_TRAIN = tuple(range(0, 6)) + tuple(range(7, 17))
@@ -150,7 +150,7 @@ def reference_vertex_parts(seq: Sequence, skin_weights: np.ndarray | None = None
             mesh = seq.mesh(k)
         except MmBodyError:
             continue
-        if mesh.is_finite:
+        if mesh.is_usable:
             return vertex_parts(mesh.vertices, mesh.joints)
     return None
 
@@ -300,10 +300,10 @@ def annotate_raw_pair(seq: Sequence, k: int, cfg: PrepareConfig, vertex_part: np
     computed here unless given: pass them when annotating many pairs of one sequence)."""
     ma, mb, ra = seq.mesh(k), seq.mesh(k + 1), seq.radar(k)
     vpart = reference_vertex_parts(seq, read_skin_weights(cfg.body_model)) if vertex_part is None else vertex_part
-    if not (ma.is_finite and mb.is_finite):
+    if not (ma.is_usable and mb.is_usable):
         raise MmBodyError(
-            seq.mesh_path(k if not ma.is_finite else k + 1),
-            "mesh has NaN or inf; this pair has no ground truth (mmflow validate lists such frames)",
+            seq.mesh_path(k if not ma.is_usable else k + 1),
+            f"{UNUSABLE_MESH}; this pair has no ground truth (mmflow validate lists such frames)",
         )
     rec = annotate_frame(ra.xyz, ra.velocity, ra.power, ma, cfg, ra.finite_rows)
     rec.update(annotate_pair_fields(rec, ma, mb, cfg, vpart, read_truth(seq, k, rec["raw_index"])))
@@ -381,8 +381,8 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
     for k in seq.frames:
         try:
             mesh = seq.mesh(k)
-            if not mesh.is_finite:
-                log.skipped[str(k)] = "mesh has NaN or inf"
+            if not mesh.is_usable:
+                log.skipped[str(k)] = UNUSABLE_MESH
                 continue
             radar = seq.radar(k)
         except MmBodyError as exc:
