@@ -168,8 +168,7 @@ def test_killing_prepare_leaves_its_workers_quiet(synth_root, tmp_path):
     deadline = time.monotonic() + 60
     while b"prepare:" not in seen and time.monotonic() < deadline:  # the pool has started
         seen += p.stderr.read1(256)
-    time.sleep(1.0)
-    assert p.poll() is None  # still working
+    assert p.poll() is None, "prepare ended before it could be killed at work"  # 400 pairs take about 1.4 s
     os.kill(p.pid, signal.SIGKILL)
     p.wait()
     rest = p.stderr.read()  # EOF only once every worker holding the pipe has ended
