@@ -735,21 +735,3 @@ def test_out_of_memory_says_how_much_was_asked_for():
     except MemoryError as exc:
         line = expected_message(exc)
     assert line.startswith("out of memory (Unable to allocate 8.00 PiB") and "fewer frames" in line, line
-
-
-def test_a_mesh_of_1e300_is_skipped_and_validate_counts_what_prepare_makes(synth_root, tmp_path):
-    """Finite, but its flow overflows float32: validate counted a pair that prepare then
-    dropped, and the shard stored inf residuals."""
-    raw = tmp_path / "raw"
-    shutil.copytree(synth_root / "train" / "sequence_0", raw / "train" / "sequence_0")
-    mesh = raw / "train" / "sequence_0" / "mesh" / "frame_2.npz"
-    with np.load(mesh) as z:
-        arrays = dict(z)
-    np.savez(mesh, **{**arrays, "vertices": arrays["vertices"] * 1e300, "joints": arrays["joints"] * 1e300})
-    report = json.loads(CliRunner().invoke(mm, ["validate", str(raw), "--json"]).output)
-    s = prepare(raw, tmp_path / "o", PrepareConfig(), progress=False)["sequences"][0]
-    assert s["skipped"] == {"2": "mesh has NaN, inf or a position beyond 1000 m"}, s
-    validated = report["sequences"][0] if isinstance(report, dict) else report[0]
-    assert validated["invalid_frames"] == [2] and validated["pairs"] == s["pairs"] == 5, (validated, s)
-    with h5py.File(tmp_path / "o" / "train" / "train" / "sequence_0.h5") as f:
-        assert np.isfinite(f["part_residual_mm"][()]).all()

@@ -11,12 +11,13 @@ import sys
 import time
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 from click.testing import CliRunner
 
 from mmflow_data.cli import main as mm
-from mmflow_data.shards import ShardDataset, redo_reason
+from mmflow_data.shards import ShardDataset, read_attrs, redo_reason
 from tests.test_faults import one_line_error
 
 
@@ -83,11 +84,16 @@ def test_a_mesh_far_out_of_float32_range_is_skipped_and_counted(raw, tmp_path):
     r = CliRunner().invoke(mm, ["prepare", str(raw), str(tmp_path / "out")])
     assert r.exit_code == 0, r.output
     ds = ShardDataset(tmp_path / "out")
-    assert 3 not in [ds.samples[i]["k"] for i in range(len(ds))]  # pair (3, 4): its flow would be inf
+    pairs = [ds.samples[i]["k"] for i in range(len(ds)) if ds.samples[i]["sequence"] == "train/sequence_0"]
+    assert 3 not in pairs and 4 not in pairs  # finite in float64, but pair (3, 4)'s flow would be inf
     for i in range(len(ds)):
         assert np.isfinite(ds[i]["flow"]).all() and np.isfinite(ds[i]["prior_radial"]).all()
-    assert "not finite in float32" in ds.attrs().skipped_pairs["3"]
-    assert "skipped pair of frame 3" in r.output
+    shard = next(p for p in (tmp_path / "out").rglob("sequence_0.h5") if "train" in p.parts)
+    assert read_attrs(shard).skipped_frames == {"4": "mesh has NaN, inf or a position beyond 1000 m"}
+    with h5py.File(shard) as f:
+        assert np.isfinite(f["part_residual_mm"][()]).all()  # it used to store inf
+    validated = _validate(raw)  # train/sequence_0
+    assert validated["invalid_frames"] == [4] and validated["pairs"] == len(pairs)  # what prepare made
 
 
 def test_a_frame_named_twice_is_named_by_validate_and_refused_by_prepare(raw, tmp_path):
