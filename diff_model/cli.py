@@ -8,13 +8,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from mmflow_data.errors import FiniteFloatRange, GuardedGroup, UserError, debug_option
-from mmflow_data.files import atomic_write, check_output_file, real, refuse_overlap
-from mmflow_data.predictions import Predictions, write_predictions
-from mmflow_data.shards import ShardDataset, shard_inputs, shard_root
-
-from .baselines import UNTRAINED
-from .config import (
+from diff_model.config import (
     ACTIVATIONS,
     AMP_CHOICES,
     CENTRINGS,
@@ -27,16 +21,23 @@ from .config import (
     TrainConfig,
     load_config,
 )
-from .data import open_split
-from .evaluate import MAX_EVAL_POINTS, write_report
-from .evaluate import evaluate as evaluate_predictions
-from .methods import predictor_for
-from .metrics import confidence_table
-from .stop_options import stop_rule_options
-from .stream import FilePredictor, pairs_to_predict, predict_pairs, prediction_info
-from .train import model_from_checkpoint, resolve_device
-from .train import train as train_run
-from .uncertainty import reliability_plot, spread_radius
+from diff_model.data.clouds import MAX_EVAL_POINTS
+from diff_model.data.pairs import open_split
+from diff_model.evaluation.evaluate import evaluate as evaluate_predictions
+from diff_model.evaluation.evaluate import write_report
+from diff_model.evaluation.metrics import confidence_table
+from diff_model.evaluation.uncertainty import reliability_plot
+from diff_model.predict.baselines import UNTRAINED
+from diff_model.predict.methods import predictor_for
+from diff_model.predict.spread import spread_radius
+from diff_model.predict.stream import FilePredictor, pairs_to_predict, predict_pairs, prediction_info
+from diff_model.training.loop import model_from_checkpoint, resolve_device
+from diff_model.training.loop import train as train_run
+from diff_model.training.stop_options import stop_rule_options
+from mmflow_data.errors import FiniteFloatRange, GuardedGroup, UserError, debug_option
+from mmflow_data.files import atomic_write, check_output_file, real, refuse_overlap
+from mmflow_data.predictions import Predictions, write_predictions
+from mmflow_data.shards import ShardDataset, shard_inputs, shard_root
 
 DEVICE_HELP = "auto (CUDA when available), cpu, cuda, cuda:N or mps."
 #: The most starts --samples takes: each is a full ODE run of the pair (the encoder once).

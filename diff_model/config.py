@@ -20,7 +20,7 @@ from mmflow_data.files import InputError, read_bounded
 #: velocity bin, random sign flips and a scale jitter), or Gaussian noise (the "w/o
 #: Doppler prior" ablation).
 PRIORS = ("doppler", "radial_gt", "radial_gt_noisy", "gaussian")
-#: Trainable methods (``diff_model.methods.METHODS`` holds their model, loss and predictor).
+#: Trainable methods (``diff_model.predict.methods.METHODS`` holds their model, loss and predictor).
 METHOD_NAMES = ("diff", "flot", "diff-t")
 #: The temporal model's protocols: 'two-frame' (the pair only), 'causal' (frames up to
 #: K + 1: online use) and 'centred' (frames after K + 1 too: offline annotation, latency
@@ -87,7 +87,7 @@ class ModelConfig:
     flow_scale_m: float = 0.05
     power_offset: float = 110.0  # features: (power - offset) / scale; intensity for milliFlow
     power_scale: float = 15.0
-    # Temporal DiFF (method 'diff-t', ``diff_model.temporal``); these defaults are the paper's two-frame DiFF.
+    # Temporal DiFF (method 'diff-t', ``diff_model.model.temporal``); these defaults are the paper's two-frame DiFF.
     window_offsets: tuple[int, ...] = (1,)  # frames K + o seen besides K; holds 1 (the pair's target), never 0
     parts: int = 0  # classes of the part-segmentation head on the encoder (0: no head)
     track_gain: float = 0.0  # lambda: S_0 += lambda * tangential velocity of the point's part track

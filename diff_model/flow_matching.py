@@ -14,9 +14,8 @@ from typing import NamedTuple
 
 import torch
 
-from .batch import PairBatch
-from .config import TrainConfig
-from .network import DiFF, Encoded
+from diff_model.config import TrainConfig
+from diff_model.data.batch import PairBatch
 
 #: A velocity field v(S, t): the flow S (B, N, 3) at time t (a float in [0, 1)) -> dS/dt (B, N, 3).
 Velocity = Callable[[torch.Tensor, float], torch.Tensor]
@@ -118,19 +117,6 @@ def masked_velocity_mse(v: torch.Tensor, target: torch.Tensor, valid: torch.Tens
     err = ((v - target) ** 2).sum(-1)
     mask = valid.float()
     return (err * mask).sum() / mask.sum().clamp(min=1.0) / 3.0
-
-
-@torch.no_grad()
-def sample_flow(model: DiFF, batch: PairBatch, s0: torch.Tensor, steps: int = 10) -> torch.Tensor:
-    """Euler integration of the learned field from S_0 over t = i/steps; the encoder
-    features and c_0 are computed once (and the decoder's share of c_0, see
-    ``DiFF.fixed_condition_velocity``), while S_t and t evolve. s0 (B, N, 3), or
-    (K, N, 3) for K starts of one pair (B = 1)."""
-    enc = model.encode_pair(batch)
-    if s0.shape[0] != batch.size:  # several starts of one pair: one encoding serves them all
-        enc = Encoded(*(t.expand(s0.shape[0], *t.shape[1:]).contiguous() for t in (enc.xyz1, enc.xyz2, enc.f1, enc.f2)))
-    velocity = model.fixed_condition_velocity(model.condition(enc, s0), steps)
-    return euler(velocity, s0, steps, model.cfg.flow_scale_m)
 
 
 def euler(velocity: Velocity, s0: torch.Tensor, steps: int, unit: float = 1.0) -> torch.Tensor:

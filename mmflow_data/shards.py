@@ -750,7 +750,7 @@ class ShardDataset:
     part_valid (P,), raw_index / raw_index2 (rows in the raw frames K and K+1) where the
     source has them, plus 'sequence' and 'k'. Files open lazily, once per process;
     ``in_memory`` holds each file's datasets decoded in memory from its first use on
-    (training reads every frame many times; see ``diff_model.data.IN_MEMORY_LIMIT_BYTES``).
+    (training reads every frame many times; see ``diff_model.data.pairs.IN_MEMORY_LIMIT_BYTES``).
     With ``window_offsets`` a sample also holds ``window``: the frames K + o of its
     sequence (``ShardFile.window``), for models that look at more than the pair.
     """

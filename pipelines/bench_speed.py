@@ -26,24 +26,17 @@ import click
 import numpy as np
 import torch
 
-from diff_model import kan, neighbors
-from diff_model.batch import PairBatch, collate_pairs
 from diff_model.config import CONFIGS
-from diff_model.data import FixedSizePairs, context_offsets
-from diff_model.flot import FLOT
-from diff_model.flow_matching import (
-    StartSpec,
-    flow_matching_loss,
-    masked_velocity_mse,
-    rectified_path,
-    sample_flow,
-    start_state,
-)
-from diff_model.kernels import cpp_extension
-from diff_model.methods import build_model, model_loss, predictor_for
-from diff_model.neighbors import CHUNK, knn
-from diff_model.network import DiFF, Encoded
-from diff_model.train import _autocast, make_optimizer, resolve_device
+from diff_model.data.batch import PairBatch, collate_pairs
+from diff_model.data.pairs import FixedSizePairs, context_offsets
+from diff_model.flow_matching import StartSpec, flow_matching_loss, masked_velocity_mse, rectified_path, start_state
+from diff_model.model import kan, neighbors
+from diff_model.model.flot import FLOT
+from diff_model.model.kernels import cpp_extension
+from diff_model.model.neighbors import CHUNK, knn
+from diff_model.model.network import DiFF, Encoded, sample_flow
+from diff_model.predict.methods import build_model, model_loss, predictor_for
+from diff_model.training.loop import _autocast, make_optimizer, resolve_device
 from mmflow_data.errors import GuardedCommand
 from mmflow_data.files import atomic_write
 from mmflow_data.prepare import PrepareConfig, prepare
@@ -765,8 +758,8 @@ def peak_memory_unfused(n: int = 4096) -> list[dict]:
     code = (
         "import json, os, sys, torch\n"
         "os.environ['MMFLOW_KERNELS'] = 'eager'\n"
-        "from diff_model.config import CONFIGS; from diff_model.network import DiFF\n"
-        "from diff_model.flow_matching import sample_flow; from diff_model.batch import PairBatch\n"
+        "from diff_model.config import CONFIGS; from diff_model.model.network import DiFF\n"
+        "from diff_model.model.network import sample_flow; from diff_model.data.batch import PairBatch\n"
         "from pipelines.bench_speed import peak_rss_mib\n"
         "torch.manual_seed(0); m = DiFF(CONFIGS['paper'].model).eval()\n"
         "def run(n):\n"

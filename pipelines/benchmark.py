@@ -21,9 +21,15 @@ from pathlib import Path
 import click
 
 from diff_model.config import CAUSAL_WINDOW, CENTRED_WINDOW, RunOptions, from_dict, load_config, temporal_fields
-from diff_model.intervals import curve_intervals, method_intervals, paired_against, per_pair_columns, per_subject_table
-from diff_model.metrics import confidence_table, segmentation_accuracy, table_ii
-from diff_model.stop_options import stop_rule_options
+from diff_model.evaluation.intervals import (
+    curve_intervals,
+    method_intervals,
+    paired_against,
+    per_pair_columns,
+    per_subject_table,
+)
+from diff_model.evaluation.metrics import confidence_table, segmentation_accuracy, table_ii
+from diff_model.training.stop_options import stop_rule_options
 from mmflow_data.errors import GuardedCommand, UserError
 from mmflow_data.files import atomic_write, real, refuse_overlap
 from mmflow_data.milliflow import import_milliflow
@@ -72,7 +78,7 @@ VARIANTS = {
     "DiFF with MLP": ({"model": {"activation": "mlp"}}, "doppler"),
     "DiFF static conditioning": ({"model": {"conditioning": "static"}}, "doppler"),
     "flot": ({"method": "flot"}, None),
-    # temporal DiFF (diff_model.temporal) over the causal and the centred window
+    # temporal DiFF (diff_model.model.temporal) over the causal and the centred window
     "DiFF-T causal": (temporal_fields(CAUSAL_WINDOW), "doppler"),
     "DiFF-T centred": (temporal_fields(CENTRED_WINDOW), "doppler"),
 }
@@ -115,9 +121,10 @@ ABLATION_ROWS = {
 def _milliflow_section(out: Path, shards: Path, epochs: int | None, seed: int, progress: bool) -> dict:
     """DiFF on the milliFlow format: the oracle radial prior (the paper's Table I) and Gaussian."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
-    from diff_model.baselines import NearestTarget, ZeroFlow
-    from diff_model.evaluate import DiFFPredictor, evaluate
-    from diff_model.train import CHECKPOINT, model_from_checkpoint, train_unless_finished
+    from diff_model.evaluation.evaluate import evaluate
+    from diff_model.predict.baselines import NearestTarget, ZeroFlow
+    from diff_model.predict.predictors import DiFFPredictor
+    from diff_model.training.loop import CHECKPOINT, model_from_checkpoint, train_unless_finished
 
     raw, mf = out / "milliflow_raw", out / "milliflow_shards"
     if not (mf / "index.json").exists():
@@ -461,7 +468,7 @@ def train_variants(out: Path, shards: Path, base, plan: dict, progress: bool):
     """Every ``plan`` entry trained (unless finished) from ``base``: name -> (model,
     config, test-time prior), their configs, and the logs of trainings run now."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
-    from diff_model.train import CHECKPOINT, model_from_checkpoint, train_unless_finished
+    from diff_model.training.loop import CHECKPOINT, model_from_checkpoint, train_unless_finished
 
     trained, configs, train_logs = {}, {}, {}
     for name, (over, prior) in plan.items():
@@ -480,9 +487,10 @@ def evaluate_all(trained: dict, shards: Path, progress: bool):
     """Every trained method, DiFF from the oracle radial prior (labelled so) and the
     untrained baselines on the test split; returns the results and the oracle's name."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
-    from diff_model.baselines import UNTRAINED
-    from diff_model.evaluate import DiFFPredictor, evaluate
-    from diff_model.methods import predictor_for
+    from diff_model.evaluation.evaluate import evaluate
+    from diff_model.predict.baselines import UNTRAINED
+    from diff_model.predict.methods import predictor_for
+    from diff_model.predict.predictors import DiFFPredictor
 
     preds = {
         name: predictor_for(model, cfg, prior)
@@ -502,8 +510,8 @@ def temporal_predictors(trained: dict) -> dict:
     its track start alone (predicted labels, no flow network), and the hand-built track
     on the shards' own labels (an oracle, named so), over the same window."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
-    from diff_model.baselines import PartTrack
-    from diff_model.methods import predictor_for
+    from diff_model.predict.baselines import PartTrack
+    from diff_model.predict.methods import predictor_for
 
     preds = {}
     for model, cfg, prior in (v for v in trained.values() if v[1].method == "diff-t"):
@@ -518,10 +526,10 @@ def temporal_predictors(trained: dict) -> dict:
 
 def segmentation_scores(trained: dict, shards: Path) -> dict:
     """Each temporal DiFF's part-label accuracy on frame K of every test pair, overall
-    and per part (``diff_model.metrics.segmentation_accuracy``), keyed by the model's name."""
+    and per part (``diff_model.evaluation.metrics.segmentation_accuracy``), keyed by the model's name."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
-    from diff_model.data import open_split
-    from diff_model.methods import predictor_for
+    from diff_model.data.pairs import open_split
+    from diff_model.predict.methods import predictor_for
 
     ds = open_split(shards, "test")
     names = list(ds.attrs().part_names)
@@ -536,7 +544,8 @@ def segmentation_scores(trained: dict, shards: Path) -> dict:
 def steps_sweep(model, cfg, shards: Path, sweep_steps, sweep_samples: int) -> dict:
     """EPE3D and time per sample of DiFF against the number of Euler steps."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
-    from diff_model.evaluate import DiFFPredictor, evaluate
+    from diff_model.evaluation.evaluate import evaluate
+    from diff_model.predict.predictors import DiFFPredictor
 
     sweep = {}
     for steps in sweep_steps:

@@ -15,9 +15,9 @@ from pathlib import Path
 import click
 
 from diff_model.config import RunOptions, from_dict, load_config
-from diff_model.intervals import curve_intervals, method_intervals, per_pair_columns, per_subject_table
-from diff_model.metrics import table_ii
-from diff_model.uncertainty import spread_radius
+from diff_model.evaluation.intervals import curve_intervals, method_intervals, per_pair_columns, per_subject_table
+from diff_model.evaluation.metrics import table_ii
+from diff_model.predict.spread import spread_radius
 from mmflow_data.errors import GuardedCommand
 from mmflow_data.files import atomic_write
 from mmflow_data.inspection import format_part_table, part_table, plot_frame, view_raw_pair
@@ -192,7 +192,7 @@ def inspect_one_frame(raw: Path, k: int, out: Path) -> dict:
 def train_fresh(shards: Path, cfg, run: Path, progress: bool) -> dict:
     """Train from scratch into ``run`` (the demo's own folder)."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
-    from diff_model.train import train
+    from diff_model.training.loop import train
 
     return train(shards, cfg, run, RunOptions(progress=progress), overwrite=True)
 
@@ -200,9 +200,10 @@ def train_fresh(shards: Path, cfg, run: Path, progress: bool) -> dict:
 def evaluate_run(shards: Path, run: Path, progress: bool):
     """DiFF from the measured Doppler prior and the untrained baselines on the test split."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
-    from diff_model.baselines import UNTRAINED
-    from diff_model.evaluate import DiFFPredictor, evaluate
-    from diff_model.train import model_from_checkpoint
+    from diff_model.evaluation.evaluate import evaluate
+    from diff_model.predict.baselines import UNTRAINED
+    from diff_model.predict.predictors import DiFFPredictor
+    from diff_model.training.loop import model_from_checkpoint
 
     model, cfg = model_from_checkpoint(run / "checkpoint.pt")
     preds = {"DiFF": DiFFPredictor(model, cfg, prior="doppler")}
@@ -214,8 +215,8 @@ def plot_one_prediction(shards: Path, preds: dict, out_png: Path) -> Path:
     """DiFF and the Doppler prior against the ground truth on the middle test pair, with
     DiFF's spread over PLOT_STARTS noisy starts."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
-    from diff_model.data import open_split
-    from diff_model.evaluate import DiFFPredictor
+    from diff_model.data.pairs import open_split
+    from diff_model.predict.predictors import DiFFPredictor
 
     test = open_split(shards, "test")
     sample = test[len(test) // 2]
@@ -234,7 +235,7 @@ def predict_and_view(shards: Path, diff, ckpt: Path, out: Path) -> dict:
     """DiFF's flow for every test pair into ``out/predictions.h5`` (as ``diff-model
     predict`` writes it), and ``out/view.html`` of the first test sequence with it."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
-    from diff_model.stream import pairs_to_predict, predict_pairs, prediction_info
+    from diff_model.predict.stream import pairs_to_predict, predict_pairs, prediction_info
 
     files, pairs = predict_pairs(diff, pairs_to_predict(shards, "test", None), progress=False)
     info = prediction_info(diff, diff.cfg, ckpt, "test", shards)

@@ -15,8 +15,8 @@ from pathlib import Path
 import click
 
 from diff_model.config import RunOptions, TrainConfig, load_config
-from diff_model.intervals import method_intervals, per_pair_columns, per_subject_table
-from diff_model.metrics import table_ii
+from diff_model.evaluation.intervals import method_intervals, per_pair_columns, per_subject_table
+from diff_model.evaluation.metrics import table_ii
 from mmflow_data.errors import GuardedCommand
 from mmflow_data.files import atomic_write
 from mmflow_data.prepare import PrepareConfig, prepare
@@ -74,9 +74,10 @@ def run_mmbody(raw_root: Path, out: Path, plan: MmBodyPlan = PLAN, progress: boo
     """Prepare, train (unless finished) and evaluate into ``out``/results.json, then render
     the report from it alone; returns the report's path."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
-    from diff_model.baselines import UNTRAINED
-    from diff_model.evaluate import DiFFPredictor, evaluate, write_report
-    from diff_model.train import CHECKPOINT, model_from_checkpoint, resolve_device, train_unless_finished
+    from diff_model.evaluation.evaluate import evaluate, write_report
+    from diff_model.predict.baselines import UNTRAINED
+    from diff_model.predict.predictors import DiFFPredictor
+    from diff_model.training.loop import CHECKPOINT, model_from_checkpoint, resolve_device, train_unless_finished
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

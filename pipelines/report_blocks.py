@@ -202,10 +202,10 @@ def output_scale(run_dir: Path, shards: Path, split: str, pairs: int = 60) -> di
     ``pairs`` evenly spaced pairs of ``split`` (1.0 when the output has the right scale):
     {value, ci95 (paired over the split's subjects), pairs}."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
-    from diff_model.data import open_split
-    from diff_model.intervals import paired_ratio_interval
-    from diff_model.methods import predictor_for
-    from diff_model.train import model_from_checkpoint
+    from diff_model.data.pairs import open_split
+    from diff_model.evaluation.intervals import paired_ratio_interval
+    from diff_model.predict.methods import predictor_for
+    from diff_model.training.loop import model_from_checkpoint
 
     model, cfg = model_from_checkpoint(run_dir / "checkpoint.pt")
     pred = predictor_for(model, cfg, cfg.eval_prior)

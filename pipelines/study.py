@@ -23,8 +23,8 @@ import click
 import numpy as np
 
 from diff_model.config import RunOptions, from_dict
-from diff_model.intervals import VAL_PER_PAIR, paired_ratio_interval
-from diff_model.metrics import segmentation_accuracy
+from diff_model.evaluation.intervals import VAL_PER_PAIR, paired_ratio_interval
+from diff_model.evaluation.metrics import segmentation_accuracy
 from mmflow_data.errors import GuardedCommand, UserError
 from mmflow_data.prepare import PrepareConfig, prepare
 from mmflow_data.synth import RadarConfig, SynthConfig, synthesize
@@ -134,8 +134,8 @@ def one_run(
 ) -> dict:
     """Train (unless finished) and summarise one run from its metrics log."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
-    from diff_model.data import open_split
-    from diff_model.train import train_unless_finished
+    from diff_model.data.pairs import open_split
+    from diff_model.training.loop import train_unless_finished
 
     shards = make_dataset(out, dataset, data, progress)
     pairs = len(open_split(shards, "train"))
@@ -171,9 +171,9 @@ def segmentation_fit(run: Path, shards: Path) -> dict:
     """A temporal run's part-label accuracy (%) on frame K of VAL_PAIRS evenly spaced
     validation pairs; empty for a model without a segmentation head."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
-    from diff_model.data import open_split
-    from diff_model.methods import predictor_for
-    from diff_model.train import CHECKPOINT, model_from_checkpoint
+    from diff_model.data.pairs import open_split
+    from diff_model.predict.methods import predictor_for
+    from diff_model.training.loop import CHECKPOINT, model_from_checkpoint
 
     model, cfg = model_from_checkpoint(run / CHECKPOINT)
     if cfg.method != "diff-t" or not cfg.model.parts:
@@ -211,10 +211,10 @@ def train_fit(run: Path, shards: Path) -> dict:
     model that cannot fit (train ratio near 1) from one that fits but does not carry
     over to unseen subjects (train ratio well below the validation ratio)."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
-    from diff_model.baselines import DopplerPrior
-    from diff_model.evaluate import evaluate
-    from diff_model.methods import predictor_for
-    from diff_model.train import CHECKPOINT, model_from_checkpoint
+    from diff_model.evaluation.evaluate import evaluate
+    from diff_model.predict.baselines import DopplerPrior
+    from diff_model.predict.methods import predictor_for
+    from diff_model.training.loop import CHECKPOINT, model_from_checkpoint
 
     model, cfg = model_from_checkpoint(run / CHECKPOINT)
     res = evaluate(

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from diff_model.intervals import paired_difference_interval, paired_ratio_interval, per_subject_table
+from diff_model.evaluation.intervals import paired_difference_interval, paired_ratio_interval, per_subject_table
 from mmflow_data.files import atomic_write
 
 from .report_blocks import against_spread, log_axes, per_subject_rows, pyplot, save_figure

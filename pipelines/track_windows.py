@@ -30,8 +30,8 @@ def window_curve(shards: Path, split: str = "val", parts: int = 20, max_samples:
     """protocol -> [{frames, offsets, epe3d_mm, ratio_to_prior}] of the oracle part track
     on ``split``, every window scored on the same pairs as the prior."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
-    from diff_model.baselines import DopplerPrior, PartTrack
-    from diff_model.evaluate import evaluate
+    from diff_model.evaluation.evaluate import evaluate
+    from diff_model.predict.baselines import DopplerPrior, PartTrack
 
     out = {"split": split}
     for protocol, lengths in (("causal", CAUSAL_LENGTHS), ("centred", CENTRED_LENGTHS)):

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from diff_model.intervals import paired_against
-from diff_model.uncertainty import reliability_plot as plot
+from diff_model.evaluation.intervals import paired_against
+from diff_model.evaluation.uncertainty import reliability_plot as plot
 
 from .report_blocks import ci
 
@@ -26,8 +26,8 @@ def spread_study(model, cfg, shards: Path, samples=SPREAD_SAMPLES, pairs: int = 
     pairs; the spread's calibration at the largest K, raw and with the median
     calibration factor fitted on as many validation pairs."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
-    from diff_model.evaluate import evaluate
-    from diff_model.methods import predictor_for
+    from diff_model.evaluation.evaluate import evaluate
+    from diff_model.predict.methods import predictor_for
 
     k_max = max(samples)
     val = evaluate(

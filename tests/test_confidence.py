@@ -11,9 +11,9 @@ import pytest
 from click.testing import CliRunner
 from scipy.spatial.transform import Rotation
 
-from diff_model.baselines import UNTRAINED
-from diff_model.evaluate import evaluate
-from diff_model.metrics import TRUSTED_BOUND_M
+from diff_model.evaluation.evaluate import evaluate
+from diff_model.evaluation.metrics import TRUSTED_BOUND_M
+from diff_model.predict.baselines import UNTRAINED
 from mmflow_data import skeleton as sk
 from mmflow_data.annotate import label_margin_of, point_segment_distance
 from mmflow_data.cli import main

@@ -18,7 +18,7 @@ from click.testing import CliRunner
 
 from diff_model.cli import main as dm
 from diff_model.config import CONFIGS, RunOptions
-from diff_model.train import train
+from diff_model.training.loop import train
 from mmflow_data.cli import main as mm
 from mmflow_data.files import OutputError, OutputFolder
 from mmflow_data.milliflow import import_milliflow

@@ -5,10 +5,10 @@ from dataclasses import replace
 import pytest
 import torch
 
-from diff_model.batch import PairBatch
 from diff_model.config import CONFIGS
-from diff_model.flot import FLOT
+from diff_model.data.batch import PairBatch
 from diff_model.flow_matching import PathSample, StartSpec, euler, flow_matching_loss, rectified_path, start_state
+from diff_model.model.flot import FLOT
 
 TINY = CONFIGS["tiny"]
 

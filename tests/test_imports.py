@@ -34,9 +34,10 @@ def imported_names(node: ast.Import | ast.ImportFrom, module: str, is_package: b
     return [base] + [f"{base}.{a.name}" for a in node.names]
 
 
-def module_level_graph() -> dict[str, set[str]]:
+def module_level_graph(deferred: bool = False) -> dict[str, set[str]]:
     """module -> the project modules it imports at import time (module level, including
-    inside module-level if/try blocks, not inside functions)."""
+    inside module-level if/try blocks, not inside functions); with ``deferred``, also
+    those imported inside functions and classes."""
     modules = project_modules()
     graph = {}
     for name, path in modules.items():
@@ -45,7 +46,7 @@ def module_level_graph() -> dict[str, set[str]]:
         stack = list(tree.body)
         while stack:
             node = stack.pop()
-            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            if not deferred and isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
                 continue
             if isinstance(node, (ast.Import, ast.ImportFrom)):
                 edges |= {m for m in imported_names(node, name, path.name == "__init__.py") if m in modules}
@@ -86,6 +87,53 @@ def test_no_import_cycles():
     graph = module_level_graph()
     assert "pipelines.study_factors" in graph["pipelines.study_report"]  # the graph sees relative imports
     assert find_cycle(graph) is None
+
+
+#: diff_model's layers, lowest first. A module imports from its own layer or lower ones only,
+#: deferred imports included, so that data flows one way: configuration, samples and batches,
+#: the flow-matching path and solver, the networks, the predictors, their scoring, training,
+#: and the command line on top.
+DIFF_MODEL_LAYERS = (
+    ("config",),
+    ("data",),
+    ("flow_matching",),
+    ("model",),
+    ("predict",),
+    ("evaluation",),
+    ("training",),
+    ("cli", "launch"),
+)
+
+
+def layer_of(module: str) -> int | None:
+    """The index in DIFF_MODEL_LAYERS of a diff_model module (None for the package itself)."""
+    parts = module.split(".")
+    if parts[0] != "diff_model" or len(parts) == 1:
+        return None
+    return next(i for i, names in enumerate(DIFF_MODEL_LAYERS) if parts[1] in names)
+
+
+def upward_imports(graph: dict[str, set[str]]) -> list[str]:
+    """'a -> b' for every diff_model module a that imports b of a higher layer."""
+    out = []
+    for a, deps in sorted(graph.items()):
+        for b in sorted(deps):
+            la, lb = layer_of(a), layer_of(b)
+            if la is not None and lb is not None and lb > la:
+                out.append(f"{a} -> {b}")
+    return out
+
+
+def test_diff_model_imports_only_downwards():
+    graph = module_level_graph(deferred=True)
+    assert {m for m in graph if m.startswith("diff_model.")} >= {"diff_model.model.network", "diff_model.training.loop"}
+    assert "diff_model.model.network" in graph["diff_model.predict.predictors"]  # the graph sees these imports
+    assert upward_imports(graph) == []
+
+
+def test_the_layer_check_sees_a_planted_upward_import():
+    planted = {"diff_model.model.network": {"diff_model.evaluation.metrics", "diff_model.data.batch"}}
+    assert upward_imports(planted) == ["diff_model.model.network -> diff_model.evaluation.metrics"]
 
 
 def deferred_imports_without_reason(path: Path) -> list[int]:

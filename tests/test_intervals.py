@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from diff_model import intervals as iv
+from diff_model.evaluation import intervals as iv
 
 
 def _per_sample(rng, subjects=5, pairs=7, shift=0.0):

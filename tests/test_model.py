@@ -7,19 +7,19 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from diff_model import kan
-from diff_model.batch import PairBatch, collate_pairs
 from diff_model.cli import main as dm
 from diff_model.config import CONFIGS, RunOptions, load_config
-from diff_model.data import FixedSizePairs, open_split
-from diff_model.encoder import neighbour_kan_max
-from diff_model.evaluate import method_label
-from diff_model.flow_matching import StartSpec, flow_matching_loss, sample_flow
-from diff_model.kernels import build_name
-from diff_model.metrics import aggregate, scene_flow_metrics
-from diff_model.neighbors import gather, knn
-from diff_model.network import DiFF, normalise_features
-from diff_model.train import model_from_checkpoint, train
+from diff_model.data.batch import PairBatch, collate_pairs
+from diff_model.data.pairs import FixedSizePairs, open_split
+from diff_model.evaluation.metrics import aggregate, scene_flow_metrics
+from diff_model.flow_matching import StartSpec, flow_matching_loss
+from diff_model.model import kan
+from diff_model.model.encoder import neighbour_kan_max
+from diff_model.model.kernels import build_name
+from diff_model.model.neighbors import gather, knn
+from diff_model.model.network import DiFF, normalise_features, sample_flow
+from diff_model.predict.predictors import method_label
+from diff_model.training.loop import model_from_checkpoint, train
 from tests.conftest import torchrun_train
 
 TINY = CONFIGS["tiny"]

@@ -11,14 +11,14 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from diff_model.batch import PairBatch, collate_pairs
 from diff_model.cli import main as dm
 from diff_model.config import CONFIGS, ConfigError, RunOptions, from_dict
-from diff_model.data import FixedSizePairs, open_split, pair_runs, random_radar_symmetry
-from diff_model.encoder import geometry_input
-from diff_model.flow_matching import StartSpec, flow_matching_loss, noisy_radial_prior, sample_flow
-from diff_model.network import DiFF, backward_warp, model_features
-from diff_model.train import train
+from diff_model.data.batch import PairBatch, collate_pairs
+from diff_model.data.pairs import FixedSizePairs, open_split, pair_runs, random_radar_symmetry
+from diff_model.flow_matching import StartSpec, flow_matching_loss, noisy_radial_prior
+from diff_model.model.encoder import geometry_input
+from diff_model.model.network import DiFF, backward_warp, model_features, sample_flow
+from diff_model.training.loop import train
 from mmflow_data.mmbody import MmBodyRoot
 from mmflow_data.synth import RadarConfig, SynthConfig, synthesize
 from mmflow_data.synth.radar import VELOCITY_STEP_MPS

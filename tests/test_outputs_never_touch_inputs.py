@@ -12,7 +12,7 @@ from click.testing import CliRunner
 
 from diff_model.cli import main as dm
 from diff_model.config import CONFIGS, RunOptions
-from diff_model.train import train
+from diff_model.training.loop import train
 from mmflow_data.cli import main as mm
 from tests.conftest import copy_raw_root, predict_args
 from tests.test_faults import one_line_error

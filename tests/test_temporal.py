@@ -9,18 +9,26 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from diff_model.baselines import PartTrack
-from diff_model.batch import collate_pairs
 from diff_model.cli import main as dm
 from diff_model.config import CONFIGS, ConfigError, RunOptions, from_dict, protocol
-from diff_model.data import FixedSizePairs, RunBatches, mirror_permutation, open_split, pair_runs, random_radar_symmetry
-from diff_model.evaluate import DiFFPredictor, evaluate
+from diff_model.data.batch import collate_pairs
+from diff_model.data.pairs import (
+    FixedSizePairs,
+    RunBatches,
+    mirror_permutation,
+    open_split,
+    pair_runs,
+    random_radar_symmetry,
+)
+from diff_model.evaluation.evaluate import evaluate
+from diff_model.evaluation.metrics import segmentation_accuracy
 from diff_model.flow_matching import StartSpec, flow_matching_loss
-from diff_model.metrics import segmentation_accuracy
-from diff_model.network import DiFF
-from diff_model.temporal import TemporalDiFF, TemporalPredictor, temporal_loss
-from diff_model.track import part_velocities, ragged_part_velocities, track_start, weighted_slope
-from diff_model.train import model_from_checkpoint, train
+from diff_model.model.network import DiFF
+from diff_model.model.temporal import TemporalDiFF, temporal_loss
+from diff_model.model.track import part_velocities, ragged_part_velocities, track_start, weighted_slope
+from diff_model.predict.baselines import PartTrack
+from diff_model.predict.predictors import DiFFPredictor, TemporalPredictor
+from diff_model.training.loop import model_from_checkpoint, train
 from mmflow_data.shards import ShardAttrs, ShardFile, write_sequence_shard
 from tests.conftest import count_encoder_rows, eval_args, losses_and_gradients, predict_args
 
@@ -131,7 +139,7 @@ def test_training_windows_turn_with_the_pair_and_offsets_one_change_nothing(shar
     R = random_radar_symmetry(np.random.default_rng(9))
     items = {}
     for name, turn in (("turned", R), ("still", np.eye(3))):
-        monkeypatch.setattr("diff_model.data.random_radar_symmetry", lambda rng, turn=turn: turn)
+        monkeypatch.setattr("diff_model.data.pairs.random_radar_symmetry", lambda rng, turn=turn: turn)
         items[name] = FixedSizePairs(
             open_split(shard_dir, "train"), 32, seed=4, augment=True, window_offsets=(-2, -1, 1, 2)
         )[3]
@@ -145,7 +153,7 @@ def test_training_windows_turn_with_the_pair_and_offsets_one_change_nothing(shar
     mirror = np.diag([-1.0, 1.0, 1.0])
     labelled = {}
     for name, turn in (("mirrored", mirror), ("still", np.eye(3))):
-        monkeypatch.setattr("diff_model.data.random_radar_symmetry", lambda rng, turn=turn: turn)
+        monkeypatch.setattr("diff_model.data.pairs.random_radar_symmetry", lambda rng, turn=turn: turn)
         labelled[name] = FixedSizePairs(
             open_split(shard_dir, "train"), 32, seed=4, augment=True, window_offsets=(-2, -1, 1, 2), labels=True
         )[3]

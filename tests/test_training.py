@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from diff_model import kan
-from diff_model import train as tr
 from diff_model.config import CONFIGS, ConfigError, RunOptions, validate
-from diff_model.intervals import VAL_PER_PAIR, epoch_mean, flattened
+from diff_model.evaluation.intervals import VAL_PER_PAIR, epoch_mean, flattened
+from diff_model.model import kan
+from diff_model.training import loop as tr
 
 TINY = replace(CONFIGS["tiny"], max_train_samples=8)
 

@@ -9,18 +9,18 @@ from click.testing import CliRunner
 from diff_model.cli import main as dm
 from diff_model.cli import spread_sentence
 from diff_model.config import CONFIGS, RunOptions
-from diff_model.evaluate import evaluate
-from diff_model.methods import predictor_for
-from diff_model.train import model_from_checkpoint, train
-from diff_model.uncertainty import (
+from diff_model.evaluation.evaluate import evaluate
+from diff_model.evaluation.uncertainty import (
     auroc,
     calibration_scale,
     chi3_median,
     coverage,
     nominal_coverage,
-    spread,
     uncertainty_summary,
 )
+from diff_model.predict.methods import predictor_for
+from diff_model.predict.spread import spread
+from diff_model.training.loop import model_from_checkpoint, train
 from tests.conftest import eval_args
 
 
@@ -66,7 +66,7 @@ def test_eval_with_samples_reports_the_spread(shard_dir, tmp_path):
     assert "mean of 4 samples" in many.name and u["scale"] == 2.0 and u["radius_median_mm"] > 0
     assert 0 <= u["coverage"]["1sigma"]["observed"] <= u["coverage"]["2sigma"]["observed"] <= 1
     assert "uncertainty" not in res["one"]["aggregate"]
-    ds_sample = __import__("diff_model.data", fromlist=["open_split"]).open_split(shard_dir, "test")[0]
+    ds_sample = __import__("diff_model.data.pairs", fromlist=["open_split"]).open_split(shard_dir, "test")[0]
     mean, std = many.predict_spread(ds_sample)
     assert mean.shape == std.shape == ds_sample["pc1"].shape and np.all(std > 0)
     with pytest.raises(Exception, match="only DiFF"):

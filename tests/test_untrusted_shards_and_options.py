@@ -14,8 +14,8 @@ from click.testing import CliRunner
 
 from diff_model.cli import main as dm
 from diff_model.config import CONFIGS, RunOptions
-from diff_model.evaluate import MAX_EVAL_POINTS, subsample_cloud
-from diff_model.train import train
+from diff_model.data.clouds import MAX_EVAL_POINTS, subsample_cloud
+from diff_model.training.loop import train
 from mmflow_data.cli import main as mm
 from mmflow_data.prepare import PrepareConfig, prepare
 from mmflow_data.shards import ALL_FIELDS, PART_FIELDS, ShardDataset, write_index

@@ -11,11 +11,12 @@ from dataclasses import dataclass
 import torch
 import torch.nn as nn
 
-from .batch import RUN_KEY_STRIDE, PairBatch
-from .config import ModelConfig
-from .encoder import Encoder, kan_layer, neighbour_kan_max
-from .kan import linear_silu
-from .neighbors import gather, knn
+from diff_model.config import ModelConfig
+from diff_model.data.batch import RUN_KEY_STRIDE, PairBatch
+from diff_model.flow_matching import euler
+from diff_model.model.encoder import Encoder, kan_layer, neighbour_kan_max
+from diff_model.model.kan import linear_silu
+from diff_model.model.neighbors import gather, knn
 
 #: Radial speeds of human limbs stay within a few m/s: velocity / this is of order one.
 VELOCITY_SCALE_MPS = 2.0
@@ -258,3 +259,16 @@ def model_features(feat: torch.Tensor, cfg: ModelConfig) -> torch.Tensor | None:
 def normalise_features(feat: torch.Tensor, cfg: ModelConfig) -> torch.Tensor:
     """[velocity m/s, power dB (or intensity)] -> roughly unit scale."""
     return torch.stack([feat[..., 0] / VELOCITY_SCALE_MPS, (feat[..., 1] - cfg.power_offset) / cfg.power_scale], dim=-1)
+
+
+@torch.no_grad()
+def sample_flow(model: DiFF, batch: PairBatch, s0: torch.Tensor, steps: int = 10) -> torch.Tensor:
+    """Euler integration of the learned field from S_0 over t = i/steps; the encoder
+    features and c_0 are computed once (and the decoder's share of c_0, see
+    ``DiFF.fixed_condition_velocity``), while S_t and t evolve. s0 (B, N, 3), or
+    (K, N, 3) for K starts of one pair (B = 1)."""
+    enc = model.encode_pair(batch)
+    if s0.shape[0] != batch.size:  # several starts of one pair: one encoding serves them all
+        enc = Encoded(*(t.expand(s0.shape[0], *t.shape[1:]).contiguous() for t in (enc.xyz1, enc.xyz2, enc.f1, enc.f2)))
+    velocity = model.fixed_condition_velocity(model.condition(enc, s0), steps)
+    return euler(velocity, s0, steps, model.cfg.flow_scale_m)

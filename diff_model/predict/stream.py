@@ -13,13 +13,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from diff_model.config import latency_frames, protocol
+from diff_model.data.clouds import check_sample, cloud_rows, subsample_cloud
+from diff_model.data.pairs import open_split
 from mmflow_data.errors import UserError
 from mmflow_data.files import real
 from mmflow_data.predictions import PairPrediction, Predictions, PredictionsInfo, shard_fingerprint
-
-from .config import latency_frames, protocol
-from .data import open_split
-from .evaluate import check_sample, cloud_rows, subsample_cloud
 
 
 def prediction_info(pred, cfg, checkpoint: Path, split: str | None, shards: Path) -> PredictionsInfo:

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import torch
 
-from .kernels import backend_for, cpp_extension
+from diff_model.model.kernels import backend_for, cpp_extension
 
 #: Query points per distance block; a (N, N) block is never exceeded for N <= this.
 CHUNK = 4096

@@ -7,9 +7,9 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .config import ModelConfig
-from .kan import KANLayer
-from .neighbors import knn
+from diff_model.config import ModelConfig
+from diff_model.model.kan import KANLayer
+from diff_model.model.neighbors import knn
 
 
 def kan_layer(cfg: ModelConfig, i: int, o: int) -> KANLayer:

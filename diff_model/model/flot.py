@@ -6,12 +6,11 @@ off the transport plan, then a residual refinement. Trained by the same trainer 
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 import torch.nn as nn
 
-from .batch import PairBatch
-from .neighbors import gather, knn
+from diff_model.data.batch import PairBatch
+from diff_model.model.neighbors import gather, knn
 
 #: The entropy of the transport is exp(log_epsilon) + this: a floor that keeps the
 #: Gibbs kernel exp(-cost / eps) from underflowing to all zeros.
@@ -99,18 +98,3 @@ def flot_loss(net, batch: PairBatch) -> torch.Tensor:
     err = torch.linalg.norm(pred - batch.flow, dim=-1)
     mask = batch.flow_valid.float()
     return (err * mask).sum() / mask.sum().clamp(min=1.0)
-
-
-class FLOTPredictor:
-    """A trained FLOT behind the predict interface."""
-
-    name = "flot"
-
-    def __init__(self, model: FLOT, device="cpu"):
-        self.model, self.device = model.eval(), torch.device(device)
-
-    @torch.no_grad()
-    def predict(self, sample: dict) -> np.ndarray:
-        p1 = torch.as_tensor(np.asarray(sample["pc1"]), dtype=torch.float32, device=self.device)[None]
-        p2 = torch.as_tensor(np.asarray(sample["pc2"]), dtype=torch.float32, device=self.device)[None]
-        return self.model(p1, p2)[0].double().cpu().numpy()

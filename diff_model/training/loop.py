@@ -25,17 +25,24 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from diff_model.config import AMP_CHOICES, RunOptions, TrainConfig, from_dict
+from diff_model.data.batch import collate_pairs
+from diff_model.data.pairs import (
+    IN_MEMORY_LIMIT_BYTES,
+    FixedSizePairs,
+    RunBatches,
+    open_split,
+    pair_runs,
+    require_prior,
+    split_bytes,
+)
+from diff_model.evaluation.evaluate import evaluate
+from diff_model.evaluation.intervals import VAL_PER_PAIR, flattened
+from diff_model.predict.baselines import DopplerPrior
+from diff_model.predict.methods import METHODS, build_model, model_loss, predictor_for
 from mmflow_data.errors import UserError
 from mmflow_data.files import OutputFolder, append_line, atomic_write, check_log_file, remove_output
 from mmflow_data.shards import load_index
-
-from .baselines import DopplerPrior
-from .batch import collate_pairs
-from .config import AMP_CHOICES, RunOptions, TrainConfig, from_dict
-from .data import IN_MEMORY_LIMIT_BYTES, FixedSizePairs, RunBatches, open_split, pair_runs, require_prior, split_bytes
-from .evaluate import evaluate
-from .intervals import VAL_PER_PAIR, flattened
-from .methods import METHODS, build_model, model_loss, predictor_for
 
 CHECKPOINT = "checkpoint.pt"
 METRICS_LOG = "metrics.jsonl"

@@ -7,7 +7,7 @@ its special case (``window_offsets`` (1,), ``parts`` 0, ``track_gain`` 0):
   test time the labels are predicted, nothing of the annotation is used;
 - a part-track start state: S_0 = the radial prior + lambda x the tangential share of the
   velocity of the point's soft part centroid, fitted over the window
-  (``diff_model.track``); the flow-matching path runs from there;
+  (``diff_model.model.track``); the flow-matching path runs from there;
 - a multi-frame cost volume (``multi_frame_cost``): besides the pair's, one cost volume
   per other frame K + o of the window, of the source warped by o S_t against that frame.
 
@@ -23,20 +23,16 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import NamedTuple
 
-import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from mmflow_data.arbe import FRAME_RATE_HZ  # states a centred window's latency in ms
-
-from .batch import PairBatch
-from .config import ModelConfig, TrainConfig, latency_frames, protocol
-from .data import context_offsets, to_batch
-from .evaluate import method_label
-from .flow_matching import StartSpec, euler, masked_velocity_mse, rectified_path, start_state
-from .network import CostVolume, Decoder, DiFF, Encoded, model_features
-from .track import part_velocities, ragged_part_velocities, track_start
+from diff_model.config import ModelConfig, TrainConfig
+from diff_model.data.batch import PairBatch
+from diff_model.data.pairs import context_offsets
+from diff_model.flow_matching import StartSpec, masked_velocity_mse, rectified_path, start_state
+from diff_model.model.network import CostVolume, Decoder, DiFF, Encoded, model_features
+from diff_model.model.track import part_velocities, ragged_part_velocities, track_start
 
 
 @dataclass
@@ -206,121 +202,3 @@ def temporal_loss(net, batch: PairBatch, cfg: TrainConfig, generator=None) -> to
             logits.reshape(-1, logits.shape[-1]), out.seg_labels.reshape(-1), ignore_index=-1
         )
     return loss
-
-
-def temporal_name(m: ModelConfig, base: str = "DiFF-T") -> str:
-    """A method's name with its protocol and window; a centred one says how many future
-    frames it waits for, and for how long."""
-    kind = protocol(m)
-    frames = len(m.window_offsets) + 1
-    if kind == "centred":
-        lag = latency_frames(m)
-        return f"{base}, centred {frames} frames (uses {lag} future frames, {lag * 1000 / FRAME_RATE_HZ:.0f} ms)"
-    return f"{base}, {kind} {frames} frames"
-
-
-class TemporalPredictor:
-    """Temporal DiFF behind the baselines' interface, ``predict(sample) -> (N, 3)``
-    metres, on full clouds of any size; the sample carries its window (``evaluate``
-    loads ``window_offsets``). ``steps`` 0 returns the track start itself: the part track
-    with predicted labels and no flow network."""
-
-    def __init__(
-        self,
-        model: TemporalDiFF,
-        cfg: TrainConfig,
-        prior: str | None = None,
-        steps: int | None = None,
-        device: str | torch.device = "cpu",
-    ):
-        self.model, self.cfg = model.eval(), cfg
-        self.prior = prior or cfg.eval_prior
-        self.steps = cfg.steps if steps is None else steps
-        self.device = torch.device(device)
-        self.window_offsets = tuple(cfg.model.window_offsets)
-        base = "part track with predicted labels (no flow network)" if self.steps == 0 else "DiFF-T"
-        self.name = method_label(temporal_name(cfg.model, base), self.prior)
-        self._encoded: dict[tuple, torch.Tensor] = {}  # (sequence, frame K + o, points) -> features
-
-    def _remember(self, key: tuple, features: torch.Tensor) -> torch.Tensor:
-        """Keep a frame's own-centred encoding under (sequence, frame, points); pairs come
-        in sequence order, so the cache keeps about two windows' worth."""
-        if key not in self._encoded and len(self._encoded) > 3 * len(self.window_offsets) + 4:
-            self._encoded.pop(next(iter(self._encoded)))
-        self._encoded[key] = features
-        return features
-
-    def _context_features(self, sample: dict, o: int, xyz: torch.Tensor, feat) -> torch.Tensor:
-        """A context frame's encoding, computed once while the pairs of its window pass by."""
-        key = (sample.get("sequence"), int(sample["k"]) + o, xyz.shape[1])
-        if key in self._encoded:
-            return self._encoded[key]
-        return self._remember(key, self.model.encode_context([xyz], [feat])[0])
-
-    def _encode_pair(self, b: PairBatch, sample: dict) -> Encoded:
-        """The pair's encoding; frame K, centred on its own mean as a context frame is, is
-        taken from an earlier pair's window when it was one, and kept for later ones. Under
-        'frame' centring frame K + 1 is too: it is the next pair's frame K."""
-        model = self.model
-        if not model.context:
-            return model.encode_pair(b)
-        seq, k, own = sample.get("sequence"), int(sample["k"]), model.cfg.centring == "frame"
-        key1, key2 = (seq, k, b.pc1.shape[1]), (seq, k + 1, b.pc2.shape[1])
-        if key1 not in self._encoded and not (own and key2 in self._encoded):
-            enc = model.encode_pair(b)
-            self._remember(key1, enc.f1)
-            if own:
-                self._remember(key2, enc.f2)
-            return enc
-        m = self.cfg.model
-        f1 = self._encoded.get(key1)
-        if f1 is None:
-            f1 = self._remember(key1, model.encoder(b.pc1, model_features(b.feat1, m), b.pc1.mean(dim=1, keepdim=True)))
-        f2 = self._encoded.get(key2) if own else None
-        if f2 is None:
-            f2 = model.encoder(b.pc2, model_features(b.feat2, m), model.centres(b.pc1, b.pc2)[1])
-            if own:
-                self._remember(key2, f2)
-        return Encoded(b.pc1, b.pc2, f1, f2)
-
-    def _inputs(self, sample: dict) -> tuple[PairBatch, Encoded, Context | None]:
-        m, model = self.cfg.model, self.model
-        b = to_batch(sample, self.device)
-        enc = self._encode_pair(b, sample)
-        if not model.context:
-            return b, enc, None
-        window = sample.get("window", {})
-        xs, feats, valid = [], [], []
-        for o in model.context:
-            fr = window.get(o)
-            valid.append(fr is not None)
-            if fr is None:  # masked: frame K's own points and features stand in
-                xs.append(b.pc1)
-                feats.append(enc.f1)
-                continue
-            x = torch.as_tensor(np.asarray(fr["points"]), dtype=torch.float32, device=self.device)[None]
-            feat = torch.as_tensor(np.asarray(fr["feat"]), dtype=torch.float32, device=self.device)[None]
-            f = model_features(feat, m)
-            xs.append(x)
-            feats.append(self._context_features(sample, o, x, f))
-        return b, enc, Context(xs, feats, torch.tensor([valid], device=self.device))
-
-    @torch.no_grad()
-    def predict(self, sample: dict) -> np.ndarray:
-        b, enc, ctx = self._inputs(sample)
-        spec = StartSpec.of(self.cfg, self.prior)
-        radial = start_state(spec, b.prior_doppler, b.prior_radial, noise=False, xyz=b.pc1)
-        s0 = self.model.track(enc, ctx, radial)
-        if self.steps == 0:
-            return s0[0].double().cpu().numpy()
-        c = self.model.condition_window(enc, s0, ctx)
-        velocity = self.model.fixed_condition_velocity(c, self.steps)
-        flow = euler(velocity, s0, self.steps, self.cfg.model.flow_scale_m)
-        return flow[0].double().cpu().numpy()
-
-    @torch.no_grad()
-    def segment(self, sample: dict) -> np.ndarray:
-        """Predicted part labels (N,) of frame K, from the pair's own encoding (no window
-        needed)."""
-        enc = self.model.encode_pair(to_batch(sample, self.device))
-        return self.model.segment(enc.f1)[0].argmax(-1).cpu().numpy()

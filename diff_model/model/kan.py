@@ -15,8 +15,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .kernels import backend_for, cpp_extension
-from .neighbors import gather
+from diff_model.model.kernels import backend_for, cpp_extension
+from diff_model.model.neighbors import gather
 
 
 def _grouped(x: torch.Tensor, groups: int) -> torch.Tensor:

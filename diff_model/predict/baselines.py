@@ -7,9 +7,9 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from .config import ModelConfig
-from .temporal import temporal_name
-from .track import ragged_part_velocities, track_start
+from diff_model.config import ModelConfig
+from diff_model.model.track import ragged_part_velocities, track_start
+from diff_model.predict.predictors import temporal_name
 
 
 class ZeroFlow:
@@ -46,7 +46,7 @@ UNTRAINED = {"zero": ZeroFlow, "doppler": DopplerPrior, "nearest": NearestTarget
 class PartTrack:
     """The hand-built part track, no learning: per point the measured Doppler prior plus
     the tangential share of its part's velocity, the slope of the part centroid fitted
-    over the window (``diff_model.track``), with the shards' own part labels in every
+    over the window (``diff_model.model.track``), with the shards' own part labels in every
     frame (an oracle at test time, named so). Frames missing from the window drop out
     of the fit; a part seen in fewer than two frames adds nothing."""
 

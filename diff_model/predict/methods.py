@@ -9,15 +9,14 @@ from typing import Callable
 
 import torch
 
+from diff_model.config import METHOD_NAMES, TrainConfig
+from diff_model.data.batch import PairBatch
+from diff_model.flow_matching import StartSpec, flow_matching_loss
+from diff_model.model.flot import FLOT, flot_loss
+from diff_model.model.network import DiFF
+from diff_model.model.temporal import TemporalDiFF, temporal_loss
+from diff_model.predict.predictors import DiFFPredictor, FLOTPredictor, TemporalPredictor
 from mmflow_data.errors import UserError
-
-from .batch import PairBatch
-from .config import METHOD_NAMES, TrainConfig
-from .evaluate import DiFFPredictor
-from .flot import FLOT, FLOTPredictor, flot_loss
-from .flow_matching import StartSpec, flow_matching_loss
-from .network import DiFF
-from .temporal import TemporalDiFF, TemporalPredictor, temporal_loss
 
 
 @dataclass(frozen=True)

@@ -8,9 +8,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from diff_model.data.batch import RUN_KEY_STRIDE, PairBatch
 from mmflow_data.shards import ShardDataset, ShardError
-
-from .batch import RUN_KEY_STRIDE, PairBatch
 
 PER_POINT_1 = ("pc1", "feat1", "flow", "flow_valid", "prior_radial", "prior_doppler")
 PER_POINT_2 = ("pc2", "feat2")

@@ -1,0 +1,1 @@
+"""Scoring: the paper's metrics, evaluation of predictors, intervals and uncertainty."""

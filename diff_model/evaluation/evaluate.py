@@ -1,0 +1,132 @@
+"""Evaluation of DiFF and the baselines on full, variable-size clouds at batch 1, with
+the paper's metrics. Test-time results never use a ground-truth prior unless asked for
+by name, and then say so in their name."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from diff_model.data.clouds import MAX_EVAL_POINTS, check_sample, subsample_cloud
+from diff_model.data.pairs import open_split, require_prior
+from diff_model.evaluation.metrics import (
+    aggregate,
+    confidence_masks,
+    pooled_subset_metrics,
+    scene_flow_metrics,
+    table_ii,
+)
+from diff_model.evaluation.uncertainty import uncertainty_summary
+from diff_model.predict.spread import spread_radius
+from mmflow_data.errors import UserError
+from mmflow_data.files import atomic_write
+
+
+def evaluate(
+    predictors: dict,
+    shards,
+    split: str = "test",
+    progress: bool = True,
+    max_samples: int | None = None,
+    warmup: int = 2,
+    spread: bool = False,
+    gt_confidence: bool = False,
+) -> dict:
+    """Per-sample metrics and timings of each predictor on ``split``; the aggregate of each,
+    with the 95th and 99th percentiles of the per-point error. The first ``warmup``
+    samples are predicted once untimed. ``max_samples`` takes the first samples, or with
+    ``spread`` samples evenly spaced over the split. ``gt_confidence``: the aggregate also
+    holds the metrics on the subsets of ``metrics.confidence_masks``, pooled over returns."""
+
+    samples, subsampled = eval_samples(predictors, shards, split, max_samples, spread)
+    masks = [confidence_masks(s) for s in samples] if gt_confidence else None
+    if masks is not None and any(m is None for m in masks):
+        raise UserError(
+            f"{shards}: --gt-confidence needs gt_error_bound_m and label_margin_m in the shards (schema "
+            "4, rigid flow rule); re-run 'mmflow prepare'"
+        )
+    return {
+        name: score_predictor(name, pred, samples, masks, subsampled, warmup, progress)
+        for name, pred in predictors.items()
+    }
+
+
+def eval_samples(predictors: dict, shards, split: str, max_samples: int | None, spread: bool) -> tuple[list, int]:
+    """The samples ``evaluate`` scores (each cloud cut to MAX_EVAL_POINTS, with the
+    windows the predictors read), and how many pairs were cut."""
+    offsets = sorted(set().union(*(getattr(p, "window_offsets", ()) for p in predictors.values())))
+    ds = open_split(shards, split, window_offsets=tuple(offsets))
+    for pred in predictors.values():
+        if getattr(pred, "prior", None):
+            require_prior(ds, pred.prior)
+    n = len(ds) if max_samples is None else min(len(ds), max_samples)
+    picks = np.linspace(0, len(ds) - 1, n).round().astype(int) if spread and n < len(ds) else range(n)
+    samples, subsampled = [], 0
+    for i in picks:
+        s, cut = subsample_cloud(ds[int(i)])
+        check_sample(s)
+        samples.append(s)
+        subsampled += cut
+    if not any(np.asarray(s["flow_valid"], bool).any() for s in samples):
+        raise UserError(f"{shards}: no pair of the {split} split has valid ground-truth flow to score")
+    return samples, subsampled
+
+
+def score_predictor(
+    name: str, pred, samples: list, masks: list | None, subsampled: int, warmup: int, progress: bool
+) -> dict:
+    """One predictor's per-sample metrics and aggregate over ``samples`` (see ``evaluate``;
+    ``masks``: each sample's confidence subsets, or None)."""
+    dev = str(getattr(pred, "device", "cpu"))
+    for s in samples[:warmup]:
+        pred.predict(s)
+    with_spread = getattr(pred, "samples", 1) > 1
+    per, times, point_errors, radii, truths = [], [], [], [], []
+    subsets: dict[str, list] = {}
+    for i, s in enumerate(tqdm(samples, desc=f"eval {name}", disable=not progress, leave=False)):
+        if torch.cuda.is_available():
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        flow, std = pred.predict_spread(s) if with_spread else (pred.predict(s), None)
+        if torch.cuda.is_available():
+            torch.cuda.synchronize()
+        times.append((time.perf_counter() - t0) * 1000.0)
+        ok = np.asarray(s["flow_valid"], bool)
+        if not ok.any():
+            continue
+        m = scene_flow_metrics(flow[ok], s["flow"][ok])
+        m.update(sequence=s["sequence"], k=int(s["k"]))
+        per.append(m)
+        point_errors.append(np.linalg.norm(flow[ok] - s["flow"][ok], axis=1) * 1000.0)
+        if with_spread:
+            radii.append(spread_radius(std[ok]))
+            truths.append(np.asarray(s["flow"], np.float64)[ok])
+        for sub, mask in (masks[i] if masks is not None else {}).items():
+            subsets.setdefault(sub, []).append((flow[ok & mask], s["flow"][ok & mask]))
+    agg = aggregate(per, times, dev)
+    e = np.concatenate(point_errors)
+    agg.update(
+        point_epe_p95_mm=float(np.percentile(e, 95)),
+        point_epe_p99_mm=float(np.percentile(e, 99)),
+        pairs_subsampled=subsampled,
+        max_points=MAX_EVAL_POINTS,
+    )
+    if masks is not None:
+        agg["gt_confidence"] = pooled_subset_metrics(subsets, sum(len(x) for x in point_errors))
+    if with_spread:
+        agg["uncertainty"] = uncertainty_summary(
+            e / 1000.0, np.concatenate(radii), np.concatenate(truths), getattr(pred, "spread_scale", 1.0)
+        )
+    return {"per_sample": per, "aggregate": agg}
+
+
+def write_report(results: dict, out_dir, title: str = "") -> tuple[Path, Path]:
+    """metrics.json (every number) and table.md (Table II layout)."""
+    out_dir = Path(out_dir)
+    mpath = atomic_write(out_dir / "metrics.json", {"torch": torch.__version__, "methods": results})
+    tpath = atomic_write(out_dir / "table.md", table_ii({k: v["aggregate"] for k, v in results.items()}, title) + "\n")
+    return mpath, tpath
