@@ -454,28 +454,6 @@ def test_an_index_that_does_not_describe_its_files(own_shards, run_dir, tmp_path
         one_line_error(CliRunner().invoke(runner, args), bad, needle, "re-run 'mmflow prepare'")
 
 
-@pytest.mark.parametrize(
-    "cfg,needle",
-    [
-        ({"epochs": "two"}, "epochs"),
-        ({"model": 5}, "model"),
-        ({"batch_size": 0}, "batch_size"),
-        ({"lr": -1}, "lr"),
-        ({"model": {"heads": 3}}, "heads"),
-        ({"name": "tiny", "val_split": "nosuch"}, "val_split = 'nosuch': "),
-    ],
-)
-def test_bad_config_values(shard_dir, tmp_path, cfg, needle):
-    """Each before the first epoch (a val_split without pairs used to be found after one)."""
-    f = tmp_path / "c.json"
-    f.write_text(json.dumps(cfg))
-    out = tmp_path / "r"
-    one_line_error(
-        CliRunner().invoke(dm, ["train", "--shards", str(shard_dir), "--config", str(f), "--out", str(out)]), needle
-    )
-    assert not (out / "metrics.jsonl").exists()
-
-
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
 def test_cuda_on_a_machine_without_it(shard_dir, tmp_path):
     one_line_error(

@@ -12,7 +12,7 @@ from diff_model.config import CONFIGS, RunOptions, load_config
 from diff_model.data.batch import PairBatch, collate_pairs
 from diff_model.data.pairs import FixedSizePairs, open_split
 from diff_model.evaluation.metrics import aggregate, scene_flow_metrics
-from diff_model.flow_matching import StartSpec, flow_matching_loss
+from diff_model.flow_matching import StartSpec, flow_matching_loss, rectified_path, start_state
 from diff_model.model import kan
 from diff_model.model.encoder import neighbour_kan_max
 from diff_model.model.kernels import build_name
@@ -142,10 +142,14 @@ def test_static_and_mlp_variants_differ_where_they_should(shard_dir):
         net.cost.register_forward_hook(lambda mod, args, out: seen.append(args[4].clone()))
         flow_matching_loss(net, batch, StartSpec.of(cfg), conditioning == "dynamic", torch.Generator().manual_seed(1))
         calls.append(seen[0])
-    s0 = cfg.alpha * batch.prior_radial
-    # static: the cost volume saw S_0 (up to the start noise); dynamic: S_t, nearer the ground truth
-    assert (calls[0] - s0).abs().max() < 5 * TINY.sigma
-    assert not torch.allclose(calls[0], calls[1])
+    # the loss's own draws, repeated: S_0 from the start spec, then t per pair; S_t on the rectified path
+    g = torch.Generator().manual_seed(1)
+    s0 = start_state(StartSpec.of(cfg), batch.prior_doppler, batch.prior_radial, g, xyz=batch.pc1)
+    t = torch.rand(batch.size, generator=g)
+    s_t = rectified_path(s0, batch.flow, t).s_t
+    assert torch.allclose(calls[0], s0, atol=1e-7)  # static: the cost volume saw S_0 itself
+    assert torch.allclose(calls[1], s_t, atol=1e-7)  # dynamic: S_t
+    assert (calls[1] - calls[0]).abs().max() > 1e-4
 
 
 def test_metrics_hand_computed():

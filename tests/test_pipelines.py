@@ -132,10 +132,7 @@ def test_benchmark_tiny(tmp_path):
     r = CliRunner().invoke(render_main, [str(pub / "results.json")])
     assert r.exit_code == 0, r.output
     assert (pub / "report.md").read_text() == text
-    m = res["methods"]
-    assert f"DiFF / Doppler prior on EPE3D: **{m['DiFF']['epe3d_mm'] / m['doppler']['epe3d_mm']:.2f}**" in text
-    said = "beats" if m["flot"]["epe3d_mm"] < m["zero"]["epe3d_mm"] else "**loses to**"
-    assert f"as DiFF, {said} zero flow ({m['flot']['epe3d_mm']:.2f} against {m['zero']['epe3d_mm']:.2f} mm)" in text
+    assert "DiFF / Doppler prior on EPE3D: **" in text and "zero flow (" in text  # their words: the test below
     for row in (
         "DiFF w/o Doppler prior",
         "DiFF with MLP",
@@ -261,6 +258,33 @@ def test_bench_speed_quick_runs(tmp_path):
         "mmflow view page",
     ):
         assert needle in whats or needle in " ".join(str(x.get("against")) for x in rows)
-    assert all(r["ratio"] > 0 for r in rows if r.get("ratio") is not None)
+    for r in (r for r in rows if r.get("ratio") is not None):
+        assert np.isfinite(r["ratio"]) and r["ratio"] > 0, r
+        if "ratio_spread" in r:  # the median of the per-repeat ratios lies between their quartiles
+            q25, q75 = r["ratio_spread"]
+            assert q25 <= r["ratio"] <= q75, r
+        if str(r.get("against", "")).startswith("target "):  # a rate against its target
+            assert r["ratio"] == pytest.approx(r["pairs_per_s"] / float(r["against"].split()[1])), r
     size = next(r for r in rows if "view page" in r["what"] and "file size" in r["what"])
     assert 0 < size["size_mb"] < 25
+
+
+def test_the_report_sentences_say_what_given_numbers_say():
+    """The ratio and the FLOT verdict from numbers written here, not recomputed the way
+    the renderer computes them (which would pass whatever it does)."""
+    from pipelines.benchmark import flot_sentence
+    from pipelines.report_blocks import against_prior
+
+    aggregates = {
+        "DiFF": {"epe3d_mm": 6.0, "acc3d_strict": 90.0},
+        "doppler": {"epe3d_mm": 8.0, "acc3d_strict": 95.0},
+        "zero": {"epe3d_mm": 10.0},
+        "flot": {"epe3d_mm": 12.0},
+    }
+    assert against_prior(aggregates) == (
+        "DiFF / Doppler prior on EPE3D: **0.75** (6.00 against 8.00 mm). DiFF's Acc3D Strict, 90.00 %, is "
+        "**below** the prior's (95.00 %)."
+    )
+    assert "DiFF, **loses to** zero flow (12.00 against 10.00 mm)" in flot_sentence(aggregates, 1.0)[0]
+    aggregates["flot"]["epe3d_mm"] = 9.5
+    assert "DiFF, beats zero flow (9.50 against 10.00 mm)" in flot_sentence(aggregates, 1.0)[0]

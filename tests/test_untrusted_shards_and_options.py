@@ -101,33 +101,6 @@ def test_the_index_and_the_files_must_agree(own_shards, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "cfg,needle",
-    [
-        ({"name": "papr"}, "not a named config"),
-        ({"n_points": 200000}, "at most"),
-        ({"seed": -1}, "seed"),
-        ({"seed": 10**23}, "seed"),
-        ({"name": "tiny", "n_points": 2, "model": {"k_encoder": 6}}, "model.k_encoder = 6: more neighbours than"),
-        ({"name": "tiny", "noisy_prior_flip_prob": 5}, "noisy_prior_flip_prob = 5: a probability"),
-        ({"name": "tiny", "model": {"time_dim": 3}}, "model.time_dim = 3: must be even"),
-        ({"name": "tiny", "val_split": "test", "stop_when_flat": 2}, "val_split = 'test': the test split"),
-        ({"name": "tiny", "sigma": 1e308}, "config field sigma = 1e+308: must be at most 10.0"),
-        ({"name": "tiny", "weight_decay": 1e308}, "config field weight_decay = 1e+308: must be at most 1.0"),
-        ({"name": "tiny", "model": {"flow_scale_m": 1e308}}, "model.flow_scale_m = 1e+308: must be at most"),
-        ({"name": "tiny", "model": {"width": 1048576}}, "model.width = 1048576: must be at most 4096"),
-    ],
-)
-def test_configs_that_would_mislead_or_never_finish(shard_dir, tmp_path, cfg, needle):
-    f = tmp_path / "c.json"
-    f.write_text(json.dumps(cfg))
-    one_line_error(
-        CliRunner().invoke(dm, ["train", "--shards", str(shard_dir), "--config", str(f), "--out", str(tmp_path / "r")]),
-        needle,
-    )
-
-
-@pytest.mark.slow
 def test_a_huge_learning_rate_is_named_before_training(shard_dir, tmp_path):
     f = tmp_path / "c.json"
     f.write_text(json.dumps({"name": "tiny", "lr": 1e300, "max_train_samples": 8}))

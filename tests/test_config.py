@@ -1,0 +1,45 @@
+"""diff_model.config: every config value is checked by its meaning before training starts,
+and a bad one is one line naming the field."""
+
+import json
+
+import pytest
+from click.testing import CliRunner
+
+from diff_model.cli import main as dm
+from tests.test_faults import one_line_error
+
+
+@pytest.mark.parametrize(
+    "cfg,needle",
+    [
+        ({"epochs": "two"}, "epochs"),
+        ({"model": 5}, "model"),
+        ({"batch_size": 0}, "batch_size"),
+        ({"lr": -1}, "lr"),
+        ({"model": {"heads": 3}}, "heads"),
+        ({"name": "tiny", "val_split": "nosuch"}, "val_split = 'nosuch': "),
+        ({"name": "papr"}, "not a named config"),
+        ({"n_points": 200000}, "at most"),
+        ({"seed": -1}, "seed"),
+        ({"seed": 10**23}, "seed"),
+        ({"name": "tiny", "n_points": 2, "model": {"k_encoder": 6}}, "model.k_encoder = 6: more neighbours than"),
+        ({"name": "tiny", "noisy_prior_flip_prob": 5}, "noisy_prior_flip_prob = 5: a probability"),
+        ({"name": "tiny", "model": {"time_dim": 3}}, "model.time_dim = 3: must be even"),
+        ({"name": "tiny", "val_split": "test", "stop_when_flat": 2}, "val_split = 'test': the test split"),
+        ({"name": "tiny", "sigma": 1e308}, "config field sigma = 1e+308: must be at most 10.0"),
+        ({"name": "tiny", "weight_decay": 1e308}, "config field weight_decay = 1e+308: must be at most 1.0"),
+        ({"name": "tiny", "model": {"flow_scale_m": 1e308}}, "model.flow_scale_m = 1e+308: must be at most"),
+        ({"name": "tiny", "model": {"width": 1048576}}, "model.width = 1048576: must be at most 4096"),
+    ],
+)
+def test_a_bad_config_value_is_one_line_before_the_first_epoch(shard_dir, tmp_path, cfg, needle):
+    """Types, ranges, values that contradict each other, and ones that would mislead (the
+    test split as the validation split) or never finish (a width of a million)."""
+    f = tmp_path / "c.json"
+    f.write_text(json.dumps(cfg))
+    out = tmp_path / "r"
+    one_line_error(
+        CliRunner().invoke(dm, ["train", "--shards", str(shard_dir), "--config", str(f), "--out", str(out)]), needle
+    )
+    assert not (out / "metrics.jsonl").exists()
