@@ -241,9 +241,9 @@ def _decomposition_tables(cat: dict) -> dict:
     res["best_flow"] = best
     if "bound_mm" in cat:
         res["confidence"] = bound_check(cat)
-    res["goals"] = {
-        "median_at_most_1.5x_offset": flows[best]["median"] <= MEDIAN_GOAL_TIMES_OFFSET * offset_median,
-        "p95_30pct_below_7.75mm": flows[best]["p95"] <= (1 - P95_GOAL_CUT) * P95_BEFORE_MM,
+    res["goals"] = {  # the thresholds are the constants above, not part of the keys
+        "median_goal_met": flows[best]["median"] <= MEDIAN_GOAL_TIMES_OFFSET * offset_median,
+        "p95_goal_met": flows[best]["p95"] <= (1 - P95_GOAL_CUT) * P95_BEFORE_MM,
     }
     return res
 

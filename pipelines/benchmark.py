@@ -643,9 +643,9 @@ def decomposition_rows(dec: dict) -> list[str]:
     md += [
         "",
         f"Best: **{d['best_flow']}**. Goal: median at most {MEDIAN_GOAL_TIMES_OFFSET}x the offset term's "
-        f"({goal_med:.2f} mm): **{'met' if g['median_at_most_1.5x_offset'] else 'not met'}** "
+        f"({goal_med:.2f} mm): **{'met' if g['median_goal_met'] else 'not met'}** "
         f"({a['flow_' + d['best_flow']]['median']:.2f}). Goal: p95 at most {goal_p95:.2f} mm (30 % below "
-        f"{P95_BEFORE_MM} mm): **{'met' if g['p95_30pct_below_7.75mm'] else 'not met'}** "
+        f"{P95_BEFORE_MM} mm): **{'met' if g['p95_goal_met'] else 'not met'}** "
         f"({a['flow_' + d['best_flow']]['p95']:.2f}).",
         "",
         "| distance to nearest joint | returns | rigid median | mesh median | blend median | (c) offset median |",

@@ -224,7 +224,7 @@ def train_fit(run: Path, shards: Path) -> dict:
         progress=False,
         max_samples=VAL_PAIRS,
         warmup=0,
-        spread=True,
+        evenly_spaced=True,
     )
     model_epe, prior_epe = (res[k]["aggregate"]["epe3d_mm"] for k in ("model", "doppler"))
     return {

@@ -42,7 +42,7 @@ def window_curve(shards: Path, split: str = "val", parts: int = 20, max_samples:
             split,
             progress=False,
             max_samples=max_samples,
-            spread=True,
+            evenly_spaced=True,
             warmup=0,
         )
         prior = res["doppler"]["aggregate"]["epe3d_mm"]

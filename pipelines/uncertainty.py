@@ -36,13 +36,13 @@ def spread_study(model, cfg, shards: Path, samples=SPREAD_SAMPLES, pairs: int = 
         "val",
         progress=False,
         max_samples=pairs,
-        spread=True,
+        evenly_spaced=True,
         warmup=0,
     )
     scale = val["val"]["aggregate"]["uncertainty"]["median_calibration_factor"]
     preds = {f"K={k}": predictor_for(model, cfg, "doppler", samples=k) for k in samples}
     preds["calibrated"] = predictor_for(model, cfg, "doppler", samples=k_max, spread_scale=scale or 1.0)
-    res = evaluate(preds, shards, "test", progress=False, max_samples=pairs, spread=True, warmup=1)
+    res = evaluate(preds, shards, "test", progress=False, max_samples=pairs, evenly_spaced=True, warmup=1)
     rows = {
         name: {key: r["aggregate"].get(key) for key in ("epe3d_mm", "acc3d_strict", "time_ms", "uncertainty")}
         for name, r in res.items()

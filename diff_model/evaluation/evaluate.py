@@ -33,16 +33,16 @@ def evaluate(
     progress: bool = True,
     max_samples: int | None = None,
     warmup: int = 2,
-    spread: bool = False,
+    evenly_spaced: bool = False,
     gt_confidence: bool = False,
 ) -> dict:
     """Per-sample metrics and timings of each predictor on ``split``; the aggregate of each,
     with the 95th and 99th percentiles of the per-point error. The first ``warmup``
     samples are predicted once untimed. ``max_samples`` takes the first samples, or with
-    ``spread`` samples evenly spaced over the split. ``gt_confidence``: the aggregate also
+    ``evenly_spaced`` samples evenly spaced over the split. ``gt_confidence``: the aggregate also
     holds the metrics on the subsets of ``metrics.confidence_masks``, pooled over returns."""
 
-    samples, subsampled = eval_samples(predictors, shards, split, max_samples, spread)
+    samples, subsampled = eval_samples(predictors, shards, split, max_samples, evenly_spaced)
     masks = [confidence_masks(s) for s in samples] if gt_confidence else None
     if masks is not None and any(m is None for m in masks):
         raise UserError(
@@ -55,7 +55,9 @@ def evaluate(
     }
 
 
-def eval_samples(predictors: dict, shards, split: str, max_samples: int | None, spread: bool) -> tuple[list, int]:
+def eval_samples(
+    predictors: dict, shards, split: str, max_samples: int | None, evenly_spaced: bool
+) -> tuple[list, int]:
     """The samples ``evaluate`` scores (each cloud cut to MAX_EVAL_POINTS, with the
     windows the predictors read), and how many pairs were cut."""
     offsets = sorted(set().union(*(getattr(p, "window_offsets", ()) for p in predictors.values())))
@@ -64,7 +66,7 @@ def eval_samples(predictors: dict, shards, split: str, max_samples: int | None, 
         if getattr(pred, "prior", None):
             require_prior(ds, pred.prior)
     n = len(ds) if max_samples is None else min(len(ds), max_samples)
-    picks = np.linspace(0, len(ds) - 1, n).round().astype(int) if spread and n < len(ds) else range(n)
+    picks = np.linspace(0, len(ds) - 1, n).round().astype(int) if evenly_spaced and n < len(ds) else range(n)
     samples, subsampled = [], 0
     for i in picks:
         s, cut = subsample_cloud(ds[int(i)])

@@ -463,7 +463,9 @@ def validate_epoch(model, cfg: TrainConfig, shards, dev: torch.device) -> dict:
     preds = {"model": predictor_for(model, cfg, cfg.eval_prior, cfg.steps, dev)}
     if open_split(shards, cfg.val_split).has_doppler:
         preds["doppler"] = DopplerPrior()
-    res = evaluate(preds, shards, cfg.val_split, progress=False, max_samples=cfg.val_max_samples, warmup=0, spread=True)
+    res = evaluate(
+        preds, shards, cfg.val_split, progress=False, max_samples=cfg.val_max_samples, warmup=0, evenly_spaced=True
+    )
     model.train()
     out = {}
     for name, prefix in (("model", "val"), ("doppler", "val_doppler")):
