@@ -46,7 +46,7 @@ def schema_tables() -> str:
 def benchmark_report(figures: dict) -> str:
     """The committed benchmark's report, rendered now from its results.json by its own
     renderer into a scratch folder; its figures are handed to the site through ``figures``."""
-    from pipelines.benchmark import render_from_results
+    from pipelines.benchmark.render import render_from_results
 
     res = json.loads((RESULTS / "results.json").read_text())
     scratch = Path(tempfile.mkdtemp(prefix="mmflow-docs-"))

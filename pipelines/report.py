@@ -17,7 +17,7 @@ import click
 
 from mmflow_data.errors import GuardedCommand, UserError
 
-from .benchmark import render_from_results
+from .benchmark.render import render_from_results
 from .demo import render_demo_report
 from .mmbody import render_mmbody_report
 from .study import StudyData

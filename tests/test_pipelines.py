@@ -9,7 +9,8 @@ from click.testing import CliRunner
 
 from mmflow_data.shards import ShardDataset
 from pipelines.bench_speed import main as bench_speed
-from pipelines.benchmark import BenchmarkPlan, main, render_from_results, run_benchmark
+from pipelines.benchmark.render import render_from_results
+from pipelines.benchmark.run import BenchmarkPlan, main, run_benchmark
 from pipelines.demo import DemoPlan, run_demo
 from pipelines.mmbody import MmBodyPlan, run_mmbody
 from pipelines.report import main as render_main
@@ -272,7 +273,7 @@ def test_bench_speed_quick_runs(tmp_path):
 def test_the_report_sentences_say_what_given_numbers_say():
     """The ratio and the FLOT verdict from numbers written here, not recomputed the way
     the renderer computes them (which would pass whatever it does)."""
-    from pipelines.benchmark import flot_sentence
+    from pipelines.benchmark.render import flot_sentence
     from pipelines.report_blocks import against_prior
 
     aggregates = {

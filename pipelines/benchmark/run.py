@@ -20,7 +20,7 @@ from pathlib import Path
 
 import click
 
-from diff_model.config import CAUSAL_WINDOW, CENTRED_WINDOW, RunOptions, from_dict, load_config, temporal_fields
+from diff_model.config import CAUSAL_WINDOW, CENTRED_WINDOW, RunOptions, load_config, temporal_fields
 from diff_model.evaluation.intervals import (
     curve_intervals,
     method_intervals,
@@ -28,44 +28,28 @@ from diff_model.evaluation.intervals import (
     per_pair_columns,
     per_subject_table,
 )
-from diff_model.evaluation.metrics import confidence_table, segmentation_accuracy, table_ii
+from diff_model.evaluation.metrics import segmentation_accuracy
 from diff_model.training.stop_options import stop_rule_options
 from mmflow_data.errors import GuardedCommand, UserError
 from mmflow_data.files import atomic_write, real, refuse_overlap
 from mmflow_data.milliflow import import_milliflow
 from mmflow_data.prepare import PrepareConfig, prepare
-from mmflow_data.stats import (
-    MEDIAN_GOAL_TIMES_OFFSET,
-    P95_BEFORE_MM,
-    P95_GOAL_CUT,
-    fidelity_decomposition,
-    groundtruth_fidelity,
-)
+from mmflow_data.stats import fidelity_decomposition, groundtruth_fidelity
 from mmflow_data.synth import SynthConfig, synthesize
 from mmflow_data.synth.milliflow_fixture import write_fixture
 from mmflow_data.synth.write import scene_splits
 
-from .report_blocks import (
-    against_prior,
-    against_spread,
-    cumulative_epe_plot,
-    curve_rows,
-    flat_window_words,
-    interval_rows,
-    log_axes,
-    machine_info,
-    output_scale,
-    per_subject_rows,
-    pyplot,
-    results_from_columns,
-    save_figure,
-    scale_words,
-    steps_plot,
-    verdict,
-    write_json,
+#: name -> (config overrides, test-time prior). DiFF variants share the base config.
+from pipelines.benchmark.render import (
+    ABLATION_ROWS,
+    LOG_VAL_SAMPLES,
+    SEED_RUN,
+    render_from_results,
+    write_benchmark_report,
 )
-from .track_windows import window_curve, window_rows
-from .uncertainty import reliability_plot, spread_rows, spread_study
+from pipelines.report_blocks import machine_info, output_scale
+from pipelines.track_windows import window_curve
+from pipelines.uncertainty import spread_study
 
 #: name -> (config overrides, test-time prior). DiFF variants share the base config.
 VARIANTS = {
@@ -82,16 +66,22 @@ VARIANTS = {
     "DiFF-T causal": (temporal_fields(CAUSAL_WINDOW), "doppler"),
     "DiFF-T centred": (temporal_fields(CENTRED_WINDOW), "doppler"),
 }
-#: Name prefix of the full model's extra-seed runs (reported for the spread, not in Table II).
-SEED_RUN = "DiFF seed "
+
+
 #: The default data: 4096 training pairs, as 128 subjects x 33 frames, since the temporal
 #: models' windows (up to 10 frames) need sequences several windows long (the previous
 #: 512 x 9 held no centred window whole); the study's scaling runs found DiFF's gain over
 #: its prior to grow with the pairs, whether from subjects or frames. 464 test pairs of
 #: 16 subjects, the same subjects as before.
 BENCH_TRAIN_SUBJECTS, BENCH_TRAIN_FRAMES = 128, 33
+
+
 BENCH_TEST_SUBJECTS, BENCH_TEST_FRAMES = 16, 30
+
+
 BENCH_EPOCHS = 12
+
+
 #: Epochs in a row that must lower a run's validation EPE3D beyond its interval for it to
 #: go on (``TrainConfig.stop_when_flat``); 0: every run trains the BENCH_EPOCHS of its
 #: cosine schedule and its learning curve says from which epoch on the rest did not pay.
@@ -102,20 +92,16 @@ BENCH_EPOCHS = 12
 #: the mean of 5-6 against 3-4: stopped after 6). The 12-epoch curves of diff12 and of
 #: the temporal benchmark's DiFF flattened from epoch 6-7 on.
 BENCH_STOP_WHEN_FLAT = 0
+
+
 #: Epochs averaged on each side of that comparison when it is on (``TrainConfig.flat_window``):
 #: one epoch against one reads the noise above as a flat curve.
 BENCH_FLAT_WINDOW = 2
+
+
 #: Validation subjects (unseen, under test/lab2/, as many as test subjects): the learning
 #: curves and the training length are measured on them, never on the test subjects.
 VAL_SCENE = "lab2"
-#: Validation pairs scored after every epoch (evenly spaced over the validation subjects).
-LOG_VAL_SAMPLES = 160
-ABLATION_ROWS = {
-    "DiFF": "DiFF (full model)",
-    "DiFF w/o Doppler prior": "w/o Doppler prior",
-    "DiFF with MLP": "Using MLP",
-    "DiFF static conditioning": "Static conditioning",
-}
 
 
 def _milliflow_section(out: Path, shards: Path, epochs: int | None, seed: int, progress: bool) -> dict:
@@ -387,21 +373,6 @@ def paired_scores(per_sample: dict[str, list[dict]]) -> dict:
     }
 
 
-def render_from_results(
-    out: Path, publish: Path | None = None, command: str | None = None, results: dict | None = None
-) -> Path:
-    """report.md and its plots again from ``out/results.json`` (or its content
-    ``results``) alone (its per-pair columns give back every method's per-sample rows):
-    nothing is trained, predicted or scored."""
-
-    res = results if results is not None else json.loads((Path(out) / "results.json").read_text())
-    results = results_from_columns(res)
-    oracle_name = res.get("oracle_name") or next(n for n in results if "oracle" in n)
-    # the base config every variant overrides (a run from before it was stored: the full model's own)
-    base = from_dict(res.get("base_config") or res["configs"]["DiFF"])
-    return write_benchmark_report(Path(out), command or res["command"], base, results, oracle_name, res, publish)
-
-
 def write_split(out: Path, scfg) -> Path:
     """The split file of the benchmark's root: train subjects train, test/lab1 test, the
     VAL_SCENE subjects val."""
@@ -558,461 +529,6 @@ def steps_sweep(model, cfg, shards: Path, sweep_steps, sweep_samples: int) -> di
         )
         sweep[str(steps)] = {k: r["DiFF"]["aggregate"][k] for k in ("epe3d_mm", "time_ms", "samples")}
     return sweep
-
-
-def _fidelity_rows(fidelity: dict) -> list[str]:
-    rows = ["| solver | mean (mm) | median (mm) | p95 (mm) | worst part (mean mm) |", "|---|---|---|---|---|"]
-    for solver, d in fidelity["solvers"].items():
-        a = d["all"]
-        worst = max(((v["mean"], k) for k, v in d.items() if k != "all"))
-        rows.append(
-            f"| {solver} | {a['mean']:.2f} | {a['median']:.2f} | {a['p95']:.2f} | {worst[1]} ({worst[0]:.1f}) |"
-        )
-    return rows
-
-
-def tail_rows(rows: dict) -> list[str]:
-    """The per-point error tail of each method: p95 and p99 (mm) beside EPE3D and Strict."""
-    md = [
-        "Per-point error tail (all test points pooled):",
-        "",
-        "| Model | EPE3D (mm) | Acc3D Strict (%) | p95 (mm) | p99 (mm) |",
-        "|---|---|---|---|---|",
-    ]
-    md += [
-        f"| {k} | {v['epe3d_mm']:.2f} | {v['acc3d_strict']:.2f} | {v.get('point_epe_p95_mm', float('nan')):.2f} | "
-        f"{v.get('point_epe_p99_mm', float('nan')):.2f} |"
-        for k, v in rows.items()
-    ]
-    return md
-
-
-def learning_curves_plot(curves: dict, out_png: Path) -> Path:
-    """Validation EPE3D after every epoch of each trained method, and the Doppler prior's."""
-
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(6.5, 4.2))
-    for name, log in curves.items():
-        ax.plot([e["epoch"] for e in log], [e["val_epe3d_mm"] for e in log], "o-", label=name, lw=1.5)
-    prior = next((log for log in curves.values() if log and log[-1].get("val_doppler_epe3d_mm")), None)
-    if prior:
-        ax.axhline(prior[-1]["val_doppler_epe3d_mm"], color="k", ls=":", label="Doppler prior alone")
-    log_axes(ax, "epoch", "validation EPE3D (mm)", log="y")
-    return save_figure(fig, out_png, 100)
-
-
-def _stat(v: dict) -> str:
-    return f"{v['mean']:.2f} / {v['median']:.2f} / {v['p95']:.2f}" if v.get("n") else "–"
-
-
-def decomposition_rows(dec: dict) -> list[str]:
-    """The fidelity decomposition as Markdown: causes per solver, the three flow rules
-    with the goals, the error against distance to the nearest joint, the worst parts."""
-
-    md = [
-        "Each return's error splits exactly into (a) *label*: the wrong part's motion, (b) *skin*: the rigid "
-        "part transform applied to the true surface point against that point's true motion, (c) *offset*: "
-        "(R - I) e, moving the quantised return's offset e from the surface rigidly. Mean / median / p95, mm:",
-        "",
-        "| solver | wrong labels | (a) label | (b) skin | (c) offset | total (rigid flow) |",
-        "|---|---|---|---|---|---|",
-    ]
-    for solver, d in dec["solvers"].items():
-        a = d["all"]
-        md.append(
-            f"| {solver} | {d['label_wrong_share'] * 100:.1f} % | {_stat(a['term_label'])} | "
-            f"{_stat(a['term_skin'])} | {_stat(a['term_offset'])} | {_stat(a['term_total'])} |"
-        )
-    d = dec["solvers"]["kinematic"]
-    a = d["all"]
-    goal_med = MEDIAN_GOAL_TIMES_OFFSET * a["term_offset"]["median"]
-    goal_p95 = (1 - P95_GOAL_CUT) * P95_BEFORE_MM
-    md += [
-        "",
-        "Flow rules against the truth (kinematic transforms; `prepare --flow rigid|mesh|blend`), mean / median / "
-        "p95, mm:",
-        "",
-        "| flow | error |",
-        "|---|---|",
-    ]
-    md += [
-        f"| {rule}{' (default, the paper)' if rule == 'rigid' else ''} | {_stat(a['flow_' + rule])} |"
-        for rule in ("rigid", "mesh", "blend")
-    ]
-    g = d["goals"]
-    md += [
-        "",
-        f"Best: **{d['best_flow']}**. Goal: median at most {MEDIAN_GOAL_TIMES_OFFSET}x the offset term's "
-        f"({goal_med:.2f} mm): **{'met' if g['median_goal_met'] else 'not met'}** "
-        f"({a['flow_' + d['best_flow']]['median']:.2f}). Goal: p95 at most {goal_p95:.2f} mm (30 % below "
-        f"{P95_BEFORE_MM} mm): **{'met' if g['p95_goal_met'] else 'not met'}** "
-        f"({a['flow_' + d['best_flow']]['p95']:.2f}).",
-        "",
-        "| distance to nearest joint | returns | rigid median | mesh median | blend median | (c) offset median |",
-        "|---|---|---|---|---|---|",
-    ]
-    for b, v in d["per_joint_distance"].items():
-        md.append(
-            f"| {b} | {v['term_total'].get('n', 0)} | {v['flow_rigid'].get('median', 0):.2f} | "
-            f"{v['flow_mesh'].get('median', 0):.2f} | {v['flow_blend'].get('median', 0):.2f} | "
-            f"{v['term_offset'].get('median', 0):.2f} |"
-        )
-    worst = sorted(d["per_part"].items(), key=lambda kv: -kv[1]["term_total"]["mean"])[:6]
-    md += [
-        "",
-        "| part (worst by mean) | (a) label | (b) skin | (c) offset | rigid | mesh |",
-        "|---|---|---|---|---|---|",
-    ]
-    md += [
-        f"| {p} | {_stat(v['term_label'])} | {_stat(v['term_skin'])} | {_stat(v['term_offset'])} | "
-        f"{_stat(v['flow_rigid'])} | {_stat(v['flow_mesh'])} |"
-        for p, v in worst
-    ]
-    return md
-
-
-def confidence_rows(dec: dict, aggregates: dict) -> list[str]:
-    """How far each return's ground truth can be trusted: the coverage of gt_error_bound_m
-    against the synthetic truth (kinematic solver, rigid rule), where the wrong labels lie
-    by label margin, and every method on the trusted and the mislabel-prone returns."""
-
-    c = dec["solvers"].get("kinematic", {}).get("confidence")
-    if not c:
-        return []
-    a, w = c["all"], c["wrong_labels"]
-    worst = sorted(c["per_part"].items(), key=lambda kv: kv[1]["coverage_pct"])[:4]
-    md = [
-        "### How far to trust each return's ground truth",
-        "",
-        "Each return carries `gt_error_bound_m`, a bound on its annotation error (offset (R - I)e bounded by the "
-        "radar cell at its range, plus the part's largest mesh residual, plus the rival part's motion where the "
-        "label margin is under 2 cm; `mmflow_data/confidence.py`), and `label_margin_m`. Against the synthetic "
-        f"truth over {dec['pairs']} pairs, the bound covers the true error at **{a['coverage_pct']:.1f} %** of "
-        f"{a['returns']} returns (goal: 95 %); its median is {a['median_bound_mm']:.2f} mm against a median error "
-        f"of {a['median_error_mm']:.2f} mm. Least covered parts: "
-        + ", ".join(f"{p} {v['coverage_pct']:.1f} %" for p, v in worst)
-        + ".",
-        "",
-        f"{w['share_pct']:.1f} % of the returns carry a wrong part label; the bound covers "
-        f"{w['coverage_pct']:.1f} % of them. By label margin:",
-        "",
-        "| margin below | wrong labels | all returns |",
-        "|---|---|---|",
-    ]
-    md += [
-        f"| {m} | {w['below_margin_pct'][m]:.1f} % | {w['all_below_margin_pct'][m]:.1f} % |"
-        for m in w["below_margin_pct"]
-    ]
-    table = confidence_table(aggregates)
-    if table:
-        md += [
-            "",
-            "Every method on the test pairs' returns by the ground truth's confidence (`diff-model eval "
-            "--gt-confidence`), EPE3D (mm) / Acc3D Strict (%) pooled over returns; the plain metrics above stay "
-            "the headline:",
-            "",
-            table,
-        ]
-    return md + [""]
-
-
-def flot_sentence(aggregates: dict, scale: float | dict | None) -> list[str]:
-    """Whether FLOT, trained under DiFF's protocol, beats zero flow, with its output scale."""
-    if "flot" not in aggregates:
-        return []
-    f, z = aggregates["flot"]["epe3d_mm"], aggregates["zero"]["epe3d_mm"]
-    said = "beats" if f < z else "**loses to**"
-    return [
-        f"FLOT, trained with the same data, epochs and schedule as DiFF, {said} zero flow ({f:.2f} against "
-        f"{z:.2f} mm); its mean |prediction| is {scale_words(scale)}x the ground truth's, and its learning curve is "
-        "below."
-    ]
-
-
-def ablation_judgement(d: float, spread: float, seeds: int, paired: dict | None) -> str:
-    """An ablation against the full model: beyond the seed spread, and (with ``paired``,
-    its difference to DiFF on the same test pairs) beyond the paired interval over test
-    subjects; 'worse' or 'better' only when both say so."""
-
-    if seeds < 2:
-        return f"{d:+.2f} mm (one seed of the full model: no spread to judge by)"
-    judged = against_spread(d, spread)
-    if paired is not None:
-        lo, hi = paired["ci95"]
-        sign = "worse" if lo > 0 else "better" if hi < 0 else "within"
-        interval = f", paired interval against the first seed's run [{lo:+.2f}, {hi:+.2f}] mm over test subjects"
-        judged = judged if judged == sign else "within"
-    else:
-        interval = ""
-    if judged == "within":
-        return (
-            f"**not** worse beyond the seed spread and the subjects' interval ({d:+.2f} mm against the seeds' "
-            f"mean, spread {spread:.2f}{interval})"
-        )
-    return (
-        f"{'worse' if judged == 'worse' else '**better**'} by {abs(d):.2f} mm than the seeds' mean, beyond the "
-        f"seed spread ({spread:.2f}){interval}"
-    )
-
-
-def ablation_rows(aggregates: dict, pairs: dict | None = None) -> list[str]:
-    """Table III with the full model's seed-to-seed spread (max - min of EPE3D over its
-    seeds) and, per ablation, whether it is worse than the full model's mean by more, and
-    by more than the paired interval of its difference over test subjects (``pairs``)."""
-    full = [aggregates["DiFF"]["epe3d_mm"]] + [v["epe3d_mm"] for k, v in aggregates.items() if k.startswith(SEED_RUN)]
-    mean, spread = float(sum(full) / len(full)), float(max(full) - min(full))
-    md = [
-        "| Configuration | EPE3D (mm) ↓ | against the full model |",
-        "|---|---|---|",
-        f"| DiFF (full model) | {aggregates['DiFF']['epe3d_mm']:.2f} | {len(full)} seed(s): "
-        + ", ".join(f"{e:.2f}" for e in full)
-        + f"; mean {mean:.2f}, spread {spread:.2f} |",
-    ]
-    for key, label in ABLATION_ROWS.items():
-        if key == "DiFF" or key not in aggregates:
-            continue
-        said = ablation_judgement(aggregates[key]["epe3d_mm"] - mean, spread, len(full), (pairs or {}).get(key))
-        md.append(f"| {label} | {aggregates[key]['epe3d_mm']:.2f} | {said} |")
-    return md
-
-
-def milliflow_rows(mf: dict) -> list[str]:
-    """The Table I section: DiFF on the milliFlow format."""
-
-    return [
-        "## Table I layout: milliFlow format",
-        "",
-        "The same synthetic pairs written in the milliFlow release format (at most 100 points per cloud, "
-        "intensity only, no Doppler), imported with `mmflow import-milliflow` and trained with the `milliflow` "
-        f"config ({mf['epochs']} epochs). The paper's Table I row uses the radial projection of the "
-        "ground truth at test time: an oracle, labelled so. The honest no-Doppler variant starts from noise.",
-        "",
-        table_ii(mf["methods"], "milliFlow format — rows marked oracle use the oracle radial prior"),
-        "",
-    ]
-
-
-#: The temporal model's targets: EPE3D as a ratio to the measured Doppler prior's, per
-#: protocol.
-TEMPORAL_TARGETS = {"causal": 0.65, "centred": 0.5}
-
-
-def temporal_rows(honest: dict, intervals: dict | None, segmentation: dict) -> list[str]:
-    """The temporal section: each protocol's temporal DiFF beside its track start with
-    predicted labels, the ratios to the prior with their intervals and targets, and the
-    segmentation head's accuracy."""
-    names = [n for n in honest if n.startswith(("DiFF-T", "part track"))]
-    if not names:
-        return []
-    prior = honest["doppler"]
-    md = [
-        "## Temporal DiFF",
-        "",
-        "The same test pairs as every row above. *Causal* sees frames up to K + 1 (online use); *centred* also "
-        "frames after K + 1 (offline annotation: its latency is in its name). The track rows are DiFF-T's start "
-        "state alone: the measured Doppler prior plus the tangential velocity of each point's part, fitted over "
-        "the window with the labels DiFF-T's segmentation head predicts.",
-        "",
-        "| Method | EPE3D (mm) | ÷ Doppler prior [95 % interval] | Acc3D Strict (%) | target ÷ prior |",
-        "|---|---|---|---|---|",
-    ]
-    for n in names:
-        m = honest[n]
-        ratio = m["epe3d_mm"] / prior["epe3d_mm"]
-        ci = ((intervals or {}).get("methods", {}).get(n, {}).get("ratio_to_prior") or {}).get("ci95")
-        kind = "centred" if "centred" in n else "causal"
-        target = TEMPORAL_TARGETS[kind] if n.startswith("DiFF-T") else None
-        md.append(
-            f"| {n} | {m['epe3d_mm']:.2f} | {ratio:.2f}"
-            + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else "")
-            + f" | {m['acc3d_strict']:.2f} (prior {prior['acc3d_strict']:.2f}) | "
-            + (f"≤ {target:.2f}: {'met' if ratio <= target else '**not met**'}" if target else "–")
-            + " |"
-        )
-    md.append("")
-    for n, seg in segmentation.items():
-        parts = sorted(seg["per_part"].items(), key=lambda kv: -kv[1]["points"])
-        md.append(
-            f"Segmentation head of {n}: {seg['accuracy']:.1f} % of {seg['points']} test points labelled with "
-            "their annotated part; recall per part (its test points): "
-            + ", ".join(f"{k} {v['recall']:.0f} % ({v['points']})" for k, v in parts)
-            + "."
-        )
-    return md + [""]
-
-
-def two_frame_verdict(honest: dict) -> str:
-    """The two-frame DiFF against the baselines that see the same two frames; the
-    temporal rows, which see more, are compared in their own section."""
-
-    two_frame = {k: v for k, v in honest.items() if not k.startswith("part track")}
-    temporal = len(two_frame) < len(honest) or any(k.startswith("DiFF-T") for k in honest)
-    return verdict(two_frame) + (
-        " (Among the methods that see two frames; the temporal rows, which see more, "
-        "are compared in the temporal section.)"
-        if temporal
-        else ""
-    )
-
-
-def write_benchmark_report(
-    out: Path, command: str, base, results: dict, oracle_name: str, res: dict, publish: Path | None
-) -> Path:
-    """report.md, the plots and results.json (with the aggregates), copied to ``publish``."""
-    aggregates = {k: v["aggregate"] for k, v in results.items()}
-    honest = {k: v for k, v in aggregates.items() if "oracle" not in k and not k.startswith(SEED_RUN)}
-    figures = {
-        "cum": cumulative_epe_plot(
-            {k: v for k, v in results.items() if k in honest},
-            out / "cumulative_epe.png",
-            "Cumulative per-sample EPE3D, synthetic test subjects",
-        ),
-        "sw": steps_plot(res["ode_steps"], out / "ode_steps.png"),
-        "lc": learning_curves_plot(res["learning_curves"], out / "learning_curves.png"),
-        "rel": reliability_plot(res["spread"], out / "reliability.png") if res.get("spread") else None,
-    }
-    write_json(out / "results.json", {**res, "methods": aggregates})
-    intervals = res.get("intervals")
-    md = [
-        *_header_rows(command, base, res),
-        "## Table II layout",
-        "",
-        table_ii(honest),
-        "",
-        two_frame_verdict(honest),
-        against_prior(honest, intervals=intervals),
-        *flot_sentence(honest, res.get("flot_output_scale")),
-        "",
-        *(interval_rows(intervals, honest) + [""] if intervals else []),
-        *tail_rows(honest),
-        "",
-        *_per_subject_section(res, honest),
-        *temporal_rows(honest, intervals, res.get("segmentation") or {}),
-        *(window_rows(res["track_windows"]) if res.get("track_windows") else []),
-        "With the ground truth at test time (oracles, for reference only): DiFF from the ground-truth radial prior, "
-        "and the part track on the annotation's own part labels:",
-        "",
-        table_ii({k: v for k, v in aggregates.items() if "oracle" in k}),
-        "",
-        "## Table III layout (ablations)",
-        "",
-        *ablation_rows(aggregates, res.get("ablation_pairs")),
-        "",
-        "## Cumulative EPE3D",
-        "",
-        f"![cumulative EPE3D]({figures['cum'].name})",
-        "",
-        *_training_rows(res, figures),
-        *_groundtruth_rows(res, aggregates),
-        *(milliflow_rows(res["milliflow"]) if res["milliflow"] else []),
-    ]
-    report = atomic_write(out / "report.md", "\n".join(md) + "\n")
-    click.echo("\n".join(md[7:12]))
-    if publish:
-        Path(publish).mkdir(parents=True, exist_ok=True)
-        for f in (report, *[f for f in figures.values() if f], out / "results.json"):
-            shutil.copy2(f, Path(publish) / f.name)
-    return report
-
-
-def _per_subject_section(res: dict, honest: dict) -> list[str]:
-    """Each test subject's prior error and every method's ratio to it (if kept)."""
-    if not res.get("per_subject"):
-        return []
-    return [
-        "## Per test subject",
-        "",
-        "Which people drive the means: each subject's prior error, its prior ÷ zero flow (low: the subject moves "
-        "along the line of sight, which Doppler sees), and each method's ratio to the prior on that subject's "
-        "pairs.",
-        "",
-        *per_subject_rows(res["per_subject"], honest),
-        "",
-    ]
-
-
-def _header_rows(command: str, base, res: dict) -> list[str]:
-    """How the benchmark was made, what changed since the last one, and its data."""
-    info, data = res["machine"], res["dataset"]
-    return [
-        "# Benchmark: DiFF and baselines on synthetic mmBody",
-        "",
-        f"Made by `{command}` in {res['seconds_total'] / 60:.0f} min over {res['invocations']} invocation(s) of this "
-        f"resumable run on {info['device']} ({info['processor']}, "
-        f"torch {info['torch']}, commit {info['git_commit']}). Times are measured on this CPU, not claims about GPUs.",
-        "",
-        *([res["changes_note"], ""] if res.get("changes_note") else []),
-        f"Data: {data['train_subjects']} train subjects with {data['frames']} frames each and "
-        f"{data['test_subjects']} unseen test subjects with {data.get('test_frames', data['frames'])} frames each "
-        f"({data['samples']} samples). Every trained method uses the `{base.name}` config with "
-        + (
-            f"{base.epochs} epochs"
-            if not base.stop_when_flat
-            else f"up to {base.epochs} epochs, each stopping once {base.stop_when_flat} epochs in a row did not "
-            f"lower its validation EPE3D{flat_window_words(base.stop_when_flat, base.flat_window)} beyond its paired "
-            "95 % interval over the validation subjects (the epochs each ran are its learning curve's)"
-        )
-        + f", batch size {base.batch_size}, N = {base.n_points}. DiFF variants start from the "
-        "measured Doppler prior at test time (the w/o-prior ablation from Gaussian noise).",
-        "",
-    ]
-
-
-def flot_scale_words(scale: float | dict | None) -> str:
-    """The learning-curve section's sentence on FLOT's output scale ('' without FLOT); the
-    pairs it was measured on where results.json keeps them with the interval."""
-    if scale is None:
-        return ""
-    basis = f" ({scale['pairs']} pairs evenly spaced; paired interval over subjects)" if isinstance(scale, dict) else ""
-    return f" FLOT's mean predicted |flow| is {scale_words(scale)} times the ground truth's on the test split{basis}."
-
-
-def _training_rows(res: dict, figures: dict) -> list[str]:
-    """The learning curves, DiFF's spread and the ODE-steps sweep."""
-    sweep, flot_scale = res["ode_steps"], res.get("flot_output_scale")
-    sweep_t = ["| ODE steps | EPE3D (mm) | time (ms per sample) |", "|---|---|---|"]
-    sweep_t += [f"| {s} | {v['epe3d_mm']:.2f} | {v['time_ms']:.2f} |" for s, v in sweep.items()]
-    return [
-        "## Learning curves",
-        "",
-        f"Validation EPE3D ({LOG_VAL_SAMPLES} pairs evenly spaced over {res['dataset']['test_subjects']} validation "
-        "subjects, unseen and apart from the test subjects) after every epoch; the last checkpoint is what the tables "
-        "evaluate, and nothing is selected on the test subjects." + flot_scale_words(flot_scale),
-        "",
-        f"![learning curves]({figures['lc'].name})",
-        "",
-        *[
-            line
-            for name, curve in (res.get("curve_intervals") or {}).items()
-            if not name.startswith(SEED_RUN)
-            for line in curve_rows(name, curve, res["configs"].get(name)) + [""]
-        ],
-        *(spread_rows(res["spread"], figures["rel"].name) if figures["rel"] else []),
-        f"## ODE steps (DiFF, first {next(iter(sweep.values()))['samples']} test samples)",
-        "",
-        *sweep_t,
-        "",
-        f"![ODE steps]({figures['sw'].name})",
-        "",
-    ]
-
-
-def _groundtruth_rows(res: dict, aggregates: dict) -> list[str]:
-    """The annotation's own error against the synthetic truth, its sources and its confidence."""
-    return [
-        "## Ground-truth fidelity",
-        "",
-        f"Error of the annotation itself, |s_i - true displacement| over {res['groundtruth_fidelity']['pairs']} pairs, "
-        "measured against the synthetic truth sidecar (real mmBody has no such truth):",
-        "",
-        *_fidelity_rows(res["groundtruth_fidelity"]),
-        "",
-        "### Where the error comes from",
-        "",
-        *decomposition_rows(res["fidelity_decomposition"]),
-        "",
-        *confidence_rows(res["fidelity_decomposition"], aggregates),
-    ]
 
 
 if __name__ == "__main__":
