@@ -25,7 +25,7 @@ from mmflow_data.milliflow import import_milliflow
 from mmflow_data.prepare import PrepareConfig, prepare
 from mmflow_data.shards import ShardDataset, ShardError, ShardFile, redo_reason
 from mmflow_data.synth.milliflow_fixture import write_fixture
-from pipelines.bench_speed import main as bench
+from pipelines.bench_speed.run import main as bench
 from tests.conftest import train_module_args
 
 TINY = replace(CONFIGS["tiny"], epochs=1, max_train_samples=4)

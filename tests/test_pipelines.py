@@ -8,7 +8,7 @@ import torch
 from click.testing import CliRunner
 
 from mmflow_data.shards import ShardDataset
-from pipelines.bench_speed import main as bench_speed
+from pipelines.bench_speed.run import main as bench_speed
 from pipelines.benchmark.render import render_from_results
 from pipelines.benchmark.run import BenchmarkPlan, main, run_benchmark
 from pipelines.demo import DemoPlan, run_demo
@@ -216,7 +216,7 @@ def test_bench_pins_both_allocator_thresholds_and_prepare_runs_unpinned(monkeypa
     """The harness pins glibc's mmap threshold and, with it, the trim threshold (pinning
     the first alone leaves the second at 128 KiB, a state no unpinned process is in); the
     prepare rows' fresh process runs with glibc's own policy, as ``mmflow prepare`` does."""
-    from pipelines import bench_speed as bs
+    from pipelines.bench_speed import harness as bs
 
     for name in bs.MALLOC_PINS:  # set, then removed: the teardown restores what was there
         monkeypatch.setenv(name, "0")
@@ -229,9 +229,8 @@ def test_bench_pins_both_allocator_thresholds_and_prepare_runs_unpinned(monkeypa
         torch.set_num_threads(threads)
     assert pinned["trim_threshold_bytes"] == 2 * pinned["mmap_threshold_bytes"] == 2 * bs.MMAP_THRESHOLD_BYTES
     names = ["MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_"]
-    code = f"import json, os; print(json.dumps([os.environ.get(n) for n in {names!r}]))"
-    assert bs.run_fresh(code) == [str(32 << 20), str(64 << 20)]
-    assert bs.run_fresh(code, allocator_pinned=False) == [None, None]
+    assert bs.run_fresh("environment", *names) == [str(32 << 20), str(64 << 20)]
+    assert bs.run_fresh("environment", *names, allocator_pinned=False) == [None, None]
 
 
 @pytest.mark.slow
