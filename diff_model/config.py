@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import json
 import math
+import types
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
+from typing import Annotated, Literal, Union, get_args, get_origin, get_type_hints
 
 from mmflow_data.arbe import FRAME_RATE_HZ, VELOCITY_STEP_MPS
 from mmflow_data.errors import UserError
@@ -19,9 +21,11 @@ from mmflow_data.files import InputError, read_bounded
 #: truth, that projection with simulated measurement error (quantised to the radar's
 #: velocity bin, random sign flips and a scale jitter), or Gaussian noise (the "w/o
 #: Doppler prior" ablation).
-PRIORS = ("doppler", "radial_gt", "radial_gt_noisy", "gaussian")
+Prior = Literal["doppler", "radial_gt", "radial_gt_noisy", "gaussian"]
+PRIORS = get_args(Prior)
 #: Trainable methods (``diff_model.predict.methods.METHODS`` holds their model, loss and predictor).
-METHOD_NAMES = ("diff", "flot", "diff-t")
+Method = Literal["diff", "flot", "diff-t"]
+METHOD_NAMES = get_args(Method)
 #: The temporal model's protocols: 'two-frame' (the pair only), 'causal' (frames up to
 #: K + 1: online use) and 'centred' (frames after K + 1 too: offline annotation, latency
 #: max(offsets) - 1 frames). A result's name says which (``protocol``).
@@ -30,9 +34,11 @@ PROTOCOLS = ("two-frame", "causal", "centred")
 #: a 30 frames/s recording, beyond which a body part's velocity no longer persists.
 MAX_WINDOW_OFFSET = 60
 #: Layer kinds: KAN (linear, LayerNorm, grouped rational activation) or MLP (linear, LayerNorm, SiLU).
-ACTIVATIONS = ("kan", "mlp")
+Activation = Literal["kan", "mlp"]
+ACTIVATIONS = get_args(Activation)
 #: Conditioning: c_t recomputed from S_t at every step (dynamic) or c_0 from S_0 (static).
-CONDITIONINGS = ("dynamic", "static")
+Conditioning = Literal["dynamic", "static"]
+CONDITIONINGS = get_args(Conditioning)
 #: Priors derived from the ground truth: a test-time result with one is an oracle result.
 ORACLE_PRIORS = {
     "radial_gt": "oracle radial prior (derived from the ground truth)",
@@ -41,18 +47,51 @@ ORACLE_PRIORS = {
 #: What the encoder sees of position: xyz centred on PC1's mean (translation-free, the
 #: line of sight lost), absolute radar-frame xyz, or centred xyz plus the unit line of
 #: sight r_hat (which part of S_t is radial).
-INPUT_GEOMETRIES = ("centred", "absolute", "centred_rhat")
+InputGeometry = Literal["centred", "absolute", "centred_rhat"]
+INPUT_GEOMETRIES = get_args(InputGeometry)
 #: Cost-volume warping: the source moved forward by S (neighbours in the target), or the
 #: target moved back by S interpolated at each target point from its 3 nearest warped
 #: source points (the paper's PC-Warp), neighbours around the unmoved source.
-WARPS = ("forward", "backward")
+Warp = Literal["forward", "backward"]
+WARPS = get_args(Warp)
 #: Where the encoder centres each cloud: both on PC1's mean (the paper's pair-centred
 #: input), or each frame on its own mean, so that a frame's encoding does not depend on the
 #: pair that asks for it and a frame two pairs share (K + 1 of one, K of the next) is encoded
 #: once exactly (``run_batches``, ``DiFF.encode_run``). The neighbour blocks see only
 #: relative xyz, so the choice moves the input projection of PC2 alone, by PC2's mean minus
 #: PC1's. Under 'source', run batches train two-frame DiFF on each run's one centre instead.
-CENTRINGS = ("source", "frame")
+Centring = Literal["source", "frame"]
+CENTRINGS = get_args(Centring)
+
+
+#: The largest N a config may sample per cloud: the neighbour blocks and the attention
+#: grow with it, and beyond this one step no longer fits a CPU's patience or a GPU's memory
+#: (the paper trains at 512; the largest real mmBody crops hold a few thousand returns).
+MAX_N_POINTS = 16384
+#: The most Euler steps a config or a command may ask for: the paper uses 10, and 1 scores
+#: as well; beyond this a run is a mistake.
+MAX_STEPS = 1000
+#: The widest layer a config may ask for: the paper's widths are 64-192, and a 4096-wide
+#: layer already needs gigabytes of activations at N = 512; beyond it a run fails in the
+#: allocator instead of training.
+MAX_WIDTH = 4096
+#: Why the other upper bounds of the config fields' ``Range``s: a mistyped value is named by
+#: ``validate`` and not met later as an overflow or an allocator error. The seed must fit
+#: numpy's and torch's seeds. lr and weight_decay above 1 zero or blow up AdamW's weights in
+#: one step; flows are at most centimetres per frame, so 10 m per frame for flow_scale_m,
+#: sigma and gaussian_std_m is far beyond any sensible scale; 256 neighbours, heads or
+#: batches of 65536 are beyond any sensible run.
+
+
+@dataclass(frozen=True)
+class Range:
+    """A numeric config field's bounds, read by ``validate`` from its type
+    (``Annotated[int, Range(1, MAX_WIDTH)]``): at least ``low`` (above it when
+    ``low_open``) and at most ``high``; None: unbounded on that side."""
+
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
 
 
 @dataclass(frozen=True)
@@ -67,30 +106,32 @@ class ModelConfig:
     (``decoder_widths``), and the cost volume warps forward (``warp``; 'backward' is the
     paper's PC-Warp); the model study found neither alternative better."""
 
-    width: int = 64  # encoder feature width
-    cost_width: int = 128  # cost-volume width
-    k_encoder: int = 24  # neighbours of each point in the encoder's KAN blocks
-    k_cost: int = 16  # target neighbours of each source point in the cost volume
-    heads: int = 4  # global-attention heads
-    blocks: int = 3  # KAN blocks of the encoder
-    activation: str = "kan"  # one of ACTIVATIONS
-    conditioning: str = "dynamic"  # one of CONDITIONINGS
+    width: Annotated[int, Range(1, MAX_WIDTH)] = 64  # encoder feature width
+    cost_width: Annotated[int, Range(1, MAX_WIDTH)] = 128  # cost-volume width
+    k_encoder: Annotated[int, Range(1, 256)] = 24  # neighbours of each point in the encoder's KAN blocks
+    k_cost: Annotated[int, Range(1, 256)] = 16  # target neighbours of each source point in the cost volume
+    heads: Annotated[int, Range(1, 256)] = 4  # global-attention heads
+    blocks: Annotated[int, Range(0)] = 3  # KAN blocks of the encoder
+    activation: Activation = "kan"  # one of ACTIVATIONS
+    conditioning: Conditioning = "dynamic"  # one of CONDITIONINGS
     use_features: bool = True  # append velocity and power to xyz (False: xyz only)
-    input_geometry: str = "centred"  # one of INPUT_GEOMETRIES (the paper's)
-    warp: str = "forward"  # one of WARPS
-    centring: str = "source"  # one of CENTRINGS (the paper's: both clouds on PC1's mean)
+    input_geometry: InputGeometry = "centred"  # one of INPUT_GEOMETRIES (the paper's)
+    warp: Warp = "forward"  # one of WARPS
+    centring: Centring = "source"  # one of CENTRINGS (the paper's: both clouds on PC1's mean)
     decoder_widths: tuple[int, ...] = (128, 64)  # hidden KAN widths of the decoder, c_dim -> ... -> head
-    rational_groups: int = 8
-    rational_m: int = 5
-    rational_n: int = 4
-    time_dim: int = 64
-    flow_scale_m: float = 0.05
+    rational_groups: Annotated[int, Range(1)] = 8
+    rational_m: Annotated[int, Range(0)] = 5
+    rational_n: Annotated[int, Range(1)] = 4
+    time_dim: Annotated[int, Range(2, MAX_WIDTH)] = 64
+    flow_scale_m: Annotated[float, Range(0.0, 10.0, low_open=True)] = 0.05
     power_offset: float = 110.0  # features: (power - offset) / scale; intensity for milliFlow
-    power_scale: float = 15.0
+    power_scale: Annotated[float, Range(0.0, low_open=True)] = 15.0
     # Temporal DiFF (method 'diff-t', ``diff_model.model.temporal``); these defaults are the paper's two-frame DiFF.
     window_offsets: tuple[int, ...] = (1,)  # frames K + o seen besides K; holds 1 (the pair's target), never 0
-    parts: int = 0  # classes of the part-segmentation head on the encoder (0: no head)
-    track_gain: float = 0.0  # lambda: S_0 += lambda * tangential velocity of the point's part track
+    parts: Annotated[int, Range(0)] = 0  # classes of the part-segmentation head on the encoder (0: no head)
+    track_gain: Annotated[float, Range(0.0)] = (
+        0.0  # lambda: S_0 += lambda * tangential velocity of the point's part track
+    )
     multi_frame_cost: bool = False  # a cost volume against every frame of the window, not only K + 1
 
 
@@ -105,36 +146,40 @@ class TrainConfig:
     measured Doppler prior)."""
 
     name: str = "cpu"
-    method: str = "diff"  # one of METHOD_NAMES (FLOT, the baseline, through the same trainer)
+    method: Method = "diff"  # one of METHOD_NAMES (FLOT, the baseline, through the same trainer)
     model: ModelConfig = field(default_factory=ModelConfig)
-    epochs: int = 12
-    batch_size: int = 8
-    lr: float = 1e-3
-    weight_decay: float = 1e-4
-    n_points: int = 256  # points per cloud in training (sampled or padded)
-    prior: str = "radial_gt_noisy"  # the training prior (PRIORS; the paper: 'radial_gt')
-    eval_prior: str = "doppler"  # the test-time prior: the honest one
+    epochs: Annotated[int, Range(1)] = 12
+    batch_size: Annotated[int, Range(1, 65536)] = 8
+    lr: Annotated[float, Range(0.0, 1.0, low_open=True)] = 1e-3
+    weight_decay: Annotated[float, Range(0.0, 1.0)] = 1e-4
+    n_points: Annotated[int, Range(1, MAX_N_POINTS)] = 256  # points per cloud in training (sampled or padded)
+    prior: Prior = "radial_gt_noisy"  # the training prior (PRIORS; the paper: 'radial_gt')
+    eval_prior: Prior = "doppler"  # the test-time prior: the honest one
     alpha: float = 1.0  # S_0 = alpha * prior + N(0, sigma^2)
-    sigma: float = 0.01  # m per frame
-    gaussian_std_m: float = 1.0  # the 'gaussian' prior's spread
-    steps: int = 10  # Euler steps of the sampler
-    seed: int = 0
-    num_workers: int = 0  # data loader processes
-    max_train_samples: int | None = None
+    sigma: Annotated[float, Range(0.0, 10.0)] = 0.01  # m per frame
+    gaussian_std_m: Annotated[float, Range(0.0, 10.0, low_open=True)] = 1.0  # the 'gaussian' prior's spread
+    steps: Annotated[int, Range(1, MAX_STEPS)] = 10  # Euler steps of the sampler
+    seed: Annotated[int, Range(0, 2**32 - 1)] = 0
+    num_workers: Annotated[int, Range(0)] = 0  # data loader processes
+    max_train_samples: Annotated[int | None, Range(1)] = None
     augment: bool = True  # random turns about the radar's vertical axis and mirrors
-    log_every: int = 10
+    log_every: Annotated[int, Range(1)] = 10
     val_split: str | None = None  # evaluate after every epoch on this split (logged, never selected on)
-    val_max_samples: int = 200  # at most this many validation pairs (evenly spaced)
+    val_max_samples: Annotated[int, Range(1)] = 200  # at most this many validation pairs (evenly spaced)
     # stop once the last this-many epochs did not lower the validation EPE3D beyond its paired 95 % interval over
     # validation subjects (intervals.flattened; needs val_split); 0: train every one of ``epochs``
-    stop_when_flat: int = 0
+    stop_when_flat: Annotated[int, Range(0)] = 0
     # the flat test compares the mean of the last this-many epochs with the same window stop_when_flat epochs earlier
     # (1: one epoch against one; wider: averages out a short validation set's epoch-to-epoch noise)
-    flat_window: int = 1
-    noisy_prior_bin_m: float = VELOCITY_STEP_MPS / FRAME_RATE_HZ  # radial_gt_noisy: the radar's velocity bin per frame
-    noisy_prior_flip_prob: float = 0.02  # radial_gt_noisy: share of points whose sign is flipped
-    noisy_prior_scale_std: float = 0.05  # radial_gt_noisy: per-sample relative scale jitter
-    seg_weight: float = 0.0  # weight of the part-segmentation cross-entropy beside the flow loss (diff-t)
+    flat_window: Annotated[int, Range(1)] = 1
+    noisy_prior_bin_m: Annotated[float, Range(0.0)] = (
+        VELOCITY_STEP_MPS / FRAME_RATE_HZ
+    )  # radial_gt_noisy: the radar's velocity bin per frame
+    noisy_prior_flip_prob: Annotated[float, Range(0.0)] = 0.02  # radial_gt_noisy: share of points whose sign is flipped
+    noisy_prior_scale_std: Annotated[float, Range(0.0)] = 0.05  # radial_gt_noisy: per-sample relative scale jitter
+    seg_weight: Annotated[float, Range(0.0)] = (
+        0.0  # weight of the part-segmentation cross-entropy beside the flow loss (diff-t)
+    )
     # each batch one run of consecutive pairs of a sequence (``data.pair_runs``): shared frames are encoded once
     # (diff-t: the window's, and the pairs' own under 'frame' centring; diff: frame K + 1 of a pair is frame K of
     # the next, centred on the run's centre under 'source' centring, an approximation, see ``DiFF.encode_run``).
@@ -145,7 +190,7 @@ class TrainConfig:
     # with run_batches: this many runs of batch_size / runs_per_batch pairs in each batch, together in the seeded
     # run order: fewer frames shared (B + runs_per_batch encoded for B pairs), more subjects and turns per batch;
     # 2 cost as much validation EPE as 1 (0.14 mm, one seed, pipelines/results/run_batches_check.json)
-    runs_per_batch: int = 1
+    runs_per_batch: Annotated[int, Range(1)] = 1
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -289,106 +334,36 @@ def from_dict(d: dict) -> TrainConfig:
     return cfg
 
 
-#: Lower bounds of numeric fields: (field, minimum, whether the minimum itself is allowed).
-_BOUNDS = {
-    "epochs": (1, True),
-    "batch_size": (1, True),
-    "n_points": (1, True),
-    "lr": (0.0, False),
-    "weight_decay": (0.0, True),
-    "sigma": (0.0, True),
-    "gaussian_std_m": (0.0, False),
-    "steps": (1, True),
-    "num_workers": (0, True),
-    "log_every": (1, True),
-    "max_train_samples": (1, True),
-    "width": (1, True),
-    "cost_width": (1, True),
-    "k_encoder": (1, True),
-    "k_cost": (1, True),
-    "heads": (1, True),
-    "blocks": (0, True),
-    "rational_groups": (1, True),
-    "rational_m": (0, True),
-    "rational_n": (1, True),
-    "time_dim": (2, True),
-    "flow_scale_m": (0.0, False),
-    "power_scale": (0.0, False),
-    "val_max_samples": (1, True),
-    "stop_when_flat": (0, True),
-    "flat_window": (1, True),
-    "noisy_prior_bin_m": (0.0, True),
-    "noisy_prior_flip_prob": (0.0, True),
-    "noisy_prior_scale_std": (0.0, True),
-    "seed": (0, True),
-    "parts": (0, True),
-    "track_gain": (0.0, True),
-    "seg_weight": (0.0, True),
-    "runs_per_batch": (1, True),
-}
-
-
-#: The largest N a config may sample per cloud: the neighbour blocks and the attention
-#: grow with it, and beyond this one step no longer fits a CPU's patience or a GPU's memory
-#: (the paper trains at 512; the largest real mmBody crops hold a few thousand returns).
-MAX_N_POINTS = 16384
-#: The most Euler steps a config or a command may ask for: the paper uses 10, and 1 scores
-#: as well; beyond this a run is a mistake.
-MAX_STEPS = 1000
-#: The widest layer a config may ask for: the paper's widths are 64-192, and a 4096-wide
-#: layer already needs gigabytes of activations at N = 512; beyond it a run fails in the
-#: allocator instead of training.
-MAX_WIDTH = 4096
-#: Upper bounds of numeric fields (inclusive), so that a mistyped value is named here and
-#: not met later as an overflow or an allocator error. The seed must fit numpy's and
-#: torch's seeds. lr and weight_decay above 1 zero or blow up AdamW's weights in one step;
-#: flows are at most centimetres per frame, so 10 m per frame for flow_scale_m, sigma and
-#: gaussian_std_m is far beyond any sensible scale.
-_UPPER = {
-    "n_points": MAX_N_POINTS,
-    "seed": 2**32 - 1,
-    "batch_size": 65536,
-    "k_encoder": 256,
-    "k_cost": 256,
-    "width": MAX_WIDTH,
-    "cost_width": MAX_WIDTH,
-    "time_dim": MAX_WIDTH,
-    "heads": 256,
-    "lr": 1.0,
-    "weight_decay": 1.0,
-    "sigma": 10.0,
-    "gaussian_std_m": 10.0,
-    "flow_scale_m": 10.0,
-    "steps": MAX_STEPS,
-}
-
-
-def _check_field(obj, f, prefix: str) -> None:
-    """Type and range of one dataclass field; ConfigError naming it."""
-
-    v = getattr(obj, f.name)
-    name = prefix + f.name
-    kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
-    if (v is None and "None" in kind) or "tuple" in kind:  # tuples are checked by validate
+def _check_field(obj, name: str, hint, prefix: str) -> None:
+    """Type, choices and range of one dataclass field as its type hint states them
+    (``Literal`` choices, ``Annotated[..., Range]`` bounds, ``X | None``); ConfigError
+    naming it."""
+    v = getattr(obj, name)
+    base, meta = (get_args(hint)[0], get_args(hint)[1:]) if get_origin(hint) is Annotated else (hint, ())
+    if get_origin(base) in (Union, types.UnionType) and type(None) in get_args(base):
+        if v is None:
+            return
+        base = next(a for a in get_args(base) if a is not type(None))
+    field_name = prefix + name
+    if get_origin(base) is Literal:
+        if v not in get_args(base):
+            raise ConfigError(f"config field {field_name} = {v!r}: must be one of {', '.join(get_args(base))}")
         return
-    if "int" in kind and "float" not in kind:
+    if base not in (int, float, bool, str):  # tuples and the nested model: checked by validate
+        return
+    if base is int:
         ok = isinstance(v, int) and not isinstance(v, bool)
-    elif "float" in kind:
+    elif base is float:
         ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-    elif "bool" in kind:
-        ok = isinstance(v, bool)
-    elif "str" in kind:
-        ok = isinstance(v, str)
     else:
-        return
+        ok = isinstance(v, base)
     if not ok:
-        raise ConfigError(f"config field {name} = {v!r}: expected a finite {kind.replace(' | None', '')}")
-    if f.name in _BOUNDS:
-        lo, inclusive = _BOUNDS[f.name]
-        if v < lo or (v == lo and not inclusive):
-            raise ConfigError(f"config field {name} = {v!r}: must be {'>=' if inclusive else '>'} {lo}")
-    if f.name in _UPPER and v > _UPPER[f.name]:
-        raise ConfigError(f"config field {name} = {v!r}: must be at most {_UPPER[f.name]}")
+        raise ConfigError(f"config field {field_name} = {v!r}: expected a finite {base.__name__}")
+    for r in (m for m in meta if isinstance(m, Range)):
+        if r.low is not None and (v < r.low or (v == r.low and r.low_open)):
+            raise ConfigError(f"config field {field_name} = {v!r}: must be {'>' if r.low_open else '>='} {r.low}")
+        if r.high is not None and v > r.high:
+            raise ConfigError(f"config field {field_name} = {v!r}: must be at most {r.high}")
 
 
 def validate(cfg: TrainConfig) -> None:
@@ -396,23 +371,11 @@ def validate(cfg: TrainConfig) -> None:
     of its choices."""
     if not isinstance(cfg.model, ModelConfig):
         raise ConfigError(f"config field model = {cfg.model!r}: expected an object of model fields")
-    for f in fields(TrainConfig):
-        if f.name != "model":
-            _check_field(cfg, f, "")
-    for f in fields(ModelConfig):
-        _check_field(cfg.model, f, "model.")
-    for name, value, choices in (
-        ("method", cfg.method, METHOD_NAMES),
-        ("prior", cfg.prior, PRIORS),
-        ("eval_prior", cfg.eval_prior, PRIORS),
-        ("model.activation", cfg.model.activation, ACTIVATIONS),
-        ("model.conditioning", cfg.model.conditioning, CONDITIONINGS),
-        ("model.input_geometry", cfg.model.input_geometry, INPUT_GEOMETRIES),
-        ("model.warp", cfg.model.warp, WARPS),
-        ("model.centring", cfg.model.centring, CENTRINGS),
-    ):
-        if value not in choices:
-            raise ConfigError(f"config field {name} = {value!r}: must be one of {', '.join(choices)}")
+    for cls, obj, prefix in ((TrainConfig, cfg, ""), (ModelConfig, cfg.model, "model.")):
+        hints = get_type_hints(cls, include_extras=True)
+        for f in fields(cls):
+            if f.name != "model":
+                _check_field(obj, f.name, hints[f.name], prefix)
     m = cfg.model
     widths = m.decoder_widths
     if (

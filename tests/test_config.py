@@ -31,6 +31,9 @@ from tests.test_faults import one_line_error
         ({"name": "tiny", "weight_decay": 1e308}, "config field weight_decay = 1e+308: must be at most 1.0"),
         ({"name": "tiny", "model": {"flow_scale_m": 1e308}}, "model.flow_scale_m = 1e+308: must be at most"),
         ({"name": "tiny", "model": {"width": 1048576}}, "model.width = 1048576: must be at most 4096"),
+        ({"name": "tiny", "model": {"warp": "sideways"}}, "model.warp = 'sideways': must be one of forward, backward"),
+        ({"name": "tiny", "alpha": "x"}, "config field alpha = 'x': expected a finite float"),
+        ({"name": "tiny", "max_train_samples": None, "lr": 0.0}, "config field lr = 0.0: must be > 0.0"),
     ],
 )
 def test_a_bad_config_value_is_one_line_before_the_first_epoch(shard_dir, tmp_path, cfg, needle):
@@ -43,3 +46,14 @@ def test_a_bad_config_value_is_one_line_before_the_first_epoch(shard_dir, tmp_pa
         CliRunner().invoke(dm, ["train", "--shards", str(shard_dir), "--config", str(f), "--out", str(out)]), needle
     )
     assert not (out / "metrics.jsonl").exists()
+
+
+def test_the_choice_lists_are_the_fields_own_types():
+    """One definition: the tuples that click offers are read from the fields' Literal types."""
+    from typing import get_args, get_type_hints
+
+    from diff_model.config import ACTIVATIONS, PRIORS, WARPS, ModelConfig, TrainConfig
+
+    model, train = get_type_hints(ModelConfig), get_type_hints(TrainConfig)
+    assert get_args(model["activation"]) == ACTIVATIONS and get_args(model["warp"]) == WARPS
+    assert get_args(train["prior"]) == get_args(train["eval_prior"]) == PRIORS
