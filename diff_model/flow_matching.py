@@ -22,9 +22,13 @@ Velocity = Callable[[torch.Tensor, float], torch.Tensor]
 
 
 class PathSample(NamedTuple):
-    """A point on the probability path: S_t (B, N, 3) and the velocity target dS_t/dt
-    (B, N, 3) there."""
+    """A point on the probability path between the start S_0 (x_0) and the ground truth
+    S_gt (x_1), each (B, N, 3) m per frame, at times t (B,): S_t (x_t, B, N, 3) and the
+    velocity target dS_t/dt (B, N, 3) there."""
 
+    s0: torch.Tensor
+    s_gt: torch.Tensor
+    t: torch.Tensor
     s_t: torch.Tensor
     target: torch.Tensor
 
@@ -34,10 +38,10 @@ def rectified_path(s0: torch.Tensor, s_gt: torch.Tensor, t: torch.Tensor) -> Pat
 
     S_t = (1 - t) S_0 + t S_gt and dS_t/dt = S_gt - S_0, constant along the path, so the
     Euler sampler is exact for a perfect v_pred.
-    s0, s_gt (B, N, 3); t (B,) -> PathSample(S_t (B, N, 3), target (B, N, 3)).
+    s0, s_gt (B, N, 3); t (B,) -> PathSample(S_0, S_gt, t, S_t (B, N, 3), target (B, N, 3)).
     """
     tt = t[:, None, None]
-    return PathSample((1 - tt) * s0 + tt * s_gt, s_gt - s0)
+    return PathSample(s0, s_gt, t, (1 - tt) * s0 + tt * s_gt, s_gt - s0)
 
 
 @dataclass(frozen=True)

@@ -17,8 +17,9 @@ def test_rectified_path_ends_and_velocity():
     g = torch.Generator().manual_seed(0)
     s0, gt = torch.randn(2, 5, 3, generator=g), torch.randn(2, 5, 3, generator=g)
     for tv in (0.0, 1.0, 0.3):
-        st, target = rectified_path(s0, gt, torch.full((2,), tv))
-        assert torch.allclose(st, s0 + tv * (gt - s0)) and torch.allclose(target, gt - s0)
+        path = rectified_path(s0, gt, torch.full((2,), tv))
+        assert torch.allclose(path.s_t, s0 + tv * (gt - s0)) and torch.allclose(path.target, gt - s0)
+        assert path.s0 is s0 and path.s_gt is gt and torch.all(path.t == tv)  # x_0, x_1 and t travel with it
 
 
 def test_euler_takes_any_velocity_field():

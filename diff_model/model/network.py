@@ -262,13 +262,21 @@ def normalise_features(feat: torch.Tensor, cfg: ModelConfig) -> torch.Tensor:
 
 
 @torch.no_grad()
-def sample_flow(model: DiFF, batch: PairBatch, s0: torch.Tensor, steps: int = 10) -> torch.Tensor:
+def sample_flow(
+    model: DiFF, batch: PairBatch, s0: torch.Tensor, steps: int = 10, c0: torch.Tensor | None = None
+) -> torch.Tensor:
     """Euler integration of the learned field from S_0 over t = i/steps; the encoder
     features and c_0 are computed once (and the decoder's share of c_0, see
     ``DiFF.fixed_condition_velocity``), while S_t and t evolve. s0 (B, N, 3), or
-    (K, N, 3) for K starts of one pair (B = 1)."""
-    enc = model.encode_pair(batch)
-    if s0.shape[0] != batch.size:  # several starts of one pair: one encoding serves them all
-        enc = Encoded(*(t.expand(s0.shape[0], *t.shape[1:]).contiguous() for t in (enc.xyz1, enc.xyz2, enc.f1, enc.f2)))
-    velocity = model.fixed_condition_velocity(model.condition(enc, s0), steps)
+    (K, N, 3) for K starts of one pair (B = 1). ``c0``: the condition at S_0 when the
+    caller has it (temporal DiFF's, from its window: ``TemporalDiFF.condition_window``);
+    without it, the pair's own."""
+    if c0 is None:
+        enc = model.encode_pair(batch)
+        if s0.shape[0] != batch.size:  # several starts of one pair: one encoding serves them all
+            enc = Encoded(
+                *(t.expand(s0.shape[0], *t.shape[1:]).contiguous() for t in (enc.xyz1, enc.xyz2, enc.f1, enc.f2))
+            )
+        c0 = model.condition(enc, s0)
+    velocity = model.fixed_condition_velocity(c0, steps)
     return euler(velocity, s0, steps, model.cfg.flow_scale_m)

@@ -11,7 +11,7 @@ import torch
 from diff_model.config import ORACLE_PRIORS, ModelConfig, TrainConfig, latency_frames, protocol
 from diff_model.data.batch import PairBatch
 from diff_model.data.pairs import to_batch
-from diff_model.flow_matching import StartSpec, euler, start_state
+from diff_model.flow_matching import StartSpec, start_state
 from diff_model.model.flot import FLOT
 from diff_model.model.network import DiFF, Encoded, model_features, sample_flow
 from diff_model.model.temporal import Context, TemporalDiFF
@@ -184,9 +184,7 @@ class TemporalPredictor:
         s0 = self.model.track(enc, ctx, radial)
         if self.steps == 0:
             return s0[0].double().cpu().numpy()
-        c = self.model.condition_window(enc, s0, ctx)
-        velocity = self.model.fixed_condition_velocity(c, self.steps)
-        flow = euler(velocity, s0, self.steps, self.cfg.model.flow_scale_m)
+        flow = sample_flow(self.model, b, s0, self.steps, c0=self.model.condition_window(enc, s0, ctx))
         return flow[0].double().cpu().numpy()
 
     @torch.no_grad()
