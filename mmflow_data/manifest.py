@@ -21,6 +21,7 @@ import numpy as np
 
 from . import __version__
 from .files import real
+from .markdown import table
 from .shards import ShardAttrs
 
 #: OpenSceneFlow's Version 1 metric (``evaluate_leaderboard``) calls a point dynamic when
@@ -234,15 +235,15 @@ def render_readme(m: dict) -> str:
         f"Axes: {m['axes']}.",
         "",
     ]
-    lines += [f"- {k}: {v}" for k, v in m["units"].items()] + [
-        "",
-        "| partition | samples | points | left out | sequences |",
-        "|---|---:|---:|---:|---:|",
-    ]
-    lines += [
-        f"| `{p}` | {e['samples']} | {e['points']} | {e['points_left_out']} | {len(e['sequences'])} |"
-        for p, e in m["partitions"].items()
-    ]
+    lines += [f"- {k}: {v}" for k, v in m["units"].items()] + [""]
+    lines += table(
+        ["partition", "samples", "points", "left out", "sequences"],
+        [
+            [f"`{p}`", e["samples"], e["points"], e["points_left_out"], len(e["sequences"])]
+            for p, e in m["partitions"].items()
+        ],
+        align=["left", "right", "right", "right", "right"],
+    )
     rule = m["partition_rule"]
     lines += [
         "",

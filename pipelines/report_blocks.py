@@ -11,6 +11,7 @@ import numpy as np
 
 from mmflow_data.files import atomic_write
 from mmflow_data.inspection import pyplot  # the one Agg-backend helper
+from mmflow_data.markdown import table
 
 
 def save_figure(fig, out_png: Path, dpi: int = 100) -> Path:
@@ -242,9 +243,8 @@ def interval_rows(intervals: dict, names=None) -> list[str]:
         "measured Doppler prior are paired: the same resampled subjects for both, so they are tighter than the two "
         "separate intervals.",
         "",
-        "| Model | EPE3D (mm) | Acc3D Strict (%) | EPE3D ÷ prior | EPE3D − prior (mm) | Strict − prior (points) |",
-        "|---|---|---|---|---|---|",
     ]
+    rows = []
     for name, e in intervals["methods"].items():
         if names is not None and name not in names:
             continue
@@ -253,32 +253,39 @@ def interval_rows(intervals: dict, names=None) -> list[str]:
             if "ratio_to_prior" in e
             else ["–", "–", "–"]
         )
-        md.append(f"| {name} | {ci(e['epe3d_mm'])} | {ci(e['acc3d_strict'])} | " + " | ".join(paired) + " |")
-    return md
+        rows.append([name, ci(e["epe3d_mm"]), ci(e["acc3d_strict"]), *paired])
+    header = [
+        "Model",
+        "EPE3D (mm)",
+        "Acc3D Strict (%)",
+        "EPE3D ÷ prior",
+        "EPE3D − prior (mm)",
+        "Strict − prior (points)",
+    ]
+    return md + table(header, rows)
 
 
-def per_subject_rows(table: list[dict], methods=None) -> list[str]:
+def per_subject_rows(subjects: list[dict], methods=None) -> list[str]:
     """Each test subject: pairs, the prior's EPE3D, prior ÷ zero flow (how much of the
     subject's motion the line of sight sees: low is radial), and each method's ratio."""
-    if not table or "ratio_to_prior" not in table[0]:
+    if not subjects or "ratio_to_prior" not in subjects[0]:
         return []
-    names = [n for n in table[0]["ratio_to_prior"] if methods is None or n in methods]
-    zero = "prior_over_zero" in table[0]
-    md = [
-        "| subject | pairs | prior EPE3D (mm) | "
-        + ("prior ÷ zero | " if zero else "")
-        + " | ".join(f"{n} ÷ prior" for n in names)
-        + " |",
-        "|---|---|---|" + "---|" * (len(names) + zero),
+    names = [n for n in subjects[0]["ratio_to_prior"] if methods is None or n in methods]
+    zero = "prior_over_zero" in subjects[0]
+    header = [
+        "subject",
+        "pairs",
+        "prior EPE3D (mm)",
+        *(["prior ÷ zero"] if zero else []),
+        *(f"{n} ÷ prior" for n in names),
     ]
-    for r in table:
-        md.append(
-            f"| {r['subject']} | {r['pairs']} | {r['prior_epe3d_mm']:.2f} | "
-            + (f"{r['prior_over_zero']:.2f} | " if zero else "")
-            + " | ".join(f"{r['ratio_to_prior'][n]:.2f}" for n in names)
-            + " |"
-        )
-    return md
+    rows = [
+        [r["subject"], r["pairs"], f"{r['prior_epe3d_mm']:.2f}"]
+        + ([f"{r['prior_over_zero']:.2f}"] if zero else [])
+        + [f"{r['ratio_to_prior'][n]:.2f}" for n in names]
+        for r in subjects
+    ]
+    return table(header, rows)
 
 
 def plateau_epoch(curve: list[dict]) -> int | None:
@@ -306,10 +313,11 @@ def curve_rows(name: str, curve: list[dict], config: dict | None = None) -> list
         "pairs, and how much lower the last epoch's EPE3D is, each with its 95 % interval over validation "
         "subjects):",
         "",
-        "| epoch | EPE3D ÷ prior | this − last epoch (mm) |",
-        "|---|---|---|",
     ]
-    md += [f"| {r['epoch']} | {ci(r['ratio_to_prior'])} | {ci(r['final_gain_mm'])} |" for r in curve]
+    md += table(
+        ["epoch", "EPE3D ÷ prior", "this − last epoch (mm)"],
+        [[r["epoch"], ci(r["ratio_to_prior"]), ci(r["final_gain_mm"])] for r in curve],
+    )
     return md + ["", curve_verdict(curve, config or {})]
 
 

@@ -12,6 +12,7 @@ import numpy as np
 
 from diff_model.evaluation.intervals import paired_difference_interval, paired_ratio_interval, per_subject_table
 from mmflow_data.files import atomic_write
+from mmflow_data.markdown import table as markdown_table
 
 from .report_blocks import against_spread, log_axes, per_subject_rows, pyplot, save_figure
 from .study_factors import factors_for, is_temporal
@@ -294,27 +295,22 @@ def _study_intro(data) -> list[str]:
     ]
 
 
-def _factor_tables(table: dict) -> list[str]:
+def _factor_tables(rows: dict) -> list[str]:
     """One table per factor: its settings' numbers and the conclusion against the default."""
-    default = default_row(table)
-    head = (
-        "| setting | seeds | pairs | epochs | EPE3D (mm) | spread | Doppler prior | ratio | train ratio | "
-        "Strict % (prior) | p95 / p99 (mm) | scale | conclusion |"
-    )
+    default = default_row(rows)
+    head = ["setting", "seeds", "pairs", "epochs", "EPE3D (mm)", "spread", "Doppler prior", "ratio", "train ratio"]
+    head += ["Strict % (prior)", "p95 / p99 (mm)", "scale", "conclusion"]
     md = []
-    for factor in dict.fromkeys(f for f, _ in table):
-        md += [f"## {factor}", "", head, "|" + "---|" * 13]
-        for (f, setting), v in table.items():
-            if f != factor:
-                continue
-            said = "the default" if f == "default" else conclusion(v, default)
-            md.append(
-                f"| {setting} | {v['seeds']} | {v['pairs']} | {v['epochs']} | {v['epe']:.2f} | "
-                f"{v['spread']:.2f} | {v['doppler']:.2f} | {ratio_text(v)} | {v['train_ratio']:.2f} | "
-                f"{v['strict']:.2f} "
-                f"({v['doppler_strict']:.2f}) | {v['p95']:.1f} / {v['p99']:.1f} | {v['scale']:.2f} | {said} |"
-            )
-        md.append("")
+    for factor in dict.fromkeys(f for f, _ in rows):
+        body = [
+            [setting, v["seeds"], v["pairs"], v["epochs"], f"{v['epe']:.2f}", f"{v['spread']:.2f}"]
+            + [f"{v['doppler']:.2f}", ratio_text(v), f"{v['train_ratio']:.2f}"]
+            + [f"{v['strict']:.2f} ({v['doppler_strict']:.2f})", f"{v['p95']:.1f} / {v['p99']:.1f}"]
+            + [f"{v['scale']:.2f}", "the default" if f == "default" else conclusion(v, default)]
+            for (f, setting), v in rows.items()
+            if f == factor
+        ]
+        md += [f"## {factor}", "", *markdown_table(head, body), ""]
     return md
 
 

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from mmflow_data.markdown import table
+
 #: Window lengths (frames, K included) scored per protocol.
 CAUSAL_LENGTHS = (4, 6, 8, 10, 12)
 CENTRED_LENGTHS = (6, 8, 10, 12, 16)
@@ -68,12 +70,11 @@ def window_rows(curve: dict) -> list[str]:
         f"`{curve['split']}` split (validation subjects), as a ratio to the measured Doppler prior: what the track "
         "start could give with perfect labels. The temporal configs' windows were chosen from it.",
         "",
-        "| frames | causal ÷ prior | centred ÷ prior |",
-        "|---|---|---|",
     ]
     causal = {r["frames"]: r["ratio_to_prior"] for r in curve["causal"]}
     centred = {r["frames"]: r["ratio_to_prior"] for r in curve["centred"]}
-    for n in sorted(set(causal) | set(centred)):
-        md.append(f"| {n} | {causal[n]:.2f} |" if n in causal else f"| {n} | – |")
-        md[-1] += f" {centred[n]:.2f} |" if n in centred else " – |"
-    return md + [""]
+    rows = [
+        [n, *(f"{ratios[n]:.2f}" if n in ratios else "–" for ratios in (causal, centred))]
+        for n in sorted(set(causal) | set(centred))
+    ]
+    return md + table(["frames", "causal ÷ prior", "centred ÷ prior"], rows) + [""]

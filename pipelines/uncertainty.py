@@ -12,6 +12,7 @@ from pathlib import Path
 
 from diff_model.evaluation.intervals import paired_against
 from diff_model.evaluation.uncertainty import reliability_plot as plot
+from mmflow_data.markdown import table
 
 from .report_blocks import ci
 
@@ -82,30 +83,27 @@ def spread_rows(study: dict, plot_name: str) -> list[str]:
             else ":"
         ),
         "",
-        "| starts | EPE3D of the mean (mm) | ÷ one sample | time (ms per pair) |",
-        "|---|---|---|---|",
     ]
+    means = []
     for k in study["samples"]:
         r = rows[f"K={k}"]
         label = "1 (the prior itself, no noise: the default)" if k == 1 else str(k)
         # reports before the paired interval was kept show the bare ratio
         ratio = ci(r["ratio_to_one"], 3) if "ratio_to_one" in r else f"{r['epe3d_mm'] / one:.3f}"
-        md.append(f"| {label} | {r['epe3d_mm']:.2f} | {ratio} | {r['time_ms']:.0f} |")
-    md += [
-        "",
-        "| spread at " + k_max.replace("K=", "K = ") + " | median radius (mm) | within 1σ (nominal) | "
-        "within 2σ (nominal) | AUROC, Acc3D Strict failures |",
-        "|---|---|---|---|---|",
-    ]
+        means.append([label, f"{r['epe3d_mm']:.2f}", ratio, f"{r['time_ms']:.0f}"])
+    md += table(["starts", "EPE3D of the mean (mm)", "÷ one sample", "time (ms per pair)"], means) + [""]
+    spreads = []
     for name, label in ((k_max, "raw"), ("calibrated", f"× {study['val_scale']:.2f}, fitted on validation")):
         u = rows[name]["uncertainty"]
         c1, c2 = u["coverage"]["1sigma"], u["coverage"]["2sigma"]
         auroc = "–" if u["auroc_strict_failure"] is None else f"{u['auroc_strict_failure']:.2f}"
-        md.append(
-            f"| {label} | {u['radius_median_mm'] * u['scale']:.3f} | {c1['observed'] * 100:.1f} % "
-            f"({c1['nominal'] * 100:.1f} %) | {c2['observed'] * 100:.1f} % ({c2['nominal'] * 100:.1f} %) | "
-            f"{auroc} ({u['strict_failures']} points) |"
+        spreads.append(
+            [label, f"{u['radius_median_mm'] * u['scale']:.3f}"]
+            + [f"{c['observed'] * 100:.1f} % ({c['nominal'] * 100:.1f} %)" for c in (c1, c2)]
+            + [f"{auroc} ({u['strict_failures']} points)"]
         )
+    header = ["spread at " + k_max.replace("K=", "K = "), "median radius (mm)", "within 1σ (nominal)"]
+    md += table(header + ["within 2σ (nominal)", "AUROC, Acc3D Strict failures"], spreads)
     raw = rows[k_max]["uncertainty"]["coverage"]["2sigma"]
     if raw["observed"] < raw["nominal"] - 0.1:
         md += [

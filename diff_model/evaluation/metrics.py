@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from mmflow_data.confidence import LABEL_RISK_MARGIN_M
+from mmflow_data.markdown import table
 
 EPE_BINS_MM = (0.0, 1.0, 10.0, 100.0, 1000.0, np.inf)
 EPE_BIN_NAMES = ("0-1 mm", "1-10 mm", "10-100 mm", "100-1000 mm", ">1000 mm")
@@ -50,16 +51,13 @@ def aggregate(per_sample: list[dict], times_ms: list[float] | None = None, devic
 def table_ii(rows: dict[str, dict], title: str = "") -> str:
     """A Markdown table in the layout of the paper's Table II."""
     head = ["Model", "EPE3D (mm) ↓", "Acc3D Strict (%) ↑", "Acc3D Relax (%) ↑", *EPE_BIN_NAMES, "Time (ms) ↓"]
-    lines = ([f"**{title}**", ""] if title else []) + ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for name, m in rows.items():
-        d = m["epe3d_distribution"]
-        t = f"{m['time_ms']:.2f}" if "time_ms" in m else "–"
-        lines.append(
-            f"| {name} | {m['epe3d_mm']:.2f} | {m['acc3d_strict']:.2f} | {m['acc3d_relax']:.2f} | "
-            + " | ".join(f"{d[b]:.2f}" for b in EPE_BIN_NAMES)
-            + f" | {t} |"
-        )
-    return "\n".join(lines)
+    body = [
+        [name, f"{m['epe3d_mm']:.2f}", f"{m['acc3d_strict']:.2f}", f"{m['acc3d_relax']:.2f}"]
+        + [f"{m['epe3d_distribution'][b]:.2f}" for b in EPE_BIN_NAMES]
+        + [f"{m['time_ms']:.2f}" if "time_ms" in m else "–"]
+        for name, m in rows.items()
+    ]
+    return "\n".join(([f"**{title}**", ""] if title else []) + table(head, body))
 
 
 def segmentation_accuracy(predicted: list[np.ndarray], truth: list[np.ndarray], names: list[str]) -> dict:
@@ -124,10 +122,7 @@ def confidence_table(methods: dict[str, dict]) -> str:
     if not names:
         return ""
     subsets = methods[names[0]]["gt_confidence"]
-    lines = [
-        "| returns | share (%) | " + " | ".join(f"{n} EPE3D / Strict" for n in names) + " |",
-        "|" + "---|" * (2 + len(names)),
-    ]
+    body = []
     for sub, first in subsets.items():
         cells = [
             f"{methods[n]['gt_confidence'][sub]['epe3d_mm']:.2f} / "
@@ -136,5 +131,5 @@ def confidence_table(methods: dict[str, dict]) -> str:
             else "–"
             for n in names
         ]
-        lines.append(f"| {sub} | {first['share_pct']:.1f} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+        body.append([sub, f"{first['share_pct']:.1f}", *cells])
+    return "\n".join(table(["returns", "share (%)", *(f"{n} EPE3D / Strict" for n in names)], body))

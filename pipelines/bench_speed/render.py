@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from mmflow_data.files import atomic_write
+from mmflow_data.markdown import table
 from pipelines.report_blocks import write_json
 
 #: glibc's mmap threshold for the whole benchmark (bytes), set once at its start. Fixed, it
@@ -40,17 +41,16 @@ def write_table(
         "a warm-up; the two sides of every ratio run in turn, repeat by repeat, and the ratio is the median of "
         "the per-repeat ratios with their interquartile range in brackets.",
         "",
-        "| what | median (ms) | rate | against | against (ms) | ratio [IQR] | target / note |",
-        "|---|---|---|---|---|---|---|",
     ]
+    body = []
     for r in rows:
         rate = r.get("samples_per_s") or r.get("pairs_per_s") or r.get("frames_per_s")
         unit = next((f" {u}/s" for u in ("samples", "pairs", "frames") if f"{u}_per_s" in r), "")
-        lines.append(
-            f"| {r['what']} | {_fmt(r.get('median_ms'))} | {_fmt(rate, '.1f') + unit if rate else '–'} | "
-            f"{r.get('against', '')} | {_fmt(r.get('against_ms'))} | {ratio_text(r)} | "
-            f"{r.get('target', '') or r.get('note', '')} |"
+        body.append(
+            [r["what"], _fmt(r.get("median_ms")), _fmt(rate, ".1f") + unit if rate else "–", r.get("against", "")]
+            + [_fmt(r.get("against_ms")), ratio_text(r), r.get("target", "") or r.get("note", "")]
         )
+    lines += table(["what", "median (ms)", "rate", "against", "against (ms)", "ratio [IQR]", "target / note"], body)
     if profile:
         lines += [
             "",
@@ -59,13 +59,11 @@ def write_table(
             "Each part forward and backward, timed apart and interleaved with the whole step (random batches; "
             "'rest' is the whole step less its timed parts; the batch assembly runs before a step, outside it).",
             "",
-            "| config | part | median (ms) | share of the step |",
-            "|---|---|---|---|",
         ]
-        lines += [
-            f"| {p['config']} | {p['part']} | {p['median_ms']:.1f} | {100 * p['share_of_step']:.0f} % |"
-            for p in profile
-        ]
+        lines += table(
+            ["config", "part", "median (ms)", "share of the step"],
+            [[p["config"], p["part"], f"{p['median_ms']:.1f}", f"{100 * p['share_of_step']:.0f} %"] for p in profile],
+        )
     md = atomic_write(out_dir / f"{stem}.md", "\n".join(lines) + "\n")
     write_json(out_dir / f"{stem}.json", {"machine": info, "command": command, "rows": rows, "profile": list(profile)})
     return md

@@ -12,6 +12,7 @@ import click
 from diff_model.config import from_dict
 from diff_model.evaluation.metrics import confidence_table, table_ii
 from mmflow_data.files import atomic_write
+from mmflow_data.markdown import table
 from mmflow_data.stats import MEDIAN_GOAL_TIMES_OFFSET, P95_BEFORE_MM, P95_GOAL_CUT
 from pipelines.report_blocks import (
     against_prior,
@@ -68,30 +69,25 @@ def render_from_results(
 
 
 def _fidelity_rows(fidelity: dict) -> list[str]:
-    rows = ["| solver | mean (mm) | median (mm) | p95 (mm) | worst part (mean mm) |", "|---|---|---|---|---|"]
+    rows = []
     for solver, d in fidelity["solvers"].items():
         a = d["all"]
         worst = max(((v["mean"], k) for k, v in d.items() if k != "all"))
         rows.append(
-            f"| {solver} | {a['mean']:.2f} | {a['median']:.2f} | {a['p95']:.2f} | {worst[1]} ({worst[0]:.1f}) |"
+            [solver, f"{a['mean']:.2f}", f"{a['median']:.2f}", f"{a['p95']:.2f}", f"{worst[1]} ({worst[0]:.1f})"]
         )
-    return rows
+    return table(["solver", "mean (mm)", "median (mm)", "p95 (mm)", "worst part (mean mm)"], rows)
 
 
 def tail_rows(rows: dict) -> list[str]:
     """The per-point error tail of each method: p95 and p99 (mm) beside EPE3D and Strict."""
-    md = [
-        "Per-point error tail (all test points pooled):",
-        "",
-        "| Model | EPE3D (mm) | Acc3D Strict (%) | p95 (mm) | p99 (mm) |",
-        "|---|---|---|---|---|",
-    ]
-    md += [
-        f"| {k} | {v['epe3d_mm']:.2f} | {v['acc3d_strict']:.2f} | {v.get('point_epe_p95_mm', float('nan')):.2f} | "
-        f"{v.get('point_epe_p99_mm', float('nan')):.2f} |"
+    md = ["Per-point error tail (all test points pooled):", ""]
+    body = [
+        [k, f"{v['epe3d_mm']:.2f}", f"{v['acc3d_strict']:.2f}", f"{v.get('point_epe_p95_mm', float('nan')):.2f}"]
+        + [f"{v.get('point_epe_p99_mm', float('nan')):.2f}"]
         for k, v in rows.items()
     ]
-    return md
+    return md + table(["Model", "EPE3D (mm)", "Acc3D Strict (%)", "p95 (mm)", "p99 (mm)"], body)
 
 
 def learning_curves_plot(curves: dict, out_png: Path) -> Path:
@@ -121,15 +117,15 @@ def decomposition_rows(dec: dict) -> list[str]:
         "part transform applied to the true surface point against that point's true motion, (c) *offset*: "
         "(R - I) e, moving the quantised return's offset e from the surface rigidly. Mean / median / p95, mm:",
         "",
-        "| solver | wrong labels | (a) label | (b) skin | (c) offset | total (rigid flow) |",
-        "|---|---|---|---|---|---|",
     ]
-    for solver, d in dec["solvers"].items():
-        a = d["all"]
-        md.append(
-            f"| {solver} | {d['label_wrong_share'] * 100:.1f} % | {_stat(a['term_label'])} | "
-            f"{_stat(a['term_skin'])} | {_stat(a['term_offset'])} | {_stat(a['term_total'])} |"
-        )
+    md += table(
+        ["solver", "wrong labels", "(a) label", "(b) skin", "(c) offset", "total (rigid flow)"],
+        [
+            [solver, f"{d['label_wrong_share'] * 100:.1f} %"]
+            + [_stat(d["all"][term]) for term in ("term_label", "term_skin", "term_offset", "term_total")]
+            for solver, d in dec["solvers"].items()
+        ],
+    )
     d = dec["solvers"]["kinematic"]
     a = d["all"]
     goal_med = MEDIAN_GOAL_TIMES_OFFSET * a["term_offset"]["median"]
@@ -139,13 +135,14 @@ def decomposition_rows(dec: dict) -> list[str]:
         "Flow rules against the truth (kinematic transforms; `prepare --flow rigid|mesh|blend`), mean / median / "
         "p95, mm:",
         "",
-        "| flow | error |",
-        "|---|---|",
     ]
-    md += [
-        f"| {rule}{' (default, the paper)' if rule == 'rigid' else ''} | {_stat(a['flow_' + rule])} |"
-        for rule in ("rigid", "mesh", "blend")
-    ]
+    md += table(
+        ["flow", "error"],
+        [
+            [f"{rule}{' (default, the paper)' if rule == 'rigid' else ''}", _stat(a["flow_" + rule])]
+            for rule in ("rigid", "mesh", "blend")
+        ],
+    )
     g = d["goals"]
     md += [
         "",
@@ -155,26 +152,22 @@ def decomposition_rows(dec: dict) -> list[str]:
         f"{P95_BEFORE_MM} mm): **{'met' if g['p95_goal_met'] else 'not met'}** "
         f"({a['flow_' + d['best_flow']]['p95']:.2f}).",
         "",
-        "| distance to nearest joint | returns | rigid median | mesh median | blend median | (c) offset median |",
-        "|---|---|---|---|---|---|",
     ]
-    for b, v in d["per_joint_distance"].items():
-        md.append(
-            f"| {b} | {v['term_total'].get('n', 0)} | {v['flow_rigid'].get('median', 0):.2f} | "
-            f"{v['flow_mesh'].get('median', 0):.2f} | {v['flow_blend'].get('median', 0):.2f} | "
-            f"{v['term_offset'].get('median', 0):.2f} |"
-        )
+    md += table(
+        ["distance to nearest joint", "returns", "rigid median", "mesh median", "blend median", "(c) offset median"],
+        [
+            [b, v["term_total"].get("n", 0)]
+            + [f"{v[k].get('median', 0):.2f}" for k in ("flow_rigid", "flow_mesh", "flow_blend", "term_offset")]
+            for b, v in d["per_joint_distance"].items()
+        ],
+    )
     worst = sorted(d["per_part"].items(), key=lambda kv: -kv[1]["term_total"]["mean"])[:6]
-    md += [
-        "",
-        "| part (worst by mean) | (a) label | (b) skin | (c) offset | rigid | mesh |",
-        "|---|---|---|---|---|---|",
-    ]
-    md += [
-        f"| {p} | {_stat(v['term_label'])} | {_stat(v['term_skin'])} | {_stat(v['term_offset'])} | "
-        f"{_stat(v['flow_rigid'])} | {_stat(v['flow_mesh'])} |"
-        for p, v in worst
-    ]
+    md += [""]
+    terms = ("term_label", "term_skin", "term_offset", "flow_rigid", "flow_mesh")
+    md += table(
+        ["part (worst by mean)", "(a) label", "(b) skin", "(c) offset", "rigid", "mesh"],
+        [[p, *(_stat(v[t]) for t in terms)] for p, v in worst],
+    )
     return md
 
 
@@ -203,22 +196,23 @@ def confidence_rows(dec: dict, aggregates: dict) -> list[str]:
         f"{w['share_pct']:.1f} % of the returns carry a wrong part label; the bound covers "
         f"{w['coverage_pct']:.1f} % of them. By label margin:",
         "",
-        "| margin below | wrong labels | all returns |",
-        "|---|---|---|",
     ]
-    md += [
-        f"| {m} | {w['below_margin_pct'][m]:.1f} % | {w['all_below_margin_pct'][m]:.1f} % |"
-        for m in w["below_margin_pct"]
-    ]
-    table = confidence_table(aggregates)
-    if table:
+    md += table(
+        ["margin below", "wrong labels", "all returns"],
+        [
+            [m, f"{w['below_margin_pct'][m]:.1f} %", f"{w['all_below_margin_pct'][m]:.1f} %"]
+            for m in w["below_margin_pct"]
+        ],
+    )
+    by_confidence = confidence_table(aggregates)
+    if by_confidence:
         md += [
             "",
             "Every method on the test pairs' returns by the ground truth's confidence (`diff-model eval "
             "--gt-confidence`), EPE3D (mm) / Acc3D Strict (%) pooled over returns; the plain metrics above stay "
             "the headline:",
             "",
-            table,
+            by_confidence,
         ]
     return md + [""]
 
@@ -268,19 +262,14 @@ def ablation_rows(aggregates: dict, pairs: dict | None = None) -> list[str]:
     by more than the paired interval of its difference over test subjects (``pairs``)."""
     full = [aggregates["DiFF"]["epe3d_mm"]] + [v["epe3d_mm"] for k, v in aggregates.items() if k.startswith(SEED_RUN)]
     mean, spread = float(sum(full) / len(full)), float(max(full) - min(full))
-    md = [
-        "| Configuration | EPE3D (mm) ↓ | against the full model |",
-        "|---|---|---|",
-        f"| DiFF (full model) | {aggregates['DiFF']['epe3d_mm']:.2f} | {len(full)} seed(s): "
-        + ", ".join(f"{e:.2f}" for e in full)
-        + f"; mean {mean:.2f}, spread {spread:.2f} |",
-    ]
+    seeds = f"{len(full)} seed(s): " + ", ".join(f"{e:.2f}" for e in full) + f"; mean {mean:.2f}, spread {spread:.2f}"
+    rows = [["DiFF (full model)", f"{aggregates['DiFF']['epe3d_mm']:.2f}", seeds]]
     for key, label in ABLATION_ROWS.items():
         if key == "DiFF" or key not in aggregates:
             continue
         said = ablation_judgement(aggregates[key]["epe3d_mm"] - mean, spread, len(full), (pairs or {}).get(key))
-        md.append(f"| {label} | {aggregates[key]['epe3d_mm']:.2f} | {said} |")
-    return md
+        rows.append([label, f"{aggregates[key]['epe3d_mm']:.2f}", said])
+    return table(["Configuration", "EPE3D (mm) ↓", "against the full model"], rows)
 
 
 def milliflow_rows(mf: dict) -> list[str]:
@@ -320,23 +309,25 @@ def temporal_rows(honest: dict, intervals: dict | None, segmentation: dict) -> l
         "state alone: the measured Doppler prior plus the tangential velocity of each point's part, fitted over "
         "the window with the labels DiFF-T's segmentation head predicts.",
         "",
-        "| Method | EPE3D (mm) | ÷ Doppler prior [95 % interval] | Acc3D Strict (%) | target ÷ prior |",
-        "|---|---|---|---|---|",
     ]
+    rows = []
     for n in names:
         m = honest[n]
         ratio = m["epe3d_mm"] / prior["epe3d_mm"]
         ci = ((intervals or {}).get("methods", {}).get(n, {}).get("ratio_to_prior") or {}).get("ci95")
         kind = "centred" if "centred" in n else "causal"
         target = TEMPORAL_TARGETS[kind] if n.startswith("DiFF-T") else None
-        md.append(
-            f"| {n} | {m['epe3d_mm']:.2f} | {ratio:.2f}"
-            + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else "")
-            + f" | {m['acc3d_strict']:.2f} (prior {prior['acc3d_strict']:.2f}) | "
-            + (f"≤ {target:.2f}: {'met' if ratio <= target else '**not met**'}" if target else "–")
-            + " |"
+        rows.append(
+            [
+                n,
+                f"{m['epe3d_mm']:.2f}",
+                f"{ratio:.2f}" + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else ""),
+                f"{m['acc3d_strict']:.2f} (prior {prior['acc3d_strict']:.2f})",
+                f"≤ {target:.2f}: {'met' if ratio <= target else '**not met**'}" if target else "–",
+            ]
         )
-    md.append("")
+    header = ["Method", "EPE3D (mm)", "÷ Doppler prior [95 % interval]", "Acc3D Strict (%)", "target ÷ prior"]
+    md += table(header, rows) + [""]
     for n, seg in segmentation.items():
         parts = sorted(seg["per_part"].items(), key=lambda kv: -kv[1]["points"])
         md.append(
@@ -477,8 +468,10 @@ def flot_scale_words(scale: float | dict | None) -> str:
 def _training_rows(res: dict, figures: dict) -> list[str]:
     """The learning curves, DiFF's spread and the ODE-steps sweep."""
     sweep, flot_scale = res["ode_steps"], res.get("flot_output_scale")
-    sweep_t = ["| ODE steps | EPE3D (mm) | time (ms per sample) |", "|---|---|---|"]
-    sweep_t += [f"| {s} | {v['epe3d_mm']:.2f} | {v['time_ms']:.2f} |" for s, v in sweep.items()]
+    sweep_t = table(
+        ["ODE steps", "EPE3D (mm)", "time (ms per sample)"],
+        [[s, f"{v['epe3d_mm']:.2f}", f"{v['time_ms']:.2f}"] for s, v in sweep.items()],
+    )
     return [
         "## Learning curves",
         "",
