@@ -19,7 +19,7 @@ from mmflow_data.errors import GuardedCommand, UserError
 
 from .benchmark.render import render_from_results
 from .demo import render_demo_report
-from .mmbody import render_mmbody_report
+from .mmbody_recipe import render_mmbody_report
 from .study import StudyData
 from .study_report import write_study_report
 

@@ -12,7 +12,7 @@ from pipelines.bench_speed.run import main as bench_speed
 from pipelines.benchmark.render import render_from_results
 from pipelines.benchmark.run import BenchmarkPlan, main, run_benchmark
 from pipelines.demo import DemoPlan, run_demo
-from pipelines.mmbody import MmBodyPlan, run_mmbody
+from pipelines.mmbody_recipe import MmBodyPlan, run_mmbody
 from pipelines.report import main as render_main
 from pipelines.report_blocks import ci
 

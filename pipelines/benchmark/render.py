@@ -31,8 +31,8 @@ from pipelines.report_blocks import (
     verdict,
     write_json,
 )
+from pipelines.spread_section import reliability_plot, spread_rows
 from pipelines.track_windows import window_rows
-from pipelines.uncertainty import reliability_plot, spread_rows
 
 #: name -> (config overrides, test-time prior). DiFF variants share the base config.
 

@@ -48,8 +48,8 @@ from pipelines.benchmark.render import (
     write_benchmark_report,
 )
 from pipelines.report_blocks import machine_info, output_scale
+from pipelines.spread_section import spread_study
 from pipelines.track_windows import window_curve
-from pipelines.uncertainty import spread_study
 
 #: name -> (config overrides, test-time prior). DiFF variants share the base config.
 VARIANTS = {

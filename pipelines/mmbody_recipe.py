@@ -3,7 +3,7 @@ training with the 'paper' config -> evaluation on the test split -> report. Ever
 resumes after an interruption (complete shards are kept, training continues from its
 last epoch checkpoint, a finished training is not redone).
 
-    python -m pipelines.mmbody /data/mmBody --out runs/mmbody
+    python -m pipelines.mmbody_recipe /data/mmBody --out runs/mmbody
 """
 
 from __future__ import annotations
