@@ -31,7 +31,8 @@ from diff_model.predict.baselines import UNTRAINED
 from diff_model.predict.methods import predictor_for
 from diff_model.predict.spread import spread_radius
 from diff_model.predict.stream import FilePredictor, pairs_to_predict, predict_pairs, prediction_info
-from diff_model.training.loop import model_from_checkpoint, resolve_device
+from diff_model.training.checkpoint import model_from_checkpoint
+from diff_model.training.distributed import resolve_device
 from diff_model.training.loop import train as train_run
 from diff_model.training.stop_options import stop_rule_options
 from mmflow_data.errors import FiniteFloatRange, GuardedGroup, UserError, debug_option

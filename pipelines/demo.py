@@ -203,7 +203,7 @@ def evaluate_run(shards: Path, run: Path, progress: bool):
     from diff_model.evaluation.evaluate import evaluate
     from diff_model.predict.baselines import UNTRAINED
     from diff_model.predict.predictors import DiFFPredictor
-    from diff_model.training.loop import model_from_checkpoint
+    from diff_model.training.checkpoint import model_from_checkpoint
 
     model, cfg = model_from_checkpoint(run / "checkpoint.pt")
     preds = {"DiFF": DiFFPredictor(model, cfg, prior="doppler")}

@@ -77,7 +77,9 @@ def run_mmbody(raw_root: Path, out: Path, plan: MmBodyPlan = PLAN, progress: boo
     from diff_model.evaluation.evaluate import evaluate, write_report
     from diff_model.predict.baselines import UNTRAINED
     from diff_model.predict.predictors import DiFFPredictor
-    from diff_model.training.loop import CHECKPOINT, model_from_checkpoint, resolve_device, train_unless_finished
+    from diff_model.training.checkpoint import CHECKPOINT, model_from_checkpoint
+    from diff_model.training.distributed import resolve_device
+    from diff_model.training.loop import train_unless_finished
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -206,7 +206,7 @@ def output_scale(run_dir: Path, shards: Path, split: str, pairs: int = 60) -> di
     from diff_model.data.pairs import open_split
     from diff_model.evaluation.intervals import paired_ratio_interval
     from diff_model.predict.methods import predictor_for
-    from diff_model.training.loop import model_from_checkpoint
+    from diff_model.training.checkpoint import model_from_checkpoint
 
     model, cfg = model_from_checkpoint(run_dir / "checkpoint.pt")
     pred = predictor_for(model, cfg, cfg.eval_prior)

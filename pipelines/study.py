@@ -173,7 +173,7 @@ def segmentation_fit(run: Path, shards: Path) -> dict:
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     from diff_model.data.pairs import open_split
     from diff_model.predict.methods import predictor_for
-    from diff_model.training.loop import CHECKPOINT, model_from_checkpoint
+    from diff_model.training.checkpoint import CHECKPOINT, model_from_checkpoint
 
     model, cfg = model_from_checkpoint(run / CHECKPOINT)
     if cfg.method != "diff-t" or not cfg.model.parts:
@@ -214,7 +214,7 @@ def train_fit(run: Path, shards: Path) -> dict:
     from diff_model.evaluation.evaluate import evaluate
     from diff_model.predict.baselines import DopplerPrior
     from diff_model.predict.methods import predictor_for
-    from diff_model.training.loop import CHECKPOINT, model_from_checkpoint
+    from diff_model.training.checkpoint import CHECKPOINT, model_from_checkpoint
 
     model, cfg = model_from_checkpoint(run / CHECKPOINT)
     res = evaluate(

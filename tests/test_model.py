@@ -19,7 +19,8 @@ from diff_model.model.kernels import build_name
 from diff_model.model.neighbors import gather, knn
 from diff_model.model.network import DiFF, normalise_features, sample_flow
 from diff_model.predict.predictors import method_label
-from diff_model.training.loop import model_from_checkpoint, train
+from diff_model.training.checkpoint import model_from_checkpoint
+from diff_model.training.loop import train
 from tests.conftest import torchrun_train
 
 TINY = CONFIGS["tiny"]

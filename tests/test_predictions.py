@@ -16,7 +16,7 @@ from diff_model.data.clouds import subsample_cloud
 from diff_model.data.pairs import open_split
 from diff_model.predict.methods import predictor_for
 from diff_model.predict.stream import pairs_to_predict, predict_pairs
-from diff_model.training.loop import model_from_checkpoint
+from diff_model.training.checkpoint import model_from_checkpoint
 from mmflow_data.predictions import Predictions, PredictionsError, frame_flow
 
 

@@ -28,7 +28,8 @@ from diff_model.model.temporal import TemporalDiFF, temporal_loss
 from diff_model.model.track import part_velocities, ragged_part_velocities, track_start, weighted_slope
 from diff_model.predict.baselines import PartTrack
 from diff_model.predict.predictors import DiFFPredictor, TemporalPredictor
-from diff_model.training.loop import model_from_checkpoint, train
+from diff_model.training.checkpoint import model_from_checkpoint
+from diff_model.training.loop import train
 from mmflow_data.shards import ShardAttrs, ShardFile, write_sequence_shard
 from tests.conftest import count_encoder_rows, eval_args, losses_and_gradients, predict_args
 

@@ -11,7 +11,8 @@ import torch
 from diff_model.config import CONFIGS, ConfigError, RunOptions, validate
 from diff_model.evaluation.intervals import VAL_PER_PAIR, epoch_mean, flattened
 from diff_model.model import kan
-from diff_model.training import loop as tr
+from diff_model.predict import methods
+from diff_model.training import checkpoint, distributed, loop, schedule
 
 TINY = replace(CONFIGS["tiny"], max_train_samples=8)
 
@@ -29,33 +30,33 @@ def fake_cuda(monkeypatch):
 
 @pytest.mark.slow
 def test_resume_state_reaches_set_rng_state_on_the_cpu(shard_dir, tmp_path, monkeypatch, fake_cuda):
-    tr.train(shard_dir, replace(TINY, epochs=1), tmp_path / "run", RunOptions(device="cpu", progress=False))
+    loop.train(shard_dir, replace(TINY, epochs=1), tmp_path / "run", RunOptions(device="cpu", progress=False))
     seen_load, seen_rng = [], []
     real_load, real_set = torch.load, torch.set_rng_state
     monkeypatch.setattr(torch, "load", lambda *a, **k: seen_load.append(k) or real_load(*a, **k))
     monkeypatch.setattr(torch, "set_rng_state", lambda s: seen_rng.append(s) or real_set(s))
-    saved = tr.load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    saved = checkpoint.load_checkpoint(tmp_path / "run" / "checkpoint.pt")
     saved["rng"]["cuda"] = torch.zeros(16, dtype=torch.uint8)  # as a CUDA run stores it
-    tr.set_rng_state(saved["rng"], torch.device("cuda", 1))
+    checkpoint.set_rng_state(saved["rng"], torch.device("cuda", 1))
     assert seen_load[0]["map_location"] == "cpu" and seen_load[0]["weights_only"] is True
     assert seen_rng[0].device.type == "cpu" and seen_rng[0].dtype == torch.uint8
     ((state, dev),) = fake_cuda["cuda_rng"]
     assert state.device.type == "cpu" and dev == torch.device("cuda", 1)
-    tr.set_rng_state(saved["rng"], torch.device("cpu"))  # the CUDA state only where CUDA is in use
+    checkpoint.set_rng_state(saved["rng"], torch.device("cpu"))  # the CUDA state only where CUDA is in use
     assert len(fake_cuda["cuda_rng"]) == 1
 
 
 def test_the_device_of_each_rank_follows_local_rank(fake_cuda, monkeypatch):
-    assert [tr.rank_device("auto", r) for r in range(4)] == [torch.device("cuda", r) for r in range(4)]
+    assert [distributed.rank_device("auto", r) for r in range(4)] == [torch.device("cuda", r) for r in range(4)]
     assert fake_cuda["set_device"] == [torch.device("cuda", r) for r in range(4)]
-    assert tr.rank_device("cpu", 3) == torch.device("cpu")
-    with pytest.raises(tr.TrainingError, match="only 4 CUDA device"):
-        tr.resolve_device("cuda:7")
+    assert distributed.rank_device("cpu", 3) == torch.device("cpu")
+    with pytest.raises(checkpoint.TrainingError, match="only 4 CUDA device"):
+        distributed.resolve_device("cuda:7")
     monkeypatch.setenv("LOCAL_WORLD_SIZE", "4")
-    assert tr.process_group_backend(torch.device("cuda", 0)) == "nccl"
+    assert distributed.process_group_backend(torch.device("cuda", 0)) == "nccl"
     monkeypatch.setenv("LOCAL_WORLD_SIZE", "8")  # two processes per GPU: nccl would refuse
-    assert tr.process_group_backend(torch.device("cuda", 0)) == "gloo"
-    assert tr.process_group_backend(torch.device("cpu")) == "gloo"
+    assert distributed.process_group_backend(torch.device("cuda", 0)) == "gloo"
+    assert distributed.process_group_backend(torch.device("cpu")) == "gloo"
 
 
 def test_start_distributed_sets_the_device_before_the_group(fake_cuda, monkeypatch):
@@ -67,42 +68,42 @@ def test_start_distributed_sets_the_device_before_the_group(fake_cuda, monkeypat
     monkeypatch.setattr(torch.distributed, "is_initialized", lambda: False)
     monkeypatch.setattr(torch.distributed, "init_process_group", lambda backend: order.append(("group", backend)))
     monkeypatch.setattr(torch.distributed, "get_rank", lambda: 6)
-    dist, dev = tr.start_distributed("cuda")
+    dist, dev = distributed.start_distributed("cuda")
     assert order == [("device", torch.device("cuda", 2)), ("group", "nccl")]
-    assert dev == torch.device("cuda", 2) and dist == tr.Distributed(6, 8, 2)
+    assert dev == torch.device("cuda", 2) and dist == distributed.Distributed(6, 8, 2)
 
 
 def test_cosine_schedule_over_samples():
-    assert tr.cosine_lr(1.0, 0, 100) == 1.0
-    assert tr.cosine_lr(1.0, 50, 100) == pytest.approx(0.5)
-    assert tr.cosine_lr(1.0, 100, 100) == pytest.approx(0.0, abs=1e-12)
-    assert tr.cosine_lr(1.0, 150, 100) == pytest.approx(0.0, abs=1e-12)  # never negative past the end
+    assert schedule.cosine_lr(1.0, 0, 100) == 1.0
+    assert schedule.cosine_lr(1.0, 50, 100) == pytest.approx(0.5)
+    assert schedule.cosine_lr(1.0, 100, 100) == pytest.approx(0.0, abs=1e-12)
+    assert schedule.cosine_lr(1.0, 150, 100) == pytest.approx(0.0, abs=1e-12)  # never negative past the end
 
 
 @pytest.mark.slow
 def test_a_run_extends_with_more_epochs(shard_dir, tmp_path):
     run = tmp_path / "run"
-    tr.train(shard_dir, replace(TINY, epochs=2), run, RunOptions(progress=False))
+    loop.train(shard_dir, replace(TINY, epochs=2), run, RunOptions(progress=False))
     before = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert before[-1]["lr"] == pytest.approx(0.0, abs=1e-12)  # the 2-epoch cosine ended
-    last = tr.train(shard_dir, replace(TINY, epochs=4, log_every=3), run, RunOptions(progress=False), resume=True)
+    last = loop.train(shard_dir, replace(TINY, epochs=4, log_every=3), run, RunOptions(progress=False), resume=True)
     log = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert [e["epoch"] for e in log] == [1, 2, 3, 4] and last["epochs_run"] == 2
     n = 8
     # after the extension the rate follows the 4-epoch cosine from the samples already seen
-    assert log[2]["lr"] == pytest.approx(tr.cosine_lr(TINY.lr, 3 * n, 4 * n))
+    assert log[2]["lr"] == pytest.approx(schedule.cosine_lr(TINY.lr, 3 * n, 4 * n))
     assert log[3]["lr"] == pytest.approx(0.0, abs=1e-12)
-    assert tr.load_checkpoint(run / "checkpoint.pt")["samples_seen"] == 4 * n
-    with pytest.raises(tr.TrainingError, match="model.width"):
-        tr.train(
+    assert checkpoint.load_checkpoint(run / "checkpoint.pt")["samples_seen"] == 4 * n
+    with pytest.raises(checkpoint.TrainingError, match="model.width"):
+        loop.train(
             shard_dir,
             replace(TINY, epochs=5, model=replace(TINY.model, width=32)),
             run,
             RunOptions(progress=False),
             resume=True,
         )
-    with pytest.raises(tr.TrainingError, match="batch_size"):
-        tr.train(shard_dir, replace(TINY, epochs=5, batch_size=2), run, RunOptions(progress=False), resume=True)
+    with pytest.raises(checkpoint.TrainingError, match="batch_size"):
+        loop.train(shard_dir, replace(TINY, epochs=5, batch_size=2), run, RunOptions(progress=False), resume=True)
 
 
 @pytest.mark.slow
@@ -110,15 +111,15 @@ def test_a_run_extends_with_more_epochs(shard_dir, tmp_path):
 def test_the_whole_network_trains_under_bfloat16_autocast(shard_dir, tmp_path, monkeypatch, kernels):
     monkeypatch.setenv("MMFLOW_KERNELS", kernels)
     run = tmp_path / "bf16"
-    last = tr.train(shard_dir, replace(TINY, epochs=1), run, RunOptions(amp="bf16", progress=False))
+    last = loop.train(shard_dir, replace(TINY, epochs=1), run, RunOptions(amp="bf16", progress=False))
     assert torch.isfinite(torch.tensor(last["loss"]))
-    model, _ = tr.model_from_checkpoint(run / "checkpoint.pt")
-    init = tr.build_model(TINY).state_dict()
+    model, _ = checkpoint.model_from_checkpoint(run / "checkpoint.pt")
+    init = methods.build_model(TINY).state_dict()
     trained = model.state_dict()
     assert all(v.dtype == torch.float32 for v in trained.values() if v.is_floating_point())
     assert any(not torch.equal(init[k], trained[k]) for k in init)
-    with pytest.raises(tr.TrainingError, match="fp16 needs CUDA"):
-        tr.train(shard_dir, replace(TINY, epochs=1), tmp_path / "fp16", RunOptions(amp="fp16", progress=False))
+    with pytest.raises(checkpoint.TrainingError, match="fp16 needs CUDA"):
+        loop.train(shard_dir, replace(TINY, epochs=1), tmp_path / "fp16", RunOptions(amp="fp16", progress=False))
 
 
 def test_unfused_block_at_inference_is_blocked_and_equal(monkeypatch):
@@ -178,10 +179,10 @@ def test_training_stops_where_its_validation_curve_flattens(val_shards, tmp_path
     # a learning rate of 1e-12 leaves the weights where they are: every epoch scores the same
     cfg = replace(TINY, epochs=6, lr=1e-12, val_split="val", val_max_samples=4, stop_when_flat=2)
     run = tmp_path / "run"
-    last = tr.train(val_shards, cfg, run, RunOptions(progress=False))
+    last = loop.train(val_shards, cfg, run, RunOptions(progress=False))
     assert last["epoch"] == 3 and last["epochs_run"] == 3  # epochs 1 -> 3 gained nothing
-    assert tr.is_finished(run, cfg) and not tr.is_finished(run, replace(cfg, stop_when_flat=0))
-    again = tr.train(val_shards, cfg, run, RunOptions(progress=False), resume=True)
+    assert loop.is_finished(run, cfg) and not loop.is_finished(run, replace(cfg, stop_when_flat=0))
+    again = loop.train(val_shards, cfg, run, RunOptions(progress=False), resume=True)
     assert again["epochs_run"] == 0  # a resumed run that had flattened trains no further
     with pytest.raises(ConfigError, match="stop_when_flat = 2: needs val_split"):
         validate(replace(cfg, val_split=None))

@@ -20,7 +20,8 @@ from diff_model.evaluation.uncertainty import (
 )
 from diff_model.predict.methods import predictor_for
 from diff_model.predict.spread import spread
-from diff_model.training.loop import model_from_checkpoint, train
+from diff_model.training.checkpoint import model_from_checkpoint
+from diff_model.training.loop import train
 from tests.conftest import eval_args
 
 

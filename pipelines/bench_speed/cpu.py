@@ -23,7 +23,8 @@ from diff_model.model.kernels import cpp_extension
 from diff_model.model.neighbors import CHUNK, knn
 from diff_model.model.network import DiFF, Encoded, sample_flow
 from diff_model.predict.methods import build_model, model_loss, predictor_for
-from diff_model.training.loop import _autocast, make_optimizer
+from diff_model.training.loop import _autocast
+from diff_model.training.schedule import make_optimizer
 from mmflow_data.prepare import PrepareConfig, prepare
 from mmflow_data.synth import SynthConfig, synthesize
 

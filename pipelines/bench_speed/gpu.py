@@ -17,7 +17,7 @@ from diff_model.config import CONFIGS
 from diff_model.data.batch import PairBatch
 from diff_model.model.flot import FLOT
 from diff_model.model.network import DiFF, sample_flow
-from diff_model.training.loop import resolve_device
+from diff_model.training.distributed import resolve_device
 from mmflow_data.prepare import PrepareConfig, prepare
 from mmflow_data.synth import SynthConfig, synthesize
 

@@ -110,7 +110,8 @@ def _milliflow_section(out: Path, shards: Path, epochs: int | None, seed: int, p
     from diff_model.evaluation.evaluate import evaluate
     from diff_model.predict.baselines import NearestTarget, ZeroFlow
     from diff_model.predict.predictors import DiFFPredictor
-    from diff_model.training.loop import CHECKPOINT, model_from_checkpoint, train_unless_finished
+    from diff_model.training.checkpoint import CHECKPOINT, model_from_checkpoint
+    from diff_model.training.loop import train_unless_finished
 
     raw, mf = out / "milliflow_raw", out / "milliflow_shards"
     if not (mf / "index.json").exists():
@@ -439,7 +440,8 @@ def train_variants(out: Path, shards: Path, base, plan: dict, progress: bool):
     """Every ``plan`` entry trained (unless finished) from ``base``: name -> (model,
     config, test-time prior), their configs, and the logs of trainings run now."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
-    from diff_model.training.loop import CHECKPOINT, model_from_checkpoint, train_unless_finished
+    from diff_model.training.checkpoint import CHECKPOINT, model_from_checkpoint
+    from diff_model.training.loop import train_unless_finished
 
     trained, configs, train_logs = {}, {}, {}
     for name, (over, prior) in plan.items():
