@@ -14,6 +14,7 @@ sample opens in O(1). Few, large datasets keep writing and reading fast.
 
 from __future__ import annotations
 
+import copy
 import io
 import json
 import os
@@ -773,6 +774,14 @@ class ShardDataset:
         self._by_file: dict[str, list[dict]] = {}
         for smp in index["samples"]:
             self._by_file.setdefault(smp["file"], []).append(smp)
+
+    def with_window(self, window_offsets: tuple[int, ...]) -> "ShardDataset":
+        """This dataset, its samples also holding the frames K + o of ``window_offsets``:
+        a copy (this one is left as it is) that shares the open files, so that shards held
+        in memory are not read twice."""
+        out = copy.copy(self)
+        out.window_offsets = tuple(window_offsets)
+        return out
 
     def check_index(self) -> None:
         """Open every shard file of the samples, so that an index that does not describe

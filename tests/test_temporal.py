@@ -375,3 +375,11 @@ def test_window_frames_that_are_the_pairs_own_take_their_encodings(monkeypatch):
     out = model.encode_shared(torch.randn(B, W, N, 3), torch.randn(B, W, N, 2), keys, (own_keys, own))
     assert not passes
     assert all(torch.equal(out[w][b], own[keys[b, w] - 10]) for w in range(W) for b in range(B))
+
+
+def test_fixed_size_pairs_leave_the_dataset_they_are_given_as_it_is(shard_dir):
+    """The window is asked of a copy (``ShardDataset.with_window``), not set on the caller's dataset."""
+    ds = open_split(shard_dir, "train")
+    pairs = FixedSizePairs(ds, 32, 0, window_offsets=(-1, 1), labels=True)
+    assert ds.window_offsets == () and "window" not in ds[0]
+    assert pairs.shards.window_offsets == (-1, 1) and "window" in pairs.shards[0]

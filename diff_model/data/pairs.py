@@ -145,12 +145,10 @@ class FixedSizePairs(torch.utils.data.Dataset):
     ):
         """``window_offsets`` other than (1,) add the window's other frames and
         ``labels`` the part labels of frames K and K + 1 (see ``window_arrays``)."""
-        self.shards = shards
-        self.runs = runs
         self.context = context_offsets(window_offsets)
         self.labels = labels
-        if self.context or labels:
-            shards.window_offsets = tuple(sorted(set(window_offsets) | {1}))
+        self.shards = shards.with_window(sorted(set(window_offsets) | {1})) if self.context or labels else shards
+        self.runs = runs
         # a mirrored body's left parts are its right ones: the labels swap with the mirror
         self.mirror_parts = mirror_permutation(shards.attrs().part_names) if labels and len(shards) else None
         self.augment = augment
