@@ -5,6 +5,8 @@ an oracle prior or a window's future frames."""
 
 from __future__ import annotations
 
+from typing import Protocol, runtime_checkable
+
 import numpy as np
 import torch
 
@@ -17,6 +19,21 @@ from diff_model.model.network import DiFF, Encoded, model_features, sample_flow
 from diff_model.model.temporal import Context, TemporalDiFF
 from diff_model.predict.spread import spread
 from mmflow_data.arbe import FRAME_RATE_HZ  # states a centred window's latency in ms
+
+
+@runtime_checkable
+class Predictor(Protocol):
+    """The one contract of every method, trained or not (DiFF, DiFF-T, FLOT, the baselines
+    and the part track): ``name``, the row it is reported under, and ``predict(sample)``,
+    the flow (N, 3) in metres per frame of the sample's frame K. A sample is a dict of
+    ``ShardDataset``'s arrays at batch 1. Optional attributes that evaluation reads where a
+    method has them: ``prior`` (its start's prior, which the shards must hold),
+    ``window_offsets`` (the frames K + o its samples must carry) and ``predict_spread``
+    (the mean and per-axis spread of several sampled flows)."""
+
+    name: str
+
+    def predict(self, sample: dict) -> np.ndarray: ...
 
 
 def method_label(name: str, prior: str) -> str:

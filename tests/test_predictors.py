@@ -1,0 +1,53 @@
+"""diff_model.predict: every method, trained or not, meets the one ``Predictor`` contract and
+predicts a finite (N, 3) flow for frame K's points through it."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from diff_model.config import CONFIGS
+from diff_model.data.pairs import open_split
+from diff_model.predict.baselines import DopplerPrior, NearestTarget, PartTrack, ZeroFlow
+from diff_model.predict.methods import build_model, predictor_for
+from diff_model.predict.predictors import Predictor
+
+TRAINABLE = {
+    "diff": CONFIGS["tiny"],
+    "flot": replace(CONFIGS["tiny"], method="flot"),
+    "diff-t": CONFIGS["tiny-t-causal"],
+}
+
+
+def _predict(pred: Predictor, shard_dir) -> np.ndarray:
+    sample = open_split(shard_dir, "test", window_offsets=getattr(pred, "window_offsets", ()))[0]
+    flow = pred.predict(sample)
+    assert flow.shape == (len(sample["pc1"]), 3) and np.isfinite(flow).all(), (pred.name, flow.shape)
+    return flow
+
+
+@pytest.mark.parametrize("method", sorted(TRAINABLE))
+def test_every_trainable_method_predicts_through_the_one_contract(shard_dir, method):
+    torch.manual_seed(0)
+    cfg = TRAINABLE[method]
+    pred = predictor_for(build_model(cfg), cfg, "doppler")
+    assert isinstance(pred, Predictor) and pred.name
+    _predict(pred, shard_dir)
+
+
+def test_every_baseline_predicts_through_the_one_contract(shard_dir):
+    offsets = CONFIGS["tiny-t-causal"].model.window_offsets
+    for pred in (ZeroFlow(), DopplerPrior(), NearestTarget(), PartTrack(offsets, parts=20)):
+        assert isinstance(pred, Predictor) and pred.name
+        flow = _predict(pred, shard_dir)
+        if isinstance(pred, ZeroFlow):
+            assert not flow.any()
+
+
+def test_the_contract_refuses_what_does_not_meet_it():
+    class NoName:
+        def predict(self, sample):
+            return np.zeros((0, 3))
+
+    assert not isinstance(NoName(), Predictor)
