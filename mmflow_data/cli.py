@@ -34,7 +34,7 @@ from .mmbody import MmBodyRoot, root_of, validate_sequence
 from .prepare import DUPLICATE_FRAME_RULES, PrepareConfig, config_from_dict
 from .prepare import prepare as prepare_root
 from .shards import ShardDataset, raw_sources, read_attrs, shard_root
-from .stats import DOPPLER_CHECK_SPLITS, fidelity_decomposition, groundtruth_fidelity, shard_stats
+from .stats import DOPPLER_CHECK_SPLITS, fidelity_decomposition, groundtruth_fidelity, shard_stats, stats_text
 from .stats import doppler_check as fit_doppler
 from .synth import SynthConfig, synthesize
 from .synth.radar import LOWER_BODY_CAUSES, RadarConfig
@@ -480,61 +480,7 @@ def stats(out_dir, as_json, fidelity_pairs):
     if as_json:
         click.echo(json.dumps(st, indent=1))
         return
-    click.echo(f"samples per split: {st['samples']}")
-    p, m = st["points_per_sample"], st["flow_magnitude_mm"]
-    click.echo(
-        f"points per sample: min {p.get('min', 0):.0f}, median {p.get('median', 0):.0f}, max {p.get('max', 0):.0f}"
-    )
-    click.echo(
-        f"flow magnitude (mm): mean {m.get('mean', 0):.1f}, median {m.get('median', 0):.1f}, p95 {m.get('p95', 0):.1f}"
-    )
-    kind = "part" if "points_per_part" in st else "label"
-    click.echo(f"points per {kind}: " + ", ".join(f"{k} {v}" for k, v in st[f"points_per_{kind}"].items()))
-    if "gt_confidence" in st:
-        click.echo(confidence_lines(st))
-    for solver, d in st.get("fidelity", {}).get("solvers", {}).items():
-        a = d["all"]
-        click.echo(
-            f"ground-truth error vs true motion, {solver}: mean {a['mean']:.2f} mm, median "
-            f"{a['median']:.2f}, p95 {a['p95']:.2f}"
-        )
-        worst = sorted(((v["mean"], k) for k, v in d.items() if k != "all"), reverse=True)[:3]
-        click.echo("    worst parts: " + ", ".join(f"{k} {v:.1f} mm" for v, k in worst))
-        dec = st["decomposition"]["solvers"][solver]
-        a = dec["all"]
-        click.echo(
-            "    causes (mean mm): "
-            + ", ".join(f"{t} {a['term_' + t]['mean']:.2f}" for t in ("label", "skin", "offset"))
-            + f"; wrong labels {dec['label_wrong_share'] * 100:.1f} %"
-        )
-        click.echo(
-            "    flow rules (median / p95 mm): "
-            + ", ".join(
-                f"{r} {a['flow_' + r]['median']:.2f} / {a['flow_' + r]['p95']:.2f}" for r in ("rigid", "mesh", "blend")
-            )
-        )
-
-
-def confidence_lines(st: dict) -> str:
-    """The ground truth's confidence in ``mmflow stats``: the bound and margin overall, the
-    parts with the largest median bound, and the bound's coverage where truth is stored."""
-    a = st["gt_confidence"]["all"]
-    b, m = a["gt_error_bound_mm"], a["label_margin_mm"]
-    worst = sorted(
-        ((v["gt_error_bound_mm"]["median"], k) for k, v in st["gt_confidence"]["per_part"].items()), reverse=True
-    )[:3]
-    lines = [
-        f"gt_error_bound (mm): median {b['median']:.2f}, p95 {b['p95']:.2f}; label margin (mm): median "
-        f"{m['median']:.1f}, p95 {m['p95']:.1f}",
-        "    largest median bound: " + ", ".join(f"{k} {v:.2f} mm" for v, k in worst),
-    ]
-    cov = st.get("gt_error_bound_coverage")
-    if cov:
-        lines.append(
-            f"    bound covers the true error (synthetic truth) at {cov['all']['coverage_pct']:.1f} % of "
-            f"{cov['all']['returns']} returns"
-        )
-    return "\n".join(lines)
+    click.echo(stats_text(st))
 
 
 @main.command("doppler-check")
