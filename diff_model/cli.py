@@ -22,7 +22,7 @@ from diff_model.config import (
     load_config,
 )
 from diff_model.data.clouds import MAX_EVAL_POINTS
-from diff_model.data.pairs import open_split
+from diff_model.data.pairs import data_frame_rate, open_split
 from diff_model.evaluation.evaluate import evaluate as evaluate_predictions
 from diff_model.evaluation.evaluate import write_report
 from diff_model.evaluation.metrics import confidence_table
@@ -195,7 +195,7 @@ def evaluate(shards, ckpt, predictions, split, baselines, out, device, gt_confid
     else:
         dev = resolve_device(device)
         model, cfg = model_from_checkpoint(ckpt, device=dev)
-        d = predictor_for(model, cfg, device=dev, **scoring)
+        d = predictor_for(model, cfg, device=dev, fps_hz=data_frame_rate(shards), **scoring)
     preds = {d.name: d}
     names = [b for b in baselines.split(",") if b]
     if "doppler" in names and not ShardDataset(shards).has_doppler:
@@ -283,7 +283,7 @@ def predict(ckpt, shards, k, split, steps, prior, out, samples, device, overwrit
         raise UserError(f"{out}: already exists; pass --overwrite to replace it")
     dev = resolve_device(device)
     model, cfg = model_from_checkpoint(ckpt, device=dev)
-    pred = predictor_for(model, cfg, prior, steps, device=dev, samples=samples)
+    pred = predictor_for(model, cfg, prior, steps, device=dev, samples=samples, fps_hz=data_frame_rate(root))
     ds = pairs_to_predict(root, split, only, getattr(pred, "window_offsets", ()))
     files, pairs = predict_pairs(pred, ds)
     write_predictions(out, prediction_info(pred, cfg, ckpt, split, root), files, pairs)
@@ -307,7 +307,7 @@ def _predict_one_pair(ckpt, shard, root, k, steps, prior, out, samples):
             f"{shard}: pair ({k}, {k + 1}) has an empty crop ({len(sample['pc1'])} and "
             f"{len(sample['pc2'])} points): nothing to predict"
         )
-    pred = predictor_for(model, cfg, prior, steps, samples=samples)
+    pred = predictor_for(model, cfg, prior, steps, samples=samples, fps_hz=data_frame_rate(root))
     flow, std = pred.predict_spread(sample) if samples > 1 else (pred.predict(sample), None)
     spread_out = out.with_name(out.stem + "_spread.npy")
     if std is not None:

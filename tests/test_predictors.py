@@ -51,3 +51,17 @@ def test_the_contract_refuses_what_does_not_meet_it():
             return np.zeros((0, 3))
 
     assert not isinstance(NoName(), Predictor)
+
+
+def test_a_centred_window_states_its_latency_at_the_data_frame_rate(shard_dir):
+    """3 future frames are 100 ms at the Arbe radar's 30 frames/s and 300 ms at milliFlow's 10."""
+    from diff_model.config import latency_frames
+    from diff_model.data.pairs import data_frame_rate
+
+    cfg = CONFIGS["tiny-t-centred"]
+    lag = latency_frames(cfg.model)
+    model = build_model(cfg)
+    assert data_frame_rate(shard_dir) == 30.0
+    for fps, ms in ((30.0, lag * 1000 / 30), (10.0, lag * 100)):
+        assert f"uses {lag} future frames, {ms:.0f} ms" in predictor_for(model, cfg, "doppler", fps_hz=fps).name
+        assert f"{ms:.0f} ms" in PartTrack(cfg.model.window_offsets, parts=20, fps_hz=fps).name

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from diff_model.data.batch import RUN_KEY_STRIDE, PairBatch
+from mmflow_data.arbe import FRAME_RATE_HZ
 from mmflow_data.shards import ShardDataset, ShardError
 
 PER_POINT_1 = ("pc1", "feat1", "flow", "flow_valid", "prior_radial", "prior_doppler")
@@ -78,6 +79,13 @@ def open_split(
     if len(ds) == 0:
         raise ShardError(f"{shards}: split '{split}' has no samples with points in both frames")
     return ds
+
+
+def data_frame_rate(shards) -> float:
+    """The frames per second of a shard folder's recordings (its shards' ``fps``
+    attribute), or the Arbe radar's where a shard does not say."""
+    ds = ShardDataset(shards)
+    return float(ds.attrs().fps or FRAME_RATE_HZ) if ds.samples else FRAME_RATE_HZ
 
 
 def pair_runs(samples: list[dict], length: int) -> np.ndarray:

@@ -10,6 +10,7 @@ from scipy.spatial import cKDTree
 from diff_model.config import ModelConfig
 from diff_model.model.track import ragged_part_velocities, track_start
 from diff_model.predict.predictors import temporal_name
+from mmflow_data.arbe import FRAME_RATE_HZ
 
 
 class ZeroFlow:
@@ -50,11 +51,11 @@ class PartTrack:
     frame (an oracle at test time, named so). Frames missing from the window drop out
     of the fit; a part seen in fewer than two frames adds nothing."""
 
-    def __init__(self, offsets: tuple[int, ...], parts: int, gain: float = 1.0):
-
+    def __init__(self, offsets: tuple[int, ...], parts: int, gain: float = 1.0, fps_hz: float = FRAME_RATE_HZ):
+        """``fps_hz``: the data's frame rate, for a centred window's latency in its name."""
         self.window_offsets = tuple(sorted(offsets))
         self.parts, self.gain = parts, gain
-        window = temporal_name(ModelConfig(window_offsets=self.window_offsets), "part track")
+        window = temporal_name(ModelConfig(window_offsets=self.window_offsets), "part track", fps_hz)
         self.name = f"{window} [oracle: ground-truth part labels]"
 
     def predict(self, sample: dict) -> np.ndarray:

@@ -16,13 +16,15 @@ from diff_model.model.flot import FLOT, flot_loss
 from diff_model.model.network import DiFF
 from diff_model.model.temporal import TemporalDiFF, temporal_loss
 from diff_model.predict.predictors import DiFFPredictor, FLOTPredictor, TemporalPredictor
+from mmflow_data.arbe import FRAME_RATE_HZ
 from mmflow_data.errors import UserError
 
 
 @dataclass(frozen=True)
 class Method:
     """build(cfg) -> nn.Module; loss(net, batch, cfg, generator) -> scalar tensor;
-    predictor(model, cfg, prior, steps, device) -> an object with ``predict(sample)``;
+    predictor(model, cfg, prior, steps, device, fps_hz) -> a ``Predictor`` (``fps_hz``: the
+    data's frame rate, which a centred window's name turns its latency into ms by);
     uses_prior: whether training starts from ``cfg.prior`` (and so needs it in the shards)."""
 
     build: Callable[[TrainConfig], torch.nn.Module]
@@ -37,19 +39,21 @@ METHODS: dict[str, Method] = {
         loss=lambda net, batch, cfg, generator=None: flow_matching_loss(
             net, batch, StartSpec.of(cfg), cfg.model.conditioning == "dynamic", generator
         ),
-        predictor=lambda model, cfg, prior, steps, device: DiFFPredictor(model, cfg, prior, steps, device),
+        predictor=lambda model, cfg, prior, steps, device, fps_hz: DiFFPredictor(model, cfg, prior, steps, device),
         uses_prior=True,
     ),
     "flot": Method(
         build=lambda cfg: FLOT(),
         loss=lambda net, batch, cfg, generator=None: flot_loss(net, batch),
-        predictor=lambda model, cfg, prior, steps, device: FLOTPredictor(model, device),
+        predictor=lambda model, cfg, prior, steps, device, fps_hz: FLOTPredictor(model, device),
         uses_prior=False,
     ),
     "diff-t": Method(
         build=lambda cfg: TemporalDiFF(cfg.model),
         loss=temporal_loss,
-        predictor=lambda model, cfg, prior, steps, device: TemporalPredictor(model, cfg, prior, steps, device),
+        predictor=lambda model, cfg, prior, steps, device, fps_hz: TemporalPredictor(
+            model, cfg, prior, steps, device, fps_hz
+        ),
         uses_prior=True,
     ),
 }
@@ -74,10 +78,12 @@ def predictor_for(
     device="cpu",
     samples: int = 1,
     spread_scale: float = 1.0,
+    fps_hz: float = FRAME_RATE_HZ,
 ):
     """The predictor of a trained model (``predict(sample) -> (N, 3)`` metres). ``samples``
     K > 1: DiFF's mean of K flows from K noisy starts, with their spread (times
-    ``spread_scale``, a calibration fitted on validation subjects) in the evaluation."""
+    ``spread_scale``, a calibration fitted on validation subjects) in the evaluation.
+    ``fps_hz``: the data's frame rate (``data_frame_rate``), for a centred window's name."""
     if samples > 1:
         if cfg.method != "diff":
             raise UserError(
@@ -85,4 +91,4 @@ def predictor_for(
                 f"is method {cfg.method!r}"
             )
         return DiFFPredictor(model, cfg, prior, steps, device, samples=samples, spread_scale=spread_scale)
-    return METHODS[cfg.method].predictor(model, cfg, prior, steps, device)
+    return METHODS[cfg.method].predictor(model, cfg, prior, steps, device, fps_hz)

@@ -96,14 +96,15 @@ class DiFFPredictor:
         return mean, std
 
 
-def temporal_name(m: ModelConfig, base: str = "DiFF-T") -> str:
+def temporal_name(m: ModelConfig, base: str = "DiFF-T", fps_hz: float = FRAME_RATE_HZ) -> str:
     """A method's name with its protocol and window; a centred one says how many future
-    frames it waits for, and for how long."""
+    frames it waits for, and for how long at the data's frame rate ``fps_hz`` (the Arbe
+    radar's 30 frames/s unless the shards say otherwise: milliFlow's clips run at 10)."""
     kind = protocol(m)
     frames = len(m.window_offsets) + 1
     if kind == "centred":
         lag = latency_frames(m)
-        return f"{base}, centred {frames} frames (uses {lag} future frames, {lag * 1000 / FRAME_RATE_HZ:.0f} ms)"
+        return f"{base}, centred {frames} frames (uses {lag} future frames, {lag * 1000 / fps_hz:.0f} ms)"
     return f"{base}, {kind} {frames} frames"
 
 
@@ -120,6 +121,7 @@ class TemporalPredictor:
         prior: str | None = None,
         steps: int | None = None,
         device: str | torch.device = "cpu",
+        fps_hz: float = FRAME_RATE_HZ,
     ):
         self.model, self.cfg = model.eval(), cfg
         self.prior = prior or cfg.eval_prior
@@ -127,7 +129,7 @@ class TemporalPredictor:
         self.device = torch.device(device)
         self.window_offsets = tuple(cfg.model.window_offsets)
         base = "part track with predicted labels (no flow network)" if self.steps == 0 else "DiFF-T"
-        self.name = method_label(temporal_name(cfg.model, base), self.prior)
+        self.name = method_label(temporal_name(cfg.model, base, fps_hz), self.prior)
         self._encoded: dict[tuple, torch.Tensor] = {}  # (sequence, frame K + o, points) -> features
 
     def _remember(self, key: tuple, features: torch.Tensor) -> torch.Tensor:
