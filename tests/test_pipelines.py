@@ -256,6 +256,7 @@ def test_bench_speed_quick_runs(tmp_path):
         "prepare, 2 workers",
         "synth",
         "mmflow view page",
+        "online prediction, tiny-t-causal, 1 ODE steps",
     ):
         assert needle in whats or needle in " ".join(str(x.get("against")) for x in rows)
     for r in (r for r in rows if r.get("ratio") is not None):

@@ -417,6 +417,46 @@ def bench_temporal(repeats: int, n_points: int = 512, batch: int = 16, base: str
     return rows
 
 
+#: The online target of causal DiFF-T: the Arbe radar's frame rate, one prediction per
+#: frame as the frames arrive (frames/s).
+ONLINE_TARGET_FPS = 30
+
+
+def bench_online(repeats: int, n_points: int = 512, base: str = "paper", frames: int = 24) -> list[dict]:
+    """Causal DiFF-T predicting one sequence frame by frame, as it would online (each frame
+    encoded once, its window's other frames from the predictor's memory), at its config's
+    ODE steps and at 1 step, interleaved with the two-frame model at its own steps;
+    frames/s against the radar's ``ONLINE_TARGET_FPS``."""
+    causal = f"{base}-t-causal"
+    samples = synthetic_window_samples(frames, n_points, CONFIGS[causal].model.window_offsets)
+    torch.manual_seed(0)
+    models = {c: build_model(CONFIGS[c]).eval() for c in (base, causal)}
+
+    def sequence(config: str, steps: int | None):  # a new predictor each pass: nothing stays encoded
+        predictor = predictor_for(models[config], CONFIGS[config], "doppler", steps)
+        return [predictor.predict(s) for s in samples]
+
+    runs = [(base, None), (causal, None), (causal, 1)]
+    times = interleaved_times([lambda c=c, k=k: sequence(c, k) for c, k in runs], max(2, repeats // 2), warmup=1)
+    rows = []
+    for (config, steps), t in zip(runs[1:], times[1:]):
+        timed = ratio_fields(t, times[0])
+        per_frame_ms = timed["median_ms"] / len(samples)
+        rows.append(
+            {
+                "what": f"online prediction, {config}, {steps or CONFIGS[config].steps} ODE steps, N={n_points}, "
+                f"{len(samples)} frames of one sequence in order",
+                **timed,
+                "median_ms": per_frame_ms,
+                "against_ms": timed["against_ms"] / len(samples),
+                "frames_per_s": 1000 / per_frame_ms,
+                "against": f"{base} two-frame model, {CONFIGS[base].steps} steps",
+                "target": f">= {ONLINE_TARGET_FPS} frames/s",
+            }
+        )
+    return rows
+
+
 def bench_knn(n: int, repeats: int) -> list[dict]:
     """kNN (k = 24) by chunked cdist + topk, and the C++ kernel against it, interleaved."""
     q = torch.randn(1, n, 3)

@@ -27,6 +27,7 @@ from pipelines.bench_speed.cpu import (
     bench_inference_fresh_process,
     bench_knn,
     bench_neighbour_block,
+    bench_online,
     bench_rational,
     bench_run_batches,
     bench_temporal,
@@ -88,6 +89,7 @@ def main(out, repeats, rational_rows, sizes, skip_data, quick, device):
             max(2, repeats // 2), (("tiny", 64, 2),) if quick else (("cpu", 256, 8), ("paper", 512, 16))
         )
         rows += bench_temporal(max(2, repeats // 2), *((64, 2, "tiny") if quick else (512, 16, "paper")))
+        rows += bench_online(repeats, *((64, "tiny", 12) if quick else (512, "paper")))
         if not quick:
             rows += bench_compile()
     rows += peak_memory_unfused(512 if quick else 4096)
