@@ -46,7 +46,6 @@ class TrainingError(UserError):
     """Training cannot start or continue; the message says why and where."""
 
 
-# ----------------------------------------------------------------------------- checkpoints
 def rng_state(device: torch.device) -> dict:
     """Every RNG state as tensors and plain values (loadable with weights_only=True)."""
     name, keys, pos, has_gauss, gauss = np.random.get_state()
@@ -185,7 +184,6 @@ def resume_conflict(saved: TrainConfig, cfg: TrainConfig) -> str | None:
     return None
 
 
-# ----------------------------------------------------------------------------- the loop
 @dataclass
 class TrainState:
     """What an epoch changes and a checkpoint keeps."""

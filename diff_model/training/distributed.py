@@ -55,7 +55,6 @@ def process_group_backend(dev: torch.device) -> str:
     return "nccl" if local_world <= torch.cuda.device_count() else "gloo"
 
 
-# ----------------------------------------------------------------------------- distributed
 @dataclass(frozen=True)
 class Distributed:
     """This process's place in the job: rank, world size and local rank (None alone)."""

@@ -10,7 +10,6 @@ import torch
 from diff_model.config import TrainConfig
 
 
-# ----------------------------------------------------------------------------- schedule
 def cosine_lr(base_lr: float, samples_seen: int, total_samples: int) -> float:
     """The learning rate after ``samples_seen`` of ``total_samples``:
     base_lr * (1 + cos(pi * min(seen, total) / total)) / 2.

@@ -1,3 +1,3 @@
-"""The speed benchmark (``python -m pipelines.bench_speed``): ``harness`` times, ``cpu`` and
-``gpu`` hold the rows, ``fresh`` runs a row in a new process, ``render`` writes the tables and
+"""The speed benchmark (``python -m pipelines.bench_speed``): ``harness`` times, ``cpu``, ``data``
+and ``gpu`` hold the rows, ``fresh`` runs a row in a new process, ``render`` writes the tables and
 ``run`` is the command line."""

@@ -20,12 +20,6 @@ from diff_model.model.network import DiFF, sample_flow
 from diff_model.training.distributed import resolve_device
 from mmflow_data.prepare import PrepareConfig, prepare
 from mmflow_data.synth import SynthConfig, synthesize
-
-#: glibc's mmap threshold for the whole benchmark (bytes), set once at its start. Fixed, it
-#: stops glibc from raising the threshold as big blocks are freed, so that a long process
-#: and a fresh one allocate alike: FLOT's (N, N) Sinkhorn temporaries ran up to 1.5x slower
-#: on fresh pages than from the heap. 32 MiB: above every temporary of the rows at N <= 1024,
-#: and glibc's own ceiling for the threshold it raises (DEFAULT_MMAP_THRESHOLD_MAX, 64-bit).
 from pipelines.bench_speed.cpu import training_step
 from pipelines.bench_speed.harness import median_time, timed_ratio
 

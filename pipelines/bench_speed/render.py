@@ -8,12 +8,6 @@ from mmflow_data.files import atomic_write
 from mmflow_data.markdown import table
 from pipelines.report_blocks import write_json
 
-#: glibc's mmap threshold for the whole benchmark (bytes), set once at its start. Fixed, it
-#: stops glibc from raising the threshold as big blocks are freed, so that a long process
-#: and a fresh one allocate alike: FLOT's (N, N) Sinkhorn temporaries ran up to 1.5x slower
-#: on fresh pages than from the heap. 32 MiB: above every temporary of the rows at N <= 1024,
-#: and glibc's own ceiling for the threshold it raises (DEFAULT_MMAP_THRESHOLD_MAX, 64-bit).
-
 
 def _fmt(v, spec=".2f"):
     return "–" if v is None else format(v, spec)

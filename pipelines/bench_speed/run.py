@@ -14,15 +14,8 @@ from pathlib import Path
 import click
 
 from mmflow_data.errors import GuardedCommand
-
-#: glibc's mmap threshold for the whole benchmark (bytes), set once at its start. Fixed, it
-#: stops glibc from raising the threshold as big blocks are freed, so that a long process
-#: and a fresh one allocate alike: FLOT's (N, N) Sinkhorn temporaries ran up to 1.5x slower
-#: on fresh pages than from the heap. 32 MiB: above every temporary of the rows at N <= 1024,
-#: and glibc's own ceiling for the threshold it raises (DEFAULT_MMAP_THRESHOLD_MAX, 64-bit).
 from pipelines.bench_speed.cpu import (
     bench_compile,
-    bench_data,
     bench_inference,
     bench_inference_fresh_process,
     bench_knn,
@@ -35,6 +28,7 @@ from pipelines.bench_speed.cpu import (
     peak_memory_unfused,
     profile_training,
 )
+from pipelines.bench_speed.data import bench_data
 from pipelines.bench_speed.gpu import run_gpu_suite
 from pipelines.bench_speed.harness import kernels, pin_process
 from pipelines.bench_speed.render import write_table

@@ -34,9 +34,6 @@ from pipelines.report_blocks import (
 from pipelines.spread_section import reliability_plot, spread_rows
 from pipelines.track_windows import window_rows
 
-#: name -> (config overrides, test-time prior). DiFF variants share the base config.
-
-
 #: Name prefix of the full model's extra-seed runs (reported for the spread, not in Table II).
 SEED_RUN = "DiFF seed "
 
@@ -45,6 +42,7 @@ SEED_RUN = "DiFF seed "
 LOG_VAL_SAMPLES = 160
 
 
+#: Table III's rows: each trained variant and the label it is reported under.
 ABLATION_ROWS = {
     "DiFF": "DiFF (full model)",
     "DiFF w/o Doppler prior": "w/o Doppler prior",

@@ -38,8 +38,6 @@ from mmflow_data.stats import fidelity_decomposition, groundtruth_fidelity
 from mmflow_data.synth import SynthConfig, synthesize
 from mmflow_data.synth.milliflow_fixture import write_fixture
 from mmflow_data.synth.write import scene_splits
-
-#: name -> (config overrides, test-time prior). DiFF variants share the base config.
 from pipelines.benchmark.render import (
     ABLATION_ROWS,
     LOG_VAL_SAMPLES,
