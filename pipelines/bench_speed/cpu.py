@@ -3,14 +3,19 @@ training steps, run batches, temporal DiFF, kNN, ``--compile``, peak memory and 
 
 from __future__ import annotations
 
+import atexit
+import functools
+import shutil
+import tempfile
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from diff_model.config import CONFIGS
+from diff_model.config import CONFIGS, TrainConfig
 from diff_model.data.batch import PairBatch, collate_pairs
-from diff_model.data.pairs import FixedSizePairs, context_offsets
+from diff_model.data.pairs import FixedSizePairs, open_split, pair_runs
 from diff_model.flow_matching import StartSpec, flow_matching_loss, masked_velocity_mse, rectified_path, start_state
 from diff_model.model import kan
 from diff_model.model.flot import FLOT
@@ -18,8 +23,11 @@ from diff_model.model.kernels import cpp_extension
 from diff_model.model.neighbors import CHUNK, knn
 from diff_model.model.network import DiFF, Encoded, sample_flow
 from diff_model.predict.methods import build_model, model_loss, predictor_for
-from diff_model.training.loop import _autocast
+from diff_model.training.distributed import Distributed
+from diff_model.training.loop import _autocast, epoch_batches
 from diff_model.training.schedule import make_optimizer
+from mmflow_data.prepare import PrepareConfig, prepare
+from mmflow_data.synth import SynthConfig, synthesize
 from pipelines.bench_speed.harness import (
     interleaved_times,
     kernels,
@@ -135,27 +143,41 @@ def bench_inference_fresh_process(n: int, repeats: int) -> list[dict]:
     return rows
 
 
-def random_pair_batch(batch: int, n_points: int, device="cpu") -> dict:
-    """The fields of a random ``PairBatch`` (a body-sized blob 3.5 m from the radar, flows
-    of about 1 cm) for timing training steps."""
+#: The synthetic recordings the training rows draw their batches from: 2 train subjects of
+#: 40 frames, enough for a run of 16 consecutive pairs under a 7-frame causal window.
+BENCH_SUBJECTS, BENCH_FRAMES = 2, 40
 
-    p1 = torch.randn(batch, n_points, 3, device=device) * 0.3 + torch.tensor([0.0, 3.5, 0.0], device=device)
-    return {
-        "pc1": p1,
-        "pc2": p1 + 0.01 * torch.randn_like(p1),
-        "feat1": torch.randn(batch, n_points, 2, device=device),
-        "feat2": torch.randn(batch, n_points, 2, device=device),
-        "flow": 0.01 * torch.randn_like(p1),
-        "prior_radial": 0.01 * torch.randn_like(p1),
-        "prior_doppler": 0.01 * torch.randn_like(p1),
-        "flow_valid": torch.ones(batch, n_points, dtype=torch.bool, device=device),
-    }
+
+@functools.cache
+def bench_shards() -> Path:
+    """A small synthetic shard folder (``BENCH_SUBJECTS`` x ``BENCH_FRAMES``), made once per
+    process in a temporary folder that is removed when the process exits."""
+    tmp = Path(tempfile.mkdtemp(prefix="mmflow-bench-"))
+    atexit.register(shutil.rmtree, tmp, True)
+    synth = SynthConfig(train_sequences=BENCH_SUBJECTS, test_scenes=(), frames=BENCH_FRAMES, seed=0)
+    synthesize(tmp / "raw", synth, progress=False)
+    prepare(tmp / "raw", tmp / "shards", PrepareConfig(), progress=False)
+    return tmp / "shards"
+
+
+def training_batch(cfg: TrainConfig, n_points: int, batch: int, device="cpu") -> PairBatch:
+    """The first batch that training of ``cfg`` at N = ``n_points`` and this batch size
+    would draw from ``bench_shards``, made by the training code itself (``FixedSizePairs``,
+    the pair runs of ``run_batches``, ``epoch_batches``): real crops, windows and labels."""
+    cfg = replace(cfg, batch_size=batch, n_points=n_points)
+    split = open_split(bench_shards(), "train")
+    runs = pair_runs(split.samples, batch // cfg.runs_per_batch) if cfg.run_batches else None
+    data = FixedSizePairs(
+        split, n_points, cfg.seed, None, cfg.augment, cfg.model.window_offsets, cfg.seg_weight > 0, runs
+    )
+    loader = torch.utils.data.DataLoader(data, **epoch_batches(data, cfg, 0, Distributed()))
+    return next(iter(loader)).to(torch.device(device))
 
 
 def training_step(
     n_points: int = 512, batch: int = 16, device: str = "cpu", amp: str = "off", compile_decoder: bool = False
 ):
-    """One AdamW step of the paper model on a random batch, as a closure."""
+    """One AdamW step of the paper model on a training batch (``training_batch``), as a closure."""
 
     cfg = CONFIGS["paper"]
     torch.manual_seed(0)
@@ -164,7 +186,7 @@ def training_step(
     if compile_decoder:
         model.decoder.compile()
     opt = make_optimizer(model, cfg)
-    b = PairBatch(**random_pair_batch(batch, n_points, dev))
+    b = training_batch(cfg, n_points, batch, dev)
     gen = torch.Generator(device=dev).manual_seed(0)
     autocast = _autocast(dev, amp)
 
@@ -194,44 +216,19 @@ def bench_training(repeats: int, n_points: int = 512, batch: int = 16) -> list[d
 
 
 def temporal_training_step(config: str, n_points: int, batch: int, runs: bool = False):
-    """One AdamW step of a named config (two-frame or temporal) on a random batch of
-    windows, as a closure: the temporal one also encodes its context frames. ``runs``: the
-    batch is one run of consecutive pairs (``TrainConfig.run_batches``), whose shared
-    frames carry one key, so that each is encoded once; for a two-frame config, frame K + 1
-    of each pair is frame K of the next."""
+    """One AdamW step of a named config (two-frame or temporal) on its training batch
+    (``training_batch``), as a closure: the temporal one also encodes its context frames.
+    ``runs``: the batch is one run of consecutive pairs (``TrainConfig.run_batches``), whose
+    shared frames are encoded once; for a two-frame config, frame K + 1 of each pair is
+    frame K of the next."""
 
     cfg = CONFIGS[config]
     if runs:
         cfg = replace(cfg, run_batches=True)
     torch.manual_seed(0)
-    model, W = build_model(cfg), len(context_offsets(cfg.model.window_offsets))
+    model = build_model(cfg)
     opt = make_optimizer(model, cfg)
-    b = random_pair_batch(batch, n_points)
-    if not W and runs:  # pair b is frames b and b + 1 of one table
-        table = b["pc1"][:1] + 0.01 * torch.randn(batch + 1, n_points, 3).cumsum(0)
-        feats = torch.randn(batch + 1, n_points, 2)
-        b.update(pc1=table[:-1], pc2=table[1:], feat1=feats[:-1], feat2=feats[1:], pair_key=torch.arange(batch))
-    if cfg.model.parts:
-        b.update(
-            part1=torch.randint(0, cfg.model.parts, (batch, n_points)),
-            part2=torch.randint(0, cfg.model.parts, (batch, n_points)),
-        )
-    if W:
-        b.update(
-            win_pc=b["pc1"][:, None] + 0.01 * torch.randn(batch, W, n_points, 3),
-            win_feat=torch.randn(batch, W, n_points, 2),
-            win_valid=torch.ones(batch, W, dtype=torch.bool),
-        )
-    if W and runs:  # pair b is K = b: its frame K + o is frame b + o of one table
-        offsets = torch.tensor(context_offsets(cfg.model.window_offsets))
-        key = torch.arange(batch)[:, None] + offsets[None]
-        table = torch.cat([key.reshape(-1), torch.arange(batch)]).unique()
-        pcs = b["pc1"][:1] + 0.01 * torch.randn(len(table), n_points, 3)
-        feats = torch.randn(len(table), n_points, 2)
-        row, own = torch.searchsorted(table, key), torch.searchsorted(table, torch.arange(batch))
-        b.update(win_pc=pcs[row], win_feat=feats[row], win_key=key)
-        b.update(pc1=pcs[own], feat1=feats[own], pair_key=torch.arange(batch))  # pair b's frame K is frame b
-    b = PairBatch(**b)
+    b = training_batch(cfg, n_points, batch)
     gen = torch.Generator().manual_seed(0)
 
     def step():
@@ -274,7 +271,7 @@ def training_step_parts(config: str, n_points: int, batch: int) -> dict:
     torch.manual_seed(0)
     model = DiFF(cfg.model)
     opt = make_optimizer(model, cfg)
-    b = PairBatch(**random_pair_batch(batch, n_points))
+    b = training_batch(cfg, n_points, batch)
     spec, gen = StartSpec.of(cfg), torch.Generator().manual_seed(0)
     enc = model.encode_pair(b)
     f1, f2 = enc.f1.detach().requires_grad_(), enc.f2.detach().requires_grad_()
