@@ -7,6 +7,7 @@ import pytest
 from click.testing import CliRunner
 
 from diff_model.cli import main as dm
+from diff_model.config import load_config
 from tests.test_faults import one_line_error
 
 
@@ -57,3 +58,10 @@ def test_the_choice_lists_are_the_fields_own_types():
     model, train = get_type_hints(ModelConfig), get_type_hints(TrainConfig)
     assert get_args(model["activation"]) == ACTIVATIONS and get_args(model["warp"]) == WARPS
     assert get_args(train["prior"]) == get_args(train["eval_prior"]) == PRIORS
+
+
+def test_load_config_overrides():
+    c = load_config("paper", epochs=3, model_activation="mlp")
+    assert c.epochs == 3 and c.model.activation == "mlp" and c.batch_size == 16 and c.lr == 1e-3
+    with pytest.raises(ValueError, match="no such config"):
+        load_config("nope")

@@ -11,8 +11,11 @@ import torch
 from diff_model.config import CONFIGS, ConfigError, RunOptions, validate
 from diff_model.evaluation.intervals import VAL_PER_PAIR, epoch_mean, flattened
 from diff_model.model import kan
+from diff_model.model.network import DiFF
 from diff_model.predict import methods
 from diff_model.training import checkpoint, distributed, loop, schedule
+from diff_model.training.loop import train
+from tests.conftest import torchrun_train
 
 TINY = replace(CONFIGS["tiny"], max_train_samples=8)
 
@@ -186,3 +189,32 @@ def test_training_stops_where_its_validation_curve_flattens(val_shards, tmp_path
     assert again["epochs_run"] == 0  # a resumed run that had flattened trains no further
     with pytest.raises(ConfigError, match="stop_when_flat = 2: needs val_split"):
         validate(replace(cfg, val_split=None))
+
+
+@pytest.mark.slow
+def test_resume_is_exact(shard_dir, tmp_path):
+    cfg = replace(TINY, epochs=3, max_train_samples=8)
+    train(shard_dir, cfg, tmp_path / "a", RunOptions(progress=False))
+    train(shard_dir, cfg, tmp_path / "b", RunOptions(progress=False), stop_after_epoch=1)
+    train(shard_dir, cfg, tmp_path / "b", RunOptions(progress=False), resume=True)
+    la = [json.loads(x)["loss"] for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    lb = [json.loads(x)["loss"] for x in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()]
+    assert len(la) == 3 and la == lb
+    wa = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=True)["model"]
+    wb = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)["model"]
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+@pytest.mark.slow
+def test_torchrun_two_processes_hold_identical_weights(shard_dir, tmp_path):
+    r = torchrun_train(
+        shard_dir, {"name": "tiny", "epochs": 2, "max_train_samples": 8}, tmp_path / "ddp", 29533, tmp_path
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    log = [json.loads(x) for x in (tmp_path / "ddp" / "metrics.jsonl").read_text().splitlines()]
+    assert log[-1]["world_size"] == 2
+    # every epoch, the ranks compared their weights element by element: identical
+    assert [e["ranks_weight_spread"] for e in log] == [0.0, 0.0]
+    w0 = torch.load(tmp_path / "ddp" / "checkpoint.pt", weights_only=True)["model"]
+    init = DiFF(TINY.model).state_dict()
+    assert any(not torch.equal(init[k], w0[k]) for k in w0)  # it trained

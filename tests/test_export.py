@@ -1,4 +1,5 @@
-"""Formats in and out, checked the way the other projects' own loaders read them."""
+"""mmflow_data.export and its manifest: formats in and out, checked the way the other
+projects' own loaders read them."""
 
 import ast
 import json
