@@ -3,6 +3,7 @@ import os
 import shutil
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -195,3 +196,26 @@ def losses_and_gradients(model, loss_of, batches) -> tuple[list, list]:
         losses.append(loss.detach())
         grads.append([p.grad.clone() for p in model.parameters() if p.grad is not None])
     return losses, grads
+
+
+def one_line_error(result, *needles):
+    """The result failed with exit status 2 and one 'error:' line holding the needles."""
+    assert result.exit_code == 2, (result.exit_code, result.output, result.exception)
+    assert "Traceback" not in result.output
+    errors = [line for line in result.output.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1, result.output
+    for n in needles:
+        assert str(n) in errors[0], (n, errors[0])
+    return errors[0]
+
+
+@pytest.fixture(scope="session")
+def run_dir(shard_dir, tmp_path_factory):
+    """A run of the tiny config (1 epoch, 4 samples) on ``shard_dir`` (read-only by convention)."""
+    # deferred: the model side (the note at the top of this file)
+    from diff_model.config import CONFIGS, RunOptions
+    from diff_model.training.loop import train
+
+    out = tmp_path_factory.mktemp("run") / "run"
+    train(shard_dir, replace(CONFIGS["tiny"], epochs=1, max_train_samples=4), out, RunOptions(progress=False))
+    return out

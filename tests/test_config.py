@@ -8,7 +8,7 @@ from click.testing import CliRunner
 
 from diff_model.cli import main as dm
 from diff_model.config import load_config
-from tests.test_faults import one_line_error
+from tests.conftest import one_line_error
 
 
 @pytest.mark.parametrize(

@@ -26,72 +26,9 @@ from mmflow_data.prepare import PrepareConfig, prepare
 from mmflow_data.shards import ShardDataset, ShardError, ShardFile, redo_reason
 from mmflow_data.synth.milliflow_fixture import write_fixture
 from pipelines.bench_speed.run import main as bench
-from tests.conftest import train_module_args
+from tests.conftest import one_line_error, train_module_args
 
 TINY = replace(CONFIGS["tiny"], epochs=1, max_train_samples=4)
-
-
-def one_line_error(result, *needles):
-    """The result failed with exit status 2 and one 'error:' line holding the needles."""
-    assert result.exit_code == 2, (result.exit_code, result.output, result.exception)
-    assert "Traceback" not in result.output
-    errors = [line for line in result.output.splitlines() if line.startswith("error:")]
-    assert len(errors) == 1, result.output
-    for n in needles:
-        assert str(n) in errors[0], (n, errors[0])
-    return errors[0]
-
-
-@pytest.fixture(scope="module")
-def run_dir(shard_dir, tmp_path_factory):
-    out = tmp_path_factory.mktemp("run") / "run"
-    train(shard_dir, TINY, out, RunOptions(progress=False))
-    return out
-
-
-# ----------------------------------------------------------------------------- unsafe
-class Payload:
-    """Pickles to a call that creates a marker file when unpickled."""
-
-    def __init__(self, marker):
-        self.marker = str(marker)
-
-    def __reduce__(self):
-        return (Path.touch, (Path(self.marker),))
-
-
-@pytest.mark.slow
-def test_hostile_checkpoint_runs_nothing(shard_dir, run_dir, tmp_path):
-    marker = tmp_path / "pwned"
-    evil = tmp_path / "evil" / "checkpoint.pt"
-    evil.parent.mkdir()
-    state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
-    state["extra"] = Payload(marker)
-    torch.save(state, evil)
-    for args in (
-        ["eval", "--shards", str(shard_dir), "--ckpt", str(evil)],
-        ["predict", "--ckpt", str(evil), str(next(shard_dir.rglob("*.h5"))), "--frame", "0"],
-        ["train", "--shards", str(shard_dir), "--config", "tiny", "--out", str(evil.parent), "--resume"],
-    ):
-        one_line_error(CliRunner().invoke(dm, args), evil, "refused")
-    assert not marker.exists()
-
-
-def test_old_checkpoints_and_ones_without_config_are_refused(shard_dir, run_dir, tmp_path):
-    state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
-    old = dict(state)
-    old.pop("format")
-    torch.save(old, tmp_path / "old.pt")
-    one_line_error(
-        CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(tmp_path / "old.pt")]),
-        "older version",
-    )
-    bare = {k: v for k, v in state.items() if k != "config"}
-    torch.save(bare, tmp_path / "bare.pt")
-    one_line_error(
-        CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(tmp_path / "bare.pt")]),
-        "no model weights or config",
-    )
 
 
 @pytest.mark.parametrize("name", ["../elsewhere", "/tmp/absolute_split", "a/../../b"])
@@ -172,19 +109,6 @@ def test_a_nonfinite_loss_stops_training_naming_the_samples(own_shards, tmp_path
             tmp_path / "run",
             RunOptions(progress=False),
         )
-
-
-@pytest.mark.slow
-def test_train_refuses_to_replace_a_run(shard_dir, run_dir, tmp_path):
-    run = tmp_path / "run"
-    shutil.copytree(run_dir, run)
-    before = (run / "checkpoint.pt").read_bytes()
-    args = ["train", "--shards", str(shard_dir), "--config", "tiny", "--out", str(run), "--epochs", "1"]
-    one_line_error(CliRunner().invoke(dm, args), "--resume", "--overwrite")
-    assert (run / "checkpoint.pt").read_bytes() == before
-    r = CliRunner().invoke(dm, args + ["--overwrite"])
-    assert r.exit_code == 0, r.output
-    assert len((run / "metrics.jsonl").read_text().splitlines()) == 1
 
 
 def test_prepare_redoes_shards_of_another_config_and_says_so(synth_root, own_shards):
@@ -316,69 +240,6 @@ def test_a_group_in_a_datasets_place_counts_as_missing(own_shards):
     with pytest.raises(ShardError, match="dataset 'points' is missing"):
         ShardFile(shard)
     assert redo_reason(shard) == "damaged shard: dataset 'points' is missing; re-run 'mmflow prepare'"
-
-
-@pytest.mark.slow
-def test_train_epochs_zero_and_a_finished_resume(shard_dir, run_dir, tmp_path):
-    r = CliRunner().invoke(
-        dm, ["train", "--shards", str(shard_dir), "--config", "tiny", "--out", str(tmp_path / "r"), "--epochs", "0"]
-    )
-    assert r.exit_code == 2 and "--epochs" in r.output
-    run = tmp_path / "done"
-    shutil.copytree(run_dir, run)
-    cfg = tmp_path / "c.json"
-    cfg.write_text(json.dumps({"name": "tiny", "epochs": 1, "max_train_samples": 4}))
-    r = CliRunner().invoke(
-        dm, ["train", "--shards", str(shard_dir), "--config", str(cfg), "--out", str(run), "--resume"]
-    )
-    assert r.exit_code == 0 and "already trained to epoch 1 of 1" in r.output and "nan" not in r.output
-
-
-def _first_moment(state):
-    return next(iter(state["optimizer"]["state"].values()))
-
-
-CRAFTED_CHECKPOINTS = {
-    "epoch 'x'": (lambda s: s.update(epoch="x"), "'epoch' is 'x'"),
-    "epoch -5": (lambda s: s.update(epoch=-5), "'epoch' is -5"),
-    "samples_seen -1e12": (lambda s: s.update(samples_seen=-(10**12)), "'samples_seen'"),
-    "step 3.0": (lambda s: s.update(step=3.0), "'step' is 3.0"),
-    "an empty optimizer state": (lambda s: s.update(optimizer={}), "optimizer state does not fit"),
-    "a moment of another shape": (lambda s: _first_moment(s).update(exp_avg=torch.zeros(7)), "'exp_avg' is shaped"),
-    "a NaN moment": (lambda s: _first_moment(s)["exp_avg_sq"].fill_(float("nan")), "'exp_avg_sq' holds NaN"),
-    "a garbage torch rng": (lambda s: s["rng"].update(torch=torch.zeros(3)), "random-generator state"),
-    "a short numpy rng": (lambda s: s["rng"]["numpy"].update(keys=torch.zeros(5, dtype=torch.int64)), "random-gen"),
-    "a short python rng": (lambda s: s["rng"]["python"].update(state=[1, 2]), "random-generator state"),
-    "NaN weights": (
-        lambda s: [v.fill_(float("nan")) for v in s["model"].values() if v.is_floating_point()],
-        "hold NaN or inf",
-    ),
-}
-
-
-@pytest.mark.parametrize("case", sorted(CRAFTED_CHECKPOINTS))
-def test_a_crafted_resume_checkpoint_is_one_line_naming_its_field(shard_dir, run_dir, tmp_path, case):
-    craft, needle = CRAFTED_CHECKPOINTS[case]
-    run = tmp_path / "run"
-    shutil.copytree(run_dir, run)
-    state = torch.load(run / "checkpoint.pt", weights_only=True)
-    craft(state)
-    torch.save(state, run / "checkpoint.pt")
-    before = (run / "checkpoint.pt").read_bytes()
-    cfg = tmp_path / "c.json"
-    cfg.write_text(json.dumps({"name": "tiny", "epochs": 2, "max_train_samples": 4}))
-    args = ["train", "--shards", str(shard_dir), "--config", str(cfg), "--out", str(run), "--resume"]
-    one_line_error(CliRunner().invoke(dm, args), run / "checkpoint.pt", needle)
-    assert (run / "checkpoint.pt").read_bytes() == before
-
-
-def test_a_checkpoint_of_nan_weights_is_not_scored(shard_dir, run_dir, tmp_path):
-    """It used to score "nan" and exit 0."""
-    state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
-    next(v for v in state["model"].values() if v.is_floating_point()).view(-1)[0] = float("inf")
-    torch.save(state, tmp_path / "inf.pt")
-    r = CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(tmp_path / "inf.pt")])
-    one_line_error(r, "inf.pt", "1 weight tensors hold NaN or inf")
 
 
 # ----------------------------------------------------------------------------- messages, not tracebacks
@@ -559,69 +420,6 @@ def test_the_gpu_speed_suite_without_a_gpu(tmp_path):
     one_line_error(CliRunner().invoke(bench, ["--device", "cuda", "--out", str(tmp_path)]), "CUDA is not available")
 
 
-# ----------------------------------------------------------------------------- body models
-def write_body_model(path: Path, n_vertices: int = 100, **changes) -> Path:
-    """A small file with the arrays and shapes of an SMPL-X model (``changes``: arrays to
-    replace; None removes one). Not a body anyone could animate: only the checks read it."""
-    rng = np.random.default_rng(0)
-    weights = rng.random((n_vertices, 55))
-    arrays = dict(
-        v_template=rng.normal(size=(n_vertices, 3)),
-        f=np.array([[0, 1, 2]]),
-        weights=weights / weights.sum(axis=1, keepdims=True),
-        J_regressor=np.full((55, n_vertices), 1.0 / n_vertices),
-        kintree_table=np.zeros((2, 55), np.int64),
-        shapedirs=np.zeros((n_vertices, 3, 4)),
-        posedirs=np.zeros((n_vertices, 3, 8)),
-    )
-    arrays.update(changes)
-    np.savez(path, **{k: v for k, v in arrays.items() if v is not None})
-    return path
-
-
-def _truncated(path: Path) -> Path:
-    data = write_body_model(path).read_bytes()
-    path.write_bytes(data[: len(data) // 2])
-    return path
-
-
-BAD_BODY_MODELS = {
-    "an index": (lambda p: p.write_text('{"sequences": []}') and p, "no zip header"),
-    "a pickled member": (lambda p: write_body_model(p, f=np.array([{"a": 1}], dtype=object)), "pickle"),
-    "no weights": (lambda p: write_body_model(p, weights=None), "no 'weights'"),
-    "NaN weights": (lambda p: write_body_model(p, weights=np.full((100, 55), np.nan)), "'weights'"),
-    "weights of another model": (lambda p: write_body_model(p, weights=np.full((90, 55), 1 / 55)), "'weights'"),
-    "a truncated file": (_truncated, "broken .npz"),
-}
-
-
-def _body_model_commands(synth_root, shard_dir, model, out) -> dict[str, list[str]]:
-    seq = synth_root / "train" / "sequence_0"
-    return {
-        "prepare": ["prepare", str(synth_root), str(out / "p"), "--body-model", str(model)],
-        "inspect": ["inspect", str(seq), "--frame", "3", "--body-model", str(model), "--plot", str(out / "i.png")],
-        "doppler-check": ["doppler-check", str(synth_root), "--body-model", str(model)],
-        "synth": ["synth", str(out / "s"), "--sequences", "1", "--frames", "2", "--body-model", str(model)],
-    }
-
-
-@pytest.mark.parametrize("case", sorted(BAD_BODY_MODELS))
-def test_a_file_that_is_not_an_smplx_model_is_one_line_everywhere(synth_root, shard_dir, tmp_path, case):
-    make, needle = BAD_BODY_MODELS[case]
-    model = make(tmp_path / "SMPLX_NEUTRAL.npz")
-    for name, args in _body_model_commands(synth_root, shard_dir, model, tmp_path).items():
-        one_line_error(CliRunner().invoke(mm, args), model, needle)
-        assert not (tmp_path / "p").exists() and not (tmp_path / "s").exists(), name
-
-
-def test_a_body_model_of_other_meshes_is_refused_before_labelling(synth_root, tmp_path):
-    """Well formed, but 100 vertices against the meshes' 10475: labelling by its weights
-    would index past them."""
-    model = write_body_model(tmp_path / "SMPLX_SMALL.npz")
-    r = CliRunner().invoke(mm, ["prepare", str(synth_root), str(tmp_path / "o"), "--body-model", str(model)])
-    one_line_error(r, "10475 vertices", "100")
-
-
 def test_stats_names_a_shard_whose_raw_source_is_not_its_sequence(own_shards):
     shard = next(own_shards.rglob("sequence_0.h5"))
     for source in ("/", "relative/train/sequence_0", "/elsewhere/sequence_9"):
@@ -669,31 +467,6 @@ def test_data_loader_workers_under_a_low_open_file_limit(shard_dir, tmp_path):
     assert code == 2 and "Traceback" not in err, err[-2000:]
     assert err.strip().splitlines()[-1].startswith("error: --num-workers 2: the open-file limit is 20"), err
     assert soft_code == 0 and (tmp_path / "soft" / "checkpoint.pt").is_file(), soft_err[-2000:]
-
-
-def test_a_failed_distributed_run_ends_in_one_line_under_the_launcher(tmp_path):
-    """Plain torchrun ends a failed rank in its own ChildFailedError traceback; the launcher
-    in that one line, with the rank's status."""
-    empty = tmp_path / "shards"
-    empty.mkdir()
-    launch = [sys.executable, "-m", "diff_model.launch", "--nproc_per_node", "2", "--master_port", "29543"]
-    args = ["train", "--shards", str(empty), "--config", "tiny", "--out", str(tmp_path / "run"), "--device", "cpu"]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    r = subprocess.run(launch + args, capture_output=True, text=True, timeout=300, env=env)
-    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-3000:]
-    last = r.stderr.strip().splitlines()[-1]
-    assert last.startswith("error: diff-model train: rank ") and "exited with status 2" in last, last
-    assert sum(line.startswith("error:") and "index.json" in line for line in r.stderr.splitlines()) >= 1
-
-
-def test_the_launcher_needs_a_distributed_command():
-    from diff_model.launch import torchrun_argv
-
-    assert torchrun_argv(["--nproc_per_node", "2", "train", "--out", "r"]) == [
-        "--nproc_per_node", "2", "-m", "diff_model.cli", "train", "--out", "r"
-    ]  # fmt: skip
-    with pytest.raises(SystemExit, match="give torchrun's options, then one of train"):
-        torchrun_argv(["--nproc_per_node", "2", "eval"])
 
 
 def test_negative_frames_are_refused_by_the_option():

@@ -18,8 +18,7 @@ from diff_model.config import CONFIGS, RunOptions
 from diff_model.training.loop import train
 from mmflow_data.cli import main as mm
 from mmflow_data.files import LOCK_FILE
-from tests.conftest import copy_raw_root, predict_args
-from tests.test_faults import one_line_error
+from tests.conftest import copy_raw_root, one_line_error, predict_args
 
 TINY = replace(CONFIGS["tiny"], epochs=1, max_train_samples=4)
 

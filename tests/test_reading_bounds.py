@@ -18,7 +18,7 @@ from click.testing import CliRunner
 
 from mmflow_data.cli import main as mm
 from mmflow_data.shards import ShardDataset, read_attrs, redo_reason
-from tests.test_faults import one_line_error
+from tests.conftest import one_line_error
 
 
 @pytest.fixture

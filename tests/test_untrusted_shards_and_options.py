@@ -19,8 +19,7 @@ from diff_model.training.loop import train
 from mmflow_data.cli import main as mm
 from mmflow_data.prepare import PrepareConfig, prepare
 from mmflow_data.shards import ALL_FIELDS, PART_FIELDS, ShardDataset, write_index
-from tests.conftest import copy_raw_root, predict_args, torchrun_train
-from tests.test_faults import one_line_error
+from tests.conftest import copy_raw_root, one_line_error, predict_args, torchrun_train
 
 TINY = replace(CONFIGS["tiny"], epochs=1, max_train_samples=4)
 
