@@ -219,3 +219,15 @@ def run_dir(shard_dir, tmp_path_factory):
     out = tmp_path_factory.mktemp("run") / "run"
     train(shard_dir, replace(CONFIGS["tiny"], epochs=1, max_train_samples=4), out, RunOptions(progress=False))
     return out
+
+
+def replace_dataset(shard: Path, name: str, data) -> None:
+    """Replace dataset ``name`` of a shard file with ``data``, keeping its attributes (a hand edit)."""
+    # deferred: h5py with the data side (the note at the top of this file)
+    import h5py
+
+    with h5py.File(shard, "r+") as f:
+        attrs = dict(f[name].attrs)
+        del f[name]
+        f[name] = data
+        f[name].attrs.update(attrs)

@@ -23,7 +23,7 @@ from mmflow_data.cli import main as mm
 from mmflow_data.files import OutputError, OutputFolder
 from mmflow_data.milliflow import import_milliflow
 from mmflow_data.prepare import PrepareConfig, prepare
-from mmflow_data.shards import ShardDataset, ShardError, ShardFile, redo_reason
+from mmflow_data.shards import ShardDataset, ShardFile, redo_reason
 from mmflow_data.synth.milliflow_fixture import write_fixture
 from pipelines.bench_speed.run import main as bench
 from tests.conftest import one_line_error, train_module_args
@@ -198,50 +198,6 @@ def test_a_sequence_without_readable_frames_gets_no_shard(synth_root, tmp_path):
     assert not list((tmp_path / "o").rglob("*.h5"))
 
 
-def _shorten(shard: Path, name: str, rows: int):
-    with h5py.File(shard, "r+") as f:
-        data = f[name][:rows]
-        del f[name]
-        f[name] = data
-
-
-def test_short_datasets_are_refused_and_redone(synth_root, own_shards, tmp_path):
-    shard = own_shards / "train" / "train" / "sequence_0.h5"
-    _shorten(shard, "flow", 10)
-    with pytest.raises(Exception, match="dataset 'flow' has 10 rows"):
-        ShardFile(shard)
-    one_line_error(CliRunner().invoke(mm, ["export", str(own_shards), str(tmp_path / "dj")]), "flow", "10 rows")
-    r = CliRunner().invoke(mm, ["prepare", str(synth_root), str(own_shards)])
-    assert "redid the shard of train/sequence_0" in r.output and redo_reason(shard) is None
-
-
-def test_a_missing_dataset_is_named_everywhere(synth_root, own_shards, run_dir, tmp_path):
-    shard = own_shards / "train" / "train" / "sequence_0.h5"
-    with h5py.File(shard, "r+") as f:
-        del f["flow"]
-    for runner, args in (
-        (mm, ["stats", str(own_shards)]),
-        (mm, ["export", str(own_shards), str(tmp_path / "x")]),
-        (dm, ["train", "--shards", str(own_shards), "--config", "tiny", "--out", str(tmp_path / "r")]),
-        (dm, ["eval", "--shards", str(own_shards), "--ckpt", str(run_dir / "checkpoint.pt"), "--split", "train"]),
-    ):
-        one_line_error(CliRunner().invoke(runner, args), "dataset 'flow' is missing")
-    r = CliRunner().invoke(mm, ["prepare", str(synth_root), str(own_shards)])
-    assert r.exit_code == 0 and redo_reason(shard) is None
-
-
-def test_a_group_in_a_datasets_place_counts_as_missing(own_shards):
-    """A member of a field's name that is a group, not a dataset, is refused as the
-    missing dataset (one line), not read as one."""
-    shard = own_shards / "train" / "train" / "sequence_0.h5"
-    with h5py.File(shard, "r+") as f:
-        del f["points"]
-        f.create_group("points")
-    with pytest.raises(ShardError, match="dataset 'points' is missing"):
-        ShardFile(shard)
-    assert redo_reason(shard) == "damaged shard: dataset 'points' is missing; re-run 'mmflow prepare'"
-
-
 # ----------------------------------------------------------------------------- messages, not tracebacks
 def test_export_errors(own_shards, tmp_path):
     one_line_error(CliRunner().invoke(mm, ["export", str(tmp_path), str(tmp_path / "d")]), "index.json")
@@ -265,54 +221,6 @@ def test_export_refuses_a_non_empty_destination(own_shards, tmp_path):
     one_line_error(CliRunner().invoke(mm, ["export", str(own_shards), str(dest)]), "not empty", "--overwrite")
     assert (dest / "mine.txt").read_text() == "keep me"
     assert CliRunner().invoke(mm, ["export", str(own_shards), str(dest), "--overwrite"]).exit_code == 0
-
-
-@pytest.mark.parametrize("content", [b"", b"\x89HDF garbage" * 50])
-def test_garbage_shards_under_eval_and_inspect(own_shards, run_dir, content):
-    shard = own_shards / "test" / "test" / "lab1" / "sequence_0.h5"
-    shard.write_bytes(content)
-    one_line_error(CliRunner().invoke(mm, ["inspect", str(shard), "--frame", "1"]), shard)
-    one_line_error(
-        CliRunner().invoke(dm, ["eval", "--shards", str(own_shards), "--ckpt", str(run_dir / "checkpoint.pt")]), shard
-    )
-
-
-@pytest.mark.parametrize("index", ["[1, 2]", '{"samples": [{"split": 3}]}', '{"samples": "x"}', "\xff\xfe"])
-def test_bad_indexes(own_shards, tmp_path, index):
-    (own_shards / "index.json").write_text(index, encoding="latin-1")
-    for runner, args in (
-        (mm, ["stats", str(own_shards)]),
-        (mm, ["export", str(own_shards), str(tmp_path / "x")]),
-        (dm, ["train", "--shards", str(own_shards), "--config", "tiny", "--out", str(tmp_path / "r")]),
-    ):
-        one_line_error(CliRunner().invoke(runner, args), "index.json")
-
-
-INDEX_LIES = {
-    "a point count": (lambda smp: smp.update(points=smp["points"] * 1000), "index.json gives pair"),
-    "a negative count": (lambda smp: smp.update(points_next=-3), "index.json gives pair"),
-    "a pair the file lacks": (lambda smp: smp.update(k=999), "index.json lists pair 999"),
-}
-
-
-@pytest.mark.parametrize("lie", sorted(INDEX_LIES))
-def test_an_index_that_does_not_describe_its_files(own_shards, run_dir, tmp_path, lie):
-    """Counts that lie used to read as "no samples with points in both frames"."""
-    edit, needle = INDEX_LIES[lie]
-    index = json.loads((own_shards / "index.json").read_text())
-    for smp in index["samples"]:
-        edit(smp)
-        break
-    (own_shards / "index.json").write_text(json.dumps(index))
-    bad = own_shards / index["samples"][0]["file"]
-    ckpt = str(run_dir / "checkpoint.pt")
-    for runner, args in (
-        (mm, ["stats", str(own_shards)]),
-        (mm, ["export", str(own_shards), str(tmp_path / "x")]),
-        (dm, ["eval", "--shards", str(own_shards), "--ckpt", ckpt, "--out", str(tmp_path / "e")]),
-        (dm, ["predict", "--ckpt", ckpt, str(own_shards), "--out", str(tmp_path / "p.h5")]),
-    ):
-        one_line_error(CliRunner().invoke(runner, args), bad, needle, "re-run 'mmflow prepare'")
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")

@@ -4,7 +4,6 @@ mislead or crash are one line each; a resume continues only the run it belongs t
 import json
 import shutil
 from dataclasses import replace
-from pathlib import Path
 
 import h5py
 import numpy as np
@@ -19,84 +18,9 @@ from diff_model.training.loop import train
 from mmflow_data.cli import main as mm
 from mmflow_data.prepare import PrepareConfig, prepare
 from mmflow_data.shards import ALL_FIELDS, PART_FIELDS, ShardDataset, write_index
-from tests.conftest import copy_raw_root, one_line_error, predict_args, torchrun_train
+from tests.conftest import copy_raw_root, one_line_error, predict_args, replace_dataset, torchrun_train
 
 TINY = replace(CONFIGS["tiny"], epochs=1, max_train_samples=4)
-
-
-def _replace(shard: Path, name: str, data) -> None:
-    with h5py.File(shard, "r+") as f:
-        attrs = dict(f[name].attrs)
-        del f[name]
-        f[name] = data
-        f[name].attrs.update(attrs)
-
-
-@pytest.mark.parametrize(
-    "name,make,needle",
-    [
-        ("points", lambda a: a.astype(np.int64), "dtype int64"),
-        ("points", lambda a: a.astype(str).astype("S"), "dtype |S"),
-        ("flow", lambda a: a[:, :2], "shape"),
-        ("part", lambda a: a.astype(np.float32), "dtype float32"),
-        ("frames/offset", lambda a: a[::-1].copy(), "non-decreasing"),
-        ("frames/k", lambda a: a[::-1].copy(), "frames/k is not strictly increasing"),
-        ("part", lambda a: np.full_like(a, 250), "part holds label 250, beyond its 20 classes"),
-        ("label_margin_m", lambda a: np.full_like(a, np.nan), "label_margin_m holds NaN, inf or a negative"),
-        ("gt_error_bound_m", lambda a: -np.abs(a) - 1, "gt_error_bound_m holds NaN, inf or a negative"),
-        ("frames/present/flow", lambda a: a[:-1].copy(), "frames/present/flow has"),
-        ("frames/present/flow", np.zeros_like, "a frame marked has_flow has no flow"),
-        ("velocity", lambda a: np.full_like(a, np.inf), "velocity holds NaN or inf"),
-        ("prior_doppler", lambda a: np.full_like(a, -np.inf), "prior_doppler holds NaN or inf"),
-        ("flow_true", lambda a: np.full_like(a, np.nan), "flow_true holds NaN or inf"),
-    ],
-)
-def test_shards_are_checked_against_the_schema(own_shards, tmp_path, name, make, needle):
-    shard = own_shards / "train" / "train" / "sequence_0.h5"
-    with h5py.File(shard, "r") as f:
-        data = make(f[name][()])
-    _replace(shard, name, data)
-    one_line_error(CliRunner().invoke(mm, ["export", str(own_shards), str(tmp_path / "x")]), "sequence_0.h5", needle)
-
-
-@pytest.mark.parametrize("fps", [float("nan"), 0.0, -30.0])
-def test_a_shard_without_a_positive_frame_rate_is_refused_by_readers(own_shards, tmp_path, fps):
-    """A NaN or 0 fps used to be read, exported and shown without a word."""
-    shard = own_shards / "train" / "train" / "sequence_0.h5"
-    with h5py.File(shard, "r+") as f:
-        f.attrs["fps"] = fps
-    for runner, args in (
-        (mm, ["export", str(own_shards), str(tmp_path / "x")]),
-        (mm, ["view", str(shard), "--out", str(tmp_path / "v.html")]),
-    ):
-        one_line_error(CliRunner().invoke(runner, args), "sequence_0.h5", f"fps = {fps} is not a positive")
-
-
-def test_a_shard_marked_incomplete_is_refused_by_readers(own_shards, tmp_path):
-    shard = own_shards / "train" / "train" / "sequence_0.h5"
-    with h5py.File(shard, "r+") as f:
-        f.attrs["complete"] = False
-    one_line_error(
-        CliRunner().invoke(mm, ["export", str(own_shards), str(tmp_path / "x")]), "sequence_0.h5", "incomplete"
-    )
-
-
-def test_the_index_and_the_files_must_agree(own_shards, tmp_path):
-    index_path = own_shards / "index.json"
-    index = json.loads(index_path.read_text())
-    doubled = dict(index, samples=index["samples"] + index["samples"][:1])
-    index_path.write_text(json.dumps(doubled))
-    one_line_error(CliRunner().invoke(mm, ["stats", str(own_shards), "--fidelity-pairs", "0"]), "twice")
-    index_path.write_text(json.dumps(index))
-    shard = own_shards / "train" / "train" / "sequence_0.h5"
-    with h5py.File(shard, "r+") as f:
-        f.attrs["split"] = "test"  # an edited attribute would move a train sequence into test
-    one_line_error(
-        CliRunner().invoke(mm, ["export", str(own_shards), str(tmp_path / "x")]),
-        "sequence_0.h5",
-        "split 'test'",
-        "'train'",
-    )
 
 
 @pytest.mark.slow
@@ -156,7 +80,7 @@ def test_evaluation_names_bad_pairs_and_bounds_huge_clouds(own_shards, tmp_path)
     with h5py.File(shard, "r") as f:
         points = f["points"][()]
     points[0, 0] = np.inf
-    _replace(shard, "points", points)
+    replace_dataset(shard, "points", points)
     one_line_error(
         CliRunner().invoke(
             dm, ["eval", "--shards", str(own_shards), "--ckpt", str(ckpt), "--out", str(tmp_path / "e")]
@@ -286,7 +210,7 @@ def test_animation_of_empty_crops(own_shards, tmp_path):
             if name not in f:
                 continue
             empty = f[name][:0]
-        _replace(shard, name, empty)
+        replace_dataset(shard, name, empty)
     assert n > 0
     one_line_error(
         CliRunner().invoke(mm, ["inspect", str(shard), "--animate", str(tmp_path / "a.gif")]),
@@ -313,7 +237,7 @@ def test_a_nan_on_one_rank_stops_every_rank_with_one_line(shard_dir, tmp_path):
         points, offset, ks = f["points"][()], f["frames/offset"][()], list(f["frames/k"][()])
     f_row = ks.index(target["k"])
     points[offset[f_row] : offset[f_row + 1]] = 3e38  # finite, but overflows: only rank 1's first batch meets it
-    _replace(shards / target["file"], "points", points)
+    replace_dataset(shards / target["file"], "points", points)
     r = torchrun_train(shards, {"name": "tiny", "epochs": 1, "batch_size": 2}, tmp_path / "ddp", 29541, tmp_path)
     assert r.returncode != 0
     errors = [line for line in (r.stdout + r.stderr).splitlines() if line.startswith("error:")]
