@@ -142,10 +142,10 @@ def reference_vertex_parts(seq: Sequence, skin_weights: np.ndarray | None = None
     """The part of every mesh vertex (V,), fixed for the whole sequence: a vertex of the
     rigged mesh belongs to the same part in every pose. By the largest skinning weight
     when given, else by the nearest bone at the sequence's first readable, finite mesh.
-    None when the sequence has no such mesh."""
+    None when the sequence has no such mesh (or, with skinning weights, no frame)."""
+    if skin_weights is not None:
+        return _parts_by_skin(seq, seq.frames[0], skin_weights) if seq.frames else None
     for k in seq.frames:
-        if skin_weights is not None:
-            return _parts_by_skin(seq, k, skin_weights)
         try:
             mesh = seq.mesh(k)
         except MmBodyError:

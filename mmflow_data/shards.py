@@ -393,6 +393,9 @@ class ShardFile:
         }
         if in_memory:
             self.memory = self._read_all()
+        # whole datasets in memory are checked once: a file whose every value passes needs no
+        # check per frame (34 us a frame read with it, 19 without, on 2 cores)
+        self.values_checked = self.memory is not None and value_problem(self.memory, self.label_counts) is None
 
     def _read_all(self) -> dict:
         try:
@@ -426,7 +429,7 @@ class ShardFile:
                 out[name] = source[name][s:e] if name not in PART_FIELDS else source[name][i]
             except OSError as exc:
                 raise ShardError(f"{self.path}: dataset '{name}' is unreadable ({exc})") from None
-        problem = value_problem(out, self.label_counts)
+        problem = None if self.values_checked else value_problem(out, self.label_counts)
         if problem:
             raise ShardError(f"{self.path}: frame {k}: {problem}; re-run 'mmflow prepare'")
         return out

@@ -1,13 +1,12 @@
 """The clouds evaluation and prediction read: a pair's sample cut to at most
-``MAX_EVAL_POINTS`` rows per cloud, the same rows for every method, and checked to be
-finite."""
+``MAX_EVAL_POINTS`` rows per cloud, the same rows for every method (the shard readers have checked
+them finite)."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from diff_model.config import MAX_WINDOW_OFFSET
-from mmflow_data.errors import UserError
 
 #: The most points of one cloud that evaluation predicts on: beyond it a cloud is
 #: subsampled (``subsample_cloud``), since kNN and attention grow quadratically (a 98,704-
@@ -66,20 +65,3 @@ def subsample_cloud(sample: dict, max_points: int = MAX_EVAL_POINTS) -> tuple[di
                 fr, cut = {f: np.asarray(v)[rows] for f, v in fr.items()}, True
             out["window"][o] = fr
     return out, cut
-
-
-def check_sample(s: dict) -> None:
-    """UserError naming the pair when a cloud, feature or valid flow row is not finite."""
-    ok = np.asarray(s["flow_valid"], bool)
-    for name, values in (
-        ("pc1", s["pc1"]),
-        ("pc2", s["pc2"]),
-        ("feat1", s["feat1"]),
-        ("feat2", s["feat2"]),
-        ("flow", np.asarray(s["flow"])[ok]),
-    ):
-        if not np.isfinite(values).all():
-            raise UserError(
-                f"{s['sequence']} pair ({s['k']}, {s['k'] + 1}): {name} holds NaN or inf; re-run "
-                "'mmflow prepare' on its raw data"
-            )

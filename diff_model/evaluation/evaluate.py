@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from diff_model.data.clouds import MAX_EVAL_POINTS, check_sample, subsample_cloud
+from diff_model.data.clouds import MAX_EVAL_POINTS, subsample_cloud
 from diff_model.data.pairs import open_split, require_prior
 from diff_model.evaluation.metrics import (
     aggregate,
@@ -70,7 +70,6 @@ def eval_samples(
     samples, subsampled = [], 0
     for i in picks:
         s, cut = subsample_cloud(ds[int(i)])
-        check_sample(s)
         samples.append(s)
         subsampled += cut
     if not any(np.asarray(s["flow_valid"], bool).any() for s in samples):

@@ -14,7 +14,7 @@ import numpy as np
 from tqdm import tqdm
 
 from diff_model.config import latency_frames, protocol
-from diff_model.data.clouds import check_sample, cloud_rows, subsample_cloud
+from diff_model.data.clouds import cloud_rows, subsample_cloud
 from diff_model.data.pairs import open_split
 from mmflow_data.errors import UserError
 from mmflow_data.files import real
@@ -58,7 +58,6 @@ def predict_pairs(pred, ds, progress: bool = True) -> tuple[dict[str, str], list
     for i in tqdm(range(len(ds)), desc="predict", unit="pair", disable=not progress):
         entry = ds.samples[i]
         sample, _ = subsample_cloud(ds[i])
-        check_sample(sample)
         flow, std = pred.predict_spread(sample) if with_spread else (pred.predict(sample), None)
         rows = cloud_rows(entry["points"], entry["k"], 0)
         pairs.append(PairPrediction(entry["sequence"], entry["k"], entry["points"], rows, flow, std))

@@ -93,14 +93,13 @@ def load_checkpoint(path: Path) -> dict:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         if "weights_only" in str(exc) or "Unpickl" in type(exc).__name__ or "GLOBAL" in str(exc):
             raise TrainingError(
                 f"{path}: refused: the file needs more than tensors and plain values to load "
                 "(made by an older version of diff-model, or not by diff-model); "
                 "nothing in it was run"
             ) from None
-        raise TrainingError(f"{path}: not a readable checkpoint ({first})") from None
+        raise TrainingError(f"{path}: not a readable checkpoint ({_first_line(exc)})") from None
     if not isinstance(state, dict) or "model" not in state or "config" not in state:
         raise TrainingError(f"{path}: not a diff-model checkpoint (no model weights or config in it)")
     if state.get("format") != CHECKPOINT_FORMAT:
@@ -163,9 +162,9 @@ def model_from_checkpoint(
     try:
         model.load_state_dict(state["model"])
     except RuntimeError as exc:
-        first = str(exc).splitlines()[0]
         raise TrainingError(
-            f"{path}: checkpoint does not fit the config ({first}); it was trained with model={asdict(ck_cfg.model)}"
+            f"{path}: checkpoint does not fit the config ({_first_line(exc)}); it was trained with "
+            f"model={asdict(ck_cfg.model)}"
         ) from None
     return model.to(device).eval(), cfg
 
@@ -213,9 +212,7 @@ def restore(state: TrainState, ck: Path, cfg: TrainConfig, dev: torch.device) ->
     try:
         state.model.load_state_dict(saved["model"])
     except RuntimeError as exc:
-        raise TrainingError(
-            f"{ck}: the checkpoint's weights do not fit its config ({str(exc).splitlines()[0]})"
-        ) from None
+        raise TrainingError(f"{ck}: the checkpoint's weights do not fit its config ({_first_line(exc)})") from None
     state.epoch, state.step, state.samples_seen = (_counter(ck, saved, key) for key in RESUME_COUNTERS)
     try:
         state.opt.load_state_dict(saved["optimizer"])  # moves the moments to the parameters' device

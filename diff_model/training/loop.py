@@ -49,7 +49,7 @@ from diff_model.training.checkpoint import (
 from diff_model.training.distributed import Distributed, barrier, ranks_failed, ranks_weight_spread, start_distributed
 from diff_model.training.schedule import cosine_lr, make_optimizer
 from mmflow_data.files import OutputFolder, append_line, check_log_file, remove_output
-from mmflow_data.shards import load_index
+from mmflow_data.shards import ShardDataset, load_index
 
 METRICS_LOG = "metrics.jsonl"
 
@@ -181,7 +181,7 @@ def validate_epoch(model, cfg: TrainConfig, shards, dev: torch.device) -> dict:
     same pairs. Logged only: nothing is selected on them."""
 
     preds = {"model": predictor_for(model, cfg, cfg.eval_prior, cfg.steps, dev)}
-    if open_split(shards, cfg.val_split).has_doppler:
+    if ShardDataset(shards, cfg.val_split).has_doppler:  # the index alone: evaluate opens and checks the files
         preds["doppler"] = DopplerPrior()
     res = evaluate(
         preds, shards, cfg.val_split, progress=False, max_samples=cfg.val_max_samples, warmup=0, evenly_spaced=True
