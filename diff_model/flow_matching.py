@@ -1,5 +1,5 @@
 """Flow matching for DiFF, as functions: the rectified path, the Doppler-informed start
-state, the training loss and the Euler sampler. The network itself is in ``network``.
+state, the training draw of the path, the training loss and the Euler sampler. The network itself is in ``network``.
 
 Notation (the paper's): S_gt the ground-truth flow (B, N, 3), S_0 the start state,
 t ~ U[0, 1] per sample, S_t on the straight path between them, and v_pred the network's
@@ -13,9 +13,9 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import torch
+import torch.nn.functional as F
 
 from diff_model.config import TrainConfig
-from diff_model.data.batch import PairBatch
 
 #: A velocity field v(S, t): the flow S (B, N, 3) at time t (a float in [0, 1)) -> dS/dt (B, N, 3).
 Velocity = Callable[[torch.Tensor, float], torch.Tensor]
@@ -104,15 +104,37 @@ def start_state(spec: StartSpec, prior_doppler, prior_radial, generator=None, no
     return s0
 
 
-def flow_matching_loss(net, batch: PairBatch, spec: StartSpec, dynamic: bool = True, generator=None) -> torch.Tensor:
-    """MSE(v_pred(S_t, t, c), S_gt - S_0) on a batch of fixed-size clouds (valid points),
-    with S_0 from ``spec`` and t ~ U[0, 1] per pair. ``dynamic`` conditioning computes c
-    from S_t, static from S_0. ``net`` is a DiFF or its DistributedDataParallel wrapper."""
-    s0 = start_state(spec, batch.prior_doppler, batch.prior_radial, generator, xyz=batch.pc1)
-    t = torch.rand(batch.size, generator=generator, device=batch.pc1.device)
-    path = rectified_path(s0, batch.flow, t)
-    v = net(batch, path.s_t, t, path.s_t if dynamic else s0)
-    return masked_velocity_mse(v, path.target, batch.flow_valid)
+class TrainingPass(NamedTuple):
+    """What one training pass of DiFF or temporal DiFF returns (their one ``forward``
+    contract, ``forward(batch, cfg, generator) -> TrainingPass``): v_pred and its target
+    (B, N, 3) m per frame at S_t; with a part-segmentation head and labels (temporal
+    DiFF), seg_logits (B, N + M, parts) of frames K and K + 1 and their seg_labels
+    (B, N + M), -1 where there is none."""
+
+    velocity: torch.Tensor
+    target: torch.Tensor
+    seg_logits: torch.Tensor | None = None
+    seg_labels: torch.Tensor | None = None
+
+
+def sample_path(s0: torch.Tensor, s_gt: torch.Tensor, generator=None) -> PathSample:
+    """The training draw of the path: t ~ U[0, 1] per sample, then ``rectified_path``
+    from S_0 (B, N, 3) to S_gt."""
+    t = torch.rand(s0.shape[0], generator=generator, device=s0.device)
+    return rectified_path(s0, s_gt, t)
+
+
+def flow_matching_loss(out: TrainingPass, valid: torch.Tensor, seg_weight: float = 0.0) -> torch.Tensor:
+    """The training loss of a pass: MSE(v_pred, dS_t/dt) over the valid points (B, N)
+    (``masked_velocity_mse``), plus ``seg_weight`` times the cross-entropy of its part
+    logits against their labels, where the pass has them (labels -1 do not count)."""
+    loss = masked_velocity_mse(out.velocity, out.target, valid)
+    if seg_weight > 0 and out.seg_logits is not None:
+        logits = out.seg_logits
+        loss = loss + seg_weight * F.cross_entropy(
+            logits.reshape(-1, logits.shape[-1]), out.seg_labels.reshape(-1), ignore_index=-1
+        )
+    return loss
 
 
 def masked_velocity_mse(v: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:

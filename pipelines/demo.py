@@ -18,14 +18,14 @@ from diff_model.config import RunOptions, from_dict, load_config
 from diff_model.evaluation.intervals import curve_intervals, method_intervals, per_pair_columns, per_subject_table
 from diff_model.evaluation.metrics import table_ii
 from diff_model.predict.spread import spread_radius
-from mmflow_data.errors import GuardedCommand
+from mmflow_data.errors import GuardedCommand, UserError
 from mmflow_data.files import atomic_write
 from mmflow_data.inspection import format_part_table, part_table, plot_frame, view_raw_pair
 from mmflow_data.mmbody import MmBodyRoot
 from mmflow_data.predictions import write_predictions
 from mmflow_data.prepare import PrepareConfig, prepare
 from mmflow_data.synth import SynthConfig, synthesize
-from mmflow_data.synth.write import scene_splits
+from mmflow_data.synth.write import TEST_SCENE, VAL_SCENE, validation_splits
 from mmflow_data.view import write_view
 
 from .report_blocks import (
@@ -48,10 +48,9 @@ from .report_blocks import (
 DEMO_TRAIN_SUBJECTS = 400
 DEMO_TRAIN_FRAMES = 5
 DEMO_TEST_FRAMES = 30
+#: Unseen test subjects (and as many validation subjects).
+DEMO_TEST_SUBJECTS = 4
 DEMO_EPOCHS = 6
-#: The scene of the demo's validation subjects (as many as per test scene): the learning
-#: curve, and so how far the demo's training is from its plateau, is measured on them.
-DEMO_VAL_SCENE = "val"
 #: Validation pairs scored after every epoch (evenly spaced).
 DEMO_VAL_PAIRS = 60
 #: Noisy starts behind the prediction plot's spread panel (one pair: a fraction of a second).
@@ -62,22 +61,28 @@ PLOT_STARTS = 8
 class DemoPlan:
     """What the demo synthesises and trains: ``train_sequences`` subjects of ``frames``
     frames, ``test_sequences`` unseen subjects of ``test_frames`` frames in each test scene
-    (and as many validation subjects in DEMO_VAL_SCENE), trained for ``epochs`` with the
-    named ``config``; ``seed`` seeds the data and the training."""
+    (and as many validation subjects in the validation scene, ``VAL_SCENE``, the one
+    convention of every recipe: the learning curve, and so how far the demo's training is
+    from its plateau, is measured on them), trained for ``epochs`` with the named
+    ``config``; ``seed`` seeds the data and the training."""
 
     train_sequences: int = DEMO_TRAIN_SUBJECTS
-    test_scenes: tuple[str, ...] = ("lab1", "lab2")
-    test_sequences: int = 2
+    test_scenes: tuple[str, ...] = (TEST_SCENE,)
+    test_sequences: int = DEMO_TEST_SUBJECTS
     frames: int = DEMO_TRAIN_FRAMES
     test_frames: int | None = DEMO_TEST_FRAMES
     epochs: int = DEMO_EPOCHS
     config: str = "cpu"
     seed: int = 0
 
+    def __post_init__(self):
+        if VAL_SCENE in self.test_scenes:
+            raise UserError(f"--test-scenes {','.join(self.test_scenes)}: {VAL_SCENE} holds the validation subjects")
+
     def synth_config(self) -> SynthConfig:
         return SynthConfig(
             train_sequences=self.train_sequences,
-            test_scenes=(*self.test_scenes, DEMO_VAL_SCENE),
+            test_scenes=(*self.test_scenes, VAL_SCENE),
             test_sequences=self.test_sequences,
             frames=self.frames,
             test_frames=self.test_frames,
@@ -174,7 +179,7 @@ def make_data(raw: Path, shards: Path, scfg, progress: bool) -> tuple[dict, dict
     syn = synthesize(raw, scfg, overwrite=True, progress=progress)
     click.echo("[demo] 2/6 prepare shards")
     shutil.rmtree(shards, ignore_errors=True)  # the raw data were regenerated
-    split = atomic_write(raw.parent / "split.json", scene_splits(scfg, {DEMO_VAL_SCENE: "val"}))
+    split = atomic_write(raw.parent / "split.json", validation_splits(scfg))
     return syn, prepare(raw, shards, PrepareConfig(split=str(split)), progress=progress)
 
 
@@ -261,7 +266,8 @@ def render_demo_report(out: Path, results: dict | None = None) -> Path:
         "",
         f"Synthetic mmBody: {scfg.train_sequences} train subjects with {scfg.frames} frames each, "
         f"{scfg.test_sequences} unseen test subject(s) with {scfg.test_frames or scfg.frames} frames each in each of "
-        f"the test scenes {', '.join(scfg.test_scenes)}; {res['prepare']['splits']} samples per split. Trained with "
+        f"the test scenes {', '.join(plan.test_scenes)} (as many validation subjects in {VAL_SCENE}); "
+        f"{res['prepare']['splits']} samples per split. Trained with "
         f"the `{cfg.name}` config for "
         f"{last.get('epoch')} epochs (final loss {last.get('loss', float('nan')):.3e}). DiFF starts from the measured "
         "Doppler prior at test time (no ground-truth information). Times are CPU milliseconds per sample on "

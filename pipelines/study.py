@@ -5,9 +5,9 @@ EPE3D after each epoch beside the Doppler prior's on the same pairs.
 
     python -m pipelines.study --out runs/study --publish pipelines/results
 
-Selection happens on the validation split only (test/lab1 subjects); the test split
-(test/lab2) is left to the benchmark. Resumable: finished runs are kept, and results
-land in OUT/study.json after every run.
+Selection happens on the validation split only (test/lab2 subjects, the one convention
+of ``mmflow_data.synth.write.VAL_SCENE``); the test split (test/lab1) is left alone.
+Resumable: finished runs are kept, and results land in OUT/study.json after every run.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from diff_model.evaluation.metrics import segmentation_accuracy
 from mmflow_data.errors import GuardedCommand, UserError
 from mmflow_data.prepare import PrepareConfig, prepare
 from mmflow_data.synth import RadarConfig, SynthConfig, synthesize
-from mmflow_data.synth.write import scene_splits
+from mmflow_data.synth.write import TEST_SCENE, VAL_SCENE, validation_splits
 
 from .report_blocks import output_scale, write_json
 from .study_factors import FACTORS, TEMPORAL_FACTORS, factors_for
@@ -76,10 +76,13 @@ def dataset_shape(name: str, data: StudyData) -> tuple[int, int, bool]:
 
 
 def make_dataset(out: Path, name: str, data: StudyData, progress: bool) -> Path:
-    """Synthesise and prepare one dataset once: train/ -> train, test/lab1 -> val,
-    test/lab2 -> test (unseen subjects in both). Every dataset of one study has the same
-    validation and test subjects (``SynthConfig.test_frames``, seed keys apart from the
-    train subjects'), so their scores compare directly."""
+    """Synthesise and prepare one dataset once: train/ -> train, test/lab2 -> val,
+    test/lab1 -> test (unseen subjects in both, ``validation_splits``). The validation
+    scene is synthesised first, so that its subjects keep the seed keys that the committed
+    study results were run on (a subject's key follows its scene's place, not its name).
+    Every dataset of one study has the same validation and test subjects
+    (``SynthConfig.test_frames``, seed keys apart from the train subjects'), so their
+    scores compare directly."""
 
     shards = out / "data" / name / "shards"
     if (shards / "index.json").exists():
@@ -89,7 +92,7 @@ def make_dataset(out: Path, name: str, data: StudyData, progress: bool) -> Path:
     radar = PRE_CALIBRATION_RADAR if data.radar == "pre-calibration" else {}
     scfg = SynthConfig(
         train_sequences=subjects,
-        test_scenes=("lab1", "lab2"),
+        test_scenes=(VAL_SCENE, TEST_SCENE),
         test_sequences=data.val_subjects,
         frames=frames,
         test_frames=data.val_frames,
@@ -98,7 +101,7 @@ def make_dataset(out: Path, name: str, data: StudyData, progress: bool) -> Path:
     )
     synthesize(raw, scfg, overwrite=True, progress=progress)
     split = out / "data" / name / "split.json"
-    split.write_text(json.dumps(scene_splits(scfg, {"lab1": "val"})))
+    split.write_text(json.dumps(validation_splits(scfg)))
     prepare(raw, shards, PrepareConfig(split=str(split)), progress=progress)
     return shards
 

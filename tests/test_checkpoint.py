@@ -3,6 +3,7 @@ A checkpoint that needs more than tensors runs nothing; a crafted field is one l
 
 import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -10,6 +11,9 @@ import torch
 from click.testing import CliRunner
 
 from diff_model.cli import main as dm
+from diff_model.config import CONFIGS, RunOptions
+from diff_model.training.loop import train
+from mmflow_data.prepare import PrepareConfig, prepare
 from tests.conftest import one_line_error
 
 
@@ -131,3 +135,38 @@ def test_a_checkpoint_of_nan_weights_is_not_scored(shard_dir, run_dir, tmp_path)
     torch.save(state, tmp_path / "inf.pt")
     r = CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(tmp_path / "inf.pt")])
     one_line_error(r, "inf.pt", "1 weight tensors hold NaN or inf")
+
+
+def test_a_file_that_is_not_a_checkpoint_is_called_that(shard_dir, tmp_path):
+    fake = tmp_path / "c.json"
+    fake.write_text("{}")
+    one_line_error(
+        CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(fake), "--out", str(tmp_path / "e")]),
+        "not a checkpoint",
+    )
+
+
+@pytest.mark.slow
+def test_resume_only_continues_its_own_data_and_weights(synth_root, shard_dir, tmp_path):
+    run = tmp_path / "run"
+    train(shard_dir, replace(CONFIGS["tiny"], epochs=1), run, RunOptions(progress=False))
+    other = tmp_path / "other"
+    split = tmp_path / "split.json"
+    split.write_text(json.dumps({"train/sequence_0": "train", "test/lab1/sequence_0": "test"}))
+    prepare(synth_root, other, PrepareConfig(split=str(split)), progress=False)
+    one_line_error(
+        CliRunner().invoke(
+            dm, ["train", "--shards", str(other), "--config", "tiny", "--out", str(run), "--resume", "--epochs", "3"]
+        ),
+        "other training data",
+    )
+    state = torch.load(run / "checkpoint.pt", weights_only=True)
+    state["model"] = {k: v[..., :1] if v.ndim else v for k, v in state["model"].items()}
+    torch.save(state, run / "checkpoint.pt")
+    one_line_error(
+        CliRunner().invoke(
+            dm,
+            ["train", "--shards", str(shard_dir), "--config", "tiny", "--out", str(run), "--resume", "--epochs", "3"],
+        ),
+        "do not fit",
+    )

@@ -7,7 +7,7 @@ import pytest
 from click.testing import CliRunner
 
 from diff_model.cli import main as dm
-from diff_model.config import load_config
+from diff_model.config import ConfigError, from_dict, load_config
 from tests.conftest import one_line_error
 
 
@@ -65,3 +65,21 @@ def test_load_config_overrides():
     assert c.epochs == 3 and c.model.activation == "mlp" and c.batch_size == 16 and c.lr == 1e-3
     with pytest.raises(ValueError, match="no such config"):
         load_config("nope")
+
+
+@pytest.mark.slow
+def test_a_huge_learning_rate_is_named_before_training(shard_dir, tmp_path):
+    f = tmp_path / "c.json"
+    f.write_text(json.dumps({"name": "tiny", "lr": 1e300, "max_train_samples": 8}))
+    one_line_error(
+        CliRunner().invoke(dm, ["train", "--shards", str(shard_dir), "--config", str(f), "--out", str(tmp_path / "r")]),
+        "config field lr = 1e+300: must be at most 1.0",
+    )
+    assert not (tmp_path / "r" / "checkpoint.pt").exists()
+
+
+def test_run_batches_are_refused_on_flot_and_centring_is_a_choice():
+    with pytest.raises(ConfigError, match="method 'flot' has no frame encoding"):
+        from_dict({"name": "tiny", "method": "flot", "run_batches": True})
+    with pytest.raises(ConfigError, match="model.centring"):
+        from_dict({"name": "tiny", "model": {"centring": "pair"}})

@@ -4,14 +4,17 @@ import json
 import shutil
 from dataclasses import replace
 
+import h5py
 import numpy as np
 import pytest
 from click.testing import CliRunner
 
 from diff_model.cli import main as dm
 from diff_model.config import CONFIGS, RunOptions
+from diff_model.data.clouds import MAX_EVAL_POINTS, subsample_cloud
 from diff_model.training.checkpoint import model_from_checkpoint
 from diff_model.training.loop import train
+from tests.conftest import one_line_error, replace_dataset
 
 TINY = CONFIGS["tiny"]
 
@@ -60,3 +63,55 @@ def test_eval_cli_and_errors(shard_dir, tmp_path):
     )
     assert r.exit_code == 0, r.output
     assert np.load(tmp_path / "p.npy").shape[1] == 3
+
+
+def test_eval_steps_must_be_positive(shard_dir, run_dir):
+    for steps in ("0", "-2"):
+        r = CliRunner().invoke(
+            dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(run_dir / "checkpoint.pt"), "--steps", steps]
+        )
+        assert r.exit_code == 2 and "--steps" in r.output and "Traceback" not in r.output
+
+
+@pytest.mark.slow
+def test_evaluation_names_bad_pairs_and_bounds_huge_clouds(own_shards, tmp_path):
+    run = tmp_path / "run"
+    train(own_shards, replace(TINY, epochs=1, max_train_samples=4), run, RunOptions(progress=False))
+    ckpt = run / "checkpoint.pt"
+    no_flow = tmp_path / "no_flow"
+    shutil.copytree(own_shards, no_flow)
+    shard = next((own_shards / "test").rglob("*.h5"))
+    with h5py.File(shard, "r") as f:
+        points = f["points"][()]
+    points[0, 0] = np.inf
+    replace_dataset(shard, "points", points)
+    one_line_error(
+        CliRunner().invoke(
+            dm, ["eval", "--shards", str(own_shards), "--ckpt", str(ckpt), "--out", str(tmp_path / "e")]
+        ),
+        shard,
+        "frame 0: points holds NaN or inf",
+    )
+    with h5py.File(next((no_flow / "test").rglob("*.h5")), "r+") as f:
+        f["flow_valid"][...] = False
+    one_line_error(
+        CliRunner().invoke(dm, ["eval", "--shards", str(no_flow), "--ckpt", str(ckpt), "--out", str(tmp_path / "e")]),
+        "no pair of the test split has valid",
+    )
+    rng = np.random.default_rng(0)
+    n = MAX_EVAL_POINTS + 50
+    big = {
+        "k": 4,
+        "pc1": rng.normal(size=(n, 3)),
+        "flow": rng.normal(size=(n, 3)),
+        "flow_valid": np.ones(n, bool),
+        "feat1": rng.normal(size=(n, 2)),
+        "pc2": rng.normal(size=(10, 3)),
+        "feat2": rng.normal(size=(10, 2)),
+    }
+    cut, was_cut = subsample_cloud(big)
+    again, _ = subsample_cloud(big)
+    assert was_cut and len(cut["pc1"]) == len(cut["flow"]) == MAX_EVAL_POINTS and len(cut["pc2"]) == 10
+    assert np.array_equal(cut["pc1"], again["pc1"])  # seeded: every method sees the same rows
+    rows = [np.flatnonzero((big["pc1"] == p).all(1))[0] for p in cut["pc1"][:20]]
+    assert rows == sorted(rows) and np.array_equal(cut["flow"][:20], big["flow"][rows])

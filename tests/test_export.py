@@ -19,8 +19,10 @@ from mmflow_data.cli import main as mm
 from mmflow_data.errors import UserError
 from mmflow_data.export import MILLIFLOW_LABEL_OF, PARTITIONS, TO_OSF_AXES, ExportConfig, carve_val, export
 from mmflow_data.milliflow import LABEL_NAMES, import_milliflow, sample_index
+from mmflow_data.prepare import PrepareConfig, prepare
 from mmflow_data.shards import ALL_FIELDS, FRAME_TABLE, SCHEMA_VERSION, ShardDataset, read_attrs
 from mmflow_data.skeleton import COARSE_NAMES
+from tests.conftest import copy_raw_root, one_line_error
 
 
 @pytest.fixture
@@ -436,4 +438,61 @@ def test_an_export_never_merges_two_sequences_into_one_name(own_shards, tmp_path
     r = CliRunner().invoke(mm, ["export", str(own_shards), str(tmp_path / "e"), "--format", fmt, "--val-fraction", "0"])
     assert r.exit_code == 2 and f"sequences '{first}' and '{second}' would both be written as '{name}'" in r.output, (
         r.output
+    )
+
+
+# ----------------------------------------------------------------------------- messages, not tracebacks
+def test_export_errors(own_shards, tmp_path):
+    one_line_error(CliRunner().invoke(mm, ["export", str(tmp_path), str(tmp_path / "d")]), "index.json")
+    shard = own_shards / "train" / "train" / "sequence_1.h5"
+    moved = shard.with_name("away.bin")
+    shard.rename(moved)
+    one_line_error(CliRunner().invoke(mm, ["export", str(own_shards), str(tmp_path / "d0")]), "sequence_1.h5")
+    moved.rename(shard)
+    dest_file = tmp_path / "dest.txt"
+    dest_file.write_text("x")
+    r = CliRunner().invoke(mm, ["export", str(own_shards), str(dest_file)])
+    assert r.exit_code == 2 and "Traceback" not in r.output
+    (own_shards / "index.json").write_text("{not json")
+    one_line_error(CliRunner().invoke(mm, ["export", str(own_shards), str(tmp_path / "d2")]), "not valid JSON")
+
+
+def test_export_refuses_a_non_empty_destination(own_shards, tmp_path):
+    dest = tmp_path / "d"
+    dest.mkdir()
+    (dest / "mine.txt").write_text("keep me")
+    one_line_error(CliRunner().invoke(mm, ["export", str(own_shards), str(dest)]), "not empty", "--overwrite")
+    assert (dest / "mine.txt").read_text() == "keep me"
+    assert CliRunner().invoke(mm, ["export", str(own_shards), str(dest), "--overwrite"]).exit_code == 0
+
+
+def test_export_refuses_raw_rows_that_changed_since_prepare(synth_root, tmp_path):
+    raw = copy_raw_root(synth_root, tmp_path / "raw")
+    out = tmp_path / "shards"
+    prepare(raw, out, PrepareConfig(), progress=False)
+    f = raw / "train" / "sequence_0" / "radar" / "frame_0.npy"
+    a = np.load(f)
+    np.save(f, a[::-1].copy())  # the same file name, its rows in another order
+    one_line_error(
+        CliRunner().invoke(mm, ["export", str(out), str(tmp_path / "dj")]),
+        "frame_0.npy",
+        "no longer hold the shard's points",
+        "--from-shards",
+    )
+    r = CliRunner().invoke(mm, ["export", str(out), str(tmp_path / "dj2"), "--from-shards"])
+    assert r.exit_code == 0, r.output
+
+
+def test_attributes_that_cannot_be_exported(own_shards, tmp_path):
+    shard = own_shards / "train" / "train" / "sequence_0.h5"
+    with h5py.File(shard, "r+") as f:
+        f.attrs["source_path"] = "/"
+    r = CliRunner().invoke(mm, ["export", str(own_shards), str(tmp_path / "dj")])
+    assert r.exit_code == 0, r.output  # no raw source to reread: the shard's own columns
+    with h5py.File(shard, "r+") as f:
+        f.attrs["fps"] = 0.0
+    one_line_error(
+        CliRunner().invoke(mm, ["export", str(own_shards), str(tmp_path / "osf"), "--format", "opensceneflow"]),
+        "fps = 0",
+        "sequence_0.h5",
     )

@@ -7,6 +7,7 @@ bytes and inode are unchanged."""
 import os
 import shutil
 import subprocess
+import sys
 import zlib
 from dataclasses import replace
 
@@ -18,7 +19,9 @@ from diff_model.config import CONFIGS, RunOptions
 from diff_model.training.loop import train
 from mmflow_data.cli import main as mm
 from mmflow_data.files import LOCK_FILE
-from tests.conftest import copy_raw_root, one_line_error, predict_args
+from mmflow_data.prepare import PrepareConfig, prepare
+from mmflow_data.shards import redo_reason
+from tests.conftest import copy_raw_root, one_line_error, predict_args, train_module_args
 
 TINY = replace(CONFIGS["tiny"], epochs=1, max_train_samples=4)
 
@@ -326,3 +329,63 @@ def test_a_destination_that_is_a_folder_is_named_as_itself(shard_dir, tmp_path):
         CliRunner().invoke(dm, predict_args(run / "checkpoint.pt", shard, 0, tmp_path / "p.npy")), "p.npy", "folder"
     )
     assert ".tmp" not in err
+
+
+@pytest.mark.slow
+def test_unwritable_outputs(synth_root, own_shards, tmp_path):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    (ro / "file").write_text("x")
+    shard = own_shards / "train" / "train" / "sequence_0.h5"
+    one_line_error(
+        CliRunner().invoke(mm, ["inspect", str(shard), "--frame", "2", "--plot", str(ro / "file" / "p.png")]),
+        ro / "file",
+        "a file is in the way",
+    )
+    one_line_error(
+        CliRunner().invoke(mm, ["inspect", str(shard), "--frame", "2", "--ply", str(ro / "file" / "c.ply")]),
+        ro / "file",
+        "a file is in the way",
+    )
+    one_line_error(
+        CliRunner().invoke(
+            dm, ["train", "--shards", str(own_shards), "--config", "tiny", "--out", str(ro / "file" / "run")]
+        ),
+        "file",
+    )
+    r = CliRunner().invoke(mm, ["synth", str(tmp_path / "s"), "--frames", "-5"])
+    assert r.exit_code == 2 and "--frames" in r.output
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("mount"), reason="mounting a small tmpfs needs root")
+def test_a_full_disk_gives_one_line_and_keeps_nothing_half_written(synth_root, tmp_path):
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=200k", "tmpfs", str(mnt)]).returncode != 0:
+        pytest.skip("cannot mount a tmpfs here")
+    try:
+        r = subprocess.run(
+            [sys.executable, "-m", "mmflow_data.cli", "prepare", str(synth_root), str(mnt / "out")],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert r.returncode == 2, r.stderr[-2000:]
+        assert "no space left on the device" in r.stderr and "Traceback" not in r.stderr
+        assert not [p for p in (mnt / "out").rglob("*.h5") if redo_reason(p) is not None]
+        assert not list((mnt / "out").rglob("*.tmp"))
+        shutil.rmtree(mnt / "out")
+        shards = tmp_path / "shards"
+        prepare(synth_root, shards, PrepareConfig(), progress=False)
+        (mnt / "filler").write_bytes(b"\0" * (190 << 10))  # leave about 10 KiB: a checkpoint does not fit
+        r = subprocess.run(
+            [sys.executable, *train_module_args(shards, "tiny", mnt / "run")],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert r.returncode == 2 and "no space left on the device" in r.stderr and "Traceback" not in r.stderr
+        assert not (mnt / "run" / "checkpoint.pt").exists() and not list((mnt / "run").glob("*.tmp"))
+    finally:
+        subprocess.run(["umount", str(mnt)])

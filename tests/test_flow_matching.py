@@ -7,7 +7,17 @@ import torch
 
 from diff_model.config import CONFIGS
 from diff_model.data.batch import PairBatch
-from diff_model.flow_matching import PathSample, StartSpec, euler, flow_matching_loss, rectified_path, start_state
+from diff_model.flow_matching import (
+    PathSample,
+    StartSpec,
+    TrainingPass,
+    euler,
+    flow_matching_loss,
+    noisy_radial_prior,
+    rectified_path,
+    sample_path,
+    start_state,
+)
 from diff_model.model.flot import FLOT
 
 TINY = CONFIGS["tiny"]
@@ -46,14 +56,26 @@ def _batch(n=16, seed=0):
 def test_loss_is_zero_for_the_true_velocity_and_the_mse_otherwise():
     b = _batch()
     spec = StartSpec.of(TINY)
-    oracle = lambda batch, st, t, cond: (batch.flow - st) / (1 - t)[:, None, None]  # noqa: E731
-    assert float(flow_matching_loss(oracle, b, spec, True, torch.Generator().manual_seed(3))) < 1e-10
-    zero = lambda batch, st, t, cond: torch.zeros_like(st)  # noqa: E731
-    loss = float(flow_matching_loss(zero, b, spec, True, torch.Generator().manual_seed(3)))
-    s0 = start_state(spec, b.prior_doppler, b.prior_radial, torch.Generator().manual_seed(3), xyz=b.pc1)
-    ok = b.flow_valid
-    expect = float(((b.flow - s0) ** 2).sum(-1)[ok].mean() / 3)  # invalid points do not count
+    g = torch.Generator().manual_seed(3)
+    s0 = start_state(spec, b.prior_doppler, b.prior_radial, g, xyz=b.pc1)
+    path = sample_path(s0, b.flow, g)
+    assert torch.allclose(path.s_t, (1 - path.t)[:, None, None] * s0 + path.t[:, None, None] * b.flow)
+    assert float(flow_matching_loss(TrainingPass(path.target, path.target), b.flow_valid)) == 0.0
+    loss = float(flow_matching_loss(TrainingPass(torch.zeros_like(s0), path.target), b.flow_valid))
+    expect = float(((b.flow - s0) ** 2).sum(-1)[b.flow_valid].mean() / 3)  # invalid points do not count
     assert loss == pytest.approx(expect, rel=1e-5)
+
+
+def test_loss_adds_the_weighted_part_cross_entropy_where_the_pass_has_logits():
+    v = torch.zeros(1, 2, 3)
+    logits = torch.tensor([[[2.0, 0.0], [0.0, 1.0], [5.0, -5.0]]])
+    labels = torch.tensor([[0, 0, -1]])  # the third point has no label
+    ce = float(torch.nn.functional.cross_entropy(logits[0, :2], labels[0, :2]))
+    out = TrainingPass(v, v, logits, labels)
+    valid = torch.ones(1, 2, dtype=torch.bool)
+    assert float(flow_matching_loss(out, valid, seg_weight=0.5)) == pytest.approx(0.5 * ce, rel=1e-6)
+    assert float(flow_matching_loss(out, valid, seg_weight=0.0)) == 0.0
+    assert float(flow_matching_loss(TrainingPass(v, v), valid, seg_weight=0.5)) == 0.0
 
 
 def test_start_state_priors():
@@ -89,3 +111,21 @@ def test_flot_transport_matches_like_features_and_respects_the_support():
     # no mass to targets beyond the support radius
     far = xyz2 + torch.tensor([5.0, 0.0, 0.0])
     assert float(net.transport(f, f[:, perm], xyz1, far).abs().max()) == 0.0
+
+
+def test_noisy_radial_prior_is_quantised_to_the_bin():
+    g = torch.Generator().manual_seed(0)
+    xyz = torch.randn(3, 50, 3, generator=g) + torch.tensor([0.0, 3.0, 0.0])
+    r = xyz / xyz.norm(dim=-1, keepdim=True)
+    radial = (0.02 * torch.randn(3, 50, 1, generator=g)) * r
+    cfg = replace(TINY, noisy_prior_flip_prob=0.0, noisy_prior_scale_std=0.0)
+    out = noisy_radial_prior(radial, xyz, StartSpec.of(cfg), g)
+    v = (out * r).sum(-1) / cfg.noisy_prior_bin_m
+    assert torch.allclose(v, v.round(), atol=1e-4)
+    assert torch.linalg.cross(out, r).norm(dim=-1).max() < 1e-6
+    flipped = noisy_radial_prior(radial, xyz, StartSpec.of(replace(cfg, noisy_prior_flip_prob=1.0)), g)
+    assert torch.allclose(flipped, -out, atol=1e-7)
+    jitter = noisy_radial_prior(radial, xyz, StartSpec.of(replace(cfg, noisy_prior_scale_std=0.1)), g)
+    ratio = (jitter * r).sum(-1) / (out * r).sum(-1).where(out.norm(dim=-1) > 0, torch.tensor(1.0))
+    per_sample = [torch.unique(ratio[b][out[b].norm(dim=-1) > 0].round(decimals=5)).numel() for b in range(3)]
+    assert per_sample == [1, 1, 1]  # one scale per sample

@@ -1,6 +1,10 @@
 """Inspection that reads right: the part table's own-motion columns, the animation and
 the PLY sequence."""
 
+import shutil
+from dataclasses import replace
+
+import h5py
 import numpy as np
 import open3d as o3d
 import pytest
@@ -11,6 +15,9 @@ from mmflow_data import skeleton as sk
 from mmflow_data.cli import main as mm
 from mmflow_data.inspection import animate_shard, moved_mm, part_table, view_raw_pair
 from mmflow_data.mmbody import MmBodyRoot
+from mmflow_data.prepare import PrepareConfig, prepare
+from mmflow_data.shards import ALL_FIELDS, PART_FIELDS, ShardFile
+from tests.conftest import one_line_error, replace_dataset
 
 
 def test_part_table_shows_the_parts_own_motion(synth_root):
@@ -50,3 +57,50 @@ def test_ply_sequence(shard_dir, tmp_path):
     assert [c.name for c in clouds] == ["frame_2.ply", "frame_3.ply", "frame_4.ply"]
     assert all(len(o3d.io.read_point_cloud(str(c)).points) > 0 for c in clouds)
     assert np.all([(tmp_path / "seq" / f"frame_{k}_flow.ply").exists() for k in (2, 3, 4)])
+
+
+def test_inspect_of_a_shard_uses_its_own_config(synth_root, tmp_path):
+    out = tmp_path / "out"
+    prepare(
+        synth_root,
+        out,
+        PrepareConfig(annotate=replace(PrepareConfig().annotate, solver="kabsch", radius_m=0.3)),
+        progress=False,
+    )
+    shard = out / "train" / "train" / "sequence_0.h5"
+    sf = ShardFile(shard)
+    n = sf.count(2)
+    sf.close()
+    r = CliRunner().invoke(mm, ["inspect", str(shard), "--frame", "2"])
+    assert r.exit_code == 0 and f"{n} points, solver kabsch" in r.output
+    r = CliRunner().invoke(mm, ["inspect", str(shard), "--frame", "2", "--solver", "kinematic"])
+    assert "solver kinematic" in r.output  # an explicit option still wins
+
+
+def test_a_nan_mesh_under_inspect(synth_root, tmp_path):
+    seq = tmp_path / "raw" / "train" / "sequence_0"
+    shutil.copytree(synth_root / "train" / "sequence_0", seq)
+    m = dict(np.load(seq / "mesh" / "frame_3.npz"))
+    m["vertices"][0] = np.nan
+    np.savez(seq / "mesh" / "frame_3.npz", **m)
+    one_line_error(CliRunner().invoke(mm, ["inspect", str(seq), "--frame", "3"]), "frame_3.npz", "NaN")
+
+
+def test_animation_of_empty_crops(own_shards, tmp_path):
+    shard = own_shards / "train" / "train" / "sequence_0.h5"
+    with h5py.File(shard, "r+") as f:
+        f["frames/offset"][...] = 0  # every frame holds no row
+        n = len(f["frames/offset"]) - 1
+
+    for name in (n for n in ALL_FIELDS if n not in PART_FIELDS):  # every per-point dataset
+        with h5py.File(shard, "r") as f:
+            if name not in f:
+                continue
+            empty = f[name][:0]
+        replace_dataset(shard, name, empty)
+    assert n > 0
+    one_line_error(
+        CliRunner().invoke(mm, ["inspect", str(shard), "--animate", str(tmp_path / "a.gif")]),
+        "empty crop",
+        "nothing to animate",
+    )

@@ -6,6 +6,7 @@ from click.testing import CliRunner
 
 from diff_model.cli import main as dm
 from mmflow_data.cli import main as mm
+from mmflow_data.files import OutputError, OutputFolder
 from mmflow_data.milliflow import MilliFlowError, import_milliflow, read_sample, sample_index
 from mmflow_data.shards import ShardDataset
 from mmflow_data.synth.milliflow_fixture import write_fixture
@@ -105,3 +106,39 @@ def test_train_and_evaluate_on_milliflow(release, tmp_path):
     assert r.exit_code == 0 and "oracle" not in r.output
     r = CliRunner().invoke(dm, ["eval", "--shards", str(out), "--ckpt", ck, "--prior", "doppler"])
     assert r.exit_code != 0 and "no Doppler measurement" in r.output
+
+
+def test_milliflow_names_are_contained(tmp_path):
+
+    with OutputFolder(tmp_path / "o") as out:
+        with pytest.raises(OutputError, match="plain relative name"):
+            out.path("train", "../../x.h5")
+        assert out.path("train", "person/clip.h5") == (tmp_path / "o" / "train" / "person" / "clip.h5").resolve()
+
+
+def test_deep_and_non_utf8_milliflow_files_are_skipped_by_name(shard_dir, tmp_path):
+
+    root = write_fixture(shard_dir, tmp_path / "mf", max_points=20)
+    clip = next(p for p in (root / "train").glob("*/*") if p.is_dir())
+    (clip / "sample_900.json").write_text("[" * 100000 + "]" * 100000)
+    (clip / "sample_901.json").write_bytes(b'{"pc1": "\xff\xfe"}')
+    s = import_milliflow(root, tmp_path / "out", progress=False)
+    skipped = {k: v for c in s["clips"] for k, v in c["skipped"].items()}
+    assert "nested too deeply" in skipped["sample_900.json"] and "not UTF-8" in skipped["sample_901.json"]
+    assert sum(s["splits"].values()) > 0
+
+
+def test_milliflow_values_beyond_float32_and_clips_of_unnumbered_files(tmp_path):
+    clip = tmp_path / "mf" / "train" / "p1" / "walk"
+    clip.mkdir(parents=True)
+    pc1 = [[0.0, 2.0, 0.0, 1.0, 0.0], [1e39, 2.0, 0.0, 1.0, 1.0]]
+    (clip / "0.json").write_text(json.dumps({"pc1": pc1, "pc2": [[0, 2, 0, 1]], "gt": [r[:3] for r in pc1]}))
+    (clip / "1.json").write_text(json.dumps({"pc1": pc1[:1], "pc2": [[0, 2, 0, 1]], "gt": [pc1[0][:3]]}))
+    only = tmp_path / "mf" / "train" / "p2" / "arm"
+    only.mkdir(parents=True)
+    (only / "notes.json").write_text("{}")
+    r = CliRunner().invoke(mm, ["import-milliflow", str(tmp_path / "mf"), str(tmp_path / "out")])
+    assert r.exit_code == 0, r.output
+    assert "beyond float32" in r.output and "p2/arm" in r.output and "0 samples" in r.output
+    ds = ShardDataset(tmp_path / "out")
+    assert len(ds) == 1 and np.isfinite(ds[0]["pc1"]).all()

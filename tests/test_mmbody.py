@@ -1,5 +1,6 @@
 import io
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -8,6 +9,8 @@ from conftest import write_frame
 
 from mmflow_data.cli import main
 from mmflow_data.mmbody import MmBodyError, MmBodyRoot, decode_rgb, encode_rgb, parse_npy, read_mesh, read_radar
+from mmflow_data.prepare import PrepareConfig, prepare
+from tests.conftest import one_line_error
 
 
 @pytest.fixture
@@ -180,3 +183,30 @@ def test_parse_npy_equals_np_load(tmp_path):
     np.save(buf, arrays[0])
     with pytest.raises(ValueError, match="truncated"):
         parse_npy(buf.getvalue()[:-8])
+
+
+def test_zero_padded_frame_names_are_read(synth_root, tmp_path):
+    seq = tmp_path / "raw" / "train" / "sequence_0"
+    shutil.copytree(synth_root / "train" / "sequence_0", seq)
+    for sub, ext in (("radar", "npy"), ("mesh", "npz")):
+        for p in (seq / sub).glob(f"frame_*.{ext}"):
+            p.rename(p.with_name(f"frame_{int(p.stem[6:]):04d}.{ext}"))
+    r = CliRunner().invoke(main, ["validate", str(tmp_path / "raw"), "--json"])
+    rep = json.loads(r.output)["sequences"][0]
+    assert rep["frames"] == 8 and rep["pairs"] == 7 and not rep["errors"]
+    s = prepare(tmp_path / "raw", tmp_path / "o", PrepareConfig(), progress=False)
+    assert s["pairs_written"] == 7
+
+
+def test_a_radar_frame_linked_to_itself(synth_root, tmp_path):
+    """A link loop: prepare skips the frame and counts it, inspect and validate name it."""
+    raw = tmp_path / "raw"
+    shutil.copytree(synth_root / "train" / "sequence_0", raw / "train" / "sequence_0")
+    frame = raw / "train" / "sequence_0" / "radar" / "frame_3.npy"
+    frame.unlink()
+    frame.symlink_to(frame)
+    s = prepare(raw, tmp_path / "o", PrepareConfig(), progress=False)["sequences"][0]
+    assert list(s["skipped"]) == ["3"] and "frame_3.npy" in s["skipped"]["3"], s
+    one_line_error(CliRunner().invoke(main, ["inspect", str(frame.parents[1]), "--frame", "3"]), "frame_3.npy")
+    report = CliRunner().invoke(main, ["validate", str(raw)])  # a report: the bad frame is one of its rows
+    assert report.exit_code == 0 and "frame_3.npy: cannot read (Too many levels of symbolic links)" in report.output

@@ -1,17 +1,21 @@
 """diff_model.model.network: DiFF on clouds of any size, its switches, equal results on every
 kernel, and its sampler ``sample_flow``."""
 
+import dataclasses
 from dataclasses import replace
 
+import numpy as np
 import pytest
 import torch
 
-from diff_model.config import CONFIGS
+from diff_model.config import CONFIGS, from_dict
 from diff_model.data.batch import PairBatch, collate_pairs
-from diff_model.data.pairs import FixedSizePairs, open_split
-from diff_model.flow_matching import StartSpec, flow_matching_loss, rectified_path, start_state
+from diff_model.data.pairs import FixedSizePairs, open_split, pair_runs
+from diff_model.flow_matching import StartSpec, rectified_path, start_state
 from diff_model.model import kan
-from diff_model.model.network import DiFF, normalise_features, sample_flow
+from diff_model.model.network import DiFF, backward_warp, model_features, normalise_features, sample_flow
+from diff_model.predict.methods import training_loss
+from tests.conftest import count_encoder_rows, losses_and_gradients
 
 TINY = CONFIGS["tiny"]
 
@@ -42,7 +46,7 @@ def test_variable_sizes_at_inference(n, m):
     with torch.no_grad():
         for i in range(3):
             t = torch.full((1,), i / 3)
-            s = s + model(PairBatch(p1, p2, f1, f2), s, t, torch.zeros(1, n, 3)) / 3
+            s = s + model.velocity_at(PairBatch(p1, p2, f1, f2), s, t, torch.zeros(1, n, 3)) / 3
     # the sampler conditions on c_0 from S_0 (zeros here), as the forward pass above does
     assert torch.allclose(out, s, atol=1e-5)
 
@@ -63,7 +67,7 @@ def test_static_and_mlp_variants_differ_where_they_should(shard_dir):
         net = DiFF(cfg.model)
         seen = []
         net.cost.register_forward_hook(lambda mod, args, out: seen.append(args[4].clone()))
-        flow_matching_loss(net, batch, StartSpec.of(cfg), conditioning == "dynamic", torch.Generator().manual_seed(1))
+        net(batch, cfg, torch.Generator().manual_seed(1))  # one training pass
         calls.append(seen[0])
     # the loss's own draws, repeated: S_0 from the start spec, then t per pair; S_t on the rectified path
     g = torch.Generator().manual_seed(1)
@@ -87,7 +91,7 @@ def test_diff_forward_and_grads_equal_across_kernels(monkeypatch):
     out = {}
     for backend in ("eager", "cpp"):
         monkeypatch.setenv("MMFLOW_KERNELS", backend)
-        v = net(PairBatch(p1, p2, f, f), s, t)
+        v = net.velocity_at(PairBatch(p1, p2, f, f), s, t)
         out[backend] = (v, torch.autograd.grad(v.square().sum(), list(net.parameters())))
     assert torch.allclose(out["cpp"][0], out["eager"][0], rtol=1e-4, atol=1e-6)
     for p, r in zip(out["cpp"][1], out["eager"][1]):
@@ -151,3 +155,118 @@ def test_equal_size_clouds_encode_as_one_batch_exactly():
         assert torch.allclose(short.f1, enc.f1, atol=1e-6) and short.f2.shape == (2, 25, TINY.model.width)
         with pytest.raises(ValueError, match="use_features"):
             net.encode(p1, p2, None, None)
+
+
+def test_backward_warp_against_brute_force():
+    g = torch.Generator().manual_seed(0)
+    xyz1, xyz2 = torch.rand(2, 30, 3, generator=g), torch.rand(2, 25, 3, generator=g)
+    flow = 0.05 * torch.randn(2, 30, 3, generator=g)
+    got = backward_warp(xyz1, flow, xyz2)
+    warped = (xyz1 + flow).numpy()
+    for b in range(2):
+        for j, q in enumerate(xyz2[b].numpy()):
+            d = np.linalg.norm(warped[b] - q, axis=1)
+            near = np.argsort(d)[:3]
+            w = 1 / d[near]
+            want = q - (w[:, None] * flow[b].numpy()[near]).sum(0) / w.sum()
+            assert np.allclose(got[b, j].numpy(), want, atol=1e-5)
+
+
+def test_backward_warp_model_runs_and_differs_from_forward():
+    torch.manual_seed(0)
+    fwd = DiFF(TINY.model)
+    bwd = DiFF(replace(TINY.model, warp="backward"))
+    bwd.load_state_dict(fwd.state_dict())
+    p1 = torch.rand(1, 40, 3) + torch.tensor([0.0, 3.0, 0.0])
+    p2, f, flow = p1 + 0.01, torch.randn(1, 40, 2), 0.02 * torch.randn(1, 40, 3)
+    enc = fwd.encode(p1, p2, f, f)
+    assert not torch.allclose(fwd.condition(enc, flow), bwd.condition(enc, flow))
+
+
+def test_deeper_decoder_sampler_equals_the_forward_pass():
+    cfg = replace(TINY.model, decoder_widths=(24, 16, 8))
+    torch.manual_seed(0)
+    model = DiFF(cfg).eval()
+    torch.nn.init.normal_(model.decoder.head.weight, std=0.3)
+    assert [layer.linear.out_features for layer in model.decoder.layers] == [24, 16, 8]
+    p1 = torch.rand(1, 30, 3) + torch.tensor([0.0, 3.0, 0.0])
+    f = torch.randn(1, 30, 2)
+
+    with torch.no_grad():
+        pair = PairBatch(p1, p1 + 0.01, f, f)
+        out = sample_flow(model, pair, torch.zeros(1, 30, 3), steps=2)
+        s = torch.zeros(1, 30, 3)
+        for i in range(2):
+            s = s + model.velocity_at(pair, s, torch.full((1,), i / 2), torch.zeros(1, 30, 3)) / 2
+    assert torch.allclose(out, s, atol=1e-5)
+    assert from_dict({"name": "tiny", "model": {"decoder_widths": [24, 16, 8]}}).model.decoder_widths == (24, 16, 8)
+
+
+def test_frame_centring_centres_each_cloud_on_its_own_mean():
+    """'frame' centring moves PC2's encoding to its own mean; 'source' (the paper's) keeps
+    PC1's for both, and PC1's encoding is the same under either."""
+    torch.manual_seed(0)
+    source = DiFF(TINY.model)
+    frame = DiFF(replace(TINY.model, centring="frame"))
+    frame.load_state_dict(source.state_dict())
+    g = torch.Generator().manual_seed(1)
+    xyz1 = torch.randn(2, 20, 3, generator=g)
+    xyz2 = xyz1 + torch.tensor([0.3, 0.0, 0.0])  # the whole frame moved: its own-centred input is frame K's
+    feat = torch.randn(2, 20, 2, generator=g)
+    a, b = source.encode(xyz1, xyz2, feat, feat), frame.encode(xyz1, xyz2, feat, feat)
+    assert torch.allclose(a.f1, b.f1, atol=1e-6)
+    assert torch.allclose(b.f2, b.f1, atol=1e-5) and not torch.allclose(a.f2, a.f1, atol=1e-3)
+
+
+def test_a_two_frame_run_batch_encodes_each_frame_once_with_the_naive_result(shard_dir, monkeypatch):
+    """In a run, frame K + 1 of one pair is frame K of the next, drawn as the same points
+    and turned the same way; under 'frame' centring DiFF encodes the run's B + 1 frames
+    once, and the loss and its gradients equal those of encoding every pair's two frames."""
+    split = open_split(shard_dir, "train")
+    runs = pair_runs(split.samples, 4)
+    data = FixedSizePairs(split, 32, seed=2, augment=True, runs=runs)
+    members = np.flatnonzero(runs == runs[0])
+    batch = collate_pairs([data[int(i)] for i in members])
+    assert len(members) == 4 and torch.equal(batch.pair_key[1:], batch.pair_key[:-1] + 1)
+    assert all(torch.equal(batch.pc2[i], batch.pc1[i + 1]) for i in range(3))
+    assert all(torch.equal(batch.feat2[i], batch.feat1[i + 1]) for i in range(3))
+    cfg = from_dict({"name": "tiny", "run_batches": True, "model": {"centring": "frame"}})
+    torch.manual_seed(0)
+    model = DiFF(cfg.model)
+    frames = count_encoder_rows(monkeypatch, model)
+    losses, grads = losses_and_gradients(
+        model,
+        lambda b: training_loss(model, b, cfg, torch.Generator().manual_seed(3)),
+        (batch, dataclasses.replace(batch, pair_key=None)),
+    )
+    assert frames == [5, 8]  # the run's 5 frames once, against the pairs' 2 x 4
+    assert torch.allclose(losses[0], losses[1], rtol=1e-6, atol=0)
+    assert all(torch.allclose(a, b, rtol=1e-5, atol=1e-10) for a, b in zip(*grads))
+
+
+def test_source_centred_run_batches_centre_each_run_on_its_mean(shard_dir, monkeypatch):
+    """Under 'source' centring a run batch encodes each frame once too, all frames of a
+    run on the run's one centre (the mean of its frames' means): the same loss as encoding
+    every pair's two frames on that centre instead of its PC1 mean."""
+    split = open_split(shard_dir, "train")
+    runs = pair_runs(split.samples, 3)
+    data = FixedSizePairs(split, 32, seed=1, augment=True, runs=runs)
+    members = [int(i) for r in np.unique(runs)[:2] for i in np.flatnonzero(runs == r)]
+    batch = collate_pairs([data[i] for i in members])  # two runs in one batch
+    cfg = from_dict({"name": "tiny", "run_batches": True})
+    torch.manual_seed(0)
+    model = DiFF(cfg.model)
+    centres = {}
+    for run in np.unique(runs[members]):
+        b_run = [j for j, i in enumerate(members) if runs[i] == run]
+        frames = torch.cat([batch.pc1[b_run], batch.pc2[b_run[-1:]]])
+        centres[run] = frames.mean(dim=1).mean(dim=0)
+    centre = torch.stack([centres[runs[i]] for i in members])[:, None]
+    encoder = model.encoder.forward
+    shared = model.encode_pair(batch)
+    f1, f2 = (model_features(f, cfg.model) for f in (batch.feat1, batch.feat2))
+    assert torch.allclose(shared.f1, encoder(batch.pc1, f1, centre), atol=1e-5)
+    assert torch.allclose(shared.f2, encoder(batch.pc2, f2, centre), atol=1e-5)
+    frames = count_encoder_rows(monkeypatch, model)
+    model.encode_pair(batch)
+    assert frames == [len(members) + 2]  # each run's pairs plus its last frame K + 1

@@ -15,6 +15,7 @@ from pipelines.demo import DemoPlan, run_demo
 from pipelines.mmbody_recipe import MmBodyPlan, run_mmbody
 from pipelines.report import main as render_main
 from pipelines.report_blocks import ci
+from tests.conftest import one_line_error
 
 
 @pytest.mark.slow
@@ -289,3 +290,11 @@ def test_the_report_sentences_say_what_given_numbers_say():
     assert "DiFF, **loses to** zero flow (12.00 against 10.00 mm)" in flot_sentence(aggregates, 1.0)[0]
     aggregates["flot"]["epe3d_mm"] = 9.5
     assert "DiFF, beats zero flow (9.50 against 10.00 mm)" in flot_sentence(aggregates, 1.0)[0]
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_the_gpu_speed_suite_without_a_gpu(tmp_path):
+
+    one_line_error(
+        CliRunner().invoke(bench_speed, ["--device", "cuda", "--out", str(tmp_path)]), "CUDA is not available"
+    )

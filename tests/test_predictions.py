@@ -4,6 +4,7 @@ to pair-by-pair ones, and the file's bad inputs refused in one line."""
 
 import json
 import shutil
+from dataclasses import replace
 
 import h5py
 import numpy as np
@@ -12,12 +13,18 @@ from click.testing import CliRunner
 from conftest import eval_args
 
 from diff_model.cli import main as dm
+from diff_model.config import CONFIGS, RunOptions
 from diff_model.data.clouds import subsample_cloud
 from diff_model.data.pairs import open_split
 from diff_model.predict.methods import predictor_for
 from diff_model.predict.stream import pairs_to_predict, predict_pairs
 from diff_model.training.checkpoint import model_from_checkpoint
+from diff_model.training.loop import train
 from mmflow_data.predictions import Predictions, PredictionsError, frame_flow
+from mmflow_data.shards import write_index
+from tests.conftest import one_line_error, predict_args
+
+TINY = replace(CONFIGS["tiny"], epochs=1, max_train_samples=4)
 
 
 def _train(shards, config, out):
@@ -158,3 +165,20 @@ def test_a_predictions_file_with_nan_is_refused(tmp_path):
         f["rows/flow"][0, 0] = np.inf
     with pytest.raises(PredictionsError, match="p.h5: its flow holds NaN or inf"):
         Predictions(tmp_path / "p.h5")
+
+
+@pytest.mark.slow
+def test_predict_on_an_empty_crop(own_shards, tmp_path):
+    run = tmp_path / "run"
+    train(own_shards, TINY, run, RunOptions(progress=False))
+    shard = own_shards / "train" / "train" / "sequence_0.h5"
+    with h5py.File(shard, "r+") as f:  # frame 0 holds no row: its rows become frame 1's
+        off = f["frames/offset"][()]
+        assert off[1] > 0
+        off[1] = 0
+        f["frames/offset"][...] = off
+    write_index(own_shards, sorted(own_shards.rglob("*.h5")))  # the index as prepare would write it
+    one_line_error(
+        CliRunner().invoke(dm, predict_args(run / "checkpoint.pt", shard, 0, tmp_path / "p.npy")), "empty crop"
+    )
+    assert not (tmp_path / "p.npy").exists()

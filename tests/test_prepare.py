@@ -3,6 +3,7 @@ import shutil
 import subprocess
 import sys
 from dataclasses import replace
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -11,6 +12,7 @@ from click.testing import CliRunner
 
 from mmflow_data.annotate import joint_part, vertex_parts
 from mmflow_data.cli import main
+from mmflow_data.files import OutputFolder
 from mmflow_data.mmbody import MmBodyRoot, Sequence
 from mmflow_data.prepare import (
     PrepareConfig,
@@ -27,12 +29,14 @@ from mmflow_data.shards import (
     ShardError,
     ShardFile,
     read_attrs,
+    redo_reason,
     shard_samples,
     write_sequence_shard,
 )
 from mmflow_data.stats import doppler_check
 from mmflow_data.synth import RadarConfig, SynthConfig, synthesize
 from mmflow_data.synth.write import MODEL_FILE
+from tests.conftest import one_line_error
 
 
 @pytest.fixture(scope="module")
@@ -409,3 +413,102 @@ def test_a_rerun_redoes_a_kept_shard_whose_split_was_edited(synth_root, tmp_path
     )
     index = json.loads((out / "index.json").read_text())
     assert {s["split"] for s in index["samples"] if s["sequence"] == "train/sequence_0"} == {"train"}
+
+
+@pytest.mark.parametrize("name", ["../elsewhere", "/tmp/absolute_split", "a/../../b"])
+def test_split_names_cannot_leave_the_output_folder(synth_root, tmp_path, name):
+    split = tmp_path / "split.json"
+    split.write_text(json.dumps({"train/sequence_0": name}))
+    out = tmp_path / "out"
+    r = CliRunner().invoke(main, ["prepare", str(synth_root), str(out), "--split", str(split)])
+    one_line_error(r, "split name", "relative")
+    assert not (tmp_path / "elsewhere").exists() and not Path("/tmp/absolute_split").exists()
+    assert not list(synth_root.rglob("*.h5")) and not list(synth_root.rglob("*.tmp"))
+
+
+# ----------------------------------------------------------------------------- lost or wrong
+def test_a_second_writer_is_refused_and_the_first_keeps_whole_shards(synth_root, tmp_path):
+    out = tmp_path / "out"
+    with OutputFolder(out, command="another prepare"):
+        r = CliRunner().invoke(main, ["prepare", str(synth_root), str(out)])
+        one_line_error(r, out, "in use by another prepare")
+    CliRunner().invoke(main, ["prepare", str(synth_root), str(out)])
+    assert all(redo_reason(p) is None for p in out.rglob("*.h5"))
+
+
+@pytest.mark.slow
+def test_two_prepare_processes_never_corrupt_a_shard(synth_root, tmp_path):
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "mmflow_data.cli", "prepare", str(synth_root), str(out)]
+    procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    results = [p.communicate(timeout=120) + (p.returncode,) for p in procs]
+    codes = sorted(rc for *_, rc in results)
+    assert codes in ([0, 0], [0, 2]), results  # both ran one after the other, or one was refused
+    for _, err, rc in results:
+        if rc == 2:
+            assert "in use by mmflow prepare" in err and "Traceback" not in err
+    shards = list(out.rglob("*.h5"))
+    assert len(shards) == 3 and all(redo_reason(p) is None for p in shards)
+    assert len(ShardDataset(out)) == 21 and not list(out.rglob("*.tmp"))
+
+
+def test_nonfinite_radar_rows_are_dropped_and_counted(synth_root, tmp_path):
+    raw = tmp_path / "raw"
+    shutil.copytree(synth_root / "train" / "sequence_0", raw / "train" / "sequence_0")
+    f = raw / "train" / "sequence_0" / "radar" / "frame_2.npy"
+    a = np.load(f)
+    a[:5, 4] = np.inf
+    a[5:8, 0] = np.nan
+    np.save(f, a)
+    r = CliRunner().invoke(main, ["validate", str(raw)])
+    assert r.exit_code == 0 and "8 radar rows with NaN or inf" in r.output
+    out = tmp_path / "out"
+    r = CliRunner().invoke(main, ["prepare", str(raw), str(out)])
+    assert r.exit_code == 0 and "dropped 8 radar rows" in r.output
+    ds = ShardDataset(out)
+    assert ds.attrs().nonfinite_rows_dropped == {"2": 8}
+    for i in range(len(ds)):
+        s = ds[i]
+        assert all(np.isfinite(s[k]).all() for k in ("pc1", "pc2", "feat1", "feat2", "prior_doppler", "flow"))
+        assert not set(s["raw_index"]) & set(range(8)) or s["k"] != 2
+
+
+def test_prepare_redoes_shards_of_another_config_and_says_so(synth_root, own_shards):
+    r = CliRunner().invoke(main, ["prepare", str(synth_root), str(own_shards), "--solver", "kabsch"])
+    assert r.exit_code == 0 and r.output.count("made with another configuration") == 3
+    assert ShardDataset(own_shards).attrs().solver == "kabsch"
+    r = CliRunner().invoke(main, ["prepare", str(synth_root), str(own_shards), "--solver", "kabsch"])
+    assert "kept 3 complete shards" in r.output
+
+
+def test_a_split_file_naming_missing_sequences_is_an_error(synth_root, tmp_path):
+    split = tmp_path / "s.json"
+    split.write_text(json.dumps({"train/sequence_9": "train"}))
+    one_line_error(
+        CliRunner().invoke(main, ["prepare", str(synth_root), str(tmp_path / "o"), "--split", str(split)]),
+        "train/sequence_9",
+    )
+
+
+@pytest.mark.parametrize(
+    "opt,value,needle",
+    [
+        ("--radius-m", "nan", "--radius-m"),
+        ("--fps", "0", "--fps"),
+        ("--radius-m", "-1", "--radius-m"),
+        ("--doppler-scale", "0", "all-zero Doppler prior"),
+        ("--doppler-scale", "-2", "--doppler-scale"),
+    ],
+)
+def test_bad_annotation_options(synth_root, tmp_path, opt, value, needle):
+    one_line_error(CliRunner().invoke(main, ["prepare", str(synth_root), str(tmp_path / "o"), opt, value]), needle)
+
+
+def test_a_sequence_without_readable_frames_gets_no_shard(synth_root, tmp_path):
+    seq = tmp_path / "raw" / "train" / "sequence_0"
+    shutil.copytree(synth_root / "train" / "sequence_0", seq)
+    for p in (seq / "radar").glob("*.npy"):
+        p.write_bytes(b"broken")
+    r = CliRunner().invoke(main, ["prepare", str(tmp_path / "raw"), str(tmp_path / "o")])
+    assert r.exit_code == 0 and "no shard written: no readable frame" in r.output
+    assert not list((tmp_path / "o").rglob("*.h5"))

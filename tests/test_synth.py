@@ -1,5 +1,6 @@
 import hashlib
 import re
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -10,9 +11,10 @@ from click.testing import CliRunner
 from mmflow_data import skeleton as sk
 from mmflow_data.annotate import parts_of_bones, skeleton_crop
 from mmflow_data.cli import main
+from mmflow_data.errors import UserError
 from mmflow_data.files import OutputError
 from mmflow_data.mmbody import MmBodyRoot
-from mmflow_data.synth import SynthConfig, synthesize
+from mmflow_data.synth import RadarConfig, SynthConfig, synthesize
 from mmflow_data.synth.body import load_smplx
 from mmflow_data.synth.radar import (
     POWER_STEP_DB,
@@ -24,7 +26,9 @@ from mmflow_data.synth.radar import (
     box_mesh,
     concatenate_meshes,
 )
-from mmflow_data.synth.write import MODEL_FILE
+from mmflow_data.synth.write import MODEL_FILE, TEST_SCENE, VAL_SCENE, sequence_plan, validation_splits
+from pipelines.demo import DemoPlan
+from tests.conftest import one_line_error
 
 
 def _digest(root):
@@ -216,3 +220,55 @@ def test_a_box_mesh_is_closed_its_corners_exact_and_its_normals_out():
     assert (
         both_v.shape == (16, 3) and np.array_equal(both_f[12:], f + 8) and np.allclose(both_v[both_f[12:]], v[f] + 10)
     )
+
+
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["--distance-m", "0", "0"], "--distance-m"),
+        (["--fps", "0"], "--fps"),
+        (["--power-noise-db", "-1"], "--power-noise-db"),
+        (["--seed", "-1"], "--seed"),
+    ],
+)
+def test_degenerate_synth_options(tmp_path, args, needle):
+    one_line_error(
+        CliRunner().invoke(main, ["synth", str(tmp_path / "r"), "--sequences", "1", "--frames", "2", *args]), needle
+    )
+    assert not (tmp_path / "r").exists() or not any((tmp_path / "r").rglob("*.npy"))
+
+
+@pytest.mark.slow
+def test_ideal_radar_emits_exact_hits(tmp_path):
+
+    root = tmp_path / "ideal"
+    synthesize(
+        root,
+        SynthConfig(train_sequences=1, test_scenes=(), frames=2, seed=1, radar=RadarConfig(ideal=True)),
+        progress=False,
+    )
+    seq = MmBodyRoot(root).sequences[0]
+    v = seq.radar(0).velocity
+    truth = np.load(seq.truth_path(0))
+    assert not truth["is_ghost"].any() and truth["is_body"].sum() > 500
+    moving = np.abs(v) > 1e-3
+    off_grid = np.abs(v[moving] / VELOCITY_STEP_MPS - np.round(v[moving] / VELOCITY_STEP_MPS)) > 0.01
+    assert off_grid.mean() > 0.5  # exact velocities, not bins
+
+
+def test_the_validation_convention_names_one_scene_and_keeps_subjects_by_place():
+    """Every recipe validates on VAL_SCENE and tests on the other scenes; a subject's seed key
+    follows its scene's place, so the study's reordered scenes keep their subjects."""
+    cfg = SynthConfig(train_sequences=1, test_scenes=(VAL_SCENE, TEST_SCENE), test_sequences=1, frames=2)
+    assert validation_splits(cfg) == {
+        "train/sequence_0": "train",
+        f"test/{VAL_SCENE}/sequence_0": "val",
+        f"test/{TEST_SCENE}/sequence_0": "test",
+    }
+    keys = {seq: key for seq, key, _ in sequence_plan(cfg)}
+    swapped = {seq: key for seq, key, _ in sequence_plan(replace(cfg, test_scenes=(TEST_SCENE, VAL_SCENE)))}
+    assert keys[f"test/{VAL_SCENE}/sequence_0"] == swapped[f"test/{TEST_SCENE}/sequence_0"]
+    with pytest.raises(UserError, match=f"the validation scene {VAL_SCENE} is missing"):
+        validation_splits(replace(cfg, test_scenes=(TEST_SCENE,)))
+    with pytest.raises(UserError, match=f"{VAL_SCENE} holds the validation subjects"):
+        DemoPlan(test_scenes=(TEST_SCENE, VAL_SCENE))

@@ -22,11 +22,11 @@ from diff_model.data.pairs import (
 )
 from diff_model.evaluation.evaluate import evaluate
 from diff_model.evaluation.metrics import segmentation_accuracy
-from diff_model.flow_matching import StartSpec, flow_matching_loss
 from diff_model.model.network import DiFF
-from diff_model.model.temporal import TemporalDiFF, temporal_loss
+from diff_model.model.temporal import TemporalDiFF
 from diff_model.model.track import part_velocities, ragged_part_velocities, track_start, weighted_slope
 from diff_model.predict.baselines import PartTrack
+from diff_model.predict.methods import training_loss
 from diff_model.predict.predictors import DiFFPredictor, TemporalPredictor
 from diff_model.training.checkpoint import model_from_checkpoint
 from diff_model.training.loop import train
@@ -177,8 +177,8 @@ def test_default_temporal_model_is_the_paper_diff(shard_dir):
     temporal.load_state_dict(two.state_dict())
     pairs = FixedSizePairs(open_split(shard_dir, "train"), 32, seed=1)
     batch = next(iter(torch.utils.data.DataLoader(pairs, 4, collate_fn=collate_pairs)))
-    a = flow_matching_loss(two, batch, StartSpec.of(cfg), True, torch.Generator().manual_seed(5))
-    b = temporal_loss(temporal, batch, t_cfg, torch.Generator().manual_seed(5))
+    a = training_loss(two, batch, cfg, torch.Generator().manual_seed(5))
+    b = training_loss(temporal, batch, t_cfg, torch.Generator().manual_seed(5))
     assert torch.equal(a, b)
     res = evaluate(
         {"two": DiFFPredictor(two, cfg), "t": TemporalPredictor(temporal, t_cfg)},
@@ -342,7 +342,7 @@ def test_a_run_batch_shares_each_frame_and_encodes_it_once_with_the_naive_result
     calls = count_encoder_rows(monkeypatch, model)
     losses, grads = losses_and_gradients(
         model,
-        lambda b: temporal_loss(model, b, cfg, torch.Generator().manual_seed(3)),
+        lambda b: training_loss(model, b, cfg, torch.Generator().manual_seed(3)),
         (batch, dataclasses.replace(batch, win_key=None, pair_key=None)),
     )
     assert torch.allclose(losses[0], losses[1], rtol=1e-6, atol=0)

@@ -2,12 +2,18 @@
 the CPU), run extension, the sample-based schedule, mixed precision, kernels' memory."""
 
 import json
+import shutil
+import subprocess
+import sys
 from dataclasses import replace
 
+import h5py
 import numpy as np
 import pytest
 import torch
+from click.testing import CliRunner
 
+from diff_model.cli import main as dm
 from diff_model.config import CONFIGS, ConfigError, RunOptions, validate
 from diff_model.evaluation.intervals import VAL_PER_PAIR, epoch_mean, flattened
 from diff_model.model import kan
@@ -15,7 +21,15 @@ from diff_model.model.network import DiFF
 from diff_model.predict import methods
 from diff_model.training import checkpoint, distributed, loop, schedule
 from diff_model.training.loop import train
-from tests.conftest import torchrun_train
+from mmflow_data.shards import ShardDataset
+from tests.conftest import one_line_error, replace_dataset, torchrun_train, train_module_args
+
+
+def _with_open_file_limit(soft: int, hard: int):
+    import resource
+
+    return lambda: resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
+
 
 TINY = replace(CONFIGS["tiny"], max_train_samples=8)
 
@@ -218,3 +232,108 @@ def test_torchrun_two_processes_hold_identical_weights(shard_dir, tmp_path):
     w0 = torch.load(tmp_path / "ddp" / "checkpoint.pt", weights_only=True)["model"]
     init = DiFF(TINY.model).state_dict()
     assert any(not torch.equal(init[k], w0[k]) for k in w0)  # it trained
+
+
+@pytest.mark.slow
+def test_a_nonfinite_loss_stops_training_naming_the_samples(own_shards, tmp_path):
+    shard = own_shards / "train" / "train" / "sequence_0.h5"
+    with h5py.File(shard, "r+") as f:  # finite, as readers require, but its square overflows
+        f["prior_radial"][:] = 3e38
+    with pytest.raises(Exception, match=r"non-finite loss .* train/sequence_0@\d"):
+        train(
+            own_shards, replace(CONFIGS["tiny"], epochs=1, batch_size=16), tmp_path / "run", RunOptions(progress=False)
+        )
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_cuda_on_a_machine_without_it(shard_dir, tmp_path):
+    one_line_error(
+        CliRunner().invoke(
+            dm,
+            ["train", "--shards", str(shard_dir), "--config", "tiny", "--out", str(tmp_path / "r"), "--device", "cuda"],
+        ),
+        "CUDA is not available",
+    )
+    one_line_error(
+        CliRunner().invoke(
+            dm,
+            ["train", "--shards", str(shard_dir), "--config", "tiny", "--out", str(tmp_path / "r"), "--device", "tpu"],
+        ),
+        "--device",
+    )
+
+
+def test_data_loader_workers_under_a_low_open_file_limit(shard_dir, tmp_path):
+    """A hard limit of 20 is one line naming it (it used to be a worker's traceback, and a
+    hang at 32); a soft limit of 20 under a high hard one is raised, and the run trains."""
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps({"name": "tiny", "epochs": 1, "max_train_samples": 4, "num_workers": 2}))
+    outcomes = []
+    for soft, hard, out in ((20, 20, tmp_path / "hard"), (20, 4096, tmp_path / "soft")):
+        r = subprocess.run(
+            [sys.executable, *train_module_args(shard_dir, cfg, out)],
+            preexec_fn=_with_open_file_limit(soft, hard),
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        outcomes.append((r.returncode, r.stderr))
+    (code, err), (soft_code, soft_err) = outcomes
+    assert code == 2 and "Traceback" not in err, err[-2000:]
+    assert err.strip().splitlines()[-1].startswith("error: --num-workers 2: the open-file limit is 20"), err
+    assert soft_code == 0 and (tmp_path / "soft" / "checkpoint.pt").is_file(), soft_err[-2000:]
+
+
+@pytest.mark.slow
+def test_a_nan_on_one_rank_stops_every_rank_with_one_line(shard_dir, tmp_path):
+    """Under torchrun, the rank that meets a non-finite loss names its samples; the other
+    stops with one line naming that rank, not with a gloo traceback."""
+
+    shards = tmp_path / "shards"
+    shutil.copytree(shard_dir, shards)
+    train_pairs = ShardDataset(shards, "train").samples
+    seed = CONFIGS["tiny"].seed
+    perm = torch.randperm(len(train_pairs), generator=torch.Generator().manual_seed(seed)).tolist()
+    first = {0: perm[0:4:2], 1: perm[1:4:2]}  # each rank's first batch of 2 (DistributedSampler, epoch 0)
+    target = train_pairs[first[1][0]]
+    frames_of_rank0 = {(train_pairs[i]["file"], train_pairs[i]["k"] + d) for i in first[0] for d in (0, 1)}
+    assert (target["file"], target["k"]) not in frames_of_rank0
+    with h5py.File(shards / target["file"], "r") as f:
+        points, offset, ks = f["points"][()], f["frames/offset"][()], list(f["frames/k"][()])
+    f_row = ks.index(target["k"])
+    points[offset[f_row] : offset[f_row + 1]] = 3e38  # finite, but overflows: only rank 1's first batch meets it
+    replace_dataset(shards / target["file"], "points", points)
+    r = torchrun_train(shards, {"name": "tiny", "epochs": 1, "batch_size": 2}, tmp_path / "ddp", 29541, tmp_path)
+    assert r.returncode != 0
+    errors = [line for line in (r.stdout + r.stderr).splitlines() if line.startswith("error:")]
+    assert len(errors) == 2, r.stderr[-3000:]
+    assert any("non-finite loss" in e and "on rank 1" in e for e in errors)
+    assert any("rank 1 hit a non-finite loss" in e and "rank 0 stops" in e for e in errors)
+    assert "gloo" not in r.stderr.lower() and "connection closed by peer" not in r.stderr.lower()
+
+
+@pytest.mark.slow
+def test_validation_metrics_land_in_the_log(val_shards, tmp_path):
+
+    cfg = replace(CONFIGS["tiny"], epochs=2, max_train_samples=4, val_split="val", val_max_samples=3)
+    train(val_shards, cfg, tmp_path / "run", RunOptions(progress=False))
+    log = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert len(log) == 2
+    for e in log:
+        assert e["val_samples"] == 3 and e["val_epe3d_mm"] > 0 and e["val_doppler_epe3d_mm"] > 0
+        assert e["val_point_p99_mm"] >= e["val_point_p95_mm"]
+
+
+@pytest.mark.slow
+def test_the_command_line_trains_two_frame_diff_on_run_batches(shard_dir, tmp_path, monkeypatch):
+    """--run-batches reaches the trainer: every batch is one run, its frames encoded once."""
+    frames = []
+    encode_run = DiFF.encode_run
+    monkeypatch.setattr(DiFF, "encode_run", lambda self, *a: frames.append(a[0].shape[0]) or encode_run(self, *a))
+    out = tmp_path / "run"
+    args = ["train", "--shards", str(shard_dir), "--config", "tiny", "--out", str(out), "--epochs", "1"]
+    r = CliRunner().invoke(dm, args + ["--run-batches"])
+    assert r.exit_code == 0, r.output
+    assert frames and all(0 < n <= CONFIGS["tiny"].batch_size for n in frames)
+    saved = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert saved["config"]["run_batches"] is True

@@ -11,9 +11,9 @@ from dataclasses import dataclass
 import torch
 import torch.nn as nn
 
-from diff_model.config import ModelConfig
+from diff_model.config import ModelConfig, TrainConfig
 from diff_model.data.batch import RUN_KEY_STRIDE, PairBatch
-from diff_model.flow_matching import euler
+from diff_model.flow_matching import StartSpec, TrainingPass, euler, sample_path, start_state
 from diff_model.model.encoder import Encoder, kan_layer, neighbour_kan_max
 from diff_model.model.kan import linear_silu
 from diff_model.model.neighbors import gather, knn
@@ -234,12 +234,25 @@ class DiFF(nn.Module):
 
         return velocity
 
-    def forward(self, batch: PairBatch, state: torch.Tensor, t: torch.Tensor, cond_flow=None) -> torch.Tensor:
+    def velocity_at(
+        self, batch: PairBatch, state: torch.Tensor, t: torch.Tensor, cond_flow: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """One full pass: v_pred(S_t, t, c) (B, N, 3) m per frame for the flow state S_t =
         ``state`` (B, N, 3) at times t (B,), with c computed at ``cond_flow`` (B, N, 3)
         (default: S_t itself, the dynamic conditioning)."""
         enc = self.encode_pair(batch)
         return self.velocity(self.condition(enc, state if cond_flow is None else cond_flow), state, t)
+
+    def forward(self, batch: PairBatch, cfg: TrainConfig, generator=None) -> TrainingPass:
+        """One training pass on a batch of fixed-size pairs: S_0 from ``cfg``'s start
+        state, t ~ U[0, 1] per pair, and v_pred at S_t on the rectified path, its condition
+        c computed at S_t ('dynamic' conditioning) or at S_0 ('static'). The contract of
+        every flow-matching model here (``TemporalDiFF.forward`` too): the loss is
+        ``flow_matching.flow_matching_loss`` of what it returns."""
+        s0 = start_state(StartSpec.of(cfg), batch.prior_doppler, batch.prior_radial, generator, xyz=batch.pc1)
+        path = sample_path(s0, batch.flow, generator)
+        dynamic = self.cfg.conditioning == "dynamic"
+        return TrainingPass(self.velocity_at(batch, path.s_t, path.t, path.s_t if dynamic else s0), path.target)
 
 
 def run_centres(frame_means: torch.Tensor, run: torch.Tensor) -> torch.Tensor:

@@ -21,7 +21,6 @@ frame once for every pair whose window holds it (``TemporalPredictor``).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import torch
 import torch.nn as nn
@@ -30,7 +29,7 @@ import torch.nn.functional as F
 from diff_model.config import ModelConfig, TrainConfig
 from diff_model.data.batch import PairBatch
 from diff_model.data.pairs import context_offsets
-from diff_model.flow_matching import StartSpec, masked_velocity_mse, rectified_path, start_state
+from diff_model.flow_matching import StartSpec, TrainingPass, sample_path, start_state
 from diff_model.model.network import CostVolume, Decoder, DiFF, Encoded, model_features
 from diff_model.model.track import part_velocities, ragged_part_velocities, track_start
 
@@ -144,19 +143,17 @@ class TemporalDiFF(DiFF):
             v = ragged_part_velocities(offsets, xyz, weights, valid)
         return track_start(radial, enc.xyz1, w1, v, self.cfg.track_gain)
 
-    def forward(self, batch: PairBatch, cfg: TrainConfig, generator=None) -> TemporalPass:
-        """One training pass on a batch of fixed-size windows: the velocity and its
-        target on the rectified path from the track start, and the segmentation logits
-        of frames K and K + 1 with their labels, where there is a head."""
-        m = cfg.model
+    def forward(self, batch: PairBatch, cfg: TrainConfig, generator=None) -> TrainingPass:
+        """One training pass on a batch of fixed-size windows (``DiFF.forward``'s contract):
+        the velocity and its target on the rectified path from the track start, and the
+        segmentation logits of frames K and K + 1 with their labels, where there is a head."""
         enc = self.encode_pair(batch)
         ctx = self.training_context(batch, enc) if self.context else None
         radial = start_state(StartSpec.of(cfg), batch.prior_doppler, batch.prior_radial, generator, xyz=batch.pc1)
         s0 = self.track(enc, ctx, radial)
-        t = torch.rand(batch.size, generator=generator, device=batch.pc1.device)
-        path = rectified_path(s0, batch.flow, t)
-        c = self.condition_window(enc, path.s_t if m.conditioning == "dynamic" else s0, ctx)
-        out = TemporalPass(self.velocity(c, path.s_t, t), path.target)
+        path = sample_path(s0, batch.flow, generator)
+        c = self.condition_window(enc, path.s_t if self.cfg.conditioning == "dynamic" else s0, ctx)
+        out = TrainingPass(self.velocity(c, path.s_t, path.t), path.target)
         if self.segment is not None and batch.has_labels:
             logits = torch.cat([self.segment(enc.f1), self.segment(enc.f2)], dim=1)
             out = out._replace(seg_logits=logits, seg_labels=torch.cat([batch.part1, batch.part2], dim=1))
@@ -178,27 +175,3 @@ class TemporalDiFF(DiFF):
                     known = (torch.cat([batch.pair_key, batch.pair_key + 1]), torch.cat([own.f1, own.f2]))
             return Context(xs, self.encode_shared(batch.win_pc, stacked, batch.win_key, known), batch.win_valid)
         return Context(xs, self.encode_context(xs, fs), batch.win_valid)
-
-
-class TemporalPass(NamedTuple):
-    """A training pass's outputs: velocity and target (B, N, 3), in metres per frame; with
-    a segmentation head and labels, seg_logits (B, N + M, parts) of frames K and K + 1
-    and their seg_labels (B, N + M) (-1 none)."""
-
-    velocity: torch.Tensor
-    target: torch.Tensor
-    seg_logits: torch.Tensor | None = None
-    seg_labels: torch.Tensor | None = None
-
-
-def temporal_loss(net, batch: PairBatch, cfg: TrainConfig, generator=None) -> torch.Tensor:
-    """The flow-matching MSE on the valid points plus ``seg_weight`` times the part
-    cross-entropy of frames K and K + 1. ``net`` is a TemporalDiFF or its DDP wrapper."""
-    out = net(batch, cfg, generator)
-    loss = masked_velocity_mse(out.velocity, out.target, batch.flow_valid)
-    if cfg.seg_weight > 0:
-        logits = out.seg_logits
-        loss = loss + cfg.seg_weight * F.cross_entropy(
-            logits.reshape(-1, logits.shape[-1]), out.seg_labels.reshape(-1), ignore_index=-1
-        )
-    return loss

@@ -11,10 +11,10 @@ import torch
 
 from diff_model.config import METHOD_NAMES, TrainConfig
 from diff_model.data.batch import PairBatch
-from diff_model.flow_matching import StartSpec, flow_matching_loss
+from diff_model.flow_matching import flow_matching_loss
 from diff_model.model.flot import FLOT, flot_loss
 from diff_model.model.network import DiFF
-from diff_model.model.temporal import TemporalDiFF, temporal_loss
+from diff_model.model.temporal import TemporalDiFF
 from diff_model.predict.predictors import DiFFPredictor, FLOTPredictor, TemporalPredictor
 from mmflow_data.arbe import FRAME_RATE_HZ
 from mmflow_data.errors import UserError
@@ -33,12 +33,16 @@ class Method:
     uses_prior: bool
 
 
+def training_loss(net, batch: PairBatch, cfg: TrainConfig, generator=None) -> torch.Tensor:
+    """The loss of DiFF and temporal DiFF, one for both: ``flow_matching_loss`` of their
+    training pass (``net(batch, cfg, generator)``; ``net`` the model or its DDP wrapper)."""
+    return flow_matching_loss(net(batch, cfg, generator), batch.flow_valid, cfg.seg_weight)
+
+
 METHODS: dict[str, Method] = {
     "diff": Method(
         build=lambda cfg: DiFF(cfg.model),
-        loss=lambda net, batch, cfg, generator=None: flow_matching_loss(
-            net, batch, StartSpec.of(cfg), cfg.model.conditioning == "dynamic", generator
-        ),
+        loss=training_loss,
         predictor=lambda model, cfg, prior, steps, device, fps_hz: DiFFPredictor(model, cfg, prior, steps, device),
         uses_prior=True,
     ),
@@ -50,7 +54,7 @@ METHODS: dict[str, Method] = {
     ),
     "diff-t": Method(
         build=lambda cfg: TemporalDiFF(cfg.model),
-        loss=temporal_loss,
+        loss=training_loss,
         predictor=lambda model, cfg, prior, steps, device, fps_hz: TemporalPredictor(
             model, cfg, prior, steps, device, fps_hz
         ),

@@ -114,6 +114,25 @@ def sequence_plan(cfg: SynthConfig) -> list[tuple[str, int, int]]:
     return plan
 
 
+#: The one validation convention of every recipe (the benchmark, the model study and the
+#: demo): validation subjects are unseen subjects of their own scene, ``test/lab2/``, and
+#: test subjects those of ``test/lab1/``. Learning curves, training lengths and every study
+#: choice read the validation scene only, so no choice sees a test subject; lab2 is the
+#: one the benchmark, whose results are the most costly to rerun, validated on already.
+VAL_SCENE = "lab2"
+TEST_SCENE = "lab1"
+
+
+def validation_splits(cfg: SynthConfig) -> dict[str, str]:
+    """``scene_splits`` by the convention above: VAL_SCENE's subjects 'val', those of the
+    other test scenes 'test', train subjects 'train'. ``cfg.test_scenes`` must hold
+    VAL_SCENE (its place in the tuple only decides which seed keys its subjects get)."""
+    if VAL_SCENE not in cfg.test_scenes:
+        scenes = ", ".join(cfg.test_scenes) or "(none)"
+        raise UserError(f"test scenes {scenes}: the validation scene {VAL_SCENE} is missing")
+    return scene_splits(cfg, {VAL_SCENE: "val"})
+
+
 def scene_splits(cfg: SynthConfig, scene_split: dict[str, str]) -> dict[str, str]:
     """A ``prepare --split`` mapping for the root ``cfg`` makes: train sequences to
     'train', those of test scene S to ``scene_split.get(S, 'test')`` (e.g. a scene of

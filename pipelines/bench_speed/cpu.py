@@ -16,7 +16,7 @@ import torch
 from diff_model.config import CONFIGS, TrainConfig
 from diff_model.data.batch import PairBatch, collate_pairs
 from diff_model.data.pairs import FixedSizePairs, open_split, pair_runs
-from diff_model.flow_matching import StartSpec, flow_matching_loss, masked_velocity_mse, rectified_path, start_state
+from diff_model.flow_matching import StartSpec, masked_velocity_mse, rectified_path, start_state
 from diff_model.model import kan
 from diff_model.model.flot import FLOT
 from diff_model.model.kernels import cpp_extension
@@ -192,7 +192,7 @@ def training_step(
 
     def step():
         with autocast:
-            loss = flow_matching_loss(model, b, StartSpec.of(cfg), cfg.model.conditioning == "dynamic", gen)
+            loss = model_loss(model, b, cfg, gen)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -284,7 +284,7 @@ def training_step_parts(config: str, n_points: int, batch: int) -> dict:
     pairs = FixedSizePairs(samples, n_points, seed=0)
 
     def full():
-        loss = flow_matching_loss(model, b, spec, cfg.model.conditioning == "dynamic", gen)
+        loss = model_loss(model, b, cfg, gen)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -37,7 +37,7 @@ from mmflow_data.prepare import PrepareConfig, prepare
 from mmflow_data.stats import fidelity_decomposition, groundtruth_fidelity
 from mmflow_data.synth import SynthConfig, synthesize
 from mmflow_data.synth.milliflow_fixture import write_fixture
-from mmflow_data.synth.write import scene_splits
+from mmflow_data.synth.write import TEST_SCENE, VAL_SCENE, validation_splits
 from pipelines.benchmark.render import (
     ABLATION_ROWS,
     LOG_VAL_SAMPLES,
@@ -95,11 +95,6 @@ BENCH_STOP_WHEN_FLAT = 0
 #: Epochs averaged on each side of that comparison when it is on (``TrainConfig.flat_window``):
 #: one epoch against one reads the noise above as a flat curve.
 BENCH_FLAT_WINDOW = 2
-
-
-#: Validation subjects (unseen, under test/lab2/, as many as test subjects): the learning
-#: curves and the training length are measured on them, never on the test subjects.
-VAL_SCENE = "lab2"
 
 
 def _milliflow_section(out: Path, shards: Path, epochs: int | None, seed: int, progress: bool) -> dict:
@@ -166,7 +161,7 @@ class BenchmarkPlan:
     def synth_config(self) -> SynthConfig:
         return SynthConfig(
             train_sequences=self.train_subjects,
-            test_scenes=("lab1", VAL_SCENE),
+            test_scenes=(TEST_SCENE, VAL_SCENE),
             test_sequences=self.test_subjects,
             frames=self.frames,
             test_frames=self.test_frames,
@@ -376,7 +371,7 @@ def write_split(out: Path, scfg) -> Path:
     """The split file of the benchmark's root: train subjects train, test/lab1 test, the
     VAL_SCENE subjects val."""
 
-    return atomic_write(out / "split.json", scene_splits(scfg, {VAL_SCENE: "val"}))
+    return atomic_write(out / "split.json", validation_splits(scfg))
 
 
 def run_time(out: Path, seconds: float) -> dict:
