@@ -186,16 +186,23 @@ def count_encoder_rows(monkeypatch, model) -> list[int]:
     return rows
 
 
-def losses_and_gradients(model, loss_of, batches) -> tuple[list, list]:
-    """``loss_of(batch)`` and the model's parameter gradients (those it has) for each batch."""
+def assert_same_training_step(model, cfg, shared, naive) -> None:
+    """The training loss (seed 3) of the batch ``shared`` (frames shared by pairs encoded
+    once) and its parameter gradients equal those of ``naive``, the same pairs encoded one by one."""
+    # deferred: conftest is imported by data-side tests too, which need no torch model
+    import torch
+
+    from diff_model.predict.methods import training_loss
+
     losses, grads = [], []
-    for b in batches:
+    for b in (shared, naive):
         model.zero_grad()
-        loss = loss_of(b)
+        loss = training_loss(model, b, cfg, torch.Generator().manual_seed(3))
         loss.backward()
         losses.append(loss.detach())
         grads.append([p.grad.clone() for p in model.parameters() if p.grad is not None])
-    return losses, grads
+    assert torch.allclose(losses[0], losses[1], rtol=1e-6, atol=0)
+    assert all(torch.allclose(a, b, rtol=1e-5, atol=1e-10) for a, b in zip(*grads))
 
 
 def one_line_error(result, *needles):

@@ -14,8 +14,7 @@ from diff_model.data.pairs import FixedSizePairs, open_split, pair_runs
 from diff_model.flow_matching import StartSpec, rectified_path, start_state
 from diff_model.model import kan
 from diff_model.model.network import DiFF, backward_warp, model_features, normalise_features, sample_flow
-from diff_model.predict.methods import training_loss
-from tests.conftest import count_encoder_rows, losses_and_gradients
+from tests.conftest import assert_same_training_step, count_encoder_rows
 
 TINY = CONFIGS["tiny"]
 
@@ -234,14 +233,8 @@ def test_a_two_frame_run_batch_encodes_each_frame_once_with_the_naive_result(sha
     torch.manual_seed(0)
     model = DiFF(cfg.model)
     frames = count_encoder_rows(monkeypatch, model)
-    losses, grads = losses_and_gradients(
-        model,
-        lambda b: training_loss(model, b, cfg, torch.Generator().manual_seed(3)),
-        (batch, dataclasses.replace(batch, pair_key=None)),
-    )
+    assert_same_training_step(model, cfg, batch, dataclasses.replace(batch, pair_key=None))
     assert frames == [5, 8]  # the run's 5 frames once, against the pairs' 2 x 4
-    assert torch.allclose(losses[0], losses[1], rtol=1e-6, atol=0)
-    assert all(torch.allclose(a, b, rtol=1e-5, atol=1e-10) for a, b in zip(*grads))
 
 
 def test_source_centred_run_batches_centre_each_run_on_its_mean(shard_dir, monkeypatch):

@@ -31,7 +31,7 @@ from diff_model.predict.predictors import DiFFPredictor, TemporalPredictor
 from diff_model.training.checkpoint import model_from_checkpoint
 from diff_model.training.loop import train
 from mmflow_data.shards import ShardAttrs, ShardFile, write_sequence_shard
-from tests.conftest import count_encoder_rows, eval_args, losses_and_gradients, predict_args
+from tests.conftest import assert_same_training_step, count_encoder_rows, eval_args, predict_args
 
 
 def _frames(ks, n=6, seed=0, empty=()):
@@ -340,13 +340,7 @@ def test_a_run_batch_shares_each_frame_and_encodes_it_once_with_the_naive_result
     torch.manual_seed(0)
     model = TemporalDiFF(cfg.model)
     calls = count_encoder_rows(monkeypatch, model)
-    losses, grads = losses_and_gradients(
-        model,
-        lambda b: training_loss(model, b, cfg, torch.Generator().manual_seed(3)),
-        (batch, dataclasses.replace(batch, win_key=None, pair_key=None)),
-    )
-    assert torch.allclose(losses[0], losses[1], rtol=1e-6, atol=0)
-    assert all(torch.allclose(a, b, rtol=1e-5, atol=1e-10) for a, b in zip(*grads))
+    assert_same_training_step(model, cfg, batch, dataclasses.replace(batch, win_key=None, pair_key=None))
     valid = keys[keys >= 0].unique()
     own = batch.pair_key if centring == "source" else torch.cat([batch.pair_key, batch.pair_key + 1]).unique()
     to_encode = len(valid) - int(torch.isin(valid, own).sum()) + int((keys < 0).sum())
