@@ -44,6 +44,8 @@ ORACLE_PRIORS = {
     "radial_gt": "oracle radial prior (derived from the ground truth)",
     "radial_gt_noisy": "oracle radial prior with simulated noise (derived from the ground truth)",
 }
+#: The name tag of a result whose part track runs on the annotation's part labels (an oracle).
+ORACLE_LABELS = "[oracle: ground-truth part labels]"
 #: What the encoder sees of position: xyz centred on PC1's mean (translation-free, the
 #: line of sight lost), absolute radar-frame xyz, or centred xyz plus the unit line of
 #: sight r_hat (which part of S_t is radial).

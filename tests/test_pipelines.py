@@ -170,9 +170,14 @@ def check_temporal_sections(res: dict, text: str, pub) -> None:
     """The tiny benchmark's temporal rows, spread and window curve."""
     # the temporal rows: each DiFF-T beside its track start and the oracle track, on the same pairs
     temporal = [n for n in res["methods"] if n.startswith(("DiFF-T", "part track"))]
-    assert len(temporal) == 6 and all(res["methods"][n]["samples"] == 3 for n in temporal)
+    assert len(temporal) == 8 and all(res["methods"][n]["samples"] == 3 for n in temporal)
     assert "## Temporal DiFF" in text and "[oracle: ground-truth part labels]" in text
-    assert sum("future frames" in n for n in temporal) == 3 and set(res["segmentation"]) <= set(temporal)
+    assert sum("future frames" in n for n in temporal) == 4 and set(res["segmentation"]) <= set(temporal)
+    # DiFF-T from the track on the annotation's labels: one oracle row per model, in the oracle table only
+    oracle_t = [n for n in temporal if n.startswith("DiFF-T") and n.endswith("[oracle: ground-truth part labels]")]
+    assert len(oracle_t) == 2 and "and DiFF-T run from that track:" in text
+    oracle_table = text[text.index("and DiFF-T run from that track:") :].split("## Table III")[0]
+    assert all(f"| {n} |" in oracle_table for n in oracle_t)
     assert "Segmentation head of DiFF-T, causal 8 frames:" in text
     # the spread: the K-sample means, and a calibration scale fitted on the validation subjects
     assert [r for r in res["spread"]["rows"]] == ["K=1", "K=4", "K=16", "calibrated"]

@@ -30,6 +30,7 @@ from diff_model.predict.methods import training_loss
 from diff_model.predict.predictors import DiFFPredictor, TemporalPredictor
 from diff_model.training.checkpoint import model_from_checkpoint
 from diff_model.training.loop import train
+from mmflow_data.errors import UserError
 from mmflow_data.shards import ShardAttrs, ShardFile, write_sequence_shard
 from tests.conftest import assert_same_training_step, count_encoder_rows, eval_args, predict_args
 
@@ -377,3 +378,28 @@ def test_fixed_size_pairs_leave_the_dataset_they_are_given_as_it_is(shard_dir):
     pairs = FixedSizePairs(ds, 32, 0, window_offsets=(-1, 1), labels=True)
     assert ds.window_offsets == () and "window" not in ds[0]
     assert pairs.shards.window_offsets == (-1, 1) and "window" in pairs.shards[0]
+
+
+def test_the_oracle_label_track_is_the_hand_built_track_on_the_annotation(shard_dir):
+    """DiFF-T's track on the annotation's labels (the oracle row) starts where the hand-built
+    part track on the same labels ends, so the row says what the predicted labels cost."""
+    cfg = CONFIGS["tiny-t-causal"]
+    torch.manual_seed(0)
+    model = TemporalDiFF(cfg.model)
+    ds = open_split(shard_dir, "test", window_offsets=cfg.model.window_offsets)
+    oracle_start = TemporalPredictor(model, cfg, steps=0, oracle_labels=True)
+    by_hand = PartTrack(cfg.model.window_offsets, cfg.model.parts, gain=cfg.model.track_gain)
+    predicted = TemporalPredictor(model, cfg, steps=0)
+    moved = 0.0
+    for i in range(len(ds)):
+        s = ds[i]
+        assert np.allclose(oracle_start.predict(s), by_hand.predict(s), rtol=0, atol=1e-6)
+        moved = max(moved, np.abs(predicted.predict(s) - by_hand.predict(s)).max())
+    assert moved > 1e-4  # the untrained head's labels are not the annotation's
+    oracle = TemporalPredictor(model, cfg, oracle_labels=True)
+    assert oracle.name.endswith("[oracle: ground-truth part labels]") and oracle.name.startswith("DiFF-T")
+    assert np.isfinite(oracle.predict(ds[0])).all()
+    window = {o: {k: v for k, v in f.items() if k != "part"} for o, f in ds[0]["window"].items()}
+    unlabelled = dict(ds[0], window=window)
+    with pytest.raises(UserError, match="no part labels for the oracle track"):
+        oracle.predict(unlabelled)

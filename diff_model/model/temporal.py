@@ -126,13 +126,21 @@ class TemporalDiFF(DiFF):
         """Soft part assignments (B, N, parts), detached: the track does not train the head."""
         return F.softmax(self.segment(features), dim=-1).detach()
 
-    def track(self, enc: Encoded, ctx: Context | None, radial: torch.Tensor) -> torch.Tensor:
-        """The part-track start (B, N, 3) from ``radial``, the radial prior of frame K."""
+    def track(
+        self, enc: Encoded, ctx: Context | None, radial: torch.Tensor, labels: list[torch.Tensor] | None = None
+    ) -> torch.Tensor:
+        """The part-track start (B, N, 3) from ``radial``, the radial prior of frame K.
+        The part weights are the head's (``part_weights``), or ``labels``: given weights
+        (B, N_f, parts) of frames K, K + 1 and each context frame, in that order (an
+        oracle's, from the annotation, ``TemporalPredictor(oracle_labels=True)``)."""
         if self.cfg.track_gain == 0 or self.segment is None:
             return radial
         ctx_xyz = ctx.xyz if ctx is not None else []
-        ctx_w = [self.part_weights(f) for f in ctx.features] if ctx is not None else []
-        w1, w2 = self.part_weights(enc.f1), self.part_weights(enc.f2)
+        if labels is not None:
+            w1, w2, *ctx_w = labels
+        else:
+            ctx_w = [self.part_weights(f) for f in ctx.features] if ctx is not None else []
+            w1, w2 = self.part_weights(enc.f1), self.part_weights(enc.f2)
         offsets = torch.tensor((0, 1) + self.context, device=radial.device, dtype=radial.dtype)
         ones = torch.ones(radial.shape[0], 2, dtype=torch.bool, device=radial.device)
         valid = torch.cat([ones, ctx.valid], dim=1) if ctx is not None else ones

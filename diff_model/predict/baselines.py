@@ -7,7 +7,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from diff_model.config import ModelConfig
+from diff_model.config import ORACLE_LABELS, ModelConfig
 from diff_model.model.track import ragged_part_velocities, track_start
 from diff_model.predict.predictors import temporal_name
 from mmflow_data.arbe import FRAME_RATE_HZ
@@ -56,7 +56,7 @@ class PartTrack:
         self.window_offsets = tuple(sorted(offsets))
         self.parts, self.gain = parts, gain
         window = temporal_name(ModelConfig(window_offsets=self.window_offsets), "part track", fps_hz)
-        self.name = f"{window} [oracle: ground-truth part labels]"
+        self.name = f"{window} {ORACLE_LABELS}"
 
     def predict(self, sample: dict) -> np.ndarray:
 

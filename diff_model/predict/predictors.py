@@ -9,8 +9,9 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
-from diff_model.config import ORACLE_PRIORS, ModelConfig, TrainConfig, latency_frames, protocol
+from diff_model.config import ORACLE_LABELS, ORACLE_PRIORS, ModelConfig, TrainConfig, latency_frames, protocol
 from diff_model.data.batch import PairBatch
 from diff_model.data.pairs import to_batch
 from diff_model.flow_matching import StartSpec, start_state
@@ -19,6 +20,7 @@ from diff_model.model.network import DiFF, Encoded, model_features, sample_flow
 from diff_model.model.temporal import Context, TemporalDiFF
 from diff_model.predict.spread import spread
 from mmflow_data.arbe import FRAME_RATE_HZ  # states a centred window's latency in ms
+from mmflow_data.errors import UserError
 
 
 @runtime_checkable
@@ -112,7 +114,9 @@ class TemporalPredictor:
     """Temporal DiFF behind the baselines' interface, ``predict(sample) -> (N, 3)``
     metres, on full clouds of any size; the sample carries its window (``evaluate``
     loads ``window_offsets``). ``steps`` 0 returns the track start itself: the part track
-    with predicted labels and no flow network."""
+    with predicted labels and no flow network. ``oracle_labels``: the track runs on the
+    annotation's part labels of every frame instead of the head's (an oracle at test time,
+    named so), which says what the predicted labels still cost."""
 
     def __init__(
         self,
@@ -122,14 +126,19 @@ class TemporalPredictor:
         steps: int | None = None,
         device: str | torch.device = "cpu",
         fps_hz: float = FRAME_RATE_HZ,
+        oracle_labels: bool = False,
     ):
         self.model, self.cfg = model.eval(), cfg
         self.prior = prior or cfg.eval_prior
         self.steps = cfg.steps if steps is None else steps
         self.device = torch.device(device)
         self.window_offsets = tuple(cfg.model.window_offsets)
-        base = "part track with predicted labels (no flow network)" if self.steps == 0 else "DiFF-T"
+        self.oracle_labels = oracle_labels
+        labels = "annotated" if oracle_labels else "predicted"
+        base = f"part track with {labels} labels (no flow network)" if self.steps == 0 else "DiFF-T"
         self.name = method_label(temporal_name(cfg.model, base, fps_hz), self.prior)
+        if oracle_labels:
+            self.name += f" {ORACLE_LABELS}"
         self._encoded: dict[tuple, torch.Tensor] = {}  # (sequence, frame K + o, points) -> features
 
     def _remember(self, key: tuple, features: torch.Tensor) -> torch.Tensor:
@@ -200,11 +209,25 @@ class TemporalPredictor:
         b, enc, ctx = self._inputs(sample)
         spec = StartSpec.of(self.cfg, self.prior)
         radial = start_state(spec, b.prior_doppler, b.prior_radial, noise=False, xyz=b.pc1)
-        s0 = self.model.track(enc, ctx, radial)
+        s0 = self.model.track(enc, ctx, radial, self._oracle_weights(sample) if self.oracle_labels else None)
         if self.steps == 0:
             return s0[0].double().cpu().numpy()
         flow = sample_flow(self.model, b, s0, self.steps, c0=self.model.condition_window(enc, s0, ctx))
         return flow[0].double().cpu().numpy()
+
+    def _oracle_weights(self, sample: dict) -> list[torch.Tensor]:
+        """One-hot part weights (1, N_f, parts) of the annotation's labels of frames K,
+        K + 1 and each context frame (a missing one: frame K's, masked in the fit). Frame
+        K + 1's labels are those of its window rows, matched to the pair's PC2 rows by
+        position (the same points, unless evaluation cut the two to different rows)."""
+        window = sample.get("window", {})
+        if "part" not in sample or 1 not in window or any("part" not in window[o] for o in window):
+            raise UserError(f"{self.name}: the shards hold no part labels for the oracle track")
+        _, rows = cKDTree(np.asarray(window[1]["points"])).query(np.asarray(sample["pc2"]))
+        labels = [sample["part"], np.asarray(window[1]["part"])[rows]]
+        labels += [window.get(o, sample)["part"] for o in self.model.context]
+        eye = torch.eye(self.cfg.model.parts, device=self.device)
+        return [eye[torch.as_tensor(np.asarray(x, np.int64), device=self.device)][None] for x in labels]
 
     @torch.no_grad()
     def segment(self, sample: dict) -> np.ndarray:

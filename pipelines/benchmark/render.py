@@ -351,6 +351,16 @@ def two_frame_verdict(honest: dict) -> str:
     )
 
 
+def oracle_sentence(aggregates: dict) -> str:
+    """What the oracle table holds: DiFF from the ground-truth radial prior, the part track on
+    the annotation's labels, and DiFF-T from that track where the results have it."""
+    rows = ["DiFF from the ground-truth radial prior", "the part track on the annotation's own part labels"]
+    if any(k.startswith("DiFF-T") and "oracle" in k for k in aggregates):
+        rows.append("DiFF-T run from that track")
+    listed = ", ".join(rows[:-1]) + ", and " + rows[-1]
+    return f"With the ground truth at test time (oracles, for reference only): {listed}:"
+
+
 def write_benchmark_report(
     out: Path, command: str, base, results: dict, oracle_name: str, res: dict, publish: Path | None
 ) -> Path:
@@ -385,8 +395,7 @@ def write_benchmark_report(
         *_per_subject_section(res, honest),
         *temporal_rows(honest, intervals, res.get("segmentation") or {}),
         *(window_rows(res["track_windows"]) if res.get("track_windows") else []),
-        "With the ground truth at test time (oracles, for reference only): DiFF from the ground-truth radial prior, "
-        "and the part track on the annotation's own part labels:",
+        oracle_sentence(aggregates),
         "",
         table_ii({k: v for k, v in aggregates.items() if "oracle" in k}),
         "",

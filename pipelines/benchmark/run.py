@@ -474,10 +474,12 @@ def evaluate_all(trained: dict, shards: Path, progress: bool):
 def temporal_predictors(trained: dict) -> dict:
     """For every trained temporal DiFF, named with its protocol and window: the model,
     its track start alone (predicted labels, no flow network), and the hand-built track
-    on the shards' own labels (an oracle, named so), over the same window."""
+    on the shards' own labels and the model run from the track on those labels (oracles,
+    named so), over the same window."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     from diff_model.predict.baselines import PartTrack
     from diff_model.predict.methods import predictor_for
+    from diff_model.predict.predictors import TemporalPredictor
 
     preds = {}
     for model, cfg, prior in (v for v in trained.values() if v[1].method == "diff-t"):
@@ -485,6 +487,7 @@ def temporal_predictors(trained: dict) -> dict:
             predictor_for(model, cfg, prior),
             predictor_for(model, cfg, prior, steps=0),
             PartTrack(cfg.model.window_offsets, cfg.model.parts),
+            TemporalPredictor(model, cfg, prior, oracle_labels=True),
         ):
             preds[p.name] = p
     return preds
