@@ -21,6 +21,7 @@ from diff_model.predict.spread import spread_radius
 from mmflow_data.errors import GuardedCommand, UserError
 from mmflow_data.files import atomic_write
 from mmflow_data.inspection import format_part_table, part_table, plot_frame, view_raw_pair
+from mmflow_data.markdown import table
 from mmflow_data.mmbody import MmBodyRoot
 from mmflow_data.predictions import write_predictions
 from mmflow_data.prepare import PrepareConfig, prepare
@@ -30,6 +31,7 @@ from mmflow_data.view import write_view
 
 from .report_blocks import (
     against_prior,
+    ci,
     cumulative_epe_plot,
     curve_rows,
     interval_rows,
@@ -53,6 +55,11 @@ DEMO_TEST_SUBJECTS = 4
 DEMO_EPOCHS = 6
 #: Validation pairs scored after every epoch (evenly spaced).
 DEMO_VAL_PAIRS = 60
+#: The measured choice of the demo's model (``python -m pipelines.demo_choice``), quoted by
+#: the report of a demo with the data plan it was measured on.
+DEMO_CHOICE = Path(__file__).parent / "results" / "demo_choice.json"
+#: What the demo calls each trainable method in its steps and its report.
+MODEL_LABELS = {"diff": "DiFF", "diff-t": "DiFF-T", "flot": "FLOT"}
 #: Noisy starts behind the prediction plot's spread panel (one pair: a fraction of a second).
 PLOT_STARTS = 8
 
@@ -134,13 +141,13 @@ def run_demo(out: Path, plan: DemoPlan = PLAN, progress: bool = True) -> Path:
     syn, prep = make_data(raw, shards, scfg, progress)
     click.echo("[demo] 3/6 inspect one frame")
     frame = inspect_one_frame(raw, min(10, plan.frames - 2), out)
-    click.echo("[demo] 4/6 train DiFF (cpu config)")
     cfg = load_config(plan.config, epochs=plan.epochs, seed=plan.seed, val_split="val", val_max_samples=DEMO_VAL_PAIRS)
+    click.echo(f"[demo] 4/6 train {MODEL_LABELS[cfg.method]} ({plan.config} config)")
     last = train_fresh(shards, cfg, run, progress)
-    click.echo("[demo] 5/6 evaluate DiFF and baselines on unseen subjects")
-    preds, results = evaluate_run(shards, run, progress)
-    pred_png = plot_one_prediction(shards, preds, out / "prediction.png")
-    viewed = predict_and_view(shards, preds["DiFF"], run / "checkpoint.pt", out)
+    click.echo(f"[demo] 5/6 evaluate {MODEL_LABELS[cfg.method]} and baselines on unseen subjects")
+    name, preds, results = evaluate_run(shards, run, progress)
+    pred_png = plot_one_prediction(shards, preds, name, out / "prediction.png")
+    viewed = predict_and_view(shards, preds[name], run / "checkpoint.pt", out)
     click.echo("[demo] 6/6 write the report")
     aggregates = {k: v["aggregate"] for k, v in results.items()}
     per_sample = {k: v["per_sample"] for k, v in results.items()}
@@ -155,6 +162,7 @@ def run_demo(out: Path, plan: DemoPlan = PLAN, progress: bool = True) -> Path:
                 "seconds": time.perf_counter() - t_start,
                 "figures": {"parts": frame["png"], "prediction": pred_png.name, **viewed},
                 "inspected": frame["pair"],
+                "model": name,
                 "part_table": frame["table"],
             },
             "config": cfg.to_dict(),
@@ -164,14 +172,54 @@ def run_demo(out: Path, plan: DemoPlan = PLAN, progress: bool = True) -> Path:
             "prepare": {k: prep[k] for k in ("pairs_written", "splits")},
             "intervals": intervals,
             "per_subject": per_subject_table(per_sample),
-            "curve_intervals": {"DiFF": curve_intervals(log)},
+            "curve_intervals": {name: curve_intervals(log)},
+            "model_choice": measured_choice(plan),
             "per_pair": per_pair_columns(per_sample),
         },
     )
     report = render_demo_report(out)
     click.echo(table_ii(aggregates))
-    click.echo(verdict(aggregates) + " " + against_prior(aggregates, intervals=intervals))
+    click.echo(verdict(aggregates, name) + " " + against_prior(aggregates, name, intervals=intervals))
     return report
+
+
+def measured_choice(plan: DemoPlan) -> dict | None:
+    """The committed choice of the demo's model (DEMO_CHOICE), where it was measured on
+    this plan's data and schedule (every field but the config)."""
+    if not DEMO_CHOICE.exists():
+        return None
+    choice = json.loads(DEMO_CHOICE.read_text())
+    same = choice.get("plan") == {k: v for k, v in json.loads(json.dumps(asdict(plan))).items() if k != "config"}
+    return choice if same else None
+
+
+def choice_rows(choice: dict | None) -> list[str]:
+    """The report's section on which model the demo trains and why, where it was measured."""
+    if not choice:
+        return []
+    head = ["config", "model", "whole demo (s)", "EPE3D (mm)", "÷ Doppler prior [95 %]", "÷ first [paired 95 %]"]
+    body = [
+        [
+            f"`{r['config']}`",
+            r["model"],
+            f"{r['seconds']:.0f}",
+            f"{r['epe3d_mm']:.2f}",
+            ci(r["ratio_to_prior"]),
+            ci(r["against_first"]) if "against_first" in r else "–",
+        ]
+        for r in choice["rows"]
+    ]
+    return [
+        "## Which model the demo trains",
+        "",
+        f"Measured on this demo's data, its schedule and its test pairs (`{choice['command']}`, commit "
+        f"{choice['machine']['git_commit']}): the demo trains `{choice['chosen']}` because {choice['why']}. A "
+        f"candidate replaces the two-frame DiFF only if its whole demo fits {choice['budget_s']:.0f} s on 2 cores "
+        "and its paired interval against it is below 1.",
+        "",
+        *table(head, body),
+        "",
+    ]
 
 
 def make_data(raw: Path, shards: Path, scfg, progress: bool) -> tuple[dict, dict]:
@@ -203,37 +251,38 @@ def train_fresh(shards: Path, cfg, run: Path, progress: bool) -> dict:
 
 
 def evaluate_run(shards: Path, run: Path, progress: bool):
-    """DiFF from the measured Doppler prior and the untrained baselines on the test split."""
+    """The trained model (DiFF or DiFF-T) from the measured Doppler prior and the untrained
+    baselines on the test split: the model's name, the predictors, their results."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
+    from diff_model.data.pairs import data_frame_rate
     from diff_model.evaluation.evaluate import evaluate
     from diff_model.predict.baselines import UNTRAINED
-    from diff_model.predict.predictors import DiFFPredictor
+    from diff_model.predict.methods import predictor_for
     from diff_model.training.checkpoint import model_from_checkpoint
 
     model, cfg = model_from_checkpoint(run / "checkpoint.pt")
-    preds = {"DiFF": DiFFPredictor(model, cfg, prior="doppler")}
-    preds.update({name: cls() for name, cls in UNTRAINED.items()})
-    return preds, evaluate(preds, shards, "test", progress=progress)
+    trained = predictor_for(model, cfg, prior="doppler", fps_hz=data_frame_rate(shards))
+    preds = {trained.name: trained, **{name: cls() for name, cls in UNTRAINED.items()}}
+    return trained.name, preds, evaluate(preds, shards, "test", progress=progress)
 
 
-def plot_one_prediction(shards: Path, preds: dict, out_png: Path) -> Path:
-    """DiFF and the Doppler prior against the ground truth on the middle test pair, with
-    DiFF's spread over PLOT_STARTS noisy starts."""
+def plot_one_prediction(shards: Path, preds: dict, name: str, out_png: Path) -> Path:
+    """The trained model ``preds[name]`` and the Doppler prior against the ground truth on
+    the middle test pair, with DiFF's spread over PLOT_STARTS noisy starts (DiFF-T samples
+    one start: no spread panel)."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     from diff_model.data.pairs import open_split
     from diff_model.predict.predictors import DiFFPredictor
 
-    test = open_split(shards, "test")
+    trained = preds[name]
+    test = open_split(shards, "test", window_offsets=getattr(trained, "window_offsets", ()))
     sample = test[len(test) // 2]
-    diff = preds["DiFF"]
-    sampled = DiFFPredictor(diff.model, diff.cfg, "doppler", samples=PLOT_STARTS)
-    radius = spread_radius(sampled.predict_spread(sample)[1])
-    return prediction_plot(
-        sample,
-        {n: p.predict(sample) for n, p in preds.items() if n in ("DiFF", "doppler")},
-        out_png,
-        spread=(f"DiFF over {PLOT_STARTS} noisy starts", radius),
-    )
+    spread = None
+    if isinstance(trained, DiFFPredictor):
+        sampled = DiFFPredictor(trained.model, trained.cfg, "doppler", samples=PLOT_STARTS)
+        spread = (f"{name} over {PLOT_STARTS} noisy starts", spread_radius(sampled.predict_spread(sample)[1]))
+    shown = {n: p.predict(sample) for n, p in preds.items() if n in (name, "doppler")}
+    return prediction_plot(sample, shown, out_png, spread=spread)
 
 
 def predict_and_view(shards: Path, diff, ckpt: Path, out: Path) -> dict:
@@ -256,7 +305,8 @@ def render_demo_report(out: Path, results: dict | None = None) -> Path:
     res = results if results is not None else json.loads((Path(out) / "results.json").read_text())
     demo, plan, info = res["demo"], DemoPlan(**res["demo"]["plan"]), res["machine"]
     scfg, cfg, last, aggregates = plan.synth_config(), from_dict(res["config"]), res["train"], res["methods"]
-    intervals, curve = res["intervals"], res["curve_intervals"]["DiFF"]
+    name = demo.get("model", "DiFF")
+    intervals, curve = res["intervals"], res["curve_intervals"][name]
     cum_png = cumulative_epe_plot(
         results_from_columns(res), Path(out) / "cumulative_epe.png", "Cumulative per-sample EPE3D (test split)"
     )
@@ -269,14 +319,15 @@ def render_demo_report(out: Path, results: dict | None = None) -> Path:
         f"the test scenes {', '.join(plan.test_scenes)} (as many validation subjects in {VAL_SCENE}); "
         f"{res['prepare']['splits']} samples per split. Trained with "
         f"the `{cfg.name}` config for "
-        f"{last.get('epoch')} epochs (final loss {last.get('loss', float('nan')):.3e}). DiFF starts from the measured "
-        "Doppler prior at test time (no ground-truth information). Times are CPU milliseconds per sample on "
+        f"{last.get('epoch')} epochs (final loss {last.get('loss', float('nan')):.3e}). {name} starts from the "
+        "measured Doppler prior at test time (no ground-truth information). Times are CPU milliseconds per sample on "
         f"{info['device']}, {info['processor']}.",
         "",
         table_ii(aggregates, "Table II layout, test split"),
         "",
-        verdict(aggregates) + " " + against_prior(aggregates, intervals=intervals),
+        verdict(aggregates, name) + " " + against_prior(aggregates, name, intervals=intervals),
         "",
+        *choice_rows(res.get("model_choice")),
         f"With {intervals['subjects']} test subjects these intervals are wide: the benchmark's 16 subjects "
         "(`pipelines/results/report.md`) pin the ratio down far better.",
         "",
@@ -286,7 +337,7 @@ def render_demo_report(out: Path, results: dict | None = None) -> Path:
         "",
         "## How far from the plateau",
         "",
-        *curve_rows("DiFF", curve),
+        *curve_rows(name, curve),
         "",
         "## Cumulative EPE3D",
         "",
@@ -304,14 +355,14 @@ def render_demo_report(out: Path, results: dict | None = None) -> Path:
         "",
         f"![prediction]({demo['figures']['prediction']})",
         "",
-        *view_rows(demo["figures"]),
+        *view_rows(demo["figures"], name),
         f"Total time {demo['seconds']:.0f} s. Machine: {info['machine']}, torch {info['torch']}, "
         f"commit {info['git_commit']}.",
     ]
     return atomic_write(Path(out) / "report.md", "\n".join(md) + "\n")
 
 
-def view_rows(figures: dict) -> list[str]:
+def view_rows(figures: dict, name: str = "DiFF") -> list[str]:
     """The report's lines on the interactive page, where the run wrote one."""
     if "view" not in figures:
         return []
@@ -320,7 +371,8 @@ def view_rows(figures: dict) -> list[str]:
         "",
         f"[{figures['view']}]({figures['view']}) is `mmflow view` of {figures['view_sequence']}: open it in any "
         "browser, offline. Step or play the frames, turn the cloud, switch parts and the arrows of the ground truth, "
-        f"the Doppler prior and DiFF's prediction on and off, colour by error. DiFF's flow for every test pair is in "
+        f"the Doppler prior and {name}'s prediction on and off, colour by error. {name}'s flow for every test pair "
+        "is in "
         f"[{figures['predictions']}]({figures['predictions']}), as `diff-model predict` writes it; "
         f"`diff-model eval --predictions {figures['predictions']}` scores it.",
         "",

@@ -1,0 +1,130 @@
+"""Which model the demo trains, by measurement: every candidate config runs the whole demo
+on the same data (``DemoPlan`` with only its config changed: same subjects, same seed,
+same test pairs), and is timed and scored. A candidate replaces the first (the two-frame
+DiFF) only if its whole demo fits DEMO_BUDGET_S and its EPE3D is below the first's on the
+same test pairs with the paired 95 % interval of the ratio below 1.
+
+    python -m pipelines.demo_choice --out runs/demo_choice --publish pipelines/results
+
+writes OUT/demo_choice.json (and a copy under --publish); the demo copies the published
+file into its results.json, and its report says which model it trains and why.
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+import sys
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import click
+
+from diff_model.evaluation.intervals import paired_ratio_interval
+from mmflow_data.errors import GuardedCommand, UserError
+from mmflow_data.files import atomic_write
+
+from .demo import DEMO_CHOICE, PLAN, DemoPlan, run_demo
+from .report_blocks import machine_info, write_json
+
+#: The configs compared, the paper's two-frame DiFF first: then causal DiFF-T.
+CANDIDATES = ("cpu", "cpu-t-causal")
+#: The demo's time budget on 2 CPU cores (s): the Quickstart's "about 5 minutes".
+DEMO_BUDGET_S = 300.0
+
+
+def candidate_row(res: dict) -> dict:
+    """One candidate's numbers from its demo's results.json."""
+    name = res["demo"]["model"]
+    ratio = res["intervals"]["methods"][name]["ratio_to_prior"]
+    return {
+        "config": res["config"]["name"],
+        "model": name,
+        "seconds": res["demo"]["seconds"],
+        "epe3d_mm": res["methods"][name]["epe3d_mm"],
+        "acc3d_strict": res["methods"][name]["acc3d_strict"],
+        "prior_epe3d_mm": res["methods"]["doppler"]["epe3d_mm"],
+        "ratio_to_prior": ratio,
+    }
+
+
+def paired_against_first(results: list[dict]) -> list[dict | None]:
+    """Each candidate's EPE3D over the first's on the same test pairs, with the paired 95 %
+    interval over test subjects (None for the first)."""
+    base = results[0]
+    pairs = base["per_pair"]["pairs"]
+    base_epe = base["per_pair"]["methods"][base["demo"]["model"]]["epe3d_mm"]
+    out: list[dict | None] = [None]
+    for res in results[1:]:
+        if res["per_pair"]["pairs"] != pairs:
+            raise UserError(f"{res['config']['name']}: its demo scored other test pairs than {base['config']['name']}")
+        epe = res["per_pair"]["methods"][res["demo"]["model"]]["epe3d_mm"]
+        subjects = [q for q, _ in pairs]
+        value = sum(epe) / sum(base_epe)
+        out.append({"value": value, "ci95": paired_ratio_interval(epe, base_epe, subjects)})
+    return out
+
+
+def choose(rows: list[dict], budget_s: float = DEMO_BUDGET_S) -> tuple[str, str]:
+    """The chosen config and why: the first candidate that fits the budget and beats the
+    first on the same pairs (interval below 1), else the first."""
+    first = rows[0]
+    reasons = []
+    for r in rows[1:]:
+        over = r["against_first"]
+        if r["seconds"] > budget_s:
+            reasons.append(f"{r['model']} takes {r['seconds']:.0f} s, over the demo's {budget_s:.0f} s")
+        elif not over["ci95"][1] < 1:
+            reasons.append(
+                f"{r['model']} is {over['value']:.2f}x {first['model']}'s EPE3D on the same pairs, interval "
+                f"[{over['ci95'][0]:.2f}, {over['ci95'][1]:.2f}], not below 1"
+            )
+        else:
+            why = (
+                f"{r['model']} fits the demo's {budget_s:.0f} s ({r['seconds']:.0f} s) and is {over['value']:.2f}x "
+                f"{first['model']}'s EPE3D on the same pairs, interval [{over['ci95'][0]:.2f}, {over['ci95'][1]:.2f}]"
+            )
+            return r["config"], why
+    return first["config"], "; ".join(reasons)
+
+
+def run_choice(out: Path, plan: DemoPlan = PLAN, candidates=CANDIDATES, progress: bool = True) -> dict:
+    """Every candidate's demo under ``out/<config>``, then OUT/demo_choice.json."""
+    results = []
+    for config in candidates:
+        click.echo(f"[demo_choice] the demo with --config {config}")
+        run_demo(out / config, replace(plan, config=config), progress=progress)
+        results.append(json.loads((out / config / "results.json").read_text()))
+    rows = [candidate_row(r) for r in results]
+    for row, against in zip(rows, paired_against_first(results)):
+        if against is not None:
+            row["against_first"] = against
+    chosen, why = choose(rows)
+    choice = {
+        "command": shlex.join(["python", "-m", "pipelines.demo_choice", *sys.argv[1:]]),
+        "machine": machine_info(),
+        "plan": json.loads(json.dumps({k: v for k, v in asdict(plan).items() if k != "config"})),
+        "budget_s": DEMO_BUDGET_S,
+        "rows": rows,
+        "chosen": chosen,
+        "why": why,
+    }
+    write_json(out / DEMO_CHOICE.name, choice)
+    return choice
+
+
+@click.command(cls=GuardedCommand, context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("--out", type=click.Path(path_type=Path), default=Path("runs/demo_choice"), show_default=True)
+@click.option("--publish", type=click.Path(path_type=Path), default=None, help="Copy demo_choice.json here.")
+@click.option("--quiet", is_flag=True, help="No progress bars.")
+def main(out: Path, publish: Path | None, quiet: bool):
+    """Run the demo with each candidate model on the same data and choose the demo's model."""
+    choice = run_choice(out, progress=not quiet)
+    if publish is not None:
+        publish.mkdir(parents=True, exist_ok=True)
+        atomic_write(publish / DEMO_CHOICE.name, (out / DEMO_CHOICE.name).read_bytes())
+    click.echo(f"chosen: {choice['chosen']} ({choice['why']})")
+
+
+if __name__ == "__main__":
+    main()

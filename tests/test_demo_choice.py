@@ -1,0 +1,56 @@
+"""``pipelines.demo_choice``: the demo's model chosen by measurement, and the demo run with a
+temporal model."""
+
+import json
+
+import pytest
+
+from mmflow_data.predictions import Predictions
+from pipelines.demo import DemoPlan, choice_rows, measured_choice
+from pipelines.demo_choice import DEMO_BUDGET_S, choose, run_choice
+
+
+def _row(config, seconds, value=None, hi=None):
+    row = {"config": config, "model": config.upper(), "seconds": seconds, "epe3d_mm": 1.0}
+    if value is not None:
+        row["against_first"] = {"value": value, "ci95": [value - 0.1, hi]}
+    return row
+
+
+def test_a_candidate_replaces_the_first_only_inside_the_budget_and_below_it():
+    first = _row("cpu", 200)
+    assert choose([first, _row("t", DEMO_BUDGET_S + 1, 0.5, 0.6)]) == (
+        "cpu",
+        f"T takes {DEMO_BUDGET_S + 1:.0f} s, over the demo's {DEMO_BUDGET_S:.0f} s",
+    )
+    chosen, why = choose([first, _row("t", 250, 0.9, 1.02)])
+    assert chosen == "cpu" and "0.90x CPU's EPE3D on the same pairs, interval [0.80, 1.02], not below 1" in why
+    chosen, why = choose([first, _row("t", 250, 0.8, 0.95)])
+    assert chosen == "t" and why.startswith("T fits the demo's 300 s (250 s) and is 0.80x CPU's EPE3D")
+
+
+@pytest.mark.slow
+def test_the_choice_runs_both_demos_on_the_same_pairs(tmp_path, monkeypatch):
+    plan = DemoPlan(
+        train_sequences=2, test_scenes=("lab1",), test_sequences=1, frames=9, test_frames=9, epochs=1, config="tiny"
+    )
+    choice = run_choice(tmp_path / "c", plan, candidates=("tiny", "tiny-t-causal"), progress=False)
+    rows = choice["rows"]
+    assert [r["config"] for r in rows] == ["tiny", "tiny-t-causal"] and rows[0]["model"] == "DiFF"
+    assert rows[1]["model"].startswith("DiFF-T, causal") and "against_first" in rows[1]
+    assert rows[1]["against_first"]["value"] == pytest.approx(rows[1]["epe3d_mm"] / rows[0]["epe3d_mm"], rel=1e-4)
+    assert choice["chosen"] in ("tiny", "tiny-t-causal") and json.loads(
+        (tmp_path / "c" / "demo_choice.json").read_text()
+    )
+    # the temporal demo: its predictions file, its page and its report name DiFF-T
+    temporal = tmp_path / "c" / "tiny-t-causal"
+    res = json.loads((temporal / "results.json").read_text())
+    assert res["demo"]["model"] == rows[1]["model"] and rows[1]["model"] in res["methods"]
+    assert len(Predictions(temporal / "predictions.h5")) == res["methods"][rows[1]["model"]]["samples"]
+    assert f"| {rows[1]['model']} |" in (temporal / "report.md").read_text()
+    # the report quotes the choice only for the plan it was measured on
+    monkeypatch.setattr("pipelines.demo.DEMO_CHOICE", tmp_path / "c" / "demo_choice.json")
+    assert measured_choice(plan) == choice and measured_choice(DemoPlan(**{**plan.__dict__, "seed": 1})) is None
+    text = "\n".join(choice_rows(choice))
+    assert f"the demo trains `{choice['chosen']}` because {choice['why']}" in text
+    assert f"| `tiny-t-causal` | {rows[1]['model']} |" in text
