@@ -58,6 +58,8 @@ DEMO_VAL_PAIRS = 60
 #: The measured choice of the demo's model (``python -m pipelines.demo_choice``), quoted by
 #: the report of a demo with the data plan it was measured on.
 DEMO_CHOICE = Path(__file__).parent / "results" / "demo_choice.json"
+#: The plan fields a candidate of that choice sets; the rest is the data and schedule they share.
+CHOICE_FIELDS = ("config", "epochs")
 #: What the demo calls each trainable method in its steps and its report.
 MODEL_LABELS = {"diff": "DiFF", "diff-t": "DiFF-T", "flot": "FLOT"}
 #: Noisy starts behind the prediction plot's spread panel (one pair: a fraction of a second).
@@ -189,7 +191,8 @@ def measured_choice(plan: DemoPlan) -> dict | None:
     if not DEMO_CHOICE.exists():
         return None
     choice = json.loads(DEMO_CHOICE.read_text())
-    same = choice.get("plan") == {k: v for k, v in json.loads(json.dumps(asdict(plan))).items() if k != "config"}
+    shared = {k: v for k, v in json.loads(json.dumps(asdict(plan))).items() if k not in CHOICE_FIELDS}
+    same = choice.get("plan") == shared
     return choice if same else None
 
 
@@ -197,10 +200,12 @@ def choice_rows(choice: dict | None) -> list[str]:
     """The report's section on which model the demo trains and why, where it was measured."""
     if not choice:
         return []
-    head = ["config", "model", "whole demo (s)", "EPE3D (mm)", "÷ Doppler prior [95 %]", "÷ first [paired 95 %]"]
+    chosen = choice["chosen"]
+    head = ["config", "epochs", "model", "whole demo (s)", "EPE3D (mm)", "÷ prior [95 %]", "÷ first [paired 95 %]"]
     body = [
         [
             f"`{r['config']}`",
+            r["epochs"],
             r["model"],
             f"{r['seconds']:.0f}",
             f"{r['epe3d_mm']:.2f}",
@@ -212,8 +217,9 @@ def choice_rows(choice: dict | None) -> list[str]:
     return [
         "## Which model the demo trains",
         "",
-        f"Measured on this demo's data, its schedule and its test pairs (`{choice['command']}`, commit "
-        f"{choice['machine']['git_commit']}): the demo trains `{choice['chosen']}` because {choice['why']}. A "
+        f"Measured on this demo's data and its test pairs (`{choice['command']}`, commit "
+        f"{choice['machine']['git_commit']}): the demo trains `--config {chosen['config']} --epochs "
+        f"{chosen['epochs']}` because {choice['why']}. A "
         f"candidate replaces the two-frame DiFF only if its whole demo fits {choice['budget_s']:.0f} s on 2 cores "
         "and its paired interval against it is below 1.",
         "",

@@ -1,8 +1,9 @@
-"""Which model the demo trains, by measurement: every candidate config runs the whole demo
-on the same data (``DemoPlan`` with only its config changed: same subjects, same seed,
-same test pairs), and is timed and scored. A candidate replaces the first (the two-frame
-DiFF) only if its whole demo fits DEMO_BUDGET_S and its EPE3D is below the first's on the
-same test pairs with the paired 95 % interval of the ratio below 1.
+"""Which model the demo trains, by measurement: every candidate (a config and its epochs)
+runs the whole demo on the same data (``DemoPlan`` with only those two changed: same
+subjects, same seed, same test pairs), and is timed and scored. A candidate replaces the
+first (the two-frame DiFF) only if its whole demo fits DEMO_BUDGET_S and its EPE3D is below
+the first's on the same test pairs with the paired 95 % interval of the ratio below 1; the
+first such candidate in order is chosen.
 
     python -m pipelines.demo_choice --out runs/demo_choice --publish pipelines/results
 
@@ -24,11 +25,13 @@ from diff_model.evaluation.intervals import paired_ratio_interval
 from mmflow_data.errors import GuardedCommand, UserError
 from mmflow_data.files import atomic_write
 
-from .demo import DEMO_CHOICE, PLAN, DemoPlan, run_demo
+from .demo import CHOICE_FIELDS, DEMO_CHOICE, PLAN, DemoPlan, run_demo
 from .report_blocks import machine_info, write_json
 
-#: The configs compared, the paper's two-frame DiFF first: then causal DiFF-T.
-CANDIDATES = ("cpu", "cpu-t-causal")
+#: The (config, epochs) compared, the paper's two-frame DiFF first; then causal DiFF-T on the
+#: same schedule, and on a shorter one: a DiFF-T epoch costs 1.7x a two-frame one here
+#: (270 against 160 s of training for 6 epochs on the demo's data, measured while other work ran).
+CANDIDATES = (("cpu", 6), ("cpu-t-causal", 6), ("cpu-t-causal", 4))
 #: The demo's time budget on 2 CPU cores (s): the Quickstart's "about 5 minutes".
 DEMO_BUDGET_S = 300.0
 
@@ -39,6 +42,7 @@ def candidate_row(res: dict) -> dict:
     ratio = res["intervals"]["methods"][name]["ratio_to_prior"]
     return {
         "config": res["config"]["name"],
+        "epochs": res["demo"]["plan"]["epochs"],
         "model": name,
         "seconds": res["demo"]["seconds"],
         "epe3d_mm": res["methods"][name]["epe3d_mm"],
@@ -65,36 +69,42 @@ def paired_against_first(results: list[dict]) -> list[dict | None]:
     return out
 
 
-def choose(rows: list[dict], budget_s: float = DEMO_BUDGET_S) -> tuple[str, str]:
-    """The chosen config and why: the first candidate that fits the budget and beats the
-    first on the same pairs (interval below 1), else the first."""
+def label(row: dict) -> str:
+    """A candidate as the choice's sentences name it."""
+    return f"{row['model']} ({row['epochs']} epochs)"
+
+
+def choose(rows: list[dict], budget_s: float = DEMO_BUDGET_S) -> tuple[dict, str]:
+    """The chosen candidate ({config, epochs}) and why: the first one that fits the budget
+    and beats the first on the same pairs (interval below 1), else the first."""
     first = rows[0]
     reasons = []
     for r in rows[1:]:
         over = r["against_first"]
+        interval = f"interval [{over['ci95'][0]:.2f}, {over['ci95'][1]:.2f}]"
         if r["seconds"] > budget_s:
-            reasons.append(f"{r['model']} takes {r['seconds']:.0f} s, over the demo's {budget_s:.0f} s")
+            reasons.append(f"{label(r)} takes {r['seconds']:.0f} s, over the demo's {budget_s:.0f} s")
         elif not over["ci95"][1] < 1:
             reasons.append(
-                f"{r['model']} is {over['value']:.2f}x {first['model']}'s EPE3D on the same pairs, interval "
-                f"[{over['ci95'][0]:.2f}, {over['ci95'][1]:.2f}], not below 1"
+                f"{label(r)} is {over['value']:.2f}x {label(first)}'s EPE3D on the same pairs, {interval}, not below 1"
             )
         else:
             why = (
-                f"{r['model']} fits the demo's {budget_s:.0f} s ({r['seconds']:.0f} s) and is {over['value']:.2f}x "
-                f"{first['model']}'s EPE3D on the same pairs, interval [{over['ci95'][0]:.2f}, {over['ci95'][1]:.2f}]"
+                f"{label(r)} fits the demo's {budget_s:.0f} s ({r['seconds']:.0f} s) and is {over['value']:.2f}x "
+                f"{label(first)}'s EPE3D on the same pairs, {interval}"
             )
-            return r["config"], why
-    return first["config"], "; ".join(reasons)
+            return {k: r[k] for k in CHOICE_FIELDS}, why
+    return {k: first[k] for k in CHOICE_FIELDS}, "; ".join(reasons)
 
 
 def run_choice(out: Path, plan: DemoPlan = PLAN, candidates=CANDIDATES, progress: bool = True) -> dict:
     """Every candidate's demo under ``out/<config>``, then OUT/demo_choice.json."""
     results = []
-    for config in candidates:
-        click.echo(f"[demo_choice] the demo with --config {config}")
-        run_demo(out / config, replace(plan, config=config), progress=progress)
-        results.append(json.loads((out / config / "results.json").read_text()))
+    for config, epochs in candidates:
+        click.echo(f"[demo_choice] the demo with --config {config} --epochs {epochs}")
+        run = out / f"{config}_{epochs}"
+        run_demo(run, replace(plan, config=config, epochs=epochs), progress=progress)
+        results.append(json.loads((run / "results.json").read_text()))
     rows = [candidate_row(r) for r in results]
     for row, against in zip(rows, paired_against_first(results)):
         if against is not None:
@@ -103,7 +113,7 @@ def run_choice(out: Path, plan: DemoPlan = PLAN, candidates=CANDIDATES, progress
     choice = {
         "command": shlex.join(["python", "-m", "pipelines.demo_choice", *sys.argv[1:]]),
         "machine": machine_info(),
-        "plan": json.loads(json.dumps({k: v for k, v in asdict(plan).items() if k != "config"})),
+        "plan": json.loads(json.dumps({k: v for k, v in asdict(plan).items() if k not in CHOICE_FIELDS})),
         "budget_s": DEMO_BUDGET_S,
         "rows": rows,
         "chosen": chosen,
