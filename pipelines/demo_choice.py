@@ -81,19 +81,14 @@ def choose(rows: list[dict], budget_s: float = DEMO_BUDGET_S) -> tuple[dict, str
     reasons = []
     for r in rows[1:]:
         over = r["against_first"]
-        interval = f"interval [{over['ci95'][0]:.2f}, {over['ci95'][1]:.2f}]"
-        if r["seconds"] > budget_s:
-            reasons.append(f"{label(r)} takes {r['seconds']:.0f} s, over the demo's {budget_s:.0f} s")
-        elif not over["ci95"][1] < 1:
-            reasons.append(
-                f"{label(r)} is {over['value']:.2f}x {label(first)}'s EPE3D on the same pairs, {interval}, not below 1"
-            )
-        else:
-            why = (
-                f"{label(r)} fits the demo's {budget_s:.0f} s ({r['seconds']:.0f} s) and is {over['value']:.2f}x "
-                f"{label(first)}'s EPE3D on the same pairs, {interval}"
-            )
+        paired = f"{over['value']:.2f}x {label(first)}'s EPE3D on the same pairs, interval "
+        paired += f"[{over['ci95'][0]:.2f}, {over['ci95'][1]:.2f}]"
+        fits, beats = r["seconds"] <= budget_s, over["ci95"][1] < 1
+        if fits and beats:
+            why = f"{label(r)} fits the demo's {budget_s:.0f} s ({r['seconds']:.0f} s) and is {paired}"
             return {k: r[k] for k in CHOICE_FIELDS}, why
+        time_words = f"takes {r['seconds']:.0f} s" + ("" if fits else f", over the demo's {budget_s:.0f} s")
+        reasons.append(f"{label(r)} {time_words} and is {paired}" + ("" if beats else ", not below 1"))
     return {k: first[k] for k in CHOICE_FIELDS}, "; ".join(reasons)
 
 

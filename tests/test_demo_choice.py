@@ -21,11 +21,13 @@ def test_a_candidate_replaces_the_first_only_inside_the_budget_and_below_it():
     first = _row("cpu", 200)
     assert choose([first, _row("t", DEMO_BUDGET_S + 1, 0.5, 0.6)]) == (
         {"config": "cpu", "epochs": 6},
-        f"T (6 epochs) takes {DEMO_BUDGET_S + 1:.0f} s, over the demo's {DEMO_BUDGET_S:.0f} s",
+        f"T (6 epochs) takes {DEMO_BUDGET_S + 1:.0f} s, over the demo's {DEMO_BUDGET_S:.0f} s and is 0.50x CPU "
+        "(6 epochs)'s EPE3D on the same pairs, interval [0.40, 0.60]",
     )
     chosen, why = choose([first, _row("t", 250, 0.9, 1.02)])
     assert chosen["config"] == "cpu"
-    assert "0.90x CPU (6 epochs)'s EPE3D on the same pairs, interval [0.80, 1.02], not below 1" in why
+    expected = "T (6 epochs) takes 250 s and is 0.90x CPU (6 epochs)'s EPE3D on the same pairs, interval [0.80, 1.02]"
+    assert why == expected + ", not below 1"
     chosen, why = choose([first, _row("t", 400, 0.7, 0.8), _row("u", 250, 0.8, 0.95), _row("v", 100, 0.5, 0.6)])
     assert chosen == {"config": "u", "epochs": 6}  # the first in order that fits and beats the first
     assert why.startswith("U (6 epochs) fits the demo's 300 s (250 s) and is 0.80x CPU (6 epochs)'s EPE3D")
