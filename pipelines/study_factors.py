@@ -50,7 +50,11 @@ TEMPORAL_FACTORS: dict[str, list[tuple[str, dict, str]]] = {
     "segmentation loss": [
         ("no segmentation loss (weight 0)", {"seg_weight": 0.0}, "base"),
         ("weight 1e-4 (10x the default)", {"seg_weight": 1e-4}, "base"),
+        ("weight 1e-3 (100x the default)", {"seg_weight": 1e-3}, "base"),
     ],
+    # each frame of a run of consecutive pairs encoded once: 1.18x the two-frame step against 2.95x for random
+    # pairs (speed.md, paper-t-centred); adopted if it costs no more than the seed spread
+    "run batches": [("run batches (runs of consecutive pairs)", {"run_batches": True}, "base")],
     "two frames": [("the paper's two-frame DiFF, same data", TWO_FRAME_OVERRIDES, "base")],
     "multi-frame cost volume": [("multi-frame cost volume on", {"model": {"multi_frame_cost": True}}, "base")],
 }
