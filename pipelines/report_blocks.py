@@ -198,10 +198,11 @@ def against_prior(aggregates: dict, model: str = "DiFF", prior: str = "doppler",
     )
 
 
-def output_scale(run_dir: Path, shards: Path, split: str, pairs: int = 60) -> dict:
+def output_scale(run_dir: Path, shards: Path, split: str, pairs: int = 60, steps: int | None = None) -> dict:
     """Mean |predicted flow| / mean |ground truth| of the run's last checkpoint on up to
-    ``pairs`` evenly spaced pairs of ``split`` (1.0 when the output has the right scale):
-    {value, ci95 (paired over the split's subjects), pairs}."""
+    ``pairs`` evenly spaced pairs of ``split`` (1.0 when the output has the right scale),
+    sampled with ``steps`` Euler steps (default: the config's): {value, ci95 (paired over
+    the split's subjects), pairs}."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     from diff_model.data.pairs import open_split
     from diff_model.evaluation.intervals import paired_ratio_interval
@@ -209,7 +210,7 @@ def output_scale(run_dir: Path, shards: Path, split: str, pairs: int = 60) -> di
     from diff_model.training.checkpoint import model_from_checkpoint
 
     model, cfg = model_from_checkpoint(run_dir / "checkpoint.pt")
-    pred = predictor_for(model, cfg, cfg.eval_prior)
+    pred = predictor_for(model, cfg, cfg.eval_prior, steps)
     ds = open_split(shards, split, window_offsets=getattr(pred, "window_offsets", ()))
     p, g, subjects = [], [], []
     for i in np.linspace(0, len(ds) - 1, min(pairs, len(ds))).round().astype(int):

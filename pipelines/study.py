@@ -16,7 +16,7 @@ import json
 import shlex
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import click
@@ -31,7 +31,7 @@ from mmflow_data.synth import RadarConfig, SynthConfig, synthesize
 from mmflow_data.synth.write import TEST_SCENE, VAL_SCENE, validation_splits
 
 from .report_blocks import output_scale, write_json
-from .study_factors import FACTORS, TEMPORAL_FACTORS, factors_for
+from .study_factors import EVAL_ONLY_FIELDS, FACTORS, TEMPORAL_FACTORS, factors_for
 from .study_report import write_study_report
 
 #: The synthetic radar before its calibration to the real frame (angle spread, no range or
@@ -143,6 +143,8 @@ def one_run(
     shards = make_dataset(out, dataset, data, progress)
     pairs = len(open_split(shards, "train"))
     cfg = run_config(overrides, seed, pairs, data, data.config)
+    if overrides and set(overrides) <= EVAL_ONLY_FIELDS:
+        return reevaluated_run(out, (factor, label, overrides), dataset, seed, data)
     run = out / "runs" / run_folder(factor, label, seed)
     t = time.perf_counter()
     train_unless_finished(shards, cfg, run, f"{factor}: {label}, seed {seed}", RunOptions(progress=progress))
@@ -159,14 +161,63 @@ def one_run(
         "curve": [e["val_epe3d_mm"] for e in log],
         "samples_seen": [e["samples_seen"] for e in log],
     }
+    entry.update(run_summary(last))
+    entry["output_scale"] = output_scale(run, shards, "val")["value"]  # averaged over seeds by the report
+    entry.update(train_fit(run, shards))
+    entry.update(segmentation_fit(run, shards))
+    return entry
+
+
+def reevaluated_run(out: Path, setting: tuple[str, str, dict], dataset: str, seed: int, data: StudyData) -> dict:
+    """A setting that changes evaluation only (``EVAL_ONLY_FIELDS``, e.g. the ODE steps):
+    the default run of the same seed, its last weights scored again with the setting's
+    values on the same validation pairs, beside the Doppler prior. Its curve is that one
+    point; ``trained_by`` names the run whose weights it scores."""
+    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
+    import torch
+
+    from diff_model.data.pairs import open_split
+    from diff_model.training.checkpoint import CHECKPOINT, model_from_checkpoint
+    from diff_model.training.loop import validate_epoch
+
+    factor, label, overrides = setting
+    default_setting = factors_for(data.config)["default"][0][0]
+    run = out / "runs" / run_folder("default", default_setting, seed)
+    if not (run / CHECKPOINT).exists():
+        raise UserError(f"{factor}: {label} scores the default's weights of seed {seed}, but {run} has no checkpoint")
+    shards = out / "data" / dataset / "shards"
+    t = time.perf_counter()
+    model, cfg = model_from_checkpoint(run / CHECKPOINT)
+    cfg = replace(cfg, **overrides)
+    last = validate_epoch(model, cfg, shards, torch.device("cpu"))
+    log = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    entry = {
+        "factor": factor,
+        "setting": label,
+        "seed": seed,
+        "dataset": dataset,
+        "train_pairs": len(open_split(shards, "train")),
+        "epochs": cfg.epochs,
+        "seconds": time.perf_counter() - t,
+        "curve": [last["val_epe3d_mm"]],
+        "samples_seen": [log[-1]["samples_seen"]],
+        "trained_by": run.name,
+    }
+    entry.update(run_summary(last))
+    entry["output_scale"] = output_scale(run, shards, "val", steps=cfg.steps)["value"]
+    entry.update(train_fit(run, shards, steps=cfg.steps))
+    entry.update(segmentation_fit(run, shards))
+    return entry
+
+
+def run_summary(last: dict) -> dict:
+    """A run's validation numbers from its last logged epoch (``validate_epoch``'s keys)."""
+    entry = {}
     for k in ("epe3d_mm", "acc3d_strict", "acc3d_relax", "point_p95_mm", "point_p99_mm"):
         entry[f"val_{k}"] = last[f"val_{k}"]
         entry[f"doppler_{k}"] = last.get(f"val_doppler_{k}")
     entry["ratio_to_doppler"] = entry["val_epe3d_mm"] / entry["doppler_epe3d_mm"]
     entry.update(val_per_pair(last))
-    entry["output_scale"] = output_scale(run, shards, "val")["value"]  # averaged over seeds by the report
-    entry.update(train_fit(run, shards))
-    entry.update(segmentation_fit(run, shards))
     return entry
 
 
@@ -208,7 +259,7 @@ def val_per_pair(last: dict) -> dict:
     }
 
 
-def train_fit(run: Path, shards: Path) -> dict:
+def train_fit(run: Path, shards: Path, steps: int | None = None) -> dict:
     """EPE3D of the run's last checkpoint and of the Doppler prior on VAL_PAIRS evenly
     spaced *training* pairs (no augmentation): with the validation ratio, it tells a
     model that cannot fit (train ratio near 1) from one that fits but does not carry
@@ -221,7 +272,7 @@ def train_fit(run: Path, shards: Path) -> dict:
 
     model, cfg = model_from_checkpoint(run / CHECKPOINT)
     res = evaluate(
-        {"model": predictor_for(model, cfg, cfg.eval_prior), "doppler": DopplerPrior()},
+        {"model": predictor_for(model, cfg, cfg.eval_prior, steps), "doppler": DopplerPrior()},
         shards,
         "train",
         progress=False,

@@ -55,9 +55,16 @@ TEMPORAL_FACTORS: dict[str, list[tuple[str, dict, str]]] = {
     # each frame of a run of consecutive pairs encoded once: 1.18x the two-frame step against 2.95x for random
     # pairs (speed.md, paper-t-centred); adopted if it costs no more than the seed spread
     "run batches": [("run batches (runs of consecutive pairs)", {"run_batches": True}, "base")],
+    # evaluation only: the default's own weights, sampled with fewer Euler steps (the default takes 10)
+    "ODE steps": [(f"{n} ODE step{'s' * (n > 1)} (the default's weights)", {"steps": n}, "base") for n in (1, 2, 4)],
     "two frames": [("the paper's two-frame DiFF, same data", TWO_FRAME_OVERRIDES, "base")],
     "multi-frame cost volume": [("multi-frame cost volume on", {"model": {"multi_frame_cost": True}}, "base")],
 }
+
+
+#: Config fields that change evaluation only: a setting that overrides nothing else trains no
+#: model of its own; it scores the default run of its seed again (``study.reevaluated_run``).
+EVAL_ONLY_FIELDS = frozenset({"steps"})
 
 
 def is_temporal(config: str) -> bool:

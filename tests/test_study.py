@@ -9,7 +9,7 @@ import pytest
 from diff_model.config import CONFIGS
 from mmflow_data.errors import UserError
 from pipelines.report import render
-from pipelines.study import StudyData, run_config, run_study
+from pipelines.study import StudyData, reevaluated_run, run_config, run_study
 from pipelines.study_factors import FACTORS
 
 TINY = CONFIGS["tiny"]
@@ -57,3 +57,23 @@ def test_study_budget_multiplier_sets_the_epochs():
     assert longer.epochs == 14 and longer.seed == 1  # ceil(24000 / 1792); not a config field
     assert run_config({}, 0, 10_000, data).epochs == 4  # at least 4 epochs
     assert any(o.get("budget_x") == 3 for settings in FACTORS.values() for _, o, _ in settings)
+
+
+@pytest.mark.slow
+def test_an_evaluation_only_setting_scores_the_defaults_weights_again(tmp_path):
+    """The ODE-steps rows train nothing: they score the default run's weights of their seed
+    on the same validation pairs; at the default's own steps that is the default's row."""
+    data = StudyData(train_subjects=2, frames=9, val_subjects=1, val_frames=9, sample_budget=8, config="tiny-t-causal")
+    run_study(tmp_path / "st", ["default", "ODE steps"], 1, data, None, progress=False, only=("1 ODE step",))
+    runs = json.loads((tmp_path / "st" / "study.json").read_text())["runs"]
+    default, one_step = runs
+    assert [r["setting"] for r in runs] == ["tiny-t-causal config", "1 ODE step (the default's weights)"]
+    assert one_step["trained_by"] == "default__tiny-t-causal_config__seed0" and len(one_step["curve"]) == 1
+    assert sorted(p.name for p in (tmp_path / "st" / "runs").iterdir()) == ["default__tiny-t-causal_config__seed0"]
+    assert one_step["val_pairs"] == default["val_pairs"] and one_step["val_epe_per_pair"] != default["val_epe_per_pair"]
+    again = reevaluated_run(
+        tmp_path / "st", ("ODE steps", "x", {"steps": CONFIGS["tiny-t-causal"].steps}), "base", 0, data
+    )
+    assert again["val_epe_per_pair"] == default["val_epe_per_pair"] and again["val_epe3d_mm"] == default["val_epe3d_mm"]
+    with pytest.raises(UserError, match="scores the default's weights of seed 1"):
+        reevaluated_run(tmp_path / "st", ("ODE steps", "x", {"steps": 1}), "base", 1, data)
