@@ -131,6 +131,7 @@ class ModelConfig:
     # Temporal DiFF (method 'diff-t', ``diff_model.model.temporal``); these defaults are the paper's two-frame DiFF.
     window_offsets: tuple[int, ...] = (1,)  # frames K + o seen besides K; holds 1 (the pair's target), never 0
     parts: Annotated[int, Range(0)] = 0  # classes of the part-segmentation head on the encoder (0: no head)
+    seg_hidden: Annotated[int, Range(0)] = 0  # the head's hidden width: 0 one linear layer, else linear-SiLU-linear
     track_gain: Annotated[float, Range(0.0)] = (
         0.0  # lambda: S_0 += lambda * tangential velocity of the point's part track
     )
@@ -477,6 +478,7 @@ def _check_temporal(cfg: TrainConfig) -> None:
         for name, value, default in (
             ("model.window_offsets", m.window_offsets, (1,)),
             ("model.parts", m.parts, 0),
+            ("model.seg_hidden", m.seg_hidden, 0),
             ("model.track_gain", m.track_gain, 0.0),
             ("seg_weight", cfg.seg_weight, 0.0),
             ("model.multi_frame_cost", m.multi_frame_cost, False),
@@ -487,7 +489,11 @@ def _check_temporal(cfg: TrainConfig) -> None:
                     f"uses it; method {cfg.method!r} needs {default!r}"
                 )
         return
-    for name, value in (("model.track_gain", m.track_gain), ("seg_weight", cfg.seg_weight)):
+    for name, value in (
+        ("model.track_gain", m.track_gain),
+        ("seg_weight", cfg.seg_weight),
+        ("model.seg_hidden", m.seg_hidden),
+    ):
         if value > 0 and m.parts == 0:
             raise ConfigError(f"config field {name} = {value!r}: needs the segmentation head (model.parts > 0)")
 

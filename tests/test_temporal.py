@@ -261,6 +261,27 @@ def test_temporal_fields_on_a_two_frame_method_are_refused():
         from_dict({"name": "tiny", "model": {"window_offsets": [-1, 1]}})
     with pytest.raises(ConfigError, match="track_gain.*segmentation head"):
         from_dict({"name": "tiny-t-causal", "model": {"parts": 0}, "seg_weight": 0.0})
+    with pytest.raises(ConfigError, match="model.seg_hidden = 8: only method 'diff-t'"):
+        from_dict({"name": "tiny", "model": {"seg_hidden": 8}})
+    with pytest.raises(ConfigError, match="model.seg_hidden = 8: needs the segmentation head"):
+        from_dict({"name": "tiny-t-causal", "model": {"parts": 0, "seg_hidden": 8, "track_gain": 0}, "seg_weight": 0})
+
+
+def test_a_wider_segmentation_head_trains_through_its_hidden_layer(shard_dir):
+    cfg = from_dict({"name": "tiny-t-causal", "model": {"seg_hidden": 8}})
+    torch.manual_seed(0)
+    model = TemporalDiFF(cfg.model)
+    assert [type(m).__name__ for m in model.segment] == ["Linear", "SiLU", "Linear"]
+    assert model.segment[0].out_features == 8 and model.segment[2].out_features == cfg.model.parts
+    pairs = FixedSizePairs(
+        open_split(shard_dir, "train"), 32, seed=1, window_offsets=cfg.model.window_offsets, labels=True
+    )
+    batch = collate_pairs([pairs[i] for i in range(2)])
+    out = model(batch, cfg, torch.Generator().manual_seed(0))
+    assert out.seg_logits.shape == (2, 64, cfg.model.parts)
+    training_loss(model, batch, cfg, torch.Generator().manual_seed(0)).backward()
+    assert model.segment[0].weight.grad.abs().sum() > 0
+    assert isinstance(TemporalDiFF(CONFIGS["tiny-t-causal"].model).segment, torch.nn.Linear)  # the default: as before
 
 
 def test_segmentation_accuracy_counts_points_per_part():

@@ -45,6 +45,15 @@ class Context:
     valid: torch.Tensor
 
 
+def segmentation_head(cfg: ModelConfig) -> nn.Module:
+    """Per-point part logits (B, N, parts) from encoder features (B, N, width): one linear
+    layer (``seg_hidden`` 0, the default), or linear-SiLU-linear through ``seg_hidden``
+    channels, for a head with more capacity."""
+    if cfg.seg_hidden == 0:
+        return nn.Linear(cfg.width, cfg.parts)
+    return nn.Sequential(nn.Linear(cfg.width, cfg.seg_hidden), nn.SiLU(), nn.Linear(cfg.seg_hidden, cfg.parts))
+
+
 class TemporalDiFF(DiFF):
     """v_pred(S_t, t, c) from a window of frames; see the module's docstring."""
 
@@ -55,7 +64,7 @@ class TemporalDiFF(DiFF):
         self.context_costs = nn.ModuleList(CostVolume(cfg) for _ in self.cost_offsets)
         if self.cost_offsets:
             self.decoder = Decoder(cfg, cfg.cost_width * (1 + len(self.cost_offsets)) + cfg.width)
-        self.segment = nn.Linear(cfg.width, cfg.parts) if cfg.parts else None
+        self.segment = segmentation_head(cfg) if cfg.parts else None
 
     def shares_run_frames(self) -> bool:
         """Only under 'frame' centring, where it is exact: under 'source' every pair's two
