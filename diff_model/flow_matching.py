@@ -1,5 +1,6 @@
-"""Flow matching for DiFF, as functions: the rectified path, the Doppler-informed start
-state, the training draw of the path, the training loss and the Euler sampler. The network itself is in ``network``.
+"""Flow matching for DiFF, as functions: the rectified path and its training draw, the
+Doppler-informed start state, the training loss and the Euler sampler. The network itself
+is in ``model/network.py``.
 
 Notation (the paper's): S_gt the ground-truth flow (B, N, 3), S_0 the start state,
 t ~ U[0, 1] per sample, S_t on the straight path between them, and v_pred the network's

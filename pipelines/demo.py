@@ -187,7 +187,7 @@ def run_demo(out: Path, plan: DemoPlan = PLAN, progress: bool = True) -> Path:
 
 def measured_choice(plan: DemoPlan) -> dict | None:
     """The committed choice of the demo's model (DEMO_CHOICE), where it was measured on
-    this plan's data and schedule (every field but the config)."""
+    this plan's data (every field but CHOICE_FIELDS, which the candidates set)."""
     if not DEMO_CHOICE.exists():
         return None
     choice = json.loads(DEMO_CHOICE.read_text())
@@ -378,8 +378,7 @@ def view_rows(figures: dict, name: str = "DiFF") -> list[str]:
         f"[{figures['view']}]({figures['view']}) is `mmflow view` of {figures['view_sequence']}: open it in any "
         "browser, offline. Step or play the frames, turn the cloud, switch parts and the arrows of the ground truth, "
         f"the Doppler prior and {name}'s prediction on and off, colour by error. {name}'s flow for every test pair "
-        "is in "
-        f"[{figures['predictions']}]({figures['predictions']}), as `diff-model predict` writes it; "
+        f"is in [{figures['predictions']}]({figures['predictions']}), as `diff-model predict` writes it; "
         f"`diff-model eval --predictions {figures['predictions']}` scores it.",
         "",
     ]

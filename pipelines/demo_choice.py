@@ -29,8 +29,8 @@ from .demo import CHOICE_FIELDS, DEMO_CHOICE, PLAN, DemoPlan, run_demo
 from .report_blocks import machine_info, write_json
 
 #: The (config, epochs) compared, the paper's two-frame DiFF first; then causal DiFF-T on the
-#: same schedule, and on a shorter one: a DiFF-T epoch costs 1.7x a two-frame one here
-#: (270 against 160 s of training for 6 epochs on the demo's data, measured while other work ran).
+#: same schedule, and on a shorter one, since its epochs cost more: its whole demo took 306 s
+#: at 6 epochs against DiFF's 209 s (demo_choice.json, 2 cores, nothing else running).
 CANDIDATES = (("cpu", 6), ("cpu-t-causal", 6), ("cpu-t-causal", 4))
 #: The demo's time budget on 2 CPU cores (s): the Quickstart's "about 5 minutes".
 DEMO_BUDGET_S = 300.0
@@ -58,12 +58,12 @@ def paired_against_first(results: list[dict]) -> list[dict | None]:
     base = results[0]
     pairs = base["per_pair"]["pairs"]
     base_epe = base["per_pair"]["methods"][base["demo"]["model"]]["epe3d_mm"]
+    subjects = [q for q, _ in pairs]
     out: list[dict | None] = [None]
     for res in results[1:]:
         if res["per_pair"]["pairs"] != pairs:
             raise UserError(f"{res['config']['name']}: its demo scored other test pairs than {base['config']['name']}")
         epe = res["per_pair"]["methods"][res["demo"]["model"]]["epe3d_mm"]
-        subjects = [q for q, _ in pairs]
         value = sum(epe) / sum(base_epe)
         out.append({"value": value, "ci95": paired_ratio_interval(epe, base_epe, subjects)})
     return out

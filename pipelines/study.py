@@ -141,10 +141,10 @@ def one_run(
     from diff_model.training.loop import train_unless_finished
 
     shards = make_dataset(out, dataset, data, progress)
-    pairs = len(open_split(shards, "train"))
-    cfg = run_config(overrides, seed, pairs, data, data.config)
     if overrides and set(overrides) <= EVAL_ONLY_FIELDS:
         return reevaluated_run(out, (factor, label, overrides), dataset, seed, data)
+    pairs = len(open_split(shards, "train"))
+    cfg = run_config(overrides, seed, pairs, data, data.config)
     run = out / "runs" / run_folder(factor, label, seed)
     t = time.perf_counter()
     train_unless_finished(shards, cfg, run, f"{factor}: {label}, seed {seed}", RunOptions(progress=progress))
