@@ -233,6 +233,11 @@ ANNOTATION_PARTS = 20
 #: per frame^2, about 5e-5 after an epoch, and the cross-entropy about 1 nat, so 1e-5
 #: lets neither swamp the shared encoder's gradient.
 SEG_WEIGHT = 1e-5
+#: The temporal configs' segmentation head: linear-SiLU-linear through 64 channels. In the
+#: temporal study (cpu-t-centred, 48 subjects, 2 seeds, 6 validation subjects) it labelled
+#: 82.1 % of validation points against 77.8 % for one linear layer, at 0.70x against 0.71x
+#: the Doppler prior (-0.02 mm, paired interval [-0.05, +0.00]): labels for no flow.
+TEMPORAL_SEG_HIDDEN = 64
 
 
 #: The multi-frame cost volume is off in the temporal configs: it made the cpu config's
@@ -244,13 +249,14 @@ TEMPORAL_MULTI_FRAME_COST = False
 
 def temporal_fields(window: tuple[int, ...]) -> dict:
     """The fields that make a two-frame config temporal DiFF over ``window``: the
-    segmentation head, the part-track start (lambda = 1) and the segmentation loss."""
+    segmentation head (TEMPORAL_SEG_HIDDEN wide), the part-track start (lambda = 1) and the segmentation loss."""
     return {
         "method": "diff-t",
         "seg_weight": SEG_WEIGHT,
         "model": {
             "window_offsets": tuple(window),
             "parts": ANNOTATION_PARTS,
+            "seg_hidden": TEMPORAL_SEG_HIDDEN,
             "track_gain": 1.0,
             "multi_frame_cost": TEMPORAL_MULTI_FRAME_COST,
         },

@@ -38,7 +38,7 @@ FACTORS: dict[str, list[tuple[str, dict, str]]] = {
 TWO_FRAME_OVERRIDES = {
     "method": "diff",
     "seg_weight": 0.0,
-    "model": {"window_offsets": [1], "parts": 0, "track_gain": 0.0, "multi_frame_cost": False},
+    "model": {"window_offsets": [1], "parts": 0, "seg_hidden": 0, "track_gain": 0.0, "multi_frame_cost": False},
 }
 
 #: The temporal study (a temporal base config, e.g. ``--config cpu-t-centred``): each
@@ -52,11 +52,10 @@ TEMPORAL_FACTORS: dict[str, list[tuple[str, dict, str]]] = {
         ("weight 1e-4 (10x the default)", {"seg_weight": 1e-4}, "base"),
         ("weight 1e-3 (100x the default)", {"seg_weight": 1e-3}, "base"),
     ],
-    "segmentation head": [
-        ("head with a 64-channel hidden layer", {"model": {"seg_hidden": 64}}, "base"),
-        # the wider head cost no flow; does it keep that with 10x the label loss?
-        ("64-channel head and weight 1e-4", {"model": {"seg_hidden": 64}, "seg_weight": 1e-4}, "base"),
-    ],
+    # the committed runs' default had one linear layer as its head: their 'head with a 64-channel hidden
+    # layer' is today's default (config.TEMPORAL_SEG_HIDDEN), and their '64-channel head and weight 1e-4'
+    # today's 'weight 1e-4'
+    "segmentation head": [("one linear layer (no hidden layer)", {"model": {"seg_hidden": 0}}, "base")],
     # each frame of a run of consecutive pairs encoded once: 1.18x the two-frame step against 2.95x for random
     # pairs (speed.md, paper-t-centred); adopted if it costs no more than the seed spread
     "run batches": [("run batches (runs of consecutive pairs)", {"run_batches": True}, "base")],

@@ -260,7 +260,7 @@ def test_temporal_fields_on_a_two_frame_method_are_refused():
     with pytest.raises(ConfigError, match="model.window_offsets.*only method 'diff-t'"):
         from_dict({"name": "tiny", "model": {"window_offsets": [-1, 1]}})
     with pytest.raises(ConfigError, match="track_gain.*segmentation head"):
-        from_dict({"name": "tiny-t-causal", "model": {"parts": 0}, "seg_weight": 0.0})
+        from_dict({"name": "tiny-t-causal", "model": {"parts": 0, "seg_hidden": 0}, "seg_weight": 0.0})
     with pytest.raises(ConfigError, match="model.seg_hidden = 8: only method 'diff-t'"):
         from_dict({"name": "tiny", "model": {"seg_hidden": 8}})
     with pytest.raises(ConfigError, match="model.seg_hidden = 8: needs the segmentation head"):
