@@ -191,6 +191,9 @@ def _joint_part() -> np.ndarray:
 JOINT_PART: np.ndarray = _joint_part()
 #: Part index owning each bone, (NUM_BONES,): that of its parent joint.
 BONE_PART: np.ndarray = JOINT_PART[BONES[:, 0]]
+#: Part index of each part's parent in the kinematic tree (the part of its driving joint's
+#: parent joint), (P,); -1 for the pelvis, the root.
+PART_PARENT: np.ndarray = np.array([-1 if j == 0 else JOINT_PART[PARENTS[j]] for j in PART_JOINT], dtype=np.int64)
 
 
 def rodrigues(axis_angle: np.ndarray) -> np.ndarray:

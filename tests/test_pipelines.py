@@ -7,10 +7,11 @@ import pytest
 import torch
 from click.testing import CliRunner
 
+from mmflow_data.errors import UserError
 from mmflow_data.shards import ShardDataset
 from pipelines.bench_speed.run import main as bench_speed
 from pipelines.benchmark.render import render_from_results
-from pipelines.benchmark.run import BenchmarkPlan, main, run_benchmark
+from pipelines.benchmark.run import BenchmarkPlan, extend_benchmark, main, run_benchmark
 from pipelines.demo import DemoPlan, run_demo
 from pipelines.mmbody_recipe import MmBodyPlan, run_mmbody
 from pipelines.report import main as render_main
@@ -166,6 +167,40 @@ def test_benchmark_tiny(tmp_path):
     assert f"in {again['seconds_total'] / 60:.0f} min over 2 invocation(s)" in (pub / "report.md").read_text()
 
 
+@pytest.mark.slow
+def test_extend_adds_rows_on_the_same_pairs_and_refuses_other_data(tmp_path):
+    two_frame = replace(TINY_BENCHMARK, variants=("DiFF",), diff_seeds=1, sweep_steps=(1,), with_milliflow=False)
+    published = tmp_path / "published"
+    run_benchmark(tmp_path / "bench", two_frame, published, progress=False)
+    before = json.loads((published / "results.json").read_text())
+    added = replace(two_frame, variants=("DiFF-T causal",))
+    report = extend_benchmark(tmp_path / "more", added, published / "results.json", progress=False)
+    res, text = json.loads((tmp_path / "more" / "results.json").read_text()), report.read_text()
+    assert res["per_pair"]["pairs"] == before["per_pair"]["pairs"]
+    for name in before["methods"]:  # the published rows, their numbers and their columns kept
+        assert res["methods"][name]["epe3d_mm"] == before["methods"][name]["epe3d_mm"]
+        assert res["per_pair"]["methods"][name] == before["per_pair"]["methods"][name]
+    assert "DiFF-T, causal 8 frames" in res["methods"] and "DiFF-T, causal 8 frames" in res["segmentation"]
+    assert set(res["learning_curves"]) == {"DiFF", "DiFF-T causal"} and res["invocations"] == 2
+    assert "Rows of DiFF-T causal added by `python -m pipelines.benchmark" in text and "--extend" in text
+    assert "## Temporal DiFF" in text and render_from_results(tmp_path / "more").read_text() == text
+    # other data, or other pairs' errors, are refused in one line naming the published file
+    with pytest.raises(UserError, match="made on other data"):
+        extend_benchmark(tmp_path / "other", replace(added, seed=7), published / "results.json", progress=False)
+    before["per_pair"]["methods"]["doppler"]["epe3d_mm"][0] += 0.01
+    tampered = tmp_path / "tampered.json"
+    tampered.write_text(json.dumps(before))
+    with pytest.raises(UserError, match="doppler scores epe3d_mm up to 0.01 away"):
+        extend_benchmark(tmp_path / "more", added, tampered, progress=False)
+    # the command line: DiFF is the published run's, and the published file is never an output
+    for args, words in (
+        (["--variants", "DiFF,DiFF-T causal"], "name only the variants to add"),
+        (["--variants", "DiFF-T causal", "--publish", str(published)], "holds the input"),
+    ):
+        r = CliRunner().invoke(main, ["--out", str(tmp_path / "x"), "--extend", str(published / "results.json"), *args])
+        assert r.exit_code != 0 and words in r.output, r.output
+
+
 def check_temporal_sections(res: dict, text: str, pub) -> None:
     """The tiny benchmark's temporal rows, spread and window curve."""
     # the temporal rows: each DiFF-T beside its track start and the oracle track, on the same pairs
@@ -178,7 +213,9 @@ def check_temporal_sections(res: dict, text: str, pub) -> None:
     assert len(oracle_t) == 2 and "and DiFF-T run from that track:" in text
     oracle_table = text[text.index("and DiFF-T run from that track:") :].split("## Table III")[0]
     assert all(f"| {n} |" in oracle_table for n in oracle_t)
-    assert "Segmentation head of DiFF-T, causal 8 frames:" in text
+    assert "### Part labels" in text and "| DiFF-T, causal 8 frames" in text and (pub / "part_confusion.png").exists()
+    seg = next(iter(res["segmentation"].values()))
+    assert np.asarray(seg["confusion"]).sum() == seg["points"] and set(seg["error_split"]) >= {"neighbour", "mirror"}
     # the spread: the K-sample means, and a calibration scale fitted on the validation subjects
     assert [r for r in res["spread"]["rows"]] == ["K=1", "K=4", "K=16", "calibrated"]
     assert "## DiFF's spread over several starts" in text and (pub / "reliability.png").exists()

@@ -10,7 +10,7 @@ import torch
 from click.testing import CliRunner
 
 from diff_model.cli import main as dm
-from diff_model.config import CONFIGS, ConfigError, RunOptions, from_dict, protocol
+from diff_model.config import CONFIGS, TEMPORAL_SEG_HIDDEN, ConfigError, RunOptions, from_dict, protocol
 from diff_model.data.batch import collate_pairs
 from diff_model.data.pairs import (
     FixedSizePairs,
@@ -21,7 +21,7 @@ from diff_model.data.pairs import (
     random_radar_symmetry,
 )
 from diff_model.evaluation.evaluate import evaluate
-from diff_model.evaluation.metrics import segmentation_accuracy
+from diff_model.evaluation.metrics import label_error_split, segmentation_accuracy, top_confusions
 from diff_model.model.network import DiFF
 from diff_model.model.temporal import TemporalDiFF
 from diff_model.model.track import part_velocities, ragged_part_velocities, track_start, weighted_slope
@@ -32,6 +32,7 @@ from diff_model.training.checkpoint import model_from_checkpoint
 from diff_model.training.loop import train
 from mmflow_data.errors import UserError
 from mmflow_data.shards import ShardAttrs, ShardFile, write_sequence_shard
+from mmflow_data.skeleton import PART_NAMES
 from tests.conftest import assert_same_training_step, count_encoder_rows, eval_args, predict_args
 
 
@@ -281,7 +282,9 @@ def test_a_wider_segmentation_head_trains_through_its_hidden_layer(shard_dir):
     assert out.seg_logits.shape == (2, 64, cfg.model.parts)
     training_loss(model, batch, cfg, torch.Generator().manual_seed(0)).backward()
     assert model.segment[0].weight.grad.abs().sum() > 0
-    assert isinstance(TemporalDiFF(CONFIGS["tiny-t-causal"].model).segment, torch.nn.Linear)  # the default: as before
+    one_layer = replace(CONFIGS["tiny-t-causal"].model, seg_hidden=0)
+    assert isinstance(TemporalDiFF(one_layer).segment, torch.nn.Linear)
+    assert CONFIGS["tiny-t-causal"].model.seg_hidden == TEMPORAL_SEG_HIDDEN  # the temporal configs' head
 
 
 def test_segmentation_accuracy_counts_points_per_part():
@@ -291,6 +294,21 @@ def test_segmentation_accuracy_counts_points_per_part():
     assert got["accuracy"] == pytest.approx(60.0) and got["points"] == 5
     assert got["per_part"]["a"] == {"recall": 50.0, "points": 2}
     assert got["per_part"]["c"]["recall"] == 50.0 and got["per_part"]["b"]["recall"] == 100.0
+    assert got["confusion"] == [[1, 0, 1], [0, 1, 0], [0, 1, 1]] and got["names"] == ["a", "b", "c"]
+
+
+def test_label_errors_split_into_neighbour_mirror_and_elsewhere():
+    names = list(PART_NAMES)
+    i = {n: names.index(n) for n in ("pelvis", "left_thigh", "right_thigh", "left_shin", "head", "left_hand")}
+    truth = [i["left_thigh"]] * 4 + [i["left_shin"], i["head"]]
+    # left_thigh -> pelvis (its parent), -> right_thigh (its mirror), -> left_shin (its child), right once;
+    # left_shin -> head: elsewhere; head right
+    pred = [i["pelvis"], i["right_thigh"], i["left_shin"], i["left_thigh"], i["head"], i["head"]]
+    got = segmentation_accuracy([np.array(pred)], [np.array(truth)], names)
+    assert got["error_split"] == {"wrong": 4, "neighbour": 50.0, "mirror": 25.0, "elsewhere": 25.0}
+    top = top_confusions(got, count=10)
+    assert ("left_shin", "head", 100.0) in top and len(top) == 4
+    assert label_error_split(np.zeros((3, 3)), ["a", "b", "c"])["wrong"] == 0  # nothing wrong, parts unknown
 
 
 @pytest.mark.slow

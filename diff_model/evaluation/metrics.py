@@ -6,6 +6,7 @@ import numpy as np
 
 from mmflow_data.confidence import LABEL_RISK_MARGIN_M
 from mmflow_data.markdown import table
+from mmflow_data.skeleton import PART_NAMES, PART_PARENT
 
 EPE_BINS_MM = (0.0, 1.0, 10.0, 100.0, 1000.0, np.inf)
 EPE_BIN_NAMES = ("0-1 mm", "1-10 mm", "10-100 mm", "100-1000 mm", ">1000 mm")
@@ -63,7 +64,9 @@ def table_ii(rows: dict[str, dict], title: str = "") -> str:
 def segmentation_accuracy(predicted: list[np.ndarray], truth: list[np.ndarray], names: list[str]) -> dict:
     """Part labels against the annotation's, pooled over every point of every sample:
     the overall share correct and, per part of ``names`` present in the truth, its
-    recall (share of its points labelled so), in percent, with its number of points."""
+    recall (share of its points labelled so), in percent, with its number of points;
+    the confusion matrix (row: annotated part, column: predicted part, point counts, in
+    the order of ``names``) and how its errors split (``label_error_split``)."""
     pred = np.concatenate([np.asarray(p, np.int64) for p in predicted])
     true = np.concatenate([np.asarray(t, np.int64) for t in truth])
     if pred.shape != true.shape:
@@ -73,7 +76,65 @@ def segmentation_accuracy(predicted: list[np.ndarray], truth: list[np.ndarray], 
         for c in np.unique(true)
         if c < len(names)
     }
-    return {"accuracy": float(np.mean(pred == true) * 100.0), "points": int(len(true)), "per_part": per_part}
+    known = (true < len(names)) & (pred < len(names)) & (true >= 0) & (pred >= 0)
+    confusion = np.zeros((len(names), len(names)), np.int64)
+    np.add.at(confusion, (true[known], pred[known]), 1)
+    return {
+        "accuracy": float(np.mean(pred == true) * 100.0),
+        "points": int(len(true)),
+        "per_part": per_part,
+        "names": list(names),
+        "confusion": confusion.tolist(),
+        "error_split": label_error_split(confusion, names),
+    }
+
+
+def label_error_split(confusion: np.ndarray, names: list[str]) -> dict:
+    """Where the wrong labels of a (P, P) confusion matrix (row: annotated part, column:
+    predicted) went, in percent of the wrong labels: to a *neighbour* (the annotated part's
+    parent or child in the kinematic tree, ``mmflow_data.skeleton.PART_PARENT``), to the
+    *mirror* part (left <-> right), or *elsewhere*; with the count of wrong labels. Parts
+    not in the skeleton's table have no neighbours."""
+    # deferred: pairs loads torch (4.3 s to import), which rendering a report from results.json does not need
+    from diff_model.data.pairs import mirror_permutation
+
+    c = np.asarray(confusion, np.int64)
+    index = {n: i for i, n in enumerate(PART_NAMES)}
+    parent = {
+        a: names.index(PART_NAMES[PART_PARENT[index[a]]])
+        for a in names
+        if a in index and PART_PARENT[index[a]] >= 0 and PART_NAMES[PART_PARENT[index[a]]] in names
+    }
+    neighbour = np.zeros_like(c, bool)
+    for a, b in parent.items():
+        i = names.index(a)
+        neighbour[i, b] = neighbour[b, i] = True
+    mirror = np.zeros_like(c, bool)
+    perm = mirror_permutation(names)
+    mirror[np.arange(len(names)), perm] = perm != np.arange(len(names))
+    wrong = c * (1 - np.eye(len(names), dtype=np.int64))
+    total = int(wrong.sum())
+    share = (lambda m: float(wrong[m].sum() / total * 100.0)) if total else (lambda m: 0.0)
+    return {
+        "wrong": total,
+        "neighbour": share(neighbour),
+        "mirror": share(mirror),
+        "elsewhere": share(~neighbour & ~mirror),
+    }
+
+
+def top_confusions(seg: dict, count: int = 6) -> list[tuple[str, str, float]]:
+    """The ``count`` most frequent wrong labels of a ``segmentation_accuracy`` result:
+    (annotated part, predicted part, percent of the annotated part's points)."""
+    c, names = np.asarray(seg["confusion"], np.float64), seg["names"]
+    rows = c.sum(axis=1, keepdims=True)
+    wrong = np.where(np.eye(len(names), dtype=bool), 0.0, c)
+    order = np.argsort(-wrong, axis=None)[:count]
+    return [
+        (names[i], names[j], float(c[i, j] / rows[i, 0] * 100.0))
+        for i, j in (np.unravel_index(o, c.shape) for o in order)
+        if wrong[i, j] > 0
+    ]
 
 
 #: ``eval --gt-confidence``: a return whose gt_error_bound_m is at most this (m) has

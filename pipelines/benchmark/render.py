@@ -31,6 +31,7 @@ from pipelines.report_blocks import (
     verdict,
     write_json,
 )
+from pipelines.segmentation_section import confusion_plot, segmentation_rows
 from pipelines.spread_section import reliability_plot, spread_rows
 from pipelines.track_windows import window_rows
 
@@ -286,15 +287,17 @@ def milliflow_rows(mf: dict) -> list[str]:
     ]
 
 
-#: The temporal model's targets: EPE3D as a ratio to the measured Doppler prior's, per
-#: protocol.
-TEMPORAL_TARGETS = {"causal": 0.65, "centred": 0.5}
+#: The temporal model's targets (#39): EPE3D as a ratio to the measured Doppler prior's,
+#: per protocol. Centred: the part track on the annotation's own labels reached 0.39x on
+#: these pairs (the committed pre-fix temporal benchmark), so DiFF-T must beat its own start
+#: once its labels are right; causal: 0.45x, from the same track's gap.
+TEMPORAL_TARGETS = {"causal": 0.45, "centred": 0.38}
 
 
-def temporal_rows(honest: dict, intervals: dict | None, segmentation: dict) -> list[str]:
+def temporal_rows(honest: dict, intervals: dict | None, segmentation: dict, figure: Path | None = None) -> list[str]:
     """The temporal section: each protocol's temporal DiFF beside its track start with
     predicted labels, the ratios to the prior with their intervals and targets, and the
-    segmentation head's accuracy."""
+    segmentation heads' part labels (``segmentation_rows``, with the confusion ``figure``)."""
     names = [n for n in honest if n.startswith(("DiFF-T", "part track"))]
     if not names:
         return []
@@ -326,14 +329,7 @@ def temporal_rows(honest: dict, intervals: dict | None, segmentation: dict) -> l
         )
     header = ["Method", "EPE3D (mm)", "÷ Doppler prior [95 % interval]", "Acc3D Strict (%)", "target ÷ prior"]
     md += table(header, rows) + [""]
-    for n, seg in segmentation.items():
-        parts = sorted(seg["per_part"].items(), key=lambda kv: -kv[1]["points"])
-        md.append(
-            f"Segmentation head of {n}: {seg['accuracy']:.1f} % of {seg['points']} test points labelled with "
-            "their annotated part; recall per part (its test points): "
-            + ", ".join(f"{k} {v['recall']:.0f} % ({v['points']})" for k, v in parts)
-            + "."
-        )
+    md += segmentation_rows(segmentation, figure)
     return md + [""]
 
 
@@ -376,6 +372,7 @@ def write_benchmark_report(
         "sw": steps_plot(res["ode_steps"], out / "ode_steps.png"),
         "lc": learning_curves_plot(res["learning_curves"], out / "learning_curves.png"),
         "rel": reliability_plot(res["spread"], out / "reliability.png") if res.get("spread") else None,
+        "seg": confusion_plot(res.get("segmentation") or {}, out / "part_confusion.png"),
     }
     write_json(out / "results.json", {**res, "methods": aggregates})
     intervals = res.get("intervals")
@@ -393,7 +390,7 @@ def write_benchmark_report(
         *tail_rows(honest),
         "",
         *_per_subject_section(res, honest),
-        *temporal_rows(honest, intervals, res.get("segmentation") or {}),
+        *temporal_rows(honest, intervals, res.get("segmentation") or {}, figures["seg"]),
         *(window_rows(res["track_windows"]) if res.get("track_windows") else []),
         oracle_sentence(aggregates),
         "",
@@ -446,6 +443,7 @@ def _header_rows(command: str, base, res: dict) -> list[str]:
         f"resumable run on {info['device']} ({info['processor']}, "
         f"torch {info['torch']}, commit {info['git_commit']}). Times are measured on this CPU, not claims about GPUs.",
         "",
+        *extension_rows(res.get("extensions") or []),
         *([res["changes_note"], ""] if res.get("changes_note") else []),
         f"Data: {data['train_subjects']} train subjects with {data['frames']} frames each and "
         f"{data['test_subjects']} unseen test subjects with {data.get('test_frames', data['frames'])} frames each "
@@ -461,6 +459,21 @@ def _header_rows(command: str, base, res: dict) -> list[str]:
         "measured Doppler prior at test time (the w/o-prior ablation from Gaussian noise).",
         "",
     ]
+
+
+def extension_rows(extensions: list[dict]) -> list[str]:
+    """Which rows later runs added (``--extend``), each with its command, machine and
+    time; the untrained baselines, scored again by each, matched the published per-pair
+    errors, so every row is scored on the same pairs."""
+    rows = []
+    for e in extensions:
+        rows += [
+            f"Rows of {', '.join(e['variants'])} added by `{e['command']}` in {e['seconds'] / 60:.0f} min on "
+            f"{e['machine']['device']} (commit {e['machine']['git_commit']}): the same data, and the same test "
+            "pairs (the untrained baselines, scored again, gave the published per-pair errors).",
+            "",
+        ]
+    return rows
 
 
 def flot_scale_words(scale: float | dict | None) -> str:

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import click
 
-from diff_model.config import CAUSAL_WINDOW, CENTRED_WINDOW, RunOptions, load_config, temporal_fields
+from diff_model.config import CAUSAL_WINDOW, CENTRED_WINDOW, RunOptions, from_dict, load_config, temporal_fields
 from diff_model.evaluation.intervals import (
     curve_intervals,
     method_intervals,
@@ -38,6 +38,13 @@ from mmflow_data.stats import fidelity_decomposition, groundtruth_fidelity
 from mmflow_data.synth import SynthConfig, synthesize
 from mmflow_data.synth.milliflow_fixture import write_fixture
 from mmflow_data.synth.write import TEST_SCENE, VAL_SCENE, validation_splits
+from pipelines.benchmark.extend import (
+    merged_extensions,
+    merged_results,
+    merged_sections,
+    require_same_data,
+    require_same_pairs,
+)
 from pipelines.benchmark.render import (
     ABLATION_ROWS,
     LOG_VAL_SAMPLES,
@@ -228,10 +235,18 @@ PLAN = BenchmarkPlan()
     help="A Markdown paragraph on what changed since the previously published report (as "
     "pipelines/notes/benchmark_changes.md), kept in results.json and printed in the report.",
 )
+@click.option(
+    "--extend",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    default=None,
+    help="A published results.json (e.g. pipelines/results/results.json): train only --variants, score them on "
+    "the same data and test pairs (checked) and write that report with their rows added; publish it with "
+    "--render-only --publish.",
+)
 @click.option("--no-milliflow", is_flag=True, help="Skip the milliFlow-format section.")
 @click.option("--render-only", is_flag=True, help="Only write OUT/report.md and its plots again from OUT/results.json.")
 @click.option("--quiet", is_flag=True)
-def main(out, variants, full, publish, changes_note, no_milliflow, render_only, quiet, **plan):
+def main(out, variants, full, publish, changes_note, extend, no_milliflow, render_only, quiet, **plan):
     """Run the benchmark and write OUT/report.md."""
     if render_only:
         click.echo(f"report: {render_from_results(out, publish)}")
@@ -248,7 +263,23 @@ def main(out, variants, full, publish, changes_note, no_milliflow, render_only, 
         for output in [Path(out)] + ([Path(publish)] if publish else []):
             refuse_overlap(real(output), [real(changes_note)])
         note = read_note(changes_note)
+    if extend is not None:
+        check_extension(names, extend, out, publish)
+        click.echo(f"report: {extend_benchmark(out, plan, extend, publish, progress=not quiet, changes_note=note)}")
+        return
     click.echo(f"report: {run_benchmark(out, plan, publish, progress=not quiet, changes_note=note)}")
+
+
+def check_extension(names: tuple[str, ...], published: Path, out: Path, publish: Path | None) -> None:
+    """--extend adds rows to a published run: its own DiFF is not trained again, and
+    neither --out nor --publish may hold or replace the published file."""
+    if not names or "DiFF" in names:
+        raise click.UsageError(
+            "--extend adds rows to a published benchmark, whose DiFF stays: name only the variants to add, "
+            "e.g. --variants 'DiFF-T causal,DiFF-T centred'"
+        )
+    for output in [Path(out)] + ([Path(publish)] if publish else []):
+        refuse_overlap(real(output), [real(published)])
 
 
 def read_note(path: Path) -> str:
@@ -269,23 +300,10 @@ def run_benchmark(
     out.mkdir(parents=True, exist_ok=True)
     shards, t0 = out / "shards", time.perf_counter()
     data = make_benchmark_data(out, plan, progress)
-    # validation subjects (never the test subjects) give the learning curves; the last checkpoint is evaluated
-    base = load_config(
-        plan.config,
-        epochs=plan.epochs,
-        seed=plan.seed,
-        val_split="val",
-        val_max_samples=LOG_VAL_SAMPLES,
-        stop_when_flat=plan.stop_when_flat,
-        flat_window=plan.flat_window,
-    )
+    base = base_config(plan)
     runs = training_plan(plan.variants, plan.diff_seeds, plan.seed)
     trained, configs, train_logs = train_variants(out, shards, base, runs, progress)
-    curves = {
-        name: [json.loads(x) for x in (variant_run(out, name) / "metrics.jsonl").read_text().splitlines()]
-        for name in runs
-        if not name.startswith(SEED_RUN)
-    }
+    curves = run_curves(out, runs)
     click.echo("[benchmark] evaluate every method on the test split")
     results, oracle_name = evaluate_all(trained, shards, progress)
     click.echo("[benchmark] ODE-steps sweep")
@@ -317,6 +335,103 @@ def run_benchmark(
         **({"changes_note": changes_note} if changes_note else {}),
     }
     return write_benchmark_report(out, command, base, results, oracle_name, results_json, publish)
+
+
+def base_config(plan: BenchmarkPlan):
+    """The config every trained method overrides: the plan's, validating on the
+    validation subjects (never the test subjects) after every epoch for the learning
+    curves; the last checkpoint is evaluated."""
+    return load_config(
+        plan.config,
+        epochs=plan.epochs,
+        seed=plan.seed,
+        val_split="val",
+        val_max_samples=LOG_VAL_SAMPLES,
+        stop_when_flat=plan.stop_when_flat,
+        flat_window=plan.flat_window,
+    )
+
+
+def run_curves(out: Path, runs: dict) -> dict[str, list[dict]]:
+    """Each run's training log (its epochs), the full model's extra seeds left out."""
+    return {
+        name: [json.loads(x) for x in (variant_run(out, name) / "metrics.jsonl").read_text().splitlines()]
+        for name in runs
+        if not name.startswith(SEED_RUN)
+    }
+
+
+def extend_benchmark(
+    out: Path,
+    plan: BenchmarkPlan,
+    published_path: Path,
+    publish: Path | None = None,
+    progress: bool = True,
+    changes_note: str = "",
+) -> Path:
+    """The published benchmark at ``published_path`` with ``plan.variants`` trained into
+    ``out`` (resumable) and added on the same data and test pairs (``extend``); returns
+    the report's path."""
+    out, t0 = Path(out), time.perf_counter()
+    published = read_published(published_path)
+    out.mkdir(parents=True, exist_ok=True)
+    data = make_benchmark_data(out, plan, progress)
+    require_same_data(published, data, str(published_path))
+    runs = {name: VARIANTS[name] for name in plan.variants}
+    trained, configs, train_logs = train_variants(out, out / "shards", base_config(plan), runs, progress)
+    click.echo("[benchmark] evaluate the new rows and the untrained baselines on the test split")
+    new = evaluate_new(trained, out / "shards", progress)
+    require_same_pairs(published, {n: r["per_sample"] for n, r in new.items()}, str(published_path))
+    merged = merged_results(published, new)
+    curves = curve_summaries(run_curves(out, runs))
+    temporal = any(c.get("method") == "diff-t" for c in configs.values())
+    now = time.perf_counter() - t0
+    seconds = now + max(
+        0.0, logged_training_seconds(out) - sum(t.get("train_seconds", 0.0) for t in train_logs.values())
+    )
+    entry = {
+        "command": plan.command(plan.epochs, list(runs)) + f" --extend {published_path}",
+        "machine": machine_info(),
+        "seconds": seconds,
+        "variants": list(runs),
+    }
+    res = {
+        **published,
+        **paired_scores({name: r["per_sample"] for name, r in merged.items()}),
+        "configs": merged_sections(published["configs"], configs),
+        "train": merged_sections(published.get("train"), train_logs),
+        "learning_curves": merged_sections(published["learning_curves"], curves["learning_curves"]),
+        "curve_intervals": merged_sections(published.get("curve_intervals"), curves["curve_intervals"]),
+        "segmentation": merged_sections(published.get("segmentation"), segmentation_scores(trained, out / "shards")),
+        "track_windows": window_curve(out / "shards", "val") if temporal else published.get("track_windows"),
+        "extensions": merged_extensions(published, entry),
+        "seconds_total": published["seconds_total"] + seconds,
+        "invocations": published["invocations"] + 1,
+        **({"changes_note": changes_note} if changes_note else {}),
+    }
+    base = from_dict(published["base_config"])
+    return write_benchmark_report(out, published["command"], base, merged, published["oracle_name"], res, publish)
+
+
+def read_published(path: Path) -> dict:
+    """A published benchmark's results.json; a UserError naming the file when it is not one."""
+    try:
+        res = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise UserError(f"{path}: cannot read it as a benchmark's results.json ({e})") from e
+    missing = [k for k in ("dataset", "per_pair", "methods", "configs", "base_config", "command") if k not in res]
+    if missing:
+        raise UserError(f"{path}: not a benchmark's results.json (it lacks {', '.join(missing)})")
+    return res
+
+
+def evaluate_new(trained: dict, shards: Path, progress: bool) -> dict:
+    """The newly trained methods and the untrained baselines, which prove the pairs the
+    same (``method_predictors``), on the test split."""
+    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
+    from diff_model.evaluation.evaluate import evaluate
+
+    return evaluate(method_predictors(trained), shards, "test", progress=progress, gt_confidence=True)
 
 
 def make_benchmark_data(out: Path, plan: BenchmarkPlan, progress: bool) -> dict:
@@ -454,9 +569,21 @@ def evaluate_all(trained: dict, shards: Path, progress: bool):
     untrained baselines on the test split; returns the results and the oracle's name."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     from diff_model.evaluation.evaluate import evaluate
+    from diff_model.predict.predictors import DiFFPredictor
+
+    preds = method_predictors(trained)
+    model, cfg, _ = trained["DiFF"]
+    oracle = DiFFPredictor(model, cfg, prior="radial_gt")  # reported apart, labelled as an oracle
+    preds[oracle.name] = oracle
+    return evaluate(preds, shards, "test", progress=progress, gt_confidence=True), oracle.name
+
+
+def method_predictors(trained: dict) -> dict:
+    """name -> predictor: every trained method (a temporal one with its track and oracle
+    rows, ``temporal_predictors``) and the untrained baselines."""
+    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     from diff_model.predict.baselines import UNTRAINED
     from diff_model.predict.methods import predictor_for
-    from diff_model.predict.predictors import DiFFPredictor
 
     preds = {
         name: predictor_for(model, cfg, prior)
@@ -464,11 +591,8 @@ def evaluate_all(trained: dict, shards: Path, progress: bool):
         if cfg.method != "diff-t"
     }
     preds.update(temporal_predictors(trained))
-    model, cfg, _ = trained["DiFF"]
-    oracle = DiFFPredictor(model, cfg, prior="radial_gt")  # reported apart, labelled as an oracle
-    preds[oracle.name] = oracle
     preds.update({k: c() for k, c in UNTRAINED.items()})
-    return evaluate(preds, shards, "test", progress=progress, gt_confidence=True), oracle.name
+    return preds
 
 
 def temporal_predictors(trained: dict) -> dict:

@@ -1,0 +1,77 @@
+"""Rows added to a published benchmark without training its other methods again:
+``python -m pipelines.benchmark --extend pipelines/results/results.json --variants ...``.
+
+A new row belongs in the published tables only when it was scored on the very same test
+pairs with the very same data. Both are checked, not assumed: the data's description
+must equal the published one, and the untrained baselines, scored again beside the new
+rows, must give the published per-pair errors (to the 5 digits results.json keeps). The
+published rows are then taken from the per-pair columns and every interval, per-subject
+ratio and paired difference is computed again over the union, so that the old and the
+new rows share their bootstrap draws.
+
+Pure functions on results dicts; ``run.extend_benchmark`` does the IO.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mmflow_data.errors import UserError
+from pipelines.report_blocks import results_from_columns
+
+#: The untrained methods scored again to prove that the pairs and the data are the published ones.
+CHECK_METHODS = ("zero", "doppler", "nearest")
+#: How far a re-scored per-pair value may be from the published one: results.json keeps 5
+#: decimals, so a rounded value is within 5e-6 of the exact one, twice that for two roundings.
+SAME_VALUE_TOL = 1e-5
+
+
+def require_same_data(published: dict, data: dict, source: str) -> None:
+    """UserError naming ``source`` unless ``data`` describes the data the published results were made on."""
+    old, new = published.get("dataset"), data["dataset"]
+    if old != new:
+        raise UserError(
+            f"{source}: made on other data ({old}) than this run ({new}); pass the published run's "
+            "--train-subjects, --test-subjects, --frames, --test-frames and --seed"
+        )
+
+
+def require_same_pairs(published: dict, per_sample: dict[str, list[dict]], source: str) -> None:
+    """UserError naming ``source`` unless the re-scored untrained methods give the published
+    pairs and per-pair errors."""
+    pairs = [[s, int(k)] for s, k in published["per_pair"]["pairs"]]
+    columns = published["per_pair"]["methods"]
+    for name in CHECK_METHODS:
+        rows = per_sample[name]
+        if [[r["sequence"], int(r["k"])] for r in rows] != pairs:
+            raise UserError(f"{source}: its test pairs are not the ones this run scores ({name})")
+        for metric, published_values in columns[name].items():
+            got = np.array([r[metric] for r in rows], np.float64)
+            worst = float(np.max(np.abs(got - np.asarray(published_values, np.float64))))
+            if worst > SAME_VALUE_TOL:
+                raise UserError(
+                    f"{source}: {name} scores {metric} up to {worst:.3g} away from the published value on the "
+                    "same pairs: the data or the scoring changed since it was made; run the whole benchmark"
+                )
+
+
+def merged_results(published: dict, new: dict[str, dict]) -> dict[str, dict]:
+    """name -> aggregate and per-sample rows: the published methods (from their columns)
+    with ``new`` (``evaluate``'s results) added; a new row replaces a published one of its
+    name, and the re-scored check methods keep their published rows."""
+    merged = results_from_columns(published)
+    merged.update({name: r for name, r in new.items() if name not in CHECK_METHODS or name not in merged})
+    return merged
+
+
+def merged_extensions(published: dict, entry: dict) -> list[dict]:
+    """The published run's extensions with ``entry`` (its command, machine, seconds and
+    variants) added; an earlier extension that trained the same variants is replaced."""
+    kept = [e for e in published.get("extensions", []) if e["variants"] != entry["variants"]]
+    return kept + [entry]
+
+
+def merged_sections(published: dict, section: dict) -> dict:
+    """A per-method section of results.json (configs, learning curves, ...) with the new
+    methods' entries added or replaced."""
+    return {**(published or {}), **(section or {})}
