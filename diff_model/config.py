@@ -132,6 +132,8 @@ class ModelConfig:
     window_offsets: tuple[int, ...] = (1,)  # frames K + o seen besides K; holds 1 (the pair's target), never 0
     parts: Annotated[int, Range(0)] = 0  # classes of the part-segmentation head on the encoder (0: no head)
     seg_hidden: Annotated[int, Range(0)] = 0  # the head's hidden width: 0 one linear layer, else linear-SiLU-linear
+    # the head also sees each point's window: the other frames' features at its nearest returns, averaged
+    seg_window: bool = False
     track_gain: Annotated[float, Range(0.0)] = (
         0.0  # lambda: S_0 += lambda * tangential velocity of the point's part track
     )
@@ -485,6 +487,7 @@ def _check_temporal(cfg: TrainConfig) -> None:
             ("model.window_offsets", m.window_offsets, (1,)),
             ("model.parts", m.parts, 0),
             ("model.seg_hidden", m.seg_hidden, 0),
+            ("model.seg_window", m.seg_window, False),
             ("model.track_gain", m.track_gain, 0.0),
             ("seg_weight", cfg.seg_weight, 0.0),
             ("model.multi_frame_cost", m.multi_frame_cost, False),
@@ -499,6 +502,7 @@ def _check_temporal(cfg: TrainConfig) -> None:
         ("model.track_gain", m.track_gain),
         ("seg_weight", cfg.seg_weight),
         ("model.seg_hidden", m.seg_hidden),
+        ("model.seg_window", m.seg_window),
     ):
         if value > 0 and m.parts == 0:
             raise ConfigError(f"config field {name} = {value!r}: needs the segmentation head (model.parts > 0)")

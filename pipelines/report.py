@@ -1,6 +1,6 @@
 """Rebuild a report from its results file alone: nothing is trained, predicted or scored.
 
-    python -m pipelines.report pipelines/results/temporal/results.json
+    python -m pipelines.report pipelines/results/results.json
     python -m pipelines.report pipelines/results/study.json
 
 A benchmark's, the demo's or the mmBody recipe's ``results.json`` (its per-pair columns give back every

@@ -55,7 +55,13 @@ TEMPORAL_FACTORS: dict[str, list[tuple[str, dict, str]]] = {
     # the committed runs' default had one linear layer as its head: their 'head with a 64-channel hidden
     # layer' is today's default (config.TEMPORAL_SEG_HIDDEN), and their '64-channel head and weight 1e-4'
     # today's 'weight 1e-4'
-    "segmentation head": [("one linear layer (no hidden layer)", {"model": {"seg_hidden": 0}}, "base")],
+    "segmentation head": [
+        ("one linear layer (no hidden layer)", {"model": {"seg_hidden": 0}}, "base"),
+        # evidence one frame lacks: the other frames' features at each point's nearest returns (#39)
+        ("window evidence (the other frames' nearest returns)", {"model": {"seg_window": True}}, "base"),
+    ],
+    # is more synthetic data still the lever for DiFF-T? (the default: --train-subjects 48 --frames 33)
+    "data: subjects": [(f"{n} subjects x 33 frames", {}, f"s{n}_f33") for n in (128, 256)],
     # each frame of a run of consecutive pairs encoded once: 1.18x the two-frame step against 2.95x for random
     # pairs (speed.md, paper-t-centred); adopted if it costs no more than the seed spread
     "run batches": [("run batches (runs of consecutive pairs)", {"run_batches": True}, "base")],

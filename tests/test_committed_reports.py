@@ -13,7 +13,6 @@ RESULTS = Path(__file__).resolve().parents[1] / "pipelines" / "results"
 #: results file -> the report it renders, both committed
 COMMITTED = {
     "results.json": "report.md",
-    "temporal/results.json": "temporal/report.md",
     "temporal/study_cpu-t-centred.json": "temporal/study_cpu-t-centred.md",
     "temporal_study/study_cpu-t-centred.json": "temporal_study/study_cpu-t-centred.md",
     "study.json": "study.md",

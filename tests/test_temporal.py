@@ -23,7 +23,7 @@ from diff_model.data.pairs import (
 from diff_model.evaluation.evaluate import evaluate
 from diff_model.evaluation.metrics import label_error_split, segmentation_accuracy, top_confusions
 from diff_model.model.network import DiFF
-from diff_model.model.temporal import TemporalDiFF
+from diff_model.model.temporal import TemporalDiFF, window_evidence
 from diff_model.model.track import part_velocities, ragged_part_velocities, track_start, weighted_slope
 from diff_model.predict.baselines import PartTrack
 from diff_model.predict.methods import training_loss
@@ -285,6 +285,46 @@ def test_a_wider_segmentation_head_trains_through_its_hidden_layer(shard_dir):
     one_layer = replace(CONFIGS["tiny-t-causal"].model, seg_hidden=0)
     assert isinstance(TemporalDiFF(one_layer).segment, torch.nn.Linear)
     assert CONFIGS["tiny-t-causal"].model.seg_hidden == TEMPORAL_SEG_HIDDEN  # the temporal configs' head
+
+
+def test_window_evidence_averages_the_other_valid_frames_nearest_returns():
+    xyz = [torch.tensor([[[0.0, 0, 0], [1.0, 0, 0]]]), torch.tensor([[[0.1, 0, 0], [1.1, 0, 0], [5.0, 0, 0]]])]
+    xyz.append(torch.tensor([[[0.0, 0, 0]]]))
+    feats = [torch.tensor([[[1.0], [2.0]]]), torch.tensor([[[10.0], [20.0], [30.0]]]), torch.tensor([[[99.0]]])]
+    valid = torch.tensor([[True, True, False]])  # the third frame is masked: it adds nothing
+    got = window_evidence(xyz, feats, valid, k=1)
+    assert got[0].tolist() == [[[10.0], [20.0]]]  # frame 1's nearest return to each point of frame 0
+    assert got[1].tolist() == [[[1.0], [2.0], [2.0]]]
+    assert got[2].tolist() == [[[5.5]]]  # a masked frame still gets evidence from the valid ones
+    k2 = window_evidence(xyz, feats, valid, k=2)[0]
+    assert k2.tolist() == [[[15.0], [15.0]]]
+    assert window_evidence(xyz[:1], feats[:1], valid[:, :1])[0].abs().sum() == 0  # no other frame: zero
+
+
+def test_the_window_evidence_head_labels_from_the_window_and_trains(shard_dir):
+    cfg = from_dict({"name": "tiny-t-causal", "epochs": 1, "model": {"seg_window": True}})
+    torch.manual_seed(0)
+    model = TemporalDiFF(cfg.model)
+    assert model.segment[0].in_features == 2 * cfg.model.width
+    pairs = FixedSizePairs(
+        open_split(shard_dir, "train"), 32, seed=1, window_offsets=cfg.model.window_offsets, labels=True
+    )
+    batch = collate_pairs([pairs[i] for i in range(2)])
+    training_loss(model, batch, cfg, torch.Generator().manual_seed(0)).backward()
+    assert model.segment[0].weight.grad[:, cfg.model.width :].abs().sum() > 0  # the window half learns
+    ds = open_split(shard_dir, "test", window_offsets=cfg.model.window_offsets)
+    pred = TemporalPredictor(model.eval(), cfg)
+    sample = ds[len(ds) // 2]
+    labels = pred.segment(sample)
+    assert labels.shape == (len(sample["pc1"]),) and np.isfinite(pred.predict(sample)).all()
+    _, enc, ctx = pred._inputs(sample)
+    with torch.no_grad():
+        windowed = model.frame_logits(*model.window_frames(enc, ctx))[0][0]
+        pair_only = model.frame_logits(*model.window_frames(enc, None))[0][0]
+    assert np.array_equal(windowed.argmax(-1).numpy(), labels)
+    assert not torch.allclose(windowed, pair_only)  # the context frames' evidence changes the logits
+    with pytest.raises(ConfigError, match="model.seg_window = True: only method 'diff-t'"):
+        from_dict({"name": "tiny", "model": {"seg_window": True}})
 
 
 def test_segmentation_accuracy_counts_points_per_part():

@@ -30,6 +30,7 @@ from diff_model.config import ModelConfig, TrainConfig
 from diff_model.data.batch import PairBatch
 from diff_model.data.pairs import context_offsets
 from diff_model.flow_matching import StartSpec, TrainingPass, sample_path, start_state
+from diff_model.model.neighbors import gather, knn
 from diff_model.model.network import CostVolume, Decoder, DiFF, Encoded, model_features
 from diff_model.model.track import part_velocities, ragged_part_velocities, track_start
 
@@ -45,13 +46,43 @@ class Context:
     valid: torch.Tensor
 
 
+#: Nearest returns of each other frame whose features ``window_evidence`` averages: a
+#: body part gives a few returns per frame at N = 256, and the body moves a few mm to cm
+#: from one frame to the next, so a point's nearest returns elsewhere lie on its own part.
+SEG_WINDOW_NEIGHBOURS = 4
+
+
 def segmentation_head(cfg: ModelConfig) -> nn.Module:
-    """Per-point part logits (B, N, parts) from encoder features (B, N, width): one linear
-    layer (``seg_hidden`` 0, the default), or linear-SiLU-linear through ``seg_hidden``
-    channels, for a head with more capacity."""
+    """Per-point part logits (B, N, parts) from encoder features (B, N, width), or
+    (B, N, 2 width) with ``seg_window`` (the point's own and its window's evidence,
+    ``window_evidence``): one linear layer (``seg_hidden`` 0), or linear-SiLU-linear
+    through ``seg_hidden`` channels, for a head with more capacity."""
+    width = cfg.width * (2 if cfg.seg_window else 1)
     if cfg.seg_hidden == 0:
-        return nn.Linear(cfg.width, cfg.parts)
-    return nn.Sequential(nn.Linear(cfg.width, cfg.seg_hidden), nn.SiLU(), nn.Linear(cfg.seg_hidden, cfg.parts))
+        return nn.Linear(width, cfg.parts)
+    return nn.Sequential(nn.Linear(width, cfg.seg_hidden), nn.SiLU(), nn.Linear(cfg.seg_hidden, cfg.parts))
+
+
+def window_evidence(
+    xyz: list[torch.Tensor], features: list[torch.Tensor], valid: torch.Tensor, k: int = SEG_WINDOW_NEIGHBOURS
+) -> list[torch.Tensor]:
+    """For every frame j of a window, xyz[j] (B, N_j, 3) m with features[j] (B, N_j, C):
+    the mean over the window's other valid frames i (``valid`` (B, W)) of the mean
+    features of frame i's ``k`` returns nearest each point of frame j -> (B, N_j, C) per
+    frame; zero where no other frame is valid. What one frame lacks (a limb seen from
+    another angle, a part that moved apart from its neighbour) is in the others."""
+    out = []
+    for j, (x, f) in enumerate(zip(xyz, features)):
+        total = torch.zeros_like(f)
+        count = torch.zeros(f.shape[0], 1, 1, dtype=f.dtype, device=f.device)
+        for i, (xi, fi) in enumerate(zip(xyz, features)):
+            if i == j:
+                continue
+            w = valid[:, i].to(f.dtype)[:, None, None]
+            total = total + gather(fi, knn(x, xi, k)).mean(dim=2) * w
+            count = count + w
+        out.append(total / count.clamp(min=1.0))
+    return out
 
 
 class TemporalDiFF(DiFF):
@@ -131,34 +162,41 @@ class TemporalDiFF(DiFF):
         parts.append(enc.f1)
         return torch.cat(parts, dim=-1)
 
-    def part_weights(self, features: torch.Tensor) -> torch.Tensor:
-        """Soft part assignments (B, N, parts), detached: the track does not train the head."""
-        return F.softmax(self.segment(features), dim=-1).detach()
+    def frame_logits(self, xyz: list[torch.Tensor], features: list[torch.Tensor], valid: torch.Tensor):
+        """Part logits (B, N_j, parts) of every frame j of a window (xyz[j], features[j],
+        valid (B, W)): from the frame's own features, and with ``seg_window`` from its
+        window's evidence too (``window_evidence``)."""
+        if not self.cfg.seg_window:
+            return [self.segment(f) for f in features]
+        evidence = window_evidence(xyz, features, valid)
+        return [self.segment(torch.cat([f, e], dim=-1)) for f, e in zip(features, evidence)]
+
+    def window_frames(self, enc: Encoded, ctx: Context | None):
+        """The window as ``frame_logits`` takes it: frames K, K + 1, then each context frame."""
+        ones = torch.ones(enc.xyz1.shape[0], 2, dtype=torch.bool, device=enc.xyz1.device)
+        if ctx is None:
+            return [enc.xyz1, enc.xyz2], [enc.f1, enc.f2], ones
+        return [enc.xyz1, enc.xyz2, *ctx.xyz], [enc.f1, enc.f2, *ctx.features], torch.cat([ones, ctx.valid], dim=1)
 
     def track(
         self, enc: Encoded, ctx: Context | None, radial: torch.Tensor, labels: list[torch.Tensor] | None = None
     ) -> torch.Tensor:
         """The part-track start (B, N, 3) from ``radial``, the radial prior of frame K.
-        The part weights are the head's (``part_weights``), or ``labels``: given weights
-        (B, N_f, parts) of frames K, K + 1 and each context frame, in that order (an
-        oracle's, from the annotation, ``TemporalPredictor(oracle_labels=True)``)."""
+        The part weights are the head's (the softmax of ``frame_logits``, detached: the
+        track does not train the head), or ``labels``: given weights (B, N_f, parts) of
+        frames K, K + 1 and each context frame, in that order (an oracle's, from the
+        annotation, ``TemporalPredictor(oracle_labels=True)``, or the head's already)."""
         if self.cfg.track_gain == 0 or self.segment is None:
             return radial
-        ctx_xyz = ctx.xyz if ctx is not None else []
-        if labels is not None:
-            w1, w2, *ctx_w = labels
-        else:
-            ctx_w = [self.part_weights(f) for f in ctx.features] if ctx is not None else []
-            w1, w2 = self.part_weights(enc.f1), self.part_weights(enc.f2)
+        xyz, features, valid = self.window_frames(enc, ctx)
+        if labels is None:
+            labels = [F.softmax(lg, dim=-1).detach() for lg in self.frame_logits(xyz, features, valid)]
         offsets = torch.tensor((0, 1) + self.context, device=radial.device, dtype=radial.dtype)
-        ones = torch.ones(radial.shape[0], 2, dtype=torch.bool, device=radial.device)
-        valid = torch.cat([ones, ctx.valid], dim=1) if ctx is not None else ones
-        xyz, weights = [enc.xyz1, enc.xyz2, *ctx_xyz], [w1, w2, *ctx_w]
         if len({x.shape[1] for x in xyz}) == 1:
-            v = part_velocities(offsets, torch.stack(xyz, 1), torch.stack(weights, 1), valid)
+            v = part_velocities(offsets, torch.stack(xyz, 1), torch.stack(list(labels), 1), valid)
         else:
-            v = ragged_part_velocities(offsets, xyz, weights, valid)
-        return track_start(radial, enc.xyz1, w1, v, self.cfg.track_gain)
+            v = ragged_part_velocities(offsets, xyz, list(labels), valid)
+        return track_start(radial, enc.xyz1, labels[0], v, self.cfg.track_gain)
 
     def forward(self, batch: PairBatch, cfg: TrainConfig, generator=None) -> TrainingPass:
         """One training pass on a batch of fixed-size windows (``DiFF.forward``'s contract):
@@ -167,13 +205,16 @@ class TemporalDiFF(DiFF):
         enc = self.encode_pair(batch)
         ctx = self.training_context(batch, enc) if self.context else None
         radial = start_state(StartSpec.of(cfg), batch.prior_doppler, batch.prior_radial, generator, xyz=batch.pc1)
-        s0 = self.track(enc, ctx, radial)
+        logits = self.frame_logits(*self.window_frames(enc, ctx)) if self.segment is not None else None
+        weights = [F.softmax(lg, dim=-1).detach() for lg in logits] if logits is not None else None
+        s0 = self.track(enc, ctx, radial, weights)
         path = sample_path(s0, batch.flow, generator)
         c = self.condition_window(enc, path.s_t if self.cfg.conditioning == "dynamic" else s0, ctx)
         out = TrainingPass(self.velocity(c, path.s_t, path.t), path.target)
-        if self.segment is not None and batch.has_labels:
-            logits = torch.cat([self.segment(enc.f1), self.segment(enc.f2)], dim=1)
-            out = out._replace(seg_logits=logits, seg_labels=torch.cat([batch.part1, batch.part2], dim=1))
+        if logits is not None and batch.has_labels:
+            out = out._replace(
+                seg_logits=torch.cat(logits[:2], dim=1), seg_labels=torch.cat([batch.part1, batch.part2], dim=1)
+            )
         return out
 
     def training_context(self, batch: PairBatch, own: Encoded | None = None) -> Context:

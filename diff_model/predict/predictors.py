@@ -231,10 +231,13 @@ class TemporalPredictor:
 
     @torch.no_grad()
     def segment(self, sample: dict) -> np.ndarray:
-        """Predicted part labels (N,) of frame K, from the pair's own encoding (no window
-        needed)."""
-        enc = self.model.encode_pair(to_batch(sample, self.device))
-        return self.model.segment(enc.f1)[0].argmax(-1).cpu().numpy()
+        """Predicted part labels (N,) of frame K: from the pair's own encoding, or with
+        ``model.seg_window`` from the window's frames too (as the track sees them)."""
+        if not self.cfg.model.seg_window:
+            enc = self.model.encode_pair(to_batch(sample, self.device))
+            return self.model.segment(enc.f1)[0].argmax(-1).cpu().numpy()
+        _, enc, ctx = self._inputs(sample)
+        return self.model.frame_logits(*self.model.window_frames(enc, ctx))[0][0].argmax(-1).cpu().numpy()
 
 
 class FLOTPredictor:
