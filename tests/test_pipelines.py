@@ -184,6 +184,12 @@ def test_extend_adds_rows_on_the_same_pairs_and_refuses_other_data(tmp_path):
     assert set(res["learning_curves"]) == {"DiFF", "DiFF-T causal"} and res["invocations"] == 2
     assert "Rows of DiFF-T causal added by `python -m pipelines.benchmark" in text and "--extend" in text
     assert "## Temporal DiFF" in text and render_from_results(tmp_path / "more").read_text() == text
+    # published with a note on what changed: rendered again, nothing scored
+    (tmp_path / "note.md").write_text("Since the previous report: *the temporal rows*.\n")
+    args = ["--out", str(tmp_path / "more"), "--render-only", "--changes-note", str(tmp_path / "note.md")]
+    r = CliRunner().invoke(main, [*args, "--publish", str(tmp_path / "pub2")])
+    assert r.exit_code == 0, r.output
+    assert "\n\nSince the previous report: *the temporal rows*.\n\n" in (tmp_path / "pub2" / "report.md").read_text()
     # other data, or other pairs' errors, are refused in one line naming the published file
     with pytest.raises(UserError, match="made on other data"):
         extend_benchmark(tmp_path / "other", replace(added, seed=7), published / "results.json", progress=False)

@@ -244,12 +244,23 @@ PLAN = BenchmarkPlan()
     "--render-only --publish.",
 )
 @click.option("--no-milliflow", is_flag=True, help="Skip the milliFlow-format section.")
-@click.option("--render-only", is_flag=True, help="Only write OUT/report.md and its plots again from OUT/results.json.")
+@click.option(
+    "--render-only",
+    is_flag=True,
+    help="Only write OUT/report.md and its plots again from OUT/results.json (with --changes-note: that note).",
+)
 @click.option("--quiet", is_flag=True)
 def main(out, variants, full, publish, changes_note, extend, no_milliflow, render_only, quiet, **plan):
     """Run the benchmark and write OUT/report.md."""
-    if render_only:
-        click.echo(f"report: {render_from_results(out, publish)}")
+    note = ""
+    if changes_note is not None:
+        for output in [Path(out)] + ([Path(publish)] if publish else []):
+            refuse_overlap(real(output), [real(changes_note)])
+        note = read_note(changes_note)
+    if render_only:  # a note given now replaces the one results.json holds
+        res = read_published(Path(out) / "results.json")
+        res.update({"changes_note": note} if note else {})
+        click.echo(f"report: {render_from_results(out, publish, results=res)}")
         return
     names = tuple(v for v in variants.split(",") if v)
     unknown = [v for v in names if v not in VARIANTS]
@@ -258,11 +269,6 @@ def main(out, variants, full, publish, changes_note, extend, no_milliflow, rende
     if full:
         plan.update(epochs=None, config="paper")
     plan = BenchmarkPlan(variants=names, with_milliflow=not no_milliflow, **plan)  # the other options by name
-    note = ""
-    if changes_note is not None:
-        for output in [Path(out)] + ([Path(publish)] if publish else []):
-            refuse_overlap(real(output), [real(changes_note)])
-        note = read_note(changes_note)
     if extend is not None:
         check_extension(names, extend, out, publish)
         click.echo(f"report: {extend_benchmark(out, plan, extend, publish, progress=not quiet, changes_note=note)}")
