@@ -10,6 +10,7 @@ from click.testing import CliRunner
 from mmflow_data.errors import UserError
 from mmflow_data.shards import ShardDataset
 from pipelines.bench_speed.run import main as bench_speed
+from pipelines.benchmark import extend
 from pipelines.benchmark.render import render_from_results
 from pipelines.benchmark.run import BenchmarkPlan, extend_benchmark, main, run_benchmark
 from pipelines.demo import DemoPlan, run_demo
@@ -168,7 +169,7 @@ def test_benchmark_tiny(tmp_path):
 
 
 @pytest.mark.slow
-def test_extend_adds_rows_on_the_same_pairs_and_refuses_other_data(tmp_path):
+def test_extend_adds_rows_on_the_same_pairs_and_refuses_other_data(tmp_path, monkeypatch):
     two_frame = replace(TINY_BENCHMARK, variants=("DiFF",), diff_seeds=1, sweep_steps=(1,), with_milliflow=False)
     published = tmp_path / "published"
     run_benchmark(tmp_path / "bench", two_frame, published, progress=False)
@@ -196,8 +197,20 @@ def test_extend_adds_rows_on_the_same_pairs_and_refuses_other_data(tmp_path):
     before["per_pair"]["methods"]["doppler"]["epe3d_mm"][0] += 0.01
     tampered = tmp_path / "tampered.json"
     tampered.write_text(json.dumps(before))
-    with pytest.raises(UserError, match="doppler scores epe3d_mm up to 0.01 away"):
+    with pytest.raises(UserError, match="score 1 of its 3 test pairs otherwise than published"):
         extend_benchmark(tmp_path / "more", added, tampered, progress=False)
+    # a pair or two whose points changed are left out of every row, old and new, and listed
+    monkeypatch.setattr(extend, "MAX_CHANGED_PAIRS_SHARE", 0.5)
+    report = extend_benchmark(tmp_path / "more", added, tampered, progress=False)
+    res = json.loads((tmp_path / "more" / "results.json").read_text())
+    assert res["per_pair"]["pairs"] == before["per_pair"]["pairs"][1:]
+    assert all(m["samples"] == 2 for m in res["methods"].values())
+    kept = before["per_pair"]["methods"]["DiFF"]["epe3d_mm"][1:]
+    assert res["methods"]["DiFF"]["epe3d_mm"] == pytest.approx(sum(kept) / 2, abs=1e-5)
+    first = before["per_pair"]["pairs"][0]
+    assert f"on all but 1 pairs, whose points changed since the published run: {first[0]} K = {first[1]}" in (
+        report.read_text()
+    )
     # the command line: DiFF is the published run's, and the published file is never an output
     for args, words in (
         (["--variants", "DiFF,DiFF-T causal"], "name only the variants to add"),

@@ -4,10 +4,12 @@
 A new row belongs in the published tables only when it was scored on the very same test
 pairs with the very same data. Both are checked, not assumed: the data's description
 must equal the published one, and the untrained baselines, scored again beside the new
-rows, must give the published per-pair errors (to the 5 digits results.json keeps). The
-published rows are then taken from the per-pair columns and every interval, per-subject
-ratio and paired difference is computed again over the union, so that the old and the
-new rows share their bootstrap draws.
+rows, must give the published per-pair errors (to the 5 digits results.json keeps). A
+pair on which they do not (its points changed since the published run) is left out of
+every row, old and new, and the report lists it; beyond MAX_CHANGED_PAIRS_SHARE of the
+pairs the extension is refused. The published rows are then taken from the per-pair
+columns and every interval, per-subject ratio and paired difference is computed again
+over the union, so that the old and the new rows share their bootstrap draws.
 
 Pure functions on results dicts; ``run.extend_benchmark`` does the IO.
 """
@@ -36,23 +38,50 @@ def require_same_data(published: dict, data: dict, source: str) -> None:
         )
 
 
-def require_same_pairs(published: dict, per_sample: dict[str, list[dict]], source: str) -> None:
-    """UserError naming ``source`` unless the re-scored untrained methods give the published
-    pairs and per-pair errors."""
+#: The most pairs whose re-scored baselines may differ from the published ones, as a share
+#: of the pairs: a few pairs whose points changed are left out of every row; more means
+#: that the data changed, and the whole benchmark must be run again.
+MAX_CHANGED_PAIRS_SHARE = 0.02
+
+
+def changed_pairs(published: dict, per_sample: dict[str, list[dict]], source: str) -> list[int]:
+    """Indices of the published pairs on which a re-scored untrained method (CHECK_METHODS)
+    does not give the published per-pair values; a UserError naming ``source`` when the
+    pairs themselves differ or more than MAX_CHANGED_PAIRS_SHARE of them changed."""
     pairs = [[s, int(k)] for s, k in published["per_pair"]["pairs"]]
     columns = published["per_pair"]["methods"]
+    changed = np.zeros(len(pairs), bool)
     for name in CHECK_METHODS:
         rows = per_sample[name]
         if [[r["sequence"], int(r["k"])] for r in rows] != pairs:
             raise UserError(f"{source}: its test pairs are not the ones this run scores ({name})")
         for metric, published_values in columns[name].items():
             got = np.array([r[metric] for r in rows], np.float64)
-            worst = float(np.max(np.abs(got - np.asarray(published_values, np.float64))))
-            if worst > SAME_VALUE_TOL:
-                raise UserError(
-                    f"{source}: {name} scores {metric} up to {worst:.3g} away from the published value on the "
-                    "same pairs: the data or the scoring changed since it was made; run the whole benchmark"
-                )
+            changed |= np.abs(got - np.asarray(published_values, np.float64)) > SAME_VALUE_TOL
+    if changed.sum() > MAX_CHANGED_PAIRS_SHARE * len(pairs):
+        raise UserError(
+            f"{source}: the untrained baselines score {int(changed.sum())} of its {len(pairs)} test pairs otherwise "
+            "than published: the data or the scoring changed since it was made; run the whole benchmark"
+        )
+    return [int(i) for i in np.flatnonzero(changed)]
+
+
+def without_pairs(results: dict[str, dict], drop: list[int]) -> dict[str, dict]:
+    """``results`` (name -> aggregate and per-sample rows, the same pairs in each) with the
+    pairs at ``drop`` left out of every row: the per-pair means (EPE3D, Acc3D, the EPE3D
+    distribution, the pair count) computed again over the rest; the point percentiles,
+    the ground-truth-confidence split and the times stay as measured over every pair."""
+    from diff_model.evaluation.metrics import aggregate
+
+    if not drop:
+        return results
+    gone = set(drop)
+    out = {}
+    for name, r in results.items():
+        rows = [row for i, row in enumerate(r["per_sample"]) if i not in gone]
+        fresh = aggregate(rows, device=r["aggregate"].get("device", "cpu"))
+        out[name] = {"aggregate": {**r["aggregate"], **fresh}, "per_sample": rows}
+    return out
 
 
 def merged_results(published: dict, new: dict[str, dict]) -> dict[str, dict]:

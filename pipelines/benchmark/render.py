@@ -467,10 +467,19 @@ def extension_rows(extensions: list[dict]) -> list[str]:
     errors, so every row is scored on the same pairs."""
     rows = []
     for e in extensions:
+        left = e.get("left_out_pairs") or []
         rows += [
             f"Rows of {', '.join(e['variants'])} added by `{e['command']}` in {e['seconds'] / 60:.0f} min on "
             f"{e['machine']['device']} (commit {e['machine']['git_commit']}): the same data, and the same test "
-            "pairs (the untrained baselines, scored again, gave the published per-pair errors).",
+            "pairs (the untrained baselines, scored again, gave the published per-pair errors"
+            + (
+                f" on all but {len(left)} pairs, whose points changed since the published run: "
+                + ", ".join(f"{s} K = {k}" for s, k in left)
+                + ". Those pairs are left out of every row; the point percentiles, the ground-truth-confidence "
+                "split and the times stay as each row measured them over every pair)."
+                if left
+                else ")."
+            ),
             "",
         ]
     return rows

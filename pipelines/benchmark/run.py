@@ -39,11 +39,12 @@ from mmflow_data.synth import SynthConfig, synthesize
 from mmflow_data.synth.milliflow_fixture import write_fixture
 from mmflow_data.synth.write import TEST_SCENE, VAL_SCENE, validation_splits
 from pipelines.benchmark.extend import (
+    changed_pairs,
     merged_extensions,
     merged_results,
     merged_sections,
     require_same_data,
-    require_same_pairs,
+    without_pairs,
 )
 from pipelines.benchmark.render import (
     ABLATION_ROWS,
@@ -387,8 +388,8 @@ def extend_benchmark(
     trained, configs, train_logs = train_variants(out, out / "shards", base_config(plan), runs, progress)
     click.echo("[benchmark] evaluate the new rows and the untrained baselines on the test split")
     new = evaluate_new(trained, out / "shards", progress)
-    require_same_pairs(published, {n: r["per_sample"] for n, r in new.items()}, str(published_path))
-    merged = merged_results(published, new)
+    changed = changed_pairs(published, {n: r["per_sample"] for n, r in new.items()}, str(published_path))
+    merged = without_pairs(merged_results(published, new), changed)
     curves = curve_summaries(run_curves(out, runs))
     temporal = any(c.get("method") == "diff-t" for c in configs.values())
     now = time.perf_counter() - t0
@@ -400,6 +401,7 @@ def extend_benchmark(
         "machine": machine_info(),
         "seconds": seconds,
         "variants": list(runs),
+        "left_out_pairs": [published["per_pair"]["pairs"][i] for i in changed],
     }
     res = {
         **published,
