@@ -24,8 +24,12 @@ from pipelines.report_blocks import results_from_columns
 #: The untrained methods scored again to prove that the pairs and the data are the published ones.
 CHECK_METHODS = ("zero", "doppler", "nearest")
 #: How far a re-scored per-pair value may be from the published one: results.json keeps 5
-#: decimals, so a rounded value is within 5e-6 of the exact one, twice that for two roundings.
+#: decimals (a rounded value is within 5e-6 of the exact one, twice that for two roundings),
+#: plus a share of the value for float32 arithmetic done in another order, which moved the
+#: benchmark's re-scored baselines by up to 3e-5 of themselves; a pair whose points changed
+#: moved by 1e-3 or more (measured on its 464 test pairs against the run of d52f353).
 SAME_VALUE_TOL = 1e-5
+SAME_VALUE_REL_TOL = 1e-4
 
 
 def require_same_data(published: dict, data: dict, source: str) -> None:
@@ -56,8 +60,8 @@ def changed_pairs(published: dict, per_sample: dict[str, list[dict]], source: st
         if [[r["sequence"], int(r["k"])] for r in rows] != pairs:
             raise UserError(f"{source}: its test pairs are not the ones this run scores ({name})")
         for metric, published_values in columns[name].items():
-            got = np.array([r[metric] for r in rows], np.float64)
-            changed |= np.abs(got - np.asarray(published_values, np.float64)) > SAME_VALUE_TOL
+            got, want = np.array([r[metric] for r in rows], np.float64), np.asarray(published_values, np.float64)
+            changed |= np.abs(got - want) > SAME_VALUE_TOL + SAME_VALUE_REL_TOL * np.abs(want)
     if changed.sum() > MAX_CHANGED_PAIRS_SHARE * len(pairs):
         raise UserError(
             f"{source}: the untrained baselines score {int(changed.sum())} of its {len(pairs)} test pairs otherwise "
