@@ -232,6 +232,7 @@ def check_temporal_sections(res: dict, text: str, pub) -> None:
     assert len(oracle_t) == 2 and "and DiFF-T run from that track:" in text
     oracle_table = text[text.index("and DiFF-T run from that track:") :].split("## Table III")[0]
     assert all(f"| {n} |" in oracle_table for n in oracle_t)
+    assert "| DiFF-T, causal 8 frames | the two-frame DiFF |" in text and "| its own track start |" in text
     assert "### Part labels" in text and "| DiFF-T, causal 8 frames" in text and (pub / "part_confusion.png").exists()
     seg = next(iter(res["segmentation"].values()))
     assert np.asarray(seg["confusion"]).sum() == seg["points"] and set(seg["error_split"]) >= {"neighbour", "mirror"}

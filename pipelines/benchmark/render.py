@@ -294,10 +294,13 @@ def milliflow_rows(mf: dict) -> list[str]:
 TEMPORAL_TARGETS = {"causal": 0.45, "centred": 0.38}
 
 
-def temporal_rows(honest: dict, intervals: dict | None, segmentation: dict, figure: Path | None = None) -> list[str]:
+def temporal_rows(
+    honest: dict, intervals: dict | None, segmentation: dict, figure: Path | None = None, pair_rows: list[str] = ()
+) -> list[str]:
     """The temporal section: each protocol's temporal DiFF beside its track start with
-    predicted labels, the ratios to the prior with their intervals and targets, and the
-    segmentation heads' part labels (``segmentation_rows``, with the confusion ``figure``)."""
+    predicted labels, the ratios to the prior with their intervals and targets, the
+    ``pair_rows`` (``temporal_pair_rows``), and the segmentation heads' part labels
+    (``segmentation_rows``, with the confusion ``figure``)."""
     names = [n for n in honest if n.startswith(("DiFF-T", "part track"))]
     if not names:
         return []
@@ -328,9 +331,28 @@ def temporal_rows(honest: dict, intervals: dict | None, segmentation: dict, figu
             ]
         )
     header = ["Method", "EPE3D (mm)", "÷ Doppler prior [95 % interval]", "Acc3D Strict (%)", "target ÷ prior"]
-    md += table(header, rows) + [""]
+    md += table(header, rows) + [""] + list(pair_rows)
     md += segmentation_rows(segmentation, figure)
     return md + [""]
+
+
+def temporal_pair_rows(results: dict) -> list[str]:
+    """Each temporal DiFF against the two-frame DiFF and against its own track start
+    (predicted labels), as EPE3D ratios with their paired intervals over test subjects:
+    what the window and the flow network each add."""
+    from diff_model.evaluation.intervals import paired_against
+
+    per_sample = {name: r["per_sample"] for name, r in results.items()}
+    rows = []
+    for name in (n for n in per_sample if n.startswith("DiFF-T") and "oracle" not in n):
+        track = "part track with predicted labels (no flow network), " + name[len("DiFF-T, ") :]
+        for other, words in (("DiFF", "the two-frame DiFF"), (track, "its own track start")):
+            if other in per_sample:
+                r = paired_against(per_sample, name, other, ratio=True)
+                rows.append([name, words, f"{r['value']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]"])
+    if not rows:
+        return []
+    return table(["Model", "against", "EPE3D ratio [paired 95 % interval]"], rows) + [""]
 
 
 def two_frame_verdict(honest: dict) -> str:
@@ -390,7 +412,7 @@ def write_benchmark_report(
         *tail_rows(honest),
         "",
         *_per_subject_section(res, honest),
-        *temporal_rows(honest, intervals, res.get("segmentation") or {}, figures["seg"]),
+        *temporal_rows(honest, intervals, res.get("segmentation") or {}, figures["seg"], temporal_pair_rows(results)),
         *(window_rows(res["track_windows"]) if res.get("track_windows") else []),
         oracle_sentence(aggregates),
         "",
