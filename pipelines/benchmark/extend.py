@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from diff_model.evaluation.metrics import aggregate
 from mmflow_data.errors import UserError
 from pipelines.report_blocks import results_from_columns
 
@@ -75,8 +76,6 @@ def without_pairs(results: dict[str, dict], drop: list[int]) -> dict[str, dict]:
     pairs at ``drop`` left out of every row: the per-pair means (EPE3D, Acc3D, the EPE3D
     distribution, the pair count) computed again over the rest; the point percentiles,
     the ground-truth-confidence split and the times stay as measured over every pair."""
-    from diff_model.evaluation.metrics import aggregate
-
     if not drop:
         return results
     gone = set(drop)
