@@ -10,6 +10,7 @@ from pathlib import Path
 import click
 
 from diff_model.config import from_dict
+from diff_model.evaluation.intervals import paired_against
 from diff_model.evaluation.metrics import confidence_table, table_ii
 from mmflow_data.files import atomic_write
 from mmflow_data.markdown import table
@@ -340,8 +341,6 @@ def temporal_pair_rows(results: dict) -> list[str]:
     """Each temporal DiFF against the two-frame DiFF and against its own track start
     (predicted labels), as EPE3D ratios with their paired intervals over test subjects:
     what the window and the flow network each add."""
-    from diff_model.evaluation.intervals import paired_against
-
     per_sample = {name: r["per_sample"] for name, r in results.items()}
     rows = []
     for name in (n for n in per_sample if n.startswith("DiFF-T") and "oracle" not in n):
