@@ -161,11 +161,7 @@ def one_run(
         "curve": [e["val_epe3d_mm"] for e in log],
         "samples_seen": [e["samples_seen"] for e in log],
     }
-    entry.update(run_summary(last))
-    entry["output_scale"] = output_scale(run, shards, "val")["value"]  # averaged over seeds by the report
-    entry.update(train_fit(run, shards))
-    entry.update(segmentation_fit(run, shards))
-    return entry
+    return {**entry, **run_summary(last), **checkpoint_fits(run, shards)}
 
 
 def reevaluated_run(out: Path, setting: tuple[str, str, dict], dataset: str, seed: int, data: StudyData) -> dict:
@@ -203,11 +199,19 @@ def reevaluated_run(out: Path, setting: tuple[str, str, dict], dataset: str, see
         "samples_seen": [log[-1]["samples_seen"]],
         "trained_by": run.name,
     }
-    entry.update(run_summary(last))
-    entry["output_scale"] = output_scale(run, shards, "val", steps=cfg.steps)["value"]
-    entry.update(train_fit(run, shards, steps=cfg.steps))
-    entry.update(segmentation_fit(run, shards))
-    return entry
+    return {**entry, **run_summary(last), **checkpoint_fits(run, shards, cfg.steps)}
+
+
+def checkpoint_fits(run: Path, shards: Path, steps: int | None = None) -> dict:
+    """What the study scores of a run's last checkpoint besides its validation numbers,
+    sampled with ``steps`` Euler steps (None: the config's): its output scale on the
+    validation pairs (averaged over seeds by the report), its fit of training pairs
+    (``train_fit``) and its part labels (``segmentation_fit``)."""
+    return {
+        "output_scale": output_scale(run, shards, "val", steps=steps)["value"],
+        **train_fit(run, shards, steps=steps),
+        **segmentation_fit(run, shards),
+    }
 
 
 def run_summary(last: dict) -> dict:

@@ -99,16 +99,12 @@ def label_error_split(confusion: np.ndarray, names: list[str]) -> dict:
     from diff_model.data.pairs import mirror_permutation
 
     c = np.asarray(confusion, np.int64)
-    index = {n: i for i, n in enumerate(PART_NAMES)}
-    parent = {
-        a: names.index(PART_NAMES[PART_PARENT[index[a]]])
-        for a in names
-        if a in index and PART_PARENT[index[a]] >= 0 and PART_NAMES[PART_PARENT[index[a]]] in names
-    }
     neighbour = np.zeros_like(c, bool)
-    for a, b in parent.items():
-        i = names.index(a)
-        neighbour[i, b] = neighbour[b, i] = True
+    for i, name in enumerate(names):
+        parent = PART_PARENT[PART_NAMES.index(name)] if name in PART_NAMES else -1
+        if parent >= 0 and PART_NAMES[parent] in names:
+            j = names.index(PART_NAMES[parent])
+            neighbour[i, j] = neighbour[j, i] = True
     mirror = np.zeros_like(c, bool)
     perm = mirror_permutation(names)
     mirror[np.arange(len(names)), perm] = perm != np.arange(len(names))

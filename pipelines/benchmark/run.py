@@ -255,8 +255,7 @@ def main(out, variants, full, publish, changes_note, extend, no_milliflow, rende
     """Run the benchmark and write OUT/report.md."""
     note = ""
     if changes_note is not None:
-        for output in [Path(out)] + ([Path(publish)] if publish else []):
-            refuse_overlap(real(output), [real(changes_note)])
+        refuse_outputs_over(changes_note, out, publish)
         note = read_note(changes_note)
     if render_only:  # a note given now replaces the one results.json holds
         res = read_published(Path(out) / "results.json")
@@ -285,8 +284,13 @@ def check_extension(names: tuple[str, ...], published: Path, out: Path, publish:
             "--extend adds rows to a published benchmark, whose DiFF stays: name only the variants to add, "
             "e.g. --variants 'DiFF-T causal,DiFF-T centred'"
         )
+    refuse_outputs_over(published, out, publish)
+
+
+def refuse_outputs_over(given: Path, out: Path, publish: Path | None) -> None:
+    """OutputError unless neither ``out`` nor ``publish`` is, holds or lies inside the input ``given``."""
     for output in [Path(out)] + ([Path(publish)] if publish else []):
-        refuse_overlap(real(output), [real(published)])
+        refuse_overlap(real(output), [real(given)])
 
 
 def read_note(path: Path) -> str:
@@ -382,7 +386,7 @@ def extend_benchmark(
     out, t0 = Path(out), time.perf_counter()
     published = read_published(published_path)
     out.mkdir(parents=True, exist_ok=True)
-    data = make_benchmark_data(out, plan, progress)
+    data = make_benchmark_data(out, plan, progress, fidelity=False)
     require_same_data(published, data, str(published_path))
     runs = {name: VARIANTS[name] for name in plan.variants}
     trained, configs, train_logs = train_variants(out, out / "shards", base_config(plan), runs, progress)
@@ -442,14 +446,14 @@ def evaluate_new(trained: dict, shards: Path, progress: bool) -> dict:
     return evaluate(method_predictors(trained), shards, "test", progress=progress, gt_confidence=True)
 
 
-def make_benchmark_data(out: Path, plan: BenchmarkPlan, progress: bool) -> dict:
-    """The synthetic root (made once), its shards and the annotation's own error against
-    the synthetic truth; what results.json says of them."""
+def make_benchmark_data(out: Path, plan: BenchmarkPlan, progress: bool, fidelity: bool = True) -> dict:
+    """The synthetic root (made once), its shards and, with ``fidelity``, the annotation's
+    own error against the synthetic truth (300 pairs; an extension, which keeps the
+    published one, skips it); what results.json says of them."""
     raw, shards, scfg = out / "raw", out / "shards", plan.synth_config()
     synth = synthesise_once(out, raw, shards, scfg, progress)
     click.echo("[benchmark] prepare shards")
     prep = prepare(raw, shards, PrepareConfig(split=str(write_split(out, scfg))), progress=progress)
-    click.echo("[benchmark] ground-truth fidelity against the synthetic truth")
     dataset = {
         "train_subjects": plan.train_subjects,
         "test_subjects": plan.test_subjects,
@@ -458,6 +462,9 @@ def make_benchmark_data(out: Path, plan: BenchmarkPlan, progress: bool) -> dict:
         "seed": plan.seed,
         "samples": prep["splits"],
     }
+    if not fidelity:
+        return {"dataset": dataset, "synth": synth}
+    click.echo("[benchmark] ground-truth fidelity against the synthetic truth")
     return {
         "dataset": dataset,
         "synth": synth,
