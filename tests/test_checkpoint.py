@@ -12,7 +12,8 @@ from click.testing import CliRunner
 
 from diff_model.cli import main as dm
 from diff_model.config import CONFIGS, RunOptions
-from diff_model.training.loop import train
+from diff_model.training.checkpoint import TrainingError
+from diff_model.training.loop import train, train_unless_finished
 from mmflow_data.prepare import PrepareConfig, prepare
 from tests.conftest import one_line_error
 
@@ -88,6 +89,16 @@ def test_train_epochs_zero_and_a_finished_resume(shard_dir, run_dir, tmp_path):
         dm, ["train", "--shards", str(shard_dir), "--config", str(cfg), "--out", str(run), "--resume"]
     )
     assert r.exit_code == 0 and "already trained to epoch 1 of 1" in r.output and "nan" not in r.output
+
+
+def test_a_finished_run_of_another_config_is_not_taken_as_finished(shard_dir, run_dir):
+    # the benchmark, the study and the recipe reuse a finished run folder: one of another
+    # config would be reported under the new config's name
+    cfg = replace(CONFIGS["tiny"], epochs=1, max_train_samples=4)
+    assert train_unless_finished(shard_dir, cfg, run_dir) is None
+    with pytest.raises(TrainingError, match=r"checkpoint.pt: holds a run of another config: sigma \(0.01"):
+        train_unless_finished(shard_dir, replace(cfg, sigma=0.003), run_dir)
+    assert train_unless_finished(shard_dir, replace(cfg, val_max_samples=2), run_dir) is None  # resumable field
 
 
 def _first_moment(state):

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from diff_model.config import AMP_CHOICES, RunOptions, TrainConfig
+from diff_model.config import AMP_CHOICES, RunOptions, TrainConfig, from_dict
 from diff_model.data.batch import collate_pairs
 from diff_model.data.pairs import (
     IN_MEMORY_LIMIT_BYTES,
@@ -43,6 +43,7 @@ from diff_model.training.checkpoint import (
     TrainState,
     load_checkpoint,
     restore,
+    resume_conflict,
     save_checkpoint,
     train_data_id,
 )
@@ -409,12 +410,19 @@ def _flat_now(run: RunFolder, cfg: TrainConfig, epoch: int, dist: Distributed) -
 
 def is_finished(run_dir: Path, cfg: TrainConfig) -> bool:
     """Whether ``run_dir`` holds a checkpoint trained for at least ``cfg.epochs``, or
-    stopped where its validation curve flattened (``cfg.stop_when_flat``)."""
+    stopped where its validation curve flattened (``cfg.stop_when_flat``). A checkpoint
+    of another config (beyond ``RESUMABLE_FIELDS``) is a TrainingError naming the field:
+    taking it as finished would report its model under ``cfg``'s name."""
     ck = Path(run_dir) / CHECKPOINT
     if not ck.exists():
         return False
-    epoch = load_checkpoint(ck)["epoch"]
-    return epoch >= cfg.epochs or curve_flattened(run_dir, cfg, epoch)
+    saved = load_checkpoint(ck)
+    conflict = resume_conflict(from_dict(saved["config"]), cfg)
+    if conflict:
+        raise TrainingError(
+            f"{ck}: holds a run of another config: {conflict}; train into another folder, or remove this one"
+        )
+    return saved["epoch"] >= cfg.epochs or curve_flattened(run_dir, cfg, saved["epoch"])
 
 
 def train_unless_finished(
