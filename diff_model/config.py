@@ -138,6 +138,9 @@ class ModelConfig:
         0.0  # lambda: S_0 += lambda * tangential velocity of the point's part track
     )
     multi_frame_cost: bool = False  # a cost volume against every frame of the window, not only K + 1
+    # the noise-free track start, embedded and added to the condition c: the network then knows the track apart
+    # from the start noise (sigma) that it is trained to remove, which hides a track of a few mm of error
+    track_condition: bool = False
 
 
 @dataclass(frozen=True)
@@ -491,6 +494,7 @@ def _check_temporal(cfg: TrainConfig) -> None:
             ("model.track_gain", m.track_gain, 0.0),
             ("seg_weight", cfg.seg_weight, 0.0),
             ("model.multi_frame_cost", m.multi_frame_cost, False),
+            ("model.track_condition", m.track_condition, False),
         ):
             if (tuple(value) if isinstance(default, tuple) else value) != default:
                 raise ConfigError(
@@ -503,6 +507,7 @@ def _check_temporal(cfg: TrainConfig) -> None:
         ("seg_weight", cfg.seg_weight),
         ("model.seg_hidden", m.seg_hidden),
         ("model.seg_window", m.seg_window),
+        ("model.track_condition", m.track_condition),
     ):
         if value > 0 and m.parts == 0:
             raise ConfigError(f"config field {name} = {value!r}: needs the segmentation head (model.parts > 0)")

@@ -100,9 +100,15 @@ def start_state(spec: StartSpec, prior_doppler, prior_radial, generator=None, no
     else:
         base = prior_doppler if spec.prior == "doppler" else prior_radial
     s0 = spec.alpha * base
-    if noise and spec.sigma > 0:
-        s0 = s0 + spec.sigma * torch.randn(ref.shape, generator=generator, device=ref.device)
-    return s0
+    return s0 + start_noise(spec, s0, generator) if noise else s0
+
+
+def start_noise(spec: StartSpec, like: torch.Tensor, generator=None) -> torch.Tensor | float:
+    """eps ~ N(0, sigma^2 I) shaped as ``like`` (B, N, 3), the start state's noise (0
+    without it, and for the 'gaussian' prior, which is noise already)."""
+    if spec.prior == "gaussian" or spec.sigma <= 0:
+        return 0.0
+    return spec.sigma * torch.randn(like.shape, generator=generator, device=like.device)
 
 
 class TrainingPass(NamedTuple):

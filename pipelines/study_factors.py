@@ -38,7 +38,14 @@ FACTORS: dict[str, list[tuple[str, dict, str]]] = {
 TWO_FRAME_OVERRIDES = {
     "method": "diff",
     "seg_weight": 0.0,
-    "model": {"window_offsets": [1], "parts": 0, "seg_hidden": 0, "track_gain": 0.0, "multi_frame_cost": False},
+    "model": {
+        "window_offsets": [1],
+        "parts": 0,
+        "seg_hidden": 0,
+        "track_gain": 0.0,
+        "multi_frame_cost": False,
+        "track_condition": False,
+    },
 }
 
 #: The temporal study (a temporal base config, e.g. ``--config cpu-t-centred``): each
@@ -71,6 +78,9 @@ TEMPORAL_FACTORS: dict[str, list[tuple[str, dict, str]]] = {
     "multi-frame cost volume": [("multi-frame cost volume on", {"model": {"multi_frame_cost": True}}, "base")],
     # the start state's noise: the paper's 0.01 m suits the Doppler start, whose tangential share is unknown
     # (about 7 mm of error); the track start errs by about 3 mm, which a 10 mm noise hides from the network
+    # the network told the noise-free track start apart from the noisy state it integrates (#39: the centred
+    # network added nothing to its track start on the benchmark, 1.04x)
+    "track condition": [("track start in the condition", {"model": {"track_condition": True}}, "base")],
     "start noise": [(f"start noise sigma {s:g} m (the default 0.01)", {"sigma": s}, "base") for s in (0.003, 0.001)],
 }
 

@@ -482,3 +482,39 @@ def test_the_oracle_label_track_is_the_hand_built_track_on_the_annotation(shard_
     unlabelled = dict(ds[0], window=window)
     with pytest.raises(UserError, match="no part labels for the oracle track"):
         oracle.predict(unlabelled)
+
+
+def test_the_track_condition_is_the_noise_free_track_and_trains(shard_dir, monkeypatch):
+    """With ``track_condition`` the network is told the track start apart from the noisy
+    state it integrates: the condition gets the noise-free track, the path starts from the
+    track plus the start noise, and the embedding learns; at test time both are the track."""
+    from diff_model.model import temporal
+
+    cfg = from_dict({"name": "tiny-t-centred", "model": {"track_condition": True}, "sigma": 0.01})
+    torch.manual_seed(0)
+    model = TemporalDiFF(cfg.model)
+    seen = {}
+    condition, path = model.condition_window, temporal.sample_path
+
+    def spy(enc, flow, ctx, track=None):
+        seen.setdefault("tracks", []).append(track)
+        return condition(enc, flow, ctx, track)
+
+    monkeypatch.setattr(model, "condition_window", spy)
+    monkeypatch.setattr(temporal, "sample_path", lambda s0, *a: seen.update(s0=s0) or path(s0, *a))
+    pairs = FixedSizePairs(
+        open_split(shard_dir, "train"), 32, seed=1, window_offsets=cfg.model.window_offsets, labels=True
+    )
+    batch = collate_pairs([pairs[i] for i in range(4)])
+    torch.nn.init.normal_(model.decoder.head.weight, std=0.1)  # zero at init: nothing upstream would learn yet
+    training_loss(model, batch, cfg, torch.Generator().manual_seed(0)).backward()
+    noise = (seen["s0"] - seen["tracks"][0]).flatten()
+    assert abs(noise.std().item() - cfg.sigma) < 0.2 * cfg.sigma and abs(noise.mean().item()) < 0.2 * cfg.sigma
+    assert model.track_embedding[0].weight.grad.abs().sum() > 0
+    ds = open_split(shard_dir, "test", window_offsets=cfg.model.window_offsets)
+    start = TemporalPredictor(model, cfg, steps=0).predict(ds[0])
+    flow = TemporalPredictor(model, cfg).predict(ds[0])
+    assert np.isfinite(flow).all() and not np.allclose(flow, start)
+    assert np.allclose(seen["tracks"][-1][0].numpy(), start, atol=1e-6)  # at test time: the start itself
+    with pytest.raises(ConfigError, match="model.track_condition = True: only method 'diff-t'"):
+        from_dict({"name": "tiny", "model": {"track_condition": True}})

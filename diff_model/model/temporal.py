@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from diff_model.config import ModelConfig, TrainConfig
 from diff_model.data.batch import PairBatch
 from diff_model.data.pairs import context_offsets
-from diff_model.flow_matching import StartSpec, TrainingPass, sample_path, start_state
+from diff_model.flow_matching import StartSpec, TrainingPass, sample_path, start_noise, start_state
 from diff_model.model.neighbors import gather, knn
 from diff_model.model.network import CostVolume, Decoder, DiFF, Encoded, model_features
 from diff_model.model.track import part_velocities, ragged_part_velocities, track_start
@@ -93,9 +93,13 @@ class TemporalDiFF(DiFF):
         self.context = context_offsets(cfg.window_offsets)
         self.cost_offsets = self.context if cfg.multi_frame_cost else ()
         self.context_costs = nn.ModuleList(CostVolume(cfg) for _ in self.cost_offsets)
+        c_dim = cfg.cost_width * (1 + len(self.cost_offsets)) + cfg.width
         if self.cost_offsets:
-            self.decoder = Decoder(cfg, cfg.cost_width * (1 + len(self.cost_offsets)) + cfg.width)
+            self.decoder = Decoder(cfg, c_dim)
         self.segment = segmentation_head(cfg) if cfg.parts else None
+        self.track_embedding = (
+            nn.Sequential(nn.Linear(3, c_dim), nn.SiLU(), nn.Linear(c_dim, c_dim)) if cfg.track_condition else None
+        )
 
     def shares_run_frames(self) -> bool:
         """Only under 'frame' centring, where it is exact: under 'source' every pair's two
@@ -150,17 +154,23 @@ class TemporalDiFF(DiFF):
             enc[~todo] = known[1].detach()[match[~todo].float().argmax(1)]
         return list(enc[inverse].view(B, W, N, -1).unbind(1))
 
-    def condition_window(self, enc: Encoded, flow: torch.Tensor, ctx: Context | None) -> torch.Tensor:
+    def condition_window(
+        self, enc: Encoded, flow: torch.Tensor, ctx: Context | None, track: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """c = [pair's cost volume, one per ``cost_offsets`` frame (zero where invalid),
         source features] (B, N, c_dim); the cost volume of frame K + o warps the source
-        by o x flow."""
+        by o x flow. With ``track_condition``, plus the embedding of ``track`` (B, N, 3) m
+        per frame, the noise-free track start, in units of ``flow_scale_m``."""
         parts = [self.cost(enc.xyz1, enc.f1, enc.xyz2, enc.f2, flow)]
         for o, cost in zip(self.cost_offsets, self.context_costs):
             w = self.context.index(o)
             valid = ctx.valid[:, w].to(flow.dtype)[:, None, None]
             parts.append(cost(enc.xyz1, enc.f1, ctx.xyz[w], ctx.features[w], o * flow) * valid)
         parts.append(enc.f1)
-        return torch.cat(parts, dim=-1)
+        c = torch.cat(parts, dim=-1)
+        if self.track_embedding is None:
+            return c
+        return c + self.track_embedding(track / self.cfg.flow_scale_m)
 
     def frame_logits(self, xyz: list[torch.Tensor], features: list[torch.Tensor], valid: torch.Tensor):
         """Part logits (B, N_j, parts) of every frame j of a window (xyz[j], features[j],
@@ -204,12 +214,15 @@ class TemporalDiFF(DiFF):
         segmentation logits of frames K and K + 1 with their labels, where there is a head."""
         enc = self.encode_pair(batch)
         ctx = self.training_context(batch, enc) if self.context else None
-        radial = start_state(StartSpec.of(cfg), batch.prior_doppler, batch.prior_radial, generator, xyz=batch.pc1)
+        spec, apart = StartSpec.of(cfg), self.track_embedding is not None  # apart: the noise after the track
+        radial = start_state(spec, batch.prior_doppler, batch.prior_radial, generator, not apart, batch.pc1)
         logits = self.frame_logits(*self.window_frames(enc, ctx)) if self.segment is not None else None
         weights = [F.softmax(lg, dim=-1).detach() for lg in logits] if logits is not None else None
-        s0 = self.track(enc, ctx, radial, weights)
+        s0 = track = self.track(enc, ctx, radial, weights)
+        if apart:
+            s0 = track + start_noise(spec, track, generator)
         path = sample_path(s0, batch.flow, generator)
-        c = self.condition_window(enc, path.s_t if self.cfg.conditioning == "dynamic" else s0, ctx)
+        c = self.condition_window(enc, path.s_t if self.cfg.conditioning == "dynamic" else s0, ctx, track)
         out = TrainingPass(self.velocity(c, path.s_t, path.t), path.target)
         if logits is not None and batch.has_labels:
             out = out._replace(

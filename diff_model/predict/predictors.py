@@ -212,7 +212,7 @@ class TemporalPredictor:
         s0 = self.model.track(enc, ctx, radial, self._oracle_weights(sample) if self.oracle_labels else None)
         if self.steps == 0:
             return s0[0].double().cpu().numpy()
-        flow = sample_flow(self.model, b, s0, self.steps, c0=self.model.condition_window(enc, s0, ctx))
+        flow = sample_flow(self.model, b, s0, self.steps, c0=self.model.condition_window(enc, s0, ctx, track=s0))
         return flow[0].double().cpu().numpy()
 
     def _oracle_weights(self, sample: dict) -> list[torch.Tensor]:
