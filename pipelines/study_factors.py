@@ -81,7 +81,9 @@ TEMPORAL_FACTORS: dict[str, list[tuple[str, dict, str]]] = {
     # the network told the noise-free track start apart from the noisy state it integrates (#39: the centred
     # network added nothing to its track start on the benchmark, 1.04x)
     "track condition": [("track start in the condition", {"model": {"track_condition": True}}, "base")],
-    "start noise": [(f"start noise sigma {s:g} m (the default 0.01)", {"sigma": s}, "base") for s in (0.02, 0.003, 0.001)],
+    "start noise": [
+        (f"start noise sigma {s:g} m (the default 0.01)", {"sigma": s}, "base") for s in (0.02, 0.003, 0.001)
+    ],
 }
 
 
