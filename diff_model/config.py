@@ -231,6 +231,12 @@ class RunOptions:
 #: 0.55, 0.49, 0.46, 0.44 (10 where the longer windows' gain stops paying for their frames).
 CAUSAL_WINDOW = (-6, -5, -4, -3, -2, -1, 1)
 CENTRED_WINDOW = (-4, -3, -2, -1, 1, 2, 3, 4, 5)
+#: The longest centred window of that curve, 16 frames (K-7 .. K+8, 7 frames of latency),
+#: for offline annotation that can wait: its track was 0.44x against 0.49x for 10 frames,
+#: and the centred DiFF-T scores about as its own track start (the '-16' configs).
+LONG_CENTRED_WINDOW = (-7, -6, -5, -4, -3, -2, -1, 1, 2, 3, 4, 5, 6, 7, 8)
+#: The temporal configs' windows by their name's suffix ('cpu-t-causal', ...).
+TEMPORAL_WINDOWS = {"causal": CAUSAL_WINDOW, "centred": CENTRED_WINDOW, "centred-16": LONG_CENTRED_WINDOW}
 #: Parts of this project's annotation (``mmflow_data.skeleton.PART_NAMES``): the classes
 #: of the temporal model's segmentation head.
 ANNOTATION_PARTS = 20
@@ -311,7 +317,7 @@ CONFIGS.update(
     {
         f"{base}-t-{kind}": temporal_config(CONFIGS[base], f"{base}-t-{kind}", window)
         for base in ("cpu", "paper", "tiny")
-        for kind, window in (("causal", CAUSAL_WINDOW), ("centred", CENTRED_WINDOW))
+        for kind, window in TEMPORAL_WINDOWS.items()
     }
 )
 

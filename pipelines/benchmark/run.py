@@ -20,7 +20,15 @@ from pathlib import Path
 
 import click
 
-from diff_model.config import CAUSAL_WINDOW, CENTRED_WINDOW, RunOptions, from_dict, load_config, temporal_fields
+from diff_model.config import (
+    CAUSAL_WINDOW,
+    CENTRED_WINDOW,
+    LONG_CENTRED_WINDOW,
+    RunOptions,
+    from_dict,
+    load_config,
+    temporal_fields,
+)
 from diff_model.evaluation.intervals import (
     curve_intervals,
     method_intervals,
@@ -71,6 +79,7 @@ VARIANTS = {
     # temporal DiFF (diff_model.model.temporal) over the causal and the centred window
     "DiFF-T causal": (temporal_fields(CAUSAL_WINDOW), "doppler"),
     "DiFF-T centred": (temporal_fields(CENTRED_WINDOW), "doppler"),
+    "DiFF-T centred 16 frames": (temporal_fields(LONG_CENTRED_WINDOW), "doppler"),
 }
 
 
