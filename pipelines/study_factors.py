@@ -76,11 +76,11 @@ TEMPORAL_FACTORS: dict[str, list[tuple[str, dict, str]]] = {
     "ODE steps": [(f"{n} ODE step{'s' * (n > 1)} (the default's weights)", {"steps": n}, "base") for n in (1, 2, 4)],
     "two frames": [("the paper's two-frame DiFF, same data", TWO_FRAME_OVERRIDES, "base")],
     "multi-frame cost volume": [("multi-frame cost volume on", {"model": {"multi_frame_cost": True}}, "base")],
-    # the start state's noise: the paper's 0.01 m suits the Doppler start, whose tangential share is unknown
-    # (about 7 mm of error); the track start errs by about 3 mm, which a 10 mm noise hides from the network
     # the network told the noise-free track start apart from the noisy state it integrates (#39: the centred
-    # network added nothing to its track start on the benchmark, 1.04x)
+    # network added nothing to its track start on the benchmark, 1.04x); +0.16 mm, one seed: off
     "track condition": [("track start in the condition", {"model": {"track_condition": True}}, "base")],
+    # the start state's noise (the paper's 0.01 m): 0.02, 0.003 and 0.001 m cost 0.23, 0.50 and 0.91 mm (one
+    # seed each, pipelines/results/temporal_study_start): DiFF-T keeps 0.01, whatever its better start
     "start noise": [
         (f"start noise sigma {s:g} m (the default 0.01)", {"sigma": s}, "base") for s in (0.02, 0.003, 0.001)
     ],

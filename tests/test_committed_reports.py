@@ -16,6 +16,7 @@ COMMITTED = {
     "temporal/study_cpu-t-centred.json": "temporal/study_cpu-t-centred.md",
     "temporal_study/study_cpu-t-centred.json": "temporal_study/study_cpu-t-centred.md",
     "temporal_study_wide_head/study_cpu-t-centred.json": "temporal_study_wide_head/study_cpu-t-centred.md",
+    "temporal_study_start/study_cpu-t-centred.json": "temporal_study_start/study_cpu-t-centred.md",
     "study.json": "study.md",
 }
 
