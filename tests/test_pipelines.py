@@ -211,6 +211,13 @@ def test_extend_adds_rows_on_the_same_pairs_and_refuses_other_data(tmp_path, mon
     assert f"on all but 1 pairs, whose points changed since the published run: {first[0]} K = {first[1]}" in (
         report.read_text()
     )
+    # extended again, the pair the first extension left out stays out: the rows are on the same 2 pairs
+    once = tmp_path / "once.json"
+    once.write_text(json.dumps(res))
+    extend_benchmark(tmp_path / "more", added, once, progress=False)
+    res = json.loads((tmp_path / "more" / "results.json").read_text())
+    assert res["per_pair"]["pairs"] == before["per_pair"]["pairs"][1:] and res["extensions"][-1]["left_out_pairs"] == []
+    assert res["methods"]["DiFF"]["epe3d_mm"] == pytest.approx(sum(kept) / 2, abs=1e-5)
     # the command line: DiFF is the published run's, and the published file is never an output
     for args, words in (
         (["--variants", "DiFF,DiFF-T causal"], "name only the variants to add"),

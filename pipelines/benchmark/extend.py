@@ -71,6 +71,15 @@ def changed_pairs(published: dict, per_sample: dict[str, list[dict]], source: st
     return [int(i) for i in np.flatnonzero(changed)]
 
 
+def earlier_left_out(published: dict, per_sample: dict[str, list[dict]]) -> list[int]:
+    """Indices, in the rows scored now (``per_sample``: name -> rows, the same pairs in
+    each), of the pairs that an earlier extension of ``published`` left out of every row:
+    they are not in its per-pair columns, so they are left out of the new rows too."""
+    gone = {(s, int(k)) for e in published.get("extensions", []) for s, k in e.get("left_out_pairs") or []}
+    rows = next(iter(per_sample.values()), [])
+    return [i for i, r in enumerate(rows) if (r["sequence"], int(r["k"])) in gone]
+
+
 def without_pairs(results: dict[str, dict], drop: list[int]) -> dict[str, dict]:
     """``results`` (name -> aggregate and per-sample rows, the same pairs in each) with the
     pairs at ``drop`` left out of every row: the per-pair means (EPE3D, Acc3D, the EPE3D

@@ -48,6 +48,7 @@ from mmflow_data.synth.milliflow_fixture import write_fixture
 from mmflow_data.synth.write import TEST_SCENE, VAL_SCENE, validation_splits
 from pipelines.benchmark.extend import (
     changed_pairs,
+    earlier_left_out,
     merged_extensions,
     merged_results,
     merged_sections,
@@ -401,6 +402,7 @@ def extend_benchmark(
     trained, configs, train_logs = train_variants(out, out / "shards", base_config(plan), runs, progress)
     click.echo("[benchmark] evaluate the new rows and the untrained baselines on the test split")
     new = evaluate_new(trained, out / "shards", progress)
+    new = without_pairs(new, earlier_left_out(published, {n: r["per_sample"] for n, r in new.items()}))
     changed = changed_pairs(published, {n: r["per_sample"] for n, r in new.items()}, str(published_path))
     merged = without_pairs(merged_results(published, new), changed)
     curves = curve_summaries(run_curves(out, runs))
