@@ -46,6 +46,8 @@ ORACLE_PRIORS = {
 }
 #: The name tag of a result whose part track runs on the annotation's part labels (an oracle).
 ORACLE_LABELS = "[oracle: ground-truth part labels]"
+#: What a method's name adds when its sampler stops before t = 1 (``ode_end_time``).
+ODE_END_WORDS = ", ODE to t = "
 #: What the encoder sees of position: xyz centred on PC1's mean (translation-free, the
 #: line of sight lost), absolute radar-frame xyz, or centred xyz plus the unit line of
 #: sight r_hat (which part of S_t is radial).
@@ -168,6 +170,9 @@ class TrainConfig:
     sigma: Annotated[float, Range(0.0, 10.0)] = 0.01  # m per frame
     gaussian_std_m: Annotated[float, Range(0.0, 10.0, low_open=True)] = 1.0  # the 'gaussian' prior's spread
     steps: Annotated[int, Range(1, MAX_STEPS)] = 10  # Euler steps of the sampler
+    # where the sampler stops on the path (1: the paper's S_1); below 1 a share 1 - tau of the start is kept
+    # (``flow_matching.euler``). Evaluation only, like ``steps``
+    ode_end_time: Annotated[float, Range(0.0, 1.0, low_open=True)] = 1.0
     seed: Annotated[int, Range(0, 2**32 - 1)] = 0
     num_workers: Annotated[int, Range(0)] = 0  # data loader processes
     max_train_samples: Annotated[int | None, Range(1)] = None

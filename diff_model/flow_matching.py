@@ -152,10 +152,14 @@ def masked_velocity_mse(v: torch.Tensor, target: torch.Tensor, valid: torch.Tens
     return (err * mask).sum() / mask.sum().clamp(min=1.0) / 3.0
 
 
-def euler(velocity: Velocity, s0: torch.Tensor, steps: int, unit: float = 1.0) -> torch.Tensor:
-    """S_1 from S_0 (B, N, 3) by ``steps`` Euler steps of any velocity field given in
-    units of ``unit``: S <- S + unit * v(S, i / steps) / steps for i = 0 .. steps - 1."""
-    s = s0
+def euler(velocity: Velocity, s0: torch.Tensor, steps: int, unit: float = 1.0, end_time: float = 1.0) -> torch.Tensor:
+    """S at ``end_time`` (S_1 by default) from S_0 (B, N, 3) by ``steps`` Euler steps of
+    any velocity field given in units of ``unit``: with h = end_time / steps,
+    S <- S + unit * h * v(S, i h) for i = 0 .. steps - 1. On the rectified path
+    S_tau = (1 - tau) S_0 + tau S_gt, so an end time tau < 1 keeps a share 1 - tau of
+    the start: a start better than the field's own end (the centred part track) is
+    shrunk toward less."""
+    s, h = s0, end_time / steps
     for i in range(steps):
-        s = s + velocity(s, i / steps) * (unit / steps)
+        s = s + velocity(s, i * h) * (unit * h)
     return s

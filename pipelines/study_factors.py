@@ -89,7 +89,7 @@ TEMPORAL_FACTORS: dict[str, list[tuple[str, dict, str]]] = {
 
 #: Config fields that change evaluation only: a setting that overrides nothing else trains no
 #: model of its own; it scores the default run of its seed again (``study.reevaluated_run``).
-EVAL_ONLY_FIELDS = frozenset({"steps"})
+EVAL_ONLY_FIELDS = frozenset({"steps", "ode_end_time"})
 
 
 def is_temporal(config: str) -> bool:

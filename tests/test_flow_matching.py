@@ -39,6 +39,9 @@ def test_euler_takes_any_velocity_field():
     assert torch.allclose(euler(lambda s, t: torch.ones_like(s), s0, 5), torch.ones(1, 4, 3))
     assert torch.allclose(euler(lambda s, t: torch.full_like(s, t), s0, 4), torch.full((1, 4, 3), 3 / 8))
     assert torch.allclose(euler(lambda s, t: torch.ones_like(s), s0, 3, unit=0.01), torch.full((1, 4, 3), 0.01))
+    # stopped at t = 0.5: half the constant field's way, and dS/dt = t sampled at 0, 0.125, 0.25, 0.375
+    assert torch.allclose(euler(lambda s, t: torch.ones_like(s), s0, 5, end_time=0.5), torch.full((1, 4, 3), 0.5))
+    assert torch.allclose(euler(lambda s, t: torch.full_like(s, t), s0, 4, end_time=0.5), torch.full((1, 4, 3), 3 / 32))
     assert isinstance(rectified_path(s0, s0 + 1, torch.zeros(1)), PathSample)
 
 

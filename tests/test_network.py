@@ -117,8 +117,13 @@ def test_sample_flow_equals_the_plain_euler_loop():
         for i in range(steps):
             s = s + net.velocity(c0, s, torch.full((2,), i / steps)) / steps
         fast = sample_flow(net, PairBatch(p1, p2, f, f), s0, steps)
+        half, h = s0, 0.5 / steps  # stopped at t = 0.5: the same loop on the first half of the path
+        for i in range(steps):
+            half = half + net.velocity(c0, half, torch.full((2,), i * h)) * h
+        stopped = sample_flow(net, PairBatch(p1, p2, f, f), s0, steps, end_time=0.5)
     assert (s - s0).abs().max() > 1e-3  # the field is not trivially zero
     assert torch.allclose(fast, s, atol=1e-6)
+    assert torch.allclose(stopped, half, atol=1e-6) and not torch.allclose(stopped, s, atol=1e-4)
 
 
 def test_sample_flow_equal_across_kernels(monkeypatch):

@@ -11,6 +11,7 @@ from mmflow_data.errors import UserError
 from mmflow_data.shards import ShardDataset
 from pipelines.bench_speed.run import main as bench_speed
 from pipelines.benchmark import extend
+from pipelines.benchmark import run as benchmark_run
 from pipelines.benchmark.render import render_from_results
 from pipelines.benchmark.run import BenchmarkPlan, extend_benchmark, main, run_benchmark
 from pipelines.demo import DemoPlan, run_demo
@@ -185,6 +186,21 @@ def test_extend_adds_rows_on_the_same_pairs_and_refuses_other_data(tmp_path, mon
     assert set(res["learning_curves"]) == {"DiFF", "DiFF-T causal"} and res["invocations"] == 2
     assert "Rows of DiFF-T causal added by `python -m pipelines.benchmark" in text and "--extend" in text
     assert "## Temporal DiFF" in text and render_from_results(tmp_path / "more").read_text() == text
+    # the sampler's end time on the validation subjects, from the track start alone (0) to S_1
+    curve = res["ode_end_times"]["DiFF-T causal"]
+    assert [c["end_time"] for c in curve] == [0.0, 0.25, 0.5, 0.75, 1.0] and res["ode_end_times"]["split"] == "val"
+    assert "### Where the sampler stops (ODE end time)" in text
+    # an eval-only variant reuses its source's run: one training, a row of its own beside its track
+    stopped = "DiFF-T causal t_end 0.5"  # a --variants name: no commas
+    monkeypatch.setitem(benchmark_run.EVAL_VARIANTS, stopped, ("DiFF-T causal", {"ode_end_time": 0.5}))
+    whole = res["methods"]["DiFF-T, causal 8 frames"]["epe3d_mm"]
+    extend_benchmark(tmp_path / "more", replace(added, variants=(stopped,)), published / "results.json", progress=False)
+    res = json.loads((tmp_path / "more" / "results.json").read_text())
+    assert sorted(p.name for p in (tmp_path / "more" / "runs").iterdir()) == ["DiFF-T_causal"]
+    assert res["configs"][stopped]["ode_end_time"] == 0.5 and "DiFF-T causal" not in res["ode_end_times"]
+    assert res["methods"]["DiFF-T, causal 8 frames, ODE to t = 0.5"]["epe3d_mm"] != whole
+    text = (tmp_path / "more" / "report.md").read_text()
+    assert "| DiFF-T, causal 8 frames, ODE to t = 0.5 | its own track start |" in text
     # published with a note on what changed: rendered again, nothing scored
     (tmp_path / "note.md").write_text("Since the previous report: *the temporal rows*.\n")
     args = ["--out", str(tmp_path / "more"), "--render-only", "--changes-note", str(tmp_path / "note.md")]

@@ -218,19 +218,21 @@ class DiFF(nn.Module):
         s = self.cfg.flow_scale_m
         return self.decoder(c, flow / s, t) * s
 
-    def fixed_condition_velocity(self, c: torch.Tensor, steps: int) -> Callable[[torch.Tensor, float], torch.Tensor]:
+    def fixed_condition_velocity(
+        self, c: torch.Tensor, steps: int, end_time: float = 1.0
+    ) -> Callable[[torch.Tensor, float], torch.Tensor]:
         """The Euler sampler's velocity field v(S, t) under the fixed condition c
-        (B, N, c_dim), for t on the grid i / steps: the decoder's share of c
+        (B, N, c_dim), for t on the grid i end_time / steps: the decoder's share of c
         (``Decoder.prepare``) and every step's time term are computed once, here. It
         returns v in units of ``flow_scale_m``, as the decoder learned it
         (``flow_matching.euler`` takes that unit)."""
         cache = self.decoder.prepare(c)
-        B, scale = c.shape[0], self.cfg.flow_scale_m
-        t = (torch.arange(steps, device=c.device, dtype=torch.float32) / steps).repeat_interleave(B)
+        B, scale, h = c.shape[0], self.cfg.flow_scale_m, end_time / steps
+        t = (torch.arange(steps, device=c.device, dtype=torch.float32) * h).repeat_interleave(B)
         time_terms = self.decoder.time_term(t).view(steps, B, -1)  # every step's in one pass
 
         def velocity(s: torch.Tensor, t_step: float) -> torch.Tensor:
-            return self.decoder.step(cache, s / scale, time_terms[round(t_step * steps)])
+            return self.decoder.step(cache, s / scale, time_terms[round(t_step / h)])
 
         return velocity
 
@@ -276,14 +278,19 @@ def normalise_features(feat: torch.Tensor, cfg: ModelConfig) -> torch.Tensor:
 
 @torch.no_grad()
 def sample_flow(
-    model: DiFF, batch: PairBatch, s0: torch.Tensor, steps: int = 10, c0: torch.Tensor | None = None
+    model: DiFF,
+    batch: PairBatch,
+    s0: torch.Tensor,
+    steps: int = 10,
+    c0: torch.Tensor | None = None,
+    end_time: float = 1.0,
 ) -> torch.Tensor:
     """Euler integration of the learned field from S_0 over t = i/steps; the encoder
     features and c_0 are computed once (and the decoder's share of c_0, see
     ``DiFF.fixed_condition_velocity``), while S_t and t evolve. s0 (B, N, 3), or
     (K, N, 3) for K starts of one pair (B = 1). ``c0``: the condition at S_0 when the
     caller has it (temporal DiFF's, from its window: ``TemporalDiFF.condition_window``);
-    without it, the pair's own."""
+    without it, the pair's own. ``end_time``: where the integration stops (``flow_matching.euler``)."""
     if c0 is None:
         enc = model.encode_pair(batch)
         if s0.shape[0] != batch.size:  # several starts of one pair: one encoding serves them all
@@ -291,5 +298,5 @@ def sample_flow(
                 *(t.expand(s0.shape[0], *t.shape[1:]).contiguous() for t in (enc.xyz1, enc.xyz2, enc.f1, enc.f2))
             )
         c0 = model.condition(enc, s0)
-    velocity = model.fixed_condition_velocity(c0, steps)
-    return euler(velocity, s0, steps, model.cfg.flow_scale_m)
+    velocity = model.fixed_condition_velocity(c0, steps, end_time)
+    return euler(velocity, s0, steps, model.cfg.flow_scale_m, end_time)

@@ -11,7 +11,15 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from diff_model.config import ORACLE_LABELS, ORACLE_PRIORS, ModelConfig, TrainConfig, latency_frames, protocol
+from diff_model.config import (
+    ODE_END_WORDS,
+    ORACLE_LABELS,
+    ORACLE_PRIORS,
+    ModelConfig,
+    TrainConfig,
+    latency_frames,
+    protocol,
+)
 from diff_model.data.batch import PairBatch
 from diff_model.data.pairs import to_batch
 from diff_model.flow_matching import StartSpec, start_state
@@ -38,8 +46,9 @@ class Predictor(Protocol):
     def predict(self, sample: dict) -> np.ndarray: ...
 
 
-def method_label(name: str, prior: str) -> str:
-    """A report name that states an oracle prior when one is used."""
+def method_label(name: str, prior: str, end_time: float = 1.0) -> str:
+    """A report name that states an ODE end time below 1 and an oracle prior when one is used."""
+    name = name if end_time == 1.0 else f"{name}{ODE_END_WORDS}{end_time:g}"
     return f"{name} [{ORACLE_PRIORS[prior]}]" if prior in ORACLE_PRIORS else name
 
 
@@ -66,7 +75,10 @@ class DiFFPredictor:
         self.samples = samples
         self.device = torch.device(device)
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
-        self.name = method_label("DiFF" if samples == 1 else f"DiFF, mean of {samples} samples", self.prior)
+        self.end_time = cfg.ode_end_time
+        self.name = method_label(
+            "DiFF" if samples == 1 else f"DiFF, mean of {samples} samples", self.prior, self.end_time
+        )
 
     @torch.no_grad()
     def predict(self, sample: dict) -> np.ndarray:
@@ -75,7 +87,7 @@ class DiFFPredictor:
         b = to_batch(sample, self.device)
         spec = StartSpec.of(self.cfg, self.prior)
         s0 = start_state(spec, b.prior_doppler, b.prior_radial, self.generator, noise=False, xyz=b.pc1)
-        flow = sample_flow(self.model, b, s0, self.steps)
+        flow = sample_flow(self.model, b, s0, self.steps, end_time=self.end_time)
         return flow[0].double().cpu().numpy()
 
     @torch.no_grad()
@@ -93,7 +105,7 @@ class DiFFPredictor:
             noise=True,
             xyz=xyz,
         )
-        flows = sample_flow(self.model, b, s0, self.steps)
+        flows = sample_flow(self.model, b, s0, self.steps, end_time=self.end_time)
         mean, std, _ = spread(flows.double().cpu().numpy())
         return mean, std
 
@@ -127,6 +139,7 @@ class TemporalPredictor:
         device: str | torch.device = "cpu",
         fps_hz: float = FRAME_RATE_HZ,
         oracle_labels: bool = False,
+        end_time: float | None = None,
     ):
         self.model, self.cfg = model.eval(), cfg
         self.prior = prior or cfg.eval_prior
@@ -134,9 +147,12 @@ class TemporalPredictor:
         self.device = torch.device(device)
         self.window_offsets = tuple(cfg.model.window_offsets)
         self.oracle_labels = oracle_labels
+        self.end_time = cfg.ode_end_time if end_time is None else end_time
         labels = "annotated" if oracle_labels else "predicted"
         base = f"part track with {labels} labels (no flow network)" if self.steps == 0 else "DiFF-T"
-        self.name = method_label(temporal_name(cfg.model, base, fps_hz), self.prior)
+        self.name = method_label(
+            temporal_name(cfg.model, base, fps_hz), self.prior, self.end_time if self.steps else 1.0
+        )
         if oracle_labels:
             self.name += f" {ORACLE_LABELS}"
         self._encoded: dict[tuple, torch.Tensor] = {}  # (sequence, frame K + o, points) -> features
@@ -212,7 +228,8 @@ class TemporalPredictor:
         s0 = self.model.track(enc, ctx, radial, self._oracle_weights(sample) if self.oracle_labels else None)
         if self.steps == 0:
             return s0[0].double().cpu().numpy()
-        flow = sample_flow(self.model, b, s0, self.steps, c0=self.model.condition_window(enc, s0, ctx, track=s0))
+        c0 = self.model.condition_window(enc, s0, ctx, track=s0)
+        flow = sample_flow(self.model, b, s0, self.steps, c0, self.end_time)
         return flow[0].double().cpu().numpy()
 
     def _oracle_weights(self, sample: dict) -> list[torch.Tensor]:

@@ -9,12 +9,13 @@ from pathlib import Path
 
 import click
 
-from diff_model.config import from_dict
+from diff_model.config import ODE_END_WORDS, from_dict
 from diff_model.evaluation.intervals import paired_against
 from diff_model.evaluation.metrics import confidence_table, table_ii
 from mmflow_data.files import atomic_write
 from mmflow_data.markdown import table
 from mmflow_data.stats import MEDIAN_GOAL_TIMES_OFFSET, P95_BEFORE_MM, P95_GOAL_CUT
+from pipelines.end_times import end_time_rows
 from pipelines.report_blocks import (
     against_prior,
     against_spread,
@@ -344,7 +345,8 @@ def temporal_pair_rows(results: dict) -> list[str]:
     per_sample = {name: r["per_sample"] for name, r in results.items()}
     rows = []
     for name in (n for n in per_sample if n.startswith("DiFF-T") and "oracle" not in n):
-        track = "part track with predicted labels (no flow network), " + name[len("DiFF-T, ") :]
+        model = name.split(ODE_END_WORDS)[0]  # an eval-only row's track is its source's
+        track = "part track with predicted labels (no flow network), " + model[len("DiFF-T, ") :]
         for other, words in (("DiFF", "the two-frame DiFF"), (track, "its own track start")):
             if other in per_sample:
                 r = paired_against(per_sample, name, other, ratio=True)
@@ -413,6 +415,7 @@ def write_benchmark_report(
         *_per_subject_section(res, honest),
         *temporal_rows(honest, intervals, res.get("segmentation") or {}, figures["seg"], temporal_pair_rows(results)),
         *(window_rows(res["track_windows"]) if res.get("track_windows") else []),
+        *(end_time_rows(res["ode_end_times"]) if res.get("ode_end_times") else []),
         oracle_sentence(aggregates),
         "",
         table_ii({k: v for k, v in aggregates.items() if "oracle" in k}),

@@ -62,6 +62,7 @@ from pipelines.benchmark.render import (
     render_from_results,
     write_benchmark_report,
 )
+from pipelines.end_times import end_time_curves
 from pipelines.report_blocks import machine_info, output_scale
 from pipelines.spread_section import spread_study
 from pipelines.track_windows import window_curve
@@ -82,6 +83,23 @@ VARIANTS = {
     "DiFF-T centred": (temporal_fields(CENTRED_WINDOW), "doppler"),
     "DiFF-T centred 16 frames": (temporal_fields(LONG_CENTRED_WINDOW), "doppler"),
 }
+#: Eval-only variants: name (no commas: --variants splits on them) -> (the trained variant
+#: whose weights they use, evaluation-only overrides, ``study_factors.EVAL_ONLY_FIELDS``);
+#: they train nothing. The centred network ends worse than its own 16-frame track start
+#: (1.15x on the test pairs), and on the validation subjects stopping the sampler at
+#: t = 0.25 scored best of 0, 0.25, 0.5, 0.75 and 1 (``pipelines.end_times``; the
+#: report's end-time table).
+EVAL_VARIANTS = {"DiFF-T centred 16 frames t_end 0.25": ("DiFF-T centred 16 frames", {"ode_end_time": 0.25})}
+
+
+def variant_overrides(name: str) -> tuple[dict, str | None]:
+    """A variant's training overrides and test-time prior (an eval-only one: its source's)."""
+    return VARIANTS[EVAL_VARIANTS[name][0] if name in EVAL_VARIANTS else name]
+
+
+def variant_source(name: str) -> str:
+    """The variant whose run a variant trains or reuses (an eval-only one: its source)."""
+    return EVAL_VARIANTS[name][0] if name in EVAL_VARIANTS else name
 
 
 #: The default data: 4096 training pairs, as 128 subjects x 33 frames, since the temporal
@@ -273,9 +291,10 @@ def main(out, variants, full, publish, changes_note, extend, no_milliflow, rende
         click.echo(f"report: {render_from_results(out, publish, results=res)}")
         return
     names = tuple(v for v in variants.split(",") if v)
-    unknown = [v for v in names if v not in VARIANTS]
+    unknown = [v for v in names if v not in VARIANTS and v not in EVAL_VARIANTS]
     if unknown:
-        raise click.UsageError(f"--variants: unknown {unknown} (known: {', '.join(VARIANTS)})")
+        known = ", ".join([*VARIANTS, *EVAL_VARIANTS])
+        raise click.UsageError(f"--variants: unknown {unknown} (known: {known})")
     if full:
         plan.update(epochs=None, config="paper")
     plan = BenchmarkPlan(variants=names, with_milliflow=not no_milliflow, **plan)  # the other options by name
@@ -376,7 +395,9 @@ def base_config(plan: BenchmarkPlan):
 def run_curves(out: Path, runs: dict) -> dict[str, list[dict]]:
     """Each run's training log (its epochs), the full model's extra seeds left out."""
     return {
-        name: [json.loads(x) for x in (variant_run(out, name) / "metrics.jsonl").read_text().splitlines()]
+        name: [
+            json.loads(x) for x in (variant_run(out, variant_source(name)) / "metrics.jsonl").read_text().splitlines()
+        ]
         for name in runs
         if not name.startswith(SEED_RUN)
     }
@@ -398,8 +419,11 @@ def extend_benchmark(
     out.mkdir(parents=True, exist_ok=True)
     data = make_benchmark_data(out, plan, progress, fidelity=False)
     require_same_data(published, data, str(published_path))
-    runs = {name: VARIANTS[name] for name in plan.variants}
+    runs = {name: variant_overrides(name) for name in plan.variants}
     trained, configs, train_logs = train_variants(out, out / "shards", base_config(plan), runs, progress)
+    end_times = end_time_curves(
+        {n: t[:2] for n, t in trained.items() if t[1].method == "diff-t" and n not in EVAL_VARIANTS}, out / "shards"
+    )
     click.echo("[benchmark] evaluate the new rows and the untrained baselines on the test split")
     new = evaluate_new(trained, out / "shards", progress)
     new = without_pairs(new, earlier_left_out(published, {n: r["per_sample"] for n, r in new.items()}))
@@ -427,6 +451,7 @@ def extend_benchmark(
         "curve_intervals": merged_sections(published.get("curve_intervals"), curves["curve_intervals"]),
         "segmentation": merged_sections(published.get("segmentation"), segmentation_scores(trained, out / "shards")),
         "track_windows": window_curve(out / "shards", "val") if temporal else published.get("track_windows"),
+        "ode_end_times": merged_sections(published.get("ode_end_times"), end_times),
         "extensions": merged_extensions(published, entry),
         "seconds_total": published["seconds_total"] + seconds,
         "invocations": published["invocations"] + 1,
@@ -580,11 +605,12 @@ def train_variants(out: Path, shards: Path, base, plan: dict, progress: bool):
     trained, configs, train_logs = {}, {}, {}
     for name, (over, prior) in plan.items():
         cfg = _variant_config(base, over)
-        run = variant_run(out, name)
-        last = train_unless_finished(shards, cfg, run, f"train {name}", RunOptions(progress=progress))
+        run = variant_run(out, variant_source(name))
+        last = train_unless_finished(shards, cfg, run, f"train {variant_source(name)}", RunOptions(progress=progress))
         if last is not None:
             train_logs[name] = last
         model, cfg = model_from_checkpoint(run / CHECKPOINT)
+        cfg = replace(cfg, **EVAL_VARIANTS.get(name, (None, {}))[1])
         trained[name] = (model, cfg, prior)
         configs[name] = cfg.to_dict()
     return trained, configs, train_logs
