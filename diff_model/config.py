@@ -241,6 +241,10 @@ CENTRED_WINDOW = (-4, -3, -2, -1, 1, 2, 3, 4, 5)
 #: for offline annotation that can wait: its track was 0.44x against 0.49x for 10 frames,
 #: and the centred DiFF-T scores about as its own track start (the '-16' configs).
 LONG_CENTRED_WINDOW = (-7, -6, -5, -4, -3, -2, -1, 1, 2, 3, 4, 5, 6, 7, 8)
+#: Where the 16-frame centred configs' sampler stops (``ode_end_time``): on the
+#: benchmark's validation subjects the cpu model's EPE3D ratio was 0.459, 0.447, 0.462,
+#: 0.492 and 0.524 at t = 0, 0.25, 0.5, 0.75 and 1 (its network ends worse than its start).
+LONG_CENTRED_END_TIME = 0.25
 #: The temporal configs' windows by their name's suffix ('cpu-t-causal', ...).
 TEMPORAL_WINDOWS = {"causal": CAUSAL_WINDOW, "centred": CENTRED_WINDOW, "centred-16": LONG_CENTRED_WINDOW}
 #: Parts of this project's annotation (``mmflow_data.skeleton.PART_NAMES``): the classes
@@ -321,7 +325,10 @@ CONFIGS = {
 }
 CONFIGS.update(
     {
-        f"{base}-t-{kind}": temporal_config(CONFIGS[base], f"{base}-t-{kind}", window)
+        f"{base}-t-{kind}": replace(
+            temporal_config(CONFIGS[base], f"{base}-t-{kind}", window),
+            ode_end_time=LONG_CENTRED_END_TIME if window == LONG_CENTRED_WINDOW else 1.0,
+        )
         for base in ("cpu", "paper", "tiny")
         for kind, window in TEMPORAL_WINDOWS.items()
     }

@@ -518,3 +518,14 @@ def test_the_track_condition_is_the_noise_free_track_and_trains(shard_dir, monke
     assert np.allclose(seen["tracks"][-1][0].numpy(), start, atol=1e-6)  # at test time: the start itself
     with pytest.raises(ConfigError, match="model.track_condition = True: only method 'diff-t'"):
         from_dict({"name": "tiny", "model": {"track_condition": True}})
+
+
+def test_the_16_frame_centred_configs_stop_their_sampler_where_validation_chose():
+    """The '-16' configs carry the end time the benchmark's validation subjects chose; every
+    other config keeps the paper's S_1, and a stopped model says so in its name."""
+    cfg = CONFIGS["tiny-t-centred-16"]
+    assert cfg.ode_end_time == 0.25 and max(cfg.model.window_offsets) == 8
+    assert all(c.ode_end_time == 1.0 for n, c in CONFIGS.items() if not n.endswith("-16"))
+    model = TemporalDiFF(cfg.model)
+    assert TemporalPredictor(model, cfg).name.endswith("(uses 7 future frames, 233 ms), ODE to t = 0.25")
+    assert "ODE to t" not in TemporalPredictor(model, cfg, steps=0).name  # the track start integrates nothing

@@ -23,6 +23,7 @@ import click
 from diff_model.config import (
     CAUSAL_WINDOW,
     CENTRED_WINDOW,
+    LONG_CENTRED_END_TIME,
     LONG_CENTRED_WINDOW,
     RunOptions,
     from_dict,
@@ -89,7 +90,12 @@ VARIANTS = {
 #: (1.15x on the test pairs), and on the validation subjects stopping the sampler at
 #: t = 0.25 scored best of 0, 0.25, 0.5, 0.75 and 1 (``pipelines.end_times``; the
 #: report's end-time table).
-EVAL_VARIANTS = {"DiFF-T centred 16 frames t_end 0.25": ("DiFF-T centred 16 frames", {"ode_end_time": 0.25})}
+EVAL_VARIANTS = {
+    f"DiFF-T centred 16 frames t_end {LONG_CENTRED_END_TIME:g}": (
+        "DiFF-T centred 16 frames",
+        {"ode_end_time": LONG_CENTRED_END_TIME},
+    )
+}
 
 
 def variant_overrides(name: str) -> tuple[dict, str | None]:
