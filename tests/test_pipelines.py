@@ -13,7 +13,7 @@ from pipelines.bench_speed.run import main as bench_speed
 from pipelines.benchmark import extend
 from pipelines.benchmark import run as benchmark_run
 from pipelines.benchmark.render import render_from_results
-from pipelines.benchmark.run import BenchmarkPlan, extend_benchmark, main, run_benchmark
+from pipelines.benchmark.run import VARIANTS, BenchmarkPlan, extend_benchmark, main, run_benchmark
 from pipelines.demo import DemoPlan, run_demo
 from pipelines.mmbody_recipe import MmBodyPlan, run_mmbody
 from pipelines.report import main as render_main
@@ -106,6 +106,7 @@ TINY_BENCHMARK = BenchmarkPlan(
     sweep_samples=3,
     sweep_steps=(1, 2),
     diff_seeds=2,
+    variants=tuple(v for v in VARIANTS if v != "DiFF-T centred 16 frames"),  # a window variant: the suite's time
 )
 
 
@@ -248,6 +249,7 @@ def check_temporal_sections(res: dict, text: str, pub) -> None:
     # the temporal rows: each DiFF-T beside its track start and the oracle track, on the same pairs
     temporal = [n for n in res["methods"] if n.startswith(("DiFF-T", "part track"))]
     assert len(temporal) == 8 and all(res["methods"][n]["samples"] == 3 for n in temporal)
+    assert set(res["ode_end_times"]) == {"split", "DiFF-T causal", "DiFF-T centred"}
     assert "## Temporal DiFF" in text and "[oracle: ground-truth part labels]" in text
     assert sum("future frames" in n for n in temporal) == 4 and set(res["segmentation"]) <= set(temporal)
     # DiFF-T from the track on the annotation's labels: one oracle row per model, in the oracle table only

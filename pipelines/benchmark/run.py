@@ -103,6 +103,11 @@ def variant_overrides(name: str) -> tuple[dict, str | None]:
     return VARIANTS[EVAL_VARIANTS[name][0] if name in EVAL_VARIANTS else name]
 
 
+def temporal_models(trained: dict) -> dict:
+    """name -> (model, config) of the trained temporal variants (the eval-only ones are their sources')."""
+    return {n: t[:2] for n, t in trained.items() if t[1].method == "diff-t" and n not in EVAL_VARIANTS}
+
+
 def variant_source(name: str) -> str:
     """The variant whose run a variant trains or reuses (an eval-only one: its source)."""
     return EVAL_VARIANTS[name][0] if name in EVAL_VARIANTS else name
@@ -357,6 +362,7 @@ def run_benchmark(
     sweep = steps_sweep(model, cfg, shards, plan.sweep_steps, plan.sweep_samples)
     click.echo("[benchmark] the part track's window on the validation subjects")
     windows = window_curve(shards, "val") if any(c.get("method") == "diff-t" for c in configs.values()) else None
+    end_times = end_time_curves(temporal_models(trained), shards)
     click.echo("[benchmark] DiFF's spread over several starts")
     spread = spread_study(model, cfg, shards)
     milliflow = _milliflow_section(out, shards, plan.epochs, plan.seed, progress) if plan.with_milliflow else None
@@ -376,6 +382,7 @@ def run_benchmark(
         "segmentation": segmentation_scores(trained, shards),
         "spread": spread,
         "track_windows": windows,
+        "ode_end_times": end_times,
         "command": command,
         "base_config": base.to_dict(),
         **({"changes_note": changes_note} if changes_note else {}),
@@ -427,9 +434,7 @@ def extend_benchmark(
     require_same_data(published, data, str(published_path))
     runs = {name: variant_overrides(name) for name in plan.variants}
     trained, configs, train_logs = train_variants(out, out / "shards", base_config(plan), runs, progress)
-    end_times = end_time_curves(
-        {n: t[:2] for n, t in trained.items() if t[1].method == "diff-t" and n not in EVAL_VARIANTS}, out / "shards"
-    )
+    end_times = end_time_curves(temporal_models(trained), out / "shards")
     click.echo("[benchmark] evaluate the new rows and the untrained baselines on the test split")
     new = evaluate_new(trained, out / "shards", progress)
     new = without_pairs(new, earlier_left_out(published, {n: r["per_sample"] for n, r in new.items()}))
