@@ -29,20 +29,13 @@ def end_time_curves(models: dict, shards: Path, split: str = "val") -> dict:
     out = {"split": split}
     for name, (model, cfg) in models.items():
         preds = {
-            t: TemporalPredictor(model, cfg, steps=0) if t == 0 else TemporalPredictor(model, cfg, end_time=t)
+            str(t): TemporalPredictor(model, cfg, steps=0) if t == 0 else TemporalPredictor(model, cfg, end_time=t)
             for t in END_TIMES
         }
-        res = evaluate(
-            {**{str(t): p for t, p in preds.items()}, "doppler": DopplerPrior()}, shards, split, progress=False
-        )
-        prior = res["doppler"]["aggregate"]["epe3d_mm"]
+        scored = evaluate({**preds, "doppler": DopplerPrior()}, shards, split, progress=False)
+        epe = {n: r["aggregate"]["epe3d_mm"] for n, r in scored.items()}
         out[name] = [
-            {
-                "end_time": t,
-                "epe3d_mm": res[str(t)]["aggregate"]["epe3d_mm"],
-                "ratio_to_prior": res[str(t)]["aggregate"]["epe3d_mm"] / prior,
-            }
-            for t in END_TIMES
+            {"end_time": t, "epe3d_mm": epe[str(t)], "ratio_to_prior": epe[str(t)] / epe["doppler"]} for t in END_TIMES
         ]
     return out
 

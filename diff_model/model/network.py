@@ -285,7 +285,7 @@ def sample_flow(
     c0: torch.Tensor | None = None,
     end_time: float = 1.0,
 ) -> torch.Tensor:
-    """Euler integration of the learned field from S_0 over t = i/steps; the encoder
+    """Euler integration of the learned field from S_0 over t = i end_time / steps; the encoder
     features and c_0 are computed once (and the decoder's share of c_0, see
     ``DiFF.fixed_condition_velocity``), while S_t and t evolve. s0 (B, N, 3), or
     (K, N, 3) for K starts of one pair (B = 1). ``c0``: the condition at S_0 when the

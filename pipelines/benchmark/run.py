@@ -98,19 +98,20 @@ EVAL_VARIANTS = {
 }
 
 
+def variant_source(name: str) -> tuple[str, dict]:
+    """The variant whose run a variant trains or reuses, and its evaluation-only overrides
+    (an eval-only variant: its source and ``EVAL_VARIANTS``' overrides; any other: itself, none)."""
+    return EVAL_VARIANTS.get(name, (name, {}))
+
+
 def variant_overrides(name: str) -> tuple[dict, str | None]:
     """A variant's training overrides and test-time prior (an eval-only one: its source's)."""
-    return VARIANTS[EVAL_VARIANTS[name][0] if name in EVAL_VARIANTS else name]
+    return VARIANTS[variant_source(name)[0]]
 
 
 def temporal_models(trained: dict) -> dict:
     """name -> (model, config) of the trained temporal variants (the eval-only ones are their sources')."""
     return {n: t[:2] for n, t in trained.items() if t[1].method == "diff-t" and n not in EVAL_VARIANTS}
-
-
-def variant_source(name: str) -> str:
-    """The variant whose run a variant trains or reuses (an eval-only one: its source)."""
-    return EVAL_VARIANTS[name][0] if name in EVAL_VARIANTS else name
 
 
 #: The default data: 4096 training pairs, as 128 subjects x 33 frames, since the temporal
@@ -409,7 +410,8 @@ def run_curves(out: Path, runs: dict) -> dict[str, list[dict]]:
     """Each run's training log (its epochs), the full model's extra seeds left out."""
     return {
         name: [
-            json.loads(x) for x in (variant_run(out, variant_source(name)) / "metrics.jsonl").read_text().splitlines()
+            json.loads(x)
+            for x in (variant_run(out, variant_source(name)[0]) / "metrics.jsonl").read_text().splitlines()
         ]
         for name in runs
         if not name.startswith(SEED_RUN)
@@ -616,12 +618,13 @@ def train_variants(out: Path, shards: Path, base, plan: dict, progress: bool):
     trained, configs, train_logs = {}, {}, {}
     for name, (over, prior) in plan.items():
         cfg = _variant_config(base, over)
-        run = variant_run(out, variant_source(name))
-        last = train_unless_finished(shards, cfg, run, f"train {variant_source(name)}", RunOptions(progress=progress))
+        source, eval_over = variant_source(name)
+        run = variant_run(out, source)
+        last = train_unless_finished(shards, cfg, run, f"train {source}", RunOptions(progress=progress))
         if last is not None:
             train_logs[name] = last
         model, cfg = model_from_checkpoint(run / CHECKPOINT)
-        cfg = replace(cfg, **EVAL_VARIANTS.get(name, (None, {}))[1])
+        cfg = replace(cfg, **eval_over)
         trained[name] = (model, cfg, prior)
         configs[name] = cfg.to_dict()
     return trained, configs, train_logs
