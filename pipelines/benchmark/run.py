@@ -68,6 +68,20 @@ from pipelines.report_blocks import machine_info, output_scale
 from pipelines.spread_section import spread_study
 from pipelines.track_windows import window_curve
 
+#: The default data: 4096 training pairs, as 128 subjects x 33 frames, since the temporal
+#: models' windows (up to 10 frames) need sequences several windows long (the previous
+#: 512 x 9 held no centred window whole); the study's scaling runs found DiFF's gain over
+#: its prior to grow with the pairs, whether from subjects or frames. 464 test pairs of
+#: 16 subjects, the same subjects as before.
+BENCH_TRAIN_SUBJECTS, BENCH_TRAIN_FRAMES = 128, 33
+
+
+BENCH_TEST_SUBJECTS, BENCH_TEST_FRAMES = 16, 30
+
+
+BENCH_EPOCHS = 12
+
+
 #: name -> (config overrides, test-time prior). DiFF variants share the base config.
 VARIANTS = {
     "DiFF": ({}, "doppler"),
@@ -83,6 +97,9 @@ VARIANTS = {
     "DiFF-T causal": (temporal_fields(CAUSAL_WINDOW), "doppler"),
     "DiFF-T centred": (temporal_fields(CENTRED_WINDOW), "doppler"),
     "DiFF-T centred 16 frames": (temporal_fields(LONG_CENTRED_WINDOW), "doppler"),
+    # the causal model on a cosine schedule twice as long: its validation curve was still
+    # falling at the 12-epoch run's last epoch (the learning-curve section)
+    "DiFF-T causal 24 epochs": ({**temporal_fields(CAUSAL_WINDOW), "epochs": 2 * BENCH_EPOCHS}, "doppler"),
 }
 #: Eval-only variants: name (no commas: --variants splits on them) -> (the trained variant
 #: whose weights they use, evaluation-only overrides, ``study_factors.EVAL_ONLY_FIELDS``);
@@ -112,20 +129,6 @@ def variant_overrides(name: str) -> tuple[dict, str | None]:
 def temporal_models(trained: dict) -> dict:
     """name -> (model, config) of the trained temporal variants (the eval-only ones are their sources')."""
     return {n: t[:2] for n, t in trained.items() if t[1].method == "diff-t" and n not in EVAL_VARIANTS}
-
-
-#: The default data: 4096 training pairs, as 128 subjects x 33 frames, since the temporal
-#: models' windows (up to 10 frames) need sequences several windows long (the previous
-#: 512 x 9 held no centred window whole); the study's scaling runs found DiFF's gain over
-#: its prior to grow with the pairs, whether from subjects or frames. 464 test pairs of
-#: 16 subjects, the same subjects as before.
-BENCH_TRAIN_SUBJECTS, BENCH_TRAIN_FRAMES = 128, 33
-
-
-BENCH_TEST_SUBJECTS, BENCH_TEST_FRAMES = 16, 30
-
-
-BENCH_EPOCHS = 12
 
 
 #: Epochs in a row that must lower a run's validation EPE3D beyond its interval for it to
