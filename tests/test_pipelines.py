@@ -106,7 +106,8 @@ TINY_BENCHMARK = BenchmarkPlan(
     sweep_samples=3,
     sweep_steps=(1, 2),
     diff_seeds=2,
-    variants=tuple(v for v in VARIANTS if v != "DiFF-T centred 16 frames"),  # a window variant: the suite's time
+    # a window and a schedule variant left out for the suite's time (their names: test_..._named_apart)
+    variants=tuple(v for v in VARIANTS if v not in ("DiFF-T centred 16 frames", "DiFF-T causal 24 epochs")),
 )
 
 
@@ -278,6 +279,22 @@ def check_temporal_sections(res: dict, text: str, pub) -> None:
     # the oracle track's window curve per protocol, on the validation subjects
     assert [r["frames"] for r in res["track_windows"]["causal"]] == [4, 6, 8, 10, 12]
     assert res["track_windows"]["split"] == "val" and "The part track's window (oracle labels)" in text
+
+
+def test_a_temporal_variant_on_its_own_schedule_is_named_apart():
+    from diff_model.config import load_config
+    from diff_model.model.temporal import TemporalDiFF
+
+    cfg = load_config("tiny-t-causal")
+    longer = replace(cfg, epochs=24)
+    model = TemporalDiFF(cfg.model)
+    trained = {"DiFF-T causal": (model, cfg, "doppler"), "DiFF-T causal 24 epochs": (model, longer, "doppler")}
+    names = set(benchmark_run.temporal_predictors(trained))
+    for tag in ("", ", 24 epochs"):
+        assert f"DiFF-T, causal 8 frames{tag}" in names
+        assert f"part track with predicted labels (no flow network), causal 8 frames{tag}" in names
+    assert "DiFF-T, causal 8 frames, 24 epochs [oracle: ground-truth part labels]" in names
+    assert len(names) == 7  # the hand-built oracle track, on the annotation's labels, is one for both
 
 
 def test_benchmark_refuses_an_unknown_variant(tmp_path):

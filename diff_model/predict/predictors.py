@@ -128,7 +128,8 @@ class TemporalPredictor:
     loads ``window_offsets``). ``steps`` 0 returns the track start itself: the part track
     with predicted labels and no flow network. ``oracle_labels``: the track runs on the
     annotation's part labels of every frame instead of the head's (an oracle at test time,
-    named so), which says what the predicted labels still cost."""
+    named so), which says what the predicted labels still cost. ``tag`` follows the window
+    in the name (e.g. ', 24 epochs'): two models over one window are named apart."""
 
     def __init__(
         self,
@@ -140,6 +141,7 @@ class TemporalPredictor:
         fps_hz: float = FRAME_RATE_HZ,
         oracle_labels: bool = False,
         end_time: float | None = None,
+        tag: str = "",
     ):
         self.model, self.cfg = model.eval(), cfg
         self.prior = prior or cfg.eval_prior
@@ -151,7 +153,7 @@ class TemporalPredictor:
         labels = "annotated" if oracle_labels else "predicted"
         base = f"part track with {labels} labels (no flow network)" if self.steps == 0 else "DiFF-T"
         self.name = method_label(
-            temporal_name(cfg.model, base, fps_hz), self.prior, self.end_time if self.steps else 1.0
+            temporal_name(cfg.model, base, fps_hz) + tag, self.prior, self.end_time if self.steps else 1.0
         )
         if oracle_labels:
             self.name += f" {ORACLE_LABELS}"

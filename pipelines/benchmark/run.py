@@ -664,6 +664,19 @@ def method_predictors(trained: dict) -> dict:
     return preds
 
 
+def schedule_tag(name: str) -> str:
+    """', N epochs' for a variant trained on a schedule of its own (its overrides, or an
+    eval-only variant's source's, set ``epochs``), so that its rows are named apart from
+    the same window's model on the plan's schedule; '' for any other."""
+    epochs = variant_overrides(name)[0].get("epochs")
+    return f", {epochs} epochs" if epochs else ""
+
+
+def _temporal_variants(trained: dict):
+    """(model, config, test-time prior, ``schedule_tag``) of each trained temporal DiFF."""
+    return [(*v, schedule_tag(name)) for name, v in trained.items() if v[1].method == "diff-t"]
+
+
 def temporal_predictors(trained: dict) -> dict:
     """For every trained temporal DiFF, named with its protocol and window: the model,
     its track start alone (predicted labels, no flow network), and the hand-built track
@@ -671,16 +684,15 @@ def temporal_predictors(trained: dict) -> dict:
     named so), over the same window."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     from diff_model.predict.baselines import PartTrack
-    from diff_model.predict.methods import predictor_for
     from diff_model.predict.predictors import TemporalPredictor
 
     preds = {}
-    for model, cfg, prior in (v for v in trained.values() if v[1].method == "diff-t"):
+    for model, cfg, prior, tag in _temporal_variants(trained):
         for p in (
-            predictor_for(model, cfg, prior),
-            predictor_for(model, cfg, prior, steps=0),
+            TemporalPredictor(model, cfg, prior, tag=tag),
+            TemporalPredictor(model, cfg, prior, steps=0, tag=tag),
             PartTrack(cfg.model.window_offsets, cfg.model.parts),
-            TemporalPredictor(model, cfg, prior, oracle_labels=True),
+            TemporalPredictor(model, cfg, prior, oracle_labels=True, tag=tag),
         ):
             preds[p.name] = p
     return preds
@@ -691,14 +703,14 @@ def segmentation_scores(trained: dict, shards: Path) -> dict:
     and per part (``diff_model.evaluation.metrics.segmentation_accuracy``), keyed by the model's name."""
     # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
     from diff_model.data.pairs import open_split
-    from diff_model.predict.methods import predictor_for
+    from diff_model.predict.predictors import TemporalPredictor
 
     ds = open_split(shards, "test")
     names = list(ds.attrs().part_names)
     samples = [ds[i] for i in range(len(ds))]  # frame K's labels are all the head is scored on
     out = {}
-    for model, cfg, prior in (v for v in trained.values() if v[1].method == "diff-t" and v[1].model.parts):
-        p = predictor_for(model, cfg, prior)
+    for model, cfg, prior, tag in (v for v in _temporal_variants(trained) if v[1].model.parts):
+        p = TemporalPredictor(model, cfg, prior, tag=tag)
         out[p.name] = segmentation_accuracy([p.segment(s) for s in samples], [s["part"] for s in samples], names)
     return out
 
