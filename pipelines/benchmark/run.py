@@ -97,8 +97,9 @@ VARIANTS = {
     "DiFF-T causal": (temporal_fields(CAUSAL_WINDOW), "doppler"),
     "DiFF-T centred": (temporal_fields(CENTRED_WINDOW), "doppler"),
     "DiFF-T centred 16 frames": (temporal_fields(LONG_CENTRED_WINDOW), "doppler"),
-    # the causal model on a cosine schedule twice as long: its validation curve was still
-    # falling at the 12-epoch run's last epoch (the learning-curve section)
+    # the causal model on a cosine schedule twice the benchmark's: its validation curve was
+    # still falling at the 12-epoch run's last epoch (the learning-curve section); a count,
+    # not a factor, so that its name holds under --full too
     "DiFF-T causal 24 epochs": ({**temporal_fields(CAUSAL_WINDOW), "epochs": 2 * BENCH_EPOCHS}, "doppler"),
 }
 #: Eval-only variants: name (no commas: --variants splits on them) -> (the trained variant
