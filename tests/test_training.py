@@ -305,7 +305,9 @@ def test_a_nan_on_one_rank_stops_every_rank_with_one_line(shard_dir, tmp_path):
     replace_dataset(shards / target["file"], "points", points)
     r = torchrun_train(shards, {"name": "tiny", "epochs": 1, "batch_size": 2}, tmp_path / "ddp", 29541, tmp_path)
     assert r.returncode != 0
-    errors = [line for line in (r.stdout + r.stderr).splitlines() if line.startswith("error:")]
+    # the ranks share stderr: a rank's line may land behind the blanks that clear the other's progress bar
+    lines = (line.lstrip(" ") for line in (r.stdout + r.stderr).splitlines())
+    errors = [line for line in lines if line.startswith("error:")]
     assert len(errors) == 2, r.stderr[-3000:]
     assert any("non-finite loss" in e and "on rank 1" in e for e in errors)
     assert any("rank 1 hit a non-finite loss" in e and "rank 0 stops" in e for e in errors)
