@@ -297,6 +297,14 @@ def test_a_temporal_variant_on_its_own_schedule_is_named_apart():
     assert len(names) == 7  # the hand-built oracle track, on the annotation's labels, is one for both
 
 
+def test_a_full_run_keeps_a_named_eval_only_variant_with_its_sources_overrides():
+    stopped = next(iter(benchmark_run.EVAL_VARIANTS))
+    source = benchmark_run.EVAL_VARIANTS[stopped][0]
+    plan = benchmark_run.training_plan(("DiFF", stopped), diff_seeds=1, seed=0)
+    assert list(plan) == ["DiFF", stopped] and plan[stopped] == VARIANTS[source]
+    assert stopped in BenchmarkPlan().variants  # a default run makes the published eval-only rows too
+
+
 def test_benchmark_refuses_an_unknown_variant(tmp_path):
 
     r = CliRunner().invoke(main, ["--out", str(tmp_path / "b"), "--variants", "DiFF,nope"])

@@ -199,7 +199,7 @@ class BenchmarkPlan:
     test_subjects: int = BENCH_TEST_SUBJECTS
     frames: int = BENCH_TRAIN_FRAMES
     test_frames: int | None = BENCH_TEST_FRAMES
-    variants: tuple[str, ...] = tuple(VARIANTS)
+    variants: tuple[str, ...] = (*VARIANTS, *EVAL_VARIANTS)
     diff_seeds: int = 2
     epochs: int | None = BENCH_EPOCHS
     stop_when_flat: int = BENCH_STOP_WHEN_FLAT
@@ -250,7 +250,7 @@ PLAN = BenchmarkPlan()
     "--variants",
     default=",".join(PLAN.variants),
     show_default=True,
-    help="Comma-separated trained methods (DiFF is always trained).",
+    help="Comma-separated methods: trained variants and eval-only ones (DiFF is always trained).",
 )
 @click.option(
     "--diff-seeds",
@@ -438,7 +438,7 @@ def extend_benchmark(
     out.mkdir(parents=True, exist_ok=True)
     data = make_benchmark_data(out, plan, progress, fidelity=False)
     require_same_data(published, data, str(published_path))
-    runs = {name: variant_overrides(name) for name in plan.variants}
+    runs = variant_plan(plan.variants)
     trained, configs, train_logs = train_variants(out, out / "shards", base_config(plan), runs, progress)
     end_times = end_time_curves(temporal_models(trained), out / "shards")
     click.echo("[benchmark] evaluate the new rows and the untrained baselines on the test split")
@@ -603,12 +603,18 @@ def variant_run(out: Path, name: str) -> Path:
     return out / "runs" / name.replace(" ", "_").replace("/", "")
 
 
+def variant_plan(variants) -> dict:
+    """name -> (config overrides, test-time prior) of each of ``variants`` (an eval-only one:
+    its source's, ``variant_overrides``), in the order of VARIANTS, then EVAL_VARIANTS."""
+    return {name: variant_overrides(name) for name in (*VARIANTS, *EVAL_VARIANTS) if name in variants}
+
+
 def training_plan(variants, diff_seeds: int, seed: int) -> dict:
     """name -> (config overrides, test-time prior): DiFF, the full model's extra seeds
-    ('DiFF seed S'), then the chosen VARIANTS in their order."""
+    ('DiFF seed S'), then the chosen variants (``variant_plan``)."""
     plan = {"DiFF": VARIANTS["DiFF"]}
     plan.update({f"{SEED_RUN}{seed + j}": ({"seed": seed + j}, "doppler") for j in range(1, diff_seeds)})
-    plan.update({name: VARIANTS[name] for name in VARIANTS if name in variants and name != "DiFF"})
+    plan.update({name: v for name, v in variant_plan(variants).items() if name != "DiFF"})
     return plan
 
 
