@@ -116,13 +116,33 @@ def main():
     help="Mixed precision: bf16 (CPU or CUDA) or fp16 (CUDA, with loss scaling).",
 )
 @click.option("--compile", "compile_decoder", is_flag=True, help="torch.compile the decoder (the part run per step).")
-def train(shards, config, out, resume, overwrite, device, amp, compile_decoder, **overrides):
+@click.option(
+    "--tensorboard/--no-tensorboard",
+    default=RunOptions.tensorboard,
+    show_default=True,
+    help="Write TensorBoard event files of the run (the numbers of metrics.jsonl); watch with "
+    "'tensorboard --logdir RUN' (or the folder above several runs).",
+)
+@click.option(
+    "--log-dir",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Folder of the TensorBoard event files (default: RUN/tb).",
+)
+def train(shards, config, out, resume, overwrite, device, amp, compile_decoder, tensorboard, log_dir, **overrides):
     """Train DiFF on the train split of SHARDS. Under torchrun it trains data parallel."""
 
     inputs = shard_inputs(shards) + ([Path(config)] if Path(config).is_file() else [])
-    refuse_overlap(real(out), [real(p) for p in inputs])
+    for output in [out] + ([log_dir] if log_dir is not None and tensorboard else []):
+        refuse_overlap(real(output), [real(p) for p in inputs])
     cfg = load_config(config, **overrides)  # the config fields the options name; None keeps the config's
-    options = RunOptions(device=device, amp=amp, compile_decoder=compile_decoder)
+    options = RunOptions(
+        device=device,
+        amp=amp,
+        compile_decoder=compile_decoder,
+        tensorboard=tensorboard,
+        log_dir=None if log_dir is None else str(log_dir),
+    )
     last = train_run(shards, cfg, out, options, resume=resume, overwrite=overwrite)
     if not last.get("epochs_run"):
         click.echo(

@@ -222,12 +222,16 @@ class RunOptions:
     device: 'auto' (CUDA when available, else the CPU), 'cpu', 'cuda', 'cuda:N' or 'mps'.
     amp: mixed precision, one of ``AMP_CHOICES`` (fp16 needs CUDA).
     compile_decoder: ``torch.compile`` the decoder, the part that runs at every ODE step.
-    progress: progress bars and one line per epoch on the terminal."""
+    progress: progress bars and one line per epoch on the terminal.
+    tensorboard: write TensorBoard event files of the run (``training.events``).
+    log_dir: their folder; None: ``tb/`` inside the run folder."""
 
     device: str = "auto"
     amp: str = "off"
     compile_decoder: bool = False
     progress: bool = True
+    tensorboard: bool = True
+    log_dir: str | None = None
 
 
 #: The temporal configs' windows besides K: causal 8 frames (K-6 .. K+1) and centred 10

@@ -131,17 +131,30 @@ def sample_path(s0: torch.Tensor, s_gt: torch.Tensor, generator=None) -> PathSam
     return rectified_path(s0, s_gt, t)
 
 
-def flow_matching_loss(out: TrainingPass, valid: torch.Tensor, seg_weight: float = 0.0) -> torch.Tensor:
+class LossTerms(NamedTuple):
+    """A training loss and the parts it is made of, for the logs: ``total`` the scalar to
+    minimise; ``parts`` its named terms (unweighted), empty where the loss has one term."""
+
+    total: torch.Tensor
+    parts: dict[str, torch.Tensor] = {}
+
+
+def flow_matching_terms(out: TrainingPass, valid: torch.Tensor, seg_weight: float = 0.0) -> LossTerms:
     """The training loss of a pass: MSE(v_pred, dS_t/dt) over the valid points (B, N)
     (``masked_velocity_mse``), plus ``seg_weight`` times the cross-entropy of its part
-    logits against their labels, where the pass has them (labels -1 do not count)."""
-    loss = masked_velocity_mse(out.velocity, out.target, valid)
-    if seg_weight > 0 and out.seg_logits is not None:
-        logits = out.seg_logits
-        loss = loss + seg_weight * F.cross_entropy(
-            logits.reshape(-1, logits.shape[-1]), out.seg_labels.reshape(-1), ignore_index=-1
-        )
-    return loss
+    logits against their labels, where the pass has them (labels -1 do not count). With
+    that head its parts are ``loss_flow`` (the MSE) and ``loss_seg`` (the cross-entropy)."""
+    flow = masked_velocity_mse(out.velocity, out.target, valid)
+    if not (seg_weight > 0 and out.seg_logits is not None):
+        return LossTerms(flow)
+    logits = out.seg_logits
+    seg = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), out.seg_labels.reshape(-1), ignore_index=-1)
+    return LossTerms(flow + seg_weight * seg, {"loss_flow": flow, "loss_seg": seg})
+
+
+def flow_matching_loss(out: TrainingPass, valid: torch.Tensor, seg_weight: float = 0.0) -> torch.Tensor:
+    """The total of ``flow_matching_terms``."""
+    return flow_matching_terms(out, valid, seg_weight).total
 
 
 def masked_velocity_mse(v: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:

@@ -229,6 +229,8 @@ def test_torchrun_two_processes_hold_identical_weights(shard_dir, tmp_path):
     assert log[-1]["world_size"] == 2
     # every epoch, the ranks compared their weights element by element: identical
     assert [e["ranks_weight_spread"] for e in log] == [0.0, 0.0]
+    # rank 0 alone writes TensorBoard events: one file for the run
+    assert len(list((tmp_path / "ddp" / "tb").glob("events.out.tfevents.*"))) == 1
     w0 = torch.load(tmp_path / "ddp" / "checkpoint.pt", weights_only=True)["model"]
     init = DiFF(TINY.model).state_dict()
     assert any(not torch.equal(init[k], w0[k]) for k in w0)  # it trained

@@ -11,7 +11,7 @@ import torch
 
 from diff_model.config import METHOD_NAMES, TrainConfig
 from diff_model.data.batch import PairBatch
-from diff_model.flow_matching import flow_matching_loss
+from diff_model.flow_matching import LossTerms, flow_matching_terms
 from diff_model.model.flot import FLOT, flot_loss
 from diff_model.model.network import DiFF
 from diff_model.model.temporal import TemporalDiFF
@@ -22,7 +22,7 @@ from mmflow_data.errors import UserError
 
 @dataclass(frozen=True)
 class Method:
-    """build(cfg) -> nn.Module; loss(net, batch, cfg, generator) -> scalar tensor;
+    """build(cfg) -> nn.Module; loss(net, batch, cfg, generator) -> ``LossTerms``;
     predictor(model, cfg, prior, steps, device, fps_hz) -> a ``Predictor`` (``fps_hz``: the
     data's frame rate, which a centred window's name turns its latency into ms by);
     uses_prior: whether training starts from ``cfg.prior`` (and so needs it in the shards)."""
@@ -33,28 +33,33 @@ class Method:
     uses_prior: bool
 
 
-def training_loss(net, batch: PairBatch, cfg: TrainConfig, generator=None) -> torch.Tensor:
-    """The loss of DiFF and temporal DiFF, one for both: ``flow_matching_loss`` of their
+def training_terms(net, batch: PairBatch, cfg: TrainConfig, generator=None) -> LossTerms:
+    """The loss of DiFF and temporal DiFF, one for both: ``flow_matching_terms`` of their
     training pass (``net(batch, cfg, generator)``; ``net`` the model or its DDP wrapper)."""
-    return flow_matching_loss(net(batch, cfg, generator), batch.flow_valid, cfg.seg_weight)
+    return flow_matching_terms(net(batch, cfg, generator), batch.flow_valid, cfg.seg_weight)
+
+
+def training_loss(net, batch: PairBatch, cfg: TrainConfig, generator=None) -> torch.Tensor:
+    """The total of ``training_terms``."""
+    return training_terms(net, batch, cfg, generator).total
 
 
 METHODS: dict[str, Method] = {
     "diff": Method(
         build=lambda cfg: DiFF(cfg.model),
-        loss=training_loss,
+        loss=training_terms,
         predictor=lambda model, cfg, prior, steps, device, fps_hz: DiFFPredictor(model, cfg, prior, steps, device),
         uses_prior=True,
     ),
     "flot": Method(
         build=lambda cfg: FLOT(),
-        loss=lambda net, batch, cfg, generator=None: flot_loss(net, batch),
+        loss=lambda net, batch, cfg, generator=None: LossTerms(flot_loss(net, batch)),
         predictor=lambda model, cfg, prior, steps, device, fps_hz: FLOTPredictor(model, device),
         uses_prior=False,
     ),
     "diff-t": Method(
         build=lambda cfg: TemporalDiFF(cfg.model),
-        loss=training_loss,
+        loss=training_terms,
         predictor=lambda model, cfg, prior, steps, device, fps_hz: TemporalPredictor(
             model, cfg, prior, steps, device, fps_hz
         ),
@@ -71,6 +76,11 @@ def build_model(cfg: TrainConfig) -> torch.nn.Module:
 
 def model_loss(net, batch: PairBatch, cfg: TrainConfig, generator=None) -> torch.Tensor:
     """The training loss of ``cfg.method`` on a batch."""
+    return model_loss_terms(net, batch, cfg, generator).total
+
+
+def model_loss_terms(net, batch: PairBatch, cfg: TrainConfig, generator=None) -> LossTerms:
+    """The training loss of ``cfg.method`` on a batch, with its parts."""
     return METHODS[cfg.method].loss(net, batch, cfg, generator)
 
 

@@ -1,5 +1,6 @@
 """Training: AdamW with a cosine schedule over samples seen, exact resume from epoch
-checkpoints (also extendable to more epochs), a JSON-lines metrics log, mixed precision
+checkpoints (also extendable to more epochs), a JSON-lines metrics log and TensorBoard
+event files of the same numbers, mixed precision
 on CUDA, and data parallel training under torchrun (one process per GPU, any number of
 nodes; gloo on the CPU).
 
@@ -33,10 +34,11 @@ from diff_model.data.pairs import (
     require_prior,
     split_bytes,
 )
-from diff_model.evaluation.evaluate import evaluate
+from diff_model.evaluation.evaluate import eval_samples, evaluate
 from diff_model.evaluation.intervals import VAL_PER_PAIR, flattened
+from diff_model.evaluation.metrics import segmentation_accuracy
 from diff_model.predict.baselines import DopplerPrior
-from diff_model.predict.methods import METHODS, build_model, model_loss, predictor_for
+from diff_model.predict.methods import METHODS, build_model, model_loss_terms, predictor_for
 from diff_model.training.checkpoint import (
     CHECKPOINT,
     TrainingError,
@@ -48,8 +50,10 @@ from diff_model.training.checkpoint import (
     train_data_id,
 )
 from diff_model.training.distributed import Distributed, barrier, ranks_failed, ranks_weight_spread, start_distributed
+from diff_model.training.events import EVENTS_DIR, EventLog, epoch_scalars, run_text, step_scalars, tensorboard_api
 from diff_model.training.schedule import cosine_lr, make_optimizer
-from mmflow_data.files import OutputFolder, append_line, check_log_file, remove_output
+from mmflow_data.files import OutputFolder, append_line, check_log_file, real, refuse_overlap, remove_output
+from mmflow_data.manifest import source_commit
 from mmflow_data.shards import ShardDataset, load_index
 
 METRICS_LOG = "metrics.jsonl"
@@ -103,8 +107,11 @@ def train_epoch(
     dist: Distributed,
     amp: str = "off",
     progress: bool = True,
+    events: EventLog | None = None,
 ) -> dict:
-    """One epoch; stops with TrainingError at the first non-finite loss."""
+    """One epoch; stops with TrainingError at the first non-finite loss. Every
+    ``cfg.log_every`` steps a step record (``step_record``) joins the epoch's ``steps``
+    and, with ``events``, the TensorBoard log."""
 
     epoch = state.epoch
     data.set_epoch(epoch)
@@ -116,15 +123,17 @@ def train_epoch(
     scaler = torch.amp.GradScaler(dev.type, enabled=amp == "fp16" and dev.type == "cuda")
     total = cfg.epochs * len(data)
     net.train()
-    losses, seen, t0 = [], 0, time.perf_counter()
+    losses, steps, seen, t0 = [], [], 0, time.perf_counter()
     bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not progress or dist.rank != 0, leave=False)
     for batch in bar:
         index = batch.index
         batch = batch.to(dev, non_blocking=True)
+        lr = cosine_lr(cfg.lr, state.samples_seen, total)
         for group in state.opt.param_groups:
-            group["lr"] = cosine_lr(cfg.lr, state.samples_seen, total)
+            group["lr"] = lr
         with autocast:
-            loss = model_loss(net, batch, cfg, noise)
+            terms = model_loss_terms(net, batch, cfg, noise)
+        loss = terms.total
         finite = bool(torch.isfinite(loss.detach()))
         failed = ranks_failed(finite, dist, dev)
         if not finite:
@@ -151,7 +160,12 @@ def train_epoch(
         state.samples_seen += len(index) * dist.world
         losses.append(float(loss.detach()))
         seen += len(index)
-        bar.set_postfix(loss=f"{losses[-1]:.3e}", samples_s=f"{seen * dist.world / (time.perf_counter() - t0):.1f}")
+        samples_s = seen * dist.world / (time.perf_counter() - t0)
+        bar.set_postfix(loss=f"{losses[-1]:.3e}", samples_s=f"{samples_s:.1f}")
+        if state.step % cfg.log_every == 0:
+            steps.append(step_record(state.step, losses[-1], terms.parts, lr, samples_s))
+            if events is not None:
+                events.scalars(state.step, step_scalars(steps[-1]))
     state.epoch = epoch + 1
     return {
         "epoch": state.epoch,
@@ -162,6 +176,20 @@ def train_epoch(
         "device": str(dev),
         "world_size": dist.world,
         "samples_seen": state.samples_seen,
+        "steps": steps,
+    }
+
+
+def step_record(step: int, loss: float, parts: dict, lr: float, samples_per_s: float) -> dict:
+    """What a training step logs: its step (1 for the first), loss and the loss's parts
+    (``LossTerms.parts``), the learning rate it used, and samples/s over the epoch so far
+    (all ranks)."""
+    return {
+        "step": step,
+        "loss": loss,
+        **{k: float(v.detach()) for k, v in parts.items()},
+        "lr": lr,
+        "samples_per_s": samples_per_s,
     }
 
 
@@ -202,12 +230,23 @@ def validate_epoch(model, cfg: TrainConfig, shards, dev: torch.device) -> dict:
                 }
             )
     out["val_samples"] = res["model"]["aggregate"]["samples"]
+    if cfg.method == "diff-t" and cfg.model.parts:
+        out["val_part_accuracy"] = val_part_accuracy(preds["model"], cfg, shards)
     # per pair, for intervals over the validation subjects (written to the metrics log only)
     out[VAL_PER_PAIR] = {
         name: [{k: (round(v, 6) if isinstance(v, float) else v) for k, v in row.items()} for row in r["per_sample"]]
         for name, r in res.items()
     }
     return out
+
+
+def val_part_accuracy(predictor, cfg: TrainConfig, shards) -> float:
+    """The share (%) of frame K's points whose predicted part is the annotated one, pooled
+    over the validation pairs ``validate_epoch`` scores."""
+    samples, _ = eval_samples({"model": predictor}, shards, cfg.val_split, cfg.val_max_samples, True)
+    names = list(open_split(shards, cfg.val_split).attrs().part_names)
+    seg = segmentation_accuracy([predictor.segment(s) for s in samples], [s["part"] for s in samples], names)
+    return seg["accuracy"]
 
 
 def prepare_run_folder(out_dir: Path, resume: bool, overwrite: bool) -> Path:
@@ -224,18 +263,29 @@ def prepare_run_folder(out_dir: Path, resume: bool, overwrite: bool) -> Path:
         ck.unlink()
         (out_dir / METRICS_LOG).unlink(missing_ok=True)
         remove_output(out_dir / "eval")
+        remove_output(out_dir / EVENTS_DIR)
     return ck
+
+
+def events_folder(out_dir: Path, options: RunOptions) -> Path | None:
+    """Where a run writes its TensorBoard events: ``options.log_dir``, else ``tb/`` in the
+    run folder; None with ``tensorboard`` off."""
+    if not options.tensorboard:
+        return None
+    return Path(options.log_dir) if options.log_dir else out_dir / EVENTS_DIR
 
 
 @dataclass(frozen=True)
 class RunFolder:
     """Where a run writes and how it starts: ``checkpoint`` inside ``out_dir``, resumed from
-    when ``resume``; training stops after epoch ``stop_after_epoch`` when it is set."""
+    when ``resume``; training stops after epoch ``stop_after_epoch`` when it is set; its
+    TensorBoard events go to ``events_dir`` (None: none)."""
 
     out_dir: Path
     checkpoint: Path
     resume: bool = False
     stop_after_epoch: int | None = None
+    events_dir: Path | None = None
 
 
 def train(
@@ -254,14 +304,28 @@ def train(
     run executes (device, mixed precision, progress). Returns the final epoch's metrics."""
     dist, dev = start_distributed(options.device)
     out_dir = Path(out_dir)
-    lock = OutputFolder(out_dir, command="diff-model train") if dist.rank == 0 else contextlib.nullcontext()
+    events_dir = events_folder(out_dir, options) if dist.rank == 0 else None
     try:
-        with lock:
+        with contextlib.ExitStack() as locks:
+            if dist.rank == 0:
+                locks.enter_context(OutputFolder(out_dir, command="diff-model train"))
+            if events_dir is not None:
+                lock_events_folder(locks, events_dir, out_dir, shards)
             ck = prepare_run_folder(out_dir, resume, overwrite) if dist.rank == 0 else out_dir / CHECKPOINT
-            return _train_in(shards, cfg, RunFolder(out_dir, ck, resume, stop_after_epoch), options, dev, dist)
+            run = RunFolder(out_dir, ck, resume, stop_after_epoch, events_dir)
+            return _train_in(shards, cfg, run, options, dev, dist)
     finally:
         if dist.world > 1 and torch.distributed.is_initialized():
             torch.distributed.destroy_process_group()
+
+
+def lock_events_folder(locks: contextlib.ExitStack, events_dir: Path, out_dir: Path, shards) -> None:
+    """Before a run starts: the tensorboard package is there, the events folder is no input
+    (the shards), and one outside the run folder is locked as an output folder of its own."""
+    tensorboard_api()
+    refuse_overlap(real(events_dir), [real(shards)])
+    if real(out_dir) not in (real(events_dir), *real(events_dir).parents):
+        locks.enter_context(OutputFolder(events_dir, source=shards, command="diff-model train"))
 
 
 def check_val_split(shards, cfg: TrainConfig) -> None:
@@ -352,34 +416,64 @@ def _train_in(
     net, first_epoch = model, state.epoch
     if dist.world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
-    while state.epoch < cfg.epochs and not _flat_now(run, cfg, state.epoch, dist):
-        last = train_epoch(net, state, data, cfg, dev, dist, options.amp, options.progress)
-        if dist.world > 1:
-            last["ranks_weight_spread"] = ranks_weight_spread(model)
-        if cfg.val_split and dist.rank == 0:
-            last.update(validate_epoch(model, cfg, shards, dev))
-        per_pair = last.pop(VAL_PER_PAIR, None)
-        state.last = last
-        if dist.rank == 0:
-            save_checkpoint(run.checkpoint, state, cfg, dev)
-            logged = dict(last, **({VAL_PER_PAIR: per_pair} if per_pair else {}))
-            append_line(run.out_dir / METRICS_LOG, json.dumps(logged))
-            if options.progress:
-                val = (
-                    f", val EPE3D {last['val_epe3d_mm']:.2f} mm (Doppler prior "
-                    f"{last.get('val_doppler_epe3d_mm', float('nan')):.2f})"
-                    if "val_epe3d_mm" in last
-                    else ""
-                )
-                print(
-                    f"epoch {state.epoch}/{cfg.epochs}: loss {last['loss']:.4e}, "
-                    f"{last['samples_per_s']:.1f} samples/s{val}"
-                )
-        if run.stop_after_epoch is not None and state.epoch >= run.stop_after_epoch:
-            break
+    events = open_events(run, cfg, state, data, dist) if run.events_dir is not None else None
+    try:
+        while state.epoch < cfg.epochs and not _flat_now(run, cfg, state.epoch, dist):
+            last = train_epoch(net, state, data, cfg, dev, dist, options.amp, options.progress, events)
+            if dist.world > 1:
+                last["ranks_weight_spread"] = ranks_weight_spread(model)
+            if cfg.val_split and dist.rank == 0:
+                last.update(validate_epoch(model, cfg, shards, dev))
+            per_pair, steps = last.pop(VAL_PER_PAIR, None), last.pop("steps")
+            state.last = last
+            if dist.rank == 0:
+                save_checkpoint(run.checkpoint, state, cfg, dev)
+                log_epoch(run, dict(last, steps=steps, **({VAL_PER_PAIR: per_pair} if per_pair else {})), events)
+                if options.progress:
+                    print_epoch(last, cfg)
+            if run.stop_after_epoch is not None and state.epoch >= run.stop_after_epoch:
+                break
+    finally:
+        if events is not None:
+            events.close()
     if dist.world > 1:
         barrier(dev)
     return dict(state.last or {}, epochs_run=state.epoch - first_epoch)
+
+
+def open_events(run: RunFolder, cfg: TrainConfig, state: TrainState, data: FixedSizePairs, dist: Distributed):
+    """Rank 0's TensorBoard log, continuing after the checkpoint's step; a new run's first
+    file also holds its config, commit and data."""
+    if dist.rank != 0:
+        return None
+    events = EventLog(run.events_dir, state.step + 1)
+    if state.step == 0:
+        counts = {
+            "train pairs": len(data),
+            "train sequences": len({s["sequence"] for s in data.shards.samples[: len(data)]}),
+            "validation split": cfg.val_split or "none",
+            "processes": dist.world,
+        }
+        events.text(0, run_text(cfg, source_commit(), counts))
+    return events
+
+
+def log_epoch(run: RunFolder, line: dict, events: EventLog | None) -> None:
+    """An epoch's line of the metrics log, and the same numbers in the TensorBoard log."""
+    append_line(run.out_dir / METRICS_LOG, json.dumps(line))
+    if events is not None:
+        events.scalars(line["step"], epoch_scalars(line))
+
+
+def print_epoch(last: dict, cfg: TrainConfig) -> None:
+    """The terminal's line of an epoch: its loss, speed and validation EPE3D."""
+    val = (
+        f", val EPE3D {last['val_epe3d_mm']:.2f} mm (Doppler prior "
+        f"{last.get('val_doppler_epe3d_mm', float('nan')):.2f})"
+        if "val_epe3d_mm" in last
+        else ""
+    )
+    print(f"epoch {last['epoch']}/{cfg.epochs}: loss {last['loss']:.4e}, {last['samples_per_s']:.1f} samples/s{val}")
 
 
 def curve_flattened(run_dir: Path, cfg: TrainConfig, epoch: int) -> bool:
