@@ -3,6 +3,8 @@ Expected errors end with one line and exit status 2 (``mmflow_data.errors``)."""
 
 from __future__ import annotations
 
+import os
+from dataclasses import fields
 from pathlib import Path
 
 import click
@@ -124,26 +126,30 @@ def main():
     "'tensorboard --logdir RUN' (or the folder above several runs).",
 )
 @click.option(
+    "--deterministic",
+    is_flag=True,
+    help="torch's deterministic algorithms: a CUDA resume then repeats an uninterrupted run exactly "
+    "(the CPU's already does).",
+)
+@click.option(
     "--log-dir",
     type=click.Path(path_type=Path),
     default=None,
     help="Folder of the TensorBoard event files (default: RUN/tb).",
 )
-def train(shards, config, out, resume, overwrite, device, amp, compile_decoder, tensorboard, log_dir, **overrides):
+def train(shards, config, out, resume, overwrite, **options):
     """Train DiFF on the train split of SHARDS. Under torchrun it trains data parallel."""
 
+    run = {f.name: options.pop(f.name) for f in fields(RunOptions) if f.name in options}
     inputs = shard_inputs(shards) + ([Path(config)] if Path(config).is_file() else [])
-    for output in [out] + ([log_dir] if log_dir is not None and tensorboard else []):
+    for output in [out] + ([run["log_dir"]] if run["log_dir"] is not None and run["tensorboard"] else []):
         refuse_overlap(real(output), [real(p) for p in inputs])
-    cfg = load_config(config, **overrides)  # the config fields the options name; None keeps the config's
-    options = RunOptions(
-        device=device,
-        amp=amp,
-        compile_decoder=compile_decoder,
-        tensorboard=tensorboard,
-        log_dir=None if log_dir is None else str(log_dir),
-    )
+    cfg = load_config(config, **options)  # the config fields the options name; None keeps the config's
+    run["log_dir"] = None if run["log_dir"] is None else str(run["log_dir"])
+    options = RunOptions(**run)
     last = train_run(shards, cfg, out, options, resume=resume, overwrite=overwrite)
+    if int(os.environ.get("RANK", "0")) != 0:
+        return  # under torchrun rank 0 alone reports
     if not last.get("epochs_run"):
         click.echo(
             f"already trained to epoch {last.get('epoch')} of {cfg.epochs}; nothing to do "
@@ -295,7 +301,7 @@ def predict(ckpt, shards, k, split, steps, prior, out, samples, device, overwrit
     if k is not None:
         if shards.is_dir():
             raise UserError(f"--frame {k}: give one shard file, not the folder {shards}")
-        return _predict_one_pair(ckpt, shards, root, k, steps, prior, out, samples)
+        return _predict_one_pair(ckpt, shards, root, k, steps, prior, out, samples, resolve_device(device))
     only = None if shards.is_dir() else str(real(shards).relative_to(real(root)))
     inputs = [ckpt, shards, *shard_inputs(root, None if only is None else [only])]
     out = check_output_file(out or Path("predictions.h5"), inputs, (".h5",), "--out")
@@ -311,12 +317,12 @@ def predict(ckpt, shards, k, split, steps, prior, out, samples, device, overwrit
     click.echo(f"wrote {out}: {len(pairs)} pairs of {len(files)} sequences ({points} points), method {pred.name}")
 
 
-def _predict_one_pair(ckpt, shard, root, k, steps, prior, out, samples):
-    """``predict --frame K``: one pair of one shard file, as an (N, 3) .npy in metres."""
+def _predict_one_pair(ckpt, shard, root, k, steps, prior, out, samples, dev):
+    """``predict --frame K``: one pair of one shard file, as an (N, 3) .npy in metres, on ``dev``."""
     rel = str(real(shard).relative_to(real(root)))
     inputs = [ckpt, shard, *shard_inputs(root, [rel])]
     out = check_output_file(out or Path(f"pred_{k}.npy"), inputs, (".npy",), "--out")
-    model, cfg = model_from_checkpoint(ckpt)
+    model, cfg = model_from_checkpoint(ckpt, device=dev)
     ds = ShardDataset(root, window_offsets=cfg.model.window_offsets)  # a temporal model's window comes with the pair
     idx = next((i for i, s in enumerate(ds.samples) if s["file"] == rel and s["k"] == k), None)
     if idx is None:
@@ -327,7 +333,7 @@ def _predict_one_pair(ckpt, shard, root, k, steps, prior, out, samples):
             f"{shard}: pair ({k}, {k + 1}) has an empty crop ({len(sample['pc1'])} and "
             f"{len(sample['pc2'])} points): nothing to predict"
         )
-    pred = predictor_for(model, cfg, prior, steps, samples=samples, fps_hz=data_frame_rate(root))
+    pred = predictor_for(model, cfg, prior, steps, device=dev, samples=samples, fps_hz=data_frame_rate(root))
     flow, std = pred.predict_spread(sample) if samples > 1 else (pred.predict(sample), None)
     spread_out = out.with_name(out.stem + "_spread.npy")
     if std is not None:

@@ -224,7 +224,9 @@ class RunOptions:
     compile_decoder: ``torch.compile`` the decoder, the part that runs at every ODE step.
     progress: progress bars and one line per epoch on the terminal.
     tensorboard: write TensorBoard event files of the run (``training.events``).
-    log_dir: their folder; None: ``tb/`` inside the run folder."""
+    log_dir: their folder; None: ``tb/`` inside the run folder.
+    deterministic: torch's deterministic algorithms, so that a CUDA resume is exact (the
+    CPU's kernels are deterministic without it)."""
 
     device: str = "auto"
     amp: str = "off"
@@ -232,6 +234,7 @@ class RunOptions:
     progress: bool = True
     tensorboard: bool = True
     log_dir: str | None = None
+    deterministic: bool = False
 
 
 #: The temporal configs' windows besides K: causal 8 frames (K-6 .. K+1) and centred 10

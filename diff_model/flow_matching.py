@@ -111,6 +111,14 @@ def start_noise(spec: StartSpec, like: torch.Tensor, generator=None) -> torch.Te
     return spec.sigma * torch.randn(like.shape, generator=generator, device=like.device)
 
 
+def seeded_generator(device: torch.device, seed: int) -> torch.Generator | None:
+    """A random generator on ``device`` seeded with ``seed``; None on the meta device, which
+    has none (its tensors hold no values to draw)."""
+    if torch.device(device).type == "meta":
+        return None
+    return torch.Generator(device=device).manual_seed(seed)
+
+
 class TrainingPass(NamedTuple):
     """What one training pass of DiFF or temporal DiFF returns (their one ``forward``
     contract, ``forward(batch, cfg, generator) -> TrainingPass``): v_pred and its target

@@ -10,6 +10,7 @@ import torch.nn.functional as F
 from diff_model.config import ModelConfig
 from diff_model.model.kan import KANLayer
 from diff_model.model.neighbors import knn
+from diff_model.model.precision import float32_region
 
 
 def kan_layer(cfg: ModelConfig, i: int, o: int) -> KANLayer:
@@ -24,14 +25,22 @@ def neighbour_kan_max(layer: KANLayer, f_centre, x_centre, f_ref, x_ref, idx) ->
 
     The linear map splits into a per-centre and a per-reference term,
     W [f_i, f_j, x_j - x_i] + b = (W_c f_i - W_x x_i + b) + (W_n f_j + W_x x_j),
-    so both are computed once per point and only the second is gathered.
+    so both are computed once per point and only the second is gathered. Both terms are
+    float32 even under autocast: W_x x of absolute coordinates (about 3.5 m) cancels to
+    the neighbours' offset only when it is held that finely (``model.precision``).
     """
     C = f_centre.shape[-1]
     W, b = layer.linear.weight, layer.linear.bias
     w_c, w_n, w_x = W[:, :C], W[:, C : 2 * C], W[:, 2 * C :]
-    centre = f_centre @ w_c.T - x_centre @ w_x.T + b
-    ref = f_ref @ w_n.T + x_ref @ w_x.T
+    centre = (f_centre @ w_c.T).float() - coordinate_term(x_centre, w_x) + b.float()
+    ref = (f_ref @ w_n.T).float() + coordinate_term(x_ref, w_x)
     return layer.activate_max(centre, ref, idx)
+
+
+@float32_region
+def coordinate_term(xyz: torch.Tensor, w_x: torch.Tensor) -> torch.Tensor:
+    """xyz (B, N, 3) @ w_x.T (C, 3) -> (B, N, C), in float32."""
+    return xyz @ w_x.T
 
 
 def geometry_input(xyz: torch.Tensor, centred: torch.Tensor, geometry: str) -> torch.Tensor:

@@ -11,6 +11,7 @@ import torch.nn as nn
 
 from diff_model.data.batch import PairBatch
 from diff_model.model.neighbors import gather, knn
+from diff_model.model.precision import float32_region
 
 #: The entropy of the transport is exp(log_epsilon) + this: a floor that keeps the
 #: Gibbs kernel exp(-cost / eps) from underflowing to all zeros.
@@ -62,34 +63,49 @@ class FLOT(nn.Module):
 
     def transport(self, f1, f2, xyz1, xyz2, support_m: float = TRANSPORT_SUPPORT_M):
         """Unbalanced Sinkhorn plan (B, N, M) on the cost 1 - cos(f1, f2), restricted to
-        target points within ``support_m`` of each source point."""
+        target points within ``support_m`` of each source point; in float32 even under
+        autocast (``sinkhorn_plan``)."""
         eps = torch.exp(self.log_epsilon) + MIN_ENTROPY
-        gamma = torch.exp(self.log_gamma)
-        cost = 1.0 - f1 @ f2.transpose(1, 2)
-        support = (torch.cdist(xyz1, xyz2) < support_m).float()
-        K = torch.exp(-cost / eps) * support
-        N, M = K.shape[1], K.shape[2]
-        a = torch.full((K.shape[0], N, 1), 1.0 / N, device=K.device)
-        b = torch.full((K.shape[0], M, 1), 1.0 / M, device=K.device)
-        power = gamma / (gamma + eps)
-        u = torch.ones_like(a)
-        v = torch.ones_like(b)
-        for _ in range(self.iters):
-            u = (a / (K @ v + SINKHORN_EPS)) ** power
-            v = (b / (K.transpose(1, 2) @ u + SINKHORN_EPS)) ** power
-        return u * K * v.transpose(1, 2)
+        return sinkhorn_plan(f1, f2, xyz1, xyz2, eps, torch.exp(self.log_gamma), self.iters, support_m)
 
     def forward(self, xyz1, xyz2):
         f1, f2 = self.embed(xyz1), self.embed(xyz2)
-        T = self.transport(f1, f2, xyz1, xyz2)
-        mass = T.sum(dim=-1, keepdim=True)
-        coarse = (T @ xyz2) / (mass + SINKHORN_EPS) - xyz1
-        coarse = torch.where(mass > SINKHORN_EPS, coarse, torch.zeros_like(coarse))
+        coarse = transported_flow(self.transport(f1, f2, xyz1, xyz2), xyz1, xyz2)
         idx = knn(xyz1, xyz1, self.k)
         h = coarse / self.flow_scale_m
         for layer in self.refine:
             h = layer(xyz1, h, idx)
         return coarse + self.head(h) * self.flow_scale_m
+
+
+@float32_region
+def sinkhorn_plan(f1, f2, xyz1, xyz2, eps, gamma, iters: int, support_m: float) -> torch.Tensor:
+    """The unbalanced Sinkhorn plan (B, N, M) of features f1 (B, N, C), f2 (B, M, C),
+    entropy ``eps`` and mass regularisation ``gamma``, over ``iters`` iterations. In
+    float32: in fp16 ``SINKHORN_EPS`` is 0, so a point with no target within
+    ``support_m`` would divide by zero and make every gradient NaN."""
+    cost = 1.0 - f1 @ f2.transpose(1, 2)
+    support = (torch.cdist(xyz1, xyz2) < support_m).float()
+    K = torch.exp(-cost / eps) * support
+    N, M = K.shape[1], K.shape[2]
+    a = torch.full((K.shape[0], N, 1), 1.0 / N, device=K.device)
+    b = torch.full((K.shape[0], M, 1), 1.0 / M, device=K.device)
+    power = gamma / (gamma + eps)
+    u = torch.ones_like(a)
+    v = torch.ones_like(b)
+    for _ in range(iters):
+        u = (a / (K @ v + SINKHORN_EPS)) ** power
+        v = (b / (K.transpose(1, 2) @ u + SINKHORN_EPS)) ** power
+    return u * K * v.transpose(1, 2)
+
+
+@float32_region
+def transported_flow(plan: torch.Tensor, xyz1: torch.Tensor, xyz2: torch.Tensor) -> torch.Tensor:
+    """The coarse flow (B, N, 3) a plan (B, N, M) reads off: each source point's
+    mass-weighted mean target minus the point, zero where it got no mass; in float32."""
+    mass = plan.sum(dim=-1, keepdim=True)
+    coarse = (plan @ xyz2) / (mass + SINKHORN_EPS) - xyz1
+    return torch.where(mass > SINKHORN_EPS, coarse, torch.zeros_like(coarse))
 
 
 def flot_loss(net, batch: PairBatch) -> torch.Tensor:

@@ -11,12 +11,15 @@ Both always compute in float32 or wider (x^5 overflows half precision).
 
 from __future__ import annotations
 
+import warnings
+
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
 from diff_model.model.kernels import backend_for, cpp_extension
 from diff_model.model.neighbors import gather
+from diff_model.model.precision import autocast_kind
 
 
 def _grouped(x: torch.Tensor, groups: int) -> torch.Tensor:
@@ -90,15 +93,28 @@ _COMPILED: dict[str, object] = {}
 _EAGER = {"forward": _forward_math, "backward": _backward_math}
 
 
+#: The compiled kernels that have run once: after that, their errors (out of memory, a
+#: device assert) are the run's, not a missing compiler's.
+_PROVEN: set[str] = set()
+
+
 def _compiled(name: str):
     fn = _COMPILED.get(name)
     if fn is None:
         try:
             fn = torch.compile(_EAGER[name], dynamic=True)
-        except Exception:  # no compiler backend: stay eager
-            fn = _EAGER[name]
+        except Exception as exc:  # no compiler backend: stay eager
+            fn = _fall_back(name, exc)
         _COMPILED[name] = fn
     return fn
+
+
+def _fall_back(name: str, exc: BaseException):
+    """The eager kernel for good, with one warning naming why the compiled one failed."""
+    reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
+    warnings.warn(f"the compiled rational {name} kernel failed at its first call ({reason}); running eager")
+    _COMPILED[name] = _EAGER[name]
+    return _EAGER[name]
 
 
 def _call(name, *args):
@@ -107,10 +123,17 @@ def _call(name, *args):
         mod = cpp_extension()
         return mod.rational_forward(*args) if name == "forward" else tuple(mod.rational_backward(*args))
     if backend == "compiled":
+        fn = _compiled(name)
+        if name in _PROVEN or fn is _EAGER[name]:
+            return fn(*args)
         try:
-            return _compiled(name)(*args)
-        except Exception:  # a compile failure at first call (no toolchain): eager for good
-            _COMPILED[name] = _EAGER[name]
+            out = fn(*args)
+        except torch.OutOfMemoryError:
+            raise
+        except Exception as exc:  # a compile failure at the first call (no toolchain)
+            return _fall_back(name, exc)(*args)
+        _PROVEN.add(name)
+        return out
     return _EAGER[name](*args)
 
 
@@ -152,10 +175,11 @@ def _float32_or_wider(fn, *tensors):
     first tensor's dtype. Plain float32 tensors outside autocast, the common case, go
     straight through: the casts and the context cost more than a small kernel."""
     x = tensors[0]
-    if all(t.dtype == torch.float32 for t in tensors) and not torch.is_autocast_enabled(x.device.type):
+    kind = autocast_kind(x.device)
+    if all(t.dtype == torch.float32 for t in tensors) and not torch.is_autocast_enabled(kind):
         return fn(*tensors)
     dt = torch.promote_types(x.dtype, torch.float32)
-    with torch.autocast(device_type=x.device.type, enabled=False):
+    with torch.autocast(device_type=kind, enabled=False):
         out = fn(*(t.to(dt) for t in tensors))
     return out.to(x.dtype)
 

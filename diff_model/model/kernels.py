@@ -105,7 +105,30 @@ def cpp_extension():
             )
         except Exception:  # no compiler or ninja: other kernels take over
             _CPP["module"] = None
+        else:
+            _CPP["module"] = CpuOnlyKernels(_CPP["module"])
     return _CPP["module"]
+
+
+class CpuOnlyKernels:
+    """The C++ extension behind a check that every tensor argument is on the CPU: the
+    kernels read raw CPU memory, and a CUDA or meta tensor among their arguments would be
+    read as garbage instead of refused."""
+
+    def __init__(self, module):
+        self._module = module
+
+    def __getattr__(self, name: str):
+        kernel = getattr(self._module, name)
+
+        def checked(*args):
+            for i, a in enumerate(args):
+                if isinstance(a, torch.Tensor) and a.device.type != "cpu":
+                    raise RuntimeError(f"C++ kernel {name}: argument {i} is on {a.device}; it takes CPU tensors only")
+            return kernel(*args)
+
+        setattr(self, name, checked)  # found directly from now on
+        return checked
 
 
 def backend_for(x: torch.Tensor) -> str:

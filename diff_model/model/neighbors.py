@@ -7,6 +7,7 @@ from __future__ import annotations
 import torch
 
 from diff_model.model.kernels import backend_for, cpp_extension
+from diff_model.model.precision import float32_region
 
 #: Query points per distance block; a (N, N) block is never exceeded for N <= this.
 CHUNK = 4096
@@ -19,6 +20,16 @@ def knn(query: torch.Tensor, ref: torch.Tensor, k: int, chunk: int = CHUNK) -> t
     if k > 0 and query.shape[1] > 0 and backend_for(query) == "cpp":
         dt = torch.promote_types(query.dtype, torch.float32)
         return cpp_extension().knn_forward(query.detach().to(dt), ref.detach().to(dt), k)
+    return _knn_by_distance(query.detach(), ref.detach(), k, chunk)
+
+
+@float32_region
+def _knn_by_distance(query: torch.Tensor, ref: torch.Tensor, k: int, chunk: int) -> torch.Tensor:
+    """``knn`` through ``torch.cdist`` blocks, in float32, both clouds moved to the
+    reference cloud's mean first: cdist expands |q - r|^2 = |q|^2 + |r|^2 - 2 q.r, whose
+    rounding at 3.5 m from the radar is millimetres, and at the mean a fraction of that."""
+    mean = ref.mean(dim=1, keepdim=True) if ref.shape[1] else torch.zeros_like(ref[:, :1])
+    query, ref = query - mean, ref - mean
     out = []
     for s in range(0, query.shape[1], chunk):
         d = torch.cdist(query[:, s : s + chunk], ref)  # (B, n, M)

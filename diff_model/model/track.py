@@ -9,12 +9,15 @@ frames measures it with an error that falls roughly as K^-1.5.
 
 Shapes: B batch, W frames of the window (offsets o_w, frame K itself at o = 0), N points
 per frame, P parts. Positions in metres in the radar frame (radar at the origin),
-velocities in metres per frame.
+velocities in metres per frame. The fits run in float32 under autocast too
+(``model.precision``): a bf16 centroid at 3.5 m is centimetres off.
 """
 
 from __future__ import annotations
 
 import torch
+
+from diff_model.model.precision import float32_region
 
 #: Part masses (summed soft assignments, in points) below this carry no weight in a
 #: fit: a centroid of a fraction of one return says nothing about where the part is.
@@ -59,6 +62,7 @@ def weighted_slope(offsets: torch.Tensor, values: torch.Tensor, weights: torch.T
     return torch.where((sxx > MIN_SPREAD).unsqueeze(-1), slope, torch.zeros_like(slope))
 
 
+@float32_region
 def part_velocities(
     offsets: torch.Tensor, xyz: torch.Tensor, weights: torch.Tensor, frame_valid: torch.Tensor
 ) -> torch.Tensor:
@@ -75,6 +79,7 @@ def tangential(vectors: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
     return vectors - (vectors * r).sum(dim=-1, keepdim=True) * r
 
 
+@float32_region
 def track_start(
     radial_prior: torch.Tensor, xyz: torch.Tensor, weights: torch.Tensor, part_velocity: torch.Tensor, gain: float
 ) -> torch.Tensor:
@@ -87,6 +92,7 @@ def track_start(
     return radial_prior + gain * tangential(weights @ part_velocity, xyz)
 
 
+@float32_region
 def ragged_part_velocities(
     offsets: torch.Tensor, xyz: list[torch.Tensor], weights: list[torch.Tensor], frame_valid: torch.Tensor
 ) -> torch.Tensor:

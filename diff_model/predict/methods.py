@@ -70,8 +70,20 @@ assert tuple(METHODS) == METHOD_NAMES, "config.METHOD_NAMES and methods.METHODS 
 
 
 def build_model(cfg: TrainConfig) -> torch.nn.Module:
-    """The untrained model of ``cfg.method``."""
-    return METHODS[cfg.method].build(cfg)
+    """The untrained model of ``cfg.method``, with the parameters its loss never reaches
+    frozen (``freeze_unreached``)."""
+    model = METHODS[cfg.method].build(cfg)
+    freeze_unreached(model, cfg)
+    return model
+
+
+def freeze_unreached(model: torch.nn.Module, cfg: TrainConfig) -> None:
+    """``requires_grad = False`` on the parameters no gradient reaches under ``cfg``: a
+    DiFF-T segmentation head with ``seg_weight = 0`` (the track reads its labels detached).
+    DDP expects a gradient for every trainable parameter and stops at the second step
+    otherwise; AdamW skips parameters without one, so a single process trains the same."""
+    if cfg.method == "diff-t" and getattr(model, "segment", None) is not None and cfg.seg_weight == 0:
+        model.segment.requires_grad_(False)
 
 
 def model_loss(net, batch: PairBatch, cfg: TrainConfig, generator=None) -> torch.Tensor:

@@ -22,7 +22,7 @@ from diff_model.config import (
 )
 from diff_model.data.batch import PairBatch
 from diff_model.data.pairs import to_batch
-from diff_model.flow_matching import StartSpec, start_state
+from diff_model.flow_matching import StartSpec, seeded_generator, start_state
 from diff_model.model.flot import FLOT
 from diff_model.model.network import DiFF, Encoded, model_features, sample_flow
 from diff_model.model.temporal import Context, TemporalDiFF
@@ -74,7 +74,7 @@ class DiFFPredictor:
         self.steps = steps or cfg.steps
         self.samples = samples
         self.device = torch.device(device)
-        self.generator = torch.Generator(device=self.device).manual_seed(seed)
+        self.generator = seeded_generator(self.device, seed)
         self.end_time = cfg.ode_end_time
         self.name = method_label(
             "DiFF" if samples == 1 else f"DiFF, mean of {samples} samples", self.prior, self.end_time

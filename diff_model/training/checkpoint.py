@@ -136,6 +136,7 @@ def save_checkpoint(path: Path, st: "TrainState", cfg: TrainConfig, device: torc
         "rng": rng_state(device),
         "last": st.last,
         "train_data": st.data_id,
+        "scaler": st.scaler.state_dict() if st.scaler is not None else {},
     }
     atomic_write(path, lambda tmp: torch.save(state, tmp))
 
@@ -194,6 +195,7 @@ class TrainState:
     samples_seen: int = 0
     last: dict | None = None
     data_id: str = ""  # the training pairs' identity (``train_data_id``): a resume must use the same
+    scaler: torch.amp.GradScaler | None = None  # fp16's loss scaler (``loop.make_scaler``), kept across epochs
 
 
 def restore(state: TrainState, ck: Path, cfg: TrainConfig, dev: torch.device) -> None:
@@ -225,10 +227,25 @@ def restore(state: TrainState, ck: Path, cfg: TrainConfig, dev: torch.device) ->
     if last is not None and not isinstance(last, dict):
         raise TrainingError(f"{ck}: the checkpoint's 'last' metrics are not a mapping")
     state.last = last
+    restore_scaler(ck, state.scaler, saved.get("scaler") or {})
     try:
         set_rng_state(saved["rng"], dev)
     except (KeyError, TypeError, ValueError, RuntimeError, IndexError, AttributeError, OverflowError) as exc:
         raise TrainingError(f"{ck}: the checkpoint's random-generator state is not one ({_first_line(exc)})") from None
+
+
+def restore_scaler(ck: Path, scaler: torch.amp.GradScaler | None, saved: dict) -> None:
+    """Continue fp16's loss scale where the checkpoint left it. A checkpoint of a run
+    without loss scaling (fp32, bf16) holds none: an fp16 resume then starts the scale
+    afresh, as a new run does."""
+    if scaler is None or not scaler.is_enabled() or not saved:
+        return
+    if not isinstance(saved, dict) or not all(isinstance(v, (int, float)) for v in saved.values()):
+        raise TrainingError(f"{ck}: the checkpoint's 'scaler' is not a loss scaler's state")
+    scale = saved.get("scale")
+    if not isinstance(scale, (int, float)) or not (0 < scale < float("inf")):
+        raise TrainingError(f"{ck}: the checkpoint's loss scale is {scale!r}, not a finite positive number")
+    scaler.load_state_dict(saved)
 
 
 def _check_moments(ck: Path, opt: torch.optim.Optimizer) -> None:

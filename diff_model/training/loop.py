@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import random
 import resource
 import time
@@ -37,6 +38,7 @@ from diff_model.data.pairs import (
 from diff_model.evaluation.evaluate import eval_samples, evaluate
 from diff_model.evaluation.intervals import VAL_PER_PAIR, flattened
 from diff_model.evaluation.metrics import segmentation_accuracy
+from diff_model.flow_matching import seeded_generator
 from diff_model.predict.baselines import DopplerPrior
 from diff_model.predict.methods import METHODS, build_model, model_loss_terms, predictor_for
 from diff_model.training.checkpoint import (
@@ -49,7 +51,14 @@ from diff_model.training.checkpoint import (
     save_checkpoint,
     train_data_id,
 )
-from diff_model.training.distributed import Distributed, barrier, ranks_failed, ranks_weight_spread, start_distributed
+from diff_model.training.distributed import (
+    Distributed,
+    barrier,
+    ranks_failed,
+    ranks_values,
+    ranks_weight_spread,
+    start_distributed,
+)
 from diff_model.training.events import EVENTS_DIR, EventLog, epoch_scalars, run_text, step_scalars, tensorboard_api
 from diff_model.training.schedule import cosine_lr, make_optimizer
 from mmflow_data.files import OutputFolder, append_line, check_log_file, real, refuse_overlap, remove_output
@@ -118,9 +127,9 @@ def train_epoch(
     loader = torch.utils.data.DataLoader(
         data, **epoch_batches(data, cfg, epoch, dist), num_workers=cfg.num_workers, pin_memory=dev.type == "cuda"
     )
-    noise = torch.Generator(device=dev).manual_seed(cfg.seed * NOISE_SEED_PRIME + epoch * EPOCH_SEED_PRIME + dist.rank)
+    noise = seeded_generator(dev, cfg.seed * NOISE_SEED_PRIME + epoch * EPOCH_SEED_PRIME + dist.rank)
     autocast = _autocast(dev, amp)
-    scaler = torch.amp.GradScaler(dev.type, enabled=amp == "fp16" and dev.type == "cuda")
+    scaler = state.scaler if state.scaler is not None else make_scaler(dev, amp)
     total = cfg.epochs * len(data)
     net.train()
     losses, steps, seen, t0 = [], [], 0, time.perf_counter()
@@ -131,7 +140,7 @@ def train_epoch(
         lr = cosine_lr(cfg.lr, state.samples_seen, total)
         for group in state.opt.param_groups:
             group["lr"] = lr
-        with autocast:
+        with autocast, nondeterminism_named():
             terms = model_loss_terms(net, batch, cfg, noise)
         loss = terms.total
         finite = bool(torch.isfinite(loss.detach()))
@@ -153,7 +162,8 @@ def train_epoch(
                 f"rank {dist.rank} stops with it (rank {failed[0]}'s message names the samples)"
             )
         state.opt.zero_grad(set_to_none=True)
-        scaler.scale(loss).backward()
+        with nondeterminism_named():
+            scaler.scale(loss).backward()
         scaler.step(state.opt)
         scaler.update()
         state.step += 1
@@ -193,12 +203,37 @@ def step_record(step: int, loss: float, parts: dict, lr: float, samples_per_s: f
     }
 
 
+@contextlib.contextmanager
+def nondeterminism_named():
+    """torch's error for an op without a deterministic kernel under ``--deterministic``, as
+    one line."""
+    try:
+        yield
+    except RuntimeError as exc:
+        if "does not have a deterministic implementation" not in str(exc):
+            raise
+        op = str(exc).split(" does not have", 1)[0].strip()
+        raise TrainingError(
+            f"--deterministic: {op} has no deterministic kernel on this device; run without --deterministic"
+        ) from None
+
+
+def make_scaler(dev: torch.device, amp: str) -> torch.amp.GradScaler:
+    """The run's loss scaler: enabled for fp16 on CUDA only. One a run, saved in its
+    checkpoint, so its scale carries over from epoch to epoch and through a resume."""
+    return torch.amp.GradScaler(dev.type, enabled=amp == "fp16" and dev.type == "cuda")
+
+
 def _autocast(dev: torch.device, amp: str):
     """The autocast context of ``amp`` ('off', 'bf16', 'fp16') on ``dev``."""
     if amp not in AMP_CHOICES:
         raise TrainingError(f"--amp {amp!r}: expected one of {', '.join(AMP_CHOICES)}")
     if amp == "fp16" and dev.type != "cuda":
         raise TrainingError("--amp fp16 needs CUDA; use --amp bf16 on the CPU")
+    if amp == "bf16" and dev.type == "cuda" and not torch.cuda.is_bf16_supported():
+        raise TrainingError(
+            f"--amp bf16: {torch.cuda.get_device_name(dev)} has no bfloat16 support; use --amp fp16 or --amp off"
+        )
     dtype = torch.bfloat16 if amp == "bf16" else torch.float16
     return torch.autocast(device_type=dev.type, dtype=dtype, enabled=amp != "off")
 
@@ -307,6 +342,8 @@ def train(
     events_dir = events_folder(out_dir, options) if dist.rank == 0 else None
     try:
         with contextlib.ExitStack() as locks:
+            if options.deterministic:
+                locks.enter_context(deterministic_algorithms())
             if dist.rank == 0:
                 locks.enter_context(OutputFolder(out_dir, command="diff-model train"))
             if events_dir is not None:
@@ -317,6 +354,24 @@ def train(
     finally:
         if dist.world > 1 and torch.distributed.is_initialized():
             torch.distributed.destroy_process_group()
+
+
+#: cuBLAS's workspace setting that its deterministic mode needs (torch's reproducibility notes).
+CUBLAS_DETERMINISTIC_WORKSPACE = ":4096:8"
+
+
+@contextlib.contextmanager
+def deterministic_algorithms():
+    """torch's deterministic algorithms for the run (``--deterministic``): on CUDA the
+    backward of ``gather`` and ``index_add_`` then run without atomic adds, so a resumed
+    run repeats an uninterrupted one; on the CPU every kernel here already is."""
+    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", CUBLAS_DETERMINISTIC_WORKSPACE)
+    before = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(before)
 
 
 def lock_events_folder(locks: contextlib.ExitStack, events_dir: Path, out_dir: Path, shards) -> None:
@@ -408,9 +463,19 @@ def _train_in(
         runs=runs,
     )
     model = build_model(cfg).to(dev)
-    state = TrainState(model, make_optimizer(model, cfg), data_id=train_data_id(train_split))
-    if run.resume and run.checkpoint.exists():
+    state = TrainState(
+        model, make_optimizer(model, cfg), data_id=train_data_id(train_split), scaler=make_scaler(dev, options.amp)
+    )
+    found = run.resume and run.checkpoint.exists()
+    if found:
         restore(state, run.checkpoint, cfg, dev)
+    check_ranks_resumed_alike(run, state, found, dist, dev)
+    if dist.world > 1 and dist.rank == 0 and options.progress:
+        print(
+            f"data parallel over {dist.world} processes: {dist.world} x batch_size {cfg.batch_size} = "
+            f"{dist.world * cfg.batch_size} pairs a step at lr {cfg.lr:g} (the config's lr is not scaled with the "
+            "number of processes; results depend on it)"
+        )
     if options.compile_decoder and hasattr(model, "decoder"):
         model.decoder.compile()
     net, first_epoch = model, state.epoch
@@ -439,6 +504,24 @@ def _train_in(
     if dist.world > 1:
         barrier(dev)
     return dict(state.last or {}, epochs_run=state.epoch - first_epoch)
+
+
+def check_ranks_resumed_alike(run: RunFolder, state: TrainState, found: bool, dist: Distributed, dev) -> None:
+    """Every rank resumed from the same place (checkpoint found, epoch, step), or every
+    rank stops with one line: a rank that cannot see the checkpoint (nodes without a shared
+    filesystem) would otherwise start at epoch 0, and the ranks' collectives would hang."""
+    rows = ranks_values([int(found), state.epoch, state.step], dist, dev)
+    odd = [r for r, row in enumerate(rows) if row != rows[0]]
+    if odd:
+
+        def place(row):
+            return f"epoch {row[1]}, step {row[2]}" if row[0] else "no checkpoint (a new run)"
+
+        raise TrainingError(
+            f"{run.checkpoint}: rank {odd[0]} resumed from {place(rows[odd[0]])}, rank 0 from {place(rows[0])}; "
+            "every rank must read the same checkpoint (on several nodes, put the run folder on a filesystem "
+            "they share)"
+        )
 
 
 def open_events(run: RunFolder, cfg: TrainConfig, state: TrainState, data: FixedSizePairs, dist: Distributed):
