@@ -416,7 +416,7 @@ def inspect(ctx, path, k, sequence, frame_range, view, colour_by, **opts):
     seq = resolve_sequence(path, sequence)
     view = view_raw_pair(seq, k, cfg)
     click.echo(f"{seq.seq_id} pair ({k}, {k + 1}): {len(view.record['points'])} points, solver {cfg.annotate.solver}")
-    click.echo(format_part_table(part_table(view, cfg.annotate.solver), cfg.annotate.solver))
+    click.echo(format_part_table(part_table(view, cfg.annotate.solver, cfg.fps), cfg.annotate.solver))
     if plot:
         click.echo(f"plot: {plot_frame(view, plot, colour_by=colour_by)}")
     if ply:

@@ -13,10 +13,12 @@ import numpy as np
 
 from . import skeleton as sk
 from .annotate import SOLVERS, solve_part_transforms
+from .arbe import FRAME_RATE_HZ
 from .errors import UserError
 from .files import atomic_write
 from .mmbody import MmBodyError, MmBodyRoot, Sequence
 from .prepare import PrepareConfig, annotate_raw_pair
+from .rigid import displacement_at, rotation_angle_axis
 from .shards import ShardFile, read_attrs
 from .stats import label_names
 
@@ -31,12 +33,6 @@ class FrameView:
     joints: np.ndarray  # (55, 3) at frame K
     transforms: dict  # solver -> PartTransforms
     part_centroids: np.ndarray | None = None  # (P, 3) centroid of each part's mesh vertices at frame K
-
-
-def _angle_axis(T: np.ndarray) -> tuple[float, np.ndarray]:
-    aa = sk.rotation_to_axis_angle(T[:3, :3])
-    ang = float(np.linalg.norm(aa))
-    return np.degrees(ang), aa / ang if ang > 1e-12 else np.zeros(3)
 
 
 def view_raw_pair(seq: Sequence, k: int, cfg: PrepareConfig = PrepareConfig()) -> FrameView:
@@ -56,7 +52,7 @@ def part_centroids(vertices: np.ndarray, vertex_part: np.ndarray) -> np.ndarray:
 
 def moved_mm(T: np.ndarray, point: np.ndarray) -> float:
     """How far a (4, 4) transform moves a point, mm."""
-    return float(np.linalg.norm(T[:3, :3] @ point + T[:3, 3] - point) * 1000)
+    return float(np.linalg.norm(displacement_at(T, point)) * 1000)
 
 
 def resolve_sequence(path: Path, sequence: str | None) -> Sequence:
@@ -74,9 +70,10 @@ def resolve_sequence(path: Path, sequence: str | None) -> Sequence:
     return root.sequence(sequence) if sequence else root.sequences[0]
 
 
-def part_table(view: FrameView, solver: str = "kinematic") -> list[dict]:
+def part_table(view: FrameView, solver: str = "kinematic", fps_hz: float = FRAME_RATE_HZ) -> list[dict]:
     """Rows per part: points; the part's own motion: how far its centroid and its joint
-    moved (mm) and its rotation angle (deg; about its own joint, the angle of R) and axis;
+    moved (mm a frame; the centroid's speed in m/s at ``fps_hz``) and its rotation angle
+    (deg a frame; about its own joint, the angle of R) and axis;
     the residual (mm); the translation of the transform as written about the radar's
     origin (mm, large for small motions far from the radar); and the difference to the
     other solver (rotation deg, translation mm)."""
@@ -88,12 +85,15 @@ def part_table(view: FrameView, solver: str = "kinematic") -> list[dict]:
         row = {"part": name, "points": int(counts[p]), "valid": bool(A.valid[p])}
         if A.valid[p]:
             T = A.transforms[p]
-            ang, axis = _angle_axis(T)
+            ang, axis = rotation_angle_axis(T)
             centroid = view.part_centroids[p] if view.part_centroids is not None else view.joints[sk.PART_JOINT[p]]
             row.update(
                 angle_deg=ang,
                 axis=axis.round(3).tolist(),
                 centroid_moved_mm=moved_mm(T, centroid) if np.isfinite(centroid).all() else float("nan"),
+                centroid_speed_m_s=(
+                    moved_mm(T, centroid) / 1000 * fps_hz if np.isfinite(centroid).all() else float("nan")
+                ),
                 joint_moved_mm=moved_mm(T, view.joints[sk.PART_JOINT[p]]),
                 origin_translation_mm=float(np.linalg.norm(T[:3, 3]) * 1000),
                 residual_mm=float(A.residual_mm[p]),
@@ -109,7 +109,7 @@ def part_table(view: FrameView, solver: str = "kinematic") -> list[dict]:
 def format_part_table(rows: list[dict], solver: str) -> str:
     other = [s for s in SOLVERS if s != solver][0]
     head = (
-        f"{'part':16s} {'pts':>4s} {'centroid mm':>11s} {'joint mm':>8s} {'angle°':>7s} {'axis':>22s} "
+        f"{'part':16s} {'pts':>4s} {'centroid mm':>11s} {'m/s':>5s} {'joint mm':>8s} {'angle°':>7s} {'axis':>22s} "
         f"{'resid mm':>9s} {'t@origin mm':>11s} {'Δrot° vs ' + other:>15s} {'Δtrans mm':>9s}"
     )
     lines = [head, "-" * len(head)]
@@ -118,13 +118,15 @@ def format_part_table(rows: list[dict], solver: str) -> str:
             lines.append(f"{r['part']:16s} {r['points']:4d}  invalid (too few vertices or degenerate fit)")
             continue
         lines.append(
-            f"{r['part']:16s} {r['points']:4d} {r['centroid_moved_mm']:11.1f} {r['joint_moved_mm']:8.1f} "
+            f"{r['part']:16s} {r['points']:4d} {r['centroid_moved_mm']:11.1f} {r['centroid_speed_m_s']:5.2f} "
+            f"{r['joint_moved_mm']:8.1f} "
             f"{r['angle_deg']:7.2f} {str(r['axis']):>22s} {r['residual_mm']:9.2f} "
             f"{r['origin_translation_mm']:11.1f} {r.get('diff_rot_deg', float('nan')):15.3f} "
             f"{r.get('diff_trans_mm', float('nan')):9.2f}"
         )
     lines.append(
-        "centroid / joint mm: how far the part's mesh centroid and its joint moved (its own motion); "
+        "centroid / joint mm: how far the part's mesh centroid and its joint moved in the frame (its own motion; "
+        "m/s: the centroid's speed); angle: its rotation in the frame; "
         "t@origin: the transform's translation about the radar origin, not a distance moved"
     )
     return "\n".join(lines)

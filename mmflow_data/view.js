@@ -144,9 +144,10 @@
       swatch.className = "swatch"; swatch.style.background = partColour(p);
       show.append(box, swatch, document.createTextNode(partName(p)));
       tr.appendChild(show);
-      const tnorm = t && t.valid ? norm(t.translation_mm) : null;
-      for (const cell of [f.part.filter((q) => q === p).length, fmt(t ? t.angle_deg : null, 2), fmt(tnorm, 1),
-        fmt(t ? t.residual_mm : null, 2)]) {
+      const ok = t && t.valid, moved = ok && t.centroid_moved_mm ? norm(t.centroid_moved_mm) : null;
+      const axis = ok && t.angle_deg > 0 ? t.axis.map((c) => fmt(c, 2)).join(", ") : "–";
+      for (const cell of [f.part.filter((q) => q === p).length, fmt(ok ? t.angle_deg : null, 2), axis, fmt(moved, 1),
+        fmt(ok ? t.centroid_speed_m_s : null, 2), fmt(t ? t.residual_mm : null, 2)]) {
         const td = document.createElement("td"); td.textContent = cell; tr.appendChild(td);
       }
       body.appendChild(tr);
@@ -159,8 +160,11 @@
     if (f.predicted) lines.push(`predicted ${vec(f.predicted[j])} mm`);
     if (f.prior) lines.push(`Doppler prior ${vec(f.prior[j])} mm`);
     lines.push(`bound ${fmt(f.bound ? f.bound[j] : null, 2)} mm, margin ${fmt(f.margin ? f.margin[j] : null, 1)} mm`);
-    if (t) lines.push(t.valid ? `part: ${fmt(t.angle_deg, 2)}°, t ${vec(t.translation_mm)} mm, residual ${fmt(t.residual_mm, 2)} mm`
-      : "part transform invalid");
+    if (t && t.valid) {
+      lines.push(`part: turns ${fmt(t.angle_deg, 2)}° about (${vec(t.axis)}); its returns' centroid moves `
+        + `${vec(t.centroid_moved_mm)} mm (${fmt(t.centroid_speed_m_s, 2)} m/s); residual ${fmt(t.residual_mm, 2)} mm`);
+      lines.push(`SE(3) translation about the radar's origin (not a distance moved): ${vec(t.origin_translation_mm)} mm`);
+    } else if (t) lines.push("part transform invalid");
     return lines.join("<br>");
   }
   function setFrame(i) {

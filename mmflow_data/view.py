@@ -22,7 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
+from . import rigid
 from . import skeleton as sk
+from .arbe import FRAME_RATE_HZ
 from .errors import UserError
 from .files import atomic_write, real
 from .mmbody import MmBodyError, Sequence
@@ -54,28 +56,43 @@ def _row(r: np.ndarray) -> list | None:
     return [float(v) for v in r] if np.isfinite(r).all() else None
 
 
-def part_motion(transforms: np.ndarray, valid: np.ndarray, residual_mm: np.ndarray | None) -> list[dict]:
-    """Per part (P entries): valid, rotation angle (degrees), translation (mm) and the mesh
-    residual (mm) of the part's SE(3) K -> K + 1, from ``transforms`` (P, 4, 4)."""
+def part_motion(
+    transforms: np.ndarray,
+    valid: np.ndarray,
+    residual_mm: np.ndarray | None,
+    points: np.ndarray,
+    part: np.ndarray,
+    fps_hz: float,
+) -> list[dict]:
+    """Per part (P entries) its motion K -> K + 1 as a person reads it (``mmflow_data.rigid``):
+    the rotation (degrees a frame) and its unit axis in the radar frame; the displacement
+    of the centroid of its returns (``points`` (N, 3) m, labelled ``part`` (N,)) in mm a
+    frame, with its speed in m/s at ``fps_hz``, which under the rigid rule is the mean flow
+    of those returns (None without returns); the mesh residual (mm); and the SE(3)'s own
+    translation, written about the radar's origin (``origin_translation_mm``)."""
     out = []
     for p, (T, ok) in enumerate(zip(transforms, valid)):
         ok = bool(ok) and bool(np.isfinite(T).all())
-        angle = float(np.degrees(np.linalg.norm(sk.rotation_to_axis_angle(T[:3, :3])))) if ok else None
-        res = None if residual_mm is None or not np.isfinite(residual_mm[p]) else float(residual_mm[p])
-        out.append(
-            {
-                "valid": ok,
-                "angle_deg": None if angle is None else round(angle, 3),
-                "translation_mm": _row(np.round(T[:3, 3] * 1000.0, MM_DECIMALS)) if ok else None,
-                "residual_mm": None if res is None else round(res, 3),
-            }
-        )
+        res = None if residual_mm is None or not np.isfinite(residual_mm[p]) else round(float(residual_mm[p]), 3)
+        entry = {"valid": ok, "residual_mm": res}
+        if ok:
+            angle, axis = rigid.rotation_angle_axis(T)
+            mine = np.asarray(points, np.float64)[np.asarray(part) == p]
+            moved = rigid.displacement_at(T, mine.mean(axis=0)) if len(mine) else None
+            entry.update(
+                angle_deg=round(angle, 3),
+                axis=[round(float(a), 4) for a in axis],
+                centroid_moved_mm=None if moved is None else _row(np.round(moved * 1000.0, MM_DECIMALS)),
+                centroid_speed_m_s=None if moved is None else round(float(np.linalg.norm(moved) * fps_hz), 4),
+                origin_translation_mm=_row(np.round(T[:3, 3] * 1000.0, MM_DECIMALS)),
+            )
+        out.append(entry)
     return out
 
 
-def _frame_entry(fr: dict, joints: np.ndarray | None, predicted: np.ndarray | None) -> dict:
+def _frame_entry(fr: dict, joints: np.ndarray | None, predicted: np.ndarray | None, fps_hz: float) -> dict:
     """One frame of the page: its returns and, where the pair K -> K + 1 was annotated,
-    flows, bounds and part transforms (mm)."""
+    flows, bounds and part motions (mm; speeds at ``fps_hz``)."""
     n = len(fr.get("points", ()))
     part = fr.get("part", fr.get("part_coarse", np.zeros(n, np.uint8)))
     entry = {
@@ -92,7 +109,14 @@ def _frame_entry(fr: dict, joints: np.ndarray | None, predicted: np.ndarray | No
         entry["flow_valid"] = [bool(v) for v in fr.get("flow_valid", np.ones(n, bool))]
         entry["bound"] = _mm(fr.get("gt_error_bound_m"))
         if "part_transforms" in fr:
-            entry["parts"] = part_motion(fr["part_transforms"], fr["part_valid"], fr.get("part_residual_mm"))
+            entry["parts"] = part_motion(
+                fr["part_transforms"],
+                fr["part_valid"],
+                fr.get("part_residual_mm"),
+                fr.get("points", np.zeros((0, 3))),
+                part,
+                fps_hz,
+            )
     if predicted is not None:
         entry["predicted"] = _mm(predicted)
     return entry
@@ -120,7 +144,8 @@ def view_data(shard: Path, frame_range: str | None = None, predictions: Path | N
         frames = []
         for k in ks:
             got = pred.pair(attrs.sequence, k) if pred is not None else None
-            frames.append(_frame_entry(sf.frame(k), _joints(seq, k), None if got is None else frame_flow(got)))
+            flow = None if got is None else frame_flow(got)
+            frames.append(_frame_entry(sf.frame(k), _joints(seq, k), flow, attrs.fps or FRAME_RATE_HZ))
     finally:
         sf.close()
     part_names = list(attrs.part_names or attrs.coarse_names or ("return",))
@@ -225,7 +250,7 @@ arrows &times; <input id="arrow-scale" type="number" min="0.1" step="1" style="w
 </fieldset>
 <div id="status"></div>
 <p>Drag to turn, wheel to zoom, point at a return for its values. Untick a part to hide it.</p>
-<table id="parts"><thead><tr><th>part</th><th>returns</th><th>angle °</th><th>|t| mm</th><th>residual mm</th></tr>
+<table id="parts"><thead><tr><th>part</th><th>returns</th><th>turn °/frame</th><th>axis</th><th>centroid mm/frame</th><th>m/s</th><th>residual mm</th></tr>
 </thead><tbody></tbody></table>
 </div>
 <div id="main"><div id="title"></div><canvas id="canvas"></canvas></div>

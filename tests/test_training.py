@@ -207,6 +207,8 @@ def test_training_stops_where_its_validation_curve_flattens(val_shards, tmp_path
 
 @pytest.mark.slow
 def test_resume_is_exact(shard_dir, tmp_path):
+    """On the CPU, whose kernels are deterministic: the same losses and weights as an
+    uninterrupted run (on CUDA only with --deterministic; docs/training.md)."""
     cfg = replace(TINY, epochs=3, max_train_samples=8)
     train(shard_dir, cfg, tmp_path / "a", RunOptions(progress=False))
     train(shard_dir, cfg, tmp_path / "b", RunOptions(progress=False), stop_after_epoch=1)

@@ -56,7 +56,7 @@ def test_the_embedded_data_is_the_shards_in_mm(shard):
                 T = fr["part_transforms"][p]
                 assert got["valid"] == bool(fr["part_valid"][p])
                 if got["valid"]:
-                    np.testing.assert_allclose(got["translation_mm"], _mm(T[:3, 3]), atol=0.006)
+                    np.testing.assert_allclose(got["origin_translation_mm"], _mm(T[:3, 3]), atol=0.006)
                     assert got["residual_mm"] == pytest.approx(float(fr["part_residual_mm"][p]), abs=1e-3)
             assert entry["joints"] is not None  # the raw meshes are at hand
     finally:
@@ -64,16 +64,50 @@ def test_the_embedded_data_is_the_shards_in_mm(shard):
     assert page["part_names"][0] == "pelvis" and page["bones"]
 
 
-def test_a_parts_angle_is_its_rotation_in_degrees():
+def test_a_parts_motion_is_its_rotation_and_its_centroids_displacement():
+    """A part turning 30 degrees about z, 3 m from the radar: its angle, its axis, and the
+    displacement of its returns' centroid, T c - c, at 30 frames/s; the transform's own
+    translation about the origin apart, named so."""
     T = np.eye(4)
     c, s = np.cos(np.radians(30)), np.sin(np.radians(30))
     T[:2, :2] = [[c, -s], [s, c]]
     T[:3, 3] = [0.001, -0.002, 0.0005]
     bad = np.full((4, 4), np.nan)
-    got = part_motion(np.stack([T, bad, T]), np.array([True, True, False]), np.array([1.5, np.nan, 2.0]))
-    assert got[0] == {"valid": True, "angle_deg": 30.0, "translation_mm": [1.0, -2.0, 0.5], "residual_mm": 1.5}
-    assert got[1]["valid"] is False and got[1]["angle_deg"] is None and got[1]["residual_mm"] is None
-    assert got[2]["valid"] is False  # marked invalid although finite
+    points = np.array([[0.0, 3.0, 0.0], [0.2, 3.0, 0.0], [0.0, 3.2, 0.1]])
+    part = np.array([0, 0, 2])
+    got = part_motion(
+        np.stack([T, bad, T]), np.array([True, True, True]), np.array([1.5, np.nan, 2.0]), points, part, 30.0
+    )
+    centroid = points[:2].mean(axis=0)
+    moved = centroid @ T[:3, :3].T + T[:3, 3] - centroid
+    assert got[0]["valid"] and got[0]["angle_deg"] == 30.0 and got[0]["axis"] == [0.0, 0.0, 1.0]
+    np.testing.assert_allclose(got[0]["centroid_moved_mm"], moved * 1000, atol=0.006)
+    assert got[0]["centroid_speed_m_s"] == pytest.approx(np.linalg.norm(moved) * 30.0, abs=1e-4)
+    assert got[0]["origin_translation_mm"] == [1.0, -2.0, 0.5] and got[0]["residual_mm"] == 1.5
+    assert got[1] == {"valid": False, "residual_mm": None}
+    no_returns = part_motion(np.stack([T]), np.array([True]), None, points[:0], part[:0], 30.0)[0]
+    assert no_returns["centroid_moved_mm"] is None and no_returns["angle_deg"] == 30.0
+
+
+def test_the_page_shows_each_parts_own_motion_not_its_translation_about_the_origin(shard_dir):
+    """On a synthetic shard whose flow is the rigid rule's, every part's centroid
+    displacement is the mean annotated flow of its returns (within 0.1 mm), and the table
+    has no column of the translation about the origin."""
+    shard = sorted((shard_dir / "test").rglob("*.h5"))[0]
+    html = render_view(view_data(shard))
+    page = read_embedded(html)
+    checked = 0
+    for entry in page["frames"]:
+        if not entry.get("parts"):
+            continue
+        flow, part = np.asarray(entry["flow"]), np.asarray(entry["part"])
+        for p, got in enumerate(entry["parts"]):
+            if got["valid"] and got["centroid_moved_mm"] is not None:
+                np.testing.assert_allclose(got["centroid_moved_mm"], flow[part == p].mean(axis=0), atol=0.1)
+                checked += 1
+    assert checked > 10
+    head = html[html.index('<table id="parts">') : html.index("</thead>")]
+    assert "|t|" not in head and "centroid mm/frame" in head and "turn °/frame" in head
 
 
 #: Put first in <head> by the browser test: records console errors, then once the plot is
