@@ -250,7 +250,8 @@ arrows &times; <input id="arrow-scale" type="number" min="0.1" step="1" style="w
 </fieldset>
 <div id="status"></div>
 <p>Drag to turn, wheel to zoom, point at a return for its values. Untick a part to hide it.</p>
-<table id="parts"><thead><tr><th>part</th><th>returns</th><th>turn °/frame</th><th>axis</th><th>centroid mm/frame</th><th>m/s</th><th>residual mm</th></tr>
+<table id="parts"><thead><tr><th>part</th><th>returns</th><th>turn °/frame</th><th>axis</th><th>centroid mm/frame</th>
+<th>m/s</th><th>residual mm</th></tr>
 </thead><tbody></tbody></table>
 </div>
 <div id="main"><div id="title"></div><canvas id="canvas"></canvas></div>
