@@ -56,12 +56,15 @@ class PredictionsInfo:
     split: str = ""
     shard_root: str = ""
     created: str = field(default_factory=lambda: datetime.now(timezone.utc).isoformat(timespec="seconds"))
+    device: str = ""  # where the pairs were predicted ('cpu', 'cuda:0'); '' in files without timings
+    threads: int = 0  # the CPU threads torch used (0: not recorded)
+    batch: int = 0  # pairs predicted at once (0: not recorded)
 
 
 @dataclass
 class PairPrediction:
     """One pair's prediction: ``row`` (n,) frame K rows, ``flow`` (n, 3) m per frame,
-    ``spread`` (n, 3) m or None."""
+    ``spread`` (n, 3) m or None, and the time (ms) its prediction took, where measured."""
 
     sequence: str
     k: int
@@ -69,6 +72,7 @@ class PairPrediction:
     row: np.ndarray
     flow: np.ndarray
     spread: np.ndarray | None = None
+    time_ms: float | None = None  # the pair's prediction time, as measured by 'diff-model predict'
 
 
 def shard_fingerprint(path: Path) -> str:
@@ -109,6 +113,9 @@ def write_predictions(path: Path, info: PredictionsInfo, files: dict[str, str], 
             f.create_dataset("pairs/k", data=np.array([p.k for p in pairs], np.int64))
             f.create_dataset("pairs/offset", data=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64))
             f.create_dataset("pairs/frame_points", data=np.array([p.frame_points for p in pairs], np.int64))
+            if pairs and all(p.time_ms is not None for p in pairs):
+                times = f.create_dataset("pairs/time_ms", data=np.array([p.time_ms for p in pairs], np.float64))
+                times.attrs["units"] = "ms"
             for name, values in stacked.items():
                 ds = f.create_dataset(f"rows/{name}", data=values, compression="gzip", compression_opts=4)
                 ds.attrs["units"] = "1" if name == "row" else "m per frame" if name == "flow" else "m"
@@ -132,11 +139,12 @@ class Predictions:
                         f"supported (reads {SCHEMA_VERSION})"
                     )
                 names = {k: str(v) for k, v in f.attrs.items() if k in PredictionsInfo.__dataclass_fields__}
-                ints = ("latency_frames", "steps", "samples")
+                ints = ("latency_frames", "steps", "samples", "threads", "batch")
                 self.info = PredictionsInfo(**{k: int(v) if k in ints else v for k, v in names.items()})
                 self.files = dict(zip(_strings(f["files/name"]), _strings(f["files/fingerprint"])))
                 seqs, ks = _strings(f["pairs/sequence"]), f["pairs/k"][()]
                 offset, points = f["pairs/offset"][()], f["pairs/frame_points"][()]
+                times = f["pairs/time_ms"][()] if "pairs/time_ms" in f else None
                 rows = {name: f[f"rows/{name}"][()] for name in ("row", "flow", "spread") if f"rows/{name}" in f}
         except (OSError, KeyError, TypeError, ValueError) as exc:
             if isinstance(exc, UserError):
@@ -146,7 +154,10 @@ class Predictions:
             raise PredictionsError(f"{self.path}: damaged predictions file (its pair table does not match its rows)")
         if not np.isfinite(rows["flow"]).all():
             raise PredictionsError(f"{self.path}: its flow holds NaN or inf")
-        self._rows = rows
+        if times is not None and (times.shape != ks.shape or not (np.isfinite(times) & (times >= 0)).all()):
+            raise PredictionsError(f"{self.path}: damaged predictions file (pairs/time_ms is not a time per pair)")
+        self._rows, self._times = rows, times
+        self._index = {(s, int(k)): i for i, (s, k) in enumerate(zip(seqs, ks))}
         self._where = {
             (s, int(k)): (int(offset[i]), int(offset[i + 1]), int(points[i])) for i, (s, k) in enumerate(zip(seqs, ks))
         }
@@ -167,6 +178,7 @@ class Predictions:
             self._rows["row"][s:e],
             self._rows["flow"][s:e],
             None if spread is None else spread[s:e],
+            None if self._times is None else float(self._times[self._index[(sequence, int(k))]]),
         )
 
     def check_files(self, shard_root: Path, files) -> None:

@@ -9,6 +9,7 @@ from dataclasses import replace
 import h5py
 import numpy as np
 import pytest
+import torch
 from click.testing import CliRunner
 from conftest import eval_args
 
@@ -85,6 +86,30 @@ def test_eval_of_a_predictions_file_gives_the_numbers_of_eval_of_its_checkpoint(
     (name,) = a
     for key in ("epe3d_mm", "acc3d_strict", "acc3d_relax", "point_epe_p95_mm", "point_epe_p99_mm"):
         assert a[name][key] == pytest.approx(b[name][key], rel=1e-12, abs=1e-12), key
+    # the time is the one predict measured and recorded, not eval's lookup of the file
+    times = [pred.pair(s["sequence"], s["k"]).time_ms for s in open_split(shard_dir, "test").samples]
+    assert all(t > 0 for t in times) and b[name]["time_ms"] == pytest.approx(np.mean(times), rel=1e-9)
+    assert (pred.info.device, pred.info.threads, pred.info.batch) == ("cpu", torch.get_num_threads(), 1)
+    assert b[name]["device"] == "cpu"
+    assert f"| {b[name]['time_ms']:.2f} |" in (tmp_path / "b" / "table.md").read_text()
+
+
+@pytest.mark.slow
+def test_eval_of_a_predictions_file_without_times_shows_none(pair_ckpt, shard_dir, tmp_path):
+    _predict(pair_ckpt, shard_dir, tmp_path / "p.h5", "--split", "test")
+    with h5py.File(tmp_path / "p.h5", "a") as f:  # as a file written before predict recorded its times
+        del f["pairs/time_ms"]
+    r = CliRunner().invoke(
+        dm,
+        ["eval", "--shards", str(shard_dir), "--predictions", str(tmp_path / "p.h5"), "--out", str(tmp_path / "b")]
+        + ["--baselines", "zero"],
+    )
+    assert r.exit_code == 0, r.output
+    metrics = _metrics(tmp_path / "b" / "metrics.json")
+    model = next(name for name in metrics if name != "zero")
+    assert "time_ms" not in metrics[model] and "time_ms" in metrics["zero"]
+    row = next(line for line in (tmp_path / "b" / "table.md").read_text().splitlines() if line.startswith(f"| {model}"))
+    assert row.rstrip().endswith("| – |")
 
 
 @pytest.mark.slow

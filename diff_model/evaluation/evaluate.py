@@ -4,7 +4,6 @@ by name, and then say so in their name."""
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +21,7 @@ from diff_model.evaluation.metrics import (
 )
 from diff_model.evaluation.uncertainty import uncertainty_summary
 from diff_model.predict.spread import spread_radius
+from diff_model.predict.timing import stopwatch
 from mmflow_data.errors import UserError
 from mmflow_data.files import atomic_write
 
@@ -88,14 +88,11 @@ def score_predictor(
     with_spread = getattr(pred, "samples", 1) > 1
     per, times, point_errors, radii, truths = [], [], [], [], []
     subsets: dict[str, list] = {}
+    recorded = getattr(pred, "recorded_time_ms", None)  # a predictions file's own times, not its lookups
     for i, s in enumerate(tqdm(samples, desc=f"eval {name}", disable=not progress, leave=False)):
-        if torch.cuda.is_available():
-            torch.cuda.synchronize()
-        t0 = time.perf_counter()
-        flow, std = pred.predict_spread(s) if with_spread else (pred.predict(s), None)
-        if torch.cuda.is_available():
-            torch.cuda.synchronize()
-        times.append((time.perf_counter() - t0) * 1000.0)
+        with stopwatch() as ms:
+            flow, std = pred.predict_spread(s) if with_spread else (pred.predict(s), None)
+        times.append(ms() if recorded is None else recorded(s))
         ok = np.asarray(s["flow_valid"], bool)
         if not ok.any():
             continue
@@ -108,7 +105,7 @@ def score_predictor(
             truths.append(np.asarray(s["flow"], np.float64)[ok])
         for sub, mask in (masks[i] if masks is not None else {}).items():
             subsets.setdefault(sub, []).append((flow[ok & mask], s["flow"][ok & mask]))
-    agg = aggregate(per, times, dev)
+    agg = aggregate(per, None if None in times else times, dev)
     e = np.concatenate(point_errors)
     agg.update(
         point_epe_p95_mm=float(np.percentile(e, 95)),

@@ -11,11 +11,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
 from diff_model.config import latency_frames, protocol
 from diff_model.data.clouds import cloud_rows, subsample_cloud
 from diff_model.data.pairs import open_split
+from diff_model.predict.timing import stopwatch
 from mmflow_data.errors import UserError
 from mmflow_data.files import real
 from mmflow_data.predictions import PairPrediction, Predictions, PredictionsInfo, shard_fingerprint
@@ -33,6 +35,9 @@ def prediction_info(pred, cfg, checkpoint: Path, split: str | None, shards: Path
         samples=int(getattr(pred, "samples", 1)),
         split=split or "",
         shard_root=str(real(shards)),
+        device=str(getattr(pred, "device", "cpu")),
+        threads=torch.get_num_threads(),
+        batch=1,
     )
 
 
@@ -58,17 +63,18 @@ def predict_pairs(pred, ds, progress: bool = True) -> tuple[dict[str, str], list
     for i in tqdm(range(len(ds)), desc="predict", unit="pair", disable=not progress):
         entry = ds.samples[i]
         sample, _ = subsample_cloud(ds[i])
-        flow, std = pred.predict_spread(sample) if with_spread else (pred.predict(sample), None)
+        with stopwatch() as ms:
+            flow, std = pred.predict_spread(sample) if with_spread else (pred.predict(sample), None)
         rows = cloud_rows(entry["points"], entry["k"], 0)
-        pairs.append(PairPrediction(entry["sequence"], entry["k"], entry["points"], rows, flow, std))
+        pairs.append(PairPrediction(entry["sequence"], entry["k"], entry["points"], rows, flow, std, ms()))
     files = {rel: shard_fingerprint(ds.out_dir / rel) for rel in sorted({s["file"] for s in ds.samples})}
     return files, pairs
 
 
 class FilePredictor:
     """A predictions file behind the predictors' interface, for ``evaluate``: the flow it
-    holds for each pair, under the name of the method that made it. Its timings are
-    lookups, not the model's."""
+    holds for each pair, under the name of the method that made it, with the prediction
+    times the file records (``recorded_time_ms``)."""
 
     def __init__(self, predictions: Predictions, spread_scale: float = 1.0):
         self.predictions = predictions
@@ -76,6 +82,7 @@ class FilePredictor:
         self.samples = predictions.info.samples
         self.spread_scale = spread_scale
         self.prior = None  # the file's prior was applied when it was made
+        self.device = predictions.info.device or "not recorded"  # where its pairs were predicted
 
     def _pair(self, sample: dict) -> PairPrediction:
         got = self.predictions.pair(sample["sequence"], sample["k"])
@@ -88,6 +95,11 @@ class FilePredictor:
 
     def predict(self, sample: dict) -> np.ndarray:
         return np.asarray(self._pair(sample).flow, np.float64)
+
+    def recorded_time_ms(self, sample: dict) -> float | None:
+        """The pair's prediction time as 'diff-model predict' measured it (None where the
+        file records none): evaluation reports it in place of its own lookup time."""
+        return self._pair(sample).time_ms
 
     def predict_spread(self, sample: dict) -> tuple[np.ndarray, np.ndarray]:
         got = self._pair(sample)
