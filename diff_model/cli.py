@@ -315,6 +315,23 @@ def predict(ckpt, shards, k, split, steps, prior, out, samples, device, overwrit
     write_predictions(out, prediction_info(pred, cfg, ckpt, split, root), files, pairs)
     points = sum(len(p.row) for p in pairs)
     click.echo(f"wrote {out}: {len(pairs)} pairs of {len(files)} sequences ({points} points), method {pred.name}")
+    partial_window_note(pred, pairs)
+
+
+def partial_window_note(pred, pairs) -> None:
+    """One line on the pairs a temporal model predicted with fewer past frames than its
+    window has (a recording's first frames, or gaps): which, per sequence."""
+    full = sum(1 for o in getattr(pred, "window_offsets", ()) if o < 0)
+    short: dict[str, list[int]] = {}
+    for p in pairs:
+        if p.past_frames is not None and p.past_frames < full:
+            short.setdefault(p.sequence, []).append(p.k)
+    if short:
+        where = "; ".join(f"{seq}: K = {', '.join(map(str, ks))}" for seq, ks in sorted(short.items()))
+        click.echo(
+            f"note: {sum(map(len, short.values()))} of {len(pairs)} pairs were predicted with a partial window "
+            f"(fewer than its {full} past frames; 'eval' scores them by past frames): {where}"
+        )
 
 
 def _predict_one_pair(ckpt, shard, root, k, steps, prior, out, samples, dev):

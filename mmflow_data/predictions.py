@@ -73,6 +73,7 @@ class PairPrediction:
     flow: np.ndarray
     spread: np.ndarray | None = None
     time_ms: float | None = None  # the pair's prediction time, as measured by 'diff-model predict'
+    past_frames: int | None = None  # past frames a temporal model's window held for it (None: no window)
 
 
 def shard_fingerprint(path: Path) -> str:
@@ -116,6 +117,8 @@ def write_predictions(path: Path, info: PredictionsInfo, files: dict[str, str], 
             if pairs and all(p.time_ms is not None for p in pairs):
                 times = f.create_dataset("pairs/time_ms", data=np.array([p.time_ms for p in pairs], np.float64))
                 times.attrs["units"] = "ms"
+            if pairs and all(p.past_frames is not None for p in pairs):
+                f.create_dataset("pairs/past_frames", data=np.array([p.past_frames for p in pairs], np.int64))
             for name, values in stacked.items():
                 ds = f.create_dataset(f"rows/{name}", data=values, compression="gzip", compression_opts=4)
                 ds.attrs["units"] = "1" if name == "row" else "m per frame" if name == "flow" else "m"
@@ -145,6 +148,7 @@ class Predictions:
                 seqs, ks = _strings(f["pairs/sequence"]), f["pairs/k"][()]
                 offset, points = f["pairs/offset"][()], f["pairs/frame_points"][()]
                 times = f["pairs/time_ms"][()] if "pairs/time_ms" in f else None
+                past = f["pairs/past_frames"][()] if "pairs/past_frames" in f else None
                 rows = {name: f[f"rows/{name}"][()] for name in ("row", "flow", "spread") if f"rows/{name}" in f}
         except (OSError, KeyError, TypeError, ValueError) as exc:
             if isinstance(exc, UserError):
@@ -156,7 +160,9 @@ class Predictions:
             raise PredictionsError(f"{self.path}: its flow holds NaN or inf")
         if times is not None and (times.shape != ks.shape or not (np.isfinite(times) & (times >= 0)).all()):
             raise PredictionsError(f"{self.path}: damaged predictions file (pairs/time_ms is not a time per pair)")
-        self._rows, self._times = rows, times
+        if past is not None and (past.shape != ks.shape or not (past >= 0).all()):
+            raise PredictionsError(f"{self.path}: damaged predictions file (pairs/past_frames is not a count per pair)")
+        self._rows, self._times, self._past = rows, times, past
         self._index = {(s, int(k)): i for i, (s, k) in enumerate(zip(seqs, ks))}
         self._where = {
             (s, int(k)): (int(offset[i]), int(offset[i + 1]), int(points[i])) for i, (s, k) in enumerate(zip(seqs, ks))
@@ -179,6 +185,7 @@ class Predictions:
             self._rows["flow"][s:e],
             None if spread is None else spread[s:e],
             None if self._times is None else float(self._times[self._index[(sequence, int(k))]]),
+            None if self._past is None else int(self._past[self._index[(sequence, int(k))]]),
         )
 
     def check_files(self, shard_root: Path, files) -> None:

@@ -207,3 +207,32 @@ def test_predict_on_an_empty_crop(own_shards, tmp_path):
         CliRunner().invoke(dm, predict_args(run / "checkpoint.pt", shard, 0, tmp_path / "p.npy")), "empty crop"
     )
     assert not (tmp_path / "p.npy").exists()
+
+
+@pytest.mark.slow
+def test_a_causal_models_pairs_are_scored_and_named_by_the_past_frames_they_had(causal_ckpt, shard_dir, tmp_path):
+    """The synthetic test sequence starts at frame 0 with no gap: pair K's window held
+    min(K, 6) of the causal window's 6 past frames."""
+    r = CliRunner().invoke(
+        dm, ["predict", "--ckpt", str(causal_ckpt), str(shard_dir), "--split", "test", "--out", str(tmp_path / "p.h5")]
+    )
+    assert r.exit_code == 0, r.output
+    samples = open_split(shard_dir, "test").samples
+    pred = Predictions(tmp_path / "p.h5")
+    assert [pred.pair(s["sequence"], s["k"]).past_frames for s in samples] == [min(s["k"], 6) for s in samples]
+    short = [s["k"] for s in samples if s["k"] < 6]
+    assert f"note: {len(short)} of {len(samples)} pairs were predicted with a partial window" in r.output
+    assert f"K = {', '.join(map(str, short))}" in r.output
+    r = CliRunner().invoke(dm, eval_args(shard_dir, causal_ckpt, tmp_path / "e", "--baselines", "doppler"))
+    assert r.exit_code == 0, r.output
+    methods = json.loads((tmp_path / "e" / "metrics.json").read_text())["methods"]
+    model = next(n for n in methods if n != "doppler")
+    rows = methods[model]["by_history"]
+    assert [row["past_frames"] for row in rows] == sorted({min(s["k"], 6) for s in samples})
+    for row in rows:
+        ks = [s["k"] for s in samples if min(s["k"], 6) == row["past_frames"]]
+        assert row["pairs"] == len(ks)
+        for name in (model, "doppler"):
+            per = [m["epe3d_mm"] for m in methods[name]["per_sample"] if m["k"] in ks]
+            assert row["epe3d_mm"][name] == pytest.approx(np.mean(per), rel=1e-12)
+    assert f"by the past frames {model}'s window held" in (tmp_path / "e" / "table.md").read_text()

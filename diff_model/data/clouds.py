@@ -65,3 +65,10 @@ def subsample_cloud(sample: dict, max_points: int = MAX_EVAL_POINTS) -> tuple[di
                 fr, cut = {f: np.asarray(v)[rows] for f, v in fr.items()}, True
             out["window"][o] = fr
     return out, cut
+
+
+def past_frames_held(sample: dict, window_offsets) -> int:
+    """How many of the window's past frames (offsets < 0) the sample holds: fewer than
+    the window has at the start of a recording, or where frames are missing."""
+    window = sample.get("window") or {}
+    return sum(1 for o in window_offsets if o < 0 and window.get(o) is not None)

@@ -10,8 +10,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from diff_model.data.clouds import MAX_EVAL_POINTS, subsample_cloud
+from diff_model.data.clouds import MAX_EVAL_POINTS, past_frames_held, subsample_cloud
 from diff_model.data.pairs import open_split, require_prior
+from diff_model.evaluation.history import history_markdown, history_table
 from diff_model.evaluation.metrics import (
     aggregate,
     confidence_masks,
@@ -49,10 +50,18 @@ def evaluate(
             f"{shards}: --gt-confidence needs gt_error_bound_m and label_margin_m in the shards (schema "
             "4, rigid flow rule); re-run 'mmflow prepare'"
         )
-    return {
+    res = {
         name: score_predictor(name, pred, samples, masks, subsampled, warmup, progress)
         for name, pred in predictors.items()
     }
+    for name, pred in predictors.items():
+        past = [o for o in getattr(pred, "window_offsets", ()) if o < 0]
+        if past:  # a temporal model: its error, and everyone's, by the past frames its window held
+            held = {(s["sequence"], int(s["k"])): past_frames_held(s, past) for s in samples}
+            scored = {(m["sequence"], int(m["k"])) for m in res[name]["per_sample"]}
+            per_sample = {n: r["per_sample"] for n, r in res.items()}
+            res[name]["by_history"] = history_table(per_sample, {p: h for p, h in held.items() if p in scored})
+    return res
 
 
 def eval_samples(
@@ -126,5 +135,9 @@ def write_report(results: dict, out_dir, title: str = "") -> tuple[Path, Path]:
     """metrics.json (every number) and table.md (Table II layout)."""
     out_dir = Path(out_dir)
     mpath = atomic_write(out_dir / "metrics.json", {"torch": torch.__version__, "methods": results})
-    tpath = atomic_write(out_dir / "table.md", table_ii({k: v["aggregate"] for k, v in results.items()}, title) + "\n")
+    lines = [table_ii({k: v["aggregate"] for k, v in results.items()}, title)]
+    for name, r in results.items():
+        if r.get("by_history"):
+            lines += ["", *history_markdown(name, r["by_history"])]
+    tpath = atomic_write(out_dir / "table.md", "\n".join(lines) + "\n")
     return mpath, tpath

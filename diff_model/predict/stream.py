@@ -15,7 +15,7 @@ import torch
 from tqdm import tqdm
 
 from diff_model.config import latency_frames, protocol
-from diff_model.data.clouds import cloud_rows, subsample_cloud
+from diff_model.data.clouds import cloud_rows, past_frames_held, subsample_cloud
 from diff_model.data.pairs import open_split
 from diff_model.predict.timing import stopwatch
 from mmflow_data.errors import UserError
@@ -56,9 +56,11 @@ def pairs_to_predict(shards: Path, split: str | None, only_file: str | None, win
 
 def predict_pairs(pred, ds, progress: bool = True) -> tuple[dict[str, str], list[PairPrediction]]:
     """Every pair of ``ds`` through ``pred`` in order: the shard files' fingerprints and one
-    PairPrediction per pair. A cloud beyond the evaluation's point limit is predicted on
-    the same rows as ``evaluate`` scores (``cloud_rows``)."""
+    PairPrediction per pair (with its time and, for a temporal model, the past frames its
+    window held). A cloud beyond the evaluation's point limit is predicted on the same rows
+    as ``evaluate`` scores (``cloud_rows``)."""
     with_spread = getattr(pred, "samples", 1) > 1
+    past = [o for o in getattr(pred, "window_offsets", ()) if o < 0]
     pairs = []
     for i in tqdm(range(len(ds)), desc="predict", unit="pair", disable=not progress):
         entry = ds.samples[i]
@@ -66,7 +68,8 @@ def predict_pairs(pred, ds, progress: bool = True) -> tuple[dict[str, str], list
         with stopwatch() as ms:
             flow, std = pred.predict_spread(sample) if with_spread else (pred.predict(sample), None)
         rows = cloud_rows(entry["points"], entry["k"], 0)
-        pairs.append(PairPrediction(entry["sequence"], entry["k"], entry["points"], rows, flow, std, ms()))
+        held = past_frames_held(sample, past) if past else None
+        pairs.append(PairPrediction(entry["sequence"], entry["k"], entry["points"], rows, flow, std, ms(), held))
     files = {rel: shard_fingerprint(ds.out_dir / rel) for rel in sorted({s["file"] for s in ds.samples})}
     return files, pairs
 

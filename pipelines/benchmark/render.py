@@ -16,6 +16,7 @@ from mmflow_data.files import atomic_write
 from mmflow_data.markdown import table
 from mmflow_data.stats import MEDIAN_GOAL_TIMES_OFFSET, P95_BEFORE_MM, P95_GOAL_CUT
 from pipelines.end_times import end_time_rows
+from pipelines.history_section import history_rows
 from pipelines.report_blocks import (
     against_prior,
     against_spread,
@@ -415,6 +416,7 @@ def write_benchmark_report(
         *_per_subject_section(res, honest),
         *temporal_rows(honest, intervals, res.get("segmentation") or {}, figures["seg"], temporal_pair_rows(results)),
         *(window_rows(res["track_windows"]) if res.get("track_windows") else []),
+        *history_rows(res.get("per_pair")),
         *(end_time_rows(res["ode_end_times"]) if res.get("ode_end_times") else []),
         oracle_sentence(aggregates),
         "",
