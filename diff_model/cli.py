@@ -38,7 +38,7 @@ from diff_model.training.distributed import resolve_device
 from diff_model.training.loop import train as train_run
 from diff_model.training.stop_options import stop_rule_options
 from mmflow_data.errors import FiniteFloatRange, GuardedGroup, UserError, debug_option
-from mmflow_data.files import atomic_write, check_output_file, real, refuse_overlap
+from mmflow_data.files import OutputFile, atomic_write, check_output_file, real, refuse_overlap
 from mmflow_data.predictions import Predictions, write_predictions
 from mmflow_data.shards import ShardDataset, shard_inputs, shard_root
 
@@ -159,6 +159,27 @@ def train(shards, config, out, resume, overwrite, **options):
     click.echo(f"trained to epoch {last['epoch']}: loss {last['loss']:.4e}; checkpoint {out / 'checkpoint.pt'}")
 
 
+#: eval's options that a predictions file fixes when it is made: option -> its info field.
+FILE_FIXED_OPTIONS = {"steps": "steps", "prior": "prior", "samples": "samples"}
+
+
+def options_of_file(pred: Predictions, scoring: dict, ctx: click.Context) -> dict:
+    """The steps, prior and samples a predictions file was made with, as eval's options;
+    UserError naming the option where one given on the command line contradicts it (a
+    file's flow cannot be scored as another run's)."""
+    out = {}
+    for option, field in FILE_FIXED_OPTIONS.items():
+        held = getattr(pred.info, field)
+        given = ctx.get_parameter_source(option) == click.core.ParameterSource.COMMANDLINE
+        if given and scoring[option] != held and held not in ("", 0):
+            raise UserError(
+                f"--{option} {scoring[option]}: {pred.path} was predicted with {option} {held}; "
+                f"leave --{option} out (eval takes it from the file) or predict again"
+            )
+        out[option] = held if held not in ("", 0) else scoring[option]
+    return out
+
+
 @main.command("eval")
 @click.option("--shards", type=click.Path(exists=True, file_okay=False, path_type=Path), required=True)
 @click.option("--ckpt", type=click.Path(path_type=Path), default=None, help="A checkpoint.pt from 'diff-model train'.")
@@ -218,6 +239,7 @@ def evaluate(shards, ckpt, predictions, split, baselines, out, device, gt_confid
     if predictions is not None:
         d = FilePredictor(Predictions(predictions), scoring["spread_scale"])
         d.predictions.check_against(Path(shards), open_split(shards, split).samples)
+        scoring.update(options_of_file(d.predictions, scoring, click.get_current_context()))
     else:
         dev = resolve_device(device)
         model, cfg = model_from_checkpoint(ckpt, device=dev)
@@ -305,14 +327,15 @@ def predict(ckpt, shards, k, split, steps, prior, out, samples, device, overwrit
     only = None if shards.is_dir() else str(real(shards).relative_to(real(root)))
     inputs = [ckpt, shards, *shard_inputs(root, None if only is None else [only])]
     out = check_output_file(out or Path("predictions.h5"), inputs, (".h5",), "--out")
-    if out.exists() and not overwrite:
-        raise UserError(f"{out}: already exists; pass --overwrite to replace it")
-    dev = resolve_device(device)
-    model, cfg = model_from_checkpoint(ckpt, device=dev)
-    pred = predictor_for(model, cfg, prior, steps, device=dev, samples=samples, fps_hz=data_frame_rate(root))
-    ds = pairs_to_predict(root, split, only, getattr(pred, "window_offsets", ()))
-    files, pairs = predict_pairs(pred, ds)
-    write_predictions(out, prediction_info(pred, cfg, ckpt, split, root), files, pairs)
+    with OutputFile(out, command="diff-model predict"):
+        if out.exists() and not overwrite:
+            raise UserError(f"{out}: already exists; pass --overwrite to replace it")
+        dev = resolve_device(device)
+        model, cfg = model_from_checkpoint(ckpt, device=dev)
+        pred = predictor_for(model, cfg, prior, steps, device=dev, samples=samples, fps_hz=data_frame_rate(root))
+        ds = pairs_to_predict(root, split, only, getattr(pred, "window_offsets", ()))
+        files, pairs = predict_pairs(pred, ds)
+        write_predictions(out, prediction_info(pred, cfg, ckpt, split, root), files, pairs)
     points = sum(len(p.row) for p in pairs)
     click.echo(f"wrote {out}: {len(pairs)} pairs of {len(files)} sequences ({points} points), method {pred.name}")
     partial_window_note(pred, pairs)

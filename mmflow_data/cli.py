@@ -15,7 +15,7 @@ from .export import EXPORT_FORMATS, ExportConfig, parse_partition
 from .export import config_default as export_default
 from .export import config_help as export_help
 from .export import export as export_shards
-from .files import check_output_file, real, refuse_overlap
+from .files import OutputFile, check_output_file, real, refuse_overlap
 from .inspection import (
     COLOUR_BY,
     VIEWS,
@@ -441,9 +441,10 @@ def view(shard, out, frame_range, predictions, overwrite):
     any browser, offline (nothing is fetched: script and data are embedded)."""
     inputs = inspect_inputs(shard) + ([predictions] if predictions is not None else [])
     out = check_output_file(out, inputs, (".html",), "--out")
-    if out.exists() and not overwrite:
-        raise UserError(f"{out}: already exists; pass --overwrite to replace it")
-    data = write_view(shard, out, frame_range, predictions)
+    with OutputFile(out, command="mmflow view"):
+        if out.exists() and not overwrite:
+            raise UserError(f"{out}: already exists; pass --overwrite to replace it")
+        data = write_view(shard, out, frame_range, predictions)
     size_mb = out.stat().st_size / 1e6
     click.echo(f"wrote {out}: {len(data['frames'])} frames of {data['sequence']}, {size_mb:.1f} MB")
 

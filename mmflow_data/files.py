@@ -327,31 +327,14 @@ class OutputFolder:
             self.out_dir.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise OutputError(describe_os_error(exc, self.out_dir)) from None
-        lock = self.out_dir / LOCK_FILE
-        for _ in range(LOCK_ATTEMPTS):
-            fd = open_in_place(lock, os.O_RDWR)
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
-                holder = lock_holder(fd)
-                os.close(fd)
-                raise OutputError(f"{self.out_dir}: in use by {holder}; one run per output folder") from None
-            if identity(lock, follow=False) == _fd_identity(fd):
-                break
-            os.close(fd)  # the run that held it ended and removed it meanwhile: lock the new file
-        else:
-            raise OutputError(f"{lock}: the lock file keeps being replaced; is another program using this folder?")
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{self.command} (pid {os.getpid()} on {socket.gethostname()})\n".encode(), 0)
-        self._fd = fd
+        self._fd = take_lock(
+            self.out_dir / LOCK_FILE, self.command, f"{self.out_dir}: in use by {{}}; one run per output folder"
+        )
         return self
 
     def __exit__(self, *exc) -> None:
         if self._fd is not None:
-            lock = self.out_dir / LOCK_FILE
-            if identity(lock, follow=False) == _fd_identity(self._fd):
-                lock.unlink(missing_ok=True)  # removed while held, so no other run locks a file that is gone
-            os.close(self._fd)  # closing releases the flock
+            release_lock(self.out_dir / LOCK_FILE, self._fd)
             self._fd = None
 
     def path(self, *parts: str) -> Path:
@@ -371,6 +354,61 @@ class OutputFolder:
         for stale in path.parent.glob(f"{path.name}*{TMP_SUFFIX}") if path.parent.is_dir() else ():
             if re.fullmatch(re.escape(path.name) + r"(\.\d+)?" + re.escape(TMP_SUFFIX), stale.name):
                 stale.unlink(missing_ok=True)
+
+
+def take_lock(lock: Path, command: str, busy: str) -> int:
+    """An exclusive ``flock`` on the lock file ``lock`` (created), naming its holder
+    (``command``, pid and host) in it; OutputError ``busy`` (formatted with the holder) when
+    another run holds it. Returns the lock's descriptor for ``release_lock``."""
+    for _ in range(LOCK_ATTEMPTS):
+        fd = open_in_place(lock, os.O_RDWR)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = lock_holder(fd)
+            os.close(fd)
+            raise OutputError(busy.format(holder)) from None
+        if identity(lock, follow=False) == _fd_identity(fd):
+            break
+        os.close(fd)  # the run that held it ended and removed it meanwhile: lock the new file
+    else:
+        raise OutputError(f"{lock}: the lock file keeps being replaced; is another program using this folder?")
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{command} (pid {os.getpid()} on {socket.gethostname()})\n".encode(), 0)
+    return fd
+
+
+def release_lock(lock: Path, fd: int) -> None:
+    """Remove the lock file ``take_lock`` made (while still held, so that no other run
+    locks a file that is gone) and release it."""
+    if identity(lock, follow=False) == _fd_identity(fd):
+        lock.unlink(missing_ok=True)
+    os.close(fd)  # closing releases the flock
+
+
+class OutputFile:
+    """A single output file owned by one run, as a context manager: an exclusive lock on
+    ``.<name>.mmflow.lock`` beside it, so that two runs writing the same file fail at once
+    instead of one silently replacing the other's."""
+
+    def __init__(self, path: Path | str, command: str = "mmflow"):
+        self.path = Path(path)
+        self.lock = self.path.with_name(f".{self.path.name}{LOCK_FILE}")
+        self.command = command
+        self._fd: int | None = None
+
+    def __enter__(self) -> "OutputFile":
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise OutputError(describe_os_error(exc, self.path.parent)) from None
+        self._fd = take_lock(self.lock, self.command, f"{self.path}: being written by {{}}; one writer per output file")
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._fd is not None:
+            release_lock(self.lock, self._fd)
+            self._fd = None
 
 
 def plan_outputs(

@@ -22,6 +22,7 @@ A file is refused for any other shard set: its fingerprints name the exact shard
 from __future__ import annotations
 
 import hashlib
+import io
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -104,26 +105,103 @@ def write_predictions(path: Path, info: PredictionsInfo, files: dict[str, str], 
     if with_spread:
         stacked["spread"] = np.concatenate([p.spread for p in pairs]).astype(np.float32)
 
-    def fill(tmp: Path) -> None:
-        with h5py.File(tmp, "w") as f:
-            f.attrs.update(kind=KIND, schema_version=SCHEMA_VERSION, units=UNITS, **asdict(info))
-            text = h5py.string_dtype()
-            f.create_dataset("files/name", data=np.array(list(files), dtype=object), dtype=text)
-            f.create_dataset("files/fingerprint", data=np.array(list(files.values()), dtype=object), dtype=text)
-            f.create_dataset("pairs/sequence", data=np.array([p.sequence for p in pairs], dtype=object), dtype=text)
-            f.create_dataset("pairs/k", data=np.array([p.k for p in pairs], np.int64))
-            f.create_dataset("pairs/offset", data=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64))
-            f.create_dataset("pairs/frame_points", data=np.array([p.frame_points for p in pairs], np.int64))
-            if pairs and all(p.time_ms is not None for p in pairs):
-                times = f.create_dataset("pairs/time_ms", data=np.array([p.time_ms for p in pairs], np.float64))
-                times.attrs["units"] = "ms"
-            if pairs and all(p.past_frames is not None for p in pairs):
-                f.create_dataset("pairs/past_frames", data=np.array([p.past_frames for p in pairs], np.int64))
-            for name, values in stacked.items():
-                ds = f.create_dataset(f"rows/{name}", data=values, compression="gzip", compression_opts=4)
-                ds.attrs["units"] = "1" if name == "row" else "m per frame" if name == "flow" else "m"
+    def fill(f) -> None:
+        f.attrs.update(kind=KIND, schema_version=SCHEMA_VERSION, units=UNITS, **asdict(info))
+        text = h5py.string_dtype()
+        f.create_dataset("files/name", data=np.array(list(files), dtype=object), dtype=text)
+        f.create_dataset("files/fingerprint", data=np.array(list(files.values()), dtype=object), dtype=text)
+        f.create_dataset("pairs/sequence", data=np.array([p.sequence for p in pairs], dtype=object), dtype=text)
+        f.create_dataset("pairs/k", data=np.array([p.k for p in pairs], np.int64))
+        f.create_dataset("pairs/offset", data=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64))
+        f.create_dataset("pairs/frame_points", data=np.array([p.frame_points for p in pairs], np.int64))
+        if pairs and all(p.time_ms is not None for p in pairs):
+            times = f.create_dataset("pairs/time_ms", data=np.array([p.time_ms for p in pairs], np.float64))
+            times.attrs["units"] = "ms"
+        if pairs and all(p.past_frames is not None for p in pairs):
+            f.create_dataset("pairs/past_frames", data=np.array([p.past_frames for p in pairs], np.int64))
+        for name, values in stacked.items():
+            ds = f.create_dataset(f"rows/{name}", data=values, compression="gzip", compression_opts=4)
+            ds.attrs["units"] = "1" if name == "row" else "m per frame" if name == "flow" else "m"
 
-    return atomic_write(Path(path), fill)
+    return atomic_write(Path(path), in_memory_hdf5(fill))
+
+
+def in_memory_hdf5(fill) -> bytes:
+    """The bytes of the HDF5 file ``fill(f)`` writes, built in memory: the disk then sees
+    one plain write, whose failure (a full disk) is one clean OSError, where HDF5 writing
+    onto a full disk ends in its own tracebacks and a crash."""
+    buf = io.BytesIO()
+    with h5py.File(buf, "w") as f:
+        fill(f)
+    return buf.getvalue()
+
+
+#: Datasets every predictions file holds (the spread, times and past frames are optional).
+REQUIRED_DATASETS = (
+    "files/name",
+    "files/fingerprint",
+    "pairs/sequence",
+    "pairs/k",
+    "pairs/offset",
+    "pairs/frame_points",
+    "rows/row",
+    "rows/flow",
+)
+#: The per-pair datasets read into the pair table.
+PAIR_TABLE = ("pairs/k", "pairs/offset", "pairs/frame_points", "pairs/time_ms", "pairs/past_frames")
+
+
+def _integers(a: np.ndarray) -> bool:
+    return a.dtype.kind in "iu"
+
+
+def layout_fault(seqs: list[str], table: dict, rows: dict, samples: int) -> str | None:
+    """What is wrong with a predictions file's arrays, in a few words, or None: every
+    dataset of its dtype and shape, the pair table consistent with the rows (offsets from
+    0, increasing, ending at R), each row inside its frame and listed once in its pair,
+    flow finite, a spread finite and >= 0, one entry per pair."""
+    ks, offset, points, row, flow = (
+        table["pairs/k"],
+        table["pairs/offset"],
+        table["pairs/frame_points"],
+        rows["row"],
+        rows["flow"],
+    )
+    P = len(seqs)
+    for name, a in (("pairs/k", ks), ("pairs/frame_points", points), ("pairs/offset", offset), ("rows/row", row)):
+        if a.ndim != 1 or not _integers(a):
+            return f"{name} is not a list of integers"
+    if len(ks) != P or len(points) != P or len(offset) != P + 1:
+        return "its pair table's columns differ in length"
+    if flow.ndim != 2 or flow.shape[1] != 3 or flow.dtype.kind != "f":
+        return f"rows/flow is shaped {flow.shape} of {flow.dtype}, not (R, 3) floats"
+    if len(row) != len(flow) or (P and (offset[0] != 0 or offset[-1] != len(flow))) or np.any(np.diff(offset) < 0):
+        return "its pair offsets do not run from 0 up to the number of rows"
+    if (ks < 0).any() or (points < 0).any() or len(set(zip(seqs, ks.tolist()))) != P:
+        return "its pairs are not each named once by a frame K >= 0"
+    owner = np.repeat(np.arange(P), np.diff(offset))
+    if (row >= points[owner]).any():
+        return "a row index lies beyond its frame"
+    if len(np.unique(owner.astype(np.int64) * (int(points.max(initial=0)) + 1) + row)) != len(row):
+        return "a row is listed twice in one pair"
+    if not np.isfinite(flow).all():
+        return "its flow holds NaN or inf"
+    spread = rows.get("spread")
+    if spread is not None:
+        if spread.shape != flow.shape or spread.dtype.kind != "f":
+            return f"rows/spread is shaped {spread.shape} of {spread.dtype}, not as rows/flow"
+        if not (np.isfinite(spread) & (spread >= 0)).all():
+            return "its spread holds NaN, inf or a negative value"
+    elif samples > 1:
+        return f"it names {samples} samples but holds no spread"
+    for name, check in (
+        ("pairs/time_ms", lambda t: np.isfinite(t) & (t >= 0)),
+        ("pairs/past_frames", lambda n: n >= 0),
+    ):
+        a = table.get(name)
+        if a is not None and (a.shape != (P,) or a.dtype.kind not in "iuf" or not check(a).all()):
+            return f"{name} is not one value >= 0 per pair"
+    return None
 
 
 class Predictions:
@@ -134,39 +212,64 @@ class Predictions:
         self.path = Path(path)
         try:
             with h5py.File(self.path, "r") as f:
-                if f.attrs.get("kind") != KIND:
-                    raise PredictionsError(f"{self.path}: not a predictions file (written by 'diff-model predict')")
-                if f.attrs.get("schema_version") != SCHEMA_VERSION:
-                    raise PredictionsError(
-                        f"{self.path}: predictions schema version {f.attrs.get('schema_version')} is not "
-                        f"supported (reads {SCHEMA_VERSION})"
-                    )
-                names = {k: str(v) for k, v in f.attrs.items() if k in PredictionsInfo.__dataclass_fields__}
-                ints = ("latency_frames", "steps", "samples", "threads", "batch")
-                self.info = PredictionsInfo(**{k: int(v) if k in ints else v for k, v in names.items()})
+                self.info = self._info(f)
+                missing = [name for name in REQUIRED_DATASETS if name not in f]
+                if missing:
+                    raise PredictionsError(f"{self.path}: damaged predictions file (no dataset {missing[0]})")
                 self.files = dict(zip(_strings(f["files/name"]), _strings(f["files/fingerprint"])))
-                seqs, ks = _strings(f["pairs/sequence"]), f["pairs/k"][()]
-                offset, points = f["pairs/offset"][()], f["pairs/frame_points"][()]
-                times = f["pairs/time_ms"][()] if "pairs/time_ms" in f else None
-                past = f["pairs/past_frames"][()] if "pairs/past_frames" in f else None
+                seqs = _strings(f["pairs/sequence"])
+                table = {name: f[name][()] for name in PAIR_TABLE if name in f}
                 rows = {name: f[f"rows/{name}"][()] for name in ("row", "flow", "spread") if f"rows/{name}" in f}
         except (OSError, KeyError, TypeError, ValueError) as exc:
             if isinstance(exc, UserError):
                 raise
             raise PredictionsError(f"{self.path}: not a readable predictions file ({exc})") from None
-        if len(offset) != len(ks) + 1 or len(seqs) != len(ks) or offset[-1] != len(rows["flow"]):
-            raise PredictionsError(f"{self.path}: damaged predictions file (its pair table does not match its rows)")
-        if not np.isfinite(rows["flow"]).all():
-            raise PredictionsError(f"{self.path}: its flow holds NaN or inf")
-        if times is not None and (times.shape != ks.shape or not (np.isfinite(times) & (times >= 0)).all()):
-            raise PredictionsError(f"{self.path}: damaged predictions file (pairs/time_ms is not a time per pair)")
-        if past is not None and (past.shape != ks.shape or not (past >= 0).all()):
-            raise PredictionsError(f"{self.path}: damaged predictions file (pairs/past_frames is not a count per pair)")
-        self._rows, self._times, self._past = rows, times, past
+        fault = layout_fault(seqs, table, rows, self.info.samples)
+        if fault:
+            raise PredictionsError(f"{self.path}: damaged predictions file ({fault})")
+        ks, offset, points = table["pairs/k"], table["pairs/offset"], table["pairs/frame_points"]
+        self._rows, self._times, self._past = rows, table.get("pairs/time_ms"), table.get("pairs/past_frames")
         self._index = {(s, int(k)): i for i, (s, k) in enumerate(zip(seqs, ks))}
         self._where = {
             (s, int(k)): (int(offset[i]), int(offset[i + 1]), int(points[i])) for i, (s, k) in enumerate(zip(seqs, ks))
         }
+
+    def _info(self, f) -> PredictionsInfo:
+        """The file's attributes, checked: its kind, a schema version this package reads,
+        and every field of the type it has."""
+        if f.attrs.get("kind") != KIND:
+            raise PredictionsError(f"{self.path}: not a predictions file (written by 'diff-model predict')")
+        version = f.attrs.get("schema_version")
+        if not isinstance(version, (int, np.integer)) or isinstance(version, bool):
+            raise PredictionsError(
+                f"{self.path}: damaged predictions file (schema_version {_shown(version)} is not a number)"
+            )
+        if version > SCHEMA_VERSION:
+            raise PredictionsError(
+                f"{self.path}: predictions schema version {version} was written by a newer mmflow (this one reads "
+                f"{SCHEMA_VERSION}); upgrade mmflow"
+            )
+        if version != SCHEMA_VERSION:
+            raise PredictionsError(
+                f"{self.path}: predictions schema version {version} is not supported (reads {SCHEMA_VERSION}); "
+                "predict again"
+            )
+        fields = {}
+        for name, default in ((k, v.default) for k, v in PredictionsInfo.__dataclass_fields__.items()):
+            if name not in f.attrs:
+                continue
+            value = f.attrs[name]
+            if isinstance(default, int):
+                if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 0:
+                    shown = _shown(value)
+                    raise PredictionsError(f"{self.path}: damaged predictions file ({name} {shown} is not a count)")
+                value = int(value)
+            else:
+                value = value.decode() if isinstance(value, bytes) else str(value)
+            fields[name] = value
+        if "method" not in fields:
+            raise PredictionsError(f"{self.path}: damaged predictions file (it names no method)")
+        return PredictionsInfo(**fields)
 
     def __len__(self) -> int:
         return len(self._where)
@@ -222,6 +325,12 @@ def frame_flow(pred: PairPrediction) -> np.ndarray:
     out = np.full((pred.frame_points, 3), np.nan, np.float32)
     out[pred.row] = pred.flow
     return out
+
+
+def _shown(value) -> str:
+    """An attribute as a line shows it: numpy scalars as plain numbers, text quoted."""
+    value = value.item() if isinstance(value, np.generic) else value
+    return repr(value.decode() if isinstance(value, bytes) else value)
 
 
 def _strings(ds) -> list[str]:

@@ -379,6 +379,9 @@ def test_a_head_without_a_loss_trains_under_ddp(shard_dir, tmp_path):
     config = {"name": "tiny-t-causal", "epochs": 1, "max_train_samples": 8, "batch_size": 2, "seg_weight": 0.0}
     r = torchrun_train(shard_dir, config, tmp_path / "ddp", 29545, tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
+    # rank 0 alone reports: the effective batch once at the start, the final line once
+    assert r.stdout.count("data parallel over 2 processes: 2 x batch_size 2 = 4 pairs a step") == 1, r.stdout
+    assert r.stdout.count("trained to epoch 1") == 1, r.stdout
 
 
 @pytest.mark.slow

@@ -188,7 +188,7 @@ def test_a_predictions_file_with_nan_is_refused(tmp_path):
         )
     with h5py.File(tmp_path / "p.h5", "a") as f:
         f["rows/flow"][0, 0] = np.inf
-    with pytest.raises(PredictionsError, match="p.h5: its flow holds NaN or inf"):
+    with pytest.raises(PredictionsError, match=r"p.h5: damaged predictions file \(its flow holds NaN or inf\)"):
         Predictions(tmp_path / "p.h5")
 
 
@@ -236,3 +236,114 @@ def test_a_causal_models_pairs_are_scored_and_named_by_the_past_frames_they_had(
             per = [m["epe3d_mm"] for m in methods[name]["per_sample"] if m["k"] in ks]
             assert row["epe3d_mm"][name] == pytest.approx(np.mean(per), rel=1e-12)
     assert f"by the past frames {model}'s window held" in (tmp_path / "e" / "table.md").read_text()
+
+
+def _good_file(path):
+    """Two pairs of three rows each, with a spread, times and past frames."""
+    from mmflow_data.predictions import PairPrediction, PredictionsInfo, write_predictions
+
+    pairs = [
+        PairPrediction(s, k, 4, np.array([0, 2, 3]), np.full((3, 3), 0.01), np.full((3, 3), 0.002), 1.5, 2)
+        for s, k in (("s", 0), ("s", 1))
+    ]
+    write_predictions(path, PredictionsInfo(method="m", samples=4), {"a.h5": "f"}, pairs)
+    return path
+
+
+def _replace(name, data):
+    def edit(f):
+        del f[name]
+        f[name] = data
+
+    return edit
+
+
+def _delete(name):
+    def edit(f):
+        del f[name]
+
+    return edit
+
+
+def _attr(name, value):
+    def edit(f):
+        f.attrs[name] = value
+
+    return edit
+
+
+#: A hand-edited predictions file's fault -> the edit that makes it.
+DAMAGE = {
+    "rows/flow is shaped (6, 2)": _replace("rows/flow", np.zeros((6, 2))),
+    "a row index lies beyond its frame": _replace("rows/row", np.array([0, 2, 9, 0, 1, 2], np.uint32)),
+    "no dataset rows/flow": _delete("rows/flow"),
+    "rows/flow is shaped (6, 3) of object": _replace(
+        "rows/flow", np.array([["a"] * 3] * 6, dtype=object).astype(h5py.string_dtype())
+    ),
+    "its spread holds NaN, inf or a negative value": _replace("rows/spread", np.full((6, 3), np.nan, np.float32)),
+    "its spread holds NaN, inf or a negative value ": _replace("rows/spread", np.full((6, 3), -1.0, np.float32)),
+    "a row is listed twice in one pair": _replace("rows/row", np.zeros(6, np.uint32)),
+    "its pair offsets do not run from 0 up to the number of rows": _replace("pairs/offset", np.array([0, 4, 3])),
+    "it names 4 samples but holds no spread": _delete("rows/spread"),
+    "pairs/k is not a list of integers": _replace("pairs/k", np.array([0.5, 1.5])),
+    "its pairs are not each named once by a frame K >= 0": _replace("pairs/k", np.array([1, 1])),
+    "pairs/time_ms is not one value >= 0 per pair": _replace("pairs/time_ms", np.array([1.0, -2.0])),
+    "pairs/past_frames is not one value >= 0 per pair": _replace("pairs/past_frames", np.array([1])),
+    "schema_version '1' is not a number": _attr("schema_version", "1"),
+    "predictions schema version 2 was written by a newer mmflow": _attr("schema_version", 2),
+    "predictions schema version 0 is not supported (reads 1); predict again": _attr("schema_version", 0),
+    "steps 'ten' is not a count": _attr("steps", "ten"),
+    "samples -3 is not a count": _attr("samples", -3),
+}
+
+
+@pytest.mark.parametrize("fault", DAMAGE)
+def test_a_damaged_predictions_file_is_refused_naming_its_fault(fault, tmp_path):
+    path = _good_file(tmp_path / "p.h5")
+    assert Predictions(path).pair("s", 1).spread.shape == (3, 3)  # the file is good before its edit
+    with h5py.File(path, "a") as f:
+        DAMAGE[fault](f)
+    with pytest.raises(PredictionsError) as err:
+        Predictions(path)
+    message = str(err.value)
+    assert message.startswith(f"{path}: ") and fault.strip() in message and "\n" not in message, message
+
+
+@pytest.mark.slow
+def test_eval_takes_steps_prior_and_samples_from_the_file_and_refuses_contradictions(pair_ckpt, shard_dir, tmp_path):
+    path = tmp_path / "p.h5"
+    _predict(pair_ckpt, shard_dir, path, "--split", "test", "--steps", "2", "--prior", "doppler")
+
+    def eval_of(*options, out=tmp_path / "refused"):
+        args = ["eval", "--shards", str(shard_dir), "--predictions", str(path), "--out", str(out)]
+        return CliRunner().invoke(dm, [*args, "--baselines", "", *options])
+
+    for option, value, held in (
+        ("--steps", "3", "steps 2"),
+        ("--prior", "radial_gt", "prior doppler"),
+        ("--samples", "4", "samples 1"),
+    ):
+        r = eval_of(option, value)
+        one_line_error(r, f"{option} {value}: {path} was predicted with {held}")
+    assert not (tmp_path / "refused").exists()
+    r = eval_of("--steps", "2", out=tmp_path / "agreed")  # agreeing with the file is no contradiction
+    assert r.exit_code == 0, r.output
+    assert "2 steps, prior doppler" in (tmp_path / "agreed" / "table.md").read_text()
+    r = eval_of(out=tmp_path / "from_file")
+    assert r.exit_code == 0, r.output
+    # the file's steps and prior, not eval's defaults
+    assert "2 steps, prior doppler" in (tmp_path / "from_file" / "table.md").read_text()
+
+
+@pytest.mark.slow
+def test_predict_refuses_an_output_file_another_run_is_writing(pair_ckpt, shard_dir, tmp_path):
+    from mmflow_data.files import OutputFile
+
+    out = tmp_path / "p.h5"
+    with OutputFile(out, command="diff-model predict"):
+        r = CliRunner().invoke(
+            dm, ["predict", "--ckpt", str(pair_ckpt), str(shard_dir), "--out", str(out), "--overwrite"]
+        )
+        one_line_error(r, f"{out}: being written by diff-model predict (pid ")
+    assert not out.exists() and not any(tmp_path.iterdir())  # nothing written, the lock gone with its run
+    _predict(pair_ckpt, shard_dir, out, "--split", "test")
