@@ -29,7 +29,7 @@ from . import __version__
 from .doppler import radial_prior
 from .errors import UserError
 from .files import InputError, OutputFolder, atomic_write, plan_outputs, read_bounded, real
-from .shards import MILLIFLOW_FPS_HZ, ShardAttrs, redo_reason, write_index, write_sequence_shard
+from .shards import MILLIFLOW_FPS_HZ, ShardAttrs, mark_unfinished, redo_reason, write_index, write_sequence_shard
 
 SPLITS = ("train", "val", "test")
 #: milliFlow's own names of its body-part labels 0..4.
@@ -194,6 +194,7 @@ def import_milliflow(root: Path | str, out_dir: Path | str, progress: bool = Tru
     with OutputFolder(out_dir, source=[root, *sorted(clip_folders)], command="mmflow import-milliflow") as out:
         t0 = time.perf_counter()
         todo, done = plan_outputs(out, clips, lambda c: (c[0], f"{c[1]}.h5"), redo_reason)
+        mark_unfinished(out.out_dir, "mmflow import-milliflow")
         summaries = [
             import_clip(split, clip, files, path, unnumbered)
             for (split, clip, files, unnumbered), path, _ in tqdm(

@@ -40,7 +40,7 @@ from .doppler import measured_prior, radial_prior
 from .errors import UserError
 from .files import OutputFolder, atomic_write, plan_outputs, read_bounded, real, safe_relative
 from .mmbody import UNUSABLE_MESH, MmBodyError, MmBodyRoot, Sequence, read_npz
-from .shards import ShardAttrs, redo_reason, write_index, write_sequence_shard
+from .shards import ShardAttrs, mark_unfinished, redo_reason, write_index, write_sequence_shard
 
 PAPER_TRAIN = tuple(range(0, 6)) + tuple(range(7, 17))
 PAPER_TEST = (6, 17, 18, 19)
@@ -511,15 +511,15 @@ def prepare(
         jobs.sort(key=lambda job: -len(job[0].frames))  # longest first: the workers finish together
         t0 = time.perf_counter()
         paths = [path for _, path, _ in todo] + [path for _, path in done]
+        mark_unfinished(out.out_dir, "mmflow prepare")
         try:
             summaries = _run_jobs(jobs, workers, progress)
-        except WorkerFailed as failed:  # index what is complete, so that the shards written so far are usable
-            write_index(out.out_dir, [p for p in paths if p.exists() and redo_reason(p) is None])
+        except WorkerFailed as failed:  # the folder stays marked unfinished: no reader trusts it
             if isinstance(failed.cause, UserError):
                 raise failed.cause from None
             raise UserError(
                 f"mmflow prepare: a worker failed ({failed}); {len(failed.summaries)} of {len(jobs)} sequences "
-                f"were prepared and indexed in {out.out_dir}; a rerun resumes"
+                f"were prepared in {out.out_dir}; a rerun resumes"
             ) from None
         seconds = time.perf_counter() - t0
         dropped = drop_stale_shards(summaries, {seq.seq_id: path for (seq, _), path, _ in todo})

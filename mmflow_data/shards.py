@@ -33,6 +33,9 @@ SCHEMA_VERSION = 4
 #: from its samples, as any field a frame does not have).
 READABLE_SCHEMA_VERSIONS = (3, 4)
 INDEX_FILE = "index.json"
+#: Present in a shard folder while a run that writes it (prepare, import) has not finished:
+#: its index, if any, does not describe the folder, and readers refuse it.
+UNFINISHED_MARKER = ".unfinished"
 #: The radar frame, written on every dataset that holds positions or vectors.
 RADAR_FRAME = "radar frame: X right, Y depth (boresight), Z up; radar at the origin"
 #: How the rows of a shard are laid out, written on the root as its ``layout`` attribute.
@@ -665,8 +668,15 @@ def shard_samples(path: Path, rel: str) -> list[dict]:
         sf.close()
 
 
+def mark_unfinished(out_dir: Path, command: str) -> None:
+    """Mark a shard folder as being written by ``command`` until ``write_index`` ends the
+    run: a run that dies (a full disk, a kill) leaves the mark, and readers refuse the folder."""
+    atomic_write(Path(out_dir) / UNFINISHED_MARKER, f"{command} started and has not finished\n")
+
+
 def write_index(out_dir: Path, shard_files: list[Path]) -> dict:
-    """Rebuild ``index.json`` from the given complete shards (atomically)."""
+    """Rebuild ``index.json`` from the given complete shards (atomically), the last write
+    of a run: it removes the folder's unfinished mark."""
     out_dir = Path(out_dir)
     samples = []
     for p in sorted(shard_files):
@@ -677,6 +687,7 @@ def write_index(out_dir: Path, shard_files: list[Path]) -> dict:
         "splits": {s: sum(1 for x in samples if x["split"] == s) for s in sorted({x["split"] for x in samples})},
     }
     atomic_write(out_dir / INDEX_FILE, json.dumps(index, indent=0))
+    (out_dir / UNFINISHED_MARKER).unlink(missing_ok=True)
     return index
 
 
@@ -689,6 +700,10 @@ def load_index(out_dir: Path) -> dict:
     missing, not JSON, of another version, or not shaped as this package writes it."""
 
     p = Path(out_dir) / INDEX_FILE
+    mark = Path(out_dir) / UNFINISHED_MARKER
+    if mark.is_file():
+        started = mark.read_text(errors="replace").split(" started")[0].strip()[:40] or "the run writing it"
+        raise ShardError(f"{out_dir}: {started} did not finish writing this folder; run it again to resume")
     if not p.is_file():
         raise ShardError(f"{out_dir}: no {INDEX_FILE}; is this a shard folder written by 'mmflow prepare'?")
     try:

@@ -357,35 +357,78 @@ def test_unwritable_outputs(synth_root, own_shards, tmp_path):
     assert r.exit_code == 2 and "--frames" in r.output
 
 
-@pytest.mark.slow
-@pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("mount"), reason="mounting a small tmpfs needs root")
-def test_a_full_disk_gives_one_line_and_keeps_nothing_half_written(synth_root, tmp_path):
+SMALL_DISK_KIB = 200
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A SMALL_DISK_KIB tmpfs mounted for the test (root only; skipped where it cannot be)."""
+    if os.geteuid() != 0 or not shutil.which("mount"):
+        pytest.skip("mounting a small tmpfs needs root")
     mnt = tmp_path / "small"
     mnt.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=200k", "tmpfs", str(mnt)]).returncode != 0:
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={SMALL_DISK_KIB}k", "tmpfs", str(mnt)]).returncode != 0:
         pytest.skip("cannot mount a tmpfs here")
-    try:
-        r = subprocess.run(
-            [sys.executable, "-m", "mmflow_data.cli", "prepare", str(synth_root), str(mnt / "out")],
-            capture_output=True,
-            text=True,
-            timeout=120,
+    yield mnt
+    subprocess.run(["umount", str(mnt)])
+
+
+def fill_disk(mnt, leave_kib: int):
+    """Fill the small disk but ``leave_kib`` KiB."""
+    free = shutil.disk_usage(mnt).free
+    (mnt / "filler").write_bytes(b"\0" * max(0, free - (leave_kib << 10)))
+
+
+def cli(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True, timeout=timeout)
+
+
+def assert_full_disk_line(r):
+    """Exit 2 and one line saying the disk is full: no traceback, no crash."""
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    assert "no space left on the device" in r.stderr and "Traceback" not in r.stderr, r.stderr[-2000:]
+    assert len([line for line in r.stderr.splitlines() if line.startswith("error:")]) == 1, r.stderr
+
+
+@pytest.mark.slow
+def test_a_full_disk_ends_prepare_in_one_line_and_the_next_command_refuses_the_folder(synth_root, small_disk):
+    out = small_disk / "out"
+    r = cli("mmflow_data.cli", "prepare", str(synth_root), str(out), timeout=120)
+    assert_full_disk_line(r)
+    assert not [p for p in out.rglob("*.h5") if redo_reason(p) is not None]
+    assert not list(out.rglob("*.tmp"))
+    for args in (
+        train_module_args(out, "tiny", small_disk.parent / "run"),
+        ["-m", "mmflow_data.cli", "stats", str(out)],
+    ):
+        r = subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2 and "mmflow prepare did not finish writing this folder" in r.stderr, r.stderr
+        assert "Traceback" not in r.stderr
+
+
+@pytest.mark.slow
+def test_a_full_disk_ends_train_predict_and_export_in_one_line_keeping_nothing_half_written(
+    shard_dir, run_dir, small_disk
+):
+    fill_disk(small_disk, 8)  # a checkpoint, a predictions file and an export do not fit
+    before = snapshot(shard_dir, run_dir)
+    assert_full_disk_line(cli(*train_module_args(shard_dir, "tiny", small_disk / "run")[1:]))
+    assert not (small_disk / "run" / "checkpoint.pt").exists() and not list((small_disk / "run").glob("*.tmp"))
+    predictions = small_disk / "p.h5"
+    assert_full_disk_line(
+        cli(
+            "diff_model.cli",
+            "predict",
+            "--ckpt",
+            str(run_dir / "checkpoint.pt"),
+            str(shard_dir),
+            "--out",
+            str(predictions),
         )
-        assert r.returncode == 2, r.stderr[-2000:]
-        assert "no space left on the device" in r.stderr and "Traceback" not in r.stderr
-        assert not [p for p in (mnt / "out").rglob("*.h5") if redo_reason(p) is not None]
-        assert not list((mnt / "out").rglob("*.tmp"))
-        shutil.rmtree(mnt / "out")
-        shards = tmp_path / "shards"
-        prepare(synth_root, shards, PrepareConfig(), progress=False)
-        (mnt / "filler").write_bytes(b"\0" * (190 << 10))  # leave about 10 KiB: a checkpoint does not fit
-        r = subprocess.run(
-            [sys.executable, *train_module_args(shards, "tiny", mnt / "run")],
-            capture_output=True,
-            text=True,
-            timeout=300,
-        )
-        assert r.returncode == 2 and "no space left on the device" in r.stderr and "Traceback" not in r.stderr
-        assert not (mnt / "run" / "checkpoint.pt").exists() and not list((mnt / "run").glob("*.tmp"))
-    finally:
-        subprocess.run(["umount", str(mnt)])
+    )
+    assert not predictions.exists() and not list(small_disk.glob("*.tmp"))
+    assert_full_disk_line(
+        cli("mmflow_data.cli", "export", str(shard_dir), str(small_disk / "export"), "--format", "opensceneflow")
+    )
+    assert not (small_disk / "export" / "manifest.json").exists() and not list(small_disk.rglob("*.tmp"))
+    assert snapshot(shard_dir, run_dir) == before
