@@ -22,7 +22,6 @@ A file is refused for any other shard set: its fingerprints name the exact shard
 from __future__ import annotations
 
 import hashlib
-import io
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -32,7 +31,7 @@ import numpy as np
 
 from .errors import UserError
 from .files import atomic_write
-from .shards import FRAMES_GROUP, ShardError
+from .shards import FRAMES_GROUP, ShardError, hdf5_bytes
 
 KIND = "mmflow predictions"
 SCHEMA_VERSION = 1
@@ -123,17 +122,7 @@ def write_predictions(path: Path, info: PredictionsInfo, files: dict[str, str], 
             ds = f.create_dataset(f"rows/{name}", data=values, compression="gzip", compression_opts=4)
             ds.attrs["units"] = "1" if name == "row" else "m per frame" if name == "flow" else "m"
 
-    return atomic_write(Path(path), in_memory_hdf5(fill))
-
-
-def in_memory_hdf5(fill) -> bytes:
-    """The bytes of the HDF5 file ``fill(f)`` writes, built in memory: the disk then sees
-    one plain write, whose failure (a full disk) is one clean OSError, where HDF5 writing
-    onto a full disk ends in its own tracebacks and a crash."""
-    buf = io.BytesIO()
-    with h5py.File(buf, "w") as f:
-        fill(f)
-    return buf.getvalue()
+    return atomic_write(Path(path), hdf5_bytes(fill))
 
 
 #: Datasets every predictions file holds (the spread, times and past frames are optional).
