@@ -19,7 +19,6 @@ from diff_model.config import CONFIGS, RunOptions
 from diff_model.training.loop import train
 from mmflow_data.cli import main as mm
 from mmflow_data.files import LOCK_FILE
-from mmflow_data.prepare import PrepareConfig, prepare
 from mmflow_data.shards import redo_reason
 from tests.conftest import copy_raw_root, one_line_error, predict_args, train_module_args
 
@@ -410,7 +409,7 @@ def test_a_full_disk_ends_prepare_in_one_line_and_the_next_command_refuses_the_f
 def test_a_full_disk_ends_train_predict_and_export_in_one_line_keeping_nothing_half_written(
     shard_dir, run_dir, small_disk
 ):
-    fill_disk(small_disk, 8)  # a checkpoint, a predictions file and an export do not fit
+    fill_disk(small_disk, 16)  # a checkpoint, a predictions file and an export do not fit
     before = snapshot(shard_dir, run_dir)
     assert_full_disk_line(cli(*train_module_args(shard_dir, "tiny", small_disk / "run")[1:]))
     assert not (small_disk / "run" / "checkpoint.pt").exists() and not list((small_disk / "run").glob("*.tmp"))
