@@ -79,6 +79,30 @@ MAX_STEPS = 1000
 #: layer already needs gigabytes of activations at N = 512; beyond it a run fails in the
 #: allocator instead of training.
 MAX_WIDTH = 4096
+#: The most encoder blocks or decoder layers: the paper uses 3 and 2; a network 64 deep is
+#: beyond any sensible run, and 100000 fails in the allocator after a minute of building.
+MAX_DEPTH = 64
+#: The highest power of a rational activation's numerator or denominator (the paper: 5
+#: over 4): x^16 already overflows float32 for |x| > 250.
+MAX_RATIONAL_DEGREE = 16
+#: The most part classes a segmentation head may have: SMPL-X has 55 joints, the coarse
+#: labelling 22; a thousand is beyond any body model.
+MAX_PARTS = 1024
+#: The most epochs (and epochs a stopping rule may look back): weeks of a GPU at the paper's scale.
+MAX_EPOCHS = 100_000
+#: The most data loader processes: beyond any machine's cores.
+MAX_WORKERS = 256
+#: The largest count of samples or steps a field may name (a 32-bit integer).
+MAX_COUNT = 2**31 - 1
+#: The largest weight of a term beside the flow loss (its weight is 1), of the prior in
+#: the start (alpha) or of the track's tangential velocity: a hundred times is far beyond any
+#: sensible run, and larger values overflow the loss to inf.
+MAX_WEIGHT = 100.0
+#: The power features' offset and scale in dB, (power - offset) / scale: radar powers are
+#: tens of dB, so offsets beyond 10^4 dB or scales below 10^-3 dB only make features
+#: beyond 10^7, which overflow the network.
+MAX_POWER_DB = 1e4
+MIN_POWER_SCALE_DB = 1e-3
 #: Why the other upper bounds of the config fields' ``Range``s: a mistyped value is named by
 #: ``validate`` and not met later as an overflow or an allocator error. The seed must fit
 #: numpy's and torch's seeds. lr and weight_decay above 1 zero or blow up AdamW's weights in
@@ -115,7 +139,7 @@ class ModelConfig:
     k_encoder: Annotated[int, Range(1, 256)] = 24  # neighbours of each point in the encoder's KAN blocks
     k_cost: Annotated[int, Range(1, 256)] = 16  # target neighbours of each source point in the cost volume
     heads: Annotated[int, Range(1, 256)] = 4  # global-attention heads
-    blocks: Annotated[int, Range(0)] = 3  # KAN blocks of the encoder
+    blocks: Annotated[int, Range(0, MAX_DEPTH)] = 3  # KAN blocks of the encoder
     activation: Activation = "kan"  # one of ACTIVATIONS
     conditioning: Conditioning = "dynamic"  # one of CONDITIONINGS
     use_features: bool = True  # append velocity and power to xyz (False: xyz only)
@@ -123,20 +147,22 @@ class ModelConfig:
     warp: Warp = "forward"  # one of WARPS
     centring: Centring = "source"  # one of CENTRINGS (the paper's: both clouds on PC1's mean)
     decoder_widths: tuple[int, ...] = (128, 64)  # hidden KAN widths of the decoder, c_dim -> ... -> head
-    rational_groups: Annotated[int, Range(1)] = 8
-    rational_m: Annotated[int, Range(0)] = 5
-    rational_n: Annotated[int, Range(1)] = 4
+    rational_groups: Annotated[int, Range(1, MAX_WIDTH)] = 8
+    rational_m: Annotated[int, Range(0, MAX_RATIONAL_DEGREE)] = 5
+    rational_n: Annotated[int, Range(1, MAX_RATIONAL_DEGREE)] = 4
     time_dim: Annotated[int, Range(2, MAX_WIDTH)] = 64
     flow_scale_m: Annotated[float, Range(0.0, 10.0, low_open=True)] = 0.05
-    power_offset: float = 110.0  # features: (power - offset) / scale; intensity for milliFlow
-    power_scale: Annotated[float, Range(0.0, low_open=True)] = 15.0
+    # features: (power - offset) / scale; intensity for milliFlow
+    power_offset: Annotated[float, Range(-MAX_POWER_DB, MAX_POWER_DB)] = 110.0
+    power_scale: Annotated[float, Range(MIN_POWER_SCALE_DB, MAX_POWER_DB)] = 15.0
     # Temporal DiFF (method 'diff-t', ``diff_model.model.temporal``); these defaults are the paper's two-frame DiFF.
     window_offsets: tuple[int, ...] = (1,)  # frames K + o seen besides K; holds 1 (the pair's target), never 0
-    parts: Annotated[int, Range(0)] = 0  # classes of the part-segmentation head on the encoder (0: no head)
-    seg_hidden: Annotated[int, Range(0)] = 0  # the head's hidden width: 0 one linear layer, else linear-SiLU-linear
+    parts: Annotated[int, Range(0, MAX_PARTS)] = 0  # classes of the part-segmentation head on the encoder (0: no head)
+    # the head's hidden width: 0 one linear layer, else linear-SiLU-linear
+    seg_hidden: Annotated[int, Range(0, MAX_WIDTH)] = 0
     # the head also sees each point's window: the other frames' features at its nearest returns, averaged
     seg_window: bool = False
-    track_gain: Annotated[float, Range(0.0)] = (
+    track_gain: Annotated[float, Range(0.0, MAX_WEIGHT)] = (
         0.0  # lambda: S_0 += lambda * tangential velocity of the point's part track
     )
     multi_frame_cost: bool = False  # a cost volume against every frame of the window, not only K + 1
@@ -159,14 +185,14 @@ class TrainConfig:
     name: str = "cpu"
     method: Method = "diff"  # one of METHOD_NAMES (FLOT, the baseline, through the same trainer)
     model: ModelConfig = field(default_factory=ModelConfig)
-    epochs: Annotated[int, Range(1)] = 12
+    epochs: Annotated[int, Range(1, MAX_EPOCHS)] = 12
     batch_size: Annotated[int, Range(1, 65536)] = 8
     lr: Annotated[float, Range(0.0, 1.0, low_open=True)] = 1e-3
     weight_decay: Annotated[float, Range(0.0, 1.0)] = 1e-4
     n_points: Annotated[int, Range(1, MAX_N_POINTS)] = 256  # points per cloud in training (sampled or padded)
     prior: Prior = "radial_gt_noisy"  # the training prior (PRIORS; the paper: 'radial_gt')
     eval_prior: Prior = "doppler"  # the test-time prior: the honest one
-    alpha: float = 1.0  # S_0 = alpha * prior + N(0, sigma^2)
+    alpha: Annotated[float, Range(0.0, MAX_WEIGHT)] = 1.0  # S_0 = alpha * prior + N(0, sigma^2)
     sigma: Annotated[float, Range(0.0, 10.0)] = 0.01  # m per frame
     gaussian_std_m: Annotated[float, Range(0.0, 10.0, low_open=True)] = 1.0  # the 'gaussian' prior's spread
     steps: Annotated[int, Range(1, MAX_STEPS)] = 10  # Euler steps of the sampler
@@ -174,24 +200,26 @@ class TrainConfig:
     # (``flow_matching.euler``). Evaluation only, like ``steps``
     ode_end_time: Annotated[float, Range(0.0, 1.0, low_open=True)] = 1.0
     seed: Annotated[int, Range(0, 2**32 - 1)] = 0
-    num_workers: Annotated[int, Range(0)] = 0  # data loader processes
-    max_train_samples: Annotated[int | None, Range(1)] = None
+    num_workers: Annotated[int, Range(0, MAX_WORKERS)] = 0  # data loader processes
+    max_train_samples: Annotated[int | None, Range(1, MAX_COUNT)] = None
     augment: bool = True  # random turns about the radar's vertical axis and mirrors
-    log_every: Annotated[int, Range(1)] = 10
+    log_every: Annotated[int, Range(1, MAX_COUNT)] = 10
     val_split: str | None = None  # evaluate after every epoch on this split (logged, never selected on)
-    val_max_samples: Annotated[int, Range(1)] = 200  # at most this many validation pairs (evenly spaced)
+    val_max_samples: Annotated[int, Range(1, MAX_COUNT)] = 200  # at most this many validation pairs (evenly spaced)
     # stop once the last this-many epochs did not lower the validation EPE3D beyond its paired 95 % interval over
     # validation subjects (intervals.flattened; needs val_split); 0: train every one of ``epochs``
-    stop_when_flat: Annotated[int, Range(0)] = 0
+    stop_when_flat: Annotated[int, Range(0, MAX_EPOCHS)] = 0
     # the flat test compares the mean of the last this-many epochs with the same window stop_when_flat epochs earlier
     # (1: one epoch against one; wider: averages out a short validation set's epoch-to-epoch noise)
-    flat_window: Annotated[int, Range(1)] = 1
-    noisy_prior_bin_m: Annotated[float, Range(0.0)] = (
+    flat_window: Annotated[int, Range(1, MAX_EPOCHS)] = 1
+    noisy_prior_bin_m: Annotated[float, Range(0.0, 10.0)] = (
         VELOCITY_STEP_MPS / FRAME_RATE_HZ
     )  # radial_gt_noisy: the radar's velocity bin per frame
-    noisy_prior_flip_prob: Annotated[float, Range(0.0)] = 0.02  # radial_gt_noisy: share of points whose sign is flipped
-    noisy_prior_scale_std: Annotated[float, Range(0.0)] = 0.05  # radial_gt_noisy: per-sample relative scale jitter
-    seg_weight: Annotated[float, Range(0.0)] = (
+    # radial_gt_noisy: share of points whose sign is flipped
+    noisy_prior_flip_prob: Annotated[float, Range(0.0, 1.0)] = 0.02
+    # radial_gt_noisy: per-sample relative scale jitter
+    noisy_prior_scale_std: Annotated[float, Range(0.0, 10.0)] = 0.05
+    seg_weight: Annotated[float, Range(0.0, MAX_WEIGHT)] = (
         0.0  # weight of the part-segmentation cross-entropy beside the flow loss (diff-t)
     )
     # each batch one run of consecutive pairs of a sequence (``data.pair_runs``): shared frames are encoded once
@@ -204,7 +232,7 @@ class TrainConfig:
     # with run_batches: this many runs of batch_size / runs_per_batch pairs in each batch, together in the seeded
     # run order: fewer frames shared (B + runs_per_batch encoded for B pairs), more subjects and turns per batch;
     # 2 cost as much validation EPE as 1 (0.14 mm, one seed, pipelines/results/run_batches_check.json)
-    runs_per_batch: Annotated[int, Range(1)] = 1
+    runs_per_batch: Annotated[int, Range(1, 65536)] = 1
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -358,7 +386,7 @@ def from_dict(d: dict) -> TrainConfig:
     """A TrainConfig from a (possibly partial) dict over the named config ``d['name']``
     (default 'cpu'); unknown keys and invalid values fail with ConfigError."""
     _check_overrides(TrainConfig, d, "training config")
-    if d.get("name", "cpu") not in CONFIGS:
+    if not isinstance(d.get("name", "cpu"), str) or d.get("name", "cpu") not in CONFIGS:
         raise ConfigError(f"config field name = {d['name']!r}: not a named config to start from ({', '.join(CONFIGS)})")
     base = CONFIGS[d.get("name", "cpu")]
     model = base.model
@@ -387,7 +415,7 @@ def _check_field(obj, name: str, hint, prefix: str) -> None:
     field_name = prefix + name
     if get_origin(base) is Literal:
         if v not in get_args(base):
-            raise ConfigError(f"config field {field_name} = {v!r}: must be one of {', '.join(get_args(base))}")
+            raise ConfigError(f"config field {field_name} = {_shown(v)}: must be one of {', '.join(get_args(base))}")
         return
     if base not in (int, float, bool, str):  # tuples and the nested model: checked by validate
         return
@@ -398,12 +426,20 @@ def _check_field(obj, name: str, hint, prefix: str) -> None:
     else:
         ok = isinstance(v, base)
     if not ok:
-        raise ConfigError(f"config field {field_name} = {v!r}: expected a finite {base.__name__}")
+        raise ConfigError(f"config field {field_name} = {_shown(v)}: expected a finite {base.__name__}")
     for r in (m for m in meta if isinstance(m, Range)):
         if r.low is not None and (v < r.low or (v == r.low and r.low_open)):
-            raise ConfigError(f"config field {field_name} = {v!r}: must be {'>' if r.low_open else '>='} {r.low}")
+            raise ConfigError(f"config field {field_name} = {_shown(v)}: must be {'>' if r.low_open else '>='} {r.low}")
         if r.high is not None and v > r.high:
-            raise ConfigError(f"config field {field_name} = {v!r}: must be at most {r.high}")
+            raise ConfigError(f"config field {field_name} = {_shown(v)}: must be at most {r.high}")
+
+
+def _shown(value, limit: int = 80) -> str:
+    """A config value as an error line shows it, cut to ``limit`` characters."""
+    text = repr(value)
+    if len(text) <= limit:
+        return text
+    return f"{text[:limit]}... ({len(value)} entries)" if hasattr(value, "__len__") else f"{text[:limit]}..."
 
 
 def validate(cfg: TrainConfig) -> None:
@@ -420,15 +456,15 @@ def validate(cfg: TrainConfig) -> None:
     widths = m.decoder_widths
     if (
         not isinstance(widths, (tuple, list))
-        or not widths
+        or not 1 <= len(widths) <= MAX_DEPTH
         or not all(
             isinstance(w, int) and not isinstance(w, bool) and 1 <= w <= MAX_WIDTH and w % m.rational_groups == 0
             for w in widths
         )
     ):
         raise ConfigError(
-            f"config field model.decoder_widths = {widths!r}: expected a list of widths from 1 to {MAX_WIDTH}, "
-            f"each divisible by model.rational_groups = {m.rational_groups}"
+            f"config field model.decoder_widths = {_shown(widths)}: expected a list of 1 to {MAX_DEPTH} widths "
+            f"from 1 to {MAX_WIDTH}, each divisible by model.rational_groups = {m.rational_groups}"
         )
     window_problem = _window_problem(m.window_offsets)
     if window_problem:
@@ -457,13 +493,11 @@ def validate(cfg: TrainConfig) -> None:
 
 #: The split that is never looked at while training: selecting on it would leak the test set.
 TEST_SPLIT = "test"
-#: Config fields that are probabilities.
-PROBABILITY_FIELDS = ("noisy_prior_flip_prob",)
 
 
 def _check_cross_fields(cfg: TrainConfig) -> None:
     """ConfigError for values that are each in range but wrong together, or wrong in kind:
-    more neighbours than points, a probability outside [0, 1], an odd time embedding, a
+    more neighbours than points, an odd time embedding, a
     validation split that is the test split."""
     m = cfg.model
     for name in ("k_encoder", "k_cost"):
@@ -472,10 +506,6 @@ def _check_cross_fields(cfg: TrainConfig) -> None:
                 f"config field model.{name} = {getattr(m, name)}: more neighbours than the n_points = "
                 f"{cfg.n_points} points of a training cloud"
             )
-    for name in PROBABILITY_FIELDS:
-        value = getattr(cfg, name)
-        if not 0.0 <= value <= 1.0:
-            raise ConfigError(f"config field {name} = {value!r}: a probability, expected 0 <= p <= 1")
     if m.time_dim % 2:
         raise ConfigError(f"config field model.time_dim = {m.time_dim}: must be even (sine and cosine halves)")
     if cfg.val_split == TEST_SPLIT:

@@ -36,15 +36,24 @@ def describe_os_error(exc: OSError, path=None) -> str:
     return f"{where}: {exc.strerror or exc}"
 
 
+def allocator_failed(exc: BaseException) -> bool:
+    """Whether ``exc`` is torch's out-of-memory error: ``torch.OutOfMemoryError`` (CUDA) or
+    the CPU allocator's RuntimeError, told apart by name and text so that this module needs
+    no torch."""
+    if type(exc).__name__ == "OutOfMemoryError":
+        return True
+    return isinstance(exc, RuntimeError) and "can't allocate memory" in str(exc)
+
+
 def expected_message(exc: BaseException) -> str | None:
     """The one-line message of an expected error, or None for a bug."""
     if isinstance(exc, UserError):
         return str(exc)
     if isinstance(exc, OSError):
         return describe_os_error(exc)
-    if isinstance(exc, MemoryError):
-        detail = f" ({str(exc).strip()[:120]})" if str(exc).strip() else ""  # numpy says how much it asked for
-        return f"out of memory{detail}; ask for less: fewer frames, sequences or points, or a smaller batch"
+    if isinstance(exc, MemoryError) or allocator_failed(exc):
+        detail = f" ({str(exc).strip().splitlines()[0][:120]})" if str(exc).strip() else ""  # how much it asked for
+        return f"out of memory{detail}; ask for less: fewer frames, sequences or points, or a smaller batch or model"
     return None
 
 

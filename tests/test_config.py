@@ -25,7 +25,7 @@ from tests.conftest import one_line_error
         ({"seed": -1}, "seed"),
         ({"seed": 10**23}, "seed"),
         ({"name": "tiny", "n_points": 2, "model": {"k_encoder": 6}}, "model.k_encoder = 6: more neighbours than"),
-        ({"name": "tiny", "noisy_prior_flip_prob": 5}, "noisy_prior_flip_prob = 5: a probability"),
+        ({"name": "tiny", "noisy_prior_flip_prob": 5}, "noisy_prior_flip_prob = 5: must be at most 1.0"),
         ({"name": "tiny", "model": {"time_dim": 3}}, "model.time_dim = 3: must be even"),
         ({"name": "tiny", "val_split": "test", "stop_when_flat": 2}, "val_split = 'test': the test split"),
         ({"name": "tiny", "sigma": 1e308}, "config field sigma = 1e+308: must be at most 10.0"),
@@ -35,6 +35,14 @@ from tests.conftest import one_line_error
         ({"name": "tiny", "model": {"warp": "sideways"}}, "model.warp = 'sideways': must be one of forward, backward"),
         ({"name": "tiny", "alpha": "x"}, "config field alpha = 'x': expected a finite float"),
         ({"name": "tiny", "max_train_samples": None, "lr": 0.0}, "config field lr = 0.0: must be > 0.0"),
+        ({"name": "tiny", "model": {"blocks": 100000}}, "model.blocks = 100000: must be at most 64"),
+        ({"name": "tiny", "model": {"decoder_widths": [8] * 100000}}, "(100000 entries): expected a list of 1 to 64"),
+        ({"name": "tiny", "model": {"rational_m": 10**8}}, "model.rational_m = 100000000: must be at most 16"),
+        ({"name": ["tiny"]}, "config field name = ['tiny']: not a named config"),
+        ({"name": {"tiny": 1}}, "config field name = {'tiny': 1}: not a named config"),
+        ({"name": "tiny", "alpha": 1e300}, "config field alpha = 1e+300: must be at most 100.0"),
+        ({"name": "tiny", "model": {"power_scale": 1e-320}}, "model.power_scale = 1e-320: must be >= 0.001"),
+        ({"name": "tiny", "epochs": 10**12}, "config field epochs = 1000000000000: must be at most 100000"),
     ],
 )
 def test_a_bad_config_value_is_one_line_before_the_first_epoch(shard_dir, tmp_path, cfg, needle):
@@ -58,6 +66,22 @@ def test_the_choice_lists_are_the_fields_own_types():
     model, train = get_type_hints(ModelConfig), get_type_hints(TrainConfig)
     assert get_args(model["activation"]) == ACTIVATIONS and get_args(model["warp"]) == WARPS
     assert get_args(train["prior"]) == get_args(train["eval_prior"]) == PRIORS
+
+
+def test_every_numeric_field_has_an_upper_bound():
+    """A mistyped size (blocks 100000, rational_m 1e8) is named by validate, not met as a
+    minute of building and an allocator error: every int and float field has a Range with
+    a high end (max_train_samples: None means all)."""
+    from typing import Annotated, get_args, get_origin, get_type_hints
+
+    from diff_model.config import ModelConfig, Range, TrainConfig
+
+    for cls in (ModelConfig, TrainConfig):
+        for name, hint in get_type_hints(cls, include_extras=True).items():
+            base = get_args(hint)[0] if get_origin(hint) is Annotated else hint
+            if get_origin(base) is not tuple and {int, float} & set(get_args(base) or (base,)):
+                ranges = [m for m in get_args(hint)[1:] if isinstance(m, Range)]
+                assert ranges and ranges[0].high is not None, f"{cls.__name__}.{name} has no upper bound"
 
 
 def test_load_config_overrides():
