@@ -243,10 +243,20 @@ def test_a_nonfinite_loss_stops_training_naming_the_samples(own_shards, tmp_path
     shard = own_shards / "train" / "train" / "sequence_0.h5"
     with h5py.File(shard, "r+") as f:  # finite, as readers require, but its square overflows
         f["prior_radial"][:] = 3e38
-    with pytest.raises(Exception, match=r"non-finite loss .* train/sequence_0@\d"):
+    with pytest.raises(Exception, match=r"non-finite loss .* train/sequence_0@\d.*those of config 'tiny'; check these shards"):
         train(
             own_shards, replace(CONFIGS["tiny"], epochs=1, batch_size=16), tmp_path / "run", RunOptions(progress=False)
         )
+
+
+def test_a_nonfinite_loss_names_the_config_values_that_can_cause_it():
+    from diff_model.training.loop import non_finite_cause
+
+    tiny = CONFIGS["tiny"]
+    assert "lr = 0.5 is the likely cause" in non_finite_cause(replace(tiny, lr=0.5))
+    cause = non_finite_cause(replace(tiny, alpha=90.0, model=replace(tiny.model, power_scale=0.001)))
+    assert cause == "the likely cause is a config value changed from config 'tiny': alpha = 90, model.power_scale = 0.001"
+    assert "check these shards" in non_finite_cause(replace(tiny, epochs=3))  # not a scale
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")

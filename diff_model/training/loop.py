@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from diff_model.config import AMP_CHOICES, RunOptions, TrainConfig, from_dict
+from diff_model.config import AMP_CHOICES, CONFIGS, RunOptions, TrainConfig, from_dict
 from diff_model.data.batch import collate_pairs
 from diff_model.data.pairs import (
     IN_MEMORY_LIMIT_BYTES,
@@ -107,6 +107,29 @@ def epoch_batches(data: FixedSizePairs, cfg: TrainConfig, epoch: int, dist: Dist
     return {"batch_size": cfg.batch_size, "sampler": sampler, "drop_last": False, "collate_fn": collate_pairs}
 
 
+#: The config values that scale what the network sees or how far a step moves it: with
+#: finite shards (every shard is checked for NaN and inf when written), a non-finite loss
+#: comes from one of these.
+SCALE_FIELDS = ("lr", "alpha", "sigma", "model.flow_scale_m", "model.power_offset", "model.power_scale")
+
+
+def non_finite_cause(cfg: TrainConfig) -> str:
+    """What a non-finite loss most likely comes from, naming the config values: a learning
+    rate above SUSPECT_LR, else whichever scale differs from the named config's."""
+    if cfg.lr > SUSPECT_LR:
+        return f"the learning rate lr = {cfg.lr:g} is the likely cause (above {SUSPECT_LR:g})"
+    base = CONFIGS.get(cfg.name)
+
+    def value(config, name):
+        return getattr(config.model, name[6:]) if name.startswith("model.") else getattr(config, name)
+
+    changed = [n for n in SCALE_FIELDS if base is None or value(cfg, n) != value(base, n)]
+    if changed:
+        named = ", ".join(f"{n} = {value(cfg, n):g}" for n in changed)
+        return f"the likely cause is a config value changed from config {cfg.name!r}: {named}"
+    return f"the config's scales are those of config {cfg.name!r}; check these shards with 'mmflow stats'"
+
+
 def train_epoch(
     net,
     state: TrainState,
@@ -146,11 +169,7 @@ def train_epoch(
         finite = bool(torch.isfinite(loss.detach()))
         failed = ranks_failed(finite, dist, dev)
         if not finite:
-            cause = (
-                f"the learning rate lr = {cfg.lr:g} is the likely cause (above {SUSPECT_LR:g})"
-                if cfg.lr > SUSPECT_LR
-                else "check these shards for NaN or inf values"
-            )
+            cause = non_finite_cause(cfg)
             raise TrainingError(
                 f"non-finite loss ({float(loss)}) at epoch {epoch + 1}, step {state.step + 1}"
                 f"{f' on rank {dist.rank}' if dist.world > 1 else ''}, in the batch of samples "
