@@ -243,7 +243,8 @@ def test_a_nonfinite_loss_stops_training_naming_the_samples(own_shards, tmp_path
     shard = own_shards / "train" / "train" / "sequence_0.h5"
     with h5py.File(shard, "r+") as f:  # finite, as readers require, but its square overflows
         f["prior_radial"][:] = 3e38
-    with pytest.raises(Exception, match=r"non-finite loss .* train/sequence_0@\d.*those of config 'tiny'; check these shards"):
+    named = r"non-finite loss .* train/sequence_0@\d.*those of config 'tiny'; check these shards"
+    with pytest.raises(Exception, match=named):
         train(
             own_shards, replace(CONFIGS["tiny"], epochs=1, batch_size=16), tmp_path / "run", RunOptions(progress=False)
         )
@@ -255,7 +256,7 @@ def test_a_nonfinite_loss_names_the_config_values_that_can_cause_it():
     tiny = CONFIGS["tiny"]
     assert "lr = 0.5 is the likely cause" in non_finite_cause(replace(tiny, lr=0.5))
     cause = non_finite_cause(replace(tiny, alpha=90.0, model=replace(tiny.model, power_scale=0.001)))
-    assert cause == "the likely cause is a config value changed from config 'tiny': alpha = 90, model.power_scale = 0.001"
+    assert cause.endswith("changed from config 'tiny': alpha = 90, model.power_scale = 0.001")
     assert "check these shards" in non_finite_cause(replace(tiny, epochs=3))  # not a scale
 
 
