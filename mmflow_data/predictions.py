@@ -31,7 +31,7 @@ import numpy as np
 
 from .errors import UserError
 from .files import atomic_write
-from .shards import FRAMES_GROUP, ShardError, hdf5_bytes
+from .shards import FRAMES_GROUP, ShardError, hdf5_bytes, version_fault
 
 KIND = "mmflow predictions"
 SCHEMA_VERSION = 1
@@ -228,21 +228,9 @@ class Predictions:
         and every field of the type it has."""
         if f.attrs.get("kind") != KIND:
             raise PredictionsError(f"{self.path}: not a predictions file (written by 'diff-model predict')")
-        version = f.attrs.get("schema_version")
-        if not isinstance(version, (int, np.integer)) or isinstance(version, bool):
-            raise PredictionsError(
-                f"{self.path}: damaged predictions file (schema_version {_shown(version)} is not a number)"
-            )
-        if version > SCHEMA_VERSION:
-            raise PredictionsError(
-                f"{self.path}: predictions schema version {version} was written by a newer mmflow (this one reads "
-                f"{SCHEMA_VERSION}); upgrade mmflow"
-            )
-        if version != SCHEMA_VERSION:
-            raise PredictionsError(
-                f"{self.path}: predictions schema version {version} is not supported (reads {SCHEMA_VERSION}); "
-                "predict again"
-            )
+        fault = version_fault(f.attrs.get("schema_version"), "predictions", (SCHEMA_VERSION,), "predict again")
+        if fault:
+            raise PredictionsError(f"{self.path}: {fault}")
         fields = {}
         for name, default in ((k, v.default) for k, v in PredictionsInfo.__dataclass_fields__.items()):
             if name not in f.attrs:

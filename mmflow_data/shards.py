@@ -359,13 +359,10 @@ class ShardFile:
             self.h5 = h5py.File(self.path, "r")
         except OSError as exc:
             raise ShardError(f"{self.path}: cannot open shard ({exc})") from None
-        version = self.h5.attrs.get("schema_version")
-        if version not in READABLE_SCHEMA_VERSIONS:
+        fault = version_fault(self.h5.attrs.get("schema_version"), "shard", READABLE_SCHEMA_VERSIONS)
+        if fault:
             self.h5.close()
-            raise ShardError(
-                f"{self.path}: shard schema version {version} is not supported (reads "
-                f"{', '.join(map(str, READABLE_SCHEMA_VERSIONS))}); re-run 'mmflow prepare'"
-            )
+            raise ShardError(f"{self.path}: {fault}")
         try:
             g = self.h5[FRAMES_GROUP]
             self.ks = g["k"][()]
@@ -731,13 +728,27 @@ def load_index(out_dir: Path) -> dict:
                 "twice); re-run 'mmflow prepare' to rebuild it"
             )
         seen.add(key)
-    if index.get("schema_version") not in READABLE_SCHEMA_VERSIONS:
-        raise ShardError(
-            f"{p}: shard schema version {index.get('schema_version')} is not supported "
-            f"(this package reads versions {', '.join(map(str, READABLE_SCHEMA_VERSIONS))}); "
-            "re-run 'mmflow prepare'"
-        )
+    fault = version_fault(index.get("schema_version"), "shard", READABLE_SCHEMA_VERSIONS)
+    if fault:
+        raise ShardError(f"{p}: {fault}")
     return index
+
+
+def version_fault(version, kind: str, readable: tuple[int, ...], redo: str = "re-run 'mmflow prepare'") -> str | None:
+    """What is wrong with a file's stored schema ``version`` for this package, which reads
+    the versions ``readable``, or None: not a number (a damaged file), newer than this
+    package (upgrade it: ``redo`` would write an older one), or older than it reads."""
+    if isinstance(version, np.generic):
+        version = version.item()
+    if not isinstance(version, int) or isinstance(version, bool):
+        shown = version.decode(errors="replace") if isinstance(version, bytes) else version
+        return f"damaged file: its schema_version {shown!r} is not a number"
+    reads = ", ".join(map(str, readable))
+    if version > max(readable):
+        return f"{kind} schema version {version} was written by a newer mmflow (this one reads {reads}); upgrade mmflow"
+    if version not in readable:
+        return f"{kind} schema version {version} is not supported (this one reads {reads}); {redo}"
+    return None
 
 
 def index_problem(f: "ShardFile", entries: list[dict]) -> str | None:

@@ -289,9 +289,11 @@ DAMAGE = {
     "its pairs are not each named once by a frame K >= 0": _replace("pairs/k", np.array([1, 1])),
     "pairs/time_ms is not one value >= 0 per pair": _replace("pairs/time_ms", np.array([1.0, -2.0])),
     "pairs/past_frames is not one value >= 0 per pair": _replace("pairs/past_frames", np.array([1])),
-    "schema_version '1' is not a number": _attr("schema_version", "1"),
-    "predictions schema version 2 was written by a newer mmflow": _attr("schema_version", 2),
-    "predictions schema version 0 is not supported (reads 1); predict again": _attr("schema_version", 0),
+    "damaged file: its schema_version '1' is not a number": _attr("schema_version", "1"),
+    "predictions schema version 2 was written by a newer mmflow (this one reads 1); upgrade mmflow": _attr(
+        "schema_version", 2
+    ),
+    "predictions schema version 0 is not supported (this one reads 1); predict again": _attr("schema_version", 0),
     "steps 'ten' is not a count": _attr("steps", "ten"),
     "samples -3 is not a count": _attr("samples", -3),
 }

@@ -1,4 +1,5 @@
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -201,14 +202,29 @@ def test_paper_split():
     assert split_of("train/sequence_19", "paper") == "test" and split_of("test/lab1/sequence_0", "paper") is None
 
 
-def test_unknown_schema_version(shards, tmp_path):
+@pytest.mark.parametrize(
+    "version,fault",
+    [
+        (99, "shard schema version 99 was written by a newer mmflow (this one reads 3, 4); upgrade mmflow"),
+        ("4", "damaged file: its schema_version '4' is not a number"),
+        (2, "shard schema version 2 is not supported (this one reads 3, 4); re-run 'mmflow prepare'"),
+    ],
+)
+def test_unknown_schema_version(shards, tmp_path, version, fault):
+    """An index or a shard of a version this package does not read says what to do:
+    upgrade mmflow for a newer one (prepare would write an older), prepare again for an older."""
     bad = tmp_path / "bad"
     shutil.copytree(shards, bad)
     idx = json.loads((bad / "index.json").read_text())
-    idx["schema_version"] = 99
+    idx["schema_version"] = version
     (bad / "index.json").write_text(json.dumps(idx))
-    with pytest.raises(ShardError, match="schema version 99"):
+    with pytest.raises(ShardError, match=re.escape(f"index.json: {fault}")):
         ShardDataset(bad)
+    shard = next(bad.rglob("*.h5"))
+    with h5py.File(shard, "a") as f:
+        f.attrs["schema_version"] = version
+    with pytest.raises(ShardError, match=re.escape(f"{shard.name}: {fault}")):
+        ShardFile(shard)
 
 
 @pytest.mark.slow
