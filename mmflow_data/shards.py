@@ -18,6 +18,7 @@ import copy
 import io
 import json
 import os
+from collections import Counter
 from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 from typing import NamedTuple
@@ -797,6 +798,7 @@ class ShardDataset:
         self.window_offsets = tuple(window_offsets)
         index = load_index(self.out_dir)
         self.samples = [s for s in index["samples"] if split is None or s["split"] == split]
+        self.splits = dict(Counter(s["split"] for s in index["samples"]))  # every split's pairs, in index order
         self.split = split
         self._files: dict[str, object] = {}
         self._pid = os.getpid()

@@ -46,7 +46,10 @@ def test_eval_cli_and_errors(shard_dir, tmp_path):
     assert r.exit_code != 0 and "cannot resume with another seed" in r.output and "Traceback" not in r.output
     # an empty split
     r = CliRunner().invoke(dm, ["eval", "--shards", str(shard_dir), "--ckpt", str(ck), "--split", "val"])
-    assert r.exit_code != 0 and "no samples" in r.output
+    one_line_error(r, "has no split 'val' (its splits: ", "train (", "test (")
+    train_shard = next((shard_dir / "train").rglob("*.h5"))
+    r = CliRunner().invoke(dm, ["predict", "--ckpt", str(ck), str(train_shard), "--split", "test"])
+    one_line_error(r, f"{train_shard}: a shard of split train, not test")
     # unknown schema version
 
     bad = tmp_path / "bad"

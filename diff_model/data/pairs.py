@@ -74,6 +74,9 @@ def open_split(
     """The samples of ``split`` with points in both frames; ShardError when there are none.
     ``window_offsets``: the frames K + o each sample also carries (``ShardDataset``)."""
     ds = ShardDataset(shards, split, in_memory=in_memory, window_offsets=window_offsets)
+    if split is not None and split not in ds.splits:
+        held = ", ".join(f"{name} ({pairs} pairs)" for name, pairs in ds.splits.items()) or "none"
+        raise ShardError(f"{shards}: has no split '{split}' (its splits: {held})")
     ds.check_index()  # the counts below are the files' own
     ds.samples = [s for s in ds.samples if s["points"] > 0 and s["points_next"] > 0]
     if len(ds) == 0:

@@ -21,6 +21,7 @@ from diff_model.predict.timing import stopwatch
 from mmflow_data.errors import UserError
 from mmflow_data.files import real
 from mmflow_data.predictions import PairPrediction, Predictions, PredictionsInfo, shard_fingerprint
+from mmflow_data.shards import ShardDataset
 
 
 def prediction_info(pred, cfg, checkpoint: Path, split: str | None, shards: Path) -> PredictionsInfo:
@@ -45,6 +46,10 @@ def pairs_to_predict(shards: Path, split: str | None, only_file: str | None, win
     """The dataset of the pairs to predict (those ``evaluate`` scores: points in both
     frames), restricted to one shard file when ``only_file`` (relative) is given, with
     its samples in sequence order (file, then K)."""
+    if only_file is not None and split is not None:
+        held = {s["split"] for s in ShardDataset(shards).samples if s["file"] == only_file}
+        if held and split not in held:
+            raise UserError(f"{Path(shards) / only_file}: a shard of split {', '.join(sorted(held))}, not {split}")
     ds = open_split(shards, split, window_offsets=tuple(window_offsets))
     if only_file is not None:
         ds.samples = [s for s in ds.samples if s["file"] == only_file]
