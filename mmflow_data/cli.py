@@ -474,8 +474,9 @@ def stats(out_dir, as_json, fidelity_pairs):
 
     st = shard_stats(out_dir)
     if fidelity_pairs and "groundtruth_error_mm" in st:
-        a = ShardDataset(out_dir).attrs()
-        src_root = root_of(a.source_path, a.sequence)
+        ds = ShardDataset(out_dir)
+        a = ds.attrs()
+        src_root = root_of(a.source_path, a.sequence, ds.out_dir / ds.samples[0]["file"])
         st["fidelity"] = groundtruth_fidelity(src_root, max_pairs=fidelity_pairs)
         st["decomposition"] = fidelity_decomposition(src_root, max_pairs=fidelity_pairs)
     if as_json:

@@ -305,13 +305,14 @@ def is_sequence_folder(path: Path) -> bool:
     return path.is_absolute() and path != Path(path.anchor) and (path / "radar").is_dir()
 
 
-def root_of(source_path: str | Path, seq_id: str) -> Path:
-    """The mmBody root that holds the sequence ``seq_id`` at ``source_path`` (a shard's
-    ``source_path`` and ``sequence`` attributes): the path with the id's components taken
-    off its end. A path that does not end in the id is an :class:`MmBodyError`."""
+def root_of(source_path: str | Path, seq_id: str, shard: Path | str) -> Path:
+    """The mmBody root that holds the sequence ``seq_id`` at ``source_path`` (the
+    ``source_path`` and ``sequence`` attributes of the file ``shard``): the path with the
+    id's components taken off its end. A path that does not end in the id is an
+    :class:`MmBodyError` naming the shard."""
     root = without_tail(source_path, seq_id)
     if root is None:
-        raise MmBodyError(source_path, f"a shard's raw source does not end in its sequence '{seq_id}'")
+        raise MmBodyError(shard, f"its raw source {str(source_path)!r} does not end in its sequence '{seq_id}'")
     return root
 
 

@@ -16,7 +16,7 @@ from .doppler import DopplerFit, fit_doppler, radial_directions
 from .errors import UserError
 from .mmbody import MmBodyRoot, Sequence, read_npz
 from .prepare import PrepareConfig, annotate_raw_pair, reference_vertex_parts
-from .shards import ShardAttrs, ShardDataset
+from .shards import ShardAttrs, ShardDataset, read_attrs
 
 
 def _summary(x: np.ndarray) -> dict:
@@ -40,12 +40,27 @@ def label_names(attrs: ShardAttrs) -> tuple[str, list[str]]:
     return "part_coarse", list(attrs.label_names or attrs.coarse_names)
 
 
+def refuse_mixed_versions(ds: ShardDataset) -> None:
+    """UserError naming the shard whose schema version is not the folder's newest: the
+    statistics pool datasets that only some versions hold (a schema 3 shard has no error
+    bound), so they describe one version's shards."""
+    versions = {rel: read_attrs(ds.out_dir / rel).schema_version for rel in sorted({s["file"] for s in ds.samples})}
+    newest = max(versions.values(), default=None)
+    odd = next((rel for rel, v in versions.items() if v != newest), None)
+    if odd is not None:
+        raise UserError(
+            f"{ds.out_dir / odd}: shard schema version {versions[odd]} among shards of version {newest}; "
+            "re-run 'mmflow prepare' to redo it"
+        )
+
+
 def shard_stats(out_dir: Path) -> dict:
     """Samples per split, points per sample, flow magnitude (mm), counts per part (or per
     label, with the source's own names), and, where the synthetic truth is stored, the
     ground truth's own error per part (mm)."""
 
     ds = ShardDataset(out_dir)
+    refuse_mixed_versions(ds)
     field, names = label_names(ds.attrs()) if len(ds) else ("part", list(sk.PART_NAMES))
     splits: dict[str, int] = {}
     npts, mags, errs, err_part, bounds = [], [], [], [], []
