@@ -116,6 +116,15 @@ CRAFTED_CHECKPOINTS = {
     "a garbage torch rng": (lambda s: s["rng"].update(torch=torch.zeros(3)), "random-generator state"),
     "a short numpy rng": (lambda s: s["rng"]["numpy"].update(keys=torch.zeros(5, dtype=torch.int64)), "random-gen"),
     "a short python rng": (lambda s: s["rng"]["python"].update(state=[1, 2]), "random-generator state"),
+    "a missing weight": (
+        lambda s: s["model"].pop(next(iter(s["model"]))),
+        "the checkpoint's weights do not fit its config (missing ",
+    ),
+    "an unexpected weight": (lambda s: s["model"].update(extra=torch.zeros(2)), "(unexpected extra)"),
+    "a weight of another shape": (
+        lambda s: s["model"].update({k: torch.zeros(3, 1) for k in list(s["model"])[:2]}),
+        "is (3, 1) in the checkpoint, ",
+    ),
     "NaN weights": (
         lambda s: [v.fill_(float("nan")) for v in s["model"].values() if v.is_floating_point()],
         "hold NaN or inf",

@@ -162,9 +162,9 @@ def model_from_checkpoint(
     model = build_model(cfg)
     try:
         model.load_state_dict(state["model"])
-    except RuntimeError as exc:
+    except (RuntimeError, TypeError, AttributeError):
         raise TrainingError(
-            f"{path}: checkpoint does not fit the config ({_first_line(exc)}); it was trained with "
+            f"{path}: checkpoint does not fit the config ({weights_fault(model, state['model'])}); it was trained with "
             f"model={asdict(ck_cfg.model)}"
         ) from None
     return model.to(device).eval(), cfg
@@ -213,8 +213,9 @@ def restore(state: TrainState, ck: Path, cfg: TrainConfig, dev: torch.device) ->
         )
     try:
         state.model.load_state_dict(saved["model"])
-    except RuntimeError as exc:
-        raise TrainingError(f"{ck}: the checkpoint's weights do not fit its config ({_first_line(exc)})") from None
+    except (RuntimeError, TypeError, AttributeError):
+        fault = weights_fault(state.model, saved["model"])
+        raise TrainingError(f"{ck}: the checkpoint's weights do not fit its config ({fault})") from None
     state.epoch, state.step, state.samples_seen = (_counter(ck, saved, key) for key in RESUME_COUNTERS)
     try:
         state.opt.load_state_dict(saved["optimizer"])  # moves the moments to the parameters' device
@@ -278,6 +279,26 @@ def _counter(ck: Path, saved: dict, key: str) -> int:
     if type(value) is not int or value < 0:
         raise TrainingError(f"{ck}: the checkpoint's '{key}' is {value!r}, not a non-negative integer")
     return value
+
+
+def weights_fault(model: torch.nn.Module, weights) -> str:
+    """How saved ``weights`` (a state dict) differ from ``model``'s own, in a few words:
+    the first missing, unexpected or differently shaped tensor and how many more."""
+    if not isinstance(weights, dict):
+        return f"the saved weights are a {type(weights).__name__}, not a state dict"
+    own = model.state_dict()
+    missing = [k for k in own if k not in weights]
+    unexpected = [k for k in weights if k not in own]
+    shaped = [
+        f"{k} is {tuple(getattr(weights[k], 'shape', ()))} in the checkpoint, {tuple(own[k].shape)} in the model"
+        for k in own
+        if k in weights and getattr(weights[k], "shape", None) != own[k].shape
+    ]
+    for what, names in (("missing", missing), ("unexpected", unexpected), ("", shaped)):
+        if names:
+            more = f" and {len(names) - 1} more" if len(names) > 1 else ""
+            return f"{what + ' ' if what else ''}{names[0]}{more}"
+    return "its tensors do not load"
 
 
 def _first_line(exc: BaseException) -> str:
