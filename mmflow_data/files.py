@@ -71,10 +71,24 @@ def read_bounded(path: Path | str, max_bytes: int, what: str = "file") -> bytes:
         os.close(fd)
 
 
+#: The longest file name most filesystems hold (bytes), where the folder cannot be asked.
+NAME_MAX_BYTES = 255
+
+
 def tmp_path(path: Path) -> Path:
-    """The temporary sibling of ``path`` owned by this process."""
+    """The temporary sibling of ``path`` owned by this process; OutputError naming ``path``
+    when its name is too long to take the temporary suffix."""
     path = Path(path)
-    return path.with_name(f"{path.name}.{os.getpid()}{TMP_SUFFIX}")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}{TMP_SUFFIX}")
+    try:
+        limit = os.pathconf(path.parent, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        limit = NAME_MAX_BYTES
+    if len(os.fsencode(tmp.name)) > limit:
+        name_bytes = len(os.fsencode(path.name))
+        room = limit - (len(os.fsencode(tmp.name)) - name_bytes)
+        raise OutputError(f"{path}: its name is {name_bytes} bytes, more than the {room} it may be here")
+    return tmp
 
 
 def atomic_write(path: Path | str, content) -> Path:

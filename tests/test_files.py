@@ -431,3 +431,13 @@ def test_a_full_disk_ends_train_predict_and_export_in_one_line_keeping_nothing_h
     )
     assert not (small_disk / "export" / "manifest.json").exists() and not list(small_disk.rglob("*.tmp"))
     assert snapshot(shard_dir, run_dir) == before
+
+
+def test_an_output_name_too_long_for_its_temporary_file_is_named_itself(tmp_path):
+    from mmflow_data.files import OutputError, atomic_write
+
+    long = tmp_path / ("c" * 250 + ".h5")  # a file name the folder holds, but not with the temporary suffix
+    with pytest.raises(OutputError, match=rf"{long.name}: its name is 253 bytes, more than the \d+ it may be here"):
+        atomic_write(long, b"x")
+    assert not list(tmp_path.iterdir())
+    atomic_write(tmp_path / ("c" * 200 + ".h5"), b"x")
