@@ -10,6 +10,7 @@ import os
 import sys
 
 import click
+from tqdm import tqdm
 
 #: Exit status of an expected failure (click uses 2 for usage errors too).
 EXIT_FAILURE = 2
@@ -61,6 +62,14 @@ def debug_enabled() -> bool:
     return os.environ.get("MMFLOW_DEBUG", "") not in ("", "0")
 
 
+def clear_progress_bars() -> None:
+    """Close every open tqdm bar, clearing its line, so that an error line starts a line
+    of its own (a bar left open by an exception would also redraw after it)."""
+    for bar in list(getattr(tqdm, "_instances", ())):
+        bar.leave = False
+        bar.close()
+
+
 class _Guarded:
     """Ends expected errors with one line and exit 2 (mixed into click commands)."""
 
@@ -76,6 +85,7 @@ class _Guarded:
             msg = expected_message(exc)
             if msg is None or debug_enabled():
                 raise
+            clear_progress_bars()
             click.echo(f"error: {msg}", err=True)
             sys.exit(EXIT_FAILURE)
 

@@ -142,3 +142,26 @@ def test_milliflow_values_beyond_float32_and_clips_of_unnumbered_files(tmp_path)
     assert "beyond float32" in r.output and "p2/arm" in r.output and "0 samples" in r.output
     ds = ShardDataset(tmp_path / "out")
     assert len(ds) == 1 and np.isfinite(ds[0]["pc1"]).all()
+
+
+def test_an_error_line_starts_its_own_line_behind_a_progress_bar(release, tmp_path):
+    """The bar open when the error is raised is cleared first, and never drawn after it."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "out"
+    blocked = next(p for p in (release / "train").iterdir() if p.is_dir())
+    (out / "train").mkdir(parents=True)
+    (out / "train" / blocked.name).write_text("")  # a file where a clip's folder goes
+    r = subprocess.run(
+        [sys.executable, "-m", "mmflow_data.cli", "import-milliflow", str(release), str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.split("\n")  # as a terminal shows them: each line's text after its last carriage return
+    shown = [line.rsplit("\r", 1)[-1].strip() for line in lines]
+    assert [s for s in shown if s] == [
+        f"error: {out / 'train' / blocked.name}: a file is in the way where a folder is needed"
+    ]
