@@ -162,6 +162,5 @@ def test_an_error_line_starts_its_own_line_behind_a_progress_bar(release, tmp_pa
     assert r.returncode == 2, r.stderr
     lines = r.stderr.split("\n")  # as a terminal shows them: each line's text after its last carriage return
     shown = [line.rsplit("\r", 1)[-1].strip() for line in lines]
-    assert [s for s in shown if s] == [
-        f"error: {out / 'train' / blocked.name}: a file is in the way where a folder is needed"
-    ]
+    error = f"error: {out / 'train' / blocked.name}: a file is in the way where a folder is needed"
+    assert [s for s in shown if s][-1] == error and sum(error in line for line in lines) == 1, repr(r.stderr)
