@@ -64,11 +64,13 @@ def history_rows(per_pair: dict | None) -> list[str]:
         body = []
         for h in range(past + 1):
             sel = held == h
-            cells = [f"{np.mean(np.asarray(methods[key]['epe3d_mm'])[sel]):.2f}" for key, _ in cols]
+            cells = [
+                f"{np.mean(np.asarray(methods[key]['epe3d_mm'])[sel]):.2f}" if sel.any() else "–" for key, _ in cols
+            ]
             body.append([f"{h}" + (" (full)" if h == past else ""), int(sel.sum()), *cells])
         md += table(["past frames held", "pairs", *(w for _, w in cols)], body) + [""]
         first = held == 0
-        for name in names:
+        for name in names if first.any() else ():  # no ratio where no scored pair lacks a past
             a, b = np.asarray(methods[name]["epe3d_mm"])[first], np.asarray(methods["DiFF"]["epe3d_mm"])[first]
             lo, hi = paired_ratio_interval(a, b, [s for s, f in zip(subjects, first) if f])
             verdict = (

@@ -56,3 +56,13 @@ def test_the_report_section_tables_each_causal_row_by_history_with_its_first_pai
     (note,) = [line for line in md if line.startswith("- DiFF-T, causal 8 frames, no past frame")]
     assert "**worse than the two-frame DiFF**" in note
     assert np.isclose(float(note.split("(2 pairs): ")[1].split("×")[0]), 3.05 / 2.0, atol=0.005)
+
+
+def test_the_section_holds_without_pairs_of_no_history():
+    """Pairs left out of every row (changed points) can take all of a history's pairs:
+    the row says '–' and no ratio is quoted for it."""
+    pairs = [[f"s{s}", k] for s in range(2) for k in range(3, 8)]
+    methods = {"DiFF": {"epe3d_mm": [2.0] * 10}, "DiFF-T, causal 8 frames": {"epe3d_mm": [1.0] * 10}}
+    md = history_rows({"pairs": pairs, "methods": methods})
+    assert "| 0 | 0 | – | – |" in md and "| 3 | 2 | 2.00 | 1.00 |" in md
+    assert not [line for line in md if "no past frame" in line]
