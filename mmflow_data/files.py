@@ -91,8 +91,24 @@ def tmp_path(path: Path) -> Path:
     return tmp
 
 
+#: Whether ``atomic_write`` makes each file durable: ``fsync`` of the file before its
+#: rename and of its folder after, so that a crash of the machine (not only of the process)
+#: leaves the old file or the new one, never a renamed empty file. Measured cost: see
+#: ``pipelines/fsync_cost.py`` and docs/files.md.
+DURABLE = True
+
+
+def fsync_path(path: Path, folder: bool = False) -> None:
+    """Flush ``path`` (a file, or with ``folder`` a folder's entries) to the device."""
+    fd = os.open(path, os.O_RDONLY | (os.O_DIRECTORY if folder else 0))
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def atomic_write(path: Path | str, content) -> Path:
-    """Write ``content`` to ``path`` atomically and return ``path``.
+    """Write ``content`` to ``path`` atomically and durably (``DURABLE``) and return ``path``.
 
     content: ``bytes``, ``str`` (UTF-8 text), a ``dict`` or ``list`` (JSON, indent 1), or
     a callable ``writer(tmp_path)`` that writes the file itself (HDF5, ``torch.save``,
@@ -117,7 +133,11 @@ def atomic_write(path: Path | str, content) -> Path:
             tmp.write_text(json.dumps(content, indent=1, default=str), encoding="utf-8")
         else:
             raise TypeError(f"atomic_write: cannot write a {type(content).__name__}")
+        if DURABLE:
+            fsync_path(tmp)
         os.replace(tmp, path)
+        if DURABLE:
+            fsync_path(path.parent, folder=True)
     except BaseException as exc:
         tmp.unlink(missing_ok=True)
         if isinstance(exc, Exception) and disk_full(exc, path.parent):

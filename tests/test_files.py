@@ -441,3 +441,24 @@ def test_an_output_name_too_long_for_its_temporary_file_is_named_itself(tmp_path
         atomic_write(long, b"x")
     assert not list(tmp_path.iterdir())
     atomic_write(tmp_path / ("c" * 200 + ".h5"), b"x")
+
+
+def test_atomic_write_flushes_the_file_before_its_rename_and_the_folder_after(tmp_path, monkeypatch):
+    """Durable: a crash of the machine after the rename finds the new bytes on the device."""
+    from mmflow_data import files
+
+    events = []
+    real_fsync, real_replace = os.fsync, os.replace
+    monkeypatch.setattr(
+        os, "fsync", lambda fd: events.append(("fsync", os.readlink(f"/proc/self/fd/{fd}"))) or real_fsync(fd)
+    )
+    monkeypatch.setattr(os, "replace", lambda a, b: events.append(("replace", str(b))) or real_replace(a, b))
+    target = tmp_path / "index.json"
+    files.atomic_write(target, {"a": 1})
+    (fsync_file, tmp), (replace_, to), (fsync_folder, folder) = events
+    assert (fsync_file, replace_, fsync_folder) == ("fsync", "replace", "fsync")
+    assert tmp.startswith(str(target) + ".") and tmp.endswith(".tmp") and to == str(target) and folder == str(tmp_path)
+    events.clear()
+    monkeypatch.setattr(files, "DURABLE", False)
+    files.atomic_write(target, {"a": 2})
+    assert [e for e, _ in events] == ["replace"]
