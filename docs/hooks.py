@@ -71,7 +71,35 @@ def speed_table() -> str:
     return re.sub(r"^# .*\n", "", text, count=1).replace("\n## ", "\n### ")
 
 
-BLOCKS = {"schema-tables": schema_tables, "speed-table": speed_table}
+def fsync_cost_table() -> str:
+    """What durable writes cost, from the committed ``pipelines/results/fsync_cost/fsync_cost.json``."""
+    from mmflow_data.markdown import table
+
+    res = json.loads((RESULTS / "fsync_cost" / "fsync_cost.json").read_text())
+    prep, fit = res["prepare"], res["train"]
+    labels = {
+        "prepare": f"`mmflow prepare`, {prep['sequences']} sequences of {prep['frames']} frames",
+        "train": f"`diff-model train`, config {fit['config']}, {fit['epochs']} epochs",
+    }
+    def spread(seconds: list[float]) -> str:
+        return f"{min(seconds):.2f}–{max(seconds):.2f}"
+
+    rows = [
+        [
+            label,
+            f"{res[key]['fsync_s']:.2f} ({spread(res[key]['runs']['fsync'])})",
+            f"{res[key]['no_fsync_s']:.2f} ({spread(res[key]['runs']['no_fsync'])})",
+            f"{res[key]['ratio']:.2f}×",
+        ]
+        for key, label in labels.items()
+    ]
+    body = table(["run", "with fsync: median (range), s", "without, s", "ratio of medians"], rows)
+    runs = len(res["prepare"]["runs"]["fsync"])
+    note = f"{runs} alternating runs each, after one untimed run, on {res['machine']}."
+    return "\n".join([*body, "", note]) + "\n"
+
+
+BLOCKS = {"schema-tables": schema_tables, "speed-table": speed_table, "fsync-cost": fsync_cost_table}
 _rendered: dict[str, str] = {}
 
 

@@ -1,6 +1,6 @@
 """What durable writes cost: ``mmflow prepare`` of a synthetic root and a short training
 run, each timed with ``atomic_write``'s fsync on and off (``mmflow_data.files.DURABLE``),
-alternating, median of the repeats. Writes ``fsync_cost.json`` into ``--out``.
+alternating, median of the repeats, each after one untimed run. Writes ``fsync_cost.json`` into ``--out``.
 
     python -m pipelines.fsync_cost --out pipelines/results/fsync_cost
 """
@@ -51,7 +51,7 @@ def alternating(run, repeats: int) -> dict:
 
 @click.command(cls=GuardedCommand)
 @click.option("--out", type=click.Path(path_type=Path), default=Path("runs/fsync_cost"), show_default=True)
-@click.option("--repeats", type=click.IntRange(1, 20), default=3, show_default=True)
+@click.option("--repeats", type=click.IntRange(1, 20), default=5, show_default=True)
 def main(out: Path, repeats: int) -> None:
     """Time prepare and a training run with and without fsync."""
     # deferred: the data and model sides load only when the measurement runs
@@ -77,6 +77,8 @@ def main(out: Path, repeats: int) -> None:
         def train_once():
             shutil.rmtree(scratch / "run", ignore_errors=True)
             train(scratch / "shards", cfg, scratch / "run", RunOptions(progress=False, tensorboard=False))
+
+        train_once()  # untimed: the first run also pays torch's one-off start-up costs
 
         result = {
             "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.system()}",
