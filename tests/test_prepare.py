@@ -385,14 +385,18 @@ def test_two_workers_always_return_after_many_sequences(synth_root, tmp_path):
 
 
 @pytest.mark.slow
-def test_a_worker_that_dies_still_leaves_the_finished_shards_indexed(synth_root, tmp_path, monkeypatch):
+def test_a_worker_that_dies_leaves_the_folder_unfinished_and_a_rerun_keeps_its_shards(
+    synth_root, tmp_path, monkeypatch
+):
     """A worker process that dies mid-run (here: ``os._exit`` in the last sequence) ends the
-    run with one line, and the index lists every shard that was finished before it."""
+    run with one line and leaves the folder marked unfinished, with no index; the rerun
+    keeps every shard finished before it (the same files) and indexes all of them."""
 
     import os
 
     import mmflow_data.prepare as prep
     from mmflow_data.errors import UserError
+    from mmflow_data.shards import UNFINISHED_MARKER
 
     raw = tmp_path / "raw"
     _many_tiny_sequences(synth_root, raw, 12)
@@ -405,13 +409,21 @@ def test_a_worker_that_dies_still_leaves_the_finished_shards_indexed(synth_root,
             os._exit(3)
         return real(seq, *args)
 
+    out = tmp_path / "out"
     monkeypatch.setattr(prep, "prepare_sequence", dies_on_the_last)  # the workers are forked: they see it
     with pytest.raises(UserError, match=r"a worker failed .*BrokenProcessPool.*; \d+ of 12 sequences were prepared"):
-        prepare(raw, tmp_path / "out", PrepareConfig(), workers=2, progress=False)
-    indexed = {s["sequence"] for s in json.loads((tmp_path / "out" / "index.json").read_text())["samples"]}
-    assert "train/sequence_11" not in indexed and len(indexed) >= 9
-    on_disk = {f"train/{p.stem}" for p in (tmp_path / "out").rglob("*.h5")}
-    assert indexed == on_disk
+        prepare(raw, out, PrepareConfig(), workers=2, progress=False)
+    assert (out / UNFINISHED_MARKER).is_file() and not (out / "index.json").exists()
+    finished = {p.stem: (p.stat().st_ino, p.stat().st_mtime_ns) for p in out.rglob("*.h5")}
+    assert "sequence_11" not in finished and len(finished) >= 9
+
+    monkeypatch.setattr(prep, "prepare_sequence", real)
+    prepare(raw, out, PrepareConfig(), workers=2, progress=False)
+    kept = {p.stem: (p.stat().st_ino, p.stat().st_mtime_ns) for p in out.rglob("*.h5") if p.stem in finished}
+    assert kept == finished
+    indexed = {s["sequence"] for s in json.loads((out / "index.json").read_text())["samples"]}
+    assert indexed == {f"train/{p.stem}" for p in out.rglob("*.h5")} and len(indexed) == 12
+    assert not (out / UNFINISHED_MARKER).exists()
 
 
 def test_a_rerun_redoes_a_kept_shard_whose_split_was_edited(synth_root, tmp_path):
