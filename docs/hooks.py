@@ -81,6 +81,7 @@ def fsync_cost_table() -> str:
         "prepare": f"`mmflow prepare`, {prep['sequences']} sequences of {prep['frames']} frames",
         "train": f"`diff-model train`, config {fit['config']}, {fit['epochs']} epochs",
     }
+
     def spread(seconds: list[float]) -> str:
         return f"{min(seconds):.2f}–{max(seconds):.2f}"
 

@@ -93,7 +93,7 @@ def tmp_path(path: Path) -> Path:
 
 #: Whether ``atomic_write`` makes each file durable: ``fsync`` of the file before its
 #: rename and of its folder after, so that a crash of the machine (not only of the process)
-#: leaves the old file or the new one, never a renamed empty file. Measured cost: see
+#: leaves the previous file or the new one, never a renamed empty file. Measured cost: see
 #: ``pipelines/fsync_cost.py`` and docs/files.md.
 DURABLE = True
 

@@ -66,7 +66,7 @@ def _array(path: Path, data: dict, key: str, min_cols: int) -> np.ndarray:
 #: The largest milliFlow sample read (bytes): a sample is two clouds of a few hundred
 #: points as JSON text (tens of kB). Measured (``/usr/bin/time``): an import that holds
 #: one 30 MB sample peaks at 208 MB resident, against 87 MB without it; a 140 MB sample
-#: is skipped and counted, never parsed (it used to peak at 2.1 GB).
+#: is skipped and counted, never parsed (parsing it would peak at 2.1 GB).
 MAX_SAMPLE_BYTES = 32 << 20
 
 

@@ -180,7 +180,7 @@ def groundtruth_fidelity(
 #: Distance-to-joint bins (m) of the decomposition.
 JOINT_DISTANCE_BINS_M = (0.0, 0.05, 0.10, 0.15, np.inf)
 #: The goals of the better flow: its median at most this many times the offset term's,
-#: and its p95 this much below the rigid rule's before this work (7.75 mm).
+#: and its p95 this share below P95_BEFORE_MM, the rigid rule's p95 (mm) on the fidelity fixture.
 MEDIAN_GOAL_TIMES_OFFSET, P95_BEFORE_MM, P95_GOAL_CUT = 1.5, 7.75, 0.30
 
 

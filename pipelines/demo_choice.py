@@ -30,7 +30,7 @@ from .report_blocks import machine_info, write_json
 
 #: The (config, epochs) compared, the paper's two-frame DiFF first; then causal DiFF-T on the
 #: same schedule, and on a shorter one, since its epochs cost more: its whole demo took 406 s
-#: at 6 epochs against DiFF's 259 s (demo_choice.json at 3fc40b3, 2 cores, nothing else running).
+#: at 6 epochs against DiFF's 259 s (pipelines/results/demo_choice.json, 2 cores, nothing else running).
 CANDIDATES = (("cpu", 6), ("cpu-t-causal", 6), ("cpu-t-causal", 4))
 #: The demo's time budget on 2 CPU cores (s): the Quickstart's "about 5 minutes".
 DEMO_BUDGET_S = 300.0

@@ -18,7 +18,7 @@ from mmflow_data.markdown import table
 
 from .report_blocks import pyplot, save_figure
 
-#: The share of test points the head must label with their annotated part (#39): enough
+#: The share of test points the head must label with their annotated part: enough
 #: that the track on predicted labels comes near the track on the annotation's labels.
 SEG_TARGET_PCT = 85.0
 

@@ -59,12 +59,10 @@ TEMPORAL_FACTORS: dict[str, list[tuple[str, dict, str]]] = {
         ("weight 1e-4 (10x the default)", {"seg_weight": 1e-4}, "base"),
         ("weight 1e-3 (100x the default)", {"seg_weight": 1e-3}, "base"),
     ],
-    # the committed runs' default had one linear layer as its head: their 'head with a 64-channel hidden
-    # layer' is today's default (config.TEMPORAL_SEG_HIDDEN), and their '64-channel head and weight 1e-4'
-    # today's 'weight 1e-4'
+    # the base has a 64-channel hidden layer in its head (config.TEMPORAL_SEG_HIDDEN)
     "segmentation head": [
         ("one linear layer (no hidden layer)", {"model": {"seg_hidden": 0}}, "base"),
-        # evidence one frame lacks: the other frames' features at each point's nearest returns (#39)
+        # evidence one frame lacks: the other frames' features at each point's nearest returns
         ("window evidence (the other frames' nearest returns)", {"model": {"seg_window": True}}, "base"),
     ],
     # is more synthetic data still the lever for DiFF-T? (the default: --train-subjects 48 --frames 33)
@@ -76,8 +74,8 @@ TEMPORAL_FACTORS: dict[str, list[tuple[str, dict, str]]] = {
     "ODE steps": [(f"{n} ODE step{'s' * (n > 1)} (the default's weights)", {"steps": n}, "base") for n in (1, 2, 4)],
     "two frames": [("the paper's two-frame DiFF, same data", TWO_FRAME_OVERRIDES, "base")],
     "multi-frame cost volume": [("multi-frame cost volume on", {"model": {"multi_frame_cost": True}}, "base")],
-    # the network told the noise-free track start apart from the noisy state it integrates (#39: the centred
-    # network added nothing to its track start on the benchmark, 1.04x); +0.16 mm, one seed: off
+    # the network told the noise-free track start apart from the noisy state it integrates (the centred
+    # network adds nothing to its track start on the benchmark); +0.16 mm, one seed: off
     "track condition": [("track start in the condition", {"model": {"track_condition": True}}, "base")],
     # the start state's noise (the paper's 0.01 m): 0.02, 0.003 and 0.001 m cost 0.23, 0.50 and 0.91 mm (one
     # seed each, pipelines/results/temporal_study_start): DiFF-T keeps 0.01, whatever its better start

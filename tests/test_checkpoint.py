@@ -149,7 +149,7 @@ def test_a_crafted_resume_checkpoint_is_one_line_naming_its_field(shard_dir, run
 
 
 def test_a_checkpoint_of_nan_weights_is_not_scored(shard_dir, run_dir, tmp_path):
-    """It used to score "nan" and exit 0."""
+    """Not a "nan" score and exit 0."""
     state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
     next(v for v in state["model"].values() if v.is_floating_point()).view(-1)[0] = float("inf")
     torch.save(state, tmp_path / "inf.pt")

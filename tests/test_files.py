@@ -127,8 +127,8 @@ def test_predict_never_replaces_a_raw_frame_of_its_shards_source(own_shards, syn
 
 def test_no_command_that_reads_shards_writes_into_the_raw_dataset_around_their_sequences(raw, tmp_path):
     """Not inside a sequence folder, but beside them in the raw root the shards were made
-    from ('shards/../raw/x'): view, inspect and predict used to write there, and export,
-    eval and train still did after the sequence folders became inputs."""
+    from ('shards/../raw/x'): no command writes there, view, inspect, predict, export,
+    eval and train included."""
     from mmflow_data.prepare import PrepareConfig, prepare
 
     shards = tmp_path / "shards"

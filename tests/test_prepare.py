@@ -367,9 +367,9 @@ def _many_tiny_sequences(synth_root, raw, count: int, frames: int = 3):
 @pytest.mark.slow
 def test_two_workers_always_return_after_many_sequences(synth_root, tmp_path):
     """Many more sequences than workers (so that a worker pool with a per-worker task limit
-    replaces its workers): every run of ``--workers 2`` returns and writes its index. With
-    the old pool (``maxtasksperchild`` and workers that die with their forking thread) most
-    of these runs hung in ``Pool.terminate`` after the last sequence."""
+    replaces its workers): every run of ``--workers 2`` returns and writes its index. A pool
+    with ``maxtasksperchild``, whose workers die with their forking thread, hangs in
+    ``Pool.terminate`` after the last sequence in most of these runs."""
 
     raw = tmp_path / "raw"
     _many_tiny_sequences(synth_root, raw, 24)

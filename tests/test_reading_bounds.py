@@ -91,7 +91,7 @@ def test_a_mesh_far_out_of_float32_range_is_skipped_and_counted(raw, tmp_path):
     shard = next(p for p in (tmp_path / "out").rglob("sequence_0.h5") if "train" in p.parts)
     assert read_attrs(shard).skipped_frames == {"4": "mesh has NaN, inf or a position beyond 1000 m"}
     with h5py.File(shard) as f:
-        assert np.isfinite(f["part_residual_mm"][()]).all()  # it used to store inf
+        assert np.isfinite(f["part_residual_mm"][()]).all()  # never inf, even for a part with no vertices
     validated = _validate(raw)  # train/sequence_0
     assert validated["invalid_frames"] == [4] and validated["pairs"] == len(pairs)  # what prepare made
 

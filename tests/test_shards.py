@@ -45,7 +45,7 @@ def test_shards_are_checked_against_the_schema(own_shards, tmp_path, name, make,
 
 @pytest.mark.parametrize("fps", [float("nan"), 0.0, -30.0])
 def test_a_shard_without_a_positive_frame_rate_is_refused_by_readers(own_shards, tmp_path, fps):
-    """A NaN or 0 fps used to be read, exported and shown without a word."""
+    """A NaN or 0 fps is refused, not read, exported and shown without a word."""
     shard = own_shards / "train" / "train" / "sequence_0.h5"
     with h5py.File(shard, "r+") as f:
         f.attrs["fps"] = fps
@@ -157,7 +157,7 @@ INDEX_LIES = {
 
 @pytest.mark.parametrize("lie", sorted(INDEX_LIES))
 def test_an_index_that_does_not_describe_its_files(own_shards, run_dir, tmp_path, lie):
-    """Counts that lie used to read as "no samples with points in both frames"."""
+    """Counts that lie are named, not read as "no samples with points in both frames"."""
     edit, needle = INDEX_LIES[lie]
     index = json.loads((own_shards / "index.json").read_text())
     for smp in index["samples"]:

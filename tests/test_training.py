@@ -279,8 +279,8 @@ def test_cuda_on_a_machine_without_it(shard_dir, tmp_path):
 
 
 def test_data_loader_workers_under_a_low_open_file_limit(shard_dir, tmp_path):
-    """A hard limit of 20 is one line naming it (it used to be a worker's traceback, and a
-    hang at 32); a soft limit of 20 under a high hard one is raised, and the run trains."""
+    """A hard limit of 20 is one line naming it (not a worker's traceback, nor a hang at
+    32); a soft limit of 20 under a high hard one is raised, and the run trains."""
     cfg = tmp_path / "c.json"
     cfg.write_text(json.dumps({"name": "tiny", "epochs": 1, "max_train_samples": 4, "num_workers": 2}))
     outcomes = []

@@ -13,11 +13,11 @@ Calibrated to the real mmBody frame of ``shared/reference/mmbody_format.md`` (su
 against them on a fixed seed):
 
 - body returns within 0.15 m of the skeleton: real 452; the defaults give about 465
-  (the old angle-spread radar gave 640, too dense);
+  (spreading each hit over angle cells as well gives 640, too dense);
 - returns per occupied (u, w) angle cell: real 452 / 104 = 4.3 (1 to 9, median about 4),
   because the radar reports several range and Doppler bins per angle cell; the defaults
   spread each hit over +-1 range and Doppler bins and not in angle, giving about 3.7
-  (the old radar spread over 3 x 3 angle cells and gave 2.0-2.4);
+  (spreading over 3 x 3 angle cells instead gives 2.0-2.4);
 - power on the 0.0625 dB grid between 88.9375 and 140.5 dB, as every real row;
 - no shin or foot returns (real: 0 of 452; nothing below Z = -0.38 m at the subject's
   depth): the cause is undocumented, the default assumes an obstacle closer than the

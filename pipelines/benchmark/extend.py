@@ -9,7 +9,7 @@ pair on which they do not (its points changed since the published run) is left o
 every row, old and new, and the report lists it; beyond MAX_CHANGED_PAIRS_SHARE of the
 pairs the extension is refused. The published rows are then taken from the per-pair
 columns and every interval, per-subject ratio and paired difference is computed again
-over the union, so that the old and the new rows share their bootstrap draws.
+over the union, so that the earlier and the new rows share their bootstrap draws.
 
 Pure functions on results dicts; ``run.extend_benchmark`` does the IO.
 """
@@ -28,7 +28,7 @@ CHECK_METHODS = ("zero", "doppler", "nearest")
 #: decimals (a rounded value is within 5e-6 of the exact one, twice that for two roundings),
 #: plus a share of the value for float32 arithmetic done in another order, which moved the
 #: benchmark's re-scored baselines by up to 3e-5 of themselves; a pair whose points changed
-#: moved by 1e-3 or more (measured on its 464 test pairs against the run of d52f353).
+#: moved by 1e-3 or more (measured on its 464 test pairs against the published run).
 SAME_VALUE_TOL = 1e-5
 SAME_VALUE_REL_TOL = 1e-4
 

@@ -290,10 +290,9 @@ def milliflow_rows(mf: dict) -> list[str]:
     ]
 
 
-#: The temporal model's targets (#39): EPE3D as a ratio to the measured Doppler prior's,
-#: per protocol. Centred: the part track on the annotation's own labels reached 0.39x on
-#: these pairs (the committed pre-fix temporal benchmark), so DiFF-T must beat its own start
-#: once its labels are right; causal: 0.45x, from the same track's gap.
+#: The temporal model's targets: EPE3D as a ratio to the measured Doppler prior's, per
+#: protocol. Centred: below the part track's 0.39x on the annotation's own labels, so that
+#: DiFF-T beats its own start; causal: 0.45x, from the same track's gap.
 TEMPORAL_TARGETS = {"causal": 0.45, "centred": 0.38}
 
 

@@ -133,14 +133,10 @@ def temporal_models(trained: dict) -> dict:
 
 
 #: Epochs in a row that must lower a run's validation EPE3D beyond its interval for it to
-#: go on (``TrainConfig.stop_when_flat``); 0: every run trains the BENCH_EPOCHS of its
-#: cosine schedule and its learning curve says from which epoch on the rest did not pay.
-#: A stop before the schedule ends cuts it while the learning rate is still high: on this
-#: data, with 16 validation subjects, DiFF's validation EPE3D moved by up to 0.46 mm from
-#: one epoch to the next, and both rules tried stopped a curve whose last epoch was still
-#: lower than every earlier one beyond the interval (epoch 3 against 1: stopped after 3;
-#: the mean of 5-6 against 3-4: stopped after 6). The 12-epoch curves of diff12 and of
-#: the temporal benchmark's DiFF flattened from epoch 6-7 on.
+#: go on (``TrainConfig.stop_when_flat``); 0: every run trains its whole cosine schedule,
+#: since an early stop cuts it while the learning rate is still high (on this data the
+#: validation EPE3D moves by up to 0.46 mm from one epoch to the next: the learning curves
+#: of pipelines/results/report.md).
 BENCH_STOP_WHEN_FLAT = 0
 
 
