@@ -17,6 +17,7 @@ from .arbe import FRAME_RATE_HZ
 from .errors import UserError
 from .files import atomic_write
 from .mmbody import MmBodyError, MmBodyRoot, Sequence
+from .plotting import pyplot
 from .prepare import PrepareConfig, annotate_raw_pair
 from .rigid import displacement_at, rotation_angle_axis
 from .shards import ShardFile, read_attrs
@@ -144,17 +145,6 @@ def _part_colours(part: np.ndarray) -> np.ndarray:
 VIEWS = {"front": (0, 2, "front (X-Z)"), "top": (0, 1, "top (X-Y)"), "side": (1, 2, "side (Y-Z)")}
 #: Flow arrows are drawn this many times their length, so that millimetres show.
 ARROW_GAIN = 5.0
-
-
-def pyplot():
-    """matplotlib.pyplot on the Agg backend (no display needed)."""
-    # deferred: loads matplotlib (1.6 s to import), which mmflow's other commands do not need
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # deferred: after the backend is chosen
-
-    return plt
 
 
 #: What ``mmflow inspect --plot`` colours the returns by: their part, or one of the ground

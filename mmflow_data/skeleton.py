@@ -250,3 +250,16 @@ def part_rigid_motions(rot_a: np.ndarray, joints_a: np.ndarray, rot_b: np.ndarra
     T[:, :3, 3] = t
     T[:, 3, 3] = 1.0
     return T
+
+
+def mirror_permutation(part_names) -> np.ndarray:
+    """Part index -> the index of its mirror image (left_* <-> right_*; a part without a
+    side maps to itself), for labels under a left-right mirror."""
+    names = [str(n) for n in part_names]
+    swap = {"left_": "right_", "right_": "left_"}
+    out = np.arange(len(names))
+    for i, n in enumerate(names):
+        side = next((a for a in swap if n.startswith(a)), None)
+        if side and swap[side] + n[len(side) :] in names:
+            out[i] = names.index(swap[side] + n[len(side) :])
+    return out

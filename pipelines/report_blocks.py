@@ -10,16 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from mmflow_data.files import atomic_write
-from mmflow_data.inspection import pyplot  # the one Agg-backend helper
 from mmflow_data.markdown import table
-
-
-def save_figure(fig, out_png: Path, dpi: int = 100) -> Path:
-    """Lay out, write atomically as PNG and close a figure; returns the path."""
-    fig.tight_layout()
-    atomic_write(out_png, lambda tmp: fig.savefig(tmp, format="png", dpi=dpi))
-    pyplot().close(fig)
-    return out_png
+from mmflow_data.plotting import pyplot, save_figure
 
 
 def log_axes(ax, xlabel: str, ylabel: str, log: str = "x") -> None:

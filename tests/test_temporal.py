@@ -12,14 +12,7 @@ from click.testing import CliRunner
 from diff_model.cli import main as dm
 from diff_model.config import CONFIGS, TEMPORAL_SEG_HIDDEN, ConfigError, RunOptions, from_dict, protocol
 from diff_model.data.batch import collate_pairs
-from diff_model.data.pairs import (
-    FixedSizePairs,
-    RunBatches,
-    mirror_permutation,
-    open_split,
-    pair_runs,
-    random_radar_symmetry,
-)
+from diff_model.data.pairs import FixedSizePairs, RunBatches, open_split, pair_runs, random_radar_symmetry
 from diff_model.evaluation.evaluate import evaluate
 from diff_model.evaluation.metrics import label_error_split, segmentation_accuracy, top_confusions
 from diff_model.model.network import DiFF
@@ -32,7 +25,7 @@ from diff_model.training.checkpoint import model_from_checkpoint
 from diff_model.training.loop import train
 from mmflow_data.errors import UserError
 from mmflow_data.shards import ShardAttrs, ShardFile, write_sequence_shard
-from mmflow_data.skeleton import PART_NAMES
+from mmflow_data.skeleton import PART_NAMES, mirror_permutation
 from tests.conftest import assert_same_training_step, count_encoder_rows, eval_args, predict_args
 
 

@@ -11,6 +11,7 @@ import torch
 from diff_model.data.batch import RUN_KEY_STRIDE, PairBatch
 from mmflow_data.arbe import FRAME_RATE_HZ
 from mmflow_data.shards import ShardDataset, ShardError
+from mmflow_data.skeleton import mirror_permutation
 
 PER_POINT_1 = ("pc1", "feat1", "flow", "flow_valid", "prior_radial", "prior_doppler")
 PER_POINT_2 = ("pc2", "feat2")
@@ -223,19 +224,6 @@ def run_frame_rng(seed: int, epoch: int, run: int, k: int) -> np.random.Generato
     """The generator that draws frame K's points in run ``run`` of an epoch: one per frame
     of a run, whichever pair asks for the frame."""
     return np.random.default_rng([seed, epoch, RUN_SAMPLE_SALT, run, k])
-
-
-def mirror_permutation(part_names) -> np.ndarray:
-    """Part index -> the index of its mirror image (left_* <-> right_*; a part without a
-    side maps to itself), for labels under a left-right mirror."""
-    names = [str(n) for n in part_names]
-    swap = {"left_": "right_", "right_": "left_"}
-    out = np.arange(len(names))
-    for i, n in enumerate(names):
-        side = next((a for a in swap if n.startswith(a)), None)
-        if side and swap[side] + n[len(side) :] in names:
-            out[i] = names.index(swap[side] + n[len(side) :])
-    return out
 
 
 def context_offsets(window_offsets) -> tuple[int, ...]:

@@ -6,7 +6,7 @@ import numpy as np
 
 from mmflow_data.confidence import LABEL_RISK_MARGIN_M
 from mmflow_data.markdown import table
-from mmflow_data.skeleton import PART_NAMES, PART_PARENT
+from mmflow_data.skeleton import PART_NAMES, PART_PARENT, mirror_permutation
 
 EPE_BINS_MM = (0.0, 1.0, 10.0, 100.0, 1000.0, np.inf)
 EPE_BIN_NAMES = ("0-1 mm", "1-10 mm", "10-100 mm", "100-1000 mm", ">1000 mm")
@@ -95,9 +95,6 @@ def label_error_split(confusion: np.ndarray, names: list[str]) -> dict:
     parent or child in the kinematic tree, ``mmflow_data.skeleton.PART_PARENT``), to the
     *mirror* part (left <-> right), or *elsewhere*; with the count of wrong labels. Parts
     not in the skeleton's table have no neighbours."""
-    # deferred: pairs loads torch (4.3 s to import), which rendering a report from results.json does not need
-    from diff_model.data.pairs import mirror_permutation
-
     c = np.asarray(confusion, np.int64)
     neighbour = np.zeros_like(c, bool)
     for i, name in enumerate(names):

@@ -18,7 +18,7 @@ import numpy as np
 from scipy.special import gammainc, gammaincinv
 
 from mmflow_data.files import atomic_write
-from mmflow_data.inspection import pyplot  # matplotlib only where a plot is asked for
+from mmflow_data.plotting import pyplot
 
 #: The radii (multiples of the spread) at which coverage is reported; 1 and 2 sigma first.
 COVERAGE_SIGMAS = (1.0, 2.0, 0.5, 1.5, 3.0, 4.0)
