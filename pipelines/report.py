@@ -18,10 +18,10 @@ import click
 from mmflow_data.errors import GuardedCommand, UserError
 
 from .benchmark.render import render_from_results
-from .demo import render_demo_report
-from .mmbody_recipe import render_mmbody_report
-from .study import StudyData
-from .study_report import write_study_report
+from .demo.render import render_demo_report
+from .mmbody_recipe.render import render_mmbody_report
+from .study.plan import StudyData
+from .study.render import write_study_report
 
 #: What a results file is, from the keys only its kind writes.
 KINDS = {

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import platform
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -112,34 +110,6 @@ def results_from_columns(res: dict) -> dict:
     }
 
 
-def machine_info() -> dict:
-    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
-    import torch
-
-    try:
-        commit = (
-            subprocess.run(
-                ["git", "rev-parse", "--short", "HEAD"],
-                capture_output=True,
-                text=True,
-                cwd=Path(__file__).parent,
-                timeout=10,
-            ).stdout.strip()
-            or None
-        )
-    except Exception:
-        commit = None
-    dev = torch.cuda.get_device_name(0) if torch.cuda.is_available() else f"cpu ({torch.get_num_threads()} threads)"
-    return {
-        "machine": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "device": dev,
-        "torch": torch.__version__,
-        "python": platform.python_version(),
-        "git_commit": commit,
-    }
-
-
 def write_json(path: Path, obj) -> Path:
     """``obj`` as indented JSON, written atomically."""
     return atomic_write(path, json.dumps(obj, indent=1, default=str))
@@ -188,30 +158,6 @@ def against_prior(aggregates: dict, model: str = "DiFF", prior: str = "doppler",
         f"against {p['epe3d_mm']:.2f} mm). {model}'s Acc3D Strict, {m['acc3d_strict']:.2f} %, is {strict} the "
         f"prior's ({p['acc3d_strict']:.2f} %)."
     )
-
-
-def output_scale(run_dir: Path, shards: Path, split: str, pairs: int = 60, steps: int | None = None) -> dict:
-    """Mean |predicted flow| / mean |ground truth| of the run's last checkpoint on up to
-    ``pairs`` evenly spaced pairs of ``split`` (1.0 when the output has the right scale),
-    sampled with ``steps`` Euler steps (default: the config's): {value, ci95 (paired over
-    the split's subjects), pairs}."""
-    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
-    from diff_model.data.pairs import open_split
-    from diff_model.evaluation.intervals import paired_ratio_interval
-    from diff_model.predict.methods import predictor_for
-    from diff_model.training.checkpoint import model_from_checkpoint
-
-    model, cfg = model_from_checkpoint(run_dir / "checkpoint.pt")
-    pred = predictor_for(model, cfg, cfg.eval_prior, steps)
-    ds = open_split(shards, split, window_offsets=getattr(pred, "window_offsets", ()))
-    p, g, subjects = [], [], []
-    for i in np.linspace(0, len(ds) - 1, min(pairs, len(ds))).round().astype(int):
-        s = ds[int(i)]
-        ok = s["flow_valid"]
-        p.append(float(np.linalg.norm(pred.predict(s)[ok], axis=1).mean()))
-        g.append(float(np.linalg.norm(s["flow"][ok], axis=1).mean()))
-        subjects.append(s["sequence"])
-    return {"value": float(np.mean(p) / np.mean(g)), "ci95": paired_ratio_interval(p, g, subjects), "pairs": len(p)}
 
 
 def scale_words(scale: float | dict) -> str:

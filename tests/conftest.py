@@ -238,3 +238,38 @@ def replace_dataset(shard: Path, name: str, data) -> None:
         del f[name]
         f[name] = data
         f[name].attrs.update(attrs)
+
+
+#: A drawn figure's share of pixels that differ from its background (its most common colour):
+#: an empty axes frame or a blank canvas has far fewer.
+MIN_DRAWN_SHARE = 0.02
+
+
+def assert_drawn_png(path: Path, min_side_px: int = 100) -> None:
+    """``path`` decodes as a PNG at least ``min_side_px`` on each side, with something
+    drawn on it: at least MIN_DRAWN_SHARE of its pixels differ from the background."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        assert im.format == "PNG", f"{path}: {im.format}"
+        rgb = np.asarray(im.convert("RGB")).reshape(-1, 3)
+        width, height = im.size
+    assert min(width, height) >= min_side_px, f"{path}: {width} x {height} px"
+    colours, counts = np.unique(rgb, axis=0, return_counts=True)
+    background = colours[np.argmax(counts)]
+    drawn = float(np.any(rgb != background, axis=1).mean())
+    assert drawn >= MIN_DRAWN_SHARE, f"{path}: only {drawn:.1%} of its pixels are drawn"
+
+
+def assert_rerenders(results: Path, report: Path, text: str) -> None:
+    """The renderer's command line (``python -m pipelines.report``) rebuilds ``report``
+    from ``results`` alone, byte for byte: the report is removed first, and must come back
+    as ``text``, the report its run wrote."""
+    from click.testing import CliRunner
+
+    from pipelines.report import main as render_main
+
+    report.unlink()
+    r = CliRunner().invoke(render_main, [str(results)])
+    assert r.exit_code == 0, r.output
+    assert report.read_text() == text

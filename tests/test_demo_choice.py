@@ -1,4 +1,4 @@
-"""``pipelines.demo_choice``: the demo's model chosen by measurement, and the demo run with a
+"""``pipelines.demo.choice``: the demo's model chosen by measurement, and the demo run with a
 temporal model."""
 
 import json
@@ -6,8 +6,9 @@ import json
 import pytest
 
 from mmflow_data.predictions import Predictions
-from pipelines.demo import DemoPlan, choice_rows, measured_choice
-from pipelines.demo_choice import DEMO_BUDGET_S, choose, run_choice
+from pipelines.demo.choice import DEMO_BUDGET_S, choose, run_choice
+from pipelines.demo.plan import DemoPlan, measured_choice
+from pipelines.demo.render import choice_rows
 
 
 def _row(config, seconds, value=None, hi=None):
@@ -55,7 +56,7 @@ def test_the_choice_runs_both_demos_on_the_same_pairs(tmp_path, monkeypatch):
     assert len(Predictions(temporal / "predictions.h5")) == res["methods"][rows[1]["model"]]["samples"]
     assert f"| {rows[1]['model']} |" in (temporal / "report.md").read_text()
     # the report quotes the choice only for the plan it was measured on
-    monkeypatch.setattr("pipelines.demo.DEMO_CHOICE", tmp_path / "c" / "demo_choice.json")
+    monkeypatch.setattr("pipelines.demo.plan.DEMO_CHOICE", tmp_path / "c" / "demo_choice.json")
     assert measured_choice(plan) == choice and measured_choice(DemoPlan(**{**plan.__dict__, "seed": 1})) is None
     text = "\n".join(choice_rows(choice))
     chosen = choice["chosen"]

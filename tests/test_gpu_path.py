@@ -26,8 +26,8 @@ from diff_model.model.flot import FLOT
 from diff_model.model.kan import KANLayer
 from diff_model.predict import methods, predictors
 from diff_model.training import checkpoint, distributed, loop
-from pipelines.study import BUDGET_TIMES
-from pipelines.study_factors import factors_for
+from pipelines.study.factors import factors_for
+from pipelines.study.plan import BUDGET_TIMES
 from tests.conftest import torchrun_train
 
 REPO = Path(__file__).resolve().parents[1]

@@ -6,7 +6,7 @@ import pytest
 
 from diff_model.data.clouds import past_frames_held
 from diff_model.evaluation.history import history_table
-from pipelines.history_section import history_rows, past_frames_of
+from pipelines.benchmark.render_history import history_rows, past_frames_of
 
 
 def test_past_frames_held_counts_the_windows_past_frames_present():

@@ -85,7 +85,7 @@ def test_cycle_finder_sees_a_planted_cycle():
 
 def test_no_import_cycles():
     graph = module_level_graph()
-    assert "pipelines.study_factors" in graph["pipelines.study_report"]  # the graph sees relative imports
+    assert "pipelines.study.factors" in graph["pipelines.study.render"]  # the graph sees relative imports
     assert find_cycle(graph) is None
 
 
@@ -184,3 +184,78 @@ def test_light_entry_points_import_no_heavy_module():
     assert list(loaded) == list(LIGHT_ENTRY_POINTS)
     for module in LIGHT_ENTRY_POINTS:
         assert loaded[module] == "", f"importing {module} loads {loaded[module]}"
+
+
+def is_render_module(module: str) -> bool:
+    """The torch-free half of a recipe: the report renderer and every ``render*`` module."""
+    return module.startswith("pipelines.") and (
+        module.rsplit(".", 1)[-1].startswith("render") or module in ("pipelines.report", "pipelines.report_blocks")
+    )
+
+
+def imports_at_module_level(path: Path) -> set[str]:
+    """The top-level names of every package a module imports at import time."""
+    names = set()
+    stack = list(ast.parse(path.read_text()).body)
+    while stack:
+        node = stack.pop()
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            continue
+        if isinstance(node, ast.Import):
+            names |= {a.name.split(".")[0] for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            names.add(node.module.split(".")[0])
+        stack.extend(ast.iter_child_nodes(node))
+    return names
+
+
+def render_faults(graph: dict[str, set[str]], loads_torch: set[str], defers: set[str]) -> list[str]:
+    """Why each render module is not torch-free: it defers an import (a render module
+    needs none), or a module it reaches at import time imports torch."""
+    faults = [f"{m} defers an import" for m in sorted(defers) if is_render_module(m)]
+    for module in sorted(m for m in graph if is_render_module(m)):
+        reached, stack = set(), [module]
+        while stack:
+            m = stack.pop()
+            if m not in reached:
+                reached.add(m)
+                stack.extend(graph.get(m, ()))
+        faults += [f"{module} reaches {m}, which imports torch" for m in sorted(reached & loads_torch)]
+    return faults
+
+
+def test_render_modules_never_import_torch():
+    modules = project_modules()
+    graph = module_level_graph()
+    loads_torch = {m for m, p in modules.items() if "torch" in imports_at_module_level(p)}
+    defers = {m for m, p in modules.items() if is_render_module(m) and has_inner_import(p)}
+    assert {"pipelines.benchmark.render", "pipelines.demo.render", "pipelines.study.render"} <= set(
+        filter(is_render_module, graph)
+    )
+    assert "diff_model.data.pairs" in loads_torch  # the check sees torch where it is imported
+    assert render_faults(graph, loads_torch, defers) == []
+
+
+def test_the_render_check_sees_a_planted_torch_import():
+    graph = {
+        "pipelines.x.render": {"pipelines.x.plan"},
+        "pipelines.x.plan": {"pipelines.x.run"},
+        "pipelines.x.run": set(),
+    }
+    assert render_faults(graph, {"pipelines.x.run"}, set()) == [
+        "pipelines.x.render reaches pipelines.x.run, which imports torch"
+    ]
+    assert render_faults({"pipelines.x.render": set()}, set(), {"pipelines.x.render"}) == [
+        "pipelines.x.render defers an import"
+    ]
+
+
+def has_inner_import(path: Path) -> bool:
+    """Whether a module imports anything inside a function or class."""
+    tree = ast.parse(path.read_text())
+    return any(
+        isinstance(inner, (ast.Import, ast.ImportFrom))
+        for fn in ast.walk(tree)
+        if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef))
+        for inner in ast.walk(fn)
+    )

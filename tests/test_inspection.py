@@ -27,10 +27,11 @@ def test_part_table_shows_the_parts_own_motion(synth_root):
     p = sk.PART_NAMES.index("left_forearm")
     joint = view.joints[sk.PART_JOINT[p]]
     assert rows["left_forearm"]["joint_moved_mm"] == pytest.approx(moved_mm(T[p], joint))
-    # the part's own motion is centimetres; its translation about the radar origin is not a motion
-    for r in rows.values():
-        if r["valid"]:
-            assert r["centroid_moved_mm"] < 100.0
+    # each part's own motion is how far its transform moves the centroid of its own mesh vertices
+    for q, name in enumerate(sk.PART_NAMES):
+        if rows[name]["valid"]:
+            assert rows[name]["centroid_moved_mm"] == pytest.approx(moved_mm(T[q], view.part_centroids[q]))
+    # its translation about the radar origin is not a motion: far larger than any part's own
     assert max(r["origin_translation_mm"] for r in rows.values() if r["valid"]) > 2 * max(
         r["centroid_moved_mm"] for r in rows.values() if r["valid"]
     )

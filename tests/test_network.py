@@ -176,15 +176,21 @@ def test_backward_warp_against_brute_force():
             assert np.allclose(got[b, j].numpy(), want, atol=1e-5)
 
 
-def test_backward_warp_model_runs_and_differs_from_forward():
+def test_the_two_warps_agree_under_a_uniform_flow_and_differ_under_a_varying_one():
+    """Moving the source by a constant S or the target back by it gives every neighbour the
+    same offset (target - S - source): the two cost volumes are equal. A flow that varies
+    over the source moves the target by an interpolation of it, and they differ."""
     torch.manual_seed(0)
     fwd = DiFF(TINY.model)
     bwd = DiFF(replace(TINY.model, warp="backward"))
     bwd.load_state_dict(fwd.state_dict())
     p1 = torch.rand(1, 40, 3) + torch.tensor([0.0, 3.0, 0.0])
-    p2, f, flow = p1 + 0.01, torch.randn(1, 40, 2), 0.02 * torch.randn(1, 40, 3)
+    p2, f = p1 + 0.01, torch.randn(1, 40, 2)
     enc = fwd.encode(p1, p2, f, f)
-    assert not torch.allclose(fwd.condition(enc, flow), bwd.condition(enc, flow))
+    uniform = torch.tensor([0.004, -0.003, 0.002]).expand(1, 40, 3)
+    assert torch.allclose(fwd.condition(enc, uniform), bwd.condition(enc, uniform), atol=1e-5)
+    varying = 0.02 * torch.randn(1, 40, 3)
+    assert (fwd.condition(enc, varying) - bwd.condition(enc, varying)).abs().max() > 1e-3
 
 
 def test_deeper_decoder_sampler_equals_the_forward_pass():

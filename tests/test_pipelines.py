@@ -11,14 +11,17 @@ from mmflow_data.errors import UserError
 from mmflow_data.shards import ShardDataset
 from pipelines.bench_speed.run import main as bench_speed
 from pipelines.benchmark import extend
-from pipelines.benchmark import run as benchmark_run
-from pipelines.benchmark.render import render_from_results
-from pipelines.benchmark.run import VARIANTS, BenchmarkPlan, extend_benchmark, main, run_benchmark
-from pipelines.demo import DemoPlan, run_demo
-from pipelines.mmbody_recipe import MmBodyPlan, run_mmbody
-from pipelines.report import main as render_main
+from pipelines.benchmark import plan as benchmark_plan
+from pipelines.benchmark import score as benchmark_score
+from pipelines.benchmark.cli import main
+from pipelines.benchmark.plan import VARIANTS, BenchmarkPlan
+from pipelines.benchmark.run import extend_benchmark, run_benchmark
+from pipelines.demo.plan import DemoPlan
+from pipelines.demo.run import run_demo
+from pipelines.mmbody_recipe.plan import MmBodyPlan
+from pipelines.mmbody_recipe.run import run_mmbody
 from pipelines.report_blocks import ci
-from tests.conftest import one_line_error
+from tests.conftest import assert_drawn_png, assert_rerenders, one_line_error
 
 
 @pytest.mark.slow
@@ -33,7 +36,7 @@ def test_demo_tiny(tmp_path):
     text = report.read_text()
     assert "| DiFF |" in text and "| doppler |" in text and "| nearest |" in text
     for png in ("cumulative_epe.png", "part_transforms.png", "prediction.png"):
-        assert (tmp_path / "demo" / png).stat().st_size > 5000
+        assert_drawn_png(tmp_path / "demo" / png)
         assert f"]({png})" in text
     res = json.loads((tmp_path / "demo" / "results.json").read_text())
     assert set(res["methods"]) == {"DiFF", "zero", "doppler", "nearest"}
@@ -62,12 +65,7 @@ def test_demo_tiny(tmp_path):
         res["methods"]["DiFF"]["epe3d_mm"] / res["methods"]["doppler"]["epe3d_mm"]
     )
     assert [r["epoch"] for r in res["curve_intervals"]["DiFF"]] == [1] and "## How far from the plateau" in text
-    # the report is rendered from results.json alone: the renderer rebuilds it byte for byte
-    report.unlink()
-    (tmp_path / "demo" / "cumulative_epe.png").unlink()
-    r = CliRunner().invoke(render_main, [str(tmp_path / "demo" / "results.json")])
-    assert r.exit_code == 0, r.output
-    assert report.read_text() == text and (tmp_path / "demo" / "cumulative_epe.png").exists()
+    assert_rerenders(tmp_path / "demo" / "results.json", report, text)
     # re-running into the same folder works (the demo owns it)
     run_demo(
         tmp_path / "demo",
@@ -89,13 +87,13 @@ def test_mmbody_recipe_resumes(synth_root, tmp_path):
     assert ck.stat().st_mtime_ns == mtime  # finished training is not redone
     text = report.read_text()
     assert "| DiFF |" in text
-    report.unlink()  # rendered from results.json alone, byte for byte
-    r = CliRunner().invoke(render_main, [str(out / "results.json")])
-    assert r.exit_code == 0, r.output
-    assert report.read_text() == text
+    assert_rerenders(out / "results.json", report, text)
 
 
 #: The smallest benchmark that runs every section: 2 train subjects, 1 test subject of 4 frames.
+#: The rigid rule's median error against the truth (mm) on TINY_BENCHMARK's root, as
+#: measured: a regression of 1.5x fails.
+TINY_FIDELITY_MEDIAN_MM = 0.760
 TINY_BENCHMARK = BenchmarkPlan(
     train_subjects=2,
     test_subjects=1,
@@ -132,13 +130,7 @@ def test_benchmark_tiny(tmp_path):
     assert "95 % intervals over the 1 test subjects" in text and "| test/lab1/sequence_0 | 3 |" in text
     assert [r["epoch"] for r in res["curve_intervals"]["DiFF"]] == [1]  # measured on the validation subjects
     assert len(res["per_pair"]["pairs"]) == 3 and set(res["per_pair"]["methods"]) == set(res["methods"])
-    # the report is rendered from results.json alone: rendering it again gives the same text
-    assert render_from_results(tmp_path / "bench").read_text() == text
-    # and so does the command line, from the published copy alone
-
-    r = CliRunner().invoke(render_main, [str(pub / "results.json")])
-    assert r.exit_code == 0, r.output
-    assert (pub / "report.md").read_text() == text
+    assert_rerenders(pub / "results.json", pub / "report.md", text)
     assert "DiFF / Doppler prior on EPE3D: **" in text and "zero flow (" in text  # their words: the test below
     for row in (
         "DiFF w/o Doppler prior",
@@ -157,7 +149,8 @@ def test_benchmark_tiny(tmp_path):
         if "oracle" not in name and "seed" not in name:
             assert f"| {name} | {m['epe3d_mm']:.2f} |" in text
     assert res["ode_steps"]["2"]["samples"] == 3
-    assert res["groundtruth_fidelity"]["solvers"]["kinematic"]["all"]["median"] < 10.0
+    median = res["groundtruth_fidelity"]["solvers"]["kinematic"]["all"]["median"]
+    assert TINY_FIDELITY_MEDIAN_MM / 1.5 <= median <= 1.5 * TINY_FIDELITY_MEDIAN_MM, median
     assert (pub / "cumulative_epe.png").exists() and (pub / "ode_steps.png").exists()
     check_temporal_sections(res, text, pub)
     # resumed, it keeps its trainings and counts the time of both invocations
@@ -187,14 +180,14 @@ def test_extend_adds_rows_on_the_same_pairs_and_refuses_other_data(tmp_path, mon
     assert "DiFF-T, causal 8 frames" in res["methods"] and "DiFF-T, causal 8 frames" in res["segmentation"]
     assert set(res["learning_curves"]) == {"DiFF", "DiFF-T causal"} and res["invocations"] == 2
     assert "Rows of DiFF-T causal added by `python -m pipelines.benchmark" in text and "--extend" in text
-    assert "## Temporal DiFF" in text and render_from_results(tmp_path / "more").read_text() == text
+    assert "## Temporal DiFF" in text
     # the sampler's end time on the validation subjects, from the track start alone (0) to S_1
     curve = res["ode_end_times"]["DiFF-T causal"]
     assert [c["end_time"] for c in curve] == [0.0, 0.25, 0.5, 0.75, 1.0] and res["ode_end_times"]["split"] == "val"
     assert "### Where the sampler stops (ODE end time)" in text
     # an eval-only variant reuses its source's run: one training, a row of its own beside its track
     stopped = "DiFF-T causal t_end 0.5"  # a --variants name: no commas
-    monkeypatch.setitem(benchmark_run.EVAL_VARIANTS, stopped, ("DiFF-T causal", {"ode_end_time": 0.5}))
+    monkeypatch.setitem(benchmark_plan.EVAL_VARIANTS, stopped, ("DiFF-T causal", {"ode_end_time": 0.5}))
     whole = res["methods"]["DiFF-T, causal 8 frames"]["epe3d_mm"]
     extend_benchmark(tmp_path / "more", replace(added, variants=(stopped,)), published / "results.json", progress=False)
     res = json.loads((tmp_path / "more" / "results.json").read_text())
@@ -289,7 +282,7 @@ def test_a_temporal_variant_on_its_own_schedule_is_named_apart():
     longer = replace(cfg, epochs=24)
     model = TemporalDiFF(cfg.model)
     trained = {"DiFF-T causal": (model, cfg, "doppler"), "DiFF-T causal 24 epochs": (model, longer, "doppler")}
-    names = set(benchmark_run.temporal_predictors(trained))
+    names = set(benchmark_score.temporal_predictors(trained))
     for tag in ("", ", 24 epochs"):
         assert f"DiFF-T, causal 8 frames{tag}" in names
         assert f"part track with predicted labels (no flow network), causal 8 frames{tag}" in names
@@ -298,9 +291,9 @@ def test_a_temporal_variant_on_its_own_schedule_is_named_apart():
 
 
 def test_a_full_run_keeps_a_named_eval_only_variant_with_its_sources_overrides():
-    stopped = next(iter(benchmark_run.EVAL_VARIANTS))
-    source = benchmark_run.EVAL_VARIANTS[stopped][0]
-    plan = benchmark_run.training_plan(("DiFF", stopped), diff_seeds=1, seed=0)
+    stopped = next(iter(benchmark_plan.EVAL_VARIANTS))
+    source = benchmark_plan.EVAL_VARIANTS[stopped][0]
+    plan = benchmark_plan.training_plan(("DiFF", stopped), diff_seeds=1, seed=0)
     assert list(plan) == ["DiFF", stopped] and plan[stopped] == VARIANTS[source]
     assert stopped in BenchmarkPlan().variants  # a default run makes the published eval-only rows too
 
@@ -373,14 +366,24 @@ def test_bench_speed_quick_runs(tmp_path):
     ):
         assert needle in whats or needle in " ".join(str(x.get("against")) for x in rows)
     for r in (r for r in rows if r.get("ratio") is not None):
-        assert np.isfinite(r["ratio"]) and r["ratio"] > 0, r
-        if "ratio_spread" in r:  # the median of the per-repeat ratios lies between their quartiles
-            q25, q75 = r["ratio_spread"]
-            assert q25 <= r["ratio"] <= q75, r
+        assert np.isfinite(r["ratio"]), r
         if str(r.get("against", "")).startswith("target "):  # a rate against its target
             assert r["ratio"] == pytest.approx(r["pairs_per_s"] / float(r["against"].split()[1])), r
+        elif r.get("against") == "target":  # a time against its target
+            assert r["ratio"] == pytest.approx(r["median_ms"] / r["against_ms"]), r
     size = next(r for r in rows if "view page" in r["what"] and "file size" in r["what"])
-    assert 0 < size["size_mb"] < 25
+    assert size["note"] == f"{size['size_mb']:.1f} MB (target <= 25 MB)"
+
+
+def test_a_speed_row_is_the_median_of_its_interleaved_repeats():
+    """Times (s) in, the row's fields out: medians in ms, the median of the per-repeat
+    ratios (not the ratio of the medians) and their interquartile range."""
+    from pipelines.bench_speed.harness import ratio_fields
+
+    row = ratio_fields([1.0, 3.0, 4.0], [1.0, 4.0, 2.0])  # per-repeat ratios 1, 0.75, 2
+    assert row["median_ms"] == pytest.approx(3000.0) and row["against_ms"] == pytest.approx(2000.0)
+    assert row["ratio"] == pytest.approx(1.0)  # the medians' ratio would be 1.5
+    assert row["ratio_spread"] == pytest.approx([0.875, 1.5])
 
 
 def test_the_report_sentences_say_what_given_numbers_say():

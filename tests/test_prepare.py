@@ -37,7 +37,11 @@ from mmflow_data.shards import (
 from mmflow_data.stats import doppler_check
 from mmflow_data.synth import RadarConfig, SynthConfig, synthesize
 from mmflow_data.synth.write import MODEL_FILE
-from tests.conftest import one_line_error
+from tests.conftest import assert_drawn_png, one_line_error
+
+#: The rigid rule's median error against the truth (mm) on the first 5 pairs of the shared
+#: synthetic root (``conftest.SMALL``), as measured: a regression of 1.5x fails.
+FIDELITY_MEDIAN_MM = 0.605
 
 
 @pytest.fixture(scope="module")
@@ -252,12 +256,14 @@ def test_cli_inspect_stats_export(synth_root, shards, tmp_path):
     )
     assert r.exit_code == 0, r.output
     assert "left_forearm" in r.output and "Δrot°" in r.output
-    assert (tmp_path / "p.png").stat().st_size > 10000 and (tmp_path / "c_flow.ply").exists()
+    assert_drawn_png(tmp_path / "p.png")
+    assert (tmp_path / "c_flow.ply").exists()
     r = CliRunner().invoke(main, ["stats", str(shards), "--json", "--fidelity-pairs", "5"])
     st = json.loads(r.output)
     assert st["samples"] == {"test": 7, "train": 14}
     assert set(st["fidelity"]["solvers"]) == {"kinematic", "kabsch"}
-    assert st["fidelity"]["solvers"]["kinematic"]["all"]["median"] < 5.0
+    median = st["fidelity"]["solvers"]["kinematic"]["all"]["median"]
+    assert FIDELITY_MEDIAN_MM / 1.5 <= median <= 1.5 * FIDELITY_MEDIAN_MM, median
     r = CliRunner().invoke(main, ["export", str(shards), str(tmp_path / "dj")])
     assert r.exit_code == 0
     (sample_file,) = (tmp_path / "dj").glob("*/train-sequence_0/frame_0.json")  # in train or held out for val

@@ -8,9 +8,10 @@ import pytest
 
 from diff_model.config import CONFIGS
 from mmflow_data.errors import UserError
-from pipelines.report import render
-from pipelines.study import StudyData, reevaluated_run, run_config, run_study
-from pipelines.study_factors import FACTORS
+from pipelines.study.factors import FACTORS
+from pipelines.study.plan import StudyData, run_config
+from pipelines.study.run import reevaluated_run, run_study
+from tests.conftest import assert_rerenders
 
 TINY = CONFIGS["tiny"]
 
@@ -41,8 +42,7 @@ def test_the_study_runs_and_reports(tmp_path):
     lo, hi = runs[1]["ratio_ci95"]
     assert f"| {runs[1]['ratio_to_doppler']:.2f} [{lo:.2f}, {hi:.2f}] |" in text and "paired interval" in text
     assert "## The default per validation subject" in text and f"| {runs[0]['val_pairs'][0][0]} |" in text
-    # the published study.json alone rebuilds the same report
-    assert render(tmp_path / "pub" / "study.json").read_text() == text
+    assert_rerenders(tmp_path / "pub" / "study.json", tmp_path / "pub" / report.name, text)
     # resuming with other data settings would mix runs that do not compare: refused, naming the field
 
     with pytest.raises(UserError, match="sample_budget = 8, not 9"):

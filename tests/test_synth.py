@@ -27,7 +27,7 @@ from mmflow_data.synth.radar import (
     concatenate_meshes,
 )
 from mmflow_data.synth.write import MODEL_FILE, TEST_SCENE, VAL_SCENE, sequence_plan, validation_splits
-from pipelines.demo import DemoPlan
+from pipelines.demo.plan import DemoPlan
 from tests.conftest import one_line_error
 
 

@@ -83,10 +83,13 @@ def test_start_distributed_sets_the_device_before_the_group(fake_cuda, monkeypat
     monkeypatch.setenv("LOCAL_WORLD_SIZE", "4")
     monkeypatch.setattr(torch.cuda, "set_device", lambda d: order.append(("device", torch.device(d))))
     monkeypatch.setattr(torch.distributed, "is_initialized", lambda: False)
-    monkeypatch.setattr(torch.distributed, "init_process_group", lambda backend: order.append(("group", backend)))
+    monkeypatch.setattr(
+        torch.distributed, "init_process_group", lambda backend, timeout: order.append(("group", backend, timeout))
+    )
     monkeypatch.setattr(torch.distributed, "get_rank", lambda: 6)
     dist, dev = distributed.start_distributed("cuda")
-    assert order == [("device", torch.device("cuda", 2)), ("group", "nccl")]
+    timeout = distributed.process_group_timeout()
+    assert order == [("device", torch.device("cuda", 2)), ("group", "nccl", timeout)]
     assert dev == torch.device("cuda", 2) and dist == distributed.Distributed(6, 8, 2)
 
 

@@ -19,7 +19,7 @@ def inference(n: int, repeats: int) -> list[dict]:
 
 
 def prepare_rates(tmp: str, repeats: int) -> dict:
-    """``cpu.prepare_rates`` keyed 'raw|workers' (JSON keys are strings)."""
+    """``data.prepare_rates`` keyed 'raw|workers' (JSON keys are strings)."""
     # deferred: each case imports only what it runs, so the process starts with nothing else loaded
     from pipelines.bench_speed.data import prepare_rates as rates
 

@@ -20,8 +20,8 @@ from diff_model.model.network import DiFF, sample_flow
 from diff_model.training.distributed import resolve_device
 from mmflow_data.prepare import PrepareConfig, prepare
 from mmflow_data.synth import SynthConfig, synthesize
-from pipelines.bench_speed.cpu import training_step
 from pipelines.bench_speed.harness import median_time, timed_ratio
+from pipelines.bench_speed.training import training_step
 
 
 def bench_gpu_inference(dev, repeats: int, n: int = 512, steps: int = 10) -> list[dict]:

@@ -15,25 +15,21 @@ import click
 
 from mmflow_data.errors import GuardedCommand
 from pipelines.bench_speed.cpu import (
-    bench_compile,
     bench_inference,
     bench_inference_fresh_process,
     bench_knn,
     bench_neighbour_block,
-    bench_online,
     bench_rational,
-    bench_run_batches,
-    bench_temporal,
-    bench_training,
     peak_memory_unfused,
-    profile_training,
 )
 from pipelines.bench_speed.data import bench_data
 from pipelines.bench_speed.gpu import run_gpu_suite
 from pipelines.bench_speed.harness import kernels, pin_process
 from pipelines.bench_speed.render import write_table
-from pipelines.bench_viewer import bench_viewer
-from pipelines.report_blocks import machine_info
+from pipelines.bench_speed.temporal import bench_online, bench_temporal
+from pipelines.bench_speed.training import bench_compile, bench_run_batches, bench_training, profile_training
+from pipelines.bench_speed.viewer import bench_viewer
+from pipelines.measure import machine_info
 
 
 @click.command(cls=GuardedCommand, context_settings={"help_option_names": ["-h", "--help"]})

@@ -1,5 +1,5 @@
-"""``python -m pipelines.benchmark``: the benchmark's command line (``run.main``)."""
+"""``python -m pipelines.benchmark``: the benchmark's command line (``cli.main``)."""
 
-from pipelines.benchmark.run import main
+from pipelines.benchmark.cli import main
 
 main()

@@ -9,15 +9,13 @@ from pathlib import Path
 
 import click
 
-from diff_model.config import ODE_END_WORDS, from_dict
-from diff_model.evaluation.intervals import paired_against
-from diff_model.evaluation.metrics import confidence_table, table_ii
+from diff_model.config import from_dict
+from diff_model.evaluation.metrics import table_ii
 from mmflow_data.files import atomic_write
 from mmflow_data.markdown import table
-from mmflow_data.stats import MEDIAN_GOAL_TIMES_OFFSET, P95_BEFORE_MM, P95_GOAL_CUT
-from pipelines.end_times import end_time_rows
-from pipelines.history_section import history_rows
-from pipelines.report_blocks import (
+from mmflow_data.plotting import pyplot, save_figure
+
+from ..report_blocks import (
     against_prior,
     against_spread,
     cumulative_epe_plot,
@@ -26,25 +24,18 @@ from pipelines.report_blocks import (
     interval_rows,
     log_axes,
     per_subject_rows,
-    pyplot,
     results_from_columns,
-    save_figure,
     scale_words,
     steps_plot,
     verdict,
     write_json,
 )
-from pipelines.segmentation_section import confusion_plot, segmentation_rows
-from pipelines.spread_section import reliability_plot, spread_rows
-from pipelines.track_windows import window_rows
-
-#: Name prefix of the full model's extra-seed runs (reported for the spread, not in Table II).
-SEED_RUN = "DiFF seed "
-
-
-#: Validation pairs scored after every epoch (evenly spaced over the validation subjects).
-LOG_VAL_SAMPLES = 160
-
+from .plan import LOG_VAL_SAMPLES, SEED_RUN
+from .render_groundtruth import groundtruth_rows
+from .render_history import history_rows
+from .render_segmentation import confusion_plot
+from .render_spread import reliability_plot, spread_rows
+from .render_temporal import end_time_rows, temporal_pair_rows, temporal_rows, window_rows
 
 #: Table III's rows: each trained variant and the label it is reported under.
 ABLATION_ROWS = {
@@ -70,17 +61,6 @@ def render_from_results(
     return write_benchmark_report(Path(out), command or res["command"], base, results, oracle_name, res, publish)
 
 
-def _fidelity_rows(fidelity: dict) -> list[str]:
-    rows = []
-    for solver, d in fidelity["solvers"].items():
-        a = d["all"]
-        worst = max(((v["mean"], k) for k, v in d.items() if k != "all"))
-        rows.append(
-            [solver, f"{a['mean']:.2f}", f"{a['median']:.2f}", f"{a['p95']:.2f}", f"{worst[1]} ({worst[0]:.1f})"]
-        )
-    return table(["solver", "mean (mm)", "median (mm)", "p95 (mm)", "worst part (mean mm)"], rows)
-
-
 def tail_rows(rows: dict) -> list[str]:
     """The per-point error tail of each method: p95 and p99 (mm) beside EPE3D and Strict."""
     md = ["Per-point error tail (all test points pooled):", ""]
@@ -104,119 +84,6 @@ def learning_curves_plot(curves: dict, out_png: Path) -> Path:
         ax.axhline(prior[-1]["val_doppler_epe3d_mm"], color="k", ls=":", label="Doppler prior alone")
     log_axes(ax, "epoch", "validation EPE3D (mm)", log="y")
     return save_figure(fig, out_png, 100)
-
-
-def _stat(v: dict) -> str:
-    return f"{v['mean']:.2f} / {v['median']:.2f} / {v['p95']:.2f}" if v.get("n") else "–"
-
-
-def decomposition_rows(dec: dict) -> list[str]:
-    """The fidelity decomposition as Markdown: causes per solver, the three flow rules
-    with the goals, the error against distance to the nearest joint, the worst parts."""
-
-    md = [
-        "Each return's error splits exactly into (a) *label*: the wrong part's motion, (b) *skin*: the rigid "
-        "part transform applied to the true surface point against that point's true motion, (c) *offset*: "
-        "(R - I) e, moving the quantised return's offset e from the surface rigidly. Mean / median / p95, mm:",
-        "",
-    ]
-    md += table(
-        ["solver", "wrong labels", "(a) label", "(b) skin", "(c) offset", "total (rigid flow)"],
-        [
-            [solver, f"{d['label_wrong_share'] * 100:.1f} %"]
-            + [_stat(d["all"][term]) for term in ("term_label", "term_skin", "term_offset", "term_total")]
-            for solver, d in dec["solvers"].items()
-        ],
-    )
-    d = dec["solvers"]["kinematic"]
-    a = d["all"]
-    goal_med = MEDIAN_GOAL_TIMES_OFFSET * a["term_offset"]["median"]
-    goal_p95 = (1 - P95_GOAL_CUT) * P95_BEFORE_MM
-    md += [
-        "",
-        "Flow rules against the truth (kinematic transforms; `prepare --flow rigid|mesh|blend`), mean / median / "
-        "p95, mm:",
-        "",
-    ]
-    md += table(
-        ["flow", "error"],
-        [
-            [f"{rule}{' (default, the paper)' if rule == 'rigid' else ''}", _stat(a["flow_" + rule])]
-            for rule in ("rigid", "mesh", "blend")
-        ],
-    )
-    g = d["goals"]
-    md += [
-        "",
-        f"Best: **{d['best_flow']}**. Goal: median at most {MEDIAN_GOAL_TIMES_OFFSET}x the offset term's "
-        f"({goal_med:.2f} mm): **{'met' if g['median_goal_met'] else 'not met'}** "
-        f"({a['flow_' + d['best_flow']]['median']:.2f}). Goal: p95 at most {goal_p95:.2f} mm (30 % below "
-        f"{P95_BEFORE_MM} mm): **{'met' if g['p95_goal_met'] else 'not met'}** "
-        f"({a['flow_' + d['best_flow']]['p95']:.2f}).",
-        "",
-    ]
-    md += table(
-        ["distance to nearest joint", "returns", "rigid median", "mesh median", "blend median", "(c) offset median"],
-        [
-            [b, v["term_total"].get("n", 0)]
-            + [f"{v[k].get('median', 0):.2f}" for k in ("flow_rigid", "flow_mesh", "flow_blend", "term_offset")]
-            for b, v in d["per_joint_distance"].items()
-        ],
-    )
-    worst = sorted(d["per_part"].items(), key=lambda kv: -kv[1]["term_total"]["mean"])[:6]
-    md += [""]
-    terms = ("term_label", "term_skin", "term_offset", "flow_rigid", "flow_mesh")
-    md += table(
-        ["part (worst by mean)", "(a) label", "(b) skin", "(c) offset", "rigid", "mesh"],
-        [[p, *(_stat(v[t]) for t in terms)] for p, v in worst],
-    )
-    return md
-
-
-def confidence_rows(dec: dict, aggregates: dict) -> list[str]:
-    """How far each return's ground truth can be trusted: the coverage of gt_error_bound_m
-    against the synthetic truth (kinematic solver, rigid rule), where the wrong labels lie
-    by label margin, and every method on the trusted and the mislabel-prone returns."""
-
-    c = dec["solvers"].get("kinematic", {}).get("confidence")
-    if not c:
-        return []
-    a, w = c["all"], c["wrong_labels"]
-    worst = sorted(c["per_part"].items(), key=lambda kv: kv[1]["coverage_pct"])[:4]
-    md = [
-        "### How far to trust each return's ground truth",
-        "",
-        "Each return carries `gt_error_bound_m`, a bound on its annotation error (offset (R - I)e bounded by the "
-        "radar cell at its range, plus the part's largest mesh residual, plus the rival part's motion where the "
-        "label margin is under 2 cm; `mmflow_data/confidence.py`), and `label_margin_m`. Against the synthetic "
-        f"truth over {dec['pairs']} pairs, the bound covers the true error at **{a['coverage_pct']:.1f} %** of "
-        f"{a['returns']} returns (goal: 95 %); its median is {a['median_bound_mm']:.2f} mm against a median error "
-        f"of {a['median_error_mm']:.2f} mm. Least covered parts: "
-        + ", ".join(f"{p} {v['coverage_pct']:.1f} %" for p, v in worst)
-        + ".",
-        "",
-        f"{w['share_pct']:.1f} % of the returns carry a wrong part label; the bound covers "
-        f"{w['coverage_pct']:.1f} % of them. By label margin:",
-        "",
-    ]
-    md += table(
-        ["margin below", "wrong labels", "all returns"],
-        [
-            [m, f"{w['below_margin_pct'][m]:.1f} %", f"{w['all_below_margin_pct'][m]:.1f} %"]
-            for m in w["below_margin_pct"]
-        ],
-    )
-    by_confidence = confidence_table(aggregates)
-    if by_confidence:
-        md += [
-            "",
-            "Every method on the test pairs' returns by the ground truth's confidence (`diff-model eval "
-            "--gt-confidence`), EPE3D (mm) / Acc3D Strict (%) pooled over returns; the plain metrics above stay "
-            "the headline:",
-            "",
-            by_confidence,
-        ]
-    return md + [""]
 
 
 def flot_sentence(aggregates: dict, scale: float | dict | None) -> list[str]:
@@ -288,72 +155,6 @@ def milliflow_rows(mf: dict) -> list[str]:
         table_ii(mf["methods"], "milliFlow format — rows marked oracle use the oracle radial prior"),
         "",
     ]
-
-
-#: The temporal model's targets: EPE3D as a ratio to the measured Doppler prior's, per
-#: protocol. Centred: below the part track's 0.39x on the annotation's own labels, so that
-#: DiFF-T beats its own start; causal: 0.45x, from the same track's gap.
-TEMPORAL_TARGETS = {"causal": 0.45, "centred": 0.38}
-
-
-def temporal_rows(
-    honest: dict, intervals: dict | None, segmentation: dict, figure: Path | None = None, pair_rows: list[str] = ()
-) -> list[str]:
-    """The temporal section: each protocol's temporal DiFF beside its track start with
-    predicted labels, the ratios to the prior with their intervals and targets, the
-    ``pair_rows`` (``temporal_pair_rows``), and the segmentation heads' part labels
-    (``segmentation_rows``, with the confusion ``figure``)."""
-    names = [n for n in honest if n.startswith(("DiFF-T", "part track"))]
-    if not names:
-        return []
-    prior = honest["doppler"]
-    md = [
-        "## Temporal DiFF",
-        "",
-        "The same test pairs as every row above. *Causal* sees frames up to K + 1 (online use); *centred* also "
-        "frames after K + 1 (offline annotation: its latency is in its name). The track rows are DiFF-T's start "
-        "state alone: the measured Doppler prior plus the tangential velocity of each point's part, fitted over "
-        "the window with the labels DiFF-T's segmentation head predicts.",
-        "",
-    ]
-    rows = []
-    for n in names:
-        m = honest[n]
-        ratio = m["epe3d_mm"] / prior["epe3d_mm"]
-        ci = ((intervals or {}).get("methods", {}).get(n, {}).get("ratio_to_prior") or {}).get("ci95")
-        kind = "centred" if "centred" in n else "causal"
-        target = TEMPORAL_TARGETS[kind] if n.startswith("DiFF-T") else None
-        rows.append(
-            [
-                n,
-                f"{m['epe3d_mm']:.2f}",
-                f"{ratio:.2f}" + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else ""),
-                f"{m['acc3d_strict']:.2f} (prior {prior['acc3d_strict']:.2f})",
-                f"≤ {target:.2f}: {'met' if ratio <= target else '**not met**'}" if target else "–",
-            ]
-        )
-    header = ["Method", "EPE3D (mm)", "÷ Doppler prior [95 % interval]", "Acc3D Strict (%)", "target ÷ prior"]
-    md += table(header, rows) + [""] + list(pair_rows)
-    md += segmentation_rows(segmentation, figure)
-    return md + [""]
-
-
-def temporal_pair_rows(results: dict) -> list[str]:
-    """Each temporal DiFF against the two-frame DiFF and against its own track start
-    (predicted labels), as EPE3D ratios with their paired intervals over test subjects:
-    what the window and the flow network each add."""
-    per_sample = {name: r["per_sample"] for name, r in results.items()}
-    rows = []
-    for name in (n for n in per_sample if n.startswith("DiFF-T") and "oracle" not in n):
-        model = name.split(ODE_END_WORDS)[0]  # an eval-only row's track is its source's
-        track = "part track with predicted labels (no flow network), " + model[len("DiFF-T, ") :]
-        for other, words in (("DiFF", "the two-frame DiFF"), (track, "its own track start")):
-            if other in per_sample:
-                r = paired_against(per_sample, name, other, ratio=True)
-                rows.append([name, words, f"{r['value']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]"])
-    if not rows:
-        return []
-    return table(["Model", "against", "EPE3D ratio [paired 95 % interval]"], rows) + [""]
 
 
 def two_frame_verdict(honest: dict) -> str:
@@ -430,7 +231,7 @@ def write_benchmark_report(
         f"![cumulative EPE3D]({figures['cum'].name})",
         "",
         *_training_rows(res, figures),
-        *_groundtruth_rows(res, aggregates),
+        *groundtruth_rows(res, aggregates),
         *(milliflow_rows(res["milliflow"]) if res["milliflow"] else []),
     ]
     report = atomic_write(out / "report.md", "\n".join(md) + "\n")
@@ -548,22 +349,4 @@ def _training_rows(res: dict, figures: dict) -> list[str]:
         "",
         f"![ODE steps]({figures['sw'].name})",
         "",
-    ]
-
-
-def _groundtruth_rows(res: dict, aggregates: dict) -> list[str]:
-    """The annotation's own error against the synthetic truth, its sources and its confidence."""
-    return [
-        "## Ground-truth fidelity",
-        "",
-        f"Error of the annotation itself, |s_i - true displacement| over {res['groundtruth_fidelity']['pairs']} pairs, "
-        "measured against the synthetic truth sidecar (real mmBody has no such truth):",
-        "",
-        *_fidelity_rows(res["groundtruth_fidelity"]),
-        "",
-        "### Where the error comes from",
-        "",
-        *decomposition_rows(res["fidelity_decomposition"]),
-        "",
-        *confidence_rows(res["fidelity_decomposition"], aggregates),
     ]

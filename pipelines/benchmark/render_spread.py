@@ -1,58 +1,14 @@
-"""The benchmark's section on DiFF's spread: K starts per pair, the K-sample mean against
-one sample, the time per K, and the spread's calibration on the test subjects, raw and
-with a scale fitted on the validation subjects (never on the test subjects).
-
-Compute (``spread_study`` -> a dict for results.json) and render (``spread_rows``,
-``reliability_plot``) are apart: the report is rebuilt from results.json alone.
-"""
+"""The benchmark report's section on DiFF's spread over several starts: the K-sample
+mean's error and the spread's calibration."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from diff_model.evaluation.intervals import paired_against
 from diff_model.evaluation.uncertainty import reliability_plot as plot
 from mmflow_data.markdown import table
 
-from .report_blocks import ci
-
-#: Starts per pair compared; the calibration is scored at the largest.
-SPREAD_SAMPLES = (1, 4, 16)
-#: Pairs scored per split (evenly spaced): each start costs a full ODE run.
-SPREAD_PAIRS = 120
-
-
-def spread_study(model, cfg, shards: Path, samples=SPREAD_SAMPLES, pairs: int = SPREAD_PAIRS) -> dict:
-    """EPE3D and time of the K-sample mean for each K of ``samples`` on ``pairs`` test
-    pairs; the spread's calibration at the largest K, raw and with the median
-    calibration factor fitted on as many validation pairs."""
-    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
-    from diff_model.evaluation.evaluate import evaluate
-    from diff_model.predict.methods import predictor_for
-
-    k_max = max(samples)
-    val = evaluate(
-        {"val": predictor_for(model, cfg, "doppler", samples=k_max)},
-        shards,
-        "val",
-        progress=False,
-        max_samples=pairs,
-        evenly_spaced=True,
-        warmup=0,
-    )
-    scale = val["val"]["aggregate"]["uncertainty"]["median_calibration_factor"]
-    preds = {f"K={k}": predictor_for(model, cfg, "doppler", samples=k) for k in samples}
-    preds["calibrated"] = predictor_for(model, cfg, "doppler", samples=k_max, spread_scale=scale or 1.0)
-    res = evaluate(preds, shards, "test", progress=False, max_samples=pairs, evenly_spaced=True, warmup=1)
-    rows = {
-        name: {key: r["aggregate"].get(key) for key in ("epe3d_mm", "acc3d_strict", "time_ms", "uncertainty")}
-        for name, r in res.items()
-    }
-    per_sample = {name: r["per_sample"] for name, r in res.items()}
-    for k in samples:
-        if k != 1 and 1 in samples:  # the K-sample mean against one sample, paired over test subjects
-            rows[f"K={k}"]["ratio_to_one"] = paired_against(per_sample, f"K={k}", "K=1", ratio=True)
-    return {"pairs": pairs, "sigma_m": cfg.sigma, "samples": list(samples), "val_scale": scale, "rows": rows}
+from ..report_blocks import ci
 
 
 def reliability_plot(study: dict, out_png: Path) -> Path:

@@ -4,8 +4,7 @@ part's kinematic neighbour, its left-right mirror, or elsewhere) and the confusi
 matrix as a figure.
 
 Rendered from the ``segmentation`` entry of results.json alone
-(``diff_model.evaluation.metrics.segmentation_accuracy`` per model).
-"""
+(``diff_model.evaluation.metrics.segmentation_accuracy`` per model)."""
 
 from __future__ import annotations
 
@@ -15,12 +14,20 @@ import numpy as np
 
 from diff_model.evaluation.metrics import top_confusions
 from mmflow_data.markdown import table
-
-from .report_blocks import pyplot, save_figure
+from mmflow_data.plotting import pyplot, save_figure
 
 #: The share of test points the head must label with their annotated part: enough
 #: that the track on predicted labels comes near the track on the annotation's labels.
 SEG_TARGET_PCT = 85.0
+
+#: Wrong labels listed per model: the rest are in results.json's confusion matrix.
+TOP_CONFUSIONS = 6
+
+
+#: The share of test points the head must label with their annotated part: enough
+#: that the track on predicted labels comes near the track on the annotation's labels.
+SEG_TARGET_PCT = 85.0
+
 
 #: Wrong labels listed per model: the rest are in results.json's confusion matrix.
 TOP_CONFUSIONS = 6

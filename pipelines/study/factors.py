@@ -1,5 +1,5 @@
 """The model study's factors: each setting it trains, as overrides of a base config, and
-the default they are compared against. ``study`` runs them and ``study_report`` renders
+the default they are compared against. ``run`` runs them and ``render`` renders
 them; both read them from here."""
 
 from __future__ import annotations

@@ -14,8 +14,8 @@ from diff_model.evaluation.intervals import paired_difference_interval, paired_r
 from mmflow_data.files import atomic_write
 from mmflow_data.markdown import table as markdown_table
 
-from .report_blocks import against_spread, log_axes, per_subject_rows, pyplot, save_figure
-from .study_factors import factors_for, is_temporal
+from ..report_blocks import against_spread, log_axes, per_subject_rows, pyplot, save_figure
+from .factors import factors_for, is_temporal
 
 
 def summarise(runs: list[dict]) -> dict:

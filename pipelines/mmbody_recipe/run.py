@@ -8,40 +8,26 @@ last epoch checkpoint, a finished training is not redone).
 
 from __future__ import annotations
 
-import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 import click
 
-from diff_model.config import RunOptions, TrainConfig, load_config
+from diff_model.config import RunOptions, load_config
+from diff_model.evaluation.evaluate import evaluate, write_report
 from diff_model.evaluation.intervals import method_intervals, per_pair_columns, per_subject_table
-from diff_model.evaluation.metrics import table_ii
+from diff_model.predict.baselines import UNTRAINED
+from diff_model.predict.predictors import DiFFPredictor
+from diff_model.training.checkpoint import CHECKPOINT, model_from_checkpoint
+from diff_model.training.distributed import resolve_device
+from diff_model.training.loop import train_unless_finished
 from mmflow_data.errors import GuardedCommand
-from mmflow_data.files import atomic_write
 from mmflow_data.prepare import PrepareConfig, prepare
 
-from .report_blocks import cumulative_epe_plot, interval_rows, machine_info, results_from_columns, write_json
-
-
-@dataclass(frozen=True)
-class MmBodyPlan:
-    """The paper recipe's settings: the training ``config`` (and ``epochs``, None: the
-    config's), the shard ``split``, parallel prepare ``workers``, the measured prior's
-    frame rate ``fps`` (C) and ``doppler_sign`` (sigma), the ODE ``steps`` at evaluation
-    and the ``device``."""
-
-    config: str = "paper"
-    split: str = "paper"
-    epochs: int | None = None
-    workers: int = 1
-    fps: float = PrepareConfig.fps
-    doppler_sign: float = PrepareConfig.doppler_sign
-    steps: int = TrainConfig.steps
-    device: str = RunOptions.device
-
-
-PLAN = MmBodyPlan()
+from ..measure import machine_info
+from ..report_blocks import write_json
+from .plan import PLAN, MmBodyPlan
+from .render import render_mmbody_report
 
 
 @click.command(cls=GuardedCommand, context_settings={"help_option_names": ["-h", "--help"]})
@@ -73,14 +59,6 @@ def main(raw_root, out, doppler_sign, quiet, **plan):
 def run_mmbody(raw_root: Path, out: Path, plan: MmBodyPlan = PLAN, progress: bool = True) -> Path:
     """Prepare, train (unless finished) and evaluate into ``out``/results.json, then render
     the report from it alone; returns the report's path."""
-    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
-    from diff_model.evaluation.evaluate import evaluate, write_report
-    from diff_model.predict.baselines import UNTRAINED
-    from diff_model.predict.predictors import DiFFPredictor
-    from diff_model.training.checkpoint import CHECKPOINT, model_from_checkpoint
-    from diff_model.training.distributed import resolve_device
-    from diff_model.training.loop import train_unless_finished
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     shards, run = out / "shards", out / "run"
@@ -122,34 +100,6 @@ def run_mmbody(raw_root: Path, out: Path, plan: MmBodyPlan = PLAN, progress: boo
         },
     )
     return render_mmbody_report(out)
-
-
-def render_mmbody_report(out: Path, results: dict | None = None) -> Path:
-    """report.md and its cumulative plot from ``out/results.json`` (or its content
-    ``results``) alone: nothing is trained, predicted or scored."""
-    res = results if results is not None else json.loads((Path(out) / "results.json").read_text())
-    plan, info = MmBodyPlan(**res["mmbody"]["plan"]), res["machine"]
-    cum = cumulative_epe_plot(results_from_columns(res), Path(out) / "cumulative_epe.png", "mmBody test split")
-    return atomic_write(
-        Path(out) / "report.md",
-        "\n".join(
-            [
-                "# DiFF on mmBody (paper protocol)",
-                "",
-                f"Raw root `{res['mmbody']['raw_root']}`, split `{plan.split}` "
-                f"({json.dumps(res['prepare']['splits'])} samples), config `{res['config']['name']}`; test-time "
-                f"prior: measured Doppler (C = {plan.fps:g}, sign {plan.doppler_sign:+g}). Device: {info['device']}.",
-                "",
-                table_ii(res["methods"], "Table II layout"),
-                "",
-                *interval_rows(res["intervals"]),
-                "",
-                f"![cumulative EPE3D]({cum.name})",
-                "",
-            ]
-        )
-        + "\n",
-    )
 
 
 if __name__ == "__main__":

@@ -5,7 +5,7 @@ first (the two-frame DiFF) only if its whole demo fits DEMO_BUDGET_S and its EPE
 the first's on the same test pairs with the paired 95 % interval of the ratio below 1; the
 first such candidate in order is chosen.
 
-    python -m pipelines.demo_choice --out runs/demo_choice --publish pipelines/results
+    python -m pipelines.demo.choice --out runs/demo_choice --publish pipelines/results
 
 writes OUT/demo_choice.json (and a copy under --publish); the demo copies the published
 file into its results.json, and its report says which model it trains and why.
@@ -25,8 +25,10 @@ from diff_model.evaluation.intervals import paired_ratio_interval
 from mmflow_data.errors import GuardedCommand, UserError
 from mmflow_data.files import atomic_write
 
-from .demo import CHOICE_FIELDS, DEMO_CHOICE, PLAN, DemoPlan, run_demo
-from .report_blocks import machine_info, write_json
+from ..measure import machine_info
+from ..report_blocks import write_json
+from .plan import CHOICE_FIELDS, DEMO_CHOICE, PLAN, DemoPlan
+from .run import run_demo
 
 #: The (config, epochs) compared, the paper's two-frame DiFF first; then causal DiFF-T on the
 #: same schedule, and on a shorter one, since its epochs cost more: its whole demo took 406 s
@@ -96,7 +98,7 @@ def run_choice(out: Path, plan: DemoPlan = PLAN, candidates=CANDIDATES, progress
     """Every candidate's demo under ``out/<config>``, then OUT/demo_choice.json."""
     results = []
     for config, epochs in candidates:
-        click.echo(f"[demo_choice] the demo with --config {config} --epochs {epochs}")
+        click.echo(f"[demo choice] the demo with --config {config} --epochs {epochs}")
         run = out / f"{config}_{epochs}"
         run_demo(run, replace(plan, config=config, epochs=epochs), progress=progress)
         results.append(json.loads((run / "results.json").read_text()))
@@ -106,7 +108,7 @@ def run_choice(out: Path, plan: DemoPlan = PLAN, candidates=CANDIDATES, progress
             row["against_first"] = against
     chosen, why = choose(rows)
     choice = {
-        "command": shlex.join(["python", "-m", "pipelines.demo_choice", *sys.argv[1:]]),
+        "command": shlex.join(["python", "-m", "pipelines.demo.choice", *sys.argv[1:]]),
         "machine": machine_info(),
         "plan": json.loads(json.dumps({k: v for k, v in asdict(plan).items() if k not in CHOICE_FIELDS})),
         "budget_s": DEMO_BUDGET_S,

@@ -6,8 +6,7 @@ interval over test subjects.
 Rendered from the ``per_pair`` entry of results.json alone. The benchmark's synthetic
 test recordings start at frame 0 and have no gaps, so pair K's window held min(K, P) of
 its P past frames; P is read off the row's protocol words (``temporal_name``: 'causal N
-frames' holds N - 2 past frames, 'centred N frames (uses F future frames' N - 2 - F).
-"""
+frames' holds N - 2 past frames, 'centred N frames (uses F future frames' N - 2 - F)."""
 
 from __future__ import annotations
 
@@ -22,6 +21,13 @@ from mmflow_data.markdown import table
 HISTORY_BASELINES = (("doppler", "Doppler prior"), ("DiFF", "DiFF (two frames)"))
 _CAUSAL = re.compile(r"causal (\d+) frames")
 _CENTRED = re.compile(r"centred (\d+) frames \(uses (\d+) future frames")
+
+
+#: The baselines every history table compares against, on the same pairs.
+HISTORY_BASELINES = (("doppler", "Doppler prior"), ("DiFF", "DiFF (two frames)"))
+
+
+_CAUSAL = re.compile(r"causal (\d+) frames")
 
 
 def past_frames_of(label: str) -> int | None:

@@ -16,63 +16,32 @@ import json
 import shlex
 import sys
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 import click
 import numpy as np
+import torch
 
-from diff_model.config import RunOptions, from_dict
+from diff_model.config import RunOptions
+from diff_model.data.pairs import open_split
+from diff_model.evaluation.evaluate import evaluate
 from diff_model.evaluation.intervals import VAL_PER_PAIR, paired_ratio_interval
 from diff_model.evaluation.metrics import segmentation_accuracy
+from diff_model.predict.baselines import DopplerPrior
+from diff_model.predict.methods import predictor_for
+from diff_model.training.checkpoint import CHECKPOINT, model_from_checkpoint
+from diff_model.training.loop import train_unless_finished, validate_epoch
 from mmflow_data.errors import GuardedCommand, UserError
 from mmflow_data.prepare import PrepareConfig, prepare
 from mmflow_data.synth import RadarConfig, SynthConfig, synthesize
 from mmflow_data.synth.write import TEST_SCENE, VAL_SCENE, validation_splits
 
-from .report_blocks import output_scale, write_json
-from .study_factors import EVAL_ONLY_FIELDS, FACTORS, TEMPORAL_FACTORS, factors_for
-from .study_report import write_study_report
-
-#: The synthetic radar before its calibration to the real frame (angle spread, no range or
-#: Doppler spread, whole body visible): the first study ran on it, so its datasets use it.
-PRE_CALIBRATION_RADAR = {
-    "spread_cells": 1,
-    "range_spread_bins": 0,
-    "doppler_spread_bins": 0,
-    "threshold_db": 96.0,
-    "dropout": 0.15,
-    "lower_body": "visible",
-}
-
-
-#: The synthetic radars a study's datasets can use: the calibrated defaults, or the one before calibration.
-STUDY_RADARS = ("calibrated", "pre-calibration")
-
-
-@dataclass(frozen=True)
-class StudyData:
-    """The synthetic datasets: base (train_subjects x frames, plus validation and test
-    subjects), the scaling sets s<S>_f<F> and the ideal-radar copy of base."""
-
-    train_subjects: int = 48
-    frames: int = 15
-    val_subjects: int = 6
-    val_frames: int = 30  # frames of every validation and test subject, whatever the training data
-    seed: int = 2027
-    sample_budget: int = 8000  # samples shown per run: epochs = ceil(budget / train pairs), at least 4
-    config: str = "cpu"  # the base training config
-    radar: str = "calibrated"  # one of STUDY_RADARS: the defaults, or PRE_CALIBRATION_RADAR
-
-
-def dataset_shape(name: str, data: StudyData) -> tuple[int, int, bool]:
-    """(train subjects, frames, ideal radar) of a dataset name."""
-    if name == "base":
-        return data.train_subjects, data.frames, False
-    if name == "ideal":
-        return data.train_subjects, data.frames, True
-    s, f = name[1:].split("_f")
-    return int(s), int(f), False
+from ..measure import output_scale
+from ..report_blocks import write_json
+from .factors import EVAL_ONLY_FIELDS, FACTORS, TEMPORAL_FACTORS, factors_for
+from .plan import PRE_CALIBRATION_RADAR, STUDY_RADARS, VAL_PAIRS, StudyData, dataset_shape, run_config, run_folder
+from .render import write_study_report
 
 
 def make_dataset(out: Path, name: str, data: StudyData, progress: bool) -> Path:
@@ -106,40 +75,10 @@ def make_dataset(out: Path, name: str, data: StudyData, progress: bool) -> Path:
     return shards
 
 
-#: The override key that multiplies a run's sample budget (a study setting, not a config field).
-BUDGET_TIMES = "budget_x"
-#: Validation pairs scored after every epoch (evenly spaced over the val split).
-VAL_PAIRS = 180
-
-
-def run_config(overrides: dict, seed: int, pairs: int, data: StudyData, base_name: str = "cpu"):
-    """The training config of one run: the base config, the overrides, the seed, the
-    epochs of the sample budget (times the override ``budget_x``, default 1),
-    validation on the val split."""
-
-    budget = data.sample_budget * overrides.get(BUDGET_TIMES, 1)
-    epochs = max(4, int(np.ceil(budget / max(pairs, 1))))
-    d = {
-        "name": base_name,
-        **{k: v for k, v in overrides.items() if k not in ("model", BUDGET_TIMES)},
-        "seed": seed,
-        "epochs": epochs,
-        "val_split": "val",
-        "val_max_samples": VAL_PAIRS,
-    }
-    if "model" in overrides:
-        d["model"] = overrides["model"]
-    return from_dict(d)
-
-
 def one_run(
     out: Path, factor: str, label: str, overrides: dict, dataset: str, seed: int, data: StudyData, progress: bool
 ) -> dict:
     """Train (unless finished) and summarise one run from its metrics log."""
-    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
-    from diff_model.data.pairs import open_split
-    from diff_model.training.loop import train_unless_finished
-
     shards = make_dataset(out, dataset, data, progress)
     if overrides and set(overrides) <= EVAL_ONLY_FIELDS:
         return reevaluated_run(out, (factor, label, overrides), dataset, seed, data)
@@ -169,12 +108,6 @@ def reevaluated_run(out: Path, setting: tuple[str, str, dict], dataset: str, see
     the default run of the same seed, its last weights scored again with the setting's
     values on the same validation pairs, beside the Doppler prior. Its curve is that one
     point; ``trained_by`` names the run whose weights it scores."""
-    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
-    import torch
-
-    from diff_model.data.pairs import open_split
-    from diff_model.training.checkpoint import CHECKPOINT, model_from_checkpoint
-    from diff_model.training.loop import validate_epoch
 
     factor, label, overrides = setting
     default_setting = factors_for(data.config)["default"][0][0]
@@ -228,11 +161,6 @@ def run_summary(last: dict) -> dict:
 def segmentation_fit(run: Path, shards: Path) -> dict:
     """A temporal run's part-label accuracy (%) on frame K of VAL_PAIRS evenly spaced
     validation pairs; empty for a model without a segmentation head."""
-    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
-    from diff_model.data.pairs import open_split
-    from diff_model.predict.methods import predictor_for
-    from diff_model.training.checkpoint import CHECKPOINT, model_from_checkpoint
-
     model, cfg = model_from_checkpoint(run / CHECKPOINT)
     if cfg.method != "diff-t" or not cfg.model.parts:
         return {}
@@ -268,12 +196,6 @@ def train_fit(run: Path, shards: Path, steps: int | None = None) -> dict:
     spaced *training* pairs (no augmentation): with the validation ratio, it tells a
     model that cannot fit (train ratio near 1) from one that fits but does not carry
     over to unseen subjects (train ratio well below the validation ratio)."""
-    # deferred: loads torch (4.3 s to import), which rendering a report from results.json does not need
-    from diff_model.evaluation.evaluate import evaluate
-    from diff_model.predict.baselines import DopplerPrior
-    from diff_model.predict.methods import predictor_for
-    from diff_model.training.checkpoint import CHECKPOINT, model_from_checkpoint
-
     model, cfg = model_from_checkpoint(run / CHECKPOINT)
     res = evaluate(
         {"model": predictor_for(model, cfg, cfg.eval_prior, steps), "doppler": DopplerPrior()},
@@ -298,11 +220,6 @@ def backfill_train_fit(out: Path, runs: list[dict]) -> None:
         run = out / "runs" / run_folder(r["factor"], r["setting"], r["seed"])
         if "train_ratio_to_doppler" not in r and (run / "checkpoint.pt").exists():
             r.update(train_fit(run, out / "data" / r["dataset"] / "shards"))
-
-
-def run_folder(factor: str, label: str, seed: int) -> str:
-    """The run folder name of one study run."""
-    return f"{factor}__{label}__seed{seed}".replace(" ", "_").replace("/", "-")
 
 
 def load_study(path: Path, data: StudyData) -> dict:

@@ -1,0 +1,91 @@
+"""The benchmark's side measurements, each on a split of its own: where DiFF-T's sampler
+should stop (validation), how long the part track's window should be (validation), and
+DiFF's spread over several starts (test, with its scale fitted on validation)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from diff_model.evaluation.evaluate import evaluate
+from diff_model.evaluation.intervals import paired_against
+from diff_model.predict.baselines import DopplerPrior, PartTrack
+from diff_model.predict.methods import predictor_for
+from diff_model.predict.predictors import TemporalPredictor
+
+from .plan import CAUSAL_LENGTHS, CENTRED_LENGTHS, END_TIMES, SPREAD_PAIRS, SPREAD_SAMPLES, window_offsets
+
+
+def end_time_curves(models: dict, shards: Path, split: str = "val") -> dict:
+    """name -> [{end_time, epe3d_mm, ratio_to_prior}] for each temporal model of ``models``
+    (name -> (model, cfg)) on ``split``, every end time scored on the same pairs as the
+    measured Doppler prior."""
+    out = {"split": split}
+    for name, (model, cfg) in models.items():
+        preds = {
+            str(t): TemporalPredictor(model, cfg, steps=0) if t == 0 else TemporalPredictor(model, cfg, end_time=t)
+            for t in END_TIMES
+        }
+        scored = evaluate({**preds, "doppler": DopplerPrior()}, shards, split, progress=False)
+        epe = {n: r["aggregate"]["epe3d_mm"] for n, r in scored.items()}
+        out[name] = [
+            {"end_time": t, "epe3d_mm": epe[str(t)], "ratio_to_prior": epe[str(t)] / epe["doppler"]} for t in END_TIMES
+        ]
+    return out
+
+
+def window_curve(shards: Path, split: str = "val", parts: int = 20, max_samples: int | None = None) -> dict:
+    """protocol -> [{frames, offsets, epe3d_mm, ratio_to_prior}] of the oracle part track
+    on ``split``, every window scored on the same pairs as the prior."""
+    out = {"split": split}
+    for protocol, lengths in (("causal", CAUSAL_LENGTHS), ("centred", CENTRED_LENGTHS)):
+        preds = {n: PartTrack(window_offsets(protocol, n), parts) for n in lengths}
+        res = evaluate(
+            {**{str(n): p for n, p in preds.items()}, "doppler": DopplerPrior()},
+            shards,
+            split,
+            progress=False,
+            max_samples=max_samples,
+            evenly_spaced=True,
+            warmup=0,
+        )
+        prior = res["doppler"]["aggregate"]["epe3d_mm"]
+        out[protocol] = [
+            {
+                "frames": n,
+                "offsets": list(preds[n].window_offsets),
+                "epe3d_mm": res[str(n)]["aggregate"]["epe3d_mm"],
+                "ratio_to_prior": res[str(n)]["aggregate"]["epe3d_mm"] / prior,
+            }
+            for n in lengths
+        ]
+        out["pairs"] = res["doppler"]["aggregate"]["samples"]
+    return out
+
+
+def spread_study(model, cfg, shards: Path, samples=SPREAD_SAMPLES, pairs: int = SPREAD_PAIRS) -> dict:
+    """EPE3D and time of the K-sample mean for each K of ``samples`` on ``pairs`` test
+    pairs; the spread's calibration at the largest K, raw and with the median
+    calibration factor fitted on as many validation pairs."""
+    k_max = max(samples)
+    val = evaluate(
+        {"val": predictor_for(model, cfg, "doppler", samples=k_max)},
+        shards,
+        "val",
+        progress=False,
+        max_samples=pairs,
+        evenly_spaced=True,
+        warmup=0,
+    )
+    scale = val["val"]["aggregate"]["uncertainty"]["median_calibration_factor"]
+    preds = {f"K={k}": predictor_for(model, cfg, "doppler", samples=k) for k in samples}
+    preds["calibrated"] = predictor_for(model, cfg, "doppler", samples=k_max, spread_scale=scale or 1.0)
+    res = evaluate(preds, shards, "test", progress=False, max_samples=pairs, evenly_spaced=True, warmup=1)
+    rows = {
+        name: {key: r["aggregate"].get(key) for key in ("epe3d_mm", "acc3d_strict", "time_ms", "uncertainty")}
+        for name, r in res.items()
+    }
+    per_sample = {name: r["per_sample"] for name, r in res.items()}
+    for k in samples:
+        if k != 1 and 1 in samples:  # the K-sample mean against one sample, paired over test subjects
+            rows[f"K={k}"]["ratio_to_one"] = paired_against(per_sample, f"K={k}", "K=1", ratio=True)
+    return {"pairs": pairs, "sigma_m": cfg.sigma, "samples": list(samples), "val_scale": scale, "rows": rows}

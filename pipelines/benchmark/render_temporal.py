@@ -1,0 +1,119 @@
+"""The benchmark report's temporal section: each DiFF-T beside its track start, against
+the two-frame DiFF, its targets, the part track's window and where the sampler stops."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from diff_model.config import ODE_END_WORDS
+from diff_model.evaluation.intervals import paired_against
+from mmflow_data.markdown import table
+
+from .plan import END_TIMES
+from .render_segmentation import segmentation_rows
+
+#: The temporal model's targets: EPE3D as a ratio to the measured Doppler prior's, per
+#: protocol. Centred: below the part track's 0.39x on the annotation's own labels, so that
+#: DiFF-T beats its own start; causal: 0.45x, from the same track's gap.
+TEMPORAL_TARGETS = {"causal": 0.45, "centred": 0.38}
+
+
+def temporal_rows(
+    honest: dict, intervals: dict | None, segmentation: dict, figure: Path | None = None, pair_rows: list[str] = ()
+) -> list[str]:
+    """The temporal section: each protocol's temporal DiFF beside its track start with
+    predicted labels, the ratios to the prior with their intervals and targets, the
+    ``pair_rows`` (``temporal_pair_rows``), and the segmentation heads' part labels
+    (``segmentation_rows``, with the confusion ``figure``)."""
+    names = [n for n in honest if n.startswith(("DiFF-T", "part track"))]
+    if not names:
+        return []
+    prior = honest["doppler"]
+    md = [
+        "## Temporal DiFF",
+        "",
+        "The same test pairs as every row above. *Causal* sees frames up to K + 1 (online use); *centred* also "
+        "frames after K + 1 (offline annotation: its latency is in its name). The track rows are DiFF-T's start "
+        "state alone: the measured Doppler prior plus the tangential velocity of each point's part, fitted over "
+        "the window with the labels DiFF-T's segmentation head predicts.",
+        "",
+    ]
+    rows = []
+    for n in names:
+        m = honest[n]
+        ratio = m["epe3d_mm"] / prior["epe3d_mm"]
+        ci = ((intervals or {}).get("methods", {}).get(n, {}).get("ratio_to_prior") or {}).get("ci95")
+        kind = "centred" if "centred" in n else "causal"
+        target = TEMPORAL_TARGETS[kind] if n.startswith("DiFF-T") else None
+        rows.append(
+            [
+                n,
+                f"{m['epe3d_mm']:.2f}",
+                f"{ratio:.2f}" + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else ""),
+                f"{m['acc3d_strict']:.2f} (prior {prior['acc3d_strict']:.2f})",
+                f"≤ {target:.2f}: {'met' if ratio <= target else '**not met**'}" if target else "–",
+            ]
+        )
+    header = ["Method", "EPE3D (mm)", "÷ Doppler prior [95 % interval]", "Acc3D Strict (%)", "target ÷ prior"]
+    md += table(header, rows) + [""] + list(pair_rows)
+    md += segmentation_rows(segmentation, figure)
+    return md + [""]
+
+
+def temporal_pair_rows(results: dict) -> list[str]:
+    """Each temporal DiFF against the two-frame DiFF and against its own track start
+    (predicted labels), as EPE3D ratios with their paired intervals over test subjects:
+    what the window and the flow network each add."""
+    per_sample = {name: r["per_sample"] for name, r in results.items()}
+    rows = []
+    for name in (n for n in per_sample if n.startswith("DiFF-T") and "oracle" not in n):
+        model = name.split(ODE_END_WORDS)[0]  # an eval-only row's track is its source's
+        track = "part track with predicted labels (no flow network), " + model[len("DiFF-T, ") :]
+        for other, words in (("DiFF", "the two-frame DiFF"), (track, "its own track start")):
+            if other in per_sample:
+                r = paired_against(per_sample, name, other, ratio=True)
+                rows.append([name, words, f"{r['value']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]"])
+    if not rows:
+        return []
+    return table(["Model", "against", "EPE3D ratio [paired 95 % interval]"], rows) + [""]
+
+
+def window_rows(curve: dict) -> list[str]:
+    """The report's table of ``window_curve``."""
+    md = [
+        "### The part track's window (oracle labels)",
+        "",
+        f"The hand-built part track on the annotation's own labels, on the {curve['pairs']} pairs of the "
+        f"`{curve['split']}` split (validation subjects), as a ratio to the measured Doppler prior: what the track "
+        "start could give with perfect labels. The temporal configs' windows were chosen from it.",
+        "",
+    ]
+    causal = {r["frames"]: r["ratio_to_prior"] for r in curve["causal"]}
+    centred = {r["frames"]: r["ratio_to_prior"] for r in curve["centred"]}
+    rows = [
+        [n, *(f"{ratios[n]:.2f}" if n in ratios else "–" for ratios in (causal, centred))]
+        for n in sorted(set(causal) | set(centred))
+    ]
+    return md + table(["frames", "causal ÷ prior", "centred ÷ prior"], rows) + [""]
+
+
+def end_time_rows(curves: dict) -> list[str]:
+    """The curves as a Markdown section: one column per model, one row per end time."""
+    names = [n for n in curves if n != "split"]
+    if not names:
+        return []
+    rows = [
+        [f"{t:g}" + (" (track start alone)" if t == 0 else " (the paper's S_1)" if t == 1 else "")]
+        + [f"{curves[n][i]['ratio_to_prior']:.3f}" for n in names]
+        for i, t in enumerate(END_TIMES)
+    ]
+    return [
+        "### Where the sampler stops (ODE end time)",
+        "",
+        f"Each DiFF-T's EPE3D on the `{curves['split']}` split (validation subjects) as a ratio to the measured "
+        "Doppler prior, with the Euler integration stopped at t = tau: S_tau keeps a share 1 - tau of the track "
+        "start. The eval-only rows named '..., ODE to t = tau' take their tau from here, never from the test split.",
+        "",
+        *table(["ODE end time", *names], rows),
+        "",
+    ]
