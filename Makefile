@@ -21,8 +21,9 @@ demo: $(STAMP)
 # have every module of their package assertion-rewritten on import, about 5 s a run.
 PYTEST := PYTEST_DISABLE_PLUGIN_AUTOLOAD=1 $(PYTHON) -m pytest -p _hypothesis_pytestplugin
 
+# two pytest-xdist workers of one thread each: 2 cores run the suite in about 4 minutes
 test: lint docs
-	$(PYTEST) -q -x tests
+	OMP_NUM_THREADS=1 $(PYTEST) -p xdist.plugin -n 2 -q -x tests
 
 # the edit-test loop: everything but the tests that train a model or run a pipeline, on two
 # pytest-xdist workers of one thread each (1.4x one worker of two threads on 2 cores), without

@@ -43,6 +43,8 @@ from mmflow_data.predictions import Predictions, write_predictions
 from mmflow_data.shards import ShardDataset, shard_inputs, shard_root
 
 DEVICE_HELP = "auto (CUDA when available), cpu, cuda, cuda:N or mps."
+#: ``--device`` of train, eval and predict.
+device_option = click.option("--device", default=RunOptions.device, show_default=True, help=DEVICE_HELP)
 #: The most starts --samples takes: each is a full ODE run of the pair (the encoder once).
 MAX_SAMPLES = 256
 #: ``--steps`` of eval and predict: Euler steps of the ODE.
@@ -109,11 +111,11 @@ def main():
     "(a held-out split; reported only, never used to select).",
 )
 @stop_rule_options()
-@click.option("--device", default="auto", show_default=True, help=DEVICE_HELP)
+@device_option
 @click.option(
     "--amp",
     type=click.Choice(AMP_CHOICES),
-    default="off",
+    default=RunOptions.amp,
     show_default=True,
     help="Mixed precision: bf16 (CPU or CUDA) or fp16 (CUDA, with loss scaling).",
 )
@@ -202,7 +204,7 @@ def options_of_file(pred: Predictions, scoring: dict, ctx: click.Context) -> dic
 @click.option(
     "--out", type=click.Path(path_type=Path), default=None, help="Report folder (default: beside the checkpoint)."
 )
-@click.option("--device", default="auto", show_default=True, help=DEVICE_HELP)
+@device_option
 @click.option(
     "--samples",
     type=click.IntRange(min=1, max=MAX_SAMPLES),
@@ -309,7 +311,7 @@ def evaluate(shards, ckpt, predictions, split, baselines, out, device, gt_confid
     help="DiFF only: the mean of this many flows from noisy starts, and their per-axis standard deviation "
     "(in the predictions file, or with --frame in OUT_spread.npy, (N, 4) with its radius), in metres.",
 )
-@click.option("--device", default="auto", show_default=True, help=DEVICE_HELP)
+@device_option
 @click.option("--overwrite", is_flag=True, help="Replace an existing predictions file.")
 def predict(ckpt, shards, k, split, steps, prior, out, samples, device, overwrite):
     """Predict the flow of every pair of SHARDS (a shard folder, or one shard file of it)

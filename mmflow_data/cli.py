@@ -129,7 +129,7 @@ def validate(raw_root: Path, as_json: bool):
 @click.option(
     "--doppler-sign",
     type=click.Choice(DOPPLER_SIGNS),
-    default="1",
+    default=f"{RadarConfig.doppler_sign:g}",
     show_default=True,
     help="+1: column 4 is the range rate (receding positive); -1 the opposite.",
 )
@@ -227,7 +227,7 @@ def annotate_options(f):
         click.option(
             "--doppler-sign",
             type=click.Choice(DOPPLER_SIGNS),
-            default="1",
+            default=f"{PrepareConfig.doppler_sign:g}",
             show_default=True,
             help="sigma of the measured prior (run 'mmflow doppler-check' to find it).",
         ),
@@ -291,7 +291,7 @@ def _shard_config(path: Path, ctx: click.Context, opts: dict):
 @annotate_options
 @click.option(
     "--split",
-    default="all",
+    default=PrepareConfig.split,
     show_default=True,
     help="'all' (folder splits), 'paper' (train 0-5,7-16 / test 6,17-19) or a JSON file {sequence: split}.",
 )

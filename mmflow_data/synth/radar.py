@@ -9,7 +9,7 @@ cells; each occupied cell whose power passes the threshold becomes one detection
 placed at the cell's grid values.
 
 Calibrated to the real mmBody frame of ``shared/reference/mmbody_format.md`` (subject at
-3.5 m; ``REAL_FRAME`` holds its numbers, ``tests/test_synth.py`` checks the defaults
+3.5 m; ``REAL_FRAME`` holds its numbers, ``tests/mmflow_data/synth/test_synth.py`` checks the defaults
 against them on a fixed seed):
 
 - body returns within 0.15 m of the skeleton: real 452; the defaults give about 465

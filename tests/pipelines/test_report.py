@@ -9,7 +9,7 @@ from click.testing import CliRunner
 
 from pipelines.report import main as render_main
 
-RESULTS = Path(__file__).resolve().parents[1] / "pipelines" / "results"
+RESULTS = Path(__file__).resolve().parents[2] / "pipelines" / "results"
 #: results file -> the report it renders, both committed
 COMMITTED = {
     "results.json": "report.md",

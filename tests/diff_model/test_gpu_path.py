@@ -30,7 +30,7 @@ from pipelines.study.factors import factors_for
 from pipelines.study.plan import BUDGET_TIMES
 from tests.conftest import torchrun_train
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 #: Points a cloud of the gradient and meta checks holds: enough for every kNN of the configs.
 SMALL_CLOUD = 32
 
@@ -394,7 +394,7 @@ def test_a_rank_that_cannot_see_the_checkpoint_stops_every_rank_in_one_line(shar
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MMFLOW_HIDE_CHECKPOINT_FROM_RANK": "1"}
     r = subprocess.run(
         [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29549"]
-        + [str(REPO / "tests" / "rank_without_checkpoint.py")]
+        + [str(REPO / "tests" / "scripts" / "rank_without_checkpoint.py")]
         + ["train", "--shards", str(shard_dir), "--config", str(cfg), "--out", str(run), "--device", "cpu"]
         + ["--resume"],
         env=env,

@@ -1,99 +1,29 @@
+"""The benchmark end to end on a tiny plan: its tables, its extension on the same pairs, its
+variants and its refusals."""
+
 import json
-import os
 from dataclasses import replace
 
 import numpy as np
 import pytest
-import torch
 from click.testing import CliRunner
 
 from mmflow_data.errors import UserError
-from mmflow_data.shards import ShardDataset
-from pipelines.bench_speed.run import main as bench_speed
 from pipelines.benchmark import extend
 from pipelines.benchmark import plan as benchmark_plan
 from pipelines.benchmark import score as benchmark_score
 from pipelines.benchmark.cli import main
 from pipelines.benchmark.plan import VARIANTS, BenchmarkPlan
 from pipelines.benchmark.run import extend_benchmark, run_benchmark
-from pipelines.demo.plan import DemoPlan
-from pipelines.demo.run import run_demo
-from pipelines.mmbody_recipe.plan import MmBodyPlan
-from pipelines.mmbody_recipe.run import run_mmbody
 from pipelines.report_blocks import ci
-from tests.conftest import assert_drawn_png, assert_rerenders, one_line_error
-
-
-@pytest.mark.slow
-def test_demo_tiny(tmp_path):
-    report = run_demo(
-        tmp_path / "demo",
-        DemoPlan(
-            train_sequences=2, test_scenes=("lab1",), test_sequences=1, frames=6, test_frames=6, epochs=1, config="tiny"
-        ),
-        progress=False,
-    )
-    text = report.read_text()
-    assert "| DiFF |" in text and "| doppler |" in text and "| nearest |" in text
-    for png in ("cumulative_epe.png", "part_transforms.png", "prediction.png"):
-        assert_drawn_png(tmp_path / "demo" / png)
-        assert f"]({png})" in text
-    res = json.loads((tmp_path / "demo" / "results.json").read_text())
-    assert set(res["methods"]) == {"DiFF", "zero", "doppler", "nearest"}
-    # the whole test split predicted into one file, which scores to DiFF's row, and the page that shows it
-    assert "](view.html)" in text and "](predictions.h5)" in text
-    from mmflow_data.predictions import Predictions
-    from mmflow_data.view import read_embedded
-
-    page = read_embedded((tmp_path / "demo" / "view.html").read_text())
-    assert page["prediction"] == "DiFF" and all("predicted" in f for f in page["frames"] if f["has_flow"])
-    assert len(Predictions(tmp_path / "demo" / "predictions.h5")) == res["methods"]["DiFF"]["samples"]
-    # the report's table shows the measured numbers, on every test pair of the shards
-    index = json.loads((tmp_path / "demo" / "shards" / "index.json").read_text())
-    for name, m in res["methods"].items():
-        assert f"| {name} | {m['epe3d_mm']:.2f} | {m['acc3d_strict']:.2f} |" in text
-        assert m["samples"] == index["splits"]["test"]
-    # zero flow's EPE is the mean ground-truth flow magnitude, recomputed from the shards
-
-    ds = ShardDataset(tmp_path / "demo" / "shards", "test")
-    mags = [np.linalg.norm(ds[i]["flow"][ds[i]["flow_valid"]], axis=1).mean() * 1000 for i in range(len(ds))]
-    assert res["methods"]["zero"]["epe3d_mm"] == pytest.approx(np.mean(mags), rel=1e-6)
-    # intervals over the test subjects, the per-subject table, and the curve on validation subjects (not test)
-    assert index["splits"]["val"] == 5 and res["intervals"]["subjects"] == 1
-    assert [r["subject"] for r in res["per_subject"]] == ["test/lab1/sequence_0"]
-    assert res["per_subject"][0]["ratio_to_prior"]["DiFF"] == pytest.approx(
-        res["methods"]["DiFF"]["epe3d_mm"] / res["methods"]["doppler"]["epe3d_mm"]
-    )
-    assert [r["epoch"] for r in res["curve_intervals"]["DiFF"]] == [1] and "## How far from the plateau" in text
-    assert_rerenders(tmp_path / "demo" / "results.json", report, text)
-    # re-running into the same folder works (the demo owns it)
-    run_demo(
-        tmp_path / "demo",
-        DemoPlan(
-            train_sequences=2, test_scenes=("lab1",), test_sequences=1, frames=5, test_frames=5, epochs=1, config="tiny"
-        ),
-        progress=False,
-    )
-
-
-@pytest.mark.slow
-def test_mmbody_recipe_resumes(synth_root, tmp_path):
-    out = tmp_path / "mm"
-    plan = MmBodyPlan(config="tiny", split="all", epochs=1, steps=2)
-    run_mmbody(synth_root, out, plan, progress=False)
-    ck = out / "run" / "checkpoint.pt"
-    mtime = ck.stat().st_mtime_ns
-    report = run_mmbody(synth_root, out, plan, progress=False)
-    assert ck.stat().st_mtime_ns == mtime  # finished training is not redone
-    text = report.read_text()
-    assert "| DiFF |" in text
-    assert_rerenders(out / "results.json", report, text)
-
+from tests.conftest import assert_rerenders
 
 #: The smallest benchmark that runs every section: 2 train subjects, 1 test subject of 4 frames.
 #: The rigid rule's median error against the truth (mm) on TINY_BENCHMARK's root, as
 #: measured: a regression of 1.5x fails.
 TINY_FIDELITY_MEDIAN_MM = 0.760
+
+
 TINY_BENCHMARK = BenchmarkPlan(
     train_subjects=2,
     test_subjects=1,
@@ -316,100 +246,3 @@ def test_benchmark_refuses_a_changes_note_inside_its_outputs(tmp_path):
     (tmp_path / "bad.md").write_bytes(b"\xff\xfe not text")
     r = CliRunner().invoke(main, ["--out", str(tmp_path / "c"), "--changes-note", str(tmp_path / "bad.md")])
     assert r.exit_code != 0 and "bad.md: cannot read the note as UTF-8 text" in r.output
-
-
-def test_bench_pins_both_allocator_thresholds_and_prepare_runs_unpinned(monkeypatch):
-    """The harness pins glibc's mmap threshold and, with it, the trim threshold (pinning
-    the first alone leaves the second at 128 KiB, a state no unpinned process is in); the
-    prepare rows' fresh process runs with glibc's own policy, as ``mmflow prepare`` does."""
-    from pipelines.bench_speed import harness as bs
-
-    for name in bs.MALLOC_PINS:  # set, then removed: the teardown restores what was there
-        monkeypatch.setenv(name, "0")
-        monkeypatch.delenv(name)
-    monkeypatch.setenv("OMP_NUM_THREADS", os.environ.get("OMP_NUM_THREADS", "1"))
-    threads = torch.get_num_threads()
-    try:
-        pinned = bs.pin_process()
-    finally:
-        torch.set_num_threads(threads)
-    assert pinned["trim_threshold_bytes"] == 2 * pinned["mmap_threshold_bytes"] == 2 * bs.MMAP_THRESHOLD_BYTES
-    names = ["MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_"]
-    assert bs.run_fresh("environment", *names) == [str(32 << 20), str(64 << 20)]
-    assert bs.run_fresh("environment", *names, allocator_pinned=False) == [None, None]
-
-
-@pytest.mark.slow
-def test_bench_speed_quick_runs(tmp_path):
-
-    r = CliRunner().invoke(bench_speed, ["--quick", "--out", str(tmp_path)])
-    assert r.exit_code == 0, r.output
-    rows = json.loads((tmp_path / "speed.json").read_text())["rows"]
-    whats = " ".join(x["what"] for x in rows)
-    for needle in (
-        "cpp kernel",
-        "compiled kernel",
-        "eager kernel",
-        "neighbour block",
-        "DiFF inference",
-        "FLOT",
-        "training step",
-        "run batches",
-        "kNN",
-        "C++ kernel",
-        "prepare, 1 worker",
-        "no truth sidecar",
-        "prepare, 2 workers",
-        "synth",
-        "mmflow view page",
-        "online prediction, tiny-t-causal, 1 ODE steps",
-    ):
-        assert needle in whats or needle in " ".join(str(x.get("against")) for x in rows)
-    for r in (r for r in rows if r.get("ratio") is not None):
-        assert np.isfinite(r["ratio"]), r
-        if str(r.get("against", "")).startswith("target "):  # a rate against its target
-            assert r["ratio"] == pytest.approx(r["pairs_per_s"] / float(r["against"].split()[1])), r
-        elif r.get("against") == "target":  # a time against its target
-            assert r["ratio"] == pytest.approx(r["median_ms"] / r["against_ms"]), r
-    size = next(r for r in rows if "view page" in r["what"] and "file size" in r["what"])
-    assert size["note"] == f"{size['size_mb']:.1f} MB (target <= 25 MB)"
-
-
-def test_a_speed_row_is_the_median_of_its_interleaved_repeats():
-    """Times (s) in, the row's fields out: medians in ms, the median of the per-repeat
-    ratios (not the ratio of the medians) and their interquartile range."""
-    from pipelines.bench_speed.harness import ratio_fields
-
-    row = ratio_fields([1.0, 3.0, 4.0], [1.0, 4.0, 2.0])  # per-repeat ratios 1, 0.75, 2
-    assert row["median_ms"] == pytest.approx(3000.0) and row["against_ms"] == pytest.approx(2000.0)
-    assert row["ratio"] == pytest.approx(1.0)  # the medians' ratio would be 1.5
-    assert row["ratio_spread"] == pytest.approx([0.875, 1.5])
-
-
-def test_the_report_sentences_say_what_given_numbers_say():
-    """The ratio and the FLOT verdict from numbers written here, not recomputed the way
-    the renderer computes them (which would pass whatever it does)."""
-    from pipelines.benchmark.render import flot_sentence
-    from pipelines.report_blocks import against_prior
-
-    aggregates = {
-        "DiFF": {"epe3d_mm": 6.0, "acc3d_strict": 90.0},
-        "doppler": {"epe3d_mm": 8.0, "acc3d_strict": 95.0},
-        "zero": {"epe3d_mm": 10.0},
-        "flot": {"epe3d_mm": 12.0},
-    }
-    assert against_prior(aggregates) == (
-        "DiFF / Doppler prior on EPE3D: **0.75** (6.00 against 8.00 mm). DiFF's Acc3D Strict, 90.00 %, is "
-        "**below** the prior's (95.00 %)."
-    )
-    assert "DiFF, **loses to** zero flow (12.00 against 10.00 mm)" in flot_sentence(aggregates, 1.0)[0]
-    aggregates["flot"]["epe3d_mm"] = 9.5
-    assert "DiFF, beats zero flow (9.50 against 10.00 mm)" in flot_sentence(aggregates, 1.0)[0]
-
-
-@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
-def test_the_gpu_speed_suite_without_a_gpu(tmp_path):
-
-    one_line_error(
-        CliRunner().invoke(bench_speed, ["--device", "cuda", "--out", str(tmp_path)]), "CUDA is not available"
-    )

@@ -5,12 +5,11 @@ import shutil
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import write_frame
 
 from mmflow_data.cli import main
 from mmflow_data.mmbody import MmBodyError, MmBodyRoot, decode_rgb, encode_rgb, parse_npy, read_mesh, read_radar
 from mmflow_data.prepare import PrepareConfig, prepare
-from tests.conftest import one_line_error
+from tests.conftest import one_line_error, write_frame
 
 
 @pytest.fixture

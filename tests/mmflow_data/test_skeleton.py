@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
-from conftest import apply_transform, forward_kinematics
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mmflow_data import skeleton as sk
+from tests.conftest import apply_transform, forward_kinematics
 
 
 def test_parents_form_a_tree_rooted_at_pelvis():

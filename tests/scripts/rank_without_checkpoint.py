@@ -1,6 +1,6 @@
 """``diff-model`` as one rank of a torchrun job that cannot see its run's checkpoint (as on
 a node without the shared filesystem): the rank named by MMFLOW_HIDE_CHECKPOINT_FROM_RANK
-finds no ``checkpoint.pt``. Run by tests/test_gpu_path.py."""
+finds no ``checkpoint.pt``. Run by tests/diff_model/test_gpu_path.py."""
 
 import os
 import pathlib

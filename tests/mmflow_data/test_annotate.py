@@ -3,7 +3,6 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-from conftest import apply_transform, crop_mask
 
 from mmflow_data import skeleton as sk
 from mmflow_data.annotate import (
@@ -28,6 +27,7 @@ from mmflow_data.prepare import PrepareConfig, prepare
 from mmflow_data.shards import ShardDataset
 from mmflow_data.synth.body import load_smplx
 from mmflow_data.synth.write import MODEL_FILE
+from tests.conftest import apply_transform, crop_mask
 
 
 def _rot(axis, angle):

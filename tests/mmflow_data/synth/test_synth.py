@@ -195,7 +195,7 @@ def test_synthetic_radar_matches_the_real_frame(tmp_path):
 
 def test_real_frame_numbers_follow_the_reference_file():
 
-    ref = Path(__file__).resolve().parents[2] / "shared" / "reference" / "mmbody_format.md"
+    ref = Path(__file__).resolve().parents[4] / "shared" / "reference" / "mmbody_format.md"
     if not ref.is_file():
         pytest.skip("shared/reference/mmbody_format.md is not beside this checkout")
     text = ref.read_text()

@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
-from conftest import eval_args
 
 from diff_model.cli import main as dm
 from diff_model.config import CONFIGS, RunOptions
@@ -23,7 +22,7 @@ from diff_model.training.checkpoint import model_from_checkpoint
 from diff_model.training.loop import train
 from mmflow_data.predictions import Predictions, PredictionsError, frame_flow
 from mmflow_data.shards import write_index
-from tests.conftest import one_line_error, predict_args
+from tests.conftest import eval_args, one_line_error, predict_args
 
 TINY = replace(CONFIGS["tiny"], epochs=1, max_train_samples=4)
 
