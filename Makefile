@@ -23,14 +23,14 @@ PYTEST := PYTEST_DISABLE_PLUGIN_AUTOLOAD=1 $(PYTHON) -m pytest -p _hypothesis_py
 
 # two pytest-xdist workers of one thread each: 2 cores run the suite in about 4 minutes
 test: lint docs
-	OMP_NUM_THREADS=1 $(PYTEST) -p xdist.plugin -n 2 -q -x tests
+	OMP_NUM_THREADS=1 $(PYTEST) -p xdist.plugin -n 2 --dist worksteal -q -x tests
 
 # the edit-test loop: everything but the tests that train a model or run a pipeline, on two
 # pytest-xdist workers of one thread each (1.4x one worker of two threads on 2 cores), without
 # the plugin that reports exceptions raised in finalizers: its forced garbage collections,
 # with torch loaded, cost 3-5 s of a 55-60 s run (`make test`, which CI runs, keeps it)
 test-fast: lint
-	OMP_NUM_THREADS=1 $(PYTEST) -p xdist.plugin -p no:unraisableexception -n 2 -q -x -m "not slow" tests
+	OMP_NUM_THREADS=1 $(PYTEST) -p xdist.plugin -p no:unraisableexception -n 2 --dist worksteal -q -x -m "not slow" tests
 
 lint: $(STAMP)
 	$(PYTHON) -m ruff check .
