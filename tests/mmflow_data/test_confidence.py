@@ -24,6 +24,7 @@ from mmflow_data.mmbody import MmBodyRoot
 from mmflow_data.prepare import PrepareConfig, annotate_raw_pair
 from mmflow_data.shards import ALL_FIELDS, ShardDataset
 from mmflow_data.stats import shard_stats
+from tests.conftest import assert_drawn_png
 
 
 def _transforms(rotvecs, translations):
@@ -200,7 +201,7 @@ def test_inspect_colours_returns_by_the_bound(synth_root, tmp_path):
         ["inspect", str(seq), "--frame", "2", "--plot", str(tmp_path / "b.png"), "--colour-by", "gt_error_bound_m"],
     )
     assert r.exit_code == 0, r.output
-    assert (tmp_path / "b.png").stat().st_size > 10000
+    assert_drawn_png(tmp_path / "b.png")
     r = CliRunner().invoke(
         main,
         [

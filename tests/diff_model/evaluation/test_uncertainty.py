@@ -22,7 +22,7 @@ from diff_model.predict.methods import predictor_for
 from diff_model.predict.spread import spread
 from diff_model.training.checkpoint import model_from_checkpoint
 from diff_model.training.loop import train
-from tests.conftest import eval_args
+from tests.conftest import assert_drawn_png, eval_args
 
 
 def test_a_true_gaussian_spread_is_calibrated():
@@ -113,7 +113,8 @@ def test_predict_writes_the_spread_beside_the_flow(shard_dir, tmp_path):
         ),
     )
     assert r.exit_code == 0, r.output
-    assert "AUROC" in r.output and (tmp_path / "ev" / "reliability.png").stat().st_size > 5000
+    assert "AUROC" in r.output
+    assert_drawn_png(tmp_path / "ev" / "reliability.png")
 
 
 def test_the_eval_line_reads_the_summary():
