@@ -46,6 +46,8 @@ ORACLE_PRIORS = {
 }
 #: The name tag of a result whose part track runs on the annotation's part labels (an oracle).
 ORACLE_LABELS = "[oracle: ground-truth part labels]"
+#: The name of the row that gives each return its annotated part's mean annotated flow (an oracle).
+PART_MEAN_FLOW = "per-part mean annotated flow [oracle: ground-truth part labels and flow]"
 #: What a method's name adds when its sampler stops before t = 1 (``ode_end_time``).
 ODE_END_WORDS = ", ODE to t = "
 #: What the encoder sees of position: xyz centred on PC1's mean (translation-free, the

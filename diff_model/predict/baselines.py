@@ -7,7 +7,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from diff_model.config import ORACLE_LABELS, ModelConfig
+from diff_model.config import ORACLE_LABELS, PART_MEAN_FLOW, ModelConfig
 from diff_model.model.track import ragged_part_velocities, track_start
 from diff_model.predict.predictors import temporal_name
 from mmflow_data.arbe import FRAME_RATE_HZ
@@ -42,6 +42,30 @@ class NearestTarget:
 
 
 UNTRAINED = {"zero": ZeroFlow, "doppler": DopplerPrior, "nearest": NearestTarget}
+
+
+class PartMeanFlow:
+    """Each return given the mean annotated flow of its annotated part in frame K: the
+    best any per-part translation can do against the annotation, an oracle that reads
+    the ground truth at test time (named so). What it misses is what a translation
+    cannot express: each part's rotation and its non-rigid motion. A part without a
+    valid flow gets zero."""
+
+    name = PART_MEAN_FLOW
+
+    def predict(self, sample: dict) -> np.ndarray:
+        flow = np.asarray(sample["flow"], np.float64)
+        part = np.asarray(sample["part"], np.int64)
+        valid = np.asarray(sample["flow_valid"], bool)
+        parts = int(part.max(initial=-1)) + 1
+        counts = np.bincount(part[valid], minlength=parts).astype(np.float64)
+        sums = np.stack([np.bincount(part[valid], flow[valid, c], minlength=parts) for c in range(3)], axis=1)
+        means = np.divide(sums, counts[:, None], out=np.zeros_like(sums), where=counts[:, None] > 0)
+        return means[part] if len(part) else np.zeros_like(flow)
+
+
+#: Untrained rows that read the ground truth at test time: scored apart, in the oracle table.
+ORACLE_BASELINES = {"part mean flow": PartMeanFlow}
 
 
 class PartTrack:

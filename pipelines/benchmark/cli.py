@@ -64,9 +64,9 @@ from .run import extend_benchmark, read_published, run_benchmark
     "--extend",
     type=click.Path(exists=True, dir_okay=False, path_type=Path),
     default=None,
-    help="A published results.json (e.g. pipelines/results/results.json): train only --variants, score them on "
-    "the same data and test pairs (checked) and write that report with their rows added; publish it with "
-    "--render-only --publish.",
+    help="A published results.json (e.g. pipelines/results/results.json): train only --variants (none: the "
+    "untrained and oracle rows alone), score them on the same data and test pairs (checked) and write that "
+    "report with their rows added; publish it with --render-only --publish.",
 )
 @click.option("--no-milliflow", is_flag=True, help="Skip the milliFlow-format section.")
 @click.option(
@@ -102,12 +102,13 @@ def main(out, variants, full, publish, changes_note, extend, no_milliflow, rende
 
 
 def check_extension(names: tuple[str, ...], published: Path, out: Path, publish: Path | None) -> None:
-    """--extend adds rows to a published run: its own DiFF is not trained again, and
+    """--extend adds rows to a published run: its own DiFF is not trained again (with no
+    variants it trains nothing and adds the untrained and oracle rows it lacks), and
     neither --out nor --publish may hold or replace the published file."""
-    if not names or "DiFF" in names:
+    if "DiFF" in names:
         raise click.UsageError(
             "--extend adds rows to a published benchmark, whose DiFF stays: name only the variants to add, "
-            "e.g. --variants 'DiFF-T causal,DiFF-T centred'"
+            "e.g. --variants 'DiFF-T causal,DiFF-T centred', or --variants '' for the untrained rows alone"
         )
     refuse_outputs_over(published, out, publish)
 

@@ -35,7 +35,7 @@ from .render_groundtruth import groundtruth_rows
 from .render_history import history_rows
 from .render_segmentation import confusion_plot
 from .render_spread import reliability_plot, spread_rows
-from .render_temporal import end_time_rows, temporal_pair_rows, temporal_rows, window_rows
+from .render_temporal import end_time_rows, temporal_pair_rows, temporal_rows, translation_bound_rows, window_rows
 
 #: Table III's rows: each trained variant and the label it is reported under.
 ABLATION_ROWS = {
@@ -222,6 +222,7 @@ def write_benchmark_report(
         "",
         table_ii({k: v for k, v in aggregates.items() if "oracle" in k}),
         "",
+        *translation_bound_rows(aggregates),
         "## Table III layout (ablations)",
         "",
         *ablation_rows(aggregates, res.get("ablation_pairs")),

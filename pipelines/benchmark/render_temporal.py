@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from diff_model.config import ODE_END_WORDS
+from diff_model.config import ODE_END_WORDS, ORACLE_LABELS, PART_MEAN_FLOW
 from diff_model.evaluation.intervals import paired_against
 from mmflow_data.markdown import table
 
@@ -115,5 +115,37 @@ def end_time_rows(curves: dict) -> list[str]:
         "start. The eval-only rows named '..., ODE to t = tau' take their tau from here, never from the test split.",
         "",
         *table(["ODE end time", *names], rows),
+        "",
+    ]
+
+
+def translation_bound_rows(aggregates: dict) -> list[str]:
+    """How far a per-part translation can go (``PART_MEAN_FLOW``: each part's mean
+    annotated flow) beside each part track on the annotation's labels, as ratios to the
+    measured Doppler prior: the track's distance above the bound is its translation's own
+    error; the bound itself is what no translation expresses (rotation, non-rigid motion)."""
+    bound = aggregates.get(PART_MEAN_FLOW)
+    tracks = [n for n in aggregates if n.startswith("part track") and n.endswith(ORACLE_LABELS)]
+    if bound is None:
+        return []
+    prior = aggregates["doppler"]["epe3d_mm"]
+    rows = [
+        ["per-part mean annotated flow (the bound)", f"{bound['epe3d_mm']:.2f}", f"{bound['epe3d_mm'] / prior:.2f}"]
+    ]
+    rows += [
+        [
+            n.removesuffix(" " + ORACLE_LABELS),
+            f"{aggregates[n]['epe3d_mm']:.2f}",
+            f"{aggregates[n]['epe3d_mm'] / prior:.2f}",
+        ]
+        for n in tracks
+    ]
+    return [
+        "How far a per-part translation can go: each return given its annotated part's mean annotated flow in "
+        "frame K (an oracle, reading the ground truth's labels and flow), beside each part track on the same "
+        "labels. The bound's error is what no per-part translation expresses (each part's rotation and non-rigid "
+        "motion); a track's error above the bound is its own translation's.",
+        "",
+        *table(["per-part translation, annotation labels", "EPE3D (mm)", "÷ Doppler prior"], rows),
         "",
     ]

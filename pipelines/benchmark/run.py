@@ -124,7 +124,7 @@ def extend_benchmark(
         "command": plan.command(plan.epochs, list(runs)) + f" --extend {published_path}",
         "machine": machine_info(),
         "seconds": seconds,
-        "variants": list(runs),
+        "variants": list(runs) or sorted(set(new) - set(published["methods"])),
         "left_out_pairs": [published["per_pair"]["pairs"][i] for i in changed],
     }
     res = {

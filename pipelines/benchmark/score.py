@@ -10,7 +10,7 @@ from diff_model.data.pairs import open_split
 from diff_model.evaluation.evaluate import evaluate
 from diff_model.evaluation.intervals import method_intervals, paired_against, per_pair_columns, per_subject_table
 from diff_model.evaluation.metrics import segmentation_accuracy
-from diff_model.predict.baselines import UNTRAINED, PartTrack
+from diff_model.predict.baselines import ORACLE_BASELINES, UNTRAINED, PartTrack
 from diff_model.predict.methods import predictor_for
 from diff_model.predict.predictors import DiFFPredictor, TemporalPredictor
 
@@ -44,6 +44,7 @@ def method_predictors(trained: dict) -> dict:
     }
     preds.update(temporal_predictors(trained))
     preds.update({k: c() for k, c in UNTRAINED.items()})
+    preds.update({c.name: c() for c in ORACLE_BASELINES.values()})
     return preds
 
 
