@@ -60,6 +60,7 @@ class PartMeanFlow:
         parts = int(part.max(initial=-1)) + 1
         counts = np.bincount(part[valid], minlength=parts).astype(np.float64)
         sums = np.stack([np.bincount(part[valid], flow[valid, c], minlength=parts) for c in range(3)], axis=1)
+        sums = sums.astype(np.float64).reshape(parts, 3)
         means = np.divide(sums, counts[:, None], out=np.zeros_like(sums), where=counts[:, None] > 0)
         return means[part] if len(part) else np.zeros_like(flow)
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from diff_model.config import PART_MEAN_FLOW
 from mmflow_data.errors import UserError
 from pipelines.benchmark import extend
 from pipelines.benchmark import plan as benchmark_plan
@@ -159,6 +160,16 @@ def test_extend_adds_rows_on_the_same_pairs_and_refuses_other_data(tmp_path, mon
     res = json.loads((tmp_path / "more" / "results.json").read_text())
     assert res["per_pair"]["pairs"] == before["per_pair"]["pairs"][1:] and res["extensions"][-1]["left_out_pairs"] == []
     assert res["methods"]["DiFF"]["epe3d_mm"] == pytest.approx(sum(kept) / 2, abs=1e-5)
+    # with no variants an extension trains nothing and adds the oracle row the published run lacked
+    lacking = json.loads((published / "results.json").read_text())
+    for section in (lacking["methods"], lacking["per_pair"]["methods"]):
+        section.pop(PART_MEAN_FLOW)
+    (tmp_path / "lacking.json").write_text(json.dumps(lacking))
+    report = extend_benchmark(tmp_path / "oracle", replace(two_frame, variants=()), tmp_path / "lacking.json")
+    res = json.loads((tmp_path / "oracle" / "results.json").read_text())
+    assert res["methods"][PART_MEAN_FLOW]["epe3d_mm"] == before["methods"][PART_MEAN_FLOW]["epe3d_mm"]
+    assert res["extensions"][-1]["variants"] == [PART_MEAN_FLOW] and not (tmp_path / "oracle" / "runs").exists()
+    assert "per-part mean annotated flow (the bound)" in report.read_text()
     # the command line: DiFF is the published run's, and the published file is never an output
     for args, words in (
         (["--variants", "DiFF,DiFF-T causal"], "name only the variants to add"),
