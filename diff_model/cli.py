@@ -228,10 +228,12 @@ def options_of_file(pred: Predictions, scoring: dict, ctx: click.Context) -> dic
     "and those whose label may be another part's (label_margin_m below 2 cm) apart from the rest; the "
     "plain metrics stay the headline.",
 )
-def evaluate(shards, ckpt, predictions, split, baselines, out, device, gt_confidence, **scoring):
+def evaluate(shards, ckpt, predictions, split, baselines, out, gt_confidence, **scoring):
     """Evaluate a checkpoint, or a predictions file (and baselines): metrics.json and a
-    Table II-style table.md. ``scoring``: steps, prior, samples and spread_scale, as
-    ``predictor_for`` takes them (a predictions file keeps the steps and prior it was made with)."""
+    Table II-style table.md. ``scoring``: the device, and steps, prior, samples and
+    spread_scale as ``predictor_for`` takes them (a predictions file keeps the steps and
+    prior it was made with)."""
+    device = scoring.pop("device")
 
     if (ckpt is None) == (predictions is None):
         raise UserError("diff-model eval: give exactly one of --ckpt and --predictions")
@@ -313,11 +315,12 @@ def evaluate(shards, ckpt, predictions, split, baselines, out, device, gt_confid
 )
 @device_option
 @click.option("--overwrite", is_flag=True, help="Replace an existing predictions file.")
-def predict(ckpt, shards, k, split, steps, prior, out, samples, device, overwrite):
+def predict(ckpt, shards, k, split, out, overwrite, **sampling):
     """Predict the flow of every pair of SHARDS (a shard folder, or one shard file of it)
     into one predictions file, sequence by sequence in frame order; a causal DiFF-T
     predicts online, each frame encoded once. ``diff-model eval --predictions`` scores it,
-    ``mmflow view --predictions`` shows it."""
+    ``mmflow view --predictions`` shows it. ``sampling``: steps, prior, samples, device."""
+    steps, prior, samples, device = (sampling[name] for name in ("steps", "prior", "samples", "device"))
 
     root = shards if shards.is_dir() else shard_root(shards)
     if root is None:
