@@ -48,6 +48,11 @@ ORACLE_PRIORS = {
 ORACLE_LABELS = "[oracle: ground-truth part labels]"
 #: The name of the row that gives each return its annotated part's mean annotated flow (an oracle).
 PART_MEAN_FLOW = "per-part mean annotated flow [oracle: ground-truth part labels and flow]"
+#: The row that starts as the part track would with a perfect per-part translation (an oracle).
+PART_MEAN_TRACK = (
+    "measured Doppler prior + tangential share of the per-part mean annotated flow "
+    "[oracle: ground-truth part labels and flow]"
+)
 #: What a method's name adds when its sampler stops before t = 1 (``ode_end_time``).
 ODE_END_WORDS = ", ODE to t = "
 #: What the encoder sees of position: xyz centred on PC1's mean (translation-free, the

@@ -7,8 +7,8 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from diff_model.config import ORACLE_LABELS, PART_MEAN_FLOW, ModelConfig
-from diff_model.model.track import ragged_part_velocities, track_start
+from diff_model.config import ORACLE_LABELS, PART_MEAN_FLOW, PART_MEAN_TRACK, ModelConfig
+from diff_model.model.track import ragged_part_velocities, tangential, track_start
 from diff_model.predict.predictors import temporal_name
 from mmflow_data.arbe import FRAME_RATE_HZ
 
@@ -65,8 +65,22 @@ class PartMeanFlow:
         return means[part] if len(part) else np.zeros_like(flow)
 
 
+class PartMeanTrack:
+    """The part track's start with a perfect per-part translation: the measured Doppler
+    prior plus the tangential share of each return's part mean annotated flow
+    (``PartMeanFlow``), an oracle named so. Between it and the part track lies the
+    track's own tangential translation error."""
+
+    name = PART_MEAN_TRACK
+
+    def predict(self, sample: dict) -> np.ndarray:
+        mean = torch.as_tensor(PartMeanFlow().predict(sample))[None]
+        xyz = torch.as_tensor(np.asarray(sample["pc1"], np.float64))[None]
+        return np.asarray(sample["prior_doppler"], np.float64) + tangential(mean, xyz)[0].numpy()
+
+
 #: Untrained rows that read the ground truth at test time: scored apart, in the oracle table.
-ORACLE_BASELINES = {"part mean flow": PartMeanFlow}
+ORACLE_BASELINES = {"part mean flow": PartMeanFlow, "part mean track": PartMeanTrack}
 
 
 class PartTrack:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from diff_model.config import ODE_END_WORDS, ORACLE_LABELS, PART_MEAN_FLOW
+from diff_model.config import ODE_END_WORDS, ORACLE_LABELS, PART_MEAN_FLOW, PART_MEAN_TRACK
 from diff_model.evaluation.intervals import paired_against
 from mmflow_data.markdown import table
 
@@ -121,30 +121,29 @@ def end_time_rows(curves: dict) -> list[str]:
 
 def translation_bound_rows(aggregates: dict) -> list[str]:
     """How far a per-part translation can go (``PART_MEAN_FLOW``: each part's mean
-    annotated flow) beside each part track on the annotation's labels, as ratios to the
-    measured Doppler prior: the track's distance above the bound is its translation's own
-    error; the bound itself is what no translation expresses (rotation, non-rigid motion)."""
+    annotated flow), the part track's start with that translation (``PART_MEAN_TRACK``)
+    and each part track on the annotation's labels, as ratios to the measured Doppler
+    prior: a track's distance above the perfect track is its own tangential translation's
+    error; the bound is what no translation expresses (rotation, non-rigid motion)."""
     bound = aggregates.get(PART_MEAN_FLOW)
-    tracks = [n for n in aggregates if n.startswith("part track") and n.endswith(ORACLE_LABELS)]
     if bound is None:
         return []
+    named = [("per-part mean annotated flow (the bound)", bound)]
+    if PART_MEAN_TRACK in aggregates:
+        named.append(
+            ("measured prior + the tangential share of that flow (a perfect track)", aggregates[PART_MEAN_TRACK])
+        )
+    tracks = [n for n in aggregates if n.startswith("part track") and n.endswith(ORACLE_LABELS)]
+    named += [(n.removesuffix(" " + ORACLE_LABELS), aggregates[n]) for n in tracks]
     prior = aggregates["doppler"]["epe3d_mm"]
-    rows = [
-        ["per-part mean annotated flow (the bound)", f"{bound['epe3d_mm']:.2f}", f"{bound['epe3d_mm'] / prior:.2f}"]
-    ]
-    rows += [
-        [
-            n.removesuffix(" " + ORACLE_LABELS),
-            f"{aggregates[n]['epe3d_mm']:.2f}",
-            f"{aggregates[n]['epe3d_mm'] / prior:.2f}",
-        ]
-        for n in tracks
-    ]
+    rows = [[label, f"{m['epe3d_mm']:.2f}", f"{m['epe3d_mm'] / prior:.2f}"] for label, m in named]
     return [
         "How far a per-part translation can go: each return given its annotated part's mean annotated flow in "
         "frame K (an oracle, reading the ground truth's labels and flow), beside each part track on the same "
         "labels. The bound's error is what no per-part translation expresses (each part's rotation and non-rigid "
-        "motion); a track's error above the bound is its own translation's.",
+        "motion). A perfect track keeps each return's measured radial motion and adds the tangential share of "
+        "that mean flow, as the part track does with its own estimate: a track's error above it is its own "
+        "tangential translation's.",
         "",
         *table(["per-part translation, annotation labels", "EPE3D (mm)", "÷ Doppler prior"], rows),
         "",

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from diff_model.config import PART_MEAN_FLOW
-from diff_model.predict.baselines import ORACLE_BASELINES, PartMeanFlow
+from diff_model.config import PART_MEAN_FLOW, PART_MEAN_TRACK
+from diff_model.predict.baselines import ORACLE_BASELINES, PartMeanFlow, PartMeanTrack
 
 
 def sample(flow, part, valid) -> dict:
@@ -29,4 +29,14 @@ def test_a_part_that_only_translates_is_recovered_exactly():
 def test_an_empty_frame_and_the_oracle_name():
     assert PartMeanFlow().predict(sample(np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, bool))).shape == (0, 3)
     assert PartMeanFlow.name == PART_MEAN_FLOW and "oracle" in PART_MEAN_FLOW
-    assert set(ORACLE_BASELINES.values()) == {PartMeanFlow}
+    assert set(ORACLE_BASELINES.values()) == {PartMeanFlow, PartMeanTrack} and PartMeanTrack.name == PART_MEAN_TRACK
+
+
+def test_the_perfect_track_keeps_the_measured_radial_and_adds_the_mean_flows_tangential_share():
+    # two returns of one part straight ahead and off to the side; the part moves 3 mm across and 4 mm away
+    pc1 = np.array([[0.0, 3.0, 0.0], [3.0, 0.0, 0.0]])
+    s = sample(np.tile([0.003, 0.004, 0.0], (2, 1)), [0, 0], [True, True])
+    s["pc1"], s["prior_doppler"] = pc1, np.array([[0.0, 0.005, 0.0], [0.001, 0.0, 0.0]])
+    got = PartMeanTrack().predict(s)
+    # ahead (r = y): the measured 5 mm radial kept, the x share of the mean added; aside (r = x): the y share
+    assert got == pytest.approx(np.array([[0.003, 0.005, 0.0], [0.001, 0.004, 0.0]]))

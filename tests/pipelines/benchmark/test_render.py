@@ -23,16 +23,18 @@ def test_the_report_sentences_say_what_given_numbers_say():
 
 
 def test_the_translation_bound_sits_beside_each_track_on_annotation_labels():
-    from diff_model.config import ORACLE_LABELS, PART_MEAN_FLOW
+    from diff_model.config import ORACLE_LABELS, PART_MEAN_FLOW, PART_MEAN_TRACK
     from pipelines.benchmark.render_temporal import translation_bound_rows
 
     aggregates = {
         "doppler": {"epe3d_mm": 8.0},
         PART_MEAN_FLOW: {"epe3d_mm": 2.0},
+        PART_MEAN_TRACK: {"epe3d_mm": 3.0},
         f"part track, causal 8 frames {ORACLE_LABELS}": {"epe3d_mm": 4.0},
         "part track, causal 8 frames": {"epe3d_mm": 5.0},  # predicted labels: not beside the bound
     }
     text = "\n".join(translation_bound_rows(aggregates))
     assert "| per-part mean annotated flow (the bound) | 2.00 | 0.25 |" in text
+    assert "| measured prior + the tangential share of that flow (a perfect track) | 3.00 | 0.38 |" in text
     assert "| part track, causal 8 frames | 4.00 | 0.50 |" in text and "5.00" not in text
     assert translation_bound_rows({"doppler": {"epe3d_mm": 8.0}}) == []  # a run without the oracle row
