@@ -165,10 +165,12 @@ def test_extend_adds_rows_on_the_same_pairs_and_refuses_other_data(tmp_path, mon
     for section in (lacking["methods"], lacking["per_pair"]["methods"]):
         section.pop(PART_MEAN_FLOW)
     (tmp_path / "lacking.json").write_text(json.dumps(lacking))
-    report = extend_benchmark(tmp_path / "oracle", replace(two_frame, variants=()), tmp_path / "lacking.json")
-    res = json.loads((tmp_path / "oracle" / "results.json").read_text())
+    runs = sorted(p.name for p in (tmp_path / "more" / "runs").iterdir())  # the folder's data, made once, reused
+    report = extend_benchmark(tmp_path / "more", replace(two_frame, variants=()), tmp_path / "lacking.json")
+    res = json.loads((tmp_path / "more" / "results.json").read_text())
     assert res["methods"][PART_MEAN_FLOW]["epe3d_mm"] == before["methods"][PART_MEAN_FLOW]["epe3d_mm"]
-    assert res["extensions"][-1]["variants"] == [PART_MEAN_FLOW] and not (tmp_path / "oracle" / "runs").exists()
+    assert res["extensions"][-1]["variants"] == [PART_MEAN_FLOW] and res["train"] == lacking["train"]
+    assert sorted(p.name for p in (tmp_path / "more" / "runs").iterdir()) == runs  # nothing trained
     assert "per-part mean annotated flow (the bound)" in report.read_text()
     # the command line: DiFF is the published run's, and the published file is never an output
     for args, words in (
