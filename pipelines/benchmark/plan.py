@@ -13,23 +13,15 @@ from mmflow_data.synth import SynthConfig
 from mmflow_data.synth.write import TEST_SCENE, VAL_SCENE
 
 #: The default data: 4096 training pairs, as 128 subjects x 33 frames, since the temporal
-#: models' windows (up to 10 frames) need sequences several windows long (the previous
-#: 512 x 9 held no centred window whole); the study's scaling runs found DiFF's gain over
-#: its prior to grow with the pairs, whether from subjects or frames. 464 test pairs of
-#: 16 subjects, the same subjects as before.
+#: models' windows (up to 16 frames) need sequences several windows long, and the study's
+#: scaling runs found DiFF's gain over its prior to grow with the pairs, whether from
+#: subjects or frames; 464 test pairs of 16 unseen subjects, and as many validation subjects.
 BENCH_TRAIN_SUBJECTS, BENCH_TRAIN_FRAMES = 128, 33
-
-
 BENCH_TEST_SUBJECTS, BENCH_TEST_FRAMES = 16, 30
-
-
+#: Epochs of every trained variant: the whole cosine schedule.
 BENCH_EPOCHS = 12
-
-
 #: Name prefix of the full model's extra-seed runs (reported for the spread, not in Table II).
 SEED_RUN = "DiFF seed "
-
-
 #: Validation pairs scored after every epoch (evenly spaced over the validation subjects).
 LOG_VAL_SAMPLES = 160
 
@@ -200,7 +192,5 @@ def window_offsets(protocol: str, frames: int) -> tuple[int, ...]:
 
 #: Starts per pair compared; the calibration is scored at the largest.
 SPREAD_SAMPLES = (1, 4, 16)
-
-
 #: Pairs scored per split (evenly spaced): each start costs a full ODE run.
 SPREAD_PAIRS = 120
