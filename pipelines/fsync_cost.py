@@ -11,7 +11,6 @@ import os
 import platform
 import shutil
 import statistics
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -27,24 +26,27 @@ COST_SEQUENCES, COST_FRAMES = 8, 40
 COST_EPOCHS = 3
 
 
-def timed(durable: bool, run) -> float:
-    """Seconds ``run()`` takes with fsync on or off."""
-    files.DURABLE = durable
-    try:
-        t0 = time.perf_counter()
-        run()
-        return time.perf_counter() - t0
-    finally:
-        files.DURABLE = True
+def with_durability(durable: bool, run):
+    """``run`` with ``atomic_write``'s fsync on or off for its duration."""
+
+    def durable_run():
+        files.DURABLE = durable
+        try:
+            run()
+        finally:
+            files.DURABLE = True
+
+    return durable_run
 
 
 def alternating(run, repeats: int) -> dict:
     """Median seconds of ``run`` with fsync and without, the two alternating (so that a
-    drift of the machine's speed falls on both)."""
-    seconds = {"fsync": [], "no_fsync": []}
-    for _ in range(repeats):
-        for durable, key in ((True, "fsync"), (False, "no_fsync")):
-            seconds[key].append(timed(durable, run))
+    drift of the machine's speed falls on both: ``bench_speed.harness.interleaved_times``)."""
+    # deferred: the harness loads torch, which only the measurement needs
+    from pipelines.bench_speed.harness import interleaved_times
+
+    both = interleaved_times([with_durability(True, run), with_durability(False, run)], repeats, warmup=0)
+    seconds = dict(zip(("fsync", "no_fsync"), both))
     median = {key: statistics.median(v) for key, v in seconds.items()}
     return {**{f"{k}_s": v for k, v in median.items()}, "ratio": median["fsync"] / median["no_fsync"], "runs": seconds}
 

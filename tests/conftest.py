@@ -263,13 +263,13 @@ def assert_drawn_png(path: Path, min_side_px: int = 100) -> None:
 
 def assert_rerenders(results: Path, report: Path, text: str) -> None:
     """The renderer's command line (``python -m pipelines.report``) rebuilds ``report``
-    from ``results`` alone, byte for byte: the report is removed first, and must come back
-    as ``text``, the report its run wrote."""
+    from ``results`` alone, byte for byte: the report is removed first (where it exists),
+    and must come back as ``text``, the report its run wrote or the committed one."""
     from click.testing import CliRunner
 
     from pipelines.report import main as render_main
 
-    report.unlink()
+    report.unlink(missing_ok=True)
     r = CliRunner().invoke(render_main, [str(results)])
     assert r.exit_code == 0, r.output
     assert report.read_text() == text

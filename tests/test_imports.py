@@ -34,23 +34,30 @@ def imported_names(node: ast.Import | ast.ImportFrom, module: str, is_package: b
     return [base] + [f"{base}.{a.name}" for a in node.names]
 
 
+def import_nodes(path: Path, deferred: bool = False) -> list[ast.Import | ast.ImportFrom]:
+    """The import statements of a module that run at import time (module level, including
+    inside module-level if/try blocks, not inside functions or classes); with
+    ``deferred``, those inside functions and classes too."""
+    nodes, stack = [], list(ast.parse(path.read_text()).body)
+    while stack:
+        node = stack.pop()
+        if not deferred and isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            continue
+        if isinstance(node, (ast.Import, ast.ImportFrom)):
+            nodes.append(node)
+        stack.extend(ast.iter_child_nodes(node))
+    return nodes
+
+
 def module_level_graph(deferred: bool = False) -> dict[str, set[str]]:
-    """module -> the project modules it imports at import time (module level, including
-    inside module-level if/try blocks, not inside functions); with ``deferred``, also
-    those imported inside functions and classes."""
+    """module -> the project modules it imports at import time (``import_nodes``); with
+    ``deferred``, also those imported inside functions and classes."""
     modules = project_modules()
     graph = {}
     for name, path in modules.items():
-        tree = ast.parse(path.read_text())
         edges = set()
-        stack = list(tree.body)
-        while stack:
-            node = stack.pop()
-            if not deferred and isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
-                continue
-            if isinstance(node, (ast.Import, ast.ImportFrom)):
-                edges |= {m for m in imported_names(node, name, path.name == "__init__.py") if m in modules}
-            stack.extend(ast.iter_child_nodes(node))
+        for node in import_nodes(path, deferred):
+            edges |= {m for m in imported_names(node, name, path.name == "__init__.py") if m in modules}
         graph[name] = edges - {name}
     return graph
 
@@ -193,20 +200,10 @@ def is_render_module(module: str) -> bool:
     )
 
 
-def imports_at_module_level(path: Path) -> set[str]:
-    """The top-level names of every package a module imports at import time."""
-    names = set()
-    stack = list(ast.parse(path.read_text()).body)
-    while stack:
-        node = stack.pop()
-        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
-            continue
-        if isinstance(node, ast.Import):
-            names |= {a.name.split(".")[0] for a in node.names}
-        elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
-            names.add(node.module.split(".")[0])
-        stack.extend(ast.iter_child_nodes(node))
-    return names
+def imports_torch(path: Path, module: str) -> bool:
+    """Whether a module imports torch at import time (``import_nodes``)."""
+    names = (n for node in import_nodes(path) for n in imported_names(node, module, path.name == "__init__.py"))
+    return any(n == "torch" or n.startswith("torch.") for n in names)
 
 
 def render_faults(graph: dict[str, set[str]], loads_torch: set[str], defers: set[str]) -> list[str]:
@@ -227,7 +224,7 @@ def render_faults(graph: dict[str, set[str]], loads_torch: set[str], defers: set
 def test_render_modules_never_import_torch():
     modules = project_modules()
     graph = module_level_graph()
-    loads_torch = {m for m, p in modules.items() if "torch" in imports_at_module_level(p)}
+    loads_torch = {m for m, p in modules.items() if imports_torch(p, m)}
     defers = {m for m, p in modules.items() if is_render_module(m) and has_inner_import(p)}
     assert {"pipelines.benchmark.render", "pipelines.demo.render", "pipelines.study.render"} <= set(
         filter(is_render_module, graph)
@@ -252,10 +249,4 @@ def test_the_render_check_sees_a_planted_torch_import():
 
 def has_inner_import(path: Path) -> bool:
     """Whether a module imports anything inside a function or class."""
-    tree = ast.parse(path.read_text())
-    return any(
-        isinstance(inner, (ast.Import, ast.ImportFrom))
-        for fn in ast.walk(tree)
-        if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef))
-        for inner in ast.walk(fn)
-    )
+    return len(import_nodes(path, deferred=True)) > len(import_nodes(path))

@@ -57,12 +57,10 @@ class PartMeanFlow:
         flow = np.asarray(sample["flow"], np.float64)
         part = np.asarray(sample["part"], np.int64)
         valid = np.asarray(sample["flow_valid"], bool)
-        parts = int(part.max(initial=-1)) + 1
-        counts = np.bincount(part[valid], minlength=parts).astype(np.float64)
-        sums = np.stack([np.bincount(part[valid], flow[valid, c], minlength=parts) for c in range(3)], axis=1)
-        sums = sums.astype(np.float64).reshape(parts, 3)
-        means = np.divide(sums, counts[:, None], out=np.zeros_like(sums), where=counts[:, None] > 0)
-        return means[part] if len(part) else np.zeros_like(flow)
+        sums = np.zeros((int(part.max(initial=-1)) + 1, 3))
+        np.add.at(sums, part[valid], flow[valid])
+        counts = np.bincount(part[valid], minlength=len(sums))[:, None]
+        return np.divide(sums, counts, out=np.zeros_like(sums), where=counts > 0)[part]
 
 
 class PartMeanTrack:

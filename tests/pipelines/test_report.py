@@ -5,9 +5,8 @@ import shutil
 from pathlib import Path
 
 import pytest
-from click.testing import CliRunner
 
-from pipelines.report import main as render_main
+from tests.conftest import assert_rerenders
 
 RESULTS = Path(__file__).resolve().parents[2] / "pipelines" / "results"
 #: results file -> the report it renders, both committed
@@ -28,7 +27,4 @@ def test_committed_report_rebuilds_byte_for_byte(tmp_path, results, report):
     source = RESULTS / results
     copy = tmp_path / source.name
     shutil.copy(source, copy)
-    r = CliRunner().invoke(render_main, [str(copy)])
-    assert r.exit_code == 0, r.output
-    rebuilt = tmp_path / Path(report).name
-    assert rebuilt.read_text() == (RESULTS / report).read_text()
+    assert_rerenders(copy, tmp_path / Path(report).name, (RESULTS / report).read_text())
