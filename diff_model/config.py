@@ -48,6 +48,9 @@ ORACLE_PRIORS = {
 ORACLE_LABELS = "[oracle: ground-truth part labels]"
 #: The name of the row that gives each return its annotated part's mean annotated flow (an oracle).
 PART_MEAN_FLOW = "per-part mean annotated flow [oracle: ground-truth part labels and flow]"
+#: The row that predicts the annotated flow itself (an oracle): against the synthetic truth,
+#: the annotation's own error on the scored returns.
+ANNOTATED_FLOW = "the annotated flow itself [oracle: the ground truth]"
 #: The row that starts as the part track would with a perfect per-part translation (an oracle).
 PART_MEAN_TRACK = (
     "measured Doppler prior + tangential share of the per-part mean annotated flow "

@@ -17,10 +17,16 @@ from .mmbody import MeshFrame
 
 SOLVERS = ("kinematic", "kabsch")
 CROP_TARGETS = ("skeleton", "mesh")
-#: How a return's flow is derived: its part's rigid transform (the paper's rule), the
-#: motion of the nearest mesh surface, or the mesh motion near joints blending into the
-#: rigid one away from them (``blend_flow``).
-FLOW_RULES = ("rigid", "mesh", "blend")
+#: How a return's flow is derived: the motion of the body surface its radar cell saw
+#: (``mmflow_data.surface``; the default), its part's rigid transform (the paper's rule),
+#: the motion of the nearest mesh vertices, or the mesh motion near joints blending into
+#: the rigid one away from them (``blend_flow``).
+FLOW_RULES = ("surface", "rigid", "mesh", "blend")
+#: How a return's part is labelled: by the body surface its radar cell saw (the default)
+#: or by the nearest bone segment (the paper's rule).
+LABEL_RULES = ("surface", "bone")
+#: The rules of the surface rule, which casts rays at the body model's triangles.
+SURFACE_RULES = ("surface",)
 #: The blend uses the mesh motion within BLEND_NEAR_M of the nearest body joint, where
 #: skinning is least rigid, the rigid motion beyond BLEND_FAR_M, and a linear mix between.
 BLEND_NEAR_M, BLEND_FAR_M = 0.05, 0.15
@@ -35,7 +41,9 @@ class AnnotateConfig:
     """radius_m: crop radius; crop_to: 'skeleton' (bone segments, the paper's rule) or
     'mesh' (mesh vertices); solver: 'kinematic' or 'kabsch'; min_part_vertices: fewer
     vertices make a Kabsch part invalid; mesh_flow: also derive the non-rigid flow from
-    the ``mesh_flow_k`` nearest vertices; flow: the rule of the stored ``flow`` (FLOW_RULES)."""
+    the ``mesh_flow_k`` nearest vertices; flow: the rule of the stored ``flow``
+    (FLOW_RULES); labels: the rule of the stored ``part`` (LABEL_RULES). The paper's
+    protocol is ``PAPER_ANNOTATION``: flow 'rigid', labels 'bone'."""
 
     radius_m: float = 0.15
     crop_to: str = "skeleton"
@@ -43,17 +51,29 @@ class AnnotateConfig:
     min_part_vertices: int = 10
     mesh_flow: bool = False
     mesh_flow_k: int = 4
-    flow: str = "rigid"
+    flow: str = "surface"
+    labels: str = "surface"
+
+    @property
+    def needs_faces(self) -> bool:
+        """Whether a rule casts rays at the body model's triangles (``--body-model``)."""
+        return self.flow in SURFACE_RULES or self.labels in SURFACE_RULES
 
     def __post_init__(self):
         if self.flow not in FLOW_RULES:
             raise UserError(f"unknown flow rule '{self.flow}' (choose from {', '.join(FLOW_RULES)})")
+        if self.labels not in LABEL_RULES:
+            raise UserError(f"unknown label rule '{self.labels}' (choose from {', '.join(LABEL_RULES)})")
         if self.solver not in SOLVERS:
             raise UserError(f"unknown solver '{self.solver}' (choose from {', '.join(SOLVERS)})")
         if self.crop_to not in CROP_TARGETS:
             raise UserError(f"unknown crop target '{self.crop_to}' (choose from {', '.join(CROP_TARGETS)})")
         if not np.isfinite(self.radius_m) or self.radius_m <= 0:
             raise UserError(f"--radius-m must be a positive finite number of metres, got {self.radius_m}")
+
+
+#: The paper's protocol: nearest-bone labels and each part's rigid transform.
+PAPER_ANNOTATION = AnnotateConfig(flow="rigid", labels="bone")
 
 
 def point_segment_distance(

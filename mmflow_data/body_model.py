@@ -83,20 +83,30 @@ def _checked(path, arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 def read_skin_weights(path: Path | str | None) -> np.ndarray | None:
     """The skinning weights (V, 55) of an SMPL-X model file, or None without one. Read
     once per version of the file (prepare asks for them once per sequence)."""
-    if path is None:
-        return None
+    return None if path is None else _cached_arrays(path)[0]
+
+
+def read_body_faces(path: Path | str) -> np.ndarray:
+    """The triangles (F, 3) int64 of an SMPL-X model file (the surface rule casts rays at
+    them), read once per version of the file."""
+    return _cached_arrays(path)[1]
+
+
+def _cached_arrays(path: Path | str) -> tuple[np.ndarray, np.ndarray]:
     try:
         st = os.stat(path)
     except OSError as exc:
         raise BodyModelError(describe_os_error(exc, path)) from None
-    return _skin_weights(os.path.realpath(path), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+    return _weights_and_faces(os.path.realpath(path), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
 
 
 @functools.lru_cache(maxsize=2)
-def _skin_weights(path: str, *version) -> np.ndarray:
-    weights = read_smplx_arrays(path)["weights"]
-    weights.setflags(write=False)  # shared by every caller of the cache
-    return weights
+def _weights_and_faces(path: str, *version) -> tuple[np.ndarray, np.ndarray]:
+    arrays = read_smplx_arrays(path)
+    weights, faces = arrays["weights"], arrays["f"].astype(np.int64)
+    for a in (weights, faces):
+        a.setflags(write=False)  # shared by every caller of the cache
+    return weights, faces
 
 
 def checked_copy(path: Path | str, folder: Path | str) -> Path:

@@ -9,7 +9,7 @@ from pathlib import Path
 import click
 from click.core import ParameterSource
 
-from .annotate import CROP_TARGETS, FLOW_RULES, SOLVERS, AnnotateConfig
+from .annotate import CROP_TARGETS, FLOW_RULES, LABEL_RULES, SOLVERS, AnnotateConfig
 from .errors import FiniteFloatRange, GuardedGroup, UserError, debug_option
 from .export import EXPORT_FORMATS, ExportConfig, parse_partition
 from .export import config_default as export_default
@@ -238,14 +238,25 @@ def annotate_options(f):
             type=click.Choice(FLOW_RULES),
             default=AnnotateConfig.flow,
             show_default=True,
-            help="The flow's rule: the part's rigid transform (the paper's), the nearest mesh surface's "
-            "motion, or the mesh motion near joints blending into the rigid one away from them.",
+            help="The flow's rule: the motion of the body surface the return's radar cell saw (needs "
+            "--body-model), the part's rigid transform (the paper's), the nearest mesh vertices' motion, or "
+            "the mesh motion near joints blending into the rigid one away from them.",
+        ),
+        click.option(
+            "--labels",
+            "label_rule",
+            type=click.Choice(LABEL_RULES),
+            default=AnnotateConfig.labels,
+            show_default=True,
+            help="The part label's rule: the body surface the return's radar cell saw (needs --body-model), "
+            "or the nearest bone (the paper's). The paper's protocol: --flow rigid --labels bone.",
         ),
         click.option(
             "--body-model",
             type=click.Path(exists=True, dir_okay=False),
             default=None,
-            help="SMPL-X model file whose skinning weights assign vertices to parts.",
+            help="SMPL-X model file: its triangles for the surface rule, its skinning weights to assign "
+            "vertices to parts.",
         ),
     ]
     for o in reversed(opts):
@@ -261,6 +272,7 @@ def _prepare_config(opts: dict, split: str = "all") -> PrepareConfig:
         solver=opts["solver"],
         mesh_flow=opts["mesh_flow"],
         flow=opts["flow_rule"],
+        labels=opts["label_rule"],
     )
     return PrepareConfig(
         annotate=ann,
@@ -278,8 +290,9 @@ def _shard_config(path: Path, ctx: click.Context, opts: dict):
     cfg = config_from_dict(read_attrs(path).config or {})
     given = {k: v for k, v in opts.items() if ctx.get_parameter_source(k) == ParameterSource.COMMANDLINE}
     ann = {k: given.pop(k) for k in ("radius_m", "crop_to", "solver", "mesh_flow") if k in given}
-    if "flow_rule" in given:
-        ann["flow"] = given.pop("flow_rule")
+    for option, name in (("flow_rule", "flow"), ("label_rule", "labels")):
+        if option in given:
+            ann[name] = given.pop(option)
     if "doppler_sign" in given:
         given["doppler_sign"] = float(given["doppler_sign"])
     return replace(cfg, annotate=replace(cfg.annotate, **ann), **given)
@@ -477,8 +490,9 @@ def stats(out_dir, as_json, fidelity_pairs):
         ds = ShardDataset(out_dir)
         a = ds.attrs()
         src_root = root_of(a.source_path, a.sequence, ds.out_dir / ds.samples[0]["file"])
-        st["fidelity"] = groundtruth_fidelity(src_root, max_pairs=fidelity_pairs)
-        st["decomposition"] = fidelity_decomposition(src_root, max_pairs=fidelity_pairs)
+        cfg = config_from_dict(a.config or {})  # the rules the shards were made with
+        st["fidelity"] = groundtruth_fidelity(src_root, cfg, max_pairs=fidelity_pairs)
+        st["decomposition"] = fidelity_decomposition(src_root, cfg, max_pairs=fidelity_pairs)
     if as_json:
         click.echo(json.dumps(st, indent=1))
         return

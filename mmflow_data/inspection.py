@@ -65,7 +65,11 @@ def resolve_sequence(path: Path, sequence: str | None) -> Sequence:
         if not src.is_dir():
             raise UserError(f"{path}: its raw source {src} is not on this machine")
         return Sequence(a.sequence, src)
-    if (path / "radar").is_dir():
+    if (path / "radar").is_dir():  # its id within the root that holds it, where one does
+        if path.parent.name == "train":
+            return Sequence(f"train/{path.name}", path)
+        if path.parent.parent.name == "test":
+            return Sequence(f"test/{path.parent.name}/{path.name}", path)
         return Sequence(path.name, path)
     root = MmBodyRoot(path)
     return root.sequence(sequence) if sequence else root.sequences[0]

@@ -13,6 +13,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import NamedTuple
 
 import h5py  # noqa: F401  (imported once here, not in every forked worker)
 import numpy as np
@@ -22,6 +23,7 @@ from tqdm import tqdm
 from . import __version__
 from . import skeleton as sk
 from .annotate import (
+    PAPER_ANNOTATION,
     AnnotateConfig,
     PartLayout,
     blend_flow,
@@ -33,14 +35,15 @@ from .annotate import (
     solve_part_transforms,
     vertex_parts,
 )
-from .arbe import FRAME_RATE_HZ
-from .body_model import read_skin_weights
-from .confidence import gt_error_bound
+from .arbe import FRAME_RATE_HZ, VELOCITY_STEP_MPS
+from .body_model import read_body_faces, read_skin_weights
+from .confidence import gt_error_bound, label_margin
 from .doppler import measured_prior, radial_prior
 from .errors import UserError
 from .files import OutputFolder, atomic_write, plan_outputs, read_bounded, real, safe_relative
 from .mmbody import UNUSABLE_MESH, MmBodyError, MmBodyRoot, Sequence, read_npz
 from .shards import ShardAttrs, mark_unfinished, redo_reason, write_index, write_sequence_shard
+from .surface import surface_bound, surface_flow, surface_labels
 
 PAPER_TRAIN = tuple(range(0, 6)) + tuple(range(7, 17))
 PAPER_TEST = (6, 17, 18, 19)
@@ -73,10 +76,12 @@ class PrepareConfig:
 
 
 def config_from_dict(d: dict) -> PrepareConfig:
-    """The PrepareConfig stored in a shard's ``config`` attribute (``asdict`` of one)."""
+    """The PrepareConfig stored in a shard's ``config`` attribute (``asdict`` of one); a
+    config stored before the flow and label rules existed held the paper's."""
     try:
         d = dict(d)
-        return PrepareConfig(annotate=AnnotateConfig(**d.pop("annotate", {})), **d)
+        annotate = {"flow": PAPER_ANNOTATION.flow, "labels": PAPER_ANNOTATION.labels, **d.pop("annotate", {})}
+        return PrepareConfig(annotate=AnnotateConfig(**annotate), **d)
     except TypeError as exc:
         raise UserError(f"the stored prepare config is not one this version reads ({exc})") from None
 
@@ -170,6 +175,49 @@ def _parts_by_skin(seq: Sequence, k: int, skin_weights: np.ndarray) -> np.ndarra
     return joint_part()[np.argmax(skin_weights, axis=1)]
 
 
+class BodySurface(NamedTuple):
+    """What the surface rule casts rays at, fixed for a sequence: the body model's
+    triangles (F, 3) and the part of every mesh vertex (V,)."""
+
+    faces: np.ndarray
+    vertex_part: np.ndarray
+
+
+#: Where a raw root may carry the body model its meshes were made with, as a synthetic
+#: root carries its procedural body's.
+ROOT_BODY_MODEL_GLOB = "body_model/SMPLX_*.npz"
+
+
+def with_root_body_model(cfg: PrepareConfig, raw_root: Path | str) -> PrepareConfig:
+    """``cfg`` with the raw root's own body model (its one ``ROOT_BODY_MODEL_GLOB`` file)
+    where a configured rule needs the triangles and no ``--body-model`` was given; else ``cfg``."""
+    if cfg.body_model is not None or not cfg.annotate.needs_faces:
+        return cfg
+    found = sorted(Path(raw_root).glob(ROOT_BODY_MODEL_GLOB))
+    return replace(cfg, body_model=str(found[0])) if len(found) == 1 else cfg
+
+
+def require_body_model(cfg: PrepareConfig) -> None:
+    """UserError, one line saying what to pass, where the configured rules need the body
+    model's triangles and no ``--body-model`` is given."""
+    if cfg.annotate.needs_faces and cfg.body_model is None:
+        raise UserError(
+            "the surface rule (--flow surface, --labels surface: the defaults) casts rays at the body "
+            "model's triangles: pass --body-model SMPLX_*.npz (or keep it in the raw root's body_model/, "
+            "as a synthetic root does), or --flow rigid --labels bone for the paper's protocol"
+        )
+
+
+def body_surface(cfg: PrepareConfig, vertex_part: np.ndarray | None) -> BodySurface | None:
+    """The sequence's BodySurface where the configured rules need one (else None)."""
+    if not cfg.annotate.needs_faces or vertex_part is None:
+        return None
+    require_body_model(cfg)
+    # the vertex parts came from the model's own skinning weights (``reference_vertex_parts``),
+    # which checked the meshes' vertex count against it, and the model's faces index its vertices
+    return BodySurface(read_body_faces(cfg.body_model), vertex_part)
+
+
 #: The record key of each point's rival part (``confidence.label_margin``): the pair's
 #: error bound reads it; it is not a shard field, so it is never written.
 RIVAL_PART = "rival_part"
@@ -182,9 +230,11 @@ def annotate_frame(
     mesh,
     cfg: PrepareConfig,
     finite_rows: np.ndarray | None = None,
+    surface: BodySurface | None = None,
 ) -> dict:
     """Crop and label one frame; the per-frame datasets of the schema. ``finite_rows``:
-    the rows without NaN or inf (``RadarFrame.finite_rows``); no other row is kept."""
+    the rows without NaN or inf (``RadarFrame.finite_rows``); no other row is kept;
+    ``surface``: the sequence's BodySurface, which the surface label rule needs."""
     if finite_rows is not None and len(finite_rows) < len(points):
         crop = crop_and_label(points[finite_rows], mesh, cfg.annotate)
         keep = finite_rows[crop.rows]
@@ -192,34 +242,67 @@ def annotate_frame(
         crop = crop_and_label(points, mesh, cfg.annotate)
         keep = crop.rows
     p = points[keep]
+    part, coarse, margin, rival = crop.part, crop.coarse, crop.margin_m, crop.rival_part
+    if cfg.annotate.labels == "surface":
+        if surface is None:
+            raise ValueError("the surface label rule needs the sequence's BodySurface")
+        seen, found = surface_labels(p, mesh.vertices, surface.faces, surface.vertex_part)
+        part = np.where(found, seen, part).astype(np.uint8)  # a cell without a hit keeps its nearest bone
+        coarse = sk.PART_COARSE[part]
+        margin, rival = label_margin(p, mesh.joints, part)
     return {
         "points": p,
         "velocity": velocity[keep],
         "power": power[keep],
         "raw_index": keep,
-        "part": crop.part,
-        "part_coarse": crop.coarse,
+        "part": part,
+        "part_coarse": coarse,
         "prior_doppler": measured_prior(p, velocity[keep], cfg.fps, cfg.doppler_scale, cfg.doppler_sign),
-        "label_margin_m": crop.margin_m,
-        RIVAL_PART: crop.rival_part,
+        "label_margin_m": margin,
+        RIVAL_PART: rival,
         "empty": len(keep) == 0,
     }
 
 
 def annotate_pair_fields(
-    rec: dict, mesh_a, mesh_b, cfg: PrepareConfig, vertex_part: np.ndarray | PartLayout, truth: dict | None = None
+    rec: dict,
+    mesh_a,
+    mesh_b,
+    cfg: PrepareConfig,
+    vertex_part: np.ndarray | PartLayout,
+    truth: dict | None = None,
+    surface: BodySurface | None = None,
 ) -> dict:
     """Per-part transforms, flow and priors of the pair (K, K+1) for frame K's record;
-    ``vertex_part`` (V,) from ``reference_vertex_parts``, or their ``PartLayout``."""
+    ``vertex_part`` (V,) from ``reference_vertex_parts``, or their ``PartLayout``;
+    ``surface``: the sequence's BodySurface, which the surface flow rule needs."""
     a = cfg.annotate
     pt = solve_part_transforms(mesh_a, mesh_b, a.solver, vertex_part, a.min_part_vertices)
     flow, ok = flow_from_parts(rec["points"], rec["part"], pt.transforms, pt.valid)
+    bound = None
+    if a.flow in ("rigid", "surface"):  # the rigid rule's bound (mmflow_data.confidence)
+        bound = gt_error_bound(
+            rec["points"],
+            rec["part"],
+            pt.transforms,
+            pt.valid,
+            pt.max_residual_mm / 1000.0,
+            rec["label_margin_m"],
+            rec[RIVAL_PART],
+        )
     non_rigid = (
         mesh_flow(rec["points"], mesh_a.vertices, mesh_b.vertices, a.mesh_flow_k)
-        if a.mesh_flow or a.flow != "rigid"
+        if a.mesh_flow or a.flow in ("mesh", "blend")
         else None
     )
-    if a.flow == "mesh":
+    if a.flow == "surface":
+        if surface is None:
+            raise ValueError("the surface flow rule needs the sequence's BodySurface")
+        seen = surface_pair_flow(rec, mesh_a, mesh_b, cfg, surface)
+        flow = np.where(seen.found[:, None], seen.flow, flow)  # a cell without a hit keeps the rigid rule
+        ok = ok | seen.found
+        bound = np.where(seen.found, surface_bound(seen.spread_m), bound)
+    elif a.flow == "mesh":
         flow, ok = non_rigid, np.ones(len(non_rigid), bool)
     elif a.flow == "blend":
         mixed = blend_flow(flow, non_rigid, joint_distance(rec["points"], mesh_a.joints))
@@ -233,21 +316,21 @@ def annotate_pair_fields(
         "part_valid": pt.valid,
         "part_residual_mm": pt.residual_mm,
     }
-    if a.flow == "rigid":  # the bound is the rigid rule's (mmflow_data.confidence)
-        out["gt_error_bound_m"] = gt_error_bound(
-            rec["points"],
-            rec["part"],
-            pt.transforms,
-            pt.valid,
-            pt.max_residual_mm / 1000.0,
-            rec["label_margin_m"],
-            rec[RIVAL_PART],
-        )
+    if bound is not None:
+        out["gt_error_bound_m"] = bound
     if a.mesh_flow:
         out["flow_mesh"] = non_rigid
     if truth is not None:
         out["flow_true"] = truth["displacement"][rec["raw_index"]]
     return out
+
+
+def surface_pair_flow(rec: dict, mesh_a, mesh_b, cfg: PrepareConfig, surface: BodySurface):
+    """``surface.surface_flow`` of frame K's returns, with their measured radial motion
+    (the measured prior's length) and the radar's velocity bin as a displacement per frame."""
+    measured = (cfg.doppler_scale * cfg.doppler_sign / cfg.fps) * np.asarray(rec["velocity"], np.float64)
+    bin_m = VELOCITY_STEP_MPS * cfg.doppler_scale / cfg.fps
+    return surface_flow(rec["points"], measured, mesh_a.vertices, mesh_b.vertices, surface.faces, bin_m)
 
 
 def read_truth(seq: Sequence, k: int, rows=None) -> dict | None:
@@ -299,14 +382,17 @@ def annotate_raw_pair(seq: Sequence, k: int, cfg: PrepareConfig, vertex_part: np
     exists), both meshes and the sequence's vertex parts (``reference_vertex_parts``,
     computed here unless given: pass them when annotating many pairs of one sequence)."""
     ma, mb, ra = seq.mesh(k), seq.mesh(k + 1), seq.radar(k)
+    cfg = with_root_body_model(cfg, seq.path.parents[len(Path(seq.seq_id).parts) - 1])
     vpart = reference_vertex_parts(seq, read_skin_weights(cfg.body_model)) if vertex_part is None else vertex_part
     if not (ma.is_usable and mb.is_usable):
         raise MmBodyError(
             seq.mesh_path(k if not ma.is_usable else k + 1),
             f"{UNUSABLE_MESH}; this pair has no ground truth (mmflow validate lists such frames)",
         )
-    rec = annotate_frame(ra.xyz, ra.velocity, ra.power, ma, cfg, ra.finite_rows)
-    rec.update(annotate_pair_fields(rec, ma, mb, cfg, vpart, read_truth(seq, k, rec["raw_index"])))
+    surface = body_surface(cfg, vpart)
+    rec = annotate_frame(ra.xyz, ra.velocity, ra.power, ma, cfg, ra.finite_rows, surface)
+    truth = read_truth(seq, k, rec["raw_index"])
+    rec.update(annotate_pair_fields(rec, ma, mb, cfg, vpart, truth, surface))
     return rec, ma, mb, vpart
 
 
@@ -325,6 +411,7 @@ def shard_attrs(seq: Sequence, split: str, cfg: PrepareConfig) -> ShardAttrs:
             "doppler_sign": cfg.doppler_sign,
             "solver": a.solver,
             "flow_rule": a.flow,
+            "label_rule": a.labels,
             "part_names": list(sk.PART_NAMES),
             "coarse_names": list(sk.COARSE_NAMES),
             "skeleton_parents": sk.PARENTS,
@@ -354,12 +441,12 @@ class SkipLog:
 def _annotate_pair(seq: Sequence, records: dict, meshes: tuple, prev: int, how: tuple, log: SkipLog) -> None:
     """Add pair (prev, prev + 1)'s fields to ``records[prev]`` from the frames' ``meshes``
     (``how``: the PrepareConfig and the vertices' ``PartLayout``), or log why the pair is skipped."""
-    cfg, vpart = how
+    cfg, vpart, surface = how
     try:
         truth = read_truth(seq, prev, records[prev]["raw_index"])
     except MmBodyError as exc:  # the pair stands without its synthetic truth
         truth, log.truth_unreadable[str(prev)] = None, str(exc)
-    pair = annotate_pair_fields(records[prev], meshes[0], meshes[1], cfg, vpart, truth)
+    pair = annotate_pair_fields(records[prev], meshes[0], meshes[1], cfg, vpart, truth, surface)
     bad = nonfinite_field(pair)
     if bad:
         log.skipped_pairs[str(prev)] = f"'{bad}' of pair ({prev}, {prev + 1}) is not finite in float32"
@@ -373,6 +460,7 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
     t0 = time.perf_counter()
     vpart = reference_vertex_parts(seq, read_skin_weights(cfg.body_model))
     layout = None if vpart is None else PartLayout.of(vpart)  # grouped once for all pairs
+    surface = body_surface(cfg, vpart)
     records: dict[int, dict] = {}
     meshes: dict[int, object] = {}
     log = SkipLog()
@@ -388,7 +476,7 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
         except MmBodyError as exc:
             log.skipped[str(k)] = str(exc)
             continue
-        records[k] = annotate_frame(radar.xyz, radar.velocity, radar.power, mesh, cfg, radar.finite_rows)
+        records[k] = annotate_frame(radar.xyz, radar.velocity, radar.power, mesh, cfg, radar.finite_rows, surface)
         bad = nonfinite_field(records[k])
         if bad:
             log.skipped[str(k)] = f"'{bad}' is not finite in float32 (the mesh is far out of range)"
@@ -398,7 +486,7 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
             log.filtered[str(k)] = radar.nonfinite_count
         meshes[k] = mesh
         if k - 1 in records:
-            _annotate_pair(seq, records, (meshes[k - 1], mesh), k - 1, (cfg, layout), log)
+            _annotate_pair(seq, records, (meshes[k - 1], mesh), k - 1, (cfg, layout, surface), log)
             meshes.pop(k - 1, None)
         meshes.pop(k - 2, None)
     attrs = replace(
@@ -493,7 +581,9 @@ def prepare(
 
     raw_root = real(raw_root)
     root = MmBodyRoot(raw_root)
+    cfg = with_root_body_model(cfg, raw_root)
     read_skin_weights(cfg.body_model)  # a file that is not an SMPL-X model fails here, before any work
+    require_body_model(cfg)
     inputs = [raw_root, *(seq.path for seq in root)]  # a sequence linked from elsewhere is an input too
     inputs += [Path(cfg.body_model)] if cfg.body_model else []
     with OutputFolder(out_dir, source=inputs, command="mmflow prepare") as out:

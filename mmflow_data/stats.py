@@ -10,13 +10,31 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import skeleton as sk
-from .annotate import SOLVERS, blend_flow, error_terms, joint_distance, mesh_flow
+from .annotate import (
+    LABEL_RULES,
+    SOLVERS,
+    apply_transforms,
+    blend_flow,
+    error_terms,
+    flow_from_parts,
+    joint_distance,
+    label_parts,
+    mesh_flow,
+)
 from .body_model import read_skin_weights
 from .doppler import DopplerFit, fit_doppler, radial_directions
 from .errors import UserError
 from .mmbody import MmBodyRoot, Sequence, read_npz
-from .prepare import PrepareConfig, annotate_raw_pair, reference_vertex_parts
+from .prepare import (
+    PrepareConfig,
+    annotate_raw_pair,
+    body_surface,
+    reference_vertex_parts,
+    surface_pair_flow,
+    with_root_body_model,
+)
 from .shards import ShardAttrs, ShardDataset, read_attrs
+from .surface import surface_labels
 
 
 def _summary(x: np.ndarray) -> dict:
@@ -159,6 +177,7 @@ def groundtruth_fidelity(
     with a truth sidecar, overall and per part, over up to ``max_pairs`` pairs."""
 
     pairs = _truth_pairs(raw_root, max_pairs)
+    cfg = with_root_body_model(cfg, raw_root)
     parts = _SequenceParts(cfg)
     out = {}
     for solver in solvers:
@@ -174,7 +193,7 @@ def groundtruth_fidelity(
             "all": _summary(e),
             **{sk.PART_NAMES[p]: _summary(e[ep == p]) for p in range(sk.NUM_PARTS) if np.any(ep == p)},
         }
-    return {"pairs": len(pairs), "solvers": out}
+    return {"pairs": len(pairs), "flow_rule": cfg.annotate.flow, "label_rule": cfg.annotate.labels, "solvers": out}
 
 
 #: Distance-to-joint bins (m) of the decomposition.
@@ -185,9 +204,12 @@ MEDIAN_GOAL_TIMES_OFFSET, P95_BEFORE_MM, P95_GOAL_CUT = 1.5, 7.75, 0.30
 
 
 def pair_error_terms(seq: Sequence, k: int, cfg: PrepareConfig, vertex_part: np.ndarray) -> dict | None:
-    """One synthetic pair: the error terms of ``annotate.error_terms`` (mm, per valid body
-    return) for the configured solver, the errors of the rigid, mesh and blend flows,
-    the label, true part and joint distance of each return. None without a truth sidecar."""
+    """One synthetic pair against its truth (mm, per valid body return): the rigid rule's
+    error terms with the paper's nearest-bone labels (``annotate.error_terms``) and the
+    label term with the configured labels; the error of every flow rule (the rigid rule
+    with either label rule, mesh, blend and, with a body model, surface) and of the stored
+    flow; each label rule's labels, the true part, joint distance, label margin and the
+    stored bound. None without a truth sidecar."""
 
     rec, ma, mb, _ = annotate_raw_pair(seq, k, cfg, vertex_part)
     if "flow_true" not in rec:
@@ -195,15 +217,34 @@ def pair_error_terms(seq: Sequence, k: int, cfg: PrepareConfig, vertex_part: np.
     surface = read_npz(seq.truth_path(k), ["surface_point"])["surface_point"][rec["raw_index"]]
     transforms, part_valid = rec["part_transforms"], rec["part_valid"]  # the solver's, as annotate_raw_pair solved
     true_part = vertex_part[cKDTree(ma.vertices).query(surface)[1]]
-    ok = rec["flow_valid"] & part_valid[true_part]
-    y, d = rec["points"][ok], rec["flow_true"][ok]
-    terms = error_terms(y, rec["part"][ok], true_part[ok], surface[ok], d, transforms)
-    rigid = rec["flow"][ok]
+    y_all = rec["points"]
+    labels = {"bone": label_parts(y_all, ma.joints)[0].astype(np.int64)}
+    body = body_surface(cfg, vertex_part) if cfg.body_model else None
+    if body is not None:
+        seen, found = surface_labels(y_all, ma.vertices, body.faces, body.vertex_part)
+        labels["surface"] = np.where(found, seen, labels["bone"])
+    ok = rec["flow_valid"] & part_valid[true_part] & np.logical_and.reduce([part_valid[v] for v in labels.values()])
+    y, d = y_all[ok], rec["flow_true"][ok]
+    labels = {rule: v[ok] for rule, v in labels.items()}
+    terms = error_terms(y, labels["bone"], true_part[ok], surface[ok], d, transforms)
+    rigid = {rule: flow_from_parts(y, v, transforms, part_valid)[0] for rule, v in labels.items()}
     mesh = mesh_flow(y, ma.vertices, mb.vertices, cfg.annotate.mesh_flow_k)
     dist = joint_distance(y, ma.joints)
-    flows = {"rigid": rigid, "mesh": mesh, "blend": blend_flow(rigid, mesh, dist)}
+    flows = {"rigid": rigid["bone"], "mesh": mesh, "blend": blend_flow(rigid["bone"], mesh, dist)}
+    if body is not None:
+        flows["rigid_surface_labels"] = rigid["surface"]
+        seen_flow = surface_pair_flow(rec, ma, mb, cfg, body)
+        fallback = rigid.get(cfg.annotate.labels, rigid["bone"])  # as prepare keeps it where no hit had weight
+        flows["surface"] = np.where(seen_flow.found[ok, None], seen_flow.flow[ok], fallback)
     out = {f"term_{name}": np.linalg.norm(v, axis=1) * 1000 for name, v in terms.items()}
+    if "surface" in labels:  # the label term (T_p - T_q) y with the surface rule's labels p
+        wrong_motion = apply_transforms(transforms[labels["surface"]], y) - apply_transforms(
+            transforms[true_part[ok]], y
+        )
+        out["term_label_surface_labels"] = np.linalg.norm(wrong_motion, axis=1) * 1000
     out.update({f"flow_{name}": np.linalg.norm(v - d, axis=1) * 1000 for name, v in flows.items()})
+    out["stored_error"] = np.linalg.norm(rec["flow"][ok] - d, axis=1) * 1000
+    out.update({f"part_{rule}": v for rule, v in labels.items()})
     out.update(
         part=rec["part"][ok], true_part=true_part[ok], joint_distance_m=dist, label_margin_m=rec["label_margin_m"][ok]
     )
@@ -221,6 +262,7 @@ def fidelity_decomposition(
     mesh and blend flows, with the goals marked."""
 
     pairs = _truth_pairs(raw_root, max_pairs)
+    cfg = with_root_body_model(cfg, raw_root)
     parts = _SequenceParts(cfg)
     out = {}
     for solver in solvers:
@@ -228,15 +270,20 @@ def fidelity_decomposition(
         rows = [r for seq, k in pairs if (r := pair_error_terms(seq, k, c, parts(seq))) is not None]
         cat = {key: np.concatenate([r[key] for r in rows]) for key in rows[0]}
         out[solver] = _decomposition_tables(cat)
-    return {"pairs": len(pairs), "solvers": out}
+    return {"pairs": len(pairs), "flow_rule": cfg.annotate.flow, "label_rule": cfg.annotate.labels, "solvers": out}
 
 
 def _decomposition_tables(cat: dict) -> dict:
     """Summaries of the terms and flows overall, per part and per joint-distance bin."""
-    terms = [k for k in cat if k.startswith(("term_", "flow_"))]
+    terms = [k for k in cat if k.startswith(("term_", "flow_")) or k == "stored_error"]
     res = {
         "all": {k: _summary(cat[k]) for k in terms},
         "label_wrong_share": float(np.mean(cat["part"] != cat["true_part"])),
+        "label_wrong_share_by_rule": {
+            rule: float(np.mean(cat[f"part_{rule}"] != cat["true_part"]))
+            for rule in LABEL_RULES
+            if f"part_{rule}" in cat
+        },
     }
     res["per_part"] = {
         sk.PART_NAMES[p]: {k: _summary(cat[k][cat["part"] == p]) for k in terms}
@@ -268,15 +315,15 @@ MARGIN_CHECKS_M = (0.01, 0.02, 0.05)
 
 
 def bound_check(cat: dict) -> dict:
-    """gt_error_bound_m against the synthetic truth: its coverage of the rigid rule's
-    true error (term_total) overall and per part, and how the wrong labels (label !=
+    """gt_error_bound_m against the synthetic truth: its coverage of the stored flow's
+    true error (stored_error) overall and per part, and how the wrong labels (label !=
     true part) fall below the label margins of MARGIN_CHECKS_M, beside all returns."""
     wrong = cat["part"] != cat["true_part"]
     margin = cat["label_margin_m"]
-    out = bound_coverage(cat["term_total"], cat["bound_mm"], cat["part"])
+    out = bound_coverage(cat["stored_error"], cat["bound_mm"], cat["part"])
     out["wrong_labels"] = {
         "share_pct": float(np.mean(wrong) * 100),
-        "coverage_pct": float(np.mean((cat["term_total"] <= cat["bound_mm"])[wrong]) * 100) if wrong.any() else None,
+        "coverage_pct": float(np.mean((cat["stored_error"] <= cat["bound_mm"])[wrong]) * 100) if wrong.any() else None,
         "below_margin_pct": {f"{m * 100:g} cm": float(np.mean(margin[wrong] < m) * 100) for m in MARGIN_CHECKS_M}
         if wrong.any()
         else {},
@@ -326,6 +373,7 @@ def doppler_check(
         root = MmBodyRoot(path)
         pairs = [(s, k) for s in root if split in ("all", s.split) for k, _ in s.pairs()]
         step = max(1, len(pairs) // max_pairs)
+        cfg = with_root_body_model(cfg, path)
         parts = _SequenceParts(cfg)
         for seq, k in pairs[::step][:max_pairs]:
             rec, *_ = annotate_raw_pair(seq, k, cfg, parts(seq))

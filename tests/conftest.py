@@ -64,6 +64,20 @@ def shard_dir(synth_root, tmp_path_factory):
     return out
 
 
+@pytest.fixture(scope="session")
+def paper_shard_dir(synth_root, tmp_path_factory):
+    """Shards of the small synthetic root under the paper's protocol: nearest-bone labels
+    and each part's rigid transform (read-only by convention)."""
+
+    # deferred: the data side (the note at the top of this file)
+    from mmflow_data.annotate import PAPER_ANNOTATION
+    from mmflow_data.prepare import PrepareConfig, prepare
+
+    out = tmp_path_factory.mktemp("paper_shards") / "shards"
+    prepare(synth_root, out, PrepareConfig(annotate=PAPER_ANNOTATION), progress=False)
+    return out
+
+
 def copy_raw_root(src: Path, dst: Path) -> Path:
     """A copy of a synthetic raw root whose 227 MB body model is a hard link to the
     original, the rest copied: a test that digests the copy still sees any change a
@@ -78,6 +92,27 @@ def copy_raw_root(src: Path, dst: Path) -> Path:
 
     shutil.copytree(src, dst, copy_function=link_the_model)
     return dst
+
+
+def link_body_model(src_root: Path, dst_root: Path) -> None:
+    """Hard-link a synthetic root's body model into ``dst_root/body_model/``, where prepare
+    finds the triangles of its default surface rule."""
+    # deferred: the data side (the note at the top of this file)
+    from mmflow_data.synth import procedural_body_model
+
+    model, dst = procedural_body_model(src_root), procedural_body_model(dst_root)
+    if not dst.exists():
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        os.link(model, dst)
+
+
+def copy_sequence(src_root: Path, dst_root: Path, seq_id: str = "train/sequence_0") -> Path:
+    """A raw root ``dst_root`` holding a copy of one sequence of ``src_root`` and a link to
+    its body model; returns the copied sequence's folder."""
+    seq = Path(dst_root) / seq_id
+    shutil.copytree(Path(src_root) / seq_id, seq)
+    link_body_model(src_root, dst_root)
+    return seq
 
 
 @pytest.fixture(scope="session")

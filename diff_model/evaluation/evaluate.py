@@ -26,6 +26,10 @@ from diff_model.predict.timing import stopwatch
 from mmflow_data.errors import UserError
 from mmflow_data.files import atomic_write
 
+#: The suffix of a per-sample metric scored against the synthetic truth (``flow_true``)
+#: instead of the annotation; the aggregate holds them under ``vs_truth``.
+VS_TRUTH = "_vs_truth"
+
 
 def evaluate(
     predictors: dict,
@@ -106,6 +110,8 @@ def score_predictor(
         if not ok.any():
             continue
         m = scene_flow_metrics(flow[ok], s["flow"][ok])
+        if "flow_true" in s:  # synthetic data: the same returns against the true motion as well
+            m.update({f"{k}{VS_TRUTH}": v for k, v in scene_flow_metrics(flow[ok], s["flow_true"][ok]).items()})
         m.update(sequence=s["sequence"], k=int(s["k"]))
         per.append(m)
         point_errors.append(np.linalg.norm(flow[ok] - s["flow"][ok], axis=1) * 1000.0)
@@ -115,6 +121,9 @@ def score_predictor(
         for sub, mask in (masks[i] if masks is not None else {}).items():
             subsets.setdefault(sub, []).append((flow[ok & mask], s["flow"][ok & mask]))
     agg = aggregate(per, None if None in times else times, dev)
+    if all(f"epe3d_mm{VS_TRUTH}" in m for m in per):
+        agg["vs_truth"] = aggregate([{k[: -len(VS_TRUTH)]: m[k] for k in m if k.endswith(VS_TRUTH)} for m in per])
+        agg["vs_truth"].pop("device")
     e = np.concatenate(point_errors)
     agg.update(
         point_epe_p95_mm=float(np.percentile(e, 95)),

@@ -7,7 +7,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from diff_model.config import ORACLE_LABELS, PART_MEAN_FLOW, PART_MEAN_TRACK, ModelConfig
+from diff_model.config import ANNOTATED_FLOW, ORACLE_LABELS, PART_MEAN_FLOW, PART_MEAN_TRACK, ModelConfig
 from diff_model.model.track import ragged_part_velocities, tangential, track_start
 from diff_model.predict.predictors import temporal_name
 from mmflow_data.arbe import FRAME_RATE_HZ
@@ -63,6 +63,16 @@ class PartMeanFlow:
         return np.divide(sums, counts, out=np.zeros_like(sums), where=counts > 0)[part]
 
 
+class AnnotatedFlow:
+    """The annotated flow itself, an oracle named so: zero error against the annotation,
+    and against the synthetic truth the annotation's own error on the same returns."""
+
+    name = ANNOTATED_FLOW
+
+    def predict(self, sample: dict) -> np.ndarray:
+        return np.asarray(sample["flow"], np.float64)
+
+
 class PartMeanTrack:
     """The part track's start with a perfect per-part translation: the measured Doppler
     prior plus the tangential share of each return's part mean annotated flow
@@ -78,7 +88,7 @@ class PartMeanTrack:
 
 
 #: Untrained rows that read the ground truth at test time: scored apart, in the oracle table.
-ORACLE_BASELINES = {"part mean flow": PartMeanFlow, "part mean track": PartMeanTrack}
+ORACLE_BASELINES = {"annotated flow": AnnotatedFlow, "part mean flow": PartMeanFlow, "part mean track": PartMeanTrack}
 
 
 class PartTrack:

@@ -66,7 +66,13 @@ FRAME_FIELDS: dict[str, Field] = {
     "velocity": Field("float32", (), "m/s", "radial velocity as recorded (raw column 4)"),
     "power": Field("float32", (), "dB", "power as recorded (raw column 5); intensity for milliFlow"),
     "raw_index": Field("uint32", (), "1", "row of the point in the raw radar frame file"),
-    "part": Field("uint8", (), "1", "body part of the nearest bone, an index into the root attribute part_names"),
+    "part": Field(
+        "uint8",
+        (),
+        "1",
+        "body part by the root attribute label_rule (surface: the body surface the return's cell saw; "
+        "bone: the nearest bone), an index into the root attribute part_names",
+    ),
     "part_coarse": Field("uint8", (), "1", "coarse class, an index into the root attribute coarse_names"),
     "prior_doppler": Field(
         "float32", (3,), "m per frame", "measured Doppler prior alpha*sigma*v/C along the line of sight", True
@@ -82,7 +88,14 @@ FRAME_FIELDS: dict[str, Field] = {
 }
 #: Datasets present only where frame K+1 exists (the pair K -> K+1).
 PAIR_FIELDS: dict[str, Field] = {
-    "flow": Field("float32", (3,), "m per frame", "ground-truth flow K -> K+1, s = T_part p - p", True),
+    "flow": Field(
+        "float32",
+        (3,),
+        "m per frame",
+        "ground-truth flow K -> K+1 by the root attribute flow_rule (rigid: s = T_part p - p; surface: "
+        "the motion of the body surface the return's cell saw)",
+        True,
+    ),
     "flow_valid": Field("bool", (), "1", "False where the point's part transform is invalid (flow is zero there)"),
     "prior_radial": Field(
         "float32",
@@ -107,9 +120,10 @@ OPTIONAL_PAIR_FIELDS: dict[str, Field] = {
         "float32",
         (),
         "m per frame",
-        "bound on the rigid rule's annotation error of the flow "
-        "at this return: offset + skin + label terms (mmflow_data.confidence); 0 where "
-        "flow_valid is False; written for the rigid flow rule only",
+        "bound on the annotation error of the flow at this return: for the rigid rule offset + skin + "
+        "label terms (mmflow_data.confidence), for the surface rule a floor plus a multiple of the "
+        "spread of the surface motions its cell saw (mmflow_data.surface); 0 where flow_valid is False; "
+        "written for the rigid and surface flow rules",
     ),
 }
 #: Per-part datasets of a pair.
@@ -172,7 +186,8 @@ class ShardAttrs:
     prior_radial_source, prior_doppler_source: where the two radial priors come from.
     config: the PrepareConfig the shard was made with (mmBody; ``None`` when imported),
         and its main settings repeated as fields for readers that do not parse it:
-        radius_m (m), crop_to, fps (Hz), doppler_scale, doppler_sign, solver, flow_rule.
+        radius_m (m), crop_to, fps (Hz), doppler_scale, doppler_sign, solver, flow_rule,
+        label_rule (absent from shards made before label rules existed: 'bone').
     skipped_frames, skipped_pairs, truth_unreadable: frame K (as text) -> why it was
         left out; nonfinite_rows_dropped: frame K -> radar rows dropped as NaN or inf.
     pair_layout: how samples map to frames when that is not (K, K + 1) (milliFlow).
@@ -201,6 +216,7 @@ class ShardAttrs:
     doppler_sign: float | None = None
     solver: str | None = None
     flow_rule: str | None = None
+    label_rule: str | None = None
     skipped_frames: dict = field(default_factory=dict)
     skipped_pairs: dict = field(default_factory=dict)
     truth_unreadable: dict = field(default_factory=dict)

@@ -27,6 +27,12 @@ from .radar import RadarConfig, RadarSimulator
 MODEL_FILE = "body_model/SMPLX_PROCEDURAL.npz"
 
 
+def procedural_body_model(root: Path | str) -> Path:
+    """The procedural body's model file of a synthetic root made without ``--body-model``:
+    what ``prepare --body-model`` takes for its triangles and skinning weights."""
+    return Path(root) / MODEL_FILE
+
+
 @dataclass(frozen=True)
 class SynthConfig:
     """What to synthesise. Distances in metres from the radar along boresight."""

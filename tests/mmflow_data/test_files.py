@@ -20,7 +20,7 @@ from diff_model.training.loop import train
 from mmflow_data.cli import main as mm
 from mmflow_data.files import LOCK_FILE
 from mmflow_data.shards import redo_reason
-from tests.conftest import copy_raw_root, one_line_error, predict_args, train_module_args
+from tests.conftest import copy_raw_root, link_body_model, one_line_error, predict_args, train_module_args
 
 TINY = replace(CONFIGS["tiny"], epochs=1, max_train_samples=4)
 
@@ -223,6 +223,7 @@ def test_export_never_deletes_the_shards_or_the_raw_data(copied):
 def test_prepare_never_writes_into_a_raw_root_named_like_a_split(synth_root, tmp_path):
     nest = tmp_path / "nest"
     shutil.copytree(synth_root / "train", nest / "train" / "train")  # a raw root called 'train'
+    link_body_model(synth_root, nest / "train")
     before = snapshot(nest)
     one_line_error(
         CliRunner().invoke(mm, ["prepare", str(nest / "train"), str(nest)]),

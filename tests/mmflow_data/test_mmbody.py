@@ -1,6 +1,5 @@
 import io
 import json
-import shutil
 
 import numpy as np
 import pytest
@@ -9,7 +8,7 @@ from click.testing import CliRunner
 from mmflow_data.cli import main
 from mmflow_data.mmbody import MmBodyError, MmBodyRoot, decode_rgb, encode_rgb, parse_npy, read_mesh, read_radar
 from mmflow_data.prepare import PrepareConfig, prepare
-from tests.conftest import one_line_error, write_frame
+from tests.conftest import copy_sequence, one_line_error, write_frame
 
 
 @pytest.fixture
@@ -185,8 +184,7 @@ def test_parse_npy_equals_np_load(tmp_path):
 
 
 def test_zero_padded_frame_names_are_read(synth_root, tmp_path):
-    seq = tmp_path / "raw" / "train" / "sequence_0"
-    shutil.copytree(synth_root / "train" / "sequence_0", seq)
+    seq = copy_sequence(synth_root, tmp_path / "raw")
     for sub, ext in (("radar", "npy"), ("mesh", "npz")):
         for p in (seq / sub).glob(f"frame_*.{ext}"):
             p.rename(p.with_name(f"frame_{int(p.stem[6:]):04d}.{ext}"))
@@ -200,7 +198,7 @@ def test_zero_padded_frame_names_are_read(synth_root, tmp_path):
 def test_a_radar_frame_linked_to_itself(synth_root, tmp_path):
     """A link loop: prepare skips the frame and counts it, inspect and validate name it."""
     raw = tmp_path / "raw"
-    shutil.copytree(synth_root / "train" / "sequence_0", raw / "train" / "sequence_0")
+    copy_sequence(synth_root, raw)
     frame = raw / "train" / "sequence_0" / "radar" / "frame_3.npy"
     frame.unlink()
     frame.symlink_to(frame)

@@ -37,11 +37,12 @@ from mmflow_data.shards import (
 from mmflow_data.stats import doppler_check
 from mmflow_data.synth import RadarConfig, SynthConfig, synthesize
 from mmflow_data.synth.write import MODEL_FILE
-from tests.conftest import assert_drawn_png, one_line_error
+from tests.conftest import assert_drawn_png, copy_sequence, one_line_error
 
-#: The rigid rule's median error against the truth (mm) on the first 5 pairs of the shared
-#: synthetic root (``conftest.SMALL``), as measured: a regression of 1.5x fails.
-FIDELITY_MEDIAN_MM = 0.605
+#: The default (surface) rule's median error against the truth (mm) on 5 pairs of the
+#: shared synthetic root (``conftest.SMALL``), as measured: a regression of 1.5x fails (the
+#: rigid rule's, 0.605 mm, is one of 7x).
+FIDELITY_MEDIAN_MM = 0.0835
 
 
 @pytest.fixture(scope="module")
@@ -132,7 +133,7 @@ def test_resume_after_half_written_shard(synth_root, tmp_path):
 
 def test_bad_frames_are_skipped_and_counted(synth_root, tmp_path):
     raw = tmp_path / "raw"
-    shutil.copytree(synth_root / "train" / "sequence_0", raw / "train" / "sequence_0")
+    copy_sequence(synth_root, raw)
     (raw / "train" / "sequence_0" / "radar" / "frame_3.npy").write_bytes(b"broken")
     with np.load(raw / "train" / "sequence_0" / "mesh" / "frame_5.npz") as z:
         d = dict(z)
@@ -151,7 +152,7 @@ def test_bad_frames_are_skipped_and_counted(synth_root, tmp_path):
 
 def test_broken_truth_sidecar_leaves_the_pair_without_flow_true(synth_root, tmp_path):
     raw = tmp_path / "raw"
-    shutil.copytree(synth_root / "train" / "sequence_0", raw / "train" / "sequence_0")
+    copy_sequence(synth_root, raw)
     (raw / "train" / "sequence_0" / "truth" / "frame_2.npz").write_bytes(b"not a zip")
     prepare(raw, tmp_path / "out", PrepareConfig(), progress=False)
     ds = ShardDataset(tmp_path / "out")
@@ -488,7 +489,7 @@ def test_two_prepare_processes_never_corrupt_a_shard(synth_root, tmp_path):
 
 def test_nonfinite_radar_rows_are_dropped_and_counted(synth_root, tmp_path):
     raw = tmp_path / "raw"
-    shutil.copytree(synth_root / "train" / "sequence_0", raw / "train" / "sequence_0")
+    copy_sequence(synth_root, raw)
     f = raw / "train" / "sequence_0" / "radar" / "frame_2.npy"
     a = np.load(f)
     a[:5, 4] = np.inf
@@ -539,10 +540,69 @@ def test_bad_annotation_options(synth_root, tmp_path, opt, value, needle):
 
 
 def test_a_sequence_without_readable_frames_gets_no_shard(synth_root, tmp_path):
-    seq = tmp_path / "raw" / "train" / "sequence_0"
-    shutil.copytree(synth_root / "train" / "sequence_0", seq)
+    seq = copy_sequence(synth_root, tmp_path / "raw")
     for p in (seq / "radar").glob("*.npy"):
         p.write_bytes(b"broken")
     r = CliRunner().invoke(main, ["prepare", str(tmp_path / "raw"), str(tmp_path / "o")])
     assert r.exit_code == 0 and "no shard written: no readable frame" in r.output
     assert not list((tmp_path / "o").rglob("*.h5"))
+
+
+#: SHA-256 over every dataset of the shards that the paper's protocol (nearest-bone labels,
+#: rigid flow) makes of the shared synthetic root (``conftest.SMALL``): the digest of the
+#: shards ``mmflow prepare`` wrote before the surface rule existed, when the paper's
+#: protocol was its default. A change to any stored value of that protocol fails.
+PAPER_SHARDS_SHA256 = "f722cbef9825eed2a26c56a50d0e84553092699b8fd6024ea21b7e6e80f7f179"
+
+
+def shard_datasets_sha256(folder: Path) -> str:
+    """SHA-256 of every dataset (name, dtype, shape, bytes) of every shard under ``folder``."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    for path in sorted(Path(folder).rglob("*.h5")):
+        digest.update(str(path.relative_to(folder)).encode())
+        with h5py.File(path, "r") as f:
+            names = []
+            f.visit(lambda n: names.append(n) if isinstance(f[n], h5py.Dataset) else None)
+            for n in sorted(names):
+                a = np.ascontiguousarray(f[n][()])
+                for part in (n.encode(), str(a.dtype).encode(), str(a.shape).encode(), a.tobytes()):
+                    digest.update(part)
+    return digest.hexdigest()
+
+
+def test_the_papers_protocol_reproduces_its_shards_byte_for_byte(paper_shard_dir):
+    assert shard_datasets_sha256(paper_shard_dir) == PAPER_SHARDS_SHA256
+    attrs = read_attrs(next(paper_shard_dir.rglob("*.h5")))
+    assert (attrs.flow_rule, attrs.label_rule) == ("rigid", "bone")
+
+
+def test_the_default_rules_are_the_surface_rules_and_say_so(shard_dir, paper_shard_dir):
+    shard = next(shard_dir.rglob("*.h5"))
+    attrs = read_attrs(shard)
+    assert (attrs.flow_rule, attrs.label_rule) == ("surface", "surface") and attrs.config["body_model"]
+    paper = paper_shard_dir / shard.relative_to(shard_dir)
+    with h5py.File(shard) as f, h5py.File(paper) as g:
+        assert np.array_equal(f["points"][()], g["points"][()])  # the same crop
+        assert not np.array_equal(f["flow"][()], g["flow"][()]) and not np.array_equal(f["part"][()], g["part"][()])
+    sample = ShardDataset(shard_dir)[0]
+    assert sample["flow_valid"].all() and (sample["gt_error_bound_m"] > 0).all()
+
+
+def test_the_surface_rule_without_a_body_model_is_one_line(synth_root, tmp_path):
+    raw = tmp_path / "raw"
+    shutil.copytree(synth_root / "train" / "sequence_0", raw / "train" / "sequence_0")  # no body_model/
+    one_line_error(
+        CliRunner().invoke(main, ["prepare", str(raw), str(tmp_path / "o")]), "--body-model", "--labels bone"
+    )
+    assert not (tmp_path / "o").exists()
+    r = CliRunner().invoke(main, ["prepare", str(raw), str(tmp_path / "p"), "--flow", "rigid", "--labels", "bone"])
+    assert r.exit_code == 0, r.output
+
+
+def test_a_config_stored_before_the_rules_existed_reads_as_the_papers():
+    from mmflow_data.prepare import config_from_dict
+
+    cfg = config_from_dict({"annotate": {"radius_m": 0.15, "solver": "kinematic"}, "fps": 30.0})
+    assert (cfg.annotate.flow, cfg.annotate.labels) == ("rigid", "bone")

@@ -18,13 +18,13 @@ from click.testing import CliRunner
 
 from mmflow_data.cli import main as mm
 from mmflow_data.shards import ShardDataset, read_attrs, redo_reason
-from tests.conftest import one_line_error
+from tests.conftest import copy_sequence, one_line_error
 
 
 @pytest.fixture
 def raw(synth_root, tmp_path):
     """One train sequence of the synthetic root, copied: this test's own to break."""
-    shutil.copytree(synth_root / "train" / "sequence_0", tmp_path / "raw" / "train" / "sequence_0")
+    copy_sequence(synth_root, tmp_path / "raw")
     return tmp_path / "raw"
 
 
@@ -137,7 +137,7 @@ def test_a_short_truth_sidecar_costs_its_pair_the_truth_not_the_run(raw, tmp_pat
 def test_a_rerun_that_leaves_a_sequence_no_shard_removes_it_from_the_index(synth_root, tmp_path):
     raw = tmp_path / "raw"
     for q in ("sequence_0", "sequence_1"):
-        shutil.copytree(synth_root / "train" / q, raw / "train" / q)
+        copy_sequence(synth_root, raw, f"train/{q}")
     out = tmp_path / "out"
     assert CliRunner().invoke(mm, ["prepare", str(raw), str(out)]).exit_code == 0
     for p in (raw / "train" / "sequence_1" / "radar").glob("*.npy"):
@@ -156,7 +156,7 @@ def test_killing_prepare_leaves_its_workers_quiet(synth_root, tmp_path):
 
     raw = tmp_path / "raw"
     for q in ("sequence_0", "sequence_1"):  # long sequences (frames repeated), so that the kill finds them busy
-        shutil.copytree(synth_root / "train" / q, raw / "train" / q)
+        copy_sequence(synth_root, raw, f"train/{q}")
         for sub, ext in (("radar", "npy"), ("mesh", "npz")):
             for k in range(8, 200):
                 shutil.copy(

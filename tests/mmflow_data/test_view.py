@@ -89,11 +89,11 @@ def test_a_parts_motion_is_its_rotation_and_its_centroids_displacement():
     assert no_returns["centroid_moved_mm"] is None and no_returns["angle_deg"] == 30.0
 
 
-def test_the_page_shows_each_parts_own_motion_not_its_translation_about_the_origin(shard_dir):
+def test_the_page_shows_each_parts_own_motion_not_its_translation_about_the_origin(paper_shard_dir):
     """On a synthetic shard whose flow is the rigid rule's, every part's centroid
     displacement is the mean annotated flow of its returns (within 0.1 mm), and the table
     has no column of the translation about the origin."""
-    shard = sorted((shard_dir / "test").rglob("*.h5"))[0]
+    shard = sorted((paper_shard_dir / "test").rglob("*.h5"))[0]
     html = render_view(view_data(shard))
     page = read_embedded(html)
     checked = 0

@@ -118,3 +118,36 @@ def test_evaluation_names_bad_pairs_and_bounds_huge_clouds(own_shards, tmp_path)
     assert np.array_equal(cut["pc1"], again["pc1"])  # seeded: every method sees the same rows
     rows = [np.flatnonzero((big["pc1"] == p).all(1))[0] for p in cut["pc1"][:20]]
     assert rows == sorted(rows) and np.array_equal(cut["flow"][:20], big["flow"][rows])
+
+
+def test_every_row_is_scored_against_the_truth_on_the_same_returns(shard_dir):
+    """On synthetic shards each row is scored against flow_true as well: the annotated
+    flow's error there is the annotation's own, and zero flow's is the true motion's size."""
+    from diff_model.data.pairs import open_split
+    from diff_model.evaluation.evaluate import evaluate
+    from diff_model.predict.baselines import AnnotatedFlow, ZeroFlow
+
+    res = evaluate({"a": AnnotatedFlow(), "z": ZeroFlow()}, shard_dir, "test", progress=False, warmup=0)
+    samples = [subsample_cloud(s)[0] for s in open_split(shard_dir, "test")]
+    own, size = [], []
+    for s in samples:
+        ok = np.asarray(s["flow_valid"], bool)
+        truth = np.asarray(s["flow_true"], np.float64)[ok]
+        own.append(np.linalg.norm(np.asarray(s["flow"], np.float64)[ok] - truth, axis=1).mean() * 1000)
+        size.append(np.linalg.norm(truth, axis=1).mean() * 1000)
+    a, z = res["a"]["aggregate"], res["z"]["aggregate"]
+    assert a["epe3d_mm"] == 0.0 and a["vs_truth"]["samples"] == len(samples)
+    assert a["vs_truth"]["epe3d_mm"] == pytest.approx(np.mean(own)) and np.mean(own) > 0
+    assert z["vs_truth"]["epe3d_mm"] == pytest.approx(np.mean(size))
+
+
+def test_shards_without_truth_have_no_truth_scores(own_shards):
+    from diff_model.evaluation.evaluate import evaluate
+    from diff_model.predict.baselines import ZeroFlow
+
+    for shard in own_shards.rglob("*.h5"):
+        with h5py.File(shard, "r+") as f:
+            del f["flow_true"]
+            del f["frames/present/flow_true"]
+    res = evaluate({"z": ZeroFlow()}, own_shards, "test", progress=False, warmup=0)
+    assert "vs_truth" not in res["z"]["aggregate"] and "epe3d_mm_vs_truth" not in res["z"]["per_sample"][0]

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from diff_model.config import PART_MEAN_FLOW, PART_MEAN_TRACK
-from diff_model.predict.baselines import ORACLE_BASELINES, PartMeanFlow, PartMeanTrack
+from diff_model.config import ANNOTATED_FLOW, PART_MEAN_FLOW, PART_MEAN_TRACK
+from diff_model.predict.baselines import ORACLE_BASELINES, AnnotatedFlow, PartMeanFlow, PartMeanTrack
 
 
 def sample(flow, part, valid) -> dict:
@@ -29,7 +29,13 @@ def test_a_part_that_only_translates_is_recovered_exactly():
 def test_an_empty_frame_and_the_oracle_name():
     assert PartMeanFlow().predict(sample(np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, bool))).shape == (0, 3)
     assert PartMeanFlow.name == PART_MEAN_FLOW and "oracle" in PART_MEAN_FLOW
-    assert set(ORACLE_BASELINES.values()) == {PartMeanFlow, PartMeanTrack} and PartMeanTrack.name == PART_MEAN_TRACK
+    assert set(ORACLE_BASELINES.values()) == {AnnotatedFlow, PartMeanFlow, PartMeanTrack}
+    assert PartMeanTrack.name == PART_MEAN_TRACK and AnnotatedFlow.name == ANNOTATED_FLOW and "oracle" in ANNOTATED_FLOW
+
+
+def test_the_annotated_flow_row_predicts_the_annotation_itself():
+    flow = np.array([[0.001, 0.002, -0.003], [0.0, 0.0, 0.0]])
+    assert np.array_equal(AnnotatedFlow().predict(sample(flow, [0, 1], [True, False])), flow)
 
 
 def test_the_perfect_track_keeps_the_measured_radial_and_adds_the_mean_flows_tangential_share():

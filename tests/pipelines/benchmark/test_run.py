@@ -20,9 +20,9 @@ from pipelines.report_blocks import ci
 from tests.conftest import assert_rerenders
 
 #: The smallest benchmark that runs every section: 2 train subjects, 1 test subject of 4 frames.
-#: The rigid rule's median error against the truth (mm) on TINY_BENCHMARK's root, as
-#: measured: a regression of 1.5x fails.
-TINY_FIDELITY_MEDIAN_MM = 0.760
+#: The default (surface) rule's median error against the truth (mm) on TINY_BENCHMARK's
+#: root, as measured: a regression of 1.5x fails (the rigid rule's, 0.760 mm, is one of 7x).
+TINY_FIDELITY_MEDIAN_MM = 0.102
 
 
 TINY_BENCHMARK = BenchmarkPlan(
