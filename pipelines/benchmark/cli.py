@@ -15,17 +15,31 @@ from .render import render_from_results
 from .run import extend_benchmark, read_published, run_benchmark
 
 
+def root_options(f):
+    """The options of the benchmark's synthetic root, BenchmarkPlan fields by name (the
+    benchmark's and the fidelity recipe's)."""
+    opts = [
+        click.option("--train-subjects", default=PLAN.train_subjects, show_default=True),
+        click.option(
+            "--test-subjects",
+            default=PLAN.test_subjects,
+            show_default=True,
+            help="Unseen test subjects, under test/lab1/ (as many validation subjects under test/lab2/).",
+        ),
+        click.option("--frames", default=PLAN.frames, show_default=True, help="Frames per train subject."),
+        click.option(
+            "--test-frames", type=int, default=PLAN.test_frames, show_default=True, help="Frames per test subject."
+        ),
+        click.option("--seed", default=PLAN.seed, show_default=True),
+    ]
+    for o in reversed(opts):
+        f = o(f)
+    return f
+
+
 @click.command(cls=GuardedCommand, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--out", type=click.Path(path_type=Path), default=Path("runs/benchmark"), show_default=True)
-@click.option("--train-subjects", default=PLAN.train_subjects, show_default=True)
-@click.option(
-    "--test-subjects",
-    default=PLAN.test_subjects,
-    show_default=True,
-    help="Unseen test subjects, under test/lab1/ (as many validation subjects under test/lab2/).",
-)
-@click.option("--frames", default=PLAN.frames, show_default=True, help="Frames per train subject.")
-@click.option("--test-frames", type=int, default=PLAN.test_frames, show_default=True, help="Frames per test subject.")
+@root_options
 @click.option(
     "--variants",
     default=",".join(PLAN.variants),
@@ -46,7 +60,6 @@ from .run import extend_benchmark, read_published, run_benchmark
 @click.option(
     "--sweep-samples", default=PLAN.sweep_samples, show_default=True, help="Test samples in the ODE-steps sweep."
 )
-@click.option("--seed", default=PLAN.seed, show_default=True)
 @click.option(
     "--publish",
     type=click.Path(path_type=Path),
