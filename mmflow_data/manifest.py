@@ -164,6 +164,14 @@ def _partition_entry(count: PartitionCount, fmt: str, fps: float | None) -> dict
     return entry
 
 
+def ground_truth_rules(attrs) -> str:
+    """How a shard's flow and part labels were made, in words (``mmflow prepare --flow --labels``;
+    the source's own for an imported shard)."""
+    if attrs.flow_rule is None:
+        return f"the {attrs.source_format} source's own flow and labels"
+    return f"flow {attrs.flow_rule}, labels {attrs.label_rule or 'bone'}"
+
+
 def build_manifest(
     out_dir: Path, dest: Path, fmt: str, options: dict, shard_attrs: dict, counts: dict, rule: dict
 ) -> dict:
@@ -189,6 +197,7 @@ def build_manifest(
             "has_doppler": all(a.has_doppler for a in shard_attrs.values()),
             "fps": fpss,
             "configs": sorted({"" if a.config is None else str(a.config) for a in shard_attrs.values()}),
+            "ground_truth_rules": sorted({ground_truth_rules(a) for a in shard_attrs.values()}),
         },
         "options": options,
         "axes": AXES[fmt],
@@ -233,6 +242,8 @@ def render_readme(m: dict) -> str:
         f"{m['package_version']} (commit {m['commit'] or 'unknown'}) on {m['created']}.",
         "",
         f"Axes: {m['axes']}.",
+        "",
+        f"Ground truth: {'; '.join(m['source'].get('ground_truth_rules', [])) or 'as the shards hold it'}.",
         "",
     ]
     lines += [f"- {k}: {v}" for k, v in m["units"].items()] + [""]

@@ -412,15 +412,17 @@ def stats_text(st: dict) -> str:
         dec = st["decomposition"]["solvers"][solver]
         a = dec["all"]
         lines.append(
-            "    causes (mean mm): "
+            "    the paper's rule's causes (mean mm): "
             + ", ".join(f"{t} {a['term_' + t]['mean']:.2f}" for t in ("label", "skin", "offset"))
-            + f"; wrong labels {dec['label_wrong_share'] * 100:.1f} %"
         )
         lines.append(
-            "    flow rules (median / p95 mm): "
-            + ", ".join(
-                f"{r} {a['flow_' + r]['median']:.2f} / {a['flow_' + r]['p95']:.2f}" for r in ("rigid", "mesh", "blend")
-            )
+            "    wrong labels: "
+            + ", ".join(f"{r} {v * 100:.1f} %" for r, v in dec.get("label_wrong_share_by_rule", {}).items())
+        )
+        rules = [k[len("flow_") :] for k in a if k.startswith("flow_")]
+        lines.append(
+            "    flow rules (mean / p95 mm): "
+            + ", ".join(f"{r} {a['flow_' + r]['mean']:.2f} / {a['flow_' + r]['p95']:.2f}" for r in rules)
         )
     return "\n".join(lines)
 

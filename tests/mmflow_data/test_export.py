@@ -387,6 +387,7 @@ def test_no_doppler_export_says_so_once(tmp_path):
         assert len(notes) == 1 and column in notes[0] and "no measured Doppler" in notes[0]
         m = json.loads((tmp_path / fmt / "manifest.json").read_text())
         assert m["notes"] == notes and not m["source"]["has_doppler"]
+        assert m["source"]["ground_truth_rules"] == ["the milliflow source's own flow and labels"]
         assert "no measured Doppler" in (tmp_path / fmt / "README.md").read_text()
 
 
@@ -408,6 +409,8 @@ def test_manifest_counts_what_was_written(shard_dir, tmp_path, fmt):
     assert sum(e["samples"] for e in m["partitions"].values()) == len(ShardDataset(shard_dir))
     assert json.loads((dest / "manifest.json").read_text())["partitions"] == m["partitions"]
     assert m["loader"] and m["axes"] and m["units"] and str(shard_dir) in (dest / "README.md").read_text()
+    assert m["source"]["ground_truth_rules"] == ["flow surface, labels surface"]  # the shards' rules, said
+    assert "Ground truth: flow surface, labels surface." in (dest / "README.md").read_text()
 
 
 def test_a_partition_given_twice_is_refused(own_shards, tmp_path):

@@ -549,9 +549,8 @@ def test_a_sequence_without_readable_frames_gets_no_shard(synth_root, tmp_path):
 
 
 #: SHA-256 over every dataset of the shards that the paper's protocol (nearest-bone labels,
-#: rigid flow) makes of the shared synthetic root (``conftest.SMALL``): the digest of the
-#: shards ``mmflow prepare`` wrote before the surface rule existed, when the paper's
-#: protocol was its default. A change to any stored value of that protocol fails.
+#: rigid flow) makes of the shared synthetic root (``conftest.SMALL``): a change to any value
+#: that protocol stores fails.
 PAPER_SHARDS_SHA256 = "f722cbef9825eed2a26c56a50d0e84553092699b8fd6024ea21b7e6e80f7f179"
 
 
