@@ -278,17 +278,21 @@ def annotate_pair_fields(
     ``surface``: the sequence's BodySurface, which the surface flow rule needs."""
     a = cfg.annotate
     pt = solve_part_transforms(mesh_a, mesh_b, a.solver, vertex_part, a.min_part_vertices)
-    flow, ok = flow_from_parts(rec["points"], rec["part"], pt.transforms, pt.valid)
+    seen, labels = None, {}
+    if a.needs_faces:
+        if surface is None:
+            raise ValueError("the surface rules need the sequence's BodySurface")
+        seen = surface_pair_flow(rec, mesh_a, mesh_b, cfg, surface)
+    if a.labels == "surface":  # the frame's label refined by its Doppler against the motion to K+1
+        part = np.where(seen.found, seen.part, rec["part"]).astype(np.uint8)
+        labels = dict(zip(("part", "part_coarse"), (part, sk.PART_COARSE[part])))
+        labels["label_margin_m"], labels[RIVAL_PART] = label_margin(rec["points"], mesh_a.joints, part)
+    part, margin, rival = (labels.get(k, rec[k]) for k in ("part", "label_margin_m", RIVAL_PART))
+    flow, ok = flow_from_parts(rec["points"], part, pt.transforms, pt.valid)
     bound = None
     if a.flow in ("rigid", "surface"):  # the rigid rule's bound (mmflow_data.confidence)
         bound = gt_error_bound(
-            rec["points"],
-            rec["part"],
-            pt.transforms,
-            pt.valid,
-            pt.max_residual_mm / 1000.0,
-            rec["label_margin_m"],
-            rec[RIVAL_PART],
+            rec["points"], part, pt.transforms, pt.valid, pt.max_residual_mm / 1000.0, margin, rival
         )
     non_rigid = (
         mesh_flow(rec["points"], mesh_a.vertices, mesh_b.vertices, a.mesh_flow_k)
@@ -296,9 +300,6 @@ def annotate_pair_fields(
         else None
     )
     if a.flow == "surface":
-        if surface is None:
-            raise ValueError("the surface flow rule needs the sequence's BodySurface")
-        seen = surface_pair_flow(rec, mesh_a, mesh_b, cfg, surface)
         flow = np.where(seen.found[:, None], seen.flow, flow)  # a cell without a hit keeps the rigid rule
         ok = ok | seen.found
         bound = np.where(seen.found, surface_bound(seen.spread_m), bound)
@@ -315,6 +316,7 @@ def annotate_pair_fields(
         "part_transforms": pt.transforms,
         "part_valid": pt.valid,
         "part_residual_mm": pt.residual_mm,
+        **labels,
     }
     if bound is not None:
         out["gt_error_bound_m"] = bound
@@ -330,7 +332,9 @@ def surface_pair_flow(rec: dict, mesh_a, mesh_b, cfg: PrepareConfig, surface: Bo
     (the measured prior's length) and the radar's velocity bin as a displacement per frame."""
     measured = (cfg.doppler_scale * cfg.doppler_sign / cfg.fps) * np.asarray(rec["velocity"], np.float64)
     bin_m = VELOCITY_STEP_MPS * cfg.doppler_scale / cfg.fps
-    return surface_flow(rec["points"], measured, mesh_a.vertices, mesh_b.vertices, surface.faces, bin_m)
+    return surface_flow(
+        rec["points"], measured, mesh_a.vertices, mesh_b.vertices, surface.faces, surface.vertex_part, bin_m
+    )
 
 
 def read_truth(seq: Sequence, k: int, rows=None) -> dict | None:

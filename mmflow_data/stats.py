@@ -220,9 +220,12 @@ def pair_error_terms(seq: Sequence, k: int, cfg: PrepareConfig, vertex_part: np.
     y_all = rec["points"]
     labels = {"bone": label_parts(y_all, ma.joints)[0].astype(np.int64)}
     body = body_surface(cfg, vertex_part) if cfg.body_model else None
-    if body is not None:
+    if cfg.annotate.labels == "surface":
+        labels["surface"] = rec["part"].astype(np.int64)
+    elif body is not None:  # as prepare labels the frame: the Doppler's choice, else the range's, else the bone's
         seen, found = surface_labels(y_all, ma.vertices, body.faces, body.vertex_part)
-        labels["surface"] = np.where(found, seen, labels["bone"])
+        paired = surface_pair_flow(rec, ma, mb, cfg, body)
+        labels["surface"] = np.where(paired.found, paired.part, np.where(found, seen, labels["bone"]))
     ok = rec["flow_valid"] & part_valid[true_part] & np.logical_and.reduce([part_valid[v] for v in labels.values()])
     y, d = y_all[ok], rec["flow_true"][ok]
     labels = {rule: v[ok] for rule, v in labels.items()}

@@ -9,7 +9,8 @@ radar's response to it: a Gaussian in range bins about the return's range, and, 
 flow, a Gaussian in Doppler bins about the return's measured radial velocity against the
 hit's own radial motion on the mesh. Then
 
-- the label is the part holding most of the range weight (frame-level: no motion needed);
+- the label is the part holding most of the weight: of the range weight in the frame alone,
+  of the range and Doppler weight where the next frame's mesh gives the hits' motion;
 - the flow is the weighted mean of the hits' displacements on the mesh (each hit's
   barycentric mix of its triangle's vertex displacements K -> K+1), i.e. the motion of
   the surface the cell saw; on a rigidly moving part it is exactly T x - x at the
@@ -63,12 +64,14 @@ class CellHits(NamedTuple):
 
 class SurfaceFlow(NamedTuple):
     """The surface rule's flow (N, 3) m per frame, the weighted mean hit (N, 3) m, the
-    hits' weighted spread about the flow (N,) m, and found (N,): whether any hit of the
-    cell had weight (elsewhere flow and spread are 0 and the caller keeps another rule)."""
+    hits' weighted spread about the flow (N,) m, the part holding most of the weight (N,),
+    and found (N,): whether any hit of the cell had weight (elsewhere flow, spread and part
+    are 0 and the caller keeps another rule)."""
 
     flow: np.ndarray
     surface_point: np.ndarray
     spread_m: np.ndarray
+    part: np.ndarray
     found: np.ndarray
 
 
@@ -137,16 +140,22 @@ def surface_labels(
     vertex_part: np.ndarray,
     rays_per_side: int = RAYS_PER_SIDE,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Part (N,) holding the most range weight among the hits of each return's cell (a
-    hit's part: its triangle's vertex of largest barycentric weight), and found (N,):
-    whether any hit had weight (elsewhere the part is 0 and the caller keeps another label)."""
+    """Part (N,) holding the most range weight among the hits of each return's cell, and
+    found (N,): whether any hit had weight (elsewhere the part is 0 and the caller keeps
+    another label). The frame-level label; ``surface_flow`` refines it with the Doppler."""
     points = np.asarray(points, np.float64)
     hits = cast_cell_rays(vertices, faces, cell_ray_directions(points, rays_per_side))
     weight = range_weights(hits, points)
+    return heaviest_part(hits, weight, faces, vertex_part), weight.sum(axis=1) > 0
+
+
+def heaviest_part(hits: CellHits, weight: np.ndarray, faces: np.ndarray, vertex_part: np.ndarray) -> np.ndarray:
+    """The part (N,) holding the most ``weight`` (N, S) among each cell's hits; a hit's part
+    is that of its triangle's vertex of largest barycentric weight."""
     corner = np.take_along_axis(faces[hits.triangle], hits.bary.argmax(axis=-1)[..., None], axis=-1)[..., 0]
-    share = np.zeros((len(points), sk.NUM_PARTS))
-    np.add.at(share, (np.repeat(np.arange(len(points)), weight.shape[1]), vertex_part[corner].ravel()), weight.ravel())
-    return share.argmax(axis=1), weight.sum(axis=1) > 0
+    share = np.zeros((len(weight), sk.NUM_PARTS))
+    np.add.at(share, (np.repeat(np.arange(len(weight)), weight.shape[1]), vertex_part[corner].ravel()), weight.ravel())
+    return share.argmax(axis=1)
 
 
 def surface_flow(
@@ -155,14 +164,16 @@ def surface_flow(
     vertices_a: np.ndarray,
     vertices_b: np.ndarray,
     faces: np.ndarray,
+    vertex_part: np.ndarray,
     doppler_bin_m: float,
     rays_per_side: int = RAYS_PER_SIDE,
 ) -> SurfaceFlow:
-    """The surface rule's flow of returns ``points`` (N, 3) from the mesh's motion
-    ``vertices_a`` -> ``vertices_b`` (V, 3), weighting each hit of the return's cell by
-    the range response and by the Doppler response: its radial displacement on the mesh
-    against the return's measured one ``measured_radial_m`` (N,) m per frame, in bins of
-    ``doppler_bin_m`` (the radar's velocity bin as a displacement per frame)."""
+    """The surface rule's flow and part of returns ``points`` (N, 3) from the mesh's motion
+    ``vertices_a`` -> ``vertices_b`` (V, 3) with parts ``vertex_part`` (V,), weighting each
+    hit of the return's cell by the range response and by the Doppler response: its radial
+    displacement on the mesh against the return's measured one ``measured_radial_m`` (N,)
+    m per frame, in bins of ``doppler_bin_m`` (the radar's velocity bin as a displacement
+    per frame)."""
     points = np.asarray(points, np.float64)
     hits = cast_cell_rays(vertices_a, faces, cell_ray_directions(points, rays_per_side))
     moved = hit_points(hits, faces, vertices_b - vertices_a)
@@ -176,7 +187,7 @@ def surface_flow(
     flow = np.einsum("ns,nsc->nc", share, moved)
     surface = np.einsum("ns,nsc->nc", share, hit_points(hits, faces, vertices_a))  # on the mesh, in float64
     spread = np.sqrt(np.einsum("ns,ns->n", share, ((moved - flow[:, None]) ** 2).sum(axis=-1)))
-    return SurfaceFlow(flow, surface, spread, found)
+    return SurfaceFlow(flow, surface, spread, heaviest_part(hits, weight, faces, vertex_part), found)
 
 
 def surface_bound(spread_m: np.ndarray) -> np.ndarray:
