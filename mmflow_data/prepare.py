@@ -291,9 +291,7 @@ def annotate_pair_fields(
     flow, ok = flow_from_parts(rec["points"], part, pt.transforms, pt.valid)
     bound = None
     if a.flow in ("rigid", "surface"):  # the rigid rule's bound (mmflow_data.confidence)
-        bound = gt_error_bound(
-            rec["points"], part, pt.transforms, pt.valid, pt.max_residual_mm / 1000.0, margin, rival
-        )
+        bound = gt_error_bound(rec["points"], part, pt.transforms, pt.valid, pt.max_residual_mm / 1000.0, margin, rival)
     non_rigid = (
         mesh_flow(rec["points"], mesh_a.vertices, mesh_b.vertices, a.mesh_flow_k)
         if a.mesh_flow or a.flow in ("mesh", "blend")
