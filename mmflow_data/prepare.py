@@ -43,7 +43,7 @@ from .errors import UserError
 from .files import OutputFolder, atomic_write, plan_outputs, read_bounded, real, safe_relative
 from .mmbody import UNUSABLE_MESH, MmBodyError, MmBodyRoot, Sequence, read_npz
 from .shards import ShardAttrs, mark_unfinished, redo_reason, write_index, write_sequence_shard
-from .surface import surface_bound, surface_flow, surface_labels
+from .surface import cell_hits, surface_bound, surface_flow, surface_labels
 
 PAPER_TRAIN = tuple(range(0, 6)) + tuple(range(7, 17))
 PAPER_TEST = (6, 17, 18, 19)
@@ -218,6 +218,9 @@ def body_surface(cfg: PrepareConfig, vertex_part: np.ndarray | None) -> BodySurf
     return BodySurface(read_body_faces(cfg.body_model), vertex_part)
 
 
+#: The record key of a frame's cell hits (``surface.cell_hits``): cast once for its labels,
+#: read again by its pair's flow, then dropped; not a shard field, so it is never written.
+CELL_HITS = "cell_hits"
 #: The record key of each point's rival part (``confidence.label_margin``): the pair's
 #: error bound reads it; it is not a shard field, so it is never written.
 RIVAL_PART = "rival_part"
@@ -243,10 +246,12 @@ def annotate_frame(
         keep = crop.rows
     p = points[keep]
     part, coarse, margin, rival = crop.part, crop.coarse, crop.margin_m, crop.rival_part
+    hits = {}
     if cfg.annotate.labels == "surface":
         if surface is None:
             raise ValueError("the surface label rule needs the sequence's BodySurface")
-        seen, found = surface_labels(p, mesh.vertices, surface.faces, surface.vertex_part)
+        hits[CELL_HITS] = cell_hits(p, mesh.vertices, surface.faces)
+        seen, found = surface_labels(p, hits[CELL_HITS], surface.faces, surface.vertex_part)
         part = np.where(found, seen, part).astype(np.uint8)  # a cell without a hit keeps its nearest bone
         coarse = sk.PART_COARSE[part]
         margin, rival = label_margin(p, mesh.joints, part)
@@ -261,6 +266,7 @@ def annotate_frame(
         "label_margin_m": margin,
         RIVAL_PART: rival,
         "empty": len(keep) == 0,
+        **hits,
     }
 
 
@@ -326,12 +332,15 @@ def annotate_pair_fields(
 
 
 def surface_pair_flow(rec: dict, mesh_a, mesh_b, cfg: PrepareConfig, surface: BodySurface):
-    """``surface.surface_flow`` of frame K's returns, with their measured radial motion
-    (the measured prior's length) and the radar's velocity bin as a displacement per frame."""
+    """``surface.surface_flow`` of frame K's returns (its record's cell hits, cast again
+    where the record has none), with their measured radial motion (the measured prior's
+    length) and the radar's velocity bin as a displacement per frame."""
+    hits = rec.get(CELL_HITS)
+    hits = cell_hits(rec["points"], mesh_a.vertices, surface.faces) if hits is None else hits
     measured = (cfg.doppler_scale * cfg.doppler_sign / cfg.fps) * np.asarray(rec["velocity"], np.float64)
     bin_m = VELOCITY_STEP_MPS * cfg.doppler_scale / cfg.fps
     return surface_flow(
-        rec["points"], measured, mesh_a.vertices, mesh_b.vertices, surface.faces, surface.vertex_part, bin_m
+        rec["points"], hits, measured, mesh_a.vertices, mesh_b.vertices, surface.faces, surface.vertex_part, bin_m
     )
 
 
@@ -395,6 +404,7 @@ def annotate_raw_pair(seq: Sequence, k: int, cfg: PrepareConfig, vertex_part: np
     rec = annotate_frame(ra.xyz, ra.velocity, ra.power, ma, cfg, ra.finite_rows, surface)
     truth = read_truth(seq, k, rec["raw_index"])
     rec.update(annotate_pair_fields(rec, ma, mb, cfg, vpart, truth, surface))
+    rec.pop(CELL_HITS, None)
     return rec, ma, mb, vpart
 
 
@@ -449,6 +459,7 @@ def _annotate_pair(seq: Sequence, records: dict, meshes: tuple, prev: int, how: 
     except MmBodyError as exc:  # the pair stands without its synthetic truth
         truth, log.truth_unreadable[str(prev)] = None, str(exc)
     pair = annotate_pair_fields(records[prev], meshes[0], meshes[1], cfg, vpart, truth, surface)
+    records[prev].pop(CELL_HITS, None)  # read by its pair alone
     bad = nonfinite_field(pair)
     if bad:
         log.skipped_pairs[str(prev)] = f"'{bad}' of pair ({prev}, {prev + 1}) is not finite in float32"
@@ -491,6 +502,9 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
             _annotate_pair(seq, records, (meshes[k - 1], mesh), k - 1, (cfg, layout, surface), log)
             meshes.pop(k - 1, None)
         meshes.pop(k - 2, None)
+        records.get(k - 1, {}).pop(CELL_HITS, None)  # a frame whose pair was not made keeps none either
+    for rec in records.values():
+        rec.pop(CELL_HITS, None)
     attrs = replace(
         shard_attrs(seq, split, cfg),
         skipped_frames=log.skipped,

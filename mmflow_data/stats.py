@@ -34,7 +34,7 @@ from .prepare import (
     with_root_body_model,
 )
 from .shards import ShardAttrs, ShardDataset, read_attrs
-from .surface import surface_labels
+from .surface import cell_hits, surface_labels
 
 
 def _summary(x: np.ndarray) -> dict:
@@ -223,7 +223,7 @@ def pair_error_terms(seq: Sequence, k: int, cfg: PrepareConfig, vertex_part: np.
     if cfg.annotate.labels == "surface":
         labels["surface"] = rec["part"].astype(np.int64)
     elif body is not None:  # as prepare labels the frame: the Doppler's choice, else the range's, else the bone's
-        seen, found = surface_labels(y_all, ma.vertices, body.faces, body.vertex_part)
+        seen, found = surface_labels(y_all, cell_hits(y_all, ma.vertices, body.faces), body.faces, body.vertex_part)
         paired = surface_pair_flow(rec, ma, mb, cfg, body)
         labels["surface"] = np.where(paired.found, paired.part, np.where(found, seen, labels["bone"]))
     ok = rec["flow_valid"] & part_valid[true_part] & np.logical_and.reduce([part_valid[v] for v in labels.values()])

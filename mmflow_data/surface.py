@@ -116,6 +116,14 @@ def cast_cell_rays(vertices: np.ndarray, faces: np.ndarray, dirs: np.ndarray) ->
     )
 
 
+def cell_hits(
+    points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, rays_per_side: int = RAYS_PER_SIDE
+) -> CellHits:
+    """The first hits on the mesh (vertices (V, 3), faces (F, 3)) of the rays across each
+    return's angle cell, for returns ``points`` (N, 3): what the labels and the flow weigh."""
+    return cast_cell_rays(vertices, faces, cell_ray_directions(np.asarray(points, np.float64), rays_per_side))
+
+
 def range_weights(hits: CellHits, points: np.ndarray) -> np.ndarray:
     """The radar's range response (N, S) to each hit of a return's cell: a Gaussian of
     RANGE_SIGMA_BINS about the return's range, 0 beyond RESPONSE_REACH_BINS or without a hit."""
@@ -134,18 +142,13 @@ def hit_points(hits: CellHits, faces: np.ndarray, vertex_values: np.ndarray) -> 
 
 
 def surface_labels(
-    points: np.ndarray,
-    vertices: np.ndarray,
-    faces: np.ndarray,
-    vertex_part: np.ndarray,
-    rays_per_side: int = RAYS_PER_SIDE,
+    points: np.ndarray, hits: CellHits, faces: np.ndarray, vertex_part: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Part (N,) holding the most range weight among the hits of each return's cell, and
-    found (N,): whether any hit had weight (elsewhere the part is 0 and the caller keeps
-    another label). The frame-level label; ``surface_flow`` refines it with the Doppler."""
-    points = np.asarray(points, np.float64)
-    hits = cast_cell_rays(vertices, faces, cell_ray_directions(points, rays_per_side))
-    weight = range_weights(hits, points)
+    """Part (N,) holding the most range weight among the ``hits`` (``cell_hits``) of each
+    return's cell, and found (N,): whether any hit had weight (elsewhere the part is 0 and
+    the caller keeps another label). The frame-level label; ``surface_flow`` refines it
+    with the Doppler."""
+    weight = range_weights(hits, np.asarray(points, np.float64))
     return heaviest_part(hits, weight, faces, vertex_part), weight.sum(axis=1) > 0
 
 
@@ -160,22 +163,21 @@ def heaviest_part(hits: CellHits, weight: np.ndarray, faces: np.ndarray, vertex_
 
 def surface_flow(
     points: np.ndarray,
+    hits: CellHits,
     measured_radial_m: np.ndarray,
     vertices_a: np.ndarray,
     vertices_b: np.ndarray,
     faces: np.ndarray,
     vertex_part: np.ndarray,
     doppler_bin_m: float,
-    rays_per_side: int = RAYS_PER_SIDE,
 ) -> SurfaceFlow:
     """The surface rule's flow and part of returns ``points`` (N, 3) from the mesh's motion
     ``vertices_a`` -> ``vertices_b`` (V, 3) with parts ``vertex_part`` (V,), weighting each
-    hit of the return's cell by the range response and by the Doppler response: its radial
-    displacement on the mesh against the return's measured one ``measured_radial_m`` (N,)
-    m per frame, in bins of ``doppler_bin_m`` (the radar's velocity bin as a displacement
-    per frame)."""
+    of the ``hits`` of the return's cell (``cell_hits`` at ``vertices_a``) by the range
+    response and by the Doppler response: its radial displacement on the mesh against the
+    return's measured one ``measured_radial_m`` (N,) m per frame, in bins of
+    ``doppler_bin_m`` (the radar's velocity bin as a displacement per frame)."""
     points = np.asarray(points, np.float64)
-    hits = cast_cell_rays(vertices_a, faces, cell_ray_directions(points, rays_per_side))
     moved = hit_points(hits, faces, vertices_b - vertices_a)
     radial = np.einsum("nsc,nsc->ns", moved, hits.dirs)
     weight = range_weights(hits, points) * _response(

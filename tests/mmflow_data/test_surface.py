@@ -9,6 +9,7 @@ from mmflow_data.surface import (
     BOUND_FLOOR_M,
     BOUND_SPREAD_TIMES,
     RESPONSE_REACH_BINS,
+    cell_hits,
     cell_ray_directions,
     surface_bound,
     surface_flow,
@@ -30,6 +31,16 @@ MOTION = Rotation.from_rotvec([0.02, -0.01, 0.03]).as_matrix(), np.array([0.004,
 BIN_M = arbe.VELOCITY_STEP_MPS / arbe.FRAME_RATE_HZ  # one Doppler bin as a displacement per frame
 
 
+def flow_of(points, measured, vertices_b, rays_per_side=5):
+    """``surface_flow`` of returns on the plane moving to ``vertices_b``."""
+    hits = cell_hits(points, VERTICES, FACES, rays_per_side)
+    return surface_flow(points, hits, measured, VERTICES, vertices_b, FACES, VERTEX_PART, BIN_M)
+
+
+def labels_of(points, rays_per_side=5):
+    return surface_labels(points, cell_hits(points, VERTICES, FACES, rays_per_side), FACES, VERTEX_PART)
+
+
 def moved(points):
     R, t = MOTION
     return points @ R.T + t
@@ -46,12 +57,12 @@ def on_plane(x, z):
 def test_a_return_on_a_rigidly_moving_surface_gets_exactly_that_surfaces_motion():
     points = on_plane([-0.3, 0.2, 0.45], [0.1, -0.2, 0.0])
     measured = radial(points, moved(points) - points)
-    one = surface_flow(points, measured, VERTICES, moved(VERTICES), FACES, VERTEX_PART, BIN_M, rays_per_side=1)
+    one = flow_of(points, measured, moved(VERTICES), 1)
     assert one.found.all()
     np.testing.assert_allclose(one.surface_point, points, atol=1e-6)  # the ray through the return hits it
     np.testing.assert_allclose(one.flow, moved(one.surface_point) - one.surface_point, atol=1e-12)
     # with rays across the cell, the motion of the weighted mean hit: affine in the hits
-    many = surface_flow(points, measured, VERTICES, moved(VERTICES), FACES, VERTEX_PART, BIN_M)
+    many = flow_of(points, measured, moved(VERTICES))
     np.testing.assert_allclose(many.flow, moved(many.surface_point) - many.surface_point, atol=1e-9)
     assert np.abs(many.surface_point - points).max() < np.linalg.norm(points, axis=1).max() * arbe.W_STEP
 
@@ -61,7 +72,7 @@ def test_a_return_displaced_along_its_ray_is_projected_back_to_its_surface_point
     ray = surface / np.linalg.norm(surface, axis=1, keepdims=True)
     points = surface + 0.05 * ray  # half a range bin behind the surface, as a quantised return lies
     measured = radial(surface, moved(surface) - surface)
-    got = surface_flow(points, measured, VERTICES, moved(VERTICES), FACES, VERTEX_PART, BIN_M, rays_per_side=1)
+    got = flow_of(points, measured, moved(VERTICES), 1)
     np.testing.assert_allclose(got.surface_point, surface, atol=1e-6)
     np.testing.assert_allclose(got.flow, moved(surface) - surface, atol=1e-8)
     assert got.spread_m == pytest.approx(np.zeros(2), abs=1e-12)  # one hit: no spread
@@ -73,24 +84,24 @@ def test_the_radars_response_leaves_out_hits_beyond_its_reach():
     motion = moved(VERTICES)
     measured = radial(surface, moved(surface) - surface)
     far = surface + (RESPONSE_REACH_BINS + 0.1) * arbe.RANGE_STEP_M * ray  # too far behind the surface
-    assert not surface_flow(far, measured, VERTICES, motion, FACES, VERTEX_PART, BIN_M, rays_per_side=1).found[0]
+    assert not flow_of(far, measured, motion, 1).found[0]
     off = measured + (RESPONSE_REACH_BINS + 0.1) * BIN_M  # a Doppler that no hit of the cell shows
-    assert not surface_flow(surface, off, VERTICES, motion, FACES, VERTEX_PART, BIN_M, rays_per_side=1).found[0]
+    assert not flow_of(surface, off, motion, 1).found[0]
     beside = np.array([[3.0, 3.0, 0.0]])  # a cell where the rays miss the mesh
-    got = surface_flow(beside, measured, VERTICES, motion, FACES, VERTEX_PART, BIN_M)
+    got = flow_of(beside, measured, motion)
     assert not got.found[0] and np.array_equal(got.flow, np.zeros((1, 3)))
 
 
 def test_labels_come_from_the_part_of_the_surface_the_cell_saw():
     # 4 cm either side of the seam at x = 0: nearer the seam than a cell is wide, still on one side
     points = on_plane([-0.04, 0.04, -0.5], [0.0, 0.0, 0.3])
-    part, found = surface_labels(points, VERTICES, FACES, VERTEX_PART, rays_per_side=1)
+    part, found = labels_of(points, 1)
     assert found.all() and part.tolist() == [3, 7, 3]
     # the cell straddling the seam goes to the side holding most of its rays
     straddle = on_plane([0.2 * arbe.U_STEP * PLANE_Y_M], [0.0])
-    part, _ = surface_labels(straddle, VERTICES, FACES, VERTEX_PART)
+    part, _ = labels_of(straddle)
     assert part.tolist() == [7]
-    part, found = surface_labels(np.array([[3.0, 3.0, 0.0]]), VERTICES, FACES, VERTEX_PART)
+    part, found = labels_of(np.array([[3.0, 3.0, 0.0]]))
     assert not found[0]
 
 
@@ -114,9 +125,9 @@ def test_the_bound_is_the_floor_plus_a_multiple_of_the_spread():
 
 
 def test_no_returns():
-    got = surface_flow(np.zeros((0, 3)), np.zeros(0), VERTICES, moved(VERTICES), FACES, VERTEX_PART, BIN_M)
+    got = flow_of(np.zeros((0, 3)), np.zeros(0), moved(VERTICES))
     assert got.flow.shape == (0, 3) and got.found.shape == (0,)
-    part, found = surface_labels(np.zeros((0, 3)), VERTICES, FACES, VERTEX_PART)
+    part, found = labels_of(np.zeros((0, 3)))
     assert part.shape == (0,) and found.shape == (0,)
 
 
@@ -124,8 +135,8 @@ def test_the_doppler_picks_the_surface_a_return_came_from_where_two_share_its_ce
     # the left half (part 3) stands, the right half (part 7) recedes 5 mm: over two Doppler bins apart
     recede = np.where(VERTEX_PART[:, None] == 7, [0.0, 0.005, 0.0], 0.0)
     seam = on_plane([0.0], [0.1])  # its cell straddles both halves at the same range
-    standing = surface_flow(seam, np.zeros(1), VERTICES, VERTICES + recede, FACES, VERTEX_PART, BIN_M)
+    standing = flow_of(seam, np.zeros(1), VERTICES + recede)
     assert standing.part.tolist() == [3] and np.abs(standing.flow).max() < 1e-12
     away = radial(seam, np.array([[0.0, 0.005, 0.0]]))
-    receding = surface_flow(seam, away, VERTICES, VERTICES + recede, FACES, VERTEX_PART, BIN_M)
+    receding = flow_of(seam, away, VERTICES + recede)
     assert receding.part.tolist() == [7] and receding.flow[0] == pytest.approx([0.0, 0.005, 0.0])
