@@ -17,6 +17,7 @@ COMMITTED = {
     "temporal_study_wide_head/study_cpu-t-centred.json": "temporal_study_wide_head/study_cpu-t-centred.md",
     "temporal_study_start/study_cpu-t-centred.json": "temporal_study_start/study_cpu-t-centred.md",
     "study.json": "study.md",
+    "fidelity/results.json": "fidelity/report.md",
 }
 
 
