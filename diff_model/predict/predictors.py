@@ -237,12 +237,16 @@ class TemporalPredictor:
     def _oracle_weights(self, sample: dict) -> list[torch.Tensor]:
         """One-hot part weights (1, N_f, parts) of the annotation's labels of frames K,
         K + 1 and each context frame (a missing one: frame K's, masked in the fit). Frame
-        K + 1's labels are those of its window rows, matched to the pair's PC2 rows by
-        position (the same points, unless evaluation cut the two to different rows)."""
+        K + 1's labels are those of its window rows: row for row where they are the pair's
+        PC2, else matched to PC2's rows by position (evaluation cut the two to different
+        rows). Row for row matters: two returns of one cell share a position, and their
+        Doppler may give them different parts."""
         window = sample.get("window", {})
         if "part" not in sample or 1 not in window or any("part" not in window[o] for o in window):
             raise UserError(f"{self.name}: the shards hold no part labels for the oracle track")
-        _, rows = cKDTree(np.asarray(window[1]["points"])).query(np.asarray(sample["pc2"]))
+        pc2, next_points = np.asarray(sample["pc2"]), np.asarray(window[1]["points"])
+        same = pc2.shape == next_points.shape and np.array_equal(pc2, next_points)
+        rows = np.arange(len(pc2)) if same else cKDTree(next_points).query(pc2)[1]
         labels = [sample["part"], np.asarray(window[1]["part"])[rows]]
         labels += [window.get(o, sample)["part"] for o in self.model.context]
         eye = torch.eye(self.cfg.model.parts, device=self.device)

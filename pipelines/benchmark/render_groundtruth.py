@@ -7,6 +7,8 @@ from diff_model.evaluation.metrics import confidence_table
 from mmflow_data.markdown import table
 from mmflow_data.stats import MEDIAN_GOAL_TIMES_OFFSET, P95_BEFORE_MM, P95_GOAL_CUT
 
+from .plan import SEED_RUN
+
 
 def groundtruth_rows(res: dict, aggregates: dict) -> list[str]:
     """The annotation's own error against the synthetic truth, its sources and its confidence."""
@@ -146,9 +148,10 @@ def _goal_rows(d: dict, a: dict) -> list[str]:
 
 
 def truth_rows(aggregates: dict) -> list[str]:
-    """Every row scored against the annotation and against the synthetic truth on the same
-    returns (``diff_model.evaluation.evaluate``: ``vs_truth``); nothing without truth."""
-    rows = {k: v for k, v in aggregates.items() if "vs_truth" in v}
+    """Every row (a second seed's run apart) scored against the annotation and against the
+    synthetic truth on the same returns (``diff_model.evaluation.evaluate``: ``vs_truth``);
+    nothing without truth."""
+    rows = {k: v for k, v in aggregates.items() if "vs_truth" in v and not k.startswith(SEED_RUN)}
     if not rows:
         return []
     return [

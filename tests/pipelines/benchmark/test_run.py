@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from diff_model.config import PART_MEAN_FLOW
+from diff_model.config import ANNOTATED_FLOW, PART_MEAN_FLOW
 from mmflow_data.errors import UserError
 from pipelines.benchmark import extend
 from pipelines.benchmark import plan as benchmark_plan
@@ -80,6 +80,13 @@ def test_benchmark_tiny(tmp_path):
         if "oracle" not in name and "seed" not in name:
             assert f"| {name} | {m['epe3d_mm']:.2f} |" in text
     assert res["ode_steps"]["2"]["samples"] == 3
+    # every row against the truth too, on the same returns: the annotation's own error is its row's there
+    annotated = res["methods"][ANNOTATED_FLOW]
+    assert (
+        annotated["epe3d_mm"] == 0.0
+        and 0 < annotated["vs_truth"]["epe3d_mm"] < res["methods"]["zero"]["vs_truth"]["epe3d_mm"]
+    )
+    assert "## Against the true motion" in text and f"| {ANNOTATED_FLOW} | 0.00 |" in text
     median = res["groundtruth_fidelity"]["solvers"]["kinematic"]["all"]["median"]
     assert TINY_FIDELITY_MEDIAN_MM / 1.5 <= median <= 1.5 * TINY_FIDELITY_MEDIAN_MM, median
     assert (pub / "cumulative_epe.png").exists() and (pub / "ode_steps.png").exists()
