@@ -192,6 +192,29 @@ def synth(out_root, test_scenes, distance_m, doppler_sign, radar_kind, overwrite
     )
 
 
+#: The ground truth's rules, options of every command that annotates (and of the recipes
+#: that prepare shards), one definition each.
+FLOW_OPTION = click.option(
+    "--flow",
+    "flow_rule",
+    type=click.Choice(FLOW_RULES),
+    default=AnnotateConfig.flow,
+    show_default=True,
+    help="The flow's rule: the motion of the body surface the return's radar cell saw (needs --body-model), the "
+    "part's rigid transform (the paper's), the nearest mesh vertices' motion, or the mesh motion near joints "
+    "blending into the rigid one away from them.",
+)
+LABELS_OPTION = click.option(
+    "--labels",
+    "label_rule",
+    type=click.Choice(LABEL_RULES),
+    default=AnnotateConfig.labels,
+    show_default=True,
+    help="The part label's rule: the body surface the return's radar cell saw (needs --body-model), or the "
+    "nearest bone (the paper's). The paper's protocol: --flow rigid --labels bone.",
+)
+
+
 def annotate_options(f):
     """Options shared by every command that annotates raw frames (same names everywhere)."""
     opts = [
@@ -232,25 +255,8 @@ def annotate_options(f):
             help="sigma of the measured prior (run 'mmflow doppler-check' to find it).",
         ),
         click.option("--mesh-flow", is_flag=True, help="Also store the non-rigid flow from the nearest mesh vertices."),
-        click.option(
-            "--flow",
-            "flow_rule",
-            type=click.Choice(FLOW_RULES),
-            default=AnnotateConfig.flow,
-            show_default=True,
-            help="The flow's rule: the motion of the body surface the return's radar cell saw (needs "
-            "--body-model), the part's rigid transform (the paper's), the nearest mesh vertices' motion, or "
-            "the mesh motion near joints blending into the rigid one away from them.",
-        ),
-        click.option(
-            "--labels",
-            "label_rule",
-            type=click.Choice(LABEL_RULES),
-            default=AnnotateConfig.labels,
-            show_default=True,
-            help="The part label's rule: the body surface the return's radar cell saw (needs --body-model), "
-            "or the nearest bone (the paper's). The paper's protocol: --flow rigid --labels bone.",
-        ),
+        FLOW_OPTION,
+        LABELS_OPTION,
         click.option(
             "--body-model",
             type=click.Path(exists=True, dir_okay=False),

@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from diff_model.training.stop_options import stop_rule_options
+from mmflow_data.cli import FLOW_OPTION, LABELS_OPTION
 from mmflow_data.errors import GuardedCommand, UserError
 from mmflow_data.files import real, refuse_overlap
 
@@ -82,6 +83,8 @@ def root_options(f):
     "report with their rows added; publish it with --render-only --publish.",
 )
 @click.option("--no-milliflow", is_flag=True, help="Skip the milliFlow-format section.")
+@FLOW_OPTION
+@LABELS_OPTION
 @click.option(
     "--render-only",
     is_flag=True,

@@ -16,15 +16,19 @@ from mmflow_data.synth.write import validation_splits
 
 from .plan import BenchmarkPlan
 
+#: The pairs the annotation's own error is measured on, evenly spaced over the root.
+FIDELITY_PAIRS = 300
+
 
 def make_benchmark_data(out: Path, plan: BenchmarkPlan, progress: bool, fidelity: bool = True) -> dict:
     """The synthetic root (made once), its shards and, with ``fidelity``, the annotation's
-    own error against the synthetic truth (300 pairs; an extension, which keeps the
+    own error against the synthetic truth (FIDELITY_PAIRS pairs; an extension, which keeps the
     published one, skips it); what results.json says of them."""
     raw, shards, scfg = out / "raw", out / "shards", plan.synth_config()
     synth = synthesise_once(out, raw, shards, scfg, progress)
     click.echo("[benchmark] prepare shards")
-    prep = prepare(raw, shards, PrepareConfig(split=str(write_split(out, scfg))), progress=progress)
+    cfg = PrepareConfig(annotate=plan.annotate_config(), split=str(write_split(out, scfg)))
+    prep = prepare(raw, shards, cfg, progress=progress)
     dataset = {
         "train_subjects": plan.train_subjects,
         "test_subjects": plan.test_subjects,
@@ -39,8 +43,8 @@ def make_benchmark_data(out: Path, plan: BenchmarkPlan, progress: bool, fidelity
     return {
         "dataset": dataset,
         "synth": synth,
-        "groundtruth_fidelity": groundtruth_fidelity(raw, max_pairs=300),
-        "fidelity_decomposition": fidelity_decomposition(raw, max_pairs=300),
+        "groundtruth_fidelity": groundtruth_fidelity(raw, cfg, max_pairs=FIDELITY_PAIRS),
+        "fidelity_decomposition": fidelity_decomposition(raw, cfg, max_pairs=FIDELITY_PAIRS),
     }
 
 

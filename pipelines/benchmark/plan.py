@@ -9,6 +9,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from diff_model.config import CAUSAL_WINDOW, CENTRED_WINDOW, LONG_CENTRED_END_TIME, LONG_CENTRED_WINDOW, temporal_fields
+from mmflow_data.annotate import AnnotateConfig
 from mmflow_data.synth import SynthConfig
 from mmflow_data.synth.write import TEST_SCENE, VAL_SCENE
 
@@ -125,6 +126,12 @@ class BenchmarkPlan:
     sweep_steps: tuple[int, ...] = (1, 2, 5, 10, 20)
     seed: int = 2026
     with_milliflow: bool = True
+    flow_rule: str = AnnotateConfig.flow
+    label_rule: str = AnnotateConfig.labels
+
+    def annotate_config(self) -> AnnotateConfig:
+        """The ground truth's rules the shards are prepared with (``mmflow prepare --flow --labels``)."""
+        return replace(AnnotateConfig(), flow=self.flow_rule, labels=self.label_rule)
 
     def synth_config(self) -> SynthConfig:
         return SynthConfig(
@@ -144,7 +151,13 @@ class BenchmarkPlan:
             f"--epochs {epochs} --stop-when-flat {self.stop_when_flat} --flat-window {self.flat_window} "
             f"--config {self.config} "
             f"--diff-seeds {self.diff_seeds} --variants "
-            f"{shlex.quote(','.join(trained))} --seed {self.seed}" + ("" if self.with_milliflow else " --no-milliflow")
+            f"{shlex.quote(','.join(trained))} --seed {self.seed}"
+            + ("" if self.with_milliflow else " --no-milliflow")
+            + (
+                ""
+                if self.annotate_config() == AnnotateConfig()
+                else f" --flow {self.flow_rule} --labels {self.label_rule}"
+            )
         )
 
 

@@ -8,25 +8,21 @@ root by seed, the same evenly spaced pairs), without training anything.
 from __future__ import annotations
 
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import click
 
-from mmflow_data.annotate import FLOW_RULES, LABEL_RULES, AnnotateConfig
+from mmflow_data.cli import FLOW_OPTION, LABELS_OPTION
 from mmflow_data.errors import GuardedCommand
 from mmflow_data.files import atomic_write
 from mmflow_data.prepare import PrepareConfig
 from mmflow_data.stats import fidelity_decomposition, groundtruth_fidelity
 from pipelines.benchmark.cli import root_options
-from pipelines.benchmark.data import synthesise_once
+from pipelines.benchmark.data import FIDELITY_PAIRS, synthesise_once
 from pipelines.benchmark.plan import BenchmarkPlan
 from pipelines.measure import machine_info
 
 from .render import write_fidelity_report
-
-#: The pairs the benchmark measures the fidelity on.
-FIDELITY_PAIRS = 300
 
 
 def fidelity_results(raw: Path, cfg: PrepareConfig, pairs: int) -> dict:
@@ -41,19 +37,17 @@ def fidelity_results(raw: Path, cfg: PrepareConfig, pairs: int) -> dict:
 @click.option("--out", type=click.Path(path_type=Path), default=Path("runs/fidelity"), show_default=True)
 @click.option("--publish", type=click.Path(path_type=Path), default=None, help="Copy results.json and report.md here.")
 @click.option("--pairs", type=click.IntRange(min=1), default=FIDELITY_PAIRS, show_default=True)
-@click.option("--flow", "flow_rule", type=click.Choice(FLOW_RULES), default=AnnotateConfig.flow, show_default=True)
-@click.option(
-    "--labels", "label_rule", type=click.Choice(LABEL_RULES), default=AnnotateConfig.labels, show_default=True
-)
+@FLOW_OPTION
+@LABELS_OPTION
 @root_options
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 def main(out: Path, publish: Path | None, pairs: int, flow_rule: str, label_rule: str, quiet: bool, **root) -> None:
     """Measure every flow and label rule of the ground truth against the synthetic truth on
     the benchmark's root (its options; synthesised once into OUT/raw)."""
-    plan = BenchmarkPlan(**root)
+    plan = BenchmarkPlan(**root, flow_rule=flow_rule, label_rule=label_rule)
     t0 = time.perf_counter()
     synthesise_once(out, out / "raw", out / "shards", plan.synth_config(), progress=not quiet)
-    cfg = PrepareConfig(annotate=replace(AnnotateConfig(), flow=flow_rule, labels=label_rule))
+    cfg = PrepareConfig(annotate=plan.annotate_config())
     click.echo(f"[fidelity] {pairs} pairs, flow {flow_rule}, labels {label_rule}")
     res = {
         "fidelity_of": {"root": root, "pairs": pairs},
