@@ -178,7 +178,7 @@ class ModelConfig:
     multi_frame_cost: bool = False  # a cost volume against every frame of the window, not only K + 1
     # the noise-free track start, embedded and added to the condition c: the network then knows the track apart
     # from the start noise (sigma) that it is trained to remove. Off: +0.16 mm of validation EPE3D in the temporal
-    # study (one seed, pipelines/results/temporal_study_start)
+    # study (one seed, pipelines/results/archive/temporal_study_start)
     track_condition: bool = False
 
 

@@ -78,7 +78,7 @@ TEMPORAL_FACTORS: dict[str, list[tuple[str, dict, str]]] = {
     # network adds nothing to its track start on the benchmark); +0.16 mm, one seed: off
     "track condition": [("track start in the condition", {"model": {"track_condition": True}}, "base")],
     # the start state's noise (the paper's 0.01 m): 0.02, 0.003 and 0.001 m cost 0.23, 0.50 and 0.91 mm (one
-    # seed each, pipelines/results/temporal_study_start): DiFF-T keeps 0.01, whatever its better start
+    # seed each, pipelines/results/archive/temporal_study_start): DiFF-T keeps 0.01, whatever its better start
     "start noise": [
         (f"start noise sigma {s:g} m (the default 0.01)", {"sigma": s}, "base") for s in (0.02, 0.003, 0.001)
     ],

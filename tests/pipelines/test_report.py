@@ -12,10 +12,10 @@ RESULTS = Path(__file__).resolve().parents[2] / "pipelines" / "results"
 #: results file -> the report it renders, both committed
 COMMITTED = {
     "results.json": "report.md",
-    "temporal/study_cpu-t-centred.json": "temporal/study_cpu-t-centred.md",
-    "temporal_study/study_cpu-t-centred.json": "temporal_study/study_cpu-t-centred.md",
-    "temporal_study_wide_head/study_cpu-t-centred.json": "temporal_study_wide_head/study_cpu-t-centred.md",
-    "temporal_study_start/study_cpu-t-centred.json": "temporal_study_start/study_cpu-t-centred.md",
+    "archive/temporal/study_cpu-t-centred.json": "archive/temporal/study_cpu-t-centred.md",
+    "archive/temporal_study/study_cpu-t-centred.json": "archive/temporal_study/study_cpu-t-centred.md",
+    "archive/temporal_study_wide_head/study_cpu-t-centred.json": "archive/temporal_study_wide_head/study_cpu-t-centred.md",
+    "archive/temporal_study_start/study_cpu-t-centred.json": "archive/temporal_study_start/study_cpu-t-centred.md",
     "study.json": "study.md",
     "fidelity/results.json": "fidelity/report.md",
 }
