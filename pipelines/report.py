@@ -20,6 +20,7 @@ from mmflow_data.errors import GuardedCommand, UserError
 from .benchmark.render import render_from_results
 from .demo.render import render_demo_report
 from .fidelity.render import write_fidelity_report
+from .fidelity.render_trained import write_trained_report
 from .mmbody_recipe.render import render_mmbody_report
 from .study.plan import StudyData
 from .study.render import write_study_report
@@ -31,6 +32,7 @@ KINDS = {
     "mmbody": ("per_pair", "mmbody", "methods"),
     "study": ("runs", "data"),
     "fidelity": ("fidelity_of", "groundtruth_fidelity", "fidelity_decomposition"),
+    "trained": ("trained_on", "runs", "a_over_b_vs_truth"),
 }
 
 
@@ -61,6 +63,8 @@ def render(path: Path) -> Path:
         return render_mmbody_report(path.parent, results=res)
     if kind == "fidelity":
         return write_fidelity_report(path.parent, results=res)
+    if kind == "trained":
+        return write_trained_report(path.parent, results=res)
     return write_study_report(path.parent, res["runs"], StudyData(**res["data"]), None, res.get("commands", []))
 
 

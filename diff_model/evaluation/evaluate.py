@@ -14,6 +14,7 @@ from diff_model.data.clouds import MAX_EVAL_POINTS, past_frames_held, subsample_
 from diff_model.data.pairs import open_split, require_prior
 from diff_model.evaluation.history import history_markdown, history_table
 from diff_model.evaluation.metrics import (
+    VS_TRUTH,
     aggregate,
     confidence_masks,
     pooled_subset_metrics,
@@ -25,10 +26,6 @@ from diff_model.predict.spread import spread_radius
 from diff_model.predict.timing import stopwatch
 from mmflow_data.errors import UserError
 from mmflow_data.files import atomic_write
-
-#: The suffix of a per-sample metric scored against the synthetic truth (``flow_true``)
-#: instead of the annotation; the aggregate holds them under ``vs_truth``.
-VS_TRUTH = "_vs_truth"
 
 
 def evaluate(

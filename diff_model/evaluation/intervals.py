@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from diff_model.evaluation.metrics import VS_TRUTH
+
 #: Resamples of the bootstrap: enough that the 2.5th / 97.5th percentiles move by less
 #: than 1 % of their width between seeds on the benchmark's 16 subjects.
 BOOTSTRAP_RESAMPLES = 2000
@@ -228,6 +230,13 @@ def per_pair_columns(per_sample: dict[str, list[dict]], digits: int = 5) -> dict
     return {
         "pairs": [[s, k] for s, k in pairs],
         "methods": {
-            n: {m: [round(float(r[m]), digits) for r in rows] for m in METRICS} for n, rows in per_sample.items()
+            n: {m: [round(float(r[m]), digits) for r in rows] for m in _scored_metrics(rows)}
+            for n, rows in per_sample.items()
         },
     }
+
+
+def _scored_metrics(rows: list[dict]) -> list[str]:
+    """METRICS, and their scores against the synthetic truth where every row has them."""
+    truth = [m + VS_TRUTH for m in METRICS]
+    return [*METRICS, *(truth if rows and all(all(t in r for t in truth) for r in rows) else [])]

@@ -12,6 +12,11 @@ EPE_BINS_MM = (0.0, 1.0, 10.0, 100.0, 1000.0, np.inf)
 EPE_BIN_NAMES = ("0-1 mm", "1-10 mm", "10-100 mm", "100-1000 mm", ">1000 mm")
 
 
+#: The suffix of a per-sample metric scored against the synthetic truth (``flow_true``)
+#: instead of the annotation; an aggregate holds them under ``vs_truth``.
+VS_TRUTH = "_vs_truth"
+
+
 def scene_flow_metrics(pred_flow: np.ndarray, gt_flow: np.ndarray) -> dict:
     """One sample, (N, 3) arrays in metres: EPE3D (mm), Acc3D Strict (share of points with
     error <= 0.025 m or relative error <= 2.5 %) and Relax (0.05 m / 5 %), in percent."""

@@ -14,10 +14,13 @@ COMMITTED = {
     "results.json": "report.md",
     "archive/temporal/study_cpu-t-centred.json": "archive/temporal/study_cpu-t-centred.md",
     "archive/temporal_study/study_cpu-t-centred.json": "archive/temporal_study/study_cpu-t-centred.md",
-    "archive/temporal_study_wide_head/study_cpu-t-centred.json": "archive/temporal_study_wide_head/study_cpu-t-centred.md",
+    "archive/temporal_study_wide_head/study_cpu-t-centred.json": (
+        "archive/temporal_study_wide_head/study_cpu-t-centred.md"
+    ),
     "archive/temporal_study_start/study_cpu-t-centred.json": "archive/temporal_study_start/study_cpu-t-centred.md",
     "study.json": "study.md",
     "fidelity/results.json": "fidelity/report.md",
+    "fidelity/trained/results.json": "fidelity/trained/report.md",
 }
 
 
