@@ -21,6 +21,8 @@ COMMITTED = {
     "study.json": "study.md",
     "fidelity/results.json": "fidelity/report.md",
     "fidelity/trained/results.json": "fidelity/trained/report.md",
+    "fidelity/trained/surface/results.json": "fidelity/trained/surface/report.md",
+    "fidelity/trained/paper/results.json": "fidelity/trained/paper/report.md",
 }
 
 
