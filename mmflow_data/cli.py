@@ -31,7 +31,7 @@ from .inspection import (
 )
 from .milliflow import import_milliflow
 from .mmbody import MmBodyRoot, root_of, validate_sequence
-from .prepare import DUPLICATE_FRAME_RULES, PrepareConfig, config_from_dict
+from .prepare import DUPLICATE_FRAME_RULES, SURFACE_SHARE_WARN, PrepareConfig, config_from_dict
 from .prepare import prepare as prepare_root
 from .shards import ShardDataset, raw_sources, read_attrs, shard_root
 from .stats import DOPPLER_CHECK_SPLITS, fidelity_decomposition, groundtruth_fidelity, shard_stats, stats_text
@@ -347,6 +347,12 @@ def prepare(raw_root, out_dir, split, workers, duplicate_frames, **opts):
             click.echo(f"    no shard written: {q['no_shard']}")
         if q.get("nonfinite_rows_dropped"):
             click.echo(f"    dropped {q['nonfinite_rows_dropped']} radar rows with NaN or inf")
+        share = q.get("surface_share")
+        if share is not None and share < SURFACE_SHARE_WARN:
+            click.echo(
+                f"    warning: only {share * 100:.0f} % of the returns' cells saw a surface moving as their Doppler "
+                "says (the rest keep the rigid rule); check --doppler-sign and --fps with 'mmflow doppler-check'"
+            )
     if s["resumed"]:
         click.echo(f"kept {len(s['resumed'])} complete shards from an earlier run")
     for seq_id in s.get("dropped_from_index", ()):

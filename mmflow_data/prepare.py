@@ -218,6 +218,9 @@ def body_surface(cfg: PrepareConfig, vertex_part: np.ndarray | None) -> BodySurf
     return BodySurface(read_body_faces(cfg.body_model), vertex_part)
 
 
+#: The pair key of which returns' cells saw a surface moving as their Doppler says (the
+#: surface flow's; counted by ``prepare_sequence``, never written).
+SURFACE_FOUND = "surface_found"
 #: The record key of a frame's cell hits (``surface.cell_hits``): cast once for its labels,
 #: read again by its pair's flow, then dropped; not a shard field, so it is never written.
 CELL_HITS = "cell_hits"
@@ -304,6 +307,7 @@ def annotate_pair_fields(
         else None
     )
     if a.flow == "surface":
+        labels[SURFACE_FOUND] = seen.found
         flow = np.where(seen.found[:, None], seen.flow, flow)  # a cell without a hit keeps the rigid rule
         ok = ok | seen.found
         bound = np.where(seen.found, surface_bound(seen.spread_m), bound)
@@ -405,6 +409,7 @@ def annotate_raw_pair(seq: Sequence, k: int, cfg: PrepareConfig, vertex_part: np
     truth = read_truth(seq, k, rec["raw_index"])
     rec.update(annotate_pair_fields(rec, ma, mb, cfg, vpart, truth, surface))
     rec.pop(CELL_HITS, None)
+    rec.pop(SURFACE_FOUND, None)
     return rec, ma, mb, vpart
 
 
@@ -448,11 +453,25 @@ class SkipLog:
     filtered: dict[str, int] = field(default_factory=dict)
     skipped_pairs: dict[str, str] = field(default_factory=dict)
     truth_unreadable: dict[str, str] = field(default_factory=dict)
+    surface_seen: list[int] = field(default_factory=lambda: [0, 0])  # returns whose cell saw a surface, of all
+
+    def surface_share(self) -> float | None:
+        """The share of the surface flow's returns whose cell saw a surface moving as their
+        Doppler says (None without the surface flow)."""
+        seen, total = self.surface_seen
+        return seen / total if total else None
+
+
+#: Below this share of returns whose cell saw a surface moving as their Doppler says, the
+#: Doppler's sign or frame rate is likely wrong: on a synthetic dev root, 99.3 % with the
+#: right sign and 74.2 % with the wrong one.
+SURFACE_SHARE_WARN = 0.9
 
 
 def _annotate_pair(seq: Sequence, records: dict, meshes: tuple, prev: int, how: tuple, log: SkipLog) -> None:
     """Add pair (prev, prev + 1)'s fields to ``records[prev]`` from the frames' ``meshes``
-    (``how``: the PrepareConfig and the vertices' ``PartLayout``), or log why the pair is skipped."""
+    (``how``: the PrepareConfig, the vertices' ``PartLayout`` and the ``BodySurface``), or log why the
+    pair is skipped, and count the returns whose cell saw a surface moving as their Doppler says."""
     cfg, vpart, surface = how
     try:
         truth = read_truth(seq, prev, records[prev]["raw_index"])
@@ -460,6 +479,10 @@ def _annotate_pair(seq: Sequence, records: dict, meshes: tuple, prev: int, how: 
         truth, log.truth_unreadable[str(prev)] = None, str(exc)
     pair = annotate_pair_fields(records[prev], meshes[0], meshes[1], cfg, vpart, truth, surface)
     records[prev].pop(CELL_HITS, None)  # read by its pair alone
+    found = pair.pop(SURFACE_FOUND, None)
+    if found is not None:
+        log.surface_seen[0] += int(found.sum())
+        log.surface_seen[1] += len(found)
     bad = nonfinite_field(pair)
     if bad:
         log.skipped_pairs[str(prev)] = f"'{bad}' of pair ({prev}, {prev + 1}) is not finite in float32"
@@ -523,6 +546,7 @@ def prepare_sequence(seq: Sequence, split: str, out_path: Path, cfg: PrepareConf
         "nonfinite_rows_dropped": sum(log.filtered.values()),
         "empty": sum(1 for r in records.values() if r["empty"]),
         "seconds": 0.0,
+        "surface_share": log.surface_share(),
     }
     if not records:  # nothing readable: no shard (a rerun tries again), the summary says why
         summary.update(points={"min": 0, "median": 0.0, "max": 0}, no_shard="no readable frame")

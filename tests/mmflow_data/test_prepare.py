@@ -605,3 +605,14 @@ def test_a_config_stored_before_the_rules_existed_reads_as_the_papers():
 
     cfg = config_from_dict({"annotate": {"radius_m": 0.15, "solver": "kinematic"}, "fps": 30.0})
     assert (cfg.annotate.flow, cfg.annotate.labels) == ("rigid", "bone")
+
+
+def test_a_doppler_that_no_surface_matches_is_warned_of(synth_root, tmp_path):
+    """With the wrong Doppler sign most cells see no surface moving as their Doppler says:
+    prepare says so and what to check; with the right one it says nothing."""
+    right = CliRunner().invoke(main, ["prepare", str(synth_root), str(tmp_path / "right")])
+    wrong = CliRunner().invoke(main, ["prepare", str(synth_root), str(tmp_path / "wrong"), "--doppler-sign", "-1"])
+    assert right.exit_code == wrong.exit_code == 0, wrong.output
+    assert "warning" not in right.output and "--doppler-sign" in wrong.output and "warning: only" in wrong.output
+    summary = json.loads((tmp_path / "right" / "prepare_summary.json").read_text())
+    assert all(q["surface_share"] > 0.9 for q in summary["sequences"])

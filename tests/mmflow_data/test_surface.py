@@ -140,3 +140,11 @@ def test_the_doppler_picks_the_surface_a_return_came_from_where_two_share_its_ce
     away = radial(seam, np.array([[0.0, 0.005, 0.0]]))
     receding = flow_of(seam, away, VERTICES + recede)
     assert receding.part.tolist() == [7] and receding.flow[0] == pytest.approx([0.0, 0.005, 0.0])
+
+
+def test_zero_area_triangles_are_never_hit():
+    points = on_plane([-0.3, 0.2], [0.1, -0.2])
+    degenerate = np.concatenate([FACES, [[0, 0, 1], [5, 5, 5]]])  # a segment and a point: no area
+    plain = cell_hits(points, VERTICES, FACES)
+    got = cell_hits(points, VERTICES, degenerate)
+    assert np.array_equal(got.hit, plain.hit) and np.array_equal(got.triangle, plain.triangle)
