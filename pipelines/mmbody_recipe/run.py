@@ -21,8 +21,9 @@ from diff_model.predict.predictors import DiFFPredictor
 from diff_model.training.checkpoint import CHECKPOINT, model_from_checkpoint
 from diff_model.training.distributed import resolve_device
 from diff_model.training.loop import train_unless_finished
+from mmflow_data.cli import FLOW_OPTION, LABELS_OPTION
 from mmflow_data.errors import GuardedCommand
-from mmflow_data.prepare import PrepareConfig, prepare
+from mmflow_data.prepare import prepare
 
 from ..measure import machine_info
 from ..report_blocks import write_json
@@ -49,6 +50,14 @@ from .render import render_mmbody_report
 )
 @click.option("--steps", default=PLAN.steps, show_default=True, help="ODE steps at evaluation.")
 @click.option("--device", default=PLAN.device, show_default=True, help="auto (CUDA when available), cpu, cuda:N.")
+@FLOW_OPTION
+@LABELS_OPTION
+@click.option(
+    "--body-model",
+    type=click.Path(exists=True, dir_okay=False),
+    default=None,
+    help="The SMPL-X model file the meshes were fitted with: the surface rules cast rays at its triangles.",
+)
 @click.option("--quiet", is_flag=True)
 def main(raw_root, out, doppler_sign, quiet, **plan):
     """Run the paper's mmBody protocol on RAW_ROOT (resumable)."""
@@ -63,13 +72,7 @@ def run_mmbody(raw_root: Path, out: Path, plan: MmBodyPlan = PLAN, progress: boo
     out.mkdir(parents=True, exist_ok=True)
     shards, run = out / "shards", out / "run"
     click.echo("[mmbody] prepare shards (complete shards from an earlier run are kept)")
-    prep = prepare(
-        raw_root,
-        shards,
-        PrepareConfig(fps=plan.fps, doppler_sign=plan.doppler_sign, split=plan.split),
-        workers=plan.workers,
-        progress=progress,
-    )
+    prep = prepare(raw_root, shards, plan.prepare_config(), workers=plan.workers, progress=progress)
     cfg = load_config(plan.config, epochs=plan.epochs)
     ck = run / CHECKPOINT
     if (
