@@ -236,9 +236,12 @@ def pair_error_terms(seq: Sequence, k: int, cfg: PrepareConfig, vertex_part: np.
     flows = {"rigid": rigid["bone"], "mesh": mesh, "blend": blend_flow(rigid["bone"], mesh, dist)}
     if body is not None:
         flows["rigid_surface_labels"] = rigid["surface"]
-        seen_flow = surface_pair_flow(rec, ma, mb, cfg, body)
-        fallback = rigid.get(cfg.annotate.labels, rigid["bone"])  # as prepare keeps it where no hit had weight
-        flows["surface"] = np.where(seen_flow.found[ok, None], seen_flow.flow[ok], fallback)
+        if cfg.annotate.flow == "surface":  # the stored flow is the surface rule's
+            flows["surface"] = rec["flow"][ok]
+        else:  # as prepare would make it: the rigid rule where no hit had weight
+            seen_flow = surface_pair_flow(rec, ma, mb, cfg, body)
+            fallback = rigid.get(cfg.annotate.labels, rigid["bone"])
+            flows["surface"] = np.where(seen_flow.found[ok, None], seen_flow.flow[ok], fallback)
     out = {f"term_{name}": np.linalg.norm(v, axis=1) * 1000 for name, v in terms.items()}
     if "surface" in labels:  # the label term (T_p - T_q) y with the surface rule's labels p
         wrong_motion = apply_transforms(transforms[labels["surface"]], y) - apply_transforms(

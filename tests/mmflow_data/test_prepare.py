@@ -37,7 +37,7 @@ from mmflow_data.shards import (
 from mmflow_data.stats import doppler_check
 from mmflow_data.synth import RadarConfig, SynthConfig, synthesize
 from mmflow_data.synth.write import MODEL_FILE
-from tests.conftest import assert_drawn_png, copy_sequence, one_line_error
+from tests.conftest import assert_drawn_png, copy_sequence, link_body_model, one_line_error
 
 #: The default (surface) rule's median error against the truth (mm) on 5 pairs of the
 #: shared synthetic root (``conftest.SMALL``), as measured: a regression of 1.5x fails (the
@@ -357,10 +357,15 @@ def test_shard_attrs_read_back_with_their_one_set_of_defaults(tmp_path):
         read_attrs(path)
 
 
+#: The paper's protocol on the command line: for the tests of how prepare runs (its workers,
+#: its files), where the rules do not matter and the rigid rule's speed does.
+PAPER_FLAGS = ("--flow", "rigid", "--labels", "bone")
+
+
 def _many_tiny_sequences(synth_root, raw, count: int, frames: int = 3):
     """A raw root of ``count`` train sequences of ``frames`` frames each, cut from the shared synthetic root."""
     src = synth_root / "train" / "sequence_0"
-    shutil.copytree(synth_root / "body_model", raw / "body_model")
+    link_body_model(synth_root, raw)
     for q in range(count):
         seq = raw / "train" / f"sequence_{q}"
         (seq / "radar").mkdir(parents=True)
@@ -382,7 +387,7 @@ def test_two_workers_always_return_after_many_sequences(synth_root, tmp_path):
     _many_tiny_sequences(synth_root, raw, 24)
     for run in range(4):
         out = tmp_path / f"out{run}"
-        cmd = [sys.executable, "-m", "mmflow_data.cli", "prepare", str(raw), str(out), "--workers", "2"]
+        cmd = [sys.executable, "-m", "mmflow_data.cli", "prepare", str(raw), str(out), "--workers", "2", *PAPER_FLAGS]
         try:
             r = subprocess.run(cmd, capture_output=True, text=True, timeout=30)
         except subprocess.TimeoutExpired:
