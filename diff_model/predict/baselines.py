@@ -8,7 +8,8 @@ import torch
 from scipy.spatial import cKDTree
 
 from diff_model.config import ANNOTATED_FLOW, ORACLE_LABELS, PART_MEAN_FLOW, PART_MEAN_TRACK, ModelConfig
-from diff_model.model.track import ragged_part_velocities, tangential, track_start
+from diff_model.model.rigid import TwistPrior, twist_start
+from diff_model.model.track import part_centroids, ragged_part_velocities, tangential, track_start
 from diff_model.predict.predictors import temporal_name
 from mmflow_data.arbe import FRAME_RATE_HZ
 
@@ -96,13 +97,23 @@ class PartTrack:
     the tangential share of its part's velocity, the slope of the part centroid fitted
     over the window (``diff_model.model.track``), with the shards' own part labels in every
     frame (an oracle at test time, named so). Frames missing from the window drop out
-    of the fit; a part seen in fewer than two frames adds nothing."""
+    of the fit; a part seen in fewer than two frames adds nothing. With ``twist`` (a
+    ``TwistPrior``), each part's rotation too: its twist fitted to frame K's Doppler with
+    the track's velocity as the prior (``diff_model.model.rigid``), the 'rigid part track'."""
 
-    def __init__(self, offsets: tuple[int, ...], parts: int, gain: float = 1.0, fps_hz: float = FRAME_RATE_HZ):
+    def __init__(
+        self,
+        offsets: tuple[int, ...],
+        parts: int,
+        gain: float = 1.0,
+        fps_hz: float = FRAME_RATE_HZ,
+        twist: TwistPrior | None = None,
+    ):
         """``fps_hz``: the data's frame rate, for a centred window's latency in its name."""
         self.window_offsets = tuple(sorted(offsets))
-        self.parts, self.gain = parts, gain
-        window = temporal_name(ModelConfig(window_offsets=self.window_offsets), "part track", fps_hz)
+        self.parts, self.gain, self.twist = parts, gain, twist
+        base = "part track" if twist is None else "rigid part track"
+        window = temporal_name(ModelConfig(window_offsets=self.window_offsets), base, fps_hz)
         self.name = f"{window} {ORACLE_LABELS}"
 
     def predict(self, sample: dict) -> np.ndarray:
@@ -116,7 +127,9 @@ class PartTrack:
         weights = [torch.as_tensor(eye[np.asarray(p, np.int64)])[None] for _, _, p in frames]
         offsets = torch.tensor([o for o, _, _ in frames], dtype=torch.float64)
         v = ragged_part_velocities(offsets, xyz, weights, torch.ones(1, len(frames), dtype=torch.bool))
-        s0 = track_start(
-            torch.as_tensor(np.asarray(sample["prior_doppler"], np.float64))[None], xyz[0], weights[0], v, self.gain
-        )
-        return s0[0].numpy()
+        prior = torch.as_tensor(np.asarray(sample["prior_doppler"], np.float64))[None]
+        if self.twist is None:
+            return track_start(prior, xyz[0], weights[0], v, self.gain)[0].numpy()
+        one = torch.ones(1, 1, dtype=torch.bool, device=xyz[0].device)
+        centroids, _ = part_centroids(xyz[0].unsqueeze(1), weights[0].unsqueeze(1), one)
+        return twist_start(prior, xyz[0], weights[0], centroids[:, 0], v, self.gain, self.twist)[0].numpy()

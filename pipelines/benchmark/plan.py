@@ -203,6 +203,14 @@ def window_offsets(protocol: str, frames: int) -> tuple[int, ...]:
     return tuple(range(-past, 0)) + tuple(range(1, future + 1))
 
 
+#: The rigid part track's rotation ridges scored on the validation subjects (m^2 per unit
+#: of a part's mass, ``diff_model.model.rigid.TwistPrior``): from a lever of 1 cm to 30 cm,
+#: the span from leaving omega to the Doppler to pinning it to zero.
+RIGID_RIDGES_M2 = (1e-4, 1e-3, 1e-2, 1e-1)
+#: The windows that sweep runs over: the temporal configs' causal and longest centred one.
+RIGID_WINDOWS = {"causal": CAUSAL_WINDOW, "centred": LONG_CENTRED_WINDOW}
+
+
 #: Starts per pair compared; the calibration is scored at the largest.
 SPREAD_SAMPLES = (1, 4, 16)
 #: Pairs scored per split (evenly spaced): each start costs a full ODE run.

@@ -8,11 +8,21 @@ from pathlib import Path
 
 from diff_model.evaluation.evaluate import evaluate
 from diff_model.evaluation.intervals import paired_against
-from diff_model.predict.baselines import DopplerPrior, PartTrack
+from diff_model.model.rigid import TwistPrior
+from diff_model.predict.baselines import DopplerPrior, PartMeanTrack, PartTrack
 from diff_model.predict.methods import predictor_for
 from diff_model.predict.predictors import TemporalPredictor
 
-from .plan import CAUSAL_LENGTHS, CENTRED_LENGTHS, END_TIMES, SPREAD_PAIRS, SPREAD_SAMPLES, window_offsets
+from .plan import (
+    CAUSAL_LENGTHS,
+    CENTRED_LENGTHS,
+    END_TIMES,
+    RIGID_RIDGES_M2,
+    RIGID_WINDOWS,
+    SPREAD_PAIRS,
+    SPREAD_SAMPLES,
+    window_offsets,
+)
 
 
 def end_time_curves(models: dict, shards: Path, split: str = "val") -> dict:
@@ -59,6 +69,35 @@ def window_curve(shards: Path, split: str = "val", parts: int = 20, max_samples:
             for n in lengths
         ]
         out["pairs"] = res["doppler"]["aggregate"]["samples"]
+    return out
+
+
+def rigid_track_curve(shards: Path, split: str = "val", parts: int = 20, max_samples: int | None = None) -> dict:
+    """What each part's rotation, fitted to frame K's Doppler, adds to the part track, on
+    the annotation's own labels (``PartTrack`` with a ``TwistPrior``), for each ridge of
+    RIGID_RIDGES_M2 and each window of RIGID_WINDOWS; beside the track without rotation and
+    the track with a perfect per-part translation, every row on the same pairs of ``split``.
+    -> {split, pairs, perfect_translation, protocol -> {translation, ridges: [{ridge_m2,
+    epe3d_mm, ratio_to_prior}]}}, EPE3Ds in mm."""
+    preds = {"doppler": DopplerPrior(), "perfect": PartMeanTrack()}
+    for protocol, offsets in RIGID_WINDOWS.items():
+        preds[protocol] = PartTrack(offsets, parts)
+        preds.update(
+            {
+                f"{protocol} {r:g}": PartTrack(offsets, parts, twist=TwistPrior(rotation_ridge_m2=r))
+                for r in RIGID_RIDGES_M2
+            }
+        )
+    res = evaluate(preds, shards, split, progress=False, max_samples=max_samples, evenly_spaced=True, warmup=0)
+    epe = {n: r["aggregate"]["epe3d_mm"] for n, r in res.items()}
+
+    def row(name: str) -> dict:
+        return {"epe3d_mm": epe[name], "ratio_to_prior": epe[name] / epe["doppler"]}
+
+    out = {"split": split, "pairs": res["doppler"]["aggregate"]["samples"], "perfect_translation": row("perfect")}
+    for protocol in RIGID_WINDOWS:
+        ridges = [{"ridge_m2": r, **row(f"{protocol} {r:g}")} for r in RIGID_RIDGES_M2]
+        out[protocol] = {"translation": row(protocol), "ridges": ridges}
     return out
 
 

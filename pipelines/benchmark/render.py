@@ -35,7 +35,14 @@ from .render_groundtruth import groundtruth_rows
 from .render_history import history_rows
 from .render_segmentation import confusion_plot
 from .render_spread import reliability_plot, spread_rows
-from .render_temporal import end_time_rows, temporal_pair_rows, temporal_rows, translation_bound_rows, window_rows
+from .render_temporal import (
+    end_time_rows,
+    rigid_track_rows,
+    temporal_pair_rows,
+    temporal_rows,
+    translation_bound_rows,
+    window_rows,
+)
 
 #: Table III's rows: each trained variant and the label it is reported under.
 ABLATION_ROWS = {
@@ -216,6 +223,7 @@ def write_benchmark_report(
         *_per_subject_section(res, honest),
         *temporal_rows(honest, intervals, res.get("segmentation") or {}, figures["seg"], temporal_pair_rows(results)),
         *(window_rows(res["track_windows"]) if res.get("track_windows") else []),
+        *(rigid_track_rows(res["rigid_track"]) if res.get("rigid_track") else []),
         *history_rows(res.get("per_pair")),
         *(end_time_rows(res["ode_end_times"]) if res.get("ode_end_times") else []),
         oracle_sentence(aggregates),

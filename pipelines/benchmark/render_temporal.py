@@ -97,6 +97,33 @@ def window_rows(curve: dict) -> list[str]:
     return md + table(["frames", "causal ÷ prior", "centred ÷ prior"], rows) + [""]
 
 
+def rigid_track_rows(curve: dict) -> list[str]:
+    """The report's table of ``probes.rigid_track_curve``: the part track with each part's
+    rotation from the Doppler, per ridge, against the track without it and a perfect one."""
+    protocols = [p for p in ("causal", "centred") if p in curve]
+    rows = [["no rotation (the part track)", *(f"{curve[p]['translation']['ratio_to_prior']:.3f}" for p in protocols)]]
+    for i, r in enumerate(curve[protocols[0]]["ridges"]):
+        rows.append(
+            [
+                f"rotation, ridge {r['ridge_m2']:g} m²",
+                *(f"{curve[p]['ridges'][i]['ratio_to_prior']:.3f}" for p in protocols),
+            ]
+        )
+    perfect = curve["perfect_translation"]["ratio_to_prior"]
+    return [
+        "### Each part's rotation from the Doppler (oracle labels)",
+        "",
+        f"The part track on the annotation's own labels with each part's twist fitted to frame K's measured "
+        f"Doppler (`diff_model.model.rigid`; the track's velocity as the prior on the translation, a ridge on the "
+        f"rotation), on the {curve['pairs']} pairs of the `{curve['split']}` split, as a ratio to the measured "
+        f"Doppler prior. The same track with a perfect per-part translation scores {perfect:.3f}: what the "
+        "track's translation leaves is set beside what the rotation buys.",
+        "",
+        *table(["part track", *(f"{p} ÷ prior" for p in protocols)], rows),
+        "",
+    ]
+
+
 def end_time_rows(curves: dict) -> list[str]:
     """The curves as a Markdown section: one column per model, one row per end time."""
     names = [n for n in curves if n != "split"]

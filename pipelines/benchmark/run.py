@@ -35,7 +35,7 @@ from .extend import (
 )
 from .milliflow_section import milliflow_section
 from .plan import PLAN, SEED_RUN, BenchmarkPlan, training_plan, variant_plan
-from .probes import end_time_curves, spread_study, window_curve
+from .probes import end_time_curves, rigid_track_curve, spread_study, window_curve
 from .render import write_benchmark_report
 from .score import evaluate_all, evaluate_new, paired_scores, segmentation_scores, steps_sweep, temporal_models
 from .train import base_config, curve_summaries, logged_training_seconds, run_curves, run_time, train_variants
@@ -61,7 +61,9 @@ def run_benchmark(
     model, cfg, _ = trained["DiFF"]
     sweep = steps_sweep(model, cfg, shards, plan.sweep_steps, plan.sweep_samples)
     click.echo("[benchmark] the part track's window on the validation subjects")
-    windows = window_curve(shards, "val") if any(c.get("method") == "diff-t" for c in configs.values()) else None
+    temporal = any(c.get("method") == "diff-t" for c in configs.values())
+    windows = window_curve(shards, "val") if temporal else None
+    rigid = rigid_track_curve(shards, "val") if temporal else None
     end_times = end_time_curves(temporal_models(trained), shards)
     click.echo("[benchmark] DiFF's spread over several starts")
     spread = spread_study(model, cfg, shards)
@@ -82,6 +84,7 @@ def run_benchmark(
         "segmentation": segmentation_scores(trained, shards),
         "spread": spread,
         "track_windows": windows,
+        "rigid_track": rigid,
         "ode_end_times": end_times,
         "command": command,
         "base_config": base.to_dict(),
@@ -136,6 +139,7 @@ def extend_benchmark(
         "curve_intervals": merged_sections(published.get("curve_intervals"), curves["curve_intervals"]),
         "segmentation": merged_sections(published.get("segmentation"), segmentation_scores(trained, out / "shards")),
         "track_windows": window_curve(out / "shards", "val") if temporal else published.get("track_windows"),
+        "rigid_track": rigid_track_curve(out / "shards", "val") if temporal else published.get("rigid_track"),
         "ode_end_times": merged_sections(published.get("ode_end_times"), end_times),
         "extensions": merged_extensions(published, entry),
         "seconds_total": published["seconds_total"] + seconds,

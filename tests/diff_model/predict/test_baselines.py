@@ -46,3 +46,18 @@ def test_the_perfect_track_keeps_the_measured_radial_and_adds_the_mean_flows_tan
     got = PartMeanTrack().predict(s)
     # ahead (r = y): the measured 5 mm radial kept, the x share of the mean added; aside (r = x): the y share
     assert got == pytest.approx(np.array([[0.003, 0.005, 0.0], [0.001, 0.004, 0.0]]))
+
+
+def test_the_rigid_part_track_under_an_infinite_ridge_is_the_part_track_and_names_itself():
+    from diff_model.model.rigid import TwistPrior
+    from diff_model.predict.baselines import PartTrack
+
+    g = np.random.default_rng(0)
+    window = {o: {"points": g.normal([0.3, 0.2, 3.0], 0.2, (30, 3)), "part": g.integers(0, 4, 30)} for o in (-2, -1, 1)}
+    s = {"pc1": g.normal([0.3, 0.2, 3.0], 0.2, (30, 3)), "part": g.integers(0, 4, 30), "window": window}
+    s["prior_doppler"] = 0.002 * s["pc1"] / np.linalg.norm(s["pc1"], axis=1, keepdims=True)
+    plain, stiff = PartTrack((-2, -1, 1), 4), PartTrack((-2, -1, 1), 4, twist=TwistPrior(1e12, 1e12))
+    assert np.allclose(stiff.predict(s), plain.predict(s), atol=1e-12)
+    loose = PartTrack((-2, -1, 1), 4, twist=TwistPrior(rotation_ridge_m2=1e-6))
+    assert not np.allclose(loose.predict(s), plain.predict(s), atol=1e-6)
+    assert stiff.name.startswith("rigid part track") and stiff.name.endswith("[oracle: ground-truth part labels]")

@@ -9,6 +9,7 @@ import torch
 
 from diff_model.config import CONFIGS
 from diff_model.data.pairs import open_split
+from diff_model.model.rigid import TwistPrior
 from diff_model.predict.baselines import DopplerPrior, NearestTarget, PartTrack, ZeroFlow
 from diff_model.predict.methods import build_model, predictor_for
 from diff_model.predict.predictors import Predictor
@@ -38,7 +39,8 @@ def test_every_trainable_method_predicts_through_the_one_contract(shard_dir, met
 
 def test_every_baseline_predicts_through_the_one_contract(shard_dir):
     offsets = CONFIGS["tiny-t-causal"].model.window_offsets
-    for pred in (ZeroFlow(), DopplerPrior(), NearestTarget(), PartTrack(offsets, parts=20)):
+    rigid = PartTrack(offsets, parts=20, twist=TwistPrior())
+    for pred in (ZeroFlow(), DopplerPrior(), NearestTarget(), PartTrack(offsets, parts=20), rigid):
         assert isinstance(pred, Predictor) and pred.name
         flow = _predict(pred, shard_dir)
         if isinstance(pred, ZeroFlow):

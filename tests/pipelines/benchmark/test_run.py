@@ -14,7 +14,7 @@ from pipelines.benchmark import extend
 from pipelines.benchmark import plan as benchmark_plan
 from pipelines.benchmark import score as benchmark_score
 from pipelines.benchmark.cli import main
-from pipelines.benchmark.plan import VARIANTS, BenchmarkPlan
+from pipelines.benchmark.plan import RIGID_RIDGES_M2, VARIANTS, BenchmarkPlan
 from pipelines.benchmark.run import extend_benchmark, run_benchmark
 from pipelines.report_blocks import ci
 from tests.conftest import assert_rerenders
@@ -222,6 +222,11 @@ def check_temporal_sections(res: dict, text: str, pub) -> None:
     # the oracle track's window curve per protocol, on the validation subjects
     assert [r["frames"] for r in res["track_windows"]["causal"]] == [4, 6, 8, 10, 12]
     assert res["track_windows"]["split"] == "val" and "The part track's window (oracle labels)" in text
+    # each part's rotation from the Doppler, per ridge, on the same validation pairs
+    rigid = res["rigid_track"]
+    assert [r["ridge_m2"] for r in rigid["centred"]["ridges"]] == list(RIGID_RIDGES_M2)
+    assert rigid["split"] == "val" and "### Each part's rotation from the Doppler (oracle labels)" in text
+    assert f"| no rotation (the part track) | {rigid['causal']['translation']['ratio_to_prior']:.3f} |" in text
 
 
 def test_a_temporal_variant_on_its_own_schedule_is_named_apart():

@@ -1,0 +1,1 @@
+"""How far the hand-built per-part estimates go on the benchmark's validation subjects, without training."""
