@@ -24,6 +24,7 @@ from .fidelity.render_trained import write_trained_report
 from .mmbody_recipe.render import render_mmbody_report
 from .study.plan import StudyData
 from .study.render import write_study_report
+from .tracks.render import write_tracks_report
 
 #: What a results file is, from the keys only its kind writes.
 KINDS = {
@@ -33,6 +34,7 @@ KINDS = {
     "study": ("runs", "data"),
     "fidelity": ("fidelity_of", "groundtruth_fidelity", "fidelity_decomposition"),
     "trained": ("trained_on", "runs", "a_over_b_vs_truth"),
+    "tracks": ("tracks_of", "track_windows", "rigid_track"),
 }
 
 
@@ -42,7 +44,7 @@ def results_kind(res: dict, path: Path) -> str:
         if isinstance(res, dict) and all(k in res for k in keys):
             return kind
     raise UserError(
-        f"{path}: not a benchmark's, the demo's or the mmBody recipe's results.json, nor a study JSON "
+        f"{path}: not a results.json of the benchmark, the demo, a recipe (mmBody, fidelity, tracks), nor a study JSON "
         "(a benchmark written before its per-pair columns were kept cannot be rebuilt; rerun it)"
     )
 
@@ -55,24 +57,27 @@ def render(path: Path) -> Path:
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise UserError(f"{path}: cannot read it as JSON ({str(exc)[:80]})") from None
     kind = results_kind(res, path)
-    if kind == "benchmark":
-        return render_from_results(path.parent, results=res)
-    if kind == "demo":
-        return render_demo_report(path.parent, results=res)
-    if kind == "mmbody":
-        return render_mmbody_report(path.parent, results=res)
-    if kind == "fidelity":
-        return write_fidelity_report(path.parent, results=res)
-    if kind == "trained":
-        return write_trained_report(path.parent, results=res)
-    return write_study_report(path.parent, res["runs"], StudyData(**res["data"]), None, res.get("commands", []))
+    if kind == "study":
+        return write_study_report(path.parent, res["runs"], StudyData(**res["data"]), None, res.get("commands", []))
+    return RENDERERS[kind](path.parent, results=res)
+
+
+#: The report writer of each results kind but the study's, ``writer(folder, results=...)``.
+RENDERERS = {
+    "benchmark": render_from_results,
+    "demo": render_demo_report,
+    "mmbody": render_mmbody_report,
+    "fidelity": write_fidelity_report,
+    "trained": write_trained_report,
+    "tracks": write_tracks_report,
+}
 
 
 @click.command(cls=GuardedCommand, context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("results", type=click.Path(exists=True, dir_okay=False, path_type=Path))
 def main(results):
-    """Rebuild the report beside RESULTS: a results.json of a benchmark, the demo or the
-    mmBody recipe, or a study's JSON."""
+    """Rebuild the report beside RESULTS: a results.json of a benchmark, the demo or a
+    recipe (mmBody, fidelity, tracks), or a study's JSON."""
     click.echo(f"report: {render(results)}")
 
 

@@ -82,6 +82,9 @@ TEMPORAL_FACTORS: dict[str, list[tuple[str, dict, str]]] = {
     "start noise": [
         (f"start noise sigma {s:g} m (the default 0.01)", {"sigma": s}, "base") for s in (0.02, 0.003, 0.001)
     ],
+    # the start trained from is the noisy radial truth; at test time it is the measured Doppler, whose errors
+    # differ: trained from the measured Doppler, the network sees at test time the start it learned from
+    "training prior": [("doppler (the test-time prior)", {"prior": "doppler"}, "base")],
 }
 
 

@@ -16,6 +16,7 @@ from mmflow_data.markdown import table as markdown_table
 
 from ..report_blocks import against_spread, log_axes, per_subject_rows, pyplot, save_figure
 from .factors import factors_for, is_temporal
+from .plan import VAL_PAIRS
 
 
 def summarise(runs: list[dict]) -> dict:
@@ -43,6 +44,11 @@ def summarise(runs: list[dict]) -> dict:
         }
         if all("val_seg_accuracy" in r for r in rs):
             table[key]["seg"] = float(np.mean([r["val_seg_accuracy"] for r in rs]))
+        if all("val_end_times" in r for r in rs):
+            table[key]["end_times"] = {
+                e["end_time"]: float(np.mean([r["val_end_times"][i]["ratio_to_doppler"] for r in rs]))
+                for i, e in enumerate(rs[0]["val_end_times"])
+            }
         table[key].update(seed_mean_per_pair(rs))
     return table
 
@@ -126,6 +132,30 @@ def segmentation_summary(table: dict) -> list[str]:
         "",
         "Share of frame K's points whose predicted part is the annotation's, on the "
         f"validation pairs (mean over seeds): {'; '.join(rows)}.",
+        "",
+    ]
+
+
+def end_time_summary(table: dict) -> list[str]:
+    """Each temporal setting's validation ratio to the prior with its sampler stopped at
+    each end time (0: its track start alone), and its end (t = 1) over its start."""
+    rows = [(setting, v["end_times"]) for (_, setting), v in table.items() if "end_times" in v]
+    if not rows:
+        return []
+    times = sorted(rows[0][1])
+    body = [
+        [setting, *(f"{e[t]:.3f}" for t in times), f"{e[max(times)] / e[0.0]:.3f}" if 0.0 in e else "–"]
+        for setting, e in rows
+    ]
+    heads = ["setting", *(f"t = {t:g}" + (" (its start)" if t == 0 else "") for t in times), "end ÷ start"]
+    return [
+        "## Where each run's sampler should stop",
+        "",
+        f"EPE3D on {VAL_PAIRS} evenly spaced validation pairs as a ratio to the measured Doppler prior, with the "
+        "Euler integration stopped at t (mean over seeds): below 1 in the last column, the network run to the "
+        "paper's t = 1 adds to its start.",
+        "",
+        *markdown_table(heads, body),
         "",
     ]
 
@@ -250,6 +280,7 @@ def write_study_report(out: Path, runs: list[dict], data, publish: Path | None, 
         ]
     md += data_summary(table)
     md += segmentation_summary(table)
+    md += end_time_summary(table)
     md += default_per_subject(runs)
     md += [
         "## Learning curves (validation)",

@@ -8,6 +8,7 @@ import pytest
 
 from diff_model.config import CONFIGS
 from mmflow_data.errors import UserError
+from pipelines.benchmark.plan import END_TIMES
 from pipelines.study.factors import FACTORS
 from pipelines.study.plan import StudyData, run_config
 from pipelines.study.run import reevaluated_run, run_study
@@ -64,9 +65,17 @@ def test_an_evaluation_only_setting_scores_the_defaults_weights_again(tmp_path):
     """The ODE-steps rows train nothing: they score the default run's weights of their seed
     on the same validation pairs; at the default's own steps that is the default's row."""
     data = StudyData(train_subjects=2, frames=9, val_subjects=1, val_frames=9, sample_budget=8, config="tiny-t-causal")
-    run_study(tmp_path / "st", ["default", "ODE steps"], 1, data, None, progress=False, only=("1 ODE step",))
+    report = run_study(tmp_path / "st", ["default", "ODE steps"], 1, data, None, progress=False, only=("1 ODE step",))
     runs = json.loads((tmp_path / "st" / "study.json").read_text())["runs"]
     default, one_step = runs
+    # each temporal run is scored with its sampler stopped at every end time, on its validation pairs: at the
+    # config's own end (t = 1) that is its validation score
+    ends = default["val_end_times"]
+    assert [e["end_time"] for e in ends] == list(END_TIMES)
+    assert ends[-1]["epe3d_mm"] == pytest.approx(default["val_epe3d_mm"], rel=1e-6)
+    end_over_start = ends[-1]["ratio_to_doppler"] / ends[0]["ratio_to_doppler"]
+    assert "## Where each run's sampler should stop" in report.read_text()
+    assert f"| {end_over_start:.3f} |" in report.read_text()
     assert [r["setting"] for r in runs] == ["tiny-t-causal config", "1 ODE step (the default's weights)"]
     assert one_step["trained_by"] == "default__tiny-t-causal_config__seed0" and len(one_step["curve"]) == 1
     assert sorted(p.name for p in (tmp_path / "st" / "runs").iterdir()) == ["default__tiny-t-causal_config__seed0"]
