@@ -1,13 +1,15 @@
-"""The README's results block, rendered from the committed benchmark's results.json alone:
-every number of it comes from there, and a test holds the committed README to it.
+"""The blocks of the README and the docs that quote the committed benchmark, rendered
+from its results.json alone: every number in them comes from there, and a test holds the
+committed files to it. A block sits between the lines ``markers(name)`` returns.
 
-    python -m pipelines.readme            # rewrite the block between the markers
-    python -m pipelines.readme --check    # exit 1 when the README's block is not the rendered one
+    python -m pipelines.readme            # rewrite every block
+    python -m pipelines.readme --check    # exit 1 when a committed block is not the rendered one
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import click
@@ -18,8 +20,14 @@ from mmflow_data.markdown import table
 
 ROOT = Path(__file__).resolve().parents[1]
 README, RESULTS = ROOT / "README.md", ROOT / "pipelines" / "results" / "results.json"
-#: The lines that enclose the rendered block in README.md.
-BEGIN, END = "<!-- results:begin (python -m pipelines.readme) -->", "<!-- results:end -->"
+
+
+def markers(name: str) -> tuple[str, str]:
+    """The lines that enclose the rendered block ``name`` in its file."""
+    return f"<!-- {name}:begin (python -m pipelines.readme) -->", f"<!-- {name}:end -->"
+
+
+BEGIN, END = markers("results")
 #: The README's rows: (results.json method, the label the README gives it, whether its ratio is a headline).
 CENTRED_16 = "centred 16 frames (uses 7 future frames, 233 ms)"
 README_ROWS = (
@@ -46,57 +54,134 @@ README_ROWS = (
 )
 
 
-def results_block(res: dict) -> str:
-    """The README's results block (between BEGIN and END) from a benchmark's results.json content."""
-    iv, methods, seg = res["intervals"], res["methods"], res.get("segmentation") or {}
-    missing = [key for key, _, _ in README_ROWS if key not in methods]
+def ratio_words(res: dict, key: str) -> str:
+    """A row's ratio to the measured Doppler prior with its paired interval ('1' for the prior itself)."""
+    ratio = res["intervals"]["methods"].get(key, {}).get("ratio_to_prior")
+    return f"{ratio['value']:.2f} [{ratio['ci95'][0]:.2f}, {ratio['ci95'][1]:.2f}]" if ratio else "1"
+
+
+def require_rows(res: dict, keys, where: str) -> None:
+    """UserError naming the results file when a block's rows are not all in it."""
+    missing = [key for key in keys if key not in res["methods"]]
     if missing:
-        raise UserError(f"{RESULTS}: the README's rows {missing} are not in the benchmark's results")
+        raise UserError(f"{RESULTS}: {where}'s rows {missing} are not in the benchmark's results")
+
+
+def results_block(res: dict) -> list[str]:
+    """The README's results block from a benchmark's results.json content."""
+    iv, methods, seg = res["intervals"], res["methods"], res.get("segmentation") or {}
+    require_rows(res, [key for key, _, _ in README_ROWS], "the README")
     rows = []
     for key, label, headline in README_ROWS:
-        ratio = iv["methods"].get(key, {}).get("ratio_to_prior")
-        words = f"{ratio['value']:.2f} [{ratio['ci95'][0]:.2f}, {ratio['ci95'][1]:.2f}]" if ratio else "1"
+        words = ratio_words(res, key)
         labels = f"{seg[key]['accuracy']:.0f}" if key in seg else "–"
         m = methods[key]
         rows.append(
             [label, f"{m['epe3d_mm']:.2f}", f"**{words}**" if headline else words, f"{m['acc3d_strict']:.2f}", labels]
         )
-    return "\n".join(
+    return [
+        f"On synthetic mmBody with a calibrated radar model ({iv['subjects']} unseen test subjects; every row "
+        f"scored on the same {iv['pairs']} pairs; paired {iv['level'] * 100:.0f} % intervals over the test "
+        "subjects; the measured Doppler prior at test time):",
+        "",
+        *table(["model", "EPE3D (mm)", "÷ Doppler prior", "Acc3D Strict (%)", "part labels right (%)"], rows),
+    ]
+
+
+#: The temporal table of docs/models.md: (results.json method, the method's label, its protocol).
+TRACK_ALONE = "part track with predicted labels (no flow network)"
+ORACLE = " [oracle: ground-truth part labels]"
+CENTRED_10 = "centred 10 frames (uses 4 future frames, 133 ms)"
+MODELS_TEMPORAL_ROWS = (
+    ("DiFF", "DiFF (the paper's, two frames)", "two-frame"),
+    ("DiFF-T, causal 8 frames", "DiFF-T", "causal 8 frames"),
+    ("DiFF-T, causal 8 frames, 24 epochs", "DiFF-T, 24 epochs", "causal 8 frames"),
+    (f"DiFF-T, {CENTRED_10}", "DiFF-T", "centred 10 frames (+133 ms)"),
+    (f"DiFF-T, {CENTRED_16}", "DiFF-T", "centred 16 frames (+233 ms)"),
+    (f"DiFF-T, {CENTRED_16}, ODE to t = 0.25", "DiFF-T, sampler stopped at t = 0.25", "centred 16 frames (+233 ms)"),
+    (f"{TRACK_ALONE}, causal 8 frames", "its track start alone, predicted labels", "causal 8 frames"),
+    (
+        f"{TRACK_ALONE}, causal 8 frames, 24 epochs",
+        "its track start alone, predicted labels",
+        "causal 8 frames, 24 epochs",
+    ),
+    (f"{TRACK_ALONE}, {CENTRED_10}", "its track start alone, predicted labels", "centred 10 frames"),
+    (f"{TRACK_ALONE}, {CENTRED_16}", "its track start alone, predicted labels", "centred 16 frames"),
+    (f"DiFF-T, causal 8 frames{ORACLE}", "DiFF-T from the track on ground-truth labels (oracle)", "causal 8 frames"),
+    (
+        f"DiFF-T, causal 8 frames, 24 epochs{ORACLE}",
+        "DiFF-T from the track on ground-truth labels (oracle)",
+        "causal 8 frames, 24 epochs",
+    ),
+    (f"DiFF-T, {CENTRED_10}{ORACLE}", "DiFF-T from the track on ground-truth labels (oracle)", "centred 10 frames"),
+    (f"part track, causal 8 frames{ORACLE}", "part track, ground-truth labels (oracle)", "causal 8 frames"),
+    (f"part track, {CENTRED_10}{ORACLE}", "part track, ground-truth labels (oracle)", "centred 10 frames"),
+    (f"part track, {CENTRED_16}{ORACLE}", "part track, ground-truth labels (oracle)", "centred 16 frames"),
+)
+
+
+def models_temporal_block(res: dict) -> list[str]:
+    """docs/models.md's table of the temporal models, their track starts and oracle rows."""
+    require_rows(res, [key for key, _, _ in MODELS_TEMPORAL_ROWS], "docs/models.md")
+    methods = res["methods"]
+    rows = [
         [
-            BEGIN,
-            f"On synthetic mmBody with a calibrated radar model ({iv['subjects']} unseen test subjects; every row "
-            f"scored on the same {iv['pairs']} pairs; paired {iv['level'] * 100:.0f} % intervals over the test "
-            "subjects; the measured Doppler prior at test time):",
-            "",
-            *table(["model", "EPE3D (mm)", "÷ Doppler prior", "Acc3D Strict (%)", "part labels right (%)"], rows),
-            END,
+            label,
+            protocol,
+            f"{methods[key]['epe3d_mm']:.2f}",
+            ratio_words(res, key),
+            f"{methods[key]['acc3d_strict']:.2f}",
         ]
-    )
+        for key, label, protocol in MODELS_TEMPORAL_ROWS
+    ]
+    prior = methods["doppler"]["acc3d_strict"]
+    return table(["method", "protocol", "EPE3D (mm)", "÷ prior", f"Acc3D Strict (prior {prior:.2f})"], rows)
 
 
-def rendered_readme(readme: str, res: dict) -> str:
-    """``readme`` with its block between the markers rendered from ``res``."""
-    if readme.count(BEGIN) != 1 or readme.count(END) != 1 or readme.index(BEGIN) > readme.index(END):
-        raise UserError(f"{README}: expected one '{BEGIN}' line before one '{END}' line")
-    head, rest = readme.split(BEGIN)
-    return head + results_block(res) + rest.split(END, 1)[1]
+#: Every rendered block: (its file under the repository, its name) -> its renderer, results.json -> lines.
+BLOCKS: dict[tuple[str, str], Callable[[dict], list[str]]] = {
+    ("README.md", "results"): results_block,
+    ("docs/models.md", "temporal"): models_temporal_block,
+}
+
+
+def rendered(text: str, name: str, res: dict, path: Path = README) -> str:
+    """``text``, the file at ``path``, with its block ``name`` rendered from ``res``."""
+    begin, end = markers(name)
+    if text.count(begin) != 1 or text.count(end) != 1 or text.index(begin) > text.index(end):
+        raise UserError(f"{path}: expected one '{begin}' line before one '{end}' line")
+    head, rest = text.split(begin)
+    return head + "\n".join([begin, *BLOCKS[(str(path.relative_to(ROOT)), name)](res), end]) + rest.split(end, 1)[1]
+
+
+def rendered_files(res: dict) -> dict[Path, tuple[str, str]]:
+    """path -> (its committed text, its text with every block rendered from ``res``)."""
+    out: dict[Path, tuple[str, str]] = {}
+    for rel, name in BLOCKS:
+        path = ROOT / rel
+        old = out[path][0] if path in out else path.read_text(encoding="utf-8")
+        new = out[path][1] if path in out else old
+        out[path] = (old, rendered(new, name, res, path))
+    return out
 
 
 @click.command(cls=GuardedCommand)
-@click.option("--check", is_flag=True, help="Only compare: exit 1 when the README's block is not the rendered one.")
+@click.option("--check", is_flag=True, help="Only compare: exit 1 when a committed block is not the rendered one.")
 def main(check: bool) -> None:
-    """Render README.md's results block from pipelines/results/results.json."""
-    readme = README.read_text(encoding="utf-8")
-    new = rendered_readme(readme, json.loads(RESULTS.read_text()))
+    """Render the README's and the docs' results blocks from pipelines/results/results.json."""
+    files = rendered_files(json.loads(RESULTS.read_text()))
+    stale = [path for path, (old, new) in files.items() if old != new]
     if check:
-        if new != readme:
+        if stale:
+            names = ", ".join(str(p.relative_to(ROOT)) for p in stale)
             raise UserError(
-                f"{README}: its results block is not the one {RESULTS} renders; run python -m pipelines.readme"
+                f"{names}: a results block is not the one {RESULTS} renders; run python -m pipelines.readme"
             )
-        click.echo("README.md: its results block is the rendered one")
+        click.echo("every results block is the rendered one")
         return
-    atomic_write(README, new)
-    click.echo(f"README.md: results block rendered from {RESULTS}")
+    for path in stale:
+        atomic_write(path, files[path][1])
+    click.echo(f"results blocks rendered from {RESULTS} ({len(stale)} files changed)")
 
 
 if __name__ == "__main__":

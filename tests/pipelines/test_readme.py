@@ -1,16 +1,20 @@
-"""The README's results block is rendered from the committed results.json alone."""
+"""The README's and the docs' results blocks are rendered from the committed results.json alone."""
 
 import json
 
 import pytest
+from click.testing import CliRunner
 
 from mmflow_data.errors import UserError
-from pipelines.readme import BEGIN, README, RESULTS, rendered_readme
+from pipelines import readme as blocks
+from pipelines.readme import BEGIN, BLOCKS, README, RESULTS, ROOT, markers, rendered, rendered_files
 
 
-def test_the_committed_readme_block_is_the_rendered_one():
-    readme, res = README.read_text(encoding="utf-8"), json.loads(RESULTS.read_text())
-    assert rendered_readme(readme, res) == readme
+def test_every_committed_block_is_the_rendered_one():
+    res = json.loads(RESULTS.read_text())
+    assert {rel for rel, _ in BLOCKS} >= {"README.md", "docs/models.md"}
+    for path, (old, new) in rendered_files(res).items():
+        assert new == old, f"{path}: run python -m pipelines.readme"
 
 
 def test_a_number_edited_by_hand_or_a_lost_marker_is_caught():
@@ -18,9 +22,32 @@ def test_a_number_edited_by_hand_or_a_lost_marker_is_caught():
     epe = f"| {res['methods']['DiFF']['epe3d_mm']:.2f} |"
     assert epe in readme
     edited = readme.replace(epe, "| 1.00 |", 1)
-    assert rendered_readme(edited, res) == readme != edited
+    assert rendered(edited, "results", res) == readme != edited
     with pytest.raises(UserError, match="expected one"):
-        rendered_readme(readme.replace(BEGIN, ""), res)
+        rendered(readme.replace(BEGIN, ""), "results", res)
     res["methods"].pop("DiFF")
     with pytest.raises(UserError, match="not in the benchmark's results"):
-        rendered_readme(readme, res)
+        rendered(readme, "results", res)
+
+
+def test_the_docs_table_follows_the_results_and_the_check_names_the_stale_file(tmp_path, monkeypatch):
+    models = ROOT / "docs" / "models.md"
+    res = json.loads(RESULTS.read_text())
+    begin, end = markers("temporal")
+    text = models.read_text(encoding="utf-8")
+    block = text[text.index(begin) : text.index(end)]
+    key = "part track, centred 16 frames (uses 7 future frames, 233 ms) [oracle: ground-truth part labels]"
+    assert f"| {res['methods'][key]['epe3d_mm']:.2f} |" in block
+    res["methods"][key]["epe3d_mm"] = 9.87
+    assert "| 9.87 |" in rendered(text, "temporal", res, models)
+    # the command: --check fails on a stale copy, naming it; a plain run rewrites it
+    copy = tmp_path / "repo"
+    (copy / "docs").mkdir(parents=True)
+    (copy / "README.md").write_text(README.read_text(encoding="utf-8"))
+    (copy / "docs" / "models.md").write_text(text.replace(block, begin + "\n| stale |\n"))
+    monkeypatch.setattr(blocks, "ROOT", copy)
+    monkeypatch.setattr(blocks, "README", copy / "README.md")
+    r = CliRunner().invoke(blocks.main, ["--check"])
+    assert r.exit_code != 0 and "docs/models.md" in r.output and "README.md," not in r.output
+    assert CliRunner().invoke(blocks.main, []).exit_code == 0
+    assert (copy / "docs" / "models.md").read_text() == text
