@@ -115,6 +115,18 @@ def write_json(path: Path, obj) -> Path:
     return atomic_write(path, json.dumps(obj, indent=1, default=str))
 
 
+def write_results(out: Path, results: dict, write_report, publish: Path | None) -> Path:
+    """A recipe's ``out/results.json`` and its report (``write_report(out, results)``), both
+    copied into ``publish`` where given; the report's path."""
+    atomic_write(out / "results.json", results)
+    report = write_report(out, results)
+    if publish:
+        publish.mkdir(parents=True, exist_ok=True)
+        for f in (out / "results.json", report):
+            atomic_write(publish / f.name, f.read_bytes())
+    return report
+
+
 def verdict(aggregates: dict, model: str = "DiFF") -> str:
     """One sentence: does ``model`` beat every other honest row on EPE3D (rows whose name
     starts with the model's, its ablations, and oracle rows are not competitors)."""

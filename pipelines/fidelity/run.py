@@ -14,13 +14,13 @@ import click
 
 from mmflow_data.cli import FLOW_OPTION, LABELS_OPTION
 from mmflow_data.errors import GuardedCommand
-from mmflow_data.files import atomic_write
 from mmflow_data.prepare import PrepareConfig
 from mmflow_data.stats import fidelity_decomposition, groundtruth_fidelity
 from pipelines.benchmark.cli import root_options
 from pipelines.benchmark.data import FIDELITY_PAIRS, synthesise_once
 from pipelines.benchmark.plan import BenchmarkPlan
 from pipelines.measure import machine_info
+from pipelines.report_blocks import write_results
 
 from .render import write_fidelity_report
 
@@ -57,10 +57,4 @@ def main(out: Path, publish: Path | None, pairs: int, flow_rule: str, label_rule
         **fidelity_results(out / "raw", cfg, pairs),
     }
     res["seconds"] = time.perf_counter() - t0
-    atomic_write(out / "results.json", res)
-    report = write_fidelity_report(out, res)
-    click.echo(f"report: {report}")
-    if publish:
-        publish.mkdir(parents=True, exist_ok=True)
-        for f in (out / "results.json", report):
-            atomic_write(publish / f.name, f.read_bytes())
+    click.echo(f"report: {write_results(out, res, write_fidelity_report, publish)}")

@@ -15,12 +15,12 @@ import click
 
 from mmflow_data.cli import FLOW_OPTION, LABELS_OPTION
 from mmflow_data.errors import GuardedCommand
-from mmflow_data.files import atomic_write
 from pipelines.benchmark.cli import root_options
 from pipelines.benchmark.data import make_benchmark_data
 from pipelines.benchmark.plan import BenchmarkPlan
 from pipelines.benchmark.probes import rigid_track_curve, window_curve
 from pipelines.measure import machine_info
+from pipelines.report_blocks import write_results
 
 from .render import write_tracks_report
 
@@ -50,10 +50,4 @@ def main(out: Path, publish: Path | None, split: str, flow_rule: str, label_rule
         "rigid_track": rigid_track_curve(out / "shards", split),
     }
     res["seconds"] = time.perf_counter() - t0
-    atomic_write(out / "results.json", res)
-    report = write_tracks_report(out, res)
-    click.echo(f"report: {report}")
-    if publish:
-        publish.mkdir(parents=True, exist_ok=True)
-        for f in (out / "results.json", report):
-            atomic_write(publish / f.name, f.read_bytes())
+    click.echo(f"report: {write_results(out, res, write_tracks_report, publish)}")

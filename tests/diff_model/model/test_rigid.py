@@ -22,6 +22,13 @@ def radial_of(flow: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
     return (flow * xyz / xyz.norm(dim=-1, keepdim=True)).sum(-1)
 
 
+def across_line_of_sight(omega: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+    """``omega`` (1, P, 3) without its share along the line through the radar and each
+    centroid c (1, P, 3): the rotation one frame's Doppler cannot see, which the ridge keeps 0."""
+    axis = c / c.norm(dim=-1, keepdim=True)
+    return omega - (omega * axis).sum(-1, keepdim=True) * axis
+
+
 def one_part(xyz):
     w = torch.ones(*xyz.shape[:2], 1, dtype=xyz.dtype)
     c, _ = part_centroids(xyz[:, None], w[:, None], torch.ones(1, 1, dtype=torch.bool))
@@ -47,8 +54,7 @@ def test_a_known_twist_is_recovered_from_noise_free_radial_displacements_and_its
     w, c = one_part(xyz)
     v = torch.tensor([[[-0.006, 0.001, 0.002]]], dtype=torch.float64)
     raw = torch.tensor([[[-0.02, 0.04, 0.06]]], dtype=torch.float64)
-    axis = c / c.norm(dim=-1, keepdim=True)
-    omega = raw - (raw * axis).sum(-1, keepdim=True) * axis
+    omega = across_line_of_sight(raw, c)
     truth = rigid_flow(xyz, w, c, v, omega)
     prior = TwistPrior(translation_weight=1e3, rotation_ridge_m2=1e-9)
     fit_v, fit_omega = part_twists(xyz, radial_of(truth, xyz), w, c, v, prior)
@@ -67,8 +73,7 @@ def test_each_part_is_fitted_to_its_own_returns():
     c = c[:, 0]
     v = torch.tensor([[[0.004, 0.0, 0.001], [-0.003, 0.002, 0.0]]], dtype=torch.float64)
     raw = torch.tensor([[[0.05, 0.0, -0.02], [0.0, -0.03, 0.04]]], dtype=torch.float64)
-    axis = c / c.norm(dim=-1, keepdim=True)
-    omega = raw - (raw * axis).sum(-1, keepdim=True) * axis
+    omega = across_line_of_sight(raw, c)
     truth = rigid_flow(xyz, w, c, v, omega)
     prior = TwistPrior(translation_weight=1e3, rotation_ridge_m2=1e-9)
     fit_v, fit_omega = part_twists(xyz, radial_of(truth, xyz), w, c, v, prior)
