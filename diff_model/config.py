@@ -176,6 +176,10 @@ class ModelConfig:
         0.0  # lambda: S_0 += lambda * tangential velocity of the point's part track
     )
     multi_frame_cost: bool = False  # a cost volume against every frame of the window, not only K + 1
+    # hidden width of a learned correction of each part's track velocity, from the part's pooled features in frame
+    # K and over the window (``model.track.part_features``; 0: none, the hand-built track), trained by the start's
+    # own loss (``TrainConfig.track_weight``)
+    track_head: Annotated[int, Range(0, MAX_WIDTH)] = 0
     # the noise-free track start, embedded and added to the condition c: the network then knows the track apart
     # from the start noise (sigma) that it is trained to remove. Off: +0.16 mm of validation EPE3D in the temporal
     # study (one seed, pipelines/results/archive/temporal_study_start)
@@ -232,6 +236,10 @@ class TrainConfig:
     seg_weight: Annotated[float, Range(0.0, MAX_WEIGHT)] = (
         0.0  # weight of the part-segmentation cross-entropy beside the flow loss (diff-t)
     )
+    # weight of the track start's own loss beside the flow loss: the per-coordinate MSE of S_0 (before its noise)
+    # against the ground truth over the valid points, which trains ``model.track_head`` (the flow loss sees the
+    # start detached)
+    track_weight: Annotated[float, Range(0.0, MAX_WEIGHT)] = 0.0
     # each batch one run of consecutive pairs of a sequence (``data.pair_runs``): shared frames are encoded once
     # (diff-t: the window's, and the pairs' own under 'frame' centring; diff: frame K + 1 of a pair is frame K of
     # the next, centred on the run's centre under 'source' centring, an approximation, see ``DiFF.encode_run``).
@@ -561,6 +569,8 @@ def _check_temporal(cfg: TrainConfig) -> None:
             ("seg_weight", cfg.seg_weight, 0.0),
             ("model.multi_frame_cost", m.multi_frame_cost, False),
             ("model.track_condition", m.track_condition, False),
+            ("model.track_head", m.track_head, 0),
+            ("track_weight", cfg.track_weight, 0.0),
         ):
             if (tuple(value) if isinstance(default, tuple) else value) != default:
                 raise ConfigError(
@@ -574,9 +584,18 @@ def _check_temporal(cfg: TrainConfig) -> None:
         ("model.seg_hidden", m.seg_hidden),
         ("model.seg_window", m.seg_window),
         ("model.track_condition", m.track_condition),
+        ("model.track_head", m.track_head),
+        ("track_weight", cfg.track_weight),
     ):
         if value > 0 and m.parts == 0:
             raise ConfigError(f"config field {name} = {value!r}: needs the segmentation head (model.parts > 0)")
+    for name, value in (("model.track_head", m.track_head), ("track_weight", cfg.track_weight)):
+        if value > 0 and m.track_gain == 0:
+            raise ConfigError(f"config field {name} = {value!r}: needs the part-track start (model.track_gain > 0)")
+    if m.track_head and cfg.track_weight == 0:
+        raise ConfigError(
+            f"config field model.track_head = {m.track_head}: needs track_weight > 0, the only loss that trains it"
+        )
 
 
 def protocol(m: ModelConfig) -> str:

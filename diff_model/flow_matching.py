@@ -124,12 +124,16 @@ class TrainingPass(NamedTuple):
     contract, ``forward(batch, cfg, generator) -> TrainingPass``): v_pred and its target
     (B, N, 3) m per frame at S_t; with a part-segmentation head and labels (temporal
     DiFF), seg_logits (B, N + M, parts) of frames K and K + 1 and their seg_labels
-    (B, N + M), -1 where there is none."""
+    (B, N + M), -1 where there is none; with a learned track (``model.track_head``), the
+    start before its noise and the ground truth it is trained toward, start and
+    start_target (B, N, 3)."""
 
     velocity: torch.Tensor
     target: torch.Tensor
     seg_logits: torch.Tensor | None = None
     seg_labels: torch.Tensor | None = None
+    start: torch.Tensor | None = None
+    start_target: torch.Tensor | None = None
 
 
 def sample_path(s0: torch.Tensor, s_gt: torch.Tensor, generator=None) -> PathSample:
@@ -147,22 +151,32 @@ class LossTerms(NamedTuple):
     parts: dict[str, torch.Tensor] = {}
 
 
-def flow_matching_terms(out: TrainingPass, valid: torch.Tensor, seg_weight: float = 0.0) -> LossTerms:
+def flow_matching_terms(
+    out: TrainingPass, valid: torch.Tensor, seg_weight: float = 0.0, track_weight: float = 0.0
+) -> LossTerms:
     """The training loss of a pass: MSE(v_pred, dS_t/dt) over the valid points (B, N)
     (``masked_velocity_mse``), plus ``seg_weight`` times the cross-entropy of its part
-    logits against their labels, where the pass has them (labels -1 do not count). With
-    that head its parts are ``loss_flow`` (the MSE) and ``loss_seg`` (the cross-entropy)."""
+    logits against their labels, where the pass has them (labels -1 do not count), plus
+    ``track_weight`` times the MSE of its learned start against the ground truth, where it
+    has one. With either extra term its parts are ``loss_flow`` (the MSE), ``loss_seg``
+    (the cross-entropy) and ``loss_track`` (the start's MSE)."""
     flow = masked_velocity_mse(out.velocity, out.target, valid)
-    if not (seg_weight > 0 and out.seg_logits is not None):
-        return LossTerms(flow)
-    logits = out.seg_logits
-    seg = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), out.seg_labels.reshape(-1), ignore_index=-1)
-    return LossTerms(flow + seg_weight * seg, {"loss_flow": flow, "loss_seg": seg})
+    total, parts = flow, {}
+    if seg_weight > 0 and out.seg_logits is not None:
+        logits = out.seg_logits
+        seg = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), out.seg_labels.reshape(-1), ignore_index=-1)
+        total, parts["loss_seg"] = total + seg_weight * seg, seg
+    if track_weight > 0 and out.start is not None:
+        track = masked_velocity_mse(out.start, out.start_target, valid)
+        total, parts["loss_track"] = total + track_weight * track, track
+    return LossTerms(total, {"loss_flow": flow, **parts} if parts else {})
 
 
-def flow_matching_loss(out: TrainingPass, valid: torch.Tensor, seg_weight: float = 0.0) -> torch.Tensor:
+def flow_matching_loss(
+    out: TrainingPass, valid: torch.Tensor, seg_weight: float = 0.0, track_weight: float = 0.0
+) -> torch.Tensor:
     """The total of ``flow_matching_terms``."""
-    return flow_matching_terms(out, valid, seg_weight).total
+    return flow_matching_terms(out, valid, seg_weight, track_weight).total
 
 
 def masked_velocity_mse(v: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:

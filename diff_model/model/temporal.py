@@ -32,7 +32,13 @@ from diff_model.data.pairs import context_offsets
 from diff_model.flow_matching import StartSpec, TrainingPass, sample_path, start_noise, start_state
 from diff_model.model.neighbors import gather, knn
 from diff_model.model.network import CostVolume, Decoder, DiFF, Encoded, model_features
-from diff_model.model.track import part_velocities, ragged_part_velocities, track_start
+from diff_model.model.track import (
+    part_features,
+    part_velocities,
+    ragged_part_velocities,
+    relative_centroids,
+    track_start,
+)
 
 
 @dataclass
@@ -85,6 +91,56 @@ def window_evidence(
     return out
 
 
+class PartVelocityHead(nn.Module):
+    """A learned correction of each part's track velocity (``model.track_head`` hidden
+    channels) from what the window shows of the part: its mean features in frame K and
+    over the other valid frames, its centroid in every frame of the window relative to
+    frame K's with its mass (log 1 + returns), and its track velocity; lengths in units of
+    ``flow_scale_m``. Its last layer starts at zero, so an untrained head is the
+    hand-built track."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.scale_m = cfg.flow_scale_m
+        frames = len(cfg.window_offsets) + 1
+        self.net = nn.Sequential(
+            nn.Linear(2 * cfg.width + 3 + 4 * frames, cfg.track_head), nn.SiLU(), nn.Linear(cfg.track_head, 3)
+        )
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
+
+    def forward(
+        self,
+        velocity: torch.Tensor,
+        xyz: list[torch.Tensor],
+        features: list[torch.Tensor],
+        weights: list[torch.Tensor],
+        valid: torch.Tensor,
+    ) -> torch.Tensor:
+        """velocity (B, P, 3) m per frame; xyz[w] (B, N_w, 3) m, features[w] (B, N_w, width)
+        and weights[w] (B, N_w, P) of frame K first, then the window's other frames, as
+        ``TemporalDiFF.window_frames`` gives them; valid (B, W) -> the corrected velocity
+        (B, P, 3) m per frame."""
+        own = part_features(features[0], weights[0])
+        others = torch.zeros_like(own)
+        count = torch.zeros(own.shape[0], 1, 1, dtype=own.dtype, device=own.device)
+        for w in range(1, len(features)):
+            on = valid[:, w].to(own.dtype)[:, None, None]
+            others, count = others + part_features(features[w], weights[w]) * on, count + on
+        moved, mass = relative_centroids(xyz, weights, valid)
+        x = torch.cat(
+            [
+                own,
+                others / count.clamp(min=1.0),
+                velocity.to(own.dtype) / self.scale_m,
+                (moved / self.scale_m).flatten(2).to(own.dtype),
+                torch.log1p(mass).to(own.dtype),
+            ],
+            dim=-1,
+        )
+        return velocity + self.net(x) * self.scale_m
+
+
 class TemporalDiFF(DiFF):
     """v_pred(S_t, t, c) from a window of frames; see the module's docstring."""
 
@@ -97,6 +153,7 @@ class TemporalDiFF(DiFF):
         if self.cost_offsets:
             self.decoder = Decoder(cfg, c_dim)
         self.segment = segmentation_head(cfg) if cfg.parts else None
+        self.part_velocity = PartVelocityHead(cfg) if cfg.track_head else None
         self.track_embedding = (
             nn.Sequential(nn.Linear(3, c_dim), nn.SiLU(), nn.Linear(c_dim, c_dim)) if cfg.track_condition else None
         )
@@ -206,6 +263,8 @@ class TemporalDiFF(DiFF):
             v = part_velocities(offsets, torch.stack(xyz, 1), torch.stack(list(labels), 1), valid)
         else:
             v = ragged_part_velocities(offsets, xyz, list(labels), valid)
+        if self.part_velocity is not None:
+            v = self.part_velocity(v, xyz, features, list(labels), valid)
         return track_start(radial, enc.xyz1, labels[0], v, self.cfg.track_gain)
 
     def forward(self, batch: PairBatch, cfg: TrainConfig, generator=None) -> TrainingPass:
@@ -218,12 +277,15 @@ class TemporalDiFF(DiFF):
         radial = start_state(spec, batch.prior_doppler, batch.prior_radial, generator, not apart, batch.pc1)
         logits = self.frame_logits(*self.window_frames(enc, ctx)) if self.segment is not None else None
         weights = [F.softmax(lg, dim=-1).detach() for lg in logits] if logits is not None else None
-        s0 = track = self.track(enc, ctx, radial, weights)
+        learned = self.track(enc, ctx, radial, weights)
+        s0 = track = learned.detach()  # the flow loss does not train the start; its own loss does
         if apart:
             s0 = track + start_noise(spec, track, generator)
         path = sample_path(s0, batch.flow, generator)
         c = self.condition_window(enc, path.s_t if self.cfg.conditioning == "dynamic" else s0, ctx, track)
         out = TrainingPass(self.velocity(c, path.s_t, path.t), path.target)
+        if self.part_velocity is not None:
+            out = out._replace(start=learned, start_target=batch.flow)
         if logits is not None and batch.has_labels:
             out = out._replace(
                 seg_logits=torch.cat(logits[:2], dim=1), seg_labels=torch.cat([batch.part1, batch.part2], dim=1)

@@ -72,6 +72,33 @@ def part_velocities(
     return weighted_slope(offsets, centroids, mass)
 
 
+@float32_region
+def relative_centroids(
+    xyz: list[torch.Tensor], weights: list[torch.Tensor], frame_valid: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each part's centroid in every frame of a window relative to its centroid in the
+    first frame, and its masses: xyz[w] (B, N_w, 3), weights[w] (B, N_w, P), frame_valid
+    (B, W) -> (B, P, W, 3) m, zero where the part is below ``MIN_PART_MASS`` in either
+    frame, and masses (B, P, W) as ``part_centroids`` gives them."""
+    per_frame = [
+        part_centroids(x.unsqueeze(1), p.unsqueeze(1), frame_valid[:, w : w + 1])
+        for w, (x, p) in enumerate(zip(xyz, weights))
+    ]
+    centroids = torch.cat([c for c, _ in per_frame], dim=1).transpose(1, 2)  # (B, P, W, 3)
+    mass = torch.cat([m for _, m in per_frame], dim=1).transpose(1, 2)  # (B, P, W)
+    seen = ((mass > 0) & (mass[..., :1] > 0)).unsqueeze(-1)
+    return torch.where(seen, centroids - centroids[:, :, :1], torch.zeros_like(centroids)), mass
+
+
+def part_features(features: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """Each part's mean feature in one frame: features (B, N, C), weights (B, N, P) soft
+    assignments -> (B, P, C) = sum_i w_ip f_i / sum_i w_ip, zero for a part below
+    ``MIN_PART_MASS``."""
+    mass = weights.sum(dim=1)
+    pooled = torch.einsum("bnp,bnc->bpc", weights, features) / mass.clamp(min=1e-9).unsqueeze(-1)
+    return pooled * (mass >= MIN_PART_MASS).unsqueeze(-1).to(pooled.dtype)
+
+
 def tangential(vectors: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
     """The share of ``vectors`` (B, N, 3) across the line of sight of the points xyz
     (B, N, 3): v - (v . r_hat) r_hat, r_hat = xyz / |xyz| (the radar at the origin)."""

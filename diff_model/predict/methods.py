@@ -36,7 +36,7 @@ class Method:
 def training_terms(net, batch: PairBatch, cfg: TrainConfig, generator=None) -> LossTerms:
     """The loss of DiFF and temporal DiFF, one for both: ``flow_matching_terms`` of their
     training pass (``net(batch, cfg, generator)``; ``net`` the model or its DDP wrapper)."""
-    return flow_matching_terms(net(batch, cfg, generator), batch.flow_valid, cfg.seg_weight)
+    return flow_matching_terms(net(batch, cfg, generator), batch.flow_valid, cfg.seg_weight, cfg.track_weight)
 
 
 def training_loss(net, batch: PairBatch, cfg: TrainConfig, generator=None) -> torch.Tensor:

@@ -85,6 +85,15 @@ TEMPORAL_FACTORS: dict[str, list[tuple[str, dict, str]]] = {
     # the start trained from is the noisy radial truth; at test time it is the measured Doppler, whose errors
     # differ: trained from the measured Doppler, the network sees at test time the start it learned from
     "training prior": [("doppler (the test-time prior)", {"prior": "doppler"}, "base")],
+    # the track's translation is what its start lacks most (pipelines/results/tracks): a learned correction of each
+    # part's velocity from the window's features and centroids, trained by the start's own loss
+    "learned track": [
+        (
+            "learned part velocity (64 hidden, start loss weight 1)",
+            {"model": {"track_head": 64}, "track_weight": 1.0},
+            "base",
+        )
+    ],
 }
 
 

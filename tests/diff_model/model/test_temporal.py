@@ -522,3 +522,56 @@ def test_the_16_frame_centred_configs_stop_their_sampler_where_validation_chose(
     model = TemporalDiFF(cfg.model)
     assert TemporalPredictor(model, cfg).name.endswith("(uses 7 future frames, 233 ms), ODE to t = 0.25")
     assert "ODE to t" not in TemporalPredictor(model, cfg, steps=0).name  # the track start integrates nothing
+
+
+def test_the_learned_track_starts_as_the_hand_built_one_and_only_its_own_loss_trains_it(shard_dir):
+    """``model.track_head``: a per-part velocity correction whose untrained last layer is
+    zero, so that it starts as the hand-built track; the flow loss sees the start detached,
+    and the start's own loss (``track_weight``) is what reaches the head."""
+    base = CONFIGS["tiny-t-causal"]
+    cfg = from_dict({"name": "tiny-t-causal", "model": {"track_head": 16}, "track_weight": 1.0})
+    torch.manual_seed(0)
+    plain = TemporalDiFF(base.model)
+    learned = TemporalDiFF(cfg.model)
+    learned.load_state_dict(plain.state_dict(), strict=False)  # the same weights but the head's
+    ds = open_split(shard_dir, "test", window_offsets=cfg.model.window_offsets)
+    for i in (0, len(ds) - 1):
+        a = TemporalPredictor(plain, base, steps=0).predict(ds[i])
+        b = TemporalPredictor(learned, cfg, steps=0).predict(ds[i])
+        assert np.array_equal(a, b)
+    pairs = FixedSizePairs(
+        open_split(shard_dir, "train"), 32, seed=1, window_offsets=cfg.model.window_offsets, labels=True
+    )
+    batch = collate_pairs([pairs[i] for i in range(4)])
+    from diff_model.predict.methods import training_terms
+
+    head = learned.part_velocity.net
+    terms = training_terms(learned, batch, replace(cfg, track_weight=0.0), torch.Generator().manual_seed(0))
+    terms.total.backward()
+    assert head[-1].weight.grad is None or not head[-1].weight.grad.any()  # the flow loss does not train it
+    learned.zero_grad()
+    terms = training_terms(learned, batch, cfg, torch.Generator().manual_seed(0))
+    assert set(terms.parts) == {"loss_flow", "loss_seg", "loss_track"} and terms.parts["loss_track"] > 0
+    terms.total.backward()
+    assert head[-1].weight.grad.abs().sum() > 0
+    for bad, words in (
+        ({"model": {"track_head": 16}}, "needs track_weight > 0"),
+        ({"model": {"track_head": 16, "track_gain": 0.0}, "track_weight": 1.0}, "needs the part-track start"),
+    ):
+        with pytest.raises(ConfigError, match=words):
+            from_dict({"name": "tiny-t-causal", **bad})
+    with pytest.raises(ConfigError, match="model.track_head = 16: only method 'diff-t'"):
+        from_dict({"name": "tiny", "model": {"track_head": 16}})
+
+
+def test_relative_centroids_move_with_each_part_and_vanish_where_it_is_absent():
+    from diff_model.model.track import relative_centroids
+
+    x0 = torch.tensor([[[0.0, 0.0, 3.0], [0.2, 0.0, 3.0], [1.0, 1.0, 2.0]]], dtype=torch.float64)
+    shift = torch.tensor([0.01, -0.02, 0.03], dtype=torch.float64)
+    w0 = torch.tensor([[[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]]], dtype=torch.float64)
+    w1 = torch.tensor([[[1.0, 0.0], [1.0, 0.0], [1.0, 0.0]]], dtype=torch.float64)  # part 1 unseen in frame 1
+    moved, mass = relative_centroids([x0, x0 + shift], [w0, w1], torch.ones(1, 2, dtype=torch.bool))
+    expected0 = (x0[0, :3] + shift).mean(0) - x0[0, :2].mean(0)  # part 0 gains the third return in frame 1
+    assert torch.allclose(moved[0, 0, 1], expected0) and not moved[0, :, 0].any()
+    assert not moved[0, 1, 1].any() and mass[0].tolist() == [[2.0, 3.0], [1.0, 0.0]]
