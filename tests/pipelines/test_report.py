@@ -23,6 +23,7 @@ COMMITTED = {
     "fidelity/trained/results.json": "fidelity/trained/report.md",
     "fidelity/trained/surface/results.json": "fidelity/trained/surface/report.md",
     "fidelity/trained/paper/results.json": "fidelity/trained/paper/report.md",
+    "tracks/results.json": "tracks/report.md",
 }
 
 
