@@ -207,6 +207,9 @@ def window_offsets(protocol: str, frames: int) -> tuple[int, ...]:
 #: of a part's mass, ``diff_model.model.rigid.TwistPrior``): from a lever of 1 cm to 30 cm,
 #: the span from leaving omega to the Doppler to pinning it to zero.
 RIGID_RIDGES_M2 = (1e-4, 1e-3, 1e-2, 1e-1)
+#: The rigid part track's ridge in the main benchmark's oracle rows: the best of RIGID_RIDGES_M2
+#: on the benchmark's validation subjects, both protocols (pipelines/results/tracks/report.md).
+RIGID_TRACK_RIDGE_M2 = 0.1
 #: The windows that sweep runs over: the temporal configs' causal and longest centred one.
 RIGID_WINDOWS = {"causal": CAUSAL_WINDOW, "centred": LONG_CENTRED_WINDOW}
 

@@ -160,7 +160,7 @@ def translation_bound_rows(aggregates: dict) -> list[str]:
         named.append(
             ("measured prior + the tangential share of that flow (a perfect track)", aggregates[PART_MEAN_TRACK])
         )
-    tracks = [n for n in aggregates if n.startswith("part track") and n.endswith(ORACLE_LABELS)]
+    tracks = [n for n in aggregates if n.startswith(("part track", "rigid part track")) and n.endswith(ORACLE_LABELS)]
     named += [(n.removesuffix(" " + ORACLE_LABELS), aggregates[n]) for n in tracks]
     prior = aggregates["doppler"]["epe3d_mm"]
     rows = [[label, f"{m['epe3d_mm']:.2f}", f"{m['epe3d_mm'] / prior:.2f}"] for label, m in named]
@@ -170,8 +170,9 @@ def translation_bound_rows(aggregates: dict) -> list[str]:
         "labels. The bound's error is what no per-part translation expresses (each part's rotation and non-rigid "
         "motion). A perfect track keeps each return's measured radial motion and adds the tangential share of "
         "that mean flow, as the part track does with its own estimate: a track's error above it is its own "
-        "tangential translation's.",
+        "tangential translation's. A rigid part track adds each part's rotation, fitted to frame K's Doppler "
+        "(`diff_model.model.rigid`, its ridge chosen on the validation subjects).",
         "",
-        *table(["per-part translation, annotation labels", "EPE3D (mm)", "÷ Doppler prior"], rows),
+        *table(["per-part motion, annotation labels", "EPE3D (mm)", "÷ Doppler prior"], rows),
         "",
     ]

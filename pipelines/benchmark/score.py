@@ -10,11 +10,12 @@ from diff_model.data.pairs import open_split
 from diff_model.evaluation.evaluate import evaluate
 from diff_model.evaluation.intervals import method_intervals, paired_against, per_pair_columns, per_subject_table
 from diff_model.evaluation.metrics import segmentation_accuracy
+from diff_model.model.rigid import TwistPrior
 from diff_model.predict.baselines import ORACLE_BASELINES, UNTRAINED, PartTrack
 from diff_model.predict.methods import predictor_for
 from diff_model.predict.predictors import DiFFPredictor, TemporalPredictor
 
-from .plan import EVAL_VARIANTS, SEED_RUN, schedule_tag
+from .plan import EVAL_VARIANTS, RIGID_TRACK_RIDGE_M2, SEED_RUN, schedule_tag
 from .render import ABLATION_ROWS
 
 
@@ -61,7 +62,8 @@ def _temporal_variants(trained: dict):
 def temporal_predictors(trained: dict) -> dict:
     """For every trained temporal DiFF, named with its protocol and window: the model,
     its track start alone (predicted labels, no flow network), and the hand-built track
-    on the shards' own labels and the model run from the track on those labels (oracles,
+    on the shards' own labels, the same track with each part's rotation from the Doppler
+    (the rigid part track) and the model run from the track on those labels (oracles,
     named so), over the same window."""
     preds = {}
     for model, cfg, prior, tag in _temporal_variants(trained):
@@ -69,6 +71,9 @@ def temporal_predictors(trained: dict) -> dict:
             TemporalPredictor(model, cfg, prior, tag=tag),
             TemporalPredictor(model, cfg, prior, steps=0, tag=tag),
             PartTrack(cfg.model.window_offsets, cfg.model.parts),
+            PartTrack(
+                cfg.model.window_offsets, cfg.model.parts, twist=TwistPrior(rotation_ridge_m2=RIGID_TRACK_RIDGE_M2)
+            ),
             TemporalPredictor(model, cfg, prior, oracle_labels=True, tag=tag),
         ):
             preds[p.name] = p

@@ -222,7 +222,8 @@ def check_temporal_sections(res: dict, text: str, pub) -> None:
     # the oracle track's window curve per protocol, on the validation subjects
     assert [r["frames"] for r in res["track_windows"]["causal"]] == [4, 6, 8, 10, 12]
     assert res["track_windows"]["split"] == "val" and "The part track's window (oracle labels)" in text
-    # each part's rotation from the Doppler, per ridge, on the same validation pairs
+    # each part's rotation from the Doppler: an oracle row beside the plain track, and per ridge on validation pairs
+    assert "| rigid part track, causal 8 frames |" in text
     rigid = res["rigid_track"]
     assert [r["ridge_m2"] for r in rigid["centred"]["ridges"]] == list(RIGID_RIDGES_M2)
     assert rigid["split"] == "val" and "### Each part's rotation from the Doppler (oracle labels)" in text
@@ -242,7 +243,10 @@ def test_a_temporal_variant_on_its_own_schedule_is_named_apart():
         assert f"DiFF-T, causal 8 frames{tag}" in names
         assert f"part track with predicted labels (no flow network), causal 8 frames{tag}" in names
     assert "DiFF-T, causal 8 frames, 24 epochs [oracle: ground-truth part labels]" in names
-    assert len(names) == 7  # the hand-built oracle track, on the annotation's labels, is one for both
+    assert "rigid part track, causal 8 frames [oracle: ground-truth part labels]" in names
+    assert (
+        len(names) == 8
+    )  # the hand-built oracle tracks (plain and rigid), on the annotation's labels, are one for both
 
 
 def test_a_full_run_keeps_a_named_eval_only_variant_with_its_sources_overrides():
