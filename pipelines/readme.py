@@ -138,10 +138,12 @@ def models_temporal_block(res: dict) -> list[str]:
     return table(["method", "protocol", "EPE3D (mm)", "÷ prior", f"Acc3D Strict (prior {prior:.2f})"], rows)
 
 
-#: Every rendered block: (its file under the repository, its name) -> its renderer, results.json -> lines.
-BLOCKS: dict[tuple[str, str], Callable[[dict], list[str]]] = {
-    ("README.md", "results"): results_block,
-    ("docs/models.md", "temporal"): models_temporal_block,
+#: Every rendered block: (its file under the repository, its name) -> (the results file under the repository it
+#: quotes, its renderer: that file's content -> the block's lines).
+BENCHMARK = "pipelines/results/results.json"
+BLOCKS: dict[tuple[str, str], tuple[str, Callable[[dict], list[str]]]] = {
+    ("README.md", "results"): (BENCHMARK, results_block),
+    ("docs/models.md", "temporal"): (BENCHMARK, models_temporal_block),
 }
 
 
@@ -151,37 +153,43 @@ def rendered(text: str, name: str, res: dict, path: Path = README) -> str:
     if text.count(begin) != 1 or text.count(end) != 1 or text.index(begin) > text.index(end):
         raise UserError(f"{path}: expected one '{begin}' line before one '{end}' line")
     head, rest = text.split(begin)
-    return head + "\n".join([begin, *BLOCKS[(str(path.relative_to(ROOT)), name)](res), end]) + rest.split(end, 1)[1]
+    render = BLOCKS[(str(path.relative_to(ROOT)), name)][1]
+    return head + "\n".join([begin, *render(res), end]) + rest.split(end, 1)[1]
 
 
-def rendered_files(res: dict) -> dict[Path, tuple[str, str]]:
-    """path -> (its committed text, its text with every block rendered from ``res``)."""
+def rendered_files(sources: dict[str, dict] | None = None) -> dict[Path, tuple[str, str]]:
+    """path -> (its committed text, its text with every block rendered from its results
+    file); ``sources``: results contents by their path under the repository, instead of
+    reading them."""
+    sources = dict(sources or {})
     out: dict[Path, tuple[str, str]] = {}
-    for rel, name in BLOCKS:
+    for (rel, name), (source, _) in BLOCKS.items():
+        if source not in sources:
+            sources[source] = json.loads((ROOT / source).read_text())
         path = ROOT / rel
         old = out[path][0] if path in out else path.read_text(encoding="utf-8")
         new = out[path][1] if path in out else old
-        out[path] = (old, rendered(new, name, res, path))
+        out[path] = (old, rendered(new, name, sources[source], path))
     return out
 
 
 @click.command(cls=GuardedCommand)
 @click.option("--check", is_flag=True, help="Only compare: exit 1 when a committed block is not the rendered one.")
 def main(check: bool) -> None:
-    """Render the README's and the docs' results blocks from pipelines/results/results.json."""
-    files = rendered_files(json.loads(RESULTS.read_text()))
+    """Render the README's and the docs' results blocks from the committed results files."""
+    files = rendered_files()
     stale = [path for path, (old, new) in files.items() if old != new]
     if check:
         if stale:
             names = ", ".join(str(p.relative_to(ROOT)) for p in stale)
             raise UserError(
-                f"{names}: a results block is not the one {RESULTS} renders; run python -m pipelines.readme"
+                f"{names}: a results block is not the one its results file renders; run python -m pipelines.readme"
             )
         click.echo("every results block is the rendered one")
         return
     for path in stale:
         atomic_write(path, files[path][1])
-    click.echo(f"results blocks rendered from {RESULTS} ({len(stale)} files changed)")
+    click.echo(f"results blocks rendered ({len(stale)} files changed)")
 
 
 if __name__ == "__main__":

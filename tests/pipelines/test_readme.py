@@ -11,9 +11,8 @@ from pipelines.readme import BEGIN, BLOCKS, README, RESULTS, ROOT, markers, rend
 
 
 def test_every_committed_block_is_the_rendered_one():
-    res = json.loads(RESULTS.read_text())
     assert {rel for rel, _ in BLOCKS} >= {"README.md", "docs/models.md"}
-    for path, (old, new) in rendered_files(res).items():
+    for path, (old, new) in rendered_files().items():
         assert new == old, f"{path}: run python -m pipelines.readme"
 
 
@@ -44,6 +43,9 @@ def test_the_docs_table_follows_the_results_and_the_check_names_the_stale_file(t
     copy = tmp_path / "repo"
     (copy / "docs").mkdir(parents=True)
     (copy / "README.md").write_text(README.read_text(encoding="utf-8"))
+    for source in {source for source, _ in BLOCKS.values()}:
+        (copy / source).parent.mkdir(parents=True, exist_ok=True)
+        (copy / source).write_text((ROOT / source).read_text())
     (copy / "docs" / "models.md").write_text(text.replace(block, begin + "\n| stale |\n"))
     monkeypatch.setattr(blocks, "ROOT", copy)
     monkeypatch.setattr(blocks, "README", copy / "README.md")
