@@ -17,6 +17,7 @@ import click
 from mmflow_data.errors import GuardedCommand, UserError
 from mmflow_data.files import atomic_write
 from mmflow_data.markdown import table
+from pipelines.study.render import ratio_text, summarise
 
 ROOT = Path(__file__).resolve().parents[1]
 README, RESULTS = ROOT / "README.md", ROOT / "pipelines" / "results" / "results.json"
@@ -136,6 +137,22 @@ def models_temporal_block(res: dict) -> list[str]:
     ]
     prior = methods["doppler"]["acc3d_strict"]
     return table(["method", "protocol", "EPE3D (mm)", "÷ prior", f"Acc3D Strict (prior {prior:.2f})"], rows)
+
+
+def study_end_time_block(res: dict) -> list[str]:
+    """A temporal study's settings (its study JSON): validation EPE3D at each config's own
+    end time, its ratio to the prior with the paired interval, the part labels, and the
+    ratio with the sampler stopped at t = 0 (the track start), 0.25 and 1 (mean over seeds)."""
+    summary = summarise(res["runs"])
+    rows = []
+    for (_, setting), v in summary.items():
+        ends = v.get("end_times", {})
+        stops = [f"{ends[t]:.3f}" if t in ends else "–" for t in (0.0, 0.25, 1.0)]
+        over = f"{ends[1.0] / ends[0.0]:.3f}" if 0.0 in ends and 1.0 in ends else "–"
+        labels = f"{v['seg']:.1f} %" if "seg" in v else "–"
+        rows.append([setting, f"{v['epe']:.2f}", ratio_text(v), labels, *stops, over])
+    heads = ["setting", "EPE3D (mm)", "÷ prior", "labels right", "start ÷ prior", "t = 0.25", "t = 1", "t = 1 ÷ start"]
+    return table(heads, rows)
 
 
 #: Every rendered block: (its file under the repository, its name) -> (the results file under the repository it
