@@ -161,6 +161,10 @@ BENCHMARK = "pipelines/results/results.json"
 BLOCKS: dict[tuple[str, str], tuple[str, Callable[[dict], list[str]]]] = {
     ("README.md", "results"): (BENCHMARK, results_block),
     ("docs/models.md", "temporal"): (BENCHMARK, models_temporal_block),
+    ("docs/models.md", "study-track"): (
+        "pipelines/results/temporal_study_track/study_cpu-t-centred-16.json",
+        study_end_time_block,
+    ),
 }
 
 

@@ -27,6 +27,19 @@ SEED_RUN = "DiFF seed "
 LOG_VAL_SAMPLES = 160
 
 
+#: The learned track's hidden width and its loss weight in the benchmark's variants: the temporal study's setting.
+LEARNED_TRACK_HIDDEN, LEARNED_TRACK_WEIGHT = 64, 1.0
+
+
+def learned_track(fields: dict) -> dict:
+    """Temporal config overrides ``fields`` with the learned track on (``model.track_head``)."""
+    return {
+        **fields,
+        "track_weight": LEARNED_TRACK_WEIGHT,
+        "model": {**fields["model"], "track_head": LEARNED_TRACK_HIDDEN},
+    }
+
+
 #: name -> (config overrides, test-time prior). DiFF variants share the base config.
 VARIANTS = {
     "DiFF": ({}, "doppler"),
@@ -46,6 +59,9 @@ VARIANTS = {
     # still falling at the 12-epoch run's last epoch (the learning-curve section); a count,
     # not a factor, so that its name holds under --full too
     "DiFF-T causal 24 epochs": ({**temporal_fields(CAUSAL_WINDOW), "epochs": 2 * BENCH_EPOCHS}, "doppler"),
+    # the 16-frame centred model with a learned correction of each part's track velocity, for what it gained in the
+    # temporal study (pipelines/results/temporal_study_track)
+    "DiFF-T centred 16 frames learned track": (learned_track(temporal_fields(LONG_CENTRED_WINDOW)), "doppler"),
 }
 
 
@@ -59,7 +75,11 @@ EVAL_VARIANTS = {
     f"DiFF-T centred 16 frames t_end {LONG_CENTRED_END_TIME:g}": (
         "DiFF-T centred 16 frames",
         {"ode_end_time": LONG_CENTRED_END_TIME},
-    )
+    ),
+    f"DiFF-T centred 16 frames learned track t_end {LONG_CENTRED_END_TIME:g}": (
+        "DiFF-T centred 16 frames learned track",
+        {"ode_end_time": LONG_CENTRED_END_TIME},
+    ),
 }
 
 
@@ -75,11 +95,15 @@ def variant_overrides(name: str) -> tuple[dict, str | None]:
 
 
 def schedule_tag(name: str) -> str:
-    """', N epochs' for a variant trained on a schedule of its own (its overrides, or an
-    eval-only variant's source's, set ``epochs``), so that its rows are named apart from
-    the same window's model on the plan's schedule; '' for any other."""
-    epochs = variant_overrides(name)[0].get("epochs")
-    return f", {epochs} epochs" if epochs else ""
+    """What follows the window in a temporal variant's row names, so that its rows are
+    named apart from the same window's model of the plan: ', N epochs' for a variant
+    trained on a schedule of its own (its overrides, or an eval-only variant's source's,
+    set ``epochs``), ', learned track' for one with a learned track (``model.track_head``);
+    '' for any other."""
+    overrides = variant_overrides(name)[0]
+    epochs = overrides.get("epochs")
+    learned = overrides.get("model", {}).get("track_head")
+    return (f", {epochs} epochs" if epochs else "") + (", learned track" if learned else "")
 
 
 #: Epochs in a row that must lower a run's validation EPE3D beyond its interval for it to

@@ -36,7 +36,11 @@ TINY_BENCHMARK = BenchmarkPlan(
     sweep_steps=(1, 2),
     diff_seeds=2,
     # a window and a schedule variant left out for the suite's time (their names: test_..._named_apart)
-    variants=tuple(v for v in VARIANTS if v not in ("DiFF-T centred 16 frames", "DiFF-T causal 24 epochs")),
+    variants=tuple(
+        v
+        for v in VARIANTS
+        if v not in ("DiFF-T centred 16 frames", "DiFF-T causal 24 epochs", "DiFF-T centred 16 frames learned track")
+    ),
 )
 
 
@@ -247,6 +251,28 @@ def test_a_temporal_variant_on_its_own_schedule_is_named_apart():
     assert (
         len(names) == 8
     )  # the hand-built oracle tracks (plain and rigid), on the annotation's labels, are one for both
+
+
+def test_a_learned_track_variant_is_named_apart_from_the_same_windows_model():
+    from diff_model.config import from_dict, load_config
+    from diff_model.model.temporal import TemporalDiFF
+
+    name = "DiFF-T centred 16 frames learned track"
+    overrides, _ = VARIANTS[name]
+    learned = {"track_weight": overrides["track_weight"], "model": {"track_head": overrides["model"]["track_head"]}}
+    cfg = from_dict({"name": "tiny-t-centred-16", **learned})  # the variant's learned track on the tiny window
+    assert cfg.model.track_head == benchmark_plan.LEARNED_TRACK_HIDDEN and cfg.track_weight > 0
+    plain = load_config("tiny-t-centred-16")
+    trained = {
+        "DiFF-T centred 16 frames": (TemporalDiFF(plain.model), plain, "doppler"),
+        name: (TemporalDiFF(cfg.model), cfg, "doppler"),
+    }
+    names = set(benchmark_score.temporal_predictors(trained))
+    window = "centred 16 frames (uses 7 future frames, 233 ms)"
+    for tag in ("", ", learned track"):
+        assert f"DiFF-T, {window}{tag}, ODE to t = 0.25" in names
+        assert f"part track with predicted labels (no flow network), {window}{tag}" in names
+    assert benchmark_plan.schedule_tag(f"{name} t_end 0.25") == ", learned track"
 
 
 def test_a_full_run_keeps_a_named_eval_only_variant_with_its_sources_overrides():
