@@ -345,13 +345,20 @@ def test_label_errors_split_into_neighbour_mirror_and_elsewhere():
 
 
 @pytest.mark.slow
-def test_the_command_line_trains_predicts_and_evaluates_a_causal_model(shard_dir, tmp_path):
+@pytest.mark.parametrize("learned", [False, True], ids=["hand-built track", "learned track"])
+def test_the_command_line_trains_predicts_and_evaluates_a_causal_model(shard_dir, tmp_path, learned):
     """The protocol travels with the checkpoint: predict reads the window from the shard,
-    eval names the protocol in its table; a two-frame checkpoint keeps its DiFF row."""
+    eval names the protocol in its table; a two-frame checkpoint keeps its DiFF row. A
+    model with the learned track goes through the same commands."""
 
-    run = tmp_path / "run"
+    run, config = tmp_path / "run", "tiny-t-causal"
+    if learned:
+        config = str(tmp_path / "learned.json")
+        (tmp_path / "learned.json").write_text(
+            '{"name": "tiny-t-causal", "track_weight": 1.0, "model": {"track_head": 8}}'
+        )
     r = CliRunner().invoke(
-        dm, ["train", "--shards", str(shard_dir), "--config", "tiny-t-causal", "--out", str(run), "--epochs", "1"]
+        dm, ["train", "--shards", str(shard_dir), "--config", config, "--out", str(run), "--epochs", "1"]
     )
     assert r.exit_code == 0, r.output
     shard = next((shard_dir / "test").rglob("*.h5"))
