@@ -29,6 +29,21 @@ def across_line_of_sight(omega: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
     return omega - (omega * axis).sum(-1, keepdim=True) * axis
 
 
+#: Priors for a track that gives v exactly: the fit leaves v where it is and finds omega from the Doppler.
+TRACK_KNOWN = TwistPrior(translation_weight=1e3, rotation_ridge_m2=1e-9)
+
+
+def assert_twist_recovered(xyz, w, c, v, raw) -> torch.Tensor:
+    """The twists (v, raw without its share along each line of sight) fitted from their own
+    noise-free radial displacements with v as the track: recovered exactly; their flow."""
+    omega = across_line_of_sight(raw, c)
+    truth = rigid_flow(xyz, w, c, v, omega)
+    fit_v, fit_omega = part_twists(xyz, radial_of(truth, xyz), w, c, v, TRACK_KNOWN)
+    torch.testing.assert_close(fit_v, v, atol=1e-9, rtol=0)
+    torch.testing.assert_close(fit_omega, omega, atol=1e-6, rtol=0)
+    return truth
+
+
 def one_part(xyz):
     w = torch.ones(*xyz.shape[:2], 1, dtype=xyz.dtype)
     c, _ = part_centroids(xyz[:, None], w[:, None], torch.ones(1, 1, dtype=torch.bool))
@@ -54,14 +69,9 @@ def test_a_known_twist_is_recovered_from_noise_free_radial_displacements_and_its
     w, c = one_part(xyz)
     v = torch.tensor([[[-0.006, 0.001, 0.002]]], dtype=torch.float64)
     raw = torch.tensor([[[-0.02, 0.04, 0.06]]], dtype=torch.float64)
-    omega = across_line_of_sight(raw, c)
-    truth = rigid_flow(xyz, w, c, v, omega)
-    prior = TwistPrior(translation_weight=1e3, rotation_ridge_m2=1e-9)
-    fit_v, fit_omega = part_twists(xyz, radial_of(truth, xyz), w, c, v, prior)
-    torch.testing.assert_close(fit_v, v, atol=1e-9, rtol=0)
-    torch.testing.assert_close(fit_omega, omega, atol=1e-6, rtol=0)
+    truth = assert_twist_recovered(xyz, w, c, v, raw)
     measured = radial_of(truth, xyz).unsqueeze(-1) * xyz / xyz.norm(dim=-1, keepdim=True)
-    torch.testing.assert_close(twist_start(measured, xyz, w, c, v, 1.0, prior), truth, atol=1e-8, rtol=0)
+    torch.testing.assert_close(twist_start(measured, xyz, w, c, v, 1.0, TRACK_KNOWN), truth, atol=1e-8, rtol=0)
 
 
 def test_each_part_is_fitted_to_its_own_returns():
@@ -73,12 +83,7 @@ def test_each_part_is_fitted_to_its_own_returns():
     c = c[:, 0]
     v = torch.tensor([[[0.004, 0.0, 0.001], [-0.003, 0.002, 0.0]]], dtype=torch.float64)
     raw = torch.tensor([[[0.05, 0.0, -0.02], [0.0, -0.03, 0.04]]], dtype=torch.float64)
-    omega = across_line_of_sight(raw, c)
-    truth = rigid_flow(xyz, w, c, v, omega)
-    prior = TwistPrior(translation_weight=1e3, rotation_ridge_m2=1e-9)
-    fit_v, fit_omega = part_twists(xyz, radial_of(truth, xyz), w, c, v, prior)
-    torch.testing.assert_close(fit_v, v, atol=1e-9, rtol=0)
-    torch.testing.assert_close(fit_omega, omega, atol=1e-6, rtol=0)
+    assert_twist_recovered(xyz, w, c, v, raw)
 
 
 def test_rigid_flow_blends_the_soft_parts_motions():
