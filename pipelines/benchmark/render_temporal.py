@@ -124,8 +124,13 @@ def rigid_track_rows(curve: dict) -> list[str]:
     ]
 
 
-def end_time_rows(curves: dict) -> list[str]:
-    """The curves as a Markdown section: one column per model, one row per end time."""
+#: What the benchmark's end-time curves choose, as its report says.
+END_TIMES_CHOOSE = "The eval-only rows named '..., ODE to t = tau' take their tau from here, never from the test split."
+
+
+def end_time_rows(curves: dict, chooses: str = END_TIMES_CHOOSE) -> list[str]:
+    """The curves as a Markdown section: one column per model, one row per end time;
+    ``chooses``: the sentence on what the curves choose."""
     names = [n for n in curves if n != "split"]
     if not names:
         return []
@@ -139,7 +144,7 @@ def end_time_rows(curves: dict) -> list[str]:
         "",
         f"Each DiFF-T's EPE3D on the `{curves['split']}` split (validation subjects) as a ratio to the measured "
         "Doppler prior, with the Euler integration stopped at t = tau: S_tau keeps a share 1 - tau of the track "
-        "start. The eval-only rows named '..., ODE to t = tau' take their tau from here, never from the test split.",
+        f"start. {chooses}",
         "",
         *table(["ODE end time", *names], rows),
         "",

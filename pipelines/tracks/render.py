@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 from mmflow_data.files import atomic_write
-from pipelines.benchmark.render_temporal import rigid_track_rows, window_rows
+from pipelines.benchmark.render_temporal import end_time_rows, rigid_track_rows, window_rows
 
 
 def write_tracks_report(out: Path, results: dict | None = None) -> Path:
@@ -22,4 +22,6 @@ def write_tracks_report(out: Path, results: dict | None = None) -> Path:
         "",
     ]
     body = window_rows(res["track_windows"]) + rigid_track_rows(res["rigid_track"])
+    if res.get("run_end_times"):
+        body += end_time_rows(res["run_end_times"], "Each run is named by its `--run` argument.")
     return atomic_write(Path(out) / "report.md", "\n".join(head + body) + "\n")

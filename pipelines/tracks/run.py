@@ -8,21 +8,37 @@ validation subjects, beside a perfect per-part translation.
 
 from __future__ import annotations
 
+import shlex
 import time
 from pathlib import Path
 
 import click
 
+from diff_model.training.checkpoint import CHECKPOINT, model_from_checkpoint
 from mmflow_data.cli import FLOW_OPTION, LABELS_OPTION
-from mmflow_data.errors import GuardedCommand
+from mmflow_data.errors import GuardedCommand, UserError
 from pipelines.benchmark.cli import root_options
 from pipelines.benchmark.data import make_benchmark_data
 from pipelines.benchmark.plan import BenchmarkPlan
-from pipelines.benchmark.probes import rigid_track_curve, window_curve
+from pipelines.benchmark.probes import end_time_curves, rigid_track_curve, window_curve
 from pipelines.measure import machine_info
 from pipelines.report_blocks import write_results
 
 from .render import write_tracks_report
+
+
+def trained_runs(runs) -> dict:
+    """name -> (model, config) of each NAME=RUN; a UserError naming the argument that is not one."""
+    out = {}
+    for arg in runs:
+        name, sep, folder = arg.partition("=")
+        if not sep or not name or not folder:
+            raise UserError(f"--run {arg!r}: expected NAME=RUN (a run folder of diff-model train)")
+        model, cfg = model_from_checkpoint(Path(folder) / CHECKPOINT)
+        if cfg.method != "diff-t":
+            raise UserError(f"--run {arg!r}: {folder} holds a {cfg.method} model, not a temporal DiFF (diff-t)")
+        out[name] = (model, cfg)
+    return out
 
 
 @click.command(cls=GuardedCommand)
@@ -32,13 +48,25 @@ from .render import write_tracks_report
 @FLOW_OPTION
 @LABELS_OPTION
 @root_options
+@click.option(
+    "--run",
+    "runs",
+    multiple=True,
+    metavar="NAME=RUN",
+    help="A temporal model trained on OUT/shards (diff-model train --out RUN): its sampler stopped at each end time "
+    "(0: its track start alone) on the same split. Repeatable.",
+)
 @click.option("--quiet", is_flag=True, help="No progress bars.")
-def main(out: Path, publish: Path | None, split: str, flow_rule: str, label_rule: str, quiet: bool, **root) -> None:
+def main(
+    out: Path, publish: Path | None, split: str, flow_rule: str, label_rule: str, runs, quiet: bool, **root
+) -> None:
     """Score the hand-built part tracks (window lengths, each part's rotation from the
     Doppler) on the annotation's own labels, on the benchmark's root (its options;
-    synthesised and prepared once into OUT)."""
+    synthesised and prepared once into OUT); with --run, trained models' starts and end
+    times too."""
     plan = BenchmarkPlan(**root, flow_rule=flow_rule, label_rule=label_rule)
     t0 = time.perf_counter()
+    models = trained_runs(runs)  # a bad --run is refused before the root is made
     make_benchmark_data(out, plan, progress=not quiet, fidelity=False)
     click.echo(f"[tracks] the part tracks on the {split} split")
     res = {
@@ -49,5 +77,9 @@ def main(out: Path, publish: Path | None, split: str, flow_rule: str, label_rule
         "track_windows": window_curve(out / "shards", split),
         "rigid_track": rigid_track_curve(out / "shards", split),
     }
+    if runs:
+        click.echo(f"[tracks] {len(runs)} trained runs at each end time")
+        res["run_end_times"] = end_time_curves(models, out / "shards", split)
+        res["command"] += "".join(f" --run {shlex.quote(r)}" for r in runs)
     res["seconds"] = time.perf_counter() - t0
     click.echo(f"report: {write_results(out, res, write_tracks_report, publish)}")
