@@ -155,12 +155,27 @@ def study_end_time_block(res: dict) -> list[str]:
     return table(heads, rows)
 
 
+def trained_end_time_block(res: dict) -> list[str]:
+    """The trained runs of the part-track recipe (``python -m pipelines.tracks --run``):
+    each one's ratio to the prior with its sampler stopped at each end time (t = 0: its
+    track start alone), and its end (t = 1) over its start."""
+    curves = {name: curve for name, curve in res["run_end_times"].items() if name != "split"}
+    times = [c["end_time"] for c in next(iter(curves.values()))]
+    rows = [
+        [name, *(f"{c['ratio_to_prior']:.3f}" for c in curve), f"{curve[-1]['epe3d_mm'] / curve[0]['epe3d_mm']:.2f}"]
+        for name, curve in curves.items()
+    ]
+    heads = ["run", *(f"t = {t:g}" + (" (its start)" if t == 0 else "") for t in times), "t = 1 ÷ its start"]
+    return table(heads, rows)
+
+
 #: Every rendered block: (its file under the repository, its name) -> (the results file under the repository it
 #: quotes, its renderer: that file's content -> the block's lines).
 BENCHMARK = "pipelines/results/results.json"
 BLOCKS: dict[tuple[str, str], tuple[str, Callable[[dict], list[str]]]] = {
     ("README.md", "results"): (BENCHMARK, results_block),
     ("docs/models.md", "temporal"): (BENCHMARK, models_temporal_block),
+    ("docs/models.md", "tracks-runs"): ("pipelines/results/tracks/results.json", trained_end_time_block),
     ("docs/models.md", "study-track"): (
         "pipelines/results/temporal_study_track/study_cpu-t-centred-16.json",
         study_end_time_block,
