@@ -115,6 +115,18 @@ def write_json(path: Path, obj) -> Path:
     return atomic_write(path, json.dumps(obj, indent=1, default=str))
 
 
+def write_recipe_report(out: Path, results: dict | None, title: str, scope, body) -> Path:
+    """A recipe's report.md from its ``out/results.json`` (or its content ``results``)
+    alone: the title, the line that made it (command, commit, minutes, device) ending in
+    ``scope(res)``, then the lines ``body(res)``."""
+    res = results if results is not None else json.loads((Path(out) / "results.json").read_text())
+    info = res["machine"]
+    made = f"`{res['command']}` at commit {info['git_commit']} in {res['seconds'] / 60:.0f} min ({info['device']}); "
+    return atomic_write(
+        Path(out) / "report.md", "\n".join([f"# {title}", "", made + scope(res), "", *body(res)]) + "\n"
+    )
+
+
 def write_results(out: Path, results: dict, write_report, publish: Path | None) -> Path:
     """A recipe's ``out/results.json`` and its report (``write_report(out, results)``), both
     copied into ``publish`` where given; the report's path."""

@@ -25,17 +25,25 @@ from .plan import (
 )
 
 
-def end_time_curves(models: dict, shards: Path, split: str = "val") -> dict:
+def end_time_curves(models: dict, shards: Path, split: str = "val", max_samples: int | None = None) -> dict:
     """name -> [{end_time, epe3d_mm, ratio_to_prior}] for each temporal model of ``models``
-    (name -> (model, cfg)) on ``split``, every end time scored on the same pairs as the
-    measured Doppler prior."""
+    (name -> (model, cfg)) on ``split`` (``max_samples`` evenly spaced pairs; None: all),
+    every end time scored on the same pairs as the measured Doppler prior."""
     out = {"split": split}
     for name, (model, cfg) in models.items():
         preds = {
             str(t): TemporalPredictor(model, cfg, steps=0) if t == 0 else TemporalPredictor(model, cfg, end_time=t)
             for t in END_TIMES
         }
-        scored = evaluate({**preds, "doppler": DopplerPrior()}, shards, split, progress=False)
+        scored = evaluate(
+            {**preds, "doppler": DopplerPrior()},
+            shards,
+            split,
+            progress=False,
+            max_samples=max_samples,
+            evenly_spaced=True,
+            warmup=0,
+        )
         epe = {n: r["aggregate"]["epe3d_mm"] for n, r in scored.items()}
         out[name] = [
             {"end_time": t, "epe3d_mm": epe[str(t)], "ratio_to_prior": epe[str(t)] / epe["doppler"]} for t in END_TIMES

@@ -30,7 +30,6 @@ from diff_model.evaluation.intervals import VAL_PER_PAIR, paired_ratio_interval
 from diff_model.evaluation.metrics import segmentation_accuracy
 from diff_model.predict.baselines import DopplerPrior
 from diff_model.predict.methods import predictor_for
-from diff_model.predict.predictors import TemporalPredictor
 from diff_model.training.checkpoint import CHECKPOINT, model_from_checkpoint
 from diff_model.training.loop import train_unless_finished, validate_epoch
 from mmflow_data.errors import GuardedCommand, UserError
@@ -38,7 +37,7 @@ from mmflow_data.prepare import PrepareConfig, prepare
 from mmflow_data.synth import RadarConfig, SynthConfig, synthesize
 from mmflow_data.synth.write import TEST_SCENE, VAL_SCENE, validation_splits
 
-from ..benchmark.plan import END_TIMES
+from ..benchmark.probes import end_time_curves
 from ..measure import output_scale
 from ..report_blocks import write_json
 from .factors import EVAL_ONLY_FIELDS, FACTORS, TEMPORAL_FACTORS, factors_for
@@ -151,35 +150,18 @@ def checkpoint_fits(run: Path, shards: Path, steps: int | None = None) -> dict:
 
 
 def end_time_fit(run: Path, shards: Path) -> dict:
-    """A temporal run's validation EPE3D with its sampler stopped at each of END_TIMES
+    """A temporal run's validation EPE3D with its sampler stopped at each end time
     (0: its track start alone), on VAL_PAIRS evenly spaced validation pairs beside the
     Doppler prior: whether the network adds to its start, and where it stops adding; empty
     for a model without a track start."""
     model, cfg = model_from_checkpoint(run / CHECKPOINT)
     if cfg.method != "diff-t" or not cfg.model.track_gain:
         return {}
-    preds = {
-        str(t): TemporalPredictor(model, cfg, steps=0) if t == 0 else TemporalPredictor(model, cfg, end_time=t)
-        for t in END_TIMES
-    }
-    res = evaluate(
-        {**preds, "doppler": DopplerPrior()},
-        shards,
-        "val",
-        progress=False,
-        max_samples=VAL_PAIRS,
-        warmup=0,
-        evenly_spaced=True,
-    )
-    prior = res["doppler"]["aggregate"]["epe3d_mm"]
+    curve = end_time_curves({"run": (model, cfg)}, shards, "val", max_samples=VAL_PAIRS)["run"]
     return {
         "val_end_times": [
-            {
-                "end_time": t,
-                "epe3d_mm": res[str(t)]["aggregate"]["epe3d_mm"],
-                "ratio_to_doppler": res[str(t)]["aggregate"]["epe3d_mm"] / prior,
-            }
-            for t in END_TIMES
+            {"end_time": c["end_time"], "epe3d_mm": c["epe3d_mm"], "ratio_to_doppler": c["ratio_to_prior"]}
+            for c in curve
         ]
     }
 
