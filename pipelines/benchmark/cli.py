@@ -83,6 +83,14 @@ def root_options(f):
     "report with their rows added; publish it with --render-only --publish.",
 )
 @click.option("--no-milliflow", is_flag=True, help="Skip the milliFlow-format section.")
+@click.option(
+    "--jobs",
+    default=PLAN.jobs,
+    show_default=True,
+    type=click.IntRange(min=1),
+    help="Trainings run at once, in worker processes sharing the cores (on 2 cores, 2: one thread each, "
+    "several times the throughput of one training at two threads).",
+)
 @FLOW_OPTION
 @LABELS_OPTION
 @click.option(

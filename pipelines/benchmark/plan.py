@@ -134,7 +134,8 @@ class BenchmarkPlan:
     (the mean of ``flat_window`` epochs) beyond the validation subjects' interval (0:
     every epoch), the ODE-steps sweep over ``sweep_steps`` on ``sweep_samples`` test
     pairs, and the milliFlow-format section when ``with_milliflow``. ``seed`` seeds the
-    data and every training."""
+    data and every training; ``jobs`` trainings run at once (worker processes sharing the
+    cores; 1: one after another in this process)."""
 
     train_subjects: int = BENCH_TRAIN_SUBJECTS
     test_subjects: int = BENCH_TEST_SUBJECTS
@@ -152,6 +153,7 @@ class BenchmarkPlan:
     with_milliflow: bool = True
     flow_rule: str = AnnotateConfig.flow
     label_rule: str = AnnotateConfig.labels
+    jobs: int = 1
 
     def annotate_config(self) -> AnnotateConfig:
         """The ground truth's rules the shards are prepared with (``mmflow prepare --flow --labels``)."""
@@ -177,6 +179,7 @@ class BenchmarkPlan:
             f"--diff-seeds {self.diff_seeds} --variants "
             f"{shlex.quote(','.join(trained))} --seed {self.seed}"
             + ("" if self.with_milliflow else " --no-milliflow")
+            + (f" --jobs {self.jobs}" if self.jobs > 1 else "")
             + (
                 ""
                 if self.annotate_config() == AnnotateConfig()

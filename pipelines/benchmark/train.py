@@ -4,13 +4,19 @@ learning curve, and the time the run spent."""
 from __future__ import annotations
 
 import json
+import multiprocessing
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import replace
 from pathlib import Path
+
+import click
+import torch
 
 from diff_model.config import RunOptions, load_config
 from diff_model.evaluation.intervals import curve_intervals
 from diff_model.training.checkpoint import CHECKPOINT, model_from_checkpoint
-from diff_model.training.loop import train_unless_finished
+from diff_model.training.loop import is_finished, train_unless_finished
 
 from .plan import LOG_VAL_SAMPLES, SEED_RUN, BenchmarkPlan, variant_config, variant_run, variant_source
 
@@ -30,15 +36,20 @@ def base_config(plan: BenchmarkPlan):
     )
 
 
-def train_variants(out: Path, shards: Path, base, plan: dict, progress: bool):
+def train_variants(out: Path, shards: Path, base, plan: dict, progress: bool, jobs: int = 1):
     """Every ``plan`` entry trained (unless finished) from ``base``: name -> (model,
-    config, test-time prior), their configs, and the logs of trainings run now."""
+    config, test-time prior), their configs, and the logs of trainings run now.
+    ``jobs`` > 1: the unfinished trainings run first in that many worker processes
+    (``parallel_trainings``)."""
     trained, configs, train_logs = {}, {}, {}
+    parallel_logs = parallel_trainings(pending_trainings(out, base, plan), shards, jobs) if jobs > 1 else {}
     for name, (over, prior) in plan.items():
         cfg = variant_config(base, over)
         source, eval_over = variant_source(name)
         run = variant_run(out, source)
-        last = train_unless_finished(shards, cfg, run, f"train {source}", RunOptions(progress=progress))
+        last = parallel_logs.pop(source, None) or train_unless_finished(
+            shards, cfg, run, f"train {source}", RunOptions(progress=progress)
+        )
         if last is not None:
             train_logs[name] = last
         model, cfg = model_from_checkpoint(run / CHECKPOINT)
@@ -46,6 +57,46 @@ def train_variants(out: Path, shards: Path, base, plan: dict, progress: bool):
         trained[name] = (model, cfg, prior)
         configs[name] = cfg.to_dict()
     return trained, configs, train_logs
+
+
+def pending_trainings(out: Path, base, plan: dict) -> dict:
+    """source run name -> (config, run folder) of each training of ``plan`` not yet
+    finished (an eval-only variant's source counted once), the longest schedules first."""
+    pending = {}
+    for name, (over, _) in plan.items():
+        source = variant_source(name)[0]
+        cfg, run = variant_config(base, over), variant_run(out, source)
+        if source not in pending and not is_finished(run, cfg):
+            pending[source] = (cfg, run)
+    return dict(sorted(pending.items(), key=lambda item: -item[1][0].epochs))
+
+
+def parallel_trainings(pending: dict, shards: Path, jobs: int) -> dict:
+    """Each of ``pending`` (``pending_trainings``) trained in one of ``jobs`` worker
+    processes, the cores shared out between them: on 2 cores a batch took 0.26 s in each of
+    two single-thread trainings against 0.47 s in one at two threads (findings.md, "Two
+    torch jobs on 2 cores"). Returns source -> its training's last log entry. Each run folder
+    has one writer; a stopped run resumes from its last epoch like a sequential one."""
+    if not pending:
+        return {}
+    threads = max(1, len(os.sched_getaffinity(0)) // jobs)
+    click.echo(f"[benchmark] {len(pending)} training(s) in {jobs} processes of {threads} thread(s) each")
+    logs = {}
+    context = multiprocessing.get_context("spawn")  # a fresh torch in each worker, never a forked thread pool
+    with ProcessPoolExecutor(jobs, mp_context=context, initializer=torch.set_num_threads, initargs=(threads,)) as pool:
+        futures = {
+            pool.submit(train_unless_finished, shards, cfg, run, f"train {source}", RunOptions(progress=False)): source
+            for source, (cfg, run) in pending.items()
+        }
+        try:
+            for done, future in enumerate(as_completed(futures), 1):
+                source = futures[future]
+                logs[source] = future.result()
+                click.echo(f"[benchmark] trained {source} ({done}/{len(futures)})")
+        except BaseException:  # a failed training stops the queue; those under way finish their epochs
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+    return logs
 
 
 def run_curves(out: Path, runs: dict) -> dict[str, list[dict]]:
