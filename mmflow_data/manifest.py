@@ -72,7 +72,8 @@ UNITS = {
 }
 LOADER = {
     "diff-json": "RadarHumanSceneFlowDataset(root_path='{dest}', partition='{train}', frame_rate={fps})",
-    "milliflow": "ClipDataset(args, root='{dest}/', partition='{train}')  # milliFlow; "
+    "milliflow": "ClipDataset(args, root='{dest}/', partition='{train}')  # milliFlow, with args.eval = True (their "
+    "training mode, eval: False, fails in its own get_clip_item); "
     "MilliFlowSceneFlowDataset(root_path='{dest}', partition='{train}')  # the DiFF authors'",
     "opensceneflow": "HDF5Dataset('{dest}/{test}', eval=True)  # their eval.py: dataset_path={dest} data_mode={test}",
 }

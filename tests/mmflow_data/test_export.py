@@ -332,6 +332,7 @@ def test_milliflow_layout_round_trips_through_import(tmp_path):
     import_milliflow(tmp_path / "mf", tmp_path / "a", progress=False)
     m = run_export(tmp_path / "a", tmp_path / "exp", fmt="milliflow")
     assert m["partition_rule"]["val"] == "the source's own val split"
+    assert "ClipDataset(args" in m["loader"] and "args.eval = True" in m["loader"]  # their training mode fails
     for part, n in (("train", 3), ("val", 2), ("test", 1)):
         files = milliflow_loader(tmp_path / "exp", part)
         assert len(files) == n == m["partitions"][part]["samples"]
