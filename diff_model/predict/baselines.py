@@ -7,15 +7,17 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from diff_model.config import ANNOTATED_FLOW, ORACLE_LABELS, PART_MEAN_FLOW, PART_MEAN_TRACK, ModelConfig
+from diff_model.config import ANNOTATED_FLOW, ORACLE_LABELS, PART_MEAN_FLOW, PART_MEAN_TRACK, ModelConfig, protocol
 from diff_model.model.rigid import TwistPrior, twist_start
 from diff_model.model.track import part_centroids, ragged_part_velocities, tangential, track_start
 from diff_model.predict.predictors import temporal_name
+from diff_model.predict.rows import Row
 from mmflow_data.arbe import FRAME_RATE_HZ
 
 
 class ZeroFlow:
     name = "zero"
+    row = Row("zero")
 
     def predict(self, sample: dict) -> np.ndarray:
         return np.zeros_like(sample["pc1"], dtype=np.float64)
@@ -25,6 +27,7 @@ class DopplerPrior:
     """The measured Doppler prior alone (alpha * sigma * v / C along the line of sight)."""
 
     name = "doppler"
+    row = Row("doppler")
 
     def predict(self, sample: dict) -> np.ndarray:
         return np.asarray(sample["prior_doppler"], np.float64)
@@ -34,6 +37,7 @@ class NearestTarget:
     """Flow to the nearest point of the target cloud."""
 
     name = "nearest"
+    row = Row("nearest")
 
     def predict(self, sample: dict) -> np.ndarray:
 
@@ -53,6 +57,7 @@ class PartMeanFlow:
     valid flow gets zero."""
 
     name = PART_MEAN_FLOW
+    row = Row("part-mean-flow", oracle="labels+flow")
 
     def predict(self, sample: dict) -> np.ndarray:
         flow = np.asarray(sample["flow"], np.float64)
@@ -69,6 +74,7 @@ class AnnotatedFlow:
     and against the synthetic truth the annotation's own error on the same returns."""
 
     name = ANNOTATED_FLOW
+    row = Row("annotated-flow", oracle="flow")
 
     def predict(self, sample: dict) -> np.ndarray:
         return np.asarray(sample["flow"], np.float64)
@@ -81,6 +87,7 @@ class PartMeanTrack:
     track's own tangential translation error."""
 
     name = PART_MEAN_TRACK
+    row = Row("part-mean-track", oracle="labels+flow")
 
     def predict(self, sample: dict) -> np.ndarray:
         mean = torch.as_tensor(PartMeanFlow().predict(sample))[None]
@@ -115,6 +122,12 @@ class PartTrack:
         base = "part track" if twist is None else "rigid part track"
         window = temporal_name(ModelConfig(window_offsets=self.window_offsets), base, fps_hz)
         self.name = f"{window} {ORACLE_LABELS}"
+        self.row = Row(
+            base.replace(" ", "-"),
+            protocol=protocol(ModelConfig(window_offsets=self.window_offsets)),
+            window_frames=len(self.window_offsets) + 1,
+            oracle="labels",
+        )
 
     def predict(self, sample: dict) -> np.ndarray:
 

@@ -26,6 +26,7 @@ from diff_model.flow_matching import StartSpec, seeded_generator, start_state
 from diff_model.model.flot import FLOT
 from diff_model.model.network import DiFF, Encoded, model_features, sample_flow
 from diff_model.model.temporal import Context, TemporalDiFF
+from diff_model.predict.rows import Row
 from diff_model.predict.spread import spread
 from mmflow_data.arbe import FRAME_RATE_HZ  # states a centred window's latency in ms
 from mmflow_data.errors import UserError
@@ -39,11 +40,19 @@ class Predictor(Protocol):
     ``ShardDataset``'s arrays at batch 1. Optional attributes that evaluation reads where a
     method has them: ``prior`` (its start's prior, which the shards must hold),
     ``window_offsets`` (the frames K + o its samples must carry) and ``predict_spread``
-    (the mean and per-axis spread of several sampled flows)."""
+    (the mean and per-axis spread of several sampled flows). ``row`` says what the row is
+    as fields (``diff_model.predict.rows.Row``): its id is the key readers find it by."""
 
     name: str
+    row: Row
 
     def predict(self, sample: dict) -> np.ndarray: ...
+
+
+def oracle_field(prior: str, labels: bool = False) -> str:
+    """What a row takes from the ground truth at test time (``Row.oracle``): a prior derived
+    from the ground truth (its name), the annotation's part labels ('labels'), both, or ''."""
+    return "+".join(([prior] if prior in ORACLE_PRIORS else []) + (["labels"] if labels else []))
 
 
 def method_label(name: str, prior: str, end_time: float = 1.0) -> str:
@@ -79,6 +88,7 @@ class DiFFPredictor:
         self.name = method_label(
             "DiFF" if samples == 1 else f"DiFF, mean of {samples} samples", self.prior, self.end_time
         )
+        self.row = Row("diff", end_time=self.end_time, samples=samples, oracle=oracle_field(self.prior))
 
     @torch.no_grad()
     def predict(self, sample: dict) -> np.ndarray:
@@ -157,6 +167,14 @@ class TemporalPredictor:
         )
         if oracle_labels:
             self.name += f" {ORACLE_LABELS}"
+        self.row = Row(
+            "diff-t",
+            protocol=protocol(cfg.model),
+            window_frames=len(self.window_offsets) + 1,
+            end_time=self.end_time if self.steps else 1.0,
+            start_only=self.steps == 0,
+            oracle=oracle_field(self.prior, oracle_labels),
+        )
         self._encoded: dict[tuple, torch.Tensor] = {}  # (sequence, frame K + o, points) -> features
 
     def _remember(self, key: tuple, features: torch.Tensor) -> torch.Tensor:
@@ -267,6 +285,7 @@ class FLOTPredictor:
     """A trained FLOT behind the predict interface."""
 
     name = "flot"
+    row = Row("flot")
 
     def __init__(self, model: FLOT, device="cpu"):
         self.model, self.device = model.eval(), torch.device(device)

@@ -56,7 +56,7 @@ def run_benchmark(
     trained, configs, train_logs = train_variants(out, shards, base, runs, progress, plan.jobs)
     curves = run_curves(out, runs)
     click.echo("[benchmark] evaluate every method on the test split")
-    results, oracle_name = evaluate_all(trained, shards, progress)
+    results, oracle_name, rows = evaluate_all(trained, shards, progress)
     click.echo("[benchmark] ODE-steps sweep")
     model, cfg, _ = trained["DiFF"]
     sweep = steps_sweep(model, cfg, shards, plan.sweep_steps, plan.sweep_samples)
@@ -81,6 +81,7 @@ def run_benchmark(
         "milliflow": milliflow,
         **paired_scores({name: r["per_sample"] for name, r in results.items()}),
         "oracle_name": oracle_name,
+        "rows": rows,
         "segmentation": segmentation_scores(trained, shards),
         "spread": spread,
         "track_windows": windows,
@@ -113,7 +114,7 @@ def extend_benchmark(
     trained, configs, train_logs = train_variants(out, out / "shards", base_config(plan), runs, progress, plan.jobs)
     end_times = end_time_curves(temporal_models(trained), out / "shards")
     click.echo("[benchmark] evaluate the new rows and the untrained baselines on the test split")
-    new = evaluate_new(trained, out / "shards", progress)
+    new, new_rows = evaluate_new(trained, out / "shards", progress)
     new = without_pairs(new, earlier_left_out(published, {n: r["per_sample"] for n, r in new.items()}))
     changed = changed_pairs(published, {n: r["per_sample"] for n, r in new.items()}, str(published_path))
     merged = without_pairs(merged_results(published, new), changed)
@@ -137,6 +138,7 @@ def extend_benchmark(
         "train": merged_sections(published.get("train"), train_logs),
         "learning_curves": merged_sections(published["learning_curves"], curves["learning_curves"]),
         "curve_intervals": merged_sections(published.get("curve_intervals"), curves["curve_intervals"]),
+        "rows": merged_sections(published.get("rows"), new_rows),
         "segmentation": merged_sections(published.get("segmentation"), segmentation_scores(trained, out / "shards")),
         "track_windows": window_curve(out / "shards", "val") if temporal else published.get("track_windows"),
         "rigid_track": rigid_track_curve(out / "shards", "val") if temporal else published.get("rigid_track"),

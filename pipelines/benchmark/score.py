@@ -4,6 +4,7 @@ results.json keeps of the per-pair errors."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 from diff_model.data.pairs import open_split
@@ -14,32 +15,44 @@ from diff_model.model.rigid import TwistPrior
 from diff_model.predict.baselines import ORACLE_BASELINES, UNTRAINED, PartTrack
 from diff_model.predict.methods import predictor_for
 from diff_model.predict.predictors import DiFFPredictor, TemporalPredictor
+from diff_model.predict.rows import rows_table
 
-from .plan import EVAL_VARIANTS, RIGID_TRACK_RIDGE_M2, SEED_RUN, schedule_tag
+from .plan import EVAL_VARIANTS, RIGID_TRACK_RIDGE_M2, SEED_RUN, schedule_tag, variant_source
 from .render import ABLATION_ROWS
 
 
-def evaluate_new(trained: dict, shards: Path, progress: bool) -> dict:
+def evaluate_new(trained: dict, shards: Path, progress: bool) -> tuple[dict, dict]:
     """The newly trained methods and the untrained baselines, which prove the pairs the
-    same (``method_predictors``), on the test split."""
-    return evaluate(method_predictors(trained), shards, "test", progress=progress, gt_confidence=True)
+    same (``method_predictors``), on the test split; returns the results and their rows
+    table (``diff_model.predict.rows.rows_table``)."""
+    preds = method_predictors(trained)
+    results = evaluate(preds, shards, "test", progress=progress, gt_confidence=True)
+    return results, rows_table({name: p.row for name, p in preds.items()})
 
 
 def evaluate_all(trained: dict, shards: Path, progress: bool):
     """Every trained method, DiFF from the oracle radial prior (labelled so) and the
-    untrained baselines on the test split; returns the results and the oracle's name."""
+    untrained baselines on the test split; returns the results, the oracle's name and the
+    rows table (``diff_model.predict.rows.rows_table``)."""
     preds = method_predictors(trained)
     model, cfg, _ = trained["DiFF"]
-    oracle = DiFFPredictor(model, cfg, prior="radial_gt")  # reported apart, labelled as an oracle
+    oracle = with_variant(DiFFPredictor(model, cfg, prior="radial_gt"), "DiFF")  # reported apart, named an oracle
     preds[oracle.name] = oracle
-    return evaluate(preds, shards, "test", progress=progress, gt_confidence=True), oracle.name
+    results = evaluate(preds, shards, "test", progress=progress, gt_confidence=True)
+    return results, oracle.name, rows_table({name: p.row for name, p in preds.items()})
+
+
+def with_variant(predictor, variant: str):
+    """``predictor`` with the benchmark variant whose run it uses in its row (``Row.variant``)."""
+    predictor.row = replace(predictor.row, variant=variant)
+    return predictor
 
 
 def method_predictors(trained: dict) -> dict:
     """name -> predictor: every trained method (a temporal one with its track and oracle
     rows, ``temporal_predictors``) and the untrained baselines."""
     preds = {
-        name: predictor_for(model, cfg, prior)
+        name: with_variant(predictor_for(model, cfg, prior), variant_source(name)[0])
         for name, (model, cfg, prior) in trained.items()
         if cfg.method != "diff-t"
     }
@@ -55,8 +68,9 @@ def temporal_models(trained: dict) -> dict:
 
 
 def _temporal_variants(trained: dict):
-    """(model, config, test-time prior, ``schedule_tag``) of each trained temporal DiFF."""
-    return [(*v, schedule_tag(name)) for name, v in trained.items() if v[1].method == "diff-t"]
+    """(model, config, test-time prior, ``schedule_tag``, the variant whose run it uses) of
+    each trained temporal DiFF."""
+    return [(*v, schedule_tag(name), variant_source(name)[0]) for name, v in trained.items() if v[1].method == "diff-t"]
 
 
 def temporal_predictors(trained: dict) -> dict:
@@ -66,15 +80,15 @@ def temporal_predictors(trained: dict) -> dict:
     (the rigid part track) and the model run from the track on those labels (oracles,
     named so), over the same window."""
     preds = {}
-    for model, cfg, prior, tag in _temporal_variants(trained):
+    for model, cfg, prior, tag, variant in _temporal_variants(trained):
         for p in (
-            TemporalPredictor(model, cfg, prior, tag=tag),
-            TemporalPredictor(model, cfg, prior, steps=0, tag=tag),
+            with_variant(TemporalPredictor(model, cfg, prior, tag=tag), variant),
+            with_variant(TemporalPredictor(model, cfg, prior, steps=0, tag=tag), variant),
             PartTrack(cfg.model.window_offsets, cfg.model.parts),
             PartTrack(
                 cfg.model.window_offsets, cfg.model.parts, twist=TwistPrior(rotation_ridge_m2=RIGID_TRACK_RIDGE_M2)
             ),
-            TemporalPredictor(model, cfg, prior, oracle_labels=True, tag=tag),
+            with_variant(TemporalPredictor(model, cfg, prior, oracle_labels=True, tag=tag), variant),
         ):
             preds[p.name] = p
     return preds
@@ -87,7 +101,7 @@ def segmentation_scores(trained: dict, shards: Path) -> dict:
     names = list(ds.attrs().part_names)
     samples = [ds[i] for i in range(len(ds))]  # frame K's labels are all the head is scored on
     out = {}
-    for model, cfg, prior, tag in (v for v in _temporal_variants(trained) if v[1].model.parts):
+    for model, cfg, prior, tag, _ in (v for v in _temporal_variants(trained) if v[1].model.parts):
         p = TemporalPredictor(model, cfg, prior, tag=tag)
         out[p.name] = segmentation_accuracy([p.segment(s) for s in samples], [s["part"] for s in samples], names)
     return out

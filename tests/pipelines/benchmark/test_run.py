@@ -58,6 +58,10 @@ def test_benchmark_tiny(tmp_path):
     assert said in text
     assert "| DiFF seed 2027 |" not in text and "beyond the seed spread" in text
     assert res["dataset"]["samples"]["test"] == 3 and res["dataset"]["samples"]["val"] == 3  # 4 frames: 3 pairs
+    # every row has a stable id that its label is found by
+    assert {r["label"] for r in res["rows"].values()} == set(res["methods"])
+    assert res["rows"]["diff/oracle=radial_gt"]["label"] == res["oracle_name"]
+    assert res["rows"]["diff-t-causal/start"]["start_only"] and "part-track/causal-8/oracle=labels" in res["rows"]
     iv = res["intervals"]["methods"]["DiFF"]
     assert iv["ratio_to_prior"]["value"] == pytest.approx(
         res["methods"]["DiFF"]["epe3d_mm"] / res["methods"]["doppler"]["epe3d_mm"]
@@ -120,6 +124,7 @@ def test_extend_adds_rows_on_the_same_pairs_and_refuses_other_data(tmp_path, mon
         assert res["methods"][name]["epe3d_mm"] == before["methods"][name]["epe3d_mm"]
         assert res["per_pair"]["methods"][name] == before["per_pair"]["methods"][name]
     assert "DiFF-T, causal 8 frames" in res["methods"] and "DiFF-T, causal 8 frames" in res["segmentation"]
+    assert res["rows"]["diff-t-causal"]["label"] == "DiFF-T, causal 8 frames" and "diff" in res["rows"]
     assert set(res["learning_curves"]) == {"DiFF", "DiFF-T causal"} and res["invocations"] == 2
     assert "Rows of DiFF-T causal added by `python -m pipelines.benchmark" in text and "--extend" in text
     assert "## Temporal DiFF" in text
