@@ -29,13 +29,19 @@ LOG_VAL_SAMPLES = 160
 
 #: The learned track's hidden width and its loss weight in the benchmark's variants: the temporal study's setting.
 LEARNED_TRACK_HIDDEN, LEARNED_TRACK_WEIGHT = 64, 1.0
+#: The start noise sigma (m per frame) of the learned-track variants: the best of 1, 3 and 10 mm on the benchmark
+#: root's validation subjects (6-epoch runs; pipelines/results/tracks/report.md). The learned start errs by about
+#: 2 mm, so the default 1 cm hides it from the flow network.
+LEARNED_TRACK_SIGMA_M = 0.003
 
 
 def learned_track(fields: dict) -> dict:
-    """Temporal config overrides ``fields`` with the learned track on (``model.track_head``)."""
+    """Temporal config overrides ``fields`` with the learned track on (``model.track_head``)
+    and the start noise scaled to its error (``LEARNED_TRACK_SIGMA_M``)."""
     return {
         **fields,
         "track_weight": LEARNED_TRACK_WEIGHT,
+        "sigma": LEARNED_TRACK_SIGMA_M,
         "model": {**fields["model"], "track_head": LEARNED_TRACK_HIDDEN},
     }
 
@@ -62,6 +68,11 @@ VARIANTS = {
     # the 16-frame centred model with a learned correction of each part's track velocity, for what it gained in the
     # temporal study (pipelines/results/temporal_study_track)
     "DiFF-T centred 16 frames learned track": (learned_track(temporal_fields(LONG_CENTRED_WINDOW)), "doppler"),
+    # the online model with the learned track, on the causal schedule above
+    "DiFF-T causal 24 epochs learned track": (
+        learned_track({**temporal_fields(CAUSAL_WINDOW), "epochs": 2 * BENCH_EPOCHS}),
+        "doppler",
+    ),
 }
 
 

@@ -39,7 +39,13 @@ TINY_BENCHMARK = BenchmarkPlan(
     variants=tuple(
         v
         for v in VARIANTS
-        if v not in ("DiFF-T centred 16 frames", "DiFF-T causal 24 epochs", "DiFF-T centred 16 frames learned track")
+        if v
+        not in (
+            "DiFF-T centred 16 frames",
+            "DiFF-T causal 24 epochs",
+            "DiFF-T centred 16 frames learned track",
+            "DiFF-T causal 24 epochs learned track",
+        )
     ),
 )
 
@@ -278,6 +284,9 @@ def test_a_learned_track_variant_is_named_apart_from_the_same_windows_model():
         assert f"DiFF-T, {window}{tag}, ODE to t = 0.25" in names
         assert f"part track with predicted labels (no flow network), {window}{tag}" in names
     assert benchmark_plan.schedule_tag(f"{name} t_end 0.25") == ", learned track"
+    causal = "DiFF-T causal 24 epochs learned track"  # the online one, on the long causal schedule
+    assert benchmark_plan.schedule_tag(causal) == ", 24 epochs, learned track"
+    assert VARIANTS[causal][0]["sigma"] == overrides["sigma"] == benchmark_plan.LEARNED_TRACK_SIGMA_M
 
 
 def test_a_full_run_keeps_a_named_eval_only_variant_with_its_sources_overrides():
