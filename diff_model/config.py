@@ -321,12 +321,21 @@ TEMPORAL_SEG_HIDDEN = 64
 TEMPORAL_MULTI_FRAME_COST = False
 
 
+#: The temporal configs' start noise sigma (m per frame): scaled to the part track's own error (about 2 mm against
+#: the two-frame prior's 6-7 mm), so that the flow network learns to correct the start rather than to ignore it. On
+#: the benchmark root's validation subjects (6-epoch runs, pipelines/results/tracks/report.md) 3 mm beat 1 cm for
+#: the hand-built and the learned track, centred and causal, and 1 mm in the one run that tried it.
+TEMPORAL_SIGMA_M = 0.003
+
+
 def temporal_fields(window: tuple[int, ...]) -> dict:
     """The fields that make a two-frame config temporal DiFF over ``window``: the
-    segmentation head (TEMPORAL_SEG_HIDDEN wide), the part-track start (lambda = 1) and the segmentation loss."""
+    segmentation head (TEMPORAL_SEG_HIDDEN wide), the part-track start (lambda = 1), its
+    start noise (TEMPORAL_SIGMA_M) and the segmentation loss."""
     return {
         "method": "diff-t",
         "seg_weight": SEG_WEIGHT,
+        "sigma": TEMPORAL_SIGMA_M,
         "model": {
             "window_offsets": tuple(window),
             "parts": ANNOTATION_PARTS,

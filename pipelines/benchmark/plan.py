@@ -29,19 +29,11 @@ LOG_VAL_SAMPLES = 160
 
 #: The learned track's hidden width and its loss weight in the benchmark's variants: the temporal study's setting.
 LEARNED_TRACK_HIDDEN, LEARNED_TRACK_WEIGHT = 64, 1.0
-#: The start noise sigma (m per frame) of the learned-track variants: the best of 1, 3 and 10 mm on the benchmark
-#: root's validation subjects (6-epoch runs; pipelines/results/tracks/report.md). The learned start errs by about
-#: 2 mm, so the default 1 cm hides it from the flow network.
-LEARNED_TRACK_SIGMA_M = 0.003
-
-
 def learned_track(fields: dict) -> dict:
-    """Temporal config overrides ``fields`` with the learned track on (``model.track_head``)
-    and the start noise scaled to its error (``LEARNED_TRACK_SIGMA_M``)."""
+    """Temporal config overrides ``fields`` with the learned track on (``model.track_head``)."""
     return {
         **fields,
         "track_weight": LEARNED_TRACK_WEIGHT,
-        "sigma": LEARNED_TRACK_SIGMA_M,
         "model": {**fields["model"], "track_head": LEARNED_TRACK_HIDDEN},
     }
 

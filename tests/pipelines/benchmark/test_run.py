@@ -286,7 +286,7 @@ def test_a_learned_track_variant_is_named_apart_from_the_same_windows_model():
     assert benchmark_plan.schedule_tag(f"{name} t_end 0.25") == ", learned track"
     causal = "DiFF-T causal 24 epochs learned track"  # the online one, on the long causal schedule
     assert benchmark_plan.schedule_tag(causal) == ", 24 epochs, learned track"
-    assert VARIANTS[causal][0]["sigma"] == overrides["sigma"] == benchmark_plan.LEARNED_TRACK_SIGMA_M
+    assert VARIANTS[causal][0]["sigma"] == overrides["sigma"] == VARIANTS["DiFF-T causal"][0]["sigma"] == 0.003
 
 
 def test_a_full_run_keeps_a_named_eval_only_variant_with_its_sources_overrides():
