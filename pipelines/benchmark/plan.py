@@ -29,6 +29,8 @@ LOG_VAL_SAMPLES = 160
 
 #: The learned track's hidden width and its loss weight in the benchmark's variants: the temporal study's setting.
 LEARNED_TRACK_HIDDEN, LEARNED_TRACK_WEIGHT = 64, 1.0
+
+
 def learned_track(fields: dict) -> dict:
     """Temporal config overrides ``fields`` with the learned track on (``model.track_head``)."""
     return {
