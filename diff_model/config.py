@@ -429,6 +429,18 @@ def from_dict(d: dict) -> TrainConfig:
     return cfg
 
 
+def from_saved(d: dict) -> TrainConfig:
+    """The config a checkpoint or a results file saved (every field it had then). A field it
+    lacks was added since: it takes its dataclass default, the behaviour from before it
+    existed, never the named config's value of today, which may have moved on (a named
+    config that turns a new switch on must not rebuild an older run with it)."""
+    if not isinstance(d, dict) or not isinstance(d.get("model", {}), dict):
+        raise ConfigError(f"a saved config must be a mapping with a model mapping, not {type(d).__name__}")
+    defaults, model_defaults = asdict(TrainConfig()), asdict(ModelConfig())
+    defaults.pop("model")
+    return from_dict({**defaults, **d, "model": {**model_defaults, **d.get("model", {})}})
+
+
 def _check_field(obj, name: str, hint, prefix: str) -> None:
     """Type, choices and range of one dataclass field as its type hint states them
     (``Literal`` choices, ``Annotated[..., Range]`` bounds, ``X | None``); ConfigError

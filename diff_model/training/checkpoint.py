@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from diff_model.config import TrainConfig, from_dict
+from diff_model.config import TrainConfig, from_saved
 from diff_model.predict.methods import build_model
 from mmflow_data.errors import UserError
 from mmflow_data.files import atomic_write
@@ -155,7 +155,7 @@ def model_from_checkpoint(
     """Rebuild the model of a checkpoint; a config that does not fit it is a clear error."""
     state = load_checkpoint(path)
     try:
-        ck_cfg = from_dict(state["config"])
+        ck_cfg = from_saved(state["config"])
     except (ValueError, TypeError) as exc:
         raise TrainingError(f"{path}: the checkpoint's config is not valid ({exc})") from None
     cfg = cfg or ck_cfg
@@ -201,7 +201,7 @@ class TrainState:
 def restore(state: TrainState, ck: Path, cfg: TrainConfig, dev: torch.device) -> None:
     """Continue ``state`` from checkpoint ``ck`` (read onto the CPU, then moved)."""
     saved = load_checkpoint(ck)
-    conflict = resume_conflict(from_dict(saved["config"]), cfg)
+    conflict = resume_conflict(from_saved(saved["config"]), cfg)
     if conflict:
         raise TrainingError(
             f"{ck}: cannot resume with another {conflict}; only {', '.join(RESUMABLE_FIELDS)} may change on resume"

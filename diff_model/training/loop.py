@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from diff_model.config import AMP_CHOICES, CONFIGS, RunOptions, TrainConfig, from_dict
+from diff_model.config import AMP_CHOICES, CONFIGS, RunOptions, TrainConfig, from_saved
 from diff_model.data.batch import collate_pairs
 from diff_model.data.pairs import (
     IN_MEMORY_LIMIT_BYTES,
@@ -613,7 +613,7 @@ def is_finished(run_dir: Path, cfg: TrainConfig) -> bool:
     if not ck.exists():
         return False
     saved = load_checkpoint(ck)
-    conflict = resume_conflict(from_dict(saved["config"]), cfg)
+    conflict = resume_conflict(from_saved(saved["config"]), cfg)
     if conflict:
         raise TrainingError(
             f"{ck}: holds a run of another config: {conflict}; train into another folder, or remove this one"

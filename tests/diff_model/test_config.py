@@ -107,3 +107,22 @@ def test_run_batches_are_refused_on_flot_and_centring_is_a_choice():
         from_dict({"name": "tiny", "method": "flot", "run_batches": True})
     with pytest.raises(ConfigError, match="model.centring"):
         from_dict({"name": "tiny", "model": {"centring": "pair"}})
+
+
+def test_a_saved_config_lacking_a_field_added_since_takes_its_default_not_the_named_configs():
+    from dataclasses import asdict
+
+    from diff_model.config import CONFIGS, TrainConfig, from_saved
+
+    named = CONFIGS["cpu-t-centred-16"]
+    assert from_saved(asdict(named)) == named  # a complete saved config reads back as it was
+    older = asdict(named)
+    older.pop("ode_end_time")  # as a run saved before the field existed
+    older["model"].pop("track_gain")
+    cfg = from_saved(older)
+    assert cfg.ode_end_time == TrainConfig().ode_end_time == 1.0 != named.ode_end_time
+    assert (
+        cfg.model.track_gain == 0.0 != named.model.track_gain and cfg.model.window_offsets == named.model.window_offsets
+    )
+    with pytest.raises(ConfigError, match="must be a mapping"):
+        from_saved({"name": "cpu", "model": [1]})
