@@ -180,9 +180,8 @@ class ModelConfig:
     # K and over the window (``model.track.part_features``; 0: none, the hand-built track), trained by the start's
     # own loss (``TrainConfig.track_weight``)
     track_head: Annotated[int, Range(0, MAX_WIDTH)] = 0
-    # the noise-free track start, embedded and added to the condition c: the network then knows the track apart
-    # from the start noise (sigma) that it is trained to remove. Off: +0.16 mm of validation EPE3D in the temporal
-    # study (one seed, pipelines/results/archive/temporal_study_start)
+    # the noise-free track start, embedded and added to the condition c: the network knows the track apart from the
+    # start noise it removes. Off by measurement (pipelines/results/archive/temporal_study_start)
     track_condition: bool = False
 
 
@@ -243,13 +242,10 @@ class TrainConfig:
     # each batch one run of consecutive pairs of a sequence (``data.pair_runs``): shared frames are encoded once
     # (diff-t: the window's, and the pairs' own under 'frame' centring; diff: frame K + 1 of a pair is frame K of
     # the next, centred on the run's centre under 'source' centring, an approximation, see ``DiFF.encode_run``).
-    # Off: for two-frame DiFF it made the cpu step 1.4x as fast but cost 0.14 mm [0.05, 0.24] of validation EPE3D
-    # over 2 seeds at the benchmark's scale, beyond the seed spread, from the batches' composition itself (the same
-    # batches with nothing shared cost as much; pipelines/results/run_batches_check.json)
+    # Off: faster, but worse beyond the seed spread (pipelines/results/run_batches_check.json)
     run_batches: bool = False
     # with run_batches: this many runs of batch_size / runs_per_batch pairs in each batch, together in the seeded
-    # run order: fewer frames shared (B + runs_per_batch encoded for B pairs), more subjects and turns per batch;
-    # 2 cost as much validation EPE as 1 (0.14 mm, one seed, pipelines/results/run_batches_check.json)
+    # run order: fewer frames shared (B + runs_per_batch encoded for B pairs), more subjects and turns per batch
     runs_per_batch: Annotated[int, Range(1, 65536)] = 1
 
     def to_dict(self) -> dict:
@@ -283,20 +279,15 @@ class RunOptions:
     deterministic: bool = False
 
 
-#: The temporal configs' windows besides K: causal 8 frames (K-6 .. K+1) and centred 10
-#: frames (K-4 .. K+5, 4 frames of latency). Chosen on the benchmark's validation subjects
-#: with the part track on ground-truth labels (ratio to the Doppler prior): causal 4, 6,
-#: 8, 10, 12 frames 1.10, 0.82, 0.77, 0.78, 0.81; centred 6, 8, 10, 12, 16 frames 0.69,
-#: 0.55, 0.49, 0.46, 0.44 (10 where the longer windows' gain stops paying for their frames).
+#: The temporal configs' windows besides K: causal 8 frames (K-6 .. K+1) and centred 10 frames (K-4 .. K+5, 4 frames
+#: of latency), chosen by the part track's window curve on validation subjects (pipelines/results/tracks/report.md).
 CAUSAL_WINDOW = (-6, -5, -4, -3, -2, -1, 1)
 CENTRED_WINDOW = (-4, -3, -2, -1, 1, 2, 3, 4, 5)
-#: The longest centred window of that curve, 16 frames (K-7 .. K+8, 7 frames of latency),
-#: for offline annotation that can wait: its track was 0.44x against 0.49x for 10 frames,
-#: and the centred DiFF-T scores about as its own track start (the '-16' configs).
+#: The longest centred window of that curve, 16 frames (K-7 .. K+8, 7 frames of latency), for offline annotation
+#: that can wait (the '-16' configs).
 LONG_CENTRED_WINDOW = (-7, -6, -5, -4, -3, -2, -1, 1, 2, 3, 4, 5, 6, 7, 8)
-#: Where the 16-frame centred configs' sampler stops (``ode_end_time``): on the
-#: benchmark's validation subjects the cpu model's EPE3D ratio was 0.459, 0.447, 0.462,
-#: 0.492 and 0.524 at t = 0, 0.25, 0.5, 0.75 and 1 (its network ends worse than its start).
+#: Where the 16-frame centred configs' sampler stops (``ode_end_time``): the best end time on validation subjects
+#: (the benchmark report's end-time table).
 LONG_CENTRED_END_TIME = 0.25
 #: The temporal configs' windows by their name's suffix ('cpu-t-causal', ...).
 TEMPORAL_WINDOWS = {"causal": CAUSAL_WINDOW, "centred": CENTRED_WINDOW, "centred-16": LONG_CENTRED_WINDOW}
@@ -307,24 +298,18 @@ ANNOTATION_PARTS = 20
 #: per frame^2, about 5e-5 after an epoch, and the cross-entropy about 1 nat, so 1e-5
 #: lets neither swamp the shared encoder's gradient.
 SEG_WEIGHT = 1e-5
-#: The temporal configs' segmentation head: linear-SiLU-linear through 64 channels. In the
-#: temporal study (cpu-t-centred, 48 subjects, 2 seeds, 6 validation subjects) it labelled
-#: 82.1 % of validation points against 77.8 % for one linear layer, at 0.70x against 0.71x
-#: the Doppler prior (-0.02 mm, paired interval [-0.05, +0.00]): labels for no flow.
+#: The temporal configs' segmentation head: linear-SiLU-linear through 64 channels, which labelled better than one
+#: linear layer at no cost in flow (the temporal study, docs/models.md).
 TEMPORAL_SEG_HIDDEN = 64
 
 
-#: The multi-frame cost volume is off in the temporal configs: it made the cpu config's
-#: training step 2.2x as slow (6.7 against 15.4 samples/s, centred 10 frames, measured side
-#: by side in one process on 2 cores), where the track start alone costs about as much as
-#: the two-frame step. ``model.multi_frame_cost`` turns it on.
+#: The multi-frame cost volume is off in the temporal configs: it made the training step 2.2x as slow (docs/models.md);
+#: ``model.multi_frame_cost`` turns it on.
 TEMPORAL_MULTI_FRAME_COST = False
 
 
-#: The temporal configs' start noise sigma (m per frame): scaled to the part track's own error (about 2 mm against
-#: the two-frame prior's 6-7 mm), so that the flow network learns to correct the start rather than to ignore it. On
-#: the benchmark root's validation subjects (6-epoch runs, pipelines/results/tracks/report.md) 3 mm beat 1 cm for
-#: the hand-built and the learned track, centred and causal, and 1 mm in the one run that tried it.
+#: The temporal configs' start noise sigma (m per frame), scaled to the part track's own error (a few mm): best of
+#: 1, 3 and 10 mm on validation subjects (pipelines/results/tracks/report.md).
 TEMPORAL_SIGMA_M = 0.003
 
 
