@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import replace
 from pathlib import Path
 
@@ -76,27 +75,26 @@ def parallel_trainings(pending: dict, shards: Path, jobs: int) -> dict:
     processes, the cores shared out between them: on 2 cores a batch took 0.26 s in each of
     two single-thread trainings against 0.47 s in one at two threads (findings.md, "Two
     torch jobs on 2 cores"). Returns source -> its training's last log entry. Each run folder
-    has one writer; a stopped run resumes from its last epoch like a sequential one."""
+    has one writer. A failed training stops the others at once (their epoch under way is
+    lost; each resumes from its last checkpoint, as a sequential run does)."""
     if not pending:
         return {}
     threads = max(1, len(os.sched_getaffinity(0)) // jobs)
     click.echo(f"[benchmark] {len(pending)} training(s) in {jobs} processes of {threads} thread(s) each")
     logs = {}
     context = multiprocessing.get_context("spawn")  # a fresh torch in each worker, never a forked thread pool
-    with ProcessPoolExecutor(jobs, mp_context=context, initializer=torch.set_num_threads, initargs=(threads,)) as pool:
-        futures = {
-            pool.submit(train_unless_finished, shards, cfg, run, f"train {source}", RunOptions(progress=False)): source
-            for source, (cfg, run) in pending.items()
-        }
-        try:
-            for done, future in enumerate(as_completed(futures), 1):
-                source = futures[future]
-                logs[source] = future.result()
-                click.echo(f"[benchmark] trained {source} ({done}/{len(futures)})")
-        except BaseException:  # a failed training stops the queue; those under way finish their epochs
-            pool.shutdown(wait=False, cancel_futures=True)
-            raise
+    tasks = [(source, cfg, run, shards) for source, (cfg, run) in pending.items()]
+    with context.Pool(jobs, initializer=torch.set_num_threads, initargs=(threads,)) as pool:  # exit: terminate
+        for done, (source, last) in enumerate(pool.imap_unordered(_train_one, tasks), 1):
+            logs[source] = last
+            click.echo(f"[benchmark] trained {source} ({done}/{len(tasks)})")
     return logs
+
+
+def _train_one(task: tuple) -> tuple[str, dict | None]:
+    """A worker's training: (source, config, run folder, shards) -> (source, its last log entry)."""
+    source, cfg, run, shards = task
+    return source, train_unless_finished(shards, cfg, run, f"train {source}", RunOptions(progress=False))
 
 
 def run_curves(out: Path, runs: dict) -> dict[str, list[dict]]:
