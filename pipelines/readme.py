@@ -17,6 +17,7 @@ import click
 from mmflow_data.errors import GuardedCommand, UserError
 from mmflow_data.files import atomic_write
 from mmflow_data.markdown import table
+from pipelines.report_blocks import ci
 from pipelines.study.render import ratio_text, summarise
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -162,10 +163,18 @@ def trained_end_time_block(res: dict) -> list[str]:
     curves = {name: curve for name, curve in res["run_end_times"].items() if name != "split"}
     times = [c["end_time"] for c in next(iter(curves.values()))]
     rows = [
-        [name, *(f"{c['ratio_to_prior']:.3f}" for c in curve), f"{curve[-1]['epe3d_mm'] / curve[0]['epe3d_mm']:.2f}"]
+        [
+            name,
+            *(f"{c['ratio_to_prior']:.3f}" for c in curve),
+            ci(curve[-1]["over_start"])
+            if curve[-1].get("over_start")
+            else f"{curve[-1]['epe3d_mm'] / curve[0]['epe3d_mm']:.2f}",
+        ]
         for name, curve in curves.items()
     ]
-    heads = ["run", *(f"t = {t:g}" + (" (its start)" if t == 0 else "") for t in times), "t = 1 ÷ its start"]
+    paired = all(curve[-1].get("over_start") for curve in curves.values())  # older results hold no intervals
+    ends = [f"t = {t:g}" + (" (its start)" if t == 0 else "") for t in times]
+    heads = ["run", *ends, "t = 1 ÷ its start" + (" [paired 95 %]" if paired else "")]
     return table(heads, rows)
 
 

@@ -26,9 +26,11 @@ from .plan import (
 
 
 def end_time_curves(models: dict, shards: Path, split: str = "val", max_samples: int | None = None) -> dict:
-    """name -> [{end_time, epe3d_mm, ratio_to_prior}] for each temporal model of ``models``
-    (name -> (model, cfg)) on ``split`` (``max_samples`` evenly spaced pairs; None: all),
-    every end time scored on the same pairs as the measured Doppler prior."""
+    """name -> [{end_time, epe3d_mm, ratio_to_prior, over_start}] for each temporal model of
+    ``models`` (name -> (model, cfg)) on ``split`` (``max_samples`` evenly spaced pairs; None:
+    all), every end time scored on the same pairs as the measured Doppler prior; ``over_start``
+    is the EPE3D ratio to the track start (t = 0) with its paired interval over the split's
+    subjects (None at t = 0)."""
     out = {"split": split}
     for name, (model, cfg) in models.items():
         preds = {
@@ -45,8 +47,15 @@ def end_time_curves(models: dict, shards: Path, split: str = "val", max_samples:
             warmup=0,
         )
         epe = {n: r["aggregate"]["epe3d_mm"] for n, r in scored.items()}
+        per_sample = {n: r["per_sample"] for n, r in scored.items()}
         out[name] = [
-            {"end_time": t, "epe3d_mm": epe[str(t)], "ratio_to_prior": epe[str(t)] / epe["doppler"]} for t in END_TIMES
+            {
+                "end_time": t,
+                "epe3d_mm": epe[str(t)],
+                "ratio_to_prior": epe[str(t)] / epe["doppler"],
+                "over_start": paired_against(per_sample, str(t), str(0.0), ratio=True) if t else None,
+            }
+            for t in END_TIMES
         ]
     return out
 

@@ -8,6 +8,7 @@ from pathlib import Path
 from diff_model.config import ODE_END_WORDS, ORACLE_LABELS, PART_MEAN_FLOW, PART_MEAN_TRACK
 from diff_model.evaluation.intervals import paired_against
 from mmflow_data.markdown import table
+from pipelines.report_blocks import ci
 
 from .plan import END_TIMES
 from .render_segmentation import segmentation_rows
@@ -139,6 +140,8 @@ def end_time_rows(curves: dict, chooses: str = END_TIMES_CHOOSE) -> list[str]:
         + [f"{curves[n][i]['ratio_to_prior']:.3f}" for n in names]
         for i, t in enumerate(END_TIMES)
     ]
+    if all(curves[n][-1].get("over_start") for n in names):  # results made before the intervals have none
+        rows.append(["t = 1 ÷ track start [paired 95 %]", *(ci(curves[n][-1]["over_start"]) for n in names)])
     return [
         "### Where the sampler stops (ODE end time)",
         "",

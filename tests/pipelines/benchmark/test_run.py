@@ -138,6 +138,8 @@ def test_extend_adds_rows_on_the_same_pairs_and_refuses_other_data(tmp_path, mon
     curve = res["ode_end_times"]["DiFF-T causal"]
     assert [c["end_time"] for c in curve] == [0.0, 0.25, 0.5, 0.75, 1.0] and res["ode_end_times"]["split"] == "val"
     assert "### Where the sampler stops (ODE end time)" in text
+    assert curve[0]["over_start"] is None and len(curve[-1]["over_start"]["ci95"]) == 2  # paired with its start
+    assert f"| t = 1 ÷ track start [paired 95 %] | {curve[-1]['over_start']['value']:.2f} [" in text
     # an eval-only variant reuses its source's run: one training, a row of its own beside its track
     stopped = "DiFF-T causal t_end 0.5"  # a --variants name: no commas
     monkeypatch.setitem(benchmark_plan.EVAL_VARIANTS, stopped, ("DiFF-T causal", {"ode_end_time": 0.5}))
