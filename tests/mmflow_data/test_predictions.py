@@ -41,6 +41,13 @@ def causal_ckpt(shard_dir, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
+def learned_causal_ckpt(shard_dir, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("learned")
+    (folder / "learned.json").write_text('{"name": "tiny-t-causal", "track_weight": 1.0, "model": {"track_head": 8}}')
+    return _train(shard_dir, str(folder / "learned.json"), folder / "run")
+
+
+@pytest.fixture(scope="module")
 def pair_ckpt(shard_dir, tmp_path_factory):
     return _train(shard_dir, "tiny", tmp_path_factory.mktemp("pair") / "run")
 
@@ -112,10 +119,15 @@ def test_eval_of_a_predictions_file_without_times_shows_none(pair_ckpt, shard_di
 
 
 @pytest.mark.slow
-def test_a_streamed_causal_prediction_equals_one_made_pair_by_pair(causal_ckpt, shard_dir):
+@pytest.mark.parametrize("learned", [False, True], ids=["hand-built track", "learned track"])
+def test_a_streamed_causal_prediction_equals_one_made_pair_by_pair(
+    learned, causal_ckpt, learned_causal_ckpt, shard_dir
+):
     """The stream keeps each frame's encoding across the pairs of a sequence; a fresh
-    predictor for every pair encodes everything anew. Both give the same flow."""
-    model, cfg = model_from_checkpoint(causal_ckpt)
+    predictor for every pair encodes everything anew. Both give the same flow, with the
+    hand-built or the learned track."""
+    model, cfg = model_from_checkpoint(learned_causal_ckpt if learned else causal_ckpt)
+    assert (cfg.model.track_head > 0) == learned
     ds = pairs_to_predict(shard_dir, "test", None, cfg.model.window_offsets)
     _, streamed = predict_pairs(predictor_for(model, cfg), ds, progress=False)
     assert len(streamed) == len(ds) > 3
