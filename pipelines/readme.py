@@ -159,22 +159,15 @@ def study_end_time_block(res: dict) -> list[str]:
 def trained_end_time_block(res: dict) -> list[str]:
     """The trained runs of the part-track recipe (``python -m pipelines.tracks --run``):
     each one's ratio to the prior with its sampler stopped at each end time (t = 0: its
-    track start alone), and its end (t = 1) over its start."""
+    track start alone), and its end (t = 1) over its start with its paired interval."""
     curves = {name: curve for name, curve in res["run_end_times"].items() if name != "split"}
     times = [c["end_time"] for c in next(iter(curves.values()))]
     rows = [
-        [
-            name,
-            *(f"{c['ratio_to_prior']:.3f}" for c in curve),
-            ci(curve[-1]["over_start"])
-            if curve[-1].get("over_start")
-            else f"{curve[-1]['epe3d_mm'] / curve[0]['epe3d_mm']:.2f}",
-        ]
+        [name, *(f"{c['ratio_to_prior']:.3f}" for c in curve), ci(curve[-1]["over_start"])]
         for name, curve in curves.items()
     ]
-    paired = all(curve[-1].get("over_start") for curve in curves.values())  # older results hold no intervals
     ends = [f"t = {t:g}" + (" (its start)" if t == 0 else "") for t in times]
-    heads = ["run", *ends, "t = 1 ÷ its start" + (" [paired 95 %]" if paired else "")]
+    heads = ["run", *ends, "t = 1 ÷ its start [paired 95 %]"]
     return table(heads, rows)
 
 

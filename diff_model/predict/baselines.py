@@ -120,11 +120,11 @@ class PartTrack:
         self.window_offsets = tuple(sorted(offsets))
         self.parts, self.gain, self.twist = parts, gain, twist
         base = "part track" if twist is None else "rigid part track"
-        window = temporal_name(ModelConfig(window_offsets=self.window_offsets), base, fps_hz)
-        self.name = f"{window} {ORACLE_LABELS}"
+        window_cfg = ModelConfig(window_offsets=self.window_offsets)
+        self.name = f"{temporal_name(window_cfg, base, fps_hz)} {ORACLE_LABELS}"
         self.row = Row(
             base.replace(" ", "-"),
-            protocol=protocol(ModelConfig(window_offsets=self.window_offsets)),
+            protocol=protocol(window_cfg),
             window_frames=len(self.window_offsets) + 1,
             oracle="labels",
         )

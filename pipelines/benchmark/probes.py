@@ -25,6 +25,12 @@ from .plan import (
 )
 
 
+def probe(preds: dict, shards: Path, split: str, max_samples: int | None) -> dict:
+    """``evaluate`` as every probe calls it: quietly, on ``max_samples`` evenly spaced pairs of
+    ``split`` (None: all), no warm-up pair (the probes report errors, not times)."""
+    return evaluate(preds, shards, split, progress=False, max_samples=max_samples, evenly_spaced=True, warmup=0)
+
+
 def end_time_curves(models: dict, shards: Path, split: str = "val", max_samples: int | None = None) -> dict:
     """name -> [{end_time, epe3d_mm, ratio_to_prior, over_start}] for each temporal model of
     ``models`` (name -> (model, cfg)) on ``split`` (``max_samples`` evenly spaced pairs; None:
@@ -37,15 +43,7 @@ def end_time_curves(models: dict, shards: Path, split: str = "val", max_samples:
             str(t): TemporalPredictor(model, cfg, steps=0) if t == 0 else TemporalPredictor(model, cfg, end_time=t)
             for t in END_TIMES
         }
-        scored = evaluate(
-            {**preds, "doppler": DopplerPrior()},
-            shards,
-            split,
-            progress=False,
-            max_samples=max_samples,
-            evenly_spaced=True,
-            warmup=0,
-        )
+        scored = probe({**preds, "doppler": DopplerPrior()}, shards, split, max_samples)
         epe = {n: r["aggregate"]["epe3d_mm"] for n, r in scored.items()}
         per_sample = {n: r["per_sample"] for n, r in scored.items()}
         out[name] = [
@@ -66,15 +64,7 @@ def window_curve(shards: Path, split: str = "val", parts: int = 20, max_samples:
     out = {"split": split}
     for protocol, lengths in (("causal", CAUSAL_LENGTHS), ("centred", CENTRED_LENGTHS)):
         preds = {n: PartTrack(window_offsets(protocol, n), parts) for n in lengths}
-        res = evaluate(
-            {**{str(n): p for n, p in preds.items()}, "doppler": DopplerPrior()},
-            shards,
-            split,
-            progress=False,
-            max_samples=max_samples,
-            evenly_spaced=True,
-            warmup=0,
-        )
+        res = probe({**{str(n): p for n, p in preds.items()}, "doppler": DopplerPrior()}, shards, split, max_samples)
         prior = res["doppler"]["aggregate"]["epe3d_mm"]
         out[protocol] = [
             {
@@ -105,7 +95,7 @@ def rigid_track_curve(shards: Path, split: str = "val", parts: int = 20, max_sam
                 for r in RIGID_RIDGES_M2
             }
         )
-    res = evaluate(preds, shards, split, progress=False, max_samples=max_samples, evenly_spaced=True, warmup=0)
+    res = probe(preds, shards, split, max_samples)
     epe = {n: r["aggregate"]["epe3d_mm"] for n, r in res.items()}
 
     def row(name: str) -> dict:
@@ -123,15 +113,7 @@ def spread_study(model, cfg, shards: Path, samples=SPREAD_SAMPLES, pairs: int = 
     pairs; the spread's calibration at the largest K, raw and with the median
     calibration factor fitted on as many validation pairs."""
     k_max = max(samples)
-    val = evaluate(
-        {"val": predictor_for(model, cfg, "doppler", samples=k_max)},
-        shards,
-        "val",
-        progress=False,
-        max_samples=pairs,
-        evenly_spaced=True,
-        warmup=0,
-    )
+    val = probe({"val": predictor_for(model, cfg, "doppler", samples=k_max)}, shards, "val", pairs)
     scale = val["val"]["aggregate"]["uncertainty"]["median_calibration_factor"]
     preds = {f"K={k}": predictor_for(model, cfg, "doppler", samples=k) for k in samples}
     preds["calibrated"] = predictor_for(model, cfg, "doppler", samples=k_max, spread_scale=scale or 1.0)

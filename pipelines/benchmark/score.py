@@ -25,9 +25,7 @@ def evaluate_new(trained: dict, shards: Path, progress: bool) -> tuple[dict, dic
     """The newly trained methods and the untrained baselines, which prove the pairs the
     same (``method_predictors``), on the test split; returns the results and their rows
     table (``diff_model.predict.rows.rows_table``)."""
-    preds = method_predictors(trained)
-    results = evaluate(preds, shards, "test", progress=progress, gt_confidence=True)
-    return results, rows_table({name: p.row for name, p in preds.items()})
+    return scored_with_rows(method_predictors(trained), shards, progress)
 
 
 def evaluate_all(trained: dict, shards: Path, progress: bool):
@@ -38,8 +36,15 @@ def evaluate_all(trained: dict, shards: Path, progress: bool):
     model, cfg, _ = trained["DiFF"]
     oracle = with_variant(DiFFPredictor(model, cfg, prior="radial_gt"), "DiFF")  # reported apart, named an oracle
     preds[oracle.name] = oracle
+    results, rows = scored_with_rows(preds, shards, progress)
+    return results, oracle.name, rows
+
+
+def scored_with_rows(preds: dict, shards: Path, progress: bool) -> tuple[dict, dict]:
+    """``preds`` scored on the test split (against the truth too) and their rows table
+    (``diff_model.predict.rows.rows_table``)."""
     results = evaluate(preds, shards, "test", progress=progress, gt_confidence=True)
-    return results, oracle.name, rows_table({name: p.row for name, p in preds.items()})
+    return results, rows_table({name: p.row for name, p in preds.items()})
 
 
 def with_variant(predictor, variant: str):
