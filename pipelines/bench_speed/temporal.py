@@ -3,12 +3,15 @@ two-frame model, and the causal model online, frame by frame."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import torch
 
 from diff_model.config import CONFIGS
 from diff_model.predict.methods import build_model, predictor_for
 from pipelines.bench_speed.harness import interleaved_times, ratio_fields
 from pipelines.bench_speed.training import synthetic_window_samples, temporal_training_step
+from pipelines.benchmark.plan import learned_track
 
 
 def bench_temporal(repeats: int, n_points: int = 512, batch: int = 16, base: str = "paper") -> list[dict]:
@@ -58,6 +61,16 @@ def bench_temporal(repeats: int, n_points: int = 512, batch: int = 16, base: str
     return rows
 
 
+#: What the online row of the causal config with the learned track adds to the config's name.
+LEARNED_TRACK_WORDS = " with the learned track"
+
+
+def with_learned_track(cfg):
+    """``cfg`` with the benchmark's learned track (``pipelines.benchmark.plan.learned_track``)."""
+    over = learned_track({"model": {}})
+    return replace(cfg, track_weight=over["track_weight"], model=replace(cfg.model, **over["model"]))
+
+
 #: The online target of causal DiFF-T: the Arbe radar's frame rate, one prediction per
 #: frame as the frames arrive (frames/s).
 ONLINE_TARGET_FPS = 30
@@ -66,18 +79,20 @@ ONLINE_TARGET_FPS = 30
 def bench_online(repeats: int, n_points: int = 512, base: str = "paper", frames: int = 24) -> list[dict]:
     """Causal DiFF-T predicting one sequence frame by frame, as it would online (each frame
     encoded once, its window's other frames from the predictor's memory), at its config's
-    ODE steps and at 1 step, interleaved with the two-frame model at its own steps;
-    frames/s against the radar's ``ONLINE_TARGET_FPS``."""
+    ODE steps, at 1 step and with the learned track, interleaved with the two-frame model
+    at its own steps; frames/s against the radar's ``ONLINE_TARGET_FPS``."""
     causal = f"{base}-t-causal"
+    learned = f"{causal}{LEARNED_TRACK_WORDS}"
+    configs = {base: CONFIGS[base], causal: CONFIGS[causal], learned: with_learned_track(CONFIGS[causal])}
     samples = synthetic_window_samples(frames, n_points, CONFIGS[causal].model.window_offsets)
     torch.manual_seed(0)
-    models = {c: build_model(CONFIGS[c]).eval() for c in (base, causal)}
+    models = {name: build_model(cfg).eval() for name, cfg in configs.items()}
 
     def sequence(config: str, steps: int | None):  # a new predictor each pass: nothing stays encoded
-        predictor = predictor_for(models[config], CONFIGS[config], "doppler", steps)
+        predictor = predictor_for(models[config], configs[config], "doppler", steps)
         return [predictor.predict(s) for s in samples]
 
-    runs = [(base, None), (causal, None), (causal, 1)]
+    runs = [(base, None), (causal, None), (causal, 1), (learned, None)]
     times = interleaved_times([lambda c=c, k=k: sequence(c, k) for c, k in runs], max(2, repeats // 2), warmup=1)
     rows = []
     for (config, steps), t in zip(runs[1:], times[1:]):
@@ -85,7 +100,7 @@ def bench_online(repeats: int, n_points: int = 512, base: str = "paper", frames:
         per_frame_ms = timed["median_ms"] / len(samples)
         rows.append(
             {
-                "what": f"online prediction, {config}, {steps or CONFIGS[config].steps} ODE steps, N={n_points}, "
+                "what": f"online prediction, {config}, {steps or configs[config].steps} ODE steps, N={n_points}, "
                 f"{len(samples)} frames of one sequence in order",
                 **timed,
                 "median_ms": per_frame_ms,
