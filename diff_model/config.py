@@ -180,6 +180,9 @@ class ModelConfig:
     # K and over the window (``model.track.part_features``; 0: none, the hand-built track), trained by the start's
     # own loss (``TrainConfig.track_weight``)
     track_head: Annotated[int, Range(0, MAX_WIDTH)] = 0
+    # that head also regresses each part's rotation omega (rad per frame) about its frame-K centroid c_p, so a
+    # point's track velocity is sum_p w_ip (v_p + omega_p x (x_i - c_p)): the annotation moves each part rigidly
+    track_rotation: bool = False
     # the noise-free track start, embedded and added to the condition c: the network knows the track apart from the
     # start noise it removes. Off by measurement (pipelines/results/archive/temporal_study_start)
     track_condition: bool = False
@@ -576,6 +579,7 @@ def _check_temporal(cfg: TrainConfig) -> None:
             ("model.multi_frame_cost", m.multi_frame_cost, False),
             ("model.track_condition", m.track_condition, False),
             ("model.track_head", m.track_head, 0),
+            ("model.track_rotation", m.track_rotation, False),
             ("track_weight", cfg.track_weight, 0.0),
         ):
             if (tuple(value) if isinstance(default, tuple) else value) != default:
@@ -598,6 +602,8 @@ def _check_temporal(cfg: TrainConfig) -> None:
     for name, value in (("model.track_head", m.track_head), ("track_weight", cfg.track_weight)):
         if value > 0 and m.track_gain == 0:
             raise ConfigError(f"config field {name} = {value!r}: needs the part-track start (model.track_gain > 0)")
+    if m.track_rotation and not m.track_head:
+        raise ConfigError("config field model.track_rotation = True: needs the learned track (model.track_head > 0)")
     if m.track_head and cfg.track_weight == 0:
         raise ConfigError(
             f"config field model.track_head = {m.track_head}: needs track_weight > 0, the only loss that trains it"

@@ -91,20 +91,30 @@ def window_evidence(
     return out
 
 
+#: The distance from a part's centroid (m) at which a unit rotation output of the learned
+#: track moves a return by one flow scale: about a limb's radius to its ends, so that the
+#: head's outputs for translation and rotation start on one scale.
+ROTATION_ARM_M = 0.1
+
+
 class PartVelocityHead(nn.Module):
     """A learned correction of each part's track velocity (``model.track_head`` hidden
     channels) from what the window shows of the part: its mean features in frame K and
     over the other valid frames, its centroid in every frame of the window relative to
     frame K's with its mass (log 1 + returns), and its track velocity; lengths in units of
-    ``flow_scale_m``. Its last layer starts at zero, so an untrained head is the
-    hand-built track."""
+    ``flow_scale_m``. With ``model.track_rotation`` it also gives each part's rotation
+    about its frame-K centroid (rad per frame; a unit output turns a return
+    ``ROTATION_ARM_M`` from the centroid by one flow scale). Its last layer starts at zero,
+    so an untrained head is the hand-built track."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        self.scale_m = cfg.flow_scale_m
+        self.scale_m, self.rotation = cfg.flow_scale_m, cfg.track_rotation
         frames = len(cfg.window_offsets) + 1
         self.net = nn.Sequential(
-            nn.Linear(2 * cfg.width + 3 + 4 * frames, cfg.track_head), nn.SiLU(), nn.Linear(cfg.track_head, 3)
+            nn.Linear(2 * cfg.width + 3 + 4 * frames, cfg.track_head),
+            nn.SiLU(),
+            nn.Linear(cfg.track_head, 6 if cfg.track_rotation else 3),
         )
         nn.init.zeros_(self.net[-1].weight)
         nn.init.zeros_(self.net[-1].bias)
@@ -120,7 +130,8 @@ class PartVelocityHead(nn.Module):
         """velocity (B, P, 3) m per frame; xyz[w] (B, N_w, 3) m, features[w] (B, N_w, width)
         and weights[w] (B, N_w, P) of frame K first, then the window's other frames, as
         ``TemporalDiFF.window_frames`` gives them; valid (B, W) -> the corrected velocity
-        (B, P, 3) m per frame."""
+        (B, P, 3) m per frame, and each part's rotation (B, P, 3) rad per frame, or None
+        without ``model.track_rotation``."""
         own = part_features(features[0], weights[0])
         others = torch.zeros_like(own)
         count = torch.zeros(own.shape[0], 1, 1, dtype=own.dtype, device=own.device)
@@ -138,7 +149,9 @@ class PartVelocityHead(nn.Module):
             ],
             dim=-1,
         )
-        return velocity + self.net(x) * self.scale_m
+        out = self.net(x) * self.scale_m
+        rotation = out[..., 3:] / ROTATION_ARM_M if self.rotation else None
+        return velocity + out[..., :3], rotation
 
 
 class TemporalDiFF(DiFF):
@@ -263,9 +276,10 @@ class TemporalDiFF(DiFF):
             v = part_velocities(offsets, torch.stack(xyz, 1), torch.stack(list(labels), 1), valid)
         else:
             v = ragged_part_velocities(offsets, xyz, list(labels), valid)
+        rotation = None
         if self.part_velocity is not None:
-            v = self.part_velocity(v, xyz, features, list(labels), valid)
-        return track_start(radial, enc.xyz1, labels[0], v, self.cfg.track_gain)
+            v, rotation = self.part_velocity(v, xyz, features, list(labels), valid)
+        return track_start(radial, enc.xyz1, labels[0], v, self.cfg.track_gain, rotation)
 
     def forward(self, batch: PairBatch, cfg: TrainConfig, generator=None) -> TrainingPass:
         """One training pass on a batch of fixed-size windows (``DiFF.forward``'s contract):

@@ -106,17 +106,42 @@ def tangential(vectors: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
     return vectors - (vectors * r).sum(dim=-1, keepdim=True) * r
 
 
+def point_velocities(
+    xyz: torch.Tensor, weights: torch.Tensor, part_velocity: torch.Tensor, rotation: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Each point's soft part velocity (B, N, 3) m per frame: sum_p w_ip v_p, and with
+    ``rotation`` each part's rigid motion about its centroid c_p in these points,
+    sum_p w_ip (v_p + omega_p x (x_i - c_p)).
+
+    xyz (B, N, 3); weights (B, N, P) soft assignments; part_velocity (B, P, 3) m per frame;
+    rotation (B, P, 3) rad per frame (small: one frame's rotation as a rate). A part that
+    no point carries has no centroid and moves no point.
+    """
+    velocity = weights @ part_velocity
+    if rotation is None:
+        return velocity
+    mass = weights.sum(dim=1)  # (B, P)
+    centroids = torch.einsum("bnp,bnc->bpc", weights, xyz) / mass.clamp(min=1e-9).unsqueeze(-1)
+    # sum_p w_ip omega_p x (x_i - c_p) = (W omega)_i x x_i - (W (omega x c))_i
+    return velocity + torch.cross(weights @ rotation, xyz, dim=-1) - weights @ torch.cross(rotation, centroids, dim=-1)
+
+
 @float32_region
 def track_start(
-    radial_prior: torch.Tensor, xyz: torch.Tensor, weights: torch.Tensor, part_velocity: torch.Tensor, gain: float
+    radial_prior: torch.Tensor,
+    xyz: torch.Tensor,
+    weights: torch.Tensor,
+    part_velocity: torch.Tensor,
+    gain: float,
+    rotation: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """The part-track start state (B, N, 3): the radial prior plus ``gain`` times the
-    tangential share of the point's soft part velocity sum_p w_ip v_p.
+    tangential share of the point's soft part velocity (``point_velocities``).
 
     radial_prior, xyz (B, N, 3) of frame K; weights (B, N, P) frame K's soft
-    assignments; part_velocity (B, P, 3).
+    assignments; part_velocity (B, P, 3); rotation (B, P, 3) or None (translation only).
     """
-    return radial_prior + gain * tangential(weights @ part_velocity, xyz)
+    return radial_prior + gain * tangential(point_velocities(xyz, weights, part_velocity, rotation), xyz)
 
 
 @float32_region

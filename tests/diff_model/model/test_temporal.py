@@ -531,12 +531,15 @@ def test_the_16_frame_centred_configs_stop_their_sampler_where_validation_chose(
     assert "ODE to t" not in TemporalPredictor(model, cfg, steps=0).name  # the track start integrates nothing
 
 
-def test_the_learned_track_starts_as_the_hand_built_one_and_only_its_own_loss_trains_it(shard_dir):
-    """``model.track_head``: a per-part velocity correction whose untrained last layer is
-    zero, so that it starts as the hand-built track; the flow loss sees the start detached,
-    and the start's own loss (``track_weight``) is what reaches the head."""
+@pytest.mark.parametrize("rotation", [False, True])
+def test_the_learned_track_starts_as_the_hand_built_one_and_only_its_own_loss_trains_it(shard_dir, rotation):
+    """``model.track_head``: a per-part velocity correction (with ``model.track_rotation``,
+    and rotation) whose untrained last layer is zero, so that it starts as the hand-built
+    track; the flow loss sees the start detached, and the start's own loss
+    (``track_weight``) is what reaches the head, its rotation outputs too."""
     base = CONFIGS["tiny-t-causal"]
-    cfg = from_dict({"name": "tiny-t-causal", "model": {"track_head": 16}, "track_weight": 1.0})
+    model = {"track_head": 16, "track_rotation": rotation}
+    cfg = from_dict({"name": "tiny-t-causal", "model": model, "track_weight": 1.0})
     torch.manual_seed(0)
     plain = TemporalDiFF(base.model)
     learned = TemporalDiFF(cfg.model)
@@ -561,14 +564,54 @@ def test_the_learned_track_starts_as_the_hand_built_one_and_only_its_own_loss_tr
     assert set(terms.parts) == {"loss_flow", "loss_seg", "loss_track"} and terms.parts["loss_track"] > 0
     terms.total.backward()
     assert head[-1].weight.grad.abs().sum() > 0
+    assert head[-1].weight.shape[0] == (6 if rotation else 3)
+    assert head[-1].weight.grad[3:].abs().sum() > 0 if rotation else True
     for bad, words in (
         ({"model": {"track_head": 16}}, "needs track_weight > 0"),
+        ({"model": {"track_rotation": True}, "track_weight": 1.0}, "needs the learned track"),
         ({"model": {"track_head": 16, "track_gain": 0.0}, "track_weight": 1.0}, "needs the part-track start"),
     ):
         with pytest.raises(ConfigError, match=words):
             from_dict({"name": "tiny-t-causal", **bad})
     with pytest.raises(ConfigError, match="model.track_head = 16: only method 'diff-t'"):
         from_dict({"name": "tiny", "model": {"track_head": 16}})
+
+
+def test_point_velocities_are_each_parts_rigid_motion_about_its_centroid():
+    """A known twist per part (v_p, omega_p) gives every point of the part exactly
+    v_p + omega_p x (x_i - c_p); soft weights mix the parts' motions; no rotation: sum_p w_ip v_p."""
+    from diff_model.model.track import point_velocities
+
+    gen = torch.Generator().manual_seed(3)
+    xyz = torch.randn(1, 7, 3, generator=gen, dtype=torch.float64) + torch.tensor([0.0, 0.0, 3.0], dtype=torch.float64)
+    part = torch.tensor([0, 0, 0, 1, 1, 1, 1])
+    hard = torch.nn.functional.one_hot(part, 3).to(torch.float64)[None]  # part 2 holds no point
+    v = torch.randn(1, 3, 3, generator=gen, dtype=torch.float64) * 0.01
+    omega = torch.randn(1, 3, 3, generator=gen, dtype=torch.float64) * 0.1
+    got = point_velocities(xyz, hard, v, omega)[0]
+    for i, p in enumerate(part.tolist()):
+        c = xyz[0, part == p].mean(0)
+        assert torch.allclose(got[i], v[0, p] + torch.linalg.cross(omega[0, p], xyz[0, i] - c), atol=1e-12)
+    assert torch.equal(point_velocities(xyz, hard, v), hard @ v)
+    soft = torch.softmax(torch.randn(1, 7, 3, generator=gen, dtype=torch.float64), -1)
+    mass = soft.sum(1)[0]
+    centroids = (soft[0].T @ xyz[0]) / mass[:, None]
+    want = torch.stack(
+        [
+            sum(soft[0, i, p] * (v[0, p] + torch.linalg.cross(omega[0, p], xyz[0, i] - centroids[p])) for p in range(3))
+            for i in range(7)
+        ]
+    )
+    assert torch.allclose(point_velocities(xyz, soft, v, omega)[0], want, atol=1e-12)
+    # omega is the rotation vector of the part's motion over one frame, to first order: R (x - c) + c + v - x
+    from scipy.spatial.transform import Rotation
+
+    small = omega * 1e-3
+    for i, p in enumerate(part.tolist()):
+        c = xyz[0, part == p].mean(0)
+        moved = torch.from_numpy(Rotation.from_rotvec(small[0, p].numpy()).apply((xyz[0, i] - c).numpy())) + c
+        step = point_velocities(xyz, hard, v, small)[0, i]
+        assert torch.allclose(moved + v[0, p] - xyz[0, i], step, atol=1e-9)
 
 
 def test_relative_centroids_move_with_each_part_and_vanish_where_it_is_absent():
