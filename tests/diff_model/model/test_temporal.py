@@ -2,6 +2,7 @@
 a superset of the paper's DiFF, and its configs' refusals."""
 
 import dataclasses
+import json
 from dataclasses import replace
 
 import numpy as np
@@ -345,17 +346,21 @@ def test_label_errors_split_into_neighbour_mirror_and_elsewhere():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("learned", [False, True], ids=["hand-built track", "learned track"])
+@pytest.mark.parametrize(
+    "learned", ["", "{}", '{"track_rotation": true}'], ids=["hand-built track", "learned track", "learned rigid track"]
+)
 def test_the_command_line_trains_predicts_and_evaluates_a_causal_model(shard_dir, tmp_path, learned):
     """The protocol travels with the checkpoint: predict reads the window from the shard,
     eval names the protocol in its table; a two-frame checkpoint keeps its DiFF row. A
-    model with the learned track goes through the same commands."""
+    model with the learned track, with each part's rotation or without, goes through the
+    same commands."""
 
     run, config = tmp_path / "run", "tiny-t-causal"
     if learned:
         config = str(tmp_path / "learned.json")
+        model = {"track_head": 8, **json.loads(learned)}
         (tmp_path / "learned.json").write_text(
-            '{"name": "tiny-t-causal", "track_weight": 1.0, "model": {"track_head": 8}}'
+            json.dumps({"name": "tiny-t-causal", "track_weight": 1.0, "model": model})
         )
     r = CliRunner().invoke(
         dm, ["train", "--shards", str(shard_dir), "--config", config, "--out", str(run), "--epochs", "1"]
