@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import click
@@ -18,7 +19,7 @@ from mmflow_data.errors import GuardedCommand, UserError
 from mmflow_data.files import atomic_write
 from mmflow_data.markdown import table
 from pipelines.report_blocks import ci
-from pipelines.study.render import ratio_text, summarise
+from pipelines.study.render import conclusion, default_row, ratio_text, summarise
 
 ROOT = Path(__file__).resolve().parents[1]
 README, RESULTS = ROOT / "README.md", ROOT / "pipelines" / "results" / "results.json"
@@ -66,7 +67,7 @@ def require_rows(res: dict, keys, where: str) -> None:
     """UserError naming the results file when a block's rows are not all in it."""
     missing = [key for key in keys if key not in res["methods"]]
     if missing:
-        raise UserError(f"{RESULTS}: {where}'s rows {missing} are not in the benchmark's results")
+        raise UserError(f"{where}'s rows {missing} are not in the benchmark's results")
 
 
 def results_block(res: dict) -> list[str]:
@@ -156,6 +157,29 @@ def study_end_time_block(res: dict) -> list[str]:
     return table(heads, rows)
 
 
+def study_rows_block(res: dict, rows: tuple[tuple[str, str, str], ...]) -> list[str]:
+    """The rows ``rows`` ((factor, setting, the label the docs give it)) of a study's JSON,
+    after its default: EPE3D (mean over seeds), the ratio to the prior with its paired interval,
+    the part labels and the study's own conclusion against the default (``pipelines.study.render``)."""
+    summary = summarise(res["runs"])
+    default = default_row(summary)
+    missing = [f"{factor}: {setting}" for factor, setting, _ in rows if (factor, setting) not in summary]
+    if missing:
+        raise UserError(f"the study's results have no run {missing}")
+    chosen = [("default", "the default", default)] + [(f, label, summary[(f, s)]) for f, s, label in rows]
+    body = [
+        [
+            label,
+            f"{v['epe']:.2f}",
+            ratio_text(v),
+            f"{v['seg']:.1f} %" if "seg" in v else "–",
+            "the default" if factor == "default" else conclusion(v, default),
+        ]
+        for factor, label, v in chosen
+    ]
+    return table(["setting", "EPE3D (mm)", "÷ prior", "points given their part", "against the default"], body)
+
+
 def trained_end_time_block(res: dict) -> list[str]:
     """The trained runs of the part-track recipe (``python -m pipelines.tracks --run``):
     each one's ratio to the prior with its sampler stopped at each end time (t = 0: its
@@ -173,11 +197,72 @@ def trained_end_time_block(res: dict) -> list[str]:
 
 #: Every rendered block: (its file under the repository, its name) -> (the results file under the repository it
 #: quotes, its renderer: that file's content -> the block's lines).
-BENCHMARK = "pipelines/results/results.json"
+BENCHMARK, ARCHIVE = "pipelines/results/results.json", "pipelines/results/archive"
 BLOCKS: dict[tuple[str, str], tuple[str, Callable[[dict], list[str]]]] = {
     ("README.md", "results"): (BENCHMARK, results_block),
     ("docs/models.md", "temporal"): (BENCHMARK, models_temporal_block),
     ("docs/models.md", "tracks-runs"): ("pipelines/results/tracks/results.json", trained_end_time_block),
+    ("docs/models.md", "study-components"): (
+        f"{ARCHIVE}/temporal/study_cpu-t-centred.json",
+        partial(
+            study_rows_block,
+            rows=(
+                ("track start", "no track start (lambda 0)", "no track start (λ = 0)"),
+                ("segmentation loss", "no segmentation loss (weight 0)", "no segmentation loss (weight 0)"),
+                ("multi-frame cost volume", "multi-frame cost volume on", "multi-frame cost volume on"),
+            ),
+        ),
+    ),
+    ("docs/models.md", "study-labels"): (
+        f"{ARCHIVE}/temporal_study/study_cpu-t-centred.json",
+        partial(
+            study_rows_block,
+            rows=(
+                ("segmentation loss", "weight 1e-3 (100x the default)", "segmentation weight 1e-3 (100× the default)"),
+                ("segmentation head", "head with a 64-channel hidden layer", "a 64-channel hidden layer in the head"),
+                ("segmentation head", "64-channel head and weight 1e-4", "that head with weight 1e-4"),
+                ("run batches", "run batches (runs of consecutive pairs)", "run batches (runs of consecutive pairs)"),
+                *(
+                    (
+                        (
+                            "ODE steps",
+                            f"{n} ODE step{'s' * (n > 1)} (the default's weights)",
+                            f"{n} ODE step{'s' * (n > 1)}",
+                        )
+                        for n in (1, 2, 4)
+                    )
+                ),
+            ),
+        ),
+    ),
+    ("docs/models.md", "study-window"): (
+        f"{ARCHIVE}/temporal_study_wide_head/study_cpu-t-centred.json",
+        partial(
+            study_rows_block,
+            rows=(
+                (
+                    "segmentation head",
+                    "window evidence (the other frames' nearest returns)",
+                    "window evidence for the head",
+                ),
+                ("data: subjects", "128 subjects x 33 frames", "128 train subjects × 33 frames"),
+                ("data: subjects", "256 subjects x 33 frames", "256 train subjects × 33 frames"),
+            ),
+        ),
+    ),
+    ("docs/models.md", "study-start"): (
+        f"{ARCHIVE}/temporal_study_start/study_cpu-t-centred.json",
+        partial(
+            study_rows_block,
+            rows=(
+                ("track condition", "track start in the condition", "the noise-free track start in the condition"),
+                *(
+                    ("start noise", f"start noise sigma {m} m (the default 0.01)", f"start noise σ = {m} m")
+                    for m in ("0.02", "0.003", "0.001")
+                ),
+            ),
+        ),
+    ),
     ("docs/models.md", "study-track"): (
         "pipelines/results/temporal_study_track/study_cpu-t-centred-16.json",
         study_end_time_block,
@@ -191,8 +276,12 @@ def rendered(text: str, name: str, res: dict, path: Path = README) -> str:
     if text.count(begin) != 1 or text.count(end) != 1 or text.index(begin) > text.index(end):
         raise UserError(f"{path}: expected one '{begin}' line before one '{end}' line")
     head, rest = text.split(begin)
-    render = BLOCKS[(str(path.relative_to(ROOT)), name)][1]
-    return head + "\n".join([begin, *render(res), end]) + rest.split(end, 1)[1]
+    source, render = BLOCKS[(str(path.relative_to(ROOT)), name)]
+    try:
+        lines = render(res)
+    except UserError as err:
+        raise UserError(f"{source}: {err} (the block {name!r} of {path.name})") from None
+    return head + "\n".join([begin, *lines, end]) + rest.split(end, 1)[1]
 
 
 def rendered_files(sources: dict[str, dict] | None = None) -> dict[Path, tuple[str, str]]:

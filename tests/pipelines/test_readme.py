@@ -53,3 +53,19 @@ def test_the_docs_table_follows_the_results_and_the_check_names_the_stale_file(t
     assert r.exit_code != 0 and "docs/models.md" in r.output and "README.md," not in r.output
     assert CliRunner().invoke(blocks.main, []).exit_code == 0
     assert (copy / "docs" / "models.md").read_text() == text
+
+
+def test_a_study_block_renders_its_rows_after_the_default_and_names_a_missing_run():
+    models = ROOT / "docs" / "models.md"
+    source = BLOCKS[("docs/models.md", "study-start")][0]
+    res = json.loads((ROOT / source).read_text())
+    begin, end = markers("study-start")
+    text = models.read_text(encoding="utf-8")
+    block = text[text.index(begin) : text.index(end)].splitlines()
+    assert block[3].startswith("| the default |") and len(block) == 3 + 1 + 4  # markers line, head, rule, rows
+    sigma = next(r for r in res["runs"] if r["factor"] == "start noise" and "0.001" in r["setting"])
+    sigma["val_epe3d_mm"] = 9.87
+    assert "| start noise σ = 0.001 m | 9.87 |" in rendered(text, "study-start", res, models)
+    res["runs"].remove(sigma)
+    with pytest.raises(UserError, match=r"study_cpu-t-centred.json: the study's results have no run"):
+        rendered(text, "study-start", res, models)
