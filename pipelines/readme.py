@@ -198,75 +198,65 @@ def trained_end_time_block(res: dict) -> list[str]:
 #: Every rendered block: (its file under the repository, its name) -> (the results file under the repository it
 #: quotes, its renderer: that file's content -> the block's lines).
 BENCHMARK, ARCHIVE = "pipelines/results/results.json", "pipelines/results/archive"
+#: docs/models.md's temporal-study tables: block name -> (the study's folder under the archive, its rows as
+#: (factor, setting, the label the docs give it), ``study_rows_block``).
+STUDY_TABLES = {
+    "study-components": (
+        "temporal",
+        (
+            ("track start", "no track start (lambda 0)", "no track start (λ = 0)"),
+            ("segmentation loss", "no segmentation loss (weight 0)", "no segmentation loss (weight 0)"),
+            ("multi-frame cost volume", "multi-frame cost volume on", "multi-frame cost volume on"),
+        ),
+    ),
+    "study-labels": (
+        "temporal_study",
+        (
+            ("segmentation loss", "weight 1e-3 (100x the default)", "segmentation weight 1e-3 (100× the default)"),
+            ("segmentation head", "head with a 64-channel hidden layer", "a 64-channel hidden layer in the head"),
+            ("segmentation head", "64-channel head and weight 1e-4", "that head with weight 1e-4"),
+            ("run batches", "run batches (runs of consecutive pairs)", "run batches (runs of consecutive pairs)"),
+            *(
+                ("ODE steps", f"{n} ODE step{'s' * (n > 1)} (the default's weights)", f"{n} ODE step{'s' * (n > 1)}")
+                for n in (1, 2, 4)
+            ),
+        ),
+    ),
+    "study-window": (
+        "temporal_study_wide_head",
+        (
+            (
+                "segmentation head",
+                "window evidence (the other frames' nearest returns)",
+                "window evidence for the head",
+            ),
+            ("data: subjects", "128 subjects x 33 frames", "128 train subjects × 33 frames"),
+            ("data: subjects", "256 subjects x 33 frames", "256 train subjects × 33 frames"),
+        ),
+    ),
+    "study-start": (
+        "temporal_study_start",
+        (
+            ("track condition", "track start in the condition", "the noise-free track start in the condition"),
+            *(
+                ("start noise", f"start noise sigma {m} m (the default 0.01)", f"start noise σ = {m} m")
+                for m in ("0.02", "0.003", "0.001")
+            ),
+        ),
+    ),
+}
 BLOCKS: dict[tuple[str, str], tuple[str, Callable[[dict], list[str]]]] = {
     ("README.md", "results"): (BENCHMARK, results_block),
     ("docs/models.md", "temporal"): (BENCHMARK, models_temporal_block),
     ("docs/models.md", "tracks-runs"): ("pipelines/results/tracks/results.json", trained_end_time_block),
-    ("docs/models.md", "study-components"): (
-        f"{ARCHIVE}/temporal/study_cpu-t-centred.json",
-        partial(
-            study_rows_block,
-            rows=(
-                ("track start", "no track start (lambda 0)", "no track start (λ = 0)"),
-                ("segmentation loss", "no segmentation loss (weight 0)", "no segmentation loss (weight 0)"),
-                ("multi-frame cost volume", "multi-frame cost volume on", "multi-frame cost volume on"),
-            ),
-        ),
-    ),
-    ("docs/models.md", "study-labels"): (
-        f"{ARCHIVE}/temporal_study/study_cpu-t-centred.json",
-        partial(
-            study_rows_block,
-            rows=(
-                ("segmentation loss", "weight 1e-3 (100x the default)", "segmentation weight 1e-3 (100× the default)"),
-                ("segmentation head", "head with a 64-channel hidden layer", "a 64-channel hidden layer in the head"),
-                ("segmentation head", "64-channel head and weight 1e-4", "that head with weight 1e-4"),
-                ("run batches", "run batches (runs of consecutive pairs)", "run batches (runs of consecutive pairs)"),
-                *(
-                    (
-                        (
-                            "ODE steps",
-                            f"{n} ODE step{'s' * (n > 1)} (the default's weights)",
-                            f"{n} ODE step{'s' * (n > 1)}",
-                        )
-                        for n in (1, 2, 4)
-                    )
-                ),
-            ),
-        ),
-    ),
-    ("docs/models.md", "study-window"): (
-        f"{ARCHIVE}/temporal_study_wide_head/study_cpu-t-centred.json",
-        partial(
-            study_rows_block,
-            rows=(
-                (
-                    "segmentation head",
-                    "window evidence (the other frames' nearest returns)",
-                    "window evidence for the head",
-                ),
-                ("data: subjects", "128 subjects x 33 frames", "128 train subjects × 33 frames"),
-                ("data: subjects", "256 subjects x 33 frames", "256 train subjects × 33 frames"),
-            ),
-        ),
-    ),
-    ("docs/models.md", "study-start"): (
-        f"{ARCHIVE}/temporal_study_start/study_cpu-t-centred.json",
-        partial(
-            study_rows_block,
-            rows=(
-                ("track condition", "track start in the condition", "the noise-free track start in the condition"),
-                *(
-                    ("start noise", f"start noise sigma {m} m (the default 0.01)", f"start noise σ = {m} m")
-                    for m in ("0.02", "0.003", "0.001")
-                ),
-            ),
-        ),
-    ),
     ("docs/models.md", "study-track"): (
         "pipelines/results/temporal_study_track/study_cpu-t-centred-16.json",
         study_end_time_block,
     ),
+    **{
+        ("docs/models.md", name): (f"{ARCHIVE}/{folder}/study_cpu-t-centred.json", partial(study_rows_block, rows=rows))
+        for name, (folder, rows) in STUDY_TABLES.items()
+    },
 }
 
 
