@@ -120,8 +120,8 @@ def point_velocities(
     velocity = weights @ part_velocity
     if rotation is None:
         return velocity
-    mass = weights.sum(dim=1)  # (B, P)
-    centroids = torch.einsum("bnp,bnc->bpc", weights, xyz) / mass.clamp(min=1e-9).unsqueeze(-1)
+    every = torch.ones(xyz.shape[0], 1, dtype=torch.bool, device=xyz.device)
+    centroids = part_centroids(xyz.unsqueeze(1), weights.unsqueeze(1), every)[0][:, 0]  # (B, P, 3)
     # sum_p w_ip omega_p x (x_i - c_p) = (W omega)_i x x_i - (W (omega x c))_i
     return velocity + torch.cross(weights @ rotation, xyz, dim=-1) - weights @ torch.cross(rotation, centroids, dim=-1)
 

@@ -3,15 +3,13 @@ two-frame model, and the causal model online, frame by frame."""
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import torch
 
 from diff_model.config import CONFIGS
 from diff_model.predict.methods import build_model, predictor_for
 from pipelines.bench_speed.harness import interleaved_times, ratio_fields
 from pipelines.bench_speed.training import synthetic_window_samples, temporal_training_step
-from pipelines.benchmark.plan import learned_track
+from pipelines.benchmark.plan import learned_track, variant_config
 
 
 def bench_temporal(repeats: int, n_points: int = 512, batch: int = 16, base: str = "paper") -> list[dict]:
@@ -65,12 +63,6 @@ def bench_temporal(repeats: int, n_points: int = 512, batch: int = 16, base: str
 LEARNED_TRACK_WORDS = " with the learned track"
 
 
-def with_learned_track(cfg):
-    """``cfg`` with the benchmark's learned track (``pipelines.benchmark.plan.learned_track``)."""
-    over = learned_track({"model": {}})
-    return replace(cfg, track_weight=over["track_weight"], model=replace(cfg.model, **over["model"]))
-
-
 #: The online target of causal DiFF-T: the Arbe radar's frame rate, one prediction per
 #: frame as the frames arrive (frames/s).
 ONLINE_TARGET_FPS = 30
@@ -83,7 +75,11 @@ def bench_online(repeats: int, n_points: int = 512, base: str = "paper", frames:
     at its own steps; frames/s against the radar's ``ONLINE_TARGET_FPS``."""
     causal = f"{base}-t-causal"
     learned = f"{causal}{LEARNED_TRACK_WORDS}"
-    configs = {base: CONFIGS[base], causal: CONFIGS[causal], learned: with_learned_track(CONFIGS[causal])}
+    configs = {
+        base: CONFIGS[base],
+        causal: CONFIGS[causal],
+        learned: variant_config(CONFIGS[causal], learned_track({"model": {}})),
+    }
     samples = synthetic_window_samples(frames, n_points, CONFIGS[causal].model.window_offsets)
     torch.manual_seed(0)
     models = {name: build_model(cfg).eval() for name, cfg in configs.items()}
