@@ -15,10 +15,12 @@ from pathlib import Path
 
 import click
 
+from diff_model.evaluation.intervals import paired_against
+from diff_model.predict.rows import Row, row_label
 from mmflow_data.errors import GuardedCommand, UserError
 from mmflow_data.files import atomic_write
 from mmflow_data.markdown import table
-from pipelines.report_blocks import ci
+from pipelines.report_blocks import ci, results_from_columns
 from pipelines.study.render import conclusion, default_row, ratio_text, summarise
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -31,30 +33,30 @@ def markers(name: str) -> tuple[str, str]:
 
 
 BEGIN, END = markers("results")
-#: The README's rows: (results.json method, the label the README gives it, whether its ratio is a headline).
-CENTRED_16 = "centred 16 frames (uses 7 future frames, 233 ms)"
+#: The README's rows: (results.json row id, the label the README gives it, whether its ratio is a headline).
 README_ROWS = (
-    ("DiFF-T, causal 8 frames, 24 epochs", "DiFF-T, causal 8 frames, 24 epochs (online: frames up to K + 1)", True),
+    ("diff-t-causal-24-epochs", "DiFF-T, causal 8 frames, 24 epochs (online: frames up to K + 1)", True),
     (
-        f"DiFF-T, {CENTRED_16}, ODE to t = 0.25",
+        "diff-t-centred-16-frames/t_end=0.25",
         "DiFF-T, centred 16 frames, sampler stopped at t = 0.25 (offline: waits 7 frames, 233 ms)",
         True,
     ),
-    (f"DiFF-T, {CENTRED_16}", "the same model run to t = 1 (the paper's sampler)", False),
-    (
-        f"part track with predicted labels (no flow network), {CENTRED_16}",
-        "its part track alone (no flow network)",
-        False,
-    ),
-    (
-        "DiFF-T, centred 10 frames (uses 4 future frames, 133 ms)",
-        "DiFF-T, centred 10 frames (offline: waits 4 frames, 133 ms)",
-        False,
-    ),
-    ("DiFF", "DiFF (two frames, the paper's model)", False),
+    ("diff-t-centred-16-frames", "the same model run to t = 1 (the paper's sampler)", False),
+    ("diff-t-centred-16-frames/start", "its part track alone (no flow network)", False),
+    ("diff-t-centred", "DiFF-T, centred 10 frames (offline: waits 4 frames, 133 ms)", False),
+    ("diff", "DiFF (two frames, the paper's model)", False),
     ("doppler", "measured Doppler prior", False),
     ("zero", "zero flow", False),
 )
+
+
+def row_key(res: dict, row_id: str) -> str:
+    """The key under which results.json keeps the row ``row_id`` (its display label,
+    ``diff_model.predict.rows.row_label``); a UserError when it has no such row."""
+    try:
+        return row_label(res, row_id)
+    except KeyError as err:
+        raise UserError(err.args[0]) from None
 
 
 def ratio_words(res: dict, key: str) -> str:
@@ -63,82 +65,87 @@ def ratio_words(res: dict, key: str) -> str:
     return f"{ratio['value']:.2f} [{ratio['ci95'][0]:.2f}, {ratio['ci95'][1]:.2f}]" if ratio else "1"
 
 
-def require_rows(res: dict, keys, where: str) -> None:
-    """UserError naming the results file when a block's rows are not all in it."""
-    missing = [key for key in keys if key not in res["methods"]]
-    if missing:
-        raise UserError(f"{where}'s rows {missing} are not in the benchmark's results")
+def truth_words(method: dict) -> str:
+    """A row's EPE3D against the synthetic true motion (mm; '–' for a row scored without it)."""
+    return f"{method['vs_truth']['epe3d_mm']:.2f}" if "vs_truth" in method else "–"
 
 
 def results_block(res: dict) -> list[str]:
     """The README's results block from a benchmark's results.json content."""
     iv, methods, seg = res["intervals"], res["methods"], res.get("segmentation") or {}
-    require_rows(res, [key for key, _, _ in README_ROWS], "the README")
     rows = []
-    for key, label, headline in README_ROWS:
+    for row_id, label, headline in README_ROWS:
+        key = row_key(res, row_id)
         words = ratio_words(res, key)
         labels = f"{seg[key]['accuracy']:.0f}" if key in seg else "–"
         m = methods[key]
-        rows.append(
-            [label, f"{m['epe3d_mm']:.2f}", f"**{words}**" if headline else words, f"{m['acc3d_strict']:.2f}", labels]
-        )
+        ratio = f"**{words}**" if headline else words
+        rows.append([label, f"{m['epe3d_mm']:.2f}", ratio, truth_words(m), f"{m['acc3d_strict']:.2f}", labels])
+    heads = ["model", "EPE3D (mm)", "÷ Doppler prior", "EPE3D vs true motion (mm)", "Acc3D Strict (%)"]
     return [
         f"On synthetic mmBody with a calibrated radar model ({iv['subjects']} unseen test subjects; every row "
         f"scored on the same {iv['pairs']} pairs; paired {iv['level'] * 100:.0f} % intervals over the test "
         "subjects; the measured Doppler prior at test time):",
         "",
-        *table(["model", "EPE3D (mm)", "÷ Doppler prior", "Acc3D Strict (%)", "part labels right (%)"], rows),
+        *table([*heads, "part labels right (%)"], rows),
     ]
 
 
-#: The temporal table of docs/models.md: (results.json method, the method's label, its protocol).
-TRACK_ALONE = "part track with predicted labels (no flow network)"
-ORACLE = " [oracle: ground-truth part labels]"
-CENTRED_10 = "centred 10 frames (uses 4 future frames, 133 ms)"
-MODELS_TEMPORAL_ROWS = (
-    ("DiFF", "DiFF (the paper's, two frames)", "two-frame"),
-    ("DiFF-T, causal 8 frames", "DiFF-T", "causal 8 frames"),
-    ("DiFF-T, causal 8 frames, 24 epochs", "DiFF-T, 24 epochs", "causal 8 frames"),
-    (f"DiFF-T, {CENTRED_10}", "DiFF-T", "centred 10 frames (+133 ms)"),
-    (f"DiFF-T, {CENTRED_16}", "DiFF-T", "centred 16 frames (+233 ms)"),
-    (f"DiFF-T, {CENTRED_16}, ODE to t = 0.25", "DiFF-T, sampler stopped at t = 0.25", "centred 16 frames (+233 ms)"),
-    (f"{TRACK_ALONE}, causal 8 frames", "its track start alone, predicted labels", "causal 8 frames"),
-    (
-        f"{TRACK_ALONE}, causal 8 frames, 24 epochs",
-        "its track start alone, predicted labels",
-        "causal 8 frames, 24 epochs",
-    ),
-    (f"{TRACK_ALONE}, {CENTRED_10}", "its track start alone, predicted labels", "centred 10 frames"),
-    (f"{TRACK_ALONE}, {CENTRED_16}", "its track start alone, predicted labels", "centred 16 frames"),
-    (f"DiFF-T, causal 8 frames{ORACLE}", "DiFF-T from the track on ground-truth labels (oracle)", "causal 8 frames"),
-    (
-        f"DiFF-T, causal 8 frames, 24 epochs{ORACLE}",
-        "DiFF-T from the track on ground-truth labels (oracle)",
-        "causal 8 frames, 24 epochs",
-    ),
-    (f"DiFF-T, {CENTRED_10}{ORACLE}", "DiFF-T from the track on ground-truth labels (oracle)", "centred 10 frames"),
-    (f"part track, causal 8 frames{ORACLE}", "part track, ground-truth labels (oracle)", "causal 8 frames"),
-    (f"part track, {CENTRED_10}{ORACLE}", "part track, ground-truth labels (oracle)", "centred 10 frames"),
-    (f"part track, {CENTRED_16}{ORACLE}", "part track, ground-truth labels (oracle)", "centred 16 frames"),
-)
+#: The methods of docs/models.md's temporal table: the temporal models and every per-part estimate
+#: (their starts, tracks and oracles), beside the two-frame DiFF's own row.
+TEMPORAL_METHODS = ("diff-t", "part-track", "rigid-part-track", "part-mean-track", "part-mean-flow")
 
 
 def models_temporal_block(res: dict) -> list[str]:
-    """docs/models.md's table of the temporal models, their track starts and oracle rows."""
-    require_rows(res, [key for key, _, _ in MODELS_TEMPORAL_ROWS], "docs/models.md")
-    methods = res["methods"]
-    rows = [
-        [
-            label,
-            protocol,
-            f"{methods[key]['epe3d_mm']:.2f}",
-            ratio_words(res, key),
-            f"{methods[key]['acc3d_strict']:.2f}",
-        ]
-        for key, label, protocol in MODELS_TEMPORAL_ROWS
-    ]
-    prior = methods["doppler"]["acc3d_strict"]
-    return table(["method", "protocol", "EPE3D (mm)", "÷ prior", f"Acc3D Strict (prior {prior:.2f})"], rows)
+    """docs/models.md's table of the temporal models, their track starts and oracle rows, by row id."""
+    methods, rows = res["methods"], []
+    for row_id, row in res["rows"].items():
+        if row["method"] in TEMPORAL_METHODS or row_id == "diff":
+            m = methods[row["label"]]
+            rows.append(
+                [f"`{row_id}`", f"{m['epe3d_mm']:.2f}", ratio_words(res, row["label"]), f"{m['acc3d_strict']:.2f}"]
+            )
+    prior = methods[row_key(res, "doppler")]["acc3d_strict"]
+    return table(["row id", "EPE3D (mm)", "÷ prior", f"Acc3D Strict (prior {prior:.2f})"], rows)
+
+
+#: The methods of docs/results.md's summary: every trained model's own row, and these untrained rows.
+SUMMARY_METHODS, SUMMARY_BASELINES = ("diff", "diff-t", "flot"), ("doppler", "zero")
+
+
+def summary_block(res: dict) -> list[str]:
+    """docs/results.md's summary: every row of a trained model (no oracle, not its start alone)
+    and the untrained baselines, in results.json's order, each with its error against the
+    annotation and the true motion, its ratio to the prior and its part labels."""
+    methods, seg = res["methods"], res.get("segmentation") or {}
+    rows = []
+    for row_id, row in res["rows"].items():
+        own = row["method"] in SUMMARY_METHODS and not row["oracle"] and not row["start_only"]
+        if not own and row_id not in SUMMARY_BASELINES:
+            continue
+        key, m = row["label"], methods[row["label"]]
+        labels = f"{seg[key]['accuracy']:.1f}" if key in seg else "–"
+        rows.append([f"`{row_id}`", key, f"{m['epe3d_mm']:.2f}", ratio_words(res, key), truth_words(m), labels])
+    heads = ["row id", "label", "EPE3D (mm)", "÷ Doppler prior [paired 95 %]", "vs true motion (mm)", "labels (%)"]
+    return table(heads, rows)
+
+
+def temporal_pairs_block(res: dict) -> list[str]:
+    """docs/models.md's paired ratios: every temporal model's own row (no oracle) against the
+    two-frame DiFF and against its own track start, EPE3D ratios with their paired intervals
+    over the test subjects (from results.json's per-pair columns)."""
+    per_sample = {name: r["per_sample"] for name, r in results_from_columns(res).items()}
+    diff = row_key(res, "diff")
+    rows = []
+    for row_id, row in res["rows"].items():
+        if row["method"] != "diff-t" or row["oracle"] or row["start_only"]:
+            continue
+        fields = {k: v for k, v in row.items() if k != "label"}
+        start = row_key(res, Row(**{**fields, "end_time": 1.0, "start_only": True}).id)
+        for other, words in ((diff, "the two-frame DiFF"), (start, "its own track start")):
+            r = paired_against(per_sample, row["label"], other, ratio=True)
+            rows.append([f"`{row_id}`", words, f"{r['value']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]"])
+    return table(["model (row id)", "against", "EPE3D ratio [paired 95 %]"], rows)
 
 
 def study_end_time_block(res: dict) -> list[str]:
@@ -248,6 +255,8 @@ STUDY_TABLES = {
 BLOCKS: dict[tuple[str, str], tuple[str, Callable[[dict], list[str]]]] = {
     ("README.md", "results"): (BENCHMARK, results_block),
     ("docs/models.md", "temporal"): (BENCHMARK, models_temporal_block),
+    ("docs/models.md", "temporal-pairs"): (BENCHMARK, temporal_pairs_block),
+    ("docs/results.md", "summary"): (BENCHMARK, summary_block),
     ("docs/models.md", "tracks-runs"): ("pipelines/results/tracks/results.json", trained_end_time_block),
     ("docs/models.md", "study-track"): (
         "pipelines/results/temporal_study_track/study_cpu-t-centred-16.json",
