@@ -20,6 +20,7 @@ from diff_model.predict.rows import Row, row_label
 from mmflow_data.errors import GuardedCommand, UserError
 from mmflow_data.files import atomic_write
 from mmflow_data.markdown import table
+from pipelines.benchmark.render_temporal import end_time_table
 from pipelines.report_blocks import ci, results_from_columns
 from pipelines.study.render import conclusion, default_row, ratio_text, summarise
 
@@ -35,15 +36,20 @@ def markers(name: str) -> tuple[str, str]:
 BEGIN, END = markers("results")
 #: The README's rows: (results.json row id, the label the README gives it, whether its ratio is a headline).
 README_ROWS = (
-    ("diff-t-causal-24-epochs", "DiFF-T, causal 8 frames, 24 epochs (online: frames up to K + 1)", True),
     (
-        "diff-t-centred-16-frames/t_end=0.25",
-        "DiFF-T, centred 16 frames, sampler stopped at t = 0.25 (offline: waits 7 frames, 233 ms)",
+        "diff-t-causal-24-epochs-learned-track",
+        "DiFF-T, causal 8 frames, learned track, 24 epochs (online: frames up to K + 1)",
         True,
     ),
-    ("diff-t-centred-16-frames", "the same model run to t = 1 (the paper's sampler)", False),
-    ("diff-t-centred-16-frames/start", "its part track alone (no flow network)", False),
-    ("diff-t-centred", "DiFF-T, centred 10 frames (offline: waits 4 frames, 133 ms)", False),
+    (
+        "diff-t-centred-16-frames-learned-track",
+        "DiFF-T, centred 16 frames, learned track (offline: waits 7 frames, 233 ms)",
+        True,
+    ),
+    ("diff-t-centred-16-frames-learned-track/start", "its learned part track alone (no flow network)", False),
+    ("diff-t-causal-24-epochs", "DiFF-T, causal 8 frames, hand-built track, 24 epochs", False),
+    ("diff-t-centred-16-frames", "DiFF-T, centred 16 frames, hand-built track", False),
+    ("diff-t-centred", "DiFF-T, centred 10 frames, hand-built track (offline: waits 4 frames, 133 ms)", False),
     ("diff", "DiFF (two frames, the paper's model)", False),
     ("doppler", "measured Doppler prior", False),
     ("zero", "zero flow", False),
@@ -105,8 +111,13 @@ def models_temporal_block(res: dict) -> list[str]:
             rows.append(
                 [f"`{row_id}`", f"{m['epe3d_mm']:.2f}", ratio_words(res, row["label"]), f"{m['acc3d_strict']:.2f}"]
             )
-    prior = methods[row_key(res, "doppler")]["acc3d_strict"]
-    return table(["row id", "EPE3D (mm)", "÷ prior", f"Acc3D Strict (prior {prior:.2f})"], rows)
+    prior, iv = methods[row_key(res, "doppler")]["acc3d_strict"], res["intervals"]
+    return [
+        f"{iv['subjects']} test subjects, {iv['pairs']} pairs, the same for every row; ratios to the measured Doppler "
+        f"prior with paired {iv['level'] * 100:.0f} % intervals over the test subjects:",
+        "",
+        *table(["row id", "EPE3D (mm)", "÷ prior", f"Acc3D Strict (prior {prior:.2f})"], rows),
+    ]
 
 
 #: The methods of docs/results.md's summary: every trained model's own row, and these untrained rows.
@@ -146,6 +157,15 @@ def temporal_pairs_block(res: dict) -> list[str]:
             r = paired_against(per_sample, row["label"], other, ratio=True)
             rows.append([f"`{row_id}`", words, f"{r['value']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]"])
     return table(["model (row id)", "against", "EPE3D ratio [paired 95 %]"], rows)
+
+
+def end_times_block(res: dict) -> list[str]:
+    """docs/models.md's end-time table: each temporal model of the benchmark on its validation
+    subjects, its sampler stopped at each end time, as ratios to the measured Doppler prior."""
+    curves = res.get("ode_end_times") or {}
+    if len(curves) < 2:
+        raise UserError("the results have no end-time curves (ode_end_times)")
+    return end_time_table(curves)
 
 
 def study_end_time_block(res: dict) -> list[str]:
@@ -256,6 +276,7 @@ BLOCKS: dict[tuple[str, str], tuple[str, Callable[[dict], list[str]]]] = {
     ("README.md", "results"): (BENCHMARK, results_block),
     ("docs/models.md", "temporal"): (BENCHMARK, models_temporal_block),
     ("docs/models.md", "temporal-pairs"): (BENCHMARK, temporal_pairs_block),
+    ("docs/models.md", "end-times"): (BENCHMARK, end_times_block),
     ("docs/results.md", "summary"): (BENCHMARK, summary_block),
     ("docs/models.md", "tracks-runs"): ("pipelines/results/tracks/results.json", trained_end_time_block),
     ("docs/models.md", "study-track"): (

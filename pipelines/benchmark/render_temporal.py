@@ -129,12 +129,10 @@ def rigid_track_rows(curve: dict) -> list[str]:
 END_TIMES_CHOOSE = "The eval-only rows named '..., ODE to t = tau' take their tau from here, never from the test split."
 
 
-def end_time_rows(curves: dict, chooses: str = END_TIMES_CHOOSE) -> list[str]:
-    """The curves as a Markdown section: one column per model, one row per end time;
-    ``chooses``: the sentence on what the curves choose."""
+def end_time_table(curves: dict) -> list[str]:
+    """The end-time curves (``probes.end_time_curves``) as a Markdown table: one column per
+    model, one row per end time, and each model's t = 1 over its start when the curves have it."""
     names = [n for n in curves if n != "split"]
-    if not names:
-        return []
     rows = [
         [f"{t:g}" + (" (track start alone)" if t == 0 else " (the paper's S_1)" if t == 1 else "")]
         + [f"{curves[n][i]['ratio_to_prior']:.3f}" for n in names]
@@ -142,6 +140,13 @@ def end_time_rows(curves: dict, chooses: str = END_TIMES_CHOOSE) -> list[str]:
     ]
     if all(curves[n][-1].get("over_start") for n in names):  # results made before the intervals have none
         rows.append(["t = 1 ÷ track start [paired 95 %]", *(ci(curves[n][-1]["over_start"]) for n in names)])
+    return table(["ODE end time", *names], rows)
+
+
+def end_time_rows(curves: dict, chooses: str = END_TIMES_CHOOSE) -> list[str]:
+    """The curves as a Markdown section (``end_time_table``); ``chooses``: the sentence on what the curves choose."""
+    if not [n for n in curves if n != "split"]:
+        return []
     return [
         "### Where the sampler stops (ODE end time)",
         "",
@@ -149,7 +154,7 @@ def end_time_rows(curves: dict, chooses: str = END_TIMES_CHOOSE) -> list[str]:
         "Doppler prior, with the Euler integration stopped at t = tau: S_tau keeps a share 1 - tau of the track "
         f"start. {chooses}",
         "",
-        *table(["ODE end time", *names], rows),
+        *end_time_table(curves),
         "",
     ]
 

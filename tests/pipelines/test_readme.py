@@ -43,7 +43,8 @@ def test_the_docs_table_follows_the_results_and_the_check_names_the_stale_file(t
     # the command: --check fails on a stale copy, naming it; a plain run rewrites it
     copy = tmp_path / "repo"
     (copy / "docs").mkdir(parents=True)
-    (copy / "README.md").write_text(README.read_text(encoding="utf-8"))
+    for rel in {rel for rel, _ in BLOCKS}:
+        (copy / rel).write_text((ROOT / rel).read_text(encoding="utf-8"))
     for source in {source for source, _ in BLOCKS.values()}:
         (copy / source).parent.mkdir(parents=True, exist_ok=True)
         (copy / source).write_text((ROOT / source).read_text())
@@ -96,3 +97,15 @@ def test_a_study_block_renders_its_rows_after_the_default_and_names_a_missing_ru
     res["runs"].remove(sigma)
     with pytest.raises(UserError, match=r"study_cpu-t-centred.json: the study's results have no run"):
         rendered(text, "study-start", res, models)
+
+
+def test_the_end_time_block_follows_the_benchmarks_validation_curves():
+    models = ROOT / "docs" / "models.md"
+    res = json.loads(RESULTS.read_text())
+    text = models.read_text(encoding="utf-8")
+    name = next(n for n in res["ode_end_times"] if n != "split")
+    res["ode_end_times"][name][1]["ratio_to_prior"] = 0.987654
+    assert "| 0.988 |" in rendered(text, "end-times", res, models)
+    res.pop("ode_end_times")
+    with pytest.raises(UserError, match=r"results.json: the results have no end-time curves"):
+        rendered(text, "end-times", res, models)
