@@ -289,9 +289,6 @@ CENTRED_WINDOW = (-4, -3, -2, -1, 1, 2, 3, 4, 5)
 #: The longest centred window of that curve, 16 frames (K-7 .. K+8, 7 frames of latency), for offline annotation
 #: that can wait (the '-16' configs).
 LONG_CENTRED_WINDOW = (-7, -6, -5, -4, -3, -2, -1, 1, 2, 3, 4, 5, 6, 7, 8)
-#: Where the 16-frame centred configs' sampler stops (``ode_end_time``): the best end time on validation subjects
-#: (the benchmark report's end-time table).
-LONG_CENTRED_END_TIME = 0.25
 #: The temporal configs' windows by their name's suffix ('cpu-t-causal', ...).
 TEMPORAL_WINDOWS = {"causal": CAUSAL_WINDOW, "centred": CENTRED_WINDOW, "centred-16": LONG_CENTRED_WINDOW}
 #: Parts of this project's annotation (``mmflow_data.skeleton.PART_NAMES``): the classes
@@ -334,9 +331,27 @@ def temporal_fields(window: tuple[int, ...]) -> dict:
     }
 
 
+#: The named temporal configs' learned track: the hidden width of its head (``model.track_head``) and the weight of
+#: the start's own loss, the temporal study's setting; the learned track over the hand-built one, and the paper's
+#: S_1 as their end time, are what the benchmark's validation end-time table chose (pipelines/results/report.md).
+TEMPORAL_TRACK_HIDDEN, TEMPORAL_TRACK_WEIGHT = 64, 1.0
+#: Overrides that give a named temporal config the hand-built track (the centroid fit alone, nothing learned).
+HAND_BUILT_TRACK = {"track_weight": 0.0, "model": {"track_head": 0}}
+
+
+def learned_track(fields: dict) -> dict:
+    """Temporal config overrides ``fields`` with the learned track on (``model.track_head``)."""
+    return {
+        **fields,
+        "track_weight": TEMPORAL_TRACK_WEIGHT,
+        "model": {**fields["model"], "track_head": TEMPORAL_TRACK_HIDDEN},
+    }
+
+
 def temporal_config(base: TrainConfig, name: str, window: tuple[int, ...]) -> TrainConfig:
-    """``base`` made temporal (``temporal_fields``) and named ``name``."""
-    over = temporal_fields(window)
+    """``base`` made temporal over ``window`` with the learned track (``learned_track(temporal_fields(window))``)
+    and named ``name``."""
+    over = learned_track(temporal_fields(window))
     return replace(
         base, name=name, **{k: v for k, v in over.items() if k != "model"}, model=replace(base.model, **over["model"])
     )
@@ -375,10 +390,7 @@ CONFIGS = {
 }
 CONFIGS.update(
     {
-        f"{base}-t-{kind}": replace(
-            temporal_config(CONFIGS[base], f"{base}-t-{kind}", window),
-            ode_end_time=LONG_CENTRED_END_TIME if window == LONG_CENTRED_WINDOW else 1.0,
-        )
+        f"{base}-t-{kind}": temporal_config(CONFIGS[base], f"{base}-t-{kind}", window)
         for base in ("cpu", "paper", "tiny")
         for kind, window in TEMPORAL_WINDOWS.items()
     }

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import torch
 
-from diff_model.config import CONFIGS
+from diff_model.config import CONFIGS, HAND_BUILT_TRACK
 from diff_model.predict.methods import build_model, predictor_for
 from pipelines.bench_speed.harness import interleaved_times, ratio_fields
 from pipelines.bench_speed.training import synthetic_window_samples, temporal_training_step
-from pipelines.benchmark.plan import learned_track, variant_config
+from pipelines.benchmark.plan import variant_config
 
 
 def bench_temporal(repeats: int, n_points: int = 512, batch: int = 16, base: str = "paper") -> list[dict]:
@@ -59,8 +59,8 @@ def bench_temporal(repeats: int, n_points: int = 512, batch: int = 16, base: str
     return rows
 
 
-#: What the online row of the causal config with the learned track adds to the config's name.
-LEARNED_TRACK_WORDS = " with the learned track"
+#: What the online row of the causal config with the hand-built track adds to the config's name.
+HAND_BUILT_TRACK_WORDS = " with the hand-built track"
 
 
 #: The online target of causal DiFF-T: the Arbe radar's frame rate, one prediction per
@@ -71,14 +71,14 @@ ONLINE_TARGET_FPS = 30
 def bench_online(repeats: int, n_points: int = 512, base: str = "paper", frames: int = 24) -> list[dict]:
     """Causal DiFF-T predicting one sequence frame by frame, as it would online (each frame
     encoded once, its window's other frames from the predictor's memory), at its config's
-    ODE steps, at 1 step and with the learned track, interleaved with the two-frame model
+    ODE steps, at 1 step and with the hand-built track, interleaved with the two-frame model
     at its own steps; frames/s against the radar's ``ONLINE_TARGET_FPS``."""
     causal = f"{base}-t-causal"
-    learned = f"{causal}{LEARNED_TRACK_WORDS}"
+    hand_built = f"{causal}{HAND_BUILT_TRACK_WORDS}"
     configs = {
         base: CONFIGS[base],
         causal: CONFIGS[causal],
-        learned: variant_config(CONFIGS[causal], learned_track({"model": {}})),
+        hand_built: variant_config(CONFIGS[causal], HAND_BUILT_TRACK),
     }
     samples = synthetic_window_samples(frames, n_points, CONFIGS[causal].model.window_offsets)
     torch.manual_seed(0)
@@ -88,7 +88,7 @@ def bench_online(repeats: int, n_points: int = 512, base: str = "paper", frames:
         predictor = predictor_for(models[config], configs[config], "doppler", steps)
         return [predictor.predict(s) for s in samples]
 
-    runs = [(base, None), (causal, None), (causal, 1), (learned, None)]
+    runs = [(base, None), (causal, None), (causal, 1), (hand_built, None)]
     times = interleaved_times([lambda c=c, k=k: sequence(c, k) for c, k in runs], max(2, repeats // 2), warmup=1)
     rows = []
     for (config, steps), t in zip(runs[1:], times[1:]):

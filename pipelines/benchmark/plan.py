@@ -8,7 +8,7 @@ import shlex
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from diff_model.config import CAUSAL_WINDOW, CENTRED_WINDOW, LONG_CENTRED_END_TIME, LONG_CENTRED_WINDOW, temporal_fields
+from diff_model.config import CAUSAL_WINDOW, CENTRED_WINDOW, LONG_CENTRED_WINDOW, learned_track, temporal_fields
 from mmflow_data.annotate import AnnotateConfig
 from mmflow_data.synth import SynthConfig
 from mmflow_data.synth.write import TEST_SCENE, VAL_SCENE
@@ -27,19 +27,6 @@ SEED_RUN = "DiFF seed "
 LOG_VAL_SAMPLES = 160
 
 
-#: The learned track's hidden width and its loss weight in the benchmark's variants: the temporal study's setting.
-LEARNED_TRACK_HIDDEN, LEARNED_TRACK_WEIGHT = 64, 1.0
-
-
-def learned_track(fields: dict) -> dict:
-    """Temporal config overrides ``fields`` with the learned track on (``model.track_head``)."""
-    return {
-        **fields,
-        "track_weight": LEARNED_TRACK_WEIGHT,
-        "model": {**fields["model"], "track_head": LEARNED_TRACK_HIDDEN},
-    }
-
-
 #: name -> (config overrides, test-time prior). DiFF variants share the base config.
 VARIANTS = {
     "DiFF": ({}, "doppler"),
@@ -51,7 +38,7 @@ VARIANTS = {
     "DiFF with MLP": ({"model": {"activation": "mlp"}}, "doppler"),
     "DiFF static conditioning": ({"model": {"conditioning": "static"}}, "doppler"),
     "flot": ({"method": "flot"}, None),
-    # temporal DiFF (diff_model.model.temporal) over the causal and the centred window
+    # temporal DiFF (diff_model.model.temporal) with the hand-built track over the causal and the centred window
     "DiFF-T causal": (temporal_fields(CAUSAL_WINDOW), "doppler"),
     "DiFF-T centred": (temporal_fields(CENTRED_WINDOW), "doppler"),
     "DiFF-T centred 16 frames": (temporal_fields(LONG_CENTRED_WINDOW), "doppler"),
@@ -59,10 +46,9 @@ VARIANTS = {
     # still falling at the 12-epoch run's last epoch (the learning-curve section); a count,
     # not a factor, so that its name holds under --full too
     "DiFF-T causal 24 epochs": ({**temporal_fields(CAUSAL_WINDOW), "epochs": 2 * BENCH_EPOCHS}, "doppler"),
-    # the 16-frame centred model with a learned correction of each part's track velocity, for what it gained in the
-    # temporal study (pipelines/results/temporal_study_track)
+    # the 16-frame centred model with the learned track, as the named '-16' configs have it
     "DiFF-T centred 16 frames learned track": (learned_track(temporal_fields(LONG_CENTRED_WINDOW)), "doppler"),
-    # the online model with the learned track, on the causal schedule above
+    # the online model with the learned track, on the causal schedule above: the named causal config trained 24 epochs
     "DiFF-T causal 24 epochs learned track": (
         learned_track({**temporal_fields(CAUSAL_WINDOW), "epochs": 2 * BENCH_EPOCHS}),
         "doppler",
@@ -70,20 +56,23 @@ VARIANTS = {
 }
 
 
+#: The early stop of the 16-frame centred models' eval-only rows: the end time the '-16' configs took while they
+#: trained from the two-frame 1 cm start noise, the best of their validation end-time table then; kept as a row so
+#: that the report shows what stopping early gives now.
+EARLY_STOP_END_TIME = 0.25
+
+
 #: Eval-only variants: name (no commas: --variants splits on them) -> (the trained variant
 #: whose weights they use, evaluation-only overrides, ``pipelines.study.factors.EVAL_ONLY_FIELDS``);
-#: they train nothing. The centred network ends worse than its own 16-frame track start
-#: (1.15x on the test pairs), and on the validation subjects stopping the sampler at
-#: t = 0.25 scored best of 0, 0.25, 0.5, 0.75 and 1 (``probes.end_time_curves``; the
-#: report's end-time table).
+#: they train nothing.
 EVAL_VARIANTS = {
-    f"DiFF-T centred 16 frames t_end {LONG_CENTRED_END_TIME:g}": (
+    f"DiFF-T centred 16 frames t_end {EARLY_STOP_END_TIME:g}": (
         "DiFF-T centred 16 frames",
-        {"ode_end_time": LONG_CENTRED_END_TIME},
+        {"ode_end_time": EARLY_STOP_END_TIME},
     ),
-    f"DiFF-T centred 16 frames learned track t_end {LONG_CENTRED_END_TIME:g}": (
+    f"DiFF-T centred 16 frames learned track t_end {EARLY_STOP_END_TIME:g}": (
         "DiFF-T centred 16 frames learned track",
-        {"ode_end_time": LONG_CENTRED_END_TIME},
+        {"ode_end_time": EARLY_STOP_END_TIME},
     ),
 }
 

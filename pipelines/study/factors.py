@@ -4,7 +4,7 @@ them; both read them from here."""
 
 from __future__ import annotations
 
-from diff_model.config import CONFIGS
+from diff_model.config import CONFIGS, HAND_BUILT_TRACK
 
 #: factor -> settings: (label, config overrides, dataset name). The first factor's first
 #: setting is the default every other one is compared against.
@@ -38,6 +38,7 @@ FACTORS: dict[str, list[tuple[str, dict, str]]] = {
 TWO_FRAME_OVERRIDES = {
     "method": "diff",
     "seg_weight": 0.0,
+    "track_weight": 0.0,
     "model": {
         "window_offsets": [1],
         "parts": 0,
@@ -45,6 +46,7 @@ TWO_FRAME_OVERRIDES = {
         "track_gain": 0.0,
         "multi_frame_cost": False,
         "track_condition": False,
+        "track_head": 0,
     },
 }
 
@@ -53,7 +55,9 @@ TWO_FRAME_OVERRIDES = {
 #: model on the same data. The default's label is filled in by ``factors_for``.
 TEMPORAL_FACTORS: dict[str, list[tuple[str, dict, str]]] = {
     "default": [("", {}, "base")],
-    "track start": [("no track start (lambda 0)", {"model": {"track_gain": 0.0}}, "base")],
+    "track start": [
+        ("no track start (lambda 0)", {"track_weight": 0.0, "model": {"track_gain": 0.0, "track_head": 0}}, "base")
+    ],
     "segmentation loss": [
         ("no segmentation loss (weight 0)", {"seg_weight": 0.0}, "base"),
         ("weight 1e-4 (10x the default)", {"seg_weight": 1e-4}, "base"),
@@ -85,15 +89,8 @@ TEMPORAL_FACTORS: dict[str, list[tuple[str, dict, str]]] = {
     # the start trained from is the noisy radial truth; at test time it is the measured Doppler, whose errors
     # differ: trained from the measured Doppler, the network sees at test time the start it learned from
     "training prior": [("doppler (the test-time prior)", {"prior": "doppler"}, "base")],
-    # the track's translation is what its start lacks most (pipelines/results/tracks): a learned correction of each
-    # part's velocity from the window's features and centroids, trained by the start's own loss
-    "learned track": [
-        (
-            "learned part velocity (64 hidden, start loss weight 1)",
-            {"model": {"track_head": 64}, "track_weight": 1.0},
-            "base",
-        )
-    ],
+    # the named temporal configs' track is learned (config.TEMPORAL_TRACK_HIDDEN): against the centroid fit alone
+    "hand-built track": [("hand-built track (nothing learned)", HAND_BUILT_TRACK, "base")],
 }
 
 

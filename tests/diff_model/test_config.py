@@ -117,10 +117,13 @@ def test_a_saved_config_lacking_a_field_added_since_takes_its_default_not_the_na
     named = CONFIGS["cpu-t-centred-16"]
     assert from_saved(asdict(named)) == named  # a complete saved config reads back as it was
     older = asdict(named)
-    older.pop("ode_end_time")  # as a run saved before the field existed
-    older["model"].pop("track_gain")
+    for field in ("ode_end_time", "track_weight"):  # as a run saved before the fields existed
+        older.pop(field)
+    for field in ("track_gain", "track_head"):
+        older["model"].pop(field)
     cfg = from_saved(older)
-    assert cfg.ode_end_time == TrainConfig().ode_end_time == 1.0 != named.ode_end_time
+    assert cfg.ode_end_time == TrainConfig().ode_end_time == 1.0 and cfg.track_weight == 0.0 != named.track_weight
+    assert cfg.model.track_head == 0 != named.model.track_head
     assert (
         cfg.model.track_gain == 0.0 != named.model.track_gain and cfg.model.window_offsets == named.model.window_offsets
     )

@@ -13,7 +13,7 @@ import torch
 from click.testing import CliRunner
 
 from diff_model.cli import main as dm
-from diff_model.config import CONFIGS, RunOptions
+from diff_model.config import CONFIGS, HAND_BUILT_TRACK, RunOptions
 from diff_model.data.clouds import subsample_cloud
 from diff_model.data.pairs import open_split
 from diff_model.predict.methods import predictor_for
@@ -37,14 +37,14 @@ def _train(shards, config, out):
 
 @pytest.fixture(scope="module")
 def causal_ckpt(shard_dir, tmp_path_factory):
-    return _train(shard_dir, "tiny-t-causal", tmp_path_factory.mktemp("causal") / "run")
+    folder = tmp_path_factory.mktemp("causal")
+    (folder / "hand_built.json").write_text(json.dumps({"name": "tiny-t-causal", **HAND_BUILT_TRACK}))
+    return _train(shard_dir, str(folder / "hand_built.json"), folder / "run")
 
 
 @pytest.fixture(scope="module")
 def learned_causal_ckpt(shard_dir, tmp_path_factory):
-    folder = tmp_path_factory.mktemp("learned")
-    (folder / "learned.json").write_text('{"name": "tiny-t-causal", "track_weight": 1.0, "model": {"track_head": 8}}')
-    return _train(shard_dir, str(folder / "learned.json"), folder / "run")
+    return _train(shard_dir, "tiny-t-causal", tmp_path_factory.mktemp("learned") / "run")
 
 
 @pytest.fixture(scope="module")

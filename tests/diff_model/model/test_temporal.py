@@ -11,7 +11,17 @@ import torch
 from click.testing import CliRunner
 
 from diff_model.cli import main as dm
-from diff_model.config import CONFIGS, TEMPORAL_SEG_HIDDEN, ConfigError, RunOptions, from_dict, protocol
+from diff_model.config import (
+    CONFIGS,
+    HAND_BUILT_TRACK,
+    TEMPORAL_SEG_HIDDEN,
+    TEMPORAL_TRACK_HIDDEN,
+    TEMPORAL_TRACK_WEIGHT,
+    ConfigError,
+    RunOptions,
+    from_dict,
+    protocol,
+)
 from diff_model.data.batch import collate_pairs
 from diff_model.data.pairs import FixedSizePairs, RunBatches, open_split, pair_runs, random_radar_symmetry
 from diff_model.evaluation.evaluate import evaluate
@@ -525,14 +535,20 @@ def test_the_track_condition_is_the_noise_free_track_and_trains(shard_dir, monke
         from_dict({"name": "tiny", "model": {"track_condition": True}})
 
 
-def test_the_16_frame_centred_configs_stop_their_sampler_where_validation_chose():
-    """The '-16' configs carry the end time the benchmark's validation subjects chose; every
-    other config keeps the paper's S_1, and a stopped model says so in its name."""
-    cfg = CONFIGS["tiny-t-centred-16"]
-    assert cfg.ode_end_time == 0.25 and max(cfg.model.window_offsets) == 8
-    assert all(c.ode_end_time == 1.0 for n, c in CONFIGS.items() if not n.endswith("-16"))
+def test_the_named_temporal_configs_run_the_learned_track_to_the_papers_end_time():
+    """Every named temporal config has the learned track and the paper's S_1 (validation chose both); the
+    hand-built overrides take the learned head away, and a stopped model says so in its name."""
+    temporal = {n: c for n, c in CONFIGS.items() if c.method == "diff-t"}
+    assert len(temporal) == 9 and max(CONFIGS["tiny-t-centred-16"].model.window_offsets) == 8
+    for cfg in temporal.values():
+        assert cfg.model.track_head == TEMPORAL_TRACK_HIDDEN and cfg.track_weight == TEMPORAL_TRACK_WEIGHT > 0
+    assert all(c.ode_end_time == 1.0 for c in CONFIGS.values())
+    hand_built = from_dict({"name": "tiny-t-causal", **HAND_BUILT_TRACK})
+    assert hand_built.model.track_head == 0 == hand_built.track_weight
+    cfg = replace(CONFIGS["tiny-t-centred-16"], ode_end_time=0.25)
     model = TemporalDiFF(cfg.model)
     assert TemporalPredictor(model, cfg).name.endswith("(uses 7 future frames, 233 ms), ODE to t = 0.25")
+    assert "ODE to t" not in TemporalPredictor(model, CONFIGS["tiny-t-centred-16"]).name
     assert "ODE to t" not in TemporalPredictor(model, cfg, steps=0).name  # the track start integrates nothing
 
 
@@ -542,7 +558,7 @@ def test_the_learned_track_starts_as_the_hand_built_one_and_only_its_own_loss_tr
     and rotation) whose untrained last layer is zero, so that it starts as the hand-built
     track; the flow loss sees the start detached, and the start's own loss
     (``track_weight``) is what reaches the head, its rotation outputs too."""
-    base = CONFIGS["tiny-t-causal"]
+    base = from_dict({"name": "tiny-t-causal", **HAND_BUILT_TRACK})
     model = {"track_head": 16, "track_rotation": rotation}
     cfg = from_dict({"name": "tiny-t-causal", "model": model, "track_weight": 1.0})
     torch.manual_seed(0)
@@ -572,8 +588,8 @@ def test_the_learned_track_starts_as_the_hand_built_one_and_only_its_own_loss_tr
     assert head[-1].weight.shape[0] == (6 if rotation else 3)
     assert head[-1].weight.grad[3:].abs().sum() > 0 if rotation else True
     for bad, words in (
-        ({"model": {"track_head": 16}}, "needs track_weight > 0"),
-        ({"model": {"track_rotation": True}, "track_weight": 1.0}, "needs the learned track"),
+        ({"model": {"track_head": 16}, "track_weight": 0.0}, "needs track_weight > 0"),
+        ({"model": {"track_rotation": True, "track_head": 0}, "track_weight": 1.0}, "needs the learned track"),
         ({"model": {"track_head": 16, "track_gain": 0.0}, "track_weight": 1.0}, "needs the part-track start"),
     ):
         with pytest.raises(ConfigError, match=words):

@@ -57,7 +57,7 @@ def test_bench_speed_quick_runs(tmp_path):
         "synth",
         "mmflow view page",
         "online prediction, tiny-t-causal, 1 ODE steps",
-        "online prediction, tiny-t-causal with the learned track",
+        "online prediction, tiny-t-causal with the hand-built track",
     ):
         assert needle in whats or needle in " ".join(str(x.get("against")) for x in rows)
     for r in (r for r in rows if r.get("ratio") is not None):

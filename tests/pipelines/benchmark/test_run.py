@@ -267,15 +267,16 @@ def test_a_temporal_variant_on_its_own_schedule_is_named_apart():
 
 
 def test_a_learned_track_variant_is_named_apart_from_the_same_windows_model():
-    from diff_model.config import from_dict, load_config
+    from diff_model.config import HAND_BUILT_TRACK, TEMPORAL_TRACK_HIDDEN, from_dict, load_config
     from diff_model.model.temporal import TemporalDiFF
 
     name = "DiFF-T centred 16 frames learned track"
     overrides, _ = VARIANTS[name]
-    learned = {"track_weight": overrides["track_weight"], "model": {"track_head": overrides["model"]["track_head"]}}
-    cfg = from_dict({"name": "tiny-t-centred-16", **learned})  # the variant's learned track on the tiny window
-    assert cfg.model.track_head == benchmark_plan.LEARNED_TRACK_HIDDEN and cfg.track_weight > 0
-    plain = load_config("tiny-t-centred-16")
+    cfg = load_config("tiny-t-centred-16")  # the named config: the variant's learned track on the tiny window
+    assert cfg.model.track_head == overrides["model"]["track_head"] == TEMPORAL_TRACK_HIDDEN and cfg.track_weight > 0
+    plain = from_dict({"name": "tiny-t-centred-16", **HAND_BUILT_TRACK})
+    stop = {"ode_end_time": benchmark_plan.EARLY_STOP_END_TIME}  # as the eval-only variants score them
+    cfg, plain = replace(cfg, **stop), replace(plain, **stop)
     trained = {
         "DiFF-T centred 16 frames": (TemporalDiFF(plain.model), plain, "doppler"),
         name: (TemporalDiFF(cfg.model), cfg, "doppler"),
@@ -317,3 +318,16 @@ def test_benchmark_refuses_a_changes_note_inside_its_outputs(tmp_path):
     (tmp_path / "bad.md").write_bytes(b"\xff\xfe not text")
     r = CliRunner().invoke(main, ["--out", str(tmp_path / "c"), "--changes-note", str(tmp_path / "bad.md")])
     assert r.exit_code != 0 and "bad.md: cannot read the note as UTF-8 text" in r.output
+
+
+def test_the_learned_track_variants_are_the_named_temporal_configs_and_the_others_hand_built():
+    from diff_model.config import CONFIGS
+
+    for name, (config, epochs) in {
+        "DiFF-T centred 16 frames learned track": ("cpu-t-centred-16", 12),
+        "DiFF-T causal 24 epochs learned track": ("cpu-t-causal", 24),
+    }.items():
+        variant = benchmark_plan.variant_config(CONFIGS["cpu"], VARIANTS[name][0])
+        assert replace(variant, name=config) == replace(CONFIGS[config], epochs=epochs)
+    for name in ("DiFF-T causal", "DiFF-T centred", "DiFF-T centred 16 frames", "DiFF-T causal 24 epochs"):
+        assert benchmark_plan.variant_config(CONFIGS["cpu"], VARIANTS[name][0]).model.track_head == 0
