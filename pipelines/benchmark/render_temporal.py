@@ -126,7 +126,10 @@ def rigid_track_rows(curve: dict) -> list[str]:
 
 
 #: What the benchmark's end-time curves choose, as its report says.
-END_TIMES_CHOOSE = "The eval-only rows named '..., ODE to t = tau' take their tau from here, never from the test split."
+END_TIMES_CHOOSE = (
+    "The temporal configs' end time is chosen from this table, never from the test split; the eval-only rows named "
+    "'..., ODE to t = tau' score a fixed early stop beside it."
+)
 
 
 def end_time_table(curves: dict) -> list[str]:
