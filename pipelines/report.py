@@ -18,6 +18,7 @@ import click
 from mmflow_data.errors import GuardedCommand, UserError
 
 from .benchmark.render import render_from_results
+from .correction.render import write_correction_report
 from .demo.render import render_demo_report
 from .fidelity.render import write_fidelity_report
 from .fidelity.render_trained import write_trained_report
@@ -35,6 +36,7 @@ KINDS = {
     "fidelity": ("fidelity_of", "groundtruth_fidelity", "fidelity_decomposition"),
     "trained": ("trained_on", "runs", "a_over_b_vs_truth"),
     "tracks": ("tracks_of", "track_windows", "rigid_track"),
+    "correction": ("correction_of", "corrections"),
 }
 
 
@@ -44,8 +46,8 @@ def results_kind(res: dict, path: Path) -> str:
         if isinstance(res, dict) and all(k in res for k in keys):
             return kind
     raise UserError(
-        f"{path}: not a results.json of the benchmark, the demo, a recipe (mmBody, fidelity, tracks), nor a study JSON "
-        "(a benchmark written before its per-pair columns were kept cannot be rebuilt; rerun it)"
+        f"{path}: not a results.json of the benchmark, the demo, a recipe (mmBody, fidelity, tracks, correction), "
+        "nor a study JSON (a benchmark written before its per-pair columns were kept cannot be rebuilt; rerun it)"
     )
 
 
@@ -70,6 +72,7 @@ RENDERERS = {
     "fidelity": write_fidelity_report,
     "trained": write_trained_report,
     "tracks": write_tracks_report,
+    "correction": write_correction_report,
 }
 
 
@@ -77,7 +80,7 @@ RENDERERS = {
 @click.argument("results", type=click.Path(exists=True, dir_okay=False, path_type=Path))
 def main(results):
     """Rebuild the report beside RESULTS: a results.json of a benchmark, the demo or a
-    recipe (mmBody, fidelity, tracks), or a study's JSON."""
+    recipe (mmBody, fidelity, tracks, correction), or a study's JSON."""
     click.echo(f"report: {render(results)}")
 
 

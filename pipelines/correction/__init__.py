@@ -1,0 +1,1 @@
+"""What the flow network does to its track start (``diff_model.evaluation.correction``), for trained temporal runs."""
