@@ -21,6 +21,7 @@ from mmflow_data.errors import GuardedCommand, UserError
 from mmflow_data.files import atomic_write
 from mmflow_data.markdown import table
 from pipelines.benchmark.render_temporal import end_time_table
+from pipelines.correction.render import correction_table
 from pipelines.report_blocks import ci, results_from_columns
 from pipelines.study.render import conclusion, default_row, ratio_text, summarise
 
@@ -168,6 +169,12 @@ def end_times_block(res: dict) -> list[str]:
     return end_time_table(curves)
 
 
+def correction_block(res: dict) -> list[str]:
+    """docs/models.md's correction table: what each trained temporal run's flow network does to its
+    own track start (``python -m pipelines.correction``), one row per run."""
+    return correction_table(res["corrections"])
+
+
 def study_end_time_block(res: dict) -> list[str]:
     """A temporal study's settings (its study JSON): validation EPE3D at each config's own
     end time, its ratio to the prior with the paired interval, the part labels, and the
@@ -277,6 +284,7 @@ BLOCKS: dict[tuple[str, str], tuple[str, Callable[[dict], list[str]]]] = {
     ("docs/models.md", "temporal"): (BENCHMARK, models_temporal_block),
     ("docs/models.md", "temporal-pairs"): (BENCHMARK, temporal_pairs_block),
     ("docs/models.md", "end-times"): (BENCHMARK, end_times_block),
+    ("docs/models.md", "correction"): ("pipelines/results/correction/results.json", correction_block),
     ("docs/results.md", "summary"): (BENCHMARK, summary_block),
     ("docs/models.md", "tracks-runs"): ("pipelines/results/tracks/results.json", trained_end_time_block),
     ("docs/models.md", "study-track"): (

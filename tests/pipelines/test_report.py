@@ -24,6 +24,7 @@ COMMITTED = {
     "fidelity/trained/surface/results.json": "fidelity/trained/surface/report.md",
     "fidelity/trained/paper/results.json": "fidelity/trained/paper/report.md",
     "tracks/results.json": "tracks/report.md",
+    "correction/results.json": "correction/report.md",
     "temporal_study_track/study_cpu-t-centred-16.json": "temporal_study_track/study_cpu-t-centred-16.md",
 }
 
