@@ -69,7 +69,7 @@ def row_key(res: dict, row_id: str) -> str:
 def ratio_words(res: dict, key: str) -> str:
     """A row's ratio to the measured Doppler prior with its paired interval ('1' for the prior itself)."""
     ratio = res["intervals"]["methods"].get(key, {}).get("ratio_to_prior")
-    return f"{ratio['value']:.2f} [{ratio['ci95'][0]:.2f}, {ratio['ci95'][1]:.2f}]" if ratio else "1"
+    return ci(ratio) if ratio else "1"
 
 
 def truth_words(method: dict) -> str:
@@ -156,7 +156,7 @@ def temporal_pairs_block(res: dict) -> list[str]:
         start = row_key(res, Row(**{**fields, "end_time": 1.0, "start_only": True}).id)
         for other, words in ((diff, "the two-frame DiFF"), (start, "its own track start")):
             r = paired_against(per_sample, row["label"], other, ratio=True)
-            rows.append([f"`{row_id}`", words, f"{r['value']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]"])
+            rows.append([f"`{row_id}`", words, ci(r)])
     return table(["model (row id)", "against", "EPE3D ratio [paired 95 %]"], rows)
 
 

@@ -43,14 +43,14 @@ def temporal_rows(
     for n in names:
         m = honest[n]
         ratio = m["epe3d_mm"] / prior["epe3d_mm"]
-        ci = ((intervals or {}).get("methods", {}).get(n, {}).get("ratio_to_prior") or {}).get("ci95")
+        interval = ((intervals or {}).get("methods", {}).get(n, {}).get("ratio_to_prior") or {}).get("ci95")
         kind = "centred" if "centred" in n else "causal"
         target = TEMPORAL_TARGETS[kind] if n.startswith("DiFF-T") else None
         rows.append(
             [
                 n,
                 f"{m['epe3d_mm']:.2f}",
-                f"{ratio:.2f}" + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else ""),
+                f"{ratio:.2f}" + (f" [{interval[0]:.2f}, {interval[1]:.2f}]" if interval else ""),
                 f"{m['acc3d_strict']:.2f} (prior {prior['acc3d_strict']:.2f})",
                 f"≤ {target:.2f}: {'met' if ratio <= target else '**not met**'}" if target else "–",
             ]
@@ -73,7 +73,7 @@ def temporal_pair_rows(results: dict) -> list[str]:
         for other, words in (("DiFF", "the two-frame DiFF"), (track, "its own track start")):
             if other in per_sample:
                 r = paired_against(per_sample, name, other, ratio=True)
-                rows.append([name, words, f"{r['value']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]"])
+                rows.append([name, words, ci(r)])
     if not rows:
         return []
     return table(["Model", "against", "EPE3D ratio [paired 95 % interval]"], rows) + [""]

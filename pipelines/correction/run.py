@@ -18,6 +18,7 @@ from tqdm import tqdm
 
 from diff_model.evaluation.correction import CORRECTION_SUMS, correction_summary, correction_sums
 from diff_model.evaluation.evaluate import eval_samples
+from diff_model.evaluation.metrics import scene_flow_metrics
 from diff_model.predict.predictors import TemporalPredictor
 from mmflow_data.errors import GuardedCommand, UserError
 from mmflow_data.files import refuse_overlap
@@ -44,8 +45,8 @@ def run_correction(model, cfg, shards: Path, split: str, progress: bool = False)
         flow, xyz = np.asarray(s["flow"])[valid], np.asarray(s["pc1"])[valid]
         for k, v in correction_sums(s0, s1, flow, xyz).items():
             sums[k] += v
-        epe_start.append(np.linalg.norm(flow - s0, axis=1).mean() * 1000)
-        epe_end.append(np.linalg.norm(flow - s1, axis=1).mean() * 1000)
+        epe_start.append(scene_flow_metrics(s0, flow)["epe3d_mm"])
+        epe_end.append(scene_flow_metrics(s1, flow)["epe3d_mm"])
     return {
         **correction_summary(sums),
         "pairs": len(epe_start),
