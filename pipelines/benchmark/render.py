@@ -38,6 +38,7 @@ from .render_spread import reliability_plot, spread_rows
 from .render_temporal import (
     end_time_rows,
     rigid_track_rows,
+    start_subject_rows,
     temporal_pair_rows,
     temporal_rows,
     translation_bound_rows,
@@ -221,7 +222,16 @@ def write_benchmark_report(
         *tail_rows(honest),
         "",
         *_per_subject_section(res, honest),
-        *temporal_rows(honest, intervals, res.get("segmentation") or {}, figures["seg"], temporal_pair_rows(results)),
+        *temporal_rows(
+            honest,
+            intervals,
+            res.get("segmentation") or {},
+            figures["seg"],
+            [
+                *temporal_pair_rows(results),
+                *start_subject_rows(results, {r["label"]: i for i, r in res.get("rows", {}).items()}),
+            ],
+        ),
         *(window_rows(res["track_windows"]) if res.get("track_windows") else []),
         *(rigid_track_rows(res["rigid_track"]) if res.get("rigid_track") else []),
         *history_rows(res.get("per_pair")),

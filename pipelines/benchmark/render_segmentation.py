@@ -16,17 +16,10 @@ from diff_model.evaluation.metrics import top_confusions
 from mmflow_data.markdown import table
 from mmflow_data.plotting import pyplot, save_figure
 
-#: The share of test points the head must label with their annotated part: enough
-#: that the track on predicted labels comes near the track on the annotation's labels.
-SEG_TARGET_PCT = 85.0
-
-#: Wrong labels listed per model: the rest are in results.json's confusion matrix.
-TOP_CONFUSIONS = 6
-
-
-#: The share of test points the head must label with their annotated part: enough
-#: that the track on predicted labels comes near the track on the annotation's labels.
-SEG_TARGET_PCT = 85.0
+#: The share of test points the head must label with their annotated part (%), held to
+#: beside ``render_temporal.TEMPORAL_TARGETS``: a third of the wrong labels of the heads
+#: trained with the hand-built track gone.
+SEG_TARGET_PCT = 92.0
 
 
 #: Wrong labels listed per model: the rest are in results.json's confusion matrix.

@@ -5,18 +5,22 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from diff_model.config import ODE_END_WORDS, ORACLE_LABELS, PART_MEAN_FLOW, PART_MEAN_TRACK
-from diff_model.evaluation.intervals import paired_against
+from diff_model.evaluation.intervals import paired_against, subject_index
 from mmflow_data.markdown import table
 from pipelines.report_blocks import ci
 
 from .plan import END_TIMES
 from .render_segmentation import segmentation_rows
 
-#: The temporal model's targets: EPE3D as a ratio to the measured Doppler prior's, per
-#: protocol. Centred: below the part track's 0.39x on the annotation's own labels, so that
-#: DiFF-T beats its own start; causal: 0.45x, from the same track's gap.
-TEMPORAL_TARGETS = {"causal": 0.45, "centred": 0.38}
+#: What temporal DiFF is held to, per protocol: EPE3D as a ratio to the measured Doppler
+#: prior's, a fifth below what DiFF-T with the hand-built track reached, so that a model
+#: meets them only by improving on that; and its ratio to its own track start, whose paired
+#: interval must lie below 1 too, so that the flow network adds to its start.
+TEMPORAL_TARGETS = {"causal": 0.35, "centred": 0.28}
+START_RATIO_TARGET = 0.90
 
 
 def temporal_rows(
@@ -52,7 +56,7 @@ def temporal_rows(
                 f"{m['epe3d_mm']:.2f}",
                 f"{ratio:.2f}" + (f" [{interval[0]:.2f}, {interval[1]:.2f}]" if interval else ""),
                 f"{m['acc3d_strict']:.2f} (prior {prior['acc3d_strict']:.2f})",
-                f"≤ {target:.2f}: {'met' if ratio <= target else '**not met**'}" if target else "–",
+                target_words(ratio, target) if target else "–",
             ]
         )
     header = ["Method", "EPE3D (mm)", "÷ Doppler prior [95 % interval]", "Acc3D Strict (%)", "target ÷ prior"]
@@ -61,22 +65,72 @@ def temporal_rows(
     return md + [""]
 
 
+def target_words(ratio: float, target: float) -> str:
+    """Whether ``ratio`` meets ``target``, the ratio to three places: a two-place ratio in the
+    table can round onto the target it misses."""
+    return f"{ratio:.3f} ≤ {target:.2f}: met" if ratio <= target else f"{ratio:.3f} > {target:.2f}: **not met**"
+
+
+def own_track(name: str) -> str:
+    """The track-start row of a DiFF-T row (an eval-only row's track is its source's)."""
+    model = name.split(ODE_END_WORDS)[0]
+    return "part track with predicted labels (no flow network), " + model[len("DiFF-T, ") :]
+
+
+def temporal_models(per_sample: dict) -> list[str]:
+    """The DiFF-T rows (no oracle) whose track start was scored beside them."""
+    return [n for n in per_sample if n.startswith("DiFF-T") and "oracle" not in n and own_track(n) in per_sample]
+
+
+def start_target_words(r: dict) -> str:
+    """Whether a ratio to the own start (``paired_against``'s dict) meets START_RATIO_TARGET."""
+    words = target_words(r["value"], START_RATIO_TARGET)
+    if r["value"] <= START_RATIO_TARGET and r["ci95"][1] >= 1.0:
+        return words.replace(": met", ", interval reaches 1: **not met**")
+    return words
+
+
 def temporal_pair_rows(results: dict) -> list[str]:
     """Each temporal DiFF against the two-frame DiFF and against its own track start
     (predicted labels), as EPE3D ratios with their paired intervals over test subjects:
-    what the window and the flow network each add."""
+    what the window and the flow network each add, and the start's target."""
     per_sample = {name: r["per_sample"] for name, r in results.items()}
     rows = []
     for name in (n for n in per_sample if n.startswith("DiFF-T") and "oracle" not in n):
-        model = name.split(ODE_END_WORDS)[0]  # an eval-only row's track is its source's
-        track = "part track with predicted labels (no flow network), " + model[len("DiFF-T, ") :]
-        for other, words in (("DiFF", "the two-frame DiFF"), (track, "its own track start")):
+        for other, words in (("DiFF", "the two-frame DiFF"), (own_track(name), "its own track start")):
             if other in per_sample:
                 r = paired_against(per_sample, name, other, ratio=True)
-                rows.append([name, words, ci(r)])
+                rows.append([name, words, ci(r), start_target_words(r) if other != "DiFF" else "–"])
     if not rows:
         return []
-    return table(["Model", "against", "EPE3D ratio [paired 95 % interval]"], rows) + [""]
+    return table(["Model", "against", "EPE3D ratio [paired 95 % interval]", "target"], rows) + [""]
+
+
+def start_subject_rows(results: dict, ids: dict[str, str] | None = None) -> list[str]:
+    """Each temporal DiFF over its own track start on each test subject's pairs (mean EPE3D
+    over mean EPE3D), and on how many subjects it ends below its start: whether the flow
+    network helps every person a little or helps some and harms others. Columns are named
+    by the rows' ids (``ids``: label -> id) where given."""
+    per_sample = {name: r["per_sample"] for name, r in results.items()}
+    models = temporal_models(per_sample)
+    if not models:
+        return []
+    idx, subjects = subject_index([r["sequence"] for r in per_sample[models[0]]])
+
+    def means(name: str) -> np.ndarray:
+        values = [r["epe3d_mm"] for r in per_sample[name]]
+        return np.bincount(idx, weights=values, minlength=len(subjects)) / np.bincount(idx, minlength=len(subjects))
+
+    ratios = {n: means(n) / means(own_track(n)) for n in models}
+    rows = [[s, *(f"{ratios[n][j]:.2f}" for n in models)] for j, s in enumerate(subjects)]
+    rows.append(["below its start on", *(f"{int((ratios[n] < 1).sum())} of {len(subjects)}" for n in models)])
+    return [
+        "Each temporal DiFF over its own track start, per test subject (the subject's mean EPE3D over the "
+        "start's on its pairs):",
+        "",
+        *table(["subject", *((ids or {}).get(n, n) for n in models)], rows),
+        "",
+    ]
 
 
 def window_rows(curve: dict) -> list[str]:
