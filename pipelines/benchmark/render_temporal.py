@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from diff_model.config import ODE_END_WORDS, ORACLE_LABELS, PART_MEAN_FLOW, PART_MEAN_TRACK
-from diff_model.evaluation.intervals import paired_against, subject_index
+from diff_model.evaluation.intervals import check_same_pairs, paired_against, subject_index
 from mmflow_data.markdown import table
 from pipelines.report_blocks import ci
 
@@ -84,10 +84,9 @@ def temporal_models(per_sample: dict) -> list[str]:
 
 def start_target_words(r: dict) -> str:
     """Whether a ratio to the own start (``paired_against``'s dict) meets START_RATIO_TARGET."""
-    words = target_words(r["value"], START_RATIO_TARGET)
     if r["value"] <= START_RATIO_TARGET and r["ci95"][1] >= 1.0:
-        return words.replace(": met", ", interval reaches 1: **not met**")
-    return words
+        return f"{r['value']:.3f} ≤ {START_RATIO_TARGET:.2f}, interval reaches 1: **not met**"
+    return target_words(r["value"], START_RATIO_TARGET)
 
 
 def temporal_pair_rows(results: dict) -> list[str]:
@@ -115,7 +114,8 @@ def start_subject_rows(results: dict, ids: dict[str, str] | None = None) -> list
     models = temporal_models(per_sample)
     if not models:
         return []
-    idx, subjects = subject_index([r["sequence"] for r in per_sample[models[0]]])
+    pairs = check_same_pairs({n: per_sample[n] for m in models for n in (m, own_track(m))})
+    idx, subjects = subject_index([sequence for sequence, _ in pairs])
 
     def means(name: str) -> np.ndarray:
         values = [r["epe3d_mm"] for r in per_sample[name]]
