@@ -157,20 +157,29 @@ def paired_against(
     return {"value": float((va - vb).mean()), "ci95": paired_difference_interval(va, vb, subjects)}
 
 
+def subject_means(
+    per_sample: dict[str, list[dict]], metric: str = "epe3d_mm"
+) -> tuple[dict[str, np.ndarray], list, np.ndarray]:
+    """Each method's mean ``metric`` over each subject's pairs, (J,) in the sorted subjects'
+    order, those subjects and their pair counts (J,); ValueError when the methods were scored
+    on other pairs."""
+    idx, names = subject_index([s for s, _ in check_same_pairs(per_sample)])
+    counts = np.bincount(idx, minlength=len(names))
+    means = {
+        n: np.bincount(idx, weights=[r[metric] for r in rows], minlength=len(names)) / counts
+        for n, rows in per_sample.items()
+    }
+    return means, names, counts
+
+
 def per_subject_table(per_sample: dict[str, list[dict]], prior: str = "doppler", zero: str = "zero") -> list[dict]:
     """One row per test subject: its pairs, the prior's and zero flow's mean EPE3D, the
     prior's error / zero flow's (low: the subject moves along the line of sight, where
     Doppler sees), and every other method's EPE3D ratio to the prior on that subject."""
-    pairs = check_same_pairs(per_sample)
-    idx, names = subject_index([s for s, _ in pairs])
-    mean = {
-        n: np.bincount(idx, weights=[r["epe3d_mm"] for r in rows], minlength=len(names))
-        / np.bincount(idx, minlength=len(names))
-        for n, rows in per_sample.items()
-    }
+    mean, names, counts = subject_means(per_sample)
     rows = []
     for j, subject in enumerate(names):
-        row = {"subject": subject, "pairs": int((idx == j).sum())}
+        row = {"subject": subject, "pairs": int(counts[j])}
         if prior in mean:
             row["prior_epe3d_mm"] = float(mean[prior][j])
             if zero in mean:

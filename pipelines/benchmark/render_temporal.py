@@ -5,10 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
 from diff_model.config import ODE_END_WORDS, ORACLE_LABELS, PART_MEAN_FLOW, PART_MEAN_TRACK
-from diff_model.evaluation.intervals import check_same_pairs, paired_against, subject_index
+from diff_model.evaluation.intervals import paired_against, subject_means
 from mmflow_data.markdown import table
 from pipelines.report_blocks import ci
 
@@ -114,14 +112,8 @@ def start_subject_rows(results: dict, ids: dict[str, str] | None = None) -> list
     models = temporal_models(per_sample)
     if not models:
         return []
-    pairs = check_same_pairs({n: per_sample[n] for m in models for n in (m, own_track(m))})
-    idx, subjects = subject_index([sequence for sequence, _ in pairs])
-
-    def means(name: str) -> np.ndarray:
-        values = [r["epe3d_mm"] for r in per_sample[name]]
-        return np.bincount(idx, weights=values, minlength=len(subjects)) / np.bincount(idx, minlength=len(subjects))
-
-    ratios = {n: means(n) / means(own_track(n)) for n in models}
+    means, subjects, _ = subject_means({n: per_sample[n] for m in models for n in (m, own_track(m))})
+    ratios = {n: means[n] / means[own_track(n)] for n in models}
     rows = [[s, *(f"{ratios[n][j]:.2f}" for n in models)] for j, s in enumerate(subjects)]
     rows.append(["below its start on", *(f"{int((ratios[n] < 1).sum())} of {len(subjects)}" for n in models)])
     return [
