@@ -242,6 +242,10 @@ class TrainConfig:
     # against the ground truth over the valid points, which trains ``model.track_head`` (the flow loss sees the
     # start detached)
     track_weight: Annotated[float, Range(0.0, MAX_WEIGHT)] = 0.0
+    # diff-t training: each part's start is moved by one random translation across the line of sight, drawn from
+    # N(0, part_noise_m^2 I) m per frame per part (``model.temporal.part_start_noise``), so that the flow network
+    # learns to correct the whole-part errors a held-out track makes, not only per-point noise. 0: none
+    part_noise_m: Annotated[float, Range(0.0, 1.0)] = 0.0
     # each batch one run of consecutive pairs of a sequence (``data.pair_runs``): shared frames are encoded once
     # (diff-t: the window's, and the pairs' own under 'frame' centring; diff: frame K + 1 of a pair is frame K of
     # the next, centred on the run's centre under 'source' centring, an approximation, see ``DiFF.encode_run``).
@@ -593,6 +597,7 @@ def _check_temporal(cfg: TrainConfig) -> None:
             ("model.track_head", m.track_head, 0),
             ("model.track_rotation", m.track_rotation, False),
             ("track_weight", cfg.track_weight, 0.0),
+            ("part_noise_m", cfg.part_noise_m, 0.0),
         ):
             if (tuple(value) if isinstance(default, tuple) else value) != default:
                 raise ConfigError(
@@ -608,6 +613,7 @@ def _check_temporal(cfg: TrainConfig) -> None:
         ("model.track_condition", m.track_condition),
         ("model.track_head", m.track_head),
         ("track_weight", cfg.track_weight),
+        ("part_noise_m", cfg.part_noise_m),
     ):
         if value > 0 and m.parts == 0:
             raise ConfigError(f"config field {name} = {value!r}: needs the segmentation head (model.parts > 0)")

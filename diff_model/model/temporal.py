@@ -37,6 +37,7 @@ from diff_model.model.track import (
     part_velocities,
     ragged_part_velocities,
     relative_centroids,
+    tangential,
     track_start,
 )
 
@@ -50,6 +51,17 @@ class Context:
     xyz: list[torch.Tensor]
     features: list[torch.Tensor]
     valid: torch.Tensor
+
+
+def part_start_noise(xyz: torch.Tensor, weights: torch.Tensor, std_m: float, generator=None) -> torch.Tensor:
+    """One random translation per part, across each return's line of sight (B, N, 3) m per
+    frame: tangential(sum_p w_ip delta_p, x_i), delta_p ~ N(0, std_m^2 I), for xyz (B, N, 3)
+    and soft assignments weights (B, N, P). A held-out track errs by a whole part's
+    tangential translation; this is that error's shape, for training the flow network."""
+    delta = std_m * torch.randn(
+        (weights.shape[0], weights.shape[2], 3), generator=generator, device=weights.device, dtype=xyz.dtype
+    )
+    return tangential(weights.to(xyz.dtype) @ delta, xyz)
 
 
 #: Nearest returns of each other frame whose features ``window_evidence`` averages: a
@@ -295,6 +307,8 @@ class TemporalDiFF(DiFF):
         s0 = track = learned.detach()  # the flow loss does not train the start; its own loss does
         if apart:
             s0 = track + start_noise(spec, track, generator)
+        if cfg.part_noise_m > 0 and weights is not None:
+            s0 = s0 + part_start_noise(enc.xyz1, weights[0], cfg.part_noise_m, generator)
         path = sample_path(s0, batch.flow, generator)
         c = self.condition_window(enc, path.s_t if self.cfg.conditioning == "dynamic" else s0, ctx, track)
         out = TrainingPass(self.velocity(c, path.s_t, path.t), path.target)

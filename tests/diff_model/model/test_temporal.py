@@ -27,7 +27,7 @@ from diff_model.data.pairs import FixedSizePairs, RunBatches, open_split, pair_r
 from diff_model.evaluation.evaluate import evaluate
 from diff_model.evaluation.metrics import label_error_split, segmentation_accuracy, top_confusions
 from diff_model.model.network import DiFF
-from diff_model.model.temporal import TemporalDiFF, window_evidence
+from diff_model.model.temporal import TemporalDiFF, part_start_noise, window_evidence
 from diff_model.model.track import part_velocities, ragged_part_velocities, track_start, weighted_slope
 from diff_model.predict.baselines import PartTrack
 from diff_model.predict.methods import training_loss
@@ -533,6 +533,62 @@ def test_the_track_condition_is_the_noise_free_track_and_trains(shard_dir, monke
     assert np.allclose(seen["tracks"][-1][0].numpy(), start, atol=1e-6)  # at test time: the start itself
     with pytest.raises(ConfigError, match="model.track_condition = True: only method 'diff-t'"):
         from_dict({"name": "tiny", "model": {"track_condition": True}})
+
+
+def test_part_start_noise_moves_each_part_as_one_across_the_line_of_sight():
+    """Hard assignments: every return of a part gets the tangential share of one draw,
+    nothing along its line of sight; soft ones mix their parts' draws; the draws' spread
+    is the std asked for."""
+    g = torch.Generator().manual_seed(3)
+    xyz = torch.tensor([[[0.0, 3.0, 0.1], [0.02, 3.1, 0.15], [0.5, 3.0, 1.0], [0.3, 2.9, 0.4]]])
+    hard = torch.tensor([[[1.0, 0.0], [1.0, 0.0], [0.0, 1.0], [0.5, 0.5]]])
+    noise = part_start_noise(xyz, hard, 0.002, g)
+    r = xyz / xyz.norm(dim=-1, keepdim=True)
+    assert torch.allclose((noise * r).sum(-1), torch.zeros(1, 4), atol=1e-9)
+    delta = torch.randn((1, 2, 3), generator=torch.Generator().manual_seed(3)) * 0.002  # the same draw
+    for i, part in ((0, 0), (1, 0), (2, 1)):
+        expected = delta[0, part] - (delta[0, part] @ r[0, i]) * r[0, i]
+        assert torch.allclose(noise[0, i], expected, atol=1e-9)
+    mixed = 0.5 * (delta[0, 0] + delta[0, 1])
+    assert torch.allclose(noise[0, 3], mixed - (mixed @ r[0, 3]) * r[0, 3], atol=1e-9)
+    many = part_start_noise(torch.tensor([[[0.0, 3.0, 0.0]]]).expand(4000, 1, 3), torch.ones(4000, 1, 1), 0.002, g)
+    assert abs(many[..., 0].std().item() - 0.002) < 1e-4 and many[..., 1].abs().max() < 1e-9
+
+
+def test_training_starts_from_the_track_plus_one_translation_per_part(shard_dir, monkeypatch):
+    """With ``part_noise_m`` the training path starts from the track moved by the part
+    noise of frame K's head weights; without it from the track itself; at test time from
+    the track; and a two-frame method refuses the field."""
+    from diff_model.model import temporal
+
+    seen = {}
+    path = temporal.sample_path
+    monkeypatch.setattr(temporal, "sample_path", lambda s0, *a: seen.update(s0=s0) or path(s0, *a))
+    monkeypatch.setattr(temporal, "part_start_noise", lambda xyz, w, std, g: seen.update(std=std) or xyz * 0 + 0.5)
+    pairs = FixedSizePairs(open_split(shard_dir, "train"), 32, seed=1, window_offsets=(-1, 1), labels=True)
+    batch = collate_pairs([pairs[i] for i in range(2)])
+    starts = {}
+    for noise in (0.0, 0.004):
+        cfg = from_dict({"name": "tiny-t-causal", "model": {"window_offsets": [-1, 1]}, "part_noise_m": noise})
+        torch.manual_seed(0)
+        model = TemporalDiFF(cfg.model)
+        seen.clear()
+        training_loss(model, batch, cfg, torch.Generator().manual_seed(0))
+        starts[noise] = seen["s0"]
+    assert seen["std"] == 0.004
+    assert torch.allclose(starts[0.004] - starts[0.0], torch.full_like(starts[0.0], 0.5))
+    with pytest.raises(ConfigError, match="part_noise_m = 0.004: only method 'diff-t'"):
+        from_dict({"name": "tiny", "part_noise_m": 0.004})
+    with pytest.raises(ConfigError, match="part_noise_m = 0.004: needs the segmentation head"):
+        from_dict(
+            {
+                "name": "tiny-t-causal",
+                "model": {"parts": 0, "seg_hidden": 0, "track_gain": 0, "track_head": 0},
+                "seg_weight": 0,
+                "track_weight": 0,
+                "part_noise_m": 0.004,
+            }
+        )
 
 
 def test_the_named_temporal_configs_run_the_learned_track_to_the_papers_end_time():
