@@ -6,6 +6,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from diff_model.evaluation.evaluate import evaluate
 from diff_model.evaluation.intervals import paired_against
 from diff_model.model.rigid import TwistPrior
@@ -31,21 +33,29 @@ def probe(preds: dict, shards: Path, split: str, max_samples: int | None) -> dic
     return evaluate(preds, shards, split, progress=False, max_samples=max_samples, evenly_spaced=True, warmup=0)
 
 
-def end_time_curves(models: dict, shards: Path, split: str = "val", max_samples: int | None = None) -> dict:
-    """name -> [{end_time, epe3d_mm, ratio_to_prior, over_start}] for each temporal model of
-    ``models`` (name -> (model, cfg)) on ``split`` (``max_samples`` evenly spaced pairs; None:
-    all), every end time scored on the same pairs as the measured Doppler prior; ``over_start``
-    is the EPE3D ratio to the track start (t = 0) with its paired interval over the split's
-    subjects (None at t = 0)."""
-    out = {"split": split}
+def scored_end_times(models: dict, shards: Path, split: str = "val", max_samples: int | None = None) -> dict:
+    """name -> {str(end_time) | "doppler": per-pair rows} of each temporal model of ``models``
+    (name -> (model, cfg)) with its sampler stopped at each end time (0: its track start
+    alone), beside the measured Doppler prior, all on the same pairs of ``split``
+    (``max_samples`` evenly spaced pairs; None: all)."""
+    out = {}
     for name, (model, cfg) in models.items():
         preds = {
             str(t): TemporalPredictor(model, cfg, steps=0) if t == 0 else TemporalPredictor(model, cfg, end_time=t)
             for t in END_TIMES
         }
         scored = probe({**preds, "doppler": DopplerPrior()}, shards, split, max_samples)
-        epe = {n: r["aggregate"]["epe3d_mm"] for n, r in scored.items()}
-        per_sample = {n: r["per_sample"] for n, r in scored.items()}
+        out[name] = {n: r["per_sample"] for n, r in scored.items()}
+    return out
+
+
+def end_time_summary(scored: dict, split: str) -> dict:
+    """name -> [{end_time, epe3d_mm, ratio_to_prior, over_start}] of ``scored_end_times``'s
+    rows; ``over_start`` is the EPE3D ratio to the track start (t = 0) with its paired interval
+    over the split's subjects (None at t = 0)."""
+    out = {"split": split}
+    for name, per_sample in scored.items():
+        epe = {n: float(np.mean([r["epe3d_mm"] for r in rows])) for n, rows in per_sample.items()}
         out[name] = [
             {
                 "end_time": t,
@@ -56,6 +66,30 @@ def end_time_curves(models: dict, shards: Path, split: str = "val", max_samples:
             for t in END_TIMES
         ]
     return out
+
+
+def end_time_curves(models: dict, shards: Path, split: str = "val", max_samples: int | None = None) -> dict:
+    """``end_time_summary`` of ``scored_end_times``: each model's curve over the end times."""
+    return end_time_summary(scored_end_times(models, shards, split, max_samples), split)
+
+
+def twin_ratios(scored: dict, twins: dict[str, str]) -> list[dict]:
+    """Each run of ``twins`` (run -> its twin, both names of ``scored_end_times``) over its
+    twin on the same pairs: its start (t = 0) over the twin's start and its end (t = 1) over
+    the twin's end, each with its paired interval over the subjects.
+    -> [{run, twin, start, end}], each ratio {value, ci95}."""
+    first, last = str(END_TIMES[0]), str(END_TIMES[-1])
+    return [
+        {
+            "run": run,
+            "twin": twin,
+            **{
+                key: paired_against({"run": scored[run][t], "twin": scored[twin][t]}, "run", "twin", ratio=True)
+                for key, t in (("start", first), ("end", last))
+            },
+        }
+        for run, twin in twins.items()
+    ]
 
 
 def window_curve(shards: Path, split: str = "val", parts: int = 20, max_samples: int | None = None) -> dict:

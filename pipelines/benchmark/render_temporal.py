@@ -208,6 +208,28 @@ def end_time_rows(curves: dict, chooses: str = END_TIMES_CHOOSE) -> list[str]:
     ]
 
 
+def twin_table(twins: list[dict]) -> list[str]:
+    """Each run over its twin (``probes.twin_ratios``) as a Markdown table: its start over the
+    twin's start and its end over the twin's end, with their paired intervals."""
+    rows = [[t["run"], t["twin"], ci(t["start"]), ci(t["end"])] for t in twins]
+    return table(["run", "over its twin", "start ÷ twin's start [paired 95 %]", "t = 1 ÷ twin's t = 1"], rows)
+
+
+def twin_rows(twins: list[dict]) -> list[str]:
+    """The runs over their twins (``twin_table``) as a Markdown section, none without twins."""
+    if not twins:
+        return []
+    return [
+        "### Each run over its twin",
+        "",
+        "Each run beside the run it differs from by one setting (`--twin RUN=TWIN`), on the same pairs: below 1 is "
+        "better, and an interval that holds 1 is no difference the subjects show.",
+        "",
+        *twin_table(twins),
+        "",
+    ]
+
+
 def translation_bound_rows(aggregates: dict) -> list[str]:
     """How far a per-part translation can go (``PART_MEAN_FLOW``: each part's mean
     annotated flow), the part track's start with that translation (``PART_MEAN_TRACK``)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pipelines.benchmark.render_temporal import end_time_rows, rigid_track_rows, window_rows
+from pipelines.benchmark.render_temporal import end_time_rows, rigid_track_rows, twin_rows, window_rows
 from pipelines.report_blocks import write_recipe_report
 
 
@@ -22,6 +22,7 @@ def write_tracks_report(out: Path, results: dict | None = None) -> Path:
         rows = window_rows(res["track_windows"]) + rigid_track_rows(res["rigid_track"])
         if res.get("run_end_times"):
             rows += end_time_rows(res["run_end_times"], "Each run is named by its `--run` argument.")
+            rows += twin_rows(res.get("run_twins", []))
         return rows
 
     title = "The hand-built part tracks on the benchmark's synthetic root"

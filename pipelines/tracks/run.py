@@ -20,7 +20,7 @@ from mmflow_data.errors import GuardedCommand, UserError
 from pipelines.benchmark.cli import root_options
 from pipelines.benchmark.data import make_benchmark_data
 from pipelines.benchmark.plan import BenchmarkPlan
-from pipelines.benchmark.probes import end_time_curves, rigid_track_curve, window_curve
+from pipelines.benchmark.probes import end_time_summary, rigid_track_curve, scored_end_times, twin_ratios, window_curve
 from pipelines.measure import machine_info
 from pipelines.report_blocks import write_results
 
@@ -41,6 +41,17 @@ def trained_runs(runs) -> dict:
     return out
 
 
+def twin_pairs(twins, runs: dict) -> dict[str, str]:
+    """run -> twin of each RUN=TWIN, both names of ``runs``; a UserError naming the argument that is not."""
+    out = {}
+    for arg in twins:
+        run, sep, twin = arg.partition("=")
+        if not sep or run not in runs or twin not in runs or run == twin:
+            raise UserError(f"--twin {arg!r}: expected RUN=TWIN, two names of the --run arguments ({', '.join(runs)})")
+        out[run] = twin
+    return out
+
+
 @click.command(cls=GuardedCommand)
 @click.option("--out", type=click.Path(path_type=Path), default=Path("runs/tracks"), show_default=True)
 @click.option("--publish", type=click.Path(path_type=Path), default=None, help="Copy results.json and report.md here.")
@@ -56,9 +67,17 @@ def trained_runs(runs) -> dict:
     help="A temporal model trained on OUT/shards (diff-model train --out RUN): its sampler stopped at each end time "
     "(0: its track start alone) on the same split. Repeatable.",
 )
+@click.option(
+    "--twin",
+    "twins",
+    multiple=True,
+    metavar="RUN=TWIN",
+    help="Two --run names: RUN's start and end over TWIN's on the same pairs, with paired intervals (a run and the "
+    "one it differs from by one setting). Repeatable.",
+)
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 def main(
-    out: Path, publish: Path | None, split: str, flow_rule: str, label_rule: str, runs, quiet: bool, **root
+    out: Path, publish: Path | None, split: str, flow_rule: str, label_rule: str, runs, twins, quiet: bool, **root
 ) -> None:
     """Score the hand-built part tracks (window lengths, each part's rotation from the
     Doppler) on the annotation's own labels, on the benchmark's root (its options;
@@ -66,7 +85,8 @@ def main(
     times too."""
     plan = BenchmarkPlan(**root, flow_rule=flow_rule, label_rule=label_rule)
     t0 = time.perf_counter()
-    models = trained_runs(runs)  # a bad --run is refused before the root is made
+    models = trained_runs(runs)  # a bad --run or --twin is refused before the root is made
+    pairs = twin_pairs(twins, models)
     make_benchmark_data(out, plan, progress=not quiet, fidelity=False)
     click.echo(f"[tracks] the part tracks on the {split} split")
     res = {
@@ -79,7 +99,11 @@ def main(
     }
     if runs:
         click.echo(f"[tracks] {len(runs)} trained runs at each end time")
-        res["run_end_times"] = end_time_curves(models, out / "shards", split)
+        scored = scored_end_times(models, out / "shards", split)
+        res["run_end_times"] = end_time_summary(scored, split)
         res["command"] += "".join(f" --run {shlex.quote(r)}" for r in runs)
+        if pairs:
+            res["run_twins"] = twin_ratios(scored, pairs)
+            res["command"] += "".join(f" --twin {shlex.quote(t)}" for t in twins)
     res["seconds"] = time.perf_counter() - t0
     click.echo(f"report: {write_results(out, res, write_tracks_report, publish)}")
