@@ -20,7 +20,7 @@ from diff_model.predict.rows import Row, row_label
 from mmflow_data.errors import GuardedCommand, UserError
 from mmflow_data.files import atomic_write
 from mmflow_data.markdown import table
-from pipelines.benchmark.render_temporal import end_time_table
+from pipelines.benchmark.render_temporal import end_time_table, twin_table
 from pipelines.correction.render import correction_table
 from pipelines.report_blocks import ci, results_from_columns
 from pipelines.study.render import conclusion, default_row, ratio_text, summarise
@@ -232,6 +232,8 @@ def trained_end_time_block(res: dict) -> list[str]:
 #: Every rendered block: (its file under the repository, its name) -> (the results file under the repository it
 #: quotes, its renderer: that file's content -> the block's lines).
 BENCHMARK, ARCHIVE = "pipelines/results/results.json", "pipelines/results/archive"
+#: The part-track recipe's twin runs: the multi-frame cost volume against its twin, over two seeds.
+TRACKS_TWINS = "pipelines/results/tracks_multi_frame_cost/results.json"
 #: docs/models.md's temporal-study tables: block name -> (the study's folder under the archive, its rows as
 #: (factor, setting, the label the docs give it), ``study_rows_block``).
 STUDY_TABLES = {
@@ -287,6 +289,8 @@ BLOCKS: dict[tuple[str, str], tuple[str, Callable[[dict], list[str]]]] = {
     ("docs/models.md", "correction"): ("pipelines/results/correction/results.json", correction_block),
     ("docs/results.md", "summary"): (BENCHMARK, summary_block),
     ("docs/models.md", "tracks-runs"): ("pipelines/results/tracks/results.json", trained_end_time_block),
+    ("docs/models.md", "twin-runs"): (TRACKS_TWINS, trained_end_time_block),
+    ("docs/models.md", "twins"): (TRACKS_TWINS, lambda res: twin_table(res["run_twins"])),
     ("docs/models.md", "study-track"): (
         "pipelines/results/temporal_study_track/study_cpu-t-centred-16.json",
         study_end_time_block,
