@@ -48,7 +48,8 @@ def test_trained_runs_are_scored_at_each_end_time_beside_their_twins_and_a_bad_a
     assert pair["run"] == "tiny" and pair["twin"] == "other" and "--twin tiny=other" in res["command"]
     for key, i in (("start", 0), ("end", -1)):
         assert abs(pair[key]["value"] - curve[i]["epe3d_mm"] / other[i]["epe3d_mm"]) < 1e-9
-        assert pair[key]["ci95"][0] <= pair[key]["value"] <= pair[key]["ci95"][1]
+        low, high = pair[key]["ci95"]  # one validation subject here: the interval is the value itself
+        assert low - 1e-9 <= pair[key]["value"] <= high + 1e-9
     assert curve[0]["epe3d_mm"] != other[0]["epe3d_mm"]  # two seeds: two models, so the ratio says something
     text = (out / "report.md").read_text()
     assert "### Where the sampler stops (ODE end time)" in text and "named by its `--run` argument" in text
