@@ -232,7 +232,8 @@ def trained_end_time_block(res: dict) -> list[str]:
 #: Every rendered block: (its file under the repository, its name) -> (the results file under the repository it
 #: quotes, its renderer: that file's content -> the block's lines).
 BENCHMARK, ARCHIVE = "pipelines/results/results.json", "pipelines/results/archive"
-#: The part-track recipe's twin runs: the multi-frame cost volume against its twin, over two seeds.
+#: The part-track recipe's twin runs: the multi-frame cost volume (two seeds) and the per-part start noise, each
+#: beside its twin.
 TRACKS_TWINS = "pipelines/results/tracks_multi_frame_cost/results.json"
 #: docs/models.md's temporal-study tables: block name -> (the study's folder under the archive, its rows as
 #: (factor, setting, the label the docs give it), ``study_rows_block``).
